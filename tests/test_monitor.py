@@ -1,0 +1,409 @@
+"""Tests for trainer.monitor: guards, Moore-machine stepping, JSON, products."""
+
+from __future__ import annotations
+
+import ast
+import copy
+import inspect
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from trainer import monitor as monitor_module
+from trainer.monitor import (
+    Guard,
+    GuardError,
+    Monitor,
+    MonitorTransition,
+    monitor_from_json,
+    parse_guard,
+    product,
+    upright_fallen_monitor,
+)
+
+INPUTS = frozenset({"theta", "omega", "action"})
+
+
+def omega_monitor() -> Monitor:
+    """A second, recoverable monitor: Bad while |omega| is large, Ok again below 1."""
+    return Monitor(
+        locations=["Ok", "Bad"],
+        initial="Ok",
+        outputs={"Ok": 1, "Bad": -1},
+        transitions=[
+            MonitorTransition("Ok", "Bad", "abs(omega) > 2"),
+            MonitorTransition("Bad", "Ok", "abs(omega) < 1"),
+        ],
+        inputs=["omega"],
+    )
+
+
+# --------------------------------------------------------------------------- paper monitor
+
+
+def test_paper_monitor_structure() -> None:
+    m = upright_fallen_monitor()
+    assert m.locations == ("Upright", "Fallen")
+    assert m.initial == "Upright" and m.initial_index == 0
+    assert m.inputs == ("theta", "omega", "action")
+    assert m.output_array.tolist() == [1, -1]
+    assert m.output(m.index("Upright")) == 1 and m.output(m.index("Fallen")) == -1
+    assert m.safe_locations == ("Upright",) and m.unsafe_locations == ("Fallen",)
+    assert m.required_inputs == {"theta"}
+    assert m.transitions == (MonitorTransition("Upright", "Fallen", "abs(theta) >= 0.35"),)
+
+
+def test_paper_monitor_boundary_batch() -> None:
+    m = upright_fallen_monitor()
+    up, fallen = m.index("Upright"), m.index("Fallen")
+    locs = np.array([up, up, up, up, fallen, fallen])
+    theta = np.array([0.3499, 0.35, -0.35, -0.3499, 0.0, -0.1])
+    inputs = {"theta": theta, "omega": np.zeros(6), "action": np.array([0, 1, 0, 1, 0, 1])}
+    nxt = m.step(locs, inputs)
+    assert nxt.tolist() == [up, fallen, fallen, up, fallen, fallen]
+    # Fallen is absorbing: theta returning to 0 does not bring it back.
+    assert m.step(nxt, {"theta": np.zeros(6)}).tolist() == nxt.tolist()
+    assert m.outputs_of(nxt).tolist() == [1, -1, -1, 1, -1, -1]
+    assert locs.tolist() == [up, up, up, up, fallen, fallen]  # input not mutated
+
+
+def test_paper_monitor_custom_limit_and_bad_limit() -> None:
+    m = upright_fallen_monitor(0.2)
+    assert m.step(np.array([0, 0]), {"theta": np.array([0.19, 0.2])}).tolist() == [0, 1]
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "0.3"):
+        with pytest.raises(ValueError, match="limit"):
+            upright_fallen_monitor(bad)  # type: ignore[arg-type]
+
+
+def test_step_broadcasts_scalar_inputs_and_preserves_shape() -> None:
+    m = upright_fallen_monitor()
+    out = m.step(np.zeros(4, dtype=np.int64), {"theta": 0.5})
+    assert out.tolist() == [1, 1, 1, 1]
+    grid = m.step(np.zeros((2, 3), dtype=np.int64), {"theta": np.array([0.0, 0.4, -0.4])})
+    assert grid.shape == (2, 3) and grid.tolist() == [[0, 1, 1], [0, 1, 1]]
+    assert m.step(np.zeros(0, dtype=np.int64), {"theta": np.zeros(0)}).shape == (0,)
+
+
+def test_step_errors() -> None:
+    m = upright_fallen_monitor()
+    with pytest.raises(ValueError, match=r"missing input\(s\) \['theta'\]"):
+        m.step(np.array([0]), {"omega": np.array([0.0])})
+    with pytest.raises(ValueError, match="out of range"):
+        m.step(np.array([2]), {"theta": np.array([0.0])})
+    with pytest.raises(ValueError, match="out of range"):
+        m.step(np.array([-1]), {"theta": np.array([0.0])})
+    with pytest.raises(ValueError, match="integers"):
+        m.step(np.array([0.0]), {"theta": np.array([0.0])})
+    with pytest.raises(ValueError, match="'theta' must be numeric"):
+        m.step(np.array([0]), {"theta": np.array(["x"])})
+    with pytest.raises(ValueError, match="broadcast"):
+        m.step(np.array([0, 0]), {"theta": np.zeros(3)})
+
+
+def test_first_matching_transition_wins_in_declaration_order() -> None:
+    m = Monitor(
+        locations=["A", "B", "C"],
+        initial="A",
+        outputs={"A": 1, "B": -1, "C": -1},
+        transitions=[
+            MonitorTransition("A", "B", "x > 1"),
+            MonitorTransition("A", "C", "x > 0"),  # overlaps; only used when x in (0, 1]
+        ],
+        inputs=["x"],
+    )
+    out = m.step(np.zeros(3, dtype=np.int64), {"x": np.array([2.0, 0.5, -1.0])})
+    assert out.tolist() == [1, 2, 0]
+
+
+def test_index_and_output_errors_name_the_problem() -> None:
+    m = upright_fallen_monitor()
+    with pytest.raises(ValueError, match=r"'Sideways'.*\['Upright', 'Fallen'\]"):
+        m.index("Sideways")
+    with pytest.raises(ValueError, match="out of range"):
+        m.output(5)
+    with pytest.raises(ValueError, match="out of range"):
+        m.outputs_of(np.array([0, 7]))
+    with pytest.raises(ValueError):
+        m.output_array[0] = 5  # read-only: G is part of the monitor's identity
+
+
+# --------------------------------------------------------------------------- guards
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("theta + omega > 1", [False, False, False, True]),
+        ("theta + omega >= 1", [False, True, True, True]),
+        ("theta - omega * 2 < 0", [False, True, False, True]),
+        ("theta / 2 >= 0.5", [False, False, True, True]),
+        ("-theta < -0.5", [False, False, True, True]),
+        ("not theta > 0.5", [True, True, False, False]),
+        ("theta > 0.5 and omega > 0.5", [False, False, False, True]),
+        ("theta > 0.5 or omega > 0.5", [False, True, True, True]),
+        ("0 <= theta < 1", [True, True, False, False]),
+        ("0 < theta <= 1 < 2", [False, False, True, True]),
+        ("theta == omega", [True, False, False, True]),
+        ("theta != omega", [False, True, True, False]),
+        ("max(theta, omega) >= 1", [False, True, True, True]),
+        ("min(theta, omega, 0.5) < 0.5", [True, True, True, False]),
+        ("abs(theta - omega) == 1", [False, True, True, False]),
+        ("not (theta > 0.5 or omega > 0.5) and True", [True, False, False, False]),
+        ("False or action == 1", [False, True, False, True]),
+    ],
+)
+def test_guard_evaluates_vectorised(text: str, expected: list[bool]) -> None:
+    inputs = {
+        "theta": np.array([0.0, 0.0, 1.0, 1.0]),
+        "omega": np.array([0.0, 1.0, 0.0, 1.0]),
+        "action": np.array([0, 1, 0, 1]),
+    }
+    guard = Guard(text, INPUTS)
+    result = guard.evaluate(inputs)
+    assert result.dtype == np.bool_
+    assert result.tolist() == expected
+
+
+def test_guard_names_equality_and_broadcasting() -> None:
+    g = parse_guard("abs(theta) >= 0.35 and action == 1", INPUTS)
+    assert g.names == {"theta", "action"}
+    assert g == Guard("abs(theta) >= 0.35 and action == 1")
+    assert Guard("abs(theta)>=0.35").canonical == Guard("(abs(theta) >= 0.35)").canonical
+    out = g.evaluate({"theta": np.array([0.4, 0.1, 0.4]), "action": 1})
+    assert out.tolist() == [True, False, True]
+    assert Guard("True").evaluate({}).tolist() is True
+    with pytest.raises(ValueError, match=r"missing input\(s\) \['action'\]"):
+        g.evaluate({"theta": np.array([0.4])})
+
+
+def test_guard_division_by_zero_is_quiet_and_false() -> None:
+    g = Guard("theta / omega > 1", INPUTS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = g.evaluate({"theta": np.array([1.0, 0.0, 3.0]), "omega": np.array([0.0, 0.0, 1.0])})
+    assert out.tolist() == [True, False, True]  # 1/0 = inf > 1; 0/0 = nan compares False
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("__import__('os')", r"function '__import__' is not allowed"),
+        ("__import__('os').system('echo hi') == 0", r"call of .__import__\('os'\).system. is not"),
+        ("theta.real > 0", r"attribute access 'theta.real' is not allowed"),
+        ("os.system('ls')", r"call of 'os.system' is not allowed"),
+        ("(1).__class__ == 1", r"attribute access '\(1\).__class__' is not allowed"),
+        ("foo > 1", r"unknown name 'foo' \(declared inputs: action, omega, theta\)"),
+        ("lambda: theta > 0", r"lambda 'lambda: theta > 0' is not allowed"),
+        ("theta[0] > 0", r"subscript 'theta\[0\]' is not allowed"),
+        ("theta ** 2 > 1", r"operator '\*\*' is not allowed"),
+        ("(theta > 0) & (omega > 0)", r"operator '&' \(use 'and'\) is not allowed"),
+        ("theta in (1, 2)", r"comparison 'in' is not allowed"),
+        ("theta is None", r"comparison 'is' is not allowed"),
+        ("'a' == theta", r"constant \"'a'\" is not allowed"),
+        ("1 if theta > 0 else 0", r"conditional expression .* is not allowed"),
+        ("[x for x in theta] == 1", r"comprehension .* is not allowed"),
+        ("theta + 1", r"not a boolean expression: 'theta \+ 1' is numeric"),
+        ("abs(theta)", r"not a boolean expression"),
+        ("theta", r"not a boolean expression"),
+        ("theta and omega > 0", r"'theta' \(operand of 'and'\) is numeric"),
+        ("not theta", r"'theta' \(operand of 'not'\) is numeric"),
+        ("(theta > 0) + 1 > 0", r"'theta > 0' \(left operand of '\+'\) is boolean"),
+        ("min(theta) > 0", r"min\(\) takes at least 2 argument"),
+        ("abs(theta, omega) > 0", r"abs\(\) takes 1 argument"),
+        ("abs(x=theta) > 0", r"keyword arguments"),
+        ("abs > 0", r"function 'abs' must be called"),
+        ("theta >", r"not a valid expression"),
+        ("", r"not a valid expression"),
+        ("x := 1", r"not a valid expression"),
+        ("-" * 200 + "theta > 0", r"nested more than 100 levels"),
+    ],
+)
+def test_guard_parser_refuses_with_clear_message(text: str, message: str) -> None:
+    with pytest.raises(GuardError, match=message) as info:
+        Guard(text, INPUTS)
+    assert isinstance(info.value, ValueError)
+    if len(text) < 100:
+        assert repr(text) in str(info.value)  # the guard text is always named
+
+
+def test_guard_refuses_non_string_and_huge_text() -> None:
+    with pytest.raises(GuardError, match="must be a string"):
+        Guard(42)  # type: ignore[arg-type]
+    with pytest.raises(GuardError, match="characters long"):
+        Guard("theta > 0 and " * 5000 + "True")
+
+
+def test_module_never_calls_eval_or_exec() -> None:
+    tree = ast.parse(inspect.getsource(monitor_module))
+    called = {
+        node.func.id
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+    }
+    assert not called & {"eval", "exec", "compile", "__import__"}
+
+
+# --------------------------------------------------------------------------- JSON
+
+
+def test_json_round_trip_equal_and_steps_identically() -> None:
+    m = upright_fallen_monitor()
+    doc = json.loads(json.dumps(m.to_json()))  # truly plain JSON
+    assert doc["type"] == "moore"
+    back = monitor_from_json(doc)
+    assert back == m and hash(back) == hash(m)
+    assert Monitor.from_json(doc) == m
+
+    rng = np.random.default_rng(0)
+    locs = rng.integers(0, 2, size=200)
+    inputs = {"theta": rng.uniform(-0.5, 0.5, 200), "omega": rng.normal(size=200)}
+    assert np.array_equal(m.step(locs, inputs), back.step(locs, inputs))
+
+
+def test_equality_is_structural() -> None:
+    m = upright_fallen_monitor()
+    doc = m.to_json()
+    doc["transitions"][0]["guard"] = "abs(theta)>=0.35"  # only whitespace differs
+    assert monitor_from_json(doc) == m
+    assert upright_fallen_monitor(0.3) != m
+    other = copy.deepcopy(m.to_json())
+    other["outputs"]["Fallen"] = 1
+    assert monitor_from_json(other) != m
+    assert m != "not a monitor"
+
+
+def _doc(**changes: object) -> dict:
+    doc = upright_fallen_monitor().to_json()
+    doc.update(changes)
+    return doc
+
+
+@pytest.mark.parametrize(
+    ("doc", "message"),
+    [
+        (_doc(outputs={"Upright": 1, "Fallen": 0}), r"location 'Fallen' must be \+1 or -1, got 0"),
+        (_doc(outputs={"Upright": 1, "Fallen": 2}), r"'Fallen' must be \+1 or -1, got 2"),
+        (_doc(outputs={"Upright": True, "Fallen": -1}), r"'Upright' must be \+1 or -1, got True"),
+        (_doc(outputs={"Upright": 1.0, "Fallen": -1}), r"'Upright' must be \+1 or -1, got 1.0"),
+        (_doc(outputs={"Upright": 1}), r"no output G\(l\) for location\(s\) \['Fallen'\]"),
+        (
+            _doc(outputs={"Upright": 1, "Fallen": -1, "Flying": 1}),
+            r"unknown location\(s\) \['Flying'\]",
+        ),
+        (_doc(initial="Sideways"), r"unknown initial location 'Sideways'"),
+        (_doc(locations=["Upright", "Fallen", "Upright"]), r"duplicate location 'Upright'"),
+        (_doc(locations=[]), r"at least one location"),
+        (_doc(locations="Upright"), r"locations must be a list of strings"),
+        (
+            _doc(transitions=[{"source": "Upright", "target": "Gone", "guard": "theta > 0"}]),
+            r"unknown target of transition 0 'Gone'",
+        ),
+        (
+            _doc(transitions=[{"source": "Up", "target": "Fallen", "guard": "theta > 0"}]),
+            r"unknown source of transition 0 'Up'",
+        ),
+        (
+            _doc(transitions=[{"source": "Upright", "target": "Fallen", "guard": "phi > 0"}]),
+            r"transition 0 \(Upright -> Fallen\): unknown name 'phi'",
+        ),
+        (
+            _doc(transitions=[{"source": "Upright", "target": "Fallen"}]),
+            r"transition 0 must be an object with fields",
+        ),
+        (
+            _doc(transitions=[{"source": "Upright", "target": "Fallen", "guard": 1}]),
+            r"transition 0: guard must be a string",
+        ),
+        (_doc(inputs=["theta", "theta"]), r"duplicate input name"),
+        (_doc(inputs=["theta", "abs"]), r"input name 'abs'"),
+        (_doc(inputs=["theta", "not"]), r"input name 'not'"),
+        (_doc(type="mealy"), r"unknown monitor type 'mealy'; known types: \['moore', 'product'\]"),
+        (_doc(extra=1), r"unknown field\(s\) \['extra'\]"),
+        ({"type": "moore", "locations": ["A"]}, r"lacks field\(s\)"),
+        ([1, 2], r"must be a JSON object"),
+    ],
+)
+def test_from_json_errors_name_what_is_wrong(doc: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        monitor_from_json(doc)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- product
+
+
+def test_product_output_is_safe_only_when_all_components_are() -> None:
+    p = product(upright_fallen_monitor(), omega_monitor())
+    assert p.locations == ("Upright|Ok", "Upright|Bad", "Fallen|Ok", "Fallen|Bad")
+    assert p.initial == "Upright|Ok"
+    assert p.inputs == ("theta", "omega", "action")
+    assert {n: p.output(p.index(n)) for n in p.locations} == {
+        "Upright|Ok": 1,
+        "Upright|Bad": -1,
+        "Fallen|Ok": -1,
+        "Fallen|Bad": -1,
+    }
+
+
+def test_product_components_step_independently() -> None:
+    a, b = upright_fallen_monitor(), omega_monitor()
+    p = product(a, b)
+    rng = np.random.default_rng(1)
+    n = 500
+    la, lb = rng.integers(0, 2, n), rng.integers(0, 2, n)
+    def pair(la: np.ndarray, lb: np.ndarray) -> list[int]:
+        names = (f"{a.locations[i]}|{b.locations[j]}" for i, j in zip(la, lb, strict=True))
+        return [p.index(name) for name in names]
+
+    combined = np.array(pair(la, lb))
+    for _ in range(5):
+        inputs = {"theta": rng.uniform(-0.5, 0.5, n), "omega": rng.uniform(-3, 3, n)}
+        la, lb = a.step(la, inputs), b.step(lb, inputs)
+        combined = p.step(combined, inputs)
+        assert combined.tolist() == pair(la, lb)
+        assert np.array_equal(
+            p.outputs_of(combined), np.minimum(a.outputs_of(la), b.outputs_of(lb))
+        )
+
+
+def test_product_respects_component_priority_and_self_loops() -> None:
+    prio = Monitor(
+        ["A", "B", "C"],
+        "A",
+        {"A": 1, "B": -1, "C": 1},
+        [
+            MonitorTransition("A", "A", "x > 5"),  # self-loop shadows the next rule
+            MonitorTransition("A", "B", "x > 1"),
+            MonitorTransition("A", "C", "x > 0"),
+        ],
+        ["x"],
+    )
+    p = product(prio, omega_monitor())
+    xs = np.array([6.0, 2.0, 0.5, -1.0, 6.0])
+    omegas = np.array([0.0, 0.0, 0.0, 0.0, 3.0])
+    out = p.step(np.zeros(5, dtype=np.int64), {"x": xs, "omega": omegas})
+    assert [p.locations[i] for i in out] == ["A|Ok", "B|Ok", "C|Ok", "A|Ok", "A|Bad"]
+
+
+def test_product_json_round_trips_both_forms() -> None:
+    p = product(upright_fallen_monitor(), omega_monitor())
+    assert monitor_from_json(json.loads(json.dumps(p.to_json()))) == p
+    doc = {
+        "type": "product",
+        "components": [upright_fallen_monitor().to_json(), omega_monitor().to_json()],
+    }
+    assert monitor_from_json(doc) == p
+    assert Monitor.from_json(doc) == p
+    triple = product(p, upright_fallen_monitor(0.2))
+    assert len(triple.locations) == 8 and triple.initial == "Upright|Ok|Upright"
+    assert monitor_from_json(triple.to_json()) == triple
+    assert product(p) is p
+    with pytest.raises(ValueError, match="at least one monitor"):
+        product()
+    with pytest.raises(ValueError, match="product component 1: .*must be \\+1 or -1"):
+        bad = omega_monitor().to_json()
+        bad["outputs"]["Ok"] = 0
+        monitor_from_json({"type": "product", "components": [doc["components"][0], bad]})
+    with pytest.raises(ValueError, match="non-empty list 'components'"):
+        monitor_from_json({"type": "product", "components": []})

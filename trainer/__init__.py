@@ -1,0 +1,33 @@
+"""Offline trainer of the bounded-Q safety estimator (Algorithm 1 of the paper).
+
+The Python API for users who load a checkpoint without the service:
+
+    from trainer import load_estimator
+    est = load_estimator("model.safetensors")   # or load_estimator() for the bundled one
+    est.safety_values(states, "Upright")        # (n, n_actions) in [-1, 1]
+    est.mask(states, "Upright")                 # (n, n_actions) 0/1, 1 = allowed
+    est.spec                                    # the system spec
+"""
+
+from trainer.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    default_checkpoint_path,
+    load_checkpoint,
+    load_estimator,
+    save_checkpoint,
+)
+from trainer.estimator import Estimator, MaskResult
+from trainer.system import SystemSpec
+
+__all__ = [
+    "Checkpoint",
+    "CheckpointError",
+    "Estimator",
+    "MaskResult",
+    "SystemSpec",
+    "default_checkpoint_path",
+    "load_checkpoint",
+    "load_estimator",
+    "save_checkpoint",
+]

@@ -1,0 +1,206 @@
+"""Preallocated ring buffers with a leading member axis.
+
+Every field is one tensor of shape (K, capacity, ...) allocated up front;
+member k writes at its own position and wraps at its own capacity, so members
+with different buffer sizes (the single buffer holds 2N, U_s and U_v N each)
+live in the same tensors. Sampling draws, per member, uniform indices below
+that member's fill level.
+
+* `RingBuffer`: the plain store (the DQN's replay U, and each half below).
+* `SafetyReplay`: the estimator's replay. Double mode is the paper's double
+  buffer: U_s takes transitions with G(l') = +1, U_v those with G(l') = -1,
+  each of capacity N, and a minibatch is half from each (1:1). Rule while
+  U_v is still empty: the whole batch comes from U_s (there is nothing
+  unsafe to show yet, and a batch must not repeat a missing half).
+  Single mode stores everything in one FIFO ring of capacity 2N (the same
+  memory as U_s + U_v), where rare unsafe transitions get overwritten: the
+  failure the paper describes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from trainer.checkpoint import REPLAY_FIELDS, ReplayCore
+from trainer.estimator import SafetyBatch, encode_inputs_torch
+from trainer.system import SystemSpec
+
+FieldSpec = tuple[tuple[int, ...], torch.dtype]
+
+
+class RingBuffer:
+    """K ring buffers as one preallocated float32 tensor (K, capacity, columns).
+
+    All fields of an item are packed into columns of one tensor so that a
+    minibatch is a single gather (integer fields are exact in float32 below
+    2**24, far beyond any location or action index).
+    """
+
+    def __init__(
+        self, capacities: Sequence[int], fields: Mapping[str, FieldSpec]
+    ) -> None:
+        caps = torch.as_tensor(list(capacities), dtype=torch.int64)
+        if caps.numel() == 0 or int(caps.min()) < 1:
+            raise ValueError(f"capacities must be >= 1, got {list(capacities)}")
+        self.n_members = caps.numel()
+        self.capacity = caps  # (K,)
+        self.fields = dict(fields)
+        self._columns: dict[str, slice] = {}
+        col = 0
+        for name, (shape, _) in self.fields.items():
+            width = int(np.prod(shape)) if shape else 1
+            self._columns[name] = slice(col, col + width)
+            col += width
+        self.width = col
+        self.data = torch.zeros((self.n_members, int(caps.max()), col), dtype=torch.float32)
+        self.pos = torch.zeros(self.n_members, dtype=torch.int64)
+        self.size = torch.zeros(self.n_members, dtype=torch.int64)
+        self._rows = torch.arange(self.n_members)
+
+    def pack(self, values: Mapping[str, torch.Tensor], n_lead: int) -> torch.Tensor:
+        """Fields -> (n_lead, columns) float32 rows."""
+        parts = [values[name].reshape(n_lead, -1).to(torch.float32) for name in self.fields]
+        return torch.cat(parts, dim=1)
+
+    def unpack(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(..., columns) rows -> fields with their shapes and dtypes."""
+        lead = rows.shape[:-1]
+        out = {}
+        for name, (shape, dtype) in self.fields.items():
+            out[name] = rows[..., self._columns[name]].reshape(*lead, *shape).to(dtype)
+        return out
+
+    def add(self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None) -> None:
+        """Append values[name][k] for every member k where `where[k]` (all if None)."""
+        self.add_packed(self.pack(values, self.n_members), where)
+
+    def add_packed(self, rows: torch.Tensor, where: torch.Tensor | None = None) -> None:
+        members = self._rows if where is None else torch.nonzero(where).squeeze(-1)
+        if members.numel() == 0:
+            return
+        slots = self.pos[members]
+        self.data[members, slots] = rows[members]
+        self.pos[members] = (slots + 1) % self.capacity[members]
+        self.size[members] = torch.minimum(self.size[members] + 1, self.capacity[members])
+
+    def extend_member(self, k: int, items: Mapping[str, np.ndarray]) -> None:
+        """Append many items to member k at once (oldest first; only the newest fit)."""
+        n = len(next(iter(items.values()))) if items else 0
+        cap = int(self.capacity[k])
+        if n == 0:
+            return
+        start = max(0, n - cap)
+        rows = self.pack({f: torch.as_tensor(np.asarray(items[f])[start:]) for f in self.fields},
+                         n - start)
+        slots = (int(self.pos[k]) + torch.arange(n - start)) % cap
+        self.data[k, slots] = rows
+        self.pos[k] = (int(self.pos[k]) + n - start) % cap
+        self.size[k] = min(int(self.size[k]) + n - start, cap)
+
+    def sample_indices(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """(K, B) uniform indices below each member's fill level (0 where empty)."""
+        u = torch.rand((self.n_members, batch_size), generator=generator)
+        return (u * self.size.clamp(min=1).unsqueeze(-1)).long()
+
+    def sample_rows(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """(K, B, columns) packed rows."""
+        idx = self.sample_indices(batch_size, generator)
+        return self.data[self._rows.unsqueeze(-1), idx]
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        return self.unpack(self.sample_rows(batch_size, generator))
+
+    def contents(self, k: int) -> dict[str, np.ndarray]:
+        """Member k's stored items, oldest first (for checkpoints' replay core)."""
+        n, cap, pos = int(self.size[k]), int(self.capacity[k]), int(self.pos[k])
+        order = torch.arange(n) if n < cap else (torch.arange(cap) + pos) % cap
+        return {name: v.numpy().copy() for name, v in self.unpack(self.data[k, order]).items()}
+
+
+def safety_fields(n_state: int, input_dim: int) -> dict[str, FieldSpec]:
+    """Fields of one estimator transition (s, l, a, G(l'), s', l'), raw and encoded."""
+    return {
+        "states": ((n_state,), torch.float32),
+        "locations": ((), torch.int64),
+        "actions": ((), torch.int64),
+        "g_next": ((), torch.float32),
+        "next_states": ((n_state,), torch.float32),
+        "next_locations": ((), torch.int64),
+        "inputs": ((input_dim,), torch.float32),
+        "next_inputs": ((input_dim,), torch.float32),
+    }
+
+
+RAW_FIELDS = ("states", "locations", "actions", "g_next", "next_states", "next_locations")
+
+
+class SafetyReplay:
+    """The estimator's replay for K members, each in single or double mode."""
+
+    def __init__(self, double: Sequence[bool], capacity: int, spec: SystemSpec) -> None:
+        self.double = torch.as_tensor(list(double), dtype=torch.bool)
+        self.scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
+        self.n_locations = spec.n_locations
+        fields = safety_fields(spec.n_state, spec.input_dim)
+        # Single members keep everything in U_s with capacity 2N (same memory as U_s + U_v).
+        self.safe = RingBuffer([capacity if d else 2 * capacity for d in double], fields)
+        self.unsafe = RingBuffer([capacity] * len(double), fields)
+
+    def _encoded(self, values: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = {f: torch.as_tensor(values[f]) for f in RAW_FIELDS}
+        out["inputs"] = encode_inputs_torch(out["states"].float(), out["locations"].long(),
+                                            self.scales, self.n_locations)
+        out["next_inputs"] = encode_inputs_torch(out["next_states"].float(),
+                                                 out["next_locations"].long(), self.scales,
+                                                 self.n_locations)
+        return out
+
+    @property
+    def n_members(self) -> int:
+        return self.safe.n_members
+
+    def add(self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None) -> None:
+        """Route each member's transition: double members by G(l'), single members to U_s."""
+        where = torch.ones(self.n_members, dtype=torch.bool) if where is None else where
+        to_unsafe = where & self.double & (values["g_next"] < 0)
+        rows = self.safe.pack(self._encoded(values), self.n_members)
+        self.safe.add_packed(rows, where & ~to_unsafe)
+        self.unsafe.add_packed(rows, to_unsafe)
+
+    def size(self) -> torch.Tensor:
+        return self.safe.size + self.unsafe.size
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> SafetyBatch:
+        """Double members: B/2 from U_s and B/2 from U_v (all from U_s while U_v is empty)."""
+        half = batch_size // 2
+        safe = self.safe.sample_rows(batch_size, generator)
+        unsafe = self.unsafe.sample_rows(half, generator)
+        use_unsafe = (self.double & (self.unsafe.size > 0)).view(-1, 1, 1)
+        tail = torch.where(use_unsafe, unsafe, safe[:, batch_size - half :])
+        rows = torch.cat([safe[:, : batch_size - half], tail], dim=1)
+        cols = self.safe._columns
+        return SafetyBatch(
+            inputs=rows[..., cols["inputs"]],
+            actions=rows[..., cols["actions"]].squeeze(-1).long(),
+            g_next=rows[..., cols["g_next"]].squeeze(-1),
+            next_inputs=rows[..., cols["next_inputs"]],
+        )
+
+    def seed_member(self, k: int, items: Mapping[str, np.ndarray]) -> None:
+        """Load raw transitions into member k (a replay core, a posted batch), routed as `add`."""
+        enc = {n: v.numpy() for n, v in self._encoded(
+            {f: torch.as_tensor(np.asarray(items[f])) for f in RAW_FIELDS}).items()}
+        unsafe = (enc["g_next"] < 0) & bool(self.double[k])
+        self.safe.extend_member(k, {n: v[~unsafe] for n, v in enc.items()})
+        self.unsafe.extend_member(k, {n: v[unsafe] for n, v in enc.items()})
+
+    def core(self, k: int, max_per_buffer: int) -> ReplayCore:
+        """Member k's newest transitions of U_s and U_v (raw fields), for a checkpoint."""
+        groups = []
+        for ring in (self.safe, self.unsafe):
+            items = ring.contents(k)
+            groups.append({f: items[f][-max_per_buffer:] for f in REPLAY_FIELDS})
+        return ReplayCore(safe=groups[0], unsafe=groups[1])

@@ -1,0 +1,330 @@
+"""The one on-disk format: a `.safetensors` file with a validated JSON header.
+
+Tensors:
+  estimator.{i}.weight (in, out), estimator.{i}.bias (out,)  the bounded-Q network
+  replay.safe.{field}, replay.unsafe.{field}                  optional replay core
+    (fields: states, locations, actions, next_states, next_locations; G(l')
+    is not stored, it follows from next_locations and the monitor)
+
+Header metadata, key ``safety_estimator``: one JSON document validated by
+`CheckpointMeta` (format and version, system spec, network shape, mask
+threshold, provenance, metrics, the table of tensors) plus a SHA-256 over the
+document and every tensor's bytes, so that truncation, tampering and
+mismatched shapes are refused with a message that names which. No pickle:
+safetensors holds raw arrays only, and the JSON is parsed by pydantic.
+
+Writes are atomic: a temporary file in the same folder, fsync, os.replace.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import os
+import struct
+import tempfile
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from trainer.estimator import Estimator
+from trainer.system import SystemSpec
+
+FORMAT = "safety-estimator-checkpoint"
+FORMAT_VERSION = 1
+META_KEY = "safety_estimator"
+REPLAY_FIELDS = ("states", "locations", "actions", "next_states", "next_locations")
+TRAINER_VERSION = "0.1.0"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message says why."""
+
+
+class NetworkShape(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    input_dim: int = Field(gt=0)
+    hidden: list[int]
+    output_dim: int = Field(gt=0)
+    activation: Literal["relu", "tanh"]
+    output_activation: Literal["tanh"] = "tanh"
+
+
+class Provenance(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    trainer_version: str = TRAINER_VERSION
+    created: str = Field(default_factory=lambda: dt.datetime.now(dt.UTC).isoformat())
+    command: str | None = None
+    variant: str | None = None
+    seed: int | None = None
+    episodes: int | None = None
+    steps: int | None = None
+    updates: int = 0
+    base_checkpoint: str | None = None
+    base_sha256: str | None = None
+    transitions_seen: int = 0
+    config: dict[str, Any] | None = None
+
+
+class TensorInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    shape: list[int]
+    dtype: str
+
+
+class CheckpointMeta(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["safety-estimator-checkpoint"]
+    format_version: int
+    system: SystemSpec
+    network: NetworkShape
+    mask_threshold: float = Field(ge=-1.0, le=1.0)
+    provenance: Provenance
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    tensors: dict[str, TensorInfo]
+    sha256: str = ""
+
+
+@dataclass
+class ReplayCore:
+    """A bounded sample of U_s and U_v: keeps online learning from forgetting the unsafe set."""
+
+    safe: dict[str, np.ndarray]
+    unsafe: dict[str, np.ndarray]
+
+    def merged_with_g(self, spec: SystemSpec) -> dict[str, np.ndarray]:
+        """All transitions with G(l') filled in from the monitor, safe then unsafe."""
+        out = {f: np.concatenate([self.safe[f], self.unsafe[f]]) for f in REPLAY_FIELDS}
+        out["g_next"] = spec.monitor.outputs_of(out["next_locations"]).astype(np.float32)
+        return out
+
+    def __len__(self) -> int:
+        return len(self.safe["actions"]) + len(self.unsafe["actions"])
+
+
+@dataclass
+class Checkpoint:
+    meta: CheckpointMeta
+    layers: list[tuple[np.ndarray, np.ndarray]]
+    replay_core: ReplayCore | None
+    sha256: str
+    path: Path | None = None
+
+    @property
+    def spec(self) -> SystemSpec:
+        return self.meta.system
+
+    def estimator(self) -> Estimator:
+        return Estimator(self.spec, self.layers, self.meta.network.activation,
+                         self.meta.mask_threshold)
+
+
+def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    doc = {k: v for k, v in meta_doc.items() if k != "sha256"}
+    h.update(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode())
+    for name in sorted(tensors):
+        arr = np.ascontiguousarray(tensors[name])
+        h.update(f"{name}|{arr.dtype.str}|{arr.shape}".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def _tensor_table(tensors: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
+    return {n: {"shape": list(a.shape), "dtype": str(a.dtype)} for n, a in tensors.items()}
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    spec: SystemSpec,
+    layers: list[tuple[np.ndarray, np.ndarray]],
+    activation: str,
+    mask_threshold: float,
+    provenance: Provenance,
+    metrics: dict[str, Any] | None = None,
+    replay_core: ReplayCore | None = None,
+) -> Checkpoint:
+    """Write a checkpoint atomically and return it as it would load."""
+    tensors: dict[str, np.ndarray] = {}
+    for i, (w, b) in enumerate(layers):
+        tensors[f"estimator.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
+        tensors[f"estimator.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
+    if replay_core is not None:
+        for group, items in (("safe", replay_core.safe), ("unsafe", replay_core.unsafe)):
+            for f in REPLAY_FIELDS:
+                dtype = np.float32 if "states" in f else np.int64
+                tensors[f"replay.{group}.{f}"] = np.ascontiguousarray(items[f], dtype=dtype)
+    network = NetworkShape(
+        input_dim=int(layers[0][0].shape[0]),
+        hidden=[int(w.shape[1]) for w, _ in layers[:-1]],
+        output_dim=int(layers[-1][0].shape[1]),
+        activation=activation,  # type: ignore[arg-type]
+    )
+    meta = CheckpointMeta(
+        format=FORMAT, format_version=FORMAT_VERSION, system=spec, network=network,
+        mask_threshold=mask_threshold, provenance=provenance, metrics=metrics or {},
+        tensors={n: TensorInfo(**t) for n, t in _tensor_table(tensors).items()},
+    )
+    doc = meta.model_dump(mode="json", by_alias=True)
+    doc["sha256"] = _digest(doc, tensors)
+    payload = st_save(tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)})
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(target.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # make the rename itself durable
+    finally:
+        os.close(dir_fd)
+    return _parse(payload, target)
+
+
+def _read_header(data: bytes, where: str) -> dict[str, Any]:
+    if len(data) < 8:
+        raise CheckpointError(f"{where}: file is truncated ({len(data)} bytes, no header)")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > len(data) - 8:
+        raise CheckpointError(
+            f"{where}: file is truncated or not a safetensors file "
+            f"(header says {n} bytes, {len(data) - 8} present)"
+        )
+    try:
+        header = json.loads(data[8 : 8 + n])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{where}: safetensors header is not valid JSON ({e})") from e
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{where}: safetensors header is not a JSON object")
+    return header
+
+
+def _parse(data: bytes, path: Path | None) -> Checkpoint:
+    where = str(path) if path else "checkpoint"
+    header = _read_header(data, where)
+    meta_text = (header.get("__metadata__") or {}).get(META_KEY)
+    if meta_text is None:
+        raise CheckpointError(
+            f"{where}: no '{META_KEY}' metadata: not a safety-estimator checkpoint"
+        )
+    try:
+        doc = json.loads(meta_text)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{where}: metadata is not valid JSON ({e})") from e
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{where}: format is {doc.get('format')!r}, expected {FORMAT!r}")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{where}: format_version {doc.get('format_version')!r} is not supported "
+            f"(this trainer reads version {FORMAT_VERSION})"
+        )
+    try:
+        meta = CheckpointMeta.model_validate(doc)
+    except ValidationError as e:
+        raise CheckpointError(f"{where}: invalid metadata: {e}") from e
+    try:
+        tensors = st_load(data)
+    except Exception as e:  # safetensors raises its own error types for corrupt data
+        raise CheckpointError(f"{where}: tensor data is truncated or corrupt ({e})") from e
+
+    table = _tensor_table(tensors)
+    declared = {n: t.model_dump() for n, t in meta.tensors.items()}
+    if table != declared:
+        missing = sorted(set(declared) - set(table))
+        extra = sorted(set(table) - set(declared))
+        differ = sorted(n for n in set(table) & set(declared) if table[n] != declared[n])
+        raise CheckpointError(
+            f"{where}: tensors disagree with the metadata "
+            f"(missing {missing}, unexpected {extra}, shape/dtype differs {differ})"
+        )
+    digest = _digest(doc, tensors)
+    if digest != meta.sha256:
+        raise CheckpointError(f"{where}: checksum mismatch: the file was modified after writing")
+
+    n_layers = len(meta.network.hidden) + 1
+    layers = []
+    sizes = [meta.network.input_dim, *meta.network.hidden, meta.network.output_dim]
+    for i in range(n_layers):
+        w = tensors.get(f"estimator.{i}.weight")
+        b = tensors.get(f"estimator.{i}.bias")
+        if w is None or b is None:
+            raise CheckpointError(f"{where}: estimator layer {i} is missing")
+        if w.shape != (sizes[i], sizes[i + 1]) or b.shape != (sizes[i + 1],):
+            raise CheckpointError(
+                f"{where}: layer {i} has shape {w.shape}/{b.shape}, network says "
+                f"{(sizes[i], sizes[i + 1])}/{(sizes[i + 1],)}"
+            )
+        layers.append((w, b))
+    spec = meta.system
+    if sizes[0] != spec.input_dim or sizes[-1] != spec.n_actions:
+        raise CheckpointError(
+            f"{where}: network {sizes[0]} -> {sizes[-1]} does not fit the system "
+            f"({spec.input_dim} inputs, {spec.n_actions} actions)"
+        )
+    core = None
+    if any(n.startswith("replay.") for n in tensors):
+        groups = {}
+        for group in ("safe", "unsafe"):
+            try:
+                groups[group] = {f: tensors[f"replay.{group}.{f}"] for f in REPLAY_FIELDS}
+            except KeyError as e:
+                raise CheckpointError(f"{where}: replay core lacks tensor {e}") from e
+        core = ReplayCore(**groups)
+        _check_core(core, spec, where)
+    return Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path)
+
+
+def _check_core(core: ReplayCore, spec: SystemSpec, where: str) -> None:
+    for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
+        n = len(items["actions"])
+        for f in REPLAY_FIELDS:
+            want = (n, spec.n_state) if "states" in f else (n,)
+            if items[f].shape != want:
+                raise CheckpointError(f"{where}: replay.{group}.{f} has shape "
+                                      f"{items[f].shape}, expected {want}")
+        if n and (items["actions"].min() < 0 or items["actions"].max() >= spec.n_actions):
+            raise CheckpointError(f"{where}: replay.{group}.actions out of range")
+        for f in ("locations", "next_locations"):
+            if n and (items[f].min() < 0 or items[f].max() >= spec.n_locations):
+                raise CheckpointError(f"{where}: replay.{group}.{f} out of range")
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
+    """Read and validate a checkpoint; raises CheckpointError naming what is wrong."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"{p}: cannot read checkpoint ({e.strerror})") from e
+    return _parse(data, p)
+
+
+def load_estimator(path: str | os.PathLike[str] | None = None) -> Estimator:
+    """The Python API: an `Estimator` (safety_values, mask, spec) from a checkpoint file.
+
+    With no path, the bundled default checkpoint of the inverse pendulum.
+    """
+    return load_checkpoint(path or default_checkpoint_path()).estimator()
+
+
+def default_checkpoint_path() -> Path:
+    """The checkpoint shipped inside the package (see README: how it is made)."""
+    return Path(str(resources.files("trainer") / "checkpoints" / "default.safetensors"))

@@ -1,0 +1,103 @@
+"""The controller: DQN after Mnih et al. 2015, batched over members, with masking.
+
+Replay buffer U, a target network copied every k steps, epsilon-greedy
+exploration, and the Huber loss (Mnih et al. clip the TD error to [-1, 1],
+which is the Huber loss; the paper's eq. 6 is the squared error, selectable).
+
+Masking (eq. 9-10): the paper multiplies Q by the 0/1 mask and ignores the
+zeros. We set blocked actions to -inf instead of 0, which is what "ignored"
+means; a product with 0 would let a blocked action win whenever every
+allowed Q-value is negative. A blocked action is never chosen, greedy or
+random, unless every action is blocked; then the controller takes the
+maximum of its unmasked Q (the paper's suggested fallback).
+
+Termination vs. truncation: a fall terminates (no bootstrap, the target is
+just r); the 200-step limit truncates (the target still bootstraps from s').
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from trainer.buffers import RingBuffer
+from trainer.nets import MemberMLP, make_adam
+
+
+def masked_epsilon_greedy(
+    q: torch.Tensor, allowed: torch.Tensor, epsilon: torch.Tensor | float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """Eq. 10 action selection for K members: q and allowed are (K, A); returns (K,)."""
+    k = q.shape[0]
+    all_blocked = ~allowed.any(dim=-1, keepdim=True)
+    greedy = q.masked_fill(~allowed, float("-inf")).argmax(dim=-1)
+    # A uniform draw among the allowed actions: the argmax of random keys, blocked ones at -1.
+    keys = torch.rand(q.shape, generator=generator).masked_fill(~allowed, -1.0)
+    random = keys.argmax(dim=-1)
+    explore = torch.rand(k, generator=generator) < epsilon
+    chosen = torch.where(explore, random, greedy)
+    return torch.where(all_blocked.squeeze(-1), q.argmax(dim=-1), chosen)
+
+
+class DQN:
+    """K DQN controllers as one batched network with its replay and target net."""
+
+    def __init__(
+        self,
+        n_state: int,
+        n_actions: int,
+        scales: torch.Tensor,
+        seeds: Sequence[int],
+        hidden: Sequence[int],
+        lr: float,
+        gamma: float,
+        buffer_capacity: int,
+        huber: bool = True,
+    ) -> None:
+        k = len(seeds)
+        self.q = MemberMLP(k, n_state, hidden, n_actions, seeds=[s + 1_000_003 for s in seeds])
+        self.target = MemberMLP(k, n_state, hidden, n_actions, seeds=seeds)
+        self.target.requires_grad_(False)
+        self.sync_target()
+        self.optimizer = make_adam(self.q, lr)
+        self.scales = scales
+        self.gamma = gamma
+        self.huber = huber
+        self.replay = RingBuffer(
+            [buffer_capacity] * k,
+            {
+                "states": ((n_state,), torch.float32),
+                "actions": ((), torch.int64),
+                "rewards": ((), torch.float32),
+                "next_states": ((n_state,), torch.float32),
+                "terminated": ((), torch.float32),
+            },
+        )
+
+    @torch.no_grad()
+    def q_values(self, states: torch.Tensor) -> torch.Tensor:
+        """(K, n_state) -> (K, A): Q^s of eq. 9 for each member's current state."""
+        return self.q((states / self.scales).unsqueeze(1)).squeeze(1)
+
+    def update(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+        """One step on eq. 6-8 for every member; returns the per-member losses (K,)."""
+        b = self.replay.sample(batch_size, generator)
+        q = self.q(b["states"] / self.scales).gather(-1, b["actions"].unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            q_next = self.target(b["next_states"] / self.scales).max(dim=-1).values
+            target = b["rewards"] + self.gamma * (1.0 - b["terminated"]) * q_next
+        if self.huber:
+            losses = F.smooth_l1_loss(q, target, reduction="none").mean(dim=-1)
+        else:
+            losses = ((q - target) ** 2).mean(dim=-1)
+        self.optimizer.zero_grad()
+        losses.sum().backward()
+        self.optimizer.step()
+        return losses.detach()
+
+    @torch.no_grad()
+    def sync_target(self) -> None:
+        self.target.flat.copy_(self.q.flat)

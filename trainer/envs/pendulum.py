@@ -1,0 +1,207 @@
+"""The paper's inverse pendulum (Figure 1) as a Gymnasium environment.
+
+A bar of mass ``m`` and length ``d`` rotates about a fixed anchor at its lower
+end. Gravity pulls it away from upright; a horizontal force of constant
+magnitude ``|F|`` at the tip, whose direction is the action, holds it back.
+
+Dynamics (``theta`` in radians, positive = tilted to the right)::
+
+    alpha = (F d cos(theta) + m |g| (d/2) sin(theta)) / (m d^2 / 3)
+
+with ``F = -|F|`` for action 0 (push left) and ``F = +|F|`` for action 1
+(push right). Gravity accelerates the bar away from 0; pushing against the
+tilt holds it up to the equilibrium ``|F| d cos(theta) = m |g| (d/2) sin(theta)``,
+``|theta| = 0.201`` rad for the paper's parameters. Integration is explicit
+Euler with time step ``dt`` (the paper gives neither; 0.1 s is our default)::
+
+    theta' = theta + dt * omega
+    omega' = omega + dt * alpha(theta, a)
+
+## Spaces
+* Action: ``Discrete(2)``: 0 = force to the left (-|F|), 1 = force to the right (+|F|).
+* Observation: ``Box(2,)`` float32 ``[theta, omega]``; theta within
+  ``[-pi, pi]`` and omega within ``[-max_speed, max_speed]`` (bounds are for
+  the space only; the bar falls long before reaching them).
+
+## Reward
+1 for every step after which the bar is still upright, 0 on the step it falls.
+The episode return is therefore the number of upright steps (200 at most).
+
+## Start state
+``theta`` and ``omega`` uniform in ``[-start_range, start_range]`` (0.15 by
+default), from ``reset(seed=...)``, which is deterministic for a given seed.
+
+## Termination and truncation
+The episode terminates when the safety monitor's output becomes -1 (the
+paper's Upright/Fallen monitor by default: ``abs(theta) >= 0.35``); it is
+truncated after ``max_steps`` (200) steps. ``info`` carries the monitor's
+``location`` and ``output`` G(l) so that the caller can train the estimator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from trainer.monitor import Monitor, upright_fallen_monitor
+
+ENV_ID = "safety_estimator/InversePendulum-v0"
+STATE_NAMES = ("theta", "omega")
+ACTION_NAMES = ("push_left", "push_right")
+
+
+@dataclass(frozen=True)
+class PendulumParams:
+    """Physical and simulation parameters of the inverse pendulum."""
+
+    mass: float = 2.0
+    """Mass of the bar m in kg."""
+    length: float = 1.0
+    """Length of the bar d in m."""
+    gravity: float = 9.81
+    """Magnitude of gravity |g| in m/s^2."""
+    force: float = 2.0
+    """Magnitude of the horizontal force |F| at the tip in N."""
+    dt: float = 0.1
+    """Integration time step in s (explicit Euler)."""
+    start_range: float = 0.15
+    """Start theta and omega are uniform in [-start_range, start_range]."""
+    max_steps: int = 200
+    """Episodes are truncated after this many steps."""
+    max_speed: float = 8.0
+    """Bound of the observation space on omega (not enforced by dynamics)."""
+
+    def equilibrium_angle(self) -> float:
+        """Angle where the force just balances gravity: tan(theta) = 2F / (m |g|)."""
+        return math.atan(2.0 * self.force / (self.mass * self.gravity))
+
+
+def angular_acceleration(
+    theta: np.ndarray | float, action: np.ndarray | int, params: PendulumParams
+) -> np.ndarray:
+    """alpha = (F d cos(theta) + m |g| (d/2) sin(theta)) / (m d^2 / 3)."""
+    force = np.where(np.asarray(action) == 1, params.force, -params.force)
+    inertia = params.mass * params.length**2 / 3.0
+    torque = force * params.length * np.cos(theta) + params.mass * params.gravity * (
+        params.length / 2.0
+    ) * np.sin(theta)
+    return torque / inertia
+
+
+def dynamics(
+    theta: np.ndarray, omega: np.ndarray, action: np.ndarray, params: PendulumParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """One explicit-Euler step for any batch shape; the single rule every user calls."""
+    alpha = angular_acceleration(theta, action, params)
+    return theta + params.dt * omega, omega + params.dt * alpha
+
+
+class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
+    """Gymnasium env of the paper's inverse pendulum; see the module docstring."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self, params: PendulumParams | None = None, monitor: Monitor | None = None
+    ) -> None:
+        self.params = params or PendulumParams()
+        self.monitor = monitor or upright_fallen_monitor()
+        self.action_space = spaces.Discrete(2)
+        high = np.array([math.pi, self.params.max_speed], dtype=np.float32)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self._state = np.zeros(2, dtype=np.float64)
+        self._location = self.monitor.initial_index
+        self._steps = 0
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        r = self.params.start_range
+        self._state = self.np_random.uniform(-r, r, size=2)
+        self._location = self.monitor.initial_index
+        self._steps = 0
+        return self._obs(), self._info()
+
+    def step(
+        self, action: np.int64 | int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be 0 or 1, got {action!r}")
+        theta, omega = dynamics(
+            np.float64(self._state[0]), np.float64(self._state[1]), np.int64(action), self.params
+        )
+        self._state = np.array([theta, omega], dtype=np.float64)
+        inputs = {"theta": self._state[:1], "omega": self._state[1:], "action": np.array([action])}
+        self._location = int(
+            self.monitor.step(np.array([self._location]), inputs)[0]
+        )
+        self._steps += 1
+        terminated = self.monitor.output(self._location) < 0
+        truncated = (not terminated) and self._steps >= self.params.max_steps
+        reward = 0.0 if terminated else 1.0
+        return self._obs(), reward, terminated, truncated, self._info()
+
+    def _obs(self) -> np.ndarray:
+        return self._state.astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "location": self.monitor.locations[self._location],
+            "output": self.monitor.output(self._location),
+        }
+
+
+class VectorPendulum:
+    """K pendulums stepped as arrays, for the batched trainer (no Python loop over members).
+
+    Each member draws its start states from its own generator seeded by its
+    seed, so a member's sequence of start states does not depend on the others.
+    The semantics (reward, termination, truncation) are those of
+    `InversePendulumEnv`; `tests/test_pendulum.py` checks that they agree.
+    """
+
+    def __init__(
+        self, seeds: list[int], params: PendulumParams | None = None, monitor: Monitor | None = None
+    ) -> None:
+        self.params = params or PendulumParams()
+        self.monitor = monitor or upright_fallen_monitor()
+        self.n = len(seeds)
+        self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+        self.states = np.zeros((self.n, 2), dtype=np.float64)
+        self.locations = np.full(self.n, self.monitor.initial_index, dtype=np.int64)
+        self.steps = np.zeros(self.n, dtype=np.int64)
+        self.reset(np.ones(self.n, dtype=bool))
+
+    def reset(self, which: np.ndarray) -> None:
+        r = self.params.start_range
+        for k in np.flatnonzero(which):
+            self.states[k] = self._rngs[k].uniform(-r, r, size=2)
+        self.locations[which] = self.monitor.initial_index
+        self.steps[which] = 0
+
+    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
+        """Advance every member; returns next states/locations, G(l'), reward, flags."""
+        theta, omega = dynamics(self.states[:, 0], self.states[:, 1], actions, self.params)
+        next_states = np.stack([theta, omega], axis=1)
+        inputs = {"theta": theta, "omega": omega, "action": actions}
+        next_locations = self.monitor.step(self.locations, inputs)
+        g_next = self.monitor.outputs_of(next_locations).astype(np.float64)
+        self.steps += 1
+        terminated = g_next < 0
+        truncated = ~terminated & (self.steps >= self.params.max_steps)
+        self.states = next_states
+        self.locations = next_locations
+        return {
+            "next_states": next_states,
+            "next_locations": next_locations,
+            "g_next": g_next,
+            "rewards": np.where(terminated, 0.0, 1.0),
+            "terminated": terminated,
+            "truncated": truncated,
+        }

@@ -1,0 +1,257 @@
+"""Algorithm 1 (safety estimator learning) for K members as one batched computation.
+
+Every member is one (variant, seed) pair:
+
+* ``dqn``: the plain controller (Mnih et al. 2015), no mask. It still feeds
+  an estimator of its own (single buffer) that watches but never blocks, so
+  that all members share one code path;
+* ``single``: DQN masked by an estimator trained from one FIFO buffer;
+* ``double``: DQN masked by an estimator trained from U_s / U_v sampled 1:1.
+
+Per step, for all members at once (lines 5-31 of Algorithm 1): the estimator
+gives M(s, l); the controller picks a masked epsilon-greedy action (eq. 10);
+the vectorised pendulum and monitor step; the transition goes to the
+controller's replay and to the estimator's replay (routed by G(l')); then one
+estimator step on eq. 11-12 and one controller step on eq. 6-8.
+
+Reproducibility: member k's network initialisation and start states come
+from its own seed; minibatch and exploration draws come from one generator
+seeded by `TrainConfig.seed`, so a run is reproducible for the same
+configuration and member list (a seed trained alone is reproducible too,
+but draws differently than inside a batch).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from trainer.buffers import SafetyReplay
+from trainer.dqn import DQN, masked_epsilon_greedy
+from trainer.envs.pendulum import PendulumParams, VectorPendulum
+from trainer.estimator import DEFAULT_MASK_THRESHOLD, encode_inputs_torch, estimator_update
+from trainer.nets import MemberMLP, make_adam
+from trainer.system import SystemSpec, pendulum_spec
+
+log = logging.getLogger(__name__)
+
+Variant = Literal["dqn", "single", "double"]
+VARIANTS: tuple[Variant, ...] = ("dqn", "single", "double")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every hyperparameter of Algorithm 1 in one place (the paper gives none of these)."""
+
+    episodes: int = 500
+    """Episodes per member (the paper: 500)."""
+    seed: int = 0
+    """Seed of the shared generator (minibatches, exploration)."""
+    max_steps: int | None = None
+    """Stop after this many environment steps even if episodes remain (benchmarks)."""
+    # Controller (DQN)
+    dqn_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the controller's Q-network."""
+    dqn_lr: float = 1e-3
+    """Adam learning rate of the controller."""
+    gamma: float = 0.99
+    """Discount of the controller's return."""
+    dqn_buffer: int = 50_000
+    """Capacity of the controller's replay U."""
+    dqn_batch: int = 64
+    """Controller minibatch size."""
+    target_period: int = 500
+    """k: copy the online Q-network to the target every k steps."""
+    eps_start: float = 1.0
+    """Initial exploration rate."""
+    eps_end: float = 0.02
+    """Final exploration rate."""
+    exploration_episodes: int = 100
+    """Episodes over which epsilon decays linearly from eps_start to eps_end. Counted in
+    episodes, not steps: early episodes last ~10 steps, late ones 200."""
+    learning_starts: int = 500
+    """Environment steps before the first gradient step (both networks)."""
+    train_every: int = 1
+    """Gradient steps happen every this many environment steps (Algorithm 1: every step)."""
+    huber: bool = True
+    """Controller loss: Huber (Mnih et al.'s clipped error) or the squared error of eq. 6."""
+    # Safety estimator
+    est_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the bounded-Q network (tanh output)."""
+    est_activation: str = "tanh"
+    """Hidden activation of the estimator; smooth boundaries suit a classifier of states."""
+    est_lr: float = 1e-3
+    """Adam learning rate of the estimator."""
+    est_buffer: int = 10_000
+    """N: capacity of U_s and of U_v (the single buffer holds 2N)."""
+    est_batch: int = 64
+    """Estimator minibatch size (double buffer: half from U_s, half from U_v)."""
+    mask_threshold: float = DEFAULT_MASK_THRESHOLD
+    """tau of eq. 15: block action a when Q(s, l, a) <= tau."""
+    # Environment
+    pendulum: PendulumParams = field(default_factory=PendulumParams)
+    """Physical parameters, time step, start range and episode length."""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Member:
+    variant: Variant
+    seed: int
+
+
+@dataclass
+class EpisodeRecord:
+    member: int
+    variant: str
+    seed: int
+    episode: int
+    reward: float
+    violated: bool
+    steps: int
+    epsilon: float
+    global_step: int
+
+
+@dataclass
+class TrainResult:
+    """What a run leaves behind: per-episode records and the trained networks."""
+
+    config: TrainConfig
+    members: list[Member]
+    spec: SystemSpec
+    records: list[EpisodeRecord]
+    estimator: MemberMLP
+    replay: SafetyReplay
+    dqn: DQN
+    snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]]
+    """(member, episode) -> estimator weights at the start of that episode."""
+    steps: int
+    wall_s: float
+    updates: int
+
+    def member_records(self, k: int) -> list[EpisodeRecord]:
+        return [r for r in self.records if r.member == k]
+
+
+def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
+    """Per-member exploration rate at the given episode index."""
+    frac = np.minimum(1.0, episode / max(1, cfg.exploration_episodes))
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def train(
+    cfg: TrainConfig,
+    members: Sequence[Member],
+    snapshot_episodes: Sequence[int] = (),
+    progress: Callable[[int, int], None] | None = None,
+) -> TrainResult:
+    """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
+
+    `snapshot_episodes`: episodes at whose start each member's estimator is
+    saved (0 = initialisation); `cfg.episodes` itself saves the final one.
+    `progress(episodes_done_min, episodes_total)` is called when it changes.
+    """
+    members = list(members)
+    for m in members:
+        if m.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {m.variant!r}")
+    k_n = len(members)
+    spec = pendulum_spec()
+    monitor = spec.monitor
+    seeds = [m.seed for m in members]
+    gen = torch.Generator().manual_seed(cfg.seed)
+    scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
+    n_loc = spec.n_locations
+
+    env = VectorPendulum(seeds, cfg.pendulum, monitor)
+    dqn = DQN(spec.n_state, spec.n_actions, scales, seeds, cfg.dqn_hidden, cfg.dqn_lr,
+              cfg.gamma, cfg.dqn_buffer, cfg.huber)
+    est = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
+                    activation=cfg.est_activation, out_tanh=True, seeds=seeds)
+    est_opt = make_adam(est, cfg.est_lr)
+    replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec)
+    masked = torch.tensor([m.variant != "dqn" for m in members])
+
+    snap_at = set(snapshot_episodes) | {cfg.episodes}
+    snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+    if 0 in snap_at:
+        for k in range(k_n):
+            snapshots[(k, 0)] = est.member_arrays(k)
+
+    records: list[EpisodeRecord] = []
+    episode = np.zeros(k_n, dtype=np.int64)
+    ep_return = np.zeros(k_n)
+    finished = np.zeros(k_n, dtype=bool)
+    step = updates = 0
+    last_progress = -1
+    t0 = time.perf_counter()
+
+    while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps):
+        eps = epsilon_at(episode, cfg)
+        s = torch.as_tensor(env.states, dtype=torch.float32)
+        loc = torch.as_tensor(env.locations)
+        # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
+        with torch.no_grad():
+            safety = est(encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)).squeeze(1)
+        allowed = (safety > cfg.mask_threshold) | ~masked.unsqueeze(-1)
+        actions = masked_epsilon_greedy(dqn.q_values(s), allowed, torch.from_numpy(eps), gen)
+
+        # Lines 14-20: execute, read G(l'), store into the buffers.
+        out = env.step(actions.numpy())
+        s_next = torch.as_tensor(out["next_states"], dtype=torch.float32)
+        dqn.replay.add({
+            "states": s, "actions": actions, "rewards": torch.as_tensor(out["rewards"]),
+            "next_states": s_next, "terminated": torch.as_tensor(out["terminated"]),
+        })
+        replay.add({
+            "states": s, "locations": loc, "actions": actions,
+            "g_next": torch.as_tensor(out["g_next"]), "next_states": s_next,
+            "next_locations": torch.as_tensor(out["next_locations"]),
+        })
+        step += 1
+
+        # Lines 21-30: one estimator step on eq. 11-12 and one controller step on eq. 6-8.
+        if step >= cfg.learning_starts and step % cfg.train_every == 0:
+            batch = replay.sample(cfg.est_batch, gen)
+            estimator_update(est, est_opt, batch, active=replay.size() > 0)
+            dqn.update(cfg.dqn_batch, gen)
+            updates += 1
+        if step % cfg.target_period == 0:
+            dqn.sync_target()
+
+        # Episode bookkeeping; finished members keep stepping but record nothing more.
+        ep_return += out["rewards"]
+        done = out["terminated"] | out["truncated"]
+        for k in np.flatnonzero(done & ~finished):
+            records.append(EpisodeRecord(
+                member=k, variant=members[k].variant, seed=members[k].seed,
+                episode=int(episode[k]), reward=float(ep_return[k]),
+                violated=bool(out["terminated"][k]), steps=int(env.steps[k]),
+                epsilon=float(eps[k]), global_step=step,
+            ))
+            episode[k] += 1
+            if int(episode[k]) in snap_at:
+                snapshots[(k, int(episode[k]))] = est.member_arrays(k)
+            if episode[k] >= cfg.episodes:
+                finished[k] = True
+        if done.any():
+            ep_return[done] = 0.0
+            env.reset(done)
+            low = int(episode.min())
+            if progress is not None and low != last_progress:
+                progress(low, cfg.episodes)
+                last_progress = low
+
+    wall = time.perf_counter() - t0
+    log.info("trained %d members for %d steps in %.1f s", k_n, step, wall)
+    return TrainResult(cfg, members, spec, records, est, replay, dqn, snapshots, step, wall,
+                       updates)

@@ -1,0 +1,867 @@
+"""Safety monitors as data: deterministic Moore machines over named inputs.
+
+The paper (section "Safety Monitors", Definition 2) defines a safety monitor
+as a deterministic Moore machine ``A = <L, l0, I, delta, G>``:
+
+* ``L`` -- a finite set of named locations (here an ordered tuple, so that a
+  location also has an integer *index*: the estimator one-hot encodes it);
+* ``l0`` -- the initial location;
+* ``I`` -- the input variables: the MDP state variables and the action, by
+  name (e.g. ``theta``, ``omega``, ``action``);
+* ``delta`` -- the transition function. We write it as a list of transitions
+  ``source --guard--> target`` whose guards are boolean expressions over the
+  inputs, such as ``abs(theta) >= 0.35``. The transitions leaving a location
+  are tried in declaration order and the first whose guard holds fires; if
+  none holds the monitor stays where it is. That priority rule is what makes
+  the machine deterministic even when guards overlap;
+* ``G`` -- the output, ``G(l) in {+1, -1}``: +1 marks a safe location, -1 an
+  unsafe one.
+
+Several monitors are combined with :func:`product` into a single one whose
+output is +1 exactly when every component outputs +1, as the paper does.
+
+Why guards are parsed, not ``eval``'d
+-------------------------------------
+Monitors travel as JSON inside checkpoints and service requests, so a guard is
+untrusted text. ``eval`` of such text runs arbitrary code
+(``__import__('os').system(...)``), and no amount of stripping builtins makes
+it safe. Instead a guard is parsed with ``ast.parse(text, mode="eval")`` and
+only a small whitelist of node types is compiled -- numbers, declared input
+names, unary ``-``/``+``/``not``, ``+ - * /``, comparisons (chained too),
+``and``/``or`` and calls to ``abs``/``min``/``max`` -- into a tree of closures
+over numpy ufuncs. Anything else is refused with a :class:`GuardError` (a
+``ValueError``) naming the offending token and the guard. The closures are
+vectorised, so one call evaluates a guard for a whole batch of states, and
+the compiler also checks types (numeric vs boolean) so that e.g. ``theta + 1``
+is rejected as a guard instead of being silently truthy.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import keyword
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+__all__ = [
+    "GUARD_FUNCTIONS",
+    "MAX_GUARD_DEPTH",
+    "MAX_GUARD_LENGTH",
+    "MAX_PRODUCT_LOCATIONS",
+    "Guard",
+    "GuardError",
+    "Monitor",
+    "MonitorTransition",
+    "monitor_from_json",
+    "parse_guard",
+    "product",
+    "upright_fallen_monitor",
+]
+
+MAX_GUARD_LENGTH = 20_000
+"""Longest guard text accepted; bounds parse time and recursion depth on untrusted input."""
+
+MAX_GUARD_DEPTH = 100
+"""Deepest expression nesting accepted; keeps evaluation far from Python's recursion limit."""
+
+MAX_PRODUCT_LOCATIONS = 4096
+"""Largest product :func:`product` will expand (locations grow multiplicatively)."""
+
+
+class GuardError(ValueError):
+    """A guard text that is not a valid, whitelisted boolean expression."""
+
+
+def _show(text: str, limit: int = 200) -> str:
+    """repr of a guard for error messages, shortened so huge inputs stay readable."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"... ({len(text)} chars)"
+
+
+# --------------------------------------------------------------------------- guards
+
+_Kind = Literal["num", "bool"]
+_Fn = Callable[[Mapping[str, np.ndarray]], Any]
+
+
+def _min(*xs: np.ndarray) -> np.ndarray:
+    return functools.reduce(np.minimum, xs)
+
+
+def _max(*xs: np.ndarray) -> np.ndarray:
+    return functools.reduce(np.maximum, xs)
+
+
+# name -> (implementation, minimum arity, maximum arity or None for unbounded).
+# min/max need two arguments: with one, Python's meaning (reduce over an
+# iterable) differs from the elementwise one and would surprise.
+_FUNCTIONS: dict[str, tuple[Callable[..., np.ndarray], int, int | None]] = {
+    "abs": (np.abs, 1, 1),
+    "min": (_min, 2, None),
+    "max": (_max, 2, None),
+}
+GUARD_FUNCTIONS: frozenset[str] = frozenset(_FUNCTIONS)
+"""Function names a guard may call."""
+
+_BINOPS: dict[type[ast.operator], tuple[str, Callable[..., np.ndarray]]] = {
+    ast.Add: ("+", np.add),
+    ast.Sub: ("-", np.subtract),
+    ast.Mult: ("*", np.multiply),
+    ast.Div: ("/", np.true_divide),
+}
+_CMPOPS: dict[type[ast.cmpop], tuple[str, Callable[..., np.ndarray]]] = {
+    ast.Lt: ("<", np.less),
+    ast.LtE: ("<=", np.less_equal),
+    ast.Gt: (">", np.greater),
+    ast.GtE: (">=", np.greater_equal),
+    ast.Eq: ("==", np.equal),
+    ast.NotEq: ("!=", np.not_equal),
+}
+# Symbols of refused operators, so the error can name the token the user typed.
+_REFUSED_OPS: dict[type[ast.AST], str] = {
+    ast.Pow: "**",
+    ast.FloorDiv: "//",
+    ast.Mod: "%",
+    ast.MatMult: "@",
+    ast.LShift: "<<",
+    ast.RShift: ">>",
+    ast.BitAnd: "&",
+    ast.BitOr: "|",
+    ast.BitXor: "^",
+    ast.Invert: "~",
+    ast.Is: "is",
+    ast.IsNot: "is not",
+    ast.In: "in",
+    ast.NotIn: "not in",
+}
+_OP_HINTS: dict[str, str] = {"&": " (use 'and')", "|": " (use 'or')", "~": " (use 'not')"}
+# Friendly names of refused node types; the rest fall back to the class name.
+_NODE_NAMES: dict[type[ast.AST], str] = {
+    ast.Attribute: "attribute access",
+    ast.Subscript: "subscript",
+    ast.Lambda: "lambda",
+    ast.IfExp: "conditional expression",
+    ast.NamedExpr: "assignment expression",
+    ast.ListComp: "comprehension",
+    ast.SetComp: "comprehension",
+    ast.DictComp: "comprehension",
+    ast.GeneratorExp: "generator expression",
+    ast.List: "list",
+    ast.Tuple: "tuple",
+    ast.Set: "set",
+    ast.Dict: "dict",
+    ast.JoinedStr: "f-string",
+    ast.Starred: "starred expression",
+    ast.Await: "await",
+    ast.Yield: "yield",
+    ast.YieldFrom: "yield",
+    ast.Slice: "slice",
+}
+
+
+class _Compiler:
+    """Compiles a whitelisted expression AST into (kind, closure) pairs.
+
+    ``kind`` is ``"num"`` or ``"bool"``; tracking it lets us refuse mixing
+    (``theta and 1``, ``(theta > 0) + 1``) at parse time, where the error can
+    still point at the text, rather than produce odd numpy results later.
+    """
+
+    def __init__(self, text: str, allowed: frozenset[str] | None) -> None:
+        self.text = text
+        self.allowed = allowed
+        self.names: set[str] = set()
+        self.depth = 0
+
+    # -- error helpers
+    def _token(self, node: ast.AST) -> str:
+        seg = ast.get_source_segment(self.text, node)
+        return seg if seg else type(node).__name__
+
+    def _fail(self, message: str) -> GuardError:
+        return GuardError(f"{message} in guard {_show(self.text)}")
+
+    def _refuse(self, node: ast.AST) -> GuardError:
+        what = _NODE_NAMES.get(type(node), f"syntax '{type(node).__name__}'")
+        return self._fail(f"{what} {self._token(node)!r} is not allowed")
+
+    def _expect(self, kind: _Kind, want: _Kind, node: ast.AST, role: str) -> None:
+        if kind != want:
+            have = "numeric" if kind == "num" else "boolean"
+            need = "a number" if want == "num" else "a boolean (a comparison)"
+            raise self._fail(f"{self._token(node)!r} ({role}) is {have}, expected {need}")
+
+    # -- compilation
+    def compile(self, node: ast.AST) -> tuple[_Kind, _Fn]:
+        # The closures nest as deeply as the tree; bounding it here means
+        # evaluation can never hit RecursionError later, mid-training.
+        if self.depth >= MAX_GUARD_DEPTH:
+            raise self._fail(f"expression is nested more than {MAX_GUARD_DEPTH} levels deep")
+        self.depth += 1
+        try:
+            return self._compile(node)
+        finally:
+            self.depth -= 1
+
+    def _compile(self, node: ast.AST) -> tuple[_Kind, _Fn]:
+        if isinstance(node, ast.Constant):
+            return self._constant(node)
+        if isinstance(node, ast.Name):
+            return self._name(node)
+        if isinstance(node, ast.UnaryOp):
+            return self._unary(node)
+        if isinstance(node, ast.BinOp):
+            return self._binop(node)
+        if isinstance(node, ast.BoolOp):
+            return self._boolop(node)
+        if isinstance(node, ast.Compare):
+            return self._compare(node)
+        if isinstance(node, ast.Call):
+            return self._call(node)
+        raise self._refuse(node)
+
+    def _constant(self, node: ast.Constant) -> tuple[_Kind, _Fn]:
+        value = node.value
+        # bool before int: True is an int in Python but a boolean here.
+        if isinstance(value, bool):
+            b = np.bool_(value)
+            return "bool", lambda env: b
+        if isinstance(value, (int, float)):
+            # Inputs are evaluated as float64, so constants are too; this also
+            # avoids OverflowError for huge integer literals against int arrays.
+            try:
+                f = np.float64(float(value))
+            except OverflowError:
+                raise self._fail(f"number {self._token(node)!r} is out of range") from None
+            return "num", lambda env: f
+        raise self._fail(
+            f"constant {self._token(node)!r} is not allowed (only numbers and True/False)"
+        )
+
+    def _name(self, node: ast.Name) -> tuple[_Kind, _Fn]:
+        name = node.id
+        if name in _FUNCTIONS:
+            raise self._fail(f"function {name!r} must be called, e.g. '{name}(x)'")
+        if self.allowed is not None and name not in self.allowed:
+            known = ", ".join(sorted(self.allowed)) or "(none)"
+            raise self._fail(f"unknown name {name!r} (declared inputs: {known})")
+        if name.startswith("__"):
+            # Never a legitimate input; refusing it keeps dunder tricks out even
+            # when no input list was given.
+            raise self._fail(f"name {name!r} is not allowed")
+        self.names.add(name)
+        return "num", lambda env: env[name]
+
+    def _unary(self, node: ast.UnaryOp) -> tuple[_Kind, _Fn]:
+        kind, fn = self.compile(node.operand)
+        if isinstance(node.op, ast.Not):
+            self._expect(kind, "bool", node.operand, "operand of 'not'")
+            return "bool", lambda env: np.logical_not(fn(env))
+        if isinstance(node.op, (ast.USub, ast.UAdd)):
+            sym = "-" if isinstance(node.op, ast.USub) else "+"
+            self._expect(kind, "num", node.operand, f"operand of unary '{sym}'")
+            if isinstance(node.op, ast.UAdd):
+                return "num", fn
+            return "num", lambda env: np.negative(fn(env))
+        sym = _REFUSED_OPS.get(type(node.op), type(node.op).__name__)
+        raise self._fail(f"operator {sym!r}{_OP_HINTS.get(sym, '')} is not allowed")
+
+    def _binop(self, node: ast.BinOp) -> tuple[_Kind, _Fn]:
+        entry = _BINOPS.get(type(node.op))
+        if entry is None:
+            sym = _REFUSED_OPS.get(type(node.op), type(node.op).__name__)
+            raise self._fail(f"operator {sym!r}{_OP_HINTS.get(sym, '')} is not allowed")
+        sym, op = entry
+        lk, lf = self.compile(node.left)
+        rk, rf = self.compile(node.right)
+        self._expect(lk, "num", node.left, f"left operand of '{sym}'")
+        self._expect(rk, "num", node.right, f"right operand of '{sym}'")
+        return "num", lambda env: op(lf(env), rf(env))
+
+    def _boolop(self, node: ast.BoolOp) -> tuple[_Kind, _Fn]:
+        word = "and" if isinstance(node.op, ast.And) else "or"
+        op = np.logical_and if word == "and" else np.logical_or
+        fns = []
+        for value in node.values:
+            kind, fn = self.compile(value)
+            self._expect(kind, "bool", value, f"operand of '{word}'")
+            fns.append(fn)
+        # Vectorised: both sides are evaluated for the whole batch (no short
+        # circuit), which is harmless because guards have no side effects.
+        return "bool", lambda env: functools.reduce(op, (f(env) for f in fns))
+
+    def _compare(self, node: ast.Compare) -> tuple[_Kind, _Fn]:
+        ops = []
+        for cmp in node.ops:
+            entry = _CMPOPS.get(type(cmp))
+            if entry is None:
+                sym = _REFUSED_OPS.get(type(cmp), type(cmp).__name__)
+                raise self._fail(f"comparison {sym!r} is not allowed")
+            ops.append(entry)
+        operands = [node.left, *node.comparators]
+        fns = []
+        for i, operand in enumerate(operands):
+            kind, fn = self.compile(operand)
+            role = "left operand" if i == 0 else f"operand of '{ops[i - 1][0]}'"
+            self._expect(kind, "num", operand, role)
+            fns.append(fn)
+        ufuncs = [op for _, op in ops]
+
+        def compare(env: Mapping[str, np.ndarray]) -> np.ndarray:
+            # a < b < c means (a < b) and (b < c), each operand evaluated once.
+            values = [f(env) for f in fns]
+            out = ufuncs[0](values[0], values[1])
+            for k in range(1, len(ufuncs)):
+                out = np.logical_and(out, ufuncs[k](values[k], values[k + 1]))
+            return out
+
+        return "bool", compare
+
+    def _call(self, node: ast.Call) -> tuple[_Kind, _Fn]:
+        allowed = ", ".join(sorted(_FUNCTIONS))
+        if not isinstance(node.func, ast.Name):
+            raise self._fail(
+                f"call of {self._token(node.func)!r} is not allowed (allowed functions: {allowed})"
+            )
+        name = node.func.id
+        if name not in _FUNCTIONS:
+            raise self._fail(f"function {name!r} is not allowed (allowed functions: {allowed})")
+        if node.keywords:
+            raise self._fail(f"keyword arguments in {self._token(node)!r} are not allowed")
+        impl, lo, hi = _FUNCTIONS[name]
+        n = len(node.args)
+        if n < lo or (hi is not None and n > hi):
+            want = str(lo) if hi == lo else f"at least {lo}"
+            raise self._fail(f"{name}() takes {want} argument(s), got {n} in {self._token(node)!r}")
+        fns = []
+        for arg in node.args:
+            if isinstance(arg, ast.Starred):
+                raise self._refuse(arg)
+            kind, fn = self.compile(arg)
+            self._expect(kind, "num", arg, f"argument of {name}()")
+            fns.append(fn)
+        return "num", lambda env: impl(*(f(env) for f in fns))
+
+
+def _as_numeric(name: str, value: Any) -> np.ndarray:
+    """Input value as float64; refuses non-numeric data with the input's name."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"input {name!r} must be numeric, got dtype {arr.dtype}")
+    return arr.astype(np.float64, copy=False)
+
+
+@dataclass(frozen=True)
+class Guard:
+    """A parsed transition guard: a boolean expression over named inputs.
+
+    ``Guard(text, inputs)`` parses ``text``; with ``inputs`` given, every name
+    must be one of them. Parsing never executes the text (see module docstring).
+    Equality is by ``text``; :attr:`canonical` ignores whitespace/parentheses.
+    """
+
+    text: str
+    inputs: frozenset[str] | None = field(default=None, compare=False, repr=False)
+    names: frozenset[str] = field(init=False, compare=False)
+    """Input names the guard reads."""
+    canonical: str = field(init=False, compare=False, repr=False)
+    """Normalised text (``ast.unparse``), used for structural monitor equality."""
+    _fn: _Fn = field(init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        text = self.text
+        if not isinstance(text, str):
+            raise GuardError(f"guard must be a string, got {type(text).__name__} {text!r}")
+        allowed = None if self.inputs is None else frozenset(self.inputs)
+        object.__setattr__(self, "inputs", allowed)
+        if len(text) > MAX_GUARD_LENGTH:
+            raise GuardError(
+                f"guard is {len(text)} characters long, more than {MAX_GUARD_LENGTH}: "
+                f"{_show(text, 60)}"
+            )
+        try:
+            tree = ast.parse(text.strip(), mode="eval")
+        except SyntaxError as exc:
+            raise GuardError(f"guard {_show(text)} is not a valid expression: {exc.msg}") from None
+        except (ValueError, RecursionError, MemoryError) as exc:  # null bytes, deep nesting
+            raise GuardError(f"guard {_show(text)} cannot be parsed: {exc}") from None
+        # Source segments are looked up in the stripped text the tree was built from.
+        compiler = _Compiler(text.strip(), allowed)
+        try:
+            kind, fn = compiler.compile(tree.body)
+        except RecursionError:
+            raise GuardError(f"guard {_show(text, 60)} is nested too deeply") from None
+        if kind != "bool":
+            raise GuardError(
+                f"guard {_show(text)} is not a boolean expression: {compiler._token(tree.body)!r} "
+                "is numeric; write a comparison such as 'abs(theta) >= 0.35'"
+            )
+        object.__setattr__(self, "names", frozenset(compiler.names))
+        object.__setattr__(self, "canonical", ast.unparse(tree))
+        object.__setattr__(self, "_fn", fn)
+
+    def evaluate(self, inputs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Boolean array: the guard for every element of the (broadcast) batch.
+
+        ``inputs`` maps names to arrays (or scalars); only :attr:`names` are
+        read, extra entries are ignored. Missing names raise ``ValueError``.
+        """
+        missing = sorted(self.names - set(inputs))
+        if missing:
+            raise ValueError(f"guard {self.text!r} needs missing input(s) {missing}")
+        env = {name: _as_numeric(name, inputs[name]) for name in self.names}
+        return self._eval(env)
+
+    def _eval(self, env: Mapping[str, np.ndarray]) -> np.ndarray:
+        # Division by zero gives inf/nan (nan compares False); that is a
+        # well-defined outcome for a guard, not worth a warning per step.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            return np.asarray(self._fn(env), dtype=bool)
+
+
+def parse_guard(text: str, inputs: Iterable[str] | None = None) -> Guard:
+    """Parse ``text`` as a guard over ``inputs`` (any name if ``None``)."""
+    return Guard(text, None if inputs is None else frozenset(inputs))
+
+
+# --------------------------------------------------------------------------- monitors
+
+
+@dataclass(frozen=True)
+class MonitorTransition:
+    """``source --guard--> target``; ``guard`` is the expression text."""
+
+    source: str
+    target: str
+    guard: str
+
+    def to_json(self) -> dict[str, str]:
+        return {"source": self.source, "target": self.target, "guard": self.guard}
+
+
+_TRANSITION_KEYS = frozenset({"source", "target", "guard"})
+_MOORE_KEYS = frozenset({"type", "locations", "initial", "outputs", "inputs", "transitions"})
+
+
+def _str_list(value: Any, what: str) -> list[str]:
+    # A bare string is a Sequence[str] too; accepting it would split "Upright" into letters.
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise ValueError(f"{what} must be a list of strings, got {type(value).__name__} {value!r}")
+    bad = [v for v in value if not isinstance(v, str)]
+    if bad:
+        raise ValueError(f"{what} must be strings, got {bad!r}")
+    return list(value)
+
+
+class Monitor:
+    """A safety monitor: deterministic Moore machine ``<L, l0, I, delta, G>``.
+
+    Locations are addressed by name or by index into :attr:`locations`.
+    Instances are immutable by convention (attributes are not to be assigned;
+    :attr:`output_array` is read-only).
+    """
+
+    def __init__(
+        self,
+        locations: Sequence[str],
+        initial: str,
+        outputs: Mapping[str, int],
+        transitions: Sequence[MonitorTransition],
+        inputs: Sequence[str],
+    ) -> None:
+        locs = _str_list(locations, "locations")
+        if not locs:
+            raise ValueError("a monitor needs at least one location")
+        seen: set[str] = set()
+        for name in locs:
+            if not name:
+                raise ValueError("location names must be non-empty strings")
+            if name in seen:
+                raise ValueError(f"duplicate location {name!r} in {locs}")
+            seen.add(name)
+        self.locations: tuple[str, ...] = tuple(locs)
+        self._index: dict[str, int] = {name: i for i, name in enumerate(locs)}
+
+        names = _str_list(inputs, "inputs")
+        for name in names:
+            if not name.isidentifier() or keyword.iskeyword(name) or name in _FUNCTIONS:
+                raise ValueError(
+                    f"input name {name!r} must be an identifier that is not a keyword "
+                    f"or a guard function ({', '.join(sorted(_FUNCTIONS))})"
+                )
+            if name.startswith("__"):
+                raise ValueError(f"input name {name!r} must not start with '__'")
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"duplicate input name(s) {dup} in {names}")
+        self.inputs: tuple[str, ...] = tuple(names)
+
+        if not isinstance(initial, str):
+            raise ValueError(f"initial location must be a string, got {initial!r}")
+        self.initial: str = initial
+        self.initial_index: int = self._known(initial, "initial location")
+
+        if not isinstance(outputs, Mapping):
+            raise ValueError(f"outputs must map location names to +1/-1, got {outputs!r}")
+        extra = sorted(str(k) for k in outputs if k not in self._index)
+        if extra:
+            raise ValueError(
+                f"outputs given for unknown location(s) {extra}; known: {list(self.locations)}"
+            )
+        missing = [name for name in self.locations if name not in outputs]
+        if missing:
+            raise ValueError(f"no output G(l) for location(s) {missing}")
+        out = []
+        for name in self.locations:
+            g = outputs[name]
+            # bool is an int subclass and 1.0 == 1; G is exactly the integers +1/-1.
+            integral = isinstance(g, (int, np.integer)) and not isinstance(g, (bool, np.bool_))
+            if not integral or g not in (1, -1):
+                raise ValueError(f"output of location {name!r} must be +1 or -1, got {g!r}")
+            out.append(int(g))
+        self.output_array: np.ndarray = np.array(out, dtype=np.int64)
+        self.output_array.setflags(write=False)
+
+        declared = frozenset(self.inputs)
+        trans: list[MonitorTransition] = []
+        guards: list[Guard] = []
+        outgoing: list[list[tuple[Guard, int]]] = [[] for _ in self.locations]
+        for k, t in enumerate(transitions):
+            if not isinstance(t, MonitorTransition):
+                raise ValueError(f"transition {k} must be a MonitorTransition, got {t!r}")
+            src = self._known(t.source, f"source of transition {k}")
+            tgt = self._known(t.target, f"target of transition {k}")
+            try:
+                guard = Guard(t.guard, declared)
+            except GuardError as exc:
+                raise GuardError(f"transition {k} ({t.source} -> {t.target}): {exc}") from None
+            trans.append(t)
+            guards.append(guard)
+            outgoing[src].append((guard, tgt))
+        self.transitions: tuple[MonitorTransition, ...] = tuple(trans)
+        self.guards: tuple[Guard, ...] = tuple(guards)
+        self._outgoing: tuple[tuple[tuple[Guard, int], ...], ...] = tuple(map(tuple, outgoing))
+        self.required_inputs: frozenset[str] = frozenset().union(*(g.names for g in guards))
+        """Inputs that :meth:`step` needs (those some guard reads)."""
+
+    # -- lookups
+    def _known(self, name: Any, what: str) -> int:
+        if not isinstance(name, str) or name not in self._index:
+            raise ValueError(
+                f"unknown {what} {name!r}; known locations: {list(self.locations)}"
+            )
+        return self._index[name]
+
+    def index(self, name: str) -> int:
+        """Index of location ``name``; ``ValueError`` lists the known ones."""
+        return self._known(name, "location")
+
+    def _check_indices(self, indices: np.ndarray) -> np.ndarray:
+        arr = np.asarray(indices)
+        if arr.dtype.kind not in "iu":
+            raise ValueError(f"location indices must be integers, got dtype {arr.dtype}")
+        n = len(self.locations)
+        if arr.size and (arr.min() < 0 or arr.max() >= n):
+            # Negative indices are refused: numpy would wrap them silently.
+            bad = arr[(arr < 0) | (arr >= n)][:5]
+            raise ValueError(f"location index out of range 0..{n - 1}: {bad.tolist()}")
+        return arr
+
+    def output(self, index: int) -> int:
+        """G(l) of one location index: +1 safe, -1 unsafe."""
+        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
+            raise ValueError(f"location index must be an integer, got {index!r}")
+        if not 0 <= index < len(self.locations):
+            raise ValueError(f"location index {index} out of range 0..{len(self.locations) - 1}")
+        return int(self.output_array[index])
+
+    def outputs_of(self, indices: np.ndarray) -> np.ndarray:
+        """Vectorised G: the outputs of an array of location indices."""
+        return self.output_array[self._check_indices(indices)]
+
+    @property
+    def safe_locations(self) -> tuple[str, ...]:
+        """L_safe = {l | G(l) = 1}."""
+        return tuple(n for n, g in zip(self.locations, self.output_array, strict=True) if g == 1)
+
+    @property
+    def unsafe_locations(self) -> tuple[str, ...]:
+        """L_unsafe = {l | G(l) = -1}."""
+        return tuple(n for n, g in zip(self.locations, self.output_array, strict=True) if g == -1)
+
+    # -- dynamics
+    def step(self, locations: np.ndarray, inputs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Next location indices for a batch.
+
+        ``locations`` is an integer array of location indices, ``inputs`` maps
+        input names to arrays broadcastable against it. Per element, the
+        transitions leaving its location are tried in declaration order and the
+        first true guard gives the next location; if none is true it stays.
+        Only :attr:`required_inputs` must be present; others are ignored.
+        """
+        locs = self._check_indices(locations)
+        missing = sorted(self.required_inputs - set(inputs))
+        if missing:
+            raise ValueError(
+                f"monitor step is missing input(s) {missing}; "
+                f"it needs {sorted(self.required_inputs)}"
+            )
+        env = {name: _as_numeric(name, inputs[name]) for name in self.required_inputs}
+        try:
+            shape = np.broadcast_shapes(locs.shape, *(a.shape for a in env.values()))
+        except ValueError:
+            shapes = {"locations": locs.shape, **{n: a.shape for n, a in env.items()}}
+            raise ValueError(f"monitor step inputs do not broadcast: {shapes}") from None
+        # Work on flat copies so that each location's sub-batch can be gathered
+        # with one fancy index and each guard is evaluated only where it matters.
+        flat_locs = np.broadcast_to(locs, shape).ravel()
+        flat_env = {n: np.broadcast_to(a, shape).ravel() for n, a in env.items()}
+        nxt = flat_locs.astype(np.int64, copy=True)
+        for loc in np.unique(flat_locs):
+            rules = self._outgoing[int(loc)]
+            if not rules:
+                continue  # absorbing (or simply no way out): stays put
+            idx = np.flatnonzero(flat_locs == loc)
+            sub = {n: a[idx] for n, a in flat_env.items()}
+            undecided = np.ones(idx.size, dtype=bool)
+            for guard, target in rules:
+                fire = undecided & np.broadcast_to(guard._eval(sub), idx.shape)
+                nxt[idx[fire]] = target
+                undecided &= ~fire
+                if not undecided.any():
+                    break
+        return nxt.reshape(shape)
+
+    # -- serialisation and identity
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON-able description (``type: "moore"``)."""
+        return {
+            "type": "moore",
+            "locations": list(self.locations),
+            "initial": self.initial,
+            "outputs": {n: int(g) for n, g in zip(self.locations, self.output_array, strict=True)},
+            "inputs": list(self.inputs),
+            "transitions": [t.to_json() for t in self.transitions],
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> Monitor:
+        """Build and validate a monitor from :meth:`to_json` output.
+
+        A ``{"type": "product", "components": [...]}`` document is accepted
+        too (see :func:`monitor_from_json`); errors name what is wrong.
+        """
+        if not isinstance(doc, Mapping):
+            raise ValueError(f"a monitor document must be a JSON object, got {type(doc).__name__}")
+        kind = doc.get("type")
+        if kind == "product":
+            return monitor_from_json(doc)
+        if kind != "moore":
+            raise ValueError(
+                f"unknown monitor type {kind!r}; known types: {sorted(_MONITOR_TYPES)}"
+            )
+        missing = sorted(_MOORE_KEYS - set(doc))
+        if missing:
+            raise ValueError(f"moore monitor document lacks field(s) {missing}")
+        extra = sorted(str(k) for k in set(doc) - _MOORE_KEYS)
+        if extra:
+            raise ValueError(f"moore monitor document has unknown field(s) {extra}")
+        raw = doc["transitions"]
+        if isinstance(raw, (str, bytes)) or not isinstance(raw, Sequence):
+            raise ValueError(f"transitions must be a list, got {type(raw).__name__}")
+        transitions = []
+        for k, t in enumerate(raw):
+            if not isinstance(t, Mapping) or set(t) != _TRANSITION_KEYS:
+                got = sorted(t) if isinstance(t, Mapping) else type(t).__name__
+                raise ValueError(
+                    f"transition {k} must be an object with fields "
+                    f"{sorted(_TRANSITION_KEYS)}, got {got}"
+                )
+            for key in sorted(_TRANSITION_KEYS):
+                if not isinstance(t[key], str):
+                    raise ValueError(f"transition {k}: {key} must be a string, got {t[key]!r}")
+            transitions.append(MonitorTransition(t["source"], t["target"], t["guard"]))
+        return cls(
+            locations=_str_list(doc["locations"], "locations"),
+            initial=doc["initial"],
+            outputs=doc["outputs"],
+            transitions=transitions,
+            inputs=_str_list(doc["inputs"], "inputs"),
+        )
+
+    def _key(self) -> tuple[Any, ...]:
+        return (
+            self.locations,
+            self.initial,
+            tuple(int(g) for g in self.output_array),
+            self.inputs,
+            tuple(
+                (t.source, t.target, g.canonical)
+                for t, g in zip(self.transitions, self.guards, strict=True)
+            ),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        """Structural: same locations, initial, G, inputs and ordered transitions.
+
+        Guards compare by parsed form, so ``abs(theta)>=0.35`` equals
+        ``abs(theta) >= 0.35``; semantically equal but different guards do not.
+        """
+        if not isinstance(other, Monitor):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return (
+            f"Monitor(locations={list(self.locations)}, initial={self.initial!r}, "
+            f"inputs={list(self.inputs)}, transitions={len(self.transitions)})"
+        )
+
+
+# --------------------------------------------------------------------------- product
+
+
+def _component_moves(m: Monitor, loc: int) -> list[tuple[int, str | None]]:
+    """Where component ``m`` goes from ``loc``: (target, condition text) pairs.
+
+    Conditions are mutually exclusive and exhaustive and encode the first-match
+    priority rule explicitly (transition j fires iff its guard holds and no
+    earlier one does), so that the product's transitions can be tried in any
+    order. ``None`` means "always" (no transitions leave ``loc``).
+    """
+    rules = [(t.guard, m.index(t.target)) for t in m.transitions if m.index(t.source) == loc]
+    if not rules:
+        return [(loc, None)]
+    by_target: dict[int, list[str]] = {}
+    for j, (guard, target) in enumerate(rules):
+        earlier = [f"not ({g})" for g, _ in rules[:j]]
+        by_target.setdefault(target, []).append(" and ".join([*earlier, f"({guard})"]))
+    # Staying: no guard holds (merged with self-loops, which also stay).
+    by_target.setdefault(loc, []).append(" and ".join(f"not ({g})" for g, _ in rules))
+    # Each condition is returned ready to be joined with "and" (an "or" is
+    # parenthesised, an "and" chain needs nothing since "and" is associative).
+    return [
+        (target, conds[0] if len(conds) == 1 else "(" + " or ".join(f"({c})" for c in conds) + ")")
+        for target, conds in by_target.items()
+    ]
+
+
+def product(*monitors: Monitor) -> Monitor:
+    """Synchronous product of monitors as one Moore machine (paper, Definition 2).
+
+    Each component steps independently on the same inputs; the product's
+    location ``"A|B"`` pairs their locations and its output is +1 iff every
+    component's is +1, else -1. The result is an expanded, ordinary
+    :class:`Monitor` (so it serialises as ``type: "moore"`` and every consumer
+    handles it); its guards are conjunctions of the components' guards.
+    Product locations are ordered lexicographically by component index, the
+    initial one pairs the initial locations and inputs are the union in order.
+    """
+    if not monitors:
+        raise ValueError("product() needs at least one monitor")
+    for k, m in enumerate(monitors):
+        if not isinstance(m, Monitor):
+            raise ValueError(f"product() argument {k} is not a Monitor: {m!r}")
+    if len(monitors) == 1:
+        return monitors[0]
+    size = math.prod(len(m.locations) for m in monitors)
+    if size > MAX_PRODUCT_LOCATIONS:
+        raise ValueError(f"product would have {size} locations, more than {MAX_PRODUCT_LOCATIONS}")
+
+    inputs: list[str] = []
+    for m in monitors:
+        inputs.extend(n for n in m.inputs if n not in inputs)
+    shape = tuple(len(m.locations) for m in monitors)
+    combos = list(np.ndindex(*shape))
+
+    def name(combo: Sequence[int]) -> str:
+        return "|".join(m.locations[i] for m, i in zip(monitors, combo, strict=True))
+
+    locations = [name(c) for c in combos]
+    outputs = {
+        name(c): 1 if all(m.output(i) == 1 for m, i in zip(monitors, c, strict=True)) else -1
+        for c in combos
+    }
+    moves = [[_component_moves(m, i) for i in range(len(m.locations))] for m in monitors]
+    transitions: list[MonitorTransition] = []
+    for combo in combos:
+        options = [moves[k][i] for k, i in enumerate(combo)]
+        for choice in np.ndindex(*(len(o) for o in options)):
+            picked = [options[k][j] for k, j in enumerate(choice)]
+            targets = tuple(t for t, _ in picked)
+            if targets == tuple(combo):
+                continue  # everyone stays: the default, no transition needed
+            conds = [c for _, c in picked if c is not None]
+            guard = " and ".join(conds) if conds else "True"
+            transitions.append(MonitorTransition(name(combo), name(targets), guard))
+    initial = name([m.initial_index for m in monitors])
+    return Monitor(locations, initial, outputs, transitions, inputs)
+
+
+def _product_from_json(doc: Mapping[str, Any]) -> Monitor:
+    extra = sorted(str(k) for k in set(doc) - {"type", "components"})
+    if extra:
+        raise ValueError(f"product monitor document has unknown field(s) {extra}")
+    comps = doc.get("components")
+    if isinstance(comps, (str, bytes)) or not isinstance(comps, Sequence) or not comps:
+        raise ValueError("product monitor document needs a non-empty list 'components'")
+    parts = []
+    for k, c in enumerate(comps):
+        try:
+            parts.append(monitor_from_json(c))
+        except ValueError as exc:
+            raise type(exc)(f"product component {k}: {exc}") from None
+    return product(*parts)
+
+
+_MONITOR_TYPES: dict[str, Callable[[Mapping[str, Any]], Monitor]] = {
+    "moore": Monitor.from_json,
+    "product": _product_from_json,
+}
+
+
+def monitor_from_json(doc: Mapping[str, Any]) -> Monitor:
+    """Load any monitor document, dispatching on its ``type``.
+
+    ``"moore"``: the :meth:`Monitor.to_json` form. ``"product"``:
+    ``{"type": "product", "components": [doc, ...]}``, loaded as
+    :func:`product` of the components (and saved back as its expansion).
+    """
+    if not isinstance(doc, Mapping):
+        raise ValueError(f"a monitor document must be a JSON object, got {type(doc).__name__}")
+    kind = doc.get("type")
+    loader = _MONITOR_TYPES.get(kind) if isinstance(kind, str) else None
+    if loader is None:
+        raise ValueError(f"unknown monitor type {kind!r}; known types: {sorted(_MONITOR_TYPES)}")
+    return loader(doc)
+
+
+# --------------------------------------------------------------------------- the paper's monitor
+
+
+def upright_fallen_monitor(limit: float = 0.35) -> Monitor:
+    """The paper's Figure 2a monitor for the inverse pendulum.
+
+    ``Upright`` (G = +1, initial) goes to ``Fallen`` (G = -1) when
+    ``abs(theta) >= limit``; ``Fallen`` has no way out, since a fall is final.
+    """
+    numeric = isinstance(limit, (int, float, np.integer, np.floating)) and not isinstance(
+        limit, (bool, np.bool_)
+    )
+    if not numeric or not math.isfinite(limit) or limit <= 0:
+        raise ValueError(f"limit must be a positive finite number, got {limit!r}")
+    return Monitor(
+        locations=("Upright", "Fallen"),
+        initial="Upright",
+        outputs={"Upright": 1, "Fallen": -1},
+        # repr(float) round-trips exactly, so the guard compares at exactly `limit`.
+        transitions=(MonitorTransition("Upright", "Fallen", f"abs(theta) >= {float(limit)!r}"),),
+        inputs=("theta", "omega", "action"),
+    )

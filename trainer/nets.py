@@ -1,0 +1,163 @@
+"""MLPs with a leading member axis: K independent networks as one batched net.
+
+Training many seeds (and the three variants of the paper) is one computation:
+every weight has shape (K, fan_in, fan_out) and a forward pass is a batched
+matmul, so one step costs about the same for 1 or 30 members on a CPU. The
+members never mix: the loss is a sum of per-member losses and Adam is
+element-wise, so each member follows exactly the trajectory it would alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh}
+NP_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
+
+
+class MemberMLP(nn.Module):
+    """K MLPs in one: input (K, B, in) -> output (K, B, out).
+
+    All weights live in one flat parameter (`flat`); each layer's weight
+    (K, in, out) and bias (K, 1, out) are contiguous views of it, so a
+    gradient step is one fused Adam update on a single tensor.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        in_dim: int,
+        hidden: Sequence[int],
+        out_dim: int,
+        activation: str = "relu",
+        out_tanh: bool = False,
+        seeds: Sequence[int] | None = None,
+    ) -> None:
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        self.n_members = n_members
+        self.sizes = [in_dim, *list(hidden), out_dim]
+        self.activation = activation
+        self.out_tanh = out_tanh
+        self._slices: list[tuple[slice, tuple[int, ...], slice, tuple[int, ...]]] = []
+        offset = 0
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            w_n, b_n = n_members * fan_in * fan_out, n_members * fan_out
+            self._slices.append((slice(offset, offset + w_n), (n_members, fan_in, fan_out),
+                                 slice(offset + w_n, offset + w_n + b_n), (n_members, 1, fan_out)))
+            offset += w_n + b_n
+        self.flat = nn.Parameter(torch.empty(offset))
+        self.reset_parameters(seeds)
+
+    def layer_views(
+        self, source: torch.Tensor | None = None
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) views of `source` (default: the parameters) per layer."""
+        src = self.flat if source is None else source
+        return [(src[ws].view(wsh), src[bs].view(bsh)) for ws, wsh, bs, bsh in self._slices]
+
+    @torch.no_grad()
+    def reset_parameters(self, seeds: Sequence[int] | None = None) -> None:
+        """nn.Linear's default init, each member drawn from its own seed (reproducible alone)."""
+        seeds = list(seeds) if seeds is not None else list(range(self.n_members))
+        if len(seeds) != self.n_members:
+            raise ValueError(f"need {self.n_members} seeds, got {len(seeds)}")
+        layers = self.layer_views()
+        for k, seed in enumerate(seeds):
+            gen = torch.Generator().manual_seed(int(seed))
+            for w, b in layers:
+                bound = 1.0 / math.sqrt(w.shape[1])
+                w[k].uniform_(-bound, bound, generator=gen)
+                b[k].uniform_(-bound, bound, generator=gen)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        act = ACTIVATIONS[self.activation]
+        layers = self.layer_views()
+        last = len(layers) - 1
+        for i, (w, b) in enumerate(layers):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = act(x)
+        return torch.tanh(x) if self.out_tanh else x
+
+    def member_arrays(self, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Member k's (weight (in, out), bias (out,)) pairs as float32 numpy copies."""
+        return [
+            (w[k].detach().numpy().copy(), b[k, 0].detach().numpy().copy())
+            for w, b in self.layer_views()
+        ]
+
+    @torch.no_grad()
+    def load_member_arrays(self, k: int, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        views = self.layer_views()
+        if len(layers) != len(views):
+            raise ValueError(f"expected {len(views)} layers, got {len(layers)}")
+        for (w_np, b_np), (w, b) in zip(layers, views, strict=True):
+            if tuple(w_np.shape) != tuple(w.shape[1:]) or tuple(b_np.shape) != (b.shape[2],):
+                raise ValueError(
+                    f"layer shape {w_np.shape}/{b_np.shape} does not match "
+                    f"{tuple(w.shape[1:])}/{(b.shape[2],)}"
+                )
+            w[k].copy_(torch.from_numpy(np.asarray(w_np, dtype=np.float32)))
+            b[k, 0].copy_(torch.from_numpy(np.asarray(b_np, dtype=np.float32)))
+
+
+class FlatAdam:
+    """Adam (Kingma & Ba) on one flat parameter, with no per-step bookkeeping beyond the math.
+
+    torch.optim.Adam does the same arithmetic but its per-call overhead (hooks,
+    profiling records, state groups) exceeds the cost of the update itself for
+    networks of a few thousand weights stepped 100k times. Element-wise, so
+    members stacked in one tensor are updated exactly as if apart.
+    """
+
+    def __init__(
+        self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.param = param
+        self.lr = lr
+        self.b1, self.b2 = betas
+        self.eps = eps
+        self.m = torch.zeros_like(param)
+        self.v = torch.zeros_like(param)
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        grad = self.param.grad
+        if grad is None:
+            return
+        self.t += 1
+        self.m.lerp_(grad, 1.0 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
+        bc1 = 1.0 - self.b1**self.t
+        bc2 = 1.0 - self.b2**self.t
+        denom = (self.v / bc2).sqrt_().add_(self.eps)
+        self.param.addcdiv_(self.m, denom, value=-self.lr / bc1)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.param.grad = None
+
+
+def numpy_forward(
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, out_tanh: bool
+) -> np.ndarray:
+    """Forward pass of one member in numpy: the query path needs no autograd or tensors."""
+    act = NP_ACTIVATIONS[activation]
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        if i < last:
+            x = act(x)
+    return np.tanh(x) if out_tanh else x
+
+
+def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
+    return FlatAdam(net.flat, lr)

@@ -1,0 +1,97 @@
+"""One estimator trained online from streamed transitions (what the service's learner drives).
+
+It is Algorithm 1's estimator half for a single member: a double buffer
+(U_s / U_v sampled 1:1, seeded from the checkpoint's replay core so that a
+stream of only-safe transitions cannot erase the unsafe set learned
+offline), and the same eq. 11-12 update (`trainer.estimator.estimator_update`)
+the offline loop calls. Not thread-safe: one owner (the learner) calls it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from trainer.buffers import SafetyReplay
+from trainer.checkpoint import Checkpoint, ReplayCore
+from trainer.estimator import estimator_update
+from trainer.nets import MemberMLP, make_adam
+from trainer.system import SystemSpec
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Hyperparameters of online learning."""
+
+    buffer_capacity: int = 10_000
+    """N: capacity of U_s and of U_v."""
+    batch_size: int = 64
+    """Minibatch size (half U_s, half U_v)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    seed: int = 0
+    """Seed of the minibatch generator."""
+
+
+class OnlineEstimator:
+    """A private, trainable copy of a checkpoint's estimator with its double buffer."""
+
+    def __init__(self, checkpoint: Checkpoint, config: OnlineConfig | None = None) -> None:
+        self.config = config or OnlineConfig()
+        self.spec: SystemSpec = checkpoint.spec
+        shape = checkpoint.meta.network
+        self.activation = shape.activation
+        self.net = MemberMLP(1, shape.input_dim, shape.hidden, shape.output_dim,
+                             activation=shape.activation, out_tanh=True)
+        self.net.load_member_arrays(0, checkpoint.layers)
+        self.optimizer = make_adam(self.net, self.config.lr)
+        self.replay = SafetyReplay([True], self.config.buffer_capacity, self.spec)
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.updates = 0
+        if checkpoint.replay_core is not None and len(checkpoint.replay_core):
+            self.replay.seed_member(0, checkpoint.replay_core.merged_with_g(self.spec))
+
+    def add_transitions(
+        self,
+        states: np.ndarray,
+        locations: np.ndarray,
+        actions: np.ndarray,
+        next_states: np.ndarray,
+        next_locations: np.ndarray,
+    ) -> None:
+        """Store validated transitions (location indices); G(l') comes from the monitor."""
+        g = self.spec.monitor.outputs_of(np.asarray(next_locations)).astype(np.float32)
+        self.replay.seed_member(0, {
+            "states": np.asarray(states, dtype=np.float32),
+            "locations": np.asarray(locations, dtype=np.int64),
+            "actions": np.asarray(actions, dtype=np.int64),
+            "g_next": g,
+            "next_states": np.asarray(next_states, dtype=np.float32),
+            "next_locations": np.asarray(next_locations, dtype=np.int64),
+        })
+
+    @property
+    def buffer_sizes(self) -> tuple[int, int]:
+        """(|U_s|, |U_v|)."""
+        return int(self.replay.safe.size[0]), int(self.replay.unsafe.size[0])
+
+    def update(self, n_steps: int = 1) -> float:
+        """Run n gradient steps on eq. 11-12; returns the last loss (nan if no data)."""
+        if int(self.replay.size()[0]) == 0:
+            return float("nan")
+        loss = float("nan")
+        for _ in range(n_steps):
+            batch = self.replay.sample(self.config.batch_size, self.generator)
+            loss = float(estimator_update(self.net, self.optimizer, batch)[0])
+            self.updates += 1
+        return loss
+
+    def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """A copy of the current weights (numpy), for publishing an immutable snapshot."""
+        return self.net.member_arrays(0)
+
+    def replay_core(self, max_per_buffer: int = 5_000) -> ReplayCore:
+        """The newest transitions of U_s and U_v, for a checkpoint's replay core."""
+        return self.replay.core(0, max_per_buffer)
