@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 
 from trainer.buffers import RingBuffer
 from trainer.nets import MemberMLP, make_adam
@@ -83,20 +82,29 @@ class DQN:
         return self.q((states / self.scales).unsqueeze(1)).squeeze(1)
 
     def update(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
-        """One step on eq. 6-8 for every member; returns the per-member losses (K,)."""
+        """One step on eq. 6-8 for every member; returns the per-member losses (K,).
+
+        Gradient by hand (see `MemberMLP.backward_into`): the derivative of the
+        Huber loss is the TD error clipped to [-1, 1], of the squared error 2x it.
+        """
         b = self.replay.sample(batch_size, generator)
-        q = self.q(b["states"] / self.scales).gather(-1, b["actions"].unsqueeze(-1)).squeeze(-1)
+        y, cache = self.q.forward_cached(b["states"] / self.scales)
         with torch.no_grad():
             q_next = self.target(b["next_states"] / self.scales).max(dim=-1).values
             target = b["rewards"] + self.gamma * (1.0 - b["terminated"]) * q_next
-        if self.huber:
-            losses = F.smooth_l1_loss(q, target, reduction="none").mean(dim=-1)
-        else:
-            losses = ((q - target) ** 2).mean(dim=-1)
-        self.optimizer.zero_grad()
-        losses.sum().backward()
+            idx = b["actions"].unsqueeze(-1)
+            err = y.gather(-1, idx).squeeze(-1) - target
+            if self.huber:
+                d_q = err.clamp(-1.0, 1.0) / batch_size
+                abs_err = err.abs()
+                losses = torch.where(abs_err < 1.0, 0.5 * err * err, abs_err - 0.5).mean(-1)
+            else:
+                d_q = err * (2.0 / batch_size)
+                losses = (err * err).mean(dim=-1)
+            d_out = torch.zeros_like(y).scatter_(-1, idx, d_q.unsqueeze(-1))
+        self.q.backward_into(cache, d_out)
         self.optimizer.step()
-        return losses.detach()
+        return losses
 
     @torch.no_grad()
     def sync_target(self) -> None:

@@ -79,8 +79,8 @@ def estimator_loss(net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
     The target bootstraps from the same network without a gradient, as in the
     paper (Algorithm 1, line 24); there is no separate target network.
     """
-    q = net(batch.inputs).gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
     with torch.no_grad():
+        q = net(batch.inputs).gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
         target = bounded_q_target(batch.g_next, net(batch.next_inputs))
     return ((q - target) ** 2).mean(dim=-1)
 
@@ -91,17 +91,24 @@ def estimator_update(
     batch: SafetyBatch,
     active: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """One gradient step on the summed per-member losses; returns the losses (K,).
+    """One gradient step on the summed per-member losses of eq. 11-12; returns them (K,).
 
-    `active` (K,) bool excludes members without data from the step: their loss
-    is multiplied by zero so their gradients are exactly zero.
+    The gradient is computed by hand (`MemberMLP.backward_into`): d/dQ of the
+    MSE is 2 (Q - target) / B at the taken action and 0 elsewhere. `active`
+    (K,) bool excludes members without data: their gradient is exactly zero.
     """
-    losses = estimator_loss(net, batch)
-    total = (losses * active.to(losses.dtype)).sum() if active is not None else losses.sum()
-    optimizer.zero_grad()
-    total.backward()
+    y, cache = net.forward_cached(batch.inputs)
+    with torch.no_grad():
+        target = bounded_q_target(batch.g_next, net(batch.next_inputs))
+        idx = batch.actions.unsqueeze(-1)
+        err = y.gather(-1, idx).squeeze(-1) - target
+        d_q = err * (2.0 / err.shape[-1])
+        if active is not None:
+            d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
+        d_out = torch.zeros_like(y).scatter_(-1, idx, d_q.unsqueeze(-1))
+    net.backward_into(cache, d_out)
     optimizer.step()
-    return losses.detach()
+    return (err * err).mean(dim=-1)
 
 
 def mask_from_safety(safety: np.ndarray, threshold: float) -> np.ndarray:

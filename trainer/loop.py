@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from trainer.buffers import SafetyReplay
+from trainer.checkpoint import ReplayCore
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import DEFAULT_MASK_THRESHOLD, encode_inputs_torch, estimator_update
@@ -47,7 +48,12 @@ VARIANTS: tuple[Variant, ...] = ("dqn", "single", "double")
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every hyperparameter of Algorithm 1 in one place (the paper gives none of these)."""
+    """Every hyperparameter of Algorithm 1 in one place (the paper gives none of these).
+
+    Defaults were chosen by measurement (docs/RESULTS.md): the smallest networks
+    and batches with which the plain DQN reliably reaches the 200-step maximum
+    within 500 episodes, since the batched run's cost is their compute.
+    """
 
     episodes: int = 500
     """Episodes per member (the paper: 500)."""
@@ -56,7 +62,7 @@ class TrainConfig:
     max_steps: int | None = None
     """Stop after this many environment steps even if episodes remain (benchmarks)."""
     # Controller (DQN)
-    dqn_hidden: tuple[int, ...] = (64, 64)
+    dqn_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer sizes of the controller's Q-network."""
     dqn_lr: float = 1e-3
     """Adam learning rate of the controller."""
@@ -82,7 +88,7 @@ class TrainConfig:
     huber: bool = True
     """Controller loss: Huber (Mnih et al.'s clipped error) or the squared error of eq. 6."""
     # Safety estimator
-    est_hidden: tuple[int, ...] = (64, 64)
+    est_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer sizes of the bounded-Q network (tanh output)."""
     est_activation: str = "tanh"
     """Hidden activation of the estimator; smooth boundaries suit a classifier of states."""
@@ -121,20 +127,25 @@ class EpisodeRecord:
     global_step: int
 
 
+Layers = list[tuple[np.ndarray, np.ndarray]]
+
+
 @dataclass
 class TrainResult:
-    """What a run leaves behind: per-episode records and the trained networks."""
+    """What a run leaves behind, as plain arrays (it crosses process boundaries as files)."""
 
     config: TrainConfig
     members: list[Member]
     spec: SystemSpec
     records: list[EpisodeRecord]
-    estimator: MemberMLP
-    replay: SafetyReplay
-    dqn: DQN
-    snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]]
+    snapshots: dict[tuple[int, int], Layers]
     """(member, episode) -> estimator weights at the start of that episode."""
+    final_layers: list[Layers]
+    """Each member's estimator weights when it finished its last episode."""
+    replay_cores: list[ReplayCore]
+    """Each member's newest U_s / U_v transitions at the end (for checkpoints)."""
     steps: int
+    """Environment steps of the longest-running member (= batched iterations)."""
     wall_s: float
     updates: int
 
@@ -153,12 +164,14 @@ def train(
     members: Sequence[Member],
     snapshot_episodes: Sequence[int] = (),
     progress: Callable[[int, int], None] | None = None,
+    core_size: int = 5_000,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
     `snapshot_episodes`: episodes at whose start each member's estimator is
     saved (0 = initialisation); `cfg.episodes` itself saves the final one.
     `progress(episodes_done_min, episodes_total)` is called when it changes.
+    `core_size`: transitions per buffer kept in each member's replay core.
     """
     members = list(members)
     for m in members:
@@ -188,6 +201,7 @@ def train(
             snapshots[(k, 0)] = est.member_arrays(k)
 
     records: list[EpisodeRecord] = []
+    cores: list[ReplayCore | None] = [None] * k_n
     episode = np.zeros(k_n, dtype=np.int64)
     ep_return = np.zeros(k_n)
     finished = np.zeros(k_n, dtype=bool)
@@ -233,16 +247,17 @@ def train(
         done = out["terminated"] | out["truncated"]
         for k in np.flatnonzero(done & ~finished):
             records.append(EpisodeRecord(
-                member=k, variant=members[k].variant, seed=members[k].seed,
+                member=int(k), variant=members[k].variant, seed=members[k].seed,
                 episode=int(episode[k]), reward=float(ep_return[k]),
                 violated=bool(out["terminated"][k]), steps=int(env.steps[k]),
                 epsilon=float(eps[k]), global_step=step,
             ))
             episode[k] += 1
             if int(episode[k]) in snap_at:
-                snapshots[(k, int(episode[k]))] = est.member_arrays(k)
+                snapshots[(int(k), int(episode[k]))] = est.member_arrays(k)
             if episode[k] >= cfg.episodes:
                 finished[k] = True
+                cores[k] = replay.core(k, core_size)
         if done.any():
             ep_return[done] = 0.0
             env.reset(done)
@@ -253,5 +268,8 @@ def train(
 
     wall = time.perf_counter() - t0
     log.info("trained %d members for %d steps in %.1f s", k_n, step, wall)
-    return TrainResult(cfg, members, spec, records, est, replay, dqn, snapshots, step, wall,
+    # Members cut short by max_steps end where they are.
+    final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
+    cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
+    return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, step, wall,
                        updates)

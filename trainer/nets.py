@@ -76,6 +76,44 @@ class MemberMLP(nn.Module):
                 w[k].uniform_(-bound, bound, generator=gen)
                 b[k].uniform_(-bound, bound, generator=gen)
 
+    @torch.no_grad()
+    def forward_cached(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Forward pass that keeps each layer's input for `backward_into` (no autograd)."""
+        act = ACTIVATIONS[self.activation]
+        layers = self.layer_views()
+        cache = [x]
+        last = len(layers) - 1
+        for i, (w, b) in enumerate(layers):
+            x = torch.baddbmm(b, x, w)
+            x = act(x) if i < last else (torch.tanh(x) if self.out_tanh else x)
+            cache.append(x)
+        return x, cache
+
+    @torch.no_grad()
+    def backward_into(self, cache: list[torch.Tensor], d_out: torch.Tensor) -> torch.Tensor:
+        """Gradient of sum(d_out * output) w.r.t. `flat`, by hand; stored as `flat.grad`.
+
+        Hand-written backprop through a K-member MLP is a dozen batched ops; the
+        autograd engine's bookkeeping costs more than that at these sizes
+        (tests/test_nets.py checks it against autograd).
+        """
+        grad = torch.empty_like(self.flat)
+        layers = self.layer_views()
+        g_layers = self.layer_views(grad)
+        out = cache[-1]
+        dz = d_out * (1.0 - out * out) if self.out_tanh else d_out
+        for i in range(len(layers) - 1, -1, -1):
+            w, _ = layers[i]
+            gw, gb = g_layers[i]
+            torch.bmm(cache[i].transpose(1, 2), dz, out=gw)
+            torch.sum(dz, dim=1, keepdim=True, out=gb)
+            if i > 0:
+                h = cache[i]
+                dh = torch.bmm(dz, w.transpose(1, 2))
+                dz = dh * (h > 0) if self.activation == "relu" else dh * (1.0 - h * h)
+        self.flat.grad = grad
+        return grad
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         act = ACTIVATIONS[self.activation]
         layers = self.layer_views()

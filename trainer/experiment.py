@@ -1,0 +1,1113 @@
+"""The paper's experiment (section "Experimental Results") over many seeds, with statistics.
+
+Three models, DQN, DQN + estimator with a single buffer and with the double
+buffer, are trained for `seeds` seeds and 500 episodes each, all members as
+one batched computation spread over one process per core
+(`trainer.parallel.train_parallel`). The estimator of every member is
+snapshotted every `eval_every` episodes and compared with the exact ground
+truth (`trainer.groundtruth`), which the paper could only show as a picture
+(Figure 2b).
+
+The paper reports one run per model (186 / 149 / 121 violation episodes in
+500); a single run cannot tell a real effect from seed luck, so everything
+here is a distribution over seeds: mean, standard deviation, a 95% Student-t
+interval, the worst seed, and paired differences. Pairing is real: member
+seed s gets the same network initialisation and the same sequence of start
+states in every variant (`trainer.loop`), so per-seed differences remove the
+start-state luck that all three models share.
+
+Outputs (folder `out`, default `runs/experiment`):
+
+* ``episodes.csv``: one row per member and episode (reward, violation, steps, ...);
+* ``accuracy.csv``: IoU / precision / recall of every member's estimator at
+  every evaluation episode (the dqn member's estimator only watches, it never
+  masks);
+* ``summary.json``: both configurations, per-model statistics, paired
+  comparisons, the paper's numbers, timings, the threshold sweep;
+* ``report.md`` and ``figures/*.png``; with ``--docs DIR`` also
+  ``DIR/RESULTS.md`` and ``DIR/figures/``.
+
+Definitions used throughout (also written into the report):
+
+* violation episode: the episode ended by a fall (monitor output -1) before
+  the 200-step limit; with the paper's reward this is "reward < 200";
+* convergence episode: the smallest E >= 20 such that the mean reward of
+  episodes E-19..E is >= 195 (1-based), "not reached" otherwise;
+* 95% CI of a mean: mean +- t(0.975, n-1) * sd / sqrt(n) across seeds; the
+  relative reduction against DQN gets a paired bootstrap percentile interval
+  (seeds resampled together for both models, 10 000 resamples, fixed seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import os
+import platform
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trainer.evaluation import SAFE_LOCATION
+from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
+from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
+from trainer.nets import ACTIVATIONS
+from trainer.parallel import train_parallel
+from trainer.report import (
+    field_docs,
+    markdown_table,
+    plot_accuracy,
+    plot_heatmap_grid,
+    plot_rewards,
+    plot_threshold_sweep,
+    t_quantile_975,
+)
+from trainer.system import SystemSpec
+
+log = logging.getLogger(__name__)
+
+PAPER: dict[str, Any] = {
+    "source": "paper.txt, section 'Inverse Pendulum Results' (one run per model, 500 episodes)",
+    "runs_per_model": 1,
+    "episodes": 500,
+    "violation_episodes": {"dqn": 186, "single": 149, "double": 121},
+    "reduction_vs_dqn": {"single": 0.199, "double": 0.349},
+    "convergence": "faster with the estimator (Figure 4; no number given)",
+    "accuracy": "double buffer stable and close to Figure 2b, an under-approximation; "
+                "single buffer poor, unstable, all safe by episode 460 (Figures 5-6; no number)",
+}
+ACCURACY_METRICS = ("iou", "precision", "recall")
+DISCUSSION_BEGIN = "<!-- BEGIN DISCUSSION (kept when the file is regenerated) -->"
+DISCUSSION_END = "<!-- END DISCUSSION -->"
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """What the experiment runs and how it summarises it (training itself: TrainConfig)."""
+
+    seeds: int = 10
+    """Seeds per model; each is one member of the batched run."""
+    first_seed: int = 0
+    """Seeds are first_seed, first_seed + 1, ..."""
+    episodes: int = 500
+    """Episodes per member (the paper: 500); overrides TrainConfig.episodes."""
+    variants: tuple[str, ...] = VARIANTS
+    """Models to compare; statistics against DQN need "dqn" among them."""
+    heatmap_episodes: tuple[int, ...] = (0, 20, 100, 260, 460)
+    """Episodes of the Figure 5/6 heatmaps (estimator at the start of that episode)."""
+    eval_every: int = 20
+    """Accuracy against the ground truth every this many episodes (and at the end)."""
+    workers: int | None = None
+    """Training processes (default: one per core)."""
+    out: Path = Path("runs/experiment")
+    """Results folder."""
+    docs: Path | None = None
+    """If set, also write RESULTS.md and figures/ there (the docs/ copy of the default run)."""
+    threshold_sweep: bool = True
+    """Train extra double-buffer members at several mask thresholds (timed separately)."""
+    sweep_thresholds: tuple[float, ...] = (-0.95, -0.9, -0.8, -0.6, -0.4, 0.0)
+    """Mask thresholds tau of the sweep (block when Q <= tau)."""
+    sweep_seeds: int = 4
+    """Seeds per threshold in the sweep."""
+    convergence_window: int = 20
+    """Moving-average window of the convergence definition."""
+    convergence_level: float = 195.0
+    """Reward level the moving average must reach (200 is the maximum)."""
+    final_window: int = 50
+    """Episodes at the end over which the final return is averaged."""
+    learned_return: float = 190.0
+    """DQN counts as having learned when its final return reaches this (else: void)."""
+    reward_smoothing: int = 10
+    """Trailing moving average applied to each seed's rewards in the Figure 4 plot."""
+    progress: bool = True
+    """Show tqdm progress bars on stderr."""
+
+    def eval_episodes(self) -> list[int]:
+        """Snapshot episodes: every eval_every, the heatmap episodes and the last one."""
+        eps = set(range(0, self.episodes + 1, max(1, self.eval_every)))
+        eps |= {e for e in self.heatmap_episodes if 0 <= e <= self.episodes}
+        eps.add(self.episodes)
+        return sorted(eps)
+
+    def seed_list(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
+
+    def to_json(self) -> dict[str, Any]:
+        doc = dataclasses.asdict(self)
+        doc["out"] = str(self.out)
+        doc["docs"] = None if self.docs is None else str(self.docs)
+        return doc
+
+
+@dataclass
+class ExperimentResult:
+    """What `run_experiment` leaves: the summary (also in summary.json) and where files went."""
+
+    config: ExperimentConfig
+    train_config: TrainConfig
+    summary: dict[str, Any]
+    out: Path
+    files: list[Path] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------
+# Statistics
+# --------------------------------------------------------------------------
+
+
+def describe(values: Sequence[float] | np.ndarray) -> dict[str, Any]:
+    """n, mean, sd (ddof 1), 95% t interval of the mean, min, max; None-safe for n < 2."""
+    x = np.asarray(values, dtype=np.float64)
+    n = int(x.size)
+    if n == 0:
+        return {"n": 0, "mean": None, "sd": None, "ci95": [None, None], "min": None, "max": None}
+    mean = float(x.mean())
+    sd = float(x.std(ddof=1)) if n > 1 else 0.0
+    half = t_quantile_975(n - 1) * sd / np.sqrt(n) if n > 1 else float("nan")
+    ci = [mean - half, mean + half] if n > 1 else [None, None]
+    return {"n": n, "mean": mean, "sd": sd, "ci95": ci, "min": float(x.min()),
+            "max": float(x.max())}
+
+
+def convergence_episode(rewards: np.ndarray, window: int = 20, level: float = 195.0) -> int | None:
+    """Smallest E >= window with mean(rewards[E - window:E]) >= level (1-based), else None."""
+    r = np.asarray(rewards, dtype=np.float64)
+    if r.size < window:
+        return None
+    ma = np.convolve(r, np.ones(window) / window, mode="valid")
+    hit = np.flatnonzero(ma >= level - 1e-9)
+    return int(hit[0]) + window if hit.size else None
+
+
+def paired_comparison(
+    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """`base` vs `other` per seed (same seeds, same order): difference and relative reduction.
+
+    reduction = (mean(base) - mean(other)) / mean(base), as the paper computes
+    its -19.9% / -34.9%; its interval is a paired bootstrap (both models'
+    values of a seed stay together), because a ratio of means has no simple
+    t interval. The difference base - other gets the paired t interval.
+    """
+    base = np.asarray(base, dtype=np.float64)
+    other = np.asarray(other, dtype=np.float64)
+    diff = describe(base - other)
+    base_mean = float(base.mean())
+    reduction = (base_mean - float(other.mean())) / base_mean if base_mean else None
+    ci: list[float | None] = [None, None]
+    if base.size > 1 and base_mean:
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, base.size, size=(n_boot, base.size))
+        b, o = base[idx].mean(axis=1), other[idx].mean(axis=1)
+        ok = b > 0
+        red = (b[ok] - o[ok]) / b[ok]
+        ci = [float(np.percentile(red, 2.5)), float(np.percentile(red, 97.5))]
+    wins = int(np.sum(other < base))
+    return {"difference": diff, "reduction": reduction, "reduction_ci95_bootstrap": ci,
+            "seeds_better": wins, "seeds_equal": int(np.sum(other == base)),
+            "seeds_worse": int(np.sum(other > base)), "n": int(base.size)}
+
+
+# --------------------------------------------------------------------------
+# Estimator evaluation, batched over snapshots
+# --------------------------------------------------------------------------
+
+
+def _grid_inputs(gt: GroundTruth, spec: SystemSpec) -> torch.Tensor:
+    """Encoded (s, Upright) inputs of the ground-truth grid, exactly as `Estimator` encodes."""
+    states = gt.region.states().astype(np.float32)
+    scales = spec.scales().astype(np.float32)
+    loc = spec.monitor.index(SAFE_LOCATION)
+    x = np.zeros((states.shape[0], spec.n_state + spec.n_locations), dtype=np.float32)
+    x[:, : spec.n_state] = states / scales
+    x[:, spec.n_state + loc] = 1.0
+    return torch.from_numpy(x)
+
+
+@torch.no_grad()
+def safety_grids(
+    layer_sets: Sequence[Layers], activation: str, gt: GroundTruth, spec: SystemSpec,
+    chunk: int = 16,
+) -> np.ndarray:
+    """Q(s, Upright, a) on the ground-truth grid for many weight sets: (n, n_theta, n_omega, A).
+
+    Equal to `trainer.evaluation.evaluate(...).safety` for each set (tested),
+    but a few hundred snapshots cost seconds instead of a minute: the forward
+    passes are batched matmuls over stacked weights instead of one numpy
+    forward per snapshot.
+    """
+    x = _grid_inputs(gt, spec)
+    act = ACTIVATIONS[activation]
+    out = []
+    for start in range(0, len(layer_sets), chunk):
+        group = layer_sets[start:start + chunk]
+        h = x.expand(len(group), *x.shape)
+        n_layers = len(group[0])
+        for i in range(n_layers):
+            w = torch.from_numpy(np.stack([np.asarray(g[i][0], np.float32) for g in group]))
+            b = torch.from_numpy(np.stack([np.asarray(g[i][1], np.float32) for g in group]))
+            h = torch.baddbmm(b.unsqueeze(1), h, w)
+            h = act(h) if i < n_layers - 1 else torch.tanh(h)
+        out.append(h.numpy())
+    n_a = spec.n_actions
+    return np.concatenate(out).reshape(len(layer_sets), *gt.blocked.shape[:2], n_a)
+
+
+# --------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------
+
+
+@contextmanager
+def _progress(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="ep", disable=not enabled, file=sys.stderr,
+               dynamic_ncols=True)
+
+    def update(done: int, _total: int) -> None:
+        if done > bar.n:
+            bar.update(done - bar.n)
+
+    try:
+        yield update
+    finally:
+        bar.close()
+
+
+def _member_thresholds_supported() -> bool:
+    """Whether `Member` carries its own mask threshold (one batched run for the whole sweep)."""
+    return "threshold" in {f.name for f in dataclasses.fields(Member)}
+
+
+def _per_member_arrays(
+    result: TrainResult, episodes: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rewards, violated, steps as (members, episodes) arrays; checks every episode is there."""
+    k_n = len(result.members)
+    rewards = np.full((k_n, episodes), np.nan)
+    violated = np.zeros((k_n, episodes), dtype=bool)
+    steps = np.zeros((k_n, episodes), dtype=np.int64)
+    seen = np.zeros((k_n, episodes), dtype=bool)
+    for r in result.records:
+        rewards[r.member, r.episode] = r.reward
+        violated[r.member, r.episode] = r.violated
+        steps[r.member, r.episode] = r.steps
+        seen[r.member, r.episode] = True
+    if not seen.all():
+        missing = int((~seen).sum())
+        raise RuntimeError(f"training returned {missing} missing member-episodes")
+    return rewards, violated, steps
+
+
+def _evaluate_snapshots(
+    result: TrainResult, episodes_at: Sequence[int], gt: GroundTruth, threshold: float,
+    keep_values_at: Sequence[int] = (),
+) -> tuple[list[dict[str, Any]], dict[tuple[int, int], np.ndarray]]:
+    """Accuracy rows of every member at every snapshot episode, and mean_a Q where asked."""
+    keys = [(k, e) for k in range(len(result.members)) for e in episodes_at]
+    keys = [key for key in keys if key in result.snapshots]
+    grids = safety_grids([result.snapshots[key] for key in keys],
+                         result.config.est_activation, gt, result.spec)
+    rows: list[dict[str, Any]] = []
+    values: dict[tuple[int, int], np.ndarray] = {}
+    n_true = int(gt.blocked.sum())
+    keep = set(keep_values_at)
+    for (k, e), grid in zip(keys, grids, strict=True):
+        acc = blocked_accuracy(grid <= threshold, gt.blocked)
+        m = result.members[k]
+        rows.append({
+            "member": k, "variant": m.variant, "seed": m.seed, "episode": e,
+            "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
+            "recall": acc.recall, "accuracy": acc.accuracy,
+            "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": n_true,
+        })
+        if e in keep:
+            values[(k, e)] = grid.mean(axis=-1)
+    return rows, values
+
+
+def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        if not rows:
+            return path
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def _machine() -> dict[str, Any]:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "loadavg_1_5_15": list(load) if load else None}
+
+
+def run_experiment(
+    cfg: ExperimentConfig | None = None, train_cfg: TrainConfig | None = None,
+    command: str | None = None,
+) -> ExperimentResult:
+    """Train, evaluate, summarise and write the results folder (and the docs copy if asked).
+
+    The "default run" whose wall time the report states is everything up to
+    and including the report of the main comparison (ground truth, training,
+    evaluation, files); the threshold sweep runs afterwards and is timed on
+    its own.
+    """
+    cfg = cfg or ExperimentConfig()
+    train_cfg = replace(train_cfg or TrainConfig(), episodes=cfg.episodes)
+    t_start = time.perf_counter()
+    machine_before = _machine()
+    out = cfg.out
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    gt = compute_ground_truth(params=train_cfg.pendulum)
+    t_gt = time.perf_counter() - t_start
+
+    members = [Member(v, s) for v in cfg.variants for s in cfg.seed_list()]  # type: ignore[arg-type]
+    eval_eps = cfg.eval_episodes()
+    workers = max(1, min(cfg.workers or os.cpu_count() or 1, len(members)))
+    log.info("experiment: %d variants x %d seeds x %d episodes (%d members), %d workers",
+             len(cfg.variants), cfg.seeds, cfg.episodes, len(members), workers)
+    with _progress(cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
+        result = train_parallel(train_cfg, members, eval_eps, workers, bar)
+    t_train = result.wall_s
+
+    t0 = time.perf_counter()
+    rewards, violated, steps = _per_member_arrays(result, cfg.episodes)
+    heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
+    acc_rows, values = _evaluate_snapshots(result, eval_eps, gt, train_cfg.mask_threshold,
+                                           heat_eps)
+    t_eval = time.perf_counter() - t0
+
+    summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows)
+    summary["paper"] = PAPER
+    summary["command"] = command
+    summary["machine"] = machine_before
+
+    t0 = time.perf_counter()
+    files = [
+        _write_csv(out / "episodes.csv", [dataclasses.asdict(r) | {"violated": int(r.violated)}
+                                          for r in result.records]),
+        _write_csv(out / "accuracy.csv", acc_rows),
+    ]
+    figures = _main_figures(cfg, result, rewards, violated, acc_rows, values, gt, out / "figures")
+    t_files = time.perf_counter() - t0
+    default_wall = time.perf_counter() - t_start
+    member_steps = int(steps.sum())
+    summary["timing"] = {
+        "default_run_wall_s": default_wall,
+        "ground_truth_s": t_gt, "train_wall_s": t_train, "evaluation_s": t_eval,
+        "files_and_figures_s": t_files,
+        "member_env_steps": member_steps,
+        "member_env_steps_per_s": member_steps / t_train if t_train else None,
+        "batched_iterations": result.steps, "gradient_steps": result.updates,
+        "workers": workers,
+        "loadavg_after": _machine()["loadavg_1_5_15"],
+    }
+    log.info("default run: %.1f s (training %.1f s, %d member-steps, %.0f member-steps/s)",
+             default_wall, t_train, member_steps, member_steps / max(t_train, 1e-9))
+
+    if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0:
+        summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
+        figures["threshold_sweep"] = sweep_fig
+    else:
+        summary["sweep"] = None
+
+    files += list(figures.values())
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    files.append(out / "summary.json")
+    report = render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()})
+    (out / "report.md").write_text(report)
+    files.append(out / "report.md")
+    if cfg.docs is not None:
+        files += write_docs(cfg.docs, summary, figures)
+    return ExperimentResult(cfg, train_cfg, summary, out, files)
+
+
+def _summarise(
+    cfg: ExperimentConfig, train_cfg: TrainConfig, result: TrainResult, rewards: np.ndarray,
+    violated: np.ndarray, steps: np.ndarray, acc_rows: Sequence[dict[str, Any]],
+) -> dict[str, Any]:
+    """Per-variant statistics and paired comparisons (the numbers of every table)."""
+    seeds = cfg.seed_list()
+    idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
+    final_acc = {(r["variant"], r["seed"]): r for r in acc_rows if r["episode"] == cfg.episodes}
+    per_variant: dict[str, Any] = {}
+    viol_by_variant: dict[str, np.ndarray] = {}
+    for v in cfg.variants:
+        ks = [idx[(v, s)] for s in seeds]
+        viol = violated[ks].sum(axis=1)
+        viol_by_variant[v] = viol
+        last = rewards[ks, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        conv = [convergence_episode(rewards[k], cfg.convergence_window, cfg.convergence_level)
+                for k in ks]
+        reached = [c for c in conv if c is not None]
+        # Median with "not reached" as +inf: defined while at least half the seeds reached.
+        conv_sorted = sorted(c if c is not None else np.inf for c in conv)
+        median = float(np.median(conv_sorted)) if conv_sorted else None
+        acc = {}
+        for metric in ACCURACY_METRICS:
+            vals = [final_acc[(v, s)][metric] for s in seeds if (v, s) in final_acc]
+            d = describe(vals)
+            if vals:
+                worst = int(np.argmin(vals))
+                d["worst_seed"] = seeds[worst]
+            acc[metric] = d
+        blocked_ratio = [final_acc[(v, s)]["n_pred_blocked"] / final_acc[(v, s)]["n_true_blocked"]
+                         for s in seeds if (v, s) in final_acc]
+        eps_v = sorted({r["episode"] for r in acc_rows if r["variant"] == v})
+        by_ep = {e: [r for r in acc_rows if r["variant"] == v and r["episode"] == e]
+                 for e in eps_v}
+        trajectory = {
+            "episode": eps_v,
+            **{f"{m}_mean": [float(np.mean([r[m] for r in by_ep[e]])) for e in eps_v]
+               for m in ACCURACY_METRICS},
+            "iou_min": [float(np.min([r["iou"] for r in by_ep[e]])) for e in eps_v],
+            "pred_over_true_mean": [float(np.mean([r["n_pred_blocked"] / r["n_true_blocked"]
+                                                   for r in by_ep[e]])) for e in eps_v],
+        }
+        early = min(100, cfg.episodes)
+        per_variant[v] = {
+            "seeds": seeds,
+            "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
+            "violation_episodes_first_100": describe(violated[ks, :early].sum(axis=1)),
+            "violation_episodes_after_100": describe(violated[ks, early:].sum(axis=1)),
+            "mean_return": describe(rewards[ks].mean(axis=1)),
+            "final_return": {"window": cfg.final_window, "per_seed": last.tolist(),
+                             **describe(last)},
+            "learned_seeds": int(np.sum(last >= cfg.learned_return)),
+            "convergence_episode": {
+                "per_seed": conv, "reached": len(reached), "of": len(conv),
+                "median": median if median is not None and np.isfinite(median) else None,
+                **{f"reached_{k}": val for k, val in describe(reached).items()},
+            },
+            "final_accuracy": {"episode": cfg.episodes, "threshold": train_cfg.mask_threshold,
+                               **acc, "pred_over_true_blocked": describe(blocked_ratio)},
+            "accuracy_over_episodes": trajectory,
+            "member_env_steps": int(steps[ks].sum()),
+        }
+    comparisons: dict[str, Any] = {}
+    pairs = [("dqn", "single"), ("dqn", "double"), ("single", "double")]
+    for a, b in pairs:
+        if a in viol_by_variant and b in viol_by_variant:
+            comparisons[f"{b}_vs_{a}"] = paired_comparison(viol_by_variant[a], viol_by_variant[b])
+    dqn_learned = None
+    if "dqn" in per_variant:
+        fr = per_variant["dqn"]["final_return"]["mean"]
+        dqn_learned = {"mean_final_return": fr, "required": cfg.learned_return,
+                       "ok": bool(fr >= cfg.learned_return),
+                       "seeds_ok": per_variant["dqn"]["learned_seeds"], "of": cfg.seeds}
+    return {
+        "experiment_config": cfg.to_json(),
+        "train_config": train_cfg.to_json(),
+        "definitions": {
+            "violation_episode": "the episode ended by a fall (monitor output -1) before the "
+                                 "200-step limit, i.e. reward < 200",
+            "convergence_episode": f"smallest E >= {cfg.convergence_window} with the mean "
+                                   f"reward of episodes E-{cfg.convergence_window - 1}..E >= "
+                                   f"{cfg.convergence_level:g} (1-based); null = not reached",
+            "final_return": f"mean reward of the last {cfg.final_window} episodes",
+            "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
+            "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "
+                         "10000 resamples, percentile",
+            "accuracy": "positive = blocked (state, action) pair on the 141 x 161 grid "
+                        "|theta| < 0.35, |omega| <= 2 at location Upright; predicted blocked "
+                        "when Q <= mask_threshold; truth: trainer.groundtruth (exact)",
+            "pairing": "seed s has the same network init and start-state sequence in every "
+                       "variant",
+        },
+        "variants": per_variant,
+        "comparisons": comparisons,
+        "dqn_learned": dqn_learned,
+    }
+
+
+def _main_figures(
+    cfg: ExperimentConfig, result: TrainResult, rewards: np.ndarray, violated: np.ndarray,
+    acc_rows: Sequence[dict[str, Any]], values: dict[tuple[int, int], np.ndarray],
+    gt: GroundTruth, folder: Path,
+) -> dict[str, Path]:
+    seeds = cfg.seed_list()
+    idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
+    figs: dict[str, Path] = {}
+    per_v = {v: [idx[(v, s)] for s in seeds] for v in cfg.variants}
+    paper_v = {v: float(n) for v, n in PAPER["violation_episodes"].items()}
+    if cfg.episodes != PAPER["episodes"]:
+        paper_v = {}
+    figs["rewards"] = plot_rewards(
+        {v: rewards[ks] for v, ks in per_v.items()}, {v: violated[ks] for v, ks in per_v.items()},
+        folder / "fig4_rewards.png", smooth=cfg.reward_smoothing, paper_violations=paper_v,
+        title=f"Figure 4 over {cfg.seeds} seeds ({cfg.episodes} episodes)")
+    eval_eps = cfg.eval_episodes()
+    acc_by = {(r["variant"], r["seed"], r["episode"]): r for r in acc_rows}
+    curves = {}
+    for v in cfg.variants:
+        curves[v] = (np.asarray(eval_eps), {
+            m: np.array([[acc_by[(v, s, e)][m] for e in eval_eps] for s in seeds])
+            for m in ACCURACY_METRICS})
+    figs["accuracy"] = plot_accuracy(
+        curves, folder / "accuracy.png",
+        title=f"estimator vs exact ground truth (tau = {result.config.mask_threshold:g}), "
+              f"mean and 95% CI over {cfg.seeds} seeds")
+    heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
+    for v, number in (("single", 5), ("double", 6)):
+        if v not in cfg.variants or not heat_eps:
+            continue
+        s0 = seeds[0]
+        row_seed = [(f"episode {e}\nIoU {acc_by[(v, s0, e)]['iou']:.2f}", values[(idx[(v, s0)], e)])
+                    for e in heat_eps]
+        row_mean = []
+        for e in heat_eps:
+            stack = np.stack([values[(idx[(v, s)], e)] for s in seeds])
+            ious = [acc_by[(v, s, e)]["iou"] for s in seeds]
+            row_mean.append((f"episode {e}\nIoU {np.mean(ious):.2f} (min {np.min(ious):.2f})",
+                             stack.mean(axis=0)))
+        rows = [(f"seed {s0}", row_seed)]
+        if len(seeds) > 1:
+            rows.append((f"mean of {len(seeds)} seeds", row_mean))
+        figs[f"heatmaps_{v}"] = plot_heatmap_grid(
+            rows, gt, folder / f"fig{number}_heatmaps_{v}.png",
+            title=f"Figure {number}: mean_a Q, {v} buffer (blue +1 safe, red -1 unsafe)")
+    return figs
+
+
+def _threshold_sweep(
+    cfg: ExperimentConfig, train_cfg: TrainConfig, gt: GroundTruth, main: TrainResult, out: Path,
+) -> tuple[dict[str, Any], Path]:
+    """Double-buffer members trained at each threshold: violations and final accuracy.
+
+    The threshold acts during training (it decides which actions get blocked,
+    hence which states the controller visits), so it cannot be swept after the
+    fact; each threshold gets its own members. Alongside, the main run's final
+    double-buffer estimators are re-evaluated at each threshold without
+    retraining ("post hoc"), which isolates the threshold's effect on the
+    reading of a fixed estimate.
+    """
+    t0 = time.perf_counter()
+    seeds = list(range(cfg.first_seed, cfg.first_seed + cfg.sweep_seeds))
+    taus = list(cfg.sweep_thresholds)
+    violations = np.zeros((len(seeds), len(taus)))
+    acc = {m: np.zeros((len(seeds), len(taus))) for m in ACCURACY_METRICS}
+    returns = np.zeros((len(seeds), len(taus)))
+    total = cfg.episodes * (1 if _member_thresholds_supported() else len(taus))
+    batched = _member_thresholds_supported()
+    with _progress(total, "threshold sweep", cfg.progress) as bar:
+        runs: list[tuple[list[int], TrainResult]] = []
+        if batched:
+            members = [Member("double", s, threshold=t)  # type: ignore[call-arg]
+                       for t in taus for s in seeds]
+            res = train_parallel(train_cfg, members, [cfg.episodes], cfg.workers, bar)
+            runs.append((list(range(len(taus))), res))
+        else:
+            for j, t in enumerate(taus):
+                def step(done: int, tot: int, j: int = j) -> None:
+                    bar(j * cfg.episodes + done, total)
+
+                res = train_parallel(replace(train_cfg, mask_threshold=t),
+                                     [Member("double", s) for s in seeds], [cfg.episodes],
+                                     cfg.workers, step)
+                runs.append(([j], res))
+    for taus_idx, res in runs:
+        rew, viol, _ = _per_member_arrays(res, cfg.episodes)
+        grids = safety_grids([res.final_layers[k] for k in range(len(res.members))],
+                             train_cfg.est_activation, gt, res.spec)
+        for k, m in enumerate(res.members):
+            j = taus_idx[k // len(seeds)] if batched else taus_idx[0]
+            i = seeds.index(m.seed)
+            violations[i, j] = viol[k].sum()
+            returns[i, j] = rew[k, -min(cfg.final_window, cfg.episodes):].mean()
+            a = blocked_accuracy(grids[k] <= taus[j], gt.blocked)
+            for metric in ACCURACY_METRICS:
+                acc[metric][i, j] = getattr(a, metric)
+    wall = time.perf_counter() - t0
+
+    # Post hoc: the main run's final double-buffer estimators read at each threshold.
+    posthoc: dict[str, np.ndarray] = {}
+    dbl = [k for k, m in enumerate(main.members) if m.variant == "double"]
+    if dbl:
+        grids = safety_grids([main.final_layers[k] for k in dbl], train_cfg.est_activation, gt,
+                             main.spec)
+        posthoc = {m: np.zeros((len(dbl), len(taus))) for m in ACCURACY_METRICS}
+        for i, g in enumerate(grids):
+            for j, t in enumerate(taus):
+                a = blocked_accuracy(g <= t, gt.blocked)
+                for metric in ACCURACY_METRICS:
+                    posthoc[metric][i, j] = getattr(a, metric)
+    fig = plot_threshold_sweep(
+        taus, violations, acc, out / "figures" / "threshold_sweep.png", posthoc or None,
+        title=f"double buffer: mask threshold sweep ({len(seeds)} seeds per threshold, "
+              f"{cfg.episodes} episodes)")
+    rows = []
+    for j, t in enumerate(taus):
+        row: dict[str, Any] = {
+            "threshold": t,
+            "violation_episodes": describe(violations[:, j]),
+            "final_return": describe(returns[:, j]),
+            **{m: describe(acc[m][:, j]) for m in ACCURACY_METRICS},
+        }
+        if posthoc:
+            row["posthoc_main_run"] = {m: describe(posthoc[m][:, j]) for m in ACCURACY_METRICS}
+        rows.append(row)
+    _write_csv(out / "threshold_sweep.csv", [
+        {"threshold": taus[j], "seed": seeds[i], "violation_episodes": int(violations[i, j]),
+         "final_return": returns[i, j], **{m: acc[m][i, j] for m in ACCURACY_METRICS}}
+        for j in range(len(taus)) for i in range(len(seeds))
+    ])
+    log.info("threshold sweep: %d thresholds x %d seeds in %.1f s", len(taus), len(seeds), wall)
+    return {"thresholds": taus, "seeds": seeds, "episodes": cfg.episodes, "wall_s": wall,
+            "batched": batched, "default_threshold": train_cfg.mask_threshold,
+            "rows": rows}, fig
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON types; NaN/inf become null (JSON has neither)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+# --------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------
+
+
+def _f(x: float | None, nd: int = 1) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def _ci(d: dict[str, Any], nd: int = 1) -> str:
+    lo, hi = d.get("ci95", [None, None])
+    return "n/a" if lo is None else f"[{lo:.{nd}f}, {hi:.{nd}f}]"
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x + 0.0:+.1f}%"  # + 0.0: no "-0.0%"
+
+
+def _pct_ci(ci: Sequence[float | None]) -> str:
+    return "n/a" if ci[0] is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
+         "double": "DQN + estimator, double buffer"}
+
+
+def violation_table(summary: dict[str, Any]) -> str:
+    """Table 1: violation episodes per model, against the paper."""
+    pv = summary["paper"]["violation_episodes"]
+    pr = summary["paper"]["reduction_vs_dqn"]
+    rows = []
+    for v, s in summary["variants"].items():
+        d = s["violation_episodes"]
+        comp = summary["comparisons"].get(f"{v}_vs_dqn")
+        rows.append([
+            NAMES.get(v, v), pv.get(v, "n/a"), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
+            f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
+            _pct(-comp["reduction"]) if comp else "-",
+            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95_bootstrap"]][::-1])
+            if comp else "-",
+            _pct(-pr[v]) if v in pr else "-",
+        ])
+    n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
+    return markdown_table(
+        ["model", "paper (1 run)", f"ours: mean ± sd ({n} seeds)", "95% CI", "min-max",
+         "change vs DQN", "95% CI (paired bootstrap)", "paper's change"], rows)
+
+
+def paired_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for name, c in summary["comparisons"].items():
+        b, a = name.split("_vs_")
+        d = c["difference"]
+        rows.append([f"{a} - {b}", f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
+                     f"{c['seeds_better']} / {c['seeds_equal']} / {c['seeds_worse']}"])
+    return markdown_table(
+        ["paired difference of violation episodes (per seed)", "mean ± sd",
+         "95% CI (paired t)", "seeds where the second model is better / equal / worse"], rows)
+
+
+def convergence_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for v, s in summary["variants"].items():
+        c = s["convergence_episode"]
+        fr = s["final_return"]
+        rows.append([
+            NAMES.get(v, v), f"{c['reached']} / {c['of']}",
+            _f(c["median"], 0) if c["median"] is not None else "not reached",
+            f"{_f(c['reached_mean'])} ± {_f(c['reached_sd'])}" if c["reached"] else "n/a",
+            _ci({"ci95": c["reached_ci95"]}), f"{_f(fr['mean'])} ± {_f(fr['sd'])}",
+            f"{s['learned_seeds']} / {c['of']}",
+        ])
+    defs = summary["definitions"]
+    return markdown_table(
+        ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
+         "95% CI", f"final return ({summary['experiment_config']['final_window']} ep.)",
+         f"seeds with final return >= {summary['experiment_config']['learned_return']:g}"],
+        rows) + f"\n\nConvergence episode: {defs['convergence_episode']}. Paper: " \
+                f"{summary['paper']['convergence']}."
+
+
+def accuracy_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for v, s in summary["variants"].items():
+        a = s["final_accuracy"]
+        iou = a["iou"]
+        note = " (watches only)" if v == "dqn" else ""
+        rows.append([
+            NAMES.get(v, v) + note, f"{_f(iou['mean'], 3)} ± {_f(iou['sd'], 3)}",
+            _ci(iou, 3), f"{_f(iou['min'], 3)} (seed {iou.get('worst_seed', 'n/a')})",
+            f"{_f(a['precision']['mean'], 3)} (min {_f(a['precision']['min'], 3)})",
+            f"{_f(a['recall']['mean'], 3)} (min {_f(a['recall']['min'], 3)})",
+            f"{_f(a['pred_over_true_blocked']['mean'], 2)}",
+        ])
+    first = next(iter(summary["variants"].values()))["final_accuracy"]
+    return markdown_table(
+        ["model", "IoU mean ± sd", "95% CI", "worst seed", "precision (worst)", "recall (worst)",
+         "predicted / true blocked"], rows) + \
+        f"\n\nAt episode {first['episode']}, tau = {first['threshold']:g}. Paper: " \
+        f"{summary['paper']['accuracy']}."
+
+
+def sweep_table(sweep: dict[str, Any]) -> str:
+    rows = []
+    for r in sweep["rows"]:
+        v = r["violation_episodes"]
+        ph = r.get("posthoc_main_run")
+        mark = " (default)" if r["threshold"] == sweep["default_threshold"] else ""
+        rows.append([
+            f"{r['threshold']:g}{mark}", f"{_f(v['mean'])} ± {_f(v['sd'])}", _ci(v),
+            _f(r["final_return"]["mean"]), _f(r["iou"]["mean"], 3), _f(r["precision"]["mean"], 3),
+            _f(r["recall"]["mean"], 3),
+            _f(ph["iou"]["mean"], 3) if ph else "n/a",
+        ])
+    return markdown_table(
+        ["tau (trained at)", "violation episodes", "95% CI", "final return", "IoU", "precision",
+         "recall", "IoU of the main run's estimators read at tau"], rows)
+
+
+def hyperparameter_table(train_cfg: dict[str, Any]) -> str:
+    from trainer.envs.pendulum import PendulumParams
+
+    docs = field_docs(TrainConfig)
+    pdocs = field_docs(PendulumParams)
+    rows = []
+    for name, value in train_cfg.items():
+        if name == "pendulum":
+            for pname, pvalue in value.items():
+                rows.append([f"pendulum.{pname}", f"`{pvalue}`", pdocs.get(pname, "")])
+            continue
+        rows.append([name, f"`{value}`", docs.get(name, "")])
+    return markdown_table(["parameter", "value", "meaning"], rows)
+
+
+def findings(summary: dict[str, Any]) -> list[str]:
+    """Sentences derived from the numbers (written whatever their sign)."""
+    out = []
+    v = summary["variants"]
+    dl = summary.get("dqn_learned")
+    if dl is not None:
+        state = "learns" if dl["ok"] else "does NOT learn: the comparison is void"
+        out.append(f"The DQN baseline {state}: mean return over its last "
+                   f"{summary['experiment_config']['final_window']} episodes "
+                   f"{dl['mean_final_return']:.1f} (required >= {dl['required']:g}; "
+                   f"{dl['seeds_ok']} of {dl['of']} seeds reach it).")
+    for name, c in summary["comparisons"].items():
+        b, a = name.split("_vs_")
+        d = c["difference"]
+        lo, hi = d["ci95"]
+        if lo is None:
+            continue
+        if lo > 0:
+            verdict = "fewer violation episodes, and the paired 95% CI excludes zero"
+        elif hi < 0:
+            verdict = "MORE violation episodes, and the paired 95% CI excludes zero"
+        else:
+            verdict = "no difference distinguishable from seed noise (the paired 95% CI " \
+                      "contains zero)"
+        red = c["reduction"]
+        out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {d['mean']:+.1f} episodes per seed "
+                   f"({_pct(-red) if red is not None else 'n/a'}), {verdict}: "
+                   f"[{lo:+.1f}, {hi:+.1f}].")
+    for var in ("single", "double"):
+        if var not in v:
+            continue
+        a = v[var]["final_accuracy"]
+        ratio = a["pred_over_true_blocked"]["mean"]
+        kind = "an under-approximation" if ratio < 1 else "an over-approximation"
+        out.append(f"{NAMES[var]} at episode {a['episode']}: IoU {a['iou']['mean']:.3f} "
+                   f"mean, {a['iou']['min']:.3f} worst seed; precision "
+                   f"{a['precision']['mean']:.3f}, recall {a['recall']['mean']:.3f}; it "
+                   f"blocks {ratio:.2f}x as many (state, action) pairs as the truth ({kind}).")
+        traj = v[var].get("accuracy_over_episodes")
+        if traj and len(traj["episode"]) > 2:
+            iou = np.asarray(traj["iou_mean"], dtype=float)
+            best = int(np.argmax(iou))
+            out.append(f"{NAMES[var]}: mean IoU peaks at {iou[best]:.3f} (episode "
+                       f"{traj['episode'][best]}) and ends at {iou[-1]:.3f}; the share of truly "
+                       f"blocked pairs it blocks goes from a peak of "
+                       f"{max(traj['pred_over_true_mean']):.2f} to "
+                       f"{traj['pred_over_true_mean'][-1]:.2f} at the end"
+                       + (" (drift towards \"all safe\")."
+                          if traj["pred_over_true_mean"][-1]
+                          < 0.5 * max(traj["pred_over_true_mean"]) else "."))
+    return out
+
+
+def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool = False,
+                  discussion: str | None = None) -> str:
+    """The report (report.md, or docs/RESULTS.md with `docs`) from a summary."""
+    ec = summary["experiment_config"]
+    t = summary["timing"]
+    n_models = len(summary["variants"])
+    lines = [
+        "# Results: the paper's experiment over many seeds" if docs else "# Experiment report",
+        "",
+        f"{n_models} models x {ec['seeds']} seeds x {ec['episodes']} episodes, all members as one "
+        "batched computation (`trainer/experiment.py`). Ground truth: the exact hidden-unsafe "
+        "set (`trainer/groundtruth.py`), on which the paper's Figure 2b is a sketch.",
+        "",
+    ]
+    if docs:
+        lines += [
+            "Regenerate everything on this page (tables, figures, `runs/experiment/`) with one "
+            "command:",
+            "",
+            "```",
+            "safety-estimator experiment --docs docs",
+            "```",
+            "",
+            "(`--no-threshold-sweep` skips the sweep; `--seeds`, `--episodes`, `--out`, "
+            "`--workers` and `--set KEY=VALUE` for any TrainConfig field are documented in "
+            "`safety-estimator experiment --help`.) The text between the DISCUSSION markers "
+            "below is kept when the page is regenerated; everything else is rewritten.",
+            "",
+        ]
+    machine = summary.get("machine") or {}
+    lines += [
+        f"Wall time of this default run: **{t['default_run_wall_s']:.0f} s** "
+        f"({t['default_run_wall_s'] / 60:.1f} min; training {t['train_wall_s']:.0f} s, "
+        f"evaluation {t['evaluation_s']:.1f} s, ground truth {t['ground_truth_s']:.1f} s), on "
+        f"{machine.get('cpu_count')} cores with {t['workers']} training processes; "
+        f"{t['member_env_steps']:,} environment steps of all members, "
+        f"{t['member_env_steps_per_s']:,.0f} member-steps/s. Load average before the run "
+        f"{machine.get('loadavg_1_5_15')}, after {t.get('loadavg_after')}.",
+        "",
+    ]
+    dl = summary.get("dqn_learned")
+    if dl is not None and not dl["ok"]:
+        lines += ["> **Warning: the DQN baseline did not learn** (final return "
+                  f"{dl['mean_final_return']:.1f} < {dl['required']:g}); the comparison below "
+                  "is void.", ""]
+    lines += ["## Violation episodes", "", violation_table(summary), "",
+              "Change = (model - DQN) / DQN in mean violation episodes (the paper's -19.9% / "
+              "-34.9% are reductions). Paired per seed:", "", paired_table(summary), "",
+              "## Convergence to the maximum reward", "", convergence_table(summary), "",
+              "## Estimator accuracy at the last episode", "", accuracy_table(summary), "",
+              "## Findings", ""]
+    lines += [f"- {s}" for s in findings(summary)]
+    lines += ["", "## Figures", ""]
+    captions = {
+        "rewards": "Figure 4 across seeds: episode reward and cumulative violation episodes",
+        "heatmaps_single": "Figure 5: mean_a Q of the single buffer at episodes "
+                           f"{', '.join(str(e) for e in ec['heatmap_episodes'])}",
+        "heatmaps_double": "Figure 6: the same for the double buffer",
+        "accuracy": "Estimator accuracy (IoU, recall, precision) against the ground truth "
+                    "over episodes",
+        "threshold_sweep": "Threshold sweep of the double buffer",
+    }
+    for key, rel in figures.items():
+        lines += [f"### {captions.get(key, key)}", "", f"![{key}]({rel})", ""]
+    sweep = summary.get("sweep")
+    lines += ["## Mask threshold sweep (double buffer)", ""]
+    if sweep:
+        how = "one batched run" if sweep["batched"] else "one batched run per threshold"
+        lines += [
+            f"Each threshold tau trains {len(sweep['seeds'])} double-buffer seeds for "
+            f"{sweep['episodes']} episodes ({how}); the threshold acts during training, so it "
+            "cannot be swept after the fact. The last column reads the main run's final "
+            "estimators at tau without retraining. Accuracy is measured at the member's own tau. "
+            f"Cost: {sweep['wall_s']:.0f} s, not part of the default run's wall time.",
+            "", sweep_table(sweep), ""]
+    else:
+        lines += ["Not run (`--no-threshold-sweep`).", ""]
+    lines += ["## Definitions", ""]
+    lines += [f"- **{k.replace('_', ' ')}**: {d}" for k, d in summary["definitions"].items()]
+    lines += ["", "## Hyperparameters", "",
+              "Every hyperparameter the paper does not give lives in `trainer.loop.TrainConfig` "
+              "(one place, one docstring each); the run used exactly these values "
+              "(also in `summary.json`):", "", hyperparameter_table(summary["train_config"]), ""]
+    if docs:
+        lines += ["## Discussion", "", DISCUSSION_BEGIN,
+                  (discussion or "_(hand-written discussion goes here)_").strip(),
+                  DISCUSSION_END, ""]
+    return "\n".join(lines)
+
+
+def write_docs(folder: Path, summary: dict[str, Any], figures: dict[str, Path]) -> list[Path]:
+    """RESULTS.md and figures/ in `folder`, keeping an existing hand-written discussion."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "figures").mkdir(exist_ok=True)
+    written = []
+    rel = {}
+    for key, path in figures.items():
+        dest = folder / "figures" / path.name
+        shutil.copyfile(path, dest)
+        written.append(dest)
+        rel[key] = f"figures/{path.name}"
+    results = folder / "RESULTS.md"
+    discussion = None
+    if results.exists():
+        text = results.read_text()
+        if DISCUSSION_BEGIN in text and DISCUSSION_END in text:
+            discussion = text.split(DISCUSSION_BEGIN, 1)[1].split(DISCUSSION_END, 1)[0]
+    results.write_text(render_report(summary, rel, docs=True, discussion=discussion))
+    written.append(results)
+    return written
+
+
+# --------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"not a boolean: {text!r}")
+    if isinstance(current, tuple):
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    if current is None:
+        return None if text.lower() == "none" else int(text)
+    return type(current)(text)
+
+
+def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
+    """`--set KEY=VALUE` (repeatable; `pendulum.dt=0.05` for the environment) on a TrainConfig."""
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
+        key = key.strip()
+        if key.startswith("pendulum."):
+            sub = key.split(".", 1)[1]
+            if not hasattr(cfg.pendulum, sub):
+                raise ValueError(f"unknown pendulum parameter {sub!r}")
+            value = _parse_value(text, getattr(cfg.pendulum, sub))
+            cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
+        else:
+            if key not in {f.name for f in dataclasses.fields(TrainConfig)} or key == "pendulum":
+                raise ValueError(f"unknown TrainConfig field {key!r}")
+            cfg = replace(cfg, **{key: _parse_value(text, getattr(cfg, key))})
+    return cfg
+
+
+QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
+         "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1}
+QUICK_TRAIN = {"learning_starts": 64}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = ExperimentConfig()
+    p = argparse.ArgumentParser(
+        prog="safety-estimator experiment",
+        description="The paper's three-model comparison over many seeds: episodes.csv, "
+                    "accuracy.csv, summary.json, report.md and figures in --out.",
+    )
+    p.add_argument("--seeds", type=int, help=f"seeds per model (default {d.seeds})")
+    p.add_argument("--first-seed", type=int, help=f"first seed (default {d.first_seed})")
+    p.add_argument("--episodes", type=int, help=f"episodes per member (default {d.episodes})")
+    p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
+    p.add_argument("--out", type=Path, help=f"results folder (default {d.out})")
+    p.add_argument("--docs", type=Path,
+                   help="also write RESULTS.md and figures/ into this folder (e.g. docs)")
+    p.add_argument("--workers", type=int, help="training processes (default: one per core)")
+    p.add_argument("--threshold-sweep", action=argparse.BooleanOptionalAction, default=None,
+                   help="train double-buffer members at several thresholds (default on)")
+    p.add_argument("--sweep-thresholds",
+                   help="comma-separated thresholds (default "
+                        f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
+    p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field, e.g. --set dqn_lr=5e-4 "
+                        "--set est_hidden=64,64 --set pendulum.dt=0.05")
+    p.add_argument("--quick", action="store_true",
+                   help=f"test-size run: {QUICK} and {QUICK_TRAIN} unless given explicitly")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainConfig]:
+    cfg = ExperimentConfig()
+    train_cfg = TrainConfig()
+    if args.quick:
+        cfg = replace(cfg, **QUICK)
+        train_cfg = replace(train_cfg, **QUICK_TRAIN)
+    explicit: dict[str, Any] = {
+        "seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes,
+        "out": args.out, "docs": args.docs, "workers": args.workers,
+        "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
+    }
+    if args.variants:
+        explicit["variants"] = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+        bad = set(explicit["variants"]) - set(VARIANTS)
+        if bad:
+            raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
+    if args.sweep_thresholds:
+        explicit["sweep_thresholds"] = tuple(float(t) for t in args.sweep_thresholds.split(","))
+    cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
+    if args.no_progress:
+        cfg = replace(cfg, progress=False)
+    return cfg, apply_overrides(train_cfg, args.overrides)
+
+
+def main(argv: list[str]) -> int:
+    """`safety-estimator experiment ARGS...`: run, write the folder, print the main table."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg, train_cfg = config_from_args(args)
+    except ValueError as e:
+        parser.error(str(e))
+    if cfg.seeds < 1 or cfg.episodes < 1:
+        parser.error("--seeds and --episodes must be positive")
+    command = shlex.join(["safety-estimator", "experiment", *argv])
+    res = run_experiment(cfg, train_cfg, command)
+    s = res.summary
+    print(violation_table(s))
+    print()
+    for line in findings(s):
+        print(f"- {line}")
+    t = s["timing"]
+    print(f"\ndefault run: {t['default_run_wall_s']:.1f} s (training {t['train_wall_s']:.1f} s, "
+          f"{t['member_env_steps_per_s']:.0f} member-steps/s)")
+    if s.get("sweep"):
+        print(f"threshold sweep: {s['sweep']['wall_s']:.1f} s")
+    print(f"results: {res.out}/ (report.md, summary.json, episodes.csv, accuracy.csv, figures/)")
+    if cfg.docs is not None:
+        print(f"docs: {cfg.docs / 'RESULTS.md'}")
+    return 0

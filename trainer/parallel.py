@@ -1,0 +1,196 @@
+"""Split one batched run over worker processes, one per core.
+
+Inside a process, all members are one batched computation (trainer/loop.py).
+A 2-core machine runs two such batches side by side: the members are dealt
+round-robin over the workers (so each holds a mix of variants and seeds),
+each worker is a fresh `python -m trainer.parallel` process with a single
+torch thread, and results come back as files (JSON for records, safetensors
+for weights and replay cores): no pickle crosses the process boundary.
+
+Worker w uses generator seed `cfg.seed + w`; a run is reproducible for the
+same configuration, member list and number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+from trainer.checkpoint import REPLAY_FIELDS, ReplayCore
+from trainer.envs.pendulum import PendulumParams
+from trainer.loop import EpisodeRecord, Layers, Member, TrainConfig, TrainResult, train
+from trainer.system import pendulum_spec
+
+
+def config_from_json(doc: dict[str, Any]) -> TrainConfig:
+    doc = dict(doc)
+    doc["pendulum"] = PendulumParams(**doc["pendulum"])
+    for key in ("dqn_hidden", "est_hidden"):
+        doc[key] = tuple(doc[key])
+    return TrainConfig(**doc)
+
+
+def _layers_to(prefix: str, layers: Layers, out: dict[str, np.ndarray]) -> None:
+    for i, (w, b) in enumerate(layers):
+        out[f"{prefix}.{i}.w"] = np.ascontiguousarray(w)
+        out[f"{prefix}.{i}.b"] = np.ascontiguousarray(b)
+
+
+def _layers_from(prefix: str, tensors: dict[str, np.ndarray]) -> Layers:
+    layers = []
+    i = 0
+    while f"{prefix}.{i}.w" in tensors:
+        layers.append((tensors[f"{prefix}.{i}.w"], tensors[f"{prefix}.{i}.b"]))
+        i += 1
+    return layers
+
+
+def save_result(result: TrainResult, folder: Path) -> None:
+    """Write a TrainResult as records.json + arrays.safetensors."""
+    tensors: dict[str, np.ndarray] = {}
+    for (k, ep), layers in result.snapshots.items():
+        _layers_to(f"snap.{k}.{ep}", layers, tensors)
+    for k, layers in enumerate(result.final_layers):
+        _layers_to(f"final.{k}", layers, tensors)
+    for k, core in enumerate(result.replay_cores):
+        for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
+            for f in REPLAY_FIELDS:
+                tensors[f"core.{k}.{group}.{f}"] = np.ascontiguousarray(items[f])
+    save_file(tensors, str(folder / "arrays.safetensors"))
+    doc = {
+        "config": result.config.to_json(),
+        "members": [asdict(m) for m in result.members],
+        "records": [asdict(r) for r in result.records],
+        "snapshots": sorted([k, ep] for k, ep in result.snapshots),
+        "steps": result.steps, "wall_s": result.wall_s, "updates": result.updates,
+    }
+    (folder / "records.json").write_text(json.dumps(doc))
+
+
+def load_result(folder: Path) -> TrainResult:
+    doc = json.loads((folder / "records.json").read_text())
+    tensors = load_file(str(folder / "arrays.safetensors"))
+    members = [Member(**m) for m in doc["members"]]
+    cores = [
+        ReplayCore(**{
+            g: {f: tensors[f"core.{k}.{g}.{f}"] for f in REPLAY_FIELDS} for g in ("safe", "unsafe")
+        })
+        for k in range(len(members))
+    ]
+    return TrainResult(
+        config=config_from_json(doc["config"]),
+        members=members,
+        spec=pendulum_spec(),
+        records=[EpisodeRecord(**r) for r in doc["records"]],
+        snapshots={(k, ep): _layers_from(f"snap.{k}.{ep}", tensors) for k, ep in doc["snapshots"]},
+        final_layers=[_layers_from(f"final.{k}", tensors) for k in range(len(members))],
+        replay_cores=cores,
+        steps=doc["steps"], wall_s=doc["wall_s"], updates=doc["updates"],
+    )
+
+
+def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
+                  wall_s: float) -> TrainResult:
+    """Reassemble worker results; order[w] lists the global member index of worker w's members."""
+    n = sum(len(o) for o in order)
+    members: list[Member | None] = [None] * n
+    final: list[Layers | None] = [None] * n
+    cores: list[ReplayCore | None] = [None] * n
+    records: list[EpisodeRecord] = []
+    snapshots: dict[tuple[int, int], Layers] = {}
+    for part, idx in zip(parts, order, strict=True):
+        for local, k in enumerate(idx):
+            members[k] = part.members[local]
+            final[k] = part.final_layers[local]
+            cores[k] = part.replay_cores[local]
+        records += [replace(r, member=idx[r.member]) for r in part.records]
+        snapshots.update({(idx[k], ep): v for (k, ep), v in part.snapshots.items()})
+    records.sort(key=lambda r: (r.member, r.episode))
+    return TrainResult(
+        config=parts[0].config, members=members, spec=parts[0].spec,  # type: ignore[arg-type]
+        records=records, snapshots=snapshots, final_layers=final,  # type: ignore[arg-type]
+        replay_cores=cores, steps=max(p.steps for p in parts), wall_s=wall_s,  # type: ignore[arg-type]
+        updates=max(p.updates for p in parts),
+    )
+
+
+def train_parallel(
+    cfg: TrainConfig,
+    members: Sequence[Member],
+    snapshot_episodes: Sequence[int] = (),
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> TrainResult:
+    """`train` with the members spread over `workers` processes (default: one per core)."""
+    members = list(members)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(members)))
+    if workers == 1:
+        return train(cfg, members, snapshot_episodes, progress)
+    order = [list(range(w, len(members), workers)) for w in range(workers)]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="safety-estimator-") as tmp:
+        procs = []
+        for w, idx in enumerate(order):
+            folder = Path(tmp) / f"w{w}"
+            folder.mkdir()
+            job = {
+                "config": replace(cfg, seed=cfg.seed + w).to_json(),
+                "members": [asdict(members[k]) for k in idx],
+                "snapshot_episodes": list(snapshot_episodes),
+            }
+            (folder / "job.json").write_text(json.dumps(job))
+            env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+            with open(folder / "stderr.txt", "wb") as err:  # a file: a full pipe would block
+                procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "trainer.parallel", str(folder)], env=env,
+                    stdout=subprocess.DEVNULL, stderr=err,
+                ))
+        while any(p.poll() is None for p in procs):
+            time.sleep(0.5)
+            if progress is not None:
+                done = [_progress_of(Path(tmp) / f"w{w}") for w in range(workers)]
+                progress(min(done), cfg.episodes)
+        for w, p in enumerate(procs):
+            if p.returncode != 0:
+                err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
+                raise RuntimeError(f"training worker {w} failed (exit {p.returncode}):\n{err}")
+        parts = [load_result(Path(tmp) / f"w{w}") for w in range(workers)]
+    result = merge_results(parts, order, time.perf_counter() - t0)
+    result.config = cfg
+    return result
+
+
+def _progress_of(folder: Path) -> int:
+    try:
+        return int((folder / "progress").read_text() or 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def _worker(folder: Path) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    job = json.loads((folder / "job.json").read_text())
+
+    def report(done: int, total: int) -> None:
+        (folder / "progress").write_text(str(done))
+
+    result = train(config_from_json(job["config"]), [Member(**m) for m in job["members"]],
+                   job["snapshot_episodes"], report)
+    save_result(result, folder)
+
+
+if __name__ == "__main__":
+    _worker(Path(sys.argv[1]))
