@@ -33,14 +33,21 @@ def _progress_bar(total: int, desc: str, enabled: bool):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    # Networks this small train fastest on one thread, and one thread keeps runs bit-identical.
+    torch.set_num_threads(1)
     base = TrainConfig()
     cfg = replace(
         base,
         episodes=args.episodes,
         seed=args.seed,
         mask_threshold=args.threshold if args.threshold is not None else base.mask_threshold,
-        pendulum=replace(base.pendulum, start_range=args.start_range)
-        if args.start_range is not None else base.pendulum,
+        pendulum=replace(
+            base.pendulum,
+            start_range=args.start_range or base.pendulum.start_range,
+            start_omega_range=args.start_omega_range,
+        ),
     )
     bar, update = _progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
                                 not args.quiet)
@@ -141,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--start-range", type=float,
                    help=f"start theta, omega uniform in +-this (default "
                         f"{PendulumParams.start_range})")
+    t.add_argument("--start-omega-range", type=float,
+                   help="start omega uniform in +-this (default: the start range)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 

@@ -110,8 +110,11 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class Member:
+    """One (variant, seed) of a batched run; `threshold` overrides the config's tau."""
+
     variant: Variant
     seed: int
+    threshold: float | None = None
 
 
 @dataclass
@@ -193,6 +196,8 @@ def train(
     est_opt = make_adam(est, cfg.est_lr)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec)
     masked = torch.tensor([m.variant != "dqn" for m in members])
+    tau = torch.tensor([[cfg.mask_threshold if m.threshold is None else m.threshold]
+                        for m in members])
 
     snap_at = set(snapshot_episodes) | {cfg.episodes}
     snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -216,7 +221,7 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
             safety = est(encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)).squeeze(1)
-        allowed = (safety > cfg.mask_threshold) | ~masked.unsqueeze(-1)
+        allowed = (safety > tau) | ~masked.unsqueeze(-1)
         actions = masked_epsilon_greedy(dqn.q_values(s), allowed, torch.from_numpy(eps), gen)
 
         # Lines 14-20: execute, read G(l'), store into the buffers.

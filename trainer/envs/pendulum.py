@@ -29,7 +29,8 @@ The episode return is therefore the number of upright steps (200 at most).
 
 ## Start state
 ``theta`` and ``omega`` uniform in ``[-start_range, start_range]`` (0.15 by
-default), from ``reset(seed=...)``, which is deterministic for a given seed.
+default; omega's range can be set apart with ``start_omega_range``), from
+``reset(seed=...)``, which is deterministic for a given seed.
 
 ## Termination and truncation
 The episode terminates when the safety monitor's output becomes -1 (the
@@ -70,11 +71,18 @@ class PendulumParams:
     dt: float = 0.1
     """Integration time step in s (explicit Euler)."""
     start_range: float = 0.15
-    """Start theta and omega are uniform in [-start_range, start_range]."""
+    """Start theta is uniform in [-start_range, start_range] (and omega, unless set below)."""
+    start_omega_range: float | None = None
+    """Start omega is uniform in +-this; None = start_range. Wide starts cover more states."""
     max_steps: int = 200
     """Episodes are truncated after this many steps."""
     max_speed: float = 8.0
     """Bound of the observation space on omega (not enforced by dynamics)."""
+
+    def start_high(self) -> np.ndarray:
+        """Upper corner of the start box (theta, omega); the lower is its negative."""
+        w = self.start_range if self.start_omega_range is None else self.start_omega_range
+        return np.array([self.start_range, w])
 
     def equilibrium_angle(self) -> float:
         """Angle where the force just balances gravity: tan(theta) = 2F / (m |g|)."""
@@ -122,8 +130,8 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        r = self.params.start_range
-        self._state = self.np_random.uniform(-r, r, size=2)
+        high = self.params.start_high()
+        self._state = self.np_random.uniform(-high, high)
         self._location = self.monitor.initial_index
         self._steps = 0
         return self._obs(), self._info()
@@ -179,9 +187,9 @@ class VectorPendulum:
         self.reset(np.ones(self.n, dtype=bool))
 
     def reset(self, which: np.ndarray) -> None:
-        r = self.params.start_range
+        high = self.params.start_high()
         for k in np.flatnonzero(which):
-            self.states[k] = self._rngs[k].uniform(-r, r, size=2)
+            self.states[k] = self._rngs[k].uniform(-high, high)
         self.locations[which] = self.monitor.initial_index
         self.steps[which] = 0
 
