@@ -174,13 +174,18 @@ class SafetyReplay:
         return self.safe.size + self.unsafe.size
 
     def sample(self, batch_size: int, generator: torch.Generator) -> SafetyBatch:
-        """Double members: B/2 from U_s and B/2 from U_v (all from U_s while U_v is empty)."""
+        """Double members: B/2 from U_s and B/2 from U_v; all from one of them while the
+        other is empty (a batch never contains unfilled slots)."""
         half = batch_size // 2
         safe = self.safe.sample_rows(batch_size, generator)
-        unsafe = self.unsafe.sample_rows(half, generator)
-        use_unsafe = (self.double & (self.unsafe.size > 0)).view(-1, 1, 1)
-        tail = torch.where(use_unsafe, unsafe, safe[:, batch_size - half :])
-        rows = torch.cat([safe[:, : batch_size - half], tail], dim=1)
+        unsafe = self.unsafe.sample_rows(batch_size, generator)
+        has_unsafe = self.double & (self.unsafe.size > 0)
+        only_unsafe = has_unsafe & (self.safe.size == 0)
+        head = torch.where(only_unsafe.view(-1, 1, 1), unsafe[:, : batch_size - half],
+                           safe[:, : batch_size - half])
+        tail = torch.where(has_unsafe.view(-1, 1, 1), unsafe[:, batch_size - half :],
+                           safe[:, batch_size - half :])
+        rows = torch.cat([head, tail], dim=1)
         cols = self.safe._columns
         return SafetyBatch(
             inputs=rows[..., cols["inputs"]],

@@ -180,6 +180,8 @@ def save_checkpoint(
     doc["sha256"] = _digest(doc, tensors)
     payload = st_save(tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)})
     target = Path(path)
+    # Validate before touching the disk: a bad checkpoint must never replace a good one.
+    checkpoint = _parse(payload, target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
@@ -187,6 +189,9 @@ def save_checkpoint(
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
+        # mkstemp makes 0600 files; a checkpoint is meant to be read by other users
+        # (e.g. the service's non-root user in the container).
+        os.chmod(tmp, 0o644)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -196,7 +201,7 @@ def save_checkpoint(
         os.fsync(dir_fd)  # make the rename itself durable
     finally:
         os.close(dir_fd)
-    return _parse(payload, target)
+    return checkpoint
 
 
 def _read_header(data: bytes, where: str) -> dict[str, Any]:

@@ -1,0 +1,323 @@
+"""Tests of the checkpoint format (trainer/checkpoint.py): round trip, refusals, atomic writes."""
+
+from __future__ import annotations
+
+import ast
+import json
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import safetensors.numpy
+from safetensors import safe_open
+
+import trainer.checkpoint as ckpt_module
+from trainer import Estimator, load_estimator
+from trainer.checkpoint import (
+    FORMAT_VERSION,
+    META_KEY,
+    CheckpointError,
+    Provenance,
+    ReplayCore,
+    _digest,
+    load_checkpoint,
+    save_checkpoint,
+)
+from trainer.system import pendulum_spec
+
+SPEC = pendulum_spec()
+STATES = np.array([[0.0, 0.0], [0.3, 1.5], [-0.3, -1.5], [0.1, -0.4]])
+
+
+def make_layers(seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    sizes = [SPEC.input_dim, 8, 6, SPEC.n_actions]
+    return [
+        (rng.normal(size=(a, b)).astype(np.float32), rng.normal(size=b).astype(np.float32))
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+    ]
+
+
+def make_core(n_safe: int = 5, n_unsafe: int = 3) -> ReplayCore:
+    rng = np.random.default_rng(1)
+
+    def group(n: int, nxt: int) -> dict[str, np.ndarray]:
+        return {
+            "states": rng.uniform(-0.3, 0.3, size=(n, 2)).astype(np.float32),
+            "locations": np.zeros(n, dtype=np.int64),
+            "actions": rng.integers(0, 2, size=n),
+            "next_states": rng.uniform(-0.4, 0.4, size=(n, 2)).astype(np.float32),
+            "next_locations": np.full(n, nxt, dtype=np.int64),
+        }
+
+    return ReplayCore(safe=group(n_safe, 0), unsafe=group(n_unsafe, 1))
+
+
+def save(path: Path, threshold: float = -0.7, core: ReplayCore | None = None) -> None:
+    save_checkpoint(
+        path, SPEC, make_layers(), "tanh", threshold,
+        Provenance(command="pytest", variant="double", seed=3, episodes=10, steps=123),
+        metrics={"iou": 0.875, "nested": {"recall": 0.9}},
+        replay_core=core if core is not None else make_core(),
+    )
+
+
+@pytest.fixture
+def saved(tmp_path: Path) -> Path:
+    path = tmp_path / "model.safetensors"
+    save(path)
+    return path
+
+
+def split(data: bytes) -> tuple[dict[str, Any], bytes]:
+    (n,) = struct.unpack("<Q", data[:8])
+    return json.loads(data[8 : 8 + n]), data[8 + n :]
+
+
+def join(header: dict[str, Any], body: bytes) -> bytes:
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)  # keep the data section aligned, as safetensors writes it
+    return struct.pack("<Q", len(text)) + text + body
+
+
+def rewrite_meta(path: Path, change: Any, redigest: bool = False) -> None:
+    """Edit the metadata document in place, rewriting the header length properly."""
+    header, body = split(path.read_bytes())
+    doc = json.loads(header["__metadata__"][META_KEY])
+    change(doc)
+    if redigest:  # a consistent forgery: the checksum matches the edited document
+        doc["sha256"] = _digest(doc, safetensors.numpy.load(path.read_bytes()))
+    header["__metadata__"][META_KEY] = json.dumps(doc, sort_keys=True)
+    path.write_bytes(join(header, body))
+
+
+def refused(path: Path, *messages: str) -> str:
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    text = str(info.value)
+    for m in messages:
+        assert m in text, text
+    return text
+
+
+# ------------------------------------------------------------------ round trip
+
+
+def test_round_trip(saved: Path) -> None:
+    ck = load_checkpoint(saved)
+    for (w0, b0), (w1, b1) in zip(make_layers(), ck.layers, strict=True):
+        np.testing.assert_array_equal(w0, w1)
+        np.testing.assert_array_equal(b0, b1)
+    assert ck.spec == SPEC
+    assert ck.spec.monitor == SPEC.monitor
+    assert ck.meta.mask_threshold == -0.7
+    assert ck.meta.format_version == FORMAT_VERSION
+    assert ck.meta.network.hidden == [8, 6] and ck.meta.network.activation == "tanh"
+    prov = ck.meta.provenance
+    assert (prov.command, prov.variant, prov.seed, prov.episodes, prov.steps) == (
+        "pytest", "double", 3, 10, 123)
+    assert ck.meta.metrics == {"iou": 0.875, "nested": {"recall": 0.9}}
+    assert ck.path == saved and len(ck.sha256) == 64
+    core, want = ck.replay_core, make_core()
+    assert core is not None and len(core) == 8
+    for group in ("safe", "unsafe"):
+        for f, v in getattr(want, group).items():
+            np.testing.assert_array_equal(getattr(core, group)[f], v)
+    # The estimator from the file answers exactly as one built from the arrays.
+    direct = Estimator(SPEC, make_layers(), "tanh", -0.7)
+    est = ck.estimator()
+    assert est.threshold == -0.7
+    for loc in ("Upright", "Fallen"):
+        np.testing.assert_array_equal(est.safety_values(STATES, loc),
+                                      direct.safety_values(STATES, loc))
+
+
+def test_save_returns_what_load_returns(tmp_path: Path) -> None:
+    path = tmp_path / "sub" / "dir" / "m.safetensors"  # parent folders are created
+    saved = save_checkpoint(path, SPEC, make_layers(), "tanh", -0.8, Provenance())
+    loaded = load_checkpoint(path)
+    assert saved.sha256 == loaded.sha256 and saved.meta == loaded.meta
+    assert loaded.replay_core is None
+
+
+def test_load_estimator_api(saved: Path) -> None:
+    est = load_estimator(saved)
+    values = est.safety_values(STATES, "Upright")
+    assert values.shape == (4, 2) and np.all(np.abs(values) <= 1.0)
+    mask = est.mask(STATES, "Upright")
+    assert mask.shape == (4, 2) and set(np.unique(mask)) <= {0, 1}
+    np.testing.assert_array_equal(mask, (values > -0.7).astype(np.int8))
+    assert est.spec == SPEC and est.spec.actions == ["push_left", "push_right"]
+    assert load_estimator(str(saved)).threshold == -0.7  # str paths too
+
+
+def test_bundled_default_checkpoint_loads() -> None:
+    est = load_estimator()
+    assert est.spec.state_names == ["theta", "omega"]
+    assert est.safety_values(STATES, "Upright").shape == (4, 2)
+
+
+# ------------------------------------------------------------------ refusals
+
+
+@pytest.mark.parametrize("keep", [5, 100, -40, -1])
+def test_truncated_file_is_refused(saved: Path, keep: int) -> None:
+    data = saved.read_bytes()
+    saved.write_bytes(data[:keep])
+    refused(saved, "truncated", str(saved))
+
+
+def test_flipped_tensor_byte_is_a_checksum_mismatch(saved: Path) -> None:
+    data = bytearray(saved.read_bytes())
+    (n,) = struct.unpack("<Q", data[:8])
+    data[8 + n + 17] ^= 0x01  # one bit inside the data section
+    saved.write_bytes(bytes(data))
+    refused(saved, "checksum mismatch")
+
+
+def test_tampered_metadata_value_is_a_checksum_mismatch(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc.update(mask_threshold=-0.5))
+    header, _ = split(saved.read_bytes())
+    assert '"mask_threshold": -0.5' in header["__metadata__"][META_KEY]  # the edit is in place
+    refused(saved, "checksum mismatch")
+
+
+def test_tampered_provenance_is_a_checksum_mismatch(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc["provenance"].update(seed=4))
+    refused(saved, "checksum mismatch")
+
+
+def test_other_format_version_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc.update(format_version=FORMAT_VERSION + 1))
+    refused(saved, f"format_version {FORMAT_VERSION + 1}", "not supported")
+
+
+def test_other_format_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc.update(format="something-else"))
+    refused(saved, "'something-else'")
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"", b"this is a text file, not a checkpoint\n", b"\x08\x00\x00\x00\x00\x00\x00\x00notjson!"],
+)
+def test_non_safetensors_file_is_refused(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "junk.safetensors"
+    path.write_bytes(content)
+    text = refused(path, str(path))
+    assert "truncated" in text or "not valid JSON" in text or "safetensors" in text
+
+
+def test_plain_safetensors_without_our_metadata_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "plain.safetensors"
+    safetensors.numpy.save_file({"estimator.0.weight": np.zeros((4, 2), np.float32)}, path)
+    refused(path, f"no '{META_KEY}' metadata")
+    safetensors.numpy.save_file({"x": np.zeros(3, np.float32)}, path, metadata={"other": "1"})
+    refused(path, "not a safety-estimator checkpoint")
+
+
+def test_declared_tensor_shape_differing_from_the_data_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc["tensors"]["estimator.0.weight"].update(shape=[4, 9]))
+    refused(saved, "tensors disagree with the metadata", "estimator.0.weight")
+
+
+def test_network_shape_differing_from_the_tensors_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc["network"].update(hidden=[9, 6]), redigest=True)
+    refused(saved, "layer 0 has shape (4, 8)/(8,)", "network says (4, 9)/(9,)")
+
+
+def test_extra_declared_layer_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc["network"].update(hidden=[8, 6, 5]), redigest=True)
+    refused(saved, "layer 2 has shape (6, 2)/(2,)", "network says (6, 5)/(5,)")
+
+
+def test_network_that_does_not_fit_the_system_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc["system"]["actions"].append("wait"), redigest=True)
+    refused(saved, "does not fit the system", "3 actions")
+
+
+def test_invalid_metadata_is_refused(saved: Path) -> None:
+    rewrite_meta(saved, lambda doc: doc.update(mask_threshold=3.0), redigest=True)
+    refused(saved, "invalid metadata", "mask_threshold")
+
+
+def test_nonexistent_path_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "nope.safetensors"
+    refused(path, str(path), "cannot read checkpoint")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_estimator(path)
+
+
+# ------------------------------------------------------------------ atomic writes, no pickle
+
+
+def test_atomic_write_leaves_no_temp_files(tmp_path: Path) -> None:
+    path = tmp_path / "m.safetensors"
+    save(path, threshold=-0.7)
+    save(path, threshold=-0.6)  # replacing an existing file
+    assert [p.name for p in tmp_path.iterdir()] == ["m.safetensors"]
+    assert load_checkpoint(path).meta.mask_threshold == -0.6
+
+
+def test_failed_write_keeps_the_old_file_and_removes_the_temp_file(
+    saved: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    before = saved.read_bytes()
+
+    def boom(src: str, dst: str) -> None:
+        assert Path(src).exists() and Path(src).parent == saved.parent  # written next to it
+        raise OSError("disk on fire")
+
+    monkeypatch.setattr(ckpt_module.os, "replace", boom)
+    with pytest.raises(OSError, match="disk on fire"):
+        save(saved, threshold=0.5)
+    monkeypatch.undo()
+    assert saved.read_bytes() == before
+    assert [p.name for p in saved.parent.iterdir()] == [saved.name]
+    assert load_checkpoint(saved).meta.mask_threshold == -0.7
+
+
+def test_failed_write_of_a_new_file_leaves_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def boom(fd: int) -> None:
+        raise OSError("fsync failed")
+
+    monkeypatch.setattr(ckpt_module.os, "fsync", boom)
+    with pytest.raises(OSError, match="fsync failed"):
+        save(tmp_path / "new.safetensors")
+    monkeypatch.undo()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_file_is_plain_safetensors_without_pickle(saved: Path) -> None:
+    data = saved.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    assert 0 < n < len(data) and data[8:9] == b"{"
+    with safe_open(str(saved), framework="numpy") as f:
+        names = set(f.keys())
+        assert META_KEY in (f.metadata() or {})
+    assert {"estimator.0.weight", "estimator.2.bias", "replay.unsafe.states"} <= names
+    # The module imports nothing that unpickles (its docstring says "No pickle", so
+    # a plain substring search would not do): check the imports and calls themselves.
+    tree = ast.parse(Path(ckpt_module.__file__).read_text())
+    imported = {a.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                for a in node.names}
+    imported |= {(node.module or "").split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom)}
+    assert not imported & {"pickle", "cPickle", "dill", "joblib", "torch", "shelve", "marshal"}
+    calls = {ast.unparse(node.func) for node in ast.walk(tree) if isinstance(node, ast.Call)}
+    assert not {c for c in calls if c.endswith(("np.load", "torch.load", "loads")) and
+                not c.startswith("json.")}
+
+
+def test_invalid_save_is_refused_before_it_replaces_the_old_file(saved: Path) -> None:
+    before = saved.read_bytes()
+    layers = make_layers()
+    w, b = layers[1]
+    layers[1] = (w[:5], b)  # (5, 6) after a hidden layer of 8: the chain is broken
+    with pytest.raises(CheckpointError, match="layer 1 has shape"):
+        save_checkpoint(saved, SPEC, layers, "tanh", -0.7, Provenance())
+    assert saved.read_bytes() == before

@@ -1,0 +1,308 @@
+"""Tests of the bounded-Q safety estimator (trainer/estimator.py): eq. 11-12, eq. 15, queries."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from trainer.envs.pendulum import PendulumParams, dynamics
+from trainer.estimator import (
+    DEFAULT_MASK_THRESHOLD,
+    Estimator,
+    SafetyBatch,
+    bounded_q_target,
+    encode_inputs_numpy,
+    encode_inputs_torch,
+    estimator_loss,
+    estimator_update,
+    fallback_action,
+    mask_from_safety,
+)
+from trainer.groundtruth import Region, compute_ground_truth, viable
+from trainer.nets import MemberMLP, make_adam, numpy_forward
+from trainer.system import pendulum_spec
+
+SPEC = pendulum_spec()
+TAU = DEFAULT_MASK_THRESHOLD
+
+
+def target(g: float, q_next: list[float]) -> float:
+    return float(bounded_q_target(torch.tensor(g), torch.tensor(q_next, dtype=torch.float64)))
+
+
+# ------------------------------------------------------------------ eq. 11-12
+
+
+@pytest.mark.parametrize("q_next", [[1.0, 1.0], [-1.0, -1.0], [0.3, -0.9], [1.0, -1.0]])
+def test_lemma1_unsafe_successor_gives_minus_one(q_next: list[float]) -> None:
+    # G(l') = -1 => gamma_s = 0: the bootstrap is switched off whatever Q(s') says.
+    assert target(-1.0, q_next) == -1.0
+
+
+def test_lemma2_successor_with_only_unsafe_actions_gives_minus_one() -> None:
+    # G(l') = +1 but every action of s' leads to -1: [1 + 2 * (-1)] = -1 (eq. 13).
+    assert target(1.0, [-1.0, -1.0]) == -1.0
+
+
+@pytest.mark.parametrize(
+    ("q_next", "want"),
+    [
+        ([-1.0, 0.5], 0.5),  # clip(1 + 2 * (-0.25)) = 0.5
+        ([1.0, 1.0], 1.0),  # clip(1 + 2 * 1) = clip(3) = 1
+        ([-0.6, -0.2], 0.2),  # clip(1 + 2 * (-0.4)) = 0.2
+        ([-1.0, 1.0], 1.0),  # one safe action: clip(1 + 0) = 1
+        ([-1.0, -0.5], -0.5),  # clip(1 - 1.5) = -0.5
+        ([-0.9, -0.9], -0.8),  # 1 - 1.8
+    ],
+)
+def test_bounded_target_mixed_cases(q_next: list[float], want: float) -> None:
+    assert target(1.0, q_next) == pytest.approx(want, abs=1e-12)
+
+
+def test_bounded_target_is_batched_and_bounded() -> None:
+    g = torch.tensor([[1.0, -1.0, 1.0], [1.0, 1.0, -1.0]])
+    q = torch.tensor([
+        [[-1.0, 0.5], [1.0, 1.0], [-0.6, -0.2]],
+        [[-1.0, -1.0], [0.9, 0.7], [-0.3, 0.3]],
+    ])
+    out = bounded_q_target(g, q)
+    want = torch.tensor([[0.5, -1.0, 0.2], [-1.0, 1.0, -1.0]])
+    assert out.shape == (2, 3)
+    torch.testing.assert_close(out, want)
+    rng = torch.Generator().manual_seed(0)
+    g = torch.where(torch.rand(1000, generator=rng) < 0.5, -1.0, 1.0)
+    q = torch.rand(1000, 2, generator=rng) * 2 - 1
+    out = bounded_q_target(g, q)
+    assert out.min() >= -1.0 and out.max() <= 1.0
+    assert torch.all(out[g < 0] == -1.0)
+
+
+def test_ground_truth_q_star_is_a_fixed_point_of_eq_11() -> None:
+    """Q*(s, a) = clip(G(l') + 2 gamma_s mean_a' Q*(s', a')) for sampled grid states.
+
+    Q*(s', a') is computed by definition (viability of the successors of s'),
+    not by looking s' up on the grid.
+    """
+    gt = compute_ground_truth()
+    monitor = SPEC.monitor
+    params = PendulumParams()
+    states = Region().states()
+    rng = np.random.default_rng(0)
+    idx = np.sort(rng.choice(len(states), size=3000, replace=False))
+    theta, omega = states[idx, 0], states[idx, 1]
+    q_star = gt.q_star.reshape(-1, 2)[idx]
+    n_minus = n_hidden_case = 0
+    for a in (0, 1):
+        th1, om1 = dynamics(theta, omega, np.int64(a), params)
+        loc1 = monitor.step(np.full(len(idx), monitor.initial_index), {"theta": th1})
+        g_next = monitor.outputs_of(loc1).astype(np.float64)
+        q_next = np.stack([
+            np.where(viable(*dynamics(th1, om1, np.int64(b), params)), 1.0, -1.0)
+            for b in (0, 1)
+        ], axis=-1)
+        tgt = bounded_q_target(torch.from_numpy(g_next), torch.from_numpy(q_next)).numpy()
+        np.testing.assert_array_equal(tgt, q_star[:, a])
+        n_minus += int(np.count_nonzero(g_next < 0))
+        n_hidden_case += int(np.count_nonzero((g_next > 0) & (q_next.max(axis=-1) < 0)))
+    # The sample exercises all three branches: fallen successors (Lemma 1),
+    # upright successors with both actions unsafe (Lemma 2) and safe ones.
+    assert n_minus > 50 and n_hidden_case > 50
+    assert np.count_nonzero(q_star == 1.0) > 500
+
+
+# ------------------------------------------------------------------ eq. 15
+
+
+def test_mask_from_safety_threshold_boundary_is_blocked() -> None:
+    safety = np.array([[-0.8, -0.79], [-1.0, 1.0], [-0.81, 0.0], [-0.8000001, -0.7999999]])
+    mask = mask_from_safety(safety, -0.8)
+    np.testing.assert_array_equal(mask, [[0, 1], [0, 1], [0, 1], [0, 1]])
+    assert set(np.unique(mask)) <= {0, 1}
+    # Another threshold; -1 itself blocks exactly Q = -1 (the paper's literal eq. 15).
+    np.testing.assert_array_equal(mask_from_safety(np.array([[-1.0, -0.99]]), -1.0), [[0, 1]])
+    np.testing.assert_array_equal(mask_from_safety(safety, 0.0), [[0, 0], [0, 1], [0, 0], [0, 0]])
+
+
+def test_fallback_is_the_least_unsafe_action() -> None:
+    np.testing.assert_array_equal(
+        fallback_action(np.array([[-0.99, -0.95], [-0.9, -1.0]])), [1, 0]
+    )
+
+
+# ------------------------------------------------------------------ Estimator
+
+
+def hand_estimator(threshold: float = TAU) -> Estimator:
+    """One linear layer + tanh: Q = tanh([t, -t] + Fallen * [-5, -5]) with t = theta / 0.35."""
+    w = np.zeros((SPEC.input_dim, 2), dtype=np.float32)
+    w[0] = [1.0, -1.0]  # theta / scale
+    w[3] = [-5.0, -5.0]  # one-hot Fallen
+    b = np.zeros(2, dtype=np.float32)
+    return Estimator(SPEC, [(w, b)], "tanh", threshold)
+
+
+def test_query_hand_computed_values() -> None:
+    est = hand_estimator()
+    states = np.array([[0.35, 0.0], [-0.35, 1.0], [0.0, 0.0]])
+    res = est.query(states, "Upright")
+    want = np.tanh(np.array([[1.0, -1.0], [-1.0, 1.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(res.safety, want, rtol=1e-6)
+    np.testing.assert_array_equal(res.mask, np.ones((3, 2)))  # tanh(-1) = -0.76 > -0.8
+    assert not res.all_blocked.any()
+    np.testing.assert_allclose(res.state_value, want.mean(axis=-1), atol=1e-7)
+    # A stricter threshold blocks the -0.76 actions; the default threshold is unchanged.
+    np.testing.assert_array_equal(est.mask(states, "Upright", threshold=-0.7),
+                                  [[1, 0], [0, 1], [1, 1]])
+    assert est.threshold == TAU
+    # A location by index is the same as by name.
+    np.testing.assert_array_equal(est.safety_values(states, 0), res.safety)
+
+
+def test_query_all_blocked_and_fallback() -> None:
+    est = hand_estimator()
+    states = np.array([[0.35, 0.0], [-0.35, 0.0], [0.0, 0.0]])
+    res = est.query(states, "Fallen")  # tanh(+-1 - 5) and tanh(-5): all below -0.8
+    np.testing.assert_allclose(
+        res.safety, np.tanh([[-4.0, -6.0], [-6.0, -4.0], [-5.0, -5.0]]), rtol=1e-6
+    )
+    np.testing.assert_array_equal(res.mask, np.zeros((3, 2)))
+    np.testing.assert_array_equal(res.all_blocked, [True, True, True])
+    np.testing.assert_array_equal(res.fallback[:2], [0, 1])  # argmax of the safety values
+    assert res.all_blocked.dtype == bool
+
+
+def test_single_state_is_accepted_as_one_row() -> None:
+    est = hand_estimator()
+    assert est.safety_values(np.array([0.1, 0.2]), "Upright").shape == (1, 2)
+    assert est.safety_values([[0.1, 0.2], [0.0, 0.0]], "Upright").shape == (2, 2)
+
+
+@pytest.mark.parametrize(
+    ("states", "location", "message"),
+    [
+        (np.zeros((3, 3)), "Upright", r"shape \(n, 2\)"),
+        (np.zeros(1), "Upright", r"shape \(n, 2\)"),
+        (np.zeros((2, 2, 2)), "Upright", r"shape \(n, 2\)"),
+        (np.array([[0.1, math.nan]]), "Upright", "non-finite"),
+        (np.array([[math.inf, 0.0]]), "Upright", "non-finite"),
+        (np.zeros((1, 2)), "Sideways", "Sideways"),
+        (np.zeros((1, 2)), 2, "out of range"),
+        (np.zeros((1, 2)), -1, "out of range"),
+    ],
+)
+def test_query_errors_name_the_problem(states: np.ndarray, location: object, message: str) -> None:
+    est = hand_estimator()
+    with pytest.raises(ValueError, match=message):
+        est.query(states, location)  # type: ignore[arg-type]
+
+
+def test_estimator_refuses_layers_that_do_not_fit_the_spec() -> None:
+    with pytest.raises(ValueError, match="input size 3"):
+        Estimator(SPEC, [(np.zeros((3, 2), np.float32), np.zeros(2, np.float32))], "tanh")
+    with pytest.raises(ValueError, match="3 does not match 2 actions"):
+        Estimator(SPEC, [(np.zeros((4, 3), np.float32), np.zeros(3, np.float32))], "tanh")
+
+
+def test_encode_inputs_torch_and_numpy_agree() -> None:
+    rng = np.random.default_rng(1)
+    states = rng.uniform(-1, 1, size=(20, 2)).astype(np.float32)
+    scales = SPEC.scales()
+    for loc in range(SPEC.n_locations):
+        x_np = encode_inputs_numpy(states, loc, scales, SPEC.n_locations)
+        x_t = encode_inputs_torch(
+            torch.from_numpy(states), torch.full((20,), loc),
+            torch.tensor(scales, dtype=torch.float32), SPEC.n_locations,
+        ).numpy()
+        np.testing.assert_allclose(x_np, x_t, rtol=1e-6)
+        np.testing.assert_allclose(x_np[:, :2], states / scales, rtol=1e-6)
+        np.testing.assert_array_equal(x_np[:, 2:], np.eye(SPEC.n_locations)[[loc] * 20])
+
+
+def test_from_member_matches_the_torch_network() -> None:
+    net = MemberMLP(3, SPEC.input_dim, (8, 8), 2, activation="tanh", out_tanh=True, seeds=[4, 5, 6])
+    states = np.random.default_rng(2).uniform(-0.3, 0.3, size=(10, 2)).astype(np.float32)
+    x = encode_inputs_torch(torch.from_numpy(states), torch.zeros(10, dtype=torch.int64),
+                            torch.tensor(SPEC.scales(), dtype=torch.float32), SPEC.n_locations)
+    with torch.no_grad():
+        q = net(x.expand(3, -1, -1)).numpy()
+    for k in range(3):
+        est = Estimator.from_member(net, k, SPEC)
+        np.testing.assert_allclose(est.safety_values(states, "Upright"), q[k], atol=1e-6)
+    assert np.abs(q[0] - q[1]).max() > 1e-3  # members differ
+
+
+# ------------------------------------------------------------------ estimator_update
+
+
+def make_batch(k: int, b: int, seed: int) -> SafetyBatch:
+    gen = torch.Generator().manual_seed(seed)
+    states = torch.rand(k, b, 2, generator=gen) * 0.6 - 0.3
+    next_states = states + 0.05
+    g = torch.where(next_states[..., 0] > 0.15, -1.0, 1.0)  # a monitor-like threshold
+    loc = torch.zeros(k, b, dtype=torch.int64)
+    scales = torch.tensor(SPEC.scales(), dtype=torch.float32)
+    return SafetyBatch(
+        inputs=encode_inputs_torch(states, loc, scales, SPEC.n_locations),
+        actions=(torch.rand(k, b, generator=gen) < 0.5).long(),
+        g_next=g,
+        next_inputs=encode_inputs_torch(next_states, (g < 0).long(), scales, SPEC.n_locations),
+    )
+
+
+def test_estimator_loss_is_mse_to_the_eq_11_target() -> None:
+    net = MemberMLP(2, SPEC.input_dim, (8,), 2, activation="tanh", out_tanh=True, seeds=[0, 1])
+    batch = make_batch(2, 16, seed=0)
+    loss = estimator_loss(net, batch)
+    for k in range(2):
+        layers = net.member_arrays(k)
+        q = numpy_forward(layers, batch.inputs[k].numpy(), "tanh", out_tanh=True)
+        q_next = numpy_forward(layers, batch.next_inputs[k].numpy(), "tanh", out_tanh=True)
+        g = batch.g_next[k].numpy()
+        tgt = np.clip(g + 2.0 * (g > 0) * q_next.mean(axis=-1), -1.0, 1.0)
+        pred = q[np.arange(16), batch.actions[k].numpy()]
+        assert float(loss[k]) == pytest.approx(float(np.mean((pred - tgt) ** 2)), rel=1e-5)
+
+
+def test_estimator_update_reduces_the_loss_on_a_fixed_batch() -> None:
+    net = MemberMLP(2, SPEC.input_dim, (16,), 2, activation="tanh", out_tanh=True, seeds=[0, 1])
+    opt = make_adam(net, 1e-2)
+    batch = make_batch(2, 32, seed=1)
+    first = estimator_update(net, opt, batch)
+    for _ in range(60):
+        last = estimator_update(net, opt, batch)
+    assert first.shape == (2,)
+    assert torch.all(last < 0.25 * first), (first, last)
+    torch.testing.assert_close(estimator_loss(net, batch).detach(), last, atol=0.05, rtol=0.5)
+
+
+def test_inactive_member_is_left_exactly_unchanged_from_fresh_state() -> None:
+    net = MemberMLP(2, SPEC.input_dim, (8,), 2, activation="tanh", out_tanh=True, seeds=[0, 1])
+    opt = make_adam(net, 1e-2)
+    before = [net.member_arrays(k) for k in range(2)]
+    active = torch.tensor([True, False])
+    for step in range(5):
+        losses = estimator_update(net, opt, make_batch(2, 16, seed=step), active=active)
+        assert torch.all(torch.isfinite(losses))  # the inactive member's loss is still reported
+    after = [net.member_arrays(k) for k in range(2)]
+    for (w0, b0), (w1, b1) in zip(before[1], after[1], strict=True):
+        np.testing.assert_array_equal(w0, w1)
+        np.testing.assert_array_equal(b0, b1)
+    assert any(np.abs(w0 - w1).max() > 0 for (w0, _), (w1, _) in zip(before[0], after[0],
+                                                                     strict=True))
+
+
+def test_members_train_as_if_alone() -> None:
+    """A member of a batched net follows the same trajectory as the same seed trained alone."""
+    both = MemberMLP(2, SPEC.input_dim, (8,), 2, activation="tanh", out_tanh=True, seeds=[3, 9])
+    alone = MemberMLP(1, SPEC.input_dim, (8,), 2, activation="tanh", out_tanh=True, seeds=[9])
+    opt_both, opt_alone = make_adam(both, 1e-2), make_adam(alone, 1e-2)
+    for step in range(10):
+        batch = make_batch(2, 16, seed=step)
+        estimator_update(both, opt_both, batch)
+        estimator_update(alone, opt_alone, SafetyBatch(*(t[1:] for t in batch)))
+    for (w0, b0), (w1, b1) in zip(both.member_arrays(1), alone.member_arrays(0), strict=True):
+        np.testing.assert_allclose(w0, w1, atol=1e-6)
+        np.testing.assert_allclose(b0, b1, atol=1e-6)

@@ -1,0 +1,158 @@
+"""Tests of Algorithm 1 end to end (trainer/loop.py, trainer/parallel.py).
+
+The learning test is a short run (300 episodes of exploration, a few thousand
+steps) whose estimator is compared with the exact ground truth of
+trainer/groundtruth.py. Measured over generator/member seeds 0-9 with this
+configuration the run reached IoU 0.86-0.94 with precision 1.00; the
+thresholds below leave a margin and are far above the trivial predictors
+("block nothing": IoU 0; "block everything": IoU = fraction blocked, 0.72).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+import pytest
+
+from trainer.envs.pendulum import PendulumParams
+from trainer.estimator import Estimator
+from trainer.groundtruth import Region, blocked_accuracy, compute_ground_truth
+from trainer.loop import Member, TrainConfig, TrainResult, epsilon_at, train
+from trainer.parallel import train_parallel
+
+LEARN_CFG = replace(
+    TrainConfig(),
+    episodes=300,
+    eps_start=1.0,  # explore throughout: the estimator needs coverage, not a good controller
+    eps_end=1.0,
+    learning_starts=100,
+    est_lr=2e-3,
+    # Wider starts than the default 0.15 cover the region the ground truth is scored on.
+    pendulum=PendulumParams(start_range=0.5),
+)
+TINY_CFG = replace(TrainConfig(), episodes=30, learning_starts=50, exploration_episodes=20)
+
+
+@pytest.fixture(scope="module")
+def learned() -> TrainResult:
+    return train(LEARN_CFG, [Member("double", 0)], snapshot_episodes=(0,))
+
+
+def predicted_blocked(result: TrainResult, layers: list, threshold: float) -> np.ndarray:
+    gt = compute_ground_truth()
+    est = Estimator(result.spec, layers, LEARN_CFG.est_activation, threshold)
+    safety = est.safety_values(Region().states(), "Upright")
+    return (safety <= threshold).reshape(gt.blocked.shape)
+
+
+def test_short_run_learns_the_hidden_unsafe_set(learned: TrainResult) -> None:
+    gt = compute_ground_truth()
+    tau = LEARN_CFG.mask_threshold
+    acc = blocked_accuracy(predicted_blocked(learned, learned.final_layers[0], tau), gt.blocked)
+    trivial = blocked_accuracy(np.ones_like(gt.blocked), gt.blocked)
+    assert trivial.iou == pytest.approx(0.722, abs=0.005)
+    assert acc.iou > 0.8 and acc.iou > trivial.iou + 0.05, acc
+    assert acc.precision > 0.95, acc
+    assert acc.recall > 0.8, acc
+    # The untrained estimator (episode-0 snapshot) blocks next to nothing correctly.
+    init = blocked_accuracy(predicted_blocked(learned, learned.snapshots[(0, 0)], tau), gt.blocked)
+    assert init.iou < 0.3
+
+
+def test_records_are_consistent(learned: TrainResult) -> None:
+    cfg = LEARN_CFG
+    records = learned.member_records(0)
+    assert [r.episode for r in records] == list(range(cfg.episodes))
+    previous = 0
+    for r in records:
+        assert (r.member, r.variant, r.seed) == (0, "double", 0)
+        assert 0 <= r.reward <= 200 and 1 <= r.steps <= 200
+        if r.violated:
+            assert r.reward == r.steps - 1  # 1 per upright step, 0 on the fall
+        else:
+            assert r.steps == 200 and r.reward == 200  # truncated, never fell
+        # One batched iteration per environment step of the member.
+        assert r.global_step - previous == r.steps
+        previous = r.global_step
+        assert r.epsilon == pytest.approx(float(epsilon_at(np.array(r.episode), cfg)))
+    assert learned.steps == records[-1].global_step
+    assert learned.updates == learned.steps - cfg.learning_starts + 1
+    assert sum(r.violated for r in records) > 0
+    for (w0, b0), (w1, b1) in zip(learned.final_layers[0], learned.snapshots[(0, cfg.episodes)],
+                                  strict=True):
+        np.testing.assert_array_equal(w0, w1)
+        np.testing.assert_array_equal(b0, b1)
+    core = learned.replay_cores[0]
+    assert len(core.unsafe["actions"]) > 0 and np.all(core.unsafe["next_locations"] == 1)
+    assert np.all(core.safe["next_locations"] == 0)
+
+
+def test_epsilon_schedule() -> None:
+    cfg = replace(TrainConfig(), eps_start=1.0, eps_end=0.1, exploration_episodes=10)
+    np.testing.assert_allclose(epsilon_at(np.array([0, 5, 10, 50]), cfg), [1.0, 0.55, 0.1, 0.1])
+
+
+def assert_same_result(a: TrainResult, b: TrainResult) -> None:
+    assert [asdict(r) for r in a.records] == [asdict(r) for r in b.records]
+    for la, lb in zip(a.final_layers, b.final_layers, strict=True):
+        for (w0, b0), (w1, b1) in zip(la, lb, strict=True):
+            np.testing.assert_array_equal(w0, w1)
+            np.testing.assert_array_equal(b0, b1)
+    for ca, cb in zip(a.replay_cores, b.replay_cores, strict=True):
+        for group in ("safe", "unsafe"):
+            for f, v in getattr(ca, group).items():
+                np.testing.assert_array_equal(v, getattr(cb, group)[f])
+
+
+MEMBERS = [Member("dqn", 0), Member("single", 1), Member("double", 2)]
+
+
+def test_same_config_and_members_reproduce_exactly() -> None:
+    a = train(TINY_CFG, MEMBERS)
+    b = train(TINY_CFG, MEMBERS)
+    assert a.updates > 0  # the networks were trained, so their weights matter
+    assert_same_result(a, b)
+    # The generator seed does matter (minibatches and exploration).
+    c = train(replace(TINY_CFG, seed=1), MEMBERS)
+    assert [asdict(r) for r in a.records] != [asdict(r) for r in c.records]
+
+
+def test_unknown_variant_is_refused() -> None:
+    with pytest.raises(ValueError, match="variant must be one of"):
+        train(TINY_CFG, [Member("triple", 0)])  # type: ignore[arg-type]
+
+
+def test_max_steps_stops_early() -> None:
+    result = train(replace(TINY_CFG, max_steps=40), MEMBERS)
+    assert result.steps == 40
+    assert all(r.global_step <= 40 for r in result.records)
+    assert len(result.final_layers) == 3
+
+
+def test_train_parallel_matches_per_worker_serial_runs() -> None:
+    cfg = replace(TrainConfig(), episodes=5, learning_starts=20)
+    t0 = time.perf_counter()
+    par = train_parallel(cfg, MEMBERS, workers=2)
+    wall = time.perf_counter() - t0
+    assert par.members == MEMBERS and par.config == cfg
+    for k, m in enumerate(MEMBERS):
+        recs = par.member_records(k)
+        assert [r.episode for r in recs] == list(range(cfg.episodes))
+        assert all((r.variant, r.seed) == (m.variant, m.seed) for r in recs)
+    serial = train(cfg, MEMBERS)
+    assert [len(serial.member_records(k)) for k in range(3)] == [
+        len(par.member_records(k)) for k in range(3)]
+    # Members are dealt round-robin; worker w runs its members with generator seed cfg.seed + w.
+    w0 = train(cfg, [MEMBERS[0], MEMBERS[2]])
+    w1 = train(replace(cfg, seed=cfg.seed + 1), [MEMBERS[1]])
+    for part, idx in ((w0, [0, 2]), (w1, [1])):
+        for local, k in enumerate(idx):
+            mine = [replace(r, member=k) for r in part.member_records(local)]
+            assert [asdict(r) for r in mine] == [asdict(r) for r in par.member_records(k)]
+            for (wa, ba), (wb, bb) in zip(part.final_layers[local], par.final_layers[k],
+                                          strict=True):
+                np.testing.assert_array_equal(wa, wb)
+                np.testing.assert_array_equal(ba, bb)
+    assert wall < 60  # two fresh interpreters importing torch; a hang would show here
