@@ -1,0 +1,108 @@
+"""A controller loop that drives the inverse pendulum through the service's HTTP API.
+
+Every step it asks for the action mask of (state, location), takes its
+preferred action if allowed (a hand-written rule, with some random
+exploration) or the safest allowed one, steps the simulator, and posts the
+transitions in batches, each with a batch id so that a retry after a lost
+answer is stored once. The service learns from them online; the model
+version in the mask answers shows when a new snapshot is published.
+
+    safety-estimator serve &                 # with SAFETY_ESTIMATOR_WRITE_TOKEN=secret
+    python examples/controller_loop.py --token secret --steps 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.client import Ack, SafetyClient, transition
+from trainer.envs.pendulum import InversePendulumEnv
+
+
+@dataclass
+class LoopStats:
+    """What happened during a run."""
+
+    steps: int = 0
+    episodes: int = 0
+    falls: int = 0
+    overridden: int = 0
+    """Steps where the preferred action was blocked and another one was taken."""
+    versions: list[int] = field(default_factory=list)
+    """Model version of every mask answer, in order."""
+    acks: list[Ack] = field(default_factory=list)
+
+
+def upright_rule(theta: float, omega: float) -> int:
+    """Push against the tilt, with some damping: 0 = push_left, 1 = push_right."""
+    return 0 if theta + 0.3 * omega > 0 else 1
+
+
+def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int = 0,
+        epsilon: float = 0.2, on_step: Callable[[int, Any], None] | None = None) -> LoopStats:
+    """Run `steps` control steps against the service behind `client`."""
+    env = InversePendulumEnv()
+    rng = np.random.default_rng(seed)
+    stats = LoopStats()
+    run_id = uuid.uuid4().hex[:8]
+    obs, info = env.reset(seed=seed)
+    location = info["location"]
+    pending: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        if pending:
+            batch_id = f"loop-{run_id}-{len(stats.acks):06d}"
+            stats.acks.append(client.post_transitions(pending, batch_id=batch_id))
+            pending.clear()
+
+    for step in range(steps):
+        state = obs.tolist()
+        answer = client.mask(state, location)
+        stats.versions.append(answer.model_version)
+        preferred = (int(rng.integers(2)) if rng.random() < epsilon
+                     else upright_rule(state[0], state[1]))
+        action = answer.choose(preferred)
+        stats.overridden += action != preferred
+        obs, _reward, terminated, truncated, info = env.step(action)
+        pending.append(transition(state, location, action, obs.tolist(), info["location"]))
+        location = info["location"]
+        stats.steps += 1
+        if len(pending) >= batch_size:
+            flush()
+        if terminated or truncated:
+            stats.episodes += 1
+            stats.falls += bool(terminated)
+            obs, info = env.reset(seed=seed + 1 + stats.episodes)
+            location = info["location"]
+        if on_step is not None:
+            on_step(step, answer)
+    flush()
+    return stats
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", default="http://127.0.0.1:8000")
+    parser.add_argument("--token", default=None, help="the service's write token")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--batch", type=int, default=50, help="transitions per POST")
+    parser.add_argument("--epsilon", type=float, default=0.2, help="random action rate")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    with SafetyClient(args.url, token=args.token) as client:
+        stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
+        learner = client.learner()
+    print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
+          f"{stats.overridden} actions overridden by the mask; model version "
+          f"{stats.versions[0]} -> {stats.versions[-1]}; learner: {learner['updates']} updates, "
+          f"{learner['transitions_logged']} transitions logged")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""create_app(settings): the FastAPI app with its routes, middleware and lifespan.
+
+Start-up (in a worker thread, off the event loop): read and verify the
+checkpoint, publish it as model version 1, open the transition log, start
+the learner (which replays the log into its buffers on its own thread).
+The app is ready as soon as the model is published. Shutdown: stop the
+learner, commit what is queued, close the log.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from service import __version__
+from service.body_limit import BodyLimitMiddleware
+from service.metrics import Metrics, MetricsMiddleware
+from service.openapi import install
+from service.routes import ROUTERS
+from service.security import Auth
+from service.settings import Settings
+from service.state import Service, StartupError, start_service
+from service.validation import BadInput
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """\
+Action masks from a bounded-Q safety estimator, learned from an imperfect
+safety monitor, and online learning from the transitions controllers post.
+
+* `POST /v1/mask`, `POST /v1/masks`: which actions are safe in (state, location).
+* `POST /v1/transitions`, `WS /v1/stream`: transitions into the durable log.
+* `GET /v1/model`, `GET /v1/learner`: what is served and what the learner does.
+
+Write routes need `Authorization: Bearer <SAFETY_ESTIMATOR_WRITE_TOKEN>`.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app for one service process (settings from the environment if not given)."""
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            svc: Service = await run_in_threadpool(start_service, settings)
+        except StartupError as e:
+            log.error("cannot start: %s", e)
+            raise
+        app.state.svc = svc
+        try:
+            yield
+        finally:
+            app.state.svc = None
+            await run_in_threadpool(svc.close)
+
+    app = FastAPI(title="Safety estimator", version=__version__, description=DESCRIPTION,
+                  lifespan=lifespan)
+    app.state.settings = settings
+    app.state.auth = Auth(settings)
+    app.state.metrics = metrics
+    app.state.svc = None
+    metrics.watch(lambda: app.state.svc.gauges() if app.state.svc is not None else None)
+
+    for router in ROUTERS:
+        app.include_router(router)
+
+    @app.exception_handler(BadInput)
+    async def bad_input(_: Request, exc: BadInput) -> JSONResponse:
+        return JSONResponse({"detail": exc.errors}, status_code=exc.status_code)
+
+    # Starlette wraps in reverse order: metrics outermost, so that 413s are counted too.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    install(app)
+    return app

@@ -1,0 +1,86 @@
+"""Refuse request bodies over the limit before they are read whole (pure ASGI middleware).
+
+A declared `Content-Length` over the limit is answered with 413 at once,
+without reading a byte of the body. A body without a length (chunked
+transfer, a streamed NDJSON upload) is counted as it is received, and the
+first chunk that crosses the limit raises `BodyTooLarge`, an HTTPException,
+so that FastAPI answers 413 from wherever the body was being read. The
+message names the limit and the setting.
+"""
+
+from __future__ import annotations
+
+import orjson
+from fastapi import HTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.settings import ENV_PREFIX
+
+
+def limit_message(limit: int) -> str:
+    return (f"request body exceeds the limit of {limit} bytes "
+            f"(setting {ENV_PREFIX}MAX_BODY_BYTES)")
+
+
+class BodyTooLarge(HTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, limit_message(limit))
+
+
+async def _send_413(send: Send, limit: int) -> None:
+    body = orjson.dumps({"detail": limit_message(limit)})
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _content_length(scope: Scope) -> int | None:
+    for key, value in scope["headers"]:
+        if key == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
+class BodyLimitMiddleware:
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.max_bytes
+        length = _content_length(scope)
+        if length is not None and length > limit:
+            await _send_413(send, limit)
+            return
+        received = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise BodyTooLarge(limit)
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except BodyTooLarge:
+            if started:
+                raise
+            await _send_413(send, limit)

@@ -1,0 +1,312 @@
+"""The online learner: tails the durable log, trains a private copy, publishes snapshots.
+
+It runs on its own thread, off the request path, and is the only owner of
+its `OnlineEstimator` (trainer.online: the double buffer U_s / U_v sampled
+1:1 and the same eq. 11-12 update the offline trainer runs). Requests talk
+to it only through plain attributes (rate, pause) and a command queue
+(reload, export for a checkpoint); queries read the published snapshot in
+the `ModelStore` and never touch the learner.
+
+Feeding: after every commit the log wakes the learner, which reads the new
+rows by sequence number into the buffers. Each logged transition adds
+`updates_per_transition` owed updates (capped by `max_pending_updates`);
+the learner pays them in chunks of `learner_chunk` and publishes a new
+snapshot every `publish_every` updates. While paused it still feeds the
+buffers but owes nothing, so resuming does not start with a burst.
+
+(Re)basing: on start and on reload the learner builds a fresh
+`OnlineEstimator` from the checkpoint, whose replay core seeds the buffers
+(so a stream of only-safe transitions cannot wash out the unsafe set learned
+offline), then replays the newest log rows on top: a restart, even after
+`kill -9`, starts from buffers holding every acknowledged transition that
+still fits. Online weights themselves are not persisted implicitly: write a
+checkpoint (POST /v1/checkpoints) to keep them.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import math
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service.model_store import ModelStore, Snapshot
+from service.settings import Settings
+from service.transition_log import LogReader, Rows, TransitionLog
+from trainer.checkpoint import Checkpoint, ReplayCore
+from trainer.estimator import Estimator
+from trainer.online import OnlineConfig, OnlineEstimator
+
+log = logging.getLogger(__name__)
+
+TAIL_ROWS = 4096
+"""Most log rows read per look (bounds the time between two command checks)."""
+
+
+@dataclass(frozen=True)
+class Export:
+    """The learner's private weights and buffers at one moment, for a checkpoint."""
+
+    base: Checkpoint
+    layers: list[tuple[np.ndarray, np.ndarray]]
+    activation: str
+    replay_core: ReplayCore
+    updates: int
+    transitions_seen: int
+    last_seq: int
+
+
+@dataclass
+class _Command:
+    kind: str
+    future: concurrent.futures.Future[Any]
+    checkpoint: Checkpoint | None = None
+
+
+class Learner:
+    """Background trainer; see the module docstring for the protocol."""
+
+    def __init__(self, settings: Settings, store: ModelStore, transition_log: TransitionLog
+                 ) -> None:
+        self.settings = settings
+        self.store = store
+        self.log = transition_log
+        self.config = OnlineConfig(buffer_capacity=settings.learner_buffer,
+                                   batch_size=settings.learner_batch, lr=settings.learner_lr,
+                                   seed=settings.learner_seed)
+        # Controls: written by requests, read by the learner thread (plain attributes).
+        self.enabled = settings.learning_enabled
+        self.updates_per_transition = settings.updates_per_transition
+        self.publish_every = settings.publish_every
+        # Status: written by the learner thread only.
+        self.state = "starting"
+        self.seq = 0
+        self.transitions_seen = 0
+        self.updates = 0
+        self.total_updates = 0
+        """All updates this process made, across reloads (a Prometheus counter)."""
+        self.pending = 0.0
+        self.buffer_sizes = (0, 0)
+        self.last_loss: float | None = None
+        self.last_error: str | None = None
+
+        self._base: Checkpoint | None = None
+        self._oe: OnlineEstimator | None = None
+        self._since_publish = 0
+        self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        transition_log.add_listener(lambda _seq: self._wake.set())
+
+    # -- called from request handlers / lifespan
+    def start(self, checkpoint: Checkpoint) -> None:
+        self._base = checkpoint
+        self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def control(self, enabled: bool | None = None, updates_per_transition: float | None = None,
+                publish_every: int | None = None) -> None:
+        """Pause/resume and set the rate; takes effect at the learner's next look."""
+        if updates_per_transition is not None:
+            self.updates_per_transition = float(updates_per_transition)
+        if publish_every is not None:
+            self.publish_every = int(publish_every)
+        if enabled is not None:
+            self.enabled = bool(enabled)
+        self._wake.set()
+
+    def rebase(self, checkpoint: Checkpoint) -> concurrent.futures.Future[Snapshot]:
+        """Replace the base model; resolves with the published snapshot, or the error."""
+        return self._command(_Command("rebase", concurrent.futures.Future(), checkpoint))
+
+    def export(self) -> concurrent.futures.Future[Export]:
+        """Copy the current private weights and buffers (for POST /v1/checkpoints)."""
+        return self._command(_Command("export", concurrent.futures.Future()))
+
+    def _command(self, cmd: _Command) -> concurrent.futures.Future[Any]:
+        if not self.alive:
+            cmd.future.set_exception(RuntimeError(
+                f"the learner is not running (state {self.state}"
+                + (f", last error: {self.last_error})" if self.last_error else ")")))
+            return cmd.future
+        self._commands.put(cmd)
+        self._wake.set()
+        return cmd.future
+
+    def status(self) -> dict[str, Any]:
+        safe, unsafe = self.buffer_sizes
+        state = self.state
+        if state in ("running", "paused"):
+            state = "running" if self.enabled else "paused"
+        return {
+            "state": state,
+            "learning_enabled": self.enabled,
+            "updates_per_transition": self.updates_per_transition,
+            "publish_every": self.publish_every,
+            "transitions_logged": self.log.count,
+            "last_seq": self.log.last_seq,
+            "learner_seq": self.seq,
+            "transitions_seen": self.transitions_seen,
+            "updates": self.updates,
+            "pending_updates": int(self.pending),
+            "buffer_safe": safe,
+            "buffer_unsafe": unsafe,
+            "last_loss": self.last_loss,
+            "model_version": self.store.version,
+            "last_error": self.last_error,
+        }
+
+    # -- the learner thread
+    def _run(self) -> None:
+        import torch
+
+        # Tiny networks: one thread is fastest, and on a busy machine a spinning OpenMP
+        # pool made an update 25-75x slower here. With OpenMP (the CPU wheels) the
+        # setting is per thread, so this sizes the learner's pool only.
+        torch.set_num_threads(self.settings.compute_threads)
+        reader = self.log.reader()
+        try:
+            assert self._base is not None
+            self._load(self._base, reader, publish=False)
+            while not self._stop.is_set():
+                self._wake.clear()  # before looking, so a commit after the look wakes us
+                self._run_commands(reader)
+                fed = self._feed(reader)
+                if self._train():
+                    continue
+                if not self.enabled and self._since_publish:
+                    self._publish()  # pausing shows every update made so far
+                if fed == 0:
+                    self._wake.wait(timeout=1.0)
+        except Exception as e:  # keep serving queries; report why learning stopped
+            log.exception("online learner failed")
+            self.last_error = f"{type(e).__name__}: {e}"
+            self.state = "failed"
+        else:
+            self.state = "stopped"
+        finally:
+            reader.close()
+            while True:  # nobody will answer these any more
+                try:
+                    cmd = self._commands.get_nowait()
+                except queue.Empty:
+                    break
+                cmd.future.set_exception(RuntimeError("the learner stopped"))
+
+    def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
+        """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
+        self.state = "replaying"
+        oe = OnlineEstimator(checkpoint, self.config)
+        monitor = checkpoint.spec.monitor
+        unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
+        rows, upto = reader.newest(self.config.buffer_capacity, unsafe)
+        if len(rows):
+            self._add(oe, rows)
+        seen = reader.count_upto(upto)
+        self._oe, self._base = oe, checkpoint
+        self.seq, self.transitions_seen = upto, int(seen)
+        self.updates, self.pending, self._since_publish = 0, 0.0, 0
+        self.buffer_sizes = oe.buffer_sizes
+        self.last_loss = None
+        log.info("learner loaded base", extra={
+            "base_sha256": checkpoint.sha256, "replayed": len(rows), "upto_seq": upto,
+            "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
+        self.state = "running"
+        if publish:
+            return self.store.publish_checkpoint(checkpoint)
+        return None
+
+    @staticmethod
+    def _add(oe: OnlineEstimator, rows: Rows) -> None:
+        oe.add_transitions(rows.states.astype(np.float32), rows.locations, rows.actions,
+                           rows.next_states.astype(np.float32), rows.next_locations)
+
+    def _run_commands(self, reader: LogReader) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                if cmd.kind == "rebase":
+                    assert cmd.checkpoint is not None
+                    cmd.future.set_result(self._load(cmd.checkpoint, reader, publish=True))
+                elif cmd.kind == "export":
+                    cmd.future.set_result(self._export())
+                else:  # pragma: no cover
+                    raise ValueError(f"unknown learner command {cmd.kind!r}")
+            except Exception as e:
+                log.warning("learner command %s failed: %s", cmd.kind, e)
+                self.state = "running"
+                cmd.future.set_exception(e)
+
+    def _export(self) -> Export:
+        oe, base = self._oe, self._base
+        assert oe is not None and base is not None
+        return Export(base=base, layers=oe.layers(), activation=oe.activation,
+                      replay_core=oe.replay_core(self.settings.replay_core_size),
+                      updates=oe.updates, transitions_seen=self.transitions_seen,
+                      last_seq=self.seq)
+
+    def _feed(self, reader: LogReader) -> int:
+        rows = reader.after(self.seq, TAIL_ROWS)
+        n = len(rows)
+        if n:
+            assert self._oe is not None
+            self._add(self._oe, rows)
+            self.seq = rows.last_seq
+            self.transitions_seen += n
+            self.buffer_sizes = self._oe.buffer_sizes
+            if self.enabled:
+                owed = self.pending + n * self.updates_per_transition
+                self.pending = min(owed, float(self.settings.max_pending_updates))
+        return n
+
+    def _train(self) -> bool:
+        """Pay up to one chunk of owed updates; False when there is nothing to do."""
+        if not self.enabled or self.pending < 1.0:
+            return False
+        oe = self._oe
+        assert oe is not None
+        # Never step past a publication point: a version every `publish_every` updates.
+        k = min(int(self.pending), self.settings.learner_chunk,
+                max(1, self.publish_every - self._since_publish))
+        loss = oe.update(k)
+        if math.isnan(loss):  # empty buffers: nothing to learn from
+            self.pending = 0.0
+            return False
+        self.pending -= k
+        self.updates = oe.updates
+        self.total_updates += k
+        self.last_loss = loss
+        self._since_publish += k
+        if self._since_publish >= self.publish_every:
+            self._publish()
+        return True
+
+    def _publish(self) -> Snapshot:
+        oe, base = self._oe, self._base
+        assert oe is not None and base is not None
+        est = Estimator(base.spec, oe.layers(), oe.activation, base.meta.mask_threshold)
+        self._since_publish = 0
+        snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
+                                  self.transitions_seen)
+        log.debug("published model", extra={"model_version": snap.version,
+                                             "updates": oe.updates})
+        return snap

@@ -1,0 +1,86 @@
+"""The published model: an immutable snapshot behind one reference.
+
+Queries read `store.current` (a plain attribute read, atomic under the GIL)
+and use that snapshot for the whole request, so they never wait for the
+learner and never see half-updated weights. The learner builds a fresh
+`Estimator` from copied weights and swaps the reference; old snapshots live
+on until the last query holding them finishes.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from service.engine import QueryEngine
+from trainer.checkpoint import Checkpoint, CheckpointMeta
+from trainer.estimator import Estimator
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One published model version. Never mutated after publication."""
+
+    version: int
+    estimator: Estimator
+    meta: CheckpointMeta
+    """Metadata of the base checkpoint (spec, network, threshold, provenance)."""
+    base_path: Path | None
+    base_sha256: str
+    updates: int = 0
+    """Online updates applied on top of the base checkpoint."""
+    transitions_seen: int = 0
+    published_at: str = field(default_factory=lambda: dt.datetime.now(dt.UTC).isoformat())
+    engine: QueryEngine = field(init=False, repr=False)
+    """What the request path calls (precomputed from `estimator`)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "engine", QueryEngine(self.estimator))
+
+    @property
+    def threshold(self) -> float:
+        return self.estimator.threshold
+
+
+class ModelStore:
+    """Holds the current snapshot; versions only ever increase within a process."""
+
+    def __init__(self) -> None:
+        self.current: Snapshot | None = None
+        self._lock = threading.Lock()  # serialises writers only; readers never take it
+
+    @property
+    def version(self) -> int:
+        snap = self.current
+        return snap.version if snap is not None else 0
+
+    def publish_checkpoint(self, checkpoint: Checkpoint) -> Snapshot:
+        """Serve a freshly loaded checkpoint as the next version."""
+        return self.publish(
+            checkpoint.estimator(), checkpoint.meta, checkpoint.path, checkpoint.sha256, 0, 0
+        )
+
+    def publish(
+        self,
+        estimator: Estimator,
+        meta: CheckpointMeta,
+        base_path: Path | None,
+        base_sha256: str,
+        updates: int,
+        transitions_seen: int,
+    ) -> Snapshot:
+        """Swap in a new snapshot with version + 1 and return it."""
+        with self._lock:
+            snap = Snapshot(
+                version=self.version + 1,
+                estimator=estimator,
+                meta=meta,
+                base_path=base_path,
+                base_sha256=base_sha256,
+                updates=updates,
+                transitions_seen=transitions_seen,
+            )
+            self.current = snap
+            return snap

@@ -1,0 +1,63 @@
+"""OpenAPI for routes that parse their own bodies (for speed, or for NDJSON).
+
+Those routes declare `openapi_extra=request_body(...)` and the schemas of
+their TypedDict request types are added to the components here, so that
+/docs shows exactly what the validators accept.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic import TypeAdapter
+
+from service.schemas import MaskQuery, MasksQuery, TransitionBatchIn, TransitionIn
+
+REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
+    "MaskQuery": TypeAdapter(MaskQuery),
+    "MasksQuery": TypeAdapter(MasksQuery),
+    "TransitionIn": TypeAdapter(TransitionIn),
+    "TransitionBatchIn": TypeAdapter(TransitionBatchIn),
+}
+
+
+def _ref(name: str) -> dict[str, str]:
+    return {"$ref": f"#/components/schemas/{name}"}
+
+
+def request_body(name: str) -> dict[str, Any]:
+    """openapi_extra for a JSON body of the named request schema."""
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": _ref(name)}}}}
+
+
+def transitions_body() -> dict[str, Any]:
+    """POST /v1/transitions: an array, an object with a batch id, or NDJSON lines."""
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"oneOf": [
+            {"type": "array", "items": _ref("TransitionIn")}, _ref("TransitionBatchIn")]}},
+        "application/x-ndjson": {"schema": _ref("TransitionIn"),
+                                 "description": "one TransitionIn object per line"},
+    }}}
+
+
+def install(app: FastAPI) -> None:
+    """Replace app.openapi with one that also carries REQUEST_SCHEMAS."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version,
+                             description=app.description, routes=app.routes)
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name, adapter in REQUEST_SCHEMAS.items():
+            doc = adapter.json_schema(ref_template="#/components/schemas/{model}")
+            for sub, sub_doc in doc.pop("$defs", {}).items():
+                components.setdefault(sub, sub_doc)
+            components[name] = doc
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -1,0 +1,65 @@
+"""POST /v1/checkpoints: write the learner's current weights as a new checkpoint file."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from starlette.concurrency import run_in_threadpool
+
+from service import __version__
+from service.routes.common import WRITE_ERRORS, service, wait_for
+from service.schemas import CheckpointRequest, CheckpointWritten, ErrorBody
+from service.security import require_write
+from trainer.checkpoint import Provenance, save_checkpoint
+
+router = APIRouter(prefix="/v1", tags=["checkpoints"])
+
+
+@router.post(
+    "/checkpoints",
+    response_model=CheckpointWritten,
+    status_code=201,
+    dependencies=[Depends(require_write)],
+    responses={**WRITE_ERRORS, 409: {"model": ErrorBody, "description": "the file exists"}},
+)
+async def write_checkpoint(request: Request, body: CheckpointRequest | None = None
+                           ) -> CheckpointWritten:
+    """Atomic write into the data dir's checkpoints/, with provenance (base, updates, seen).
+
+    The file holds the learner's weights at this moment (which may be a few
+    updates ahead of the published version) and a replay core of its buffers.
+    """
+    svc = service(request)
+    body = body or CheckpointRequest()
+    export = await wait_for(svc.learner.export(), "export for a checkpoint")
+    version = svc.store.version
+    name = body.name or (
+        f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}")
+    if not name.endswith(".safetensors"):
+        name += ".safetensors"
+    path = svc.settings.checkpoints_dir / name
+    if path.exists() and not body.overwrite:
+        raise HTTPException(409, f"checkpoint {name!r} exists; pick another name or set "
+                                 "overwrite")
+    base = export.base
+    provenance = Provenance(
+        command="service: POST /v1/checkpoints",
+        variant=base.meta.provenance.variant,
+        seed=base.meta.provenance.seed,
+        episodes=base.meta.provenance.episodes,
+        updates=export.updates,
+        base_checkpoint=str(base.path) if base.path else None,
+        base_sha256=base.sha256,
+        transitions_seen=export.transitions_seen,
+        last_seq=export.last_seq,
+        service_version=__version__,
+        model_version=version,
+    )
+    written = await run_in_threadpool(
+        save_checkpoint, path, base.spec, export.layers, export.activation,
+        base.meta.mask_threshold, provenance, {}, export.replay_core)
+    return CheckpointWritten(name=name, path=str(path), sha256=written.sha256,
+                             updates=export.updates,
+                             transitions_seen=export.transitions_seen,
+                             last_seq=export.last_seq, model_version=version)

@@ -1,0 +1,27 @@
+"""GET /v1/learner (status) and POST /v1/learner (pause, resume, rate, publish interval)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Request
+
+from service.routes.common import READ_ERRORS, WRITE_ERRORS, service
+from service.schemas import LearnerControl, LearnerStatus
+from service.security import require_read, require_write
+
+router = APIRouter(prefix="/v1/learner", tags=["learner"])
+
+
+@router.get("", response_model=LearnerStatus, dependencies=[Depends(require_read)],
+            responses=READ_ERRORS)
+async def get_learner(request: Request) -> LearnerStatus:
+    """Transitions logged, last sequence number, updates, learning on/off, model version."""
+    return LearnerStatus(**service(request).learner.status())
+
+
+@router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
+             responses=WRITE_ERRORS)
+async def control_learner(request: Request, body: LearnerControl) -> LearnerStatus:
+    """Pause (`enabled: false`), resume, set updates per transition or publish interval."""
+    learner = service(request).learner
+    learner.control(body.enabled, body.updates_per_transition, body.publish_every)
+    return LearnerStatus(**learner.status())

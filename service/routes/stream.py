@@ -1,0 +1,148 @@
+"""WS /v1/stream: mask queries and transitions over one connection, for a control loop.
+
+Client -> server, one JSON object per message, with an optional `id` that
+the reply echoes:
+
+    {"type": "mask", "id": 1, "state": [...], "location": "Upright"}
+    {"type": "masks", "id": 2, "states": [[...], ...], "location": "Upright"}
+    {"type": "transitions", "id": 3, "batch_id": "...", "transitions": [...]}
+
+Server -> client: {"type": "mask" | "masks", "id", ...the HTTP fields},
+{"type": "ack", "id", ...TransitionAck} once committed, or
+{"type": "error", "id", "status": 4xx, "detail": ...}; an error never
+closes the connection. Queries are answered in order at once; transition
+batches are committed concurrently (up to MAX_INFLIGHT per connection), so
+a query is never stuck behind an fsync, and acks may overtake each other.
+
+Auth: the `Authorization: Bearer` header of the handshake. A read token,
+if set, is needed to connect; transitions also need the write token.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Any
+
+import orjson
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
+
+from service.queries import dumps, mask_payload, masks_payload
+from service.routes.transitions import commit
+from service.state import Service
+from service.validation import BadInput
+
+router = APIRouter(tags=["stream"])
+
+MAX_INFLIGHT = 16
+"""Transition batches of one connection waiting for their commit at once."""
+
+KINDS = frozenset({"mask", "masks", "transitions"})
+
+
+def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
+    """The message as a dict, and whether it needed the lenient parser (NaN, Infinity)."""
+    lenient = False
+    try:
+        obj = orjson.loads(data)
+    except orjson.JSONDecodeError:
+        lenient = True
+        try:  # NaN / Infinity: parse anyway so that the validator names the field
+            obj = json.loads(data)
+        except ValueError as e:
+            raise BadInput([{"loc": ["message"], "msg": f"invalid JSON: {e}",
+                             "type": "json_invalid"}]) from None
+    if not isinstance(obj, dict):
+        raise BadInput([{"loc": ["message"], "msg": "a message must be a JSON object",
+                         "type": "dict_type"}])
+    return obj, lenient
+
+
+def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
+    """The message less type and id, as bytes for the validator (NaN kept if present)."""
+    return json.dumps(obj, allow_nan=True).encode() if lenient else orjson.dumps(obj)
+
+
+@router.websocket("/v1/stream")
+async def stream(ws: WebSocket) -> None:
+    svc: Service | None = ws.app.state.svc
+    auth = ws.app.state.auth
+    metrics = ws.app.state.metrics
+    authorization = ws.headers.get("authorization")
+    problem = auth.problem_read(authorization)
+    if svc is None or problem is not None:
+        await ws.close(code=1008, reason=problem[1] if problem else "service not ready")
+        return
+    write_problem = auth.problem_write(authorization)
+    limit = svc.settings.max_body_bytes
+    await ws.accept()
+    send_lock = asyncio.Lock()
+    slots = asyncio.Semaphore(MAX_INFLIGHT)
+    tasks: set[asyncio.Task[None]] = set()
+
+    async def send(doc: dict[str, Any]) -> None:
+        async with send_lock:
+            await ws.send_text(dumps(doc).decode())
+
+    async def error(mid: Any, status: int, detail: Any) -> None:
+        await send({"type": "error", "id": mid, "status": status, "detail": detail})
+
+    async def ingest(mid: Any, body: bytes) -> None:
+        try:
+            batch = svc.validator.transitions_json(body, None)
+            ack = await commit(svc, batch, metrics)
+            await send({"type": "ack", "id": mid, **ack.model_dump()})
+        except BadInput as e:
+            await error(mid, e.status_code, e.errors)
+        except HTTPException as e:
+            await error(mid, e.status_code, e.detail)
+        except (WebSocketDisconnect, RuntimeError):
+            pass  # the client left before its ack: the batch is committed all the same
+        finally:
+            slots.release()
+
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            data = message.get("bytes") or (message.get("text") or "").encode()
+            mid: Any = None
+            try:
+                if len(data) > limit:
+                    await error(None, 413, f"message exceeds the limit of {limit} bytes")
+                    continue
+                obj, lenient = _parse(data)
+                mid = obj.pop("id", None)
+                kind = obj.pop("type", None)
+                metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
+                if kind == "mask":
+                    query = svc.validator.mask(_payload_bytes(obj, lenient))
+                    await send({"type": "mask", "id": mid,
+                                **mask_payload(svc.snapshot(), query)})
+                    metrics.mask_states.inc()
+                elif kind == "masks":
+                    query = svc.validator.masks(_payload_bytes(obj, lenient))
+                    payload = masks_payload(svc.snapshot(), query)
+                    await send({"type": "masks", "id": mid, **payload})
+                    metrics.mask_states.inc(payload["count"])
+                elif kind == "transitions":
+                    if write_problem is not None:
+                        await error(mid, *write_problem)
+                        continue
+                    await slots.acquire()
+                    task = asyncio.create_task(ingest(mid, _payload_bytes(obj, lenient)))
+                    tasks.add(task)
+                    task.add_done_callback(tasks.discard)
+                else:
+                    await error(mid, 422, [{"loc": ["message", "type"], "type": "value_error",
+                                            "msg": "type must be 'mask', 'masks' or "
+                                                   f"'transitions', got {kind!r}"}])
+            except BadInput as e:
+                await error(mid, e.status_code, e.errors)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        # Batches already handed to the log still commit; only their replies are dropped.
+        for task in tasks:
+            task.cancel()

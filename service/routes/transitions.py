@@ -1,0 +1,91 @@
+"""POST /v1/transitions: validate everything, then commit to the log, then acknowledge.
+
+Bodies: a JSON array of transitions, an object {"batch_id", "transitions"},
+or NDJSON (`application/x-ndjson`, one transition per line, read as it
+streams in). The batch id may also come as the `batch_id` query parameter
+(the only way with NDJSON).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+
+from service.metrics import Metrics
+from service.openapi import transitions_body
+from service.routes.common import WRITE_ERRORS, service
+from service.schemas import BATCH_ID_PATTERN, ErrorBody, TransitionAck
+from service.security import require_write
+from service.state import Service
+from service.transition_log import BatchConflict, LogError
+from service.validation import TransitionBatch, Validator, bad
+
+router = APIRouter(prefix="/v1", tags=["transitions"])
+
+NDJSON_TYPES = frozenset({"application/x-ndjson", "application/ndjson", "application/jsonl",
+                          "application/x-jsonlines"})
+
+
+async def commit(svc: Service, batch: TransitionBatch, metrics: Metrics) -> TransitionAck:
+    """Append to the durable log and wait for the commit (shared with the WebSocket)."""
+    try:
+        ack = await svc.log.append(batch)
+    except BatchConflict as e:
+        raise HTTPException(409, str(e)) from None
+    except LogError as e:
+        raise HTTPException(503, str(e)) from None
+    counter = metrics.duplicates if ack.duplicate else metrics.transitions
+    counter.inc(ack.count)
+    return TransitionAck(**asdict(ack))
+
+
+async def _ndjson(request: Request, validator: Validator, batch_id: str | None
+                  ) -> TransitionBatch:
+    lines: list[tuple[int, bytes]] = []
+    pending = b""
+    number = 0
+    limit = validator.max_transitions
+    async for chunk in request.stream():
+        pending += chunk
+        *complete, pending = pending.split(b"\n")
+        for line in complete:
+            number += 1
+            if line.strip():
+                lines.append((number, line))
+        if len(lines) > limit:  # stop reading: the batch is refused anyway
+            raise bad(("body",), f"at most {limit} transitions per batch")
+    if pending.strip():
+        lines.append((number + 1, pending))
+    items = validator.transition_lines(lines)
+    return validator.transitions(items, ("body", "line"), batch_id,
+                                 numbers=[n for n, _ in lines])
+
+
+@router.post(
+    "/transitions",
+    response_model=TransitionAck,
+    dependencies=[Depends(require_write)],
+    responses={**WRITE_ERRORS,
+               409: {"model": ErrorBody, "description": "batch id reused for other content"},
+               415: {"model": ErrorBody, "description": "neither JSON nor NDJSON"},
+               503: {"model": ErrorBody, "description": "the log could not commit"}},
+    openapi_extra=transitions_body(),
+)
+async def post_transitions(
+    request: Request,
+    batch_id: Annotated[str | None, Query(pattern=BATCH_ID_PATTERN,
+                                          description="idempotency id of this batch")] = None,
+) -> TransitionAck:
+    """Store a batch of transitions durably; the answer gives their sequence numbers."""
+    svc = service(request)
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    if kind in NDJSON_TYPES:
+        batch = await _ndjson(request, svc.validator, batch_id)
+    elif kind == "application/json" or kind.endswith("+json"):
+        batch = svc.validator.transitions_json(await request.body(), batch_id)
+    else:
+        raise HTTPException(415, f"Content-Type {kind!r} is not accepted: send "
+                                 "application/json or application/x-ndjson")
+    return await commit(svc, batch, request.app.state.metrics)

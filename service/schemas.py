@@ -1,0 +1,246 @@
+"""Request and response models of the HTTP and WebSocket API.
+
+Requests are TypedDicts validated by pydantic (in Rust, from the raw bytes):
+they cost no model instances per transition, which matters at 50k
+transitions per second, and they are also what the OpenAPI document shows.
+Numbers are strict (JSON numbers only, no "1.5" strings, no booleans) and
+finite, so that nothing the model or the log cannot use gets past parsing.
+Responses are ordinary pydantic models: FastAPI documents them as
+`response_model`, and the hot routes serialise the same fields with orjson.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, NotRequired
+
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, with_config
+from typing_extensions import TypedDict
+
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+"""A finite JSON number (integers allowed)."""
+
+Threshold = Annotated[
+    float,
+    Strict(),
+    Field(
+        ge=-1.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="block an action when its safety value is <= this; default: the model's",
+    ),
+]
+
+BATCH_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$"
+BatchId = Annotated[
+    str,
+    Field(
+        pattern=BATCH_ID_PATTERN,
+        description="client-chosen id; a retried batch with the same id is stored once",
+        examples=["ctrl-7-000042"],
+    ),
+]
+
+# --------------------------------------------------------------------------- requests
+
+
+@with_config(ConfigDict(extra="forbid"))
+class MaskQuery(TypedDict):
+    """One mask query: the state and the monitor's location."""
+
+    state: Annotated[
+        list[Finite],
+        Field(min_length=1, description="state vector in the order of the model's state names",
+              examples=[[0.05, -0.2]]),
+    ]
+    location: Annotated[str, Field(description="monitor location by name", examples=["Upright"])]
+    threshold: NotRequired[Threshold | None]
+
+
+@with_config(ConfigDict(extra="forbid"))
+class MasksQuery(TypedDict):
+    """Many states at once; one location for all, or one per state."""
+
+    states: Annotated[
+        list[list[Finite]],
+        Field(min_length=1, description="states, each in the order of the model's state names",
+              examples=[[[0.05, -0.2], [0.3, 1.5]]]),
+    ]
+    location: Annotated[
+        str | list[str],
+        Field(description="one location name for all states, or one name per state",
+              examples=["Upright"]),
+    ]
+    threshold: NotRequired[Threshold | None]
+
+
+@with_config(ConfigDict(extra="forbid"))
+class TransitionIn(TypedDict):
+    """One transition (s, l, a, s', l'); G(l') follows from l' and the model's monitor."""
+
+    state: Annotated[list[Finite], Field(examples=[[0.05, -0.2]])]
+    location: Annotated[str, Field(examples=["Upright"])]
+    action: Annotated[
+        StrictInt | str, Field(description="action index, or its name", examples=[1])
+    ]
+    next_state: Annotated[list[Finite], Field(examples=[[0.03, -0.1]])]
+    next_location: Annotated[str, Field(examples=["Upright"])]
+
+
+@with_config(ConfigDict(extra="forbid"))
+class TransitionBatchIn(TypedDict):
+    """A batch of transitions with an optional idempotency id."""
+
+    batch_id: NotRequired[BatchId | None]
+    transitions: list[TransitionIn]
+
+
+class CheckpointRequest(BaseModel):
+    """Where to write the online weights (a file name inside the data dir's checkpoints/)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(
+        None,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$",
+        description="file name (.safetensors is appended); default: online-<time>-v<version>",
+        examples=["pendulum-online-1"],
+    )
+    overwrite: bool = Field(False, description="replace an existing file of that name")
+
+
+class ReloadRequest(BaseModel):
+    """Which checkpoint to load instead of the current one."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str | None = Field(
+        None,
+        min_length=1,
+        description="absolute path, or a name inside the data dir's checkpoints/; "
+        "default: the checkpoint the service started with",
+        examples=["pendulum-online-1.safetensors"],
+    )
+
+
+class LearnerControl(BaseModel):
+    """Change the learner; fields left out stay as they are."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
+    updates_per_transition: float | None = Field(None, ge=0.0, le=100.0, allow_inf_nan=False)
+    publish_every: int | None = Field(None, ge=1)
+
+
+# --------------------------------------------------------------------------- responses
+
+
+class MaskResult(BaseModel):
+    """The estimator's answer for one (state, location)."""
+
+    mask: list[int] = Field(description="per action: 1 allowed, 0 blocked", examples=[[1, 0]])
+    safety: list[float] = Field(description="Q(s, l, a) per action, in [-1, 1]",
+                                examples=[[0.91, -0.97]])
+    all_blocked: bool = Field(description="every action is blocked: use `fallback`")
+    fallback: int = Field(description="the least unsafe action (highest safety value)")
+    state_value: float = Field(description="mean over actions of Q: -1 means hidden unsafe")
+    threshold: float = Field(description="the threshold that was applied")
+    model_version: int = Field(description="the model snapshot that answered")
+
+
+class MasksResult(BaseModel):
+    """Answers for many states, column by column: entry i belongs to state i."""
+
+    count: int
+    mask: list[list[int]]
+    safety: list[list[float]]
+    all_blocked: list[bool]
+    fallback: list[int]
+    state_value: list[float]
+    threshold: float
+    model_version: int
+
+
+class TransitionAck(BaseModel):
+    """Sent only after the batch is committed to the durable log."""
+
+    count: int = Field(description="transitions in the batch")
+    first_seq: int = Field(description="sequence number of the first; the batch is contiguous")
+    last_seq: int = Field(description="sequence number of the last")
+    batch_id: str | None = None
+    duplicate: bool = Field(False, description="the batch id was seen before: nothing was added")
+
+
+class LocationInfo(BaseModel):
+    name: str
+    output: int = Field(description="G(l): +1 safe, -1 unsafe")
+
+
+class ModelInfo(BaseModel):
+    """The model that answers queries now."""
+
+    version: int
+    system: str
+    state_names: list[str]
+    actions: list[str]
+    locations: list[LocationInfo]
+    threshold: float
+    network: dict[str, Any]
+    base_checkpoint: str | None
+    base_sha256: str
+    updates: int = Field(description="online updates on top of the base checkpoint")
+    transitions_seen: int = Field(description="logged transitions the learner had consumed")
+    published_at: str
+    provenance: dict[str, Any]
+    metrics: dict[str, Any]
+    spec: dict[str, Any] = Field(description="the full system spec, monitor included")
+
+
+class LearnerStatus(BaseModel):
+    """What the online learner has done and is doing."""
+
+    state: Literal["starting", "replaying", "running", "paused", "stopped", "failed"]
+    learning_enabled: bool
+    updates_per_transition: float
+    publish_every: int
+    transitions_logged: int = Field(description="transitions in the durable log")
+    last_seq: int = Field(description="highest sequence number in the log (0: empty)")
+    learner_seq: int = Field(description="highest sequence number the learner has consumed")
+    transitions_seen: int
+    updates: int = Field(description="updates since the base checkpoint was loaded")
+    pending_updates: int
+    buffer_safe: int = Field(description="|U_s|")
+    buffer_unsafe: int = Field(description="|U_v|")
+    last_loss: float | None
+    model_version: int
+    last_error: str | None
+
+
+class CheckpointWritten(BaseModel):
+    name: str = Field(description="what POST /v1/model/reload takes to load it")
+    path: str
+    sha256: str
+    updates: int
+    transitions_seen: int
+    last_seq: int
+    model_version: int
+
+
+class Health(BaseModel):
+    status: str
+    model_version: int | None = None
+    reason: str | None = None
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorBody(BaseModel):
+    detail: list[ErrorItem]
+
+
+class ErrorBody(BaseModel):
+    detail: str

@@ -1,0 +1,112 @@
+"""Every setting of the service, read from environment variables with one prefix.
+
+`SAFETY_ESTIMATOR_PORT=9000`, `SAFETY_ESTIMATOR_WRITE_TOKEN=...` and so on;
+`serve()` lets `--checkpoint`, `--host` and `--port` override the first three.
+One flat model keeps the table in docs/SERVICE.md and the environment in a
+container in one-to-one correspondence.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "SAFETY_ESTIMATOR_"
+
+
+class Settings(BaseSettings):
+    """Configuration of one service process (see docs/SERVICE.md for the table)."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", frozen=True)
+
+    # Where and what to serve
+    checkpoint: Path | None = Field(
+        None, description="checkpoint to serve; empty: the bundled default checkpoint"
+    )
+    host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 in a container)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    data_dir: Path = Field(
+        Path("data"), description="durable state: transition log, written checkpoints"
+    )
+
+    # Security
+    write_token: SecretStr | None = Field(
+        None, description="bearer token for write routes; unset: write routes are refused"
+    )
+    read_token: SecretStr | None = Field(
+        None, description="bearer token for read routes; unset: reads are open"
+    )
+
+    # Input limits
+    max_batch: int = Field(4096, ge=1, description="most states in one POST /v1/masks")
+    max_transitions_per_batch: int = Field(
+        10_000, ge=1, description="most transitions in one POST /v1/transitions"
+    )
+    max_body_bytes: int = Field(
+        4 * 1024 * 1024, ge=1024, description="largest request body or WebSocket message"
+    )
+
+    # Online learning
+    learning_enabled: bool = Field(True, description="learn online from posted transitions")
+    updates_per_transition: float = Field(
+        1.0, ge=0.0, le=100.0, description="gradient steps owed per logged transition"
+    )
+    publish_every: int = Field(
+        100, ge=1, description="publish a new model version every this many updates"
+    )
+    max_pending_updates: int = Field(
+        10_000, ge=1, description="cap on owed updates, so a burst does not queue hours of work"
+    )
+    learner_buffer: int = Field(10_000, ge=1, description="capacity of U_s and of U_v each")
+    learner_batch: int = Field(64, ge=2, description="minibatch size (half U_s, half U_v)")
+    learner_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the learner")
+    learner_seed: int = Field(0, description="seed of the learner's minibatch draws")
+    learner_chunk: int = Field(
+        16, ge=1, description="updates between two looks at new transitions and commands"
+    )
+    replay_core_size: int = Field(
+        5000, ge=0, description="most transitions per buffer saved into a written checkpoint"
+    )
+
+    # Durability and threads
+    log_synchronous: Literal["FULL", "NORMAL"] = Field(
+        "FULL", description="SQLite synchronous mode of the log (FULL survives power loss)"
+    )
+    compute_threads: int = Field(
+        1, ge=1, description="BLAS and torch threads; 1 leaves the cores to requests"
+    )
+
+    # Logging
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        "INFO", description="DEBUG, INFO, WARNING or ERROR"
+    )
+    log_json: bool = Field(False, description="one JSON object per log line")
+    access_log: bool = Field(False, description="uvicorn's per-request access log")
+
+    @field_validator("checkpoint", mode="before")
+    @classmethod
+    def _empty_is_default(cls, v: object) -> object:
+        # An empty variable (SAFETY_ESTIMATOR_CHECKPOINT=) means "the default", not "./".
+        return None if v == "" else v
+
+    @field_validator("write_token", "read_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, v: object) -> object:
+        # An empty token would accept "Authorization: Bearer " : treat it as unset.
+        return None if v in ("", None) else v
+
+    def resolved_checkpoint(self) -> Path:
+        """The checkpoint to load: the named one, else the bundled default."""
+        if self.checkpoint is not None:
+            return self.checkpoint
+        from trainer.checkpoint import default_checkpoint_path
+
+        return default_checkpoint_path()
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        """Where POST /v1/checkpoints writes and where relative reload paths point."""
+        return self.data_dir / "checkpoints"

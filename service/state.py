@@ -1,0 +1,102 @@
+"""The running service: checkpoint, model store, transition log and learner, wired once.
+
+`start_service` does the blocking start-up work (read and verify the
+checkpoint, open the log, replay it into the learner's buffers on the
+learner's thread) and `Service.close` undoes it in reverse order, so that a
+clean shutdown commits everything queued before the process exits.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import HTTPException
+
+from service.learner import Learner
+from service.model_store import ModelStore, Snapshot
+from service.settings import ENV_PREFIX, Settings
+from service.transition_log import Layout, LogError, TransitionLog
+from service.validation import Validator
+from trainer.checkpoint import Checkpoint, CheckpointError, default_checkpoint_path, load_checkpoint
+
+log = logging.getLogger(__name__)
+
+
+class StartupError(RuntimeError):
+    """The service cannot start; the message says why and what to change."""
+
+
+@dataclass
+class Service:
+    settings: Settings
+    store: ModelStore
+    log: TransitionLog
+    learner: Learner
+    validator: Validator
+    started_with: Path
+
+    def snapshot(self) -> Snapshot:
+        snap = self.store.current
+        if snap is None:  # pragma: no cover  (published before the first request)
+            raise HTTPException(503, "no model is loaded yet")
+        return snap
+
+    def gauges(self) -> dict[str, float]:
+        status = self.learner.status()
+        return {
+            "model_version": self.store.version,
+            "log_transitions": self.log.count,
+            "log_last_seq": self.log.last_seq,
+            "learner_seq": status["learner_seq"],
+            "learner_pending_updates": status["pending_updates"],
+            "learner_buffer_safe": status["buffer_safe"],
+            "learner_buffer_unsafe": status["buffer_unsafe"],
+            "learner_enabled": 1.0 if status["learning_enabled"] else 0.0,
+            "learner_base_updates": status["updates"],
+            "learner_updates_total": self.learner.total_updates,
+        }
+
+    def close(self) -> None:
+        self.learner.stop()
+        self.log.close()
+        log.info("service stopped", extra={"last_seq": self.log.last_seq})
+
+
+def load_start_checkpoint(settings: Settings) -> Checkpoint:
+    path = settings.resolved_checkpoint()
+    if settings.checkpoint is None and not path.exists():
+        raise StartupError(
+            f"the bundled default checkpoint is missing ({path.name} in the trainer package); "
+            f"name one with --checkpoint or {ENV_PREFIX}CHECKPOINT"
+        )
+    try:
+        return load_checkpoint(path)
+    except CheckpointError as e:
+        raise StartupError(f"cannot serve checkpoint: {e}") from e
+
+
+def start_service(settings: Settings) -> Service:
+    """Load, open, replay, start; raises StartupError with the reason."""
+    checkpoint = load_start_checkpoint(settings)
+    store = ModelStore()
+    store.publish_checkpoint(checkpoint)
+    spec = checkpoint.spec
+    transition_log = TransitionLog(settings.data_dir, Layout.of(spec), settings.log_synchronous)
+    try:
+        transition_log.open()
+    except LogError as e:
+        raise StartupError(str(e)) from e
+    learner = Learner(settings, store, transition_log)
+    learner.start(checkpoint)
+    validator = Validator(spec, settings.max_batch, settings.max_transitions_per_batch)
+    is_default = checkpoint.path is not None and settings.checkpoint is None \
+        and checkpoint.path == default_checkpoint_path()
+    log.info("service started", extra={
+        "checkpoint": str(checkpoint.path), "default_checkpoint": is_default,
+        "sha256": checkpoint.sha256, "system": spec.name, "data_dir": str(settings.data_dir),
+        "transitions_logged": transition_log.count, "writes_enabled":
+        settings.write_token is not None, "reads_open": settings.read_token is None})
+    return Service(settings, store, transition_log, learner, validator,
+                   checkpoint.path or settings.resolved_checkpoint())

@@ -1,0 +1,162 @@
+"""Helpers for tests and benchmarks: quick checkpoints and a real server in a subprocess.
+
+`make_checkpoint` writes a valid pendulum checkpoint in milliseconds: random
+weights (of the trainer's network shape) and a replay core of real pendulum
+transitions, safe and unsafe. It exercises every part of the service; it
+is not a trained model (use the trainer for one).
+
+`ServerProcess` runs `python -m service` on a free loopback port with its
+own data dir, waits until /health/ready answers, and can stop it with
+SIGTERM or kill it with SIGKILL, which is how the durability tests crash it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
+from trainer.envs.pendulum import PendulumParams, dynamics
+from trainer.system import SystemSpec, pendulum_spec
+
+
+def random_layers(spec: SystemSpec, hidden: tuple[int, ...] = (32, 32), seed: int = 0
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """nn.Linear-style initialisation for the spec's input and output sizes."""
+    rng = np.random.default_rng(seed)
+    sizes = [spec.input_dim, *hidden, spec.n_actions]
+    layers = []
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+        bound = 1.0 / np.sqrt(fan_in)
+        layers.append((rng.uniform(-bound, bound, (fan_in, fan_out)).astype(np.float32),
+                       rng.uniform(-bound, bound, fan_out).astype(np.float32)))
+    return layers
+
+
+def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> dict[str, np.ndarray]:
+    """n random pendulum transitions from upright states, with the monitor's locations."""
+    spec = pendulum_spec()
+    monitor = spec.monitor
+    rng = np.random.default_rng(seed)
+    states = np.stack([rng.uniform(-spread, spread, n), rng.uniform(-2.0, 2.0, n)], axis=1)
+    upright = monitor.index("Upright")
+    locations = monitor.step(np.full(n, upright), {"theta": states[:, 0],
+                                                   "omega": states[:, 1],
+                                                   "action": np.zeros(n)})
+    actions = rng.integers(0, spec.n_actions, n)
+    theta, omega = dynamics(states[:, 0], states[:, 1], actions, PendulumParams())
+    next_states = np.stack([theta, omega], axis=1)
+    next_locations = monitor.step(locations, {"theta": theta, "omega": omega,
+                                              "action": actions})
+    return {"states": states.astype(np.float32), "locations": locations.astype(np.int64),
+            "actions": actions.astype(np.int64), "next_states": next_states.astype(np.float32),
+            "next_locations": next_locations.astype(np.int64)}
+
+
+def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
+                    hidden: tuple[int, ...] = (32, 32), core_size: int = 400,
+                    threshold: float = -0.8) -> Checkpoint:
+    """A valid pendulum checkpoint with random weights and a real replay core."""
+    spec = pendulum_spec()
+    core = None
+    if core_size:
+        t = pendulum_transitions(4 * core_size, seed)
+        unsafe = spec.monitor.outputs_of(t["next_locations"]) < 0
+        core = ReplayCore(safe={k: v[~unsafe][:core_size] for k, v in t.items()},
+                          unsafe={k: v[unsafe][:core_size] for k, v in t.items()})
+    return save_checkpoint(path, spec, random_layers(spec, hidden, seed), "tanh", threshold,
+                           Provenance(variant="double", seed=seed,
+                                      command="service.testing.make_checkpoint"),
+                           {"note": "random weights for tests"}, core)
+
+
+def free_port() -> int:
+    """A TCP port that was free a moment ago on 127.0.0.1."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ServerProcess:
+    """`python -m service` in a subprocess, for tests and benchmarks."""
+
+    def __init__(self, checkpoint: Path, data_dir: Path, env: Mapping[str, str] | None = None,
+                 port: int | None = None, log_path: Path | None = None) -> None:
+        self.checkpoint = Path(checkpoint)
+        self.data_dir = Path(data_dir)
+        self.port = port or free_port()
+        self.extra_env = dict(env or {})
+        self.log_path = log_path or self.data_dir.parent / f"server-{self.port}.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 60.0) -> ServerProcess:
+        env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": str(self.data_dir),
+               "PYTHONUNBUFFERED": "1", **self.extra_env}
+        root = Path(__file__).resolve().parent.parent
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
+        log_file = open(self.log_path, "ab")  # noqa: SIM115 (lives as long as the process)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service", "--checkpoint", str(self.checkpoint),
+             "--host", "127.0.0.1", "--port", str(self.port)],
+            env=env, stdout=log_file, stderr=subprocess.STDOUT)
+        log_file.close()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            if self._ready():
+                return self
+            time.sleep(0.05)
+        self.kill()
+        raise RuntimeError(f"server not ready after {timeout} s:\n{self.log()}")
+
+    def _ready(self) -> bool:
+        try:
+            with urllib.request.urlopen(self.url + "/health/ready", timeout=1) as r:
+                return bool(r.status == 200)
+        except OSError:
+            return False
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-5000:]
+        except OSError:
+            return ""
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown code runs (a crash)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self, timeout: float = 20.0) -> int | None:
+        """SIGTERM and wait: a clean shutdown."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        return self.proc.returncode
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()

@@ -1,0 +1,488 @@
+"""The durable, append-only log of acknowledged transitions (SQLite in WAL mode).
+
+One writer thread owns the write connection. Requests hand it validated
+batches and wait for a future; the writer takes every batch that is waiting
+(group commit), inserts them with `executemany` in one transaction, commits,
+and only then resolves the futures, so an acknowledgement always means "on
+disk". A crash (even `kill -9`) before the commit loses only unacknowledged
+batches: SQLite rolls an unfinished transaction back on the next open.
+
+Durability: WAL with `synchronous=FULL` fsyncs the WAL at every commit, so
+acknowledged transitions survive a power loss too. `NORMAL` skips that fsync
+(still safe against a process crash, since the WAL pages are in the OS page
+cache before COMMIT returns) for faster ingest on hardware without a
+battery-backed cache; it is a setting, `FULL` is the default.
+
+Sequence numbers: the writer is the only writer (an exclusive lock file
+keeps a second service off the same data dir), so it assigns them itself,
+consecutively from the highest ever used (`AUTOINCREMENT` keeps SQLite from
+reusing numbers, should rows ever be deleted). A batch therefore gets a
+contiguous range, which is what the acknowledgement reports.
+
+Idempotency: a batch with an id is recorded in `batches` with a digest of
+its content in the same transaction as its rows; the same id again returns
+the first acknowledgement (`duplicate: true`) and stores nothing, the same id
+with other content is refused (`BatchConflict`).
+
+States are stored as little-endian float64 blobs of length n_state (exactly
+the JSON numbers that were sent); locations and actions as indices of the
+system layout, which is recorded in the `meta` table: a data dir belongs to
+one system, and a checkpoint of another layout is refused rather than
+misreading old rows.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import logging
+import os
+import queue
+import sqlite3
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.validation import TransitionBatch
+from trainer.system import SystemSpec
+
+try:  # POSIX advisory locks; elsewhere the lock file is only informative
+    import fcntl
+except ImportError:  # pragma: no cover
+    fcntl = None  # type: ignore[assignment]
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+DB_NAME = "transitions.sqlite3"
+LOCK_NAME = "service.lock"
+GROUP_MAX_ROWS = 50_000
+"""Most rows in one group commit (bounds one transaction's size and latency)."""
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (
+    key TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS transitions (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    batch_id TEXT,
+    state BLOB NOT NULL,
+    location INTEGER NOT NULL,
+    action INTEGER NOT NULL,
+    next_state BLOB NOT NULL,
+    next_location INTEGER NOT NULL,
+    received_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS batches (
+    batch_id TEXT PRIMARY KEY,
+    first_seq INTEGER NOT NULL,
+    last_seq INTEGER NOT NULL,
+    count INTEGER NOT NULL,
+    digest TEXT NOT NULL,
+    received_at REAL NOT NULL
+);
+"""
+
+INSERT = (
+    "INSERT INTO transitions (seq, batch_id, state, location, action, next_state, "
+    "next_location, received_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
+)
+COLUMNS = "seq, state, location, action, next_state, next_location"
+
+
+class LogError(RuntimeError):
+    """The log cannot be opened or written; the message says why."""
+
+
+class BatchConflict(Exception):
+    """A batch id that was already used for different transitions."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What the indices in the log mean: state dimensions, actions, locations."""
+
+    system: str
+    state_names: tuple[str, ...]
+    actions: tuple[str, ...]
+    locations: tuple[str, ...]
+
+    @classmethod
+    def of(cls, spec: SystemSpec) -> Layout:
+        return cls(spec.name, tuple(spec.state_names), tuple(spec.actions),
+                   tuple(spec.monitor.locations))
+
+    def to_json(self) -> str:
+        return json.dumps({"system": self.system, "state_names": list(self.state_names),
+                           "actions": list(self.actions), "locations": list(self.locations)},
+                          sort_keys=True)
+
+    def compatible(self, other: Layout) -> bool:
+        # The system's name may change (a renamed spec); the meaning of the indices may not.
+        return (self.state_names, self.actions, self.locations) == (
+            other.state_names, other.actions, other.locations)
+
+    def describe(self) -> str:
+        return (f"{self.system!r} (state {list(self.state_names)}, actions {list(self.actions)}, "
+                f"locations {list(self.locations)})")
+
+
+@dataclass(frozen=True)
+class Ack:
+    """What the writer committed for one batch."""
+
+    count: int
+    first_seq: int
+    last_seq: int
+    batch_id: str | None
+    duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Transitions read back from the log, oldest first."""
+
+    seqs: np.ndarray  # (n,) int64
+    states: np.ndarray  # (n, S) float64
+    locations: np.ndarray  # (n,) int64
+    actions: np.ndarray  # (n,) int64
+    next_states: np.ndarray  # (n, S) float64
+    next_locations: np.ndarray  # (n,) int64
+
+    def __len__(self) -> int:
+        return int(self.seqs.shape[0])
+
+    @property
+    def last_seq(self) -> int:
+        return int(self.seqs[-1]) if len(self) else 0
+
+
+@dataclass
+class _Request:
+    batch: TransitionBatch
+    future: concurrent.futures.Future[Ack]
+
+
+_STOP = object()
+
+
+def _connect(path: Path) -> sqlite3.Connection:
+    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
+    conn.execute("PRAGMA busy_timeout = 30000")
+    return conn
+
+
+class TransitionLog:
+    """The log of one data dir: open() it, append() batches, read with reader()."""
+
+    def __init__(self, directory: Path, layout: Layout, synchronous: str = "FULL") -> None:
+        if synchronous not in ("FULL", "NORMAL"):
+            raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
+        self.directory = Path(directory)
+        self.path = self.directory / DB_NAME
+        self.layout = layout
+        self.synchronous = synchronous
+        self.last_seq = 0
+        """Highest sequence number committed (0: none)."""
+        self.count = 0
+        """Rows in the log."""
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._conn: sqlite3.Connection | None = None
+        self._lock_fd: int | None = None
+        self._listeners: list[Callable[[int], None]] = []
+        self._closed = True
+
+    # -- lifecycle
+    def open(self) -> None:
+        """Take the data dir, create or check the schema, start the writer thread."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._take_lock()
+        try:
+            conn = _connect(self.path)
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise LogError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
+            conn.execute(f"PRAGMA synchronous = {self.synchronous}")
+            conn.executescript(SCHEMA)
+            self._check_meta(conn)
+            row = conn.execute("SELECT coalesce(max(seq), 0), count(*) FROM transitions").fetchone()
+            used = conn.execute(
+                "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
+            self.last_seq = max(int(row[0]), int(used[0]) if used else 0)
+            self.count = int(row[1])
+        except sqlite3.DatabaseError as e:
+            self._release_lock()
+            raise LogError(f"{self.path}: cannot open the transition log ({e})") from e
+        except BaseException:
+            self._release_lock()
+            raise
+        self._conn = conn
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="transition-log-writer",
+                                        daemon=True)
+        self._thread.start()
+        log.info("transition log open", extra={"path": str(self.path), "rows": self.count,
+                                               "last_seq": self.last_seq,
+                                               "synchronous": self.synchronous})
+
+    def close(self) -> None:
+        """Commit what is queued, stop the writer, release the data dir."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_STOP)
+        if self._thread is not None:
+            self._thread.join()
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        self._release_lock()
+
+    @property
+    def healthy(self) -> bool:
+        return not self._closed and self._thread is not None and self._thread.is_alive()
+
+    def add_listener(self, callback: Callable[[int], None]) -> None:
+        """Called on the writer thread with the new last_seq after each commit."""
+        self._listeners.append(callback)
+
+    def _take_lock(self) -> None:
+        if fcntl is None:  # pragma: no cover
+            return
+        fd = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise LogError(
+                f"{self.directory}: the data dir is in use by another service process "
+                f"(pid {holder}); give each process its own data dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def _release_lock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor drops the flock
+            self._lock_fd = None
+
+    def _check_meta(self, conn: sqlite3.Connection) -> None:
+        meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
+        version = meta.get("schema_version")
+        if version is not None and int(version) != SCHEMA_VERSION:
+            raise LogError(f"{self.path}: log schema version {version} is not supported "
+                           f"(this service writes version {SCHEMA_VERSION})")
+        stored = meta.get("layout")
+        if stored is None:
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
+                         (str(SCHEMA_VERSION),))
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('layout', ?)",
+                         (self.layout.to_json(),))
+            return
+        theirs = layout_from_json(stored)
+        if not theirs.compatible(self.layout):
+            raise LogError(
+                f"{self.path} holds transitions of system {theirs.describe()}, but the "
+                f"checkpoint is for {self.layout.describe()}; use another data dir"
+            )
+
+    # -- writing
+    def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[Ack]:
+        """Queue a batch for the writer; the future resolves after the commit."""
+        if self._closed:
+            raise LogError("the transition log is closed")
+        fut: concurrent.futures.Future[Ack] = concurrent.futures.Future()
+        self._queue.put(_Request(batch, fut))
+        return fut
+
+    async def append(self, batch: TransitionBatch) -> Ack:
+        """Append and wait (without blocking the event loop) until committed."""
+        return await asyncio.wrap_future(self.submit(batch))
+
+    def append_sync(self, batch: TransitionBatch, timeout: float | None = 60.0) -> Ack:
+        return self.submit(batch).result(timeout)
+
+    def _run(self) -> None:
+        stop = False
+        while not stop:
+            item = self._queue.get()
+            if item is _STOP:
+                break
+            group: list[_Request] = [item]
+            rows = len(item.batch)
+            while rows < GROUP_MAX_ROWS:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is _STOP:
+                    stop = True
+                    break
+                group.append(nxt)
+                rows += len(nxt.batch)
+            try:
+                self._commit(group)
+            except Exception as e:  # never let the writer die: fail this group only
+                log.exception("transition log commit failed")
+                err = LogError(f"could not commit to the transition log: {e}")
+                for req in group:
+                    if not req.future.done():
+                        req.future.set_exception(err)
+
+    def _commit(self, group: list[_Request]) -> None:
+        conn = self._conn
+        assert conn is not None
+        now = time.time()
+        results: list[Ack | Exception] = []
+        next_seq = self.last_seq + 1
+        added = 0
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for req in group:
+                b = req.batch
+                digest = b.digest() if b.batch_id is not None else ""
+                if b.batch_id is not None:
+                    row = conn.execute(
+                        "SELECT first_seq, last_seq, count, digest FROM batches "
+                        "WHERE batch_id = ?", (b.batch_id,)).fetchone()
+                    if row is not None:
+                        if row[3] != digest:
+                            results.append(BatchConflict(
+                                f"batch_id {b.batch_id!r} was already used for other "
+                                f"transitions (seq {row[0]}..{row[1]}); use a new id"))
+                        else:
+                            results.append(Ack(int(row[2]), int(row[0]), int(row[1]),
+                                               b.batch_id, duplicate=True))
+                        continue
+                n = len(b)
+                conn.executemany(INSERT, self._rows(b, next_seq, now))
+                if b.batch_id is not None:
+                    conn.execute("INSERT INTO batches VALUES (?, ?, ?, ?, ?, ?)",
+                                 (b.batch_id, next_seq, next_seq + n - 1, n, digest, now))
+                results.append(Ack(n, next_seq, next_seq + n - 1, b.batch_id))
+                next_seq += n
+                added += n
+            conn.execute("COMMIT")
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+        self.last_seq = next_seq - 1
+        self.count += added
+        for req, res in zip(group, results, strict=True):
+            if isinstance(res, Exception):
+                req.future.set_exception(res)
+            else:
+                req.future.set_result(res)
+        if added:
+            for callback in self._listeners:
+                try:
+                    callback(self.last_seq)
+                except Exception:  # a listener must not break the writer
+                    log.exception("transition log listener failed")
+
+    @staticmethod
+    def _rows(b: TransitionBatch, first: int, now: float) -> Any:
+        s = np.ascontiguousarray(b.states, dtype="<f8")
+        s2 = np.ascontiguousarray(b.next_states, dtype="<f8")
+        return zip(
+            range(first, first + len(b)),
+            [b.batch_id] * len(b),
+            [r.tobytes() for r in s],
+            b.locations.tolist(),
+            b.actions.tolist(),
+            [r.tobytes() for r in s2],
+            b.next_locations.tolist(),
+            [now] * len(b),
+            strict=True,
+        )
+
+    def reader(self) -> LogReader:
+        """A read connection for the calling thread (WAL readers never block the writer)."""
+        return LogReader(self.path, len(self.layout.state_names))
+
+
+def layout_from_json(text: str) -> Layout:
+    doc = json.loads(text)
+    return Layout(doc["system"], tuple(doc["state_names"]), tuple(doc["actions"]),
+                  tuple(doc["locations"]))
+
+
+class LogReader:
+    """Reads transitions back by sequence number; one per thread."""
+
+    def __init__(self, path: Path, n_state: int) -> None:
+        self.n_state = n_state
+        self._conn = _connect(path)
+
+    def close(self) -> None:
+        self._conn.close()
+
+    def _decode(self, rows: list[tuple[Any, ...]]) -> Rows:
+        n, s = len(rows), self.n_state
+        if n == 0:
+            empty_i = np.zeros(0, dtype=np.int64)
+            empty_s = np.zeros((0, s), dtype=np.float64)
+            return Rows(empty_i, empty_s, empty_i, empty_i, empty_s, empty_i)
+        seq, st, loc, act, nst, nloc = zip(*rows, strict=True)
+        return Rows(
+            seqs=np.asarray(seq, dtype=np.int64),
+            states=np.frombuffer(b"".join(st), dtype="<f8").reshape(n, s),
+            locations=np.asarray(loc, dtype=np.int64),
+            actions=np.asarray(act, dtype=np.int64),
+            next_states=np.frombuffer(b"".join(nst), dtype="<f8").reshape(n, s),
+            next_locations=np.asarray(nloc, dtype=np.int64),
+        )
+
+    def after(self, seq: int, limit: int) -> Rows:
+        """Up to `limit` transitions with sequence number > seq, oldest first."""
+        rows = self._conn.execute(
+            f"SELECT {COLUMNS} FROM transitions WHERE seq > ? ORDER BY seq LIMIT ?",
+            (seq, limit)).fetchall()
+        return self._decode(rows)
+
+    def count_upto(self, seq: int) -> int:
+        """Rows with sequence number <= seq."""
+        row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq <= ?", (seq,))
+        return int(row.fetchone()[0])
+
+    def newest(self, per_group: int, unsafe_locations: list[int]) -> tuple[Rows, int]:
+        """The newest `per_group` transitions into unsafe and into safe locations.
+
+        That is all a double buffer of capacity `per_group` can hold, so a
+        replay after a restart reads at most 2 * capacity rows however long
+        the log is. Returns the rows (oldest first) and the highest sequence
+        number at the time of reading, from which tailing continues.
+        """
+        conn = self._conn
+        conn.execute("BEGIN")
+        try:
+            upto = int(conn.execute(
+                "SELECT coalesce(max(seq), 0) FROM transitions").fetchone()[0])
+            marks = ",".join("?" * len(unsafe_locations))
+            parts: list[tuple[Any, ...]] = []
+            if unsafe_locations:
+                parts += conn.execute(
+                    f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? AND next_location "
+                    f"IN ({marks}) ORDER BY seq DESC LIMIT ?",
+                    (upto, *unsafe_locations, per_group)).fetchall()
+                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? AND "
+                            f"next_location NOT IN ({marks}) ORDER BY seq DESC LIMIT ?")
+            else:
+                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? "
+                            "ORDER BY seq DESC LIMIT ?")
+            parts += conn.execute(safe_sql, (upto, *unsafe_locations, per_group)).fetchall()
+        finally:
+            conn.execute("COMMIT")
+        parts.sort(key=lambda r: r[0])
+        return self._decode(parts), upto

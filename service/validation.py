@@ -1,0 +1,328 @@
+"""Turn request bytes into checked numpy arrays, or a 4xx that names the field.
+
+Two stages. The pydantic schemas (`service.schemas`) fix the JSON shape and
+types (finite numbers, strings, no extra keys); the `Validator` then checks
+what only the system spec knows: the length of a state, the location names,
+the action range. Nothing reaches the model or the log before both pass.
+
+Mask queries take a fast path first (orjson, then one numpy conversion),
+because a 1024-state query is mostly number parsing. The fast path accepts a
+strict subset of what the schema accepts; anything unusual falls through to
+the pydantic validation, which then produces the exact error location.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import orjson
+from pydantic import TypeAdapter, ValidationError
+
+from service.schemas import MaskQuery, MasksQuery, TransitionBatchIn, TransitionIn
+from trainer.system import SystemSpec
+
+Loc = tuple[str | int, ...]
+
+F32_MAX = float(np.finfo(np.float32).max)
+"""States are float32 inside the network: larger finite JSON numbers would become inf."""
+
+
+class BadInput(Exception):
+    """A request that fails validation; `errors` is FastAPI's error list shape."""
+
+    def __init__(self, errors: list[dict[str, Any]], status_code: int = 422) -> None:
+        super().__init__("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors))
+        self.errors = errors
+        self.status_code = status_code
+
+
+def field_error(loc: Loc, msg: str, kind: str = "value_error") -> dict[str, Any]:
+    return {"loc": list(loc), "msg": msg, "type": kind}
+
+
+def bad(loc: Loc, msg: str, kind: str = "value_error") -> BadInput:
+    return BadInput([field_error(loc, msg, kind)])
+
+
+def from_pydantic(exc: ValidationError, prefix: Loc = ("body",), limit: int = 20) -> BadInput:
+    """pydantic's errors with the location prefixed; inputs are dropped (they can be huge)."""
+    errors = [
+        field_error((*prefix, *e["loc"]), e["msg"], e["type"])
+        for e in exc.errors(include_url=False, include_input=False)[:limit]
+    ]
+    return BadInput(errors)
+
+
+_MASK = TypeAdapter(MaskQuery)
+_MASKS = TypeAdapter(MasksQuery)
+_TRANSITION = TypeAdapter(TransitionIn)
+_BATCH = TypeAdapter(TransitionBatchIn)
+_TRANSITIONS = TypeAdapter(list[TransitionIn])
+
+
+def _strict_pass(adapter: TypeAdapter[Any], body: bytes) -> Any:
+    """Validate with pydantic (JSON mode); raise BadInput naming the field."""
+    try:
+        return adapter.validate_json(body)
+    except ValidationError as e:
+        raise from_pydantic(e) from None
+
+
+_MASK_KEYS = frozenset({"state", "location", "threshold"})
+_MASKS_KEYS = frozenset({"states", "location", "threshold"})
+_NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
+
+
+def _numbers_only(body: bytes) -> bool:
+    # No schema field is boolean, and numpy would turn true into 1.0: bodies
+    # with a boolean literal anywhere take the strict path.
+    return b"true" not in body and b"false" not in body
+
+
+def _finite_threshold(value: Any) -> bool:
+    return value is None or (
+        type(value) in _NUMBER and -1.0 <= value <= 1.0  # orjson never yields nan/inf
+    )
+
+
+@dataclass(frozen=True)
+class MaskInput:
+    """Checked mask query: states (n, S) float64, a location index or one per state."""
+
+    states: np.ndarray
+    locations: int | np.ndarray
+    threshold: float | None
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """Checked transitions as arrays, ready for the log."""
+
+    states: np.ndarray  # (n, S) float64
+    locations: np.ndarray  # (n,) int64
+    actions: np.ndarray  # (n,) int64
+    next_states: np.ndarray  # (n, S) float64
+    next_locations: np.ndarray  # (n,) int64
+    batch_id: str | None
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    def digest(self) -> str:
+        """SHA-256 of the content: a retried batch id must carry the same transitions."""
+        h = hashlib.sha256()
+        for a in (self.states, self.locations, self.actions, self.next_states,
+                  self.next_locations):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+
+class Validator:
+    """Checks requests against one system layout (state dims, locations, actions)."""
+
+    def __init__(self, spec: SystemSpec, max_batch: int, max_transitions: int) -> None:
+        self.n_state = spec.n_state
+        self.state_names = spec.state_names
+        self.locations = list(spec.monitor.locations)
+        self.actions = list(spec.actions)
+        self.location_index = {name: i for i, name in enumerate(self.locations)}
+        self.action_index = {name: i for i, name in enumerate(self.actions)}
+        self.max_batch = max_batch
+        self.max_transitions = max_transitions
+
+    # -- shared checks
+    def _state(self, values: Sequence[float], loc: Loc) -> None:
+        if len(values) != self.n_state:
+            raise bad(loc, f"expected {self.n_state} values ({', '.join(self.state_names)}), "
+                           f"got {len(values)}")
+
+    @staticmethod
+    def _range(arr: np.ndarray, loc_of_row: Callable[[int], Loc]) -> None:
+        ok = (np.abs(arr) <= F32_MAX).all(axis=1)
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            raise bad(loc_of_row(i), f"values must lie within +-{F32_MAX:.4g} (float32)")
+
+    def _location(self, name: str, loc: Loc) -> int:
+        try:
+            return self.location_index[name]
+        except KeyError:
+            raise bad(loc, f"unknown location {name!r}; known: {self.locations}") from None
+
+    # -- mask queries
+    def mask(self, body: bytes) -> MaskInput:
+        """POST /v1/mask and the WebSocket 'mask' message."""
+        obj = _loads_or_none(body)
+        if type(obj) is dict and obj.keys() <= _MASK_KEYS:
+            state, location, threshold = obj.get("state"), obj.get("location"), obj.get("threshold")
+            if (
+                type(state) is list
+                and len(state) == self.n_state
+                and type(location) is str
+                and _finite_threshold(threshold)
+                and all(type(v) in _NUMBER and -F32_MAX <= v <= F32_MAX for v in state)
+            ):
+                arr = np.array(state, dtype=np.float64).reshape(1, -1)
+                return MaskInput(arr, self._location(location, ("body", "location")), threshold)
+        checked = _strict_pass(_MASK, body)
+        self._state(checked["state"], ("body", "state"))
+        arr = np.asarray([checked["state"]], dtype=np.float64)
+        self._range(arr, lambda _: ("body", "state"))
+        return MaskInput(arr, self._location(checked["location"], ("body", "location")),
+                         checked.get("threshold"))
+
+    def masks(self, body: bytes) -> MaskInput:
+        """POST /v1/masks and the WebSocket 'masks' message."""
+        obj = _loads_or_none(body)
+        if (
+            type(obj) is dict
+            and obj.keys() <= _MASKS_KEYS
+            and type(obj.get("states")) is list
+            and type(obj.get("location")) in (str, list)
+            and _finite_threshold(obj.get("threshold"))
+            and _numbers_only(body)
+        ):
+            self._batch_size(len(obj["states"]))
+            arr = _float_rows(obj["states"])
+            if arr is not None and arr.shape[0] >= 1 and arr.shape[1] >= 1:
+                return self._masks_checked(obj, arr)
+        checked = _strict_pass(_MASKS, body)
+        self._batch_size(len(checked["states"]))
+        for i, row in enumerate(checked["states"]):
+            self._state(row, ("body", "states", i))
+        return self._masks_checked(checked, np.asarray(checked["states"], dtype=np.float64))
+
+    def _batch_size(self, n: int) -> None:
+        if n > self.max_batch:
+            raise bad(("body", "states"), f"at most {self.max_batch} states per request, got {n}",
+                      "too_long")
+
+    def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray) -> MaskInput:
+        n = arr.shape[0]
+        if arr.shape[1] != self.n_state:
+            raise bad(("body", "states", 0),
+                      f"expected {self.n_state} values ({', '.join(self.state_names)}), "
+                      f"got {arr.shape[1]}")
+        self._range(arr, lambda i: ("body", "states", i))
+        where = obj["location"]
+        if type(where) is str:
+            return MaskInput(arr, self._location(where, ("body", "location")), obj.get("threshold"))
+        if len(where) != n:
+            raise bad(("body", "location"),
+                      f"give one location for all states or one per state: {n} states, "
+                      f"{len(where)} locations")
+        idx = np.fromiter((self.location_index.get(w, -1) if type(w) is str else -2
+                           for w in where), dtype=np.int64, count=n)
+        if (idx < 0).any():
+            i = int(np.flatnonzero(idx < 0)[0])
+            if idx[i] == -2:
+                raise bad(("body", "location", i), "location must be a string", "string_type")
+            self._location(where[i], ("body", "location", i))
+        return MaskInput(arr, idx, obj.get("threshold"))
+
+    # -- transitions
+    def transitions_json(self, body: bytes, batch_id: str | None) -> TransitionBatch:
+        """A JSON array of transitions, or {"batch_id": ..., "transitions": [...]}."""
+        head = body.lstrip()[:1]
+        if head == b"[":
+            items = _strict_pass(_TRANSITIONS, body)
+            prefix: Loc = ("body",)
+        elif head == b"{":
+            batch = _strict_pass(_BATCH, body)
+            items = batch["transitions"]
+            prefix = ("body", "transitions")
+            inner = batch.get("batch_id")
+            if inner is not None and batch_id is not None and inner != batch_id:
+                raise bad(("body", "batch_id"),
+                          f"differs from the batch_id query parameter ({batch_id!r})")
+            batch_id = inner if inner is not None else batch_id
+        else:
+            raise bad(("body",), "expected a JSON array of transitions or an object "
+                                 '{"batch_id": ..., "transitions": [...]}', "json_invalid")
+        return self.transitions(items, prefix, batch_id)
+
+    def transition_lines(self, lines: list[tuple[int, bytes]]) -> list[TransitionIn]:
+        """NDJSON: each (line number, text) holds one transition object."""
+        out: list[TransitionIn] = []
+        for number, text in lines:
+            try:
+                out.append(_TRANSITION.validate_json(text))
+            except ValidationError as e:
+                raise from_pydantic(e, ("body", "line", number)) from None
+        return out
+
+    def transitions(
+        self, items: list[TransitionIn], prefix: Loc, batch_id: str | None,
+        numbers: list[int] | None = None,
+    ) -> TransitionBatch:
+        """Spec checks over schema-valid transitions; builds the arrays.
+
+        `numbers` (NDJSON) gives the line number of each item, for error locations.
+        """
+        n = len(items)
+
+        def at(i: int) -> int:
+            return numbers[i] if numbers is not None else i
+
+        if n == 0:
+            raise bad(prefix, "a batch needs at least one transition", "too_short")
+        if n > self.max_transitions:
+            raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n}",
+                      "too_long")
+        s = self.n_state
+        for key in ("state", "next_state"):
+            lengths = np.fromiter((len(t[key]) for t in items), dtype=np.int64, count=n)
+            if (lengths != s).any():
+                i = int(np.flatnonzero(lengths != s)[0])
+                self._state(items[i][key], (*prefix, at(i), key))
+        locs = {}
+        for key in ("location", "next_location"):
+            idx = np.fromiter((self.location_index.get(t[key], -1) for t in items),
+                              dtype=np.int64, count=n)
+            if (idx < 0).any():
+                i = int(np.flatnonzero(idx < 0)[0])
+                self._location(items[i][key], (*prefix, at(i), key))
+            locs[key] = idx
+        n_act = len(self.actions)
+        actions = np.fromiter(
+            (a if type(a) is int else self.action_index.get(a, -1)
+             for a in (t["action"] for t in items)),
+            dtype=np.int64, count=n,
+        )
+        if ((actions < 0) | (actions >= n_act)).any():
+            i = int(np.flatnonzero((actions < 0) | (actions >= n_act))[0])
+            raise bad((*prefix, at(i), "action"),
+                      f"action {items[i]['action']!r} out of range: an index 0..{n_act - 1} "
+                      f"or a name in {self.actions}")
+        states = np.asarray([t["state"] for t in items], dtype=np.float64)
+        next_states = np.asarray([t["next_state"] for t in items], dtype=np.float64)
+        self._range(states, lambda i: (*prefix, at(i), "state"))
+        self._range(next_states, lambda i: (*prefix, at(i), "next_state"))
+        return TransitionBatch(states=states, locations=locs["location"], actions=actions,
+                               next_states=next_states, next_locations=locs["next_location"],
+                               batch_id=batch_id)
+
+
+def _loads_or_none(body: bytes) -> Any:
+    try:
+        return orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return None  # the strict path reports where and why
+
+
+def _float_rows(rows: list[Any]) -> np.ndarray | None:
+    """A (n, k) float64 array if `rows` is a rectangular list of number lists, else None."""
+    try:
+        arr = np.array(rows)
+    except (ValueError, TypeError, OverflowError):
+        return None  # ragged, or something numpy cannot take
+    if arr.ndim != 2 or arr.dtype.kind not in "fi":
+        return None  # strings, nulls, nesting: let the strict path name it
+    arr = arr.astype(np.float64, copy=False)
+    if not np.isfinite(arr).all():
+        return None
+    return arr

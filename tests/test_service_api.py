@@ -1,0 +1,523 @@
+"""The HTTP API through FastAPI's TestClient: every route, bad input, auth, idempotency."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, TransitionAck
+from service.settings import Settings
+from service.testing import make_checkpoint, pendulum_transitions
+from trainer.checkpoint import load_checkpoint
+
+TOKEN = "write-secret"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ck") / "base.safetensors"
+    make_checkpoint(path, seed=0)
+    return path
+
+
+@pytest.fixture
+def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Start an app with settings overrides; every client is closed (lifespan ends) after."""
+    clients: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        values: dict[str, Any] = {"checkpoint": checkpoint, "data_dir": tmp_path / "data",
+                                  "write_token": TOKEN, "publish_every": 5}
+        values.update(overrides)
+        client = TestClient(create_app(Settings(**values)))
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    return make_client()
+
+
+def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
+    t = pendulum_transitions(n, seed)
+    names = ["Upright", "Fallen"]
+    return [{"state": t["states"][i].tolist(), "location": names[t["locations"][i]],
+             "action": int(t["actions"][i]), "next_state": t["next_states"][i].tolist(),
+             "next_location": names[t["next_locations"][i]]} for i in range(n)]
+
+
+def wait_until(check: Callable[[], bool], timeout: float = 60.0, show: Any = None) -> None:
+    deadline = time.monotonic() + timeout
+    while not check():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not reached in time: {show() if show else ''}")
+        time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------- health, model
+
+
+def test_health_and_model(client: TestClient, checkpoint: Path) -> None:
+    assert client.get("/health/live").json() == {"status": "live"}
+    assert client.get("/health/ready").json() == {"status": "ready", "model_version": 1}
+    info = ModelInfo.model_validate(client.get("/v1/model").json())
+    ck = load_checkpoint(checkpoint)
+    assert info.version == 1 and info.base_sha256 == ck.sha256
+    assert info.state_names == ["theta", "omega"]
+    assert info.actions == ["push_left", "push_right"]
+    assert [(loc.name, loc.output) for loc in info.locations] == [("Upright", 1), ("Fallen", -1)]
+    assert info.threshold == pytest.approx(-0.8) and info.provenance["variant"] == "double"
+
+
+def test_openapi_documents_every_route(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    paths = doc["paths"]
+    for path in ("/v1/mask", "/v1/masks", "/v1/transitions", "/v1/model", "/v1/model/reload",
+                 "/v1/checkpoints", "/v1/learner", "/health/live", "/health/ready", "/metrics"):
+        assert path in paths, path
+    assert "MaskQuery" in doc["components"]["schemas"]
+    assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+    assert {"HTTPBearer": []} in paths["/v1/mask"]["post"]["security"]
+    assert {"HTTPBearer": []} in paths["/v1/transitions"]["post"]["security"]
+    assert "TransitionIn" in doc["components"]["schemas"]
+    body = paths["/v1/transitions"]["post"]["requestBody"]["content"]
+    assert {"application/json", "application/x-ndjson"} <= set(body)
+    assert paths["/v1/mask"]["post"]["responses"]["200"]["content"]["application/json"][
+        "schema"] == {"$ref": "#/components/schemas/MaskResult"}
+
+
+# --------------------------------------------------------------------------- masks
+
+
+def test_mask_matches_the_checkpoint(client: TestClient, checkpoint: Path) -> None:
+    est = load_checkpoint(checkpoint).estimator()
+    r = client.post("/v1/mask", json={"state": [0.1, -0.3], "location": "Upright"})
+    assert r.status_code == 200
+    m = MaskResult.model_validate(r.json())
+    ref = est.query([[0.1, -0.3]], "Upright")
+    assert m.safety == pytest.approx(ref.safety[0].tolist(), abs=2e-6)
+    assert m.mask == ref.mask[0].tolist() and m.model_version == 1
+    assert m.fallback == int(ref.fallback[0]) and m.all_blocked == bool(ref.all_blocked[0])
+    assert m.state_value == pytest.approx(float(ref.state_value[0]), abs=2e-6)
+    assert m.threshold == pytest.approx(-0.8)
+
+
+def test_threshold_override(client: TestClient) -> None:
+    doc = {"state": [0.1, -0.3], "location": "Upright"}
+    low = client.post("/v1/mask", json={**doc, "threshold": -1.0}).json()
+    high = client.post("/v1/mask", json={**doc, "threshold": 1.0}).json()
+    assert low["mask"] == [1, 1] and low["threshold"] == -1.0
+    assert high["mask"] == [0, 0] and high["all_blocked"] is True
+    assert high["fallback"] == max(range(2), key=lambda a: high["safety"][a])
+
+
+def test_masks_batch(client: TestClient) -> None:
+    states = [[0.01 * i, 0.1 * i] for i in range(20)]
+    r = client.post("/v1/masks", json={"states": states, "location": "Upright"})
+    assert r.status_code == 200
+    out = MasksResult.model_validate(r.json())
+    assert out.count == 20 and len(out.mask) == 20 and len(out.safety[0]) == 2
+    single = client.post("/v1/mask", json={"state": states[7], "location": "Upright"}).json()
+    assert out.safety[7] == pytest.approx(single["safety"], abs=2e-6)
+    mixed = client.post("/v1/masks", json={"states": states[:2],
+                                           "location": ["Upright", "Fallen"]}).json()
+    fallen = client.post("/v1/mask", json={"state": states[1], "location": "Fallen"}).json()
+    assert mixed["safety"][1] == pytest.approx(fallen["safety"], abs=2e-6)
+
+
+def test_masks_batch_limit(make_client: Callable[..., TestClient]) -> None:
+    c = make_client(max_batch=4)
+    r = c.post("/v1/masks", json={"states": [[0, 0]] * 5, "location": "Upright"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "states"]
+    assert "at most 4" in r.json()["detail"][0]["msg"]
+
+
+@pytest.mark.parametrize(
+    ("raw", "loc"),
+    [
+        (b'{"state": [0.1, NaN], "location": "Upright"}', ["body", "state", 1]),
+        (b'{"state": [0.1], "location": "Upright"}', ["body", "state"]),
+        (b'{"state": [0.1, 0.2], "location": "Sideways"}', ["body", "location"]),
+        (b'not json', ["body"]),
+    ],
+)
+def test_mask_bad_input(client: TestClient, raw: bytes, loc: list[Any]) -> None:
+    r = client.post("/v1/mask", content=raw, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == loc
+
+
+# --------------------------------------------------------------------------- auth
+
+
+def test_writes_refused_without_a_configured_token(make_client: Callable[..., TestClient]
+                                                   ) -> None:
+    c = make_client(write_token=None)
+    for method, path, doc in (("post", "/v1/transitions", transitions(1)),
+                              ("post", "/v1/checkpoints", {}),
+                              ("post", "/v1/model/reload", {}),
+                              ("post", "/v1/learner", {"enabled": False})):
+        r = getattr(c, method)(path, json=doc, headers=AUTH)
+        assert r.status_code == 403, path
+        assert "SAFETY_ESTIMATOR_WRITE_TOKEN" in r.json()["detail"]
+    assert c.post("/v1/mask", json={"state": [0, 0], "location": "Upright"}).status_code == 200
+
+
+def test_write_token_checked(client: TestClient) -> None:
+    r = client.post("/v1/transitions", json=transitions(1))
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    r = client.post("/v1/transitions", json=transitions(1),
+                    headers={"Authorization": "Bearer nope"})
+    assert r.status_code == 401 and "invalid" in r.json()["detail"]
+    r = client.post("/v1/transitions", json=transitions(1),
+                    headers={"Authorization": f"Basic {TOKEN}"})
+    assert r.status_code == 401
+    assert client.post("/v1/transitions", json=transitions(1), headers=AUTH).status_code == 200
+
+
+def test_read_token(make_client: Callable[..., TestClient]) -> None:
+    c = make_client(read_token="reader")
+    doc = {"state": [0, 0], "location": "Upright"}
+    assert c.post("/v1/mask", json=doc).status_code == 401
+    assert c.get("/v1/model").status_code == 401
+    assert c.get("/metrics").status_code == 401
+    assert c.post("/v1/mask", json=doc, headers={"Authorization": "Bearer x"}).status_code == 401
+    ok = {"Authorization": "Bearer reader"}
+    assert c.post("/v1/mask", json=doc, headers=ok).status_code == 200
+    assert c.post("/v1/masks", json={"states": [[0, 0]], "location": "Upright"},
+                  headers=ok).status_code == 200
+    assert c.get("/v1/learner", headers=AUTH).status_code == 200  # the write token reads too
+    assert c.get("/health/ready").status_code == 200  # probes stay open
+    # the read token does not grant writes
+    assert c.post("/v1/transitions", json=transitions(1), headers=ok).status_code == 401
+
+
+# --------------------------------------------------------------------------- transitions
+
+
+def test_transitions_committed_with_sequence_numbers(client: TestClient, tmp_path: Path
+                                                     ) -> None:
+    r = client.post("/v1/transitions", json=transitions(30), headers=AUTH)
+    assert r.status_code == 200
+    ack = TransitionAck.model_validate(r.json())
+    assert (ack.count, ack.first_seq, ack.last_seq, ack.duplicate) == (30, 1, 30, False)
+    r = client.post("/v1/transitions", json={"transitions": transitions(5, seed=1)},
+                    headers=AUTH)
+    assert (r.json()["first_seq"], r.json()["last_seq"]) == (31, 35)
+    with sqlite3.connect(tmp_path / "data" / "transitions.sqlite3") as db:
+        assert db.execute("SELECT count(*), min(seq), max(seq) FROM transitions"
+                          ).fetchone() == (35, 1, 35)
+    status = client.get("/v1/learner").json()
+    assert status["transitions_logged"] == 35 and status["last_seq"] == 35
+
+
+def test_batch_id_is_idempotent(client: TestClient, tmp_path: Path) -> None:
+    batch = {"batch_id": "ctrl-1-0001", "transitions": transitions(10)}
+    first = client.post("/v1/transitions", json=batch, headers=AUTH).json()
+    again = client.post("/v1/transitions", json=batch, headers=AUTH).json()
+    assert first["duplicate"] is False and again["duplicate"] is True
+    assert (again["first_seq"], again["last_seq"]) == (first["first_seq"], first["last_seq"])
+    query = client.post("/v1/transitions?batch_id=ctrl-1-0001", json=batch["transitions"],
+                        headers=AUTH).json()
+    assert query["duplicate"] is True
+    other = client.post("/v1/transitions", json={"batch_id": "ctrl-1-0001",
+                                                 "transitions": transitions(10, seed=5)},
+                        headers=AUTH)
+    assert other.status_code == 409 and "ctrl-1-0001" in other.json()["detail"]
+    with sqlite3.connect(tmp_path / "data" / "transitions.sqlite3") as db:
+        assert db.execute("SELECT count(*) FROM transitions").fetchone()[0] == 10
+    metrics = client.get("/metrics").text
+    assert "safety_estimator_transitions_accepted_total 10.0" in metrics
+    assert "safety_estimator_transitions_duplicate_total 20.0" in metrics
+
+
+def test_ndjson(client: TestClient) -> None:
+    lines = "\n".join(json.dumps(t) for t in transitions(12)) + "\n\n"
+    r = client.post("/v1/transitions?batch_id=nd-1", content=lines.encode(),
+                    headers={**AUTH, "Content-Type": "application/x-ndjson"})
+    assert r.status_code == 200, r.text
+    assert r.json()["count"] == 12 and r.json()["batch_id"] == "nd-1"
+
+    def chunks() -> Iterator[bytes]:  # a streamed body, split mid-line
+        data = "\n".join(json.dumps(t) for t in transitions(7, seed=2)).encode()
+        for i in range(0, len(data), 50):
+            yield data[i:i + 50]
+
+    r = client.post("/v1/transitions", content=chunks(),
+                    headers={**AUTH, "Content-Type": "application/x-ndjson"})
+    assert r.status_code == 200 and r.json()["count"] == 7
+    bad = json.dumps(transitions(1)[0]) + "\n" + json.dumps({**transitions(1)[0], "action": 5})
+    r = client.post("/v1/transitions", content=bad.encode(),
+                    headers={**AUTH, "Content-Type": "application/x-ndjson"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "line", 2, "action"]
+
+
+def test_transitions_bad_input_reaches_nothing(client: TestClient, tmp_path: Path) -> None:
+    good = transitions(3)
+    cases = [
+        ([*good, {**good[0], "state": [0.1]}], ["body", 3, "state"]),
+        ([{**good[0], "next_location": "Mars"}], ["body", 0, "next_location"]),
+        ([{**good[0], "action": 9}], ["body", 0, "action"]),
+    ]
+    for doc, loc in cases:
+        r = client.post("/v1/transitions", json=doc, headers=AUTH)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == loc
+    raw = (b'[{"state": [NaN, 0], "location": "Upright", "action": 0, "next_state": [0, 0], '
+           b'"next_location": "Upright"}]')
+    r = client.post("/v1/transitions", content=raw, headers={**AUTH,
+                                                             "Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", 0, "state", 0]
+    r = client.post("/v1/transitions", content=b"a,b", headers={**AUTH,
+                                                                "Content-Type": "text/csv"})
+    assert r.status_code == 415
+    r = client.post("/v1/transitions?batch_id=no%20spaces", json=good, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "batch_id"]
+    assert client.get("/v1/learner").json()["transitions_logged"] == 0
+
+
+def test_transition_batch_limit(make_client: Callable[..., TestClient]) -> None:
+    c = make_client(max_transitions_per_batch=3)
+    r = c.post("/v1/transitions", json=transitions(4), headers=AUTH)
+    assert r.status_code == 422 and "at most 3" in r.json()["detail"][0]["msg"]
+    lines = "\n".join(json.dumps(t) for t in transitions(4))
+    r = c.post("/v1/transitions", content=lines.encode(),
+               headers={**AUTH, "Content-Type": "application/x-ndjson"})
+    assert r.status_code == 422 and "at most 3" in r.json()["detail"][0]["msg"]
+
+
+def test_body_limit(make_client: Callable[..., TestClient]) -> None:
+    c = make_client(max_body_bytes=2048)
+    big = transitions(40)
+    r = c.post("/v1/transitions", json=big, headers=AUTH)
+    assert r.status_code == 413
+    assert "2048 bytes" in r.json()["detail"] and "MAX_BODY_BYTES" in r.json()["detail"]
+
+    def stream() -> Iterator[bytes]:  # no Content-Length: counted while received
+        data = json.dumps(big).encode()
+        for i in range(0, len(data), 512):
+            yield data[i:i + 512]
+
+    r = c.post("/v1/transitions", content=stream(),
+               headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 413
+    r = c.post("/v1/masks", json={"states": [[0.1, 0.2]] * 300, "location": "Upright"})
+    assert r.status_code == 413
+    assert c.get("/v1/learner").json()["transitions_logged"] == 0
+
+
+# --------------------------------------------------------------------------- learner
+
+
+def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
+    client.post("/v1/transitions", json=transitions(40), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 40)
+    status = LearnerStatus.model_validate(client.get("/v1/learner").json())
+    assert status.state == "running" and status.learner_seq == 40
+    assert status.model_version >= 1 + 40 // 5  # a version every publish_every=5 updates
+    assert client.get("/v1/model").json()["version"] == status.model_version
+    assert client.post("/v1/mask", json={"state": [0, 0], "location": "Upright"}
+                       ).json()["model_version"] == status.model_version
+
+    paused = client.post("/v1/learner", json={"enabled": False}, headers=AUTH).json()
+    assert paused["state"] == "paused" and paused["learning_enabled"] is False
+    before = client.get("/v1/learner").json()["updates"]
+    client.post("/v1/transitions", json=transitions(20, seed=3), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 60)
+    time.sleep(0.2)
+    assert client.get("/v1/learner").json()["updates"] == before  # fed, not trained
+
+    resumed = client.post("/v1/learner", json={"enabled": True, "updates_per_transition": 0.5,
+                                               "publish_every": 2}, headers=AUTH).json()
+    assert resumed["state"] == "running" and resumed["updates_per_transition"] == 0.5
+    client.post("/v1/transitions", json=transitions(20, seed=4), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= before + 10)
+    time.sleep(0.2)
+    assert client.get("/v1/learner").json()["updates"] == before + 10
+    bad = client.post("/v1/learner", json={"updates_per_transition": -1}, headers=AUTH)
+    assert bad.status_code == 422
+
+
+def test_replay_core_keeps_the_unsafe_buffer(client: TestClient, checkpoint: Path) -> None:
+    core = load_checkpoint(checkpoint).replay_core
+    assert core is not None
+    n_unsafe = len(core.unsafe["actions"])
+    safe_only = [t for t in transitions(400, seed=9) if t["next_location"] == "Upright"]
+    client.post("/v1/transitions", json=safe_only, headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == len(safe_only))
+    status = client.get("/v1/learner").json()
+    assert status["buffer_unsafe"] == n_unsafe
+    assert status["buffer_safe"] == len(core.safe["actions"]) + len(safe_only)
+
+
+def test_restart_replays_the_log(make_client: Callable[..., TestClient]) -> None:
+    c = make_client(learning_enabled=False)
+    c.post("/v1/transitions", json=transitions(50), headers=AUTH)
+    wait_until(lambda: c.get("/v1/learner").json()["learner_seq"] == 50)
+    before = c.get("/v1/learner").json()
+    c.__exit__(None, None, None)
+    c2 = make_client(learning_enabled=False)
+    wait_until(lambda: c2.get("/v1/learner").json()["state"] == "paused")
+    after = c2.get("/v1/learner").json()
+    assert after["transitions_logged"] == 50 and after["learner_seq"] == 50
+    assert (after["buffer_safe"], after["buffer_unsafe"]) == (before["buffer_safe"],
+                                                              before["buffer_unsafe"])
+    ack = c2.post("/v1/transitions", json=transitions(2), headers=AUTH).json()
+    assert ack["first_seq"] == 51
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkpoint: Path
+                                      ) -> None:
+    client.post("/v1/transitions", json=transitions(30), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 30,
+               show=lambda: client.get("/v1/learner").json())
+    r = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    written = r.json()
+    path = Path(written["path"])
+    assert path == tmp_path / "data" / "checkpoints" / "online-a.safetensors"
+    assert written["name"] == "online-a.safetensors"
+    ck = load_checkpoint(path)
+    base = load_checkpoint(checkpoint)
+    prov = ck.meta.provenance
+    assert prov.base_sha256 == base.sha256 and prov.base_checkpoint == str(checkpoint)
+    assert prov.updates == written["updates"] >= 30 and prov.transitions_seen == 30
+    assert ck.replay_core is not None and len(ck.replay_core) > 0
+    assert ck.sha256 == written["sha256"]
+    again = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
+    assert again.status_code == 409
+    assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH
+                       ).status_code == 422
+
+    version = client.get("/v1/model").json()["version"]
+    r = client.post("/v1/model/reload", json={"path": "online-a.safetensors"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    info = r.json()
+    assert info["version"] == version + 1 and info["base_sha256"] == ck.sha256
+    assert info["updates"] == 0
+    est = ck.estimator()
+    m = client.post("/v1/mask", json={"state": [0.05, 0.1], "location": "Upright"}).json()
+    assert m["safety"] == pytest.approx(est.query([[0.05, 0.1]], 0).safety[0].tolist(),
+                                        abs=2e-6)
+    status = client.get("/v1/learner").json()
+    assert status["updates"] == 0 and status["learner_seq"] == 30
+    back = client.post("/v1/model/reload", json={}, headers=AUTH).json()
+    assert back["base_sha256"] == base.sha256
+
+
+def test_reload_failure_keeps_the_model(client: TestClient, tmp_path: Path, checkpoint: Path
+                                        ) -> None:
+    corrupt = tmp_path / "corrupt.safetensors"
+    data = bytearray(checkpoint.read_bytes())
+    data[-10] ^= 0xFF
+    corrupt.write_bytes(bytes(data))
+    before = client.get("/v1/model").json()
+    r = client.post("/v1/model/reload", json={"path": str(corrupt)}, headers=AUTH)
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert "still serving model version 1" in detail and "checksum" in detail
+    r = client.post("/v1/model/reload", json={"path": str(tmp_path / "missing.safetensors")},
+                    headers=AUTH)
+    assert r.status_code == 422 and "cannot read" in r.json()["detail"]
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(checkpoint.read_bytes()[:100])
+    r = client.post("/v1/model/reload", json={"path": str(truncated)}, headers=AUTH)
+    assert r.status_code == 422 and "truncated" in r.json()["detail"]
+    assert client.get("/v1/model").json() == before
+    assert client.post("/v1/mask", json={"state": [0, 0], "location": "Upright"}
+                       ).status_code == 200
+
+
+def test_reload_other_system_refused(client: TestClient, tmp_path: Path) -> None:
+    from service.testing import random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.monitor import Monitor
+    from trainer.system import StateDim, SystemSpec
+
+    monitor = Monitor(["Ok", "Bad"], "Ok", {"Ok": 1, "Bad": -1}, [], ["x"])
+    spec = SystemSpec.from_monitor("other", [StateDim(name="x", scale=1.0)], ["a", "b", "c"],
+                                   monitor)
+    path = tmp_path / "other.safetensors"
+    save_checkpoint(path, spec, random_layers(spec, (8,)), "tanh", -0.8, Provenance())
+    r = client.post("/v1/model/reload", json={"path": str(path)}, headers=AUTH)
+    assert r.status_code == 409
+    assert "'other'" in r.json()["detail"] and "still serving" in r.json()["detail"]
+    assert client.get("/v1/model").json()["system"] == "inverse_pendulum"
+
+
+# --------------------------------------------------------------------------- metrics, stream
+
+
+def test_metrics(client: TestClient) -> None:
+    client.post("/v1/mask", json={"state": [0, 0], "location": "Upright"})
+    client.post("/v1/mask", json={"state": [0], "location": "Upright"})
+    client.post("/v1/transitions", json=transitions(3), headers=AUTH)
+    text = client.get("/metrics").text
+    assert ('safety_estimator_http_requests_total{method="POST",route="/v1/mask",status="200"}'
+            ' 1.0') in text
+    assert ('safety_estimator_http_requests_total{method="POST",route="/v1/mask",status="422"}'
+            ' 1.0') in text
+    assert 'safety_estimator_http_request_duration_seconds_bucket{le="0.001",route="/v1/mask"}' \
+        in text
+    for name in ("safety_estimator_model_version", "safety_estimator_learner_updates_total",
+                 "safety_estimator_transitions_accepted_total 3.0",
+                 "safety_estimator_log_last_seq 3.0", "safety_estimator_mask_states_total 1.0"):
+        assert name in text, name
+
+
+def test_stream(client: TestClient) -> None:
+    with client.websocket_connect("/v1/stream", headers=AUTH) as ws:
+        ws.send_text(json.dumps({"type": "mask", "id": 1, "state": [0.1, 0.1],
+                                 "location": "Upright"}))
+        reply = ws.receive_json()
+        assert reply["type"] == "mask" and reply["id"] == 1 and len(reply["mask"]) == 2
+        ws.send_text(json.dumps({"type": "transitions", "id": "t1", "batch_id": "ws-1",
+                                 "transitions": transitions(4)}))
+        ack = ws.receive_json()
+        assert ack["type"] == "ack" and ack["id"] == "t1" and ack["count"] == 4
+        ws.send_text(json.dumps({"type": "masks", "id": 2, "states": [[0, 0], [0.1, 0]],
+                                 "location": "Upright"}))
+        assert ws.receive_json()["count"] == 2
+        ws.send_text('{"type": "mask", "id": 3, "state": [0.1, NaN], "location": "Upright"}')
+        err = ws.receive_json()
+        assert err["type"] == "error" and err["id"] == 3 and err["status"] == 422
+        assert err["detail"][0]["loc"] == ["body", "state", 1]
+        ws.send_text(json.dumps({"type": "dance", "id": 4}))
+        assert ws.receive_json()["status"] == 422
+        ws.send_text("[1, 2")
+        assert ws.receive_json()["type"] == "error"
+    assert client.get("/v1/learner").json()["transitions_logged"] == 4
+    with client.websocket_connect("/v1/stream") as ws:  # no token: queries yes, writes no
+        ws.send_text(json.dumps({"type": "transitions", "id": 9, "transitions": transitions(1)}))
+        err = ws.receive_json()
+        assert err["status"] == 401 and err["id"] == 9
+
+
+def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
+    from starlette.websockets import WebSocketDisconnect
+
+    c = make_client(read_token="reader")
+    with pytest.raises(WebSocketDisconnect) as info, c.websocket_connect("/v1/stream") as ws:
+        ws.receive_json()
+    assert info.value.code == 1008
+    with c.websocket_connect("/v1/stream", headers={"Authorization": "Bearer reader"}) as ws:
+        ws.send_text(json.dumps({"type": "mask", "state": [0, 0], "location": "Upright"}))
+        assert ws.receive_json()["type"] == "mask"

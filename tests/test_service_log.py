@@ -1,0 +1,205 @@
+"""service.transition_log (durable SQLite log) and service.body_limit (413 before reading)."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.body_limit import BodyLimitMiddleware
+from service.transition_log import BatchConflict, Layout, LogError, TransitionLog
+from service.validation import TransitionBatch
+from trainer.system import pendulum_spec
+
+LAYOUT = Layout.of(pendulum_spec())
+
+
+def batch(n: int, batch_id: str | None = None, seed: int = 0) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
+    return TransitionBatch(
+        states=rng.normal(size=(n, 2)), locations=rng.integers(0, 2, n),
+        actions=rng.integers(0, 2, n), next_states=rng.normal(size=(n, 2)),
+        next_locations=rng.integers(0, 2, n), batch_id=batch_id)
+
+
+@pytest.fixture
+def log(tmp_path: Path):
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    yield tl
+    tl.close()
+
+
+def test_append_assigns_contiguous_sequence_numbers(log: TransitionLog) -> None:
+    a = log.append_sync(batch(5))
+    b = log.append_sync(batch(3, seed=1))
+    assert (a.first_seq, a.last_seq, b.first_seq, b.last_seq) == (1, 5, 6, 8)
+    assert (log.count, log.last_seq) == (8, 8)
+    with sqlite3.connect(log.path) as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_rows_read_back_exactly(log: TransitionLog) -> None:
+    b = batch(7)
+    log.append_sync(b)
+    reader = log.reader()
+    rows = reader.after(0, 100)
+    reader.close()
+    assert rows.seqs.tolist() == list(range(1, 8))
+    np.testing.assert_array_equal(rows.states, b.states)  # float64, bit for bit
+    np.testing.assert_array_equal(rows.next_states, b.next_states)
+    np.testing.assert_array_equal(rows.actions, b.actions)
+    np.testing.assert_array_equal(rows.next_locations, b.next_locations)
+
+
+def test_batch_ids(log: TransitionLog) -> None:
+    first = log.append_sync(batch(4, "b-1"))
+    again = log.append_sync(batch(4, "b-1"))
+    assert again.duplicate and (again.first_seq, again.last_seq) == (first.first_seq,
+                                                                     first.last_seq)
+    with pytest.raises(BatchConflict, match="b-1"):
+        log.append_sync(batch(4, "b-1", seed=2))
+    assert log.count == 4
+
+
+def test_concurrent_appends_group_commit(log: TransitionLog) -> None:
+    acks = []
+    lock = threading.Lock()
+
+    def post(i: int) -> None:
+        ack = log.append_sync(batch(10, f"t-{i}", seed=i))
+        with lock:
+            acks.append(ack)
+
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(20)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seqs = sorted(s for a in acks for s in range(a.first_seq, a.last_seq + 1))
+    assert seqs == list(range(1, 201))
+    # the same ids again, concurrently: all duplicates, nothing stored
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(20)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert log.count == 200 and sum(a.duplicate for a in acks) == 20
+
+
+def test_async_append(log: TransitionLog) -> None:
+    async def main() -> list[int]:
+        acks = await asyncio.gather(*(log.append(batch(2, seed=i)) for i in range(5)))
+        return [a.first_seq for a in acks]
+
+    assert sorted(asyncio.run(main())) == [1, 3, 5, 7, 9]
+
+
+def test_reopen_keeps_everything(tmp_path: Path) -> None:
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.append_sync(batch(6, "keep"))
+    tl.close()
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    assert (tl.count, tl.last_seq) == (6, 6)
+    assert tl.append_sync(batch(6, "keep")).duplicate
+    assert tl.append_sync(batch(1)).first_seq == 7
+    tl.close()
+
+
+def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
+    other = TransitionLog(tmp_path, LAYOUT)
+    with pytest.raises(LogError, match="in use by another service process"):
+        other.open()
+
+
+def test_layout_is_fixed_per_data_dir(tmp_path: Path) -> None:
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.close()
+    other = Layout("pendulum", ("theta", "omega"), ("left", "right", "none"),
+                   ("Upright", "Fallen"))
+    with pytest.raises(LogError, match="use another data dir"):
+        TransitionLog(tmp_path, other).open()
+    renamed = Layout("renamed", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations)
+    ok = TransitionLog(tmp_path, renamed)
+    ok.open()
+    ok.close()
+
+
+def test_newest_reads_only_what_fits(log: TransitionLog) -> None:
+    b = batch(300, seed=4)
+    log.append_sync(b)
+    reader = log.reader()
+    rows, upto = reader.newest(20, unsafe_locations=[1])
+    reader.close()
+    assert upto == 300 and len(rows) == 40
+    assert (rows.next_locations == 1).sum() == 20
+    assert rows.seqs.tolist() == sorted(rows.seqs.tolist())
+    unsafe_seqs = np.flatnonzero(b.next_locations == 1)[-20:] + 1
+    assert set(unsafe_seqs.tolist()) <= set(rows.seqs.tolist())
+
+
+def test_closed_log_refuses(tmp_path: Path) -> None:
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.close()
+    with pytest.raises(LogError, match="closed"):
+        tl.submit(batch(1))
+
+
+# --------------------------------------------------------------------------- body limit
+
+
+def run_middleware(headers: list[tuple[bytes, bytes]], chunks: list[bytes], limit: int
+                   ) -> tuple[list[dict], int]:
+    """Drive the middleware around an app that reads the whole body; count chunks pulled."""
+    pulled = 0
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        nonlocal pulled
+        pulled += 1
+        more = pulled < len(chunks)
+        return {"type": "http.request", "body": chunks[pulled - 1], "more_body": more}
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    async def app(scope: dict, receive_, send_) -> None:
+        from fastapi import HTTPException
+
+        body = b""
+        while True:
+            try:
+                message = await receive_()
+            except HTTPException:
+                raise
+            body += message.get("body", b"")
+            if not message.get("more_body"):
+                break
+        await send_({"type": "http.response.start", "status": 200, "headers": []})
+        await send_({"type": "http.response.body", "body": b"ok"})
+
+    mw = BodyLimitMiddleware(app, limit)
+    asyncio.run(mw({"type": "http", "headers": headers}, receive, send))
+    return sent, pulled
+
+
+def test_body_limit_by_content_length_reads_nothing() -> None:
+    sent, pulled = run_middleware([(b"content-length", b"5000")], [b"x" * 5000], 1000)
+    assert sent[0]["status"] == 413 and pulled == 0
+    assert b"1000 bytes" in sent[1]["body"]
+
+
+def test_body_limit_streamed_stops_at_the_limit() -> None:
+    chunks = [b"x" * 400] * 10
+    sent, pulled = run_middleware([], chunks, 1000)
+    assert sent[0]["status"] == 413 and pulled == 3  # the third chunk crosses 1000 bytes
+    sent, pulled = run_middleware([], [b"x" * 400] * 2, 1000)
+    assert sent[0]["status"] == 200 and pulled == 2

@@ -1,0 +1,157 @@
+"""The real server (`python -m service` on a loopback port): kill -9 durability, and a
+controller loop driving the pendulum through the HTTP API while the model learns."""
+
+from __future__ import annotations
+
+import http.client
+import importlib.util
+import sqlite3
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from service.client import Ack, SafetyClient, ServiceError
+from service.testing import ServerProcess, make_checkpoint, pendulum_transitions
+
+TOKEN = "server-test-token"
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = ["Upright", "Fallen"]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ck") / "base.safetensors"
+    make_checkpoint(path, seed=1)
+    return path
+
+
+def transitions(n: int, seed: int) -> list[dict[str, Any]]:
+    t = pendulum_transitions(n, seed)
+    return [{"state": t["states"][i].tolist(), "location": NAMES[t["locations"][i]],
+             "action": int(t["actions"][i]), "next_state": t["next_states"][i].tolist(),
+             "next_location": NAMES[t["next_locations"][i]]} for i in range(n)]
+
+
+class Poster(threading.Thread):
+    """Posts numbered batches forever; a failed batch is retried under the same id."""
+
+    def __init__(self, url: str, size: int) -> None:
+        super().__init__(daemon=True)
+        self.url, self.size = url, size
+        self.acked: dict[str, tuple[Ack, list[dict[str, Any]]]] = {}
+        self.failures = 0
+        self.stop_after: int | None = None
+        self.lock = threading.Lock()
+
+    def run(self) -> None:
+        client = SafetyClient(self.url, token=TOKEN, timeout=5.0, retries=0)
+        i = 0
+        while self.stop_after is None or i < self.stop_after:
+            batch_id, items = f"batch-{i:05d}", transitions(self.size, seed=i)
+            while True:
+                try:
+                    ack = client.post_transitions(items, batch_id=batch_id)
+                    break
+                except (OSError, http.client.HTTPException, ServiceError):
+                    self.failures += 1  # server down: same batch, same id, again
+                    client.close()
+                    time.sleep(0.05)
+            with self.lock:
+                self.acked[batch_id] = (ack, items)
+            i += 1
+        client.close()
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.acked)
+
+
+def test_kill_9_loses_nothing_acknowledged(checkpoint: Path, tmp_path: Path) -> None:
+    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_PUBLISH_EVERY": "20"}
+    data = tmp_path / "data"
+    server = ServerProcess(checkpoint, data, env).start()
+    poster = Poster(server.url, size=25)
+    try:
+        poster.start()
+        deadline = time.monotonic() + 60
+        with SafetyClient(server.url) as reader:
+            while poster.count() < 15:  # queries are answered while transitions stream in
+                assert len(reader.mask([0.05, 0.1], "Upright").mask) == 2
+                assert time.monotonic() < deadline, server.log()
+        server.kill()  # SIGKILL mid-stream: requests are in flight
+        with poster.lock:
+            acked_before_kill = dict(poster.acked)
+        server = ServerProcess(checkpoint, data, env, port=server.port).start()
+        poster.stop_after = len(acked_before_kill) + 10
+        poster.join(60)
+        assert not poster.is_alive()
+        assert poster.failures > 0  # the kill really interrupted the stream
+
+        with SafetyClient(server.url) as client:
+            deadline = time.monotonic() + 60
+            while (status := client.learner())["learner_seq"] < status["last_seq"]:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            assert client.mask([0.05, 0.1], "Upright").model_version >= 1
+    finally:
+        server.stop()
+
+    total = sum(ack.count for ack, _ in poster.acked.values())
+    assert status["transitions_logged"] == total == 25 * len(poster.acked)
+    assert status["last_seq"] == total
+    with sqlite3.connect(data / "transitions.sqlite3") as db:
+        assert db.execute("SELECT count(*), count(DISTINCT seq), min(seq), max(seq) "
+                          "FROM transitions").fetchone() == (total, total, 1, total)
+        for batch_id, (ack, items) in poster.acked.items():
+            rows = db.execute("SELECT seq, state, action FROM transitions WHERE batch_id = ? "
+                              "ORDER BY seq", (batch_id,)).fetchall()
+            assert [r[0] for r in rows] == list(ack.seqs), batch_id  # exactly once, in place
+            states = np.frombuffer(b"".join(r[1] for r in rows), "<f8").reshape(-1, 2)
+            np.testing.assert_array_equal(states, [t["state"] for t in items])
+            assert [r[2] for r in rows] == [t["action"] for t in items]
+    assert set(acked_before_kill) <= set(poster.acked)
+    for batch_id, (ack, _) in acked_before_kill.items():
+        assert poster.acked[batch_id][0].seqs == ack.seqs
+
+
+def load_controller_loop() -> Any:
+    spec = importlib.util.spec_from_file_location("controller_loop",
+                                                  ROOT / "examples" / "controller_loop.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["controller_loop"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path: Path) -> None:
+    loop = load_controller_loop()
+    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_PUBLISH_EVERY": "5",
+           "SAFETY_ESTIMATOR_UPDATES_PER_TRANSITION": "1"}
+    with ServerProcess(checkpoint, tmp_path / "data", env) as server, \
+            SafetyClient(server.url, token=TOKEN) as client:
+        stats = loop.run(client, steps=400, batch_size=20, seed=3, epsilon=0.3)
+        deadline = time.monotonic() + 60
+        while (learner := client.learner())["updates"] < 400:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        final = client.mask([0.0, 0.0], "Upright").model_version
+        with client.stream() as ws:  # the same over WS /v1/stream
+            assert ws.mask([0.0, 0.0], "Upright").model_version >= final
+            ack = ws.post_transitions(transitions(5, seed=11), batch_id="ws-batch")
+            assert (ack.count, ack.first_seq) == (5, 401)
+            assert ws.post_transitions(transitions(5, seed=11), batch_id="ws-batch").duplicate
+            with pytest.raises(ServiceError) as info:
+                ws.mask([0.0], "Upright")
+            assert info.value.status == 422
+    assert stats.steps == 400 and len(stats.versions) == 400  # every query answered
+    assert stats.versions == sorted(stats.versions)  # versions only move forward
+    assert stats.versions[-1] > stats.versions[0] == 1  # published while the loop ran
+    assert final >= 1 + 400 // 5
+    assert learner["transitions_logged"] == 400 == sum(a.count for a in stats.acks)
+    assert stats.episodes >= 1

@@ -1,0 +1,136 @@
+"""Settings from the environment, `serve()` flags, start-up errors, threads, logging."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service import main as service_main
+from service.app import create_app
+from service.logging_setup import JsonFormatter, TextFormatter
+from service.settings import Settings
+from service.state import StartupError
+from service.testing import make_checkpoint
+
+
+def test_settings_come_from_prefixed_environment(monkeypatch: pytest.MonkeyPatch,
+                                                 tmp_path: Path) -> None:
+    monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "9123")
+    monkeypatch.setenv("SAFETY_ESTIMATOR_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("SAFETY_ESTIMATOR_WRITE_TOKEN", "s3cret")
+    monkeypatch.setenv("SAFETY_ESTIMATOR_LEARNING_ENABLED", "false")
+    monkeypatch.setenv("SAFETY_ESTIMATOR_CHECKPOINT", "")
+    s = Settings()
+    assert s.port == 9123 and s.data_dir == tmp_path and s.learning_enabled is False
+    assert s.write_token is not None and s.write_token.get_secret_value() == "s3cret"
+    assert "s3cret" not in repr(s)  # secrets do not leak into logs
+    assert s.checkpoint is None and s.host == "127.0.0.1"
+
+
+def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    for name in [n for n in os.environ if n.startswith("SAFETY_ESTIMATOR_")]:
+        monkeypatch.delenv(name)
+    s = Settings()
+    assert (s.host, s.port, s.data_dir) == ("127.0.0.1", 8000, Path("data"))
+    assert s.write_token is None and s.read_token is None
+    assert s.resolved_checkpoint().name == "default.safetensors"
+    assert Settings(write_token="").write_token is None
+
+
+def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
+                                              tmp_path: Path) -> None:
+    monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "9999")
+    monkeypatch.setenv("SAFETY_ESTIMATOR_HOST", "127.0.0.2")
+    s = service_main.build_settings(["--port", "8123", "--checkpoint", str(tmp_path / "c")])
+    assert s.port == 8123 and s.host == "127.0.0.2" and s.checkpoint == tmp_path / "c"
+    with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_PORT"):
+        service_main.build_settings(["--port", "70000"])
+
+
+def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
+                                              tmp_path: Path) -> None:
+    import uvicorn
+
+    seen: dict[str, Any] = {}
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.update(app=app, **kw))
+    monkeypatch.setenv("SAFETY_ESTIMATOR_MAX_BODY_BYTES", "65536")
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    try:
+        service_main.serve(["--host", "127.0.0.1", "--port", "8124"])
+    finally:
+        root.handlers, root.level = handlers, level
+    assert seen["host"] == "127.0.0.1" and seen["port"] == 8124
+    assert seen["ws_max_size"] == 65536 and seen["log_config"] is None
+    assert seen["app"].title == "Safety estimator"
+
+
+def test_missing_checkpoint_refuses_to_start(tmp_path: Path) -> None:
+    app = create_app(Settings(checkpoint=tmp_path / "nope.safetensors", data_dir=tmp_path))
+    with pytest.raises(StartupError, match="nope.safetensors"), TestClient(app):
+        pass
+
+
+def test_data_dir_of_another_process_refuses_to_start(tmp_path: Path) -> None:
+    ck = tmp_path / "ck.safetensors"
+    make_checkpoint(ck)
+    settings = Settings(checkpoint=ck, data_dir=tmp_path / "data")
+    with TestClient(create_app(settings)), pytest.raises(StartupError, match="in use"), \
+            TestClient(create_app(settings)):
+        pass
+
+
+def test_log_formats() -> None:
+    record = logging.LogRecord("service.x", logging.INFO, __file__, 1, "hello %s", ("you",), None)
+    record.rows = 3
+    doc = json.loads(JsonFormatter().format(record))
+    assert doc["message"] == "hello you" and doc["rows"] == 3 and doc["level"] == "INFO"
+    assert "rows=3" in TextFormatter().format(record)
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(JsonFormatter())
+    lg = logging.getLogger("service.test_log_formats")
+    lg.addHandler(handler)
+    lg.propagate = False
+    lg.warning("with extra", extra={"seq": 7})
+    assert json.loads(stream.getvalue())["seq"] == 7
+
+
+def test_compute_threads_can_be_limited() -> None:
+    import torch
+
+    from service.threads import limit_compute_threads
+
+    before = torch.get_num_threads()
+    try:
+        limit_compute_threads(1)
+        assert torch.get_num_threads() == 1
+    finally:
+        limit_compute_threads(before)
+
+
+def test_docs_list_every_setting() -> None:
+    text = (Path(__file__).resolve().parent.parent / "docs" / "SERVICE.md").read_text()
+    for name in Settings.model_fields:
+        assert f"`SAFETY_ESTIMATOR_{name.upper()}`" in text, name
+
+
+def test_default_checkpoint_is_served(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from trainer.checkpoint import default_checkpoint_path
+
+    if not default_checkpoint_path().exists():
+        pytest.skip("no bundled default checkpoint in this checkout")
+    monkeypatch.delenv("SAFETY_ESTIMATOR_CHECKPOINT", raising=False)
+    with TestClient(create_app(Settings(data_dir=tmp_path))) as client:
+        info = client.get("/v1/model").json()
+        assert Path(info["base_checkpoint"]) == default_checkpoint_path()
+        upright = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"})
+        assert upright.status_code == 200 and upright.json()["mask"] == [1, 1]

@@ -1,0 +1,209 @@
+"""service.validation and service.engine: bad input is named, good input agrees with trainer."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service.engine import QueryEngine
+from service.testing import random_layers
+from service.validation import BadInput, Validator
+from trainer.estimator import Estimator
+from trainer.system import pendulum_spec
+
+SPEC = pendulum_spec()
+
+
+@pytest.fixture(scope="module")
+def v() -> Validator:
+    return Validator(SPEC, max_batch=8, max_transitions=5)
+
+
+def body(doc: object) -> bytes:
+    return json.dumps(doc).encode()
+
+
+def error_of(fn, *args) -> dict:
+    with pytest.raises(BadInput) as info:
+        fn(*args)
+    assert info.value.status_code == 422
+    return info.value.errors[0]
+
+
+def transition(**kw: object) -> dict:
+    t = {"state": [0.1, 0.2], "location": "Upright", "action": 1,
+         "next_state": [0.12, 0.3], "next_location": "Upright"}
+    t.update(kw)
+    return t
+
+
+# --------------------------------------------------------------------------- mask
+
+
+def test_mask_fast_path(v: Validator) -> None:
+    q = v.mask(body({"state": [0.1, -2], "location": "Fallen", "threshold": -0.5}))
+    assert q.states.shape == (1, 2) and q.states.dtype == np.float64
+    assert q.locations == 1 and q.threshold == -0.5
+
+
+@pytest.mark.parametrize(
+    ("raw", "loc", "needle"),
+    [
+        (b'{"state": [0.1, NaN], "location": "Upright"}', ["body", "state", 1], "finite"),
+        (b'{"state": [0.1, Infinity], "location": "Upright"}', ["body", "state", 1], "finite"),
+        (b'{"state": [0.1, 1e400], "location": "Upright"}', ["body", "state", 1], "finite"),
+        (b'{"state": [0.1, 1e300], "location": "Upright"}', ["body", "state"], "float32"),
+        (b'{"state": [0.1], "location": "Upright"}', ["body", "state"], "theta, omega"),
+        (b'{"state": [0.1, 0.2, 0.3], "location": "Upright"}', ["body", "state"], "got 3"),
+        (b'{"state": [0.1, true], "location": "Upright"}', ["body", "state", 1], "number"),
+        (b'{"state": [0.1, "0.2"], "location": "Upright"}', ["body", "state", 1], "number"),
+        (b'{"state": [0.1, 0.2], "location": "Up"}', ["body", "location"], "Upright"),
+        (b'{"state": [0.1, 0.2]}', ["body", "location"], "required"),
+        (b'{"state": [0.1, 0.2], "location": "Upright", "x": 1}', ["body", "x"], "Extra"),
+        (b'{"state": [0.1, 0.2], "location": "Upright", "threshold": 2}',
+         ["body", "threshold"], "1"),
+        (b'{"state": [0.1, 0.2], "location": "Upright"', ["body"], "JSON"),
+        (b'[1, 2]', ["body"], "object"),
+    ],
+)
+def test_mask_errors_name_the_field(v: Validator, raw: bytes, loc: list, needle: str) -> None:
+    err = error_of(v.mask, raw)
+    assert err["loc"] == loc, err
+    assert needle.lower() in err["msg"].lower(), err
+
+
+def test_masks_single_and_per_state_locations(v: Validator) -> None:
+    q = v.masks(body({"states": [[0.1, 0.2], [0.3, 1.0]], "location": "Upright"}))
+    assert q.states.shape == (2, 2) and q.locations == 0
+    q = v.masks(body({"states": [[0.1, 0.2], [0.3, 1.0]], "location": ["Upright", "Fallen"]}))
+    assert q.locations.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize(
+    ("doc", "loc", "needle"),
+    [
+        ({"states": [[0.1, 0.2]] * 9, "location": "Upright"}, ["body", "states"], "at most 8"),
+        ({"states": [[0.1, 0.2], [0.1]], "location": "Upright"}, ["body", "states", 1], "got 1"),
+        ({"states": [[0.1, 0.2, 3]], "location": "Upright"}, ["body", "states", 0], "got 3"),
+        ({"states": [], "location": "Upright"}, ["body", "states"], "at least 1"),
+        ({"states": [[0.1, 0.2]] * 2, "location": ["Upright"]}, ["body", "location"], "one per"),
+        ({"states": [[0.1, 0.2]] * 2, "location": ["Upright", "Gone"]},
+         ["body", "location", 1], "unknown location"),
+        ({"states": [[0.1, 0.2], [None, 0]], "location": "Upright"},
+         ["body", "states", 1, 0], "number"),
+        ({"states": [[0.1, 0.2], [1e39, 0]], "location": "Upright"},
+         ["body", "states", 1], "float32"),
+    ],
+)
+def test_masks_errors_name_the_field(v: Validator, doc: dict, loc: list, needle: str) -> None:
+    err = error_of(v.masks, body(doc))
+    assert err["loc"] == loc, err
+    assert needle.lower() in err["msg"].lower(), err
+
+
+def test_masks_nan_named(v: Validator) -> None:
+    err = error_of(v.masks, b'{"states": [[0.1, 0.2], [0.3, NaN]], "location": "Upright"}')
+    assert err["loc"] == ["body", "states", 1, 1] and "finite" in err["msg"]
+
+
+# --------------------------------------------------------------------------- transitions
+
+
+def test_transitions_array_object_and_names(v: Validator) -> None:
+    b = v.transitions_json(body([transition(), transition(action="push_left")]), None)
+    assert len(b) == 2 and b.actions.tolist() == [1, 0] and b.batch_id is None
+    b = v.transitions_json(body({"batch_id": "abc-1", "transitions": [transition()]}), None)
+    assert b.batch_id == "abc-1"
+    b = v.transitions_json(body([transition()]), "from-query")
+    assert b.batch_id == "from-query"
+
+
+@pytest.mark.parametrize(
+    ("items", "loc", "needle"),
+    [
+        ([transition(), transition(state=[0.1])], ["body", 1, "state"], "got 1"),
+        ([transition(next_state=[0.1, 0.2, 0.3])], ["body", 0, "next_state"], "got 3"),
+        ([transition(location="Nowhere")], ["body", 0, "location"], "unknown location"),
+        ([transition(), transition(next_location="X")], ["body", 1, "next_location"], "known"),
+        ([transition(action=2)], ["body", 0, "action"], "out of range"),
+        ([transition(action=-1)], ["body", 0, "action"], "out of range"),
+        ([transition(action="jump")], ["body", 0, "action"], "out of range"),
+        ([transition(action=1.0)], ["body", 0, "action", "int"], "integer"),
+        ([transition(action=True)], ["body", 0, "action", "int"], "integer"),
+        ([transition(state=[0.1, 1e39])], ["body", 0, "state"], "float32"),
+        ([transition()] * 6, ["body"], "at most 5"),
+        ([], ["body"], "at least one"),
+    ],
+)
+def test_transition_errors_name_the_field(v: Validator, items: list, loc: list,
+                                          needle: str) -> None:
+    err = error_of(v.transitions_json, body(items), None)
+    assert err["loc"] == loc, err
+    assert needle.lower() in err["msg"].lower(), err
+
+
+def test_transition_nan_and_extra_keys(v: Validator) -> None:
+    raw = body([transition()])[:-1] + b', {"state": [0, NaN], "location": "Upright", ' \
+        b'"action": 0, "next_state": [0, 0], "next_location": "Upright"}]'
+    err = error_of(v.transitions_json, raw, None)
+    assert err["loc"] == ["body", 1, "state", 1] and "finite" in err["msg"]
+    err = error_of(v.transitions_json, body([transition(reward=1)]), None)
+    assert err["loc"] == ["body", 0, "reward"]
+
+
+def test_batch_id_rules(v: Validator) -> None:
+    err = error_of(v.transitions_json, body({"batch_id": "a", "transitions": [transition()]}),
+                   "b")
+    assert err["loc"] == ["body", "batch_id"]
+    err = error_of(v.transitions_json, body({"batch_id": "bad id!", "transitions": []}), None)
+    assert err["loc"] == ["body", "batch_id"]
+    err = error_of(v.transitions_json, b'"hello"', None)
+    assert err["loc"] == ["body"]
+
+
+def test_ndjson_lines_are_named(v: Validator) -> None:
+    lines = [(1, body(transition())), (3, body(transition(action=7)))]
+    items = v.transition_lines(lines)
+    err = error_of(v.transitions, items, ("body", "line"), None, [1, 3])
+    assert err["loc"] == ["body", "line", 3, "action"]
+    err = error_of(v.transition_lines, [(1, body(transition())), (2, b"{not json")])
+    assert err["loc"][:3] == ["body", "line", 2]
+
+
+def test_digest_depends_on_content(v: Validator) -> None:
+    a = v.transitions_json(body([transition()]), "x")
+    b = v.transitions_json(body([transition()]), "x")
+    c = v.transitions_json(body([transition(action=0)]), "x")
+    assert a.digest() == b.digest() != c.digest()
+
+
+# --------------------------------------------------------------------------- engine
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("hidden", [(), (16,), (32, 32)])
+def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) -> None:
+    est = Estimator(SPEC, random_layers(SPEC, hidden, seed=3), activation, threshold=-0.1)
+    engine = QueryEngine(est)
+    rng = np.random.default_rng(0)
+    states = np.stack([rng.uniform(-0.5, 0.5, 300), rng.uniform(-3, 3, 300)], axis=1)
+    locs = rng.integers(0, 2, 300)
+    for threshold in (-0.1, 0.0, 0.05):
+        many = engine.many(states, locs, threshold)
+        for loc in (0, 1):
+            sel = locs == loc
+            ref = est.query(states[sel], loc, threshold)
+            np.testing.assert_allclose(many["safety"][sel], ref.safety, atol=2e-6)
+            np.testing.assert_allclose(many["state_value"][sel], ref.state_value, atol=2e-6)
+            close = np.abs(ref.safety - threshold) < 1e-5  # rounding may flip exact ties only
+            assert (many["mask"][sel] == ref.mask)[~close].all()
+        for i in range(20):
+            one = engine.one(states[i:i + 1], int(locs[i]), threshold)
+            ref = est.query(states[i:i + 1], int(locs[i]), threshold)
+            np.testing.assert_allclose(one["safety"], ref.safety[0], atol=2e-6)
+            assert one["mask"] == ref.mask[0].tolist()
+            assert one["all_blocked"] == bool(ref.all_blocked[0])
+            assert one["fallback"] == int(ref.fallback[0])
+            assert abs(float(one["state_value"]) - float(ref.state_value[0])) < 2e-6
