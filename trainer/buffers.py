@@ -59,6 +59,7 @@ class RingBuffer:
         self.pos = torch.zeros(self.n_members, dtype=torch.int64)
         self.size = torch.zeros(self.n_members, dtype=torch.int64)
         self._rows = torch.arange(self.n_members)
+        self._row_offsets = (self._rows * int(caps.max())).unsqueeze(-1)
 
     def pack(self, values: Mapping[str, torch.Tensor], n_lead: int) -> torch.Tensor:
         """Fields -> (n_lead, columns) float32 rows."""
@@ -108,7 +109,10 @@ class RingBuffer:
     def sample_rows(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
         """(K, B, columns) packed rows."""
         idx = self.sample_indices(batch_size, generator)
-        return self.data[self._rows.unsqueeze(-1), idx]
+        # One index_select on the flattened store: cheaper than 2-D advanced indexing.
+        flat_idx = (idx + self._row_offsets).view(-1)
+        return self.data.view(-1, self.width).index_select(0, flat_idx).view(
+            self.n_members, batch_size, self.width)
 
     def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         return self.unpack(self.sample_rows(batch_size, generator))

@@ -28,7 +28,7 @@ import torch
 from trainer.nets import FlatAdam, MemberMLP, numpy_forward
 from trainer.system import SystemSpec
 
-DEFAULT_MASK_THRESHOLD = -0.8
+DEFAULT_MASK_THRESHOLD = -0.5
 """Block action a when Q(s, l, a) <= tau. Chosen by measurement: see docs/RESULTS.md (sweep)."""
 
 

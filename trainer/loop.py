@@ -76,13 +76,17 @@ class TrainConfig:
     """k: copy the online Q-network to the target every k steps."""
     eps_start: float = 1.0
     """Initial exploration rate."""
-    eps_end: float = 0.02
-    """Final exploration rate."""
-    exploration_episodes: int = 100
+    eps_end: float = 0.0
+    """Final exploration rate. 0: with 0.02 the plain DQN plateaued near a return of 140, its
+    random actions tipping a bar that it keeps near the edge of the viable band."""
+    exploration_episodes: int = 150
     """Episodes over which epsilon decays linearly from eps_start to eps_end. Counted in
     episodes, not steps: early episodes last ~10 steps, late ones 200."""
     learning_starts: int = 500
-    """Environment steps before the first gradient step (both networks)."""
+    """Environment steps before the controller's first gradient step."""
+    est_learning_starts: int = 100
+    """Environment steps before the estimator's first gradient step: it needs only a few
+    falls to start blocking, and every episode it shields early saves a violation."""
     train_every: int = 1
     """Gradient steps happen every this many environment steps (Algorithm 1: every step)."""
     huber: bool = True
@@ -92,7 +96,7 @@ class TrainConfig:
     """Hidden layer sizes of the bounded-Q network (tanh output)."""
     est_activation: str = "tanh"
     """Hidden activation of the estimator; smooth boundaries suit a classifier of states."""
-    est_lr: float = 1e-3
+    est_lr: float = 2e-3
     """Adam learning rate of the estimator."""
     est_buffer: int = 10_000
     """N: capacity of U_s and of U_v (the single buffer holds 2N)."""
@@ -239,11 +243,13 @@ def train(
         step += 1
 
         # Lines 21-30: one estimator step on eq. 11-12 and one controller step on eq. 6-8.
-        if step >= cfg.learning_starts and step % cfg.train_every == 0:
-            batch = replay.sample(cfg.est_batch, gen)
-            estimator_update(est, est_opt, batch, active=replay.size() > 0)
-            dqn.update(cfg.dqn_batch, gen)
-            updates += 1
+        if step % cfg.train_every == 0:
+            if step >= cfg.est_learning_starts:
+                batch = replay.sample(cfg.est_batch, gen)
+                estimator_update(est, est_opt, batch, active=replay.size() > 0)
+                updates += 1
+            if step >= cfg.learning_starts:
+                dqn.update(cfg.dqn_batch, gen)
         if step % cfg.target_period == 0:
             dqn.sync_target()
 

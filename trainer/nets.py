@@ -53,13 +53,24 @@ class MemberMLP(nn.Module):
                                  slice(offset + w_n, offset + w_n + b_n), (n_members, 1, fan_out)))
             offset += w_n + b_n
         self.flat = nn.Parameter(torch.empty(offset))
+        # Views for the no-grad paths, made once: all updates to `flat` are in place, so
+        # they stay valid, and slicing 2 x n_layers views per call was a measurable cost.
+        with torch.no_grad():
+            self._views = self._make_views(self.flat)
+            self._grad = torch.zeros(offset)
+            self._grad_views = self._make_views(self._grad)
         self.reset_parameters(seeds)
 
     def layer_views(
         self, source: torch.Tensor | None = None
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight, bias) views of `source` (default: the parameters) per layer."""
-        src = self.flat if source is None else source
+        if source is None:
+            # Autograd needs views made in grad mode; the cached ones carry no gradient.
+            return self._make_views(self.flat) if torch.is_grad_enabled() else self._views
+        return self._make_views(source)
+
+    def _make_views(self, src: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [(src[ws].view(wsh), src[bs].view(bsh)) for ws, wsh, bs, bsh in self._slices]
 
     @torch.no_grad()
@@ -97,9 +108,9 @@ class MemberMLP(nn.Module):
         autograd engine's bookkeeping costs more than that at these sizes
         (tests/test_nets.py checks it against autograd).
         """
-        grad = torch.empty_like(self.flat)
-        layers = self.layer_views()
-        g_layers = self.layer_views(grad)
+        grad = self._grad  # reused buffer: every element is overwritten below
+        layers = self._views
+        g_layers = self._grad_views
         out = cache[-1]
         dz = d_out * (1.0 - out * out) if self.out_tanh else d_out
         for i in range(len(layers) - 1, -1, -1):
