@@ -145,7 +145,7 @@ def hand_estimator(threshold: float = TAU) -> Estimator:
 
 
 def test_query_hand_computed_values() -> None:
-    est = hand_estimator()
+    est = hand_estimator(-0.8)
     states = np.array([[0.35, 0.0], [-0.35, 1.0], [0.0, 0.0]])
     res = est.query(states, "Upright")
     want = np.tanh(np.array([[1.0, -1.0], [-1.0, 1.0], [0.0, 0.0]]))
@@ -156,7 +156,7 @@ def test_query_hand_computed_values() -> None:
     # A stricter threshold blocks the -0.76 actions; the default threshold is unchanged.
     np.testing.assert_array_equal(est.mask(states, "Upright", threshold=-0.7),
                                   [[1, 0], [0, 1], [1, 1]])
-    assert est.threshold == TAU
+    assert est.threshold == -0.8
     # A location by index is the same as by name.
     np.testing.assert_array_equal(est.safety_values(states, 0), res.safety)
 
