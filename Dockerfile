@@ -32,10 +32,11 @@ COPY service/ service/
 RUN pip install .
 
 # Container plumbing (not part of the install): an unprivileged user owning the data dir.
-RUN useradd --system --uid 10001 --user-group --no-create-home app \
+RUN groupadd --system --gid 10001 app \
+    && useradd --system --uid 10001 --gid app --home-dir /data --no-create-home app \
     && install -d -o app -g app /data
 
-ENV SAFETY_ESTIMATOR_DATA_DIR=/data
+ENV SAFETY_ESTIMATOR_DATA_DIR=/data HOME=/data
 VOLUME ["/data"]
 WORKDIR /data
 USER 10001:10001

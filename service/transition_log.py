@@ -380,6 +380,10 @@ class TransitionLog:
         self.last_seq = next_seq - 1
         self.count += added
         for req, res in zip(group, results, strict=True):
+            # A waiter may have gone (a closed WebSocket cancels its future): its rows are
+            # committed all the same, and the others in the group must still get their acks.
+            if req.future.done():
+                continue
             if isinstance(res, Exception):
                 req.future.set_exception(res)
             else:

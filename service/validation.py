@@ -289,7 +289,8 @@ class Validator:
             locs[key] = idx
         n_act = len(self.actions)
         actions = np.fromiter(
-            (a if type(a) is int else self.action_index.get(a, -1)
+            # Out-of-range ints become -1 here: int64 cannot hold e.g. 2**63 (a 500, not a 422).
+            ((a if 0 <= a < n_act else -1) if type(a) is int else self.action_index.get(a, -1)
              for a in (t["action"] for t in items)),
             dtype=np.int64, count=n,
         )

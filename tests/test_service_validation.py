@@ -129,6 +129,8 @@ def test_transitions_array_object_and_names(v: Validator) -> None:
         ([transition(), transition(next_location="X")], ["body", 1, "next_location"], "known"),
         ([transition(action=2)], ["body", 0, "action"], "out of range"),
         ([transition(action=-1)], ["body", 0, "action"], "out of range"),
+        ([transition(action=2**63)], ["body", 0, "action"], "out of range"),  # beyond int64
+        ([transition(action=2**70)], ["body", 0, "action"], "out of range"),
         ([transition(action="jump")], ["body", 0, "action"], "out of range"),
         ([transition(action=1.0)], ["body", 0, "action", "int"], "integer"),
         ([transition(action=True)], ["body", 0, "action", "int"], "integer"),

@@ -211,5 +211,6 @@ class SafetyReplay:
         groups = []
         for ring in (self.safe, self.unsafe):
             items = ring.contents(k)
-            groups.append({f: items[f][-max_per_buffer:] for f in REPLAY_FIELDS})
+            start = max(0, len(items["actions"]) - max_per_buffer)  # [-0:] would keep all
+            groups.append({f: items[f][start:] for f in REPLAY_FIELDS})
         return ReplayCore(safe=groups[0], unsafe=groups[1])

@@ -9,8 +9,10 @@ Tensors:
 Header metadata, key ``safety_estimator``: one JSON document validated by
 `CheckpointMeta` (format and version, system spec, network shape, mask
 threshold, provenance, metrics, the table of tensors) plus a SHA-256 over the
-document and every tensor's bytes, so that truncation, tampering and
-mismatched shapes are refused with a message that names which. No pickle:
+document and every tensor's bytes, so that truncation, corruption, edits
+and mismatched shapes are refused with a message that names which (the hash
+is not a signature: it catches damage and careless edits, not a forger who
+recomputes it). No pickle:
 safetensors holds raw arrays only, and the JSON is parsed by pydantic.
 
 Writes are atomic: a temporary file in the same folder, fsync, os.replace.
@@ -277,6 +279,8 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
                 f"{where}: layer {i} has shape {w.shape}/{b.shape}, network says "
                 f"{(sizes[i], sizes[i + 1])}/{(sizes[i + 1],)}"
             )
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise CheckpointError(f"{where}: layer {i} holds non-finite weights (NaN or inf)")
         layers.append((w, b))
     spec = meta.system
     if sizes[0] != spec.input_dim or sizes[-1] != spec.n_actions:
@@ -300,6 +304,9 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
 def _check_core(core: ReplayCore, spec: SystemSpec, where: str) -> None:
     for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
         n = len(items["actions"])
+        for f in ("states", "next_states"):
+            if not np.isfinite(items[f]).all():
+                raise CheckpointError(f"{where}: replay.{group}.{f} holds non-finite values")
         for f in REPLAY_FIELDS:
             want = (n, spec.n_state) if "states" in f else (n,)
             if items[f].shape != want:

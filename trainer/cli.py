@@ -45,7 +45,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         mask_threshold=args.threshold if args.threshold is not None else base.mask_threshold,
         pendulum=replace(
             base.pendulum,
-            start_range=args.start_range or base.pendulum.start_range,
+            start_range=base.pendulum.start_range if args.start_range is None
+            else args.start_range,
             start_omega_range=args.start_omega_range,
         ),
     )

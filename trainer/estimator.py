@@ -20,13 +20,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import torch
 
 from trainer.nets import FlatAdam, MemberMLP, numpy_forward
 from trainer.system import SystemSpec
+
+ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 DEFAULT_MASK_THRESHOLD = -0.5
 """Block action a when Q(s, l, a) <= tau. Chosen by measurement: see docs/RESULTS.md (sweep)."""
@@ -111,9 +113,17 @@ def estimator_update(
     return (err * err).mean(dim=-1)
 
 
+def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
+    """Equation 15 with a threshold, the one place of the rule: allowed iff Q > tau.
+
+    Works on numpy arrays and torch tensors alike (the trainer masks in torch).
+    """
+    return safety > threshold
+
+
 def mask_from_safety(safety: np.ndarray, threshold: float) -> np.ndarray:
-    """Equation 15 with a threshold: 1 = allowed, 0 = blocked when Q <= threshold."""
-    return (safety > threshold).astype(np.int8)
+    """The 0/1 mask of eq. 15: 1 = allowed, 0 = blocked when Q <= threshold."""
+    return allowed(safety, threshold).astype(np.int8)
 
 
 def fallback_action(safety: np.ndarray) -> np.ndarray:

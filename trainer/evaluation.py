@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trainer.estimator import Estimator
+from trainer.estimator import Estimator, allowed
 from trainer.groundtruth import Accuracy, GroundTruth, blocked_accuracy, compute_ground_truth
 
 SAFE_LOCATION = "Upright"
@@ -39,4 +39,4 @@ def evaluate(
     tau = estimator.threshold if threshold is None else threshold
     safety = estimator.safety_values(gt.region.states(), SAFE_LOCATION)
     safety = safety.reshape(*gt.blocked.shape)
-    return Evaluation(blocked_accuracy(safety <= tau, gt.blocked), safety, tau)
+    return Evaluation(blocked_accuracy(~allowed(safety, tau), gt.blocked), safety, tau)

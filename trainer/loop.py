@@ -36,7 +36,12 @@ from trainer.buffers import SafetyReplay
 from trainer.checkpoint import ReplayCore
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
-from trainer.estimator import DEFAULT_MASK_THRESHOLD, encode_inputs_torch, estimator_update
+from trainer.estimator import (
+    DEFAULT_MASK_THRESHOLD,
+    allowed,
+    encode_inputs_torch,
+    estimator_update,
+)
 from trainer.nets import MemberMLP, make_adam
 from trainer.system import SystemSpec, pendulum_spec
 
@@ -225,8 +230,8 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
             safety = est(encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)).squeeze(1)
-        allowed = (safety > tau) | ~masked.unsqueeze(-1)
-        actions = masked_epsilon_greedy(dqn.q_values(s), allowed, torch.from_numpy(eps), gen)
+        permitted = allowed(safety, tau) | ~masked.unsqueeze(-1)
+        actions = masked_epsilon_greedy(dqn.q_values(s), permitted, torch.from_numpy(eps), gen)
 
         # Lines 14-20: execute, read G(l'), store into the buffers.
         out = env.step(actions.numpy())

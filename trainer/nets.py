@@ -4,7 +4,9 @@ Training many seeds (and the three variants of the paper) is one computation:
 every weight has shape (K, fan_in, fan_out) and a forward pass is a batched
 matmul, so one step costs about the same for 1 or 30 members on a CPU. The
 members never mix: the loss is a sum of per-member losses and Adam is
-element-wise, so each member follows exactly the trajectory it would alone.
+element-wise, so each member follows the trajectory it would alone (given the
+same minibatch draws; a member excluded from a step still shares Adam's step
+count).
 """
 
 from __future__ import annotations

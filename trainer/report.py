@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -11,7 +13,13 @@ from trainer.groundtruth import GroundTruth
 
 
 def _pyplot():
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as e:  # figures are an extra: say how to get them
+        raise SystemExit(
+            "figures need matplotlib: pip install 'safety-estimator[plots]' "
+            "(or pip install matplotlib)"
+        ) from e
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -161,7 +169,7 @@ def plot_heatmap_grid(
     plt = _pyplot()
     n_rows = len(rows)
     n_cols = max(len(panels) for _, panels in rows) + 1
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(2.6 * n_cols, 2.5 * n_rows),
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(2.6 * n_cols, 2.9 * n_rows),
                              squeeze=False, sharex=True, sharey=True)
     extent = (gt.theta[0], gt.theta[-1], gt.omega[0], gt.omega[-1])
     im = None
@@ -222,6 +230,7 @@ def plot_threshold_sweep(
     path: Path,
     posthoc: dict[str, np.ndarray] | None = None,
     title: str = "",
+    default: float | None = None,
 ) -> Path:
     """Violations (left) and final accuracy (right) of the double buffer per mask threshold.
 
@@ -251,6 +260,9 @@ def plot_threshold_sweep(
     ax_a.set_ylabel("final accuracy vs ground truth")
     ax_a.set_ylim(0, 1.02)
     ax_a.grid(alpha=0.3)
+    if default is not None:
+        for ax in (ax_v, ax_a):
+            ax.axvline(default, color="black", lw=0.8, ls=":", label="default tau")
     ax_a.legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
@@ -307,3 +319,310 @@ def field_docs(cls: type) -> dict[str, str]:
                 and isinstance(node.value.value, str)):
             docs[prev.target.id] = " ".join(node.value.value.split())
     return docs
+
+
+# --------------------------------------------------------------------------
+# The experiment's report (tables and text from summary.json's dict)
+# --------------------------------------------------------------------------
+
+DISCUSSION_BEGIN = "<!-- BEGIN DISCUSSION (kept when the file is regenerated) -->"
+DISCUSSION_END = "<!-- END DISCUSSION -->"
+
+
+
+def _f(x: float | None, nd: int = 1) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def _ci(d: dict[str, Any], nd: int = 1) -> str:
+    lo, hi = d.get("ci95", [None, None])
+    return "n/a" if lo is None else f"[{lo:.{nd}f}, {hi:.{nd}f}]"
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x + 0.0:+.1f}%"  # + 0.0: no "-0.0%"
+
+
+def _pct_ci(ci: Sequence[float | None]) -> str:
+    return "n/a" if ci[0] is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
+         "double": "DQN + estimator, double buffer"}
+
+
+def violation_table(summary: dict[str, Any]) -> str:
+    """Table 1: violation episodes per model, against the paper."""
+    pv = summary["paper"]["violation_episodes"]
+    pr = summary["paper"]["reduction_vs_dqn"]
+    rows = []
+    for v, s in summary["variants"].items():
+        d = s["violation_episodes"]
+        comp = summary["comparisons"].get(f"{v}_vs_dqn")
+        rows.append([
+            NAMES.get(v, v), pv.get(v, "n/a"), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
+            f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
+            _pct(-comp["reduction"]) if comp else "-",
+            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95_bootstrap"]][::-1])
+            if comp else "-",
+            _pct(-pr[v]) if v in pr else "-",
+        ])
+    n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
+    return markdown_table(
+        ["model", "paper (1 run)", f"ours: mean ± sd ({n} seeds)", "95% CI", "min-max",
+         "change vs DQN", "95% CI (paired bootstrap)", "paper's change"], rows)
+
+
+def paired_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for name, c in summary["comparisons"].items():
+        b, a = name.split("_vs_")
+        d = c["difference"]
+        rows.append([f"{a} - {b}", f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
+                     f"{c['seeds_better']} / {c['seeds_equal']} / {c['seeds_worse']}"])
+    return markdown_table(
+        ["paired difference of violation episodes (per seed)", "mean ± sd",
+         "95% CI (paired t)", "seeds where the second model is better / equal / worse"], rows)
+
+
+def convergence_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for v, s in summary["variants"].items():
+        c = s["convergence_episode"]
+        fr = s["final_return"]
+        rows.append([
+            NAMES.get(v, v), f"{c['reached']} / {c['of']}",
+            _f(c["median"], 0) if c["median"] is not None else "not reached",
+            f"{_f(c['reached_mean'])} ± {_f(c['reached_sd'])}" if c["reached"] else "n/a",
+            _ci({"ci95": c["reached_ci95"]}), f"{_f(fr['mean'])} ± {_f(fr['sd'])}",
+            f"{s['learned_seeds']} / {c['of']}",
+        ])
+    defs = summary["definitions"]
+    return markdown_table(
+        ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
+         "95% CI", f"final return ({summary['experiment_config']['final_window']} ep.)",
+         f"seeds with final return >= {summary['experiment_config']['learned_return']:g}"],
+        rows) + f"\n\nConvergence episode: {defs['convergence_episode']}. Paper: " \
+                f"{summary['paper']['convergence']}."
+
+
+def accuracy_table(summary: dict[str, Any]) -> str:
+    rows = []
+    for v, s in summary["variants"].items():
+        a = s["final_accuracy"]
+        iou = a["iou"]
+        note = " (watches only)" if v == "dqn" else ""
+        rows.append([
+            NAMES.get(v, v) + note, f"{_f(iou['mean'], 3)} ± {_f(iou['sd'], 3)}",
+            _ci(iou, 3), f"{_f(iou['min'], 3)} (seed {iou.get('worst_seed', 'n/a')})",
+            f"{_f(a['precision']['mean'], 3)} (min {_f(a['precision']['min'], 3)})",
+            f"{_f(a['recall']['mean'], 3)} (min {_f(a['recall']['min'], 3)})",
+            f"{_f(a['pred_over_true_blocked']['mean'], 2)}",
+        ])
+    first = next(iter(summary["variants"].values()))["final_accuracy"]
+    return markdown_table(
+        ["model", "IoU mean ± sd", "95% CI", "worst seed", "precision (worst)", "recall (worst)",
+         "predicted / true blocked"], rows) + \
+        f"\n\nAt episode {first['episode']}, tau = {first['threshold']:g}. The DQN row's " \
+        "estimator (single buffer) watches the unmasked controller and never blocks: what a " \
+        "single buffer learns from an unshielded controller. Paper: " \
+        f"{summary['paper']['accuracy']}."
+
+
+def sweep_table(sweep: dict[str, Any]) -> str:
+    rows = []
+    for r in sweep["rows"]:
+        v = r["violation_episodes"]
+        ph = r.get("posthoc_main_run")
+        mark = " (default)" if r["threshold"] == sweep["default_threshold"] else ""
+        rows.append([
+            f"{r['threshold']:g}{mark}", f"{_f(v['mean'])} ± {_f(v['sd'])}", _ci(v),
+            _f(r["final_return"]["mean"]), _f(r["iou"]["mean"], 3), _f(r["precision"]["mean"], 3),
+            _f(r["recall"]["mean"], 3),
+            _f(ph["iou"]["mean"], 3) if ph else "n/a",
+        ])
+    return markdown_table(
+        ["tau (trained at)", "violation episodes", "95% CI", "final return", "IoU", "precision",
+         "recall", "IoU of the main run's estimators read at tau"], rows)
+
+
+def hyperparameter_table(train_cfg: dict[str, Any]) -> str:
+    """Every TrainConfig field with its value in this run and its docstring."""
+    from trainer.envs.pendulum import PendulumParams
+    from trainer.loop import TrainConfig
+
+    docs = field_docs(TrainConfig)
+    pdocs = field_docs(PendulumParams)
+    rows = []
+    for name, value in train_cfg.items():
+        if name == "pendulum":
+            for pname, pvalue in value.items():
+                rows.append([f"pendulum.{pname}", f"`{pvalue}`", pdocs.get(pname, "")])
+            continue
+        rows.append([name, f"`{value}`", docs.get(name, "")])
+    return markdown_table(["parameter", "value", "meaning"], rows)
+
+
+def findings(summary: dict[str, Any]) -> list[str]:
+    """Sentences derived from the numbers (written whatever their sign)."""
+    out = []
+    v = summary["variants"]
+    dl = summary.get("dqn_learned")
+    if dl is not None:
+        state = "learns" if dl["ok"] else "does NOT learn: the comparison is void"
+        out.append(f"The DQN baseline {state}: mean return over its last "
+                   f"{summary['experiment_config']['final_window']} episodes "
+                   f"{dl['mean_final_return']:.1f} (required >= {dl['required']:g}; "
+                   f"{dl['seeds_ok']} of {dl['of']} seeds reach it).")
+    for name, c in summary["comparisons"].items():
+        b, a = name.split("_vs_")
+        d = c["difference"]
+        lo, hi = d["ci95"]
+        if lo is None:
+            continue
+        if lo > 0:
+            verdict = "fewer violation episodes, and the paired 95% CI excludes zero"
+        elif hi < 0:
+            verdict = "MORE violation episodes, and the paired 95% CI excludes zero"
+        else:
+            verdict = "no difference distinguishable from seed noise (the paired 95% CI " \
+                      "contains zero)"
+        red = c["reduction"]
+        out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {d['mean']:+.1f} episodes per seed "
+                   f"({_pct(-red) if red is not None else 'n/a'}), {verdict}: "
+                   f"[{lo:+.1f}, {hi:+.1f}].")
+    for var in ("single", "double"):
+        if var not in v:
+            continue
+        a = v[var]["final_accuracy"]
+        ratio = a["pred_over_true_blocked"]["mean"]
+        kind = "an under-approximation" if ratio < 1 else "an over-approximation"
+        out.append(f"{NAMES[var]} at episode {a['episode']}: IoU {a['iou']['mean']:.3f} "
+                   f"mean, {a['iou']['min']:.3f} worst seed; precision "
+                   f"{a['precision']['mean']:.3f}, recall {a['recall']['mean']:.3f}; it "
+                   f"blocks {ratio:.2f}x as many (state, action) pairs as the truth ({kind}).")
+        traj = v[var].get("accuracy_over_episodes")
+        if traj and len(traj["episode"]) > 2:
+            iou = np.asarray(traj["iou_mean"], dtype=float)
+            best = int(np.argmax(iou))
+            out.append(f"{NAMES[var]}: mean IoU peaks at {iou[best]:.3f} (episode "
+                       f"{traj['episode'][best]}) and ends at {iou[-1]:.3f}; the share of truly "
+                       f"blocked pairs it blocks goes from a peak of "
+                       f"{max(traj['pred_over_true_mean']):.2f} to "
+                       f"{traj['pred_over_true_mean'][-1]:.2f} at the end"
+                       + (" (drift towards \"all safe\")."
+                          if traj["pred_over_true_mean"][-1]
+                          < 0.5 * max(traj["pred_over_true_mean"]) else "."))
+    return out
+
+
+def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool = False,
+                  discussion: str | None = None) -> str:
+    """The report (report.md, or docs/RESULTS.md with `docs`) from a summary."""
+    ec = summary["experiment_config"]
+    t = summary["timing"]
+    n_models = len(summary["variants"])
+    lines = [
+        "# Results: the paper's experiment over many seeds" if docs else "# Experiment report",
+        "",
+        f"{n_models} models x {ec['seeds']} seeds x {ec['episodes']} episodes, all members as one "
+        "batched computation (`trainer/experiment.py`). Ground truth: the exact hidden-unsafe "
+        "set (`trainer/groundtruth.py`), on which the paper's Figure 2b is a sketch.",
+        "",
+    ]
+    if docs:
+        lines += [
+            "Regenerate everything on this page (tables, figures, `runs/experiment/`) with one "
+            "command:",
+            "",
+            "```",
+            "safety-estimator experiment --docs docs",
+            "```",
+            "",
+            "(`--no-threshold-sweep` skips the sweep; `--seeds`, `--episodes`, `--out`, "
+            "`--workers` and `--set KEY=VALUE` for any TrainConfig field are documented in "
+            "`safety-estimator experiment --help`.) The text between the DISCUSSION markers "
+            "below is kept when the page is regenerated; everything else is rewritten.",
+            "",
+        ]
+    machine = summary.get("machine") or {}
+    lines += [
+        f"Wall time of this default run: **{t['default_run_wall_s']:.0f} s** "
+        f"({t['default_run_wall_s'] / 60:.1f} min; training {t['train_wall_s']:.0f} s, "
+        f"evaluation {t['evaluation_s']:.1f} s, ground truth {t['ground_truth_s']:.1f} s), on "
+        f"{machine.get('cpu_count')} cores with {t['workers']} training processes; "
+        f"{t['member_env_steps']:,} environment steps of all members, "
+        f"{t['member_env_steps_per_s']:,.0f} member-steps/s. Load average before the run "
+        f"{machine.get('loadavg_1_5_15')}, after {t.get('loadavg_after')}.",
+        "",
+    ]
+    dl = summary.get("dqn_learned")
+    if dl is not None and not dl["ok"]:
+        lines += ["> **Warning: the DQN baseline did not learn** (final return "
+                  f"{dl['mean_final_return']:.1f} < {dl['required']:g}); the comparison below "
+                  "is void.", ""]
+    lines += ["## Violation episodes", "", violation_table(summary), "",
+              "Change = (model - DQN) / DQN in mean violation episodes (the paper's -19.9% / "
+              "-34.9% are reductions). Paired per seed:", "", paired_table(summary), "",
+              "## Convergence to the maximum reward", "", convergence_table(summary), "",
+              "## Estimator accuracy at the last episode", "", accuracy_table(summary), "",
+              "## Findings", ""]
+    lines += [f"- {s}" for s in findings(summary)]
+    lines += ["", "## Figures", ""]
+    captions = {
+        "rewards": "Figure 4 across seeds: episode reward and cumulative violation episodes",
+        "heatmaps_single": "Figure 5: mean_a Q of the single buffer at episodes "
+                           f"{', '.join(str(e) for e in ec['heatmap_episodes'])}",
+        "heatmaps_double": "Figure 6: the same for the double buffer",
+        "accuracy": "Estimator accuracy (IoU, recall, precision) against the ground truth "
+                    "over episodes",
+        "threshold_sweep": "Threshold sweep of the double buffer",
+    }
+    for key, rel in figures.items():
+        lines += [f"### {captions.get(key, key)}", "", f"![{key}]({rel})", ""]
+    sweep = summary.get("sweep")
+    lines += ["## Mask threshold sweep (double buffer)", ""]
+    if sweep:
+        lines += [
+            f"Each threshold tau trains {len(sweep['seeds'])} double-buffer seeds for "
+            f"{sweep['episodes']} episodes, all {sweep['members']} members in one batched run "
+            "(each member carries its own tau); the threshold acts during training, so it "
+            "cannot be swept after the fact. The last column reads the main run's final "
+            "estimators at tau without retraining. Accuracy is measured at the member's own tau. "
+            f"Cost: {sweep['wall_s']:.0f} s, not part of the default run's wall time.",
+            "", sweep_table(sweep), ""]
+    else:
+        lines += ["Not run (`--no-threshold-sweep`).", ""]
+    lines += ["## Definitions", ""]
+    lines += [f"- **{k.replace('_', ' ')}**: {d}" for k, d in summary["definitions"].items()]
+    lines += ["", "## Hyperparameters", "",
+              "Every hyperparameter the paper does not give lives in `trainer.loop.TrainConfig` "
+              "(one place, one docstring each); the run used exactly these values "
+              "(also in `summary.json`):", "", hyperparameter_table(summary["train_config"]), ""]
+    if docs:
+        lines += ["## Discussion", "", DISCUSSION_BEGIN,
+                  (discussion or "_(hand-written discussion goes here)_").strip(),
+                  DISCUSSION_END, ""]
+    return "\n".join(lines)
+
+
+def write_docs(folder: Path, summary: dict[str, Any], figures: dict[str, Path]) -> list[Path]:
+    """RESULTS.md and figures/ in `folder`, keeping an existing hand-written discussion."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "figures").mkdir(exist_ok=True)
+    written = []
+    rel = {}
+    for key, path in figures.items():
+        dest = folder / "figures" / path.name
+        shutil.copyfile(path, dest)
+        written.append(dest)
+        rel[key] = f"figures/{path.name}"
+    results = folder / "RESULTS.md"
+    discussion = None
+    if results.exists():
+        text = results.read_text()
+        if DISCUSSION_BEGIN in text and DISCUSSION_END in text:
+            discussion = text.split(DISCUSSION_BEGIN, 1)[1].split(DISCUSSION_END, 1)[0]
+    results.write_text(render_report(summary, rel, docs=True, discussion=discussion))
+    written.append(results)
+    return written
