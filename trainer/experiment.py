@@ -48,7 +48,6 @@ import logging
 import os
 import platform
 import shlex
-import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -66,13 +65,15 @@ from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import ACTIVATIONS
 from trainer.parallel import train_parallel
 from trainer.report import (
-    field_docs,
-    markdown_table,
+    findings,
     plot_accuracy,
     plot_heatmap_grid,
     plot_rewards,
     plot_threshold_sweep,
+    render_report,
     t_quantile_975,
+    violation_table,
+    write_docs,
 )
 from trainer.system import SystemSpec
 
@@ -89,8 +90,6 @@ PAPER: dict[str, Any] = {
                 "single buffer poor, unstable, all safe by episode 460 (Figures 5-6; no number)",
 }
 ACCURACY_METRICS = ("iou", "precision", "recall")
-DISCUSSION_BEGIN = "<!-- BEGIN DISCUSSION (kept when the file is regenerated) -->"
-DISCUSSION_END = "<!-- END DISCUSSION -->"
 
 
 @dataclass(frozen=True)
@@ -109,6 +108,9 @@ class ExperimentConfig:
     """Episodes of the Figure 5/6 heatmaps (estimator at the start of that episode)."""
     eval_every: int = 20
     """Accuracy against the ground truth every this many episodes (and at the end)."""
+    observer_eval_every: int = 100
+    """The same for the dqn member's estimator, which watches and never masks: it is a
+    side result, and evaluating it as often would cost a third of the evaluation time."""
     workers: int | None = None
     """Training processes (default: one per core)."""
     out: Path = Path("runs/experiment")
@@ -117,8 +119,8 @@ class ExperimentConfig:
     """If set, also write RESULTS.md and figures/ there (the docs/ copy of the default run)."""
     threshold_sweep: bool = True
     """Train extra double-buffer members at several mask thresholds (timed separately)."""
-    sweep_thresholds: tuple[float, ...] = (-0.95, -0.9, -0.8, -0.6, -0.4, 0.0)
-    """Mask thresholds tau of the sweep (block when Q <= tau)."""
+    sweep_thresholds: tuple[float, ...] = (-0.95, -0.9, -0.8, -0.6, -0.4, -0.2, 0.0)
+    """Mask thresholds tau of the sweep (block when Q <= tau); TrainConfig's is added."""
     sweep_seeds: int = 4
     """Seeds per threshold in the sweep."""
     convergence_window: int = 20
@@ -140,6 +142,14 @@ class ExperimentConfig:
         eps |= {e for e in self.heatmap_episodes if 0 <= e <= self.episodes}
         eps.add(self.episodes)
         return sorted(eps)
+
+    def eval_episodes_of(self, variant: str) -> list[int]:
+        """Evaluation episodes of one variant (the dqn observer's are sparser)."""
+        eps = self.eval_episodes()
+        if variant != "dqn":
+            return eps
+        every = max(1, self.observer_eval_every)
+        return [e for e in eps if e % every == 0 or e == self.episodes]
 
     def seed_list(self) -> list[int]:
         return list(range(self.first_seed, self.first_seed + self.seeds))
@@ -287,11 +297,6 @@ def _progress(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, i
         bar.close()
 
 
-def _member_thresholds_supported() -> bool:
-    """Whether `Member` carries its own mask threshold (one batched run for the whole sweep)."""
-    return "threshold" in {f.name for f in dataclasses.fields(Member)}
-
-
 def _per_member_arrays(
     result: TrainResult, episodes: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -313,11 +318,11 @@ def _per_member_arrays(
 
 
 def _evaluate_snapshots(
-    result: TrainResult, episodes_at: Sequence[int], gt: GroundTruth, threshold: float,
+    result: TrainResult, cfg: ExperimentConfig, gt: GroundTruth, threshold: float,
     keep_values_at: Sequence[int] = (),
 ) -> tuple[list[dict[str, Any]], dict[tuple[int, int], np.ndarray]]:
-    """Accuracy rows of every member at every snapshot episode, and mean_a Q where asked."""
-    keys = [(k, e) for k in range(len(result.members)) for e in episodes_at]
+    """Accuracy rows of every member at its evaluation episodes, and mean_a Q where asked."""
+    keys = [(k, e) for k, m in enumerate(result.members) for e in cfg.eval_episodes_of(m.variant)]
     keys = [key for key in keys if key in result.snapshots]
     grids = safety_grids([result.snapshots[key] for key in keys],
                          result.config.est_activation, gt, result.spec)
@@ -389,7 +394,7 @@ def run_experiment(
     t0 = time.perf_counter()
     rewards, violated, steps = _per_member_arrays(result, cfg.episodes)
     heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
-    acc_rows, values = _evaluate_snapshots(result, eval_eps, gt, train_cfg.mask_threshold,
+    acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
                                            heat_eps)
     t_eval = time.perf_counter() - t0
 
@@ -536,6 +541,12 @@ def _summarise(
     }
 
 
+_FIGURE_KEYS = {"fig4_rewards": "rewards", "fig5_heatmaps_single": "heatmaps_single",
+                "fig6_heatmaps_double": "heatmaps_double", "accuracy": "accuracy",
+                "threshold_sweep": "threshold_sweep"}
+"""File stem -> figure key (the report's captions and order)."""
+
+
 def _main_figures(
     cfg: ExperimentConfig, result: TrainResult, rewards: np.ndarray, violated: np.ndarray,
     acc_rows: Sequence[dict[str, Any]], values: dict[tuple[int, int], np.ndarray],
@@ -552,10 +563,10 @@ def _main_figures(
         {v: rewards[ks] for v, ks in per_v.items()}, {v: violated[ks] for v, ks in per_v.items()},
         folder / "fig4_rewards.png", smooth=cfg.reward_smoothing, paper_violations=paper_v,
         title=f"Figure 4 over {cfg.seeds} seeds ({cfg.episodes} episodes)")
-    eval_eps = cfg.eval_episodes()
     acc_by = {(r["variant"], r["seed"], r["episode"]): r for r in acc_rows}
     curves = {}
     for v in cfg.variants:
+        eval_eps = cfg.eval_episodes_of(v)
         curves[v] = (np.asarray(eval_eps), {
             m: np.array([[acc_by[(v, s, e)][m] for e in eval_eps] for s in seeds])
             for m in ACCURACY_METRICS})
@@ -599,40 +610,24 @@ def _threshold_sweep(
     """
     t0 = time.perf_counter()
     seeds = list(range(cfg.first_seed, cfg.first_seed + cfg.sweep_seeds))
-    taus = list(cfg.sweep_thresholds)
+    taus = sorted({*cfg.sweep_thresholds, train_cfg.mask_threshold})
     violations = np.zeros((len(seeds), len(taus)))
     acc = {m: np.zeros((len(seeds), len(taus))) for m in ACCURACY_METRICS}
     returns = np.zeros((len(seeds), len(taus)))
-    total = cfg.episodes * (1 if _member_thresholds_supported() else len(taus))
-    batched = _member_thresholds_supported()
-    with _progress(total, "threshold sweep", cfg.progress) as bar:
-        runs: list[tuple[list[int], TrainResult]] = []
-        if batched:
-            members = [Member("double", s, threshold=t)  # type: ignore[call-arg]
-                       for t in taus for s in seeds]
-            res = train_parallel(train_cfg, members, [cfg.episodes], cfg.workers, bar)
-            runs.append((list(range(len(taus))), res))
-        else:
-            for j, t in enumerate(taus):
-                def step(done: int, tot: int, j: int = j) -> None:
-                    bar(j * cfg.episodes + done, total)
-
-                res = train_parallel(replace(train_cfg, mask_threshold=t),
-                                     [Member("double", s) for s in seeds], [cfg.episodes],
-                                     cfg.workers, step)
-                runs.append(([j], res))
-    for taus_idx, res in runs:
-        rew, viol, _ = _per_member_arrays(res, cfg.episodes)
-        grids = safety_grids([res.final_layers[k] for k in range(len(res.members))],
-                             train_cfg.est_activation, gt, res.spec)
-        for k, m in enumerate(res.members):
-            j = taus_idx[k // len(seeds)] if batched else taus_idx[0]
-            i = seeds.index(m.seed)
-            violations[i, j] = viol[k].sum()
-            returns[i, j] = rew[k, -min(cfg.final_window, cfg.episodes):].mean()
-            a = blocked_accuracy(grids[k] <= taus[j], gt.blocked)
-            for metric in ACCURACY_METRICS:
-                acc[metric][i, j] = getattr(a, metric)
+    # One batched run: every member carries its own threshold (Member.threshold).
+    members = [Member("double", s, threshold=t) for t in taus for s in seeds]
+    member_tau = [j for j in range(len(taus)) for _ in seeds]
+    with _progress(cfg.episodes, f"threshold sweep {len(members)} members", cfg.progress) as bar:
+        res = train_parallel(train_cfg, members, [cfg.episodes], cfg.workers, bar)
+    rew, viol, _ = _per_member_arrays(res, cfg.episodes)
+    grids = safety_grids(res.final_layers, train_cfg.est_activation, gt, res.spec)
+    for k, m in enumerate(res.members):
+        i, j = seeds.index(m.seed), member_tau[k]
+        violations[i, j] = viol[k].sum()
+        returns[i, j] = rew[k, -min(cfg.final_window, cfg.episodes):].mean()
+        a = blocked_accuracy(grids[k] <= taus[j], gt.blocked)
+        for metric in ACCURACY_METRICS:
+            acc[metric][i, j] = getattr(a, metric)
     wall = time.perf_counter() - t0
 
     # Post hoc: the main run's final double-buffer estimators read at each threshold.
@@ -650,7 +645,7 @@ def _threshold_sweep(
     fig = plot_threshold_sweep(
         taus, violations, acc, out / "figures" / "threshold_sweep.png", posthoc or None,
         title=f"double buffer: mask threshold sweep ({len(seeds)} seeds per threshold, "
-              f"{cfg.episodes} episodes)")
+              f"{cfg.episodes} episodes)", default=train_cfg.mask_threshold)
     rows = []
     for j, t in enumerate(taus):
         row: dict[str, Any] = {
@@ -669,7 +664,7 @@ def _threshold_sweep(
     ])
     log.info("threshold sweep: %d thresholds x %d seeds in %.1f s", len(taus), len(seeds), wall)
     return {"thresholds": taus, "seeds": seeds, "episodes": cfg.episodes, "wall_s": wall,
-            "batched": batched, "default_threshold": train_cfg.mask_threshold,
+            "members": len(members), "default_threshold": train_cfg.mask_threshold,
             "rows": rows}, fig
 
 
@@ -689,305 +684,6 @@ def _jsonable(x: Any) -> Any:
 
 
 # --------------------------------------------------------------------------
-# Report
-# --------------------------------------------------------------------------
-
-
-def _f(x: float | None, nd: int = 1) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
-
-
-def _ci(d: dict[str, Any], nd: int = 1) -> str:
-    lo, hi = d.get("ci95", [None, None])
-    return "n/a" if lo is None else f"[{lo:.{nd}f}, {hi:.{nd}f}]"
-
-
-def _pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{100 * x + 0.0:+.1f}%"  # + 0.0: no "-0.0%"
-
-
-def _pct_ci(ci: Sequence[float | None]) -> str:
-    return "n/a" if ci[0] is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
-
-
-NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
-         "double": "DQN + estimator, double buffer"}
-
-
-def violation_table(summary: dict[str, Any]) -> str:
-    """Table 1: violation episodes per model, against the paper."""
-    pv = summary["paper"]["violation_episodes"]
-    pr = summary["paper"]["reduction_vs_dqn"]
-    rows = []
-    for v, s in summary["variants"].items():
-        d = s["violation_episodes"]
-        comp = summary["comparisons"].get(f"{v}_vs_dqn")
-        rows.append([
-            NAMES.get(v, v), pv.get(v, "n/a"), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
-            f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
-            _pct(-comp["reduction"]) if comp else "-",
-            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95_bootstrap"]][::-1])
-            if comp else "-",
-            _pct(-pr[v]) if v in pr else "-",
-        ])
-    n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
-    return markdown_table(
-        ["model", "paper (1 run)", f"ours: mean ± sd ({n} seeds)", "95% CI", "min-max",
-         "change vs DQN", "95% CI (paired bootstrap)", "paper's change"], rows)
-
-
-def paired_table(summary: dict[str, Any]) -> str:
-    rows = []
-    for name, c in summary["comparisons"].items():
-        b, a = name.split("_vs_")
-        d = c["difference"]
-        rows.append([f"{a} - {b}", f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
-                     f"{c['seeds_better']} / {c['seeds_equal']} / {c['seeds_worse']}"])
-    return markdown_table(
-        ["paired difference of violation episodes (per seed)", "mean ± sd",
-         "95% CI (paired t)", "seeds where the second model is better / equal / worse"], rows)
-
-
-def convergence_table(summary: dict[str, Any]) -> str:
-    rows = []
-    for v, s in summary["variants"].items():
-        c = s["convergence_episode"]
-        fr = s["final_return"]
-        rows.append([
-            NAMES.get(v, v), f"{c['reached']} / {c['of']}",
-            _f(c["median"], 0) if c["median"] is not None else "not reached",
-            f"{_f(c['reached_mean'])} ± {_f(c['reached_sd'])}" if c["reached"] else "n/a",
-            _ci({"ci95": c["reached_ci95"]}), f"{_f(fr['mean'])} ± {_f(fr['sd'])}",
-            f"{s['learned_seeds']} / {c['of']}",
-        ])
-    defs = summary["definitions"]
-    return markdown_table(
-        ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
-         "95% CI", f"final return ({summary['experiment_config']['final_window']} ep.)",
-         f"seeds with final return >= {summary['experiment_config']['learned_return']:g}"],
-        rows) + f"\n\nConvergence episode: {defs['convergence_episode']}. Paper: " \
-                f"{summary['paper']['convergence']}."
-
-
-def accuracy_table(summary: dict[str, Any]) -> str:
-    rows = []
-    for v, s in summary["variants"].items():
-        a = s["final_accuracy"]
-        iou = a["iou"]
-        note = " (watches only)" if v == "dqn" else ""
-        rows.append([
-            NAMES.get(v, v) + note, f"{_f(iou['mean'], 3)} ± {_f(iou['sd'], 3)}",
-            _ci(iou, 3), f"{_f(iou['min'], 3)} (seed {iou.get('worst_seed', 'n/a')})",
-            f"{_f(a['precision']['mean'], 3)} (min {_f(a['precision']['min'], 3)})",
-            f"{_f(a['recall']['mean'], 3)} (min {_f(a['recall']['min'], 3)})",
-            f"{_f(a['pred_over_true_blocked']['mean'], 2)}",
-        ])
-    first = next(iter(summary["variants"].values()))["final_accuracy"]
-    return markdown_table(
-        ["model", "IoU mean ± sd", "95% CI", "worst seed", "precision (worst)", "recall (worst)",
-         "predicted / true blocked"], rows) + \
-        f"\n\nAt episode {first['episode']}, tau = {first['threshold']:g}. Paper: " \
-        f"{summary['paper']['accuracy']}."
-
-
-def sweep_table(sweep: dict[str, Any]) -> str:
-    rows = []
-    for r in sweep["rows"]:
-        v = r["violation_episodes"]
-        ph = r.get("posthoc_main_run")
-        mark = " (default)" if r["threshold"] == sweep["default_threshold"] else ""
-        rows.append([
-            f"{r['threshold']:g}{mark}", f"{_f(v['mean'])} ± {_f(v['sd'])}", _ci(v),
-            _f(r["final_return"]["mean"]), _f(r["iou"]["mean"], 3), _f(r["precision"]["mean"], 3),
-            _f(r["recall"]["mean"], 3),
-            _f(ph["iou"]["mean"], 3) if ph else "n/a",
-        ])
-    return markdown_table(
-        ["tau (trained at)", "violation episodes", "95% CI", "final return", "IoU", "precision",
-         "recall", "IoU of the main run's estimators read at tau"], rows)
-
-
-def hyperparameter_table(train_cfg: dict[str, Any]) -> str:
-    from trainer.envs.pendulum import PendulumParams
-
-    docs = field_docs(TrainConfig)
-    pdocs = field_docs(PendulumParams)
-    rows = []
-    for name, value in train_cfg.items():
-        if name == "pendulum":
-            for pname, pvalue in value.items():
-                rows.append([f"pendulum.{pname}", f"`{pvalue}`", pdocs.get(pname, "")])
-            continue
-        rows.append([name, f"`{value}`", docs.get(name, "")])
-    return markdown_table(["parameter", "value", "meaning"], rows)
-
-
-def findings(summary: dict[str, Any]) -> list[str]:
-    """Sentences derived from the numbers (written whatever their sign)."""
-    out = []
-    v = summary["variants"]
-    dl = summary.get("dqn_learned")
-    if dl is not None:
-        state = "learns" if dl["ok"] else "does NOT learn: the comparison is void"
-        out.append(f"The DQN baseline {state}: mean return over its last "
-                   f"{summary['experiment_config']['final_window']} episodes "
-                   f"{dl['mean_final_return']:.1f} (required >= {dl['required']:g}; "
-                   f"{dl['seeds_ok']} of {dl['of']} seeds reach it).")
-    for name, c in summary["comparisons"].items():
-        b, a = name.split("_vs_")
-        d = c["difference"]
-        lo, hi = d["ci95"]
-        if lo is None:
-            continue
-        if lo > 0:
-            verdict = "fewer violation episodes, and the paired 95% CI excludes zero"
-        elif hi < 0:
-            verdict = "MORE violation episodes, and the paired 95% CI excludes zero"
-        else:
-            verdict = "no difference distinguishable from seed noise (the paired 95% CI " \
-                      "contains zero)"
-        red = c["reduction"]
-        out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {d['mean']:+.1f} episodes per seed "
-                   f"({_pct(-red) if red is not None else 'n/a'}), {verdict}: "
-                   f"[{lo:+.1f}, {hi:+.1f}].")
-    for var in ("single", "double"):
-        if var not in v:
-            continue
-        a = v[var]["final_accuracy"]
-        ratio = a["pred_over_true_blocked"]["mean"]
-        kind = "an under-approximation" if ratio < 1 else "an over-approximation"
-        out.append(f"{NAMES[var]} at episode {a['episode']}: IoU {a['iou']['mean']:.3f} "
-                   f"mean, {a['iou']['min']:.3f} worst seed; precision "
-                   f"{a['precision']['mean']:.3f}, recall {a['recall']['mean']:.3f}; it "
-                   f"blocks {ratio:.2f}x as many (state, action) pairs as the truth ({kind}).")
-        traj = v[var].get("accuracy_over_episodes")
-        if traj and len(traj["episode"]) > 2:
-            iou = np.asarray(traj["iou_mean"], dtype=float)
-            best = int(np.argmax(iou))
-            out.append(f"{NAMES[var]}: mean IoU peaks at {iou[best]:.3f} (episode "
-                       f"{traj['episode'][best]}) and ends at {iou[-1]:.3f}; the share of truly "
-                       f"blocked pairs it blocks goes from a peak of "
-                       f"{max(traj['pred_over_true_mean']):.2f} to "
-                       f"{traj['pred_over_true_mean'][-1]:.2f} at the end"
-                       + (" (drift towards \"all safe\")."
-                          if traj["pred_over_true_mean"][-1]
-                          < 0.5 * max(traj["pred_over_true_mean"]) else "."))
-    return out
-
-
-def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool = False,
-                  discussion: str | None = None) -> str:
-    """The report (report.md, or docs/RESULTS.md with `docs`) from a summary."""
-    ec = summary["experiment_config"]
-    t = summary["timing"]
-    n_models = len(summary["variants"])
-    lines = [
-        "# Results: the paper's experiment over many seeds" if docs else "# Experiment report",
-        "",
-        f"{n_models} models x {ec['seeds']} seeds x {ec['episodes']} episodes, all members as one "
-        "batched computation (`trainer/experiment.py`). Ground truth: the exact hidden-unsafe "
-        "set (`trainer/groundtruth.py`), on which the paper's Figure 2b is a sketch.",
-        "",
-    ]
-    if docs:
-        lines += [
-            "Regenerate everything on this page (tables, figures, `runs/experiment/`) with one "
-            "command:",
-            "",
-            "```",
-            "safety-estimator experiment --docs docs",
-            "```",
-            "",
-            "(`--no-threshold-sweep` skips the sweep; `--seeds`, `--episodes`, `--out`, "
-            "`--workers` and `--set KEY=VALUE` for any TrainConfig field are documented in "
-            "`safety-estimator experiment --help`.) The text between the DISCUSSION markers "
-            "below is kept when the page is regenerated; everything else is rewritten.",
-            "",
-        ]
-    machine = summary.get("machine") or {}
-    lines += [
-        f"Wall time of this default run: **{t['default_run_wall_s']:.0f} s** "
-        f"({t['default_run_wall_s'] / 60:.1f} min; training {t['train_wall_s']:.0f} s, "
-        f"evaluation {t['evaluation_s']:.1f} s, ground truth {t['ground_truth_s']:.1f} s), on "
-        f"{machine.get('cpu_count')} cores with {t['workers']} training processes; "
-        f"{t['member_env_steps']:,} environment steps of all members, "
-        f"{t['member_env_steps_per_s']:,.0f} member-steps/s. Load average before the run "
-        f"{machine.get('loadavg_1_5_15')}, after {t.get('loadavg_after')}.",
-        "",
-    ]
-    dl = summary.get("dqn_learned")
-    if dl is not None and not dl["ok"]:
-        lines += ["> **Warning: the DQN baseline did not learn** (final return "
-                  f"{dl['mean_final_return']:.1f} < {dl['required']:g}); the comparison below "
-                  "is void.", ""]
-    lines += ["## Violation episodes", "", violation_table(summary), "",
-              "Change = (model - DQN) / DQN in mean violation episodes (the paper's -19.9% / "
-              "-34.9% are reductions). Paired per seed:", "", paired_table(summary), "",
-              "## Convergence to the maximum reward", "", convergence_table(summary), "",
-              "## Estimator accuracy at the last episode", "", accuracy_table(summary), "",
-              "## Findings", ""]
-    lines += [f"- {s}" for s in findings(summary)]
-    lines += ["", "## Figures", ""]
-    captions = {
-        "rewards": "Figure 4 across seeds: episode reward and cumulative violation episodes",
-        "heatmaps_single": "Figure 5: mean_a Q of the single buffer at episodes "
-                           f"{', '.join(str(e) for e in ec['heatmap_episodes'])}",
-        "heatmaps_double": "Figure 6: the same for the double buffer",
-        "accuracy": "Estimator accuracy (IoU, recall, precision) against the ground truth "
-                    "over episodes",
-        "threshold_sweep": "Threshold sweep of the double buffer",
-    }
-    for key, rel in figures.items():
-        lines += [f"### {captions.get(key, key)}", "", f"![{key}]({rel})", ""]
-    sweep = summary.get("sweep")
-    lines += ["## Mask threshold sweep (double buffer)", ""]
-    if sweep:
-        how = "one batched run" if sweep["batched"] else "one batched run per threshold"
-        lines += [
-            f"Each threshold tau trains {len(sweep['seeds'])} double-buffer seeds for "
-            f"{sweep['episodes']} episodes ({how}); the threshold acts during training, so it "
-            "cannot be swept after the fact. The last column reads the main run's final "
-            "estimators at tau without retraining. Accuracy is measured at the member's own tau. "
-            f"Cost: {sweep['wall_s']:.0f} s, not part of the default run's wall time.",
-            "", sweep_table(sweep), ""]
-    else:
-        lines += ["Not run (`--no-threshold-sweep`).", ""]
-    lines += ["## Definitions", ""]
-    lines += [f"- **{k.replace('_', ' ')}**: {d}" for k, d in summary["definitions"].items()]
-    lines += ["", "## Hyperparameters", "",
-              "Every hyperparameter the paper does not give lives in `trainer.loop.TrainConfig` "
-              "(one place, one docstring each); the run used exactly these values "
-              "(also in `summary.json`):", "", hyperparameter_table(summary["train_config"]), ""]
-    if docs:
-        lines += ["## Discussion", "", DISCUSSION_BEGIN,
-                  (discussion or "_(hand-written discussion goes here)_").strip(),
-                  DISCUSSION_END, ""]
-    return "\n".join(lines)
-
-
-def write_docs(folder: Path, summary: dict[str, Any], figures: dict[str, Path]) -> list[Path]:
-    """RESULTS.md and figures/ in `folder`, keeping an existing hand-written discussion."""
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "figures").mkdir(exist_ok=True)
-    written = []
-    rel = {}
-    for key, path in figures.items():
-        dest = folder / "figures" / path.name
-        shutil.copyfile(path, dest)
-        written.append(dest)
-        rel[key] = f"figures/{path.name}"
-    results = folder / "RESULTS.md"
-    discussion = None
-    if results.exists():
-        text = results.read_text()
-        if DISCUSSION_BEGIN in text and DISCUSSION_END in text:
-            discussion = text.split(DISCUSSION_BEGIN, 1)[1].split(DISCUSSION_END, 1)[0]
-    results.write_text(render_report(summary, rel, docs=True, discussion=discussion))
-    written.append(results)
-    return written
-
-
-# --------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------
 
@@ -1001,8 +697,10 @@ def _parse_value(text: str, current: Any) -> Any:
         raise ValueError(f"not a boolean: {text!r}")
     if isinstance(current, tuple):
         return tuple(int(p) for p in text.split(",") if p.strip())
-    if current is None:
-        return None if text.lower() == "none" else int(text)
+    if current is None:  # an optional number: max_steps (int), start_omega_range (float)
+        if text.lower() == "none":
+            return None
+        return int(text) if text.lstrip("+-").isdigit() else float(text)
     return type(current)(text)
 
 
@@ -1058,6 +756,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help=f"test-size run: {QUICK} and {QUICK_TRAIN} unless given explicitly")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--render-only", action="store_true",
+                   help="no training: rewrite report.md (and --docs) from --out's summary.json "
+                        "and figures, e.g. after editing the discussion")
     return p
 
 
@@ -1085,6 +786,19 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
     return cfg, apply_overrides(train_cfg, args.overrides)
 
 
+def render_only(out: Path, docs: Path | None) -> int:
+    """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
+    summary = json.loads((out / "summary.json").read_text())
+    figures = {_FIGURE_KEYS.get(p.stem, p.stem): p for p in sorted((out / "figures").glob("*.png"))}
+    (out / "report.md").write_text(
+        render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
+    print(f"rewrote {out / 'report.md'}")
+    if docs is not None:
+        write_docs(docs, summary, figures)
+        print(f"rewrote {docs / 'RESULTS.md'} and {docs / 'figures'}/")
+    return 0
+
+
 def main(argv: list[str]) -> int:
     """`safety-estimator experiment ARGS...`: run, write the folder, print the main table."""
     parser = build_parser()
@@ -1095,6 +809,8 @@ def main(argv: list[str]) -> int:
         parser.error(str(e))
     if cfg.seeds < 1 or cfg.episodes < 1:
         parser.error("--seeds and --episodes must be positive")
+    if args.render_only:
+        return render_only(cfg.out, cfg.docs)
     command = shlex.join(["safety-estimator", "experiment", *argv])
     res = run_experiment(cfg, train_cfg, command)
     s = res.summary

@@ -437,12 +437,14 @@ def sweep_table(sweep: dict[str, Any]) -> str:
         mark = " (default)" if r["threshold"] == sweep["default_threshold"] else ""
         rows.append([
             f"{r['threshold']:g}{mark}", f"{_f(v['mean'])} ± {_f(v['sd'])}", _ci(v),
-            _f(r["final_return"]["mean"]), _f(r["iou"]["mean"], 3), _f(r["precision"]["mean"], 3),
+            f"{_f(v['min'], 0)}-{_f(v['max'], 0)}", _f(r["final_return"]["mean"]),
+            _f(r["iou"]["mean"], 3), _f(r["precision"]["mean"], 3),
             _f(r["recall"]["mean"], 3),
             _f(ph["iou"]["mean"], 3) if ph else "n/a",
         ])
     return markdown_table(
-        ["tau (trained at)", "violation episodes", "95% CI", "final return", "IoU", "precision",
+        ["tau (trained at)", "violation episodes", "95% CI", "min-max", "final return", "IoU",
+         "precision",
          "recall", "IoU of the main run's estimators read at tau"], rows)
 
 
@@ -578,8 +580,9 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
                     "over episodes",
         "threshold_sweep": "Threshold sweep of the double buffer",
     }
-    for key, rel in figures.items():
-        lines += [f"### {captions.get(key, key)}", "", f"![{key}]({rel})", ""]
+    order = [k for k in captions if k in figures] + [k for k in figures if k not in captions]
+    for key in order:
+        lines += [f"### {captions.get(key, key)}", "", f"![{key}]({figures[key]})", ""]
     sweep = summary.get("sweep")
     lines += ["## Mask threshold sweep (double buffer)", ""]
     if sweep:

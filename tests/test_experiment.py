@@ -1,0 +1,228 @@
+"""The experiment end to end at test size, and its statistics.
+
+One quick run (`safety-estimator experiment --quick`: 3 models x 2 seeds x 20
+episodes over 2 worker processes, plus a 2-threshold sweep) is shared by the
+tests below; they check that the results folder is complete and that every
+number in summary.json can be recounted from the CSVs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trainer.estimator import Estimator
+from trainer.evaluation import evaluate
+from trainer.experiment import (
+    QUICK,
+    ExperimentConfig,
+    apply_overrides,
+    convergence_episode,
+    describe,
+    main,
+    paired_comparison,
+    safety_grids,
+)
+from trainer.groundtruth import compute_ground_truth
+from trainer.loop import VARIANTS, TrainConfig
+from trainer.nets import MemberMLP
+from trainer.report import t_quantile_975, write_docs
+from trainer.system import pendulum_spec
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SEEDS = QUICK["seeds"]
+EPISODES = QUICK["episodes"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("experiment")
+    rc = main(["--quick", "--out", str(out / "results"), "--docs", str(out / "docs"),
+               "--workers", "2", "--no-progress"])
+    assert rc == 0
+    return out
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _summary(run: Path) -> dict:
+    return json.loads((run / "results" / "summary.json").read_text())
+
+
+def test_results_folder_is_complete(run: Path) -> None:
+    res = run / "results"
+    for name in ("episodes.csv", "accuracy.csv", "summary.json", "report.md",
+                 "threshold_sweep.csv"):
+        assert (res / name).is_file() and (res / name).stat().st_size > 0, name
+    figures = ["fig4_rewards.png", "fig5_heatmaps_single.png", "fig6_heatmaps_double.png",
+               "accuracy.png", "threshold_sweep.png"]
+    for folder in (res / "figures", run / "docs" / "figures"):
+        for name in figures:
+            data = (folder / name).read_bytes()
+            assert data.startswith(PNG_MAGIC) and len(data) > 5_000, folder / name
+    # Every figure the reports link to exists beside them.
+    for report in (res / "report.md", run / "docs" / "RESULTS.md"):
+        text = report.read_text()
+        links = [line.split("](", 1)[1].rstrip(")") for line in text.splitlines()
+                 if line.startswith("![")]
+        assert len(links) == len(figures)
+        for rel in links:
+            assert (report.parent / rel).is_file(), rel
+    assert "safety-estimator experiment --docs docs" in (run / "docs" / "RESULTS.md").read_text()
+
+
+def test_episode_records_are_consistent(run: Path) -> None:
+    rows = _csv(run / "results" / "episodes.csv")
+    assert len(rows) == SEEDS * len(VARIANTS) * EPISODES
+    by_member = defaultdict(list)
+    for r in rows:
+        by_member[(r["variant"], int(r["seed"]))].append(r)
+    assert set(by_member) == {(v, s) for v in VARIANTS for s in range(SEEDS)}
+    for recs in by_member.values():
+        assert [int(r["episode"]) for r in recs] == list(range(EPISODES))
+        assert len({r["member"] for r in recs}) == 1
+        steps = [int(r["global_step"]) for r in recs]
+        assert steps == sorted(steps)
+        for r in recs:
+            violated, n, reward = int(r["violated"]), int(r["steps"]), float(r["reward"])
+            assert violated in (0, 1)
+            # Reward 1 per upright step, 0 on the falling step; a violation is a fall < 200.
+            assert reward == n - violated
+            assert violated == int(reward < 200)
+            assert 1 <= n <= 200
+            assert 0.0 <= float(r["epsilon"]) <= 1.0
+
+
+def test_summary_matches_recount_from_csv(run: Path) -> None:
+    s = _summary(run)
+    rows = _csv(run / "results" / "episodes.csv")
+    rewards: dict[tuple[str, int], list[float]] = defaultdict(list)
+    for r in rows:
+        rewards[(r["variant"], int(r["seed"]))].append(float(r["reward"]))
+    assert set(s["variants"]) == set(VARIANTS)
+    for v, st in s["variants"].items():
+        per_seed = [sum(x < 200 for x in rewards[(v, seed)]) for seed in range(SEEDS)]
+        assert st["violation_episodes"]["per_seed"] == per_seed
+        assert st["violation_episodes"]["mean"] == pytest.approx(np.mean(per_seed))
+        last = [np.mean(rewards[(v, seed)][-50:]) for seed in range(SEEDS)]
+        assert st["final_return"]["per_seed"] == pytest.approx(last)
+        conv = [convergence_episode(np.array(rewards[(v, seed)])) for seed in range(SEEDS)]
+        assert st["convergence_episode"]["per_seed"] == conv
+    for name, c in s["comparisons"].items():
+        new, base = name.split("_vs_")
+        diff = (np.array(s["variants"][base]["violation_episodes"]["per_seed"])
+                - np.array(s["variants"][new]["violation_episodes"]["per_seed"]))
+        assert c["difference"]["mean"] == pytest.approx(diff.mean())
+    assert s["paper"]["violation_episodes"] == {"dqn": 186, "single": 149, "double": 121}
+    assert s["train_config"]["episodes"] == EPISODES
+    assert s["timing"]["member_env_steps"] == sum(int(r["steps"]) for r in rows)
+    assert s["timing"]["default_run_wall_s"] > s["timing"]["train_wall_s"] > 0
+    sweep = s["sweep"]
+    taus = sorted({*QUICK["sweep_thresholds"], s["train_config"]["mask_threshold"]})
+    assert [r["threshold"] for r in sweep["rows"]] == taus
+    sweep_rows = _csv(run / "results" / "threshold_sweep.csv")
+    assert len(sweep_rows) == len(taus) * QUICK["sweep_seeds"]
+    assert sweep["members"] == len(sweep_rows)
+    for row in sweep["rows"]:
+        viol = [int(r["violation_episodes"]) for r in sweep_rows
+                if float(r["threshold"]) == row["threshold"]]
+        assert row["violation_episodes"]["mean"] == pytest.approx(np.mean(viol))
+        assert min(viol) >= 0 and max(viol) <= EPISODES
+
+
+def test_accuracy_rows_for_every_eval_point(run: Path) -> None:
+    s = _summary(run)
+    rows = _csv(run / "results" / "accuracy.csv")
+    eval_eps = ExperimentConfig(**{k: v for k, v in QUICK.items()
+                                   if k in ("episodes", "heatmap_episodes", "eval_every")}
+                                ).eval_episodes()
+    assert eval_eps == [0, 10, 20]
+    n_true = int(compute_ground_truth().blocked.sum())
+    keys = {(r["variant"], int(r["seed"]), int(r["episode"])) for r in rows}
+    for v in ("single", "double"):
+        for seed in range(SEEDS):
+            for e in eval_eps:
+                assert (v, seed, e) in keys
+    for r in rows:
+        for m in ("iou", "precision", "recall", "accuracy"):
+            assert 0.0 <= float(r[m]) <= 1.0
+        assert int(r["n_true_blocked"]) == n_true
+        assert float(r["threshold"]) == s["train_config"]["mask_threshold"]
+    final = [float(r["iou"]) for r in rows if r["variant"] == "double" and int(r["episode"]) == 20]
+    acc = s["variants"]["double"]["final_accuracy"]["iou"]
+    assert acc["mean"] == pytest.approx(np.mean(final))
+    assert acc["min"] == pytest.approx(np.min(final))
+
+
+def test_docs_keep_the_hand_written_discussion(run: Path, tmp_path: Path) -> None:
+    s = _summary(run)
+    figs = {p.stem: p for p in (run / "results" / "figures").glob("*.png")}
+    write_docs(tmp_path, s, figs)
+    page = tmp_path / "RESULTS.md"
+    text = page.read_text().replace("_(hand-written discussion goes here)_", "Kept words.")
+    page.write_text(text)
+    write_docs(tmp_path, s, figs)
+    assert "Kept words." in page.read_text()
+
+
+# --- units ---------------------------------------------------------------------
+
+
+def test_batched_safety_grids_equal_evaluate() -> None:
+    spec = pendulum_spec()
+    gt = compute_ground_truth()
+    net = MemberMLP(3, spec.input_dim, (16, 8), spec.n_actions, activation="tanh",
+                    out_tanh=True, seeds=[1, 2, 3])
+    layers = [net.member_arrays(k) for k in range(3)]
+    grids = safety_grids(layers, "tanh", gt, spec, chunk=2)
+    for k in range(3):
+        ev = evaluate(Estimator(spec, layers[k], "tanh", -0.1), gt)
+        np.testing.assert_allclose(grids[k], ev.safety, atol=2e-6)
+
+
+def test_t_quantiles() -> None:
+    assert t_quantile_975(1) == pytest.approx(12.706, abs=1e-3)
+    assert t_quantile_975(9) == pytest.approx(2.262, abs=1e-3)
+    assert t_quantile_975(60) == pytest.approx(2.0003, abs=2e-4)
+    assert t_quantile_975(10_000) == pytest.approx(1.960, abs=1e-3)
+
+
+def test_describe_and_paired_comparison() -> None:
+    d = describe([1.0, 2.0, 3.0, 4.0])
+    assert d["mean"] == 2.5 and d["sd"] == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
+    half = 3.1824 * d["sd"] / 2.0
+    assert d["ci95"] == pytest.approx([2.5 - half, 2.5 + half])
+    assert describe([5.0])["ci95"] == [None, None]
+    c = paired_comparison(np.array([10.0, 12.0, 14.0]), np.array([8.0, 9.0, 10.0]))
+    assert c["difference"]["mean"] == pytest.approx(3.0)
+    assert c["reduction"] == pytest.approx(3.0 / 12.0)
+    lo, hi = c["reduction_ci95_bootstrap"]
+    assert lo <= c["reduction"] <= hi
+    assert (c["seeds_better"], c["seeds_equal"], c["seeds_worse"]) == (3, 0, 0)
+
+
+def test_convergence_episode_definition() -> None:
+    r = np.array([10.0] * 30 + [200.0] * 30)
+    # The window ending at E = 49 still holds one 10 (mean 190.5); E = 50 is all 200.
+    assert convergence_episode(r) == 50
+    assert convergence_episode(np.full(19, 200.0)) is None
+    assert convergence_episode(np.full(20, 200.0)) == 20
+    assert convergence_episode(np.full(100, 150.0)) is None
+
+
+def test_overrides() -> None:
+    cfg = apply_overrides(TrainConfig(), ["dqn_lr=5e-4", "est_hidden=64,64", "huber=false",
+                                          "max_steps=100", "pendulum.dt=0.05"])
+    assert cfg.dqn_lr == 5e-4 and cfg.est_hidden == (64, 64) and cfg.huber is False
+    assert cfg.max_steps == 100 and cfg.pendulum.dt == 0.05
+    with pytest.raises(ValueError, match="unknown"):
+        apply_overrides(TrainConfig(), ["nope=1"])
+
