@@ -162,6 +162,19 @@ def test_accuracy_rows_for_every_eval_point(run: Path) -> None:
     assert acc["min"] == pytest.approx(np.min(final))
 
 
+def test_render_only_reproduces_the_report(run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from trainer.experiment import render_only
+
+    res = tmp_path / "results"
+    shutil.copytree(run / "results", res)
+    before = (res / "report.md").read_text()
+    (res / "report.md").unlink()
+    assert render_only(res, None) == 0
+    assert (res / "report.md").read_text() == before
+
+
 def test_docs_keep_the_hand_written_discussion(run: Path, tmp_path: Path) -> None:
     s = _summary(run)
     figs = {p.stem: p for p in (run / "results" / "figures").glob("*.png")}

@@ -433,7 +433,9 @@ def run_experiment(
         summary["sweep"] = None
 
     files += list(figures.values())
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    # Render from the JSON form, so that a later --render-only gives the same report.
+    summary = _jsonable(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     files.append(out / "summary.json")
     report = render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()})
     (out / "report.md").write_text(report)

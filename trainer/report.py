@@ -518,6 +518,10 @@ def findings(summary: dict[str, Any]) -> list[str]:
     return out
 
 
+def _load(values: Sequence[float] | None) -> str:
+    return "n/a" if not values else "/".join(f"{v:.1f}" for v in values)
+
+
 def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool = False,
                   discussion: str | None = None) -> str:
     """The report (report.md, or docs/RESULTS.md with `docs`) from a summary."""
@@ -554,8 +558,9 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
         f"evaluation {t['evaluation_s']:.1f} s, ground truth {t['ground_truth_s']:.1f} s), on "
         f"{machine.get('cpu_count')} cores with {t['workers']} training processes; "
         f"{t['member_env_steps']:,} environment steps of all members, "
-        f"{t['member_env_steps_per_s']:,.0f} member-steps/s. Load average before the run "
-        f"{machine.get('loadavg_1_5_15')}, after {t.get('loadavg_after')}.",
+        f"{t['member_env_steps_per_s']:,.0f} member-steps/s. Load average (1, 5, 15 min) "
+        f"before the run {_load(machine.get('loadavg_1_5_15'))}, after "
+        f"{_load(t.get('loadavg_after'))}: on a shared machine other jobs slow the run down.",
         "",
     ]
     dl = summary.get("dqn_learned")
