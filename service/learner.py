@@ -101,14 +101,24 @@ class Learner:
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._loaded = threading.Event()
         self._thread: threading.Thread | None = None
         transition_log.add_listener(lambda _seq: self._wake.set())
 
     # -- called from request handlers / lifespan
-    def start(self, checkpoint: Checkpoint) -> None:
+    def start(self, checkpoint: Checkpoint, timeout: float = 300.0) -> None:
+        """Start the learner and wait until it has replayed the log.
+
+        Rows logged before the replay are learned from without owing updates;
+        waiting here means every transition acknowledged once the service is up
+        goes through `_feed` and owes its updates (a post racing the replay
+        could otherwise be absorbed silently).
+        """
         self._base = checkpoint
         self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
         self._thread.start()
+        if not self._loaded.wait(timeout):
+            log.warning("learner still replaying the log after %.0f s; serving anyway", timeout)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -183,7 +193,10 @@ class Learner:
         reader = self.log.reader()
         try:
             assert self._base is not None
-            self._load(self._base, reader, publish=False)
+            try:
+                self._load(self._base, reader, publish=False)
+            finally:
+                self._loaded.set()  # also on failure: start() must not hang
             while not self._stop.is_set():
                 self._wake.clear()  # before looking, so a commit after the look wakes us
                 self._run_commands(reader)
