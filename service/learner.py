@@ -301,9 +301,16 @@ class Learner:
         k = min(int(self.pending), self.settings.learner_chunk,
                 max(1, self.publish_every - self._since_publish))
         loss = oe.update(k)
-        if math.isnan(loss):  # empty buffers: nothing to learn from
-            self.pending = 0.0
-            return False
+        if math.isnan(loss):
+            if oe.buffer_sizes == (0, 0):  # empty buffers: nothing to learn from
+                self.pending = 0.0
+                return False
+            # Diverged: stop before these weights are published; the current model
+            # keeps serving and GET /v1/learner reports state "failed" with the reason.
+            raise FloatingPointError(
+                "the online loss became NaN (the network diverged); learning stopped and "
+                "the last published model keeps serving; restart the service to learn again"
+            )
         self.pending -= k
         self.updates = oe.updates
         self.total_updates += k

@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -351,6 +352,18 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert client.get("/v1/learner").json()["updates"] == before + 10
     bad = client.post("/v1/learner", json={"updates_per_transition": -1}, headers=AUTH)
     assert bad.status_code == 422
+
+
+def test_diverged_learner_stops_and_keeps_the_served_model(client: TestClient) -> None:
+    version = client.get("/v1/model").json()["version"]
+    learner = client.app.state.svc.learner
+    learner._oe.net.flat.data.fill_(float("nan"))  # simulate a diverged network
+    client.post("/v1/transitions", json=transitions(10), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    status = client.get("/v1/learner").json()
+    assert "NaN" in status["last_error"] and status["model_version"] == version
+    m = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"}).json()
+    assert m["model_version"] == version and all(np.isfinite(m["safety"]))
 
 
 def test_replay_core_keeps_the_unsafe_buffer(client: TestClient, checkpoint: Path) -> None:
