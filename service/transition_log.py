@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+# The acknowledgement is a protocol type: the writer makes exactly what the client reads.
+from service.client import Ack
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
 
@@ -132,17 +134,6 @@ class Layout:
     def describe(self) -> str:
         return (f"{self.system!r} (state {list(self.state_names)}, actions {list(self.actions)}, "
                 f"locations {list(self.locations)})")
-
-
-@dataclass(frozen=True)
-class Ack:
-    """What the writer committed for one batch."""
-
-    count: int
-    first_seq: int
-    last_seq: int
-    batch_id: str | None
-    duplicate: bool = False
 
 
 @dataclass(frozen=True)

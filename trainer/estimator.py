@@ -75,16 +75,22 @@ def bounded_q_target(g_next: torch.Tensor, q_next: torch.Tensor) -> torch.Tensor
     return torch.clamp(g_next + 2.0 * gamma_s * q_next.mean(dim=-1), -1.0, 1.0)
 
 
-def estimator_loss(net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
-    """Per-member MSE between Q(s, l, a) and the eq. 11 target; shape (K,).
+@torch.no_grad()
+def _td_error(y: torch.Tensor, net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
+    """Q(s, l, a) - eq. 11 target, (K, B), from the outputs y = net(batch.inputs).
 
     The target bootstraps from the same network without a gradient, as in the
     paper (Algorithm 1, line 24); there is no separate target network.
     """
-    with torch.no_grad():
-        q = net(batch.inputs).gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
-        target = bounded_q_target(batch.g_next, net(batch.next_inputs))
-    return ((q - target) ** 2).mean(dim=-1)
+    target = bounded_q_target(batch.g_next, net(batch.next_inputs))
+    return y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1) - target
+
+
+@torch.no_grad()
+def estimator_loss(net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
+    """Per-member MSE between Q(s, l, a) and the eq. 11 target; shape (K,)."""
+    err = _td_error(net(batch.inputs), net, batch)
+    return (err * err).mean(dim=-1)
 
 
 def estimator_update(
@@ -100,14 +106,12 @@ def estimator_update(
     (K,) bool excludes members without data: their gradient is exactly zero.
     """
     y, cache = net.forward_cached(batch.inputs)
+    err = _td_error(y, net, batch)
     with torch.no_grad():
-        target = bounded_q_target(batch.g_next, net(batch.next_inputs))
-        idx = batch.actions.unsqueeze(-1)
-        err = y.gather(-1, idx).squeeze(-1) - target
         d_q = err * (2.0 / err.shape[-1])
         if active is not None:
             d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
-        d_out = torch.zeros_like(y).scatter_(-1, idx, d_q.unsqueeze(-1))
+        d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))
     net.backward_into(cache, d_out)
     optimizer.step()
     return (err * err).mean(dim=-1)

@@ -109,6 +109,19 @@ def dynamics(
     return theta + params.dt * omega, omega + params.dt * alpha
 
 
+def episode_outcome(
+    g_next: np.ndarray, steps: np.ndarray, params: PendulumParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(reward, terminated, truncated) after a step: the one rule both envs use.
+
+    A monitor output of -1 terminates with reward 0; otherwise reward 1, and the
+    episode is truncated (not terminated) once it reaches `max_steps`.
+    """
+    terminated = np.asarray(g_next) < 0
+    truncated = ~terminated & (np.asarray(steps) >= params.max_steps)
+    return np.where(terminated, 0.0, 1.0), terminated, truncated
+
+
 class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
     """Gymnasium env of the paper's inverse pendulum; see the module docstring."""
 
@@ -150,10 +163,10 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             self.monitor.step(np.array([self._location]), inputs)[0]
         )
         self._steps += 1
-        terminated = self.monitor.output(self._location) < 0
-        truncated = (not terminated) and self._steps >= self.params.max_steps
-        reward = 0.0 if terminated else 1.0
-        return self._obs(), reward, terminated, truncated, self._info()
+        reward, terminated, truncated = episode_outcome(
+            self.monitor.output(self._location), self._steps, self.params
+        )
+        return self._obs(), float(reward), bool(terminated), bool(truncated), self._info()
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
@@ -201,15 +214,14 @@ class VectorPendulum:
         next_locations = self.monitor.step(self.locations, inputs)
         g_next = self.monitor.outputs_of(next_locations).astype(np.float64)
         self.steps += 1
-        terminated = g_next < 0
-        truncated = ~terminated & (self.steps >= self.params.max_steps)
+        rewards, terminated, truncated = episode_outcome(g_next, self.steps, self.params)
         self.states = next_states
         self.locations = next_locations
         return {
             "next_states": next_states,
             "next_locations": next_locations,
             "g_next": g_next,
-            "rewards": np.where(terminated, 0.0, 1.0),
+            "rewards": rewards,
             "terminated": terminated,
             "truncated": truncated,
         }
