@@ -3,7 +3,8 @@
 Start-up (in a worker thread, off the event loop): read and verify the
 checkpoint, publish it as model version 1, open the transition log, start
 the learner (which replays the log into its buffers on its own thread).
-The app is ready as soon as the model is published. Shutdown: stop the
+The app is ready as soon as the model is published; the heap built so far
+is then frozen out of the garbage collector (`service.gc_policy`). Shutdown: stop the
 learner, commit what is queued, close the log.
 """
 
@@ -19,6 +20,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import __version__
 from service.body_limit import BodyLimitMiddleware
+from service.gc_policy import freeze_startup_heap
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
 from service.routes import ROUTERS
@@ -54,6 +56,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.error("cannot start: %s", e)
             raise
         app.state.svc = svc
+        if settings.gc_freeze:
+            freeze_startup_heap()
         try:
             yield
         finally:

@@ -13,11 +13,12 @@ what a mask query costs beyond HTTP; tests check that both agree.
 
 from __future__ import annotations
 
+from functools import reduce
 from typing import Any
 
 import numpy as np
 
-from trainer.estimator import Estimator, fallback_action, mask_from_safety
+from trainer.estimator import Estimator, allowed, fallback_action
 from trainer.nets import NP_ACTIVATIONS, numpy_forward
 
 
@@ -38,24 +39,23 @@ class QueryEngine:
 
     def safety(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray:
         """Q(s, l, a): (n, n_actions) float32; `locations` one index or one per state."""
-        x = states.astype(np.float32) * self.inv_scale
-        h = x @ self.w_state + self.loc_bias[locations]
+        x = states.astype(np.float32)
+        x *= self.inv_scale
+        h = x @ self.w_state
+        h += self.loc_bias[locations]
         if not self.rest:
-            return np.tanh(h)
-        return numpy_forward(self.rest, self._act(h), self.activation, out_tanh=True)
+            return np.tanh(h, out=h)
+        return numpy_forward(self.rest, self._act(h, out=h), self.activation, out_tanh=True)
 
     def one(self, state: np.ndarray, location: int, threshold: float) -> dict[str, Any]:
         """The MaskResult fields for a single state (shape (1, S) or (S,))."""
         q = self.safety(state.reshape(-1), location).reshape(-1)  # (A,) float32
-        values = q.tolist()
-        # numpy compares float32 with a float32 threshold; do exactly that in Python.
-        tau = float(np.float32(threshold))
-        mask = [1 if v > tau else 0 for v in values]
+        ok = allowed(q, np.float32(threshold))
         return {
-            "mask": mask,
+            "mask": ok.view(np.int8),  # bool -> 0/1 without a copy
             "safety": q,
-            "all_blocked": not any(mask),
-            "fallback": max(range(len(values)), key=values.__getitem__),
+            "all_blocked": not ok.any(),
+            "fallback": int(q.argmax()),
             # == q.mean() (float32 sum, then divide), without mean's Python-level overhead
             "state_value": np.add.reduce(q) / np.float32(q.shape[0]),
             "threshold": threshold,
@@ -63,15 +63,23 @@ class QueryEngine:
 
     def many(self, states: np.ndarray, locations: int | np.ndarray, threshold: float
              ) -> dict[str, Any]:
-        """The MasksResult fields, column by column."""
+        """The MasksResult fields, column by column.
+
+        Reductions over the action axis run as A - 1 elementwise operations on
+        the columns: numpy reduces a short inner axis row by row, 10-20x slower
+        at (1024, 2). "Some action allowed" is "the best action is allowed";
+        the mean is the float32 sum over A (in order, as `ndarray.mean` sums
+        fewer than 8 values) divided by A.
+        """
         q = self.safety(states, locations)
-        mask = mask_from_safety(q, threshold)
+        tau = np.float32(threshold)
+        columns = list(q.T)
         return {
             "count": int(q.shape[0]),
-            "mask": mask,
+            "mask": allowed(q, tau).view(np.int8),  # bool -> 0/1 without a copy
             "safety": q,
-            "all_blocked": ~mask.any(axis=-1),
+            "all_blocked": ~allowed(reduce(np.maximum, columns), tau),
             "fallback": fallback_action(q),
-            "state_value": q.mean(axis=-1),
+            "state_value": reduce(np.add, columns) / np.float32(q.shape[1]),
             "threshold": threshold,
         }

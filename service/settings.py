@@ -78,6 +78,9 @@ class Settings(BaseSettings):
     compute_threads: int = Field(
         1, ge=1, description="BLAS and torch threads; 1 leaves the cores to requests"
     )
+    gc_freeze: bool = Field(
+        True, description="freeze the start-up heap out of the garbage collector (faster requests)"
+    )
 
     # Logging
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -77,10 +78,24 @@ _MASKS_KEYS = frozenset({"states", "location", "threshold"})
 _NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
 
 
-def _numbers_only(body: bytes) -> bool:
-    # No schema field is boolean, and numpy would turn true into 1.0: bodies
-    # with a boolean literal anywhere take the strict path.
-    return b"true" not in body and b"false" not in body
+_NUMBER_BYTES = b"0123456789+-.,[] \t\r\n"
+"""The bytes of a JSON array of number arrays, but the exponent's e/E (it spells true/false)."""
+
+
+def _numbers_only(body: bytes, n_strings: int) -> bool:
+    """True if the JSON text `body` holds exactly `n_strings` strings and no literal.
+
+    The fast path converts rows with numpy, which would take true as 1.0 and
+    "1.5" as 1.5; the schema takes neither. Deleting the bytes that numbers
+    and arrays are made of leaves the keys, the strings and the punctuation (a
+    few dozen bytes for a 1024-state query), where a literal shows intact and
+    an extra string (or an escaped quote) shows as more than 2 * n_strings
+    quotes. Anything unexpected, even inside a string, only sends the body to
+    the strict path.
+    """
+    rest = body.translate(None, _NUMBER_BYTES)
+    return (rest.count(b'"') == 2 * n_strings
+            and b"true" not in rest and b"false" not in rest and b"null" not in rest)
 
 
 def _finite_threshold(value: Any) -> bool:
@@ -142,6 +157,8 @@ class Validator:
 
     @staticmethod
     def _range(arr: np.ndarray, loc_of_row: Callable[[int], Loc]) -> None:
+        if arr.size == 0 or (arr.max() <= F32_MAX and arr.min() >= -F32_MAX):
+            return  # two flat reductions; the row of the culprit only on failure
         ok = (np.abs(arr) <= F32_MAX).all(axis=1)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
@@ -182,14 +199,16 @@ class Validator:
             type(obj) is dict
             and obj.keys() <= _MASKS_KEYS
             and type(obj.get("states")) is list
-            and type(obj.get("location")) in (str, list)
             and _finite_threshold(obj.get("threshold"))
-            and _numbers_only(body)
         ):
-            self._batch_size(len(obj["states"]))
-            arr = _float_rows(obj["states"])
-            if arr is not None and arr.shape[0] >= 1 and arr.shape[1] >= 1:
-                return self._masks_checked(obj, arr)
+            where = obj.get("location")
+            names = 1 if type(where) is str else (
+                sum(type(w) is str for w in where) if type(where) is list else -1)
+            if names >= 0 and _numbers_only(body, len(obj) + names):
+                self._batch_size(len(obj["states"]))
+                arr = _float_rows(obj["states"], self.n_state)
+                if arr is not None:
+                    return self._masks_checked(obj, arr)
         checked = _strict_pass(_MASKS, body)
         self._batch_size(len(checked["states"]))
         for i, row in enumerate(checked["states"]):
@@ -315,15 +334,19 @@ def _loads_or_none(body: bytes) -> Any:
         return None  # the strict path reports where and why
 
 
-def _float_rows(rows: list[Any]) -> np.ndarray | None:
-    """A (n, k) float64 array if `rows` is a rectangular list of number lists, else None."""
-    try:
-        arr = np.array(rows)
-    except (ValueError, TypeError, OverflowError):
-        return None  # ragged, or something numpy cannot take
-    if arr.ndim != 2 or arr.dtype.kind not in "fi":
-        return None  # strings, nulls, nesting: let the strict path name it
-    arr = arr.astype(np.float64, copy=False)
-    if not np.isfinite(arr).all():
+def _float_rows(rows: Any, width: int) -> np.ndarray | None:
+    """A (n, width) float64 array if `rows` is a list of `width`-long number lists, else None.
+
+    The body holds no strings or literals here (`_numbers_only`), so a row is
+    a list, a dict with no keys, a number or a nested list; numpy then raises
+    on whatever is not a number.
+    """
+    if type(rows) is not list or not rows:
         return None
-    return arr
+    try:
+        if set(map(len, rows)) != {width}:
+            return None  # ragged, or the state length is wrong: the strict path names it
+        arr = np.fromiter(chain.from_iterable(rows), np.float64, count=len(rows) * width)
+    except (TypeError, ValueError, OverflowError):
+        return None  # a number or a nested list where a row or a value belongs
+    return arr.reshape(len(rows), width)

@@ -95,12 +95,38 @@ def test_masks_single_and_per_state_locations(v: Validator) -> None:
          ["body", "states", 1, 0], "number"),
         ({"states": [[0.1, 0.2], [1e39, 0]], "location": "Upright"},
          ["body", "states", 1], "float32"),
+        # What numpy would silently convert must not slip through the fast path:
+        ({"states": [[0.1, 0.2], [True, 0]], "location": "Upright"},
+         ["body", "states", 1, 0], "number"),
+        ({"states": [[0.1, 0.2], ["1.5", 0]], "location": "Upright"},
+         ["body", "states", 1, 0], "number"),
+        ({"states": [[0.1, 0.2], "12"], "location": "Upright"}, ["body", "states", 1], "array"),
+        ({"states": [[0.1, 0.2], {}], "location": "Upright"}, ["body", "states", 1], "array"),
+        ({"states": [[0.1, [0.2]]], "location": "Upright"}, ["body", "states", 0, 1], "number"),
+        ({"states": [[0.1, 0.2], 7], "location": "Upright"}, ["body", "states", 1], "array"),
+        ({"states": [[0.1, 0.2], ["2", 0]], "location": ["Upright", 5]},
+         ["body", "states", 1, 0], "number"),
+        ({"states": [[0.1, 0.2]], "location": 'Up"right'}, ["body", "location"], "unknown"),
     ],
 )
 def test_masks_errors_name_the_field(v: Validator, doc: dict, loc: list, needle: str) -> None:
     err = error_of(v.masks, body(doc))
     assert err["loc"] == loc, err
     assert needle.lower() in err["msg"].lower(), err
+
+
+def test_masks_fast_path_agrees_with_strict_path(v: Validator) -> None:
+    # Whitespace, exponents, integers and a threshold: the fast path's byte check must not
+    # send ordinary bodies to the strict path, and both paths must give the same arrays.
+    raw = b'{ "states" : [ [1e-05, -2] ,\n[0.25,\t3E-1] ], "location":"Upright", "threshold": 0 }'
+    q = v.masks(raw)
+    assert q.states.tolist() == [[1e-05, -2.0], [0.25, 0.3]] and q.threshold == 0
+    assert q.states.dtype == np.float64 and q.locations == 0
+    from service import validation
+
+    assert validation._numbers_only(raw, 4)  # took the fast path
+    strict = validation._strict_pass(validation._MASKS, raw)
+    assert np.array(strict["states"], dtype=np.float64).tolist() == q.states.tolist()
 
 
 def test_masks_nan_named(v: Validator) -> None:
@@ -205,7 +231,7 @@ def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) 
             one = engine.one(states[i:i + 1], int(locs[i]), threshold)
             ref = est.query(states[i:i + 1], int(locs[i]), threshold)
             np.testing.assert_allclose(one["safety"], ref.safety[0], atol=2e-6)
-            assert one["mask"] == ref.mask[0].tolist()
+            assert one["mask"].tolist() == ref.mask[0].tolist()
             assert one["all_blocked"] == bool(ref.all_blocked[0])
             assert one["fallback"] == int(ref.fallback[0])
             assert abs(float(one["state_value"]) - float(ref.state_value[0])) < 2e-6

@@ -12,14 +12,18 @@ count).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh}
-NP_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
+NP_ACTIVATIONS: dict[str, Callable[..., np.ndarray]] = {
+    "relu": lambda x, out=None: np.maximum(x, 0.0, out=out),
+    "tanh": np.tanh,
+}
+"""Activations for numpy inference; each takes `out=` so layers can run in place."""
 
 
 class MemberMLP(nn.Module):
@@ -204,10 +208,11 @@ def numpy_forward(
     act = NP_ACTIVATIONS[activation]
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
-        x = x @ w + b
+        x = x @ w  # a new array: the caller's input is never written
+        x += b
         if i < last:
-            x = act(x)
-    return np.tanh(x) if out_tanh else x
+            act(x, out=x)
+    return np.tanh(x, out=x) if out_tanh else x
 
 
 def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
