@@ -14,16 +14,24 @@ the pydantic validation, which then produces the exact error location.
 from __future__ import annotations
 
 import hashlib
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from itertools import chain
+from itertools import chain, repeat
+from operator import itemgetter
 from typing import Any
 
 import numpy as np
 import orjson
 from pydantic import TypeAdapter, ValidationError
 
-from service.schemas import MaskQuery, MasksQuery, TransitionBatchIn, TransitionIn
+from service.schemas import (
+    BATCH_ID_PATTERN,
+    MaskQuery,
+    MasksQuery,
+    TransitionBatchIn,
+    TransitionIn,
+)
 from trainer.system import SystemSpec
 
 Loc = tuple[str | int, ...]
@@ -76,6 +84,7 @@ def _strict_pass(adapter: TypeAdapter[Any], body: bytes) -> Any:
 _MASK_KEYS = frozenset({"state", "location", "threshold"})
 _MASKS_KEYS = frozenset({"states", "location", "threshold"})
 _NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
+_NUMBER_TYPES = frozenset(_NUMBER)
 
 
 _NUMBER_BYTES = b"0123456789+-.,[] \t\r\n"
@@ -248,10 +257,18 @@ class Validator:
         """A JSON array of transitions, or {"batch_id": ..., "transitions": [...]}."""
         head = body.lstrip()[:1]
         if head == b"[":
-            items = _strict_pass(_TRANSITIONS, body)
+            items = _plain_transitions(_loads_or_none(body))
+            if items is None:
+                items = _strict_pass(_TRANSITIONS, body)
             prefix: Loc = ("body",)
         elif head == b"{":
-            batch = _strict_pass(_BATCH, body)
+            obj = _loads_or_none(body)
+            batch = None
+            if (type(obj) is dict and obj.keys() <= _BATCH_KEYS and _plain_batch_id(obj)
+                    and _plain_transitions(obj.get("transitions")) is not None):
+                batch = obj
+            if batch is None:
+                batch = _strict_pass(_BATCH, body)
             items = batch["transitions"]
             prefix = ("body", "transitions")
             inner = batch.get("batch_id")
@@ -293,38 +310,91 @@ class Validator:
             raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n}",
                       "too_long")
         s = self.n_state
+        col = {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
         for key in ("state", "next_state"):
-            lengths = np.fromiter((len(t[key]) for t in items), dtype=np.int64, count=n)
+            lengths = np.fromiter(map(len, col[key]), dtype=np.int64, count=n)
             if (lengths != s).any():
                 i = int(np.flatnonzero(lengths != s)[0])
                 self._state(items[i][key], (*prefix, at(i), key))
         locs = {}
         for key in ("location", "next_location"):
-            idx = np.fromiter((self.location_index.get(t[key], -1) for t in items),
+            idx = np.fromiter(map(self.location_index.get, col[key], repeat(-1, n)),
                               dtype=np.int64, count=n)
             if (idx < 0).any():
                 i = int(np.flatnonzero(idx < 0)[0])
                 self._location(items[i][key], (*prefix, at(i), key))
             locs[key] = idx
         n_act = len(self.actions)
-        actions = np.fromiter(
-            # Out-of-range ints become -1 here: int64 cannot hold e.g. 2**63 (a 500, not a 422).
-            ((a if 0 <= a < n_act else -1) if type(a) is int else self.action_index.get(a, -1)
-             for a in (t["action"] for t in items)),
-            dtype=np.int64, count=n,
-        )
+        actions = self._action_indices(col["action"])
         if ((actions < 0) | (actions >= n_act)).any():
             i = int(np.flatnonzero((actions < 0) | (actions >= n_act))[0])
             raise bad((*prefix, at(i), "action"),
                       f"action {items[i]['action']!r} out of range: an index 0..{n_act - 1} "
                       f"or a name in {self.actions}")
-        states = np.asarray([t["state"] for t in items], dtype=np.float64)
-        next_states = np.asarray([t["next_state"] for t in items], dtype=np.float64)
+        # Every row has length s now, so the values flatten into (n, s) in order.
+        states, next_states = (
+            np.fromiter(chain.from_iterable(col[key]), np.float64, n * s).reshape(n, s)
+            for key in ("state", "next_state"))
         self._range(states, lambda i: (*prefix, at(i), "state"))
         self._range(next_states, lambda i: (*prefix, at(i), "next_state"))
         return TransitionBatch(states=states, locations=locs["location"], actions=actions,
                                next_states=next_states, next_locations=locs["next_location"],
                                batch_id=batch_id)
+
+
+    def _action_indices(self, actions: list[int | str]) -> np.ndarray:
+        """Indices for ints and names; anything out of range or unknown becomes -1."""
+        n_act = len(self.actions)
+        try:
+            idx = np.fromiter(actions, dtype=np.int64, count=len(actions))  # all ints: at C speed
+        except (TypeError, ValueError, OverflowError):  # names, or an int beyond int64
+            return np.fromiter(
+                ((a if 0 <= a < n_act else -1) if type(a) is int else self.action_index.get(a, -1)
+                 for a in actions), dtype=np.int64, count=len(actions))
+        idx[(idx < 0) | (idx >= n_act)] = -1
+        return idx
+
+
+_BATCH_KEYS = frozenset(TransitionBatchIn.__annotations__)
+_TRANSITION_KEYS = frozenset(TransitionIn.__annotations__)
+_BATCH_ID = re.compile(BATCH_ID_PATTERN)
+
+
+def _plain_batch_id(obj: dict[str, Any]) -> bool:
+    """No batch id, or a string of the schema's pattern (null goes to the strict path)."""
+    if "batch_id" not in obj:
+        return True
+    value = obj["batch_id"]
+    return type(value) is str and _BATCH_ID.fullmatch(value) is not None
+
+
+def _plain_transitions(items: Any) -> list[Any] | None:
+    """`items` (orjson's parse of a body) if they are plainly schema-valid, else None.
+
+    pydantic validation of 1000 transitions costs about 3 ms, four times the
+    parsing; these type checks run at C speed (`map`, `set`) and accept only
+    what the schema accepts: exactly the five keys, string locations, an int
+    (not a bool) or a name as the action, states as flat lists of JSON
+    numbers. Everything else, valid or not, goes to the strict path, which
+    then names the field.
+    """
+    if type(items) is not list or not items:
+        return None
+    if set(map(type, items)) != {dict} or set(map(len, items)) != {len(_TRANSITION_KEYS)}:
+        return None
+    try:
+        col = {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
+    except KeyError:  # five keys, but not these five
+        return None
+    kinds = {key: set(map(type, values)) for key, values in col.items()}
+    if (kinds["location"] != {str} or kinds["next_location"] != {str}
+            or not kinds["action"] <= {int, str}
+            or kinds["state"] != {list} or kinds["next_state"] != {list}):
+        return None
+    for key in ("state", "next_state"):
+        if not set(map(type, chain.from_iterable(col[key]))) <= _NUMBER_TYPES:
+            return None  # a bool, a string, null or a nested value inside a state
+    return items
 
 
 def _loads_or_none(body: bytes) -> Any:

@@ -172,6 +172,68 @@ def test_transition_errors_name_the_field(v: Validator, items: list, loc: list,
     assert needle.lower() in err["msg"].lower(), err
 
 
+def _strict_transitions(v: Validator, raw: bytes):
+    """The pydantic-only route through validation, as the reference for the fast path."""
+    from service import validation
+
+    def run():
+        if raw.lstrip().startswith(b"["):
+            return v.transitions(validation._strict_pass(validation._TRANSITIONS, raw), ("body",),
+                                 None)
+        batch = validation._strict_pass(validation._BATCH, raw)
+        return v.transitions(batch["transitions"], ("body", "transitions"),
+                             batch.get("batch_id"))
+    return run
+
+
+TRICKY = [
+    [transition(), transition(state=[True, 0.2])],
+    [transition(state=["0.5", 0.2])],
+    [transition(state=[None, 0.2])],
+    [transition(state=[[0.1], 0.2])],
+    [transition(state=[{}, 0.2])],
+    [transition(next_state="ab")],
+    [transition(next_state={"a": 1, "b": 2})],
+    [transition(location=5)],
+    [transition(location=["Upright"])],
+    [transition(next_location=None)],
+    [transition(action=False)],
+    [transition(action=None)],
+    [transition(action=[1])],
+    [transition(action="push_left"), transition(action=1)],
+    [{k: val for k, val in transition().items() if k != "action"} | {"acton": 1}],
+    [{k: val for k, val in transition().items() if k != "action"}],
+    [transition(), [1, 2]],
+    [transition(state=[1, 2**64])],
+    [transition(state=[0, -0.0], next_state=[1e-300, 5])],
+    {"transitions": [transition()], "batch_id": None},
+    {"transitions": [transition()], "batch_id": 7},
+    {"transitions": [transition()], "batch_id": "ok-1\n"},
+    {"transitions": [transition()], "batch_id": "ok-1"},
+    {"transitions": [transition(state=[False, 1])]},
+    {"transitions": "nope"},
+]
+
+
+@pytest.mark.parametrize("doc", TRICKY)
+def test_transition_fast_path_agrees_with_pydantic(v: Validator, doc: object) -> None:
+    # The orjson fast path must accept exactly what the schema accepts, with the same arrays,
+    # and leave every error to the strict path (same location, same message).
+    raw = body(doc)
+    try:
+        ref = _strict_transitions(v, raw)()
+    except BadInput as e:
+        with pytest.raises(BadInput) as info:
+            v.transitions_json(raw, None)
+        assert info.value.errors == e.errors
+        return
+    got = v.transitions_json(raw, None)
+    for name in ("states", "locations", "actions", "next_states", "next_locations"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+        assert getattr(got, name).dtype == getattr(ref, name).dtype
+    assert got.batch_id == ref.batch_id
+
+
 def test_transition_nan_and_extra_keys(v: Validator) -> None:
     raw = body([transition()])[:-1] + b', {"state": [0, NaN], "location": "Upright", ' \
         b'"action": 0, "next_state": [0, 0], "next_location": "Upright"}]'
