@@ -7,8 +7,14 @@ to it only through plain attributes (rate, pause) and a command queue
 (reload, export for a checkpoint); queries read the published snapshot in
 the `ModelStore` and never touch the learner.
 
-Feeding: after every commit the log wakes the learner, which reads the new
-rows by sequence number into the buffers. Each logged transition adds
+Feeding: after every commit the log hands the learner the arrays it just
+wrote (`Handoff`) and wakes it; the learner adds them to the buffers in
+sequence order. Reading them back from SQLite instead cost more than their
+validation (about 1.4 ms per 1000 rows, on the learner's thread but holding
+the GIL against requests). The log stays the record: whenever the handed
+batches do not continue exactly from the learner's last sequence number (at
+start, after a reload, or when the handoff overflowed because the learner
+fell behind), it reads the missing rows from the log by sequence number. Each logged transition adds
 `updates_per_transition` owed updates (capped by `max_pending_updates`);
 the learner pays them in chunks of `learner_chunk` and publishes a new
 snapshot every `publish_every` updates. While paused it still feeds the
@@ -30,6 +36,7 @@ import logging
 import math
 import queue
 import threading
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,7 +44,8 @@ import numpy as np
 
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import LogReader, Rows, TransitionLog
+from service.transition_log import Committed, LogReader, Rows, TransitionLog
+from service.validation import TransitionBatch
 from trainer.checkpoint import Checkpoint, ReplayCore
 from trainer.estimator import Estimator
 from trainer.online import OnlineConfig, OnlineEstimator
@@ -46,6 +54,46 @@ log = logging.getLogger(__name__)
 
 TAIL_ROWS = 4096
 """Most log rows read per look (bounds the time between two command checks)."""
+HANDOFF_ROWS = 100_000
+"""Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
+
+
+class Handoff:
+    """Committed batches on their way from the log's writer thread to the learner."""
+
+    def __init__(self, max_rows: int = HANDOFF_ROWS) -> None:
+        self.max_rows = max_rows
+        self._items: deque[Committed] = deque()
+        self._rows = 0
+        self._lock = threading.Lock()
+
+    def put(self, committed: list[Committed]) -> None:
+        with self._lock:
+            for c in committed:
+                self._items.append(c)
+                self._rows += len(c.batch)
+            while self._rows > self.max_rows:  # the log has them: a gap, read back later
+                self._rows -= len(self._items.popleft().batch)
+
+    def take(self, after_seq: int, max_rows: int) -> list[TransitionBatch]:
+        """Batches continuing exactly from `after_seq`, oldest first; stops at a gap."""
+        out: list[TransitionBatch] = []
+        taken = 0
+        with self._lock:
+            while self._items and taken < max_rows:
+                c = self._items[0]
+                if c.last_seq <= after_seq:  # already in the buffers (read from the log)
+                    self._items.popleft()
+                    self._rows -= len(c.batch)
+                    continue
+                if c.first_seq != after_seq + 1:
+                    break  # rows missing in between (or a batch read in part): use the log
+                self._items.popleft()
+                self._rows -= len(c.batch)
+                out.append(c.batch)
+                taken += len(c.batch)
+                after_seq = c.last_seq
+        return out
 
 
 @dataclass(frozen=True)
@@ -103,7 +151,12 @@ class Learner:
         self._stop = threading.Event()
         self._loaded = threading.Event()
         self._thread: threading.Thread | None = None
-        transition_log.add_listener(lambda _seq: self._wake.set())
+        self._handoff = Handoff()
+        transition_log.add_listener(self._on_commit)
+
+    def _on_commit(self, committed: list[Committed]) -> None:
+        self._handoff.put(committed)  # on the log's writer thread
+        self._wake.set()
 
     # -- called from request handlers / lifespan
     def start(self, checkpoint: Checkpoint, timeout: float = 300.0) -> None:
@@ -246,7 +299,7 @@ class Learner:
         return None
 
     @staticmethod
-    def _add(oe: OnlineEstimator, rows: Rows) -> None:
+    def _add(oe: OnlineEstimator, rows: Rows | TransitionBatch) -> None:
         oe.add_transitions(rows.states.astype(np.float32), rows.locations, rows.actions,
                            rows.next_states.astype(np.float32), rows.next_locations)
 
@@ -278,12 +331,22 @@ class Learner:
                       last_seq=self.seq)
 
     def _feed(self, reader: LogReader) -> int:
-        rows = reader.after(self.seq, TAIL_ROWS)
-        n = len(rows)
+        """New transitions into the buffers: handed over if they continue, else from the log."""
+        assert self._oe is not None
+        handed = self._handoff.take(self.seq, TAIL_ROWS)
+        if handed:
+            n = sum(len(b) for b in handed)
+            for batch in handed:
+                self._add(self._oe, batch)
+            last_seq = self.seq + n
+        else:
+            rows = reader.after(self.seq, TAIL_ROWS)
+            n = len(rows)
+            if n:
+                self._add(self._oe, rows)
+                last_seq = rows.last_seq
         if n:
-            assert self._oe is not None
-            self._add(self._oe, rows)
-            self.seq = rows.last_seq
+            self.seq = last_seq
             self.transitions_seen += n
             self.buffer_sizes = self._oe.buffer_sizes
             if self.enabled:

@@ -155,6 +155,18 @@ class Rows:
         return int(self.seqs[-1]) if len(self) else 0
 
 
+@dataclass(frozen=True)
+class Committed:
+    """A batch as committed: its rows hold seq first_seq .. first_seq + len(batch) - 1."""
+
+    first_seq: int
+    batch: TransitionBatch
+
+    @property
+    def last_seq(self) -> int:
+        return self.first_seq + len(self.batch) - 1
+
+
 @dataclass
 class _Request:
     batch: TransitionBatch
@@ -188,7 +200,7 @@ class TransitionLog:
         self._thread: threading.Thread | None = None
         self._conn: sqlite3.Connection | None = None
         self._lock_fd: int | None = None
-        self._listeners: list[Callable[[int], None]] = []
+        self._listeners: list[Callable[[list[Committed]], None]] = []
         self._closed = True
 
     # -- lifecycle
@@ -241,8 +253,13 @@ class TransitionLog:
     def healthy(self) -> bool:
         return not self._closed and self._thread is not None and self._thread.is_alive()
 
-    def add_listener(self, callback: Callable[[int], None]) -> None:
-        """Called on the writer thread with the new last_seq after each commit."""
+    def add_listener(self, callback: Callable[[list[Committed]], None]) -> None:
+        """Called on the writer thread after each commit with what it added, in seq order.
+
+        Listeners get the validated arrays that were just written, so that a
+        reader in this process can skip reading them back; the log stays the
+        record (a listener that misses some reads them with `reader()`).
+        """
         self._listeners.append(callback)
 
     def _take_lock(self) -> None:
@@ -335,6 +352,7 @@ class TransitionLog:
         assert conn is not None
         now = time.time()
         results: list[Ack | Exception] = []
+        committed: list[Committed] = []
         next_seq = self.last_seq + 1
         added = 0
         conn.execute("BEGIN IMMEDIATE")
@@ -361,6 +379,7 @@ class TransitionLog:
                     conn.execute("INSERT INTO batches VALUES (?, ?, ?, ?, ?, ?)",
                                  (b.batch_id, next_seq, next_seq + n - 1, n, digest, now))
                 results.append(Ack(n, next_seq, next_seq + n - 1, b.batch_id))
+                committed.append(Committed(next_seq, b))
                 next_seq += n
                 added += n
             conn.execute("COMMIT")
@@ -382,7 +401,7 @@ class TransitionLog:
         if added:
             for callback in self._listeners:
                 try:
-                    callback(self.last_seq)
+                    callback(committed)
                 except Exception:  # a listener must not break the writer
                     log.exception("transition log listener failed")
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from service.body_limit import BodyLimitMiddleware
-from service.transition_log import BatchConflict, Layout, LogError, TransitionLog
+from service.learner import Handoff
+from service.transition_log import BatchConflict, Committed, Layout, LogError, TransitionLog
 from service.validation import TransitionBatch
 from trainer.system import pendulum_spec
 
@@ -143,6 +144,42 @@ def test_newest_reads_only_what_fits(log: TransitionLog) -> None:
     assert rows.seqs.tolist() == sorted(rows.seqs.tolist())
     unsafe_seqs = np.flatnonzero(b.next_locations == 1)[-20:] + 1
     assert set(unsafe_seqs.tolist()) <= set(rows.seqs.tolist())
+
+
+def test_listeners_get_exactly_the_committed_batches(log: TransitionLog) -> None:
+    seen: list[list[Committed]] = []
+    log.add_listener(seen.append)
+    b1 = log.append_sync(batch(4, "id-1"))
+    log.append_sync(batch(4, "id-1"))  # a retry: stored once, so handed over once
+    b2 = log.append_sync(batch(3, seed=2))
+    handed = [c for group in seen for c in group]
+    assert [(c.first_seq, c.last_seq) for c in handed] == [(b1.first_seq, b1.last_seq),
+                                                           (b2.first_seq, b2.last_seq)]
+    reader = log.reader()
+    rows = reader.after(0, 100)
+    reader.close()
+    np.testing.assert_array_equal(np.concatenate([c.batch.states for c in handed]), rows.states)
+
+
+def test_handoff_continues_from_the_learner_or_stops_at_a_gap() -> None:
+    def c(first: int, n: int) -> Committed:
+        return Committed(first, batch(n, seed=first))
+
+    h = Handoff(max_rows=10)
+    h.put([c(1, 3), c(4, 2)])
+    assert [len(b) for b in h.take(0, 100)] == [3, 2]  # seq 1..5, in order
+    assert h.take(5, 100) == []
+    h.put([c(6, 2), c(8, 2), c(10, 2)])
+    assert [len(b) for b in h.take(5, 3)] == [2, 2]  # stops once max_rows is reached
+    h.put([c(12, 4)])
+    assert h.take(7, 100) == []  # seq 8..11 were taken elsewhere: 12.. do not continue from 7
+    assert [len(b) for b in h.take(11, 100)] == [4]  # ...and they do from 11
+    h.put([c(16, 4), c(20, 4), c(24, 4)])  # 12 rows > 10: the oldest batch is dropped
+    assert h.take(15, 100) == []  # a gap: 16..19 must come from the log
+    assert [len(b) for b in h.take(19, 100)] == [4, 4]
+    h.put([c(28, 4)])
+    assert h.take(29, 100) == []  # a batch read in part from the log is not handed twice
+    assert h.take(31, 100) == []  # and once passed it is dropped
 
 
 def test_closed_log_refuses(tmp_path: Path) -> None:
