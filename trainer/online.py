@@ -36,8 +36,14 @@ class OnlineConfig:
 
 
 class OnlineEstimator:
-    """A private, trainable copy of a checkpoint's estimator with its double buffer."""
+    """A private, trainable copy of a checkpoint's estimator with its double buffer.
 
+    Every method runs in inference mode (as `trainer.loop.train` does): the
+    gradient is written by hand, and tensors without autograd state make each
+    small op cheaper. All its tensors are made and changed inside it.
+    """
+
+    @torch.inference_mode()
     def __init__(self, checkpoint: Checkpoint, config: OnlineConfig | None = None) -> None:
         self.config = config or OnlineConfig()
         self.spec: SystemSpec = checkpoint.spec
@@ -53,6 +59,7 @@ class OnlineEstimator:
         if checkpoint.replay_core is not None and len(checkpoint.replay_core):
             self.replay.seed_member(0, checkpoint.replay_core.merged_with_g(self.spec))
 
+    @torch.inference_mode()
     def add_transitions(
         self,
         states: np.ndarray,
@@ -77,6 +84,7 @@ class OnlineEstimator:
         """(|U_s|, |U_v|)."""
         return int(self.replay.safe.size[0]), int(self.replay.unsafe.size[0])
 
+    @torch.inference_mode()
     def update(self, n_steps: int = 1) -> float:
         """Run n gradient steps on eq. 11-12; returns the last loss (nan if no data)."""
         if int(self.replay.size()[0]) == 0:
@@ -88,10 +96,12 @@ class OnlineEstimator:
             self.updates += 1
         return loss
 
+    @torch.inference_mode()
     def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """A copy of the current weights (numpy), for publishing an immutable snapshot."""
         return self.net.member_arrays(0)
 
+    @torch.inference_mode()
     def replay_core(self, max_per_buffer: int = 5_000) -> ReplayCore:
         """The newest transitions of U_s and U_v, for a checkpoint's replay core."""
         return self.replay.core(0, max_per_buffer)
