@@ -17,8 +17,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.settings import ENV_PREFIX
 
 
-def limit_message(limit: int) -> str:
-    return (f"request body exceeds the limit of {limit} bytes "
+def limit_message(limit: int, what: str = "request body") -> str:
+    return (f"{what} exceeds the limit of {limit} bytes "
             f"(setting {ENV_PREFIX}MAX_BODY_BYTES)")
 
 

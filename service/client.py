@@ -262,6 +262,10 @@ class StreamClient:
         self._ws.send(orjson.dumps({"type": kind, "id": mid, **doc}, option=_JSON).decode())
         while mid not in self._early:
             reply = orjson.loads(self._ws.recv(timeout=self.timeout))
+            if reply.get("id") is None and reply.get("type") == "error":
+                # The server could not read this message's id (too large, not JSON); with
+                # one call in flight the error can only be this call's.
+                reply["id"] = mid
             self._early[reply.get("id")] = reply
         reply = self._early.pop(mid)
         if reply.get("type") == "error":

@@ -107,6 +107,7 @@ class Export:
     updates: int
     transitions_seen: int
     last_seq: int
+    log_id: str
 
 
 @dataclass
@@ -281,7 +282,8 @@ class Learner:
         oe = OnlineEstimator(checkpoint, self.config)
         monitor = checkpoint.spec.monitor
         unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
-        rows, upto = reader.newest(self.config.buffer_capacity, unsafe)
+        covered = self._covered_seq(checkpoint)
+        rows, upto = reader.newest(self.config.buffer_capacity, unsafe, after_seq=covered)
         if len(rows):
             self._add(oe, rows)
         seen = reader.count_upto(upto)
@@ -292,11 +294,26 @@ class Learner:
         self.last_loss = None
         log.info("learner loaded base", extra={
             "base_sha256": checkpoint.sha256, "replayed": len(rows), "upto_seq": upto,
+            "covered_by_core": covered,
             "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
         self.state = "running"
         if publish:
             return self.store.publish_checkpoint(checkpoint)
         return None
+
+    def _covered_seq(self, checkpoint: Checkpoint) -> int:
+        """Log rows that the checkpoint's replay core already stands for (seq <= this).
+
+        A checkpoint this service wrote from this very log (same log id)
+        records the last sequence number its buffers had taken in: replaying
+        those rows again would put them into the buffers twice, next to their
+        copies in the replay core. Any other checkpoint covers none.
+        """
+        extra = checkpoint.meta.provenance.model_extra or {}
+        last_seq = extra.get("last_seq")
+        if extra.get("log_id") == self.log.log_id and type(last_seq) is int and last_seq > 0:
+            return last_seq
+        return 0
 
     @staticmethod
     def _add(oe: OnlineEstimator, rows: Rows | TransitionBatch) -> None:
@@ -328,7 +345,7 @@ class Learner:
         return Export(base=base, layers=oe.layers(), activation=oe.activation,
                       replay_core=oe.replay_core(self.settings.replay_core_size),
                       updates=oe.updates, transitions_seen=self.transitions_seen,
-                      last_seq=self.seq)
+                      last_seq=self.seq, log_id=self.log.log_id)
 
     def _feed(self, reader: LogReader) -> int:
         """New transitions into the buffers: handed over if they continue, else from the log."""

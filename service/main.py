@@ -17,6 +17,9 @@ from service.settings import ENV_PREFIX, Settings
 
 log = logging.getLogger(__name__)
 
+WS_FRAME_FACTOR = 2
+"""uvicorn's WebSocket frame cap, in multiples of SAFETY_ESTIMATOR_MAX_BODY_BYTES."""
+
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
@@ -60,7 +63,10 @@ def serve(argv: list[str] | None = None) -> None:
         port=settings.port,
         log_config=None,
         access_log=settings.access_log,
-        ws_max_size=settings.max_body_bytes,
+        # uvicorn closes the connection (1009) on a frame over ws_max_size; with room above
+        # the setting, a message over the limit gets the stream's own 413 naming it instead,
+        # and the connection stays open.
+        ws_max_size=WS_FRAME_FACTOR * settings.max_body_bytes,
         server_header=False,
         timeout_graceful_shutdown=10,
     )

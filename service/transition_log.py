@@ -42,6 +42,7 @@ import queue
 import sqlite3
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,6 +197,9 @@ class TransitionLog:
         """Highest sequence number committed (0: none)."""
         self.count = 0
         """Rows in the log."""
+        self.log_id = ""
+        """Random id of this log, fixed at its creation: a checkpoint written from it records
+        it with its last_seq, so a reload can tell which rows its replay core stands for."""
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._conn: sqlite3.Connection | None = None
@@ -290,6 +294,9 @@ class TransitionLog:
         if version is not None and int(version) != SCHEMA_VERSION:
             raise LogError(f"{self.path}: log schema version {version} is not supported "
                            f"(this service writes version {SCHEMA_VERSION})")
+        self.log_id = meta.get("log_id") or uuid.uuid4().hex
+        if "log_id" not in meta:  # new log (or one from before log ids): name it once
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('log_id', ?)", (self.log_id,))
         stored = meta.get("layout")
         if stored is None:
             conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
@@ -470,13 +477,15 @@ class LogReader:
         row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq <= ?", (seq,))
         return int(row.fetchone()[0])
 
-    def newest(self, per_group: int, unsafe_locations: list[int]) -> tuple[Rows, int]:
+    def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0
+               ) -> tuple[Rows, int]:
         """The newest `per_group` transitions into unsafe and into safe locations.
 
         That is all a double buffer of capacity `per_group` can hold, so a
         replay after a restart reads at most 2 * capacity rows however long
-        the log is. Returns the rows (oldest first) and the highest sequence
-        number at the time of reading, from which tailing continues.
+        the log is; only rows with seq > `after_seq` count. Returns the rows
+        (oldest first) and the highest sequence number at the time of
+        reading, from which tailing continues.
         """
         conn = self._conn
         conn.execute("BEGIN")
@@ -487,15 +496,16 @@ class LogReader:
             parts: list[tuple[Any, ...]] = []
             if unsafe_locations:
                 parts += conn.execute(
-                    f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? AND next_location "
-                    f"IN ({marks}) ORDER BY seq DESC LIMIT ?",
-                    (upto, *unsafe_locations, per_group)).fetchall()
-                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? AND "
-                            f"next_location NOT IN ({marks}) ORDER BY seq DESC LIMIT ?")
+                    f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? AND "
+                    f"next_location IN ({marks}) ORDER BY seq DESC LIMIT ?",
+                    (after_seq, upto, *unsafe_locations, per_group)).fetchall()
+                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
+                            f"AND next_location NOT IN ({marks}) ORDER BY seq DESC LIMIT ?")
             else:
-                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq <= ? "
+                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
                             "ORDER BY seq DESC LIMIT ?")
-            parts += conn.execute(safe_sql, (upto, *unsafe_locations, per_group)).fetchall()
+            parts += conn.execute(safe_sql,
+                                  (after_seq, upto, *unsafe_locations, per_group)).fetchall()
         finally:
             conn.execute("COMMIT")
         parts.sort(key=lambda r: r[0])

@@ -432,8 +432,16 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
                                         abs=2e-6)
     status = client.get("/v1/learner").json()
     assert status["updates"] == 0 and status["learner_seq"] == 30
+    # The written core already holds the 30 logged transitions: none is replayed twice.
+    core = (len(ck.replay_core.safe["actions"]), len(ck.replay_core.unsafe["actions"]))
+    assert (status["buffer_safe"], status["buffer_unsafe"]) == core
+    assert prov.model_extra["last_seq"] == 30 and prov.model_extra["log_id"]
     back = client.post("/v1/model/reload", json={}, headers=AUTH).json()
     assert back["base_sha256"] == base.sha256
+    # The base checkpoint's core does not cover this log: its 30 rows are replayed on top.
+    status = client.get("/v1/learner").json()
+    base_core = (len(base.replay_core.safe["actions"]), len(base.replay_core.unsafe["actions"]))
+    assert status["buffer_safe"] + status["buffer_unsafe"] == sum(base_core) + 30
 
 
 def test_reload_failure_keeps_the_model(client: TestClient, tmp_path: Path, checkpoint: Path

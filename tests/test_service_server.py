@@ -155,3 +155,18 @@ def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path:
     assert final >= 1 + 400 // 5
     assert learner["transitions_logged"] == 400 == sum(a.count for a in stats.acks)
     assert stats.episodes >= 1
+
+
+def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # Through the real uvicorn (TestClient has no frame cap): a message over
+    # SAFETY_ESTIMATOR_MAX_BODY_BYTES gets the stream's 413, not a 1009 close.
+    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "4096"}
+    with ServerProcess(checkpoint, tmp_path / "data", env) as server, \
+            SafetyClient(server.url, token=TOKEN) as client, client.stream() as ws:
+        with pytest.raises(ServiceError) as info:
+            ws.post_transitions(transitions(40, seed=5))  # about 7 kB
+        assert info.value.status == 413
+        assert "4096 bytes" in str(info.value) and "MAX_BODY_BYTES" in str(info.value)
+        assert ws.mask([0.0, 0.0], "Upright").model_version >= 1  # the same connection
+        assert ws.post_transitions(transitions(5, seed=6)).count == 5

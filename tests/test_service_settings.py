@@ -69,7 +69,7 @@ def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
     finally:
         root.handlers, root.level = handlers, level
     assert seen["host"] == "127.0.0.1" and seen["port"] == 8124
-    assert seen["ws_max_size"] == 65536 and seen["log_config"] is None
+    assert seen["ws_max_size"] == 2 * 65536 and seen["log_config"] is None
     assert seen["app"].title == "Safety estimator"
 
 

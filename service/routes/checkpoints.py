@@ -53,6 +53,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         base_sha256=base.sha256,
         transitions_seen=export.transitions_seen,
         last_seq=export.last_seq,
+        log_id=export.log_id,
         service_version=__version__,
         model_version=version,
     )

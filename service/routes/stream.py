@@ -27,6 +27,7 @@ from typing import Any
 import orjson
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
+from service.body_limit import limit_message
 from service.queries import dumps, mask_payload, masks_payload
 from service.routes.transitions import commit
 from service.state import Service
@@ -110,7 +111,7 @@ async def stream(ws: WebSocket) -> None:
             mid: Any = None
             try:
                 if len(data) > limit:
-                    await error(None, 413, f"message exceeds the limit of {limit} bytes")
+                    await error(None, 413, limit_message(limit, "message"))
                     continue
                 obj, lenient = _parse(data)
                 mid = obj.pop("id", None)
