@@ -4,7 +4,8 @@ The server runs in its own process (`python -m service` through
 `service.testing.ServerProcess`: a temporary data dir, a write token, the
 bundled default checkpoint, every other setting at its default) on a free
 loopback port. Load comes from another process: `wrk` (HTTP/1.1 keep-alive,
-one thread, Lua scripts that cycle through pre-built varied bodies) when it
+one thread, the same Lua request function for every route, cycling through
+pre-built varied bodies where there are bodies) when it
 is installed, else this script's own asyncio client (raw HTTP/1.1 over
 keep-alive connections, uvloop when importable; `--client-procs` spreads it
 over several processes). Each figure alternates the measured route with its
@@ -362,11 +363,19 @@ class Bench:
                     "end"]
         lua.append(f'wrk.method = "{method}"')
         lua += [f"wrk.headers[{json.dumps(k)}] = {json.dumps(v)}" for k, v in hdrs.items()]
+        # Every route, floors included, builds its requests through the same Lua function.
+        # wrk's static request path (no `request` function) loads the server differently:
+        # measured here, POST /v1/mask against a static GET /health/live gave 0.62-0.92,
+        # against a scripted one 0.83-1.28, same server. "The same load" is the same client.
         if bodies is not None:
             lua += ["local i = 0",
                     "request = function()",
                     "  i = i % #bodies + 1",
                     "  return wrk.format(nil, nil, nil, bodies[i])",
+                    "end"]
+        else:
+            lua += ["request = function()",
+                    "  return wrk.format(nil, nil, nil, nil)",
                     "end"]
         lua += [
             "done = function(summary, latency, requests)",
@@ -1138,14 +1147,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="about 2 s per run, one round")
     p.add_argument("--duration", type=float, default=None,
-                   help="seconds per route and figure, split over the rounds (default 6)")
+                   help="seconds per route and figure, split over the rounds (default 12)")
     p.add_argument("--rounds", type=int, default=None,
-                   help="alternations of route and floor (default 3; quick 1)")
+                   help="alternations of route and floor (default 6; quick 1)")
     p.add_argument("--warmup", type=float, default=None, help="seconds (default 1; quick 0.5)")
     p.add_argument("--latency-duration", type=float, default=None,
                    help="seconds per figure-3 run (default 5; quick 2)")
     p.add_argument("--rounds-latency", type=int, default=None,
-                   help="idle/learning pairs in figure 3 (default 2; quick 1)")
+                   help="idle/learning pairs in figure 3 (default 3; quick 1)")
     p.add_argument("--latency-rate", type=float, default=500.0,
                    help="mask queries/s in figure 3 (open loop)")
     p.add_argument("--post-rate", type=float, default=2000.0,
@@ -1166,11 +1175,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--json", type=Path, default=None, help="also write raw results here")
     a = p.parse_args(argv)
     quick = a.quick
-    a.duration = a.duration or (2.0 if quick else 6.0)
-    a.rounds = a.rounds or (1 if quick else 3)
+    # Six 2-second rounds: on this shared machine one round's ratio ranged 0.6-1.3.
+    a.duration = a.duration or (2.0 if quick else 12.0)
+    a.rounds = a.rounds or (1 if quick else 6)
     a.warmup = a.warmup if a.warmup is not None else (0.5 if quick else 1.0)
     a.latency_duration = a.latency_duration or (2.0 if quick else 5.0)
-    a.rounds_latency = a.rounds_latency or (1 if quick else 2)
+    a.rounds_latency = a.rounds_latency or (1 if quick else 3)
     if quick:
         a.drain_timeout = min(a.drain_timeout, 10.0)
     return a

@@ -10,9 +10,11 @@ learner, commit what is queued, close the log.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
@@ -43,6 +45,19 @@ Write routes need `Authorization: Bearer <SAFETY_ESTIMATOR_WRITE_TOKEN>`.
 """
 
 
+def _telemetry_option(settings: Settings) -> dict[str, Any]:
+    """FastAPI's native OpenTelemetry hooks: off unless asked for.
+
+    Releases that have them look up the global tracer and meter providers on
+    every request, about 5% of a mask query's time in the app; the service's
+    Prometheus metrics (`/metrics`) already count and time every route.
+    Releases without them take no such argument.
+    """
+    if settings.opentelemetry or "telemetry" not in inspect.signature(FastAPI).parameters:
+        return {}
+    return {"telemetry": {"tracing": False, "metrics": False, "logs": False}}
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app for one service process (settings from the environment if not given)."""
     settings = settings or Settings()
@@ -65,7 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await run_in_threadpool(svc.close)
 
     app = FastAPI(title="Safety estimator", version=__version__, description=DESCRIPTION,
-                  lifespan=lifespan)
+                  lifespan=lifespan, **_telemetry_option(settings))
     app.state.settings = settings
     app.state.auth = Auth(settings)
     app.state.metrics = metrics

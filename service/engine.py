@@ -50,11 +50,11 @@ class QueryEngine:
     def one(self, state: np.ndarray, location: int, threshold: float) -> dict[str, Any]:
         """The MaskResult fields for a single state (shape (1, S) or (S,))."""
         q = self.safety(state.reshape(-1), location).reshape(-1)  # (A,) float32
-        ok = allowed(q, np.float32(threshold))
+        mask = allowed(q, np.float32(threshold)).view(np.int8).tolist()  # bool -> 0/1
         return {
-            "mask": ok.view(np.int8),  # bool -> 0/1 without a copy
+            "mask": mask,
             "safety": q,
-            "all_blocked": not ok.any(),
+            "all_blocked": not any(mask),  # builtins on a short list: no numpy wrappers
             "fallback": int(q.argmax()),
             # == q.mean() (float32 sum, then divide), without mean's Python-level overhead
             "state_value": np.add.reduce(q) / np.float32(q.shape[0]),

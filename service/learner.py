@@ -34,7 +34,9 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
+import os
 import queue
+import sys
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -56,6 +58,21 @@ TAIL_ROWS = 4096
 """Most log rows read per look (bounds the time between two command checks)."""
 HANDOFF_ROWS = 100_000
 """Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Make the calling thread `nice` (Linux schedules threads, so only this one).
+
+    Learning is background work: on a small machine the OS should give the
+    event loop (queries, acknowledgements) the core first. Raising one's own
+    niceness needs no privilege; where it is not supported this does nothing.
+    """
+    if nice <= 0 or not sys.platform.startswith("linux"):
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except OSError as e:  # pragma: no cover (a sandbox that forbids it)
+        log.warning("could not lower the learner's priority: %s", e)
 
 
 class Handoff:
@@ -244,6 +261,7 @@ class Learner:
         # pool made an update 25-75x slower here. With OpenMP (the CPU wheels) the
         # setting is per thread, so this sizes the learner's pool only.
         torch.set_num_threads(self.settings.compute_threads)
+        _lower_thread_priority(self.settings.learner_nice)
         reader = self.log.reader()
         try:
             assert self._base is not None

@@ -67,6 +67,10 @@ class Settings(BaseSettings):
     learner_chunk: int = Field(
         16, ge=1, description="updates between two looks at new transitions and commands"
     )
+    learner_nice: int = Field(
+        10, ge=0, le=19,
+        description="OS niceness of the learner thread (Linux): queries win the CPU from it",
+    )
     replay_core_size: int = Field(
         5000, ge=0, description="most transitions per buffer saved into a written checkpoint"
     )
@@ -88,6 +92,9 @@ class Settings(BaseSettings):
     )
     log_json: bool = Field(False, description="one JSON object per log line")
     access_log: bool = Field(False, description="uvicorn's per-request access log")
+    opentelemetry: bool = Field(
+        False, description="FastAPI's own OpenTelemetry spans and metrics (FastAPI >= 0.168)"
+    )
 
     @field_validator("checkpoint", mode="before")
     @classmethod

@@ -170,3 +170,16 @@ def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
         assert "4096 bytes" in str(info.value) and "MAX_BODY_BYTES" in str(info.value)
         assert ws.mask([0.0, 0.0], "Upright").model_version >= 1  # the same connection
         assert ws.post_transitions(transitions(5, seed=6)).count == 5
+        if sys.platform.startswith("linux"):  # the learner thread alone runs nice 10
+            nice = thread_niceness(server.proc.pid)
+            assert list(nice.values()).count(10) == 1, nice
+            assert nice[server.proc.pid] == 0  # the main thread: the event loop
+
+
+def thread_niceness(pid: int) -> dict[int, int]:
+    """Nice value of each thread of a process by thread id (Linux /proc)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        out[int(task.name)] = int(fields[16])
+    return out

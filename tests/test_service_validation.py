@@ -293,7 +293,7 @@ def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) 
             one = engine.one(states[i:i + 1], int(locs[i]), threshold)
             ref = est.query(states[i:i + 1], int(locs[i]), threshold)
             np.testing.assert_allclose(one["safety"], ref.safety[0], atol=2e-6)
-            assert one["mask"].tolist() == ref.mask[0].tolist()
+            assert one["mask"] == ref.mask[0].tolist()
             assert one["all_blocked"] == bool(ref.all_blocked[0])
             assert one["fallback"] == int(ref.fallback[0])
             assert abs(float(one["state_value"]) - float(ref.state_value[0])) < 2e-6
