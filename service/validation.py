@@ -166,7 +166,9 @@ class Validator:
 
     @staticmethod
     def _range(arr: np.ndarray, loc_of_row: Callable[[int], Loc]) -> None:
-        if arr.size == 0 or (arr.max() <= F32_MAX and arr.min() >= -F32_MAX):
+        # ufunc reductions: ndarray.max/min go through numpy's Python-level wrappers
+        if arr.size == 0 or (np.maximum.reduce(arr, axis=None) <= F32_MAX
+                             and np.minimum.reduce(arr, axis=None) >= -F32_MAX):
             return  # two flat reductions; the row of the culprit only on failure
         ok = (np.abs(arr) <= F32_MAX).all(axis=1)
         if not ok.all():

@@ -57,6 +57,19 @@ def test_rows_read_back_exactly(log: TransitionLog) -> None:
     np.testing.assert_array_equal(rows.next_locations, b.next_locations)
 
 
+def test_multi_row_inserts_keep_every_row_in_order(log: TransitionLog) -> None:
+    assert log._rows_per_statement == 1000  # 8 columns x 1000 rows of bound parameters
+    log._rows_per_statement = 7  # chunks of 7, 7, ..., and a short last one
+    b = batch(45, seed=3)
+    ack = log.append_sync(b)
+    reader = log.reader()
+    rows = reader.after(0, 100)
+    reader.close()
+    assert (ack.first_seq, ack.last_seq) == (1, 45) and rows.seqs.tolist() == list(range(1, 46))
+    np.testing.assert_array_equal(rows.states, b.states)
+    np.testing.assert_array_equal(rows.next_locations, b.next_locations)
+
+
 def test_batch_ids(log: TransitionLog) -> None:
     first = log.append_sync(batch(4, "b-1"))
     again = log.append_sync(batch(4, "b-1"))

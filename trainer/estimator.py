@@ -132,7 +132,7 @@ def mask_from_safety(safety: np.ndarray, threshold: float) -> np.ndarray:
 
 def fallback_action(safety: np.ndarray) -> np.ndarray:
     """When every action is blocked: the least unsafe one (highest safety value)."""
-    return np.argmax(safety, axis=-1)
+    return safety.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
 
 
 @dataclass(frozen=True)
