@@ -479,9 +479,16 @@ class Bench:
             return e.code, json.loads(e.read() or b"{}")
 
     def wait_learner_idle(self, timeout: float) -> tuple[bool, float]:
+        """Until the learner has taken in every logged row and owes no update.
+
+        `pending_updates` alone reads 0 in the moment between a commit and the
+        learner's next look, which once left it paying 1000 updates through
+        the whole of figure 1.
+        """
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
-            if self.get("/v1/learner")["pending_updates"] == 0:
+            st = self.get("/v1/learner")
+            if st["pending_updates"] == 0 and st["learner_seq"] >= st["last_seq"]:
                 return True, time.monotonic() - t0
             time.sleep(0.2)
         return False, time.monotonic() - t0

@@ -245,6 +245,7 @@ class StreamClient:
         self.timeout = timeout
         self._next_id = 0
         self._early: dict[Any, dict[str, Any]] = {}
+        self._timed_out = False
 
     def __enter__(self) -> StreamClient:
         return self
@@ -257,11 +258,19 @@ class StreamClient:
 
     def call(self, kind: str, doc: Mapping[str, Any]) -> dict[str, Any]:
         """Send one message and wait for the reply with its id."""
+        if self._timed_out:
+            raise RuntimeError("an earlier call on this stream timed out; its reply may "
+                               "still come and be taken for another's: open a new stream")
         self._next_id += 1
         mid = self._next_id
         self._ws.send(orjson.dumps({"type": kind, "id": mid, **doc}, option=_JSON).decode())
         while mid not in self._early:
-            reply = orjson.loads(self._ws.recv(timeout=self.timeout))
+            try:
+                raw = self._ws.recv(timeout=self.timeout)
+            except TimeoutError:
+                self._timed_out = True
+                raise
+            reply = orjson.loads(raw)
             if reply.get("id") is None and reply.get("type") == "error":
                 # The server could not read this message's id (too large, not JSON); with
                 # one call in flight the error can only be this call's.

@@ -78,7 +78,8 @@ class QueryEngine:
             "count": int(q.shape[0]),
             "mask": allowed(q, tau).view(np.int8),  # bool -> 0/1 without a copy
             "safety": q,
-            "all_blocked": ~allowed(reduce(np.maximum, columns), tau),
+            # fmax skips a NaN value, as the mask (NaN > tau is False) does
+            "all_blocked": ~allowed(reduce(np.fmax, columns), tau),
             "fallback": fallback_action(q),
             "state_value": reduce(np.add, columns) / np.float32(q.shape[1]),
             "threshold": threshold,

@@ -75,6 +75,15 @@ def _lower_thread_priority(nice: int) -> None:
         log.warning("could not lower the learner's priority: %s", e)
 
 
+def _concatenate(batches: list[TransitionBatch]) -> TransitionBatch:
+    if len(batches) == 1:
+        return batches[0]
+    return TransitionBatch(
+        *(np.concatenate([getattr(b, f) for b in batches])
+          for f in ("states", "locations", "actions", "next_states", "next_locations")),
+        batch_id=None)
+
+
 class Handoff:
     """Committed batches on their way from the log's writer thread to the learner."""
 
@@ -125,6 +134,8 @@ class Export:
     transitions_seen: int
     last_seq: int
     log_id: str
+    core_complete: bool
+    """The replay core holds every transition of the buffers (none cut by its size)."""
 
 
 @dataclass
@@ -322,14 +333,18 @@ class Learner:
     def _covered_seq(self, checkpoint: Checkpoint) -> int:
         """Log rows that the checkpoint's replay core already stands for (seq <= this).
 
-        A checkpoint this service wrote from this very log (same log id)
-        records the last sequence number its buffers had taken in: replaying
-        those rows again would put them into the buffers twice, next to their
-        copies in the replay core. Any other checkpoint covers none.
+        A checkpoint this service wrote from this very log (same log id),
+        with its buffers saved whole in the replay core, records the last
+        sequence number they had taken in: replaying those rows again would
+        put them into the buffers twice, next to their copies in the core. A
+        truncated core or any other checkpoint covers none (the newest rows
+        are replayed; with a truncated core some may then be there twice,
+        which is better than losing the ones the core left out).
         """
         extra = checkpoint.meta.provenance.model_extra or {}
         last_seq = extra.get("last_seq")
-        if extra.get("log_id") == self.log.log_id and type(last_seq) is int and last_seq > 0:
+        if (extra.get("log_id") == self.log.log_id and extra.get("replay_core_complete") is True
+                and type(last_seq) is int and last_seq > 0):
             return last_seq
         return 0
 
@@ -360,8 +375,10 @@ class Learner:
     def _export(self) -> Export:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
+        core = oe.replay_core(self.settings.replay_core_size)
+        complete = (len(core.safe["actions"]), len(core.unsafe["actions"])) == oe.buffer_sizes
         return Export(base=base, layers=oe.layers(), activation=oe.activation,
-                      replay_core=oe.replay_core(self.settings.replay_core_size),
+                      replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
                       last_seq=self.seq, log_id=self.log.log_id)
 
@@ -371,8 +388,9 @@ class Learner:
         handed = self._handoff.take(self.seq, TAIL_ROWS)
         if handed:
             n = sum(len(b) for b in handed)
-            for batch in handed:
-                self._add(self._oe, batch)
+            # One add for all (a call costs ~0.15 ms however few rows: a backlog of
+            # one-transition batches would otherwise hold the learner for a long time).
+            self._add(self._oe, _concatenate(handed))
             last_seq = self.seq + n
         else:
             rows = reader.after(self.seq, TAIL_ROWS)
@@ -381,12 +399,12 @@ class Learner:
                 self._add(self._oe, rows)
                 last_seq = rows.last_seq
         if n:
-            self.seq = last_seq
-            self.transitions_seen += n
-            self.buffer_sizes = self._oe.buffer_sizes
-            if self.enabled:
+            if self.enabled:  # owed before `seq` moves: a status read never sees fed-but-unowed
                 owed = self.pending + n * self.updates_per_transition
                 self.pending = min(owed, float(self.settings.max_pending_updates))
+            self.transitions_seen += n
+            self.buffer_sizes = self._oe.buffer_sizes
+            self.seq = last_seq
         return n
 
     def _train(self) -> bool:

@@ -72,7 +72,9 @@ class Settings(BaseSettings):
         description="OS niceness of the learner thread (Linux): queries win the CPU from it",
     )
     replay_core_size: int = Field(
-        5000, ge=0, description="most transitions per buffer saved into a written checkpoint"
+        10_000, ge=0,
+        description="most transitions per buffer saved into a written checkpoint "
+                    "(>= LEARNER_BUFFER: all of them)",
     )
 
     # Durability and threads

@@ -101,6 +101,23 @@ MAX_ROWS_PER_INSERT = 1000
 """Rows per multi-row INSERT (also capped by SQLite's limit on bound parameters)."""
 
 
+def _chunk_sizes(n: int, most: int) -> list[int]:
+    """Full statements of `most` rows, the rest in powers of two.
+
+    Each size is its own SQL text, compiled once and cached: the powers of two
+    keep that to a dozen statements whatever the batch sizes are.
+    """
+    sizes = [most] * (n // most)
+    rest = n % most
+    bit = 1 << max(0, rest.bit_length() - 1)
+    while rest:
+        if rest >= bit:
+            sizes.append(bit)
+            rest -= bit
+        bit >>= 1
+    return sizes
+
+
 @functools.lru_cache(maxsize=64)
 def _insert_sql(n_rows: int) -> str:
     one = "(" + ", ".join("?" * len(INSERT_COLUMNS)) + ")"
@@ -435,10 +452,10 @@ class TransitionLog:
         statement of many VALUES tuples steps once (measured: 2.3 instead of
         3.2 ms of CPU per 1000 rows, alone).
         """
-        per = self._rows_per_statement
-        for i in range(0, len(rows), per):
-            part = rows[i:i + per]
-            conn.execute(_insert_sql(len(part)), list(chain.from_iterable(part)))
+        i = 0
+        for size in _chunk_sizes(len(rows), self._rows_per_statement):
+            conn.execute(_insert_sql(size), list(chain.from_iterable(rows[i:i + size])))
+            i += size
 
     @staticmethod
     def _rows(b: TransitionBatch, first: int, now: float) -> list[tuple[Any, ...]]:

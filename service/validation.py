@@ -5,10 +5,12 @@ types (finite numbers, strings, no extra keys); the `Validator` then checks
 what only the system spec knows: the length of a state, the location names,
 the action range. Nothing reaches the model or the log before both pass.
 
-Mask queries take a fast path first (orjson, then one numpy conversion),
-because a 1024-state query is mostly number parsing. The fast path accepts a
-strict subset of what the schema accepts; anything unusual falls through to
-the pydantic validation, which then produces the exact error location.
+Mask queries and transition batches take a fast path first (orjson, cheap
+checks of the parsed types or of the raw bytes, then one numpy conversion),
+because a 1024-state query or a 1000-transition batch is mostly parsing. A
+fast path accepts a strict subset of what the schema accepts; anything
+unusual falls through to the pydantic validation, which then produces the
+exact error location. Tests hold both paths to the same answers.
 """
 
 from __future__ import annotations
@@ -343,18 +345,24 @@ class Validator:
                                next_states=next_states, next_locations=locs["next_location"],
                                batch_id=batch_id)
 
-
     def _action_indices(self, actions: list[int | str]) -> np.ndarray:
-        """Indices for ints and names; anything out of range or unknown becomes -1."""
+        """Indices for ints and names; anything out of range or unknown becomes -1.
+
+        Only a column of plain ints takes numpy's conversion: it would also
+        read the string "1" as 1, and a string is a name here, never an index.
+        """
         n_act = len(self.actions)
-        try:
-            idx = np.fromiter(actions, dtype=np.int64, count=len(actions))  # all ints: at C speed
-        except (TypeError, ValueError, OverflowError):  # names, or an int beyond int64
-            return np.fromiter(
-                ((a if 0 <= a < n_act else -1) if type(a) is int else self.action_index.get(a, -1)
-                 for a in actions), dtype=np.int64, count=len(actions))
-        idx[(idx < 0) | (idx >= n_act)] = -1
-        return idx
+        if set(map(type, actions)) == {int}:
+            try:
+                idx = np.fromiter(actions, dtype=np.int64, count=len(actions))
+            except OverflowError:  # an int beyond int64: out of range, named below
+                pass
+            else:
+                idx[(idx < 0) | (idx >= n_act)] = -1
+                return idx
+        return np.fromiter(
+            ((a if 0 <= a < n_act else -1) if type(a) is int else self.action_index.get(a, -1)
+             for a in actions), dtype=np.int64, count=len(actions))
 
 
 _BATCH_KEYS = frozenset(TransitionBatchIn.__annotations__)

@@ -436,12 +436,29 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     core = (len(ck.replay_core.safe["actions"]), len(ck.replay_core.unsafe["actions"]))
     assert (status["buffer_safe"], status["buffer_unsafe"]) == core
     assert prov.model_extra["last_seq"] == 30 and prov.model_extra["log_id"]
+    assert prov.model_extra["replay_core_complete"] is True
     back = client.post("/v1/model/reload", json={}, headers=AUTH).json()
     assert back["base_sha256"] == base.sha256
     # The base checkpoint's core does not cover this log: its 30 rows are replayed on top.
     status = client.get("/v1/learner").json()
     base_core = (len(base.replay_core.safe["actions"]), len(base.replay_core.unsafe["actions"]))
     assert status["buffer_safe"] + status["buffer_unsafe"] == sum(base_core) + 30
+
+
+def test_reload_with_a_truncated_core_replays_the_log(make_client: Callable[..., TestClient]
+                                                     ) -> None:
+    # A core cut by REPLAY_CORE_SIZE stands for only part of the buffers: the newest log
+    # rows are replayed on top of it rather than lost.
+    client = make_client(replay_core_size=3)
+    client.post("/v1/transitions", json=transitions(30), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 30)
+    written = client.post("/v1/checkpoints", json={"name": "cut"}, headers=AUTH).json()
+    ck = load_checkpoint(Path(written["path"]))
+    assert ck.meta.provenance.model_extra["replay_core_complete"] is False
+    assert len(ck.replay_core) <= 6
+    client.post("/v1/model/reload", json={"path": "cut.safetensors"}, headers=AUTH)
+    status = client.get("/v1/learner").json()
+    assert status["buffer_safe"] + status["buffer_unsafe"] == len(ck.replay_core) + 30
 
 
 def test_reload_failure_keeps_the_model(client: TestClient, tmp_path: Path, checkpoint: Path

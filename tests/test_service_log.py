@@ -70,6 +70,15 @@ def test_multi_row_inserts_keep_every_row_in_order(log: TransitionLog) -> None:
     np.testing.assert_array_equal(rows.next_locations, b.next_locations)
 
 
+def test_insert_chunks_are_few_distinct_sizes() -> None:
+    from service.transition_log import _chunk_sizes
+
+    for n in range(0, 3000, 37):
+        sizes = _chunk_sizes(n, 1000)
+        assert sum(sizes) == n and all(0 < k <= 1000 for k in sizes)
+        assert all(k == 1000 or k & (k - 1) == 0 for k in sizes)  # 1000 or a power of two
+
+
 def test_batch_ids(log: TransitionLog) -> None:
     first = log.append_sync(batch(4, "b-1"))
     again = log.append_sync(batch(4, "b-1"))

@@ -158,6 +158,8 @@ def test_transitions_array_object_and_names(v: Validator) -> None:
         ([transition(action=2**63)], ["body", 0, "action"], "out of range"),  # beyond int64
         ([transition(action=2**70)], ["body", 0, "action"], "out of range"),
         ([transition(action="jump")], ["body", 0, "action"], "out of range"),
+        ([transition(action="1")], ["body", 0, "action"], "out of range"),  # a name, not 1
+        ([transition(action=0), transition(action="0")], ["body", 1, "action"], "out of range"),
         ([transition(action=1.0)], ["body", 0, "action", "int"], "integer"),
         ([transition(action=True)], ["body", 0, "action", "int"], "integer"),
         ([transition(state=[0.1, 1e39])], ["body", 0, "state"], "float32"),
@@ -201,6 +203,8 @@ TRICKY = [
     [transition(action=None)],
     [transition(action=[1])],
     [transition(action="push_left"), transition(action=1)],
+    [transition(action="1")],
+    [transition(action=" 1 ")],
     [{k: val for k, val in transition().items() if k != "action"} | {"acton": 1}],
     [{k: val for k, val in transition().items() if k != "action"}],
     [transition(), [1, 2]],

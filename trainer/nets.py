@@ -205,6 +205,8 @@ def numpy_forward(
     layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, out_tanh: bool
 ) -> np.ndarray:
     """Forward pass of one member in numpy: the query path needs no autograd or tensors."""
+    if not layers:
+        return np.tanh(x) if out_tanh else x
     act = NP_ACTIVATIONS[activation]
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):

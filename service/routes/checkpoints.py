@@ -54,6 +54,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         transitions_seen=export.transitions_seen,
         last_seq=export.last_seq,
         log_id=export.log_id,
+        replay_core_complete=export.core_complete,
         service_version=__version__,
         model_version=version,
     )
