@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from service import __version__
 from service.body_limit import BodyLimitMiddleware
 from service.gc_policy import freeze_startup_heap
+from service.hot_path import HotPathMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
 from service.routes import ROUTERS
@@ -94,8 +95,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def bad_input(_: Request, exc: BadInput) -> JSONResponse:
         return JSONResponse({"detail": exc.errors}, status_code=exc.status_code)
 
-    # Starlette wraps in reverse order: metrics outermost, so that 413s are counted too.
+    # Starlette wraps in reverse order: metrics outside the body limit, so that 413s are
+    # counted too; the hot path outside both (it records its own metrics).
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    if settings.mask_fast_path:  # outermost of ours: plain mask queries stop here
+        app.add_middleware(HotPathMiddleware, max_bytes=settings.max_body_bytes)
     install(app)
     return app

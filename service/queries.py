@@ -8,12 +8,16 @@ the network's forward pass.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import orjson
 
 from service.model_store import Snapshot
 from service.validation import MaskInput
+
+if TYPE_CHECKING:
+    from service.state import Service
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 
@@ -39,3 +43,21 @@ def masks_payload(snap: Snapshot, query: MaskInput) -> dict[str, Any]:
     payload = snap.engine.many(query.states, query.locations, _threshold(snap, query))
     payload["model_version"] = snap.version
     return payload
+
+
+def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int]:
+    """POST /v1/mask: the response body for a request body, and the states answered (1)."""
+    return dumps(mask_payload(svc.snapshot(), svc.validator.mask(body))), 1
+
+
+def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int]:
+    """POST /v1/masks: the response body and the number of states answered."""
+    payload = masks_payload(svc.snapshot(), svc.validator.masks(body))
+    return dumps(payload), payload["count"]
+
+
+ANSWERS: dict[str, Callable[[Service, bytes], tuple[bytes, int]]] = {
+    "/v1/mask": answer_mask,
+    "/v1/masks": answer_masks,
+}
+"""The mask routes by path: what both the routes and `service.hot_path` answer with."""
