@@ -616,3 +616,42 @@ def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
     with c.websocket_connect("/v1/stream", headers={"Authorization": "Bearer reader"}) as ws:
         ws.send_text(json.dumps({"type": "mask", "state": [0, 0], "location": "Upright"}))
         assert ws.receive_json()["type"] == "mask"
+
+
+def test_stream_client_refuses_calls_after_a_timeout() -> None:
+    # A reply that comes after its call timed out must not be taken for the next call's.
+    import threading
+
+    from websockets.sync.server import serve
+
+    from service.client import StreamClient
+
+    release = threading.Event()
+
+    def slow(ws: Any) -> None:  # answers nothing until told, then everything late
+        for _ in ws:
+            release.wait(5)
+
+    with serve(slow, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        port = server.socket.getsockname()[1]
+        stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.2)
+        try:
+            with pytest.raises(TimeoutError):
+                stream.mask([0.0, 0.0], "Upright")
+            with pytest.raises(RuntimeError, match="timed out"):
+                stream.mask([0.0, 0.0], "Upright")
+        finally:
+            release.set()
+            stream.close()
+            server.shutdown()
+
+
+def test_startup_heap_is_frozen_out_of_the_collector(client: TestClient) -> None:
+    import gc
+
+    from service.gc_policy import GEN0_THRESHOLD
+
+    assert client.get("/health/ready").status_code == 200
+    assert gc.get_freeze_count() > 10_000  # torch, numpy, FastAPI, the model...
+    assert gc.get_threshold()[0] == GEN0_THRESHOLD
