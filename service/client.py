@@ -30,6 +30,11 @@ import orjson
 _JSON = orjson.OPT_SERIALIZE_NUMPY
 
 
+def _query(threshold: float | None, **fields: Any) -> dict[str, Any]:
+    """A mask query document; the threshold only when one is given (else the model's)."""
+    return fields if threshold is None else {**fields, "threshold": threshold}
+
+
 class ServiceError(Exception):
     """The service answered with an error status; `detail` is its explanation."""
 
@@ -167,18 +172,14 @@ class SafetyClient:
     # -- queries
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
              ) -> Mask:
-        doc: dict[str, Any] = {"state": state, "location": location}
-        if threshold is not None:
-            doc["threshold"] = threshold
-        return _mask(self._post("/v1/mask", doc))
+        return _mask(self._post("/v1/mask", _query(state=state, location=location,
+                                                   threshold=threshold)))
 
     def masks(self, states: Any, location: str | Sequence[str],
               threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays."""
-        doc: dict[str, Any] = {"states": states, "location": location}
-        if threshold is not None:
-            doc["threshold"] = threshold
-        out = self._post("/v1/masks", doc)
+        out = self._post("/v1/masks", _query(states=states, location=location,
+                                             threshold=threshold))
         for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
             out[key] = np.asarray(out[key])
         return out
@@ -283,10 +284,8 @@ class StreamClient:
 
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
              ) -> Mask:
-        doc: dict[str, Any] = {"state": state, "location": location}
-        if threshold is not None:
-            doc["threshold"] = threshold
-        return _mask(self.call("mask", doc))
+        return _mask(self.call("mask", _query(state=state, location=location,
+                                              threshold=threshold)))
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:

@@ -75,15 +75,6 @@ def _lower_thread_priority(nice: int) -> None:
         log.warning("could not lower the learner's priority: %s", e)
 
 
-def _concatenate(batches: list[TransitionBatch]) -> TransitionBatch:
-    if len(batches) == 1:
-        return batches[0]
-    return TransitionBatch(
-        *(np.concatenate([getattr(b, f) for b in batches])
-          for f in ("states", "locations", "actions", "next_states", "next_locations")),
-        batch_id=None)
-
-
 class Handoff:
     """Committed batches on their way from the log's writer thread to the learner."""
 
@@ -390,7 +381,7 @@ class Learner:
             n = sum(len(b) for b in handed)
             # One add for all (a call costs ~0.15 ms however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
-            self._add(self._oe, _concatenate(handed))
+            self._add(self._oe, TransitionBatch.concat(handed))
             last_seq = self.seq + n
         else:
             rows = reader.after(self.seq, TAIL_ROWS)

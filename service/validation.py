@@ -135,16 +135,25 @@ class TransitionBatch:
     next_locations: np.ndarray  # (n,) int64
     batch_id: str | None
 
+    ARRAYS = ("states", "locations", "actions", "next_states", "next_locations")
+
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
     def digest(self) -> str:
         """SHA-256 of the content: a retried batch id must carry the same transitions."""
         h = hashlib.sha256()
-        for a in (self.states, self.locations, self.actions, self.next_states,
-                  self.next_locations):
-            h.update(np.ascontiguousarray(a).tobytes())
+        for name in self.ARRAYS:
+            h.update(np.ascontiguousarray(getattr(self, name)).tobytes())
         return h.hexdigest()
+
+    @classmethod
+    def concat(cls, batches: Sequence[TransitionBatch]) -> TransitionBatch:
+        """The transitions of several batches in order, as one (without a batch id)."""
+        if len(batches) == 1:
+            return batches[0]
+        return cls(*(np.concatenate([getattr(b, name) for b in batches])
+                     for name in cls.ARRAYS), batch_id=None)
 
 
 class Validator:
@@ -261,16 +270,17 @@ class Validator:
         """A JSON array of transitions, or {"batch_id": ..., "transitions": [...]}."""
         head = body.lstrip()[:1]
         if head == b"[":
-            items = _plain_transitions(_loads_or_none(body))
-            if items is None:
+            items = _loads_or_none(body)
+            columns = _plain_columns(items)
+            if columns is None:
                 items = _strict_pass(_TRANSITIONS, body)
             prefix: Loc = ("body",)
         elif head == b"{":
             obj = _loads_or_none(body)
-            batch = None
-            if (type(obj) is dict and obj.keys() <= _BATCH_KEYS and _plain_batch_id(obj)
-                    and _plain_transitions(obj.get("transitions")) is not None):
-                batch = obj
+            batch, columns = None, None
+            if type(obj) is dict and obj.keys() <= _BATCH_KEYS and _plain_batch_id(obj):
+                columns = _plain_columns(obj.get("transitions"))
+                batch = obj if columns is not None else None
             if batch is None:
                 batch = _strict_pass(_BATCH, body)
             items = batch["transitions"]
@@ -283,7 +293,7 @@ class Validator:
         else:
             raise bad(("body",), "expected a JSON array of transitions or an object "
                                  '{"batch_id": ..., "transitions": [...]}', "json_invalid")
-        return self.transitions(items, prefix, batch_id)
+        return self.transitions(items, prefix, batch_id, columns=columns)
 
     def transition_lines(self, lines: list[tuple[int, bytes]]) -> list[TransitionIn]:
         """NDJSON: each (line number, text) holds one transition object."""
@@ -297,11 +307,12 @@ class Validator:
 
     def transitions(
         self, items: list[TransitionIn], prefix: Loc, batch_id: str | None,
-        numbers: list[int] | None = None,
+        numbers: list[int] | None = None, columns: dict[str, list[Any]] | None = None,
     ) -> TransitionBatch:
         """Spec checks over schema-valid transitions; builds the arrays.
 
-        `numbers` (NDJSON) gives the line number of each item, for error locations.
+        `numbers` (NDJSON) gives the line number of each item, for error locations;
+        `columns` are the items' values by key, when the fast check already built them.
         """
         n = len(items)
 
@@ -314,7 +325,7 @@ class Validator:
             raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n}",
                       "too_long")
         s = self.n_state
-        col = {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
+        col = columns if columns is not None else _columns(items)
         for key in ("state", "next_state"):
             lengths = np.fromiter(map(len, col[key]), dtype=np.int64, count=n)
             if (lengths != s).any():
@@ -378,8 +389,13 @@ def _plain_batch_id(obj: dict[str, Any]) -> bool:
     return type(value) is str and _BATCH_ID.fullmatch(value) is not None
 
 
-def _plain_transitions(items: Any) -> list[Any] | None:
-    """`items` (orjson's parse of a body) if they are plainly schema-valid, else None.
+def _columns(items: list[Any]) -> dict[str, list[Any]]:
+    """The values of each transition key, in item order (KeyError if one is missing)."""
+    return {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
+
+
+def _plain_columns(items: Any) -> dict[str, list[Any]] | None:
+    """The columns of `items` (orjson's parse of a body) if plainly schema-valid, else None.
 
     pydantic validation of 1000 transitions costs about 3 ms, four times the
     parsing; these type checks run at C speed (`map`, `set`) and accept only
@@ -393,7 +409,7 @@ def _plain_transitions(items: Any) -> list[Any] | None:
     if set(map(type, items)) != {dict} or set(map(len, items)) != {len(_TRANSITION_KEYS)}:
         return None
     try:
-        col = {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
+        col = _columns(items)
     except KeyError:  # five keys, but not these five
         return None
     kinds = {key: set(map(type, values)) for key, values in col.items()}
@@ -404,7 +420,7 @@ def _plain_transitions(items: Any) -> list[Any] | None:
     for key in ("state", "next_state"):
         if not set(map(type, chain.from_iterable(col[key]))) <= _NUMBER_TYPES:
             return None  # a bool, a string, null or a nested value inside a state
-    return items
+    return col
 
 
 def _loads_or_none(body: bytes) -> Any:
