@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 import orjson
 
+from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
+
 _JSON = orjson.OPT_SERIALIZE_NUMPY
 
 
@@ -70,21 +72,6 @@ class Mask:
         return max(allowed, key=lambda a: self.safety[a])
 
 
-@dataclass(frozen=True)
-class Ack:
-    """The commit of one transition batch."""
-
-    count: int
-    first_seq: int
-    last_seq: int
-    batch_id: str | None
-    duplicate: bool = False
-
-    @property
-    def seqs(self) -> range:
-        return range(self.first_seq, self.last_seq + 1)
-
-
 def transition(state: Sequence[float], location: str, action: int | str,
                next_state: Sequence[float], next_location: str) -> dict[str, Any]:
     """One transition in the API's shape."""
@@ -97,7 +84,7 @@ def _mask(doc: Mapping[str, Any]) -> Mask:
 
 
 def _ack(doc: Mapping[str, Any]) -> Ack:
-    return Ack(**{k: doc[k] for k in Ack.__dataclass_fields__})
+    return Ack.model_validate({k: doc[k] for k in Ack.model_fields})
 
 
 class SafetyClient:

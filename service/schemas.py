@@ -162,13 +162,23 @@ class MasksResult(BaseModel):
 
 
 class TransitionAck(BaseModel):
-    """Sent only after the batch is committed to the durable log."""
+    """Sent only after the batch is committed to the durable log.
+
+    The one acknowledgement type: the log creates it at commit, the routes
+    answer with it and the client (`service.client.Ack`) parses it back.
+    """
+
+    model_config = ConfigDict(frozen=True)
 
     count: int = Field(description="transitions in the batch")
     first_seq: int = Field(description="sequence number of the first; the batch is contiguous")
     last_seq: int = Field(description="sequence number of the last")
     batch_id: str | None = None
     duplicate: bool = Field(False, description="the batch id was seen before: nothing was added")
+
+    @property
+    def seqs(self) -> range:
+        return range(self.first_seq, self.last_seq + 1)
 
 
 class LocationInfo(BaseModel):

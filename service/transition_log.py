@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
-from service.client import Ack
+from service.schemas import TransitionAck
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
 
@@ -197,7 +197,7 @@ class Committed:
 @dataclass
 class _Request:
     batch: TransitionBatch
-    future: concurrent.futures.Future[Ack]
+    future: concurrent.futures.Future[TransitionAck]
 
 
 _STOP = object()
@@ -343,19 +343,19 @@ class TransitionLog:
             )
 
     # -- writing
-    def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[Ack]:
+    def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[TransitionAck]:
         """Queue a batch for the writer; the future resolves after the commit."""
         if self._closed:
             raise LogError("the transition log is closed")
-        fut: concurrent.futures.Future[Ack] = concurrent.futures.Future()
+        fut: concurrent.futures.Future[TransitionAck] = concurrent.futures.Future()
         self._queue.put(_Request(batch, fut))
         return fut
 
-    async def append(self, batch: TransitionBatch) -> Ack:
+    async def append(self, batch: TransitionBatch) -> TransitionAck:
         """Append and wait (without blocking the event loop) until committed."""
         return await asyncio.wrap_future(self.submit(batch))
 
-    def append_sync(self, batch: TransitionBatch, timeout: float | None = 60.0) -> Ack:
+    def append_sync(self, batch: TransitionBatch, timeout: float | None = 60.0) -> TransitionAck:
         return self.submit(batch).result(timeout)
 
     def _run(self) -> None:
@@ -389,7 +389,7 @@ class TransitionLog:
         conn = self._conn
         assert conn is not None
         now = time.time()
-        results: list[Ack | Exception] = []
+        results: list[TransitionAck | Exception] = []
         committed: list[Committed] = []
         next_seq = self.last_seq + 1
         added = 0
@@ -408,15 +408,17 @@ class TransitionLog:
                                 f"batch_id {b.batch_id!r} was already used for other "
                                 f"transitions (seq {row[0]}..{row[1]}); use a new id"))
                         else:
-                            results.append(Ack(int(row[2]), int(row[0]), int(row[1]),
-                                               b.batch_id, duplicate=True))
+                            results.append(TransitionAck(
+                                count=int(row[2]), first_seq=int(row[0]), last_seq=int(row[1]),
+                                batch_id=b.batch_id, duplicate=True))
                         continue
                 n = len(b)
                 self._insert(conn, self._rows(b, next_seq, now))
                 if b.batch_id is not None:
                     conn.execute("INSERT INTO batches VALUES (?, ?, ?, ?, ?, ?)",
                                  (b.batch_id, next_seq, next_seq + n - 1, n, digest, now))
-                results.append(Ack(n, next_seq, next_seq + n - 1, b.batch_id))
+                results.append(TransitionAck(count=n, first_seq=next_seq,
+                                             last_seq=next_seq + n - 1, batch_id=b.batch_id))
                 committed.append(Committed(next_seq, b))
                 next_seq += n
                 added += n

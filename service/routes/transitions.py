@@ -8,7 +8,6 @@ streams in). The batch id may also come as the `batch_id` query parameter
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
@@ -38,7 +37,7 @@ async def commit(svc: Service, batch: TransitionBatch, metrics: Metrics) -> Tran
         raise HTTPException(503, str(e)) from None
     counter = metrics.duplicates if ack.duplicate else metrics.transitions
     counter.inc(ack.count)
-    return TransitionAck(**asdict(ack))
+    return ack
 
 
 async def _ndjson(request: Request, validator: Validator, batch_id: str | None
