@@ -5,7 +5,7 @@ checkpoint, publish it as model version 1, open the transition log, start
 the learner (which replays the log into its buffers on its own thread).
 The app is ready as soon as the model is published; the heap built so far
 is then frozen out of the garbage collector (`service.gc_policy`). Shutdown: stop the
-learner, commit what is queued, close the log.
+learner, commit what is queued, close the log, unfreeze.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 import inspect
 import logging
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, nullcontext
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -22,7 +22,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import __version__
 from service.body_limit import BodyLimitMiddleware
-from service.gc_policy import freeze_startup_heap
+from service.gc_policy import startup_heap_frozen
 from service.hot_path import HotPathMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
@@ -72,13 +72,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.error("cannot start: %s", e)
             raise
         app.state.svc = svc
-        if settings.gc_freeze:
-            freeze_startup_heap()
-        try:
-            yield
-        finally:
-            app.state.svc = None
-            await run_in_threadpool(svc.close)
+        with startup_heap_frozen() if settings.gc_freeze else nullcontext():
+            try:
+                yield
+            finally:
+                app.state.svc = None
+                await run_in_threadpool(svc.close)
 
     app = FastAPI(title="Safety estimator", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan, **_telemetry_option(settings))

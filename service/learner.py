@@ -170,6 +170,8 @@ class Learner:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._loaded = threading.Event()
+        self._idle = threading.Event()
+        """Set while the learner waits with nothing to feed and nothing owed."""
         self._thread: threading.Thread | None = None
         self._handoff = Handoff()
         transition_log.add_listener(self._on_commit)
@@ -198,6 +200,16 @@ class Learner:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait until the learner waits for work: every handed row fed, no update owed.
+
+        True when it is (or becomes) idle, False after `timeout`. Idle is
+        cleared before the learner's `seq` can move, so idle seen after
+        `status()["learner_seq"]` reached a value means that the learner has
+        also paid (or, paused, not owed) what those transitions owe.
+        """
+        return self._idle.wait(timeout)
 
     @property
     def alive(self) -> bool:
@@ -273,6 +285,7 @@ class Learner:
                 self._loaded.set()  # also on failure: start() must not hang
             while not self._stop.is_set():
                 self._wake.clear()  # before looking, so a commit after the look wakes us
+                self._idle.clear()  # before `seq` can move
                 self._run_commands(reader)
                 fed = self._feed(reader)
                 if self._train():
@@ -280,6 +293,7 @@ class Learner:
                 if not self.enabled and self._since_publish:
                     self._publish()  # pausing shows every update made so far
                 if fed == 0:
+                    self._idle.set()
                     self._wake.wait(timeout=1.0)
         except Exception as e:  # keep serving queries; report why learning stopped
             log.exception("online learner failed")

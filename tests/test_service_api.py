@@ -392,12 +392,13 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert client.post("/v1/mask", json={"state": [0, 0], "location": "Upright"}
                        ).json()["model_version"] == status.model_version
 
+    learner = client.app.state.svc.learner
     paused = client.post("/v1/learner", json={"enabled": False}, headers=AUTH).json()
     assert paused["state"] == "paused" and paused["learning_enabled"] is False
     before = client.get("/v1/learner").json()["updates"]
     client.post("/v1/transitions", json=transitions(20, seed=3), headers=AUTH)
     wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 60)
-    time.sleep(0.2)
+    assert learner.wait_idle(60)  # settled after taking them in
     assert client.get("/v1/learner").json()["updates"] == before  # fed, not trained
 
     resumed = client.post("/v1/learner", json={"enabled": True, "updates_per_transition": 0.5,
@@ -405,7 +406,7 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert resumed["state"] == "running" and resumed["updates_per_transition"] == 0.5
     client.post("/v1/transitions", json=transitions(20, seed=4), headers=AUTH)
     wait_until(lambda: client.get("/v1/learner").json()["updates"] >= before + 10)
-    time.sleep(0.2)
+    assert learner.wait_idle(60)  # nothing owed any more: no update beyond the 10
     assert client.get("/v1/learner").json()["updates"] == before + 10
     bad = client.post("/v1/learner", json={"updates_per_transition": -1}, headers=AUTH)
     assert bad.status_code == 422
@@ -655,3 +656,25 @@ def test_startup_heap_is_frozen_out_of_the_collector(client: TestClient) -> None
     assert client.get("/health/ready").status_code == 200
     assert gc.get_freeze_count() > 10_000  # torch, numpy, FastAPI, the model...
     assert gc.get_threshold()[0] == GEN0_THRESHOLD
+
+
+def test_shutdown_gives_the_collector_back(checkpoint: Path, tmp_path: Path) -> None:
+    # Two apps in one process share the freeze; the last one to stop undoes it.
+    import gc
+
+    before = gc.get_threshold()
+    assert gc.get_freeze_count() == 0  # conftest: no earlier test left the heap frozen
+    first, second = (TestClient(create_app(Settings(checkpoint=checkpoint,
+                                                    data_dir=tmp_path / name)))
+                     for name in ("a", "b"))
+    first.__enter__()
+    try:
+        second.__enter__()
+        assert gc.get_freeze_count() > 0
+    finally:
+        first.__exit__(None, None, None)  # the first to start stops first
+    try:
+        assert gc.get_freeze_count() > 0 and gc.get_threshold() != before
+    finally:
+        second.__exit__(None, None, None)
+    assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
