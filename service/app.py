@@ -23,10 +23,11 @@ from starlette.concurrency import run_in_threadpool
 from service import __version__
 from service.body_limit import BodyLimitMiddleware
 from service.gc_policy import startup_heap_frozen
-from service.hot_path import HotPathMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
 from service.routes import ROUTERS
+from service.routes.common import bad_input_response
+from service.routes.mask import ENDPOINTS, MaskRoutes
 from service.security import Auth
 from service.settings import Settings
 from service.state import Service, StartupError, start_service
@@ -92,13 +93,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(BadInput)
     async def bad_input(_: Request, exc: BadInput) -> JSONResponse:
-        return JSONResponse({"detail": exc.errors}, status_code=exc.status_code)
+        return bad_input_response(exc)
 
     # Starlette wraps in reverse order: metrics outside the body limit, so that 413s are
-    # counted too; the hot path outside both (it records its own metrics).
+    # counted too; both outside the mask routes, which are mounted ahead of the router.
+    app.add_middleware(MaskRoutes)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
-    if settings.mask_fast_path:  # outermost of ours: plain mask queries stop here
-        app.add_middleware(HotPathMiddleware, max_bytes=settings.max_body_bytes)
-    install(app)
+    install(app, {path: endpoint.openapi() for path, endpoint in ENDPOINTS.items()})
     return app

@@ -1,5 +1,8 @@
 """Refuse request bodies over the limit before they are read whole (pure ASGI middleware).
 
+The one body-limit policy of the service: it wraps every HTTP route, the
+mask app included (the WebSocket has its own message limit of the same size).
+
 A declared `Content-Length` over the limit is answered with 413 at once,
 without reading a byte of the body. A body without a length (chunked
 transfer, a streamed NDJSON upload) is counted as it is received, and the
@@ -36,13 +39,15 @@ async def _send_413(send: Send, limit: int) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-def _content_length(scope: Scope) -> int | None:
+def declared_length(scope: Scope) -> int | None:
+    """The body length the request declares: its first Content-Length, if plain digits.
+
+    Anything else (no header, a sign, spaces) is no declaration: the body is
+    then counted as it arrives, so an odd header cannot get past the limit.
+    """
     for key, value in scope["headers"]:
         if key == b"content-length":
-            try:
-                return int(value)
-            except ValueError:
-                return None
+            return int(value) if value.isdigit() else None
     return None
 
 
@@ -56,7 +61,7 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.max_bytes
-        length = _content_length(scope)
+        length = declared_length(scope)
         if length is not None and length > limit:
             await _send_413(send, limit)
             return

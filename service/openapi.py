@@ -2,7 +2,9 @@
 
 Those routes declare `openapi_extra=request_body(...)` and the schemas of
 their TypedDict request types are added to the components here, so that
-/docs shows exactly what the validators accept.
+/docs shows exactly what the validators accept. The mask app
+(`service.routes.mask`) is no route of the router: `create_app` hands its
+path items in.
 """
 
 from __future__ import annotations
@@ -13,7 +15,16 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import TypeAdapter
 
-from service.schemas import MaskQuery, MasksQuery, TransitionBatchIn, TransitionIn
+from service.schemas import (
+    ErrorBody,
+    MaskQuery,
+    MaskResult,
+    MasksQuery,
+    MasksResult,
+    TransitionBatchIn,
+    TransitionIn,
+    ValidationErrorBody,
+)
 
 REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "MaskQuery": TypeAdapter(MaskQuery),
@@ -21,6 +32,13 @@ REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "TransitionIn": TypeAdapter(TransitionIn),
     "TransitionBatchIn": TypeAdapter(TransitionBatchIn),
 }
+
+
+RESPONSE_SCHEMAS: dict[str, TypeAdapter[Any]] = {
+    model.__name__: TypeAdapter(model)
+    for model in (MaskResult, MasksResult, ErrorBody, ValidationErrorBody)
+}
+"""What the mask app answers (`service.routes.mask`): no route declares these models."""
 
 
 def _ref(name: str) -> dict[str, str]:
@@ -43,8 +61,8 @@ def transitions_body() -> dict[str, Any]:
     }}}
 
 
-def install(app: FastAPI) -> None:
-    """Replace app.openapi with one that also carries REQUEST_SCHEMAS."""
+def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]]) -> None:
+    """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`."""
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:
@@ -52,7 +70,8 @@ def install(app: FastAPI) -> None:
         schema = get_openapi(title=app.title, version=app.version,
                              description=app.description, routes=app.routes)
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        for name, adapter in REQUEST_SCHEMAS.items():
+        schema.setdefault("paths", {}).update(extra_paths)
+        for name, adapter in {**REQUEST_SCHEMAS, **RESPONSE_SCHEMAS}.items():
             doc = adapter.json_schema(ref_template="#/components/schemas/{model}")
             for sub, sub_doc in doc.pop("$defs", {}).items():
                 components.setdefault(sub, sub_doc)

@@ -1,4 +1,4 @@
-"""Answer mask queries from one snapshot, shared by the HTTP routes and the WebSocket.
+"""Answer mask queries from one snapshot, shared by the HTTP mask routes and the WebSocket.
 
 Payloads are plain dicts of numpy values, serialised by orjson (which
 writes numpy arrays and float32 scalars natively and in their shortest
@@ -8,7 +8,6 @@ the network's forward pass.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import orjson
@@ -55,9 +54,3 @@ def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int]:
     payload = masks_payload(svc.snapshot(), svc.validator.masks(body))
     return dumps(payload), payload["count"]
 
-
-ANSWERS: dict[str, Callable[[Service, bytes], tuple[bytes, int]]] = {
-    "/v1/mask": answer_mask,
-    "/v1/masks": answer_masks,
-}
-"""The mask routes by path: what both the routes and `service.hot_path` answer with."""

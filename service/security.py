@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from typing import Annotated
+from collections.abc import Mapping
+from typing import Annotated, Literal
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -88,29 +89,25 @@ class Auth:
         return None
 
 
-def _raise(problem: tuple[int, str]) -> None:
-    status, message = problem
-    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-    raise HTTPException(status, message, headers=headers)
+def authorize(auth: Auth, kind: Literal["read", "write"], headers: Mapping[str, str]) -> None:
+    """The HTTP check of every route: HTTPException (401 asks for Bearer) unless allowed."""
+    if kind == "read":
+        if auth.reads_open:
+            return
+        problem = auth.problem_read(headers.get("authorization"))
+    else:
+        problem = auth.problem_write(headers.get("authorization"))
+    if problem is not None:
+        status, message = problem
+        headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+        raise HTTPException(status, message, headers=headers)
 
 
 async def require_write(request: Request, _: Bearer = None) -> None:
     """Dependency of every write route (`_` puts the bearer scheme into the OpenAPI)."""
-    problem = request.app.state.auth.problem_write(request.headers.get("authorization"))
-    if problem is not None:
-        _raise(problem)
-
-
-def check_read(request: Request) -> None:
-    """The read check as a plain call, for the hot mask routes (free when reads are open)."""
-    auth: Auth = request.app.state.auth
-    if auth.reads_open:
-        return
-    problem = auth.problem_read(request.headers.get("authorization"))
-    if problem is not None:
-        _raise(problem)
+    authorize(request.app.state.auth, "write", request.headers)
 
 
 async def require_read(request: Request, _: Bearer = None) -> None:
-    """Dependency of every other read route."""
-    check_read(request)
+    """Dependency of the read routes (the mask routes call `authorize` themselves)."""
+    authorize(request.app.state.auth, "read", request.headers)

@@ -45,9 +45,6 @@ class Settings(BaseSettings):
     max_transitions_per_batch: int = Field(
         10_000, ge=1, description="most transitions in one POST /v1/transitions"
     )
-    mask_fast_path: bool = Field(
-        True, description="answer plain mask queries ahead of the framework (service.hot_path)"
-    )
     max_body_bytes: int = Field(
         4 * 1024 * 1024, ge=1024, description="largest request body or WebSocket message"
     )

@@ -141,61 +141,51 @@ def test_masks_batch(client: TestClient) -> None:
     assert mixed["safety"][1] == pytest.approx(fallen["safety"], abs=2e-6)
 
 
-HOT_CASES: list[tuple[str, bytes, dict[str, str]]] = [
-    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright"}', {}),
-    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright", "threshold": 0.9}', {}),
+MASK_CASES: list[tuple[str, bytes, dict[str, str], int]] = [
+    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright"}', {}, 200),
+    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright", "threshold": 0.9}', {}, 200),
     ("/v1/masks", json.dumps({"states": [[0.1, 0.2], [0.3, -1.0]], "location": ["Upright",
                                                                              "Fallen"]}).encode(),
-     {}),
-    ("/v1/mask", b'{"state": [0.05], "location": "Upright"}', {}),  # 422 from the stack
-    ("/v1/masks", b'{"states": [[true, 0]], "location": "Upright"}', {}),
-    ("/v1/mask", b"not json", {}),
-    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright"}', {"authorization": "Bearer x"}),
-    ("/v1/masks", b'{"states": [[0.1, 0.2]], "location": "Upright"}' + b" " * 5000, {}),  # 413
+     {}, 200),
+    ("/v1/mask", b'{"state": [0.05], "location": "Upright"}', {}, 422),
+    ("/v1/masks", b'{"states": [[true, 0]], "location": "Upright"}', {}, 422),
+    ("/v1/mask", b"not json", {}, 422),
+    ("/v1/mask", b'{"state": [0.05, 0.1], "location": "Upright"}', {"authorization": "Bearer x"},
+     200),
+    ("/v1/masks", b'{"states": [[0.1, 0.2]], "location": "Upright"}' + b" " * 5000, {}, 413),
 ]
 
 
-def test_hot_path_answers_exactly_as_the_routes(make_client: Callable[..., TestClient],
-                                                tmp_path: Path,
-                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    # The same requests with service.hot_path on and off: same status, headers that matter,
-    # body; the metrics count the answered states and the route either way.
-    import service.routes.mask as mask_routes
+def test_mask_routes_have_one_implementation(make_client: Callable[..., TestClient],
+                                             tmp_path: Path) -> None:
+    # The mask app answers every request to its paths, errors included; the router has no
+    # route there, the OpenAPI document has them, and the request metrics count them.
+    from service.routes.mask import ENDPOINTS
 
-    routed: list[str] = []
-    answer = mask_routes._answer
-
-    async def counting(request, fn):  # type: ignore[no-untyped-def]
-        routed.append(request.url.path)
-        return await answer(request, fn)
-
-    monkeypatch.setattr(mask_routes, "_answer", counting)
     for read_token in (None, "reader"):
-        answers = []
-        for fast in (True, False):
-            c = make_client(mask_fast_path=fast, read_token=read_token, max_body_bytes=4096,
-                            data_dir=tmp_path / f"d-{fast}-{read_token}")
-            got = []
-            for path, body, headers in HOT_CASES:
-                for auth in ({}, {"authorization": "Bearer reader"}):
-                    r = c.post(path, content=body, headers={"content-type": "application/json",
-                                                            **headers, **auth})
-                    got.append((r.status_code, r.headers.get("content-type"),
-                                r.headers.get("www-authenticate"), r.content))
-            metrics = c.get("/metrics").text
-            got.append([line for line in metrics.splitlines()
-                        if line.startswith(("safety_estimator_mask_states_total",
-                                            'safety_estimator_http_requests_total{'))])
-            answers.append(got)
-            if fast:  # only what the hot path hands down reaches the routes: the three bad
-                # bodies (both auth variants), and with a read token the 7 requests without it
-                # (the 413 never gets that far, it is the body limit's)
-                assert len(routed) == (6 if read_token is None else 3 + 7), routed
-            routed.clear()
-        assert answers[0] == answers[1]
-        statuses = {a[0] for a in answers[0][:-1]}
-        assert {200, 422}.issubset(statuses) and 413 in statuses
-        assert (401 in statuses) == (read_token is not None)
+        c = make_client(read_token=read_token, max_body_bytes=4096,
+                        data_dir=tmp_path / f"d-{read_token}")
+        assert not {getattr(r, "path", None) for r in c.app.routes} & set(ENDPOINTS)
+        assert set(ENDPOINTS) <= set(c.get("/openapi.json", headers={
+            "authorization": "Bearer reader"}).json()["paths"])
+        answered = 0
+        for path, body, headers, status in MASK_CASES:
+            for auth in ({}, {"authorization": "Bearer reader"}):
+                r = c.post(path, content=body, headers={"content-type": "application/json",
+                                                        **headers, **auth})
+                refused = read_token is not None and not auth and status != 413
+                assert r.status_code == (401 if refused else status), (path, body, r.text)
+                assert r.headers["content-type"] == "application/json"
+                if r.status_code == 401:
+                    assert r.headers["www-authenticate"] == "Bearer"
+                if r.status_code == 200:
+                    answered += 1 if path == "/v1/mask" else r.json()["count"]
+        r = c.get("/v1/mask")
+        assert r.status_code == 405 and r.headers["allow"] == "POST"
+        metrics = c.get("/metrics", headers={"authorization": "Bearer reader"}).text
+        assert f"safety_estimator_mask_states_total {float(answered)}" in metrics
+        assert 'method="POST",route="unmatched",status="413"' in metrics  # before routing
+        assert 'method="GET",route="/v1/mask",status="405"' in metrics
 
 
 def test_masks_batch_limit(make_client: Callable[..., TestClient]) -> None:

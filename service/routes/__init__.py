@@ -4,16 +4,14 @@ from service.routes import (
     checkpoints,
     health,
     learner,
-    mask,
     metrics,
     model,
     stream,
     transitions,
 )
 
-# The mask router first: routes are matched in order, and it takes most requests.
+# The mask routes are not among them: `service.routes.mask` answers them ahead of the router.
 ROUTERS = [
-    mask.router,
     health.router,
     transitions.router,
     stream.router,

@@ -1,18 +1,18 @@
-"""Helpers shared by the routers: the service object, error docs, waiting on the learner."""
+"""Helpers shared by the routes: the service object, errors and their docs, the learner."""
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import inspect
-from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
-from fastapi import HTTPException, Request, Response
-from fastapi.routing import APIRoute
+from fastapi import HTTPException, Request
+from fastapi.responses import JSONResponse
+from starlette.datastructures import State
 
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
+from service.validation import BadInput
 
 T = TypeVar("T")
 
@@ -30,11 +30,21 @@ WRITE_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-def service(request: Request) -> Service:
-    svc: Service | None = request.app.state.svc
+def running(state: State) -> Service:
+    """The app's service, or 503 while it starts or stops."""
+    svc: Service | None = state.svc
     if svc is None:
         raise HTTPException(503, "the service is starting or stopping")
     return svc
+
+
+def service(request: Request) -> Service:
+    return running(request.app.state)
+
+
+def bad_input_response(exc: BadInput) -> JSONResponse:
+    """The answer to input that fails validation, for every route (the app's handler)."""
+    return JSONResponse({"detail": exc.errors}, status_code=exc.status_code)
 
 
 async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:
@@ -45,30 +55,3 @@ async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:
         raise HTTPException(
             503, f"the learner did not answer within {LEARNER_TIMEOUT_S:.0f} s ({what})"
         ) from None
-
-
-class DirectRoute(APIRoute):
-    """An APIRoute whose endpoint takes the Request and returns a Response itself.
-
-    FastAPI's request handler (dependency solving, body parsing, response
-    model validation) costs more per call than a batch-1 forward pass of the
-    model; measured in-process, it is most of a mask query. Routes of this
-    class skip it and keep everything else: routing, exception handlers,
-    middleware, and their OpenAPI entry (response_model, openapi_extra).
-    Dependencies or parameters other than `request` would be silently
-    ignored, so the constructor refuses them.
-    """
-
-    def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
-        super().__init__(path, endpoint, **kwargs)
-        if list(inspect.signature(endpoint).parameters) != ["request"] or self.dependencies:
-            raise TypeError(f"DirectRoute {path}: the endpoint must take only `request` and "
-                            "the route must have no dependencies (they would not run)")
-
-    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        endpoint = self.endpoint
-
-        async def handler(request: Request) -> Response:
-            return await endpoint(request)
-
-        return handler

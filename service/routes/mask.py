@@ -1,52 +1,130 @@
-"""Mask queries: the hot path. Raw body -> checked arrays -> numpy forward -> orjson.
+"""POST /v1/mask and POST /v1/masks: a small ASGI app, the only implementation of both.
 
-No pydantic models are built and no lock is taken: the snapshot read at the
-start answers the whole request. Plain requests are answered even earlier,
-by `service.hot_path` with the same `service.queries` functions; these
-routes answer the rest (and everything when `MASK_FAST_PATH=false`). The
-routes are `DirectRoute`s (no FastAPI request handler: see its docstring), so
-the read-token check is a plain call rather than a dependency; the OpenAPI
-document still shows the bearer scheme.
+A control loop calls these at every step, and at batch 1 FastAPI's own
+request handling (route matching through the included routers, the
+exception and exit-stack layers, Request and Response objects) costs more
+than the model's forward pass. So `create_app` mounts this app for the two
+paths in front of the router, inside the middleware every route has: the
+request metrics (`service.metrics`, labelled by the path) and the body
+limit (`service.body_limit`). It checks the read token with the same
+`authorize` as the routers' dependencies and renders errors with the same
+handlers as the app, and `service.openapi` documents it from `ENDPOINTS`.
+No request to these paths reaches the router.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import HTTPException
+from fastapi.exception_handlers import http_exception_handler
+from pydantic import BaseModel
+from starlette.datastructures import Headers
+from starlette.requests import ClientDisconnect, Request
+from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.openapi import request_body
 from service.queries import answer_mask, answer_masks
-from service.routes.common import READ_ERRORS, DirectRoute, service
+from service.routes.common import READ_ERRORS, bad_input_response, running
 from service.schemas import MaskResult, MasksResult
-from service.security import check_read
+from service.security import authorize
 from service.state import Service
+from service.validation import BadInput
 
-router = APIRouter(prefix="/v1", tags=["mask"], route_class=DirectRoute)
-
-_SECURITY = {"security": [{"HTTPBearer": []}, {}]}
-
-
-@router.post("/mask", response_model=MaskResult, responses=READ_ERRORS,
-             openapi_extra={**request_body("MaskQuery"), **_SECURITY})
-async def mask(request: Request) -> Response:
-    """Mask, safety values, fallback and state value for one (state, location)."""
-    return await _answer(request, answer_mask)
+_HEADERS = [(b"content-type", b"application/json")]
 
 
-@router.post("/masks", response_model=MasksResult, responses=READ_ERRORS,
-             openapi_extra={**request_body("MasksQuery"), **_SECURITY})
-async def masks(request: Request) -> Response:
-    """The same for up to `max_batch` states (setting SAFETY_ESTIMATOR_MAX_BATCH).
+@dataclass(frozen=True)
+class Endpoint:
+    """One mask route: what answers it and what its OpenAPI entry says."""
 
-    The answer is column-wise: `mask[i]`, `safety[i]`, ... belong to `states[i]`.
-    """
-    return await _answer(request, answer_masks)
+    path: str
+    """The route's path; also the `route` label of its request metrics."""
+    answer: Callable[[Service, bytes], tuple[bytes, int]]
+    query: str
+    """Name of the request schema (`service.openapi.REQUEST_SCHEMAS`)."""
+    result: type[BaseModel]
+    name: str
+    description: str
+
+    def openapi(self) -> dict[str, Any]:
+        """The path item of this route."""
+        def content(model: type[BaseModel]) -> dict[str, Any]:
+            return {"application/json": {"schema": {
+                "$ref": f"#/components/schemas/{model.__name__}"}}}
+
+        return {"post": {
+            "tags": ["mask"], "summary": self.name.capitalize(), "description": self.description,
+            "operationId": f"{self.name}_v1_{self.name}_post",
+            "requestBody": {"content": {"application/json": {"schema": {
+                "$ref": f"#/components/schemas/{self.query}"}}}, "required": True},
+            "responses": {"200": {"description": "Successful Response",
+                                  "content": content(self.result)},
+                          **{str(status): {"description": doc["description"],
+                                           "content": content(doc["model"])}
+                             for status, doc in READ_ERRORS.items()}},
+            "security": [{"HTTPBearer": []}, {}],
+        }}
 
 
-async def _answer(request: Request, answer: Callable[[Service, bytes], tuple[bytes, int]]
-                  ) -> Response:
-    check_read(request)
-    content, states = answer(service(request), await request.body())
-    request.app.state.metrics.mask_states.inc(states)
-    return Response(content, media_type="application/json")
+ENDPOINTS: dict[str, Endpoint] = {e.path: e for e in (
+    Endpoint("/v1/mask", answer_mask, "MaskQuery", MaskResult, "mask",
+             "Mask, safety values, fallback and state value for one (state, location)."),
+    Endpoint("/v1/masks", answer_masks, "MasksQuery", MasksResult, "masks",
+             "The same for up to `max_batch` states (setting SAFETY_ESTIMATOR_MAX_BATCH).\n\n"
+             "The answer is column-wise: `mask[i]`, `safety[i]`, ... belong to `states[i]`."),
+)}
+
+
+class MaskRoutes:
+    """ASGI middleware that answers the `ENDPOINTS` paths and hands everything else on."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        endpoint = ENDPOINTS.get(scope["path"]) if scope["type"] == "http" else None
+        if endpoint is None:
+            await self.app(scope, receive, send)
+            return
+        scope["route"] = endpoint  # what the request metrics label by
+        try:
+            content = await _answer(endpoint, scope, receive)
+        except ClientDisconnect:
+            return  # nobody to answer
+        except BadInput as e:
+            await bad_input_response(e)(scope, receive, send)
+            return
+        except HTTPException as e:  # 401, 405, 503, and a streamed body over the limit
+            await (await http_exception_handler(Request(scope), e))(scope, receive, send)
+            return
+        await send({"type": "http.response.start", "status": 200,
+                    "headers": [*_HEADERS, (b"content-length", str(len(content)).encode())]})
+        await send({"type": "http.response.body", "body": content})
+
+
+async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
+    if scope["method"] != "POST":
+        raise HTTPException(405, headers={"Allow": "POST"})
+    state = scope["app"].state
+    svc = running(state)
+    authorize(state.auth, "read", Headers(scope=scope))
+    content, states = endpoint.answer(svc, await _body(receive))
+    state.metrics.mask_states.inc(states)
+    return content
+
+
+async def _body(receive: Receive) -> bytes:
+    chunks: list[bytes] = []
+    while True:
+        message = await receive()
+        if message["type"] != "http.request":
+            raise ClientDisconnect()
+        if not message.get("more_body", False):
+            if not chunks:
+                return message.get("body", b"")
+            chunks.append(message.get("body", b""))
+            return b"".join(chunks)
+        chunks.append(message.get("body", b""))
+
