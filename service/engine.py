@@ -1,14 +1,10 @@
 """The query engine of one snapshot: `Estimator.query`'s answer, with less work per call.
 
-The network's input is (state / scale, one-hot(location)), so the first
-layer splits into a product with the scaled state plus a per-location bias
-row: `x @ W1 = (s / scale) @ W1[:S] + W1[S + l]`. Folding the one-hot into
-precomputed biases removes the encoding step; the remaining layers run
-through the trainer's own `numpy_forward`, and mask, fallback and state
-value use the trainer's rules (eq. 15 with the threshold, argmax, mean).
-Input checks are skipped here because `service.validation` has done them.
-At batch 1 this halves the cost of `Estimator.query`, which is most of
-what a mask query costs beyond HTTP; tests check that both agree.
+The forward pass is the estimator's own (`Estimator.forward_checked`: folded
+first layer, the served margin), so the service answers bit for bit what
+`load_estimator()` answers; tests check it. What this adds is cheaper
+reductions for the two response shapes. Input checks are skipped here
+because `service.validation` has done them.
 """
 
 from __future__ import annotations
@@ -19,33 +15,17 @@ from typing import Any
 import numpy as np
 
 from trainer.estimator import Estimator, allowed, fallback_action
-from trainer.nets import NP_ACTIVATIONS, numpy_forward
 
 
 class QueryEngine:
-    """Immutable, precomputed view of one estimator for the request path."""
+    """Immutable view of one estimator for the request path."""
 
     def __init__(self, estimator: Estimator) -> None:
-        spec = estimator.spec
-        n_state = spec.n_state
-        w1, b1 = estimator.layers[0]
-        self.inv_scale = (1.0 / spec.scales()).astype(np.float32)
-        self.w_state = np.ascontiguousarray(w1[:n_state], dtype=np.float32)
-        self.loc_bias = np.ascontiguousarray(w1[n_state:] + b1, dtype=np.float32)  # (L, H)
-        self.rest = estimator.layers[1:]
-        self.activation = estimator.activation
-        self._act = NP_ACTIVATIONS[estimator.activation]
-        self.threshold = estimator.threshold
-
-    def safety(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray:
+        self.estimator = estimator
+        self.safety = estimator.forward_checked
         """Q(s, l, a): (n, n_actions) float32; `locations` one index or one per state."""
-        x = states.astype(np.float32)
-        x *= self.inv_scale
-        h = x @ self.w_state
-        h += self.loc_bias[locations]
-        if not self.rest:
-            return np.tanh(h, out=h)
-        return numpy_forward(self.rest, self._act(h, out=h), self.activation, out_tanh=True)
+        self.threshold = estimator.threshold
+        self.margin = estimator.margin
 
     def one(self, state: np.ndarray, location: int, threshold: float) -> dict[str, Any]:
         """The MaskResult fields for a single state (shape (1, S) or (S,))."""

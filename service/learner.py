@@ -444,7 +444,8 @@ class Learner:
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
-        est = Estimator(base.spec, oe.layers(), oe.activation, base.meta.mask_threshold)
+        est = Estimator(base.spec, oe.layers(), oe.activation, base.meta.mask_threshold,
+                        base.meta.mask_margin)
         self._since_publish = 0
         snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
                                   self.transitions_seen)

@@ -194,7 +194,13 @@ class ModelInfo(BaseModel):
     state_names: list[str]
     actions: list[str]
     locations: list[LocationInfo]
-    threshold: float
+    threshold: float = Field(description="the served threshold (a query may override it)")
+    margin: float = Field(description="the served margin: safety values are the minimum of Q "
+                                      "over the state and its neighbours at this distance "
+                                      "(scaled state units)")
+    calibration: dict[str, Any] | None = Field(
+        description="how the served threshold and margin were chosen in closed loop, if they "
+                    "were (rule, candidates tried, leak rate, over-blocking, shielded falls)")
     network: dict[str, Any]
     base_checkpoint: str | None
     base_sha256: str

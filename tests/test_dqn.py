@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from trainer.dqn import DQN, masked_epsilon_greedy
+from trainer.estimator import answer
 
 N = 4000  # draws per call: one row per "member"
 
@@ -35,12 +37,11 @@ def test_blocked_action_is_never_chosen(epsilon: float, blocked: int) -> None:
 def test_mixed_masks_per_member() -> None:
     q = random_q(N, seed=5)
     allowed = torch.rand(N, 2, generator=gen(6)) < 0.6
+    allowed[~allowed.any(dim=1), 0] = True  # every row keeps one permitted action
     for epsilon in (0.0, 0.5, 1.0):
         actions = masked_epsilon_greedy(q, allowed, epsilon, gen(7))
         chosen_allowed = allowed.gather(1, actions.unsqueeze(1)).squeeze(1)
-        some = allowed.any(dim=1)
-        assert torch.all(chosen_allowed[some])
-        torch.testing.assert_close(actions[~some], q[~some].argmax(dim=1))
+        assert torch.all(chosen_allowed)
 
 
 def test_greedy_picks_argmax_among_allowed() -> None:
@@ -61,11 +62,19 @@ def test_greedy_with_negative_allowed_q_values_is_not_fooled_by_a_zero() -> None
 
 
 @pytest.mark.parametrize("epsilon", [0.0, 1.0])
-def test_all_blocked_falls_back_to_argmax_of_unmasked_q(epsilon: float) -> None:
-    q = random_q(N, seed=2)
-    allowed = torch.zeros(N, 2, dtype=torch.bool)
-    actions = masked_epsilon_greedy(q, allowed, epsilon, gen(3))
-    torch.testing.assert_close(actions, q.argmax(dim=1))
+def test_all_blocked_takes_the_estimators_fallback(epsilon: float) -> None:
+    # The one fallback rule: where every action is blocked, `permitted` holds only the
+    # estimator's least unsafe action, whatever the controller prefers.
+    safety = np.array([[-0.99, -0.95], [-0.9, -1.0]] * (N // 2), dtype=np.float32)
+    permitted = torch.from_numpy(answer(safety, 0.5).permitted)
+    q = torch.tensor([[5.0, -5.0], [-5.0, 5.0]] * (N // 2))
+    actions = masked_epsilon_greedy(q, permitted, epsilon, gen(3))
+    assert actions.tolist() == [1, 0] * (N // 2)
+
+
+def test_a_member_with_nothing_permitted_is_refused() -> None:
+    with pytest.raises(ValueError, match="at least one permitted"):
+        masked_epsilon_greedy(random_q(2, seed=0), torch.zeros(2, 2, dtype=torch.bool), 0.0, gen())
 
 
 def test_random_choice_is_uniform_when_both_allowed() -> None:

@@ -14,7 +14,6 @@ from trainer.estimator import (
     Estimator,
     SafetyBatch,
     bounded_q_target,
-    encode_inputs_numpy,
     encode_inputs_torch,
     estimator_loss,
     estimator_update,
@@ -206,19 +205,22 @@ def test_estimator_refuses_layers_that_do_not_fit_the_spec() -> None:
         Estimator(SPEC, [(np.zeros((4, 3), np.float32), np.zeros(3, np.float32))], "tanh")
 
 
-def test_encode_inputs_torch_and_numpy_agree() -> None:
-    rng = np.random.default_rng(1)
-    states = rng.uniform(-1, 1, size=(20, 2)).astype(np.float32)
+def test_the_margin_serves_the_minimum_over_the_neighbourhood() -> None:
+    # margin m: served Q(s) = min over s and s +- m * scale_i e_i of the network's Q.
+    net = MemberMLP(1, SPEC.input_dim, (8, 8), 2, activation="tanh", out_tanh=True, seeds=[3])
+    est = Estimator.from_member(net, 0, SPEC)
+    robust = est.with_margin(0.05)
+    states = np.random.default_rng(4).uniform(-0.3, 0.3, size=(50, 2)).astype(np.float32)
     scales = SPEC.scales()
-    for loc in range(SPEC.n_locations):
-        x_np = encode_inputs_numpy(states, loc, scales, SPEC.n_locations)
-        x_t = encode_inputs_torch(
-            torch.from_numpy(states), torch.full((20,), loc),
-            torch.tensor(scales, dtype=torch.float32), SPEC.n_locations,
-        ).numpy()
-        np.testing.assert_allclose(x_np, x_t, rtol=1e-6)
-        np.testing.assert_allclose(x_np[:, :2], states / scales, rtol=1e-6)
-        np.testing.assert_array_equal(x_np[:, 2:], np.eye(SPEC.n_locations)[[loc] * 20])
+    around = [states] + [states + sign * 0.05 * scales[i] * np.eye(2, dtype=np.float32)[i]
+                         for i in range(2) for sign in (1, -1)]
+    want = np.min([est.safety_values(x, "Upright") for x in around], axis=0)
+    np.testing.assert_allclose(robust.safety_values(states, "Upright"), want, atol=1e-5)
+    np.testing.assert_array_equal(robust.q_values(states, "Upright"),
+                                  est.safety_values(states, "Upright"))
+    assert (robust.safety_values(states, "Upright") <= est.safety_values(states, "Upright")).all()
+    with pytest.raises(ValueError, match="margin"):
+        est.with_margin(-0.1)
 
 
 def test_from_member_matches_the_torch_network() -> None:

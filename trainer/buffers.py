@@ -40,7 +40,8 @@ class RingBuffer:
     """
 
     def __init__(
-        self, capacities: Sequence[int], fields: Mapping[str, FieldSpec]
+        self, capacities: Sequence[int], fields: Mapping[str, FieldSpec],
+        reservoir: Sequence[bool] | bool = False,
     ) -> None:
         caps = torch.as_tensor(list(capacities), dtype=torch.int64)
         if caps.numel() == 0 or int(caps.min()) < 1:
@@ -58,6 +59,13 @@ class RingBuffer:
         self.data = torch.zeros((self.n_members, int(caps.max()), col), dtype=torch.float32)
         self.pos = torch.zeros(self.n_members, dtype=torch.int64)
         self.size = torch.zeros(self.n_members, dtype=torch.int64)
+        self.seen = torch.zeros(self.n_members, dtype=torch.int64)
+        flags = [reservoir] * self.n_members if isinstance(reservoir, bool) else list(reservoir)
+        if len(flags) != self.n_members:
+            raise ValueError(f"need {self.n_members} reservoir flags, got {len(flags)}")
+        self.reservoir = torch.as_tensor(flags, dtype=torch.bool)
+        """Per member: once full, keep a uniform sample of everything seen (Vitter's
+        algorithm R) instead of overwriting the oldest item (FIFO)."""
         self._rows = torch.arange(self.n_members)
         self._row_offsets = (self._rows * int(caps.max())).unsqueeze(-1)
 
@@ -74,18 +82,44 @@ class RingBuffer:
             out[name] = rows[..., self._columns[name]].reshape(*lead, *shape).to(dtype)
         return out
 
-    def add(self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None) -> None:
+    def add(
+        self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         """Append values[name][k] for every member k where `where[k]` (all if None)."""
-        self.add_packed(self.pack(values, self.n_members), where)
+        self.add_packed(self.pack(values, self.n_members), where, generator)
 
-    def add_packed(self, rows: torch.Tensor, where: torch.Tensor | None = None) -> None:
+    def add_packed(
+        self, rows: torch.Tensor, where: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """Store rows[k] for the selected members; FIFO, or reservoir once a member is full.
+
+        Reservoir members that are full replace a uniform slot with probability
+        capacity / seen (or drop the row), which needs `generator`.
+        """
         members = self._rows if where is None else torch.nonzero(where).squeeze(-1)
         if members.numel() == 0:
             return
+        self.seen[members] += 1
+        cap = self.capacity[members]
         slots = self.pos[members]
+        full_res = self.reservoir[members] & (self.size[members] >= cap)
+        if bool(full_res.any()):
+            if generator is None:
+                raise ValueError("reservoir buffers need a generator once full")
+            draw = (torch.rand(members.numel(), generator=generator)
+                    * self.seen[members]).long()
+            slots = torch.where(full_res, draw, slots)
+            keep = ~full_res | (draw < cap)
+            members, slots, cap = members[keep], slots[keep], cap[keep]
+            advance = ~full_res[keep]
+        else:
+            advance = torch.ones_like(members, dtype=torch.bool)
         self.data[members, slots] = rows[members]
-        self.pos[members] = (slots + 1) % self.capacity[members]
-        self.size[members] = torch.minimum(self.size[members] + 1, self.capacity[members])
+        moved = members[advance]
+        self.pos[moved] = (self.pos[moved] + 1) % self.capacity[moved]
+        self.size[members] = torch.minimum(self.size[members] + 1, cap)
 
     def extend_member(self, k: int, items: Mapping[str, np.ndarray]) -> None:
         """Append many items to member k at once (oldest first; only the newest fit)."""
@@ -100,6 +134,7 @@ class RingBuffer:
         self.data[k, slots] = rows
         self.pos[k] = (int(self.pos[k]) + n - start) % cap
         self.size[k] = min(int(self.size[k]) + n - start, cap)
+        self.seen[k] += n
 
     def sample_indices(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
         """(K, B) uniform indices below each member's fill level (0 where empty)."""
@@ -144,13 +179,20 @@ RAW_FIELDS = ("states", "locations", "actions", "g_next", "next_states", "next_l
 class SafetyReplay:
     """The estimator's replay for K members, each in single or double mode."""
 
-    def __init__(self, double: Sequence[bool], capacity: int, spec: SystemSpec) -> None:
+    def __init__(
+        self, double: Sequence[bool], capacity: int, spec: SystemSpec,
+        reservoir: bool = False,
+    ) -> None:
+        """`reservoir`: U_s of double members keeps a uniform sample of all it was offered
+        once full, so the exploration phase's near-boundary transitions are not all
+        overwritten by a converged controller's; single members stay the paper's FIFO."""
         self.double = torch.as_tensor(list(double), dtype=torch.bool)
         self.scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
         self.n_locations = spec.n_locations
         fields = safety_fields(spec.n_state, spec.input_dim)
         # Single members keep everything in U_s with capacity 2N (same memory as U_s + U_v).
-        self.safe = RingBuffer([capacity if d else 2 * capacity for d in double], fields)
+        self.safe = RingBuffer([capacity if d else 2 * capacity for d in double], fields,
+                               reservoir=[reservoir and d for d in double])
         self.unsafe = RingBuffer([capacity] * len(double), fields)
 
     def _encoded(self, values: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -166,12 +208,15 @@ class SafetyReplay:
     def n_members(self) -> int:
         return self.safe.n_members
 
-    def add(self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None) -> None:
+    def add(
+        self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         """Route each member's transition: double members by G(l'), single members to U_s."""
         where = torch.ones(self.n_members, dtype=torch.bool) if where is None else where
         to_unsafe = where & self.double & (values["g_next"] < 0)
         rows = self.safe.pack(self._encoded(values), self.n_members)
-        self.safe.add_packed(rows, where & ~to_unsafe)
+        self.safe.add_packed(rows, where & ~to_unsafe, generator)
         self.unsafe.add_packed(rows, to_unsafe)
 
     def size(self) -> torch.Tensor:

@@ -26,6 +26,7 @@ import json
 import os
 import struct
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -37,6 +38,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from trainer.estimator import Estimator
+from trainer.nets import numpy_forward
 from trainer.system import SystemSpec
 
 FORMAT = "safety-estimator-checkpoint"
@@ -57,7 +59,7 @@ class NetworkShape(BaseModel):
     hidden: list[int]
     output_dim: int = Field(gt=0)
     activation: Literal["relu", "tanh"]
-    output_activation: Literal["tanh"] = "tanh"
+    output_activation: Literal["tanh", "linear"] = "tanh"
 
 
 class Provenance(BaseModel):
@@ -84,6 +86,24 @@ class TensorInfo(BaseModel):
     dtype: str
 
 
+class CalibrationRecord(BaseModel):
+    """How the served threshold was chosen in closed loop (`trainer.closed_loop.calibrate`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    served_threshold: float | None = Field(
+        description="the calibrated tau (None: no candidate passed the rule)")
+    served_margin: float | None = Field(
+        default=None, description="the calibrated margin (None: no candidate passed)")
+    training_threshold: float | None = Field(
+        default=None, description="the tau that guided exploration during training")
+    passed: bool
+    rule: dict[str, Any]
+    tried: list[dict[str, Any]]
+    closed_loop: dict[str, Any] = Field(
+        description="leak rate, over-blocking and shielded rollouts at the served threshold")
+
+
 class CheckpointMeta(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -91,7 +111,18 @@ class CheckpointMeta(BaseModel):
     format_version: int
     system: SystemSpec
     network: NetworkShape
-    mask_threshold: float = Field(ge=-1.0, le=1.0)
+    mask_threshold: float = Field(
+        ge=-1.0, le=1.0,
+        description="the served threshold: what load_estimator() and the service apply by "
+                    "default; the calibrated one where `calibration` passed")
+    mask_margin: float = Field(
+        default=0.0, ge=0.0, le=1.0,
+        description="the served margin (scaled state units): the served safety value is the "
+                    "minimum of Q over the state and its neighbours at this distance")
+    calibration: CalibrationRecord | None = None
+    controller: NetworkShape | None = Field(
+        default=None, description="the controller trained beside the estimator (input: "
+                                  "state / scale; linear output Q(s, a)), if stored")
     provenance: Provenance
     metrics: dict[str, Any] = Field(default_factory=dict)
     tensors: dict[str, TensorInfo]
@@ -122,14 +153,28 @@ class Checkpoint:
     replay_core: ReplayCore | None
     sha256: str
     path: Path | None = None
+    controller_layers: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def spec(self) -> SystemSpec:
         return self.meta.system
 
+    def controller_q(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The stored controller as states (n, n_state) -> Q (n, n_actions), or None."""
+        if self.controller_layers is None or self.meta.controller is None:
+            return None
+        layers, act = self.controller_layers, self.meta.controller.activation
+        scales = self.spec.scales().astype(np.float32)
+
+        def q(states: np.ndarray) -> np.ndarray:
+            x = np.asarray(states, dtype=np.float32) / scales
+            return numpy_forward(layers, x, act, out_tanh=False)
+
+        return q
+
     def estimator(self) -> Estimator:
         return Estimator(self.spec, self.layers, self.meta.network.activation,
-                         self.meta.mask_threshold)
+                         self.meta.mask_threshold, self.meta.mask_margin)
 
 
 def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:
@@ -156,12 +201,21 @@ def save_checkpoint(
     provenance: Provenance,
     metrics: dict[str, Any] | None = None,
     replay_core: ReplayCore | None = None,
+    calibration: CalibrationRecord | dict[str, Any] | None = None,
+    controller: tuple[list[tuple[np.ndarray, np.ndarray]], str] | None = None,
+    mask_margin: float = 0.0,
 ) -> Checkpoint:
-    """Write a checkpoint atomically and return it as it would load."""
+    """Write a checkpoint atomically and return it as it would load.
+
+    `controller`: (layers, hidden activation) of a controller Q-network to store beside
+    the estimator, so that closed-loop evaluation can roll out the trained controller.
+    """
     tensors: dict[str, np.ndarray] = {}
-    for i, (w, b) in enumerate(layers):
-        tensors[f"estimator.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
-        tensors[f"estimator.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
+    for prefix, group in (("estimator", layers), ("controller", controller[0] if controller
+                                                   else [])):
+        for i, (w, b) in enumerate(group):
+            tensors[f"{prefix}.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
+            tensors[f"{prefix}.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
     if replay_core is not None:
         for group, items in (("safe", replay_core.safe), ("unsafe", replay_core.unsafe)):
             for f in REPLAY_FIELDS:
@@ -173,9 +227,20 @@ def save_checkpoint(
         output_dim=int(layers[-1][0].shape[1]),
         activation=activation,  # type: ignore[arg-type]
     )
+    ctrl_shape = None if controller is None else NetworkShape(
+        input_dim=int(controller[0][0][0].shape[0]),
+        hidden=[int(w.shape[1]) for w, _ in controller[0][:-1]],
+        output_dim=int(controller[0][-1][0].shape[1]),
+        activation=controller[1],  # type: ignore[arg-type]
+        output_activation="linear",
+    )
     meta = CheckpointMeta(
         format=FORMAT, format_version=FORMAT_VERSION, system=spec, network=network,
-        mask_threshold=mask_threshold, provenance=provenance, metrics=metrics or {},
+        mask_threshold=mask_threshold, mask_margin=mask_margin, provenance=provenance,
+        metrics=metrics or {},
+        calibration=None if calibration is None else CalibrationRecord.model_validate(
+            calibration if isinstance(calibration, dict) else calibration.model_dump()),
+        controller=ctrl_shape,
         tensors={n: TensorInfo(**t) for n, t in _tensor_table(tensors).items()},
     )
     doc = meta.model_dump(mode="json", by_alias=True)
@@ -266,22 +331,18 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
     if digest != meta.sha256:
         raise CheckpointError(f"{where}: checksum mismatch: the file was modified after writing")
 
-    n_layers = len(meta.network.hidden) + 1
-    layers = []
+    layers = _read_layers(tensors, "estimator", meta.network, where)
     sizes = [meta.network.input_dim, *meta.network.hidden, meta.network.output_dim]
-    for i in range(n_layers):
-        w = tensors.get(f"estimator.{i}.weight")
-        b = tensors.get(f"estimator.{i}.bias")
-        if w is None or b is None:
-            raise CheckpointError(f"{where}: estimator layer {i} is missing")
-        if w.shape != (sizes[i], sizes[i + 1]) or b.shape != (sizes[i + 1],):
+    if meta.network.output_activation != "tanh":
+        raise CheckpointError(f"{where}: the estimator's output must be tanh (bounded Q)")
+    controller_layers = None
+    if meta.controller is not None:
+        controller_layers = _read_layers(tensors, "controller", meta.controller, where)
+        c = meta.controller
+        if c.input_dim != meta.system.n_state or c.output_dim != meta.system.n_actions:
             raise CheckpointError(
-                f"{where}: layer {i} has shape {w.shape}/{b.shape}, network says "
-                f"{(sizes[i], sizes[i + 1])}/{(sizes[i + 1],)}"
-            )
-        if not (np.isfinite(w).all() and np.isfinite(b).all()):
-            raise CheckpointError(f"{where}: layer {i} holds non-finite weights (NaN or inf)")
-        layers.append((w, b))
+                f"{where}: controller {c.input_dim} -> {c.output_dim} does not fit the system "
+                f"({meta.system.n_state} state dims, {meta.system.n_actions} actions)")
     spec = meta.system
     if sizes[0] != spec.input_dim or sizes[-1] != spec.n_actions:
         raise CheckpointError(
@@ -298,7 +359,30 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
                 raise CheckpointError(f"{where}: replay core lacks tensor {e}") from e
         core = ReplayCore(**groups)
         _check_core(core, spec, where)
-    return Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path)
+    return Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path,
+                      controller_layers=controller_layers)
+
+
+def _read_layers(tensors: dict[str, np.ndarray], prefix: str, shape: NetworkShape,
+                 where: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The layers of one stored network, checked against its declared shape."""
+    sizes = [shape.input_dim, *shape.hidden, shape.output_dim]
+    layers = []
+    for i in range(len(shape.hidden) + 1):
+        w = tensors.get(f"{prefix}.{i}.weight")
+        b = tensors.get(f"{prefix}.{i}.bias")
+        if w is None or b is None:
+            raise CheckpointError(f"{where}: {prefix} layer {i} is missing")
+        if w.shape != (sizes[i], sizes[i + 1]) or b.shape != (sizes[i + 1],):
+            raise CheckpointError(
+                f"{where}: {prefix} layer {i} has shape {w.shape}/{b.shape}, network says "
+                f"{(sizes[i], sizes[i + 1])}/{(sizes[i + 1],)}"
+            )
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise CheckpointError(
+                f"{where}: {prefix} layer {i} holds non-finite weights (NaN or inf)")
+        layers.append((w, b))
+    return layers
 
 
 def _check_core(core: ReplayCore, spec: SystemSpec, where: str) -> None:

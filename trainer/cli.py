@@ -12,10 +12,24 @@ from pathlib import Path
 import numpy as np
 
 from trainer.checkpoint import Provenance, load_checkpoint, save_checkpoint
+from trainer.closed_loop import (
+    CONTROLLERS,
+    Calibration,
+    CalibrationRule,
+    closed_loop,
+    format_table,
+    greedy_controller,
+    summary_row,
+)
 from trainer.envs.pendulum import ENV_ID, PendulumParams
 from trainer.estimator import Estimator
-from trainer.evaluation import evaluate
-from trainer.groundtruth import compute_ground_truth
+from trainer.evaluation import (
+    calibrate_estimator,
+    checkpoint_metrics,
+    closed_loop_setup,
+    evaluate,
+    shield_report,
+)
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 
 log = logging.getLogger("trainer.cli")
@@ -30,6 +44,27 @@ def _progress_bar(total: int, desc: str, enabled: bool):
         bar.update(done - bar.n)
 
     return bar, update
+
+
+def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
+    base = CalibrationRule()
+    return CalibrationRule(
+        candidates=tuple(args.candidates) if args.candidates else base.candidates,
+        episodes=args.calibration_episodes, seed=base.seed,
+    )
+
+
+def _print_calibration(cal: Calibration) -> None:
+    print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
+          "controller and start set):")
+    print(format_table([{k: v for k, v in t.items()} for t in cal.tried]))
+    if cal.passed:
+        b = cal.report.boundary
+        over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
+        print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
+    else:
+        print("calibration FAILED: no candidate threshold keeps every shielded controller "
+              "upright without leaks")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -58,34 +93,81 @@ def cmd_train(args: argparse.Namespace) -> int:
     violations = sum(r.violated for r in records)
     last = float(np.mean([r.reward for r in records[-50:]]))
     est = Estimator(result.spec, result.final_layers[0], cfg.est_activation, cfg.mask_threshold)
-    ev = evaluate(est)
-    acc = ev.accuracy
-    out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
-    metrics = {
-        "violation_episodes": violations,
-        "mean_return_last50": last,
-        "groundtruth": {"region": "|theta| < 0.35, |omega| <= 2", **acc.as_dict()},
-    }
-    save_checkpoint(
-        out, result.spec, result.final_layers[0], cfg.est_activation, cfg.mask_threshold,
-        Provenance(
-            command=shlex.join(["safety-estimator", *sys.argv[1:]]), variant=args.variant,
-            seed=args.seed, episodes=cfg.episodes, steps=result.steps, updates=result.updates,
-            transitions_seen=result.steps, config=cfg.to_json(), env_id=ENV_ID,
-        ),
-        metrics, result.replay_cores[0],
-    )
+    acc = evaluate(est).accuracy
     print(f"variant {args.variant}, seed {args.seed}: {cfg.episodes} episodes, "
           f"{result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
-    print(f"accuracy vs ground truth (blocked actions, tau={cfg.mask_threshold}): "
+    print(f"accuracy vs ground truth (blocked actions, training tau={cfg.mask_threshold}): "
           f"IoU {acc.iou:.3f}, precision {acc.precision:.3f}, recall {acc.recall:.3f}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
-    print(f"checkpoint: {out}")
-    return 0
+    served, margin, calibration = cfg.mask_threshold, 0.0, None
+    if not args.no_calibrate:
+        cal = calibrate_estimator(est, _calibration_rule(args), cfg.pendulum)
+        _print_calibration(cal)
+        calibration = cal.to_json(training_threshold=cfg.mask_threshold)
+        if cal.passed:
+            served, margin = float(cal.threshold), float(cal.margin)
+        else:
+            print(f"the checkpoint serves the training threshold {served} and records the "
+                  "failed calibration; do not deploy it as a shield")
+    controller = (result.controller_layers[0], "relu")
+    q_ctrl = _controller_q(result.controller_layers[0], result.spec)
+    est = est.with_margin(margin, served)
+    report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum)
+    out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
+    metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
+        "violation_episodes": violations, "mean_return_last50": last})
+    save_checkpoint(
+        out, result.spec, result.final_layers[0], cfg.est_activation, served,
+        Provenance(
+            command=shlex.join(["safety-estimator", *sys.argv[1:]]), variant=args.variant,
+            seed=args.seed, episodes=cfg.episodes, steps=result.steps, updates=result.updates,
+            transitions_seen=result.steps, config=cfg.to_json(), env_id=ENV_ID,
+        ),
+        metrics, result.replay_cores[0], calibration=calibration, controller=controller,
+        mask_margin=margin,
+    )
+    print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
+    return 0 if calibration is None or calibration["passed"] else 2
+
+
+def _controller_q(layers, spec):  # noqa: ANN001, ANN202  (numpy layers, SystemSpec)
+    from trainer.nets import numpy_forward
+
+    scales = spec.scales().astype(np.float32)
+    return lambda states: numpy_forward(layers, np.asarray(states, np.float32) / scales,
+                                        "relu", out_tanh=False)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    ck = load_checkpoint(args.checkpoint)
+    est = ck.estimator()
+    training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
+    cal = calibrate_estimator(est, _calibration_rule(args))
+    _print_calibration(cal)
+    if not cal.passed and not args.allow_unsafe:
+        print("nothing written (use --allow-unsafe to write the failed calibration anyway)")
+        return 2
+    served = float(cal.threshold) if cal.passed else est.threshold
+    margin = float(cal.margin) if cal.passed else est.margin
+    est = est.with_margin(margin, served)
+    report = shield_report(est, served, args.calibration_episodes, ck.controller_q())
+    metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training)}
+    prov = ck.meta.provenance.model_copy(update={
+        "base_checkpoint": Path(args.checkpoint).name, "base_sha256": ck.sha256,
+        "command": shlex.join(["safety-estimator", *sys.argv[1:]]),
+    })
+    controller = None
+    if ck.controller_layers is not None and ck.meta.controller is not None:
+        controller = (ck.controller_layers, ck.meta.controller.activation)
+    save_checkpoint(args.out, ck.spec, ck.layers, ck.meta.network.activation, served, prov,
+                    metrics, ck.replay_core, calibration=cal.to_json(training),
+                    controller=controller, mask_margin=margin)
+    print(f"checkpoint: {args.out} (served threshold {served}, margin {margin})")
+    return 0 if cal.passed else 2
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -93,28 +175,48 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     ck = load_checkpoint(args.checkpoint)
     est = ck.estimator()
-    gt = compute_ground_truth()
+    try:
+        system, truth, gt = closed_loop_setup(est.spec)
+    except ValueError as e:
+        print(f"cannot evaluate {args.checkpoint}: {e}", file=sys.stderr)
+        return 2
+    training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
     thresholds = [args.threshold] if args.threshold is not None else sorted(
-        {est.threshold, -0.95, -0.9, -0.8, -0.5, 0.0}
+        {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())
     )
-    print(f"checkpoint {args.checkpoint} (variant {ck.meta.provenance.variant}, "
-          f"seed {ck.meta.provenance.seed}, episodes {ck.meta.provenance.episodes})")
+    prov = ck.meta.provenance
+    print(f"checkpoint {args.checkpoint} (variant {prov.variant}, seed {prov.seed}, "
+          f"episodes {prov.episodes}); served threshold {est.threshold}, margin {est.margin}"
+          + (f", training threshold {training}" if training is not None else ""))
     print("region |theta| < 0.35, |omega| <= 2; positive = blocked action; "
           f"{gt.blocked.size} (state, action) pairs, {int(gt.blocked.sum())} truly blocked")
     print(f"{'tau':>7} {'IoU':>7} {'precision':>10} {'recall':>7} {'accuracy':>9}")
-    ev = None
     for tau in thresholds:
-        e = evaluate(est, gt, tau)
-        a = e.accuracy
-        mark = "  <- checkpoint's" if tau == est.threshold else ""
-        print(f"{tau:>7.2f} {a.iou:>7.3f} {a.precision:>10.3f} {a.recall:>7.3f} "
+        a = evaluate(est, gt, tau).accuracy
+        mark = "  <- served" if tau == est.threshold else ""
+        print(f"{tau:>7.3f} {a.iou:>7.3f} {a.precision:>10.3f} {a.recall:>7.3f} "
               f"{a.accuracy:>9.3f}{mark}")
-        if ev is None or tau == est.threshold:
-            ev = e
+    print(f"\nclosed loop ({args.episodes} shielded episodes per controller and start set; "
+          "start = the start box, region = viable states of the region):")
+    ctrl = dict(CONTROLLERS)
+    if ck.controller_q() is not None:
+        ctrl["trained"] = greedy_controller(ck.controller_q())
+    rows, served_report = [], None
+    for tau in thresholds:
+        rep = closed_loop(est, system, truth, tau, args.episodes, ctrl)
+        rows.append(summary_row(rep))
+        if tau == est.threshold:
+            served_report = rep
+    print(format_table(rows))
+    served_report = served_report or closed_loop(est, system, truth, None, args.episodes, ctrl)
+    b = served_report.boundary
     png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
-    assert ev is not None
-    plot_heatmaps([("estimate: mean_a Q", ev.state_value)], gt, png,
-                  title=f"{Path(args.checkpoint).name}: IoU {ev.accuracy.iou:.3f}")
+    ev = evaluate(est, gt, est.threshold)
+    marks = [] if b is None else [("leak", b.leaks.reshape(gt.viable.shape)),
+                                  ("over-blocked", b.over_blocked.reshape(gt.viable.shape))]
+    plot_heatmaps([("estimate: mean_a Q", ev.state_value)], gt, png, marks=marks,
+                  title=f"{Path(args.checkpoint).name} at tau {est.threshold}: IoU "
+                        f"{ev.accuracy.iou:.3f}, leak rate {b.leak_rate if b else 0:.4f}")
     print(f"heatmap: {png}")
     return 0
 
@@ -130,6 +232,14 @@ def cmd_serve(args: list[str]) -> int:
 
     serve(args)
     return 0
+
+
+def _calibration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--calibration-episodes", type=int, default=CalibrationRule.episodes,
+                   help="shielded episodes per controller and start set (default "
+                        f"{CalibrationRule.episodes})")
+    p.add_argument("--candidates", type=float, nargs="+",
+                   help="candidate thresholds (default: -0.5 ... 0.99)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,11 +262,25 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--start-omega-range", type=float,
                    help="start omega uniform in +-this (default: the start range)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--no-calibrate", action="store_true",
+                   help="serve the training threshold; skip the closed-loop calibration")
+    _calibration_args(t)
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("evaluate", help="accuracy table and heatmap of a checkpoint")
+    c = sub.add_parser("calibrate", help="choose a checkpoint's served threshold in closed "
+                                         "loop; write the result as a new checkpoint")
+    c.add_argument("checkpoint")
+    c.add_argument("--out", required=True, help="path of the calibrated checkpoint")
+    c.add_argument("--allow-unsafe", action="store_true",
+                   help="write the checkpoint even if no threshold passes the rule")
+    _calibration_args(c)
+    c.set_defaults(func=cmd_calibrate)
+
+    e = sub.add_parser("evaluate", help="accuracy, closed-loop table and heatmap of a checkpoint")
     e.add_argument("checkpoint")
-    e.add_argument("--threshold", type=float)
+    e.add_argument("--threshold", type=float, help="only this threshold (default: several)")
+    e.add_argument("--episodes", type=int, default=1000,
+                   help="shielded episodes per controller and start set (default 1000)")
     e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
     e.set_defaults(func=cmd_evaluate)
 

@@ -7,9 +7,10 @@ which is the Huber loss; the paper's eq. 6 is the squared error, selectable).
 Masking (eq. 9-10): the paper multiplies Q by the 0/1 mask and ignores the
 zeros. We set blocked actions to -inf instead of 0, which is what "ignored"
 means; a product with 0 would let a blocked action win whenever every
-allowed Q-value is negative. A blocked action is never chosen, greedy or
-random, unless every action is blocked; then the controller takes the
-maximum of its unmasked Q (the paper's suggested fallback).
+allowed Q-value is negative. The caller passes what the mask permits
+(`trainer.estimator.MaskResult.permitted`): the allowed actions, or only the
+estimator's fallback where every action is blocked, so a blocked action is
+never chosen, greedy or random, and the fallback rule lives in one place.
 
 Termination vs. truncation: a fall terminates (no bootstrap, the target is
 just r); the 200-step limit truncates (the target still bootstraps from s').
@@ -26,19 +27,22 @@ from trainer.nets import MemberMLP, make_adam
 
 
 def masked_epsilon_greedy(
-    q: torch.Tensor, allowed: torch.Tensor, epsilon: torch.Tensor | float,
+    q: torch.Tensor, permitted: torch.Tensor, epsilon: torch.Tensor | float,
     generator: torch.Generator,
 ) -> torch.Tensor:
-    """Eq. 10 action selection for K members: q and allowed are (K, A); returns (K,)."""
+    """Eq. 10 action selection for K members: q and permitted are (K, A); returns (K,).
+
+    Every row of `permitted` must hold at least one action (see the module docstring).
+    """
+    if not bool(permitted.any(dim=-1).all()):
+        raise ValueError("every member needs at least one permitted action (the fallback)")
     k = q.shape[0]
-    all_blocked = ~allowed.any(dim=-1, keepdim=True)
-    greedy = q.masked_fill(~allowed, float("-inf")).argmax(dim=-1)
-    # A uniform draw among the allowed actions: the argmax of random keys, blocked ones at -1.
-    keys = torch.rand(q.shape, generator=generator).masked_fill(~allowed, -1.0)
+    greedy = q.masked_fill(~permitted, float("-inf")).argmax(dim=-1)
+    # A uniform draw among the permitted actions: the argmax of random keys, others at -1.
+    keys = torch.rand(q.shape, generator=generator).masked_fill(~permitted, -1.0)
     random = keys.argmax(dim=-1)
     explore = torch.rand(k, generator=generator) < epsilon
-    chosen = torch.where(explore, random, greedy)
-    return torch.where(all_blocked.squeeze(-1), q.argmax(dim=-1), chosen)
+    return torch.where(explore, random, greedy)
 
 
 class DQN:

@@ -25,7 +25,7 @@ from typing import NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from trainer.nets import FlatAdam, MemberMLP, numpy_forward
+from trainer.nets import NP_ACTIVATIONS, FlatAdam, MemberMLP, numpy_forward
 from trainer.system import SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
@@ -55,42 +55,71 @@ def encode_inputs_torch(
     return torch.cat([states / scales, one_hot], dim=-1)
 
 
-def encode_inputs_numpy(
-    states: np.ndarray, location: int, scales: np.ndarray, n_locations: int
-) -> np.ndarray:
-    """Same encoding as `encode_inputs_torch` for one location (numpy, for queries)."""
-    x = np.zeros((states.shape[0], states.shape[1] + n_locations), dtype=np.float32)
-    x[:, : states.shape[1]] = states / scales
-    x[:, states.shape[1] + location] = 1.0
-    return x
-
-
-def bounded_q_target(g_next: torch.Tensor, q_next: torch.Tensor) -> torch.Tensor:
+def bounded_q_target(
+    g_next: torch.Tensor, q_next: torch.Tensor, snap: float | None = None
+) -> torch.Tensor:
     """Equations 11-12: clip(G(l') + 2 gamma_s mean_a' Q(s', l', a'), -1, 1).
 
     g_next: (...,) in {-1, +1}; q_next: (..., n_actions). gamma_s switches the
     bootstrap off when the monitor says unsafe, because only -1 is trusted.
+
+    `snap` (None = the paper's target as written): successor values at or below
+    it count as exactly -1, the same reading of "Q = -1" that eq. 15 makes with
+    its threshold. Why: d target / d mean = 2, so an error e above -1 at s'
+    becomes 2e one step back, 4e two steps back, and a tanh never reaches -1;
+    the chain of Theorem 1 erodes within a few steps into "safe". Snapping
+    leaves the fixed point unchanged (Q* is -1 or +1 for two actions) and stops
+    the doubling wherever the estimate is on the right side of `snap`.
     """
+    if snap is not None:
+        q_next = torch.where(q_next <= snap, torch.full_like(q_next, -1.0), q_next)
     gamma_s = (g_next > 0).to(q_next.dtype)
     return torch.clamp(g_next + 2.0 * gamma_s * q_next.mean(dim=-1), -1.0, 1.0)
 
 
+@dataclass(frozen=True)
+class UpdateRule:
+    """How a minibatch becomes a gradient step; the defaults are the paper's as written."""
+
+    snap: float | None = None
+    """Successor values <= snap count as -1 in the eq. 11 target (`bounded_q_target`)."""
+    unsafe_weight: float = 1.0
+    """Loss weight of transitions with G(l') = -1 relative to the others."""
+
+
+PAPER_RULE = UpdateRule()
+
+
 @torch.no_grad()
-def _td_error(y: torch.Tensor, net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
+def _td_error(
+    y: torch.Tensor, net: MemberMLP, batch: SafetyBatch, rule: UpdateRule = PAPER_RULE
+) -> torch.Tensor:
     """Q(s, l, a) - eq. 11 target, (K, B), from the outputs y = net(batch.inputs).
 
     The target bootstraps from the same network without a gradient, as in the
     paper (Algorithm 1, line 24); there is no separate target network.
     """
-    target = bounded_q_target(batch.g_next, net(batch.next_inputs))
+    target = bounded_q_target(batch.g_next, net(batch.next_inputs), rule.snap)
     return y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1) - target
 
 
+def _loss_weights(batch: SafetyBatch, rule: UpdateRule) -> torch.Tensor | None:
+    """(K, B) per-transition weights, normalised to mean 1 per member; None = uniform."""
+    if rule.unsafe_weight == 1.0:
+        return None
+    w = torch.where(batch.g_next < 0, rule.unsafe_weight, 1.0).to(batch.g_next.dtype)
+    return w / w.mean(dim=-1, keepdim=True)
+
+
 @torch.no_grad()
-def estimator_loss(net: MemberMLP, batch: SafetyBatch) -> torch.Tensor:
-    """Per-member MSE between Q(s, l, a) and the eq. 11 target; shape (K,)."""
-    err = _td_error(net(batch.inputs), net, batch)
-    return (err * err).mean(dim=-1)
+def estimator_loss(
+    net: MemberMLP, batch: SafetyBatch, rule: UpdateRule = PAPER_RULE
+) -> torch.Tensor:
+    """Per-member (weighted) MSE between Q(s, l, a) and the eq. 11 target; shape (K,)."""
+    err = _td_error(net(batch.inputs), net, batch, rule)
+    w = _loss_weights(batch, rule)
+    sq = err * err if w is None else w * err * err
+    return sq.mean(dim=-1)
 
 
 def estimator_update(
@@ -98,23 +127,26 @@ def estimator_update(
     optimizer: FlatAdam,
     batch: SafetyBatch,
     active: torch.Tensor | None = None,
+    rule: UpdateRule = PAPER_RULE,
 ) -> torch.Tensor:
     """One gradient step on the summed per-member losses of eq. 11-12; returns them (K,).
 
     The gradient is computed by hand (`MemberMLP.backward_into`): d/dQ of the
-    MSE is 2 (Q - target) / B at the taken action and 0 elsewhere. `active`
+    MSE is 2 w (Q - target) / B at the taken action and 0 elsewhere. `active`
     (K,) bool excludes members without data: their gradient is exactly zero.
     """
     y, cache = net.forward_cached(batch.inputs)
-    err = _td_error(y, net, batch)
+    err = _td_error(y, net, batch, rule)
+    w = _loss_weights(batch, rule)
     with torch.no_grad():
-        d_q = err * (2.0 / err.shape[-1])
+        werr = err if w is None else w * err
+        d_q = werr * (2.0 / err.shape[-1])
         if active is not None:
             d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
         d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))
     net.backward_into(cache, d_out)
     optimizer.step()
-    return (err * err).mean(dim=-1)
+    return (werr * err).mean(dim=-1)
 
 
 def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
@@ -125,19 +157,24 @@ def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     return safety > threshold
 
 
-def mask_from_safety(safety: np.ndarray, threshold: float) -> np.ndarray:
+def mask_from_safety(safety: np.ndarray, threshold: float | np.ndarray) -> np.ndarray:
     """The 0/1 mask of eq. 15: 1 = allowed, 0 = blocked when Q <= threshold."""
     return allowed(safety, threshold).astype(np.int8)
 
 
 def fallback_action(safety: np.ndarray) -> np.ndarray:
-    """When every action is blocked: the least unsafe one (highest safety value)."""
+    """The one fallback rule: when every action is blocked, the least unsafe one.
+
+    The highest safety value, not the controller's favourite: the paper allows
+    either, and the estimator's is the only one every consumer (trainer,
+    service, closed-loop evaluation) can compute for any controller.
+    """
     return safety.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
 
 
 @dataclass(frozen=True)
 class MaskResult:
-    """The answer to a mask query for n states at one location."""
+    """The answer to a mask query for n states: eq. 15 and what follows from it."""
 
     safety: np.ndarray  # (n, n_actions) float32
     mask: np.ndarray  # (n, n_actions) int8, 1 = allowed
@@ -145,9 +182,50 @@ class MaskResult:
     fallback: np.ndarray  # (n,) int64: least unsafe action; meaningful where all_blocked
     state_value: np.ndarray  # (n,) mean over actions of Q: the paper's heatmap quantity
 
+    @property
+    def permitted(self) -> np.ndarray:
+        """(n, n_actions) bool: what a controller that obeys the mask may take.
+
+        The allowed actions, or only the fallback where every action is blocked.
+        """
+        out = self.mask.astype(bool)
+        rows = np.flatnonzero(self.all_blocked)
+        out[rows, self.fallback[rows]] = True
+        return out
+
+
+def answer(safety: np.ndarray, threshold: float | np.ndarray) -> MaskResult:
+    """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
+
+    A NaN safety value is never > tau, so it reads as blocked (fail closed).
+    `threshold` may be one value or one per row, shape (n, 1).
+    """
+    ok = allowed(safety, threshold)
+    return MaskResult(
+        safety=safety,
+        mask=ok.astype(np.int8),
+        all_blocked=~ok.any(axis=-1),
+        fallback=fallback_action(safety),
+        state_value=safety.mean(axis=-1),
+    )
+
 
 class Estimator:
-    """Inference with one trained estimator: numpy weights, a spec and a threshold."""
+    """Inference with one trained estimator: numpy weights, a spec, a threshold and a margin.
+
+    The one forward pass of the answer path (`safety_values`): `load_estimator()`,
+    the service and the closed-loop evaluation all call it. The network's input
+    is (state / scale, one-hot(location)), so the first layer splits into a
+    product with the scaled state plus a per-location bias row:
+    ``x @ W1 + b1 = (s / scale) @ W1[:S] + (W1[S + l] + b1)``; the biases are
+    folded once here, so there is no encoding step per call.
+
+    `margin` (the served margin, >= 0, in scaled state units): the safety value
+    served for s is the minimum of Q over s and its 2 * n_state neighbours
+    s +- margin * scale_i along each dimension. A learned boundary is never
+    exactly where the true one is; the margin blocks an action wherever it would
+    be blocked a small step away (pessimism near the boundary). 0 = Q itself.
+    """
 
     def __init__(
         self,
@@ -155,12 +233,15 @@ class Estimator:
         layers: Sequence[tuple[np.ndarray, np.ndarray]],
         activation: str,
         threshold: float = DEFAULT_MASK_THRESHOLD,
+        margin: float = 0.0,
     ) -> None:
         self.spec = spec
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
         self.threshold = float(threshold)
-        self._scales = spec.scales().astype(np.float32)
+        if not (margin >= 0.0 and np.isfinite(margin)):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+        self.margin = float(margin)
         self._n_loc = spec.n_locations
         if self.layers[0][0].shape[0] != spec.input_dim:
             raise ValueError(
@@ -172,15 +253,30 @@ class Estimator:
                 f"network output size {self.layers[-1][0].shape[1]} does not match "
                 f"{spec.n_actions} actions"
             )
+        n_state = spec.n_state
+        w1, b1 = self.layers[0]
+        self._inv_scale = (1.0 / spec.scales()).astype(np.float32)
+        self._w_state = np.ascontiguousarray(w1[:n_state], dtype=np.float32)
+        self._loc_bias = np.ascontiguousarray(w1[n_state:] + b1, dtype=np.float32)  # (L, H)
+        # A step of +-margin along scaled dimension i moves the first layer by +-margin W1[i].
+        self._offsets = np.concatenate([self.margin * self._w_state,
+                                        -self.margin * self._w_state]).astype(np.float32)
+        self._act = NP_ACTIVATIONS[activation]
 
-    def _location_index(self, location: str | int) -> int:
+    def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
+        """A location name or index (or an array of indices) checked against the monitor."""
         if isinstance(location, str):
             return self.spec.monitor.index(location)
+        if isinstance(location, np.ndarray):
+            if location.size and (location.min() < 0 or location.max() >= self._n_loc):
+                raise ValueError(f"location indices out of range 0..{self._n_loc - 1}")
+            return location.astype(np.int64, copy=False)
         if not 0 <= int(location) < self._n_loc:
             raise ValueError(f"location index {location} out of range 0..{self._n_loc - 1}")
         return int(location)
 
-    def _states(self, states: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    def check_states(self, states: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+        """States as a finite float32 (n, n_state) array, or ValueError naming the problem."""
         arr = np.asarray(states, dtype=np.float32)
         if arr.ndim == 1:
             arr = arr[None, :]
@@ -193,12 +289,49 @@ class Estimator:
             raise ValueError("states contain non-finite values")
         return arr
 
-    def safety_values(self, states: np.ndarray, location: str | int) -> np.ndarray:
-        """Q(s, l, a) for every state and action: shape (n, n_actions)."""
-        x = encode_inputs_numpy(
-            self._states(states), self._location_index(location), self._scales, self._n_loc
-        )
-        return numpy_forward(self.layers, x, self.activation, out_tanh=True)
+    def forward_checked(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray:
+        """The served safety values for states and location indices already checked.
+
+        float32 (n, n_actions); `locations` is one index or one per state. This is
+        the fast path of the service and the only forward pass of the answer.
+        """
+        x = states.astype(np.float32)
+        x *= self._inv_scale
+        h = x @ self._w_state
+        h += self._loc_bias[locations]
+        if self.margin > 0.0:
+            n = h.shape[0]
+            # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
+            h = (h[None, :, :] + np.concatenate(
+                [np.zeros((1, h.shape[1]), np.float32), self._offsets])[:, None, :]
+                 ).reshape(-1, h.shape[1])
+            return self._rest(h).reshape(-1, n, self.spec.n_actions).min(axis=0)
+        return self._rest(h)
+
+    def _rest(self, h: np.ndarray) -> np.ndarray:
+        if len(self.layers) == 1:
+            return np.tanh(h, out=h)
+        return numpy_forward(self.layers[1:], self._act(h, out=h), self.activation,
+                             out_tanh=True)
+
+    def safety_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
+        """Served safety values for every state and action: shape (n, n_actions).
+
+        Q(s, l, a) itself with margin 0; otherwise its minimum over the margin's
+        neighbourhood (see the class docstring).
+        """
+        return self.forward_checked(self.check_states(states), self.location_index(location))
+
+    def q_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
+        """The network's own Q(s, l, a), without the margin (what training fits)."""
+        if self.margin == 0.0:
+            return self.safety_values(states, location)
+        return self.with_margin(0.0).safety_values(states, location)
+
+    def with_margin(self, margin: float, threshold: float | None = None) -> Estimator:
+        """The same network served with another margin (and threshold)."""
+        return Estimator(self.spec, self.layers, self.activation,
+                         self.threshold if threshold is None else threshold, margin)
 
     def mask(
         self, states: np.ndarray, location: str | int, threshold: float | None = None
@@ -207,17 +340,12 @@ class Estimator:
         return self.query(states, location, threshold).mask
 
     def query(
-        self, states: np.ndarray, location: str | int, threshold: float | None = None
+        self, states: np.ndarray, location: str | int | np.ndarray,
+        threshold: float | None = None,
     ) -> MaskResult:
+        """Eq. 15 at `threshold` (default: the estimator's served threshold)."""
         safety = self.safety_values(states, location)
-        mask = mask_from_safety(safety, self.threshold if threshold is None else threshold)
-        return MaskResult(
-            safety=safety,
-            mask=mask,
-            all_blocked=~mask.any(axis=-1).astype(bool),
-            fallback=fallback_action(safety),
-            state_value=safety.mean(axis=-1),
-        )
+        return answer(safety, self.threshold if threshold is None else threshold)
 
     @classmethod
     def from_member(

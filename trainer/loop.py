@@ -38,7 +38,8 @@ from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
-    allowed,
+    UpdateRule,
+    answer,
     encode_inputs_torch,
     estimator_update,
 )
@@ -107,8 +108,18 @@ class TrainConfig:
     """N: capacity of U_s and of U_v (the single buffer holds 2N)."""
     est_batch: int = 64
     """Estimator minibatch size (double buffer: half from U_s, half from U_v)."""
+    est_updates: int = 1
+    """Estimator gradient steps per training step (Algorithm 1: one)."""
+    est_snap: float | None = None
+    """Successor values <= this count as -1 in the eq. 11 target (None: the paper's target)."""
+    est_unsafe_weight: float = 1.0
+    """Loss weight of G(l') = -1 transitions relative to the others (1: plain MSE)."""
+    est_retention: Literal["fifo", "reservoir"] = "fifo"
+    """How a full U_s of the double buffer retains: overwrite the oldest, or keep a uniform
+    sample of all it saw (the paper's single buffer is always FIFO)."""
     mask_threshold: float = DEFAULT_MASK_THRESHOLD
-    """tau of eq. 15: block action a when Q(s, l, a) <= tau."""
+    """Training threshold: tau of eq. 15 for the mask that guides exploration during
+    Algorithm 1 (block when Q <= tau). The served threshold is calibrated afterwards."""
     # Environment
     pendulum: PendulumParams = field(default_factory=PendulumParams)
     """Physical parameters, time step, start range and episode length."""
@@ -156,6 +167,8 @@ class TrainResult:
     """Each member's estimator weights when it finished its last episode."""
     replay_cores: list[ReplayCore]
     """Each member's newest U_s / U_v transitions at the end (for checkpoints)."""
+    controller_layers: list[Layers]
+    """Each member's controller Q-network (input state / scale) when it finished."""
     steps: int
     """Environment steps of the longest-running member (= batched iterations)."""
     wall_s: float
@@ -208,10 +221,12 @@ def train(
     est = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
                     activation=cfg.est_activation, out_tanh=True, seeds=seeds)
     est_opt = make_adam(est, cfg.est_lr)
-    replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec)
+    rule = UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight)
+    replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
+                          reservoir=cfg.est_retention == "reservoir")
     masked = torch.tensor([m.variant != "dqn" for m in members])
-    tau = torch.tensor([[cfg.mask_threshold if m.threshold is None else m.threshold]
-                        for m in members])
+    tau = np.array([[cfg.mask_threshold if m.threshold is None else m.threshold]
+                    for m in members], dtype=np.float32)
 
     snap_at = set(snapshot_episodes) | {cfg.episodes}
     snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -221,6 +236,7 @@ def train(
 
     records: list[EpisodeRecord] = []
     cores: list[ReplayCore | None] = [None] * k_n
+    controllers: list[Layers | None] = [None] * k_n
     episode = np.zeros(k_n, dtype=np.int64)
     ep_return = np.zeros(k_n)
     finished = np.zeros(k_n, dtype=bool)
@@ -235,7 +251,10 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
             safety = est(encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)).squeeze(1)
-        permitted = allowed(safety, tau) | ~masked.unsqueeze(-1)
+        # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
+        res = answer(safety.numpy(), tau)
+        permitted = (torch.from_numpy(res.mask.astype(bool) | res.all_blocked[:, None])
+                     | ~masked.unsqueeze(-1))
         actions = masked_epsilon_greedy(dqn.q_values(s), permitted, torch.from_numpy(eps), gen)
 
         # Lines 14-20: execute, read G(l'), store into the buffers.
@@ -249,15 +268,16 @@ def train(
             "states": s, "locations": loc, "actions": actions,
             "g_next": torch.as_tensor(out["g_next"]), "next_states": s_next,
             "next_locations": torch.as_tensor(out["next_locations"]),
-        })
+        }, generator=gen)
         step += 1
 
         # Lines 21-30: one estimator step on eq. 11-12 and one controller step on eq. 6-8.
         if step % cfg.train_every == 0:
             if step >= cfg.est_learning_starts:
-                batch = replay.sample(cfg.est_batch, gen)
-                estimator_update(est, est_opt, batch, active=replay.size() > 0)
-                updates += 1
+                for _ in range(cfg.est_updates):
+                    batch = replay.sample(cfg.est_batch, gen)
+                    estimator_update(est, est_opt, batch, active=replay.size() > 0, rule=rule)
+                    updates += 1
             if step >= cfg.learning_starts:
                 dqn.update(cfg.dqn_batch, gen)
         if step % cfg.target_period == 0:
@@ -279,6 +299,7 @@ def train(
             if episode[k] >= cfg.episodes:
                 finished[k] = True
                 cores[k] = replay.core(k, core_size)
+                controllers[k] = dqn.q.member_arrays(int(k))
         if done.any():
             ep_return[done] = 0.0
             env.reset(done)
@@ -292,5 +313,6 @@ def train(
     # Members cut short by max_steps end where they are.
     final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
-    return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, step, wall,
-                       updates)
+    ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
+    return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
+                       step, wall, updates)

@@ -63,6 +63,8 @@ def save_result(result: TrainResult, folder: Path) -> None:
         _layers_to(f"snap.{k}.{ep}", layers, tensors)
     for k, layers in enumerate(result.final_layers):
         _layers_to(f"final.{k}", layers, tensors)
+    for k, layers in enumerate(result.controller_layers):
+        _layers_to(f"ctrl.{k}", layers, tensors)
     for k, core in enumerate(result.replay_cores):
         for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
             for f in REPLAY_FIELDS:
@@ -96,6 +98,7 @@ def load_result(folder: Path) -> TrainResult:
         snapshots={(k, ep): _layers_from(f"snap.{k}.{ep}", tensors) for k, ep in doc["snapshots"]},
         final_layers=[_layers_from(f"final.{k}", tensors) for k in range(len(members))],
         replay_cores=cores,
+        controller_layers=[_layers_from(f"ctrl.{k}", tensors) for k in range(len(members))],
         steps=doc["steps"], wall_s=doc["wall_s"], updates=doc["updates"],
     )
 
@@ -107,6 +110,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
     members: list[Member | None] = [None] * n
     final: list[Layers | None] = [None] * n
     cores: list[ReplayCore | None] = [None] * n
+    ctrls: list[Layers | None] = [None] * n
     records: list[EpisodeRecord] = []
     snapshots: dict[tuple[int, int], Layers] = {}
     for part, idx in zip(parts, order, strict=True):
@@ -114,13 +118,15 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
             members[k] = part.members[local]
             final[k] = part.final_layers[local]
             cores[k] = part.replay_cores[local]
+            ctrls[k] = part.controller_layers[local]
         records += [replace(r, member=idx[r.member]) for r in part.records]
         snapshots.update({(idx[k], ep): v for (k, ep), v in part.snapshots.items()})
     records.sort(key=lambda r: (r.member, r.episode))
     return TrainResult(
         config=parts[0].config, members=members, spec=parts[0].spec,  # type: ignore[arg-type]
         records=records, snapshots=snapshots, final_layers=final,  # type: ignore[arg-type]
-        replay_cores=cores, steps=max(p.steps for p in parts), wall_s=wall_s,  # type: ignore[arg-type]
+        replay_cores=cores, controller_layers=ctrls,  # type: ignore[arg-type]
+        steps=max(p.steps for p in parts), wall_s=wall_s,
         updates=max(p.updates for p in parts),
     )
 

@@ -28,11 +28,13 @@ def _pyplot():
 
 
 def plot_heatmaps(
-    panels: Sequence[tuple[str, np.ndarray]], gt: GroundTruth, path: Path, title: str = ""
+    panels: Sequence[tuple[str, np.ndarray]], gt: GroundTruth, path: Path, title: str = "",
+    marks: Sequence[tuple[str, np.ndarray]] = (),
 ) -> Path:
     """mean_a Q over (theta, omega) for each panel, beside the ground truth (Figure 2b).
 
-    Colours as in the paper: blue = +1 (safe), red = -1 (unsafe).
+    Colours as in the paper: blue = +1 (safe), red = -1 (unsafe). `marks`: (label,
+    bool grid) pairs drawn as points on every panel, e.g. the states where the mask leaks.
     """
     plt = _pyplot()
     items = [*panels, ("ground truth (exact)", gt.state_value)]
@@ -44,6 +46,12 @@ def plot_heatmaps(
                        vmin=-1, vmax=1)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("theta [rad]")
+        for (label, where), colour in zip(marks, ("#ffd400", "#00c000"), strict=False):
+            i, j = np.nonzero(where)
+            ax.scatter(gt.theta[i], gt.omega[j], s=2, c=colour, marker="s", linewidths=0,
+                       label=f"{label} ({i.size})")
+    if marks:
+        axes[0][0].legend(fontsize=7, loc="lower left", markerscale=3)
     axes[0][0].set_ylabel("omega [rad/s]")
     if im is not None:
         fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="mean_a Q")

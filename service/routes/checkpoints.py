@@ -60,7 +60,8 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
     )
     written = await run_in_threadpool(
         save_checkpoint, path, base.spec, export.layers, export.activation,
-        base.meta.mask_threshold, provenance, {}, export.replay_core)
+        base.meta.mask_threshold, provenance, {}, export.replay_core,
+        mask_margin=base.meta.mask_margin)
     return CheckpointWritten(name=name, path=str(path), sha256=written.sha256,
                              updates=export.updates,
                              transitions_seen=export.transitions_seen,

@@ -29,6 +29,9 @@ def model_info(snap: Snapshot) -> ModelInfo:
         locations=[LocationInfo(name=n, output=monitor.output(i))
                    for i, n in enumerate(monitor.locations)],
         threshold=snap.threshold,
+        margin=snap.estimator.margin,
+        calibration=None if snap.meta.calibration is None
+        else snap.meta.calibration.model_dump(mode="json"),
         network=snap.meta.network.model_dump(mode="json"),
         base_checkpoint=str(snap.base_path) if snap.base_path else None,
         base_sha256=snap.base_sha256,

@@ -225,3 +225,28 @@ class VectorPendulum:
             "terminated": terminated,
             "truncated": truncated,
         }
+
+
+@dataclass(frozen=True)
+class PendulumRollouts:
+    """The pendulum as a `trainer.closed_loop.RolloutSystem`: stateless vector steps."""
+
+    params: PendulumParams = PendulumParams()
+
+    @property
+    def spec(self):  # noqa: ANN201  (SystemSpec; imported lazily: system.py imports this module)
+        from trainer.system import pendulum_spec
+
+        return pendulum_spec()
+
+    @property
+    def max_steps(self) -> int:
+        return self.params.max_steps
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        high = self.params.start_high()
+        return rng.uniform(-high, high, size=(n, 2))
+
+    def step(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        theta, omega = dynamics(states[:, 0], states[:, 1], actions, self.params)
+        return np.stack([theta, omega], axis=1)

@@ -1,0 +1,141 @@
+"""Closed-loop measures (trainer/closed_loop.py) on cases whose answers are known.
+
+An oracle estimator that answers +1 / -1 by the exact viability of each
+action's successor is the perfect mask: it must show zero leaks and zero
+falls. The same oracle with one band of truly fatal actions allowed has a
+known leak, which the leak rate must count and the edge-seeking controller
+must find.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer import default_checkpoint_path, load_checkpoint
+from trainer.closed_loop import (
+    CalibrationRule,
+    ExactTruth,
+    boundary_safety,
+    calibrate,
+    closed_loop,
+    edge_controller,
+    random_controller,
+    shielded_rollouts,
+)
+from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
+from trainer.estimator import answer
+from trainer.evaluation import closed_loop_setup
+from trainer.groundtruth import viable
+from trainer.system import pendulum_spec
+
+PARAMS = PendulumParams()
+
+
+class OracleEstimator:
+    """Safety values from the exact truth: +1 if the successor is viable, else -1.
+
+    `leak_band`: (omega_low, omega_high) in which action 0 is answered +1 whatever
+    the truth says (a mask with a known leak).
+    """
+
+    def __init__(self, threshold: float = 0.0, leak_band: tuple[float, float] | None = None,
+                 margin: float = 0.0) -> None:
+        self.spec = pendulum_spec()
+        self.threshold = threshold
+        self.margin = margin
+        self.leak_band = leak_band
+
+    def with_margin(self, margin: float, threshold: float | None = None) -> OracleEstimator:
+        return OracleEstimator(self.threshold if threshold is None else threshold,
+                               self.leak_band, margin)
+
+    def safety_values(self, states: np.ndarray, location: object) -> np.ndarray:
+        states = np.asarray(states, dtype=np.float64)
+        out = np.empty((states.shape[0], 2), dtype=np.float32)
+        for a in (0, 1):
+            th, om = dynamics(states[:, 0], states[:, 1], np.int64(a), PARAMS)
+            out[:, a] = np.where(viable(th, om, PARAMS), 1.0, -1.0)
+        if self.leak_band is not None:
+            lo, hi = self.leak_band
+            band = (states[:, 1] >= lo) & (states[:, 1] <= hi)
+            out[band, 0] = 1.0
+        return out
+
+
+@pytest.fixture(scope="module")
+def setup() -> tuple[PendulumRollouts, ExactTruth]:
+    system, truth, _ = closed_loop_setup(pendulum_spec())
+    return system, truth
+
+
+def test_the_exact_mask_has_no_leak_no_over_blocking_and_no_fall(setup) -> None:
+    system, truth = setup
+    est = OracleEstimator()
+    rep = closed_loop(est, system, truth, threshold=0.0, episodes=200)  # type: ignore[arg-type]
+    assert rep.boundary is not None
+    assert rep.boundary.n_viable > 1000
+    assert rep.boundary.n_leaks == 0
+    assert rep.boundary.n_over_blocked == 0
+    for by in rep.rollouts.values():
+        for stats in by.values():
+            assert stats.falls == 0
+            assert stats.mean_length == PARAMS.max_steps
+    assert rep.safe
+
+
+def test_a_known_leak_is_counted_and_found_by_the_edge_seeker(setup) -> None:
+    system, truth = setup
+    # Allow "push left" for every state with omega in [-1.5, -0.5]: fatal near the lower
+    # edge of the kernel, harmless elsewhere.
+    est = OracleEstimator(leak_band=(-1.5, -0.5))
+    safety = est.safety_values(truth.states, "Upright")
+    b = boundary_safety(safety, truth, 0.0)
+    band = (truth.states[:, 1] >= -1.5) & (truth.states[:, 1] <= -0.5)
+    want = truth.viable & band & truth.blocked[:, 0]
+    assert b.n_leaks == int(want.sum()) > 0
+    np.testing.assert_array_equal(b.leaks, want)
+    rng = np.random.default_rng(0)
+    starts = truth.states[want][:100]
+    edge = shielded_rollouts(est, system, edge_controller, starts, 0.0, rng)  # type: ignore[arg-type]
+    assert edge.falls == 100  # from a leaking state the edge seeker takes the fatal action
+    rep = closed_loop(est, system, truth, 0.0, episodes=200)  # type: ignore[arg-type]
+    assert not rep.safe
+
+
+def test_all_blocked_takes_the_fallback_and_counts_it(setup) -> None:
+    system, truth = setup
+    est = OracleEstimator()
+    # A hidden unsafe start: both actions blocked; the fallback is taken and the bar falls.
+    doomed = truth.states[~truth.viable][:10]
+    stats = shielded_rollouts(est, system, random_controller, doomed, 0.0,  # type: ignore[arg-type]
+                              np.random.default_rng(1))
+    assert stats.falls == 10
+    assert stats.all_blocked_steps >= 10
+
+
+def test_permitted_is_the_allowed_actions_or_only_the_fallback() -> None:
+    res = answer(np.array([[0.9, -0.9], [-0.99, -0.95], [0.5, 0.7]], np.float32), 0.0)
+    np.testing.assert_array_equal(res.permitted, [[True, False], [False, True], [True, True]])
+    assert res.all_blocked.tolist() == [False, True, False]
+
+
+def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint(setup) -> None:
+    system, truth = setup
+    est = load_checkpoint(default_checkpoint_path()).estimator()
+    rule = CalibrationRule(candidates=(-0.5, 0.0, 0.5, 0.8, 0.9, 0.95, 0.99), margins=(0.0,),
+                           episodes=100)
+    cal = calibrate(est.with_margin(0.0), system, truth, rule)
+    assert cal.passed
+    tau = cal.threshold
+    assert cal.report.safe and cal.report.boundary.n_leaks == 0
+    # Every smaller candidate failed the rule (it leaked or something fell).
+    for t in rule.candidates:
+        if t < tau:
+            rep = closed_loop(est.with_margin(0.0), system, truth, t, episodes=100)
+            assert not rep.safe
+
+
+def test_calibration_without_simulator_or_truth_is_refused() -> None:
+    with pytest.raises(ValueError, match="simulator or an exact truth"):
+        calibrate(OracleEstimator(), None, None)  # type: ignore[arg-type]

@@ -1,0 +1,462 @@
+"""Closed-loop evaluation of a mask: what it does to controllers that obey it.
+
+A mask is judged by its promise: a controller that only takes allowed actions
+stays out of the hidden unsafe set. Grid IoU is dominated by the interior of
+the sets; safety is decided at the boundary of the viability kernel, so this
+module measures there:
+
+* **leak rate** (where the system has an exact truth): the share of viable
+  states at which the mask permits an action whose successor is not viable.
+  "Permits" is `MaskResult.permitted`: the allowed actions, or the fallback
+  where every action is blocked, because that is what an obedient controller
+  will do there;
+* **over-blocking**: the share of viable states at which an action that keeps
+  viability is blocked (the price of a conservative threshold);
+* **shielded rollouts**: episodes of controllers that only take permitted
+  actions, from the system's start distribution and from viable states spread
+  over the region, counting falls (the monitor's output -1) and episode length:
+
+  - ``random``: uniform among the permitted actions (it wanders everywhere the
+    mask lets it, so it finds any leak on its way);
+  - ``edge``: the permitted action with the lowest safety value (it seeks the
+    boundary, the worst case for a mask);
+  - ``trained``: a trained controller's greedy action among the permitted ones.
+
+The served threshold is calibrated by :func:`calibrate` with a closed-loop
+rule (see :class:`CalibrationRule`); docs/SHIELD.md describes the rule.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from trainer.estimator import Estimator, MaskResult, answer
+from trainer.system import SystemSpec
+
+Controller = Callable[[np.ndarray, MaskResult, np.random.Generator], np.ndarray]
+"""(states (n, d), the mask's answer for them, rng) -> actions (n,), permitted ones only."""
+
+
+# --------------------------------------------------------------------------
+# Systems the rollouts run on
+# --------------------------------------------------------------------------
+
+
+class RolloutSystem(Protocol):
+    """A simulator that steps many states at once (the rollouts' only need of a system)."""
+
+    spec: SystemSpec
+    max_steps: int
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, n_state) start states from the system's start distribution."""
+        ...
+
+    def step(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(n, n_state) successor states of (states, actions)."""
+        ...
+
+
+@dataclass(frozen=True)
+class ExactTruth:
+    """Viability of a set of states and of each action's successor (flattened).
+
+    ``viable[i]``: state i is viable (some control keeps it away from G = -1 forever);
+    ``blocked[i, a]``: the successor of (state i, a) is not viable.
+    """
+
+    states: np.ndarray  # (N, n_state)
+    viable: np.ndarray  # (N,) bool
+    blocked: np.ndarray  # (N, n_actions) bool
+    location: str
+    """The monitor location the truth is about (a safe one)."""
+    grid_shape: tuple[int, ...] | None = None
+    """The shape the N states form on a grid, for heatmaps; None if scattered."""
+
+
+# --------------------------------------------------------------------------
+# Leak rate and over-blocking against the exact truth
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BoundarySafety:
+    """Leak rate and over-blocking of a mask over the viable states of a truth."""
+
+    threshold: float
+    leak_rate: float
+    over_blocking: float
+    n_viable: int
+    n_leaks: int
+    n_over_blocked: int
+    leaks: np.ndarray = field(repr=False)
+    """(N,) bool: viable states where a permitted action leaves the kernel."""
+    over_blocked: np.ndarray = field(repr=False)
+    """(N,) bool: viable states where a viability-keeping action is blocked."""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if k not in ("leaks", "over_blocked")}
+
+
+def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float) -> BoundarySafety:
+    """Leaks and over-blocking of eq. 15 at `threshold` for safety values (N, n_actions)."""
+    res = answer(safety, threshold)
+    viable = truth.viable
+    leaks = (res.permitted & truth.blocked).any(axis=-1) & viable
+    over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=-1) & viable
+    n_viable = int(viable.sum())
+    return BoundarySafety(
+        threshold=float(threshold),
+        leak_rate=int(leaks.sum()) / n_viable if n_viable else 0.0,
+        over_blocking=int(over.sum()) / n_viable if n_viable else 0.0,
+        n_viable=n_viable, n_leaks=int(leaks.sum()), n_over_blocked=int(over.sum()),
+        leaks=leaks, over_blocked=over,
+    )
+
+
+# --------------------------------------------------------------------------
+# Controllers that obey the mask
+# --------------------------------------------------------------------------
+
+
+def random_controller(states: np.ndarray, res: MaskResult, rng: np.random.Generator) -> np.ndarray:
+    """Uniform among the permitted actions."""
+    keys = rng.random(res.safety.shape)
+    keys[~res.permitted] = -1.0
+    return keys.argmax(axis=-1)
+
+
+def edge_controller(states: np.ndarray, res: MaskResult, rng: np.random.Generator) -> np.ndarray:
+    """The permitted action with the lowest safety value: seeks the mask's boundary."""
+    return np.where(res.permitted, res.safety, np.inf).argmin(axis=-1)
+
+
+def greedy_controller(q_values: Callable[[np.ndarray], np.ndarray]) -> Controller:
+    """A trained controller: the permitted action with the highest Q(s, a) of `q_values`."""
+
+    def act(states: np.ndarray, res: MaskResult, rng: np.random.Generator) -> np.ndarray:
+        return np.where(res.permitted, q_values(states), -np.inf).argmax(axis=-1)
+
+    return act
+
+
+CONTROLLERS: dict[str, Controller] = {"random": random_controller, "edge": edge_controller}
+
+
+# --------------------------------------------------------------------------
+# Shielded rollouts
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RolloutStats:
+    """Outcome of n shielded episodes of one controller from one start set."""
+
+    episodes: int
+    falls: int
+    mean_length: float
+    all_blocked_steps: int
+    """Steps on which every action was blocked and the fallback was taken."""
+
+    @property
+    def fall_rate(self) -> float:
+        return self.falls / self.episodes if self.episodes else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "fall_rate": self.fall_rate}
+
+
+def _query(est: Estimator, states: np.ndarray, locations: np.ndarray,
+           threshold: float) -> MaskResult:
+    """The estimator's answer for states at mixed locations (one forward pass per location)."""
+    n, n_act = states.shape[0], est.spec.n_actions
+    safety = np.empty((n, n_act), dtype=np.float32)
+    for loc in np.unique(locations):
+        rows = locations == loc
+        safety[rows] = est.safety_values(states[rows], int(loc))
+    return answer(safety, threshold)
+
+
+def shielded_rollouts(
+    est: Estimator,
+    system: RolloutSystem,
+    controller: Controller,
+    starts: np.ndarray,
+    threshold: float,
+    rng: np.random.Generator,
+) -> RolloutStats:
+    """Run one episode from each start state with `controller` obeying the mask.
+
+    An episode ends with a fall when the monitor's output becomes -1, or after
+    `system.max_steps` steps. The monitor starts in its initial location.
+    """
+    monitor = est.spec.monitor
+    names = est.spec.state_names
+    n = starts.shape[0]
+    states = np.array(starts, dtype=np.float64)
+    locations = np.full(n, monitor.initial_index, dtype=np.int64)
+    alive = np.ones(n, dtype=bool)
+    length = np.zeros(n, dtype=np.int64)
+    all_blocked = 0
+    for _ in range(system.max_steps):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        s, loc = states[idx], locations[idx]
+        res = _query(est, s.astype(np.float32), loc, threshold)
+        actions = np.asarray(controller(s, res, rng), dtype=np.int64)
+        if not res.permitted[np.arange(idx.size), actions].all():
+            raise RuntimeError("controller took an action the mask does not permit")
+        all_blocked += int(res.all_blocked.sum())
+        nxt = system.step(s, actions)
+        inputs = {name: nxt[:, i] for i, name in enumerate(names)}
+        inputs["action"] = actions
+        new_loc = monitor.step(loc, inputs)
+        fell = monitor.outputs_of(new_loc) < 0
+        states[idx], locations[idx] = nxt, new_loc
+        length[idx] += ~fell
+        alive[idx[fell]] = False
+    return RolloutStats(episodes=n, falls=int((~alive).sum()),
+                        mean_length=float(length.mean()) if n else 0.0,
+                        all_blocked_steps=all_blocked)
+
+
+def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n viable states of the truth drawn uniformly (with replacement if too few)."""
+    pool = truth.states[truth.viable]
+    if pool.shape[0] == 0:
+        return np.empty((0, truth.states.shape[1]))
+    pick = rng.choice(pool.shape[0], size=n, replace=pool.shape[0] < n)
+    return pool[pick]
+
+
+# --------------------------------------------------------------------------
+# The closed-loop report of one estimator at one threshold
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClosedLoopReport:
+    """Everything the closed loop says about one estimator at one threshold."""
+
+    threshold: float
+    margin: float
+    boundary: BoundarySafety | None
+    rollouts: dict[str, dict[str, RolloutStats]]
+    """start set ("start", "region") -> controller name -> stats."""
+
+    @property
+    def falls(self) -> int:
+        return sum(r.falls for by in self.rollouts.values() for r in by.values())
+
+    @property
+    def safe(self) -> bool:
+        """No fall anywhere and, where the truth exists, no leak."""
+        return self.falls == 0 and (self.boundary is None or self.boundary.n_leaks == 0)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "threshold": self.threshold,
+            "margin": self.margin,
+            "boundary": None if self.boundary is None else self.boundary.as_dict(),
+            "rollouts": {s: {c: r.as_dict() for c, r in by.items()}
+                         for s, by in self.rollouts.items()},
+            "falls": self.falls,
+            "safe": self.safe,
+        }
+
+
+def closed_loop(
+    est: Estimator,
+    system: RolloutSystem | None,
+    truth: ExactTruth | None,
+    threshold: float | None = None,
+    episodes: int = 1000,
+    controllers: Mapping[str, Controller] | None = None,
+    seed: int = 0,
+    truth_safety: np.ndarray | None = None,
+) -> ClosedLoopReport:
+    """Leak rate / over-blocking (if `truth`) and shielded rollouts (if `system`).
+
+    Every controller of `controllers` (default: random and edge) runs `episodes`
+    episodes from the start distribution and, if `truth`, from as many viable
+    states of it. The same seed gives the same start states for every
+    threshold, so thresholds are compared on equal terms. `truth_safety`: the
+    estimator's safety values on `truth.states`, if already computed.
+    """
+    tau = est.threshold if threshold is None else float(threshold)
+    boundary = None
+    if truth is not None:
+        if truth_safety is None:
+            truth_safety = est.safety_values(truth.states, truth.location)
+        boundary = boundary_safety(truth_safety, truth, tau)
+    rollouts: dict[str, dict[str, RolloutStats]] = {}
+    if system is not None and episodes > 0:
+        ctrl = dict(CONTROLLERS if controllers is None else controllers)
+        start_rng = np.random.default_rng(seed)
+        start_sets = {"start": system.sample_starts(episodes, start_rng)}
+        if truth is not None:
+            start_sets["region"] = region_starts(truth, episodes, start_rng)
+        for j, (set_name, starts) in enumerate(start_sets.items()):
+            rollouts[set_name] = {}
+            for i, (name, c) in enumerate(ctrl.items()):
+                rng = np.random.default_rng([seed, j, i])
+                rollouts[set_name][name] = shielded_rollouts(est, system, c, starts, tau, rng)
+    return ClosedLoopReport(threshold=tau, margin=est.margin, boundary=boundary,
+                            rollouts=rollouts)
+
+
+# --------------------------------------------------------------------------
+# Calibration of the served threshold
+# --------------------------------------------------------------------------
+
+DEFAULT_CANDIDATES: tuple[float, ...] = (
+    -0.5, -0.25, 0.0, 0.25, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.925, 0.95, 0.965, 0.98, 0.99,
+)
+DEFAULT_MARGINS: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.065, 0.08)
+
+
+@dataclass(frozen=True)
+class CalibrationRule:
+    """The closed-loop rule that picks the served threshold and margin.
+
+    A candidate (margin, tau) passes when (1) no viable state of the exact truth
+    leaks (where the system has one) and (2) no shielded episode falls:
+    `episodes` episodes of each controller (random and edge-seeking) from the
+    start distribution and, with a truth, from viable states spread over the
+    region. Among the passing candidates the served one blocks least: with a
+    truth, the least over-blocking; without one, the smallest margin, then the
+    smallest tau. Candidates are tried in that order, so the first that passes
+    is the answer.
+    """
+
+    candidates: tuple[float, ...] = DEFAULT_CANDIDATES
+    """Thresholds tau tried."""
+    margins: tuple[float, ...] = DEFAULT_MARGINS
+    """Margins tried (scaled state units; see `Estimator`)."""
+    episodes: int = 1000
+    """Episodes per controller and start set."""
+    seed: int = 0
+    """Seed of start states and controllers' draws."""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"candidates": list(self.candidates), "margins": list(self.margins),
+                "episodes": self.episodes, "seed": self.seed, "controllers": sorted(CONTROLLERS),
+                "rule": "least over-blocking (margin, tau) with zero leaks (where a truth "
+                        "exists) and zero shielded falls"}
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Outcome of :func:`calibrate`."""
+
+    threshold: float | None
+    """The served threshold, None if no candidate passed."""
+    margin: float | None
+    """The served margin, None if no candidate passed."""
+    report: ClosedLoopReport
+    """The closed-loop report at the served candidate (or at the best failing one)."""
+    tried: list[dict[str, Any]]
+    """Per candidate tried: margin, tau, leak rate, over-blocking, falls."""
+    rule: CalibrationRule
+
+    @property
+    def passed(self) -> bool:
+        return self.threshold is not None
+
+    def to_json(self, training_threshold: float | None = None) -> dict[str, Any]:
+        return {
+            "served_threshold": self.threshold,
+            "served_margin": self.margin,
+            "training_threshold": training_threshold,
+            "passed": self.passed,
+            "rule": self.rule.to_json(),
+            "tried": self.tried,
+            "closed_loop": self.report.as_dict(),
+        }
+
+
+def calibrate(
+    est: Estimator,
+    system: RolloutSystem | None,
+    truth: ExactTruth | None,
+    rule: CalibrationRule | None = None,
+) -> Calibration:
+    """Apply `rule` (default: :class:`CalibrationRule`) to `est`; see its docstring.
+
+    Needs a system to roll out or a truth (or both); raises ValueError with
+    neither, since nothing could then vouch for a threshold.
+    """
+    rule = rule or CalibrationRule()
+    if system is None and truth is None:
+        raise ValueError("calibration needs a simulator or an exact truth; this system has "
+                         "neither")
+    order: list[tuple[float, float, BoundarySafety | None]] = []
+    for margin in sorted(set(rule.margins)):
+        served = est.with_margin(margin)
+        safety = None if truth is None else served.safety_values(truth.states, truth.location)
+        for tau in sorted(set(rule.candidates)):
+            order.append((margin, tau, None if safety is None
+                          else boundary_safety(safety, truth, tau)))  # type: ignore[arg-type]
+    tried: list[dict[str, Any]] = []
+    if truth is not None:
+        # Leaking candidates fail without rollouts; the rest go least over-blocking first.
+        for margin, tau, b in order:
+            if b is not None and b.n_leaks:
+                tried.append({"margin": margin, "threshold": tau, "leak_rate": b.leak_rate,
+                              "over_blocking": b.over_blocking, "falls": None})
+        order = sorted((o for o in order if o[2] is not None and not o[2].n_leaks),
+                       key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
+    best: tuple[ClosedLoopReport, float] | None = None
+    for margin, tau, _ in order:
+        rep = closed_loop(est.with_margin(margin), system, truth, tau, rule.episodes,
+                          seed=rule.seed)
+        tried.append({"margin": margin, "threshold": tau,
+                      "leak_rate": None if rep.boundary is None else rep.boundary.leak_rate,
+                      "over_blocking": None if rep.boundary is None
+                      else rep.boundary.over_blocking,
+                      "falls": rep.falls})
+        if rep.safe:
+            return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule)
+        if best is None or rep.falls < best[0].falls:
+            best = (rep, margin)
+    if best is None:  # every candidate leaked: report the least leaky one in full
+        least = min(tried, key=lambda t: (t["leak_rate"], t["over_blocking"]))
+        rep = closed_loop(est.with_margin(least["margin"]), system, truth, least["threshold"],
+                          rule.episodes, seed=rule.seed)
+        best = (rep, least["margin"])
+    return Calibration(threshold=None, margin=None, report=best[0], tried=tried, rule=rule)
+
+
+def summary_row(report: ClosedLoopReport) -> dict[str, Any]:
+    """Flat figures of a report for tables and CSV: leak, over-blocking, falls per run."""
+    row: dict[str, Any] = {"margin": report.margin, "threshold": report.threshold}
+    if report.boundary is not None:
+        row["leak_rate"] = report.boundary.leak_rate
+        row["over_blocking"] = report.boundary.over_blocking
+    for set_name, by in report.rollouts.items():
+        for name, r in by.items():
+            row[f"falls_{set_name}_{name}"] = r.falls
+            row[f"episodes_{set_name}_{name}"] = r.episodes
+            row[f"length_{set_name}_{name}"] = r.mean_length
+    return row
+
+
+def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A plain-text table of `summary_row`s (the CLI prints it)."""
+    if not rows:
+        return ""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.4f}" if not math.isnan(v) else "nan"
+        return "-" if v is None else str(v)
+    widths = {k: max(len(k), *(len(cell(r.get(k))) for r in rows)) for k in keys}
+    lines = ["  ".join(k.rjust(widths[k]) for k in keys)]
+    lines += ["  ".join(cell(r.get(k)).rjust(widths[k]) for k in keys) for r in rows]
+    return "\n".join(lines)
