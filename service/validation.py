@@ -5,18 +5,20 @@ types (finite numbers, strings, no extra keys); the `Validator` then checks
 what only the system spec knows: the length of a state, the location names,
 the action range. Nothing reaches the model or the log before both pass.
 
-Mask queries and transition batches take a fast path first (orjson, cheap
-checks of the parsed types or of the raw bytes, then one numpy conversion),
+Mask queries and transition batches take a fast path first (orjson, then
+checks of the parsed object's types at C speed and one numpy conversion),
 because a 1024-state query or a 1000-transition batch is mostly parsing. A
 fast path accepts a strict subset of what the schema accepts; anything
 unusual falls through to the pydantic validation, which then produces the
-exact error location. Tests hold both paths to the same answers.
+exact error location. Hypothesis tests hold both paths to the same verdicts
+and arrays (tests/test_service_validation.py).
 """
 
 from __future__ import annotations
 
 import hashlib
 import re
+from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import chain, repeat
@@ -87,26 +89,6 @@ _MASK_KEYS = frozenset({"state", "location", "threshold"})
 _MASKS_KEYS = frozenset({"states", "location", "threshold"})
 _NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
 _NUMBER_TYPES = frozenset(_NUMBER)
-
-
-_NUMBER_BYTES = b"0123456789+-.,[] \t\r\n"
-"""The bytes of a JSON array of number arrays, but the exponent's e/E (it spells true/false)."""
-
-
-def _numbers_only(body: bytes, n_strings: int) -> bool:
-    """True if the JSON text `body` holds exactly `n_strings` strings and no literal.
-
-    The fast path converts rows with numpy, which would take true as 1.0 and
-    "1.5" as 1.5; the schema takes neither. Deleting the bytes that numbers
-    and arrays are made of leaves the keys, the strings and the punctuation (a
-    few dozen bytes for a 1024-state query), where a literal shows intact and
-    an extra string (or an escaped quote) shows as more than 2 * n_strings
-    quotes. Anything unexpected, even inside a string, only sends the body to
-    the strict path.
-    """
-    rest = body.translate(None, _NUMBER_BYTES)
-    return (rest.count(b'"') == 2 * n_strings
-            and b"true" not in rest and b"false" not in rest and b"null" not in rest)
 
 
 def _finite_threshold(value: Any) -> bool:
@@ -207,6 +189,10 @@ class Validator:
             ):
                 arr = np.array(state, dtype=np.float64).reshape(1, -1)
                 return MaskInput(arr, self._location(location, ("body", "location")), threshold)
+        return self.mask_strict(body)
+
+    def mask_strict(self, body: bytes) -> MaskInput:
+        """`mask` by the pydantic schema alone: what names the field of a bad query."""
         checked = _strict_pass(_MASK, body)
         self._state(checked["state"], ("body", "state"))
         arr = np.asarray([checked["state"]], dtype=np.float64)
@@ -221,16 +207,17 @@ class Validator:
             type(obj) is dict
             and obj.keys() <= _MASKS_KEYS
             and type(obj.get("states")) is list
+            and type(obj.get("location")) in (str, list)
             and _finite_threshold(obj.get("threshold"))
         ):
-            where = obj.get("location")
-            names = 1 if type(where) is str else (
-                sum(type(w) is str for w in where) if type(where) is list else -1)
-            if names >= 0 and _numbers_only(body, len(obj) + names):
-                self._batch_size(len(obj["states"]))
-                arr = _float_rows(obj["states"], self.n_state)
-                if arr is not None:
-                    return self._masks_checked(obj, arr)
+            self._batch_size(len(obj["states"]))
+            arr = _float_rows(obj["states"], self.n_state)
+            if arr is not None:
+                return self._masks_checked(obj, arr)
+        return self.masks_strict(body)
+
+    def masks_strict(self, body: bytes) -> MaskInput:
+        """`masks` by the pydantic schema alone: what names the field of a bad query."""
         checked = _strict_pass(_MASKS, body)
         self._batch_size(len(checked["states"]))
         for i, row in enumerate(checked["states"]):
@@ -431,18 +418,25 @@ def _loads_or_none(body: bytes) -> Any:
 
 
 def _float_rows(rows: Any, width: int) -> np.ndarray | None:
-    """A (n, width) float64 array if `rows` is a list of `width`-long number lists, else None.
+    """A (n, width) float64 array if `rows` (parsed JSON) is a list of `width`-long lists of
+    JSON numbers, else None.
 
-    The body holds no strings or literals here (`_numbers_only`), so a row is
-    a list, a dict with no keys, a number or a nested list; numpy then raises
-    on whatever is not a number.
+    `array("d", ...)` converts the values at C speed and refuses strings, null,
+    lists and objects; a row that is a string or an object of the right length
+    yields strings, so it is refused too. The one thing it takes that the schema
+    does not is a boolean (True is 1), which can only have become 0.0 or 1.0:
+    only when such a value occurs are the types looked at one by one.
     """
-    if type(rows) is not list or not rows:
+    if not rows:
         return None
     try:
         if set(map(len, rows)) != {width}:
             return None  # ragged, or the state length is wrong: the strict path names it
-        arr = np.fromiter(chain.from_iterable(rows), np.float64, count=len(rows) * width)
-    except (TypeError, ValueError, OverflowError):
-        return None  # a number or a nested list where a row or a value belongs
-    return arr.reshape(len(rows), width)
+        flat = array("d", chain.from_iterable(rows))
+    except (TypeError, OverflowError):
+        return None  # a number or a null where a row belongs, or a value that is no number
+    arr = np.frombuffer(flat, np.float64).reshape(len(rows), width)
+    if ((arr == 0.0) | (arr == 1.0)).any() and not set(
+            map(type, chain.from_iterable(rows))) <= _NUMBER_TYPES:
+        return None  # a boolean
+    return arr

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import copy
 import json
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 from service.engine import QueryEngine
 from service.testing import random_layers
-from service.validation import BadInput, Validator
+from service.validation import BadInput, TransitionBatch, Validator
 from trainer.estimator import Estimator
 from trainer.system import pendulum_spec
 
@@ -124,9 +129,10 @@ def test_masks_fast_path_agrees_with_strict_path(v: Validator) -> None:
     assert q.states.dtype == np.float64 and q.locations == 0
     from service import validation
 
-    assert validation._numbers_only(raw, 4)  # took the fast path
-    strict = validation._strict_pass(validation._MASKS, raw)
-    assert np.array(strict["states"], dtype=np.float64).tolist() == q.states.tolist()
+    rows = json.loads(raw)["states"]
+    assert validation._float_rows(rows, 2) is not None  # took the fast path
+    strict = v.masks_strict(raw)
+    assert strict.states.tolist() == q.states.tolist()
 
 
 def test_masks_nan_named(v: Validator) -> None:
@@ -301,3 +307,124 @@ def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) 
             assert one["all_blocked"] == bool(ref.all_blocked[0])
             assert one["fallback"] == int(ref.fallback[0])
             assert abs(float(one["state_value"]) - float(ref.state_value[0])) < 2e-6
+
+
+# --------------------------------------------------------------------------- fast vs strict
+# Every request type has a fast check (orjson + type checks at C speed) and the pydantic
+# schema that /docs shows. These properties hold the two together on arbitrary documents:
+# the same verdict, and when accepted, the same arrays.
+
+NUMBER = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=False, allow_infinity=False),
+                   st.sampled_from([0, 1, 0.0, 1.0, -0.0, 1e39, -1e39, 2**70, 3.4e38]))
+VALUE = st.one_of(NUMBER, st.booleans(), st.booleans(), st.none(), st.text(max_size=3),
+                  st.lists(NUMBER, max_size=2), st.just({}), st.just({"a": 1, "b": 2}))
+NAME = st.sampled_from(["Upright", "Fallen"])
+LOCATION = st.one_of(NAME, NAME, NAME, NAME, NAME, NAME,
+                     st.one_of(st.text(max_size=4), st.integers(0, 2), st.none(), st.booleans()))
+ROWS = st.lists(st.lists(NUMBER, min_size=2, max_size=2), min_size=1, max_size=9)
+THRESHOLD = st.one_of(st.none(), st.floats(-1, 1), st.floats(-1, 1), NUMBER, st.booleans(),
+                      st.text(max_size=2))
+
+
+@st.composite
+def spoiled(draw: st.DrawFn, plain: st.SearchStrategy[Any]) -> Any:
+    """A plain document with one value somewhere in it replaced by any JSON value."""
+    doc = copy.deepcopy(draw(plain))  # drawn values may be shared (st.just): never edit them
+    paths: list[tuple[Any, ...]] = []
+
+    def walk(node: Any, path: tuple[Any, ...]) -> None:
+        paths.append(path)
+        items = node.items() if isinstance(node, dict) else enumerate(node) \
+            if isinstance(node, list) else ()
+        for key, child in items:
+            walk(child, (*path, key))
+
+    walk(doc, ())
+    path = draw(st.sampled_from(paths))
+    new = draw(st.one_of(VALUE, st.sampled_from(["drop", "extra"])))
+    if not path:
+        return new
+    parent = doc
+    for key in path[:-1]:
+        parent = parent[key]
+    if new == "drop":
+        del parent[path[-1]]
+    elif new == "extra" and isinstance(parent, dict):
+        parent["x"] = 1
+    else:
+        parent[path[-1]] = new
+    return doc
+
+
+def near_valid(plain: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
+    return st.one_of(plain, spoiled(plain), spoiled(spoiled(plain)))
+
+
+MASK_DOCS = near_valid(st.fixed_dictionaries(
+    {"state": st.lists(NUMBER, min_size=2, max_size=2), "location": LOCATION},
+    optional={"threshold": THRESHOLD}))
+MASKS_DOCS = near_valid(st.fixed_dictionaries(
+    {"states": ROWS, "location": st.one_of(LOCATION, st.lists(NAME, min_size=1, max_size=9))},
+    optional={"threshold": THRESHOLD}))
+TRANSITION = st.fixed_dictionaries(
+    {"state": st.lists(NUMBER, min_size=2, max_size=2), "location": LOCATION,
+     "action": st.one_of(st.integers(-1, 2), st.sampled_from(["push_left", "push_right", "up"])),
+     "next_state": st.lists(NUMBER, min_size=2, max_size=2), "next_location": LOCATION})
+TRANSITION_DOCS = near_valid(st.one_of(
+    st.lists(TRANSITION, max_size=6),
+    st.fixed_dictionaries({"transitions": st.lists(TRANSITION, max_size=6)},
+                          optional={"batch_id": st.one_of(st.none(), st.just("b-1"),
+                                                          st.text(max_size=3))})))
+
+
+def _verdict(check: Callable[[bytes], Any], raw: bytes) -> tuple[Any, ...]:
+    try:
+        out = check(raw)
+    except BadInput as e:
+        return ("refused", e.status_code)
+    if isinstance(out, TransitionBatch):
+        return ("accepted", *(getattr(out, name).tolist() for name in TransitionBatch.ARRAYS),
+                out.batch_id)
+    locations = out.locations if isinstance(out.locations, int) else out.locations.tolist()
+    return ("accepted", out.states.dtype.str, out.states.tolist(), locations, out.threshold)
+
+
+EXAMPLES = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@EXAMPLES
+@given(MASK_DOCS)
+@example({"state": [False, 0.5], "location": "Upright"})
+def test_mask_fast_check_agrees_with_the_schema(doc: dict) -> None:
+    v = Validator(SPEC, max_batch=8, max_transitions=5)
+    raw = body(doc)
+    assert _verdict(v.mask, raw) == _verdict(v.mask_strict, raw)
+
+
+@EXAMPLES
+@given(MASKS_DOCS)
+@example({"states": [[True, 0.5]], "location": "Upright"})  # what numpy would take as 1.0
+@example({"states": [[0.5, "1.5"]], "location": "Upright"})
+@example({"states": ["12"], "location": "Upright"})
+def test_masks_fast_check_agrees_with_the_schema(doc: dict) -> None:
+    v = Validator(SPEC, max_batch=8, max_transitions=5)
+    raw = body(doc)
+    assert _verdict(v.masks, raw) == _verdict(v.masks_strict, raw)
+
+
+@EXAMPLES
+@given(TRANSITION_DOCS)
+@example([{"state": [True, 0], "location": "Upright", "action": 1, "next_state": [0, 0],
+           "next_location": "Upright"}])
+@example([{"state": [0, 0], "location": "Upright", "action": True, "next_state": [0, 0],
+           "next_location": "Upright"}])
+def test_transitions_fast_check_agrees_with_the_schema(doc: Any) -> None:
+    from service import validation
+
+    v = Validator(SPEC, max_batch=8, max_transitions=5)
+    raw = body(doc)
+    fast = _verdict(lambda b: v.transitions_json(b, None), raw)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(validation, "_plain_columns", lambda items: None)  # strict path only
+        strict = _verdict(lambda b: v.transitions_json(b, None), raw)
+    assert fast == strict
