@@ -954,6 +954,36 @@ def print_summary(res: dict[str, Any]) -> None:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
 
 
+def _headline(res: dict[str, Any]) -> list[tuple[str, float, float]]:
+    """(figure, measured, ratio to its floor) of figures 1-4, from a result or its --json."""
+    f1, f2, f3, f4 = res["mask"], res["masks"], res["latency"], res["transitions"]
+    return [
+        ("1. `POST /v1/mask` q/s (ratio: to `GET /health/live`)", f1["measured"],
+         f1["measured"] / f1["floor"]),
+        ("1'. server CPU per mask query, us (ratio: `GET /health/live` us / this)",
+         f1["server_us_mask"], f1["server_us_live"] / f1["server_us_mask"]),
+        ("2. `POST /v1/masks` states/s (ratio: to the numpy forward)", f2["measured"],
+         f2["measured"] / f2["floor"]),
+        ("2'. server CPU per 1024-state batch, us", f2["server_us_per_batch"],
+         1024e6 / f2["server_us_per_batch"] / f2["floor"]),
+        ("3. mask p99 ms while learning (ratio: to idle)", f3["learning"]["p99_ms"],
+         f3["learning"]["p99_ms"] / f3["idle"]["p99_ms"]),
+        ("4. `POST /v1/transitions` transitions/s (ratio: batches/s to same-size 405)",
+         f4["measured"], f4["batch_rate"] / f4["floor_post"]),
+    ]
+
+
+def render_before_after(before: dict[str, Any], after: dict[str, Any], note: str) -> str:
+    rows = [[name, _fmt(b), f"{rb:.3f}", _fmt(a), f"{ra:.3f}", f"{a / b:.2f}", f"{ra / rb:.2f}"]
+            for (name, b, rb), (_, a, ra) in zip(_headline(before), _headline(after),
+                                                 strict=True)]
+    return "\n".join([
+        "## Before / after", "",
+        f"Before: the run of {before['date']}; after: this run. {note}".strip(), "",
+        _table(["figure", "before", "before ratio", "after", "after ratio",
+                "after / before", "ratio after / before"], rows), ""])
+
+
 def render(res: dict[str, Any], args: argparse.Namespace, command: str) -> str:
     m = res["machine"]
     f1, f2, f3, f4 = res["mask"], res["masks"], res["latency"], res["transitions"]
@@ -1111,7 +1141,8 @@ The server-side work of one request without HTTP, timed with the bench's own bod
   the client than the server: {", ".join(s.name for s in client_bound) or "none"}.
   For the Python client, `--client-procs N` spreads the connections over N processes.
 * Figure 1's floor, `GET /health/live`, still goes through FastAPI's full request handler
-  and the pydantic response model, while `/v1/mask` is a `DirectRoute` that skips them, so
+  and the pydantic response model, while `/v1/mask` is the small mask app mounted ahead
+  of the router (`service.routes.mask`; same metrics and body-limit middleware), so
   the floor is not an empty handler. The server-CPU-per-request ratio is the
   client-independent version of this figure.
 * Figure 2 compares a request (orjson parse, numpy conversion and checks, the engine's
@@ -1180,6 +1211,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-write", dest="write", action="store_false",
                    help=f"print only, do not write {DOC.relative_to(ROOT)}")
     p.add_argument("--json", type=Path, default=None, help="also write raw results here")
+    p.add_argument("--before", type=Path, default=None,
+                   help="--json of an earlier run: the doc gets a before/after table")
+    p.add_argument("--before-note", default="", help="a sentence for the before/after table")
     a = p.parse_args(argv)
     quick = a.quick
     # Six 2-second rounds: on this shared machine one round's ratio ranged 0.6-1.3.
@@ -1246,7 +1280,11 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(res, default=lambda o: asdict(o) if isinstance(
             o, Segment) else str(o), indent=1))
     if args.write:
-        DOC.write_text(render(res, args, command))
+        text = render(res, args, command)
+        if args.before is not None:
+            before = json.loads(args.before.read_text())
+            text += "\n" + render_before_after(before, res, args.before_note)
+        DOC.write_text(text)
         print(f"\nwrote {DOC.relative_to(ROOT)}")
     return 0
 
