@@ -51,7 +51,7 @@ def _telemetry_option(settings: Settings) -> dict[str, Any]:
     """FastAPI's native OpenTelemetry hooks: off unless asked for.
 
     Releases that have them look up the global tracer and meter providers on
-    every request, about 5% of a mask query's time in the app; the service's
+    every request, a visible share of a mask query's time (docs/DESIGN_NOTES.md); the service's
     Prometheus metrics (`/metrics`) already count and time every route.
     Releases without them take no such argument.
     """

@@ -4,9 +4,9 @@ A 1024-state mask query or a 1000-transition batch builds about a thousand
 container objects (orjson's lists and dicts), so with the default gen-0
 threshold of 700 the collector runs on every request, and every so often a
 full collection walks the whole heap: torch, numpy, FastAPI and pydantic
-leave about 200,000 tracked objects behind after start-up. Measured here,
-parsing one 1024-state body went from 500 us to 200 us with the policy
-below. The heap that exists once the service has started is long-lived
+leave a few hundred thousand tracked objects behind after start-up
+(docs/DESIGN_NOTES.md has what the policy below saved). The heap that
+exists once the service has started is long-lived
 (modules, the model, the routes), so it is collected once and frozen into
 the permanent generation; the gen-0 threshold is raised so that a request's
 short-lived containers are reclaimed by reference counting rather than

@@ -10,11 +10,11 @@ the `ModelStore` and never touch the learner.
 Feeding: after every commit the log hands the learner the arrays it just
 wrote (`Handoff`) and wakes it; the learner adds them to the buffers in
 sequence order. Reading them back from SQLite instead cost more than their
-validation (about 1.4 ms per 1000 rows, on the learner's thread but holding
-the GIL against requests). The log stays the record: whenever the handed
-batches do not continue exactly from the learner's last sequence number (at
-start, after a reload, or when the handoff overflowed because the learner
-fell behind), it reads the missing rows from the log by sequence number. Each logged transition adds
+validation (on the learner's thread, but holding the GIL against
+requests). The log stays the record: whenever the handed batches do not
+continue exactly from the learner's last sequence number (at start, after a
+reload, or when the handoff overflowed because the learner fell behind), it
+reads the missing rows from the log by sequence number. Each logged transition adds
 `updates_per_transition` owed updates (capped by `max_pending_updates`);
 the learner pays them in chunks of `learner_chunk` and publishes a new
 snapshot every `publish_every` updates. While paused it still feeds the
@@ -272,7 +272,7 @@ class Learner:
         import torch
 
         # Tiny networks: one thread is fastest, and on a busy machine a spinning OpenMP
-        # pool made an update 25-75x slower here. With OpenMP (the CPU wheels) the
+        # pool makes an update many times slower. With OpenMP (the CPU wheels) the
         # setting is per thread, so this sizes the learner's pool only.
         torch.set_num_threads(self.settings.compute_threads)
         _lower_thread_priority(self.settings.learner_nice)
@@ -393,7 +393,7 @@ class Learner:
         handed = self._handoff.take(self.seq, TAIL_ROWS)
         if handed:
             n = sum(len(b) for b in handed)
-            # One add for all (a call costs ~0.15 ms however few rows: a backlog of
+            # One add for all (a call has a fixed cost however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
             self._add(self._oe, TransitionBatch.concat(handed))
             last_seq = self.seq + n

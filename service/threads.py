@@ -2,8 +2,7 @@
 
 The model is tiny: a BLAS thread pool costs more in wake-ups than it saves,
 and on a small machine its spinning threads steal the cores that the event
-loop and the learner need (measured here: a 1024 x 64 @ 64 x 64 product took
-1.2 ms with OpenBLAS's default threads and 0.14 ms with one). Environment
+loop and the learner need (docs/SERVICE.md, performance notes). Environment
 variables only work before numpy is imported, so this also calls OpenBLAS's
 own setter through ctypes, which works at any time; both are best effort.
 """

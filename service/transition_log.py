@@ -451,8 +451,8 @@ class TransitionLog:
         `executemany` releases and retakes the GIL around every row's step: a
         thousand hand-overs per batch, each of which can wait for another
         thread's switch interval while the learner and the event loop run. A
-        statement of many VALUES tuples steps once (measured: 2.3 instead of
-        3.2 ms of CPU per 1000 rows, alone).
+        statement of many VALUES tuples steps once, which costs less CPU per row
+        even alone (docs/DESIGN_NOTES.md).
         """
         i = 0
         for size in _chunk_sizes(len(rows), self._rows_per_statement):

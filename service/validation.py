@@ -384,8 +384,8 @@ def _columns(items: list[Any]) -> dict[str, list[Any]]:
 def _plain_columns(items: Any) -> dict[str, list[Any]] | None:
     """The columns of `items` (orjson's parse of a body) if plainly schema-valid, else None.
 
-    pydantic validation of 1000 transitions costs about 3 ms, four times the
-    parsing; these type checks run at C speed (`map`, `set`) and accept only
+    pydantic validation of a large batch costs several times its parsing;
+    these type checks run at C speed (`map`, `set`) and accept only
     what the schema accepts: exactly the five keys, string locations, an int
     (not a bool) or a name as the action, states as flat lists of JSON
     numbers. Everything else, valid or not, goes to the strict path, which
