@@ -393,23 +393,16 @@ EXAMPLES = settings(max_examples=400, deadline=None, suppress_health_check=[Heal
 
 
 @EXAMPLES
-@given(MASK_DOCS)
-@example({"state": [False, 0.5], "location": "Upright"})
-def test_mask_fast_check_agrees_with_the_schema(doc: dict) -> None:
+@given(st.one_of(MASK_DOCS.map(lambda d: ("mask", d)), MASKS_DOCS.map(lambda d: ("masks", d))))
+@example(("mask", {"state": [False, 0.5], "location": "Upright"}))
+@example(("masks", {"states": [[True, 0.5]], "location": "Upright"}))  # numpy would take 1.0
+@example(("masks", {"states": [[0.5, "1.5"]], "location": "Upright"}))
+@example(("masks", {"states": ["12"], "location": "Upright"}))
+def test_mask_fast_checks_agree_with_the_schema(query: tuple[str, dict]) -> None:
+    kind, doc = query
     v = Validator(SPEC, max_batch=8, max_transitions=5)
     raw = body(doc)
-    assert _verdict(v.mask, raw) == _verdict(v.mask_strict, raw)
-
-
-@EXAMPLES
-@given(MASKS_DOCS)
-@example({"states": [[True, 0.5]], "location": "Upright"})  # what numpy would take as 1.0
-@example({"states": [[0.5, "1.5"]], "location": "Upright"})
-@example({"states": ["12"], "location": "Upright"})
-def test_masks_fast_check_agrees_with_the_schema(doc: dict) -> None:
-    v = Validator(SPEC, max_batch=8, max_transitions=5)
-    raw = body(doc)
-    assert _verdict(v.masks, raw) == _verdict(v.masks_strict, raw)
+    assert _verdict(getattr(v, kind), raw) == _verdict(getattr(v, f"{kind}_strict"), raw)
 
 
 @EXAMPLES
