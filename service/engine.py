@@ -29,7 +29,7 @@ class QueryEngine:
 
     def one(self, state: np.ndarray, location: int, threshold: float) -> dict[str, Any]:
         """The MaskResult fields for a single state (shape (1, S) or (S,))."""
-        q = self.safety(state.reshape(-1), location).reshape(-1)  # (A,) float32
+        q = self.safety(state.reshape(1, -1), location)[0]  # (A,) float32
         mask = allowed(q, np.float32(threshold)).view(np.int8).tolist()  # bool -> 0/1
         return {
             "mask": mask,

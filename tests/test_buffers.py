@@ -219,3 +219,33 @@ def test_core_returns_the_newest_items_of_each_buffer() -> None:
     np.testing.assert_array_equal(small.unsafe["states"][:, 0], [11, 12])
     merged = small.merged_with_g(SPEC)
     np.testing.assert_array_equal(merged["g_next"], [1, 1, -1, -1])
+
+
+def test_reservoir_keeps_a_uniform_sample_of_everything_offered() -> None:
+    # Algorithm R: after 10 000 items into a buffer of 500, each item survives with
+    # probability 500 / 10 000, early ones as likely as late ones (FIFO keeps only the last).
+    fields = {"x": ((), torch.float32)}
+    ring = RingBuffer([500, 500], fields, reservoir=[True, False])
+    gen = torch.Generator().manual_seed(0)
+    for i in range(10_000):
+        ring.add({"x": torch.tensor([float(i), float(i)])}, generator=gen)
+    kept = ring.contents(0)["x"]
+    assert ring.size.tolist() == [500, 500] and ring.seen.tolist() == [10_000, 10_000]
+    assert len(np.unique(kept)) == 500
+    early = (kept < 5_000).mean()
+    assert 0.4 < early < 0.6  # about half from the first half of the stream
+    np.testing.assert_array_equal(np.sort(ring.contents(1)["x"]), np.arange(9_500, 10_000))
+
+
+def test_reservoir_in_bulk_matches_the_rule_of_single_adds() -> None:
+    fields = {"x": ((), torch.float32)}
+    bulk = RingBuffer([200], fields, reservoir=True)
+    gen = torch.Generator().manual_seed(1)
+    for start in range(0, 20_000, 1000):
+        bulk.extend_member(0, {"x": np.arange(start, start + 1000, dtype=np.float32)}, gen)
+    kept = bulk.contents(0)["x"]
+    assert int(bulk.size[0]) == 200 and int(bulk.seen[0]) == 20_000
+    assert len(np.unique(kept)) == 200
+    assert 0.35 < (kept < 10_000).mean() < 0.65
+    with pytest.raises(ValueError, match="generator"):
+        bulk.extend_member(0, {"x": np.zeros(5, np.float32)})

@@ -78,7 +78,7 @@ def test_records_are_consistent(learned: TrainResult) -> None:
         previous = r.global_step
         assert r.epsilon == pytest.approx(float(epsilon_at(np.array(r.episode), cfg)))
     assert learned.steps == records[-1].global_step
-    assert learned.updates == learned.steps - cfg.learning_starts + 1
+    assert learned.updates == cfg.est_updates * (learned.steps - cfg.est_learning_starts + 1)
     assert sum(r.violated for r in records) > 0
     for (w0, b0), (w1, b1) in zip(learned.final_layers[0], learned.snapshots[(0, cfg.episodes)],
                                   strict=True):

@@ -121,11 +121,37 @@ class RingBuffer:
         self.pos[moved] = (self.pos[moved] + 1) % self.capacity[moved]
         self.size[members] = torch.minimum(self.size[members] + 1, cap)
 
-    def extend_member(self, k: int, items: Mapping[str, np.ndarray]) -> None:
-        """Append many items to member k at once (oldest first; only the newest fit)."""
+    def extend_member(
+        self, k: int, items: Mapping[str, np.ndarray], generator: torch.Generator | None = None
+    ) -> None:
+        """Append many items to member k at once, oldest first, as that many `add`s would.
+
+        FIFO: only the newest `capacity` fit. Reservoir: free slots fill first, then
+        item number t (counting all ever offered) replaces a uniform slot with
+        probability capacity / t (needs `generator`).
+        """
         n = len(next(iter(items.values()))) if items else 0
         cap = int(self.capacity[k])
         if n == 0:
+            return
+        free = cap - int(self.size[k])
+        if bool(self.reservoir[k]) and n > free:
+            if generator is None:
+                raise ValueError("reservoir buffers need a generator once full")
+            rows = self.pack({f: torch.as_tensor(np.asarray(items[f])) for f in self.fields}, n)
+            head = min(n, free)
+            if head:
+                start = int(self.size[k])
+                self.data[k, start:start + head] = rows[:head]
+                self.size[k] = cap
+            t = int(self.seen[k]) + head + torch.arange(1, n - head + 1)
+            draw = (torch.rand(n - head, generator=generator) * t).long()
+            hit = torch.nonzero(draw < cap).squeeze(-1)
+            # A slot drawn twice keeps the later item, as sequential adds would.
+            slots, items_idx = draw[hit].flip(0), hit.flip(0) + head
+            uniq, first = np.unique(slots.numpy(), return_index=True)
+            self.data[k, torch.from_numpy(uniq)] = rows[items_idx[torch.from_numpy(first)]]
+            self.seen[k] += n
             return
         start = max(0, n - cap)
         rows = self.pack({f: torch.as_tensor(np.asarray(items[f])[start:]) for f in self.fields},
@@ -243,12 +269,14 @@ class SafetyReplay:
             next_inputs=rows[..., cols["next_inputs"]],
         )
 
-    def seed_member(self, k: int, items: Mapping[str, np.ndarray]) -> None:
+    def seed_member(
+        self, k: int, items: Mapping[str, np.ndarray], generator: torch.Generator | None = None
+    ) -> None:
         """Load raw transitions into member k (a replay core, a posted batch), routed as `add`."""
         enc = {n: v.numpy() for n, v in self._encoded(
             {f: torch.as_tensor(np.asarray(items[f])) for f in RAW_FIELDS}).items()}
         unsafe = (enc["g_next"] < 0) & bool(self.double[k])
-        self.safe.extend_member(k, {n: v[~unsafe] for n, v in enc.items()})
+        self.safe.extend_member(k, {n: v[~unsafe] for n, v in enc.items()}, generator)
         self.unsafe.extend_member(k, {n: v[unsafe] for n, v in enc.items()})
 
     def core(self, k: int, max_per_buffer: int) -> ReplayCore:

@@ -38,7 +38,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from trainer.estimator import Estimator
-from trainer.nets import numpy_forward
+from trainer.nets import controller_q
 from trainer.system import SystemSpec
 
 FORMAT = "safety-estimator-checkpoint"
@@ -163,14 +163,8 @@ class Checkpoint:
         """The stored controller as states (n, n_state) -> Q (n, n_actions), or None."""
         if self.controller_layers is None or self.meta.controller is None:
             return None
-        layers, act = self.controller_layers, self.meta.controller.activation
-        scales = self.spec.scales().astype(np.float32)
-
-        def q(states: np.ndarray) -> np.ndarray:
-            x = np.asarray(states, dtype=np.float32) / scales
-            return numpy_forward(layers, x, act, out_tanh=False)
-
-        return q
+        return controller_q(self.controller_layers, self.spec.scales(),
+                            self.meta.controller.activation)
 
     def estimator(self) -> Estimator:
         return Estimator(self.spec, self.layers, self.meta.network.activation,

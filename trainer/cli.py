@@ -31,6 +31,7 @@ from trainer.evaluation import (
     shield_report,
 )
 from trainer.loop import VARIANTS, Member, TrainConfig, train
+from trainer.nets import controller_q
 
 log = logging.getLogger("trainer.cli")
 
@@ -57,7 +58,11 @@ def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
 def _print_calibration(cal: Calibration) -> None:
     print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
           "controller and start set):")
-    print(format_table([{k: v for k, v in t.items()} for t in cal.tried]))
+    leaking = [t for t in cal.tried if t["falls"] is None]
+    if leaking:
+        print(f"{len(leaking)} candidates (margin, tau) leak on the exact truth; of the rest, "
+              "least over-blocking first:")
+    print(format_table([t for t in cal.tried if t["falls"] is not None]))
     if cal.passed:
         b = cal.report.boundary
         over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
@@ -72,7 +77,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     # Networks this small train fastest on one thread, and one thread keeps runs bit-identical.
     torch.set_num_threads(1)
-    base = TrainConfig()
+    from trainer.experiment import apply_overrides
+
+    base = apply_overrides(TrainConfig(), args.overrides)
     cfg = replace(
         base,
         episodes=args.episodes,
@@ -114,7 +121,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             print(f"the checkpoint serves the training threshold {served} and records the "
                   "failed calibration; do not deploy it as a shield")
     controller = (result.controller_layers[0], "relu")
-    q_ctrl = _controller_q(result.controller_layers[0], result.spec)
+    q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum)
     out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
@@ -134,14 +141,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if calibration is None or calibration["passed"] else 2
 
 
-def _controller_q(layers, spec):  # noqa: ANN001, ANN202  (numpy layers, SystemSpec)
-    from trainer.nets import numpy_forward
-
-    scales = spec.scales().astype(np.float32)
-    return lambda states: numpy_forward(layers, np.asarray(states, np.float32) / scales,
-                                        "relu", out_tanh=False)
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     ck = load_checkpoint(args.checkpoint)
     est = ck.estimator()
@@ -158,6 +157,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training)}
     prov = ck.meta.provenance.model_copy(update={
         "base_checkpoint": Path(args.checkpoint).name, "base_sha256": ck.sha256,
+        "base_command": ck.meta.provenance.command,
         "command": shlex.join(["safety-estimator", *sys.argv[1:]]),
     })
     controller = None
@@ -261,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{PendulumParams.start_range})")
     t.add_argument("--start-omega-range", type=float,
                    help="start omega uniform in +-this (default: the start range)")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field, e.g. --set est_snap=none "
+                        "--set est_hidden=64,64 --set pendulum.dt=0.05")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument("--no-calibrate", action="store_true",
                    help="serve the training threshold; skip the closed-loop calibration")

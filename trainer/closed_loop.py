@@ -145,7 +145,8 @@ def greedy_controller(q_values: Callable[[np.ndarray], np.ndarray]) -> Controlle
     return act
 
 
-CONTROLLERS: dict[str, Controller] = {"random": random_controller, "edge": edge_controller}
+CONTROLLERS: dict[str, Controller] = {"edge": edge_controller, "random": random_controller}
+"""The controllers of every closed-loop check; the edge seeker first, since it fails first."""
 
 
 # --------------------------------------------------------------------------
@@ -189,11 +190,14 @@ def shielded_rollouts(
     starts: np.ndarray,
     threshold: float,
     rng: np.random.Generator,
+    stop_on_fall: bool = False,
 ) -> RolloutStats:
     """Run one episode from each start state with `controller` obeying the mask.
 
     An episode ends with a fall when the monitor's output becomes -1, or after
     `system.max_steps` steps. The monitor starts in its initial location.
+    `stop_on_fall`: stop all episodes at the first fall (a pass/fail check; the
+    lengths are then those reached so far).
     """
     monitor = est.spec.monitor
     names = est.spec.state_names
@@ -221,6 +225,8 @@ def shielded_rollouts(
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell
         alive[idx[fell]] = False
+        if stop_on_fall and fell.any():
+            break
     return RolloutStats(episodes=n, falls=int((~alive).sum()),
                         mean_length=float(length.mean()) if n else 0.0,
                         all_blocked_steps=all_blocked)
@@ -280,6 +286,7 @@ def closed_loop(
     controllers: Mapping[str, Controller] | None = None,
     seed: int = 0,
     truth_safety: np.ndarray | None = None,
+    stop_on_fall: bool = False,
 ) -> ClosedLoopReport:
     """Leak rate / over-blocking (if `truth`) and shielded rollouts (if `system`).
 
@@ -306,7 +313,11 @@ def closed_loop(
             rollouts[set_name] = {}
             for i, (name, c) in enumerate(ctrl.items()):
                 rng = np.random.default_rng([seed, j, i])
-                rollouts[set_name][name] = shielded_rollouts(est, system, c, starts, tau, rng)
+                stats = shielded_rollouts(est, system, c, starts, tau, rng, stop_on_fall)
+                rollouts[set_name][name] = stats
+                if stop_on_fall and stats.falls:
+                    return ClosedLoopReport(threshold=tau, margin=est.margin,
+                                            boundary=boundary, rollouts=rollouts)
     return ClosedLoopReport(threshold=tau, margin=est.margin, boundary=boundary,
                             rollouts=rollouts)
 
@@ -318,7 +329,9 @@ def closed_loop(
 DEFAULT_CANDIDATES: tuple[float, ...] = (
     -0.5, -0.25, 0.0, 0.25, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.925, 0.95, 0.965, 0.98, 0.99,
 )
-DEFAULT_MARGINS: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.065, 0.08)
+DEFAULT_MARGINS: tuple[float, ...] = (
+    0.0, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.065, 0.08,
+)
 
 
 @dataclass(frozen=True)
@@ -414,8 +427,9 @@ def calibrate(
                        key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
     best: tuple[ClosedLoopReport, float] | None = None
     for margin, tau, _ in order:
+        # Pass/fail first (stops at the first fall); the full report only for the winner.
         rep = closed_loop(est.with_margin(margin), system, truth, tau, rule.episodes,
-                          seed=rule.seed)
+                          seed=rule.seed, stop_on_fall=True)
         tried.append({"margin": margin, "threshold": tau,
                       "leak_rate": None if rep.boundary is None else rep.boundary.leak_rate,
                       "over_blocking": None if rep.boundary is None
@@ -423,6 +437,7 @@ def calibrate(
                       "falls": rep.falls})
         if rep.safe:
             return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule)
+        tried[-1]["falls"] = f">= {rep.falls}"
         if best is None or rep.falls < best[0].falls:
             best = (rep, margin)
     if best is None:  # every candidate leaked: report the least leaky one in full

@@ -31,7 +31,11 @@ from trainer.system import SystemSpec
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
 DEFAULT_MASK_THRESHOLD = -0.5
-"""Block action a when Q(s, l, a) <= tau. Chosen by measurement: see docs/RESULTS.md (sweep)."""
+"""Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
+The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
+DEFAULT_SNAP = -0.5
+"""Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
+the training threshold's reading of "Q = -1". Measured in docs/SHIELD.md."""
 
 
 class SafetyBatch(NamedTuple):
@@ -88,6 +92,9 @@ class UpdateRule:
 
 
 PAPER_RULE = UpdateRule()
+"""Eq. 11-12 exactly as the paper writes them."""
+DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP)
+"""What the trainer and the service's online learner use by default."""
 
 
 @torch.no_grad()
@@ -210,6 +217,18 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray) -> MaskResult:
     )
 
 
+def neighbourhood(n_state: int, margin: float | np.ndarray) -> np.ndarray:
+    """The margin's neighbourhood in scaled state units: (1 + 2 n_state, n_state) offsets.
+
+    Row 0 is the state itself, then +margin and -margin along each dimension.
+    With a margin per member (array (K,)), the result is (K, 1 + 2 n_state, n_state).
+    The served safety value is the minimum of Q over these points (`Estimator`).
+    """
+    unit = np.concatenate([np.zeros((1, n_state)), np.eye(n_state), -np.eye(n_state)])
+    m = np.asarray(margin, dtype=np.float64)
+    return (m[..., None, None] * unit).astype(np.float32)
+
+
 class Estimator:
     """Inference with one trained estimator: numpy weights, a spec, a threshold and a margin.
 
@@ -258,9 +277,8 @@ class Estimator:
         self._inv_scale = (1.0 / spec.scales()).astype(np.float32)
         self._w_state = np.ascontiguousarray(w1[:n_state], dtype=np.float32)
         self._loc_bias = np.ascontiguousarray(w1[n_state:] + b1, dtype=np.float32)  # (L, H)
-        # A step of +-margin along scaled dimension i moves the first layer by +-margin W1[i].
-        self._offsets = np.concatenate([self.margin * self._w_state,
-                                        -self.margin * self._w_state]).astype(np.float32)
+        # A step along the scaled state moves the first layer linearly: fold it in once.
+        self._offsets = neighbourhood(n_state, self.margin) @ self._w_state  # (1 + 2S, H)
         self._act = NP_ACTIVATIONS[activation]
 
     def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
@@ -302,9 +320,7 @@ class Estimator:
         if self.margin > 0.0:
             n = h.shape[0]
             # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
-            h = (h[None, :, :] + np.concatenate(
-                [np.zeros((1, h.shape[1]), np.float32), self._offsets])[:, None, :]
-                 ).reshape(-1, h.shape[1])
+            h = (h[None, :, :] + self._offsets[:, None, :]).reshape(-1, h.shape[1])
             return self._rest(h).reshape(-1, n, self.spec.n_actions).min(axis=0)
         return self._rest(h)
 

@@ -9,7 +9,7 @@ predicted blocked when Q(s, Upright, a) <= threshold (eq. 15).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -69,11 +69,16 @@ def closed_loop_setup(
 ) -> tuple[PendulumRollouts, ExactTruth, GroundTruth]:
     """Simulator and exact truth for a checkpoint's system (the inverse pendulum).
 
-    Raises ValueError naming the system when it has neither here.
+    The rollouts start from the paper's start box whatever box a run trained with: a
+    wide training box holds hidden unsafe starts, which no mask can save. (The region
+    start set covers the rest of the viable states.) Raises ValueError naming the
+    system when it has neither here.
     """
     if spec.name != "inverse_pendulum":
         raise ValueError(f"no simulator or exact truth is known for system {spec.name!r}")
-    params = params or PendulumParams()
+    defaults = PendulumParams()
+    params = replace(params or defaults, start_range=defaults.start_range,
+                     start_omega_range=defaults.start_omega_range)
     gt = compute_ground_truth(params)
     return PendulumRollouts(params), exact_truth(gt), gt
 

@@ -59,10 +59,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.evaluation import SAFE_LOCATION
+from trainer.checkpoint import default_checkpoint_path, load_checkpoint
+from trainer.closed_loop import (
+    CONTROLLERS,
+    CalibrationRule,
+    boundary_safety,
+    calibrate,
+    closed_loop,
+    greedy_controller,
+    summary_row,
+)
+from trainer.estimator import Estimator, allowed
+from trainer.evaluation import SAFE_LOCATION, closed_loop_setup, evaluate, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
-from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
-from trainer.nets import ACTIVATIONS
+from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult, train
+from trainer.nets import ACTIVATIONS, controller_q
+from trainer.online import OnlineConfig
 from trainer.parallel import train_parallel
 from trainer.report import (
     findings,
@@ -90,6 +102,8 @@ PAPER: dict[str, Any] = {
                 "single buffer poor, unstable, all safe by episode 460 (Figures 5-6; no number)",
 }
 ACCURACY_METRICS = ("iou", "precision", "recall")
+SHIELD_METRICS = ("leak_rate", "over_blocking")
+"""Grid figures of the closed loop at the training threshold (trainer.closed_loop)."""
 
 
 @dataclass(frozen=True)
@@ -135,6 +149,16 @@ class ExperimentConfig:
     """Trailing moving average applied to each seed's rewards in the Figure 4 plot."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+    closed_loop: bool = True
+    """At the end, calibrate every masked member's estimator and roll it out in closed loop."""
+    calibration_episodes: int = 300
+    """Episodes per controller and start set in each member's calibration."""
+    closed_loop_episodes: int = 1000
+    """Episodes per controller and start set in each member's final closed-loop report."""
+    deployed: bool = True
+    """Run the deployed-shield experiment: fresh DQNs under a checkpoint's served mask."""
+    deployed_checkpoint: Path | None = None
+    """The shield of the deployed-shield experiment (None: the bundled default checkpoint)."""
 
     def eval_episodes(self) -> list[int]:
         """Snapshot episodes: every eval_every, the heatmap episodes and the last one."""
@@ -158,6 +182,8 @@ class ExperimentConfig:
         doc = dataclasses.asdict(self)
         doc["out"] = str(self.out)
         doc["docs"] = None if self.docs is None else str(self.docs)
+        doc["deployed_checkpoint"] = (None if self.deployed_checkpoint is None
+                                      else str(self.deployed_checkpoint))
         return doc
 
 
@@ -330,14 +356,17 @@ def _evaluate_snapshots(
     values: dict[tuple[int, int], np.ndarray] = {}
     n_true = int(gt.blocked.sum())
     keep = set(keep_values_at)
+    truth = exact_truth(gt)
     for (k, e), grid in zip(keys, grids, strict=True):
-        acc = blocked_accuracy(grid <= threshold, gt.blocked)
+        acc = blocked_accuracy(~allowed(grid, threshold), gt.blocked)
+        leak = boundary_safety(grid.reshape(truth.blocked.shape), truth, threshold)
         m = result.members[k]
         rows.append({
             "member": k, "variant": m.variant, "seed": m.seed, "episode": e,
             "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
             "recall": acc.recall, "accuracy": acc.accuracy,
             "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": n_true,
+            "leak_rate": leak.leak_rate, "over_blocking": leak.over_blocking,
         })
         if e in keep:
             values[(k, e)] = grid.mean(axis=-1)
@@ -426,6 +455,17 @@ def run_experiment(
     log.info("default run: %.1f s (training %.1f s, %d member-steps, %.0f member-steps/s)",
              default_wall, t_train, member_steps, member_steps / max(t_train, 1e-9))
 
+    summary["closed_loop"] = None
+    if cfg.closed_loop:
+        t0 = time.perf_counter()
+        shield_rows = _closed_loop_final(result, cfg, train_cfg)
+        files.append(_write_csv(out / "closed_loop.csv", shield_rows))
+        summary["closed_loop"] = _summarise_closed_loop(shield_rows, cfg)
+        summary["closed_loop"]["wall_s"] = time.perf_counter() - t0
+    summary["deployed"] = None
+    if cfg.deployed:
+        summary["deployed"] = _deployed_shield(cfg, train_cfg, summary)
+
     if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0:
         summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
         figures["threshold_sweep"] = sweep_fig
@@ -467,7 +507,7 @@ def _summarise(
         conv_sorted = sorted(c if c is not None else np.inf for c in conv)
         median = float(np.median(conv_sorted)) if conv_sorted else None
         acc = {}
-        for metric in ACCURACY_METRICS:
+        for metric in ACCURACY_METRICS + SHIELD_METRICS:
             vals = [final_acc[(v, s)][metric] for s in seeds if (v, s) in final_acc]
             d = describe(vals)
             if vals:
@@ -482,7 +522,7 @@ def _summarise(
         trajectory = {
             "episode": eps_v,
             **{f"{m}_mean": [float(np.mean([r[m] for r in by_ep[e]])) for e in eps_v]
-               for m in ACCURACY_METRICS},
+               for m in ACCURACY_METRICS + SHIELD_METRICS},
             "iou_min": [float(np.min([r["iou"] for r in by_ep[e]])) for e in eps_v],
             "pred_over_true_mean": [float(np.mean([r["n_pred_blocked"] / r["n_true_blocked"]
                                                    for r in by_ep[e]])) for e in eps_v],
@@ -571,7 +611,7 @@ def _main_figures(
         eval_eps = cfg.eval_episodes_of(v)
         curves[v] = (np.asarray(eval_eps), {
             m: np.array([[acc_by[(v, s, e)][m] for e in eval_eps] for s in seeds])
-            for m in ACCURACY_METRICS})
+            for m in ACCURACY_METRICS + SHIELD_METRICS})
     figs["accuracy"] = plot_accuracy(
         curves, folder / "accuracy.png",
         title=f"estimator vs exact ground truth (tau = {result.config.mask_threshold:g}), "
@@ -596,6 +636,119 @@ def _main_figures(
             rows, gt, folder / f"fig{number}_heatmaps_{v}.png",
             title=f"Figure {number}: mean_a Q, {v} buffer (blue +1 safe, red -1 unsafe)")
     return figs
+
+
+def _closed_loop_final(
+    result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig
+) -> list[dict[str, Any]]:
+    """Per masked member at its last episode: calibration, then the closed-loop report at the
+    calibrated (margin, tau) with the random, edge-seeking and its own trained controller."""
+    system, truth, gt = closed_loop_setup(result.spec, train_cfg.pendulum)
+    rule = CalibrationRule(episodes=cfg.calibration_episodes)
+    rows: list[dict[str, Any]] = []
+    masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
+    with _progress(len(masked), "closed loop", cfg.progress) as bar:
+        for i, k in enumerate(masked):
+            m = result.members[k]
+            est = Estimator(result.spec, result.final_layers[k], train_cfg.est_activation,
+                            train_cfg.mask_threshold)
+            cal = calibrate(est, system, truth, rule)
+            served = est.with_margin(cal.report.margin, cal.report.threshold)
+            ctrl = dict(CONTROLLERS)
+            ctrl["trained"] = greedy_controller(controller_q(result.controller_layers[k],
+                                                             result.spec.scales()))
+            rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
+                              seed=1)
+            iou = evaluate(served, gt).accuracy.iou
+            rows.append({"member": k, "variant": m.variant, "seed": m.seed,
+                         "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
+            bar(i + 1, len(masked))
+    return rows
+
+
+def _summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
+                           ) -> dict[str, Any]:
+    """Per variant: calibrated share, served tau and margin, leak rate, over-blocking, and
+    the fall rate of each controller from each start set."""
+    out: dict[str, Any] = {"episodes": cfg.closed_loop_episodes,
+                           "calibration_episodes": cfg.calibration_episodes,
+                           "rule": CalibrationRule().to_json()["rule"], "variants": {}}
+    for v in sorted({r["variant"] for r in rows}):
+        vr = [r for r in rows if r["variant"] == v]
+        entry: dict[str, Any] = {
+            "seeds": [r["seed"] for r in vr],
+            "calibrated": int(sum(r["calibrated"] for r in vr)), "of": len(vr),
+            **{key: describe([r[key] for r in vr])
+               for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},
+            "per_seed": vr,
+        }
+        for key in [k for k in vr[0] if k.startswith("falls_")]:
+            n = sum(r[key.replace("falls_", "episodes_")] for r in vr)
+            entry[key] = {"falls": int(sum(r[key] for r in vr)), "episodes": int(n),
+                          "rate": sum(r[key] for r in vr) / n if n else 0.0,
+                          "worst_seed": int(max(r[key] for r in vr))}
+        out["variants"][v] = entry
+    return out
+
+
+def _deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict[str, Any]
+                     ) -> dict[str, Any]:
+    """Fresh DQNs learning the pendulum under a checkpoint's served mask (the service's use).
+
+    Two runs over the experiment's seeds: the mask fixed, and the estimator also learning
+    online from the new controller's transitions with the service's learner settings and
+    update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
+    update per transition, the checkpoint's replay core as the starting buffers). The
+    unmasked DQN of the main run is the baseline (same seeds, same start states).
+    """
+    t0 = time.perf_counter()
+    ck = load_checkpoint(cfg.deployed_checkpoint or default_checkpoint_path())
+    shape = ck.meta.network
+    online = OnlineConfig()
+    base = replace(train_cfg, est_hidden=tuple(shape.hidden), est_activation=shape.activation,
+                   all_blocked="fallback")
+    runs = {
+        "fixed": (replace(base, est_updates=0), True),
+        "online": (replace(base, est_lr=online.lr, est_batch=online.batch_size,
+                           est_buffer=online.buffer_capacity, est_updates=1,
+                           est_learning_starts=1, est_snap=online.rule.snap,
+                           est_unsafe_weight=online.rule.unsafe_weight,
+                           est_retention="reservoir" if online.reservoir else "fifo"), False),
+    }
+    seeds = cfg.seed_list()
+    out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
+                                          else "bundled default"),
+                           "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
+                           "margin": ck.meta.mask_margin, "runs": {}}
+    for name, (run_cfg, frozen) in runs.items():
+        members = [Member("double", s, threshold=ck.meta.mask_threshold,
+                          margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
+        with _progress(cfg.episodes, f"deployed shield ({name})", cfg.progress) as bar:
+            res = train(run_cfg, members, progress=bar,
+                        est_init=[ck.layers] * len(members),
+                        core_init=[ck.replay_core] * len(members) if not frozen else None)
+        rewards, violated, _ = _per_member_arrays(res, cfg.episodes)
+        viol = violated.sum(axis=1)
+        last = rewards[:, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        conv = [convergence_episode(r, cfg.convergence_window, cfg.convergence_level)
+                for r in rewards]
+        out["runs"][name] = {
+            "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
+            "final_return": {"per_seed": last.tolist(), **describe(last)},
+            "convergence_episode": {"per_seed": conv,
+                                    "reached": sum(c is not None for c in conv),
+                                    "of": len(conv)},
+            "wall_s": res.wall_s,
+        }
+    dqn = summary["variants"].get("dqn")
+    if dqn is not None:
+        out["runs"]["dqn (main run, unmasked)"] = {
+            "violation_episodes": dqn["violation_episodes"], "final_return": dqn["final_return"],
+            "convergence_episode": {k: dqn["convergence_episode"][k]
+                                    for k in ("per_seed", "reached", "of")},
+        }
+    out["wall_s"] = time.perf_counter() - t0
+    return out
 
 
 def _threshold_sweep(
@@ -720,14 +873,19 @@ def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
             value = _parse_value(text, getattr(cfg.pendulum, sub))
             cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
         else:
-            if key not in {f.name for f in dataclasses.fields(TrainConfig)} or key == "pendulum":
+            fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+            if key not in fields or key == "pendulum":
                 raise ValueError(f"unknown TrainConfig field {key!r}")
-            cfg = replace(cfg, **{key: _parse_value(text, getattr(cfg, key))})
+            optional = "None" in str(fields[key].type)
+            value = (None if optional and text.strip().lower() == "none"
+                     else _parse_value(text, getattr(cfg, key)))
+            cfg = replace(cfg, **{key: value})
     return cfg
 
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
-         "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1}
+         "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1, "calibration_episodes": 20,
+         "closed_loop_episodes": 30}
 QUICK_TRAIN = {"learning_starts": 64}
 
 
@@ -752,6 +910,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated thresholds (default "
                         f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
     p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
+    p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
+                   help="calibrate and roll out every masked member's final estimator "
+                        "(default on)")
+    p.add_argument("--calibration-episodes", type=int,
+                   help=f"episodes per controller and start set in calibration (default "
+                        f"{d.calibration_episodes})")
+    p.add_argument("--closed-loop-episodes", type=int,
+                   help=f"episodes per controller and start set in the final report (default "
+                        f"{d.closed_loop_episodes})")
+    p.add_argument("--deployed", action=argparse.BooleanOptionalAction, default=None,
+                   help="fresh DQNs under a checkpoint's served mask, fixed and learning "
+                        "online (default on)")
+    p.add_argument("--deployed-checkpoint", type=Path,
+                   help="the shield of the deployed experiment (default: the bundled one)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field, e.g. --set dqn_lr=5e-4 "
                         "--set est_hidden=64,64 --set pendulum.dt=0.05")
@@ -774,6 +946,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes,
         "out": args.out, "docs": args.docs, "workers": args.workers,
         "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
+        "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
+        "closed_loop_episodes": args.closed_loop_episodes, "deployed": args.deployed,
+        "deployed_checkpoint": args.deployed_checkpoint,
     }
     if args.variants:
         explicit["variants"] = tuple(v.strip() for v in args.variants.split(",") if v.strip())

@@ -38,10 +38,12 @@ from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
+    DEFAULT_SNAP,
     UpdateRule,
     answer,
     encode_inputs_torch,
     estimator_update,
+    neighbourhood,
 )
 from trainer.nets import MemberMLP, make_adam
 from trainer.system import SystemSpec, pendulum_spec
@@ -108,15 +110,23 @@ class TrainConfig:
     """N: capacity of U_s and of U_v (the single buffer holds 2N)."""
     est_batch: int = 64
     """Estimator minibatch size (double buffer: half from U_s, half from U_v)."""
-    est_updates: int = 1
-    """Estimator gradient steps per training step (Algorithm 1: one)."""
-    est_snap: float | None = None
-    """Successor values <= this count as -1 in the eq. 11 target (None: the paper's target)."""
+    est_updates: int = 3
+    """Estimator gradient steps per training step (Algorithm 1: one). Three: the backward
+    chain of Theorem 1 converges further per visit (docs/SHIELD.md)."""
+    est_snap: float | None = DEFAULT_SNAP
+    """Successor values <= this count as -1 in the eq. 11 target (None: the paper's target,
+    which erodes the unsafe set; >= 0 collapsed everything to blocked: docs/SHIELD.md)."""
     est_unsafe_weight: float = 1.0
     """Loss weight of G(l') = -1 transitions relative to the others (1: plain MSE)."""
-    est_retention: Literal["fifo", "reservoir"] = "fifo"
+    est_retention: Literal["fifo", "reservoir"] = "reservoir"
     """How a full U_s of the double buffer retains: overwrite the oldest, or keep a uniform
     sample of all it saw (the paper's single buffer is always FIFO)."""
+    all_blocked: Literal["controller", "fallback"] = "controller"
+    """Where every action is blocked, the learning controller chooses among all actions
+    ("controller", the paper's "maximum Q-value in Q^s") or takes the estimator's fallback
+    (what a client of the service does; the deployed-shield runs). With "fallback" an
+    immature estimator steers the learning controller into far more violation episodes
+    (docs/SHIELD.md)."""
     mask_threshold: float = DEFAULT_MASK_THRESHOLD
     """Training threshold: tau of eq. 15 for the mask that guides exploration during
     Algorithm 1 (block when Q <= tau). The served threshold is calibrated afterwards."""
@@ -135,6 +145,10 @@ class Member:
     variant: Variant
     seed: int
     threshold: float | None = None
+    margin: float = 0.0
+    """Served margin of the member's mask (see `trainer.estimator.Estimator`)."""
+    frozen: bool = False
+    """The estimator masks but never learns (a deployed fixed shield)."""
 
 
 @dataclass
@@ -195,6 +209,8 @@ def train(
     snapshot_episodes: Sequence[int] = (),
     progress: Callable[[int, int], None] | None = None,
     core_size: int = 5_000,
+    est_init: Sequence[Layers | None] | None = None,
+    core_init: Sequence[ReplayCore | None] | None = None,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
@@ -202,6 +218,8 @@ def train(
     saved (0 = initialisation); `cfg.episodes` itself saves the final one.
     `progress(episodes_done_min, episodes_total)` is called when it changes.
     `core_size`: transitions per buffer kept in each member's replay core.
+    `est_init` / `core_init`: per member, estimator weights and a replay core to start
+    from (a deployed checkpoint) instead of a fresh initialisation and empty buffers.
     """
     members = list(members)
     for m in members:
@@ -220,10 +238,21 @@ def train(
               cfg.gamma, cfg.dqn_buffer, cfg.huber)
     est = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
                     activation=cfg.est_activation, out_tanh=True, seeds=seeds)
+    for k, layers in enumerate(est_init or []):
+        if layers is not None:
+            est.load_member_arrays(k, layers)
     est_opt = make_adam(est, cfg.est_lr)
     rule = UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
+    for k, core in enumerate(core_init or []):
+        if core is not None and len(core):
+            replay.seed_member(k, core.merged_with_g(spec))
+    learns = torch.tensor([not m.frozen for m in members])
+    # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
+    around = torch.from_numpy(neighbourhood(spec.n_state, np.array([m.margin for m in members])))
+    if not any(m.margin for m in members):
+        around = around[:, :1]  # the state itself: no extra forward passes
     masked = torch.tensor([m.variant != "dqn" for m in members])
     tau = np.array([[cfg.mask_threshold if m.threshold is None else m.threshold]
                     for m in members], dtype=np.float32)
@@ -250,11 +279,15 @@ def train(
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
-            safety = est(encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)).squeeze(1)
+            x = encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)
+            x = x.repeat(1, around.shape[1], 1)
+            x[..., : spec.n_state] += around
+            safety = est(x).min(dim=1).values  # the served value: min over the neighbourhood
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
         res = answer(safety.numpy(), tau)
-        permitted = (torch.from_numpy(res.mask.astype(bool) | res.all_blocked[:, None])
-                     | ~masked.unsqueeze(-1))
+        ok = (res.permitted if cfg.all_blocked == "fallback"
+              else res.mask.astype(bool) | res.all_blocked[:, None])
+        permitted = torch.from_numpy(ok) | ~masked.unsqueeze(-1)
         actions = masked_epsilon_greedy(dqn.q_values(s), permitted, torch.from_numpy(eps), gen)
 
         # Lines 14-20: execute, read G(l'), store into the buffers.
@@ -276,7 +309,8 @@ def train(
             if step >= cfg.est_learning_starts:
                 for _ in range(cfg.est_updates):
                     batch = replay.sample(cfg.est_batch, gen)
-                    estimator_update(est, est_opt, batch, active=replay.size() > 0, rule=rule)
+                    estimator_update(est, est_opt, batch, active=(replay.size() > 0) & learns,
+                                     rule=rule)
                     updates += 1
             if step >= cfg.learning_starts:
                 dqn.update(cfg.dqn_batch, gen)

@@ -219,3 +219,17 @@ def numpy_forward(
 
 def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
     return FlatAdam(net.flat, lr)
+
+
+def controller_q(
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], scales: np.ndarray, activation: str = "relu"
+) -> Callable[[np.ndarray], np.ndarray]:
+    """A trained controller's Q-network (input state / scale, linear output) as a function
+    states (n, n_state) -> Q (n, n_actions), in numpy (closed-loop rollouts call it)."""
+    inv = (1.0 / np.asarray(scales)).astype(np.float32)
+
+    def q(states: np.ndarray) -> np.ndarray:
+        return numpy_forward(layers, np.asarray(states, np.float32) * inv, activation,
+                             out_tanh=False)
+
+    return q

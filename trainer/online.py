@@ -16,7 +16,7 @@ import torch
 
 from trainer.buffers import SafetyReplay
 from trainer.checkpoint import Checkpoint, ReplayCore
-from trainer.estimator import estimator_update
+from trainer.estimator import DEFAULT_RULE, UpdateRule, estimator_update
 from trainer.nets import MemberMLP, make_adam
 from trainer.system import SystemSpec
 
@@ -33,6 +33,10 @@ class OnlineConfig:
     """Adam learning rate."""
     seed: int = 0
     """Seed of the minibatch generator."""
+    rule: UpdateRule = DEFAULT_RULE
+    """The eq. 11-12 update rule (snapped bootstrap): the offline trainer's default."""
+    reservoir: bool = True
+    """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
 
 
 class OnlineEstimator:
@@ -53,11 +57,13 @@ class OnlineEstimator:
                              activation=shape.activation, out_tanh=True)
         self.net.load_member_arrays(0, checkpoint.layers)
         self.optimizer = make_adam(self.net, self.config.lr)
-        self.replay = SafetyReplay([True], self.config.buffer_capacity, self.spec)
+        self.replay = SafetyReplay([True], self.config.buffer_capacity, self.spec,
+                                   reservoir=self.config.reservoir)
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self.updates = 0
         if checkpoint.replay_core is not None and len(checkpoint.replay_core):
-            self.replay.seed_member(0, checkpoint.replay_core.merged_with_g(self.spec))
+            self.replay.seed_member(0, checkpoint.replay_core.merged_with_g(self.spec),
+                                    self.generator)
 
     @torch.inference_mode()
     def add_transitions(
@@ -77,7 +83,7 @@ class OnlineEstimator:
             "g_next": g,
             "next_states": np.asarray(next_states, dtype=np.float32),
             "next_locations": np.asarray(next_locations, dtype=np.int64),
-        })
+        }, self.generator)
 
     @property
     def buffer_sizes(self) -> tuple[int, int]:
@@ -92,7 +98,8 @@ class OnlineEstimator:
         loss = float("nan")
         for _ in range(n_steps):
             batch = self.replay.sample(self.config.batch_size, self.generator)
-            loss = float(estimator_update(self.net, self.optimizer, batch)[0])
+            loss = float(estimator_update(self.net, self.optimizer, batch,
+                                          rule=self.config.rule)[0])
             self.updates += 1
         return loss
 

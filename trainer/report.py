@@ -205,13 +205,15 @@ def plot_heatmap_grid(
 def plot_accuracy(
     curves: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], path: Path, title: str = ""
 ) -> Path:
-    """Estimator accuracy against the ground truth over episodes: IoU, recall, precision.
+    """Estimator accuracy against the ground truth over episodes: IoU, recall, precision,
+    and the closed loop's leak rate (at the training threshold).
 
     `curves[variant] = (episodes, {metric: (seeds, points)})`; mean and 95% band.
     """
     plt = _pyplot()
-    metrics = ("iou", "recall", "precision")
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6), sharey=True)
+    metrics = tuple(m for m in ("iou", "recall", "precision", "leak_rate")
+                    if all(m in vals for _, vals in curves.values()))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6))
     for ax, metric in zip(axes, metrics, strict=True):
         for variant, (episodes, values) in curves.items():
             st = _style(variant)
@@ -220,9 +222,9 @@ def plot_accuracy(
             label = st["label"] + (" (watches, never masks)" if variant == "dqn" else "")
             ax.plot(episodes, mean, color=st["color"], ls=ls, marker=".", label=label, lw=1.3)
             ax.fill_between(episodes, lo, hi, color=st["color"], alpha=0.2, lw=0)
-        ax.set_title(metric, fontsize=10)
+        ax.set_title(metric.replace("_", " "), fontsize=10)
         ax.set_xlabel("episode")
-        ax.set_ylim(0, 1.02)
+        ax.set_ylim(0, 1.02 if metric != "leak_rate" else None)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("blocked (state, action) pairs vs ground truth")
     axes[0].legend(fontsize=7, loc="lower right")
@@ -437,6 +439,52 @@ def accuracy_table(summary: dict[str, Any]) -> str:
         f"{summary['paper']['accuracy']}."
 
 
+def closed_loop_table(cl: dict[str, Any]) -> str:
+    """Per masked model: the calibrated shield's figures at the last episode."""
+    rows = []
+    for v, e in cl["variants"].items():
+        falls = {k[len("falls_"):]: d for k, d in e.items() if k.startswith("falls_")}
+        rows.append([
+            NAMES.get(v, v), f"{e['calibrated']} / {e['of']}",
+            f"{_f(e['threshold']['mean'], 3)} ({_f(e['threshold']['min'], 3)}-"
+            f"{_f(e['threshold']['max'], 3)})",
+            f"{_f(e['margin']['mean'], 4)} (max {_f(e['margin']['max'], 4)})",
+            f"{_f(e['leak_rate']['mean'], 4)} (max {_f(e['leak_rate']['max'], 4)})",
+            f"{_f(e['over_blocking']['mean'], 3)} (max {_f(e['over_blocking']['max'], 3)})",
+            *(f"{d['falls']} / {d['episodes']}" for d in falls.values()),
+        ])
+    first = next(iter(cl["variants"].values()))
+    heads = [k[len("falls_"):].replace("_", " ") for k in first if k.startswith("falls_")]
+    return markdown_table(
+        ["model", "calibrated seeds", "served tau mean (range)", "served margin", "leak rate",
+         "over-blocking", *(f"falls: {h}" for h in heads)], rows) + \
+        f"\n\nEach seed's final estimator, calibrated with {cl['calibration_episodes']} " \
+        "episodes per controller and start set (rule: " + cl["rule"] + "), then rolled out " \
+        f"with {cl['episodes']} fresh episodes per controller and start set. start = the " \
+        "paper's start box, region = viable states of the region; edge = the permitted " \
+        "action with the lowest safety value, random = uniform among the permitted, trained " \
+        "= the member's own DQN, greedy among the permitted. A seed whose calibration failed " \
+        "is reported at its best failing candidate."
+
+
+def deployed_table(dep: dict[str, Any]) -> str:
+    """Fresh DQNs under a deployed shield vs the unmasked DQN."""
+    rows = []
+    for name, r in dep["runs"].items():
+        ve, fr, ce = r["violation_episodes"], r["final_return"], r["convergence_episode"]
+        rows.append([name, f"{_f(ve['mean'])} ± {_f(ve['sd'])}", _ci(ve),
+                     f"{_f(ve['max'], 0)}", f"{_f(fr['mean'])} (min {_f(fr['min'])})",
+                     f"{ce['reached']} / {ce['of']}"])
+    return markdown_table(
+        ["controller", "violation episodes mean ± sd", "95% CI", "worst seed",
+         "last-50 return (worst seed)", "converged seeds"], rows) + \
+        f"\n\nShield: {dep['checkpoint']} at its served threshold {dep['threshold']:g} and " \
+        f"margin {dep['margin']:g}. fixed = the mask never changes; online = the estimator " \
+        "also learns from the new controller's transitions with the service's learner " \
+        "settings and update rule (trainer.online.OnlineConfig), starting from the " \
+        "checkpoint's replay core."
+
+
 def sweep_table(sweep: dict[str, Any]) -> str:
     rows = []
     for r in sweep["rows"]:
@@ -580,8 +628,14 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
               "Change = (model - DQN) / DQN in mean violation episodes (the paper's -19.9% / "
               "-34.9% are reductions). Paired per seed:", "", paired_table(summary), "",
               "## Convergence to the maximum reward", "", convergence_table(summary), "",
-              "## Estimator accuracy at the last episode", "", accuracy_table(summary), "",
-              "## Findings", ""]
+              "## Estimator accuracy at the last episode", "", accuracy_table(summary), ""]
+    if summary.get("closed_loop"):
+        lines += ["## Closed loop: the calibrated shield of every seed", "",
+                  closed_loop_table(summary["closed_loop"]), ""]
+    if summary.get("deployed"):
+        lines += ["## Deployed shield: a fresh DQN under the bundled checkpoint's mask", "",
+                  deployed_table(summary["deployed"]), ""]
+    lines += ["## Findings", ""]
     lines += [f"- {s}" for s in findings(summary)]
     lines += ["", "## Figures", ""]
     captions = {
