@@ -183,3 +183,45 @@ def thread_niceness(pid: int) -> dict[int, int]:
         fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
         out[int(task.name)] = int(fields[16])
     return out
+
+
+def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> None:
+    # The bundled checkpoint (calibrated threshold and margin), served with default settings:
+    # /v1/masks answers what load_estimator() answers, and its mask keeps shielded
+    # controllers upright when every step is answered over HTTP.
+    from trainer import default_checkpoint_path, load_estimator
+    from trainer.closed_loop import edge_controller, shielded_rollouts
+    from trainer.estimator import MaskResult
+    from trainer.evaluation import closed_loop_setup
+
+    est = load_estimator()
+    assert est.margin > 0 and est.threshold > 0  # calibrated, not the training threshold
+    server = ServerProcess(default_checkpoint_path(), tmp_path / "data").start()
+    try:
+        with SafetyClient(server.url) as client:
+            model = client.model()
+            assert (model["threshold"], model["margin"]) == (est.threshold, est.margin)
+            assert model["calibration"]["passed"]
+            rng = np.random.default_rng(0)
+            states = rng.uniform([-0.4, -2.5], [0.4, 2.5], size=(20_000, 2)).astype(np.float32)
+            for batch in np.array_split(states, 10):
+                doc = client.masks(batch, "Upright")
+                local = est.query(batch, "Upright")
+                np.testing.assert_array_equal(doc["safety"].astype(np.float32).view(np.uint32),
+                                              local.safety.view(np.uint32))
+                np.testing.assert_array_equal(doc["mask"], local.mask)
+                np.testing.assert_array_equal(doc["fallback"], local.fallback)
+
+            def over_http(s: np.ndarray, loc: np.ndarray, tau: float) -> MaskResult:
+                d = client.masks(s, "Upright")
+                return MaskResult(d["safety"].astype(np.float32), d["mask"].astype(np.int8),
+                                  d["all_blocked"].astype(bool), d["fallback"].astype(np.int64),
+                                  d["state_value"])
+
+            system, _, _ = closed_loop_setup(est.spec)
+            starts = system.sample_starts(100, np.random.default_rng(1))
+            stats = shielded_rollouts(est, system, edge_controller, starts, est.threshold,
+                                      np.random.default_rng(2), query=over_http)
+            assert stats.falls == 0 and stats.mean_length == system.max_steps
+    finally:
+        server.stop()

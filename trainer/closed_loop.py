@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -191,13 +192,16 @@ def shielded_rollouts(
     threshold: float,
     rng: np.random.Generator,
     stop_on_fall: bool = False,
+    query: Callable[[np.ndarray, np.ndarray, float], MaskResult] | None = None,
 ) -> RolloutStats:
     """Run one episode from each start state with `controller` obeying the mask.
 
     An episode ends with a fall when the monitor's output becomes -1, or after
     `system.max_steps` steps. The monitor starts in its initial location.
     `stop_on_fall`: stop all episodes at the first fall (a pass/fail check; the
-    lengths are then those reached so far).
+    lengths are then those reached so far). `query(states, locations, threshold)`
+    answers the mask instead of `est` in process (e.g. the service over HTTP);
+    `est` then only supplies the spec.
     """
     monitor = est.spec.monitor
     names = est.spec.state_names
@@ -212,7 +216,7 @@ def shielded_rollouts(
         if idx.size == 0:
             break
         s, loc = states[idx], locations[idx]
-        res = _query(est, s.astype(np.float32), loc, threshold)
+        res = (query or partial(_query, est))(s.astype(np.float32), loc, threshold)
         actions = np.asarray(controller(s, res, rng), dtype=np.int64)
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")

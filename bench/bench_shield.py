@@ -1,0 +1,163 @@
+"""The bundled shield over HTTP: shielded rollouts through `safety-estimator serve`.
+
+Starts the service exactly as the README does (`safety-estimator serve`, default
+settings, the bundled checkpoint) on a free loopback port, then runs the
+closed-loop rollouts of `trainer.closed_loop` with every mask answered by
+`POST /v1/masks` (one call per step for all running episodes): random and
+edge-seeking controllers, `--episodes` episodes each, from the paper's start box
+and from viable states of the region. Every answer is compared with
+`load_estimator()` on the same batch: safety values bit for bit, masks, fallbacks.
+The same rollouts in process run beside them, so the wall times are a ratio.
+
+    python bench/bench_shield.py            # writes docs/BENCH_SHIELD.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.client import SafetyClient
+from trainer import load_estimator
+from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
+from trainer.estimator import MaskResult
+from trainer.evaluation import closed_loop_setup
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_service(port: int, data_dir: str) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": data_dir}
+    return subprocess.Popen([sys.executable, "-m", "trainer.cli", "serve", "--port", str(port)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def wait_ready(client: SafetyClient, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the service exited with {proc.returncode}")
+        try:
+            if client.ready():
+                return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError("the service did not become ready")
+
+
+class HttpQuery:
+    """The mask over HTTP, checked against the in-process estimator on every batch."""
+
+    def __init__(self, client: SafetyClient, est, names: list[str]) -> None:  # noqa: ANN001
+        self.client, self.est, self.names = client, est, names
+        self.states = self.batches = self.safety_mismatch = self.mask_mismatch = 0
+
+    def __call__(self, states: np.ndarray, locations: np.ndarray, threshold: float
+                 ) -> MaskResult:
+        loc = [self.names[i] for i in locations]
+        doc = self.client.masks(states, loc[0] if len(set(loc)) == 1 else loc)
+        safety = doc["safety"].astype(np.float32)
+        local = self.est.query(states, locations)
+        self.batches += 1
+        self.states += states.shape[0]
+        self.safety_mismatch += int((safety.view(np.uint32)
+                                     != local.safety.view(np.uint32)).sum())
+        self.mask_mismatch += int((doc["mask"] != local.mask).sum()
+                                  + (doc["all_blocked"] != local.all_blocked).sum()
+                                  + (doc["fallback"] != local.fallback).sum())
+        return MaskResult(safety=safety, mask=doc["mask"].astype(np.int8),
+                          all_blocked=doc["all_blocked"].astype(bool),
+                          fallback=doc["fallback"].astype(np.int64),
+                          state_value=doc["state_value"].astype(np.float32))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "BENCH_SHIELD.md")
+    args = p.parse_args()
+
+    est = load_estimator()
+    system, truth, _ = closed_loop_setup(est.spec)
+    rng = np.random.default_rng(0)
+    starts = {"start": system.sample_starts(args.episodes, rng),
+              "region": region_starts(truth, args.episodes, rng)}
+    port = free_port()
+    rows = []
+    with tempfile.TemporaryDirectory() as data_dir:
+        proc = start_service(port, data_dir)
+        try:
+            with SafetyClient(f"http://127.0.0.1:{port}") as client:
+                wait_ready(client, proc)
+                model = client.model()
+                query = HttpQuery(client, est, est.spec.monitor.locations)
+                for set_name, s0 in starts.items():
+                    for i, (name, ctrl) in enumerate(CONTROLLERS.items()):
+                        t0 = time.perf_counter()
+                        http = shielded_rollouts(est, system, ctrl, s0, model["threshold"],
+                                                 np.random.default_rng([1, i]), query=query)
+                        t_http = time.perf_counter() - t0
+                        t0 = time.perf_counter()
+                        local = shielded_rollouts(est, system, ctrl, s0, est.threshold,
+                                                  np.random.default_rng([1, i]))
+                        t_local = time.perf_counter() - t0
+                        rows.append((set_name, name, http, local, t_http, t_local))
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+    lines = [
+        "# The bundled shield over HTTP",
+        "",
+        "Written by `python bench/bench_shield.py` (see its docstring). The service ran as "
+        "the README starts it (`safety-estimator serve`, default settings, the bundled "
+        "checkpoint) on a loopback port; every mask of every step came from `POST /v1/masks`, "
+        "one call per step for all running episodes.",
+        "",
+        f"Served by `GET /v1/model`: threshold {model['threshold']}, margin "
+        f"{model['margin']} (calibrated: {bool(model['calibration'])}).",
+        "",
+        "| start set | controller | episodes | falls over HTTP | falls in process | "
+        "mean length over HTTP | wall s HTTP | wall s in process | ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for set_name, name, http, local, t_http, t_local in rows:
+        lines.append(f"| {set_name} | {name} | {http.episodes} | {http.falls} | {local.falls} | "
+                     f"{http.mean_length:.1f} | {t_http:.1f} | {t_local:.1f} | "
+                     f"{t_http / t_local:.1f}x |")
+    lines += [
+        "",
+        f"Answers compared with `load_estimator()` on the same batches: {query.batches} "
+        f"batches, {query.states:,} states; safety values differing in any bit: "
+        f"**{query.safety_mismatch}**; mask, all_blocked or fallback entries differing: "
+        f"**{query.mask_mismatch}**.",
+        "",
+        "start = the paper's start box (theta, omega uniform in +-0.15); region = viable "
+        "states of |theta| < 0.35, |omega| <= 2 drawn uniformly from the exact truth's grid. "
+        "edge = the permitted action with the lowest safety value; random = uniform among "
+        "the permitted actions; where every action is blocked, the service's fallback.",
+        "",
+    ]
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+    bad = any(http.falls for _, _, http, *_ in rows)
+    return 1 if bad or query.safety_mismatch or query.mask_mismatch else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
