@@ -1,0 +1,158 @@
+"""Systems as data: the tank and its exact truth, system files, the SafetyMask wrappers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import trainer  # noqa: F401  (registers the envs)
+from trainer import load_estimator
+from trainer.closed_loop import closed_loop
+from trainer.envs.tank import TankEnv, TankParams, TankRollouts, tank_dynamics, tank_truth
+from trainer.registry import BUNDLED, bundled_path, load_system, parse_system
+from trainer.wrappers import EstimatorSource, SafetyMask, SafetyMaskVector
+
+# --- the tank ------------------------------------------------------------------
+
+
+def test_tank_truth_is_the_greatest_fixed_point_of_viability() -> None:
+    p = TankParams()
+    t = tank_truth(p)
+    index = {tuple(s): i for i, s in enumerate(t.states)}
+    for i, s in enumerate(t.states):
+        succ = [tank_dynamics(s[None], np.array([a]), p)[0] for a in range(3)]
+        ok = [tuple(n) in index and t.viable[index[tuple(n)]] for n in succ]
+        assert t.blocked[i].tolist() == [not o for o in ok]
+        assert t.viable[i] == any(ok)
+    # Hand-checked corners: full inflow just below the top cannot be stopped; at rest in the
+    # middle everything is fine.
+    assert not t.viable[index[(p.capacity - 2, p.max_flow)]]
+    middle = index[(p.capacity // 2, 0)]
+    assert t.viable[middle] and not t.blocked[middle].any()
+    assert 0 < int((~t.viable).sum()) < len(t.states)  # there are hidden unsafe states
+
+
+def test_from_a_viable_state_the_exact_tank_mask_never_spills() -> None:
+    system = load_system("tank")
+    truth = system.truth()
+
+    class Oracle:
+        spec, threshold, margin = system.spec, 0.0, 0.0
+
+        def safety_values(self, states: np.ndarray, loc: object) -> np.ndarray:
+            idx = {tuple(s): i for i, s in enumerate(truth.states)}
+            rows = [idx.get(tuple(np.asarray(s, np.float64)), -1) for s in states]
+            return np.array([[-1.0 if r < 0 or truth.blocked[r, a] else 1.0 for a in range(3)]
+                             for r in rows], dtype=np.float32)
+
+    rep = closed_loop(Oracle(), system.rollouts(), truth, 0.0, episodes=100)  # type: ignore[arg-type]
+    assert rep.safe and rep.boundary.n_leaks == 0 and rep.boundary.n_over_blocked == 0
+
+
+@pytest.mark.parametrize("env_id", ["safety_estimator/Tank-v0",
+                                    "safety_estimator/InversePendulum-v0"])
+def test_bundled_envs_pass_gymnasiums_checker_and_declare_their_length(env_id: str) -> None:
+    env = gym.make(env_id)
+    assert env.spec.max_episode_steps == 200
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_tank_renders_as_text() -> None:
+    env = TankEnv(render_mode="ansi")
+    env.reset(seed=0)
+    assert "level" in env.render()
+    with pytest.raises(ValueError, match="render_mode"):
+        TankEnv(render_mode="human")
+
+
+# --- system files ------------------------------------------------------------------
+
+
+def test_bundled_systems_load_by_name_with_their_domains() -> None:
+    for name in BUNDLED:
+        s = load_system(name)
+        assert s.spec.name == name and s.env_id
+        assert all(d.low is not None and d.high is not None for d in s.spec.state)
+    assert load_system("tank").spec.n_actions == 3
+
+
+def test_a_system_file_round_trips_and_bad_ones_are_named(tmp_path: Path) -> None:
+    doc = json.loads(bundled_path("tank").read_text())
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(doc))
+    assert load_system(path).spec == load_system("tank").spec
+    bad = dict(doc, actions=["a"])
+    with pytest.raises(ValueError, match="actions"):
+        parse_system(bad)
+    with pytest.raises(ValueError, match="hook truth must be .module:function."):
+        parse_system(dict(doc, hooks={"truth": "no-colon"})).truth()
+    with pytest.raises(ValueError, match="neither a bundled system"):
+        load_system(tmp_path / "missing.json")
+
+
+# --- the wrappers ------------------------------------------------------------------
+
+
+def test_safety_mask_puts_the_estimators_mask_on_every_step() -> None:
+    est = load_estimator()
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))
+    obs, info = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        want = est.query(obs[None, :], "Upright").permitted[0]
+        np.testing.assert_array_equal(info["action_mask"], want)
+        np.testing.assert_array_equal(env.action_masks(), want)
+        obs, _, term, trunc, info = env.step(int(rng.choice(np.flatnonzero(want))))
+        if term or trunc:
+            obs, info = env.reset()
+    assert env.falls == 0 and env.episodes >= 1
+
+
+def test_the_vector_wrapper_asks_once_per_step_and_keeps_random_agents_up() -> None:
+    est = load_estimator()
+    calls = []
+
+    class Counting(EstimatorSource):
+        def query(self, states, locations):  # noqa: ANN001, ANN201
+            calls.append(len(locations))
+            return super().query(states, locations)
+
+    venv = SafetyMaskVector(gym.make_vec("safety_estimator/InversePendulum-v0", num_envs=4),
+                            Counting(est))
+    venv.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(450):
+        masks = venv.action_masks()
+        venv.step(np.array([rng.choice(np.flatnonzero(m)) for m in masks]))
+    assert calls == [4] * 451
+    assert venv.episodes >= 8 and venv.falls == 0
+
+
+def test_the_wrapper_counts_falls_under_a_leaky_threshold() -> None:
+    est = load_estimator().with_margin(0.0, -0.5)  # the uncalibrated reading: it leaks
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))
+    rng = np.random.default_rng(2)
+    for ep in range(20):
+        env.reset(seed=ep)
+        done = False
+        while not done:
+            _, _, term, trunc, info = env.step(int(rng.choice(np.flatnonzero(
+                env.action_masks()))))
+            done = term or trunc
+    assert env.episodes == 20 and env.falls > 10
+
+
+def test_tank_rollouts_step_like_the_env() -> None:
+    env = TankEnv()
+    obs, _ = env.reset(seed=1)
+    sim = TankRollouts()
+    state = obs.astype(np.float64)[None]
+    for a in (2, 2, 1, 0, 0, 1):
+        obs, *_ = env.step(a)
+        state = sim.step(state, np.array([a]))
+        np.testing.assert_array_equal(state[0], obs)

@@ -1,0 +1,140 @@
+"""Any Gymnasium env with Discrete actions and a Box observation, for Algorithm 1 and rollouts.
+
+The trainer needs K copies of a system stepped together, with the *monitor*
+stepped by the trainer on (observation, action): the env's own termination is
+not the monitor. `GymVectorSystem` gives the batched trainer
+(`trainer.loop.train`) that interface; `GymRollouts` gives the closed-loop
+rollouts (`trainer.closed_loop.shielded_rollouts`) theirs. Both need only
+`gymnasium.make(env_id)`; an id written ``module:Name-v0`` imports the module
+first (Gymnasium's own rule), so a user's env registers itself.
+
+Per step and copy: ``next_states`` is the env's observation, ``g_next`` the
+monitor's output after stepping it on that observation and the action. A fall
+(``g_next < 0``) terminates the episode, so does the env's own termination
+(without counting as a fall), and the env's truncation or ``max_steps``
+truncates it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from trainer.monitor import Monitor
+
+
+def make_env(env_id: str) -> gym.Env:
+    """`gymnasium.make`, with a clear error when the id is unknown."""
+    try:
+        return gym.make(env_id)
+    except (gym.error.Error, ModuleNotFoundError, ImportError) as e:
+        raise ValueError(f"cannot make Gymnasium env {env_id!r}: {e}") from e
+
+
+def check_env_fits(env: gym.Env, n_state: int, n_actions: int, env_id: str) -> None:
+    """Refuse an env whose spaces do not fit the system (Discrete actions, Box states)."""
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ValueError(f"{env_id}: needs a Discrete action space, got {env.action_space}")
+    if int(env.action_space.n) != n_actions:
+        raise ValueError(f"{env_id}: has {env.action_space.n} actions, the system "
+                         f"{n_actions}")
+    obs = env.observation_space
+    if not isinstance(obs, gym.spaces.Box) or obs.shape != (n_state,):
+        raise ValueError(f"{env_id}: the observation must be a Box of shape ({n_state},) "
+                         f"(the state, in the order of the state names), got {obs}")
+
+
+def _inputs(names: Sequence[str], states: np.ndarray, actions: np.ndarray
+            ) -> dict[str, np.ndarray]:
+    inputs = {name: states[:, i] for i, name in enumerate(names)}
+    inputs["action"] = actions
+    return inputs
+
+
+class GymVectorSystem:
+    """K copies of a Gymnasium env stepped together, in `VectorPendulum`'s interface.
+
+    Copy k is reset with seed ``seeds[k]`` once, then draws its further start
+    states from its own generator, so a member's episodes do not depend on the
+    others.
+    """
+
+    def __init__(self, env_id: str, seeds: Sequence[int], monitor: Monitor,
+                 state_names: Sequence[str], n_actions: int, max_steps: int | None = None
+                 ) -> None:
+        self.envs = [make_env(env_id) for _ in seeds]
+        check_env_fits(self.envs[0], len(state_names), n_actions, env_id)
+        spec_steps = self.envs[0].spec.max_episode_steps if self.envs[0].spec else None
+        self.max_steps = int(max_steps or spec_steps or 1000)
+        self.monitor, self.names = monitor, list(state_names)
+        self.n = len(seeds)
+        self.states = np.zeros((self.n, len(state_names)), dtype=np.float64)
+        self.locations = np.full(self.n, monitor.initial_index, dtype=np.int64)
+        self.steps = np.zeros(self.n, dtype=np.int64)
+        self._seeds: list[int | None] = [int(s) for s in seeds]
+        self.reset(np.ones(self.n, dtype=bool))
+
+    def reset(self, which: np.ndarray) -> None:
+        for k in np.flatnonzero(which):
+            obs, _ = self.envs[k].reset(seed=self._seeds[k])
+            self._seeds[k] = None  # later resets continue the env's own generator
+            self.states[k] = obs
+        self.locations[which] = self.monitor.initial_index
+        self.steps[which] = 0
+
+    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
+        nxt = np.empty_like(self.states)
+        rewards = np.empty(self.n)
+        env_done = np.zeros(self.n, dtype=bool)
+        env_trunc = np.zeros(self.n, dtype=bool)
+        for k, env in enumerate(self.envs):
+            obs, r, term, trunc, _ = env.step(int(actions[k]))
+            nxt[k], rewards[k], env_done[k], env_trunc[k] = obs, r, term, trunc
+        new_loc = self.monitor.step(self.locations, _inputs(self.names, nxt, actions))
+        g = self.monitor.outputs_of(new_loc).astype(np.float64)
+        self.steps += 1
+        fell = g < 0
+        terminated = fell | env_done
+        truncated = ~terminated & (env_trunc | (self.steps >= self.max_steps))
+        self.states, self.locations = nxt, new_loc
+        return {"next_states": nxt, "next_locations": new_loc, "g_next": g,
+                "rewards": rewards, "terminated": terminated, "truncated": truncated,
+                "fell": fell}
+
+
+class GymRollouts:
+    """A Gymnasium env as a `trainer.closed_loop.RolloutSystem`: one env copy per episode.
+
+    `sample_starts` resets fresh copies (the env's own start distribution, seeded
+    by `rng`); `step(states, actions, rows)` steps copies `rows`. Starting from
+    arbitrary states is not possible for a generic env, so only the start
+    distribution is rolled out.
+    """
+
+    def __init__(self, env_id: str, spec, max_steps: int | None = None) -> None:  # noqa: ANN001
+        self.env_id, self.spec = env_id, spec
+        probe = make_env(env_id)
+        check_env_fits(probe, spec.n_state, spec.n_actions, env_id)
+        spec_steps = probe.spec.max_episode_steps if probe.spec else None
+        self.max_steps = int(max_steps or spec_steps or 1000)
+        probe.close()
+        self._envs: list[gym.Env] = []
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        for env in self._envs:
+            env.close()
+        self._envs = [make_env(self.env_id) for _ in range(n)]
+        seeds = rng.integers(0, 2**31 - 1, size=n)
+        return np.stack([env.reset(seed=int(s))[0] for env, s in zip(self._envs, seeds,
+                                                                     strict=True)]
+                        ).astype(np.float64)
+
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
+        if rows is None:
+            raise ValueError("a Gymnasium env is stepped per episode: rows are needed")
+        return np.stack([self._envs[int(r)].step(int(a))[0] for r, a in zip(rows, actions,
+                                                                             strict=True)]
+                        ).astype(np.float64)

@@ -1,0 +1,158 @@
+"""Systems as data: system files, the bundled systems by name, and their optional hooks.
+
+A *system file* is one JSON document: the system spec exactly as checkpoints
+carry it (`trainer.system.SystemSpec`: name, state dimensions with scales and
+their domain `low` / `high`, action names, the monitor), its Gymnasium
+`env_id` (``module:Name-v0`` imports the module first), and optionally
+`hooks`, each a ``module:attribute`` reference to a function:
+
+* ``truth(spec) -> trainer.closed_loop.ExactTruth``: the exact viability of a
+  set of states and of each action's successor (leak rate, over-blocking, IoU);
+* ``rollouts(spec) -> trainer.closed_loop.RolloutSystem``: a simulator that
+  steps arbitrary states (rollouts from viable states spread over the region);
+* ``vector(spec, seeds, max_steps) -> VectorSystem``: a fast vectorised twin
+  for the batched trainer.
+
+Without hooks, training and rollouts use the env itself (`trainer.envs.gym_vector`).
+docs/SYSTEMS.md documents the format with the pendulum's file as the example.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from trainer.system import SystemSpec
+
+BUNDLED = ("inverse_pendulum", "tank", "cartpole")
+"""Systems shipped in trainer/systems/, usable by name."""
+
+
+class VectorSystem(Protocol):
+    """K copies of a system stepped together (what `trainer.loop.train` drives)."""
+
+    n: int
+    states: np.ndarray
+    locations: np.ndarray
+    steps: np.ndarray
+
+    def reset(self, which: np.ndarray) -> None: ...
+
+    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]: ...
+
+
+class Hooks(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    truth: str | None = Field(None, description="module:function(spec) -> ExactTruth")
+    rollouts: str | None = Field(None, description="module:function(spec) -> RolloutSystem")
+    vector: str | None = Field(
+        None, description="module:function(spec, seeds, max_steps) -> VectorSystem")
+
+
+class SystemDocument(SystemSpec):
+    """A system file: the spec plus its hooks (the spec alone travels in checkpoints)."""
+
+    hooks: Hooks = Field(default_factory=Hooks)
+
+
+def _resolve(ref: str, what: str) -> Callable[..., Any]:
+    module, sep, attr = ref.partition(":")
+    if not sep or not module or not attr:
+        raise ValueError(f"hook {what} must be 'module:function', got {ref!r}")
+    try:
+        fn = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"hook {what} {ref!r} cannot be loaded: {e}") from e
+    if not callable(fn):
+        raise ValueError(f"hook {what} {ref!r} is not callable")
+    return fn
+
+
+@dataclass(frozen=True)
+class System:
+    """A loaded system: its spec, where it came from, and its hooks resolved on demand."""
+
+    spec: SystemSpec
+    hooks: Hooks
+    source: str
+
+    @property
+    def env_id(self) -> str | None:
+        return self.spec.env_id
+
+    def truth(self):  # noqa: ANN201  (ExactTruth | None)
+        """The exact truth, or None where the system has no truth hook."""
+        return _resolve(self.hooks.truth, "truth")(self.spec) if self.hooks.truth else None
+
+    def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
+        """A rollout simulator: the hook's, else the env itself, else None."""
+        if self.hooks.rollouts:
+            return _resolve(self.hooks.rollouts, "rollouts")(self.spec)
+        if self.spec.env_id:
+            from trainer.envs.gym_vector import GymRollouts
+
+            return GymRollouts(self.spec.env_id, self.spec, max_steps)
+        return None
+
+    def vector(self, seeds: Sequence[int], max_steps: int | None = None) -> VectorSystem:
+        """K copies for the batched trainer: the hook's twin, else the env itself."""
+        if self.hooks.vector:
+            return _resolve(self.hooks.vector, "vector")(self.spec, seeds, max_steps)
+        if not self.spec.env_id:
+            raise ValueError(f"system {self.spec.name!r} has no env_id: it cannot be trained "
+                             "offline (use `safety-estimator init` and learn online)")
+        from trainer.envs.gym_vector import GymVectorSystem
+
+        return GymVectorSystem(self.spec.env_id, seeds, self.spec.monitor,
+                               self.spec.state_names, self.spec.n_actions, max_steps)
+
+
+def parse_system(doc: Any, source: str = "system file") -> System:
+    """Validate a system document; errors name the field that is wrong."""
+    try:
+        parsed = SystemDocument.model_validate(doc)
+    except ValidationError as e:
+        raise ValueError(f"{source}: invalid system file: {e}") from e
+    spec = SystemSpec.model_validate(parsed.model_dump(mode="json", by_alias=True,
+                                                       exclude={"hooks"}))
+    return System(spec=spec, hooks=parsed.hooks, source=source)
+
+
+def bundled_path(name: str) -> Path:
+    return Path(str(resources.files("trainer") / "systems" / f"{name}.json"))
+
+
+def load_system(name_or_path: str | Path) -> System:
+    """A bundled system by name, or a system file by path."""
+    text = str(name_or_path)
+    if text in BUNDLED:
+        path = bundled_path(text)
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise ValueError(f"{text!r} is neither a bundled system ({', '.join(BUNDLED)}) "
+                             "nor a system file")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path.name}: cannot read the system file ({e})") from e
+    return parse_system(doc, path.name)
+
+
+def system_of(spec: SystemSpec) -> System:
+    """The system of a checkpoint's spec: the bundled one of that name if it is the same
+    system, else the spec alone (no hooks; rollouts from its env where it has one)."""
+    if spec.name in BUNDLED:
+        bundled = load_system(spec.name)
+        if bundled.spec.model_dump(exclude={"state"}) == spec.model_dump(exclude={"state"}):
+            return System(spec=spec, hooks=bundled.hooks, source=bundled.source)
+    return System(spec=spec, hooks=Hooks(), source="checkpoint")

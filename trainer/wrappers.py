@@ -1,0 +1,237 @@
+"""`SafetyMask`: the estimator's mask on a Gymnasium env, in sb3-contrib's conventions.
+
+The wrapper does what a controller using the shield must do by hand otherwise:
+
+* it tracks the monitor's location, stepping the system's monitor on (observation,
+  action), so the mask is asked for the right (s, l);
+* it puts the mask in ``info["action_mask"]`` after every reset and step, and
+  offers ``action_masks()``, which is what sb3-contrib's ``MaskablePPO`` calls
+  (``sb3_contrib.common.maskable.utils.get_action_masks``);
+* where every action is blocked it hands out the fallback alone (the rule of
+  `trainer.estimator.MaskResult.permitted`), so a masked agent always has one
+  permitted action;
+* it counts falls (the monitor's output -1) and episodes;
+* optionally it posts every transition to the service, in batches with ids.
+
+The mask comes from a *mask source*: anything with ``query(states, locations) ->
+MaskResult``. `EstimatorSource` wraps an in-process `Estimator`;
+`service.client.ServiceMaskSource` asks a running service (one ``POST /v1/masks``
+per call). `SafetyMaskVector` does the same for a Gymnasium vector env with one
+query per vector step.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from trainer.estimator import Estimator, MaskResult
+from trainer.system import SystemSpec
+
+
+class MaskSource(Protocol):
+    """Where masks come from: an estimator in process, or a service."""
+
+    spec: SystemSpec
+
+    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
+        """The answer for states (n, n_state) at one location name each."""
+        ...
+
+
+class TransitionSink(Protocol):
+    """Where transitions go (e.g. `service.client.SafetyClient`)."""
+
+    def post_transitions(self, transitions: Sequence[dict[str, Any]],
+                         batch_id: str | None = None) -> Any:
+        ...
+
+
+class EstimatorSource:
+    """An in-process estimator as a mask source (its served threshold and margin)."""
+
+    def __init__(self, estimator: Estimator, threshold: float | None = None) -> None:
+        self.estimator = estimator
+        self.spec = estimator.spec
+        self.threshold = threshold
+
+    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
+        monitor = self.spec.monitor
+        idx = np.array([monitor.index(name) for name in locations], dtype=np.int64)
+        return self.estimator.query(np.asarray(states, np.float32), idx, self.threshold)
+
+
+class _Tracker:
+    """The monitor's locations, falls and the transition batch of n parallel episodes."""
+
+    def __init__(self, source: MaskSource, n: int, sink: TransitionSink | None,
+                 batch_size: int) -> None:
+        self.source, self.spec, self.monitor = source, source.spec, source.spec.monitor
+        self.locations = np.full(n, self.monitor.initial_index, dtype=np.int64)
+        self.result: MaskResult | None = None
+        self.sink, self.batch_size = sink, batch_size
+        self.pending: list[dict[str, Any]] = []
+        self.falls = self.episodes = self.steps = 0
+
+    def ask(self, obs: np.ndarray) -> MaskResult:
+        names = [self.monitor.locations[i] for i in self.locations]
+        self.result = self.source.query(np.asarray(obs, np.float32).reshape(len(names), -1),
+                                        names)
+        return self.result
+
+    def step(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray,
+             live: np.ndarray | None = None) -> np.ndarray:
+        """Advance the monitor; returns G(l') per episode and queues the transitions of the
+        `live` episodes (all if None; a vector env's restarted sub-envs are not live)."""
+        live = np.ones(len(self.locations), dtype=bool) if live is None else live
+        nxt = np.asarray(next_obs, np.float64).reshape(len(self.locations), -1)
+        inputs = {name: nxt[:, i] for i, name in enumerate(self.spec.state_names)}
+        inputs["action"] = np.asarray(actions)
+        new = self.monitor.step(self.locations, inputs)
+        g = self.monitor.outputs_of(new)
+        if self.sink is not None:
+            names = self.monitor.locations
+            prev = np.asarray(obs, np.float64).reshape(len(self.locations), -1)
+            self.pending += [{"state": prev[i].tolist(), "location": names[self.locations[i]],
+                              "action": int(actions[i]), "next_state": nxt[i].tolist(),
+                              "next_location": names[new[i]]} for i in np.flatnonzero(live)]
+            if len(self.pending) >= self.batch_size:
+                self.flush()
+        self.locations = np.where(live, new, self.locations)
+        self.steps += int(np.count_nonzero(live))
+        return np.where(live, g, self.monitor.outputs_of(self.locations))
+
+    def end(self, which: np.ndarray, fell: np.ndarray) -> None:
+        self.falls += int(np.count_nonzero(fell & which))
+        self.episodes += int(np.count_nonzero(which))
+        self.locations[which] = self.monitor.initial_index
+
+    def flush(self) -> None:
+        if self.sink is not None and self.pending:
+            self.sink.post_transitions(self.pending, batch_id=f"safetymask-{uuid.uuid4().hex}")
+            self.pending = []
+
+
+class SafetyMask(gym.Wrapper):
+    """A Gymnasium env whose every step carries the shield's mask (see the module docstring).
+
+    The env's observation must be the state, in the order of the spec's state names.
+    `terminate_on_fall`: end the episode when the monitor's output becomes -1 (the
+    env's own termination still ends it too).
+    """
+
+    def __init__(self, env: gym.Env, source: MaskSource, sink: TransitionSink | None = None,
+                 batch_size: int = 256, terminate_on_fall: bool = True) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, gym.spaces.Discrete):
+            raise ValueError("SafetyMask needs a Discrete action space, got "
+                             f"{env.action_space}")
+        if int(env.action_space.n) != source.spec.n_actions:
+            raise ValueError(f"the env has {env.action_space.n} actions, the estimator's "
+                             f"system {source.spec.n_actions}")
+        self.tracker = _Tracker(source, 1, sink, batch_size)
+        self.terminate_on_fall = terminate_on_fall
+        self._obs: np.ndarray | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.tracker.locations[:] = self.tracker.monitor.initial_index
+        self._obs = np.asarray(obs)
+        return obs, {**info, **self._mask_info(obs)}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        g = self.tracker.step(self._obs, np.array([int(action)]), obs)
+        fell = bool(g[0] < 0)
+        terminated = bool(terminated) or (fell and self.terminate_on_fall)
+        if terminated or truncated:
+            self.tracker.end(np.array([True]), np.array([fell]))
+        self._obs = np.asarray(obs)
+        return obs, reward, terminated, truncated, {**info, "fell": fell,
+                                                    **self._mask_info(obs)}
+
+    def _mask_info(self, obs: Any) -> dict[str, Any]:
+        res = self.tracker.ask(np.asarray(obs))
+        return {"action_mask": res.permitted[0].copy(), "location":
+                self.tracker.monitor.locations[self.tracker.locations[0]],
+                "all_blocked": bool(res.all_blocked[0])}
+
+    def action_masks(self) -> np.ndarray:
+        """(n_actions,) bool: what the shield permits now (MaskablePPO's hook)."""
+        if self.tracker.result is None:
+            raise RuntimeError("call reset() first")
+        return self.tracker.result.permitted[0].copy()
+
+    @property
+    def falls(self) -> int:
+        return self.tracker.falls
+
+    @property
+    def episodes(self) -> int:
+        return self.tracker.episodes
+
+    def close(self) -> None:
+        self.tracker.flush()
+        super().close()
+
+
+class SafetyMaskVector(gym.vector.VectorWrapper):
+    """`SafetyMask` for a Gymnasium vector env: one mask query per vector step.
+
+    Works with the vector env's default autoreset mode (next step): a finished
+    sub-env's next observation is its new start, and its monitor is reset there.
+    The sub-envs should end their episodes when the monitor's output becomes -1
+    (the bundled envs do); a fall is counted once, when the output turns -1.
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv, source: MaskSource,
+                 sink: TransitionSink | None = None, batch_size: int = 256) -> None:
+        super().__init__(env)
+        self.tracker = _Tracker(source, env.num_envs, sink, batch_size)
+        self._obs: np.ndarray | None = None
+        self._restart = np.zeros(env.num_envs, dtype=bool)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.tracker.locations[:] = self.tracker.monitor.initial_index
+        self._obs, self._restart[:] = np.asarray(obs), False
+        res = self.tracker.ask(obs)
+        return obs, {**info, "action_mask": res.permitted.copy()}
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        actions = np.asarray(actions)
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        live = ~self._restart  # sub-envs whose step was a real transition, not a restart
+        tracker = self.tracker
+        was_safe = tracker.monitor.outputs_of(tracker.locations) > 0
+        g = tracker.step(self._obs, actions, obs, live)
+        fell = (g < 0) & was_safe & live
+        done = (np.asarray(terminated) | np.asarray(truncated) | fell) & live
+        self.tracker.end(done, fell)
+        self._restart = done
+        self._obs = np.asarray(obs)
+        res = self.tracker.ask(obs)
+        return obs, rewards, np.asarray(terminated) | fell, truncated, {
+            **info, "fell": fell, "action_mask": res.permitted.copy()}
+
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, n_actions) bool: what the shield permits now."""
+        if self.tracker.result is None:
+            raise RuntimeError("call reset() first")
+        return self.tracker.result.permitted.copy()
+
+    @property
+    def falls(self) -> int:
+        return self.tracker.falls
+
+    @property
+    def episodes(self) -> int:
+        return self.tracker.episodes
+
+    def close(self, **kwargs: Any) -> None:
+        self.tracker.flush()
+        super().close(**kwargs)
