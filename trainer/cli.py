@@ -1,4 +1,9 @@
-"""`safety-estimator train | evaluate | experiment | serve`."""
+"""The trainer's commands: `safety-estimator train | calibrate | evaluate | experiment`.
+
+The console script is `service.cli:main`, which adds `serve`: trainer/ never
+imports service/, so the one command that needs both lives on the service side
+and hands every other command line to `main` here.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,7 @@ import argparse
 import logging
 import shlex
 import sys
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
 
@@ -227,11 +233,12 @@ def cmd_experiment(args: list[str]) -> int:
     return experiment_main(args)
 
 
-def cmd_serve(args: list[str]) -> int:
-    from service.main import serve
-
-    serve(args)
-    return 0
+PassThrough = Callable[[list[str]], int]
+"""A command that parses its own flags: it gets the rest of the command line untouched."""
+PASS_THROUGH: dict[str, tuple[str, PassThrough]] = {
+    "experiment": ("the paper's three-model comparison over many seeds", cmd_experiment),
+}
+"""name -> (help, handler) of the pass-through commands of the trainer."""
 
 
 def _calibration_args(p: argparse.ArgumentParser) -> None:
@@ -242,7 +249,9 @@ def _calibration_args(p: argparse.ArgumentParser) -> None:
                    help="candidate thresholds (default: -0.5 ... 0.99)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(
+    pass_through: Mapping[str, tuple[str, PassThrough]] = PASS_THROUGH,
+) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="safety-estimator",
         description="Learn hidden unsafe states of imperfect safety monitors; serve action masks.",
@@ -287,20 +296,24 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
     e.set_defaults(func=cmd_evaluate)
 
-    sub.add_parser("experiment", help="the paper's three-model comparison over many seeds",
-                   add_help=False)
-    sub.add_parser("serve", help="run the HTTP service", add_help=False)
+    for name, (text, _) in pass_through.items():
+        sub.add_parser(name, help=text, add_help=False)  # listed here, parsed by the command
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(
+    argv: list[str] | None = None,
+    extra: Mapping[str, tuple[str, PassThrough]] | None = None,
+) -> int:
+    """Run one command line. `extra`: more pass-through commands, name -> (help, handler)
+    (`service.cli` adds `serve` this way)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    # experiment and serve own their flags: hand the rest of the line over untouched.
-    for name, fn in (("experiment", cmd_experiment), ("serve", cmd_serve)):
-        if argv[:1] == [name]:
-            logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-            return fn(argv[1:])
-    args = build_parser().parse_args(argv)
+    commands = {**PASS_THROUGH, **(extra or {})}
+    # Pass-through commands own their flags: hand the rest of the line over untouched.
+    if argv[:1] and argv[0] in commands:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+        return commands[argv[0]][1](argv[1:])
+    args = build_parser(commands).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     return args.func(args)

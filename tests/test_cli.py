@@ -1,0 +1,81 @@
+"""The console script: every command reachable, and the import direction trainer -> service."""
+
+from __future__ import annotations
+
+import ast
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import service.main
+from service import cli
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMANDS = ("train", "calibrate", "evaluate", "experiment", "serve")
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """Every module a file imports, statically or by importlib/__import__ with a literal name."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+        elif (isinstance(node, ast.Call) and node.args
+              and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)
+              and ((isinstance(node.func, ast.Name) and node.func.id == "__import__")
+                   or (isinstance(node.func, ast.Attribute)
+                       and node.func.attr == "import_module"))):
+            names.add(node.args[0].value)
+    return names
+
+
+def test_trainer_never_imports_service() -> None:
+    files = sorted((ROOT / "trainer").rglob("*.py"))
+    assert len(files) > 10
+    offenders = {
+        str(f.relative_to(ROOT)): sorted(m for m in _imported_modules(f)
+                                         if m == "service" or m.startswith("service."))
+        for f in files
+    }
+    assert {f: m for f, m in offenders.items() if m} == {}
+
+
+def test_import_walk_sees_every_spelling(tmp_path: Path) -> None:
+    # The walk above must not pass by missing a form of import.
+    f = tmp_path / "m.py"
+    f.write_text("import service.app\nfrom service import cli\n"
+                 "def f():\n    import importlib\n    importlib.import_module('service.main')\n"
+                 "    __import__('service')\n")
+    assert _imported_modules(f) >= {"service.app", "service", "service.main"}
+
+
+def test_console_script_is_the_cli_with_serve() -> None:
+    doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert doc["project"]["scripts"]["safety-estimator"] == "service.cli:main"
+
+
+def test_help_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    for name in COMMANDS:
+        assert name in out
+
+
+def test_serve_hands_its_flags_to_the_service(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[list[str]] = []
+    monkeypatch.setattr(service.main, "serve", seen.append)
+    assert cli.main(["serve", "--port", "9001", "--host", "0.0.0.0"]) == 0
+    assert seen == [["--port", "9001", "--host", "0.0.0.0"]]
+
+
+@pytest.mark.parametrize("name", ["train", "calibrate", "evaluate", "experiment"])
+def test_trainer_commands_keep_their_flags(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main([name, "--help"])
+    assert info.value.code == 0
+    assert f"usage: safety-estimator {name}" in capsys.readouterr().out
