@@ -17,10 +17,14 @@ from contextlib import asynccontextmanager, nullcontext
 from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
 
-from service import __version__
+from service import __version__, problems
+from service.allow import AllowMiddleware, allow_header
 from service.body_limit import BodyLimitMiddleware
 from service.gc_policy import startup_heap_frozen
 from service.metrics import Metrics, MetricsMiddleware
@@ -92,13 +96,52 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
 
     @app.exception_handler(BadInput)
-    async def bad_input(_: Request, exc: BadInput) -> JSONResponse:
+    async def bad_input(_: Request, exc: BadInput) -> Response:
         return bad_input_response(exc)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        return http_problem(request.scope, exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(_: Request, exc: RequestValidationError) -> Response:
+        errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")),
+                   "type": str(e.get("type", "value_error"))} for e in exc.errors()[:20]]
+        return problems.response(422, errors)
+
+    @app.exception_handler(ClientDisconnect)
+    async def client_left(_: Request, exc: ClientDisconnect) -> Response:
+        # Nobody reads this answer; the status is what the request metrics record.
+        return Response(status_code=problems.CLIENT_CLOSED)
+
+    @app.exception_handler(Exception)
+    async def server_error(_: Request, exc: Exception) -> Response:
+        log.error("request failed", exc_info=exc)
+        return problems.response(500, "internal error; the service log has the details")
 
     # Starlette wraps in reverse order: metrics outside the body limit, so that 413s are
     # counted too; both outside the mask routes, which are mounted ahead of the router.
     app.add_middleware(MaskRoutes)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(AllowMiddleware)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                       timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
-    install(app, {path: endpoint.openapi() for path, endpoint in ENDPOINTS.items()})
+    reads_open = settings.read_token is None
+    install(app, {path: endpoint.openapi(reads_open) for path, endpoint in ENDPOINTS.items()},
+            reads_open=reads_open)
     return app
+
+
+PARSE_ERROR = "There was an error parsing the body"
+"""FastAPI's 400 for a body it cannot decode (not UTF-8): answered as the 422 it is."""
+
+
+def http_problem(scope: Any, exc: StarletteHTTPException) -> Response:
+    """An HTTPException (the routes', FastAPI's, Starlette's 404/405) as problem+json."""
+    headers = dict(exc.headers or {})
+    if exc.status_code == 400 and exc.detail == PARSE_ERROR:
+        return problems.response(422, [{"loc": ["body"], "type": "json_invalid",
+                                        "msg": "the body is not valid UTF-8 JSON"}])
+    if exc.status_code == 405:
+        headers["Allow"] = allow_header(scope)
+    return problems.response(exc.status_code, exc.detail, headers=headers or None)

@@ -13,10 +13,12 @@ message names the limit and the setting.
 
 from __future__ import annotations
 
-import orjson
+import asyncio
+
 from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import problems
 from service.settings import ENV_PREFIX
 
 
@@ -31,12 +33,9 @@ class BodyTooLarge(HTTPException):
 
 
 async def _send_413(send: Send, limit: int) -> None:
-    body = orjson.dumps({"detail": limit_message(limit)})
-    await send({"type": "http.response.start", "status": 413,
-                "headers": [(b"content-type", b"application/json"),
-                            (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close")]})
-    await send({"type": "http.response.body", "body": body})
+    start, body = problems.raw_start(413, limit_message(limit), [(b"connection", b"close")])
+    await send(start)
+    await send(body)
 
 
 def declared_length(scope: Scope) -> int | None:
@@ -51,10 +50,19 @@ def declared_length(scope: Scope) -> int | None:
     return None
 
 
+class BodyTimeout(HTTPException):
+    def __init__(self, seconds: float) -> None:
+        super().__init__(408, f"the request body did not arrive within {seconds:g} s "
+                              f"(setting {ENV_PREFIX}BODY_TIMEOUT_S)")
+
+
 class BodyLimitMiddleware:
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    """The size limit and the time limit of every request body."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float = 60.0) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -67,10 +75,19 @@ class BodyLimitMiddleware:
             return
         received = 0
         started = False
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s
+        complete = False
 
         async def limited_receive() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, complete
+            if complete:  # after the body only a disconnect can come: no deadline for it
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                raise BodyTimeout(self.timeout_s) from None
+            complete = message["type"] != "http.request" or not message.get("more_body", False)
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
@@ -89,3 +106,9 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await _send_413(send, limit)
+        except BodyTimeout as e:
+            if started:
+                raise
+            start, body = problems.raw_start(408, e.detail, [(b"connection", b"close")])
+            await send(start)
+            await send(body)

@@ -8,6 +8,7 @@ come from when the flags are left out.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 from pathlib import Path
 
@@ -45,6 +46,56 @@ def build_settings(argv: list[str] | None) -> Settings:
         raise SystemExit(f"safety-estimator serve: invalid settings: {problems}") from None
 
 
+def header_timeout_protocol(seconds: float) -> type:
+    """uvicorn's httptools protocol with a time limit on receiving a request's headers.
+
+    uvicorn has none: a connection that sends half a header (or nothing) is
+    held open for ever, and a hundred of them hold a hundred sockets. The
+    timer runs from the connection's start, and again from the first byte of
+    each later request on a kept-alive connection, until the headers are
+    complete; then the connection is closed. (Idle keep-alive connections have
+    uvicorn's own keep-alive timeout; bodies have BODY_TIMEOUT_S.)
+    """
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    class HeaderTimeoutProtocol(HttpToolsProtocol):
+        _header_timer: asyncio.TimerHandle | None = None
+
+        def _arm(self) -> None:
+            if self._header_timer is None:
+                self._header_timer = self.loop.call_later(seconds, self._header_timeout)
+
+        def _disarm(self) -> None:
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+                self._header_timer = None
+
+        def _header_timeout(self) -> None:
+            self._header_timer = None
+            if not self.transport.is_closing():
+                log.info("closing a connection that sent no complete headers in %g s", seconds)
+                self.transport.close()
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._arm()
+
+        def data_received(self, data: bytes) -> None:
+            if self.cycle is None or self.cycle.response_complete:
+                self._arm()  # between requests: a new request's headers are coming
+            super().data_received(data)
+
+        def on_headers_complete(self) -> None:
+            self._disarm()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+    return HeaderTimeoutProtocol
+
+
 def serve(argv: list[str] | None = None) -> None:
     """Parse flags, configure logging and threads, run uvicorn until stopped."""
     settings = build_settings(argv)  # first: --help and bad flags answer before heavy imports
@@ -69,4 +120,5 @@ def serve(argv: list[str] | None = None) -> None:
         ws_max_size=WS_FRAME_FACTOR * settings.max_body_bytes,
         server_header=False,
         timeout_graceful_shutdown=10,
+        http=header_timeout_protocol(settings.header_timeout_s),
     )

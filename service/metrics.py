@@ -37,6 +37,10 @@ class Metrics:
                                   registry=self.registry)
         self.mask_states = Counter("safety_estimator_mask_states",
                                    "states answered by mask queries", registry=self.registry)
+        self.out_of_domain = Counter("safety_estimator_mask_out_of_domain",
+                                     "states answered all blocked because they are out of "
+                                     "the model's domain (or refused, by the setting)",
+                                     registry=self.registry)
         self.ws_messages = Counter("safety_estimator_stream_messages",
                                    "WebSocket messages received", ["type"],
                                    registry=self.registry)

@@ -15,15 +15,17 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import TypeAdapter
 
+from service.problems import MEDIA_TYPE
 from service.schemas import (
-    ErrorBody,
+    ErrorItem,
     MaskQuery,
     MaskResult,
     MasksQuery,
     MasksResult,
+    Problem,
     TransitionBatchIn,
     TransitionIn,
-    ValidationErrorBody,
+    ValidationProblem,
 )
 
 REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
@@ -36,7 +38,7 @@ REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
 
 RESPONSE_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     model.__name__: TypeAdapter(model)
-    for model in (MaskResult, MasksResult, ErrorBody, ValidationErrorBody)
+    for model in (MaskResult, MasksResult, Problem, ValidationProblem, ErrorItem)
 }
 """What the mask app answers (`service.routes.mask`): no route declares these models."""
 
@@ -61,7 +63,45 @@ def transitions_body() -> dict[str, Any]:
     }}}
 
 
-def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]]) -> None:
+def _problem_content(responses: dict[str, Any]) -> None:
+    """Error responses are application/problem+json, 422s the ValidationProblem."""
+    for status, doc in responses.items():
+        if status[:1] not in "45":
+            continue
+        content = doc.get("content", {})
+        schema = content.pop("application/json", {}).get("schema") or content.get(
+            MEDIA_TYPE, {}).get("schema") or _ref("Problem")
+        if status == "422":
+            schema = _ref("ValidationProblem")
+        doc["content"] = {MEDIA_TYPE: {"schema": schema}}
+
+
+def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
+    """Each operation says exactly what it returns and whether it needs a token.
+
+    Write routes declare the bearer scheme (their dependency does); read
+    routes need it only when a read token is set; the health probes never.
+    """
+    for path, item in schema.get("paths", {}).items():
+        for method, op in item.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            if path.startswith("/health/"):
+                op.pop("security", None)
+            elif not op.get("security"):
+                op.pop("security", None)
+                if not reads_open:
+                    op["security"] = [{"HTTPBearer": []}]
+            if not op.get("security"):
+                op["responses"].pop("401", None)
+            if method == "get" or "requestBody" not in op and not op.get("parameters"):
+                for status in ("408", "413", "415", "422"):
+                    op["responses"].pop(status, None)
+            _problem_content(op["responses"])
+
+
+def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True
+            ) -> None:
     """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`."""
 
     def openapi() -> dict[str, Any]:
@@ -76,6 +116,9 @@ def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]]) -> None:
             for sub, sub_doc in doc.pop("$defs", {}).items():
                 components.setdefault(sub, sub_doc)
             components[name] = doc
+        _fix_operations(schema, reads_open)
+        for unused in ("HTTPValidationError", "ValidationError"):
+            components.pop(unused, None)
         app.openapi_schema = schema
         return schema
 

@@ -12,8 +12,9 @@ from typing import TYPE_CHECKING, Any
 
 import orjson
 
+from service.engine import OutOfDomain
 from service.model_store import Snapshot
-from service.validation import MaskInput
+from service.validation import BadInput, MaskInput, field_error
 
 if TYPE_CHECKING:
     from service.state import Service
@@ -29,28 +30,49 @@ def _threshold(snap: Snapshot, query: MaskInput) -> float:
     return snap.threshold if query.threshold is None else float(query.threshold)
 
 
-def mask_payload(snap: Snapshot, query: MaskInput) -> dict[str, Any]:
+def _refused(e: OutOfDomain, loc: tuple[str | int, ...] | None) -> BadInput:
+    """Out-of-domain queries as a 422 (setting OUT_OF_DOMAIN=reject), naming each state."""
+    return BadInput([field_error(("body", "state") if loc is None else (*loc, row), reason,
+                                 "out_of_domain") for row, reason in zip(e.rows, e.reasons,
+                                                                         strict=True)][:20])
+
+
+def mask_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:
     """The MaskResult fields for a single state."""
     assert isinstance(query.locations, int)
-    payload = snap.engine.one(query.states, query.locations, _threshold(snap, query))
+    try:
+        payload = snap.engine.one(query.states, query.locations, _threshold(snap, query),
+                                  refuse)
+    except OutOfDomain as e:
+        raise _refused(e, None) from None
     payload["model_version"] = snap.version
     return payload
 
 
-def masks_payload(snap: Snapshot, query: MaskInput) -> dict[str, Any]:
+def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:
     """The MasksResult fields, column by column."""
-    payload = snap.engine.many(query.states, query.locations, _threshold(snap, query))
+    try:
+        payload = snap.engine.many(query.states, query.locations, _threshold(snap, query),
+                                   refuse)
+    except OutOfDomain as e:
+        raise _refused(e, ("body", "states")) from None
     payload["model_version"] = snap.version
     return payload
 
 
-def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int]:
-    """POST /v1/mask: the response body for a request body, and the states answered (1)."""
-    return dumps(mask_payload(svc.snapshot(), svc.validator.mask(body))), 1
+def out_of_domain_count(payload: dict[str, Any]) -> int:
+    """States of a mask or masks payload answered out of domain (for the metric)."""
+    ood = payload["out_of_domain"]
+    return int(ood) if isinstance(ood, bool) else int(ood.sum())
 
 
-def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int]:
-    """POST /v1/masks: the response body and the number of states answered."""
-    payload = masks_payload(svc.snapshot(), svc.validator.masks(body))
-    return dumps(payload), payload["count"]
+def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int, int]:
+    """POST /v1/mask: the response body, the states answered (1) and those out of domain."""
+    payload = mask_payload(svc.snapshot(), svc.validator.mask(body), svc.refuse_out_of_domain)
+    return dumps(payload), 1, out_of_domain_count(payload)
 
+
+def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int, int]:
+    """POST /v1/masks: the response body, the states answered and those out of domain."""
+    payload = masks_payload(svc.snapshot(), svc.validator.masks(body), svc.refuse_out_of_domain)
+    return dumps(payload), payload["count"], out_of_domain_count(payload)

@@ -145,6 +145,11 @@ class MaskResult(BaseModel):
     fallback: int = Field(description="the least unsafe action (highest safety value)")
     state_value: float = Field(description="mean over actions of Q: -1 means hidden unsafe")
     threshold: float = Field(description="the threshold that was applied")
+    out_of_domain: bool = Field(
+        description="the state is outside the domain the model vouches for (a bound of the "
+                    "spec, or the monitor's guards move it out of `location`): every action is "
+                    "blocked and every safety value is -1")
+    reason: str | None = Field(description="why the state is out of domain; null inside it")
     model_version: int = Field(description="the model snapshot that answered")
 
 
@@ -158,6 +163,8 @@ class MasksResult(BaseModel):
     fallback: list[int]
     state_value: list[float]
     threshold: float
+    out_of_domain: list[bool]
+    reason: list[str | None]
     model_version: int
 
 
@@ -249,14 +256,26 @@ class Health(BaseModel):
 
 
 class ErrorItem(BaseModel):
-    loc: list[str | int]
+    loc: list[str | int] = Field(description="the field path, e.g. [\"body\", \"states\", 3]")
     msg: str
     type: str
 
 
-class ValidationErrorBody(BaseModel):
-    detail: list[ErrorItem]
+class Problem(BaseModel):
+    """RFC 9457 problem details (`application/problem+json`): every error of every route."""
+
+    type: str = Field("about:blank", description="always about:blank: `title` is the status")
+    title: str = Field(description="the HTTP status phrase")
+    status: int
+    detail: str = Field(description="what is wrong, for a person")
+    errors: list[ErrorItem] | None = Field(None, description="a 422's fields, each with its path")
 
 
-class ErrorBody(BaseModel):
-    detail: str
+class ValidationProblem(Problem):
+    """A 422: `errors` names every field that is wrong."""
+
+    errors: list[ErrorItem]  # type: ignore[assignment]
+
+
+ErrorBody = Problem
+ValidationErrorBody = ValidationProblem

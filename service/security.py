@@ -108,6 +108,10 @@ async def require_write(request: Request, _: Bearer = None) -> None:
     authorize(request.app.state.auth, "write", request.headers)
 
 
-async def require_read(request: Request, _: Bearer = None) -> None:
-    """Dependency of the read routes (the mask routes call `authorize` themselves)."""
+async def require_read(request: Request) -> None:
+    """Dependency of the read routes (the mask routes call `authorize` themselves).
+
+    No bearer scheme in its signature: reads are open unless a read token is set, and
+    `service.openapi` declares the scheme on them only then.
+    """
     authorize(request.app.state.auth, "read", request.headers)

@@ -49,6 +49,29 @@ class Settings(BaseSettings):
         4 * 1024 * 1024, ge=1024, description="largest request body or WebSocket message"
     )
 
+    out_of_domain: Literal["answer", "reject"] = Field(
+        "answer",
+        description="a mask query for a state out of the model's domain: 'answer' all blocked "
+                    "with out_of_domain true, or 'reject' it with a 422",
+    )
+
+    header_timeout_s: float = Field(
+        10.0, gt=0.0, le=600.0,
+        description="a connection must send a request's complete headers within this many "
+                    "seconds (from its first byte, or from connecting), else it is closed")
+    body_timeout_s: float = Field(
+        60.0, gt=0.0, le=3600.0,
+        description="a request body must arrive whole within this many seconds (408)")
+    max_checkpoint_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024,
+        description="largest checkpoint file POST /v1/model/reload reads")
+    reload_timeout_s: float = Field(
+        30.0, gt=0.0, le=600.0, description="time limit on reading a checkpoint for a reload")
+    accept_lost_log: str | None = Field(
+        None,
+        description="start although the transition log lost acknowledged rows: the lost log's "
+                    "id, as the refusal names it (a new log continues its sequence numbers)")
+
     # Online learning
     learning_enabled: bool = Field(True, description="learn online from posted transitions")
     updates_per_transition: float = Field(

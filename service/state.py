@@ -37,6 +37,10 @@ class Service:
     validator: Validator
     started_with: Path
 
+    @property
+    def refuse_out_of_domain(self) -> bool:
+        return self.settings.out_of_domain == "reject"
+
     def snapshot(self) -> Snapshot:
         snap = self.store.current
         if snap is None:  # pragma: no cover  (published before the first request)

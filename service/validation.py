@@ -150,6 +150,7 @@ class Validator:
         self.action_index = {name: i for i, name in enumerate(self.actions)}
         self.max_batch = max_batch
         self.max_transitions = max_transitions
+        self.domain = spec.domain
 
     # -- shared checks
     def _state(self, values: Sequence[float], loc: Loc) -> None:
@@ -339,6 +340,15 @@ class Validator:
             for key in ("state", "next_state"))
         self._range(states, lambda i: (*prefix, at(i), "state"))
         self._range(next_states, lambda i: (*prefix, at(i), "next_state"))
+        # Out of the model's domain: refused at ingest, so it never reaches the log or the
+        # learner (a sensor glitch of 1e38 would make the online loss non-finite).
+        for key, arr, where in (("state", states, locs["location"]),
+                                ("next_state", next_states, locs["next_location"])):
+            outside = self.domain.outside(arr, where)
+            if outside is not None:
+                i = int(np.flatnonzero(outside)[0])
+                raise bad((*prefix, at(i), key), self.domain.reason(arr[i], int(where[i])),
+                          "out_of_domain")
         return TransitionBatch(states=states, locations=locs["location"], actions=actions,
                                next_states=next_states, next_locations=locs["next_location"],
                                batch_id=batch_id)

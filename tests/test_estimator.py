@@ -145,9 +145,11 @@ def hand_estimator(threshold: float = TAU) -> Estimator:
 
 def test_query_hand_computed_values() -> None:
     est = hand_estimator(-0.8)
-    states = np.array([[0.35, 0.0], [-0.35, 1.0], [0.0, 0.0]])
+    # Inside the monitor's strip: |theta| = 0.35 itself is Fallen, out of domain when Upright.
+    states = np.array([[0.315, 0.0], [-0.315, 1.0], [0.0, 0.0]])
     res = est.query(states, "Upright")
-    want = np.tanh(np.array([[1.0, -1.0], [-1.0, 1.0], [0.0, 0.0]]))
+    assert res.out_of_domain is None
+    want = np.tanh(np.array([[0.9, -0.9], [-0.9, 0.9], [0.0, 0.0]]))
     np.testing.assert_allclose(res.safety, want, rtol=1e-6)
     np.testing.assert_array_equal(res.mask, np.ones((3, 2)))  # tanh(-1) = -0.76 > -0.8
     assert not res.all_blocked.any()

@@ -93,8 +93,8 @@ def test_openapi_documents_every_route(client: TestClient) -> None:
         assert path in paths, path
     assert "MaskQuery" in doc["components"]["schemas"]
     assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
-    assert {"HTTPBearer": []} in paths["/v1/mask"]["post"]["security"]
-    assert {"HTTPBearer": []} in paths["/v1/transitions"]["post"]["security"]
+    assert "security" not in paths["/v1/mask"]["post"]  # reads are open in this app
+    assert paths["/v1/transitions"]["post"]["security"] == [{"HTTPBearer": []}]
     assert "TransitionIn" in doc["components"]["schemas"]
     body = paths["/v1/transitions"]["post"]["requestBody"]["content"]
     assert {"application/json", "application/x-ndjson"} <= set(body)
@@ -175,13 +175,14 @@ def test_mask_routes_have_one_implementation(make_client: Callable[..., TestClie
                                                         **headers, **auth})
                 refused = read_token is not None and not auth and status != 413
                 assert r.status_code == (401 if refused else status), (path, body, r.text)
-                assert r.headers["content-type"] == "application/json"
+                assert r.headers["content-type"] == (
+                    "application/json" if r.status_code == 200 else "application/problem+json")
                 if r.status_code == 401:
                     assert r.headers["www-authenticate"] == "Bearer"
                 if r.status_code == 200:
                     answered += 1 if path == "/v1/mask" else r.json()["count"]
         r = c.get("/v1/mask")
-        assert r.status_code == 405 and r.headers["allow"] == "POST"
+        assert r.status_code == 405 and r.headers["allow"] == "OPTIONS, POST"
         metrics = c.get("/metrics", headers={"authorization": "Bearer reader"}).text
         assert f"safety_estimator_mask_states_total {float(answered)}" in metrics
         assert 'method="POST",route="unmatched",status="413"' in metrics  # before routing
@@ -192,8 +193,8 @@ def test_masks_batch_limit(make_client: Callable[..., TestClient]) -> None:
     c = make_client(max_batch=4)
     r = c.post("/v1/masks", json={"states": [[0, 0]] * 5, "location": "Upright"})
     assert r.status_code == 422
-    assert r.json()["detail"][0]["loc"] == ["body", "states"]
-    assert "at most 4" in r.json()["detail"][0]["msg"]
+    assert r.json()["errors"][0]["loc"] == ["body", "states"]
+    assert "at most 4" in r.json()["errors"][0]["msg"]
 
 
 @pytest.mark.parametrize(
@@ -208,7 +209,7 @@ def test_masks_batch_limit(make_client: Callable[..., TestClient]) -> None:
 def test_mask_bad_input(client: TestClient, raw: bytes, loc: list[Any]) -> None:
     r = client.post("/v1/mask", content=raw, headers={"Content-Type": "application/json"})
     assert r.status_code == 422
-    assert r.json()["detail"][0]["loc"] == loc
+    assert r.json()["errors"][0]["loc"] == loc
 
 
 # --------------------------------------------------------------------------- auth
@@ -313,7 +314,7 @@ def test_ndjson(client: TestClient) -> None:
     bad = json.dumps(transitions(1)[0]) + "\n" + json.dumps({**transitions(1)[0], "action": 5})
     r = client.post("/v1/transitions", content=bad.encode(),
                     headers={**AUTH, "Content-Type": "application/x-ndjson"})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "line", 2, "action"]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "line", 2, "action"]
 
 
 def test_transitions_bad_input_reaches_nothing(client: TestClient, tmp_path: Path) -> None:
@@ -325,28 +326,28 @@ def test_transitions_bad_input_reaches_nothing(client: TestClient, tmp_path: Pat
     ]
     for doc, loc in cases:
         r = client.post("/v1/transitions", json=doc, headers=AUTH)
-        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == loc
+        assert r.status_code == 422 and r.json()["errors"][0]["loc"] == loc
     raw = (b'[{"state": [NaN, 0], "location": "Upright", "action": 0, "next_state": [0, 0], '
            b'"next_location": "Upright"}]')
     r = client.post("/v1/transitions", content=raw, headers={**AUTH,
                                                              "Content-Type": "application/json"})
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", 0, "state", 0]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", 0, "state", 0]
     r = client.post("/v1/transitions", content=b"a,b", headers={**AUTH,
                                                                 "Content-Type": "text/csv"})
     assert r.status_code == 415
     r = client.post("/v1/transitions?batch_id=no%20spaces", json=good, headers=AUTH)
-    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "batch_id"]
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["query", "batch_id"]
     assert client.get("/v1/learner").json()["transitions_logged"] == 0
 
 
 def test_transition_batch_limit(make_client: Callable[..., TestClient]) -> None:
     c = make_client(max_transitions_per_batch=3)
     r = c.post("/v1/transitions", json=transitions(4), headers=AUTH)
-    assert r.status_code == 422 and "at most 3" in r.json()["detail"][0]["msg"]
+    assert r.status_code == 422 and "at most 3" in r.json()["errors"][0]["msg"]
     lines = "\n".join(json.dumps(t) for t in transitions(4))
     r = c.post("/v1/transitions", content=lines.encode(),
                headers={**AUTH, "Content-Type": "application/x-ndjson"})
-    assert r.status_code == 422 and "at most 3" in r.json()["detail"][0]["msg"]
+    assert r.status_code == 422 and "at most 3" in r.json()["errors"][0]["msg"]
 
 
 def test_body_limit(make_client: Callable[..., TestClient]) -> None:
@@ -585,7 +586,7 @@ def test_stream(client: TestClient) -> None:
         ws.send_text('{"type": "mask", "id": 3, "state": [0.1, NaN], "location": "Upright"}')
         err = ws.receive_json()
         assert err["type"] == "error" and err["id"] == 3 and err["status"] == 422
-        assert err["detail"][0]["loc"] == ["body", "state", 1]
+        assert err["errors"][0]["loc"] == ["body", "state", 1]
         ws.send_text(json.dumps({"type": "dance", "id": 4}))
         assert ws.receive_json()["status"] == 422
         ws.send_text("[1, 2")

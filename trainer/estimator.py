@@ -188,6 +188,10 @@ class MaskResult:
     all_blocked: np.ndarray  # (n,) bool
     fallback: np.ndarray  # (n,) int64: least unsafe action; meaningful where all_blocked
     state_value: np.ndarray  # (n,) mean over actions of Q: the paper's heatmap quantity
+    out_of_domain: np.ndarray | None = None
+    """(n,) bool: the state is outside the domain the estimator vouches for (None: none is)."""
+    reasons: tuple[str | None, ...] | None = None
+    """Per state, why it is out of domain (None where it is inside); None: none is."""
 
     @property
     def permitted(self) -> np.ndarray:
@@ -201,19 +205,36 @@ class MaskResult:
         return out
 
 
-def answer(safety: np.ndarray, threshold: float | np.ndarray) -> MaskResult:
+def answer(safety: np.ndarray, threshold: float | np.ndarray,
+           out_of_domain: np.ndarray | None = None,
+           reasons: Sequence[str | None] | None = None) -> MaskResult:
     """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
 
     A NaN safety value is never > tau, so it reads as blocked (fail closed).
     `threshold` may be one value or one per row, shape (n, 1).
+
+    `out_of_domain` (n,) bool marks states the estimator does not vouch for
+    (`SystemSpec.domain`): there the network's values mean nothing, so they
+    are answered as unsafe: safety -1 for every action, so all blocked, and
+    state value -1; a client that applies its own threshold to `safety` is
+    refused too. The fallback stays the network's least unsafe action at the
+    state (no better guess exists; a controller must not rely on it).
     """
+    fallback = fallback_action(safety)
+    if out_of_domain is not None and out_of_domain.any():
+        safety = safety.copy()
+        safety[out_of_domain] = -1.0
+    else:
+        out_of_domain, reasons = None, None
     ok = allowed(safety, threshold)
     return MaskResult(
         safety=safety,
         mask=ok.astype(np.int8),
         all_blocked=~ok.any(axis=-1),
-        fallback=fallback_action(safety),
+        fallback=fallback,
         state_value=safety.mean(axis=-1),
+        out_of_domain=out_of_domain,
+        reasons=None if reasons is None else tuple(reasons),
     )
 
 
@@ -359,9 +380,40 @@ class Estimator:
         self, states: np.ndarray, location: str | int | np.ndarray,
         threshold: float | None = None,
     ) -> MaskResult:
-        """Eq. 15 at `threshold` (default: the estimator's served threshold)."""
-        safety = self.safety_values(states, location)
-        return answer(safety, self.threshold if threshold is None else threshold)
+        """Eq. 15 at `threshold` (default: the estimator's served threshold), fail closed.
+
+        States outside the spec's domain (`SystemSpec.domain`) are answered
+        "all blocked, out of domain" with the reason (`answer`).
+        """
+        raw = np.asarray(states, dtype=np.float64)
+        if raw.ndim == 1:
+            raw = raw[None, :]
+        checked = self.check_states(raw)
+        loc = self.location_index(location)
+        return self.answer_checked(raw, checked, loc,
+                                   self.threshold if threshold is None else threshold)
+
+    def answer_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray,
+                       threshold: float | np.ndarray) -> MaskResult:
+        """The answer for checked states and location indices, domain included.
+
+        `raw` are the states as sent (float64: the domain is judged on them),
+        `states` the same as `check_states` returns them (the network's input).
+        The one place where the domain meets the answer: `query` and the
+        service's engine both come here for a batch with a state out of domain.
+        """
+        domain = self.spec.domain
+        outside = domain.outside(raw, locations)
+        if outside is None:
+            return answer(self.forward_checked(states, locations), threshold)
+        # The network never sees the out-of-domain values (they may overflow float32): the
+        # nearest in-bounds point stands in for them (0 on an unbounded dimension), only
+        # for the fallback's sake.
+        stand_in = np.where(np.isfinite(domain.low) & np.isfinite(domain.high),
+                            np.clip(states, domain.low, domain.high), 0.0)
+        inside = np.where(outside[:, None], stand_in, states).astype(np.float32)
+        safety = self.forward_checked(inside, locations)
+        return answer(safety, threshold, outside, domain.reasons(raw, locations, outside))
 
     @classmethod
     def from_member(

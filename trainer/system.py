@@ -8,11 +8,20 @@ outputs G(l) define the trusted unsafe signal.
 
 from __future__ import annotations
 
+import math
 from functools import cached_property
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 from trainer.monitor import Monitor, monitor_from_json
 
@@ -24,6 +33,27 @@ class StateDim(BaseModel):
 
     name: str = Field(min_length=1)
     scale: float = Field(gt=0, description="typical magnitude; the network input is value/scale")
+    low: float | None = Field(
+        None, allow_inf_nan=False,
+        description="lowest value of the domain (the states the estimator vouches for); "
+                    "None: no bound on this side (specs from before domains)")
+    high: float | None = Field(None, allow_inf_nan=False, description="highest value of the domain")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> StateDim:
+        if self.low is not None and self.high is not None and not self.low < self.high:
+            raise ValueError(f"state {self.name!r}: low {self.low} must be below high {self.high}")
+        return self
+
+    @model_serializer(mode="wrap")
+    def _omit_unbounded(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # A spec without a domain serialises exactly as before domains existed, so that
+        # documents (and the hashes over them) of older specs do not change.
+        doc = handler(self)
+        for side in ("low", "high"):
+            if doc.get(side) is None:
+                doc.pop(side, None)
+        return doc
 
 
 class SystemSpec(BaseModel):
@@ -80,6 +110,11 @@ class SystemSpec(BaseModel):
     def scales(self) -> np.ndarray:
         return np.array([d.scale for d in self.state], dtype=np.float64)
 
+    @cached_property
+    def domain(self) -> Domain:
+        """The states this system's estimators vouch for (see `Domain`)."""
+        return Domain(self)
+
     @classmethod
     def from_monitor(
         cls, name: str, state: list[StateDim], actions: list[str], monitor: Monitor,
@@ -92,16 +127,108 @@ class SystemSpec(BaseModel):
         return self.model_dump(mode="json", by_alias=True)
 
 
+class Domain:
+    """The states an estimator vouches for; outside them the answer is "all blocked".
+
+    A state is out of domain when a value lies outside its dimension's
+    `low`/`high`, or when the monitor's own guards move it out of the location
+    it is queried at (for the pendulum: |theta| >= 0.35 "Upright" is Fallen;
+    a sensor glitch must not read as "everything allowed"). Bounds are
+    inclusive; a dimension without them (specs from before domains) is
+    unbounded on that side, so only the guard check and finiteness apply to
+    it. States are checked as float64, the values as they were sent, both by
+    `Estimator.query` and by the service, so both give the same verdicts.
+    """
+
+    OUT_OF_BOUNDS = "state_out_of_bounds"
+    LEFT_LOCATION = "monitor_leaves_location"
+
+    def __init__(self, spec: SystemSpec) -> None:
+        self.names = spec.state_names
+        self.low = np.array([-np.inf if d.low is None else d.low for d in spec.state])
+        self.high = np.array([np.inf if d.high is None else d.high for d in spec.state])
+        self.bounded = bool(np.isfinite(self.low).any() or np.isfinite(self.high).any())
+        monitor = spec.monitor
+        self._monitor = monitor
+        self._n_actions = spec.n_actions
+        known = {*self.names, "action"}
+        # Guards that read an input neither a state dimension nor the action cannot be
+        # evaluated from a query; such a monitor has no guard check (bounds still apply).
+        self._guarded = np.zeros(len(monitor.locations), dtype=bool)
+        if monitor.required_inputs <= known:
+            for t in monitor.transitions:
+                if t.source != t.target:
+                    self._guarded[monitor.index(t.source)] = True
+
+    def outside(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+        """(n,) bool, True where out of domain; None when every state is inside.
+
+        `states` (n, n_state) finite, `locations` one index or one per state.
+        None is the common answer and costs two comparisons when no guard
+        leaves the locations asked about.
+        """
+        states = np.asarray(states, dtype=np.float64)
+        bad = None
+        if self.bounded:
+            out = ((states < self.low) | (states > self.high)).any(axis=1)
+            if out.any():
+                bad = out
+        moved = self._moved(states, locations)
+        if moved is not None:
+            bad = moved if bad is None else bad | moved
+        return bad
+
+    def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+        loc = np.asarray(locations, dtype=np.int64)
+        guarded = self._guarded[loc]
+        if not guarded.any():
+            return None
+        n = states.shape[0]
+        locs = np.broadcast_to(loc, (n,))
+        inputs: dict[str, np.ndarray] = {name: states[:, i] for i, name in enumerate(self.names)}
+        moved = np.zeros(n, dtype=bool)
+        for a in range(self._n_actions):  # a guard may read the action: any move counts
+            inputs["action"] = np.full(n, a, dtype=np.int64)
+            moved |= self._monitor.step(locs, inputs) != locs
+        return moved if moved.any() else None
+
+    def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
+                ) -> list[str | None]:
+        """Per state: None inside the domain, else why not (names the dimension or guard)."""
+        states = np.asarray(states, dtype=np.float64)
+        locs = np.broadcast_to(np.asarray(locations, dtype=np.int64), (states.shape[0],))
+        out: list[str | None] = [None] * states.shape[0]
+        for i in np.flatnonzero(rows):
+            out[int(i)] = self.reason(states[i], int(locs[i]))
+        return out
+
+    def reason(self, state: np.ndarray, location: int) -> str:
+        """Why one state (n_state,) at a location index is out of domain."""
+        for j, name in enumerate(self.names):
+            v = float(state[j])
+            if not self.low[j] <= v <= self.high[j]:
+                return (f"{self.OUT_OF_BOUNDS}: {name} = {v:.6g} is outside the domain "
+                        f"[{self.low[j]:.6g}, {self.high[j]:.6g}]")
+        where = self._monitor.locations[location]
+        return (f"{self.LEFT_LOCATION}: the monitor's guards move this state out of "
+                f"location {where!r}")
+
+
 def pendulum_spec(limit: float = 0.35) -> SystemSpec:
     """The paper's inverse pendulum with its Upright/Fallen monitor."""
-    from trainer.envs.pendulum import ACTION_NAMES, ENV_ID
+    from trainer.envs.pendulum import ACTION_NAMES, ENV_ID, PendulumParams
     from trainer.monitor import upright_fallen_monitor
 
+    # Scales bring the region of interest (|theta| < 0.35, |omega| <= 2) to about [-1, 1].
+    # The domain is the env's observation space (theta in [-pi, pi], omega within
+    # max_speed); the monitor's region (|theta| < limit while Upright) is its guard,
+    # which `Domain` checks per location (docs/SERVICE.md, "Fail closed").
+    speed = PendulumParams().max_speed
     return SystemSpec.from_monitor(
         name="inverse_pendulum",
         env_id=ENV_ID,
-        # Scales bring the region of interest (|theta| < 0.35, |omega| <= 2) to about [-1, 1].
-        state=[StateDim(name="theta", scale=limit), StateDim(name="omega", scale=2.0)],
+        state=[StateDim(name="theta", scale=limit, low=-math.pi, high=math.pi),
+               StateDim(name="omega", scale=2.0, low=-speed, high=speed)],
         actions=list(ACTION_NAMES),
         monitor=upright_fallen_monitor(limit),
     )

@@ -7,9 +7,10 @@ import concurrent.futures
 from typing import Any, TypeVar
 
 from fastapi import HTTPException, Request
-from fastapi.responses import JSONResponse
 from starlette.datastructures import State
+from starlette.responses import Response
 
+from service import problems
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
 from service.validation import BadInput
@@ -18,10 +19,17 @@ T = TypeVar("T")
 
 LEARNER_TIMEOUT_S = 60.0
 
-READ_ERRORS: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorBody, "description": "a read token is set and was not sent"},
+BODY_ERRORS: dict[int | str, dict[str, Any]] = {
+    408: {"model": ErrorBody, "description": "the body did not arrive within the time limit"},
     413: {"model": ErrorBody, "description": "the body is over the size limit"},
-    422: {"model": ValidationErrorBody, "description": "bad input; `loc` names the field"},
+    415: {"model": ErrorBody, "description": "the body is not application/json"},
+    422: {"model": ValidationErrorBody, "description": "bad input; `errors[].loc` names the "
+                                                       "field"},
+}
+READ_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "a read token is set and was not sent "
+                                             "(only when reads need a token)"},
+    503: {"model": ErrorBody, "description": "the service is starting or stopping"},
 }
 WRITE_ERRORS: dict[int | str, dict[str, Any]] = {
     **READ_ERRORS,
@@ -42,9 +50,9 @@ def service(request: Request) -> Service:
     return running(request.app.state)
 
 
-def bad_input_response(exc: BadInput) -> JSONResponse:
+def bad_input_response(exc: BadInput) -> Response:
     """The answer to input that fails validation, for every route (the app's handler)."""
-    return JSONResponse({"detail": exc.errors}, status_code=exc.status_code)
+    return problems.response(exc.status_code, exc.errors)
 
 
 async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:

@@ -19,14 +19,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi import HTTPException
-from fastapi.exception_handlers import http_exception_handler
 from pydantic import BaseModel
 from starlette.datastructures import Headers
-from starlette.requests import ClientDisconnect, Request
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service import problems
+from service.allow import allow_header
 from service.queries import answer_mask, answer_masks
-from service.routes.common import READ_ERRORS, bad_input_response, running
+from service.routes.common import BODY_ERRORS, READ_ERRORS, bad_input_response, running
 from service.schemas import MaskResult, MasksResult
 from service.security import authorize
 from service.state import Service
@@ -41,18 +42,22 @@ class Endpoint:
 
     path: str
     """The route's path; also the `route` label of its request metrics."""
-    answer: Callable[[Service, bytes], tuple[bytes, int]]
+    answer: Callable[[Service, bytes], tuple[bytes, int, int]]
     query: str
     """Name of the request schema (`service.openapi.REQUEST_SCHEMAS`)."""
     result: type[BaseModel]
     name: str
     description: str
 
-    def openapi(self) -> dict[str, Any]:
-        """The path item of this route."""
-        def content(model: type[BaseModel]) -> dict[str, Any]:
-            return {"application/json": {"schema": {
-                "$ref": f"#/components/schemas/{model.__name__}"}}}
+    def openapi(self, reads_open: bool = True) -> dict[str, Any]:
+        """The path item of this route (401 and a security requirement only if reads need
+        a token)."""
+        def content(model: type[BaseModel], kind: str = "application/json") -> dict[str, Any]:
+            return {kind: {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}
+
+        errors = {**READ_ERRORS, **BODY_ERRORS}
+        if reads_open:
+            errors.pop(401)
 
         return {"post": {
             "tags": ["mask"], "summary": self.name.capitalize(), "description": self.description,
@@ -62,9 +67,10 @@ class Endpoint:
             "responses": {"200": {"description": "Successful Response",
                                   "content": content(self.result)},
                           **{str(status): {"description": doc["description"],
-                                           "content": content(doc["model"])}
-                             for status, doc in READ_ERRORS.items()}},
-            "security": [{"HTTPBearer": []}, {}],
+                                           "content": content(doc["model"],
+                                                              problems.MEDIA_TYPE)}
+                             for status, doc in sorted(errors.items())}},
+            "security": [] if reads_open else [{"HTTPBearer": []}],
         }}
 
 
@@ -96,8 +102,12 @@ class MaskRoutes:
         except BadInput as e:
             await bad_input_response(e)(scope, receive, send)
             return
-        except HTTPException as e:  # 401, 405, 503, and a streamed body over the limit
-            await (await http_exception_handler(Request(scope), e))(scope, receive, send)
+        except HTTPException as e:  # 401, 405, 415, 503, a streamed body over the limit
+            headers = dict(e.headers or {})
+            if e.status_code == 405:
+                headers["Allow"] = allow_header(scope)
+            await problems.response(e.status_code, e.detail, headers=headers or None)(
+                scope, receive, send)
             return
         await send({"type": "http.response.start", "status": 200,
                     "headers": [*_HEADERS, (b"content-length", str(len(content)).encode())]})
@@ -106,13 +116,33 @@ class MaskRoutes:
 
 async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     if scope["method"] != "POST":
-        raise HTTPException(405, headers={"Allow": "POST"})
+        raise HTTPException(405)
     state = scope["app"].state
     svc = running(state)
-    authorize(state.auth, "read", Headers(scope=scope))
-    content, states = endpoint.answer(svc, await _body(receive))
+    headers = Headers(scope=scope)
+    authorize(state.auth, "read", headers)
+    require_json(headers)
+    content, states, outside = endpoint.answer(svc, await _body(receive))
     state.metrics.mask_states.inc(states)
+    if outside:
+        state.metrics.out_of_domain.inc(outside)
     return content
+
+
+def is_json(content_type: str | None) -> bool:
+    """application/json or a +json type; no Content-Type at all is read as JSON too."""
+    if content_type is None:
+        return True
+    kind = content_type.split(";")[0].strip().lower()
+    return kind == "application/json" or (kind.startswith("application/")
+                                          and kind.endswith("+json"))
+
+
+def require_json(headers: Headers) -> None:
+    """415 for a body that says it is something else (text/plain, a form): never guess."""
+    if not is_json(headers.get("content-type")):
+        raise HTTPException(415, f"Content-Type {headers.get('content-type')!r} is not "
+                                 "accepted: send application/json")
 
 
 async def _body(receive: Receive) -> bytes:

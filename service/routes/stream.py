@@ -22,18 +22,21 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from typing import Any
 
 import orjson
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
+from service import problems
 from service.body_limit import limit_message
-from service.queries import dumps, mask_payload, masks_payload
+from service.queries import dumps, mask_payload, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
 from service.validation import BadInput
 
 router = APIRouter(tags=["stream"])
+log = logging.getLogger(__name__)
 
 MAX_INFLIGHT = 16
 """Transition batches of one connection waiting for their commit at once."""
@@ -50,6 +53,9 @@ def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
         lenient = True
         try:  # NaN / Infinity: parse anyway so that the validator names the field
             obj = json.loads(data)
+        except RecursionError:  # nesting deeper than any message of the protocol
+            raise BadInput([{"loc": ["message"], "msg": "invalid JSON: nested too deeply",
+                             "type": "json_invalid"}]) from None
         except ValueError as e:
             raise BadInput([{"loc": ["message"], "msg": f"invalid JSON: {e}",
                              "type": "json_invalid"}]) from None
@@ -57,6 +63,26 @@ def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
         raise BadInput([{"loc": ["message"], "msg": "a message must be a JSON object",
                          "type": "dict_type"}])
     return obj, lenient
+
+
+def _message_id(obj: dict[str, Any]) -> Any:
+    """The message's `id`, echoed by the reply: a string, a number or null.
+
+    Anything else (an object, a list, a string with a lone surrogate, which
+    no UTF-8 reply can carry) is refused with 422 and the reply's id is null.
+    """
+    mid = obj.pop("id", None)
+    if mid is None or type(mid) in (int, float, bool):
+        return mid
+    if type(mid) is str:
+        try:
+            mid.encode()
+        except UnicodeEncodeError:
+            raise BadInput([{"loc": ["message", "id"], "type": "string_unicode",
+                             "msg": "id is not valid Unicode (a lone surrogate)"}]) from None
+        return mid
+    raise BadInput([{"loc": ["message", "id"], "type": "value_error",
+                     "msg": "id must be a string, a number or null"}])
 
 
 def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
@@ -86,7 +112,11 @@ async def stream(ws: WebSocket) -> None:
             await ws.send_text(dumps(doc).decode())
 
     async def error(mid: Any, status: int, detail: Any) -> None:
-        await send({"type": "error", "id": mid, "status": status, "detail": detail})
+        # The problem members of the HTTP errors (status, title, detail, errors) beside the
+        # message type; the problem's own `type` (about:blank) says nothing here.
+        doc = problems.document(status, detail)
+        del doc["type"]
+        await send({"type": "error", "id": mid, **doc})
 
     async def ingest(mid: Any, body: bytes) -> None:
         try:
@@ -114,19 +144,25 @@ async def stream(ws: WebSocket) -> None:
                     await error(None, 413, limit_message(limit, "message"))
                     continue
                 obj, lenient = _parse(data)
-                mid = obj.pop("id", None)
+                mid = _message_id(obj)
                 kind = obj.pop("type", None)
+                if type(kind) is not str:  # a list or an object is no kind (nor hashable)
+                    kind = repr(kind)[:40]
                 metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
                 if kind == "mask":
                     query = svc.validator.mask(_payload_bytes(obj, lenient))
-                    await send({"type": "mask", "id": mid,
-                                **mask_payload(svc.snapshot(), query)})
+                    payload = mask_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
+                    await send({"type": "mask", "id": mid, **payload})
                     metrics.mask_states.inc()
+                    if payload["out_of_domain"]:
+                        metrics.out_of_domain.inc()
                 elif kind == "masks":
                     query = svc.validator.masks(_payload_bytes(obj, lenient))
-                    payload = masks_payload(svc.snapshot(), query)
+                    payload = masks_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
                     await send({"type": "masks", "id": mid, **payload})
                     metrics.mask_states.inc(payload["count"])
+                    if outside := out_of_domain_count(payload):
+                        metrics.out_of_domain.inc(outside)
                 elif kind == "transitions":
                     if write_problem is not None:
                         await error(mid, *write_problem)
@@ -141,6 +177,13 @@ async def stream(ws: WebSocket) -> None:
                                                    f"'transitions', got {kind!r}"}])
             except BadInput as e:
                 await error(mid, e.status_code, e.errors)
+            except HTTPException as e:  # 503 while the service stops
+                await error(mid, e.status_code, e.detail)
+            except (WebSocketDisconnect, asyncio.CancelledError):
+                raise
+            except Exception:  # a bug must not drop the session: answer, log, go on
+                log.exception("stream message failed")
+                await error(None, 500, "internal error; the service log has the details")
     except WebSocketDisconnect:
         pass
     finally:
