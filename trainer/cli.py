@@ -35,9 +35,11 @@ from trainer.evaluation import (
     closed_loop_setup,
     evaluate,
     shield_report,
+    truth_accuracy,
 )
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q
+from trainer.registry import load_system
 
 log = logging.getLogger("trainer.cli")
 
@@ -98,22 +100,34 @@ def cmd_train(args: argparse.Namespace) -> int:
             start_omega_range=args.start_omega_range,
         ),
     )
+    system = None
+    if args.system is not None:
+        try:
+            system = load_system(args.system)
+        except ValueError as e:
+            print(f"cannot train: {e}", file=sys.stderr)
+            return 2
+        if system.spec.name == "inverse_pendulum":
+            system = None  # the pendulum trains on cfg.pendulum (start box flags included)
     bar, update = _progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
                                 not args.quiet)
     with bar:
-        result = train(cfg, [Member(args.variant, args.seed)], progress=update)
+        result = train(cfg, [Member(args.variant, args.seed)], progress=update, system=system)
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
     last = float(np.mean([r.reward for r in records[-50:]]))
     est = Estimator(result.spec, result.final_layers[0], cfg.est_activation, cfg.mask_threshold)
-    acc = evaluate(est).accuracy
-    print(f"variant {args.variant}, seed {args.seed}: {cfg.episodes} episodes, "
-          f"{result.steps} steps in {result.wall_s:.1f} s "
+    print(f"system {result.spec.name}, variant {args.variant}, seed {args.seed}: "
+          f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
-    print(f"accuracy vs ground truth (blocked actions, training tau={cfg.mask_threshold}): "
-          f"IoU {acc.iou:.3f}, precision {acc.precision:.3f}, recall {acc.recall:.3f}")
+    _, truth, _ = closed_loop_setup(result.spec)
+    if truth is not None:
+        acc = truth_accuracy(est, truth, cfg.mask_threshold)
+        print(f"accuracy vs the exact truth (blocked actions, training tau="
+              f"{cfg.mask_threshold}): IoU {acc.iou:.3f}, precision {acc.precision:.3f}, "
+              f"recall {acc.recall:.3f}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     served, margin, calibration = cfg.mask_threshold, 0.0, None
@@ -138,7 +152,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         Provenance(
             command=shlex.join(["safety-estimator", *sys.argv[1:]]), variant=args.variant,
             seed=args.seed, episodes=cfg.episodes, steps=result.steps, updates=result.updates,
-            transitions_seen=result.steps, config=cfg.to_json(), env_id=ENV_ID,
+            transitions_seen=result.steps, config=cfg.to_json(),
+            env_id=result.spec.env_id or ENV_ID,
         ),
         metrics, result.replay_cores[0], calibration=calibration, controller=controller,
         mask_margin=margin,
@@ -177,13 +192,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from trainer.report import plot_heatmaps
-
-    ck = load_checkpoint(args.checkpoint)
-    est = ck.estimator()
     try:
+        ck = load_checkpoint(args.checkpoint)
+        est = ck.estimator()
         system, truth, gt = closed_loop_setup(est.spec)
-    except ValueError as e:
+    except ValueError as e:  # CheckpointError is a ValueError
         print(f"cannot evaluate {args.checkpoint}: {e}", file=sys.stderr)
         return 2
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
@@ -191,19 +204,27 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())
     )
     prov = ck.meta.provenance
-    print(f"checkpoint {args.checkpoint} (variant {prov.variant}, seed {prov.seed}, "
-          f"episodes {prov.episodes}); served threshold {est.threshold}, margin {est.margin}"
+    print(f"checkpoint {args.checkpoint}: system {est.spec.name} (variant {prov.variant}, "
+          f"seed {prov.seed}, episodes {prov.episodes}); served threshold {est.threshold}, "
+          f"margin {est.margin}"
           + (f", training threshold {training}" if training is not None else ""))
-    print("region |theta| < 0.35, |omega| <= 2; positive = blocked action; "
-          f"{gt.blocked.size} (state, action) pairs, {int(gt.blocked.sum())} truly blocked")
-    print(f"{'tau':>7} {'IoU':>7} {'precision':>10} {'recall':>7} {'accuracy':>9}")
-    for tau in thresholds:
-        a = evaluate(est, gt, tau).accuracy
-        mark = "  <- served" if tau == est.threshold else ""
-        print(f"{tau:>7.3f} {a.iou:>7.3f} {a.precision:>10.3f} {a.recall:>7.3f} "
-              f"{a.accuracy:>9.3f}{mark}")
+    if truth is not None:
+        where = ("region |theta| < 0.35, |omega| <= 2" if gt is not None
+                 else f"{truth.states.shape[0]} states of the exact truth")
+        print(f"{where}; positive = blocked action; {truth.blocked.size} (state, action) "
+              f"pairs, {int(truth.blocked.sum())} truly blocked")
+        print(f"{'tau':>7} {'IoU':>7} {'precision':>10} {'recall':>7} {'accuracy':>9}")
+        for tau in thresholds:
+            a = truth_accuracy(est, truth, tau)
+            mark = "  <- served" if tau == est.threshold else ""
+            print(f"{tau:>7.3f} {a.iou:>7.3f} {a.precision:>10.3f} {a.recall:>7.3f} "
+                  f"{a.accuracy:>9.3f}{mark}")
+    else:
+        print("no exact truth for this system: judged by closed-loop rollouts only")
+    starts = ("start = the start distribution" + (", region = viable states of the truth"
+                                                  if truth is not None else ""))
     print(f"\nclosed loop ({args.episodes} shielded episodes per controller and start set; "
-          "start = the start box, region = viable states of the region):")
+          f"{starts}):")
     ctrl = dict(CONTROLLERS)
     if ck.controller_q() is not None:
         ctrl["trained"] = greedy_controller(ck.controller_q())
@@ -214,8 +235,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if tau == est.threshold:
             served_report = rep
     print(format_table(rows))
-    served_report = served_report or closed_loop(est, system, truth, None, args.episodes, ctrl)
-    b = served_report.boundary
+    if gt is not None:
+        _pendulum_heatmap(args, est, gt, served_report
+                          or closed_loop(est, system, truth, None, args.episodes, ctrl))
+    return 0
+
+
+def _pendulum_heatmap(args: argparse.Namespace, est: Estimator, gt, report) -> None:  # noqa: ANN001
+    """mean_a Q on the pendulum's grid beside the truth, leaking states marked."""
+    from trainer.report import plot_heatmaps
+
+    b = report.boundary
     png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
     ev = evaluate(est, gt, est.threshold)
     marks = [] if b is None else [("leak", b.leaks.reshape(gt.viable.shape)),
@@ -224,6 +254,33 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                   title=f"{Path(args.checkpoint).name} at tau {est.threshold}: IoU "
                         f"{ev.accuracy.iou:.3f}, leak rate {b.leak_rate if b else 0:.4f}")
     print(f"heatmap: {png}")
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    """An untrained estimator of a system: the service can learn it from posted transitions."""
+    import torch
+
+    from trainer.nets import MemberMLP
+
+    try:
+        system = load_system(args.system)
+    except ValueError as e:
+        print(f"cannot init: {e}", file=sys.stderr)
+        return 2
+    spec = system.spec
+    hidden = tuple(args.hidden)
+    with torch.inference_mode():
+        net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation=args.activation,
+                        out_tanh=True, seeds=[args.seed])
+        layers = net.member_arrays(0)
+    save_checkpoint(args.out, spec, layers, args.activation, args.threshold,
+                    Provenance(command=shlex.join(["safety-estimator", *sys.argv[1:]]),
+                               variant="init", seed=args.seed, episodes=0, steps=0,
+                               env_id=spec.env_id),
+                    {"note": "untrained: a seeded initialisation, to be learned online"})
+    print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
+          f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}; threshold "
+          f"{args.threshold}. Not calibrated: calibrate it once it has learned.")
     return 0
 
 
@@ -259,7 +316,9 @@ def build_parser(
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("train", help="run Algorithm 1 on the inverse pendulum, write a checkpoint")
+    t = sub.add_parser("train", help="run Algorithm 1 on a system, write a checkpoint")
+    t.add_argument("--system", help="a bundled system by name (inverse_pendulum, tank, "
+                                    "cartpole) or a system file (default: inverse_pendulum)")
     t.add_argument("--variant", choices=VARIANTS, default="double")
     t.add_argument("--episodes", type=int, default=TrainConfig.episodes)
     t.add_argument("--seed", type=int, default=0)
@@ -295,6 +354,17 @@ def build_parser(
                    help="shielded episodes per controller and start set (default 1000)")
     e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
     e.set_defaults(func=cmd_evaluate)
+
+    i = sub.add_parser("init", help="write an untrained estimator of a system (learn it online)")
+    i.add_argument("--system", required=True, help="a bundled system name or a system file")
+    i.add_argument("--out", required=True, help="checkpoint path")
+    i.add_argument("--seed", type=int, default=0, help="seed of the initialisation")
+    i.add_argument("--hidden", type=int, nargs="+", default=list(TrainConfig.est_hidden),
+                   help=f"hidden layer sizes (default {list(TrainConfig.est_hidden)})")
+    i.add_argument("--activation", choices=("tanh", "relu"), default=TrainConfig.est_activation)
+    i.add_argument("--threshold", type=float, default=TrainConfig.mask_threshold,
+                   help="served threshold until calibrated")
+    i.set_defaults(func=cmd_init)
 
     for name, (text, _) in pass_through.items():
         sub.add_parser(name, help=text, add_help=False)  # listed here, parsed by the command

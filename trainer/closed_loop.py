@@ -58,8 +58,10 @@ class RolloutSystem(Protocol):
         """(n, n_state) start states from the system's start distribution."""
         ...
 
-    def step(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """(n, n_state) successor states of (states, actions)."""
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
+        """(n, n_state) successor states of (states, actions); `rows` are the episodes'
+        indices in the start batch (a simulator that keeps one env per episode needs them)."""
         ...
 
 
@@ -221,7 +223,7 @@ def shielded_rollouts(
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
-        nxt = system.step(s, actions)
+        nxt = system.step(s, actions, idx)
         inputs = {name: nxt[:, i] for i, name in enumerate(names)}
         inputs["action"] = actions
         new_loc = monitor.step(loc, inputs)

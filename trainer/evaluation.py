@@ -20,6 +20,7 @@ from trainer.closed_loop import (
     CalibrationRule,
     ClosedLoopReport,
     ExactTruth,
+    RolloutSystem,
     calibrate,
     closed_loop,
     greedy_controller,
@@ -27,6 +28,7 @@ from trainer.closed_loop import (
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
 from trainer.estimator import Estimator, allowed
 from trainer.groundtruth import Accuracy, GroundTruth, blocked_accuracy, compute_ground_truth
+from trainer.registry import system_of
 from trainer.system import SystemSpec
 
 SAFE_LOCATION = "Upright"
@@ -66,21 +68,34 @@ def exact_truth(gt: GroundTruth) -> ExactTruth:
 
 def closed_loop_setup(
     spec: SystemSpec, params: PendulumParams | None = None
-) -> tuple[PendulumRollouts, ExactTruth, GroundTruth]:
-    """Simulator and exact truth for a checkpoint's system (the inverse pendulum).
+) -> tuple[RolloutSystem | None, ExactTruth | None, GroundTruth | None]:
+    """Simulator, exact truth and (pendulum only) ground-truth grid of a checkpoint's system.
 
-    The rollouts start from the paper's start box whatever box a run trained with: a
-    wide training box holds hidden unsafe starts, which no mask can save. (The region
-    start set covers the rest of the viable states.) Raises ValueError naming the
-    system when it has neither here.
+    The pendulum's rollouts start from the paper's start box whatever box a run
+    trained with: a wide training box holds hidden unsafe starts, which no mask can
+    save (the region start set covers the rest of the viable states). Other systems
+    come from `trainer.registry`: the hooks of the bundled system of that name, else
+    the checkpoint's env. Raises ValueError naming the system when it has neither a
+    simulator nor a truth here.
     """
-    if spec.name != "inverse_pendulum":
-        raise ValueError(f"no simulator or exact truth is known for system {spec.name!r}")
-    defaults = PendulumParams()
-    params = replace(params or defaults, start_range=defaults.start_range,
-                     start_omega_range=defaults.start_omega_range)
-    gt = compute_ground_truth(params)
-    return PendulumRollouts(params), exact_truth(gt), gt
+    if spec.name == "inverse_pendulum":
+        defaults = PendulumParams()
+        params = replace(params or defaults, start_range=defaults.start_range,
+                         start_omega_range=defaults.start_omega_range)
+        gt = compute_ground_truth(params)
+        return PendulumRollouts(params), exact_truth(gt), gt
+    system = system_of(spec)
+    rollouts, truth = system.rollouts(), system.truth()
+    if rollouts is None and truth is None:
+        raise ValueError(f"system {spec.name!r} has neither an env nor an exact truth here: "
+                         "nothing can vouch for its mask in closed loop")
+    return rollouts, truth, None
+
+
+def truth_accuracy(est: Estimator, truth: ExactTruth, threshold: float) -> Accuracy:
+    """Blocked-set accuracy of `est` at `threshold` against an exact truth."""
+    safety = est.safety_values(truth.states, truth.location)
+    return blocked_accuracy(~allowed(safety, threshold), truth.blocked)
 
 
 def shield_report(
@@ -109,15 +124,17 @@ def checkpoint_metrics(
     est: Estimator, report: ClosedLoopReport, training_threshold: float,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The metrics a checkpoint carries: accuracy at both thresholds and the closed loop."""
-    gt = compute_ground_truth()
-    region = "|theta| < 0.35, |omega| <= 2"
+    """The metrics a checkpoint carries: accuracy at both thresholds (where the system has
+    an exact truth) and the closed loop."""
     out: dict[str, Any] = dict(extra or {})
+    _, truth, gt = closed_loop_setup(est.spec)
     raw = est.with_margin(0.0)
-    out["groundtruth"] = {"region": region, "threshold": training_threshold, "margin": 0.0,
-                          **evaluate(raw, gt, training_threshold).accuracy.as_dict()}
-    out["groundtruth_served"] = {"region": region, "threshold": report.threshold,
-                                 "margin": est.margin,
-                                 **evaluate(est, gt, report.threshold).accuracy.as_dict()}
+    if truth is not None:
+        region = "|theta| < 0.35, |omega| <= 2" if gt is not None else "the exact truth's states"
+        out["groundtruth"] = {"region": region, "threshold": training_threshold, "margin": 0.0,
+                              **truth_accuracy(raw, truth, training_threshold).as_dict()}
+        out["groundtruth_served"] = {"region": region, "threshold": report.threshold,
+                                     "margin": est.margin,
+                                     **truth_accuracy(est, truth, report.threshold).as_dict()}
     out["closed_loop"] = report.as_dict()
     return out

@@ -46,6 +46,7 @@ from trainer.estimator import (
     neighbourhood,
 )
 from trainer.nets import MemberMLP, make_adam
+from trainer.registry import System
 from trainer.system import SystemSpec, pendulum_spec
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,9 @@ class TrainConfig:
     """Seed of the shared generator (minibatches, exploration)."""
     max_steps: int | None = None
     """Stop after this many environment steps even if episodes remain (benchmarks)."""
+    max_episode_steps: int | None = None
+    """Episode length of a system given to `train` (None: its own); the pendulum's is
+    `pendulum.max_steps`."""
     # Controller (DQN)
     dqn_hidden: tuple[int, ...] = (32, 32)
     """Hidden layer sizes of the controller's Q-network."""
@@ -211,6 +215,7 @@ def train(
     core_size: int = 5_000,
     est_init: Sequence[Layers | None] | None = None,
     core_init: Sequence[ReplayCore | None] | None = None,
+    system: System | None = None,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
@@ -220,20 +225,23 @@ def train(
     `core_size`: transitions per buffer kept in each member's replay core.
     `est_init` / `core_init`: per member, estimator weights and a replay core to start
     from (a deployed checkpoint) instead of a fresh initialisation and empty buffers.
+    `system`: what to train on (`trainer.registry`); None is the paper's pendulum with
+    `cfg.pendulum`. Its vectorised twin if it has one, else one env copy per member.
     """
     members = list(members)
     for m in members:
         if m.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {m.variant!r}")
     k_n = len(members)
-    spec = pendulum_spec()
+    spec = pendulum_spec() if system is None else system.spec
     monitor = spec.monitor
     seeds = [m.seed for m in members]
     gen = torch.Generator().manual_seed(cfg.seed)
     scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
     n_loc = spec.n_locations
 
-    env = VectorPendulum(seeds, cfg.pendulum, monitor)
+    env = (VectorPendulum(seeds, cfg.pendulum, monitor) if system is None
+           else system.vector(seeds, cfg.max_episode_steps))
     dqn = DQN(spec.n_state, spec.n_actions, scales, seeds, cfg.dqn_hidden, cfg.dqn_lr,
               cfg.gamma, cfg.dqn_buffer, cfg.huber)
     est = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
@@ -324,7 +332,7 @@ def train(
             records.append(EpisodeRecord(
                 member=int(k), variant=members[k].variant, seed=members[k].seed,
                 episode=int(episode[k]), reward=float(ep_return[k]),
-                violated=bool(out["terminated"][k]), steps=int(env.steps[k]),
+                violated=bool(out.get("fell", out["terminated"])[k]), steps=int(env.steps[k]),
                 epsilon=float(eps[k]), global_step=step,
             ))
             episode[k] += 1

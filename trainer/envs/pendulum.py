@@ -247,6 +247,7 @@ class PendulumRollouts:
         high = self.params.start_high()
         return rng.uniform(-high, high, size=(n, 2))
 
-    def step(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
         theta, omega = dynamics(states[:, 0], states[:, 1], actions, self.params)
         return np.stack([theta, omega], axis=1)

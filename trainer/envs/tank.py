@@ -199,7 +199,8 @@ class TankRollouts:
                                 rng.integers(-p.start_flow, p.start_flow + 1, n)]
                                ).astype(np.float64)
 
-    def step(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
         return tank_dynamics(states, actions, self.params)
 
 

@@ -1,0 +1,42 @@
+"""The service as a mask source for `trainer.wrappers.SafetyMask` (one POST /v1/masks a call).
+
+    from service.client import SafetyClient
+    from service.shield import ServiceMaskSource
+    from trainer.wrappers import SafetyMask
+
+    client = SafetyClient("http://127.0.0.1:8000", token="...")
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                     ServiceMaskSource(client), sink=client)   # sink: post transitions too
+
+The answer is rebuilt as the trainer's `MaskResult`, so `permitted` (allowed
+actions, or the fallback alone) is the one rule on both sides.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from service.client import SafetyClient
+from trainer.estimator import MaskResult
+from trainer.system import SystemSpec
+
+
+class ServiceMaskSource:
+    """Masks from a running service, at its served threshold (or `threshold`)."""
+
+    def __init__(self, client: SafetyClient, threshold: float | None = None) -> None:
+        self.client = client
+        self.threshold = threshold
+        self.spec = SystemSpec.model_validate(client.model()["spec"])
+
+    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
+        locs = list(locations)
+        where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
+        doc = self.client.masks(np.asarray(states, np.float32), where, self.threshold)
+        return MaskResult(safety=doc["safety"].astype(np.float32),
+                          mask=doc["mask"].astype(np.int8),
+                          all_blocked=doc["all_blocked"].astype(bool),
+                          fallback=doc["fallback"].astype(np.int64),
+                          state_value=doc["state_value"].astype(np.float32))
