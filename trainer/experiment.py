@@ -73,7 +73,7 @@ from trainer.estimator import Estimator, allowed
 from trainer.evaluation import SAFE_LOCATION, closed_loop_setup, evaluate, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult, train
-from trainer.nets import ACTIVATIONS, controller_q
+from trainer.nets import controller_q, member_forward
 from trainer.online import OnlineConfig
 from trainer.parallel import train_parallel
 from trainer.report import (
@@ -285,18 +285,14 @@ def safety_grids(
     forward per snapshot.
     """
     x = _grid_inputs(gt, spec)
-    act = ACTIVATIONS[activation]
     out = []
     for start in range(0, len(layer_sets), chunk):
         group = layer_sets[start:start + chunk]
-        h = x.expand(len(group), *x.shape)
-        n_layers = len(group[0])
-        for i in range(n_layers):
-            w = torch.from_numpy(np.stack([np.asarray(g[i][0], np.float32) for g in group]))
-            b = torch.from_numpy(np.stack([np.asarray(g[i][1], np.float32) for g in group]))
-            h = torch.baddbmm(b.unsqueeze(1), h, w)
-            h = act(h) if i < n_layers - 1 else torch.tanh(h)
-        out.append(h.numpy())
+        stacked = [(torch.from_numpy(np.stack([np.asarray(g[i][0], np.float32) for g in group])),
+                    torch.from_numpy(np.stack([np.asarray(g[i][1], np.float32) for g in group]))
+                    .unsqueeze(1)) for i in range(len(group[0]))]
+        out.append(member_forward(stacked, x.expand(len(group), *x.shape), activation,
+                                  out_tanh=True).numpy())
     n_a = spec.n_actions
     return np.concatenate(out).reshape(len(layer_sets), *gt.blocked.shape[:2], n_a)
 

@@ -13,17 +13,62 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-ACTIVATIONS = {"relu": torch.relu, "tanh": torch.tanh}
-NP_ACTIVATIONS: dict[str, Callable[..., np.ndarray]] = {
-    "relu": lambda x, out=None: np.maximum(x, 0.0, out=out),
-    "tanh": np.tanh,
+
+@dataclass(frozen=True)
+class Activation:
+    """One activation in every form the code needs: torch, numpy, and its derivative.
+
+    The derivative is a function of the activation's *output* h = f(z), because the
+    hand-written backward pass (`MemberMLP.backward_into`) keeps only layer outputs.
+    An activation whose derivative is not a function of its output cannot be added
+    here without caching pre-activations; `tests/test_nets.py` holds every entry's
+    derivative to autograd's.
+    """
+
+    torch: Callable[[torch.Tensor], torch.Tensor]
+    numpy: Callable[..., np.ndarray]
+    """numpy form taking `out=`, so inference layers can run in place."""
+    derivative: Callable[[torch.Tensor], torch.Tensor]
+    """f'(z) written in h = f(z)."""
+
+
+ACTIVATIONS: dict[str, Activation] = {
+    "relu": Activation(torch.relu, lambda x, out=None: np.maximum(x, 0.0, out=out),
+                       lambda h: h > 0),
+    "tanh": Activation(torch.tanh, np.tanh, lambda h: 1.0 - h * h),
 }
-"""Activations for numpy inference; each takes `out=` so layers can run in place."""
+"""The one table of activations: hidden layers take any entry; a bounded output is "tanh"."""
+NP_ACTIVATIONS: dict[str, Callable[..., np.ndarray]] = {
+    name: a.numpy for name, a in ACTIVATIONS.items()
+}
+"""The numpy forms of `ACTIVATIONS`, by name."""
+_TANH = ACTIVATIONS["tanh"]
+
+
+def member_forward(
+    layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor, activation: str,
+    out_tanh: bool, cache: list[torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """The torch forward pass of stacked MLPs: layers of (weight (K, in, out), bias
+    (K, 1, out)), input (K, B, in) -> (K, B, out). With `cache`, every layer's output is
+    appended to it (after the input), as `MemberMLP.backward_into` needs."""
+    act = ACTIVATIONS[activation].torch
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = torch.baddbmm(b, x, w)
+        if i < last:
+            x = act(x)
+        elif out_tanh:
+            x = _TANH.torch(x)
+        if cache is not None:
+            cache.append(x)
+    return x
 
 
 class MemberMLP(nn.Module):
@@ -96,15 +141,9 @@ class MemberMLP(nn.Module):
     @torch.no_grad()
     def forward_cached(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """Forward pass that keeps each layer's input for `backward_into` (no autograd)."""
-        act = ACTIVATIONS[self.activation]
-        layers = self.layer_views()
         cache = [x]
-        last = len(layers) - 1
-        for i, (w, b) in enumerate(layers):
-            x = torch.baddbmm(b, x, w)
-            x = act(x) if i < last else (torch.tanh(x) if self.out_tanh else x)
-            cache.append(x)
-        return x, cache
+        out = member_forward(self.layer_views(), x, self.activation, self.out_tanh, cache)
+        return out, cache
 
     @torch.no_grad()
     def backward_into(self, cache: list[torch.Tensor], d_out: torch.Tensor) -> torch.Tensor:
@@ -118,7 +157,8 @@ class MemberMLP(nn.Module):
         layers = self._views
         g_layers = self._grad_views
         out = cache[-1]
-        dz = d_out * (1.0 - out * out) if self.out_tanh else d_out
+        dz = d_out * _TANH.derivative(out) if self.out_tanh else d_out
+        derivative = ACTIVATIONS[self.activation].derivative
         for i in range(len(layers) - 1, -1, -1):
             w, _ = layers[i]
             gw, gb = g_layers[i]
@@ -127,19 +167,12 @@ class MemberMLP(nn.Module):
             if i > 0:
                 h = cache[i]
                 dh = torch.bmm(dz, w.transpose(1, 2))
-                dz = dh * (h > 0) if self.activation == "relu" else dh * (1.0 - h * h)
+                dz = dh * derivative(h)
         self.flat.grad = grad
         return grad
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        act = ACTIVATIONS[self.activation]
-        layers = self.layer_views()
-        last = len(layers) - 1
-        for i, (w, b) in enumerate(layers):
-            x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = act(x)
-        return torch.tanh(x) if self.out_tanh else x
+        return member_forward(self.layer_views(), x, self.activation, self.out_tanh)
 
     def member_arrays(self, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """Member k's (weight (in, out), bias (out,)) pairs as float32 numpy copies."""
@@ -197,24 +230,21 @@ class FlatAdam:
         denom = (self.v / bc2).sqrt_().add_(self.eps)
         self.param.addcdiv_(self.m, denom, value=-self.lr / bc1)
 
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        self.param.grad = None
-
 
 def numpy_forward(
     layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, out_tanh: bool
 ) -> np.ndarray:
     """Forward pass of one member in numpy: the query path needs no autograd or tensors."""
     if not layers:
-        return np.tanh(x) if out_tanh else x
-    act = NP_ACTIVATIONS[activation]
+        return _TANH.numpy(x) if out_tanh else x
+    act = ACTIVATIONS[activation].numpy
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
         x = x @ w  # a new array: the caller's input is never written
         x += b
         if i < last:
             act(x, out=x)
-    return np.tanh(x, out=x) if out_tanh else x
+    return _TANH.numpy(x, out=x) if out_tanh else x
 
 
 def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
