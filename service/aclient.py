@@ -1,0 +1,105 @@
+"""Asyncio client for controllers: the sync client's calls as coroutines, on httpx.
+
+    from service.aclient import AsyncSafetyClient
+    async with AsyncSafetyClient("http://127.0.0.1:8000", token="...") as c:
+        m = await c.mask([0.05, -0.2], "Upright")
+        ack = await c.post_transitions([transition(s, "Upright", 1, s2, "Upright")])
+
+Same documents, same errors (`ServiceError`), same batch-id rule as
+`service.client.SafetyClient`: a transition batch always carries an id, so a
+batch whose answer was lost is retried under it and stored once. One
+connection pool per client; safe to share between tasks of one event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import orjson
+
+from service.client import _JSON, Ack, Mask, ServiceError, _ack, _mask, _query
+
+
+class AsyncSafetyClient:
+    """Coroutine twin of `SafetyClient` (reads and id-carrying batches are retried)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
+                 timeout: float = 10.0, retries: int = 3, backoff_s: float = 0.2) -> None:
+        import httpx  # the service's test extra and the Docker image carry it
+
+        headers = {"Accept": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), headers=headers,
+                                       timeout=timeout)
+        self._errors = (httpx.TransportError,)
+        self.retries, self.backoff_s = retries, backoff_s
+
+    async def __aenter__(self) -> AsyncSafetyClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def request(self, method: str, path: str, body: bytes | None = None,
+                      content_type: str = "application/json", retry: bool = True) -> Any:
+        """One call; returns the decoded JSON, raises ServiceError for 4xx/5xx."""
+        headers = {"Content-Type": content_type} if body is not None else {}
+        attempts = 1 + (self.retries if retry else 0)
+        for attempt in range(attempts):
+            try:
+                resp = await self._http.request(method, path, content=body, headers=headers)
+            except self._errors:
+                if attempt + 1 >= attempts:
+                    raise
+                await asyncio.sleep(self.backoff_s * (2**attempt))
+                continue
+            doc = orjson.loads(resp.content) if resp.content else None
+            if resp.status_code >= 400:
+                detail = doc.get("detail", doc) if isinstance(doc, dict) else doc
+                raise ServiceError(resp.status_code, detail)
+            return doc
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    async def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
+        return await self.request("POST", path, orjson.dumps(doc, option=_JSON), retry=retry)
+
+    async def mask(self, state: Sequence[float], location: str,
+                   threshold: float | None = None) -> Mask:
+        return _mask(await self._post("/v1/mask", _query(threshold, state=state,
+                                                         location=location)))
+
+    async def masks(self, states: Any, location: str | Sequence[str],
+                    threshold: float | None = None) -> dict[str, Any]:
+        """Column-wise answer; mask/safety/... as numpy arrays."""
+        out = await self._post("/v1/masks", _query(threshold, states=states,
+                                                   location=location))
+        for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
+            out[key] = np.asarray(out[key])
+        return out
+
+    async def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
+                               batch_id: str | None = None) -> Ack:
+        """Commit a batch; retried on connection errors under the same batch id."""
+        doc = {"batch_id": batch_id or uuid.uuid4().hex, "transitions": list(transitions)}
+        return _ack(await self._post("/v1/transitions", doc))
+
+    async def model(self) -> dict[str, Any]:
+        return await self.request("GET", "/v1/model")
+
+    async def learner(self) -> dict[str, Any]:
+        return await self.request("GET", "/v1/learner")
+
+    async def ready(self) -> bool:
+        try:
+            await self.request("GET", "/health/ready", retry=False)
+        except (ServiceError, *self._errors):
+            return False
+        return True
