@@ -156,3 +156,9 @@ def test_tank_rollouts_step_like_the_env() -> None:
         obs, *_ = env.step(a)
         state = sim.step(state, np.array([a]))
         np.testing.assert_array_equal(state[0], obs)
+
+
+def test_the_bundled_pendulum_file_is_the_pendulum_spec() -> None:
+    from trainer.system import pendulum_spec
+
+    assert load_system("inverse_pendulum").spec == pendulum_spec()
