@@ -1,4 +1,4 @@
-"""Tests for trainer.monitor: guards, Moore-machine stepping, JSON, products."""
+"""Tests for trainer.guards and trainer.monitor: guards, Moore-machine stepping, JSON, products."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 
+from trainer import guards as guards_module
 from trainer import monitor as monitor_module
 from trainer.monitor import (
     Guard,
@@ -235,13 +236,15 @@ def test_guard_refuses_non_string_and_huge_text() -> None:
         Guard("theta > 0 and " * 5000 + "True")
 
 
-def test_module_never_calls_eval_or_exec() -> None:
-    tree = ast.parse(inspect.getsource(monitor_module))
+@pytest.mark.parametrize("module", [guards_module, monitor_module], ids=["guards", "monitor"])
+def test_module_never_calls_eval_or_exec(module: object) -> None:
+    tree = ast.parse(inspect.getsource(module))  # type: ignore[arg-type]
     called = {
         node.func.id
         for node in ast.walk(tree)
         if isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
     }
+    assert called  # the walk sees the module's calls
     assert not called & {"eval", "exec", "compile", "__import__"}
 
 
