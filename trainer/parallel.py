@@ -30,7 +30,8 @@ from safetensors.numpy import load_file, save_file
 from trainer.checkpoint import REPLAY_FIELDS, ReplayCore
 from trainer.envs.pendulum import PendulumParams
 from trainer.loop import EpisodeRecord, Layers, Member, TrainConfig, TrainResult, train
-from trainer.system import pendulum_spec
+from trainer.registry import System, load_system
+from trainer.system import SystemSpec, pendulum_spec
 
 
 def config_from_json(doc: dict[str, Any]) -> TrainConfig:
@@ -80,7 +81,8 @@ def save_result(result: TrainResult, folder: Path) -> None:
     (folder / "records.json").write_text(json.dumps(doc))
 
 
-def load_result(folder: Path) -> TrainResult:
+def load_result(folder: Path, spec: SystemSpec | None = None) -> TrainResult:
+    """A worker's result; `spec` is its system's (None: the pendulum)."""
     doc = json.loads((folder / "records.json").read_text())
     tensors = load_file(str(folder / "arrays.safetensors"))
     members = [Member(**m) for m in doc["members"]]
@@ -93,7 +95,7 @@ def load_result(folder: Path) -> TrainResult:
     return TrainResult(
         config=config_from_json(doc["config"]),
         members=members,
-        spec=pendulum_spec(),
+        spec=spec or pendulum_spec(),
         records=[EpisodeRecord(**r) for r in doc["records"]],
         snapshots={(k, ep): _layers_from(f"snap.{k}.{ep}", tensors) for k, ep in doc["snapshots"]},
         final_layers=[_layers_from(f"final.{k}", tensors) for k in range(len(members))],
@@ -137,12 +139,19 @@ def train_parallel(
     snapshot_episodes: Sequence[int] = (),
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    system: System | None = None,
 ) -> TrainResult:
-    """`train` with the members spread over `workers` processes (default: one per core)."""
+    """`train` with the members spread over `workers` processes (default: one per core).
+
+    `system` (None: the pendulum) must come from `load_system`, so that each worker
+    can load it again by its `ref`.
+    """
     members = list(members)
     workers = max(1, min(workers or os.cpu_count() or 1, len(members)))
+    if system is not None and system.ref is None:
+        raise ValueError("train_parallel needs a system loaded by name or path")
     if workers == 1:
-        return train(cfg, members, snapshot_episodes, progress)
+        return train(cfg, members, snapshot_episodes, progress, system=system)
     order = [list(range(w, len(members), workers)) for w in range(workers)]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="safety-estimator-") as tmp:
@@ -154,6 +163,7 @@ def train_parallel(
                 "config": replace(cfg, seed=cfg.seed + w).to_json(),
                 "members": [asdict(members[k]) for k in idx],
                 "snapshot_episodes": list(snapshot_episodes),
+                "system": None if system is None else system.ref,
             }
             (folder / "job.json").write_text(json.dumps(job))
             env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -171,7 +181,8 @@ def train_parallel(
             if p.returncode != 0:
                 err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
                 raise RuntimeError(f"training worker {w} failed (exit {p.returncode}):\n{err}")
-        parts = [load_result(Path(tmp) / f"w{w}") for w in range(workers)]
+        parts = [load_result(Path(tmp) / f"w{w}",
+                             None if system is None else system.spec) for w in range(workers)]
     result = merge_results(parts, order, time.perf_counter() - t0)
     result.config = cfg
     return result
@@ -193,8 +204,9 @@ def _worker(folder: Path) -> None:
     def report(done: int, total: int) -> None:
         (folder / "progress").write_text(str(done))
 
+    system = load_system(job["system"]) if job.get("system") else None
     result = train(config_from_json(job["config"]), [Member(**m) for m in job["members"]],
-                   job["snapshot_episodes"], report)
+                   job["snapshot_episodes"], report, system=system)
     save_result(result, folder)
 
 

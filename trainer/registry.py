@@ -84,6 +84,10 @@ class System:
     spec: SystemSpec
     hooks: Hooks
     source: str
+    """Where it came from, for messages (a file name, or "checkpoint")."""
+    ref: str | None = None
+    """What `load_system` was given (a bundled name or a path), to load it again elsewhere
+    (a training worker); None for a checkpoint's spec."""
 
     @property
     def env_id(self) -> str | None:
@@ -145,7 +149,8 @@ def load_system(name_or_path: str | Path) -> System:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path.name}: cannot read the system file ({e})") from e
-    return parse_system(doc, path.name)
+    system = parse_system(doc, path.name)
+    return System(spec=system.spec, hooks=system.hooks, source=system.source, ref=text)
 
 
 def system_of(spec: SystemSpec) -> System:
@@ -154,5 +159,6 @@ def system_of(spec: SystemSpec) -> System:
     if spec.name in BUNDLED:
         bundled = load_system(spec.name)
         if bundled.spec.model_dump(exclude={"state"}) == spec.model_dump(exclude={"state"}):
-            return System(spec=spec, hooks=bundled.hooks, source=bundled.source)
+            return System(spec=spec, hooks=bundled.hooks, source=bundled.source,
+                          ref=bundled.ref)
     return System(spec=spec, hooks=Hooks(), source="checkpoint")
