@@ -1,0 +1,141 @@
+"""A system the project has never seen: a system file and a Gymnasium env as `module:id`.
+
+The env is written here, into a throwaway module; nothing in trainer/ knows it.
+It trains with `safety-estimator train --system FILE`, evaluates in closed loop
+(no exact truth: rollouts in the env), its checkpoint shields a random
+controller at its own served threshold, and the service serves it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.client import SafetyClient
+from service.testing import ServerProcess
+from trainer import load_checkpoint
+from trainer.cli import main
+from trainer.closed_loop import random_controller, shielded_rollouts
+from trainer.registry import load_system
+
+ENV_MODULE = textwrap.dedent('''
+    """A cart on a rail (double integrator): accelerate left, coast, accelerate right."""
+    import gymnasium as gym
+    import numpy as np
+    from gymnasium.envs.registration import register, registry
+
+
+    class Rail(gym.Env):
+        metadata = {"render_modes": []}
+
+        def __init__(self, render_mode=None):
+            self.render_mode = render_mode
+            self.action_space = gym.spaces.Discrete(3)
+            self.observation_space = gym.spaces.Box(-3.0, 3.0, shape=(2,), dtype=np.float32)
+            self.s = np.zeros(2)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.s = self.np_random.uniform(-0.3, 0.3, size=2)
+            return self.s.astype(np.float32), {}
+
+        def step(self, action):
+            x, v = self.s
+            v = v + 0.1 * 2.0 * (int(action) - 1)
+            x = x + 0.1 * v
+            self.s = np.array([x, v])
+            done = bool(abs(x) >= 1.0)
+            return self.s.astype(np.float32), 0.0 if done else 1.0, done, False, {}
+
+
+    if "ByoRail-v0" not in registry:
+        register(id="ByoRail-v0", entry_point=Rail, max_episode_steps=100)
+''')
+
+SYSTEM = {
+    "name": "byo_rail",
+    "env_id": "byo_rail_env:ByoRail-v0",
+    "state": [{"name": "x", "scale": 1.0, "low": -3.0, "high": 3.0},
+              {"name": "v", "scale": 1.0, "low": -3.0, "high": 3.0}],
+    "actions": ["left", "coast", "right"],
+    "monitor": {
+        "type": "moore", "locations": ["OnRail", "Crashed"], "initial": "OnRail",
+        "outputs": {"OnRail": 1, "Crashed": -1}, "inputs": ["x", "v", "action"],
+        "transitions": [{"source": "OnRail", "target": "Crashed", "guard": "abs(x) >= 1.0"}],
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("byo")
+    (root / "byo_rail_env.py").write_text(ENV_MODULE)
+    sys.path.insert(0, str(root))
+    path = root / "rail.json"
+    path.write_text(json.dumps(SYSTEM))
+    yield path
+    sys.path.remove(str(root))
+    sys.modules.pop("byo_rail_env", None)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(system_file: Path) -> Path:
+    out = system_file.parent / "rail.safetensors"
+    rc = main(["train", "--system", str(system_file), "--episodes", "120", "--seed", "0",
+               "--quiet", "--calibration-episodes", "60", "--out", str(out)])
+    assert rc == 0  # the calibration passed: some threshold and margin hold
+    return out
+
+
+def test_it_trains_and_its_checkpoint_carries_the_system(checkpoint: Path) -> None:
+    ck = load_checkpoint(checkpoint)
+    assert ck.spec.name == "byo_rail" and ck.spec.n_actions == 3
+    assert ck.meta.calibration is not None and ck.meta.calibration.passed
+    assert ck.meta.metrics["closed_loop"]["falls"] == 0
+    assert "groundtruth" not in ck.meta.metrics  # no exact truth for this system
+
+
+def test_it_shields_a_random_controller_at_its_own_threshold(
+        system_file: Path, checkpoint: Path) -> None:
+    est = load_checkpoint(checkpoint).estimator()
+    system = load_system(system_file)
+    sim = system.rollouts()
+    starts = sim.sample_starts(100, np.random.default_rng(7))
+    stats = shielded_rollouts(est, sim, random_controller, starts, est.threshold,
+                              np.random.default_rng(8))
+    assert stats.falls == 0 and stats.mean_length == sim.max_steps
+    # Without the shield a random controller crashes: the mask is doing the work.
+    unshielded = shielded_rollouts(est, sim, random_controller, sim.sample_starts(
+        100, np.random.default_rng(7)), -2.0, np.random.default_rng(8))
+    assert unshielded.falls > 50
+
+
+def test_evaluate_without_a_truth_runs_the_closed_loop(
+        checkpoint: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", str(checkpoint), "--episodes", "50"]) == 0
+    out = capsys.readouterr().out
+    assert "no exact truth" in out and "falls_start_random" in out
+
+
+def test_it_serves(checkpoint: Path, tmp_path: Path) -> None:
+    est = load_checkpoint(checkpoint).estimator()
+    with ServerProcess(checkpoint, tmp_path / "data").start() as server, \
+            SafetyClient(server.url) as client:
+        model = client.model()
+        assert model["system"] == "byo_rail" and model["actions"] == ["left", "coast", "right"]
+        states = np.random.default_rng(0).uniform(-0.9, 0.9, size=(64, 2))
+        doc = client.masks(states, "OnRail")
+        np.testing.assert_array_equal(doc["mask"], est.query(states, "OnRail").mask)
+
+
+def test_evaluate_refuses_a_file_that_is_not_a_checkpoint(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["evaluate", str(bad)]) == 2
+    assert "cannot evaluate" in capsys.readouterr().err
