@@ -162,3 +162,11 @@ def test_the_bundled_pendulum_file_is_the_pendulum_spec() -> None:
     from trainer.system import pendulum_spec
 
     assert load_system("inverse_pendulum").spec == pendulum_spec()
+
+
+def test_the_pendulum_accepts_render_mode() -> None:
+    env = gym.make("safety_estimator/InversePendulum-v0", render_mode="ansi")
+    env.reset(seed=0)
+    assert "Upright" in env.render()
+    with pytest.raises(ValueError, match="render_mode"):
+        gym.make("safety_estimator/InversePendulum-v0", render_mode="human")

@@ -125,11 +125,16 @@ def episode_outcome(
 class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
     """Gymnasium env of the paper's inverse pendulum; see the module docstring."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["ansi"], "render_fps": 10}
 
     def __init__(
-        self, params: PendulumParams | None = None, monitor: Monitor | None = None
+        self, params: PendulumParams | None = None, monitor: Monitor | None = None,
+        render_mode: str | None = None,
     ) -> None:
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        self.render_mode = render_mode
         self.params = params or PendulumParams()
         self.monitor = monitor or upright_fallen_monitor()
         self.action_space = spaces.Discrete(2)
@@ -167,6 +172,13 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             self.monitor.output(self._location), self._steps, self.params
         )
         return self._obs(), float(reward), bool(terminated), bool(truncated), self._info()
+
+    def render(self) -> str | None:
+        if self.render_mode != "ansi":
+            return None
+        theta, omega = self._state
+        return (f"theta {theta:+.3f} rad, omega {omega:+.3f} rad/s, "
+                f"{self.monitor.locations[self._location]}")
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
