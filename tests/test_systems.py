@@ -170,3 +170,21 @@ def test_the_pendulum_accepts_render_mode() -> None:
     assert "Upright" in env.render()
     with pytest.raises(ValueError, match="render_mode"):
         gym.make("safety_estimator/InversePendulum-v0", render_mode="human")
+
+
+def test_init_writes_an_untrained_estimator_of_any_system(tmp_path: Path) -> None:
+    from trainer import load_checkpoint
+    from trainer.cli import main
+
+    out = tmp_path / "tank0.safetensors"
+    assert main(["init", "--system", "tank", "--out", str(out), "--seed", "3"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.spec == load_system("tank").spec
+    assert ck.meta.provenance.variant == "init" and ck.meta.calibration is None
+    est = ck.estimator()
+    q = est.safety_values(np.array([[25.0, 0.0], [10.0, 1.0]]), "Normal")
+    assert q.shape == (2, 3) and np.all(np.abs(q) < 1)
+    again = tmp_path / "again.safetensors"
+    main(["init", "--system", "tank", "--out", str(again), "--seed", "3"])
+    np.testing.assert_array_equal(load_checkpoint(again).layers[0][0], ck.layers[0][0])
+    assert main(["init", "--system", "nope", "--out", str(again)]) == 2
