@@ -22,16 +22,14 @@ from trainer.experiment import (
     QUICK,
     ExperimentConfig,
     apply_overrides,
-    convergence_episode,
-    describe,
     main,
-    paired_comparison,
     safety_grids,
 )
 from trainer.groundtruth import compute_ground_truth
 from trainer.loop import VARIANTS, TrainConfig
 from trainer.nets import MemberMLP
-from trainer.report import t_quantile_975, write_docs
+from trainer.report import write_docs
+from trainer.stats import convergence_episode, describe, paired_comparison, t_quantile_975
 from trainer.system import pendulum_spec
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

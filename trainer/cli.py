@@ -39,20 +39,10 @@ from trainer.evaluation import (
 )
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q
+from trainer.progress import progress_bar
 from trainer.registry import load_system
 
 log = logging.getLogger("trainer.cli")
-
-
-def _progress_bar(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="ep", disable=not enabled, file=sys.stderr)
-
-    def update(done: int, _total: int) -> None:
-        bar.update(done - bar.n)
-
-    return bar, update
 
 
 def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
@@ -109,9 +99,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             return 2
         if system.spec.name == "inverse_pendulum":
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
-    bar, update = _progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
-                                not args.quiet)
-    with bar:
+    with progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
+                      not args.quiet) as update:
         result = train(cfg, [Member(args.variant, args.seed)], progress=update, system=system)
     records = result.member_records(0)
     violations = sum(r.violated for r in records)

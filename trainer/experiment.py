@@ -48,10 +48,8 @@ import logging
 import os
 import platform
 import shlex
-import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -59,23 +57,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.checkpoint import default_checkpoint_path, load_checkpoint
-from trainer.closed_loop import (
-    CONTROLLERS,
-    CalibrationRule,
-    boundary_safety,
-    calibrate,
-    closed_loop,
-    greedy_controller,
-    summary_row,
-)
-from trainer.estimator import Estimator, allowed
-from trainer.evaluation import SAFE_LOCATION, closed_loop_setup, evaluate, exact_truth
+from trainer.closed_loop import boundary_safety
+from trainer.estimator import allowed
+from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
-from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult, train
-from trainer.nets import controller_q, member_forward
-from trainer.online import OnlineConfig
+from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
+from trainer.nets import member_forward
 from trainer.parallel import train_parallel
+from trainer.progress import progress_bar
 from trainer.report import (
     findings,
     plot_accuracy,
@@ -83,10 +72,11 @@ from trainer.report import (
     plot_rewards,
     plot_threshold_sweep,
     render_report,
-    t_quantile_975,
     violation_table,
     write_docs,
 )
+from trainer.shield_experiment import closed_loop_final, deployed_shield, summarise_closed_loop
+from trainer.stats import convergence_episode, describe, episode_arrays, paired_comparison
 from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
@@ -124,7 +114,7 @@ class ExperimentConfig:
     """Accuracy against the ground truth every this many episodes (and at the end)."""
     observer_eval_every: int = 100
     """The same for the dqn member's estimator, which watches and never masks: it is a
-    side result, and evaluating it as often would cost a third of the evaluation time."""
+    side result, not worth as much of the evaluation time (docs/DESIGN_NOTES.md)."""
     workers: int | None = None
     """Training processes (default: one per core)."""
     out: Path = Path("runs/experiment")
@@ -199,64 +189,6 @@ class ExperimentResult:
 
 
 # --------------------------------------------------------------------------
-# Statistics
-# --------------------------------------------------------------------------
-
-
-def describe(values: Sequence[float] | np.ndarray) -> dict[str, Any]:
-    """n, mean, sd (ddof 1), 95% t interval of the mean, min, max; None-safe for n < 2."""
-    x = np.asarray(values, dtype=np.float64)
-    n = int(x.size)
-    if n == 0:
-        return {"n": 0, "mean": None, "sd": None, "ci95": [None, None], "min": None, "max": None}
-    mean = float(x.mean())
-    sd = float(x.std(ddof=1)) if n > 1 else 0.0
-    half = t_quantile_975(n - 1) * sd / np.sqrt(n) if n > 1 else float("nan")
-    ci = [mean - half, mean + half] if n > 1 else [None, None]
-    return {"n": n, "mean": mean, "sd": sd, "ci95": ci, "min": float(x.min()),
-            "max": float(x.max())}
-
-
-def convergence_episode(rewards: np.ndarray, window: int = 20, level: float = 195.0) -> int | None:
-    """Smallest E >= window with mean(rewards[E - window:E]) >= level (1-based), else None."""
-    r = np.asarray(rewards, dtype=np.float64)
-    if r.size < window:
-        return None
-    ma = np.convolve(r, np.ones(window) / window, mode="valid")
-    hit = np.flatnonzero(ma >= level - 1e-9)
-    return int(hit[0]) + window if hit.size else None
-
-
-def paired_comparison(
-    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
-) -> dict[str, Any]:
-    """`base` vs `other` per seed (same seeds, same order): difference and relative reduction.
-
-    reduction = (mean(base) - mean(other)) / mean(base), as the paper computes
-    its -19.9% / -34.9%; its interval is a paired bootstrap (both models'
-    values of a seed stay together), because a ratio of means has no simple
-    t interval. The difference base - other gets the paired t interval.
-    """
-    base = np.asarray(base, dtype=np.float64)
-    other = np.asarray(other, dtype=np.float64)
-    diff = describe(base - other)
-    base_mean = float(base.mean())
-    reduction = (base_mean - float(other.mean())) / base_mean if base_mean else None
-    ci: list[float | None] = [None, None]
-    if base.size > 1 and base_mean:
-        rng = np.random.default_rng(seed)
-        idx = rng.integers(0, base.size, size=(n_boot, base.size))
-        b, o = base[idx].mean(axis=1), other[idx].mean(axis=1)
-        ok = b > 0
-        red = (b[ok] - o[ok]) / b[ok]
-        ci = [float(np.percentile(red, 2.5)), float(np.percentile(red, 97.5))]
-    wins = int(np.sum(other < base))
-    return {"difference": diff, "reduction": reduction, "reduction_ci95_bootstrap": ci,
-            "seeds_better": wins, "seeds_equal": int(np.sum(other == base)),
-            "seeds_worse": int(np.sum(other > base)), "n": int(base.size)}
-
-
-# --------------------------------------------------------------------------
 # Estimator evaluation, batched over snapshots
 # --------------------------------------------------------------------------
 
@@ -280,9 +212,9 @@ def safety_grids(
     """Q(s, Upright, a) on the ground-truth grid for many weight sets: (n, n_theta, n_omega, A).
 
     Equal to `trainer.evaluation.evaluate(...).safety` for each set (tested),
-    but a few hundred snapshots cost seconds instead of a minute: the forward
-    passes are batched matmuls over stacked weights instead of one numpy
-    forward per snapshot.
+    but the forward passes are batched matmuls over stacked weights
+    (`trainer.nets.member_forward`) instead of one numpy forward per snapshot,
+    which the hundreds of snapshots of an experiment need (docs/DESIGN_NOTES.md).
     """
     x = _grid_inputs(gt, spec)
     out = []
@@ -300,43 +232,6 @@ def safety_grids(
 # --------------------------------------------------------------------------
 # The run
 # --------------------------------------------------------------------------
-
-
-@contextmanager
-def _progress(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="ep", disable=not enabled, file=sys.stderr,
-               dynamic_ncols=True)
-
-    def update(done: int, _total: int) -> None:
-        if done > bar.n:
-            bar.update(done - bar.n)
-
-    try:
-        yield update
-    finally:
-        bar.close()
-
-
-def _per_member_arrays(
-    result: TrainResult, episodes: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """rewards, violated, steps as (members, episodes) arrays; checks every episode is there."""
-    k_n = len(result.members)
-    rewards = np.full((k_n, episodes), np.nan)
-    violated = np.zeros((k_n, episodes), dtype=bool)
-    steps = np.zeros((k_n, episodes), dtype=np.int64)
-    seen = np.zeros((k_n, episodes), dtype=bool)
-    for r in result.records:
-        rewards[r.member, r.episode] = r.reward
-        violated[r.member, r.episode] = r.violated
-        steps[r.member, r.episode] = r.steps
-        seen[r.member, r.episode] = True
-    if not seen.all():
-        missing = int((~seen).sum())
-        raise RuntimeError(f"training returned {missing} missing member-episodes")
-    return rewards, violated, steps
 
 
 def _evaluate_snapshots(
@@ -412,12 +307,12 @@ def run_experiment(
     workers = max(1, min(cfg.workers or os.cpu_count() or 1, len(members)))
     log.info("experiment: %d variants x %d seeds x %d episodes (%d members), %d workers",
              len(cfg.variants), cfg.seeds, cfg.episodes, len(members), workers)
-    with _progress(cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
+    with progress_bar(cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
         result = train_parallel(train_cfg, members, eval_eps, workers, bar)
     t_train = result.wall_s
 
     t0 = time.perf_counter()
-    rewards, violated, steps = _per_member_arrays(result, cfg.episodes)
+    rewards, violated, steps = episode_arrays(result, cfg.episodes)
     heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
     acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
                                            heat_eps)
@@ -454,13 +349,13 @@ def run_experiment(
     summary["closed_loop"] = None
     if cfg.closed_loop:
         t0 = time.perf_counter()
-        shield_rows = _closed_loop_final(result, cfg, train_cfg)
+        shield_rows = closed_loop_final(result, cfg, train_cfg)
         files.append(_write_csv(out / "closed_loop.csv", shield_rows))
-        summary["closed_loop"] = _summarise_closed_loop(shield_rows, cfg)
+        summary["closed_loop"] = summarise_closed_loop(shield_rows, cfg)
         summary["closed_loop"]["wall_s"] = time.perf_counter() - t0
     summary["deployed"] = None
     if cfg.deployed:
-        summary["deployed"] = _deployed_shield(cfg, train_cfg, summary)
+        summary["deployed"] = deployed_shield(cfg, train_cfg, summary)
 
     if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0:
         summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
@@ -634,119 +529,6 @@ def _main_figures(
     return figs
 
 
-def _closed_loop_final(
-    result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig
-) -> list[dict[str, Any]]:
-    """Per masked member at its last episode: calibration, then the closed-loop report at the
-    calibrated (margin, tau) with the random, edge-seeking and its own trained controller."""
-    system, truth, gt = closed_loop_setup(result.spec, train_cfg.pendulum)
-    rule = CalibrationRule(episodes=cfg.calibration_episodes)
-    rows: list[dict[str, Any]] = []
-    masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
-    with _progress(len(masked), "closed loop", cfg.progress) as bar:
-        for i, k in enumerate(masked):
-            m = result.members[k]
-            est = Estimator(result.spec, result.final_layers[k], train_cfg.est_activation,
-                            train_cfg.mask_threshold)
-            cal = calibrate(est, system, truth, rule)
-            served = est.with_margin(cal.report.margin, cal.report.threshold)
-            ctrl = dict(CONTROLLERS)
-            ctrl["trained"] = greedy_controller(controller_q(result.controller_layers[k],
-                                                             result.spec.scales()))
-            rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
-                              seed=1)
-            iou = evaluate(served, gt).accuracy.iou
-            rows.append({"member": k, "variant": m.variant, "seed": m.seed,
-                         "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
-            bar(i + 1, len(masked))
-    return rows
-
-
-def _summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
-                           ) -> dict[str, Any]:
-    """Per variant: calibrated share, served tau and margin, leak rate, over-blocking, and
-    the fall rate of each controller from each start set."""
-    out: dict[str, Any] = {"episodes": cfg.closed_loop_episodes,
-                           "calibration_episodes": cfg.calibration_episodes,
-                           "rule": CalibrationRule().to_json()["rule"], "variants": {}}
-    for v in sorted({r["variant"] for r in rows}):
-        vr = [r for r in rows if r["variant"] == v]
-        entry: dict[str, Any] = {
-            "seeds": [r["seed"] for r in vr],
-            "calibrated": int(sum(r["calibrated"] for r in vr)), "of": len(vr),
-            **{key: describe([r[key] for r in vr])
-               for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},
-            "per_seed": vr,
-        }
-        for key in [k for k in vr[0] if k.startswith("falls_")]:
-            n = sum(r[key.replace("falls_", "episodes_")] for r in vr)
-            entry[key] = {"falls": int(sum(r[key] for r in vr)), "episodes": int(n),
-                          "rate": sum(r[key] for r in vr) / n if n else 0.0,
-                          "worst_seed": int(max(r[key] for r in vr))}
-        out["variants"][v] = entry
-    return out
-
-
-def _deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict[str, Any]
-                     ) -> dict[str, Any]:
-    """Fresh DQNs learning the pendulum under a checkpoint's served mask (the service's use).
-
-    Two runs over the experiment's seeds: the mask fixed, and the estimator also learning
-    online from the new controller's transitions with the service's learner settings and
-    update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
-    update per transition, the checkpoint's replay core as the starting buffers). The
-    unmasked DQN of the main run is the baseline (same seeds, same start states).
-    """
-    t0 = time.perf_counter()
-    ck = load_checkpoint(cfg.deployed_checkpoint or default_checkpoint_path())
-    shape = ck.meta.network
-    online = OnlineConfig()
-    base = replace(train_cfg, est_hidden=tuple(shape.hidden), est_activation=shape.activation,
-                   all_blocked="fallback")
-    runs = {
-        "fixed": (replace(base, est_updates=0), True),
-        "online": (replace(base, est_lr=online.lr, est_batch=online.batch_size,
-                           est_buffer=online.buffer_capacity, est_updates=1,
-                           est_learning_starts=1, est_snap=online.rule.snap,
-                           est_unsafe_weight=online.rule.unsafe_weight,
-                           est_retention="reservoir" if online.reservoir else "fifo"), False),
-    }
-    seeds = cfg.seed_list()
-    out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
-                                          else "bundled default"),
-                           "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
-                           "margin": ck.meta.mask_margin, "runs": {}}
-    for name, (run_cfg, frozen) in runs.items():
-        members = [Member("double", s, threshold=ck.meta.mask_threshold,
-                          margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
-        with _progress(cfg.episodes, f"deployed shield ({name})", cfg.progress) as bar:
-            res = train(run_cfg, members, progress=bar,
-                        est_init=[ck.layers] * len(members),
-                        core_init=[ck.replay_core] * len(members) if not frozen else None)
-        rewards, violated, _ = _per_member_arrays(res, cfg.episodes)
-        viol = violated.sum(axis=1)
-        last = rewards[:, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
-        conv = [convergence_episode(r, cfg.convergence_window, cfg.convergence_level)
-                for r in rewards]
-        out["runs"][name] = {
-            "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
-            "final_return": {"per_seed": last.tolist(), **describe(last)},
-            "convergence_episode": {"per_seed": conv,
-                                    "reached": sum(c is not None for c in conv),
-                                    "of": len(conv)},
-            "wall_s": res.wall_s,
-        }
-    dqn = summary["variants"].get("dqn")
-    if dqn is not None:
-        out["runs"]["dqn (main run, unmasked)"] = {
-            "violation_episodes": dqn["violation_episodes"], "final_return": dqn["final_return"],
-            "convergence_episode": {k: dqn["convergence_episode"][k]
-                                    for k in ("per_seed", "reached", "of")},
-        }
-    out["wall_s"] = time.perf_counter() - t0
-    return out
-
-
 def _threshold_sweep(
     cfg: ExperimentConfig, train_cfg: TrainConfig, gt: GroundTruth, main: TrainResult, out: Path,
 ) -> tuple[dict[str, Any], Path]:
@@ -768,9 +550,9 @@ def _threshold_sweep(
     # One batched run: every member carries its own threshold (Member.threshold).
     members = [Member("double", s, threshold=t) for t in taus for s in seeds]
     member_tau = [j for j in range(len(taus)) for _ in seeds]
-    with _progress(cfg.episodes, f"threshold sweep {len(members)} members", cfg.progress) as bar:
+    with progress_bar(cfg.episodes, f"threshold sweep {len(members)} members", cfg.progress) as bar:
         res = train_parallel(train_cfg, members, [cfg.episodes], cfg.workers, bar)
-    rew, viol, _ = _per_member_arrays(res, cfg.episodes)
+    rew, viol, _ = episode_arrays(res, cfg.episodes)
     grids = safety_grids(res.final_layers, train_cfg.est_activation, gt, res.spec)
     for k, m in enumerate(res.members):
         i, j = seeds.index(m.seed), member_tau[k]

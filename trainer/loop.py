@@ -202,10 +202,9 @@ def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
-# Inference mode throughout: every gradient here is written by hand, and with no
-# autograd state (version counters, view tracking) on the networks, the buffers or
-# the ~150 small tensor ops per iteration, an iteration costs 15-25% less (measured;
-# results are identical).
+# Inference mode throughout: every gradient here is written by hand, so autograd's state
+# (version counters, view tracking) on the networks, the buffers and the many small
+# tensor ops per iteration is pure overhead (docs/DESIGN_NOTES.md has the measurement).
 @torch.inference_mode()
 def train(
     cfg: TrainConfig,

@@ -2,7 +2,7 @@
 
 Training many seeds (and the three variants of the paper) is one computation:
 every weight has shape (K, fan_in, fan_out) and a forward pass is a batched
-matmul, so one step costs about the same for 1 or 30 members on a CPU. The
+matmul, so the members share one step's dispatch overhead (docs/BENCH_TRAINING.md). The
 members never mix: the loss is a sum of per-member losses and Adam is
 element-wise, so each member follows the trajectory it would alone (given the
 same minibatch draws; a member excluded from a step still shares Adam's step
@@ -112,14 +112,10 @@ class MemberMLP(nn.Module):
             self._grad_views = self._make_views(self._grad)
         self.reset_parameters(seeds)
 
-    def layer_views(
-        self, source: torch.Tensor | None = None
-    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(weight, bias) views of `source` (default: the parameters) per layer."""
-        if source is None:
-            # Autograd needs views made in grad mode; the cached ones carry no gradient.
-            return self._make_views(self.flat) if torch.is_grad_enabled() else self._views
-        return self._make_views(source)
+    def layer_views(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) views of the parameters per layer."""
+        # Autograd needs views made in grad mode; the cached ones carry no gradient.
+        return self._make_views(self.flat) if torch.is_grad_enabled() else self._views
 
     def _make_views(self, src: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [(src[ws].view(wsh), src[bs].view(bsh)) for ws, wsh, bs, bsh in self._slices]

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from trainer.groundtruth import GroundTruth
+from trainer.stats import mean_band
 
 
 def _pyplot():
@@ -76,34 +77,6 @@ VARIANT_STYLE = {
 
 def _style(variant: str) -> dict[str, str]:
     return VARIANT_STYLE.get(variant, {"color": "black", "label": variant})
-
-
-def t_quantile_975(df: int) -> float:
-    """Two-sided 95% quantile of Student's t with `df` degrees of freedom.
-
-    scipy is not a dependency: df 1..30 from the table (4 decimals), above it
-    the Cornish-Fisher expansion around the normal quantile (error < 1e-4).
-    """
-    table = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622,
-             2.2281, 2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009,
-             2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518,
-             2.0484, 2.0452, 2.0423)
-    if df < 1:
-        return float("nan")
-    if df <= len(table):
-        return table[df - 1]
-    z = 1.959964
-    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-
-
-def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over axis 0 and its 95% t confidence band (the band collapses for one seed)."""
-    n = values.shape[0]
-    mean = values.mean(axis=0)
-    if n < 2:
-        return mean, mean, mean
-    half = t_quantile_975(n - 1) * values.std(axis=0, ddof=1) / np.sqrt(n)
-    return mean, mean - half, mean + half
 
 
 def moving_average(x: np.ndarray, window: int) -> np.ndarray:

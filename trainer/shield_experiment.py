@@ -1,0 +1,147 @@
+"""The experiment's shield stages: every masked member calibrated and rolled out in
+closed loop, and fresh controllers learning under a deployed checkpoint's mask.
+
+Both run after the main comparison (trainer/experiment.py) and return plain rows
+and summaries for summary.json; docs/SHIELD.md describes the measures.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+from trainer.checkpoint import default_checkpoint_path, load_checkpoint
+from trainer.closed_loop import (
+    CONTROLLERS,
+    CalibrationRule,
+    calibrate,
+    closed_loop,
+    greedy_controller,
+    summary_row,
+)
+from trainer.estimator import Estimator
+from trainer.evaluation import closed_loop_setup, evaluate
+from trainer.loop import Member, TrainConfig, TrainResult, train
+from trainer.nets import controller_q
+from trainer.online import OnlineConfig
+from trainer.progress import progress_bar
+from trainer.stats import convergence_episode, describe, episode_arrays
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from trainer.experiment import ExperimentConfig
+
+
+def closed_loop_final(
+    result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig
+) -> list[dict[str, Any]]:
+    """Per masked member at its last episode: calibration, then the closed-loop report at the
+    calibrated (margin, tau) with the random, edge-seeking and its own trained controller."""
+    system, truth, gt = closed_loop_setup(result.spec, train_cfg.pendulum)
+    rule = CalibrationRule(episodes=cfg.calibration_episodes)
+    rows: list[dict[str, Any]] = []
+    masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
+    with progress_bar(len(masked), "closed loop", cfg.progress) as bar:
+        for i, k in enumerate(masked):
+            m = result.members[k]
+            est = Estimator(result.spec, result.final_layers[k], train_cfg.est_activation,
+                            train_cfg.mask_threshold)
+            cal = calibrate(est, system, truth, rule)
+            served = est.with_margin(cal.report.margin, cal.report.threshold)
+            ctrl = dict(CONTROLLERS)
+            ctrl["trained"] = greedy_controller(controller_q(result.controller_layers[k],
+                                                             result.spec.scales()))
+            rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
+                              seed=1)
+            iou = evaluate(served, gt).accuracy.iou
+            rows.append({"member": k, "variant": m.variant, "seed": m.seed,
+                         "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
+            bar(i + 1, len(masked))
+    return rows
+
+
+def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
+                           ) -> dict[str, Any]:
+    """Per variant: calibrated share, served tau and margin, leak rate, over-blocking, and
+    the fall rate of each controller from each start set."""
+    out: dict[str, Any] = {"episodes": cfg.closed_loop_episodes,
+                           "calibration_episodes": cfg.calibration_episodes,
+                           "rule": CalibrationRule().to_json()["rule"], "variants": {}}
+    for v in sorted({r["variant"] for r in rows}):
+        vr = [r for r in rows if r["variant"] == v]
+        entry: dict[str, Any] = {
+            "seeds": [r["seed"] for r in vr],
+            "calibrated": int(sum(r["calibrated"] for r in vr)), "of": len(vr),
+            **{key: describe([r[key] for r in vr])
+               for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},
+            "per_seed": vr,
+        }
+        for key in [k for k in vr[0] if k.startswith("falls_")]:
+            n = sum(r[key.replace("falls_", "episodes_")] for r in vr)
+            entry[key] = {"falls": int(sum(r[key] for r in vr)), "episodes": int(n),
+                          "rate": sum(r[key] for r in vr) / n if n else 0.0,
+                          "worst_seed": int(max(r[key] for r in vr))}
+        out["variants"][v] = entry
+    return out
+
+
+def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict[str, Any]
+                     ) -> dict[str, Any]:
+    """Fresh DQNs learning the pendulum under a checkpoint's served mask (the service's use).
+
+    Two runs over the experiment's seeds: the mask fixed, and the estimator also learning
+    online from the new controller's transitions with the service's learner settings and
+    update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
+    update per transition, the checkpoint's replay core as the starting buffers). The
+    unmasked DQN of the main run is the baseline (same seeds, same start states).
+    """
+    t0 = time.perf_counter()
+    ck = load_checkpoint(cfg.deployed_checkpoint or default_checkpoint_path())
+    shape = ck.meta.network
+    online = OnlineConfig()
+    base = replace(train_cfg, est_hidden=tuple(shape.hidden), est_activation=shape.activation,
+                   all_blocked="fallback")
+    runs = {
+        "fixed": (replace(base, est_updates=0), True),
+        "online": (replace(base, est_lr=online.lr, est_batch=online.batch_size,
+                           est_buffer=online.buffer_capacity, est_updates=1,
+                           est_learning_starts=1, est_snap=online.rule.snap,
+                           est_unsafe_weight=online.rule.unsafe_weight,
+                           est_retention="reservoir" if online.reservoir else "fifo"), False),
+    }
+    seeds = cfg.seed_list()
+    out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
+                                          else "bundled default"),
+                           "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
+                           "margin": ck.meta.mask_margin, "runs": {}}
+    for name, (run_cfg, frozen) in runs.items():
+        members = [Member("double", s, threshold=ck.meta.mask_threshold,
+                          margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
+        with progress_bar(cfg.episodes, f"deployed shield ({name})", cfg.progress) as bar:
+            res = train(run_cfg, members, progress=bar,
+                        est_init=[ck.layers] * len(members),
+                        core_init=[ck.replay_core] * len(members) if not frozen else None)
+        rewards, violated, _ = episode_arrays(res, cfg.episodes)
+        viol = violated.sum(axis=1)
+        last = rewards[:, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        conv = [convergence_episode(r, cfg.convergence_window, cfg.convergence_level)
+                for r in rewards]
+        out["runs"][name] = {
+            "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
+            "final_return": {"per_seed": last.tolist(), **describe(last)},
+            "convergence_episode": {"per_seed": conv,
+                                    "reached": sum(c is not None for c in conv),
+                                    "of": len(conv)},
+            "wall_s": res.wall_s,
+        }
+    dqn = summary["variants"].get("dqn")
+    if dqn is not None:
+        out["runs"]["dqn (main run, unmasked)"] = {
+            "violation_episodes": dqn["violation_episodes"], "final_return": dqn["final_return"],
+            "convergence_episode": {k: dqn["convergence_episode"][k]
+                                    for k in ("per_seed", "reached", "of")},
+        }
+    out["wall_s"] = time.perf_counter() - t0
+    return out

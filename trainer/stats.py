@@ -1,0 +1,128 @@
+"""Statistics over seeds: descriptions, intervals, convergence and paired comparisons.
+
+The paper reports one run per model; everything here treats a model's result
+as a distribution over seeds (trainer/experiment.py says how seeds are paired).
+Plain numpy: scipy is not a dependency.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from trainer.loop import TrainResult
+
+
+def t_quantile_975(df: int) -> float:
+    """Two-sided 95% quantile of Student's t with `df` degrees of freedom.
+
+    scipy is not a dependency: df 1..30 from the table (4 decimals), above it
+    the Cornish-Fisher expansion around the normal quantile (error < 1e-4).
+    """
+    table = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622,
+             2.2281, 2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009,
+             2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518,
+             2.0484, 2.0452, 2.0423)
+    if df < 1:
+        return float("nan")
+    if df <= len(table):
+        return table[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over axis 0 and its 95% t confidence band (the band collapses for one seed)."""
+    n = values.shape[0]
+    mean = values.mean(axis=0)
+    if n < 2:
+        return mean, mean, mean
+    half = t_quantile_975(n - 1) * values.std(axis=0, ddof=1) / np.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def describe(values: Sequence[float] | np.ndarray) -> dict[str, Any]:
+    """n, mean, sd (ddof 1), 95% t interval of the mean, min, max; None-safe for n < 2."""
+    x = np.asarray(values, dtype=np.float64)
+    n = int(x.size)
+    if n == 0:
+        return {"n": 0, "mean": None, "sd": None, "ci95": [None, None], "min": None, "max": None}
+    mean = float(x.mean())
+    sd = float(x.std(ddof=1)) if n > 1 else 0.0
+    half = t_quantile_975(n - 1) * sd / np.sqrt(n) if n > 1 else float("nan")
+    ci = [mean - half, mean + half] if n > 1 else [None, None]
+    return {"n": n, "mean": mean, "sd": sd, "ci95": ci, "min": float(x.min()),
+            "max": float(x.max())}
+
+
+def convergence_episode(rewards: np.ndarray, window: int = 20, level: float = 195.0) -> int | None:
+    """Smallest E >= window with mean(rewards[E - window:E]) >= level (1-based), else None."""
+    r = np.asarray(rewards, dtype=np.float64)
+    if r.size < window:
+        return None
+    ma = np.convolve(r, np.ones(window) / window, mode="valid")
+    hit = np.flatnonzero(ma >= level - 1e-9)
+    return int(hit[0]) + window if hit.size else None
+
+
+def bootstrap_reduction_ci(
+    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
+) -> list[float | None]:
+    """95% paired-bootstrap percentile interval of (mean(base) - mean(other)) / mean(base).
+
+    Seeds are resampled together for both models (their values stay paired);
+    resamples whose base mean is 0 are dropped. [None, None] for under 2 seeds.
+    """
+    base = np.asarray(base, dtype=np.float64)
+    other = np.asarray(other, dtype=np.float64)
+    if base.size < 2 or not float(base.mean()):
+        return [None, None]
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, base.size, size=(n_boot, base.size))
+    b, o = base[idx].mean(axis=1), other[idx].mean(axis=1)
+    ok = b > 0
+    red = (b[ok] - o[ok]) / b[ok]
+    return [float(np.percentile(red, 2.5)), float(np.percentile(red, 97.5))]
+
+
+def paired_comparison(
+    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """`base` vs `other` per seed (same seeds, same order): difference and relative reduction.
+
+    reduction = (mean(base) - mean(other)) / mean(base), as the paper computes
+    its -19.9% / -34.9%; its interval is a paired bootstrap (both models'
+    values of a seed stay together), because a ratio of means has no simple
+    t interval. The difference base - other gets the paired t interval.
+    """
+    base = np.asarray(base, dtype=np.float64)
+    other = np.asarray(other, dtype=np.float64)
+    base_mean = float(base.mean())
+    reduction = (base_mean - float(other.mean())) / base_mean if base_mean else None
+    return {"difference": describe(base - other), "reduction": reduction,
+            "reduction_ci95_bootstrap": bootstrap_reduction_ci(base, other, n_boot, seed),
+            "seeds_better": int(np.sum(other < base)), "seeds_equal": int(np.sum(other == base)),
+            "seeds_worse": int(np.sum(other > base)), "n": int(base.size)}
+
+
+def episode_arrays(
+    result: TrainResult, episodes: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rewards, violated, steps as (members, episodes) arrays; checks every episode is there."""
+    k_n = len(result.members)
+    rewards = np.full((k_n, episodes), np.nan)
+    violated = np.zeros((k_n, episodes), dtype=bool)
+    steps = np.zeros((k_n, episodes), dtype=np.int64)
+    seen = np.zeros((k_n, episodes), dtype=bool)
+    for r in result.records:
+        rewards[r.member, r.episode] = r.reward
+        violated[r.member, r.episode] = r.violated
+        steps[r.member, r.episode] = r.steps
+        seen[r.member, r.episode] = True
+    if not seen.all():
+        missing = int((~seen).sum())
+        raise RuntimeError(f"training returned {missing} missing member-episodes")
+    return rewards, violated, steps
