@@ -203,8 +203,9 @@ class SafetyClient:
         return self._post("/v1/checkpoints", {"name": name, "overwrite": overwrite},
                           retry=False)
 
-    def reload(self, path: str | None = None) -> dict[str, Any]:
-        return self._post("/v1/model/reload", {"path": path}, retry=False)
+    def reload(self, name: str | None = None) -> dict[str, Any]:
+        """Load a checkpoint by name (data dir's checkpoints/, or 'bundled:default')."""
+        return self._post("/v1/model/reload", {"name": name}, retry=False)
 
     def ready(self) -> bool:
         try:

@@ -56,6 +56,8 @@ log = logging.getLogger(__name__)
 
 TAIL_ROWS = 4096
 """Most log rows read per look (bounds the time between two command checks)."""
+MAX_DIVERGENCES = 3
+"""Non-finite losses in a row (each undone) before the learner gives up as failed."""
 HANDOFF_ROWS = 100_000
 """Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
 
@@ -127,6 +129,8 @@ class Export:
     log_id: str
     core_complete: bool
     """The replay core holds every transition of the buffers (none cut by its size)."""
+    model_version: int
+    """The published version that serves exactly these weights."""
 
 
 @dataclass
@@ -162,6 +166,8 @@ class Learner:
         self.buffer_sizes = (0, 0)
         self.last_loss: float | None = None
         self.last_error: str | None = None
+        self.divergences = 0
+        self.quarantined_last: str | None = None
 
         self._base: Checkpoint | None = None
         self._oe: OnlineEstimator | None = None
@@ -194,6 +200,22 @@ class Learner:
         self._thread.start()
         if not self._loaded.wait(timeout):
             log.warning("learner still replaying the log after %.0f s; serving anyway", timeout)
+
+    def restart(self, timeout: float = 300.0) -> None:
+        """Start a learner that failed (or stopped) again: its base checkpoint plus the log.
+
+        Quarantined rows are skipped on the replay. A running learner is left alone.
+        """
+        if self.state in ("failed", "stopped") and self._thread is not None:
+            self._thread.join(30.0)  # it may still be on its way out
+        if self.alive:
+            return
+        self._stop.clear()
+        self._loaded.clear()
+        self.last_error, self.divergences = None, 0
+        self._handoff = Handoff()  # what it held is in the log: the replay reads it
+        assert self._base is not None
+        self.start(self._base, timeout)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -265,6 +287,8 @@ class Learner:
             "last_loss": self.last_loss,
             "model_version": self.store.version,
             "last_error": self.last_error,
+            "quarantined": self.log.quarantined,
+            "last_quarantine": self.quarantined_last,
         }
 
     # -- the learner thread
@@ -319,7 +343,7 @@ class Learner:
         covered = self._covered_seq(checkpoint)
         rows, upto = reader.newest(self.config.buffer_capacity, unsafe, after_seq=covered)
         if len(rows):
-            self._add(oe, rows)
+            self._add(oe, rows, rows.seqs)
         seen = reader.count_upto(upto)
         self._oe, self._base = oe, checkpoint
         self.seq, self.transitions_seen = upto, int(seen)
@@ -353,10 +377,84 @@ class Learner:
             return last_seq
         return 0
 
-    @staticmethod
-    def _add(oe: OnlineEstimator, rows: Rows | TransitionBatch) -> None:
-        oe.add_transitions(rows.states.astype(np.float32), rows.locations, rows.actions,
-                           rows.next_states.astype(np.float32), rows.next_locations)
+    def _add(self, oe: OnlineEstimator, rows: Rows | TransitionBatch,
+             seqs: np.ndarray | None = None) -> None:
+        """Screened rows into the buffers; the others are quarantined by sequence number."""
+        keep, reason = self._screen(oe, rows)
+        if reason is not None:
+            bad = np.flatnonzero(~keep)
+            if seqs is not None:
+                self._quarantine([int(q) for q in seqs[bad]], reason)
+            log.warning("quarantined %d transition(s): %s", bad.size, reason)
+        if not keep.any():
+            return
+        take = (lambda a: a) if keep.all() else (lambda a: a[keep])
+        oe.add_transitions(take(rows.states).astype(np.float32), take(rows.locations),
+                           take(rows.actions), take(rows.next_states).astype(np.float32),
+                           take(rows.next_locations))
+
+    def _screen(self, oe: OnlineEstimator, rows: Rows | TransitionBatch
+                ) -> tuple[np.ndarray, str | None]:
+        """Which rows may be trained on: (n,) bool, and why the others may not.
+
+        A row is refused when it is out of the model's domain (logs from before
+        the ingest check may hold such rows) or when the current network's
+        eq. 11 loss on it is not finite: one such row in a minibatch would turn
+        the weights into NaN for good.
+        """
+        import torch
+
+        from trainer.estimator import SafetyBatch, encode_inputs_torch, estimator_loss
+
+        with torch.inference_mode():
+            broken = not bool(torch.isfinite(oe.net.flat).all())
+        if broken:  # the network, not the data: judge the rows with the last good weights
+            log.warning("online weights not finite: back to the last good weights")
+            self._restore_good(oe)
+        spec = oe.spec
+        domain = spec.domain
+        keep = np.ones(len(rows), dtype=bool)
+        for states, locs in ((rows.states, rows.locations),
+                             (rows.next_states, rows.next_locations)):
+            keep &= np.isfinite(states).all(axis=1)
+            outside = domain.outside(np.where(np.isfinite(states), states, 0.0), locs)
+            if outside is not None:
+                keep &= ~outside
+        if not keep.all():
+            return keep, "out of the model's domain"
+        scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
+        n_loc = spec.n_locations
+
+        def enc(states: np.ndarray, locs: np.ndarray) -> torch.Tensor:
+            return encode_inputs_torch(torch.as_tensor(states, dtype=torch.float32),
+                                       torch.as_tensor(locs, dtype=torch.int64), scales,
+                                       n_loc)[None]
+
+        with torch.inference_mode():
+            g = torch.as_tensor(spec.monitor.outputs_of(rows.next_locations),
+                                dtype=torch.float32)[None]
+            batch = SafetyBatch(enc(rows.states, rows.locations),
+                                torch.as_tensor(rows.actions, dtype=torch.int64)[None], g,
+                                enc(rows.next_states, rows.next_locations))
+            if bool(torch.isfinite(estimator_loss(oe.net, batch, oe.config.rule)).all()):
+                return keep, None
+            q = torch.cat([oe.net(batch.inputs), oe.net(batch.next_inputs)], dim=-1)[0]
+            keep &= torch.isfinite(q).all(dim=-1).numpy()
+        if keep.all():  # the loss is not finite, yet no row alone: refuse the batch
+            keep[:] = False
+        return keep, "the online loss on it is not finite"
+
+    def _quarantine(self, seqs: list[int], reason: str) -> None:
+        if not seqs:
+            return
+        fut = self.log.quarantine(seqs, reason)
+        try:
+            fut.result(timeout=60.0)
+            self.log.quarantined += len(seqs)
+        except Exception as e:  # the rows stay out of the buffers of this process anyway
+            log.warning("could not record the quarantine of %d row(s): %s", len(seqs), e)
+        self.quarantined_last = f"{len(seqs)} transition(s) (seq {seqs[0]}..{seqs[-1]}): " \
+            f"{reason}"
 
     def _run_commands(self, reader: LogReader) -> None:
         while True:
@@ -380,12 +478,15 @@ class Learner:
     def _export(self) -> Export:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
+        # Updates made since the last publication are published first: a written
+        # checkpoint is exactly the version it reports (and that version serves it).
+        version = self._publish().version if self._since_publish else self.store.version
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe["actions"]), len(core.unsafe["actions"])) == oe.buffer_sizes
         return Export(base=base, layers=oe.layers(), activation=oe.activation,
                       replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
-                      last_seq=self.seq, log_id=self.log.log_id)
+                      last_seq=self.seq, log_id=self.log.log_id, model_version=version)
 
     def _feed(self, reader: LogReader) -> int:
         """New transitions into the buffers: handed over if they continue, else from the log."""
@@ -395,13 +496,14 @@ class Learner:
             n = sum(len(b) for b in handed)
             # One add for all (a call has a fixed cost however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
-            self._add(self._oe, TransitionBatch.concat(handed))
+            self._add(self._oe, TransitionBatch.concat(handed),
+                      np.arange(self.seq + 1, self.seq + n + 1))
             last_seq = self.seq + n
         else:
             rows = reader.after(self.seq, TAIL_ROWS)
             n = len(rows)
             if n:
-                self._add(self._oe, rows)
+                self._add(self._oe, rows, rows.seqs)
                 last_seq = rows.last_seq
         if n:
             if self.enabled:  # owed before `seq` moves: a status read never sees fed-but-unowed
@@ -422,24 +524,45 @@ class Learner:
         k = min(int(self.pending), self.settings.learner_chunk,
                 max(1, self.publish_every - self._since_publish))
         loss = oe.update(k)
-        if math.isnan(loss):
+        if not math.isfinite(loss):
             if oe.buffer_sizes == (0, 0):  # empty buffers: nothing to learn from
                 self.pending = 0.0
                 return False
-            # Diverged: stop before these weights are published; the current model
-            # keeps serving and GET /v1/learner reports state "failed" with the reason.
-            raise FloatingPointError(
-                "the online loss became NaN (the network diverged); learning stopped and "
-                "the last published model keeps serving; restart the service to learn again"
-            )
+            # Diverged: these weights are never published. Go back to the last good ones
+            # (the last published, or the base) with a fresh optimizer, and go on; only a
+            # divergence again and again, with nothing good in between, stops learning.
+            self.divergences += 1
+            if self.divergences > MAX_DIVERGENCES:
+                raise FloatingPointError(
+                    f"the online loss became non-finite {self.divergences} times in a row; "
+                    "learning stopped and the last published model keeps serving "
+                    "(POST /v1/learner {\"restart\": true} starts again)")
+            log.warning("online loss not finite: back to the last good weights")
+            self._restore_good(oe)
+            return True
+        self.divergences = 0
         self.pending -= k
-        self.updates = oe.updates
-        self.total_updates += k
         self.last_loss = loss
         self._since_publish += k
         if self._since_publish >= self.publish_every:
             self._publish()
+        # After the publication: a status that shows these updates shows their version too.
+        self.updates = oe.updates
+        self.total_updates += k
         return True
+
+    def _restore_good(self, oe: OnlineEstimator) -> None:
+        """The last published weights (or the base's) and a fresh optimizer."""
+        import torch
+
+        from trainer.nets import make_adam
+
+        snap = self.store.current
+        assert self._base is not None
+        layers = snap.estimator.layers if snap is not None else self._base.layers
+        with torch.inference_mode():
+            oe.net.load_member_arrays(0, layers)
+            oe.optimizer = make_adam(oe.net, self.config.lr)
 
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base

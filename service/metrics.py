@@ -16,6 +16,8 @@ from prometheus_client import CollectorRegistry, Counter, Histogram, generate_la
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.problems import CLIENT_CLOSED
+
 LATENCY_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1,
                    0.25, 0.5, 1.0, 2.5, 10.0)
 
@@ -76,6 +78,9 @@ _GAUGES = {
     "learner_buffer_unsafe": "transitions in U_v",
     "learner_enabled": "1 while online learning is on",
     "learner_base_updates": "online updates on top of the current base checkpoint",
+    "learner_failed": "1 while the online learner has failed (POST /v1/learner restarts it)",
+    "log_write_failing": "1 while writes to the transition log fail",
+    "learner_quarantined": "log rows quarantined: never trained on, skipped on replay",
 }
 
 
@@ -90,6 +95,10 @@ class _StateCollector:
         for key, doc in _GAUGES.items():
             if key in state:
                 yield GaugeMetricFamily(f"safety_estimator_{key}", doc, value=state[key])
+        if "log_write_failures_total" in state:
+            yield CounterMetricFamily("safety_estimator_log_write_failures",
+                                      "failed writes to the transition log",
+                                      value=state["log_write_failures_total"])
         if "learner_updates_total" in state:
             yield CounterMetricFamily("safety_estimator_learner_updates",
                                       "gradient updates made by the online learner",
@@ -109,16 +118,25 @@ class MetricsMiddleware:
             return
         start = time.perf_counter()
         status = 500
+        started = disconnected = False
 
         async def send_status(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started = message["status"], True
             await send(message)
 
+        async def watch_receive() -> Message:
+            nonlocal disconnected
+            message = await receive()
+            disconnected = disconnected or message["type"] == "http.disconnect"
+            return message
+
         try:
-            await self.app(scope, receive, send_status)
+            await self.app(scope, watch_receive, send_status)
         finally:
+            if disconnected and not started:
+                status = CLIENT_CLOSED  # the client hung up: no answer, and no server error
             route = scope.get("route")
             path = getattr(route, "path", None) or "unmatched"
             self.metrics.observe_request(path, scope["method"], status,

@@ -97,7 +97,8 @@ def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
             if method == "get" or "requestBody" not in op and not op.get("parameters"):
                 for status in ("408", "413", "415", "422"):
                     op["responses"].pop(status, None)
-            _problem_content(op["responses"])
+            if not path.startswith("/health/"):  # probes answer with their own document
+                _problem_content(op["responses"])
 
 
 def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True

@@ -109,15 +109,16 @@ class CheckpointRequest(BaseModel):
 
 
 class ReloadRequest(BaseModel):
-    """Which checkpoint to load instead of the current one."""
+    """Which checkpoint to load instead of the current one: by name, never by path."""
 
     model_config = ConfigDict(extra="forbid")
 
-    path: str | None = Field(
+    name: str | None = Field(
         None,
         min_length=1,
-        description="absolute path, or a name inside the data dir's checkpoints/; "
-        "default: the checkpoint the service started with",
+        max_length=120,
+        description="a file name in the data dir's checkpoints/ (the .safetensors may be left "
+        "out), or 'bundled:default'; default: the checkpoint the service started with",
         examples=["pendulum-online-1.safetensors"],
     )
 
@@ -127,6 +128,8 @@ class LearnerControl(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    restart: bool = Field(False, description="restart a failed learner from its base "
+                                             "checkpoint and the log (quarantined rows skipped)")
     enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
     updates_per_transition: float | None = Field(None, ge=0.0, le=100.0, allow_inf_nan=False)
     publish_every: int | None = Field(None, ge=1)
@@ -209,7 +212,9 @@ class ModelInfo(BaseModel):
         description="how the served threshold and margin were chosen in closed loop, if they "
                     "were (rule, candidates tried, leak rate, over-blocking, shielded falls)")
     network: dict[str, Any]
-    base_checkpoint: str | None
+    base_checkpoint: str | None = Field(
+        description="the base checkpoint's name: relative to the data dir, 'bundled:default', "
+                    "or 'start:<file name>' for a start-up checkpoint outside the data dir")
     base_sha256: str
     updates: int = Field(description="online updates on top of the base checkpoint")
     transitions_seen: int = Field(description="logged transitions the learner had consumed")
@@ -237,11 +242,15 @@ class LearnerStatus(BaseModel):
     last_loss: float | None
     model_version: int
     last_error: str | None
+    quarantined: int = Field(description="log rows quarantined: never trained on, skipped on "
+                                         "replay (out of domain, or a non-finite loss)")
+    last_quarantine: str | None = Field(description="the last quarantine, with its sequence "
+                                                    "numbers and reason")
 
 
 class CheckpointWritten(BaseModel):
     name: str = Field(description="what POST /v1/model/reload takes to load it")
-    path: str
+    path: str = Field(description="the file, relative to the data dir")
     sha256: str
     updates: int
     transitions_seen: int

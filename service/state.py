@@ -50,6 +50,10 @@ class Service:
     def gauges(self) -> dict[str, float]:
         status = self.learner.status()
         return {
+            "learner_failed": 1.0 if status["state"] == "failed" else 0.0,
+            "log_write_failing": 1.0 if self.log.write_error is not None else 0.0,
+            "log_write_failures_total": self.log.write_failures,
+            "learner_quarantined": self.log.quarantined,
             "model_version": self.store.version,
             "log_transitions": self.log.count,
             "log_last_seq": self.log.last_seq,
@@ -57,7 +61,8 @@ class Service:
             "learner_pending_updates": status["pending_updates"],
             "learner_buffer_safe": status["buffer_safe"],
             "learner_buffer_unsafe": status["buffer_unsafe"],
-            "learner_enabled": 1.0 if status["learning_enabled"] else 0.0,
+            "learner_enabled": 1.0 if status["learning_enabled"]
+            and status["state"] not in ("failed", "stopped") else 0.0,
             "learner_base_updates": status["updates"],
             "learner_updates_total": self.learner.total_updates,
         }
@@ -88,6 +93,7 @@ def start_service(settings: Settings) -> Service:
     store.publish_checkpoint(checkpoint)
     spec = checkpoint.spec
     transition_log = TransitionLog(settings.data_dir, Layout.of(spec), settings.log_synchronous)
+    transition_log.accept_lost = settings.accept_lost_log
     try:
         transition_log.open()
     except LogError as e:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import errno
 import functools
 import json
 import logging
@@ -85,6 +86,11 @@ CREATE TABLE IF NOT EXISTS transitions (
     next_location INTEGER NOT NULL,
     received_at REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS quarantine (
+    seq INTEGER PRIMARY KEY,
+    reason TEXT NOT NULL,
+    quarantined_at REAL NOT NULL
+);
 CREATE TABLE IF NOT EXISTS batches (
     batch_id TEXT PRIMARY KEY,
     first_seq INTEGER NOT NULL,
@@ -124,10 +130,31 @@ def _insert_sql(n_rows: int) -> str:
     return (f"INSERT INTO transitions ({', '.join(INSERT_COLUMNS)}) VALUES "
             + ", ".join([one] * n_rows))
 COLUMNS = "seq, state, location, action, next_state, next_location"
+_CLEAN = "seq NOT IN (SELECT seq FROM quarantine)"
+"""Rows the learner may train on: every row but the quarantined ones."""
 
 
 class LogError(RuntimeError):
     """The log cannot be opened or written; the message says why."""
+
+    def __init__(self, message: str, no_space: bool = False) -> None:
+        super().__init__(message)
+        self.no_space = no_space
+        """The device is full (ENOSPC, SQLITE_FULL): a 507, not a 503."""
+
+
+def _no_space(e: BaseException) -> bool:
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    return getattr(e, "sqlite_errorcode", None) == SQLITE_FULL or "disk is full" in str(e)
+
+
+SQLITE_FULL = 13
+SEQ_RESERVATION = 100_000
+"""Sequence numbers reserved ahead by one durable write of the identity record."""
+_ENV = "SAFETY_ESTIMATOR_"
+IDENTITY_NAME = "log-identity.json"
+"""The log's identity record beside the SQLite file (see `TransitionLog.open`)."""
 
 
 class BatchConflict(Exception):
@@ -200,6 +227,14 @@ class _Request:
     future: concurrent.futures.Future[TransitionAck]
 
 
+@dataclass
+class _Chore:
+    """Work for the writer besides batches: a quarantine record, a write probe."""
+
+    sql: list[tuple[str, tuple[Any, ...]]]
+    future: concurrent.futures.Future[None]
+
+
 _STOP = object()
 
 
@@ -233,12 +268,22 @@ class TransitionLog:
         self._listeners: list[Callable[[list[Committed]], None]] = []
         self._rows_per_statement = 1
         self._closed = True
+        self.write_error: str | None = None
+        """Why the last write failed; None once a write succeeds again."""
+        self.write_failures = 0
+        self.quarantined = 0
+        """Rows in the quarantine table."""
+        self.accept_lost: str | None = None
+        """The lost log's id that the operator accepts losing (setting ACCEPT_LOST_LOG)."""
+        self._reserved = 0
+        self._lost: list[dict[str, Any]] = []
 
     # -- lifecycle
     def open(self) -> None:
         """Take the data dir, create or check the schema, start the writer thread."""
         self.directory.mkdir(parents=True, exist_ok=True)
         self._take_lock()
+        conn: sqlite3.Connection | None = None
         try:
             conn = _connect(self.path)
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
@@ -252,11 +297,14 @@ class TransitionLog:
                 "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
             self.last_seq = max(int(row[0]), int(used[0]) if used else 0)
             self.count = int(row[1])
-        except sqlite3.DatabaseError as e:
+            self.quarantined = int(conn.execute("SELECT count(*) FROM quarantine").fetchone()[0])
+            self._check_identity(conn)
+        except BaseException as e:
+            if conn is not None:
+                conn.close()  # a refused log leaves no open WAL behind
             self._release_lock()
-            raise LogError(f"{self.path}: cannot open the transition log ({e})") from e
-        except BaseException:
-            self._release_lock()
+            if isinstance(e, sqlite3.DatabaseError):
+                raise LogError(f"{self.path}: cannot open the transition log ({e})") from e
             raise
         self._conn = conn
         # Python >= 3.11 reads SQLite's limit; 999 is the smallest any build has had.
@@ -319,6 +367,88 @@ class TransitionLog:
             os.close(self._lock_fd)  # closing the descriptor drops the flock
             self._lock_fd = None
 
+    # -- the log's identity, recorded outside the SQLite file
+    @property
+    def identity_path(self) -> Path:
+        return self.directory / IDENTITY_NAME
+
+    def _read_identity(self) -> dict[str, Any] | None:
+        try:
+            doc = json.loads(self.identity_path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as e:
+            raise LogError(f"{IDENTITY_NAME} in the data dir is unreadable ({e}); it records "
+                           "which log this data dir holds: restore it or move the data dir "
+                           "aside") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("last_seq"), int):
+            raise LogError(f"{IDENTITY_NAME} in the data dir is not a log identity record")
+        return doc
+
+    def _write_identity(self, durable: bool) -> None:
+        """Atomically replace the record; fsync only when a new reservation is made."""
+        doc = {"log_id": self.log_id, "last_seq": self.last_seq,
+               "reserved_seq": self._reserved, "lost": self._lost}
+        tmp = self.identity_path.with_suffix(".tmp")
+        with open(tmp, "w") as f:
+            json.dump(doc, f)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, self.identity_path)
+
+    def _note_commit(self) -> None:
+        # Sequence numbers are reserved ahead in durable steps, so that a log started after
+        # a loss continues above every number ever acknowledged, even one whose record
+        # update was not yet on disk; the plain last_seq is rewritten on every commit.
+        durable = self.last_seq >= self._reserved
+        if durable:
+            self._reserved = self.last_seq + SEQ_RESERVATION
+        self._write_identity(durable)
+
+    def _check_identity(self, conn: sqlite3.Connection) -> None:
+        """Refuse a log that lost rows its record says were acknowledged.
+
+        The record (`log-identity.json`) holds the log's id and its last
+        acknowledged sequence number. A missing, emptied or replaced SQLite file
+        would otherwise start as an empty log and hand out sequence number 1
+        again. Starting anyway takes ACCEPT_LOST_LOG set to the lost log's id; the
+        new log then continues above every number the lost one reserved.
+        """
+        record = self._read_identity()
+        self._lost = list(record.get("lost", [])) if record else []
+        self._reserved = int(record.get("reserved_seq", 0)) if record else 0
+        if record is None or (record["last_seq"] == 0 and record.get("log_id") != self.log_id):
+            self._reserved = max(self._reserved, self.last_seq)
+            self._write_identity(True)
+            return
+        same = record.get("log_id") == self.log_id
+        if same and self.last_seq >= record["last_seq"]:
+            return
+        lost_id = str(record.get("log_id"))
+        what = (f"holds rows up to sequence number {self.last_seq} only" if same
+                else "is another log (a missing, emptied or replaced file)"
+                if self.count == 0 and not same else "is another log (replaced)")
+        if self.accept_lost != lost_id:
+            raise LogError(
+                f"the transition log in the data dir {what}, but its record ({IDENTITY_NAME}) "
+                f"says log {lost_id} had acknowledged rows up to sequence number "
+                f"{record['last_seq']}: acknowledged transitions are missing. Restore the "
+                f"log file, or start with {_ENV}ACCEPT_LOST_LOG={lost_id} to accept the loss "
+                "(sequence numbers continue above the lost ones)")
+        log.warning("starting although log %s lost acknowledged rows (up to seq %d)",
+                    lost_id, record["last_seq"])
+        self._lost.append({"log_id": lost_id, "last_seq": record["last_seq"],
+                           "accepted_at": time.time()})
+        start = max(record["last_seq"], self._reserved, self.last_seq)
+        # AUTOINCREMENT's own record: reopening continues from `start` even before a row.
+        conn.execute("DELETE FROM sqlite_sequence WHERE name = 'transitions'")
+        conn.execute("INSERT INTO sqlite_sequence (name, seq) VALUES ('transitions', ?)",
+                     (start,))
+        self.last_seq = start
+        self._reserved = start
+        self._write_identity(True)
+
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         version = meta.get("schema_version")
@@ -364,6 +494,9 @@ class TransitionLog:
             item = self._queue.get()
             if item is _STOP:
                 break
+            if isinstance(item, _Chore):
+                self._chore(item)
+                continue
             group: list[_Request] = [item]
             rows = len(item.batch)
             while rows < GROUP_MAX_ROWS:
@@ -374,16 +507,69 @@ class TransitionLog:
                 if nxt is _STOP:
                     stop = True
                     break
+                if isinstance(nxt, _Chore):
+                    self._chore(nxt)
+                    continue
                 group.append(nxt)
                 rows += len(nxt.batch)
             try:
                 self._commit(group)
             except Exception as e:  # never let the writer die: fail this group only
-                log.exception("transition log commit failed")
-                err = LogError(f"could not commit to the transition log: {e}")
+                self._failed(e)
+                err = LogError(f"could not commit to the transition log: {e}", _no_space(e))
                 for req in group:
                     if not req.future.done():
                         req.future.set_exception(err)
+            else:
+                self.write_error = None
+
+    def _failed(self, e: BaseException) -> None:
+        full = _no_space(e)
+        self.write_failures += 1
+        self.write_error = ("no space left on the data dir's device" if full
+                            else f"{type(e).__name__}: {e}")
+        # A full disk is an operating condition, not a bug: no traceback for it.
+        log.error("transition log write failed: %s", self.write_error, exc_info=not full)
+
+    def _chore(self, chore: _Chore) -> None:
+        conn = self._conn
+        assert conn is not None
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                for sql, args in chore.sql:
+                    conn.execute(sql, args)
+                conn.execute("COMMIT")
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+        except Exception as e:
+            self._failed(e)
+            chore.future.set_exception(LogError(str(e), _no_space(e)))
+        else:
+            self.write_error = None
+            chore.future.set_result(None)
+
+    def _submit_chore(self, sql: list[tuple[str, tuple[Any, ...]]]
+                      ) -> concurrent.futures.Future[None]:
+        fut: concurrent.futures.Future[None] = concurrent.futures.Future()
+        if self._closed:
+            fut.set_exception(LogError("the transition log is closed"))
+        else:
+            self._queue.put(_Chore(sql, fut))
+        return fut
+
+    def probe(self) -> concurrent.futures.Future[None]:
+        """A tiny write: does the log take writes again (after a failure)?"""
+        return self._submit_chore([("INSERT OR REPLACE INTO meta VALUES ('write_probe', ?)",
+                                    (str(time.time()),))])
+
+    def quarantine(self, seqs: list[int], reason: str) -> concurrent.futures.Future[None]:
+        """Record rows the learner must never train on; replays skip them from now on."""
+        now = time.time()
+        return self._submit_chore([("INSERT OR IGNORE INTO quarantine VALUES (?, ?, ?)",
+                                    (int(q), reason[:500], now)) for q in seqs])
 
     def _commit(self, group: list[_Request]) -> None:
         conn = self._conn
@@ -429,6 +615,11 @@ class TransitionLog:
             raise
         self.last_seq = next_seq - 1
         self.count += added
+        if added:
+            try:
+                self._note_commit()
+            except OSError as e:  # the rows are committed: their acks stand
+                self._failed(e)
         for req, res in zip(group, results, strict=True):
             # A waiter may have gone (a closed WebSocket cancels its future): its rows are
             # committed all the same, and the others in the group must still get their acks.
@@ -515,7 +706,8 @@ class LogReader:
     def after(self, seq: int, limit: int) -> Rows:
         """Up to `limit` transitions with sequence number > seq, oldest first."""
         rows = self._conn.execute(
-            f"SELECT {COLUMNS} FROM transitions WHERE seq > ? ORDER BY seq LIMIT ?",
+            f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq NOT IN "
+            "(SELECT seq FROM quarantine) ORDER BY seq LIMIT ?",
             (seq, limit)).fetchall()
         return self._decode(rows)
 
@@ -544,13 +736,14 @@ class LogReader:
             if unsafe_locations:
                 parts += conn.execute(
                     f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? AND "
-                    f"next_location IN ({marks}) ORDER BY seq DESC LIMIT ?",
+                    f"next_location IN ({marks}) AND {_CLEAN} ORDER BY seq DESC LIMIT ?",
                     (after_seq, upto, *unsafe_locations, per_group)).fetchall()
                 safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
-                            f"AND next_location NOT IN ({marks}) ORDER BY seq DESC LIMIT ?")
+                            f"AND next_location NOT IN ({marks}) AND {_CLEAN} "
+                            "ORDER BY seq DESC LIMIT ?")
             else:
                 safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
-                            "ORDER BY seq DESC LIMIT ?")
+                            f"AND {_CLEAN} ORDER BY seq DESC LIMIT ?")
             parts += conn.execute(safe_sql,
                                   (after_seq, upto, *unsafe_locations, per_group)).fetchall()
         finally:

@@ -403,16 +403,17 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert bad.status_code == 422
 
 
-def test_diverged_learner_stops_and_keeps_the_served_model(client: TestClient) -> None:
+def test_diverged_learner_goes_back_to_good_weights(client: TestClient) -> None:
     version = client.get("/v1/model").json()["version"]
     learner = client.app.state.svc.learner
     learner._oe.net.flat.data.fill_(float("nan"))  # simulate a diverged network
     client.post("/v1/transitions", json=transitions(10), headers=AUTH)
-    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 10)
     status = client.get("/v1/learner").json()
-    assert "NaN" in status["last_error"] and status["model_version"] == version
+    assert status["state"] == "running" and status["quarantined"] == 0  # the data is fine
+    assert status["model_version"] > version
     m = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"}).json()
-    assert m["model_version"] == version and all(np.isfinite(m["safety"]))
+    assert all(np.isfinite(m["safety"]))
 
 
 def test_replay_core_keeps_the_unsafe_buffer(client: TestClient, checkpoint: Path) -> None:
@@ -454,13 +455,13 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     r = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
     assert r.status_code == 201, r.text
     written = r.json()
-    path = Path(written["path"])
-    assert path == tmp_path / "data" / "checkpoints" / "online-a.safetensors"
+    assert written["path"] == "checkpoints/online-a.safetensors"  # relative to the data dir
+    path = tmp_path / "data" / written["path"]
     assert written["name"] == "online-a.safetensors"
     ck = load_checkpoint(path)
     base = load_checkpoint(checkpoint)
     prov = ck.meta.provenance
-    assert prov.base_sha256 == base.sha256 and prov.base_checkpoint == str(checkpoint)
+    assert prov.base_sha256 == base.sha256 and prov.base_checkpoint == f"start:{checkpoint.name}"
     assert prov.updates == written["updates"] >= 30 and prov.transitions_seen == 30
     assert ck.replay_core is not None and len(ck.replay_core) > 0
     assert ck.sha256 == written["sha256"]
@@ -470,7 +471,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
                        ).status_code == 422
 
     version = client.get("/v1/model").json()["version"]
-    r = client.post("/v1/model/reload", json={"path": "online-a.safetensors"}, headers=AUTH)
+    r = client.post("/v1/model/reload", json={"name": "online-a.safetensors"}, headers=AUTH)
     assert r.status_code == 200, r.text
     info = r.json()
     assert info["version"] == version + 1 and info["base_sha256"] == ck.sha256
@@ -502,31 +503,33 @@ def test_reload_with_a_truncated_core_replays_the_log(make_client: Callable[...,
     client.post("/v1/transitions", json=transitions(30), headers=AUTH)
     wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 30)
     written = client.post("/v1/checkpoints", json={"name": "cut"}, headers=AUTH).json()
-    ck = load_checkpoint(Path(written["path"]))
+    ck = load_checkpoint(client.app.state.settings.data_dir / written["path"])
     assert ck.meta.provenance.model_extra["replay_core_complete"] is False
     assert len(ck.replay_core) <= 6
-    client.post("/v1/model/reload", json={"path": "cut.safetensors"}, headers=AUTH)
+    client.post("/v1/model/reload", json={"name": "cut"}, headers=AUTH)
     status = client.get("/v1/learner").json()
     assert status["buffer_safe"] + status["buffer_unsafe"] == len(ck.replay_core) + 30
 
 
 def test_reload_failure_keeps_the_model(client: TestClient, tmp_path: Path, checkpoint: Path
                                         ) -> None:
-    corrupt = tmp_path / "corrupt.safetensors"
+    folder = tmp_path / "data" / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    corrupt = folder / "corrupt.safetensors"
     data = bytearray(checkpoint.read_bytes())
     data[-10] ^= 0xFF
     corrupt.write_bytes(bytes(data))
     before = client.get("/v1/model").json()
-    r = client.post("/v1/model/reload", json={"path": str(corrupt)}, headers=AUTH)
+    r = client.post("/v1/model/reload", json={"name": corrupt.name}, headers=AUTH)
     assert r.status_code == 422
     detail = r.json()["detail"]
     assert "still serving model version 1" in detail and "checksum" in detail
-    r = client.post("/v1/model/reload", json={"path": str(tmp_path / "missing.safetensors")},
+    r = client.post("/v1/model/reload", json={"name": "missing.safetensors"},
                     headers=AUTH)
     assert r.status_code == 422 and "cannot read" in r.json()["detail"]
-    truncated = tmp_path / "truncated.safetensors"
+    truncated = folder / "truncated.safetensors"
     truncated.write_bytes(checkpoint.read_bytes()[:100])
-    r = client.post("/v1/model/reload", json={"path": str(truncated)}, headers=AUTH)
+    r = client.post("/v1/model/reload", json={"name": truncated.name}, headers=AUTH)
     assert r.status_code == 422 and "truncated" in r.json()["detail"]
     assert client.get("/v1/model").json() == before
     assert client.post("/v1/mask", json={"state": [0, 0], "location": "Upright"}
@@ -542,9 +545,9 @@ def test_reload_other_system_refused(client: TestClient, tmp_path: Path) -> None
     monitor = Monitor(["Ok", "Bad"], "Ok", {"Ok": 1, "Bad": -1}, [], ["x"])
     spec = SystemSpec.from_monitor("other", [StateDim(name="x", scale=1.0)], ["a", "b", "c"],
                                    monitor)
-    path = tmp_path / "other.safetensors"
+    path = tmp_path / "data" / "checkpoints" / "other.safetensors"
     save_checkpoint(path, spec, random_layers(spec, (8,)), "tanh", -0.8, Provenance())
-    r = client.post("/v1/model/reload", json={"path": str(path)}, headers=AUTH)
+    r = client.post("/v1/model/reload", json={"name": "other"}, headers=AUTH)
     assert r.status_code == 409
     assert "'other'" in r.json()["detail"] and "still serving" in r.json()["detail"]
     assert client.get("/v1/model").json()["system"] == "inverse_pendulum"

@@ -59,6 +59,16 @@ def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
              "next_location": names[t["next_locations"][i]]} for i in range(n)]
 
 
+def wait_for(check: Callable[[], bool], timeout: float = 60.0) -> None:
+    """Poll until `check` holds (a bound on waiting, not a timing assertion)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.02)
+
+
 def metric(client: TestClient, name: str) -> float:
     for line in client.get("/metrics").text.splitlines():
         if line.startswith(name + " ") or line.startswith(name + "{"):
@@ -215,10 +225,10 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
                          ("/v1/checkpoints", "post"), ("/v1/learner", "post")):
         op = spec["paths"][path][method]
         assert op["security"] == [{"HTTPBearer": []}] and "401" in op["responses"]
-    for item in spec["paths"].values():
+    for path, item in spec["paths"].items():
         for op in item.values():
             for status, resp in op["responses"].items():
-                if status[0] in "45":
+                if status[0] in "45" and not path.startswith("/health/"):
                     assert list(resp["content"]) == ["application/problem+json"], (op, status)
     assert spec["paths"]["/v1/mask"]["post"]["responses"]["415"]
     # With a read token the reads declare it.
@@ -262,3 +272,271 @@ def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> No
         import urllib.request
         with urllib.request.urlopen(server.url + "/health/ready") as r:
             assert r.status == 200
+
+
+# ------------------------------------------------------------------ 4, 5. bounded reload, paths
+
+
+def test_4_reload_reads_only_named_regular_files_and_never_echoes_them(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    import os
+
+    client = make_client(max_checkpoint_bytes=1 << 20)
+    folder = tmp_path / "data" / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    secret = tmp_path / "secret"
+    secret.write_bytes(b"root:$6$saltsalt$hash:19000:0:99999:7:::\n")
+    os.symlink(secret, folder / "link.safetensors")
+    os.symlink("/dev/zero", folder / "zero.safetensors")
+    os.mkfifo(folder / "fifo.safetensors")
+    (folder / "shadow.safetensors").write_bytes(secret.read_bytes())
+    (folder / "big.safetensors").write_bytes(b"\0" * ((1 << 20) + 1))
+    for name, words in (("/dev/zero", "not a checkpoint name"),
+                        ("/etc/shadow", "not a checkpoint name"),
+                        ("../secret", "not a checkpoint name"),
+                        ("a\0b", "not a checkpoint name"),
+                        ("zero", "symbolic link"), ("link", "symbolic link"),
+                        ("fifo", "not a regular file"), ("big", "over the limit"),
+                        ("shadow", "not a safetensors file")):
+        r = client.post("/v1/model/reload", json={"name": name}, headers=AUTH)
+        assert r.status_code == 422, (name, r.status_code, r.text)
+        detail = r.json()["detail"]
+        assert words in detail, (name, detail)
+        assert "root" not in detail and "salt" not in detail and str(tmp_path) not in detail
+        # The first 8 bytes read as a size must not show either.
+        assert str(int.from_bytes(secret.read_bytes()[:8], "little")) not in detail
+    assert client.get("/v1/model").json()["version"] == 1
+    r = client.post("/v1/model/reload", json={"name": "bundled:default"}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["base_checkpoint"] == "bundled:default"
+
+def test_5_no_response_carries_an_absolute_path(make_client: Callable[..., TestClient],
+                                                tmp_path: Path, checkpoint: Path) -> None:
+    client = make_client()
+    client.post("/v1/transitions", json=transitions(20), headers=AUTH)
+    texts = [client.get("/v1/model").text]
+    r = client.post("/v1/checkpoints", json={"name": "w"}, headers=AUTH)
+    assert r.status_code == 201 and r.json()["path"] == "checkpoints/w.safetensors"
+    texts.append(r.text)
+    r = client.post("/v1/model/reload", json={"name": "w"}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["base_checkpoint"] == "checkpoints/w.safetensors"
+    texts.append(r.text)
+    texts.append(client.post("/v1/model/reload", json={"name": "nope"}, headers=AUTH).text)
+    texts.append(client.get("/v1/learner").text)
+    texts.append(client.post("/v1/model/reload", json={}, headers=AUTH).text)
+    for text in texts:
+        assert str(tmp_path) not in text and str(checkpoint.parent) not in text, text
+        assert "/work/" not in text and '"/' not in text, text
+
+
+# ------------------------------------------------------------------ 2, 8. quarantine, readiness
+
+
+def _poison_log(data_dir: Path, n: int) -> None:
+    """Rows an older service (before the ingest domain check) could have logged."""
+    import sqlite3
+    import struct
+    import time
+
+    conn = sqlite3.connect(data_dir / "transitions.sqlite3")
+    start = conn.execute("SELECT coalesce(max(seq), 0) FROM transitions").fetchone()[0]
+    big = struct.pack("<2d", 3.4e38, -3.4e38)
+    conn.executemany("INSERT INTO transitions VALUES (?, NULL, ?, 0, 0, ?, 0, ?)",
+                     [(start + i + 1, big, big, time.time()) for i in range(n)])
+    conn.commit()
+    conn.close()
+
+
+def test_2_poisoned_rows_are_quarantined_and_skipped_on_replay(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    client = make_client()
+    assert client.post("/v1/transitions", json=transitions(30), headers=AUTH).status_code == 200
+    client.__exit__(None, None, None)
+    _poison_log(tmp_path / "data", 500)
+    for restart in range(2):
+        client = make_client()
+        status = client.get("/v1/learner").json()
+        assert status["state"] == "running", status
+        assert status["quarantined"] == 500
+        assert status["transitions_logged"] == 530 + 20 * restart
+        if restart == 0:
+            assert "seq 31..530" in status["last_quarantine"]
+        else:  # skipped on replay: nothing new to quarantine
+            assert status["last_quarantine"] is None
+        r = client.post("/v1/transitions", json=transitions(20, seed=1), headers=AUTH)
+        assert r.status_code == 200 and r.json()["first_seq"] == 531 + 20 * restart
+        wait_for(lambda c=client: c.get("/v1/learner").json()["last_loss"] is not None)
+        status = client.get("/v1/learner").json()
+        assert status["state"] == "running" and status["last_loss"] is not None
+        assert np.isfinite(status["last_loss"])
+        assert client.get("/health/ready").status_code == 200
+        assert metric(client, "safety_estimator_learner_quarantined") == 500
+        client.__exit__(None, None, None)
+
+
+def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
+        make_client: Callable[..., TestClient]) -> None:
+    client = make_client()
+    learner = client.app.state.svc.learner
+    learner._oe.update = lambda k: float("nan")  # diverges at every step, whatever it restores
+    client.post("/v1/transitions", json=transitions(10), headers=AUTH)
+
+    def failed() -> bool:
+        return bool(client.get("/v1/learner").json()["state"] == "failed")
+
+    import time
+    deadline = time.monotonic() + 60
+    while not failed() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert failed()
+    r = client.get("/health/ready")
+    assert r.status_code == 503 and "learner failed" in r.json()["reason"]
+    assert metric(client, "safety_estimator_learner_failed") == 1
+    assert metric(client, "safety_estimator_learner_enabled") == 0
+    r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["state"] == "running", r.text
+    assert client.get("/health/ready").status_code == 200
+    assert metric(client, "safety_estimator_learner_failed") == 0
+    client.post("/v1/transitions", json=transitions(10, seed=2), headers=AUTH)
+    learner.wait_idle(60)
+    assert client.get("/v1/learner").json()["state"] == "running"
+
+
+def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    import errno
+    import os
+    import sqlite3
+
+    client = make_client()
+    log = client.app.state.svc.log
+    real_insert = log._insert
+
+    def full(conn: Any, rows: Any) -> None:
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(log, "_insert", full)
+    monkeypatch.setattr(log, "probe", lambda: _failed_future())
+    r = client.post("/v1/transitions", json=transitions(5), headers=AUTH)
+    assert r.status_code == 507 and "disk is full" in r.json()["detail"], r.text
+    ready = client.get("/health/ready")
+    assert ready.status_code == 503 and "transition log" in ready.json()["reason"]
+    assert metric(client, "safety_estimator_log_write_failing") == 1
+    assert metric(client, "safety_estimator_log_write_failures_total") >= 1
+    monkeypatch.setattr(log, "_insert", real_insert)
+    monkeypatch.undo()
+    assert client.get("/health/ready").status_code == 200  # the probe write worked
+    # POST /v1/checkpoints on a full disk: 507, and the file written before is intact.
+    assert client.post("/v1/checkpoints", json={"name": "c"}, headers=AUTH).status_code == 201
+    folder = tmp_path / "data" / "checkpoints"
+    before = (folder / "c.safetensors").read_bytes()
+
+    def no_space(fd: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr("trainer.checkpoint.os.fsync", no_space)
+    r = client.post("/v1/checkpoints", json={"name": "c", "overwrite": True}, headers=AUTH)
+    assert r.status_code == 507 and r.headers["content-type"] == "application/problem+json"
+    assert (folder / "c.safetensors").read_bytes() == before
+    assert sorted(p.name for p in folder.iterdir()) == ["c.safetensors"]  # no temporary left
+
+
+def _failed_future() -> Any:
+    import concurrent.futures
+
+    fut: concurrent.futures.Future[None] = concurrent.futures.Future()
+    fut.set_exception(OSError("still full"))
+    return fut
+
+
+def test_7_a_client_that_hangs_up_mid_body_is_no_server_error(checkpoint: Path,
+                                                              tmp_path: Path) -> None:
+    import socket
+    import time
+    import urllib.request
+
+    from service.testing import ServerProcess
+
+    with ServerProcess(checkpoint, tmp_path / "data",
+                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}) as server:
+        for path in ("/v1/transitions", "/v1/mask", "/v1/model/reload"):
+            s = socket.create_connection(("127.0.0.1", server.port))
+            s.sendall(f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                      "Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n[{".encode())
+            time.sleep(0.2)
+            s.close()
+        deadline = time.monotonic() + 30
+        text = ""
+        while time.monotonic() < deadline:
+            with urllib.request.urlopen(server.url + "/metrics") as r:
+                text = r.read().decode()
+            if text.count('status="499"') >= 3:
+                break
+            time.sleep(0.1)
+        assert text.count('status="499"') >= 3, text
+        assert 'status="500"' not in text
+        assert "Traceback" not in server.log() and "ERROR" not in server.log()
+
+
+# ------------------------------------------------------------------ 3. the log's identity
+
+
+def test_3_an_emptied_or_replaced_log_refuses_to_start(make_client: Callable[..., TestClient],
+                                                       tmp_path: Path) -> None:
+    from service.state import StartupError
+
+    data = tmp_path / "data"
+    client = make_client()
+    assert client.post("/v1/transitions", json=transitions(7), headers=AUTH).json()["last_seq"] == 7
+    log_id = client.app.state.svc.log.log_id
+    client.__exit__(None, None, None)
+    db = data / "transitions.sqlite3"
+    saved = db.read_bytes()
+    for damage in ("truncate", "delete"):
+        if damage == "truncate":
+            db.write_bytes(b"")
+        else:
+            db.unlink()
+        for suffix in ("-wal", "-shm"):
+            (data / f"transitions.sqlite3{suffix}").unlink(missing_ok=True)
+        with pytest.raises(StartupError, match=f"ACCEPT_LOST_LOG={log_id}") as e:
+            make_client()
+        assert "up to sequence number 7" in str(e.value)
+        with pytest.raises(StartupError):  # still refused: the record did not move
+            make_client()
+    # Restored, it starts as before.
+    db.unlink(missing_ok=True)
+    db.write_bytes(saved)
+    client = make_client()
+    assert client.get("/v1/learner").json()["transitions_logged"] == 7
+    client.__exit__(None, None, None)
+    # Accepting the loss by name: a new log whose numbers continue above the lost ones.
+    db.write_bytes(b"")
+    with pytest.raises(StartupError):
+        make_client(accept_lost_log="some-other-log")
+    client = make_client(accept_lost_log=log_id)
+    ack = client.post("/v1/transitions", json=transitions(2), headers=AUTH).json()
+    assert ack["first_seq"] > 7
+    client.__exit__(None, None, None)
+    client = make_client()  # and the new log is its own record from now on
+    assert client.post("/v1/transitions", json=transitions(1, 5), headers=AUTH
+                       ).json()["first_seq"] == ack["last_seq"] + 1
+
+
+# ------------------------------------------------------------------ 12. versions
+
+
+def test_12_a_written_checkpoint_is_the_version_it_reports(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    client = make_client(publish_every=100_000)  # updates stay unpublished
+    client.post("/v1/transitions", json=transitions(60), headers=AUTH)
+    wait_for(lambda: client.get("/v1/learner").json()["updates"] >= 60)
+    written = client.post("/v1/checkpoints", json={"name": "v"}, headers=AUTH).json()
+    served = client.get("/v1/model").json()["version"]
+    assert written["model_version"] == served > 1
+    states = [[0.05, -0.2], [0.2, 1.0], [-0.3, -1.5], [0.0, 0.0]]
+    answer = client.post("/v1/masks", json={"states": states, "location": "Upright"}).json()
+    assert answer["model_version"] == written["model_version"]
+    local = load_estimator(tmp_path / "data" / written["path"]).query(np.array(states),
+                                                                      "Upright")
+    np.testing.assert_array_equal(np.array(answer["safety"], dtype=np.float32), local.safety)

@@ -131,6 +131,6 @@ def test_default_checkpoint_is_served(tmp_path: Path, monkeypatch: pytest.Monkey
     monkeypatch.delenv("SAFETY_ESTIMATOR_CHECKPOINT", raising=False)
     with TestClient(create_app(Settings(data_dir=tmp_path))) as client:
         info = client.get("/v1/model").json()
-        assert Path(info["base_checkpoint"]) == default_checkpoint_path()
+        assert info["base_checkpoint"] == "bundled:default"  # a name, never a path
         upright = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"})
         assert upright.status_code == 200 and upright.json()["mask"] == [1, 1]

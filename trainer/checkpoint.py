@@ -270,21 +270,31 @@ def _read_header(data: bytes, where: str) -> dict[str, Any]:
         raise CheckpointError(f"{where}: file is truncated ({len(data)} bytes, no header)")
     (n,) = struct.unpack("<Q", data[:8])
     if n > len(data) - 8:
+        # The declared size is not quoted: for a file that is no checkpoint, those are its
+        # first 8 bytes, and an error must never echo a file's content.
         raise CheckpointError(
             f"{where}: file is truncated or not a safetensors file "
-            f"(header says {n} bytes, {len(data) - 8} present)"
+            f"(its header size exceeds the {len(data)} bytes present)"
         )
     try:
         header = json.loads(data[8 : 8 + n])
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{where}: safetensors header is not valid JSON ({e})") from e
+    except UnicodeDecodeError:
+        raise CheckpointError(f"{where}: safetensors header is not UTF-8 JSON") from None
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{where}: safetensors header is not valid JSON "
+                              f"(at byte {e.pos})") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{where}: safetensors header is not a JSON object")
     return header
 
 
-def _parse(data: bytes, path: Path | None) -> Checkpoint:
-    where = str(path) if path else "checkpoint"
+def checkpoint_from_bytes(data: bytes, path: Path | None, where: str) -> Checkpoint:
+    """Parse a checkpoint read elsewhere; errors name it `where` (e.g. a name, not a path)."""
+    return _parse(data, path, where)
+
+
+def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoint:
+    where = where or (str(path) if path else "checkpoint")
     header = _read_header(data, where)
     meta_text = (header.get("__metadata__") or {}).get(META_KEY)
     if meta_text is None:
@@ -294,9 +304,13 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
     try:
         doc = json.loads(meta_text)
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{where}: metadata is not valid JSON ({e})") from e
+        raise CheckpointError(f"{where}: metadata is not valid JSON (at {e.pos})") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{where}: metadata is not a JSON object")
     if doc.get("format") != FORMAT:
-        raise CheckpointError(f"{where}: format is {doc.get('format')!r}, expected {FORMAT!r}")
+        # Quoted (shortened): the file already declared itself a safety-estimator document.
+        raise CheckpointError(f"{where}: format is {str(doc.get('format'))[:40]!r}, "
+                              f"expected {FORMAT!r}")
     if doc.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"{where}: format_version {doc.get('format_version')!r} is not supported "
@@ -305,7 +319,10 @@ def _parse(data: bytes, path: Path | None) -> Checkpoint:
     try:
         meta = CheckpointMeta.model_validate(doc)
     except ValidationError as e:
-        raise CheckpointError(f"{where}: invalid metadata: {e}") from e
+        # Field paths and messages only: the offending values are the file's content.
+        problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}"
+                             for err in e.errors(include_url=False, include_input=False)[:5])
+        raise CheckpointError(f"{where}: invalid metadata: {problems}") from None
     try:
         tensors = st_load(data)
     except Exception as e:  # safetensors raises its own error types for corrupt data

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
+import errno
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from service import __version__
-from service.routes.common import WRITE_ERRORS, service, wait_for
+from service.checkpoint_files import display_name
+from service.routes.common import BODY_ERRORS, WRITE_ERRORS, service, wait_for
 from service.schemas import CheckpointRequest, CheckpointWritten, ErrorBody
 from service.security import require_write
 from trainer.checkpoint import Provenance, save_checkpoint
@@ -21,19 +23,23 @@ router = APIRouter(prefix="/v1", tags=["checkpoints"])
     response_model=CheckpointWritten,
     status_code=201,
     dependencies=[Depends(require_write)],
-    responses={**WRITE_ERRORS, 409: {"model": ErrorBody, "description": "the file exists"}},
+    responses={**WRITE_ERRORS, **BODY_ERRORS,
+               409: {"model": ErrorBody, "description": "the file exists"},
+               507: {"model": ErrorBody, "description": "no space left: nothing was written, "
+                                                        "the files before stay intact"}},
 )
 async def write_checkpoint(request: Request, body: CheckpointRequest | None = None
                            ) -> CheckpointWritten:
     """Atomic write into the data dir's checkpoints/, with provenance (base, updates, seen).
 
-    The file holds the learner's weights at this moment (which may be a few
-    updates ahead of the published version) and a replay core of its buffers.
+    The file holds the learner's weights at this moment and a replay core of its
+    buffers; updates not yet published are published first, so `model_version`
+    is the version that serves exactly these weights.
     """
     svc = service(request)
     body = body or CheckpointRequest()
     export = await wait_for(svc.learner.export(), "export for a checkpoint")
-    version = svc.store.version
+    version = export.model_version
     name = body.name or (
         f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}")
     if not name.endswith(".safetensors"):
@@ -49,7 +55,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         seed=base.meta.provenance.seed,
         episodes=base.meta.provenance.episodes,
         updates=export.updates,
-        base_checkpoint=str(base.path) if base.path else None,
+        base_checkpoint=display_name(base.path, svc.settings),
         base_sha256=base.sha256,
         transitions_seen=export.transitions_seen,
         last_seq=export.last_seq,
@@ -58,11 +64,20 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         service_version=__version__,
         model_version=version,
     )
-    written = await run_in_threadpool(
-        save_checkpoint, path, base.spec, export.layers, export.activation,
-        base.meta.mask_threshold, provenance, {}, export.replay_core,
-        mask_margin=base.meta.mask_margin)
-    return CheckpointWritten(name=name, path=str(path), sha256=written.sha256,
+    try:
+        written = await run_in_threadpool(
+            save_checkpoint, path, base.spec, export.layers, export.activation,
+            base.meta.mask_threshold, provenance, {}, export.replay_core,
+            mask_margin=base.meta.mask_margin)
+    except OSError as e:
+        # save_checkpoint writes a temporary file and renames it: on failure it is removed
+        # and whatever was at `path` before is untouched.
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise HTTPException(507, f"checkpoint {name!r} not written: no space left on the "
+                                     "data dir's device; earlier files are intact") from None
+        raise HTTPException(500, f"checkpoint {name!r} not written ({e.strerror}); earlier "
+                                 "files are intact") from None
+    return CheckpointWritten(name=name, path=f"checkpoints/{name}", sha256=written.sha256,
                              updates=export.updates,
                              transitions_seen=export.transitions_seen,
                              last_seq=export.last_seq, model_version=version)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from service.schemas import Health
 
 router = APIRouter(tags=["health"])
+PROBE_TIMEOUT_S = 2.0
 
 
 @router.get("/health/live", response_model=Health, response_model_exclude_none=True)
@@ -19,11 +23,24 @@ async def live() -> Health:
 @router.get("/health/ready", response_model=Health, response_model_exclude_none=True,
             responses={503: {"model": Health}})
 async def ready(request: Request) -> Health | JSONResponse:
-    """A model is loaded and the transition log can take writes."""
+    """A model is loaded, the transition log takes writes and the learner has not failed."""
     svc = request.app.state.svc
     if svc is None or svc.store.current is None:
         return JSONResponse({"status": "not ready", "reason": "no model loaded yet"}, 503)
     if not svc.log.healthy:
         return JSONResponse({"status": "not ready", "model_version": svc.store.version,
                              "reason": "the transition log writer is not running"}, 503)
+    if svc.log.write_error is not None:
+        # Look again with a tiny write: a disk that has room again makes the service ready.
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asyncio.wrap_future(svc.log.probe()), PROBE_TIMEOUT_S)
+    if svc.log.write_error is not None:
+        return JSONResponse({"status": "not ready", "model_version": svc.store.version,
+                             "reason": f"writes to the transition log fail: "
+                                       f"{svc.log.write_error}"}, 503)
+    learner = svc.learner.status()
+    if learner["state"] == "failed":
+        return JSONResponse({"status": "not ready", "model_version": svc.store.version,
+                             "reason": f"the online learner failed: {learner['last_error']} "
+                                       "(POST /v1/learner {\"restart\": true})"}, 503)
     return Health(status="ready", model_version=svc.store.version)

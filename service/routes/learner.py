@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
+from starlette.concurrency import run_in_threadpool
 
-from service.routes.common import READ_ERRORS, WRITE_ERRORS, service
+from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, service
 from service.schemas import LearnerControl, LearnerStatus
 from service.security import require_read, require_write
 
@@ -19,9 +20,12 @@ async def get_learner(request: Request) -> LearnerStatus:
 
 
 @router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
-             responses=WRITE_ERRORS)
+             responses={**WRITE_ERRORS, **BODY_ERRORS})
 async def control_learner(request: Request, body: LearnerControl) -> LearnerStatus:
-    """Pause (`enabled: false`), resume, set updates per transition or publish interval."""
+    """Pause (`enabled: false`), resume, set the rate or publish interval, restart a failed one.
+    """
     learner = service(request).learner
     learner.control(body.enabled, body.updates_per_transition, body.publish_every)
+    if body.restart:
+        await run_in_threadpool(learner.restart)
     return LearnerStatus(**learner.status())

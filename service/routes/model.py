@@ -2,23 +2,38 @@
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
+from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
+from service.checkpoint_files import display_name, read_bounded, resolve
 from service.model_store import Snapshot
-from service.routes.common import READ_ERRORS, WRITE_ERRORS, service, wait_for
+from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, service, wait_for
 from service.schemas import ErrorBody, LocationInfo, ModelInfo, ReloadRequest
 from service.security import require_read, require_write
+from service.settings import Settings
 from service.state import Service
 from service.transition_log import Layout
-from trainer.checkpoint import CheckpointError, load_checkpoint
+from trainer.checkpoint import Checkpoint, CheckpointError
 
 router = APIRouter(prefix="/v1/model", tags=["model"])
 
 
-def model_info(snap: Snapshot) -> ModelInfo:
+def _no_paths(value: Any) -> Any:
+    """Provenance as stored, less any absolute path (a file name is kept)."""
+    if isinstance(value, dict):
+        return {k: _no_paths(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_no_paths(v) for v in value]
+    if isinstance(value, str) and value.startswith("/"):
+        return Path(value).name
+    return value
+
+
+def model_info(snap: Snapshot, settings: Settings) -> ModelInfo:
     spec = snap.meta.system
     monitor = spec.monitor
     return ModelInfo(
@@ -33,12 +48,12 @@ def model_info(snap: Snapshot) -> ModelInfo:
         calibration=None if snap.meta.calibration is None
         else snap.meta.calibration.model_dump(mode="json"),
         network=snap.meta.network.model_dump(mode="json"),
-        base_checkpoint=str(snap.base_path) if snap.base_path else None,
+        base_checkpoint=display_name(snap.base_path, settings),
         base_sha256=snap.base_sha256,
         updates=snap.updates,
         transitions_seen=snap.transitions_seen,
         published_at=snap.published_at,
-        provenance=snap.meta.provenance.model_dump(mode="json"),
+        provenance=_no_paths(snap.meta.provenance.model_dump(mode="json")),
         metrics=snap.meta.metrics,
         spec=spec.to_json(),
     )
@@ -48,32 +63,38 @@ def model_info(snap: Snapshot) -> ModelInfo:
             responses=READ_ERRORS)
 async def get_model(request: Request) -> ModelInfo:
     """The model answering queries: system spec, version, threshold, provenance, metrics."""
-    return model_info(service(request).snapshot())
+    svc = service(request)
+    return model_info(svc.snapshot(), svc.settings)
 
 
-def resolve_checkpoint(svc: Service, path: str | None) -> Path:
-    """None: the start-up checkpoint; relative: inside the data dir's checkpoints/."""
-    if path is None:
-        return svc.started_with
-    p = Path(path)
-    return p if p.is_absolute() else svc.settings.checkpoints_dir / p
+async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
+    """The named checkpoint (None: the start-up one), read bounded in size and time."""
+    settings = svc.settings
+    path = svc.started_with if name is None else resolve(name, settings)
+    where = display_name(path, settings) or "checkpoint"
+    try:
+        return await asyncio.wait_for(
+            run_in_threadpool(read_bounded, path, where, settings.max_checkpoint_bytes),
+            settings.reload_timeout_s)
+    except TimeoutError:
+        raise CheckpointError(f"{where}: not read within {settings.reload_timeout_s:g} s") \
+            from None
 
 
 @router.post(
     "/reload",
     response_model=ModelInfo,
     dependencies=[Depends(require_write)],
-    responses={**WRITE_ERRORS,
+    responses={**WRITE_ERRORS, **BODY_ERRORS,
                409: {"model": ErrorBody, "description": "checkpoint of another system layout"},
                503: {"model": ErrorBody, "description": "the learner could not take it"}},
 )
 async def reload_model(request: Request, body: ReloadRequest | None = None) -> ModelInfo:
     """Load another checkpoint; the learner restarts from it (buffers: its core + the log)."""
     svc = service(request)
-    path = resolve_checkpoint(svc, body.path if body else None)
     keep = f"still serving model version {svc.store.version}"
     try:
-        checkpoint = await run_in_threadpool(load_checkpoint, path)
+        checkpoint = await read_checkpoint(svc, body.name if body else None)
     except CheckpointError as e:
         raise HTTPException(422, f"checkpoint not loaded, {keep}: {e}") from None
     theirs = Layout.of(checkpoint.spec)
@@ -87,4 +108,4 @@ async def reload_model(request: Request, body: ReloadRequest | None = None) -> M
         raise
     except Exception as e:
         raise HTTPException(503, f"checkpoint not loaded, {keep}: {e}") from None
-    return model_info(snap)
+    return model_info(snap, svc.settings)

@@ -14,7 +14,8 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 
 from service.metrics import Metrics
 from service.openapi import transitions_body
-from service.routes.common import WRITE_ERRORS, service
+from service.routes.common import BODY_ERRORS, WRITE_ERRORS, service
+from service.routes.mask import is_json
 from service.schemas import BATCH_ID_PATTERN, ErrorBody, TransitionAck
 from service.security import require_write
 from service.state import Service
@@ -34,7 +35,7 @@ async def commit(svc: Service, batch: TransitionBatch, metrics: Metrics) -> Tran
     except BatchConflict as e:
         raise HTTPException(409, str(e)) from None
     except LogError as e:
-        raise HTTPException(503, str(e)) from None
+        raise HTTPException(507 if e.no_space else 503, str(e)) from None
     counter = metrics.duplicates if ack.duplicate else metrics.transitions
     counter.inc(ack.count)
     return ack
@@ -66,10 +67,11 @@ async def _ndjson(request: Request, validator: Validator, batch_id: str | None
     "/transitions",
     response_model=TransitionAck,
     dependencies=[Depends(require_write)],
-    responses={**WRITE_ERRORS,
+    responses={**WRITE_ERRORS, **BODY_ERRORS,
                409: {"model": ErrorBody, "description": "batch id reused for other content"},
                415: {"model": ErrorBody, "description": "neither JSON nor NDJSON"},
-               503: {"model": ErrorBody, "description": "the log could not commit"}},
+               503: {"model": ErrorBody, "description": "the log could not commit"},
+               507: {"model": ErrorBody, "description": "no space left: nothing was stored"}},
     openapi_extra=transitions_body(),
 )
 async def post_transitions(
@@ -82,7 +84,7 @@ async def post_transitions(
     kind = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     if kind in NDJSON_TYPES:
         batch = await _ndjson(request, svc.validator, batch_id)
-    elif kind == "application/json" or kind.endswith("+json"):
+    elif is_json(kind):
         batch = svc.validator.transitions_json(await request.body(), batch_id)
     else:
         raise HTTPException(415, f"Content-Type {kind!r} is not accepted: send "

@@ -1,0 +1,87 @@
+"""Checkpoints by name: what a reload may read, how it reads it, how responses name it.
+
+A reload names a checkpoint, never a path: a file in the data dir's
+`checkpoints/` folder (`online-1.safetensors`, the `.safetensors` may be
+left out) or the bundled default (`bundled:default`). Only regular files are
+read (no FIFO, device or symlink), at most MAX_CHECKPOINT_BYTES, within
+RELOAD_TIMEOUT_S; a write token must not let anyone read /dev/zero or
+/etc/shadow through the service.
+
+Responses name checkpoints relative to the data dir (`checkpoints/x.safetensors`),
+as `bundled:default`, or by file name for the start-up checkpoint outside the
+data dir (`start:x.safetensors`): no absolute path ever leaves the process.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import stat
+from pathlib import Path
+
+from service.settings import ENV_PREFIX, Settings
+from trainer.checkpoint import Checkpoint, CheckpointError, checkpoint_from_bytes
+from trainer.checkpoint import default_checkpoint_path as bundled_path
+
+BUNDLED = "bundled:default"
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$"
+SUFFIX = ".safetensors"
+_NAME = re.compile(NAME_PATTERN)
+
+
+def display_name(path: Path | None, settings: Settings) -> str | None:
+    """How a response names a checkpoint file: never an absolute path."""
+    if path is None:
+        return None
+    try:
+        if path.resolve() == bundled_path().resolve():
+            return BUNDLED
+    except OSError:
+        pass
+    try:
+        return path.resolve().relative_to(settings.data_dir.resolve()).as_posix()
+    except (ValueError, OSError):
+        return f"start:{path.name}"
+
+
+def resolve(name: str, settings: Settings) -> Path:
+    """The file a reload name stands for; CheckpointError for a name that is no name."""
+    if name == BUNDLED:
+        return bundled_path()
+    if not _NAME.fullmatch(name) or name in (".", ".."):
+        raise CheckpointError(
+            f"{name[:40]!r} is not a checkpoint name: use a file name in the data dir's "
+            f"checkpoints/ folder (letters, digits, '.', '_', '-') or {BUNDLED!r}")
+    return settings.checkpoints_dir / (name if name.endswith(SUFFIX) else name + SUFFIX)
+
+
+def read_bounded(path: Path, where: str, max_bytes: int) -> Checkpoint:
+    """Read and parse a regular file of at most `max_bytes`; errors never quote its bytes."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0) \
+        | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise CheckpointError(f"{where}: is a symbolic link; name the file itself") from None
+        raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise CheckpointError(f"{where}: not a regular file")
+        if info.st_size > max_bytes:
+            raise CheckpointError(f"{where}: {info.st_size} bytes, over the limit of "
+                                  f"{max_bytes} (setting {ENV_PREFIX}MAX_CHECKPOINT_BYTES)")
+        chunks: list[bytes] = []
+        size = 0
+        while chunk := os.read(fd, 1 << 20):
+            size += len(chunk)
+            if size > max_bytes:  # grew while being read
+                raise CheckpointError(f"{where}: over the limit of {max_bytes} bytes")
+            chunks.append(chunk)
+    except OSError as e:
+        raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
+    finally:
+        os.close(fd)
+    return checkpoint_from_bytes(b"".join(chunks), path, where)
