@@ -41,6 +41,8 @@ def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
     """The problem members for a status; `detail` that is a list becomes `errors`."""
     if isinstance(detail, list):
         errors, detail = detail, summary(detail)
+    if status == 422 and errors is None:  # a 422 always names its field: the body at least
+        errors = [{"loc": ["body"], "msg": str(detail), "type": "value_error"}]
     doc: dict[str, Any] = {"type": "about:blank", "title": title(status), "status": status,
                            "detail": str(detail) if detail is not None else title(status)}
     if errors is not None:

@@ -17,6 +17,7 @@ from service.security import require_read, require_write
 from service.settings import Settings
 from service.state import Service
 from service.transition_log import Layout
+from service.validation import BadInput, field_error
 from trainer.checkpoint import Checkpoint, CheckpointError
 
 router = APIRouter(prefix="/v1/model", tags=["model"])
@@ -96,7 +97,8 @@ async def reload_model(request: Request, body: ReloadRequest | None = None) -> M
     try:
         checkpoint = await read_checkpoint(svc, body.name if body else None)
     except CheckpointError as e:
-        raise HTTPException(422, f"checkpoint not loaded, {keep}: {e}") from None
+        raise BadInput([field_error(("body", "name"), f"checkpoint not loaded, {keep}: {e}")]
+                       ) from None
     theirs = Layout.of(checkpoint.spec)
     if not theirs.compatible(svc.log.layout):
         raise HTTPException(409, f"checkpoint not loaded, {keep}: it is for system "
