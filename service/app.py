@@ -36,6 +36,7 @@ from service.security import Auth
 from service.settings import Settings
 from service.state import Service, StartupError, start_service
 from service.validation import BadInput
+from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
 
@@ -127,8 +128,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     reads_open = settings.read_token is None
+    def loaded_spec() -> SystemSpec | None:
+        svc = getattr(app.state, "svc", None)
+        current = svc.store.current if svc is not None else None
+        return None if current is None else current.meta.system
+
     install(app, {path: endpoint.openapi(reads_open) for path, endpoint in ENDPOINTS.items()},
-            reads_open=reads_open)
+            reads_open=reads_open, spec=loaded_spec)
     return app
 
 

@@ -9,6 +9,7 @@ path items in.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI
@@ -27,6 +28,7 @@ from service.schemas import (
     TransitionIn,
     ValidationProblem,
 )
+from trainer.system import SystemSpec
 
 REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "MaskQuery": TypeAdapter(MaskQuery),
@@ -101,12 +103,81 @@ def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
                 _problem_content(op["responses"])
 
 
-def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True
-            ) -> None:
-    """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`."""
+def example_state(spec: SystemSpec) -> list[float]:
+    """A state valid on `spec` for examples: the middle of each dimension's domain (0 where
+    a side is unbounded, clipped into the other side)."""
+    out = []
+    for d in spec.state:
+        if d.low is not None and d.high is not None:
+            out.append((d.low + d.high) / 2.0)
+        else:
+            out.append(min(max(0.0, d.low if d.low is not None else 0.0),
+                           d.high if d.high is not None else 0.0))
+    return out
+
+
+def specialise(schema: dict[str, Any], spec: SystemSpec) -> None:
+    """Fit the request and answer schemas to the loaded system: state lengths, location and
+    action names as enums, and examples that are valid on it."""
+    comps = schema.get("components", {}).get("schemas", {})
+    n, n_act = spec.n_state, spec.n_actions
+    locations = list(spec.monitor.locations)
+    start = spec.monitor.locations[spec.monitor.initial_index]
+    state = example_state(spec)
+    names = ", ".join(spec.state_names)
+
+    def vector(prop: dict[str, Any], length: int, example: list[Any] | None = None) -> None:
+        prop.update(minItems=length, maxItems=length)
+        if example is not None:
+            prop["examples"] = [example]
+
+    def location(prop: dict[str, Any]) -> None:
+        prop.update(enum=locations, examples=[start])
+
+    if "MaskQuery" in comps:
+        p = comps["MaskQuery"]["properties"]
+        vector(p["state"], n, state)
+        p["state"]["description"] = f"the state: {names}"
+        location(p["location"])
+    if "MasksQuery" in comps:
+        p = comps["MasksQuery"]["properties"]
+        p["states"]["items"].update(minItems=n, maxItems=n)
+        p["states"]["examples"] = [[state, state]]
+        p["location"] = {"anyOf": [{"type": "string", "enum": locations},
+                                   {"type": "array", "items": {"type": "string",
+                                                               "enum": locations}}],
+                         "description": "one location name for all states, or one per state",
+                         "examples": [start]}
+    if "TransitionIn" in comps:
+        p = comps["TransitionIn"]["properties"]
+        for key in ("state", "next_state"):
+            vector(p[key], n, state)
+        for key in ("location", "next_location"):
+            location(p[key])
+        p["action"] = {"anyOf": [{"type": "integer", "minimum": 0, "maximum": n_act - 1},
+                                 {"type": "string", "enum": list(spec.actions)}],
+                       "description": f"action index or name: {', '.join(spec.actions)}",
+                       "examples": [0]}
+    for name in ("MaskResult",):
+        if name in comps:
+            for key in ("mask", "safety"):
+                if key in comps[name].get("properties", {}):
+                    comps[name]["properties"][key].update(minItems=n_act, maxItems=n_act)
+    info = schema.setdefault("info", {})
+    info["description"] = (info.get("description") or "") + (
+        f"\n\nLoaded system: **{spec.name}**; state ({names}); actions "
+        f"({', '.join(spec.actions)}); monitor locations ({', '.join(locations)}).")
+
+
+def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True,
+            spec: Callable[[], SystemSpec | None] | None = None) -> None:
+    """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`,
+    fitted to the loaded system (`spec()`) once one is loaded."""
 
     def openapi() -> dict[str, Any]:
-        if app.openapi_schema:
+        loaded = spec() if spec is not None else None
+        if app.openapi_schema and (loaded is None or app.openapi_schema.get(
+                "x-system") == loaded.name):
             return app.openapi_schema
         schema = get_openapi(title=app.title, version=app.version,
                              description=app.description, routes=app.routes)
@@ -120,7 +191,10 @@ def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bo
         _fix_operations(schema, reads_open)
         for unused in ("HTTPValidationError", "ValidationError"):
             components.pop(unused, None)
-        app.openapi_schema = schema
+        if loaded is not None:
+            specialise(schema, loaded)
+            schema["x-system"] = loaded.name
+            app.openapi_schema = schema  # cached per system; before a model loads, not at all
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]

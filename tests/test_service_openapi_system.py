@@ -1,0 +1,34 @@
+"""The OpenAPI is the loaded system's: state length, location and action enums, examples."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from trainer.cli import main as trainer_main
+
+
+def test_the_schema_is_generated_from_the_loaded_system(tmp_path: Path) -> None:
+    ck = tmp_path / "tank0.safetensors"
+    assert trainer_main(["init", "--system", "tank", "--out", str(ck)]) == 0
+    app = create_app(Settings(data_dir=tmp_path / "data", checkpoint=ck))
+    with TestClient(app) as client:
+        doc = client.get("/openapi.json").json()
+        comps = doc["components"]["schemas"]
+        q = comps["MaskQuery"]["properties"]
+        assert q["state"]["minItems"] == q["state"]["maxItems"] == 2
+        assert q["location"]["enum"] == ["Normal", "Failed"]
+        t = comps["TransitionIn"]["properties"]
+        assert t["action"]["anyOf"][1]["enum"] == ["close", "hold", "open"]
+        assert t["action"]["anyOf"][0]["maximum"] == 2
+        assert comps["MaskResult"]["properties"]["mask"]["maxItems"] == 3
+        assert "tank" in doc["info"]["description"]
+        # The examples are valid on this system: the service answers them.
+        example = {"state": q["state"]["examples"][0], "location": q["location"]["examples"][0]}
+        r = client.post("/v1/mask", json=example)
+        assert r.status_code == 200, r.text
+        assert len(r.json()["mask"]) == 3 and not r.json().get("out_of_domain")
+        assert client.get("/v1/model").json()["spec"]["name"] == "tank"
