@@ -160,11 +160,16 @@ def _safety_batches(k: int, b: int, n: int, spec: SystemSpec) -> Iterator[Safety
 
 
 @pytest.mark.parametrize("rule", [DEFAULT_RULE, PAPER_RULE,
-                                  UpdateRule(snap=DEFAULT_SNAP, unsafe_weight=4.0)],
-                         ids=["default-mse", "paper-mse", "weighted-mse"])
+                                  UpdateRule(snap=DEFAULT_SNAP, unsafe_weight=4.0),
+                                  UpdateRule(snap=DEFAULT_SNAP, loss="logistic"),
+                                  UpdateRule(snap=DEFAULT_SNAP, unsafe_weight=4.0,
+                                             loss="logistic")],
+                         ids=["default", "paper-mse", "weighted-mse", "logistic",
+                              "weighted-logistic"])
 def test_estimator_training_equals_autograd_and_torch_adam(rule: UpdateRule, float64) -> None:
     """STEPS of `estimator_update` (the loop's estimator) equal a plain loop: nn.Sequential
-    per member, autograd of the (weighted) MSE to the eq. 11 target, torch.optim.Adam."""
+    per member, autograd of the (weighted) MSE or logistic loss to the eq. 11 target,
+    torch.optim.Adam."""
     spec = pendulum_spec()
     cfg = TrainConfig()
     net = MemberMLP(2, spec.input_dim, cfg.est_hidden, spec.n_actions,
@@ -181,7 +186,14 @@ def test_estimator_training_equals_autograd_and_torch_adam(rule: UpdateRule, flo
                 target = bounded_q_target(batch.g_next[k], ref(batch.next_inputs[k]), rule.snap)
                 w = torch.where(batch.g_next[k] < 0, rule.unsafe_weight, 1.0)
                 w = w / w.mean()  # the rule's weights: mean 1 per member
-            ref_losses.append((w * (q - target) ** 2).mean())
+            if rule.loss == "mse":
+                ref_losses.append((w * (q - target) ** 2).mean())
+            else:  # 2 KL of the Bernoulli (target + 1) / 2 against (Q + 1) / 2, on logits
+                z = ref[:-1](batch.inputs[k]).gather(1, batch.actions[k].unsqueeze(1)).squeeze(1)
+                t = (target + 1.0) / 2.0
+                ce = t * nn.functional.softplus(-2 * z) + (1 - t) * nn.functional.softplus(2 * z)
+                ent = -(torch.xlogy(t, t) + torch.xlogy(1 - t, 1 - t))
+                ref_losses.append((w * 2.0 * (ce - ent)).mean())
         ref_opt.zero_grad()
         torch.stack(ref_losses).sum().backward()
         ref_opt.step()

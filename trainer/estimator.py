@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple, TypeVar
+from typing import Literal, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -89,6 +89,12 @@ class UpdateRule:
     """Successor values <= snap count as -1 in the eq. 11 target (`bounded_q_target`)."""
     unsafe_weight: float = 1.0
     """Loss weight of transitions with G(l') = -1 relative to the others."""
+    loss: Literal["mse", "logistic"] = "mse"
+    """"mse": (Q - target)^2 as Algorithm 1 writes it. "logistic": the cross-entropy of
+    (Q + 1) / 2 against (target + 1) / 2, the classification loss of a tanh output; the
+    same minimiser (Q = target), but its gradient at the tanh's input is 2 (Q - target),
+    without MSE's factor 1 - Q^2, which vanishes where Q saturates at +-1 and leaves a
+    wrongly saturated region stuck (docs/SHIELD.md)."""
 
 
 PAPER_RULE = UpdateRule()
@@ -123,10 +129,24 @@ def estimator_loss(
     net: MemberMLP, batch: SafetyBatch, rule: UpdateRule = PAPER_RULE
 ) -> torch.Tensor:
     """Per-member (weighted) MSE between Q(s, l, a) and the eq. 11 target; shape (K,)."""
-    err = _td_error(net(batch.inputs), net, batch, rule)
-    w = _loss_weights(batch, rule)
-    sq = err * err if w is None else w * err * err
-    return sq.mean(dim=-1)
+    y = net(batch.inputs)
+    err = _td_error(y, net, batch, rule)
+    return _loss_values(y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1), err,
+                        _loss_weights(batch, rule), rule)
+
+
+def _loss_values(q: torch.Tensor, err: torch.Tensor, w: torch.Tensor | None,
+                 rule: UpdateRule) -> torch.Tensor:
+    """Per-member mean loss (K,) from Q at the taken action and err = Q - target."""
+    if rule.loss == "mse":
+        per = err * err
+    else:  # 2 KL((target + 1) / 2 || (Q + 1) / 2): the cross-entropy less its minimum
+        eps = 1e-7
+        p = ((q + 1.0) / 2.0).clamp(eps, 1.0 - eps)
+        t = ((q - err + 1.0) / 2.0).clamp(0.0, 1.0)
+        per = 2.0 * (torch.xlogy(t, t) - torch.xlogy(t, p) + torch.xlogy(1.0 - t, 1.0 - t)
+                     - torch.xlogy(1.0 - t, 1.0 - p))
+    return (per if w is None else w * per).mean(dim=-1)
 
 
 def estimator_update(
@@ -147,13 +167,15 @@ def estimator_update(
     w = _loss_weights(batch, rule)
     with torch.no_grad():
         werr = err if w is None else w * err
+        # MSE: d/dQ = 2 w err / B; logistic: the same expression is d/d(tanh input).
         d_q = werr * (2.0 / err.shape[-1])
         if active is not None:
             d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
         d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))
-    net.backward_into(cache, d_out)
+    net.backward_into(cache, d_out, pre_activation=rule.loss == "logistic")
     optimizer.step()
-    return (werr * err).mean(dim=-1)
+    q = y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
+    return _loss_values(q, err, w, rule)
 
 
 def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:

@@ -121,7 +121,9 @@ class TrainConfig:
     """Successor values <= this count as -1 in the eq. 11 target (None: the paper's target,
     which erodes the unsafe set; >= 0 collapsed everything to blocked: docs/SHIELD.md)."""
     est_unsafe_weight: float = 1.0
-    """Loss weight of G(l') = -1 transitions relative to the others (1: plain MSE)."""
+    """Loss weight of G(l') = -1 transitions relative to the others (1: unweighted)."""
+    est_loss: Literal["mse", "logistic"] = "mse"
+    """The estimator's loss (`trainer.estimator.UpdateRule.loss`)."""
     est_retention: Literal["fifo", "reservoir"] = "reservoir"
     """How a full U_s of the double buffer retains: overwrite the oldest, or keep a uniform
     sample of all it saw (the paper's single buffer is always FIFO)."""
@@ -249,7 +251,7 @@ def train(
         if layers is not None:
             est.load_member_arrays(k, layers)
     est_opt = make_adam(est, cfg.est_lr)
-    rule = UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight)
+    rule = UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight, loss=cfg.est_loss)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
     for k, core in enumerate(core_init or []):

@@ -142,8 +142,12 @@ class MemberMLP(nn.Module):
         return out, cache
 
     @torch.no_grad()
-    def backward_into(self, cache: list[torch.Tensor], d_out: torch.Tensor) -> torch.Tensor:
+    def backward_into(self, cache: list[torch.Tensor], d_out: torch.Tensor,
+                      pre_activation: bool = False) -> torch.Tensor:
         """Gradient of sum(d_out * output) w.r.t. `flat`, by hand; stored as `flat.grad`.
+
+        `pre_activation`: `d_out` is already the gradient at the output layer's input to its
+        tanh (a loss on the logit scale), so the tanh's derivative is not applied.
 
         Hand-written backprop through a K-member MLP is a dozen batched ops; the
         autograd engine's bookkeeping costs more than that at these sizes
@@ -153,7 +157,7 @@ class MemberMLP(nn.Module):
         layers = self._views
         g_layers = self._grad_views
         out = cache[-1]
-        dz = d_out * _TANH.derivative(out) if self.out_tanh else d_out
+        dz = d_out * _TANH.derivative(out) if self.out_tanh and not pre_activation else d_out
         derivative = ACTIVATIONS[self.activation].derivative
         for i in range(len(layers) - 1, -1, -1):
             w, _ = layers[i]
