@@ -19,6 +19,8 @@ start-up. Member-steps/s = members x environment steps / wall time.
 
     python bench/bench_training.py            # writes docs/BENCH_TRAINING.md
     python bench/bench_training.py --steps 1000 --no-write   # quicker, print only
+    python bench/bench_training.py --json after.json --before before.json
+        # also a before/after table; before.json from an earlier --json run of this script
 
 Takes about two minutes on the 2-core machine.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import os
 import platform
 import shlex
@@ -212,7 +215,29 @@ def _reading(rows: list[dict]) -> str:
     )
 
 
-def render(rows: list[dict], steps: int, repeats: int, command: str) -> str:
+def _before_after(rows: list[dict], before: dict) -> list[str]:
+    """Rows of a before/after table: member-steps/s of each row and after / before."""
+    old = {r["name"][:2]: r for r in before["rows"]}
+    lines = [
+        "",
+        f"Before/after (before: {before.get('label', 'an earlier run')}; both runs of this "
+        "script, back to back on the same machine):",
+        "",
+        "| run | before member-steps/s | after member-steps/s | after / before |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        b = old.get(r["name"][:2])
+        if b is None:
+            continue
+        lines.append(f"| {r['name']} | {b['member_steps_per_s']:,.0f} | "
+                     f"{r['member_steps_per_s']:,.0f} | "
+                     f"{r['member_steps_per_s'] / b['member_steps_per_s']:.2f} |")
+    return lines
+
+
+def render(rows: list[dict], steps: int, repeats: int, command: str,
+           before: dict | None = None) -> str:
     cfg = TrainConfig()
     load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     lines = [
@@ -246,9 +271,10 @@ def render(rows: list[dict], steps: int, repeats: int, command: str) -> str:
         f"{load} (the machine is shared, so absolute numbers are noisy; ratios less so).",
         "",
         _reading(rows),
-        "",
     ]
-    return "\n".join(lines)
+    if before is not None:
+        lines += _before_after(rows, before)
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,11 +284,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="processes of row d")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "BENCH_TRAINING.md")
     p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--json", type=Path, help="also write the rows here (a later --before)")
+    p.add_argument("--label", default="", help="what this run measures (stored in --json)")
+    p.add_argument("--before", type=Path, help="--json of an earlier run: add a before/after "
+                                               "table")
     args = p.parse_args(argv)
+    before = json.loads(args.before.read_text()) if args.before else None
     rows = run(args.steps, args.repeats, args.workers)
+    if args.json:
+        args.json.write_text(json.dumps({"label": args.label, "steps": args.steps,
+                                         "rows": rows}, indent=2))
     command = shlex.join(["python", "bench/bench_training.py", *(argv if argv is not None
                                                                     else sys.argv[1:])])
-    text = render(rows, args.steps, args.repeats, command)
+    text = render(rows, args.steps, args.repeats, command, before)
     print(text)
     if not args.no_write:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,7 @@ and summaries for summary.json; docs/SHIELD.md describes the measures.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -28,9 +29,7 @@ from trainer.online import OnlineConfig
 from trainer.progress import progress_bar
 from trainer.stats import convergence_episode, describe, episode_arrays
 
-if TYPE_CHECKING:
-    from collections.abc import Sequence
-
+if TYPE_CHECKING:  # experiment.py imports this module; the config is only a type here
     from trainer.experiment import ExperimentConfig
 
 
