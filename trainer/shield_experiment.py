@@ -108,6 +108,7 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
                            est_buffer=online.buffer_capacity, est_updates=1,
                            est_learning_starts=1, est_snap=online.rule.snap,
                            est_unsafe_weight=online.rule.unsafe_weight,
+                           est_loss=online.rule.loss,
                            est_retention="reservoir" if online.reservoir else "fifo"), False),
     }
     seeds = cfg.seed_list()
