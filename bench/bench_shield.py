@@ -42,7 +42,7 @@ def free_port() -> int:
 
 def start_service(port: int, data_dir: str) -> subprocess.Popen[bytes]:
     env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": data_dir}
-    return subprocess.Popen([sys.executable, "-m", "trainer.cli", "serve", "--port", str(port)],
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
