@@ -55,6 +55,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--transitions", type=int, default=40_000)
     p.add_argument("--batch", type=int, default=1000)
+    p.add_argument("--updates-per-transition", type=float, default=3.0,
+                   help="the learner setting (the offline trainer's est_updates default)")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "BENCH_ONLINE.md")
     args = p.parse_args()
     system = load_system("tank")
@@ -68,17 +70,23 @@ def main() -> int:
         try:
             with SafetyClient(server.url, token=TOKEN) as client:
                 before = client.masks(truth.states, "Normal")
+                client.control_learner(updates_per_transition=args.updates_per_transition)
                 items = random_transitions(args.transitions, seed=0)
                 t0 = time.perf_counter()
+                t_post = 0.0
                 for i in range(0, len(items), args.batch):
+                    t1 = time.perf_counter()
                     client.post_transitions(items[i:i + args.batch], batch_id=f"b{i}")
-                t_post = time.perf_counter() - t0
-                deadline = time.monotonic() + 600
-                while time.monotonic() < deadline:
-                    st = client.learner()
-                    if st["transitions_seen"] >= len(items) and st["pending_updates"] == 0:
-                        break
-                    time.sleep(0.5)
+                    t_post += time.perf_counter() - t1
+                    # A controller streams while the learner keeps up: wait for the owed
+                    # updates (the service caps them, so a burst would drop some).
+                    deadline = time.monotonic() + 300
+                    while time.monotonic() < deadline:
+                        st = client.learner()
+                        if st["transitions_seen"] >= i + args.batch and \
+                                st["pending_updates"] == 0:
+                            break
+                        time.sleep(0.05)
                 t_learn = time.perf_counter() - t0
                 client.control_learner(publish_every=1)  # publish the last updates now
                 time.sleep(1.0)
@@ -99,7 +107,9 @@ def main() -> int:
         "Written by `python bench/bench_online.py` (see its docstring): `safety-estimator "
         "init --system tank`, `python -m service` on a loopback port, then "
         f"{len(items):,} transitions of a uniformly random policy posted in batches of "
-        f"{args.batch}; the learner ran with the service's default settings. Scored over "
+        f"{args.batch}, each once the learner had caught up; the learner ran with the "
+        f"service's default settings but {args.updates_per_transition:g} updates per "
+        "transition. Scored over "
         f"HTTP (`POST /v1/masks`, served threshold {after['threshold']}) against the exact "
         f"truth: {truth.states.shape[0]} states x 3 actions, {int(truth.blocked.sum())} truly "
         "blocked pairs.",

@@ -310,3 +310,15 @@ def test_members_train_as_if_alone() -> None:
     for (w0, b0), (w1, b1) in zip(both.member_arrays(1), alone.member_arrays(0), strict=True):
         np.testing.assert_allclose(w0, w1, atol=1e-6)
         np.testing.assert_allclose(b0, b1, atol=1e-6)
+
+
+def test_the_snap_applies_to_two_action_systems_only() -> None:
+    # With three actions eq. 11's fixed point is not binary: one safe action of three gives
+    # clip(1 + 2 * (1 - 1 - 1) / 3) = 1/3 one step back; snapping would distort it.
+    from trainer.estimator import DEFAULT_RULE, rule_for
+
+    assert rule_for(DEFAULT_RULE, 2) is DEFAULT_RULE
+    three = rule_for(DEFAULT_RULE, 3)
+    assert three.snap is None and three.loss == DEFAULT_RULE.loss
+    q_next = torch.tensor([[1.0, -1.0, -1.0]])
+    assert float(bounded_q_target(torch.tensor([1.0]), q_next, three.snap)) == pytest.approx(1 / 3)

@@ -100,7 +100,20 @@ class UpdateRule:
 PAPER_RULE = UpdateRule()
 """Eq. 11-12 exactly as the paper writes them."""
 DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP)
-"""What the trainer and the service's online learner use by default."""
+"""What the trainer and the service's online learner use by default (`rule_for`)."""
+
+
+def rule_for(rule: UpdateRule, n_actions: int) -> UpdateRule:
+    """`rule` as it applies to a system with `n_actions` actions.
+
+    The snap is exact only for two actions: then Q* of eq. 11 is -1 or +1. With three
+    or more, eq. 11's own fixed point takes values between (one safe action of three
+    gives 1 + 2 (-1/3) = 1/3 one step back, and less further back), so reading -0.5 as
+    -1 would block viable states; such systems get the paper's target (docs/SHIELD.md).
+    """
+    if n_actions == 2 or rule.snap is None:
+        return rule
+    return UpdateRule(snap=None, unsafe_weight=rule.unsafe_weight, loss=rule.loss)
 
 
 @torch.no_grad()

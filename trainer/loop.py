@@ -44,6 +44,7 @@ from trainer.estimator import (
     encode_inputs_torch,
     estimator_update,
     neighbourhood,
+    rule_for,
 )
 from trainer.nets import MemberMLP, make_adam
 from trainer.registry import System
@@ -253,7 +254,8 @@ def train(
         if layers is not None:
             est.load_member_arrays(k, layers)
     est_opt = make_adam(est, cfg.est_lr)
-    rule = UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight, loss=cfg.est_loss)
+    rule = rule_for(UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight,
+                               loss=cfg.est_loss), spec.n_actions)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
     for k, core in enumerate(core_init or []):

@@ -16,7 +16,7 @@ import torch
 
 from trainer.buffers import SafetyReplay
 from trainer.checkpoint import Checkpoint, ReplayCore
-from trainer.estimator import DEFAULT_RULE, UpdateRule, estimator_update
+from trainer.estimator import DEFAULT_RULE, UpdateRule, estimator_update, rule_for
 from trainer.nets import MemberMLP, make_adam
 from trainer.system import SystemSpec
 
@@ -50,6 +50,8 @@ class OnlineEstimator:
     @torch.inference_mode()
     def __init__(self, checkpoint: Checkpoint, config: OnlineConfig | None = None) -> None:
         self.config = config or OnlineConfig()
+        self.rule = rule_for(self.config.rule, checkpoint.spec.n_actions)
+        """The update rule as it applies to this system (`trainer.estimator.rule_for`)."""
         self.spec: SystemSpec = checkpoint.spec
         shape = checkpoint.meta.network
         self.activation = shape.activation
@@ -99,7 +101,7 @@ class OnlineEstimator:
         for _ in range(n_steps):
             batch = self.replay.sample(self.config.batch_size, self.generator)
             loss = float(estimator_update(self.net, self.optimizer, batch,
-                                          rule=self.config.rule)[0])
+                                          rule=self.rule)[0])
             self.updates += 1
         return loss
 
