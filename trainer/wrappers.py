@@ -116,7 +116,26 @@ class _Tracker:
             self.pending = []
 
 
-class SafetyMask(gym.Wrapper):
+class _Counts:
+    """What both wrappers report: falls and episodes so far, the mask's permitted actions."""
+
+    tracker: _Tracker
+
+    def _permitted(self) -> np.ndarray:
+        if self.tracker.result is None:
+            raise RuntimeError("call reset() first")
+        return self.tracker.result.permitted.copy()
+
+    @property
+    def falls(self) -> int:
+        return self.tracker.falls
+
+    @property
+    def episodes(self) -> int:
+        return self.tracker.episodes
+
+
+class SafetyMask(_Counts, gym.Wrapper):
     """A Gymnasium env whose every step carries the shield's mask (see the module docstring).
 
     The env's observation must be the state, in the order of the spec's state names.
@@ -162,24 +181,14 @@ class SafetyMask(gym.Wrapper):
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: what the shield permits now (MaskablePPO's hook)."""
-        if self.tracker.result is None:
-            raise RuntimeError("call reset() first")
-        return self.tracker.result.permitted[0].copy()
-
-    @property
-    def falls(self) -> int:
-        return self.tracker.falls
-
-    @property
-    def episodes(self) -> int:
-        return self.tracker.episodes
+        return self._permitted()[0]
 
     def close(self) -> None:
         self.tracker.flush()
         super().close()
 
 
-class SafetyMaskVector(gym.vector.VectorWrapper):
+class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
     """`SafetyMask` for a Gymnasium vector env: one mask query per vector step.
 
     Works with the vector env's default autoreset mode (next step): a finished
@@ -220,17 +229,7 @@ class SafetyMaskVector(gym.vector.VectorWrapper):
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, n_actions) bool: what the shield permits now."""
-        if self.tracker.result is None:
-            raise RuntimeError("call reset() first")
-        return self.tracker.result.permitted.copy()
-
-    @property
-    def falls(self) -> int:
-        return self.tracker.falls
-
-    @property
-    def episodes(self) -> int:
-        return self.tracker.episodes
+        return self._permitted()
 
     def close(self, **kwargs: Any) -> None:
         self.tracker.flush()
