@@ -188,3 +188,39 @@ def test_init_writes_an_untrained_estimator_of_any_system(tmp_path: Path) -> Non
     main(["init", "--system", "tank", "--out", str(again), "--seed", "3"])
     np.testing.assert_array_equal(load_checkpoint(again).layers[0][0], ck.layers[0][0])
     assert main(["init", "--system", "nope", "--out", str(again)]) == 2
+
+
+def test_the_wrapper_posts_every_transition_in_batches_with_ids() -> None:
+    class Sink:
+        def __init__(self) -> None:
+            self.batches: list[tuple[str, list[dict]]] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.batches.append((batch_id, list(items)))
+
+    sink = Sink()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=50)
+    obs, _ = env.reset(seed=0)
+    steps, first = 0, obs.tolist()
+    for _ in range(120):
+        obs, _, term, trunc, _ = env.step(int(np.flatnonzero(env.action_masks())[0]))
+        steps += 1
+        if term or trunc:
+            env.reset()
+    env.close()  # flushes the last partial batch
+    sent = [t for _, items in sink.batches for t in items]
+    assert len(sent) == steps == 120
+    assert len({b for b, _ in sink.batches}) == len(sink.batches) == 3  # 50 + 50 + 20, ids unique
+    assert sent[0]["state"] == first and sent[0]["location"] == "Normal"
+    assert all(t["action"] in (0, 1, 2) for t in sent)
+
+
+def load_estimator_of_tank():  # noqa: ANN201
+    from trainer.estimator import Estimator
+    from trainer.nets import MemberMLP
+
+    spec = load_system("tank").spec
+    net = MemberMLP(1, spec.input_dim, (8,), spec.n_actions, activation="tanh", out_tanh=True,
+                    seeds=[0])
+    return Estimator.from_member(net, 0, spec, threshold=-2.0)  # allows everything
