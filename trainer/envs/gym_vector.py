@@ -121,20 +121,29 @@ class GymRollouts:
         self.max_steps = int(max_steps or spec_steps or 1000)
         probe.close()
         self._envs: list[gym.Env] = []
+        self._ended: np.ndarray = np.zeros(0, dtype=bool)
+        self._last: np.ndarray = np.zeros((0, spec.n_state))
 
     def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         for env in self._envs:
             env.close()
         self._envs = [make_env(self.env_id) for _ in range(n)]
         seeds = rng.integers(0, 2**31 - 1, size=n)
-        return np.stack([env.reset(seed=int(s))[0] for env, s in zip(self._envs, seeds,
-                                                                     strict=True)]
-                        ).astype(np.float64)
+        starts = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self._envs, seeds,
+                                                                       strict=True)]
+                          ).astype(np.float64)
+        self._ended, self._last = np.zeros(n, dtype=bool), starts.copy()
+        return starts
 
     def step(self, states: np.ndarray, actions: np.ndarray,
              rows: np.ndarray | None = None) -> np.ndarray:
         if rows is None:
             raise ValueError("a Gymnasium env is stepped per episode: rows are needed")
-        return np.stack([self._envs[int(r)].step(int(a))[0] for r, a in zip(rows, actions,
-                                                                             strict=True)]
-                        ).astype(np.float64)
+        for r, a in zip(rows, actions, strict=True):
+            r = int(r)
+            if self._ended[r]:
+                continue  # the env ended its episode itself (not a fall): it stays where it was
+            obs, _, term, trunc, _ = self._envs[r].step(int(a))
+            self._last[r] = obs
+            self._ended[r] = term or trunc
+        return self._last[np.asarray(rows, dtype=np.int64)].copy()
