@@ -237,3 +237,19 @@ def test_overrides() -> None:
     with pytest.raises(ValueError, match="unknown"):
         apply_overrides(TrainConfig(), ["nope=1"])
 
+
+
+@pytest.mark.parametrize("system", ["tank", "cartpole"])
+def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
+    # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
+    out = tmp_path / "results"
+    rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "2",
+               "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes", "5"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["experiment_config"]["system"] == system
+    assert s["deployed"] is None and s["sweep"] is None  # pendulum-only stages
+    assert set(s["closed_loop"]["variants"]) == {"single", "double"}
+    rows = _csv(out / "accuracy.csv") if (out / "accuracy.csv").stat().st_size else []
+    assert (len(rows) > 0) == (system == "tank")
+    assert (out / "report.md").read_text().startswith("# Experiment report")

@@ -57,14 +57,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.closed_loop import boundary_safety
-from trainer.estimator import allowed
+from trainer.closed_loop import ExactTruth, boundary_safety
+from trainer.estimator import Estimator, allowed
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import member_forward
 from trainer.parallel import train_parallel
 from trainer.progress import progress_bar
+from trainer.registry import load_system
 from trainer.report import (
     findings,
     plot_accuracy,
@@ -139,6 +140,10 @@ class ExperimentConfig:
     """Trailing moving average applied to each seed's rewards in the Figure 4 plot."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+    system: str | None = None
+    """A bundled system's name or a system file (None: the paper's pendulum). Other systems
+    get accuracy against their exact truth if they have one, no heatmaps, no sweep and no
+    deployed-shield stage (that one needs the bundled pendulum checkpoint)."""
     closed_loop: bool = True
     """At the end, calibrate every masked member's estimator and roll it out in closed loop."""
     calibration_episodes: int = 300
@@ -264,6 +269,34 @@ def _evaluate_snapshots(
     return rows, values
 
 
+def _evaluate_snapshots_truth(
+    result: TrainResult, cfg: ExperimentConfig, truth: ExactTruth | None, threshold: float,
+) -> list[dict[str, Any]]:
+    """Accuracy rows against a system's exact truth (none without one); one forward pass
+    per snapshot through the answer path (`Estimator`)."""
+    if truth is None:
+        return []
+    rows: list[dict[str, Any]] = []
+    n_true = int(truth.blocked.sum())
+    for k, m in enumerate(result.members):
+        for e in cfg.eval_episodes_of(m.variant):
+            if (k, e) not in result.snapshots:
+                continue
+            est = Estimator(result.spec, result.snapshots[(k, e)],
+                            result.config.est_activation, threshold)
+            safety = est.safety_values(truth.states, truth.location)
+            acc = blocked_accuracy(~allowed(safety, threshold), truth.blocked)
+            leak = boundary_safety(safety, truth, threshold)
+            rows.append({
+                "member": k, "variant": m.variant, "seed": m.seed, "episode": e,
+                "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
+                "recall": acc.recall, "accuracy": acc.accuracy,
+                "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": n_true,
+                "leak_rate": leak.leak_rate, "over_blocking": leak.over_blocking,
+            })
+    return rows
+
+
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
@@ -299,7 +332,11 @@ def run_experiment(
     machine_before = _machine()
     out = cfg.out
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    gt = compute_ground_truth(params=train_cfg.pendulum)
+    system = None if cfg.system is None else load_system(cfg.system)
+    if system is not None and system.spec.name == "inverse_pendulum":
+        system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
+    gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
+    truth = system.truth() if system is not None else None
     t_gt = time.perf_counter() - t_start
 
     members = [Member(v, s) for v in cfg.variants for s in cfg.seed_list()]  # type: ignore[arg-type]
@@ -308,14 +345,18 @@ def run_experiment(
     log.info("experiment: %d variants x %d seeds x %d episodes (%d members), %d workers",
              len(cfg.variants), cfg.seeds, cfg.episodes, len(members), workers)
     with progress_bar(cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
-        result = train_parallel(train_cfg, members, eval_eps, workers, bar)
+        result = train_parallel(train_cfg, members, eval_eps, workers, bar, system=system)
     t_train = result.wall_s
 
     t0 = time.perf_counter()
     rewards, violated, steps = episode_arrays(result, cfg.episodes)
     heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
-    acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
-                                           heat_eps)
+    if gt is not None:
+        acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
+                                               heat_eps)
+    else:
+        acc_rows, values = _evaluate_snapshots_truth(result, cfg, truth,
+                                                     train_cfg.mask_threshold), {}
     t_eval = time.perf_counter() - t0
 
     summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows)
@@ -329,7 +370,8 @@ def run_experiment(
                                           for r in result.records]),
         _write_csv(out / "accuracy.csv", acc_rows),
     ]
-    figures = _main_figures(cfg, result, rewards, violated, acc_rows, values, gt, out / "figures")
+    figures = _main_figures(cfg, result, rewards, violated, acc_rows, values, gt,
+                            out / "figures")
     t_files = time.perf_counter() - t0
     default_wall = time.perf_counter() - t_start
     member_steps = int(steps.sum())
@@ -354,10 +396,10 @@ def run_experiment(
         summary["closed_loop"] = summarise_closed_loop(shield_rows, cfg)
         summary["closed_loop"]["wall_s"] = time.perf_counter() - t0
     summary["deployed"] = None
-    if cfg.deployed:
+    if cfg.deployed and system is None:
         summary["deployed"] = deployed_shield(cfg, train_cfg, summary)
 
-    if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0:
+    if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0 and gt is not None:
         summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
         figures["threshold_sweep"] = sweep_fig
     else:
@@ -483,7 +525,7 @@ _FIGURE_KEYS = {"fig4_rewards": "rewards", "fig5_heatmaps_single": "heatmaps_sin
 def _main_figures(
     cfg: ExperimentConfig, result: TrainResult, rewards: np.ndarray, violated: np.ndarray,
     acc_rows: Sequence[dict[str, Any]], values: dict[tuple[int, int], np.ndarray],
-    gt: GroundTruth, folder: Path,
+    gt: GroundTruth | None, folder: Path,
 ) -> dict[str, Path]:
     seeds = cfg.seed_list()
     idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
@@ -497,6 +539,8 @@ def _main_figures(
         folder / "fig4_rewards.png", smooth=cfg.reward_smoothing, paper_violations=paper_v,
         title=f"Figure 4 over {cfg.seeds} seeds ({cfg.episodes} episodes)")
     acc_by = {(r["variant"], r["seed"], r["episode"]): r for r in acc_rows}
+    if not acc_rows:
+        return figs  # no exact truth: no accuracy to draw
     curves = {}
     for v in cfg.variants:
         eval_eps = cfg.eval_episodes_of(v)
@@ -507,7 +551,7 @@ def _main_figures(
         curves, folder / "accuracy.png",
         title=f"estimator vs exact ground truth (tau = {result.config.mask_threshold:g}), "
               f"mean and 95% CI over {cfg.seeds} seeds")
-    heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
+    heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes] if gt is not None else []
     for v, number in (("single", 5), ("double", 6)):
         if v not in cfg.variants or not heat_eps:
             continue
@@ -688,6 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated thresholds (default "
                         f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
     p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
+    p.add_argument("--system", help="a bundled system (inverse_pendulum, tank, cartpole) or "
+                                    "a system file (default: the paper's pendulum)")
     p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
                    help="calibrate and roll out every masked member's final estimator "
                         "(default on)")
@@ -724,6 +770,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes,
         "out": args.out, "docs": args.docs, "workers": args.workers,
         "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
+        "system": args.system,
         "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
         "closed_loop_episodes": args.closed_loop_episodes, "deployed": args.deployed,
         "deployed_checkpoint": args.deployed_checkpoint,

@@ -527,6 +527,8 @@ def findings(summary: dict[str, Any]) -> list[str]:
             continue
         a = v[var]["final_accuracy"]
         ratio = a["pred_over_true_blocked"]["mean"]
+        if ratio is None:  # a system without an exact truth: no accuracy to state
+            continue
         kind = "an under-approximation" if ratio < 1 else "an over-approximation"
         out.append(f"{NAMES[var]} at episode {a['episode']}: IoU {a['iou']['mean']:.3f} "
                    f"mean, {a['iou']['min']:.3f} worst seed; precision "

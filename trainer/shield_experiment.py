@@ -22,7 +22,7 @@ from trainer.closed_loop import (
     summary_row,
 )
 from trainer.estimator import Estimator
-from trainer.evaluation import closed_loop_setup, evaluate
+from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q
 from trainer.online import OnlineConfig
@@ -38,7 +38,7 @@ def closed_loop_final(
 ) -> list[dict[str, Any]]:
     """Per masked member at its last episode: calibration, then the closed-loop report at the
     calibrated (margin, tau) with the random, edge-seeking and its own trained controller."""
-    system, truth, gt = closed_loop_setup(result.spec, train_cfg.pendulum)
+    system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum)
     rule = CalibrationRule(episodes=cfg.calibration_episodes)
     rows: list[dict[str, Any]] = []
     masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
@@ -54,7 +54,8 @@ def closed_loop_final(
                                                              result.spec.scales()))
             rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
                               seed=1)
-            iou = evaluate(served, gt).accuracy.iou
+            iou = (None if truth is None
+                   else truth_accuracy(served, truth, cal.report.threshold).iou)
             rows.append({"member": k, "variant": m.variant, "seed": m.seed,
                          "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
             bar(i + 1, len(masked))
@@ -73,7 +74,8 @@ def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
         entry: dict[str, Any] = {
             "seeds": [r["seed"] for r in vr],
             "calibrated": int(sum(r["calibrated"] for r in vr)), "of": len(vr),
-            **{key: describe([r[key] for r in vr])
+            # Without an exact truth there is no leak rate, over-blocking or IoU (n = 0).
+            **{key: describe([r[key] for r in vr if r.get(key) is not None])
                for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},
             "per_seed": vr,
         }
