@@ -250,20 +250,11 @@ def _evaluate_snapshots(
                          result.config.est_activation, gt, result.spec)
     rows: list[dict[str, Any]] = []
     values: dict[tuple[int, int], np.ndarray] = {}
-    n_true = int(gt.blocked.sum())
     keep = set(keep_values_at)
     truth = exact_truth(gt)
     for (k, e), grid in zip(keys, grids, strict=True):
-        acc = blocked_accuracy(~allowed(grid, threshold), gt.blocked)
-        leak = boundary_safety(grid.reshape(truth.blocked.shape), truth, threshold)
-        m = result.members[k]
-        rows.append({
-            "member": k, "variant": m.variant, "seed": m.seed, "episode": e,
-            "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
-            "recall": acc.recall, "accuracy": acc.accuracy,
-            "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": n_true,
-            "leak_rate": leak.leak_rate, "over_blocking": leak.over_blocking,
-        })
+        rows.append(_accuracy_row(k, result.members[k], e, grid.reshape(truth.blocked.shape),
+                                  truth, threshold))
         if e in keep:
             values[(k, e)] = grid.mean(axis=-1)
     return rows, values
@@ -277,24 +268,29 @@ def _evaluate_snapshots_truth(
     if truth is None:
         return []
     rows: list[dict[str, Any]] = []
-    n_true = int(truth.blocked.sum())
     for k, m in enumerate(result.members):
         for e in cfg.eval_episodes_of(m.variant):
             if (k, e) not in result.snapshots:
                 continue
             est = Estimator(result.spec, result.snapshots[(k, e)],
                             result.config.est_activation, threshold)
-            safety = est.safety_values(truth.states, truth.location)
-            acc = blocked_accuracy(~allowed(safety, threshold), truth.blocked)
-            leak = boundary_safety(safety, truth, threshold)
-            rows.append({
-                "member": k, "variant": m.variant, "seed": m.seed, "episode": e,
-                "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
-                "recall": acc.recall, "accuracy": acc.accuracy,
-                "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": n_true,
-                "leak_rate": leak.leak_rate, "over_blocking": leak.over_blocking,
-            })
+            rows.append(_accuracy_row(k, m, e, est.safety_values(truth.states, truth.location),
+                                      truth, threshold))
     return rows
+
+
+def _accuracy_row(k: int, m: Member, episode: int, safety: np.ndarray, truth: ExactTruth,
+                  threshold: float) -> dict[str, Any]:
+    """One accuracy.csv row: blocked-set accuracy, leak rate and over-blocking at tau."""
+    acc = blocked_accuracy(~allowed(safety, threshold), truth.blocked)
+    leak = boundary_safety(safety, truth, threshold)
+    return {
+        "member": k, "variant": m.variant, "seed": m.seed, "episode": episode,
+        "threshold": threshold, "iou": acc.iou, "precision": acc.precision,
+        "recall": acc.recall, "accuracy": acc.accuracy,
+        "n_pred_blocked": acc.n_pred_blocked, "n_true_blocked": int(truth.blocked.sum()),
+        "leak_rate": leak.leak_rate, "over_blocking": leak.over_blocking,
+    }
 
 
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
