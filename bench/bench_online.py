@@ -31,6 +31,8 @@ from trainer.registry import load_system
 
 ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "bench-online-token"
+TRAINING_TAU = -0.5
+"""The trainer's default training threshold, at which the learned set is scored."""
 
 
 def random_transitions(n: int, seed: int) -> list[dict]:
@@ -69,7 +71,9 @@ def main() -> int:
                                env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}).start()
         try:
             with SafetyClient(server.url, token=TOKEN) as client:
-                before = client.masks(truth.states, "Normal")
+                # Scored at the training threshold (a request may override the served one,
+                # which for an untrained `init` blocks every action until calibrated).
+                before = client.masks(truth.states, "Normal", threshold=TRAINING_TAU)
                 client.control_learner(updates_per_transition=args.updates_per_transition)
                 items = random_transitions(args.transitions, seed=0)
                 t0 = time.perf_counter()
@@ -91,7 +95,7 @@ def main() -> int:
                 client.control_learner(publish_every=1)  # publish the last updates now
                 time.sleep(1.0)
                 st, model = client.learner(), client.model()
-                after = client.masks(truth.states, "Normal")
+                after = client.masks(truth.states, "Normal", threshold=TRAINING_TAU)
         finally:
             server.stop()
     rows = []
@@ -110,7 +114,8 @@ def main() -> int:
         f"{args.batch}, each once the learner had caught up; the learner ran with the "
         f"service's default settings but {args.updates_per_transition:g} updates per "
         "transition. Scored over "
-        f"HTTP (`POST /v1/masks`, served threshold {after['threshold']}) against the exact "
+        f"HTTP (`POST /v1/masks` with threshold {after['threshold']}, the training threshold; "
+        "`init` serves 1.0, every action blocked, until calibrated) against the exact "
         f"truth: {truth.states.shape[0]} states x 3 actions, {int(truth.blocked.sum())} truly "
         "blocked pairs.",
         "",
@@ -120,8 +125,8 @@ def main() -> int:
         "",
         f"Learner: {st['transitions_seen']:,} transitions consumed, {st['updates']:,} updates, "
         f"model version {model['version']}. Posting took {t_post:.1f} s, posting and learning "
-        f"{t_learn:.1f} s. The untrained estimator is not calibrated (threshold of `init`); "
-        "calibrate a learned one before deploying it (`safety-estimator calibrate`).",
+        f"{t_learn:.1f} s. Calibrate a learned estimator before deploying it as a shield "
+        "(`safety-estimator calibrate`).",
         "",
     ]
     args.out.write_text("\n".join(lines))

@@ -224,3 +224,13 @@ def load_estimator_of_tank():  # noqa: ANN201
     net = MemberMLP(1, spec.input_dim, (8,), spec.n_actions, activation="tanh", out_tanh=True,
                     seeds=[0])
     return Estimator.from_member(net, 0, spec, threshold=-2.0)  # allows everything
+
+
+def test_an_untrained_estimator_blocks_everything_until_calibrated(tmp_path: Path) -> None:
+    from trainer import load_estimator as load
+    from trainer.cli import main
+
+    out = tmp_path / "t0.safetensors"
+    assert main(["init", "--system", "tank", "--out", str(out)]) == 0
+    res = load(out).query(np.array([[25.0, 0.0], [30.0, -1.0]]), "Normal")
+    assert res.all_blocked.all() and not res.mask.any()  # fail closed: it vouches for nothing

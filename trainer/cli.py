@@ -269,7 +269,8 @@ def cmd_init(args: argparse.Namespace) -> int:
                     {"note": "untrained: a seeded initialisation, to be learned online"})
     print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
           f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}; threshold "
-          f"{args.threshold}. Not calibrated: calibrate it once it has learned.")
+          f"{args.threshold}" + (" (every action blocked)" if args.threshold >= 1.0 else "")
+          + ". Not calibrated: calibrate it once it has learned.")
     return 0
 
 
@@ -351,8 +352,9 @@ def build_parser(
     i.add_argument("--hidden", type=int, nargs="+", default=list(TrainConfig.est_hidden),
                    help=f"hidden layer sizes (default {list(TrainConfig.est_hidden)})")
     i.add_argument("--activation", choices=("tanh", "relu"), default=TrainConfig.est_activation)
-    i.add_argument("--threshold", type=float, default=TrainConfig.mask_threshold,
-                   help="served threshold until calibrated")
+    i.add_argument("--threshold", type=float, default=1.0,
+                   help="served threshold until calibrated (default 1.0: every action "
+                        "blocked, since an untrained estimator vouches for nothing)")
     i.set_defaults(func=cmd_init)
 
     for name, (text, _) in pass_through.items():
