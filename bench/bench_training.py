@@ -277,6 +277,13 @@ def render(rows: list[dict], steps: int, repeats: int, command: str,
     return "\n".join(lines) + "\n"
 
 
+def _shown(arg: str, root: Path) -> str:
+    if not arg.startswith("/"):
+        return arg
+    path = Path(arg).resolve()
+    return str(path.relative_to(root)) if path.is_relative_to(root) else path.name
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=6000, help="steps after learning_starts")
@@ -294,8 +301,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({"label": args.label, "steps": args.steps,
                                          "rows": rows}, indent=2))
-    command = shlex.join(["python", "bench/bench_training.py", *(argv if argv is not None
-                                                                    else sys.argv[1:])])
+    given = argv if argv is not None else sys.argv[1:]
+    # Paths inside the repository are written relative to it, others by name only, so the
+    # doc never carries a machine path.
+    root = Path(__file__).resolve().parent.parent
+    shown = [_shown(a, root) for a in given]
+    command = shlex.join(["python", "bench/bench_training.py", *shown])
     text = render(rows, args.steps, args.repeats, command, before)
     print(text)
     if not args.no_write:
