@@ -325,7 +325,8 @@ def test_5_no_response_carries_an_absolute_path(make_client: Callable[..., TestC
     texts.append(client.post("/v1/model/reload", json={}, headers=AUTH).text)
     for text in texts:
         assert str(tmp_path) not in text and str(checkpoint.parent) not in text, text
-        assert "/work/" not in text and '"/' not in text, text
+        root = str(Path(__file__).resolve().parent.parent)
+        assert root not in text and '"/' not in text, text
 
 
 # ------------------------------------------------------------------ 2, 8. quarantine, readiness
