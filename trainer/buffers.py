@@ -199,6 +199,15 @@ def safety_fields(n_state: int, input_dim: int) -> dict[str, FieldSpec]:
     }
 
 
+def routes_to_unsafe(g_next: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+    """The double buffer's routing rule: a transition goes to U_v iff G(l') = -1.
+
+    The one spelling in Python; the transition log selects the same rows by the
+    monitor's unsafe locations (`Monitor.unsafe_locations`), which is this rule on l'.
+    """
+    return g_next < 0
+
+
 RAW_FIELDS = ("states", "locations", "actions", "g_next", "next_states", "next_locations")
 
 
@@ -240,7 +249,7 @@ class SafetyReplay:
     ) -> None:
         """Route each member's transition: double members by G(l'), single members to U_s."""
         where = torch.ones(self.n_members, dtype=torch.bool) if where is None else where
-        to_unsafe = where & self.double & (values["g_next"] < 0)
+        to_unsafe = where & self.double & routes_to_unsafe(values["g_next"])
         rows = self.safe.pack(self._encoded(values), self.n_members)
         self.safe.add_packed(rows, where & ~to_unsafe, generator)
         self.unsafe.add_packed(rows, to_unsafe)
@@ -275,7 +284,7 @@ class SafetyReplay:
         """Load raw transitions into member k (a replay core, a posted batch), routed as `add`."""
         enc = {n: v.numpy() for n, v in self._encoded(
             {f: torch.as_tensor(np.asarray(items[f])) for f in RAW_FIELDS}).items()}
-        unsafe = (enc["g_next"] < 0) & bool(self.double[k])
+        unsafe = routes_to_unsafe(enc["g_next"]) & bool(self.double[k])
         self.safe.extend_member(k, {n: v[~unsafe] for n, v in enc.items()}, generator)
         self.unsafe.extend_member(k, {n: v[unsafe] for n, v in enc.items()})
 
