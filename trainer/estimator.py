@@ -33,9 +33,11 @@ ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
 The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
-DEFAULT_SNAP = -0.5
+DEFAULT_SNAP = -0.9
 """Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
-the training threshold's reading of "Q = -1". Measured in docs/SHIELD.md."""
+close enough to -1 to stop the erosion, far enough from the midpoint not to inflate the
+unsafe set (with the logistic loss, a snap at -0.5 collapsed to "all blocked" under wide
+random exploration). Measured in docs/SHIELD.md."""
 
 
 class SafetyBatch(NamedTuple):
@@ -99,7 +101,7 @@ class UpdateRule:
 
 PAPER_RULE = UpdateRule()
 """Eq. 11-12 exactly as the paper writes them."""
-DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP)
+DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP, loss="logistic")
 """What the trainer and the service's online learner use by default (`rule_for`)."""
 
 

@@ -123,10 +123,10 @@ class TrainConfig:
     which erodes the unsafe set; >= 0 collapsed everything to blocked: docs/SHIELD.md)."""
     est_unsafe_weight: float = 1.0
     """Loss weight of G(l') = -1 transitions relative to the others (1: unweighted)."""
-    est_loss: Literal["mse", "logistic"] = "mse"
-    """The estimator's loss (`trainer.estimator.UpdateRule.loss`). "mse" (Algorithm 1):
-    on some seeds a region stays stuck at "safe"; "logistic" never stuck in the paper's
-    setting but collapsed to "all blocked" under wide random exploration (docs/SHIELD.md)."""
+    est_loss: Literal["mse", "logistic"] = "logistic"
+    """The estimator's loss (`trainer.estimator.UpdateRule.loss`). "logistic": with MSE
+    (Algorithm 1 as written) a region saturated at "safe" stayed stuck on some seeds
+    (docs/SHIELD.md)."""
     est_retention: Literal["fifo", "reservoir"] = "reservoir"
     """How a full U_s of the double buffer retains: overwrite the oldest, or keep a uniform
     sample of all it saw (the paper's single buffer is always FIFO)."""
