@@ -63,6 +63,9 @@ def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> dict[st
             "next_locations": next_locations.astype(np.int64)}
 
 
+WRITE_TOKEN = "write-secret"
+"""The write token of the apps that tests start (`tests/conftest.py`)."""
+
 def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
                     hidden: tuple[int, ...] = (32, 32), core_size: int = 400,
                     threshold: float = -0.8) -> Checkpoint:

@@ -1,12 +1,19 @@
-"""Shared test settings, and a guard on process-wide state that a test must not leak."""
+"""Shared test settings, app fixtures, and a guard on process-wide state a test must not leak."""
 
 from __future__ import annotations
 
 import gc
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from service.testing import WRITE_TOKEN, make_checkpoint
 
 # The networks under test are tiny: intra-op threads only add contention (on a busy
 # 2-core machine a training step is several times slower with 2 threads than with 1).
@@ -33,3 +40,30 @@ def gc_state_restored() -> Iterator[None]:
             gc.enable()
         pytest.fail(f"the test left the garbage collector changed: thresholds, frozen "
                     f"objects, enabled = {found}, before {(thresholds, frozen, enabled)}")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random-weight pendulum checkpoint with a replay core (a module may define its own)."""
+    path = tmp_path_factory.mktemp("ck") / "base.safetensors"
+    make_checkpoint(path, seed=0)
+    return path
+
+
+@pytest.fixture
+def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Start an app with settings overrides; every client is closed (lifespan ends) after."""
+    clients: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        values: dict[str, Any] = {"checkpoint": checkpoint, "data_dir": tmp_path / "data",
+                                  "write_token": WRITE_TOKEN, "publish_every": 5}
+        values.update(overrides)
+        client = TestClient(create_app(Settings(**values)))
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)

@@ -16,37 +16,13 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, TransitionAck
 from service.settings import Settings
-from service.testing import make_checkpoint, pendulum_transitions
+from service.testing import WRITE_TOKEN, pendulum_transitions
 from trainer.checkpoint import load_checkpoint
 
-TOKEN = "write-secret"
+TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("ck") / "base.safetensors"
-    make_checkpoint(path, seed=0)
-    return path
-
-
-@pytest.fixture
-def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """Start an app with settings overrides; every client is closed (lifespan ends) after."""
-    clients: list[TestClient] = []
-
-    def make(**overrides: Any) -> TestClient:
-        values: dict[str, Any] = {"checkpoint": checkpoint, "data_dir": tmp_path / "data",
-                                  "write_token": TOKEN, "publish_every": 5}
-        values.update(overrides)
-        client = TestClient(create_app(Settings(**values)))
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
 
 
 @pytest.fixture

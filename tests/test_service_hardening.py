@@ -7,7 +7,7 @@ slow clients, checkpoint versions.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -15,40 +15,15 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.settings import Settings
-from service.testing import make_checkpoint, pendulum_transitions
+from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions
 from trainer.checkpoint import default_checkpoint_path, load_estimator
 
-TOKEN = "write-secret"
+TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 GLITCHES = [[100.0, 0.0], [1e6, 0.0], [3.4e38, -3.4e38], [0.5, 0.0], [0.0, 9.0]]
 """States a sensor glitch may send as "Upright": each is out of the bundled model's domain."""
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("ck") / "base.safetensors"
-    make_checkpoint(path, seed=0)
-    return path
-
-
-@pytest.fixture
-def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    clients: list[TestClient] = []
-
-    def make(**overrides: Any) -> TestClient:
-        values: dict[str, Any] = {"checkpoint": checkpoint, "data_dir": tmp_path / "data",
-                                  "write_token": TOKEN, "publish_every": 5}
-        values.update(overrides)
-        client = TestClient(create_app(Settings(**values)))
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield make
-    for c in clients:
-        c.__exit__(None, None, None)
 
 
 def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:

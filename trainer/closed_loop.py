@@ -177,13 +177,9 @@ class RolloutStats:
 
 def _query(est: Estimator, states: np.ndarray, locations: np.ndarray,
            threshold: float) -> MaskResult:
-    """The estimator's answer for states at mixed locations (one forward pass per location)."""
-    n, n_act = states.shape[0], est.spec.n_actions
-    safety = np.empty((n, n_act), dtype=np.float32)
-    for loc in np.unique(locations):
-        rows = locations == loc
-        safety[rows] = est.safety_values(states[rows], int(loc))
-    return answer(safety, threshold)
+    """The estimator's answer for states at mixed locations (the forward pass takes one
+    location per row)."""
+    return answer(est.safety_values(states, locations), threshold)
 
 
 def shielded_rollouts(
