@@ -10,11 +10,13 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from trainer.checkpoint import default_checkpoint_path, load_checkpoint
+from trainer.checkpoint import Provenance, default_checkpoint_path, load_checkpoint, save_checkpoint
 from trainer.closed_loop import (
     CONTROLLERS,
+    Calibration,
     CalibrationRule,
     calibrate,
     closed_loop,
@@ -34,10 +36,17 @@ if TYPE_CHECKING:  # experiment.py imports this module; the config is only a typ
 
 
 def closed_loop_final(
-    result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig
+    result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig,
+    members_dir: Path | None = None, command: str | None = None,
 ) -> list[dict[str, Any]]:
     """Per masked member at its last episode: calibration, then the closed-loop report at the
-    calibrated (margin, tau) with the random, edge-seeking and its own trained controller."""
+    calibrated (margin, tau) with the random, edge-seeking and its own trained controller.
+
+    With `members_dir`, each member's final estimator is also written there as a checkpoint
+    (`<variant>-seed<seed>.safetensors`) at its served (margin, tau), with its calibration,
+    controller and replay core, so that any seed can be re-calibrated, served or inspected
+    without training it again. A member that failed calibration serves its training
+    threshold and says so in its calibration record, like `safety-estimator train`."""
     system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum)
     rule = CalibrationRule(episodes=cfg.calibration_episodes)
     rows: list[dict[str, Any]] = []
@@ -58,8 +67,32 @@ def closed_loop_final(
                    else truth_accuracy(served, truth, cal.report.threshold).iou)
             rows.append({"member": k, "variant": m.variant, "seed": m.seed,
                          "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
+            if members_dir is not None:
+                _save_member(members_dir, result, k, train_cfg, cal, command)
             bar(i + 1, len(masked))
     return rows
+
+
+def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: TrainConfig,
+                 cal: Calibration, command: str | None) -> Path:
+    m = result.members[k]
+    records = result.member_records(k)
+    served = float(cal.threshold) if cal.passed else train_cfg.mask_threshold
+    margin = float(cal.margin) if cal.passed else 0.0
+    path = members_dir / f"{m.variant}-seed{m.seed}.safetensors"
+    save_checkpoint(
+        path, result.spec, result.final_layers[k], train_cfg.est_activation, served,
+        Provenance(command=command or "safety-estimator experiment", variant=m.variant,
+                   seed=m.seed, episodes=len(records),
+                   steps=int(sum(r.steps for r in records)), updates=result.updates,
+                   transitions_seen=int(sum(r.steps for r in records)),
+                   config=train_cfg.to_json(), env_id=result.spec.env_id),
+        {"violation_episodes": int(sum(r.violated for r in records))},
+        result.replay_cores[k],
+        calibration=cal.to_json(training_threshold=train_cfg.mask_threshold),
+        controller=(result.controller_layers[k], "relu"), mask_margin=margin,
+    )
+    return path
 
 
 def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
