@@ -33,10 +33,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.testing import ServerProcess, make_checkpoint, pendulum_transitions  # noqa: E402
+from service.testing import ServerProcess, make_checkpoint, pendulum_transitions, wire_transitions  # noqa: E402
 
 TOKEN = "soak-secret"
-NAMES = ["Upright", "Fallen"]
 
 
 @dataclass
@@ -64,15 +63,8 @@ def rss_kib(pid: int) -> int:
 
 def bodies(worker: int) -> dict[str, list[bytes]]:
     rng = np.random.default_rng(worker)
-    t = pendulum_transitions(50 * 40, seed=worker)
-    batches = []
-    for b in range(40):
-        sl = slice(50 * b, 50 * b + 50)
-        batches.append([{"state": t["states"][i].tolist(), "location": NAMES[t["locations"][i]],
-                         "action": int(t["actions"][i]),
-                         "next_state": t["next_states"][i].tolist(),
-                         "next_location": NAMES[t["next_locations"][i]]}
-                        for i in range(sl.start, sl.stop)])
+    wired = wire_transitions(pendulum_transitions(50 * 40, seed=worker))
+    batches = [wired[50 * b:50 * b + 50] for b in range(40)]
     masks = [json.dumps({"states": np.c_[rng.uniform(-0.3, 0.3, 64),
                                          rng.uniform(-2, 2, 64)].tolist(),
                          "location": "Upright"}).encode() for _ in range(20)]

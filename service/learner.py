@@ -7,14 +7,9 @@ to it only through plain attributes (rate, pause) and a command queue
 (reload, export for a checkpoint); queries read the published snapshot in
 the `ModelStore` and never touch the learner.
 
-Feeding: after every commit the log hands the learner the arrays it just
-wrote (`Handoff`) and wakes it; the learner adds them to the buffers in
-sequence order. Reading them back from SQLite instead cost more than their
-validation (on the learner's thread, but holding the GIL against
-requests). The log stays the record: whenever the handed batches do not
-continue exactly from the learner's last sequence number (at start, after a
-reload, or when the handoff overflowed because the learner fell behind), it
-reads the missing rows from the log by sequence number. Each logged transition adds
+Feeding (`service.feed`): committed batches reach the buffers in sequence
+order, from the log writer's handoff or, where it has a gap, from the log;
+screened rows only, the rest quarantined. Each logged transition adds
 `updates_per_transition` owed updates (capped by `max_pending_updates`);
 the learner pays them in chunks of `learner_chunk` and publishes a new
 snapshot every `publish_every` updates. While paused it still feeds the
@@ -38,28 +33,23 @@ import os
 import queue
 import sys
 import threading
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import Committed, LogReader, Rows, TransitionLog
-from service.validation import TransitionBatch
+from service.transition_log import Committed, LogReader, TransitionLog
 from trainer.checkpoint import Checkpoint, ReplayCore
 from trainer.estimator import Estimator
 from trainer.online import OnlineConfig, OnlineEstimator
 
 log = logging.getLogger(__name__)
 
-TAIL_ROWS = 4096
-"""Most log rows read per look (bounds the time between two command checks)."""
 MAX_DIVERGENCES = 3
 """Non-finite losses in a row (each undone) before the learner gives up as failed."""
-HANDOFF_ROWS = 100_000
-"""Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
 
 
 def _lower_thread_priority(nice: int) -> None:
@@ -75,44 +65,6 @@ def _lower_thread_priority(nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     except OSError as e:  # pragma: no cover (a sandbox that forbids it)
         log.warning("could not lower the learner's priority: %s", e)
-
-
-class Handoff:
-    """Committed batches on their way from the log's writer thread to the learner."""
-
-    def __init__(self, max_rows: int = HANDOFF_ROWS) -> None:
-        self.max_rows = max_rows
-        self._items: deque[Committed] = deque()
-        self._rows = 0
-        self._lock = threading.Lock()
-
-    def put(self, committed: list[Committed]) -> None:
-        with self._lock:
-            for c in committed:
-                self._items.append(c)
-                self._rows += len(c.batch)
-            while self._rows > self.max_rows:  # the log has them: a gap, read back later
-                self._rows -= len(self._items.popleft().batch)
-
-    def take(self, after_seq: int, max_rows: int) -> list[TransitionBatch]:
-        """Batches continuing exactly from `after_seq`, oldest first; stops at a gap."""
-        out: list[TransitionBatch] = []
-        taken = 0
-        with self._lock:
-            while self._items and taken < max_rows:
-                c = self._items[0]
-                if c.last_seq <= after_seq:  # already in the buffers (read from the log)
-                    self._items.popleft()
-                    self._rows -= len(c.batch)
-                    continue
-                if c.first_seq != after_seq + 1:
-                    break  # rows missing in between (or a batch read in part): use the log
-                self._items.popleft()
-                self._rows -= len(c.batch)
-                out.append(c.batch)
-                taken += len(c.batch)
-                after_seq = c.last_seq
-        return out
 
 
 @dataclass(frozen=True)
@@ -167,7 +119,6 @@ class Learner:
         self.last_loss: float | None = None
         self.last_error: str | None = None
         self.divergences = 0
-        self.quarantined_last: str | None = None
 
         self._base: Checkpoint | None = None
         self._oe: OnlineEstimator | None = None
@@ -179,11 +130,11 @@ class Learner:
         self._idle = threading.Event()
         """Set while the learner waits with nothing to feed and nothing owed."""
         self._thread: threading.Thread | None = None
-        self._handoff = Handoff()
+        self._feed = Feed(transition_log, self._restore_good)
         transition_log.add_listener(self._on_commit)
 
     def _on_commit(self, committed: list[Committed]) -> None:
-        self._handoff.put(committed)  # on the log's writer thread
+        self._feed.on_commit(committed)  # on the log's writer thread
         self._wake.set()
 
     # -- called from request handlers / lifespan
@@ -213,7 +164,7 @@ class Learner:
         self._stop.clear()
         self._loaded.clear()
         self.last_error, self.divergences = None, 0
-        self._handoff = Handoff()  # what it held is in the log: the replay reads it
+        self._feed.reset()  # what it held is in the log: the replay reads it
         assert self._base is not None
         self.start(self._base, timeout)
 
@@ -288,7 +239,7 @@ class Learner:
             "model_version": self.store.version,
             "last_error": self.last_error,
             "quarantined": self.log.quarantined,
-            "last_quarantine": self.quarantined_last,
+            "last_quarantine": self._feed.quarantined_last,
         }
 
     # -- the learner thread
@@ -311,7 +262,7 @@ class Learner:
                 self._wake.clear()  # before looking, so a commit after the look wakes us
                 self._idle.clear()  # before `seq` can move
                 self._run_commands(reader)
-                fed = self._feed(reader)
+                fed = self._take_in(reader)
                 if self._train():
                     continue
                 if not self.enabled and self._since_publish:
@@ -338,123 +289,21 @@ class Learner:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
         self.state = "replaying"
         oe = OnlineEstimator(checkpoint, self.config)
-        monitor = checkpoint.spec.monitor
-        unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
-        covered = self._covered_seq(checkpoint)
-        rows, upto = reader.newest(self.config.buffer_capacity, unsafe, after_seq=covered)
-        if len(rows):
-            self._add(oe, rows, rows.seqs)
-        seen = reader.count_upto(upto)
+        replayed, upto, seen = self._feed.replay(oe, reader, checkpoint,
+                                                 self.config.buffer_capacity)
         self._oe, self._base = oe, checkpoint
         self.seq, self.transitions_seen = upto, int(seen)
         self.updates, self.pending, self._since_publish = 0, 0.0, 0
         self.buffer_sizes = oe.buffer_sizes
         self.last_loss = None
         log.info("learner loaded base", extra={
-            "base_sha256": checkpoint.sha256, "replayed": len(rows), "upto_seq": upto,
-            "covered_by_core": covered,
+            "base_sha256": checkpoint.sha256, "replayed": replayed, "upto_seq": upto,
+            "covered_by_core": self._feed.covered_seq(checkpoint),
             "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
         self.state = "running"
         if publish:
             return self.store.publish_checkpoint(checkpoint)
         return None
-
-    def _covered_seq(self, checkpoint: Checkpoint) -> int:
-        """Log rows that the checkpoint's replay core already stands for (seq <= this).
-
-        A checkpoint this service wrote from this very log (same log id),
-        with its buffers saved whole in the replay core, records the last
-        sequence number they had taken in: replaying those rows again would
-        put them into the buffers twice, next to their copies in the core. A
-        truncated core or any other checkpoint covers none (the newest rows
-        are replayed; with a truncated core some may then be there twice,
-        which is better than losing the ones the core left out).
-        """
-        extra = checkpoint.meta.provenance.model_extra or {}
-        last_seq = extra.get("last_seq")
-        if (extra.get("log_id") == self.log.log_id and extra.get("replay_core_complete") is True
-                and type(last_seq) is int and last_seq > 0):
-            return last_seq
-        return 0
-
-    def _add(self, oe: OnlineEstimator, rows: Rows | TransitionBatch,
-             seqs: np.ndarray | None = None) -> None:
-        """Screened rows into the buffers; the others are quarantined by sequence number."""
-        keep, reason = self._screen(oe, rows)
-        if reason is not None:
-            bad = np.flatnonzero(~keep)
-            if seqs is not None:
-                self._quarantine([int(q) for q in seqs[bad]], reason)
-            log.warning("quarantined %d transition(s): %s", bad.size, reason)
-        if not keep.any():
-            return
-        take = (lambda a: a) if keep.all() else (lambda a: a[keep])
-        oe.add_transitions(take(rows.states).astype(np.float32), take(rows.locations),
-                           take(rows.actions), take(rows.next_states).astype(np.float32),
-                           take(rows.next_locations))
-
-    def _screen(self, oe: OnlineEstimator, rows: Rows | TransitionBatch
-                ) -> tuple[np.ndarray, str | None]:
-        """Which rows may be trained on: (n,) bool, and why the others may not.
-
-        A row is refused when it is out of the model's domain (logs from before
-        the ingest check may hold such rows) or when the current network's
-        eq. 11 loss on it is not finite: one such row in a minibatch would turn
-        the weights into NaN for good.
-        """
-        import torch
-
-        from trainer.estimator import SafetyBatch, encode_inputs_torch, estimator_loss
-
-        with torch.inference_mode():
-            broken = not bool(torch.isfinite(oe.net.flat).all())
-        if broken:  # the network, not the data: judge the rows with the last good weights
-            log.warning("online weights not finite: back to the last good weights")
-            self._restore_good(oe)
-        spec = oe.spec
-        domain = spec.domain
-        keep = np.ones(len(rows), dtype=bool)
-        for states, locs in ((rows.states, rows.locations),
-                             (rows.next_states, rows.next_locations)):
-            keep &= np.isfinite(states).all(axis=1)
-            outside = domain.outside(np.where(np.isfinite(states), states, 0.0), locs)
-            if outside is not None:
-                keep &= ~outside
-        if not keep.all():
-            return keep, "out of the model's domain"
-        scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
-        n_loc = spec.n_locations
-
-        def enc(states: np.ndarray, locs: np.ndarray) -> torch.Tensor:
-            return encode_inputs_torch(torch.as_tensor(states, dtype=torch.float32),
-                                       torch.as_tensor(locs, dtype=torch.int64), scales,
-                                       n_loc)[None]
-
-        with torch.inference_mode():
-            g = torch.as_tensor(spec.monitor.outputs_of(rows.next_locations),
-                                dtype=torch.float32)[None]
-            batch = SafetyBatch(enc(rows.states, rows.locations),
-                                torch.as_tensor(rows.actions, dtype=torch.int64)[None], g,
-                                enc(rows.next_states, rows.next_locations))
-            if bool(torch.isfinite(estimator_loss(oe.net, batch, oe.config.rule)).all()):
-                return keep, None
-            q = torch.cat([oe.net(batch.inputs), oe.net(batch.next_inputs)], dim=-1)[0]
-            keep &= torch.isfinite(q).all(dim=-1).numpy()
-        if keep.all():  # the loss is not finite, yet no row alone: refuse the batch
-            keep[:] = False
-        return keep, "the online loss on it is not finite"
-
-    def _quarantine(self, seqs: list[int], reason: str) -> None:
-        if not seqs:
-            return
-        fut = self.log.quarantine(seqs, reason)
-        try:
-            fut.result(timeout=60.0)
-            self.log.quarantined += len(seqs)
-        except Exception as e:  # the rows stay out of the buffers of this process anyway
-            log.warning("could not record the quarantine of %d row(s): %s", len(seqs), e)
-        self.quarantined_last = f"{len(seqs)} transition(s) (seq {seqs[0]}..{seqs[-1]}): " \
-            f"{reason}"
 
     def _run_commands(self, reader: LogReader) -> None:
         while True:
@@ -482,29 +331,16 @@ class Learner:
         # checkpoint is exactly the version it reports (and that version serves it).
         version = self._publish().version if self._since_publish else self.store.version
         core = oe.replay_core(self.settings.replay_core_size)
-        complete = (len(core.safe["actions"]), len(core.unsafe["actions"])) == oe.buffer_sizes
+        complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
         return Export(base=base, layers=oe.layers(), activation=oe.activation,
                       replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
                       last_seq=self.seq, log_id=self.log.log_id, model_version=version)
 
-    def _feed(self, reader: LogReader) -> int:
-        """New transitions into the buffers: handed over if they continue, else from the log."""
+    def _take_in(self, reader: LogReader) -> int:
+        """Feed new transitions into the buffers and owe their updates; returns how many."""
         assert self._oe is not None
-        handed = self._handoff.take(self.seq, TAIL_ROWS)
-        if handed:
-            n = sum(len(b) for b in handed)
-            # One add for all (a call has a fixed cost however few rows: a backlog of
-            # one-transition batches would otherwise hold the learner for a long time).
-            self._add(self._oe, TransitionBatch.concat(handed),
-                      np.arange(self.seq + 1, self.seq + n + 1))
-            last_seq = self.seq + n
-        else:
-            rows = reader.after(self.seq, TAIL_ROWS)
-            n = len(rows)
-            if n:
-                self._add(self._oe, rows, rows.seqs)
-                last_seq = rows.last_seq
+        n, last_seq = self._feed.next(self._oe, reader, self.seq)
         if n:
             if self.enabled:  # owed before `seq` moves: a status read never sees fed-but-unowed
                 owed = self.pending + n * self.updates_per_transition

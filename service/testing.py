@@ -25,9 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from service.client import transition
 from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
 from trainer.envs.pendulum import PendulumParams, dynamics
 from trainer.system import SystemSpec, pendulum_spec
+from trainer.transitions import Transitions
 
 
 def random_layers(spec: SystemSpec, hidden: tuple[int, ...] = (32, 32), seed: int = 0
@@ -43,7 +45,7 @@ def random_layers(spec: SystemSpec, hidden: tuple[int, ...] = (32, 32), seed: in
     return layers
 
 
-def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> dict[str, np.ndarray]:
+def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> Transitions:
     """n random pendulum transitions from upright states, with the monitor's locations."""
     spec = pendulum_spec()
     monitor = spec.monitor
@@ -58,9 +60,15 @@ def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> dict[st
     next_states = np.stack([theta, omega], axis=1)
     next_locations = monitor.step(locations, {"theta": theta, "omega": omega,
                                               "action": actions})
-    return {"states": states.astype(np.float32), "locations": locations.astype(np.int64),
-            "actions": actions.astype(np.int64), "next_states": next_states.astype(np.float32),
-            "next_locations": next_locations.astype(np.int64)}
+    return Transitions(states, locations, actions, next_states, next_locations).stored()
+
+
+def wire_transitions(t: Transitions, spec: SystemSpec | None = None) -> list[dict[str, Any]]:
+    """The record as the API's JSON transitions (location names, action indices)."""
+    names = (spec or pendulum_spec()).monitor.locations
+    return [transition(s.tolist(), names[loc], int(a), s2.tolist(), names[loc2])
+            for s, loc, a, s2, loc2 in zip(t.states, t.locations, t.actions, t.next_states,
+                                       t.next_locations, strict=True)]
 
 
 WRITE_TOKEN = "write-secret"
@@ -74,9 +82,9 @@ def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
     core = None
     if core_size:
         t = pendulum_transitions(4 * core_size, seed)
-        unsafe = spec.monitor.outputs_of(t["next_locations"]) < 0
-        core = ReplayCore(safe={k: v[~unsafe][:core_size] for k, v in t.items()},
-                          unsafe={k: v[unsafe][:core_size] for k, v in t.items()})
+        unsafe = np.flatnonzero(t.to_unsafe(spec.monitor))
+        safe = np.flatnonzero(~t.to_unsafe(spec.monitor))
+        core = ReplayCore(safe=t.take(safe[:core_size]), unsafe=t.take(unsafe[:core_size]))
     return save_checkpoint(path, spec, random_layers(spec, hidden, seed), "tanh", threshold,
                            Provenance(variant="double", seed=seed,
                                       command="service.testing.make_checkpoint"),

@@ -46,7 +46,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import chain
 from pathlib import Path
 from typing import Any
@@ -57,6 +57,7 @@ import numpy as np
 from service.schemas import TransitionAck
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
+from trainer.transitions import COLUMNS, KEYS, Transitions
 
 try:  # POSIX advisory locks; elsewhere the lock file is only informative
     import fcntl
@@ -79,12 +80,7 @@ CREATE TABLE IF NOT EXISTS meta (
 CREATE TABLE IF NOT EXISTS transitions (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     batch_id TEXT,
-    state BLOB NOT NULL,
-    location INTEGER NOT NULL,
-    action INTEGER NOT NULL,
-    next_state BLOB NOT NULL,
-    next_location INTEGER NOT NULL,
-    received_at REAL NOT NULL
+{record}    received_at REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS quarantine (
     seq INTEGER PRIMARY KEY,
@@ -99,10 +95,12 @@ CREATE TABLE IF NOT EXISTS batches (
     digest TEXT NOT NULL,
     received_at REAL NOT NULL
 );
-"""
+""".replace("{record}", "".join(
+    f"    {c.key} {'BLOB' if c.is_state else 'INTEGER'} NOT NULL,\n" for c in COLUMNS))
+"""The log's tables; a transition's columns are the record's (trainer.transitions), a state
+stored as its float64 bytes."""
 
-INSERT_COLUMNS = ("seq", "batch_id", "state", "location", "action", "next_state",
-                  "next_location", "received_at")
+INSERT_COLUMNS = ("seq", "batch_id", *KEYS, "received_at")
 MAX_ROWS_PER_INSERT = 1000
 """Rows per multi-row INSERT (also capped by SQLite's limit on bound parameters)."""
 
@@ -129,7 +127,8 @@ def _insert_sql(n_rows: int) -> str:
     one = "(" + ", ".join("?" * len(INSERT_COLUMNS)) + ")"
     return (f"INSERT INTO transitions ({', '.join(INSERT_COLUMNS)}) VALUES "
             + ", ".join([one] * n_rows))
-COLUMNS = "seq, state, location, action, next_state, next_location"
+SELECTED = ", ".join(("seq", *KEYS))
+"""What a read selects: the sequence number, then the record's columns in order."""
 _CLEAN = "seq NOT IN (SELECT seq FROM quarantine)"
 """Rows the learner may train on: every row but the quarantined ones."""
 
@@ -191,18 +190,11 @@ class Layout:
 
 
 @dataclass(frozen=True)
-class Rows:
-    """Transitions read back from the log, oldest first."""
+class Rows(Transitions):
+    """Transitions read back from the log, oldest first, with their sequence numbers."""
 
-    seqs: np.ndarray  # (n,) int64
-    states: np.ndarray  # (n, S) float64
-    locations: np.ndarray  # (n,) int64
-    actions: np.ndarray  # (n,) int64
-    next_states: np.ndarray  # (n, S) float64
-    next_locations: np.ndarray  # (n,) int64
-
-    def __len__(self) -> int:
-        return int(self.seqs.shape[0])
+    seqs: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(n,) int64."""
 
     @property
     def last_seq(self) -> int:
@@ -652,19 +644,12 @@ class TransitionLog:
 
     @staticmethod
     def _rows(b: TransitionBatch, first: int, now: float) -> list[tuple[Any, ...]]:
-        s = np.ascontiguousarray(b.states, dtype="<f8")
-        s2 = np.ascontiguousarray(b.next_states, dtype="<f8")
-        return list(zip(
-            range(first, first + len(b)),
-            [b.batch_id] * len(b),
-            [r.tobytes() for r in s],
-            b.locations.tolist(),
-            b.actions.tolist(),
-            [r.tobytes() for r in s2],
-            b.next_locations.tolist(),
-            [now] * len(b),
-            strict=True,
-        ))
+        n = len(b)
+        values = [
+            [r.tobytes() for r in np.ascontiguousarray(getattr(b, c.name), dtype="<f8")]
+            if c.is_state else getattr(b, c.name).tolist() for c in COLUMNS]
+        return list(zip(range(first, first + n), [b.batch_id] * n, *values, [now] * n,
+                        strict=True))
 
     def reader(self) -> LogReader:
         """A read connection for the calling thread (WAL readers never block the writer)."""
@@ -690,23 +675,17 @@ class LogReader:
     def _decode(self, rows: list[tuple[Any, ...]]) -> Rows:
         n, s = len(rows), self.n_state
         if n == 0:
-            empty_i = np.zeros(0, dtype=np.int64)
-            empty_s = np.zeros((0, s), dtype=np.float64)
-            return Rows(empty_i, empty_s, empty_i, empty_i, empty_s, empty_i)
-        seq, st, loc, act, nst, nloc = zip(*rows, strict=True)
+            return Rows.empty(s, seqs=np.zeros(0, dtype=np.int64))
+        seq, *values = zip(*rows, strict=True)
         return Rows(
-            seqs=np.asarray(seq, dtype=np.int64),
-            states=np.frombuffer(b"".join(st), dtype="<f8").reshape(n, s),
-            locations=np.asarray(loc, dtype=np.int64),
-            actions=np.asarray(act, dtype=np.int64),
-            next_states=np.frombuffer(b"".join(nst), dtype="<f8").reshape(n, s),
-            next_locations=np.asarray(nloc, dtype=np.int64),
-        )
+            **{c.name: np.frombuffer(b"".join(v), dtype="<f8").reshape(n, s) if c.is_state
+               else np.asarray(v, dtype=np.int64) for c, v in zip(COLUMNS, values, strict=True)},
+            seqs=np.asarray(seq, dtype=np.int64))
 
     def after(self, seq: int, limit: int) -> Rows:
         """Up to `limit` transitions with sequence number > seq, oldest first."""
         rows = self._conn.execute(
-            f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq NOT IN "
+            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq NOT IN "
             "(SELECT seq FROM quarantine) ORDER BY seq LIMIT ?",
             (seq, limit)).fetchall()
         return self._decode(rows)
@@ -735,14 +714,14 @@ class LogReader:
             parts: list[tuple[Any, ...]] = []
             if unsafe_locations:
                 parts += conn.execute(
-                    f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? AND "
+                    f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? AND "
                     f"next_location IN ({marks}) AND {_CLEAN} ORDER BY seq DESC LIMIT ?",
                     (after_seq, upto, *unsafe_locations, per_group)).fetchall()
-                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
+                safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
                             f"AND next_location NOT IN ({marks}) AND {_CLEAN} "
                             "ORDER BY seq DESC LIMIT ?")
             else:
-                safe_sql = (f"SELECT {COLUMNS} FROM transitions WHERE seq > ? AND seq <= ? "
+                safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
                             f"AND {_CLEAN} ORDER BY seq DESC LIMIT ?")
             parts += conn.execute(safe_sql,
                                   (after_seq, upto, *unsafe_locations, per_group)).fetchall()

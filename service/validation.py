@@ -16,7 +16,6 @@ and arrays (tests/test_service_validation.py).
 
 from __future__ import annotations
 
-import hashlib
 import re
 from array import array
 from collections.abc import Callable, Sequence
@@ -37,6 +36,7 @@ from service.schemas import (
     TransitionIn,
 )
 from trainer.system import SystemSpec
+from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
 Loc = tuple[str | int, ...]
 
@@ -107,35 +107,11 @@ class MaskInput:
 
 
 @dataclass(frozen=True)
-class TransitionBatch:
-    """Checked transitions as arrays, ready for the log."""
+class TransitionBatch(Transitions):
+    """Checked transitions (the record of trainer.transitions: states float64 as sent,
+    indices int64), with the batch id they came with, ready for the log."""
 
-    states: np.ndarray  # (n, S) float64
-    locations: np.ndarray  # (n,) int64
-    actions: np.ndarray  # (n,) int64
-    next_states: np.ndarray  # (n, S) float64
-    next_locations: np.ndarray  # (n,) int64
-    batch_id: str | None
-
-    ARRAYS = ("states", "locations", "actions", "next_states", "next_locations")
-
-    def __len__(self) -> int:
-        return int(self.actions.shape[0])
-
-    def digest(self) -> str:
-        """SHA-256 of the content: a retried batch id must carry the same transitions."""
-        h = hashlib.sha256()
-        for name in self.ARRAYS:
-            h.update(np.ascontiguousarray(getattr(self, name)).tobytes())
-        return h.hexdigest()
-
-    @classmethod
-    def concat(cls, batches: Sequence[TransitionBatch]) -> TransitionBatch:
-        """The transitions of several batches in order, as one (without a batch id)."""
-        if len(batches) == 1:
-            return batches[0]
-        return cls(*(np.concatenate([getattr(b, name) for b in batches])
-                     for name in cls.ARRAYS), batch_id=None)
+    batch_id: str | None = None
 
 
 class Validator:
@@ -314,19 +290,20 @@ class Validator:
                       "too_long")
         s = self.n_state
         col = columns if columns is not None else _columns(items)
-        for key in ("state", "next_state"):
+        out: dict[str, np.ndarray] = {}
+        for key in (c.key for c in COLUMNS if c.is_state):
             lengths = np.fromiter(map(len, col[key]), dtype=np.int64, count=n)
             if (lengths != s).any():
                 i = int(np.flatnonzero(lengths != s)[0])
                 self._state(items[i][key], (*prefix, at(i), key))
-        locs = {}
-        for key in ("location", "next_location"):
+        for c in (c for c in COLUMNS if c.kind == "location"):
+            key = c.key
             idx = np.fromiter(map(self.location_index.get, col[key], repeat(-1, n)),
                               dtype=np.int64, count=n)
             if (idx < 0).any():
                 i = int(np.flatnonzero(idx < 0)[0])
                 self._location(items[i][key], (*prefix, at(i), key))
-            locs[key] = idx
+            out[c.name] = idx
         n_act = len(self.actions)
         actions = self._action_indices(col["action"])
         if ((actions < 0) | (actions >= n_act)).any():
@@ -334,24 +311,22 @@ class Validator:
             raise bad((*prefix, at(i), "action"),
                       f"action {items[i]['action']!r} out of range: an index 0..{n_act - 1} "
                       f"or a name in {self.actions}")
+        out["actions"] = actions
         # Every row has length s now, so the values flatten into (n, s) in order.
-        states, next_states = (
-            np.fromiter(chain.from_iterable(col[key]), np.float64, n * s).reshape(n, s)
-            for key in ("state", "next_state"))
-        self._range(states, lambda i: (*prefix, at(i), "state"))
-        self._range(next_states, lambda i: (*prefix, at(i), "next_state"))
+        for c in (c for c in COLUMNS if c.is_state):
+            arr = np.fromiter(chain.from_iterable(col[c.key]), np.float64, n * s).reshape(n, s)
+            self._range(arr, lambda i, key=c.key: (*prefix, at(i), key))
+            out[c.name] = arr
         # Out of the model's domain: refused at ingest, so it never reaches the log or the
         # learner (a sensor glitch of 1e38 would make the online loss non-finite).
-        for key, arr, where in (("state", states, locs["location"]),
-                                ("next_state", next_states, locs["next_location"])):
+        for state, place in PLACES:
+            arr, where = out[state.name], out[place.name]
             outside = self.domain.outside(arr, where)
             if outside is not None:
                 i = int(np.flatnonzero(outside)[0])
-                raise bad((*prefix, at(i), key), self.domain.reason(arr[i], int(where[i])),
+                raise bad((*prefix, at(i), state.key), self.domain.reason(arr[i], int(where[i])),
                           "out_of_domain")
-        return TransitionBatch(states=states, locations=locs["location"], actions=actions,
-                               next_states=next_states, next_locations=locs["next_location"],
-                               batch_id=batch_id)
+        return TransitionBatch.from_columns(out, batch_id=batch_id)
 
     def _action_indices(self, actions: list[int | str]) -> np.ndarray:
         """Indices for ints and names; anything out of range or unknown becomes -1.
@@ -374,7 +349,7 @@ class Validator:
 
 
 _BATCH_KEYS = frozenset(TransitionBatchIn.__annotations__)
-_TRANSITION_KEYS = frozenset(TransitionIn.__annotations__)
+_TRANSITION_KEYS = frozenset(KEYS)
 _BATCH_ID = re.compile(BATCH_ID_PATTERN)
 
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from trainer.buffers import RingBuffer, SafetyReplay
-from trainer.checkpoint import REPLAY_FIELDS
 from trainer.estimator import encode_inputs_torch
 from trainer.system import pendulum_spec
+from trainer.transitions import NAMES, Transitions
 
 SPEC = pendulum_spec()
 FIELDS = {"x": ((), torch.float32), "v": ((2,), torch.float32), "i": ((), torch.int64)}
@@ -185,8 +185,10 @@ def test_seed_member_routes_like_add() -> None:
         "next_states": np.zeros((6, 2), dtype=np.float32),
         "next_locations": (g < 0).astype(np.int64),
     }
-    replay.seed_member(0, items)
-    replay.seed_member(1, items)
+    record = Transitions.from_columns(items)
+    np.testing.assert_array_equal(record.g_next(SPEC.monitor), g)  # G(l') from the monitor
+    replay.seed_member(0, record)
+    replay.seed_member(1, record)
     assert replay.safe.size.tolist() == [4, 6]
     assert replay.unsafe.size.tolist() == [2, 0]
     np.testing.assert_array_equal(replay.unsafe.contents(0)["actions"], [1, 0])
@@ -209,16 +211,17 @@ def test_core_returns_the_newest_items_of_each_buffer() -> None:
     for t in range(3):
         replay.add(transition(1, [-1.0], tag=10 + t))
     core = replay.core(0, max_per_buffer=100)
-    assert set(core.safe) == set(REPLAY_FIELDS)
-    np.testing.assert_array_equal(core.safe["states"][:, 0], [2, 3, 4, 5])  # capacity 4
-    np.testing.assert_array_equal(core.unsafe["states"][:, 0], [10, 11, 12])
-    np.testing.assert_array_equal(core.unsafe["next_locations"], [1, 1, 1])
+    assert tuple(core.safe.columns()) == NAMES
+    np.testing.assert_array_equal(core.safe.states[:, 0], [2, 3, 4, 5])  # capacity 4
+    np.testing.assert_array_equal(core.unsafe.states[:, 0], [10, 11, 12])
+    np.testing.assert_array_equal(core.unsafe.next_locations, [1, 1, 1])
     assert len(core) == 7
     small = replay.core(0, max_per_buffer=2)
-    np.testing.assert_array_equal(small.safe["states"][:, 0], [4, 5])
-    np.testing.assert_array_equal(small.unsafe["states"][:, 0], [11, 12])
-    merged = small.merged_with_g(SPEC)
-    np.testing.assert_array_equal(merged["g_next"], [1, 1, -1, -1])
+    np.testing.assert_array_equal(small.safe.states[:, 0], [4, 5])
+    np.testing.assert_array_equal(small.unsafe.states[:, 0], [11, 12])
+    merged = small.merged()
+    np.testing.assert_array_equal(merged.g_next(SPEC.monitor), [1, 1, -1, -1])
+    np.testing.assert_array_equal(merged.to_unsafe(SPEC.monitor), [False, False, True, True])
 
 
 def test_reservoir_keeps_a_uniform_sample_of_everything_offered() -> None:

@@ -26,6 +26,7 @@ from trainer.checkpoint import (
     save_checkpoint,
 )
 from trainer.system import pendulum_spec
+from trainer.transitions import Transitions
 
 SPEC = pendulum_spec()
 STATES = np.array([[0.0, 0.0], [0.3, 1.5], [-0.3, -1.5], [0.1, -0.4]])
@@ -43,14 +44,14 @@ def make_layers(seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
 def make_core(n_safe: int = 5, n_unsafe: int = 3) -> ReplayCore:
     rng = np.random.default_rng(1)
 
-    def group(n: int, nxt: int) -> dict[str, np.ndarray]:
-        return {
-            "states": rng.uniform(-0.3, 0.3, size=(n, 2)).astype(np.float32),
-            "locations": np.zeros(n, dtype=np.int64),
-            "actions": rng.integers(0, 2, size=n),
-            "next_states": rng.uniform(-0.4, 0.4, size=(n, 2)).astype(np.float32),
-            "next_locations": np.full(n, nxt, dtype=np.int64),
-        }
+    def group(n: int, nxt: int) -> Transitions:
+        return Transitions(
+            states=rng.uniform(-0.3, 0.3, size=(n, 2)).astype(np.float32),
+            locations=np.zeros(n, dtype=np.int64),
+            actions=rng.integers(0, 2, size=n),
+            next_states=rng.uniform(-0.4, 0.4, size=(n, 2)).astype(np.float32),
+            next_locations=np.full(n, nxt, dtype=np.int64),
+        )
 
     return ReplayCore(safe=group(n_safe, 0), unsafe=group(n_unsafe, 1))
 
@@ -123,8 +124,8 @@ def test_round_trip(saved: Path) -> None:
     core, want = ck.replay_core, make_core()
     assert core is not None and len(core) == 8
     for group in ("safe", "unsafe"):
-        for f, v in getattr(want, group).items():
-            np.testing.assert_array_equal(getattr(core, group)[f], v)
+        for f, v in getattr(want, group).columns().items():
+            np.testing.assert_array_equal(getattr(core, group).columns()[f], v)
     # The estimator from the file answers exactly as one built from the arrays.
     direct = Estimator(SPEC, make_layers(), "tanh", -0.7)
     est = ck.estimator()

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, TransitionAck
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, pendulum_transitions
+from service.testing import WRITE_TOKEN, pendulum_transitions, wire_transitions
 from trainer.checkpoint import load_checkpoint
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -31,11 +31,7 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
 
 
 def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
-    t = pendulum_transitions(n, seed)
-    names = ["Upright", "Fallen"]
-    return [{"state": t["states"][i].tolist(), "location": names[t["locations"][i]],
-             "action": int(t["actions"][i]), "next_state": t["next_states"][i].tolist(),
-             "next_location": names[t["next_locations"][i]]} for i in range(n)]
+    return wire_transitions(pendulum_transitions(n, seed))
 
 
 def wait_until(check: Callable[[], bool], timeout: float = 60.0, show: Any = None) -> None:
@@ -395,13 +391,13 @@ def test_diverged_learner_goes_back_to_good_weights(client: TestClient) -> None:
 def test_replay_core_keeps_the_unsafe_buffer(client: TestClient, checkpoint: Path) -> None:
     core = load_checkpoint(checkpoint).replay_core
     assert core is not None
-    n_unsafe = len(core.unsafe["actions"])
+    n_unsafe = len(core.unsafe)
     safe_only = [t for t in transitions(400, seed=9) if t["next_location"] == "Upright"]
     client.post("/v1/transitions", json=safe_only, headers=AUTH)
     wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == len(safe_only))
     status = client.get("/v1/learner").json()
     assert status["buffer_unsafe"] == n_unsafe
-    assert status["buffer_safe"] == len(core.safe["actions"]) + len(safe_only)
+    assert status["buffer_safe"] == len(core.safe) + len(safe_only)
 
 
 def test_restart_replays_the_log(make_client: Callable[..., TestClient]) -> None:
@@ -459,7 +455,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     status = client.get("/v1/learner").json()
     assert status["updates"] == 0 and status["learner_seq"] == 30
     # The written core already holds the 30 logged transitions: none is replayed twice.
-    core = (len(ck.replay_core.safe["actions"]), len(ck.replay_core.unsafe["actions"]))
+    core = (len(ck.replay_core.safe), len(ck.replay_core.unsafe))
     assert (status["buffer_safe"], status["buffer_unsafe"]) == core
     assert prov.model_extra["last_seq"] == 30 and prov.model_extra["log_id"]
     assert prov.model_extra["replay_core_complete"] is True
@@ -467,7 +463,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert back["base_sha256"] == base.sha256
     # The base checkpoint's core does not cover this log: its 30 rows are replayed on top.
     status = client.get("/v1/learner").json()
-    base_core = (len(base.replay_core.safe["actions"]), len(base.replay_core.unsafe["actions"]))
+    base_core = (len(base.replay_core.safe), len(base.replay_core.unsafe))
     assert status["buffer_safe"] + status["buffer_unsafe"] == sum(base_core) + 30
 
 

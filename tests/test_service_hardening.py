@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions
+from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions, wire_transitions
 from trainer.checkpoint import default_checkpoint_path, load_estimator
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -27,11 +27,7 @@ GLITCHES = [[100.0, 0.0], [1e6, 0.0], [3.4e38, -3.4e38], [0.5, 0.0], [0.0, 9.0]]
 
 
 def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
-    t = pendulum_transitions(n, seed)
-    names = ["Upright", "Fallen"]
-    return [{"state": t["states"][i].tolist(), "location": names[t["locations"][i]],
-             "action": int(t["actions"][i]), "next_state": t["next_states"][i].tolist(),
-             "next_location": names[t["next_locations"][i]]} for i in range(n)]
+    return wire_transitions(pendulum_transitions(n, seed))
 
 
 def wait_for(check: Callable[[], bool], timeout: float = 60.0) -> None:

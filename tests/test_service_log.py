@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from service.body_limit import BodyLimitMiddleware
-from service.learner import Handoff
+from service.feed import Handoff
 from service.transition_log import BatchConflict, Committed, Layout, LogError, TransitionLog
 from service.validation import TransitionBatch
 from trainer.system import pendulum_spec

@@ -16,11 +16,10 @@ import numpy as np
 import pytest
 
 from service.client import Ack, SafetyClient, ServiceError
-from service.testing import ServerProcess, make_checkpoint, pendulum_transitions
+from service.testing import ServerProcess, make_checkpoint, pendulum_transitions, wire_transitions
 
 TOKEN = "server-test-token"
 ROOT = Path(__file__).resolve().parent.parent
-NAMES = ["Upright", "Fallen"]
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +30,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def transitions(n: int, seed: int) -> list[dict[str, Any]]:
-    t = pendulum_transitions(n, seed)
-    return [{"state": t["states"][i].tolist(), "location": NAMES[t["locations"][i]],
-             "action": int(t["actions"][i]), "next_state": t["next_states"][i].tolist(),
-             "next_location": NAMES[t["next_locations"][i]]} for i in range(n)]
+    return wire_transitions(pendulum_transitions(n, seed))
 
 
 class Poster(threading.Thread):

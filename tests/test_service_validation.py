@@ -17,6 +17,7 @@ from service.testing import random_layers
 from service.validation import BadInput, TransitionBatch, Validator
 from trainer.estimator import Estimator
 from trainer.system import pendulum_spec
+from trainer.transitions import NAMES
 
 SPEC = pendulum_spec()
 
@@ -383,7 +384,7 @@ def _verdict(check: Callable[[bytes], Any], raw: bytes) -> tuple[Any, ...]:
     except BadInput as e:
         return ("refused", e.status_code)
     if isinstance(out, TransitionBatch):
-        return ("accepted", *(getattr(out, name).tolist() for name in TransitionBatch.ARRAYS),
+        return ("accepted", *(getattr(out, name).tolist() for name in NAMES),
                 out.batch_id)
     locations = out.locations if isinstance(out.locations, int) else out.locations.tolist()
     return ("accepted", out.states.dtype.str, out.states.tolist(), locations, out.threshold)

@@ -85,8 +85,8 @@ def test_records_are_consistent(learned: TrainResult) -> None:
         np.testing.assert_array_equal(w0, w1)
         np.testing.assert_array_equal(b0, b1)
     core = learned.replay_cores[0]
-    assert len(core.unsafe["actions"]) > 0 and np.all(core.unsafe["next_locations"] == 1)
-    assert np.all(core.safe["next_locations"] == 0)
+    assert len(core.unsafe) > 0 and np.all(core.unsafe.next_locations == 1)
+    assert np.all(core.safe.next_locations == 0)
 
 
 def test_epsilon_schedule() -> None:
@@ -102,8 +102,8 @@ def assert_same_result(a: TrainResult, b: TrainResult) -> None:
             np.testing.assert_array_equal(b0, b1)
     for ca, cb in zip(a.replay_cores, b.replay_cores, strict=True):
         for group in ("safe", "unsafe"):
-            for f, v in getattr(ca, group).items():
-                np.testing.assert_array_equal(v, getattr(cb, group)[f])
+            for f, v in getattr(ca, group).columns().items():
+                np.testing.assert_array_equal(v, getattr(cb, group).columns()[f])
 
 
 MEMBERS = [Member("dqn", 0), Member("single", 1), Member("double", 2)]

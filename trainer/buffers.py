@@ -24,9 +24,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from trainer.checkpoint import REPLAY_FIELDS, ReplayCore
+from trainer.checkpoint import ReplayCore
 from trainer.estimator import SafetyBatch, encode_inputs_torch
 from trainer.system import SystemSpec
+from trainer.transitions import COLUMNS, NAMES, PLACES, Transitions, routes_to_unsafe
 
 FieldSpec = tuple[tuple[int, ...], torch.dtype]
 
@@ -186,29 +187,39 @@ class RingBuffer:
 
 
 def safety_fields(n_state: int, input_dim: int) -> dict[str, FieldSpec]:
-    """Fields of one estimator transition (s, l, a, G(l'), s', l'), raw and encoded."""
-    return {
-        "states": ((n_state,), torch.float32),
-        "locations": ((), torch.int64),
-        "actions": ((), torch.int64),
-        "g_next": ((), torch.float32),
-        "next_states": ((n_state,), torch.float32),
-        "next_locations": ((), torch.int64),
-        "inputs": ((input_dim,), torch.float32),
-        "next_inputs": ((input_dim,), torch.float32),
-    }
+    """Fields of one estimator transition: the record's columns (trainer.transitions),
+    G(l'), and the encoded inputs of s and s'."""
+    fields: dict[str, FieldSpec] = {
+        c.name: (((n_state,), torch.float32) if c.is_state else ((), torch.int64))
+        for c in COLUMNS}
+    fields["g_next"] = ((), torch.float32)
+    fields["inputs"] = ((input_dim,), torch.float32)
+    fields["next_inputs"] = ((input_dim,), torch.float32)
+    return fields
 
 
-def routes_to_unsafe(g_next: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """The double buffer's routing rule: a transition goes to U_v iff G(l') = -1.
-
-    The one spelling in Python; the transition log selects the same rows by the
-    monitor's unsafe locations (`Monitor.unsafe_locations`), which is this rule on l'.
-    """
-    return g_next < 0
+RAW_FIELDS = (*NAMES, "g_next")
+"""What a live `SafetyReplay.add` is given: the record plus G(l') (the rest is encoded)."""
 
 
-RAW_FIELDS = ("states", "locations", "actions", "g_next", "next_states", "next_locations")
+def _encode(values: Mapping[str, torch.Tensor], scales: torch.Tensor, n_locations: int
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Network inputs of s and s' (the one encoding, `encode_inputs_torch`)."""
+    inputs, next_inputs = (
+        encode_inputs_torch(torch.as_tensor(values[st]).float(),
+                            torch.as_tensor(values[loc]).long(), scales, n_locations)
+        for st, loc in ((s.name, p.name) for s, p in PLACES))
+    return inputs, next_inputs
+
+
+def safety_batch(t: Transitions, spec: SystemSpec) -> SafetyBatch:
+    """One member's minibatch (leading axis 1) of exactly these transitions, e.g. to
+    evaluate the loss on rows before they enter the buffers."""
+    scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
+    inputs, next_inputs = _encode(t.stored().columns(), scales, spec.n_locations)
+    g = torch.as_tensor(t.g_next(spec.monitor))
+    return SafetyBatch(inputs[None], torch.as_tensor(t.actions, dtype=torch.int64)[None],
+                       g[None], next_inputs[None])
 
 
 class SafetyReplay:
@@ -224,6 +235,7 @@ class SafetyReplay:
         self.double = torch.as_tensor(list(double), dtype=torch.bool)
         self.scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
         self.n_locations = spec.n_locations
+        self.monitor = spec.monitor
         fields = safety_fields(spec.n_state, spec.input_dim)
         # Single members keep everything in U_s with capacity 2N (same memory as U_s + U_v).
         self.safe = RingBuffer([capacity if d else 2 * capacity for d in double], fields,
@@ -232,11 +244,7 @@ class SafetyReplay:
 
     def _encoded(self, values: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out = {f: torch.as_tensor(values[f]) for f in RAW_FIELDS}
-        out["inputs"] = encode_inputs_torch(out["states"].float(), out["locations"].long(),
-                                            self.scales, self.n_locations)
-        out["next_inputs"] = encode_inputs_torch(out["next_states"].float(),
-                                                 out["next_locations"].long(), self.scales,
-                                                 self.n_locations)
+        out["inputs"], out["next_inputs"] = _encode(out, self.scales, self.n_locations)
         return out
 
     @property
@@ -279,11 +287,14 @@ class SafetyReplay:
         )
 
     def seed_member(
-        self, k: int, items: Mapping[str, np.ndarray], generator: torch.Generator | None = None
+        self, k: int, t: Transitions, generator: torch.Generator | None = None
     ) -> None:
-        """Load raw transitions into member k (a replay core, a posted batch), routed as `add`."""
+        """Load transitions into member k (a replay core, a posted batch), routed as `add`
+        with G(l') from the system's monitor."""
+        raw = t.stored().columns()
+        raw["g_next"] = t.g_next(self.monitor)
         enc = {n: v.numpy() for n, v in self._encoded(
-            {f: torch.as_tensor(np.asarray(items[f])) for f in RAW_FIELDS}).items()}
+            {f: torch.as_tensor(v) for f, v in raw.items()}).items()}
         unsafe = routes_to_unsafe(enc["g_next"]) & bool(self.double[k])
         self.safe.extend_member(k, {n: v[~unsafe] for n, v in enc.items()}, generator)
         self.unsafe.extend_member(k, {n: v[unsafe] for n, v in enc.items()})
@@ -294,5 +305,5 @@ class SafetyReplay:
         for ring in (self.safe, self.unsafe):
             items = ring.contents(k)
             start = max(0, len(items["actions"]) - max_per_buffer)  # [-0:] would keep all
-            groups.append({f: items[f][start:] for f in REPLAY_FIELDS})
+            groups.append(Transitions.from_columns({f: items[f][start:] for f in NAMES}))
         return ReplayCore(safe=groups[0], unsafe=groups[1])

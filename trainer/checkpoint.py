@@ -40,11 +40,11 @@ from safetensors.numpy import save as st_save
 from trainer.estimator import Estimator
 from trainer.nets import controller_q
 from trainer.system import SystemSpec
+from trainer.transitions import NAMES, Transitions
 
 FORMAT = "safety-estimator-checkpoint"
 FORMAT_VERSION = 1
 META_KEY = "safety_estimator"
-REPLAY_FIELDS = ("states", "locations", "actions", "next_states", "next_locations")
 TRAINER_VERSION = "0.1.0"
 
 
@@ -133,17 +133,15 @@ class CheckpointMeta(BaseModel):
 class ReplayCore:
     """A bounded sample of U_s and U_v: keeps online learning from forgetting the unsafe set."""
 
-    safe: dict[str, np.ndarray]
-    unsafe: dict[str, np.ndarray]
+    safe: Transitions
+    unsafe: Transitions
 
-    def merged_with_g(self, spec: SystemSpec) -> dict[str, np.ndarray]:
-        """All transitions with G(l') filled in from the monitor, safe then unsafe."""
-        out = {f: np.concatenate([self.safe[f], self.unsafe[f]]) for f in REPLAY_FIELDS}
-        out["g_next"] = spec.monitor.outputs_of(out["next_locations"]).astype(np.float32)
-        return out
+    def merged(self) -> Transitions:
+        """All transitions, safe then unsafe (G(l') and the routing follow from l')."""
+        return Transitions.concat([self.safe, self.unsafe])
 
     def __len__(self) -> int:
-        return len(self.safe["actions"]) + len(self.unsafe["actions"])
+        return len(self.safe) + len(self.unsafe)
 
 
 @dataclass
@@ -212,9 +210,8 @@ def save_checkpoint(
             tensors[f"{prefix}.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
     if replay_core is not None:
         for group, items in (("safe", replay_core.safe), ("unsafe", replay_core.unsafe)):
-            for f in REPLAY_FIELDS:
-                dtype = np.float32 if "states" in f else np.int64
-                tensors[f"replay.{group}.{f}"] = np.ascontiguousarray(items[f], dtype=dtype)
+            for f, a in items.stored().columns().items():
+                tensors[f"replay.{group}.{f}"] = a
     network = NetworkShape(
         input_dim=int(layers[0][0].shape[0]),
         hidden=[int(w.shape[1]) for w, _ in layers[:-1]],
@@ -365,7 +362,8 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
         groups = {}
         for group in ("safe", "unsafe"):
             try:
-                groups[group] = {f: tensors[f"replay.{group}.{f}"] for f in REPLAY_FIELDS}
+                groups[group] = Transitions.from_columns(
+                    {f: tensors[f"replay.{group}.{f}"] for f in NAMES})
             except KeyError as e:
                 raise CheckpointError(f"{where}: replay core lacks tensor {e}") from e
         core = ReplayCore(**groups)
@@ -398,20 +396,9 @@ def _read_layers(tensors: dict[str, np.ndarray], prefix: str, shape: NetworkShap
 
 def _check_core(core: ReplayCore, spec: SystemSpec, where: str) -> None:
     for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
-        n = len(items["actions"])
-        for f in ("states", "next_states"):
-            if not np.isfinite(items[f]).all():
-                raise CheckpointError(f"{where}: replay.{group}.{f} holds non-finite values")
-        for f in REPLAY_FIELDS:
-            want = (n, spec.n_state) if "states" in f else (n,)
-            if items[f].shape != want:
-                raise CheckpointError(f"{where}: replay.{group}.{f} has shape "
-                                      f"{items[f].shape}, expected {want}")
-        if n and (items["actions"].min() < 0 or items["actions"].max() >= spec.n_actions):
-            raise CheckpointError(f"{where}: replay.{group}.actions out of range")
-        for f in ("locations", "next_locations"):
-            if n and (items[f].min() < 0 or items[f].max() >= spec.n_locations):
-                raise CheckpointError(f"{where}: replay.{group}.{f} out of range")
+        problems = items.problems(spec)
+        if problems:
+            raise CheckpointError(f"{where}: replay.{group}: {'; '.join(problems)}")
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:

@@ -260,7 +260,7 @@ def train(
                           reservoir=cfg.est_retention == "reservoir")
     for k, core in enumerate(core_init or []):
         if core is not None and len(core):
-            replay.seed_member(k, core.merged_with_g(spec))
+            replay.seed_member(k, core.merged())
     learns = torch.tensor([not m.frozen for m in members])
     # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
     around = torch.from_numpy(neighbourhood(spec.n_state, np.array([m.margin for m in members])))

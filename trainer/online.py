@@ -14,11 +14,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trainer.buffers import SafetyReplay
+from trainer.buffers import SafetyReplay, safety_batch
 from trainer.checkpoint import Checkpoint, ReplayCore
-from trainer.estimator import DEFAULT_RULE, UpdateRule, estimator_update, rule_for
+from trainer.estimator import (
+    DEFAULT_RULE,
+    UpdateRule,
+    estimator_loss,
+    estimator_update,
+    rule_for,
+)
 from trainer.nets import MemberMLP, make_adam
 from trainer.system import SystemSpec
+from trainer.transitions import PLACES, Transitions
 
 
 @dataclass(frozen=True)
@@ -64,28 +71,44 @@ class OnlineEstimator:
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self.updates = 0
         if checkpoint.replay_core is not None and len(checkpoint.replay_core):
-            self.replay.seed_member(0, checkpoint.replay_core.merged_with_g(self.spec),
-                                    self.generator)
+            self.replay.seed_member(0, checkpoint.replay_core.merged(), self.generator)
 
     @torch.inference_mode()
-    def add_transitions(
-        self,
-        states: np.ndarray,
-        locations: np.ndarray,
-        actions: np.ndarray,
-        next_states: np.ndarray,
-        next_locations: np.ndarray,
-    ) -> None:
-        """Store validated transitions (location indices); G(l') comes from the monitor."""
-        g = self.spec.monitor.outputs_of(np.asarray(next_locations)).astype(np.float32)
-        self.replay.seed_member(0, {
-            "states": np.asarray(states, dtype=np.float32),
-            "locations": np.asarray(locations, dtype=np.int64),
-            "actions": np.asarray(actions, dtype=np.int64),
-            "g_next": g,
-            "next_states": np.asarray(next_states, dtype=np.float32),
-            "next_locations": np.asarray(next_locations, dtype=np.int64),
-        }, self.generator)
+    def add_transitions(self, t: Transitions) -> None:
+        """Store checked transitions (see `screen`); G(l') comes from the monitor."""
+        self.replay.seed_member(0, t, self.generator)
+
+    @torch.inference_mode()
+    def finite(self) -> bool:
+        """Whether every weight is finite (a diverged update can leave NaN behind)."""
+        return bool(torch.isfinite(self.net.flat).all())
+
+    @torch.inference_mode()
+    def screen(self, t: Transitions) -> tuple[np.ndarray, str | None]:
+        """Which transitions may be trained on: (n,) bool, and why the others may not.
+
+        A transition is refused when a state of it is not finite or lies outside
+        the model's domain (logs from before the ingest check may hold such rows),
+        or when the current network's eq. 11 loss on it is not finite: one such
+        row in a minibatch would turn the weights into NaN for good.
+        """
+        keep = np.ones(len(t), dtype=bool)
+        for state, place in PLACES:
+            states, locs = getattr(t, state.name), getattr(t, place.name)
+            keep &= np.isfinite(states).all(axis=1)
+            outside = self.spec.domain.outside(np.where(np.isfinite(states), states, 0.0), locs)
+            if outside is not None:
+                keep &= ~outside
+        if not keep.all():
+            return keep, "out of the model's domain"
+        batch = safety_batch(t, self.spec)
+        if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):
+            return keep, None
+        q = torch.cat([self.net(batch.inputs), self.net(batch.next_inputs)], dim=-1)[0]
+        keep &= torch.isfinite(q).all(dim=-1).numpy()
+        if keep.all():  # the loss is not finite, yet no row alone: refuse the batch
+            keep[:] = False
+        return keep, "the online loss on it is not finite"
 
     @property
     def buffer_sizes(self) -> tuple[int, int]:

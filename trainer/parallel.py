@@ -27,11 +27,12 @@ from typing import Any
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from trainer.checkpoint import REPLAY_FIELDS, ReplayCore
+from trainer.checkpoint import ReplayCore
 from trainer.envs.pendulum import PendulumParams
 from trainer.loop import EpisodeRecord, Layers, Member, TrainConfig, TrainResult, train
 from trainer.registry import System, load_system
 from trainer.system import SystemSpec, pendulum_spec
+from trainer.transitions import NAMES, Transitions
 
 
 def config_from_json(doc: dict[str, Any]) -> TrainConfig:
@@ -68,8 +69,8 @@ def save_result(result: TrainResult, folder: Path) -> None:
         _layers_to(f"ctrl.{k}", layers, tensors)
     for k, core in enumerate(result.replay_cores):
         for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
-            for f in REPLAY_FIELDS:
-                tensors[f"core.{k}.{group}.{f}"] = np.ascontiguousarray(items[f])
+            for f, a in items.stored().columns().items():
+                tensors[f"core.{k}.{group}.{f}"] = a
     save_file(tensors, str(folder / "arrays.safetensors"))
     doc = {
         "config": result.config.to_json(),
@@ -88,7 +89,8 @@ def load_result(folder: Path, spec: SystemSpec | None = None) -> TrainResult:
     members = [Member(**m) for m in doc["members"]]
     cores = [
         ReplayCore(**{
-            g: {f: tensors[f"core.{k}.{g}.{f}"] for f in REPLAY_FIELDS} for g in ("safe", "unsafe")
+            g: Transitions.from_columns({f: tensors[f"core.{k}.{g}.{f}"] for f in NAMES})
+            for g in ("safe", "unsafe")
         })
         for k in range(len(members))
     ]

@@ -1,0 +1,174 @@
+"""How transitions reach the learner's buffers: in sequence order, screened, none twice.
+
+After every commit the log's writer thread hands over the batches it just
+wrote (`Handoff`); the learner thread takes them in order. Reading them back
+from SQLite instead cost more than their validation (docs/DESIGN_NOTES.md).
+The log stays the record: whenever the handed batches do not continue exactly
+from the last sequence number fed (at start, after a reload, or when the
+handoff overflowed because the learner fell behind), `Feed` reads the missing
+rows from the log by sequence number.
+
+Every row is screened (`OnlineEstimator.screen`) before it enters the
+buffers; the rows refused are quarantined in the log by sequence number, so
+a replay skips them too.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from service.transition_log import Committed, LogReader, TransitionLog
+from trainer.checkpoint import Checkpoint
+from trainer.online import OnlineEstimator
+from trainer.transitions import Transitions
+
+log = logging.getLogger(__name__)
+
+TAIL_ROWS = 4096
+"""Most log rows read per look (bounds the time between two command checks)."""
+HANDOFF_ROWS = 100_000
+"""Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
+
+
+class Handoff:
+    """Committed batches on their way from the log's writer thread to the learner."""
+
+    def __init__(self, max_rows: int = HANDOFF_ROWS) -> None:
+        self.max_rows = max_rows
+        self._items: deque[Committed] = deque()
+        self._rows = 0
+        self._lock = threading.Lock()
+
+    def put(self, committed: list[Committed]) -> None:
+        with self._lock:
+            for c in committed:
+                self._items.append(c)
+                self._rows += len(c.batch)
+            while self._rows > self.max_rows:  # the log has them: a gap, read back later
+                self._rows -= len(self._items.popleft().batch)
+
+    def take(self, after_seq: int, max_rows: int) -> list[Transitions]:
+        """Batches continuing exactly from `after_seq`, oldest first; stops at a gap."""
+        out: list[Transitions] = []
+        taken = 0
+        with self._lock:
+            while self._items and taken < max_rows:
+                c = self._items[0]
+                if c.last_seq <= after_seq:  # already in the buffers (read from the log)
+                    self._items.popleft()
+                    self._rows -= len(c.batch)
+                    continue
+                if c.first_seq != after_seq + 1:
+                    break  # rows missing in between (or a batch read in part): use the log
+                self._items.popleft()
+                self._rows -= len(c.batch)
+                out.append(c.batch)
+                taken += len(c.batch)
+                after_seq = c.last_seq
+        return out
+
+
+class Feed:
+    """Moves logged transitions into one learner's `OnlineEstimator`, in sequence order.
+
+    Used from the learner thread only, apart from `on_commit` (the log's writer
+    thread). `restore` brings back the last good weights when the network is not
+    finite, so that rows are judged by a working network.
+    """
+
+    def __init__(self, transition_log: TransitionLog,
+                 restore: Callable[[OnlineEstimator], None]) -> None:
+        self.log = transition_log
+        self.restore = restore
+        self.handoff = Handoff()
+        self.quarantined_last: str | None = None
+        """The last quarantine, with its sequence numbers and reason."""
+
+    def on_commit(self, committed: list[Committed]) -> None:
+        self.handoff.put(committed)
+
+    def reset(self) -> None:
+        """Forget what the handoff holds (the log has it: the next replay reads it)."""
+        self.handoff = Handoff()
+
+    def replay(self, oe: OnlineEstimator, reader: LogReader, checkpoint: Checkpoint,
+               capacity: int) -> tuple[int, int, int]:
+        """Fill a fresh estimator's buffers from the log's newest rows.
+
+        Returns (rows replayed, the sequence number fed up to, rows logged up to it).
+        Rows the checkpoint's replay core already stands for are not replayed again.
+        """
+        monitor = checkpoint.spec.monitor
+        unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
+        covered = self.covered_seq(checkpoint)
+        rows, upto = reader.newest(capacity, unsafe, after_seq=covered)
+        if len(rows):
+            self.add(oe, rows, rows.seqs)
+        return len(rows), upto, reader.count_upto(upto)
+
+    def covered_seq(self, checkpoint: Checkpoint) -> int:
+        """Log rows that the checkpoint's replay core already stands for (seq <= this).
+
+        A checkpoint this service wrote from this very log (same log id),
+        with its buffers saved whole in the replay core, records the last
+        sequence number they had taken in: replaying those rows again would
+        put them into the buffers twice, next to their copies in the core. A
+        truncated core or any other checkpoint covers none (the newest rows
+        are replayed; with a truncated core some may then be there twice,
+        which is better than losing the ones the core left out).
+        """
+        extra = checkpoint.meta.provenance.model_extra or {}
+        last_seq = extra.get("last_seq")
+        if (extra.get("log_id") == self.log.log_id and extra.get("replay_core_complete") is True
+                and type(last_seq) is int and last_seq > 0):
+            return last_seq
+        return 0
+
+    def next(self, oe: OnlineEstimator, reader: LogReader, after_seq: int) -> tuple[int, int]:
+        """Feed the transitions after `after_seq`: handed over if they continue, else from
+        the log. Returns (rows fed, the sequence number fed up to)."""
+        handed = self.handoff.take(after_seq, TAIL_ROWS)
+        if handed:
+            n = sum(len(b) for b in handed)
+            # One add for all (a call has a fixed cost however few rows: a backlog of
+            # one-transition batches would otherwise hold the learner for a long time).
+            self.add(oe, Transitions.concat(handed),
+                     np.arange(after_seq + 1, after_seq + n + 1))
+            return n, after_seq + n
+        rows = reader.after(after_seq, TAIL_ROWS)
+        if len(rows):
+            self.add(oe, rows, rows.seqs)
+            return len(rows), rows.last_seq
+        return 0, after_seq
+
+    def add(self, oe: OnlineEstimator, rows: Transitions, seqs: np.ndarray) -> None:
+        """Screened rows into the buffers; the others are quarantined by sequence number."""
+        if not oe.finite():  # the network, not the data: judge the rows with good weights
+            log.warning("online weights not finite: back to the last good weights")
+            self.restore(oe)
+        keep, reason = oe.screen(rows)
+        if reason is not None:
+            bad = np.flatnonzero(~keep)
+            self.quarantine([int(q) for q in seqs[bad]], reason)
+            log.warning("quarantined %d transition(s): %s", bad.size, reason)
+        if keep.all():
+            oe.add_transitions(rows.record())
+        elif keep.any():
+            oe.add_transitions(rows.take(keep))
+
+    def quarantine(self, seqs: list[int], reason: str) -> None:
+        if not seqs:
+            return
+        fut = self.log.quarantine(seqs, reason)
+        try:
+            fut.result(timeout=60.0)
+            self.log.quarantined += len(seqs)
+        except Exception as e:  # the rows stay out of the buffers of this process anyway
+            log.warning("could not record the quarantine of %d row(s): %s", len(seqs), e)
+        self.quarantined_last = (f"{len(seqs)} transition(s) (seq {seqs[0]}..{seqs[-1]}): "
+                                 f"{reason}")

@@ -1,0 +1,119 @@
+"""The transition record (trainer.transitions): one set of columns for every holder."""
+
+from __future__ import annotations
+
+import hashlib
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import orjson
+import pytest
+
+from service.client import transition
+from service.schemas import TransitionIn
+from service.testing import pendulum_transitions, random_layers, wire_transitions
+from service.transition_log import Layout, Rows, TransitionLog
+from service.validation import TransitionBatch, Validator
+from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
+from trainer.system import pendulum_spec
+from trainer.transitions import COLUMNS, KEYS, NAMES, Transitions, routes_to_unsafe
+
+SPEC = pendulum_spec()
+
+
+def test_every_holder_spells_the_record_the_same() -> None:
+    assert NAMES == ("states", "locations", "actions", "next_states", "next_locations")
+    assert KEYS == ("state", "location", "action", "next_state", "next_location")
+    # The wire schema, the client's builder and the record agree, in order.
+    assert tuple(TransitionIn.__annotations__) == KEYS
+    assert tuple(transition([0.0, 0.0], "Upright", 0, [0.0, 0.0], "Upright")) == KEYS
+    # Every dataclass that carries transitions is the record plus its own extras.
+    for cls, extra in ((TransitionBatch, ("batch_id",)), (Rows, ("seqs",))):
+        assert tuple(cls.__dataclass_fields__)[: len(NAMES)] == NAMES
+        assert tuple(cls.__dataclass_fields__)[len(NAMES):] == extra
+
+
+def test_the_log_table_has_the_record_columns(tmp_path: Path) -> None:
+    log = TransitionLog(tmp_path, Layout.of(SPEC))
+    log.open()
+    try:
+        log.append_sync(TransitionBatch.from_columns(pendulum_transitions(5).columns()))
+        rows = log.reader().after(0, 100)
+    finally:
+        log.close()
+    conn = sqlite3.connect(tmp_path / "transitions.sqlite3")
+    cols = [r[1] for r in conn.execute("PRAGMA table_info(transitions)")]
+    conn.close()
+    assert cols == ["seq", "batch_id", *KEYS, "received_at"]
+    want = pendulum_transitions(5)
+    for c in COLUMNS:  # read back exactly (the log keeps states as float64)
+        np.testing.assert_array_equal(getattr(rows, c.name), getattr(want, c.name))
+    assert rows.seqs.tolist() == [1, 2, 3, 4, 5]
+
+
+def test_wire_validation_and_checkpoint_round_trip_the_record(tmp_path: Path) -> None:
+    t = pendulum_transitions(64, seed=3)
+    body = orjson.dumps({"transitions": wire_transitions(t), "batch_id": "b-1"})
+    checked = Validator(SPEC, 1000, 1000).transitions_json(body, None)
+    assert checked.batch_id == "b-1"
+    for name, a in t.columns().items():
+        np.testing.assert_array_equal(checked.columns()[name], a)
+    unsafe = t.to_unsafe(SPEC.monitor)
+    assert unsafe.any() and not unsafe.all()
+    core = ReplayCore(safe=t.take(~unsafe), unsafe=t.take(unsafe))
+    path = tmp_path / "ck.safetensors"
+    save_checkpoint(path, SPEC, random_layers(SPEC), "tanh", 0.0, Provenance(), {}, core)
+    back = load_checkpoint(path).replay_core
+    assert back is not None
+    for group in ("safe", "unsafe"):
+        for name, a in getattr(core, group).columns().items():
+            np.testing.assert_array_equal(getattr(back, group).columns()[name], a)
+    routed = back.merged().to_unsafe(SPEC.monitor)  # safe first, then unsafe
+    np.testing.assert_array_equal(routed, np.arange(len(t)) >= (~unsafe).sum())
+
+
+def test_routing_is_g_of_the_next_location() -> None:
+    g = np.array([1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(routes_to_unsafe(g), [False, True, False])
+    t = Transitions(np.zeros((2, 2)), np.zeros(2, np.int64), np.zeros(2, np.int64),
+                    np.zeros((2, 2)), np.array([SPEC.monitor.index("Upright"),
+                                                SPEC.monitor.index("Fallen")]))
+    np.testing.assert_array_equal(t.g_next(SPEC.monitor), [1.0, -1.0])
+    np.testing.assert_array_equal(t.to_unsafe(SPEC.monitor), [False, True])
+
+
+def test_digest_is_the_content_hash_in_record_order() -> None:
+    t = pendulum_transitions(7)
+    h = hashlib.sha256()
+    for name in NAMES:
+        h.update(np.ascontiguousarray(getattr(t, name)).tobytes())
+    assert t.digest() == h.hexdigest()  # logs written before the record keep their ids' digests
+    assert TransitionBatch.from_columns(t.columns(), batch_id="x").digest() == t.digest()
+    assert t.take(np.arange(6)).digest() != t.digest()
+
+
+@pytest.mark.parametrize(("change", "named"), [
+    (lambda c: c.update(states=c["states"][:, :1]), "states has shape"),
+    (lambda c: c.update(next_states=np.where(c["next_states"] > 0, np.nan, 0.0)),
+     "next_states holds non-finite"),
+    (lambda c: c.update(actions=c["actions"] + 5), "actions out of range"),
+    (lambda c: c.update(locations=c["locations"].astype(np.float64)), "locations has dtype"),
+    (lambda c: c.update(next_locations=c["next_locations"][:-1]), "next_locations has shape"),
+])
+def test_problems_name_the_column(change, named: str) -> None:
+    cols = pendulum_transitions(10).columns()
+    assert Transitions.from_columns(cols).problems(SPEC) == []
+    change(cols)
+    problems = Transitions.from_columns(cols).problems(SPEC)
+    assert any(named in p for p in problems), problems
+
+
+def test_concat_take_and_stored_keep_the_columns() -> None:
+    a, b = pendulum_transitions(3, seed=1), pendulum_transitions(4, seed=2)
+    both = Transitions.concat([a, b])
+    assert len(both) == 7
+    np.testing.assert_array_equal(both.take(np.arange(3, 7)).states, b.states)
+    wide = Transitions(**{**a.columns(), "states": a.states.astype(np.float64)})
+    assert wide.stored().states.dtype == np.float32
+    assert Transitions.empty(2).problems(SPEC) == []
