@@ -27,7 +27,7 @@ from trainer.estimator import (
     estimator_update,
 )
 from trainer.loop import TrainConfig
-from trainer.nets import ACTIVATIONS, FlatAdam, MemberMLP, make_adam, numpy_forward
+from trainer.nets import ACTIVATIONS, ERROR_LOSSES, FlatAdam, MemberMLP, make_adam, numpy_forward
 from trainer.system import SystemSpec, pendulum_spec
 
 
@@ -97,6 +97,21 @@ def test_every_activation_has_its_own_derivative(name: str) -> None:
     np.testing.assert_allclose(act.numpy(x.copy()), h.detach().numpy(), rtol=1e-12)
     out = np.empty_like(x)
     assert act.numpy(x, out=out) is out  # in place, as numpy_forward uses it
+
+
+@pytest.mark.parametrize("name", sorted(ERROR_LOSSES))
+def test_every_error_loss_has_its_own_derivative(name: str) -> None:
+    """value and derivative of each error loss against autograd and torch's own losses."""
+    loss = ERROR_LOSSES[name]
+    e = torch.linspace(-3.0, 3.0, 601, dtype=torch.float64)
+    e = e[e.abs() != 1.0]  # Huber's derivative is not defined at the kink
+    e.requires_grad_(True)
+    v = loss.value(e)
+    (want,) = torch.autograd.grad(v.sum(), e)
+    torch.testing.assert_close(loss.derivative(e.detach()), want, rtol=1e-12, atol=1e-12)
+    zero = torch.zeros_like(e)
+    ref = {"mse": torch.nn.functional.mse_loss, "huber": torch.nn.functional.smooth_l1_loss}
+    torch.testing.assert_close(v.detach(), ref[name](e.detach(), zero, reduction="none"))
 
 
 # ------------------------------------------- hand-written training vs autograd + torch Adam

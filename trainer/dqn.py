@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 
 from trainer.buffers import RingBuffer
-from trainer.nets import MemberMLP, make_adam
+from trainer.nets import ERROR_LOSSES, MemberMLP, make_adam
 
 
 def masked_epsilon_greedy(
@@ -88,8 +88,8 @@ class DQN:
     def update(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
         """One step on eq. 6-8 for every member; returns the per-member losses (K,).
 
-        Gradient by hand (see `MemberMLP.backward_into`): the derivative of the
-        Huber loss is the TD error clipped to [-1, 1], of the squared error 2x it.
+        Gradient by hand (see `MemberMLP.backward_into`), with the loss's derivative
+        from `ERROR_LOSSES`.
         """
         b = self.replay.sample(batch_size, generator)
         y, cache = self.q.forward_cached(b["states"] / self.scales)
@@ -98,13 +98,9 @@ class DQN:
             target = b["rewards"] + self.gamma * (1.0 - b["terminated"]) * q_next
             idx = b["actions"].unsqueeze(-1)
             err = y.gather(-1, idx).squeeze(-1) - target
-            if self.huber:
-                d_q = err.clamp(-1.0, 1.0) / batch_size
-                abs_err = err.abs()
-                losses = torch.where(abs_err < 1.0, 0.5 * err * err, abs_err - 0.5).mean(-1)
-            else:
-                d_q = err * (2.0 / batch_size)
-                losses = (err * err).mean(dim=-1)
+            loss = ERROR_LOSSES["huber" if self.huber else "mse"]
+            d_q = loss.derivative(err) / batch_size
+            losses = loss.value(err).mean(dim=-1)
             d_out = torch.zeros_like(y).scatter_(-1, idx, d_q.unsqueeze(-1))
         self.q.backward_into(cache, d_out)
         self.optimizer.step()

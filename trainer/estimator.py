@@ -25,7 +25,7 @@ from typing import Literal, NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from trainer.nets import NP_ACTIVATIONS, FlatAdam, MemberMLP, numpy_forward
+from trainer.nets import ERROR_LOSSES, NP_ACTIVATIONS, FlatAdam, MemberMLP, numpy_forward
 from trainer.system import SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
@@ -154,7 +154,7 @@ def _loss_values(q: torch.Tensor, err: torch.Tensor, w: torch.Tensor | None,
                  rule: UpdateRule) -> torch.Tensor:
     """Per-member mean loss (K,) from Q at the taken action and err = Q - target."""
     if rule.loss == "mse":
-        per = err * err
+        per = ERROR_LOSSES["mse"].value(err)
     else:  # 2 KL((target + 1) / 2 || (Q + 1) / 2): the cross-entropy less its minimum
         eps = 1e-7
         p = ((q + 1.0) / 2.0).clamp(eps, 1.0 - eps)
@@ -182,8 +182,9 @@ def estimator_update(
     w = _loss_weights(batch, rule)
     with torch.no_grad():
         werr = err if w is None else w * err
-        # MSE: d/dQ = 2 w err / B; logistic: the same expression is d/d(tanh input).
-        d_q = werr * (2.0 / err.shape[-1])
+        # MSE: d/dQ = 2 w err / B. Logistic: the same expression is d/d(tanh input),
+        # since d KL / dQ = 2 err / (1 - Q^2) and dQ / dz = 1 - Q^2.
+        d_q = ERROR_LOSSES["mse"].derivative(werr) / err.shape[-1]
         if active is not None:
             d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
         d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from trainer.closed_loop import ExactTruth, boundary_safety
-from trainer.estimator import Estimator, allowed
+from trainer.estimator import Estimator, allowed, encode_inputs_torch
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
@@ -199,14 +199,11 @@ class ExperimentResult:
 
 
 def _grid_inputs(gt: GroundTruth, spec: SystemSpec) -> torch.Tensor:
-    """Encoded (s, Upright) inputs of the ground-truth grid, exactly as `Estimator` encodes."""
-    states = gt.region.states().astype(np.float32)
-    scales = spec.scales().astype(np.float32)
-    loc = spec.monitor.index(SAFE_LOCATION)
-    x = np.zeros((states.shape[0], spec.n_state + spec.n_locations), dtype=np.float32)
-    x[:, : spec.n_state] = states / scales
-    x[:, spec.n_state + loc] = 1.0
-    return torch.from_numpy(x)
+    """Encoded (s, Upright) inputs of the ground-truth grid (the one encoding)."""
+    states = torch.from_numpy(gt.region.states().astype(np.float32))
+    locations = torch.full((states.shape[0],), spec.monitor.index(SAFE_LOCATION))
+    return encode_inputs_torch(states, locations, torch.from_numpy(spec.scales().astype(
+        np.float32)), spec.n_locations)
 
 
 @torch.no_grad()

@@ -51,6 +51,25 @@ NP_ACTIVATIONS: dict[str, Callable[..., np.ndarray]] = {
 _TANH = ACTIVATIONS["tanh"]
 
 
+@dataclass(frozen=True)
+class ErrorLoss:
+    """A loss of the error e = prediction - target, element-wise, with its derivative."""
+
+    value: Callable[[torch.Tensor], torch.Tensor]
+    derivative: Callable[[torch.Tensor], torch.Tensor]
+    """d value / d e."""
+
+
+ERROR_LOSSES: dict[str, ErrorLoss] = {
+    "mse": ErrorLoss(lambda e: e * e, lambda e: 2.0 * e),
+    # Mnih et al.'s clipped TD error: smooth L1 with beta 1 (torch's smooth_l1_loss).
+    "huber": ErrorLoss(lambda e: torch.where(e.abs() < 1.0, 0.5 * e * e, e.abs() - 0.5),
+                       lambda e: e.clamp(-1.0, 1.0)),
+}
+"""The one table of error losses and their derivatives (the controller's TD loss and the
+estimator's MSE); `tests/test_nets.py` holds each derivative to autograd's."""
+
+
 def member_forward(
     layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor, activation: str,
     out_tanh: bool, cache: list[torch.Tensor] | None = None,
