@@ -36,8 +36,9 @@ class QueryEngine:
 
     def __init__(self, estimator: Estimator) -> None:
         self.estimator = estimator
-        self.safety = estimator.forward_checked
-        """Q(s, l, a): (n, n_actions) float32; `locations` one index or one per state."""
+        self.values = estimator.forward_checked
+        """(served safety values, Q at the states): each (n, n_actions) float32;
+        `locations` one index or one per state."""
         self.threshold = estimator.threshold
         self.margin = estimator.margin
         self.outside = estimator.spec.domain.outside
@@ -66,13 +67,14 @@ class QueryEngine:
                 "state_value": res.state_value[0], "threshold": threshold,
                 "out_of_domain": True, "reason": res.reasons[0],  # type: ignore[index]
             }
-        q = self.safety(state, location)[0]  # (A,) float32
+        served, q_at = self.values(state, location)
+        q = served[0]  # (A,) float32
         mask = allowed(q, np.float32(threshold)).view(np.int8).tolist()  # bool -> 0/1
         return {
             "mask": mask,
             "safety": q,
             "all_blocked": not any(mask),  # builtins on a short list: no numpy wrappers
-            "fallback": int(q.argmax()),
+            "fallback": int(fallback_action(q_at[0])),
             # == q.mean() (float32 sum, then divide), without mean's Python-level overhead
             "state_value": np.add.reduce(q) / np.float32(q.shape[0]),
             "threshold": threshold,
@@ -99,7 +101,7 @@ class QueryEngine:
                 "state_value": res.state_value, "threshold": threshold,
                 "out_of_domain": res.out_of_domain, "reason": list(res.reasons or ()),
             }
-        q = self.safety(states, locations)
+        q, q_at = self.values(states, locations)
         tau = np.float32(threshold)
         columns = list(q.T)
         n = int(q.shape[0])
@@ -109,7 +111,7 @@ class QueryEngine:
             "safety": q,
             # fmax skips a NaN value, as the mask (NaN > tau is False) does
             "all_blocked": ~allowed(reduce(np.fmax, columns), tau),
-            "fallback": fallback_action(q),
+            "fallback": fallback_action(q_at),
             "state_value": reduce(np.add, columns) / np.float32(q.shape[1]),
             "threshold": threshold,
             "out_of_domain": np.zeros(n, dtype=bool),

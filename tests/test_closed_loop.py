@@ -62,6 +62,10 @@ class OracleEstimator:
             out[band, 0] = 1.0
         return out
 
+    def values(self, states: np.ndarray, location: object) -> tuple[np.ndarray, np.ndarray]:
+        q = self.safety_values(states, location)
+        return q, q
+
 
 @pytest.fixture(scope="module")
 def setup() -> tuple[PendulumRollouts, ExactTruth]:

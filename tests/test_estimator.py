@@ -322,3 +322,23 @@ def test_the_snap_applies_to_two_action_systems_only() -> None:
     assert three.snap is None and three.loss == DEFAULT_RULE.loss
     q_next = torch.tensor([[1.0, -1.0, -1.0]])
     assert float(bounded_q_target(torch.tensor([1.0]), q_next, three.snap)) == pytest.approx(1 / 3)
+
+
+def test_with_a_margin_the_fallback_ranks_the_actions_at_the_state_itself() -> None:
+    """Q = tanh([10 t, 0.3]) with t = theta / 0.35. At t = 0.05 action 0 is the safer
+    (tanh 0.5 = 0.46 > tanh 0.3 = 0.29); a margin of 0.1 serves action 0 its value at
+    t = -0.05 (-0.46), which would rank it below action 1. At tau 0.95 both are blocked:
+    the fallback must be action 0, by Q at the state, whatever the margin does."""
+    w = np.zeros((SPEC.input_dim, 2), dtype=np.float32)
+    w[0] = [10.0, 0.0]
+    b = np.array([0.0, 0.3], dtype=np.float32)
+    est = Estimator(SPEC, [(w, b)], "tanh", 0.95, margin=0.1)
+    state = np.array([[0.05 * 0.35, 0.0]])
+    served, q = est.values(state, "Upright")
+    np.testing.assert_allclose(q[0], np.tanh([0.5, 0.3]), rtol=1e-6)
+    np.testing.assert_allclose(served[0], np.tanh([-0.5, 0.3]), rtol=1e-6)
+    res = est.query(state, "Upright")
+    assert res.all_blocked[0] and res.fallback[0] == 0
+    np.testing.assert_array_equal(res.permitted, [[True, False]])
+    np.testing.assert_array_equal(res.safety, served)  # the served values are still reported
+    assert est.with_margin(0.0).query(state, "Upright").fallback[0] == 0

@@ -44,11 +44,12 @@ def test_from_a_viable_state_the_exact_tank_mask_never_spills() -> None:
     class Oracle:
         spec, threshold, margin = system.spec, 0.0, 0.0
 
-        def safety_values(self, states: np.ndarray, loc: object) -> np.ndarray:
+        def values(self, states: np.ndarray, loc: object) -> tuple[np.ndarray, np.ndarray]:
             idx = {tuple(s): i for i, s in enumerate(truth.states)}
             rows = [idx.get(tuple(np.asarray(s, np.float64)), -1) for s in states]
-            return np.array([[-1.0 if r < 0 or truth.blocked[r, a] else 1.0 for a in range(3)]
-                             for r in rows], dtype=np.float32)
+            q = np.array([[-1.0 if r < 0 or truth.blocked[r, a] else 1.0 for a in range(3)]
+                          for r in rows], dtype=np.float32)
+            return q, q  # (served, Q at the state): no margin
 
     rep = closed_loop(Oracle(), system.rollouts(), truth, 0.0, episodes=100)  # type: ignore[arg-type]
     assert rep.safe and rep.boundary.n_leaks == 0 and rep.boundary.n_over_blocked == 0

@@ -106,9 +106,11 @@ class BoundarySafety:
         return {k: v for k, v in asdict(self).items() if k not in ("leaks", "over_blocked")}
 
 
-def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float) -> BoundarySafety:
-    """Leaks and over-blocking of eq. 15 at `threshold` for safety values (N, n_actions)."""
-    res = answer(safety, threshold)
+def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
+                    q: np.ndarray | None = None) -> BoundarySafety:
+    """Leaks and over-blocking of eq. 15 at `threshold` for served safety values
+    (N, n_actions); `q`: Q at the states, for the fallback (None: `safety` is Q)."""
+    res = answer(safety, threshold, q=q)
     viable = truth.viable
     leaks = (res.permitted & truth.blocked).any(axis=-1) & viable
     over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=-1) & viable
@@ -179,7 +181,8 @@ def _query(est: Estimator, states: np.ndarray, locations: np.ndarray,
            threshold: float) -> MaskResult:
     """The estimator's answer for states at mixed locations (the forward pass takes one
     location per row)."""
-    return answer(est.safety_values(states, locations), threshold)
+    served, q = est.values(states, locations)
+    return answer(served, threshold, q=q)
 
 
 def shielded_rollouts(
@@ -287,7 +290,6 @@ def closed_loop(
     episodes: int = 1000,
     controllers: Mapping[str, Controller] | None = None,
     seed: int = 0,
-    truth_safety: np.ndarray | None = None,
     stop_on_fall: bool = False,
 ) -> ClosedLoopReport:
     """Leak rate / over-blocking (if `truth`) and shielded rollouts (if `system`).
@@ -295,15 +297,13 @@ def closed_loop(
     Every controller of `controllers` (default: random and edge) runs `episodes`
     episodes from the start distribution and, if `truth`, from as many viable
     states of it. The same seed gives the same start states for every
-    threshold, so thresholds are compared on equal terms. `truth_safety`: the
-    estimator's safety values on `truth.states`, if already computed.
+    threshold, so thresholds are compared on equal terms.
     """
     tau = est.threshold if threshold is None else float(threshold)
     boundary = None
     if truth is not None:
-        if truth_safety is None:
-            truth_safety = est.safety_values(truth.states, truth.location)
-        boundary = boundary_safety(truth_safety, truth, tau)
+        served, q = est.values(truth.states, truth.location)
+        boundary = boundary_safety(served, truth, tau, q)
     rollouts: dict[str, dict[str, RolloutStats]] = {}
     if system is not None and episodes > 0:
         ctrl = dict(CONTROLLERS if controllers is None else controllers)
@@ -415,10 +415,10 @@ def calibrate(
     order: list[tuple[float, float, BoundarySafety | None]] = []
     for margin in sorted(set(rule.margins)):
         served = est.with_margin(margin)
-        safety = None if truth is None else served.safety_values(truth.states, truth.location)
+        values = None if truth is None else served.values(truth.states, truth.location)
         for tau in sorted(set(rule.candidates)):
-            order.append((margin, tau, None if safety is None
-                          else boundary_safety(safety, truth, tau)))  # type: ignore[arg-type]
+            order.append((margin, tau, None if values is None
+                          else boundary_safety(values[0], truth, tau, values[1])))  # type: ignore[arg-type]
     tried: list[dict[str, Any]] = []
     if truth is not None:
         # Leaking candidates fail without rollouts; the rest go least over-blocking first.

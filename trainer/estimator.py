@@ -207,14 +207,18 @@ def mask_from_safety(safety: np.ndarray, threshold: float | np.ndarray) -> np.nd
     return allowed(safety, threshold).astype(np.int8)
 
 
-def fallback_action(safety: np.ndarray) -> np.ndarray:
+def fallback_action(q: np.ndarray) -> np.ndarray:
     """The one fallback rule: when every action is blocked, the least unsafe one.
 
-    The highest safety value, not the controller's favourite: the paper allows
-    either, and the estimator's is the only one every consumer (trainer,
-    service, closed-loop evaluation) can compute for any controller.
+    The action with the highest Q(s, l, a) at the state itself, not the
+    controller's favourite: the paper allows either, and the estimator's is the
+    only one every consumer (trainer, service, closed-loop evaluation) can compute
+    for any controller. Q at the state, not the served value: the margin's minimum
+    over neighbouring states decides what is blocked, but where everything is
+    blocked it compares the actions at other states, often two values near -1
+    whose order means nothing; Q at the state ranks them (docs/SHIELD.md).
     """
-    return safety.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
+    return q.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
 
 
 @dataclass(frozen=True)
@@ -245,11 +249,14 @@ class MaskResult:
 
 def answer(safety: np.ndarray, threshold: float | np.ndarray,
            out_of_domain: np.ndarray | None = None,
-           reasons: Sequence[str | None] | None = None) -> MaskResult:
+           reasons: Sequence[str | None] | None = None,
+           q: np.ndarray | None = None) -> MaskResult:
     """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
 
     A NaN safety value is never > tau, so it reads as blocked (fail closed).
-    `threshold` may be one value or one per row, shape (n, 1).
+    `threshold` may be one value or one per row, shape (n, 1). `q`: Q at the
+    states themselves, for the fallback, where the served values are a margin's
+    minimum (None: the safety values are Q itself).
 
     `out_of_domain` (n,) bool marks states the estimator does not vouch for
     (`SystemSpec.domain`): there the network's values mean nothing, so they
@@ -258,7 +265,7 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     refused too. The fallback stays the network's least unsafe action at the
     state (no better guess exists; a controller must not rely on it).
     """
-    fallback = fallback_action(safety)
+    fallback = fallback_action(safety if q is None else q)
     if out_of_domain is not None and out_of_domain.any():
         safety = safety.copy()
         safety[out_of_domain] = -1.0
@@ -366,11 +373,14 @@ class Estimator:
             raise ValueError("states contain non-finite values")
         return arr
 
-    def forward_checked(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray:
-        """The served safety values for states and location indices already checked.
+    def forward_checked(self, states: np.ndarray, locations: int | np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(served safety values, Q at the states) for states and location indices
+        already checked.
 
-        float32 (n, n_actions); `locations` is one index or one per state. This is
-        the fast path of the service and the only forward pass of the answer.
+        Both float32 (n, n_actions); `locations` is one index or one per state. With
+        margin 0 they are the same array. This is the fast path of the service and the
+        only forward pass of the answer.
         """
         x = states.astype(np.float32)
         x *= self._inv_scale
@@ -380,8 +390,10 @@ class Estimator:
             n = h.shape[0]
             # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
             h = (h[None, :, :] + self._offsets[:, None, :]).reshape(-1, h.shape[1])
-            return self._rest(h).reshape(-1, n, self.spec.n_actions).min(axis=0)
-        return self._rest(h)
+            values = self._rest(h).reshape(-1, n, self.spec.n_actions)
+            return values.min(axis=0), values[0]
+        q = self._rest(h)
+        return q, q
 
     def _rest(self, h: np.ndarray) -> np.ndarray:
         if len(self.layers) == 1:
@@ -395,13 +407,16 @@ class Estimator:
         Q(s, l, a) itself with margin 0; otherwise its minimum over the margin's
         neighbourhood (see the class docstring).
         """
-        return self.forward_checked(self.check_states(states), self.location_index(location))
+        return self.values(states, location)[0]
 
     def q_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
         """The network's own Q(s, l, a), without the margin (what training fits)."""
-        if self.margin == 0.0:
-            return self.safety_values(states, location)
-        return self.with_margin(0.0).safety_values(states, location)
+        return self.values(states, location)[1]
+
+    def values(self, states: np.ndarray, location: str | int | np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(served safety values, Q at the states), each (n, n_actions), in one pass."""
+        return self.forward_checked(self.check_states(states), self.location_index(location))
 
     def with_margin(self, margin: float, threshold: float | None = None) -> Estimator:
         """The same network served with another margin (and threshold)."""
@@ -443,15 +458,16 @@ class Estimator:
         domain = self.spec.domain
         outside = domain.outside(raw, locations)
         if outside is None:
-            return answer(self.forward_checked(states, locations), threshold)
+            served, q = self.forward_checked(states, locations)
+            return answer(served, threshold, q=q)
         # The network never sees the out-of-domain values (they may overflow float32): the
         # nearest in-bounds point stands in for them (0 on an unbounded dimension), only
         # for the fallback's sake.
         stand_in = np.where(np.isfinite(domain.low) & np.isfinite(domain.high),
                             np.clip(states, domain.low, domain.high), 0.0)
         inside = np.where(outside[:, None], stand_in, states).astype(np.float32)
-        safety = self.forward_checked(inside, locations)
-        return answer(safety, threshold, outside, domain.reasons(raw, locations, outside))
+        served, q = self.forward_checked(inside, locations)
+        return answer(served, threshold, outside, domain.reasons(raw, locations, outside), q)
 
     @classmethod
     def from_member(

@@ -295,9 +295,10 @@ def train(
             x = encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)
             x = x.repeat(1, around.shape[1], 1)
             x[..., : spec.n_state] += around
-            safety = est(x).min(dim=1).values  # the served value: min over the neighbourhood
+            values = est(x)  # (K, 1 + 2S, A): the state itself, then its neighbours
+            safety = values.min(dim=1).values  # the served value: min over the neighbourhood
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
-        res = answer(safety.numpy(), tau)
+        res = answer(safety.numpy(), tau, q=values[:, 0].numpy())
         ok = (res.permitted if cfg.all_blocked == "fallback"
               else res.mask.astype(bool) | res.all_blocked[:, None])
         permitted = torch.from_numpy(ok) | ~masked.unsqueeze(-1)
