@@ -42,7 +42,7 @@ from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
 from service.transition_log import Committed, LogReader, TransitionLog
-from trainer.checkpoint import Checkpoint, ReplayCore
+from trainer.checkpoint import Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.online import OnlineConfig, OnlineEstimator
 
@@ -75,6 +75,9 @@ class Export:
     layers: list[tuple[np.ndarray, np.ndarray]]
     activation: str
     replay_core: ReplayCore
+    floors: list[Floor]
+    """What the served values never exceed (`Estimator.floors`): a checkpoint written with
+    them serves exactly what this version serves."""
     updates: int
     transitions_seen: int
     last_seq: int
@@ -332,7 +335,9 @@ class Learner:
         version = self._publish().version if self._since_publish else self.store.version
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
-        return Export(base=base, layers=oe.layers(), activation=oe.activation,
+        layers = oe.layers()
+        return Export(base=base, layers=layers, activation=oe.activation,
+                      floors=self._served(layers).floors(),
                       replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
                       last_seq=self.seq, log_id=self.log.log_id, model_version=version)
@@ -400,11 +405,22 @@ class Learner:
             oe.net.load_member_arrays(0, layers)
             oe.optimizer = make_adam(oe.net, self.config.lr)
 
+    def _served(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> Estimator:
+        """The estimator that serves online weights: at the base's threshold and margin,
+        and (tighten-only, the default) never above the base's values, because nothing
+        recalibrates the online weights before they serve."""
+        assert self._base is not None
+        base = self._base.estimator()
+        if self.settings.online_publish == "tighten":
+            return base.tightened(layers)
+        return Estimator(base.spec, layers, base.activation, base.threshold, base.margin)
+
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
-        est = Estimator(base.spec, oe.layers(), oe.activation, base.meta.mask_threshold,
-                        base.meta.mask_margin)
+        # Tighten-only (the default): the calibrated base stays an upper bound on the served
+        # values, since nothing recalibrates the online weights before they serve.
+        est = self._served(oe.layers())
         self._since_publish = 0
         snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
                                   self.transitions_seen)

@@ -217,6 +217,9 @@ class ModelInfo(BaseModel):
                     "or 'start:<file name>' for a start-up checkpoint outside the data dir")
     base_sha256: str
     updates: int = Field(description="online updates on top of the base checkpoint")
+    floor: str | None = Field(
+        description="'base': the served values are the minimum of the online network's and "
+                    "the base checkpoint's (ONLINE_PUBLISH=tighten); null: the network alone")
     transitions_seen: int = Field(description="logged transitions the learner had consumed")
     published_at: str
     provenance: dict[str, Any]

@@ -74,6 +74,12 @@ class Settings(BaseSettings):
 
     # Online learning
     learning_enabled: bool = Field(True, description="learn online from posted transitions")
+    online_publish: Literal["tighten", "replace"] = Field(
+        "tighten",
+        description="tighten: a published online version serves the minimum of its safety "
+                    "values and the base checkpoint's, so online learning can block more but "
+                    "never allow what the calibrated base blocks; replace: the online network "
+                    "alone, at the base's threshold and margin (not calibrated for it)")
     updates_per_transition: float = Field(
         1.0, ge=0.0, le=100.0, description="gradient steps owed per logged transition"
     )

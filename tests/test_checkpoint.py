@@ -41,6 +41,37 @@ def make_layers(seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     ]
 
 
+def test_floors_round_trip_and_serve_the_same_values(tmp_path: Path) -> None:
+    """A checkpoint of online weights under two floors (outermost first) serves, after
+    loading, exactly what the in-memory chain serves; each floor names its source."""
+    inner = Estimator(SPEC, make_layers(3), "tanh", 0.2, margin=0.01)
+    outer = inner.tightened(make_layers(2))
+    online = outer.tightened(make_layers(1))
+    assert [f[2] for f in online.floors()] == [0.01, 0.01]
+    path = tmp_path / "floored.safetensors"
+    save_checkpoint(path, SPEC, online.layers, "tanh", online.threshold, Provenance(),
+                    mask_margin=online.margin, floors=online.floors(),
+                    floor_sources=["a" * 64, "b" * 64])
+    ck = load_checkpoint(path)
+    assert [f.source_sha256 for f in ck.meta.floors] == ["a" * 64, "b" * 64]
+    est = ck.estimator()
+    assert len(est.floors()) == 2
+    for loc in ("Upright", "Fallen"):
+        got, want = est.values(STATES, loc), online.values(STATES, loc)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        mine = Estimator(SPEC, make_layers(1), "tanh", 0.2, 0.01).safety_values(STATES, loc)
+        assert (got[0] <= mine).all()
+    # A floor's tensors are covered by the checksum like every other.
+    with safe_open(str(path), "np") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iter)
+    tensors["floor1.0.weight"] = tensors["floor1.0.weight"] + np.float32(1e-3)
+    safetensors.numpy.save_file(tensors, str(path), metadata=meta)
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_checkpoint(path)
+
+
 def make_core(n_safe: int = 5, n_unsafe: int = 3) -> ReplayCore:
     rng = np.random.default_rng(1)
 

@@ -22,6 +22,7 @@ from trainer.estimator import (
 )
 from trainer.groundtruth import Region, compute_ground_truth, viable
 from trainer.nets import MemberMLP, make_adam, numpy_forward
+from trainer.registry import load_system
 from trainer.system import pendulum_spec
 
 SPEC = pendulum_spec()
@@ -342,3 +343,30 @@ def test_with_a_margin_the_fallback_ranks_the_actions_at_the_state_itself() -> N
     np.testing.assert_array_equal(res.permitted, [[True, False]])
     np.testing.assert_array_equal(res.safety, served)  # the served values are still reported
     assert est.with_margin(0.0).query(state, "Upright").fallback[0] == 0
+
+
+def test_a_floor_bounds_the_served_values_and_the_fallback() -> None:
+    """Q_own = tanh([t, -t]), floor Q = tanh([-t, t]) (t = theta / 0.35): served is the
+    element-wise minimum, so an action is allowed only where both allow it."""
+    w = np.zeros((SPEC.input_dim, 2), dtype=np.float32)
+    w[0] = [1.0, -1.0]
+    zero = np.zeros(2, dtype=np.float32)
+    floor = Estimator(SPEC, [(-w, zero)], "tanh", 0.0)
+    est = Estimator(SPEC, [(w, zero)], "tanh", 0.0).tightened([(w, zero)])
+    assert est.floor is not None and len(est.floors()) == 1
+    both = Estimator(SPEC, [(w, zero)], "tanh", -0.5, floor=floor)
+    states = np.array([[0.35, 0.0], [-0.35, 0.0], [0.0, 0.0]])
+    served, q = both.values(states, "Upright")
+    t = np.tanh(1.0)
+    np.testing.assert_allclose(served, [[-t, -t], [-t, -t], [0.0, 0.0]], atol=1e-6)
+    np.testing.assert_array_equal(served, q)  # no margin: the same values
+    res = both.query(states, "Upright")
+    np.testing.assert_array_equal(res.mask, [[0, 0], [0, 0], [1, 1]])
+    assert res.all_blocked[:2].all()
+    assert both.with_margin(0.01).floor is floor  # a new margin keeps the floor
+    tank = load_system("tank").spec
+    layer = (np.zeros((tank.input_dim, tank.n_actions), np.float32),
+             np.zeros(tank.n_actions, np.float32))
+    Estimator(tank, [layer], "tanh")  # a valid estimator of the tank ...
+    with pytest.raises(ValueError, match="same system"):
+        Estimator(tank, [layer], "tanh", floor=floor)  # ... but not under a pendulum floor

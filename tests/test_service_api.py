@@ -375,6 +375,33 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert bad.status_code == 422
 
 
+@pytest.mark.parametrize("mode", ["tighten", "replace"])
+def test_online_versions_never_allow_what_the_base_blocks(
+        make_client: Callable[..., TestClient], checkpoint: Path, mode: str) -> None:
+    """The calibrated base bounds what online learning may serve (ONLINE_PUBLISH=tighten):
+    every served safety value is at most the base's, so every allowed action is one the
+    base allows. With `replace` the online network alone serves, and it does not hold."""
+    client = make_client(online_publish=mode, publish_every=10)
+    client.post("/v1/transitions", json=transitions(300, seed=7), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 300)
+    info = client.get("/v1/model").json()
+    assert info["version"] > 1 and info["floor"] == ("base" if mode == "tighten" else None)
+    base = load_checkpoint(checkpoint).estimator()
+    rng = np.random.default_rng(0)
+    states = np.c_[rng.uniform(-0.35, 0.35, 2000), rng.uniform(-2.0, 2.0, 2000)]
+    doc = client.post("/v1/masks", json={"states": states.tolist(), "location": "Upright",
+                                         "threshold": 0.0}).json()
+    served = np.array(doc["safety"], dtype=np.float32)
+    mask = np.array(doc["mask"], dtype=bool)
+    ref = base.safety_values(states, "Upright")
+    if mode == "tighten":
+        assert (served <= ref).all()
+        assert not (mask & ~(ref > 0.0)).any()  # nothing the base blocks is allowed
+        assert (served < ref).any()  # and online learning did change the answers
+    else:
+        assert (served > ref).any()  # the online network alone: no bound
+
+
 def test_diverged_learner_goes_back_to_good_weights(client: TestClient) -> None:
     version = client.get("/v1/model").json()["version"]
     learner = client.app.state.svc.learner
@@ -437,6 +464,10 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert prov.updates == written["updates"] >= 30 and prov.transitions_seen == 30
     assert ck.replay_core is not None and len(ck.replay_core) > 0
     assert ck.sha256 == written["sha256"]
+    # Tighten-only (the default): the file keeps the base as its floor, so it serves what
+    # the version it reports served.
+    assert [f.source_sha256 for f in ck.meta.floors] == [base.sha256]
+    np.testing.assert_array_equal(ck.floor_layers[0][0][0], base.layers[0][0])
     again = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
     assert again.status_code == 409
     assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH

@@ -156,3 +156,23 @@ def test_train_parallel_matches_per_worker_serial_runs() -> None:
                 np.testing.assert_array_equal(wa, wb)
                 np.testing.assert_array_equal(ba, bb)
     assert wall < 60  # two fresh interpreters importing torch; a hang would show here
+
+
+def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> None:
+    """Members start from weights that allow everything (Q = tanh 5 for both actions) and
+    learn online, served under a floor that blocks action 0 everywhere (Q = tanh -5):
+    whatever the online network learns, the controller never takes action 0."""
+    cfg = replace(TrainConfig(episodes=3, learning_starts=16, est_learning_starts=1,
+                              est_updates=1), est_hidden=(4,), all_blocked="fallback")
+    zeros = [(np.zeros((4, 4), np.float32), np.zeros(4, np.float32))]
+    allow = [*zeros, (np.zeros((4, 2), np.float32), np.array([5.0, 5.0], np.float32))]
+    block0 = [*zeros, (np.zeros((4, 2), np.float32), np.array([-5.0, 5.0], np.float32))]
+    members = [Member("double", s, threshold=0.0) for s in (0, 1)]
+    res = train(cfg, members, est_init=[allow, allow], floor_init=[block0, block0])
+    for core in res.replay_cores:
+        taken = np.concatenate([core.safe.actions, core.unsafe.actions])
+        assert taken.size > 0 and (taken == 1).all()
+    free = train(cfg, members, est_init=[allow, allow])  # without the floor, both are taken
+    taken = np.concatenate([free.replay_cores[0].safe.actions,
+                            free.replay_cores[0].unsafe.actions])
+    assert set(np.unique(taken)) == {0, 1}

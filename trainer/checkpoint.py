@@ -26,8 +26,8 @@ import json
 import os
 import struct
 import tempfile
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -104,6 +104,21 @@ class CalibrationRecord(BaseModel):
         description="leak rate, over-blocking and shielded rollouts at the served threshold")
 
 
+class FloorRecord(BaseModel):
+    """A network the served values never exceed (see `Estimator`'s `floor`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    network: NetworkShape
+    margin: float = Field(ge=0.0, le=1.0, description="the floor's own served margin")
+    source_sha256: str | None = Field(
+        default=None, description="the checkpoint the floor's network came from")
+
+
+Floor = tuple[list[tuple[np.ndarray, np.ndarray]], str, float]
+"""A floor network as (layers, hidden activation, margin)."""
+
+
 class CheckpointMeta(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -123,6 +138,10 @@ class CheckpointMeta(BaseModel):
     controller: NetworkShape | None = Field(
         default=None, description="the controller trained beside the estimator (input: "
                                   "state / scale; linear output Q(s, a)), if stored")
+    floors: list[FloorRecord] = Field(
+        default_factory=list,
+        description="networks the served values never exceed, outermost first (an online "
+                    "version published tighten-only keeps its calibrated base here)")
     provenance: Provenance
     metrics: dict[str, Any] = Field(default_factory=dict)
     tensors: dict[str, TensorInfo]
@@ -152,6 +171,8 @@ class Checkpoint:
     sha256: str
     path: Path | None = None
     controller_layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+    floor_layers: list[list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=list)
+    """The layers of each of `meta.floors`."""
 
     @property
     def spec(self) -> SystemSpec:
@@ -165,8 +186,11 @@ class Checkpoint:
                             self.meta.controller.activation)
 
     def estimator(self) -> Estimator:
+        floor = None
+        for rec, layers in reversed(list(zip(self.meta.floors, self.floor_layers, strict=True))):
+            floor = Estimator(self.spec, layers, rec.network.activation, 0.0, rec.margin, floor)
         return Estimator(self.spec, self.layers, self.meta.network.activation,
-                         self.meta.mask_threshold, self.meta.mask_margin)
+                         self.meta.mask_threshold, self.meta.mask_margin, floor)
 
 
 def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:
@@ -196,11 +220,15 @@ def save_checkpoint(
     calibration: CalibrationRecord | dict[str, Any] | None = None,
     controller: tuple[list[tuple[np.ndarray, np.ndarray]], str] | None = None,
     mask_margin: float = 0.0,
+    floors: Sequence[Floor] = (),
+    floor_sources: Sequence[str | None] = (),
 ) -> Checkpoint:
     """Write a checkpoint atomically and return it as it would load.
 
     `controller`: (layers, hidden activation) of a controller Q-network to store beside
     the estimator, so that closed-loop evaluation can roll out the trained controller.
+    `floors`: networks the served values never exceed, outermost first
+    (`Estimator.floors()`), with the sha256 of the checkpoint each came from.
     """
     tensors: dict[str, np.ndarray] = {}
     for prefix, group in (("estimator", layers), ("controller", controller[0] if controller
@@ -208,16 +236,18 @@ def save_checkpoint(
         for i, (w, b) in enumerate(group):
             tensors[f"{prefix}.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
             tensors[f"{prefix}.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
+    for j, (floor_layers, _, _) in enumerate(floors):
+        for i, (w, b) in enumerate(floor_layers):
+            tensors[f"floor{j}.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
+            tensors[f"floor{j}.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
     if replay_core is not None:
         for group, items in (("safe", replay_core.safe), ("unsafe", replay_core.unsafe)):
             for f, a in items.stored().columns().items():
                 tensors[f"replay.{group}.{f}"] = a
-    network = NetworkShape(
-        input_dim=int(layers[0][0].shape[0]),
-        hidden=[int(w.shape[1]) for w, _ in layers[:-1]],
-        output_dim=int(layers[-1][0].shape[1]),
-        activation=activation,  # type: ignore[arg-type]
-    )
+    network = _shape_of(layers, activation)
+    sources = list(floor_sources) + [None] * (len(floors) - len(floor_sources))
+    floor_records = [FloorRecord(network=_shape_of(fl, act), margin=m, source_sha256=src)
+                     for (fl, act, m), src in zip(floors, sources, strict=True)]
     ctrl_shape = None if controller is None else NetworkShape(
         input_dim=int(controller[0][0][0].shape[0]),
         hidden=[int(w.shape[1]) for w, _ in controller[0][:-1]],
@@ -231,7 +261,7 @@ def save_checkpoint(
         metrics=metrics or {},
         calibration=None if calibration is None else CalibrationRecord.model_validate(
             calibration if isinstance(calibration, dict) else calibration.model_dump()),
-        controller=ctrl_shape,
+        controller=ctrl_shape, floors=floor_records,
         tensors={n: TensorInfo(**t) for n, t in _tensor_table(tensors).items()},
     )
     doc = meta.model_dump(mode="json", by_alias=True)
@@ -357,6 +387,13 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
             f"{where}: network {sizes[0]} -> {sizes[-1]} does not fit the system "
             f"({spec.input_dim} inputs, {spec.n_actions} actions)"
         )
+    floor_layers = []
+    for j, rec in enumerate(meta.floors):
+        if rec.network.output_activation != "tanh" or (
+                rec.network.input_dim, rec.network.output_dim) != (spec.input_dim,
+                                                                   spec.n_actions):
+            raise CheckpointError(f"{where}: floor {j} is not a bounded estimator of the system")
+        floor_layers.append(_read_layers(tensors, f"floor{j}", rec.network, where))
     core = None
     if any(n.startswith("replay.") for n in tensors):
         groups = {}
@@ -369,7 +406,17 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
         core = ReplayCore(**groups)
         _check_core(core, spec, where)
     return Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path,
-                      controller_layers=controller_layers)
+                      controller_layers=controller_layers, floor_layers=floor_layers)
+
+
+def _shape_of(layers: Sequence[tuple[np.ndarray, np.ndarray]], activation: str
+              ) -> NetworkShape:
+    return NetworkShape(
+        input_dim=int(layers[0][0].shape[0]),
+        hidden=[int(w.shape[1]) for w, _ in layers[:-1]],
+        output_dim=int(layers[-1][0].shape[1]),
+        activation=activation,  # type: ignore[arg-type]
+    )
 
 
 def _read_layers(tensors: dict[str, np.ndarray], prefix: str, shape: NetworkShape,

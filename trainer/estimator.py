@@ -310,6 +310,12 @@ class Estimator:
     s +- margin * scale_i along each dimension. A learned boundary is never
     exactly where the true one is; the margin blocks an action wherever it would
     be blocked a small step away (pessimism near the boundary). 0 = Q itself.
+
+    `floor` (an Estimator of the same system, usually the calibrated checkpoint
+    that online learning started from): the served values, and Q at the state,
+    are never above the floor's, so this network can block more than the floor
+    but never allow what the floor blocks (the service's tighten-only online
+    publishing).
     """
 
     def __init__(
@@ -319,7 +325,12 @@ class Estimator:
         activation: str,
         threshold: float = DEFAULT_MASK_THRESHOLD,
         margin: float = 0.0,
+        floor: Estimator | None = None,
     ) -> None:
+        if floor is not None and (floor.spec.input_dim, floor.spec.n_actions) != (
+                spec.input_dim, spec.n_actions):
+            raise ValueError("the floor estimator must be of the same system")
+        self.floor = floor
         self.spec = spec
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
@@ -380,8 +391,17 @@ class Estimator:
 
         Both float32 (n, n_actions); `locations` is one index or one per state. With
         margin 0 they are the same array. This is the fast path of the service and the
-        only forward pass of the answer.
+        only forward pass of the answer. With a floor, each is the minimum with the
+        floor's (NaN stays NaN: blocked).
         """
+        if self.floor is not None:
+            served, q = self._own(states, locations)
+            f_served, f_q = self.floor.forward_checked(states, locations)
+            return np.minimum(served, f_served), np.minimum(q, f_q)
+        return self._own(states, locations)
+
+    def _own(self, states: np.ndarray, locations: int | np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
         x = states.astype(np.float32)
         x *= self._inv_scale
         h = x @ self._w_state
@@ -418,10 +438,25 @@ class Estimator:
         """(served safety values, Q at the states), each (n, n_actions), in one pass."""
         return self.forward_checked(self.check_states(states), self.location_index(location))
 
+    def floors(self) -> list[tuple[list[tuple[np.ndarray, np.ndarray]], str, float]]:
+        """The floor chain as (layers, activation, margin), outermost first (what a
+        checkpoint stores to serve exactly these values again)."""
+        out = []
+        floor = self.floor
+        while floor is not None:
+            out.append((floor.layers, floor.activation, floor.margin))
+            floor = floor.floor
+        return out
+
+    def tightened(self, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> Estimator:
+        """New weights served under this estimator: the same threshold and margin, and
+        never above this one's values (it becomes the floor)."""
+        return Estimator(self.spec, layers, self.activation, self.threshold, self.margin, self)
+
     def with_margin(self, margin: float, threshold: float | None = None) -> Estimator:
         """The same network served with another margin (and threshold)."""
         return Estimator(self.spec, self.layers, self.activation,
-                         self.threshold if threshold is None else threshold, margin)
+                         self.threshold if threshold is None else threshold, margin, self.floor)
 
     def mask(
         self, states: np.ndarray, location: str | int, threshold: float | None = None

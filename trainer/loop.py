@@ -220,6 +220,7 @@ def train(
     est_init: Sequence[Layers | None] | None = None,
     core_init: Sequence[ReplayCore | None] | None = None,
     system: System | None = None,
+    floor_init: Sequence[Layers] | None = None,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
@@ -231,6 +232,9 @@ def train(
     from (a deployed checkpoint) instead of a fresh initialisation and empty buffers.
     `system`: what to train on (`trainer.registry`); None is the paper's pendulum with
     `cfg.pendulum`. Its vectorised twin if it has one, else one env copy per member.
+    `floor_init`: per member, fixed weights the served values never exceed (the
+    service's tighten-only online publishing, `Estimator.tightened`), served at the
+    member's own margin.
     """
     members = list(members)
     for m in members:
@@ -250,6 +254,12 @@ def train(
               cfg.gamma, cfg.dqn_buffer, cfg.huber)
     est = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
                     activation=cfg.est_activation, out_tanh=True, seeds=seeds)
+    floor = None
+    if floor_init is not None:
+        floor = MemberMLP(k_n, spec.input_dim, cfg.est_hidden, spec.n_actions,
+                          activation=cfg.est_activation, out_tanh=True, seeds=seeds)
+        for k, layers in enumerate(floor_init):
+            floor.load_member_arrays(k, layers)
     for k, layers in enumerate(est_init or []):
         if layers is not None:
             est.load_member_arrays(k, layers)
@@ -296,6 +306,8 @@ def train(
             x = x.repeat(1, around.shape[1], 1)
             x[..., : spec.n_state] += around
             values = est(x)  # (K, 1 + 2S, A): the state itself, then its neighbours
+            if floor is not None:
+                values = torch.minimum(values, floor(x))
             safety = values.min(dim=1).values  # the served value: min over the neighbourhood
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
         res = answer(safety.numpy(), tau, q=values[:, 0].numpy())

@@ -455,7 +455,9 @@ def deployed_table(dep: dict[str, Any]) -> str:
         f"margin {dep['margin']:g}. fixed = the mask never changes; online = the estimator " \
         "also learns from the new controller's transitions with the service's learner " \
         "settings and update rule (trainer.online.OnlineConfig), starting from the " \
-        "checkpoint's replay core."
+        "checkpoint's replay core, and serves tighten-only under the checkpoint (the " \
+        "service's default ONLINE_PUBLISH=tighten: never above the checkpoint's safety " \
+        "values); online, replace = the online network alone (ONLINE_PUBLISH=replace)."
 
 
 def sweep_table(sweep: dict[str, Any]) -> str:

@@ -125,39 +125,47 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
                      ) -> dict[str, Any]:
     """Fresh DQNs learning the pendulum under a checkpoint's served mask (the service's use).
 
-    Two runs over the experiment's seeds: the mask fixed, and the estimator also learning
+    Three runs over the experiment's seeds: the mask fixed; the estimator also learning
     online from the new controller's transitions with the service's learner settings and
     update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
-    update per transition, the checkpoint's replay core as the starting buffers). The
+    update per transition, the checkpoint's replay core as the starting buffers), served
+    tighten-only under the checkpoint as the service does by default (`online`); and the
+    same with the online network alone (`online, replace`: ONLINE_PUBLISH=replace). The
     unmasked DQN of the main run is the baseline (same seeds, same start states).
     """
     t0 = time.perf_counter()
     ck = load_checkpoint(cfg.deployed_checkpoint or default_checkpoint_path())
+    if ck.meta.floors:
+        raise ValueError("the deployed-shield experiment takes a checkpoint without floors "
+                         "(one the trainer calibrated), not an online version")
     shape = ck.meta.network
     online = OnlineConfig()
     base = replace(train_cfg, est_hidden=tuple(shape.hidden), est_activation=shape.activation,
                    all_blocked="fallback")
+    learning = replace(base, est_lr=online.lr, est_batch=online.batch_size,
+                       est_buffer=online.buffer_capacity, est_updates=1,
+                       est_learning_starts=1, est_snap=online.rule.snap,
+                       est_unsafe_weight=online.rule.unsafe_weight, est_loss=online.rule.loss,
+                       est_retention="reservoir" if online.reservoir else "fifo")
+    # name: (config, mask fixed, served under the checkpoint as its floor)
     runs = {
-        "fixed": (replace(base, est_updates=0), True),
-        "online": (replace(base, est_lr=online.lr, est_batch=online.batch_size,
-                           est_buffer=online.buffer_capacity, est_updates=1,
-                           est_learning_starts=1, est_snap=online.rule.snap,
-                           est_unsafe_weight=online.rule.unsafe_weight,
-                           est_loss=online.rule.loss,
-                           est_retention="reservoir" if online.reservoir else "fifo"), False),
+        "fixed": (replace(base, est_updates=0), True, False),
+        "online": (learning, False, True),
+        "online, replace": (learning, False, False),
     }
     seeds = cfg.seed_list()
     out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
                                           else "bundled default"),
                            "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
                            "margin": ck.meta.mask_margin, "runs": {}}
-    for name, (run_cfg, frozen) in runs.items():
+    for name, (run_cfg, frozen, floored) in runs.items():
         members = [Member("double", s, threshold=ck.meta.mask_threshold,
                           margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
         with progress_bar(cfg.episodes, f"deployed shield ({name})", cfg.progress) as bar:
             res = train(run_cfg, members, progress=bar,
                         est_init=[ck.layers] * len(members),
-                        core_init=[ck.replay_core] * len(members) if not frozen else None)
+                        core_init=[ck.replay_core] * len(members) if not frozen else None,
+                        floor_init=[ck.layers] * len(members) if floored else None)
         rewards, violated, _ = episode_arrays(res, cfg.episodes)
         viol = violated.sum(axis=1)
         last = rewards[:, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
