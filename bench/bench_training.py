@@ -171,9 +171,10 @@ def _members(n: int) -> list[Member]:
     return [Member(VARIANTS[i % len(VARIANTS)], i // len(VARIANTS)) for i in range(n)]
 
 
-def run(steps: int, repeats: int, workers: int) -> list[dict]:
+def run(steps: int, repeats: int, workers: int, base: TrainConfig | None = None
+        ) -> list[dict]:
     """All four measurements; the best of `repeats` (the machine may be shared)."""
-    base = TrainConfig()
+    base = base or TrainConfig()
     total = base.learning_starts + steps
     cfg = replace(base, episodes=10**9, max_steps=total)
     torch.set_num_threads(1)
@@ -295,9 +296,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--label", default="", help="what this run measures (stored in --json)")
     p.add_argument("--before", type=Path, help="--json of an earlier run: add a before/after "
                                                "table")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="a TrainConfig field for rows b-d, e.g. "
+                                             "--set est_updates=1 (as `train --set`)")
     args = p.parse_args(argv)
     before = json.loads(args.before.read_text()) if args.before else None
-    rows = run(args.steps, args.repeats, args.workers)
+    base = None
+    if args.overrides:
+        from trainer.experiment import apply_overrides
+
+        base = apply_overrides(TrainConfig(), args.overrides)
+    rows = run(args.steps, args.repeats, args.workers, base)
     if args.json:
         args.json.write_text(json.dumps({"label": args.label, "steps": args.steps,
                                          "rows": rows}, indent=2))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import reduce
 from typing import Literal, NamedTuple, TypeVar
 
 import numpy as np
@@ -272,12 +273,20 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     else:
         out_of_domain, reasons = None, None
     ok = allowed(safety, threshold)
+    # Reductions over the (short) action axis as A - 1 elementwise operations on the
+    # columns: numpy reduces a short inner axis row by row, many times slower for large
+    # n (docs/DESIGN_NOTES.md). "Some action allowed" is "the best action is allowed"
+    # (fmax skips a NaN value, as the mask does: NaN > tau is False); the mean is the
+    # sum over A in order divided by A, as `ndarray.mean` sums fewer than 8 values.
+    columns = list(safety.T)
+    row_tau = threshold[:, 0] if isinstance(threshold, np.ndarray) and threshold.ndim == 2 \
+        else threshold
     return MaskResult(
         safety=safety,
-        mask=ok.astype(np.int8),
-        all_blocked=~ok.any(axis=-1),
+        mask=ok.view(np.int8),  # bool -> 0/1 without a copy (ok is ours)
+        all_blocked=~allowed(reduce(np.fmax, columns), row_tau),
         fallback=fallback,
-        state_value=safety.mean(axis=-1),
+        state_value=reduce(np.add, columns) / safety.dtype.type(len(columns)),
         out_of_domain=out_of_domain,
         reasons=None if reasons is None else tuple(reasons),
     )
