@@ -8,6 +8,7 @@ import torch
 
 from trainer.buffers import RingBuffer, SafetyReplay
 from trainer.estimator import encode_inputs_torch
+from trainer.rng import MemberRandom
 from trainer.system import pendulum_spec
 from trainer.transitions import NAMES, Transitions
 
@@ -50,7 +51,7 @@ def test_ring_sample_stays_below_fill_level() -> None:
     ring = RingBuffer([10, 10], FIELDS)
     for t in range(3):
         ring.add(item([t, 50 + t]), where=torch.tensor([True, t == 0]))
-    gen = torch.Generator().manual_seed(0)
+    gen = MemberRandom(0, [0, 1])
     idx = ring.sample_indices(2000, gen)
     assert idx.shape == (2, 2000)
     assert set(idx[0].tolist()) == {0, 1, 2}  # all stored items, nothing beyond
@@ -139,7 +140,7 @@ def fill(replay: SafetyReplay, n_safe: int, n_unsafe: int) -> None:
 def test_double_sample_is_half_from_u_v(batch_size: int) -> None:
     replay = SafetyReplay([True, False], capacity=50, spec=SPEC)
     fill(replay, n_safe=40, n_unsafe=3)  # U_v is small: it is still half of the batch
-    gen = torch.Generator().manual_seed(0)
+    gen = MemberRandom(0, [0, 1])
     for _ in range(20):
         batch = replay.sample(batch_size, gen)
         assert batch.g_next.shape == (2, batch_size)
@@ -157,7 +158,7 @@ def test_double_sample_is_half_from_u_v(batch_size: int) -> None:
 def test_double_sample_while_u_v_empty_takes_everything_from_u_s() -> None:
     replay = SafetyReplay([True], capacity=50, spec=SPEC)
     fill(replay, n_safe=5, n_unsafe=0)
-    batch = replay.sample(64, torch.Generator().manual_seed(1))
+    batch = replay.sample(64, MemberRandom(1, [0]))
     assert torch.all(batch.g_next == 1.0)  # no -1 rows and no zero (empty-slot) rows
     loc_one_hot = batch.inputs[0, :, 2:]
     torch.testing.assert_close(loc_one_hot.sum(dim=-1), torch.ones(64))
@@ -169,7 +170,7 @@ def test_double_sample_while_u_v_empty_takes_everything_from_u_s() -> None:
 def test_double_sample_while_u_s_empty_has_no_empty_slot_rows() -> None:
     replay = SafetyReplay([True], capacity=50, spec=SPEC)
     fill(replay, n_safe=0, n_unsafe=5)
-    batch = replay.sample(64, torch.Generator().manual_seed(1))
+    batch = replay.sample(64, MemberRandom(1, [0]))
     # Every row must be a stored transition: G(l') is +1 or -1, never 0.
     assert torch.all(batch.g_next.abs() == 1.0), batch.g_next.unique()
 
@@ -229,7 +230,7 @@ def test_reservoir_keeps_a_uniform_sample_of_everything_offered() -> None:
     # probability 500 / 10 000, early ones as likely as late ones (FIFO keeps only the last).
     fields = {"x": ((), torch.float32)}
     ring = RingBuffer([500, 500], fields, reservoir=[True, False])
-    gen = torch.Generator().manual_seed(0)
+    gen = MemberRandom(0, [0, 1])
     for i in range(10_000):
         ring.add({"x": torch.tensor([float(i), float(i)])}, generator=gen)
     kept = ring.contents(0)["x"]
@@ -243,7 +244,7 @@ def test_reservoir_keeps_a_uniform_sample_of_everything_offered() -> None:
 def test_reservoir_in_bulk_matches_the_rule_of_single_adds() -> None:
     fields = {"x": ((), torch.float32)}
     bulk = RingBuffer([200], fields, reservoir=True)
-    gen = torch.Generator().manual_seed(1)
+    gen = MemberRandom(1, [0])
     for start in range(0, 20_000, 1000):
         bulk.extend_member(0, {"x": np.arange(start, start + 1000, dtype=np.float32)}, gen)
     kept = bulk.contents(0)["x"]

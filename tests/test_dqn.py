@@ -9,16 +9,22 @@ import torch.nn.functional as F
 
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.estimator import answer
+from trainer.rng import MemberRandom
 
 N = 4000  # draws per call: one row per "member"
 
 
-def gen(seed: int = 0) -> torch.Generator:
+def gen(seed: int = 0, members: int = N) -> MemberRandom:
+    """Per-member draws for `members` rows (trainer.rng)."""
+    return MemberRandom(seed, range(members))
+
+
+def tgen(seed: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
 def random_q(n: int, seed: int) -> torch.Tensor:
-    return torch.randn(n, 2, generator=gen(seed)) * 3.0
+    return torch.randn(n, 2, generator=tgen(seed)) * 3.0
 
 
 @pytest.mark.parametrize("epsilon", [0.0, 0.3, 1.0])
@@ -36,7 +42,7 @@ def test_blocked_action_is_never_chosen(epsilon: float, blocked: int) -> None:
 
 def test_mixed_masks_per_member() -> None:
     q = random_q(N, seed=5)
-    allowed = torch.rand(N, 2, generator=gen(6)) < 0.6
+    allowed = torch.rand(N, 2, generator=tgen(6)) < 0.6
     allowed[~allowed.any(dim=1), 0] = True  # every row keeps one permitted action
     for epsilon in (0.0, 0.5, 1.0):
         actions = masked_epsilon_greedy(q, allowed, epsilon, gen(7))
@@ -55,10 +61,10 @@ def test_greedy_with_negative_allowed_q_values_is_not_fooled_by_a_zero() -> None
     # blocked action 0; blocked actions are excluded instead.
     q = torch.tensor([[-1.0, -5.0]])
     allowed = torch.tensor([[False, True]])
-    assert masked_epsilon_greedy(q, allowed, 0.0, gen()).tolist() == [1]
+    assert masked_epsilon_greedy(q, allowed, 0.0, gen(members=1)).tolist() == [1]
     q = torch.tensor([[-5.0, -0.5]])
     allowed = torch.tensor([[True, False]])
-    assert masked_epsilon_greedy(q, allowed, 0.0, gen()).tolist() == [0]
+    assert masked_epsilon_greedy(q, allowed, 0.0, gen(members=1)).tolist() == [0]
 
 
 @pytest.mark.parametrize("epsilon", [0.0, 1.0])
@@ -74,7 +80,8 @@ def test_all_blocked_takes_the_estimators_fallback(epsilon: float) -> None:
 
 def test_a_member_with_nothing_permitted_is_refused() -> None:
     with pytest.raises(ValueError, match="at least one permitted"):
-        masked_epsilon_greedy(random_q(2, seed=0), torch.zeros(2, 2, dtype=torch.bool), 0.0, gen())
+        masked_epsilon_greedy(random_q(2, seed=0), torch.zeros(2, 2, dtype=torch.bool), 0.0,
+                              gen(members=2))
 
 
 def test_random_choice_is_uniform_when_both_allowed() -> None:
@@ -129,7 +136,7 @@ def test_first_update_loss_is_the_td_error(huber: bool) -> None:
     tgt = torch.tensor(0.7 + 0.9 * q_next)
     pred = torch.tensor(q_sa(dqn))
     want = F.smooth_l1_loss(pred, tgt) if huber else (pred - tgt) ** 2
-    loss = dqn.update(batch_size=4, generator=gen())
+    loss = dqn.update(batch_size=4, generator=gen(members=1))
     assert float(loss[0]) == pytest.approx(float(want), rel=1e-5)
 
 
@@ -139,7 +146,7 @@ def test_terminated_transition_targets_the_reward_only() -> None:
     q_next = float(dqn.target(torch.tensor([[[0.12 / 0.35, 0.3 / 2.0]]])).max())
     assert abs(q_next) > 0.05  # a bootstrap would visibly move the fixed point
     for _ in range(300):
-        dqn.update(batch_size=8, generator=gen())
+        dqn.update(batch_size=8, generator=gen(members=1))
     assert q_sa(dqn) == pytest.approx(0.5, abs=0.01)
 
 
@@ -149,7 +156,7 @@ def test_truncated_transition_bootstraps_from_the_target_net() -> None:
     with torch.no_grad():
         q_next = float(dqn.target(torch.tensor([[[0.12 / 0.35, 0.3 / 2.0]]])).max())
     for _ in range(300):
-        dqn.update(batch_size=8, generator=gen())
+        dqn.update(batch_size=8, generator=gen(members=1))
     # The target net is not synced, so the target r + gamma * max Q^-(s') stays fixed.
     assert q_sa(dqn) == pytest.approx(0.5 + 0.9 * q_next, abs=0.01)
 
@@ -158,10 +165,10 @@ def test_sync_target_copies_the_online_net() -> None:
     dqn = make_dqn(huber=True)
     store(dqn, reward=1.0, terminated=0.0)
     for _ in range(5):
-        dqn.update(batch_size=8, generator=gen())
+        dqn.update(batch_size=8, generator=gen(members=1))
     assert not torch.equal(dqn.q.flat, dqn.target.flat)
     target_before = dqn.target.flat.clone()
-    dqn.update(batch_size=8, generator=gen())
+    dqn.update(batch_size=8, generator=gen(members=1))
     assert torch.equal(dqn.target.flat, target_before)  # updates leave the target alone
     dqn.sync_target()
     assert torch.equal(dqn.q.flat, dqn.target.flat)

@@ -28,6 +28,7 @@ from trainer.estimator import (
 )
 from trainer.loop import TrainConfig
 from trainer.nets import ACTIVATIONS, ERROR_LOSSES, FlatAdam, MemberMLP, make_adam, numpy_forward
+from trainer.rng import MemberRandom
 from trainer.system import SystemSpec, pendulum_spec
 
 
@@ -240,8 +241,9 @@ def test_dqn_training_equals_autograd_and_torch_adam(huber: bool, float64) -> No
     drawn: list[dict[str, torch.Tensor]] = []
     sample = dqn.replay.sample
     dqn.replay.sample = lambda n, g: drawn.append(sample(n, g)) or drawn[-1]  # type: ignore
+    draws = MemberRandom(0, [0, 1])
     for step in range(1, STEPS + 1):
-        losses = dqn.update(cfg.dqn_batch, gen)
+        losses = dqn.update(cfg.dqn_batch, draws)
         b = drawn[-1]
         ref_losses = []
         for k, (ref, tgt_net) in enumerate(zip(refs, targets, strict=True)):

@@ -119,6 +119,24 @@ def test_same_config_and_members_reproduce_exactly() -> None:
     assert [asdict(r) for r in a.records] != [asdict(r) for r in c.records]
 
 
+def test_a_member_runs_the_same_alone_and_in_any_batch() -> None:
+    """trainer.rng: a member's draws come from its own generator, so its run does not
+    depend on which members share the batch (seed 7 of an experiment = train --seed 7)."""
+    cfg = replace(TINY_CFG, est_retention="reservoir", est_buffer=200)  # reservoir draws too
+    alone = train(cfg, [Member("double", 7)])
+    batched = train(cfg, [Member("dqn", 1), Member("double", 7), Member("single", 0),
+                          Member("double", 3)])
+    assert alone.updates > 0
+    mine = [{**asdict(r), "member": 0} for r in batched.member_records(1)]
+    assert [asdict(r) for r in alone.records] == mine
+    for (w0, b0), (w1, b1) in zip(alone.final_layers[0], batched.final_layers[1], strict=True):
+        np.testing.assert_array_equal(w0, w1)
+        np.testing.assert_array_equal(b0, b1)
+    for group in ("safe", "unsafe"):
+        for f, v in getattr(alone.replay_cores[0], group).columns().items():
+            np.testing.assert_array_equal(v, getattr(batched.replay_cores[1], group).columns()[f])
+
+
 def test_unknown_variant_is_refused() -> None:
     with pytest.raises(ValueError, match="variant must be one of"):
         train(TINY_CFG, [Member("triple", 0)])  # type: ignore[arg-type]

@@ -26,6 +26,7 @@ import torch
 
 from trainer.checkpoint import ReplayCore
 from trainer.estimator import SafetyBatch, encode_inputs_torch
+from trainer.rng import MemberRandom
 from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, NAMES, PLACES, Transitions, routes_to_unsafe
 
@@ -85,14 +86,14 @@ class RingBuffer:
 
     def add(
         self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: MemberRandom | None = None,
     ) -> None:
         """Append values[name][k] for every member k where `where[k]` (all if None)."""
         self.add_packed(self.pack(values, self.n_members), where, generator)
 
     def add_packed(
         self, rows: torch.Tensor, where: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: MemberRandom | None = None,
     ) -> None:
         """Store rows[k] for the selected members; FIFO, or reservoir once a member is full.
 
@@ -109,9 +110,12 @@ class RingBuffer:
         if bool(full_res.any()):
             if generator is None:
                 raise ValueError("reservoir buffers need a generator once full")
-            draw = (torch.rand(members.numel(), generator=generator)
-                    * self.seen[members]).long()
-            slots = torch.where(full_res, draw, slots)
+            # Only the full reservoir members draw (a member's draws must not depend on
+            # whether another member is full: trainer.rng).
+            draw = slots.clone()
+            draw[full_res] = (generator.rand_of(members[full_res])
+                              * self.seen[members[full_res]]).long()
+            slots = draw
             keep = ~full_res | (draw < cap)
             members, slots, cap = members[keep], slots[keep], cap[keep]
             advance = ~full_res[keep]
@@ -123,7 +127,7 @@ class RingBuffer:
         self.size[members] = torch.minimum(self.size[members] + 1, cap)
 
     def extend_member(
-        self, k: int, items: Mapping[str, np.ndarray], generator: torch.Generator | None = None
+        self, k: int, items: Mapping[str, np.ndarray], generator: MemberRandom | None = None
     ) -> None:
         """Append many items to member k at once, oldest first, as that many `add`s would.
 
@@ -146,7 +150,7 @@ class RingBuffer:
                 self.data[k, start:start + head] = rows[:head]
                 self.size[k] = cap
             t = int(self.seen[k]) + head + torch.arange(1, n - head + 1)
-            draw = (torch.rand(n - head, generator=generator) * t).long()
+            draw = (torch.rand(n - head, generator=generator.member(k)) * t).long()
             hit = torch.nonzero(draw < cap).squeeze(-1)
             # A slot drawn twice keeps the later item, as sequential adds would.
             slots, items_idx = draw[hit].flip(0), hit.flip(0) + head
@@ -163,12 +167,12 @@ class RingBuffer:
         self.size[k] = min(int(self.size[k]) + n - start, cap)
         self.seen[k] += n
 
-    def sample_indices(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+    def sample_indices(self, batch_size: int, generator: MemberRandom) -> torch.Tensor:
         """(K, B) uniform indices below each member's fill level (0 where empty)."""
-        u = torch.rand((self.n_members, batch_size), generator=generator)
+        u = generator.rand(batch_size)
         return (u * self.size.clamp(min=1).unsqueeze(-1)).long()
 
-    def sample_rows(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+    def sample_rows(self, batch_size: int, generator: MemberRandom) -> torch.Tensor:
         """(K, B, columns) packed rows."""
         idx = self.sample_indices(batch_size, generator)
         # One index_select on the flattened store: cheaper than 2-D advanced indexing.
@@ -176,7 +180,7 @@ class RingBuffer:
         return self.data.view(-1, self.width).index_select(0, flat_idx).view(
             self.n_members, batch_size, self.width)
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, batch_size: int, generator: MemberRandom) -> dict[str, torch.Tensor]:
         return self.unpack(self.sample_rows(batch_size, generator))
 
     def contents(self, k: int) -> dict[str, np.ndarray]:
@@ -253,7 +257,7 @@ class SafetyReplay:
 
     def add(
         self, values: Mapping[str, torch.Tensor], where: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: MemberRandom | None = None,
     ) -> None:
         """Route each member's transition: double members by G(l'), single members to U_s."""
         where = torch.ones(self.n_members, dtype=torch.bool) if where is None else where
@@ -265,7 +269,7 @@ class SafetyReplay:
     def size(self) -> torch.Tensor:
         return self.safe.size + self.unsafe.size
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> SafetyBatch:
+    def sample(self, batch_size: int, generator: MemberRandom) -> SafetyBatch:
         """Double members: B/2 from U_s and B/2 from U_v; all from one of them while the
         other is empty (a batch never contains unfilled slots)."""
         half = batch_size // 2
@@ -287,7 +291,7 @@ class SafetyReplay:
         )
 
     def seed_member(
-        self, k: int, t: Transitions, generator: torch.Generator | None = None
+        self, k: int, t: Transitions, generator: MemberRandom | None = None
     ) -> None:
         """Load transitions into member k (a replay core, a posted batch), routed as `add`
         with G(l') from the system's monitor."""

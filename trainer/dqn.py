@@ -24,11 +24,12 @@ import torch
 
 from trainer.buffers import RingBuffer
 from trainer.nets import ERROR_LOSSES, MemberMLP, make_adam
+from trainer.rng import MemberRandom
 
 
 def masked_epsilon_greedy(
     q: torch.Tensor, permitted: torch.Tensor, epsilon: torch.Tensor | float,
-    generator: torch.Generator,
+    generator: MemberRandom,
 ) -> torch.Tensor:
     """Eq. 10 action selection for K members: q and permitted are (K, A); returns (K,).
 
@@ -36,12 +37,11 @@ def masked_epsilon_greedy(
     """
     if not bool(permitted.any(dim=-1).all()):
         raise ValueError("every member needs at least one permitted action (the fallback)")
-    k = q.shape[0]
     greedy = q.masked_fill(~permitted, float("-inf")).argmax(dim=-1)
     # A uniform draw among the permitted actions: the argmax of random keys, others at -1.
-    keys = torch.rand(q.shape, generator=generator).masked_fill(~permitted, -1.0)
+    keys = generator.rand(q.shape[-1]).masked_fill(~permitted, -1.0)
     random = keys.argmax(dim=-1)
-    explore = torch.rand(k, generator=generator) < epsilon
+    explore = generator.rand() < epsilon
     return torch.where(explore, random, greedy)
 
 
@@ -85,7 +85,7 @@ class DQN:
         """(K, n_state) -> (K, A): Q^s of eq. 9 for each member's current state."""
         return self.q((states / self.scales).unsqueeze(1)).squeeze(1)
 
-    def update(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+    def update(self, batch_size: int, generator: MemberRandom) -> torch.Tensor:
         """One step on eq. 6-8 for every member; returns the per-member losses (K,).
 
         Gradient by hand (see `MemberMLP.backward_into`), with the loss's derivative

@@ -15,10 +15,10 @@ controller's replay and to the estimator's replay (routed by G(l')); then one
 estimator step on eq. 11-12 and one controller step on eq. 6-8.
 
 Reproducibility: member k's network initialisation and start states come
-from its own seed; minibatch and exploration draws come from one generator
-seeded by `TrainConfig.seed`, so a run is reproducible for the same
-configuration and member list (a seed trained alone is reproducible too,
-but draws differently than inside a batch).
+from its own seed, and its minibatch, exploration and reservoir draws from
+its own generator seeded by (`TrainConfig.seed`, its seed): `trainer.rng`.
+A member's run is the same alone or batched with any others, so
+`safety-estimator train --seed 7` is the experiment's seed 7.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ from trainer.estimator import (
 )
 from trainer.nets import MemberMLP, make_adam
 from trainer.registry import System
+from trainer.rng import MemberRandom
 from trainer.system import SystemSpec, pendulum_spec
 
 log = logging.getLogger(__name__)
@@ -68,7 +69,7 @@ class TrainConfig:
     episodes: int = 500
     """Episodes per member (the paper: 500)."""
     seed: int = 0
-    """Seed of the shared generator (minibatches, exploration)."""
+    """Run seed, mixed with each member's seed into its generator (minibatches, exploration)."""
     max_steps: int | None = None
     """Stop after this many environment steps even if episodes remain (benchmarks)."""
     max_episode_steps: int | None = None
@@ -244,7 +245,7 @@ def train(
     spec = pendulum_spec() if system is None else system.spec
     monitor = spec.monitor
     seeds = [m.seed for m in members]
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = MemberRandom(cfg.seed, seeds)
     scales = torch.as_tensor(spec.scales(), dtype=torch.float32)
     n_loc = spec.n_locations
 

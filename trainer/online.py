@@ -24,6 +24,7 @@ from trainer.estimator import (
     rule_for,
 )
 from trainer.nets import MemberMLP, make_adam
+from trainer.rng import MemberRandom
 from trainer.system import SystemSpec
 from trainer.transitions import PLACES, Transitions
 
@@ -68,7 +69,7 @@ class OnlineEstimator:
         self.optimizer = make_adam(self.net, self.config.lr)
         self.replay = SafetyReplay([True], self.config.buffer_capacity, self.spec,
                                    reservoir=self.config.reservoir)
-        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.generator = MemberRandom(self.config.seed, [0])
         self.updates = 0
         if checkpoint.replay_core is not None and len(checkpoint.replay_core):
             self.replay.seed_member(0, checkpoint.replay_core.merged(), self.generator)
