@@ -78,6 +78,8 @@ class Export:
     floors: list[Floor]
     """What the served values never exceed (`Estimator.floors`): a checkpoint written with
     them serves exactly what this version serves."""
+    floor_sources: list[str | None]
+    """The sha256 of the checkpoint each floor came from."""
     updates: int
     transitions_seen: int
     last_seq: int
@@ -93,6 +95,13 @@ class _Command:
     kind: str
     future: concurrent.futures.Future[Any]
     checkpoint: Checkpoint | None = None
+
+
+def vouches(checkpoint: Checkpoint) -> bool:
+    """Whether a checkpoint's served mask is vouched for in closed loop: its calibration
+    passed, or it serves under floors that came from such a checkpoint."""
+    cal = checkpoint.meta.calibration
+    return bool(checkpoint.meta.floors) or (cal is not None and cal.passed)
 
 
 class Learner:
@@ -336,8 +345,11 @@ class Learner:
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
         layers = oe.layers()
+        floors = self._served(layers).floors()
+        # Outermost first: the base itself, then the floors it already served under.
+        sources = [base.sha256, *(f.source_sha256 for f in base.meta.floors)][:len(floors)]
         return Export(base=base, layers=layers, activation=oe.activation,
-                      floors=self._served(layers).floors(),
+                      floors=floors, floor_sources=sources,
                       replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
                       last_seq=self.seq, log_id=self.log.log_id, model_version=version)
@@ -408,10 +420,16 @@ class Learner:
     def _served(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> Estimator:
         """The estimator that serves online weights: at the base's threshold and margin,
         and (tighten-only, the default) never above the base's values, because nothing
-        recalibrates the online weights before they serve."""
+        recalibrates the online weights before they serve.
+
+        Only a base that vouches for something is kept as a floor: one whose closed-loop
+        calibration passed, or one that already serves under such a floor. An `init`
+        checkpoint or a failed calibration promises nothing, and keeping its untrained
+        values would stop online learning from ever allowing an action.
+        """
         assert self._base is not None
         base = self._base.estimator()
-        if self.settings.online_publish == "tighten":
+        if self.settings.online_publish == "tighten" and vouches(self._base):
             return base.tightened(layers)
         return Estimator(base.spec, layers, base.activation, base.threshold, base.margin)
 

@@ -77,9 +77,10 @@ class Settings(BaseSettings):
     online_publish: Literal["tighten", "replace"] = Field(
         "tighten",
         description="tighten: a published online version serves the minimum of its safety "
-                    "values and the base checkpoint's, so online learning can block more but "
-                    "never allow what the calibrated base blocks; replace: the online network "
-                    "alone, at the base's threshold and margin (not calibrated for it)")
+                    "values and the base checkpoint's (when the base's calibration passed), so "
+                    "online learning can block more but never allow what the calibrated base "
+                    "blocks; replace: the online network alone, at the base's threshold and "
+                    "margin (not calibrated for it)")
     updates_per_transition: float = Field(
         1.0, ge=0.0, le=100.0, description="gradient steps owed per logged transition"
     )

@@ -76,8 +76,13 @@ WRITE_TOKEN = "write-secret"
 
 def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
                     hidden: tuple[int, ...] = (32, 32), core_size: int = 400,
-                    threshold: float = -0.8) -> Checkpoint:
-    """A valid pendulum checkpoint with random weights and a real replay core."""
+                    threshold: float = -0.8, vouched: bool = False) -> Checkpoint:
+    """A valid pendulum checkpoint with random weights and a real replay core.
+
+    `vouched`: record a passed calibration at `threshold`, as if the closed-loop rule had
+    chosen it (for tests of what the service does with a calibrated base; the weights are
+    still random, so the record is a stand-in, and says so).
+    """
     spec = pendulum_spec()
     core = None
     if core_size:
@@ -85,10 +90,14 @@ def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
         unsafe = np.flatnonzero(t.to_unsafe(spec.monitor))
         safe = np.flatnonzero(~t.to_unsafe(spec.monitor))
         core = ReplayCore(safe=t.take(safe[:core_size]), unsafe=t.take(unsafe[:core_size]))
+    calibration = None if not vouched else {
+        "served_threshold": threshold, "served_margin": 0.0, "passed": True,
+        "rule": {"rule": "a stand-in record of service.testing.make_checkpoint (tests only)"},
+        "tried": [], "closed_loop": {}}
     return save_checkpoint(path, spec, random_layers(spec, hidden, seed), "tanh", threshold,
                            Provenance(variant="double", seed=seed,
                                       command="service.testing.make_checkpoint"),
-                           {"note": "random weights for tests"}, core)
+                           {"note": "random weights for tests"}, core, calibration=calibration)
 
 
 def free_port() -> int:

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, TransitionAck
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, pendulum_transitions, wire_transitions
+from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions, wire_transitions
 from trainer.checkpoint import load_checkpoint
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -375,18 +375,24 @@ def test_learner_trains_publishes_and_pauses(client: TestClient) -> None:
     assert bad.status_code == 422
 
 
-@pytest.mark.parametrize("mode", ["tighten", "replace"])
+@pytest.mark.parametrize("mode", ["tighten", "replace", "uncalibrated"])
 def test_online_versions_never_allow_what_the_base_blocks(
-        make_client: Callable[..., TestClient], checkpoint: Path, mode: str) -> None:
+        make_client: Callable[..., TestClient], tmp_path: Path, mode: str) -> None:
     """The calibrated base bounds what online learning may serve (ONLINE_PUBLISH=tighten):
     every served safety value is at most the base's, so every allowed action is one the
-    base allows. With `replace` the online network alone serves, and it does not hold."""
-    client = make_client(online_publish=mode, publish_every=10)
+    base allows. With `replace` the online network alone serves, and it does not hold;
+    nor for a base that vouches for nothing (no passed calibration: an `init` one)."""
+    checkpoint = tmp_path / "base.safetensors"
+    make_checkpoint(checkpoint, seed=1, vouched=mode != "uncalibrated")
+    client = make_client(checkpoint=checkpoint, publish_every=10,
+                         online_publish="replace" if mode == "replace" else "tighten")
     client.post("/v1/transitions", json=transitions(300, seed=7), headers=AUTH)
     wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 300)
+    client.post("/v1/learner", json={"enabled": False}, headers=AUTH)  # hold this version
     info = client.get("/v1/model").json()
     assert info["version"] > 1 and info["floor"] == ("base" if mode == "tighten" else None)
-    base = load_checkpoint(checkpoint).estimator()
+    base_ck = load_checkpoint(checkpoint)
+    base = base_ck.estimator()
     rng = np.random.default_rng(0)
     states = np.c_[rng.uniform(-0.35, 0.35, 2000), rng.uniform(-2.0, 2.0, 2000)]
     doc = client.post("/v1/masks", json={"states": states.tolist(), "location": "Upright",
@@ -400,6 +406,15 @@ def test_online_versions_never_allow_what_the_base_blocks(
         assert (served < ref).any()  # and online learning did change the answers
     else:
         assert (served > ref).any()  # the online network alone: no bound
+    # A checkpoint written now serves exactly what this version serves: the file keeps
+    # the base as its floor where the version has one.
+    r = client.post("/v1/checkpoints", json={"name": f"online-{mode}"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    assert r.json()["model_version"] == info["version"]
+    written = load_checkpoint(tmp_path / "data" / r.json()["path"])
+    assert [f.source_sha256 for f in written.meta.floors] == (
+        [base_ck.sha256] if mode == "tighten" else [])
+    np.testing.assert_array_equal(written.estimator().safety_values(states, "Upright"), served)
 
 
 def test_diverged_learner_goes_back_to_good_weights(client: TestClient) -> None:
@@ -464,10 +479,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert prov.updates == written["updates"] >= 30 and prov.transitions_seen == 30
     assert ck.replay_core is not None and len(ck.replay_core) > 0
     assert ck.sha256 == written["sha256"]
-    # Tighten-only (the default): the file keeps the base as its floor, so it serves what
-    # the version it reports served.
-    assert [f.source_sha256 for f in ck.meta.floors] == [base.sha256]
-    np.testing.assert_array_equal(ck.floor_layers[0][0][0], base.layers[0][0])
+    assert ck.meta.floors == []  # this base has no passed calibration: nothing to keep
     again = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
     assert again.status_code == 409
     assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH

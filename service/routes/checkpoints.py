@@ -69,7 +69,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
             save_checkpoint, path, base.spec, export.layers, export.activation,
             base.meta.mask_threshold, provenance, {}, export.replay_core,
             mask_margin=base.meta.mask_margin, floors=export.floors,
-            floor_sources=[base.sha256, *(r.source_sha256 for r in base.meta.floors)])
+            floor_sources=export.floor_sources)
     except OSError as e:
         # save_checkpoint writes a temporary file and renames it: on failure it is removed
         # and whatever was at `path` before is untouched.
