@@ -522,6 +522,9 @@ def write_bodies(workdir: Path) -> dict[str, Path]:
 
     def transitions(n: int, seed: int) -> bytes:
         t = pendulum_transitions(n, seed=seed)
+        # A Transitions record (or, in trees before it, a dict of the same columns): the
+        # script also measures older commits for before/after tables.
+        t = t.columns() if hasattr(t, "columns") else t
         s = t["states"].astype(np.float64).round(6).tolist()
         s2 = t["next_states"].astype(np.float64).round(6).tolist()
         return orjson.dumps([
