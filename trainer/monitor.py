@@ -250,25 +250,35 @@ class Monitor:
         except ValueError:
             shapes = {"locations": locs.shape, **{n: a.shape for n, a in env.items()}}
             raise ValueError(f"monitor step inputs do not broadcast: {shapes}") from None
-        # Work on flat copies so that each location's sub-batch can be gathered
-        # with one fancy index and each guard is evaluated only where it matters.
+        if locs.ndim == 0:  # one location for the whole batch (a query, one env)
+            return self._next(int(locs), env, shape)
+        # Several: each location's sub-batch is gathered with one fancy index, so each
+        # guard is evaluated only where it matters.
         flat_locs = np.broadcast_to(locs, shape).ravel()
         flat_env = {n: np.broadcast_to(a, shape).ravel() for n, a in env.items()}
         nxt = flat_locs.astype(np.int64, copy=True)
         for loc in np.unique(flat_locs):
-            rules = self._outgoing[int(loc)]
-            if not rules:
+            if not self._outgoing[int(loc)]:
                 continue  # absorbing (or simply no way out): stays put
             idx = np.flatnonzero(flat_locs == loc)
-            sub = {n: a[idx] for n, a in flat_env.items()}
-            undecided = np.ones(idx.size, dtype=bool)
-            for guard, target in rules:
-                fire = undecided & np.broadcast_to(guard._eval(sub), idx.shape)
-                nxt[idx[fire]] = target
-                undecided &= ~fire
-                if not undecided.any():
-                    break
+            nxt[idx] = self._next(int(loc), {n: a[idx] for n, a in flat_env.items()},
+                                  (idx.size,))
         return nxt.reshape(shape)
+
+    def _next(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
+              ) -> np.ndarray:
+        """The step rule from one location: per element, the first true guard of the
+        transitions leaving `loc` (in declaration order) gives the next location; none
+        true: it stays. `env` broadcasts to `shape`."""
+        nxt = np.full(shape, loc, dtype=np.int64)
+        undecided = np.ones(shape, dtype=bool)
+        for guard, target in self._outgoing[loc]:
+            fire = undecided & guard._eval(env)
+            nxt[fire] = target
+            undecided &= ~fire
+            if not undecided.any():
+                break
+        return nxt
 
     # -- serialisation and identity
     def to_json(self) -> dict[str, Any]:

@@ -150,7 +150,7 @@ class Domain:
         self.bounded = bool(np.isfinite(self.low).any() or np.isfinite(self.high).any())
         monitor = spec.monitor
         self._monitor = monitor
-        self._n_actions = spec.n_actions
+        self._actions = np.arange(spec.n_actions)[None, :]
         known = {*self.names, "action"}
         # Guards that read an input neither a state dimension nor the action cannot be
         # evaluated from a query; such a monitor has no guard check (bounds still apply).
@@ -183,13 +183,13 @@ class Domain:
         guarded = self._guarded[loc]
         if not guarded.any():
             return None
-        n = states.shape[0]
-        locs = np.broadcast_to(loc, (n,))
-        inputs: dict[str, np.ndarray] = {name: states[:, i] for i, name in enumerate(self.names)}
-        moved = np.zeros(n, dtype=bool)
-        for a in range(self._n_actions):  # a guard may read the action: any move counts
-            inputs["action"] = np.full(n, a, dtype=np.int64)
-            moved |= self._monitor.step(locs, inputs) != locs
+        # One monitor step over (state, action) pairs: a guard may read the action, and a
+        # move under any action counts.
+        inputs: dict[str, np.ndarray] = {name: states[:, i, None]
+                                         for i, name in enumerate(self.names)}
+        inputs["action"] = self._actions
+        where = loc if loc.ndim == 0 else loc[:, None]
+        moved = (self._monitor.step(where, inputs) != where).any(axis=1)
         return moved if moved.any() else None
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
