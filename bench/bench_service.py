@@ -508,7 +508,10 @@ def write_bodies(workdir: Path) -> dict[str, Path]:
     out: dict[str, Path] = {}
 
     def states(n: int) -> np.ndarray:
-        return np.stack([rng.uniform(-0.45, 0.45, n), rng.uniform(-2.0, 2.0, n)], 1).round(6)
+        # States a controller at "Upright" can be in: |theta| < 0.35 (the monitor's guard
+        # makes anything beyond it Fallen, so the service answers it out of domain, which
+        # is a different, slower path: reasons per state).
+        return np.stack([rng.uniform(-0.34, 0.34, n), rng.uniform(-2.0, 2.0, n)], 1).round(6)
 
     mask = [orjson.dumps({"state": s.tolist(), "location": "Upright"}) for s in states(2000)]
     out["mask"] = workdir / "mask.ndjson"

@@ -84,7 +84,10 @@ class BodyLimitMiddleware:
             if complete:  # after the body only a disconnect can come: no deadline for it
                 return await receive()
             try:
-                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+                # asyncio.timeout, not wait_for: no task per message (a body that has
+                # already arrived is taken in the same loop iteration).
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
             except TimeoutError:
                 raise BodyTimeout(self.timeout_s) from None
             complete = message["type"] != "http.request" or not message.get("more_body", False)

@@ -251,7 +251,7 @@ class Monitor:
             shapes = {"locations": locs.shape, **{n: a.shape for n, a in env.items()}}
             raise ValueError(f"monitor step inputs do not broadcast: {shapes}") from None
         if locs.ndim == 0:  # one location for the whole batch (a query, one env)
-            return self._next(int(locs), env, shape)
+            return self.next_from(int(locs), env, shape)
         # Several: each location's sub-batch is gathered with one fancy index, so each
         # guard is evaluated only where it matters.
         flat_locs = np.broadcast_to(locs, shape).ravel()
@@ -261,15 +261,17 @@ class Monitor:
             if not self._outgoing[int(loc)]:
                 continue  # absorbing (or simply no way out): stays put
             idx = np.flatnonzero(flat_locs == loc)
-            nxt[idx] = self._next(int(loc), {n: a[idx] for n, a in flat_env.items()},
-                                  (idx.size,))
+            nxt[idx] = self.next_from(int(loc), {n: a[idx] for n, a in flat_env.items()},
+                                      (idx.size,))
         return nxt.reshape(shape)
 
-    def _next(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
-              ) -> np.ndarray:
+    def next_from(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
+                  ) -> np.ndarray:
         """The step rule from one location: per element, the first true guard of the
         transitions leaving `loc` (in declaration order) gives the next location; none
-        true: it stays. `env` broadcasts to `shape`."""
+        true: it stays. `env` holds every required input as float64 arrays that broadcast
+        to `shape` (`step` checks and converts them; a caller with inputs it has already
+        checked may come here directly)."""
         nxt = np.full(shape, loc, dtype=np.int64)
         undecided = np.ones(shape, dtype=bool)
         for guard, target in self._outgoing[loc]:

@@ -150,7 +150,7 @@ class Domain:
         self.bounded = bool(np.isfinite(self.low).any() or np.isfinite(self.high).any())
         monitor = spec.monitor
         self._monitor = monitor
-        self._actions = np.arange(spec.n_actions)[None, :]
+        self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
         known = {*self.names, "action"}
         # Guards that read an input neither a state dimension nor the action cannot be
         # evaluated from a query; such a monitor has no guard check (bounds still apply).
@@ -188,8 +188,13 @@ class Domain:
         inputs: dict[str, np.ndarray] = {name: states[:, i, None]
                                          for i, name in enumerate(self.names)}
         inputs["action"] = self._actions
-        where = loc if loc.ndim == 0 else loc[:, None]
-        moved = (self._monitor.step(where, inputs) != where).any(axis=1)
+        if loc.ndim == 0:  # one location (every query): its rule on the checked floats
+            nxt = self._monitor.next_from(int(loc), inputs,
+                                          (states.shape[0], self._actions.shape[1]))
+            moved = (nxt != loc).any(axis=1)
+        else:
+            where = loc[:, None]
+            moved = (self._monitor.step(where, inputs) != where).any(axis=1)
         return moved if moved.any() else None
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
@@ -198,17 +203,29 @@ class Domain:
         states = np.asarray(states, dtype=np.float64)
         locs = np.broadcast_to(np.asarray(locations, dtype=np.int64), (states.shape[0],))
         out: list[str | None] = [None] * states.shape[0]
-        for i in np.flatnonzero(rows):
-            out[int(i)] = self.reason(states[i], int(locs[i]))
+        idx = np.flatnonzero(rows)
+        oob = ((states[idx] < self.low) | (states[idx] > self.high)).any(axis=1)
+        left: dict[int, str] = {}  # the guard's reason names only the location: once each
+        for i, o in zip(idx.tolist(), oob.tolist(), strict=True):
+            loc = int(locs[i])
+            out[i] = self._out_of_bounds(states[i]) if o else (
+                left.get(loc) or left.setdefault(loc, self._left(loc)))
         return out
 
     def reason(self, state: np.ndarray, location: int) -> str:
         """Why one state (n_state,) at a location index is out of domain."""
+        return self._out_of_bounds(state) or self._left(location)
+
+    def _out_of_bounds(self, state: np.ndarray) -> str:
+        """The first dimension outside its bounds, as a reason ('' if none is)."""
         for j, name in enumerate(self.names):
             v = float(state[j])
             if not self.low[j] <= v <= self.high[j]:
                 return (f"{self.OUT_OF_BOUNDS}: {name} = {v:.6g} is outside the domain "
                         f"[{self.low[j]:.6g}, {self.high[j]:.6g}]")
+        return ""
+
+    def _left(self, location: int) -> str:
         where = self._monitor.locations[location]
         return (f"{self.LEFT_LOCATION}: the monitor's guards move this state out of "
                 f"location {where!r}")
