@@ -66,6 +66,7 @@ class RingBuffer:
         if len(flags) != self.n_members:
             raise ValueError(f"need {self.n_members} reservoir flags, got {len(flags)}")
         self.reservoir = torch.as_tensor(flags, dtype=torch.bool)
+        self._any_reservoir = bool(self.reservoir.any())
         """Per member: once full, keep a uniform sample of everything seen (Vitter's
         algorithm R) instead of overwriting the oldest item (FIFO)."""
         self._rows = torch.arange(self.n_members)
@@ -100,27 +101,34 @@ class RingBuffer:
         Reservoir members that are full replace a uniform slot with probability
         capacity / seen (or drop the row), which needs `generator`.
         """
-        members = self._rows if where is None else torch.nonzero(where).squeeze(-1)
-        if members.numel() == 0:
+        sel = torch.ones(self.n_members, dtype=torch.bool) if where is None else where
+        if not (self._any_reservoir
+                and bool((sel & self.reservoir & (self.size >= self.capacity)).any())):
+            # FIFO for every selected member (the common case): masks, no gathers.
+            members = self._rows if where is None else torch.nonzero(sel).squeeze(-1)
+            if members.numel() == 0:
+                return
+            self.data[members, self.pos[members]] = rows[members]
+            self.seen += sel
+            self.pos = torch.where(sel, (self.pos + 1) % self.capacity, self.pos)
+            self.size = torch.where(sel, torch.minimum(self.size + 1, self.capacity), self.size)
             return
+        # Some selected reservoir member is full: it replaces a uniform slot or drops the row.
+        if generator is None:
+            raise ValueError("reservoir buffers need a generator once full")
+        members = torch.nonzero(sel).squeeze(-1)
         self.seen[members] += 1
         cap = self.capacity[members]
         slots = self.pos[members]
         full_res = self.reservoir[members] & (self.size[members] >= cap)
-        if bool(full_res.any()):
-            if generator is None:
-                raise ValueError("reservoir buffers need a generator once full")
-            # Only the full reservoir members draw (a member's draws must not depend on
-            # whether another member is full: trainer.rng).
-            draw = slots.clone()
-            draw[full_res] = (generator.rand_of(members[full_res])
-                              * self.seen[members[full_res]]).long()
-            slots = draw
-            keep = ~full_res | (draw < cap)
-            members, slots, cap = members[keep], slots[keep], cap[keep]
-            advance = ~full_res[keep]
-        else:
-            advance = torch.ones_like(members, dtype=torch.bool)
+        # Only the full reservoir members draw (a member's draws must not depend on whether
+        # another member is full: trainer.rng).
+        draw = slots.clone()
+        draw[full_res] = (generator.rand_of(members[full_res])
+                          * self.seen[members[full_res]]).long()
+        keep = ~full_res | (draw < cap)
+        members, slots, cap = members[keep], draw[keep], cap[keep]
+        advance = ~full_res[keep]
         self.data[members, slots] = rows[members]
         moved = members[advance]
         self.pos[moved] = (self.pos[moved] + 1) % self.capacity[moved]

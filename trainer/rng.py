@@ -20,33 +20,55 @@ import numpy as np
 import torch
 
 
-def member_seed(base_seed: int, seed: int) -> int:
-    """The generator seed of one member, from the run's seed and the member's."""
-    return int(np.random.SeedSequence([int(base_seed), int(seed)]).generate_state(
+def member_seed(base_seed: int, seed: int, stream: int = 0) -> int:
+    """The generator seed of one member's stream, from the run's seed and the member's."""
+    return int(np.random.SeedSequence([int(base_seed), int(seed), int(stream)]).generate_state(
         1, np.uint64)[0] >> np.uint64(1))
 
 
 class MemberRandom:
-    """One torch generator per member; draws come back stacked on a leading member axis."""
+    """Per-member uniform streams; draws come back stacked on a leading member axis.
+
+    `rand` draws the same number of values from every member's main stream, so the
+    streams stay aligned and are drawn ahead in blocks of `BLOCK` per member (one
+    torch call per member per block instead of one per draw); a member's values are
+    its own generator's, in order, whatever else shares the batch. `rand_of` (a draw
+    for some members only: reservoir replacement) and `member` use a second stream per
+    member, so they never shift the first.
+    """
+
+    BLOCK = 4096
 
     def __init__(self, base_seed: int, seeds: Sequence[int]) -> None:
-        self.generators = [torch.Generator().manual_seed(member_seed(base_seed, s))
-                           for s in seeds]
+        seeds = list(seeds)
+        self._main = [torch.Generator().manual_seed(member_seed(base_seed, s)) for s in seeds]
+        self._side = [torch.Generator().manual_seed(member_seed(base_seed, s, 1))
+                      for s in seeds]
+        self._block = torch.empty(len(seeds), 0)
+        self._pos = 0
 
     @property
     def n_members(self) -> int:
-        return len(self.generators)
+        return len(self._main)
 
     def rand(self, *shape: int) -> torch.Tensor:
-        """(K, *shape) uniform [0, 1): each member's slice from its own generator."""
-        return torch.stack([torch.rand(shape, generator=g) for g in self.generators])
+        """(K, *shape) uniform [0, 1): each member's slice from its own main stream."""
+        n = int(np.prod(shape)) if shape else 1
+        if self._pos + n > self._block.shape[1]:
+            fresh = torch.stack([torch.rand(max(self.BLOCK, n), generator=g)
+                                 for g in self._main])
+            self._block = torch.cat([self._block[:, self._pos:], fresh], dim=1)
+            self._pos = 0
+        out = self._block[:, self._pos:self._pos + n]
+        self._pos += n
+        return out.reshape(self.n_members, *shape)
 
     def rand_of(self, members: torch.Tensor) -> torch.Tensor:
-        """One uniform draw for each listed member index, from that member's generator."""
-        return torch.stack([torch.rand((), generator=self.generators[k])
-                            for k in members.tolist()]) if members.numel() else \
-            torch.zeros(0)
+        """One uniform draw for each listed member index, from that member's side stream."""
+        if members.numel() == 0:
+            return torch.zeros(0)
+        return torch.stack([torch.rand((), generator=self._side[k]) for k in members.tolist()])
 
     def member(self, k: int) -> torch.Generator:
-        """Member k's generator (for draws that concern that member alone)."""
-        return self.generators[k]
+        """Member k's side stream (for bulk draws that concern that member alone)."""
+        return self._side[k]
