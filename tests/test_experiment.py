@@ -55,6 +55,18 @@ def _summary(run: Path) -> dict:
     return json.loads((run / "results" / "summary.json").read_text())
 
 
+def test_the_deployed_shield_runs_fixed_online_and_online_alone(run: Path) -> None:
+    dep = _summary(run)["deployed"]
+    assert dep["checkpoint"] == "bundled default" and dep["episodes"] == 2  # the quick size
+    assert list(dep["runs"]) == ["fixed", "online", "online, replace",
+                                 "dqn (main run, unmasked)"]
+    for name in ("fixed", "online", "online, replace"):
+        r = dep["runs"][name]
+        assert len(r["violation_episodes"]["per_seed"]) == 2  # one per seed
+        assert all(0 <= v <= 2 for v in r["violation_episodes"]["per_seed"])
+    assert "online, replace" in (run / "docs" / "RESULTS.md").read_text()
+
+
 def test_results_folder_is_complete(run: Path) -> None:
     res = run / "results"
     for name in ("episodes.csv", "accuracy.csv", "summary.json", "report.md",

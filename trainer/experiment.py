@@ -154,6 +154,9 @@ class ExperimentConfig:
     """Run the deployed-shield experiment: fresh DQNs under a checkpoint's served mask."""
     deployed_checkpoint: Path | None = None
     """The shield of the deployed-shield experiment (None: the bundled default checkpoint)."""
+    deployed_episodes: int | None = None
+    """Episodes of each deployed-shield run (None: `episodes`, as its comparison with the main
+    run's DQN needs; fewer only for smoke runs)."""
 
     def eval_episodes(self) -> list[int]:
         """Snapshot episodes: every eval_every, the heatmap episodes and the last one."""
@@ -700,7 +703,7 @@ def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
          "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1, "calibration_episodes": 20,
-         "closed_loop_episodes": 30}
+         "closed_loop_episodes": 30, "deployed_episodes": 2}
 QUICK_TRAIN = {"learning_starts": 64}
 
 

@@ -140,8 +140,9 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
                          "(one the trainer calibrated), not an online version")
     shape = ck.meta.network
     online = OnlineConfig()
-    base = replace(train_cfg, est_hidden=tuple(shape.hidden), est_activation=shape.activation,
-                   all_blocked="fallback")
+    episodes = cfg.deployed_episodes or cfg.episodes
+    base = replace(train_cfg, episodes=episodes, est_hidden=tuple(shape.hidden),
+                   est_activation=shape.activation, all_blocked="fallback")
     learning = replace(base, est_lr=online.lr, est_batch=online.batch_size,
                        est_buffer=online.buffer_capacity, est_updates=1,
                        est_learning_starts=1, est_snap=online.rule.snap,
@@ -157,18 +158,18 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
                                           else "bundled default"),
                            "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
-                           "margin": ck.meta.mask_margin, "runs": {}}
+                           "margin": ck.meta.mask_margin, "episodes": episodes, "runs": {}}
     for name, (run_cfg, frozen, floored) in runs.items():
         members = [Member("double", s, threshold=ck.meta.mask_threshold,
                           margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
-        with progress_bar(cfg.episodes, f"deployed shield ({name})", cfg.progress) as bar:
+        with progress_bar(episodes, f"deployed shield ({name})", cfg.progress) as bar:
             res = train(run_cfg, members, progress=bar,
                         est_init=[ck.layers] * len(members),
                         core_init=[ck.replay_core] * len(members) if not frozen else None,
                         floor_init=[ck.layers] * len(members) if floored else None)
-        rewards, violated, _ = episode_arrays(res, cfg.episodes)
+        rewards, violated, _ = episode_arrays(res, episodes)
         viol = violated.sum(axis=1)
-        last = rewards[:, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        last = rewards[:, -min(cfg.final_window, episodes):].mean(axis=1)
         conv = [convergence_episode(r, cfg.convergence_window, cfg.convergence_level)
                 for r in rewards]
         out["runs"][name] = {
