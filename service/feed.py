@@ -97,11 +97,12 @@ class Feed:
         self.handoff = Handoff()
 
     def replay(self, oe: OnlineEstimator, reader: LogReader, checkpoint: Checkpoint,
-               capacity: int) -> tuple[int, int, int]:
+               capacity: int) -> tuple[int, int, int, int]:
         """Fill a fresh estimator's buffers from the log's newest rows.
 
-        Returns (rows replayed, the sequence number fed up to, rows logged up to it).
-        Rows the checkpoint's replay core already stands for are not replayed again.
+        Returns (rows replayed, the sequence number fed up to, rows logged up to it, the
+        sequence number the checkpoint's replay core covers): rows the core already
+        stands for are not replayed again.
         """
         monitor = checkpoint.spec.monitor
         unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
@@ -109,7 +110,7 @@ class Feed:
         rows, upto = reader.newest(capacity, unsafe, after_seq=covered)
         if len(rows):
             self.add(oe, rows, rows.seqs)
-        return len(rows), upto, reader.count_upto(upto)
+        return len(rows), upto, reader.count_upto(upto), covered
 
     def covered_seq(self, checkpoint: Checkpoint) -> int:
         """Log rows that the checkpoint's replay core already stands for (seq <= this).

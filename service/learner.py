@@ -133,6 +133,7 @@ class Learner:
         self.divergences = 0
 
         self._base: Checkpoint | None = None
+        self._base_estimator: Estimator | None = None
         self._oe: OnlineEstimator | None = None
         self._since_publish = 0
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
@@ -301,16 +302,17 @@ class Learner:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
         self.state = "replaying"
         oe = OnlineEstimator(checkpoint, self.config)
-        replayed, upto, seen = self._feed.replay(oe, reader, checkpoint,
-                                                 self.config.buffer_capacity)
+        replayed, upto, seen, covered = self._feed.replay(oe, reader, checkpoint,
+                                                          self.config.buffer_capacity)
         self._oe, self._base = oe, checkpoint
+        self._base_estimator = checkpoint.estimator()  # what `_served` builds on
         self.seq, self.transitions_seen = upto, int(seen)
         self.updates, self.pending, self._since_publish = 0, 0.0, 0
         self.buffer_sizes = oe.buffer_sizes
         self.last_loss = None
         log.info("learner loaded base", extra={
             "base_sha256": checkpoint.sha256, "replayed": replayed, "upto_seq": upto,
-            "covered_by_core": self._feed.covered_seq(checkpoint),
+            "covered_by_core": covered,
             "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
         self.state = "running"
         if publish:
@@ -427,8 +429,8 @@ class Learner:
         checkpoint or a failed calibration promises nothing, and keeping its untrained
         values would stop online learning from ever allowing an action.
         """
-        assert self._base is not None
-        base = self._base.estimator()
+        assert self._base is not None and self._base_estimator is not None
+        base = self._base_estimator
         if self.settings.online_publish == "tighten" and vouches(self._base):
             return base.tightened(layers)
         return Estimator(base.spec, layers, base.activation, base.threshold, base.margin)

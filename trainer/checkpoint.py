@@ -248,13 +248,7 @@ def save_checkpoint(
     sources = list(floor_sources) + [None] * (len(floors) - len(floor_sources))
     floor_records = [FloorRecord(network=_shape_of(fl, act), margin=m, source_sha256=src)
                      for (fl, act, m), src in zip(floors, sources, strict=True)]
-    ctrl_shape = None if controller is None else NetworkShape(
-        input_dim=int(controller[0][0][0].shape[0]),
-        hidden=[int(w.shape[1]) for w, _ in controller[0][:-1]],
-        output_dim=int(controller[0][-1][0].shape[1]),
-        activation=controller[1],  # type: ignore[arg-type]
-        output_activation="linear",
-    )
+    ctrl_shape = None if controller is None else _shape_of(*controller, output="linear")
     meta = CheckpointMeta(
         format=FORMAT, format_version=FORMAT_VERSION, system=spec, network=network,
         mask_threshold=mask_threshold, mask_margin=mask_margin, provenance=provenance,
@@ -409,13 +403,15 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
                       controller_layers=controller_layers, floor_layers=floor_layers)
 
 
-def _shape_of(layers: Sequence[tuple[np.ndarray, np.ndarray]], activation: str
-              ) -> NetworkShape:
+def _shape_of(layers: Sequence[tuple[np.ndarray, np.ndarray]], activation: str,
+              output: str = "tanh") -> NetworkShape:
+    """The declared shape of stored layers (a bounded estimator unless `output` says so)."""
     return NetworkShape(
         input_dim=int(layers[0][0].shape[0]),
         hidden=[int(w.shape[1]) for w, _ in layers[:-1]],
         output_dim=int(layers[-1][0].shape[1]),
         activation=activation,  # type: ignore[arg-type]
+        output_activation=output,  # type: ignore[arg-type]
     )
 
 
