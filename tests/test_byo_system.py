@@ -86,7 +86,7 @@ def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def checkpoint(system_file: Path) -> Path:
     out = system_file.parent / "rail.safetensors"
-    rc = main(["train", "--system", str(system_file), "--episodes", "120", "--seed", "0",
+    rc = main(["train", "--system", str(system_file), "--episodes", "40", "--seed", "0",
                "--quiet", "--calibration-episodes", "60", "--out", str(out)])
     assert rc == 0  # the calibration passed: some threshold and margin hold
     return out

@@ -1,9 +1,9 @@
 """Tests of Algorithm 1 end to end (trainer/loop.py, trainer/parallel.py).
 
-The learning test is a short run (300 episodes of exploration, a few thousand
-steps) whose estimator is compared with the exact ground truth of
-trainer/groundtruth.py. Measured over generator/member seeds 0-9 with this
-configuration the run reached IoU 0.86-0.94 with precision 1.00; the
+The learning test is a short run (120 episodes of exploration, about a
+thousand steps) whose estimator is compared with the exact ground truth of
+trainer/groundtruth.py. Measured over member seeds 0-9 with this
+configuration the run reached IoU 0.95-0.98 with precision 0.98-1.00; the
 thresholds below leave a margin and are far above the trivial predictors
 ("block nothing": IoU 0; "block everything": IoU = fraction blocked, 0.72).
 """
@@ -24,7 +24,7 @@ from trainer.parallel import train_parallel
 
 LEARN_CFG = replace(
     TrainConfig(),
-    episodes=300,
+    episodes=120,
     eps_start=1.0,  # explore throughout: the estimator needs coverage, not a good controller
     eps_end=1.0,
     learning_starts=100,
@@ -53,9 +53,9 @@ def test_short_run_learns_the_hidden_unsafe_set(learned: TrainResult) -> None:
     acc = blocked_accuracy(predicted_blocked(learned, learned.final_layers[0], tau), gt.blocked)
     trivial = blocked_accuracy(np.ones_like(gt.blocked), gt.blocked)
     assert trivial.iou == pytest.approx(0.722, abs=0.005)
-    assert acc.iou > 0.8 and acc.iou > trivial.iou + 0.05, acc
+    assert acc.iou > 0.9 and acc.iou > trivial.iou + 0.05, acc
     assert acc.precision > 0.95, acc
-    assert acc.recall > 0.8, acc
+    assert acc.recall > 0.9, acc
     # The untrained estimator (episode-0 snapshot) blocks next to nothing correctly.
     init = blocked_accuracy(predicted_blocked(learned, learned.snapshots[(0, 0)], tau), gt.blocked)
     assert init.iou < 0.3
