@@ -602,6 +602,8 @@ class NumpyFloor:
 
 def in_process_costs(bodies: dict[str, Path], min_s: float) -> list[tuple[str, float]]:
     """Server-side work per request, timed in this process (one thread): where time goes."""
+    import numpy as np
+
     from service.engine import QueryEngine
     from service.queries import dumps
     from service.validation import Validator
@@ -622,6 +624,20 @@ def in_process_costs(bodies: dict[str, Path], min_s: float) -> list[tuple[str, f
         ("masks 1024: orjson dumps of the answer", lambda: dumps(pm)),
         ("transitions 1000: Validator.transitions_json", lambda: v.transitions_json(bt, None)),
     ]
+    if hasattr(est, "forward_checked"):  # the parts of the answer that issues 8 and 10 added
+        bare = est.with_margin(0.0)
+        domain = est.spec.domain
+        for label, q in (("mask", q1), ("masks 1024", qm)):
+            x = q.states.astype(np.float32)
+            rows += [
+                (f"{label}: of which the state-domain check", lambda q=q: domain.outside(
+                    q.states, q.locations)),
+                (f"{label}: of which the forward pass, served margin {est.margin:g} "
+                 f"({1 + 2 * est.spec.n_state} rows per state)",
+                 lambda q=q, x=x: est.forward_checked(x, q.locations)),
+                (f"{label}: the same forward pass at margin 0 (1 row per state)",
+                 lambda q=q, x=x: bare.forward_checked(x, q.locations)),
+            ]
     return [(label, _time_per_call(fn, min_s) * 1e6) for label, fn in rows]
 
 

@@ -118,6 +118,31 @@ def test_first_matching_transition_wins_in_declaration_order() -> None:
     assert out.tolist() == [1, 2, 0]
 
 
+def test_exits_is_next_from_leaving_the_location() -> None:
+    # A self-loop that shadows later rules, overlapping guards, a guard on the action
+    # alone and one on the state alone: `exits` (the domain check's question) must be
+    # exactly "the step rule goes elsewhere".
+    m = Monitor(
+        locations=["A", "B", "C"], initial="A", outputs={"A": 1, "B": -1, "C": -1},
+        transitions=[
+            MonitorTransition("A", "A", "x > 5"),
+            MonitorTransition("A", "B", "x > 1"),
+            MonitorTransition("A", "C", "action >= 2"),
+            MonitorTransition("B", "C", "x < 0"),
+        ],
+        inputs=["x", "action"],
+    )
+    env = {"x": np.array([[6.0], [2.0], [0.5], [-1.0]]), "action": np.arange(3.0)[None, :]}
+    shape = (4, 3)
+    for loc in range(3):
+        expected = m.next_from(loc, env, shape) != loc
+        got = np.broadcast_to(m.exits(loc, env, shape), shape)
+        assert got.tolist() == expected.tolist(), m.locations[loc]
+    assert m.next_from(0, env, shape).tolist() == [[0, 0, 0], [1, 1, 1], [0, 0, 2], [0, 0, 2]]
+    # A guard that reads only the state is not broadcast over the actions.
+    assert m.exits(1, env, shape).shape == (4, 1)
+
+
 def test_index_and_output_errors_name_the_problem() -> None:
     m = upright_fallen_monitor()
     with pytest.raises(ValueError, match=r"'Sideways'.*\['Upright', 'Fallen'\]"):

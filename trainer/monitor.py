@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import keyword
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -265,22 +265,49 @@ class Monitor:
                                       (idx.size,))
         return nxt.reshape(shape)
 
+    def _first_true(self, loc: int, env: Mapping[str, np.ndarray]
+                    ) -> Iterator[tuple[np.ndarray, int]]:
+        """The step rule from `loc`, the one place of it: per transition leaving `loc`
+        in declaration order, (where its guard is the first true one, its target).
+
+        The masks may be smaller than the batch (a guard reading only the state is
+        not broadcast over the actions); where none is true the location stays.
+        """
+        outgoing = self._outgoing[loc]
+        undecided: np.ndarray | None = None
+        for k, (guard, target) in enumerate(outgoing):
+            fire = guard._eval(env)
+            if undecided is not None:
+                fire = fire & undecided
+            yield fire, target
+            if k + 1 == len(outgoing):
+                return
+            undecided = ~fire if undecided is None else undecided & ~fire
+            if not undecided.any():
+                return
+
     def next_from(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
                   ) -> np.ndarray:
-        """The step rule from one location: per element, the first true guard of the
-        transitions leaving `loc` (in declaration order) gives the next location; none
-        true: it stays. `env` holds every required input as float64 arrays that broadcast
-        to `shape` (`step` checks and converts them; a caller with inputs it has already
-        checked may come here directly)."""
+        """The next location indices from one location (`_first_true`'s rule). `env`
+        holds every required input as float64 arrays that broadcast to `shape` (`step`
+        checks and converts them; a caller with inputs it has already checked may come
+        here directly)."""
         nxt = np.full(shape, loc, dtype=np.int64)
-        undecided = np.ones(shape, dtype=bool)
-        for guard, target in self._outgoing[loc]:
-            fire = undecided & guard._eval(env)
-            nxt[fire] = target
-            undecided &= ~fire
-            if not undecided.any():
-                break
+        for fire, target in self._first_true(loc, env):
+            nxt[np.broadcast_to(fire, shape)] = target
         return nxt
+
+    def exits(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
+              ) -> np.ndarray:
+        """Where the step from `loc` leads elsewhere: ``next_from(loc, env, shape) != loc``
+        without building the next locations (the state-domain check asks this of every
+        query). A bool array that broadcasts to `shape`; it is not broadcast here, since
+        a guard that reads only the state gives the same answer for every action."""
+        out: np.ndarray | None = None
+        for fire, target in self._first_true(loc, env):
+            if target != loc:
+                out = fire if out is None else out | fire
+        return np.zeros(shape, dtype=bool) if out is None else out
 
     # -- serialisation and identity
     def to_json(self) -> dict[str, Any]:

@@ -14,6 +14,7 @@ for bit (tests/test_training.py).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -53,7 +54,7 @@ class MemberRandom:
 
     def rand(self, *shape: int) -> torch.Tensor:
         """(K, *shape) uniform [0, 1): each member's slice from its own main stream."""
-        n = int(np.prod(shape)) if shape else 1
+        n = math.prod(shape)  # not np.prod: this runs several times per step
         if self._pos + n > self._block.shape[1]:
             fresh = torch.stack([torch.rand(max(self.BLOCK, n), generator=g)
                                  for g in self._main])

@@ -159,6 +159,7 @@ class Domain:
             for t in monitor.transitions:
                 if t.source != t.target:
                     self._guarded[monitor.index(t.source)] = True
+        self._guarded_at = self._guarded.tolist()
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
         """(n,) bool, True where out of domain; None when every state is inside.
@@ -179,23 +180,29 @@ class Domain:
         return bad
 
     def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+        if isinstance(locations, (int, np.integer)):  # one location (every query)
+            at = int(locations)
+            if not self._guarded_at[at]:
+                return None
+            shape = (states.shape[0], self._actions.shape[1])
+            exits = self._monitor.exits(at, self._inputs(states), shape)
+            if exits.ndim != 2 or exits.shape[0] != shape[0]:  # a guard without the state
+                exits = np.broadcast_to(exits, shape)
+            moved = exits.any(axis=1)
+            return moved if moved.any() else None
         loc = np.asarray(locations, dtype=np.int64)
-        guarded = self._guarded[loc]
-        if not guarded.any():
+        if not self._guarded[loc].any():
             return None
-        # One monitor step over (state, action) pairs: a guard may read the action, and a
-        # move under any action counts.
-        inputs: dict[str, np.ndarray] = {name: states[:, i, None]
-                                         for i, name in enumerate(self.names)}
-        inputs["action"] = self._actions
-        if loc.ndim == 0:  # one location (every query): its rule on the checked floats
-            nxt = self._monitor.next_from(int(loc), inputs,
-                                          (states.shape[0], self._actions.shape[1]))
-            moved = (nxt != loc).any(axis=1)
-        else:
-            where = loc[:, None]
-            moved = (self._monitor.step(where, inputs) != where).any(axis=1)
+        where = loc[:, None] if loc.ndim else loc
+        moved = (self._monitor.step(where, self._inputs(states)) != where).any(axis=1)
         return moved if moved.any() else None
+
+    def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
+        """The monitor's inputs for (state, action) pairs: a guard may read the action, and
+        a move under any action counts."""
+        inputs = {name: states[:, i, None] for i, name in enumerate(self.names)}
+        inputs["action"] = self._actions
+        return inputs
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
                 ) -> list[str | None]:
