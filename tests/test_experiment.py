@@ -255,8 +255,10 @@ def test_overrides() -> None:
 def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
     # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
     out = tmp_path / "results"
-    rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "2",
-               "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes", "5"])
+    # One seed, in process: the pendulum's quick run above covers seeds and workers.
+    rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
+               "1", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
+               "5"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["experiment_config"]["system"] == system
