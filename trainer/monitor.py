@@ -294,7 +294,7 @@ class Monitor:
         here directly)."""
         nxt = np.full(shape, loc, dtype=np.int64)
         for fire, target in self._first_true(loc, env):
-            nxt[np.broadcast_to(fire, shape)] = target
+            np.copyto(nxt, target, where=fire)  # `where` broadcasts
         return nxt
 
     def exits(self, loc: int, env: Mapping[str, np.ndarray], shape: tuple[int, ...]
