@@ -123,7 +123,16 @@ class ServerProcess:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
     def start(self, timeout: float = 60.0) -> ServerProcess:
+        """Start the process and wait until it is ready (RuntimeError if it is running:
+        a second process on the same port would fail to bind while the first answered
+        the readiness probe, and the first would outlive the caller)."""
+        if self.running:
+            raise RuntimeError(f"the server on port {self.port} is already running")
         env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": str(self.data_dir),
                "PYTHONUNBUFFERED": "1", **self.extra_env}
         root = Path(__file__).resolve().parent.parent
@@ -176,7 +185,8 @@ class ServerProcess:
         return self.proc.returncode
 
     def __enter__(self) -> ServerProcess:
-        return self.start()
+        """Starts the server unless it is running (`with ServerProcess(...).start() as s`)."""
+        return self if self.running else self.start()
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,32 @@ def gc_state_restored() -> Iterator[None]:
             gc.enable()
         pytest.fail(f"the test left the garbage collector changed: thresholds, frozen "
                     f"objects, enabled = {found}, before {(thresholds, frozen, enabled)}")
+
+
+def _live_children() -> list[str]:
+    """Command lines of this process's children that are still running (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == os.getpid() and fields[0] != "Z":
+                out.append((stat.parent / "cmdline").read_bytes().replace(b"\0", b" ")
+                           .decode(errors="replace").strip())
+        except (OSError, IndexError, ValueError):
+            continue  # the process ended while being read
+    return out
+
+
+@pytest.fixture(autouse=True, scope="module")
+def no_process_outlives_its_module() -> Iterator[None]:
+    """Fail a module that leaves a server (or any child process) running after its
+    fixtures are torn down: it would hold a port and a CPU share into later tests."""
+    yield
+    if not Path("/proc/self/stat").exists():
+        return
+    left = _live_children()
+    if left:
+        pytest.fail(f"child processes still running after the module: {left}")
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ controller at its own served threshold, and the service serves it.
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import textwrap
 from pathlib import Path
@@ -124,13 +125,21 @@ def test_evaluate_without_a_truth_runs_the_closed_loop(
 
 def test_it_serves(checkpoint: Path, tmp_path: Path) -> None:
     est = load_checkpoint(checkpoint).estimator()
-    with ServerProcess(checkpoint, tmp_path / "data").start() as server, \
-            SafetyClient(server.url) as client:
+    server = ServerProcess(checkpoint, tmp_path / "data")
+    with server.start() as entered, SafetyClient(server.url) as client:
+        # Started, then entered: one process (a second could not bind the port while the
+        # first answered its readiness probe, and the first would outlive the test).
+        assert entered is server
+        with pytest.raises(RuntimeError, match="already running"):
+            server.start()
         model = client.model()
         assert model["system"] == "byo_rail" and model["actions"] == ["left", "coast", "right"]
         states = np.random.default_rng(0).uniform(-0.9, 0.9, size=(64, 2))
         doc = client.masks(states, "OnRail")
         np.testing.assert_array_equal(doc["mask"], est.query(states, "OnRail").mask)
+    assert not server.running
+    with pytest.raises(OSError):  # nothing is left listening on the port
+        socket.create_connection(("127.0.0.1", server.port), timeout=2).close()
 
 
 def test_evaluate_refuses_a_file_that_is_not_a_checkpoint(

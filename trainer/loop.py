@@ -274,9 +274,9 @@ def train(
             replay.seed_member(k, core.merged())
     learns = torch.tensor([not m.frozen for m in members])
     # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
-    around = torch.from_numpy(neighbourhood(spec.n_state, np.array([m.margin for m in members])))
-    if not any(m.margin for m in members):
-        around = around[:, :1]  # the state itself: no extra forward passes
+    # None without margins: the state itself, no extra rows to build or evaluate.
+    around = torch.from_numpy(neighbourhood(spec.n_state, np.array(
+        [m.margin for m in members]))) if any(m.margin for m in members) else None
     masked = torch.tensor([m.variant != "dqn" for m in members])
     tau = np.array([[cfg.mask_threshold if m.threshold is None else m.threshold]
                     for m in members], dtype=np.float32)
@@ -304,14 +304,17 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
             x = encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)
-            x = x.repeat(1, around.shape[1], 1)
-            x[..., : spec.n_state] += around
+            if around is not None:
+                x = x.repeat(1, around.shape[1], 1)
+                x[..., : spec.n_state] += around
             values = est(x)  # (K, 1 + 2S, A): the state itself, then its neighbours
             if floor is not None:
                 values = torch.minimum(values, floor(x))
-            safety = values.min(dim=1).values  # the served value: min over the neighbourhood
+            q = values[:, 0]
+            # The served value: the minimum over the neighbourhood.
+            safety = q if around is None else values.min(dim=1).values
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
-        res = answer(safety.numpy(), tau, q=values[:, 0].numpy())
+        res = answer(safety.numpy(), tau, q=q.numpy())
         ok = (res.permitted if cfg.all_blocked == "fallback"
               else res.mask.astype(bool) | res.all_blocked[:, None])
         permitted = torch.from_numpy(ok) | ~masked.unsqueeze(-1)
