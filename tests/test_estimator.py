@@ -313,6 +313,25 @@ def test_members_train_as_if_alone() -> None:
         np.testing.assert_allclose(b0, b1, atol=1e-6)
 
 
+@pytest.mark.parametrize("loss", ["mse", "logistic"])
+def test_an_update_without_its_loss_value_is_the_same_step(loss: str) -> None:
+    # The loop and the online learner skip the loss's value where they do not use it.
+    from trainer.estimator import UpdateRule
+
+    rule = UpdateRule(loss=loss)  # type: ignore[arg-type]
+    nets = [MemberMLP(2, SPEC.input_dim, (8,), 2, activation="tanh", out_tanh=True,
+                      seeds=[3, 9]) for _ in range(2)]
+    opts = [make_adam(n, 1e-2) for n in nets]
+    for step in range(5):
+        batch = make_batch(2, 16, seed=step)
+        assert estimator_update(nets[0], opts[0], batch, rule=rule).shape == (2,)
+        assert estimator_update(nets[1], opts[1], batch, rule=rule, report=False) is None
+    for (w0, b0), (w1, b1) in zip(nets[0].member_arrays(1), nets[1].member_arrays(1),
+                                  strict=True):
+        np.testing.assert_array_equal(w0, w1)
+        np.testing.assert_array_equal(b0, b1)
+
+
 def test_the_snap_applies_to_two_action_systems_only() -> None:
     # With three actions eq. 11's fixed point is not binary: one safe action of three gives
     # clip(1 + 2 * (1 - 1 - 1) / 3) = 1/3 one step back; snapping would distort it.

@@ -171,8 +171,11 @@ def estimator_update(
     batch: SafetyBatch,
     active: torch.Tensor | None = None,
     rule: UpdateRule = PAPER_RULE,
-) -> torch.Tensor:
-    """One gradient step on the summed per-member losses of eq. 11-12; returns them (K,).
+    report: bool = True,
+) -> torch.Tensor | None:
+    """One gradient step on the summed per-member losses of eq. 11-12; returns them (K,)
+    before the step (None with `report` False: the gradient does not need the loss's
+    value, and the logistic loss's value costs a dozen tensor operations).
 
     The gradient is computed by hand (`MemberMLP.backward_into`): d/dQ of the
     MSE is 2 w (Q - target) / B at the taken action and 0 elsewhere. `active`
@@ -191,6 +194,8 @@ def estimator_update(
         d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))
     net.backward_into(cache, d_out, pre_activation=rule.loss == "logistic")
     optimizer.step()
+    if not report:
+        return None
     q = y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
     return _loss_values(q, err, w, rule)
 

@@ -340,7 +340,7 @@ def train(
                 for _ in range(cfg.est_updates):
                     batch = replay.sample(cfg.est_batch, gen)
                     estimator_update(est, est_opt, batch, active=(replay.size() > 0) & learns,
-                                     rule=rule)
+                                     rule=rule, report=False)
                     updates += 1
             if step >= cfg.learning_starts:
                 dqn.update(cfg.dqn_batch, gen)

@@ -121,13 +121,14 @@ class OnlineEstimator:
         """Run n gradient steps on eq. 11-12; returns the last loss (nan if no data)."""
         if int(self.replay.size()[0]) == 0:
             return float("nan")
-        loss = float("nan")
-        for _ in range(n_steps):
+        loss: torch.Tensor | None = None
+        for k in range(n_steps):
             batch = self.replay.sample(self.config.batch_size, self.generator)
-            loss = float(estimator_update(self.net, self.optimizer, batch,
-                                          rule=self.rule)[0])
+            # Only the last step's loss is returned: the others need not be computed.
+            loss = estimator_update(self.net, self.optimizer, batch, rule=self.rule,
+                                    report=k == n_steps - 1)
             self.updates += 1
-        return loss
+        return float("nan") if loss is None else float(loss[0])
 
     @torch.inference_mode()
     def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
