@@ -10,8 +10,9 @@ pair and as the median over pairs:
 * service figures 1-4: each figure's own ratio to its floor (measured on the
   same server in the same run), after / before;
 * training rows b-d: member-steps/s after / before, and the same normalised
-  by row a (the plain loop, identical code in both trees, so it measures what
-  the machine gave each run).
+  by row a (the plain loop: the bench's own code over each tree's pendulum env,
+  whose step costs the same in both, so it measures what the machine gave each
+  run).
 
     python bench/before_after.py \\
         --service is_before1.json is_after1.json --service is_before2.json is_after2.json \\
@@ -116,7 +117,8 @@ def render(service: list[tuple[dict[str, Any], dict[str, Any]]],
     if training:
         out += ["## Training (`bench/bench_training.py`)", "",
                 "Each cell: member-steps/s before -> after (after / before; the same "
-                "normalised by row a, the plain loop, which is the same code in both trees).",
+                "normalised by row a, the plain loop: the bench's own code, so it measures "
+                "what the machine gave each run).",
                 "",
                 _table(["row", *[f"pair {k + 1}" for k in range(len(training))],
                         "median after / before", "median, normalised by row a"],
@@ -135,8 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not args.service and not args.training:
         p.error("give at least one --service or --training pair")
-    command = "python bench/before_after.py " + shlex.join(sys.argv[1:] if argv is None
-                                                            else argv)
+    shown = list(sys.argv[1:] if argv is None else argv)
+    for i, a in enumerate(shown[:-1]):
+        if a == "--note":
+            shown[i + 1] = "<the paragraph below>"
+    command = "python bench/before_after.py " + shlex.join(shown)
     service = [(_load(b), _load(a)) for b, a in args.service]
     training = [(_load(b), _load(a)) for b, a in args.training]
     args.out.write_text(render(service, training, args.note, command))
