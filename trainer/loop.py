@@ -307,7 +307,7 @@ def train(
             if around is not None:
                 x = x.repeat(1, around.shape[1], 1)
                 x[..., : spec.n_state] += around
-            values = est(x)  # (K, 1 + 2S, A): the state itself, then its neighbours
+            values = est(x)  # (K, rows, A): the state itself, then any neighbours
             if floor is not None:
                 values = torch.minimum(values, floor(x))
             q = values[:, 0]

@@ -180,7 +180,8 @@ class Domain:
         return bad
 
     def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
-        if isinstance(locations, (int, np.integer)):  # one location (every query)
+        if isinstance(locations, (int, np.integer)) or (
+                isinstance(locations, np.ndarray) and locations.ndim == 0):  # one location
             at = int(locations)
             if not self._guarded_at[at]:
                 return None
