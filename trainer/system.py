@@ -159,7 +159,6 @@ class Domain:
             for t in monitor.transitions:
                 if t.source != t.target:
                     self._guarded[monitor.index(t.source)] = True
-        self._guarded_at = self._guarded.tolist()
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
         """(n,) bool, True where out of domain; None when every state is inside.
@@ -183,7 +182,7 @@ class Domain:
         if isinstance(locations, (int, np.integer)) or (
                 isinstance(locations, np.ndarray) and locations.ndim == 0):  # one location
             at = int(locations)
-            if not self._guarded_at[at]:
+            if not self._guarded[at]:
                 return None
             shape = (states.shape[0], self._actions.shape[1])
             exits = self._monitor.exits(at, self._inputs(states), shape)
@@ -194,7 +193,7 @@ class Domain:
         loc = np.asarray(locations, dtype=np.int64)
         if not self._guarded[loc].any():
             return None
-        where = loc[:, None] if loc.ndim else loc
+        where = loc[:, None]  # one location per state
         moved = (self._monitor.step(where, self._inputs(states)) != where).any(axis=1)
         return moved if moved.any() else None
 
