@@ -212,6 +212,20 @@ def test_guard_division_by_zero_is_quiet_and_false() -> None:
     assert out.tolist() == [True, False, True]  # 1/0 = inf > 1; 0/0 = nan compares False
 
 
+@pytest.mark.parametrize("text", ["abs(theta) >= 0.35 and not omega < -1",
+                                  "min(theta, omega) < max(-theta, 2) or -theta > 0",
+                                  "theta * 1e308 > omega - 1e308"])
+def test_guards_are_quiet_on_nan_inf_and_overflow_under_any_error_state(text: str) -> None:
+    # Only arithmetic enters np.errstate (the others cannot warn): both must stay quiet
+    # even where a caller made numpy raise on every floating-point error.
+    g = Guard(text, INPUTS)
+    values = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0])
+    with np.errstate(all="raise"), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = g.evaluate({"theta": values, "omega": values[::-1]})
+    assert out.dtype == bool and out.shape == values.shape
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [

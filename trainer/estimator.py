@@ -369,7 +369,8 @@ class Estimator:
         self._w_state = np.ascontiguousarray(w1[:n_state], dtype=np.float32)
         self._loc_bias = np.ascontiguousarray(w1[n_state:] + b1, dtype=np.float32)  # (L, H)
         # A step along the scaled state moves the first layer linearly: fold it in once.
-        self._offsets = neighbourhood(n_state, self.margin) @ self._w_state  # (1 + 2S, H)
+        # (1 + 2S, 1, H): broadcast against (n, H), the rows of every state at once.
+        self._offsets = (neighbourhood(n_state, self.margin) @ self._w_state)[:, None, :]
         self._act = NP_ACTIVATIONS[activation]
 
     def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
@@ -423,7 +424,7 @@ class Estimator:
         if self.margin > 0.0:
             n = h.shape[0]
             # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
-            h = (h[None, :, :] + self._offsets[:, None, :]).reshape(-1, h.shape[1])
+            h = np.add(h, self._offsets).reshape(-1, h.shape[1])
             values = self._rest(h).reshape(-1, n, self.spec.n_actions)
             return values.min(axis=0), values[0]
         q = self._rest(h)

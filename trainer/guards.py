@@ -145,6 +145,9 @@ class _Compiler:
     def __init__(self, text: str, allowed: frozenset[str] | None) -> None:
         self.text = text
         self.allowed = allowed
+        self.arithmetic = False
+        """Whether the expression has a + - * /: the only operations that can overflow or
+        divide by zero (comparisons, abs, min, max, negation and logic never warn)."""
         self.names: set[str] = set()
         self.depth = 0
 
@@ -247,6 +250,7 @@ class _Compiler:
             sym = _REFUSED_OPS.get(type(node.op), type(node.op).__name__)
             raise self._fail(f"operator {sym!r}{_OP_HINTS.get(sym, '')} is not allowed")
         sym, op = entry
+        self.arithmetic = True
         lk, lf = self.compile(node.left)
         rk, rf = self.compile(node.right)
         self._expect(lk, "num", node.left, f"left operand of '{sym}'")
@@ -342,6 +346,7 @@ class Guard:
     canonical: str = field(init=False, compare=False, repr=False)
     """Normalised text (``ast.unparse``), used for structural monitor equality."""
     _fn: _Fn = field(init=False, compare=False, repr=False)
+    _arithmetic: bool = field(init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         text = self.text
@@ -374,6 +379,7 @@ class Guard:
         object.__setattr__(self, "names", frozenset(compiler.names))
         object.__setattr__(self, "canonical", ast.unparse(tree))
         object.__setattr__(self, "_fn", fn)
+        object.__setattr__(self, "_arithmetic", compiler.arithmetic)
 
     def evaluate(self, inputs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Boolean array: the guard for every element of the (broadcast) batch.
@@ -388,6 +394,8 @@ class Guard:
         return self._eval(env)
 
     def _eval(self, env: Mapping[str, np.ndarray]) -> np.ndarray:
+        if not self._arithmetic:  # nothing that can warn: no error-state context to enter
+            return np.asarray(self._fn(env), dtype=bool)
         # Division by zero gives inf/nan (nan compares False); that is a
         # well-defined outcome for a guard, not worth a warning per step.
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

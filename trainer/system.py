@@ -170,9 +170,9 @@ class Domain:
         states = np.asarray(states, dtype=np.float64)
         bad = None
         if self.bounded:
-            out = ((states < self.low) | (states > self.high)).any(axis=1)
-            if out.any():
-                bad = out
+            out = (states < self.low) | (states > self.high)
+            if out.any():  # the common answer is "all inside": one reduction for it
+                bad = out.any(axis=1)
         moved = self._moved(states, locations)
         if moved is not None:
             bad = moved if bad is None else bad | moved
@@ -186,10 +186,11 @@ class Domain:
                 return None
             shape = (states.shape[0], self._actions.shape[1])
             exits = self._monitor.exits(at, self._inputs(states), shape)
+            if not exits.any():  # the common answer: one reduction, nothing broadcast
+                return None
             if exits.ndim != 2 or exits.shape[0] != shape[0]:  # a guard without the state
                 exits = np.broadcast_to(exits, shape)
-            moved = exits.any(axis=1)
-            return moved if moved.any() else None
+            return exits.any(axis=1)
         loc = np.asarray(locations, dtype=np.int64)
         if not self._guarded[loc].any():
             return None
