@@ -30,13 +30,14 @@ def random_q(n: int, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize("epsilon", [0.0, 0.3, 1.0])
 @pytest.mark.parametrize("blocked", [0, 1])
 def test_blocked_action_is_never_chosen(epsilon: float, blocked: int) -> None:
-    q = random_q(N, seed=blocked)
+    n = 1000  # a rule, not a frequency: fewer rows than the statistical tests need
+    q = random_q(n, seed=blocked)
     q[:, blocked] += 100.0  # the blocked action would win every greedy comparison
-    allowed = torch.ones(N, 2, dtype=torch.bool)
+    allowed = torch.ones(n, 2, dtype=torch.bool)
     allowed[:, blocked] = False
     for seed in range(3):
-        actions = masked_epsilon_greedy(q, allowed, epsilon, gen(seed))
-        assert actions.shape == (N,) and actions.dtype == torch.int64
+        actions = masked_epsilon_greedy(q, allowed, epsilon, gen(seed, n))
+        assert actions.shape == (n,) and actions.dtype == torch.int64
         assert torch.all(actions == 1 - blocked)
 
 

@@ -213,6 +213,7 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
 
 
 def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> None:
+    import selectors
     import socket
     import time
 
@@ -228,14 +229,14 @@ def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> No
             socks.append(s)
         deadline = time.monotonic() + 60  # a bound on waiting, not a timing assertion
         open_ = set(range(len(socks)))
-        while open_ and time.monotonic() < deadline:
-            for i in list(open_):
-                socks[i].settimeout(0.2)
-                try:
-                    if socks[i].recv(1) == b"":
-                        open_.discard(i)  # closed by the server
-                except TimeoutError:
-                    pass
+        with selectors.DefaultSelector() as waiting:  # all of them at once
+            for i, s in enumerate(socks):
+                waiting.register(s, selectors.EVENT_READ, i)
+            while open_ and time.monotonic() < deadline:
+                for key, _ in waiting.select(timeout=1.0):
+                    if key.fileobj.recv(1) == b"":  # type: ignore[union-attr]
+                        open_.discard(key.data)  # closed by the server
+                        waiting.unregister(key.fileobj)
         for s in socks:
             s.close()
         assert not open_, f"{len(open_)} half-open connections still held"
