@@ -9,11 +9,17 @@ transfer, a streamed NDJSON upload) is counted as it is received, and the
 first chunk that crosses the limit raises `BodyTooLarge`, an HTTPException,
 so that FastAPI answers 413 from wherever the body was being read. The
 message names the limit and the setting.
+
+A body must also arrive whole within BODY_TIMEOUT_S of the request's start,
+or the request is answered 408 and its connection closed (uvicorn itself
+waits for a body for ever, so a client that stops mid-body would hold its
+connection and the route's task).
 """
 
 from __future__ import annotations
 
 import asyncio
+from typing import Any
 
 from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -75,22 +81,47 @@ class BodyLimitMiddleware:
             return
         received = 0
         started = False
+        complete = False
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.timeout_s
-        complete = False
+        # One timer per request, armed by the first receive (a route that never reads the
+        # body pays nothing): when it fires, the task awaiting a receive is cancelled and
+        # the cancellation is turned into BodyTimeout there, as asyncio.timeout does, for
+        # a third of its cost per request.
+        timer: asyncio.TimerHandle | None = None
+        reader: asyncio.Task[Any] | None = None  # the task awaiting a receive now
+        late = False
+
+        def expire() -> None:
+            nonlocal late
+            late = True
+            if reader is not None:
+                reader.cancel()
 
         async def limited_receive() -> Message:
-            nonlocal received, complete
+            nonlocal received, complete, timer, reader
             if complete:  # after the body only a disconnect can come: no deadline for it
                 return await receive()
+            if late:
+                raise BodyTimeout(self.timeout_s)
+            if timer is None:
+                timer = loop.call_at(deadline, expire)
+            task = asyncio.current_task()
+            assert task is not None
+            cancelling = task.cancelling()
+            reader = task
             try:
-                # asyncio.timeout, not wait_for: no task per message (a body that has
-                # already arrived is taken in the same loop iteration).
-                async with asyncio.timeout_at(deadline):
-                    message = await receive()
-            except TimeoutError:
-                raise BodyTimeout(self.timeout_s) from None
+                message = await receive()
+            except asyncio.CancelledError:
+                # Ours only if no one else asked too (then their cancellation goes on).
+                if late and task.uncancel() <= cancelling:
+                    raise BodyTimeout(self.timeout_s) from None
+                raise
+            finally:
+                reader = None
             complete = message["type"] != "http.request" or not message.get("more_body", False)
+            if complete:
+                timer.cancel()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
@@ -115,3 +146,6 @@ class BodyLimitMiddleware:
             start, body = problems.raw_start(408, e.detail, [(b"connection", b"close")])
             await send(start)
             await send(body)
+        finally:
+            if timer is not None:
+                timer.cancel()

@@ -451,6 +451,53 @@ def test_7_a_client_that_hangs_up_mid_body_is_no_server_error(checkpoint: Path,
         assert "Traceback" not in server.log() and "ERROR" not in server.log()
 
 
+def test_7_a_body_that_stops_arriving_is_408_and_one_that_trickles_in_is_answered(
+        checkpoint: Path, tmp_path: Path) -> None:
+    import socket
+    import time
+    import urllib.request
+
+    from service.testing import ServerProcess
+
+    def exchange(port: int, path: str, pieces: list[bytes], length: int) -> bytes:
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+            s.sendall(f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                      f"Content-Type: application/json\r\nContent-Length: {length}\r\n"
+                      "Connection: close\r\n\r\n".encode())
+            for piece in pieces:
+                s.sendall(piece)
+                time.sleep(0.2)  # separate receives, each well inside the deadline
+            out = b""
+            while chunk := s.recv(65536):  # the server closes the connection
+                out += chunk
+            return out
+
+    mask = b'{"state": [0.1, 0.2], "location": "Upright"}'
+    with ServerProcess(checkpoint, tmp_path / "data",
+                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
+                            "SAFETY_ESTIMATOR_BODY_TIMEOUT_S": "1.5"}) as server:
+        # The mask app and a router route: a body a third sent, then nothing.
+        for path in ("/v1/mask", "/v1/transitions"):
+            reply = exchange(server.port, path, [b'{"state": [0.'], 1000)
+            head, _, body = reply.partition(b"\r\n\r\n")
+            assert head.startswith(b"HTTP/1.1 408"), reply
+            assert b"application/problem+json" in head
+            assert b"SAFETY_ESTIMATOR_BODY_TIMEOUT_S" in body and b"1.5 s" in body
+        # The same deadline does not cut a body that arrives in pieces in time.
+        reply = exchange(server.port, "/v1/mask", [mask[:10], mask[10:30], mask[30:]], len(mask))
+        assert reply.startswith(b"HTTP/1.1 200"), reply
+        assert b'"out_of_domain":false' in reply
+        with urllib.request.urlopen(server.url + "/metrics") as r:
+            text = r.read().decode()
+        timed_out = {line.split("{")[1].split("}")[0]: float(line.rsplit(" ", 1)[1])
+                     for line in text.splitlines()
+                     if line.startswith("safety_estimator_http_requests_total{")
+                     and 'status="408"' in line}
+        assert sorted(timed_out.values()) == [1.0, 1.0], timed_out  # one per route
+        assert 'status="500"' not in text
+        assert "Traceback" not in server.log() and "ERROR" not in server.log()
+
+
 # ------------------------------------------------------------------ 3. the log's identity
 
 

@@ -256,6 +256,54 @@ def test_body_limit_by_content_length_reads_nothing() -> None:
     assert b"1000 bytes" in sent[1]["body"]
 
 
+async def _stalled_body(timeout_s: float, cancel_after: float | None
+                        ) -> tuple[list[dict], BaseException | None, int]:
+    """A body that stops after one chunk, under a body timeout; optionally the request's
+    task is cancelled from outside after `cancel_after` s. (sent, escaped, timers left)."""
+    loop = asyncio.get_running_loop()
+    chunks = [{"type": "http.request", "body": b"x", "more_body": True}]
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        if chunks:
+            return chunks.pop()
+        await asyncio.Event().wait()  # the rest never comes
+        raise AssertionError("unreachable")
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    async def app(scope: dict, receive_, send_) -> None:
+        while (await receive_()).get("more_body"):
+            pass
+
+    mw = BodyLimitMiddleware(app, 1000, timeout_s=timeout_s)
+    task = asyncio.ensure_future(mw({"type": "http", "headers": []}, receive, send))
+    if cancel_after is not None:
+        loop.call_later(cancel_after, task.cancel)
+    escaped: BaseException | None = None
+    try:
+        await task
+    except BaseException as e:  # noqa: BLE001 - what escapes is the observation
+        escaped = e
+    # Timers still armed once the request is over (none of the test's own are left).
+    live = [h for h in loop._scheduled if not h.cancelled()]  # type: ignore[attr-defined]
+    return sent, escaped, len(live)
+
+
+def test_a_stalled_body_is_answered_408_naming_the_setting() -> None:
+    sent, escaped, live = asyncio.run(_stalled_body(0.05, None))
+    assert escaped is None and sent[0]["status"] == 408
+    assert b"BODY_TIMEOUT_S" in sent[1]["body"] and live == 0
+
+
+def test_a_cancelled_request_stays_cancelled_and_leaves_no_timer() -> None:
+    # Cancelled from outside (a shutdown) before the deadline: the cancellation goes on,
+    # no 408 is made up, and the body timer is gone with the request.
+    sent, escaped, live = asyncio.run(_stalled_body(30.0, 0.05))
+    assert isinstance(escaped, asyncio.CancelledError) and sent == [] and live == 0
+
+
 def test_body_limit_streamed_stops_at_the_limit() -> None:
     chunks = [b"x" * 400] * 10
     sent, pulled = run_middleware([], chunks, 1000)
