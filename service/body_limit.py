@@ -86,8 +86,9 @@ class BodyLimitMiddleware:
         deadline = loop.time() + self.timeout_s
         # One timer per request, armed by the first receive (a route that never reads the
         # body pays nothing): when it fires, the task awaiting a receive is cancelled and
-        # the cancellation is turned into BodyTimeout there, as asyncio.timeout does, for
-        # a third of its cost per request.
+        # the cancellation is turned into BodyTimeout there. This is asyncio.timeout's
+        # rule without its context object and timer per receive, which every request
+        # paid (docs/DESIGN_NOTES.md).
         timer: asyncio.TimerHandle | None = None
         reader: asyncio.Task[Any] | None = None  # the task awaiting a receive now
         late = False
