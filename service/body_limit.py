@@ -85,43 +85,50 @@ class BodyLimitMiddleware:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.timeout_s
         # One timer per request, armed by the first receive (a route that never reads the
-        # body pays nothing): when it fires, the task awaiting a receive is cancelled and
-        # the cancellation is turned into BodyTimeout there. This is asyncio.timeout's
+        # body pays nothing): when it fires, every task awaiting a receive is cancelled
+        # and the cancellation is turned into BodyTimeout there. This is asyncio.timeout's
         # rule without its context object and timer per receive, which every request
         # paid (docs/DESIGN_NOTES.md).
         timer: asyncio.TimerHandle | None = None
-        reader: asyncio.Task[Any] | None = None  # the task awaiting a receive now
+        waiting: dict[asyncio.Task[Any], int] = {}  # reader -> its cancel requests before
         late = False
 
         def expire() -> None:
             nonlocal late
             late = True
-            if reader is not None:
-                reader.cancel()
+            for task in waiting:
+                task.cancel()
 
         async def limited_receive() -> Message:
-            nonlocal received, complete, timer, reader
+            nonlocal received, complete, timer
             if complete:  # after the body only a disconnect can come: no deadline for it
                 return await receive()
-            if late:
-                raise BodyTimeout(self.timeout_s)
-            if timer is None:
-                timer = loop.call_at(deadline, expire)
-            task = asyncio.current_task()
-            assert task is not None
-            cancelling = task.cancelling()
-            reader = task
-            try:
-                message = await receive()
-            except asyncio.CancelledError:
-                # Ours only if no one else asked too (then their cancellation goes on).
-                if late and task.uncancel() <= cancelling:
+            if late:  # past the deadline: only what has already arrived is taken
+                try:
+                    async with asyncio.timeout_at(deadline):
+                        message = await receive()
+                except TimeoutError:
                     raise BodyTimeout(self.timeout_s) from None
-                raise
-            finally:
-                reader = None
+            else:
+                if timer is None:
+                    timer = loop.call_at(deadline, expire)
+                task = asyncio.current_task()
+                assert task is not None
+                waiting[task] = task.cancelling()
+                try:
+                    message = await receive()
+                except asyncio.CancelledError:
+                    # Ours only if no one else asked too (then their cancellation goes on).
+                    if late and task.uncancel() <= waiting[task]:
+                        raise BodyTimeout(self.timeout_s) from None
+                    raise
+                else:
+                    if late:  # receive() kept its message through our cancel: undo the cancel
+                        task.uncancel()
+                finally:
+                    del waiting[task]
             complete = message["type"] != "http.request" or not message.get("more_body", False)
-            if complete:
+            if complete and timer is not None:
                 timer.cancel()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))

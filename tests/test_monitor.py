@@ -143,6 +143,25 @@ def test_exits_is_next_from_leaving_the_location() -> None:
     assert m.exits(1, env, shape).shape == (4, 1)
 
 
+def test_the_domain_answers_a_guard_on_the_action_alone_for_any_batch() -> None:
+    # From A the action 2 always leaves, whatever the state: every state there is out of
+    # domain, at any batch size, and an empty batch has nothing outside.
+    from trainer.system import StateDim, SystemSpec
+
+    m = Monitor(locations=["A", "B"], initial="A", outputs={"A": 1, "B": -1},
+                transitions=[MonitorTransition("A", "B", "action >= 2")],
+                inputs=["x", "action"])
+    spec = SystemSpec.from_monitor("act", [StateDim(name="x", scale=1.0, low=-1.0, high=1.0)],
+                                   ["a0", "a1", "a2"], m)
+    domain = spec.domain
+    assert domain.outside(np.zeros((0, 1)), 0) is None
+    for n in (1, 3):
+        out = domain.outside(np.zeros((n, 1)), 0)
+        assert out is not None and out.tolist() == [True] * n
+        assert domain.outside(np.zeros((n, 1)), 1) is None  # B has no way out
+    assert domain.outside(np.zeros((0, 1)), np.zeros(0, dtype=np.int64)) is None
+
+
 def test_index_and_output_errors_name_the_problem() -> None:
     m = upright_fallen_monitor()
     with pytest.raises(ValueError, match=r"'Sideways'.*\['Upright', 'Fallen'\]"):

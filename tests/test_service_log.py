@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import sqlite3
 import threading
 from pathlib import Path
@@ -302,6 +303,102 @@ def test_a_cancelled_request_stays_cancelled_and_leaves_no_timer() -> None:
     # no 408 is made up, and the body timer is gone with the request.
     sent, escaped, live = asyncio.run(_stalled_body(30.0, 0.05))
     assert isinstance(escaped, asyncio.CancelledError) and sent == [] and live == 0
+
+
+async def _body_timeout_app(timeout_s: float, messages: list[dict], app) -> list[dict]:
+    """Run `app(scope, receive, send)` under the body limit; the body is `messages`, then
+    nothing more ever comes. What the app sent."""
+    pending = list(reversed(messages))
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        if pending:
+            return pending.pop()
+        await asyncio.Event().wait()
+        raise AssertionError("unreachable")
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    await BodyLimitMiddleware(app, 1000, timeout_s=timeout_s)(
+        {"type": "http", "headers": []}, receive, send)
+    return sent
+
+
+def test_every_task_waiting_for_the_body_times_out() -> None:
+    # Two readers at once (a disconnect listener beside a body read): both are cancelled
+    # at the deadline, not only the last one to start waiting.
+    outcome: dict[str, str] = {}
+
+    async def app(scope: dict, receive_, send_) -> None:
+        async def read(name: str) -> None:
+            try:
+                while (await receive_()).get("more_body"):
+                    pass
+            except BaseException as e:
+                outcome[name] = type(e).__name__
+                raise
+
+        a = asyncio.ensure_future(read("a"))
+        await asyncio.sleep(0)  # a waits in receive
+        b = asyncio.ensure_future(read("b"))
+        _, pending = await asyncio.wait([a, b], timeout=5.0)
+        outcome["still waiting"] = str(len(pending))
+        for reader in pending:  # one still waiting would otherwise hang the test
+            reader.cancel()
+        await asyncio.gather(a, b, return_exceptions=True)
+
+    asyncio.run(_body_timeout_app(0.05, [{"type": "http.request", "body": b"x",
+                                          "more_body": True}], app))
+    assert outcome == {"a": "BodyTimeout", "b": "BodyTimeout", "still waiting": "0"}
+
+
+def test_a_body_that_arrived_in_time_is_read_even_after_the_deadline() -> None:
+    # The limit is on the client's sending, not on how fast the app reads: after the
+    # deadline a receive still gets what has arrived (and only a wait is refused).
+    async def app(scope: dict, receive_, send_) -> None:
+        first = await receive_()
+        await asyncio.sleep(0.1)  # past the deadline before the next read
+        second = await receive_()
+        body = first["body"] + second["body"]
+        await send_({"type": "http.response.start", "status": 200, "headers": []})
+        await send_({"type": "http.response.body", "body": body})
+
+    body = [{"type": "http.request", "body": b"x", "more_body": True},
+            {"type": "http.request", "body": b"y", "more_body": False}]
+    sent = asyncio.run(_body_timeout_app(0.05, body, app))
+    assert sent[0]["status"] == 200 and sent[1]["body"] == b"xy"
+
+
+def test_a_receive_that_keeps_its_message_through_the_cancel_leaves_no_cancel_behind() -> None:
+    # A receive() that already had a message may absorb the cancellation and return it
+    # (anyio-style servers): the message counts, and the task is not left cancelling.
+    async def run() -> tuple[int, int]:
+        ready = asyncio.Event()
+
+        async def receive() -> dict:
+            with contextlib.suppress(asyncio.CancelledError):
+                await ready.wait()  # cancelled: the message arrived as the deadline struck
+            return {"type": "http.request", "body": b"x", "more_body": False}
+
+        seen: list[int] = []
+
+        async def app(scope: dict, receive_, send_) -> None:
+            message = await receive_()
+            seen.append(asyncio.current_task().cancelling())  # type: ignore[union-attr]
+            await send_({"type": "http.response.start", "status": 200, "headers": []})
+            await send_({"type": "http.response.body", "body": message["body"]})
+
+        sent: list[dict] = []
+
+        async def send(message: dict) -> None:
+            sent.append(message)
+
+        await BodyLimitMiddleware(app, 1000, timeout_s=0.05)(
+            {"type": "http", "headers": []}, receive, send)
+        return sent[0]["status"], seen[0]
+
+    assert asyncio.run(run()) == (200, 0)
 
 
 def test_body_limit_streamed_stops_at_the_limit() -> None:

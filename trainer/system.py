@@ -168,6 +168,8 @@ class Domain:
         leaves the locations asked about.
         """
         states = np.asarray(states, dtype=np.float64)
+        if states.shape[0] == 0:  # nothing to be outside (a guard may not read the state)
+            return None
         bad = None
         if self.bounded:
             out = (states < self.low) | (states > self.high)
