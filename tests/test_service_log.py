@@ -257,28 +257,30 @@ def test_body_limit_by_content_length_reads_nothing() -> None:
     assert b"1000 bytes" in sent[1]["body"]
 
 
-async def _stalled_body(timeout_s: float, cancel_after: float | None
-                        ) -> tuple[list[dict], BaseException | None, int]:
-    """A body that stops after one chunk, under a body timeout; optionally the request's
-    task is cancelled from outside after `cancel_after` s. (sent, escaped, timers left)."""
+async def _under_body_timeout(timeout_s: float, messages: list[dict], app=None,
+                              cancel_after: float | None = None
+                              ) -> tuple[list[dict], BaseException | None, int]:
+    """Run `app` (default: one that reads the whole body) under the body limit; the body
+    is `messages`, then nothing more ever comes; optionally the request's task is
+    cancelled from outside after `cancel_after` s. (sent, escaped, timers left)."""
     loop = asyncio.get_running_loop()
-    chunks = [{"type": "http.request", "body": b"x", "more_body": True}]
+    pending = list(reversed(messages))
     sent: list[dict] = []
 
     async def receive() -> dict:
-        if chunks:
-            return chunks.pop()
+        if pending:
+            return pending.pop()
         await asyncio.Event().wait()  # the rest never comes
         raise AssertionError("unreachable")
 
     async def send(message: dict) -> None:
         sent.append(message)
 
-    async def app(scope: dict, receive_, send_) -> None:
+    async def read_all(scope: dict, receive_, send_) -> None:
         while (await receive_()).get("more_body"):
             pass
 
-    mw = BodyLimitMiddleware(app, 1000, timeout_s=timeout_s)
+    mw = BodyLimitMiddleware(app or read_all, 1000, timeout_s=timeout_s)
     task = asyncio.ensure_future(mw({"type": "http", "headers": []}, receive, send))
     if cancel_after is not None:
         loop.call_later(cancel_after, task.cancel)
@@ -292,8 +294,11 @@ async def _stalled_body(timeout_s: float, cancel_after: float | None
     return sent, escaped, len(live)
 
 
+_ONE_CHUNK = [{"type": "http.request", "body": b"x", "more_body": True}]
+
+
 def test_a_stalled_body_is_answered_408_naming_the_setting() -> None:
-    sent, escaped, live = asyncio.run(_stalled_body(0.05, None))
+    sent, escaped, live = asyncio.run(_under_body_timeout(0.05, _ONE_CHUNK))
     assert escaped is None and sent[0]["status"] == 408
     assert b"BODY_TIMEOUT_S" in sent[1]["body"] and live == 0
 
@@ -301,28 +306,9 @@ def test_a_stalled_body_is_answered_408_naming_the_setting() -> None:
 def test_a_cancelled_request_stays_cancelled_and_leaves_no_timer() -> None:
     # Cancelled from outside (a shutdown) before the deadline: the cancellation goes on,
     # no 408 is made up, and the body timer is gone with the request.
-    sent, escaped, live = asyncio.run(_stalled_body(30.0, 0.05))
+    sent, escaped, live = asyncio.run(
+        _under_body_timeout(30.0, _ONE_CHUNK, cancel_after=0.05))
     assert isinstance(escaped, asyncio.CancelledError) and sent == [] and live == 0
-
-
-async def _body_timeout_app(timeout_s: float, messages: list[dict], app) -> list[dict]:
-    """Run `app(scope, receive, send)` under the body limit; the body is `messages`, then
-    nothing more ever comes. What the app sent."""
-    pending = list(reversed(messages))
-    sent: list[dict] = []
-
-    async def receive() -> dict:
-        if pending:
-            return pending.pop()
-        await asyncio.Event().wait()
-        raise AssertionError("unreachable")
-
-    async def send(message: dict) -> None:
-        sent.append(message)
-
-    await BodyLimitMiddleware(app, 1000, timeout_s=timeout_s)(
-        {"type": "http", "headers": []}, receive, send)
-    return sent
 
 
 def test_every_task_waiting_for_the_body_times_out() -> None:
@@ -348,8 +334,7 @@ def test_every_task_waiting_for_the_body_times_out() -> None:
             reader.cancel()
         await asyncio.gather(a, b, return_exceptions=True)
 
-    asyncio.run(_body_timeout_app(0.05, [{"type": "http.request", "body": b"x",
-                                          "more_body": True}], app))
+    asyncio.run(_under_body_timeout(0.05, _ONE_CHUNK, app))
     assert outcome == {"a": "BodyTimeout", "b": "BodyTimeout", "still waiting": "0"}
 
 
@@ -366,7 +351,7 @@ def test_a_body_that_arrived_in_time_is_read_even_after_the_deadline() -> None:
 
     body = [{"type": "http.request", "body": b"x", "more_body": True},
             {"type": "http.request", "body": b"y", "more_body": False}]
-    sent = asyncio.run(_body_timeout_app(0.05, body, app))
+    sent, _, _ = asyncio.run(_under_body_timeout(0.05, body, app))
     assert sent[0]["status"] == 200 and sent[1]["body"] == b"xy"
 
 
