@@ -1,9 +1,10 @@
 """The experiment end to end at test size, and its statistics.
 
 One quick run (`safety-estimator experiment --quick`: 3 models x 2 seeds x 20
-episodes over 2 worker processes, plus a 2-threshold sweep) is shared by the
-tests below; they check that the results folder is complete and that every
-number in summary.json can be recounted from the CSVs.
+episodes in process, plus a 2-threshold sweep) is shared by the tests below;
+they check that the results folder is complete and that every number in
+summary.json can be recounted from the CSVs. The parallel training it would
+run with --workers 2 is pinned against serial runs in test_training.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ EPISODES = QUICK["episodes"]
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("experiment")
     rc = main(["--quick", "--out", str(out / "results"), "--docs", str(out / "docs"),
-               "--workers", "2", "--no-progress"])
+               "--workers", "1", "--no-progress"])
     assert rc == 0
     return out
 
@@ -255,7 +256,7 @@ def test_overrides() -> None:
 def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
     # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
     out = tmp_path / "results"
-    # One seed, in process: the pendulum's quick run above covers seeds and workers.
+    # One seed: the pendulum's quick run above covers seeds.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
                "1", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
                "5"])
