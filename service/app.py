@@ -24,13 +24,13 @@ from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 
 from service import __version__, problems
-from service.allow import AllowMiddleware, allow_header
+from service.allow import AllowMiddleware
 from service.body_limit import BodyLimitMiddleware
 from service.gc_policy import startup_heap_frozen
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
 from service.routes import ROUTERS
-from service.routes.common import bad_input_response
+from service.routes.common import bad_input_response, http_problem
 from service.routes.mask import ENDPOINTS, MaskRoutes
 from service.security import Auth
 from service.settings import Settings
@@ -136,18 +136,3 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install(app, {path: endpoint.openapi(reads_open) for path, endpoint in ENDPOINTS.items()},
             reads_open=reads_open, spec=loaded_spec)
     return app
-
-
-PARSE_ERROR = "There was an error parsing the body"
-"""FastAPI's 400 for a body it cannot decode (not UTF-8): answered as the 422 it is."""
-
-
-def http_problem(scope: Any, exc: StarletteHTTPException) -> Response:
-    """An HTTPException (the routes', FastAPI's, Starlette's 404/405) as problem+json."""
-    headers = dict(exc.headers or {})
-    if exc.status_code == 400 and exc.detail == PARSE_ERROR:
-        return problems.response(422, [{"loc": ["body"], "type": "json_invalid",
-                                        "msg": "the body is not valid UTF-8 JSON"}])
-    if exc.status_code == 405:
-        headers["Allow"] = allow_header(scope)
-    return problems.response(exc.status_code, exc.detail, headers=headers or None)

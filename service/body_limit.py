@@ -33,13 +33,20 @@ def limit_message(limit: int, what: str = "request body") -> str:
             f"(setting {ENV_PREFIX}MAX_BODY_BYTES)")
 
 
+CLOSE = {"Connection": "close"}
+"""On a 408 and a 413: the rest of the body is unread, so the connection cannot carry
+another request (FastAPI's handler and the mask app send the exception's headers)."""
+
+
 class BodyTooLarge(HTTPException):
     def __init__(self, limit: int) -> None:
-        super().__init__(413, limit_message(limit))
+        super().__init__(413, limit_message(limit), headers=CLOSE)
 
 
-async def _send_413(send: Send, limit: int) -> None:
-    start, body = problems.raw_start(413, limit_message(limit), [(b"connection", b"close")])
+async def _refuse(send: Send, exc: HTTPException) -> None:
+    """Answer `exc` from this middleware, before the app has sent anything."""
+    extra = [(k.lower().encode(), v.encode()) for k, v in (exc.headers or {}).items()]
+    start, body = problems.raw_start(exc.status_code, exc.detail, extra)
     await send(start)
     await send(body)
 
@@ -59,7 +66,7 @@ def declared_length(scope: Scope) -> int | None:
 class BodyTimeout(HTTPException):
     def __init__(self, seconds: float) -> None:
         super().__init__(408, f"the request body did not arrive within {seconds:g} s "
-                              f"(setting {ENV_PREFIX}BODY_TIMEOUT_S)")
+                              f"(setting {ENV_PREFIX}BODY_TIMEOUT_S)", headers=CLOSE)
 
 
 class BodyLimitMiddleware:
@@ -77,7 +84,7 @@ class BodyLimitMiddleware:
         limit = self.max_bytes
         length = declared_length(scope)
         if length is not None and length > limit:
-            await _send_413(send, limit)
+            await _refuse(send, BodyTooLarge(limit))
             return
         received = 0
         started = False
@@ -144,16 +151,10 @@ class BodyLimitMiddleware:
 
         try:
             await self.app(scope, limited_receive, tracking_send)
-        except BodyTooLarge:
+        except (BodyTooLarge, BodyTimeout) as e:  # raised where no handler answered it
             if started:
                 raise
-            await _send_413(send, limit)
-        except BodyTimeout as e:
-            if started:
-                raise
-            start, body = problems.raw_start(408, e.detail, [(b"connection", b"close")])
-            await send(start)
-            await send(body)
+            await _refuse(send, e)
         finally:
             if timer is not None:
                 timer.cancel()

@@ -336,9 +336,13 @@ def test_body_limit(make_client: Callable[..., TestClient]) -> None:
 
     r = c.post("/v1/transitions", content=stream(),
                headers={**AUTH, "Content-Type": "application/json"})
-    assert r.status_code == 413
+    # Raised in the route and answered by its handler; the unread rest of the body means
+    # the connection cannot carry another request, whichever layer answers.
+    assert r.status_code == 413 and r.headers["connection"] == "close"
+    r = c.post("/v1/masks", content=stream(), headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and r.headers["connection"] == "close"  # the mask app
     r = c.post("/v1/masks", json={"states": [[0.1, 0.2]] * 300, "location": "Upright"})
-    assert r.status_code == 413
+    assert r.status_code == 413 and r.headers["connection"] == "close"  # before reading
     assert c.get("/v1/learner").json()["transitions_logged"] == 0
 
 

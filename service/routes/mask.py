@@ -25,9 +25,14 @@ from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service import problems
-from service.allow import allow_header
 from service.queries import answer_mask, answer_masks
-from service.routes.common import BODY_ERRORS, READ_ERRORS, bad_input_response, running
+from service.routes.common import (
+    BODY_ERRORS,
+    READ_ERRORS,
+    bad_input_response,
+    http_problem,
+    running,
+)
 from service.schemas import MaskResult, MasksResult
 from service.security import authorize
 from service.state import Service
@@ -102,12 +107,8 @@ class MaskRoutes:
         except BadInput as e:
             await bad_input_response(e)(scope, receive, send)
             return
-        except HTTPException as e:  # 401, 405, 415, 503, a streamed body over the limit
-            headers = dict(e.headers or {})
-            if e.status_code == 405:
-                headers["Allow"] = allow_header(scope)
-            await problems.response(e.status_code, e.detail, headers=headers or None)(
-                scope, receive, send)
+        except HTTPException as e:  # 401, 405, 408, 413 (a streamed body), 415, 503
+            await http_problem(scope, e)(scope, receive, send)
             return
         await send({"type": "http.response.start", "status": 200,
                     "headers": [*_HEADERS, (b"content-length", str(len(content)).encode())]})
