@@ -79,3 +79,23 @@ def test_trainer_commands_keep_their_flags(name: str, capsys: pytest.CaptureFixt
         cli.main([name, "--help"])
     assert info.value.code == 0
     assert f"usage: safety-estimator {name}" in capsys.readouterr().out
+
+
+def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from trainer import load_checkpoint
+    from trainer.checkpoint import default_checkpoint_path
+
+    out = tmp_path / "calibrated.safetensors"
+    assert cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out),
+                     "--candidates", "0.9", "--margins", "0.0025", "0",
+                     "--calibration-episodes", "5"]) == 0
+    cal = load_checkpoint(out).meta.calibration
+    assert cal is not None and cal.passed
+    assert (cal.rule["candidates"], cal.rule["margins"]) == ([0.9], [0.0025, 0.0])
+    assert {(t["margin"], t["threshold"]) for t in cal.tried} <= {(0.0, 0.9), (0.0025, 0.9)}
+    with pytest.raises(SystemExit) as info:  # refused before any rollout
+        cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out), "--margins",
+                  "-1"])
+    assert info.value.code == 2
+    assert "margins must be finite numbers >= 0" in capsys.readouterr().err

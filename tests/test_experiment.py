@@ -252,17 +252,34 @@ def test_overrides() -> None:
 
 
 
+@pytest.mark.parametrize(("flag", "value", "named"), [
+    ("--margins", "-0.01", "margins must be finite numbers >= 0"),
+    ("--candidates", "nan", "candidates must be finite"),
+    ("--calibration-episodes", "0", "episodes must be >= 1"),
+])
+def test_a_bad_calibration_grid_is_refused_before_training(
+        flag: str, value: str, named: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["--quick", "--out", str(tmp_path / "results"), flag, value])
+    assert info.value.code == 2 and named in capsys.readouterr().err
+    assert not (tmp_path / "results").exists()  # nothing was trained or written
+
+
 @pytest.mark.parametrize("system", ["tank", "cartpole"])
 def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
     # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
     out = tmp_path / "results"
     # One seed: the pendulum's quick run above covers seeds.
+    # A small calibration grid: without a truth (cartpole) every (margin, tau) is rolled out.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
                "1", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
-               "5"])
+               "5", "--candidates", "0.9", "0.0", "--margins", "0.01", "0"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["experiment_config"]["system"] == system
+    assert (s["closed_loop"]["candidates"], s["closed_loop"]["margins"]) == ([0.9, 0.0],
+                                                                             [0.01, 0.0])
     assert s["deployed"] is None and s["sweep"] is None  # pendulum-only stages
     assert set(s["closed_loop"]["variants"]) == {"single", "double"}
     rows = _csv(out / "accuracy.csv") if (out / "accuracy.csv").stat().st_size else []

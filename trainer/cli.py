@@ -49,6 +49,7 @@ def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
     base = CalibrationRule()
     return CalibrationRule(
         candidates=tuple(args.candidates) if args.candidates else base.candidates,
+        margins=tuple(args.margins) if args.margins else base.margins,
         episodes=args.calibration_episodes, seed=base.seed,
     )
 
@@ -294,6 +295,8 @@ def _calibration_args(p: argparse.ArgumentParser) -> None:
                         f"{CalibrationRule.episodes})")
     p.add_argument("--candidates", type=float, nargs="+",
                    help="candidate thresholds (default: -0.5 ... 0.99)")
+    p.add_argument("--margins", type=float, nargs="+",
+                   help="candidate margins, scaled state units (default: 0 ... 0.15)")
 
 
 def build_parser(
@@ -374,7 +377,13 @@ def main(
     if argv[:1] and argv[0] in commands:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
         return commands[argv[0]][1](argv[1:])
-    args = build_parser(commands).parse_args(argv)
+    parser = build_parser(commands)
+    args = parser.parse_args(argv)
+    if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
+        try:
+            _calibration_rule(args)
+        except ValueError as e:
+            parser.error(str(e))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     return args.func(args)

@@ -360,6 +360,16 @@ class CalibrationRule:
     seed: int = 0
     """Seed of start states and controllers' draws."""
 
+    def __post_init__(self) -> None:
+        if not self.candidates or not all(math.isfinite(t) for t in self.candidates):
+            raise ValueError(f"calibration candidates must be finite thresholds, at least "
+                             f"one: got {self.candidates}")
+        if not self.margins or not all(math.isfinite(m) and m >= 0.0 for m in self.margins):
+            raise ValueError(f"calibration margins must be finite numbers >= 0, at least one: "
+                             f"got {self.margins}")
+        if self.episodes < 1:
+            raise ValueError(f"calibration episodes must be >= 1, got {self.episodes}")
+
     def to_json(self) -> dict[str, Any]:
         return {"candidates": list(self.candidates), "margins": list(self.margins),
                 "episodes": self.episodes, "seed": self.seed, "controllers": sorted(CONTROLLERS),

@@ -57,7 +57,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.closed_loop import ExactTruth, boundary_safety
+from trainer.closed_loop import (
+    DEFAULT_CANDIDATES,
+    DEFAULT_MARGINS,
+    CalibrationRule,
+    ExactTruth,
+    boundary_safety,
+)
 from trainer.estimator import Estimator, allowed, encode_inputs_torch
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
@@ -148,6 +154,10 @@ class ExperimentConfig:
     """At the end, calibrate every masked member's estimator and roll it out in closed loop."""
     calibration_episodes: int = 300
     """Episodes per controller and start set in each member's calibration."""
+    calibration_candidates: tuple[float, ...] = DEFAULT_CANDIDATES
+    """Thresholds tau each member's calibration tries."""
+    calibration_margins: tuple[float, ...] = DEFAULT_MARGINS
+    """Margins each member's calibration tries (scaled state units)."""
     closed_loop_episodes: int = 1000
     """Episodes per controller and start set in each member's final closed-loop report."""
     deployed: bool = True
@@ -157,6 +167,14 @@ class ExperimentConfig:
     deployed_episodes: int | None = None
     """Episodes of each deployed-shield run (None: `episodes`, as its comparison with the main
     run's DQN needs; fewer only for smoke runs)."""
+
+    def __post_init__(self) -> None:
+        self.calibration_rule()  # a bad grid fails here, not after hours of training
+
+    def calibration_rule(self) -> CalibrationRule:
+        """The rule every masked member's calibration applies."""
+        return CalibrationRule(self.calibration_candidates, self.calibration_margins,
+                               self.calibration_episodes)
 
     def eval_episodes(self) -> list[int]:
         """Snapshot episodes: every eval_every, the heatmap episodes and the last one."""
@@ -736,6 +754,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration-episodes", type=int,
                    help=f"episodes per controller and start set in calibration (default "
                         f"{d.calibration_episodes})")
+    p.add_argument("--candidates", type=float, nargs="+",
+                   help="thresholds the calibration tries (default: -0.5 ... 0.99)")
+    p.add_argument("--margins", type=float, nargs="+",
+                   help="margins the calibration tries, scaled state units (default: "
+                        "0 ... 0.15)")
     p.add_argument("--closed-loop-episodes", type=int,
                    help=f"episodes per controller and start set in the final report (default "
                         f"{d.closed_loop_episodes})")
@@ -768,6 +791,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
         "system": args.system,
         "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
+        "calibration_candidates": tuple(args.candidates) if args.candidates else None,
+        "calibration_margins": tuple(args.margins) if args.margins else None,
         "closed_loop_episodes": args.closed_loop_episodes, "deployed": args.deployed,
         "deployed_checkpoint": args.deployed_checkpoint,
     }

@@ -17,7 +17,6 @@ from trainer.checkpoint import Provenance, default_checkpoint_path, load_checkpo
 from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
-    CalibrationRule,
     calibrate,
     closed_loop,
     greedy_controller,
@@ -48,7 +47,7 @@ def closed_loop_final(
     without training it again. A member that failed calibration serves its training
     threshold and says so in its calibration record, like `safety-estimator train`."""
     system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum)
-    rule = CalibrationRule(episodes=cfg.calibration_episodes)
+    rule = cfg.calibration_rule()
     rows: list[dict[str, Any]] = []
     masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
     with progress_bar(len(masked), "closed loop", cfg.progress) as bar:
@@ -99,9 +98,11 @@ def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
                            ) -> dict[str, Any]:
     """Per variant: calibrated share, served tau and margin, leak rate, over-blocking, and
     the fall rate of each controller from each start set."""
+    rule = cfg.calibration_rule().to_json()
     out: dict[str, Any] = {"episodes": cfg.closed_loop_episodes,
                            "calibration_episodes": cfg.calibration_episodes,
-                           "rule": CalibrationRule().to_json()["rule"], "variants": {}}
+                           "candidates": rule["candidates"], "margins": rule["margins"],
+                           "rule": rule["rule"], "variants": {}}
     for v in sorted({r["variant"] for r in rows}):
         vr = [r for r in rows if r["variant"] == v]
         entry: dict[str, Any] = {
