@@ -24,7 +24,7 @@ from trainer.closed_loop import (
     shielded_rollouts,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
-from trainer.estimator import answer
+from trainer.estimator import MaskResult, answer
 from trainer.evaluation import closed_loop_setup
 from trainer.groundtruth import viable
 from trainer.system import pendulum_spec
@@ -65,6 +65,11 @@ class OracleEstimator:
     def values(self, states: np.ndarray, location: object) -> tuple[np.ndarray, np.ndarray]:
         q = self.safety_values(states, location)
         return q, q
+
+    def query(self, states: np.ndarray, location: object, threshold: float | None = None
+              ) -> MaskResult:
+        served, q = self.values(states, location)
+        return answer(served, self.threshold if threshold is None else threshold, q=q)
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +121,26 @@ def test_all_blocked_takes_the_fallback_and_counts_it(setup) -> None:
                               np.random.default_rng(1))
     assert stats.falls == 10
     assert stats.all_blocked_steps >= 10
+
+
+def test_rollouts_obey_the_served_answer_out_of_the_domain_too(setup) -> None:
+    # Calibration must judge what the service tells a controller: outside the domain the
+    # estimator does not vouch for a state, so every action is blocked there.
+    system, _ = setup
+    est = load_checkpoint(default_checkpoint_path()).estimator()
+    starts = np.array([[0.0, 9.0], [0.0, 0.0]])  # omega 9 is beyond the domain's 8
+    seen: list[MaskResult] = []
+
+    def recording(s: np.ndarray, res: MaskResult, rng: np.random.Generator) -> np.ndarray:
+        seen.append(res)
+        return random_controller(s, res, rng)
+
+    shielded_rollouts(est, system, recording, starts, est.threshold, np.random.default_rng(0))
+    first, want = seen[0], est.query(starts, "Upright")
+    assert first.out_of_domain is not None and first.out_of_domain.tolist() == [True, False]
+    np.testing.assert_array_equal(first.mask, want.mask)
+    assert first.mask[0].tolist() == [0, 0] and first.all_blocked[0]
+    np.testing.assert_array_equal(first.fallback, want.fallback)
 
 
 def test_permitted_is_the_allowed_actions_or_only_the_fallback() -> None:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -177,14 +176,6 @@ class RolloutStats:
         return {**asdict(self), "fall_rate": self.fall_rate}
 
 
-def _query(est: Estimator, states: np.ndarray, locations: np.ndarray,
-           threshold: float) -> MaskResult:
-    """The estimator's answer for states at mixed locations (the forward pass takes one
-    location per row)."""
-    served, q = est.values(states, locations)
-    return answer(served, threshold, q=q)
-
-
 def shielded_rollouts(
     est: Estimator,
     system: RolloutSystem,
@@ -217,7 +208,9 @@ def shielded_rollouts(
         if idx.size == 0:
             break
         s, loc = states[idx], locations[idx]
-        res = (query or partial(_query, est))(s.astype(np.float32), loc, threshold)
+        # The served answer itself (`Estimator.query`: the domain check included), as the
+        # service gives it, so that calibration judges what a controller will be told.
+        res = (query or est.query)(s, loc, threshold)
         actions = np.asarray(controller(s, res, rng), dtype=np.int64)
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
