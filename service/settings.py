@@ -14,7 +14,11 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from trainer.online import OnlineConfig
+
 ENV_PREFIX = "SAFETY_ESTIMATOR_"
+_ONLINE = OnlineConfig()
+"""The online learner's defaults, which the learner_* settings default to."""
 
 
 class Settings(BaseSettings):
@@ -82,7 +86,8 @@ class Settings(BaseSettings):
                     "blocks; replace: the online network alone, at the base's threshold and "
                     "margin (not calibrated for it)")
     updates_per_transition: float = Field(
-        1.0, ge=0.0, le=100.0, description="gradient steps owed per logged transition"
+        _ONLINE.updates_per_transition, ge=0.0, le=100.0,
+        description="gradient steps owed per logged transition"
     )
     publish_every: int = Field(
         100, ge=1, description="publish a new model version every this many updates"
@@ -90,10 +95,13 @@ class Settings(BaseSettings):
     max_pending_updates: int = Field(
         10_000, ge=1, description="cap on owed updates, so a burst does not queue hours of work"
     )
-    learner_buffer: int = Field(10_000, ge=1, description="capacity of U_s and of U_v each")
-    learner_batch: int = Field(64, ge=2, description="minibatch size (half U_s, half U_v)")
-    learner_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the learner")
-    learner_seed: int = Field(0, description="seed of the learner's minibatch draws")
+    learner_buffer: int = Field(_ONLINE.buffer_capacity, ge=1,
+                                description="capacity of U_s and of U_v each")
+    learner_batch: int = Field(_ONLINE.batch_size, ge=2,
+                               description="minibatch size (half U_s, half U_v)")
+    learner_lr: float = Field(_ONLINE.lr, gt=0.0,
+                              description="Adam learning rate of the learner")
+    learner_seed: int = Field(_ONLINE.seed, description="seed of the learner's minibatch draws")
     learner_chunk: int = Field(
         16, ge=1, description="updates between two looks at new transitions and commands"
     )

@@ -20,6 +20,7 @@ that member's fill level.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -31,6 +32,10 @@ from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, NAMES, PLACES, Transitions, routes_to_unsafe
 
 FieldSpec = tuple[tuple[int, ...], torch.dtype]
+
+DEFAULT_RETENTION: Literal["fifo", "reservoir"] = "reservoir"
+"""How a full U_s retains by default, offline (`TrainConfig.est_retention`) and online
+(`OnlineConfig.reservoir`): a uniform sample of all it saw."""
 
 
 class RingBuffer:

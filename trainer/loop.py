@@ -32,13 +32,13 @@ from typing import Literal
 import numpy as np
 import torch
 
-from trainer.buffers import SafetyReplay
+from trainer.buffers import DEFAULT_RETENTION, SafetyReplay
 from trainer.checkpoint import ReplayCore
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
-    DEFAULT_SNAP,
+    DEFAULT_RULE,
     UpdateRule,
     answer,
     encode_inputs_torch,
@@ -119,16 +119,16 @@ class TrainConfig:
     est_updates: int = 3
     """Estimator gradient steps per training step (Algorithm 1: one). Three: the backward
     chain of Theorem 1 converges further per visit (docs/SHIELD.md)."""
-    est_snap: float | None = DEFAULT_SNAP
+    est_snap: float | None = DEFAULT_RULE.snap
     """Successor values <= this count as -1 in the eq. 11 target (None: the paper's target,
     which erodes the unsafe set; >= 0 collapsed everything to blocked: docs/SHIELD.md)."""
-    est_unsafe_weight: float = 1.0
+    est_unsafe_weight: float = DEFAULT_RULE.unsafe_weight
     """Loss weight of G(l') = -1 transitions relative to the others (1: unweighted)."""
-    est_loss: Literal["mse", "logistic"] = "logistic"
+    est_loss: Literal["mse", "logistic"] = DEFAULT_RULE.loss
     """The estimator's loss (`trainer.estimator.UpdateRule.loss`). "logistic": with MSE
     (Algorithm 1 as written) a region saturated at "safe" stayed stuck on some seeds
     (docs/SHIELD.md)."""
-    est_retention: Literal["fifo", "reservoir"] = "reservoir"
+    est_retention: Literal["fifo", "reservoir"] = DEFAULT_RETENTION
     """How a full U_s of the double buffer retains: overwrite the oldest, or keep a uniform
     sample of all it saw (the paper's single buffer is always FIFO)."""
     all_blocked: Literal["controller", "fallback"] = "controller"

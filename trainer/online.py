@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trainer.buffers import SafetyReplay, safety_batch
+from trainer.buffers import DEFAULT_RETENTION, SafetyReplay, safety_batch
 from trainer.checkpoint import Checkpoint, ReplayCore
 from trainer.estimator import (
     DEFAULT_RULE,
@@ -43,8 +43,11 @@ class OnlineConfig:
     """Seed of the minibatch generator."""
     rule: UpdateRule = DEFAULT_RULE
     """The eq. 11-12 update rule (snapped bootstrap): the offline trainer's default."""
-    reservoir: bool = True
+    reservoir: bool = DEFAULT_RETENTION == "reservoir"
     """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
+    updates_per_transition: float = 1.0
+    """Gradient steps owed per logged transition: the default of the service's setting, whose
+    learner pays them (this class updates when it is told to)."""
 
 
 class OnlineEstimator:
