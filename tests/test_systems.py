@@ -14,6 +14,7 @@ import trainer  # noqa: F401  (registers the envs)
 from trainer import load_estimator
 from trainer.closed_loop import closed_loop
 from trainer.envs.tank import TankEnv, TankParams, TankRollouts, tank_dynamics, tank_truth
+from trainer.estimator import MaskResult, answer
 from trainer.registry import BUNDLED, bundled_path, load_system, parse_system
 from trainer.wrappers import EstimatorSource, SafetyMask, SafetyMaskVector
 
@@ -50,6 +51,9 @@ def test_from_a_viable_state_the_exact_tank_mask_never_spills() -> None:
             q = np.array([[-1.0 if r < 0 or truth.blocked[r, a] else 1.0 for a in range(3)]
                           for r in rows], dtype=np.float32)
             return q, q  # (served, Q at the state): no margin
+
+        def query(self, states: np.ndarray, loc: object, threshold: float) -> MaskResult:
+            return answer(self.values(states, loc)[0], threshold)
 
     rep = closed_loop(Oracle(), system.rollouts(), truth, 0.0, episodes=100)  # type: ignore[arg-type]
     assert rep.safe and rep.boundary.n_leaks == 0 and rep.boundary.n_over_blocked == 0
