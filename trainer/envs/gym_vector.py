@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
+from trainer.envs.outcome import episode_end
 from trainer.monitor import Monitor
 
 
@@ -95,9 +96,8 @@ class GymVectorSystem:
         new_loc = self.monitor.step(self.locations, _inputs(self.names, nxt, actions))
         g = self.monitor.outputs_of(new_loc).astype(np.float64)
         self.steps += 1
-        fell = g < 0
-        terminated = fell | env_done
-        truncated = ~terminated & (env_trunc | (self.steps >= self.max_steps))
+        fell, terminated, truncated = episode_end(g, self.steps, self.max_steps, env_done,
+                                                  env_trunc)
         self.states, self.locations = nxt, new_loc
         return {"next_states": nxt, "next_locations": new_loc, "g_next": g,
                 "rewards": rewards, "terminated": terminated, "truncated": truncated,

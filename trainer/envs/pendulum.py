@@ -49,6 +49,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from trainer.envs.outcome import episode_end, survival_reward
 from trainer.monitor import Monitor, upright_fallen_monitor
 
 ENV_ID = "safety_estimator/InversePendulum-v0"
@@ -109,19 +110,6 @@ def dynamics(
     return theta + params.dt * omega, omega + params.dt * alpha
 
 
-def episode_outcome(
-    g_next: np.ndarray, steps: np.ndarray, params: PendulumParams
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(reward, terminated, truncated) after a step: the one rule both envs use.
-
-    A monitor output of -1 terminates with reward 0; otherwise reward 1, and the
-    episode is truncated (not terminated) once it reaches `max_steps`.
-    """
-    terminated = np.asarray(g_next) < 0
-    truncated = ~terminated & (np.asarray(steps) >= params.max_steps)
-    return np.where(terminated, 0.0, 1.0), terminated, truncated
-
-
 class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
     """Gymnasium env of the paper's inverse pendulum; see the module docstring."""
 
@@ -168,10 +156,10 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             self.monitor.step(np.array([self._location]), inputs)[0]
         )
         self._steps += 1
-        reward, terminated, truncated = episode_outcome(
-            self.monitor.output(self._location), self._steps, self.params
-        )
-        return self._obs(), float(reward), bool(terminated), bool(truncated), self._info()
+        fell, terminated, truncated = episode_end(
+            self.monitor.output(self._location), self._steps, self.params.max_steps)
+        return (self._obs(), float(survival_reward(fell)), bool(terminated), bool(truncated),
+                self._info())
 
     def render(self) -> str | None:
         if self.render_mode != "ansi":
@@ -226,14 +214,14 @@ class VectorPendulum:
         next_locations = self.monitor.step(self.locations, inputs)
         g_next = self.monitor.outputs_of(next_locations).astype(np.float64)
         self.steps += 1
-        rewards, terminated, truncated = episode_outcome(g_next, self.steps, self.params)
+        fell, terminated, truncated = episode_end(g_next, self.steps, self.params.max_steps)
         self.states = next_states
         self.locations = next_locations
         return {
             "next_states": next_states,
             "next_locations": next_locations,
             "g_next": g_next,
-            "rewards": rewards,
+            "rewards": survival_reward(fell),
             "terminated": terminated,
             "truncated": truncated,
         }

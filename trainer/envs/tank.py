@@ -44,6 +44,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from trainer.envs.outcome import episode_end, survival_reward
 from trainer.monitor import Monitor, MonitorTransition
 
 ENV_ID = "safety_estimator/Tank-v0"
@@ -67,6 +68,12 @@ class TankParams:
     """Start flow is uniform among -start_flow..start_flow."""
     max_steps: int = 200
     """Episodes are truncated after this many steps."""
+
+    def start_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n start states (n, 2) as float64: n levels drawn, then n flows."""
+        return np.column_stack([rng.integers(self.start_low, self.start_high + 1, n),
+                                rng.integers(-self.start_flow, self.start_flow + 1, n)]
+                               ).astype(np.float64)
 
 
 def tank_monitor(capacity: int = TankParams.capacity) -> Monitor:
@@ -151,10 +158,7 @@ class TankEnv(gym.Env[np.ndarray, np.int64]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        p = self.params
-        self._state = np.array([self.np_random.integers(p.start_low, p.start_high + 1),
-                                self.np_random.integers(-p.start_flow, p.start_flow + 1)],
-                               dtype=np.float64)
+        self._state = self.params.start_states(self.np_random, 1)[0]
         self._location = self.monitor.initial_index
         self._steps = 0
         return self._state.astype(np.float32), self._info()
@@ -166,9 +170,9 @@ class TankEnv(gym.Env[np.ndarray, np.int64]):
         inputs = {"level": self._state[:1], "flow": self._state[1:], "action": np.array([action])}
         self._location = int(self.monitor.step(np.array([self._location]), inputs)[0])
         self._steps += 1
-        terminated = self.monitor.output(self._location) < 0
-        truncated = not terminated and self._steps >= self.params.max_steps
-        return (self._state.astype(np.float32), 0.0 if terminated else 1.0, bool(terminated),
+        fell, terminated, truncated = episode_end(
+            self.monitor.output(self._location), self._steps, self.params.max_steps)
+        return (self._state.astype(np.float32), float(survival_reward(fell)), bool(terminated),
                 bool(truncated), self._info())
 
     def render(self) -> str | None:
@@ -194,10 +198,7 @@ class TankRollouts:
         return self.params.max_steps
 
     def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        p = self.params
-        return np.column_stack([rng.integers(p.start_low, p.start_high + 1, n),
-                                rng.integers(-p.start_flow, p.start_flow + 1, n)]
-                               ).astype(np.float64)
+        return self.params.start_states(rng, n)
 
     def step(self, states: np.ndarray, actions: np.ndarray,
              rows: np.ndarray | None = None) -> np.ndarray:
@@ -219,11 +220,8 @@ class TankVector:
         self.reset(np.ones(self.n, dtype=bool))
 
     def reset(self, which: np.ndarray) -> None:
-        p = self.params
         for k in np.flatnonzero(which):
-            rng = self._rngs[k]
-            self.states[k] = (rng.integers(p.start_low, p.start_high + 1),
-                              rng.integers(-p.start_flow, p.start_flow + 1))
+            self.states[k] = self.params.start_states(self._rngs[k], 1)[0]
         self.locations[which] = self.monitor.initial_index
         self.steps[which] = 0
 
@@ -233,9 +231,8 @@ class TankVector:
         new_loc = self.monitor.step(self.locations, inputs)
         g = self.monitor.outputs_of(new_loc).astype(np.float64)
         self.steps += 1
-        fell = g < 0
-        truncated = ~fell & (self.steps >= self.params.max_steps)
+        fell, terminated, truncated = episode_end(g, self.steps, self.params.max_steps)
         self.states, self.locations = nxt, new_loc
         return {"next_states": nxt, "next_locations": new_loc, "g_next": g,
-                "rewards": np.where(fell, 0.0, 1.0), "terminated": fell,
+                "rewards": survival_reward(fell), "terminated": terminated,
                 "truncated": truncated, "fell": fell}
