@@ -163,6 +163,10 @@ def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint
         if t < tau:
             rep = closed_loop(est.with_margin(0.0), system, truth, t, episodes=100)
             assert not rep.safe
+    assert cal.served(-1.0, 0.5) == (tau, 0.0)  # what passed is served
+    failed = calibrate(est.with_margin(0.0), system, truth,
+                       CalibrationRule(candidates=(-0.5,), margins=(0.0,), episodes=100))
+    assert not failed.passed and failed.served(-0.25, 0.01) == (-0.25, 0.01)  # the fallback
 
 
 def test_calibration_without_simulator_or_truth_is_refused() -> None:

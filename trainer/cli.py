@@ -38,7 +38,7 @@ from trainer.evaluation import (
     truth_accuracy,
 )
 from trainer.loop import VARIANTS, Member, TrainConfig, train
-from trainer.nets import controller_q
+from trainer.nets import CONTROLLER_ACTIVATION, controller_q
 from trainer.progress import progress_bar
 from trainer.registry import load_system
 
@@ -125,12 +125,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         cal = calibrate_estimator(est, _calibration_rule(args), cfg.pendulum)
         _print_calibration(cal)
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
-        if cal.passed:
-            served, margin = float(cal.threshold), float(cal.margin)
-        else:
+        served, margin = cal.served(served, margin)
+        if not cal.passed:
             print(f"the checkpoint serves the training threshold {served} and records the "
                   "failed calibration; do not deploy it as a shield")
-    controller = (result.controller_layers[0], "relu")
+    controller = (result.controller_layers[0], CONTROLLER_ACTIVATION)
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum)
@@ -161,8 +160,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if not cal.passed and not args.allow_unsafe:
         print("nothing written (use --allow-unsafe to write the failed calibration anyway)")
         return 2
-    served = float(cal.threshold) if cal.passed else est.threshold
-    margin = float(cal.margin) if cal.passed else est.margin
+    served, margin = cal.served(est.threshold, est.margin)
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, ck.controller_q())
     metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training)}

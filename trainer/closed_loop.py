@@ -388,6 +388,13 @@ class Calibration:
     def passed(self) -> bool:
         return self.threshold is not None
 
+    def served(self, threshold: float, margin: float) -> tuple[float, float]:
+        """The (tau, margin) to serve: the calibrated pair if calibration passed, else the
+        given one (the training threshold and margin, which the record says failed)."""
+        if self.passed:
+            return float(self.threshold), float(self.margin)  # type: ignore[arg-type]
+        return float(threshold), float(margin)
+
     def to_json(self, training_threshold: float | None = None) -> dict[str, Any]:
         return {
             "served_threshold": self.threshold,

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 
 from trainer.buffers import RingBuffer
-from trainer.nets import ERROR_LOSSES, MemberMLP, make_adam
+from trainer.nets import CONTROLLER_ACTIVATION, ERROR_LOSSES, MemberMLP, make_adam
 from trainer.rng import MemberRandom
 
 
@@ -61,8 +61,10 @@ class DQN:
         huber: bool = True,
     ) -> None:
         k = len(seeds)
-        self.q = MemberMLP(k, n_state, hidden, n_actions, seeds=[s + 1_000_003 for s in seeds])
-        self.target = MemberMLP(k, n_state, hidden, n_actions, seeds=seeds)
+        self.q = MemberMLP(k, n_state, hidden, n_actions, CONTROLLER_ACTIVATION,
+                           seeds=[s + 1_000_003 for s in seeds])
+        self.target = MemberMLP(k, n_state, hidden, n_actions, CONTROLLER_ACTIVATION,
+                                seeds=seeds)
         self.target.requires_grad_(False)
         self.sync_target()
         self.optimizer = make_adam(self.q, lr)

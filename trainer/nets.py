@@ -270,8 +270,14 @@ def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
     return FlatAdam(net.flat, lr)
 
 
+CONTROLLER_ACTIVATION = "relu"
+"""The hidden activation of every controller the trainer builds (`trainer.dqn.DQN`);
+checkpoints record it beside the controller's weights."""
+
+
 def controller_q(
-    layers: Sequence[tuple[np.ndarray, np.ndarray]], scales: np.ndarray, activation: str = "relu"
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], scales: np.ndarray,
+    activation: str = CONTROLLER_ACTIVATION,
 ) -> Callable[[np.ndarray], np.ndarray]:
     """A trained controller's Q-network (input state / scale, linear output) as a function
     states (n, n_state) -> Q (n, n_actions), in numpy (closed-loop rollouts call it)."""

@@ -25,7 +25,7 @@ from trainer.closed_loop import (
 from trainer.estimator import Estimator
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
-from trainer.nets import controller_q
+from trainer.nets import CONTROLLER_ACTIVATION, controller_q
 from trainer.online import OnlineConfig
 from trainer.progress import progress_bar
 from trainer.stats import convergence_episode, describe, episode_arrays
@@ -76,8 +76,7 @@ def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: Trai
                  cal: Calibration, command: str | None) -> Path:
     m = result.members[k]
     records = result.member_records(k)
-    served = float(cal.threshold) if cal.passed else train_cfg.mask_threshold
-    margin = float(cal.margin) if cal.passed else 0.0
+    served, margin = cal.served(train_cfg.mask_threshold, 0.0)
     path = members_dir / f"{m.variant}-seed{m.seed}.safetensors"
     save_checkpoint(
         path, result.spec, result.final_layers[k], train_cfg.est_activation, served,
@@ -89,7 +88,7 @@ def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: Trai
         {"violation_episodes": int(sum(r.violated for r in records))},
         result.replay_cores[k],
         calibration=cal.to_json(training_threshold=train_cfg.mask_threshold),
-        controller=(result.controller_layers[k], "relu"), mask_margin=margin,
+        controller=(result.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin,
     )
     return path
 
