@@ -20,14 +20,14 @@ import re
 import stat
 from pathlib import Path
 
+from service.schemas import CHECKPOINT_NAME_PATTERN
 from service.settings import ENV_PREFIX, Settings
 from trainer.checkpoint import Checkpoint, CheckpointError, checkpoint_from_bytes
 from trainer.checkpoint import default_checkpoint_path as bundled_path
 
 BUNDLED = "bundled:default"
-NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$"
 SUFFIX = ".safetensors"
-_NAME = re.compile(NAME_PATTERN)
+_NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 
 
 def display_name(path: Path | None, settings: Settings) -> str | None:
@@ -49,7 +49,14 @@ def resolve(name: str, settings: Settings) -> Path:
     """The file a reload name stands for; CheckpointError for a name that is no name."""
     if name == BUNDLED:
         return bundled_path()
-    if not _NAME.fullmatch(name) or name in (".", ".."):
+    return named_path(name, settings)
+
+
+def named_path(name: str, settings: Settings) -> Path:
+    """The file of a checkpoint name in the data dir's checkpoints/ folder, `SUFFIX` added
+    if missing (what a reload reads and POST /v1/checkpoints writes); CheckpointError for
+    a name that is no name."""
+    if not _NAME.fullmatch(name):
         raise CheckpointError(
             f"{name[:40]!r} is not a checkpoint name: use a file name in the data dir's "
             f"checkpoints/ folder (letters, digits, '.', '_', '-') or {BUNDLED!r}")

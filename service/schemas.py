@@ -94,6 +94,10 @@ class TransitionBatchIn(TypedDict):
     transitions: list[TransitionIn]
 
 
+CHECKPOINT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$"
+"""A checkpoint's name in the data dir's checkpoints/ folder (no path, no leading dot)."""
+
+
 class CheckpointRequest(BaseModel):
     """Where to write the online weights (a file name inside the data dir's checkpoints/)."""
 
@@ -101,7 +105,7 @@ class CheckpointRequest(BaseModel):
 
     name: str | None = Field(
         None,
-        pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$",
+        pattern=CHECKPOINT_NAME_PATTERN,
         description="file name (.safetensors is appended); default: online-<time>-v<version>",
         examples=["pendulum-online-1"],
     )

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from service import __version__
-from service.checkpoint_files import display_name
+from service.checkpoint_files import display_name, named_path
 from service.routes.common import BODY_ERRORS, WRITE_ERRORS, service, wait_for
 from service.schemas import CheckpointRequest, CheckpointWritten, ErrorBody
 from service.security import require_write
@@ -40,11 +40,9 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
     body = body or CheckpointRequest()
     export = await wait_for(svc.learner.export(), "export for a checkpoint")
     version = export.model_version
-    name = body.name or (
-        f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}")
-    if not name.endswith(".safetensors"):
-        name += ".safetensors"
-    path = svc.settings.checkpoints_dir / name
+    path = named_path(body.name or (
+        f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}"), svc.settings)
+    name = path.name
     if path.exists() and not body.overwrite:
         raise HTTPException(409, f"checkpoint {name!r} exists; pick another name or set "
                                  "overwrite")
@@ -78,7 +76,8 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
                                      "data dir's device; earlier files are intact") from None
         raise HTTPException(500, f"checkpoint {name!r} not written ({e.strerror}); earlier "
                                  "files are intact") from None
-    return CheckpointWritten(name=name, path=f"checkpoints/{name}", sha256=written.sha256,
+    return CheckpointWritten(name=name, path=display_name(path, svc.settings) or name,
+                             sha256=written.sha256,
                              updates=export.updates,
                              transitions_seen=export.transitions_seen,
                              last_seq=export.last_seq, model_version=version)
