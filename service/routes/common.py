@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from fastapi import HTTPException, Request
@@ -55,6 +56,24 @@ def service(request: Request) -> Service:
 def bad_input_response(exc: BadInput) -> Response:
     """The answer to input that fails validation, for every route (the app's handler)."""
     return problems.response(exc.status_code, exc.errors)
+
+
+def media_type(headers: Mapping[str, str]) -> str:
+    """The request body's media type, lower case and without parameters; a request without
+    a Content-Type is read as JSON."""
+    value = headers.get("content-type")
+    return "application/json" if value is None else value.split(";")[0].strip().lower()
+
+
+def is_json(kind: str) -> bool:
+    """application/json or a +json type (`kind` as `media_type` gives it)."""
+    return kind == "application/json" or (kind.startswith("application/")
+                                          and kind.endswith("+json"))
+
+
+def unsupported_media(kind: str, accepted: str) -> HTTPException:
+    """The 415 for a body of another type: it names the type sent and those accepted."""
+    return HTTPException(415, f"Content-Type {kind!r} is not accepted: send {accepted}")
 
 
 PARSE_ERROR = "There was an error parsing the body"

@@ -31,7 +31,10 @@ from service.routes.common import (
     READ_ERRORS,
     bad_input_response,
     http_problem,
+    is_json,
+    media_type,
     running,
+    unsupported_media,
 )
 from service.schemas import MaskResult, MasksResult
 from service.security import authorize
@@ -130,20 +133,11 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     return content
 
 
-def is_json(content_type: str | None) -> bool:
-    """application/json or a +json type; no Content-Type at all is read as JSON too."""
-    if content_type is None:
-        return True
-    kind = content_type.split(";")[0].strip().lower()
-    return kind == "application/json" or (kind.startswith("application/")
-                                          and kind.endswith("+json"))
-
-
 def require_json(headers: Headers) -> None:
     """415 for a body that says it is something else (text/plain, a form): never guess."""
-    if not is_json(headers.get("content-type")):
-        raise HTTPException(415, f"Content-Type {headers.get('content-type')!r} is not "
-                                 "accepted: send application/json")
+    kind = media_type(headers)
+    if not is_json(kind):
+        raise unsupported_media(kind, "application/json")
 
 
 async def _body(receive: Receive) -> bytes:

@@ -14,8 +14,14 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 
 from service.metrics import Metrics
 from service.openapi import transitions_body
-from service.routes.common import BODY_ERRORS, WRITE_ERRORS, service
-from service.routes.mask import is_json
+from service.routes.common import (
+    BODY_ERRORS,
+    WRITE_ERRORS,
+    is_json,
+    media_type,
+    service,
+    unsupported_media,
+)
 from service.schemas import BATCH_ID_PATTERN, ErrorBody, TransitionAck
 from service.security import require_write
 from service.state import Service
@@ -81,12 +87,11 @@ async def post_transitions(
 ) -> TransitionAck:
     """Store a batch of transitions durably; the answer gives their sequence numbers."""
     svc = service(request)
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    kind = media_type(request.headers)
     if kind in NDJSON_TYPES:
         batch = await _ndjson(request, svc.validator, batch_id)
     elif is_json(kind):
         batch = svc.validator.transitions_json(await request.body(), batch_id)
     else:
-        raise HTTPException(415, f"Content-Type {kind!r} is not accepted: send "
-                                 "application/json or application/x-ndjson")
+        raise unsupported_media(kind, "application/json or application/x-ndjson")
     return await commit(svc, batch, request.app.state.metrics)
