@@ -49,6 +49,12 @@ class Metrics:
         self._children: dict[tuple[str, str, int], Any] = {}
         self._latency_children: dict[str, Any] = {}
 
+    def answered(self, states: int, outside: int) -> None:
+        """A mask answer (HTTP or WebSocket): the states it answered, those out of domain."""
+        self.mask_states.inc(states)
+        if outside:
+            self.out_of_domain.inc(outside)
+
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:
         key = (route, method, status)
         child = self._children.get(key)

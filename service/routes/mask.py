@@ -127,9 +127,7 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     authorize(state.auth, "read", headers)
     require_json(headers)
     content, states, outside = endpoint.answer(svc, await _body(receive))
-    state.metrics.mask_states.inc(states)
-    if outside:
-        state.metrics.out_of_domain.inc(outside)
+    state.metrics.answered(states, outside)
     return content
 
 

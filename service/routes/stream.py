@@ -153,16 +153,12 @@ async def stream(ws: WebSocket) -> None:
                     query = svc.validator.mask(_payload_bytes(obj, lenient))
                     payload = mask_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
                     await send({"type": "mask", "id": mid, **payload})
-                    metrics.mask_states.inc()
-                    if payload["out_of_domain"]:
-                        metrics.out_of_domain.inc()
+                    metrics.answered(1, out_of_domain_count(payload))
                 elif kind == "masks":
                     query = svc.validator.masks(_payload_bytes(obj, lenient))
                     payload = masks_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
                     await send({"type": "masks", "id": mid, **payload})
-                    metrics.mask_states.inc(payload["count"])
-                    if outside := out_of_domain_count(payload):
-                        metrics.out_of_domain.inc(outside)
+                    metrics.answered(payload["count"], out_of_domain_count(payload))
                 elif kind == "transitions":
                     if write_problem is not None:
                         await error(mid, *write_problem)
