@@ -127,12 +127,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
                        timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
-    reads_open = settings.read_token is None
     def loaded_spec() -> SystemSpec | None:
         svc = getattr(app.state, "svc", None)
         current = svc.store.current if svc is not None else None
         return None if current is None else current.meta.system
 
-    install(app, {path: endpoint.openapi(reads_open) for path, endpoint in ENDPOINTS.items()},
-            reads_open=reads_open, spec=loaded_spec)
+    install(app, {path: endpoint.openapi() for path, endpoint in ENDPOINTS.items()},
+            reads_open=app.state.auth.reads_open, spec=loaded_spec)
     return app

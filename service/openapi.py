@@ -1,10 +1,11 @@
 """OpenAPI for routes that parse their own bodies (for speed, or for NDJSON).
 
-Those routes declare `openapi_extra=request_body(...)` and the schemas of
-their TypedDict request types are added to the components here, so that
-/docs shows exactly what the validators accept. The mask app
+Those routes declare their body with `openapi_extra` (`transitions_body`), and
+the schemas of their TypedDict request types are added to the components
+here, so that /docs shows exactly what the validators accept. The mask app
 (`service.routes.mask`) is no route of the router: `create_app` hands its
-path items in.
+path items in (built with `request_body` and `ref`), and they get the same
+security, 401 and problem+json treatment as every route.
 """
 
 from __future__ import annotations
@@ -45,22 +46,23 @@ RESPONSE_SCHEMAS: dict[str, TypeAdapter[Any]] = {
 """What the mask app answers (`service.routes.mask`): no route declares these models."""
 
 
-def _ref(name: str) -> dict[str, str]:
+def ref(name: str) -> dict[str, str]:
+    """A JSON reference to the named component schema."""
     return {"$ref": f"#/components/schemas/{name}"}
 
 
 def request_body(name: str) -> dict[str, Any]:
     """openapi_extra for a JSON body of the named request schema."""
     return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": _ref(name)}}}}
+        "schema": ref(name)}}}}
 
 
 def transitions_body() -> dict[str, Any]:
     """POST /v1/transitions: an array, an object with a batch id, or NDJSON lines."""
     return {"requestBody": {"required": True, "content": {
         "application/json": {"schema": {"oneOf": [
-            {"type": "array", "items": _ref("TransitionIn")}, _ref("TransitionBatchIn")]}},
-        "application/x-ndjson": {"schema": _ref("TransitionIn"),
+            {"type": "array", "items": ref("TransitionIn")}, ref("TransitionBatchIn")]}},
+        "application/x-ndjson": {"schema": ref("TransitionIn"),
                                  "description": "one TransitionIn object per line"},
     }}}
 
@@ -72,9 +74,9 @@ def _problem_content(responses: dict[str, Any]) -> None:
             continue
         content = doc.get("content", {})
         schema = content.pop("application/json", {}).get("schema") or content.get(
-            MEDIA_TYPE, {}).get("schema") or _ref("Problem")
+            MEDIA_TYPE, {}).get("schema") or ref("Problem")
         if status == "422":
-            schema = _ref("ValidationProblem")
+            schema = ref("ValidationProblem")
         doc["content"] = {MEDIA_TYPE: {"schema": schema}}
 
 

@@ -24,7 +24,7 @@ from starlette.datastructures import Headers
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service import problems
+from service.openapi import ref, request_body
 from service.queries import answer_mask, answer_masks
 from service.routes.common import (
     BODY_ERRORS,
@@ -57,28 +57,21 @@ class Endpoint:
     name: str
     description: str
 
-    def openapi(self, reads_open: bool = True) -> dict[str, Any]:
-        """The path item of this route (401 and a security requirement only if reads need
-        a token)."""
-        def content(model: type[BaseModel], kind: str = "application/json") -> dict[str, Any]:
-            return {kind: {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}
-
-        errors = {**READ_ERRORS, **BODY_ERRORS}
-        if reads_open:
-            errors.pop(401)
+    def openapi(self) -> dict[str, Any]:
+        """The path item of this route; `service.openapi` makes it say, as for every route,
+        whether it needs a token (and so a 401) and that errors are problem+json."""
+        def content(model: type[BaseModel]) -> dict[str, Any]:
+            return {"application/json": {"schema": ref(model.__name__)}}
 
         return {"post": {
             "tags": ["mask"], "summary": self.name.capitalize(), "description": self.description,
             "operationId": f"{self.name}_v1_{self.name}_post",
-            "requestBody": {"content": {"application/json": {"schema": {
-                "$ref": f"#/components/schemas/{self.query}"}}}, "required": True},
+            **request_body(self.query),
             "responses": {"200": {"description": "Successful Response",
                                   "content": content(self.result)},
                           **{str(status): {"description": doc["description"],
-                                           "content": content(doc["model"],
-                                                              problems.MEDIA_TYPE)}
-                             for status, doc in sorted(errors.items())}},
-            "security": [] if reads_open else [{"HTTPBearer": []}],
+                                           "content": content(doc["model"])}
+                             for status, doc in sorted({**READ_ERRORS, **BODY_ERRORS}.items())}},
         }}
 
 
