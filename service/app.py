@@ -30,7 +30,7 @@ from service.gc_policy import startup_heap_frozen
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
 from service.routes import ROUTERS
-from service.routes.common import bad_input_response, http_problem
+from service.routes.common import bad_input_response
 from service.routes.mask import ENDPOINTS, MaskRoutes
 from service.security import Auth
 from service.settings import Settings
@@ -102,7 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
-        return http_problem(request.scope, exc)
+        return problems.http_problem(request.scope, exc)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(_: Request, exc: RequestValidationError) -> Response:

@@ -43,12 +43,6 @@ class BodyTooLarge(HTTPException):
         super().__init__(413, limit_message(limit), headers=CLOSE)
 
 
-async def _refuse(send: Send, exc: HTTPException) -> None:
-    """Answer `exc` from this middleware, before the app has sent anything."""
-    extra = [(k.lower().encode(), v.encode()) for k, v in (exc.headers or {}).items()]
-    start, body = problems.raw_start(exc.status_code, exc.detail, extra)
-    await send(start)
-    await send(body)
 
 
 def declared_length(scope: Scope) -> int | None:
@@ -84,7 +78,7 @@ class BodyLimitMiddleware:
         limit = self.max_bytes
         length = declared_length(scope)
         if length is not None and length > limit:
-            await _refuse(send, BodyTooLarge(limit))
+            await problems.http_problem(scope, BodyTooLarge(limit))(scope, receive, send)
             return
         received = 0
         started = False
@@ -154,7 +148,7 @@ class BodyLimitMiddleware:
         except (BodyTooLarge, BodyTimeout) as e:  # raised where no handler answered it
             if started:
                 raise
-            await _refuse(send, e)
+            await problems.http_problem(scope, e)(scope, receive, send)
         finally:
             if timer is not None:
                 timer.cancel()

@@ -16,7 +16,10 @@ from http import HTTPStatus
 from typing import Any
 
 import orjson
+from starlette.exceptions import HTTPException
 from starlette.responses import Response
+
+from service.allow import allow_header
 
 MEDIA_TYPE = "application/problem+json"
 CLIENT_CLOSED = 499
@@ -56,11 +59,17 @@ def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
                     media_type=MEDIA_TYPE, headers=headers)
 
 
-def raw_start(status: int, detail: Any, extra: list[tuple[bytes, bytes]] | None = None
-              ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The two ASGI messages of a problem response, for pure ASGI middleware."""
-    body = orjson.dumps(document(status, detail))
-    return ({"type": "http.response.start", "status": status,
-             "headers": [(b"content-type", MEDIA_TYPE.encode()),
-                         (b"content-length", str(len(body)).encode()), *(extra or [])]},
-            {"type": "http.response.body", "body": body})
+PARSE_ERROR = "There was an error parsing the body"
+"""FastAPI's 400 for a body it cannot decode (not UTF-8): answered as the 422 it is."""
+
+
+def http_problem(scope: Any, exc: HTTPException) -> Response:
+    """An HTTPException (the routes', the mask app's, FastAPI's, Starlette's 404/405) as
+    problem+json, with the exception's headers (a 405 gets the path's Allow)."""
+    headers = dict(exc.headers or {})
+    if exc.status_code == 400 and exc.detail == PARSE_ERROR:
+        return response(422, [{"loc": ["body"], "type": "json_invalid",
+                               "msg": "the body is not valid UTF-8 JSON"}])
+    if exc.status_code == 405:
+        headers["Allow"] = allow_header(scope)
+    return response(exc.status_code, exc.detail, headers=headers or None)

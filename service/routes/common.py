@@ -9,11 +9,9 @@ from typing import Any, TypeVar
 
 from fastapi import HTTPException, Request
 from starlette.datastructures import State
-from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
 from service import problems
-from service.allow import allow_header
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
 from service.validation import BadInput
@@ -74,22 +72,6 @@ def is_json(kind: str) -> bool:
 def unsupported_media(kind: str, accepted: str) -> HTTPException:
     """The 415 for a body of another type: it names the type sent and those accepted."""
     return HTTPException(415, f"Content-Type {kind!r} is not accepted: send {accepted}")
-
-
-PARSE_ERROR = "There was an error parsing the body"
-"""FastAPI's 400 for a body it cannot decode (not UTF-8): answered as the 422 it is."""
-
-
-def http_problem(scope: Any, exc: StarletteHTTPException) -> Response:
-    """An HTTPException (the routes', the mask app's, FastAPI's, Starlette's 404/405) as
-    problem+json, with the exception's headers (a 405 gets the path's Allow)."""
-    headers = dict(exc.headers or {})
-    if exc.status_code == 400 and exc.detail == PARSE_ERROR:
-        return problems.response(422, [{"loc": ["body"], "type": "json_invalid",
-                                        "msg": "the body is not valid UTF-8 JSON"}])
-    if exc.status_code == 405:
-        headers["Allow"] = allow_header(scope)
-    return problems.response(exc.status_code, exc.detail, headers=headers or None)
 
 
 async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:

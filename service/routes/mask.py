@@ -24,13 +24,13 @@ from starlette.datastructures import Headers
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service import problems
 from service.openapi import ref, request_body
 from service.queries import answer_mask, answer_masks
 from service.routes.common import (
     BODY_ERRORS,
     READ_ERRORS,
     bad_input_response,
-    http_problem,
     is_json,
     media_type,
     running,
@@ -104,7 +104,7 @@ class MaskRoutes:
             await bad_input_response(e)(scope, receive, send)
             return
         except HTTPException as e:  # 401, 405, 408, 413 (a streamed body), 415, 503
-            await http_problem(scope, e)(scope, receive, send)
+            await problems.http_problem(scope, e)(scope, receive, send)
             return
         await send({"type": "http.response.start", "status": 200,
                     "headers": [*_HEADERS, (b"content-length", str(len(content)).encode())]})
