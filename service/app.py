@@ -35,7 +35,7 @@ from service.routes.mask import ENDPOINTS, MaskRoutes
 from service.security import Auth
 from service.settings import Settings
 from service.state import Service, StartupError, start_service
-from service.validation import BadInput
+from service.validation import BadInput, errors_from
 from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
@@ -106,9 +106,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(_: Request, exc: RequestValidationError) -> Response:
-        errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")),
-                   "type": str(e.get("type", "value_error"))} for e in exc.errors()[:20]]
-        return problems.response(422, errors)
+        return bad_input_response(BadInput(errors_from(exc.errors())))
 
     @app.exception_handler(ClientDisconnect)
     async def client_left(_: Request, exc: ClientDisconnect) -> Response:

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import re
 from array import array
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from itertools import chain, repeat
+from itertools import chain, islice, repeat
 from operator import itemgetter
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 import orjson
 from pydantic import TypeAdapter, ValidationError
 
+from service import problems
 from service.schemas import (
     BATCH_ID_PATTERN,
     MaskQuery,
@@ -44,11 +45,15 @@ F32_MAX = float(np.finfo(np.float32).max)
 """States are float32 inside the network: larger finite JSON numbers would become inf."""
 
 
+MAX_ERRORS = 20
+"""Errors one answer lists at most (a batch of thousands can fail on every row)."""
+
+
 class BadInput(Exception):
     """A request that fails validation; `errors` is FastAPI's error list shape."""
 
     def __init__(self, errors: list[dict[str, Any]], status_code: int = 422) -> None:
-        super().__init__("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors))
+        super().__init__(problems.summary(errors))
         self.errors = errors
         self.status_code = status_code
 
@@ -61,13 +66,16 @@ def bad(loc: Loc, msg: str, kind: str = "value_error") -> BadInput:
     return BadInput([field_error(loc, msg, kind)])
 
 
-def from_pydantic(exc: ValidationError, prefix: Loc = ("body",), limit: int = 20) -> BadInput:
-    """pydantic's errors with the location prefixed; inputs are dropped (they can be huge)."""
-    errors = [
-        field_error((*prefix, *e["loc"]), e["msg"], e["type"])
-        for e in exc.errors(include_url=False, include_input=False)[:limit]
-    ]
-    return BadInput(errors)
+def errors_from(items: Iterable[Mapping[str, Any]], prefix: Loc = ()) -> list[dict[str, Any]]:
+    """Error items (pydantic's, FastAPI's) in the service's shape: the location prefixed,
+    the input dropped (it can be huge), at most MAX_ERRORS."""
+    return [field_error((*prefix, *e.get("loc", ())), str(e.get("msg", "")),
+                        str(e.get("type", "value_error"))) for e in islice(items, MAX_ERRORS)]
+
+
+def from_pydantic(exc: ValidationError, prefix: Loc = ("body",)) -> BadInput:
+    """pydantic's errors with the location prefixed."""
+    return BadInput(errors_from(exc.errors(include_url=False, include_input=False), prefix))
 
 
 _MASK = TypeAdapter(MaskQuery)
