@@ -13,12 +13,12 @@ from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
     Estimator,
     SafetyBatch,
+    answer,
     bounded_q_target,
     encode_inputs_torch,
     estimator_loss,
     estimator_update,
     fallback_action,
-    mask_from_safety,
 )
 from trainer.groundtruth import Region, compute_ground_truth, viable
 from trainer.nets import MemberMLP, make_adam, numpy_forward
@@ -116,14 +116,17 @@ def test_ground_truth_q_star_is_a_fixed_point_of_eq_11() -> None:
 # ------------------------------------------------------------------ eq. 15
 
 
-def test_mask_from_safety_threshold_boundary_is_blocked() -> None:
+def test_eq15_threshold_boundary_is_blocked() -> None:
+    def mask(safety: np.ndarray, tau: float) -> np.ndarray:
+        return answer(safety.astype(np.float32), tau).mask
+
     safety = np.array([[-0.8, -0.79], [-1.0, 1.0], [-0.81, 0.0], [-0.8000001, -0.7999999]])
-    mask = mask_from_safety(safety, -0.8)
-    np.testing.assert_array_equal(mask, [[0, 1], [0, 1], [0, 1], [0, 1]])
-    assert set(np.unique(mask)) <= {0, 1}
+    out = mask(safety, -0.8)
+    np.testing.assert_array_equal(out, [[0, 1], [0, 1], [0, 1], [0, 1]])
+    assert out.dtype == np.int8 and set(np.unique(out)) <= {0, 1}
     # Another threshold; -1 itself blocks exactly Q = -1 (the paper's literal eq. 15).
-    np.testing.assert_array_equal(mask_from_safety(np.array([[-1.0, -0.99]]), -1.0), [[0, 1]])
-    np.testing.assert_array_equal(mask_from_safety(safety, 0.0), [[0, 0], [0, 1], [0, 0], [0, 0]])
+    np.testing.assert_array_equal(mask(np.array([[-1.0, -0.99]]), -1.0), [[0, 1]])
+    np.testing.assert_array_equal(mask(safety, 0.0), [[0, 0], [0, 1], [0, 0], [0, 0]])
 
 
 def test_fallback_is_the_least_unsafe_action() -> None:

@@ -208,11 +208,6 @@ def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     return safety > threshold
 
 
-def mask_from_safety(safety: np.ndarray, threshold: float | np.ndarray) -> np.ndarray:
-    """The 0/1 mask of eq. 15: 1 = allowed, 0 = blocked when Q <= threshold."""
-    return allowed(safety, threshold).astype(np.int8)
-
-
 def fallback_action(q: np.ndarray) -> np.ndarray:
     """The one fallback rule: when every action is blocked, the least unsafe one.
 
