@@ -194,3 +194,39 @@ def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> Non
     taken = np.concatenate([free.replay_cores[0].safe.actions,
                             free.replay_cores[0].unsafe.actions])
     assert set(np.unique(taken)) == {0, 1}
+
+
+def test_the_loop_masks_by_the_estimators_served_values() -> None:
+    # The trainer masks K members at once in torch; a deployed estimator serves the same
+    # rule in numpy (Estimator.forward_checked). Margins per member and a floor, as an
+    # online version is served: both spellings give the same values.
+    import torch
+
+    from trainer.estimator import encode_inputs_torch, neighbourhood
+    from trainer.loop import served_values
+    from trainer.nets import MemberMLP
+    from trainer.system import pendulum_spec
+
+    spec = pendulum_spec()
+    margins = [0.0, 0.01, 0.05]
+    est = MemberMLP(3, spec.input_dim, (32, 32), spec.n_actions, "tanh", out_tanh=True,
+                    seeds=[1, 2, 3])
+    floor = MemberMLP(3, spec.input_dim, (32, 32), spec.n_actions, "tanh", out_tanh=True,
+                      seeds=[4, 5, 6])
+    around = torch.from_numpy(neighbourhood(spec.n_state, np.array(margins)))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        states = rng.uniform([-0.6, -3.0], [0.6, 3.0], size=(3, 2))
+        locations = rng.integers(0, 2, size=3)
+        x = encode_inputs_torch(torch.as_tensor(states, dtype=torch.float32),
+                                torch.as_tensor(locations),
+                                torch.as_tensor(spec.scales(), dtype=torch.float32), 2)
+        with torch.no_grad():
+            safety, q = served_values(est, floor, x, around, spec.n_state)
+        for k, margin in enumerate(margins):
+            base = Estimator(spec, floor.member_arrays(k), "tanh", 0.0, margin)
+            served = Estimator(spec, est.member_arrays(k), "tanh", 0.0, margin, base)
+            want_safety, want_q = served.values(states[k:k + 1], int(locations[k]))
+            np.testing.assert_allclose(safety[k].numpy(), want_safety[0], atol=2e-6)
+            np.testing.assert_allclose(q[k].numpy(), want_q[0], atol=2e-6)
+    assert not torch.equal(safety, q)  # the margins and the floor did change the values

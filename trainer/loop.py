@@ -212,6 +212,26 @@ def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
 # (version counters, view tracking) on the networks, the buffers and the many small
 # tensor ops per iteration is pure overhead (docs/DESIGN_NOTES.md has the measurement).
 @torch.inference_mode()
+def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
+                  around: torch.Tensor | None, n_state: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(served safety values, Q at the states), each (K, A), for one encoded input per member
+    `x` (K, D): `Estimator.forward_checked`'s rule in torch, for the batched members.
+
+    Q at the state and at its margin's neighbours (`around`, (K, rows, S) scaled offsets;
+    None: no margin), each the minimum with the floor's Q there, then the minimum over
+    the neighbourhood. A test holds it to `Estimator.values`.
+    """
+    x = x.unsqueeze(1)
+    if around is not None:
+        x = x.repeat(1, around.shape[1], 1)
+        x[..., :n_state] += around
+    values = est(x)  # (K, rows, A): the state itself, then any neighbours
+    if floor is not None:
+        values = torch.minimum(values, floor(x))
+    q = values[:, 0]
+    return (q if around is None else values.min(dim=1).values), q
+
+
 def train(
     cfg: TrainConfig,
     members: Sequence[Member],
@@ -303,16 +323,8 @@ def train(
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
-            x = encode_inputs_torch(s, loc, scales, n_loc).unsqueeze(1)
-            if around is not None:
-                x = x.repeat(1, around.shape[1], 1)
-                x[..., : spec.n_state] += around
-            values = est(x)  # (K, rows, A): the state itself, then any neighbours
-            if floor is not None:
-                values = torch.minimum(values, floor(x))
-            q = values[:, 0]
-            # The served value: the minimum over the neighbourhood.
-            safety = q if around is None else values.min(dim=1).values
+            safety, q = served_values(est, floor, encode_inputs_torch(s, loc, scales, n_loc),
+                                      around, spec.n_state)
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
         res = answer(safety.numpy(), tau, q=q.numpy())
         ok = (res.permitted if cfg.all_blocked == "fallback"
