@@ -28,6 +28,7 @@ import numpy as np
 from service.client import transition
 from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
 from trainer.envs.pendulum import PendulumParams, dynamics
+from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec, pendulum_spec
 from trainer.transitions import Transitions
 
@@ -52,14 +53,13 @@ def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> Transit
     rng = np.random.default_rng(seed)
     states = np.stack([rng.uniform(-spread, spread, n), rng.uniform(-2.0, 2.0, n)], axis=1)
     upright = monitor.index("Upright")
-    locations = monitor.step(np.full(n, upright), {"theta": states[:, 0],
-                                                   "omega": states[:, 1],
-                                                   "action": np.zeros(n)})
+    locations = monitor.step(np.full(n, upright),
+                             monitor_inputs(spec.state_names, states, np.zeros(n)))
     actions = rng.integers(0, spec.n_actions, n)
     theta, omega = dynamics(states[:, 0], states[:, 1], actions, PendulumParams())
     next_states = np.stack([theta, omega], axis=1)
-    next_locations = monitor.step(locations, {"theta": theta, "omega": omega,
-                                              "action": actions})
+    next_locations = monitor.step(locations,
+                                  monitor_inputs(spec.state_names, next_states, actions))
     return Transitions(states, locations, actions, next_states, next_locations).stored()
 
 

@@ -36,6 +36,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult, answer
+from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 
 Controller = Callable[[np.ndarray, MaskResult, np.random.Generator], np.ndarray]
@@ -216,9 +217,7 @@ def shielded_rollouts(
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
         nxt = system.step(s, actions, idx)
-        inputs = {name: nxt[:, i] for i, name in enumerate(names)}
-        inputs["action"] = actions
-        new_loc = monitor.step(loc, inputs)
+        new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
         fell = monitor.outputs_of(new_loc) < 0
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell

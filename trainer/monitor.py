@@ -65,6 +65,15 @@ MAX_PRODUCT_LOCATIONS = 4096
 # --------------------------------------------------------------------------- monitors
 
 
+def monitor_inputs(names: Sequence[str], states: np.ndarray, actions: np.ndarray
+                   ) -> dict[str, np.ndarray]:
+    """The monitor's inputs for a batch: each state dimension by its name (column i of
+    `states`, shape (n, S) or (n, S, 1)) and the action taken, `actions`."""
+    inputs = {name: states[:, i] for i, name in enumerate(names)}
+    inputs["action"] = actions
+    return inputs
+
+
 @dataclass(frozen=True)
 class MonitorTransition:
     """``source --guard--> target``; ``guard`` is the expression text."""

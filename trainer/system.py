@@ -23,7 +23,7 @@ from pydantic import (
     model_validator,
 )
 
-from trainer.monitor import Monitor, monitor_from_json
+from trainer.monitor import Monitor, monitor_from_json, monitor_inputs
 
 
 class StateDim(BaseModel):
@@ -203,9 +203,7 @@ class Domain:
     def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
         """The monitor's inputs for (state, action) pairs: a guard may read the action, and
         a move under any action counts."""
-        inputs = {name: states[:, i, None] for i, name in enumerate(self.names)}
-        inputs["action"] = self._actions
-        return inputs
+        return monitor_inputs(self.names, states[:, :, None], self._actions)
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
                 ) -> list[str | None]:

@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult
+from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 
 
@@ -89,9 +90,8 @@ class _Tracker:
         `live` episodes (all if None; a vector env's restarted sub-envs are not live)."""
         live = np.ones(len(self.locations), dtype=bool) if live is None else live
         nxt = np.asarray(next_obs, np.float64).reshape(len(self.locations), -1)
-        inputs = {name: nxt[:, i] for i, name in enumerate(self.spec.state_names)}
-        inputs["action"] = np.asarray(actions)
-        new = self.monitor.step(self.locations, inputs)
+        new = self.monitor.step(self.locations, monitor_inputs(self.spec.state_names, nxt,
+                                                               np.asarray(actions)))
         g = self.monitor.outputs_of(new)
         if self.sink is not None:
             names = self.monitor.locations

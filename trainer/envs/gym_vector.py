@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from trainer.envs.outcome import episode_end
-from trainer.monitor import Monitor
+from trainer.monitor import Monitor, monitor_inputs
 
 
 def make_env(env_id: str) -> gym.Env:
@@ -45,13 +45,6 @@ def check_env_fits(env: gym.Env, n_state: int, n_actions: int, env_id: str) -> N
     if not isinstance(obs, gym.spaces.Box) or obs.shape != (n_state,):
         raise ValueError(f"{env_id}: the observation must be a Box of shape ({n_state},) "
                          f"(the state, in the order of the state names), got {obs}")
-
-
-def _inputs(names: Sequence[str], states: np.ndarray, actions: np.ndarray
-            ) -> dict[str, np.ndarray]:
-    inputs = {name: states[:, i] for i, name in enumerate(names)}
-    inputs["action"] = actions
-    return inputs
 
 
 class GymVectorSystem:
@@ -93,7 +86,7 @@ class GymVectorSystem:
         for k, env in enumerate(self.envs):
             obs, r, term, trunc, _ = env.step(int(actions[k]))
             nxt[k], rewards[k], env_done[k], env_trunc[k] = obs, r, term, trunc
-        new_loc = self.monitor.step(self.locations, _inputs(self.names, nxt, actions))
+        new_loc = self.monitor.step(self.locations, monitor_inputs(self.names, nxt, actions))
         g = self.monitor.outputs_of(new_loc).astype(np.float64)
         self.steps += 1
         fell, terminated, truncated = episode_end(g, self.steps, self.max_steps, env_done,
