@@ -18,10 +18,9 @@ import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-import numpy as np
 import orjson
 
-from service.client import _JSON, Ack, Mask, ServiceError, _ack, _mask, _query
+from service.client import _JSON, Ack, Mask, ServiceError, _ack, _decoded, _mask, _masks, _query
 
 
 class AsyncSafetyClient:
@@ -61,11 +60,7 @@ class AsyncSafetyClient:
                     raise
                 await asyncio.sleep(self.backoff_s * (2**attempt))
                 continue
-            doc = orjson.loads(resp.content) if resp.content else None
-            if resp.status_code >= 400:
-                detail = doc.get("detail", doc) if isinstance(doc, dict) else doc
-                raise ServiceError(resp.status_code, detail)
-            return doc
+            return _decoded(resp.status_code, resp.content)
         raise AssertionError("unreachable")  # pragma: no cover
 
     async def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
@@ -79,11 +74,8 @@ class AsyncSafetyClient:
     async def masks(self, states: Any, location: str | Sequence[str],
                     threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays."""
-        out = await self._post("/v1/masks", _query(threshold, states=states,
-                                                   location=location))
-        for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
-            out[key] = np.asarray(out[key])
-        return out
+        return _masks(await self._post("/v1/masks", _query(threshold, states=states,
+                                                           location=location)))
 
     async def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                                batch_id: str | None = None) -> Ack:

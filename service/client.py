@@ -83,6 +83,21 @@ def _mask(doc: Mapping[str, Any]) -> Mask:
     return Mask(**{k: doc[k] for k in Mask.__dataclass_fields__})
 
 
+def _masks(doc: dict[str, Any]) -> dict[str, Any]:
+    """A masks answer with its columns as numpy arrays."""
+    for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
+        doc[key] = np.asarray(doc[key])
+    return doc
+
+
+def _decoded(status: int, data: bytes) -> Any:
+    """An answer's JSON; ServiceError with the problem's detail for a 4xx or 5xx."""
+    doc = orjson.loads(data) if data else None
+    if status >= 400:
+        raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc)
+    return doc
+
+
 def _ack(doc: Mapping[str, Any]) -> Ack:
     return Ack.model_validate({k: doc[k] for k in Ack.model_fields})
 
@@ -146,11 +161,7 @@ class SafetyClient:
                     raise
                 time.sleep(self.backoff_s * (2**attempt))
                 continue
-            doc = orjson.loads(data) if data else None
-            if resp.status >= 400:
-                detail = doc.get("detail", doc) if isinstance(doc, dict) else doc
-                raise ServiceError(resp.status, detail)
-            return doc
+            return _decoded(resp.status, data)
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
@@ -159,17 +170,14 @@ class SafetyClient:
     # -- queries
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
              ) -> Mask:
-        return _mask(self._post("/v1/mask", _query(state=state, location=location,
-                                                   threshold=threshold)))
+        return _mask(self._post("/v1/mask", _query(threshold, state=state,
+                                                   location=location)))
 
     def masks(self, states: Any, location: str | Sequence[str],
               threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays."""
-        out = self._post("/v1/masks", _query(states=states, location=location,
-                                             threshold=threshold))
-        for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
-            out[key] = np.asarray(out[key])
-        return out
+        return _masks(self._post("/v1/masks", _query(threshold, states=states,
+                                                     location=location)))
 
     # -- transitions
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
