@@ -19,12 +19,17 @@ from typing_extensions import TypedDict
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A finite JSON number (integers allowed)."""
 
+THRESHOLD_RANGE = (-1.0, 1.0)
+"""A mask threshold's bounds: the range of the bounded safety values."""
+UPDATES_PER_TRANSITION_MAX = 100.0
+"""The most gradient steps owed per logged transition (setting and learner control)."""
+
 Threshold = Annotated[
     float,
     Strict(),
     Field(
-        ge=-1.0,
-        le=1.0,
+        ge=THRESHOLD_RANGE[0],
+        le=THRESHOLD_RANGE[1],
         allow_inf_nan=False,
         description="block an action when its safety value is <= this; default: the model's",
     ),
@@ -135,7 +140,8 @@ class LearnerControl(BaseModel):
     restart: bool = Field(False, description="restart a failed learner from its base "
                                              "checkpoint and the log (quarantined rows skipped)")
     enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
-    updates_per_transition: float | None = Field(None, ge=0.0, le=100.0, allow_inf_nan=False)
+    updates_per_transition: float | None = Field(None, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
+                                                 allow_inf_nan=False)
     publish_every: int | None = Field(None, ge=1)
 
 

@@ -31,6 +31,7 @@ from pydantic import TypeAdapter, ValidationError
 from service import problems
 from service.schemas import (
     BATCH_ID_PATTERN,
+    THRESHOLD_RANGE,
     MaskQuery,
     MasksQuery,
     TransitionBatchIn,
@@ -100,9 +101,8 @@ _NUMBER_TYPES = frozenset(_NUMBER)
 
 
 def _finite_threshold(value: Any) -> bool:
-    return value is None or (
-        type(value) in _NUMBER and -1.0 <= value <= 1.0  # orjson never yields nan/inf
-    )
+    return value is None or (  # orjson never yields nan/inf
+        type(value) in _NUMBER and THRESHOLD_RANGE[0] <= value <= THRESHOLD_RANGE[1])
 
 
 @dataclass(frozen=True)
