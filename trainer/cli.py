@@ -22,6 +22,7 @@ from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
     CalibrationRule,
+    add_grid_arguments,
     closed_loop,
     format_table,
     greedy_controller,
@@ -291,10 +292,7 @@ def _calibration_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration-episodes", type=int, default=CalibrationRule.episodes,
                    help="shielded episodes per controller and start set (default "
                         f"{CalibrationRule.episodes})")
-    p.add_argument("--candidates", type=float, nargs="+",
-                   help="candidate thresholds (default: -0.5 ... 0.99)")
-    p.add_argument("--margins", type=float, nargs="+",
-                   help="candidate margins, scaled state units (default: 0 ... 0.15)")
+    add_grid_arguments(p)
 
 
 def build_parser(

@@ -28,6 +28,7 @@ rule (see :class:`CalibrationRule`); docs/SHIELD.md describes the rule.
 
 from __future__ import annotations
 
+import argparse
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -327,6 +328,19 @@ DEFAULT_MARGINS: tuple[float, ...] = (
     0.0, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.065, 0.08, 0.1,
     0.125, 0.15,
 )
+
+
+def add_grid_arguments(parser: argparse.ArgumentParser) -> None:
+    """The calibration grid's flags, --candidates and --margins (None when not given), of
+    every command that calibrates."""
+    def default(values: tuple[float, ...]) -> str:
+        return f"default: {len(values)} values, {min(values):g} ... {max(values):g}"
+
+    parser.add_argument("--candidates", type=float, nargs="+", metavar="TAU",
+                        help=f"thresholds the calibration tries ({default(DEFAULT_CANDIDATES)})")
+    parser.add_argument("--margins", type=float, nargs="+", metavar="M",
+                        help="margins the calibration tries, in scaled state units "
+                             f"({default(DEFAULT_MARGINS)})")
 
 
 @dataclass(frozen=True)

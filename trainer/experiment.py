@@ -62,6 +62,7 @@ from trainer.closed_loop import (
     DEFAULT_MARGINS,
     CalibrationRule,
     ExactTruth,
+    add_grid_arguments,
     boundary_safety,
 )
 from trainer.estimator import Estimator, allowed, encode_inputs_torch
@@ -754,11 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration-episodes", type=int,
                    help=f"episodes per controller and start set in calibration (default "
                         f"{d.calibration_episodes})")
-    p.add_argument("--candidates", type=float, nargs="+",
-                   help="thresholds the calibration tries (default: -0.5 ... 0.99)")
-    p.add_argument("--margins", type=float, nargs="+",
-                   help="margins the calibration tries, scaled state units (default: "
-                        "0 ... 0.15)")
+    add_grid_arguments(p)
     p.add_argument("--closed-loop-episodes", type=int,
                    help=f"episodes per controller and start set in the final report (default "
                         f"{d.closed_loop_episodes})")
