@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,18 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from service.client import SafetyClient
+from service.testing import free_port
 from trainer import load_estimator
 from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
 from trainer.estimator import MaskResult
 from trainer.evaluation import closed_loop_setup
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_service(port: int, data_dir: str) -> subprocess.Popen[bytes]:

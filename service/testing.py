@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +73,22 @@ def wire_transitions(t: Transitions, spec: SystemSpec | None = None) -> list[dic
 
 WRITE_TOKEN = "write-secret"
 """The write token of the apps that tests start (`tests/conftest.py`)."""
+
+def pendulum_wire(n: int, seed: int = 0) -> list[dict[str, Any]]:
+    """n random pendulum transitions as the API's JSON (`pendulum_transitions`)."""
+    return wire_transitions(pendulum_transitions(n, seed))
+
+
+def wait_until(check: Callable[[], bool], timeout: float = 60.0,
+               show: Callable[[], Any] | None = None) -> None:
+    """Poll until `check` holds; AssertionError (with `show()`) after `timeout` s. A bound
+    on waiting for a condition, not a timing assertion."""
+    deadline = time.monotonic() + timeout
+    while not check():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not reached in time: {show() if show else ''}")
+        time.sleep(0.02)
+
 
 def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
                     hidden: tuple[int, ...] = (32, 32), core_size: int = 400,

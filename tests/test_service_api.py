@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -16,7 +15,8 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, TransitionAck
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions, wire_transitions
+from service.testing import WRITE_TOKEN, make_checkpoint, wait_until
+from service.testing import pendulum_wire as transitions
 from trainer.checkpoint import load_checkpoint
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -28,18 +28,6 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 @pytest.fixture
 def client(make_client: Callable[..., TestClient]) -> TestClient:
     return make_client()
-
-
-def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
-    return wire_transitions(pendulum_transitions(n, seed))
-
-
-def wait_until(check: Callable[[], bool], timeout: float = 60.0, show: Any = None) -> None:
-    deadline = time.monotonic() + timeout
-    while not check():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"condition not reached in time: {show() if show else ''}")
-        time.sleep(0.02)
 
 
 # --------------------------------------------------------------------------- health, model

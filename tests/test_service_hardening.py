@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_transitions, wire_transitions
+from service.testing import WRITE_TOKEN, make_checkpoint, wait_until
+from service.testing import pendulum_wire as transitions
 from trainer.checkpoint import default_checkpoint_path, load_estimator
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -24,20 +25,6 @@ GLITCHES = [[100.0, 0.0], [1e6, 0.0], [3.4e38, -3.4e38], [0.5, 0.0], [0.0, 9.0]]
 """States a sensor glitch may send as "Upright": each is out of the bundled model's domain."""
 
 
-
-
-def transitions(n: int, seed: int = 0) -> list[dict[str, Any]]:
-    return wire_transitions(pendulum_transitions(n, seed))
-
-
-def wait_for(check: Callable[[], bool], timeout: float = 60.0) -> None:
-    """Poll until `check` holds (a bound on waiting, not a timing assertion)."""
-    import time
-
-    deadline = time.monotonic() + timeout
-    while not check():
-        assert time.monotonic() < deadline, "condition not reached"
-        time.sleep(0.02)
 
 
 def metric(client: TestClient, name: str) -> float:
@@ -337,7 +324,7 @@ def test_2_poisoned_rows_are_quarantined_and_skipped_on_replay(
             assert status["last_quarantine"] is None
         r = client.post("/v1/transitions", json=transitions(20, seed=1), headers=AUTH)
         assert r.status_code == 200 and r.json()["first_seq"] == 531 + 20 * restart
-        wait_for(lambda c=client: c.get("/v1/learner").json()["last_loss"] is not None)
+        wait_until(lambda c=client: c.get("/v1/learner").json()["last_loss"] is not None)
         status = client.get("/v1/learner").json()
         assert status["state"] == "running" and status["last_loss"] is not None
         assert np.isfinite(status["last_loss"])
@@ -550,7 +537,7 @@ def test_12_a_written_checkpoint_is_the_version_it_reports(
         make_client: Callable[..., TestClient], tmp_path: Path) -> None:
     client = make_client(publish_every=100_000)  # updates stay unpublished
     client.post("/v1/transitions", json=transitions(60), headers=AUTH)
-    wait_for(lambda: client.get("/v1/learner").json()["updates"] >= 60)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 60)
     written = client.post("/v1/checkpoints", json={"name": "v"}, headers=AUTH).json()
     served = client.get("/v1/model").json()["version"]
     assert written["model_version"] == served > 1

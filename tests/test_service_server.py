@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from service.client import Ack, SafetyClient, ServiceError
-from service.testing import ServerProcess, make_checkpoint, pendulum_transitions, wire_transitions
+from service.testing import ServerProcess, make_checkpoint
+from service.testing import pendulum_wire as transitions
 
 TOKEN = "server-test-token"
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,10 +28,6 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("ck") / "base.safetensors"
     make_checkpoint(path, seed=1)
     return path
-
-
-def transitions(n: int, seed: int) -> list[dict[str, Any]]:
-    return wire_transitions(pendulum_transitions(n, seed))
 
 
 class Poster(threading.Thread):
