@@ -116,7 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(Exception)
     async def server_error(_: Request, exc: Exception) -> Response:
         log.error("request failed", exc_info=exc)
-        return problems.response(500, "internal error; the service log has the details")
+        return problems.response(500, problems.INTERNAL_ERROR)
 
     # Starlette wraps in reverse order: metrics outside the body limit, so that 413s are
     # counted too; both outside the mask routes, which are mounted ahead of the router.

@@ -22,6 +22,8 @@ from starlette.responses import Response
 from service.allow import allow_header
 
 MEDIA_TYPE = "application/problem+json"
+INTERNAL_ERROR = "internal error; the service log has the details"
+"""The detail of every 500: what failed stays in the log, never in an answer."""
 CLIENT_CLOSED = 499
 """Status recorded (never sent: nobody listens) for a request whose client hung up."""
 

@@ -217,9 +217,7 @@ class Validator:
     def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray) -> MaskInput:
         n = arr.shape[0]
         if arr.shape[1] != self.n_state:
-            raise bad(("body", "states", 0),
-                      f"expected {self.n_state} values ({', '.join(self.state_names)}), "
-                      f"got {arr.shape[1]}")
+            self._state(arr[0], ("body", "states", 0))
         self._range(arr, lambda i: ("body", "states", i))
         where = obj["location"]
         if type(where) is str:

@@ -179,7 +179,7 @@ async def stream(ws: WebSocket) -> None:
                 raise
             except Exception:  # a bug must not drop the session: answer, log, go on
                 log.exception("stream message failed")
-                await error(None, 500, "internal error; the service log has the details")
+                await error(None, 500, problems.INTERNAL_ERROR)
     except WebSocketDisconnect:
         pass
     finally:
