@@ -96,6 +96,10 @@ def checkpoint(system_file: Path) -> Path:
 def test_it_trains_and_its_checkpoint_carries_the_system(checkpoint: Path) -> None:
     ck = load_checkpoint(checkpoint)
     assert ck.spec.name == "byo_rail" and ck.spec.n_actions == 3
+    p = ck.meta.provenance
+    assert (p.variant, p.seed, p.episodes, p.env_id) == ("double", 0, 40,
+                                                         "byo_rail_env:ByoRail-v0")
+    assert p.steps == p.transitions_seen > 0 and ck.meta.controller is not None
     assert ck.meta.calibration is not None and ck.meta.calibration.passed
     assert ck.meta.metrics["closed_loop"]["falls"] == 0
     assert "groundtruth" not in ck.meta.metrics  # no exact truth for this system

@@ -90,6 +90,23 @@ def test_results_folder_is_complete(run: Path) -> None:
     assert "safety-estimator experiment --docs docs" in (run / "docs" / "RESULTS.md").read_text()
 
 
+def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
+    from trainer import load_checkpoint
+
+    rows = _csv(run / "results" / "episodes.csv")
+    for variant in ("single", "double"):
+        for seed in range(SEEDS):
+            ck = load_checkpoint(run / "results" / "members" / f"{variant}-seed{seed}.safetensors")
+            p, cal = ck.meta.provenance, ck.meta.calibration
+            mine = [r for r in rows if r["variant"] == variant and int(r["seed"]) == seed]
+            assert (p.variant, p.seed, p.episodes) == (variant, seed, EPISODES)
+            assert p.steps == p.transitions_seen == sum(int(r["steps"]) for r in mine)
+            assert p.env_id == ck.spec.env_id and ck.meta.controller is not None
+            assert cal is not None and ck.meta.mask_threshold == (
+                cal.served_threshold if cal.passed else cal.training_threshold)
+    assert not (run / "results" / "members" / "dqn-seed0.safetensors").exists()  # never masks
+
+
 def test_episode_records_are_consistent(run: Path) -> None:
     rows = _csv(run / "results" / "episodes.csv")
     assert len(rows) == SEEDS * len(VARIANTS) * EPISODES

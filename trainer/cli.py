@@ -28,7 +28,7 @@ from trainer.closed_loop import (
     greedy_controller,
     summary_row,
 )
-from trainer.envs.pendulum import ENV_ID, PendulumParams
+from trainer.envs.pendulum import PendulumParams
 from trainer.estimator import Estimator
 from trainer.evaluation import (
     calibrate_estimator,
@@ -39,7 +39,7 @@ from trainer.evaluation import (
     truth_accuracy,
 )
 from trainer.loop import VARIANTS, Member, TrainConfig, train
-from trainer.nets import CONTROLLER_ACTIVATION, controller_q
+from trainer.nets import controller_q
 from trainer.progress import progress_bar
 from trainer.registry import load_system
 
@@ -130,24 +130,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not cal.passed:
             print(f"the checkpoint serves the training threshold {served} and records the "
                   "failed calibration; do not deploy it as a shield")
-    controller = (result.controller_layers[0], CONTROLLER_ACTIVATION)
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum)
     out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
         "violation_episodes": violations, "mean_return_last50": last})
-    save_checkpoint(
-        out, result.spec, result.final_layers[0], cfg.est_activation, served,
-        Provenance(
-            command=shlex.join(["safety-estimator", *sys.argv[1:]]), variant=args.variant,
-            seed=args.seed, episodes=cfg.episodes, steps=result.steps, updates=result.updates,
-            transitions_seen=result.steps, config=cfg.to_json(),
-            env_id=result.spec.env_id or ENV_ID,
-        ),
-        metrics, result.replay_cores[0], calibration=calibration, controller=controller,
-        mask_margin=margin,
-    )
+    result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
+                       metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
 

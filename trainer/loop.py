@@ -27,13 +27,14 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from trainer.buffers import DEFAULT_RETENTION, SafetyReplay
-from trainer.checkpoint import ReplayCore
+from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
@@ -46,7 +47,7 @@ from trainer.estimator import (
     neighbourhood,
     rule_for,
 )
-from trainer.nets import MemberMLP, make_adam
+from trainer.nets import CONTROLLER_ACTIVATION, MemberMLP, make_adam
 from trainer.registry import System
 from trainer.rng import MemberRandom
 from trainer.system import SystemSpec, pendulum_spec
@@ -200,6 +201,21 @@ class TrainResult:
 
     def member_records(self, k: int) -> list[EpisodeRecord]:
         return [r for r in self.records if r.member == k]
+
+    def save_member(self, k: int, path: Path, command: str, threshold: float, margin: float,
+                    metrics: dict[str, Any], calibration: dict[str, Any] | None) -> Checkpoint:
+        """Member k as a checkpoint: its final estimator served at (threshold, margin), its
+        controller and replay core, its calibration record and where it came from."""
+        m, records = self.members[k], self.member_records(k)
+        steps = int(sum(r.steps for r in records))
+        provenance = Provenance(
+            command=command, variant=m.variant, seed=m.seed, episodes=len(records),
+            steps=steps, updates=self.updates, transitions_seen=steps,
+            config=self.config.to_json(), env_id=self.spec.env_id)
+        return save_checkpoint(
+            path, self.spec, self.final_layers[k], self.config.est_activation, threshold,
+            provenance, metrics, self.replay_cores[k], calibration=calibration,
+            controller=(self.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin)
 
 
 def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:

@@ -13,7 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from trainer.checkpoint import Provenance, default_checkpoint_path, load_checkpoint, save_checkpoint
+from trainer.checkpoint import default_checkpoint_path, load_checkpoint
 from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
@@ -25,7 +25,7 @@ from trainer.closed_loop import (
 from trainer.estimator import Estimator
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
-from trainer.nets import CONTROLLER_ACTIVATION, controller_q
+from trainer.nets import controller_q
 from trainer.online import OnlineConfig
 from trainer.progress import progress_bar
 from trainer.stats import convergence_episode, describe, episode_arrays
@@ -75,21 +75,12 @@ def closed_loop_final(
 def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: TrainConfig,
                  cal: Calibration, command: str | None) -> Path:
     m = result.members[k]
-    records = result.member_records(k)
     served, margin = cal.served(train_cfg.mask_threshold, 0.0)
     path = members_dir / f"{m.variant}-seed{m.seed}.safetensors"
-    save_checkpoint(
-        path, result.spec, result.final_layers[k], train_cfg.est_activation, served,
-        Provenance(command=command or "safety-estimator experiment", variant=m.variant,
-                   seed=m.seed, episodes=len(records),
-                   steps=int(sum(r.steps for r in records)), updates=result.updates,
-                   transitions_seen=int(sum(r.steps for r in records)),
-                   config=train_cfg.to_json(), env_id=result.spec.env_id),
-        {"violation_episodes": int(sum(r.violated for r in records))},
-        result.replay_cores[k],
-        calibration=cal.to_json(training_threshold=train_cfg.mask_threshold),
-        controller=(result.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin,
-    )
+    result.save_member(
+        k, path, command or "safety-estimator experiment", served, margin,
+        {"violation_episodes": int(sum(r.violated for r in result.member_records(k)))},
+        cal.to_json(training_threshold=train_cfg.mask_threshold))
     return path
 
 
