@@ -196,7 +196,7 @@ def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> Non
     assert set(np.unique(taken)) == {0, 1}
 
 
-def test_the_loop_masks_by_the_estimators_served_values() -> None:
+def test_the_loops_served_values_equal_the_estimators() -> None:
     # The trainer masks K members at once in torch; a deployed estimator serves the same
     # rule in numpy (Estimator.forward_checked). Margins per member and a floor, as an
     # online version is served: both spellings give the same values.
@@ -230,3 +230,14 @@ def test_the_loop_masks_by_the_estimators_served_values() -> None:
             np.testing.assert_allclose(safety[k].numpy(), want_safety[0], atol=2e-6)
             np.testing.assert_allclose(q[k].numpy(), want_q[0], atol=2e-6)
     assert not torch.equal(safety, q)  # the margins and the floor did change the values
+
+
+def test_training_runs_in_inference_mode() -> None:
+    # Every gradient is written by hand: autograd's bookkeeping would only slow each step.
+    import torch
+
+    seen: list[bool] = []
+    train(replace(TrainConfig(), episodes=2, learning_starts=10), [Member("double", 0)],
+          progress=lambda *_: seen.append(torch.is_inference_mode_enabled()))
+    assert seen and all(seen)
+    assert not torch.is_inference_mode_enabled()  # and nothing of it leaks out

@@ -224,10 +224,6 @@ def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
-# Inference mode throughout: every gradient here is written by hand, so autograd's state
-# (version counters, view tracking) on the networks, the buffers and the many small
-# tensor ops per iteration is pure overhead (docs/DESIGN_NOTES.md has the measurement).
-@torch.inference_mode()
 def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
                   around: torch.Tensor | None, n_state: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(served safety values, Q at the states), each (K, A), for one encoded input per member
@@ -248,6 +244,10 @@ def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
     return (q if around is None else values.min(dim=1).values), q
 
 
+# Inference mode throughout: every gradient here is written by hand, so autograd's state
+# (version counters, view tracking) on the networks, the buffers and the many small
+# tensor ops per iteration is pure overhead (docs/DESIGN_NOTES.md has the measurement).
+@torch.inference_mode()
 def train(
     cfg: TrainConfig,
     members: Sequence[Member],
