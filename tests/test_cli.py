@@ -98,4 +98,4 @@ def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
         cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out), "--margins",
                   "-1"])
     assert info.value.code == 2
-    assert "margins must be finite numbers >= 0" in capsys.readouterr().err
+    assert "margins must be numbers in [0, 1]" in capsys.readouterr().err

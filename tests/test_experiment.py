@@ -270,8 +270,9 @@ def test_overrides() -> None:
 
 
 @pytest.mark.parametrize(("flag", "value", "named"), [
-    ("--margins", "-0.01", "margins must be finite numbers >= 0"),
-    ("--candidates", "nan", "candidates must be finite"),
+    ("--margins", "-0.01", "margins must be numbers in [0, 1]"),
+    ("--candidates", "nan", "candidates must be thresholds in [-1, 1]"),
+    ("--candidates", "1.5", "candidates must be thresholds in [-1, 1]"),  # no checkpoint
     ("--calibration-episodes", "0", "episodes must be >= 1"),
 ])
 def test_a_bad_calibration_grid_is_refused_before_training(

@@ -37,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from trainer.estimator import Estimator
+from trainer.estimator import MAX_MARGIN, THRESHOLD_RANGE, Estimator
 from trainer.nets import controller_q
 from trainer.system import SystemSpec
 from trainer.transitions import NAMES, Transitions
@@ -127,11 +127,11 @@ class CheckpointMeta(BaseModel):
     system: SystemSpec
     network: NetworkShape
     mask_threshold: float = Field(
-        ge=-1.0, le=1.0,
+        ge=THRESHOLD_RANGE[0], le=THRESHOLD_RANGE[1],
         description="the served threshold: what load_estimator() and the service apply by "
                     "default; the calibrated one where `calibration` passed")
     mask_margin: float = Field(
-        default=0.0, ge=0.0, le=1.0,
+        default=0.0, ge=0.0, le=MAX_MARGIN,
         description="the served margin (scaled state units): the served safety value is the "
                     "minimum of Q over the state and its neighbours at this distance")
     calibration: CalibrationRecord | None = None

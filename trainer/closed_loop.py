@@ -36,7 +36,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from trainer.estimator import Estimator, MaskResult, answer
+from trainer.estimator import MAX_MARGIN, THRESHOLD_RANGE, Estimator, MaskResult, answer
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 
@@ -367,12 +367,13 @@ class CalibrationRule:
     """Seed of start states and controllers' draws."""
 
     def __post_init__(self) -> None:
-        if not self.candidates or not all(math.isfinite(t) for t in self.candidates):
-            raise ValueError(f"calibration candidates must be finite thresholds, at least "
-                             f"one: got {self.candidates}")
-        if not self.margins or not all(math.isfinite(m) and m >= 0.0 for m in self.margins):
-            raise ValueError(f"calibration margins must be finite numbers >= 0, at least one: "
-                             f"got {self.margins}")
+        low, high = THRESHOLD_RANGE
+        if not self.candidates or not all(low <= t <= high for t in self.candidates):
+            raise ValueError(f"calibration candidates must be thresholds in [{low:g}, {high:g}], "
+                             f"at least one: got {self.candidates}")
+        if not self.margins or not all(0.0 <= m <= MAX_MARGIN for m in self.margins):
+            raise ValueError(f"calibration margins must be numbers in [0, {MAX_MARGIN:g}], at "
+                             f"least one: got {self.margins}")
         if self.episodes < 1:
             raise ValueError(f"calibration episodes must be >= 1, got {self.episodes}")
 
