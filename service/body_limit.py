@@ -40,9 +40,7 @@ another request (FastAPI's handler and the mask app send the exception's headers
 
 class BodyTooLarge(HTTPException):
     def __init__(self, limit: int) -> None:
-        super().__init__(413, limit_message(limit), headers=CLOSE)
-
-
+        super().__init__(413, limit_message(limit), headers=dict(CLOSE))
 
 
 def declared_length(scope: Scope) -> int | None:
@@ -60,7 +58,7 @@ def declared_length(scope: Scope) -> int | None:
 class BodyTimeout(HTTPException):
     def __init__(self, seconds: float) -> None:
         super().__init__(408, f"the request body did not arrive within {seconds:g} s "
-                              f"(setting {ENV_PREFIX}BODY_TIMEOUT_S)", headers=CLOSE)
+                              f"(setting {ENV_PREFIX}BODY_TIMEOUT_S)", headers=dict(CLOSE))
 
 
 class BodyLimitMiddleware:

@@ -280,8 +280,7 @@ class StreamClient:
 
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
              ) -> Mask:
-        return _mask(self.call("mask", _query(state=state, location=location,
-                                              threshold=threshold)))
+        return _mask(self.call("mask", _query(threshold, state=state, location=location)))
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:

@@ -14,7 +14,7 @@ import orjson
 
 from service.engine import OutOfDomain
 from service.model_store import Snapshot
-from service.validation import MAX_ERRORS, BadInput, MaskInput, field_error
+from service.validation import BadInput, MaskInput, errors_from
 
 if TYPE_CHECKING:
     from service.state import Service
@@ -32,9 +32,9 @@ def _threshold(snap: Snapshot, query: MaskInput) -> float:
 
 def _refused(e: OutOfDomain, loc: tuple[str | int, ...] | None) -> BadInput:
     """Out-of-domain queries as a 422 (setting OUT_OF_DOMAIN=reject), naming each state."""
-    rows = zip(e.rows[:MAX_ERRORS], e.reasons, strict=False)
-    return BadInput([field_error(("body", "state") if loc is None else (*loc, row), reason,
-                                 "out_of_domain") for row, reason in rows])
+    items = ({"loc": () if loc is None else (row,), "msg": reason, "type": "out_of_domain"}
+             for row, reason in zip(e.rows, e.reasons, strict=True))
+    return BadInput(errors_from(items, ("body", "state") if loc is None else loc))
 
 
 def mask_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:

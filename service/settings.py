@@ -15,7 +15,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.schemas import UPDATES_PER_TRANSITION_MAX
-from trainer.online import OnlineConfig
+from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
 ENV_PREFIX = "SAFETY_ESTIMATOR_"
 _ONLINE = OnlineConfig()
@@ -87,7 +87,7 @@ class Settings(BaseSettings):
                     "blocks; replace: the online network alone, at the base's threshold and "
                     "margin (not calibrated for it)")
     updates_per_transition: float = Field(
-        _ONLINE.updates_per_transition, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
+        float(DEFAULT_UPDATES_PER_TRANSITION), ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
         description="gradient steps owed per logged transition"
     )
     publish_every: int = Field(

@@ -215,9 +215,7 @@ class Validator:
                       "too_long")
 
     def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray) -> MaskInput:
-        n = arr.shape[0]
-        if arr.shape[1] != self.n_state:
-            self._state(arr[0], ("body", "states", 0))
+        n = arr.shape[0]  # (n, n_state): both callers checked every row's width
         self._range(arr, lambda i: ("body", "states", i))
         where = obj["location"]
         if type(where) is str:

@@ -81,6 +81,11 @@ def test_1_out_of_domain_can_be_refused_and_never_enters_the_log(
     r = client.post("/v1/masks", json={"states": [[0.0, 0.0], [0.5, 0.0]],
                                        "location": "Upright"})
     assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "states", 1]
+    r = client.post("/v1/masks", json={"states": [[0.0, 0.0]] + [[100.0, 0.0]] * 30,
+                                       "location": "Upright"})
+    errors = r.json()["errors"]  # each refused state named, at most MAX_ERRORS of them
+    assert [e["loc"] for e in errors] == [["body", "states", i] for i in range(1, 21)]
+    assert {e["type"] for e in errors} == {"out_of_domain"} and "theta" in errors[0]["msg"]
     # Transitions out of the domain are refused at ingest, naming the field.
     batch = transitions(3)
     batch[2] = {**batch[2], "next_state": [3.4e38, -3.4e38]}
@@ -144,6 +149,11 @@ def test_9_mask_routes_require_json(make_client: Callable[..., TestClient]) -> N
             r = client.post(path, content=body, headers={"content-type": kind})
             assert r.status_code == 415, (path, kind, r.text)
             assert r.headers["content-type"] == "application/problem+json"
+            # The media type sent (parameters aside) and what to send instead.
+            assert r.json()["detail"] == (f"Content-Type {kind!r} is not accepted: send "
+                                          "application/json")
+    r = client.post("/v1/mask", content=body, headers={"content-type": "Text/Plain; charset=x"})
+    assert r.status_code == 415 and "'text/plain'" in r.json()["detail"]
     for kind in ("application/json", "application/json; charset=utf-8"):
         assert client.post("/v1/mask", content=body, headers={"content-type": kind}
                            ).status_code == 200

@@ -28,6 +28,10 @@ from trainer.rng import MemberRandom
 from trainer.system import SystemSpec
 from trainer.transitions import PLACES, Transitions
 
+DEFAULT_UPDATES_PER_TRANSITION = 1
+"""Gradient steps owed per logged transition by default: the service's setting, whose
+learner pays them, and the deployed-shield experiment's online runs."""
+
 
 @dataclass(frozen=True)
 class OnlineConfig:
@@ -45,9 +49,6 @@ class OnlineConfig:
     """The eq. 11-12 update rule (snapped bootstrap): the offline trainer's default."""
     reservoir: bool = DEFAULT_RETENTION == "reservoir"
     """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
-    updates_per_transition: float = 1.0
-    """Gradient steps owed per logged transition: the default of the service's setting, whose
-    learner pays them (this class updates when it is told to)."""
 
 
 class OnlineEstimator:

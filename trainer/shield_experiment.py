@@ -26,7 +26,7 @@ from trainer.estimator import Estimator
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q
-from trainer.online import OnlineConfig
+from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 from trainer.progress import progress_bar
 from trainer.stats import convergence_episode, describe, episode_arrays
 
@@ -134,11 +134,9 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     episodes = cfg.deployed_episodes or cfg.episodes
     base = replace(train_cfg, episodes=episodes, est_hidden=tuple(shape.hidden),
                    est_activation=shape.activation, all_blocked="fallback")
-    if not float(online.updates_per_transition).is_integer():
-        raise ValueError("the deployed-shield experiment needs whole updates per transition")
     learning = replace(base, est_lr=online.lr, est_batch=online.batch_size,
                        est_buffer=online.buffer_capacity,
-                       est_updates=int(online.updates_per_transition),
+                       est_updates=DEFAULT_UPDATES_PER_TRANSITION,
                        est_learning_starts=1, est_snap=online.rule.snap,
                        est_unsafe_weight=online.rule.unsafe_weight, est_loss=online.rule.loss,
                        est_retention="reservoir" if online.reservoir else "fifo")

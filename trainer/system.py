@@ -241,7 +241,7 @@ class Domain:
 
 def pendulum_spec(limit: float = 0.35) -> SystemSpec:
     """The paper's inverse pendulum with its Upright/Fallen monitor."""
-    from trainer.envs.pendulum import ACTION_NAMES, ENV_ID, PendulumParams
+    from trainer.envs.pendulum import ACTION_NAMES, ENV_ID, STATE_NAMES, PendulumParams
     from trainer.monitor import upright_fallen_monitor
 
     # Scales bring the region of interest (|theta| < 0.35, |omega| <= 2) to about [-1, 1].
@@ -252,8 +252,8 @@ def pendulum_spec(limit: float = 0.35) -> SystemSpec:
     return SystemSpec.from_monitor(
         name="inverse_pendulum",
         env_id=ENV_ID,
-        state=[StateDim(name="theta", scale=limit, low=-math.pi, high=math.pi),
-               StateDim(name="omega", scale=2.0, low=-speed, high=speed)],
+        state=[StateDim(name=STATE_NAMES[0], scale=limit, low=-math.pi, high=math.pi),
+               StateDim(name=STATE_NAMES[1], scale=2.0, low=-speed, high=speed)],
         actions=list(ACTION_NAMES),
         monitor=upright_fallen_monitor(limit),
     )

@@ -76,8 +76,8 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
                                      "data dir's device; earlier files are intact") from None
         raise HTTPException(500, f"checkpoint {name!r} not written ({e.strerror}); earlier "
                                  "files are intact") from None
-    return CheckpointWritten(name=name, path=display_name(path, svc.settings) or name,
-                             sha256=written.sha256,
+    # Relative to the data dir as the API names it, even where checkpoints/ is a link.
+    return CheckpointWritten(name=name, path=f"checkpoints/{name}", sha256=written.sha256,
                              updates=export.updates,
                              transitions_seen=export.transitions_seen,
                              last_seq=export.last_seq, model_version=version)

@@ -50,11 +50,12 @@ import numpy as np
 from gymnasium import spaces
 
 from trainer.envs.outcome import episode_end, survival_reward
-from trainer.monitor import Monitor, upright_fallen_monitor
+from trainer.monitor import Monitor, monitor_inputs, upright_fallen_monitor
 
 ENV_ID = "safety_estimator/InversePendulum-v0"
 STATE_NAMES = ("theta", "omega")
 ACTION_NAMES = ("push_left", "push_right")
+STATE_NAMES = ("theta", "omega")
 
 
 @dataclass(frozen=True)
@@ -151,10 +152,8 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             np.float64(self._state[0]), np.float64(self._state[1]), np.int64(action), self.params
         )
         self._state = np.array([theta, omega], dtype=np.float64)
-        inputs = {"theta": self._state[:1], "omega": self._state[1:], "action": np.array([action])}
-        self._location = int(
-            self.monitor.step(np.array([self._location]), inputs)[0]
-        )
+        inputs = monitor_inputs(STATE_NAMES, self._state[None, :], np.array([action]))
+        self._location = int(self.monitor.step(np.array([self._location]), inputs)[0])
         self._steps += 1
         fell, terminated, truncated = episode_end(
             self.monitor.output(self._location), self._steps, self.params.max_steps)
@@ -210,8 +209,8 @@ class VectorPendulum:
         """Advance every member; returns next states/locations, G(l'), reward, flags."""
         theta, omega = dynamics(self.states[:, 0], self.states[:, 1], actions, self.params)
         next_states = np.stack([theta, omega], axis=1)
-        inputs = {"theta": theta, "omega": omega, "action": actions}
-        next_locations = self.monitor.step(self.locations, inputs)
+        next_locations = self.monitor.step(self.locations,
+                                           monitor_inputs(STATE_NAMES, next_states, actions))
         g_next = self.monitor.outputs_of(next_locations).astype(np.float64)
         self.steps += 1
         fell, terminated, truncated = episode_end(g_next, self.steps, self.params.max_steps)

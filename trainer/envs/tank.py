@@ -45,7 +45,7 @@ import numpy as np
 from gymnasium import spaces
 
 from trainer.envs.outcome import episode_end, survival_reward
-from trainer.monitor import Monitor, MonitorTransition
+from trainer.monitor import Monitor, MonitorTransition, monitor_inputs
 
 ENV_ID = "safety_estimator/Tank-v0"
 STATE_NAMES = ("level", "flow")
@@ -167,7 +167,7 @@ class TankEnv(gym.Env[np.ndarray, np.int64]):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be 0, 1 or 2, got {action!r}")
         self._state = tank_dynamics(self._state[None, :], np.array([action]), self.params)[0]
-        inputs = {"level": self._state[:1], "flow": self._state[1:], "action": np.array([action])}
+        inputs = monitor_inputs(STATE_NAMES, self._state[None, :], np.array([action]))
         self._location = int(self.monitor.step(np.array([self._location]), inputs)[0])
         self._steps += 1
         fell, terminated, truncated = episode_end(
@@ -227,7 +227,7 @@ class TankVector:
 
     def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
         nxt = tank_dynamics(self.states, actions, self.params)
-        inputs = {"level": nxt[:, 0], "flow": nxt[:, 1], "action": np.asarray(actions)}
+        inputs = monitor_inputs(STATE_NAMES, nxt, np.asarray(actions))
         new_loc = self.monitor.step(self.locations, inputs)
         g = self.monitor.outputs_of(new_loc).astype(np.float64)
         self.steps += 1
