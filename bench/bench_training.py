@@ -303,7 +303,10 @@ def main(argv: list[str] | None = None) -> int:
     before = json.loads(args.before.read_text()) if args.before else None
     base = None
     if args.overrides:
-        from trainer.experiment import apply_overrides
+        try:  # the tree under test may predate the move (bench/before_after.py runs old trees)
+            from trainer.loop import apply_overrides
+        except ImportError:
+            from trainer.experiment import apply_overrides  # type: ignore[attr-defined,no-redef]
 
         base = apply_overrides(TrainConfig(), args.overrides)
     rows = run(args.steps, args.repeats, args.workers, base)

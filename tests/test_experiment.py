@@ -19,15 +19,10 @@ import pytest
 
 from trainer.estimator import Estimator
 from trainer.evaluation import evaluate
-from trainer.experiment import (
-    QUICK,
-    ExperimentConfig,
-    apply_overrides,
-    main,
-    safety_grids,
-)
+from trainer.experiment import ExperimentConfig, safety_grids
+from trainer.experiment_cli import QUICK, main
 from trainer.groundtruth import compute_ground_truth
-from trainer.loop import VARIANTS, TrainConfig
+from trainer.loop import VARIANTS, TrainConfig, apply_overrides
 from trainer.nets import MemberMLP
 from trainer.report import write_docs
 from trainer.stats import convergence_episode, describe, paired_comparison, t_quantile_975
@@ -193,7 +188,7 @@ def test_accuracy_rows_for_every_eval_point(run: Path) -> None:
 def test_render_only_reproduces_the_report(run: Path, tmp_path: Path) -> None:
     import shutil
 
-    from trainer.experiment import render_only
+    from trainer.experiment_cli import render_only
 
     res = tmp_path / "results"
     shutil.copytree(run / "results", res)

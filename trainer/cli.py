@@ -77,7 +77,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     # Networks this small train fastest on one thread, and one thread keeps runs bit-identical.
     torch.set_num_threads(1)
-    from trainer.experiment import apply_overrides
+    from trainer.loop import apply_overrides
 
     base = apply_overrides(TrainConfig(), args.overrides)
     cfg = replace(
@@ -265,7 +265,7 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: list[str]) -> int:
-    from trainer.experiment import main as experiment_main
+    from trainer.experiment_cli import main as experiment_main
 
     return experiment_main(args)
 

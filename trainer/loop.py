@@ -23,10 +23,11 @@ A member's run is the same alone or batched with any others, so
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -408,3 +409,46 @@ def train(
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
     return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
                        step, wall, updates)
+
+
+# --set KEY=VALUE on a TrainConfig: train, experiment and the training bench
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"not a boolean: {text!r}")
+    if isinstance(current, tuple):
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    if current is None:  # an optional number: max_steps (int), start_omega_range (float)
+        if text.lower() == "none":
+            return None
+        return int(text) if text.lstrip("+-").isdigit() else float(text)
+    return type(current)(text)
+
+
+def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
+    """`--set KEY=VALUE` (repeatable; `pendulum.dt=0.05` for the environment) on a TrainConfig."""
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
+        key = key.strip()
+        if key.startswith("pendulum."):
+            sub = key.split(".", 1)[1]
+            if not hasattr(cfg.pendulum, sub):
+                raise ValueError(f"unknown pendulum parameter {sub!r}")
+            value = _parse_value(text, getattr(cfg.pendulum, sub))
+            cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
+        else:
+            fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+            if key not in fields or key == "pendulum":
+                raise ValueError(f"unknown TrainConfig field {key!r}")
+            optional = "None" in str(fields[key].type)
+            value = (None if optional and text.strip().lower() == "none"
+                     else _parse_value(text, getattr(cfg, key)))
+            cfg = replace(cfg, **{key: value})
+    return cfg

@@ -1,0 +1,144 @@
+"""`safety-estimator experiment`: the command line of the paper's comparison
+(`trainer.experiment`): flags, the test-size `--quick` run, `--render-only`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from trainer.closed_loop import add_grid_arguments
+from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
+from trainer.loop import VARIANTS, TrainConfig, apply_overrides
+from trainer.report import findings, render_report, violation_table, write_docs
+
+QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
+         "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1, "calibration_episodes": 20,
+         "closed_loop_episodes": 30, "deployed_episodes": 2}
+QUICK_TRAIN = {"learning_starts": 64}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = ExperimentConfig()
+    p = argparse.ArgumentParser(
+        prog="safety-estimator experiment",
+        description="The paper's three-model comparison over many seeds: episodes.csv, "
+                    "accuracy.csv, summary.json, report.md and figures in --out.",
+    )
+    p.add_argument("--seeds", type=int, help=f"seeds per model (default {d.seeds})")
+    p.add_argument("--first-seed", type=int, help=f"first seed (default {d.first_seed})")
+    p.add_argument("--episodes", type=int, help=f"episodes per member (default {d.episodes})")
+    p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
+    p.add_argument("--out", type=Path, help=f"results folder (default {d.out})")
+    p.add_argument("--docs", type=Path,
+                   help="also write RESULTS.md and figures/ into this folder (e.g. docs)")
+    p.add_argument("--workers", type=int, help="training processes (default: one per core)")
+    p.add_argument("--threshold-sweep", action=argparse.BooleanOptionalAction, default=None,
+                   help="train double-buffer members at several thresholds (default on)")
+    p.add_argument("--sweep-thresholds",
+                   help="comma-separated thresholds (default "
+                        f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
+    p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
+    p.add_argument("--system", help="a bundled system (inverse_pendulum, tank, cartpole) or "
+                                    "a system file (default: the paper's pendulum)")
+    p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
+                   help="calibrate and roll out every masked member's final estimator "
+                        "(default on)")
+    p.add_argument("--calibration-episodes", type=int,
+                   help=f"episodes per controller and start set in calibration (default "
+                        f"{d.calibration_episodes})")
+    add_grid_arguments(p)
+    p.add_argument("--closed-loop-episodes", type=int,
+                   help=f"episodes per controller and start set in the final report (default "
+                        f"{d.closed_loop_episodes})")
+    p.add_argument("--deployed", action=argparse.BooleanOptionalAction, default=None,
+                   help="fresh DQNs under a checkpoint's served mask, fixed and learning "
+                        "online (default on)")
+    p.add_argument("--deployed-checkpoint", type=Path,
+                   help="the shield of the deployed experiment (default: the bundled one)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field, e.g. --set dqn_lr=5e-4 "
+                        "--set est_hidden=64,64 --set pendulum.dt=0.05")
+    p.add_argument("--quick", action="store_true",
+                   help=f"test-size run: {QUICK} and {QUICK_TRAIN} unless given explicitly")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--render-only", action="store_true",
+                   help="no training: rewrite report.md (and --docs) from --out's summary.json "
+                        "and figures, e.g. after editing the discussion")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainConfig]:
+    cfg = ExperimentConfig()
+    train_cfg = TrainConfig()
+    if args.quick:
+        cfg = replace(cfg, **QUICK)
+        train_cfg = replace(train_cfg, **QUICK_TRAIN)
+    explicit: dict[str, Any] = {
+        "seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes,
+        "out": args.out, "docs": args.docs, "workers": args.workers,
+        "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
+        "system": args.system,
+        "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
+        "calibration_candidates": tuple(args.candidates) if args.candidates else None,
+        "calibration_margins": tuple(args.margins) if args.margins else None,
+        "closed_loop_episodes": args.closed_loop_episodes, "deployed": args.deployed,
+        "deployed_checkpoint": args.deployed_checkpoint,
+    }
+    if args.variants:
+        explicit["variants"] = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+        bad = set(explicit["variants"]) - set(VARIANTS)
+        if bad:
+            raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
+    if args.sweep_thresholds:
+        explicit["sweep_thresholds"] = tuple(float(t) for t in args.sweep_thresholds.split(","))
+    cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
+    if args.no_progress:
+        cfg = replace(cfg, progress=False)
+    return cfg, apply_overrides(train_cfg, args.overrides)
+
+
+def render_only(out: Path, docs: Path | None) -> int:
+    """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
+    summary = json.loads((out / "summary.json").read_text())
+    figures = {FIGURE_KEYS.get(p.stem, p.stem): p for p in sorted((out / "figures").glob("*.png"))}
+    (out / "report.md").write_text(
+        render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
+    print(f"rewrote {out / 'report.md'}")
+    if docs is not None:
+        write_docs(docs, summary, figures)
+        print(f"rewrote {docs / 'RESULTS.md'} and {docs / 'figures'}/")
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    """`safety-estimator experiment ARGS...`: run, write the folder, print the main table."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg, train_cfg = config_from_args(args)
+    except ValueError as e:
+        parser.error(str(e))
+    if cfg.seeds < 1 or cfg.episodes < 1:
+        parser.error("--seeds and --episodes must be positive")
+    if args.render_only:
+        return render_only(cfg.out, cfg.docs)
+    command = shlex.join(["safety-estimator", "experiment", *argv])
+    res = run_experiment(cfg, train_cfg, command)
+    s = res.summary
+    print(violation_table(s))
+    print()
+    for line in findings(s):
+        print(f"- {line}")
+    t = s["timing"]
+    print(f"\ndefault run: {t['default_run_wall_s']:.1f} s (training {t['train_wall_s']:.1f} s, "
+          f"{t['member_env_steps_per_s']:.0f} member-steps/s)")
+    if s.get("sweep"):
+        print(f"threshold sweep: {s['sweep']['wall_s']:.1f} s")
+    print(f"results: {res.out}/ (report.md, summary.json, episodes.csv, accuracy.csv, figures/)")
+    if cfg.docs is not None:
+        print(f"docs: {cfg.docs / 'RESULTS.md'}")
+    return 0
