@@ -73,7 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            svc: Service = await run_in_threadpool(start_service, settings)
+            svc: Service = await run_in_threadpool(start_service, settings, app.state.auth)
         except StartupError as e:
             log.error("cannot start: %s", e)
             raise

@@ -59,6 +59,10 @@ class Auth:
     def reads_open(self) -> bool:
         return self._read is None
 
+    @property
+    def writes_enabled(self) -> bool:
+        return self._write is not None
+
     @staticmethod
     def _matches(token: str | None, expected: bytes | None) -> bool:
         if token is None or expected is None:

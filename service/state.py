@@ -16,6 +16,7 @@ from fastapi import HTTPException
 
 from service.learner import Learner
 from service.model_store import ModelStore, Snapshot
+from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
 from service.transition_log import Layout, LogError, TransitionLog
 from service.validation import Validator
@@ -86,8 +87,9 @@ def load_start_checkpoint(settings: Settings) -> Checkpoint:
         raise StartupError(f"cannot serve checkpoint: {e}") from e
 
 
-def start_service(settings: Settings) -> Service:
-    """Load, open, replay, start; raises StartupError with the reason."""
+def start_service(settings: Settings, auth: Auth) -> Service:
+    """Load, open, replay, start; raises StartupError with the reason. `auth` is the app's
+    (the start-up log says what it allows)."""
     checkpoint = load_start_checkpoint(settings)
     store = ModelStore()
     store.publish_checkpoint(checkpoint)
@@ -107,6 +109,6 @@ def start_service(settings: Settings) -> Service:
         "checkpoint": str(checkpoint.path), "default_checkpoint": is_default,
         "sha256": checkpoint.sha256, "system": spec.name, "data_dir": str(settings.data_dir),
         "transitions_logged": transition_log.count, "writes_enabled":
-        settings.write_token is not None, "reads_open": settings.read_token is None})
+        auth.writes_enabled, "reads_open": auth.reads_open})
     return Service(settings, store, transition_log, learner, validator,
                    checkpoint.path or settings.resolved_checkpoint())
