@@ -222,7 +222,7 @@ def test_the_loops_served_values_equal_the_estimators() -> None:
                                 torch.as_tensor(locations),
                                 torch.as_tensor(spec.scales(), dtype=torch.float32), 2)
         with torch.no_grad():
-            safety, q = served_values(est, floor, x, around, spec.n_state)
+            safety, q = served_values(est, floor, x, around)
         for k, margin in enumerate(margins):
             base = Estimator(spec, floor.member_arrays(k), "tanh", 0.0, margin)
             served = Estimator(spec, est.member_arrays(k), "tanh", 0.0, margin, base)

@@ -123,7 +123,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     served, margin, calibration = cfg.mask_threshold, 0.0, None
     if not args.no_calibrate:
-        cal = calibrate_estimator(est, _calibration_rule(args), cfg.pendulum)
+        cal = calibrate_estimator(est, args.calibration_rule, cfg.pendulum)
         _print_calibration(cal)
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
         served, margin = cal.served(served, margin)
@@ -146,7 +146,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     ck = load_checkpoint(args.checkpoint)
     est = ck.estimator()
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
-    cal = calibrate_estimator(est, _calibration_rule(args))
+    cal = calibrate_estimator(est, args.calibration_rule)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:
         print("nothing written (use --allow-unsafe to write the failed calibration anyway)")
@@ -367,7 +367,7 @@ def main(
     args = parser.parse_args(argv)
     if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
         try:
-            _calibration_rule(args)
+            args.calibration_rule = _calibration_rule(args)
         except ValueError as e:
             parser.error(str(e))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,

@@ -226,7 +226,7 @@ def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
 
 
 def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
-                  around: torch.Tensor | None, n_state: int) -> tuple[torch.Tensor, torch.Tensor]:
+                  around: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """(served safety values, Q at the states), each (K, A), for one encoded input per member
     `x` (K, D): `Estimator.forward_checked`'s rule in torch, for the batched members.
 
@@ -237,7 +237,7 @@ def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
     x = x.unsqueeze(1)
     if around is not None:
         x = x.repeat(1, around.shape[1], 1)
-        x[..., :n_state] += around
+        x[..., : around.shape[-1]] += around  # the state columns come first
     values = est(x)  # (K, rows, A): the state itself, then any neighbours
     if floor is not None:
         values = torch.minimum(values, floor(x))
@@ -341,7 +341,7 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
             safety, q = served_values(est, floor, encode_inputs_torch(s, loc, scales, n_loc),
-                                      around, spec.n_state)
+                                      around)
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
         res = answer(safety.numpy(), tau, q=q.numpy())
         ok = (res.permitted if cfg.all_blocked == "fallback"
