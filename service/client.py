@@ -28,6 +28,9 @@ import numpy as np
 import orjson
 
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
+from trainer.transitions import wire_record as transition  # one transition in the API's shape
+
+__all__ = ["Ack", "Mask", "SafetyClient", "ServiceError", "StreamClient", "transition"]
 
 _JSON = orjson.OPT_SERIALIZE_NUMPY
 
@@ -70,13 +73,6 @@ class Mask:
         if not allowed:
             return self.fallback
         return max(allowed, key=lambda a: self.safety[a])
-
-
-def transition(state: Sequence[float], location: str, action: int | str,
-               next_state: Sequence[float], next_location: str) -> dict[str, Any]:
-    """One transition in the API's shape."""
-    return {"state": state, "location": location, "action": action,
-            "next_state": next_state, "next_location": next_location}
 
 
 def _mask(doc: Mapping[str, Any]) -> Mask:

@@ -16,12 +16,11 @@ from typing import Annotated, Any, Literal, NotRequired
 from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, with_config
 from typing_extensions import TypedDict
 
+from trainer.limits import THRESHOLD_RANGE
+
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A finite JSON number (integers allowed)."""
 
-THRESHOLD_RANGE = (-1.0, 1.0)
-"""A mask threshold's bounds: `trainer.estimator.THRESHOLD_RANGE`, written here so that the
-client needs no trainer (nor torch); a test holds the two equal."""
 UPDATES_PER_TRANSITION_MAX = 100.0
 """The most gradient steps owed per logged transition (setting and learner control)."""
 

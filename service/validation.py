@@ -31,12 +31,12 @@ from pydantic import TypeAdapter, ValidationError
 from service import problems
 from service.schemas import (
     BATCH_ID_PATTERN,
-    THRESHOLD_RANGE,
     MaskQuery,
     MasksQuery,
     TransitionBatchIn,
     TransitionIn,
 )
+from trainer.limits import THRESHOLD_RANGE
 from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
@@ -354,6 +354,10 @@ class Validator:
 
 _BATCH_KEYS = frozenset(TransitionBatchIn.__annotations__)
 _TRANSITION_KEYS = frozenset(KEYS)
+_WIRE_TYPES: dict[str, frozenset[type]] = {
+    "state": frozenset({list}), "location": frozenset({str}), "action": frozenset({int, str})}
+"""The JSON value types of each column kind (`trainer.transitions.Column.kind`) that the
+fast check takes: a state is a list, a location a name, an action an index or a name."""
 _BATCH_ID = re.compile(BATCH_ID_PATTERN)
 
 
@@ -388,13 +392,12 @@ def _plain_columns(items: Any) -> dict[str, list[Any]] | None:
         col = _columns(items)
     except KeyError:  # five keys, but not these five
         return None
-    kinds = {key: set(map(type, values)) for key, values in col.items()}
-    if (kinds["location"] != {str} or kinds["next_location"] != {str}
-            or not kinds["action"] <= {int, str}
-            or kinds["state"] != {list} or kinds["next_state"] != {list}):
-        return None
-    for key in ("state", "next_state"):
-        if not set(map(type, chain.from_iterable(col[key]))) <= _NUMBER_TYPES:
+    for column in COLUMNS:
+        if not set(map(type, col[column.key])) <= _WIRE_TYPES[column.kind]:
+            return None
+    for column in COLUMNS:
+        if column.is_state and not set(
+                map(type, chain.from_iterable(col[column.key]))) <= _NUMBER_TYPES:
             return None  # a bool, a string, null or a nested value inside a state
     return col
 

@@ -39,14 +39,6 @@ def test_every_function_the_rules_page_names_exists() -> None:
     assert missing == [], "docs/RULES.md names what the code no longer has:\n" + "\n".join(missing)
 
 
-def test_the_clients_threshold_range_is_the_trainers() -> None:
-    # Written twice so that the client imports no torch: held equal here.
-    from service import schemas
-    from trainer import estimator
-
-    assert schemas.THRESHOLD_RANGE == estimator.THRESHOLD_RANGE
-
-
 def test_a_stale_name_is_caught() -> None:
     with pytest.raises(AttributeError):
         _resolve("trainer.estimator.mask_from_safety")  # deleted: a second spelling of eq. 15

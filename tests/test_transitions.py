@@ -17,7 +17,14 @@ from service.transition_log import Layout, Rows, TransitionLog
 from service.validation import TransitionBatch, Validator
 from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
 from trainer.system import pendulum_spec
-from trainer.transitions import COLUMNS, KEYS, NAMES, Transitions, routes_to_unsafe
+from trainer.transitions import (
+    COLUMNS,
+    KEYS,
+    NAMES,
+    Transitions,
+    routes_to_unsafe,
+    wire_record,
+)
 
 SPEC = pendulum_spec()
 
@@ -27,7 +34,8 @@ def test_every_holder_spells_the_record_the_same() -> None:
     assert KEYS == ("state", "location", "action", "next_state", "next_location")
     # The wire schema, the client's builder and the record agree, in order.
     assert tuple(TransitionIn.__annotations__) == KEYS
-    assert tuple(transition([0.0, 0.0], "Upright", 0, [0.0, 0.0], "Upright")) == KEYS
+    assert transition is wire_record  # the client builds the record's own wire form
+    assert tuple(wire_record([0.0, 0.0], "Upright", 0, [0.0, 0.0], "Upright")) == KEYS
     # Every dataclass that carries transitions is the record plus its own extras.
     for cls, extra in ((TransitionBatch, ("batch_id",)), (Rows, ("seqs",))):
         assert tuple(cls.__dataclass_fields__)[: len(NAMES)] == NAMES
@@ -117,3 +125,29 @@ def test_concat_take_and_stored_keep_the_columns() -> None:
     wide = Transitions(**{**a.columns(), "states": a.states.astype(np.float64)})
     assert wide.stored().states.dtype == np.float32
     assert Transitions.empty(2).problems(SPEC) == []
+
+
+def test_the_client_and_the_record_import_without_torch() -> None:
+    # The client SDK runs next to controllers that have no torch: it imports the record
+    # and the API's bounds from trainer/, whose API is imported lazily.
+    import subprocess
+    import sys
+
+    code = ("import sys, service.client, service.aclient, trainer.transitions, trainer.limits; "
+            "import gymnasium as gym; gym.spec('safety_estimator/InversePendulum-v0'); "
+            "print(sorted(m for m in ('torch', 'trainer.estimator') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_the_packages_api_is_there_on_first_use() -> None:
+    import trainer
+    from trainer import checkpoint, estimator, wrappers
+
+    assert trainer.load_estimator is checkpoint.load_estimator
+    assert trainer.Estimator is estimator.Estimator
+    assert trainer.SafetyMask is wrappers.SafetyMask
+    assert set(trainer.__all__) <= set(dir(trainer))
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        trainer.nothing  # noqa: B018

@@ -37,7 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from trainer.estimator import MAX_MARGIN, THRESHOLD_RANGE, Estimator
+from trainer.estimator import Estimator
+from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE
 from trainer.nets import controller_q
 from trainer.system import SystemSpec
 from trainer.transitions import NAMES, Transitions

@@ -36,7 +36,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from trainer.estimator import MAX_MARGIN, THRESHOLD_RANGE, Estimator, MaskResult, answer
+from trainer.estimator import Estimator, MaskResult, answer
+from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 

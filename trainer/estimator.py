@@ -31,11 +31,6 @@ from trainer.system import SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
-THRESHOLD_RANGE = (-1.0, 1.0)
-"""A mask threshold's bounds: the range of the bounded safety values. (`service.schemas`
-writes it again so that the client needs no torch; a test holds the two equal.)"""
-MAX_MARGIN = 1.0
-"""The largest margin a checkpoint serves (scaled state units)."""
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
 The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""

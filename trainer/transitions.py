@@ -8,7 +8,8 @@ and in the log (`state`). G(l') is not a column: it follows from l' and the
 system's monitor (`g_next`), and so does the double buffer's routing
 (`routes_to_unsafe`).
 
-numpy only, so that the client SDK and the log can use it without torch.
+numpy only, so that the client SDK and the log can use it without torch
+(`trainer` imports its API lazily).
 """
 
 from __future__ import annotations
@@ -56,6 +57,13 @@ KEYS: tuple[str, ...] = tuple(c.key for c in COLUMNS)
 """Wire / log keys, in record order."""
 STATE_DTYPE = np.float32
 """Stored dtype of state columns in buffers and checkpoints (the log keeps what came in)."""
+
+
+def wire_record(state: Sequence[float], location: str, action: int | str,
+                next_state: Sequence[float], next_location: str) -> dict[str, Any]:
+    """One transition on the wire (`POST /v1/transitions`, the WebSocket) and in the log:
+    the `KEYS` in record order, locations by name, the action by index or name."""
+    return dict(zip(KEYS, (state, location, action, next_state, next_location), strict=True))
 
 
 def routes_to_unsafe(g_next: Any) -> Any:

@@ -32,6 +32,7 @@ import numpy as np
 from trainer.estimator import Estimator, MaskResult
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
+from trainer.transitions import wire_record
 
 
 class MaskSource(Protocol):
@@ -96,9 +97,9 @@ class _Tracker:
         if self.sink is not None:
             names = self.monitor.locations
             prev = np.asarray(obs, np.float64).reshape(len(self.locations), -1)
-            self.pending += [{"state": prev[i].tolist(), "location": names[self.locations[i]],
-                              "action": int(actions[i]), "next_state": nxt[i].tolist(),
-                              "next_location": names[new[i]]} for i in np.flatnonzero(live)]
+            self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
+                                         int(actions[i]), nxt[i].tolist(), names[new[i]])
+                             for i in np.flatnonzero(live)]
             if len(self.pending) >= self.batch_size:
                 self.flush()
         self.locations = np.where(live, new, self.locations)
