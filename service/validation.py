@@ -94,8 +94,8 @@ def _strict_pass(adapter: TypeAdapter[Any], body: bytes) -> Any:
         raise from_pydantic(e) from None
 
 
-_MASK_KEYS = frozenset({"state", "location", "threshold"})
-_MASKS_KEYS = frozenset({"states", "location", "threshold"})
+_MASK_KEYS = frozenset(MaskQuery.__annotations__)  # the schema's keys, for the fast check
+_MASKS_KEYS = frozenset(MasksQuery.__annotations__)
 _NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
 _NUMBER_TYPES = frozenset(_NUMBER)
 
