@@ -79,12 +79,18 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """Start an app with settings overrides; every client is closed (lifespan ends) after."""
+    """Start an app with settings overrides; every client is closed (lifespan ends) after.
+
+    The heap freeze is off unless a test asks for it (`gc_freeze=True`): its full
+    collection of the suite's heap costs more than the rest of an app's start, and
+    the tests of `service.gc_policy` (and every real server the suite starts) run it.
+    """
     clients: list[TestClient] = []
 
     def make(**overrides: Any) -> TestClient:
         values: dict[str, Any] = {"checkpoint": checkpoint, "data_dir": tmp_path / "data",
-                                  "write_token": WRITE_TOKEN, "publish_every": 5}
+                                  "write_token": WRITE_TOKEN, "publish_every": 5,
+                                  "gc_freeze": False}
         values.update(overrides)
         client = TestClient(create_app(Settings(**values)))
         client.__enter__()

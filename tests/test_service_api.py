@@ -649,11 +649,14 @@ def test_stream_client_refuses_calls_after_a_timeout() -> None:
             server.shutdown()
 
 
-def test_startup_heap_is_frozen_out_of_the_collector(client: TestClient) -> None:
+def test_startup_heap_is_frozen_out_of_the_collector(
+        make_client: Callable[..., TestClient]) -> None:
     import gc
 
     from service.gc_policy import GEN0_THRESHOLD
 
+    client = make_client(gc_freeze=True)  # the setting's default, which `make_client` turns off
+    assert Settings.model_fields["gc_freeze"].default is True
     assert client.get("/health/ready").status_code == 200
     assert gc.get_freeze_count() > 10_000  # torch, numpy, FastAPI, the model...
     assert gc.get_threshold()[0] == GEN0_THRESHOLD
