@@ -325,7 +325,7 @@ class Validator:
         # learner (a sensor glitch of 1e38 would make the online loss non-finite).
         for state, place in PLACES:
             arr, where = out[state.name], out[place.name]
-            outside = self.domain.outside(arr, where)
+            outside = self.domain.outside(arr, where, at_unsafe=False)
             if outside is not None:
                 i = int(np.flatnonzero(outside)[0])
                 raise bad((*prefix, at(i), state.key), self.domain.reason(arr[i], int(where[i])),

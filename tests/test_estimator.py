@@ -167,16 +167,37 @@ def test_query_hand_computed_values() -> None:
 
 
 def test_query_all_blocked_and_fallback() -> None:
-    est = hand_estimator()
-    states = np.array([[0.35, 0.0], [-0.35, 0.0], [0.0, 0.0]])
-    res = est.query(states, "Fallen")  # tanh(+-1 - 5) and tanh(-5): all below -0.8
+    est = hand_estimator(0.8)  # above every value tanh(+-0.9) and tanh(0) take
+    states = np.array([[0.315, 0.0], [-0.315, 0.0], [0.0, 0.0]])
+    res = est.query(states, "Upright")
+    assert res.out_of_domain is None
     np.testing.assert_allclose(
-        res.safety, np.tanh([[-4.0, -6.0], [-6.0, -4.0], [-5.0, -5.0]]), rtol=1e-6
+        res.safety, np.tanh([[0.9, -0.9], [-0.9, 0.9], [0.0, 0.0]]), rtol=1e-6
     )
     np.testing.assert_array_equal(res.mask, np.zeros((3, 2)))
     np.testing.assert_array_equal(res.all_blocked, [True, True, True])
     np.testing.assert_array_equal(res.fallback[:2], [0, 1])  # argmax of the safety values
     assert res.all_blocked.dtype == bool
+
+
+def test_a_query_at_an_unsafe_location_is_all_blocked_whatever_the_network_says() -> None:
+    # The network is never trained at Fallen (eq. 12: G = -1 stops the bootstrap there),
+    # so values it gives there mean nothing: here they allow everything at threshold -1.
+    est = hand_estimator()
+    w, b = est.layers[0]
+    w = w.copy()
+    w[3] = [5.0, 5.0]  # one-hot Fallen: tanh(+-t + 5), near +1
+    est = Estimator(SPEC, [(w, b)], "tanh", -1.0)
+    states = np.array([[0.5, 0.0], [0.0, 0.0]])
+    res = est.query(states, "Fallen")
+    assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, True]
+    assert res.reasons is not None and all(
+        r is not None and r.startswith("location_unsafe") and "'Fallen'" in r for r in res.reasons)
+    np.testing.assert_array_equal(res.mask, np.zeros((2, 2)))
+    np.testing.assert_array_equal(res.safety, -np.ones((2, 2)))
+    assert res.all_blocked.all()
+    # The same states at a safe location are the network's.
+    assert est.query(states[1:], "Upright").out_of_domain is None
 
 
 def test_single_state_is_accepted_as_one_row() -> None:

@@ -143,22 +143,40 @@ def test_exits_is_next_from_leaving_the_location() -> None:
     assert m.exits(1, env, shape).shape == (4, 1)
 
 
-def test_the_domain_answers_a_guard_on_the_action_alone_for_any_batch() -> None:
-    # From A the action 2 always leaves, whatever the state: every state there is out of
-    # domain, at any batch size, and an empty batch has nothing outside.
-    from trainer.system import StateDim, SystemSpec
+def test_the_domain_judges_a_guard_on_the_action_under_every_action() -> None:
+    # A guard may read the action that led to the state, which a query does not know: a
+    # state leaves its location only when every action moves it out (the trainer steps
+    # the monitor on (s', a), so x = 0.9 at A is a state it trains on after a0 or a1).
+    # A query at an unsafe location is out of domain; a transition's state may be there.
+    from trainer.system import Domain, StateDim, SystemSpec
 
-    m = Monitor(locations=["A", "B"], initial="A", outputs={"A": 1, "B": -1},
-                transitions=[MonitorTransition("A", "B", "action >= 2")],
+    m = Monitor(locations=["A", "B", "C"], initial="A", outputs={"A": 1, "B": -1, "C": 1},
+                transitions=[MonitorTransition("A", "B", "action >= 2 and x > 0.5"),
+                             MonitorTransition("C", "B", "action >= 0")],
                 inputs=["x", "action"])
     spec = SystemSpec.from_monitor("act", [StateDim(name="x", scale=1.0, low=-1.0, high=1.0)],
                                    ["a0", "a1", "a2"], m)
     domain = spec.domain
     assert domain.outside(np.zeros((0, 1)), 0) is None
     for n in (1, 3):
-        out = domain.outside(np.zeros((n, 1)), 0)
-        assert out is not None and out.tolist() == [True] * n
-        assert domain.outside(np.zeros((n, 1)), 1) is None  # B has no way out
+        x = np.full((n, 1), 0.9)
+        assert domain.outside(x, 0) is None  # a0 and a1 keep it in A
+        assert domain.outside(x, 2).tolist() == [True] * n  # every action leaves C
+        assert domain.outside(x, 1).tolist() == [True] * n  # B is unsafe
+        assert domain.outside(x, 1, at_unsafe=False) is None  # U_v is made of such states
+        assert domain.outside(x, np.zeros(n, dtype=np.int64)) is None
+    x = np.full((3, 1), 0.9)
+    where = np.array([0, 1, 2])
+    out = domain.outside(x, where)
+    assert out is not None and out.tolist() == [False, True, True]
+    reasons = domain.reasons(x, where, out)
+    assert reasons[0] is None
+    assert reasons[1] is not None and reasons[1].startswith(Domain.UNSAFE_LOCATION) \
+        and "'B'" in reasons[1]
+    assert reasons[2] is not None and reasons[2].startswith(Domain.LEFT_LOCATION) \
+        and "'C'" in reasons[2]
+    transition_out = domain.outside(x, where, at_unsafe=False)
+    assert transition_out is not None and transition_out.tolist() == [False, False, True]
     assert domain.outside(np.zeros((0, 1)), np.zeros(0, dtype=np.int64)) is None
 
 

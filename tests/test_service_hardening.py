@@ -58,9 +58,12 @@ def test_1_glitched_states_are_all_blocked_out_of_domain(make_client: Callable[.
                                                     "location": "Upright"}).json()["reason"]
     assert "Upright" in client.post("/v1/mask", json={"state": [0.5, 0.0],
                                                       "location": "Upright"}).json()["reason"]
-    # In the domain nothing changes: [0.5, 0] is a fine Fallen state.
+    # At the unsafe location the system has already failed: whatever the network says
+    # there (it is never trained at Fallen), every action is blocked, with the reason.
     fallen = client.post("/v1/mask", json={"state": [0.5, 0.0], "location": "Fallen"}).json()
-    assert fallen["out_of_domain"] is False and fallen["reason"] is None
+    assert fallen["out_of_domain"] is True and fallen["mask"] == [0, 0]
+    assert fallen["reason"].startswith("location_unsafe") and "'Fallen'" in fallen["reason"]
+    assert est.query([[0.5, 0.0]], "Fallen").reasons == (fallen["reason"],)
     # A batch: only the glitched rows are blocked, and they are counted.
     states = [[0.05, -0.2], *GLITCHES]
     many = client.post("/v1/masks", json={"states": states, "location": "Upright"}).json()
@@ -69,7 +72,7 @@ def test_1_glitched_states_are_all_blocked_out_of_domain(make_client: Callable[.
     local = est.query(np.array(states), "Upright")
     np.testing.assert_array_equal(np.array(many["safety"], dtype=np.float32), local.safety)
     assert list(local.reasons or ()) == many["reason"]
-    assert metric(client, "safety_estimator_mask_out_of_domain_total") == 2 * len(GLITCHES) + 2
+    assert metric(client, "safety_estimator_mask_out_of_domain_total") == 2 * len(GLITCHES) + 3
 
 
 def test_1_out_of_domain_can_be_refused_and_never_enters_the_log(
@@ -453,6 +456,7 @@ def test_7_a_body_that_stops_arriving_is_408_and_one_that_trickles_in_is_answere
     import socket
     import time
     import urllib.request
+    from concurrent.futures import ThreadPoolExecutor
 
     from service.testing import ServerProcess
 
@@ -473,9 +477,12 @@ def test_7_a_body_that_stops_arriving_is_408_and_one_that_trickles_in_is_answere
     with ServerProcess(checkpoint, tmp_path / "data",
                        env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
                             "SAFETY_ESTIMATOR_BODY_TIMEOUT_S": "1.5"}) as server:
-        # The mask app and a router route: a body a third sent, then nothing.
-        for path in ("/v1/mask", "/v1/transitions"):
-            reply = exchange(server.port, path, [b'{"state": [0.'], 1000)
+        # The mask app and a router route: a body a third sent, then nothing (both at once:
+        # each waits out the deadline).
+        with ThreadPoolExecutor(2) as pool:
+            replies = list(pool.map(lambda path: exchange(server.port, path, [b'{"state": [0.'],
+                                                          1000), ("/v1/mask", "/v1/transitions")))
+        for reply in replies:
             head, _, body = reply.partition(b"\r\n\r\n")
             assert head.startswith(b"HTTP/1.1 408"), reply
             assert b"application/problem+json" in head

@@ -153,6 +153,17 @@ def test_transitions_array_object_and_names(v: Validator) -> None:
     assert b.batch_id == "from-query"
 
 
+
+def test_transitions_at_the_unsafe_location_are_taken(v: Validator) -> None:
+    # A query at Fallen is out of domain (the system has failed there), but transitions
+    # into and within it are what U_v is made of: ingest takes them.
+    fell = transition(state=[0.3, 1.0], next_state=[0.4, 1.0], next_location="Fallen")
+    after = transition(state=[0.4, 1.0], location="Fallen", next_state=[0.5, 1.0],
+                       next_location="Fallen")
+    b = v.transitions_json(body([fell, after]), None)
+    assert b.next_locations.tolist() == [1, 1] and b.locations.tolist() == [0, 1]
+
+
 @pytest.mark.parametrize(
     ("items", "loc", "needle"),
     [

@@ -101,7 +101,8 @@ class OnlineEstimator:
         for state, place in PLACES:
             states, locs = getattr(t, state.name), getattr(t, place.name)
             keep &= np.isfinite(states).all(axis=1)
-            outside = self.spec.domain.outside(np.where(np.isfinite(states), states, 0.0), locs)
+            outside = self.spec.domain.outside(np.where(np.isfinite(states), states, 0.0), locs,
+                                               at_unsafe=False)
             if outside is not None:
                 keep &= ~outside
         if not keep.all():

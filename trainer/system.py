@@ -130,18 +130,27 @@ class SystemSpec(BaseModel):
 class Domain:
     """The states an estimator vouches for; outside them the answer is "all blocked".
 
-    A state is out of domain when a value lies outside its dimension's
-    `low`/`high`, or when the monitor's own guards move it out of the location
-    it is queried at (for the pendulum: |theta| >= 0.35 "Upright" is Fallen;
-    a sensor glitch must not read as "everything allowed"). Bounds are
-    inclusive; a dimension without them (specs from before domains) is
-    unbounded on that side, so only the guard check and finiteness apply to
-    it. States are checked as float64, the values as they were sent, both by
+    A state is out of domain when
+    * a value lies outside its dimension's `low`/`high` (inclusive; a dimension
+      without them, in specs from before domains, is unbounded on that side);
+    * the monitor's own guards move it out of the location it is queried at under
+      every action (for the pendulum: |theta| >= 0.35 "Upright" is Fallen; a sensor
+      glitch must not read as "everything allowed"). Under every action, not any:
+      a guard may read the action that led to the state (``action == 2 and x > 0.8``),
+      which a query does not know, and the state is the monitor's under the others;
+    * for a query, the location is one the monitor calls unsafe (G(l) = -1): the
+      system has already failed there, and the network was never trained at such a
+      location (eq. 12 stops the bootstrap at it), so its values mean nothing.
+      Transitions do reach such locations (U_v is made of them), so the check of a
+      transition leaves this rule out (``at_unsafe=False``).
+
+    States are checked as float64, the values as they were sent, both by
     `Estimator.query` and by the service, so both give the same verdicts.
     """
 
     OUT_OF_BOUNDS = "state_out_of_bounds"
     LEFT_LOCATION = "monitor_leaves_location"
+    UNSAFE_LOCATION = "location_unsafe"
 
     def __init__(self, spec: SystemSpec) -> None:
         self.names = spec.state_names
@@ -151,6 +160,8 @@ class Domain:
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
+        self._unsafe = monitor.output_array < 0
+        """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
         # Guards that read an input neither a state dimension nor the action cannot be
         # evaluated from a query; such a monitor has no guard check (bounds still apply).
@@ -160,16 +171,24 @@ class Domain:
                 if t.source != t.target:
                     self._guarded[monitor.index(t.source)] = True
 
-    def outside(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+    def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
+                ) -> np.ndarray | None:
         """(n,) bool, True where out of domain; None when every state is inside.
 
         `states` (n, n_state) finite, `locations` one index or one per state.
-        None is the common answer and costs two comparisons when no guard
-        leaves the locations asked about.
+        `at_unsafe`: whether a state at an unsafe location is out of domain (True
+        for a query; False for a state of a transition). None is the common answer
+        and costs two comparisons when no guard leaves the locations asked about.
         """
         states = np.asarray(states, dtype=np.float64)
-        if states.shape[0] == 0:  # nothing to be outside (a guard may not read the state)
+        n = states.shape[0]
+        if n == 0:  # nothing to be outside (a guard may not read the state)
             return None
+        if at_unsafe:
+            unsafe = self._at_unsafe(locations, n)
+            if unsafe is not None:
+                rest = self.outside(states, locations, at_unsafe=False)
+                return unsafe if rest is None else unsafe | rest
         bad = None
         if self.bounded:
             out = (states < self.low) | (states > self.high)
@@ -180,10 +199,27 @@ class Domain:
             bad = moved if bad is None else bad | moved
         return bad
 
-    def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+    @staticmethod
+    def _one(locations: int | np.ndarray) -> int | None:
+        """The location index when one location is asked for all states, else None."""
         if isinstance(locations, (int, np.integer)) or (
-                isinstance(locations, np.ndarray) and locations.ndim == 0):  # one location
-            at = int(locations)
+                isinstance(locations, np.ndarray) and locations.ndim == 0):
+            return int(locations)
+        return None
+
+    def _at_unsafe(self, locations: int | np.ndarray, n: int) -> np.ndarray | None:
+        """(n,) bool, True where the location is unsafe; None where none is."""
+        at = self._one(locations)
+        if at is not None:
+            return np.ones(n, dtype=bool) if self._unsafe[at] else None
+        rows = self._unsafe[np.asarray(locations, dtype=np.int64)]
+        return rows if rows.any() else None
+
+    def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
+        """(n,) bool, True where the location's guards move the state out under every
+        action (see the class docstring); None where none does."""
+        at = self._one(locations)
+        if at is not None:
             if not self._guarded[at]:
                 return None
             shape = (states.shape[0], self._actions.shape[1])
@@ -192,12 +228,13 @@ class Domain:
                 return None
             if exits.ndim != 2 or exits.shape[0] != shape[0]:  # a guard without the state
                 exits = np.broadcast_to(exits, shape)
-            return exits.any(axis=1)
+            moved = exits.all(axis=1)
+            return moved if moved.any() else None
         loc = np.asarray(locations, dtype=np.int64)
         if not self._guarded[loc].any():
             return None
         where = loc[:, None]  # one location per state
-        moved = (self._monitor.step(where, self._inputs(states)) != where).any(axis=1)
+        moved = (self._monitor.step(where, self._inputs(states)) != where).all(axis=1)
         return moved if moved.any() else None
 
     def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
@@ -207,21 +244,26 @@ class Domain:
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
                 ) -> list[str | None]:
-        """Per state: None inside the domain, else why not (names the dimension or guard)."""
+        """Per queried state (`outside` with `at_unsafe`): None inside the domain, else why
+        not (names the unsafe location, the dimension or the guard)."""
         states = np.asarray(states, dtype=np.float64)
         locs = np.broadcast_to(np.asarray(locations, dtype=np.int64), (states.shape[0],))
         out: list[str | None] = [None] * states.shape[0]
         idx = np.flatnonzero(rows)
         oob = ((states[idx] < self.low) | (states[idx] > self.high)).any(axis=1)
-        left: dict[int, str] = {}  # the guard's reason names only the location: once each
+        by_location: dict[int, str] = {}  # these reasons name only the location: once each
         for i, o in zip(idx.tolist(), oob.tolist(), strict=True):
             loc = int(locs[i])
-            out[i] = self._out_of_bounds(states[i]) if o else (
-                left.get(loc) or left.setdefault(loc, self._left(loc)))
+            if self._unsafe[loc] or not o:
+                out[i] = by_location.get(loc) or by_location.setdefault(
+                    loc, self._unsafe_location(loc) if self._unsafe[loc] else self._left(loc))
+            else:
+                out[i] = self._out_of_bounds(states[i])
         return out
 
     def reason(self, state: np.ndarray, location: int) -> str:
-        """Why one state (n_state,) at a location index is out of domain."""
+        """Why one state (n_state,) of a transition at a location index is out of domain
+        (`outside` without `at_unsafe`)."""
         return self._out_of_bounds(state) or self._left(location)
 
     def _out_of_bounds(self, state: np.ndarray) -> str:
@@ -236,7 +278,13 @@ class Domain:
     def _left(self, location: int) -> str:
         where = self._monitor.locations[location]
         return (f"{self.LEFT_LOCATION}: the monitor's guards move this state out of "
-                f"location {where!r}")
+                f"location {where!r} under every action")
+
+    def _unsafe_location(self, location: int) -> str:
+        where = self._monitor.locations[location]
+        return (f"{self.UNSAFE_LOCATION}: the monitor's output at {where!r} is -1: the "
+                "system has already failed there, and the estimator answers only for "
+                "safe locations")
 
 
 def pendulum_spec(limit: float = 0.35) -> SystemSpec:
