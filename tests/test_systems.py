@@ -221,6 +221,52 @@ def test_the_wrapper_posts_every_transition_in_batches_with_ids() -> None:
     assert all(t["action"] in (0, 1, 2) for t in sent)
 
 
+def test_a_failed_post_never_stops_the_loop_and_is_posted_again_under_its_id() -> None:
+    class Refused(Exception):
+        status = 422  # as service.client.ServiceError: the service refused the content
+
+    class Sink:
+        def __init__(self) -> None:
+            self.calls: list[tuple[str, list[dict]]] = []
+            self.failures: list[Exception] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.calls.append((batch_id, list(items)))
+            if self.failures:
+                raise self.failures.pop(0)
+
+    sink = Sink()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=5)
+    env.reset(seed=0)
+
+    def steps(n: int) -> list[dict]:
+        infos = []
+        for _ in range(n):
+            _, _, term, trunc, info = env.step(0)
+            infos.append(info)
+            if term or trunc:
+                env.reset()
+        return infos
+
+    assert not any("stream_error" in i for i in steps(4))
+    sink.failures.append(ConnectionError("the service is restarting"))
+    (info,) = steps(1)  # the fifth transition fills the batch: its post fails
+    assert info["stream_error"] == "ConnectionError: the service is restarting"
+    assert not any("stream_error" in i for i in steps(5))  # said once
+    # The next full batch posted the failed one again first, under the same id.
+    (first_id, first), (again_id, again), (next_id, nxt) = sink.calls
+    assert again_id == first_id and again == first and len(first) == 5
+    assert next_id != first_id and len(nxt) == 5
+    sink.failures.append(Refused("422: out of domain"))
+    assert steps(5)[-1]["stream_error"].startswith("Refused")
+    steps(4)
+    env.close()  # the refused batch is not posted again; the 4 pending ones are
+    assert len(sink.calls) == 5 and len(sink.calls[-1][1]) == 4
+    assert sink.calls[-1][0] not in {c[0] for c in sink.calls[:-1]}
+    assert env.tracker.steps == 19  # every step was tracked, failures or not
+
+
 def load_estimator_of_tank():  # noqa: ANN201
     from trainer.estimator import Estimator
     from trainer.nets import MemberMLP

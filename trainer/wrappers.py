@@ -11,7 +11,11 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   `trainer.estimator.MaskResult.permitted`), so a masked agent always has one
   permitted action;
 * it counts falls (the monitor's output -1) and episodes;
-* optionally it posts every transition to the service, in batches with ids.
+* optionally it posts every transition to the service, in batches with ids. A
+  failed post never stops the control loop: the step's ``info["stream_error"]``
+  says what failed, and the batch is posted again under its id with the next one
+  (or dropped, if the service refused what it holds). ``close()`` posts what is
+  left and raises if that fails.
 
 The mask comes from a *mask source*: anything with ``query(states, locations) ->
 MaskResult``. `EstimatorSource` wraps an in-process `Estimator`;
@@ -22,6 +26,7 @@ query per vector step.
 
 from __future__ import annotations
 
+import logging
 import uuid
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -46,11 +51,23 @@ class MaskSource(Protocol):
 
 
 class TransitionSink(Protocol):
-    """Where transitions go (e.g. `service.client.SafetyClient`)."""
+    """Where transitions go (e.g. `service.client.SafetyClient`).
+
+    A batch that fails is posted again under the same batch id, so a retry is
+    idempotent (the service acknowledges a batch id once). An exception with a
+    `status` in `REFUSED` (`service.client.ServiceError`: the service refused the
+    batch's content) drops the batch instead: it would be refused again.
+    """
 
     def post_transitions(self, transitions: Sequence[dict[str, Any]],
                          batch_id: str | None = None) -> Any:
         ...
+
+
+log = logging.getLogger(__name__)
+
+REFUSED = frozenset({400, 409, 413, 415, 422})
+"""Statuses that refuse a batch for what it holds; any other failure is retried."""
 
 
 class EstimatorSource:
@@ -77,6 +94,10 @@ class _Tracker:
         self.result: MaskResult | None = None
         self.sink, self.batch_size = sink, batch_size
         self.pending: list[dict[str, Any]] = []
+        self.unsent: tuple[str, list[dict[str, Any]]] | None = None
+        """A batch whose post failed, with its id: the next flush posts it again first."""
+        self.stream_error: str | None = None
+        """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
 
     def ask(self, obs: np.ndarray) -> MaskResult:
@@ -101,7 +122,7 @@ class _Tracker:
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
                              for i in np.flatnonzero(live)]
             if len(self.pending) >= self.batch_size:
-                self.flush()
+                self._flush_in_step()
         self.locations = np.where(live, new, self.locations)
         self.steps += int(np.count_nonzero(live))
         return np.where(live, g, self.monitor.outputs_of(self.locations))
@@ -111,10 +132,33 @@ class _Tracker:
         self.episodes += int(np.count_nonzero(which))
         self.locations[which] = self.monitor.initial_index
 
+    def _flush_in_step(self) -> None:
+        try:
+            self.flush()
+        except Exception as e:  # the control loop goes on; the step's info says why
+            self.stream_error = f"{type(e).__name__}: {e}"
+            kept = "kept to post again" if self.unsent is not None else "dropped: refused"
+            log.warning("posting transitions failed (%s); the batch is %s",
+                        self.stream_error, kept)
+
+    def take_error(self) -> dict[str, str]:
+        """``{"stream_error": ...}`` once after a failed post, else ``{}`` (for `info`)."""
+        error, self.stream_error = self.stream_error, None
+        return {} if error is None else {"stream_error": error}
+
     def flush(self) -> None:
-        if self.sink is not None and self.pending:
-            self.sink.post_transitions(self.pending, batch_id=f"safetymask-{uuid.uuid4().hex}")
-            self.pending = []
+        """Post the failed batch (under its id), then the pending transitions."""
+        while self.sink is not None and (self.unsent is not None or self.pending):
+            if self.unsent is None:
+                self.unsent, self.pending = (f"safetymask-{uuid.uuid4().hex}", self.pending), []
+            batch_id, batch = self.unsent
+            try:
+                self.sink.post_transitions(batch, batch_id=batch_id)
+            except Exception as e:
+                if getattr(e, "status", None) in REFUSED:
+                    self.unsent = None  # refused for what it holds: posting it again cannot help
+                raise
+            self.unsent = None
 
 
 class _Counts:
@@ -172,7 +216,8 @@ class SafetyMask(_Counts, gym.Wrapper):
             self.tracker.end(np.array([True]), np.array([fell]))
         self._obs = np.asarray(obs)
         return obs, reward, terminated, truncated, {**info, "fell": fell,
-                                                    **self._mask_info(obs)}
+                                                    **self._mask_info(obs),
+                                                    **self.tracker.take_error()}
 
     def _mask_info(self, obs: Any) -> dict[str, Any]:
         res = self.tracker.ask(np.asarray(obs))
@@ -226,7 +271,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         self._obs = np.asarray(obs)
         res = self.tracker.ask(obs)
         return obs, rewards, np.asarray(terminated) | fell, truncated, {
-            **info, "fell": fell, "action_mask": res.permitted.copy()}
+            **info, "fell": fell, "action_mask": res.permitted.copy(), **tracker.take_error()}
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, n_actions) bool: what the shield permits now."""
