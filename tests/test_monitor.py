@@ -180,6 +180,26 @@ def test_the_domain_judges_a_guard_on_the_action_under_every_action() -> None:
     assert domain.outside(np.zeros((0, 1)), np.zeros(0, dtype=np.int64)) is None
 
 
+def test_a_guard_on_an_input_a_query_lacks_leaves_the_other_locations_checked() -> None:
+    # W's guard reads an alarm line that a query does not carry: W cannot be checked,
+    # but A's guard reads only the state and still puts x = 0.9 at A out of domain.
+    from trainer.system import StateDim, SystemSpec
+
+    m = Monitor(locations=["A", "W", "F"], initial="A", outputs={"A": 1, "W": 1, "F": -1},
+                transitions=[MonitorTransition("A", "F", "x > 0.5"),
+                             MonitorTransition("A", "W", "x > 0.3"),
+                             MonitorTransition("W", "F", "alarm > 0")],
+                inputs=["x", "alarm"])
+    spec = SystemSpec.from_monitor("alarm", [StateDim(name="x", scale=1.0, low=-1.0,
+                                                      high=1.0)], ["a0", "a1"], m)
+    domain = spec.domain
+    x = np.array([[0.9], [0.9], [0.4], [0.1]])
+    assert domain.outside(x[:1], 0).tolist() == [True]
+    assert domain.outside(x[:1], 1) is None
+    out = domain.outside(x, np.array([0, 1, 0, 0]))
+    assert out is not None and out.tolist() == [True, False, True, False]  # 0.4 leaves A for W
+
+
 def test_index_and_output_errors_name_the_problem() -> None:
     m = upright_fallen_monitor()
     with pytest.raises(ValueError, match=r"'Sideways'.*\['Upright', 'Fallen'\]"):

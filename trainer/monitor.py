@@ -191,6 +191,10 @@ class Monitor:
         self.required_inputs: frozenset[str] = frozenset().union(*(g.names for g in guards))
         """Inputs that :meth:`step` needs (those some guard reads)."""
 
+    def inputs_from(self, loc: int) -> frozenset[str]:
+        """Inputs that the guards of the transitions leaving location `loc` read."""
+        return frozenset().union(*(g.names for g, _ in self._outgoing[loc]))
+
     # -- lookups
     def _known(self, name: Any, what: str) -> int:
         if not isinstance(name, str) or name not in self._index:

@@ -163,13 +163,15 @@ class Domain:
         self._unsafe = monitor.output_array < 0
         """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
-        # Guards that read an input neither a state dimension nor the action cannot be
-        # evaluated from a query; such a monitor has no guard check (bounds still apply).
+        # A location's guards are checked when they can lead elsewhere and read only the
+        # state and the action: a guard reading another input (an alarm line the client
+        # sees) cannot be evaluated from a query, so its location has no guard check
+        # (bounds still apply), while every other location keeps its own.
         self._guarded = np.zeros(len(monitor.locations), dtype=bool)
-        if monitor.required_inputs <= known:
-            for t in monitor.transitions:
-                if t.source != t.target:
-                    self._guarded[monitor.index(t.source)] = True
+        for t in monitor.transitions:
+            at = monitor.index(t.source)
+            if t.source != t.target and monitor.inputs_from(at) <= known:
+                self._guarded[at] = True
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
                 ) -> np.ndarray | None:
@@ -233,8 +235,12 @@ class Domain:
         loc = np.asarray(locations, dtype=np.int64)
         if not self._guarded[loc].any():
             return None
-        where = loc[:, None]  # one location per state
-        moved = (self._monitor.step(where, self._inputs(states)) != where).all(axis=1)
+        moved = np.zeros(loc.shape[0], dtype=bool)
+        for at in np.unique(loc[self._guarded[loc]]).tolist():  # location by location
+            rows = np.flatnonzero(loc == at)
+            part = self._moved(states[rows], at)
+            if part is not None:
+                moved[rows] = part
         return moved if moved.any() else None
 
     def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
