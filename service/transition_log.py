@@ -162,31 +162,42 @@ class BatchConflict(Exception):
 
 @dataclass(frozen=True)
 class Layout:
-    """What the indices in the log mean: state dimensions, actions, locations."""
+    """What the rows of the log mean: state dimensions, actions, locations and the
+    monitor's output G at each location (which rows are the trusted -1 signals)."""
 
     system: str
     state_names: tuple[str, ...]
     actions: tuple[str, ...]
     locations: tuple[str, ...]
+    outputs: tuple[int, ...] | None = None
+    """G(l) per location; None in a log from before the outputs were recorded."""
 
     @classmethod
     def of(cls, spec: SystemSpec) -> Layout:
         return cls(spec.name, tuple(spec.state_names), tuple(spec.actions),
-                   tuple(spec.monitor.locations))
+                   tuple(spec.monitor.locations),
+                   tuple(int(g) for g in spec.monitor.output_array))
 
     def to_json(self) -> str:
-        return json.dumps({"system": self.system, "state_names": list(self.state_names),
-                           "actions": list(self.actions), "locations": list(self.locations)},
-                          sort_keys=True)
+        doc: dict[str, Any] = {"system": self.system, "state_names": list(self.state_names),
+                               "actions": list(self.actions), "locations": list(self.locations)}
+        if self.outputs is not None:
+            doc["outputs"] = list(self.outputs)
+        return json.dumps(doc, sort_keys=True)
 
     def compatible(self, other: Layout) -> bool:
-        # The system's name may change (a renamed spec); the meaning of the indices may not.
-        return (self.state_names, self.actions, self.locations) == (
+        # The system's name may change (a renamed spec); the meaning of the rows may not:
+        # a location whose G changed would turn the log's unsafe transitions into safe
+        # ones (or the reverse) for the learner that replays them.
+        same_outputs = None in (self.outputs, other.outputs) or self.outputs == other.outputs
+        return same_outputs and (self.state_names, self.actions, self.locations) == (
             other.state_names, other.actions, other.locations)
 
     def describe(self) -> str:
+        places = list(self.locations) if self.outputs is None else [
+            f"{name} (G {g:+d})" for name, g in zip(self.locations, self.outputs, strict=True)]
         return (f"{self.system!r} (state {list(self.state_names)}, actions {list(self.actions)}, "
-                f"locations {list(self.locations)})")
+                f"locations {places})")
 
 
 @dataclass(frozen=True)
@@ -463,6 +474,9 @@ class TransitionLog:
                 f"{self.path} holds transitions of system {theirs.describe()}, but the "
                 f"checkpoint is for {self.layout.describe()}; use another data dir"
             )
+        if theirs.outputs is None:  # a log from before the outputs were recorded: once
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('layout', ?)",
+                         (self.layout.to_json(),))
 
     # -- writing
     def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[TransitionAck]:
@@ -658,8 +672,9 @@ class TransitionLog:
 
 def layout_from_json(text: str) -> Layout:
     doc = json.loads(text)
+    outputs = doc.get("outputs")
     return Layout(doc["system"], tuple(doc["state_names"]), tuple(doc["actions"]),
-                  tuple(doc["locations"]))
+                  tuple(doc["locations"]), None if outputs is None else tuple(outputs))
 
 
 class LogReader:

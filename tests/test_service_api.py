@@ -560,6 +560,25 @@ def test_reload_other_system_refused(client: TestClient, tmp_path: Path) -> None
     assert client.get("/v1/model").json()["system"] == "inverse_pendulum"
 
 
+def test_reload_of_the_same_names_with_another_monitor_output_is_refused(
+        client: TestClient, tmp_path: Path) -> None:
+    # Same state names, actions and locations, but Fallen is no longer unsafe: the log's
+    # falls would be replayed as safe transitions.
+    from service.testing import random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.system import SystemSpec, pendulum_spec
+
+    doc = pendulum_spec().to_json()
+    doc["name"], doc["monitor"]["outputs"]["Fallen"] = "lenient", 1
+    spec = SystemSpec.model_validate(doc)
+    path = tmp_path / "data" / "checkpoints" / "lenient.safetensors"
+    save_checkpoint(path, spec, random_layers(spec, (8,)), "tanh", -0.8, Provenance())
+    r = client.post("/v1/model/reload", json={"name": "lenient"}, headers=AUTH)
+    assert r.status_code == 409, r.text
+    assert "Fallen (G +1)" in r.json()["detail"] and "Fallen (G -1)" in r.json()["detail"]
+    assert client.get("/v1/model").json()["system"] == "inverse_pendulum"
+
+
 # --------------------------------------------------------------------------- metrics, stream
 
 

@@ -13,7 +13,14 @@ import pytest
 
 from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
-from service.transition_log import BatchConflict, Committed, Layout, LogError, TransitionLog
+from service.transition_log import (
+    BatchConflict,
+    Committed,
+    Layout,
+    LogError,
+    TransitionLog,
+    layout_from_json,
+)
 from service.validation import TransitionBatch
 from trainer.system import pendulum_spec
 
@@ -150,10 +157,37 @@ def test_layout_is_fixed_per_data_dir(tmp_path: Path) -> None:
                    ("Upright", "Fallen"))
     with pytest.raises(LogError, match="use another data dir"):
         TransitionLog(tmp_path, other).open()
-    renamed = Layout("renamed", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations)
+    renamed = Layout("renamed", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations,
+                     LAYOUT.outputs)
     ok = TransitionLog(tmp_path, renamed)
     ok.open()
     ok.close()
+    # The same names with another G at a location would turn the logged falls into safe
+    # transitions for the learner that replays them: refused, naming the outputs.
+    assert LAYOUT.outputs == (1, -1)
+    flipped = Layout("pendulum", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations,
+                     (1, 1))
+    with pytest.raises(LogError, match=r"Fallen \(G \+1\)"):
+        TransitionLog(tmp_path, flipped).open()
+
+
+def test_a_log_from_before_the_outputs_takes_them_once(tmp_path: Path) -> None:
+    import sqlite3
+
+    old = Layout("pendulum", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations)
+    assert "outputs" not in old.to_json()
+    tl = TransitionLog(tmp_path, old)
+    tl.open()
+    tl.close()
+    tl = TransitionLog(tmp_path, LAYOUT)  # today's service on that log
+    tl.open()
+    tl.close()
+    with sqlite3.connect(tmp_path / "transitions.sqlite3") as conn:
+        stored = conn.execute("SELECT value FROM meta WHERE key = 'layout'").fetchone()[0]
+    assert layout_from_json(stored) == LAYOUT
+    flipped = Layout("pendulum", LAYOUT.state_names, LAYOUT.actions, LAYOUT.locations, (1, 1))
+    with pytest.raises(LogError, match="use another data dir"):
+        TransitionLog(tmp_path, flipped).open()
 
 
 def test_newest_reads_only_what_fits(log: TransitionLog) -> None:
