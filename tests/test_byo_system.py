@@ -152,3 +152,41 @@ def test_evaluate_refuses_a_file_that_is_not_a_checkpoint(
     bad.write_bytes(b"not a checkpoint")
     assert main(["evaluate", str(bad)]) == 2
     assert "cannot evaluate" in capsys.readouterr().err
+
+
+def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
+    # The bundled tank's file under another name: nothing in trainer/ knows "my_tank", so
+    # only the file's own hooks (exact truth, rollouts) can judge it. Calibration must
+    # then require zero leaks on that truth, and evaluate uses it when given the file.
+    import contextlib
+    import io
+
+    doc = json.loads((Path(__file__).parent.parent / "trainer" / "systems" / "tank.json")
+                     .read_text())
+    doc["name"] = "my_tank"
+    assert doc["hooks"]["truth"]
+    path = tmp_path / "my_tank.json"
+    path.write_text(json.dumps(doc))
+    out = tmp_path / "my_tank.safetensors"
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        main(["train", "--system", str(path), "--episodes", "20", "--quiet",
+              "--calibration-episodes", "10", "--candidates", "0.5", "--margins", "0",
+              "--out", str(out)])
+    assert "accuracy vs the exact truth" in text.getvalue()
+    ck = load_checkpoint(out)
+    assert "groundtruth" in ck.meta.metrics and ck.meta.calibration is not None
+    assert ck.meta.calibration.tried[0]["leak_rate"] is not None  # judged on the truth
+
+    def evaluate(*extra: str) -> tuple[int, str]:
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+            rc = main(["evaluate", str(out), "--episodes", "3", "--threshold", "0.5", *extra])
+        return rc, buf.getvalue()
+
+    rc, said = evaluate("--system", str(path))
+    assert rc == 0 and "states of the exact truth" in said
+    rc, said = evaluate()
+    assert rc == 0 and "no exact truth" in said and "--system FILE" in said
+    rc, said = evaluate("--system", "tank")  # another system: its hooks cannot judge this one
+    assert rc == 2 and "not the checkpoint's" in said

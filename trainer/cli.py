@@ -41,7 +41,8 @@ from trainer.evaluation import (
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q
 from trainer.progress import progress_bar
-from trainer.registry import load_system
+from trainer.registry import System, load_system, system_of
+from trainer.system import SystemSpec
 
 log = logging.getLogger("trainer.cli")
 
@@ -113,7 +114,7 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
-    _, truth, _ = closed_loop_setup(result.spec)
+    _, truth, _ = closed_loop_setup(result.spec, loaded=system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
         print(f"accuracy vs the exact truth (blocked actions, training tau="
@@ -123,7 +124,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     served, margin, calibration = cfg.mask_threshold, 0.0, None
     if not args.no_calibrate:
-        cal = calibrate_estimator(est, args.calibration_rule, cfg.pendulum)
+        cal = calibrate_estimator(est, args.calibration_rule, cfg.pendulum, system)
         _print_calibration(cal)
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
         served, margin = cal.served(served, margin)
@@ -132,29 +133,50 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "failed calibration; do not deploy it as a shield")
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
-    report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum)
+    report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum,
+                           loaded=system)
     out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
-        "violation_episodes": violations, "mean_return_last50": last})
+        "violation_episodes": violations, "mean_return_last50": last}, system)
     result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
                        metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
 
 
+_SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hooks (exact "
+                      "truth, rollouts) judge it; default: the bundled system of the "
+                      "checkpoint's name, else its env alone")
+
+
+def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None:
+    """The `--system` the user gave for a checkpoint (its hooks judge it), checked to be the
+    checkpoint's system; None without the flag. ValueError names what does not fit."""
+    if args.system is None:
+        return None
+    loaded = system_of(spec, load_system(args.system))
+    return None if spec.name == "inverse_pendulum" else loaded
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    ck = load_checkpoint(args.checkpoint)
+    try:
+        ck = load_checkpoint(args.checkpoint)
+        loaded = _checked_system(args, ck.spec)
+    except ValueError as e:  # CheckpointError is a ValueError
+        print(f"cannot calibrate {args.checkpoint}: {e}", file=sys.stderr)
+        return 2
     est = ck.estimator()
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
-    cal = calibrate_estimator(est, args.calibration_rule)
+    cal = calibrate_estimator(est, args.calibration_rule, loaded=loaded)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:
         print("nothing written (use --allow-unsafe to write the failed calibration anyway)")
         return 2
     served, margin = cal.served(est.threshold, est.margin)
     est = est.with_margin(margin, served)
-    report = shield_report(est, served, args.calibration_episodes, ck.controller_q())
-    metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training)}
+    report = shield_report(est, served, args.calibration_episodes, ck.controller_q(),
+                           loaded=loaded)
+    metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training, loaded=loaded)}
     prov = ck.meta.provenance.model_copy(update={
         "base_checkpoint": Path(args.checkpoint).name, "base_sha256": ck.sha256,
         "base_command": ck.meta.provenance.command,
@@ -174,7 +196,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         ck = load_checkpoint(args.checkpoint)
         est = ck.estimator()
-        system, truth, gt = closed_loop_setup(est.spec)
+        system, truth, gt = closed_loop_setup(est.spec, loaded=_checked_system(args, ck.spec))
     except ValueError as e:  # CheckpointError is a ValueError
         print(f"cannot evaluate {args.checkpoint}: {e}", file=sys.stderr)
         return 2
@@ -199,7 +221,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             print(f"{tau:>7.3f} {a.iou:>7.3f} {a.precision:>10.3f} {a.recall:>7.3f} "
                   f"{a.accuracy:>9.3f}{mark}")
     else:
-        print("no exact truth for this system: judged by closed-loop rollouts only")
+        print("no exact truth for this system: judged by closed-loop rollouts only (a "
+              "system file with a truth hook gives one: --system FILE)")
     starts = ("start = the start distribution" + (", region = viable states of the truth"
                                                   if truth is not None else ""))
     print(f"\nclosed loop ({args.episodes} shielded episodes per controller and start set; "
@@ -323,6 +346,7 @@ def build_parser(
     c.add_argument("--out", required=True, help="path of the calibrated checkpoint")
     c.add_argument("--allow-unsafe", action="store_true",
                    help="write the checkpoint even if no threshold passes the rule")
+    c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     _calibration_args(c)
     c.set_defaults(func=cmd_calibrate)
 
@@ -332,6 +356,7 @@ def build_parser(
     e.add_argument("--episodes", type=int, default=1000,
                    help="shielded episodes per controller and start set (default 1000)")
     e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
+    e.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     e.set_defaults(func=cmd_evaluate)
 
     i = sub.add_parser("init", help="write an untrained estimator of a system (learn it online)")

@@ -28,7 +28,7 @@ from trainer.closed_loop import (
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
 from trainer.estimator import Estimator, allowed
 from trainer.groundtruth import Accuracy, GroundTruth, blocked_accuracy, compute_ground_truth
-from trainer.registry import system_of
+from trainer.registry import System, system_of
 from trainer.system import SystemSpec
 
 SAFE_LOCATION = "Upright"
@@ -67,16 +67,17 @@ def exact_truth(gt: GroundTruth) -> ExactTruth:
 
 
 def closed_loop_setup(
-    spec: SystemSpec, params: PendulumParams | None = None
+    spec: SystemSpec, params: PendulumParams | None = None, loaded: System | None = None,
 ) -> tuple[RolloutSystem | None, ExactTruth | None, GroundTruth | None]:
     """Simulator, exact truth and (pendulum only) ground-truth grid of a checkpoint's system.
 
     The pendulum's rollouts start from the paper's start box whatever box a run
     trained with: a wide training box holds hidden unsafe starts, which no mask can
     save (the region start set covers the rest of the viable states). Other systems
-    come from `trainer.registry`: the hooks of the bundled system of that name, else
-    the checkpoint's env. Raises ValueError naming the system when it has neither a
-    simulator nor a truth here.
+    come from `trainer.registry.system_of`: the hooks of `loaded` (a system file the
+    user gave), else of the bundled system of that name, else the checkpoint's env.
+    Raises ValueError naming the system when it has neither a simulator nor a truth
+    here, or when `loaded` is another system.
     """
     if spec.name == "inverse_pendulum":
         defaults = PendulumParams()
@@ -84,7 +85,7 @@ def closed_loop_setup(
                          start_omega_range=defaults.start_omega_range)
         gt = compute_ground_truth(params)
         return PendulumRollouts(params), exact_truth(gt), gt
-    system = system_of(spec)
+    system = system_of(spec, loaded)
     rollouts, truth = system.rollouts(), system.truth()
     if rollouts is None and truth is None:
         raise ValueError(f"system {spec.name!r} has neither an env nor an exact truth here: "
@@ -101,11 +102,12 @@ def truth_accuracy(est: Estimator, truth: ExactTruth, threshold: float) -> Accur
 def shield_report(
     est: Estimator, threshold: float | None = None, episodes: int = 1000,
     controller_q: Callable[[np.ndarray], np.ndarray] | None = None, seed: int = 0,
-    params: PendulumParams | None = None,
+    params: PendulumParams | None = None, loaded: System | None = None,
 ) -> ClosedLoopReport:
     """Closed-loop figures of `est` at `threshold`: leaks, over-blocking, shielded falls of
-    the random, edge-seeking and (if given) trained controller."""
-    system, truth, _ = closed_loop_setup(est.spec, params)
+    the random, edge-seeking and (if given) trained controller (`loaded`: see
+    `closed_loop_setup`)."""
+    system, truth, _ = closed_loop_setup(est.spec, params, loaded)
     ctrl = dict(CONTROLLERS)
     if controller_q is not None:
         ctrl["trained"] = greedy_controller(controller_q)
@@ -113,21 +115,23 @@ def shield_report(
 
 
 def calibrate_estimator(
-    est: Estimator, rule: CalibrationRule | None = None, params: PendulumParams | None = None
+    est: Estimator, rule: CalibrationRule | None = None, params: PendulumParams | None = None,
+    loaded: System | None = None,
 ) -> Calibration:
-    """The closed-loop calibration (`trainer.closed_loop.calibrate`) on the system's truth."""
-    system, truth, _ = closed_loop_setup(est.spec, params)
+    """The closed-loop calibration (`trainer.closed_loop.calibrate`) on the system's truth
+    (`loaded`: see `closed_loop_setup`)."""
+    system, truth, _ = closed_loop_setup(est.spec, params, loaded)
     return calibrate(est, system, truth, rule)
 
 
 def checkpoint_metrics(
     est: Estimator, report: ClosedLoopReport, training_threshold: float,
-    extra: dict[str, Any] | None = None,
+    extra: dict[str, Any] | None = None, loaded: System | None = None,
 ) -> dict[str, Any]:
     """The metrics a checkpoint carries: accuracy at both thresholds (where the system has
-    an exact truth) and the closed loop."""
+    an exact truth) and the closed loop (`loaded`: see `closed_loop_setup`)."""
     out: dict[str, Any] = dict(extra or {})
-    _, truth, gt = closed_loop_setup(est.spec)
+    _, truth, gt = closed_loop_setup(est.spec, loaded=loaded)
     raw = est.with_margin(0.0)
     if truth is not None:
         region = "|theta| < 0.35, |omega| <= 2" if gt is not None else "the exact truth's states"

@@ -401,7 +401,8 @@ def run_experiment(
     summary["closed_loop"] = None
     if cfg.closed_loop:
         t0 = time.perf_counter()
-        shield_rows = closed_loop_final(result, cfg, train_cfg, out / "members", command)
+        shield_rows = closed_loop_final(result, cfg, train_cfg, out / "members", command,
+                                        system)
         files.append(_write_csv(out / "closed_loop.csv", shield_rows))
         summary["closed_loop"] = summarise_closed_loop(shield_rows, cfg)
         summary["closed_loop"]["wall_s"] = time.perf_counter() - t0

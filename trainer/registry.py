@@ -153,12 +153,29 @@ def load_system(name_or_path: str | Path) -> System:
     return System(spec=system.spec, hooks=system.hooks, source=system.source, ref=text)
 
 
-def system_of(spec: SystemSpec) -> System:
-    """The system of a checkpoint's spec: the bundled one of that name if it is the same
-    system, else the spec alone (no hooks; rollouts from its env where it has one)."""
+def _same_system(a: SystemSpec, b: SystemSpec) -> bool:
+    # The state dimensions may differ in their bounds alone (specs from before domains).
+    return a.model_dump(exclude={"state"}) == b.model_dump(exclude={"state"}) and [
+        (d.name, d.scale) for d in a.state] == [(d.name, d.scale) for d in b.state]
+
+
+def system_of(spec: SystemSpec, loaded: System | None = None) -> System:
+    """The system of a checkpoint's spec, with the hooks that judge it in closed loop.
+
+    `loaded`: the system as the user loaded it (`load_system`: a system file's hooks);
+    it must describe the same system (ValueError otherwise). Without it, the bundled
+    system of that name if it is the same system, else the spec alone (no hooks;
+    rollouts from its env where it has one).
+    """
+    if loaded is not None:
+        if not _same_system(loaded.spec, spec):
+            raise ValueError(f"{loaded.source} describes system {loaded.spec.name!r}, which "
+                             f"is not the checkpoint's ({spec.name!r}, or another version "
+                             "of it): its hooks cannot judge this estimator")
+        return System(spec=spec, hooks=loaded.hooks, source=loaded.source, ref=loaded.ref)
     if spec.name in BUNDLED:
         bundled = load_system(spec.name)
-        if bundled.spec.model_dump(exclude={"state"}) == spec.model_dump(exclude={"state"}):
+        if _same_system(bundled.spec, spec):
             return System(spec=spec, hooks=bundled.hooks, source=bundled.source,
                           ref=bundled.ref)
     return System(spec=spec, hooks=Hooks(), source="checkpoint")

@@ -28,6 +28,7 @@ from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 from trainer.progress import progress_bar
+from trainer.registry import System
 from trainer.stats import convergence_episode, describe, episode_arrays
 
 if TYPE_CHECKING:  # experiment.py imports this module; the config is only a type here
@@ -37,6 +38,7 @@ if TYPE_CHECKING:  # experiment.py imports this module; the config is only a typ
 def closed_loop_final(
     result: TrainResult, cfg: ExperimentConfig, train_cfg: TrainConfig,
     members_dir: Path | None = None, command: str | None = None,
+    loaded: System | None = None,
 ) -> list[dict[str, Any]]:
     """Per masked member at its last episode: calibration, then the closed-loop report at the
     calibrated (margin, tau) with the random, edge-seeking and its own trained controller.
@@ -45,8 +47,10 @@ def closed_loop_final(
     (`<variant>-seed<seed>.safetensors`) at its served (margin, tau), with its calibration,
     controller and replay core, so that any seed can be re-calibrated, served or inspected
     without training it again. A member that failed calibration serves its training
-    threshold and says so in its calibration record, like `safety-estimator train`."""
-    system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum)
+    threshold and says so in its calibration record, like `safety-estimator train`.
+    `loaded`: the system the members trained on (its hooks judge them; None: the
+    pendulum, or a bundled system's own)."""
+    system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum, loaded)
     rule = cfg.calibration_rule()
     rows: list[dict[str, Any]] = []
     masked = [k for k, m in enumerate(result.members) if m.variant != "dqn"]
