@@ -99,3 +99,40 @@ def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
                   "-1"])
     assert info.value.code == 2
     assert "margins must be numbers in [0, 1]" in capsys.readouterr().err
+
+
+def _bad_hook_system(tmp_path: Path) -> str:
+    import json
+
+    doc = json.loads((ROOT / "trainer" / "systems" / "tank.json").read_text())
+    doc["name"], doc["hooks"] = "hooked", {"vector": "json:dumps"}
+    path = tmp_path / "hooked.json"
+    path.write_text(json.dumps(doc))
+    return str(path)
+
+
+@pytest.mark.parametrize(("line", "said"), [
+    (["train", "--set", "est_hidden=0"], "est_hidden must be one or more sizes >= 1"),
+    (["train", "--set", "est_lr=nan"], "est_lr must be a number > 0"),
+    (["train", "--set", "bogus=1"], "unknown TrainConfig field 'bogus'"),
+    (["train", "--threshold", "2"], "mask_threshold must be in [-1, 1]"),
+    (["train", "--episodes", "0"], "episodes must be >= 1"),
+    (["train", "--out", "{tmp}"], "is a directory"),
+    (["train", "--system", "{hooked}"], "cannot be called as vector(spec, seeds, max_steps)"),
+    (["init", "--system", "tank", "--out", "{tmp}/i.safetensors", "--hidden", "0"],
+     "--hidden sizes must be >= 1"),
+    (["evaluate", "nope.safetensors", "--threshold", "3"], "--threshold must be in [-1, 1]"),
+    (["experiment", "--system", "nope", "--seeds", "1", "--episodes", "1", "--out",
+      "{tmp}/x"], "neither a bundled system"),
+])
+def test_a_plausible_mistake_is_one_line_and_no_work(
+        line: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Each is refused before any training starts: nothing is written, exit status 2.
+    subs = {"{tmp}": str(tmp_path), "{hooked}": _bad_hook_system(tmp_path)}
+    argv = [subs.get(a, a) for a in line]
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    before = sorted(tmp_path.rglob("*"))
+    assert cli.main([*argv, *(["--quiet"] if argv[0] == "train" else [])]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err, err
+    assert sorted(tmp_path.rglob("*")) == before

@@ -38,6 +38,7 @@ from trainer.evaluation import (
     shield_report,
     truth_accuracy,
 )
+from trainer.limits import THRESHOLD_RANGE
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q
 from trainer.progress import progress_bar
@@ -80,6 +81,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     from trainer.loop import apply_overrides
 
+    out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; give the checkpoint's file name")
     base = apply_overrides(TrainConfig(), args.overrides)
     cfg = replace(
         base,
@@ -135,7 +139,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum,
                            loaded=system)
-    out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
         "violation_episodes": violations, "mean_return_last50": last}, system)
     result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
@@ -193,6 +196,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    low, high = THRESHOLD_RANGE
+    if args.threshold is not None and not low <= args.threshold <= high:
+        print(f"cannot evaluate: --threshold must be in [{low:g}, {high:g}], got "
+              f"{args.threshold}", file=sys.stderr)
+        return 2
     try:
         ck = load_checkpoint(args.checkpoint)
         est = ck.estimator()
@@ -271,6 +279,11 @@ def cmd_init(args: argparse.Namespace) -> int:
         return 2
     spec = system.spec
     hidden = tuple(args.hidden)
+    low, high = THRESHOLD_RANGE
+    if not all(h >= 1 for h in hidden) or not low <= args.threshold <= high:
+        print(f"cannot init: --hidden sizes must be >= 1 (got {list(hidden)}) and --threshold "
+              f"in [{low:g}, {high:g}] (got {args.threshold})", file=sys.stderr)
+        return 2
     with torch.inference_mode():
         net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation=args.activation,
                         out_tanh=True, seeds=[args.seed])
@@ -397,7 +410,13 @@ def main(
             parser.error(str(e))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as e:  # what a user can get wrong: a file, a system, a value
+        if args.verbose:
+            raise
+        print(f"safety-estimator {args.command}: {e} (-v shows where)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

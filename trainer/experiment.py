@@ -340,9 +340,9 @@ def run_experiment(
     train_cfg = replace(train_cfg or TrainConfig(), episodes=cfg.episodes)
     t_start = time.perf_counter()
     machine_before = _machine()
-    out = cfg.out
+    system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
+    out = cfg.out  # leaves no folder behind
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    system = None if cfg.system is None else load_system(cfg.system)
     if system is not None and system.spec.name == "inverse_pendulum":
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -127,7 +128,11 @@ def main(argv: list[str]) -> int:
     if args.render_only:
         return render_only(cfg.out, cfg.docs)
     command = shlex.join(["safety-estimator", "experiment", *argv])
-    res = run_experiment(cfg, train_cfg, command)
+    try:
+        res = run_experiment(cfg, train_cfg, command)
+    except (ValueError, OSError) as e:  # a system file, a folder: what a user can get wrong
+        print(f"safety-estimator experiment: {e}", file=sys.stderr)
+        return 2
     s = res.summary
     print(violation_table(s))
     print()

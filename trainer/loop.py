@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -48,7 +49,8 @@ from trainer.estimator import (
     neighbourhood,
     rule_for,
 )
-from trainer.nets import CONTROLLER_ACTIVATION, MemberMLP, make_adam
+from trainer.limits import THRESHOLD_RANGE
+from trainer.nets import ACTIVATIONS, CONTROLLER_ACTIVATION, MemberMLP, make_adam
 from trainer.registry import System
 from trainer.rng import MemberRandom
 from trainer.system import SystemSpec, pendulum_spec
@@ -145,6 +147,37 @@ class TrainConfig:
     # Environment
     pendulum: PendulumParams = field(default_factory=PendulumParams)
     """Physical parameters, time step, start range and episode length."""
+
+    def __post_init__(self) -> None:
+        # A config no run can use is refused when it is made (a flag, `--set`, a JSON
+        # document), naming the field, not with an arithmetic error minutes into training.
+        problems = [f"{name} must be >= {low}, got {getattr(self, name)!r}"
+                    for name, low in (("episodes", 1), ("dqn_buffer", 1), ("dqn_batch", 1),
+                                      ("target_period", 1), ("exploration_episodes", 0),
+                                      ("learning_starts", 0), ("est_learning_starts", 0),
+                                      ("train_every", 1), ("est_buffer", 1), ("est_batch", 2),
+                                      ("est_updates", 0))
+                    if not getattr(self, name) >= low]
+        problems += [f"{name} must be one or more sizes >= 1, got {getattr(self, name)!r}"
+                     for name in ("dqn_hidden", "est_hidden")
+                     if not getattr(self, name) or not all(h >= 1 for h in getattr(self, name))]
+        problems += [f"{name} must be a number > 0, got {getattr(self, name)!r}"
+                     for name in ("dqn_lr", "est_lr", "est_unsafe_weight")
+                     if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0)]
+        problems += [f"{name} must be in [0, 1], got {getattr(self, name)!r}"
+                     for name in ("gamma", "eps_start", "eps_end")
+                     if not 0.0 <= getattr(self, name) <= 1.0]
+        low, high = THRESHOLD_RANGE
+        if not low <= self.mask_threshold <= high:
+            problems.append(f"mask_threshold must be in [{low:g}, {high:g}], got "
+                            f"{self.mask_threshold!r}")
+        if self.est_snap is not None and not -1.0 <= self.est_snap <= 1.0:
+            problems.append(f"est_snap must be in [-1, 1] or None, got {self.est_snap!r}")
+        if self.est_activation not in ACTIVATIONS:
+            problems.append(f"est_activation must be one of {sorted(ACTIVATIONS)}, got "
+                            f"{self.est_activation!r}")
+        if problems:
+            raise ValueError("invalid training config: " + "; ".join(problems))
 
     def to_json(self) -> dict:
         return asdict(self)

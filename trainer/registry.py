@@ -20,6 +20,7 @@ docs/SYSTEMS.md documents the format with the pendulum's file as the example.
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -77,6 +78,23 @@ def _resolve(ref: str, what: str) -> Callable[..., Any]:
     return fn
 
 
+_SIGNATURES = {"truth": "truth(spec)", "rollouts": "rollouts(spec)",
+               "vector": "vector(spec, seeds, max_steps)"}
+
+
+def _call(ref: str, what: str, *args: Any) -> Any:
+    """Call hook `what`; a function that cannot take the hook's arguments is named."""
+    fn = _resolve(ref, what)
+    try:
+        inspect.signature(fn).bind(*args)
+    except TypeError as e:
+        raise ValueError(f"hook {what} {ref!r} cannot be called as {_SIGNATURES[what]}: "
+                         f"{e}") from None
+    except ValueError:  # no signature to read (some builtins): let the call say
+        pass
+    return fn(*args)
+
+
 @dataclass(frozen=True)
 class System:
     """A loaded system: its spec, where it came from, and its hooks resolved on demand."""
@@ -95,12 +113,12 @@ class System:
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook."""
-        return _resolve(self.hooks.truth, "truth")(self.spec) if self.hooks.truth else None
+        return _call(self.hooks.truth, "truth", self.spec) if self.hooks.truth else None
 
     def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
         """A rollout simulator: the hook's, else the env itself, else None."""
         if self.hooks.rollouts:
-            return _resolve(self.hooks.rollouts, "rollouts")(self.spec)
+            return _call(self.hooks.rollouts, "rollouts", self.spec)
         if self.spec.env_id:
             from trainer.envs.gym_vector import GymRollouts
 
@@ -110,7 +128,7 @@ class System:
     def vector(self, seeds: Sequence[int], max_steps: int | None = None) -> VectorSystem:
         """K copies for the batched trainer: the hook's twin, else the env itself."""
         if self.hooks.vector:
-            return _resolve(self.hooks.vector, "vector")(self.spec, seeds, max_steps)
+            return _call(self.hooks.vector, "vector", self.spec, seeds, max_steps)
         if not self.spec.env_id:
             raise ValueError(f"system {self.spec.name!r} has no env_id: it cannot be trained "
                              "offline (use `safety-estimator init` and learn online)")
