@@ -23,6 +23,9 @@ Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 
 UPDATES_PER_TRANSITION_MAX = 100.0
 """The most gradient steps owed per logged transition (setting and learner control)."""
+PUBLISH_EVERY_MAX = 1_000_000_000
+"""The most updates between two published versions (setting and learner control): more
+would mean "never publish", which pausing says plainly."""
 
 Threshold = Annotated[
     float,
@@ -106,7 +109,7 @@ CHECKPOINT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$"
 class CheckpointRequest(BaseModel):
     """Where to write the online weights (a file name inside the data dir's checkpoints/)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "no" is not false, 1 not true
 
     name: str | None = Field(
         None,
@@ -120,7 +123,7 @@ class CheckpointRequest(BaseModel):
 class ReloadRequest(BaseModel):
     """Which checkpoint to load instead of the current one: by name, never by path."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "no" is not false, 1 not true
 
     name: str | None = Field(
         None,
@@ -135,14 +138,14 @@ class ReloadRequest(BaseModel):
 class LearnerControl(BaseModel):
     """Change the learner; fields left out stay as they are."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "no" is not false, 1 not true
 
     restart: bool = Field(False, description="restart a failed learner from its base "
                                              "checkpoint and the log (quarantined rows skipped)")
     enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
     updates_per_transition: float | None = Field(None, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
                                                  allow_inf_nan=False)
-    publish_every: int | None = Field(None, ge=1)
+    publish_every: int | None = Field(None, ge=1, le=PUBLISH_EVERY_MAX)
 
 
 # --------------------------------------------------------------------------- responses

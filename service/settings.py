@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.schemas import UPDATES_PER_TRANSITION_MAX
+from service.schemas import PUBLISH_EVERY_MAX, UPDATES_PER_TRANSITION_MAX
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
 ENV_PREFIX = "SAFETY_ESTIMATOR_"
@@ -91,7 +91,8 @@ class Settings(BaseSettings):
         description="gradient steps owed per logged transition"
     )
     publish_every: int = Field(
-        100, ge=1, description="publish a new model version every this many updates"
+        100, ge=1, le=PUBLISH_EVERY_MAX,
+        description="publish a new model version every this many updates"
     )
     max_pending_updates: int = Field(
         10_000, ge=1, description="cap on owed updates, so a burst does not queue hours of work"

@@ -701,3 +701,27 @@ def test_shutdown_gives_the_collector_back(checkpoint: Path, tmp_path: Path) -> 
     finally:
         second.__exit__(None, None, None)
     assert gc.get_freeze_count() == 0 and gc.get_threshold() == before
+
+
+@pytest.mark.parametrize(("path", "doc", "field"), [
+    ("/v1/learner", {"enabled": "no"}, "enabled"),
+    ("/v1/learner", {"enabled": 0}, "enabled"),
+    ("/v1/learner", {"restart": "yes"}, "restart"),
+    ("/v1/learner", {"publish_every": "5"}, "publish_every"),
+    ("/v1/learner", {"publish_every": 5.0}, "publish_every"),
+    ("/v1/learner", {"publish_every": 10**20}, "publish_every"),
+    ("/v1/learner", {"updates_per_transition": True}, "updates_per_transition"),
+    ("/v1/checkpoints", {"overwrite": "yes"}, "overwrite"),
+    ("/v1/checkpoints", {"overwrite": 1}, "overwrite"),
+    ("/v1/model/reload", {"name": 7}, "name"),
+])
+def test_write_routes_take_json_types_as_they_are(client: TestClient, path: str, doc: dict,
+                                                  field: str) -> None:
+    # As on the mask routes: a string or a number is not a boolean, a float not a count.
+    before = client.get("/v1/learner").json()
+    r = client.post(path, json=doc, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert field in json.dumps(r.json()["errors"])
+    after = client.get("/v1/learner").json()
+    keys = ("learning_enabled", "publish_every", "updates_per_transition", "model_version")
+    assert [after[k] for k in keys] == [before[k] for k in keys]
