@@ -114,7 +114,8 @@ class CheckpointRequest(BaseModel):
     name: str | None = Field(
         None,
         pattern=CHECKPOINT_NAME_PATTERN,
-        description="file name (.safetensors is appended); default: online-<time>-v<version>",
+        description="file name (.safetensors is appended); "
+                    "default: online-<time>-v<version>-<random tag>",
         examples=["pendulum-online-1"],
     )
     overwrite: bool = Field(False, description="replace an existing file of that name")

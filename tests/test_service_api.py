@@ -476,6 +476,11 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert again.status_code == 409
     assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH
                        ).status_code == 422
+    # Unnamed writes get names of their own, however quickly they follow each other.
+    unnamed = [client.post("/v1/checkpoints", json={}, headers=AUTH) for _ in range(3)]
+    assert [r.status_code for r in unnamed] == [201] * 3
+    names = [r.json()["name"] for r in unnamed]
+    assert len(set(names)) == 3 and all(n.startswith("online-") for n in names)
 
     version = client.get("/v1/model").json()["version"]
     r = client.post("/v1/model/reload", json={"name": "online-a.safetensors"}, headers=AUTH)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import errno
+import secrets
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
@@ -40,8 +41,11 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
     body = body or CheckpointRequest()
     export = await wait_for(svc.learner.export(), "export for a checkpoint")
     version = export.model_version
+    # A generated name is the time, the version and a random tag: two writes in the same
+    # second (of the same version) must not find each other's file and get a 409.
     path = named_path(body.name or (
-        f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}"), svc.settings)
+        f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}-"
+        f"{secrets.token_hex(3)}"), svc.settings)
     name = path.name
     if path.exists() and not body.overwrite:
         raise HTTPException(409, f"checkpoint {name!r} exists; pick another name or set "
