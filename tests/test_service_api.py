@@ -625,6 +625,17 @@ def test_stream(client: TestClient) -> None:
         assert ws.receive_json()["status"] == 422
         ws.send_text("[1, 2")
         assert ws.receive_json()["type"] == "error"
+        # An id the reply could not echo as sent (too large for a float: it would come back
+        # as null) or that is no string, number or null (true) is refused, not answered.
+        for raw_id in ("1e400", "true"):
+            ws.send_text('{"type": "mask", "id": ' + raw_id
+                         + ', "state": [0.1, 0.1], "location": "Upright"}')
+            err = ws.receive_json()
+            assert err["type"] == "error" and err["status"] == 422 and err["id"] is None
+            assert err["errors"][0]["loc"] == ["message", "id"]
+        ws.send_text(json.dumps({"type": "mask", "id": 2.5, "state": [0.1, 0.1],
+                                 "location": "Upright"}))
+        assert ws.receive_json()["id"] == 2.5
     assert client.get("/v1/learner").json()["transitions_logged"] == 4
     with client.websocket_connect("/v1/stream") as ws:  # no token: queries yes, writes no
         ws.send_text(json.dumps({"type": "transitions", "id": 9, "transitions": transitions(1)}))

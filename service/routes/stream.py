@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 from typing import Any
 
 import orjson
@@ -66,13 +67,14 @@ def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
 
 
 def _message_id(obj: dict[str, Any]) -> Any:
-    """The message's `id`, echoed by the reply: a string, a number or null.
+    """The message's `id`, echoed by the reply: a string, a finite number or null.
 
-    Anything else (an object, a list, a string with a lone surrogate, which
+    Anything else (an object, a list, a boolean, a number too large for a float,
+    which the reply could only echo as null, a string with a lone surrogate, which
     no UTF-8 reply can carry) is refused with 422 and the reply's id is null.
     """
     mid = obj.pop("id", None)
-    if mid is None or type(mid) in (int, float, bool):
+    if mid is None or type(mid) is int or (type(mid) is float and math.isfinite(mid)):
         return mid
     if type(mid) is str:
         try:
@@ -82,7 +84,7 @@ def _message_id(obj: dict[str, Any]) -> Any:
                              "msg": "id is not valid Unicode (a lone surrogate)"}]) from None
         return mid
     raise BadInput([{"loc": ["message", "id"], "type": "value_error",
-                     "msg": "id must be a string, a number or null"}])
+                     "msg": "id must be a string, a finite number or null"}])
 
 
 def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
