@@ -98,6 +98,12 @@ def test_a_system_file_round_trips_and_bad_ones_are_named(tmp_path: Path) -> Non
         parse_system(dict(doc, hooks={"truth": "no-colon"})).truth()
     with pytest.raises(ValueError, match="neither a bundled system"):
         load_system(tmp_path / "missing.json")
+    # A system file gives every dimension its domain (a checkpoint's spec from before
+    # domains may lack one; a new file may not).
+    loose = json.loads(json.dumps(doc))
+    del loose["state"][1]["high"]
+    with pytest.raises(ValueError, match=r"\['flow'\] need a domain"):
+        parse_system(loose)
 
 
 # --- the wrappers ------------------------------------------------------------------

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from trainer.system import SystemSpec
 
@@ -60,9 +60,22 @@ class Hooks(BaseModel):
 
 
 class SystemDocument(SystemSpec):
-    """A system file: the spec plus its hooks (the spec alone travels in checkpoints)."""
+    """A system file: the spec plus its hooks (the spec alone travels in checkpoints).
+
+    Unlike a checkpoint's spec, which may come from before domains, a system file must
+    give every state dimension its domain: without `low` and `high` a glitched value
+    (1e38) would be answered by the network as if it had been trained there.
+    """
 
     hooks: Hooks = Field(default_factory=Hooks)
+
+    @model_validator(mode="after")
+    def _bounded(self) -> SystemDocument:
+        loose = [d.name for d in self.state if d.low is None or d.high is None]
+        if loose:
+            raise ValueError(f"state dimension(s) {loose} need a domain: give each a low and "
+                             "a high (the states the estimator vouches for)")
+        return self
 
 
 def _resolve(ref: str, what: str) -> Callable[..., Any]:
