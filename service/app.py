@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager, nullcontext
 from typing import Any
@@ -22,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__, problems
 from service.allow import AllowMiddleware
@@ -65,6 +67,28 @@ def _telemetry_option(settings: Settings) -> dict[str, Any]:
     return {"telemetry": {"tracing": False, "metrics": False, "logs": False}}
 
 
+def _startup_failure_said_once(lifespan: ASGIApp) -> ASGIApp:
+    """The router's lifespan, less the traceback of a StartupError.
+
+    Starlette reports a failed start-up to the server with the traceback as the
+    message, and uvicorn logs it: 70-100 lines for a checkpoint that is not there.
+    A StartupError is a reason the lifespan has already logged in one line
+    ("cannot start: ..."), so its report carries no message; anything else keeps
+    its traceback. (Starlette sends the report while handling the exception, so the
+    exception is the one being handled.)
+    """
+    async def wrapped(scope: Scope, receive: Receive, send: Send) -> None:
+        async def report(message: Message) -> None:
+            if message["type"] == "lifespan.startup.failed" and isinstance(
+                    sys.exc_info()[1], StartupError):
+                message = {**message, "message": ""}
+            await send(message)
+
+        await lifespan(scope, receive, report)
+
+    return wrapped
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app for one service process (settings from the environment if not given)."""
     settings = settings or Settings()
@@ -87,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="Safety estimator", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan, **_telemetry_option(settings))
+    app.router.lifespan = _startup_failure_said_once(app.router.lifespan)  # type: ignore[method-assign]
     app.state.settings = settings
     app.state.auth = Auth(settings)
     app.state.metrics = metrics

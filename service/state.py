@@ -100,6 +100,9 @@ def start_service(settings: Settings, auth: Auth) -> Service:
         transition_log.open()
     except LogError as e:
         raise StartupError(str(e)) from e
+    except OSError as e:  # the data dir is a file, cannot be made, is not writable...
+        raise StartupError(f"cannot use the data dir {settings.data_dir} "
+                           f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
     learner = Learner(settings, store, transition_log)
     learner.start(checkpoint)
     validator = Validator(spec, settings.max_batch, settings.max_transitions_per_batch)

@@ -79,6 +79,47 @@ def test_missing_checkpoint_refuses_to_start(tmp_path: Path) -> None:
         pass
 
 
+def _startup_reports(app: Any) -> list[dict[str, Any]]:
+    """What the app's lifespan tells the server when it is asked to start."""
+    import asyncio
+
+    sent: list[dict[str, Any]] = []
+    pending = [{"type": "lifespan.startup"}]
+
+    async def receive() -> dict[str, Any]:
+        if pending:
+            return pending.pop()
+        await asyncio.sleep(30)  # a shutdown that never comes: the start must fail first
+        return {"type": "lifespan.shutdown"}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    with pytest.raises(StartupError):
+        asyncio.run(app({"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}},
+                        receive, send))
+    return sent
+
+
+def test_a_failed_start_is_one_line_not_a_traceback(tmp_path: Path,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    # uvicorn logs the message of a startup.failed report: the reason is logged once by the
+    # app ("cannot start: ..."), so the report carries no traceback.
+    (tmp_path / "a-file").write_text("")
+    ck = tmp_path / "ck.safetensors"
+    make_checkpoint(ck)
+    for settings, said in (
+            (Settings(checkpoint=tmp_path / "nope.safetensors", data_dir=tmp_path / "d"),
+             "nope.safetensors"),
+            (Settings(checkpoint=ck, data_dir=tmp_path / "a-file"),
+             "cannot use the data dir")):
+        caplog.clear()
+        with caplog.at_level(logging.ERROR, logger="service.app"):
+            assert _startup_reports(create_app(settings)) == [
+                {"type": "lifespan.startup.failed", "message": ""}]
+        assert [r.getMessage() for r in caplog.records if said in r.getMessage()], said
+
+
 def test_data_dir_of_another_process_refuses_to_start(tmp_path: Path) -> None:
     ck = tmp_path / "ck.safetensors"
     make_checkpoint(ck)
