@@ -31,18 +31,26 @@ _NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 
 
 def display_name(path: Path | None, settings: Settings) -> str | None:
-    """How a response names a checkpoint file: never an absolute path."""
+    """How a response names a checkpoint file: never an absolute path.
+
+    A file in the data dir by its place there, as named (a link there is named where it
+    is, not where it points); else the bundled checkpoint; else, resolved, its place in
+    the data dir; else `start:<file name>` (the start checkpoint from elsewhere).
+    """
     if path is None:
         return None
+    named, root = Path(os.path.abspath(path)), Path(os.path.abspath(settings.data_dir))
+    if named.is_relative_to(root):
+        return named.relative_to(root).as_posix()
     try:
-        if path.resolve() == bundled_path().resolve():
+        resolved, root = path.resolve(), settings.data_dir.resolve()
+        if resolved == bundled_path().resolve():
             return BUNDLED
+        if resolved.is_relative_to(root):
+            return resolved.relative_to(root).as_posix()
     except OSError:
         pass
-    try:
-        return path.resolve().relative_to(settings.data_dir.resolve()).as_posix()
-    except (ValueError, OSError):
-        return f"start:{path.name}"
+    return f"start:{path.name}"
 
 
 def resolve(name: str, settings: Settings) -> Path:

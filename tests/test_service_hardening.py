@@ -564,3 +564,20 @@ def test_12_a_written_checkpoint_is_the_version_it_reports(
     local = load_estimator(tmp_path / "data" / written["path"]).query(np.array(states),
                                                                       "Upright")
     np.testing.assert_array_equal(np.array(answer["safety"], dtype=np.float32), local.safety)
+
+
+def test_a_link_in_the_data_dir_is_named_where_it_is(tmp_path: Path) -> None:
+    from service.checkpoint_files import display_name
+    from service.settings import Settings
+
+    data = tmp_path / "data"
+    (data / "checkpoints").mkdir(parents=True)
+    outside = tmp_path / "elsewhere.safetensors"
+    outside.write_bytes(b"")
+    link = data / "checkpoints" / "link.safetensors"
+    link.symlink_to(outside)
+    settings = Settings(data_dir=data)
+    assert display_name(link, settings) == "checkpoints/link.safetensors"
+    assert display_name(outside, settings) == "start:elsewhere.safetensors"
+    assert display_name(data / "checkpoints" / "x.safetensors", settings) == \
+        "checkpoints/x.safetensors"
