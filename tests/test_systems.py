@@ -273,6 +273,44 @@ def test_a_failed_post_never_stops_the_loop_and_is_posted_again_under_its_id() -
     assert env.tracker.steps == 19  # every step was tracked, failures or not
 
 
+def test_an_outage_costs_one_try_per_full_batch_and_bounded_memory(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import trainer.wrappers as wrappers
+
+    class Sink:
+        def __init__(self) -> None:
+            self.down = True
+            self.tries: list[tuple[str, int]] = []
+            self.taken: dict[str, list[dict]] = {}
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.tries.append((batch_id, len(items)))
+            if self.down:
+                raise ConnectionError("refused")
+            assert batch_id not in self.taken
+            self.taken[batch_id] = list(items)
+
+    monkeypatch.setattr(wrappers, "MAX_UNSENT", 4)
+    sink = Sink()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=3)
+    env.reset(seed=0)
+    for _ in range(30):  # 10 full batches while the service is down
+        _, _, term, trunc, _ = env.step(0)
+        if term or trunc:
+            env.reset()
+    tracker = env.tracker
+    assert len(sink.tries) == 10  # one try per full batch, not one per step
+    assert len(tracker.unsent) == 4 and tracker.dropped == 6 * 3 and not tracker.pending
+    kept = [batch_id for batch_id, _ in tracker.unsent]
+    sink.down = False
+    for _ in range(3):  # the next full batch posts what waited, oldest first, then itself
+        env.step(0)
+    assert list(sink.taken)[:4] == kept and len(sink.taken) == 5
+    assert all(len(b) == 3 for b in sink.taken.values())  # never merged past batch_size
+    assert not tracker.unsent and tracker.dropped == 18
+
+
 def load_estimator_of_tank():  # noqa: ANN201
     from trainer.estimator import Estimator
     from trainer.nets import MemberMLP

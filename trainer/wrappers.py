@@ -13,9 +13,11 @@ The wrapper does what a controller using the shield must do by hand otherwise:
 * it counts falls (the monitor's output -1) and episodes;
 * optionally it posts every transition to the service, in batches with ids. A
   failed post never stops the control loop: the step's ``info["stream_error"]``
-  says what failed, and the batch is posted again under its id with the next one
-  (or dropped, if the service refused what it holds). ``close()`` posts what is
-  left and raises if that fails.
+  says what failed, and the batch is posted again under its id, before the
+  others, when the next batch is full (one try per full batch, so an outage does
+  not stall every step); a batch the service refused (`REFUSED`) is dropped, and
+  at most `MAX_UNSENT` batches wait. ``close()`` posts what is left and raises if
+  that fails.
 
 The mask comes from a *mask source*: anything with ``query(states, locations) ->
 MaskResult``. `EstimatorSource` wraps an in-process `Estimator`;
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import uuid
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -66,8 +69,13 @@ class TransitionSink(Protocol):
 
 log = logging.getLogger(__name__)
 
-REFUSED = frozenset({400, 409, 413, 415, 422})
-"""Statuses that refuse a batch for what it holds; any other failure is retried."""
+REFUSED = frozenset({400, 401, 403, 409, 413, 415, 422})
+"""Statuses after which posting the same batch again cannot help: the service refused what
+it holds, or this client may not write (no or a wrong token). Any other failure (a
+connection, a 5xx, a 503 while the service starts) is retried."""
+MAX_UNSENT = 64
+"""Batches kept to post again while the service cannot be reached; beyond them the oldest
+is dropped (and counted), so an outage costs memory up to a bound, not without one."""
 
 
 class EstimatorSource:
@@ -94,8 +102,11 @@ class _Tracker:
         self.result: MaskResult | None = None
         self.sink, self.batch_size = sink, batch_size
         self.pending: list[dict[str, Any]] = []
-        self.unsent: tuple[str, list[dict[str, Any]]] | None = None
-        """A batch whose post failed, with its id: the next flush posts it again first."""
+        """Transitions not yet in a batch."""
+        self.unsent: deque[tuple[str, list[dict[str, Any]]]] = deque()
+        """Batches (id, transitions) of at most `batch_size`, oldest first, not yet taken."""
+        self.dropped = 0
+        """Transitions given up: refused by the service, or beyond `MAX_UNSENT` batches."""
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
@@ -121,8 +132,9 @@ class _Tracker:
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
                              for i in np.flatnonzero(live)]
-            if len(self.pending) >= self.batch_size:
-                self._flush_in_step()
+            if len(self.pending) >= self.batch_size:  # a batch is full: one try to post
+                self._batch(full_only=True)
+                self._post_in_step()
         self.locations = np.where(live, new, self.locations)
         self.steps += int(np.count_nonzero(live))
         return np.where(live, g, self.monitor.outputs_of(self.locations))
@@ -132,14 +144,37 @@ class _Tracker:
         self.episodes += int(np.count_nonzero(which))
         self.locations[which] = self.monitor.initial_index
 
-    def _flush_in_step(self) -> None:
+    def _batch(self, full_only: bool) -> None:
+        """Cut the pending transitions into batches with ids (only full ones, or all)."""
+        while len(self.pending) >= (self.batch_size if full_only else 1):
+            batch, self.pending = self.pending[:self.batch_size], self.pending[self.batch_size:]
+            self.unsent.append((f"safetymask-{uuid.uuid4().hex}", batch))
+
+    def _post(self) -> None:
+        """Post the unsent batches in order; raise on the first failure, which stays first
+        (posted again under its id: the service takes a batch id once) unless refused."""
+        assert self.sink is not None
+        while self.unsent:
+            batch_id, batch = self.unsent[0]
+            try:
+                self.sink.post_transitions(batch, batch_id=batch_id)
+            except Exception as e:
+                if getattr(e, "status", None) in REFUSED:
+                    self.unsent.popleft()  # posting it again cannot help
+                    self.dropped += len(batch)
+                raise
+            self.unsent.popleft()
+
+    def _post_in_step(self) -> None:
         try:
-            self.flush()
+            self._post()
         except Exception as e:  # the control loop goes on; the step's info says why
             self.stream_error = f"{type(e).__name__}: {e}"
-            kept = "kept to post again" if self.unsent is not None else "dropped: refused"
-            log.warning("posting transitions failed (%s); the batch is %s",
-                        self.stream_error, kept)
+            while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
+                self.dropped += len(self.unsent.popleft()[1])
+            log.warning("posting transitions failed (%s); %d batch(es) kept to post again, "
+                        "%d transitions dropped so far", self.stream_error, len(self.unsent),
+                        self.dropped)
 
     def take_error(self) -> dict[str, str]:
         """``{"stream_error": ...}`` once after a failed post, else ``{}`` (for `info`)."""
@@ -147,18 +182,10 @@ class _Tracker:
         return {} if error is None else {"stream_error": error}
 
     def flush(self) -> None:
-        """Post the failed batch (under its id), then the pending transitions."""
-        while self.sink is not None and (self.unsent is not None or self.pending):
-            if self.unsent is None:
-                self.unsent, self.pending = (f"safetymask-{uuid.uuid4().hex}", self.pending), []
-            batch_id, batch = self.unsent
-            try:
-                self.sink.post_transitions(batch, batch_id=batch_id)
-            except Exception as e:
-                if getattr(e, "status", None) in REFUSED:
-                    self.unsent = None  # refused for what it holds: posting it again cannot help
-                raise
-            self.unsent = None
+        """Post every transition not yet taken (`close`); raises if that fails."""
+        if self.sink is not None:
+            self._batch(full_only=False)
+            self._post()
 
 
 class _Counts:
