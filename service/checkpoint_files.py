@@ -33,23 +33,23 @@ _NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 def display_name(path: Path | None, settings: Settings) -> str | None:
     """How a response names a checkpoint file: never an absolute path.
 
-    A file in the data dir by its place there, as named (a link there is named where it
-    is, not where it points); else the bundled checkpoint; else, resolved, its place in
-    the data dir; else `start:<file name>` (the start checkpoint from elsewhere).
+    The bundled checkpoint by its reload name (wherever the data dir is); a file in
+    the data dir by its place there, as named first (a link there is named where it
+    is, not where it points), then resolved; else `start:<file name>` (the start
+    checkpoint from elsewhere).
     """
     if path is None:
         return None
-    named, root = Path(os.path.abspath(path)), Path(os.path.abspath(settings.data_dir))
-    if named.is_relative_to(root):
-        return named.relative_to(root).as_posix()
     try:
         resolved, root = path.resolve(), settings.data_dir.resolve()
-        if resolved == bundled_path().resolve():
-            return BUNDLED
-        if resolved.is_relative_to(root):
-            return resolved.relative_to(root).as_posix()
     except OSError:
-        pass
+        resolved = root = None
+    if resolved is not None and resolved == bundled_path().resolve():
+        return BUNDLED
+    for place, where in ((Path(os.path.abspath(path)), Path(os.path.abspath(settings.data_dir))),
+                         (resolved, root)):
+        if place is not None and where is not None and place.is_relative_to(where):
+            return place.relative_to(where).as_posix()
     return f"start:{path.name}"
 
 

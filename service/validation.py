@@ -36,7 +36,7 @@ from service.schemas import (
     TransitionBatchIn,
     TransitionIn,
 )
-from trainer.limits import THRESHOLD_RANGE
+from trainer.limits import is_threshold
 from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
@@ -102,7 +102,7 @@ _NUMBER_TYPES = frozenset(_NUMBER)
 
 def _finite_threshold(value: Any) -> bool:
     return value is None or (  # orjson never yields nan/inf
-        type(value) in _NUMBER and THRESHOLD_RANGE[0] <= value <= THRESHOLD_RANGE[1])
+        type(value) in _NUMBER and is_threshold(value))
 
 
 @dataclass(frozen=True)

@@ -120,7 +120,7 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["train", "--out", "{tmp}"], "is a directory"),
     (["train", "--system", "{hooked}"], "cannot be called as vector(spec, seeds, max_steps)"),
     (["init", "--system", "tank", "--out", "{tmp}/i.safetensors", "--hidden", "0"],
-     "--hidden sizes must be >= 1"),
+     "--hidden must be one or more sizes >= 1"),
     (["evaluate", "nope.safetensors", "--threshold", "3"], "--threshold must be in [-1, 1]"),
     (["experiment", "--system", "nope", "--seeds", "1", "--episodes", "1", "--out",
       "{tmp}/x"], "neither a bundled system"),
@@ -132,7 +132,11 @@ def test_a_plausible_mistake_is_one_line_and_no_work(
     argv = [subs.get(a, a) for a in line]
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     before = sorted(tmp_path.rglob("*"))
-    assert cli.main([*argv, *(["--quiet"] if argv[0] == "train" else [])]) == 2
+    try:
+        rc = cli.main([*argv, *(["--quiet"] if argv[0] == "train" else [])])
+    except SystemExit as e:  # argparse's own refusal (usage line, then the reason)
+        rc = e.code
+    assert rc == 2
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err, err
     assert sorted(tmp_path.rglob("*")) == before

@@ -200,6 +200,18 @@ def test_a_guard_on_an_input_a_query_lacks_leaves_the_other_locations_checked() 
     assert out is not None and out.tolist() == [True, False, True, False]  # 0.4 leaves A for W
 
 
+def test_one_location_in_an_array_is_for_every_state() -> None:
+    # As in the forward pass, which broadcasts a (1,) location array over the batch.
+    from trainer.system import pendulum_spec
+
+    domain = pendulum_spec().domain
+    states = np.array([[0.0, 0.0], [0.9, 0.0], [3.0, 7.0]])  # the last two left Upright
+    for loc in (0, 1):
+        one, each = domain.outside(states, loc), domain.outside(states, np.array([loc]))
+        assert one is not None and each is not None and one.tolist() == each.tolist()
+    assert domain.outside(states, np.array([0])).tolist() == [False, True, True]
+
+
 def test_index_and_output_errors_name_the_problem() -> None:
     m = upright_fallen_monitor()
     with pytest.raises(ValueError, match=r"'Sideways'.*\['Upright', 'Fallen'\]"):

@@ -581,3 +581,8 @@ def test_a_link_in_the_data_dir_is_named_where_it_is(tmp_path: Path) -> None:
     assert display_name(outside, settings) == "start:elsewhere.safetensors"
     assert display_name(data / "checkpoints" / "x.safetensors", settings) == \
         "checkpoints/x.safetensors"
+    # The bundled checkpoint keeps its reload name, even inside the data dir.
+    from trainer.checkpoint import default_checkpoint_path
+
+    bundled = default_checkpoint_path()
+    assert display_name(bundled, Settings(data_dir=bundled.parent.parent)) == "bundled:default"

@@ -153,7 +153,6 @@ def test_transitions_array_object_and_names(v: Validator) -> None:
     assert b.batch_id == "from-query"
 
 
-
 def test_transitions_at_the_unsafe_location_are_taken(v: Validator) -> None:
     # A query at Fallen is out of domain (the system has failed there), but transitions
     # into and within it are what U_v is made of: ingest takes them.

@@ -151,3 +151,19 @@ def test_the_packages_api_is_there_on_first_use() -> None:
     assert set(trainer.__all__) <= set(dir(trainer))
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
         trainer.nothing  # noqa: B018
+
+
+def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
+    # The learner trains on falls (into Fallen) and after them (within it); only a state
+    # outside the domain's bounds is screened out.
+    from trainer.checkpoint import default_checkpoint_path
+    from trainer.online import OnlineEstimator
+
+    oe = OnlineEstimator(load_checkpoint(default_checkpoint_path()))
+    up, fallen = SPEC.monitor.index("Upright"), SPEC.monitor.index("Fallen")
+    t = Transitions(states=np.array([[0.3, 1.0], [0.4, 1.0], [0.1, 0.0]]),
+                    locations=np.array([up, fallen, up]), actions=np.array([0, 1, 0]),
+                    next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
+                    next_locations=np.array([fallen, fallen, up]))
+    keep, why = oe.screen(t)
+    assert keep.tolist() == [True, True, False] and why == "out of the model's domain"

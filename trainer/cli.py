@@ -38,9 +38,9 @@ from trainer.evaluation import (
     shield_report,
     truth_accuracy,
 )
-from trainer.limits import THRESHOLD_RANGE
+from trainer.limits import threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, train
-from trainer.nets import controller_q
+from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, load_system, system_of
 from trainer.system import SystemSpec
@@ -196,10 +196,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    low, high = THRESHOLD_RANGE
-    if args.threshold is not None and not low <= args.threshold <= high:
-        print(f"cannot evaluate: --threshold must be in [{low:g}, {high:g}], got "
-              f"{args.threshold}", file=sys.stderr)
+    bad = None if args.threshold is None else threshold_problem(args.threshold, "--threshold")
+    if bad:
+        print(f"cannot evaluate: {bad}", file=sys.stderr)
         return 2
     try:
         ck = load_checkpoint(args.checkpoint)
@@ -279,10 +278,10 @@ def cmd_init(args: argparse.Namespace) -> int:
         return 2
     spec = system.spec
     hidden = tuple(args.hidden)
-    low, high = THRESHOLD_RANGE
-    if not all(h >= 1 for h in hidden) or not low <= args.threshold <= high:
-        print(f"cannot init: --hidden sizes must be >= 1 (got {list(hidden)}) and --threshold "
-              f"in [{low:g}, {high:g}] (got {args.threshold})", file=sys.stderr)
+    bad = [p for p in (hidden_sizes_problem(hidden, "--hidden"),
+                       threshold_problem(args.threshold, "--threshold")) if p]
+    if bad:
+        print(f"cannot init: {'; '.join(bad)}", file=sys.stderr)
         return 2
     with torch.inference_mode():
         net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation=args.activation,

@@ -37,7 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult, answer
-from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE
+from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE, is_threshold
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 
@@ -369,7 +369,7 @@ class CalibrationRule:
 
     def __post_init__(self) -> None:
         low, high = THRESHOLD_RANGE
-        if not self.candidates or not all(low <= t <= high for t in self.candidates):
+        if not self.candidates or not all(map(is_threshold, self.candidates)):
             raise ValueError(f"calibration candidates must be thresholds in [{low:g}, {high:g}], "
                              f"at least one: got {self.candidates}")
         if not self.margins or not all(0.0 <= m <= MAX_MARGIN for m in self.margins):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -14,6 +13,7 @@ from typing import Any
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides
+from trainer.registry import load_system
 from trainer.report import findings, render_report, violation_table, write_docs
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
@@ -96,6 +96,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
             raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
     if args.sweep_thresholds:
         explicit["sweep_thresholds"] = tuple(float(t) for t in args.sweep_thresholds.split(","))
+    if args.system is not None:
+        load_system(args.system)  # a name or file that is no system fails here, before work
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     if args.no_progress:
         cfg = replace(cfg, progress=False)
@@ -128,11 +130,7 @@ def main(argv: list[str]) -> int:
     if args.render_only:
         return render_only(cfg.out, cfg.docs)
     command = shlex.join(["safety-estimator", "experiment", *argv])
-    try:
-        res = run_experiment(cfg, train_cfg, command)
-    except (ValueError, OSError) as e:  # a system file, a folder: what a user can get wrong
-        print(f"safety-estimator experiment: {e}", file=sys.stderr)
-        return 2
+    res = run_experiment(cfg, train_cfg, command)
     s = res.summary
     print(violation_table(s))
     print()

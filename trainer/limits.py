@@ -10,3 +10,14 @@ THRESHOLD_RANGE = (-1.0, 1.0)
 """A mask threshold's bounds: the range of the bounded safety values."""
 MAX_MARGIN = 1.0
 """The largest margin a checkpoint serves (scaled state units)."""
+
+
+def is_threshold(value: float) -> bool:
+    """Whether `value` can be a mask threshold: a number in `THRESHOLD_RANGE` (NaN is not)."""
+    return THRESHOLD_RANGE[0] <= value <= THRESHOLD_RANGE[1]
+
+
+def threshold_problem(value: float, name: str) -> str | None:
+    """Why `value` cannot be the threshold `name`, naming it; None where it can."""
+    low, high = THRESHOLD_RANGE
+    return None if is_threshold(value) else f"{name} must be in [{low:g}, {high:g}], got {value!r}"

@@ -49,8 +49,14 @@ from trainer.estimator import (
     neighbourhood,
     rule_for,
 )
-from trainer.limits import THRESHOLD_RANGE
-from trainer.nets import ACTIVATIONS, CONTROLLER_ACTIVATION, MemberMLP, make_adam
+from trainer.limits import threshold_problem
+from trainer.nets import (
+    ACTIVATIONS,
+    CONTROLLER_ACTIVATION,
+    MemberMLP,
+    hidden_sizes_problem,
+    make_adam,
+)
 from trainer.registry import System
 from trainer.rng import MemberRandom
 from trainer.system import SystemSpec, pendulum_spec
@@ -158,21 +164,17 @@ class TrainConfig:
                                       ("train_every", 1), ("est_buffer", 1), ("est_batch", 2),
                                       ("est_updates", 0))
                     if not getattr(self, name) >= low]
-        problems += [f"{name} must be one or more sizes >= 1, got {getattr(self, name)!r}"
-                     for name in ("dqn_hidden", "est_hidden")
-                     if not getattr(self, name) or not all(h >= 1 for h in getattr(self, name))]
+        problems += [p for p in (hidden_sizes_problem(self.dqn_hidden, "dqn_hidden"),
+                                 hidden_sizes_problem(self.est_hidden, "est_hidden")) if p]
         problems += [f"{name} must be a number > 0, got {getattr(self, name)!r}"
                      for name in ("dqn_lr", "est_lr", "est_unsafe_weight")
                      if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0)]
         problems += [f"{name} must be in [0, 1], got {getattr(self, name)!r}"
                      for name in ("gamma", "eps_start", "eps_end")
                      if not 0.0 <= getattr(self, name) <= 1.0]
-        low, high = THRESHOLD_RANGE
-        if not low <= self.mask_threshold <= high:
-            problems.append(f"mask_threshold must be in [{low:g}, {high:g}], got "
-                            f"{self.mask_threshold!r}")
-        if self.est_snap is not None and not -1.0 <= self.est_snap <= 1.0:
-            problems.append(f"est_snap must be in [-1, 1] or None, got {self.est_snap!r}")
+        problems += [p for p in (threshold_problem(self.mask_threshold, "mask_threshold"),
+                                 None if self.est_snap is None
+                                 else threshold_problem(self.est_snap, "est_snap")) if p]
         if self.est_activation not in ACTIVATIONS:
             problems.append(f"est_activation must be one of {sorted(ACTIVATIONS)}, got "
                             f"{self.est_activation!r}")

@@ -42,6 +42,7 @@ from trainer.guards import (
     numeric_input,
     parse_guard,
 )
+from trainer.transitions import routes_to_unsafe
 
 __all__ = [
     "GUARD_FUNCTIONS",
@@ -236,9 +237,15 @@ class Monitor:
         return tuple(n for n, g in zip(self.locations, self.output_array, strict=True) if g == 1)
 
     @property
+    def unsafe_mask(self) -> np.ndarray:
+        """(n_locations,) bool: G(l) = -1, the monitor's trusted unsafe signal (the routing
+        rule `trainer.transitions.routes_to_unsafe` on each location's output)."""
+        return routes_to_unsafe(self.output_array)
+
+    @property
     def unsafe_locations(self) -> tuple[str, ...]:
         """L_unsafe = {l | G(l) = -1}."""
-        return tuple(n for n, g in zip(self.locations, self.output_array, strict=True) if g == -1)
+        return tuple(n for n, bad in zip(self.locations, self.unsafe_mask, strict=True) if bad)
 
     # -- dynamics
     def step(self, locations: np.ndarray, inputs: Mapping[str, np.ndarray]) -> np.ndarray:

@@ -266,6 +266,13 @@ def numpy_forward(
     return _TANH.numpy(x, out=x) if out_tanh else x
 
 
+def hidden_sizes_problem(sizes: Sequence[int], name: str) -> str | None:
+    """Why `sizes` cannot be a network's hidden layers, naming them; None where they can."""
+    if sizes and all(h >= 1 for h in sizes):
+        return None
+    return f"{name} must be one or more sizes >= 1, got {tuple(sizes)!r}"
+
+
 def make_adam(net: MemberMLP, lr: float) -> FlatAdam:
     return FlatAdam(net.flat, lr)
 

@@ -160,7 +160,7 @@ class Domain:
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
-        self._unsafe = monitor.output_array < 0
+        self._unsafe = monitor.unsafe_mask
         """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
         # A location's guards are checked when they can lead elsewhere and read only the
@@ -186,6 +186,8 @@ class Domain:
         n = states.shape[0]
         if n == 0:  # nothing to be outside (a guard may not read the state)
             return None
+        if self._one(locations) is None:  # one per state; a (1,) array is for all of them
+            locations = np.broadcast_to(np.asarray(locations, dtype=np.int64), (n,))
         if at_unsafe:
             unsafe = self._at_unsafe(locations, n)
             if unsafe is not None:
@@ -244,8 +246,8 @@ class Domain:
         return moved if moved.any() else None
 
     def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
-        """The monitor's inputs for (state, action) pairs: a guard may read the action, and
-        a move under any action counts."""
+        """The monitor's inputs for (state, action) pairs: a guard may read the action (a
+        state leaves its location only under every action, `_moved`)."""
         return monitor_inputs(self.names, states[:, :, None], self._actions)
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
