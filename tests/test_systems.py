@@ -305,10 +305,40 @@ def test_an_outage_costs_one_try_per_full_batch_and_bounded_memory(
     kept = [batch_id for batch_id, _ in tracker.unsent]
     sink.down = False
     for _ in range(3):  # the next full batch posts what waited, oldest first, then itself
-        env.step(0)
+        _, _, term, trunc, _ = env.step(0)
+        if term or trunc:
+            env.reset()
     assert list(sink.taken)[:4] == kept and len(sink.taken) == 5
     assert all(len(b) == 3 for b in sink.taken.values())  # never merged past batch_size
     assert not tracker.unsent and tracker.dropped == 18
+
+
+def test_a_transition_the_service_would_refuse_is_not_sent() -> None:
+    # Stepping on after a fall without a reset leaves the tank dry at the start location:
+    # the service's ingest refuses such a state (the monitor moves it out of Normal), and
+    # one such row would cost its whole batch. It is counted, not sent.
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[dict] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.sent += items
+
+    sink = Sink()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100)
+    env.reset(seed=0)
+    steps = 0
+    while not env.step(0)[2]:  # empty the tank: the last step is the fall
+        steps += 1
+    env.step(0)  # on, from the dry state the tracker now calls Normal
+    env.close()
+    spec = env.tracker.spec
+    assert len(sink.sent) == steps + 1 and env.tracker.dropped == 1
+    assert sink.sent[-1]["next_location"] == "Failed"  # the fall itself is sent
+    states = np.array([t["next_state"] for t in sink.sent])
+    where = np.array([spec.monitor.index(t["next_location"]) for t in sink.sent])
+    assert spec.domain.outside(states, where, at_unsafe=False) is None
 
 
 def load_estimator_of_tank():  # noqa: ANN201

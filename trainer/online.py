@@ -26,7 +26,7 @@ from trainer.estimator import (
 from trainer.nets import MemberMLP, make_adam
 from trainer.rng import MemberRandom
 from trainer.system import SystemSpec
-from trainer.transitions import PLACES, Transitions
+from trainer.transitions import Transitions
 
 DEFAULT_UPDATES_PER_TRANSITION = 1
 """Gradient steps owed per logged transition by default: the service's setting, whose
@@ -97,16 +97,11 @@ class OnlineEstimator:
         or when the current network's eq. 11 loss on it is not finite: one such
         row in a minibatch would turn the weights into NaN for good.
         """
+        bad = self.spec.domain.outside_transitions(t.states, t.locations, t.next_states,
+                                                   t.next_locations)
+        if bad is not None:
+            return ~bad, "out of the model's domain"
         keep = np.ones(len(t), dtype=bool)
-        for state, place in PLACES:
-            states, locs = getattr(t, state.name), getattr(t, place.name)
-            keep &= np.isfinite(states).all(axis=1)
-            outside = self.spec.domain.outside(np.where(np.isfinite(states), states, 0.0), locs,
-                                               at_unsafe=False)
-            if outside is not None:
-                keep &= ~outside
-        if not keep.all():
-            return keep, "out of the model's domain"
         batch = safety_batch(t, self.spec)
         if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):
             return keep, None

@@ -203,6 +203,21 @@ class Domain:
             bad = moved if bad is None else bad | moved
         return bad
 
+    def outside_transitions(self, states: np.ndarray, locations: np.ndarray,
+                            next_states: np.ndarray, next_locations: np.ndarray
+                            ) -> np.ndarray | None:
+        """(n,) bool, True where a transition's state or next state is not finite or is out
+        of domain as a transition's state is (`outside` without `at_unsafe`); None where
+        every one is fine. What the service's ingest refuses, as a mask."""
+        bad = None
+        for s, where in ((states, locations), (next_states, next_locations)):
+            s = np.asarray(s, dtype=np.float64)
+            finite = np.isfinite(s).all(axis=1)
+            out = self.outside(np.where(finite[:, None], s, 0.0), where, at_unsafe=False)
+            here = ~finite if out is None else out | ~finite
+            bad = here if bad is None else bad | here
+        return bad if bad is not None and bad.any() else None
+
     @staticmethod
     def _one(locations: int | np.ndarray) -> int | None:
         """The location index when one location is asked for all states, else None."""

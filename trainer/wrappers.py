@@ -16,8 +16,10 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   says what failed, and the batch is posted again under its id, before the
   others, when the next batch is full (one try per full batch, so an outage does
   not stall every step); a batch the service refused (`REFUSED`) is dropped, and
-  at most `MAX_UNSENT` batches wait. ``close()`` posts what is left and raises if
-  that fails.
+  at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
+  (a state out of the system's domain, `Domain.outside_transitions`) is not sent,
+  so it cannot cost its batch. ``close()`` posts what is left and raises if that
+  fails. `dropped` counts what was given up.
 
 The mask comes from a *mask source*: anything with ``query(states, locations) ->
 MaskResult``. `EstimatorSource` wraps an in-process `Estimator`;
@@ -106,7 +108,8 @@ class _Tracker:
         self.unsent: deque[tuple[str, list[dict[str, Any]]]] = deque()
         """Batches (id, transitions) of at most `batch_size`, oldest first, not yet taken."""
         self.dropped = 0
-        """Transitions given up: refused by the service, or beyond `MAX_UNSENT` batches."""
+        """Transitions given up: out of the domain the service takes, refused by it, or
+        beyond `MAX_UNSENT` batches."""
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
@@ -129,9 +132,18 @@ class _Tracker:
         if self.sink is not None:
             names = self.monitor.locations
             prev = np.asarray(obs, np.float64).reshape(len(self.locations), -1)
+            # What the service's ingest would refuse is not sent: one such row would cost
+            # the whole batch, falls included.
+            bad = self.spec.domain.outside_transitions(prev, self.locations, nxt, new)
+            send = live if bad is None else live & ~bad
+            if bad is not None and (bad & live).any():
+                self.dropped += int(np.count_nonzero(bad & live))
+                log.warning("not posting %d transition(s) out of the system's domain "
+                            "(%d dropped so far)", int(np.count_nonzero(bad & live)),
+                            self.dropped)
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
-                             for i in np.flatnonzero(live)]
+                             for i in np.flatnonzero(send)]
             if len(self.pending) >= self.batch_size:  # a batch is full: one try to post
                 self._batch(full_only=True)
                 self._post_in_step()
