@@ -33,16 +33,16 @@ _NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 def display_name(path: Path | None, settings: Settings) -> str | None:
     """How a response names a checkpoint file: never an absolute path.
 
-    The bundled checkpoint by its reload name (wherever the data dir is); a file in
-    the data dir by its place there, as named first (a link there is named where it
-    is, not where it points), then resolved; else `start:<file name>` (the start
-    checkpoint from elsewhere).
+    The bundled checkpoint (or a link to it) by its reload name, wherever the data dir
+    is; else a file in the data dir by its place there, as named first (a link there
+    is named where it is, not where it points), then resolved; else `start:<file
+    name>` (the start checkpoint from elsewhere).
     """
     if path is None:
         return None
     try:
         resolved, root = path.resolve(), settings.data_dir.resolve()
-    except OSError:
+    except (OSError, RuntimeError):  # RuntimeError: a symlink loop (Python 3.11)
         resolved = root = None
     if resolved is not None and resolved == bundled_path().resolve():
         return BUNDLED

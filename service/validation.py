@@ -36,13 +36,12 @@ from service.schemas import (
     TransitionBatchIn,
     TransitionIn,
 )
-from trainer.limits import is_threshold
+from trainer.limits import F32_MAX, is_threshold
 from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
 Loc = tuple[str | int, ...]
 
-F32_MAX = float(np.finfo(np.float32).max)
 """States are float32 inside the network: larger finite JSON numbers would become inf."""
 
 

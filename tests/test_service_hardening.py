@@ -581,6 +581,9 @@ def test_a_link_in_the_data_dir_is_named_where_it_is(tmp_path: Path) -> None:
     assert display_name(outside, settings) == "start:elsewhere.safetensors"
     assert display_name(data / "checkpoints" / "x.safetensors", settings) == \
         "checkpoints/x.safetensors"
+    loop = data / "checkpoints" / "loop.safetensors"
+    loop.symlink_to(loop)  # resolving it fails: named where it is all the same
+    assert display_name(loop, settings) == "checkpoints/loop.safetensors"
     # The bundled checkpoint keeps its reload name, even inside the data dir.
     from trainer.checkpoint import default_checkpoint_path
 

@@ -313,6 +313,43 @@ def test_an_outage_costs_one_try_per_full_batch_and_bounded_memory(
     assert not tracker.unsent and tracker.dropped == 18
 
 
+def test_close_posts_past_a_refused_batch_and_closes_the_env() -> None:
+    class Refused(Exception):
+        status = 422
+
+    class Sink:
+        def __init__(self) -> None:
+            self.down, self.refuse_next, self.taken = True, False, []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            if self.down:
+                raise ConnectionError("refused")
+            if self.refuse_next:
+                self.refuse_next = False
+                raise Refused("422")
+            self.taken.append(len(items))
+
+    sink = Sink()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=3)
+    env.reset(seed=0)
+    for _ in range(4):  # three full batches wait, one transition is pending
+        env.step(0)
+    for _ in range(6):
+        _, _, term, trunc, _ = env.step(0)
+        if term or trunc:
+            env.reset()
+    sink.down, sink.refuse_next = False, True
+    closed = []
+    env.env.close = lambda: closed.append(True)  # type: ignore[method-assign]
+    with pytest.raises(Refused):
+        env.close()  # the first batch is refused; the others and the partial one go out
+    assert sink.taken == [3, 3, 1] and env.tracker.dropped == 3 and closed == [True]
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1"):
+        SafetyMask(gym.make("safety_estimator/Tank-v0"),
+                   EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=0)
+
+
 def test_a_transition_the_service_would_refuse_is_not_sent() -> None:
     # Stepping on after a fall without a reset leaves the tank dry at the start location:
     # the service's ingest refuses such a state (the monitor moves it out of Normal), and

@@ -14,7 +14,7 @@ from service.client import transition
 from service.schemas import TransitionIn
 from service.testing import pendulum_transitions, random_layers, wire_transitions
 from service.transition_log import Layout, Rows, TransitionLog
-from service.validation import TransitionBatch, Validator
+from service.validation import BadInput, TransitionBatch, Validator
 from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
 from trainer.system import pendulum_spec
 from trainer.transitions import (
@@ -167,3 +167,28 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     next_locations=np.array([fallen, fallen, up]))
     keep, why = oe.screen(t)
     assert keep.tolist() == [True, True, False] and why == "out of the model's domain"
+
+
+def test_outside_transitions_is_what_the_ingest_refuses() -> None:
+    # Row by row against the service's own check, on a spec without bounds (from before
+    # domains), where only finiteness, float32 range and the guards refuse a state.
+    doc = SPEC.to_json()
+    for dim in doc["state"]:
+        dim.pop("low", None), dim.pop("high", None)
+    spec = type(SPEC).model_validate(doc)
+    v = Validator(spec, max_batch=16, max_transitions=16)
+    up, fallen = spec.monitor.index("Upright"), spec.monitor.index("Fallen")
+    rows = [([0.1, 0.0], up, [0.2, 0.0], up), ([0.1, 0.0], up, [0.5, 0.0], fallen),
+            ([1e39, 0.0], up, [0.2, 0.0], up), ([0.1, 0.0], up, [0.5, 0.0], up)]
+    bad = spec.domain.outside_transitions(
+        np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+        np.array([r[2] for r in rows]), np.array([r[3] for r in rows]))
+    assert bad is not None and bad.tolist() == [False, False, True, True]
+    names = spec.monitor.locations
+    for row, refused in zip(rows, bad.tolist(), strict=True):
+        item = wire_record(row[0], names[row[1]], 0, row[2], names[row[3]])
+        if refused:
+            with pytest.raises(BadInput):
+                v.transitions_json(orjson.dumps([item]), None)
+        else:
+            assert len(v.transitions_json(orjson.dumps([item]), None)) == 1

@@ -10,6 +10,9 @@ THRESHOLD_RANGE = (-1.0, 1.0)
 """A mask threshold's bounds: the range of the bounded safety values."""
 MAX_MARGIN = 1.0
 """The largest margin a checkpoint serves (scaled state units)."""
+F32_MAX = (2 - 2**-23) * 2**127
+"""The largest float32: a state value beyond it cannot reach the network (states are stored
+and evaluated as float32), so the service refuses it."""
 
 
 def is_threshold(value: float) -> bool:

@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from trainer.limits import F32_MAX
 from trainer.monitor import Monitor, monitor_from_json, monitor_inputs
 
 
@@ -206,13 +207,14 @@ class Domain:
     def outside_transitions(self, states: np.ndarray, locations: np.ndarray,
                             next_states: np.ndarray, next_locations: np.ndarray
                             ) -> np.ndarray | None:
-        """(n,) bool, True where a transition's state or next state is not finite or is out
-        of domain as a transition's state is (`outside` without `at_unsafe`); None where
-        every one is fine. What the service's ingest refuses, as a mask."""
+        """(n,) bool, True where a transition's state or next state is not finite, beyond
+        float32 or out of domain as a transition's state is (`outside` without
+        `at_unsafe`); None where every one is fine. What the service's ingest refuses, as
+        a mask."""
         bad = None
         for s, where in ((states, locations), (next_states, next_locations)):
             s = np.asarray(s, dtype=np.float64)
-            finite = np.isfinite(s).all(axis=1)
+            finite = (np.abs(s) <= F32_MAX).all(axis=1)  # NaN compares False: not finite
             out = self.outside(np.where(finite[:, None], s, 0.0), where, at_unsafe=False)
             here = ~finite if out is None else out | ~finite
             bad = here if bad is None else bad | here

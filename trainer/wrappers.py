@@ -99,6 +99,8 @@ class _Tracker:
 
     def __init__(self, source: MaskSource, n: int, sink: TransitionSink | None,
                  batch_size: int) -> None:
+        if type(batch_size) is not int or batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         self.source, self.spec, self.monitor = source, source.spec, source.spec.monitor
         self.locations = np.full(n, self.monitor.initial_index, dtype=np.int64)
         self.result: MaskResult | None = None
@@ -194,10 +196,21 @@ class _Tracker:
         return {} if error is None else {"stream_error": error}
 
     def flush(self) -> None:
-        """Post every transition not yet taken (`close`); raises if that fails."""
-        if self.sink is not None:
-            self._batch(full_only=False)
-            self._post()
+        """Post every transition not yet taken (`close`): a refused batch is dropped and the
+        rest still posted; raises the first failure, if any, once every batch was tried."""
+        if self.sink is None:
+            return
+        self._batch(full_only=False)
+        first: Exception | None = None
+        while self.unsent:
+            try:
+                self._post()
+            except Exception as e:
+                first = first or e
+                if getattr(e, "status", None) not in REFUSED:
+                    break  # not a refusal of that batch: it and the rest stay unsent
+        if first is not None:
+            raise first
 
 
 class _Counts:
@@ -269,8 +282,10 @@ class SafetyMask(_Counts, gym.Wrapper):
         return self._permitted()[0]
 
     def close(self) -> None:
-        self.tracker.flush()
-        super().close()
+        try:
+            self.tracker.flush()
+        finally:
+            super().close()
 
 
 class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
@@ -317,5 +332,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         return self._permitted()
 
     def close(self, **kwargs: Any) -> None:
-        self.tracker.flush()
-        super().close(**kwargs)
+        try:
+            self.tracker.flush()
+        finally:
+            super().close(**kwargs)
