@@ -321,14 +321,19 @@ class Validator:
             self._range(arr, lambda i, key=c.key: (*prefix, at(i), key))
             out[c.name] = arr
         # Out of the model's domain: refused at ingest, so it never reaches the log or the
-        # learner (a sensor glitch of 1e38 would make the online loss non-finite).
+        # learner (a sensor glitch of 1e38 would make the online loss non-finite). Every
+        # such state is named (up to MAX_ERRORS), so a client can drop them all at once.
+        refused: list[dict[str, Any]] = []
         for state, place in PLACES:
             arr, where = out[state.name], out[place.name]
             outside = self.domain.outside(arr, where, at_unsafe=False)
             if outside is not None:
-                i = int(np.flatnonzero(outside)[0])
-                raise bad((*prefix, at(i), state.key), self.domain.reason(arr[i], int(where[i])),
-                          "out_of_domain")
+                refused += [{"loc": (at(i), state.key), "type": "out_of_domain",
+                             "msg": self.domain.reason(arr[i], int(where[i]))}
+                            for i in np.flatnonzero(outside)[:MAX_ERRORS].tolist()]
+        if refused:
+            refused.sort(key=lambda e: e["loc"][0])  # by row; a state before its next state
+            raise BadInput(errors_from(refused, prefix))
         return TransitionBatch.from_columns(out, batch_id=batch_id)
 
     def _action_indices(self, actions: list[int | str]) -> np.ndarray:

@@ -153,6 +153,20 @@ def test_transitions_array_object_and_names(v: Validator) -> None:
     assert b.batch_id == "from-query"
 
 
+def test_every_out_of_domain_state_of_a_batch_is_named(v: Validator) -> None:
+    # So that a client can drop them all at once, not learn of them one refusal at a time.
+    items = [transition(), transition(state=[9.0, 0.0]), transition(),
+             transition(next_state=[0.5, 0.0]), transition(state=[0.0, 99.0],
+                                                          next_state=[0.0, 99.0])]
+    with pytest.raises(BadInput) as info:
+        v.transitions_json(body(items), None)
+    locs = [e["loc"] for e in info.value.errors]
+    assert locs == [["body", 1, "state"], ["body", 3, "next_state"], ["body", 4, "state"],
+                    ["body", 4, "next_state"]]
+    assert {e["type"] for e in info.value.errors} == {"out_of_domain"}
+    assert "theta" in info.value.errors[0]["msg"] and "Upright" in info.value.errors[1]["msg"]
+
+
 def test_transitions_at_the_unsafe_location_are_taken(v: Validator) -> None:
     # A query at Fallen is out of domain (the system has failed there), but transitions
     # into and within it are what U_v is made of: ingest takes them.
