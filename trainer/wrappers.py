@@ -137,12 +137,12 @@ class _Tracker:
             # What the service's ingest would refuse is not sent: one such row would cost
             # the whole batch, falls included.
             bad = self.spec.domain.outside_transitions(prev, self.locations, nxt, new)
-            send = live if bad is None else live & ~bad
-            if bad is not None and (bad & live).any():
-                self.dropped += int(np.count_nonzero(bad & live))
+            skipped = int(np.count_nonzero(live & bad)) if bad is not None else 0
+            if skipped:
+                self.dropped += skipped
                 log.warning("not posting %d transition(s) out of the system's domain "
-                            "(%d dropped so far)", int(np.count_nonzero(bad & live)),
-                            self.dropped)
+                            "(%d dropped so far)", skipped, self.dropped)
+            send = live if bad is None else live & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
                              for i in np.flatnonzero(send)]
@@ -197,7 +197,8 @@ class _Tracker:
 
     def flush(self) -> None:
         """Post every transition not yet taken (`close`): a refused batch is dropped and the
-        rest still posted; raises the first failure, if any, once every batch was tried."""
+        rest still posted; another failure stops there (the rest stays unsent). Raises the
+        first failure, if any, at the end."""
         if self.sink is None:
             return
         self._batch(full_only=False)
