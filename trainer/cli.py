@@ -99,11 +99,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     system = None
     if args.system is not None:
-        try:
-            system = load_system(args.system)
-        except ValueError as e:
-            print(f"cannot train: {e}", file=sys.stderr)
-            return 2
+        system = load_system(args.system)
         if system.spec.name == "inverse_pendulum":
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
     with progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
@@ -155,19 +151,12 @@ _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hoo
 def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None:
     """The `--system` the user gave for a checkpoint (its hooks judge it), checked to be the
     checkpoint's system; None without the flag. ValueError names what does not fit."""
-    if args.system is None:
-        return None
-    loaded = system_of(spec, load_system(args.system))
-    return None if spec.name == "inverse_pendulum" else loaded
+    return None if args.system is None else system_of(spec, load_system(args.system))
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    try:
-        ck = load_checkpoint(args.checkpoint)
-        loaded = _checked_system(args, ck.spec)
-    except ValueError as e:  # CheckpointError is a ValueError
-        print(f"cannot calibrate {args.checkpoint}: {e}", file=sys.stderr)
-        return 2
+    ck = load_checkpoint(args.checkpoint)
+    loaded = _checked_system(args, ck.spec)
     est = ck.estimator()
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
     cal = calibrate_estimator(est, args.calibration_rule, loaded=loaded)
@@ -198,15 +187,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     bad = None if args.threshold is None else threshold_problem(args.threshold, "--threshold")
     if bad:
-        print(f"cannot evaluate: {bad}", file=sys.stderr)
-        return 2
-    try:
-        ck = load_checkpoint(args.checkpoint)
-        est = ck.estimator()
-        system, truth, gt = closed_loop_setup(est.spec, loaded=_checked_system(args, ck.spec))
-    except ValueError as e:  # CheckpointError is a ValueError
-        print(f"cannot evaluate {args.checkpoint}: {e}", file=sys.stderr)
-        return 2
+        raise ValueError(bad)
+    ck = load_checkpoint(args.checkpoint)
+    est = ck.estimator()
+    system, truth, gt = closed_loop_setup(est.spec, loaded=_checked_system(args, ck.spec))
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
     thresholds = [args.threshold] if args.threshold is not None else sorted(
         {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())
@@ -271,18 +255,13 @@ def cmd_init(args: argparse.Namespace) -> int:
 
     from trainer.nets import MemberMLP
 
-    try:
-        system = load_system(args.system)
-    except ValueError as e:
-        print(f"cannot init: {e}", file=sys.stderr)
-        return 2
+    system = load_system(args.system)
     spec = system.spec
     hidden = tuple(args.hidden)
     bad = [p for p in (hidden_sizes_problem(hidden, "--hidden"),
                        threshold_problem(args.threshold, "--threshold")) if p]
     if bad:
-        print(f"cannot init: {'; '.join(bad)}", file=sys.stderr)
-        return 2
+        raise ValueError("; ".join(bad))
     with torch.inference_mode():
         net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation=args.activation,
                         out_tanh=True, seeds=[args.seed])
@@ -414,7 +393,7 @@ def main(
     except (ValueError, OSError) as e:  # what a user can get wrong: a file, a system, a value
         if args.verbose:
             raise
-        print(f"safety-estimator {args.command}: {e} (-v shows where)", file=sys.stderr)
+        print(f"cannot {args.command}: {e} (-v shows where)", file=sys.stderr)
         return 2
 
 
