@@ -42,8 +42,6 @@ from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
 Loc = tuple[str | int, ...]
 
-"""States are float32 inside the network: larger finite JSON numbers would become inf."""
-
 
 MAX_ERRORS = 20
 """Errors one answer lists at most (a batch of thousands can fail on every row)."""
@@ -397,11 +395,10 @@ def _plain_columns(items: Any) -> dict[str, list[Any]] | None:
     except KeyError:  # five keys, but not these five
         return None
     for column in COLUMNS:
-        if not set(map(type, col[column.key])) <= _WIRE_TYPES[column.kind]:
+        values = col[column.key]
+        if not set(map(type, values)) <= _WIRE_TYPES[column.kind]:
             return None
-    for column in COLUMNS:
-        if column.is_state and not set(
-                map(type, chain.from_iterable(col[column.key]))) <= _NUMBER_TYPES:
+        if column.is_state and not set(map(type, chain.from_iterable(values))) <= _NUMBER_TYPES:
             return None  # a bool, a string, null or a nested value inside a state
     return col
 
