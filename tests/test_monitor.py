@@ -200,6 +200,40 @@ def test_a_guard_on_an_input_a_query_lacks_leaves_the_other_locations_checked() 
     assert out is not None and out.tolist() == [True, False, True, False]  # 0.4 leaves A for W
 
 
+def test_the_domain_is_the_states_some_step_of_the_monitor_ends_in() -> None:
+    # Random monitors (chains, cycles, self-loops, guards on the action) against the rule
+    # by brute force: (s, l) is reachable iff next_from(p, s, a) == l for some location p
+    # and action a. Only rows a location's reachability check can decide are compared.
+    from trainer.system import StateDim, SystemSpec
+
+    rng = np.random.default_rng(3)
+    names = ["A", "B", "C", "D"]
+    for trial in range(60):
+        n_loc = int(rng.integers(2, 5))
+        guards = ["x > {:.2f}", "x < {:.2f}", "action == 1 and x > {:.2f}",
+                  "abs(x) >= {:.2f}", "action >= 1"]
+        transitions = [MonitorTransition(names[int(rng.integers(n_loc))],
+                                         names[int(rng.integers(n_loc))],
+                                         str(rng.choice(guards)).format(rng.uniform(-1, 1)))
+                       for _ in range(int(rng.integers(1, 6)))]
+        m = Monitor(locations=names[:n_loc], initial="A",
+                    outputs={n: 1 for n in names[:n_loc]}, transitions=transitions,
+                    inputs=["x", "action"])
+        spec = SystemSpec.from_monitor("random", [StateDim(name="x", scale=1.0, low=-2.0,
+                                                           high=2.0)], ["a0", "a1", "a2"], m)
+        x = rng.uniform(-1.5, 1.5, size=(40, 1))
+        env = {"x": x, "action": np.arange(3.0)[None, :]}
+        ends = np.stack([m.next_from(p, env, (40, 3)) for p in range(n_loc)])  # (p, n, a)
+        for at in range(n_loc):
+            expected = ~(ends == at).any(axis=(0, 2))
+            got = spec.domain.outside(x, at)
+            got = np.zeros(40, dtype=bool) if got is None else got
+            assert got.tolist() == expected.tolist(), (trial, at, transitions)
+            each = spec.domain.outside(x, np.full(40, at))  # the per-state path agrees
+            assert (np.zeros(40, dtype=bool) if each is None else each).tolist() == \
+                expected.tolist()
+
+
 def test_one_location_in_an_array_is_for_every_state() -> None:
     # As in the forward pass, which broadcasts a (1,) location array over the batch.
     from trainer.system import pendulum_spec

@@ -134,11 +134,18 @@ class Domain:
     A state is out of domain when
     * a value lies outside its dimension's `low`/`high` (inclusive; a dimension
       without them, in specs from before domains, is unbounded on that side);
-    * the monitor's own guards move it out of the location it is queried at under
-      every action (for the pendulum: |theta| >= 0.35 "Upright" is Fallen; a sensor
-      glitch must not read as "everything allowed"). Under every action, not any:
-      a guard may read the action that led to the state (``action == 2 and x > 0.8``),
-      which a query does not know, and the state is the monitor's under the others;
+    * the monitor cannot be at that location with that state: no step of the
+      monitor ends there. The trainer steps the monitor on the state reached and
+      the action that led to it, l' = delta(l, s', a), so (s, l) is reachable
+      exactly when delta(p, s, a) = l for some action a and some location p: l
+      itself (its guards keep s there) or one with a transition into l. For the
+      pendulum, |theta| >= 0.35 at "Upright" is unreachable (Upright's guard
+      leaves for Fallen, and nothing leads into Upright): a sensor glitch must not
+      read as "everything allowed". Some action, not every: a guard may read the
+      action (``action == 2 and x > 0.8``), which a query does not know. Some p,
+      not only l: in a chained monitor (Normal -> Warning at temp >= 4, Warning
+      -> Failed at temp >= 8) temp 9 at Warning is where a jump from Normal lands,
+      though Warning's own guard fires there;
     * for a query, the location is one the monitor calls unsafe (G(l) = -1): the
       system has already failed there, and the network was never trained at such a
       location (eq. 12 stops the bootstrap at it), so its values mean nothing.
@@ -164,15 +171,23 @@ class Domain:
         self._unsafe = monitor.unsafe_mask
         """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
-        # A location's guards are checked when they can lead elsewhere and read only the
-        # state and the action: a guard reading another input (an alarm line the client
-        # sees) cannot be evaluated from a query, so its location has no guard check
-        # (bounds still apply), while every other location keeps its own.
-        self._guarded = np.zeros(len(monitor.locations), dtype=bool)
-        for t in monitor.transitions:
-            at = monitor.index(t.source)
-            if t.source != t.target and monitor.inputs_from(at) <= known:
-                self._guarded[at] = True
+        n_loc = len(monitor.locations)
+        # The steps that can end at each location: from itself, and from each location
+        # with a transition into it (`_unreached`).
+        self._arrivals: tuple[tuple[int, ...], ...] = tuple(
+            tuple(sorted({monitor.index(t.source) for t in monitor.transitions
+                          if t.target == monitor.locations[at] and t.source != t.target}))
+            for at in range(n_loc))
+        leaves = {monitor.index(t.source) for t in monitor.transitions if t.source != t.target}
+        # A location is checked when its guards can take a state away from it and every
+        # step that can end there reads only the state and the action: a guard reading
+        # another input (an alarm line the client sees) cannot be evaluated from a query,
+        # so the locations it may decide have no reachability check (bounds still
+        # apply), while every other location keeps its own.
+        evaluable = [monitor.inputs_from(at) <= known for at in range(n_loc)]
+        self._checked = np.array(
+            [at in leaves and evaluable[at] and all(evaluable[p] for p in self._arrivals[at])
+             for at in range(n_loc)], dtype=bool)
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
                 ) -> np.ndarray | None:
@@ -199,9 +214,9 @@ class Domain:
             out = (states < self.low) | (states > self.high)
             if out.any():  # the common answer is "all inside": one reduction for it
                 bad = out.any(axis=1)
-        moved = self._moved(states, locations)
-        if moved is not None:
-            bad = moved if bad is None else bad | moved
+        unreached = self._unreached(states, locations)
+        if unreached is not None:
+            bad = unreached if bad is None else bad | unreached
         return bad
 
     def outside_transitions(self, states: np.ndarray, locations: np.ndarray,
@@ -236,12 +251,13 @@ class Domain:
         rows = self._unsafe[np.asarray(locations, dtype=np.int64)]
         return rows if rows.any() else None
 
-    def _moved(self, states: np.ndarray, locations: int | np.ndarray) -> np.ndarray | None:
-        """(n,) bool, True where the location's guards move the state out under every
-        action (see the class docstring); None where none does."""
+    def _unreached(self, states: np.ndarray, locations: int | np.ndarray
+                   ) -> np.ndarray | None:
+        """(n,) bool, True where no step of the monitor ends at the location with the
+        state (see the class docstring); None where every state is reachable."""
         at = self._one(locations)
         if at is not None:
-            if not self._guarded[at]:
+            if not self._checked[at]:
                 return None
             shape = (states.shape[0], self._actions.shape[1])
             exits = self._monitor.exits(at, self._inputs(states), shape)
@@ -249,22 +265,29 @@ class Domain:
                 return None
             if exits.ndim != 2 or exits.shape[0] != shape[0]:  # a guard without the state
                 exits = np.broadcast_to(exits, shape)
-            moved = exits.all(axis=1)
-            return moved if moved.any() else None
+            unreached = exits.all(axis=1)  # no action keeps the state at `at`
+            for source in self._arrivals[at]:  # nor leads to it from another location
+                if not unreached.any():
+                    return None
+                rows = np.flatnonzero(unreached)
+                ends = self._monitor.next_from(source, self._inputs(states[rows]),
+                                               (rows.size, shape[1]))
+                unreached[rows[(ends == at).any(axis=1)]] = False
+            return unreached if unreached.any() else None
         loc = np.asarray(locations, dtype=np.int64)
-        if not self._guarded[loc].any():
+        if not self._checked[loc].any():
             return None
-        moved = np.zeros(loc.shape[0], dtype=bool)
-        for at in np.unique(loc[self._guarded[loc]]).tolist():  # location by location
+        unreached = np.zeros(loc.shape[0], dtype=bool)
+        for at in np.unique(loc[self._checked[loc]]).tolist():  # location by location
             rows = np.flatnonzero(loc == at)
-            part = self._moved(states[rows], at)
+            part = self._unreached(states[rows], at)
             if part is not None:
-                moved[rows] = part
-        return moved if moved.any() else None
+                unreached[rows] = part
+        return unreached if unreached.any() else None
 
     def _inputs(self, states: np.ndarray) -> dict[str, np.ndarray]:
         """The monitor's inputs for (state, action) pairs: a guard may read the action (a
-        state leaves its location only under every action, `_moved`)."""
+        state is reachable when some action's step ends at its location, `_unreached`)."""
         return monitor_inputs(self.names, states[:, :, None], self._actions)
 
     def reasons(self, states: np.ndarray, locations: int | np.ndarray, rows: np.ndarray
@@ -302,8 +325,9 @@ class Domain:
 
     def _left(self, location: int) -> str:
         where = self._monitor.locations[location]
-        return (f"{self.LEFT_LOCATION}: the monitor's guards move this state out of "
-                f"location {where!r} under every action")
+        return (f"{self.LEFT_LOCATION}: the monitor cannot be at {where!r} with this "
+                f"state: under every action its guards move the state out of {where!r}, "
+                "and no transition into it ends there")
 
     def _unsafe_location(self, location: int) -> str:
         where = self._monitor.locations[location]

@@ -1,0 +1,79 @@
+"""A chained monitor, end to end: Normal -> Warning -> Failed, with no direct Normal -> Failed.
+
+The trainer steps the monitor on the state reached, l' = delta(l, s', a), so a
+jump from temp 3 to temp 9 lands at Warning with temp 9, though Warning's own
+guard fires there (the monitor goes on to Failed at the next step unless the
+temperature drops). Such a state is where the system really is: the service
+must answer it and take its transitions, while temp 9 at Normal, which no step
+of the monitor can produce, stays out of domain.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from trainer.cli import main as trainer_main
+
+TOKEN = "chained-secret"
+SYSTEM = {
+    "name": "chained_heater",
+    "state": [{"name": "temp", "scale": 5.0, "low": -20.0, "high": 20.0}],
+    "actions": ["cool", "heat"],
+    "monitor": {
+        "type": "moore", "locations": ["Normal", "Warning", "Failed"], "initial": "Normal",
+        "outputs": {"Normal": 1, "Warning": 1, "Failed": -1}, "inputs": ["temp", "action"],
+        "transitions": [{"source": "Normal", "target": "Warning", "guard": "temp >= 4"},
+                        {"source": "Warning", "target": "Failed", "guard": "temp >= 8"},
+                        {"source": "Warning", "target": "Normal", "guard": "temp < 2"}],
+    },
+}
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> TestClient:
+    system = tmp_path / "chained.json"
+    system.write_text(json.dumps(SYSTEM))
+    ck = tmp_path / "chained.safetensors"
+    assert trainer_main(["init", "--system", str(system), "--out", str(ck)]) == 0
+    app = create_app(Settings(data_dir=tmp_path / "data", checkpoint=ck, write_token=TOKEN,
+                              gc_freeze=False))
+    with TestClient(app) as c:
+        yield c
+
+
+def _outside(client: TestClient, temp: float, location: str) -> bool:
+    r = client.post("/v1/mask", json={"state": [temp], "location": location})
+    assert r.status_code == 200, r.text
+    return bool(r.json()["out_of_domain"])
+
+
+def test_a_state_a_jump_lands_in_is_answered_and_one_no_step_makes_is_not(
+        client: TestClient) -> None:
+    assert not _outside(client, 9.0, "Warning")  # Normal -> Warning at temp 9
+    assert _outside(client, 9.0, "Normal")  # Normal's guard leaves, nothing leads back
+    assert not _outside(client, 1.0, "Normal")  # Warning -> Normal when it cools
+    assert not _outside(client, 3.0, "Warning")
+    r = client.post("/v1/mask", json={"state": [9.0], "location": "Normal"})
+    assert r.json()["reason"].startswith("monitor_leaves_location") \
+        and "'Normal'" in r.json()["reason"]
+
+
+def test_the_jump_into_warning_is_ingested_and_an_impossible_one_is_refused(
+        client: TestClient) -> None:
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    jump = {"state": [3.0], "location": "Normal", "action": "heat",
+            "next_state": [9.0], "next_location": "Warning"}
+    r = client.post("/v1/transitions", json={"transitions": [jump]}, headers=auth)
+    assert r.status_code == 200, r.text
+    impossible = {**jump, "next_location": "Normal"}
+    r = client.post("/v1/transitions", json={"transitions": [jump, impossible]}, headers=auth)
+    assert r.status_code == 422, r.text
+    [error] = r.json()["errors"]  # only the impossible one is named
+    assert error["loc"] == ["body", "transitions", 1, "next_state"]
+    assert error["msg"].startswith("monitor_leaves_location")
