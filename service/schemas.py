@@ -164,7 +164,8 @@ class MaskResult(BaseModel):
     threshold: float = Field(description="the threshold that was applied")
     out_of_domain: bool = Field(
         description="the state is outside the domain the model vouches for (a bound of the "
-                    "spec, or the monitor's guards move it out of `location`): every action is "
+                    "spec, a state the monitor cannot be at in `location`, or a location no "
+                    "safe episode reaches or the monitor calls unsafe): every action is "
                     "blocked and every safety value is -1")
     reason: str | None = Field(description="why the state is out of domain; null inside it")
     model_version: int = Field(description="the model snapshot that answered")

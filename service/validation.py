@@ -329,6 +329,16 @@ class Validator:
                 refused += [{"loc": (at(i), state.key), "type": "out_of_domain",
                              "msg": self.domain.reason(arr[i], int(where[i]))}
                             for i in np.flatnonzero(outside)[:MAX_ERRORS].tolist()]
+        # A next location the monitor would not step to: a fall labelled safe would be
+        # routed to U_s and teach the estimator that a failing action is safe.
+        (_, here), (there_state, there) = PLACES
+        loc, nxt, nxt_loc = out[here.name], out[there_state.name], out[there.name]
+        wrong = self.domain.mislabelled(loc, actions, nxt, nxt_loc)
+        if wrong is not None:
+            refused += [{"loc": (at(i), there.key), "type": "out_of_domain",
+                         "msg": self.domain.mislabel_reason(int(loc[i]), int(actions[i]),
+                                                            int(nxt_loc[i]), nxt[i])}
+                        for i in np.flatnonzero(wrong)[:MAX_ERRORS].tolist()]
         if refused:
             refused.sort(key=lambda e: e["loc"][0])  # by row; a state before its next state
             raise BadInput(errors_from(refused, prefix))

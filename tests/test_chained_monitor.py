@@ -71,9 +71,28 @@ def test_the_jump_into_warning_is_ingested_and_an_impossible_one_is_refused(
             "next_state": [9.0], "next_location": "Warning"}
     r = client.post("/v1/transitions", json={"transitions": [jump]}, headers=auth)
     assert r.status_code == 200, r.text
-    impossible = {**jump, "next_location": "Normal"}
+    impossible = {**jump, "next_location": "Normal"}  # no step ends at Normal with temp 9
     r = client.post("/v1/transitions", json={"transitions": [jump, impossible]}, headers=auth)
     assert r.status_code == 422, r.text
-    [error] = r.json()["errors"]  # only the impossible one is named
-    assert error["loc"] == ["body", "transitions", 1, "next_state"]
-    assert error["msg"].startswith("monitor_leaves_location")
+    errors = r.json()["errors"]  # only the impossible one is named, both of its faults
+    assert [e["loc"] for e in errors] == [["body", "transitions", 1, "next_state"],
+                                          ["body", "transitions", 1, "next_location"]]
+    assert errors[0]["msg"].startswith("monitor_leaves_location")
+    assert errors[1]["msg"].startswith("monitor_disagrees") and "'Warning'" in errors[1]["msg"]
+
+
+def test_a_fall_labelled_safe_is_refused(client: TestClient) -> None:
+    # Temp 9 at Warning is a state of the domain (a jump from Normal lands there), but from
+    # Warning the monitor steps to Failed at temp 9: labelled Warning, the fall would be
+    # routed to the safe buffer and teach the estimator that heating there is safe.
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    fall = {"state": [3.0], "location": "Warning", "action": "heat",
+            "next_state": [9.0], "next_location": "Failed"}
+    r = client.post("/v1/transitions", json={"transitions": [fall]}, headers=auth)
+    assert r.status_code == 200, r.text
+    r = client.post("/v1/transitions", json={"transitions": [{**fall, "next_location": "Warning"}]},
+                    headers=auth)
+    assert r.status_code == 422, r.text
+    [error] = r.json()["errors"]
+    assert error["loc"] == ["body", "transitions", 0, "next_location"]
+    assert error["msg"].startswith("monitor_disagrees") and "'Failed'" in error["msg"]

@@ -152,6 +152,7 @@ def test_the_domain_judges_a_guard_on_the_action_under_every_action() -> None:
 
     m = Monitor(locations=["A", "B", "C"], initial="A", outputs={"A": 1, "B": -1, "C": 1},
                 transitions=[MonitorTransition("A", "B", "action >= 2 and x > 0.5"),
+                             MonitorTransition("A", "C", "x < -0.5"),
                              MonitorTransition("C", "B", "action >= 0")],
                 inputs=["x", "action"])
     spec = SystemSpec.from_monitor("act", [StateDim(name="x", scale=1.0, low=-1.0, high=1.0)],
@@ -201,37 +202,82 @@ def test_a_guard_on_an_input_a_query_lacks_leaves_the_other_locations_checked() 
 
 
 def test_the_domain_is_the_states_some_step_of_the_monitor_ends_in() -> None:
-    # Random monitors (chains, cycles, self-loops, guards on the action) against the rule
-    # by brute force: (s, l) is reachable iff next_from(p, s, a) == l for some location p
-    # and action a. Only rows a location's reachability check can decide are compared.
+    # Random monitors (chains, cycles, self-loops, guards on the action, unsafe locations
+    # with ways out) against the rule by brute force: (s, l) is reachable iff
+    # next_from(p, s, a) == l for some action a and some location p an episode can be at
+    # (reached from the initial one without passing an unsafe one) that is l itself or a
+    # safe location. A location no episode reaches has no state in domain.
     from trainer.system import StateDim, SystemSpec
 
     rng = np.random.default_rng(3)
     names = ["A", "B", "C", "D"]
-    for trial in range(60):
+    for trial in range(80):
         n_loc = int(rng.integers(2, 5))
         guards = ["x > {:.2f}", "x < {:.2f}", "action == 1 and x > {:.2f}",
                   "abs(x) >= {:.2f}", "action >= 1"]
         transitions = [MonitorTransition(names[int(rng.integers(n_loc))],
                                          names[int(rng.integers(n_loc))],
                                          str(rng.choice(guards)).format(rng.uniform(-1, 1)))
-                       for _ in range(int(rng.integers(1, 6)))]
-        m = Monitor(locations=names[:n_loc], initial="A",
-                    outputs={n: 1 for n in names[:n_loc]}, transitions=transitions,
-                    inputs=["x", "action"])
+                       for _ in range(int(rng.integers(1, 7)))]
+        outputs = {n: 1 if n == "A" else int(rng.choice([1, -1])) for n in names[:n_loc]}
+        m = Monitor(locations=names[:n_loc], initial="A", outputs=outputs,
+                    transitions=transitions, inputs=["x", "action"])
         spec = SystemSpec.from_monitor("random", [StateDim(name="x", scale=1.0, low=-2.0,
                                                            high=2.0)], ["a0", "a1", "a2"], m)
+        reached, frontier = {0}, [0]
+        while frontier:
+            here = frontier.pop()
+            if outputs[names[here]] > 0:
+                for t in transitions:
+                    there = m.index(t.target)
+                    if t.source == names[here] and there not in reached:
+                        reached.add(there)
+                        frontier.append(there)
         x = rng.uniform(-1.5, 1.5, size=(40, 1))
         env = {"x": x, "action": np.arange(3.0)[None, :]}
         ends = np.stack([m.next_from(p, env, (40, 3)) for p in range(n_loc)])  # (p, n, a)
         for at in range(n_loc):
-            expected = ~(ends == at).any(axis=(0, 2))
-            got = spec.domain.outside(x, at)
-            got = np.zeros(40, dtype=bool) if got is None else got
-            assert got.tolist() == expected.tolist(), (trial, at, transitions)
-            each = spec.domain.outside(x, np.full(40, at))  # the per-state path agrees
-            assert (np.zeros(40, dtype=bool) if each is None else each).tolist() == \
-                expected.tolist()
+            sources = [p for p in range(n_loc) if p in reached and
+                       (p == at or outputs[names[p]] > 0)]
+            expected = ~(ends[sources] == at).any(axis=(0, 2)) if at in reached else \
+                np.ones(40, dtype=bool)
+            for where in (at, np.full(40, at)):  # one location, and one per state
+                got = spec.domain.outside(x, where, at_unsafe=False)
+                got = np.zeros(40, dtype=bool) if got is None else got
+                assert got.tolist() == expected.tolist(), (trial, at, outputs, transitions)
+
+
+def test_steps_no_episode_takes_vouch_for_nothing() -> None:
+    # The ways into a location count only from where an episode can be: not from an
+    # unsafe location (an episode ends there), not from one nothing leads to, and not from
+    # one whose step rule reads an input a query lacks (it cannot say where it leads).
+    from trainer.system import Domain, StateDim, SystemSpec
+
+    def domain(transitions: list[MonitorTransition], inputs: list[str] | None = None
+               ) -> Domain:
+        m = Monitor(locations=["N", "S", "F"], initial="N",
+                    outputs={"N": 1, "S": 1, "F": -1}, transitions=transitions,
+                    inputs=inputs or ["x", "action"])
+        return SystemSpec.from_monitor("d", [StateDim(name="x", scale=1.0, low=-20.0,
+                                                      high=20.0)], ["a0", "a1"], m).domain
+
+    falls = MonitorTransition("N", "F", "x >= 8")
+    x = np.array([[19.0]])
+    # A way back from the failure: no episode takes it.
+    d = domain([falls, MonitorTransition("F", "N", "action == 0")])
+    assert d.outside(x, 0) is not None
+    # A way in from S, which no transition reaches: S is out of domain altogether.
+    d = domain([falls, MonitorTransition("S", "N", "True")])
+    assert d.outside(x, 0) is not None
+    out = d.outside(np.array([[0.0]]), 1)
+    assert out is not None and out.tolist() == [True]
+    assert d.reasons(np.array([[0.0]]), 1, out)[0].startswith(Domain.UNREACHED_LOCATION)
+    # A way in that reads an alarm line: N keeps its own check (old behaviour).
+    d = domain([falls, MonitorTransition("N", "S", "x < -5"),
+                MonitorTransition("S", "N", "alarm > 0 and abs(x) < 0.1")],
+               ["x", "action", "alarm"])
+    assert d.outside(x, 0) is not None
+    assert d.outside(x, 1) is None  # S's own rule reads the alarm: no check there
 
 
 def test_one_location_in_an_array_is_for_every_state() -> None:

@@ -178,12 +178,14 @@ def test_outside_transitions_is_what_the_ingest_refuses() -> None:
     spec = type(SPEC).model_validate(doc)
     v = Validator(spec, max_batch=16, max_transitions=16)
     up, fallen = spec.monitor.index("Upright"), spec.monitor.index("Fallen")
+    # The last row is labelled a fall the monitor does not see: in domain, but mislabelled.
     rows = [([0.1, 0.0], up, [0.2, 0.0], up), ([0.1, 0.0], up, [0.5, 0.0], fallen),
-            ([1e39, 0.0], up, [0.2, 0.0], up), ([0.1, 0.0], up, [0.5, 0.0], up)]
+            ([1e39, 0.0], up, [0.2, 0.0], up), ([0.1, 0.0], up, [0.5, 0.0], up),
+            ([0.1, 0.0], up, [0.2, 0.0], fallen)]
     bad = spec.domain.outside_transitions(
-        np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+        np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), np.zeros(len(rows)),
         np.array([r[2] for r in rows]), np.array([r[3] for r in rows]))
-    assert bad is not None and bad.tolist() == [False, False, True, True]
+    assert bad is not None and bad.tolist() == [False, False, True, True, True]
     names = spec.monitor.locations
     for row, refused in zip(rows, bad.tolist(), strict=True):
         item = wire_record(row[0], names[row[1]], 0, row[2], names[row[3]])

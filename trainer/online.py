@@ -97,8 +97,8 @@ class OnlineEstimator:
         or when the current network's eq. 11 loss on it is not finite: one such
         row in a minibatch would turn the weights into NaN for good.
         """
-        bad = self.spec.domain.outside_transitions(t.states, t.locations, t.next_states,
-                                                   t.next_locations)
+        bad = self.spec.domain.outside_transitions(t.states, t.locations, t.actions,
+                                                   t.next_states, t.next_locations)
         if bad is not None:
             return ~bad, "out of the model's domain"
         keep = np.ones(len(t), dtype=bool)

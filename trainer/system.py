@@ -138,7 +138,10 @@ class Domain:
       monitor ends there. The trainer steps the monitor on the state reached and
       the action that led to it, l' = delta(l, s', a), so (s, l) is reachable
       exactly when delta(p, s, a) = l for some action a and some location p: l
-      itself (its guards keep s there) or one with a transition into l. For the
+      itself (its guards keep s there) or one with a transition into l that an
+      episode can be at (safe, and reached from the initial location without
+      passing an unsafe one: an episode ends at a failure). A location no episode
+      reaches has no state in domain (`location_unreached`). For the
       pendulum, |theta| >= 0.35 at "Upright" is unreachable (Upright's guard
       leaves for Fallen, and nothing leads into Upright): a sensor glitch must not
       read as "everything allowed". Some action, not every: a guard may read the
@@ -152,13 +155,18 @@ class Domain:
       Transitions do reach such locations (U_v is made of them), so the check of a
       transition leaves this rule out (``at_unsafe=False``).
 
+    A transition is refused also when its next location is not where the monitor
+    steps from its location on its next state and action (`mislabelled`).
+
     States are checked as float64, the values as they were sent, both by
     `Estimator.query` and by the service, so both give the same verdicts.
     """
 
     OUT_OF_BOUNDS = "state_out_of_bounds"
     LEFT_LOCATION = "monitor_leaves_location"
+    UNREACHED_LOCATION = "location_unreached"
     UNSAFE_LOCATION = "location_unsafe"
+    MISLABELLED = "monitor_disagrees"
 
     def __init__(self, spec: SystemSpec) -> None:
         self.names = spec.state_names
@@ -172,22 +180,42 @@ class Domain:
         """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
         n_loc = len(monitor.locations)
-        # The steps that can end at each location: from itself, and from each location
-        # with a transition into it (`_unreached`).
+        evaluable = [monitor.inputs_from(at) <= known for at in range(n_loc)]
+        """Per location: its step rule reads only the state and the action, so a query
+        or a transition can be put through it."""
+        self._evaluable = np.array(evaluable, dtype=bool)
+        # Where an episode can be: the initial location and whatever its transitions lead
+        # to, never on from an unsafe one (an episode ends when the output turns -1).
+        reached = {monitor.initial_index}
+        frontier = [monitor.initial_index]
+        while frontier:
+            at = frontier.pop()
+            if self._unsafe[at]:
+                continue
+            for t in monitor.transitions:
+                nxt = monitor.index(t.target)
+                if t.source == monitor.locations[at] and nxt not in reached:
+                    reached.add(nxt)
+                    frontier.append(nxt)
+        self._never = np.array([at not in reached for at in range(n_loc)], dtype=bool)
+        """Per location: no episode ever reaches it, so no state there is one."""
+        # The steps that can end at each location besides staying there: from each
+        # location an episode can be at, safe, with a transition into it and a step rule
+        # that can be evaluated (one reading an alarm line cannot say where it leads, so
+        # it vouches for nothing; `_unreached`).
         self._arrivals: tuple[tuple[int, ...], ...] = tuple(
-            tuple(sorted({monitor.index(t.source) for t in monitor.transitions
-                          if t.target == monitor.locations[at] and t.source != t.target}))
+            tuple(sorted({src for t in monitor.transitions
+                          if t.target == monitor.locations[at] and t.source != t.target
+                          for src in [monitor.index(t.source)]
+                          if not (self._never[src] or self._unsafe[src]) and evaluable[src]}))
             for at in range(n_loc))
         leaves = {monitor.index(t.source) for t in monitor.transitions if t.source != t.target}
-        # A location is checked when its guards can take a state away from it and every
-        # step that can end there reads only the state and the action: a guard reading
-        # another input (an alarm line the client sees) cannot be evaluated from a query,
-        # so the locations it may decide have no reachability check (bounds still
-        # apply), while every other location keeps its own.
-        evaluable = [monitor.inputs_from(at) <= known for at in range(n_loc)]
-        self._checked = np.array(
-            [at in leaves and evaluable[at] and all(evaluable[p] for p in self._arrivals[at])
-             for at in range(n_loc)], dtype=bool)
+        # A location's reachability is checked when its guards can take a state away from
+        # it and read only the state and the action: a guard reading another input (an
+        # alarm line the client sees) cannot be evaluated from a query, so its location
+        # has no such check (bounds still apply), while every other location keeps its own.
+        self._checked = np.array([at in leaves and evaluable[at] for at in range(n_loc)],
+                                 dtype=bool)
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
                 ) -> np.ndarray | None:
@@ -220,20 +248,50 @@ class Domain:
         return bad
 
     def outside_transitions(self, states: np.ndarray, locations: np.ndarray,
-                            next_states: np.ndarray, next_locations: np.ndarray
-                            ) -> np.ndarray | None:
+                            actions: np.ndarray, next_states: np.ndarray,
+                            next_locations: np.ndarray) -> np.ndarray | None:
         """(n,) bool, True where a transition's state or next state is not finite, beyond
         float32 or out of domain as a transition's state is (`outside` without
-        `at_unsafe`); None where every one is fine. What the service's ingest refuses, as
-        a mask."""
+        `at_unsafe`), or where its next location is not the monitor's (`mislabelled`);
+        None where every one is fine. What the service's ingest refuses, as a mask."""
         bad = None
+        cleaned = []
         for s, where in ((states, locations), (next_states, next_locations)):
             s = np.asarray(s, dtype=np.float64)
             finite = (np.abs(s) <= F32_MAX).all(axis=1)  # NaN compares False: not finite
-            out = self.outside(np.where(finite[:, None], s, 0.0), where, at_unsafe=False)
+            s = np.where(finite[:, None], s, 0.0)
+            cleaned.append(s)
+            out = self.outside(s, where, at_unsafe=False)
             here = ~finite if out is None else out | ~finite
             bad = here if bad is None else bad | here
+        wrong = self.mislabelled(locations, actions, cleaned[1], next_locations)
+        if wrong is not None:
+            bad = wrong if bad is None else bad | wrong
         return bad if bad is not None and bad.any() else None
+
+    def mislabelled(self, locations: np.ndarray, actions: np.ndarray,
+                    next_states: np.ndarray, next_locations: np.ndarray
+                    ) -> np.ndarray | None:
+        """(n,) bool, True where the monitor stepped from a transition's location on its
+        next state and action, l' = delta(l, s', a) as every rollout steps it, does not
+        end at the transition's next location; None where every one agrees.
+
+        The learner routes a transition by G(l'), so a fall labelled safe would teach
+        the estimator that a failing action is safe. A location whose step rule reads
+        another input than the state and the action cannot be put through it: its
+        transitions are taken as labelled.
+        """
+        loc = np.asarray(locations, dtype=np.int64)
+        nxt = np.asarray(next_locations, dtype=np.int64)
+        states = np.asarray(next_states, dtype=np.float64)
+        acts = np.asarray(actions, dtype=np.float64)
+        wrong = np.zeros(loc.shape[0], dtype=bool)
+        for at in np.unique(loc[self._evaluable[loc]]).tolist():  # location by location
+            rows = np.flatnonzero(loc == at)
+            ends = self._monitor.next_from(
+                at, monitor_inputs(self.names, states[rows], acts[rows]), (rows.size,))
+            wrong[rows] = ends != nxt[rows]
+        return wrong if wrong.any() else None
 
     @staticmethod
     def _one(locations: int | np.ndarray) -> int | None:
@@ -257,6 +315,8 @@ class Domain:
         state (see the class docstring); None where every state is reachable."""
         at = self._one(locations)
         if at is not None:
+            if self._never[at]:
+                return np.ones(states.shape[0], dtype=bool)
             if not self._checked[at]:
                 return None
             shape = (states.shape[0], self._actions.shape[1])
@@ -275,10 +335,11 @@ class Domain:
                 unreached[rows[(ends == at).any(axis=1)]] = False
             return unreached if unreached.any() else None
         loc = np.asarray(locations, dtype=np.int64)
-        if not self._checked[loc].any():
+        decided = self._checked | self._never
+        if not decided[loc].any():
             return None
         unreached = np.zeros(loc.shape[0], dtype=bool)
-        for at in np.unique(loc[self._checked[loc]]).tolist():  # location by location
+        for at in np.unique(loc[decided[loc]]).tolist():  # location by location
             rows = np.flatnonzero(loc == at)
             part = self._unreached(states[rows], at)
             if part is not None:
@@ -314,6 +375,17 @@ class Domain:
         (`outside` without `at_unsafe`)."""
         return self._out_of_bounds(state) or self._left(location)
 
+    def mislabel_reason(self, location: int, action: int, next_location: int,
+                        next_state: np.ndarray) -> str:
+        """Why a transition is `mislabelled`: where the monitor goes instead."""
+        names = self._monitor.locations
+        inputs = monitor_inputs(self.names, np.asarray(next_state, np.float64)[None, :],
+                                np.array([float(action)]))
+        ends = int(self._monitor.next_from(location, inputs, (1,))[0])
+        return (f"{self.MISLABELLED}: from {names[location]!r} under action {action} the "
+                f"monitor goes to {names[ends]!r} with this next state, not "
+                f"{names[next_location]!r}")
+
     def _out_of_bounds(self, state: np.ndarray) -> str:
         """The first dimension outside its bounds, as a reason ('' if none is)."""
         for j, name in enumerate(self.names):
@@ -325,6 +397,10 @@ class Domain:
 
     def _left(self, location: int) -> str:
         where = self._monitor.locations[location]
+        if self._never[location]:
+            return (f"{self.UNREACHED_LOCATION}: no episode reaches {where!r}: no "
+                    f"transition leads there from {self._monitor.initial!r} without passing "
+                    "an unsafe location, so the estimator never learned there")
         return (f"{self.LEFT_LOCATION}: the monitor cannot be at {where!r} with this "
                 f"state: under every action its guards move the state out of {where!r}, "
                 "and no transition into it ends there")

@@ -136,7 +136,8 @@ class _Tracker:
             prev = np.asarray(obs, np.float64).reshape(len(self.locations), -1)
             # What the service's ingest would refuse is not sent: one such row would cost
             # the whole batch, falls included.
-            bad = self.spec.domain.outside_transitions(prev, self.locations, nxt, new)
+            bad = self.spec.domain.outside_transitions(prev, self.locations, actions, nxt,
+                                                       new)
             skipped = int(np.count_nonzero(live & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
