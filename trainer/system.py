@@ -184,17 +184,19 @@ class Domain:
         """Per location: its step rule reads only the state and the action, so a query
         or a transition can be put through it."""
         self._evaluable = np.array(evaluable, dtype=bool)
+        edges = [(monitor.index(t.source), monitor.index(t.target))
+                 for t in monitor.transitions if t.source != t.target]
         # Where an episode can be: the initial location and whatever its transitions lead
         # to, never on from an unsafe one (an episode ends when the output turns -1).
+        onward: list[list[int]] = [[] for _ in range(n_loc)]
+        for src, tgt in edges:
+            onward[src].append(tgt)
         reached = {monitor.initial_index}
         frontier = [monitor.initial_index]
         while frontier:
             at = frontier.pop()
-            if self._unsafe[at]:
-                continue
-            for t in monitor.transitions:
-                nxt = monitor.index(t.target)
-                if t.source == monitor.locations[at] and nxt not in reached:
+            for nxt in () if self._unsafe[at] else onward[at]:
+                if nxt not in reached:
                     reached.add(nxt)
                     frontier.append(nxt)
         self._never = np.array([at not in reached for at in range(n_loc)], dtype=bool)
@@ -203,13 +205,12 @@ class Domain:
         # location an episode can be at, safe, with a transition into it and a step rule
         # that can be evaluated (one reading an alarm line cannot say where it leads, so
         # it vouches for nothing; `_unreached`).
-        self._arrivals: tuple[tuple[int, ...], ...] = tuple(
-            tuple(sorted({src for t in monitor.transitions
-                          if t.target == monitor.locations[at] and t.source != t.target
-                          for src in [monitor.index(t.source)]
-                          if not (self._never[src] or self._unsafe[src]) and evaluable[src]}))
-            for at in range(n_loc))
-        leaves = {monitor.index(t.source) for t in monitor.transitions if t.source != t.target}
+        into: list[set[int]] = [set() for _ in range(n_loc)]
+        for src, tgt in edges:
+            if not (self._never[src] or self._unsafe[src]) and evaluable[src]:
+                into[tgt].add(src)
+        self._arrivals: tuple[tuple[int, ...], ...] = tuple(tuple(sorted(s)) for s in into)
+        leaves = {src for src, _ in edges}
         # A location's reachability is checked when its guards can take a state away from
         # it and read only the state and the action: a guard reading another input (an
         # alarm line the client sees) cannot be evaluated from a query, so its location
