@@ -22,9 +22,10 @@ from trainer.closed_loop import (
     edge_controller,
     random_controller,
     shielded_rollouts,
+    starts_anywhere,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
-from trainer.estimator import MaskResult, answer
+from trainer.estimator import Estimator, MaskResult, answer
 from trainer.evaluation import closed_loop_setup
 from trainer.groundtruth import viable
 from trainer.system import pendulum_spec
@@ -172,3 +173,30 @@ def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint
 def test_calibration_without_simulator_or_truth_is_refused() -> None:
     with pytest.raises(ValueError, match="simulator or an exact truth"):
         calibrate(OracleEstimator(), None, None)  # type: ignore[arg-type]
+
+
+def test_every_controller_of_a_gym_env_system_runs_its_own_episodes() -> None:
+    # A system with no rollouts hook is rolled out in copies of its Gymnasium env, which
+    # keep their state: the second controller must start them afresh, not find them where
+    # the first one's episodes ended (there it would never fall, and a calibration judged
+    # by it would pass a mask that lets a random controller fall).
+    from service.testing import random_layers
+    from trainer.envs.gym_vector import GymRollouts
+    from trainer.registry import load_system
+
+    system = load_system("cartpole")
+    est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", threshold=-2.0)
+    sim = system.rollouts()
+    assert isinstance(sim, GymRollouts) and not starts_anywhere(sim)
+    rep = closed_loop(est, sim, None, episodes=20,
+                      controllers={"first": random_controller, "second": random_controller})
+    for i, name in enumerate(("first", "second")):  # each as if it ran alone
+        alone = shielded_rollouts(est, sim, random_controller,
+                                  sim.sample_starts(20, np.random.default_rng(0)), -2.0,
+                                  np.random.default_rng([0, 0, i]))
+        assert rep.rollouts["start"][name] == alone, name
+        assert alone.falls > 10 and alone.mean_length > 5  # everything allowed: it falls
+    # And a state the env copies are not in is refused, not silently replaced.
+    starts = sim.sample_starts(3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="not where its copies are"):
+        sim.step(starts + 0.01, np.zeros(3, dtype=np.int64), np.arange(3))

@@ -51,7 +51,13 @@ Controller = Callable[[np.ndarray, MaskResult, np.random.Generator], np.ndarray]
 
 
 class RolloutSystem(Protocol):
-    """A simulator that steps many states at once (the rollouts' only need of a system)."""
+    """A simulator that steps many states at once (the rollouts' only need of a system).
+
+    One that can only start from its own start distribution (a Gymnasium env, which
+    cannot be put into a given state) says so with a class attribute
+    ``starts_anywhere = False`` (`starts_anywhere`); it is then rolled out from
+    `sample_starts` alone, never from states of the exact truth.
+    """
 
     spec: SystemSpec
     max_steps: int
@@ -65,6 +71,11 @@ class RolloutSystem(Protocol):
         """(n, n_state) successor states of (states, actions); `rows` are the episodes'
         indices in the start batch (a simulator that keeps one env per episode needs them)."""
         ...
+
+
+def starts_anywhere(system: RolloutSystem) -> bool:
+    """Whether `system` steps the states it is given (True unless it says otherwise)."""
+    return bool(getattr(system, "starts_anywhere", True))
 
 
 @dataclass(frozen=True)
@@ -303,11 +314,16 @@ def closed_loop(
         ctrl = dict(CONTROLLERS if controllers is None else controllers)
         start_rng = np.random.default_rng(seed)
         start_sets = {"start": system.sample_starts(episodes, start_rng)}
-        if truth is not None:
+        if truth is not None and starts_anywhere(system):
             start_sets["region"] = region_starts(truth, episodes, start_rng)
         for j, (set_name, starts) in enumerate(start_sets.items()):
             rollouts[set_name] = {}
             for i, (name, c) in enumerate(ctrl.items()):
+                if set_name == "start" and i > 0:
+                    # The same starts again, drawn afresh: a simulator that keeps one env
+                    # per episode (`GymRollouts`) was moved by the last controller's run,
+                    # and its episodes ended there.
+                    starts = system.sample_starts(episodes, np.random.default_rng(seed))
                 rng = np.random.default_rng([seed, j, i])
                 stats = shielded_rollouts(est, system, c, starts, tau, rng, stop_on_fall)
                 rollouts[set_name][name] = stats

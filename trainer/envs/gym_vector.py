@@ -103,8 +103,11 @@ class GymRollouts:
     `sample_starts` resets fresh copies (the env's own start distribution, seeded
     by `rng`); `step(states, actions, rows)` steps copies `rows`. Starting from
     arbitrary states is not possible for a generic env, so only the start
-    distribution is rolled out.
+    distribution is rolled out (`starts_anywhere`), and `step` refuses states its
+    copies are not in.
     """
+
+    starts_anywhere = False
 
     def __init__(self, env_id: str, spec, max_steps: int | None = None) -> None:  # noqa: ANN001
         self.env_id, self.spec = env_id, spec
@@ -132,11 +135,14 @@ class GymRollouts:
              rows: np.ndarray | None = None) -> np.ndarray:
         if rows is None:
             raise ValueError("a Gymnasium env is stepped per episode: rows are needed")
-        for r, a in zip(rows, actions, strict=True):
-            r = int(r)
+        rows = np.asarray(rows, dtype=np.int64)
+        if not np.array_equal(np.asarray(states, dtype=np.float64), self._last[rows]):
+            raise ValueError("a Gymnasium env steps only its own episodes: these states are "
+                             "not where its copies are (start them with sample_starts)")
+        for r, a in zip(rows.tolist(), actions, strict=True):
             if self._ended[r]:
                 continue  # the env ended its episode itself (not a fall): it stays where it was
             obs, _, term, trunc, _ = self._envs[r].step(int(a))
             self._last[r] = obs
             self._ended[r] = term or trunc
-        return self._last[np.asarray(rows, dtype=np.int64)].copy()
+        return self._last[rows].copy()
