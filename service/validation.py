@@ -322,6 +322,7 @@ class Validator:
         # learner (a sensor glitch of 1e38 would make the online loss non-finite). Every
         # such state is named (up to MAX_ERRORS), so a client can drop them all at once.
         refused: list[dict[str, Any]] = []
+        verdicts: dict[str, np.ndarray | None] = {}
         for state, place in PLACES:
             arr, where = out[state.name], out[place.name]
             outside = self.domain.outside(arr, where, at_unsafe=False)
@@ -329,13 +330,17 @@ class Validator:
                 refused += [{"loc": (at(i), state.key), "type": "out_of_domain",
                              "msg": self.domain.reason(arr[i], int(where[i]))}
                             for i in np.flatnonzero(outside)[:MAX_ERRORS].tolist()]
+            verdicts[state.name] = outside
         # A next location the monitor would not step to: a fall labelled safe would be
         # routed to U_s and teach the estimator that a failing action is safe.
         (_, here), (there_state, there) = PLACES
         loc, nxt, nxt_loc = out[here.name], out[there_state.name], out[there.name]
         wrong = self.domain.mislabelled(loc, actions, nxt, nxt_loc)
-        if wrong is not None:
-            refused += [{"loc": (at(i), there.key), "type": "out_of_domain",
+        outside_next = verdicts[there_state.name]
+        if wrong is not None and outside_next is not None:
+            wrong &= ~outside_next  # a row whose next state is refused is named once
+        if wrong is not None and wrong.any():
+            refused += [{"loc": (at(i), there.key), "type": self.domain.MISLABELLED,
                          "msg": self.domain.mislabel_reason(int(loc[i]), int(actions[i]),
                                                             int(nxt_loc[i]), nxt[i])}
                         for i in np.flatnonzero(wrong)[:MAX_ERRORS].tolist()]

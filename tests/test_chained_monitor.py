@@ -74,11 +74,9 @@ def test_the_jump_into_warning_is_ingested_and_an_impossible_one_is_refused(
     impossible = {**jump, "next_location": "Normal"}  # no step ends at Normal with temp 9
     r = client.post("/v1/transitions", json={"transitions": [jump, impossible]}, headers=auth)
     assert r.status_code == 422, r.text
-    errors = r.json()["errors"]  # only the impossible one is named, both of its faults
-    assert [e["loc"] for e in errors] == [["body", "transitions", 1, "next_state"],
-                                          ["body", "transitions", 1, "next_location"]]
-    assert errors[0]["msg"].startswith("monitor_leaves_location")
-    assert errors[1]["msg"].startswith("monitor_disagrees") and "'Warning'" in errors[1]["msg"]
+    [error] = r.json()["errors"]  # only the impossible one is named, once
+    assert error["loc"] == ["body", "transitions", 1, "next_state"]
+    assert error["msg"].startswith("monitor_leaves_location")
 
 
 def test_a_fall_labelled_safe_is_refused(client: TestClient) -> None:
@@ -95,4 +93,5 @@ def test_a_fall_labelled_safe_is_refused(client: TestClient) -> None:
     assert r.status_code == 422, r.text
     [error] = r.json()["errors"]
     assert error["loc"] == ["body", "transitions", 0, "next_location"]
-    assert error["msg"].startswith("monitor_disagrees") and "'Failed'" in error["msg"]
+    assert error["type"] == "monitor_disagrees" and "'Failed'" in error["msg"] \
+        and "'heat'" in error["msg"]

@@ -210,3 +210,25 @@ def test_vector_pendulum_agrees_with_env_step_for_step() -> None:
                 obs[k], _ = env.reset()  # the env's generator continues, as the member's does
         vec.reset(done)
     assert n_term > 0 and n_trunc > 0
+
+
+def test_the_monitor_reads_the_observation_the_controller_gets() -> None:
+    # Theta lands 4e-9 above the 0.35 limit in float64, which the float32 observation
+    # rounds below it: the env's location must be the one the service's monitor gives for
+    # the observation, or the transition a client builds from what it sees is refused as
+    # mislabelled (and a real fall would be lost with its batch).
+    import orjson
+
+    from service.validation import Validator
+    from trainer.system import pendulum_spec
+    from trainer.transitions import wire_record
+
+    env = InversePendulumEnv()
+    env.reset(seed=0)
+    env._state = np.array([0.3, 0.5 + 4e-8])
+    obs = env._obs()
+    nobs, _, _, _, info = env.step(0)
+    assert env._state[0] > 0.35 > float(nobs[0])  # the case this test is about
+    v = Validator(pendulum_spec(), max_batch=16, max_transitions=16)
+    record = wire_record(obs.tolist(), "Upright", 0, nobs.tolist(), info["location"])
+    assert len(v.transitions_json(orjson.dumps([record]), None)) == 1

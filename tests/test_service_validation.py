@@ -161,9 +161,9 @@ def test_every_out_of_domain_state_of_a_batch_is_named(v: Validator) -> None:
     with pytest.raises(BadInput) as info:
         v.transitions_json(body(items), None)
     locs = [e["loc"] for e in info.value.errors]
-    # Row 3's next state is where the monitor is Fallen: out of Upright, and mislabelled.
-    assert locs == [["body", 1, "state"], ["body", 3, "next_state"],
-                    ["body", 3, "next_location"], ["body", 4, "state"],
+    # Row 3's next state is where the monitor is Fallen: out of Upright (and so its label is
+    # wrong too, which is not said again: a row's next state is named once).
+    assert locs == [["body", 1, "state"], ["body", 3, "next_state"], ["body", 4, "state"],
                     ["body", 4, "next_state"]]
     assert {e["type"] for e in info.value.errors} == {"out_of_domain"}
     assert "theta" in info.value.errors[0]["msg"] and "Upright" in info.value.errors[1]["msg"]

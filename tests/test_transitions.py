@@ -166,7 +166,8 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
                     next_locations=np.array([fallen, fallen, up]))
     keep, why = oe.screen(t)
-    assert keep.tolist() == [True, True, False] and why == "out of the model's domain"
+    assert keep.tolist() == [True, True, False] and why is not None \
+        and why.startswith("out of the model's domain")
 
 
 def test_outside_transitions_is_what_the_ingest_refuses() -> None:

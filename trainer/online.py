@@ -93,14 +93,16 @@ class OnlineEstimator:
         """Which transitions may be trained on: (n,) bool, and why the others may not.
 
         A transition is refused when a state of it is not finite or lies outside
-        the model's domain (logs from before the ingest check may hold such rows),
+        the model's domain, or when its next location is not the monitor's step
+        (`Domain.outside_transitions`; logs from before the ingest check may hold such rows),
         or when the current network's eq. 11 loss on it is not finite: one such
         row in a minibatch would turn the weights into NaN for good.
         """
         bad = self.spec.domain.outside_transitions(t.states, t.locations, t.actions,
                                                    t.next_states, t.next_locations)
         if bad is not None:
-            return ~bad, "out of the model's domain"
+            return ~bad, ("out of the model's domain, or labelled with a next location the "
+                          "monitor does not step to")
         keep = np.ones(len(t), dtype=bool)
         batch = safety_batch(t, self.spec)
         if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):

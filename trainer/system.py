@@ -176,6 +176,7 @@ class Domain:
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
+        self._action_names = tuple(spec.actions)
         self._unsafe = monitor.unsafe_mask
         """Per location: the monitor's output there is -1."""
         known = {*self.names, "action"}
@@ -282,11 +283,12 @@ class Domain:
         another input than the state and the action cannot be put through it: its
         transitions are taken as labelled.
         """
-        loc = np.asarray(locations, dtype=np.int64)
-        nxt = np.asarray(next_locations, dtype=np.int64)
         states = np.asarray(next_states, dtype=np.float64)
-        acts = np.asarray(actions, dtype=np.float64)
-        wrong = np.zeros(loc.shape[0], dtype=bool)
+        n = states.shape[0]
+        loc = np.broadcast_to(np.asarray(locations, dtype=np.int64), (n,))
+        nxt = np.broadcast_to(np.asarray(next_locations, dtype=np.int64), (n,))
+        acts = np.broadcast_to(np.asarray(actions, dtype=np.float64), (n,))
+        wrong = np.zeros(n, dtype=bool)
         for at in np.unique(loc[self._evaluable[loc]]).tolist():  # location by location
             rows = np.flatnonzero(loc == at)
             ends = self._monitor.next_from(
@@ -383,9 +385,9 @@ class Domain:
         inputs = monitor_inputs(self.names, np.asarray(next_state, np.float64)[None, :],
                                 np.array([float(action)]))
         ends = int(self._monitor.next_from(location, inputs, (1,))[0])
-        return (f"{self.MISLABELLED}: from {names[location]!r} under action {action} the "
-                f"monitor goes to {names[ends]!r} with this next state, not "
-                f"{names[next_location]!r}")
+        return (f"{self.MISLABELLED}: from {names[location]!r} under action "
+                f"{self._action_names[action]!r} ({action}) the monitor goes to "
+                f"{names[ends]!r} with this next state, not {names[next_location]!r}")
 
     def _out_of_bounds(self, state: np.ndarray) -> str:
         """The first dimension outside its bounds, as a reason ('' if none is)."""

@@ -17,7 +17,8 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   others, when the next batch is full (one try per full batch, so an outage does
   not stall every step); a batch the service refused (`REFUSED`) is dropped, and
   at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
-  (a state out of the system's domain, `Domain.outside_transitions`) is not sent,
+  (a state out of the system's domain or a next location that is not the monitor's
+  step, `Domain.outside_transitions`) is not sent,
   so it cannot cost its batch. ``close()`` posts what is left and raises if that
   fails. `dropped` counts what was given up.
 
@@ -141,8 +142,8 @@ class _Tracker:
             skipped = int(np.count_nonzero(live & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
-                log.warning("not posting %d transition(s) out of the system's domain "
-                            "(%d dropped so far)", skipped, self.dropped)
+                log.warning("not posting %d transition(s) the service would refuse (out of "
+                            "the system's domain; %d dropped so far)", skipped, self.dropped)
             send = live if bad is None else live & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])

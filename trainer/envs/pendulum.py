@@ -34,9 +34,10 @@ default; omega's range can be set apart with ``start_omega_range``), from
 
 ## Termination and truncation
 The episode terminates when the safety monitor's output becomes -1 (the
-paper's Upright/Fallen monitor by default: ``abs(theta) >= 0.35``); it is
-truncated after ``max_steps`` (200) steps. ``info`` carries the monitor's
-``location`` and ``output`` G(l) so that the caller can train the estimator.
+paper's Upright/Fallen monitor by default: ``abs(theta) >= 0.35``, read on the
+float32 observation); it is truncated after ``max_steps`` (200) steps.
+``info`` carries the monitor's ``location`` and ``output`` G(l) so that the
+caller can train the estimator.
 """
 
 from __future__ import annotations
@@ -152,7 +153,10 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             np.float64(self._state[0]), np.float64(self._state[1]), np.int64(action), self.params
         )
         self._state = np.array([theta, omega], dtype=np.float64)
-        inputs = monitor_inputs(STATE_NAMES, self._state[None, :], np.array([action]))
+        # The monitor reads the observation the controller gets (float32), so a transition
+        # a client builds from what it sees is labelled as the service's monitor labels it.
+        seen = self._obs().astype(np.float64)[None, :]
+        inputs = monitor_inputs(STATE_NAMES, seen, np.array([action]))
         self._location = int(self.monitor.step(np.array([self._location]), inputs)[0])
         self._steps += 1
         fell, terminated, truncated = episode_end(
