@@ -143,7 +143,8 @@ class _Tracker:
             if skipped:
                 self.dropped += skipped
                 log.warning("not posting %d transition(s) the service would refuse (out of "
-                            "the system's domain; %d dropped so far)", skipped, self.dropped)
+                            "the system's domain, or not the monitor's step); %d dropped so "
+                            "far", skipped, self.dropped)
             send = live if bad is None else live & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
