@@ -144,6 +144,32 @@ def test_the_vector_wrapper_asks_once_per_step_and_keeps_random_agents_up() -> N
     assert venv.episodes >= 8 and venv.falls == 0
 
 
+def test_the_vector_wrapper_refuses_what_its_bookkeeping_cannot_follow() -> None:
+    # Same-step autoreset hands out a finished sub-env's next start as its observation:
+    # the falls would go unseen and the jump be posted as a transition. A sub-env that goes
+    # on after the monitor's fall would have its next step taken for a new episode.
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from service.testing import random_layers
+    from trainer.estimator import Estimator
+    from trainer.system import pendulum_spec
+
+    est = load_estimator()
+    make = [lambda: gym.make("safety_estimator/InversePendulum-v0")] * 2
+    for mode in (AutoresetMode.SAME_STEP, AutoresetMode.DISABLED):
+        with pytest.raises(ValueError, match="next-step autoreset"):
+            SafetyMaskVector(SyncVectorEnv(make, autoreset_mode=mode), EstimatorSource(est))
+    # A monitor stricter than the env (it falls at 0.1, the env ends at 0.35).
+    spec = pendulum_spec(limit=0.1)
+    strict = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-2.0)
+    venv = SafetyMaskVector(gym.make_vec("safety_estimator/InversePendulum-v0", num_envs=2),
+                            EstimatorSource(strict))
+    venv.reset(seed=0)
+    with pytest.raises(RuntimeError, match="went on after the monitor's output became -1"):
+        for _ in range(200):
+            venv.step(np.zeros(2, dtype=np.int64))
+
+
 def test_the_wrapper_counts_falls_under_a_leaky_threshold() -> None:
     est = load_estimator().with_margin(0.0, -0.5)  # the uncalibrated reading: it leaks
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))

@@ -26,6 +26,7 @@ from trainer.closed_loop import (
     closed_loop,
     format_table,
     greedy_controller,
+    starts_anywhere,
     summary_row,
 )
 from trainer.envs.pendulum import PendulumParams
@@ -214,8 +215,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         print("no exact truth for this system: judged by closed-loop rollouts only (a "
               "system file with a truth hook gives one: --system FILE)")
+    region = truth is not None and system is not None and starts_anywhere(system)
     starts = ("start = the start distribution" + (", region = viable states of the truth"
-                                                  if truth is not None else ""))
+                                                  if region else ""))
     print(f"\nclosed loop ({args.episodes} shielded episodes per controller and start set; "
           f"{starts}):")
     ctrl = dict(CONTROLLERS)

@@ -295,14 +295,23 @@ class SafetyMask(_Counts, gym.Wrapper):
 class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
     """`SafetyMask` for a Gymnasium vector env: one mask query per vector step.
 
-    Works with the vector env's default autoreset mode (next step): a finished
-    sub-env's next observation is its new start, and its monitor is reset there.
-    The sub-envs should end their episodes when the monitor's output becomes -1
-    (the bundled envs do); a fall is counted once, when the output turns -1.
+    Works with the vector env's default autoreset mode (next step) only, and refuses
+    another: a finished sub-env's next observation is its new start, and its monitor
+    is reset there. The sub-envs must end their episodes when the monitor's output
+    becomes -1 (the bundled envs do); a fall is counted once, when the output turns
+    -1, and a fall whose sub-env goes on raises, since its next step would be taken
+    for a new episode.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, source: MaskSource,
                  sink: TransitionSink | None = None, batch_size: int = 256) -> None:
+        mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+            # In same-step mode a finished sub-env's observation is already the next start
+            # (falls would go unseen and the jump be posted as a transition); with autoreset
+            # disabled, restarts are the caller's. Either would need its own bookkeeping.
+            raise ValueError(f"SafetyMaskVector needs a vector env in the next-step autoreset "
+                             f"mode (Gymnasium's default), got {mode}")
         super().__init__(env)
         self.tracker = _Tracker(source, env.num_envs, sink, batch_size)
         self._obs: np.ndarray | None = None
@@ -323,7 +332,14 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         was_safe = tracker.monitor.outputs_of(tracker.locations) > 0
         g = tracker.step(self._obs, actions, obs, live)
         fell = (g < 0) & was_safe & live
-        done = (np.asarray(terminated) | np.asarray(truncated) | fell) & live
+        ended = np.asarray(terminated) | np.asarray(truncated)
+        if (fell & ~ended).any():
+            raise RuntimeError(
+                "a sub-env went on after the monitor's output became -1 (sub-envs "
+                f"{np.flatnonzero(fell & ~ended).tolist()}): SafetyMaskVector needs sub-envs "
+                "that end their episode where the monitor says the system failed (use "
+                "SafetyMask for one env, which ends the episode itself)")
+        done = (ended | fell) & live
         self.tracker.end(done, fell)
         self._restart = done
         self._obs = np.asarray(obs)
