@@ -136,7 +136,8 @@ class GymRollouts:
         if rows is None:
             raise ValueError("a Gymnasium env is stepped per episode: rows are needed")
         rows = np.asarray(rows, dtype=np.int64)
-        if not np.array_equal(np.asarray(states, dtype=np.float64), self._last[rows]):
+        if not np.array_equal(np.asarray(states, dtype=np.float64), self._last[rows],
+                              equal_nan=True):  # a NaN observation is the env's own
             raise ValueError("a Gymnasium env steps only its own episodes: these states are "
                              "not where its copies are (start them with sample_starts)")
         for r, a in zip(rows.tolist(), actions, strict=True):
