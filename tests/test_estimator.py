@@ -198,6 +198,12 @@ def test_a_query_at_an_unsafe_location_is_all_blocked_whatever_the_network_says(
     assert res.all_blocked.all()
     # The same states at a safe location are the network's.
     assert est.query(states[1:], "Upright").out_of_domain is None
+    # A threshold below -1 (what an unshielded rollout asks for) allows every action
+    # inside the domain, never outside it.
+    res = est.query(np.array([[0.5, 0.0], [0.0, 0.0]]), "Upright", threshold=-2.0)
+    assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, False]
+    assert res.mask.tolist() == [[0, 0], [1, 1]] and res.all_blocked.tolist() == [True, False]
+    assert est.query(states, "Fallen", threshold=-2.0).mask.sum() == 0
 
 
 def test_single_state_is_accepted_as_one_row() -> None:

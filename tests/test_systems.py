@@ -170,6 +170,22 @@ def test_the_vector_wrapper_refuses_what_its_bookkeeping_cannot_follow() -> None
             venv.step(np.zeros(2, dtype=np.int64))
 
 
+def test_the_step_that_falls_reports_where_the_monitor_is() -> None:
+    # The last step's info is about the state it reached: a fall is at Fallen (all
+    # blocked: the system has failed), not at the initial location the next episode
+    # starts from.
+    est = load_estimator()
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                     EstimatorSource(est, threshold=-2.0))
+    env.reset(seed=0)
+    for _ in range(200):
+        _, _, term, trunc, info = env.step(1)  # push one way: it falls
+        if term or trunc:
+            break
+    assert term and info["fell"] and info["location"] == "Fallen" and info["all_blocked"]
+    assert env.reset(seed=1)[1]["location"] == "Upright"
+
+
 def test_the_wrapper_counts_falls_under_a_leaky_threshold() -> None:
     est = load_estimator().with_margin(0.0, -0.5)  # the uncalibrated reading: it leaks
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))

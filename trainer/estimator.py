@@ -261,10 +261,11 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
 
     `out_of_domain` (n,) bool marks states the estimator does not vouch for
     (`SystemSpec.domain`): there the network's values mean nothing, so they
-    are answered as unsafe: safety -1 for every action, so all blocked, and
-    state value -1; a client that applies its own threshold to `safety` is
-    refused too. The fallback stays the network's least unsafe action at the
-    state (no better guess exists; a controller must not rely on it).
+    are answered as unsafe: safety -1 for every action and state value -1, and
+    every action blocked whatever the threshold (one below -1, which allows
+    everything else, included); a client that applies its own threshold to
+    `safety` is refused too. The fallback stays the network's least unsafe action
+    at the state (no better guess exists; a controller must not rely on it).
     """
     fallback = fallback_action(safety if q is None else q)
     if out_of_domain is not None and out_of_domain.any():
@@ -273,6 +274,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     else:
         out_of_domain, reasons = None, None
     ok = allowed(safety, threshold)
+    if out_of_domain is not None:
+        ok[out_of_domain] = False
     # Reductions over the (short) action axis as A - 1 elementwise operations on the
     # columns: numpy reduces a short inner axis row by row, many times slower for large
     # n (docs/DESIGN_NOTES.md). "Some action allowed" is "the best action is allowed"
@@ -281,10 +284,13 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     columns = list(safety.T)
     row_tau = threshold[:, 0] if isinstance(threshold, np.ndarray) and threshold.ndim == 2 \
         else threshold
+    blocked = ~allowed(reduce(np.fmax, columns), row_tau)
+    if out_of_domain is not None:
+        blocked |= out_of_domain
     return MaskResult(
         safety=safety,
         mask=ok.view(np.int8),  # bool -> 0/1 without a copy (ok is ours)
-        all_blocked=~allowed(reduce(np.fmax, columns), row_tau),
+        all_blocked=blocked,
         fallback=fallback,
         state_value=reduce(np.add, columns) / safety.dtype.type(len(columns)),
         out_of_domain=out_of_domain,

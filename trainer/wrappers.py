@@ -268,11 +268,13 @@ class SafetyMask(_Counts, gym.Wrapper):
         g = self.tracker.step(self._obs, np.array([int(action)]), obs)
         fell = bool(g[0] < 0)
         terminated = bool(terminated) or (fell and self.terminate_on_fall)
+        # The mask and location of where the step led, before an ending episode puts the
+        # monitor back at its initial location (a fall is reported at the unsafe one).
+        mask_info = self._mask_info(obs)
         if terminated or truncated:
             self.tracker.end(np.array([True]), np.array([fell]))
         self._obs = np.asarray(obs)
-        return obs, reward, terminated, truncated, {**info, "fell": fell,
-                                                    **self._mask_info(obs),
+        return obs, reward, terminated, truncated, {**info, "fell": fell, **mask_info,
                                                     **self.tracker.take_error()}
 
     def _mask_info(self, obs: Any) -> dict[str, Any]:
@@ -340,10 +342,10 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                 "that end their episode where the monitor says the system failed (use "
                 "SafetyMask for one env, which ends the episode itself)")
         done = (ended | fell) & live
+        res = self.tracker.ask(obs)  # where each step led, before ending episodes restart
         self.tracker.end(done, fell)
         self._restart = done
         self._obs = np.asarray(obs)
-        res = self.tracker.ask(obs)
         return obs, rewards, np.asarray(terminated) | fell, truncated, {
             **info, "fell": fell, "action_mask": res.permitted.copy(), **tracker.take_error()}
 
