@@ -25,7 +25,13 @@ from trainer.groundtruth import compute_ground_truth
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides
 from trainer.nets import MemberMLP
 from trainer.report import write_docs
-from trainer.stats import convergence_episode, describe, paired_comparison, t_quantile_975
+from trainer.stats import (
+    convergence_episode,
+    describe,
+    paired_comparison,
+    t_quantile_975,
+    zero_events_bound,
+)
 from trainer.system import pendulum_spec
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -222,6 +228,16 @@ def test_batched_safety_grids_equal_evaluate() -> None:
     for k in range(3):
         ev = evaluate(Estimator(spec, layers[k], "tanh", -0.1), gt)
         np.testing.assert_allclose(grids[k], ev.safety, atol=2e-6)
+
+
+def test_zero_falls_bound_the_fall_rate_by_the_rule_of_three() -> None:
+    # P(0 events in n) = (1 - p)^n = 0.05 at the bound: 1 - 0.05^(1/n), about 3/n.
+    assert zero_events_bound(1) == pytest.approx(0.95)
+    assert zero_events_bound(1000) == pytest.approx(0.0029912, abs=1e-7)
+    assert (1 - zero_events_bound(300)) ** 300 == pytest.approx(0.05)
+    assert zero_events_bound(1000, confidence=0.99) == pytest.approx(0.0045946, abs=1e-7)
+    with pytest.raises(ValueError, match="at least one"):
+        zero_events_bound(0)
 
 
 def test_t_quantiles() -> None:

@@ -44,6 +44,7 @@ from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, load_system, system_of
+from trainer.stats import zero_events_bound
 from trainer.system import SystemSpec
 
 log = logging.getLogger("trainer.cli")
@@ -70,6 +71,10 @@ def _print_calibration(cal: Calibration) -> None:
         b = cal.report.boundary
         over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
         print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
+        bound = zero_events_bound(cal.rule.episodes)
+        print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: each "
+              f"one's fall rate per episode is below {bound:.2%} (95% confidence); rarer "
+              "falls need more --calibration-episodes")
     else:
         print("calibration FAILED: no candidate threshold keeps every shielded controller "
               "upright without leaks")

@@ -34,6 +34,18 @@ def t_quantile_975(df: int) -> float:
     return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 
+def zero_events_bound(n: int, confidence: float = 0.95) -> float:
+    """Upper confidence bound on a per-trial rate when n trials saw no event.
+
+    The exact binomial bound, 1 - (1 - confidence)^(1/n), about 3/n at 95% (the
+    "rule of three"): what "0 falls in n shielded episodes" says about the fall
+    rate a calibration cannot see.
+    """
+    if n < 1:
+        raise ValueError(f"need at least one trial, got {n}")
+    return float(1.0 - (1.0 - confidence) ** (1.0 / n))
+
+
 def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean over axis 0 and its 95% t confidence band (the band collapses for one seed)."""
     n = values.shape[0]
