@@ -307,8 +307,9 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, source: MaskSource,
                  sink: TransitionSink | None = None, batch_size: int = 256) -> None:
-        mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
-        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+        modes = getattr(gym.vector, "AutoresetMode", None)  # Gymnasium >= 1.1 has others
+        mode = env.metadata.get("autoreset_mode") if modes is not None else None
+        if mode is not None and mode != modes.NEXT_STEP:
             # In same-step mode a finished sub-env's observation is already the next start
             # (falls would go unseen and the jump be posted as a transition); with autoreset
             # disabled, restarts are the caller's. Either would need its own bookkeeping.
