@@ -20,8 +20,10 @@ buffers but owes nothing, so resuming does not start with a burst.
 (so a stream of only-safe transitions cannot wash out the unsafe set learned
 offline), then replays the newest log rows on top: a restart, even after
 `kill -9`, starts from buffers holding every acknowledged transition that
-still fits. Online weights themselves are not persisted implicitly: write a
-checkpoint (POST /v1/checkpoints) to keep them.
+still fits. The replayed rows owe their updates again, so what online
+learning had blocked beyond the base is learned back from them. Online weights
+themselves are not persisted implicitly: write a checkpoint
+(POST /v1/checkpoints) to keep them.
 """
 
 from __future__ import annotations
@@ -154,10 +156,10 @@ class Learner:
     def start(self, checkpoint: Checkpoint, timeout: float = 300.0) -> None:
         """Start the learner and wait until it has replayed the log.
 
-        Rows logged before the replay are learned from without owing updates;
-        waiting here means every transition acknowledged once the service is up
-        goes through `_feed` and owes its updates (a post racing the replay
-        could otherwise be absorbed silently).
+        Rows logged before the replay owe their updates once the replay is done
+        (`_load`); waiting here means every transition acknowledged once the
+        service is up goes through `_feed` and owes its updates (a post racing
+        the replay could otherwise be absorbed silently).
         """
         self._base = checkpoint
         self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
@@ -307,7 +309,12 @@ class Learner:
         self._oe, self._base = oe, checkpoint
         self._base_estimator = checkpoint.estimator()  # what `_served` builds on
         self.seq, self.transitions_seen = upto, int(seen)
-        self.updates, self.pending, self._since_publish = 0, 0.0, 0
+        self.updates, self._since_publish = 0, 0
+        # The replayed rows owe their updates again: the online weights learned from them
+        # died with the last process (they live in memory), and what they had blocked
+        # beyond the base (after a logged fall, say) must be learned back.
+        self.pending = min(float(replayed * self.updates_per_transition),
+                           float(self.settings.max_pending_updates)) if self.enabled else 0.0
         self.buffer_sizes = oe.buffer_sizes
         self.last_loss = None
         log.info("learner loaded base", extra={

@@ -450,6 +450,22 @@ def test_restart_replays_the_log(make_client: Callable[..., TestClient]) -> None
     assert ack["first_seq"] == 51
 
 
+def test_a_restart_learns_back_from_the_logged_transitions(
+        make_client: Callable[..., TestClient]) -> None:
+    # The online weights die with the process; what they had learned (a logged fall's
+    # block, say) must not wait for new transitions: the replayed rows owe their updates.
+    c = make_client(publish_every=10, updates_per_transition=1)
+    c.post("/v1/transitions", json=transitions(40), headers=AUTH)
+    wait_until(lambda: c.get("/v1/learner").json()["updates"] >= 40)
+    c.__exit__(None, None, None)
+    c2 = make_client(publish_every=10, updates_per_transition=1)
+    wait_until(lambda: c2.get("/v1/learner").json()["updates"] >= 40,
+               show=lambda: c2.get("/v1/learner").json())
+    status = c2.get("/v1/learner").json()
+    assert status["transitions_logged"] == 40 and status["pending_updates"] == 0
+    assert c2.get("/v1/model").json()["version"] > 1  # learned back and published
+
+
 # --------------------------------------------------------------------------- checkpoints
 
 
