@@ -308,13 +308,14 @@ class Learner:
                                                           self.config.buffer_capacity)
         self._oe, self._base = oe, checkpoint
         self._base_estimator = checkpoint.estimator()  # what `_served` builds on
-        self.seq, self.transitions_seen = upto, int(seen)
-        self.updates, self._since_publish = 0, 0
         # The replayed rows owe their updates again: the online weights learned from them
         # died with the last process (they live in memory), and what they had blocked
-        # beyond the base (after a logged fall, say) must be learned back.
+        # beyond the base (after a logged fall, say) is to be learned again. Owed before
+        # `seq` moves, as in `_take_in`; a paused learner owes nothing, as for new rows.
+        self.updates, self._since_publish = 0, 0
         self.pending = min(float(replayed * self.updates_per_transition),
                            float(self.settings.max_pending_updates)) if self.enabled else 0.0
+        self.seq, self.transitions_seen = upto, int(seen)
         self.buffer_sizes = oe.buffer_sizes
         self.last_loss = None
         log.info("learner loaded base", extra={

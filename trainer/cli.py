@@ -71,10 +71,11 @@ def _print_calibration(cal: Calibration) -> None:
         b = cal.report.boundary
         over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
         print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
-        bound = zero_events_bound(cal.rule.episodes)
-        print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: each "
-              f"one's fall rate per episode is below {bound:.2%} (95% confidence); rarer "
-              "falls need more --calibration-episodes")
+        if cal.report.rollouts:  # a truth alone (no simulator) rolls nothing out
+            bound = zero_events_bound(cal.rule.episodes)
+            print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
+                  f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
+                  "rarer falls need more --calibration-episodes")
     else:
         print("calibration FAILED: no candidate threshold keeps every shielded controller "
               "upright without leaks")

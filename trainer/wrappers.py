@@ -309,7 +309,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                  sink: TransitionSink | None = None, batch_size: int = 256) -> None:
         modes = getattr(gym.vector, "AutoresetMode", None)  # Gymnasium >= 1.1 has others
         mode = env.metadata.get("autoreset_mode") if modes is not None else None
-        if mode is not None and mode != modes.NEXT_STEP:
+        if mode is not None and mode not in (modes.NEXT_STEP, modes.NEXT_STEP.value):
             # In same-step mode a finished sub-env's observation is already the next start
             # (falls would go unseen and the jump be posted as a transition); with autoreset
             # disabled, restarts are the caller's. Either would need its own bookkeeping.
