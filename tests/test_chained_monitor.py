@@ -95,3 +95,35 @@ def test_a_fall_labelled_safe_is_refused(client: TestClient) -> None:
     assert error["loc"] == ["body", "transitions", 0, "next_location"]
     assert error["type"] == "monitor_disagrees" and "'Failed'" in error["msg"] \
         and "'heat'" in error["msg"]
+
+
+def test_the_heater_example_is_a_system_the_trainer_can_roll_out() -> None:
+    # examples/heater: the chained monitor of this file with a Gymnasium env the project does
+    # not know (docs/SYSTEMS.md). Its file loads, its env fits the spec, and shielded
+    # rollouts of an untrained, all-allowing estimator fall (momentum past temp 8).
+    import sys
+
+    import numpy as np
+
+    from service.testing import random_layers
+    from trainer.closed_loop import random_controller, shielded_rollouts
+    from trainer.estimator import Estimator
+    from trainer.registry import load_system
+
+    folder = Path(__file__).parent.parent / "examples" / "heater"
+    sys.path.insert(0, str(folder))
+    try:
+        system = load_system(folder / "heater.json")
+        assert system.spec.monitor.locations == ("Normal", "Warning", "Failed")
+        est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", -2.0)
+        sim = system.rollouts()
+        stats = shielded_rollouts(est, sim, random_controller,
+                                  sim.sample_starts(30, np.random.default_rng(0)), -2.0,
+                                  np.random.default_rng(1))
+        assert stats.falls > 5
+    finally:  # nothing of the example outlives the test: its path, module and env id
+        from gymnasium.envs.registration import registry
+
+        sys.path.remove(str(folder))
+        sys.modules.pop("heater_env", None)
+        registry.pop("Heater-v0", None)
