@@ -312,9 +312,8 @@ class Learner:
         # died with the last process (they live in memory), and what they had blocked
         # beyond the base (after a logged fall, say) is to be learned again. Owed before
         # `seq` moves, as in `_take_in`; a paused learner owes nothing, as for new rows.
-        self.updates, self._since_publish = 0, 0
-        self.pending = min(float(replayed * self.updates_per_transition),
-                           float(self.settings.max_pending_updates)) if self.enabled else 0.0
+        self.updates, self._since_publish, self.pending = 0, 0, 0.0
+        self._owe(replayed)
         self.seq, self.transitions_seen = upto, int(seen)
         self.buffer_sizes = oe.buffer_sizes
         self.last_loss = None
@@ -369,13 +368,18 @@ class Learner:
         assert self._oe is not None
         n, last_seq = self._feed.next(self._oe, reader, self.seq)
         if n:
-            if self.enabled:  # owed before `seq` moves: a status read never sees fed-but-unowed
-                owed = self.pending + n * self.updates_per_transition
-                self.pending = min(owed, float(self.settings.max_pending_updates))
+            self._owe(n)  # before `seq` moves: a status read never sees fed-but-unowed
             self.transitions_seen += n
             self.buffer_sizes = self._oe.buffer_sizes
             self.seq = last_seq
         return n
+
+    def _owe(self, n: int) -> None:
+        """The updates n transitions fed owe: `updates_per_transition` each, capped by
+        `max_pending_updates`; nothing while paused (resuming starts without a burst)."""
+        if self.enabled:
+            owed = self.pending + n * self.updates_per_transition
+            self.pending = min(owed, float(self.settings.max_pending_updates))
 
     def _train(self) -> bool:
         """Pay up to one chunk of owed updates; False when there is nothing to do."""
