@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, make_checkpoint
+from service.testing import WRITE_TOKEN, Preloader, make_checkpoint
 
 # The networks under test are tiny: intra-op threads only add contention (on a busy
 # 2-core machine a training step is several times slower with 2 threads than with 1).
@@ -43,17 +43,32 @@ def gc_state_restored() -> Iterator[None]:
                     f"objects, enabled = {found}, before {(thresholds, frozen, enabled)}")
 
 
-def _live_children() -> list[str]:
-    """Command lines of this process's children that are still running (Linux /proc)."""
-    out = []
+def _live_descendants() -> list[str]:
+    """Command lines of this process's descendants that are still running (Linux /proc),
+    less the shared server preloader (`service.testing.Preloader`), which lives as
+    long as the test process; the servers it forks are counted."""
+    parents: dict[int, int] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[1]) == os.getpid() and fields[0] != "Z":
-                out.append((stat.parent / "cmdline").read_bytes().replace(b"\0", b" ")
-                           .decode(errors="replace").strip())
+            if fields[0] != "Z":
+                parents[int(stat.parent.name)] = int(fields[1])
         except (OSError, IndexError, ValueError):
             continue  # the process ended while being read
+    preloader = Preloader._shared
+    exempt = {preloader.proc.pid} if preloader is not None else set()
+    ours, grown = {os.getpid()}, True
+    while grown:
+        found = {pid for pid, parent in parents.items() if parent in ours} - ours
+        ours |= found
+        grown = bool(found)
+    out = []
+    for pid in sorted(ours - {os.getpid()} - exempt):
+        try:
+            out.append(Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+                       .decode(errors="replace").strip())
+        except OSError:
+            continue
     return out
 
 
@@ -64,7 +79,7 @@ def no_process_outlives_its_module() -> Iterator[None]:
     yield
     if not Path("/proc/self/stat").exists():
         return
-    left = _live_children()
+    left = _live_descendants()
     if left:
         pytest.fail(f"child processes still running after the module: {left}")
 

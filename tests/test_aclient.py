@@ -18,7 +18,8 @@ TOKEN = "aclient-test-token"
 def server(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     root = tmp_path_factory.mktemp("aclient")
     ck = make_checkpoint(root / "ck.safetensors", seed=3).path
-    proc = ServerProcess(ck, root / "data", env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}).start()
+    proc = ServerProcess(ck, root / "data", env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN},
+                         preloaded=True).start()
     yield proc
     proc.stop()
 

@@ -129,7 +129,7 @@ def test_evaluate_without_a_truth_runs_the_closed_loop(
 
 def test_it_serves(checkpoint: Path, tmp_path: Path) -> None:
     est = load_checkpoint(checkpoint).estimator()
-    server = ServerProcess(checkpoint, tmp_path / "data")
+    server = ServerProcess(checkpoint, tmp_path / "data", preloaded=True)
     with server.start() as entered, SafetyClient(server.url) as client:
         # Started, then entered: one process (a second could not bind the port while the
         # first answered its readiness probe, and the first would outlive the test).

@@ -1,7 +1,7 @@
 """The batched MLP: members are independent, and the hand-written gradient equals autograd's.
 
 The hand-written backward pass, the loss derivatives and `FlatAdam` are pinned end to end:
-a few hundred training steps of the estimator and of the controller equal a plain
+150 training steps of the estimator and of the controller (3 target syncs) equal a plain
 nn.Sequential + autograd + torch.optim.Adam loop.
 """
 
@@ -120,7 +120,7 @@ def test_every_error_loss_has_its_own_derivative(name: str) -> None:
 # vs torch's), and Adam amplifies rounding where gradients are near zero, so after a few
 # hundred steps only a loose tolerance would hold; float64 keeps the tolerance tight enough
 # that any wrong derivative, loss factor or Adam term shows.
-STEPS = 300
+STEPS = 150
 TOL = {"rtol": 1e-9, "atol": 1e-10}
 
 

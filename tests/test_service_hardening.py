@@ -220,7 +220,7 @@ def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> No
     from service.testing import ServerProcess
 
     with ServerProcess(checkpoint, tmp_path / "data",
-                       env={"SAFETY_ESTIMATOR_HEADER_TIMEOUT_S": "1"}) as server:
+                       env={"SAFETY_ESTIMATOR_HEADER_TIMEOUT_S": "1"}, preloaded=True) as server:
         socks = []
         for i in range(40):
             s = socket.create_connection(("127.0.0.1", server.port), timeout=30)
@@ -431,7 +431,7 @@ def test_7_a_client_that_hangs_up_mid_body_is_no_server_error(checkpoint: Path,
     from service.testing import ServerProcess
 
     with ServerProcess(checkpoint, tmp_path / "data",
-                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}) as server:
+                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}, preloaded=True) as server:
         for path in ("/v1/transitions", "/v1/mask", "/v1/model/reload"):
             s = socket.create_connection(("127.0.0.1", server.port))
             s.sendall(f"POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
@@ -476,7 +476,7 @@ def test_7_a_body_that_stops_arriving_is_408_and_one_that_trickles_in_is_answere
     mask = b'{"state": [0.1, 0.2], "location": "Upright"}'
     with ServerProcess(checkpoint, tmp_path / "data",
                        env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
-                            "SAFETY_ESTIMATOR_BODY_TIMEOUT_S": "1.5"}) as server:
+                            "SAFETY_ESTIMATOR_BODY_TIMEOUT_S": "1.5"}, preloaded=True) as server:
         # The mask app and a router route: a body a third sent, then nothing (both at once:
         # each waits out the deadline).
         with ThreadPoolExecutor(2) as pool:

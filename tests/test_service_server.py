@@ -79,7 +79,10 @@ def test_kill_9_loses_nothing_acknowledged(checkpoint: Path, tmp_path: Path) -> 
         server.kill()  # SIGKILL mid-stream: requests are in flight
         with poster.lock:
             acked_before_kill = dict(poster.acked)
-        server = ServerProcess(checkpoint, data, env, port=server.port).start()
+        # The crashed server was `python -m service` itself; its successor is forked from
+        # the preloaded service (the same `serve`, without paying the imports again).
+        server = ServerProcess(checkpoint, data, env, port=server.port,
+                               preloaded=True).start()
         poster.stop_after = len(acked_before_kill) + 10
         poster.join(60)
         assert not poster.is_alive()
@@ -126,7 +129,7 @@ def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path:
     loop = load_controller_loop()
     env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_PUBLISH_EVERY": "5",
            "SAFETY_ESTIMATOR_UPDATES_PER_TRANSITION": "1"}
-    with ServerProcess(checkpoint, tmp_path / "data", env) as server, \
+    with ServerProcess(checkpoint, tmp_path / "data", env, preloaded=True) as server, \
             SafetyClient(server.url, token=TOKEN) as client:
         stats = loop.run(client, steps=400, batch_size=20, seed=3, epsilon=0.3)
         deadline = time.monotonic() + 60
@@ -155,7 +158,7 @@ def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
     # Through the real uvicorn (TestClient has no frame cap): a message over
     # SAFETY_ESTIMATOR_MAX_BODY_BYTES gets the stream's 413, not a 1009 close.
     env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "4096"}
-    with ServerProcess(checkpoint, tmp_path / "data", env) as server, \
+    with ServerProcess(checkpoint, tmp_path / "data", env, preloaded=True) as server, \
             SafetyClient(server.url, token=TOKEN) as client, client.stream() as ws:
         with pytest.raises(ServiceError) as info:
             ws.post_transitions(transitions(40, seed=5))  # about 7 kB
@@ -189,7 +192,8 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
 
     est = load_estimator()
     assert est.margin > 0 and est.threshold > 0  # calibrated, not the training threshold
-    server = ServerProcess(default_checkpoint_path(), tmp_path / "data").start()
+    server = ServerProcess(default_checkpoint_path(), tmp_path / "data",
+                           preloaded=True).start()
     try:
         with SafetyClient(server.url) as client:
             model = client.model()
