@@ -281,14 +281,31 @@ def preloader_main() -> None:
             request = json.loads(line)
             pid = os.fork()
             if pid == 0:
+                os.close(wake_r)
+                os.close(wake_w)
                 _run_child(serve, request)  # never returns
             children.add(pid)
             reply({"pid": pid})
 
 
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when the preloader ends, however it ends (a preloader
+    killed outright cannot kill its servers itself)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the preloader's own cleanup must do
+        return
+    if os.getppid() == 1:  # the preloader ended before the call took effect
+        os._exit(1)
+
+
 def _run_child(serve: Callable[[list[str]], None], request: dict[str, Any]) -> None:
     code = 1
     try:
+        _die_with_parent()
         signal.set_wakeup_fd(-1)
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         log = os.open(request["log"], os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
