@@ -9,20 +9,17 @@ is not a trained model (use the trainer for one).
 own data dir, waits until /health/ready answers, and can stop it with
 SIGTERM or kill it with SIGKILL, which is how the durability tests crash it.
 With `preloaded=True` the process is forked from one that has already
-imported the service (`Preloader`), so that a suite of servers pays the
-imports (most of a start) once rather than per server.
+imported the service (`service.preloader`), so that a suite of servers pays
+the imports (most of a start) once rather than per server.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from collections.abc import Callable, Mapping
@@ -32,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from service.client import transition
+from service.preloader import ForkedServer, Preloader
 from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
 from trainer.envs.pendulum import PendulumParams, dynamics
 from trainer.monitor import monitor_inputs
@@ -129,215 +127,11 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-class Preloader:
-    """One process that has imported the service and forks a server on request.
-
-    The same `serve(argv)` as `python -m service` runs in each child, after
-    the same `set_env_defaults()`, with the child's own environment, log file
-    and process: it can be stopped with SIGTERM and crashed with SIGKILL like
-    any server. Requests and replies are JSON lines on the preloader's stdin
-    and stdout; it reports each child's exit status, and kills its children
-    when its stdin closes (its parent exited). One per test process
-    (`Preloader.shared`); not for benchmarks, whose servers must be exactly
-    what a deployment starts.
-    """
-
-    _shared: Preloader | None = None
-    _shared_lock = threading.Lock()
-
-    def __init__(self) -> None:
-        root = Path(__file__).resolve().parent.parent
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", "from service.testing import preloader_main; preloader_main()"],
-            env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        self._lock = threading.Lock()  # one request, one reply at a time
-        self._changed = threading.Condition()
-        self._replies: list[dict[str, Any]] = []
-        self.exits: dict[int, int] = {}
-        self._reader = threading.Thread(target=self._read, name="preloader-replies", daemon=True)
-        self._reader.start()
-
-    @classmethod
-    def shared(cls) -> Preloader:
-        with cls._shared_lock:
-            if cls._shared is None or cls._shared.proc.poll() is not None:
-                cls._shared = cls()
-            return cls._shared
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            msg = json.loads(line)
-            with self._changed:
-                if "exit" in msg:
-                    self.exits[int(msg["exit"])] = int(msg["code"])
-                else:
-                    self._replies.append(msg)
-                self._changed.notify_all()
-        with self._changed:  # the preloader ended: so did every child it had
-            self._replies.append({"error": f"the preloader exited with {self.proc.wait()}"})
-            self._changed.notify_all()
-
-    def spawn(self, argv: list[str], env: Mapping[str, str], log_path: Path,
-              timeout: float = 60.0) -> ForkedServer:
-        """Fork `serve(argv)` with this environment, stdout and stderr appended to log_path."""
-        assert self.proc.stdin is not None
-        with self._lock:
-            request = {"argv": argv, "env": dict(env), "log": str(log_path)}
-            self.proc.stdin.write(json.dumps(request).encode() + b"\n")
-            self.proc.stdin.flush()
-            with self._changed:
-                if not self._changed.wait_for(lambda: self._replies, timeout):
-                    raise RuntimeError(f"the preloader did not fork in {timeout} s")
-                reply = self._replies.pop(0)
-        if "error" in reply:
-            raise RuntimeError(reply["error"])
-        return ForkedServer(self, int(reply["pid"]))
-
-    def wait(self, pid: int, timeout: float | None) -> int:
-        with self._changed:
-            if not self._changed.wait_for(lambda: pid in self.exits or self.proc.poll() is not None,
-                                          timeout):
-                raise subprocess.TimeoutExpired(f"server {pid}", timeout or 0.0)
-            return self.exits.get(pid, -signal.SIGKILL)
-
-
-class ForkedServer:
-    """A preloader's child, with the part of `subprocess.Popen` that ServerProcess uses."""
-
-    def __init__(self, preloader: Preloader, pid: int) -> None:
-        self.preloader = preloader
-        self.pid = pid
-
-    @property
-    def returncode(self) -> int | None:
-        return self.poll()
-
-    def poll(self) -> int | None:
-        try:
-            return self.preloader.wait(self.pid, 0.0)
-        except subprocess.TimeoutExpired:
-            return None
-
-    def wait(self, timeout: float | None = None) -> int:
-        return self.preloader.wait(self.pid, timeout)
-
-    def send_signal(self, sig: int) -> None:
-        if self.poll() is None:
-            with contextlib.suppress(ProcessLookupError):  # it ended a moment ago
-                os.kill(self.pid, sig)
-
-
-def preloader_main() -> None:
-    """The preloader's loop (`Preloader`): import once, fork a server per request line."""
-    import selectors
-
-    from service.threads import set_env_defaults
-
-    set_env_defaults()  # as `python -m service` does, before numpy and torch
-    # What every server imports before it answers: paid here once.
-    import uvicorn.protocols.http.httptools_impl  # noqa: F401
-
-    import service.app  # noqa: F401
-    from service.main import serve
-
-    out = sys.stdout.fileno()
-    children: set[int] = set()
-    wake_r, wake_w = os.pipe()
-    os.set_blocking(wake_w, False)
-    signal.set_wakeup_fd(wake_w)
-    signal.signal(signal.SIGCHLD, lambda *_: None)  # the wake-up fd is what tells
-    sel = selectors.DefaultSelector()
-    sel.register(sys.stdin.buffer, selectors.EVENT_READ)
-    sel.register(wake_r, selectors.EVENT_READ)
-
-    def reply(msg: dict[str, Any]) -> None:
-        os.write(out, json.dumps(msg).encode() + b"\n")
-
-    def reap() -> None:
-        while children:
-            try:
-                pid, status = os.waitpid(-1, os.WNOHANG)
-            except ChildProcessError:
-                return
-            if pid == 0:
-                return
-            children.discard(pid)
-            reply({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
-
-    while True:
-        for key, _ in sel.select():
-            if key.fileobj == wake_r:
-                os.read(wake_r, 4096)
-                reap()
-                continue
-            line = sys.stdin.buffer.readline()
-            if not line:  # the parent is gone: so are its servers
-                for pid in children:
-                    os.kill(pid, signal.SIGKILL)
-                return
-            request = json.loads(line)
-            pid = os.fork()
-            if pid == 0:
-                os.close(wake_r)
-                os.close(wake_w)
-                _run_child(serve, request)  # never returns
-            children.add(pid)
-            reply({"pid": pid})
-
-
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this process when the preloader ends, however it ends (a preloader
-    killed outright cannot kill its servers itself)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the preloader's own cleanup must do
-        return
-    if os.getppid() == 1:  # the preloader ended before the call took effect
-        os._exit(1)
-
-
-def _run_child(serve: Callable[[list[str]], None], request: dict[str, Any]) -> None:
-    code = 1
-    try:
-        _die_with_parent()
-        signal.set_wakeup_fd(-1)
-        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-        log = os.open(request["log"], os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        null = os.open(os.devnull, os.O_RDONLY)
-        os.dup2(null, 0)
-        os.dup2(log, 1)
-        os.dup2(log, 2)
-        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
-        sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
-        os.environ.clear()
-        os.environ.update(request["env"])
-        serve(request["argv"])
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-        if not isinstance(e.code, int) and e.code is not None:
-            print(e.code, file=sys.stderr)
-    except BaseException:  # noqa: BLE001 (reported in the log, then the child ends)
-        import traceback
-
-        traceback.print_exc()
-    finally:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-
-
 class ServerProcess:
     """`python -m service` in a subprocess, for tests and benchmarks.
 
-    `preloaded`: fork it from the shared `Preloader` instead (the same `serve`
-    in its own process, without paying the imports again).
+    `preloaded`: fork it from the shared `service.preloader.Preloader` instead (the
+    same `serve` in its own process, without paying the imports again).
     """
 
     def __init__(self, checkpoint: Path, data_dir: Path, env: Mapping[str, str] | None = None,
@@ -371,12 +165,14 @@ class ServerProcess:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
         argv = ["--checkpoint", str(self.checkpoint), "--host", "127.0.0.1",
                 "--port", str(self.port)]
-        if self.preloaded:
-            self.proc = Preloader.shared().spawn(argv, env, self.log_path, timeout)
-        else:
-            log_file = open(self.log_path, "ab")  # noqa: SIM115 (lives as long as the process)
-            self.proc = subprocess.Popen([sys.executable, "-m", "service", *argv],
-                                         env=env, stdout=log_file, stderr=subprocess.STDOUT)
+        log_file = open(self.log_path, "ab")  # noqa: SIM115 (a bad path fails here, either way)
+        try:
+            if self.preloaded:
+                self.proc = Preloader.shared(env).spawn(argv, env, os.getcwd(), self.log_path)
+            else:
+                self.proc = subprocess.Popen([sys.executable, "-m", "service", *argv],
+                                             env=env, stdout=log_file, stderr=subprocess.STDOUT)
+        finally:
             log_file.close()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

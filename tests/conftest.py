@@ -13,8 +13,9 @@ import torch
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.preloader import Preloader
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, Preloader, make_checkpoint
+from service.testing import WRITE_TOKEN, make_checkpoint
 
 # The networks under test are tiny: intra-op threads only add contention (on a busy
 # 2-core machine a training step is several times slower with 2 threads than with 1).
@@ -45,8 +46,8 @@ def gc_state_restored() -> Iterator[None]:
 
 def _live_descendants() -> list[str]:
     """Command lines of this process's descendants that are still running (Linux /proc),
-    less the shared server preloader (`service.testing.Preloader`), which lives as
-    long as the test process; the servers it forks are counted."""
+    less the server preloaders (`service.preloader`), which live as long as the test
+    process; the servers they fork are counted, and said to be forked servers."""
     parents: dict[int, int] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -55,8 +56,7 @@ def _live_descendants() -> list[str]:
                 parents[int(stat.parent.name)] = int(fields[1])
         except (OSError, IndexError, ValueError):
             continue  # the process ended while being read
-    preloader = Preloader._shared
-    exempt = {preloader.proc.pid} if preloader is not None else set()
+    exempt = {p.proc.pid for p in Preloader.running()}
     ours, grown = {os.getpid()}, True
     while grown:
         found = {pid for pid, parent in parents.items() if parent in ours} - ours
@@ -65,10 +65,12 @@ def _live_descendants() -> list[str]:
     out = []
     for pid in sorted(ours - {os.getpid()} - exempt):
         try:
-            out.append(Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
-                       .decode(errors="replace").strip())
+            line = (Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+                    .decode(errors="replace").strip())
         except OSError:
             continue
+        out.append(f"server {pid} forked by the preloader" if parents[pid] in exempt
+                   else f"{pid}: {line}")
     return out
 
 

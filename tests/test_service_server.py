@@ -1,5 +1,6 @@
-"""The real server (`python -m service` on a loopback port): kill -9 durability, and a
-controller loop driving the pendulum through the HTTP API while the model learns."""
+"""The real server on a loopback port: kill -9 durability (of `python -m service` itself),
+and a controller loop driving the pendulum through the HTTP API while the model learns
+(servers forked from the preloaded service, `service.preloader`)."""
 
 from __future__ import annotations
 
