@@ -96,13 +96,18 @@ def wait_until(check: Callable[[], bool], timeout: float = 60.0,
 
 def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
                     hidden: tuple[int, ...] = (32, 32), core_size: int = 400,
-                    threshold: float = -0.8, vouched: bool = False) -> Checkpoint:
+                    threshold: float = -0.8, vouched: bool = False,
+                    failed: bool = False) -> Checkpoint:
     """A valid pendulum checkpoint with random weights and a real replay core.
 
     `vouched`: record a passed calibration at `threshold`, as if the closed-loop rule had
     chosen it (for tests of what the service does with a calibrated base; the weights are
-    still random, so the record is a stand-in, and says so).
+    still random, so the record is a stand-in, and says so). `failed`: record a failed
+    one and store `threshold` anyway, as files written before a failed calibration
+    blocked every action did.
     """
+    if vouched and failed:
+        raise ValueError("a calibration either passed or failed")
     spec = pendulum_spec()
     core = None
     if core_size:
@@ -110,8 +115,9 @@ def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
         unsafe = np.flatnonzero(t.to_unsafe(spec.monitor))
         safe = np.flatnonzero(~t.to_unsafe(spec.monitor))
         core = ReplayCore(safe=t.take(safe[:core_size]), unsafe=t.take(unsafe[:core_size]))
-    calibration = None if not vouched else {
-        "served_threshold": threshold, "served_margin": 0.0, "passed": True,
+    calibration = None if not (vouched or failed) else {
+        "served_threshold": None if failed else threshold,
+        "served_margin": None if failed else 0.0, "passed": vouched,
         "rule": {"rule": "a stand-in record of service.testing.make_checkpoint (tests only)"},
         "tried": [], "closed_loop": {}}
     return save_checkpoint(path, spec, random_layers(spec, hidden, seed), "tanh", threshold,

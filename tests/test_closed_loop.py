@@ -28,6 +28,7 @@ from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
 from trainer.estimator import Estimator, MaskResult, answer
 from trainer.evaluation import closed_loop_setup
 from trainer.groundtruth import viable
+from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.system import pendulum_spec
 
 PARAMS = PendulumParams()
@@ -167,7 +168,8 @@ def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint
     assert cal.served(-1.0, 0.5) == (tau, 0.0)  # what passed is served
     failed = calibrate(est.with_margin(0.0), system, truth,
                        CalibrationRule(candidates=(-0.5,), margins=(0.0,), episodes=100))
-    assert not failed.passed and failed.served(-0.25, 0.01) == (-0.25, 0.01)  # the fallback
+    # What nothing made safe blocks every action (the margin given is kept).
+    assert not failed.passed and failed.served(-0.25, 0.01) == (BLOCK_EVERY_ACTION, 0.01)
 
 
 def test_calibration_without_simulator_or_truth_is_refused() -> None:

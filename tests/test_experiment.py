@@ -22,6 +22,7 @@ from trainer.evaluation import evaluate
 from trainer.experiment import ExperimentConfig, safety_grids
 from trainer.experiment_cli import QUICK, main
 from trainer.groundtruth import compute_ground_truth
+from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides
 from trainer.nets import MemberMLP
 from trainer.report import write_docs
@@ -103,8 +104,10 @@ def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
             assert (p.variant, p.seed, p.episodes) == (variant, seed, EPISODES)
             assert p.steps == p.transitions_seen == sum(int(r["steps"]) for r in mine)
             assert p.env_id == ck.spec.env_id and ck.meta.controller is not None
+            # A member no candidate made safe blocks every action (it is not served open).
             assert cal is not None and ck.meta.mask_threshold == (
-                cal.served_threshold if cal.passed else cal.training_threshold)
+                cal.served_threshold if cal.passed else BLOCK_EVERY_ACTION)
+            assert ck.estimator().threshold == ck.meta.mask_threshold
     assert not (run / "results" / "members" / "dqn-seed0.safetensors").exists()  # never masks
 
 

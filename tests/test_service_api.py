@@ -87,6 +87,32 @@ def test_threshold_override(client: TestClient) -> None:
     assert high["fallback"] == max(range(2), key=lambda a: high["safety"][a])
 
 
+def test_a_checkpoint_whose_calibration_failed_blocks_every_action(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # Stored as files did before the rule: the training threshold beside a failed record.
+    failed = make_checkpoint(tmp_path / "failed.safetensors", threshold=-0.8, failed=True)
+    state = [[0.1, -0.3]]
+    open_mask = failed.estimator().with_margin(0.0, -0.8).query(state, "Upright").mask
+    assert open_mask.any()  # what the stored threshold would allow
+    assert failed.estimator().threshold == 1.0
+    client = make_client(checkpoint=failed.path)
+    model = client.get("/v1/model").json()
+    assert model["threshold"] == 1.0 and model["calibration"]["passed"] is False
+    r = client.post("/v1/mask", json={"state": state[0], "location": "Upright"}).json()
+    assert r["mask"] == [0, 0] and r["all_blocked"] is True and r["threshold"] == 1.0
+    # Reloaded into a service that answers at -0.8, it is served blocked too.
+    other = make_client(data_dir=tmp_path / "other")
+    assert other.post("/v1/mask", json={"state": state[0], "location": "Upright"}
+                      ).json()["threshold"] == pytest.approx(-0.8)
+    (tmp_path / "other" / "checkpoints").mkdir(exist_ok=True)
+    (tmp_path / "other" / "checkpoints" / "failed.safetensors").write_bytes(
+        failed.path.read_bytes())
+    r = other.post("/v1/model/reload", json={"name": "failed"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    r = other.post("/v1/mask", json={"state": state[0], "location": "Upright"}).json()
+    assert r["mask"] == [0, 0] and r["threshold"] == 1.0
+
+
 def test_masks_batch(client: TestClient) -> None:
     states = [[0.01 * i, 0.1 * i] for i in range(20)]
     r = client.post("/v1/masks", json={"states": states, "location": "Upright"})

@@ -106,6 +106,21 @@ def test_a_system_file_round_trips_and_bad_ones_are_named(tmp_path: Path) -> Non
         parse_system(loose)
 
 
+def test_a_name_the_monitor_would_read_otherwise_is_refused() -> None:
+    # A state named like the action input: the action taken would stand in for it, so a
+    # guard on it would never fire (the monitor silently off).
+    doc = json.loads(bundled_path("tank").read_text())
+    renamed = json.loads(json.dumps(doc).replace('"level"', '"action"'))
+    with pytest.raises(ValueError, match="no state dimension may be named 'action'"):
+        parse_system(renamed)
+    # A name Python reads normalised (the micro sign reads as a Greek mu) could never be
+    # named by a guard: refused, with the spelling a guard reads.
+    micro = json.loads(json.dumps(doc).replace('"level"', '"\u00b5"').replace(
+        "level", "\u00b5"))
+    with pytest.raises(ValueError, match="reads as 'μ' in a guard"):
+        parse_system(micro)
+
+
 # --- the wrappers ------------------------------------------------------------------
 
 

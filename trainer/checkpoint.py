@@ -38,7 +38,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from trainer.estimator import Estimator
-from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE
+from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE
 from trainer.nets import controller_q
 from trainer.system import SystemSpec
 from trainer.transitions import NAMES, Transitions
@@ -186,12 +186,23 @@ class Checkpoint:
         return controller_q(self.controller_layers, self.spec.scales(),
                             self.meta.controller.activation)
 
+    @property
+    def served_threshold(self) -> float:
+        """The threshold this checkpoint serves: its own, except that one whose calibration
+        failed blocks every action (`BLOCK_EVERY_ACTION`) whatever it stores (files
+        written before that rule stored the training threshold)."""
+        cal = self.meta.calibration
+        if cal is not None and not cal.passed:
+            return max(self.meta.mask_threshold, BLOCK_EVERY_ACTION)
+        return self.meta.mask_threshold
+
     def estimator(self) -> Estimator:
+        """The served estimator: floors, margin and `served_threshold`."""
         floor = None
         for rec, layers in reversed(list(zip(self.meta.floors, self.floor_layers, strict=True))):
             floor = Estimator(self.spec, layers, rec.network.activation, 0.0, rec.margin, floor)
         return Estimator(self.spec, self.layers, self.meta.network.activation,
-                         self.meta.mask_threshold, self.meta.mask_margin, floor)
+                         self.served_threshold, self.meta.mask_margin, floor)
 
 
 def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:

@@ -39,7 +39,7 @@ from trainer.evaluation import (
     shield_report,
     truth_accuracy,
 )
-from trainer.limits import threshold_problem
+from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
@@ -77,8 +77,8 @@ def _print_calibration(cal: Calibration) -> None:
                   f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
                   "rarer falls need more --calibration-episodes")
     else:
-        print("calibration FAILED: no candidate threshold keeps every shielded controller "
-              "upright without leaks")
+        print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
+              "controller from falling, without leaks where a truth exists")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -136,8 +136,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
         served, margin = cal.served(served, margin)
         if not cal.passed:
-            print(f"the checkpoint serves the training threshold {served} and records the "
-                  "failed calibration; do not deploy it as a shield")
+            print(f"the checkpoint blocks every action (threshold {served}) and records the "
+                  "failed calibration: calibrate it again (more --calibration-episodes, "
+                  "another grid, a longer training) before it can shield anything")
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum,
@@ -169,7 +170,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     cal = calibrate_estimator(est, args.calibration_rule, loaded=loaded)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:
-        print("nothing written (use --allow-unsafe to write the failed calibration anyway)")
+        print("nothing written (--allow-unsafe writes the failed calibration anyway, with "
+              "every action blocked)")
         return 2
     served, margin = cal.served(est.threshold, est.margin)
     est = est.with_margin(margin, served)
@@ -281,7 +283,8 @@ def cmd_init(args: argparse.Namespace) -> int:
                     {"note": "untrained: a seeded initialisation, to be learned online"})
     print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
           f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}; threshold "
-          f"{args.threshold}" + (" (every action blocked)" if args.threshold >= 1.0 else "")
+          f"{args.threshold}"
+          + (" (every action blocked)" if args.threshold >= BLOCK_EVERY_ACTION else "")
           + ". Not calibrated: calibrate it once it has learned.")
     return 0
 
@@ -344,7 +347,8 @@ def build_parser(
     c.add_argument("checkpoint")
     c.add_argument("--out", required=True, help="path of the calibrated checkpoint")
     c.add_argument("--allow-unsafe", action="store_true",
-                   help="write the checkpoint even if no threshold passes the rule")
+                   help="write the checkpoint even if no threshold passes the rule (it "
+                        "blocks every action, with the failed calibration's record)")
     c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     _calibration_args(c)
     c.set_defaults(func=cmd_calibrate)
@@ -365,7 +369,7 @@ def build_parser(
     i.add_argument("--hidden", type=int, nargs="+", default=list(TrainConfig.est_hidden),
                    help=f"hidden layer sizes (default {list(TrainConfig.est_hidden)})")
     i.add_argument("--activation", choices=("tanh", "relu"), default=TrainConfig.est_activation)
-    i.add_argument("--threshold", type=float, default=1.0,
+    i.add_argument("--threshold", type=float, default=BLOCK_EVERY_ACTION,
                    help="served threshold until calibrated (default 1.0: every action "
                         "blocked, since an untrained estimator vouches for nothing)")
     i.set_defaults(func=cmd_init)

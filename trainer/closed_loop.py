@@ -37,7 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult, answer
-from trainer.limits import MAX_MARGIN, THRESHOLD_RANGE, is_threshold
+from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE, is_threshold
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 
@@ -420,11 +420,12 @@ class Calibration:
         return self.threshold is not None
 
     def served(self, threshold: float, margin: float) -> tuple[float, float]:
-        """The (tau, margin) to serve: the calibrated pair if calibration passed, else the
-        given one (the training threshold and margin, which the record says failed)."""
+        """The (tau, margin) to serve: the calibrated pair if calibration passed, else every
+        action blocked (`BLOCK_EVERY_ACTION`) with the given margin: a mask no candidate
+        made safe is not served open (the record keeps what was tried)."""
         if self.passed:
             return float(self.threshold), float(self.margin)  # type: ignore[arg-type]
-        return float(threshold), float(margin)
+        return BLOCK_EVERY_ACTION, float(margin)
 
     def to_json(self, training_threshold: float | None = None) -> dict[str, Any]:
         return {

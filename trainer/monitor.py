@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import keyword
 import math
+import unicodedata
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -45,6 +46,7 @@ from trainer.guards import (
 from trainer.transitions import routes_to_unsafe
 
 __all__ = [
+    "ACTION_INPUT",
     "GUARD_FUNCTIONS",
     "MAX_GUARD_DEPTH",
     "MAX_GUARD_LENGTH",
@@ -62,6 +64,10 @@ __all__ = [
 MAX_PRODUCT_LOCATIONS = 4096
 """Largest product :func:`product` will expand (locations grow multiplicatively)."""
 
+ACTION_INPUT = "action"
+"""The monitor input that carries the action taken (its index); no state dimension may
+have this name, or the action would silently stand in for it (`monitor_inputs`)."""
+
 
 # --------------------------------------------------------------------------- monitors
 
@@ -71,7 +77,7 @@ def monitor_inputs(names: Sequence[str], states: np.ndarray, actions: np.ndarray
     """The monitor's inputs for a batch: each state dimension by its name (column i of
     `states`, shape (n, S) or (n, S, 1)) and the action taken, `actions`."""
     inputs = {name: states[:, i] for i, name in enumerate(names)}
-    inputs["action"] = actions
+    inputs[ACTION_INPUT] = actions
     return inputs
 
 
@@ -139,6 +145,12 @@ class Monitor:
                 )
             if name.startswith("__"):
                 raise ValueError(f"input name {name!r} must not start with '__'")
+            if unicodedata.normalize("NFKC", name) != name:
+                # Python reads identifiers normalised, so a guard could never name it.
+                raise ValueError(
+                    f"input name {name!r} reads as "
+                    f"{unicodedata.normalize('NFKC', name)!r} in a guard (identifiers are "
+                    "NFKC-normalised); spell it that way, in the state names too")
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise ValueError(f"duplicate input name(s) {dup} in {names}")
@@ -556,5 +568,5 @@ def upright_fallen_monitor(limit: float = 0.35) -> Monitor:
         outputs={"Upright": 1, "Fallen": -1},
         # repr(float) round-trips exactly, so the guard compares at exactly `limit`.
         transitions=(MonitorTransition("Upright", "Fallen", f"abs(theta) >= {float(limit)!r}"),),
-        inputs=("theta", "omega", "action"),
+        inputs=("theta", "omega", ACTION_INPUT),
     )

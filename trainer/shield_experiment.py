@@ -46,8 +46,9 @@ def closed_loop_final(
     With `members_dir`, each member's final estimator is also written there as a checkpoint
     (`<variant>-seed<seed>.safetensors`) at its served (margin, tau), with its calibration,
     controller and replay core, so that any seed can be re-calibrated, served or inspected
-    without training it again. A member that failed calibration serves its training
-    threshold and says so in its calibration record, like `safety-estimator train`.
+    without training it again. A member that failed calibration blocks every action and
+    says so in its calibration record, like `safety-estimator train` (the closed-loop row
+    above is its least failing candidate's).
     `loaded`: the system the members trained on (its hooks judge them; None: the
     pendulum, or a bundled system's own)."""
     system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum, loaded)

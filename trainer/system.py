@@ -24,7 +24,7 @@ from pydantic import (
 )
 
 from trainer.limits import F32_MAX
-from trainer.monitor import Monitor, monitor_from_json, monitor_inputs
+from trainer.monitor import ACTION_INPUT, Monitor, monitor_from_json, monitor_inputs
 
 
 class StateDim(BaseModel):
@@ -80,6 +80,9 @@ class SystemSpec(BaseModel):
         names = [d.name for d in self.state]
         if len(set(names)) != len(names):
             raise ValueError(f"state names must be unique, got {names}")
+        if ACTION_INPUT in names:
+            raise ValueError(f"no state dimension may be named {ACTION_INPUT!r}: the monitor "
+                             "reads the action taken under that name")
         self.monitor  # noqa: B018  (parse now so a bad monitor fails validation)
         return self
 
@@ -179,7 +182,7 @@ class Domain:
         self._action_names = tuple(spec.actions)
         self._unsafe = monitor.unsafe_mask
         """Per location: the monitor's output there is -1."""
-        known = {*self.names, "action"}
+        known = {*self.names, ACTION_INPUT}
         n_loc = len(monitor.locations)
         evaluable = [monitor.inputs_from(at) <= known for at in range(n_loc)]
         """Per location: its step rule reads only the state and the action, so a query
