@@ -34,7 +34,7 @@ class ServiceMaskSource:
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
         locs = list(locations)
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
-        doc = self.client.masks(np.asarray(states, np.float32), where, self.threshold)
+        doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
         return MaskResult(safety=doc["safety"].astype(np.float32),
                           mask=doc["mask"].astype(np.int8),
                           all_blocked=doc["all_blocked"].astype(bool),

@@ -185,6 +185,44 @@ def test_the_vector_wrapper_refuses_what_its_bookkeeping_cannot_follow() -> None
             venv.step(np.zeros(2, dtype=np.int64))
 
 
+def test_an_env_whose_actions_are_not_the_systems_indices_is_refused() -> None:
+    # Discrete(2, start=1): the env's action 1 is the system's action 0; masks, guards and
+    # the service speak indices, so every action sent would be the wrong one.
+    class Shifted(gym.ActionWrapper):
+        def __init__(self, env: gym.Env) -> None:
+            super().__init__(env)
+            self.action_space = gym.spaces.Discrete(2, start=1)
+
+        def action(self, action: int) -> int:
+            return int(action) - 1
+
+    est = load_estimator()
+    shifted = Shifted(gym.make("safety_estimator/InversePendulum-v0"))
+    with pytest.raises(ValueError, match="its actions start at 1"):
+        SafetyMask(shifted, EstimatorSource(est))
+    make = [lambda: Shifted(gym.make("safety_estimator/InversePendulum-v0"))] * 2
+    with pytest.raises(ValueError, match="its actions start at 1"):
+        SafetyMaskVector(gym.vector.SyncVectorEnv(make), EstimatorSource(est))
+    # The vector wrapper checks its env's spaces as the single-env one does.
+    other = [lambda: gym.make("CartPole-v1")] * 2
+    with pytest.raises(ValueError, match=r"observation must be a Box of shape \(2,\)"):
+        SafetyMaskVector(gym.vector.SyncVectorEnv(other), EstimatorSource(est))
+
+
+def test_the_wrappers_judge_the_domain_on_the_values_observed() -> None:
+    # 1e-9 past the monitor's 0.35 the pendulum has fallen, yet as a float32 the state
+    # rounds back inside: the wrapper's source must say what `Estimator.query` (and the
+    # service) say of the value observed, not of its float32.
+    est = load_estimator()
+    state = np.array([[0.35 + 1e-9, 0.0]])
+    want = est.query(state, "Upright")
+    assert want.out_of_domain is not None and want.all_blocked[0]
+    assert est.query(state.astype(np.float32), "Upright").out_of_domain is None
+    got = EstimatorSource(est).query(state, ["Upright"])
+    assert got.out_of_domain is not None and got.reasons == want.reasons
+    np.testing.assert_array_equal(got.mask, want.mask)
+
+
 def test_the_step_that_falls_reports_where_the_monitor_is() -> None:
     # The last step's info is about the state it reached: a fall is at Fallen (all
     # blocked: the system has failed), not at the initial location the next episode

@@ -24,7 +24,7 @@ The wrapper does what a controller using the shield must do by hand otherwise:
 
 The mask comes from a *mask source*: anything with ``query(states, locations) ->
 MaskResult``. `EstimatorSource` wraps an in-process `Estimator`;
-`service.client.ServiceMaskSource` asks a running service (one ``POST /v1/masks``
+`service.shield.ServiceMaskSource` asks a running service (one ``POST /v1/masks``
 per call). `SafetyMaskVector` does the same for a Gymnasium vector env with one
 query per vector step.
 """
@@ -40,6 +40,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
+from trainer.envs.gym_vector import check_spaces
 from trainer.estimator import Estimator, MaskResult
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
@@ -92,7 +93,7 @@ class EstimatorSource:
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
         monitor = self.spec.monitor
         idx = np.array([monitor.index(name) for name in locations], dtype=np.int64)
-        return self.estimator.query(np.asarray(states, np.float32), idx, self.threshold)
+        return self.estimator.query(np.asarray(states, np.float64), idx, self.threshold)
 
 
 class _Tracker:
@@ -119,7 +120,9 @@ class _Tracker:
 
     def ask(self, obs: np.ndarray) -> MaskResult:
         names = [self.monitor.locations[i] for i in self.locations]
-        self.result = self.source.query(np.asarray(obs, np.float32).reshape(len(names), -1),
+        # The domain is judged on the values observed (float64, as the service judges what
+        # it is sent); the network casts its input itself.
+        self.result = self.source.query(np.asarray(obs, np.float64).reshape(len(names), -1),
                                         names)
         return self.result
 
@@ -247,12 +250,8 @@ class SafetyMask(_Counts, gym.Wrapper):
     def __init__(self, env: gym.Env, source: MaskSource, sink: TransitionSink | None = None,
                  batch_size: int = 256, terminate_on_fall: bool = True) -> None:
         super().__init__(env)
-        if not isinstance(env.action_space, gym.spaces.Discrete):
-            raise ValueError("SafetyMask needs a Discrete action space, got "
-                             f"{env.action_space}")
-        if int(env.action_space.n) != source.spec.n_actions:
-            raise ValueError(f"the env has {env.action_space.n} actions, the estimator's "
-                             f"system {source.spec.n_actions}")
+        check_spaces(env.action_space, env.observation_space, source.spec.n_state,
+                     source.spec.n_actions, "SafetyMask's env")
         self.tracker = _Tracker(source, 1, sink, batch_size)
         self.terminate_on_fall = terminate_on_fall
         self._obs: np.ndarray | None = None
@@ -315,6 +314,8 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
             # disabled, restarts are the caller's. Either would need its own bookkeeping.
             raise ValueError(f"SafetyMaskVector needs a vector env in the next-step autoreset "
                              f"mode (Gymnasium's default), got {mode}")
+        check_spaces(env.single_action_space, env.single_observation_space,
+                     source.spec.n_state, source.spec.n_actions, "SafetyMaskVector's env")
         super().__init__(env)
         self.tracker = _Tracker(source, env.num_envs, sink, batch_size)
         self._obs: np.ndarray | None = None

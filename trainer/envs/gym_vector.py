@@ -34,17 +34,29 @@ def make_env(env_id: str) -> gym.Env:
         raise ValueError(f"cannot make Gymnasium env {env_id!r}: {e}") from e
 
 
+def check_spaces(action_space: gym.Space, observation_space: gym.Space, n_state: int,
+                 n_actions: int, name: str) -> None:
+    """Refuse an env whose spaces do not fit the system: Discrete actions 0..A-1 (the
+    indices of the system's actions) and the state as a Box observation."""
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(f"{name}: needs a Discrete action space, got {action_space}")
+    if int(action_space.n) != n_actions:
+        raise ValueError(f"{name}: has {action_space.n} actions, the system {n_actions}")
+    if int(action_space.start) != 0:
+        # The system's action i is index i everywhere (masks, monitor guards, the service);
+        # an env numbering its actions from elsewhere would be sent the wrong ones.
+        raise ValueError(f"{name}: its actions start at {action_space.start}; the system's "
+                         f"are 0..{n_actions - 1} (wrap the env to number them from 0)")
+    if not isinstance(observation_space, gym.spaces.Box) or observation_space.shape != (
+            n_state,):
+        raise ValueError(f"{name}: the observation must be a Box of shape ({n_state},) "
+                         f"(the state, in the order of the state names), got "
+                         f"{observation_space}")
+
+
 def check_env_fits(env: gym.Env, n_state: int, n_actions: int, env_id: str) -> None:
-    """Refuse an env whose spaces do not fit the system (Discrete actions, Box states)."""
-    if not isinstance(env.action_space, gym.spaces.Discrete):
-        raise ValueError(f"{env_id}: needs a Discrete action space, got {env.action_space}")
-    if int(env.action_space.n) != n_actions:
-        raise ValueError(f"{env_id}: has {env.action_space.n} actions, the system "
-                         f"{n_actions}")
-    obs = env.observation_space
-    if not isinstance(obs, gym.spaces.Box) or obs.shape != (n_state,):
-        raise ValueError(f"{env_id}: the observation must be a Box of shape ({n_state},) "
-                         f"(the state, in the order of the state names), got {obs}")
+    """`check_spaces` for one env."""
+    check_spaces(env.action_space, env.observation_space, n_state, n_actions, env_id)
 
 
 class GymVectorSystem:
