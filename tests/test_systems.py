@@ -296,6 +296,23 @@ def test_init_writes_an_untrained_estimator_of_any_system(tmp_path: Path) -> Non
     assert main(["init", "--system", "nope", "--out", str(again)]) == 2
 
 
+def test_init_names_monitor_inputs_that_are_not_state_names(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A misspelt state name reads as an alarm line, which switches off the service's
+    # checks of the guards reading it: `init` says so.
+    from trainer.cli import main
+
+    doc = json.loads(bundled_path("tank").read_text())
+    doc["monitor"]["inputs"] = [("levl" if n == "level" else n) for n in doc["monitor"]["inputs"]]
+    doc["monitor"]["transitions"] = [dict(t, guard=t["guard"].replace("level", "levl"))
+                                     for t in doc["monitor"]["transitions"]]
+    path = tmp_path / "typo.json"
+    path.write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["init", "--system", str(path), "--out", str(tmp_path / "t.safetensors")]) == 0
+    assert "monitor inputs ['levl'] are not state names" in capsys.readouterr().out
+
+
 def test_the_wrapper_posts_every_transition_in_batches_with_ids() -> None:
     class Sink:
         def __init__(self) -> None:

@@ -286,6 +286,10 @@ def cmd_init(args: argparse.Namespace) -> int:
           f"{args.threshold}"
           + (" (every action blocked)" if args.threshold >= BLOCK_EVERY_ACTION else "")
           + ". Not calibrated: calibrate it once it has learned.")
+    if spec.external_inputs:
+        print(f"note: monitor inputs {spec.external_inputs} are not state names: the service "
+              "cannot check states or transitions against the guards that read them (alarm "
+              "lines); if one is a misspelt state name, fix the system file")
     return 0
 
 

@@ -95,6 +95,13 @@ class SystemSpec(BaseModel):
         return [d.name for d in self.state]
 
     @property
+    def external_inputs(self) -> list[str]:
+        """Monitor inputs that are neither a state dimension nor the action: alarm lines
+        only a client sees (or a misspelt state name). Where a location's guards read
+        one, its states and transitions cannot be checked against the monitor."""
+        return [n for n in self.monitor.inputs if n not in {*self.state_names, ACTION_INPUT}]
+
+    @property
     def n_state(self) -> int:
         return len(self.state)
 
