@@ -88,12 +88,18 @@ def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
 
     out = tmp_path / "calibrated.safetensors"
     assert cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out),
-                     "--candidates", "0.9", "--margins", "0.0025", "0",
+                     "--candidates", "0.925", "--margins", "0.0025", "0",
                      "--calibration-episodes", "5"]) == 0
     cal = load_checkpoint(out).meta.calibration
     assert cal is not None and cal.passed
-    assert (cal.rule["candidates"], cal.rule["margins"]) == ([0.9], [0.0025, 0.0])
-    assert {(t["margin"], t["threshold"]) for t in cal.tried} <= {(0.0, 0.9), (0.0025, 0.9)}
+    assert (cal.rule["candidates"], cal.rule["margins"]) == ([0.925], [0.0025, 0.0])
+    assert {(t["margin"], t["threshold"]) for t in cal.tried} <= {(0.0, 0.925),
+                                                                    (0.0025, 0.925)}
+    # A pair that leaks in a patch between the figures' grid points (theta -0.3463, omega
+    # 0.96875 lies on the closed-loop grid only) is refused.
+    assert cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out),
+                     "--candidates", "0.9", "--margins", "0.0025",
+                     "--calibration-episodes", "5"]) == 2
     with pytest.raises(SystemExit) as info:  # refused before any rollout
         cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(out), "--margins",
                   "-1"])

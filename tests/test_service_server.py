@@ -186,13 +186,15 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
     # The bundled checkpoint (calibrated threshold and margin), served with default settings:
     # /v1/masks answers what load_estimator() answers, and its mask keeps shielded
     # controllers upright when every step is answered over HTTP.
-    from trainer import default_checkpoint_path, load_estimator
+    from trainer import default_checkpoint_path, load_checkpoint, load_estimator
     from trainer.closed_loop import edge_controller, shielded_rollouts
     from trainer.estimator import MaskResult
     from trainer.evaluation import closed_loop_setup
 
     est = load_estimator()
-    assert est.margin > 0 and est.threshold > 0  # calibrated, not the training threshold
+    ck_cal = load_checkpoint(default_checkpoint_path()).meta.calibration
+    assert ck_cal is not None and ck_cal.passed  # calibrated, not the training threshold
+    assert (est.threshold, est.margin) == (ck_cal.served_threshold, ck_cal.served_margin)
     server = ServerProcess(default_checkpoint_path(), tmp_path / "data",
                            preloaded=True).start()
     try:

@@ -27,11 +27,22 @@ from trainer.closed_loop import (
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
 from trainer.estimator import Estimator, allowed
-from trainer.groundtruth import Accuracy, GroundTruth, blocked_accuracy, compute_ground_truth
+from trainer.groundtruth import (
+    Accuracy,
+    GroundTruth,
+    Region,
+    blocked_accuracy,
+    compute_ground_truth,
+)
 from trainer.registry import System, system_of
 from trainer.system import SystemSpec
 
 SAFE_LOCATION = "Upright"
+CLOSED_LOOP_REFINEMENT = 4
+"""The pendulum's closed-loop verdicts (leaks, over-blocking, the region start set, the
+calibration that rests on them) are judged on the figures' region at this many times its
+resolution per dimension (567 x 641 states, the 141 x 161 grid among them): a mask can
+leak in a patch smaller than the coarser grid's cells (docs/SHIELD.md)."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +67,11 @@ def evaluate(
     safety = estimator.safety_values(gt.region.states(), SAFE_LOCATION)
     safety = safety.reshape(*gt.blocked.shape)
     return Evaluation(blocked_accuracy(~allowed(safety, tau), gt.blocked), safety, tau)
+
+
+def pendulum_ground_truth(params: PendulumParams | None = None) -> GroundTruth:
+    """The pendulum's exact truth on the closed-loop grid (`CLOSED_LOOP_REFINEMENT`)."""
+    return compute_ground_truth(params, Region().refined(CLOSED_LOOP_REFINEMENT))
 
 
 def exact_truth(gt: GroundTruth) -> ExactTruth:
@@ -83,7 +99,7 @@ def closed_loop_setup(
         defaults = PendulumParams()
         params = replace(params or defaults, start_range=defaults.start_range,
                          start_omega_range=defaults.start_omega_range)
-        gt = compute_ground_truth(params)
+        gt = pendulum_ground_truth(params)
         return PendulumRollouts(params), exact_truth(gt), gt
     system = system_of(spec, loaded)
     rollouts, truth = system.rollouts(), system.truth()

@@ -84,7 +84,7 @@ import functools
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -174,6 +174,15 @@ class Region:
     def shape(self) -> tuple[int, int]:
         """``(n_theta, n_omega)``."""
         return (self.n_theta, self.n_omega)
+
+    def refined(self, k: int) -> Region:
+        """The same rectangle with k times the resolution in each dimension; its grid
+        contains this one's points (every k-th theta point from the (k-1)-th, every k-th
+        omega point)."""
+        if k < 1:
+            raise ValueError(f"a refinement must be >= 1, got {k}")
+        return replace(self, n_theta=k * (self.n_theta + 1) - 1,
+                       n_omega=k * (self.n_omega - 1) + 1 if self.n_omega > 1 else 1)
 
 
 def _symmetric_points(lo: float, hi: float, n: int, step: float) -> np.ndarray:

@@ -11,11 +11,11 @@ from trainer.system import SystemSpec
 
 
 def pendulum_truth(spec: SystemSpec) -> ExactTruth:
-    """The exact viability kernel on the 141 x 161 grid of |theta| < 0.35, |omega| <= 2."""
-    from trainer.evaluation import exact_truth
-    from trainer.groundtruth import compute_ground_truth
+    """The exact viability kernel of |theta| < 0.35, |omega| <= 2 on the closed-loop grid
+    (`trainer.evaluation.pendulum_ground_truth`)."""
+    from trainer.evaluation import exact_truth, pendulum_ground_truth
 
-    return exact_truth(compute_ground_truth(PendulumParams()))
+    return exact_truth(pendulum_ground_truth(PendulumParams()))
 
 
 def pendulum_rollouts(spec: SystemSpec) -> PendulumRollouts:
