@@ -31,7 +31,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -117,6 +117,32 @@ class BoundarySafety:
 
     def as_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if k not in ("leaks", "over_blocked")}
+
+
+class ViableStates:
+    """A truth's viable states, the only ones where a mask can leak or over-block: the
+    network is evaluated there alone (`values`), and `boundary` puts the verdicts back
+    on all of the truth's states."""
+
+    def __init__(self, truth: ExactTruth) -> None:
+        self.truth = truth
+        self.rows = np.flatnonzero(truth.viable)
+        self.part = ExactTruth(states=truth.states[self.rows],
+                               viable=np.ones(self.rows.size, dtype=bool),
+                               blocked=truth.blocked[self.rows], location=truth.location)
+
+    def values(self, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
+        """(served safety values, Q) at the viable states."""
+        return est.values(self.part.states, self.part.location)
+
+    def boundary(self, values: tuple[np.ndarray, np.ndarray], threshold: float
+                 ) -> BoundarySafety:
+        """`boundary_safety` of `values` (from `values`) at `threshold`."""
+        b = boundary_safety(values[0], self.part, threshold, values[1])
+        leaks = np.zeros(self.truth.viable.shape, dtype=bool)
+        over = np.zeros(self.truth.viable.shape, dtype=bool)
+        leaks[self.rows], over[self.rows] = b.leaks, b.over_blocked
+        return replace(b, leaks=leaks, over_blocked=over)
 
 
 def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
@@ -296,19 +322,20 @@ def closed_loop(
     controllers: Mapping[str, Controller] | None = None,
     seed: int = 0,
     stop_on_fall: bool = False,
+    boundary: BoundarySafety | None = None,
 ) -> ClosedLoopReport:
     """Leak rate / over-blocking (if `truth`) and shielded rollouts (if `system`).
 
     Every controller of `controllers` (default: random and edge) runs `episodes`
     episodes from the start distribution and, if `truth`, from as many viable
     states of it. The same seed gives the same start states for every
-    threshold, so thresholds are compared on equal terms.
+    threshold, so thresholds are compared on equal terms. `boundary`: the
+    truth's verdicts for `est` at `threshold` where already computed.
     """
     tau = est.threshold if threshold is None else float(threshold)
-    boundary = None
-    if truth is not None:
-        served, q = est.values(truth.states, truth.location)
-        boundary = boundary_safety(served, truth, tau, q)
+    if truth is not None and boundary is None:
+        viable = ViableStates(truth)
+        boundary = viable.boundary(viable.values(est), tau)
     rollouts: dict[str, dict[str, RolloutStats]] = {}
     if system is not None and episodes > 0:
         ctrl = dict(CONTROLLERS if controllers is None else controllers)
@@ -455,12 +482,12 @@ def calibrate(
         raise ValueError("calibration needs a simulator or an exact truth; this system has "
                          "neither")
     order: list[tuple[float, float, BoundarySafety | None]] = []
+    viable = None if truth is None else ViableStates(truth)
     for margin in sorted(set(rule.margins)):
-        served = est.with_margin(margin)
-        values = None if truth is None else served.values(truth.states, truth.location)
+        values = None if viable is None else viable.values(est.with_margin(margin))
         for tau in sorted(set(rule.candidates)):
-            order.append((margin, tau, None if values is None
-                          else boundary_safety(values[0], truth, tau, values[1])))  # type: ignore[arg-type]
+            order.append((margin, tau, None if viable is None or values is None
+                          else viable.boundary(values, tau)))
     tried: list[dict[str, Any]] = []
     if truth is not None:
         # Leaking candidates fail without rollouts; the rest go least over-blocking first.
@@ -471,10 +498,10 @@ def calibrate(
         order = sorted((o for o in order if o[2] is not None and not o[2].n_leaks),
                        key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
     best: tuple[ClosedLoopReport, float] | None = None
-    for margin, tau, _ in order:
+    for margin, tau, b in order:
         # Pass/fail first (stops at the first fall); the full report only for the winner.
         rep = closed_loop(est.with_margin(margin), system, truth, tau, rule.episodes,
-                          seed=rule.seed, stop_on_fall=True)
+                          seed=rule.seed, stop_on_fall=True, boundary=b)
         tried.append({"margin": margin, "threshold": tau,
                       "leak_rate": None if rep.boundary is None else rep.boundary.leak_rate,
                       "over_blocking": None if rep.boundary is None
