@@ -35,8 +35,12 @@ class ServiceMaskSource:
         locs = list(locations)
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
+        outside = np.asarray(doc["out_of_domain"], dtype=bool)
         return MaskResult(safety=doc["safety"].astype(np.float32),
                           mask=doc["mask"].astype(np.int8),
                           all_blocked=doc["all_blocked"].astype(bool),
                           fallback=doc["fallback"].astype(np.int64),
-                          state_value=doc["state_value"].astype(np.float32))
+                          state_value=doc["state_value"].astype(np.float32),
+                          # What `Estimator.query` says of them too (None: all inside).
+                          out_of_domain=outside if outside.any() else None,
+                          reasons=tuple(doc["reason"]) if outside.any() else None)

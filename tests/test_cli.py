@@ -6,6 +6,7 @@ import ast
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import service.main
@@ -79,6 +80,43 @@ def test_trainer_commands_keep_their_flags(name: str, capsys: pytest.CaptureFixt
         cli.main([name, "--help"])
     assert info.value.code == 0
     assert f"usage: safety-estimator {name}" in capsys.readouterr().out
+
+
+def test_an_uncalibrated_training_blocks_every_action(tmp_path: Path) -> None:
+    # Nothing vouches for the mask of `train --no-calibrate`: it is written blocked, as
+    # `init` is, until `calibrate` finds a safe threshold.
+    from trainer import load_checkpoint
+
+    out = tmp_path / "raw.safetensors"
+    assert cli.main(["train", "--episodes", "3", "--no-calibrate", "--quiet", "--out",
+                     str(out), "--calibration-episodes", "2"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.meta.calibration is None and ck.estimator().threshold == 1.0
+    assert ck.estimator().query([[0.0, 0.0]], "Upright").all_blocked[0]
+
+
+def test_calibrate_writes_the_floors_it_judged(tmp_path: Path) -> None:
+    # An online checkpoint whose own network calls everything safe, served under the
+    # bundled network as its floor: calibration judges the pair, so the file it writes
+    # must keep the floor (without it, the mask would allow everything).
+    from trainer import load_checkpoint
+    from trainer.checkpoint import Provenance, default_checkpoint_path, save_checkpoint
+
+    base = load_checkpoint(default_checkpoint_path())
+    layers = [(w, b) for w, b in base.layers]
+    layers[-1] = (layers[-1][0], layers[-1][1] + 20.0)
+    src = tmp_path / "floored.safetensors"
+    save_checkpoint(src, base.spec, layers, "tanh", 0.925, Provenance(command="test"), {},
+                    base.replay_core, floors=[(base.layers, "tanh", 0.0)],
+                    floor_sources=[base.sha256])
+    out = tmp_path / "floored-cal.safetensors"
+    assert cli.main(["calibrate", str(src), "--out", str(out), "--candidates", "0.925",
+                     "--margins", "0", "--calibration-episodes", "5"]) == 0
+    written = load_checkpoint(out)
+    assert [f.source_sha256 for f in written.meta.floors] == [base.sha256]
+    states = np.random.default_rng(0).uniform([-0.34, -2.0], [0.34, 2.0], size=(2000, 2))
+    np.testing.assert_array_equal(written.estimator().query(states, "Upright").mask,
+                                  base.estimator().query(states, "Upright").mask)
 
 
 def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,

@@ -100,6 +100,10 @@ def test_a_checkpoint_whose_calibration_failed_blocks_every_action(
     assert model["threshold"] == 1.0 and model["calibration"]["passed"] is False
     r = client.post("/v1/mask", json={"state": state[0], "location": "Upright"}).json()
     assert r["mask"] == [0, 0] and r["all_blocked"] is True and r["threshold"] == 1.0
+    # What the service writes of it serves what the service served: blocked.
+    w = client.post("/v1/checkpoints", json={"name": "from-failed"}, headers=AUTH)
+    assert w.status_code == 201, w.text
+    assert load_checkpoint(tmp_path / "data" / w.json()["path"]).estimator().threshold == 1.0
     # Reloaded into a service that answers at -0.8, it is served blocked too.
     other = make_client(data_dir=tmp_path / "other")
     assert other.post("/v1/mask", json={"state": state[0], "location": "Upright"}

@@ -129,12 +129,16 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"recall {acc.recall:.3f}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
-    served, margin, calibration = cfg.mask_threshold, 0.0, None
-    if not args.no_calibrate:
+    # Uncalibrated, nothing vouches for the mask: every action blocked until `calibrate`.
+    served, margin, calibration = BLOCK_EVERY_ACTION, 0.0, None
+    if args.no_calibrate:
+        print(f"not calibrated: the checkpoint blocks every action (threshold {served}) "
+              "until `safety-estimator calibrate` finds a safe one")
+    else:
         cal = calibrate_estimator(est, args.calibration_rule, cfg.pendulum, system)
         _print_calibration(cal)
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
-        served, margin = cal.served(served, margin)
+        served, margin = cal.served(cfg.mask_threshold, margin)
         if not cal.passed:
             print(f"the checkpoint blocks every action (threshold {served}) and records the "
                   "failed calibration: calibrate it again (more --calibration-episodes, "
@@ -186,9 +190,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     controller = None
     if ck.controller_layers is not None and ck.meta.controller is not None:
         controller = (ck.controller_layers, ck.meta.controller.activation)
+    # The floors stay: the calibration judged the network under them, and that is what the
+    # written file must serve.
     save_checkpoint(args.out, ck.spec, ck.layers, ck.meta.network.activation, served, prov,
                     metrics, ck.replay_core, calibration=cal.to_json(training),
-                    controller=controller, mask_margin=margin)
+                    controller=controller, mask_margin=margin, floors=est.floors(),
+                    floor_sources=[f.source_sha256 for f in ck.meta.floors])
     print(f"checkpoint: {args.out} (served threshold {served}, margin {margin})")
     return 0 if cal.passed else 2
 
@@ -342,7 +349,8 @@ def build_parser(
                         "--set est_hidden=64,64 --set pendulum.dt=0.05")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument("--no-calibrate", action="store_true",
-                   help="serve the training threshold; skip the closed-loop calibration")
+                   help="skip the closed-loop calibration (the checkpoint then blocks "
+                        "every action until calibrated)")
     _calibration_args(t)
     t.set_defaults(func=cmd_train)
 

@@ -333,6 +333,9 @@ def closed_loop(
     truth's verdicts for `est` at `threshold` where already computed.
     """
     tau = est.threshold if threshold is None else float(threshold)
+    if boundary is not None and boundary.threshold != tau:
+        raise ValueError(f"verdicts at threshold {boundary.threshold} handed to a closed loop "
+                         f"at {tau}")
     if truth is not None and boundary is None:
         viable = ViableStates(truth)
         boundary = viable.boundary(viable.values(est), tau)

@@ -154,10 +154,12 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     seeds = cfg.seed_list()
     out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
                                           else "bundled default"),
-                           "checkpoint_sha256": ck.sha256, "threshold": ck.meta.mask_threshold,
+                           "checkpoint_sha256": ck.sha256, "threshold": ck.served_threshold,
                            "margin": ck.meta.mask_margin, "episodes": episodes, "runs": {}}
     for name, (run_cfg, frozen, floored) in runs.items():
-        members = [Member("double", s, threshold=ck.meta.mask_threshold,
+        # The threshold the checkpoint serves (`Checkpoint.served_threshold`: a failed
+        # calibration blocks every action), as the service would.
+        members = [Member("double", s, threshold=ck.served_threshold,
                           margin=ck.meta.mask_margin, frozen=frozen) for s in seeds]
         with progress_bar(episodes, f"deployed shield ({name})", cfg.progress) as bar:
             res = train(run_cfg, members, progress=bar,

@@ -9,6 +9,7 @@ outputs G(l) define the trusted unsafe signal.
 from __future__ import annotations
 
 import math
+import unicodedata
 from functools import cached_property
 from typing import Any
 
@@ -83,6 +84,12 @@ class SystemSpec(BaseModel):
         if ACTION_INPUT in names:
             raise ValueError(f"no state dimension may be named {ACTION_INPUT!r}: the monitor "
                              "reads the action taken under that name")
+        for name in names:
+            if unicodedata.normalize("NFKC", name) != name:
+                # The monitor's guards read identifiers normalised: it could never read it.
+                raise ValueError(f"state name {name!r} reads as "
+                                 f"{unicodedata.normalize('NFKC', name)!r} in a guard "
+                                 "(identifiers are NFKC-normalised); spell it that way")
         self.monitor  # noqa: B018  (parse now so a bad monitor fails validation)
         return self
 

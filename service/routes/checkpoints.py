@@ -69,7 +69,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
     try:
         written = await run_in_threadpool(
             save_checkpoint, path, base.spec, export.layers, export.activation,
-            base.meta.mask_threshold, provenance, {}, export.replay_core,
+            base.served_threshold, provenance, {}, export.replay_core,
             mask_margin=base.meta.mask_margin, floors=export.floors,
             floor_sources=export.floor_sources)
     except OSError as e:
