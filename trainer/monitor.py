@@ -72,6 +72,15 @@ have this name, or the action would silently stand in for it (`monitor_inputs`).
 # --------------------------------------------------------------------------- monitors
 
 
+def check_guard_spelling(name: str, what: str) -> None:
+    """ValueError where a guard could never name `name`: Python reads identifiers
+    NFKC-normalised (the micro sign as a Greek mu), so the name must be spelled so."""
+    normal = unicodedata.normalize("NFKC", name)
+    if normal != name:
+        raise ValueError(f"{what} {name!r} reads as {normal!r} in a guard (identifiers are "
+                         "NFKC-normalised); spell it that way, in the state names too")
+
+
 def monitor_inputs(names: Sequence[str], states: np.ndarray, actions: np.ndarray
                    ) -> dict[str, np.ndarray]:
     """The monitor's inputs for a batch: each state dimension by its name (column i of
@@ -145,12 +154,7 @@ class Monitor:
                 )
             if name.startswith("__"):
                 raise ValueError(f"input name {name!r} must not start with '__'")
-            if unicodedata.normalize("NFKC", name) != name:
-                # Python reads identifiers normalised, so a guard could never name it.
-                raise ValueError(
-                    f"input name {name!r} reads as "
-                    f"{unicodedata.normalize('NFKC', name)!r} in a guard (identifiers are "
-                    "NFKC-normalised); spell it that way, in the state names too")
+            check_guard_spelling(name, "input name")
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise ValueError(f"duplicate input name(s) {dup} in {names}")

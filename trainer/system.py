@@ -9,7 +9,6 @@ outputs G(l) define the trusted unsafe signal.
 from __future__ import annotations
 
 import math
-import unicodedata
 from functools import cached_property
 from typing import Any
 
@@ -25,7 +24,13 @@ from pydantic import (
 )
 
 from trainer.limits import F32_MAX
-from trainer.monitor import ACTION_INPUT, Monitor, monitor_from_json, monitor_inputs
+from trainer.monitor import (
+    ACTION_INPUT,
+    Monitor,
+    check_guard_spelling,
+    monitor_from_json,
+    monitor_inputs,
+)
 
 
 class StateDim(BaseModel):
@@ -85,11 +90,7 @@ class SystemSpec(BaseModel):
             raise ValueError(f"no state dimension may be named {ACTION_INPUT!r}: the monitor "
                              "reads the action taken under that name")
         for name in names:
-            if unicodedata.normalize("NFKC", name) != name:
-                # The monitor's guards read identifiers normalised: it could never read it.
-                raise ValueError(f"state name {name!r} reads as "
-                                 f"{unicodedata.normalize('NFKC', name)!r} in a guard "
-                                 "(identifiers are NFKC-normalised); spell it that way")
+            check_guard_spelling(name, "state name")
         self.monitor  # noqa: B018  (parse now so a bad monitor fails validation)
         return self
 

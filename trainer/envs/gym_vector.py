@@ -54,11 +54,6 @@ def check_spaces(action_space: gym.Space, observation_space: gym.Space, n_state:
                          f"{observation_space}")
 
 
-def check_env_fits(env: gym.Env, n_state: int, n_actions: int, env_id: str) -> None:
-    """`check_spaces` for one env."""
-    check_spaces(env.action_space, env.observation_space, n_state, n_actions, env_id)
-
-
 class GymVectorSystem:
     """K copies of a Gymnasium env stepped together, in `VectorPendulum`'s interface.
 
@@ -71,7 +66,8 @@ class GymVectorSystem:
                  state_names: Sequence[str], n_actions: int, max_steps: int | None = None
                  ) -> None:
         self.envs = [make_env(env_id) for _ in seeds]
-        check_env_fits(self.envs[0], len(state_names), n_actions, env_id)
+        check_spaces(self.envs[0].action_space, self.envs[0].observation_space,
+                     len(state_names), n_actions, env_id)
         spec_steps = self.envs[0].spec.max_episode_steps if self.envs[0].spec else None
         self.max_steps = int(max_steps or spec_steps or 1000)
         self.monitor, self.names = monitor, list(state_names)
@@ -124,7 +120,8 @@ class GymRollouts:
     def __init__(self, env_id: str, spec, max_steps: int | None = None) -> None:  # noqa: ANN001
         self.env_id, self.spec = env_id, spec
         probe = make_env(env_id)
-        check_env_fits(probe, spec.n_state, spec.n_actions, env_id)
+        check_spaces(probe.action_space, probe.observation_space, spec.n_state,
+                     spec.n_actions, env_id)
         spec_steps = probe.spec.max_episode_steps if probe.spec else None
         self.max_steps = int(max_steps or spec_steps or 1000)
         probe.close()
