@@ -12,7 +12,9 @@ called as ASGI with the body already received:
 * the mask route alternating with the live route, the mask's share being the
   pair's time less one live call: closer to a server, where every request
   runs the HTTP parser and the event loop between two answers;
-* `QueryEngine.one` alone, repeated.
+* the answer of one query alone (`QueryEngine.rows`), repeated;
+* the mask route with 16 requests in flight at once, whose queries share a forward
+  pass (`service.coalesce`).
 
 Each row is the median over `--rounds` rounds that alternate all rows.
 
@@ -38,6 +40,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "BENCH_MASK_PATH.md"
 BODY = b'{"state": [0.1, 0.2], "location": "Upright"}'
+TOGETHER = 16
+"""Requests in flight at once in the coalesced row: figure 1's connections."""
 
 
 def _scope(method: str, path: str, body: bytes) -> dict[str, Any]:
@@ -84,7 +88,10 @@ async def measure(rounds: int, calls: int) -> dict[str, Any]:
             answer = sent[1]["body"]
             assert (await call(*live))[0]["status"] == 200
             real = mask_routes.ENDPOINTS["/v1/mask"]
-            constant = dataclasses.replace(real, answer=lambda svc, body: (answer, 1, 0))
+            async def canned(svc: Any, body: bytes) -> tuple[bytes, int, int]:
+                return answer, 1, 0
+
+            constant = dataclasses.replace(real, answer=canned)
             engine = app.state.svc.snapshot().engine
             state = np.array([[0.1, 0.2]])
 
@@ -118,11 +125,17 @@ async def measure(rounds: int, calls: int) -> dict[str, Any]:
             def engine_one() -> float:
                 t0 = time.perf_counter()
                 for _ in range(calls):
-                    engine.one(state, 0, 0.9)
+                    engine.rows(state, 0, [0.9])
                 return (time.perf_counter() - t0) / calls
 
+            async def together() -> float:  # what a loaded server's loop turn takes in
+                t0 = time.perf_counter()
+                for _ in range(calls // TOGETHER):
+                    await asyncio.gather(*(call(*mask) for _ in range(TOGETHER)))
+                return (time.perf_counter() - t0) / (calls // TOGETHER * TOGETHER)
+
             rows: dict[str, list[float]] = {k: [] for k in (
-                "live", "mask", "stack", "pair", "stack pair", "engine")}
+                "live", "mask", "stack", "pair", "stack pair", "engine", "together")}
             await repeated(live)  # warm-up of every path
             await repeated(mask)
             for _ in range(rounds):
@@ -132,6 +145,7 @@ async def measure(rounds: int, calls: int) -> dict[str, Any]:
                 rows["pair"].append(await after_live())
                 rows["stack pair"].append(await stack_after_live())
                 rows["engine"].append(engine_one())
+                rows["together"].append(await together())
     med = {k: statistics.median(v) * 1e6 for k, v in rows.items()}
     med["mask after live"] = med["pair"] - med["live"]
     med["stack after live"] = med["stack pair"] - med["live"]
@@ -149,8 +163,10 @@ def render(res: dict[str, Any], command: str) -> str:
         ("`POST /v1/mask` right after a `GET /health/live` (the pair less one live call)",
          us["mask after live"]),
         ("the same with the answer replaced by its bytes", us["stack after live"]),
-        ("`QueryEngine.one` alone, repeated (domain check, forward pass with the served "
-         "margin, answer)", us["engine"]),
+        ("the answer of one query alone, repeated (`QueryEngine.rows`: domain check, "
+         "forward pass with the served margin, answer)", us["engine"]),
+        (f"`POST /v1/mask`, {TOGETHER} requests at a time (one forward pass answers them), "
+         "per request", us["together"]),
     ]
     table = "\n".join(f"| {name} | {v:.1f} | {live / v:.2f} |" for name, v in rows)
     answer_warm = us["mask"] - us["stack"]
@@ -179,15 +195,14 @@ Reading:
   {us["stack after live"]:.1f} us after a live call, {live / us["stack"]:.1f}x and
   {live / us["stack after live"]:.1f}x less than the floor route's {live:.1f} us: the mask
   route's handling is not what figure 1 weighs.
-- The answer (validation, `QueryEngine.one`, the response's bytes) costs about
+- The answer (validation, the answer of one query, the response's bytes) costs about
   {answer_warm:.0f} us when the mask route repeats, and about {answer_cold:.0f} us when each
   query follows another route, as it does in a server between HTTP parsing and the event
-  loop: numpy's per-call machinery runs from cold caches.
-  The answer's numpy work is what figure 1 weighs. For the mask request to take at most
-  the floor's time / 1.2 here (figure 1's ratio before issue 9, less 10%: about
-  {live / 1.2:.0f} us, stack included), the answer would have to fit in about
-  {live / 1.2 - us["stack after live"]:.0f} us after another route's request, against
-  about {answer_cold:.0f} us now.
+  loop: numpy's per-call machinery runs from cold caches. That is what a lone control
+  loop pays per query.
+- With {TOGETHER} requests in flight, as in figure 1, the queries that reach the loop in
+  one turn share one forward pass (`service.coalesce`): {us["together"]:.1f} us per
+  request, {live / us["together"]:.2f}x the floor's rate.
 """
 
 

@@ -614,10 +614,20 @@ def in_process_costs(bodies: dict[str, Path], min_s: float) -> list[tuple[str, f
     eng = QueryEngine(est)
     b1, bm, bt = (first_body(bodies[k]) for k in ("mask", "masks", "transitions"))
     q1, qm = v.mask(b1), v.masks(bm)
-    p1, pm = eng.one(q1.states, q1.locations, -0.8), eng.many(qm.states, qm.locations, -0.8)
+    if hasattr(eng, "rows"):  # single queries answered n at a time (service.coalesce)
+        p1 = eng.rows(q1.states, q1.locations, [-0.8])[0]
+        q16 = (np.repeat(q1.states, 16, axis=0), q1.locations, [-0.8] * 16)
+        answers = [("mask: QueryEngine.rows, one query",
+                    lambda: eng.rows(q1.states, q1.locations, [-0.8])),
+                   ("mask: QueryEngine.rows, 16 queries in one pass (per pass)",
+                    lambda: eng.rows(*q16))]
+    else:  # a tree from before the coalescing
+        p1 = eng.one(q1.states, q1.locations, -0.8)
+        answers = [("mask: QueryEngine.one", lambda: eng.one(q1.states, q1.locations, -0.8))]
+    pm = eng.many(qm.states, qm.locations, -0.8)
     rows = [
         ("mask: Validator.mask (orjson + checks)", lambda: v.mask(b1)),
-        ("mask: QueryEngine.one", lambda: eng.one(q1.states, q1.locations, -0.8)),
+        *answers,
         ("mask: orjson dumps of the answer", lambda: dumps(p1)),
         ("masks 1024: Validator.masks (orjson + np.array)", lambda: v.masks(bm)),
         ("masks 1024: QueryEngine.many", lambda: eng.many(qm.states, qm.locations, -0.8)),

@@ -15,11 +15,21 @@ and `load_estimator().query` give the same out-of-domain answers.
 
 from __future__ import annotations
 
+import functools
+import logging
 from typing import Any
 
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult
+
+log = logging.getLogger(__name__)
+
+
+@functools.cache
+def _say_not_invariant() -> None:  # once per process, not at every publication
+    log.warning("this machine's BLAS answers a state differently in different batches: "
+                "single-state mask queries get a forward pass each (slower, not less safe)")
 
 
 class OutOfDomain(Exception):
@@ -38,12 +48,17 @@ class QueryEngine:
         self.estimator = estimator
         self.threshold = estimator.threshold
         self.margin = estimator.margin
+        self.batch_invariant = estimator.batch_invariant()
+        """Whether queries may share a forward pass (`service.coalesce`)."""
+        if not self.batch_invariant:
+            _say_not_invariant()
 
-    def answer(self, states: np.ndarray, locations: int | np.ndarray, threshold: float,
-               refuse: bool = False) -> MaskResult:
+    def answer(self, states: np.ndarray, locations: int | np.ndarray,
+               threshold: float | np.ndarray, refuse: bool = False) -> MaskResult:
         """The estimator's own answer (`Estimator.answer_checked`: domain, forward pass,
-        `answer`) for states already checked by `service.validation`; with `refuse`, a
-        batch with a state out of domain raises OutOfDomain instead."""
+        `answer`) for states already checked by `service.validation`, at one threshold or
+        one per state, shape (n, 1); with `refuse`, a batch with a state out of domain
+        raises OutOfDomain instead."""
         # The forward pass casts to float32 itself; the domain is judged on the states sent.
         res = self.estimator.answer_checked(states, states, locations, np.float32(threshold))
         if refuse and res.out_of_domain is not None:
@@ -51,21 +66,28 @@ class QueryEngine:
             raise OutOfDomain(rows, [str(res.reasons[i]) for i in rows])  # type: ignore[index]
         return res
 
-    def one(self, state: np.ndarray, location: int, threshold: float, refuse: bool = False
-            ) -> dict[str, Any]:
-        """The MaskResult fields for a single state (shape (1, S) or (S,))."""
-        res = self.answer(state.reshape(1, -1), location, threshold, refuse)
-        outside = res.out_of_domain is not None
-        return {
-            "mask": res.mask[0].tolist(),
-            "safety": res.safety[0],
-            "all_blocked": bool(res.all_blocked[0]),
-            "fallback": int(res.fallback[0]),
-            "state_value": res.state_value[0],
-            "threshold": threshold,
-            "out_of_domain": outside,
-            "reason": res.reasons[0] if outside else None,  # type: ignore[index]
-        }
+    def rows(self, states: np.ndarray, locations: int | np.ndarray, thresholds: list[float]
+             ) -> list[dict[str, Any]]:
+        """The MaskResult fields of n single-state queries answered in one pass.
+
+        `states` (n, S) float64; `locations` one index for all or (n,) int64, and
+        `thresholds` each query's own. The forward pass is batch-invariant
+        (`trainer.estimator.ROW_BLOCK`), so each answer is the one its state gets
+        alone; out-of-domain states are answered all blocked with the reason.
+        """
+        first = thresholds[0]
+        # One threshold for all is the common case, and a scalar is the cheaper rule.
+        tau = first if all(t == first for t in thresholds) else np.array(thresholds)[:, None]
+        res = self.answer(states, locations, tau)
+        n = len(thresholds)
+        outside = res.out_of_domain.tolist() if res.out_of_domain is not None else [False] * n
+        reasons = res.reasons or (None,) * n
+        return [{"mask": mask, "safety": safety, "all_blocked": blocked, "fallback": fallback,
+                 "state_value": value, "threshold": t, "out_of_domain": out, "reason": why}
+                for mask, safety, blocked, fallback, value, t, out, why in zip(
+                    res.mask.tolist(), res.safety, res.all_blocked.tolist(),
+                    res.fallback.tolist(), res.state_value, thresholds, outside, reasons,
+                    strict=True)]
 
     def many(self, states: np.ndarray, locations: int | np.ndarray, threshold: float,
              refuse: bool = False) -> dict[str, Any]:

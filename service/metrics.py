@@ -105,6 +105,11 @@ class _StateCollector:
             yield CounterMetricFamily("safety_estimator_log_write_failures",
                                       "failed writes to the transition log",
                                       value=state["log_write_failures_total"])
+        if "mask_passes_total" in state:
+            yield CounterMetricFamily("safety_estimator_mask_forward_passes",
+                                      "forward passes that answered single-state mask "
+                                      "queries (one answers those of a loop turn together)",
+                                      value=state["mask_passes_total"])
         if "learner_updates_total" in state:
             yield CounterMetricFamily("safety_estimator_learner_updates",
                                       "gradient updates made by the online learner",

@@ -1,5 +1,7 @@
 """Answer mask queries from one snapshot, shared by the HTTP mask routes and the WebSocket.
 
+Single-state queries come here through `service.coalesce`, several to a forward pass.
+
 Payloads are plain dicts of numpy values, serialised by orjson (which
 writes numpy arrays and float32 scalars natively and in their shortest
 form): at batch 1024 building per-item Python objects would cost more than
@@ -8,8 +10,10 @@ the network's forward pass.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import orjson
 
 from service.engine import OutOfDomain
@@ -37,16 +41,23 @@ def _refused(e: OutOfDomain, loc: tuple[str | int, ...] | None) -> BadInput:
     return BadInput(errors_from(items, ("body", "state") if loc is None else loc))
 
 
-def mask_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:
-    """The MaskResult fields for a single state."""
-    assert isinstance(query.locations, int)
-    try:
-        payload = snap.engine.one(query.states, query.locations, _threshold(snap, query),
-                                  refuse)
-    except OutOfDomain as e:
-        raise _refused(e, None) from None
-    payload["model_version"] = snap.version
-    return payload
+def mask_payloads(snap: Snapshot, queries: Sequence[MaskInput], refuse: bool = False
+                  ) -> list[dict[str, Any] | BadInput]:
+    """The MaskResult fields of each single-state query, all answered in one forward pass
+    (`service.coalesce`), or, with `refuse`, BadInput for a state out of domain."""
+    states = np.concatenate([q.states for q in queries])
+    where = [q.locations for q in queries]
+    # One location for all is the common case, and the cheaper domain check.
+    locations = where[0] if all(w == where[0] for w in where) else np.array(where, np.int64)
+    thresholds = [_threshold(snap, q) for q in queries]
+    out: list[dict[str, Any] | BadInput] = []
+    for payload in snap.engine.rows(states, locations, thresholds):
+        if refuse and payload["out_of_domain"]:
+            out.append(_refused(OutOfDomain([0], [payload["reason"]]), None))
+        else:
+            payload["model_version"] = snap.version
+            out.append(payload)
+    return out
 
 
 def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:
@@ -66,13 +77,13 @@ def out_of_domain_count(payload: dict[str, Any]) -> int:
     return int(ood) if isinstance(ood, bool) else int(ood.sum())
 
 
-def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int, int]:
+async def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int, int]:
     """POST /v1/mask: the response body, the states answered (1) and those out of domain."""
-    payload = mask_payload(svc.snapshot(), svc.validator.mask(body), svc.refuse_out_of_domain)
+    payload = await svc.coalescer.answer(svc.validator.mask(body))
     return dumps(payload), 1, out_of_domain_count(payload)
 
 
-def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int, int]:
+async def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int, int]:
     """POST /v1/masks: the response body, the states answered and those out of domain."""
     payload = masks_payload(svc.snapshot(), svc.validator.masks(body), svc.refuse_out_of_domain)
     return dumps(payload), payload["count"], out_of_domain_count(payload)

@@ -9,11 +9,12 @@ clean shutdown commits everything queued before the process exits.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import HTTPException
 
+from service.coalesce import MaskCoalescer
 from service.learner import Learner
 from service.model_store import ModelStore, Snapshot
 from service.security import Auth
@@ -37,6 +38,12 @@ class Service:
     learner: Learner
     validator: Validator
     started_with: Path
+    coalescer: MaskCoalescer = field(init=False)
+    """Single-state mask queries, several to a forward pass (`service.coalesce`)."""
+
+    def __post_init__(self) -> None:
+        self.coalescer = MaskCoalescer(self.snapshot, self.refuse_out_of_domain,
+                                       self.settings.max_batch)
 
     @property
     def refuse_out_of_domain(self) -> bool:
@@ -58,6 +65,7 @@ class Service:
             "model_version": self.store.version,
             "log_transitions": self.log.count,
             "log_last_seq": self.log.last_seq,
+            "mask_passes_total": self.coalescer.passes,
             "learner_seq": status["learner_seq"],
             "learner_pending_updates": status["pending_updates"],
             "learner_buffer_safe": status["buffer_safe"],

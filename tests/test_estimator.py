@@ -11,6 +11,8 @@ import torch
 from trainer.envs.pendulum import PendulumParams, dynamics
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
+    MAX_ROWS,
+    ROW_BLOCK,
     Estimator,
     SafetyBatch,
     answer,
@@ -254,6 +256,53 @@ def test_the_margin_serves_the_minimum_over_the_neighbourhood() -> None:
     assert (robust.safety_values(states, "Upright") <= est.safety_values(states, "Upright")).all()
     with pytest.raises(ValueError, match="margin"):
         est.with_margin(-0.1)
+
+
+@pytest.mark.parametrize("hidden", [(8, 8), (32, 32), (64,)])
+def test_a_states_values_do_not_depend_on_its_batch(hidden: tuple[int, ...]) -> None:
+    # Bit for bit alone, in batches of every small size (partial last blocks), across the
+    # MAX_ROWS chunking, at mixed locations, with a margin and under a floor: what lets the
+    # service answer coalesced queries, and what calibration judged on its grid, as each
+    # state alone is answered.
+    net = MemberMLP(1, SPEC.input_dim, hidden, 2, activation="tanh", out_tanh=True, seeds=[7])
+    base = Estimator.from_member(net, 0, SPEC)
+    rng = np.random.default_rng(5)
+    n = MAX_ROWS + 2 * ROW_BLOCK + 5
+    states = rng.uniform([-0.4, -2.5], [0.4, 2.5], size=(n, 2)).astype(np.float32)
+    locations = rng.integers(0, 2, n)
+    for est in (base, base.with_margin(0.02), base.tightened([(w * 0.9, b) for w, b in
+                                                               base.layers])):
+        assert est.batch_invariant()
+        whole = est.forward_checked(states, locations)
+        probe = [*range(40), *range(n - 40, n)]
+        for i in probe:
+            for alone, together in zip(est.forward_checked(states[i:i + 1], locations[i:i + 1]),
+                                       whole, strict=True):
+                assert alone.view(np.uint32).tolist() == together[i:i + 1].view(np.uint32).tolist()
+        for size in [*range(2, 3 * ROW_BLOCK + 2), MAX_ROWS - 1, MAX_ROWS + 1]:
+            got = [est.forward_checked(states[j:j + size], locations[j:j + size])
+                   for j in range(0, n, size)]
+            for part, full in zip(zip(*got, strict=True), whole, strict=True):
+                np.testing.assert_array_equal(np.concatenate(part).view(np.uint32),
+                                              full.view(np.uint32))
+
+
+def test_the_batch_invariance_check_sees_a_forward_pass_that_depends_on_its_batch(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    net = MemberMLP(1, SPEC.input_dim, (16,), 2, activation="tanh", out_tanh=True, seeds=[1])
+    est = Estimator.from_member(net, 0, SPEC)
+    own = est.forward_checked
+
+    def by_batch(states: np.ndarray, locations: int | np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:  # one ulp more in a batch of one
+        served, q = own(states, locations)
+        if len(states) == 1:
+            served = np.nextafter(served, np.float32(2))
+        return served, q
+
+    assert est.batch_invariant()
+    monkeypatch.setattr(est, "forward_checked", by_batch)
+    assert not est.batch_invariant()
 
 
 def test_from_member_matches_the_torch_network() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import sqlite3
 from collections.abc import Callable, Iterator
@@ -17,6 +18,7 @@ from service.schemas import LearnerStatus, MaskResult, MasksResult, ModelInfo, T
 from service.settings import Settings
 from service.testing import WRITE_TOKEN, make_checkpoint, wait_until
 from service.testing import pendulum_wire as transitions
+from service.validation import BadInput
 from trainer.checkpoint import load_checkpoint
 
 TOKEN = WRITE_TOKEN  # what the shared `make_client` fixture (conftest) configures
@@ -71,11 +73,77 @@ def test_mask_matches_the_checkpoint(client: TestClient, checkpoint: Path) -> No
     assert r.status_code == 200
     m = MaskResult.model_validate(r.json())
     ref = est.query([[0.1, -0.3]], "Upright")
-    assert m.safety == pytest.approx(ref.safety[0].tolist(), abs=2e-6)
+    # float32 values, written shortest: read back as float32, the same bits
+    assert np.array_equal(np.float32(m.safety).view(np.uint32), ref.safety[0].view(np.uint32))
     assert m.mask == ref.mask[0].tolist() and m.model_version == 1
     assert m.fallback == int(ref.fallback[0]) and m.all_blocked == bool(ref.all_blocked[0])
-    assert m.state_value == pytest.approx(float(ref.state_value[0]), abs=2e-6)
+    assert np.float32(m.state_value) == ref.state_value[0]
     assert m.threshold == pytest.approx(-0.8)
+
+
+def test_single_queries_of_one_loop_turn_share_one_forward_pass(
+        make_client: Callable[..., TestClient], checkpoint: Path) -> None:
+    # The queries that reach the loop together are answered by one pass (service.coalesce),
+    # each as its state is answered alone, at its own threshold; a state refused as out of
+    # domain is refused alone, and a request that gave up does not hold up the others.
+    client = make_client(out_of_domain="reject")
+    svc = client.app.state.svc
+    est = load_checkpoint(checkpoint).estimator()
+    rng = np.random.default_rng(4)
+    states = rng.uniform([-0.3, -2.0], [0.3, 2.0], (40, 2))
+    states[5, 0] = 0.5  # |theta| >= 0.35 at Upright: out of domain, as Fallen is
+    taus = [None if i % 3 else 0.1 * (i % 7) - 0.3 for i in range(40)]
+    queries = [svc.validator.mask(json.dumps(
+        {"state": s.tolist(), "location": "Fallen" if i % 4 == 1 else "Upright",
+         **({} if t is None else {"threshold": t})}).encode())
+        for i, (s, t) in enumerate(zip(states, taus, strict=True))]
+
+    async def together() -> list[Any]:
+        tasks = [asyncio.ensure_future(svc.coalescer.answer(q)) for q in queries]
+        await asyncio.sleep(0)  # every task has joined the pass, which has not run yet
+        tasks[7].cancel()
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    before = svc.coalescer.passes
+    answers = client.portal.call(together)
+    assert svc.coalescer.passes == before + 1
+    assert isinstance(answers[7], asyncio.CancelledError)
+    refused = {5} | {i for i in range(40) if i % 4 == 1}  # Fallen is unsafe: out of domain
+    for i, got in enumerate(answers):
+        if i in refused:
+            assert isinstance(got, BadInput)
+            assert got.errors[0]["loc"] == ["body", "state"]
+            assert got.errors[0]["type"] == "out_of_domain"
+        if i in refused or i == 7:
+            continue
+        q = queries[i]
+        ref = est.query(q.states, q.locations, q.threshold)
+        assert got["safety"].view(np.uint32).tolist() == ref.safety[0].view(np.uint32).tolist()
+        assert got["mask"] == ref.mask[0].tolist()
+        assert got["threshold"] == (est.threshold if q.threshold is None else q.threshold)
+        assert (got["fallback"], got["all_blocked"]) == (int(ref.fallback[0]),
+                                                         bool(ref.all_blocked[0]))
+        assert got["state_value"] == ref.state_value[0] and got["out_of_domain"] is False
+
+
+def test_where_batches_change_answers_each_query_gets_its_own_pass(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    from trainer.estimator import Estimator
+
+    monkeypatch.setattr(Estimator, "batch_invariant", lambda self: False)
+    client = make_client()
+    svc = client.app.state.svc
+    assert not svc.snapshot().engine.batch_invariant
+    queries = [svc.validator.mask(json.dumps({"state": [0.01 * i, 0.0],
+                                              "location": "Upright"}).encode())
+               for i in range(6)]
+
+    async def together() -> list[Any]:
+        return await asyncio.gather(*(svc.coalescer.answer(q) for q in queries))
+
+    before = svc.coalescer.passes
+    answers = client.portal.call(together)
+    assert svc.coalescer.passes == before + 6 and len(answers) == 6
 
 
 def test_threshold_override(client: TestClient) -> None:
@@ -124,11 +192,11 @@ def test_masks_batch(client: TestClient) -> None:
     out = MasksResult.model_validate(r.json())
     assert out.count == 20 and len(out.mask) == 20 and len(out.safety[0]) == 2
     single = client.post("/v1/mask", json={"state": states[7], "location": "Upright"}).json()
-    assert out.safety[7] == pytest.approx(single["safety"], abs=2e-6)
+    assert out.safety[7] == single["safety"]  # batch-invariant: bit for bit
     mixed = client.post("/v1/masks", json={"states": states[:2],
                                            "location": ["Upright", "Fallen"]}).json()
     fallen = client.post("/v1/mask", json={"state": states[1], "location": "Fallen"}).json()
-    assert mixed["safety"][1] == pytest.approx(fallen["safety"], abs=2e-6)
+    assert mixed["safety"][1] == fallen["safety"]
 
 
 MASK_CASES: list[tuple[str, bytes, dict[str, str], int]] = [

@@ -4,6 +4,7 @@ and a controller loop driving the pendulum through the HTTP API while the model 
 
 from __future__ import annotations
 
+import asyncio
 import http.client
 import importlib.util
 import sqlite3
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from service.aclient import AsyncSafetyClient
 from service.client import Ack, SafetyClient, ServiceError
 from service.testing import ServerProcess, make_checkpoint
 from service.testing import pendulum_wire as transitions
@@ -211,6 +213,25 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
                                               local.safety.view(np.uint32))
                 np.testing.assert_array_equal(doc["mask"], local.mask)
                 np.testing.assert_array_equal(doc["fallback"], local.fallback)
+
+            # Single-state queries, 16 at a time over their own connections (so that they
+            # coalesce into shared forward passes): each is the batch's answer for its state.
+            async def singles(batch: np.ndarray) -> list[Any]:
+                async with AsyncSafetyClient(server.url) as ac:
+                    gate = asyncio.Semaphore(16)
+
+                    async def one(s: np.ndarray) -> Any:
+                        async with gate:
+                            return await ac.mask(s.tolist(), "Upright")
+
+                    return await asyncio.gather(*(one(s) for s in batch))
+
+            batch = states[:400]
+            local = est.query(batch, "Upright")
+            for i, got in enumerate(asyncio.run(singles(batch))):
+                assert np.float32(got.safety).view(np.uint32).tolist() == \
+                    local.safety[i].view(np.uint32).tolist()
+                assert got.mask == local.mask[i].tolist() and got.fallback == local.fallback[i]
 
             def over_http(s: np.ndarray, loc: np.ndarray, tau: float) -> MaskResult:
                 d = client.masks(s, "Upright")

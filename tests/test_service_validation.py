@@ -309,11 +309,22 @@ def test_digest_depends_on_content(v: Validator) -> None:
 # --------------------------------------------------------------------------- engine
 
 
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32).view(np.uint32)
+
+
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
 @pytest.mark.parametrize("hidden", [(), (16,), (32, 32)])
-def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) -> None:
-    est = Estimator(SPEC, random_layers(SPEC, hidden, seed=3), activation, threshold=-0.1)
+@pytest.mark.parametrize("margin", [0.0, 0.02])
+def test_engine_answers_what_the_estimator_answers_bit_for_bit(
+        activation: str, hidden: tuple[int, ...], margin: float) -> None:
+    # The forward pass is batch-invariant, so the answers agree exactly whatever the
+    # batches: a mixed-location batch, one location at a time, and single-state rows
+    # coalesced with per-query thresholds (the /v1/mask path) against each state alone.
+    est = Estimator(SPEC, random_layers(SPEC, hidden, seed=3), activation, threshold=-0.1,
+                    margin=margin)
     engine = QueryEngine(est)
+    assert engine.batch_invariant
     rng = np.random.default_rng(0)
     states = np.stack([rng.uniform(-0.5, 0.5, 300), rng.uniform(-3, 3, 300)], axis=1)
     locs = rng.integers(0, 2, 300)
@@ -322,18 +333,22 @@ def test_engine_agrees_with_estimator(activation: str, hidden: tuple[int, ...]) 
         for loc in (0, 1):
             sel = locs == loc
             ref = est.query(states[sel], loc, threshold)
-            np.testing.assert_allclose(many["safety"][sel], ref.safety, atol=2e-6)
-            np.testing.assert_allclose(many["state_value"][sel], ref.state_value, atol=2e-6)
-            close = np.abs(ref.safety - threshold) < 1e-5  # rounding may flip exact ties only
-            assert (many["mask"][sel] == ref.mask)[~close].all()
-        for i in range(20):
-            one = engine.one(states[i:i + 1], int(locs[i]), threshold)
-            ref = est.query(states[i:i + 1], int(locs[i]), threshold)
-            np.testing.assert_allclose(one["safety"], ref.safety[0], atol=2e-6)
-            assert one["mask"] == ref.mask[0].tolist()
-            assert one["all_blocked"] == bool(ref.all_blocked[0])
-            assert one["fallback"] == int(ref.fallback[0])
-            assert abs(float(one["state_value"]) - float(ref.state_value[0])) < 2e-6
+            np.testing.assert_array_equal(_bits(many["safety"][sel]), _bits(ref.safety))
+            np.testing.assert_array_equal(_bits(many["state_value"][sel]),
+                                          _bits(ref.state_value))
+            np.testing.assert_array_equal(many["mask"][sel], ref.mask)
+            np.testing.assert_array_equal(many["fallback"][sel], ref.fallback)
+    taus = rng.choice([-0.1, 0.0, 0.05], 37).tolist()
+    rows = engine.rows(states[:37], locs[:37], taus)
+    for i, row in enumerate(rows):
+        ref = est.query(states[i:i + 1], int(locs[i]), taus[i])
+        assert _bits(row["safety"]).tolist() == _bits(ref.safety[0]).tolist()
+        assert row["mask"] == ref.mask[0].tolist()
+        assert row["all_blocked"] == bool(ref.all_blocked[0])
+        assert row["fallback"] == int(ref.fallback[0])
+        assert _bits(row["state_value"]) == _bits(ref.state_value[0])
+        assert row["threshold"] == taus[i] and row["out_of_domain"] is bool(
+            ref.out_of_domain is not None)
 
 
 # --------------------------------------------------------------------------- fast vs strict

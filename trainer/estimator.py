@@ -34,6 +34,17 @@ ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
 The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
+ROW_BLOCK = 8
+"""The forward pass hands BLAS whole blocks of this many rows. BLAS computes a block's
+rows alike, but the rows of a last, partial block (and a single row) by other
+kernels, which round differently in the last bit: without the padding, a state's
+values would depend on how many states share its batch, so coalesced queries, a
+1024-state query and calibration's grid would each see slightly other values.
+Verified on the machine that runs it (`tests/test_estimator.py`, and
+`batch_invariant` at the service's start)."""
+MAX_ROWS = 1024
+"""... and at most this many states per BLAS call: above some size BLAS changes kernels
+for the same shapes."""
 DEFAULT_SNAP = -0.9
 """Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
 close enough to -1 to stop the erosion, far enough from the midpoint not to inflate the
@@ -418,17 +429,33 @@ class Estimator:
 
     def _own(self, states: np.ndarray, locations: int | np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
-        x = states.astype(np.float32)
+        n = states.shape[0]
+        if n > MAX_ROWS:
+            per_row = isinstance(locations, np.ndarray) and locations.ndim
+            parts = [self._own(states[i:i + MAX_ROWS],
+                               locations[i:i + MAX_ROWS] if per_row else locations)
+                     for i in range(0, n, MAX_ROWS)]
+            served = np.concatenate([p[0] for p in parts])
+            return (served, served) if self.margin == 0.0 else (
+                served, np.concatenate([p[1] for p in parts]))
+        # Batch-invariant: the rows go through BLAS in whole blocks of ROW_BLOCK (zero
+        # rows pad the last one, dropped at the end), so a state's values do not depend
+        # on the batch it is answered in (`ROW_BLOCK`).
+        x = np.zeros((-(-n // ROW_BLOCK) * ROW_BLOCK, states.shape[1]), dtype=np.float32)
+        x[:n] = states
         x *= self._inv_scale
         h = x @ self._w_state
-        h += self._loc_bias[locations]
+        if isinstance(locations, np.ndarray) and locations.ndim:
+            h[:n] += self._loc_bias[locations]
+        else:
+            h += self._loc_bias[locations]
         if self.margin > 0.0:
-            n = h.shape[0]
+            m = h.shape[0]
             # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
             h = np.add(h, self._offsets).reshape(-1, h.shape[1])
-            values = self._rest(h).reshape(-1, n, self.spec.n_actions)
+            values = self._rest(h).reshape(-1, m, self.spec.n_actions)[:, :n]
             return values.min(axis=0), values[0]
-        q = self._rest(h)
+        q = self._rest(h)[:n]
         return q, q
 
     def _rest(self, h: np.ndarray) -> np.ndarray:
@@ -436,6 +463,35 @@ class Estimator:
             return np.tanh(h, out=h)
         return numpy_forward(self.layers[1:], self._act(h, out=h), self.activation,
                              out_tanh=True)
+
+    def batch_invariant(self, probes: int = 24, seed: int = 0) -> bool:
+        """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).
+
+        Random states at random locations, each answered alone, must get bit for bit
+        the values they get together, at the start of a batch of over MAX_ROWS and
+        in the partial last block of one. What this machine's BLAS does decides it.
+        """
+        rng = np.random.default_rng(seed)
+        spec = self.spec
+        low, high = spec.domain.low, spec.domain.high
+        bounded = np.isfinite(low) & np.isfinite(high)
+        n = MAX_ROWS + ROW_BLOCK + 3  # the chunking, and a partial last block
+        states = np.where(bounded, rng.uniform(np.where(bounded, low, 0.0),
+                                               np.where(bounded, high, 1.0),
+                                               (n, spec.n_state)),
+                          rng.normal(size=(n, spec.n_state)) * spec.scales())
+        states = states.astype(np.float32)
+        locations = rng.integers(0, self._n_loc, n)
+        together = self.forward_checked(states, locations)
+        rows = [*range(probes // 2), *range(n - probes // 2, n)]
+        for i in rows:
+            alone = self.forward_checked(states[i:i + 1], locations[i:i + 1])
+            if any(a.view(np.uint32)[0].tolist() != t.view(np.uint32)[i].tolist()
+                   for a, t in zip(alone, together, strict=True)):
+                return False
+        few = self.forward_checked(states[rows], locations[rows])
+        return all(np.array_equal(f.view(np.uint32), t[rows].view(np.uint32))
+                   for f, t in zip(few, together, strict=True))
 
     def safety_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
         """Served safety values for every state and action: shape (n, n_actions).

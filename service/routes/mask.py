@@ -14,7 +14,7 @@ No request to these paths reaches the router.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,7 +50,7 @@ class Endpoint:
 
     path: str
     """The route's path; also the `route` label of its request metrics."""
-    answer: Callable[[Service, bytes], tuple[bytes, int, int]]
+    answer: Callable[[Service, bytes], Awaitable[tuple[bytes, int, int]]]
     query: str
     """Name of the request schema (`service.openapi.REQUEST_SCHEMAS`)."""
     result: type[BaseModel]
@@ -119,7 +119,7 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     headers = Headers(scope=scope)
     authorize(state.auth, "read", headers)
     require_json(headers)
-    content, states, outside = endpoint.answer(svc, await _body(receive))
+    content, states, outside = await endpoint.answer(svc, await _body(receive))
     state.metrics.answered(states, outside)
     return content
 

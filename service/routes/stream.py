@@ -31,7 +31,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
 from service import problems
 from service.body_limit import limit_message
-from service.queries import dumps, mask_payload, masks_payload, out_of_domain_count
+from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
 from service.validation import BadInput
@@ -153,7 +153,7 @@ async def stream(ws: WebSocket) -> None:
                 metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
                 if kind == "mask":
                     query = svc.validator.mask(_payload_bytes(obj, lenient))
-                    payload = mask_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
+                    payload = await svc.coalescer.answer(query)
                     await send({"type": "mask", "id": mid, **payload})
                     metrics.answered(1, out_of_domain_count(payload))
                 elif kind == "masks":
