@@ -17,7 +17,7 @@ and arrays (tests/test_service_validation.py).
 from __future__ import annotations
 
 import re
-from array import array
+import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import chain, islice, repeat
@@ -429,21 +429,22 @@ def _float_rows(rows: Any, width: int) -> np.ndarray | None:
     """A (n, width) float64 array if `rows` (parsed JSON) is a list of `width`-long lists of
     JSON numbers, else None.
 
-    `array("d", ...)` converts the values at C speed and refuses strings, null,
-    lists and objects; a row that is a string or an object of the right length
-    yields strings, so it is refused too. The one thing it takes that the schema
-    does not is a boolean (True is 1), which can only have become 0.0 or 1.0:
-    only when such a value occurs are the types looked at one by one.
+    `struct.pack_into("nd", ...)` converts the values at C speed (faster than
+    `array("d", ...)` or `np.fromiter`, which would also read a string such as "1.5")
+    and refuses strings, null, lists and objects; a row that is a string or an
+    object of the right length yields strings, so it is refused too. The one thing
+    it takes that the schema does not is a boolean (True is 1), which can only have
+    become 0.0 or 1.0: only when such a value occurs are the types looked at one by one.
     """
     if not rows:
         return None
     try:
         if set(map(len, rows)) != {width}:
             return None  # ragged, or the state length is wrong: the strict path names it
-        flat = array("d", chain.from_iterable(rows))
-    except (TypeError, OverflowError):
+        arr = np.empty((len(rows), width), dtype=np.float64)
+        struct.pack_into(f"{arr.size}d", arr, 0, *chain.from_iterable(rows))
+    except (TypeError, OverflowError, struct.error):
         return None  # a number or a null where a row belongs, or a value that is no number
-    arr = np.frombuffer(flat, np.float64).reshape(len(rows), width)
     if ((arr == 0.0) | (arr == 1.0)).any() and not set(
             map(type, chain.from_iterable(rows))) <= _NUMBER_TYPES:
         return None  # a boolean
