@@ -41,7 +41,9 @@ class MaskCoalescer:
         """The most queries one pass answers (the /v1/masks limit, MAX_BATCH)."""
         self._pending: list[Pending] = []
         self.passes = 0
-        """Forward passes run so far (with the mask-states counter: queries per pass)."""
+        """Forward passes run so far."""
+        self.queries = 0
+        """Queries those passes answered or refused (queries / passes: the coalescing)."""
 
     async def answer(self, query: MaskInput) -> dict[str, Any]:
         """The MaskResult fields for one checked single-state query, or BadInput (the
@@ -54,7 +56,7 @@ class MaskCoalescer:
         # then this request runs the pass for all of them (a lone query pays one turn).
         try:
             await asyncio.sleep(0)
-        except asyncio.CancelledError:  # its client left: the others still get the pass
+        except BaseException:  # its client left (cancelled): the others still get the pass
             self._run()
             future.exception()  # read, so that an error nobody waits for is not reported
             raise
@@ -66,12 +68,15 @@ class MaskCoalescer:
         pending = [(q, f) for q, f in self._pending if not f.done()]
         self._pending = []
         try:
+            if not pending:
+                return
             snap = self._snapshot()
             step = self._max_batch if snap.engine.batch_invariant else 1
             for i in range(0, len(pending), step):
                 chunk = pending[i:i + step]
                 answers = mask_payloads(snap, [q for q, _ in chunk], self._refuse)
                 self.passes += 1
+                self.queries += len(chunk)
                 for (_, future), answer in zip(chunk, answers, strict=True):
                     if isinstance(answer, BadInput):
                         future.set_exception(answer)
@@ -81,3 +86,7 @@ class MaskCoalescer:
             for _, future in pending:
                 if not future.done():
                     future.set_exception(e)
+        finally:  # anything else (an interrupt): no request is left waiting for ever
+            for _, future in pending:
+                if not future.done():
+                    future.cancel()

@@ -41,7 +41,8 @@ class Metrics:
                                    "states answered by mask queries", registry=self.registry)
         self.out_of_domain = Counter("safety_estimator_mask_out_of_domain",
                                      "states answered all blocked because they are out of "
-                                     "the model's domain (or refused, by the setting)",
+                                     "the model's domain (refused ones, by the setting "
+                                     "OUT_OF_DOMAIN=reject, are counted as 422 requests)",
                                      registry=self.registry)
         self.ws_messages = Counter("safety_estimator_stream_messages",
                                    "WebSocket messages received", ["type"],
@@ -110,6 +111,9 @@ class _StateCollector:
                                       "forward passes that answered single-state mask "
                                       "queries (one answers those of a loop turn together)",
                                       value=state["mask_passes_total"])
+            yield CounterMetricFamily("safety_estimator_mask_pass_queries",
+                                      "single-state mask queries those passes answered or "
+                                      "refused", value=state["mask_pass_queries_total"])
         if "learner_updates_total" in state:
             yield CounterMetricFamily("safety_estimator_learner_updates",
                                       "gradient updates made by the online learner",

@@ -66,6 +66,7 @@ class Service:
             "log_transitions": self.log.count,
             "log_last_seq": self.log.last_seq,
             "mask_passes_total": self.coalescer.passes,
+            "mask_pass_queries_total": self.coalescer.queries,
             "learner_seq": status["learner_seq"],
             "learner_pending_updates": status["pending_updates"],
             "learner_buffer_safe": status["buffer_safe"],

@@ -258,20 +258,25 @@ def test_the_margin_serves_the_minimum_over_the_neighbourhood() -> None:
         est.with_margin(-0.1)
 
 
-@pytest.mark.parametrize("hidden", [(8, 8), (32, 32), (64,)])
-def test_a_states_values_do_not_depend_on_its_batch(hidden: tuple[int, ...]) -> None:
+@pytest.mark.parametrize(("system", "hidden", "margin"), [
+    ("inverse_pendulum", (8, 8), 0.02), ("inverse_pendulum", (32, 32), 0.02),
+    ("inverse_pendulum", (64,), 0.05), ("cartpole", (64, 64), 0.02), ("tank", (32, 32), 0.01)])
+def test_a_states_values_do_not_depend_on_its_batch(
+        system: str, hidden: tuple[int, ...], margin: float) -> None:
     # Bit for bit alone, in batches of every small size (partial last blocks), across the
-    # MAX_ROWS chunking, at mixed locations, with a margin and under a floor: what lets the
-    # service answer coalesced queries, and what calibration judged on its grid, as each
-    # state alone is answered.
-    net = MemberMLP(1, SPEC.input_dim, hidden, 2, activation="tanh", out_tanh=True, seeds=[7])
-    base = Estimator.from_member(net, 0, SPEC)
+    # chunking (a margin's neighbours count as rows), at mixed locations, with a margin
+    # and under a floor: what lets the service answer coalesced queries, and what
+    # calibration judged on its grid, as each state alone is answered.
+    spec = load_system(system).spec
+    net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation="tanh",
+                    out_tanh=True, seeds=[7])
+    base = Estimator.from_member(net, 0, spec)
     rng = np.random.default_rng(5)
     n = MAX_ROWS + 2 * ROW_BLOCK + 5
-    states = rng.uniform([-0.4, -2.5], [0.4, 2.5], size=(n, 2)).astype(np.float32)
-    locations = rng.integers(0, 2, n)
-    for est in (base, base.with_margin(0.02), base.tightened([(w * 0.9, b) for w, b in
-                                                               base.layers])):
+    states = (rng.normal(size=(n, spec.n_state)) * spec.scales()).astype(np.float32)
+    locations = rng.integers(0, spec.n_locations, n)
+    for est in (base, base.with_margin(margin), base.tightened([(w * 0.9, b) for w, b in
+                                                                 base.layers])):
         assert est.batch_invariant()
         whole = est.forward_checked(states, locations)
         probe = [*range(40), *range(n - 40, n)]
@@ -279,12 +284,17 @@ def test_a_states_values_do_not_depend_on_its_batch(hidden: tuple[int, ...]) -> 
             for alone, together in zip(est.forward_checked(states[i:i + 1], locations[i:i + 1]),
                                        whole, strict=True):
                 assert alone.view(np.uint32).tolist() == together[i:i + 1].view(np.uint32).tolist()
-        for size in [*range(2, 3 * ROW_BLOCK + 2), MAX_ROWS - 1, MAX_ROWS + 1]:
+        for size in [*range(2, 3 * ROW_BLOCK + 2), 100, MAX_ROWS - 1, MAX_ROWS + 1]:
             got = [est.forward_checked(states[j:j + size], locations[j:j + size])
                    for j in range(0, n, size)]
             for part, full in zip(zip(*got, strict=True), whole, strict=True):
                 np.testing.assert_array_equal(np.concatenate(part).view(np.uint32),
                                               full.view(np.uint32))
+        # One location for all, as an index or a (1,) array, across the chunking too.
+        for one in (0, np.array([0])):
+            np.testing.assert_array_equal(
+                est.forward_checked(states, one)[0].view(np.uint32),
+                est.forward_checked(states, np.zeros(n, np.int64))[0].view(np.uint32))
 
 
 def test_the_batch_invariance_check_sees_a_forward_pass_that_depends_on_its_batch(

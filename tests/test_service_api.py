@@ -104,9 +104,9 @@ def test_single_queries_of_one_loop_turn_share_one_forward_pass(
         tasks[7].cancel()
         return await asyncio.gather(*tasks, return_exceptions=True)
 
-    before = svc.coalescer.passes
+    before = svc.coalescer.passes, svc.coalescer.queries
     answers = client.portal.call(together)
-    assert svc.coalescer.passes == before + 1
+    assert (svc.coalescer.passes, svc.coalescer.queries) == (before[0] + 1, before[1] + 39)
     assert isinstance(answers[7], asyncio.CancelledError)
     refused = {5} | {i for i in range(40) if i % 4 == 1}  # Fallen is unsafe: out of domain
     for i, got in enumerate(answers):

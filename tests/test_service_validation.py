@@ -357,7 +357,8 @@ def test_engine_answers_what_the_estimator_answers_bit_for_bit(
 # the same verdict, and when accepted, the same arrays.
 
 NUMBER = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=False, allow_infinity=False),
-                   st.sampled_from([0, 1, 0.0, 1.0, -0.0, 1e39, -1e39, 2**70, 3.4e38]))
+                   st.sampled_from([0, 1, 0.0, 1.0, -0.0, 1e39, -1e39, 2**70, 3.4e38,
+                                   2**53 + 3, 2**64 - 1, -(2**63) - 1]))
 VALUE = st.one_of(NUMBER, st.booleans(), st.booleans(), st.none(), st.text(max_size=3),
                   st.lists(NUMBER, max_size=2), st.just({}), st.just({"a": 1, "b": 2}))
 NAME = st.sampled_from(["Upright", "Fallen"])

@@ -43,8 +43,10 @@ values would depend on how many states share its batch, so coalesced queries, a
 Verified on the machine that runs it (`tests/test_estimator.py`, and
 `batch_invariant` at the service's start)."""
 MAX_ROWS = 1024
-"""... and at most this many states per BLAS call: above some size BLAS changes kernels
-for the same shapes."""
+"""... and at most this many rows per BLAS call (a state with a margin is 1 + 2 * n_state
+rows): above some size BLAS changes kernels for the same shapes. For a state of over
+60 dimensions with a margin, a block alone exceeds it; `batch_invariant` then says
+whether that still holds."""
 DEFAULT_SNAP = -0.9
 """Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
 close enough to -1 to stop the erosion, far enough from the midpoint not to inflate the
@@ -383,6 +385,7 @@ class Estimator:
         # A step along the scaled state moves the first layer linearly: fold it in once.
         # (1 + 2S, 1, H): broadcast against (n, H), the rows of every state at once.
         self._offsets = (neighbourhood(n_state, self.margin) @ self._w_state)[:, None, :]
+        self._rows_per_state = self._offsets.shape[0] if self.margin > 0.0 else 1
         self._act = NP_ACTIVATIONS[activation]
 
     def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
@@ -430,11 +433,12 @@ class Estimator:
     def _own(self, states: np.ndarray, locations: int | np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         n = states.shape[0]
-        if n > MAX_ROWS:
-            per_row = isinstance(locations, np.ndarray) and locations.ndim
-            parts = [self._own(states[i:i + MAX_ROWS],
-                               locations[i:i + MAX_ROWS] if per_row else locations)
-                     for i in range(0, n, MAX_ROWS)]
+        # At most MAX_ROWS rows per BLAS call, counting the margin's neighbours of each state.
+        cap = max(ROW_BLOCK, MAX_ROWS // self._rows_per_state // ROW_BLOCK * ROW_BLOCK)
+        if n > cap:
+            per_row = isinstance(locations, np.ndarray) and locations.shape == (n,)
+            parts = [self._own(states[i:i + cap], locations[i:i + cap] if per_row else locations)
+                     for i in range(0, n, cap)]
             served = np.concatenate([p[0] for p in parts])
             return (served, served) if self.margin == 0.0 else (
                 served, np.concatenate([p[1] for p in parts]))
