@@ -95,8 +95,8 @@ class QueryEngine:
         res = self.answer(states, locations, threshold, refuse)
         n = int(res.safety.shape[0])
         outside = res.out_of_domain is not None
-        return {  # the mask as lists: orjson writes them faster than a 2-D integer array
-            "count": n, "mask": res.mask.tolist(), "safety": res.safety,
+        return {
+            "count": n, "mask": res.mask, "safety": res.safety,
             "all_blocked": res.all_blocked, "fallback": res.fallback,
             "state_value": res.state_value, "threshold": threshold,
             "out_of_domain": res.out_of_domain if outside else np.zeros(n, dtype=bool),

@@ -336,7 +336,7 @@ def test_engine_answers_what_the_estimator_answers_bit_for_bit(
             np.testing.assert_array_equal(_bits(many["safety"][sel]), _bits(ref.safety))
             np.testing.assert_array_equal(_bits(many["state_value"][sel]),
                                           _bits(ref.state_value))
-            np.testing.assert_array_equal(np.asarray(many["mask"])[sel], ref.mask)
+            np.testing.assert_array_equal(many["mask"][sel], ref.mask)
             np.testing.assert_array_equal(many["fallback"][sel], ref.fallback)
     taus = rng.choice([-0.1, 0.0, 0.05], 37).tolist()
     rows = engine.rows(states[:37], locs[:37], taus)
