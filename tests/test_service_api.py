@@ -98,15 +98,18 @@ def test_single_queries_of_one_loop_turn_share_one_forward_pass(
          **({} if t is None else {"threshold": t})}).encode())
         for i, (s, t) in enumerate(zip(states, taus, strict=True))]
 
-    async def together() -> list[Any]:
+    async def together() -> tuple[list[Any], tuple[int, int]]:
+        # Two queries in one turn: company, so the first query of a turn waits for more.
+        await asyncio.gather(*(svc.coalescer.answer(queries[0]) for _ in range(2)))
+        before = svc.coalescer.passes, svc.coalescer.queries
         tasks = [asyncio.ensure_future(svc.coalescer.answer(q)) for q in queries]
         await asyncio.sleep(0)  # every task has joined the pass, which has not run yet
         tasks[7].cancel()
-        return await asyncio.gather(*tasks, return_exceptions=True)
+        answers = await asyncio.gather(*tasks, return_exceptions=True)
+        return answers, (svc.coalescer.passes - before[0], svc.coalescer.queries - before[1])
 
-    before = svc.coalescer.passes, svc.coalescer.queries
-    answers = client.portal.call(together)
-    assert (svc.coalescer.passes, svc.coalescer.queries) == (before[0] + 1, before[1] + 39)
+    answers, (passes, answered) = client.portal.call(together)
+    assert (passes, answered) == (1, 39)
     assert isinstance(answers[7], asyncio.CancelledError)
     refused = {5} | {i for i in range(40) if i % 4 == 1}  # Fallen is unsafe: out of domain
     for i, got in enumerate(answers):
@@ -124,6 +127,37 @@ def test_single_queries_of_one_loop_turn_share_one_forward_pass(
         assert (got["fallback"], got["all_blocked"]) == (int(ref.fallback[0]),
                                                          bool(ref.all_blocked[0]))
         assert got["state_value"] == ref.state_value[0] and got["out_of_domain"] is False
+
+
+def test_a_lone_client_pays_no_wait_for_company(make_client: Callable[..., TestClient]
+                                                ) -> None:
+    # Queries that come one per turn of the loop (a control loop) are answered at once;
+    # two in one turn make the first query of the next turns wait one turn for more.
+    from service.coalesce import QUIET_AFTER
+
+    client = make_client()
+    svc = client.app.state.svc
+    query = svc.validator.mask(b'{"state": [0.1, 0.2], "location": "Upright"}')
+
+    async def waited() -> bool:  # whether answering took a turn of the loop
+        turned: list[bool] = []
+        asyncio.get_running_loop().call_soon(turned.append, True)
+        await svc.coalescer.answer(query)
+        waited = bool(turned)
+        await asyncio.sleep(0)  # the next query comes in a later turn
+        await asyncio.sleep(0)
+        return waited
+
+    async def lone_then_company_then_lone() -> list[bool]:
+        out = [await waited() for _ in range(3)]
+        await asyncio.gather(*(svc.coalescer.answer(query) for _ in range(2)))
+        out += [await waited() for _ in range(QUIET_AFTER + 2)]
+        return out
+
+    seen = client.portal.call(lone_then_company_then_lone)
+    assert seen[:3] == [False] * 3  # a lone client from the start
+    assert seen[3:3 + QUIET_AFTER - 1] == [True] * (QUIET_AFTER - 1)  # company was seen
+    assert seen[-2:] == [False, False]  # and forgotten after QUIET_AFTER lone passes
 
 
 def test_where_batches_change_answers_each_query_gets_its_own_pass(
