@@ -198,11 +198,13 @@ Reading:
 - The answer (validation, the answer of one query, the response's bytes) costs about
   {answer_warm:.0f} us when the mask route repeats, and about {answer_cold:.0f} us when each
   query follows another route, as it does in a server between HTTP parsing and the event
-  loop: numpy's per-call machinery runs from cold caches. That is what a lone control
-  loop pays per query.
+  loop: numpy's per-call machinery runs from cold caches. Both include one turn of the
+  loop: called back to back in one coroutine, the requests all come in one turn, so
+  each waits a turn for company (`service.coalesce`), as under load in a server; a
+  lone client in a server, one query per turn, is answered without it.
 - With {TOGETHER} requests in flight, as in figure 1, the queries that reach the loop in
-  one turn share one forward pass (`service.coalesce`): {us["together"]:.1f} us per
-  request, {live / us["together"]:.2f}x the floor's rate.
+  one turn share one forward pass: {us["together"]:.1f} us per request,
+  {live / us["together"]:.2f}x the floor's rate.
 """
 
 
