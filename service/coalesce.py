@@ -11,9 +11,9 @@ as soon as the loop has run the request tasks already scheduled.
 
 The yield is an extra turn of the loop, which a lone client pays for nothing
 (and while the learner thread holds the GIL, a turn can take milliseconds). So
-the first query of a turn yields only while recent passes had company: after
-`QUIET_AFTER` passes in a row of one query each it answers at once, and a
-second query in the same turn brings the yield back.
+the first query of a turn yields only while the last pass had company: after
+a pass of one query (`QUIET_AFTER`) it answers at once, and a second query in
+the same turn brings the yield back.
 
 What a query is answered does not depend on the queries beside it: the
 forward pass is batch-invariant (`trainer.estimator.ROW_BLOCK`), and each
@@ -35,10 +35,12 @@ from service.validation import BadInput, MaskInput
 
 Pending = tuple[MaskInput, "asyncio.Future[dict[str, Any]]"]
 
-QUIET_AFTER = 16
+QUIET_AFTER = 1
 """Passes in a row of one query each after which the first query of a turn stops
 yielding for company (a lone control loop then pays nothing); a second query in
-one turn brings the yield back."""
+one turn brings the yield back. One: under load a pass has company, and every extra
+turn of the loop is a chance for the learner thread to take the GIL
+(docs/DESIGN_NOTES.md)."""
 
 
 class MaskCoalescer:

@@ -99,8 +99,8 @@ def test_single_queries_of_one_loop_turn_share_one_forward_pass(
         for i, (s, t) in enumerate(zip(states, taus, strict=True))]
 
     async def together() -> tuple[list[Any], tuple[int, int]]:
-        # Two queries in one turn: company, so the first query of a turn waits for more.
-        await asyncio.gather(*(svc.coalescer.answer(queries[0]) for _ in range(2)))
+        # Queries in one turn: company, so the first query of a turn waits for more.
+        await asyncio.gather(*(svc.coalescer.answer(queries[0]) for _ in range(3)))
         before = svc.coalescer.passes, svc.coalescer.queries
         tasks = [asyncio.ensure_future(svc.coalescer.answer(q)) for q in queries]
         await asyncio.sleep(0)  # every task has joined the pass, which has not run yet
@@ -132,7 +132,8 @@ def test_single_queries_of_one_loop_turn_share_one_forward_pass(
 def test_a_lone_client_pays_no_wait_for_company(make_client: Callable[..., TestClient]
                                                 ) -> None:
     # Queries that come one per turn of the loop (a control loop) are answered at once;
-    # two in one turn make the first query of the next turns wait one turn for more.
+    # several in one turn make the first query of the next turn wait one turn for more,
+    # until a pass answers one query alone (QUIET_AFTER).
     from service.coalesce import QUIET_AFTER
 
     client = make_client()
@@ -150,13 +151,15 @@ def test_a_lone_client_pays_no_wait_for_company(make_client: Callable[..., TestC
 
     async def lone_then_company_then_lone() -> list[bool]:
         out = [await waited() for _ in range(3)]
-        await asyncio.gather(*(svc.coalescer.answer(query) for _ in range(2)))
+        # The first of three is answered at once; the second sees company and waits,
+        # and the third joins its pass: a pass with company.
+        await asyncio.gather(*(svc.coalescer.answer(query) for _ in range(3)))
         out += [await waited() for _ in range(QUIET_AFTER + 2)]
         return out
 
     seen = client.portal.call(lone_then_company_then_lone)
     assert seen[:3] == [False] * 3  # a lone client from the start
-    assert seen[3:3 + QUIET_AFTER - 1] == [True] * (QUIET_AFTER - 1)  # company was seen
+    assert seen[3:3 + QUIET_AFTER] == [True] * QUIET_AFTER  # company was seen
     assert seen[-2:] == [False, False]  # and forgotten after QUIET_AFTER lone passes
 
 
