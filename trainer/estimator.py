@@ -449,10 +449,7 @@ class Estimator:
         x[:n] = states
         x *= self._inv_scale
         h = x @ self._w_state
-        if isinstance(locations, np.ndarray) and locations.ndim:
-            h[:n] += self._loc_bias[locations]
-        else:
-            h += self._loc_bias[locations]
+        h[:n] += self._loc_bias[locations]  # one row, (1, H) or (n, H): the padding needs none
         if self.margin > 0.0:
             m = h.shape[0]
             # Rows: the state itself, then its 2 * n_state neighbours, as one batch.
