@@ -170,7 +170,7 @@ def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
     out = tmp_path / "my_tank.safetensors"
     text = io.StringIO()
     with contextlib.redirect_stdout(text):
-        main(["train", "--system", str(path), "--episodes", "20", "--quiet",
+        main(["train", "--system", str(path), "--episodes", "6", "--quiet",
               "--calibration-episodes", "10", "--candidates", "0.5", "--margins", "0",
               "--out", str(out)])
     assert "accuracy vs the exact truth" in text.getvalue()

@@ -21,7 +21,7 @@ QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_ever
          "closed_loop_episodes": 30, "deployed_episodes": 2,
          # A coarse calibration grid: the full one's ends and a few steps between.
          "calibration_candidates": (-0.5, 0.0, 0.5, 0.8, 0.9, 0.95, 0.99),
-         "calibration_margins": (0.0, 0.005, 0.02, 0.05, 0.15)}
+         "calibration_margins": (0.0, 0.02, 0.15)}
 QUICK_TRAIN = {"learning_starts": 64}
 
 
