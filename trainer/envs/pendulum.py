@@ -56,7 +56,6 @@ from trainer.monitor import Monitor, monitor_inputs, upright_fallen_monitor
 ENV_ID = "safety_estimator/InversePendulum-v0"
 STATE_NAMES = ("theta", "omega")
 ACTION_NAMES = ("push_left", "push_right")
-STATE_NAMES = ("theta", "omega")
 
 
 @dataclass(frozen=True)
