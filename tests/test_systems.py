@@ -339,6 +339,46 @@ def test_the_wrapper_posts_every_transition_in_batches_with_ids() -> None:
     assert all(t["action"] in (0, 1, 2) for t in sent)
 
 
+def test_a_failed_mask_query_leaves_no_mask_and_no_skipped_transition() -> None:
+    # A sensor glitch or a service outage fails the query of the state a step led to. A
+    # caller that catches it must not act on the previous state's mask, and the next
+    # step's transition must start at the state the failed step reached.
+    class Flaky(EstimatorSource):
+        down = False
+
+        def query(self, states, locations):  # noqa: ANN001, ANN201
+            if self.down:
+                raise ConnectionError("service unreachable")
+            return super().query(states, locations)
+
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[dict] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.sent += list(items)
+
+    for vector in (False, True):
+        source, sink = Flaky(load_estimator_of_tank()), Sink()
+        env = (SafetyMaskVector(gym.make_vec("safety_estimator/Tank-v0", num_envs=1), source,
+                                sink=sink, batch_size=1) if vector else
+               SafetyMask(gym.make("safety_estimator/Tank-v0"), source, sink=sink,
+                          batch_size=1))
+        env.reset(seed=3)
+        first = np.asarray(env.action_masks()).reshape(-1)
+        source.down = True
+        with pytest.raises(ConnectionError):
+            env.step(np.array([1]) if vector else 1)
+        with pytest.raises(RuntimeError, match="its query failed .*service unreachable"):
+            env.action_masks()  # not the mask of the state before
+        reached = sink.sent[-1]["next_state"]
+        source.down = False
+        env.step(np.array([1]) if vector else 1)  # the caller goes on ("hold")
+        assert sink.sent[-1]["state"] == reached  # s2 -> s3, not s1 -> s3
+        assert len(sink.sent) == 2 and first.any()
+        env.close()
+
+
 def test_a_failed_post_never_stops_the_loop_and_is_posted_again_under_its_id() -> None:
     class Refused(Exception):
         status = 422  # as service.client.ServiceError: the service refused the content

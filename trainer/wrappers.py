@@ -106,6 +106,10 @@ class _Tracker:
         self.source, self.spec, self.monitor = source, source.spec, source.spec.monitor
         self.locations = np.full(n, self.monitor.initial_index, dtype=np.int64)
         self.result: MaskResult | None = None
+        """The mask at the current states; None before the first query and after a failed
+        one, so that no earlier state's mask stands in for the current one."""
+        self.query_error: str | None = None
+        """Why the last query failed (None while it answered)."""
         self.sink, self.batch_size = sink, batch_size
         self.pending: list[dict[str, Any]] = []
         """Transitions not yet in a batch."""
@@ -120,10 +124,16 @@ class _Tracker:
 
     def ask(self, obs: np.ndarray) -> MaskResult:
         names = [self.monitor.locations[i] for i in self.locations]
+        self.result = None
         # The domain is judged on the values observed (float64, as the service judges what
         # it is sent); the network casts its input itself.
-        self.result = self.source.query(np.asarray(obs, np.float64).reshape(len(names), -1),
-                                        names)
+        try:
+            self.result = self.source.query(
+                np.asarray(obs, np.float64).reshape(len(names), -1), names)
+        except Exception as e:
+            self.query_error = f"{type(e).__name__}: {e}"
+            raise
+        self.query_error = None
         return self.result
 
     def step(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray,
@@ -226,8 +236,10 @@ class _Counts:
     tracker: _Tracker
 
     def _permitted(self) -> np.ndarray:
-        if self.tracker.result is None:
-            raise RuntimeError("call reset() first")
+        if self.tracker.result is None:  # fail closed: no mask vouches for these states
+            error = self.tracker.query_error
+            raise RuntimeError("call reset() first" if error is None else
+                               f"no mask for the current state: its query failed ({error})")
         return self.tracker.result.permitted.copy()
 
     @property
@@ -265,14 +277,18 @@ class SafetyMask(_Counts, gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         g = self.tracker.step(self._obs, np.array([int(action)]), obs)
+        # The next transition starts here even if the mask query below fails (the caller
+        # may catch that and step again): no transition may skip a state.
+        self._obs = np.asarray(obs)
         fell = bool(g[0] < 0)
         terminated = bool(terminated) or (fell and self.terminate_on_fall)
         # The mask and location of where the step led, before an ending episode puts the
         # monitor back at its initial location (a fall is reported at the unsafe one).
-        mask_info = self._mask_info(obs)
-        if terminated or truncated:
-            self.tracker.end(np.array([True]), np.array([fell]))
-        self._obs = np.asarray(obs)
+        try:
+            mask_info = self._mask_info(obs)
+        finally:
+            if terminated or truncated:
+                self.tracker.end(np.array([True]), np.array([fell]))
         return obs, reward, terminated, truncated, {**info, "fell": fell, **mask_info,
                                                     **self.tracker.take_error()}
 
@@ -344,10 +360,12 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                 "that end their episode where the monitor says the system failed (use "
                 "SafetyMask for one env, which ends the episode itself)")
         done = (ended | fell) & live
-        res = self.tracker.ask(obs)  # where each step led, before ending episodes restart
-        self.tracker.end(done, fell)
-        self._restart = done
-        self._obs = np.asarray(obs)
+        try:
+            res = self.tracker.ask(obs)  # where each step led, before ending episodes restart
+        finally:  # the bookkeeping of this step stands even if the query fails (SafetyMask)
+            self.tracker.end(done, fell)
+            self._restart = done
+            self._obs = np.asarray(obs)
         return obs, rewards, np.asarray(terminated) | fell, truncated, {
             **info, "fell": fell, "action_mask": res.permitted.copy(), **tracker.take_error()}
 
