@@ -26,10 +26,11 @@ import numpy as np
 
 from service.client import SafetyClient
 from service.testing import free_port
-from trainer import load_estimator
+from trainer import load_checkpoint
+from trainer.checkpoint import default_checkpoint_path
 from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
 from trainer.estimator import MaskResult
-from trainer.evaluation import closed_loop_setup
+from trainer.evaluation import closed_loop_setup, trained_physics
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,8 +87,9 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "BENCH_SHIELD.md")
     args = p.parse_args()
 
-    est = load_estimator()
-    system, truth, _ = closed_loop_setup(est.spec)
+    ck = load_checkpoint(default_checkpoint_path())  # what the service serves by default
+    est = ck.estimator()
+    system, truth, _ = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance))
     rng = np.random.default_rng(0)
     starts = {"start": system.sample_starts(args.episodes, rng),
               "region": region_starts(truth, args.episodes, rng)}

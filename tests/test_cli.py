@@ -145,6 +145,45 @@ def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
     assert "margins must be numbers in [0, 1]" in capsys.readouterr().err
 
 
+def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The bundled network with a provenance that says it learned a weaker push (force 1.8
+    # N, not 2.0): at its served 0.925 that plant's truth has leaks, so calibration on
+    # the physics it names must refuse what calibration on the default physics passes.
+    from trainer import load_checkpoint
+    from trainer.checkpoint import Provenance, default_checkpoint_path, save_checkpoint
+    from trainer.evaluation import trained_physics
+    from trainer.registry import load_system
+
+    ck = load_checkpoint(default_checkpoint_path())
+    config = {**(ck.meta.provenance.config or {})}
+    config["pendulum"] = {**config["pendulum"], "force": 1.8}
+    weak = tmp_path / "weak.safetensors"
+    save_checkpoint(weak, ck.spec, ck.layers, ck.meta.network.activation, ck.served_threshold,
+                    ck.meta.provenance.model_copy(update={"config": config}),
+                    calibration=ck.meta.calibration)
+    assert trained_physics(ck.spec, load_checkpoint(weak).meta.provenance).force == 1.8
+    grid = ["--candidates", "0.925", "--margins", "0", "--calibration-episodes", "5"]
+    assert cli.main(["calibrate", str(weak), "--out", str(tmp_path / "w2.safetensors"),
+                     *grid]) == 2
+    said = capsys.readouterr().out
+    assert "leak" in said
+    png = ["--png", str(tmp_path / "heatmap.png")]  # not beside the bundled checkpoint
+    assert cli.main(["evaluate", str(weak), "--threshold", "0.925", "--episodes", "2",
+                     *png]) == 0
+    weak_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
+    assert cli.main(["evaluate", str(default_checkpoint_path()), "--threshold", "0.925",
+                     "--episodes", "2", *png]) == 0
+    own_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
+    assert weak_iou and own_iou and weak_iou != own_iou  # another truth judged it
+    # Stored physics this trainer cannot simulate is refused, not replaced by the defaults.
+    with pytest.raises(ValueError, match="no pendulum physics this trainer knows"):
+        trained_physics(ck.spec, Provenance(config={"pendulum": {**config["pendulum"],
+                                                                 "wind": 1.0}}))
+    assert trained_physics(ck.spec, Provenance()) is None
+    assert trained_physics(load_system("tank").spec, Provenance(config=config)) is None
+
+
 def _bad_hook_system(tmp_path: Path) -> str:
     import json
 

@@ -37,6 +37,7 @@ from trainer.evaluation import (
     closed_loop_setup,
     evaluate,
     shield_report,
+    trained_physics,
     truth_accuracy,
 )
 from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
@@ -121,7 +122,7 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
-    _, truth, _ = closed_loop_setup(result.spec, loaded=system)
+    _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
         print(f"accuracy vs the exact truth (blocked actions, training tau="
@@ -148,7 +149,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum,
                            loaded=system)
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
-        "violation_episodes": violations, "mean_return_last50": last}, system)
+        "violation_episodes": violations, "mean_return_last50": last}, system, cfg.pendulum)
     result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
                        metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
@@ -169,9 +170,10 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
 def cmd_calibrate(args: argparse.Namespace) -> int:
     ck = load_checkpoint(args.checkpoint)
     loaded = _checked_system(args, ck.spec)
+    physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
     est = ck.estimator()
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
-    cal = calibrate_estimator(est, args.calibration_rule, loaded=loaded)
+    cal = calibrate_estimator(est, args.calibration_rule, physics, loaded)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:
         print("nothing written (--allow-unsafe writes the failed calibration anyway, with "
@@ -180,8 +182,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     served, margin = cal.served(est.threshold, est.margin)
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, ck.controller_q(),
-                           loaded=loaded)
-    metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training, loaded=loaded)}
+                           params=physics, loaded=loaded)
+    metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training, loaded=loaded,
+                                                       params=physics)}
     prov = ck.meta.provenance.model_copy(update={
         "base_checkpoint": Path(args.checkpoint).name, "base_sha256": ck.sha256,
         "base_command": ck.meta.provenance.command,
@@ -206,7 +209,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(bad)
     ck = load_checkpoint(args.checkpoint)
     est = ck.estimator()
-    system, truth, gt = closed_loop_setup(est.spec, loaded=_checked_system(args, ck.spec))
+    system, truth, gt = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance),
+                                          _checked_system(args, ck.spec))
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
     thresholds = [args.threshold] if args.threshold is not None else sorted(
         {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())

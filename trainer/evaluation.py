@@ -9,11 +9,12 @@ predicted blocked when Q(s, Upright, a) <= threshold (eq. 15).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
 
+from trainer.checkpoint import Provenance
 from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
@@ -82,6 +83,29 @@ def exact_truth(gt: GroundTruth) -> ExactTruth:
                       grid_shape=gt.viable.shape)
 
 
+def trained_physics(spec: SystemSpec, provenance: Provenance) -> PendulumParams | None:
+    """The pendulum physics a checkpoint's run trained on (`Provenance.config`), so that
+    calibration and evaluation judge the plant the network learned, not the default one;
+    None for another system or a provenance that does not say (the defaults then).
+
+    Raises ValueError for stored physics this trainer cannot simulate (a field it does
+    not know, a value of the wrong kind): judging another plant would vouch for nothing.
+    """
+    stored = (provenance.config or {}).get("pendulum") if spec.name == "inverse_pendulum" \
+        else None
+    if stored is None:
+        return None
+    known = {f.name for f in fields(PendulumParams)}
+    unknown = sorted(set(stored) - known) if isinstance(stored, dict) else None
+    if unknown is None or unknown:
+        raise ValueError(f"the checkpoint's provenance config.pendulum is no pendulum physics "
+                         f"this trainer knows ({'not an object' if unknown is None else unknown})")
+    try:
+        return PendulumParams(**stored)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"the checkpoint's provenance config.pendulum: {e}") from None
+
+
 def closed_loop_setup(
     spec: SystemSpec, params: PendulumParams | None = None, loaded: System | None = None,
 ) -> tuple[RolloutSystem | None, ExactTruth | None, GroundTruth | None]:
@@ -143,11 +167,12 @@ def calibrate_estimator(
 def checkpoint_metrics(
     est: Estimator, report: ClosedLoopReport, training_threshold: float,
     extra: dict[str, Any] | None = None, loaded: System | None = None,
+    params: PendulumParams | None = None,
 ) -> dict[str, Any]:
     """The metrics a checkpoint carries: accuracy at both thresholds (where the system has
-    an exact truth) and the closed loop (`loaded`: see `closed_loop_setup`)."""
+    an exact truth) and the closed loop (`params`, `loaded`: see `closed_loop_setup`)."""
     out: dict[str, Any] = dict(extra or {})
-    _, truth, gt = closed_loop_setup(est.spec, loaded=loaded)
+    _, truth, gt = closed_loop_setup(est.spec, params, loaded)
     raw = est.with_margin(0.0)
     if truth is not None:
         region = "|theta| < 0.35, |omega| <= 2" if gt is not None else "the exact truth's states"

@@ -56,6 +56,7 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         variant=base.meta.provenance.variant,
         seed=base.meta.provenance.seed,
         episodes=base.meta.provenance.episodes,
+        config=base.meta.provenance.config,  # the plant it trained on judges it
         updates=export.updates,
         base_checkpoint=display_name(base.path, svc.settings),
         base_sha256=base.sha256,
