@@ -230,12 +230,29 @@ class _Request:
     future: concurrent.futures.Future[TransitionAck]
 
 
+Statements = list[tuple[str, tuple[Any, ...]]]
+"""SQL texts with their arguments, run in one transaction."""
+
+
 @dataclass
 class _Chore:
     """Work for the writer besides batches: a quarantine record, a write probe."""
 
-    sql: list[tuple[str, tuple[Any, ...]]]
+    transactions: list[Statements]
+    """Committed one after the other (the probe's scratch row must be on disk before its
+    delete: in one transaction the two would cancel out and write nothing)."""
+    size: int
+    """Bytes it writes (see `TransitionLog._wrote`)."""
     future: concurrent.futures.Future[None]
+
+
+def _size(b: TransitionBatch) -> int:
+    """The bytes a batch's rows carry into the log: every value at 8 bytes (a state as its
+    float64 blob), the sequence number, the time and the batch id (twice, with its
+    `batches` row). An upper bound of what SQLite stores, since it packs small integers."""
+    n = len(b)
+    key = 0 if b.batch_id is None else len(b.batch_id.encode()) + 40
+    return sum(getattr(b, c.name).size for c in COLUMNS) * 8 + n * (16 + key) + key
 
 
 _STOP = object()
@@ -272,7 +289,9 @@ class TransitionLog:
         self._rows_per_statement = 1
         self._closed = True
         self.write_error: str | None = None
-        """Why the last write failed; None once a write succeeds again."""
+        """Why the last write failed; None once a write as large succeeds (`_wrote`)."""
+        self._needed = 0
+        """Bytes of the largest write that failed since write_error was last cleared."""
         self.write_failures = 0
         self.quarantined = 0
         """Rows in the quarantine table."""
@@ -521,61 +540,77 @@ class TransitionLog:
             try:
                 self._commit(group)
             except Exception as e:  # never let the writer die: fail this group only
-                self._failed(e)
+                self._failed(e, sum(_size(req.batch) for req in group))
                 err = LogError(f"could not commit to the transition log: {e}", _no_space(e))
                 for req in group:
                     if not req.future.done():
                         req.future.set_exception(err)
-            else:
-                self.write_error = None
 
-    def _failed(self, e: BaseException) -> None:
+    def _failed(self, e: BaseException, size: int = 0) -> None:
+        """A write of `size` bytes failed (0: not one of the SQLite file's)."""
         full = _no_space(e)
         self.write_failures += 1
+        self._needed = max(self._needed, size)
         self.write_error = ("no space left on the data dir's device" if full
                             else f"{type(e).__name__}: {e}")
         # A full disk is an operating condition, not a bug: no traceback for it.
         log.error("transition log write failed: %s", self.write_error, exc_info=not full)
 
+    def _wrote(self, size: int) -> None:
+        """A write of `size` bytes committed: the write error is cleared only if it is at
+        least as large as the largest that failed. A file-size limit or an almost full disk
+        takes a small write and refuses every real batch, so a small success proves
+        nothing (readiness would flap to ready while each batch is refused)."""
+        if size >= self._needed:
+            self.write_error = None
+            self._needed = 0
+
     def _chore(self, chore: _Chore) -> None:
         conn = self._conn
         assert conn is not None
         try:
-            conn.execute("BEGIN IMMEDIATE")
-            try:
-                for sql, args in chore.sql:
-                    conn.execute(sql, args)
-                conn.execute("COMMIT")
-            except BaseException:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise
+            for statements in chore.transactions:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    for sql, args in statements:
+                        conn.execute(sql, args)
+                    conn.execute("COMMIT")
+                except BaseException:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+                    raise
         except Exception as e:
-            self._failed(e)
+            self._failed(e, chore.size)
             chore.future.set_exception(LogError(str(e), _no_space(e)))
         else:
-            self.write_error = None
+            self._wrote(chore.size)
             chore.future.set_result(None)
 
-    def _submit_chore(self, sql: list[tuple[str, tuple[Any, ...]]]
+    def _submit_chore(self, transactions: list[Statements], size: int
                       ) -> concurrent.futures.Future[None]:
         fut: concurrent.futures.Future[None] = concurrent.futures.Future()
         if self._closed:
             fut.set_exception(LogError("the transition log is closed"))
         else:
-            self._queue.put(_Chore(sql, fut))
+            self._queue.put(_Chore(transactions, size, fut))
         return fut
 
     def probe(self) -> concurrent.futures.Future[None]:
-        """A tiny write: does the log take writes again (after a failure)?"""
-        return self._submit_chore([("INSERT OR REPLACE INTO meta VALUES ('write_probe', ?)",
-                                    (str(time.time()),))])
+        """Does the log take writes again (after a failure)? A write as large as the largest
+        that failed: a scratch row of that many bytes, committed (a rolled-back write could
+        stay in the page cache and never meet the full disk), then deleted."""
+        size = max(1, self._needed)
+        return self._submit_chore(
+            [[("INSERT OR REPLACE INTO meta VALUES ('write_probe', zeroblob(?))", (size,))],
+             [("DELETE FROM meta WHERE key = 'write_probe'", ())]], size)
 
     def quarantine(self, seqs: list[int], reason: str) -> concurrent.futures.Future[None]:
         """Record rows the learner must never train on; replays skip them from now on."""
         now = time.time()
-        return self._submit_chore([("INSERT OR IGNORE INTO quarantine VALUES (?, ?, ?)",
-                                    (int(q), reason[:500], now)) for q in seqs])
+        reason = reason[:500]
+        return self._submit_chore([[("INSERT OR IGNORE INTO quarantine VALUES (?, ?, ?)",
+                                     (int(q), reason, now)) for q in seqs]],
+                                  len(seqs) * (len(reason.encode(errors="replace")) + 16))
 
     def _commit(self, group: list[_Request]) -> None:
         conn = self._conn
@@ -585,6 +620,7 @@ class TransitionLog:
         committed: list[Committed] = []
         next_seq = self.last_seq + 1
         added = 0
+        written = 0
         conn.execute("BEGIN IMMEDIATE")
         try:
             for req in group:
@@ -614,6 +650,7 @@ class TransitionLog:
                 committed.append(Committed(next_seq, b))
                 next_seq += n
                 added += n
+                written += _size(b)
             conn.execute("COMMIT")
         except BaseException:
             if conn.in_transaction:
@@ -621,6 +658,7 @@ class TransitionLog:
             raise
         self.last_seq = next_seq - 1
         self.count += added
+        self._wrote(written)  # before the identity record, whose failure must stand
         if added:
             try:
                 self._note_commit()

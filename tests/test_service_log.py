@@ -247,6 +247,50 @@ def test_closed_log_refuses(tmp_path: Path) -> None:
         tl.submit(batch(1))
 
 
+def _page_limit(log: TransitionLog, pages: int | None) -> None:
+    """Cap the SQLite file at its size + `pages` (None: lift the cap), on the writer thread.
+
+    SQLite's max_page_count fails a write that would grow the file past it with
+    SQLITE_FULL, as a file-size limit or an almost full disk does: a small write fits,
+    a batch does not.
+    """
+    with contextlib.closing(sqlite3.connect(log.path)) as db:
+        size = int(db.execute("PRAGMA page_count").fetchone()[0])
+    cap = 2**31 - 2 if pages is None else size + pages
+    log._submit_chore([[(f"PRAGMA max_page_count = {cap}", ())]], 0).result(10)
+
+
+def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
+        log: TransitionLog) -> None:
+    log.append_sync(batch(10))
+    _page_limit(log, 4)
+    with pytest.raises(LogError, match="could not commit") as refused:
+        log.append_sync(batch(2000, seed=1))
+    assert refused.value.no_space and log.write_error is not None
+    # What made readiness flap: a small write still works, yet every batch of 2000 fails.
+    assert log.append_sync(batch(1, seed=2)).count == 1
+    assert log.write_error is not None
+    for _ in range(2):  # each readiness probe writes as much as the failed batch: refused
+        with pytest.raises(LogError, match="full"):
+            log.probe().result(10)
+        assert log.write_error is not None
+    with pytest.raises(LogError, match="could not commit"):
+        log.append_sync(batch(2000, seed=1))
+    _page_limit(log, None)  # room again: the probe's write of that size works
+    log.probe().result(10)
+    assert log.write_error is None
+    assert log.append_sync(batch(2000, seed=1)).count == 2000
+    with sqlite3.connect(log.path) as db:  # the probe's scratch row is gone
+        assert db.execute("SELECT count(*) FROM meta WHERE key = 'write_probe'").fetchone() == (0,)
+    # A real batch as large as the failed one clears the error as well.
+    _page_limit(log, 4)
+    with pytest.raises(LogError, match="could not commit"):
+        log.append_sync(batch(2000, seed=3))
+    _page_limit(log, None)
+    log.append_sync(batch(2000, seed=3))
+    assert log.write_error is None
+
+
 # --------------------------------------------------------------------------- body limit
 
 

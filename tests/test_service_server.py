@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import importlib.util
+import json
 import sqlite3
 import sys
 import threading
@@ -173,6 +174,47 @@ def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
             nice = thread_niceness(server.proc.pid)
             assert list(nice.values()).count(10) == 1, nice
             assert nice[server.proc.pid] == 0  # the main thread: the event loop
+
+
+def test_websocket_ids_no_client_can_read_back_are_refused_and_the_session_goes_on(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # Through the real uvicorn: an id over 64 bits used to make the error reply itself
+    # raise (orjson cannot write it), which dropped the connection without a close frame;
+    # 2**64 came back as a float equal to the echo of 2**64 + 1.
+    from websockets.sync.client import connect
+
+    query = '"state": [0.1, 0.1], "location": "Upright"}'
+    ids = [str(2**64 + 1), str(2**64), str(-(2**63) - 1), str(2**53), "1" + "0" * 399,
+           "1e300"]
+    with ServerProcess(checkpoint, tmp_path / "data", {}, preloaded=True) as server, \
+            connect(f"ws://127.0.0.1:{server.port}/v1/stream", open_timeout=10) as ws:
+        for raw_id in ids:
+            for rest in ('"state": [0.1, NaN], "location": "Upright"}', query):
+                ws.send('{"type": "mask", "id": ' + raw_id + ", " + rest)
+                err = json.loads(ws.recv(timeout=10))
+                assert err["type"] == "error" and err["status"] == 422, (raw_id, err)
+                assert err["id"] is None and err["errors"][0]["loc"] == ["message", "id"]
+                assert "2**53 - 1" in err["detail"], err
+        for good_id in (2**53 - 1, -(2**53 - 1), "18446744073709551617"):  # echoed exactly
+            ws.send('{"type": "mask", "id": ' + json.dumps(good_id) + ", " + query)
+            reply = json.loads(ws.recv(timeout=10))
+            assert reply["type"] == "mask" and reply["id"] == good_id, reply
+            assert len(reply["mask"]) == 2
+    assert "Traceback" not in server.log()
+
+
+def test_a_stream_error_reply_that_cannot_be_written_is_the_internal_error() -> None:
+    # An error reply is sent from the handler of the message's error, so one that raised
+    # would drop the session: it becomes the 500 with id null (the session goes on).
+    from service.routes.stream import INTERNAL_REPLY, _error_reply
+
+    internal = json.loads(INTERNAL_REPLY)
+    assert (internal["type"], internal["id"], internal["status"]) == ("error", None, 500)
+    unwritable = [{"loc": ["body"], "msg": "bad", "type": "value_error", "input": object()}]
+    assert _error_reply(3, 422, unwritable) == INTERNAL_REPLY
+    reply = json.loads(_error_reply(3, 422, [{"loc": ["body"], "msg": "bad",
+                                              "type": "value_error"}]))
+    assert (reply["id"], reply["status"], reply["detail"]) == (3, 422, "body: bad")
 
 
 def thread_niceness(pid: int) -> dict[int, int]:

@@ -1,7 +1,7 @@
 """WS /v1/stream: mask queries and transitions over one connection, for a control loop.
 
 Client -> server, one JSON object per message, with an optional `id` that
-the reply echoes:
+the reply echoes (a string, a number within +-(2**53 - 1), or null):
 
     {"type": "mask", "id": 1, "state": [...], "location": "Upright"}
     {"type": "masks", "id": 2, "states": [[...], ...], "location": "Upright"}
@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import math
 from typing import Any
 
 import orjson
@@ -43,6 +42,13 @@ MAX_INFLIGHT = 16
 """Transition batches of one connection waiting for their commit at once."""
 
 KINDS = frozenset({"mask", "masks", "transitions"})
+
+MAX_ID_NUMBER = 2**53 - 1
+"""The largest magnitude of an id that is a number. Every integer up to it is exact in a
+float64 (JavaScript's Number.MAX_SAFE_INTEGER), so every client reads back the id it sent;
+beyond it two ids can come back equal (orjson reads an integer over 64 bits as a float:
+2**64 and 2**64 + 1 would both be echoed as 1.8446744073709552e+19), and an integer over
+64 bits cannot be written at all."""
 
 
 def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
@@ -67,15 +73,23 @@ def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
 
 
 def _message_id(obj: dict[str, Any]) -> Any:
-    """The message's `id`, echoed by the reply: a string, a finite number or null.
+    """The message's `id`, echoed by the reply: a string, a number of magnitude at most
+    MAX_ID_NUMBER (2**53 - 1), or null.
 
-    Anything else (an object, a list, a boolean, a number too large for a float,
-    which the reply could only echo as null, a string with a lone surrogate, which
-    no UTF-8 reply can carry) is refused with 422 and the reply's id is null.
+    Anything else (an object, a list, a boolean, a larger number, which some client
+    would read back as another id, a string with a lone surrogate, which no UTF-8 reply
+    can carry) is refused with 422 and the reply's id is null.
     """
     mid = obj.pop("id", None)
-    if mid is None or type(mid) is int or (type(mid) is float and math.isfinite(mid)):
+    if mid is None:
         return mid
+    if type(mid) is int or type(mid) is float:  # not bool, a subclass of int
+        if abs(mid) <= MAX_ID_NUMBER:  # False for NaN and infinity too
+            return mid
+        raise BadInput([{"loc": ["message", "id"], "type": "value_error",
+                         "msg": f"an id that is a number must lie within "
+                                f"+-{MAX_ID_NUMBER} (2**53 - 1), so that every JSON client "
+                                "reads it back exactly; send a larger id as a string"}])
     if type(mid) is str:
         try:
             mid.encode()
@@ -84,7 +98,33 @@ def _message_id(obj: dict[str, Any]) -> Any:
                              "msg": "id is not valid Unicode (a lone surrogate)"}]) from None
         return mid
     raise BadInput([{"loc": ["message", "id"], "type": "value_error",
-                     "msg": "id must be a string, a finite number or null"}])
+                     "msg": f"id must be a string, a number within +-{MAX_ID_NUMBER} or null"}])
+
+
+def _problem(status: int, detail: Any) -> dict[str, Any]:
+    # The problem members of the HTTP errors (status, title, detail, errors) beside the
+    # message type; the problem's own `type` (about:blank) says nothing here.
+    doc = problems.document(status, detail)
+    del doc["type"]
+    return doc
+
+
+INTERNAL_REPLY = dumps({"type": "error", "id": None,
+                        **_problem(500, problems.INTERNAL_ERROR)}).decode()
+"""The reply to a message that failed for a bug, serialised once: it cannot fail."""
+
+
+def _error_reply(mid: Any, status: int, detail: Any) -> str:
+    """An error reply as text; INTERNAL_REPLY if this one cannot be written.
+
+    An error reply is sent from the handler of the message's error: were it to raise, it
+    would escape that handler and drop the session without a close frame.
+    """
+    try:
+        return dumps({"type": "error", "id": mid, **_problem(status, detail)}).decode()
+    except Exception:  # a bug (something orjson cannot write): log it, answer the 500
+        log.exception("stream error reply could not be serialised")
+        return INTERNAL_REPLY
 
 
 def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
@@ -109,16 +149,15 @@ async def stream(ws: WebSocket) -> None:
     slots = asyncio.Semaphore(MAX_INFLIGHT)
     tasks: set[asyncio.Task[None]] = set()
 
-    async def send(doc: dict[str, Any]) -> None:
+    async def send_text(text: str) -> None:
         async with send_lock:
-            await ws.send_text(dumps(doc).decode())
+            await ws.send_text(text)
+
+    async def send(doc: dict[str, Any]) -> None:
+        await send_text(dumps(doc).decode())
 
     async def error(mid: Any, status: int, detail: Any) -> None:
-        # The problem members of the HTTP errors (status, title, detail, errors) beside the
-        # message type; the problem's own `type` (about:blank) says nothing here.
-        doc = problems.document(status, detail)
-        del doc["type"]
-        await send({"type": "error", "id": mid, **doc})
+        await send_text(_error_reply(mid, status, detail))
 
     async def ingest(mid: Any, body: bytes) -> None:
         try:
@@ -181,7 +220,7 @@ async def stream(ws: WebSocket) -> None:
                 raise
             except Exception:  # a bug must not drop the session: answer, log, go on
                 log.exception("stream message failed")
-                await error(None, 500, problems.INTERNAL_ERROR)
+                await send_text(INTERNAL_REPLY)
     except WebSocketDisconnect:
         pass
     finally:
