@@ -99,13 +99,6 @@ class _Command:
     checkpoint: Checkpoint | None = None
 
 
-def vouches(checkpoint: Checkpoint) -> bool:
-    """Whether a checkpoint's served mask is vouched for in closed loop: its calibration
-    passed, or it serves under floors that came from such a checkpoint."""
-    cal = checkpoint.meta.calibration
-    return bool(checkpoint.meta.floors) or (cal is not None and cal.passed)
-
-
 class Learner:
     """Background trainer; see the module docstring for the protocol."""
 
@@ -443,7 +436,7 @@ class Learner:
         """
         assert self._base is not None and self._base_estimator is not None
         base = self._base_estimator
-        if self.settings.online_publish == "tighten" and vouches(self._base):
+        if self.settings.online_publish == "tighten" and self._base.vouches:
             return base.tightened(layers)
         return Estimator(base.spec, layers, base.activation, base.threshold, base.margin)
 

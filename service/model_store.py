@@ -10,6 +10,7 @@ on until the last query holding them finishes.
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,8 @@ from pathlib import Path
 from service.engine import QueryEngine
 from trainer.checkpoint import Checkpoint, CheckpointMeta
 from trainer.estimator import Estimator
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,13 @@ class ModelStore:
 
     def publish_checkpoint(self, checkpoint: Checkpoint) -> Snapshot:
         """Serve a freshly loaded checkpoint as the next version."""
+        if not checkpoint.vouches:  # served blocked: say why, once per load
+            cal = checkpoint.meta.calibration
+            log.warning("serving every action blocked (threshold %g): nothing vouches for this "
+                        "checkpoint's mask (%s); `safety-estimator calibrate` judges it",
+                        checkpoint.served_threshold,
+                        "its calibration failed" if cal is not None else
+                        "it has no calibration record")
         return self.publish(
             checkpoint.estimator(), checkpoint.meta, checkpoint.path, checkpoint.sha256, 0, 0
         )

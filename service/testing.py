@@ -101,10 +101,11 @@ def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
     """A valid pendulum checkpoint with random weights and a real replay core.
 
     `vouched`: record a passed calibration at `threshold`, as if the closed-loop rule had
-    chosen it (for tests of what the service does with a calibrated base; the weights are
-    still random, so the record is a stand-in, and says so). `failed`: record a failed
-    one and store `threshold` anyway, as files written before a failed calibration
-    blocked every action did.
+    chosen it, so that the file serves `threshold` (for tests of what the service does with
+    a calibrated base; the weights are still random, so the record is a stand-in, and says
+    so). Without it the file has no record and serves every action blocked
+    (`Checkpoint.vouches`). `failed`: record a failed one and store `threshold` anyway, as
+    files written before a failed calibration blocked every action did.
     """
     if vouched and failed:
         raise ValueError("a calibration either passed or failed")

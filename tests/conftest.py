@@ -88,9 +88,11 @@ def no_process_outlives_its_module() -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A random-weight pendulum checkpoint with a replay core (a module may define its own)."""
+    """A random-weight pendulum checkpoint with a replay core and a stand-in passed
+    calibration record, so that it serves its threshold -0.8 (a module may define its own;
+    one without a record would serve every action blocked: `Checkpoint.vouches`)."""
     path = tmp_path_factory.mktemp("ck") / "base.safetensors"
-    make_checkpoint(path, seed=0)
+    make_checkpoint(path, seed=0, vouched=True)
     return path
 
 

@@ -17,7 +17,7 @@ TOKEN = "aclient-test-token"
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     root = tmp_path_factory.mktemp("aclient")
-    ck = make_checkpoint(root / "ck.safetensors", seed=3).path
+    ck = make_checkpoint(root / "ck.safetensors", seed=3, vouched=True).path  # serves -0.8
     proc = ServerProcess(ck, root / "data", env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN},
                          preloaded=True).start()
     yield proc

@@ -87,12 +87,21 @@ def make_core(n_safe: int = 5, n_unsafe: int = 3) -> ReplayCore:
     return ReplayCore(safe=group(n_safe, 0), unsafe=group(n_unsafe, 1))
 
 
+def passed_record(threshold: float) -> dict[str, Any]:
+    """A calibration record that passed at `threshold` (a stand-in: these weights were not
+    judged), so that the file serves its threshold (`Checkpoint.vouches`)."""
+    return {"served_threshold": threshold, "served_margin": 0.0, "passed": True,
+            "rule": {"rule": "a stand-in record of tests/test_checkpoint.py"}, "tried": [],
+            "closed_loop": {}}
+
+
 def save(path: Path, threshold: float = -0.7, core: ReplayCore | None = None) -> None:
     save_checkpoint(
         path, SPEC, make_layers(), "tanh", threshold,
         Provenance(command="pytest", variant="double", seed=3, episodes=10, steps=123),
         metrics={"iou": 0.875, "nested": {"recall": 0.9}},
         replay_core=core if core is not None else make_core(),
+        calibration=passed_record(threshold),
     )
 
 
@@ -164,6 +173,32 @@ def test_round_trip(saved: Path) -> None:
     for loc in ("Upright", "Fallen"):
         np.testing.assert_array_equal(est.safety_values(STATES, loc),
                                       direct.safety_values(STATES, loc))
+
+
+def test_a_checkpoint_nothing_vouches_for_blocks_every_action(tmp_path: Path) -> None:
+    # Fail closed: a file with no calibration record (hand-written, untrained) or a failed
+    # one serves every action blocked, whatever threshold it stores; a passed record, or
+    # a floor from a vouched checkpoint, lets it serve its own.
+    bare = save_checkpoint(tmp_path / "bare.safetensors", SPEC, make_layers(), "tanh", -0.7,
+                           Provenance())
+    assert not bare.vouches and bare.meta.mask_threshold == -0.7
+    est = load_estimator(bare.path)
+    assert est.threshold == 1.0
+    res = est.query(STATES, "Upright")
+    assert not res.mask.any() and res.all_blocked.all()
+    assert est.query(STATES, "Upright", threshold=-0.7).mask.any()  # a caller's own choice
+    failed = save_checkpoint(tmp_path / "failed.safetensors", SPEC, make_layers(), "tanh",
+                             -0.7, Provenance(), calibration={**passed_record(-0.7),
+                                                              "passed": False,
+                                                              "served_threshold": None})
+    assert not failed.vouches and failed.estimator().threshold == 1.0
+    vouched = save_checkpoint(tmp_path / "ok.safetensors", SPEC, make_layers(), "tanh", -0.7,
+                              Provenance(), calibration=passed_record(-0.7))
+    assert vouched.vouches and vouched.estimator().threshold == -0.7
+    floored = save_checkpoint(tmp_path / "floored.safetensors", SPEC, make_layers(), "tanh",
+                              -0.7, Provenance(), floors=vouched.estimator().floors() or [
+                                  (vouched.layers, "tanh", 0.0)])
+    assert floored.vouches and floored.estimator().threshold == -0.7
 
 
 def test_save_returns_what_load_returns(tmp_path: Path) -> None:

@@ -192,17 +192,24 @@ def test_threshold_override(client: TestClient) -> None:
     assert high["fallback"] == max(range(2), key=lambda a: high["safety"][a])
 
 
-def test_a_checkpoint_whose_calibration_failed_blocks_every_action(
-        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
-    # Stored as files did before the rule: the training threshold beside a failed record.
-    failed = make_checkpoint(tmp_path / "failed.safetensors", threshold=-0.8, failed=True)
+@pytest.mark.parametrize("record", ["failed", "none"])
+def test_a_checkpoint_nothing_vouches_for_blocks_every_action(
+        make_client: Callable[..., TestClient], tmp_path: Path, record: str,
+        caplog: pytest.LogCaptureFixture) -> None:
+    # Stored as files did before the rule: the training threshold beside a failed record;
+    # or a threshold and no record at all (hand-written, untrained): nothing judged it.
+    failed = make_checkpoint(tmp_path / "failed.safetensors", threshold=-0.8,
+                             failed=record == "failed")
     state = [[0.1, -0.3]]
     open_mask = failed.estimator().with_margin(0.0, -0.8).query(state, "Upright").mask
     assert open_mask.any()  # what the stored threshold would allow
     assert failed.estimator().threshold == 1.0
     client = make_client(checkpoint=failed.path)
     model = client.get("/v1/model").json()
-    assert model["threshold"] == 1.0 and model["calibration"]["passed"] is False
+    assert model["threshold"] == 1.0
+    assert (model["calibration"] or {}).get("passed") is (False if record == "failed" else None)
+    said = {"failed": "its calibration failed", "none": "it has no calibration record"}[record]
+    assert f"nothing vouches for this checkpoint's mask ({said})" in caplog.text
     r = client.post("/v1/mask", json={"state": state[0], "location": "Upright"}).json()
     assert r["mask"] == [0, 0] and r["all_blocked"] is True and r["threshold"] == 1.0
     # What the service writes of it serves what the service served: blocked.
@@ -622,7 +629,10 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert prov.updates == written["updates"] >= 30 and prov.transitions_seen == 30
     assert ck.replay_core is not None and len(ck.replay_core) > 0
     assert ck.sha256 == written["sha256"]
-    assert ck.meta.floors == []  # this base has no passed calibration: nothing to keep
+    # Tighten-only: the calibrated base is the written file's floor, so the file vouches
+    # and serves the base's threshold (no record of its own: `Checkpoint.vouches`).
+    assert [f.source_sha256 for f in ck.meta.floors] == [base.sha256]
+    assert ck.vouches and ck.estimator().threshold == base.served_threshold == -0.8
     again = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
     assert again.status_code == 409
     assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH

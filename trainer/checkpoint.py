@@ -188,13 +188,23 @@ class Checkpoint:
 
     @property
     def served_threshold(self) -> float:
-        """The threshold this checkpoint serves: its own, except that one whose calibration
-        failed blocks every action (`BLOCK_EVERY_ACTION`) whatever it stores (files
-        written before that rule stored the training threshold)."""
+        """The threshold this checkpoint serves: its own where something vouches for its
+        mask in closed loop (a calibration record that passed, or floors from such a
+        checkpoint: `vouches`), else every action blocked (`BLOCK_EVERY_ACTION`) whatever
+        it stores. Fail closed: a failed calibration (files written before that rule stored
+        the training threshold), and a file with no record (hand-written, `init`, online
+        weights written without a floor), promise nothing until `calibrate` judges them.
+        A query may still ask for another threshold; that is the caller's choice."""
+        return self.meta.mask_threshold if self.vouches else max(self.meta.mask_threshold,
+                                                                 BLOCK_EVERY_ACTION)
+
+    @property
+    def vouches(self) -> bool:
+        """Whether something vouches for the served mask in closed loop: the calibration
+        passed, or the network serves under floors that came from such a checkpoint (the
+        service's tighten-only online versions)."""
         cal = self.meta.calibration
-        if cal is not None and not cal.passed:
-            return max(self.meta.mask_threshold, BLOCK_EVERY_ACTION)
-        return self.meta.mask_threshold
+        return bool(self.meta.floors) if cal is None else cal.passed
 
     def estimator(self) -> Estimator:
         """The served estimator: floors, margin and `served_threshold`."""

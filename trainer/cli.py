@@ -279,24 +279,22 @@ def cmd_init(args: argparse.Namespace) -> int:
     system = load_system(args.system)
     spec = system.spec
     hidden = tuple(args.hidden)
-    bad = [p for p in (hidden_sizes_problem(hidden, "--hidden"),
-                       threshold_problem(args.threshold, "--threshold")) if p]
+    bad = hidden_sizes_problem(hidden, "--hidden")
     if bad:
-        raise ValueError("; ".join(bad))
+        raise ValueError(bad)
     with torch.inference_mode():
         net = MemberMLP(1, spec.input_dim, hidden, spec.n_actions, activation=args.activation,
                         out_tanh=True, seeds=[args.seed])
         layers = net.member_arrays(0)
-    save_checkpoint(args.out, spec, layers, args.activation, args.threshold,
+    # No calibration record: it serves every action blocked until `calibrate` judges it.
+    save_checkpoint(args.out, spec, layers, args.activation, BLOCK_EVERY_ACTION,
                     Provenance(command=shlex.join(["safety-estimator", *sys.argv[1:]]),
                                variant="init", seed=args.seed, episodes=0, steps=0,
                                env_id=spec.env_id),
                     {"note": "untrained: a seeded initialisation, to be learned online"})
     print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
-          f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}; threshold "
-          f"{args.threshold}"
-          + (" (every action blocked)" if args.threshold >= BLOCK_EVERY_ACTION else "")
-          + ". Not calibrated: calibrate it once it has learned.")
+          f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}. Not calibrated, so "
+          "every action is blocked: calibrate it once it has learned.")
     if spec.external_inputs:
         print(f"note: monitor inputs {spec.external_inputs} are not state names: the service "
               "cannot check states or transitions against the guards that read them (alarm "
@@ -385,9 +383,6 @@ def build_parser(
     i.add_argument("--hidden", type=int, nargs="+", default=list(TrainConfig.est_hidden),
                    help=f"hidden layer sizes (default {list(TrainConfig.est_hidden)})")
     i.add_argument("--activation", choices=("tanh", "relu"), default=TrainConfig.est_activation)
-    i.add_argument("--threshold", type=float, default=BLOCK_EVERY_ACTION,
-                   help="served threshold until calibrated (default 1.0: every action "
-                        "blocked, since an untrained estimator vouches for nothing)")
     i.set_defaults(func=cmd_init)
 
     for name, (text, _) in pass_through.items():

@@ -10,8 +10,8 @@ THRESHOLD_RANGE = (-1.0, 1.0)
 """A mask threshold's bounds: the range of the bounded safety values."""
 BLOCK_EVERY_ACTION = THRESHOLD_RANGE[1]
 """The threshold no safety value exceeds (they are bounded by 1): every action blocked. What
-a checkpoint nothing vouches for serves: an untrained one (`init`) and one whose
-calibration failed."""
+a checkpoint nothing vouches for serves (`Checkpoint.vouches`): one whose calibration failed
+or that has no record (an untrained `init` one, a hand-written file)."""
 MAX_MARGIN = 1.0
 """The largest margin a checkpoint serves (scaled state units)."""
 F32_MAX = (2 - 2**-23) * 2**127
