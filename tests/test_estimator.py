@@ -15,6 +15,7 @@ from trainer.estimator import (
     ROW_BLOCK,
     Estimator,
     SafetyBatch,
+    allowed,
     answer,
     bounded_q_target,
     encode_inputs_torch,
@@ -478,3 +479,41 @@ def test_a_floor_bounds_the_served_values_and_the_fallback() -> None:
     Estimator(tank, [layer], "tanh")  # a valid estimator of the tank ...
     with pytest.raises(ValueError, match="same system"):
         Estimator(tank, [layer], "tanh", floor=floor)  # ... but not under a pendulum floor
+
+
+def test_the_mask_rule_compares_in_the_values_precision_whatever_the_thresholds_type() -> None:
+    # A value exactly float32(0.3), which lies above the float64 0.3: every spelling of the
+    # threshold, scalar or per row, must give the same answer (the one the service gives
+    # a lone query, whose threshold it reads as float32).
+    tie = np.full((1, 2), np.float32(0.3))
+    spellings = [0.3, np.float64(0.3), np.float32(0.3), np.array([[0.3]]),
+                 np.array([[0.3]], dtype=np.float32)]
+    masks = [allowed(tie, t).tolist() for t in spellings]
+    assert masks == [[[False, False]]] * len(spellings)
+    rows = answer(np.repeat(tie, 3, axis=0), np.array([[0.3], [0.3], [-1.0]]))
+    alone = answer(tie, 0.3)
+    assert rows.mask[:2].tolist() == [alone.mask[0].tolist()] * 2
+    assert rows.all_blocked.tolist() == [True, True, False]
+
+
+def test_a_nan_value_is_blocked_and_never_the_fallback() -> None:
+    safety = np.array([[np.nan, -0.99], [-0.5, np.nan], [np.nan, np.nan]], np.float32)
+    res = answer(safety, -1.0)  # a threshold below every number: only NaN is blocked
+    assert res.mask.tolist() == [[0, 1], [1, 0], [0, 0]]
+    assert res.all_blocked.tolist() == [False, False, True]
+    assert res.fallback.tolist()[:2] == [1, 0]  # the number, not the NaN
+    assert fallback_action(np.array([[np.nan, -0.99]])).tolist() == [1]
+
+
+def test_nan_and_infinite_states_are_outside_every_domain() -> None:
+    # Bounded dimensions and an open one alike: the network could not answer them.
+    spec = load_system("tank").spec
+    opened = spec.model_copy(update={"state": [
+        spec.state[0], spec.state[1].model_copy(update={"low": None, "high": None})]})
+    for s in (spec, opened):
+        states = np.array([[np.nan, 0.0], [20.0, np.inf], [20.0, -np.inf], [20.0, np.nan],
+                           [20.0, 0.0]])
+        out = s.domain.outside(states, 0, at_unsafe=False)
+        assert out is not None and out.tolist() == [True] * 4 + [False]
+        reasons = s.domain.reasons(states, 0, out)
+        assert all("not a finite number" in r for r in reasons[:4]) and reasons[4] is None

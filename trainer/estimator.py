@@ -216,8 +216,15 @@ def estimator_update(
 def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     """Equation 15 with a threshold, the one place of the rule: allowed iff Q > tau.
 
-    Works on numpy arrays and torch tensors alike (the trainer masks in torch).
+    Works on numpy arrays and torch tensors alike (the trainer masks in torch). On numpy
+    the comparison is made in the values' precision (tau rounded to float32 for float32
+    values), whatever type tau has: numpy would otherwise compare a Python float in
+    float32 but a float64 scalar or array in float64, and a value between float32(tau)
+    and tau would be allowed for one caller and blocked for another. NaN is never > tau:
+    blocked.
     """
+    if isinstance(safety, np.ndarray):
+        threshold = np.asarray(threshold, dtype=safety.dtype)
     return safety > threshold
 
 
@@ -230,8 +237,12 @@ def fallback_action(q: np.ndarray) -> np.ndarray:
     for any controller. Q at the state, not the served value: the margin's minimum
     over neighbouring states decides what is blocked, but where everything is
     blocked it compares the actions at other states, often two values near -1
-    whose order means nothing; Q at the state ranks them (docs/SHIELD.md).
+    whose order means nothing; Q at the state ranks them (docs/SHIELD.md). A NaN value
+    (a diverged network) is never the least unsafe: argmax alone would pick it first.
     """
+    nan = np.isnan(q)
+    if nan.any():
+        q = np.where(nan, -np.inf, q)
     return q.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
 
 

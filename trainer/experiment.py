@@ -613,7 +613,7 @@ def _threshold_sweep(
         i, j = seeds.index(m.seed), member_tau[k]
         violations[i, j] = viol[k].sum()
         returns[i, j] = rew[k, -min(cfg.final_window, cfg.episodes):].mean()
-        a = blocked_accuracy(grids[k] <= taus[j], gt.blocked)
+        a = blocked_accuracy(~allowed(grids[k], taus[j]), gt.blocked)
         for metric in ACCURACY_METRICS:
             acc[metric][i, j] = getattr(a, metric)
     wall = time.perf_counter() - t0
@@ -627,7 +627,7 @@ def _threshold_sweep(
         posthoc = {m: np.zeros((len(dbl), len(taus))) for m in ACCURACY_METRICS}
         for i, g in enumerate(grids):
             for j, t in enumerate(taus):
-                a = blocked_accuracy(g <= t, gt.blocked)
+                a = blocked_accuracy(~allowed(g, t), gt.blocked)
                 for metric in ACCURACY_METRICS:
                     posthoc[metric][i, j] = getattr(a, metric)
     fig = plot_threshold_sweep(

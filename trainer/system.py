@@ -190,7 +190,11 @@ class Domain:
         self.names = spec.state_names
         self.low = np.array([-np.inf if d.low is None else d.low for d in spec.state])
         self.high = np.array([np.inf if d.high is None else d.high for d in spec.state])
-        self.bounded = bool(np.isfinite(self.low).any() or np.isfinite(self.high).any())
+        # What every state value is compared with: an open side is the float32 range, and
+        # a comparison with NaN is False, so NaN and infinities are outside on every
+        # dimension (the network could not answer them), whatever the caller checked first.
+        self._lo = np.where(np.isfinite(self.low), self.low, -F32_MAX)
+        self._hi = np.where(np.isfinite(self.high), self.high, F32_MAX)
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
@@ -258,10 +262,9 @@ class Domain:
                 rest = self.outside(states, locations, at_unsafe=False)
                 return unsafe if rest is None else unsafe | rest
         bad = None
-        if self.bounded:
-            out = (states < self.low) | (states > self.high)
-            if out.any():  # the common answer is "all inside": one reduction for it
-                bad = out.any(axis=1)
+        inside = self._inside(states)
+        if not inside.all():  # the common answer is "all inside": one reduction for it
+            bad = ~inside.all(axis=1)
         unreached = self._unreached(states, locations)
         if unreached is not None:
             bad = unreached if bad is None else bad | unreached
@@ -380,7 +383,7 @@ class Domain:
         locs = np.broadcast_to(np.asarray(locations, dtype=np.int64), (states.shape[0],))
         out: list[str | None] = [None] * states.shape[0]
         idx = np.flatnonzero(rows)
-        oob = ((states[idx] < self.low) | (states[idx] > self.high)).any(axis=1)
+        oob = ~self._inside(states[idx]).all(axis=1)
         by_location: dict[int, str] = {}  # these reasons name only the location: once each
         for i, o in zip(idx.tolist(), oob.tolist(), strict=True):
             loc = int(locs[i])
@@ -407,13 +410,18 @@ class Domain:
                 f"{self._action_names[action]!r} ({action}) the monitor goes to "
                 f"{names[ends]!r} with this next state, not {names[next_location]!r}")
 
+    def _inside(self, states: np.ndarray) -> np.ndarray:
+        """(n, n_state) bool: each value within its dimension's bounds (`_lo`, `_hi`)."""
+        return (states >= self._lo) & (states <= self._hi)
+
     def _out_of_bounds(self, state: np.ndarray) -> str:
         """The first dimension outside its bounds, as a reason ('' if none is)."""
         for j, name in enumerate(self.names):
             v = float(state[j])
-            if not self.low[j] <= v <= self.high[j]:
+            if not self._lo[j] <= v <= self._hi[j]:
                 return (f"{self.OUT_OF_BOUNDS}: {name} = {v:.6g} is outside the domain "
-                        f"[{self.low[j]:.6g}, {self.high[j]:.6g}]")
+                        f"[{self.low[j]:.6g}, {self.high[j]:.6g}]"
+                        + ("" if np.isfinite(v) else " (not a finite number)"))
         return ""
 
     def _left(self, location: int) -> str:
