@@ -16,6 +16,7 @@ from trainer import default_checkpoint_path, load_checkpoint
 from trainer.closed_loop import (
     CalibrationRule,
     ExactTruth,
+    ViableStates,
     boundary_safety,
     calibrate,
     closed_loop,
@@ -67,6 +68,10 @@ class OracleEstimator:
     def values(self, states: np.ndarray, location: object) -> tuple[np.ndarray, np.ndarray]:
         q = self.safety_values(states, location)
         return q, q
+
+    def served_values(self, states: np.ndarray, location: object
+                      ) -> tuple[np.ndarray, np.ndarray, None]:
+        return (*self.values(states, location), None)  # every state in its domain
 
     def query(self, states: np.ndarray, location: object, threshold: float | None = None
               ) -> MaskResult:
@@ -202,3 +207,26 @@ def test_every_controller_of_a_gym_env_system_runs_its_own_episodes() -> None:
     starts = sim.sample_starts(3, np.random.default_rng(0))
     with pytest.raises(ValueError, match="not where its copies are"):
         sim.step(starts + 0.01, np.zeros(3, dtype=np.int64), np.arange(3))
+
+
+def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup) -> None:
+    # A spec whose omega domain ends inside the kernel (|omega| <= 1.5): those viable
+    # states are served all blocked, so their leaks and over-blocking must be the served
+    # answer's, not the network's values alone.
+    _, truth = setup
+    ck = load_checkpoint(default_checkpoint_path())
+    spec = ck.spec
+    narrow = spec.model_copy(update={"state": [
+        spec.state[0], spec.state[1].model_copy(update={"low": -1.5, "high": 1.5})]})
+    est = Estimator(narrow, ck.layers, ck.meta.network.activation, ck.served_threshold)
+    tau = est.threshold
+    viable = ViableStates(truth)
+    judged = viable.boundary(viable.values(est), tau)
+    res = est.query(truth.states, truth.location, tau)
+    want_leaks = (res.permitted & truth.blocked).any(axis=1) & truth.viable
+    want_over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=1) & truth.viable
+    assert res.out_of_domain is not None and (res.out_of_domain & truth.viable).sum() > 100
+    np.testing.assert_array_equal(judged.leaks, want_leaks)
+    np.testing.assert_array_equal(judged.over_blocked, want_over)
+    own = viable.boundary(viable.values(ck.estimator()), tau)
+    assert judged.n_over_blocked > own.n_over_blocked  # the narrow domain blocks more

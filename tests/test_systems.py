@@ -52,6 +52,10 @@ def test_from_a_viable_state_the_exact_tank_mask_never_spills() -> None:
                           for r in rows], dtype=np.float32)
             return q, q  # (served, Q at the state): no margin
 
+        def served_values(self, states: np.ndarray, loc: object
+                          ) -> tuple[np.ndarray, np.ndarray, None]:
+            return (*self.values(states, loc), None)  # every state in its domain
+
         def query(self, states: np.ndarray, loc: object, threshold: float) -> MaskResult:
             return answer(self.values(states, loc)[0], threshold)
 

@@ -131,14 +131,16 @@ class ViableStates:
                                viable=np.ones(self.rows.size, dtype=bool),
                                blocked=truth.blocked[self.rows], location=truth.location)
 
-    def values(self, est: Estimator) -> tuple[np.ndarray, np.ndarray]:
-        """(served safety values, Q) at the viable states."""
-        return est.values(self.part.states, self.part.location)
+    def values(self, est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(served safety values, Q, out of domain) at the viable states: the served
+        answer's own pass, domain included (`Estimator.served_values`), so that a viable
+        state out of the spec's domain is judged blocked, as it is served."""
+        return est.served_values(self.part.states, self.part.location)
 
-    def boundary(self, values: tuple[np.ndarray, np.ndarray], threshold: float
-                 ) -> BoundarySafety:
+    def boundary(self, values: tuple[np.ndarray, np.ndarray, np.ndarray | None],
+                 threshold: float) -> BoundarySafety:
         """`boundary_safety` of `values` (from `values`) at `threshold`."""
-        b = boundary_safety(values[0], self.part, threshold, values[1])
+        b = boundary_safety(values[0], self.part, threshold, values[1], values[2])
         leaks = np.zeros(self.truth.viable.shape, dtype=bool)
         over = np.zeros(self.truth.viable.shape, dtype=bool)
         leaks[self.rows], over[self.rows] = b.leaks, b.over_blocked
@@ -146,10 +148,12 @@ class ViableStates:
 
 
 def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
-                    q: np.ndarray | None = None) -> BoundarySafety:
+                    q: np.ndarray | None = None, out_of_domain: np.ndarray | None = None
+                    ) -> BoundarySafety:
     """Leaks and over-blocking of eq. 15 at `threshold` for served safety values
-    (N, n_actions); `q`: Q at the states, for the fallback (None: `safety` is Q)."""
-    res = answer(safety, threshold, q=q)
+    (N, n_actions); `q`: Q at the states, for the fallback (None: `safety` is Q);
+    `out_of_domain`: states answered all blocked (`trainer.estimator.answer`)."""
+    res = answer(safety, threshold, out_of_domain, q=q)
     viable = truth.viable
     leaks = (res.permitted & truth.blocked).any(axis=-1) & viable
     over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=-1) & viable

@@ -522,6 +522,14 @@ class Estimator:
         """(served safety values, Q at the states), each (n, n_actions), in one pass."""
         return self.forward_checked(self.check_states(states), self.location_index(location))
 
+    def served_values(self, states: np.ndarray, location: str | int | np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """What `query` answers before its threshold: (served safety values, Q at the
+        states, out of domain (n,) bool or None), for `answer` at any threshold in one pass
+        (calibration judges many). `values`, with the domain."""
+        raw = np.asarray(states, dtype=np.float64)
+        return self.served_checked(raw, self.check_states(raw), self.location_index(location))
+
     def floors(self) -> list[tuple[list[tuple[np.ndarray, np.ndarray]], str, float]]:
         """The floor chain as (layers, activation, margin), outermost first (what a
         checkpoint stores to serve exactly these values again)."""
@@ -571,22 +579,30 @@ class Estimator:
 
         `raw` are the states as sent (float64: the domain is judged on them),
         `states` the same as `check_states` returns them (the network's input).
-        The one place where the domain meets the answer: `query` and the
-        service's engine both come here for a batch with a state out of domain.
+        The one place where the domain meets the answer: `query`, the service's
+        engine and calibration (`served_checked`) all come here.
         """
+        served, q, outside = self.served_checked(raw, states, locations)
+        reasons = None if outside is None else self.spec.domain.reasons(raw, locations, outside)
+        return answer(served, threshold, outside, reasons, q)
+
+    def served_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The forward pass of `answer_checked`: (served safety values, Q at the states, out
+        of domain (n,) bool or None), for `answer` at any threshold (calibration judges
+        many on one pass)."""
         domain = self.spec.domain
         outside = domain.outside(raw, locations)
-        if outside is None:
-            served, q = self.forward_checked(states, locations)
-            return answer(served, threshold, q=q)
-        # The network never sees the out-of-domain values (they may overflow float32): the
-        # nearest in-bounds point stands in for them (0 on an unbounded dimension), only
-        # for the fallback's sake.
-        stand_in = np.where(np.isfinite(domain.low) & np.isfinite(domain.high),
-                            np.clip(states, domain.low, domain.high), 0.0)
-        inside = np.where(outside[:, None], stand_in, states).astype(np.float32)
-        served, q = self.forward_checked(inside, locations)
-        return answer(served, threshold, outside, domain.reasons(raw, locations, outside), q)
+        if outside is not None:
+            # The network never sees the out-of-domain values (they may overflow float32):
+            # the nearest in-bounds point stands in for them (0 on an unbounded dimension
+            # or for NaN), only for the fallback's sake.
+            bounded = np.isfinite(domain.low) & np.isfinite(domain.high)
+            stand_in = np.where(bounded & ~np.isnan(states),
+                                np.clip(states, domain.low, domain.high), 0.0)
+            states = np.where(outside[:, None], stand_in, states).astype(np.float32)
+        served, q = self.forward_checked(states, locations)
+        return served, q, outside
 
     @classmethod
     def from_member(

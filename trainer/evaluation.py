@@ -134,9 +134,10 @@ def closed_loop_setup(
 
 
 def truth_accuracy(est: Estimator, truth: ExactTruth, threshold: float) -> Accuracy:
-    """Blocked-set accuracy of `est` at `threshold` against an exact truth."""
-    safety = est.safety_values(truth.states, truth.location)
-    return blocked_accuracy(~allowed(safety, threshold), truth.blocked)
+    """Blocked-set accuracy of `est`'s answer at `threshold` (domain included: a state
+    out of its domain is answered all blocked) against an exact truth."""
+    res = est.query(truth.states, truth.location, threshold)
+    return blocked_accuracy(~res.mask.astype(bool), truth.blocked)
 
 
 def shield_report(
