@@ -517,3 +517,18 @@ def test_nan_and_infinite_states_are_outside_every_domain() -> None:
         assert out is not None and out.tolist() == [True] * 4 + [False]
         reasons = s.domain.reasons(states, 0, out)
         assert all("not a finite number" in r for r in reasons[:4]) and reasons[4] is None
+
+
+def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:
+    # A location that is no name or integer index (0.99 would be read as 0), per-row
+    # thresholds of the wrong shape. (A threshold is the caller's: below -1 it allows every
+    # action in the domain, as an unshielded rollout asks.)
+    est = Estimator(pendulum_spec(), MemberMLP(1, 4, (8,), 2, out_tanh=True).member_arrays(0),
+                    "tanh", 0.5)
+    s = [[0.1, 0.2]]
+    for loc in (0.99, True, np.array([0.5])):
+        with pytest.raises(ValueError, match="location"):
+            est.query(s, loc)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"shape \(n, 1\)"):
+        answer(np.zeros((2, 2), np.float32), np.array([0.1, 0.2]))
+    assert est.query(s, np.int64(0)).mask.shape == (1, 2)

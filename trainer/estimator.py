@@ -291,6 +291,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     `safety` is refused too. The fallback stays the network's least unsafe action
     at the state (no better guess exists; a controller must not rely on it).
     """
+    if isinstance(threshold, np.ndarray) and threshold.ndim not in (0, 2):
+        raise ValueError(f"a threshold per row has shape (n, 1), got {threshold.shape}")
     fallback = fallback_action(safety if q is None else q)
     if out_of_domain is not None and out_of_domain.any():
         safety = safety.copy()
@@ -404,9 +406,13 @@ class Estimator:
         if isinstance(location, str):
             return self.spec.monitor.index(location)
         if isinstance(location, np.ndarray):
+            if location.dtype.kind not in "iu":  # 0.99 would be truncated to location 0
+                raise ValueError(f"location indices must be integers, got {location.dtype}")
             if location.size and (location.min() < 0 or location.max() >= self._n_loc):
                 raise ValueError(f"location indices out of range 0..{self._n_loc - 1}")
             return location.astype(np.int64, copy=False)
+        if isinstance(location, bool) or not isinstance(location, (int, np.integer)):
+            raise ValueError(f"a location is a name or an integer index, got {location!r}")
         if not 0 <= int(location) < self._n_loc:
             raise ValueError(f"location index {location} out of range 0..{self._n_loc - 1}")
         return int(location)
