@@ -28,7 +28,7 @@ from service.client import SafetyClient
 from service.testing import free_port
 from trainer import load_checkpoint
 from trainer.checkpoint import default_checkpoint_path
-from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
+from trainer.closed_loop import CONTROLLERS, CalibrationRule, region_starts, shielded_rollouts
 from trainer.estimator import MaskResult
 from trainer.evaluation import closed_loop_setup, trained_physics
 
@@ -90,7 +90,8 @@ def main() -> int:
     ck = load_checkpoint(default_checkpoint_path())  # what the service serves by default
     est = ck.estimator()
     system, truth, _ = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance))
-    rng = np.random.default_rng(0)
+    # Held out: other starts than the calibration judged (its seed is CalibrationRule.seed).
+    rng = np.random.default_rng(CalibrationRule().report_seed)
     starts = {"start": system.sample_starts(args.episodes, rng),
               "region": region_starts(truth, args.episodes, rng)}
     port = free_port()
@@ -146,7 +147,10 @@ def main() -> int:
         "start = the paper's start box (theta, omega uniform in +-0.15); region = viable "
         "states of |theta| < 0.35, |omega| <= 2 drawn uniformly from the exact truth's grid. "
         "edge = the permitted action with the lowest safety value; random = uniform among "
-        "the permitted actions; where every action is blocked, the service's fallback.",
+        "the permitted actions; where every action is blocked, the service's fallback. "
+        f"The starts are drawn with seed {CalibrationRule().report_seed} "
+        "(`CalibrationRule.report_seed`), not the calibration's own: these episodes are "
+        "held out from the ones that chose the served threshold.",
         "",
     ]
     args.out.write_text("\n".join(lines))

@@ -146,8 +146,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "another grid, a longer training) before it can shield anything")
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
-    report = shield_report(est, served, args.calibration_episodes, q_ctrl, params=cfg.pendulum,
-                           loaded=system)
+    # Held out: not the episodes the calibration judged (seed 0 without calibration).
+    seed = 0 if calibration is None else cal.rule.report_seed
+    report = shield_report(est, served, args.calibration_episodes, q_ctrl, seed=seed,
+                           params=cfg.pendulum, loaded=system)
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
         "violation_episodes": violations, "mean_return_last50": last}, system, cfg.pendulum)
     result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
@@ -182,7 +184,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     served, margin = cal.served(est.threshold, est.margin)
     est = est.with_margin(margin, served)
     report = shield_report(est, served, args.calibration_episodes, ck.controller_q(),
-                           params=physics, loaded=loaded)
+                           seed=cal.rule.report_seed, params=physics, loaded=loaded)
     metrics = {**ck.meta.metrics, **checkpoint_metrics(est, report, training, loaded=loaded,
                                                        params=physics)}
     prov = ck.meta.provenance.model_copy(update={

@@ -428,6 +428,13 @@ class CalibrationRule:
         if self.episodes < 1:
             raise ValueError(f"calibration episodes must be >= 1, got {self.episodes}")
 
+    @property
+    def report_seed(self) -> int:
+        """The rollout seed of a report on the mask this rule chose: other starts and
+        episodes than the ones it judged (`seed`), so the report is evidence the choice
+        did not see (train, calibrate, the experiment, bench_shield.py)."""
+        return self.seed + 1
+
     def to_json(self) -> dict[str, Any]:
         return {"candidates": list(self.candidates), "margins": list(self.margins),
                 "episodes": self.episodes, "seed": self.seed, "controllers": sorted(CONTROLLERS),

@@ -66,7 +66,7 @@ def closed_loop_final(
             ctrl["trained"] = greedy_controller(controller_q(result.controller_layers[k],
                                                              result.spec.scales()))
             rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
-                              seed=1)
+                              seed=rule.report_seed)
             iou = (None if truth is None
                    else truth_accuracy(served, truth, cal.report.threshold).iou)
             rows.append({"member": k, "variant": m.variant, "seed": m.seed,
