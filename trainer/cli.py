@@ -245,15 +245,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if ck.controller_q() is not None:
         ctrl["trained"] = greedy_controller(ck.controller_q())
     rows, served_report = [], None
+    # Held out by default: other starts and draws than the calibration judged.
+    seed = CalibrationRule().report_seed if args.seed is None else args.seed
     for tau in thresholds:
-        rep = closed_loop(est, system, truth, tau, args.episodes, ctrl)
+        rep = closed_loop(est, system, truth, tau, args.episodes, ctrl, seed)
         rows.append(summary_row(rep))
         if tau == est.threshold:
             served_report = rep
     print(format_table(rows))
     if gt is not None:
         _pendulum_heatmap(args, est, gt, served_report
-                          or closed_loop(est, system, truth, None, args.episodes, ctrl))
+                          or closed_loop(est, system, truth, None, args.episodes, ctrl, seed))
     return 0
 
 
@@ -375,6 +377,9 @@ def build_parser(
     e.add_argument("--episodes", type=int, default=1000,
                    help="shielded episodes per controller and start set (default 1000)")
     e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
+    e.add_argument("--seed", type=int, default=None,
+                   help="rollout seed (default: CalibrationRule.report_seed, starts the "
+                        "calibration did not see)")
     e.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     e.set_defaults(func=cmd_evaluate)
 
