@@ -392,7 +392,9 @@ class Estimator:
             )
         n_state = spec.n_state
         w1, b1 = self.layers[0]
-        self._inv_scale = (1.0 / spec.scales()).astype(np.float32)
+        # Divided, not multiplied by a reciprocal: float32 state / scale, as training
+        # encodes it (`encode_inputs_torch`), so the network sees the inputs it learned.
+        self._scale = spec.scales().astype(np.float32)
         self._w_state = np.ascontiguousarray(w1[:n_state], dtype=np.float32)
         self._loc_bias = np.ascontiguousarray(w1[n_state:] + b1, dtype=np.float32)  # (L, H)
         # A step along the scaled state moves the first layer linearly: fold it in once.
@@ -464,7 +466,7 @@ class Estimator:
         # on the batch it is answered in (`ROW_BLOCK`).
         x = np.zeros((-(-n // ROW_BLOCK) * ROW_BLOCK, states.shape[1]), dtype=np.float32)
         x[:n] = states
-        x *= self._inv_scale
+        x /= self._scale
         h = x @ self._w_state
         h[:n] += self._loc_bias[locations]  # one row, (1, H) or (n, H): the padding needs none
         if self.margin > 0.0:

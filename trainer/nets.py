@@ -288,10 +288,10 @@ def controller_q(
 ) -> Callable[[np.ndarray], np.ndarray]:
     """A trained controller's Q-network (input state / scale, linear output) as a function
     states (n, n_state) -> Q (n, n_actions), in numpy (closed-loop rollouts call it)."""
-    inv = (1.0 / np.asarray(scales)).astype(np.float32)
+    scale = np.asarray(scales).astype(np.float32)  # divided, as training encodes it
 
     def q(states: np.ndarray) -> np.ndarray:
-        return numpy_forward(layers, np.asarray(states, np.float32) * inv, activation,
+        return numpy_forward(layers, np.asarray(states, np.float32) / scale, activation,
                              out_tanh=False)
 
     return q
