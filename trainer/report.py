@@ -429,7 +429,7 @@ def closed_loop_table(cl: dict[str, Any]) -> str:
     first = next(iter(cl["variants"].values()))
     heads = [k[len("falls_"):].replace("_", " ") for k in first if k.startswith("falls_")]
     return markdown_table(
-        ["model", "calibrated seeds", "served tau mean (range)", "served margin", "leak rate",
+        ["model", "calibrated seeds", "chosen tau mean (range)", "chosen margin", "leak rate",
          "over-blocking", *(f"falls: {h}" for h in heads)], rows) + \
         f"\n\nEach seed's final estimator, calibrated with {cl['calibration_episodes']} " \
         "episodes per controller and start set (rule: " + cl["rule"] + "), then rolled out " \
@@ -437,7 +437,8 @@ def closed_loop_table(cl: dict[str, Any]) -> str:
         "paper's start box, region = viable states of the region; edge = the permitted " \
         "action with the lowest safety value, random = uniform among the permitted, trained " \
         "= the member's own DQN, greedy among the permitted. A seed whose calibration failed " \
-        "is reported at its best failing candidate."
+        "is reported at its best failing candidate, but serves every action blocked " \
+        "(threshold 1.0): only calibrated seeds serve the chosen tau and margin."
 
 
 def deployed_table(dep: dict[str, Any]) -> str:
