@@ -108,7 +108,7 @@ def run(clients: int, seconds: float, warmup: float) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         ck = root / "base.safetensors"
-        make_checkpoint(ck)
+        make_checkpoint(ck, vouched=True)  # serves its threshold, as a deployment does
         server = ServerProcess(ck, root / "data", env={
             "SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_LOG_LEVEL": "WARNING"})
         with server:

@@ -46,6 +46,7 @@ from service.settings import Settings
 from service.transition_log import Committed, LogReader, TransitionLog
 from trainer.checkpoint import Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
+from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.online import OnlineConfig, OnlineEstimator
 
 log = logging.getLogger(__name__)
@@ -425,20 +426,22 @@ class Learner:
             oe.optimizer = make_adam(oe.net, self.config.lr)
 
     def _served(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> Estimator:
-        """The estimator that serves online weights: at the base's threshold and margin,
-        and (tighten-only, the default) never above the base's values, because nothing
-        recalibrates the online weights before they serve.
+        """The estimator that serves online weights: tighten-only (the default) on a base
+        that vouches for its mask, at the base's threshold and margin and never above the
+        base's values, because nothing recalibrates the online weights before they serve.
 
-        Only a base that vouches for something is kept as a floor: one whose closed-loop
-        calibration passed, or one that already serves under such a floor. An `init`
-        checkpoint or a failed calibration promises nothing, and keeping its untrained
-        values would stop online learning from ever allowing an action.
+        Otherwise (`ONLINE_PUBLISH=replace`, or a base nothing vouches for: `init`, a failed
+        calibration, no record) nothing vouches for the online network alone, so it serves
+        every action blocked, as the checkpoint `POST /v1/checkpoints` writes of it does
+        (`Checkpoint.vouches`); a query may pass its own threshold, and `calibrate` on a
+        written checkpoint is what lets it serve.
         """
         assert self._base is not None and self._base_estimator is not None
         base = self._base_estimator
         if self.settings.online_publish == "tighten" and self._base.vouches:
             return base.tightened(layers)
-        return Estimator(base.spec, layers, base.activation, base.threshold, base.margin)
+        return Estimator(base.spec, layers, base.activation,
+                         max(base.threshold, BLOCK_EVERY_ACTION), base.margin)
 
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base

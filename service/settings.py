@@ -84,8 +84,9 @@ class Settings(BaseSettings):
         description="tighten: a published online version serves the minimum of its safety "
                     "values and the base checkpoint's (when the base's calibration passed), so "
                     "online learning can block more but never allow what the calibrated base "
-                    "blocks; replace: the online network alone, at the base's threshold and "
-                    "margin (not calibrated for it)")
+                    "blocks; replace: the online network alone, which nothing vouches for, so "
+                    "it serves every action blocked (a query may pass its own threshold; "
+                    "calibrate a written checkpoint to serve it)")
     updates_per_transition: float = Field(
         float(DEFAULT_UPDATES_PER_TRANSITION), ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
         description="gradient steps owed per logged transition"

@@ -184,6 +184,27 @@ def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
     assert trained_physics(load_system("tank").spec, Provenance(config=config)) is None
 
 
+def test_calibrating_a_file_without_a_record_lets_it_serve(tmp_path: Path) -> None:
+    # The bundled network with its record dropped serves every action blocked; calibrate
+    # judges it, records the threshold the file named as its training one, and the
+    # written file serves the calibrated threshold.
+    from trainer import load_checkpoint
+    from trainer.checkpoint import default_checkpoint_path, save_checkpoint
+
+    ck = load_checkpoint(default_checkpoint_path())
+    bare = tmp_path / "bare.safetensors"
+    save_checkpoint(bare, ck.spec, ck.layers, ck.meta.network.activation, -0.5,
+                    ck.meta.provenance)
+    assert load_checkpoint(bare).estimator().threshold == 1.0
+    out = tmp_path / "judged.safetensors"
+    assert cli.main(["calibrate", str(bare), "--out", str(out), "--candidates", "0.925",
+                     "--margins", "0", "--calibration-episodes", "5"]) == 0
+    judged = load_checkpoint(out)
+    assert judged.meta.calibration is not None
+    assert judged.meta.calibration.training_threshold == -0.5
+    assert judged.vouches and judged.estimator().threshold == 0.925
+
+
 def _bad_hook_system(tmp_path: Path) -> str:
     import json
 

@@ -529,6 +529,7 @@ def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:
     for loc in (0.99, True, np.array([0.5])):
         with pytest.raises(ValueError, match="location"):
             est.query(s, loc)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=r"shape \(n, 1\)"):
-        answer(np.zeros((2, 2), np.float32), np.array([0.1, 0.2]))
+    for tau in (np.array([0.1, 0.2]), np.array([[0.1, 0.2], [0.1, 0.2]]), np.array([[0.1]])):
+        with pytest.raises(ValueError, match=r"shape \(2, 1\)"):
+            answer(np.zeros((2, 2), np.float32), tau)
     assert est.query(s, np.int64(0)).mask.shape == (1, 2)

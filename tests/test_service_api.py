@@ -514,8 +514,9 @@ def test_online_versions_never_allow_what_the_base_blocks(
         make_client: Callable[..., TestClient], tmp_path: Path, mode: str) -> None:
     """The calibrated base bounds what online learning may serve (ONLINE_PUBLISH=tighten):
     every served safety value is at most the base's, so every allowed action is one the
-    base allows. With `replace` the online network alone serves, and it does not hold;
-    nor for a base that vouches for nothing (no passed calibration: an `init` one)."""
+    base allows. With `replace` the online network alone is published, and it does not
+    hold; nor for a base that vouches for nothing (no passed calibration: an `init` one).
+    Nothing vouches for those versions, so they serve every action blocked."""
     checkpoint = tmp_path / "base.safetensors"
     make_checkpoint(checkpoint, seed=1, vouched=mode != "uncalibrated")
     client = make_client(checkpoint=checkpoint, publish_every=10,
@@ -549,6 +550,14 @@ def test_online_versions_never_allow_what_the_base_blocks(
     assert [f.source_sha256 for f in written.meta.floors] == (
         [base_ck.sha256] if mode == "tighten" else [])
     np.testing.assert_array_equal(written.estimator().safety_values(states, "Upright"), served)
+    # At the served default, live and from the file alike: the base's threshold under its
+    # floor; every action blocked where nothing vouches for the online network alone.
+    default = client.post("/v1/masks", json={"states": states.tolist(),
+                                             "location": "Upright"}).json()
+    want = base.threshold if mode == "tighten" else 1.0
+    assert info["threshold"] == default["threshold"] == written.estimator().threshold == want
+    if mode != "tighten":
+        assert not np.array(default["mask"]).any() and all(default["all_blocked"])
 
 
 def test_diverged_learner_goes_back_to_good_weights(client: TestClient) -> None:

@@ -174,7 +174,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     loaded = _checked_system(args, ck.spec)
     physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
     est = ck.estimator()
-    training = ck.meta.calibration.training_threshold if ck.meta.calibration else est.threshold
+    # The threshold the file names (what training explored with, if it has no record).
+    training = (ck.meta.calibration.training_threshold if ck.meta.calibration
+                else ck.meta.mask_threshold)
     cal = calibrate_estimator(est, args.calibration_rule, physics, loaded)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:

@@ -291,8 +291,10 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     `safety` is refused too. The fallback stays the network's least unsafe action
     at the state (no better guess exists; a controller must not rely on it).
     """
-    if isinstance(threshold, np.ndarray) and threshold.ndim not in (0, 2):
-        raise ValueError(f"a threshold per row has shape (n, 1), got {threshold.shape}")
+    if isinstance(threshold, np.ndarray) and threshold.ndim and threshold.shape != (
+            safety.shape[0], 1):
+        raise ValueError(f"a threshold per row has shape ({safety.shape[0]}, 1), got "
+                         f"{threshold.shape}")
     fallback = fallback_action(safety if q is None else q)
     if out_of_domain is not None and out_of_domain.any():
         safety = safety.copy()

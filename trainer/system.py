@@ -245,7 +245,8 @@ class Domain:
                 ) -> np.ndarray | None:
         """(n,) bool, True where out of domain; None when every state is inside.
 
-        `states` (n, n_state) finite, `locations` one index or one per state.
+        `states` (n, n_state), `locations` one index or one per state; NaN, infinities
+        and values beyond float32 are outside on every dimension.
         `at_unsafe`: whether a state at an unsafe location is out of domain (True
         for a query; False for a state of a transition). None is the common answer
         and costs two comparisons when no guard leaves the locations asked about.
