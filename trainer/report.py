@@ -458,7 +458,9 @@ def deployed_table(dep: dict[str, Any]) -> str:
         "settings and update rule (trainer.online.OnlineConfig), starting from the " \
         "checkpoint's replay core, and serves tighten-only under the checkpoint (the " \
         "service's default ONLINE_PUBLISH=tighten: never above the checkpoint's safety " \
-        "values); online, replace = the online network alone (ONLINE_PUBLISH=replace)."
+        "values); online, replace = the online network alone at the checkpoint's threshold " \
+        "(what ONLINE_PUBLISH=replace served until the service, since nothing vouches for " \
+        "that network, serves it with every action blocked)."
 
 
 def sweep_table(sweep: dict[str, Any]) -> str:
