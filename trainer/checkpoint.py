@@ -195,8 +195,7 @@ class Checkpoint:
         the training threshold), and a file with no record (hand-written, `init`, online
         weights written without a floor), promise nothing until `calibrate` judges them.
         A query may still ask for another threshold; that is the caller's choice."""
-        return self.meta.mask_threshold if self.vouches else max(self.meta.mask_threshold,
-                                                                 BLOCK_EVERY_ACTION)
+        return self.meta.mask_threshold if self.vouches else BLOCK_EVERY_ACTION
 
     @property
     def vouches(self) -> bool:
