@@ -402,7 +402,9 @@ class Estimator:
         # A step along the scaled state moves the first layer linearly: fold it in once.
         # (1 + 2S, 1, H): broadcast against (n, H), the rows of every state at once.
         self._offsets = (neighbourhood(n_state, self.margin) @ self._w_state)[:, None, :]
-        self._rows_per_state = self._offsets.shape[0] if self.margin > 0.0 else 1
+        rows_per_state = self._offsets.shape[0] if self.margin > 0.0 else 1
+        # States per BLAS call: at most MAX_ROWS rows, counting the margin's neighbours.
+        self._cap = max(ROW_BLOCK, MAX_ROWS // rows_per_state // ROW_BLOCK * ROW_BLOCK)
         self._act = NP_ACTIVATIONS[activation]
 
     def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
@@ -454,8 +456,7 @@ class Estimator:
     def _own(self, states: np.ndarray, locations: int | np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         n = states.shape[0]
-        # At most MAX_ROWS rows per BLAS call, counting the margin's neighbours of each state.
-        cap = max(ROW_BLOCK, MAX_ROWS // self._rows_per_state // ROW_BLOCK * ROW_BLOCK)
+        cap = self._cap
         if n > cap:
             per_row = isinstance(locations, np.ndarray) and locations.shape == (n,)
             parts = [self._own(states[i:i + cap], locations[i:i + cap] if per_row else locations)

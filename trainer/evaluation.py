@@ -95,11 +95,11 @@ def trained_physics(spec: SystemSpec, provenance: Provenance) -> PendulumParams 
         else None
     if stored is None:
         return None
-    known = {f.name for f in fields(PendulumParams)}
-    unknown = sorted(set(stored) - known) if isinstance(stored, dict) else None
-    if unknown is None or unknown:
+    unknown = (sorted(set(stored) - {f.name for f in fields(PendulumParams)})
+               if isinstance(stored, dict) else "not an object")
+    if unknown:
         raise ValueError(f"the checkpoint's provenance config.pendulum is no pendulum physics "
-                         f"this trainer knows ({'not an object' if unknown is None else unknown})")
+                         f"this trainer knows ({unknown})")
     try:
         return PendulumParams(**stored)
     except (TypeError, ValueError) as e:

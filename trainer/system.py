@@ -282,12 +282,11 @@ class Domain:
         cleaned = []
         for s, where in ((states, locations), (next_states, next_locations)):
             s = np.asarray(s, dtype=np.float64)
-            finite = (np.abs(s) <= F32_MAX).all(axis=1)  # NaN compares False: not finite
-            s = np.where(finite[:, None], s, 0.0)
+            out = self.outside(s, where, at_unsafe=False)  # not finite, beyond float32 too
+            if out is not None:
+                bad = out if bad is None else bad | out
+                s = np.where(out[:, None], 0.0, s)  # the monitor steps on values it can read
             cleaned.append(s)
-            out = self.outside(s, where, at_unsafe=False)
-            here = ~finite if out is None else out | ~finite
-            bad = here if bad is None else bad | here
         wrong = self.mislabelled(locations, actions, cleaned[1], next_locations)
         if wrong is not None:
             bad = wrong if bad is None else bad | wrong
