@@ -16,7 +16,7 @@ a pass of one query (`QUIET_AFTER`) it answers at once, and a second query in
 the same turn brings the yield back.
 
 What a query is answered does not depend on the queries beside it: the
-forward pass is batch-invariant (`trainer.estimator.ROW_BLOCK`), and each
+forward pass is batch-invariant (`trainer.nets.ROW_BLOCK`), and each
 snapshot's engine checks that on this machine (`QueryEngine.batch_invariant`);
 where it does not hold, every query gets a pass of its own. The snapshot is
 the one current when the pass runs. All of this runs on the event loop's

@@ -72,7 +72,7 @@ class QueryEngine:
 
         `states` (n, S) float64; `locations` one index for all or (n,) int64, and
         `thresholds` each query's own. The forward pass is batch-invariant
-        (`trainer.estimator.ROW_BLOCK`), so each answer is the one its state gets
+        (`trainer.nets.ROW_BLOCK`), so each answer is the one its state gets
         alone; out-of-domain states are answered all blocked with the reason.
         """
         first = thresholds[0]

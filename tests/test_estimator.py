@@ -315,6 +315,19 @@ def test_the_batch_invariance_check_sees_a_forward_pass_that_depends_on_its_batc
     monkeypatch.setattr(est, "forward_checked", by_batch)
     assert not est.batch_invariant()
 
+    def by_place(states: np.ndarray, locations: int | np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        # As OpenBLAS on a Zen 2 does: one place of every 12 inside a large batch is
+        # rounded its own way, while the batch's first and last rows are not.
+        served, q = own(states, locations)
+        if len(states) > 100:
+            served = served.copy()
+            served[40:-40][5::12] = np.nextafter(served[40:-40][5::12], np.float32(2))
+        return served, q
+
+    monkeypatch.setattr(est, "forward_checked", by_place)
+    assert not est.batch_invariant()
+
 
 def test_from_member_matches_the_torch_network() -> None:
     net = MemberMLP(3, SPEC.input_dim, (8, 8), 2, activation="tanh", out_tanh=True, seeds=[4, 5, 6])

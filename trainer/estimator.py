@@ -26,7 +26,16 @@ from typing import Literal, NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from trainer.nets import ERROR_LOSSES, NP_ACTIVATIONS, FlatAdam, MemberMLP, numpy_forward
+from trainer.nets import (
+    ERROR_LOSSES,
+    NP_ACTIVATIONS,
+    ROW_BLOCK,
+    FlatAdam,
+    MemberMLP,
+    block_matmul,
+    numpy_forward,
+    padded_rows,
+)
 from trainer.system import SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
@@ -34,19 +43,11 @@ ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
 The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
-ROW_BLOCK = 8
-"""The forward pass hands BLAS whole blocks of this many rows. BLAS computes a block's
-rows alike, but the rows of a last, partial block (and a single row) by other
-kernels, which round differently in the last bit: without the padding, a state's
-values would depend on how many states share its batch, so coalesced queries, a
-1024-state query and calibration's grid would each see slightly other values.
-Verified on the machine that runs it (`tests/test_estimator.py`, and
-`batch_invariant` at the service's start)."""
 MAX_ROWS = 1024
-"""... and at most this many rows per BLAS call (a state with a margin is 1 + 2 * n_state
-rows): above some size BLAS changes kernels for the same shapes. For a state of over
-60 dimensions with a margin, a block alone exceeds it; `batch_invariant` then says
-whether that still holds."""
+"""At most this many rows per pass (a state with a margin is 1 + 2 * n_state rows): a
+large batch goes through the layers in parts, so each part's intermediates stay in
+cache and a grid of a million states does not hold all its hidden layers at once.
+A state's values do not depend on the parts (`trainer.nets.ROW_BLOCK`)."""
 DEFAULT_SNAP = -0.9
 """Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
 close enough to -1 to stop the erosion, far enough from the midpoint not to inflate the
@@ -464,13 +465,10 @@ class Estimator:
             served = np.concatenate([p[0] for p in parts])
             return (served, served) if self.margin == 0.0 else (
                 served, np.concatenate([p[1] for p in parts]))
-        # Batch-invariant: the rows go through BLAS in whole blocks of ROW_BLOCK (zero
-        # rows pad the last one, dropped at the end), so a state's values do not depend
-        # on the batch it is answered in (`ROW_BLOCK`).
-        x = np.zeros((-(-n // ROW_BLOCK) * ROW_BLOCK, states.shape[1]), dtype=np.float32)
-        x[:n] = states
-        x /= self._scale
-        h = x @ self._w_state
+        # Batch-invariant (`ROW_BLOCK`): whole blocks of rows through every layer, the
+        # zero rows that pad the last one dropped at the end.
+        x = padded_rows(states.astype(np.float32, copy=False))  # states may come as float64
+        h = block_matmul(x / self._scale, self._w_state)
         h[:n] += self._loc_bias[locations]  # one row, (1, H) or (n, H): the padding needs none
         if self.margin > 0.0:
             m = h.shape[0]
@@ -487,18 +485,20 @@ class Estimator:
         return numpy_forward(self.layers[1:], self._act(h, out=h), self.activation,
                              out_tanh=True)
 
-    def batch_invariant(self, probes: int = 24, seed: int = 0) -> bool:
+    def batch_invariant(self, seed: int = 0) -> bool:
         """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).
 
         Random states at random locations, each answered alone, must get bit for bit
-        the values they get together, at the start of a batch of over MAX_ROWS and
-        in the partial last block of one. What this machine's BLAS does decides it.
+        the values they get together: in a batch of over MAX_ROWS (so in two parts),
+        at every 7th place (7 is prime to every block size a BLAS kernel uses, so every
+        place within a kernel's block is probed), at the start and in the partial last
+        block, and again among a few. What this machine's BLAS does decides it.
         """
         rng = np.random.default_rng(seed)
         spec = self.spec
         low, high = spec.domain.low, spec.domain.high
         bounded = np.isfinite(low) & np.isfinite(high)
-        n = MAX_ROWS + ROW_BLOCK + 3  # the chunking, and a partial last block
+        n = MAX_ROWS + ROW_BLOCK + 3
         states = np.where(bounded, rng.uniform(np.where(bounded, low, 0.0),
                                                np.where(bounded, high, 1.0),
                                                (n, spec.n_state)),
@@ -506,7 +506,7 @@ class Estimator:
         states = states.astype(np.float32)
         locations = rng.integers(0, self._n_loc, n)
         together = self.forward_checked(states, locations)
-        rows = [*range(probes // 2), *range(n - probes // 2, n)]
+        rows = sorted({*range(ROW_BLOCK + 4), *range(n - ROW_BLOCK - 4, n), *range(0, n, 7)})
         for i in rows:
             alone = self.forward_checked(states[i:i + 1], locations[i:i + 1])
             if any(a.view(np.uint32)[0].tolist() != t.view(np.uint32)[i].tolist()

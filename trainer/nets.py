@@ -250,16 +250,54 @@ class FlatAdam:
         self.param.addcdiv_(self.m, denom, value=-self.lr / bc1)
 
 
+ROW_BLOCK = 8
+"""The numpy forward hands BLAS exactly this many rows per call, whatever the batch.
+
+What a row's result is depends on the kernel that BLAS picks for it, and the kernels
+depend on the call's shape and on the row's place in it: OpenBLAS on an AMD Zen 2
+computes calls of 12 rows and more with a kernel that rounds each of 12 places in
+its own way, and a call's last few rows with yet others, while it computes every row
+of an 8-row call alike; on the Intel machines this project ran on before, any
+multiple of 8 rows was computed alike. With one call shape for every row, a state's
+values do not depend on how many states share its batch or where it sits in it, so
+coalesced queries, a 1024-state query and calibration's grid all see what the state
+alone gets. Verified on the machine that runs it (`tests/test_estimator.py`, and
+`Estimator.batch_invariant` at the service's start)."""
+
+
+def padded_rows(x: np.ndarray) -> np.ndarray:
+    """`x` with zero rows appended up to a whole number of `ROW_BLOCK` blocks (x itself
+    when it has one): the forward pass takes whole blocks, and the padding is dropped."""
+    n = x.shape[0]
+    if n and n % ROW_BLOCK == 0:
+        return x
+    out = np.zeros((max(1, -(-n // ROW_BLOCK)) * ROW_BLOCK, *x.shape[1:]), dtype=x.dtype)
+    out[:n] = x
+    return out
+
+
+def block_matmul(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``x @ w`` as one BLAS call per `ROW_BLOCK` rows (numpy's stacked matmul), into a
+    new array; x has a whole number of blocks (`padded_rows`)."""
+    n, k = x.shape
+    return np.matmul(x.reshape(n // ROW_BLOCK, ROW_BLOCK, k), w).reshape(n, w.shape[1])
+
+
 def numpy_forward(
     layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, out_tanh: bool
 ) -> np.ndarray:
-    """Forward pass of one member in numpy: the query path needs no autograd or tensors."""
+    """Forward pass of one member in numpy: the query path needs no autograd or tensors.
+
+    Batch-invariant (`ROW_BLOCK`): each row's output is the one it gets alone."""
     if not layers:
         return _TANH.numpy(x) if out_tanh else x
+    n = x.shape[0]
+    if n % ROW_BLOCK or n == 0:
+        return numpy_forward(layers, padded_rows(x), activation, out_tanh)[:n]
     act = ACTIVATIONS[activation].numpy
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
-        x = x @ w  # a new array: the caller's input is never written
+        x = block_matmul(x, w)  # a new array: the caller's input is never written
         x += b
         if i < last:
             act(x, out=x)
