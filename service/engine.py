@@ -44,11 +44,12 @@ class OutOfDomain(Exception):
 class QueryEngine:
     """Immutable view of one estimator for the request path."""
 
-    def __init__(self, estimator: Estimator) -> None:
+    def __init__(self, estimator: Estimator, batch_invariant: bool | None = None) -> None:
         self.estimator = estimator
         self.threshold = estimator.threshold
         self.margin = estimator.margin
-        self.batch_invariant = estimator.batch_invariant()
+        self.batch_invariant = (estimator.batch_invariant() if batch_invariant is None
+                                else batch_invariant)
         """Whether queries may share a forward pass (`service.coalesce`)."""
         if not self.batch_invariant:
             _say_not_invariant()

@@ -36,11 +36,13 @@ class Snapshot:
     """Online updates applied on top of the base checkpoint."""
     transitions_seen: int = 0
     published_at: str = field(default_factory=lambda: dt.datetime.now(dt.UTC).isoformat())
+    batch_invariant: bool | None = None
+    """`Estimator.batch_invariant` where the publisher knows it; None: check it here."""
     engine: QueryEngine = field(init=False, repr=False)
     """What the request path calls (precomputed from `estimator`)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "engine", QueryEngine(self.estimator))
+        object.__setattr__(self, "engine", QueryEngine(self.estimator, self.batch_invariant))
 
     @property
     def threshold(self) -> float:
@@ -53,6 +55,11 @@ class ModelStore:
     def __init__(self) -> None:
         self.current: Snapshot | None = None
         self._lock = threading.Lock()  # serialises writers only; readers never take it
+        # Batch invariance by `Estimator.kernel_layout`: the check is some hundred small
+        # forward passes, and the learner publishes a network of the same layout again
+        # and again, from its own thread, where those passes would take the GIL from the
+        # queries in small pieces.
+        self._invariant: dict[tuple[object, ...], bool] = {}
 
     @property
     def version(self) -> int:
@@ -83,6 +90,9 @@ class ModelStore:
     ) -> Snapshot:
         """Swap in a new snapshot with version + 1 and return it."""
         with self._lock:
+            layout = estimator.kernel_layout
+            if layout not in self._invariant:
+                self._invariant[layout] = estimator.batch_invariant()
             snap = Snapshot(
                 version=self.version + 1,
                 estimator=estimator,
@@ -91,6 +101,7 @@ class ModelStore:
                 base_sha256=base_sha256,
                 updates=updates,
                 transitions_seen=transitions_seen,
+                batch_invariant=self._invariant[layout],
             )
             self.current = snap
             return snap

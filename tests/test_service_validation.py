@@ -464,3 +464,31 @@ def test_transitions_fast_check_agrees_with_the_schema(doc: Any) -> None:
         mp.setattr(validation, "_plain_columns", lambda items: None)  # strict path only
         strict = _verdict(lambda b: v.transitions_json(b, None), raw)
     assert fast == strict
+
+
+def test_the_store_checks_batch_invariance_once_per_layout(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The learner publishes a network of one layout again and again; the check (some
+    # hundred small forward passes from the learner's thread) runs for the first only,
+    # and its verdict, whatever it is, holds for the rest.
+    from service.model_store import ModelStore
+    from trainer.checkpoint import default_checkpoint_path, load_checkpoint
+
+    calls: list[tuple[object, ...]] = []
+
+    def counted(self: Estimator, seed: int = 0) -> bool:
+        calls.append(self.kernel_layout)
+        return False
+
+    monkeypatch.setattr(Estimator, "batch_invariant", counted)
+    store = ModelStore()
+    meta = load_checkpoint(default_checkpoint_path()).meta  # the store only carries it
+    for seed in range(3):
+        for hidden in ((16,), (16, 16)):
+            est = Estimator(SPEC, random_layers(SPEC, hidden, seed=seed), "tanh")
+            snap = store.publish(est, meta, None, "", seed, 0)
+            assert snap.engine.batch_invariant is False and snap.version == 2 * seed + (
+                len(hidden))
+    est = Estimator(SPEC, random_layers(SPEC, (16,), seed=9), "tanh", margin=0.02)
+    store.publish(est, meta, None, "", 9, 0)
+    assert len(calls) == 3 and len(set(calls)) == 3  # two layouts, and one with a margin

@@ -485,6 +485,14 @@ class Estimator:
         return numpy_forward(self.layers[1:], self._act(h, out=h), self.activation,
                              out_tanh=True)
 
+    @property
+    def kernel_layout(self) -> tuple[object, ...]:
+        """What decides the BLAS calls of the forward pass, so `batch_invariant` too:
+        the layers' shapes, the activation, whether a margin multiplies the rows, and
+        the floor's layout. Estimators of one layout differ only in their weights."""
+        return (self.activation, self.margin > 0.0, tuple(w.shape for w, _ in self.layers),
+                None if self.floor is None else self.floor.kernel_layout)
+
     def batch_invariant(self, seed: int = 0) -> bool:
         """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).
 
