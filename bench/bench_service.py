@@ -14,9 +14,13 @@ floor in `--rounds` rounds, so machine noise hits both sides alike.
 1. `POST /v1/mask` (single, varied states) vs `GET /health/live`, requests/s.
    Target: >= 0.8 of the floor.
 2. `POST /v1/masks` with 1024 states per request: states/s. Target:
-   >= 1,000,000 states/s; also the ratio to a bare numpy forward pass of the
-   same model on 1024 states in this process
-   (`trainer.load_estimator().safety_values(states, "Upright")`).
+   >= 1,000,000 states/s; also the ratio to a bare numpy forward pass on 1024
+   states in this process of what the server serves (a checkpoint the server
+   writes of its current version, `POST /v1/checkpoints`). Figures 1 and 2 run
+   on the bundled checkpoint as loaded, one network per state in every tree, so
+   before/after tables compare the same work. Row 2c measures the same once the
+   learner has published: where a version serves under a tighten-only floor,
+   two networks per state, and the floor is then those two.
 3. p50/p99 latency of `POST /v1/mask` at a fixed request rate (open loop:
    latency counts from the scheduled send time) while transitions are posted
    at a steady rate from another process and the learner trains (checked
@@ -563,19 +567,17 @@ def _time_per_call(fn: Any, min_s: float) -> float:
 
 
 class NumpyFloor:
-    """The figure-2 floor: `load_estimator().safety_values(states, "Upright")` on 1024 states.
+    """A figure-2 floor: `estimator.safety_values(states, "Upright")` on 1024 states.
 
     Timed like the HTTP runs (calls over a wall-clock window, mean not best), in windows
     that alternate with them, so both see the same machine.
     """
 
-    def __init__(self, bodies: dict[str, Path]) -> None:
+    def __init__(self, bodies: dict[str, Path], estimator: Any) -> None:
         import numpy as np
         import orjson
 
-        from trainer import load_estimator
-
-        self.est = load_estimator()
+        self.est = estimator
         self.states = np.asarray(orjson.loads(first_body(bodies["masks"]))["states"],
                                  dtype=np.float64)
         self.calls, self.seconds = 0, 0.0
@@ -720,30 +722,53 @@ def figure_mask(b: Bench, bodies: dict[str, Path], a: argparse.Namespace) -> dic
             "segments": live + mask}
 
 
-def figure_masks(b: Bench, bodies: dict[str, Path], a: argparse.Namespace) -> dict[str, Any]:
-    print("2. POST /v1/masks, 1024 states per request vs numpy in this process", flush=True)
-    floor = NumpyFloor(bodies)
+def served_estimator(b: Bench) -> tuple[Any, str]:
+    """What the server serves now, as an in-process estimator, and how it was obtained:
+    a checkpoint of its current version (the file keeps the tighten-only floor where
+    the version has one), or the bundled checkpoint where the server cannot write one."""
+    from trainer import load_estimator
+    from trainer.checkpoint import load_checkpoint
+
+    st, ans = b.post("/v1/checkpoints", json.dumps({"name": "bench-served",
+                                                     "overwrite": True}).encode(), token=True)
+    if st != 201:
+        return load_estimator(), f"the bundled checkpoint (POST /v1/checkpoints answered {st})"
+    est = load_checkpoint(b.workdir / "data" / ans["path"]).estimator()
+    nets, below = 1, getattr(est, "floor", None)  # trees before floors have no attribute
+    while below is not None:
+        nets, below = nets + 1, below.floor
+    return est, f"version {ans['model_version']}, {nets} network(s) per state"
+
+
+def figure_masks(b: Bench, bodies: dict[str, Path], a: argparse.Namespace,
+                 rounds: int | None = None, when: str = "") -> dict[str, Any]:
+    print(f"2. POST /v1/masks, 1024 states per request vs numpy in this process{when}",
+          flush=True)
+    served, what = served_estimator(b)
+    print(f"  served: {what}", flush=True)
+    floor = NumpyFloor(bodies, served)
     kw = {"route": "/v1/masks", "method": "POST", "bodies": bodies["masks"],
           "connections": a.batch_connections}
     if a.warmup > 0:
         floor.run(a.warmup, record=False)
         b.closed("POST /v1/masks (warm-up)", duration=a.warmup, record=False, **kw)
     segs = []
+    rounds = rounds or a.rounds
     window = a.duration / a.rounds
-    for r in range(a.rounds):
+    for r in range(rounds):
         if r % 2:
-            segs.append(b.closed(f"POST /v1/masks (1024) [{r + 1}/{a.rounds}]", duration=window,
-                                 **kw))
+            segs.append(b.closed(f"POST /v1/masks (1024){when} [{r + 1}/{rounds}]",
+                                 duration=window, **kw))
         rate = floor.run(min(window, 2.0))
-        print(f"  numpy safety_values (1024) [{r + 1}/{a.rounds}]  {rate:,.0f} states/s",
+        print(f"  numpy safety_values (1024) [{r + 1}/{rounds}]  {rate:,.0f} states/s",
               flush=True)
         if not r % 2:
-            segs.append(b.closed(f"POST /v1/masks (1024) [{r + 1}/{a.rounds}]", duration=window,
-                                 **kw))
+            segs.append(b.closed(f"POST /v1/masks (1024){when} [{r + 1}/{rounds}]",
+                                 duration=window, **kw))
     rate = pooled_rate(segs) * 1024
     us = sum(s.server_us_per_req * s.requests for s in segs) / sum(s.requests for s in segs)
     fl = floor.result()
-    return {"measured": rate, "floor": fl["states_per_s"], "numpy": fl,
+    return {"measured": rate, "floor": fl["states_per_s"], "numpy": fl, "served": what,
             "server_us_per_batch": us, "segments": segs}
 
 
@@ -942,6 +967,7 @@ def summary_rows(res: dict[str, Any]) -> list[list[str]]:
     f1, f2, f3, f4 = res["mask"], res["masks"], res["latency"], res["transitions"]
     r1 = f1["measured"] / f1["floor"]
     r2 = f2["measured"] / f2["floor"]
+    f2c = res.get("masks_learned", f2)
     idle, learn = f3["idle"], f3["learning"]
     r3 = learn["p99_ms"] / idle["p99_ms"]
     r3b = learn["p50_ms"] / idle["p50_ms"]
@@ -952,9 +978,13 @@ def summary_rows(res: dict[str, Any]) -> list[list[str]]:
     return [
         ["1. `POST /v1/mask` req/s vs `GET /health/live` req/s", _fmt(f1["measured"], " q/s"),
          _fmt(f1["floor"], " r/s"), f"{r1:.2f}", ">= 0.8", yes[r1 >= 0.8]],
-        ["2. `POST /v1/masks` states/s (1024/request) vs numpy forward (1024) in-process",
+        ["2. `POST /v1/masks` states/s (1024/request) vs numpy forward of what is served "
+         "(1024) in-process",
          _fmt(f2["measured"], " states/s"), _fmt(f2["floor"], " states/s"), f"{r2:.3f}",
          ">= 1,000,000 states/s", yes[f2["measured"] >= 1e6]],
+        ["2c. the same after learning, vs the numpy forward of what is served then",
+         _fmt(f2c["measured"], " states/s"), _fmt(f2c["floor"], " states/s"),
+         f"{f2c['measured'] / f2c['floor']:.3f}", "(info)", ""],
         [f"3. `POST /v1/mask` p99 at {f3['rate']:.0f} q/s, learner training vs idle",
          _fmt(learn["p99_ms"], " ms"), _fmt(idle["p99_ms"], " ms"), f"{r3:.2f}",
          "<= 1.5", yes[r3 <= 1.5]],
@@ -998,6 +1028,9 @@ def _headline(res: dict[str, Any]) -> list[tuple[str, float, float]]:
          f2["measured"] / f2["floor"]),
         ("2'. server CPU per 1024-state batch, us", f2["server_us_per_batch"],
          1024e6 / f2["server_us_per_batch"] / f2["floor"]),
+        ("2c. `POST /v1/masks` states/s after learning (ratio: to the forward of what is "
+         "served then)", res.get("masks_learned", f2)["measured"],
+         res.get("masks_learned", f2)["measured"] / res.get("masks_learned", f2)["floor"]),
         ("3. mask p99 ms while learning (ratio: to idle)", f3["learning"]["p99_ms"],
          f3["learning"]["p99_ms"] / f3["idle"]["p99_ms"]),
         ("4. `POST /v1/transitions` transitions/s (ratio: batches/s to same-size 405)",
@@ -1019,7 +1052,8 @@ def render_before_after(before: dict[str, Any], after: dict[str, Any], note: str
 def render(res: dict[str, Any], args: argparse.Namespace, command: str) -> str:
     m = res["machine"]
     f1, f2, f3, f4 = res["mask"], res["masks"], res["latency"], res["transitions"]
-    segs: list[Segment] = f1["segments"] + f2["segments"] + f4["segments"]
+    f2c = res.get("masks_learned", {"segments": []})
+    segs: list[Segment] = f1["segments"] + f2["segments"] + f2c["segments"] + f4["segments"]
     client_bound = [s for s in segs if s.client_bound]
     server_bound = [s for s in segs if s.server_cores >= 0.9]
     seg_rows = [[s.name, s.client, str(s.connections), f"{s.requests}", f"{s.wall_s:.1f}",
@@ -1115,10 +1149,13 @@ all threads): `GET /health/live` {f1["server_us_live"]:.0f} us, `POST /v1/mask`
 {f1["server_us_mask"]:.0f} us, so a CPU-normalised figure-1 ratio of {cpu_ratio:.2f};
 `POST /v1/masks` (1024) {f2["server_us_per_batch"]:.0f} us per batch
 ({f2["server_us_per_batch"] / 1024 * 1e3:.0f} ns/state); `POST /v1/transitions` (1000)
-{f4["server_us_per_batch"]:.0f} us per batch{paused_txt}. Numpy floor of figure 2:
+{f4["server_us_per_batch"]:.0f} us per batch{paused_txt}. Numpy floor of figure 2 (what the
+server served: {f2.get("served", "the bundled checkpoint")}):
 {res["numpy_floor"]["us_per_batch"]:.0f} us per 1024 states (mean over windows that alternate
 with the HTTP runs; per window: {", ".join(f"{x:,.0f}" for x in res["numpy_floor"]["per_round"])}
-states/s).
+states/s). After learning (row 2c; what was served then: {f2c.get("served", "-")}), the floor is
+the forward of that version: {f2c["numpy"]["us_per_batch"] if "numpy" in f2c else float("nan"):.0f}
+us per 1024 states.
 
 Figure 4 check: the log grew by {f4["logged"]:,} transitions while the load generator counted
 {f4["counted"]:,} acknowledged (the log holds more by the requests still in flight when a run
@@ -1293,12 +1330,16 @@ def main(argv: list[str] | None = None) -> int:
             assert st == 200 and "mask" in ans, (st, ans)
             st, ans = b.post("/v1/masks", first_body(bodies["masks"]))
             assert st == 200 and ans["count"] == 1024, (st, ans)
-            st, ans = b.post("/v1/transitions", first_body(bodies["transitions"]), token=True)
-            assert st == 200 and ans["count"] == 1000, (st, ans)
-            b.wait_learner_idle(args.drain_timeout)  # the 1000 updates this batch owes
+            # Figures 1 and 2 on the bundled checkpoint as loaded (one network: the same
+            # work in every tree), then the learner's first versions (under a floor).
             res["mask"] = figure_mask(b, bodies, args)
             res["masks"] = figure_masks(b, bodies, args)
             res["numpy_floor"] = res["masks"]["numpy"]
+            st, ans = b.post("/v1/transitions", first_body(bodies["transitions"]), token=True)
+            assert st == 200 and ans["count"] == 1000, (st, ans)
+            b.wait_learner_idle(args.drain_timeout)  # the 1000 updates this batch owes
+            res["masks_learned"] = figure_masks(b, bodies, args, rounds=2,
+                                                when=" (after learning)")
             res["latency"] = figure_latency(b, bodies, args)
             res["transitions"] = figure_transitions(b, bodies, args)
         except BaseException:
