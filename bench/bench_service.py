@@ -728,12 +728,17 @@ def served_estimator(b: Bench) -> tuple[Any, str]:
     the version has one), or the bundled checkpoint where the server cannot write one."""
     from trainer import load_estimator
     from trainer.checkpoint import load_checkpoint
+    from trainer.estimator import Estimator
 
     st, ans = b.post("/v1/checkpoints", json.dumps({"name": "bench-served",
                                                      "overwrite": True}).encode(), token=True)
     if st != 201:
         return load_estimator(), f"the bundled checkpoint (POST /v1/checkpoints answered {st})"
     est = load_checkpoint(b.workdir / "data" / ans["path"]).estimator()
+    if getattr(est, "floor", None) is not None and b.get("/v1/model").get("floor") is None:
+        # The version serves its network alone; the file keeps the base as the floor of
+        # whatever is learned from it (at version 1 the network is the base itself).
+        est = Estimator(est.spec, est.layers, est.activation, est.threshold, est.margin)
     nets, below = 1, getattr(est, "floor", None)  # trees before floors have no attribute
     while below is not None:
         nets, below = nets + 1, below.floor
