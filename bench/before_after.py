@@ -55,6 +55,16 @@ def service_rows(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[lis
             changes.append(ra / rb)
             cells.append(f"{rb:.3f} -> {ra:.3f} ({ra / rb:.2f})")
         rows.append([name, *cells, f"{statistics.median(changes):.2f}"])
+    for i, name in enumerate(names):  # what each figure measured, beside its ratio
+        if name.startswith(("1'", "2'")):
+            continue  # server CPU rows: their measured value is the row above's input
+        changes, cells = [], []
+        for before, after in pairs:
+            mb, ma = _headline(before)[i][1], _headline(after)[i][1]
+            changes.append(ma / mb)
+            cells.append(f"{_fmt(mb)} -> {_fmt(ma)} ({ma / mb:.2f})")
+        rows.append([f"measured: {name.split(' (ratio')[0]}", *cells,
+                     f"{statistics.median(changes):.2f}"])
     return rows
 
 
