@@ -257,7 +257,7 @@ What a row's result is depends on the kernel that BLAS picks for it, and the ker
 depend on the call's shape and on the row's place in it: OpenBLAS on an AMD Zen 2
 computes calls of 12 rows and more with a kernel that rounds each of 12 places in
 its own way, and a call's last few rows with yet others, while it computes every row
-of an 8-row call alike; on the Intel machines this project ran on before, any
+of an 8-row call alike; on the machines of the project's earlier sessions, any
 multiple of 8 rows was computed alike. With one call shape for every row, a state's
 values do not depend on how many states share its batch or where it sits in it, so
 coalesced queries, a 1024-state query and calibration's grid all see what the state
