@@ -497,10 +497,11 @@ class Estimator:
         """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).
 
         Random states at random locations, each answered alone, must get bit for bit
-        the values they get together: in a batch of over MAX_ROWS (so in two parts),
-        at every 7th place (7 is prime to the block sizes BLAS kernels use: 4, 6, 8, 12,
-        16, ...; so every place within such a block is probed), at the start and in the partial last
-        block, and again among a few. What this machine's BLAS does decides it.
+        the values they get together: in a batch of over MAX_ROWS (so in two parts), at
+        every 7th place (7 is prime to the block sizes BLAS kernels use, 4, 6, 8, 12, 16,
+        ..., so every place within such a block is probed), at the start and in the
+        partial last block, and again among a few. What this machine's BLAS does
+        decides it.
         """
         rng = np.random.default_rng(seed)
         spec = self.spec
