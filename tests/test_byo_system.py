@@ -87,7 +87,7 @@ def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def checkpoint(system_file: Path) -> Path:
     out = system_file.parent / "rail.safetensors"
-    rc = main(["train", "--system", str(system_file), "--episodes", "40", "--seed", "0",
+    rc = main(["train", "--system", str(system_file), "--episodes", "20", "--seed", "0",
                "--quiet", "--calibration-episodes", "60", "--out", str(out)])
     assert rc == 0  # the calibration passed: some threshold and margin hold
     return out
@@ -97,7 +97,7 @@ def test_it_trains_and_its_checkpoint_carries_the_system(checkpoint: Path) -> No
     ck = load_checkpoint(checkpoint)
     assert ck.spec.name == "byo_rail" and ck.spec.n_actions == 3
     p = ck.meta.provenance
-    assert (p.variant, p.seed, p.episodes, p.env_id) == ("double", 0, 40,
+    assert (p.variant, p.seed, p.episodes, p.env_id) == ("double", 0, 20,
                                                          "byo_rail_env:ByoRail-v0")
     assert p.steps == p.transitions_seen > 0 and ck.meta.controller is not None
     assert ck.meta.calibration is not None and ck.meta.calibration.passed

@@ -43,8 +43,12 @@ EPISODES = QUICK["episodes"]
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("experiment")
+    # The quick run, with the closed loop's episodes and margins cut further: these tests
+    # check what is written and that it recounts, not what the calibration finds (the
+    # bundled checkpoint's calibration is judged in test_closed_loop).
     rc = main(["--quick", "--out", str(out / "results"), "--docs", str(out / "docs"),
-               "--workers", "1", "--no-progress"])
+               "--workers", "1", "--no-progress", "--calibration-episodes", "5",
+               "--closed-loop-episodes", "5", "--margins", "0", "0.02"])
     assert rc == 0
     return out
 
