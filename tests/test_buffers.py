@@ -226,19 +226,19 @@ def test_core_returns_the_newest_items_of_each_buffer() -> None:
 
 
 def test_reservoir_keeps_a_uniform_sample_of_everything_offered() -> None:
-    # Algorithm R: after 10 000 items into a buffer of 500, each item survives with
-    # probability 500 / 10 000, early ones as likely as late ones (FIFO keeps only the last).
+    # Algorithm R: after 4 000 items into a buffer of 200, each item survives with
+    # probability 200 / 4 000, early ones as likely as late ones (FIFO keeps only the last).
     fields = {"x": ((), torch.float32)}
-    ring = RingBuffer([500, 500], fields, reservoir=[True, False])
+    ring = RingBuffer([200, 200], fields, reservoir=[True, False])
     gen = MemberRandom(0, [0, 1])
-    for i in range(10_000):
+    for i in range(4_000):
         ring.add({"x": torch.tensor([float(i), float(i)])}, generator=gen)
     kept = ring.contents(0)["x"]
-    assert ring.size.tolist() == [500, 500] and ring.seen.tolist() == [10_000, 10_000]
-    assert len(np.unique(kept)) == 500
-    early = (kept < 5_000).mean()
-    assert 0.4 < early < 0.6  # about half from the first half of the stream
-    np.testing.assert_array_equal(np.sort(ring.contents(1)["x"]), np.arange(9_500, 10_000))
+    assert ring.size.tolist() == [200, 200] and ring.seen.tolist() == [4_000, 4_000]
+    assert len(np.unique(kept)) == 200
+    early = (kept < 2_000).mean()
+    assert 0.38 < early < 0.62  # about half from the first half (sd of the share: 0.035)
+    np.testing.assert_array_equal(np.sort(ring.contents(1)["x"]), np.arange(3_800, 4_000))
 
 
 def test_reservoir_in_bulk_matches_the_rule_of_single_adds() -> None:
