@@ -244,3 +244,35 @@ def test_a_plausible_mistake_is_one_line_and_no_work(
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err, err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_evaluate_writes_its_heatmap_only_where_it_can(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    from trainer.checkpoint import default_checkpoint_path
+
+    ck = tmp_path / "ck.safetensors"
+    ck.write_bytes(default_checkpoint_path().read_bytes())
+    beside = ck.with_suffix(".heatmap.png")
+    run = ["evaluate", str(ck), "--threshold", "0.925", "--episodes", "2"]
+    # A --png that cannot be written is refused before the rollouts (1000 episodes here).
+    not_a_folder = tmp_path / "a-file"
+    not_a_folder.write_text("")
+    with pytest.raises(SystemExit, match="a-file is not a folder"):
+        cli.main(["evaluate", str(ck), "--png", str(not_a_folder / "h.png")])
+    # Without matplotlib (the container installs no `plots` extra) the default heatmap is
+    # skipped with a note and the evaluation still answers; asked for, it is an error.
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(SystemExit, match="figures need matplotlib"):
+        cli.main(["evaluate", str(ck), "--png", str(tmp_path / "h.png")])
+    assert cli.main(run) == 0
+    out = capsys.readouterr().out
+    assert "<- served" in out and "heatmap not written: figures need matplotlib" in out
+    assert not beside.exists()
+    monkeypatch.undo()
+    assert cli.main([*run, "--no-png"]) == 0
+    assert "heatmap not written: --no-png" in capsys.readouterr().out and not beside.exists()
+    with pytest.raises(SystemExit):  # one or the other
+        cli.main([*run, "--no-png", "--png", str(tmp_path / "h.png")])

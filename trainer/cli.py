@@ -8,7 +8,9 @@ and hands every other command line to `main` here.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
+import os
 import shlex
 import sys
 from collections.abc import Callable, Mapping
@@ -45,6 +47,7 @@ from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, load_system, system_of
+from trainer.report import NO_MATPLOTLIB
 from trainer.stats import zero_events_bound
 from trainer.system import SystemSpec
 
@@ -207,6 +210,29 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0 if cal.passed else 2
 
 
+def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
+    """Where `evaluate` writes its heatmap, decided before the rollouts: (path, None), or
+    (None, why not) where the default cannot be written. A `--png` that cannot be written
+    is an error (SystemExit naming it), found before a long evaluation rather than after.
+    The default, beside the checkpoint, is skipped with a note where it cannot be written:
+    a read-only install, or one without the `plots` extra (the container)."""
+    if args.no_png:
+        return None, "--no-png"
+    png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
+    problem = None
+    if importlib.util.find_spec("matplotlib") is None:
+        problem = NO_MATPLOTLIB
+    elif not png.parent.is_dir():
+        problem = f"{png.parent} is not a folder"
+    elif not os.access(png.parent, os.W_OK) or (png.exists() and not os.access(png, os.W_OK)):
+        problem = f"{png} cannot be written"
+    if problem is None:
+        return png, None
+    if args.png:
+        raise SystemExit(f"--png {args.png}: {problem}")
+    return None, problem
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     bad = None if args.threshold is None else threshold_problem(args.threshold, "--threshold")
     if bad:
@@ -215,6 +241,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     est = ck.estimator()
     system, truth, gt = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance),
                                           _checked_system(args, ck.spec))
+    # Only a system with the pendulum's grid has a heatmap.
+    png, no_png = _heatmap_path(args) if gt is not None else (None, None)
+    if gt is None and args.png:
+        print(f"--png {args.png}: no heatmap for system {est.spec.name} (only the pendulum's "
+              "grid has one)")
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
     thresholds = [args.threshold] if args.threshold is not None else sorted(
         {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())
@@ -255,18 +286,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if tau == est.threshold:
             served_report = rep
     print(format_table(rows))
-    if gt is not None:
-        _pendulum_heatmap(args, est, gt, served_report
+    if gt is not None and png is None:
+        print(f"heatmap not written: {no_png}")
+    elif gt is not None and png is not None:
+        _pendulum_heatmap(args, png, est, gt, served_report
                           or closed_loop(est, system, truth, None, args.episodes, ctrl, seed))
     return 0
 
 
-def _pendulum_heatmap(args: argparse.Namespace, est: Estimator, gt, report) -> None:  # noqa: ANN001
+def _pendulum_heatmap(args: argparse.Namespace, png: Path, est: Estimator, gt,  # noqa: ANN001
+                      report) -> None:  # noqa: ANN001
     """mean_a Q on the pendulum's grid beside the truth, leaking states marked."""
     from trainer.report import plot_heatmaps
 
     b = report.boundary
-    png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
     ev = evaluate(est, gt, est.threshold)
     marks = [] if b is None else [("leak", b.leaks.reshape(gt.viable.shape)),
                                   ("over-blocked", b.over_blocked.reshape(gt.viable.shape))]
@@ -378,7 +411,10 @@ def build_parser(
     e.add_argument("--threshold", type=float, help="only this threshold (default: several)")
     e.add_argument("--episodes", type=int, default=1000,
                    help="shielded episodes per controller and start set (default 1000)")
-    e.add_argument("--png", help="heatmap path (default: beside the checkpoint)")
+    png = e.add_mutually_exclusive_group()
+    png.add_argument("--png", help="heatmap path (default: beside the checkpoint, where it "
+                                   "can be written and matplotlib is installed)")
+    png.add_argument("--no-png", action="store_true", help="no heatmap")
     e.add_argument("--seed", type=int, default=None,
                    help="rollout seed (default: CalibrationRule.report_seed, starts the "
                         "calibration did not see)")

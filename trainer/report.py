@@ -12,15 +12,16 @@ import numpy as np
 from trainer.groundtruth import GroundTruth
 from trainer.stats import mean_band
 
+NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
+                 "(or pip install matplotlib)")
+"""What a command that draws says where the `plots` extra is not installed."""
+
 
 def _pyplot():
     try:
         import matplotlib
     except ImportError as e:  # figures are an extra: say how to get them
-        raise SystemExit(
-            "figures need matplotlib: pip install 'safety-estimator[plots]' "
-            "(or pip install matplotlib)"
-        ) from e
+        raise SystemExit(NO_MATPLOTLIB) from e
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
