@@ -302,6 +302,18 @@ def test_a_bad_calibration_grid_is_refused_before_training(
     assert not (tmp_path / "results").exists()  # nothing was trained or written
 
 
+def test_without_matplotlib_the_experiment_is_refused_before_training(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # no `plots` extra
+    with pytest.raises(SystemExit) as info:
+        main(["--quick", "--out", str(tmp_path / "results"), "--no-progress"])
+    assert info.value.code == 2 and "figures need matplotlib" in capsys.readouterr().err
+    assert not (tmp_path / "results").exists()  # nothing was trained or written
+
+
 @pytest.mark.parametrize("system", ["tank", "cartpole"])
 def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
     # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
