@@ -8,7 +8,6 @@ and hands every other command line to `main` here.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import os
 import shlex
@@ -24,6 +23,7 @@ from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
     CalibrationRule,
+    ClosedLoopReport,
     add_grid_arguments,
     closed_loop,
     format_table,
@@ -42,12 +42,13 @@ from trainer.evaluation import (
     trained_physics,
     truth_accuracy,
 )
+from trainer.groundtruth import GroundTruth
 from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, load_system, system_of
-from trainer.report import NO_MATPLOTLIB
+from trainer.report import plots_problem
 from trainer.stats import zero_events_bound
 from trainer.system import SystemSpec
 
@@ -219,13 +220,10 @@ def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
     if args.no_png:
         return None, "--no-png"
     png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
-    problem = None
-    if importlib.util.find_spec("matplotlib") is None:
-        problem = NO_MATPLOTLIB
-    elif not png.parent.is_dir():
-        problem = f"{png.parent} is not a folder"
-    elif not os.access(png.parent, os.W_OK) or (png.exists() and not os.access(png, os.W_OK)):
-        problem = f"{png} cannot be written"
+    writable = os.access(png.parent, os.W_OK) and (not png.exists() or os.access(png, os.W_OK))
+    problem = (plots_problem()
+               or (None if png.parent.is_dir() else f"{png.parent} is not a folder")
+               or (None if writable else f"{png} cannot be written"))
     if problem is None:
         return png, None
     if args.png:
@@ -286,16 +284,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if tau == est.threshold:
             served_report = rep
     print(format_table(rows))
-    if gt is not None and png is None:
-        print(f"heatmap not written: {no_png}")
-    elif gt is not None and png is not None:
+    if png is not None:
+        assert gt is not None
         _pendulum_heatmap(args, png, est, gt, served_report
                           or closed_loop(est, system, truth, None, args.episodes, ctrl, seed))
+    elif no_png is not None:
+        print(f"heatmap not written: {no_png}")
     return 0
 
 
-def _pendulum_heatmap(args: argparse.Namespace, png: Path, est: Estimator, gt,  # noqa: ANN001
-                      report) -> None:  # noqa: ANN001
+def _pendulum_heatmap(args: argparse.Namespace, png: Path, est: Estimator, gt: GroundTruth,
+                      report: ClosedLoopReport) -> None:
     """mean_a Q on the pendulum's grid beside the truth, leaking states marked."""
     from trainer.report import plot_heatmaps
 

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import shlex
 from dataclasses import replace
@@ -15,7 +14,7 @@ from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides
 from trainer.registry import load_system
-from trainer.report import NO_MATPLOTLIB, findings, render_report, violation_table, write_docs
+from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
          "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1, "calibration_episodes": 20,
@@ -133,8 +132,9 @@ def main(argv: list[str]) -> int:
         parser.error("--seeds and --episodes must be positive")
     if args.render_only:
         return render_only(cfg.out, cfg.docs)
-    if importlib.util.find_spec("matplotlib") is None:  # before the training, not after it
-        parser.error(f"the experiment's report has figures: {NO_MATPLOTLIB}")
+    no_plots = plots_problem()
+    if no_plots:  # before the training, not after it
+        parser.error(f"the experiment's report has figures: {no_plots}")
     command = shlex.join(["safety-estimator", "experiment", *argv])
     res = run_experiment(cfg, train_cfg, command)
     s = res.summary

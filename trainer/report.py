@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +16,12 @@ from trainer.stats import mean_band
 NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
                  "(or pip install matplotlib)")
 """What a command that draws says where the `plots` extra is not installed."""
+
+
+def plots_problem() -> str | None:
+    """Why this install cannot draw figures (`NO_MATPLOTLIB`), or None where it can; asked
+    before a long run whose output has figures, not when the first one is drawn."""
+    return None if importlib.util.find_spec("matplotlib") is not None else NO_MATPLOTLIB
 
 
 def _pyplot():
