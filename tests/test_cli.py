@@ -262,6 +262,8 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
     not_a_folder.write_text("")
     with pytest.raises(SystemExit, match="a-file is not a folder"):
         cli.main(["evaluate", str(ck), "--png", str(not_a_folder / "h.png")])
+    with pytest.raises(SystemExit, match="is a folder"):
+        cli.main(["evaluate", str(ck), "--png", str(tmp_path)])
     # Without matplotlib (the container installs no `plots` extra) the default heatmap is
     # skipped with a note and the evaluation still answers; asked for, it is an error.
     monkeypatch.setitem(sys.modules, "matplotlib", None)

@@ -223,6 +223,7 @@ def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
     writable = os.access(png.parent, os.W_OK) and (not png.exists() or os.access(png, os.W_OK))
     problem = (plots_problem()
                or (None if png.parent.is_dir() else f"{png.parent} is not a folder")
+               or (f"{png} is a folder" if png.is_dir() else None)
                or (None if writable else f"{png} cannot be written"))
     if problem is None:
         return png, None
