@@ -416,8 +416,8 @@ def build_parser(
                                    "can be written and matplotlib is installed)")
     png.add_argument("--no-png", action="store_true", help="no heatmap")
     e.add_argument("--seed", type=int, default=None,
-                   help="rollout seed (default: CalibrationRule.report_seed, starts the "
-                        "calibration did not see)")
+                   help="rollout seed (default: CalibrationRule.report_seed, other draws "
+                        "than the calibration's)")
     e.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     e.set_defaults(func=cmd_evaluate)
 

@@ -430,9 +430,11 @@ class CalibrationRule:
 
     @property
     def report_seed(self) -> int:
-        """The rollout seed of a report on the mask this rule chose: other starts and
-        episodes than the ones it judged (`seed`), so the report is evidence the choice
-        did not see (train, calibrate, the experiment, bench_shield.py)."""
+        """The rollout seed of a report on the mask this rule chose: other draws of starts
+        and episodes than the ones it judged (`seed`), so the report is evidence the choice
+        did not see (train, calibrate, the experiment, bench_shield.py). The start box's
+        starts are new; region starts come from the truth's finite grid, so a few may be
+        points calibration drew too (for the bundled checkpoint 5 of 1000)."""
         return self.seed + 1
 
     def to_json(self) -> dict[str, Any]:
