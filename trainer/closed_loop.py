@@ -434,7 +434,7 @@ class CalibrationRule:
         and episodes than the ones it judged (`seed`), so the report is evidence the choice
         did not see (train, calibrate, the experiment, bench_shield.py). The start box's
         starts are new; region starts come from the truth's finite grid, so a few may be
-        points calibration drew too (for the bundled checkpoint 5 of 1000)."""
+        points calibration drew too (docs/DESIGN_NOTES.md)."""
         return self.seed + 1
 
     def to_json(self) -> dict[str, Any]:
