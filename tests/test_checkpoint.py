@@ -236,6 +236,22 @@ def test_truncated_file_is_refused(saved: Path, keep: int) -> None:
     refused(saved, "truncated", str(saved))
 
 
+@pytest.mark.parametrize(("header", "message"), [
+    (b"[" * 200_000, "nests too deeply"),
+    (json.dumps({"__metadata__": "x"}).encode(), "no 'safety_estimator' metadata"),
+    (json.dumps({"__metadata__": {"safety_estimator": 5}}).encode(), "is not a string"),
+    (json.dumps({"__metadata__": {"safety_estimator": "[" * 100_000}}).encode(),
+     "metadata nests too deeply"),
+])
+def test_a_malformed_header_is_refused_by_name(tmp_path: Path, header: bytes,
+                                               message: str) -> None:
+    # Files made to break the parser, not checkpoints damaged in transit: each must still
+    # be a CheckpointError (the service's 422, the CLI's message), not a crash.
+    path = tmp_path / "odd.safetensors"
+    path.write_bytes(struct.pack("<Q", len(header)) + header)
+    refused(path, message)
+
+
 def test_flipped_tensor_byte_is_a_checksum_mismatch(saved: Path) -> None:
     data = bytearray(saved.read_bytes())
     (n,) = struct.unpack("<Q", data[:8])

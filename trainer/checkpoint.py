@@ -325,6 +325,8 @@ def _read_header(data: bytes, where: str) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{where}: safetensors header is not valid JSON "
                               f"(at byte {e.pos})") from None
+    except RecursionError:
+        raise CheckpointError(f"{where}: safetensors header nests too deeply") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{where}: safetensors header is not a JSON object")
     return header
@@ -338,15 +340,20 @@ def checkpoint_from_bytes(data: bytes, path: Path | None, where: str) -> Checkpo
 def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoint:
     where = where or (str(path) if path else "checkpoint")
     header = _read_header(data, where)
-    meta_text = (header.get("__metadata__") or {}).get(META_KEY)
+    metadata = header.get("__metadata__") or {}
+    meta_text = metadata.get(META_KEY) if isinstance(metadata, dict) else None
     if meta_text is None:
         raise CheckpointError(
             f"{where}: no '{META_KEY}' metadata: not a safety-estimator checkpoint"
         )
+    if not isinstance(meta_text, str):  # safetensors metadata maps strings to strings
+        raise CheckpointError(f"{where}: the '{META_KEY}' metadata is not a string")
     try:
         doc = json.loads(meta_text)
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{where}: metadata is not valid JSON (at {e.pos})") from None
+    except RecursionError:
+        raise CheckpointError(f"{where}: metadata nests too deeply") from None
     if not isinstance(doc, dict):
         raise CheckpointError(f"{where}: metadata is not a JSON object")
     if doc.get("format") != FORMAT:
