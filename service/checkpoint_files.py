@@ -20,6 +20,7 @@ import re
 import stat
 from pathlib import Path
 
+from service import problems
 from service.schemas import CHECKPOINT_NAME_PATTERN
 from service.settings import ENV_PREFIX, Settings
 from trainer.checkpoint import Checkpoint, CheckpointError, checkpoint_from_bytes
@@ -66,7 +67,7 @@ def named_path(name: str, settings: Settings) -> Path:
     a name that is no name."""
     if not _NAME.fullmatch(name):
         raise CheckpointError(
-            f"{name[:40]!r} is not a checkpoint name: use a file name in the data dir's "
+            f"{problems.quoted(name)} is not a checkpoint name: use a file name in the data dir's "
             f"checkpoints/ folder (letters, digits, '.', '_', '-') or {BUNDLED!r}")
     return settings.checkpoints_dir / (name if name.endswith(SUFFIX) else name + SUFFIX)
 

@@ -70,6 +70,10 @@ def _lower_thread_priority(nice: int) -> None:
         log.warning("could not lower the learner's priority: %s", e)
 
 
+class LearnerNotRunning(RuntimeError):
+    """A command sent to a learner that has stopped or failed: nobody will carry it out."""
+
+
 @dataclass(frozen=True)
 class Export:
     """The learner's private weights and buffers at one moment, for a checkpoint."""
@@ -218,7 +222,7 @@ class Learner:
 
     def _command(self, cmd: _Command) -> concurrent.futures.Future[Any]:
         if not self.alive:
-            cmd.future.set_exception(RuntimeError(
+            cmd.future.set_exception(LearnerNotRunning(
                 f"the learner is not running (state {self.state}"
                 + (f", last error: {self.last_error})" if self.last_error else ")")))
             return cmd.future
@@ -292,7 +296,7 @@ class Learner:
                     cmd = self._commands.get_nowait()
                 except queue.Empty:
                     break
-                cmd.future.set_exception(RuntimeError("the learner stopped"))
+                cmd.future.set_exception(LearnerNotRunning("the learner stopped"))
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""

@@ -19,12 +19,15 @@ from pydantic import TypeAdapter
 
 from service.problems import MEDIA_TYPE
 from service.schemas import (
+    CheckpointRequest,
     ErrorItem,
+    LearnerControl,
     MaskQuery,
     MaskResult,
     MasksQuery,
     MasksResult,
     Problem,
+    ReloadRequest,
     TransitionBatchIn,
     TransitionIn,
     ValidationProblem,
@@ -36,6 +39,10 @@ REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "MasksQuery": TypeAdapter(MasksQuery),
     "TransitionIn": TypeAdapter(TransitionIn),
     "TransitionBatchIn": TypeAdapter(TransitionBatchIn),
+    # Read by the routes themselves after auth (`service.routes.common.json_body`):
+    "LearnerControl": TypeAdapter(LearnerControl),
+    "ReloadRequest": TypeAdapter(ReloadRequest),
+    "CheckpointRequest": TypeAdapter(CheckpointRequest),
 }
 
 
@@ -51,9 +58,9 @@ def ref(name: str) -> dict[str, str]:
     return {"$ref": f"#/components/schemas/{name}"}
 
 
-def request_body(name: str) -> dict[str, Any]:
+def request_body(name: str, required: bool = True) -> dict[str, Any]:
     """openapi_extra for a JSON body of the named request schema."""
-    return {"requestBody": {"required": True, "content": {"application/json": {
+    return {"requestBody": {"required": required, "content": {"application/json": {
         "schema": ref(name)}}}}
 
 
@@ -174,10 +181,14 @@ def specialise(schema: dict[str, Any], spec: SystemSpec) -> None:
 def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True,
             spec: Callable[[], SystemSpec | None] | None = None) -> None:
     """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`,
-    fitted to the loaded system (`spec()`) once one is loaded."""
+    fitted to the loaded system (`spec()`) once one is loaded, where reads are open.
+
+    With reads behind a token the document stays generic: it is served to anyone (a
+    browser's /docs cannot send a token), and the system's state, action and location
+    names are what `GET /v1/model` keeps from a caller without one."""
 
     def openapi() -> dict[str, Any]:
-        loaded = spec() if spec is not None else None
+        loaded = spec() if spec is not None and reads_open else None
         if app.openapi_schema and (loaded is None or app.openapi_schema.get(
                 "x-system") == loaded.name):
             return app.openapi_schema
@@ -196,6 +207,7 @@ def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bo
         if loaded is not None:
             specialise(schema, loaded)
             schema["x-system"] = loaded.name
+        if loaded is not None or not reads_open:
             app.openapi_schema = schema  # cached per system; before a model loads, not at all
         return schema
 

@@ -28,6 +28,13 @@ CLIENT_CLOSED = 499
 """Status recorded (never sent: nobody listens) for a request whose client hung up."""
 
 
+def quoted(value: object, limit: int = 40) -> str:
+    """A client's value as an error quotes it: its repr, cut to `limit` characters, so that
+    an answer does not grow with what was sent."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def title(status: int) -> str:
     try:
         return HTTPStatus(status).phrase
@@ -70,8 +77,11 @@ def http_problem(scope: Any, exc: HTTPException) -> Response:
     problem+json, with the exception's headers (a 405 gets the path's Allow)."""
     headers = dict(exc.headers or {})
     if exc.status_code == 400 and exc.detail == PARSE_ERROR:
-        return response(422, [{"loc": ["body"], "type": "json_invalid",
-                               "msg": "the body is not valid UTF-8 JSON"}])
+        # FastAPI raises it from what failed: a body that is no UTF-8, or JSON nested
+        # beyond what the parser follows.
+        why = ("the body's JSON nests too deeply" if isinstance(exc.__cause__, RecursionError)
+               else "the body is not valid UTF-8 JSON")
+        return response(422, [{"loc": ["body"], "type": "json_invalid", "msg": why}])
     if exc.status_code == 405:
         headers["Allow"] = allow_header(scope)
     return response(exc.status_code, exc.detail, headers=headers or None)

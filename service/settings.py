@@ -151,6 +151,18 @@ class Settings(BaseSettings):
         # An empty token would accept "Authorization: Bearer " : treat it as unset.
         return None if v in ("", None) else v
 
+    @field_validator("write_token", "read_token")
+    @classmethod
+    def _token_a_header_can_carry(cls, v: SecretStr | None) -> SecretStr | None:
+        # A request's token is read from an Authorization header with spaces around it cut:
+        # one with a space or a character beyond visible ASCII could never match, and the
+        # routes it guards would be shut while the service said they were on.
+        if v is not None and not all("!" <= c <= "~" for c in v.get_secret_value()):
+            raise ValueError("a token must be visible ASCII characters only (no spaces, no "
+                             "characters beyond ASCII): an Authorization header could "
+                             "never carry it as it is")
+        return v
+
     def resolved_checkpoint(self) -> Path:
         """The checkpoint to load: the named one, else the bundled default."""
         if self.checkpoint is not None:

@@ -403,8 +403,17 @@ class TransitionLog:
             raise LogError(f"{IDENTITY_NAME} in the data dir is unreadable ({e}); it records "
                            "which log this data dir holds: restore it or move the data dir "
                            "aside") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("last_seq"), int):
-            raise LogError(f"{IDENTITY_NAME} in the data dir is not a log identity record")
+        def integer(value: Any) -> bool:
+            return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+        if not (isinstance(doc, dict) and integer(doc.get("last_seq"))
+                and integer(doc.get("reserved_seq", 0))
+                and isinstance(doc.get("log_id", ""), str)
+                and isinstance(doc.get("lost", []), list)
+                and all(isinstance(x, dict) for x in doc.get("lost", []))):
+            raise LogError(f"{IDENTITY_NAME} in the data dir is not a log identity record "
+                           "(last_seq and reserved_seq whole numbers, log_id a string, lost "
+                           "a list of records): restore it or move the data dir aside")
         return doc
 
     def _write_identity(self, durable: bool) -> None:

@@ -154,7 +154,8 @@ class Validator:
         try:
             return self.location_index[name]
         except KeyError:
-            raise bad(loc, f"unknown location {name!r}; known: {self.locations}") from None
+            raise bad(loc, f"unknown location {problems.quoted(name)}; known: "
+                           f"{self.locations}") from None
 
     # -- mask queries
     def mask(self, body: bytes) -> MaskInput:
@@ -310,8 +311,8 @@ class Validator:
         if ((actions < 0) | (actions >= n_act)).any():
             i = int(np.flatnonzero((actions < 0) | (actions >= n_act))[0])
             raise bad((*prefix, at(i), "action"),
-                      f"action {items[i]['action']!r} out of range: an index 0..{n_act - 1} "
-                      f"or a name in {self.actions}")
+                      f"action {problems.quoted(items[i]['action'])} out of range: an index "
+                      f"0..{n_act - 1} or a name in {self.actions}")
         out["actions"] = actions
         # Every row has length s now, so the values flatten into (n, s) in order.
         for c in (c for c in COLUMNS if c.is_state):

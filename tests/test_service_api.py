@@ -342,6 +342,25 @@ def test_write_token_checked(client: TestClient) -> None:
     assert client.post("/v1/transitions", json=transitions(1), headers=AUTH).status_code == 200
 
 
+@pytest.mark.parametrize("path", ["/v1/transitions", "/v1/learner", "/v1/model/reload",
+                                  "/v1/checkpoints"])
+def test_a_write_without_the_token_is_refused_before_its_body_is_read(
+        client: TestClient, path: str) -> None:
+    # Whatever the body: broken JSON, another media type, one that nests too deeply. Its
+    # diagnostics are for a caller who may write.
+    for body, kind in ((b"{", "application/json"), (b"x", "text/plain"),
+                       (b"[" * 5000, "application/json"), (b'{"enabled": 1}', None)):
+        headers = {"content-type": kind} if kind else {}
+        r = client.post(path, content=body, headers=headers)
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (
+            path, body[:10], r.text)
+    # With the token the same bodies get what they are.
+    for body, kind, status in ((b"{", "application/json", 422), (b"x", "text/plain", 415)):
+        r = client.post(path, content=body, headers={"content-type": kind, **AUTH})
+        assert r.status_code == status, (path, body, r.text)
+        assert r.json()["errors"][0]["loc"] == ["body"] if status == 422 else True
+
+
 def test_read_token(make_client: Callable[..., TestClient]) -> None:
     c = make_client(read_token="reader")
     doc = {"state": [0, 0], "location": "Upright"}
@@ -644,6 +663,10 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert ck.vouches and ck.estimator().threshold == base.served_threshold == -0.8
     again = client.post("/v1/checkpoints", json={"name": "online-a"}, headers=AUTH)
     assert again.status_code == 409
+    (path.parent / "a-folder.safetensors").mkdir()  # a name taken by no checkpoint file
+    taken = client.post("/v1/checkpoints", json={"name": "a-folder", "overwrite": True},
+                        headers=AUTH)
+    assert taken.status_code == 409 and "not a checkpoint file" in taken.json()["detail"]
     assert client.post("/v1/checkpoints", json={"name": "../escape"}, headers=AUTH
                        ).status_code == 422
     # Unnamed writes get names of their own, however quickly they follow each other.

@@ -7,6 +7,7 @@ slow clients, checkpoint versions.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -179,6 +180,13 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
                                                             "content-type": "application/json"})
         assert r.status_code == 422, (path, r.status_code, r.text)
         assert r.json()["errors"][0]["loc"][0] == "body"
+    # JSON nested past what the parser follows is valid UTF-8: the answer says what it is.
+    for path in ("/v1/learner", "/v1/mask"):
+        r = client.post(path, content=b"[" * 5000, headers={**AUTH,
+                                                             "content-type": "application/json"})
+        assert r.status_code == 422, (path, r.status_code, r.text)
+        text = r.text.lower()
+        assert "utf-8" not in text and ("nest" in text or "recursion" in text), (path, text)
     # 404 and 405 too.
     r = client.get("/v1/nothing")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
@@ -301,6 +309,33 @@ def test_5_no_response_carries_an_absolute_path(make_client: Callable[..., TestC
         assert root not in text and '"/' not in text, text
 
 
+def test_5_a_recorded_command_line_keeps_its_file_names_only(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # The trainer records the command that wrote a file (absolute paths and all); what the
+    # service shows of it names the files, not where they lie on the machine that ran it.
+    from service.testing import random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.system import pendulum_spec
+
+    spec = pendulum_spec()
+    where = tmp_path / "runs"
+    command = (f"safety-estimator calibrate {where}/a.safetensors --out={where}/b.safetensors "
+               r"--png C:\Users\alice\c.png; see http://host/docs, POST /v1/checkpoints")
+    save_checkpoint(tmp_path / "data" / "checkpoints" / "cmd.safetensors", spec,
+                    random_layers(spec, (8,), 0), "tanh", -0.8,
+                    Provenance(variant="double", seed=0, command=command),
+                    {"written_from": f"{where}/a.safetensors"})
+    client = make_client()
+    r = client.post("/v1/model/reload", json={"name": "cmd"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    for doc in (r.json(), client.get("/v1/model").json()):
+        assert doc["provenance"]["command"] == (
+            "safety-estimator calibrate a.safetensors --out=b.safetensors --png c.png; see "
+            "http://host/docs, POST /v1/checkpoints")
+        assert doc["metrics"]["written_from"] == "a.safetensors"
+        assert str(tmp_path) not in json.dumps(doc) and "alice" not in json.dumps(doc)
+
+
 # ------------------------------------------------------------------ 2, 8. quarantine, readiness
 
 
@@ -365,6 +400,11 @@ def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
     assert r.status_code == 503 and "learner failed" in r.json()["reason"]
     assert metric(client, "safety_estimator_learner_failed") == 1
     assert metric(client, "safety_estimator_learner_enabled") == 0
+    # Nothing to export: a checkpoint of a failed learner's weights is refused, and says why.
+    r = client.post("/v1/checkpoints", json={"name": "of-the-failed"}, headers=AUTH)
+    assert r.status_code == 503 and "the learner is not running" in r.json()["detail"], r.text
+    assert not (client.app.state.svc.settings.data_dir / "checkpoints"
+                / "of-the-failed.safetensors").exists()
     r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
     assert r.status_code == 200 and r.json()["state"] == "running", r.text
     assert client.get("/health/ready").status_code == 200
@@ -545,6 +585,21 @@ def test_3_an_emptied_or_replaced_log_refuses_to_start(make_client: Callable[...
     client = make_client()  # and the new log is its own record from now on
     assert client.post("/v1/transitions", json=transitions(1, 5), headers=AUTH
                        ).json()["first_seq"] == ack["last_seq"] + 1
+
+
+@pytest.mark.parametrize("damage", [{"reserved_seq": "x"}, {"lost": 5}, {"lost": [5]},
+                                    {"last_seq": True}, {"last_seq": -1}, {"log_id": 3}])
+def test_3_a_damaged_identity_record_is_refused_by_name(
+        make_client: Callable[..., TestClient], tmp_path: Path, damage: dict) -> None:
+    from service.state import StartupError
+
+    client = make_client()
+    client.post("/v1/transitions", json=transitions(3), headers=AUTH)
+    client.__exit__(None, None, None)
+    record = tmp_path / "data" / "log-identity.json"
+    record.write_text(json.dumps({**json.loads(record.read_text()), **damage}))
+    with pytest.raises(StartupError, match="not a log identity record"):
+        make_client()
 
 
 # ------------------------------------------------------------------ 12. versions

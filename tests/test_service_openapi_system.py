@@ -32,3 +32,20 @@ def test_the_schema_is_generated_from_the_loaded_system(tmp_path: Path) -> None:
         assert r.status_code == 200, r.text
         assert len(r.json()["mask"]) == 3 and not r.json().get("out_of_domain")
         assert client.get("/v1/model").json()["spec"]["name"] == "tank"
+
+
+def test_with_reads_behind_a_token_the_schema_names_no_system(tmp_path: Path) -> None:
+    # /openapi.json and /docs stay open (a browser cannot send the token), so the document
+    # must not tell a caller without it what GET /v1/model refuses to: the system's names.
+    ck = tmp_path / "tank0.safetensors"
+    assert trainer_main(["init", "--system", "tank", "--out", str(ck)]) == 0
+    app = create_app(Settings(data_dir=tmp_path / "data", checkpoint=ck, read_token="reader"))
+    with TestClient(app) as client:
+        assert client.get("/v1/model").status_code == 401
+        r = client.get("/openapi.json")
+        assert r.status_code == 200 and client.get("/docs").status_code == 200
+        text = r.text
+        for name in ("tank", "Normal", "Failed", "level", "close", "hold"):
+            assert f'"{name}"' not in text and f"**{name}**" not in text, name
+        q = r.json()["components"]["schemas"]["MaskQuery"]["properties"]
+        assert "enum" not in q["location"] and "maxItems" not in q["state"]

@@ -45,6 +45,20 @@ def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
     assert Settings(write_token="").write_token is None
 
 
+@pytest.mark.parametrize("token", ["s3cr3t ", " s3cr3t", "s3\tcr3t", "s3cr\u00f6t", "   "])
+def test_a_token_no_header_could_carry_is_refused(token: str,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # Such a token never matches a request's, so writes would be shut while "on".
+    for name in ("WRITE_TOKEN", "READ_TOKEN"):
+        with monkeypatch.context() as env:
+            env.setenv(f"SAFETY_ESTIMATOR_{name}", token)
+            with pytest.raises(SystemExit, match="visible ASCII") as info:
+                service_main.build_settings([])
+        assert f"SAFETY_ESTIMATOR_{name}" in str(info.value)
+        assert "s3" not in str(info.value)  # the secret is not echoed
+    assert Settings(write_token="A-z0~9!$").write_token is not None
+
+
 def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path) -> None:
     monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "9999")

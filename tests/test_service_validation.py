@@ -121,6 +121,17 @@ def test_masks_errors_name_the_field(v: Validator, doc: dict, loc: list, needle:
     assert needle.lower() in err["msg"].lower(), err
 
 
+def test_an_error_quotes_a_long_name_cut_short(v: Validator) -> None:
+    # A megabyte of location name must not come back as a megabyte (twice: detail, msg).
+    name = "x" * 1_000_000
+    with pytest.raises(BadInput) as info:
+        v.mask(body({"state": [0.1, 0.2], "location": name}))
+    assert len(str(info.value)) < 300 and "1000002 characters" in str(info.value)
+    with pytest.raises(BadInput) as info:
+        v.transitions_json(body([transition(action=name)]), None)
+    assert len(str(info.value)) < 300
+
+
 def test_masks_fast_path_agrees_with_strict_path(v: Validator) -> None:
     # Whitespace, exponents, integers and a threshold: the fast path's byte check must not
     # send ordinary bodies to the strict path, and both paths must give the same arrays.

@@ -11,7 +11,9 @@ from starlette.concurrency import run_in_threadpool
 
 from service import __version__
 from service.checkpoint_files import display_name, named_path
-from service.routes.common import BODY_ERRORS, WRITE_ERRORS, service, wait_for
+from service.learner import LearnerNotRunning
+from service.openapi import request_body
+from service.routes.common import BODY_ERRORS, WRITE_ERRORS, json_body, service, wait_for
 from service.schemas import CheckpointRequest, CheckpointWritten, ErrorBody
 from service.security import require_write
 from trainer.checkpoint import Provenance, save_checkpoint
@@ -25,21 +27,28 @@ router = APIRouter(prefix="/v1", tags=["checkpoints"])
     status_code=201,
     dependencies=[Depends(require_write)],
     responses={**WRITE_ERRORS, **BODY_ERRORS,
-               409: {"model": ErrorBody, "description": "the file exists"},
+               409: {"model": ErrorBody, "description": "the file exists, or the name is "
+                                                        "taken by something else"},
+               503: {"model": ErrorBody, "description": "the learner is not running: "
+                                                        "nothing to export"},
                507: {"model": ErrorBody, "description": "no space left: nothing was written, "
                                                         "the files before stay intact"}},
+    openapi_extra=request_body("CheckpointRequest", required=False),
 )
-async def write_checkpoint(request: Request, body: CheckpointRequest | None = None
-                           ) -> CheckpointWritten:
+async def write_checkpoint(request: Request) -> CheckpointWritten:
     """Atomic write into the data dir's checkpoints/, with provenance (base, updates, seen).
 
     The file holds the learner's weights at this moment and a replay core of its
     buffers; updates not yet published are published first, so `model_version`
     is the version that serves exactly these weights.
     """
+    body = await json_body(request, CheckpointRequest, required=False) or CheckpointRequest()
     svc = service(request)
-    body = body or CheckpointRequest()
-    export = await wait_for(svc.learner.export(), "export for a checkpoint")
+    try:
+        export = await wait_for(svc.learner.export(), "export for a checkpoint")
+    except LearnerNotRunning as e:  # failed or stopped: its weights are not vouched for
+        raise HTTPException(503, f"checkpoint not written: {e}; restart the learner "
+                                 "(POST /v1/learner) or reload a checkpoint") from None
     version = export.model_version
     # A generated name is the time, the version and a random tag: two writes in the same
     # second (of the same version) must not find each other's file and get a 409.
@@ -47,6 +56,9 @@ async def write_checkpoint(request: Request, body: CheckpointRequest | None = No
         f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}-"
         f"{secrets.token_hex(3)}"), svc.settings)
     name = path.name
+    if path.is_dir() or (path.is_symlink() and not path.exists()):
+        raise HTTPException(409, f"checkpoint name {name!r} is taken by something that is "
+                                 "not a checkpoint file; pick another name")
     if path.exists() and not body.overwrite:
         raise HTTPException(409, f"checkpoint {name!r} exists; pick another name or set "
                                  "overwrite")

@@ -8,15 +8,17 @@ from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from fastapi import HTTPException, Request
+from pydantic import BaseModel, ValidationError
 from starlette.datastructures import State
 from starlette.responses import Response
 
 from service import problems
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
-from service.validation import BadInput
+from service.validation import BadInput, bad, from_pydantic
 
 T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
 
 LEARNER_TIMEOUT_S = 60.0
 
@@ -72,6 +74,25 @@ def is_json(kind: str) -> bool:
 def unsupported_media(kind: str, accepted: str) -> HTTPException:
     """The 415 for a body of another type: it names the type sent and those accepted."""
     return HTTPException(415, f"Content-Type {kind!r} is not accepted: send {accepted}")
+
+
+async def json_body(request: Request, model: type[M], required: bool = True) -> M | None:
+    """The request's JSON body as `model`, read by the route itself, so after its
+    dependencies: a write without the token is a 401 whatever its body, never a 422 or a
+    408 about a body it had no right to send (FastAPI reads a declared body parameter
+    before the dependencies run). An empty body is None where the body is optional."""
+    kind = media_type(request.headers)
+    if not is_json(kind):
+        raise unsupported_media(kind, "application/json")
+    raw = await request.body()
+    if not raw.strip():
+        if required:
+            raise bad(("body",), "a JSON body is required", "missing")
+        return None
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as e:
+        raise from_pydantic(e) from None
 
 
 async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:

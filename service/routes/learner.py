@@ -5,7 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 
-from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, service
+from service.openapi import request_body
+from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, json_body, service
 from service.schemas import LearnerControl, LearnerStatus
 from service.security import require_read, require_write
 
@@ -20,10 +21,13 @@ async def get_learner(request: Request) -> LearnerStatus:
 
 
 @router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
-             responses={**WRITE_ERRORS, **BODY_ERRORS})
-async def control_learner(request: Request, body: LearnerControl) -> LearnerStatus:
+             responses={**WRITE_ERRORS, **BODY_ERRORS},
+             openapi_extra=request_body("LearnerControl"))
+async def control_learner(request: Request) -> LearnerStatus:
     """Pause (`enabled: false`), resume, set the rate or publish interval, restart a failed one.
     """
+    body = await json_body(request, LearnerControl)
+    assert body is not None  # required
     learner = service(request).learner
     learner.control(body.enabled, body.updates_per_transition, body.publish_every)
     if body.restart:

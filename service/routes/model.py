@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
+import re
+from pathlib import PurePosixPath, PureWindowsPath
 from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
@@ -11,7 +12,15 @@ from starlette.concurrency import run_in_threadpool
 
 from service.checkpoint_files import display_name, read_bounded, resolve
 from service.model_store import Snapshot
-from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, service, wait_for
+from service.openapi import request_body
+from service.routes.common import (
+    BODY_ERRORS,
+    READ_ERRORS,
+    WRITE_ERRORS,
+    json_body,
+    service,
+    wait_for,
+)
 from service.schemas import ErrorBody, LocationInfo, ModelInfo, ReloadRequest
 from service.security import require_read, require_write
 from service.settings import Settings
@@ -23,14 +32,27 @@ from trainer.checkpoint import Checkpoint, CheckpointError
 router = APIRouter(prefix="/v1/model", tags=["model"])
 
 
+_ABSOLUTE = re.compile(r"(?<![\w.~$:/-])(?!/v1/|/health/)/[^\s'\",;)]+"
+                       r"|(?<!\w)[A-Za-z]:\\[^\s'\",;)]*")
+"""An absolute path inside a text (a POSIX one, or a Windows one with its drive): where a
+command line recorded in a checkpoint names files. Not the path of a URL, nor one of this
+service's routes (the service records "service: POST /v1/checkpoints")."""
+
+
+def _file_name(match: re.Match[str]) -> str:
+    text = match.group(0)
+    return (PureWindowsPath(text) if "\\" in text else PurePosixPath(text)).name
+
+
 def _no_paths(value: Any) -> Any:
-    """Provenance as stored, less any absolute path (a file name is kept)."""
+    """A checkpoint's record as stored, less any absolute path, alone or inside a text such
+    as the command that wrote it (each keeps its file name)."""
     if isinstance(value, dict):
         return {k: _no_paths(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_no_paths(v) for v in value]
-    if isinstance(value, str) and value.startswith("/"):
-        return Path(value).name
+    if isinstance(value, str):
+        return _ABSOLUTE.sub(_file_name, value)
     return value
 
 
@@ -56,7 +78,7 @@ def model_info(snap: Snapshot, settings: Settings) -> ModelInfo:
         transitions_seen=snap.transitions_seen,
         published_at=snap.published_at,
         provenance=_no_paths(snap.meta.provenance.model_dump(mode="json")),
-        metrics=snap.meta.metrics,
+        metrics=_no_paths(snap.meta.metrics),
         spec=spec.to_json(),
     )
 
@@ -90,9 +112,11 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
     responses={**WRITE_ERRORS, **BODY_ERRORS,
                409: {"model": ErrorBody, "description": "checkpoint of another system layout"},
                503: {"model": ErrorBody, "description": "the learner could not take it"}},
+    openapi_extra=request_body("ReloadRequest", required=False),
 )
-async def reload_model(request: Request, body: ReloadRequest | None = None) -> ModelInfo:
+async def reload_model(request: Request) -> ModelInfo:
     """Load another checkpoint; the learner restarts from it (buffers: its core + the log)."""
+    body = await json_body(request, ReloadRequest, required=False)
     svc = service(request)
     keep = f"still serving model version {svc.store.version}"
     try:
