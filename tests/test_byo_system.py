@@ -190,3 +190,34 @@ def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
     assert rc == 0 and "no exact truth" in said and "--system FILE" in said
     rc, said = evaluate("--system", "tank")  # another system: its hooks cannot judge this one
     assert rc == 2 and "not the checkpoint's" in said
+
+
+def test_a_module_not_on_the_path_is_named_before_training(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The env's module and a hook's module are not importable from here: train refuses at
+    # once (no episode run, no progress bar), naming the module and PYTHONPATH.
+    path = tmp_path / "lost.json"
+    path.write_text(json.dumps({**SYSTEM, "env_id": "lost_rail_env:LostRail-v0"}))
+    assert main(["train", "--system", str(path), "--episodes", "5", "--out",
+                 str(tmp_path / "x.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert "'lost_rail_env' cannot be imported" in err and "PYTHONPATH" in err
+    assert err.strip().count("\n") == 0  # the error alone: no progress bar went first
+    path.write_text(json.dumps({**SYSTEM, "hooks": {"truth": "lost_truths:truth"}}))
+    assert main(["train", "--system", str(path), "--episodes", "5", "--out",
+                 str(tmp_path / "x.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert "hook truth 'lost_truths:truth'" in err and "PYTHONPATH" in err
+    assert not (tmp_path / "x.safetensors").exists()
+
+
+@pytest.mark.parametrize("flags", [["--start-range", "0.2"], ["--start-omega-range", "1"],
+                                   ["--set", "pendulum.dt=0.05"]])
+def test_the_pendulums_flags_are_refused_for_another_system(
+        system_file: Path, tmp_path: Path, flags: list[str],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--system", str(system_file), "--episodes", "5", "--quiet",
+                 "--out", str(tmp_path / "x.safetensors"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert flags[0] in err and "system byo_rail has its own env" in err
+    assert not (tmp_path / "x.safetensors").exists()

@@ -112,8 +112,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     system = None
     if args.system is not None:
         system = load_system(args.system)
+        system.import_modules()
         if system.spec.name == "inverse_pendulum":
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
+    if system is not None:
+        pendulum_only = [flag for flag, given in (
+            ("--start-range", args.start_range is not None),
+            ("--start-omega-range", args.start_omega_range is not None),
+            *((f"--set {o}", True) for o in args.overrides if o.startswith("pendulum.")))
+            if given]
+        if pendulum_only:
+            raise ValueError(f"{', '.join(pendulum_only)}: the pendulum's physics and start "
+                             f"box; system {system.spec.name} has its own env and starts")
     with progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
                       not args.quiet) as update:
         result = train(cfg, [Member(args.variant, args.seed)], progress=update, system=system)
@@ -129,9 +139,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
+        none = (" (nothing predicted blocked: precision 1 by convention)"
+                if acc.n_pred_blocked == 0 else "")
         print(f"accuracy vs the exact truth (blocked actions, training tau="
               f"{cfg.mask_threshold}): IoU {acc.iou:.3f}, precision {acc.precision:.3f}, "
-              f"recall {acc.recall:.3f}")
+              f"recall {acc.recall:.3f}{none}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     # Uncalibrated, nothing vouches for the mask: every action blocked until `calibrate`.
@@ -170,7 +182,11 @@ _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hoo
 def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None:
     """The `--system` the user gave for a checkpoint (its hooks judge it), checked to be the
     checkpoint's system; None without the flag. ValueError names what does not fit."""
-    return None if args.system is None else system_of(spec, load_system(args.system))
+    if args.system is None:
+        return None
+    loaded = load_system(args.system)
+    loaded.import_modules()
+    return system_of(spec, loaded)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -242,9 +258,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                           _checked_system(args, ck.spec))
     # Only a system with the pendulum's grid has a heatmap.
     png, no_png = _heatmap_path(args) if gt is not None else (None, None)
-    if gt is None and args.png:
-        print(f"--png {args.png}: no heatmap for system {est.spec.name} (only the pendulum's "
-              "grid has one)")
+    if gt is None and not args.no_png:
+        print(("" if args.png is None else f"--png {args.png}: ")
+              + f"no heatmap for system {est.spec.name} (only the pendulum's grid has one)")
     training = ck.meta.calibration.training_threshold if ck.meta.calibration else None
     thresholds = [args.threshold] if args.threshold is not None else sorted(
         {est.threshold, -0.5, 0.0, 0.5, 0.8, 0.9, 0.95} | ({training} if training else set())

@@ -100,7 +100,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
     if args.sweep_thresholds:
         explicit["sweep_thresholds"] = tuple(float(t) for t in args.sweep_thresholds.split(","))
     if args.system is not None:
-        load_system(args.system)  # a name or file that is no system fails here, before work
+        # A name or file that is no system, or names a module that is not there, fails
+        # here, before work.
+        load_system(args.system).import_modules()
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     if args.no_progress:
         cfg = replace(cfg, progress=False)

@@ -78,13 +78,27 @@ class SystemDocument(SystemSpec):
         return self
 
 
+def import_named_module(module: str, what: str) -> Any:
+    """Import the module a system file names (a hook's, an env id's), or ValueError that
+    says where Python looks: a user's own module must be importable from this process."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        hint = (f"; put the folder that holds {module.partition('.')[0]!r} on PYTHONPATH "
+                "(PYTHONPATH=that/folder safety-estimator ...) or install it"
+                if isinstance(e, ModuleNotFoundError) and e.name == module.partition(".")[0]
+                else "")
+        raise ValueError(f"{what}: module {module!r} cannot be imported ({e}){hint}") from e
+
+
 def _resolve(ref: str, what: str) -> Callable[..., Any]:
     module, sep, attr = ref.partition(":")
     if not sep or not module or not attr:
         raise ValueError(f"hook {what} must be 'module:function', got {ref!r}")
+    loaded = import_named_module(module, f"hook {what} {ref!r} cannot be loaded")
     try:
-        fn = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as e:
+        fn = getattr(loaded, attr)
+    except AttributeError as e:
         raise ValueError(f"hook {what} {ref!r} cannot be loaded: {e}") from e
     if not callable(fn):
         raise ValueError(f"hook {what} {ref!r} is not callable")
@@ -123,6 +137,18 @@ class System:
     @property
     def env_id(self) -> str | None:
         return self.spec.env_id
+
+    def import_modules(self) -> None:
+        """Import every module the system names (its hooks', its env id's), so that a
+        command fails at once, naming what is missing, rather than after its first work."""
+        refs = [(f"hook {what} {ref!r} cannot be loaded", ref.partition(":")[0])
+                for what, ref in self.hooks.model_dump().items() if ref]
+        env_id = self.spec.env_id or ""
+        if ":" in env_id:
+            refs.append((f"cannot make Gymnasium env {env_id!r}", env_id.partition(":")[0]))
+        for what, module in refs:
+            if module:
+                import_named_module(module, what)
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook."""

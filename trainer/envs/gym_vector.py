@@ -27,7 +27,13 @@ from trainer.monitor import Monitor, monitor_inputs
 
 
 def make_env(env_id: str) -> gym.Env:
-    """`gymnasium.make`, with a clear error when the id is unknown."""
+    """`gymnasium.make`, with a clear error when the id is unknown or its module (the
+    `module:` part, imported first so that the env can register itself) is not found."""
+    module, sep, _ = env_id.partition(":")
+    if sep:
+        from trainer.registry import import_named_module
+
+        import_named_module(module, f"cannot make Gymnasium env {env_id!r}")
     try:
         return gym.make(env_id)
     except (gym.error.Error, ModuleNotFoundError, ImportError) as e:
