@@ -246,6 +246,20 @@ def test_a_plausible_mistake_is_one_line_and_no_work(
     assert sorted(tmp_path.rglob("*")) == before
 
 
+def test_evaluate_warns_when_the_served_mask_does_not_hold(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A record that vouches for a mask that blocks nothing (random weights, tau -1): on the
+    # report's draws the shielded controllers fall, and evaluate says so beside its table.
+    from service.testing import make_checkpoint
+
+    bad = tmp_path / "open.safetensors"
+    make_checkpoint(bad, threshold=-1.0, vouched=True)
+    assert cli.main(["evaluate", str(bad), "--episodes", "20", "--no-png"]) == 0
+    out = capsys.readouterr().out
+    assert "WARNING: the served mask (threshold -1.0, margin 0.0) does not hold" in out
+    assert "shielded episodes fell" in out and "viable states of the truth leak" in out
+
+
 def test_evaluate_writes_its_heatmap_only_where_it_can(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -272,6 +286,7 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
     assert cli.main(run) == 0
     out = capsys.readouterr().out
     assert "<- served" in out and "heatmap not written: figures need matplotlib" in out
+    assert "WARNING" not in out  # the bundled mask holds on these draws
     assert not beside.exists()
     monkeypatch.undo()
     assert cli.main([*run, "--no-png"]) == 0

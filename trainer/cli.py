@@ -301,6 +301,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if tau == est.threshold:
             served_report = rep
     print(format_table(rows))
+    if served_report is not None and not served_report.safe:
+        b = served_report.boundary
+        held_out = " (other draws than the calibration's)" if args.seed is None else ""
+        found = ([f"{served_report.falls} shielded episodes fell{held_out}"]
+                 if served_report.falls else []) + (
+            [f"{b.n_leaks} viable states of the truth leak"] if b is not None and b.n_leaks
+            else [])
+        print(f"WARNING: the served mask (threshold {est.threshold}, margin {est.margin}) "
+              f"does not hold: {'; '.join(found)}. Calibrate again with more "
+              "--calibration-episodes and, where the system has a truth, one sampled finer "
+              "near the boundary of the viable set (docs/SYSTEMS.md)")
     if png is not None:
         assert gt is not None
         _pendulum_heatmap(args, png, est, gt, served_report
