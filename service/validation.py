@@ -16,6 +16,7 @@ and arrays (tests/test_service_validation.py).
 
 from __future__ import annotations
 
+import json
 import re
 import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -74,6 +75,46 @@ def errors_from(items: Iterable[Mapping[str, Any]], prefix: Loc = ()) -> list[di
 def from_pydantic(exc: ValidationError, prefix: Loc = ("body",)) -> BadInput:
     """pydantic's errors with the location prefixed."""
     return BadInput(errors_from(exc.errors(include_url=False, include_input=False), prefix))
+
+
+_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+"""A JSON string token. Scanned from the start of a valid JSON text, every match is one
+whole string (a key or a value): outside strings a JSON text has no quote."""
+
+
+def string_tokens(text: bytes) -> int:
+    """How many strings (keys and values) a valid JSON text holds: its quotes halved where
+    none is escaped, else counted token by token."""
+    if b"\\" in text:
+        return sum(1 for _ in _STRING.finditer(text))
+    if len(text) < 4096:  # numpy's call costs more than a short text's count
+        return text.count(b'"') // 2
+    return int(np.count_nonzero(np.frombuffer(text, np.uint8) == ord('"'))) // 2
+
+
+def refuse_repeated_keys(body: bytes, strings: int, loc: Loc = ("body",)) -> None:
+    """BadInput if the valid JSON `body` repeats a key within an object.
+
+    `strings` is how many strings (object keys and string values) its parse holds. A
+    parser keeps one of two equal keys (orjson and pydantic the last, another reader may
+    keep the first), so {"location": "Fallen", "location": "Upright"} would be a query at
+    one location to this service and at another to a proxy or an audit log. Every key the
+    parse dropped leaves a string in the text that the parse does not hold.
+    """
+    if string_tokens(body) != strings:
+        raise bad(loc, "an object repeats a key, which JSON leaves ambiguous (which one "
+                       "counts?): send each key once", "duplicate_key")
+
+
+def parsed_strings(value: Any) -> int:
+    """How many strings (object keys and string values) a parsed JSON value holds, counted
+    by re-encoding it (`string_tokens`): for small or rare bodies; the mask and transition
+    paths count from what their checks already know."""
+    try:
+        text = orjson.dumps(value)
+    except TypeError:  # an integer beyond 64 bits (the lenient parser's): json writes it
+        text = json.dumps(value, allow_nan=True).encode()
+    return string_tokens(text)
 
 
 _MASK = TypeAdapter(MaskQuery)
@@ -170,6 +211,7 @@ class Validator:
                 and _finite_threshold(threshold)
                 and all(type(v) in _NUMBER and -F32_MAX <= v <= F32_MAX for v in state)
             ):
+                refuse_repeated_keys(body, len(obj) + 1)  # the keys and the location
                 arr = np.array(state, dtype=np.float64).reshape(1, -1)
                 return MaskInput(arr, self._location(location, ("body", "location")), threshold)
         return self.mask_strict(body)
@@ -177,6 +219,7 @@ class Validator:
     def mask_strict(self, body: bytes) -> MaskInput:
         """`mask` by the pydantic schema alone: what names the field of a bad query."""
         checked = _strict_pass(_MASK, body)
+        refuse_repeated_keys(body, len(checked) + 1)
         self._state(checked["state"], ("body", "state"))
         arr = np.asarray([checked["state"]], dtype=np.float64)
         self._range(arr, lambda _: ("body", "state"))
@@ -196,7 +239,7 @@ class Validator:
             self._batch_size(len(obj["states"]))
             arr = _float_rows(obj["states"], self.n_state)
             if arr is not None:
-                return self._masks_checked(obj, arr)
+                return self._masks_checked(obj, arr, body)
         return self.masks_strict(body)
 
     def masks_strict(self, body: bytes) -> MaskInput:
@@ -205,17 +248,21 @@ class Validator:
         self._batch_size(len(checked["states"]))
         for i, row in enumerate(checked["states"]):
             self._state(row, ("body", "states", i))
-        return self._masks_checked(checked, np.asarray(checked["states"], dtype=np.float64))
+        return self._masks_checked(checked, np.asarray(checked["states"], dtype=np.float64),
+                                   body)
 
     def _batch_size(self, n: int) -> None:
         if n > self.max_batch:
             raise bad(("body", "states"), f"at most {self.max_batch} states per request, got {n}",
                       "too_long")
 
-    def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray) -> MaskInput:
+    def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray, body: bytes) -> MaskInput:
         n = arr.shape[0]  # (n, n_state): both callers checked every row's width
-        self._range(arr, lambda i: ("body", "states", i))
         where = obj["location"]
+        # The strings: the keys, and the location or those of the list that are strings.
+        refuse_repeated_keys(body, len(obj) + (1 if type(where) is str else sum(
+            type(w) is str for w in where)))
+        self._range(arr, lambda i: ("body", "states", i))
         if type(where) is str:
             return MaskInput(arr, self._location(where, ("body", "location")), obj.get("threshold"))
         if len(where) != n:
@@ -259,6 +306,10 @@ class Validator:
         else:
             raise bad(("body",), "expected a JSON array of transitions or an object "
                                  '{"batch_id": ..., "transitions": [...]}', "json_invalid")
+        strings = _transition_strings(items, columns)
+        if head == b"{":  # the object's own keys and its batch id
+            strings += len(batch) + (type(batch.get("batch_id")) is str)
+        refuse_repeated_keys(body, strings)
         return self.transitions(items, prefix, batch_id, columns=columns)
 
     def transition_lines(self, lines: list[tuple[int, bytes]]) -> list[TransitionIn]:
@@ -266,9 +317,12 @@ class Validator:
         out: list[TransitionIn] = []
         for number, text in lines:
             try:
-                out.append(_TRANSITION.validate_json(text))
+                item = _TRANSITION.validate_json(text)
             except ValidationError as e:
                 raise from_pydantic(e, ("body", "line", number)) from None
+            refuse_repeated_keys(text, _transition_strings([item], None),
+                                 ("body", "line", number))
+            out.append(item)
         return out
 
     def transitions(
@@ -390,6 +444,18 @@ def _plain_batch_id(obj: dict[str, Any]) -> bool:
 def _columns(items: list[Any]) -> dict[str, list[Any]]:
     """The values of each transition key, in item order (KeyError if one is missing)."""
     return {key: list(map(itemgetter(key), items)) for key in _TRANSITION_KEYS}
+
+
+_ROW_STRINGS = len(KEYS) + sum(1 for c in COLUMNS if c.kind == "location")
+"""The strings every schema-valid transition holds: each of its keys, and its locations
+(names; an action may be a name too)."""
+
+
+def _transition_strings(items: list[Any], columns: dict[str, list[Any]] | None) -> int:
+    """The strings that schema-valid transitions hold (`columns`: their values by key,
+    where already built)."""
+    actions = columns["action"] if columns is not None else [t["action"] for t in items]
+    return len(items) * _ROW_STRINGS + list(map(type, actions)).count(str)
 
 
 def _plain_columns(items: Any) -> dict[str, list[Any]] | None:

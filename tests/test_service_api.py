@@ -354,6 +354,11 @@ def test_a_write_without_the_token_is_refused_before_its_body_is_read(
         r = client.post(path, content=body, headers=headers)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (
             path, body[:10], r.text)
+    # A repeated key is refused once the caller may write: which of the two counts is open.
+    r = client.post(path, content=b'{"name": "a", "name": "b"}', headers={
+        "content-type": "application/json", **AUTH})
+    if path != "/v1/transitions":
+        assert r.status_code == 422 and r.json()["errors"][0]["type"] == "duplicate_key", r.text
     # With the token the same bodies get what they are.
     for body, kind, status in ((b"{", "application/json", 422), (b"x", "text/plain", 415)):
         r = client.post(path, content=body, headers={"content-type": kind, **AUTH})

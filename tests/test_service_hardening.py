@@ -131,7 +131,10 @@ def test_6_every_malformed_message_gets_an_error_and_the_session_goes_on(
     bad = ['{"type": ["mask"]}', '{"type": {"a": 1}}', "[" * 2000 + "]" * 2000,
            '{"type": "mask", "id": "\\ud800", "state": [0, 0], "location": "Upright"}',
            '{"type": "mask", "id": {"x": 1}, "state": [0, 0], "location": "Upright"}',
-           '{"a": ' * 2000 + "1" + "}" * 2000, "not json", "3"]
+           '{"a": ' * 2000 + "1" + "}" * 2000, "not json", "3",
+           # A repeated key: which one a reader keeps is open (the type, or the location).
+           '{"type": "mask", "type": "transitions", "state": [0, 0], "location": "Upright"}',
+           '{"type": "mask", "state": [0, 0], "location": "Fallen", "location": "Upright"}']
     with client.websocket_connect("/v1/stream") as ws:
         for i, text in enumerate(bad):
             ws.send_text(text)

@@ -477,6 +477,61 @@ def test_transitions_fast_check_agrees_with_the_schema(doc: Any) -> None:
     assert fast == strict
 
 
+def _error_types(check: Callable[[bytes], Any], raw: bytes) -> list[str]:
+    try:
+        check(raw)
+    except BadInput as e:
+        return [err["type"] for err in e.errors]
+    return []
+
+
+@EXAMPLES
+@given(st.one_of(MASK_DOCS.map(lambda d: ("mask", d)), MASKS_DOCS.map(lambda d: ("masks", d)),
+                 TRANSITION_DOCS.map(lambda d: ("transitions", d))))
+@example(("mask", {"state": [0, 0], "location": 'a"b\\"c\\'}))  # quotes and backslashes
+@example(("transitions", [transition(action='push"\\', location='\\"')]))
+def test_a_body_without_repeated_keys_is_never_refused_for_one(query: tuple[str, Any]) -> None:
+    # Every body json.dumps writes has each key once (a dict has no two): whatever else is
+    # wrong with it, the count of its strings must never call it a repeated key.
+    kind, doc = query
+    v = Validator(SPEC, max_batch=8, max_transitions=5)
+    raw = body(doc)
+    checks = {"mask": (v.mask, v.mask_strict), "masks": (v.masks, v.masks_strict),
+              "transitions": (lambda b: v.transitions_json(b, None),)}[kind]
+    for check in checks:
+        assert "duplicate_key" not in _error_types(check, raw), raw
+
+
+@pytest.mark.parametrize("raw", [
+    b'{"state": [0, 0], "location": "Fallen", "location": "Upright"}',
+    b'{"state": [0.3, 0], "state": [0, 0], "location": "Upright"}',
+    rb'{"state": [0, 0], "location": "Upright", "loc\u0061tion": "Fallen"}',  # escaped key
+    rb'{"state": [0, 0], "location": "Up\"x", "location": "Upright"}',  # a quote inside
+])
+def test_a_mask_query_that_repeats_a_key_is_refused(v: Validator, raw: bytes) -> None:
+    # A proxy or an audit log that keeps the first of two keys would see another query
+    # than the one answered (orjson and pydantic keep the last).
+    for check in (v.mask, v.mask_strict):
+        assert _error_types(check, raw) == ["duplicate_key"], raw
+    masks = raw.replace(b'"state"', b'"states"').replace(b"[0, 0]", b"[[0, 0]]").replace(
+        b"[0.3, 0]", b"[[0.3, 0]]")
+    for check in (v.masks, v.masks_strict):
+        assert _error_types(check, masks) == ["duplicate_key"], masks
+
+
+def test_transitions_that_repeat_a_key_are_refused(v: Validator) -> None:
+    one = body(transition())[:-1]
+    for raw in (b"[" + one + b', "next_state": [0.9, 0]}]',
+                b'{"batch_id": "a", "batch_id": "b", "transitions": [' + one + b"}]}",
+                b'{"transitions": [], "transitions": [' + one + b"}]}"):
+        assert _error_types(lambda b: v.transitions_json(b, None), raw) == ["duplicate_key"]
+    lines = [(1, body(transition())), (2, one + b', "action": 0}')]
+    with pytest.raises(BadInput) as info:
+        v.transition_lines(lines)
+    assert info.value.errors[0]["loc"] == ["body", "line", 2]
+    assert info.value.errors[0]["type"] == "duplicate_key"
+
+
 def test_the_store_checks_batch_invariance_once_per_layout(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # The learner publishes a network of one layout again and again; the check (some

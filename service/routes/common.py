@@ -7,6 +7,7 @@ import concurrent.futures
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
+import orjson
 from fastapi import HTTPException, Request
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import State
@@ -15,7 +16,7 @@ from starlette.responses import Response
 from service import problems
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
-from service.validation import BadInput, bad, from_pydantic
+from service.validation import BadInput, bad, from_pydantic, parsed_strings, refuse_repeated_keys
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
@@ -89,6 +90,12 @@ async def json_body(request: Request, model: type[M], required: bool = True) -> 
         if required:
             raise bad(("body",), "a JSON body is required", "missing")
         return None
+    try:
+        parsed = orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        parsed = None  # not JSON: the model's validation names what is wrong
+    if parsed is not None:
+        refuse_repeated_keys(raw, parsed_strings(parsed))
     try:
         return model.model_validate_json(raw)
     except ValidationError as e:

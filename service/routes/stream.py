@@ -33,7 +33,7 @@ from service.body_limit import limit_message
 from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
-from service.validation import BadInput
+from service.validation import BadInput, parsed_strings, refuse_repeated_keys
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger(__name__)
@@ -185,6 +185,7 @@ async def stream(ws: WebSocket) -> None:
                     await error(None, 413, limit_message(limit, "message"))
                     continue
                 obj, lenient = _parse(data)
+                refuse_repeated_keys(data, parsed_strings(obj), ("message",))
                 mid = _message_id(obj)
                 kind = obj.pop("type", None)
                 if type(kind) is not str:  # a list or an object is no kind (nor hashable)
