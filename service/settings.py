@@ -102,8 +102,9 @@ class Settings(BaseSettings):
                                 description="capacity of U_s and of U_v each")
     learner_batch: int = Field(_ONLINE.batch_size, ge=2,
                                description="minibatch size (half U_s, half U_v)")
-    learner_lr: float = Field(_ONLINE.lr, gt=0.0,
-                              description="Adam learning rate of the learner")
+    learner_lr: float = Field(_ONLINE.lr, gt=0.0, le=1.0,
+                              description="Adam learning rate of the learner (at most 1: "
+                                          "Adam's step per weight is about this size)")
     learner_seed: int = Field(_ONLINE.seed, description="seed of the learner's minibatch draws")
     learner_chunk: int = Field(
         16, ge=1, description="updates between two looks at new transitions and commands"

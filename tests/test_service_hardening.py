@@ -143,6 +143,14 @@ def test_6_every_malformed_message_gets_an_error_and_the_session_goes_on(
             assert isinstance(reply["detail"], str) and reply["errors"][0]["loc"][0] == "message"
             ws.send_text('{"type": "mask", "id": 7, "state": [0, 0], "location": "Upright"}')
             assert ws.receive_json()["id"] == 7  # still open
+        # What the error says is about the message, not about this process's parser.
+        for send, frame, says in ((ws.send_bytes, b'\xff\xfe{"type": "mask"}', "not UTF-8"),
+                                  (ws.send_text, '{"type": "mask", "id": 1' + "1" * 5000 + "}",
+                                   "more digits")):
+            send(frame)
+            reply = ws.receive_json()
+            assert reply["status"] == 422 and says in reply["detail"], reply
+            assert "utf-16" not in reply["detail"] and "sys." not in reply["detail"], reply
 
 
 # ------------------------------------------------------------------ 9. content type

@@ -189,3 +189,12 @@ def test_default_checkpoint_is_served(tmp_path: Path, monkeypatch: pytest.Monkey
         assert info["base_checkpoint"] == "bundled:default"  # a name, never a path
         upright = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"})
         assert upright.status_code == 200 and upright.json()["mask"] == [1, 1]
+
+
+def test_a_learning_rate_no_learner_survives_is_refused_at_start_up(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # 1e38 passed once, and the learner failed at its first update.
+    monkeypatch.setenv("SAFETY_ESTIMATOR_LEARNER_LR", "1e38")
+    with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_LEARNER_LR"):
+        service_main.build_settings([])
+    assert Settings(learner_lr=1.0).learner_lr == 1.0

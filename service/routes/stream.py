@@ -59,12 +59,19 @@ def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
     except orjson.JSONDecodeError:
         lenient = True
         try:  # NaN / Infinity: parse anyway so that the validator names the field
-            obj = json.loads(data)
+            # As UTF-8, as orjson reads it: json.loads would guess UTF-16 from a BOM.
+            obj = json.loads(data.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise BadInput([{"loc": ["message"], "msg": "invalid JSON: not UTF-8",
+                             "type": "json_invalid"}]) from None
         except RecursionError:  # nesting deeper than any message of the protocol
             raise BadInput([{"loc": ["message"], "msg": "invalid JSON: nested too deeply",
                              "type": "json_invalid"}]) from None
         except ValueError as e:
-            raise BadInput([{"loc": ["message"], "msg": f"invalid JSON: {e}",
+            # Python's own limit on an integer's digits names a setting of this process.
+            why = ("a number with more digits than any state or id can have"
+                   if "digits" in str(e) else str(e))
+            raise BadInput([{"loc": ["message"], "msg": f"invalid JSON: {why}",
                              "type": "json_invalid"}]) from None
     if not isinstance(obj, dict):
         raise BadInput([{"loc": ["message"], "msg": "a message must be a JSON object",
