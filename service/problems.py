@@ -31,8 +31,10 @@ CLIENT_CLOSED = 499
 def quoted(value: object, limit: int = 40) -> str:
     """A client's value as an error quotes it: its repr, cut to `limit` characters, so that
     an answer does not grow with what was sent."""
+    if isinstance(value, str) and len(value) > limit:  # cut before its repr is built
+        return f"{value[:limit]!r}... ({len(value)} characters)"
     text = repr(value)
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+    return text if len(text) <= limit else f"{text[:limit]}..."
 
 
 def title(status: int) -> str:
@@ -68,20 +70,10 @@ def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
                     media_type=MEDIA_TYPE, headers=headers)
 
 
-PARSE_ERROR = "There was an error parsing the body"
-"""FastAPI's 400 for a body it cannot decode (not UTF-8): answered as the 422 it is."""
-
-
 def http_problem(scope: Any, exc: HTTPException) -> Response:
     """An HTTPException (the routes', the mask app's, FastAPI's, Starlette's 404/405) as
     problem+json, with the exception's headers (a 405 gets the path's Allow)."""
     headers = dict(exc.headers or {})
-    if exc.status_code == 400 and exc.detail == PARSE_ERROR:
-        # FastAPI raises it from what failed: a body that is no UTF-8, or JSON nested
-        # beyond what the parser follows.
-        why = ("the body's JSON nests too deeply" if isinstance(exc.__cause__, RecursionError)
-               else "the body is not valid UTF-8 JSON")
-        return response(422, [{"loc": ["body"], "type": "json_invalid", "msg": why}])
     if exc.status_code == 405:
         headers["Allow"] = allow_header(scope)
     return response(exc.status_code, exc.detail, headers=headers or None)

@@ -25,7 +25,9 @@ _ONLINE = OnlineConfig()
 class Settings(BaseSettings):
     """Configuration of one service process (see docs/SERVICE.md for the table)."""
 
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", frozen=True)
+    # No value in an error's text: a refused token must not reach a log.
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", frozen=True,
+                                      hide_input_in_errors=True)
 
     # Where and what to serve
     checkpoint: Path | None = Field(

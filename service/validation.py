@@ -87,7 +87,7 @@ def string_tokens(text: bytes) -> int:
     none is escaped, else counted token by token."""
     if b"\\" in text:
         return sum(1 for _ in _STRING.finditer(text))
-    if len(text) < 4096:  # numpy's call costs more than a short text's count
+    if len(text) < 4096:  # the cheaper count for each size (docs/DESIGN_NOTES.md)
         return text.count(b'"') // 2
     return int(np.count_nonzero(np.frombuffer(text, np.uint8) == ord('"'))) // 2
 
@@ -107,14 +107,40 @@ def refuse_repeated_keys(body: bytes, strings: int, loc: Loc = ("body",)) -> Non
 
 
 def parsed_strings(value: Any) -> int:
-    """How many strings (object keys and string values) a parsed JSON value holds, counted
-    by re-encoding it (`string_tokens`): for small or rare bodies; the mask and transition
-    paths count from what their checks already know."""
+    """How many strings (object keys and string values) a parsed JSON value holds, at any
+    depth (a walk, not a recursion): for small bodies; the mask and transition paths count
+    from what their checks already know."""
+    count, stack = 0, [value]
+    while stack:
+        v = stack.pop()
+        if type(v) is str:
+            count += 1
+        elif type(v) is dict:
+            count += len(v)
+            stack.extend(v.values())
+        elif type(v) is list:
+            stack.extend(v)
+    return count
+
+
+def loads_any(body: bytes, loc: Loc = ("body",)) -> Any:
+    """A JSON text's value as orjson reads it, else as Python's json reads it (integers
+    beyond 64 bits, NaN); BadInput naming why where neither can."""
     try:
-        text = orjson.dumps(value)
-    except TypeError:  # an integer beyond 64 bits (the lenient parser's): json writes it
-        text = json.dumps(value, allow_nan=True).encode()
-    return string_tokens(text)
+        return orjson.loads(body)
+    except orjson.JSONDecodeError:
+        pass
+    try:
+        return json.loads(body.decode("utf-8"))
+    except UnicodeDecodeError:
+        why = "not UTF-8"
+    except RecursionError:
+        why = "nested too deeply"
+    except ValueError as e:
+        # Python's own limit on an integer's digits names a setting of this process.
+        why = ("a number with more digits than any value here can have" if "digits" in str(e)
+               else str(e))
+    raise bad(loc, f"invalid JSON: {why}", "json_invalid")
 
 
 _MASK = TypeAdapter(MaskQuery)
@@ -259,11 +285,9 @@ class Validator:
     def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray, body: bytes) -> MaskInput:
         n = arr.shape[0]  # (n, n_state): both callers checked every row's width
         where = obj["location"]
-        # The strings: the keys, and the location or those of the list that are strings.
-        refuse_repeated_keys(body, len(obj) + (1 if type(where) is str else sum(
-            type(w) is str for w in where)))
         self._range(arr, lambda i: ("body", "states", i))
         if type(where) is str:
+            refuse_repeated_keys(body, len(obj) + 1)  # the keys and the location
             return MaskInput(arr, self._location(where, ("body", "location")), obj.get("threshold"))
         if len(where) != n:
             raise bad(("body", "location"),
@@ -271,10 +295,12 @@ class Validator:
                       f"{len(where)} locations")
         idx = np.fromiter((self.location_index.get(w, -1) if type(w) is str else -2
                            for w in where), dtype=np.int64, count=n)
+        if (idx == -2).any():  # before counting strings: only names are strings here
+            i = int(np.flatnonzero(idx == -2)[0])
+            raise bad(("body", "location", i), "location must be a string", "string_type")
+        refuse_repeated_keys(body, len(obj) + n)  # the keys and the n locations
         if (idx < 0).any():
             i = int(np.flatnonzero(idx < 0)[0])
-            if idx[i] == -2:
-                raise bad(("body", "location", i), "location must be a string", "string_type")
             self._location(where[i], ("body", "location", i))
         return MaskInput(arr, idx, obj.get("threshold"))
 

@@ -293,3 +293,14 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
     assert "heatmap not written: --no-png" in capsys.readouterr().out and not beside.exists()
     with pytest.raises(SystemExit):  # one or the other
         cli.main([*run, "--no-png", "--png", str(tmp_path / "h.png")])
+
+
+def test_the_experiment_refuses_the_pendulums_physics_for_another_system(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from trainer.experiment_cli import main as experiment_main
+
+    with pytest.raises(SystemExit) as info:  # the parser's error, as for any bad flag
+        experiment_main(["--system", "tank", "--quick", "--set", "pendulum.dt=0.05",
+                         "--out", str(tmp_path / "out"), "--docs", str(tmp_path / "docs")])
+    assert info.value.code == 2 and "--set pendulum.dt=0.05" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any work

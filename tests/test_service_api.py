@@ -354,16 +354,35 @@ def test_a_write_without_the_token_is_refused_before_its_body_is_read(
         r = client.post(path, content=body, headers=headers)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (
             path, body[:10], r.text)
-    # A repeated key is refused once the caller may write: which of the two counts is open.
-    r = client.post(path, content=b'{"name": "a", "name": "b"}', headers={
-        "content-type": "application/json", **AUTH})
-    if path != "/v1/transitions":
-        assert r.status_code == 422 and r.json()["errors"][0]["type"] == "duplicate_key", r.text
     # With the token the same bodies get what they are.
     for body, kind, status in ((b"{", "application/json", 422), (b"x", "text/plain", 415)):
         r = client.post(path, content=body, headers={"content-type": kind, **AUTH})
         assert r.status_code == status, (path, body, r.text)
         assert r.json()["errors"][0]["loc"] == ["body"] if status == 422 else True
+
+
+@pytest.mark.parametrize("path", ["/v1/learner", "/v1/model/reload", "/v1/checkpoints"])
+def test_the_json_document_routes_refuse_what_they_cannot_vouch_for(
+        client: TestClient, path: str) -> None:
+    json_headers = {"content-type": "application/json", **AUTH}
+    # A repeated key: which of the two counts is open.
+    r = client.post(path, content=b'{"name": "a", "name": "b"}', headers=json_headers)
+    assert r.status_code == 422 and r.json()["errors"][0]["type"] == "duplicate_key", r.text
+    # Nesting that one parser follows and another would not: a 422, never a 500.
+    for depth in (300, 1000, 5000):
+        r = client.post(path, content=b"[" * depth + b"]" * depth, headers=json_headers)
+        assert r.status_code == 422, (depth, r.status_code, r.text)
+
+
+def test_an_optional_body_may_be_left_out_however_it_is_sent(client: TestClient) -> None:
+    # curl -d '' sends a form type with nothing in it; null is JSON's "nothing" too.
+    for content, kind in ((b"", "application/x-www-form-urlencoded"), (b"  ", None),
+                          (b"null", "application/json")):
+        headers = {**AUTH, **({"content-type": kind} if kind else {})}
+        r = client.post("/v1/checkpoints", content=content, headers=headers)
+        assert r.status_code == 201 and r.json()["name"].startswith("online-"), r.text
+    r = client.post("/v1/learner", content=b"", headers=AUTH)  # required there
+    assert r.status_code == 422 and r.json()["errors"][0]["type"] == "missing"
 
 
 def test_read_token(make_client: Callable[..., TestClient]) -> None:

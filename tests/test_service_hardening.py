@@ -143,6 +143,19 @@ def test_6_every_malformed_message_gets_an_error_and_the_session_goes_on(
             assert isinstance(reply["detail"], str) and reply["errors"][0]["loc"][0] == "message"
             ws.send_text('{"type": "mask", "id": 7, "state": [0, 0], "location": "Upright"}')
             assert ws.receive_json()["id"] == 7  # still open
+        # A repeated key's error still echoes the id, unless the id is what is repeated.
+        ws.send_text('{"type": "mask", "id": 42, "state": [0, 0], "location": "Fallen", '
+                     '"location": "Upright"}')
+        reply = ws.receive_json()
+        assert reply["errors"][0]["type"] == "duplicate_key" and reply["id"] == 42, reply
+        ws.send_text('{"type": "mask", "id": 1, "id": 2, "state": [0, 0], '
+                     '"location": "Upright"}')
+        reply = ws.receive_json()
+        assert reply["errors"][0]["type"] == "duplicate_key" and reply["id"] is None, reply
+        # Nesting orjson reads but cannot write back: a 422 like any other, not a 500.
+        ws.send_text('{"type": "mask", "x": ' + "[" * 1000 + "]" * 1000 + "}")
+        reply = ws.receive_json()
+        assert reply["status"] == 422 and "nested too deeply" in reply["detail"], reply
         # What the error says is about the message, not about this process's parser.
         for send, frame, says in ((ws.send_bytes, b'\xff\xfe{"type": "mask"}', "not UTF-8"),
                                   (ws.send_text, '{"type": "mask", "id": 1' + "1" * 5000 + "}",
@@ -345,6 +358,26 @@ def test_5_a_recorded_command_line_keeps_its_file_names_only(
             "http://host/docs, POST /v1/checkpoints")
         assert doc["metrics"]["written_from"] == "a.safetensors"
         assert str(tmp_path) not in json.dumps(doc) and "alice" not in json.dumps(doc)
+
+
+@pytest.mark.parametrize(("text", "shown"), [
+    ("/home/alice smith/runs/x.safetensors", "x.safetensors"),  # a whole value, spaces too
+    ("calibrate '/home/alice smith/x.st' --out=/tmp/y.st", "calibrate 'x.st' --out=y.st"),
+    ("file:///home/alice/x.st", "x.st"), ("C:/Users/alice/c.png", "c.png"),
+    (r"\\server\alice\x.st", "x.st"), ("start:/home/alice/x.st", "start:x.st"),
+    ("(/home/alice/x.st)", "(x.st)"), ("a|/home/alice/x.st", "a|x.st"),
+    ("/v1/../../home/alice/x.st", "x.st"),
+    # Not paths of a machine: kept as they are.
+    ("GET /metrics and /docs, POST /v1/checkpoints", "GET /metrics and /docs, POST "
+                                                     "/v1/checkpoints"),
+    ("see http://host/a/b", "see http://host/a/b"), ("ratio 1/2 of a/b", "ratio 1/2 of a/b"),
+    ("runs/rel.safetensors", "runs/rel.safetensors"), ("/", "/"),
+])
+def test_5_an_absolute_path_is_found_wherever_a_record_holds_it(text: str, shown: str) -> None:
+    from service.routes.model import _no_paths
+
+    assert _no_paths(text) == shown
+    assert _no_paths({text: [text]}) == {shown: [shown]}  # keys and lists too
 
 
 # ------------------------------------------------------------------ 2, 8. quarantine, readiness

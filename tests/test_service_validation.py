@@ -126,7 +126,7 @@ def test_an_error_quotes_a_long_name_cut_short(v: Validator) -> None:
     name = "x" * 1_000_000
     with pytest.raises(BadInput) as info:
         v.mask(body({"state": [0.1, 0.2], "location": name}))
-    assert len(str(info.value)) < 300 and "1000002 characters" in str(info.value)
+    assert len(str(info.value)) < 300 and "1000000 characters" in str(info.value)
     with pytest.raises(BadInput) as info:
         v.transitions_json(body([transition(action=name)]), None)
     assert len(str(info.value)) < 300
@@ -517,6 +517,17 @@ def test_a_mask_query_that_repeats_a_key_is_refused(v: Validator, raw: bytes) ->
         b"[0.3, 0]", b"[[0.3, 0]]")
     for check in (v.masks, v.masks_strict):
         assert _error_types(check, masks) == ["duplicate_key"], masks
+
+
+@pytest.mark.parametrize("where", [[["Upright"]], [{"a": "b"}], ["Upright", ["x", "y"]]])
+def test_a_location_list_with_a_non_string_is_named_so(v: Validator, where: list) -> None:
+    # Its strings are not locations: the item is named, not taken for a repeated key.
+    doc = {"states": [[0, 0]] * len(where), "location": where}
+    for check in (v.masks, v.masks_strict):
+        with pytest.raises(BadInput) as info:
+            check(body(doc))
+        err = info.value.errors[0]
+        assert err["type"] != "duplicate_key" and err["loc"][:2] == ["body", "location"], err
 
 
 def test_transitions_that_repeat_a_key_are_refused(v: Validator) -> None:

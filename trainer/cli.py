@@ -91,7 +91,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     # Networks this small train fastest on one thread, and one thread keeps runs bit-identical.
     torch.set_num_threads(1)
-    from trainer.loop import apply_overrides
+    from trainer.loop import apply_overrides, refuse_pendulum_flags
 
     out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
     if out.is_dir():
@@ -116,14 +116,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         if system.spec.name == "inverse_pendulum":
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
     if system is not None:
-        pendulum_only = [flag for flag, given in (
-            ("--start-range", args.start_range is not None),
-            ("--start-omega-range", args.start_omega_range is not None),
-            *((f"--set {o}", True) for o in args.overrides if o.startswith("pendulum.")))
-            if given]
-        if pendulum_only:
-            raise ValueError(f"{', '.join(pendulum_only)}: the pendulum's physics and start "
-                             f"box; system {system.spec.name} has its own env and starts")
+        refuse_pendulum_flags(system.spec.name, args.overrides, [
+            flag for flag, value in (("--start-range", args.start_range),
+                                     ("--start-omega-range", args.start_omega_range))
+            if value is not None])
     with progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
                       not args.quiet) as update:
         result = train(cfg, [Member(args.variant, args.seed)], progress=update, system=system)

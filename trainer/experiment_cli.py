@@ -12,7 +12,7 @@ from typing import Any
 
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
-from trainer.loop import VARIANTS, TrainConfig, apply_overrides
+from trainer.loop import VARIANTS, TrainConfig, apply_overrides, refuse_pendulum_flags
 from trainer.registry import load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
 
@@ -102,7 +102,10 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
     if args.system is not None:
         # A name or file that is no system, or names a module that is not there, fails
         # here, before work.
-        load_system(args.system).import_modules()
+        loaded = load_system(args.system)
+        loaded.import_modules()
+        if loaded.spec.name != "inverse_pendulum":
+            refuse_pendulum_flags(loaded.spec.name, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     if args.no_progress:
         cfg = replace(cfg, progress=False)

@@ -465,6 +465,17 @@ def _parse_value(text: str, current: Any) -> Any:
     return type(current)(text)
 
 
+def refuse_pendulum_flags(system: str, overrides: Sequence[str],
+                          flags: Sequence[str] = ()) -> None:
+    """ValueError when the pendulum's physics or start box is set (`flags` given, such as
+    --start-range, or a `--set pendulum.KEY=...` among `overrides`) for another system:
+    it has its own env, and the setting would be ignored without a word."""
+    given = [*flags, *(f"--set {o}" for o in overrides if o.startswith("pendulum."))]
+    if given:
+        raise ValueError(f"{', '.join(given)}: the pendulum's physics and start box; system "
+                         f"{system} has its own env and starts")
+
+
 def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
     """`--set KEY=VALUE` (repeatable; `pendulum.dt=0.05` for the environment) on a TrainConfig."""
     for item in items:

@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from types import ModuleType
 from typing import Any, Protocol
 
 import numpy as np
@@ -78,7 +79,7 @@ class SystemDocument(SystemSpec):
         return self
 
 
-def import_named_module(module: str, what: str) -> Any:
+def import_named_module(module: str, what: str) -> ModuleType:
     """Import the module a system file names (a hook's, an env id's), or ValueError that
     says where Python looks: a user's own module must be importable from this process."""
     try:
@@ -141,14 +142,14 @@ class System:
     def import_modules(self) -> None:
         """Import every module the system names (its hooks', its env id's), so that a
         command fails at once, naming what is missing, rather than after its first work."""
-        refs = [(f"hook {what} {ref!r} cannot be loaded", ref.partition(":")[0])
-                for what, ref in self.hooks.model_dump().items() if ref]
-        env_id = self.spec.env_id or ""
-        if ":" in env_id:
-            refs.append((f"cannot make Gymnasium env {env_id!r}", env_id.partition(":")[0]))
-        for what, module in refs:
-            if module:
-                import_named_module(module, what)
+        for what, ref in self.hooks.model_dump().items():
+            if ref and ref.partition(":")[0]:
+                import_named_module(ref.partition(":")[0], f"hook {what} {ref!r} cannot be "
+                                                           "loaded")
+        if self.spec.env_id:
+            from trainer.envs.gym_vector import import_env_module
+
+            import_env_module(self.spec.env_id)
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import errno
 import secrets
+from pathlib import Path
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
@@ -19,6 +20,16 @@ from service.security import require_write
 from trainer.checkpoint import Provenance, save_checkpoint
 
 router = APIRouter(prefix="/v1", tags=["checkpoints"])
+
+
+def _writable(path: Path, overwrite: bool) -> None:
+    """409 unless a checkpoint may be written at `path`."""
+    if path.is_dir() or (path.is_symlink() and not path.exists()):
+        raise HTTPException(409, f"checkpoint name {path.name!r} is taken by something that "
+                                 "is not a checkpoint file; pick another name")
+    if path.exists() and not overwrite:
+        raise HTTPException(409, f"checkpoint {path.name!r} exists; pick another name or set "
+                                 "overwrite")
 
 
 @router.post(
@@ -44,11 +55,14 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
     """
     body = await json_body(request, CheckpointRequest, required=False) or CheckpointRequest()
     svc = service(request)
+    if body.name:  # a name that cannot be written is refused before the learner's export
+        _writable(named_path(body.name, svc.settings), body.overwrite)
     try:
         export = await wait_for(svc.learner.export(), "export for a checkpoint")
     except LearnerNotRunning as e:  # failed or stopped: its weights are not vouched for
-        raise HTTPException(503, f"checkpoint not written: {e}; restart the learner "
-                                 "(POST /v1/learner) or reload a checkpoint") from None
+        what_now = ("restart the learner (POST /v1/learner) or reload a checkpoint"
+                    if svc.learner.state == "failed" else "the service is stopping")
+        raise HTTPException(503, f"checkpoint not written: {e}; {what_now}") from None
     version = export.model_version
     # A generated name is the time, the version and a random tag: two writes in the same
     # second (of the same version) must not find each other's file and get a 409.
@@ -56,12 +70,7 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
         f"online-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}-v{version}-"
         f"{secrets.token_hex(3)}"), svc.settings)
     name = path.name
-    if path.is_dir() or (path.is_symlink() and not path.exists()):
-        raise HTTPException(409, f"checkpoint name {name!r} is taken by something that is "
-                                 "not a checkpoint file; pick another name")
-    if path.exists() and not body.overwrite:
-        raise HTTPException(409, f"checkpoint {name!r} exists; pick another name or set "
-                                 "overwrite")
+    _writable(path, body.overwrite)  # again: a file may have come meanwhile
     base = export.base
     provenance = Provenance(
         command="service: POST /v1/checkpoints",

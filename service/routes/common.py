@@ -5,9 +5,8 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, overload
 
-import orjson
 from fastapi import HTTPException, Request
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import State
@@ -16,7 +15,14 @@ from starlette.responses import Response
 from service import problems
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
-from service.validation import BadInput, bad, from_pydantic, parsed_strings, refuse_repeated_keys
+from service.validation import (
+    BadInput,
+    bad,
+    from_pydantic,
+    loads_any,
+    parsed_strings,
+    refuse_repeated_keys,
+)
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
@@ -77,25 +83,35 @@ def unsupported_media(kind: str, accepted: str) -> HTTPException:
     return HTTPException(415, f"Content-Type {kind!r} is not accepted: send {accepted}")
 
 
+def require_json(headers: Mapping[str, str]) -> None:
+    """415 for a body that says it is something else (text/plain, a form): never guess."""
+    kind = media_type(headers)
+    if not is_json(kind):
+        raise unsupported_media(kind, "application/json")
+
+
+@overload
+async def json_body(request: Request, model: type[M], required: Literal[True] = True) -> M: ...
+@overload
+async def json_body(request: Request, model: type[M], required: Literal[False]) -> M | None: ...
+
+
 async def json_body(request: Request, model: type[M], required: bool = True) -> M | None:
     """The request's JSON body as `model`, read by the route itself, so after its
     dependencies: a write without the token is a 401 whatever its body, never a 422 or a
     408 about a body it had no right to send (FastAPI reads a declared body parameter
-    before the dependencies run). An empty body is None where the body is optional."""
-    kind = media_type(request.headers)
-    if not is_json(kind):
-        raise unsupported_media(kind, "application/json")
+    before the dependencies run; every route with a JSON document body reads it here).
+    Where the body is optional, none (empty, blank or `null`) is None."""
     raw = await request.body()
     if not raw.strip():
         if required:
             raise bad(("body",), "a JSON body is required", "missing")
         return None
-    try:
-        parsed = orjson.loads(raw)
-    except orjson.JSONDecodeError:
-        parsed = None  # not JSON: the model's validation names what is wrong
-    if parsed is not None:
-        refuse_repeated_keys(raw, parsed_strings(parsed))
+    require_json(request.headers)
+    parsed = loads_any(raw)
+    if parsed is None and not required:
+        return None
+    refuse_repeated_keys(raw, parsed_strings(parsed))
     try:
         return model.model_validate_json(raw)
     except ValidationError as e:

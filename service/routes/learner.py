@@ -27,7 +27,6 @@ async def control_learner(request: Request) -> LearnerStatus:
     """Pause (`enabled: false`), resume, set the rate or publish interval, restart a failed one.
     """
     body = await json_body(request, LearnerControl)
-    assert body is not None  # required
     learner = service(request).learner
     learner.control(body.enabled, body.updates_per_transition, body.publish_every)
     if body.restart:

@@ -31,10 +31,8 @@ from service.routes.common import (
     BODY_ERRORS,
     READ_ERRORS,
     bad_input_response,
-    is_json,
-    media_type,
+    require_json,
     running,
-    unsupported_media,
 )
 from service.schemas import MaskResult, MasksResult
 from service.security import authorize
@@ -122,13 +120,6 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     content, states, outside = await endpoint.answer(svc, await _body(receive))
     state.metrics.answered(states, outside)
     return content
-
-
-def require_json(headers: Headers) -> None:
-    """415 for a body that says it is something else (text/plain, a form): never guess."""
-    kind = media_type(headers)
-    if not is_json(kind):
-        raise unsupported_media(kind, "application/json")
 
 
 async def _body(receive: Receive) -> bytes:

@@ -32,27 +32,60 @@ from trainer.checkpoint import Checkpoint, CheckpointError
 router = APIRouter(prefix="/v1/model", tags=["model"])
 
 
-_ABSOLUTE = re.compile(r"(?<![\w.~$:/-])(?!/v1/|/health/)/[^\s'\",;)]+"
-                       r"|(?<!\w)[A-Za-z]:\\[^\s'\",;)]*")
-"""An absolute path inside a text (a POSIX one, or a Windows one with its drive): where a
-command line recorded in a checkpoint names files. Not the path of a URL, nor one of this
-service's routes (the service records "service: POST /v1/checkpoints")."""
+_TOKEN = re.compile(r"'[^']*'|\"[^\"]*\"|\S+")
+"""A word of a text, or a quoted run (the command a checkpoint records is `shlex.join`ed:
+a path with a space in it is one quoted word)."""
+_DRIVE = re.compile(r"[A-Za-z]:[\\/]")
+_URL = re.compile(r"[A-Za-z][\w+.-]*://")
+_PREFIX = re.compile(r"[(\[{<]+|[\w.-]*=|[A-Za-z][\w+.-]*:(?=/)")
+"""What may stand before a path in a word: brackets, `--out=`, `start:`."""
+_DEEP = re.compile(r"(?<![\w.~])/[^/\s]+/")
+"""A path of two or more steps from the root inside a word (not 1/2, not a/b)."""
+ROUTES = ("/v1/", "/health/", "/metrics", "/docs", "/openapi.json", "/redoc")
+"""This service's own paths, which a record may name ("service: POST /v1/checkpoints")."""
 
 
-def _file_name(match: re.Match[str]) -> str:
-    text = match.group(0)
-    return (PureWindowsPath(text) if "\\" in text else PurePosixPath(text)).name
+def _absolute(text: str) -> bool:
+    """A POSIX path from the root, a Windows one with its drive or share, or a file URL:
+    not one of this service's routes (unless it climbs out of it with '..')."""
+    if text.startswith("/"):
+        return len(text) > 1 and (".." in text or not (text.startswith(ROUTES)
+                                                       or text in ROUTES))
+    return bool(_DRIVE.match(text)) or text.startswith(("\\\\", "file://"))
+
+
+def _file_name(path: str) -> str:
+    path = path.removeprefix("file://")
+    return (PureWindowsPath(path) if "\\" in path else PurePosixPath(path)).name
+
+
+def _word(word: str) -> str:
+    """One word of a text with an absolute path in it reduced to the file's name."""
+    quote = word[0] if len(word) > 1 and word[0] in "'\"" and word[-1] == word[0] else ""
+    inner = word[1:-1] if quote else word
+    if _URL.match(inner) and not inner.startswith("file://"):
+        return word
+    prefix = ""
+    while not _absolute(inner) and (m := _PREFIX.match(inner)) and m.end() < len(inner):
+        prefix, inner = prefix + m.group(0), inner[m.end():]
+    if not _absolute(inner) and (m := _DEEP.search(inner)):  # after any other character
+        prefix, inner = prefix + inner[:m.start()], inner[m.start():]
+    if not _absolute(inner):
+        return word
+    return f"{quote}{prefix}{_file_name(inner)}{quote}"
 
 
 def _no_paths(value: Any) -> Any:
-    """A checkpoint's record as stored, less any absolute path, alone or inside a text such
-    as the command that wrote it (each keeps its file name)."""
+    """A checkpoint's record as stored, less any absolute path: a value that is one, or a
+    word of a text such as the command that wrote it (each keeps its file name); keys too."""
     if isinstance(value, dict):
-        return {k: _no_paths(v) for k, v in value.items()}
+        return {_no_paths(k): _no_paths(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_no_paths(v) for v in value]
     if isinstance(value, str):
-        return _ABSOLUTE.sub(_file_name, value)
+        if _absolute(value):  # the whole value, spaces and all
+            return _file_name(value)
+        return _TOKEN.sub(lambda m: _word(m.group(0)), value)
     return value
 
 

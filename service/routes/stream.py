@@ -33,7 +33,7 @@ from service.body_limit import limit_message
 from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
-from service.validation import BadInput, parsed_strings, refuse_repeated_keys
+from service.validation import BadInput, loads_any, refuse_repeated_keys, string_tokens
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger(__name__)
@@ -53,26 +53,10 @@ beyond it two ids can come back equal (orjson reads an integer over 64 bits as a
 
 def _parse(data: bytes) -> tuple[dict[str, Any], bool]:
     """The message as a dict, and whether it needed the lenient parser (NaN, Infinity)."""
-    lenient = False
     try:
-        obj = orjson.loads(data)
-    except orjson.JSONDecodeError:
-        lenient = True
-        try:  # NaN / Infinity: parse anyway so that the validator names the field
-            # As UTF-8, as orjson reads it: json.loads would guess UTF-16 from a BOM.
-            obj = json.loads(data.decode("utf-8"))
-        except UnicodeDecodeError:
-            raise BadInput([{"loc": ["message"], "msg": "invalid JSON: not UTF-8",
-                             "type": "json_invalid"}]) from None
-        except RecursionError:  # nesting deeper than any message of the protocol
-            raise BadInput([{"loc": ["message"], "msg": "invalid JSON: nested too deeply",
-                             "type": "json_invalid"}]) from None
-        except ValueError as e:
-            # Python's own limit on an integer's digits names a setting of this process.
-            why = ("a number with more digits than any state or id can have"
-                   if "digits" in str(e) else str(e))
-            raise BadInput([{"loc": ["message"], "msg": f"invalid JSON: {why}",
-                             "type": "json_invalid"}]) from None
+        obj, lenient = orjson.loads(data), False
+    except orjson.JSONDecodeError:  # NaN / Infinity: parse anyway so the validator names it
+        obj, lenient = loads_any(data, ("message",)), True
     if not isinstance(obj, dict):
         raise BadInput([{"loc": ["message"], "msg": "a message must be a JSON object",
                          "type": "dict_type"}])
@@ -136,7 +120,16 @@ def _error_reply(mid: Any, status: int, detail: Any) -> str:
 
 def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
     """The message less type and id, as bytes for the validator (NaN kept if present)."""
-    return json.dumps(obj, allow_nan=True).encode() if lenient else orjson.dumps(obj)
+    try:
+        return json.dumps(obj, allow_nan=True).encode() if lenient else orjson.dumps(obj)
+    except (orjson.JSONEncodeError, RecursionError):  # deeper than either writes
+        raise BadInput([{"loc": ["message"], "msg": "invalid JSON: nested too deeply",
+                         "type": "json_invalid"}]) from None
+
+
+def _outer_strings(obj: dict[str, Any]) -> int:
+    """The strings of a message's `type` and `id` members (keys, and string values)."""
+    return sum(1 + (type(obj[key]) is str) for key in ("type", "id") if key in obj)
 
 
 @router.websocket("/v1/stream")
@@ -192,19 +185,27 @@ async def stream(ws: WebSocket) -> None:
                     await error(None, 413, limit_message(limit, "message"))
                     continue
                 obj, lenient = _parse(data)
-                refuse_repeated_keys(data, parsed_strings(obj), ("message",))
+                outer = _outer_strings(obj)
                 mid = _message_id(obj)
                 kind = obj.pop("type", None)
                 if type(kind) is not str:  # a list or an object is no kind (nor hashable)
                     kind = repr(kind)[:40]
                 metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
+                payload_bytes = _payload_bytes(obj, lenient)  # no key twice: a dict's
+                try:
+                    refuse_repeated_keys(data, outer + string_tokens(payload_bytes),
+                                         ("message",))
+                except BadInput:
+                    if data.count(b'"id"') > 1:  # which id is meant is open: none echoed
+                        mid = None
+                    raise
                 if kind == "mask":
-                    query = svc.validator.mask(_payload_bytes(obj, lenient))
+                    query = svc.validator.mask(payload_bytes)
                     payload = await svc.coalescer.answer(query)
                     await send({"type": "mask", "id": mid, **payload})
                     metrics.answered(1, out_of_domain_count(payload))
                 elif kind == "masks":
-                    query = svc.validator.masks(_payload_bytes(obj, lenient))
+                    query = svc.validator.masks(payload_bytes)
                     payload = masks_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
                     await send({"type": "masks", "id": mid, **payload})
                     metrics.answered(payload["count"], out_of_domain_count(payload))
@@ -213,13 +214,14 @@ async def stream(ws: WebSocket) -> None:
                         await error(mid, *write_problem)
                         continue
                     await slots.acquire()
-                    task = asyncio.create_task(ingest(mid, _payload_bytes(obj, lenient)))
+                    task = asyncio.create_task(ingest(mid, payload_bytes))
                     tasks.add(task)
                     task.add_done_callback(tasks.discard)
                 else:
                     await error(mid, 422, [{"loc": ["message", "type"], "type": "value_error",
                                             "msg": "type must be 'mask', 'masks' or "
-                                                   f"'transitions', got {kind!r}"}])
+                                                   f"'transitions', got "
+                                                   f"{problems.quoted(kind)}"}])
             except BadInput as e:
                 await error(mid, e.status_code, e.errors)
             except HTTPException as e:  # 503 while the service stops

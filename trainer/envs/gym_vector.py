@@ -26,14 +26,20 @@ from trainer.envs.outcome import episode_end
 from trainer.monitor import Monitor, monitor_inputs
 
 
-def make_env(env_id: str) -> gym.Env:
-    """`gymnasium.make`, with a clear error when the id is unknown or its module (the
-    `module:` part, imported first so that the env can register itself) is not found."""
+def import_env_module(env_id: str) -> None:
+    """Import the `module:` part of an env id (the module registers the env), or
+    ValueError naming the module and where Python looks for it."""
     module, sep, _ = env_id.partition(":")
-    if sep:
+    if sep and module:
         from trainer.registry import import_named_module
 
         import_named_module(module, f"cannot make Gymnasium env {env_id!r}")
+
+
+def make_env(env_id: str) -> gym.Env:
+    """`gymnasium.make`, with a clear error when the id is unknown or its module is not
+    found (`import_env_module`)."""
+    import_env_module(env_id)
     try:
         return gym.make(env_id)
     except (gym.error.Error, ModuleNotFoundError, ImportError) as e:
