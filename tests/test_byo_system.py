@@ -221,3 +221,92 @@ def test_the_pendulums_flags_are_refused_for_another_system(
     err = capsys.readouterr().err
     assert flags[0] in err and "system byo_rail has its own env" in err
     assert not (tmp_path / "x.safetensors").exists()
+
+
+HOOKS_MODULE = textwrap.dedent('''
+    import numpy as np
+    from trainer.closed_loop import ExactTruth
+
+    def no_truth(spec):
+        return None
+
+    def empty_truth(spec):
+        return ExactTruth(states=np.empty((0, 2)), viable=np.empty(0, bool),
+                          blocked=np.empty((0, 3), bool), location="OnRail")
+
+    def nothing_viable(spec):
+        return ExactTruth(states=np.zeros((4, 2)), viable=np.zeros(4, bool),
+                          blocked=np.ones((4, 3), bool), location="OnRail")
+
+    def at_the_crash(spec):
+        return ExactTruth(states=np.zeros((4, 2)), viable=np.ones(4, bool),
+                          blocked=np.zeros((4, 3), bool), location="Crashed")
+
+    def failing(spec):
+        raise RuntimeError("boom")
+
+    def no_rollouts(spec):
+        return 42
+''')
+
+
+@pytest.mark.parametrize(("hook", "said"), [
+    ("truth:no_truth", "returned NoneType, not ExactTruth"),
+    ("truth:empty_truth", "states must be (N >= 1, 2)"),
+    ("truth:nothing_viable", "no state is viable"),
+    ("truth:at_the_crash", "location 'Crashed' is unsafe"),
+    ("truth:failing", "failed: RuntimeError: boom"),
+    ("rollouts:no_rollouts", "returned int, not an object with spec, max_steps"),
+])
+def test_what_a_hook_returns_is_checked_and_named(tmp_path: Path, hook: str,
+                                                 said: str) -> None:
+    # A truth that is none, or checks nothing, would let calibration pass on rollouts alone.
+    (tmp_path / "byo_bad_hooks.py").write_text(HOOKS_MODULE)
+    what, _, fn = hook.partition(":")
+    path = tmp_path / "hooked.json"
+    path.write_text(json.dumps({**SYSTEM, "hooks": {what: f"byo_bad_hooks:{fn}"}}))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        system = load_system(path)
+        with pytest.raises(ValueError, match="byo_bad_hooks") as info:
+            system.truth() if what == "truth" else system.rollouts()
+        assert said in str(info.value)
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("byo_bad_hooks", None)
+
+
+def test_a_checkpoint_does_not_make_evaluate_import_its_env_module(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The env id's module would run as it is imported: a file from elsewhere must not
+    # make this process run code, so its system file (and the module's path) is needed.
+    (tmp_path / "byo_probe_env.py").write_text(
+        f"open({str(tmp_path / 'imported')!r}, 'w').close()\n")
+    path = tmp_path / "probe.json"
+    path.write_text(json.dumps({**SYSTEM, "env_id": "byo_probe_env:Probe-v0"}))
+    ck = tmp_path / "probe.safetensors"
+    assert main(["init", "--system", str(path), "--out", str(ck)]) == 0
+    sys.path.insert(0, str(tmp_path))
+    try:
+        assert main(["evaluate", str(ck), "--episodes", "2", "--no-png"]) == 2
+        assert "does not make this process import" in capsys.readouterr().err
+        assert not (tmp_path / "imported").exists()
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("byo_probe_env", None)
+
+
+def test_a_system_that_only_takes_the_pendulums_name_trains_as_itself(
+        tmp_path: Path) -> None:
+    # Not the bundled pendulum (its monitor, actions and physics): the file as written.
+    doc = json.loads((Path(__file__).resolve().parent.parent / "trainer" / "systems"
+                      / "tank.json").read_text())
+    doc["name"] = "inverse_pendulum"
+    path = tmp_path / "not_the_pendulum.json"
+    path.write_text(json.dumps(doc))
+    out = tmp_path / "x.safetensors"
+    assert main(["train", "--system", str(path), "--episodes", "2", "--no-calibrate",
+                 "--quiet", "--out", str(out)]) == 0
+    spec = load_checkpoint(out).spec
+    assert spec.name == "inverse_pendulum" and spec.actions == ["close", "hold", "open"]
+    assert spec.env_id == "safety_estimator/Tank-v0"

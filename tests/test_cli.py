@@ -216,7 +216,7 @@ def _bad_hook_system(tmp_path: Path) -> str:
 
 
 @pytest.mark.parametrize(("line", "said"), [
-    (["train", "--set", "est_hidden=0"], "est_hidden must be one or more sizes >= 1"),
+    (["train", "--set", "est_hidden=0"], "est_hidden must be one or more sizes in [1, 4096]"),
     (["train", "--set", "est_lr=nan"], "est_lr must be a number > 0"),
     (["train", "--set", "bogus=1"], "unknown TrainConfig field 'bogus'"),
     (["train", "--threshold", "2"], "mask_threshold must be in [-1, 1]"),
@@ -224,7 +224,17 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["train", "--out", "{tmp}"], "is a directory"),
     (["train", "--system", "{hooked}"], "cannot be called as vector(spec, seeds, max_steps)"),
     (["init", "--system", "tank", "--out", "{tmp}/i.safetensors", "--hidden", "0"],
-     "--hidden must be one or more sizes >= 1"),
+     "--hidden must be one or more sizes in [1, 4096]"),
+    (["init", "--system", "tank", "--out", "{tmp}/i.safetensors", "--hidden", "4294967296"],
+     "--hidden must be one or more sizes in [1, 4096]"),
+    (["init", "--system", "tank", "--out", ""], "--out is empty"),
+    (["train", "--out", ""], "--out is empty"),
+    (["train", "--start-range", "nan"], "start_range (--start-range) must be a number in"),
+    (["train", "--start-omega-range", "inf"], "(--start-omega-range) must be a number in"),
+    (["train", "--set", "pendulum.dt=nan"], "pendulum.dt must be a positive number"),
+    (["train", "--set", "pendulum.max_speed=-1"], "pendulum.max_speed must be a positive"),
+    (["calibrate", "{bundled}", "--out", "{tmp}"], "is a directory"),
+    (["evaluate", "{bundled}", "--episodes", "0"], "--episodes must be >= 1"),
     (["evaluate", "nope.safetensors", "--threshold", "3"], "--threshold must be in [-1, 1]"),
     (["experiment", "--system", "nope", "--seeds", "1", "--episodes", "1", "--out",
       "{tmp}/x"], "neither a bundled system"),
@@ -232,7 +242,10 @@ def _bad_hook_system(tmp_path: Path) -> str:
 def test_a_plausible_mistake_is_one_line_and_no_work(
         line: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # Each is refused before any training starts: nothing is written, exit status 2.
-    subs = {"{tmp}": str(tmp_path), "{hooked}": _bad_hook_system(tmp_path)}
+    from trainer.checkpoint import default_checkpoint_path
+
+    subs = {"{tmp}": str(tmp_path), "{hooked}": _bad_hook_system(tmp_path),
+            "{bundled}": str(default_checkpoint_path())}
     argv = [subs.get(a, a) for a in line]
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     before = sorted(tmp_path.rglob("*"))
@@ -244,6 +257,53 @@ def test_a_plausible_mistake_is_one_line_and_no_work(
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err, err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def _tank_doc() -> dict:
+    import json
+
+    return json.loads((ROOT / "trainer" / "systems" / "tank.json").read_text())
+
+
+def _spoil(doc: dict, how: str) -> str:
+    import json
+
+    doc["name"] = "spoiled"
+    monitor = doc["monitor"]
+    if how == "repeated key":  # a second "Failed": 1 would make the failure safe
+        return json.dumps(doc).replace('"Failed": -1', '"Failed": -1, "Failed": 1')
+    if how == "no failure":
+        monitor["outputs"]["Failed"] = 1
+    elif how == "unreachable failure":
+        monitor["transitions"] = []
+    elif how == "unsafe start":
+        monitor["initial"] = "Failed"
+    elif how == "scale as text":
+        doc["state"][0]["scale"] = "5"
+    elif how == "scale beyond float32":
+        doc["state"][0]["scale"] = 1e39
+    elif how == "an empty action name":
+        doc["actions"][0] = ""
+    return json.dumps(doc)
+
+
+@pytest.mark.parametrize(("how", "said"), [
+    ("repeated key", "the key 'Failed' appears twice"),
+    ("no failure", "no unsafe location (output -1) that an episode can reach"),
+    ("unreachable failure", "no unsafe location (output -1) that an episode can reach"),
+    ("unsafe start", "initial location 'Failed' is unsafe"),
+    ("scale as text", "state.0.scale: Input should be a valid number"),
+    ("scale beyond float32", "state.0.scale: Input should be less than or equal to"),
+    ("an empty action name", "actions.0: String should have at least 1 character"),
+])
+def test_a_system_file_nothing_could_be_learned_from_is_refused_in_one_line(
+        how: str, said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "spoiled.json"
+    path.write_text(_spoil(_tank_doc(), how))
+    assert cli.main(["init", "--system", str(path), "--out", str(tmp_path / "x.st")]) == 2
+    err = capsys.readouterr().err
+    assert said in err and err.strip().count("\n") == 0, err
+    assert not (tmp_path / "x.st").exists()
 
 
 def test_evaluate_warns_when_the_served_mask_does_not_hold(

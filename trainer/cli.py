@@ -47,7 +47,7 @@ from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
-from trainer.registry import System, load_system, system_of
+from trainer.registry import System, is_the_pendulum, load_system, system_of
 from trainer.report import plots_problem
 from trainer.stats import zero_events_bound
 from trainer.system import SystemSpec
@@ -93,9 +93,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     from trainer.loop import apply_overrides, refuse_pendulum_flags
 
-    out = Path(args.out or f"runs/{args.variant}-seed{args.seed}.safetensors")
-    if out.is_dir():
-        raise ValueError(f"--out {out} is a directory; give the checkpoint's file name")
+    out = _checkpoint_out(args.out, f"runs/{args.variant}-seed{args.seed}.safetensors")
     base = apply_overrides(TrainConfig(), args.overrides)
     cfg = replace(
         base,
@@ -113,7 +111,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.system is not None:
         system = load_system(args.system)
         system.import_modules()
-        if system.spec.name == "inverse_pendulum":
+        if is_the_pendulum(system.spec):
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
     if system is not None:
         refuse_pendulum_flags(system.spec.name, args.overrides, [
@@ -185,7 +183,20 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
     return system_of(spec, loaded)
 
 
+def _checkpoint_out(text: str | None, default: str | None = None) -> Path:
+    """Where a command writes its checkpoint (`--out`, else `default`), checked before its
+    work: ValueError for an empty name or a folder."""
+    text = default if text is None else text
+    if text is None or not text.strip():
+        raise ValueError("--out is empty: give the checkpoint's file name")
+    out = Path(text)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; give the checkpoint's file name")
+    return out
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    _checkpoint_out(args.out)
     ck = load_checkpoint(args.checkpoint)
     loaded = _checked_system(args, ck.spec)
     physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
@@ -248,6 +259,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     bad = None if args.threshold is None else threshold_problem(args.threshold, "--threshold")
     if bad:
         raise ValueError(bad)
+    if args.episodes < 1:  # none would show no fall, and say nothing
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     ck = load_checkpoint(args.checkpoint)
     est = ck.estimator()
     system, truth, gt = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance),
@@ -338,6 +351,7 @@ def cmd_init(args: argparse.Namespace) -> int:
 
     from trainer.nets import MemberMLP
 
+    _checkpoint_out(args.out)
     system = load_system(args.system)
     spec = system.spec
     hidden = tuple(args.hidden)

@@ -95,6 +95,32 @@ class ExactTruth:
     """The shape the N states form on a grid, for heatmaps; None if scattered."""
 
 
+def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
+    """What makes `truth` no exact truth of `spec`'s system (None when it is one): arrays of
+    other shapes or kinds, no state, no viable state (a leak check over nothing passes
+    every mask), states that are not finite, a location that is unknown or unsafe."""
+    states, viable, blocked = (np.asarray(a) for a in (truth.states, truth.viable,
+                                                          truth.blocked))
+    n = states.shape[0] if states.ndim == 2 else -1
+    if states.ndim != 2 or states.shape[1] != spec.n_state or n == 0:
+        return f"states must be (N >= 1, {spec.n_state}), got shape {states.shape}"
+    if not np.issubdtype(states.dtype, np.number) or not np.isfinite(states).all():
+        return "states must be finite numbers"
+    if viable.shape != (n,) or viable.dtype != bool:
+        return f"viable must be a ({n},) bool array, got {viable.dtype} {viable.shape}"
+    if blocked.shape != (n, spec.n_actions) or blocked.dtype != bool:
+        return (f"blocked must be a ({n}, {spec.n_actions}) bool array, got "
+                f"{blocked.dtype} {blocked.shape}")
+    if not viable.any():
+        return "no state is viable: a leak check over none would pass every mask"
+    monitor = spec.monitor
+    if truth.location not in monitor.locations:
+        return f"location {truth.location!r} is not one of the monitor's {monitor.locations}"
+    if monitor.unsafe_mask[monitor.index(truth.location)]:
+        return f"location {truth.location!r} is unsafe: no state there is viable"
+    return None
+
+
 # --------------------------------------------------------------------------
 # Leak rate and over-blocking against the exact truth
 # --------------------------------------------------------------------------

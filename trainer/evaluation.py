@@ -35,7 +35,7 @@ from trainer.groundtruth import (
     blocked_accuracy,
     compute_ground_truth,
 )
-from trainer.registry import System, system_of
+from trainer.registry import System, is_the_pendulum, system_of
 from trainer.system import SystemSpec
 
 SAFE_LOCATION = "Upright"
@@ -91,7 +91,7 @@ def trained_physics(spec: SystemSpec, provenance: Provenance) -> PendulumParams 
     Raises ValueError for stored physics this trainer cannot simulate (a field it does
     not know, a value of the wrong kind): judging another plant would vouch for nothing.
     """
-    stored = (provenance.config or {}).get("pendulum") if spec.name == "inverse_pendulum" \
+    stored = (provenance.config or {}).get("pendulum") if is_the_pendulum(spec) \
         else None
     if stored is None:
         return None
@@ -119,7 +119,7 @@ def closed_loop_setup(
     Raises ValueError naming the system when it has neither a simulator nor a truth
     here, or when `loaded` is another system.
     """
-    if spec.name == "inverse_pendulum":
+    if is_the_pendulum(spec):
         defaults = PendulumParams()
         params = replace(params or defaults, start_range=defaults.start_range,
                          start_omega_range=defaults.start_omega_range)

@@ -69,7 +69,7 @@ from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import member_forward
 from trainer.parallel import train_parallel
 from trainer.progress import progress_bar
-from trainer.registry import load_system
+from trainer.registry import is_the_pendulum, load_system
 from trainer.report import (
     plot_accuracy,
     plot_heatmap_grid,
@@ -343,7 +343,7 @@ def run_experiment(
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
     out = cfg.out  # leaves no folder behind
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    if system is not None and system.spec.name == "inverse_pendulum":
+    if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
     truth = system.truth() if system is not None else None

@@ -13,7 +13,7 @@ from typing import Any
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides, refuse_pendulum_flags
-from trainer.registry import load_system
+from trainer.registry import is_the_pendulum, load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
@@ -104,7 +104,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         # here, before work.
         loaded = load_system(args.system)
         loaded.import_modules()
-        if loaded.spec.name != "inverse_pendulum":
+        if not is_the_pendulum(loaded.spec):
             refuse_pendulum_flags(loaded.spec.name, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     if args.no_progress:

@@ -17,6 +17,8 @@ MAX_MARGIN = 1.0
 F32_MAX = (2 - 2**-23) * 2**127
 """The largest float32: a state value beyond it cannot reach the network (states are stored
 and evaluated as float32), so the service refuses it."""
+F32_TINY = 2.0**-126
+"""The smallest positive normal float32: a scale below it divides a state into inf."""
 
 
 def is_threshold(value: float) -> bool:

@@ -304,11 +304,16 @@ def numpy_forward(
     return _TANH.numpy(x, out=x) if out_tanh else x
 
 
+MAX_HIDDEN = 4096
+"""The widest hidden layer a network may have: the estimator is a few thousand weights,
+and a width of billions would be an allocation failure in torch, not a network."""
+
+
 def hidden_sizes_problem(sizes: Sequence[int], name: str) -> str | None:
     """Why `sizes` cannot be a network's hidden layers, naming them; None where they can."""
-    if sizes and all(h >= 1 for h in sizes):
+    if sizes and all(1 <= h <= MAX_HIDDEN for h in sizes):
         return None
-    return f"{name} must be one or more sizes >= 1, got {tuple(sizes)!r}"
+    return f"{name} must be one or more sizes in [1, {MAX_HIDDEN}], got {tuple(sizes)!r}"
 
 
 def make_adam(net: MemberMLP, lr: float) -> FlatAdam:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import json
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -76,6 +77,9 @@ class SystemDocument(SystemSpec):
         if loose:
             raise ValueError(f"state dimension(s) {loose} need a domain: give each a low and "
                              "a high (the states the estimator vouches for)")
+        problem = self.learnable_problem()
+        if problem:
+            raise ValueError(problem)
         return self
 
 
@@ -90,9 +94,19 @@ def import_named_module(module: str, what: str) -> ModuleType:
                 if isinstance(e, ModuleNotFoundError) and e.name == module.partition(".")[0]
                 else "")
         raise ValueError(f"{what}: module {module!r} cannot be imported ({e}){hint}") from e
+    except Exception as e:  # the module's own code failed as it ran
+        raise ValueError(f"{what}: importing module {module!r} failed: "
+                         f"{type(e).__name__}: {e}") from e
+
+
+_SIGNATURES = {"truth": ("truth(spec)", 1), "rollouts": ("rollouts(spec)", 1),
+               "vector": ("vector(spec, seeds, max_steps)", 3)}
 
 
 def _resolve(ref: str, what: str) -> Callable[..., Any]:
+    """The hook's function, or ValueError naming the hook: not 'module:function', a module
+    that cannot be imported, no such attribute, not callable, or a function that cannot
+    take the hook's arguments."""
     module, sep, attr = ref.partition(":")
     if not sep or not module or not attr:
         raise ValueError(f"hook {what} must be 'module:function', got {ref!r}")
@@ -103,24 +117,34 @@ def _resolve(ref: str, what: str) -> Callable[..., Any]:
         raise ValueError(f"hook {what} {ref!r} cannot be loaded: {e}") from e
     if not callable(fn):
         raise ValueError(f"hook {what} {ref!r} is not callable")
+    signature, n_args = _SIGNATURES[what]
+    try:
+        inspect.signature(fn).bind(*([None] * n_args))
+    except TypeError as e:
+        raise ValueError(f"hook {what} {ref!r} cannot be called as {signature}: {e}") from None
+    except ValueError:  # no signature to read (some builtins): let the call say
+        pass
     return fn
 
 
-_SIGNATURES = {"truth": "truth(spec)", "rollouts": "rollouts(spec)",
-               "vector": "vector(spec, seeds, max_steps)"}
-
-
 def _call(ref: str, what: str, *args: Any) -> Any:
-    """Call hook `what`; a function that cannot take the hook's arguments is named."""
+    """Call hook `what`; whatever it raises is named as the hook's failure."""
     fn = _resolve(ref, what)
     try:
-        inspect.signature(fn).bind(*args)
-    except TypeError as e:
-        raise ValueError(f"hook {what} {ref!r} cannot be called as {_SIGNATURES[what]}: "
-                         f"{e}") from None
-    except ValueError:  # no signature to read (some builtins): let the call say
-        pass
-    return fn(*args)
+        return fn(*args)
+    except Exception as e:
+        raise ValueError(f"hook {what} {ref!r} failed: {type(e).__name__}: {e}") from e
+
+
+def _returned(value: Any, kind: type | tuple[str, ...], ref: str, what: str) -> Any:
+    """`value` if a hook returned what it must (an instance of `kind`, or an object with
+    the attributes named), else ValueError naming the hook and what came back."""
+    fits = (isinstance(value, kind) if isinstance(kind, type)
+            else all(hasattr(value, name) for name in kind))
+    if not fits:
+        need = kind.__name__ if isinstance(kind, type) else "an object with " + ", ".join(kind)
+        raise ValueError(f"hook {what} {ref!r} returned {type(value).__name__}, not {need}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -143,36 +167,64 @@ class System:
         """Import every module the system names (its hooks', its env id's), so that a
         command fails at once, naming what is missing, rather than after its first work."""
         for what, ref in self.hooks.model_dump().items():
-            if ref and ref.partition(":")[0]:
-                import_named_module(ref.partition(":")[0], f"hook {what} {ref!r} cannot be "
-                                                           "loaded")
+            if ref:
+                _resolve(ref, what)
         if self.spec.env_id:
             from trainer.envs.gym_vector import import_env_module
 
             import_env_module(self.spec.env_id)
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
-        """The exact truth, or None where the system has no truth hook."""
-        return _call(self.hooks.truth, "truth", self.spec) if self.hooks.truth else None
+        """The exact truth, or None where the system has no truth hook; ValueError naming
+        the hook when what it returns is no truth of this system."""
+        if not self.hooks.truth:
+            return None
+        from trainer.closed_loop import ExactTruth, check_truth
+
+        truth = _returned(_call(self.hooks.truth, "truth", self.spec), ExactTruth,
+                          self.hooks.truth, "truth")
+        problem = check_truth(truth, self.spec)
+        if problem:
+            raise ValueError(f"hook truth {self.hooks.truth!r}: {problem}")
+        return truth
 
     def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
         """A rollout simulator: the hook's, else the env itself, else None."""
         if self.hooks.rollouts:
-            return _call(self.hooks.rollouts, "rollouts", self.spec)
+            return _returned(_call(self.hooks.rollouts, "rollouts", self.spec),
+                             ("spec", "max_steps", "sample_starts", "step"),
+                             self.hooks.rollouts, "rollouts")
         if self.spec.env_id:
             from trainer.envs.gym_vector import GymRollouts
 
+            self._no_code_of_a_checkpoint()
             return GymRollouts(self.spec.env_id, self.spec, max_steps)
         return None
+
+    def _no_code_of_a_checkpoint(self) -> None:
+        """A checkpoint's env id may name a module (`module:Name-v0`): making its env would
+        import that module, and a file from elsewhere must not make this process run code
+        (the reason a checkpoint carries no hooks). Only one already imported is used."""
+        module = (self.spec.env_id or "").partition(":")[0] if ":" in (
+            self.spec.env_id or "") else ""
+        if self.source == "checkpoint" and module and module not in sys.modules:
+            raise ValueError(f"the checkpoint's env id {self.spec.env_id!r} names module "
+                             f"{module!r}, which a checkpoint does not make this process "
+                             "import: give its system file with --system (the module on "
+                             "PYTHONPATH)")
 
     def vector(self, seeds: Sequence[int], max_steps: int | None = None) -> VectorSystem:
         """K copies for the batched trainer: the hook's twin, else the env itself."""
         if self.hooks.vector:
-            return _call(self.hooks.vector, "vector", self.spec, seeds, max_steps)
+            return _returned(_call(self.hooks.vector, "vector", self.spec, seeds, max_steps),
+                             ("n", "states", "locations", "steps", "reset", "step"),
+                             self.hooks.vector, "vector")
         if not self.spec.env_id:
             raise ValueError(f"system {self.spec.name!r} has no env_id: it cannot be trained "
                              "offline (use `safety-estimator init` and learn online)")
         from trainer.envs.gym_vector import GymVectorSystem
+
+        self._no_code_of_a_checkpoint()
 
         return GymVectorSystem(self.spec.env_id, seeds, self.spec.monitor,
                                self.spec.state_names, self.spec.n_actions, max_steps)
@@ -183,10 +235,25 @@ def parse_system(doc: Any, source: str = "system file") -> System:
     try:
         parsed = SystemDocument.model_validate(doc)
     except ValidationError as e:
-        raise ValueError(f"{source}: invalid system file: {e}") from e
+        # One line naming each field (at most 5); the values are the file's, left out.
+        problems = "; ".join(
+            f"{'.'.join(map(str, err['loc'])) or 'file'}: {err['msg']}"
+            for err in e.errors(include_url=False, include_input=False)[:5])
+        raise ValueError(f"{source}: invalid system file: {problems}") from None
     spec = SystemSpec.model_validate(parsed.model_dump(mode="json", by_alias=True,
                                                        exclude={"hooks"}))
     return System(spec=spec, hooks=parsed.hooks, source=source)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """An object of a system file, refused where a key repeats: json keeps the last, so a
+    second "Failed": 1 in the outputs would silently make the failure safe."""
+    doc = dict(pairs)
+    if len(doc) != len(pairs):
+        seen: set[str] = set()
+        again = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+        raise ValueError(f"the key {again!r} appears twice in one object")
+    return doc
 
 
 def bundled_path(name: str) -> Path:
@@ -204,8 +271,13 @@ def load_system(name_or_path: str | Path) -> System:
             raise ValueError(f"{text!r} is neither a bundled system ({', '.join(BUNDLED)}) "
                              "nor a system file")
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        doc = json.loads(path.read_bytes().decode("utf-8"), object_pairs_hook=_unique_keys)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path.name}: cannot read the system file ({e})") from e
+    except RecursionError:
+        raise ValueError(f"{path.name}: cannot read the system file (nested too "
+                         "deeply)") from None
+    except ValueError as e:  # a repeated key; Python's limit on a number's digits
         raise ValueError(f"{path.name}: cannot read the system file ({e})") from e
     system = parse_system(doc, path.name)
     return System(spec=system.spec, hooks=system.hooks, source=system.source, ref=text)
@@ -215,6 +287,15 @@ def _same_system(a: SystemSpec, b: SystemSpec) -> bool:
     # The state dimensions may differ in their bounds alone (specs from before domains).
     return a.model_dump(exclude={"state"}) == b.model_dump(exclude={"state"}) and [
         (d.name, d.scale) for d in a.state] == [(d.name, d.scale) for d in b.state]
+
+
+def is_the_pendulum(spec: SystemSpec) -> bool:
+    """Whether `spec` is the paper's pendulum (its name, state names and scales, actions
+    and monitor; bounds aside, as in checkpoints from before domains): the system with
+    a grid truth and physics of its own. A system that only takes its name is another."""
+    from trainer.system import pendulum_spec
+
+    return spec.name == "inverse_pendulum" and _same_system(spec, pendulum_spec())
 
 
 def system_of(spec: SystemSpec, loaded: System | None = None) -> System:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from functools import cached_property
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import (
@@ -23,7 +23,7 @@ from pydantic import (
     model_validator,
 )
 
-from trainer.limits import F32_MAX
+from trainer.limits import F32_MAX, F32_TINY
 from trainer.monitor import (
     ACTION_INPUT,
     Monitor,
@@ -39,7 +39,9 @@ class StateDim(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     name: str = Field(min_length=1)
-    scale: float = Field(gt=0, description="typical magnitude; the network input is value/scale")
+    scale: float = Field(strict=True, allow_inf_nan=False, ge=F32_TINY, le=F32_MAX,
+                         description="typical magnitude; the network input is value/scale "
+                                     "(a positive float32: a number, not a string)")
     low: float | None = Field(
         None, allow_inf_nan=False,
         description="lowest value of the domain (the states the estimator vouches for); "
@@ -71,7 +73,7 @@ class SystemSpec(BaseModel):
     name: str = Field(min_length=1)
     env_id: str | None = None
     state: list[StateDim] = Field(min_length=1)
-    actions: list[str] = Field(min_length=2)
+    actions: list[Annotated[str, Field(min_length=1)]] = Field(min_length=2)
     monitor_doc: dict[str, Any] = Field(alias="monitor")
 
     @field_validator("actions")
@@ -93,6 +95,21 @@ class SystemSpec(BaseModel):
             check_guard_spelling(name, "state name")
         self.monitor  # noqa: B018  (parse now so a bad monitor fails validation)
         return self
+
+    def learnable_problem(self) -> str | None:
+        """Why no estimator can be learned and judged on this system (None if one can): the
+        estimator learns from the monitor's -1 signals, so a monitor that starts failed, or
+        whose failure no episode can reach, gives none, and every mask would pass
+        calibration without a fall, vouched for by nothing."""
+        monitor = self.monitor
+        initial = monitor.locations[monitor.initial_index]
+        if monitor.unsafe_mask[monitor.initial_index]:
+            return (f"the monitor's initial location {initial!r} is unsafe (output -1): every "
+                    "episode would have failed at its start")
+        if not self.domain.failure_reachable:
+            return (f"the monitor has no unsafe location (output -1) that an episode can reach "
+                    f"from {initial!r}: there is no failure to learn from")
+        return None
 
     @cached_property
     def monitor(self) -> Monitor:
@@ -224,6 +241,8 @@ class Domain:
                     frontier.append(nxt)
         self._never = np.array([at not in reached for at in range(n_loc)], dtype=bool)
         """Per location: no episode ever reaches it, so no state there is one."""
+        self.failure_reachable = bool((self._unsafe & ~self._never).any())
+        """Whether an episode can reach an unsafe location (G = -1) at all."""
         # The steps that can end at each location besides staying there: from each
         # location an episode can be at, safe, with a transition into it and a step rule
         # that can be evaluated (one reading an alarm line cannot say where it leads, so

@@ -17,7 +17,8 @@ truncates it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import gymnasium as gym
 import numpy as np
@@ -44,6 +45,21 @@ def make_env(env_id: str) -> gym.Env:
         return gym.make(env_id)
     except (gym.error.Error, ModuleNotFoundError, ImportError) as e:
         raise ValueError(f"cannot make Gymnasium env {env_id!r}: {e}") from e
+    except Exception as e:  # the env's own constructor failed
+        raise ValueError(f"cannot make Gymnasium env {env_id!r}: its constructor raised "
+                         f"{type(e).__name__}: {e}") from e
+
+
+@contextmanager
+def env_errors(env_id: str, what: str) -> Iterator[None]:
+    """Whatever a user's env raises in `what` (reset, step) as a ValueError naming the env:
+    a command's one-line error, not a traceback through the trainer."""
+    try:
+        yield
+    except Exception as e:
+        raise ValueError(f"Gymnasium env {env_id!r} failed in {what}: {type(e).__name__}: "
+                         f"{e} (its observation must be the state, {what} must follow the "
+                         "Gymnasium API)") from e
 
 
 def check_spaces(action_space: gym.Space, observation_space: gym.Space, n_state: int,
@@ -77,6 +93,7 @@ class GymVectorSystem:
     def __init__(self, env_id: str, seeds: Sequence[int], monitor: Monitor,
                  state_names: Sequence[str], n_actions: int, max_steps: int | None = None
                  ) -> None:
+        self.env_id = env_id
         self.envs = [make_env(env_id) for _ in seeds]
         check_spaces(self.envs[0].action_space, self.envs[0].observation_space,
                      len(state_names), n_actions, env_id)
@@ -92,9 +109,10 @@ class GymVectorSystem:
 
     def reset(self, which: np.ndarray) -> None:
         for k in np.flatnonzero(which):
-            obs, _ = self.envs[k].reset(seed=self._seeds[k])
+            with env_errors(self.env_id, "reset"):
+                obs, _ = self.envs[k].reset(seed=self._seeds[k])
+                self.states[k] = obs
             self._seeds[k] = None  # later resets continue the env's own generator
-            self.states[k] = obs
         self.locations[which] = self.monitor.initial_index
         self.steps[which] = 0
 
@@ -103,9 +121,10 @@ class GymVectorSystem:
         rewards = np.empty(self.n)
         env_done = np.zeros(self.n, dtype=bool)
         env_trunc = np.zeros(self.n, dtype=bool)
-        for k, env in enumerate(self.envs):
-            obs, r, term, trunc, _ = env.step(int(actions[k]))
-            nxt[k], rewards[k], env_done[k], env_trunc[k] = obs, r, term, trunc
+        with env_errors(self.env_id, "step"):
+            for k, env in enumerate(self.envs):
+                obs, r, term, trunc, _ = env.step(int(actions[k]))
+                nxt[k], rewards[k], env_done[k], env_trunc[k] = obs, r, term, trunc
         new_loc = self.monitor.step(self.locations, monitor_inputs(self.names, nxt, actions))
         g = self.monitor.outputs_of(new_loc).astype(np.float64)
         self.steps += 1
@@ -146,9 +165,9 @@ class GymRollouts:
             env.close()
         self._envs = [make_env(self.env_id) for _ in range(n)]
         seeds = rng.integers(0, 2**31 - 1, size=n)
-        starts = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self._envs, seeds,
-                                                                       strict=True)]
-                          ).astype(np.float64)
+        with env_errors(self.env_id, "reset"):
+            starts = np.stack([env.reset(seed=int(s))[0] for env, s in zip(
+                self._envs, seeds, strict=True)]).astype(np.float64)
         self._ended, self._last = np.zeros(n, dtype=bool), starts.copy()
         return starts
 
@@ -164,7 +183,8 @@ class GymRollouts:
         for r, a in zip(rows.tolist(), actions, strict=True):
             if self._ended[r]:
                 continue  # the env ended its episode itself (not a fall): it stays where it was
-            obs, _, term, trunc, _ = self._envs[r].step(int(a))
-            self._last[r] = obs
+            with env_errors(self.env_id, "step"):
+                obs, _, term, trunc, _ = self._envs[r].step(int(a))
+                self._last[r] = obs
             self._ended[r] = term or trunc
         return self._last[rows].copy()

@@ -81,6 +81,26 @@ class PendulumParams:
     max_speed: float = 8.0
     """Bound of the observation space on omega (not enforced by dynamics)."""
 
+    def __post_init__(self) -> None:
+        # A physics that is no pendulum (NaN, a negative time step, starts beyond the
+        # observation space) would train for its whole run and be judged on nothing.
+        positive = {"mass": self.mass, "length": self.length, "gravity": self.gravity,
+                    "force": self.force, "dt": self.dt, "max_speed": self.max_speed}
+        for name, value in positive.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"pendulum.{name} must be a positive number, got {value!r}")
+        if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise ValueError(f"pendulum.max_steps must be a whole number >= 1, got "
+                             f"{self.max_steps!r}")
+        for name, value, most in (("start_range", self.start_range, math.pi),
+                                  ("start_omega_range", self.start_omega_range,
+                                   self.max_speed)):
+            if value is None and name == "start_omega_range":
+                continue
+            if not (isinstance(value, (int, float)) and 0 <= value <= most):
+                raise ValueError(f"pendulum.{name} (--{name.replace('_', '-')}) must be a "
+                                 f"number in [0, {most:g}], got {value!r}")
+
     def start_high(self) -> np.ndarray:
         """Upper corner of the start box (theta, omega); the lower is its negative."""
         w = self.start_range if self.start_omega_range is None else self.start_omega_range
