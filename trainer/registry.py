@@ -205,9 +205,8 @@ class System:
         """A checkpoint's env id may name a module (`module:Name-v0`): making its env would
         import that module, and a file from elsewhere must not make this process run code
         (the reason a checkpoint carries no hooks). Only one already imported is used."""
-        module = (self.spec.env_id or "").partition(":")[0] if ":" in (
-            self.spec.env_id or "") else ""
-        if self.source == "checkpoint" and module and module not in sys.modules:
+        module, named, _ = (self.spec.env_id or "").partition(":")
+        if self.source == "checkpoint" and named and module and module not in sys.modules:
             raise ValueError(f"the checkpoint's env id {self.spec.env_id!r} names module "
                              f"{module!r}, which a checkpoint does not make this process "
                              "import: give its system file with --system (the module on "
