@@ -183,6 +183,17 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
     return system_of(spec, loaded)
 
 
+def seed_arg(text: str) -> int:
+    """A `--seed`: a whole number in [0, 2**63), which every generator here takes."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is a whole number, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"a seed is a whole number in [0, 2**63), got {text}")
+    return value
+
+
 def _checkpoint_out(text: str | None, default: str | None = None) -> Path:
     """Where a command writes its checkpoint (`--out`, else `default`), checked before its
     work: ValueError for an empty name or a folder."""
@@ -414,7 +425,7 @@ def build_parser(
                                     "cartpole) or a system file (default: inverse_pendulum)")
     t.add_argument("--variant", choices=VARIANTS, default="double")
     t.add_argument("--episodes", type=int, default=TrainConfig.episodes)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=seed_arg, default=0)
     t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors)")
     t.add_argument("--threshold", type=float, help="mask threshold tau (block when Q <= tau)")
     t.add_argument("--start-range", type=float,
@@ -452,7 +463,7 @@ def build_parser(
     png.add_argument("--png", help="heatmap path (default: beside the checkpoint, where it "
                                    "can be written and matplotlib is installed)")
     png.add_argument("--no-png", action="store_true", help="no heatmap")
-    e.add_argument("--seed", type=int, default=None,
+    e.add_argument("--seed", type=seed_arg, default=None,
                    help="rollout seed (default: CalibrationRule.report_seed, other draws "
                         "than the calibration's)")
     e.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
@@ -461,7 +472,7 @@ def build_parser(
     i = sub.add_parser("init", help="write an untrained estimator of a system (learn it online)")
     i.add_argument("--system", required=True, help="a bundled system name or a system file")
     i.add_argument("--out", required=True, help="checkpoint path")
-    i.add_argument("--seed", type=int, default=0, help="seed of the initialisation")
+    i.add_argument("--seed", type=seed_arg, default=0, help="seed of the initialisation")
     i.add_argument("--hidden", type=int, nargs="+", default=list(TrainConfig.est_hidden),
                    help=f"hidden layer sizes (default {list(TrainConfig.est_hidden)})")
     i.add_argument("--activation", choices=("tanh", "relu"), default=TrainConfig.est_activation)

@@ -479,22 +479,33 @@ def refuse_pendulum_flags(system: str, overrides: Sequence[str],
 def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
     """`--set KEY=VALUE` (repeatable; `pendulum.dt=0.05` for the environment) on a TrainConfig."""
     for item in items:
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
-        key = key.strip()
-        if key.startswith("pendulum."):
-            sub = key.split(".", 1)[1]
-            if not hasattr(cfg.pendulum, sub):
-                raise ValueError(f"unknown pendulum parameter {sub!r}")
-            value = _parse_value(text, getattr(cfg.pendulum, sub))
-            cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
-        else:
-            fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-            if key not in fields or key == "pendulum":
-                raise ValueError(f"unknown TrainConfig field {key!r}")
-            optional = "None" in str(fields[key].type)
-            value = (None if optional and text.strip().lower() == "none"
-                     else _parse_value(text, getattr(cfg, key)))
-            cfg = replace(cfg, **{key: value})
+        try:
+            cfg = _apply_override(cfg, item)
+        except (ValueError, TypeError) as e:  # named by the flag: "abc" alone says little
+            text = str(e)
+            raise ValueError(text if text.startswith("--set") else f"--set {item}: {text}"
+                             ) from None
+    return cfg
+
+
+def _apply_override(cfg: TrainConfig, item: str) -> TrainConfig:
+    """One `--set KEY=VALUE` on `cfg`."""
+    key, sep, text = item.partition("=")
+    if not sep:
+        raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
+    key = key.strip()
+    if key.startswith("pendulum."):
+        sub = key.split(".", 1)[1]
+        if not hasattr(cfg.pendulum, sub):
+            raise ValueError(f"unknown pendulum parameter {sub!r}")
+        value = _parse_value(text, getattr(cfg.pendulum, sub))
+        cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
+    else:
+        fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+        if key not in fields or key == "pendulum":
+            raise ValueError(f"unknown TrainConfig field {key!r}")
+        optional = "None" in str(fields[key].type)
+        value = (None if optional and text.strip().lower() == "none"
+                 else _parse_value(text, getattr(cfg, key)))
+        cfg = replace(cfg, **{key: value})
     return cfg
