@@ -288,6 +288,8 @@ def _spoil(doc: dict, how: str) -> str:
         doc["state"][0]["scale"] = 1e39
     elif how == "an empty action name":
         doc["actions"][0] = ""
+    elif how == "an env id without its module":
+        doc["env_id"] = ":Tank-v0"
     return json.dumps(doc)
 
 
@@ -299,6 +301,7 @@ def _spoil(doc: dict, how: str) -> str:
     ("scale as text", "state.0.scale: Input should be a valid number"),
     ("scale beyond float32", "state.0.scale: Input should be less than or equal to"),
     ("an empty action name", "actions.0: String should have at least 1 character"),
+    ("an env id without its module", "env_id must be a Gymnasium id"),
 ])
 def test_a_system_file_nothing_could_be_learned_from_is_refused_in_one_line(
         how: str, said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

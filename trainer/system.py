@@ -76,6 +76,16 @@ class SystemSpec(BaseModel):
     actions: list[Annotated[str, Field(min_length=1)]] = Field(min_length=2)
     monitor_doc: dict[str, Any] = Field(alias="monitor")
 
+    @field_validator("env_id")
+    @classmethod
+    def _env_id_form(cls, v: str | None) -> str | None:
+        if v is not None:
+            module, sep, name = v.partition(":")
+            if not v.strip() or (sep and not (module.strip() and name.strip())):
+                raise ValueError(f"env_id must be a Gymnasium id, 'Name-v0' or "
+                                 f"'module:Name-v0', got {v!r}")
+        return v
+
     @field_validator("actions")
     @classmethod
     def _unique_actions(cls, v: list[str]) -> list[str]:
