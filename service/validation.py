@@ -3,7 +3,9 @@
 Two stages. The pydantic schemas (`service.schemas`) fix the JSON shape and
 types (finite numbers, strings, no extra keys); the `Validator` then checks
 what only the system spec knows: the length of a state, the location names,
-the action range. Nothing reaches the model or the log before both pass.
+the action range. Nothing reaches the model or the log before both pass. On
+both paths a body whose objects repeat a key is refused (`refuse_repeated_keys`):
+the parsers keep one of the two, and another reader may keep the other.
 
 Mask queries and transition batches take a fast path first (orjson, then
 checks of the parsed object's types at C speed and one numpy conversion),
