@@ -110,7 +110,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     system = None
     if args.system is not None:
         system = load_system(args.system)
-        system.import_modules()
+        system.load_code()
         if is_the_pendulum(system.spec):
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
     if system is not None:
@@ -179,7 +179,7 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
     if args.system is None:
         return None
     loaded = load_system(args.system)
-    loaded.import_modules()
+    loaded.load_code()
     return system_of(spec, loaded)
 
 

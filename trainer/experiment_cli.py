@@ -103,7 +103,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         # A name or file that is no system, or names a module that is not there, fails
         # here, before work.
         loaded = load_system(args.system)
-        loaded.import_modules()
+        loaded.load_code()
         if not is_the_pendulum(loaded.spec):
             refuse_pendulum_flags(loaded.spec.name, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})

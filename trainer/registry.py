@@ -163,9 +163,10 @@ class System:
     def env_id(self) -> str | None:
         return self.spec.env_id
 
-    def import_modules(self) -> None:
-        """Import every module the system names (its hooks', its env id's), so that a
-        command fails at once, naming what is missing, rather than after its first work."""
+    def load_code(self) -> None:
+        """Import every module the system names and resolve every hook (callable, its
+        arguments), so that a command fails at once, naming what is missing, rather than
+        after its first work."""
         for what, ref in self.hooks.model_dump().items():
             if ref:
                 _resolve(ref, what)
