@@ -23,8 +23,10 @@ from collections.abc import Callable
 import numpy as np
 
 from service.transition_log import Committed, LogReader, TransitionLog
+from service.validation import TransitionBatch
 from trainer.checkpoint import Checkpoint
 from trainer.online import OnlineEstimator
+from trainer.system import Domain
 from trainer.transitions import Transitions
 
 log = logging.getLogger(__name__)
@@ -52,9 +54,9 @@ class Handoff:
             while self._rows > self.max_rows:  # the log has them: a gap, read back later
                 self._rows -= len(self._items.popleft().batch)
 
-    def take(self, after_seq: int, max_rows: int) -> list[Transitions]:
+    def take(self, after_seq: int, max_rows: int) -> list[TransitionBatch]:
         """Batches continuing exactly from `after_seq`, oldest first; stops at a gap."""
-        out: list[Transitions] = []
+        out: list[TransitionBatch] = []
         taken = 0
         with self._lock:
             while self._items and taken < max_rows:
@@ -136,10 +138,15 @@ class Feed:
         handed = self.handoff.take(after_seq, TAIL_ROWS)
         if handed:
             n = sum(len(b) for b in handed)
+            # What ingest checked under this model's domain is not checked again (a batch
+            # validated before a reload is: it was checked under the model before).
+            checked = handed[0].checked_by
+            if any(b.checked_by is not checked for b in handed):
+                checked = None
             # One add for all (a call has a fixed cost however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
             self.add(oe, Transitions.concat(handed),
-                     np.arange(after_seq + 1, after_seq + n + 1))
+                     np.arange(after_seq + 1, after_seq + n + 1), checked)
             return n, after_seq + n
         rows = reader.after(after_seq, TAIL_ROWS)
         if len(rows):
@@ -147,12 +154,15 @@ class Feed:
             return len(rows), rows.last_seq
         return 0, after_seq
 
-    def add(self, oe: OnlineEstimator, rows: Transitions, seqs: np.ndarray) -> None:
-        """Screened rows into the buffers; the others are quarantined by sequence number."""
+    def add(self, oe: OnlineEstimator, rows: Transitions, seqs: np.ndarray,
+            checked_by: Domain | None = None) -> None:
+        """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
+        domain that already checked them, if one did); the others are quarantined by
+        sequence number."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
-        keep, reason = oe.screen(rows)
+        keep, reason = oe.screen(rows, checked_by)
         if reason is not None:
             bad = np.flatnonzero(~keep)
             self.quarantine([int(q) for q in seqs[bad]], reason)

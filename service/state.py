@@ -36,14 +36,26 @@ class Service:
     store: ModelStore
     log: TransitionLog
     learner: Learner
-    validator: Validator
     started_with: Path
     coalescer: MaskCoalescer = field(init=False)
     """Single-state mask queries, several to a forward pass (`service.coalesce`)."""
+    _validator: Validator | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.coalescer = MaskCoalescer(self.snapshot, self.refuse_out_of_domain,
                                        self.settings.max_batch)
+
+    @property
+    def validator(self) -> Validator:
+        """The checks of the served model's system. A reload may bring another domain or
+        monitor of the same layout: ingest refuses what the loaded model's learner would
+        quarantine, and takes what it vouches for."""
+        spec = self.snapshot().meta.system
+        v = self._validator
+        if v is None or v.spec is not spec:
+            v = self._validator = Validator(spec, self.settings.max_batch,
+                                            self.settings.max_transitions_per_batch)
+        return v
 
     @property
     def refuse_out_of_domain(self) -> bool:
@@ -114,7 +126,6 @@ def start_service(settings: Settings, auth: Auth) -> Service:
                            f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
     learner = Learner(settings, store, transition_log)
     learner.start(checkpoint)
-    validator = Validator(spec, settings.max_batch, settings.max_transitions_per_batch)
     is_default = checkpoint.path is not None and settings.checkpoint is None \
         and checkpoint.path == default_checkpoint_path()
     log.info("service started", extra={
@@ -122,5 +133,5 @@ def start_service(settings: Settings, auth: Auth) -> Service:
         "sha256": checkpoint.sha256, "system": spec.name, "data_dir": str(settings.data_dir),
         "transitions_logged": transition_log.count, "writes_enabled":
         auth.writes_enabled, "reads_open": auth.reads_open})
-    return Service(settings, store, transition_log, learner, validator,
+    return Service(settings, store, transition_log, learner,
                    checkpoint.path or settings.resolved_checkpoint())

@@ -22,7 +22,7 @@ import json
 import re
 import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import chain, islice, repeat
 from operator import itemgetter
 from typing import Any
@@ -40,7 +40,7 @@ from service.schemas import (
     TransitionIn,
 )
 from trainer.limits import F32_MAX, is_threshold
-from trainer.system import SystemSpec
+from trainer.system import Domain, SystemSpec
 from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
 Loc = tuple[str | int, ...]
@@ -186,12 +186,16 @@ class TransitionBatch(Transitions):
     indices int64), with the batch id they came with, ready for the log."""
 
     batch_id: str | None = None
+    checked_by: Domain | None = field(default=None, compare=False, repr=False)
+    """The domain whose checks every row passed (`Validator.transitions`: what
+    `Domain.outside_transitions` refuses), so the learner need not make them again."""
 
 
 class Validator:
     """Checks requests against one system layout (state dims, locations, actions)."""
 
     def __init__(self, spec: SystemSpec, max_batch: int, max_transitions: int) -> None:
+        self.spec = spec
         self.n_state = spec.n_state
         self.state_names = spec.state_names
         self.locations = list(spec.monitor.locations)
@@ -430,7 +434,7 @@ class Validator:
         if refused:
             refused.sort(key=lambda e: e["loc"][0])  # by row; a state before its next state
             raise BadInput(errors_from(refused, prefix))
-        return TransitionBatch.from_columns(out, batch_id=batch_id)
+        return TransitionBatch.from_columns(out, batch_id=batch_id, checked_by=self.domain)
 
     def _action_indices(self, actions: list[int | str]) -> np.ndarray:
         """Indices for ints and names; anything out of range or unknown becomes -1.

@@ -801,6 +801,45 @@ def test_reload_of_the_same_names_with_another_monitor_output_is_refused(
     assert client.get("/v1/model").json()["system"] == "inverse_pendulum"
 
 
+def test_after_a_reload_ingest_checks_transitions_against_the_model_it_loaded(
+        client: TestClient, tmp_path: Path) -> None:
+    # The same layout with a narrower domain and a stricter monitor: what ingest refuses
+    # and accepts must be the loaded model's, or it would acknowledge rows the learner
+    # then quarantines, and refuse rows the served model vouches for.
+    from service.testing import random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.system import SystemSpec, pendulum_spec
+
+    doc = pendulum_spec().to_json()
+    doc["name"] = "narrow"
+    doc["state"][1]["low"], doc["state"][1]["high"] = -4.0, 4.0
+    doc["monitor"]["transitions"][0]["guard"] = "abs(theta) >= 0.3"
+    spec = SystemSpec.model_validate(doc)
+    path = tmp_path / "data" / "checkpoints" / "narrow.safetensors"
+    save_checkpoint(path, spec, random_layers(spec, (8,)), "tanh", -0.8, Provenance())
+
+    def post(omega: float, theta_next: float, loc_next: str) -> Any:
+        row = {"state": [0.0, omega], "location": "Upright", "action": 0,
+               "next_state": [theta_next, omega], "next_location": loc_next}
+        return client.post("/v1/transitions", json=[row], headers=AUTH)
+
+    assert post(6.0, 0.32, "Upright").status_code == 200  # the start model's domain, monitor
+    r = client.post("/v1/model/reload", json={"name": "narrow"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    outside = post(6.0, 0.0, "Upright")
+    assert outside.status_code == 422, outside.text
+    assert outside.json()["errors"][0]["type"] == "out_of_domain"
+    mislabelled = post(1.0, 0.32, "Upright")  # |theta| 0.32 >= 0.3 is a fall now
+    assert mislabelled.status_code == 422, mislabelled.text
+    assert post(1.0, 0.32, "Fallen").status_code == 200
+    # Of the rows acknowledged, only the one from before the reload lies outside the loaded
+    # domain: replayed into the new learner, it is quarantined (and only it).
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 2)
+    assert client.get("/v1/learner").json()["quarantined"] == 1
+    back = client.post("/v1/model/reload", json={}, headers=AUTH)
+    assert back.status_code == 200 and post(6.0, 0.0, "Upright").status_code == 200
+
+
 # --------------------------------------------------------------------------- metrics, stream
 
 

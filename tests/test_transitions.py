@@ -37,7 +37,7 @@ def test_every_holder_spells_the_record_the_same() -> None:
     assert transition is wire_record  # the client builds the record's own wire form
     assert tuple(wire_record([0.0, 0.0], "Upright", 0, [0.0, 0.0], "Upright")) == KEYS
     # Every dataclass that carries transitions is the record plus its own extras.
-    for cls, extra in ((TransitionBatch, ("batch_id",)), (Rows, ("seqs",))):
+    for cls, extra in ((TransitionBatch, ("batch_id", "checked_by")), (Rows, ("seqs",))):
         assert tuple(cls.__dataclass_fields__)[: len(NAMES)] == NAMES
         assert tuple(cls.__dataclass_fields__)[len(NAMES):] == extra
 
@@ -168,6 +168,12 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
     keep, why = oe.screen(t)
     assert keep.tolist() == [True, True, False] and why is not None \
         and why.startswith("out of the model's domain")
+    # Rows that another domain's check passed (ingest under the model before a reload)
+    # are checked again; only this model's own check is taken as made.
+    other = type(SPEC).model_validate(SPEC.to_json()).domain
+    assert other is not oe.spec.domain
+    assert oe.screen(t, checked_by=other)[0].tolist() == [True, True, False]
+    assert oe.screen(t, checked_by=oe.spec.domain)[0].all()
 
 
 def test_outside_transitions_is_what_the_ingest_refuses() -> None:

@@ -25,7 +25,7 @@ from trainer.estimator import (
 )
 from trainer.nets import MemberMLP, make_adam
 from trainer.rng import MemberRandom
-from trainer.system import SystemSpec
+from trainer.system import Domain, SystemSpec
 from trainer.transitions import Transitions
 
 DEFAULT_UPDATES_PER_TRANSITION = 1
@@ -89,7 +89,8 @@ class OnlineEstimator:
         return bool(torch.isfinite(self.net.flat).all())
 
     @torch.inference_mode()
-    def screen(self, t: Transitions) -> tuple[np.ndarray, str | None]:
+    def screen(self, t: Transitions, checked_by: Domain | None = None
+               ) -> tuple[np.ndarray, str | None]:
         """Which transitions may be trained on: (n,) bool, and why the others may not.
 
         A transition is refused when a state of it is not finite or lies outside
@@ -97,9 +98,11 @@ class OnlineEstimator:
         (`Domain.outside_transitions`; logs from before the ingest check may hold such rows),
         or when the current network's eq. 11 loss on it is not finite: one such
         row in a minibatch would turn the weights into NaN for good.
+        `checked_by`: the domain whose `outside_transitions` every row has already
+        passed (the service's ingest); when it is this model's, it is not asked again.
         """
-        bad = self.spec.domain.outside_transitions(t.states, t.locations, t.actions,
-                                                   t.next_states, t.next_locations)
+        bad = None if checked_by is self.spec.domain else self.spec.domain.outside_transitions(
+            t.states, t.locations, t.actions, t.next_states, t.next_locations)
         if bad is not None:
             return ~bad, ("out of the model's domain, or labelled with a next location the "
                           "monitor does not step to")
