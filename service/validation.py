@@ -125,6 +125,15 @@ def parsed_strings(value: Any) -> int:
     return count
 
 
+TOO_DEEP = "nested too deeply"
+"""Why a JSON text deeper than the parsers (or the writers) go is refused."""
+
+
+def invalid_json(why: str, loc: Loc = ("body",)) -> BadInput:
+    """The error of a text that is not JSON this service can read, saying why."""
+    return bad(loc, f"invalid JSON: {why}", "json_invalid")
+
+
 def loads_any(body: bytes, loc: Loc = ("body",)) -> Any:
     """A JSON text's value as orjson reads it, else as Python's json reads it (integers
     beyond 64 bits, NaN); BadInput naming why where neither can."""
@@ -137,12 +146,12 @@ def loads_any(body: bytes, loc: Loc = ("body",)) -> Any:
     except UnicodeDecodeError:
         why = "not UTF-8"
     except RecursionError:
-        why = "nested too deeply"
+        why = TOO_DEEP
     except ValueError as e:
         # Python's own limit on an integer's digits names a setting of this process.
         why = ("a number with more digits than any value here can have" if "digits" in str(e)
                else str(e))
-    raise bad(loc, f"invalid JSON: {why}", "json_invalid")
+    raise invalid_json(why, loc)
 
 
 _MASK = TypeAdapter(MaskQuery)

@@ -112,7 +112,7 @@ async def json_body(request: Request, model: type[M], required: bool = True) -> 
     if parsed is None and not required:
         return None
     refuse_repeated_keys(raw, parsed_strings(parsed))
-    try:
+    try:  # the text, not `parsed`: JSON mode is the schema /docs shows (strict fields differ)
         return model.model_validate_json(raw)
     except ValidationError as e:
         raise from_pydantic(e) from None

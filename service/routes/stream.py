@@ -33,7 +33,14 @@ from service.body_limit import limit_message
 from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
-from service.validation import BadInput, loads_any, refuse_repeated_keys, string_tokens
+from service.validation import (
+    TOO_DEEP,
+    BadInput,
+    invalid_json,
+    loads_any,
+    refuse_repeated_keys,
+    string_tokens,
+)
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger(__name__)
@@ -123,8 +130,7 @@ def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
     try:
         return json.dumps(obj, allow_nan=True).encode() if lenient else orjson.dumps(obj)
     except (orjson.JSONEncodeError, RecursionError):  # deeper than either writes
-        raise BadInput([{"loc": ["message"], "msg": "invalid JSON: nested too deeply",
-                         "type": "json_invalid"}]) from None
+        raise invalid_json(TOO_DEEP, ("message",)) from None
 
 
 def _outer_strings(obj: dict[str, Any]) -> int:
