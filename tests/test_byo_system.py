@@ -310,3 +310,20 @@ def test_a_system_that_only_takes_the_pendulums_name_trains_as_itself(
     spec = load_checkpoint(out).spec
     assert spec.name == "inverse_pendulum" and spec.actions == ["close", "hold", "open"]
     assert spec.env_id == "safety_estimator/Tank-v0"
+
+
+def test_train_says_when_the_env_leaves_the_declared_domain(
+        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The rail's speed changes by 0.2 a step: a domain of |v| <= 0.25 is left at once,
+    # and the service would refuse the states the estimator learned from.
+    narrow = json.loads(system_file.read_text())
+    narrow["state"][1].update(low=-0.25, high=0.25)
+    path = tmp_path / "narrow.json"
+    path.write_text(json.dumps(narrow))
+    for system, said in ((system_file, False), (path, True)):
+        assert main(["train", "--system", str(system), "--episodes", "2", "--no-calibrate",
+                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+        out = capsys.readouterr().out
+        assert ("WARNING:" in out) is said, out
+    assert "outside system byo_rail's domain (v in [" in out
+    assert "domain [-0.25, 0.25]" in out and "x in" not in out

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.checkpoint import Provenance, load_checkpoint, save_checkpoint
+from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
 from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
@@ -130,6 +130,7 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
+    _warn_outside_domain(result.spec, result.replay_cores[0])
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
@@ -166,6 +167,25 @@ def cmd_train(args: argparse.Namespace) -> int:
                        metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
+
+
+def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
+    """Say so when the env's states left the declared domain during training: the
+    estimator learned from them, yet answers them all blocked and the service refuses
+    them, so the domain or the env is likely wrong."""
+    if core is None or not len(core):
+        return
+    t = core.merged()
+    states = np.concatenate([t.states, t.next_states])
+    outside = spec.domain.outside(states, np.concatenate([t.locations, t.next_locations]),
+                                  at_unsafe=False)
+    if outside is None:
+        return
+    print(f"WARNING: {int(outside.sum())} of {len(states)} states in the final buffers lie "
+          f"outside system {spec.name}'s domain ({'; '.join(spec.domain.excursions(states))}"
+          "): the env leaves the declared low/high, and the estimator answers such states "
+          "all blocked (the service refuses them as transitions); widen the domain or check "
+          "the env")
 
 
 _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hooks (exact "
