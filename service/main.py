@@ -41,8 +41,13 @@ def build_settings(argv: list[str] | None) -> Settings:
     try:
         return Settings(**overrides)
     except ValidationError as e:
-        problems = "; ".join(f"{ENV_PREFIX}{'.'.join(map(str, err['loc'])).upper()}: "
-                             f"{err['msg']}" for err in e.errors())
+        def where(loc: tuple[int | str, ...]) -> str:
+            # A value given as a flag is named by its flag, one from the environment by
+            # its variable.
+            name = ".".join(map(str, loc))
+            return f"--{name}" if name in overrides else f"{ENV_PREFIX}{name.upper()}"
+
+        problems = "; ".join(f"{where(err['loc'])}: {err['msg']}" for err in e.errors())
         raise SystemExit(f"safety-estimator serve: invalid settings: {problems}") from None
 
 

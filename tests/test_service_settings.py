@@ -65,8 +65,12 @@ def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setenv("SAFETY_ESTIMATOR_HOST", "127.0.0.2")
     s = service_main.build_settings(["--port", "8123", "--checkpoint", str(tmp_path / "c")])
     assert s.port == 8123 and s.host == "127.0.0.2" and s.checkpoint == tmp_path / "c"
-    with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_PORT"):
+    # A bad value is named where it came from: the flag, or the variable.
+    with pytest.raises(SystemExit, match="settings: --port: "):
         service_main.build_settings(["--port", "70000"])
+    monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "70000")
+    with pytest.raises(SystemExit, match="settings: SAFETY_ESTIMATOR_PORT: "):
+        service_main.build_settings([])
 
 
 def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
