@@ -177,15 +177,13 @@ def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
         return
     t = core.merged()
     states = np.concatenate([t.states, t.next_states])
-    outside = spec.domain.outside(states, np.concatenate([t.locations, t.next_locations]),
-                                  at_unsafe=False)
-    if outside is None:
+    n, dims = spec.domain.excursions(states)
+    if not n:
         return
-    print(f"WARNING: {int(outside.sum())} of {len(states)} states in the final buffers lie "
-          f"outside system {spec.name}'s domain ({'; '.join(spec.domain.excursions(states))}"
-          "): the env leaves the declared low/high, and the estimator answers such states "
-          "all blocked (the service refuses them as transitions); widen the domain or check "
-          "the env")
+    print(f"WARNING: {n} of {len(states)} states in the final buffers lie outside system "
+          f"{spec.name}'s domain ({'; '.join(dims)}): the env leaves the declared low/high, "
+          "and the estimator answers such states all blocked (the service refuses them as "
+          "transitions); widen the domain or check the env")
 
 
 _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hooks (exact "

@@ -439,17 +439,16 @@ class Domain:
                 f"{self._action_names[action]!r} ({action}) the monitor goes to "
                 f"{names[ends]!r} with this next state, not {names[next_location]!r}")
 
-    def excursions(self, states: np.ndarray) -> list[str]:
-        """Each dimension whose values among `states` (n, n_state) leave its bounds, as
-        'name in [min, max], domain [low, high]' (empty when all lie inside)."""
+    def excursions(self, states: np.ndarray) -> tuple[int, list[str]]:
+        """How many of `states` (n, n_state) leave the bounds, and each dimension they
+        leave, as 'name in [min, max], domain [low, high]' ((0, []) when all lie inside)."""
         states = np.asarray(states, dtype=np.float64)
-        if states.shape[0] == 0:
-            return []
         out = ~self._inside(states)
-        return [f"{name} in [{np.nanmin(states[:, j]):.6g}, {np.nanmax(states[:, j]):.6g}]"
-                f"{' and not finite' if not np.isfinite(states[:, j]).all() else ''}, "
-                f"domain [{self.low[j]:.6g}, {self.high[j]:.6g}]"
-                for j, name in enumerate(self.names) if out[:, j].any()]
+        return int(np.count_nonzero(out.any(axis=1))), [
+            f"{name} in [{np.nanmin(states[:, j]):.6g}, {np.nanmax(states[:, j]):.6g}]"
+            f"{' and not finite' if not np.isfinite(states[:, j]).all() else ''}, "
+            f"domain [{self.low[j]:.6g}, {self.high[j]:.6g}]"
+            for j, name in enumerate(self.names) if out[:, j].any()]
 
     def _inside(self, states: np.ndarray) -> np.ndarray:
         """(n, n_state) bool: each value within its dimension's bounds (`_lo`, `_hi`)."""
