@@ -143,6 +143,9 @@ class Learner:
         self._idle = threading.Event()
         """Set while the learner waits with nothing to feed and nothing owed."""
         self._thread: threading.Thread | None = None
+        self._loaded_snapshot: Snapshot | None = None
+        self._restarting = threading.Lock()
+        """Held by a restart, so that two (a reload and a restart, say) start one thread."""
         self._feed = Feed(transition_log, self._restore_good)
         transition_log.add_listener(self._on_commit)
 
@@ -159,27 +162,39 @@ class Learner:
         service is up goes through `_feed` and owes its updates (a post racing
         the replay could otherwise be absorbed silently).
         """
-        self._base = checkpoint
-        self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
+        self._start(checkpoint, timeout, publish=False)
+
+    def _start(self, checkpoint: Checkpoint, timeout: float, publish: bool) -> Snapshot | None:
+        """The learner thread on `checkpoint` + the log; with `publish`, it serves the
+        checkpoint once loaded (the snapshot is returned; None if it did not load)."""
+        if self._base is None:
+            self._base = checkpoint  # the base until a load succeeds (`_load`)
+        self._loaded_snapshot: Snapshot | None = None
+        self._thread = threading.Thread(target=self._run, args=(checkpoint, publish),
+                                        name="online-learner", daemon=True)
         self._thread.start()
         if not self._loaded.wait(timeout):
             log.warning("learner still replaying the log after %.0f s; serving anyway", timeout)
+        return self._loaded_snapshot
 
-    def restart(self, timeout: float = 300.0) -> None:
-        """Start a learner that failed (or stopped) again: its base checkpoint plus the log.
+    def restart(self, timeout: float = 300.0, checkpoint: Checkpoint | None = None
+                ) -> Snapshot | None:
+        """Start a learner that failed (or stopped) again: its base checkpoint plus the log,
+        or `checkpoint` as the new base, served once loaded (its snapshot is returned).
 
         Quarantined rows are skipped on the replay. A running learner is left alone.
         """
-        if self.state in ("failed", "stopped") and self._thread is not None:
-            self._thread.join(30.0)  # it may still be on its way out
-        if self.alive:
-            return
-        self._stop.clear()
-        self._loaded.clear()
-        self.last_error, self.divergences = None, 0
-        self._feed.reset()  # what it held is in the log: the replay reads it
-        assert self._base is not None
-        self.start(self._base, timeout)
+        with self._restarting:
+            if self.state in ("failed", "stopped") and self._thread is not None:
+                self._thread.join(30.0)  # it may still be on its way out
+            if self.alive:
+                return None
+            self._stop.clear()
+            self._loaded.clear()
+            self.last_error, self.divergences = None, 0
+            self._feed.reset()  # what it held is in the log: the replay reads it
+            assert self._base is not None
+            return self._start(checkpoint or self._base, timeout, publish=checkpoint is not None)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -213,8 +228,30 @@ class Learner:
         self._wake.set()
 
     def rebase(self, checkpoint: Checkpoint) -> concurrent.futures.Future[Snapshot]:
-        """Replace the base model; resolves with the published snapshot, or the error."""
-        return self._command(_Command("rebase", concurrent.futures.Future(), checkpoint))
+        """Replace the base model; resolves with the published snapshot, or the error.
+
+        A learner that failed (or stopped) starts again on the new base: a reload is a way
+        out of a failure, as a restart is (one whose cause is in the base or its replay).
+        """
+        if self._thread is None or self.alive:
+            return self._command(_Command("rebase", concurrent.futures.Future(), checkpoint))
+        future: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
+
+        def again() -> None:
+            try:
+                snap = self.restart(checkpoint=checkpoint)
+                if snap is None:  # another reload or restart got there first, or it failed
+                    if self.alive:
+                        snap = self.rebase(checkpoint).result()
+                    else:
+                        raise LearnerNotRunning(
+                            f"the learner could not start on it: {self.last_error}")
+                future.set_result(snap)
+            except Exception as e:
+                future.set_exception(e)
+
+        threading.Thread(target=again, name="learner-restart", daemon=True).start()
+        return future
 
     def export(self) -> concurrent.futures.Future[Export]:
         """Copy the current private weights and buffers (for POST /v1/checkpoints)."""
@@ -256,7 +293,7 @@ class Learner:
         }
 
     # -- the learner thread
-    def _run(self) -> None:
+    def _run(self, checkpoint: Checkpoint, publish: bool) -> None:
         import torch
 
         # Tiny networks: one thread is fastest, and on a busy machine a spinning OpenMP
@@ -266,9 +303,8 @@ class Learner:
         _lower_thread_priority(self.settings.learner_nice)
         reader = self.log.reader()
         try:
-            assert self._base is not None
             try:
-                self._load(self._base, reader, publish=False)
+                self._loaded_snapshot = self._load(checkpoint, reader, publish=publish)
             finally:
                 self._loaded.set()  # also on failure: start() must not hang
             while not self._stop.is_set():
@@ -389,7 +425,9 @@ class Learner:
         k = min(int(self.pending), self.settings.learner_chunk,
                 max(1, self.publish_every - self._since_publish))
         loss = oe.update(k)
-        if not math.isfinite(loss):
+        # The loss reported is the last step's before its update: the step itself may
+        # still have turned the weights non-finite, and such weights are never published.
+        if not (math.isfinite(loss) and oe.finite()):
             if oe.buffer_sizes == (0, 0):  # empty buffers: nothing to learn from
                 self.pending = 0.0
                 return False
@@ -401,7 +439,7 @@ class Learner:
                 raise FloatingPointError(
                     f"the online loss became non-finite {self.divergences} times in a row; "
                     "learning stopped and the last published model keeps serving "
-                    "(POST /v1/learner {\"restart\": true} starts again)")
+                    "(POST /v1/learner {\"restart\": true} or a reload starts again)")
             log.warning("online loss not finite: back to the last good weights")
             self._restore_good(oe)
             return True
@@ -449,6 +487,8 @@ class Learner:
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
+        if not oe.finite():  # `_train` undoes a divergence at once: this is never reached
+            raise FloatingPointError("the online weights are not finite: not published")
         # Tighten-only (the default): the calibrated base stays an upper bound on the served
         # values, since nothing recalibrates the online weights before they serve.
         est = self._served(oe.layers())

@@ -425,6 +425,88 @@ def test_2_poisoned_rows_are_quarantined_and_skipped_on_replay(
         client.__exit__(None, None, None)
 
 
+def test_2_an_update_that_turns_the_weights_nan_is_undone_not_published(
+        make_client: Callable[..., TestClient]) -> None:
+    # The loss an update reports is its last step's before the step: the step may still
+    # leave the weights NaN. Such weights must never serve (nor be written, nor be what
+    # a later divergence goes back to).
+    client = make_client(publish_every=1)
+    learner = client.app.state.svc.learner
+    oe = learner._oe
+    update, broken = oe.update, []
+
+    def update_then_break(k: int) -> float:
+        loss = update(k)
+        if not broken:
+            broken.append(k)
+            oe.net.flat.data.fill_(float("nan"))
+        return loss
+
+    oe.update = update_then_break
+    client.post("/v1/transitions", json=transitions(20), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 20,
+               show=lambda: client.get("/v1/learner").json())
+    assert broken and client.get("/v1/learner").json()["state"] == "running"
+    snap = client.app.state.svc.store.current
+    assert all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in snap.estimator.layers)
+    m = client.post("/v1/mask", json={"state": [0.0, 0.0], "location": "Upright"}).json()
+    assert all(np.isfinite(m["safety"])) and client.get("/v1/learner").json()["quarantined"] == 0
+    assert client.post("/v1/checkpoints", json={"name": "after"}, headers=AUTH
+                       ).status_code == 201
+
+
+def test_2_a_reload_starts_a_failed_learner_on_the_new_base(
+        make_client: Callable[..., TestClient], checkpoint: Path) -> None:
+    # The 503 of a failed learner's export says "restart ... or reload": both must work.
+    client = make_client()
+    learner = client.app.state.svc.learner
+    learner._oe.update = lambda k: float("nan")  # diverges at every step
+    client.post("/v1/transitions", json=transitions(10), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed", timeout=60)
+    version = client.get("/v1/model").json()["version"]
+    folder = client.app.state.svc.settings.data_dir / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "again.safetensors").write_bytes(checkpoint.read_bytes())
+    r = client.post("/v1/model/reload", json={"name": "again"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["version"] == version + 1
+    status = client.get("/v1/learner").json()
+    assert status["state"] == "running" and status["last_error"] is None
+    assert status["learner_seq"] == 10 and client.get("/health/ready").status_code == 200
+    client.post("/v1/transitions", json=transitions(10, seed=2), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["updates"] >= 10)
+    assert client.get("/v1/learner").json()["state"] == "running"
+
+
+def test_2_a_spec_without_bounds_refuses_values_far_beyond_its_scales(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # A checkpoint from before domains: its open sides reach OPEN_SIDE scales. A row at
+    # 3e38 (within float32) passed every check, and one update on it made the weights NaN.
+    from trainer.checkpoint import Provenance, load_checkpoint, save_checkpoint
+    from trainer.limits import OPEN_SIDE
+    from trainer.system import SystemSpec, pendulum_spec
+
+    doc = pendulum_spec().to_json()
+    for dim in doc["state"]:
+        dim.pop("low"), dim.pop("high")
+    base = load_checkpoint(default_checkpoint_path())
+    path = tmp_path / "unbounded.safetensors"
+    save_checkpoint(path, SystemSpec.model_validate(doc), base.layers,
+                    base.meta.network.activation, base.served_threshold, Provenance(),
+                    calibration=base.meta.calibration, mask_margin=base.meta.mask_margin)
+    client = make_client(checkpoint=path, publish_every=1)
+    row = {"state": [3e38, 3e38], "location": "Fallen", "action": 0,
+           "next_state": [3e38, -3e38], "next_location": "Fallen"}
+    r = client.post("/v1/transitions", json=[row], headers=AUTH)
+    assert r.status_code == 422 and r.json()["errors"][0]["type"] == "out_of_domain", r.text
+    assert f"[{-0.35 * OPEN_SIDE:.6g}, {0.35 * OPEN_SIDE:.6g}]" in r.json()["errors"][0]["msg"]
+    far = client.post("/v1/mask", json={"state": [0.0, 2.0 * OPEN_SIDE + 1.0],
+                                        "location": "Upright"}).json()
+    assert far["out_of_domain"] and not any(far["mask"]), far
+    near = client.post("/v1/mask", json={"state": [0.0, 1000.0], "location": "Upright"})
+    assert near.json()["out_of_domain"] is False  # an open side still reaches far
+
+
 def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
         make_client: Callable[..., TestClient]) -> None:
     client = make_client()

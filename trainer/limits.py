@@ -17,6 +17,10 @@ MAX_MARGIN = 1.0
 F32_MAX = (2 - 2**-23) * 2**127
 """The largest float32: a state value beyond it cannot reach the network (states are stored
 and evaluated as float32), so the service refuses it."""
+OPEN_SIDE = 1e6
+"""How far an open side of a domain (a spec from before domains) reaches, in scales: the
+network reads value / scale, and far beyond the typical magnitude neither its answer nor
+an update on such a row means anything (a row at 3e38 turned the online weights NaN)."""
 F32_TINY = 2.0**-126
 """The smallest positive normal float32: a scale below it divides a state into inf."""
 

@@ -23,7 +23,7 @@ from pydantic import (
     model_validator,
 )
 
-from trainer.limits import F32_MAX, F32_TINY
+from trainer.limits import F32_MAX, F32_TINY, OPEN_SIDE
 from trainer.monitor import (
     ACTION_INPUT,
     Monitor,
@@ -45,7 +45,8 @@ class StateDim(BaseModel):
     low: float | None = Field(
         None, allow_inf_nan=False,
         description="lowest value of the domain (the states the estimator vouches for); "
-                    "None: no bound on this side (specs from before domains)")
+                    "None: an open side (specs from before domains), which reaches "
+                    "OPEN_SIDE scales")
     high: float | None = Field(None, allow_inf_nan=False, description="highest value of the domain")
 
     @model_validator(mode="after")
@@ -217,11 +218,13 @@ class Domain:
         self.names = spec.state_names
         self.low = np.array([-np.inf if d.low is None else d.low for d in spec.state])
         self.high = np.array([np.inf if d.high is None else d.high for d in spec.state])
-        # What every state value is compared with: an open side is the float32 range, and
-        # a comparison with NaN is False, so NaN and infinities are outside on every
-        # dimension (the network could not answer them), whatever the caller checked first.
-        self._lo = np.where(np.isfinite(self.low), self.low, -F32_MAX)
-        self._hi = np.where(np.isfinite(self.high), self.high, F32_MAX)
+        # What every state value is compared with: an open side reaches OPEN_SIDE scales
+        # (within float32), and a comparison with NaN is False, so NaN and infinities are
+        # outside on every dimension (the network could not answer them), whatever the
+        # caller checked first.
+        reach = np.minimum(OPEN_SIDE * spec.scales(), F32_MAX)
+        self._lo = np.where(np.isfinite(self.low), self.low, -reach)
+        self._hi = np.where(np.isfinite(self.high), self.high, reach)
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
@@ -447,7 +450,7 @@ class Domain:
         return int(np.count_nonzero(out.any(axis=1))), [
             f"{name} in [{np.nanmin(states[:, j]):.6g}, {np.nanmax(states[:, j]):.6g}]"
             f"{' and not finite' if not np.isfinite(states[:, j]).all() else ''}, "
-            f"domain [{self.low[j]:.6g}, {self.high[j]:.6g}]"
+            f"domain [{self._lo[j]:.6g}, {self._hi[j]:.6g}]"
             for j, name in enumerate(self.names) if out[:, j].any()]
 
     def _inside(self, states: np.ndarray) -> np.ndarray:
@@ -460,7 +463,7 @@ class Domain:
             v = float(state[j])
             if not self._lo[j] <= v <= self._hi[j]:
                 return (f"{self.OUT_OF_BOUNDS}: {name} = {v:.6g} is outside the domain "
-                        f"[{self.low[j]:.6g}, {self.high[j]:.6g}]"
+                        f"[{self._lo[j]:.6g}, {self._hi[j]:.6g}]"
                         + ("" if np.isfinite(v) else " (not a finite number)"))
         return ""
 
