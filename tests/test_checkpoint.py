@@ -209,6 +209,35 @@ def test_save_returns_what_load_returns(tmp_path: Path) -> None:
     assert loaded.replay_core is None
 
 
+def test_a_write_that_must_not_overwrite_never_does_even_racing(tmp_path: Path) -> None:
+    # Two writers of one name (two POST /v1/checkpoints without overwrite): one file, and
+    # every other writer told it exists; nothing left behind but the file.
+    from concurrent.futures import ThreadPoolExecutor
+
+    path = tmp_path / "one.safetensors"
+
+    def write(k: int) -> str | None:
+        try:
+            return save_checkpoint(path, SPEC, make_layers(seed=k), "tanh", -0.8,
+                                   Provenance(), overwrite=False).sha256
+        except FileExistsError:
+            return None
+
+    for _ in range(5):
+        path.unlink(missing_ok=True)
+        with ThreadPoolExecutor(4) as pool:
+            won = [sha for sha in pool.map(write, range(4)) if sha is not None]
+        assert len(won) == 1 and load_checkpoint(path).sha256 == won[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.safetensors"]
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError):
+        save_checkpoint(path, SPEC, make_layers(seed=9), "tanh", -0.8, Provenance(),
+                        overwrite=False)
+    assert path.read_bytes() == before
+    save_checkpoint(path, SPEC, make_layers(seed=9), "tanh", -0.8, Provenance())  # replaces
+    assert path.read_bytes() != before
+
+
 def test_load_estimator_api(saved: Path) -> None:
     est = load_estimator(saved)
     values = est.safety_values(STATES, "Upright")

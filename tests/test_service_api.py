@@ -724,6 +724,22 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert status["buffer_safe"] + status["buffer_unsafe"] == sum(base_core) + 30
 
 
+def test_a_checkpoint_name_another_write_takes_meanwhile_is_a_409(
+        client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The early existence checks pass for two writes of one name at once; the write
+    # itself must refuse the second, not replace the first's file under its 201.
+    import service.routes.checkpoints as route
+
+    monkeypatch.setattr(route, "_writable", lambda path, overwrite: None)  # both passed it
+    first = client.post("/v1/checkpoints", json={"name": "race"}, headers=AUTH)
+    assert first.status_code == 201, first.text
+    path = client.app.state.settings.data_dir / first.json()["path"]
+    before = path.read_bytes()
+    second = client.post("/v1/checkpoints", json={"name": "race"}, headers=AUTH)
+    assert second.status_code == 409 and "exists" in second.json()["detail"], second.text
+    assert path.read_bytes() == before
+
+
 def test_reload_with_a_truncated_core_replays_the_log(make_client: Callable[..., TestClient]
                                                      ) -> None:
     # A core cut by REPLAY_CORE_SIZE stands for only part of the buffers: the newest log

@@ -15,12 +15,14 @@ is not a signature: it catches damage and careless edits, not a forger who
 recomputes it). No pickle:
 safetensors holds raw arrays only, and the JSON is parsed by pydantic.
 
-Writes are atomic: a temporary file in the same folder, fsync, os.replace.
+Writes are atomic: a temporary file in the same folder, fsync, os.replace (or a hard
+link where an existing file must not be replaced).
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import hashlib
 import json
 import os
@@ -243,8 +245,12 @@ def save_checkpoint(
     mask_margin: float = 0.0,
     floors: Sequence[Floor] = (),
     floor_sources: Sequence[str | None] = (),
+    overwrite: bool = True,
 ) -> Checkpoint:
     """Write a checkpoint atomically and return it as it would load.
+
+    `overwrite` False: FileExistsError if `path` exists, also when another writer makes
+    it meanwhile (the file appears whole, by a hard link, or not at all).
 
     `controller`: (layers, hidden activation) of a controller Q-network to store beside
     the estimator, so that closed-loop evaluation can roll out the trained controller.
@@ -295,16 +301,37 @@ def save_checkpoint(
         # mkstemp makes 0600 files; a checkpoint is meant to be read by other users
         # (e.g. the service's non-root user in the container).
         os.chmod(tmp, 0o644)
-        os.replace(tmp, target)
+        if overwrite:
+            os.replace(tmp, target)
+        else:
+            _link_new(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    Path(tmp).unlink(missing_ok=True)  # the link's other name (replace left none)
     dir_fd = os.open(target.parent, os.O_RDONLY)
     try:
         os.fsync(dir_fd)  # make the rename itself durable
     finally:
         os.close(dir_fd)
     return checkpoint
+
+
+def _link_new(tmp: str, target: Path) -> None:
+    """`tmp` becomes `target` only where nothing is there: a link is made or refused in
+    one step, so two writers of one name cannot both succeed. A file system without hard
+    links gets the check and a rename (two steps)."""
+    try:
+        os.link(tmp, target)
+    except FileExistsError:
+        raise
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV,
+                           errno.EMLINK):
+            raise
+        if target.exists() or target.is_symlink():
+            raise FileExistsError(errno.EEXIST, "file exists", str(target)) from None
+        os.replace(tmp, target)
 
 
 def _read_header(data: bytes, where: str) -> dict[str, Any]:

@@ -22,14 +22,17 @@ from trainer.checkpoint import Provenance, save_checkpoint
 router = APIRouter(prefix="/v1", tags=["checkpoints"])
 
 
+def _exists(name: str) -> HTTPException:
+    return HTTPException(409, f"checkpoint {name!r} exists; pick another name or set overwrite")
+
+
 def _writable(path: Path, overwrite: bool) -> None:
-    """409 unless a checkpoint may be written at `path`."""
+    """409 unless a checkpoint may be written at `path` (checked again as it is written)."""
     if path.is_dir() or (path.is_symlink() and not path.exists()):
         raise HTTPException(409, f"checkpoint name {path.name!r} is taken by something that "
                                  "is not a checkpoint file; pick another name")
     if path.exists() and not overwrite:
-        raise HTTPException(409, f"checkpoint {path.name!r} exists; pick another name or set "
-                                 "overwrite")
+        raise _exists(path.name)
 
 
 @router.post(
@@ -93,7 +96,9 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
             save_checkpoint, path, base.spec, export.layers, export.activation,
             base.served_threshold, provenance, {}, export.replay_core,
             mask_margin=base.meta.mask_margin, floors=export.floors,
-            floor_sources=export.floor_sources)
+            floor_sources=export.floor_sources, overwrite=body.overwrite)
+    except FileExistsError:  # another write of this name got there first
+        raise _exists(name) from None
     except OSError as e:
         # save_checkpoint writes a temporary file and renames it: on failure it is removed
         # and whatever was at `path` before is untouched.
