@@ -292,6 +292,7 @@ def test_4_reload_reads_only_named_regular_files_and_never_echoes_them(
     secret.write_bytes(b"root:$6$saltsalt$hash:19000:0:99999:7:::\n")
     os.symlink(secret, folder / "link.safetensors")
     os.symlink("/dev/zero", folder / "zero.safetensors")
+    os.symlink(default_checkpoint_path(), folder / "to-bundled.safetensors")
     os.mkfifo(folder / "fifo.safetensors")
     (folder / "shadow.safetensors").write_bytes(secret.read_bytes())
     (folder / "big.safetensors").write_bytes(b"\0" * ((1 << 20) + 1))
@@ -300,6 +301,8 @@ def test_4_reload_reads_only_named_regular_files_and_never_echoes_them(
                         ("../secret", "not a checkpoint name"),
                         ("a\0b", "not a checkpoint name"),
                         ("zero", "symbolic link"), ("link", "symbolic link"),
+                        # Named as asked for, not as what it points at (a file that loads).
+                        ("to-bundled", "checkpoints/to-bundled.safetensors: is a symbolic"),
                         ("fifo", "not a regular file"), ("big", "over the limit"),
                         ("shadow", "not a safetensors file")):
         r = client.post("/v1/model/reload", json={"name": name}, headers=AUTH)

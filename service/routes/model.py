@@ -10,7 +10,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
-from service.checkpoint_files import display_name, read_bounded, resolve
+from service.checkpoint_files import BUNDLED, display_name, read_bounded, resolve
 from service.model_store import Snapshot
 from service.openapi import request_body
 from service.routes.common import (
@@ -128,7 +128,9 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
     """The named checkpoint (None: the start-up one), read bounded in size and time."""
     settings = svc.settings
     path = svc.started_with if name is None else resolve(name, settings)
-    where = display_name(path, settings) or "checkpoint"
+    # A file asked for by name is named so in errors (a link there may point anywhere).
+    where = (display_name(path, settings) if name in (None, BUNDLED)
+             else f"checkpoints/{path.name}") or "checkpoint"
     try:
         return await asyncio.wait_for(
             run_in_threadpool(read_bounded, path, where, settings.max_checkpoint_bytes),
