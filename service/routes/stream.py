@@ -12,7 +12,9 @@ Server -> client: {"type": "mask" | "masks", "id", ...the HTTP fields},
 {"type": "error", "id", "status": 4xx, "detail": ...}; an error never
 closes the connection. Queries are answered in order at once; transition
 batches are committed concurrently (up to MAX_INFLIGHT per connection), so
-a query is never stuck behind an fsync, and acks may overtake each other.
+a query is not stuck behind an fsync, and acks may overtake each other. With
+MAX_INFLIGHT batches waiting the connection reads nothing more until one is
+committed (backpressure): later messages, queries too, wait.
 
 Auth: the `Authorization: Bearer` header of the handshake. A read token,
 if set, is needed to connect; transitions also need the write token.
