@@ -235,6 +235,12 @@ class ModelInfo(BaseModel):
     floor: str | None = Field(
         description="'base': the served values are the minimum of the online network's and "
                     "the base checkpoint's (ONLINE_PUBLISH=tighten); null: the network alone")
+    floors: int = Field(
+        0, description="networks under the served one, whose values it never exceeds (the "
+                       "base and the floors it serves under): each write and reload of an "
+                       "online checkpoint adds one, a forward pass per query more; "
+                       "`safety-estimator calibrate --without-floors` judges the network "
+                       "alone and sheds them")
     transitions_seen: int = Field(description="logged transitions the learner had consumed")
     published_at: str
     provenance: dict[str, Any]

@@ -117,6 +117,23 @@ def test_calibrate_writes_the_floors_it_judged(tmp_path: Path) -> None:
     states = np.random.default_rng(0).uniform([-0.34, -2.0], [0.34, 2.0], size=(2000, 2))
     np.testing.assert_array_equal(written.estimator().query(states, "Upright").mask,
                                   base.estimator().query(states, "Upright").mask)
+    # Judged alone (--without-floors), that network allows everything: nothing written.
+    alone = tmp_path / "alone.safetensors"
+    assert cli.main(["calibrate", str(src), "--out", str(alone), "--candidates", "0.925",
+                     "--margins", "0", "--calibration-episodes", "5", "--without-floors"]) == 2
+    assert not alone.exists()
+    # A network that holds by itself sheds the chain it served under.
+    chained = tmp_path / "chained.safetensors"
+    save_checkpoint(chained, base.spec, base.layers, "tanh", 0.925, Provenance(command="test"),
+                    {}, base.replay_core, floors=[(layers, "tanh", 0.0), (base.layers, "tanh",
+                                                                          0.0)],
+                    floor_sources=[None, base.sha256])
+    assert cli.main(["calibrate", str(chained), "--out", str(alone), "--candidates", "0.925",
+                     "--margins", "0", "--calibration-episodes", "5", "--without-floors"]) == 0
+    shed = load_checkpoint(alone)
+    assert shed.meta.floors == [] and shed.vouches
+    np.testing.assert_array_equal(shed.estimator().query(states, "Upright").mask,
+                                  base.estimator().query(states, "Upright").mask)
 
 
 def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,

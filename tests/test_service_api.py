@@ -569,6 +569,7 @@ def test_online_versions_never_allow_what_the_base_blocks(
     client.post("/v1/learner", json={"enabled": False}, headers=AUTH)  # hold this version
     info = client.get("/v1/model").json()
     assert info["version"] > 1 and info["floor"] == ("base" if mode == "tighten" else None)
+    assert info["floors"] == (1 if mode == "tighten" else 0)
     base_ck = load_checkpoint(checkpoint)
     base = base_ck.estimator()
     rng = np.random.default_rng(0)
@@ -704,6 +705,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert r.status_code == 200, r.text
     info = r.json()
     assert info["version"] == version + 1 and info["base_sha256"] == ck.sha256
+    assert info["floors"] == 1  # the file serves under its base, as the version did
     assert info["updates"] == 0
     est = ck.estimator()
     m = client.post("/v1/mask", json={"state": [0.05, 0.1], "location": "Upright"}).json()

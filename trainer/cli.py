@@ -230,6 +230,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     loaded = _checked_system(args, ck.spec)
     physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
     est = ck.estimator()
+    if args.without_floors:  # the network alone is what is judged, and what is written
+        est = Estimator(ck.spec, ck.layers, ck.meta.network.activation, est.threshold,
+                        est.margin)
     # The threshold the file names (what training explored with, if it has no record).
     training = (ck.meta.calibration.training_threshold if ck.meta.calibration
                 else ck.meta.mask_threshold)
@@ -253,12 +256,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     controller = None
     if ck.controller_layers is not None and ck.meta.controller is not None:
         controller = (ck.controller_layers, ck.meta.controller.activation)
-    # The floors stay: the calibration judged the network under them, and that is what the
-    # written file must serve.
+    # The floors stay (unless --without-floors judged the network alone): the calibration
+    # judged the network under them, and that is what the written file must serve.
     save_checkpoint(args.out, ck.spec, ck.layers, ck.meta.network.activation, served, prov,
                     metrics, ck.replay_core, calibration=cal.to_json(training),
                     controller=controller, mask_margin=margin, floors=est.floors(),
-                    floor_sources=[f.source_sha256 for f in ck.meta.floors])
+                    floor_sources=[f.source_sha256 for f in ck.meta.floors][:len(est.floors())])
     print(f"checkpoint: {args.out} (served threshold {served}, margin {margin})")
     return 0 if cal.passed else 2
 
@@ -468,6 +471,10 @@ def build_parser(
     c.add_argument("--allow-unsafe", action="store_true",
                    help="write the checkpoint even if no threshold passes the rule (it "
                         "blocks every action, with the failed calibration's record)")
+    c.add_argument("--without-floors", action="store_true",
+                   help="judge the checkpoint's own network alone, without the floors it "
+                        "serves under (a service's online checkpoint: each write-and-reload "
+                        "adds one), and write it without them if it passes")
     c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     _calibration_args(c)
     c.set_defaults(func=cmd_calibrate)

@@ -108,6 +108,7 @@ def model_info(snap: Snapshot, settings: Settings) -> ModelInfo:
         base_sha256=snap.base_sha256,
         updates=snap.updates,
         floor=None if snap.estimator.floor is None else "base",
+        floors=len(snap.estimator.floors()),
         transitions_seen=snap.transitions_seen,
         published_at=snap.published_at,
         provenance=_no_paths(snap.meta.provenance.model_dump(mode="json")),
