@@ -10,7 +10,9 @@ rows from the log by sequence number.
 
 Every row is screened (`OnlineEstimator.screen`) before it enters the
 buffers; the rows refused are quarantined in the log by sequence number, so
-a replay skips them too.
+a replay skips them too: under any model where the loss refused them, under
+models of the same domain (`Domain.fingerprint`) where the domain did, since
+a reload to a wider domain may take them.
 """
 
 from __future__ import annotations
@@ -109,9 +111,10 @@ class Feed:
         monitor = checkpoint.spec.monitor
         unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
         covered = self.covered_seq(checkpoint)
-        rows, upto = reader.newest(capacity, unsafe, after_seq=covered)
+        rows, upto = reader.newest(capacity, unsafe, after_seq=covered,
+                                   scope=oe.spec.domain.fingerprint)
         if len(rows):
-            self.add(oe, rows, rows.seqs)
+            self.add(oe, reader, rows, rows.seqs)
         return len(rows), upto, reader.count_upto(upto), covered
 
     def covered_seq(self, checkpoint: Checkpoint) -> int:
@@ -145,40 +148,42 @@ class Feed:
                 checked = None
             # One add for all (a call has a fixed cost however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
-            self.add(oe, Transitions.concat(handed),
+            self.add(oe, reader, Transitions.concat(handed),
                      np.arange(after_seq + 1, after_seq + n + 1), checked)
             return n, after_seq + n
-        rows = reader.after(after_seq, TAIL_ROWS)
+        rows = reader.after(after_seq, TAIL_ROWS, scope=oe.spec.domain.fingerprint)
         if len(rows):
-            self.add(oe, rows, rows.seqs)
+            self.add(oe, reader, rows, rows.seqs)
             return len(rows), rows.last_seq
         return 0, after_seq
 
-    def add(self, oe: OnlineEstimator, rows: Transitions, seqs: np.ndarray,
+    def add(self, oe: OnlineEstimator, reader: LogReader, rows: Transitions, seqs: np.ndarray,
             checked_by: Domain | None = None) -> None:
         """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
         domain that already checked them, if one did); the others are quarantined by
-        sequence number."""
+        sequence number, for every model or for this model's domain."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
-        keep, reason = oe.screen(rows, checked_by)
+        keep, reason, scope = oe.screen(rows, checked_by)
         if reason is not None:
             bad = np.flatnonzero(~keep)
-            self.quarantine([int(q) for q in seqs[bad]], reason)
+            self.quarantine(reader, [int(q) for q in seqs[bad]], reason, scope)
             log.warning("quarantined %d transition(s): %s", bad.size, reason)
         if keep.all():
             oe.add_transitions(rows.record())
         elif keep.any():
             oe.add_transitions(rows.take(keep))
 
-    def quarantine(self, seqs: list[int], reason: str) -> None:
+    def quarantine(self, reader: LogReader, seqs: list[int], reason: str,
+                   scope: str | None) -> None:
         if not seqs:
             return
-        fut = self.log.quarantine(seqs, reason)
+        fut = self.log.quarantine(seqs, reason, scope)
         try:
             fut.result(timeout=60.0)
-            self.log.quarantined += len(seqs)
+            # Counted again: a row another domain had refused was in the table already.
+            self.log.quarantined = reader.quarantined()
         except Exception as e:  # the rows stay out of the buffers of this process anyway
             log.warning("could not record the quarantine of %d row(s): %s", len(seqs), e)
         self.quarantined_last = (f"{len(seqs)} transition(s) (seq {seqs[0]}..{seqs[-1]}): "

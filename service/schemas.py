@@ -266,8 +266,9 @@ class LearnerStatus(BaseModel):
     last_loss: float | None
     model_version: int
     last_error: str | None
-    quarantined: int = Field(description="log rows quarantined: never trained on, skipped on "
-                                         "replay (out of domain, or a non-finite loss)")
+    quarantined: int = Field(description="log rows quarantined, skipped on replay: by every "
+                                         "model (a non-finite loss) or by models of the "
+                                         "domain that refused them")
     last_quarantine: str | None = Field(description="the last quarantine, with its sequence "
                                                     "numbers and reason")
 

@@ -66,7 +66,9 @@ except ImportError:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: quarantine records say for which models they hold (`scope`). A version-1 log is
+migrated on open (its records hold for every model, as they did)."""
 DB_NAME = "transitions.sqlite3"
 LOCK_NAME = "service.lock"
 GROUP_MAX_ROWS = 50_000
@@ -85,7 +87,8 @@ CREATE TABLE IF NOT EXISTS transitions (
 CREATE TABLE IF NOT EXISTS quarantine (
     seq INTEGER PRIMARY KEY,
     reason TEXT NOT NULL,
-    quarantined_at REAL NOT NULL
+    quarantined_at REAL NOT NULL,
+    scope TEXT
 );
 CREATE TABLE IF NOT EXISTS batches (
     batch_id TEXT PRIMARY KEY,
@@ -129,8 +132,10 @@ def _insert_sql(n_rows: int) -> str:
             + ", ".join([one] * n_rows))
 SELECTED = ", ".join(("seq", *KEYS))
 """What a read selects: the sequence number, then the record's columns in order."""
-_CLEAN = "seq NOT IN (SELECT seq FROM quarantine)"
-"""Rows the learner may train on: every row but the quarantined ones."""
+_CLEAN = "seq NOT IN (SELECT seq FROM quarantine WHERE scope IS NULL OR scope = ?)"
+"""Rows a model may train on (its domain's fingerprint the parameter): every row but those
+quarantined for every model or for that domain. Rows another domain refused are read again
+(and screened by this one)."""
 
 
 class LogError(RuntimeError):
@@ -483,9 +488,15 @@ class TransitionLog:
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         version = meta.get("schema_version")
-        if version is not None and int(version) != SCHEMA_VERSION:
+        if version is not None and int(version) not in (1, SCHEMA_VERSION):
             raise LogError(f"{self.path}: log schema version {version} is not supported "
                            f"(this service writes version {SCHEMA_VERSION})")
+        columns = {row[1] for row in conn.execute("PRAGMA table_info(quarantine)")}
+        if "scope" not in columns:  # version 1: its records hold for every model
+            conn.execute("ALTER TABLE quarantine ADD COLUMN scope TEXT")
+        if version is not None and int(version) != SCHEMA_VERSION:
+            conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
+                         (str(SCHEMA_VERSION),))
         self.log_id = meta.get("log_id") or uuid.uuid4().hex
         if "log_id" not in meta:  # new log (or one from before log ids): name it once
             conn.execute("INSERT OR REPLACE INTO meta VALUES ('log_id', ?)", (self.log_id,))
@@ -613,13 +624,17 @@ class TransitionLog:
             [[("INSERT OR REPLACE INTO meta VALUES ('write_probe', zeroblob(?))", (size,))],
              [("DELETE FROM meta WHERE key = 'write_probe'", ())]], size)
 
-    def quarantine(self, seqs: list[int], reason: str) -> concurrent.futures.Future[None]:
-        """Record rows the learner must never train on; replays skip them from now on."""
+    def quarantine(self, seqs: list[int], reason: str, scope: str | None
+                   ) -> concurrent.futures.Future[None]:
+        """Record rows a model must not train on: any model (`scope` None) or those of one
+        domain (its fingerprint); replays under them skip the rows from now on. A row
+        another domain had refused gets this record instead."""
         now = time.time()
         reason = reason[:500]
-        return self._submit_chore([[("INSERT OR IGNORE INTO quarantine VALUES (?, ?, ?)",
-                                     (int(q), reason, now)) for q in seqs]],
-                                  len(seqs) * (len(reason.encode(errors="replace")) + 16))
+        return self._submit_chore(
+            [[("INSERT OR REPLACE INTO quarantine (seq, reason, quarantined_at, scope) "
+               "VALUES (?, ?, ?, ?)", (int(q), reason, now, scope)) for q in seqs]],
+            len(seqs) * (len(reason.encode(errors="replace")) + 48))
 
     def _commit(self, group: list[_Request]) -> None:
         conn = self._conn
@@ -744,26 +759,31 @@ class LogReader:
                else np.asarray(v, dtype=np.int64) for c, v in zip(COLUMNS, values, strict=True)},
             seqs=np.asarray(seq, dtype=np.int64))
 
-    def after(self, seq: int, limit: int) -> Rows:
-        """Up to `limit` transitions with sequence number > seq, oldest first."""
+    def after(self, seq: int, limit: int, scope: str = "") -> Rows:
+        """Up to `limit` transitions with sequence number > seq, oldest first, less those
+        quarantined for every model or for the domain `scope` (`_CLEAN`)."""
         rows = self._conn.execute(
-            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq NOT IN "
-            "(SELECT seq FROM quarantine) ORDER BY seq LIMIT ?",
-            (seq, limit)).fetchall()
+            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND {_CLEAN} ORDER BY seq "
+            "LIMIT ?", (seq, scope, limit)).fetchall()
         return self._decode(rows)
+
+    def quarantined(self) -> int:
+        """Rows in the quarantine table."""
+        return int(self._conn.execute("SELECT count(*) FROM quarantine").fetchone()[0])
 
     def count_upto(self, seq: int) -> int:
         """Rows with sequence number <= seq."""
         row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq <= ?", (seq,))
         return int(row.fetchone()[0])
 
-    def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0
-               ) -> tuple[Rows, int]:
+    def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0,
+               scope: str = "") -> tuple[Rows, int]:
         """The newest `per_group` transitions into unsafe and into safe locations.
 
         That is all a double buffer of capacity `per_group` can hold, so a
         replay after a restart reads at most 2 * capacity rows however long
-        the log is; only rows with seq > `after_seq` count. Returns the rows
+        the log is; only rows with seq > `after_seq` count, less those quarantined for
+        every model or for the domain `scope` (`_CLEAN`). Returns the rows
         (oldest first) and the highest sequence number at the time of
         reading, from which tailing continues.
         """
@@ -778,15 +798,15 @@ class LogReader:
                 parts += conn.execute(
                     f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? AND "
                     f"next_location IN ({marks}) AND {_CLEAN} ORDER BY seq DESC LIMIT ?",
-                    (after_seq, upto, *unsafe_locations, per_group)).fetchall()
+                    (after_seq, upto, *unsafe_locations, scope, per_group)).fetchall()
                 safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
                             f"AND next_location NOT IN ({marks}) AND {_CLEAN} "
                             "ORDER BY seq DESC LIMIT ?")
             else:
                 safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
                             f"AND {_CLEAN} ORDER BY seq DESC LIMIT ?")
-            parts += conn.execute(safe_sql,
-                                  (after_seq, upto, *unsafe_locations, per_group)).fetchall()
+            parts += conn.execute(safe_sql, (after_seq, upto, *unsafe_locations, scope,
+                                             per_group)).fetchall()
         finally:
             conn.execute("COMMIT")
         parts.sort(key=lambda r: r[0])

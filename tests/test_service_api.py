@@ -820,7 +820,7 @@ def test_reload_of_the_same_names_with_another_monitor_output_is_refused(
 
 
 def test_after_a_reload_ingest_checks_transitions_against_the_model_it_loaded(
-        client: TestClient, tmp_path: Path) -> None:
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
     # The same layout with a narrower domain and a stricter monitor: what ingest refuses
     # and accepts must be the loaded model's, or it would acknowledge rows the learner
     # then quarantines, and refuse rows the served model vouches for.
@@ -835,6 +835,7 @@ def test_after_a_reload_ingest_checks_transitions_against_the_model_it_loaded(
     spec = SystemSpec.model_validate(doc)
     path = tmp_path / "data" / "checkpoints" / "narrow.safetensors"
     save_checkpoint(path, spec, random_layers(spec, (8,)), "tanh", -0.8, Provenance())
+    client = make_client()
 
     def post(omega: float, theta_next: float, loc_next: str) -> Any:
         row = {"state": [0.0, omega], "location": "Upright", "action": 0,
@@ -853,9 +854,23 @@ def test_after_a_reload_ingest_checks_transitions_against_the_model_it_loaded(
     # Of the rows acknowledged, only the one from before the reload lies outside the loaded
     # domain: replayed into the new learner, it is quarantined (and only it).
     wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == 2)
-    assert client.get("/v1/learner").json()["quarantined"] == 1
+    narrow = client.get("/v1/learner").json()
+    assert narrow["quarantined"] == 1
+    # For that domain only: back on the start model, the first row is trained on again,
+    # and the fall the narrow monitor saw at 0.32 is refused (the start monitor's is 0.35).
     back = client.post("/v1/model/reload", json={}, headers=AUTH)
-    assert back.status_code == 200 and post(6.0, 0.0, "Upright").status_code == 200
+    assert back.status_code == 200
+    wide = client.get("/v1/learner").json()
+    core = load_checkpoint(client.app.state.svc.started_with).replay_core
+    assert wide["buffer_safe"] + wide["buffer_unsafe"] == len(core) + 1, (narrow, wide)
+    assert wide["quarantined"] == 2
+    assert post(6.0, 0.0, "Upright").status_code == 200
+    # And a restart on that model replays rows 1 and 3 (row 1's record is the narrow one's).
+    client.__exit__(None, None, None)
+    again = make_client()
+    status = again.get("/v1/learner").json()
+    assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + 2, status
+    assert status["quarantined"] == 2 and status["last_quarantine"] is None
 
 
 # --------------------------------------------------------------------------- metrics, stream

@@ -52,6 +52,41 @@ def test_append_assigns_contiguous_sequence_numbers(log: TransitionLog) -> None:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
+def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) -> None:
+    # Schema 1 had no scope: such a log opens as version 2, its records holding for every
+    # model, as they did; new records may hold for one domain only.
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.append_sync(batch(6))
+    tl.quarantine([1], "old, for every model", None).result(10)
+    tl.close()
+    with sqlite3.connect(tl.path) as db:  # as a version-1 service left it
+        db.execute("CREATE TABLE q1 (seq INTEGER PRIMARY KEY, reason TEXT NOT NULL, "
+                   "quarantined_at REAL NOT NULL)")
+        db.execute("INSERT INTO q1 SELECT seq, reason, quarantined_at FROM quarantine")
+        db.execute("DROP TABLE quarantine")
+        db.execute("ALTER TABLE q1 RENAME TO quarantine")
+        db.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    try:
+        with sqlite3.connect(tl.path) as db:
+            assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'"
+                              ).fetchone()[0] == "2"
+        tl.quarantine([2, 3], "outside domain A", "A").result(10)
+        reader = tl.reader()
+        seqs = {scope: reader.after(0, 100, scope=scope).seqs.tolist() for scope in "AB"}
+        assert seqs == {"A": [4, 5, 6], "B": [2, 3, 4, 5, 6]}
+        assert reader.newest(10, [0, 1], scope="B")[0].seqs.tolist() == [2, 3, 4, 5, 6]
+        # Domain B refuses row 2 as well: its record is B's now, and it is counted once.
+        tl.quarantine([2], "outside domain B", "B").result(10)
+        assert reader.after(0, 100, scope="A").seqs.tolist() == [2, 4, 5, 6]
+        assert reader.quarantined() == 3
+        reader.close()
+    finally:
+        tl.close()
+
+
 def test_rows_read_back_exactly(log: TransitionLog) -> None:
     b = batch(7)
     log.append_sync(b)

@@ -165,9 +165,9 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     locations=np.array([up, fallen, up]), actions=np.array([0, 1, 0]),
                     next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
                     next_locations=np.array([fallen, fallen, up]))
-    keep, why = oe.screen(t)
+    keep, why, scope = oe.screen(t)
     assert keep.tolist() == [True, True, False] and why is not None \
-        and why.startswith("out of the model's domain")
+        and why.startswith("out of the model's domain") and scope == oe.spec.domain.fingerprint
     # Rows that another domain's check passed (ingest under the model before a reload)
     # are checked again; only this model's own check is taken as made.
     other = type(SPEC).model_validate(SPEC.to_json()).domain

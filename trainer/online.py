@@ -90,8 +90,10 @@ class OnlineEstimator:
 
     @torch.inference_mode()
     def screen(self, t: Transitions, checked_by: Domain | None = None
-               ) -> tuple[np.ndarray, str | None]:
-        """Which transitions may be trained on: (n,) bool, and why the others may not.
+               ) -> tuple[np.ndarray, str | None, str | None]:
+        """Which transitions may be trained on: (n,) bool, why the others may not, and for
+        which models that holds: this domain's fingerprint (`Domain.fingerprint`) where
+        the domain refused them, None (any model) where the loss did.
 
         A transition is refused when a state of it is not finite or lies outside
         the model's domain, or when its next location is not the monitor's step
@@ -105,16 +107,16 @@ class OnlineEstimator:
             t.states, t.locations, t.actions, t.next_states, t.next_locations)
         if bad is not None:
             return ~bad, ("out of the model's domain, or labelled with a next location the "
-                          "monitor does not step to")
+                          "monitor does not step to"), self.spec.domain.fingerprint
         keep = np.ones(len(t), dtype=bool)
         batch = safety_batch(t, self.spec)
         if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):
-            return keep, None
+            return keep, None, None
         q = torch.cat([self.net(batch.inputs), self.net(batch.next_inputs)], dim=-1)[0]
         keep &= torch.isfinite(q).all(dim=-1).numpy()
         if keep.all():  # the loss is not finite, yet no row alone: refuse the batch
             keep[:] = False
-        return keep, "the online loss on it is not finite"
+        return keep, "the online loss on it is not finite", None
 
     @property
     def buffer_sizes(self) -> tuple[int, int]:

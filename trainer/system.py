@@ -8,6 +8,8 @@ outputs G(l) define the trusted unsafe signal.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from functools import cached_property
 from typing import Annotated, Any
@@ -225,6 +227,11 @@ class Domain:
         reach = np.minimum(OPEN_SIDE * spec.scales(), F32_MAX)
         self._lo = np.where(np.isfinite(self.low), self.low, -reach)
         self._hi = np.where(np.isfinite(self.high), self.high, reach)
+        self.fingerprint = hashlib.sha256(json.dumps(
+            {"low": self._lo.tolist(), "high": self._hi.tolist(),
+             "monitor": spec.monitor.to_json()}, sort_keys=True).encode()).hexdigest()[:32]
+        """What decides this domain's verdicts (bounds, monitor): two specs with the same
+        fingerprint refuse the same states and transitions."""
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
