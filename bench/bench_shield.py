@@ -92,8 +92,8 @@ def main() -> int:
     system, truth, _ = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance))
     # Held out: other starts than the calibration judged (its seed is CalibrationRule.seed).
     rng = np.random.default_rng(CalibrationRule().report_seed)
-    starts = {"start": system.sample_starts(args.episodes, rng),
-              "region": region_starts(truth, args.episodes, rng)}
+    starts = {"start": (system.sample_starts(args.episodes, rng), None),
+              "region": region_starts(truth, args.episodes, rng, est.spec.monitor)}
     port = free_port()
     rows = []
     with tempfile.TemporaryDirectory() as data_dir:
@@ -103,15 +103,17 @@ def main() -> int:
                 wait_ready(client, proc)
                 model = client.model()
                 query = HttpQuery(client, est, est.spec.monitor.locations)
-                for set_name, s0 in starts.items():
+                for set_name, (s0, where) in starts.items():
                     for i, (name, ctrl) in enumerate(CONTROLLERS.items()):
                         t0 = time.perf_counter()
                         http = shielded_rollouts(est, system, ctrl, s0, model["threshold"],
-                                                 np.random.default_rng([1, i]), query=query)
+                                                 np.random.default_rng([1, i]), query=query,
+                                                 start_locations=where)
                         t_http = time.perf_counter() - t0
                         t0 = time.perf_counter()
                         local = shielded_rollouts(est, system, ctrl, s0, est.threshold,
-                                                  np.random.default_rng([1, i]))
+                                                  np.random.default_rng([1, i]),
+                                                  start_locations=where)
                         t_local = time.perf_counter() - t0
                         rows.append((set_name, name, http, local, t_http, t_local))
         finally:

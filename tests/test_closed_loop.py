@@ -9,6 +9,8 @@ must find.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -19,6 +21,7 @@ from trainer.closed_loop import (
     ViableStates,
     boundary_safety,
     calibrate,
+    check_truth,
     closed_loop,
     edge_controller,
     random_controller,
@@ -30,7 +33,7 @@ from trainer.estimator import Estimator, MaskResult, answer
 from trainer.evaluation import closed_loop_setup
 from trainer.groundtruth import viable
 from trainer.limits import BLOCK_EVERY_ACTION
-from trainer.system import pendulum_spec
+from trainer.system import SystemSpec, pendulum_spec
 
 PARAMS = PendulumParams()
 
@@ -222,7 +225,7 @@ def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup
     tau = est.threshold
     viable = ViableStates(truth)
     judged = viable.boundary(viable.values(est), tau)
-    res = est.query(truth.states, truth.location, tau)
+    res = est.query(truth.states, truth.locations(est.spec.monitor), tau)
     want_leaks = (res.permitted & truth.blocked).any(axis=1) & truth.viable
     want_over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=1) & truth.viable
     assert res.out_of_domain is not None and (res.out_of_domain & truth.viable).sum() > 100
@@ -230,3 +233,66 @@ def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup
     np.testing.assert_array_equal(judged.over_blocked, want_over)
     own = viable.boundary(viable.values(ck.estimator()), tau)
     assert judged.n_over_blocked > own.n_over_blocked  # the narrow domain blocks more
+
+
+HEATER = {
+    "name": "chained_heater",
+    "state": [{"name": "temp", "scale": 5.0, "low": -20.0, "high": 20.0}],
+    "actions": ["cool", "heat"],
+    "monitor": {
+        "type": "moore", "locations": ["Normal", "Warning", "Failed"], "initial": "Normal",
+        "outputs": {"Normal": 1, "Warning": 1, "Failed": -1}, "inputs": ["temp", "action"],
+        "transitions": [{"source": "Normal", "target": "Warning", "guard": "temp >= 4"},
+                        {"source": "Warning", "target": "Failed", "guard": "temp >= 8"},
+                        {"source": "Warning", "target": "Normal", "guard": "temp < 2"}],
+    },
+}
+
+
+class Heater:
+    """Heat adds 3 degrees, cool takes 1 away; one step per episode."""
+
+    max_steps = 1
+
+    def __init__(self, spec: SystemSpec) -> None:
+        self.spec = spec
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return np.zeros((n, 1))
+
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
+        return states + np.where(actions == 1, 3.0, -1.0)[:, None]
+
+
+def test_a_truth_judges_each_state_at_its_own_location() -> None:
+    # Temp 6 is viable at Warning (cool), but heating leads to 9 and Failed; at Normal, 0
+    # is viable either way. A truth that held one location for all states judged the
+    # Warning state at Normal (and started its rollouts there), and missed the leak of a
+    # mask that allows everything.
+    from service.testing import random_layers
+
+    spec = SystemSpec.model_validate(HEATER)
+    layers = random_layers(spec, (8,))
+    layers[-1] = (layers[-1][0], layers[-1][1] + 20.0)  # every action safe
+    est = Estimator(spec, layers, "tanh", 0.0)
+    truth = ExactTruth(states=np.array([[0.0], [6.0]]), viable=np.array([True, True]),
+                       blocked=np.array([[False, False], [False, True]]),
+                       location=["Normal", "Warning"])
+    assert check_truth(truth, spec) is None
+    report = closed_loop(est, Heater(spec), truth, episodes=40,
+                         controllers={"heat": lambda s, res, rng: np.ones(len(s), np.int64)})
+    assert report.boundary is not None and report.boundary.n_leaks == 1
+    assert report.boundary.leaks.tolist() == [False, True]
+    # The region's episodes start where the truth's states are: heating from 6 at Warning
+    # fails in one step (from 6 at Normal it would reach Warning only).
+    region = report.rollouts["region"]["heat"]
+    assert 0 < region.falls < 40 and report.rollouts["start"]["heat"].falls == 0
+    values = ViableStates(truth).values(est)[0]
+    np.testing.assert_array_equal(values, np.concatenate(
+        [est.served_values(truth.states[i:i + 1], loc)[0]
+         for i, loc in enumerate(["Normal", "Warning"])]))
+    for bad, said in ((["Normal"], "sequence of 2"), (["Normal", "Failed"], "unsafe"),
+                      (["Normal", "Hot"], "not one of the monitor's")):
+        problem = check_truth(replace(truth, location=bad), spec)
+        assert problem is not None and said in problem, problem

@@ -38,7 +38,7 @@ import numpy as np
 
 from trainer.estimator import Estimator, MaskResult, answer
 from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE, is_threshold
-from trainer.monitor import monitor_inputs
+from trainer.monitor import Monitor, monitor_inputs
 from trainer.system import SystemSpec
 
 Controller = Callable[[np.ndarray, MaskResult, np.random.Generator], np.ndarray]
@@ -89,10 +89,26 @@ class ExactTruth:
     states: np.ndarray  # (N, n_state)
     viable: np.ndarray  # (N,) bool
     blocked: np.ndarray  # (N, n_actions) bool
-    location: str
-    """The monitor location the truth is about (a safe one)."""
+    location: str | Sequence[str]
+    """The monitor location of the states (safe ones): one name for all, or one per state,
+    so that a monitor with several safe locations is judged in each (a (state, location)
+    pair is what is viable or not)."""
     grid_shape: tuple[int, ...] | None = None
     """The shape the N states form on a grid, for heatmaps; None if scattered."""
+
+    def locations(self, monitor: Monitor) -> int | np.ndarray:
+        """The location index of all the states, or (N,) int64 of each (`check_truth`
+        has checked the names)."""
+        if isinstance(self.location, str):
+            return monitor.index(self.location)
+        return np.array([monitor.index(name) for name in self.location], dtype=np.int64)
+
+    def take(self, rows: np.ndarray) -> ExactTruth:
+        """The truth at `rows` only (scattered)."""
+        where = self.location if isinstance(self.location, str) else [
+            self.location[i] for i in rows.tolist()]
+        return ExactTruth(states=self.states[rows], viable=self.viable[rows],
+                          blocked=self.blocked[rows], location=where)
 
 
 def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
@@ -114,10 +130,16 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
     if not viable.any():
         return "no state is viable: a leak check over none would pass every mask"
     monitor = spec.monitor
-    if truth.location not in monitor.locations:
-        return f"location {truth.location!r} is not one of the monitor's {monitor.locations}"
-    if monitor.unsafe_mask[monitor.index(truth.location)]:
-        return f"location {truth.location!r} is unsafe: no state there is viable"
+    names = [truth.location] if isinstance(truth.location, str) else truth.location
+    if not isinstance(truth.location, str) and (
+            not isinstance(names, Sequence) or len(names) != n):
+        return (f"location must be one name or a sequence of {n} (one per state), got "
+                f"{type(truth.location).__name__}")
+    for name in dict.fromkeys(names):  # each name once, in order
+        if not isinstance(name, str) or name not in monitor.locations:
+            return f"location {name!r} is not one of the monitor's {monitor.locations}"
+        if monitor.unsafe_mask[monitor.index(name)]:
+            return f"location {name!r} is unsafe: no state there is viable"
     return None
 
 
@@ -153,15 +175,13 @@ class ViableStates:
     def __init__(self, truth: ExactTruth) -> None:
         self.truth = truth
         self.rows = np.flatnonzero(truth.viable)
-        self.part = ExactTruth(states=truth.states[self.rows],
-                               viable=np.ones(self.rows.size, dtype=bool),
-                               blocked=truth.blocked[self.rows], location=truth.location)
+        self.part = truth.take(self.rows)
 
     def values(self, est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(served safety values, Q, out of domain) at the viable states: the served
         answer's own pass, domain included (`Estimator.served_values`), so that a viable
         state out of the spec's domain is judged blocked, as it is served."""
-        return est.served_values(self.part.states, self.part.location)
+        return est.served_values(self.part.states, self.part.locations(est.spec.monitor))
 
     def boundary(self, values: tuple[np.ndarray, np.ndarray, np.ndarray | None],
                  threshold: float) -> BoundarySafety:
@@ -255,21 +275,25 @@ def shielded_rollouts(
     rng: np.random.Generator,
     stop_on_fall: bool = False,
     query: Callable[[np.ndarray, np.ndarray, float], MaskResult] | None = None,
+    start_locations: np.ndarray | None = None,
 ) -> RolloutStats:
     """Run one episode from each start state with `controller` obeying the mask.
 
     An episode ends with a fall when the monitor's output becomes -1, or after
-    `system.max_steps` steps. The monitor starts in its initial location.
+    `system.max_steps` steps. The monitor starts in its initial location unless
+    `start_locations` says otherwise.
     `stop_on_fall`: stop all episodes at the first fall (a pass/fail check; the
     lengths are then those reached so far). `query(states, locations, threshold)`
     answers the mask instead of `est` in process (e.g. the service over HTTP);
-    `est` then only supplies the spec.
+    `est` then only supplies the spec. `start_locations`: the monitor's location at
+    each start (a truth's states at another safe location than the initial one).
     """
     monitor = est.spec.monitor
     names = est.spec.state_names
     n = starts.shape[0]
     states = np.array(starts, dtype=np.float64)
-    locations = np.full(n, monitor.initial_index, dtype=np.int64)
+    locations = (np.full(n, monitor.initial_index, dtype=np.int64) if start_locations is None
+                 else np.array(start_locations, dtype=np.int64))
     alive = np.ones(n, dtype=bool)
     length = np.zeros(n, dtype=np.int64)
     all_blocked = 0
@@ -298,13 +322,18 @@ def shielded_rollouts(
                         all_blocked_steps=all_blocked)
 
 
-def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n viable states of the truth drawn uniformly (with replacement if too few)."""
-    pool = truth.states[truth.viable]
-    if pool.shape[0] == 0:
-        return np.empty((0, truth.states.shape[1]))
-    pick = rng.choice(pool.shape[0], size=n, replace=pool.shape[0] < n)
-    return pool[pick]
+def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator, monitor: Monitor
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """n viable (state, location) pairs of the truth drawn uniformly (with replacement if
+    too few): the states (n, n_state) and the location index of each (n,)."""
+    rows = np.flatnonzero(truth.viable)
+    if rows.size == 0:
+        return np.empty((0, truth.states.shape[1])), np.empty(0, dtype=np.int64)
+    pick = rows[rng.choice(rows.size, size=n, replace=rows.size < n)]
+    where = truth.locations(monitor)
+    locations = (np.full(n, where, dtype=np.int64) if isinstance(where, int)
+                 else where[pick])
+    return truth.states[pick], locations
 
 
 # --------------------------------------------------------------------------
@@ -373,10 +402,11 @@ def closed_loop(
     if system is not None and episodes > 0:
         ctrl = dict(CONTROLLERS if controllers is None else controllers)
         start_rng = np.random.default_rng(seed)
-        start_sets = {"start": system.sample_starts(episodes, start_rng)}
+        start_sets: dict[str, tuple[np.ndarray, np.ndarray | None]] = {
+            "start": (system.sample_starts(episodes, start_rng), None)}
         if truth is not None and starts_anywhere(system):
-            start_sets["region"] = region_starts(truth, episodes, start_rng)
-        for j, (set_name, starts) in enumerate(start_sets.items()):
+            start_sets["region"] = region_starts(truth, episodes, start_rng, est.spec.monitor)
+        for j, (set_name, (starts, where)) in enumerate(start_sets.items()):
             rollouts[set_name] = {}
             for i, (name, c) in enumerate(ctrl.items()):
                 if set_name == "start" and i > 0:
@@ -385,7 +415,8 @@ def closed_loop(
                     # and its episodes ended there.
                     starts = system.sample_starts(episodes, np.random.default_rng(seed))
                 rng = np.random.default_rng([seed, j, i])
-                stats = shielded_rollouts(est, system, c, starts, tau, rng, stop_on_fall)
+                stats = shielded_rollouts(est, system, c, starts, tau, rng, stop_on_fall,
+                                          start_locations=where)
                 rollouts[set_name][name] = stats
                 if stop_on_fall and stats.falls:
                     return ClosedLoopReport(threshold=tau, margin=est.margin,

@@ -136,7 +136,7 @@ def closed_loop_setup(
 def truth_accuracy(est: Estimator, truth: ExactTruth, threshold: float) -> Accuracy:
     """Blocked-set accuracy of `est`'s answer at `threshold` (domain included: a state
     out of its domain is answered all blocked) against an exact truth."""
-    res = est.query(truth.states, truth.location, threshold)
+    res = est.query(truth.states, truth.locations(est.spec.monitor), threshold)
     return blocked_accuracy(~res.mask.astype(bool), truth.blocked)
 
 

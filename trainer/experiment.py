@@ -288,8 +288,8 @@ def _evaluate_snapshots_truth(
                 continue
             est = Estimator(result.spec, result.snapshots[(k, e)],
                             result.config.est_activation, threshold)
-            rows.append(_accuracy_row(k, m, e, est.safety_values(truth.states, truth.location),
-                                      truth, threshold))
+            values = est.safety_values(truth.states, truth.locations(est.spec.monitor))
+            rows.append(_accuracy_row(k, m, e, values, truth, threshold))
     return rows
 
 
