@@ -235,19 +235,6 @@ def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup
     assert judged.n_over_blocked > own.n_over_blocked  # the narrow domain blocks more
 
 
-HEATER = {
-    "name": "chained_heater",
-    "state": [{"name": "temp", "scale": 5.0, "low": -20.0, "high": 20.0}],
-    "actions": ["cool", "heat"],
-    "monitor": {
-        "type": "moore", "locations": ["Normal", "Warning", "Failed"], "initial": "Normal",
-        "outputs": {"Normal": 1, "Warning": 1, "Failed": -1}, "inputs": ["temp", "action"],
-        "transitions": [{"source": "Normal", "target": "Warning", "guard": "temp >= 4"},
-                        {"source": "Warning", "target": "Failed", "guard": "temp >= 8"},
-                        {"source": "Warning", "target": "Normal", "guard": "temp < 2"}],
-    },
-}
-
 
 class Heater:
     """Heat adds 3 degrees, cool takes 1 away; one step per episode."""
@@ -270,6 +257,8 @@ def test_a_truth_judges_each_state_at_its_own_location() -> None:
     # is viable either way. A truth that held one location for all states judged the
     # Warning state at Normal (and started its rollouts there), and missed the leak of a
     # mask that allows everything.
+    from test_chained_monitor import SYSTEM as HEATER  # Normal -> Warning -> Failed
+
     from service.testing import random_layers
 
     spec = SystemSpec.model_validate(HEATER)
