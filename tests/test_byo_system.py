@@ -190,6 +190,13 @@ def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
     assert rc == 0 and "no exact truth" in said and "--system FILE" in said
     rc, said = evaluate("--system", "tank")  # another system: its hooks cannot judge this one
     assert rc == 2 and "not the checkpoint's" in said
+    # Another version of the same system is named by what differs.
+    other = json.loads(path.read_text())
+    guard = other["monitor"]["transitions"][0]["guard"]
+    other["monitor"]["transitions"][0]["guard"] = f"({guard}) or ({guard})"
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    rc, said = evaluate("--system", str(tmp_path / "other.json"))
+    assert rc == 2 and "(they differ in: monitor)" in said, said
 
 
 def test_a_module_not_on_the_path_is_named_before_training(

@@ -57,6 +57,10 @@ def test_1_glitched_states_are_all_blocked_out_of_domain(make_client: Callable[.
     # A bound names the dimension; the monitor's guard names the location.
     assert "theta" in client.post("/v1/mask", json={"state": [100.0, 0.0],
                                                     "location": "Upright"}).json()["reason"]
+    # Just past a bound, the value is shown with the digits that put it there (one more
+    # query out of domain, counted below).
+    assert "omega = 8.0000001 is outside the domain [-8.0, 8.0]" in client.post(
+        "/v1/mask", json={"state": [0.0, 8.0000001], "location": "Upright"}).json()["reason"]
     assert "Upright" in client.post("/v1/mask", json={"state": [0.5, 0.0],
                                                       "location": "Upright"}).json()["reason"]
     # At the unsafe location the system has already failed: whatever the network says
@@ -73,7 +77,7 @@ def test_1_glitched_states_are_all_blocked_out_of_domain(make_client: Callable[.
     local = est.query(np.array(states), "Upright")
     np.testing.assert_array_equal(np.array(many["safety"], dtype=np.float32), local.safety)
     assert list(local.reasons or ()) == many["reason"]
-    assert metric(client, "safety_estimator_mask_out_of_domain_total") == 2 * len(GLITCHES) + 3
+    assert metric(client, "safety_estimator_mask_out_of_domain_total") == 2 * len(GLITCHES) + 4
 
 
 def test_1_out_of_domain_can_be_refused_and_never_enters_the_log(
@@ -502,7 +506,7 @@ def test_2_a_spec_without_bounds_refuses_values_far_beyond_its_scales(
            "next_state": [3e38, -3e38], "next_location": "Fallen"}
     r = client.post("/v1/transitions", json=[row], headers=AUTH)
     assert r.status_code == 422 and r.json()["errors"][0]["type"] == "out_of_domain", r.text
-    assert f"[{-0.35 * OPEN_SIDE:.6g}, {0.35 * OPEN_SIDE:.6g}]" in r.json()["errors"][0]["msg"]
+    assert f"[{-0.35 * OPEN_SIDE!r}, {0.35 * OPEN_SIDE!r}]" in r.json()["errors"][0]["msg"]
     far = client.post("/v1/mask", json={"state": [0.0, 2.0 * OPEN_SIDE + 1.0],
                                         "location": "Upright"}).json()
     assert far["out_of_domain"] and not any(far["mask"]), far

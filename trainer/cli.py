@@ -83,7 +83,10 @@ def _print_calibration(cal: Calibration) -> None:
                   "rarer falls need more --calibration-episodes")
     else:
         print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
-              "controller from falling, without leaks where a truth exists")
+              "controller from falling, without leaks where a truth exists. Where even the "
+              "most blocking candidates fall, look at the system's starts: from a start in "
+              "the hidden unsafe set every path fails, so no mask can keep it up; a start "
+              "distribution must lie in the viable set (docs/SYSTEMS.md)")
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -283,10 +283,19 @@ def load_system(name_or_path: str | Path) -> System:
     return System(spec=system.spec, hooks=system.hooks, source=system.source, ref=text)
 
 
+def _differences(a: SystemSpec, b: SystemSpec) -> list[str]:
+    """The parts in which two specs describe different systems (none: the same system).
+    The state dimensions may differ in their bounds alone (specs from before domains)."""
+    da = a.model_dump(exclude={"state"}, by_alias=True)
+    db = b.model_dump(exclude={"state"}, by_alias=True)
+    out = [key for key in dict.fromkeys([*da, *db]) if da.get(key) != db.get(key)]
+    if [(d.name, d.scale) for d in a.state] != [(d.name, d.scale) for d in b.state]:
+        out.append("state names or scales")
+    return out
+
+
 def _same_system(a: SystemSpec, b: SystemSpec) -> bool:
-    # The state dimensions may differ in their bounds alone (specs from before domains).
-    return a.model_dump(exclude={"state"}) == b.model_dump(exclude={"state"}) and [
-        (d.name, d.scale) for d in a.state] == [(d.name, d.scale) for d in b.state]
+    return not _differences(a, b)
 
 
 def is_the_pendulum(spec: SystemSpec) -> bool:
@@ -307,10 +316,11 @@ def system_of(spec: SystemSpec, loaded: System | None = None) -> System:
     rollouts from its env where it has one).
     """
     if loaded is not None:
-        if not _same_system(loaded.spec, spec):
+        differ = _differences(loaded.spec, spec)
+        if differ:
             raise ValueError(f"{loaded.source} describes system {loaded.spec.name!r}, which "
-                             f"is not the checkpoint's ({spec.name!r}, or another version "
-                             "of it): its hooks cannot judge this estimator")
+                             f"is not the checkpoint's {spec.name!r} (they differ in: "
+                             f"{', '.join(differ)}): its hooks cannot judge this estimator")
         return System(spec=spec, hooks=loaded.hooks, source=loaded.source, ref=loaded.ref)
     if spec.name in BUNDLED:
         bundled = load_system(spec.name)

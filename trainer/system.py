@@ -469,8 +469,9 @@ class Domain:
         for j, name in enumerate(self.names):
             v = float(state[j])
             if not self._lo[j] <= v <= self._hi[j]:
-                return (f"{self.OUT_OF_BOUNDS}: {name} = {v:.6g} is outside the domain "
-                        f"[{self._lo[j]:.6g}, {self._hi[j]:.6g}]"
+                # Shortest round-trip digits: 4.0000001 must not read as 4 beside [-4, 4].
+                return (f"{self.OUT_OF_BOUNDS}: {name} = {v!r} is outside the domain "
+                        f"[{float(self._lo[j])!r}, {float(self._hi[j])!r}]"
                         + ("" if np.isfinite(v) else " (not a finite number)"))
         return ""
 
