@@ -55,6 +55,11 @@ MAX_DIVERGENCES = 3
 """Non-finite losses in a row (each undone) before the learner gives up as failed."""
 
 
+COMMAND_TIMEOUT_S = 60.0
+"""How long a reload on a learner that was restarted beside it waits for its answer (a
+command that reaches a thread on its way out is never answered)."""
+
+
 def _lower_thread_priority(nice: int) -> None:
     """Make the calling thread `nice` (Linux schedules threads, so only this one).
 
@@ -175,14 +180,21 @@ class Learner:
         self._thread.start()
         if not self._loaded.wait(timeout):
             log.warning("learner still replaying the log after %.0f s; serving anyway", timeout)
+            if publish:  # it serves the checkpoint once loaded: nothing to ask it again
+                raise TimeoutError(f"the learner is still replaying the log after "
+                                   f"{timeout:.0f} s; the checkpoint serves once it is done")
+        elif publish and self._loaded_snapshot is None:
+            self._thread.join(30.0)  # the load failed: the thread is on its way out
+            raise LearnerNotRunning(f"the learner could not start on it: {self.last_error}")
         return self._loaded_snapshot
 
     def restart(self, timeout: float = 300.0, checkpoint: Checkpoint | None = None
                 ) -> Snapshot | None:
         """Start a learner that failed (or stopped) again: its base checkpoint plus the log,
-        or `checkpoint` as the new base, served once loaded (its snapshot is returned).
+        or `checkpoint` as the new base, served once loaded (its snapshot is returned;
+        LearnerNotRunning, with the reason, if it does not load).
 
-        Quarantined rows are skipped on the replay. A running learner is left alone.
+        Quarantined rows are skipped on the replay. A running learner is left alone (None).
         """
         with self._restarting:
             if self.state in ("failed", "stopped") and self._thread is not None:
@@ -239,13 +251,10 @@ class Learner:
 
         def again() -> None:
             try:
-                snap = self.restart(checkpoint=checkpoint)
-                if snap is None:  # another reload or restart got there first, or it failed
-                    if self.alive:
-                        snap = self.rebase(checkpoint).result()
-                    else:
-                        raise LearnerNotRunning(
-                            f"the learner could not start on it: {self.last_error}")
+                snap = self.restart(checkpoint=checkpoint)  # raises if it does not load
+                if snap is None:  # running again: another reload or restart got there first
+                    snap = self._command(_Command("rebase", concurrent.futures.Future(),
+                                                  checkpoint)).result(COMMAND_TIMEOUT_S)
                 future.set_result(snap)
             except Exception as e:
                 future.set_exception(e)

@@ -492,11 +492,20 @@ class TransitionLog:
             raise LogError(f"{self.path}: log schema version {version} is not supported "
                            f"(this service writes version {SCHEMA_VERSION})")
         columns = {row[1] for row in conn.execute("PRAGMA table_info(quarantine)")}
-        if "scope" not in columns:  # version 1: its records hold for every model
-            conn.execute("ALTER TABLE quarantine ADD COLUMN scope TEXT")
-        if version is not None and int(version) != SCHEMA_VERSION:
-            conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
-                         (str(SCHEMA_VERSION),))
+        if "scope" not in columns or (version is not None and int(version) != SCHEMA_VERSION):
+            # Version 1 (its records hold for every model): the column and the version in
+            # one transaction, so a version-1 service never meets a half-migrated log.
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                if "scope" not in columns:
+                    conn.execute("ALTER TABLE quarantine ADD COLUMN scope TEXT")
+                if version is not None:
+                    conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
+                                 (str(SCHEMA_VERSION),))
+                conn.execute("COMMIT")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
         self.log_id = meta.get("log_id") or uuid.uuid4().hex
         if "log_id" not in meta:  # new log (or one from before log ids): name it once
             conn.execute("INSERT OR REPLACE INTO meta VALUES ('log_id', ?)", (self.log_id,))

@@ -474,6 +474,17 @@ def test_2_a_reload_starts_a_failed_learner_on_the_new_base(
     folder = client.app.state.svc.settings.data_dir / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "again.safetensors").write_bytes(checkpoint.read_bytes())
+    # A reload whose replay fails says why, and the old model keeps serving.
+    feed, replay = learner._feed, learner._feed.replay
+
+    def broken_replay(*args: Any) -> Any:
+        raise RuntimeError("the replay broke")
+
+    feed.replay = broken_replay
+    r = client.post("/v1/model/reload", json={"name": "again"}, headers=AUTH)
+    assert r.status_code == 503 and "the replay broke" in r.json()["detail"], r.text
+    assert client.get("/v1/model").json()["version"] == version
+    feed.replay = replay
     r = client.post("/v1/model/reload", json={"name": "again"}, headers=AUTH)
     assert r.status_code == 200, r.text
     assert r.json()["version"] == version + 1

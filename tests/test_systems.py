@@ -552,3 +552,22 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(tmp_path: Pat
     assert main(["init", "--system", "tank", "--out", str(out)]) == 0
     res = load(out).query(np.array([[25.0, 0.0], [30.0, -1.0]]), "Normal")
     assert res.all_blocked.all() and not res.mask.any()  # fail closed: it vouches for nothing
+
+
+def test_an_open_side_reaches_far_but_never_empties_the_domain() -> None:
+    # A spec from before domains: open sides reach OPEN_SIDE scales, from the other
+    # side's bound where one is given (a low above 1e6 scales left no state inside).
+    from trainer.limits import OPEN_SIDE
+    from trainer.system import StateDim, SystemSpec, pendulum_spec
+
+    doc = pendulum_spec().to_json()
+    doc["state"] = [{"name": "theta", "scale": 0.35}, {"name": "omega", "scale": 2.0,
+                                                       "low": 3e6}]
+    domain = SystemSpec.model_validate(doc).domain
+    reach = 2.0 * OPEN_SIDE
+    inside = domain.outside(np.array([[0.0, 3.5e6], [0.0, 3e6 + reach]]), 0)
+    assert inside is None
+    out = domain.outside(np.array([[0.0, 3e6 + reach * 1.01], [0.0, 2.9e6],
+                                   [0.35 * OPEN_SIDE * 1.01, 3.5e6]]), 0)
+    assert out is not None and out.tolist() == [True, True, True]
+    assert StateDim(name="x", scale=1.0).low is None  # open sides stay open in the spec

@@ -89,7 +89,7 @@ class ExactTruth:
     states: np.ndarray  # (N, n_state)
     viable: np.ndarray  # (N,) bool
     blocked: np.ndarray  # (N, n_actions) bool
-    location: str | Sequence[str]
+    location: str | Sequence[str] | np.ndarray
     """The monitor location of the states (safe ones): one name for all, or one per state,
     so that a monitor with several safe locations is judged in each (a (state, location)
     pair is what is viable or not)."""
@@ -132,7 +132,7 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
     monitor = spec.monitor
     names = [truth.location] if isinstance(truth.location, str) else truth.location
     if not isinstance(truth.location, str) and (
-            not isinstance(names, Sequence) or len(names) != n):
+            not isinstance(names, (Sequence, np.ndarray)) or len(names) != n):
         return (f"location must be one name or a sequence of {n} (one per state), got "
                 f"{type(truth.location).__name__}")
     for name in dict.fromkeys(names):  # each name once, in order

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from functools import cached_property
 from typing import Annotated, Any
 
@@ -221,12 +222,16 @@ class Domain:
         self.low = np.array([-np.inf if d.low is None else d.low for d in spec.state])
         self.high = np.array([np.inf if d.high is None else d.high for d in spec.state])
         # What every state value is compared with: an open side reaches OPEN_SIDE scales
-        # (within float32), and a comparison with NaN is False, so NaN and infinities are
+        # (within float32; from the other side's bound where that is given, so the domain
+        # is never empty), and a comparison with NaN is False, so NaN and infinities are
         # outside on every dimension (the network could not answer them), whatever the
         # caller checked first.
-        reach = np.minimum(OPEN_SIDE * spec.scales(), F32_MAX)
-        self._lo = np.where(np.isfinite(self.low), self.low, -reach)
-        self._hi = np.where(np.isfinite(self.high), self.high, reach)
+        reach = OPEN_SIDE * spec.scales()
+        low_known, high_known = np.isfinite(self.low), np.isfinite(self.high)
+        self._lo = np.where(low_known, self.low, np.maximum(
+            np.where(high_known, self.high, 0.0) - reach, -F32_MAX))
+        self._hi = np.where(high_known, self.high, np.minimum(
+            np.where(low_known, self.low, 0.0) + reach, F32_MAX))
         self.fingerprint = hashlib.sha256(json.dumps(
             {"low": self._lo.tolist(), "high": self._hi.tolist(),
              "monitor": spec.monitor.to_json()}, sort_keys=True).encode()).hexdigest()[:32]
@@ -454,8 +459,12 @@ class Domain:
         leave, as 'name in [min, max], domain [low, high]' ((0, []) when all lie inside)."""
         states = np.asarray(states, dtype=np.float64)
         out = ~self._inside(states)
+        finite = np.where(np.isfinite(states), states, np.nan)
+        with warnings.catch_warnings():  # a column of NaN alone has no range: nan, said so
+            warnings.simplefilter("ignore", RuntimeWarning)
+            low, high = np.nanmin(finite, axis=0), np.nanmax(finite, axis=0)
         return int(np.count_nonzero(out.any(axis=1))), [
-            f"{name} in [{np.nanmin(states[:, j]):.6g}, {np.nanmax(states[:, j]):.6g}]"
+            f"{name} in [{low[j]:.6g}, {high[j]:.6g}]"
             f"{' and not finite' if not np.isfinite(states[:, j]).all() else ''}, "
             f"domain [{self._lo[j]:.6g}, {self._hi[j]:.6g}]"
             for j, name in enumerate(self.names) if out[:, j].any()]
