@@ -242,10 +242,11 @@ class Learner:
     def rebase(self, checkpoint: Checkpoint) -> concurrent.futures.Future[Snapshot]:
         """Replace the base model; resolves with the published snapshot, or the error.
 
-        A learner that failed (or stopped) starts again on the new base: a reload is a way
-        out of a failure, as a restart is (one whose cause is in the base or its replay).
+        A learner that failed starts again on the new base: a reload is a way out of a
+        failure, as a restart is (one whose cause is in the base or its replay). One that
+        stopped (the service is closing) is not started again.
         """
-        if self._thread is None or self.alive:
+        if self._thread is None or self.alive or self.state != "failed":
             return self._command(_Command("rebase", concurrent.futures.Future(), checkpoint))
         future: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
 
