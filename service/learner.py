@@ -170,11 +170,12 @@ class Learner:
         self._start(checkpoint, timeout, publish=False)
 
     def _start(self, checkpoint: Checkpoint, timeout: float, publish: bool) -> Snapshot | None:
-        """The learner thread on `checkpoint` + the log; with `publish`, it serves the
-        checkpoint once loaded (the snapshot is returned; None if it did not load)."""
+        """The learner thread on `checkpoint` + the log. With `publish` it serves the
+        checkpoint once loaded and returns the snapshot (LearnerNotRunning if the load
+        failed, TimeoutError while it still replays); without, it returns None."""
         if self._base is None:
             self._base = checkpoint  # the base until a load succeeds (`_load`)
-        self._loaded_snapshot: Snapshot | None = None
+        self._loaded_snapshot = None
         self._thread = threading.Thread(target=self._run, args=(checkpoint, publish),
                                         name="online-learner", daemon=True)
         self._thread.start()
