@@ -132,6 +132,8 @@ def _insert_sql(n_rows: int) -> str:
             + ", ".join([one] * n_rows))
 SELECTED = ", ".join(("seq", *KEYS))
 """What a read selects: the sequence number, then the record's columns in order."""
+_QUARANTINED = "SELECT count(*) FROM quarantine"
+"""Rows in the quarantine table, for every model or for one domain."""
 _CLEAN = "seq NOT IN (SELECT seq FROM quarantine WHERE scope IS NULL OR scope = ?)"
 """Rows a model may train on (its domain's fingerprint the parameter): every row but those
 quarantined for every model or for that domain. Rows another domain refused are read again
@@ -324,7 +326,7 @@ class TransitionLog:
                 "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
             self.last_seq = max(int(row[0]), int(used[0]) if used else 0)
             self.count = int(row[1])
-            self.quarantined = int(conn.execute("SELECT count(*) FROM quarantine").fetchone()[0])
+            self.quarantined = int(conn.execute(_QUARANTINED).fetchone()[0])
             self._check_identity(conn)
         except BaseException as e:
             if conn is not None:
@@ -778,7 +780,7 @@ class LogReader:
 
     def quarantined(self) -> int:
         """Rows in the quarantine table."""
-        return int(self._conn.execute("SELECT count(*) FROM quarantine").fetchone()[0])
+        return int(self._conn.execute(_QUARANTINED).fetchone()[0])
 
     def count_upto(self, seq: int) -> int:
         """Rows with sequence number <= seq."""

@@ -234,8 +234,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
     est = ck.estimator()
     if args.without_floors:  # the network alone is what is judged, and what is written
-        est = Estimator(ck.spec, ck.layers, ck.meta.network.activation, est.threshold,
-                        est.margin)
+        est = est.alone()
     # The threshold the file names (what training explored with, if it has no record).
     training = (ck.meta.calibration.training_threshold if ck.meta.calibration
                 else ck.meta.mask_threshold)

@@ -565,6 +565,11 @@ class Estimator:
         never above this one's values (it becomes the floor)."""
         return Estimator(self.spec, layers, self.activation, self.threshold, self.margin, self)
 
+    def alone(self) -> Estimator:
+        """The same network at the same threshold and margin, without its floors (what
+        `calibrate --without-floors` judges)."""
+        return Estimator(self.spec, self.layers, self.activation, self.threshold, self.margin)
+
     def with_margin(self, margin: float, threshold: float | None = None) -> Estimator:
         """The same network served with another margin (and threshold)."""
         return Estimator(self.spec, self.layers, self.activation,
