@@ -176,6 +176,7 @@ class Learner:
         if self._base is None:
             self._base = checkpoint  # the base until a load succeeds (`_load`)
         self._loaded_snapshot = None
+        self.state = "starting"  # not "failed": the new thread takes commands
         self._thread = threading.Thread(target=self._run, args=(checkpoint, publish),
                                         name="online-learner", daemon=True)
         self._thread.start()
@@ -268,11 +269,15 @@ class Learner:
         """Copy the current private weights and buffers (for POST /v1/checkpoints)."""
         return self._command(_Command("export", concurrent.futures.Future()))
 
+    def _not_running(self) -> LearnerNotRunning:
+        return LearnerNotRunning(f"the learner is not running (state {self.state}"
+                                 + (f", last error: {self.last_error})" if self.last_error
+                                    else ")"))
+
     def _command(self, cmd: _Command) -> concurrent.futures.Future[Any]:
-        if not self.alive:
-            cmd.future.set_exception(LearnerNotRunning(
-                f"the learner is not running (state {self.state}"
-                + (f", last error: {self.last_error})" if self.last_error else ")")))
+        # A thread on its way out (failed or stopped, not yet ended) takes no command.
+        if not self.alive or self.state in ("failed", "stopped"):
+            cmd.future.set_exception(self._not_running())
             return cmd.future
         self._commands.put(cmd)
         self._wake.set()
@@ -343,7 +348,7 @@ class Learner:
                     cmd = self._commands.get_nowait()
                 except queue.Empty:
                     break
-                cmd.future.set_exception(LearnerNotRunning("the learner stopped"))
+                cmd.future.set_exception(self._not_running())
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
