@@ -253,6 +253,8 @@ class Learner:
         future: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
 
         def again() -> None:
+            if not future.set_running_or_notify_cancel():  # withdrawn before it started
+                return
             try:
                 snap = self.restart(checkpoint=checkpoint)  # raises if it does not load
                 if snap is None:  # running again: another reload or restart got there first
@@ -348,7 +350,8 @@ class Learner:
                     cmd = self._commands.get_nowait()
                 except queue.Empty:
                     break
-                cmd.future.set_exception(self._not_running())
+                if cmd.future.set_running_or_notify_cancel():  # unless withdrawn
+                    cmd.future.set_exception(self._not_running())
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
@@ -382,6 +385,9 @@ class Learner:
                 cmd = self._commands.get_nowait()
             except queue.Empty:
                 return
+            if not cmd.future.set_running_or_notify_cancel():  # its caller withdrew it
+                log.info("learner command %s withdrawn before it ran", cmd.kind)
+                continue
             try:
                 if cmd.kind == "rebase":
                     assert cmd.checkpoint is not None

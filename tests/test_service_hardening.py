@@ -558,6 +558,75 @@ def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
     assert client.get("/v1/learner").json()["state"] == "running"
 
 
+def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to_go_on(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # A 503 must say what became of the reload: one the learner never took is withdrawn
+    # (the old model serves on, and nothing publishes later), one it was carrying out goes
+    # on and publishes when done. Either way the learner keeps running.
+    import threading
+
+    from service.routes import common
+
+    client = make_client()
+    learner = client.app.state.svc.learner
+    client.post("/v1/transitions", json=transitions(10), headers=AUTH)
+    assert client.post("/v1/checkpoints", json={"name": "next"}, headers=AUTH).status_code == 201
+    assert learner.wait_idle(60)
+    version = client.get("/v1/model").json()["version"]
+    monkeypatch.setattr(common, "LEARNER_TIMEOUT_S", 0.3)
+
+    # 1. The learner is busy (held in a training step): the reload is never taken.
+    hold, held, release = threading.Event(), threading.Event(), threading.Event()
+    real_train = learner._train
+
+    def busy_train() -> bool:
+        if hold.is_set():
+            held.set()
+            release.wait(30)
+        return real_train()
+
+    learner._train = busy_train
+    hold.set()
+    client.post("/v1/transitions", json=transitions(5, seed=1), headers=AUTH)
+    assert held.wait(30)
+    r = client.post("/v1/model/reload", json={"name": "next"}, headers=AUTH)
+    assert r.status_code == 503, r.text
+    said = r.json()["detail"]
+    assert f"checkpoint not loaded, still serving model version {version}" in said, said
+    assert "did not take the reload" in said, said
+    hold.clear()
+    release.set()
+    assert learner.wait_idle(60)
+    status = client.get("/v1/learner").json()
+    assert status["state"] == "running" and status["last_error"] is None, status
+    model = client.get("/v1/model").json()
+    assert model["base_checkpoint"] != "checkpoints/next.safetensors"  # never loaded
+
+    # 2. The learner takes the reload and is slow to load it: it goes on, and says so.
+    loading, release_load = threading.Event(), threading.Event()
+    real_load = learner._load
+
+    def slow_load(checkpoint: Any, reader: Any, publish: bool) -> Any:
+        if publish:
+            loading.set()
+            release_load.wait(30)
+        return real_load(checkpoint, reader, publish)
+
+    learner._load = slow_load
+    before = client.get("/v1/model").json()["version"]
+    r = client.post("/v1/model/reload", json={"name": "next"}, headers=AUTH)
+    assert r.status_code == 503 and loading.is_set(), r.text
+    said = r.json()["detail"]
+    assert "did not finish the reload" in said and "goes on" in said, said
+    release_load.set()
+    wait_until(lambda: client.get("/v1/model").json()["version"] > before, 60)
+    model = client.get("/v1/model").json()
+    assert model["base_checkpoint"] == "checkpoints/next.safetensors"
+    assert learner.wait_idle(60)
+    status = client.get("/v1/learner").json()
+    assert status["state"] == "running" and status["last_error"] is None, status
+
+
 def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
         make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
         tmp_path: Path) -> None:

@@ -61,7 +61,9 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
     if body.name:  # a name that cannot be written is refused before the learner's export
         _writable(named_path(body.name, svc.settings), body.overwrite)
     try:
-        export = await wait_for(svc.learner.export(), "export for a checkpoint")
+        export = await wait_for(svc.learner.export(), "export for a checkpoint",
+                                withdrawn="checkpoint not written",
+                                going_on="its weights are not written; write again")
     except LearnerNotRunning as e:  # failed or stopped: its weights are not vouched for
         what_now = ("restart the learner (POST /v1/learner) or reload a checkpoint"
                     if svc.learner.state == "failed" else "the service is stopping")

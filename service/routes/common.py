@@ -118,11 +118,25 @@ async def json_body(request: Request, model: type[M], required: bool = True) -> 
         raise from_pydantic(e) from None
 
 
-async def wait_for(fut: concurrent.futures.Future[T], what: str) -> T:
-    """Await a learner command without blocking the loop; 503 if it does not answer."""
+async def wait_for(fut: concurrent.futures.Future[T], what: str, withdrawn: str,
+                   going_on: str) -> T:
+    """Await a learner command without blocking the loop; 503 if it does not answer in
+    `LEARNER_TIMEOUT_S`, saying what became of it.
+
+    A command the learner has not taken yet is withdrawn (it never runs: `withdrawn`
+    says what the client keeps); one it is carrying out cannot be, and its effect comes
+    when it is done (`going_on` says what that is).
+    """
     try:
-        return await asyncio.wait_for(asyncio.wrap_future(fut), LEARNER_TIMEOUT_S)
+        # Shielded: the timeout must not cancel the command behind the caller's back;
+        # whether it can still be withdrawn is decided below, once.
+        return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)),
+                                      LEARNER_TIMEOUT_S)
     except TimeoutError:
-        raise HTTPException(
-            503, f"the learner did not answer within {LEARNER_TIMEOUT_S:.0f} s ({what})"
-        ) from None
+        if fut.cancel():
+            raise HTTPException(503, f"{withdrawn}: the learner did not take the {what} "
+                                     f"within {LEARNER_TIMEOUT_S:g} s") from None
+        if fut.done():  # finished as the wait ran out
+            return fut.result()
+        raise HTTPException(503, f"the learner did not finish the {what} within "
+                                 f"{LEARNER_TIMEOUT_S:g} s; it goes on: {going_on}") from None

@@ -166,7 +166,10 @@ async def reload_model(request: Request) -> ModelInfo:
                                  f"{theirs.describe()}, the transition log holds "
                                  f"{svc.log.layout.describe()}")
     try:
-        snap = await wait_for(svc.learner.rebase(checkpoint), "reload")
+        snap = await wait_for(svc.learner.rebase(checkpoint), "reload",
+                              withdrawn=f"checkpoint not loaded, {keep}",
+                              going_on="the checkpoint serves when it is loaded "
+                                       "(GET /v1/model names the base then)")
     except HTTPException:
         raise
     except Exception as e:
