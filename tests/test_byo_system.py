@@ -313,7 +313,7 @@ def test_a_system_that_only_takes_the_pendulums_name_trains_as_itself(
     path.write_text(json.dumps(doc))
     out = tmp_path / "x.safetensors"
     assert main(["train", "--system", str(path), "--episodes", "2", "--no-calibrate",
-                 "--quiet", "--out", str(out)]) == 0
+                 "--calibration-episodes", "2", "--quiet", "--out", str(out)]) == 0
     spec = load_checkpoint(out).spec
     assert spec.name == "inverse_pendulum" and spec.actions == ["close", "hold", "open"]
     assert spec.env_id == "safety_estimator/Tank-v0"
@@ -329,7 +329,8 @@ def test_train_says_when_the_env_leaves_the_declared_domain(
     path.write_text(json.dumps(narrow))
     for system, said in ((system_file, False), (path, True)):
         assert main(["train", "--system", str(system), "--episodes", "2", "--no-calibrate",
-                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+                     "--calibration-episodes", "2", "--quiet",
+                     "--out", str(tmp_path / "x.safetensors")]) == 0
         out = capsys.readouterr().out
         assert ("WARNING:" in out) is said, out
     assert "outside system byo_rail's domain (v in [" in out
