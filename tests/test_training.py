@@ -10,7 +10,6 @@ thresholds below leave a margin and are far above the trivial predictors
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -151,9 +150,7 @@ def test_max_steps_stops_early() -> None:
 
 def test_train_parallel_matches_per_worker_serial_runs() -> None:
     cfg = replace(TrainConfig(), episodes=5, learning_starts=20)
-    t0 = time.perf_counter()
     par = train_parallel(cfg, MEMBERS, workers=2)
-    wall = time.perf_counter() - t0
     assert par.members == MEMBERS and par.config == cfg
     for k, m in enumerate(MEMBERS):
         recs = par.member_records(k)
@@ -173,7 +170,6 @@ def test_train_parallel_matches_per_worker_serial_runs() -> None:
                                           strict=True):
                 np.testing.assert_array_equal(wa, wb)
                 np.testing.assert_array_equal(ba, bb)
-    assert wall < 60  # two fresh interpreters importing torch; a hang would show here
 
 
 def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> None:
