@@ -125,6 +125,8 @@ def test_evaluate_without_a_truth_runs_the_closed_loop(
     assert main(["evaluate", str(checkpoint), "--episodes", "50"]) == 0
     out = capsys.readouterr().out
     assert "no exact truth" in out and "falls_start_random" in out
+    # Without a truth, only the training data's reach is shown beside the domain.
+    assert "  x: domain [-3, 3]; learned from [" in out and "truth [" not in out, out
 
 
 def test_it_serves(checkpoint: Path, tmp_path: Path) -> None:

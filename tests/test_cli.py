@@ -95,7 +95,8 @@ def test_an_uncalibrated_training_blocks_every_action(tmp_path: Path) -> None:
     assert ck.estimator().query([[0.0, 0.0]], "Upright").all_blocked[0]
 
 
-def test_calibrate_writes_the_floors_it_judged(tmp_path: Path) -> None:
+def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
     # An online checkpoint whose own network calls everything safe, served under the
     # bundled network as its floor: calibration judges the pair, so the file it writes
     # must keep the floor (without it, the mask would allow everything).
@@ -122,6 +123,9 @@ def test_calibrate_writes_the_floors_it_judged(tmp_path: Path) -> None:
     assert cli.main(["calibrate", str(src), "--out", str(alone), "--candidates", "0.925",
                      "--margins", "0", "--calibration-episodes", "5", "--without-floors"]) == 2
     assert not alone.exists()
+    said = capsys.readouterr().out  # it failed on leaks, not falls: nothing was rolled out
+    assert "every candidate (margin, threshold) leaks on the exact truth" in said, said
+    assert "look at the system's starts" not in said
     # A network that holds by itself sheds the chain it served under.
     chained = tmp_path / "chained.safetensors"
     save_checkpoint(chained, base.spec, base.layers, "tanh", 0.925, Provenance(command="test"),
@@ -191,8 +195,12 @@ def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
     weak_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
     assert cli.main(["evaluate", str(default_checkpoint_path()), "--threshold", "0.925",
                      "--episodes", "2", *png]) == 0
-    own_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
+    said = capsys.readouterr().out
+    own_iou = [line for line in said.splitlines() if "<- served" in line]
     assert weak_iou and own_iou and weak_iou != own_iou  # another truth judged it
+    # How far the truth and the training data reach, against the domain: what a calibration
+    # judged is not the whole domain the service answers in (docs/SHIELD.md).
+    assert "  omega: domain [-8, 8]; truth [-2, 2]; learned from [-3.27" in said, said
     # Stored physics this trainer cannot simulate is refused, not replaced by the defaults.
     with pytest.raises(ValueError, match="no pendulum physics this trainer knows"):
         trained_physics(ck.spec, Provenance(config={"pendulum": {**config["pendulum"],

@@ -81,6 +81,11 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
                   f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
                   "rarer falls need more --calibration-episodes")
+    elif not any(t["falls"] is not None for t in cal.tried):
+        print("calibration FAILED: every candidate (margin, threshold) leaks on the exact "
+              "truth: at each, the mask allows an action that leaves the viable set, so none "
+              "was rolled out. Train longer or more widely, or try more blocking candidates "
+              "(higher --candidates, larger --margins)")
     else:
         print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
               "controller from falling, without leaks where a truth exists. Where even the "
@@ -327,6 +332,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         print("no exact truth for this system: judged by closed-loop rollouts only (a "
               "system file with a truth hook gives one: --system FILE)")
+    # Where the truth and the training data reach, beside the domain the service answers
+    # in: a calibration vouches only where its truth and episodes went (docs/SHIELD.md).
+    core = ck.replay_core
+    sets = {"truth": truth.states if truth is not None else np.zeros((0, ck.spec.n_state)),
+            "learned from": np.zeros((0, ck.spec.n_state)) if core is None else np.concatenate(
+                [core.merged().states, core.merged().next_states])}
+    if any(len(s) for s in sets.values()):
+        print("\nstates the truth holds and the checkpoint learned from (its replay core), per "
+              "dimension, against the domain queries are answered in:")
+        for line in ck.spec.domain.spans(sets):
+            print(f"  {line}")
     region = truth is not None and system is not None and starts_anywhere(system)
     starts = ("start = the start distribution" + (", region = viable states of the truth"
                                                   if region else ""))

@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import warnings
+from collections.abc import Mapping
 from functools import cached_property
 from typing import Annotated, Any
 
@@ -468,6 +469,16 @@ class Domain:
             f"{' and not finite' if not np.isfinite(states[:, j]).all() else ''}, "
             f"domain [{self._lo[j]:.6g}, {self._hi[j]:.6g}]"
             for j, name in enumerate(self.names) if out[:, j].any()]
+
+    def spans(self, sets: Mapping[str, np.ndarray]) -> list[str]:
+        """Per dimension, 'name: domain [low, high]; label [min, max]; ...' for each named
+        (n, n_state) set of states (an empty one is left out): how far a truth and the
+        training data reach, beside the domain the service answers in."""
+        ranges = {label: (np.min(s, axis=0), np.max(s, axis=0))
+                  for label, s in sets.items() if len(s)}
+        return [f"{name}: domain [{self._lo[j]:.6g}, {self._hi[j]:.6g}]" + "".join(
+                    f"; {label} [{lo[j]:.6g}, {hi[j]:.6g}]" for label, (lo, hi) in ranges.items())
+                for j, name in enumerate(self.names)]
 
     def _inside(self, states: np.ndarray) -> np.ndarray:
         """(n, n_state) bool: each value within its dimension's bounds (`_lo`, `_hi`)."""
