@@ -430,6 +430,12 @@ def test_batch_id_is_idempotent(client: TestClient, tmp_path: Path) -> None:
     query = client.post("/v1/transitions?batch_id=ctrl-1-0001", json=batch["transitions"],
                         headers=AUTH).json()
     assert query["duplicate"] is True
+    # Two ids for one batch: refused, as a repeated JSON key is (either could be read).
+    twice = client.post("/v1/transitions?batch_id=ctrl-1-0001&batch_id=ctrl-1-0002",
+                        json=batch["transitions"], headers=AUTH)
+    assert twice.status_code == 422, twice.text
+    assert twice.json()["errors"][0]["loc"] == ["query", "batch_id"]
+    assert twice.json()["errors"][0]["type"] == "duplicate_key"
     other = client.post("/v1/transitions", json={"batch_id": "ctrl-1-0001",
                                                  "transitions": transitions(10, seed=5)},
                         headers=AUTH)

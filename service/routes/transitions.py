@@ -86,6 +86,10 @@ async def post_transitions(
                                           description="idempotency id of this batch")] = None,
 ) -> TransitionAck:
     """Store a batch of transitions durably; the answer gives their sequence numbers."""
+    if len(request.query_params.getlist("batch_id")) > 1:
+        # As with a repeated JSON key: a proxy or audit log could take the other one.
+        raise bad(("query", "batch_id"), "batch_id is given more than once: a batch has one "
+                                         "idempotency id", "duplicate_key")
     svc = service(request)
     kind = media_type(request.headers)
     if kind in NDJSON_TYPES:
