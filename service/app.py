@@ -156,5 +156,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return None if current is None else current.meta.system
 
     install(app, {path: endpoint.openapi() for path, endpoint in ENDPOINTS.items()},
-            reads_open=app.state.auth.reads_open, spec=loaded_spec)
+            reads_open=app.state.auth.reads_open, spec=loaded_spec,
+            limits=(settings.max_batch, settings.max_transitions_per_batch))
     return app

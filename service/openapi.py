@@ -178,14 +178,32 @@ def specialise(schema: dict[str, Any], spec: SystemSpec) -> None:
         f"({', '.join(spec.actions)}); monitor locations ({', '.join(locations)}).")
 
 
+def batch_limits(schema: dict[str, Any], max_batch: int, max_transitions: int) -> None:
+    """The batch sizes the validators accept (settings MAX_BATCH and
+    MAX_TRANSITIONS_PER_BATCH), declared where the document has the arrays."""
+    comps = schema.get("components", {}).get("schemas", {})
+    if "MasksQuery" in comps:
+        comps["MasksQuery"]["properties"]["states"].update(minItems=1, maxItems=max_batch)
+    if "TransitionBatchIn" in comps:
+        comps["TransitionBatchIn"]["properties"]["transitions"].update(
+            minItems=1, maxItems=max_transitions)
+    body = schema.get("paths", {}).get("/v1/transitions", {}).get("post", {}).get(
+        "requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
+    for form in body.get("oneOf", []):
+        if form.get("type") == "array":
+            form.update(minItems=1, maxItems=max_transitions)
+
+
 def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bool = True,
-            spec: Callable[[], SystemSpec | None] | None = None) -> None:
+            spec: Callable[[], SystemSpec | None] | None = None,
+            limits: tuple[int, int] | None = None) -> None:
     """Replace app.openapi with one that also carries REQUEST_SCHEMAS and `extra_paths`,
     fitted to the loaded system (`spec()`) once one is loaded, where reads are open.
 
     With reads behind a token the document stays generic: it is served to anyone (a
     browser's /docs cannot send a token), and the system's state, action and location
-    names are what `GET /v1/model` keeps from a caller without one."""
+    names are what `GET /v1/model` keeps from a caller without one. `limits`: the
+    (MAX_BATCH, MAX_TRANSITIONS_PER_BATCH) settings (`batch_limits`)."""
 
     def openapi() -> dict[str, Any]:
         loaded = spec() if spec is not None and reads_open else None
@@ -202,6 +220,8 @@ def install(app: FastAPI, extra_paths: dict[str, dict[str, Any]], reads_open: bo
                 components.setdefault(sub, sub_doc)
             components[name] = doc
         _fix_operations(schema, reads_open)
+        if limits is not None:
+            batch_limits(schema, *limits)
         for unused in ("HTTPValidationError", "ValidationError"):
             components.pop(unused, None)
         if loaded is not None:

@@ -49,3 +49,31 @@ def test_with_reads_behind_a_token_the_schema_names_no_system(tmp_path: Path) ->
             assert f'"{name}"' not in text and f"**{name}**" not in text, name
         q = r.json()["components"]["schemas"]["MaskQuery"]["properties"]
         assert "enum" not in q["location"] and "maxItems" not in q["state"]
+
+
+def test_the_schema_declares_the_batch_limits_the_service_enforces(tmp_path: Path) -> None:
+    from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_wire
+
+    ck = make_checkpoint(tmp_path / "ck.safetensors", vouched=True).path
+    app = create_app(Settings(data_dir=tmp_path / "data", checkpoint=ck, max_batch=8,
+                              max_transitions_per_batch=3, write_token=WRITE_TOKEN,
+                              gc_freeze=False))
+    auth = {"Authorization": f"Bearer {WRITE_TOKEN}"}
+    with TestClient(app) as client:
+        doc = client.get("/openapi.json").json()
+        comps = doc["components"]["schemas"]
+        states = comps["MasksQuery"]["properties"]["states"]
+        assert (states["minItems"], states["maxItems"]) == (1, 8)
+        batch = comps["TransitionBatchIn"]["properties"]["transitions"]
+        assert (batch["minItems"], batch["maxItems"]) == (1, 3)
+        body = doc["paths"]["/v1/transitions"]["post"]["requestBody"]["content"]
+        array = next(f for f in body["application/json"]["schema"]["oneOf"]
+                     if f.get("type") == "array")
+        assert (array["minItems"], array["maxItems"]) == (1, 3)
+        # What the document declares is what the service does, at both ends.
+        for n, status in ((8, 200), (9, 422)):
+            r = client.post("/v1/masks", json={"states": [[0.0, 0.0]] * n, "location": "Upright"})
+            assert r.status_code == status, r.text
+        for n, status in ((3, 200), (4, 422), (0, 422)):
+            r = client.post("/v1/transitions", json=pendulum_wire(n) if n else [], headers=auth)
+            assert r.status_code == status, r.text
