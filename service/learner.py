@@ -504,7 +504,8 @@ class Learner:
         base = self._base_estimator
         if self.settings.online_publish == "tighten" and self._base.vouches:
             return base.tightened(layers)
-        return Estimator(base.spec, layers, base.activation, BLOCK_EVERY_ACTION, base.margin)
+        return Estimator(base.spec, layers, base.activation, BLOCK_EVERY_ACTION, base.margin,
+                         domain=base.domain)
 
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base

@@ -242,6 +242,11 @@ class ModelInfo(BaseModel):
                        "`safety-estimator calibrate --without-floors` judges the network "
                        "alone and sheds them")
     transitions_seen: int = Field(description="logged transitions the learner had consumed")
+    trained_range: dict[str, list[float]] | None = Field(
+        default=None,
+        description="per state dimension, the range ({low, high}) of the states the network "
+                    "learned from offline: a state beyond it is answered out of domain "
+                    "(state_not_trained_on); null: the system's domain alone")
     published_at: str
     provenance: dict[str, Any]
     metrics: dict[str, Any]

@@ -42,7 +42,7 @@ from safetensors.numpy import save as st_save
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE
 from trainer.nets import controller_q
-from trainer.system import SystemSpec
+from trainer.system import Domain, SystemSpec
 from trainer.transitions import NAMES, Transitions
 
 FORMAT = "safety-estimator-checkpoint"
@@ -122,6 +122,25 @@ Floor = tuple[list[tuple[np.ndarray, np.ndarray]], str, float]
 """A floor network as (layers, hidden activation, margin)."""
 
 
+class TrainedRange(BaseModel):
+    """Per state dimension, the range of the states (s and s') the estimator learned from:
+    outside it the checkpoint vouches for nothing (`Domain.within`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    low: list[float]
+    high: list[float]
+
+
+def trained_range_of(low: np.ndarray, high: np.ndarray) -> TrainedRange | None:
+    """The record of a (low, high) pair of per-dimension arrays; None where nothing was
+    learned from (a dimension never seen: low above high, as an empty running min/max)."""
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    if not (low <= high).all():
+        return None
+    return TrainedRange(low=low.tolist(), high=high.tolist())
+
+
 class CheckpointMeta(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -145,6 +164,11 @@ class CheckpointMeta(BaseModel):
         default_factory=list,
         description="networks the served values never exceed, outermost first (an online "
                     "version published tighten-only keeps its calibrated base here)")
+    trained_range: TrainedRange | None = Field(
+        default=None,
+        description="the range of the states the estimator learned from: queries beyond it "
+                    "are out of domain (null: the system's domain, as for `init` and files "
+                    "written before the range was recorded)")
     provenance: Provenance
     metrics: dict[str, Any] = Field(default_factory=dict)
     tensors: dict[str, TensorInfo]
@@ -207,13 +231,19 @@ class Checkpoint:
         cal = self.meta.calibration
         return bool(self.meta.floors) if cal is None else cal.passed
 
+    @property
+    def domain(self) -> Domain:
+        """The states it vouches for: the system's domain within the trained range."""
+        r = self.meta.trained_range
+        return self.spec.domain if r is None else self.spec.domain.within(r.low, r.high)
+
     def estimator(self) -> Estimator:
-        """The served estimator: floors, margin and `served_threshold`."""
+        """The served estimator: floors, margin, `served_threshold` and `domain`."""
         floor = None
         for rec, layers in reversed(list(zip(self.meta.floors, self.floor_layers, strict=True))):
             floor = Estimator(self.spec, layers, rec.network.activation, 0.0, rec.margin, floor)
         return Estimator(self.spec, self.layers, self.meta.network.activation,
-                         self.served_threshold, self.meta.mask_margin, floor)
+                         self.served_threshold, self.meta.mask_margin, floor, self.domain)
 
 
 def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:
@@ -246,6 +276,7 @@ def save_checkpoint(
     floors: Sequence[Floor] = (),
     floor_sources: Sequence[str | None] = (),
     overwrite: bool = True,
+    trained_range: TrainedRange | None = None,
 ) -> Checkpoint:
     """Write a checkpoint atomically and return it as it would load.
 
@@ -256,6 +287,7 @@ def save_checkpoint(
     the estimator, so that closed-loop evaluation can roll out the trained controller.
     `floors`: networks the served values never exceed, outermost first
     (`Estimator.floors()`), with the sha256 of the checkpoint each came from.
+    `trained_range`: see `CheckpointMeta.trained_range` (`trained_range_of`).
     """
     tensors: dict[str, np.ndarray] = {}
     for prefix, group in (("estimator", layers), ("controller", controller[0] if controller
@@ -282,7 +314,7 @@ def save_checkpoint(
         metrics=metrics or {},
         calibration=None if calibration is None else CalibrationRecord.model_validate(
             calibration if isinstance(calibration, dict) else calibration.model_dump()),
-        controller=ctrl_shape, floors=floor_records,
+        controller=ctrl_shape, floors=floor_records, trained_range=trained_range,
         tensors={n: TensorInfo(**t) for n, t in _tensor_table(tensors).items()},
     )
     doc = meta.model_dump(mode="json", by_alias=True)
@@ -431,6 +463,11 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
                 f"{where}: controller {c.input_dim} -> {c.output_dim} does not fit the system "
                 f"({meta.system.n_state} state dims, {meta.system.n_actions} actions)")
     spec = meta.system
+    if meta.trained_range is not None:
+        try:
+            spec.domain.within(meta.trained_range.low, meta.trained_range.high)
+        except ValueError as e:
+            raise CheckpointError(f"{where}: trained_range: {e}") from None
     if sizes[0] != spec.input_dim or sizes[-1] != spec.n_actions:
         raise CheckpointError(
             f"{where}: network {sizes[0]} -> {sizes[-1]} does not fit the system "

@@ -132,7 +132,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
     last = float(np.mean([r.reward for r in records[-50:]]))
-    est = Estimator(result.spec, result.final_layers[0], cfg.est_activation, cfg.mask_threshold)
+    est = result.estimator(0, cfg.mask_threshold)
     print(f"system {result.spec.name}, variant {args.variant}, seed {args.seed}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
@@ -268,7 +268,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     save_checkpoint(args.out, ck.spec, ck.layers, ck.meta.network.activation, served, prov,
                     metrics, ck.replay_core, calibration=cal.to_json(training),
                     controller=controller, mask_margin=margin, floors=est.floors(),
-                    floor_sources=[f.source_sha256 for f in ck.meta.floors][:len(est.floors())])
+                    floor_sources=[f.source_sha256 for f in ck.meta.floors][:len(est.floors())],
+                    trained_range=ck.meta.trained_range)
     print(f"checkpoint: {args.out} (served threshold {served}, margin {margin})")
     return 0 if cal.passed else 2
 

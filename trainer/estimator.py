@@ -36,7 +36,7 @@ from trainer.nets import (
     numpy_forward,
     padded_rows,
 )
-from trainer.system import SystemSpec
+from trainer.system import Domain, SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -360,6 +360,10 @@ class Estimator:
     are never above the floor's, so this network can block more than the floor
     but never allow what the floor blocks (the service's tighten-only online
     publishing).
+
+    `domain`: the states it vouches for (default the system's, `SystemSpec.domain`);
+    a checkpoint from `train` narrows it to the range of the states the network learned
+    from (`Domain.within`), and the estimators made from this one keep it.
     """
 
     def __init__(
@@ -370,12 +374,14 @@ class Estimator:
         threshold: float = DEFAULT_MASK_THRESHOLD,
         margin: float = 0.0,
         floor: Estimator | None = None,
+        domain: Domain | None = None,
     ) -> None:
         if floor is not None and (floor.spec.input_dim, floor.spec.n_actions) != (
                 spec.input_dim, spec.n_actions):
             raise ValueError("the floor estimator must be of the same system")
         self.floor = floor
         self.spec = spec
+        self.domain = spec.domain if domain is None else domain
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
         self.threshold = float(threshold)
@@ -563,17 +569,20 @@ class Estimator:
     def tightened(self, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> Estimator:
         """New weights served under this estimator: the same threshold and margin, and
         never above this one's values (it becomes the floor)."""
-        return Estimator(self.spec, layers, self.activation, self.threshold, self.margin, self)
+        return Estimator(self.spec, layers, self.activation, self.threshold, self.margin, self,
+                         self.domain)
 
     def alone(self) -> Estimator:
         """The same network at the same threshold and margin, without its floors (what
         `calibrate --without-floors` judges)."""
-        return Estimator(self.spec, self.layers, self.activation, self.threshold, self.margin)
+        return Estimator(self.spec, self.layers, self.activation, self.threshold, self.margin,
+                         domain=self.domain)
 
     def with_margin(self, margin: float, threshold: float | None = None) -> Estimator:
         """The same network served with another margin (and threshold)."""
         return Estimator(self.spec, self.layers, self.activation,
-                         self.threshold if threshold is None else threshold, margin, self.floor)
+                         self.threshold if threshold is None else threshold, margin, self.floor,
+                         self.domain)
 
     def mask(
         self, states: np.ndarray, location: str | int, threshold: float | None = None
@@ -587,7 +596,7 @@ class Estimator:
     ) -> MaskResult:
         """Eq. 15 at `threshold` (default: the estimator's served threshold), fail closed.
 
-        States outside the spec's domain (`SystemSpec.domain`) are answered
+        States outside the estimator's domain (`domain`) are answered
         "all blocked, out of domain" with the reason (`answer`).
         """
         raw = np.asarray(states, dtype=np.float64)
@@ -608,7 +617,7 @@ class Estimator:
         engine and calibration (`served_checked`) all come here.
         """
         served, q, outside = self.served_checked(raw, states, locations)
-        reasons = None if outside is None else self.spec.domain.reasons(raw, locations, outside)
+        reasons = None if outside is None else self.domain.reasons(raw, locations, outside)
         return answer(served, threshold, outside, reasons, q)
 
     def served_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray
@@ -616,7 +625,7 @@ class Estimator:
         """The forward pass of `answer_checked`: (served safety values, Q at the states, out
         of domain (n,) bool or None), for `answer` at any threshold (calibration judges
         many on one pass)."""
-        domain = self.spec.domain
+        domain = self.domain
         outside = domain.outside(raw, locations)
         if outside is not None:
             # The network never sees the out-of-domain values (they may overflow float32):

@@ -36,12 +36,20 @@ import numpy as np
 import torch
 
 from trainer.buffers import DEFAULT_RETENTION, SafetyReplay
-from trainer.checkpoint import Checkpoint, Provenance, ReplayCore, save_checkpoint
+from trainer.checkpoint import (
+    Checkpoint,
+    Provenance,
+    ReplayCore,
+    TrainedRange,
+    save_checkpoint,
+    trained_range_of,
+)
 from trainer.dqn import DQN, masked_epsilon_greedy
 from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
     DEFAULT_RULE,
+    Estimator,
     UpdateRule,
     answer,
     encode_inputs_torch,
@@ -230,6 +238,10 @@ class TrainResult:
     """Each member's newest U_s / U_v transitions at the end (for checkpoints)."""
     controller_layers: list[Layers]
     """Each member's controller Q-network (input state / scale) when it finished."""
+    trained_ranges: np.ndarray
+    """(K, 2, n_state): per member, the lowest and highest value of each state dimension
+    among the states (s and s') its estimator learned from, until its last episode ended
+    (a seeded core's included); low above high where it learned from none."""
     steps: int
     """Environment steps of the longest-running member (= batched iterations)."""
     wall_s: float
@@ -251,7 +263,19 @@ class TrainResult:
         return save_checkpoint(
             path, self.spec, self.final_layers[k], self.config.est_activation, threshold,
             provenance, metrics, self.replay_cores[k], calibration=calibration,
-            controller=(self.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin)
+            controller=(self.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin,
+            trained_range=self.trained_range(k))
+
+    def estimator(self, k: int, threshold: float) -> Estimator:
+        """Member k's final estimator as its checkpoint serves it (`save_member`): on the
+        system's domain within the range of the states it learned from."""
+        r = self.trained_range(k)
+        return Estimator(self.spec, self.final_layers[k], self.config.est_activation, threshold,
+                         domain=None if r is None else self.spec.domain.within(r.low, r.high))
+
+    def trained_range(self, k: int) -> TrainedRange | None:
+        """Member k's `trained_ranges` as a checkpoint records it (None: learned from none)."""
+        return trained_range_of(*self.trained_ranges[k])
 
 
 def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
@@ -341,9 +365,14 @@ def train(
                                loss=cfg.est_loss), spec.n_actions)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
+    # What each member's estimator learns from, s and s' (`TrainResult.trained_ranges`).
+    seen = np.stack([np.full((k_n, spec.n_state), np.inf), np.full((k_n, spec.n_state),
+                                                                    -np.inf)], axis=1)
     for k, core in enumerate(core_init or []):
         if core is not None and len(core):
             replay.seed_member(k, core.merged())
+            both = np.concatenate([core.merged().states, core.merged().next_states])
+            seen[k] = _widened(seen[k:k + 1], both[None], both[None])[0]
     learns = torch.tensor([not m.frozen for m in members])
     # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
     # None without margins: the state itself, no extra rows to build or evaluate.
@@ -371,7 +400,8 @@ def train(
 
     while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps):
         eps = epsilon_at(episode, cfg)
-        s = torch.as_tensor(env.states, dtype=torch.float32)
+        env_states = np.array(env.states, dtype=np.float64)  # a copy: step may write in place
+        s = torch.as_tensor(env_states, dtype=torch.float32)
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         with torch.no_grad():
@@ -386,6 +416,9 @@ def train(
 
         # Lines 14-20: execute, read G(l'), store into the buffers.
         out = env.step(actions.numpy())
+        live = ~finished  # a member past its last episode keeps stepping, learning nothing kept
+        seen[live] = _widened(seen[live], env_states[live],
+                              np.asarray(out["next_states"])[live])
         s_next = torch.as_tensor(out["next_states"], dtype=torch.float32)
         dqn.replay.add({
             "states": s, "actions": actions, "rewards": torch.as_tensor(out["rewards"]),
@@ -443,7 +476,16 @@ def train(
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
     return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
-                       step, wall, updates)
+                       seen, step, wall, updates)
+
+
+def _widened(seen: np.ndarray, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+    """(K, 2, S) [low, high] ranges widened by each member's (K, n, S) or (K, S) states."""
+    if states.ndim == 2:
+        states, next_states = states[:, None], next_states[:, None]
+    low = np.minimum(states.min(axis=1), next_states.min(axis=1))
+    high = np.maximum(states.max(axis=1), next_states.max(axis=1))
+    return np.stack([np.minimum(seen[:, 0], low), np.maximum(seen[:, 1], high)], axis=1)
 
 
 # --set KEY=VALUE on a TrainConfig: train, experiment and the training bench

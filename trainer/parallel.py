@@ -67,6 +67,7 @@ def save_result(result: TrainResult, folder: Path) -> None:
         _layers_to(f"final.{k}", layers, tensors)
     for k, layers in enumerate(result.controller_layers):
         _layers_to(f"ctrl.{k}", layers, tensors)
+    tensors["trained_ranges"] = np.ascontiguousarray(result.trained_ranges)
     for k, core in enumerate(result.replay_cores):
         for group, items in (("safe", core.safe), ("unsafe", core.unsafe)):
             for f, a in items.stored().columns().items():
@@ -103,6 +104,7 @@ def load_result(folder: Path, spec: SystemSpec | None = None) -> TrainResult:
         final_layers=[_layers_from(f"final.{k}", tensors) for k in range(len(members))],
         replay_cores=cores,
         controller_layers=[_layers_from(f"ctrl.{k}", tensors) for k in range(len(members))],
+        trained_ranges=tensors["trained_ranges"],
         steps=doc["steps"], wall_s=doc["wall_s"], updates=doc["updates"],
     )
 
@@ -115,6 +117,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
     final: list[Layers | None] = [None] * n
     cores: list[ReplayCore | None] = [None] * n
     ctrls: list[Layers | None] = [None] * n
+    ranges = np.zeros((n, *parts[0].trained_ranges.shape[1:]))
     records: list[EpisodeRecord] = []
     snapshots: dict[tuple[int, int], Layers] = {}
     for part, idx in zip(parts, order, strict=True):
@@ -123,6 +126,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
             final[k] = part.final_layers[local]
             cores[k] = part.replay_cores[local]
             ctrls[k] = part.controller_layers[local]
+            ranges[k] = part.trained_ranges[local]
         records += [replace(r, member=idx[r.member]) for r in part.records]
         snapshots.update({(idx[k], ep): v for (k, ep), v in part.snapshots.items()})
     records.sort(key=lambda r: (r.member, r.episode))
@@ -130,7 +134,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
         config=parts[0].config, members=members, spec=parts[0].spec,  # type: ignore[arg-type]
         records=records, snapshots=snapshots, final_layers=final,  # type: ignore[arg-type]
         replay_cores=cores, controller_layers=ctrls,  # type: ignore[arg-type]
-        steps=max(p.steps for p in parts), wall_s=wall_s,
+        trained_ranges=ranges, steps=max(p.steps for p in parts), wall_s=wall_s,
         updates=max(p.updates for p in parts),
     )
 

@@ -22,7 +22,6 @@ from trainer.closed_loop import (
     greedy_controller,
     summary_row,
 )
-from trainer.estimator import Estimator
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q
@@ -58,8 +57,7 @@ def closed_loop_final(
     with progress_bar(len(masked), "closed loop", cfg.progress) as bar:
         for i, k in enumerate(masked):
             m = result.members[k]
-            est = Estimator(result.spec, result.final_layers[k], train_cfg.est_activation,
-                            train_cfg.mask_threshold)
+            est = result.estimator(k, train_cfg.mask_threshold)  # as its checkpoint serves
             cal = calibrate(est, system, truth, rule)
             served = est.with_margin(cal.report.margin, cal.report.threshold)
             ctrl = dict(CONTROLLERS)

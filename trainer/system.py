@@ -8,11 +8,12 @@ outputs G(l) define the trusted unsafe signal.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from functools import cached_property
 from typing import Annotated, Any
 
@@ -213,6 +214,7 @@ class Domain:
     """
 
     OUT_OF_BOUNDS = "state_out_of_bounds"
+    UNTRAINED = "state_not_trained_on"
     LEFT_LOCATION = "monitor_leaves_location"
     UNREACHED_LOCATION = "location_unreached"
     UNSAFE_LOCATION = "location_unsafe"
@@ -233,11 +235,11 @@ class Domain:
             np.where(high_known, self.high, 0.0) - reach, -F32_MAX))
         self._hi = np.where(high_known, self.high, np.minimum(
             np.where(low_known, self.low, 0.0) + reach, F32_MAX))
-        self.fingerprint = hashlib.sha256(json.dumps(
-            {"low": self._lo.tolist(), "high": self._hi.tolist(),
-             "monitor": spec.monitor.to_json()}, sort_keys=True).encode()).hexdigest()[:32]
-        """What decides this domain's verdicts (bounds, monitor): two specs with the same
-        fingerprint refuse the same states and transitions."""
+        self._declared = (self._lo, self._hi)
+        """The system's own bounds (`within` narrows `_lo`, `_hi` inside them)."""
+        self.trained: tuple[np.ndarray, np.ndarray] | None = None
+        """The range of the states an estimator learned from, where `within` set one."""
+        self._fingerprint(spec.monitor)
         monitor = spec.monitor
         self._monitor = monitor
         self._actions = np.arange(spec.n_actions, dtype=np.float64)[None, :]
@@ -285,6 +287,32 @@ class Domain:
         # has no such check (bounds still apply), while every other location keeps its own.
         self._checked = np.array([at in leaves and evaluable[at] for at in range(n_loc)],
                                  dtype=bool)
+
+    def _fingerprint(self, monitor: Monitor) -> None:
+        doc: dict[str, Any] = {"low": self._lo.tolist(), "high": self._hi.tolist(),
+                               "monitor": monitor.to_json()}
+        if self.trained is not None:  # bounds alone do not say which rule refuses
+            doc["trained"] = [a.tolist() for a in self.trained]
+        self.fingerprint = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:32]
+        """What decides this domain's verdicts (bounds, monitor): two domains with the same
+        fingerprint refuse the same states and transitions."""
+
+    def within(self, low: Sequence[float], high: Sequence[float]) -> Domain:
+        """This domain narrowed to the range of the states an estimator learned from.
+
+        The network has seen nothing outside that range: its answers there are
+        extrapolation, which no training vouches for, so a state beyond it on any
+        dimension is out of domain (`UNTRAINED`), inside the system's bounds or not.
+        """
+        lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        if lo.shape != self._lo.shape or hi.shape != self._lo.shape or not (
+                np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
+            raise ValueError(f"a trained range is finite low <= high for each of {self.names}")
+        out = copy.copy(self)
+        out.trained = (lo, hi)
+        out._lo, out._hi = np.maximum(self._lo, lo), np.minimum(self._hi, hi)
+        out._fingerprint(self._monitor)
+        return out
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
                 ) -> np.ndarray | None:
@@ -489,9 +517,15 @@ class Domain:
         for j, name in enumerate(self.names):
             v = float(state[j])
             if not self._lo[j] <= v <= self._hi[j]:
+                lo, hi = self._declared[0][j], self._declared[1][j]
+                if self.trained is not None and lo <= v <= hi:
+                    return (f"{self.UNTRAINED}: {name} = {v!r} is outside the states the "
+                            f"estimator learned from, {name} in [{float(self.trained[0][j])!r}, "
+                            f"{float(self.trained[1][j])!r}] (the system's domain is "
+                            f"[{float(lo)!r}, {float(hi)!r}])")
                 # Shortest round-trip digits: 4.0000001 must not read as 4 beside [-4, 4].
                 return (f"{self.OUT_OF_BOUNDS}: {name} = {v!r} is outside the domain "
-                        f"[{float(self._lo[j])!r}, {float(self._hi[j])!r}]"
+                        f"[{float(lo)!r}, {float(hi)!r}]"
                         + ("" if np.isfinite(v) else " (not a finite number)"))
         return ""
 

@@ -98,7 +98,9 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
             save_checkpoint, path, base.spec, export.layers, export.activation,
             base.served_threshold, provenance, {}, export.replay_core,
             mask_margin=base.meta.mask_margin, floors=export.floors,
-            floor_sources=export.floor_sources, overwrite=body.overwrite)
+            floor_sources=export.floor_sources, overwrite=body.overwrite,
+            # The base's: what its versions serve (online learning does not widen it).
+            trained_range=base.meta.trained_range)
     except FileExistsError:  # another write of this name got there first
         raise _exists(name) from None
     except OSError as e:

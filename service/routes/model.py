@@ -110,6 +110,8 @@ def model_info(snap: Snapshot, settings: Settings) -> ModelInfo:
         floor=None if snap.estimator.floor is None else "base",
         floors=len(snap.estimator.floors()),
         transitions_seen=snap.transitions_seen,
+        trained_range=None if (trained := snap.estimator.domain.trained) is None
+        else {"low": trained[0].tolist(), "high": trained[1].tolist()},
         published_at=snap.published_at,
         provenance=_no_paths(snap.meta.provenance.model_dump(mode="json")),
         metrics=_no_paths(snap.meta.metrics),
