@@ -475,6 +475,11 @@ def train(
     final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
+    # The network saw the states in float32: the range holds those values too (a core
+    # stores them so, and a client may send them so).
+    with np.errstate(over="ignore"):
+        seen = np.stack([np.minimum(seen[:, 0], seen[:, 0].astype(np.float32)),
+                         np.maximum(seen[:, 1], seen[:, 1].astype(np.float32))], axis=1)
     return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
                        seen, step, wall, updates)
 

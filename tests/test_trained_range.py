@@ -1,0 +1,136 @@
+"""Fail closed beyond the training data: a checkpoint vouches only within the range of the
+states its estimator learned from (`Domain.within`, `CheckpointMeta.trained_range`)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_wire
+from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, trained_range_of
+from trainer.loop import Member, TrainConfig, train
+from trainer.parallel import train_parallel
+from trainer.system import pendulum_spec
+
+AUTH = {"Authorization": f"Bearer {WRITE_TOKEN}"}
+CFG = replace(TrainConfig(), episodes=12, learning_starts=40)
+
+
+def test_within_narrows_the_bounds_and_names_the_range_it_refuses_by() -> None:
+    spec = pendulum_spec()
+    declared = spec.domain
+    domain = declared.within([-0.5, -2.0], [0.5, 3.0])
+    states = np.array([[0.0, 0.0], [0.0, 2.5], [0.0, -2.5], [0.0, 9.0], [0.0, 3.0]])
+    assert declared.outside(states, 0).tolist() == [False, False, False, True, False]
+    out = domain.outside(states, 0)
+    assert out is not None and out.tolist() == [False, False, True, True, False]
+    why = domain.reasons(states, 0, out)
+    assert why[2] == ("state_not_trained_on: omega = -2.5 is outside the states the estimator "
+                      "learned from, omega in [-2.0, 3.0] (the system's domain is [-8.0, 8.0])")
+    assert why[3].startswith("state_out_of_bounds: omega = 9.0 is outside the domain [-8.0, 8.0]")
+    # Other verdicts, so another fingerprint; the system's own domain is untouched.
+    assert domain.fingerprint != declared.fingerprint and declared.trained is None
+    assert spec.domain is declared
+    for low, high in (([0.0], [1.0]), ([0.0, 1.0], [1.0, 0.0]), ([0.0, np.nan], [1.0, 1.0])):
+        with pytest.raises(ValueError, match="finite low <= high"):
+            declared.within(low, high)
+
+
+def test_training_records_the_range_of_what_each_member_learned_from() -> None:
+    result = train(CFG, [Member("double", 0), Member("single", 1)])
+    assert result.trained_ranges.shape == (2, 2, 2)
+    for k in range(2):
+        low, high = result.trained_ranges[k]
+        core = result.replay_cores[k].merged()
+        both = np.concatenate([core.states, core.next_states])
+        # The core is a sample of what the member learned from: inside the range.
+        assert (both.min(axis=0) >= low).all() and (both.max(axis=0) <= high).all()
+        assert (low < high).all()
+        est = result.estimator(k, 0.0)
+        assert est.domain.trained is not None
+        np.testing.assert_array_equal(est.domain.trained[0], low)
+        beyond = np.array([[0.0, high[1] + 0.01], [0.0, 0.0]])
+        res = est.query(beyond, "Upright")
+        assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, False]
+        assert res.all_blocked[0] and res.reasons[0].startswith("state_not_trained_on")
+    # Parallel workers report the same ranges as one process running the same members.
+    par = train_parallel(CFG, [Member("double", 0)], workers=1)
+    alone = train(CFG, [Member("double", 0)])
+    np.testing.assert_array_equal(par.trained_ranges, alone.trained_ranges)
+
+
+def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
+        tmp_path: Path) -> None:
+    from trainer import cli
+
+    out = tmp_path / "t.safetensors"
+    assert cli.main(["train", "--episodes", "12", "--no-calibrate", "--quiet",
+                     "--calibration-episodes", "2", "--out", str(out)]) == 0
+    ck = load_checkpoint(out)
+    r = ck.meta.trained_range
+    assert r is not None and len(r.low) == len(r.high) == 2
+    est = ck.estimator()
+    beyond = [[0.0, r.high[1] + 0.5]]
+    res = est.query(beyond, "Upright", threshold=-1.0)  # even a threshold that allows all
+    assert res.out_of_domain is not None and res.out_of_domain[0] and res.mask.sum() == 0
+    # calibrate judges and writes the same network on the same range.
+    judged = tmp_path / "c.safetensors"
+    cli.main(["calibrate", str(out), "--out", str(judged), "--candidates", "0.9",
+              "--margins", "0", "--calibration-episodes", "2", "--allow-unsafe"])
+    assert load_checkpoint(judged).meta.trained_range == r
+
+
+def test_a_trained_range_that_does_not_fit_the_system_is_refused(tmp_path: Path) -> None:
+    ck = make_checkpoint(tmp_path / "a.safetensors")
+    path = tmp_path / "b.safetensors"
+    with pytest.raises(CheckpointError, match="trained_range"):
+        save_checkpoint(path, ck.spec, ck.layers, "tanh", -0.8, ck.meta.provenance,
+                        trained_range=trained_range_of(np.zeros(3), np.ones(3)))
+    assert not path.exists()
+    assert trained_range_of(np.full(2, np.inf), np.full(2, -np.inf)) is None  # saw nothing
+
+
+def test_the_service_refuses_queries_beyond_the_range_and_keeps_taking_transitions(
+        tmp_path: Path) -> None:
+    src = make_checkpoint(tmp_path / "src.safetensors", vouched=True)
+    ranged = tmp_path / "ranged.safetensors"
+    save_checkpoint(ranged, src.spec, src.layers, "tanh", -0.8, src.meta.provenance, {},
+                    src.replay_core, calibration=src.meta.calibration,
+                    trained_range=trained_range_of(np.array([-0.6, -2.0]), np.array([0.6, 2.0])))
+    app = create_app(Settings(checkpoint=ranged, data_dir=tmp_path / "data",
+                              write_token=WRITE_TOKEN, publish_every=5, gc_freeze=False))
+    with TestClient(app) as client:
+        model = client.get("/v1/model").json()
+        assert model["trained_range"] == {"low": [-0.6, -2.0], "high": [0.6, 2.0]}
+        r = client.post("/v1/masks", json={"states": [[0.0, 1.0], [0.0, 3.0]],
+                                           "location": "Upright", "threshold": -1.0}).json()
+        assert r["out_of_domain"] == [False, True] and r["mask"][1] == [0, 0]
+        assert r["reason"][1].startswith("state_not_trained_on: omega = 3.0")
+        one = client.post("/v1/mask", json={"state": [0.0, 3.0], "location": "Upright"}).json()
+        assert one["out_of_domain"] and one["all_blocked"]
+        # Transitions there are data of the system: taken, and learned from.
+        rows = pendulum_wire(20)
+        rows[0] = {**rows[0], "state": [0.0, 3.0]}
+        ack = client.post("/v1/transitions", json=rows, headers=AUTH)
+        assert ack.status_code == 200, ack.text
+        learner = client.app.state.svc.learner
+        assert learner.wait_idle(60)
+        status = client.get("/v1/learner").json()
+        assert status["quarantined"] == 0 and status["model_version"] > model["version"]
+        # The online versions keep the base's range, and so does the file written of one.
+        after = client.post("/v1/masks", json={"states": [[0.0, 3.0]], "location": "Upright",
+                                               "threshold": -1.0}).json()
+        assert after["out_of_domain"] == [True] and after["model_version"] > model["version"]
+        w = client.post("/v1/checkpoints", json={"name": "online"}, headers=AUTH)
+        assert w.status_code == 201, w.text
+    written = load_checkpoint(tmp_path / "data" / "checkpoints" / "online.safetensors")
+    assert written.meta.trained_range == load_checkpoint(ranged).meta.trained_range
+    assert json.loads(json.dumps(written.meta.trained_range.model_dump())) == {
+        "low": [-0.6, -2.0], "high": [0.6, 2.0]}
