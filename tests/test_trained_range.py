@@ -67,7 +67,7 @@ def test_training_records_the_range_of_what_each_member_learned_from() -> None:
 
 
 def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
-        tmp_path: Path) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from trainer import cli
 
     out = tmp_path / "t.safetensors"
@@ -85,6 +85,12 @@ def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
     cli.main(["calibrate", str(out), "--out", str(judged), "--candidates", "0.9",
               "--margins", "0", "--calibration-episodes", "2", "--allow-unsafe"])
     assert load_checkpoint(judged).meta.trained_range == r
+    # evaluate shows the range beside the truth and the system's domain.
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(out), "--episodes", "2", "--no-png"]) == 0
+    said = capsys.readouterr().out
+    assert "learned from (its trained range, beyond which queries are out of domain)" in said
+    assert f"  omega: domain [-8, 8]; truth [-2, 2]; learned from [{r.low[1]:.6g}, " in said
 
 
 def test_a_trained_range_that_does_not_fit_the_system_is_refused(tmp_path: Path) -> None:

@@ -333,15 +333,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         print("no exact truth for this system: judged by closed-loop rollouts only (a "
               "system file with a truth hook gives one: --system FILE)")
-    # Where the truth and the training data reach, beside the domain the service answers
-    # in: a calibration vouches only where its truth and episodes went (docs/SHIELD.md).
-    core = ck.replay_core
-    sets = {"truth": truth.states if truth is not None else np.zeros((0, ck.spec.n_state)),
-            "learned from": np.zeros((0, ck.spec.n_state)) if core is None else np.concatenate(
-                [core.merged().states, core.merged().next_states])}
+    # Where the truth and the training data reach, beside the system's domain: a
+    # calibration vouches only where its truth and episodes went (docs/SHIELD.md).
+    core, trained = ck.replay_core, ck.meta.trained_range
+    none = np.zeros((0, ck.spec.n_state))
+    sets = {"truth": truth.states if truth is not None else none,
+            # The trained range where the file has one (queries beyond it are refused),
+            # else the span of its replay core, a sample of what it learned from.
+            "learned from": np.array([trained.low, trained.high]) if trained is not None
+            else none if core is None else np.concatenate([core.merged().states,
+                                                           core.merged().next_states])}
     if any(len(s) for s in sets.values()):
-        print("\nstates the truth holds and the checkpoint learned from (its replay core), per "
-              "dimension, against the domain queries are answered in:")
+        learned = ("its trained range, beyond which queries are out of domain"
+                   if trained is not None else "its replay core")
+        print(f"\nstates the truth holds and the checkpoint learned from ({learned}), per "
+              "dimension, against the system's domain:")
         for line in ck.spec.domain.spans(sets):
             print(f"  {line}")
     region = truth is not None and system is not None and starts_anywhere(system)
