@@ -613,6 +613,9 @@ def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to
         return real_load(checkpoint, reader, publish)
 
     learner._load = slow_load
+    # Long enough for the (nice) learner to take the command on a busy machine; the load
+    # itself is held until released, so the wait still runs out.
+    monkeypatch.setattr(common, "LEARNER_TIMEOUT_S", 5.0)
     before = client.get("/v1/model").json()["version"]
     r = client.post("/v1/model/reload", json={"name": "next"}, headers=AUTH)
     assert r.status_code == 503 and loading.is_set(), r.text

@@ -13,10 +13,9 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_wire
+from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_wire, wait_until
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, trained_range_of
 from trainer.loop import Member, TrainConfig, train
-from trainer.parallel import train_parallel
 from trainer.system import pendulum_spec
 
 AUTH = {"Authorization": f"Bearer {WRITE_TOKEN}"}
@@ -60,10 +59,26 @@ def test_training_records_the_range_of_what_each_member_learned_from() -> None:
         res = est.query(beyond, "Upright")
         assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, False]
         assert res.all_blocked[0] and res.reasons[0].startswith("state_not_trained_on")
-    # Parallel workers report the same ranges as one process running the same members.
-    par = train_parallel(CFG, [Member("double", 0)], workers=1)
-    alone = train(CFG, [Member("double", 0)])
-    np.testing.assert_array_equal(par.trained_ranges, alone.trained_ranges)
+    # A member's range is its own: the same alone as beside others.
+    alone = train(CFG, [Member("single", 1)])
+    np.testing.assert_array_equal(alone.trained_ranges[0], result.trained_ranges[1])
+
+
+def test_the_range_skips_what_no_state_is_and_stays_within_the_system() -> None:
+    from trainer.loop import _as_trained, _widened
+
+    spec = pendulum_spec()
+    seen = np.stack([np.full((1, 2), np.inf), np.full((1, 2), -np.inf)], axis=1)
+    seen = _widened(seen, np.array([[np.nan, 0.2]]), np.array([[0.1, 0.4]]))
+    np.testing.assert_array_equal(seen[0], [[0.1, 0.2], [0.1, 0.4]])  # the NaN skipped
+    seen = _widened(seen, np.array([[0.0, np.inf]]), np.array([[0.0, 0.0]]))
+    low, high = _as_trained(seen, spec)[0]
+    assert high[1] == 8.0 and np.isfinite(low).all()  # within the system's bounds
+    assert low[0] < 0.0 and np.float32(low[0]) < np.float32(0.0)  # a float32 step below
+    assert trained_range_of(low, high) is not None
+    nothing = _as_trained(np.stack([np.full((1, 2), np.inf), np.full((1, 2), -np.inf)],
+                                   axis=1), spec)[0]
+    assert trained_range_of(*nothing) is None
 
 
 def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
@@ -101,6 +116,13 @@ def test_a_trained_range_that_does_not_fit_the_system_is_refused(tmp_path: Path)
                         trained_range=trained_range_of(np.zeros(3), np.ones(3)))
     assert not path.exists()
     assert trained_range_of(np.full(2, np.inf), np.full(2, -np.inf)) is None  # saw nothing
+    # A file without a range is written as before the field: older readers read it.
+    from safetensors import safe_open
+
+    from trainer.checkpoint import META_KEY
+
+    with safe_open(str(tmp_path / "a.safetensors"), "np") as f:
+        assert "trained_range" not in json.loads(f.metadata()[META_KEY])
 
 
 def test_the_service_refuses_queries_beyond_the_range_and_keeps_taking_transitions(
@@ -127,6 +149,8 @@ def test_the_service_refuses_queries_beyond_the_range_and_keeps_taking_transitio
         ack = client.post("/v1/transitions", json=rows, headers=AUTH)
         assert ack.status_code == 200, ack.text
         learner = client.app.state.svc.learner
+        last = ack.json()["last_seq"]
+        wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] >= last, 60)
         assert learner.wait_idle(60)
         status = client.get("/v1/learner").json()
         assert status["quarantined"] == 0 and status["model_version"] > model["version"]

@@ -11,6 +11,7 @@ thresholds below leave a margin and are far above the trivial predictors
 from __future__ import annotations
 
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,6 +171,7 @@ def test_train_parallel_matches_per_worker_serial_runs() -> None:
                                           strict=True):
                 np.testing.assert_array_equal(wa, wb)
                 np.testing.assert_array_equal(ba, bb)
+            np.testing.assert_array_equal(part.trained_ranges[local], par.trained_ranges[k])
 
 
 def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> None:
@@ -237,3 +239,32 @@ def test_training_runs_in_inference_mode() -> None:
           progress=lambda *_: seen.append(torch.is_inference_mode_enabled()))
     assert seen and all(seen)
     assert not torch.is_inference_mode_enabled()  # and nothing of it leaks out
+
+
+def test_a_failed_worker_stops_the_others_and_is_the_one_named() -> None:
+    # Worker 1's member cannot train; worker 0's would run for hours. The run must end at
+    # once with worker 1's error, and leave no worker training for nobody.
+    cfg = replace(TrainConfig(), episodes=10**6, learning_starts=20)
+    with pytest.raises(RuntimeError, match=r"training worker 1 failed \(exit 1\)") as info:
+        train_parallel(cfg, [Member("double", 0), Member("triple", 1)],  # type: ignore[arg-type]
+                       workers=2)
+    assert "variant must be one of" in str(info.value)
+
+
+def test_a_worker_whose_parent_is_gone_stops_by_itself(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    # A parent killed outright (SIGKILL; SIGTERM runs no clean-up either) cannot stop its
+    # workers: each one checks at every progress report that its parent is still the same.
+    import json
+    import os
+
+    import trainer.parallel as parallel
+
+    (tmp_path / "job.json").write_text(json.dumps({
+        "config": replace(TrainConfig(), episodes=10**6, learning_starts=20).to_json(),
+        "members": [{"variant": "double", "seed": 0}], "snapshot_episodes": []}))
+    parents = iter([os.getppid(), os.getppid(), 1])  # at start, first report, then orphaned
+    monkeypatch.setattr(parallel.os, "getppid", lambda: next(parents, 1))
+    with pytest.raises(SystemExit, match="the process that started this training worker is gone"):
+        parallel._worker(tmp_path)
+    assert (tmp_path / "progress").read_text() == "1"  # it reported once, then stopped

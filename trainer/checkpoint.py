@@ -318,6 +318,8 @@ def save_checkpoint(
         tensors={n: TensorInfo(**t) for n, t in _tensor_table(tensors).items()},
     )
     doc = meta.model_dump(mode="json", by_alias=True)
+    if doc["trained_range"] is None:  # left out: readers from before the field read the file
+        del doc["trained_range"]
     doc["sha256"] = _digest(doc, tensors)
     payload = st_save(tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)})
     target = Path(path)

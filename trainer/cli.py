@@ -84,8 +84,8 @@ def _print_calibration(cal: Calibration) -> None:
     elif not any(t["falls"] is not None for t in cal.tried):
         print("calibration FAILED: every candidate (margin, threshold) leaks on the exact "
               "truth: at each, the mask allows an action that leaves the viable set, so none "
-              "was rolled out. Train longer or more widely, or try more blocking candidates "
-              "(higher --candidates, larger --margins)")
+              "can pass whatever its rollouts show. Train longer or more widely, or try more "
+              "blocking candidates (higher --candidates, larger --margins)")
     else:
         print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
               "controller from falling, without leaks where a truth exists. Where even the "
@@ -341,11 +341,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             # The trained range where the file has one (queries beyond it are refused),
             # else the span of its replay core, a sample of what it learned from.
             "learned from": np.array([trained.low, trained.high]) if trained is not None
-            else none if core is None else np.concatenate([core.merged().states,
-                                                           core.merged().next_states])}
+            else none if core is None else np.concatenate([(m := core.merged()).states,
+                                                           m.next_states])}
     if any(len(s) for s in sets.values()):
         learned = ("its trained range, beyond which queries are out of domain"
-                   if trained is not None else "its replay core")
+                   if trained is not None else "its replay core" if len(sets["learned from"])
+                   else "nothing recorded")
         print(f"\nstates the truth holds and the checkpoint learned from ({learned}), per "
               "dimension, against the system's domain:")
         for line in ck.spec.domain.spans(sets):

@@ -240,8 +240,10 @@ class TrainResult:
     """Each member's controller Q-network (input state / scale) when it finished."""
     trained_ranges: np.ndarray
     """(K, 2, n_state): per member, the lowest and highest value of each state dimension
-    among the states (s and s') its estimator learned from, until its last episode ended
-    (a seeded core's included); low above high where it learned from none."""
+    among the states (s and s') its training put into the estimator's buffers until its
+    last episode ended (a seeded core's included; a network it started from counts only
+    through that core), as `_as_trained` records them; low above high where there were
+    none."""
     steps: int
     """Environment steps of the longest-running member (= batched iterations)."""
     wall_s: float
@@ -371,7 +373,8 @@ def train(
     for k, core in enumerate(core_init or []):
         if core is not None and len(core):
             replay.seed_member(k, core.merged())
-            both = np.concatenate([core.merged().states, core.merged().next_states])
+            merged = core.merged()
+            both = np.concatenate([merged.states, merged.next_states])
             seen[k] = _widened(seen[k:k + 1], both[None], both[None])[0]
     learns = torch.tensor([not m.frozen for m in members])
     # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
@@ -475,22 +478,34 @@ def train(
     final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
-    # The network saw the states in float32: the range holds those values too (a core
-    # stores them so, and a client may send them so).
-    with np.errstate(over="ignore"):
-        seen = np.stack([np.minimum(seen[:, 0], seen[:, 0].astype(np.float32)),
-                         np.maximum(seen[:, 1], seen[:, 1].astype(np.float32))], axis=1)
     return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
-                       seen, step, wall, updates)
+                       _as_trained(seen, spec), step, wall, updates)
+
+
+def _as_trained(seen: np.ndarray, spec: SystemSpec) -> np.ndarray:
+    """Ranges of values seen as the ranges a checkpoint records: widened by one float32
+    step each way, since the network saw the states in float32 and a client may send
+    them so (a core stores them so; any decimal that reads back as a float32 lies within
+    half a step of it), then kept within the system's bounds, finite (a state beyond
+    them, an infinity included, is refused by those anyway)."""
+    with np.errstate(over="ignore"):
+        low32, high32 = seen[:, 0].astype(np.float32), seen[:, 1].astype(np.float32)
+        low = np.minimum(seen[:, 0], np.nextafter(low32, np.float32(-np.inf)))
+        high = np.maximum(seen[:, 1], np.nextafter(high32, np.float32(np.inf)))
+    bound_low, bound_high = spec.domain.bounds
+    # A member that saw nothing keeps low above high (`trained_range_of`: no range).
+    return np.stack([np.clip(low, bound_low, bound_high), np.clip(high, bound_low, bound_high)],
+                    axis=1)
 
 
 def _widened(seen: np.ndarray, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
     """(K, 2, S) [low, high] ranges widened by each member's (K, n, S) or (K, S) states."""
     if states.ndim == 2:
         states, next_states = states[:, None], next_states[:, None]
-    low = np.minimum(states.min(axis=1), next_states.min(axis=1))
-    high = np.maximum(states.max(axis=1), next_states.max(axis=1))
-    return np.stack([np.minimum(seen[:, 0], low), np.maximum(seen[:, 1], high)], axis=1)
+    # fmin/fmax: a NaN value (an env's glitch, never learned from as a state) is skipped.
+    low = np.fmin(np.fmin.reduce(states, axis=1), np.fmin.reduce(next_states, axis=1))
+    high = np.fmax(np.fmax.reduce(states, axis=1), np.fmax.reduce(next_states, axis=1))
+    return np.stack([np.fmin(seen[:, 0], low), np.fmax(seen[:, 1], high)], axis=1)
 
 
 # --set KEY=VALUE on a TrainConfig: train, experiment and the training bench

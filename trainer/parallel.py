@@ -178,15 +178,24 @@ def train_parallel(
                     [sys.executable, "-m", "trainer.parallel", str(folder)], env=env,
                     stdout=subprocess.DEVNULL, stderr=err,
                 ))
-        while any(p.poll() is None for p in procs):
-            time.sleep(0.5)
-            if progress is not None:
-                done = [_progress_of(Path(tmp) / f"w{w}") for w in range(workers)]
-                progress(min(done), cfg.episodes)
-        for w, p in enumerate(procs):
-            if p.returncode != 0:
-                err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
-                raise RuntimeError(f"training worker {w} failed (exit {p.returncode}):\n{err}")
+        failed: list[int] = []
+        try:
+            # Until all are done, or one failed: the others' work is then of no use.
+            while None in (codes := [p.poll() for p in procs]) and not any(codes):
+                time.sleep(0.5)
+                if progress is not None:
+                    done = [_progress_of(Path(tmp) / f"w{w}") for w in range(workers)]
+                    progress(min(done), cfg.episodes)
+            failed = [w for w, p in enumerate(procs) if p.returncode]
+        finally:  # also on an interrupt: no worker goes on training for nobody
+            for p in procs:
+                if p.poll() is None:
+                    p.terminate()
+            for p in procs:
+                p.wait()
+        for w in failed:
+            err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
+            raise RuntimeError(f"training worker {w} failed (exit {procs[w].returncode}):\n{err}")
         parts = [load_result(Path(tmp) / f"w{w}",
                              None if system is None else system.spec) for w in range(workers)]
     result = merge_results(parts, order, time.perf_counter() - t0)
@@ -206,8 +215,13 @@ def _worker(folder: Path) -> None:
 
     torch.set_num_threads(1)
     job = json.loads((folder / "job.json").read_text())
+    parent = os.getppid()
 
     def report(done: int, total: int) -> None:
+        # A parent killed outright (SIGKILL, or SIGTERM, which runs no clean-up) cannot
+        # stop its workers: each stops by itself once it finds itself orphaned.
+        if os.getppid() != parent:
+            raise SystemExit("the process that started this training worker is gone")
         (folder / "progress").write_text(str(done))
 
     system = load_system(job["system"]) if job.get("system") else None

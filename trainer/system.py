@@ -300,7 +300,7 @@ class Domain:
     def within(self, low: Sequence[float], high: Sequence[float]) -> Domain:
         """This domain narrowed to the range of the states an estimator learned from.
 
-        The network has seen nothing outside that range: its answers there are
+        Training fed the network nothing outside that range: its answers there are
         extrapolation, which no training vouches for, so a state beyond it on any
         dimension is out of domain (`UNTRAINED`), inside the system's bounds or not.
         """
@@ -311,8 +311,17 @@ class Domain:
         out = copy.copy(self)
         out.trained = (lo, hi)
         out._lo, out._hi = np.maximum(self._lo, lo), np.minimum(self._hi, hi)
+        # Finite on every side now: an out-of-domain state's fallback is judged at the
+        # nearest trained point, not at the untrained state itself (`served_checked`).
+        out.low, out.high = out._lo.copy(), out._hi.copy()
         out._fingerprint(self._monitor)
         return out
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) as every state is compared with them: finite, an open side at
+        `OPEN_SIDE` scales, narrowed by `within` where it was."""
+        return self._lo.copy(), self._hi.copy()
 
     def outside(self, states: np.ndarray, locations: int | np.ndarray, at_unsafe: bool = True
                 ) -> np.ndarray | None:

@@ -62,7 +62,7 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
         _writable(named_path(body.name, svc.settings), body.overwrite)
     try:
         export = await wait_for(svc.learner.export(), "export for a checkpoint",
-                                withdrawn="checkpoint not written",
+                                withdrawn=lambda: "checkpoint not written",
                                 going_on="its weights are not written; write again")
     except LearnerNotRunning as e:  # failed or stopped: its weights are not vouched for
         what_now = ("restart the learner (POST /v1/learner) or reload a checkpoint"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal, TypeVar, overload
 
 from fastapi import HTTPException, Request
@@ -118,14 +118,14 @@ async def json_body(request: Request, model: type[M], required: bool = True) -> 
         raise from_pydantic(e) from None
 
 
-async def wait_for(fut: concurrent.futures.Future[T], what: str, withdrawn: str,
-                   going_on: str) -> T:
+async def wait_for(fut: concurrent.futures.Future[T], what: str,
+                   withdrawn: Callable[[], str], going_on: str) -> T:
     """Await a learner command without blocking the loop; 503 if it does not answer in
     `LEARNER_TIMEOUT_S`, saying what became of it.
 
-    A command the learner has not taken yet is withdrawn (it never runs: `withdrawn`
-    says what the client keeps); one it is carrying out cannot be, and its effect comes
-    when it is done (`going_on` says what that is).
+    A command the learner has not taken yet is withdrawn (it never runs: `withdrawn()`,
+    asked then, says what the client keeps); one it is carrying out cannot be, and its
+    effect comes when it is done (`going_on` says what that is).
     """
     try:
         # Shielded: the timeout must not cancel the command behind the caller's back;
@@ -134,7 +134,7 @@ async def wait_for(fut: concurrent.futures.Future[T], what: str, withdrawn: str,
                                       LEARNER_TIMEOUT_S)
     except TimeoutError:
         if fut.cancel():
-            raise HTTPException(503, f"{withdrawn}: the learner did not take the {what} "
+            raise HTTPException(503, f"{withdrawn()}: the learner did not take the {what} "
                                      f"within {LEARNER_TIMEOUT_S:g} s") from None
         if fut.done():  # finished as the wait ran out
             return fut.result()

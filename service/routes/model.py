@@ -169,11 +169,14 @@ async def reload_model(request: Request) -> ModelInfo:
                                  f"{svc.log.layout.describe()}")
     try:
         snap = await wait_for(svc.learner.rebase(checkpoint), "reload",
-                              withdrawn=f"checkpoint not loaded, {keep}",
-                              going_on="the checkpoint serves when it is loaded "
-                                       "(GET /v1/model names the base then)")
+                              withdrawn=lambda: "checkpoint not loaded, still serving "
+                                                f"model version {svc.store.version}",
+                              going_on="the checkpoint serves if it loads (GET /v1/model "
+                                       "names the base then; GET /v1/learner reports a "
+                                       "failure)")
     except HTTPException:
         raise
     except Exception as e:
-        raise HTTPException(503, f"checkpoint not loaded, {keep}: {e}") from None
+        raise HTTPException(503, "checkpoint not loaded, still serving model version "
+                                 f"{svc.store.version}: {e}") from None  # as it is now
     return model_info(snap, svc.settings)
