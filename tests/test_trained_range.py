@@ -13,7 +13,13 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from service.testing import WRITE_TOKEN, make_checkpoint, pendulum_wire, wait_until
+from service.testing import (
+    WRITE_TOKEN,
+    make_checkpoint,
+    pendulum_wire,
+    random_layers,
+    wait_until,
+)
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, trained_range_of
 from trainer.loop import Member, TrainConfig, train
 from trainer.system import pendulum_spec
@@ -40,6 +46,14 @@ def test_within_narrows_the_bounds_and_names_the_range_it_refuses_by() -> None:
     for low, high in (([0.0], [1.0]), ([0.0, 1.0], [1.0, 0.0]), ([0.0, np.nan], [1.0, 1.0])):
         with pytest.raises(ValueError, match="finite low <= high"):
             declared.within(low, high)
+    # A domain goes only with the system it is of.
+    from trainer.estimator import Estimator
+    from trainer.registry import load_system
+
+    tank = load_system("tank").spec
+    with pytest.raises(ValueError, match="the domain is of states"):
+        Estimator(pendulum_spec(), random_layers(pendulum_spec(), (8,)), "tanh",
+                  domain=tank.domain)
 
 
 def test_training_records_the_range_of_what_each_member_learned_from() -> None:

@@ -381,6 +381,9 @@ class Estimator:
             raise ValueError("the floor estimator must be of the same system")
         self.floor = floor
         self.spec = spec
+        if domain is not None and domain.names != spec.state_names:
+            raise ValueError(f"the domain is of states {domain.names}, the system's are "
+                             f"{spec.state_names}")
         self.domain = spec.domain if domain is None else domain
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
