@@ -132,6 +132,13 @@ class TrainedRange(BaseModel):
     high: list[float]
 
 
+def served_domain(spec: SystemSpec, trained: TrainedRange | None) -> Domain:
+    """The states an estimator of `spec` that learned within `trained` vouches for: the
+    system's domain within that range (None: the system's domain). ValueError for a
+    range that does not fit the system."""
+    return spec.domain if trained is None else spec.domain.within(trained.low, trained.high)
+
+
 def trained_range_of(low: np.ndarray, high: np.ndarray) -> TrainedRange | None:
     """The record of a (low, high) pair of per-dimension arrays; None where nothing was
     learned from (a dimension never seen: low above high, as an empty running min/max)."""
@@ -234,8 +241,7 @@ class Checkpoint:
     @property
     def domain(self) -> Domain:
         """The states it vouches for: the system's domain within the trained range."""
-        r = self.meta.trained_range
-        return self.spec.domain if r is None else self.spec.domain.within(r.low, r.high)
+        return served_domain(self.spec, self.meta.trained_range)
 
     def estimator(self) -> Estimator:
         """The served estimator: floors, margin, `served_threshold` and `domain`."""
@@ -465,11 +471,10 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
                 f"{where}: controller {c.input_dim} -> {c.output_dim} does not fit the system "
                 f"({meta.system.n_state} state dims, {meta.system.n_actions} actions)")
     spec = meta.system
-    if meta.trained_range is not None:
-        try:
-            spec.domain.within(meta.trained_range.low, meta.trained_range.high)
-        except ValueError as e:
-            raise CheckpointError(f"{where}: trained_range: {e}") from None
+    try:
+        served_domain(spec, meta.trained_range)
+    except ValueError as e:
+        raise CheckpointError(f"{where}: trained_range: {e}") from None
     if sizes[0] != spec.input_dim or sizes[-1] != spec.n_actions:
         raise CheckpointError(
             f"{where}: network {sizes[0]} -> {sizes[-1]} does not fit the system "

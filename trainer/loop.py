@@ -42,6 +42,7 @@ from trainer.checkpoint import (
     ReplayCore,
     TrainedRange,
     save_checkpoint,
+    served_domain,
     trained_range_of,
 )
 from trainer.dqn import DQN, masked_epsilon_greedy
@@ -271,9 +272,8 @@ class TrainResult:
     def estimator(self, k: int, threshold: float) -> Estimator:
         """Member k's final estimator as its checkpoint serves it (`save_member`): on the
         system's domain within the range of the states it learned from."""
-        r = self.trained_range(k)
         return Estimator(self.spec, self.final_layers[k], self.config.est_activation, threshold,
-                         domain=None if r is None else self.spec.domain.within(r.low, r.high))
+                         domain=served_domain(self.spec, self.trained_range(k)))
 
     def trained_range(self, k: int) -> TrainedRange | None:
         """Member k's `trained_ranges` as a checkpoint records it (None: learned from none)."""
@@ -372,8 +372,8 @@ def train(
                                                                     -np.inf)], axis=1)
     for k, core in enumerate(core_init or []):
         if core is not None and len(core):
-            replay.seed_member(k, core.merged())
             merged = core.merged()
+            replay.seed_member(k, merged)
             both = np.concatenate([merged.states, merged.next_states])
             seen[k] = _widened(seen[k:k + 1], both[None], both[None])[0]
     learns = torch.tensor([not m.frozen for m in members])

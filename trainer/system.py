@@ -510,7 +510,7 @@ class Domain:
     def spans(self, sets: Mapping[str, np.ndarray]) -> list[str]:
         """Per dimension, 'name: domain [low, high]; label [min, max]; ...' for each named
         (n, n_state) set of states (an empty one is left out): how far a truth and the
-        training data reach, beside the domain the service answers in."""
+        training data reach, beside this domain's bounds."""
         ranges = {label: (np.min(s, axis=0), np.max(s, axis=0))
                   for label, s in sets.items() if len(s)}
         return [f"{name}: domain [{self._lo[j]:.6g}, {self._hi[j]:.6g}]" + "".join(
