@@ -156,27 +156,27 @@ async def reload_model(request: Request) -> ModelInfo:
     """Load another checkpoint; the learner restarts from it (buffers: its core + the log)."""
     body = await json_body(request, ReloadRequest, required=False)
     svc = service(request)
-    keep = f"still serving model version {svc.store.version}"
+    def keep() -> str:  # the version serving when the answer is given
+        return f"still serving model version {svc.store.version}"
+
     try:
         checkpoint = await read_checkpoint(svc, body.name if body else None)
     except CheckpointError as e:
-        raise BadInput([field_error(("body", "name"), f"checkpoint not loaded, {keep}: {e}")]
+        raise BadInput([field_error(("body", "name"), f"checkpoint not loaded, {keep()}: {e}")]
                        ) from None
     theirs = Layout.of(checkpoint.spec)
     if not theirs.compatible(svc.log.layout):
-        raise HTTPException(409, f"checkpoint not loaded, {keep}: it is for system "
+        raise HTTPException(409, f"checkpoint not loaded, {keep()}: it is for system "
                                  f"{theirs.describe()}, the transition log holds "
                                  f"{svc.log.layout.describe()}")
     try:
         snap = await wait_for(svc.learner.rebase(checkpoint), "reload",
-                              withdrawn=lambda: "checkpoint not loaded, still serving "
-                                                f"model version {svc.store.version}",
+                              withdrawn=lambda: f"checkpoint not loaded, {keep()}",
                               going_on="the checkpoint serves if it loads (GET /v1/model "
                                        "names the base then; GET /v1/learner reports a "
                                        "failure)")
     except HTTPException:
         raise
     except Exception as e:
-        raise HTTPException(503, "checkpoint not loaded, still serving model version "
-                                 f"{svc.store.version}: {e}") from None  # as it is now
+        raise HTTPException(503, f"checkpoint not loaded, {keep()}: {e}") from None
     return model_info(snap, svc.settings)
