@@ -178,3 +178,16 @@ def test_the_service_refuses_queries_beyond_the_range_and_keeps_taking_transitio
     assert written.meta.trained_range == load_checkpoint(ranged).meta.trained_range
     assert json.loads(json.dumps(written.meta.trained_range.model_dump())) == {
         "low": [-0.6, -2.0], "high": [0.6, 2.0]}
+
+
+def test_a_copy_of_a_spec_with_other_bounds_judges_by_its_own() -> None:
+    # pydantic copies the instance's dict: a domain derived (and cached) before the copy
+    # must not be the copy's, or a spec narrowed by model_copy would judge by the old one.
+    spec = pendulum_spec()
+    assert spec.domain.outside(np.array([[0.0, 1.9]]), 0) is None  # derived, cached
+    narrow = spec.model_copy(update={"state": [
+        spec.state[0], spec.state[1].model_copy(update={"low": -1.5, "high": 1.5})]})
+    out = narrow.domain.outside(np.array([[0.0, 1.9]]), 0)
+    assert out is not None and out.tolist() == [True]
+    assert narrow.monitor is not spec.monitor and spec.domain.outside(
+        np.array([[0.0, 1.9]]), 0) is None

@@ -131,6 +131,17 @@ class SystemSpec(BaseModel):
     def monitor(self) -> Monitor:
         return monitor_from_json(self.monitor_doc)
 
+    def model_copy(self, *, update: Mapping[str, Any] | None = None,
+                   deep: bool = False) -> SystemSpec:
+        """A copy, with what this spec derived from its fields (`monitor`, `domain`)
+        derived again: pydantic copies the instance's dict, cached values included, so a
+        copy with other bounds would otherwise judge states by the original's domain."""
+        out = super().model_copy(update=update, deep=deep)
+        for name, attr in vars(SystemSpec).items():
+            if isinstance(attr, cached_property):
+                out.__dict__.pop(name, None)
+        return out
+
     @property
     def state_names(self) -> list[str]:
         return [d.name for d in self.state]
