@@ -8,9 +8,14 @@ clean shutdown commits everything queued before the process exits.
 
 from __future__ import annotations
 
+import asyncio
+import functools
 import logging
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 from fastapi import HTTPException
 
@@ -24,6 +29,8 @@ from service.validation import Validator
 from trainer.checkpoint import Checkpoint, CheckpointError, default_checkpoint_path, load_checkpoint
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 class StartupError(RuntimeError):
@@ -40,10 +47,26 @@ class Service:
     coalescer: MaskCoalescer = field(init=False)
     """Single-state mask queries, several to a forward pass (`service.coalesce`)."""
     _validator: Validator | None = field(init=False, default=None, repr=False)
+    _checks: ThreadPoolExecutor = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.coalescer = MaskCoalescer(self.snapshot, self.refuse_out_of_domain,
                                        self.settings.max_batch)
+        # One thread: batches are checked in the order they came, and only one such
+        # check at a time competes with the event loop for the interpreter.
+        self._checks = ThreadPoolExecutor(1, thread_name_prefix="ingest-checks")
+
+    async def checked(self, check: Callable[..., T], *args: Any) -> T:
+        """`check(*args)` (a batch's validation, `service.validation`) on the ingest
+        thread, not the event loop.
+
+        A batch of transitions takes a millisecond or more to check (the domain, the
+        monitor's labels), far more than a mask query; on the event loop, every query
+        that arrives meanwhile waits for it (docs/DESIGN_NOTES.md, figure 3). Its
+        BadInput reaches the caller as if the check had run inline.
+        """
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._checks, functools.partial(check, *args))
 
     @property
     def validator(self) -> Validator:
@@ -90,6 +113,7 @@ class Service:
         }
 
     def close(self) -> None:
+        self._checks.shutdown(wait=True)  # no request is left to check (the server stopped)
         self.learner.stop()
         self.log.close()
         log.info("service stopped", extra={"last_seq": self.log.last_seq})

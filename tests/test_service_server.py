@@ -288,3 +288,64 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
             assert stats.falls == 0 and stats.mean_length == system.max_steps
     finally:
         server.stop()
+
+
+def test_mask_queries_are_answered_while_a_batch_of_transitions_is_being_checked(
+        checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A batch's checks run off the event loop: a mask query sent while a batch is still
+    being checked is answered at once, and the batch is stored when its check ends.
+
+    The service runs in this process (uvicorn on a loopback port, in a thread) so that
+    the check can be held open; with the check on the event loop the query would wait
+    for it and time out here."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+    from service.testing import free_port
+    from service.validation import Validator
+    from trainer.checkpoint import load_checkpoint
+
+    entered, release = threading.Event(), threading.Event()
+    check = Validator.transitions_json
+
+    def held(self: Validator, body: bytes, batch_id: str | None) -> Any:
+        entered.set()
+        release.wait(30)
+        return check(self, body, batch_id)
+
+    monkeypatch.setattr(Validator, "transitions_json", held)
+    port = free_port()
+    app = create_app(Settings(checkpoint=checkpoint, data_dir=tmp_path / "data",
+                              write_token=TOKEN, gc_freeze=False))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None,
+                                           lifespan="on"))
+    serving = threading.Thread(target=server.run, daemon=True)
+    serving.start()
+    url = f"http://127.0.0.1:{port}"
+    posted: dict[str, Any] = {}
+    try:
+        assert wait_until_started(server)
+        poster = threading.Thread(target=lambda: posted.update(ack=SafetyClient(
+            url, token=TOKEN, timeout=60, retries=0).post_transitions(transitions(5))))
+        poster.start()
+        assert entered.wait(30)
+        with SafetyClient(url, timeout=5, retries=0) as client:
+            answer = client.mask([0.05, 0.1], "Upright")
+        local = load_checkpoint(checkpoint).estimator().query(np.array([[0.05, 0.1]]), "Upright")
+        assert answer.mask == local.mask[0].tolist()
+        assert "ack" not in posted  # answered while the batch is still held
+        release.set()
+        poster.join(30)
+        assert posted["ack"].count == 5
+    finally:
+        release.set()
+        server.should_exit = True
+        serving.join(30)
+
+
+def wait_until_started(server: Any, timeout: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return bool(server.started)

@@ -169,7 +169,7 @@ async def stream(ws: WebSocket) -> None:
 
     async def ingest(mid: Any, body: bytes) -> None:
         try:
-            batch = svc.validator.transitions_json(body, None)
+            batch = await svc.checked(svc.validator.transitions_json, body, None)
             ack = await commit(svc, batch, metrics)
             await send({"type": "ack", "id": mid, **ack.model_dump()})
         except BadInput as e:

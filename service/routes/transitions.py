@@ -47,11 +47,11 @@ async def commit(svc: Service, batch: TransitionBatch, metrics: Metrics) -> Tran
     return ack
 
 
-async def _ndjson(request: Request, validator: Validator, batch_id: str | None
-                  ) -> TransitionBatch:
+async def _ndjson(request: Request, svc: Service, batch_id: str | None) -> TransitionBatch:
     lines: list[tuple[int, bytes]] = []
     pending = b""
     number = 0
+    validator = svc.validator
     limit = validator.max_transitions
     async for chunk in request.stream():
         pending += chunk
@@ -64,6 +64,11 @@ async def _ndjson(request: Request, validator: Validator, batch_id: str | None
             raise bad(("body",), f"at most {limit} transitions per batch")
     if pending.strip():
         lines.append((number + 1, pending))
+    return await svc.checked(_checked_lines, validator, lines, batch_id)
+
+
+def _checked_lines(validator: Validator, lines: list[tuple[int, bytes]],
+                   batch_id: str | None) -> TransitionBatch:
     items = validator.transition_lines(lines)
     return validator.transitions(items, ("body", "line"), batch_id,
                                  numbers=[n for n, _ in lines])
@@ -93,9 +98,10 @@ async def post_transitions(
     svc = service(request)
     kind = media_type(request.headers)
     if kind in NDJSON_TYPES:
-        batch = await _ndjson(request, svc.validator, batch_id)
+        batch = await _ndjson(request, svc, batch_id)
     elif is_json(kind):
-        batch = svc.validator.transitions_json(await request.body(), batch_id)
+        body = await request.body()
+        batch = await svc.checked(svc.validator.transitions_json, body, batch_id)
     else:
         raise unsupported_media(kind, "application/json or application/x-ndjson")
     return await commit(svc, batch, request.app.state.metrics)
