@@ -55,6 +55,7 @@ class Service:
         # One thread: batches are checked in the order they came, and only one such
         # check at a time competes with the event loop for the interpreter.
         self._checks = ThreadPoolExecutor(1, thread_name_prefix="ingest-checks")
+        self._checks.submit(int)  # its thread now, not at the first batch's expense
 
     async def checked(self, check: Callable[..., T], *args: Any) -> T:
         """`check(*args)` (a batch's validation, `service.validation`) on the ingest
@@ -62,8 +63,8 @@ class Service:
 
         A batch of transitions takes a millisecond or more to check (the domain, the
         monitor's labels), far more than a mask query; on the event loop, every query
-        that arrives meanwhile waits for it (docs/DESIGN_NOTES.md, figure 3). Its
-        BadInput reaches the caller as if the check had run inline.
+        that arrives meanwhile waits for it (docs/DESIGN_NOTES.md, "Checks off the event
+        loop"). Its BadInput reaches the caller as if the check had run inline.
         """
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._checks, functools.partial(check, *args))
