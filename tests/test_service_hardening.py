@@ -613,12 +613,18 @@ def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to
         return real_load(checkpoint, reader, publish)
 
     learner._load = slow_load
-    # Long enough for the (nice) learner to take the command on a busy machine; the load
-    # itself is held until released, so the wait still runs out.
-    monkeypatch.setattr(common, "LEARNER_TIMEOUT_S", 5.0)
+    # The (nice) learner may not take the command within a short wait on a busy machine;
+    # such an attempt is withdrawn (part 1: it leaves nothing behind), so ask again until
+    # one is taken. The load itself is held until released, so that wait runs out.
+    monkeypatch.setattr(common, "LEARNER_TIMEOUT_S", 0.5)
     before = client.get("/v1/model").json()["version"]
-    r = client.post("/v1/model/reload", json={"name": "next"}, headers=AUTH)
-    assert r.status_code == 503 and loading.is_set(), r.text
+    for _ in range(40):
+        r = client.post("/v1/model/reload", json={"name": "next"}, headers=AUTH)
+        assert r.status_code == 503, r.text
+        if "did not take the reload" not in r.json()["detail"]:
+            break
+        assert not loading.is_set()  # withdrawn: it never ran
+    assert loading.is_set(), r.text
     said = r.json()["detail"]
     assert "did not finish the reload" in said and "goes on" in said, said
     release_load.set()
