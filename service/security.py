@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from collections.abc import Mapping
 from typing import Annotated, Literal
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.datastructures import Headers
 
+from service.headers import single_header
 from service.settings import ENV_PREFIX, Settings
 
 bearer_scheme = HTTPBearer(
@@ -93,14 +94,16 @@ class Auth:
         return None
 
 
-def authorize(auth: Auth, kind: Literal["read", "write"], headers: Mapping[str, str]) -> None:
-    """The HTTP check of every route: HTTPException (401 asks for Bearer) unless allowed."""
+def authorize(auth: Auth, kind: Literal["read", "write"], headers: Headers) -> None:
+    """The HTTP check of every route: HTTPException (401 asks for Bearer) unless allowed;
+    400 for a request with two Authorization headers, even where reads are open."""
+    authorization = single_header(headers, "authorization")
     if kind == "read":
         if auth.reads_open:
             return
-        problem = auth.problem_read(headers.get("authorization"))
+        problem = auth.problem_read(authorization)
     else:
-        problem = auth.problem_write(headers.get("authorization"))
+        problem = auth.problem_write(authorization)
     if problem is not None:
         status, message = problem
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None

@@ -191,6 +191,62 @@ def test_9_mask_routes_require_json(make_client: Callable[..., TestClient]) -> N
                            ).status_code == 200
 
 
+def test_9_a_header_given_twice_is_refused_and_so_is_a_body_that_is_not_utf8(
+        make_client: Callable[..., TestClient]) -> None:
+    # Two Authorization or Content-Type headers: a proxy may have read the other one.
+    client = make_client()
+    body = b'{"state": [0.0, 0.0], "location": "Upright"}'
+    bearer = f"Bearer {TOKEN}"
+    twice = [("authorization", bearer), ("authorization", "Bearer someone-else")]
+    for method, path, content in (("POST", "/v1/mask", body), ("GET", "/v1/model", None),
+                                  ("POST", "/v1/transitions",
+                                   json.dumps(transitions(2)).encode())):
+        r = client.request(method, path, content=content,
+                           headers=[*twice, ("content-type", "application/json")])
+        assert r.status_code == 400, (path, r.text)
+        assert r.json()["detail"].startswith("the Authorization header is given 2 times")
+    r = client.post("/v1/transitions", content=json.dumps(transitions(2)).encode(),
+                    headers=[("authorization", bearer), ("content-type", "application/json"),
+                             ("content-type", "application/x-ndjson")])
+    assert r.status_code == 400 and "Content-Type header is given 2 times" in r.json()["detail"]
+    assert client.get("/v1/learner").json()["transitions_logged"] == 0  # nothing stored
+    # The stream too (the app itself: the test client joins repeated headers into one).
+    async def connect() -> list[dict[str, Any]]:
+        sent: list[dict[str, Any]] = []
+        incoming = [{"type": "websocket.connect"}]
+
+        async def receive() -> dict[str, Any]:
+            return incoming.pop() if incoming else {"type": "websocket.disconnect"}
+
+        async def send(message: dict[str, Any]) -> None:
+            sent.append(message)
+
+        scope = {"type": "websocket", "asgi": {"version": "3.0"}, "path": "/v1/stream",
+                 "raw_path": b"/v1/stream", "query_string": b"", "root_path": "",
+                 "scheme": "ws", "server": ("testserver", 80), "client": ("c", 1),
+                 "subprotocols": [], "state": {},
+                 "headers": [(k.encode(), v.encode()) for k, v in twice]}
+        await client.app(scope, receive, send)
+        return sent
+
+    assert client.portal is not None
+    (closed,) = client.portal.call(connect)
+    assert closed["type"] == "websocket.close" and closed["code"] == 1008
+    assert closed["reason"].startswith("the Authorization header is given 2 times")
+
+    # JSON is UTF-8 (RFC 8259): another charset would be read as other characters.
+    for path, kind, content in (
+            ("/v1/mask", "application/json; charset=latin-1", body),
+            ("/v1/transitions", "application/x-ndjson; charset=ISO-8859-1",
+             b"\n".join(json.dumps(t).encode() for t in transitions(2)))):
+        r = client.post(path, content=content, headers={**AUTH, "content-type": kind})
+        assert r.status_code == 415, (path, r.text)
+        assert "must be UTF-8" in r.json()["detail"] and "charset" in r.json()["detail"]
+    for kind in ("application/json; charset=UTF-8", 'application/json; charset="utf-8"'):
+        assert client.post("/v1/mask", content=body, headers={"content-type": kind}
+                           ).status_code == 200
+
+
 # ------------------------------------------------------------------ 10. error shapes
 
 

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, Literal, TypeVar, overload
 
 from fastapi import HTTPException, Request
 from pydantic import BaseModel, ValidationError
-from starlette.datastructures import State
+from starlette.datastructures import Headers, State
 from starlette.responses import Response
 
 from service import problems
+from service.headers import single_header
 from service.schemas import ErrorBody, ValidationErrorBody
 from service.state import Service
 from service.validation import (
@@ -37,6 +38,8 @@ BODY_ERRORS: dict[int | str, dict[str, Any]] = {
                                                        "field"},
 }
 READ_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "a header that comes once at most (Authorization, "
+                                             "Content-Type) came twice"},
     401: {"model": ErrorBody, "description": "a read token is set and was not sent "
                                              "(only when reads need a token)"},
     503: {"model": ErrorBody, "description": "the service is starting or stopping"},
@@ -65,11 +68,32 @@ def bad_input_response(exc: BadInput) -> Response:
     return problems.response(exc.status_code, exc.errors)
 
 
-def media_type(headers: Mapping[str, str]) -> str:
-    """The request body's media type, lower case and without parameters; a request without
-    a Content-Type is read as JSON."""
-    value = headers.get("content-type")
-    return "application/json" if value is None else value.split(";")[0].strip().lower()
+UTF8 = frozenset({"utf-8", "utf8"})
+
+
+def media_type(headers: Headers, accepts: Callable[[str], bool], accepted: str) -> str:
+    """The request body's media type, lower case and without parameters, if `accepts` it;
+    a request without a Content-Type is read as JSON.
+
+    Another type is 415, naming it and `accepted`. Every body the service reads is JSON
+    or JSON lines, which are UTF-8 (RFC 8259): a `charset` other than UTF-8 is 415 too,
+    since decoding such a body as UTF-8 would read other characters than were sent. A
+    second Content-Type is 400 (`single_header`).
+    """
+    value = single_header(headers, "content-type")
+    if value is None:
+        return "application/json"
+    kind, *params = value.split(";")
+    kind = kind.strip().lower()
+    if not accepts(kind):
+        raise unsupported_media(kind, accepted)
+    for param in params:
+        key, _, charset = param.partition("=")
+        charset = charset.strip().strip('"').lower()
+        if key.strip().lower() == "charset" and charset not in UTF8:
+            raise HTTPException(415, f"Content-Type {value.strip()!r}: the body must be UTF-8 "
+                                     f"(charset {charset!r} is not accepted)")
+    return kind
 
 
 def is_json(kind: str) -> bool:
@@ -83,11 +107,9 @@ def unsupported_media(kind: str, accepted: str) -> HTTPException:
     return HTTPException(415, f"Content-Type {kind!r} is not accepted: send {accepted}")
 
 
-def require_json(headers: Mapping[str, str]) -> None:
+def require_json(headers: Headers) -> None:
     """415 for a body that says it is something else (text/plain, a form): never guess."""
-    kind = media_type(headers)
-    if not is_json(kind):
-        raise unsupported_media(kind, "application/json")
+    media_type(headers, is_json, "application/json")
 
 
 @overload

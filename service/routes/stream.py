@@ -32,6 +32,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
 from service import problems
 from service.body_limit import limit_message
+from service.headers import single_header
 from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
 from service.state import Service
@@ -145,7 +146,11 @@ async def stream(ws: WebSocket) -> None:
     svc: Service | None = ws.app.state.svc
     auth = ws.app.state.auth
     metrics = ws.app.state.metrics
-    authorization = ws.headers.get("authorization")
+    try:
+        authorization = single_header(ws.headers, "authorization")
+    except HTTPException as e:
+        await ws.close(code=1008, reason=str(e.detail))
+        return
     problem = auth.problem_read(authorization)
     if svc is None or problem is not None:
         await ws.close(code=1008, reason=problem[1] if problem else "service not ready")

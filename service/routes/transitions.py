@@ -20,7 +20,6 @@ from service.routes.common import (
     is_json,
     media_type,
     service,
-    unsupported_media,
 )
 from service.schemas import BATCH_ID_PATTERN, ErrorBody, TransitionAck
 from service.security import require_write
@@ -96,12 +95,11 @@ async def post_transitions(
         raise bad(("query", "batch_id"), "batch_id is given more than once: a batch has one "
                                          "idempotency id", "duplicate_key")
     svc = service(request)
-    kind = media_type(request.headers)
+    kind = media_type(request.headers, lambda k: k in NDJSON_TYPES or is_json(k),
+                      "application/json or application/x-ndjson")
     if kind in NDJSON_TYPES:
         batch = await _ndjson(request, svc, batch_id)
-    elif is_json(kind):
+    else:
         body = await request.body()
         batch = await svc.checked(svc.validator.transitions_json, body, batch_id)
-    else:
-        raise unsupported_media(kind, "application/json or application/x-ndjson")
     return await commit(svc, batch, request.app.state.metrics)
