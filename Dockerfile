@@ -1,6 +1,7 @@
 # The safety-estimator service: CPU torch, non-root, the default checkpoint inside,
 # transitions and written checkpoints in the /data volume, serving on 0.0.0.0:8000
-# (SAFETY_ESTIMATOR_PORT moves the port; the health check follows it).
+# (SAFETY_ESTIMATOR_HOST and SAFETY_ESTIMATOR_PORT move them, as outside a container;
+# the health check follows the port).
 #
 #   docker build -t safety-estimator .
 #   docker run -p 8000:8000 -v se-data:/data -e SAFETY_ESTIMATOR_WRITE_TOKEN=... safety-estimator
@@ -36,7 +37,7 @@ RUN groupadd --system --gid 10001 app \
     && useradd --system --uid 10001 --gid app --home-dir /data --no-create-home app \
     && install -d -o app -g app /data
 
-ENV SAFETY_ESTIMATOR_DATA_DIR=/data HOME=/data
+ENV SAFETY_ESTIMATOR_DATA_DIR=/data SAFETY_ESTIMATOR_HOST=0.0.0.0 HOME=/data
 VOLUME ["/data"]
 WORKDIR /data
 USER 10001:10001
@@ -45,4 +46,5 @@ EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('SAFETY_ESTIMATOR_PORT', '8000') + '/health/ready', timeout=2)"]
 
-CMD ["safety-estimator", "serve", "--host", "0.0.0.0"]
+# No --host here: a flag would override SAFETY_ESTIMATOR_HOST, which the ENV above sets.
+CMD ["safety-estimator", "serve"]

@@ -38,6 +38,9 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
 def test_health_and_model(client: TestClient, checkpoint: Path) -> None:
     assert client.get("/health/live").json() == {"status": "live"}
     assert client.get("/health/ready").json() == {"status": "ready", "model_version": 1}
+    for probe in ("/health/live", "/health/ready"):  # HEAD, as some balancers probe
+        r = client.head(probe)
+        assert r.status_code == 200 and r.content == b"", probe
     info = ModelInfo.model_validate(client.get("/v1/model").json())
     ck = load_checkpoint(checkpoint)
     assert info.version == 1 and info.base_sha256 == ck.sha256

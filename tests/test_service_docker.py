@@ -81,8 +81,12 @@ def test_image_promises() -> None:
     assert '"/data"' in last["VOLUME"] and "SAFETY_ESTIMATOR_DATA_DIR=/data" in " ".join(
         a for w, a in ins if w == "ENV")
     assert "8000" in last["EXPOSE"]
+    # All interfaces by the environment, not a flag: a flag would override what
+    # `docker run -e SAFETY_ESTIMATOR_HOST=...` sets.
+    env = " ".join(a for w, a in ins if w == "ENV").split()
+    assert "SAFETY_ESTIMATOR_HOST=0.0.0.0" in env
     cmd = __import__("json").loads(last["CMD"])
-    assert "0.0.0.0" in cmd and "serve" in cmd
+    assert "serve" in cmd and not any(a.startswith("--host") for a in cmd)
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert cmd[0] in scripts
     assert "download.pytorch.org/whl/cpu" in last["ARG"]  # torch: the CPU build

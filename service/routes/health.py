@@ -14,12 +14,17 @@ router = APIRouter(tags=["health"])
 PROBE_TIMEOUT_S = 2.0
 
 
+# HEAD too (one route per method, so each has its own operation id): some orchestrators
+# and load balancers probe with it.
+@router.head("/health/live", response_model=Health, response_model_exclude_none=True)
 @router.get("/health/live", response_model=Health, response_model_exclude_none=True)
 async def live() -> Health:
     """The process answers HTTP."""
     return Health(status="live")
 
 
+@router.head("/health/ready", response_model=Health, response_model_exclude_none=True,
+             responses={503: {"model": Health}})
 @router.get("/health/ready", response_model=Health, response_model_exclude_none=True,
             responses={503: {"model": Health}})
 async def ready(request: Request) -> Health | JSONResponse:
