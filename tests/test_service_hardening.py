@@ -191,6 +191,20 @@ def test_9_mask_routes_require_json(make_client: Callable[..., TestClient]) -> N
                            ).status_code == 200
 
 
+def test_6_stream_batches_sent_before_the_client_leaves_are_stored(
+        make_client: Callable[..., TestClient]) -> None:
+    # A client that sends and hangs up without waiting for its acks: every batch the
+    # service received is checked and committed; only the replies are dropped.
+    client = make_client(learning_enabled=False)
+    sizes = [300, 1, 200, 5, 400]
+    with client.websocket_connect("/v1/stream", headers=AUTH) as ws:
+        for i, n in enumerate(sizes):
+            ws.send_text(json.dumps({"type": "transitions", "id": i,
+                                     "transitions": transitions(n, seed=i)}))
+    logged = lambda: client.get("/v1/learner").json()["transitions_logged"]  # noqa: E731
+    wait_until(lambda: logged() == sum(sizes), 30, show=logged)
+
+
 def test_9_a_header_given_twice_is_refused_and_so_is_a_body_that_is_not_utf8(
         make_client: Callable[..., TestClient]) -> None:
     # Two Authorization or Content-Type headers: a proxy may have read the other one.
@@ -242,9 +256,14 @@ def test_9_a_header_given_twice_is_refused_and_so_is_a_body_that_is_not_utf8(
         r = client.post(path, content=content, headers={**AUTH, "content-type": kind})
         assert r.status_code == 415, (path, r.text)
         assert "must be UTF-8" in r.json()["detail"] and "charset" in r.json()["detail"]
-    for kind in ("application/json; charset=UTF-8", 'application/json; charset="utf-8"'):
+    for kind in ('application/json; charset="utf-8', "application/json; charset=",
+                 "application/json; charset=utf-8; charset=latin-1"):
         assert client.post("/v1/mask", content=body, headers={"content-type": kind}
-                           ).status_code == 200
+                           ).status_code == 415, kind
+    for kind in ("application/json; charset=UTF-8", 'application/json; charset="utf-8"',
+                 'application/json; profile="a;charset=latin-1"'):  # quoted: no charset
+        assert client.post("/v1/mask", content=body, headers={"content-type": kind}
+                           ).status_code == 200, kind
 
 
 # ------------------------------------------------------------------ 10. error shapes

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 from collections.abc import Callable
+from email.message import Message
 from typing import Any, Literal, TypeVar, overload
 
 from fastapi import HTTPException, Request
@@ -33,13 +34,15 @@ LEARNER_TIMEOUT_S = 60.0
 BODY_ERRORS: dict[int | str, dict[str, Any]] = {
     408: {"model": ErrorBody, "description": "the body did not arrive within the time limit"},
     413: {"model": ErrorBody, "description": "the body is over the size limit"},
-    415: {"model": ErrorBody, "description": "the body is not application/json"},
+    400: {"model": ErrorBody, "description": "the Authorization or the Content-Type header "
+                                             "came twice"},
+    415: {"model": ErrorBody, "description": "the body is not application/json, or its "
+                                             "charset is not UTF-8"},
     422: {"model": ValidationErrorBody, "description": "bad input; `errors[].loc` names the "
                                                        "field"},
 }
 READ_ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": ErrorBody, "description": "a header that comes once at most (Authorization, "
-                                             "Content-Type) came twice"},
+    400: {"model": ErrorBody, "description": "the Authorization header came twice"},
     401: {"model": ErrorBody, "description": "a read token is set and was not sent "
                                              "(only when reads need a token)"},
     503: {"model": ErrorBody, "description": "the service is starting or stopping"},
@@ -83,16 +86,17 @@ def media_type(headers: Headers, accepts: Callable[[str], bool], accepted: str) 
     value = single_header(headers, "content-type")
     if value is None:
         return "application/json"
-    kind, *params = value.split(";")
+    kind, has_params, _ = value.partition(";")
     kind = kind.strip().lower()
     if not accepts(kind):
         raise unsupported_media(kind, accepted)
-    for param in params:
-        key, _, charset = param.partition("=")
-        charset = charset.strip().strip('"').lower()
-        if key.strip().lower() == "charset" and charset not in UTF8:
-            raise HTTPException(415, f"Content-Type {value.strip()!r}: the body must be UTF-8 "
-                                     f"(charset {charset!r} is not accepted)")
+    if has_params:  # the parameters as RFC 9110 quotes them (a quoted ";" is no separator)
+        parsed = Message()
+        parsed["content-type"] = value
+        for key, charset in parsed.get_params()[1:]:
+            if key.lower() == "charset" and charset.lower() not in UTF8:
+                raise HTTPException(415, f"Content-Type {value.strip()!r}: the body must be "
+                                         f"UTF-8 (charset {charset!r} is not accepted)")
     return kind
 
 

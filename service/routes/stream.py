@@ -35,6 +35,7 @@ from service.body_limit import limit_message
 from service.headers import single_header
 from service.queries import dumps, masks_payload, out_of_domain_count
 from service.routes.transitions import commit
+from service.schemas import TransitionAck
 from service.state import Service
 from service.validation import (
     TOO_DEEP,
@@ -161,6 +162,12 @@ async def stream(ws: WebSocket) -> None:
     send_lock = asyncio.Lock()
     slots = asyncio.Semaphore(MAX_INFLIGHT)
     tasks: set[asyncio.Task[None]] = set()
+    storing: set[asyncio.Future[TransitionAck]] = set()
+
+    def _settled(stored: asyncio.Future[TransitionAck]) -> None:
+        storing.discard(stored)
+        if not stored.cancelled():
+            stored.exception()  # retrieved: one nobody awaits any more was answered or moot
 
     async def send_text(text: str) -> None:
         async with send_lock:
@@ -172,10 +179,19 @@ async def stream(ws: WebSocket) -> None:
     async def error(mid: Any, status: int, detail: Any) -> None:
         await send_text(_error_reply(mid, status, detail))
 
+    async def store(body: bytes) -> TransitionAck:
+        batch = await svc.checked(svc.validator.transitions_json, body, None)
+        return await commit(svc, batch, metrics)
+
     async def ingest(mid: Any, body: bytes) -> None:
+        # The check and the commit go on when the session ends (the client left, say):
+        # a batch that was received is stored as if it had been checked inline, and only
+        # its reply is dropped. Held in `storing` until done: the loop keeps weak references.
+        stored = asyncio.ensure_future(store(body))
+        storing.add(stored)
+        stored.add_done_callback(_settled)
         try:
-            batch = await svc.checked(svc.validator.transitions_json, body, None)
-            ack = await commit(svc, batch, metrics)
+            ack = await asyncio.shield(stored)
             await send({"type": "ack", "id": mid, **ack.model_dump()})
         except BadInput as e:
             await error(mid, e.status_code, e.errors)
@@ -247,6 +263,7 @@ async def stream(ws: WebSocket) -> None:
     except WebSocketDisconnect:
         pass
     finally:
-        # Batches already handed to the log still commit; only their replies are dropped.
+        # Batches received are still checked and committed (`store`, shielded); only
+        # their replies are dropped.
         for task in tasks:
             task.cancel()
