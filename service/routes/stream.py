@@ -183,13 +183,7 @@ async def stream(ws: WebSocket) -> None:
         batch = await svc.checked(svc.validator.transitions_json, body, None)
         return await commit(svc, batch, metrics)
 
-    async def ingest(mid: Any, body: bytes) -> None:
-        # The check and the commit go on when the session ends (the client left, say):
-        # a batch that was received is stored as if it had been checked inline, and only
-        # its reply is dropped. Held in `storing` until done: the loop keeps weak references.
-        stored = asyncio.ensure_future(store(body))
-        storing.add(stored)
-        stored.add_done_callback(_settled)
+    async def ingest(mid: Any, stored: asyncio.Future[TransitionAck]) -> None:
         try:
             ack = await asyncio.shield(stored)
             await send({"type": "ack", "id": mid, **ack.model_dump()})
@@ -243,7 +237,13 @@ async def stream(ws: WebSocket) -> None:
                         await error(mid, *write_problem)
                         continue
                     await slots.acquire()
-                    task = asyncio.create_task(ingest(mid, payload_bytes))
+                    # Stored from here on even if the session ends first (the client
+                    # hangs up): check and commit as if inline; only the reply is dropped.
+                    # Held in `storing` until done (the loop keeps weak references).
+                    stored = asyncio.ensure_future(store(payload_bytes))
+                    storing.add(stored)
+                    stored.add_done_callback(_settled)
+                    task = asyncio.create_task(ingest(mid, stored))
                     tasks.add(task)
                     task.add_done_callback(tasks.discard)
                 else:
