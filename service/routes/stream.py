@@ -34,7 +34,7 @@ from service import problems
 from service.body_limit import limit_message
 from service.headers import single_header
 from service.queries import dumps, masks_payload, out_of_domain_count
-from service.routes.transitions import commit
+from service.routes.transitions import store_json
 from service.schemas import TransitionAck
 from service.state import Service
 from service.validation import (
@@ -179,10 +179,6 @@ async def stream(ws: WebSocket) -> None:
     async def error(mid: Any, status: int, detail: Any) -> None:
         await send_text(_error_reply(mid, status, detail))
 
-    async def store(body: bytes) -> TransitionAck:
-        batch = await svc.checked(svc.validator.transitions_json, body, None)
-        return await commit(svc, batch, metrics)
-
     async def ingest(mid: Any, stored: asyncio.Future[TransitionAck]) -> None:
         try:
             ack = await asyncio.shield(stored)
@@ -240,7 +236,7 @@ async def stream(ws: WebSocket) -> None:
                     # Stored from here on even if the session ends first (the client
                     # hangs up): check and commit as if inline; only the reply is dropped.
                     # Held in `storing` until done (the loop keeps weak references).
-                    stored = asyncio.ensure_future(store(payload_bytes))
+                    stored = asyncio.ensure_future(store_json(svc, payload_bytes, None, metrics))
                     storing.add(stored)
                     stored.add_done_callback(_settled)
                     task = asyncio.create_task(ingest(mid, stored))
@@ -263,7 +259,7 @@ async def stream(ws: WebSocket) -> None:
     except WebSocketDisconnect:
         pass
     finally:
-        # Batches received are still checked and committed (`store`, shielded); only
+        # Batches received are still checked and committed (`store_json`, shielded); only
         # their replies are dropped.
         for task in tasks:
             task.cancel()

@@ -46,6 +46,14 @@ async def commit(svc: Service, batch: TransitionBatch, metrics: Metrics) -> Tran
     return ack
 
 
+async def store_json(svc: Service, body: bytes, batch_id: str | None, metrics: Metrics
+                     ) -> TransitionAck:
+    """A JSON batch checked off the event loop (`Service.checked`), then committed
+    (shared with the WebSocket)."""
+    batch = await svc.checked(svc.validator.transitions_json, body, batch_id)
+    return await commit(svc, batch, metrics)
+
+
 async def _ndjson(request: Request, svc: Service, batch_id: str | None) -> TransitionBatch:
     lines: list[tuple[int, bytes]] = []
     pending = b""
@@ -97,9 +105,7 @@ async def post_transitions(
     svc = service(request)
     kind = media_type(request.headers, lambda k: k in NDJSON_TYPES or is_json(k),
                       "application/json or application/x-ndjson")
+    metrics = request.app.state.metrics
     if kind in NDJSON_TYPES:
-        batch = await _ndjson(request, svc, batch_id)
-    else:
-        body = await request.body()
-        batch = await svc.checked(svc.validator.transitions_json, body, batch_id)
-    return await commit(svc, batch, request.app.state.metrics)
+        return await commit(svc, await _ndjson(request, svc, batch_id), metrics)
+    return await store_json(svc, await request.body(), batch_id, metrics)
