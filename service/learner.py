@@ -248,7 +248,9 @@ class Learner:
         failure, as a restart is (one whose cause is in the base or its replay). One that
         stopped (the service is closing) is not started again.
         """
-        if self._thread is None or self.alive or self.state != "failed":
+        # "failed" is said before the thread has ended (it is still on its way out): such a
+        # learner takes no command, and `restart` waits for it to end.
+        if self._thread is None or self.state != "failed":
             return self._command(_Command("rebase", concurrent.futures.Future(), checkpoint))
         future: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
 
