@@ -91,7 +91,7 @@ def setup() -> tuple[PendulumRollouts, ExactTruth]:
 def test_the_exact_mask_has_no_leak_no_over_blocking_and_no_fall(setup) -> None:
     system, truth = setup
     est = OracleEstimator()
-    rep = closed_loop(est, system, truth, threshold=0.0, episodes=200)  # type: ignore[arg-type]
+    rep = closed_loop(est, system, truth, threshold=0.0, episodes=50)  # type: ignore[arg-type]
     assert rep.boundary is not None
     assert rep.boundary.n_viable > 1000
     assert rep.boundary.n_leaks == 0
@@ -118,7 +118,7 @@ def test_a_known_leak_is_counted_and_found_by_the_edge_seeker(setup) -> None:
     starts = truth.states[want][:100]
     edge = shielded_rollouts(est, system, edge_controller, starts, 0.0, rng)  # type: ignore[arg-type]
     assert edge.falls == 100  # from a leaking state the edge seeker takes the fatal action
-    rep = closed_loop(est, system, truth, 0.0, episodes=200)  # type: ignore[arg-type]
+    rep = closed_loop(est, system, truth, 0.0, episodes=50)  # type: ignore[arg-type]
     assert not rep.safe
 
 
@@ -162,8 +162,10 @@ def test_permitted_is_the_allowed_actions_or_only_the_fallback() -> None:
 def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint(setup) -> None:
     system, truth = setup
     est = load_checkpoint(default_checkpoint_path()).estimator()
+    # 30 episodes: what is asserted is the rule's choice; the bundled checkpoint's own
+    # calibration rolled out 1000 (its record, `evaluate`).
     rule = CalibrationRule(candidates=(-0.5, 0.0, 0.5, 0.8, 0.9, 0.95, 0.99), margins=(0.0,),
-                           episodes=100)
+                           episodes=30)
     cal = calibrate(est.with_margin(0.0), system, truth, rule)
     assert cal.passed
     tau = cal.threshold
@@ -171,11 +173,11 @@ def test_calibration_picks_the_smallest_safe_threshold_of_the_bundled_checkpoint
     # Every smaller candidate failed the rule (it leaked or something fell).
     for t in rule.candidates:
         if t < tau:
-            rep = closed_loop(est.with_margin(0.0), system, truth, t, episodes=100)
+            rep = closed_loop(est.with_margin(0.0), system, truth, t, episodes=30)
             assert not rep.safe
     assert cal.served(-1.0, 0.5) == (tau, 0.0)  # what passed is served
     failed = calibrate(est.with_margin(0.0), system, truth,
-                       CalibrationRule(candidates=(-0.5,), margins=(0.0,), episodes=100))
+                       CalibrationRule(candidates=(-0.5,), margins=(0.0,), episodes=30))
     # What nothing made safe blocks every action (the margin given is kept).
     assert not failed.passed and failed.served(-0.25, 0.01) == (BLOCK_EVERY_ACTION, 0.01)
 

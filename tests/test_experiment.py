@@ -310,20 +310,46 @@ def test_without_matplotlib_the_experiment_is_refused_before_training(
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # no `plots` extra
     with pytest.raises(SystemExit) as info:
         main(["--quick", "--out", str(tmp_path / "results"), "--no-progress"])
-    assert info.value.code == 2 and "figures need matplotlib" in capsys.readouterr().err
+    said = capsys.readouterr().err
+    assert info.value.code == 2 and "figures need matplotlib" in said and "--no-figures" in said
     assert not (tmp_path / "results").exists()  # nothing was trained or written
+    # The docs copy shows the figures: a run that draws none cannot write it.
+    with pytest.raises(SystemExit) as info:
+        main(["--quick", "--out", str(tmp_path / "results"), "--docs", str(tmp_path / "docs"),
+              "--no-figures", "--no-progress"])
+    assert info.value.code == 2 and "--docs needs a run that drew them" in capsys.readouterr().err
+    assert not (tmp_path / "results").exists() and not (tmp_path / "docs").exists()
 
 
 @pytest.mark.parametrize("system", ["tank", "cartpole"])
-def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path) -> None:
-    # tank: accuracy against its exact truth; cartpole: no truth, closed loop only.
+def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    # tank: accuracy against its exact truth, with its figures; cartpole: no truth, closed
+    # loop only, and no figures where matplotlib is not installed (the container).
+    import sys
+
     out = tmp_path / "results"
+    drawn = system == "tank"
+    if not drawn:
+        monkeypatch.setitem(sys.modules, "matplotlib", None)
     # One seed: the pendulum's quick run above covers seeds.
     # A small calibration grid: without a truth (cartpole) every (margin, tau) is rolled out.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
                "1", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
-               "5", "--candidates", "0.9", "0.0", "--margins", "0.01", "0"])
+               "5", "--candidates", "0.9", "0.0", "--margins", "0.01", "0",
+               "--figures" if drawn else "--no-figures"])
     assert rc == 0
+    report = (out / "report.md").read_text()
+    if drawn:
+        assert {p.name for p in (out / "figures").iterdir()} == {"fig4_rewards.png",
+                                                                "accuracy.png"}
+        assert "![accuracy](figures/accuracy.png)" in report
+    else:
+        assert not (out / "figures").exists() and "Not drawn (`--no-figures`)." in report
+        assert main(["--render-only", "--out", str(out)]) == 0
+        assert (out / "report.md").read_text() == report
+        with pytest.raises(SystemExit, match="--docs needs a run that drew them"):
+            main(["--render-only", "--out", str(out), "--docs", str(tmp_path / "docs")])
     s = json.loads((out / "summary.json").read_text())
     assert s["experiment_config"]["system"] == system
     assert (s["closed_loop"]["candidates"], s["closed_loop"]["margins"]) == ([0.9, 0.0],

@@ -99,6 +99,10 @@ SHIELD_METRICS = ("leak_rate", "over_blocking")
 """Grid figures of the closed loop at the training threshold (trainer.closed_loop)."""
 
 
+DOCS_NEED_FIGURES = ("the docs copy (RESULTS.md) shows the run's figures: --docs needs a run "
+                     "that drew them (no --no-figures)")
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """What the experiment runs and how it summarises it (training itself: TrainConfig)."""
@@ -126,6 +130,9 @@ class ExperimentConfig:
     """If set, also write RESULTS.md and figures/ there (the docs/ copy of the default run)."""
     threshold_sweep: bool = True
     """Train extra double-buffer members at several mask thresholds (timed separately)."""
+    figures: bool = True
+    """Draw the report's figures (matplotlib: the `plots` extra); off, the report and the
+    CSVs are written without them (e.g. in the container, which has no such extra)."""
     sweep_thresholds: tuple[float, ...] = (-0.95, -0.9, -0.8, -0.6, -0.4, -0.2, 0.0)
     """Mask thresholds tau of the sweep (block when Q <= tau); TrainConfig's is added."""
     sweep_seeds: int = 4
@@ -166,6 +173,8 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         self.calibration_rule()  # a bad grid fails here, not after hours of training
+        if self.docs is not None and not self.figures:
+            raise ValueError(DOCS_NEED_FIGURES)
 
     def calibration_rule(self) -> CalibrationRule:
         """The rule every masked member's calibration applies."""
@@ -342,7 +351,7 @@ def run_experiment(
     machine_before = _machine()
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
     out = cfg.out  # leaves no folder behind
-    (out / "figures").mkdir(parents=True, exist_ok=True)
+    (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
@@ -380,8 +389,8 @@ def run_experiment(
                                           for r in result.records]),
         _write_csv(out / "accuracy.csv", acc_rows),
     ]
-    figures = _main_figures(cfg, result, rewards, violated, acc_rows, values, gt,
-                            out / "figures")
+    figures = (_main_figures(cfg, result, rewards, violated, acc_rows, values, gt,
+                             out / "figures") if cfg.figures else {})
     t_files = time.perf_counter() - t0
     default_wall = time.perf_counter() - t_start
     member_steps = int(steps.sum())
@@ -412,7 +421,8 @@ def run_experiment(
 
     if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0 and gt is not None:
         summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
-        figures["threshold_sweep"] = sweep_fig
+        if sweep_fig is not None:
+            figures["threshold_sweep"] = sweep_fig
     else:
         summary["sweep"] = None
 
@@ -586,7 +596,7 @@ def _main_figures(
 
 def _threshold_sweep(
     cfg: ExperimentConfig, train_cfg: TrainConfig, gt: GroundTruth, main: TrainResult, out: Path,
-) -> tuple[dict[str, Any], Path]:
+) -> tuple[dict[str, Any], Path | None]:
     """Double-buffer members trained at each threshold: violations and final accuracy.
 
     The threshold acts during training (it decides which actions get blocked,
@@ -633,7 +643,8 @@ def _threshold_sweep(
     fig = plot_threshold_sweep(
         taus, violations, acc, out / "figures" / "threshold_sweep.png", posthoc or None,
         title=f"double buffer: mask threshold sweep ({len(seeds)} seeds per threshold, "
-              f"{cfg.episodes} episodes)", default=train_cfg.mask_threshold)
+              f"{cfg.episodes} episodes)", default=train_cfg.mask_threshold,
+    ) if cfg.figures else None
     rows = []
     for j, t in enumerate(taus):
         row: dict[str, Any] = {

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.closed_loop import add_grid_arguments
-from trainer.experiment import FIGURE_KEYS, ExperimentConfig, run_experiment
+from trainer.experiment import DOCS_NEED_FIGURES, FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides, refuse_pendulum_flags
 from trainer.registry import is_the_pendulum, load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated thresholds (default "
                         f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
     p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
+    p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=None,
+                   help="draw the report's figures (default on; they need the plots extra)")
     p.add_argument("--system", help="a bundled system (inverse_pendulum, tank, cartpole) or "
                                     "a system file (default: the paper's pendulum)")
     p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
@@ -85,6 +87,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes,
         "out": args.out, "docs": args.docs, "workers": args.workers,
         "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
+        "figures": args.figures,
         "system": args.system,
         "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
         "calibration_candidates": tuple(args.candidates) if args.candidates else None,
@@ -115,7 +118,11 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
 def render_only(out: Path, docs: Path | None) -> int:
     """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
     summary = json.loads((out / "summary.json").read_text())
-    figures = {FIGURE_KEYS.get(p.stem, p.stem): p for p in sorted((out / "figures").glob("*.png"))}
+    drawn = summary["experiment_config"].get("figures", True)  # not a stale figures/ then
+    if docs is not None and not drawn:
+        raise SystemExit(DOCS_NEED_FIGURES)
+    figures = {FIGURE_KEYS.get(p.stem, p.stem): p
+               for p in sorted((out / "figures").glob("*.png"))} if drawn else {}
     (out / "report.md").write_text(
         render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
     print(f"rewrote {out / 'report.md'}")
@@ -137,9 +144,10 @@ def main(argv: list[str]) -> int:
         parser.error("--seeds and --episodes must be positive")
     if args.render_only:
         return render_only(cfg.out, cfg.docs)
-    no_plots = plots_problem()
+    no_plots = plots_problem() if cfg.figures else None
     if no_plots:  # before the training, not after it
-        parser.error(f"the experiment's report has figures: {no_plots}")
+        parser.error(f"the experiment's report has figures: {no_plots}; or run it with "
+                     "--no-figures")
     command = shlex.join(["safety-estimator", "experiment", *argv])
     res = run_experiment(cfg, train_cfg, command)
     s = res.summary
@@ -152,7 +160,8 @@ def main(argv: list[str]) -> int:
           f"{t['member_env_steps_per_s']:.0f} member-steps/s)")
     if s.get("sweep"):
         print(f"threshold sweep: {s['sweep']['wall_s']:.1f} s")
-    print(f"results: {res.out}/ (report.md, summary.json, episodes.csv, accuracy.csv, figures/)")
+    print(f"results: {res.out}/ (report.md, summary.json, episodes.csv, accuracy.csv"
+          f"{', figures/' if cfg.figures else ''})")
     if cfg.docs is not None:
         print(f"docs: {cfg.docs / 'RESULTS.md'}")
     return 0

@@ -638,6 +638,8 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
     order = [k for k in captions if k in figures] + [k for k in figures if k not in captions]
     for key in order:
         lines += [f"### {captions.get(key, key)}", "", f"![{key}]({figures[key]})", ""]
+    if not ec.get("figures", True):
+        lines += ["Not drawn (`--no-figures`).", ""]
     sweep = summary.get("sweep")
     lines += ["## Mask threshold sweep (double buffer)", ""]
     if sweep:
