@@ -82,19 +82,6 @@ def test_trainer_commands_keep_their_flags(name: str, capsys: pytest.CaptureFixt
     assert f"usage: safety-estimator {name}" in capsys.readouterr().out
 
 
-def test_an_uncalibrated_training_blocks_every_action(tmp_path: Path) -> None:
-    # Nothing vouches for the mask of `train --no-calibrate`: it is written blocked, as
-    # `init` is, until `calibrate` finds a safe threshold.
-    from trainer import load_checkpoint
-
-    out = tmp_path / "raw.safetensors"
-    assert cli.main(["train", "--episodes", "3", "--no-calibrate", "--quiet", "--out",
-                     str(out), "--calibration-episodes", "2"]) == 0
-    ck = load_checkpoint(out)
-    assert ck.meta.calibration is None and ck.estimator().threshold == 1.0
-    assert ck.estimator().query([[0.0, 0.0]], "Upright").all_blocked[0]
-
-
 def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     # An online checkpoint whose own network calls everything safe, served under the
@@ -189,7 +176,7 @@ def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
                      *grid]) == 2
     said = capsys.readouterr().out
     assert "leak" in said
-    png = ["--png", str(tmp_path / "heatmap.png")]  # not beside the bundled checkpoint
+    png = ["--no-png"]  # what is asserted is printed (the heatmap: the test below)
     assert cli.main(["evaluate", str(weak), "--threshold", "0.925", "--episodes", "2",
                      *png]) == 0
     weak_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
@@ -381,6 +368,10 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
     assert "WARNING" not in out  # the bundled mask holds on these draws
     assert not beside.exists()
     monkeypatch.undo()
+    assert cli.main(run) == 0  # with matplotlib: the heatmap beside the checkpoint
+    assert f"heatmap: {beside}" in capsys.readouterr().out
+    assert beside.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
+    beside.unlink()
     assert cli.main([*run, "--no-png"]) == 0
     assert "heatmap not written: --no-png" in capsys.readouterr().out and not beside.exists()
     with pytest.raises(SystemExit):  # one or the other

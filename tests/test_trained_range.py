@@ -95,13 +95,30 @@ def test_the_range_skips_what_no_state_is_and_stays_within_the_system() -> None:
     assert trained_range_of(*nothing) is None
 
 
-def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.fixture(scope="module")
+def uncalibrated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`train --no-calibrate`: one short run whose checkpoint the tests below read."""
     from trainer import cli
 
-    out = tmp_path / "t.safetensors"
+    out = tmp_path_factory.mktemp("train") / "t.safetensors"
     assert cli.main(["train", "--episodes", "12", "--no-calibrate", "--quiet",
                      "--calibration-episodes", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_an_uncalibrated_training_blocks_every_action(uncalibrated: Path) -> None:
+    # Nothing vouches for the mask of `train --no-calibrate`: it is written blocked, as
+    # `init` is, until `calibrate` finds a safe threshold.
+    ck = load_checkpoint(uncalibrated)
+    assert ck.meta.calibration is None and ck.estimator().threshold == 1.0
+    assert ck.estimator().query([[0.0, 0.0]], "Upright").all_blocked[0]
+
+
+def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
+        uncalibrated: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from trainer import cli
+
+    out = uncalibrated
     ck = load_checkpoint(out)
     r = ck.meta.trained_range
     assert r is not None and len(r.low) == len(r.high) == 2
