@@ -137,6 +137,22 @@ def test_a_member_runs_the_same_alone_and_in_any_batch() -> None:
             np.testing.assert_array_equal(v, getattr(batched.replay_cores[1], group).columns()[f])
 
 
+def test_a_members_draws_do_not_depend_on_how_many_share_them() -> None:
+    # MemberRandom draws fewer values ahead per member when many share a batch
+    # (BLOCK_VALUES): a member's stream is still its own generator's, in order.
+    import torch
+
+    from trainer.rng import MemberRandom
+
+    few, many = MemberRandom(0, [7, 3]), MemberRandom(0, [*range(8, 2008), 7])
+    assert min(MemberRandom.BLOCK, MemberRandom.BLOCK_VALUES // 2001) < 100  # refills often
+    for shape in [(1,), (3, 5), (64,), (1,), (500,), (2, 2)] * 4:
+        np.testing.assert_array_equal(few.rand(*shape)[0].numpy(),
+                                      many.rand(*shape)[-1].numpy())
+    np.testing.assert_array_equal(few.rand_of(torch.tensor([0])).numpy(),
+                                  many.rand_of(torch.tensor([2000])).numpy())
+
+
 def test_unknown_variant_is_refused() -> None:
     with pytest.raises(ValueError, match="variant must be one of"):
         train(TINY_CFG, [Member("triple", 0)])  # type: ignore[arg-type]

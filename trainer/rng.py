@@ -39,6 +39,11 @@ class MemberRandom:
     """
 
     BLOCK = 4096
+    """Most values drawn ahead per member."""
+    BLOCK_VALUES = 1 << 16
+    """Most values drawn ahead for all members together: with thousands of members (a
+    test's statistical draws) a full `BLOCK` each would be millions never used. A stream's
+    values do not depend on how it is drawn ahead (torch's CPU generator fills in order)."""
 
     def __init__(self, base_seed: int, seeds: Sequence[int]) -> None:
         seeds = list(seeds)
@@ -56,8 +61,8 @@ class MemberRandom:
         """(K, *shape) uniform [0, 1): each member's slice from its own main stream."""
         n = math.prod(shape)  # not np.prod: this runs several times per step
         if self._pos + n > self._block.shape[1]:
-            fresh = torch.stack([torch.rand(max(self.BLOCK, n), generator=g)
-                                 for g in self._main])
+            ahead = max(n, min(self.BLOCK, self.BLOCK_VALUES // max(1, self.n_members)))
+            fresh = torch.stack([torch.rand(ahead, generator=g) for g in self._main])
             self._block = torch.cat([self._block[:, self._pos:], fresh], dim=1)
             self._pos = 0
         out = self._block[:, self._pos:self._pos + n]
