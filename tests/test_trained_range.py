@@ -139,6 +139,44 @@ def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
     assert f"  omega: domain [-8, 8]; truth [-2, 2]; learned from [{r.low[1]:.6g}, " in said
 
 
+def test_a_file_trained_before_ranges_takes_its_replay_cores_span(
+        uncalibrated: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # `calibrate --range-from-core`: a checkpoint written before trained ranges were recorded
+    # (the same network without its range here) is judged and written on its core's span,
+    # which is never wider than the range its training recorded.
+    from trainer import cli
+    from trainer.loop import core_range
+
+    ck = load_checkpoint(uncalibrated)
+    old = tmp_path / "old.safetensors"
+    save_checkpoint(old, ck.spec, ck.layers, ck.meta.network.activation, -0.5,
+                    ck.meta.provenance, replay_core=ck.replay_core)
+    assert load_checkpoint(old).meta.trained_range is None
+    out = tmp_path / "ranged.safetensors"
+    cli.main(["calibrate", str(old), "--out", str(out), "--range-from-core", "--candidates",
+              "0.9", "--margins", "0", "--calibration-episodes", "2", "--allow-unsafe"])
+    assert "trained range from the replay core" in capsys.readouterr().out
+    got = load_checkpoint(out).meta.trained_range
+    assert ck.replay_core is not None and got == core_range(ck.replay_core, ck.spec)
+    recorded = ck.meta.trained_range
+    assert got is not None and recorded is not None
+    assert all(r <= g for r, g in zip(recorded.low, got.low, strict=True))
+    assert all(g <= r for r, g in zip(recorded.high, got.high, strict=True))
+    beyond = [[0.0, got.high[1] + 0.01]]
+    res = load_checkpoint(out).estimator().query(beyond, "Upright", threshold=-1.0)
+    assert res.out_of_domain is not None and res.out_of_domain[0]
+    # A file with a range keeps it; one without a core has none to take.
+    bare = tmp_path / "bare.safetensors"
+    save_checkpoint(bare, ck.spec, ck.layers, ck.meta.network.activation, -0.5,
+                    ck.meta.provenance)
+    for path, why in ((uncalibrated, "has a trained range already"),
+                      (bare, "no replay core")):
+        assert cli.main(["calibrate", str(path), "--out", str(tmp_path / "x.safetensors"),
+                         "--range-from-core", "--calibration-episodes", "2"]) == 2
+        assert why in capsys.readouterr().err
+    assert not (tmp_path / "x.safetensors").exists()
+
+
 def test_a_trained_range_that_does_not_fit_the_system_is_refused(tmp_path: Path) -> None:
     ck = make_checkpoint(tmp_path / "a.safetensors")
     path = tmp_path / "b.safetensors"

@@ -210,6 +210,33 @@ def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> Non
     assert set(np.unique(taken)) == {0, 1}
 
 
+def test_a_deployed_members_domain_blocks_every_action_beyond_it() -> None:
+    """A deployed checkpoint's mask answers on its domain, as the service does: its weights
+    allow both actions everywhere (Q = tanh 4, tanh 5), but beyond its trained range
+    (omega in [-0.3, 0.3] here) every action is blocked and the fallback (action 1, the
+    larger Q at the stand-in) is the only one taken."""
+    cfg = replace(TrainConfig(episodes=12, learning_starts=16), est_hidden=(4,),
+                  all_blocked="fallback")
+    zeros = [(np.zeros((4, 4), np.float32), np.zeros(4, np.float32))]
+    allow = [*zeros, (np.zeros((4, 2), np.float32), np.array([4.0, 5.0], np.float32))]
+    from trainer.system import pendulum_spec
+
+    members = [Member("double", s, threshold=0.0, frozen=True) for s in (0, 1)]
+    narrow = pendulum_spec().domain.within([-1.0, -0.3], [1.0, 0.3])
+    fenced = train(cfg, members, est_init=[allow, allow], domains=[narrow, narrow])
+    free = train(cfg, members, est_init=[allow, allow])
+    for res, beyond_takes in ((fenced, {1}), (free, {0, 1})):
+        core = res.replay_cores[0]
+        states = np.concatenate([core.safe.states, core.unsafe.states])
+        taken = np.concatenate([core.safe.actions, core.unsafe.actions])
+        beyond, inside = np.abs(states[:, 1]) > 0.31, np.abs(states[:, 1]) < 0.29
+        assert beyond.sum() > 20 and inside.sum() > 20, (beyond.sum(), inside.sum())
+        assert set(np.unique(taken[beyond])) == beyond_takes
+        assert set(np.unique(taken[inside])) == {0, 1}
+    with pytest.raises(ValueError, match="one per member"):
+        train(cfg, members, domains=[narrow])
+
+
 def test_the_loops_served_values_equal_the_estimators() -> None:
     # The trainer masks K members at once in torch; a deployed estimator serves the same
     # rule in numpy (Estimator.forward_checked). Margins per member and a floor, as an

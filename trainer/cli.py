@@ -18,7 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
+from trainer.checkpoint import (
+    Checkpoint,
+    Provenance,
+    ReplayCore,
+    load_checkpoint,
+    save_checkpoint,
+)
 from trainer.closed_loop import (
     CONTROLLERS,
     Calibration,
@@ -44,7 +50,7 @@ from trainer.evaluation import (
 )
 from trainer.groundtruth import GroundTruth
 from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
-from trainer.loop import VARIANTS, Member, TrainConfig, train
+from trainer.loop import VARIANTS, Member, TrainConfig, core_range, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, is_the_pendulum, load_system, system_of
@@ -237,6 +243,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     ck = load_checkpoint(args.checkpoint)
     loaded = _checked_system(args, ck.spec)
     physics = trained_physics(ck.spec, ck.meta.provenance)  # the plant it learned
+    if args.range_from_core:
+        ck = _with_core_range(ck)
     est = ck.estimator()
     if args.without_floors:  # the network alone is what is judged, and what is written
         est = est.alone()
@@ -272,6 +280,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     trained_range=ck.meta.trained_range)
     print(f"checkpoint: {args.out} (served threshold {served}, margin {margin})")
     return 0 if cal.passed else 2
+
+
+def _with_core_range(ck: Checkpoint) -> Checkpoint:
+    """`ck` with the span of its replay core as its trained range (`core_range`), which it is
+    then judged and written on; ValueError for a file that has a range or no core."""
+    if ck.meta.trained_range is not None:
+        raise ValueError("--range-from-core: the checkpoint has a trained range already (the "
+                         "range its training recorded; a core's span could only narrow it)")
+    trained = None if ck.replay_core is None else core_range(ck.replay_core, ck.spec)
+    if trained is None:
+        raise ValueError("--range-from-core: the checkpoint has no replay core to take a "
+                         "range from")
+    names = ck.spec.state_names
+    print("trained range from the replay core (a sample of what it learned from): "
+          + ", ".join(f"{n} [{lo:.6g}, {hi:.6g}]"
+                      for n, lo, hi in zip(names, trained.low, trained.high, strict=True)))
+    return replace(ck, meta=ck.meta.model_copy(update={"trained_range": trained}))
 
 
 def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
@@ -501,6 +526,10 @@ def build_parser(
                    help="judge the checkpoint's own network alone, without the floors it "
                         "serves under (a service's online checkpoint: each write-and-reload "
                         "adds one), and write it without them if it passes")
+    c.add_argument("--range-from-core", action="store_true",
+                   help="a checkpoint trained before trained ranges were recorded: take the "
+                        "span of its replay core (a sample of the states it learned from, so "
+                        "never wider) as its range, judge it and write it on that range")
     c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     _calibration_args(c)
     c.set_defaults(func=cmd_calibrate)

@@ -628,16 +628,9 @@ class Estimator:
         """The forward pass of `answer_checked`: (served safety values, Q at the states, out
         of domain (n,) bool or None), for `answer` at any threshold (calibration judges
         many on one pass)."""
-        domain = self.domain
-        outside = domain.outside(raw, locations)
+        outside = self.domain.outside(raw, locations)
         if outside is not None:
-            # The network never sees the out-of-domain values (they may overflow float32):
-            # the nearest in-bounds point stands in for them (0 on an unbounded dimension
-            # or for NaN), only for the fallback's sake.
-            bounded = np.isfinite(domain.low) & np.isfinite(domain.high)
-            stand_in = np.where(bounded & ~np.isnan(states),
-                                np.clip(states, domain.low, domain.high), 0.0)
-            states = np.where(outside[:, None], stand_in, states).astype(np.float32)
+            states = self.domain.stand_in(states, outside)
         served, q = self.forward_checked(states, locations)
         return served, q, outside
 

@@ -27,7 +27,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -68,7 +68,7 @@ from trainer.nets import (
 )
 from trainer.registry import System
 from trainer.rng import MemberRandom
-from trainer.system import SystemSpec, pendulum_spec
+from trainer.system import Domain, SystemSpec, pendulum_spec
 
 log = logging.getLogger(__name__)
 
@@ -320,6 +320,7 @@ def train(
     core_init: Sequence[ReplayCore | None] | None = None,
     system: System | None = None,
     floor_init: Sequence[Layers] | None = None,
+    domains: Sequence[Domain | None] | None = None,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
@@ -334,6 +335,10 @@ def train(
     `floor_init`: per member, fixed weights the served values never exceed (the
     service's tighten-only online publishing, `Estimator.tightened`), served at the
     member's own margin.
+    `domains`: per member, the states its mask vouches for (a deployed checkpoint's
+    `Checkpoint.domain`): a state outside is answered all blocked, the fallback judged at
+    its stand-in (`Domain.stand_in`), as the service answers it. None: every state (a
+    member that is learning its estimator from scratch has no trained range yet).
     """
     members = list(members)
     for m in members:
@@ -368,13 +373,11 @@ def train(
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
     # What each member's estimator learns from, s and s' (`TrainResult.trained_ranges`).
-    seen = np.stack([np.full((k_n, spec.n_state), np.inf), np.full((k_n, spec.n_state),
-                                                                    -np.inf)], axis=1)
+    seen = _unseen(k_n, spec.n_state)
     for k, core in enumerate(core_init or []):
         if core is not None and len(core):
-            merged = core.merged()
-            replay.seed_member(k, merged)
-            both = np.concatenate([merged.states, merged.next_states])
+            replay.seed_member(k, core.merged())
+            both = _core_states(core)
             seen[k] = _widened(seen[k:k + 1], both[None], both[None])[0]
     learns = torch.tensor([not m.frozen for m in members])
     # The served margin's neighbourhood per member, in scaled units: (K, 1 + 2S, S).
@@ -384,6 +387,15 @@ def train(
     masked = torch.tensor([m.variant != "dqn" for m in members])
     tau = np.array([[cfg.mask_threshold if m.threshold is None else m.threshold]
                     for m in members], dtype=np.float32)
+
+    if domains is not None and len(domains) != k_n:
+        raise ValueError(f"domains: one per member ({k_n}), got {len(domains)}")
+    # Members sharing one Domain object are checked together, one call per step.
+    by_domain: dict[int, tuple[Domain, list[int]]] = {}
+    for k, d in enumerate(domains or []):
+        if d is not None:
+            by_domain.setdefault(id(d), (d, []))[1].append(k)
+    domain_groups = [(d, np.array(rows)) for d, rows in by_domain.values()]
 
     snap_at = set(snapshot_episodes) | {cfg.episodes}
     snapshots: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -407,11 +419,12 @@ def train(
         s = torch.as_tensor(env_states, dtype=torch.float32)
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
+        outside, x = _outside_domains(domain_groups, env_states, env.locations, s)
         with torch.no_grad():
-            safety, q = served_values(est, floor, encode_inputs_torch(s, loc, scales, n_loc),
+            safety, q = served_values(est, floor, encode_inputs_torch(x, loc, scales, n_loc),
                                       around)
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
-        res = answer(safety.numpy(), tau, q=q.numpy())
+        res = answer(safety.numpy(), tau, outside, q=q.numpy())
         ok = (res.permitted if cfg.all_blocked == "fallback"
               else res.mask.astype(bool) | res.all_blocked[:, None])
         permitted = torch.from_numpy(ok) | ~masked.unsqueeze(-1)
@@ -496,6 +509,45 @@ def _as_trained(seen: np.ndarray, spec: SystemSpec) -> np.ndarray:
     # A member that saw nothing keeps low above high (`trained_range_of`: no range).
     return np.stack([np.clip(low, bound_low, bound_high), np.clip(high, bound_low, bound_high)],
                     axis=1)
+
+
+def _outside_domains(groups: Iterable[tuple[Domain, np.ndarray]], states: np.ndarray,
+                     locations: np.ndarray, x: torch.Tensor
+                     ) -> tuple[np.ndarray | None, torch.Tensor]:
+    """((K,) bool where a member's state is outside its domain, or None; the network's
+    input `x` with those rows at their stand-ins), for members grouped by domain."""
+    outside: np.ndarray | None = None
+    for domain, rows in groups:
+        out = domain.outside(states[rows], np.asarray(locations)[rows])
+        if out is None:
+            continue
+        if outside is None:
+            outside, x = np.zeros(states.shape[0], dtype=bool), x.clone()
+        outside[rows[out]] = True
+        x[rows[out]] = torch.from_numpy(domain.stand_in(x[rows[out]].numpy(),
+                                                        np.ones(int(out.sum()), dtype=bool)))
+    return outside, x
+
+
+def _unseen(k_n: int, n_state: int) -> np.ndarray:
+    """(K, 2, S) [low, high] ranges of nothing seen yet (low above high)."""
+    return np.stack([np.full((k_n, n_state), np.inf), np.full((k_n, n_state), -np.inf)], axis=1)
+
+
+def _core_states(core: ReplayCore) -> np.ndarray:
+    """Every state of a replay core, s and s' (what its estimator learned from)."""
+    merged = core.merged()
+    return np.concatenate([merged.states, merged.next_states])
+
+
+def core_range(core: ReplayCore, spec: SystemSpec) -> TrainedRange | None:
+    """The span of a replay core's states as a checkpoint records a trained range: for a
+    file trained before ranges were recorded (`calibrate --range-from-core`). A core is a
+    sample of what its estimator learned from, so this is never wider than the range
+    `train` records, and may be narrower: it refuses more, never less."""
+    both = _core_states(core)
+    seen = _widened(_unseen(1, spec.n_state), both[None], both[None])
+    return trained_range_of(*_as_trained(seen, spec)[0])
 
 
 def _widened(seen: np.ndarray, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:

@@ -124,8 +124,10 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
     update per transition, the checkpoint's replay core as the starting buffers), served
     tighten-only under the checkpoint as the service does by default (`online`); and the
-    same with the online network alone (`online, replace`: ONLINE_PUBLISH=replace). The
-    unmasked DQN of the main run is the baseline (same seeds, same start states).
+    same with the online network alone (`online, replace`: ONLINE_PUBLISH=replace). Each
+    answers on the checkpoint's domain (its trained range included): beyond it every
+    action is blocked, as the service blocks it. The unmasked DQN of the main run is the
+    baseline (same seeds, same start states).
     """
     t0 = time.perf_counter()
     ck = load_checkpoint(cfg.deployed_checkpoint or default_checkpoint_path())
@@ -163,7 +165,8 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
             res = train(run_cfg, members, progress=bar,
                         est_init=[ck.layers] * len(members),
                         core_init=[ck.replay_core] * len(members) if not frozen else None,
-                        floor_init=[ck.layers] * len(members) if floored else None)
+                        floor_init=[ck.layers] * len(members) if floored else None,
+                        domains=[ck.domain] * len(members))
         rewards, violated, _ = episode_arrays(res, episodes)
         viol = violated.sum(axis=1)
         last = rewards[:, -min(cfg.final_window, episodes):].mean(axis=1)

@@ -364,6 +364,15 @@ class Domain:
             bad = unreached if bad is None else bad | unreached
         return bad
 
+    def stand_in(self, states: np.ndarray, outside: np.ndarray) -> np.ndarray:
+        """The network's input for states answered out of domain (`outside`, (n,) bool):
+        each such row becomes the nearest in-bounds point (0 on an unbounded dimension or
+        for NaN), the others stay; float32. The network never sees an out-of-domain value
+        (it may overflow float32); what it answers there serves only the fallback."""
+        bounded = np.isfinite(self.low) & np.isfinite(self.high)
+        near = np.where(bounded & ~np.isnan(states), np.clip(states, self.low, self.high), 0.0)
+        return np.where(outside[:, None], near, states).astype(np.float32)
+
     def outside_transitions(self, states: np.ndarray, locations: np.ndarray,
                             actions: np.ndarray, next_states: np.ndarray,
                             next_locations: np.ndarray) -> np.ndarray | None:
