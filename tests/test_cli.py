@@ -176,12 +176,14 @@ def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
                      *grid]) == 2
     said = capsys.readouterr().out
     assert "leak" in said
-    png = ["--no-png"]  # what is asserted is printed (the heatmap: the test below)
+    png = ["--no-png"]  # what is asserted is printed
     assert cli.main(["evaluate", str(weak), "--threshold", "0.925", "--episodes", "2",
                      *png]) == 0
     weak_iou = [line for line in capsys.readouterr().out.splitlines() if "<- served" in line]
+    heatmap = tmp_path / "heatmap.png"  # --png: where it is asked for, not beside the file
     assert cli.main(["evaluate", str(default_checkpoint_path()), "--threshold", "0.925",
-                     "--episodes", "2", *png]) == 0
+                     "--episodes", "2", "--png", str(heatmap)]) == 0
+    assert heatmap.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     said = capsys.readouterr().out
     own_iou = [line for line in said.splitlines() if "<- served" in line]
     assert weak_iou and own_iou and weak_iou != own_iou  # another truth judged it

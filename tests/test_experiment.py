@@ -324,14 +324,19 @@ def test_without_matplotlib_the_experiment_is_refused_before_training(
 @pytest.mark.parametrize("system", ["tank", "cartpole"])
 def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    # tank: accuracy against its exact truth, with its figures; cartpole: no truth, closed
-    # loop only, and no figures where matplotlib is not installed (the container).
+    # tank: accuracy against its exact truth, and no figures where matplotlib is not
+    # installed (the container); cartpole: no truth, closed loop only, its one figure.
     import sys
 
     out = tmp_path / "results"
-    drawn = system == "tank"
+    drawn = system == "cartpole"
     if not drawn:
         monkeypatch.setitem(sys.modules, "matplotlib", None)
+        # An earlier run's figure in the same folder is not this run's; a file of the
+        # user's is left alone.
+        (out / "figures").mkdir(parents=True)
+        for name in ("fig4_rewards.png", "mine.png"):
+            (out / "figures" / name).write_bytes(PNG_MAGIC)
     # One seed: the pendulum's quick run above covers seeds.
     # A small calibration grid: without a truth (cartpole) every (margin, tau) is rolled out.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
@@ -340,16 +345,22 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
                "--figures" if drawn else "--no-figures"])
     assert rc == 0
     report = (out / "report.md").read_text()
-    if drawn:
-        assert {p.name for p in (out / "figures").iterdir()} == {"fig4_rewards.png",
-                                                                "accuracy.png"}
-        assert "![accuracy](figures/accuracy.png)" in report
-    else:
-        assert not (out / "figures").exists() and "Not drawn (`--no-figures`)." in report
+    if drawn:  # no truth: no accuracy to draw
+        assert {p.name for p in (out / "figures").iterdir()} == {"fig4_rewards.png"}
+        assert "![rewards](figures/fig4_rewards.png)" in report
+        # --render-only links what the run drew, not whatever else lies in figures/.
+        (out / "figures" / "accuracy.png").write_bytes(PNG_MAGIC)
         assert main(["--render-only", "--out", str(out)]) == 0
         assert (out / "report.md").read_text() == report
-        with pytest.raises(SystemExit, match="--docs needs a run that drew them"):
+    else:
+        assert [p.name for p in (out / "figures").iterdir()] == ["mine.png"]
+        assert "Not drawn (`--no-figures`)." in report
+        assert main(["--render-only", "--out", str(out)]) == 0
+        assert (out / "report.md").read_text() == report
+        with pytest.raises(SystemExit) as info:
             main(["--render-only", "--out", str(out), "--docs", str(tmp_path / "docs")])
+        assert info.value.code == 2
+        assert not (tmp_path / "docs").exists()
     s = json.loads((out / "summary.json").read_text())
     assert s["experiment_config"]["system"] == system
     assert (s["closed_loop"]["candidates"], s["closed_loop"]["margins"]) == ([0.9, 0.0],

@@ -145,8 +145,8 @@ def test_a_members_draws_do_not_depend_on_how_many_share_them() -> None:
     from trainer.rng import MemberRandom
 
     few, many = MemberRandom(0, [7, 3]), MemberRandom(0, [*range(8, 2008), 7])
-    assert min(MemberRandom.BLOCK, MemberRandom.BLOCK_VALUES // 2001) < 100  # refills often
-    for shape in [(1,), (3, 5), (64,), (1,), (500,), (2, 2)] * 4:
+    assert (few.ahead, many.ahead) == (MemberRandom.BLOCK, MemberRandom.MIN_AHEAD)
+    for shape in [(1,), (3, 5), (64,), (1,), (1500,), (2, 2)] * 4:  # refills, one too big
         np.testing.assert_array_equal(few.rand(*shape)[0].numpy(),
                                       many.rand(*shape)[-1].numpy())
     np.testing.assert_array_equal(few.rand_of(torch.tensor([0])).numpy(),

@@ -24,8 +24,8 @@ Outputs (folder `out`, default `runs/experiment`):
   masks);
 * ``summary.json``: both configurations, per-model statistics, paired
   comparisons, the paper's numbers, timings, the threshold sweep;
-* ``report.md`` and ``figures/*.png``; with ``--docs DIR`` also
-  ``DIR/RESULTS.md`` and ``DIR/figures/``.
+* ``report.md`` and ``figures/*.png`` (none with ``--no-figures``); with
+  ``--docs DIR`` also ``DIR/RESULTS.md`` and ``DIR/figures/``.
 
 Definitions used throughout (also written into the report):
 
@@ -352,6 +352,8 @@ def run_experiment(
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
     out = cfg.out  # leaves no folder behind
     (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
+    for stale in FIGURE_KEYS:  # an earlier run's figures are not this run's
+        (out / "figures" / f"{stale}.png").unlink(missing_ok=True)
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
@@ -427,11 +429,13 @@ def run_experiment(
         summary["sweep"] = None
 
     files += list(figures.values())
+    # What was drawn, so that --render-only links these and no other file of the folder.
+    summary["figures"] = {k: f"figures/{p.name}" for k, p in figures.items()}
     # Render from the JSON form, so that a later --render-only gives the same report.
     summary = _jsonable(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     files.append(out / "summary.json")
-    report = render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()})
+    report = render_report(summary, summary["figures"])
     (out / "report.md").write_text(report)
     files.append(out / "report.md")
     if cfg.docs is not None:

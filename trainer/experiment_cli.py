@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="safety-estimator experiment",
         description="The paper's three-model comparison over many seeds: episodes.csv, "
-                    "accuracy.csv, summary.json, report.md and figures in --out.",
+                    "accuracy.csv, summary.json, report.md and (unless --no-figures) "
+                    "figures in --out.",
     )
     p.add_argument("--seeds", type=int, help=f"seeds per model (default {d.seeds})")
     p.add_argument("--first-seed", type=int, help=f"first seed (default {d.first_seed})")
@@ -38,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
     p.add_argument("--out", type=Path, help=f"results folder (default {d.out})")
     p.add_argument("--docs", type=Path,
-                   help="also write RESULTS.md and figures/ into this folder (e.g. docs)")
+                   help="also write RESULTS.md and figures/ into this folder (e.g. docs); "
+                        "needs the figures drawn")
     p.add_argument("--workers", type=int, help="training processes (default: one per core)")
     p.add_argument("--threshold-sweep", action=argparse.BooleanOptionalAction, default=None,
                    help="train double-buffer members at several thresholds (default on)")
@@ -47,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{','.join(f'{t:g}' for t in d.sweep_thresholds)})")
     p.add_argument("--sweep-seeds", type=int, help=f"seeds per threshold (default {d.sweep_seeds})")
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=None,
-                   help="draw the report's figures (default on; they need the plots extra)")
+                   help="draw the report's figures (default on; they need the plots extra, "
+                        "and --docs needs them)")
     p.add_argument("--system", help="a bundled system (inverse_pendulum, tank, cartpole) or "
                                     "a system file (default: the paper's pendulum)")
     p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
@@ -118,11 +121,13 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
 def render_only(out: Path, docs: Path | None) -> int:
     """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
     summary = json.loads((out / "summary.json").read_text())
-    drawn = summary["experiment_config"].get("figures", True)  # not a stale figures/ then
-    if docs is not None and not drawn:
-        raise SystemExit(DOCS_NEED_FIGURES)
-    figures = {FIGURE_KEYS.get(p.stem, p.stem): p
-               for p in sorted((out / "figures").glob("*.png"))} if drawn else {}
+    if docs is not None and not summary["experiment_config"].get("figures", True):
+        raise ValueError(f"{out} is a run with --no-figures; {DOCS_NEED_FIGURES}")
+    if "figures" in summary:  # what the run drew, and no other file of the folder
+        figures = {k: out / rel for k, rel in summary["figures"].items()}
+    else:  # a summary from before that record: the folder's figures
+        figures = {FIGURE_KEYS.get(p.stem, p.stem): p
+                   for p in sorted((out / "figures").glob("*.png"))}
     (out / "report.md").write_text(
         render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
     print(f"rewrote {out / 'report.md'}")
@@ -143,7 +148,10 @@ def main(argv: list[str]) -> int:
     if cfg.seeds < 1 or cfg.episodes < 1:
         parser.error("--seeds and --episodes must be positive")
     if args.render_only:
-        return render_only(cfg.out, cfg.docs)
+        try:
+            return render_only(cfg.out, cfg.docs)
+        except ValueError as e:
+            parser.error(str(e))
     no_plots = plots_problem() if cfg.figures else None
     if no_plots:  # before the training, not after it
         parser.error(f"the experiment's report has figures: {no_plots}; or run it with "

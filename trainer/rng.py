@@ -31,8 +31,8 @@ class MemberRandom:
     """Per-member uniform streams; draws come back stacked on a leading member axis.
 
     `rand` draws the same number of values from every member's main stream, so the
-    streams stay aligned and are drawn ahead in blocks of `BLOCK` per member (one
-    torch call per member per block instead of one per draw); a member's values are
+    streams stay aligned and are drawn ahead in blocks (`ahead`: one torch call per
+    member per block instead of one per draw); a member's values are
     its own generator's, in order, whatever else shares the batch. `rand_of` (a draw
     for some members only: reservoir replacement) and `member` use a second stream per
     member, so they never shift the first.
@@ -41,9 +41,12 @@ class MemberRandom:
     BLOCK = 4096
     """Most values drawn ahead per member."""
     BLOCK_VALUES = 1 << 16
-    """Most values drawn ahead for all members together: with thousands of members (a
-    test's statistical draws) a full `BLOCK` each would be millions never used. A stream's
-    values do not depend on how it is drawn ahead (torch's CPU generator fills in order)."""
+    """Most values drawn ahead for all members together, down to `MIN_AHEAD` each: with
+    thousands of members (a test's statistical draws) a full `BLOCK` each would be
+    millions never used. A stream's uniform values do not depend on how it is drawn
+    ahead (torch's CPU generator fills `rand` in order; `randn` would not)."""
+    MIN_AHEAD = 1024
+    """Fewest values drawn ahead per member, so that many members refill rarely too."""
 
     def __init__(self, base_seed: int, seeds: Sequence[int]) -> None:
         seeds = list(seeds)
@@ -57,11 +60,16 @@ class MemberRandom:
     def n_members(self) -> int:
         return len(self._main)
 
+    @property
+    def ahead(self) -> int:
+        """Values drawn ahead per member at a refill (at least the draw asked for)."""
+        return max(self.MIN_AHEAD, min(self.BLOCK, self.BLOCK_VALUES // max(1, self.n_members)))
+
     def rand(self, *shape: int) -> torch.Tensor:
         """(K, *shape) uniform [0, 1): each member's slice from its own main stream."""
         n = math.prod(shape)  # not np.prod: this runs several times per step
         if self._pos + n > self._block.shape[1]:
-            ahead = max(n, min(self.BLOCK, self.BLOCK_VALUES // max(1, self.n_members)))
+            ahead = max(n, self.ahead)
             fresh = torch.stack([torch.rand(ahead, generator=g) for g in self._main])
             self._block = torch.cat([self._block[:, self._pos:], fresh], dim=1)
             self._pos = 0
