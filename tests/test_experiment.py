@@ -352,6 +352,10 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
         (out / "figures" / "accuracy.png").write_bytes(PNG_MAGIC)
         assert main(["--render-only", "--out", str(out)]) == 0
         assert (out / "report.md").read_text() == report
+        (out / "figures" / "fig4_rewards.png").unlink()  # one the run drew, now gone
+        with pytest.raises(SystemExit) as info:
+            main(["--render-only", "--out", str(out)])
+        assert info.value.code == 2 and (out / "report.md").read_text() == report
     else:
         assert [p.name for p in (out / "figures").iterdir()] == ["mine.png"]
         assert "Not drawn (`--no-figures`)." in report

@@ -169,8 +169,12 @@ def test_a_file_trained_before_ranges_takes_its_replay_cores_span(
     bare = tmp_path / "bare.safetensors"
     save_checkpoint(bare, ck.spec, ck.layers, ck.meta.network.activation, -0.5,
                     ck.meta.provenance)
+    online = tmp_path / "online.safetensors"  # as a service's learner writes one
+    save_checkpoint(online, ck.spec, ck.layers, ck.meta.network.activation, -0.5,
+                    ck.meta.provenance.model_copy(update={"log_id": "abc"}),
+                    replay_core=ck.replay_core)
     for path, why in ((uncalibrated, "has a trained range already"),
-                      (bare, "no replay core")):
+                      (bare, "no replay core"), (online, "its online learner")):
         assert cli.main(["calibrate", str(path), "--out", str(tmp_path / "x.safetensors"),
                          "--range-from-core", "--calibration-episodes", "2"]) == 2
         assert why in capsys.readouterr().err

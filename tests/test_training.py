@@ -235,6 +235,8 @@ def test_a_deployed_members_domain_blocks_every_action_beyond_it() -> None:
         assert set(np.unique(taken[inside])) == {0, 1}
     with pytest.raises(ValueError, match="one per member"):
         train(cfg, members, domains=[narrow])
+    with pytest.raises(ValueError, match="all_blocked='fallback'"):  # as the service answers
+        train(replace(cfg, all_blocked="controller"), members, domains=[narrow, narrow])
 
 
 def test_the_loops_served_values_equal_the_estimators() -> None:

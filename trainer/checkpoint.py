@@ -239,6 +239,13 @@ class Checkpoint:
         return bool(self.meta.floors) if cal is None else cal.passed
 
     @property
+    def learned_online(self) -> bool:
+        """Whether a service's online learner wrote it (its provenance names the transition
+        log the learner read, `log_id`): its replay core then holds transitions that came
+        in online, which neither training nor a calibration ever judged."""
+        return "log_id" in (self.meta.provenance.model_extra or {})
+
+    @property
     def domain(self) -> Domain:
         """The states it vouches for: the system's domain within the trained range."""
         return served_domain(self.spec, self.meta.trained_range)

@@ -288,10 +288,14 @@ def _with_core_range(ck: Checkpoint) -> Checkpoint:
     if ck.meta.trained_range is not None:
         raise ValueError("--range-from-core: the checkpoint has a trained range already (the "
                          "range its training recorded; a core's span could only narrow it)")
+    if ck.learned_online:
+        raise ValueError("--range-from-core: a service wrote this file from its online "
+                         "learner, whose replay core holds transitions that came in online: "
+                         "their span is not what training learned from")
     trained = None if ck.replay_core is None else core_range(ck.replay_core, ck.spec)
     if trained is None:
-        raise ValueError("--range-from-core: the checkpoint has no replay core to take a "
-                         "range from")
+        raise ValueError("--range-from-core: the checkpoint has no replay core (or none with "
+                         "a finite state) to take a range from")
     names = ck.spec.state_names
     print("trained range from the replay core (a sample of what it learned from): "
           + ", ".join(f"{n} [{lo:.6g}, {hi:.6g}]"
@@ -360,18 +364,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               "system file with a truth hook gives one: --system FILE)")
     # Where the truth and the training data reach, beside the system's domain: a
     # calibration vouches only where its truth and episodes went (docs/SHIELD.md).
-    core, trained = ck.replay_core, ck.meta.trained_range
+    trained, from_core = ck.meta.trained_range, None
+    if trained is None and ck.replay_core is not None:
+        # The span of its replay core, a sample of what it learned from (`core_range`).
+        trained = from_core = core_range(ck.replay_core, ck.spec)
     none = np.zeros((0, ck.spec.n_state))
     sets = {"truth": truth.states if truth is not None else none,
-            # The trained range where the file has one (queries beyond it are refused),
-            # else the span of its replay core, a sample of what it learned from.
-            "learned from": np.array([trained.low, trained.high]) if trained is not None
-            else none if core is None else np.concatenate([(m := core.merged()).states,
-                                                           m.next_states])}
+            "learned from": none if trained is None else np.array([trained.low, trained.high])}
     if any(len(s) for s in sets.values()):
-        learned = ("its trained range, beyond which queries are out of domain"
-                   if trained is not None else "its replay core" if len(sets["learned from"])
-                   else "nothing recorded")
+        learned = ("nothing recorded" if trained is None else "its replay core"
+                   if from_core is not None
+                   else "its trained range, beyond which queries are out of domain")
         print(f"\nstates the truth holds and the checkpoint learned from ({learned}), per "
               "dimension, against the system's domain:")
         for line in ck.spec.domain.spans(sets):

@@ -352,8 +352,6 @@ def run_experiment(
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
     out = cfg.out  # leaves no folder behind
     (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
-    for stale in FIGURE_KEYS:  # an earlier run's figures are not this run's
-        (out / "figures" / f"{stale}.png").unlink(missing_ok=True)
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
@@ -438,6 +436,9 @@ def run_experiment(
     report = render_report(summary, summary["figures"])
     (out / "report.md").write_text(report)
     files.append(out / "report.md")
+    for stem in FIGURE_KEYS:  # an earlier run's figures that this one did not draw
+        if summary["figures"].get(FIGURE_KEYS[stem]) is None:
+            (out / "figures" / f"{stem}.png").unlink(missing_ok=True)
     if cfg.docs is not None:
         files += write_docs(cfg.docs, summary, figures)
     return ExperimentResult(cfg, train_cfg, summary, out, files)

@@ -118,16 +118,32 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
     return cfg, apply_overrides(train_cfg, args.overrides)
 
 
+def _drawn(out: Path, summary: dict[str, Any]) -> dict[str, Path]:
+    """The figures of a results folder's run, by key: those its summary.json records, and
+    no other file of the folder (a summary from before that record: the folder's)."""
+    if "figures" in summary:
+        return {k: out / rel for k, rel in summary["figures"].items()}
+    return {FIGURE_KEYS.get(p.stem, p.stem): p for p in sorted((out / "figures").glob("*.png"))}
+
+
+def render_problem(out: Path, docs: Path | None) -> str | None:
+    """Why `render_only` cannot re-render `out` (and `docs`), or None where it can."""
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError) as e:
+        return f"{out / 'summary.json'}: {e}"
+    if docs is not None and not summary["experiment_config"].get("figures", True):
+        return f"{out} is a run with --no-figures; {DOCS_NEED_FIGURES}"
+    missing = [str(p) for p in _drawn(out, summary).values() if not p.is_file()]
+    if missing:
+        return f"figures the run drew are missing: {', '.join(missing)}"
+    return None
+
+
 def render_only(out: Path, docs: Path | None) -> int:
     """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
     summary = json.loads((out / "summary.json").read_text())
-    if docs is not None and not summary["experiment_config"].get("figures", True):
-        raise ValueError(f"{out} is a run with --no-figures; {DOCS_NEED_FIGURES}")
-    if "figures" in summary:  # what the run drew, and no other file of the folder
-        figures = {k: out / rel for k, rel in summary["figures"].items()}
-    else:  # a summary from before that record: the folder's figures
-        figures = {FIGURE_KEYS.get(p.stem, p.stem): p
-                   for p in sorted((out / "figures").glob("*.png"))}
+    figures = _drawn(out, summary)
     (out / "report.md").write_text(
         render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
     print(f"rewrote {out / 'report.md'}")
@@ -148,10 +164,10 @@ def main(argv: list[str]) -> int:
     if cfg.seeds < 1 or cfg.episodes < 1:
         parser.error("--seeds and --episodes must be positive")
     if args.render_only:
-        try:
-            return render_only(cfg.out, cfg.docs)
-        except ValueError as e:
-            parser.error(str(e))
+        problem = render_problem(cfg.out, cfg.docs)
+        if problem:
+            parser.error(problem)
+        return render_only(cfg.out, cfg.docs)
     no_plots = plots_problem() if cfg.figures else None
     if no_plots:  # before the training, not after it
         parser.error(f"the experiment's report has figures: {no_plots}; or run it with "

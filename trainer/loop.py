@@ -390,7 +390,13 @@ def train(
 
     if domains is not None and len(domains) != k_n:
         raise ValueError(f"domains: one per member ({k_n}), got {len(domains)}")
-    # Members sharing one Domain object are checked together, one call per step.
+    if domains is not None and cfg.all_blocked != "fallback":
+        # "controller" lets a learning controller choose among all actions where every one
+        # is blocked: out of domain, that is every action the service blocks.
+        raise ValueError("domains answer as the service does, so they need "
+                         "all_blocked='fallback'")
+    # Members sharing one Domain object are checked together, one call per step (pass the
+    # same object, e.g. `[ck.domain] * k`: `Checkpoint.domain` builds a new one per call).
     by_domain: dict[int, tuple[Domain, list[int]]] = {}
     for k, d in enumerate(domains or []):
         if d is not None:
@@ -419,7 +425,7 @@ def train(
         s = torch.as_tensor(env_states, dtype=torch.float32)
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
-        outside, x = _outside_domains(domain_groups, env_states, env.locations, s)
+        outside, x = _domain_inputs(domain_groups, env_states, env.locations, s)
         with torch.no_grad():
             safety, q = served_values(est, floor, encode_inputs_torch(x, loc, scales, n_loc),
                                       around)
@@ -511,7 +517,7 @@ def _as_trained(seen: np.ndarray, spec: SystemSpec) -> np.ndarray:
                     axis=1)
 
 
-def _outside_domains(groups: Iterable[tuple[Domain, np.ndarray]], states: np.ndarray,
+def _domain_inputs(groups: Iterable[tuple[Domain, np.ndarray]], states: np.ndarray,
                      locations: np.ndarray, x: torch.Tensor
                      ) -> tuple[np.ndarray | None, torch.Tensor]:
     """((K,) bool where a member's state is outside its domain, or None; the network's
@@ -545,6 +551,8 @@ def core_range(core: ReplayCore, spec: SystemSpec) -> TrainedRange | None:
     file trained before ranges were recorded (`calibrate --range-from-core`). A core is a
     sample of what its estimator learned from, so this is never wider than the range
     `train` records, and may be narrower: it refuses more, never less."""
+    if not len(core):
+        return None
     both = _core_states(core)
     seen = _widened(_unseen(1, spec.n_state), both[None], both[None])
     return trained_range_of(*_as_trained(seen, spec)[0])

@@ -41,10 +41,10 @@ class MemberRandom:
     BLOCK = 4096
     """Most values drawn ahead per member."""
     BLOCK_VALUES = 1 << 16
-    """Most values drawn ahead for all members together, down to `MIN_AHEAD` each: with
-    thousands of members (a test's statistical draws) a full `BLOCK` each would be
-    millions never used. A stream's uniform values do not depend on how it is drawn
-    ahead (torch's CPU generator fills `rand` in order; `randn` would not)."""
+    """Values drawn ahead for all members together, shared out (`BLOCK` each at most,
+    `MIN_AHEAD` at least): with thousands of members (a test's statistical draws) a full
+    `BLOCK` each would be millions never used. A stream's uniform values do not depend on
+    how it is drawn ahead (torch's CPU generator fills `rand` in order; `randn` would not)."""
     MIN_AHEAD = 1024
     """Fewest values drawn ahead per member, so that many members refill rarely too."""
 
@@ -62,7 +62,7 @@ class MemberRandom:
 
     @property
     def ahead(self) -> int:
-        """Values drawn ahead per member at a refill (at least the draw asked for)."""
+        """Values drawn ahead per member at a refill (`rand` draws more if asked for more)."""
         return max(self.MIN_AHEAD, min(self.BLOCK, self.BLOCK_VALUES // max(1, self.n_members)))
 
     def rand(self, *shape: int) -> torch.Tensor:

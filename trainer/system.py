@@ -323,7 +323,7 @@ class Domain:
         out.trained = (lo, hi)
         out._lo, out._hi = np.maximum(self._lo, lo), np.minimum(self._hi, hi)
         # Finite on every side now: an out-of-domain state's fallback is judged at the
-        # nearest trained point, not at the untrained state itself (`served_checked`).
+        # nearest trained point, not at the untrained state itself (`stand_in`).
         out.low, out.high = out._lo.copy(), out._hi.copy()
         out._fingerprint(self._monitor)
         return out
