@@ -337,10 +337,11 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
         (out / "figures").mkdir(parents=True)
         for name in ("fig4_rewards.png", "mine.png"):
             (out / "figures" / name).write_bytes(PNG_MAGIC)
-    # One seed: the pendulum's quick run above covers seeds.
+    # One seed and two models (DQN and the double buffer): the pendulum's quick run above
+    # covers seeds and the single buffer.
     # A small calibration grid: without a truth (cartpole) every (margin, tau) is rolled out.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
-               "1", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
+               "1", "--variants", "dqn,double", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
                "5", "--candidates", "0.9", "0.0", "--margins", "0.01", "0",
                "--figures" if drawn else "--no-figures"])
     assert rc == 0
@@ -370,7 +371,8 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     assert (s["closed_loop"]["candidates"], s["closed_loop"]["margins"]) == ([0.9, 0.0],
                                                                              [0.01, 0.0])
     assert s["deployed"] is None and s["sweep"] is None  # pendulum-only stages
-    assert set(s["closed_loop"]["variants"]) == {"single", "double"}
+    assert set(s["closed_loop"]["variants"]) == {"double"}  # the masked one
+    assert set(s["comparisons"]) == {"double_vs_dqn"}
     rows = _csv(out / "accuracy.csv") if (out / "accuracy.csv").stat().st_size else []
     assert (len(rows) > 0) == (system == "tank")
     assert (out / "report.md").read_text().startswith("# Experiment report")
