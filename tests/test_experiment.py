@@ -341,8 +341,9 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     # covers seeds and the single buffer.
     # A small calibration grid: without a truth (cartpole) every (margin, tau) is rolled out.
     rc = main(["--quick", "--system", system, "--out", str(out), "--workers", "1", "--seeds",
-               "1", "--variants", "dqn,double", "--no-progress", "--calibration-episodes", "5", "--closed-loop-episodes",
-               "5", "--candidates", "0.9", "0.0", "--margins", "0.01", "0",
+               "1", "--variants", "dqn,double", "--no-progress", "--calibration-episodes", "5",
+               "--closed-loop-episodes", "5", "--candidates", "0.9", "0.0", "--margins", "0.01",
+               "0",
                "--figures" if drawn else "--no-figures"])
     assert rc == 0
     report = (out / "report.md").read_text()
