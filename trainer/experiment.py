@@ -436,8 +436,8 @@ def run_experiment(
     report = render_report(summary, summary["figures"])
     (out / "report.md").write_text(report)
     files.append(out / "report.md")
-    for stem in FIGURE_KEYS:  # an earlier run's figures that this one did not draw
-        if summary["figures"].get(FIGURE_KEYS[stem]) is None:
+    for stem, key in FIGURE_KEYS.items():  # an earlier run's figures this one did not draw
+        if key not in summary["figures"]:
             (out / "figures" / f"{stem}.png").unlink(missing_ok=True)
     if cfg.docs is not None:
         files += write_docs(cfg.docs, summary, figures)

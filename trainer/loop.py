@@ -518,8 +518,8 @@ def _as_trained(seen: np.ndarray, spec: SystemSpec) -> np.ndarray:
 
 
 def _domain_inputs(groups: Iterable[tuple[Domain, np.ndarray]], states: np.ndarray,
-                     locations: np.ndarray, x: torch.Tensor
-                     ) -> tuple[np.ndarray | None, torch.Tensor]:
+                   locations: np.ndarray, x: torch.Tensor
+                   ) -> tuple[np.ndarray | None, torch.Tensor]:
     """((K,) bool where a member's state is outside its domain, or None; the network's
     input `x` with those rows at their stand-ins), for members grouped by domain."""
     outside: np.ndarray | None = None
