@@ -29,6 +29,7 @@ For tests only: a benchmark's server must be exactly what a deployment starts.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import selectors
@@ -243,6 +244,12 @@ def main() -> None:
 
     import service.app  # noqa: F401
     from service.main import serve
+
+    # Frozen here, what every child inherits stays out of its collector's sight: a
+    # server's start-up collection (`service.gc_policy`) then walks only what that
+    # server built, and the inherited pages stay shared instead of being touched.
+    gc.collect()
+    gc.freeze()
 
     children: set[int] = set()
     wake_r, wake_w = os.pipe()
