@@ -92,6 +92,7 @@ def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
 
     Write routes declare the bearer scheme (their dependency does); read
     routes need it only when a read token is set; the health probes never.
+    A HEAD operation declares its statuses without a body.
     """
     for path, item in schema.get("paths", {}).items():
         for method, op in item.items():
@@ -108,7 +109,10 @@ def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
             if method == "get" or "requestBody" not in op and not op.get("parameters"):
                 for status in ("408", "413", "415", "422"):
                     op["responses"].pop(status, None)
-            if not path.startswith("/health/"):  # probes answer with their own document
+            if method == "head":  # a HEAD answer is its headers: it has no body to declare
+                for doc in op["responses"].values():
+                    doc.pop("content", None)
+            elif not path.startswith("/health/"):  # probes answer with their own document
                 _problem_content(op["responses"])
 
 

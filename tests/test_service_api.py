@@ -65,6 +65,11 @@ def test_openapi_documents_every_route(client: TestClient) -> None:
     assert {"application/json", "application/x-ndjson"} <= set(body)
     assert paths["/v1/mask"]["post"]["responses"]["200"]["content"]["application/json"][
         "schema"] == {"$ref": "#/components/schemas/MaskResult"}
+    for probe in ("/health/live", "/health/ready"):  # HEAD answers carry no body
+        head = paths[probe]["head"]["responses"]
+        assert "200" in head and all("content" not in doc for doc in head.values()), head
+        assert client.head(probe).content == b""
+    assert "503" in paths["/health/ready"]["head"]["responses"]
 
 
 # --------------------------------------------------------------------------- masks
