@@ -285,7 +285,22 @@ class Learner:
             return cmd.future
         self._commands.put(cmd)
         self._wake.set()
+        if not self.alive or self.state in ("failed", "stopped"):
+            # It began to leave after the look above, and may have emptied the queue before
+            # the put: answer what it left, or the caller would wait out its timeout.
+            self._refuse_queued()
         return cmd.future
+
+    def _refuse_queued(self) -> None:
+        """Answer every queued command "not running" (once each: the learner thread on
+        its way out may take some of them too)."""
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if cmd.future.set_running_or_notify_cancel():  # unless withdrawn
+                cmd.future.set_exception(self._not_running())
 
     def status(self) -> dict[str, Any]:
         safe, unsafe = self.buffer_sizes
@@ -347,13 +362,7 @@ class Learner:
             self.state = "stopped"
         finally:
             reader.close()
-            while True:  # nobody will answer these any more
-                try:
-                    cmd = self._commands.get_nowait()
-                except queue.Empty:
-                    break
-                if cmd.future.set_running_or_notify_cancel():  # unless withdrawn
-                    cmd.future.set_exception(self._not_running())
+            self._refuse_queued()  # nobody will answer these any more
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""

@@ -711,6 +711,33 @@ def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to
     assert status["state"] == "running" and status["last_error"] is None, status
 
 
+def test_2_9_a_command_handed_to_a_learner_on_its_way_out_is_refused_at_once(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # The learner may leave (the service closing, a failure) between a command's look at
+    # its state and the command's place in its queue, after it emptied the queue for the
+    # last time: the command is refused then and there, not left to its caller's timeout.
+    from service.learner import LearnerNotRunning
+
+    client = make_client()
+    learner = client.app.state.svc.learner
+    commands = learner._commands
+
+    class LeaveFirst:  # the queue, with the learner ending just before each put
+        def put(self, cmd: Any) -> None:
+            learner.stop()
+            assert not learner.alive  # ended: its last look at the queue is behind it
+            commands.put(cmd)
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(commands, name)
+
+    monkeypatch.setattr(learner, "_commands", LeaveFirst())
+    future = learner.rebase(learner._base)
+    with pytest.raises(LearnerNotRunning, match="not running"):
+        future.result(timeout=10)
+    assert learner._commands.empty()
+
+
 def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
         make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
         tmp_path: Path) -> None:
