@@ -60,6 +60,11 @@ class Mask:
     state_value: float
     threshold: float
     model_version: int
+    out_of_domain: bool
+    """The model cannot vouch for the state (beyond what it learned from, a location the
+    monitor calls unsafe, ...): every action is blocked and `reason` says why."""
+    reason: str | None
+    """Why the state is out of domain; None inside it."""
 
     @property
     def allowed(self) -> list[int]:
@@ -81,7 +86,7 @@ def _mask(doc: Mapping[str, Any]) -> Mask:
 
 def _masks(doc: dict[str, Any]) -> dict[str, Any]:
     """A masks answer with its columns as numpy arrays."""
-    for key in ("mask", "safety", "all_blocked", "fallback", "state_value"):
+    for key in ("mask", "safety", "all_blocked", "fallback", "state_value", "out_of_domain"):
         doc[key] = np.asarray(doc[key])
     return doc
 

@@ -51,3 +51,28 @@ def test_async_client_answers_as_the_sync_client(server: ServerProcess) -> None:
     assert ack.count == 1 and again.duplicate and again.first_seq == ack.first_seq  # stored once
     assert status == 422
     assert model["system"] == "inverse_pendulum"
+
+
+def test_both_clients_say_when_the_model_cannot_vouch_for_a_state(server: ServerProcess) -> None:
+    # An out-of-domain answer blocks every action, as an unsafe one does; what tells them
+    # apart for a controller is `out_of_domain` and its reason, so every client carries them.
+    async def go() -> tuple:
+        async with AsyncSafetyClient(server.url, token=TOKEN) as c:
+            return await c.mask([0.1, -0.2], "Fallen"), await c.masks(
+                [[0.1, -0.2], [0.1, -0.2]], ["Upright", "Fallen"])
+
+    fallen_async, many_async = asyncio.run(go())
+    with SafetyClient(server.url, token=TOKEN) as sync:
+        fallen = sync.mask([0.1, -0.2], "Fallen")
+        inside = sync.mask([0.1, -0.2], "Upright")
+        many = sync.masks([[0.1, -0.2], [0.1, -0.2]], ["Upright", "Fallen"])
+        with sync.stream() as ws:
+            streamed = ws.mask([0.1, -0.2], "Fallen")
+    assert fallen.out_of_domain and fallen.all_blocked and not any(fallen.mask)
+    assert fallen.reason is not None and fallen.reason.startswith("location_unsafe"), fallen
+    assert fallen.choose(preferred=1) == fallen.fallback
+    assert streamed == fallen_async == fallen
+    assert not inside.out_of_domain and inside.reason is None
+    for answer in (many, many_async):
+        np.testing.assert_array_equal(answer["out_of_domain"], [False, True])
+        assert answer["reason"][0] is None and answer["reason"][1].startswith("location_unsafe")
