@@ -267,10 +267,14 @@ HOOKS_MODULE = textwrap.dedent('''
     ("truth:failing", "failed: RuntimeError: boom"),
     ("rollouts:no_rollouts", "returned int, not an object with spec, max_steps"),
 ])
-def test_what_a_hook_returns_is_checked_and_named(tmp_path: Path, hook: str,
-                                                 said: str) -> None:
+def test_what_a_hook_returns_is_checked_and_named(
+        tmp_path: Path, hook: str, said: str, capsys: pytest.CaptureFixture[str]) -> None:
     # A truth that is none, or checks nothing, would let calibration pass on rollouts alone.
+    # And train calls the hooks before its first episode: a wrong return is refused then,
+    # not after a training run that is then thrown away.
     (tmp_path / "byo_bad_hooks.py").write_text(HOOKS_MODULE)
+    (tmp_path / "byo_rail_env.py").write_text(ENV_MODULE)
+    had_env = "byo_rail_env" in sys.modules
     what, _, fn = hook.partition(":")
     path = tmp_path / "hooked.json"
     path.write_text(json.dumps({**SYSTEM, "hooks": {what: f"byo_bad_hooks:{fn}"}}))
@@ -280,9 +284,17 @@ def test_what_a_hook_returns_is_checked_and_named(tmp_path: Path, hook: str,
         with pytest.raises(ValueError, match="byo_bad_hooks") as info:
             system.truth() if what == "truth" else system.rollouts()
         assert said in str(info.value)
+        out = tmp_path / "x.safetensors"
+        assert main(["train", "--system", str(path), "--episodes", "5", "--no-calibrate",
+                     "--out", str(out)]) == 2
+        printed = capsys.readouterr()
+        assert said in printed.err and printed.err.strip().count("\n") == 0, printed.err
+        assert "episodes" not in printed.out and not out.exists()  # nothing was trained
     finally:
         sys.path.remove(str(tmp_path))
         sys.modules.pop("byo_bad_hooks", None)
+        if not had_env:
+            sys.modules.pop("byo_rail_env", None)
 
 
 def test_a_checkpoint_does_not_make_evaluate_import_its_env_module(

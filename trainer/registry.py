@@ -24,7 +24,7 @@ import inspect
 import json
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import ModuleType
@@ -158,15 +158,19 @@ class System:
     ref: str | None = None
     """What `load_system` was given (a bundled name or a path), to load it again elsewhere
     (a training worker); None for a checkpoint's spec."""
+    memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    """What its hooks computed once (the truth): kept for the run, and shared with the
+    System `system_of` makes of it for a checkpoint of the same system."""
 
     @property
     def env_id(self) -> str | None:
         return self.spec.env_id
 
     def load_code(self) -> None:
-        """Import every module the system names and resolve every hook (callable, its
-        arguments), so that a command fails at once, naming what is missing, rather than
-        after its first work."""
+        """Import every module the system names, resolve every hook (callable, its
+        arguments) and call the truth and rollouts hooks once to check what they return,
+        so that a command fails at once, naming what is wrong, rather than after its first
+        work (a training run). The truth is kept (`memo`): every command needs it."""
         for what, ref in self.hooks.model_dump().items():
             if ref:
                 _resolve(ref, what)
@@ -174,20 +178,25 @@ class System:
             from trainer.envs.gym_vector import import_env_module
 
             import_env_module(self.spec.env_id)
+        self.truth()
+        if self.hooks.rollouts:
+            self.rollouts()
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook; ValueError naming
         the hook when what it returns is no truth of this system."""
         if not self.hooks.truth:
             return None
-        from trainer.closed_loop import ExactTruth, check_truth
+        if "truth" not in self.memo:
+            from trainer.closed_loop import ExactTruth, check_truth
 
-        truth = _returned(_call(self.hooks.truth, "truth", self.spec), ExactTruth,
-                          self.hooks.truth, "truth")
-        problem = check_truth(truth, self.spec)
-        if problem:
-            raise ValueError(f"hook truth {self.hooks.truth!r}: {problem}")
-        return truth
+            truth = _returned(_call(self.hooks.truth, "truth", self.spec), ExactTruth,
+                              self.hooks.truth, "truth")
+            problem = check_truth(truth, self.spec)
+            if problem:
+                raise ValueError(f"hook truth {self.hooks.truth!r}: {problem}")
+            self.memo["truth"] = truth
+        return self.memo["truth"]
 
     def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
         """A rollout simulator: the hook's, else the env itself, else None."""
@@ -321,7 +330,8 @@ def system_of(spec: SystemSpec, loaded: System | None = None) -> System:
             raise ValueError(f"{loaded.source} describes system {loaded.spec.name!r}, which "
                              f"is not the checkpoint's {spec.name!r} (they differ in: "
                              f"{', '.join(differ)}): its hooks cannot judge this estimator")
-        return System(spec=spec, hooks=loaded.hooks, source=loaded.source, ref=loaded.ref)
+        return System(spec=spec, hooks=loaded.hooks, source=loaded.source, ref=loaded.ref,
+                      memo=loaded.memo)
     if spec.name in BUNDLED:
         bundled = load_system(spec.name)
         if _same_system(bundled.spec, spec):
