@@ -215,6 +215,21 @@ def test_single_state_is_accepted_as_one_row() -> None:
     assert est.safety_values([[0.1, 0.2], [0.0, 0.0]], "Upright").shape == (2, 2)
 
 
+def test_a_location_per_state_may_be_given_by_name() -> None:
+    # An exact truth's locations (one name per state) go into a query as they are.
+    est = hand_estimator()
+    states = np.array([[0.1, 0.2], [0.0, 0.0], [-0.3, 0.1]])
+    by_index = est.query(states, np.array([0, 1, 0]))
+    for names in (np.array(["Upright", "Fallen", "Upright"]), ["Upright", "Fallen", "Upright"],
+                  np.array(["Upright", "Fallen", "Upright"], dtype=object)):
+        res = est.query(states, names)  # type: ignore[arg-type]
+        np.testing.assert_array_equal(res.safety, by_index.safety)
+        assert res.out_of_domain is not None and res.out_of_domain.tolist() == [False, True,
+                                                                                False]
+    with pytest.raises(ValueError, match="Sideways"):
+        est.query(states, np.array(["Upright", "Sideways", "Upright"]))
+
+
 @pytest.mark.parametrize(
     ("states", "location", "message"),
     [

@@ -40,6 +40,10 @@ from trainer.system import Domain, SystemSpec
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
+Locations = str | int | np.ndarray | Sequence[str]
+"""Where a query's states are: one location (name or index) for all, or one per state
+(names or indices, an array or a list); `Estimator.location_index` reads it."""
+
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
 The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
@@ -417,10 +421,16 @@ class Estimator:
         self._cap = max(ROW_BLOCK, MAX_ROWS // rows_per_state // ROW_BLOCK * ROW_BLOCK)
         self._act = NP_ACTIVATIONS[activation]
 
-    def location_index(self, location: str | int | np.ndarray) -> int | np.ndarray:
-        """A location name or index (or an array of indices) checked against the monitor."""
+    def location_index(self, location: Locations) -> int | np.ndarray:
+        """A location name or index, or one per state (names or indices, as an array or a
+        list), checked against the monitor."""
         if isinstance(location, str):
             return self.spec.monitor.index(location)
+        if isinstance(location, (list, tuple)):
+            location = np.asarray(location)
+        if isinstance(location, np.ndarray) and location.dtype.kind in "UO":  # names
+            return np.array([self.spec.monitor.index(str(name)) for name in location.ravel()],
+                            dtype=np.int64).reshape(location.shape)
         if isinstance(location, np.ndarray):
             if location.dtype.kind not in "iu":  # 0.99 would be truncated to location 0
                 raise ValueError(f"location indices must be integers, got {location.dtype}")
@@ -534,7 +544,7 @@ class Estimator:
         return all(np.array_equal(f.view(np.uint32), t[rows].view(np.uint32))
                    for f, t in zip(few, together, strict=True))
 
-    def safety_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
+    def safety_values(self, states: np.ndarray, location: Locations) -> np.ndarray:
         """Served safety values for every state and action: shape (n, n_actions).
 
         Q(s, l, a) itself with margin 0; otherwise its minimum over the margin's
@@ -542,16 +552,16 @@ class Estimator:
         """
         return self.values(states, location)[0]
 
-    def q_values(self, states: np.ndarray, location: str | int | np.ndarray) -> np.ndarray:
+    def q_values(self, states: np.ndarray, location: Locations) -> np.ndarray:
         """The network's own Q(s, l, a), without the margin (what training fits)."""
         return self.values(states, location)[1]
 
-    def values(self, states: np.ndarray, location: str | int | np.ndarray
+    def values(self, states: np.ndarray, location: Locations
                ) -> tuple[np.ndarray, np.ndarray]:
         """(served safety values, Q at the states), each (n, n_actions), in one pass."""
         return self.forward_checked(self.check_states(states), self.location_index(location))
 
-    def served_values(self, states: np.ndarray, location: str | int | np.ndarray
+    def served_values(self, states: np.ndarray, location: Locations
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """What `query` answers before its threshold: (served safety values, Q at the
         states, out of domain (n,) bool or None), for `answer` at any threshold in one pass
@@ -594,7 +604,7 @@ class Estimator:
         return self.query(states, location, threshold).mask
 
     def query(
-        self, states: np.ndarray, location: str | int | np.ndarray,
+        self, states: np.ndarray, location: Locations,
         threshold: float | None = None,
     ) -> MaskResult:
         """Eq. 15 at `threshold` (default: the estimator's served threshold), fail closed.
