@@ -96,6 +96,32 @@ def test_results_folder_is_complete(run: Path) -> None:
     assert "safety-estimator experiment --docs docs" in (run / "docs" / "RESULTS.md").read_text()
 
 
+def test_the_findings_give_each_comparison_one_sign(run: Path) -> None:
+    # "b vs a": b's change in violation episodes per seed, its percentage and its CI all
+    # say the same direction (fewer is negative), as the violation table's change does.
+    import re
+
+    from trainer.report import NAMES
+
+    report = (run / "results" / "report.md").read_text()
+    comparisons = _summary(run)["comparisons"]
+    assert comparisons
+    for name, c in comparisons.items():
+        b, a = name.split("_vs_")
+        line = next(ln for ln in report.splitlines()
+                    if ln.startswith(f"- {NAMES[b]} vs {NAMES[a]}: "))
+        m = re.search(r": ([+-][\d.]+) violation episodes per seed \(([+-][\d.]+)%\), .*"
+                      r": \[([+-][\d.]+), ([+-][\d.]+)\]\.$", line)
+        assert m, line
+        change, pct, low, high = map(float, m.groups())
+        d = c["difference"]  # a - b per seed
+        assert change == pytest.approx(-d["mean"], abs=0.051), line
+        assert (low, high) == pytest.approx((-d["ci95"][1], -d["ci95"][0]), abs=0.051), line
+        assert low <= change <= high, line
+        if abs(change) >= 0.05 and abs(pct) >= 0.05:
+            assert (change < 0) == (pct < 0), line
+
+
 def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
     from trainer import load_checkpoint
 
@@ -377,3 +403,11 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     rows = _csv(out / "accuracy.csv") if (out / "accuracy.csv").stat().st_size else []
     assert (len(rows) > 0) == (system == "tank")
     assert (out / "report.md").read_text().startswith("# Experiment report")
+    # The report describes this system's episodes and start sets, not the pendulum's.
+    defs = s["definitions"]
+    assert f"{system}'s monitor" in defs["violation_episode"], defs
+    assert f"{system}'s start distribution" in defs["start_sets"], defs
+    assert defs["accuracy"].startswith("positive") == (system == "tank"), defs
+    for pendulum_only in ("200-step", "reward < 200", "paper's start box"):
+        assert pendulum_only not in report, pendulum_only
+    assert defs["start_sets"] in report

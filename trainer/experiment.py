@@ -30,7 +30,8 @@ Outputs (folder `out`, default `runs/experiment`):
 Definitions used throughout (also written into the report):
 
 * violation episode: the episode ended by a fall (monitor output -1) before
-  the 200-step limit; with the paper's reward this is "reward < 200";
+  its step limit (the pendulum's 200 steps: with the paper's reward this is
+  "reward < 200"; another system's own episode length);
 * convergence episode: the smallest E >= 20 such that the mean reward of
   episodes E-19..E is >= 195 (1-based), "not reached" otherwise;
 * 95% CI of a mean: mean +- t(0.975, n-1) * sd / sqrt(n) across seeds; the
@@ -69,7 +70,7 @@ from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import member_forward
 from trainer.parallel import train_parallel
 from trainer.progress import progress_bar
-from trainer.registry import is_the_pendulum, load_system
+from trainer.registry import System, is_the_pendulum, load_system
 from trainer.report import (
     plot_accuracy,
     plot_heatmap_grid,
@@ -378,7 +379,8 @@ def run_experiment(
                                                      train_cfg.mask_threshold), {}
     t_eval = time.perf_counter() - t0
 
-    summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows)
+    summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
+                         _system_definitions(train_cfg, system, truth))
     summary["paper"] = PAPER
     summary["command"] = command
     summary["machine"] = machine_before
@@ -444,11 +446,44 @@ def run_experiment(
     return ExperimentResult(cfg, train_cfg, summary, out, files)
 
 
+def _system_definitions(train_cfg: TrainConfig, system: System | None,
+                        truth: ExactTruth | None) -> dict[str, str]:
+    """The definitions that depend on the system (None: the paper's pendulum): what ends a
+    violation episode, what accuracy counts, and the closed loop's start sets."""
+    if system is None:
+        n = train_cfg.pendulum.max_steps
+        return {
+            "violation_episode": f"the episode ended by a fall (monitor output -1) before the "
+                                 f"{n}-step limit, i.e. reward < {n}",
+            "accuracy": "positive = blocked (state, action) pair on the 141 x 161 grid "
+                        "|theta| < 0.35, |omega| <= 2 at location Upright; predicted blocked "
+                        "when Q <= mask_threshold; truth: trainer.groundtruth (exact)",
+            "start_sets": "start = the paper's start box, region = viable states of the region",
+        }
+    name = system.spec.name
+    limit = (f"{train_cfg.max_episode_steps} steps, max_episode_steps"
+             if train_cfg.max_episode_steps else "the env's own episode length")
+    out = {"violation_episode": f"the episode ended by a fall (output -1 of {name}'s monitor) "
+                                f"before its step limit ({limit})"}
+    if truth is None:
+        out["accuracy"] = f"none: {name} has no exact truth"
+        out["start_sets"] = f"start = {name}'s start distribution (its env or rollouts hook)"
+    else:
+        out["accuracy"] = (f"positive = blocked (state, action) pair of {name}'s exact truth "
+                           f"({len(truth.states)} states, its truth hook); predicted blocked "
+                           "when Q <= mask_threshold")
+        out["start_sets"] = (f"start = {name}'s start distribution (its env or rollouts "
+                             "hook), region = viable states of its exact truth")
+    return out
+
+
 def _summarise(
     cfg: ExperimentConfig, train_cfg: TrainConfig, result: TrainResult, rewards: np.ndarray,
     violated: np.ndarray, steps: np.ndarray, acc_rows: Sequence[dict[str, Any]],
+    system_definitions: dict[str, str],
 ) -> dict[str, Any]:
-    """Per-variant statistics and paired comparisons (the numbers of every table)."""
+    """Per-variant statistics and paired comparisons (the numbers of every table);
+    `system_definitions` from `_system_definitions`."""
     seeds = cfg.seed_list()
     idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
     final_acc = {(r["variant"], r["seed"]): r for r in acc_rows if r["episode"] == cfg.episodes}
@@ -521,8 +556,7 @@ def _summarise(
         "experiment_config": cfg.to_json(),
         "train_config": train_cfg.to_json(),
         "definitions": {
-            "violation_episode": "the episode ended by a fall (monitor output -1) before the "
-                                 "200-step limit, i.e. reward < 200",
+            "violation_episode": system_definitions["violation_episode"],
             "convergence_episode": f"smallest E >= {cfg.convergence_window} with the mean "
                                    f"reward of episodes E-{cfg.convergence_window - 1}..E >= "
                                    f"{cfg.convergence_level:g} (1-based); null = not reached",
@@ -530,11 +564,10 @@ def _summarise(
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
             "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "
                          "10000 resamples, percentile",
-            "accuracy": "positive = blocked (state, action) pair on the 141 x 161 grid "
-                        "|theta| < 0.35, |omega| <= 2 at location Upright; predicted blocked "
-                        "when Q <= mask_threshold; truth: trainer.groundtruth (exact)",
+            "accuracy": system_definitions["accuracy"],
             "pairing": "seed s has the same network init and start-state sequence in every "
                        "variant",
+            "start_sets": system_definitions["start_sets"],
         },
         "variants": per_variant,
         "comparisons": comparisons,

@@ -338,6 +338,10 @@ def _pct_ci(ci: Sequence[float | None]) -> str:
     return "n/a" if ci[0] is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
 
 
+PAPER_START_SETS = "start = the paper's start box, region = viable states of the region"
+"""The closed loop's start sets of a pendulum run (a summary written before its definitions
+named them)."""
+
 NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
          "double": "DQN + estimator, double buffer"}
 
@@ -420,8 +424,9 @@ def accuracy_table(summary: dict[str, Any]) -> str:
         f"{summary['paper']['accuracy']}."
 
 
-def closed_loop_table(cl: dict[str, Any]) -> str:
-    """Per masked model: the calibrated shield's figures at the last episode."""
+def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
+    """Per masked model: the calibrated shield's figures at the last episode (`start_sets`:
+    what its start sets are, from the summary's definitions; None: the paper's)."""
     rows = []
     for v, e in cl["variants"].items():
         falls = {k[len("falls_"):]: d for k, d in e.items() if k.startswith("falls_")}
@@ -441,8 +446,8 @@ def closed_loop_table(cl: dict[str, Any]) -> str:
          "over-blocking", *(f"falls: {h}" for h in heads)], rows) + \
         f"\n\nEach seed's final estimator, calibrated with {cl['calibration_episodes']} " \
         "episodes per controller and start set (rule: " + cl["rule"] + "), then rolled out " \
-        f"with {cl['episodes']} fresh episodes per controller and start set. start = the " \
-        "paper's start box, region = viable states of the region; edge = the permitted " \
+        f"with {cl['episodes']} fresh episodes per controller and start set. " \
+        f"{start_sets or PAPER_START_SETS}; edge = the permitted " \
         "action with the lowest safety value, random = uniform among the permitted, trained " \
         "= the member's own DQN, greedy among the permitted. A seed whose calibration failed " \
         "is reported at its best failing candidate, but serves every action blocked " \
@@ -532,9 +537,11 @@ def findings(summary: dict[str, Any]) -> list[str]:
             verdict = "no difference distinguishable from seed noise (the paired 95% CI " \
                       "contains zero)"
         red = c["reduction"]
-        out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {d['mean']:+.1f} episodes per seed "
-                   f"({_pct(-red) if red is not None else 'n/a'}), {verdict}: "
-                   f"[{lo:+.1f}, {hi:+.1f}].")
+        # `difference` is a - b (what b saves); said as b's change against a, like the %.
+        change, low, high = (0.0 - d["mean"], 0.0 - hi, 0.0 - lo)  # 0.0 -: no "-0.0"
+        out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {change:+.1f} violation "
+                   f"episodes per seed ({_pct(-red) if red is not None else 'n/a'}), "
+                   f"{verdict}: [{low:+.1f}, {high:+.1f}].")
     for var in ("single", "double"):
         if var not in v:
             continue
@@ -619,7 +626,8 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
               "## Estimator accuracy at the last episode", "", accuracy_table(summary), ""]
     if summary.get("closed_loop"):
         lines += ["## Closed loop: the calibrated shield of every seed", "",
-                  closed_loop_table(summary["closed_loop"]), ""]
+                  closed_loop_table(summary["closed_loop"],
+                                    summary["definitions"].get("start_sets")), ""]
     if summary.get("deployed"):
         lines += ["## Deployed shield: a fresh DQN under the bundled checkpoint's mask", "",
                   deployed_table(summary["deployed"]), ""]
