@@ -346,6 +346,21 @@ def test_train_says_when_the_env_leaves_the_declared_domain(
                      "--calibration-episodes", "2", "--quiet",
                      "--out", str(tmp_path / "x.safetensors")]) == 0
         out = capsys.readouterr().out
-        assert ("WARNING:" in out) is said, out
+        assert ("lie outside system byo_rail's domain" in out) is said, out
     assert "outside system byo_rail's domain (v in [" in out
     assert "domain [-0.25, 0.25]" in out and "x in" not in out
+
+
+def test_train_says_when_no_episode_reached_an_unsafe_location(
+        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A guard that cannot hold within the env's states (|x| >= 100 on a rail whose episodes
+    # end at |x| = 1): no -1 signal, so the estimator learns no hidden unsafe state.
+    never = json.loads(system_file.read_text())
+    never["monitor"]["transitions"][0]["guard"] = "abs(x) >= 100"
+    path = tmp_path / "never.json"
+    path.write_text(json.dumps(never))
+    for system, said in ((system_file, False), (path, True)):
+        assert main(["train", "--system", str(system), "--episodes", "3", "--no-calibrate",
+                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+        out = capsys.readouterr().out
+        assert ("no episode of this run reached an unsafe location (Crashed)" in out) is said, out

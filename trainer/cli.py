@@ -145,6 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
     _warn_outside_domain(result.spec, result.replay_cores[0])
+    _warn_nothing_unsafe(result.spec, result.replay_cores[0])
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
@@ -198,6 +199,19 @@ def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
           f"{spec.name}'s domain ({'; '.join(dims)}): the env leaves the declared low/high, "
           "and the estimator answers such states all blocked (the service refuses them as "
           "transitions); widen the domain or check the env")
+
+
+def _warn_nothing_unsafe(spec: SystemSpec, core: ReplayCore | None) -> None:
+    """Say so when training ended with no transition into an unsafe location: the
+    estimator then learned no -1 (its U_v is empty), so it knows no hidden unsafe state,
+    however it is calibrated."""
+    if core is None or len(core.unsafe):
+        return
+    unsafe = ", ".join(spec.monitor.unsafe_locations)
+    print(f"WARNING: no episode of this run reached an unsafe location ({unsafe}): "
+          "the estimator learned from no -1 signal, so its mask knows no hidden unsafe "
+          "state; train longer, or check that the monitor's guards into those locations "
+          "can hold")
 
 
 _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hooks (exact "
