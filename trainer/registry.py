@@ -160,7 +160,7 @@ class System:
     (a training worker); None for a checkpoint's spec."""
     memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """What its hooks computed once (the truth): kept for the run, and shared with the
-    System `system_of` makes of it for a checkpoint of the same system."""
+    System `system_of` makes of it for a checkpoint of the same spec."""
 
     @property
     def env_id(self) -> str | None:
@@ -330,8 +330,9 @@ def system_of(spec: SystemSpec, loaded: System | None = None) -> System:
             raise ValueError(f"{loaded.source} describes system {loaded.spec.name!r}, which "
                              f"is not the checkpoint's {spec.name!r} (they differ in: "
                              f"{', '.join(differ)}): its hooks cannot judge this estimator")
+        # The truth is computed from the spec it is given: shared only for the same spec.
         return System(spec=spec, hooks=loaded.hooks, source=loaded.source, ref=loaded.ref,
-                      memo=loaded.memo)
+                      memo=loaded.memo if spec == loaded.spec else {})
     if spec.name in BUNDLED:
         bundled = load_system(spec.name)
         if _same_system(bundled.spec, spec):
