@@ -151,6 +151,10 @@ class Learner:
         self._loaded_snapshot: Snapshot | None = None
         self._restarting = threading.Lock()
         """Held by a restart, so that two (a reload and a restart, say) start one thread."""
+        self._leaving = threading.Lock()
+        """Held over a command's look at the learner and its place in the queue, and over
+        the thread's last state change and last look at the queue (`_leave`): a command
+        is queued before that look, which answers it, or sees the state and is refused."""
         self._feed = Feed(transition_log, self._restore_good)
         transition_log.add_listener(self._on_commit)
 
@@ -279,28 +283,27 @@ class Learner:
                                     else ")"))
 
     def _command(self, cmd: _Command) -> concurrent.futures.Future[Any]:
-        # A thread on its way out (failed or stopped, not yet ended) takes no command.
-        if not self.alive or self.state in ("failed", "stopped"):
-            cmd.future.set_exception(self._not_running())
-            return cmd.future
-        self._commands.put(cmd)
+        with self._leaving:  # queued before the thread's last look at the queue, or refused
+            # A thread on its way out (failed or stopped, not yet ended) takes no command.
+            if not self.alive or self.state in ("failed", "stopped"):
+                cmd.future.set_exception(self._not_running())
+                return cmd.future
+            self._commands.put(cmd)
         self._wake.set()
-        if not self.alive or self.state in ("failed", "stopped"):
-            # It began to leave after the look above, and may have emptied the queue before
-            # the put: answer what it left, or the caller would wait out its timeout.
-            self._refuse_queued()
         return cmd.future
 
-    def _refuse_queued(self) -> None:
-        """Answer every queued command "not running" (once each: the learner thread on
-        its way out may take some of them too)."""
-        while True:
-            try:
-                cmd = self._commands.get_nowait()
-            except queue.Empty:
-                return
-            if cmd.future.set_running_or_notify_cancel():  # unless withdrawn
-                cmd.future.set_exception(self._not_running())
+    def _leave(self, outcome: str) -> None:
+        """The learner thread's last act: say how it ended and answer every command still
+        queued "not running" (under `_leaving`, so none is queued after this look)."""
+        with self._leaving:
+            self.state = outcome
+            while True:
+                try:
+                    cmd = self._commands.get_nowait()
+                except queue.Empty:
+                    return
+                if cmd.future.set_running_or_notify_cancel():  # unless withdrawn
+                    cmd.future.set_exception(self._not_running())
 
     def status(self) -> dict[str, Any]:
         safe, unsafe = self.buffer_sizes
@@ -337,6 +340,7 @@ class Learner:
         torch.set_num_threads(self.settings.compute_threads)
         _lower_thread_priority(self.settings.learner_nice)
         reader = self.log.reader()
+        outcome = "failed"
         try:
             try:
                 self._loaded_snapshot = self._load(checkpoint, reader, publish=publish)
@@ -357,12 +361,11 @@ class Learner:
         except Exception as e:  # keep serving queries; report why learning stopped
             log.exception("online learner failed")
             self.last_error = f"{type(e).__name__}: {e}"
-            self.state = "failed"
         else:
-            self.state = "stopped"
+            outcome = "stopped"
         finally:
             reader.close()
-            self._refuse_queued()  # nobody will answer these any more
+            self._leave(outcome)  # nobody will answer queued commands any more
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""

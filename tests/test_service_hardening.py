@@ -712,30 +712,61 @@ def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to
 
 
 def test_2_9_a_command_handed_to_a_learner_on_its_way_out_is_refused_at_once(
-        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
-    # The learner may leave (the service closing, a failure) between a command's look at
-    # its state and the command's place in its queue, after it emptied the queue for the
-    # last time: the command is refused then and there, not left to its caller's timeout.
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    # The learner may leave (the service closing, a failure) after a command looked at it
+    # and before the command is answered: the command is refused when the learner leaves,
+    # not left to its caller's timeout, and one that comes later is refused at once.
+    import threading
+
     from service.learner import LearnerNotRunning
 
     client = make_client()
     learner = client.app.state.svc.learner
+    leaving, go_on = threading.Event(), threading.Event()
+    real_leave = learner._leave
+
+    def held_leave(outcome: str) -> None:
+        leaving.set()
+        assert go_on.wait(30)
+        real_leave(outcome)
+
+    monkeypatch.setattr(learner, "_leave", held_leave)
+    stopper = threading.Thread(target=learner.stop)
+    stopper.start()
+    assert leaving.wait(30)  # out of its loop, not yet gone: it still looks alive
+    assert learner.alive and learner.state == "running"
+    queued = learner.rebase(learner._base)
+    go_on.set()
+    with pytest.raises(LearnerNotRunning, match="not running"):
+        queued.result(timeout=10)
+    stopper.join(30)
+    assert not learner.alive and learner.state == "stopped"
+    later = learner.export()
+    assert later.done()
+    with pytest.raises(LearnerNotRunning, match="state stopped"):
+        later.result(timeout=0)
+
+    # A command between its look at the learner and its place in the queue: the learner's
+    # last look at the queue waits for it (it would end first, and the command would hang).
+    learner = make_client(data_dir=tmp_path / "second").app.state.svc.learner
     commands = learner._commands
 
-    class LeaveFirst:  # the queue, with the learner ending just before each put
+    class StopDuringPut:  # the queue, with the learner told to stop inside each put
         def put(self, cmd: Any) -> None:
-            learner.stop()
-            assert not learner.alive  # ended: its last look at the queue is behind it
+            learner._stop.set()
+            learner._wake.set()
+            assert learner._thread is not None
+            learner._thread.join(0.5)  # the thread ends here unless it waits for the put
             commands.put(cmd)
 
         def __getattr__(self, name: str) -> Any:
             return getattr(commands, name)
 
-    monkeypatch.setattr(learner, "_commands", LeaveFirst())
-    future = learner.rebase(learner._base)
+    monkeypatch.setattr(learner, "_commands", StopDuringPut())
+    caught = learner.rebase(learner._base)
     with pytest.raises(LearnerNotRunning, match="not running"):
-        future.result(timeout=10)
-    assert learner._commands.empty()
+        caught.result(timeout=10)
 
 
 def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
