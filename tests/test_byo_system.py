@@ -359,8 +359,14 @@ def test_train_says_when_no_episode_reached_an_unsafe_location(
     never["monitor"]["transitions"][0]["guard"] = "abs(x) >= 100"
     path = tmp_path / "never.json"
     path.write_text(json.dumps(never))
-    for system, said in ((system_file, False), (path, True)):
+    # Every variant: the single buffer (dqn's too) keeps its falls among the safe rows.
+    runs = [(system_file, "double", False), (system_file, "single", False),
+            (system_file, "dqn", False), (path, "single", True)]
+    for system, variant, said in runs:
         assert main(["train", "--system", str(system), "--episodes", "3", "--no-calibrate",
-                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+                     "--calibration-episodes", "2", "--variant", variant, "--quiet",
+                     "--out", str(tmp_path / "x.safetensors")]) == 0
         out = capsys.readouterr().out
-        assert ("no episode of this run reached an unsafe location (Crashed)" in out) is said, out
+        assert ("violation episodes: 0 / 3" in out) is said, out
+        assert ("no episode of this run reached an unsafe location (Crashed)"
+                in out) is said, (variant, out)

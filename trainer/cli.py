@@ -145,7 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"violation episodes: {violations} / {cfg.episodes}")
     print(f"mean return, last 50 episodes: {last:.1f}")
     _warn_outside_domain(result.spec, result.replay_cores[0])
-    _warn_nothing_unsafe(result.spec, result.replay_cores[0])
+    _warn_nothing_unsafe(result.spec, violations)
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
@@ -201,11 +201,11 @@ def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
           "transitions); widen the domain or check the env")
 
 
-def _warn_nothing_unsafe(spec: SystemSpec, core: ReplayCore | None) -> None:
-    """Say so when training ended with no transition into an unsafe location: the
-    estimator then learned no -1 (its U_v is empty), so it knows no hidden unsafe state,
-    however it is calibrated."""
-    if core is None or len(core.unsafe):
+def _warn_nothing_unsafe(spec: SystemSpec, violations: int) -> None:
+    """Say so when no episode of the run ended at an unsafe location (`violations`: the
+    episodes that did): the estimator then learned from no -1 signal, so it knows no
+    hidden unsafe state, however it is calibrated."""
+    if violations:
         return
     unsafe = ", ".join(spec.monitor.unsafe_locations)
     print(f"WARNING: no episode of this run reached an unsafe location ({unsafe}): "
