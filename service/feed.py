@@ -109,7 +109,7 @@ class Feed:
         stands for are not replayed again.
         """
         monitor = checkpoint.spec.monitor
-        unsafe = [monitor.index(name) for name in monitor.unsafe_locations]
+        unsafe = monitor.indices(monitor.unsafe_locations).tolist()
         covered = self.covered_seq(checkpoint)
         rows, upto = reader.newest(capacity, unsafe, after_seq=covered,
                                    scope=oe.spec.domain.fingerprint)

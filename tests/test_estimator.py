@@ -228,6 +228,13 @@ def test_a_location_per_state_may_be_given_by_name() -> None:
                                                                                 False]
     with pytest.raises(ValueError, match="Sideways"):
         est.query(states, np.array(["Upright", "Sideways", "Upright"]))
+    # One per state means one per state: never broadcast, never read sideways.
+    for wrong in (["Upright", "Fallen"], ["Upright"], [[0], [1], [0]], np.zeros((3, 1), int)):
+        with pytest.raises(ValueError, match="one location per state: expected 3"):
+            est.query(states, wrong)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="names or integer indices, got object"):
+        est.query(states, np.array([0, "Fallen", 0], dtype=object))
+    np.testing.assert_array_equal(est.query(states, [0, 1, 0]).safety, by_index.safety)
 
 
 @pytest.mark.parametrize(

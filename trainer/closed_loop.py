@@ -101,7 +101,7 @@ class ExactTruth:
         has checked the names)."""
         if isinstance(self.location, str):
             return monitor.index(self.location)
-        return np.array([monitor.index(name) for name in self.location], dtype=np.int64)
+        return monitor.indices(self.location)
 
     def take(self, rows: np.ndarray) -> ExactTruth:
         """The truth at `rows` only (scattered)."""

@@ -421,19 +421,24 @@ class Estimator:
         self._cap = max(ROW_BLOCK, MAX_ROWS // rows_per_state // ROW_BLOCK * ROW_BLOCK)
         self._act = NP_ACTIVATIONS[activation]
 
-    def location_index(self, location: Locations) -> int | np.ndarray:
+    def location_index(self, location: Locations, n: int | None = None) -> int | np.ndarray:
         """A location name or index, or one per state (names or indices, as an array or a
-        list), checked against the monitor."""
+        list), checked against the monitor; with `n`, one per state means n of them."""
         if isinstance(location, str):
             return self.spec.monitor.index(location)
         if isinstance(location, (list, tuple)):
-            location = np.asarray(location)
-        if isinstance(location, np.ndarray) and location.dtype.kind in "UO":  # names
-            return np.array([self.spec.monitor.index(str(name)) for name in location.ravel()],
-                            dtype=np.int64).reshape(location.shape)
+            location = np.asarray(location, dtype=object if any(
+                isinstance(v, str) for v in location) else None)
         if isinstance(location, np.ndarray):
+            if location.ndim != 1 or (n is not None and location.shape[0] != n):
+                raise ValueError(f"one location per state: expected {n if n is not None else 'n'}"
+                                 f" of them, got shape {location.shape}")
+            if location.dtype.kind == "U" or (location.dtype.kind == "O" and all(
+                    isinstance(v, str) for v in location)):
+                return self.spec.monitor.indices(location)
             if location.dtype.kind not in "iu":  # 0.99 would be truncated to location 0
-                raise ValueError(f"location indices must be integers, got {location.dtype}")
+                raise ValueError(f"locations must be names or integer indices, got "
+                                 f"{location.dtype}")
             if location.size and (location.min() < 0 or location.max() >= self._n_loc):
                 raise ValueError(f"location indices out of range 0..{self._n_loc - 1}")
             return location.astype(np.int64, copy=False)
@@ -559,7 +564,8 @@ class Estimator:
     def values(self, states: np.ndarray, location: Locations
                ) -> tuple[np.ndarray, np.ndarray]:
         """(served safety values, Q at the states), each (n, n_actions), in one pass."""
-        return self.forward_checked(self.check_states(states), self.location_index(location))
+        checked = self.check_states(states)
+        return self.forward_checked(checked, self.location_index(location, len(checked)))
 
     def served_values(self, states: np.ndarray, location: Locations
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -567,7 +573,8 @@ class Estimator:
         states, out of domain (n,) bool or None), for `answer` at any threshold in one pass
         (calibration judges many). `values`, with the domain."""
         raw = np.asarray(states, dtype=np.float64)
-        return self.served_checked(raw, self.check_states(raw), self.location_index(location))
+        checked = self.check_states(raw)
+        return self.served_checked(raw, checked, self.location_index(location, len(checked)))
 
     def floors(self) -> list[tuple[list[tuple[np.ndarray, np.ndarray]], str, float]]:
         """The floor chain as (layers, activation, margin), outermost first (what a
@@ -598,7 +605,7 @@ class Estimator:
                          self.domain)
 
     def mask(
-        self, states: np.ndarray, location: str | int, threshold: float | None = None
+        self, states: np.ndarray, location: Locations, threshold: float | None = None
     ) -> np.ndarray:
         """0/1 array (n, n_actions): 1 = allowed (eq. 15 with the threshold)."""
         return self.query(states, location, threshold).mask
@@ -616,7 +623,7 @@ class Estimator:
         if raw.ndim == 1:
             raw = raw[None, :]
         checked = self.check_states(raw)
-        loc = self.location_index(location)
+        loc = self.location_index(location, len(checked))
         return self.answer_checked(raw, checked, loc,
                                    self.threshold if threshold is None else threshold)
 

@@ -224,6 +224,12 @@ class Monitor:
         """Index of location ``name``; ``ValueError`` lists the known ones."""
         return self._known(name, "location")
 
+    def indices(self, names: Sequence[str] | np.ndarray) -> np.ndarray:
+        """(n,) int64 indices of n location names (a list or a 1-d array of str);
+        ``ValueError`` names the first that is unknown or no name at all."""
+        return np.fromiter((self._known(name, "location") for name in names), dtype=np.int64,
+                           count=len(names))
+
     def _check_indices(self, indices: np.ndarray) -> np.ndarray:
         arr = np.asarray(indices)
         if arr.dtype.kind not in "iu":

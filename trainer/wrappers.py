@@ -91,8 +91,7 @@ class EstimatorSource:
         self.threshold = threshold
 
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
-        monitor = self.spec.monitor
-        idx = np.array([monitor.index(name) for name in locations], dtype=np.int64)
+        idx = self.spec.monitor.indices(locations)
         return self.estimator.query(np.asarray(states, np.float64), idx, self.threshold)
 
 
