@@ -381,7 +381,7 @@ def run_experiment(
 
     summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
                          _system_definitions(train_cfg, system, truth))
-    summary["paper"] = PAPER
+    summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
     summary["command"] = command
     summary["machine"] = machine_before
 
@@ -591,8 +591,8 @@ def _main_figures(
     figs: dict[str, Path] = {}
     per_v = {v: [idx[(v, s)] for s in seeds] for v in cfg.variants}
     paper_v = {v: float(n) for v, n in PAPER["violation_episodes"].items()}
-    if cfg.episodes != PAPER["episodes"]:
-        paper_v = {}
+    if gt is None or cfg.episodes != PAPER["episodes"]:  # gt: the pendulum's grid truth
+        paper_v = {}  # the paper's single runs: the pendulum's, over its 500 episodes
     figs["rewards"] = plot_rewards(
         {v: rewards[ks] for v, ks in per_v.items()}, {v: violated[ks] for v, ks in per_v.items()},
         folder / "fig4_rewards.png", smooth=cfg.reward_smoothing, paper_violations=paper_v,

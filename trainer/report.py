@@ -348,24 +348,33 @@ NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
 
 def violation_table(summary: dict[str, Any]) -> str:
     """Table 1: violation episodes per model, against the paper."""
-    pv = summary["paper"]["violation_episodes"]
-    pr = summary["paper"]["reduction_vs_dqn"]
+    paper = summary.get("paper")  # None: another system than the paper's pendulum
+    pv = paper["violation_episodes"] if paper else {}
+    pr = paper["reduction_vs_dqn"] if paper else {}
     rows = []
     for v, s in summary["variants"].items():
         d = s["violation_episodes"]
         comp = summary["comparisons"].get(f"{v}_vs_dqn")
-        rows.append([
-            NAMES.get(v, v), pv.get(v, "n/a"), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
+        row = [
+            NAMES.get(v, v), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
             f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
             _pct(-comp["reduction"]) if comp else "-",
             _pct_ci([-c if c is not None else None for c in comp["reduction_ci95_bootstrap"]][::-1])
             if comp else "-",
-            _pct(-pr[v]) if v in pr else "-",
-        ])
+        ]
+        rows.append([row[0], pv.get(v, "n/a"), *row[1:], _pct(-pr[v]) if v in pr else "-"]
+                    if paper else row)
     n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
-    return markdown_table(
-        ["model", "paper (1 run)", f"ours: mean ± sd ({n} seeds)", "95% CI", "min-max",
-         "change vs DQN", "95% CI (paired bootstrap)", "paper's change"], rows)
+    ours = [f"ours: mean ± sd ({n} seeds)" if paper else f"mean ± sd ({n} seeds)", "95% CI",
+            "min-max", "change vs DQN", "95% CI (paired bootstrap)"]
+    return markdown_table(["model", "paper (1 run)", *ours, "paper's change"] if paper
+                          else ["model", *ours], rows)
+
+
+def _paper_says(summary: dict[str, Any], key: str) -> str:
+    """' Paper: ...' for a table's note where the run is the paper's system, else ''."""
+    paper = summary.get("paper")
+    return f" Paper: {paper[key]}." if paper else ""
 
 
 def paired_table(summary: dict[str, Any]) -> str:
@@ -397,8 +406,8 @@ def convergence_table(summary: dict[str, Any]) -> str:
         ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
          "95% CI", f"final return ({summary['experiment_config']['final_window']} ep.)",
          f"seeds with final return >= {summary['experiment_config']['learned_return']:g}"],
-        rows) + f"\n\nConvergence episode: {defs['convergence_episode']}. Paper: " \
-                f"{summary['paper']['convergence']}."
+        rows) + f"\n\nConvergence episode: {defs['convergence_episode']}." \
+        + _paper_says(summary, "convergence")
 
 
 def accuracy_table(summary: dict[str, Any]) -> str:
@@ -420,8 +429,7 @@ def accuracy_table(summary: dict[str, Any]) -> str:
          "predicted / true blocked"], rows) + \
         f"\n\nAt episode {first['episode']}, tau = {first['threshold']:g}. The DQN row's " \
         "estimator (single buffer) watches the unmasked controller and never blocks: what a " \
-        "single buffer learns from an unshielded controller. Paper: " \
-        f"{summary['paper']['accuracy']}."
+        "single buffer learns from an unshielded controller." + _paper_says(summary, "accuracy")
 
 
 def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
@@ -583,8 +591,10 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
         "# Results: the paper's experiment over many seeds" if docs else "# Experiment report",
         "",
         f"{n_models} models x {ec['seeds']} seeds x {ec['episodes']} episodes, all members as one "
-        "batched computation (`trainer/experiment.py`). Ground truth: the exact hidden-unsafe "
-        "set (`trainer/groundtruth.py`), on which the paper's Figure 2b is a sketch.",
+        "batched computation (`trainer/experiment.py`). "
+        + ("Ground truth: the exact hidden-unsafe set (`trainer/groundtruth.py`), on which the "
+           "paper's Figure 2b is a sketch." if summary.get("paper") else
+           f"System: {ec['system']}; accuracy: {summary['definitions']['accuracy']}."),
         "",
     ]
     if docs:
@@ -620,8 +630,9 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
                   f"{dl['mean_final_return']:.1f} < {dl['required']:g}); the comparison below "
                   "is void.", ""]
     lines += ["## Violation episodes", "", violation_table(summary), "",
-              "Change = (model - DQN) / DQN in mean violation episodes (the paper's -19.9% / "
-              "-34.9% are reductions). Paired per seed:", "", paired_table(summary), "",
+              "Change = (model - DQN) / DQN in mean violation episodes"
+              + (" (the paper's -19.9% / -34.9% are reductions)" if summary.get("paper") else "")
+              + ". Paired per seed:", "", paired_table(summary), "",
               "## Convergence to the maximum reward", "", convergence_table(summary), "",
               "## Estimator accuracy at the last episode", "", accuracy_table(summary), ""]
     if summary.get("closed_loop"):
