@@ -24,6 +24,12 @@ therefore starts a new preloader when the environment a server asks for
 differs from it in anything but the service's own settings (read at run time);
 the one it replaces ends with its last server.
 
+A child also inherits the preloader's frozen heap (frozen before the first fork, so
+that each server's start-up collection walks only what it built): with
+`GC_FREEZE=false` its imported modules stay frozen anyway, and with the default the
+service's policy finds the heap frozen by someone else and leaves it so at exit
+(`service.gc_policy`). What the service answers does not depend on it.
+
 For tests only: a benchmark's server must be exactly what a deployment starts.
 """
 

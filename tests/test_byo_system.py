@@ -72,6 +72,14 @@ SYSTEM = {
 }
 
 
+def _forget_rail_env() -> None:
+    """Undo what importing the env module did: the module and its Gymnasium id."""
+    from gymnasium.envs.registration import registry
+
+    sys.modules.pop("byo_rail_env", None)
+    registry.pop("ByoRail-v0", None)
+
+
 @pytest.fixture(scope="module")
 def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("byo")
@@ -81,7 +89,7 @@ def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path.write_text(json.dumps(SYSTEM))
     yield path
     sys.path.remove(str(root))
-    sys.modules.pop("byo_rail_env", None)
+    _forget_rail_env()
 
 
 @pytest.fixture(scope="module")
@@ -294,7 +302,7 @@ def test_what_a_hook_returns_is_checked_and_named(
         sys.path.remove(str(tmp_path))
         sys.modules.pop("byo_bad_hooks", None)
         if not had_env:
-            sys.modules.pop("byo_rail_env", None)
+            _forget_rail_env()
 
 
 def test_a_checkpoint_does_not_make_evaluate_import_its_env_module(

@@ -571,3 +571,20 @@ def test_an_open_side_reaches_far_but_never_empties_the_domain() -> None:
                                    [0.35 * OPEN_SIDE * 1.01, 3.5e6]]), 0)
     assert out is not None and out.tolist() == [True, True, True]
     assert StateDim(name="x", scale=1.0).low is None  # open sides stay open in the spec
+
+
+def test_a_systems_truth_is_computed_once_and_only_for_its_own_spec() -> None:
+    # One run asks for the truth at load, after training and in calibration: the hook
+    # runs once. A checkpoint's spec that differs in bounds (a file from before domains)
+    # is the same system, but a truth hook builds from the spec it is given: not shared.
+    from trainer.registry import system_of
+
+    tank = load_system("tank")
+    truth = tank.truth()
+    assert truth is not None and tank.truth() is truth
+    assert system_of(tank.spec, tank).truth() is truth
+    doc = tank.spec.to_json()
+    doc["state"][0]["high"] = doc["state"][0]["high"] + 1.0
+    widened = type(tank.spec).model_validate(doc)
+    other = system_of(widened, tank)
+    assert other.hooks == tank.hooks and other.memo is not tank.memo and not other.memo
