@@ -409,6 +409,7 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     assert f"{system}'s start distribution" in defs["start_sets"], defs
     assert defs["accuracy"].startswith("positive") == (system == "tank"), defs
     assert s["paper"] is None  # the paper ran the pendulum only
+    assert s["dqn_learned"] is None and "did not learn" not in report  # the pendulum's scale
     for pendulum_only in ("200-step", "reward < 200", "paper's start box", "Figure 2b",
                           "paper (1 run)", "groundtruth.py", "Paper:", "-19.9%"):
         assert pendulum_only not in report, pendulum_only

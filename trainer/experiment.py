@@ -145,7 +145,8 @@ class ExperimentConfig:
     final_window: int = 50
     """Episodes at the end over which the final return is averaged."""
     learned_return: float = 190.0
-    """DQN counts as having learned when its final return reaches this (else: void)."""
+    """DQN counts as having learned when its final return reaches this (else: void); the
+    pendulum's scale, so another system's run makes no such verdict."""
     reward_smoothing: int = 10
     """Trailing moving average applied to each seed's rewards in the Figure 4 plot."""
     progress: bool = True
@@ -382,6 +383,8 @@ def run_experiment(
     summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
                          _system_definitions(train_cfg, system, truth))
     summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
+    if system is not None:  # learned_return is a return of the pendulum's 200-step episodes:
+        summary["dqn_learned"] = None  # on another reward scale it would call every run void
     summary["command"] = command
     summary["machine"] = machine_before
 
