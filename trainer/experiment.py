@@ -72,6 +72,7 @@ from trainer.parallel import train_parallel
 from trainer.progress import progress_bar
 from trainer.registry import System, is_the_pendulum, load_system
 from trainer.report import (
+    PAPER_START_SETS,
     plot_accuracy,
     plot_heatmap_grid,
     plot_rewards,
@@ -381,10 +382,8 @@ def run_experiment(
     t_eval = time.perf_counter() - t0
 
     summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
-                         _system_definitions(train_cfg, system, truth))
+                         _system_definitions(train_cfg, system, truth), pendulum=system is None)
     summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
-    if system is not None:  # learned_return is a return of the pendulum's 200-step episodes:
-        summary["dqn_learned"] = None  # on another reward scale it would call every run void
     summary["command"] = command
     summary["machine"] = machine_before
 
@@ -461,7 +460,7 @@ def _system_definitions(train_cfg: TrainConfig, system: System | None,
             "accuracy": "positive = blocked (state, action) pair on the 141 x 161 grid "
                         "|theta| < 0.35, |omega| <= 2 at location Upright; predicted blocked "
                         "when Q <= mask_threshold; truth: trainer.groundtruth (exact)",
-            "start_sets": "start = the paper's start box, region = viable states of the region",
+            "start_sets": PAPER_START_SETS,
         }
     name = system.spec.name
     limit = (f"{train_cfg.max_episode_steps} steps, max_episode_steps"
@@ -483,10 +482,12 @@ def _system_definitions(train_cfg: TrainConfig, system: System | None,
 def _summarise(
     cfg: ExperimentConfig, train_cfg: TrainConfig, result: TrainResult, rewards: np.ndarray,
     violated: np.ndarray, steps: np.ndarray, acc_rows: Sequence[dict[str, Any]],
-    system_definitions: dict[str, str],
+    system_definitions: dict[str, str], pendulum: bool,
 ) -> dict[str, Any]:
     """Per-variant statistics and paired comparisons (the numbers of every table);
-    `system_definitions` from `_system_definitions`."""
+    `system_definitions` from `_system_definitions`. Only the pendulum's run judges whether
+    DQN learned: `learned_return` is a return of its 200-step episodes, and on another
+    reward scale it would call every comparison void."""
     seeds = cfg.seed_list()
     idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
     final_acc = {(r["variant"], r["seed"]): r for r in acc_rows if r["episode"] == cfg.episodes}
@@ -550,7 +551,7 @@ def _summarise(
         if a in viol_by_variant and b in viol_by_variant:
             comparisons[f"{b}_vs_{a}"] = paired_comparison(viol_by_variant[a], viol_by_variant[b])
     dqn_learned = None
-    if "dqn" in per_variant:
+    if "dqn" in per_variant and pendulum:
         fr = per_variant["dqn"]["final_return"]["mean"]
         dqn_learned = {"mean_final_return": fr, "required": cfg.learned_return,
                        "ok": bool(fr >= cfg.learned_return),

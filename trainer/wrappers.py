@@ -91,8 +91,8 @@ class EstimatorSource:
         self.threshold = threshold
 
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
-        idx = self.spec.monitor.indices(locations)
-        return self.estimator.query(np.asarray(states, np.float64), idx, self.threshold)
+        return self.estimator.query(np.asarray(states, np.float64), list(locations),
+                                    self.threshold)
 
 
 class _Tracker:
