@@ -25,7 +25,7 @@ from trainer.groundtruth import compute_ground_truth
 from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides
 from trainer.nets import MemberMLP
-from trainer.report import write_docs
+from trainer.report import convergence_table, write_docs
 from trainer.stats import (
     convergence_episode,
     describe,
@@ -176,7 +176,8 @@ def test_summary_matches_recount_from_csv(run: Path) -> None:
         assert st["violation_episodes"]["mean"] == pytest.approx(np.mean(per_seed))
         last = [np.mean(rewards[(v, seed)][-50:]) for seed in range(SEEDS)]
         assert st["final_return"]["per_seed"] == pytest.approx(last)
-        conv = [convergence_episode(np.array(rewards[(v, seed)])) for seed in range(SEEDS)]
+        conv = [convergence_episode(np.array(rewards[(v, seed)]), 20, 195.0)
+                for seed in range(SEEDS)]
         assert st["convergence_episode"]["per_seed"] == conv
     for name, c in s["comparisons"].items():
         new, base = name.split("_vs_")
@@ -297,10 +298,45 @@ def test_describe_and_paired_comparison() -> None:
 def test_convergence_episode_definition() -> None:
     r = np.array([10.0] * 30 + [200.0] * 30)
     # The window ending at E = 49 still holds one 10 (mean 190.5); E = 50 is all 200.
-    assert convergence_episode(r) == 50
-    assert convergence_episode(np.full(19, 200.0)) is None
-    assert convergence_episode(np.full(20, 200.0)) == 20
-    assert convergence_episode(np.full(100, 150.0)) is None
+    assert convergence_episode(r, 20, 195.0) == 50
+    assert convergence_episode(np.full(19, 200.0), 20, 195.0) is None
+    assert convergence_episode(np.full(20, 200.0), 20, 195.0) == 20
+    assert convergence_episode(np.full(100, 150.0), 20, 195.0) is None
+    assert convergence_episode(r, 20, None) is None  # no level, no convergence
+
+
+def test_a_run_without_a_convergence_level_says_so(run: Path) -> None:
+    # An env that registers no reward_threshold: no level, so no final-return column
+    # and a definition that says why (rendered from the quick run's summary, so edited).
+    s = _summary(run)
+    assert s["definitions"]["final_return_level"] == 190.0  # the pendulum's learned_return
+    assert "seeds with final return >= 190 |" in convergence_table(s)
+    s["definitions"]["final_return_level"] = None
+    s["definitions"]["convergence_episode"] = "none: no level"
+    table = convergence_table(s)
+    assert "seeds with final return" not in table and "none: no level" in table
+    assert all(line.count("|") == 7 for line in table.splitlines() if line.startswith("|"))
+
+
+def test_each_env_says_its_own_convergence_level() -> None:
+    # The level of the convergence definition is the env's registered reward_threshold:
+    # the paper's 195 for the pendulum's 200 steps, the same share of the tank's, Gymnasium's
+    # own for CartPole; an env that registers none has none.
+    import gymnasium as gym
+
+    from trainer.envs import ENV_ID, TANK_ENV_ID
+    from trainer.envs.gym_vector import reward_threshold
+
+    assert (reward_threshold(ENV_ID), reward_threshold(TANK_ENV_ID)) == (195.0, 195.0)
+    assert reward_threshold("CartPole-v1") == 475.0
+    assert reward_threshold("Acrobot-v1") == -100.0
+    gym.register("NoThreshold-v0", entry_point="trainer.envs.tank:TankEnv")
+    try:
+        assert reward_threshold("NoThreshold-v0") is None
+    finally:
+        gym.registry.pop("NoThreshold-v0")
+    with pytest.raises(ValueError, match="'Nowhere-v0'"):
+        reward_threshold("Nowhere-v0")
 
 
 def test_overrides() -> None:
@@ -414,3 +450,17 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
                           "paper (1 run)", "groundtruth.py", "Paper:", "-19.9%"):
         assert pendulum_only not in report, pendulum_only
     assert defs["start_sets"] in report
+    # Convergence on the system's own reward scale: the level its env registered (the
+    # tank's 195 of 200 steps, CartPole-v1's 475 of 500), in the definition and the table.
+    level = {"tank": 195.0, "cartpole": 475.0}[system]
+    assert s["experiment_config"]["convergence_level"] == level
+    assert defs["final_return_level"] == level
+    assert f"..E >= {level:g} (1-based)" in report
+    assert f"seeds with final return >= {level:g} |" in report
+    episodes = _csv(out / "episodes.csv")
+    for name, v in s["variants"].items():
+        last = np.array(v["final_return"]["per_seed"])
+        assert v["learned_seeds"] == int((last >= level).sum())
+        assert v["convergence_episode"]["per_seed"] == [convergence_episode(np.array(
+            [float(r["reward"]) for r in episodes if (r["variant"], int(r["seed"])) == (name, seed)]
+        ), 20, level) for seed in v["seeds"]]

@@ -33,7 +33,8 @@ Definitions used throughout (also written into the report):
   its step limit (the pendulum's 200 steps: with the paper's reward this is
   "reward < 200"; another system's own episode length);
 * convergence episode: the smallest E >= 20 such that the mean reward of
-  episodes E-19..E is >= 195 (1-based), "not reached" otherwise;
+  episodes E-19..E is >= the env's reward threshold (1-based; the pendulum's
+  195), "not reached" otherwise;
 * 95% CI of a mean: mean +- t(0.975, n-1) * sd / sqrt(n) across seeds; the
   relative reduction against DQN gets a paired bootstrap percentile interval
   (seeds resampled together for both models, 10 000 resamples, fixed seed).
@@ -63,6 +64,8 @@ from trainer.closed_loop import (
     ExactTruth,
     boundary_safety,
 )
+from trainer.envs import ENV_ID
+from trainer.envs.gym_vector import reward_threshold
 from trainer.estimator import Estimator, allowed, encode_inputs_torch
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
@@ -141,8 +144,10 @@ class ExperimentConfig:
     """Seeds per threshold in the sweep."""
     convergence_window: int = 20
     """Moving-average window of the convergence definition."""
-    convergence_level: float = 195.0
-    """Reward level the moving average must reach (200 is the maximum)."""
+    convergence_level: float | None = None
+    """Reward level the moving average must reach. None: the level the env registered as
+    its ``reward_threshold`` (Gymnasium's EnvSpec; the pendulum's is the paper's 195 of a
+    200-step maximum); where the env declares none, no convergence episode is found."""
     final_window: int = 50
     """Episodes at the end over which the final return is averaged."""
     learned_return: float = 190.0
@@ -357,6 +362,9 @@ def run_experiment(
     (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
+    if cfg.convergence_level is None:  # the summary records the level the run used
+        env_id = ENV_ID if system is None else system.env_id
+        cfg = replace(cfg, convergence_level=reward_threshold(env_id) if env_id else None)
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
     truth = system.truth() if system is not None else None
     t_gt = time.perf_counter() - t_start
@@ -489,6 +497,9 @@ def _summarise(
     DQN learned: `learned_return` is a return of its 200-step episodes, and on another
     reward scale it would call every comparison void."""
     seeds = cfg.seed_list()
+    # The final-return column's level: the pendulum's learned_return; another system's
+    # convergence level (its own reward scale), or none.
+    final_level = cfg.learned_return if pendulum else cfg.convergence_level
     idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
     final_acc = {(r["variant"], r["seed"]): r for r in acc_rows if r["episode"] == cfg.episodes}
     per_variant: dict[str, Any] = {}
@@ -498,6 +509,7 @@ def _summarise(
         viol = violated[ks].sum(axis=1)
         viol_by_variant[v] = viol
         last = rewards[ks, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        learned = None if final_level is None else int(np.sum(last >= final_level))
         conv = [convergence_episode(rewards[k], cfg.convergence_window, cfg.convergence_level)
                 for k in ks]
         reached = [c for c in conv if c is not None]
@@ -534,7 +546,7 @@ def _summarise(
             "mean_return": describe(rewards[ks].mean(axis=1)),
             "final_return": {"window": cfg.final_window, "per_seed": last.tolist(),
                              **describe(last)},
-            "learned_seeds": int(np.sum(last >= cfg.learned_return)),
+            "learned_seeds": learned,
             "convergence_episode": {
                 "per_seed": conv, "reached": len(reached), "of": len(conv),
                 "median": median if median is not None and np.isfinite(median) else None,
@@ -561,10 +573,14 @@ def _summarise(
         "train_config": train_cfg.to_json(),
         "definitions": {
             "violation_episode": system_definitions["violation_episode"],
-            "convergence_episode": f"smallest E >= {cfg.convergence_window} with the mean "
-                                   f"reward of episodes E-{cfg.convergence_window - 1}..E >= "
-                                   f"{cfg.convergence_level:g} (1-based); null = not reached",
+            "convergence_episode": (
+                f"smallest E >= {cfg.convergence_window} with the mean reward of episodes "
+                f"E-{cfg.convergence_window - 1}..E >= {cfg.convergence_level:g} (1-based); "
+                "null = not reached" if cfg.convergence_level is not None else
+                "none: the env declares no reward_threshold (Gymnasium's EnvSpec) and the "
+                "run set no convergence_level"),
             "final_return": f"mean reward of the last {cfg.final_window} episodes",
+            "final_return_level": final_level,
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
             "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "
                          "10000 resamples, percentile",

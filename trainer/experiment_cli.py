@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "and --docs needs them)")
     p.add_argument("--system", help="a bundled system (inverse_pendulum, tank, cartpole) or "
                                     "a system file (default: the paper's pendulum)")
+    p.add_argument("--convergence-level", type=float,
+                   help="reward level of the convergence episode (default: the env's "
+                        "registered reward_threshold; the pendulum's is 195)")
     p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
                    help="calibrate and roll out every masked member's final estimator "
                         "(default on)")
@@ -91,7 +94,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "out": args.out, "docs": args.docs, "workers": args.workers,
         "threshold_sweep": args.threshold_sweep, "sweep_seeds": args.sweep_seeds,
         "figures": args.figures,
-        "system": args.system,
+        "system": args.system, "convergence_level": args.convergence_level,
         "closed_loop": args.closed_loop, "calibration_episodes": args.calibration_episodes,
         "calibration_candidates": tuple(args.candidates) if args.candidates else None,
         "calibration_margins": tuple(args.margins) if args.margins else None,

@@ -390,6 +390,9 @@ def paired_table(summary: dict[str, Any]) -> str:
 
 
 def convergence_table(summary: dict[str, Any]) -> str:
+    defs, ec = summary["definitions"], summary["experiment_config"]
+    # A summary from before the level was recorded: the pendulum's learned_return.
+    level = defs.get("final_return_level", ec["learned_return"])
     rows = []
     for v, s in summary["variants"].items():
         c = s["convergence_episode"]
@@ -399,13 +402,11 @@ def convergence_table(summary: dict[str, Any]) -> str:
             _f(c["median"], 0) if c["median"] is not None else "not reached",
             f"{_f(c['reached_mean'])} ± {_f(c['reached_sd'])}" if c["reached"] else "n/a",
             _ci({"ci95": c["reached_ci95"]}), f"{_f(fr['mean'])} ± {_f(fr['sd'])}",
-            f"{s['learned_seeds']} / {c['of']}",
-        ])
-    defs = summary["definitions"]
+        ] + ([] if level is None else [f"{s['learned_seeds']} / {c['of']}"]))
     return markdown_table(
         ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
-         "95% CI", f"final return ({summary['experiment_config']['final_window']} ep.)",
-         f"seeds with final return >= {summary['experiment_config']['learned_return']:g}"],
+         "95% CI", f"final return ({ec['final_window']} ep.)"]
+        + ([] if level is None else [f"seeds with final return >= {level:g}"]),
         rows) + f"\n\nConvergence episode: {defs['convergence_episode']}." \
         + _paper_says(summary, "convergence")
 

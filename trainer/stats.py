@@ -70,10 +70,11 @@ def describe(values: Sequence[float] | np.ndarray) -> dict[str, Any]:
             "max": float(x.max())}
 
 
-def convergence_episode(rewards: np.ndarray, window: int = 20, level: float = 195.0) -> int | None:
-    """Smallest E >= window with mean(rewards[E - window:E]) >= level (1-based), else None."""
+def convergence_episode(rewards: np.ndarray, window: int, level: float | None) -> int | None:
+    """Smallest E >= window with mean(rewards[E - window:E]) >= level (1-based), else None;
+    None too where there is no level (an env that declares no reward threshold)."""
     r = np.asarray(rewards, dtype=np.float64)
-    if r.size < window:
+    if level is None or r.size < window:
         return None
     ma = np.convolve(r, np.ones(window) / window, mode="valid")
     hit = np.flatnonzero(ma >= level - 1e-9)

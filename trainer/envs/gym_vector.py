@@ -50,6 +50,18 @@ def make_env(env_id: str) -> gym.Env:
                          f"{type(e).__name__}: {e}") from e
 
 
+def reward_threshold(env_id: str) -> float | None:
+    """The return at which the env counts as solved, as it registered it (Gymnasium's
+    ``EnvSpec.reward_threshold``); None where it declares none. An id Gymnasium does not
+    know is a ValueError (`import_env_module` imports a ``module:`` id's module first)."""
+    import_env_module(env_id)
+    try:
+        level = gym.spec(env_id).reward_threshold
+    except gym.error.Error as e:
+        raise ValueError(f"cannot find Gymnasium env {env_id!r}: {e}") from e
+    return None if level is None else float(level)
+
+
 @contextmanager
 def env_errors(env_id: str, what: str) -> Iterator[None]:
     """Whatever a user's env raises in `what` (reset, step) as a ValueError naming the env:
