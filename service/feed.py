@@ -10,9 +10,9 @@ rows from the log by sequence number.
 
 Every row is screened (`OnlineEstimator.screen`) before it enters the
 buffers; the rows refused are quarantined in the log by sequence number, so
-a replay skips them too: under any model where the loss refused them, under
-models of the same domain (`Domain.fingerprint`) where the domain did, since
-a reload to a wider domain may take them.
+a replay skips them too, under models of the same domain (`Domain.fingerprint`):
+a reload to a wider domain may take them. A network whose loss is not finite on
+rows in its domain fails the learner instead: the rows are kept for another.
 """
 
 from __future__ import annotations
@@ -161,22 +161,24 @@ class Feed:
             checked_by: Domain | None = None) -> None:
         """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
         domain that already checked them, if one did); the others are quarantined by
-        sequence number, for every model or for this model's domain."""
+        sequence number for the models of this one's domain. A network that cannot learn
+        from rows in its domain (`screen`'s ValueError) fails the learner and quarantines
+        nothing: the rows are not at fault."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
-        keep, reason, scope = oe.screen(rows, checked_by)
+        keep, reason = oe.screen(rows, checked_by)
         if reason is not None:
             bad = np.flatnonzero(~keep)
-            self.quarantine(reader, [int(q) for q in seqs[bad]], reason, scope)
+            self.quarantine(reader, [int(q) for q in seqs[bad]], reason,
+                            oe.spec.domain.fingerprint)
             log.warning("quarantined %d transition(s): %s", bad.size, reason)
         if keep.all():
             oe.add_transitions(rows.record())
         elif keep.any():
             oe.add_transitions(rows.take(keep))
 
-    def quarantine(self, reader: LogReader, seqs: list[int], reason: str,
-                   scope: str | None) -> None:
+    def quarantine(self, reader: LogReader, seqs: list[int], reason: str, scope: str) -> None:
         if not seqs:
             return
         fut = self.log.quarantine(seqs, reason, scope)

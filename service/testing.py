@@ -50,6 +50,18 @@ def random_layers(spec: SystemSpec, hidden: tuple[int, ...] = (32, 32), seed: in
     return layers
 
 
+def overflowing_layers(spec: SystemSpec, layers: list[tuple[np.ndarray, np.ndarray]]
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Finite weights for a relu network (at least two hidden layers' shapes of `layers`)
+    whose output is NaN for every input: each first unit's location weight plus its bias
+    overflows float32 to inf, and the next layer adds and subtracts those infinities."""
+    out = [(w.copy(), b.copy()) for w, b in layers]
+    (w0, b0), (w1, _) = out[0], out[1]
+    w0[:spec.n_state], w0[spec.n_state:], b0[:] = 0.0, 3e38, 3e38
+    w1[:] = np.where(np.arange(w1.shape[0])[:, None] % 2 == 0, 1.0, -1.0)
+    return out
+
+
 def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> Transitions:
     """n random pendulum transitions from upright states, with the monitor's locations."""
     spec = pendulum_spec()

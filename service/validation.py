@@ -94,6 +94,15 @@ def string_tokens(text: bytes) -> int:
     return int(np.count_nonzero(np.frombuffer(text, np.uint8) == ord('"'))) // 2
 
 
+def strings_reading(text: bytes, word: str) -> int:
+    """How many strings (keys and values) of a valid JSON text read `word`, however they
+    spell it (an escape such as ``"i\\u0064"`` reads "id")."""
+    if b"\\" not in text:
+        return text.count(orjson.dumps(word))
+    # json, not orjson: a lone surrogate (which the lenient parse takes) reads as itself.
+    return sum(1 for m in _STRING.finditer(text) if json.loads(m.group()) == word)
+
+
 def refuse_repeated_keys(body: bytes, strings: int, loc: Loc = ("body",)) -> None:
     """BadInput if the valid JSON `body` repeats a key within an object.
 

@@ -14,6 +14,7 @@ import safetensors.numpy
 from safetensors import safe_open
 
 import trainer.checkpoint as ckpt_module
+from service.testing import overflowing_layers
 from trainer import Estimator, load_estimator
 from trainer.checkpoint import (
     FORMAT_VERSION,
@@ -423,6 +424,29 @@ def test_file_is_plain_safetensors_without_pickle(saved: Path) -> None:
     calls = {ast.unparse(node.func) for node in ast.walk(tree) if isinstance(node, ast.Call)}
     assert not {c for c in calls if c.endswith(("np.load", "torch.load", "loads")) and
                 not c.startswith("json.")}
+
+
+def test_a_network_whose_finite_weights_overflow_is_refused(saved: Path, tmp_path: Path
+                                                           ) -> None:
+    # It would serve NaN (blocked) everywhere and learn from no transition: refused when
+    # written, and when a file that holds one is read.
+    bad = tmp_path / "overflow.safetensors"
+    with pytest.raises(CheckpointError, match=r"not finite at 10\d\d of 10\d\d states .*"
+                                              r"overflow float32"):
+        save_checkpoint(bad, SPEC, overflowing_layers(SPEC, make_layers()), "relu", -0.7,
+                        Provenance(), replay_core=make_core())
+    assert not bad.exists()
+    save_checkpoint(bad, SPEC, make_layers(), "relu", -0.7, Provenance(),
+                    replay_core=make_core())  # the same network with its own weights loads
+    header, _ = split(bad.read_bytes())
+    doc = json.loads(header["__metadata__"][META_KEY])
+    tensors = safetensors.numpy.load(bad.read_bytes())
+    for i, (w, b) in enumerate(overflowing_layers(SPEC, make_layers())):
+        tensors[f"estimator.{i}.weight"], tensors[f"estimator.{i}.bias"] = w, b
+    doc["sha256"] = _digest(doc, tensors)  # a consistent file from another writer
+    bad.write_bytes(safetensors.numpy.save(
+        tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)}))
+    refused(bad, str(bad), "the network's output is not finite at", "overflow float32")
 
 
 def test_invalid_save_is_refused_before_it_replaces_the_old_file(saved: Path) -> None:

@@ -152,10 +152,22 @@ def test_6_every_malformed_message_gets_an_error_and_the_session_goes_on(
                      '"location": "Upright"}')
         reply = ws.receive_json()
         assert reply["errors"][0]["type"] == "duplicate_key" and reply["id"] == 42, reply
-        ws.send_text('{"type": "mask", "id": 1, "id": 2, "state": [0, 0], '
-                     '"location": "Upright"}')
-        reply = ws.receive_json()
-        assert reply["errors"][0]["type"] == "duplicate_key" and reply["id"] is None, reply
+        for text in ('{"type": "mask", "id": 1, "id": 2, "state": [0, 0], '
+                     '"location": "Upright"}',
+                     # however the second id is spelled
+                     '{"type": "mask", "id": "a", "i\\u0064": "b", "state": [0, 0], '
+                     '"location": "Upright"}'):
+            ws.send_text(text)
+            reply = ws.receive_json()
+            assert reply["errors"][0]["type"] == "duplicate_key" and reply["id"] is None, reply
+        # A type that is a list or an object (strings inside) is refused by name, not
+        # taken for a repeated key; its id is echoed.
+        for kind in ('["mask"]', '{"k": "v"}', '[["mask", "masks"]]'):
+            ws.send_text(f'{{"type": {kind}, "id": 5, "state": [0, 0], '
+                         '"location": "Upright"}')
+            reply = ws.receive_json()
+            assert reply["errors"][0]["loc"] == ["message", "type"], reply
+            assert "type must be" in reply["detail"] and reply["id"] == 5, reply
         # Nesting orjson reads but cannot write back: a 422 like any other, not a 500.
         ws.send_text('{"type": "mask", "x": ' + "[" * 1000 + "]" * 1000 + "}")
         reply = ws.receive_json()
@@ -264,6 +276,32 @@ def test_9_a_header_given_twice_is_refused_and_so_is_a_body_that_is_not_utf8(
                  'application/json; profile="a;charset=latin-1"'):  # quoted: no charset
         assert client.post("/v1/mask", content=body, headers={"content-type": kind}
                            ).status_code == 200, kind
+
+
+def test_9_a_body_with_a_content_coding_is_refused_and_nothing_is_stored(
+        make_client: Callable[..., TestClient]) -> None:
+    # No route decodes a content coding: a gzip body read as JSON is not the body a
+    # decoding proxy reads, and a plain body labelled gzip is not what it says (RFC 9110).
+    import gzip
+
+    client = make_client()
+    mask = b'{"state": [0.0, 0.0], "location": "Upright"}'
+    batch = json.dumps(transitions(3)).encode()
+    for path, body in (("/v1/mask", mask), ("/v1/masks", b'{"states": [[0.0, 0.0]], '
+                                                         b'"location": "Upright"}'),
+                       ("/v1/transitions", batch), ("/v1/model/reload", b'{"name": "x"}')):
+        for coding, content in (("gzip", gzip.compress(body)), ("gzip", body),
+                                ("br, identity", body)):
+            r = client.post(path, content=content, headers={
+                **AUTH, "content-type": "application/json", "content-encoding": coding})
+            assert r.status_code == 415, (path, coding, r.text)
+            assert r.json()["detail"] == (f"Content-Encoding {coding!r}: the body must be "
+                                          "sent without a content coding (identity)")
+            assert r.headers["accept-encoding"] == "identity"
+    assert client.get("/v1/learner").json()["transitions_logged"] == 0
+    for coding in ("identity", "Identity "):
+        assert client.post("/v1/mask", content=mask, headers={"content-encoding": coding}
+                           ).status_code == 200
 
 
 # ------------------------------------------------------------------ 10. error shapes

@@ -12,7 +12,12 @@ import pytest
 
 from service.client import transition
 from service.schemas import TransitionIn
-from service.testing import pendulum_transitions, random_layers, wire_transitions
+from service.testing import (
+    overflowing_layers,
+    pendulum_transitions,
+    random_layers,
+    wire_transitions,
+)
 from service.transition_log import Layout, Rows, TransitionLog
 from service.validation import BadInput, TransitionBatch, Validator
 from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
@@ -165,9 +170,9 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     locations=np.array([up, fallen, up]), actions=np.array([0, 1, 0]),
                     next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
                     next_locations=np.array([fallen, fallen, up]))
-    keep, why, scope = oe.screen(t)
+    keep, why = oe.screen(t)
     assert keep.tolist() == [True, True, False] and why is not None \
-        and why.startswith("out of the model's domain") and scope == oe.spec.domain.fingerprint
+        and why.startswith("out of the model's domain")
     # Rows that another domain's check passed (ingest under the model before a reload)
     # are checked again; only this model's own check is taken as made.
     other = type(SPEC).model_validate(SPEC.to_json()).domain
@@ -201,3 +206,40 @@ def test_outside_transitions_is_what_the_ingest_refuses() -> None:
                 v.transitions_json(orjson.dumps([item]), None)
         else:
             assert len(v.transitions_json(orjson.dumps([item]), None)) == 1
+
+
+def test_a_network_that_cannot_learn_from_rows_in_its_domain_fails_and_keeps_them(
+        tmp_path: Path) -> None:
+    # Finite weights whose loss overflows on rows in the domain: the network is at fault,
+    # not the rows. The screen says so and the feed quarantines nothing, so the rows stay
+    # in the log for the next model (before, they were quarantined for every model).
+    import torch
+
+    from service.feed import Feed
+    from trainer.online import OnlineEstimator
+
+    layers = random_layers(SPEC)
+    ck = save_checkpoint(tmp_path / "relu.safetensors", SPEC, layers, "relu", -0.7,
+                         Provenance())
+    oe = OnlineEstimator(ck)
+    rows = pendulum_transitions(50, spread=0.3)
+    keep, why = oe.screen(rows)
+    assert keep.all() and why is None
+    with torch.inference_mode():  # as the learner holds its network
+        oe.net.load_member_arrays(0, overflowing_layers(SPEC, layers))
+    assert oe.finite()  # the weights are finite: only their sums overflow
+    with np.errstate(over="ignore", invalid="ignore"), \
+            pytest.raises(ValueError, match="loss on 50 transition.* not finite.*overflow"):
+        oe.screen(rows)
+    log = TransitionLog(tmp_path / "data", Layout.of(SPEC))
+    log.open()
+    try:
+        c = log.append_sync(TransitionBatch(**rows.columns()))
+        restored: list[OnlineEstimator] = []
+        feed = Feed(log, restored.append)
+        with np.errstate(over="ignore", invalid="ignore"), pytest.raises(ValueError):
+            feed.add(oe, log.reader(), rows, np.arange(c.first_seq, c.last_seq + 1))
+        assert restored == [] and log.reader().quarantined() == 0
+        assert oe.buffer_sizes == (0, 0)  # nothing taken in either
+    finally:
+        log.close()

@@ -505,8 +505,18 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
                 raise CheckpointError(f"{where}: replay core lacks tensor {e}") from e
         core = ReplayCore(**groups)
         _check_core(core, spec, where)
-    return Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path,
-                      controller_layers=controller_layers, floor_layers=floor_layers)
+    ck = Checkpoint(meta=meta, layers=layers, replay_core=core, sha256=digest, path=path,
+                    controller_layers=controller_layers, floor_layers=floor_layers)
+    # Finite weights may still overflow on the way through: such a network would serve
+    # NaN (blocked) everywhere and learn from nothing. Tried across the domain and on the
+    # states it learned from.
+    tried = None if core is None else core.merged()
+    with np.errstate(over="ignore", invalid="ignore"):  # the error below says it
+        problem = ck.estimator().nonfinite_answer(
+            None if tried is None else tried.states, None if tried is None else tried.locations)
+    if problem:
+        raise CheckpointError(f"{where}: {problem}")
+    return ck
 
 
 def _shape_of(layers: Sequence[tuple[np.ndarray, np.ndarray]], activation: str,

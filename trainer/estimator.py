@@ -52,6 +52,8 @@ MAX_ROWS = 1024
 large batch goes through the layers in parts, so each part's intermediates stay in
 cache and a grid of a million states does not hold all its hidden layers at once.
 A state's values do not depend on the parts (`trainer.nets.ROW_BLOCK`)."""
+PROBE_ROWS = 1024
+"""Random states `Estimator.nonfinite_answer` tries a network on (with the states given)."""
 DEFAULT_SNAP = -0.9
 """Successor values at or below this count as -1 in the eq. 11 target (`bounded_q_target`):
 close enough to -1 to stop the erosion, far enough from the midpoint not to inflate the
@@ -517,6 +519,43 @@ class Estimator:
         return (self.activation, self.margin > 0.0, tuple(w.shape for w, _ in self.layers),
                 None if self.floor is None else self.floor.kernel_layout)
 
+    def probe(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """n random states across the system's domain, float32 (uniform within a bounded
+        dimension, normal at its scale on one with an open side), each at a random
+        location: what the checks of a network's answers try it on."""
+        rng = np.random.default_rng(seed)
+        spec = self.spec
+        low, high = spec.domain.low, spec.domain.high
+        bounded = np.isfinite(low) & np.isfinite(high)
+        states = np.where(bounded, rng.uniform(np.where(bounded, low, 0.0),
+                                               np.where(bounded, high, 1.0),
+                                               (n, spec.n_state)),
+                          rng.normal(size=(n, spec.n_state)) * spec.scales())
+        return states.astype(np.float32), rng.integers(0, self._n_loc, n)
+
+    def nonfinite_answer(self, states: np.ndarray | None = None,
+                         locations: np.ndarray | None = None, seed: int = 0) -> str | None:
+        """Where the network (with its floors and margin) answers a value that is not
+        finite, as a sentence; None where it answers finite values everywhere it was
+        tried: at `probe` states and at `states` (float, (n, n_state)) at `locations`.
+
+        Finite weights can still overflow float32 on the way through (weights near
+        3e38): such a network serves NaN, which blocks, but its eq. 11 loss is NaN on
+        every transition, so it can learn from none of them.
+        """
+        tried, at = self.probe(PROBE_ROWS, seed)
+        if states is not None and locations is not None and len(states):
+            tried = np.concatenate([tried, np.asarray(states, dtype=np.float32)])
+            at = np.concatenate([at, np.asarray(locations, dtype=np.int64)])
+        served, q = self.forward_checked(tried, at)
+        bad = ~(np.isfinite(served).all(axis=1) & np.isfinite(q).all(axis=1))
+        if not bad.any():
+            return None
+        i = int(np.flatnonzero(bad)[0])
+        return (f"the network's output is not finite at {int(bad.sum())} of {len(bad)} states "
+                f"it was tried on (e.g. {self.spec.state_names} = {tried[i].tolist()} at "
+                f"{self.spec.monitor.locations[int(at[i])]!r}): its weights overflow float32")
+
     def batch_invariant(self, seed: int = 0) -> bool:
         """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).
 
@@ -527,17 +566,8 @@ class Estimator:
         partial last block, and again among a few. What this machine's BLAS does
         decides it.
         """
-        rng = np.random.default_rng(seed)
-        spec = self.spec
-        low, high = spec.domain.low, spec.domain.high
-        bounded = np.isfinite(low) & np.isfinite(high)
         n = MAX_ROWS + ROW_BLOCK + 3
-        states = np.where(bounded, rng.uniform(np.where(bounded, low, 0.0),
-                                               np.where(bounded, high, 1.0),
-                                               (n, spec.n_state)),
-                          rng.normal(size=(n, spec.n_state)) * spec.scales())
-        states = states.astype(np.float32)
-        locations = rng.integers(0, self._n_loc, n)
+        states, locations = self.probe(n, seed)
         together = self.forward_checked(states, locations)
         rows = sorted({*range(ROW_BLOCK + 4), *range(n - ROW_BLOCK - 4, n), *range(0, n, 7)})
         for i in rows:

@@ -90,33 +90,34 @@ class OnlineEstimator:
 
     @torch.inference_mode()
     def screen(self, t: Transitions, checked_by: Domain | None = None
-               ) -> tuple[np.ndarray, str | None, str | None]:
-        """Which transitions may be trained on: (n,) bool, why the others may not, and for
-        which models that holds: this domain's fingerprint (`Domain.fingerprint`) where
-        the domain refused them, None (any model) where the loss did.
+               ) -> tuple[np.ndarray, str | None]:
+        """Which transitions may be trained on: (n,) bool, and why the others may not (for
+        every model of this domain, `Domain.fingerprint`).
 
         A transition is refused when a state of it is not finite or lies outside
         the model's domain, or when its next location is not the monitor's step
-        (`Domain.outside_transitions`; logs from before the ingest check may hold such rows),
-        or when the current network's eq. 11 loss on it is not finite: one such
-        row in a minibatch would turn the weights into NaN for good.
+        (`Domain.outside_transitions`; logs from before the ingest check may hold such rows).
         `checked_by`: the domain whose `outside_transitions` every row has already
         passed (the service's ingest); when it is this model's, it is not asked again.
+
+        ValueError when the current network's eq. 11 loss on the rows it keeps is not
+        finite: their states are in its domain, so the network is at fault (weights that
+        overflow float32), not the rows, which another model may learn from; one such row
+        in a minibatch would turn the weights into NaN for good.
         """
         bad = None if checked_by is self.spec.domain else self.spec.domain.outside_transitions(
             t.states, t.locations, t.actions, t.next_states, t.next_locations)
-        if bad is not None:
-            return ~bad, ("out of the model's domain, or labelled with a next location the "
-                          "monitor does not step to"), self.spec.domain.fingerprint
-        keep = np.ones(len(t), dtype=bool)
-        batch = safety_batch(t, self.spec)
-        if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):
-            return keep, None, None
-        q = torch.cat([self.net(batch.inputs), self.net(batch.next_inputs)], dim=-1)[0]
-        keep &= torch.isfinite(q).all(dim=-1).numpy()
-        if keep.all():  # the loss is not finite, yet no row alone: refuse the batch
-            keep[:] = False
-        return keep, "the online loss on it is not finite", None
+        keep = np.ones(len(t), dtype=bool) if bad is None else ~bad
+        kept = t if bad is None else t.take(keep)
+        if len(kept) and not bool(torch.isfinite(
+                estimator_loss(self.net, safety_batch(kept, self.spec), self.rule)).all()):
+            raise ValueError(f"the network's eq. 11 loss on {len(kept)} transition(s) in its "
+                             "domain is not finite: its weights overflow float32, so it "
+                             "cannot learn from them (the log keeps them for another model)")
+        if bad is None:
+            return keep, None
+        return keep, ("out of the model's domain, or labelled with a next location the "
+                      "monitor does not step to")
 
     @property
     def buffer_sizes(self) -> tuple[int, int]:

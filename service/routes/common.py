@@ -81,8 +81,15 @@ def media_type(headers: Headers, accepts: Callable[[str], bool], accepted: str) 
     Another type is 415, naming it and `accepted`. Every body the service reads is JSON
     or JSON lines, which are UTF-8 (RFC 8259): a `charset` other than UTF-8 is 415 too,
     since decoding such a body as UTF-8 would read other characters than were sent. A
-    second Content-Type is 400 (`single_header`).
+    second Content-Type is 400 (`single_header`). So is a body sent with a content coding
+    (gzip, ...; RFC 9110 15.5.16), which is read as it is by no route: taken as JSON, its
+    bytes would be another body than a proxy that decodes it reads.
     """
+    coding = single_header(headers, "content-encoding")
+    if coding is not None and coding.strip().lower() not in ("", "identity"):
+        raise HTTPException(415, f"Content-Encoding {coding.strip()!r}: the body must be "
+                                 "sent without a content coding (identity)",
+                            headers={"Accept-Encoding": "identity"})
     value = single_header(headers, "content-type")
     if value is None:
         return "application/json"

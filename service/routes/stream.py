@@ -42,8 +42,10 @@ from service.validation import (
     BadInput,
     invalid_json,
     loads_any,
+    parsed_strings,
     refuse_repeated_keys,
     string_tokens,
+    strings_reading,
 )
 
 router = APIRouter(tags=["stream"])
@@ -138,8 +140,9 @@ def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
 
 
 def _outer_strings(obj: dict[str, Any]) -> int:
-    """The strings of a message's `type` and `id` members (keys, and string values)."""
-    return sum(1 + (type(obj[key]) is str) for key in ("type", "id") if key in obj)
+    """The strings of a message's `type` and `id` members: each key and the strings its
+    value holds (a list or an object, which is refused by name, may hold some)."""
+    return sum(1 + parsed_strings(obj[key]) for key in ("type", "id") if key in obj)
 
 
 @router.websocket("/v1/stream")
@@ -215,7 +218,9 @@ async def stream(ws: WebSocket) -> None:
                     refuse_repeated_keys(data, outer + string_tokens(payload_bytes),
                                          ("message",))
                 except BadInput:
-                    if data.count(b'"id"') > 1:  # which id is meant is open: none echoed
+                    # Which id is meant is open where two strings read "id" (a value
+                    # among them, perhaps: then none is echoed either).
+                    if strings_reading(data, "id") > 1:
                         mid = None
                     raise
                 if kind == "mask":
