@@ -214,6 +214,61 @@ def test_every_controller_of_a_gym_env_system_runs_its_own_episodes() -> None:
         sim.step(starts + 0.01, np.zeros(3, dtype=np.int64), np.arange(3))
 
 
+def test_an_episode_the_env_ends_itself_ends_there_without_a_fall() -> None:
+    # An env that terminates at its goal (x >= 3), or truncates at its own time limit,
+    # under a monitor whose guard reads the action: stopping (action 0) at x >= 3 is a
+    # crash. Stepped on past the env's end, the state stays at the goal and the first
+    # stop there would count a fall that never happens.
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    from service.testing import random_layers
+    from trainer.envs.gym_vector import GymRollouts
+
+    class Goal(gym.Env):
+        observation_space = spaces.Box(-10.0, 10.0, (1,), np.float64)
+        action_space = spaces.Discrete(2)
+
+        def reset(self, *, seed=None, options=None):  # noqa: ANN001, ANN202
+            super().reset(seed=seed)
+            self.x = 0.0
+            return np.array([self.x]), {}
+
+        def step(self, action):  # noqa: ANN001, ANN202
+            self.x += float(action)
+            return np.array([self.x]), 1.0, self.x >= 3.0, False, {}
+
+    spec = SystemSpec.model_validate({
+        "name": "goal", "env_id": "GoalTest-v0",
+        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
+        "actions": ["stop", "go"],
+        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
+                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
+                    "transitions": [{"source": "Normal", "target": "Crashed",
+                                     "guard": "action == 0 and x >= 3"}]}})
+    est = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-2.0)
+    gym.register("GoalTest-v0", entry_point=Goal, max_episode_steps=40)
+    try:
+        for limit in (None, 80):  # the env's 40 steps; or more than its TimeLimit gives
+            sim = GymRollouts("GoalTest-v0", spec, limit)
+            stats = shielded_rollouts(est, sim, random_controller,
+                                      sim.sample_starts(200, np.random.default_rng(0)), -2.0,
+                                      np.random.default_rng(1))
+            assert stats.falls == 0, (limit, stats)
+            reached = sim.ended(np.arange(200))
+            assert reached.all(), limit  # each reached the goal or the env's limit
+            assert 3 <= stats.mean_length < 40, (limit, stats)
+        # An ended episode is stepped no more: one step too many is refused, not frozen.
+        state, go = sim.sample_starts(1, np.random.default_rng(0)), np.ones(1, dtype=np.int64)
+        for _ in range(3):
+            state = sim.step(state, go, np.arange(1))
+        assert state.tolist() == [[3.0]] and sim.ended(np.arange(1)).tolist() == [True]
+        with pytest.raises(ValueError, match="ended by the env itself"):
+            sim.step(state, go, np.arange(1))
+    finally:
+        gym.registry.pop("GoalTest-v0")
+
+
 def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup) -> None:
     # A spec whose omega domain ends inside the kernel (|omega| <= 1.5): those viable
     # states are served all blocked, so their leaks and over-blocking must be the served

@@ -78,6 +78,20 @@ def starts_anywhere(system: RolloutSystem) -> bool:
     return bool(getattr(system, "starts_anywhere", True))
 
 
+def system_ended(system: RolloutSystem, rows: np.ndarray) -> np.ndarray | None:
+    """(len(rows),) bool: which of the episodes `rows` the system ended itself on its last
+    step, or None for a system that never ends one.
+
+    A simulator whose episodes can end without a fall (a Gymnasium env that terminates at
+    its goal, or truncates at its own time limit) says which with an optional method
+    ``ended(rows)``. Such an episode ends there, as in training (`episode_end`): stepping
+    the monitor on after it would count falls that never happen (a guard that reads the
+    action fires on a state the env no longer moves).
+    """
+    ended = getattr(system, "ended", None)
+    return None if ended is None else np.asarray(ended(rows), dtype=bool)
+
+
 @dataclass(frozen=True)
 class ExactTruth:
     """Viability of a set of states and of each action's successor (flattened).
@@ -279,8 +293,9 @@ def shielded_rollouts(
 ) -> RolloutStats:
     """Run one episode from each start state with `controller` obeying the mask.
 
-    An episode ends with a fall when the monitor's output becomes -1, or after
-    `system.max_steps` steps. The monitor starts in its initial location unless
+    An episode ends with a fall when the monitor's output becomes -1, without one when
+    the system ends it (`system_ended`), or after `system.max_steps` steps. The monitor
+    starts in its initial location unless
     `start_locations` says otherwise.
     `stop_on_fall`: stop all episodes at the first fall (a pass/fail check; the
     lengths are then those reached so far). `query(states, locations, threshold)`
@@ -295,6 +310,7 @@ def shielded_rollouts(
     locations = (np.full(n, monitor.initial_index, dtype=np.int64) if start_locations is None
                  else np.array(start_locations, dtype=np.int64))
     alive = np.ones(n, dtype=bool)
+    fallen = np.zeros(n, dtype=bool)
     length = np.zeros(n, dtype=np.int64)
     all_blocked = 0
     for _ in range(system.max_steps):
@@ -314,10 +330,12 @@ def shielded_rollouts(
         fell = monitor.outputs_of(new_loc) < 0
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell
-        alive[idx[fell]] = False
+        fallen[idx[fell]] = True
+        over = system_ended(system, idx)
+        alive[idx[fell if over is None else fell | over]] = False
         if stop_on_fall and fell.any():
             break
-    return RolloutStats(episodes=n, falls=int((~alive).sum()),
+    return RolloutStats(episodes=n, falls=int(fallen.sum()),
                         mean_length=float(length.mean()) if n else 0.0,
                         all_blocked_steps=all_blocked)
 

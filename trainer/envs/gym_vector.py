@@ -194,9 +194,15 @@ class GymRollouts:
                              "not where its copies are (start them with sample_starts)")
         for r, a in zip(rows.tolist(), actions, strict=True):
             if self._ended[r]:
-                continue  # the env ended its episode itself (not a fall): it stays where it was
+                raise ValueError(f"episode {r} was ended by the env itself (terminated or "
+                                 "truncated): `ended` says so, and it is stepped no more")
             with env_errors(self.env_id, "step"):
                 obs, _, term, trunc, _ = self._envs[r].step(int(a))
                 self._last[r] = obs
             self._ended[r] = term or trunc
         return self._last[rows].copy()
+
+    def ended(self, rows: np.ndarray) -> np.ndarray:
+        """Which episodes `rows` the env ended itself (terminated or truncated: a goal
+        reached, its own time limit; `trainer.closed_loop.system_ended`)."""
+        return self._ended[np.asarray(rows, dtype=np.int64)].copy()
