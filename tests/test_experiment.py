@@ -446,8 +446,11 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     assert defs["accuracy"].startswith("positive") == (system == "tank"), defs
     assert s["paper"] is None  # the paper ran the pendulum only
     assert s["dqn_learned"] is None and "did not learn" not in report  # the pendulum's scale
+    # Its stages are said to be skipped for what they are, and its physics are its own.
+    assert "Not run: the sweep is the pendulum's" in report
     for pendulum_only in ("200-step", "reward < 200", "paper's start box", "Figure 2b",
-                          "paper (1 run)", "groundtruth.py", "Paper:", "-19.9%"):
+                          "paper (1 run)", "groundtruth.py", "Paper:", "-19.9%",
+                          "--no-threshold-sweep`)", "| pendulum.max_steps |", "| pendulum.mass |"):
         assert pendulum_only not in report, pendulum_only
     assert defs["start_sets"] in report
     # Convergence on the system's own reward scale: the level its env registered (the

@@ -504,8 +504,9 @@ def sweep_table(sweep: dict[str, Any]) -> str:
          "recall", "IoU of the main run's estimators read at tau"], rows)
 
 
-def hyperparameter_table(train_cfg: dict[str, Any]) -> str:
-    """Every TrainConfig field with its value in this run and its docstring."""
+def hyperparameter_table(train_cfg: dict[str, Any], pendulum: bool = True) -> str:
+    """Every TrainConfig field with its value in this run and its docstring; the
+    pendulum's physics only for a run on the pendulum (another system has its own)."""
     from trainer.envs.pendulum import PendulumParams
     from trainer.loop import TrainConfig
 
@@ -514,7 +515,7 @@ def hyperparameter_table(train_cfg: dict[str, Any]) -> str:
     rows = []
     for name, value in train_cfg.items():
         if name == "pendulum":
-            for pname, pvalue in value.items():
+            for pname, pvalue in value.items() if pendulum else ():
                 rows.append([f"pendulum.{pname}", f"`{pvalue}`", pdocs.get(pname, "")])
             continue
         rows.append([name, f"`{value}`", docs.get(name, "")])
@@ -671,14 +672,20 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
             "estimators at tau without retraining. Accuracy is measured at the member's own tau. "
             f"Cost: {sweep['wall_s']:.0f} s, not part of the default run's wall time.",
             "", sweep_table(sweep), ""]
-    else:
+    elif summary.get("paper") is None:  # another system: no grid truth to sweep against
+        lines += ["Not run: the sweep is the pendulum's (it is judged on its grid truth).", ""]
+    elif not ec.get("threshold_sweep", True):
         lines += ["Not run (`--no-threshold-sweep`).", ""]
+    else:
+        lines += ["Not run (no sweep thresholds or no sweep seeds).", ""]
     lines += ["## Definitions", ""]
     lines += [f"- **{k.replace('_', ' ')}**: {d}" for k, d in summary["definitions"].items()]
     lines += ["", "## Hyperparameters", "",
               "Every hyperparameter the paper does not give lives in `trainer.loop.TrainConfig` "
               "(one place, one docstring each); the run used exactly these values "
-              "(also in `summary.json`):", "", hyperparameter_table(summary["train_config"]), ""]
+              "(also in `summary.json`):", "",
+              hyperparameter_table(summary["train_config"], summary.get("paper") is not None),
+              ""]
     if docs:
         lines += ["## Discussion", "", DISCUSSION_BEGIN,
                   (discussion or "_(hand-written discussion goes here)_").strip(),
