@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from service.client import Ack, SafetyClient, transition
+from service.client import Ack, SafetyClient, ServiceError, transition
 from trainer.envs.pendulum import InversePendulumEnv
 
 
@@ -95,9 +95,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--epsilon", type=float, default=0.2, help="random action rate")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    with SafetyClient(args.url, token=args.token) as client:
-        stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
-        learner = client.learner()
+    try:
+        with SafetyClient(args.url, token=args.token) as client:
+            stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
+            learner = client.learner()
+    except OSError as e:  # no service there (refused, unreachable, timed out)
+        parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
+                       "`safety-estimator serve`, or pass --url)\n")
+    except ServiceError as e:  # e.g. 401/403: the write token
+        parser.exit(1, f"the service at {args.url} refused: {e}\n")
     print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
           f"{stats.overridden} actions overridden by the mask; model version "
           f"{stats.versions[0]} -> {stats.versions[-1]}; learner: {learner['updates']} updates, "
