@@ -506,7 +506,8 @@ def test_close_posts_past_a_refused_batch_and_closes_the_env() -> None:
                    EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=0)
 
 
-def test_a_transition_the_service_would_refuse_is_not_sent() -> None:
+def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCaptureFixture
+                                                          ) -> None:
     # Stepping on after a fall without a reset leaves the tank dry at the start location:
     # the service's ingest refuses such a state (the monitor moves it out of Normal), and
     # one such row would cost its whole batch. It is counted, not sent.
@@ -524,10 +525,15 @@ def test_a_transition_the_service_would_refuse_is_not_sent() -> None:
     steps = 0
     while not env.step(0)[2]:  # empty the tank: the last step is the fall
         steps += 1
-    env.step(0)  # on, from the dry state the tracker now calls Normal
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        for _ in range(120):  # on, from the dry state the tracker now calls Normal
+            env.step(0)
     env.close()
     spec = env.tracker.spec
-    assert len(sink.sent) == steps + 1 and env.tracker.dropped == 1
+    assert len(sink.sent) == steps + 1 and env.tracker.dropped == env.tracker.refused == 120
+    # Said at the first, the 10th and the 100th, not at every step.
+    said = [r.getMessage() for r in caplog.records if "would refuse" in r.getMessage()]
+    assert [m.split(": ")[1].split(" ")[0] for m in said] == ["1", "10", "100"], said
     assert sink.sent[-1]["next_location"] == "Failed"  # the fall itself is sent
     states = np.array([t["next_state"] for t in sink.sent])
     where = np.array([spec.monitor.index(t["next_location"]) for t in sink.sent])

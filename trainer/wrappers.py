@@ -117,6 +117,9 @@ class _Tracker:
         self.dropped = 0
         """Transitions given up: out of the domain the service takes, refused by it, or
         beyond `MAX_UNSENT` batches."""
+        self.refused = 0
+        """Of `dropped`: transitions not sent because the service would refuse them."""
+        self._say_refused_at = 1
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
@@ -154,9 +157,15 @@ class _Tracker:
             skipped = int(np.count_nonzero(live & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
-                log.warning("not posting %d transition(s) the service would refuse (out of "
-                            "the system's domain, or not the monitor's step); %d dropped so "
-                            "far", skipped, self.dropped)
+                self.refused += skipped
+                # Said at the first and at each tenfold: a controller that runs out of the
+                # domain for long would otherwise log every step.
+                if self.refused >= self._say_refused_at:
+                    self._say_refused_at = 10 * self.refused
+                    log.warning("not posting transitions the service would refuse (out of "
+                                "the system's domain, or not the monitor's step): %d so far "
+                                "(said again at %d); %d dropped in all", self.refused,
+                                self._say_refused_at, self.dropped)
             send = live if bad is None else live & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
