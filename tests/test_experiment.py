@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -309,16 +310,17 @@ def test_a_run_without_a_convergence_level_says_so(run: Path) -> None:
     # An env that registers no reward_threshold: no level, so no final-return column
     # and a definition that says why (rendered from the quick run's summary, so edited).
     s = _summary(run)
-    assert s["definitions"]["final_return_level"] == 190.0  # the pendulum's learned_return
+    assert s["final_return_level"] == 190.0  # the pendulum's learned_return
     assert "seeds with final return >= 190 |" in convergence_table(s)
-    s["definitions"]["final_return_level"] = None
+    s["final_return_level"] = None
     s["definitions"]["convergence_episode"] = "none: no level"
     table = convergence_table(s)
     assert "seeds with final return" not in table and "none: no level" in table
     assert all(line.count("|") == 7 for line in table.splitlines() if line.startswith("|"))
 
 
-def test_each_env_says_its_own_convergence_level() -> None:
+def test_each_env_says_its_own_convergence_level(tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     # The level of the convergence definition is the env's registered reward_threshold:
     # the paper's 195 for the pendulum's 200 steps, the same share of the tank's, Gymnasium's
     # own for CartPole; an env that registers none has none.
@@ -337,6 +339,21 @@ def test_each_env_says_its_own_convergence_level() -> None:
         gym.registry.pop("NoThreshold-v0")
     with pytest.raises(ValueError, match="'Nowhere-v0'"):
         reward_threshold("Nowhere-v0")
+    # A system file's `module:Name-v0` id: the module registers it (gym.spec takes no module).
+    (tmp_path / "goal_env_mod.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register('GoalLevel-v0', entry_point='trainer.envs.tank:TankEnv', "
+        "reward_threshold=42.0)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        assert reward_threshold("goal_env_mod:GoalLevel-v0") == 42.0
+    finally:
+        gym.registry.pop("GoalLevel-v0", None)
+        sys.modules.pop("goal_env_mod", None)
+    # A level the run sets must be one a mean reward can reach.
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="convergence_level must be a finite"):
+            ExperimentConfig(convergence_level=bad)
 
 
 def test_overrides() -> None:
@@ -367,8 +384,6 @@ def test_a_bad_calibration_grid_is_refused_before_training(
 def test_without_matplotlib_the_experiment_is_refused_before_training(
         tmp_path: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import sys
-
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # no `plots` extra
     with pytest.raises(SystemExit) as info:
         main(["--quick", "--out", str(tmp_path / "results"), "--no-progress"])
@@ -388,8 +403,6 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     # tank: accuracy against its exact truth, and no figures where matplotlib is not
     # installed (the container); cartpole: no truth, closed loop only, its one figure.
-    import sys
-
     out = tmp_path / "results"
     drawn = system == "cartpole"
     if not drawn:
@@ -457,7 +470,7 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     # tank's 195 of 200 steps, CartPole-v1's 475 of 500), in the definition and the table.
     level = {"tank": 195.0, "cartpole": 475.0}[system]
     assert s["experiment_config"]["convergence_level"] == level
-    assert defs["final_return_level"] == level
+    assert s["final_return_level"] == level
     assert f"..E >= {level:g} (1-based)" in report
     assert f"seeds with final return >= {level:g} |" in report
     episodes = _csv(out / "episodes.csv")

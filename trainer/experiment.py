@@ -147,7 +147,8 @@ class ExperimentConfig:
     convergence_level: float | None = None
     """Reward level the moving average must reach. None: the level the env registered as
     its ``reward_threshold`` (Gymnasium's EnvSpec; the pendulum's is the paper's 195 of a
-    200-step maximum); where the env declares none, no convergence episode is found."""
+    200-step maximum), which a run with other episode lengths may need to set itself;
+    where the env declares none, no convergence episode is found."""
     final_window: int = 50
     """Episodes at the end over which the final return is averaged."""
     learned_return: float = 190.0
@@ -181,6 +182,9 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         self.calibration_rule()  # a bad grid fails here, not after hours of training
+        if self.convergence_level is not None and not np.isfinite(self.convergence_level):
+            raise ValueError(f"convergence_level must be a finite reward level, got "
+                             f"{self.convergence_level}")
         if self.docs is not None and not self.figures:
             raise ValueError(DOCS_NEED_FIGURES)
 
@@ -358,13 +362,13 @@ def run_experiment(
     t_start = time.perf_counter()
     machine_before = _machine()
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
-    out = cfg.out  # leaves no folder behind
-    (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
     if cfg.convergence_level is None:  # the summary records the level the run used
         env_id = ENV_ID if system is None else system.env_id
         cfg = replace(cfg, convergence_level=reward_threshold(env_id) if env_id else None)
+    out = cfg.out  # after the system and its env: a bad one leaves no folder behind
+    (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
     truth = system.truth() if system is not None else None
     t_gt = time.perf_counter() - t_start
@@ -578,9 +582,8 @@ def _summarise(
                 f"E-{cfg.convergence_window - 1}..E >= {cfg.convergence_level:g} (1-based); "
                 "null = not reached" if cfg.convergence_level is not None else
                 "none: the env declares no reward_threshold (Gymnasium's EnvSpec) and the "
-                "run set no convergence_level"),
+                "run set none (--convergence-level)"),
             "final_return": f"mean reward of the last {cfg.final_window} episodes",
-            "final_return_level": final_level,
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
             "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "
                          "10000 resamples, percentile",
@@ -589,6 +592,7 @@ def _summarise(
                        "variant",
             "start_sets": system_definitions["start_sets"],
         },
+        "final_return_level": final_level,
         "variants": per_variant,
         "comparisons": comparisons,
         "dqn_learned": dqn_learned,

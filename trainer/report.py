@@ -392,7 +392,7 @@ def paired_table(summary: dict[str, Any]) -> str:
 def convergence_table(summary: dict[str, Any]) -> str:
     defs, ec = summary["definitions"], summary["experiment_config"]
     # A summary from before the level was recorded: the pendulum's learned_return.
-    level = defs.get("final_return_level", ec["learned_return"])
+    level = summary.get("final_return_level", ec["learned_return"])
     rows = []
     for v, s in summary["variants"].items():
         c = s["convergence_episode"]

@@ -55,8 +55,9 @@ def reward_threshold(env_id: str) -> float | None:
     ``EnvSpec.reward_threshold``); None where it declares none. An id Gymnasium does not
     know is a ValueError (`import_env_module` imports a ``module:`` id's module first)."""
     import_env_module(env_id)
-    try:
-        level = gym.spec(env_id).reward_threshold
+    _, sep, name = env_id.partition(":")
+    try:  # gym.spec takes the id without its module (gym.make strips it itself)
+        level = gym.spec(name if sep else env_id).reward_threshold
     except gym.error.Error as e:
         raise ValueError(f"cannot find Gymnasium env {env_id!r}: {e}") from e
     return None if level is None else float(level)
