@@ -14,6 +14,7 @@ version in the mask answers shows when a new snapshot is published.
 from __future__ import annotations
 
 import argparse
+import http.client
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
         with SafetyClient(args.url, token=args.token) as client:
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
             learner = client.learner()
-    except OSError as e:  # no service there (refused, unreachable, timed out)
+    except (OSError, http.client.HTTPException) as e:  # no service there, or no HTTP
         parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
                        "`safety-estimator serve`, or pass --url)\n")
     except ServiceError as e:  # e.g. 401/403: the write token

@@ -10,9 +10,10 @@ rows from the log by sequence number.
 
 Every row is screened (`OnlineEstimator.screen`) before it enters the
 buffers; the rows refused are quarantined in the log by sequence number, so
-a replay skips them too, under models of the same domain (`Domain.fingerprint`):
-a reload to a wider domain may take them. A network whose loss is not finite on
-rows in its domain fails the learner instead: the rows are kept for another.
+a replay skips them too: under models of the same domain (`Domain.fingerprint`)
+where the domain refused them, since a reload to a wider domain may take them;
+under learners from the same checkpoint (`OnlineEstimator.model_scope`) where
+the network's loss did, since the network is at fault, not the rows.
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ TAIL_ROWS = 4096
 """Most log rows read per look (bounds the time between two command checks)."""
 HANDOFF_ROWS = 100_000
 """Most rows the handoff holds; beyond that the oldest are dropped and read from the log."""
+
+
+def _scopes(oe: OnlineEstimator) -> tuple[str, str]:
+    """The quarantine scopes that hold for this learner: its domain's and its network's."""
+    return oe.spec.domain.fingerprint, oe.model_scope
 
 
 class Handoff:
@@ -112,7 +118,7 @@ class Feed:
         unsafe = monitor.indices(monitor.unsafe_locations).tolist()
         covered = self.covered_seq(checkpoint)
         rows, upto = reader.newest(capacity, unsafe, after_seq=covered,
-                                   scope=oe.spec.domain.fingerprint)
+                                   scopes=_scopes(oe))
         if len(rows):
             self.add(oe, reader, rows, rows.seqs)
         return len(rows), upto, reader.count_upto(upto), covered
@@ -151,7 +157,7 @@ class Feed:
             self.add(oe, reader, Transitions.concat(handed),
                      np.arange(after_seq + 1, after_seq + n + 1), checked)
             return n, after_seq + n
-        rows = reader.after(after_seq, TAIL_ROWS, scope=oe.spec.domain.fingerprint)
+        rows = reader.after(after_seq, TAIL_ROWS, scopes=_scopes(oe))
         if len(rows):
             self.add(oe, reader, rows, rows.seqs)
             return len(rows), rows.last_seq
@@ -161,18 +167,22 @@ class Feed:
             checked_by: Domain | None = None) -> None:
         """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
         domain that already checked them, if one did); the others are quarantined by
-        sequence number for the models of this one's domain. A network that cannot learn
-        from rows in its domain (`screen`'s ValueError) fails the learner and quarantines
-        nothing: the rows are not at fault."""
+        sequence number, for the models each refusal holds for. Rows the network's loss
+        refuses are judged again with the last good weights first: the online weights,
+        not the rows, may have gone wrong."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
-        keep, reason = oe.screen(rows, checked_by)
-        if reason is not None:
-            bad = np.flatnonzero(~keep)
-            self.quarantine(reader, [int(q) for q in seqs[bad]], reason,
-                            oe.spec.domain.fingerprint)
-            log.warning("quarantined %d transition(s): %s", bad.size, reason)
+        keep, refusals = oe.screen(rows, checked_by)
+        if any(r.scope == oe.model_scope for r in refusals):
+            log.warning("the network's loss on %d transition(s) is not finite: judged again "
+                        "with the last good weights", int((~keep).sum()))
+            self.restore(oe)
+            keep, refusals = oe.screen(rows, checked_by)
+        for r in refusals:
+            bad = np.flatnonzero(r.rows)
+            self.quarantine(reader, [int(q) for q in seqs[bad]], r.reason, r.scope)
+            log.warning("quarantined %d transition(s): %s", bad.size, r.reason)
         if keep.all():
             oe.add_transitions(rows.record())
         elif keep.any():

@@ -45,7 +45,7 @@ import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import chain
 from pathlib import Path
@@ -134,10 +134,14 @@ SELECTED = ", ".join(("seq", *KEYS))
 """What a read selects: the sequence number, then the record's columns in order."""
 _QUARANTINED = "SELECT count(*) FROM quarantine"
 """Rows in the quarantine table, for every model or for one domain."""
-_CLEAN = "seq NOT IN (SELECT seq FROM quarantine WHERE scope IS NULL OR scope = ?)"
-"""Rows a model may train on (its domain's fingerprint the parameter): every row but those
-quarantined for every model or for that domain. Rows another domain refused are read again
-(and screened by this one)."""
+def _clean(scopes: Sequence[str]) -> str:
+    """The condition of the rows a learner may train on: every row but those quarantined
+    for every model (scope NULL: a version-1 log's records) or for one of `scopes` (its
+    domain's fingerprint, its network's scope), each a parameter. Rows another domain or
+    network refused are read again (and screened by this one)."""
+    marks = ", ".join("?" * len(scopes))
+    held = f"scope IS NULL OR scope IN ({marks})" if scopes else "scope IS NULL"
+    return f"seq NOT IN (SELECT seq FROM quarantine WHERE {held})"
 
 
 class LogError(RuntimeError):
@@ -770,12 +774,12 @@ class LogReader:
                else np.asarray(v, dtype=np.int64) for c, v in zip(COLUMNS, values, strict=True)},
             seqs=np.asarray(seq, dtype=np.int64))
 
-    def after(self, seq: int, limit: int, scope: str = "") -> Rows:
+    def after(self, seq: int, limit: int, scopes: Sequence[str] = ()) -> Rows:
         """Up to `limit` transitions with sequence number > seq, oldest first, less those
-        quarantined for every model or for the domain `scope` (`_CLEAN`)."""
+        quarantined for every model or for one of `scopes` (`_clean`)."""
         rows = self._conn.execute(
-            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND {_CLEAN} ORDER BY seq "
-            "LIMIT ?", (seq, scope, limit)).fetchall()
+            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND {_clean(scopes)} "
+            "ORDER BY seq LIMIT ?", (seq, *scopes, limit)).fetchall()
         return self._decode(rows)
 
     def quarantined(self) -> int:
@@ -788,13 +792,13 @@ class LogReader:
         return int(row.fetchone()[0])
 
     def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0,
-               scope: str = "") -> tuple[Rows, int]:
+               scopes: Sequence[str] = ()) -> tuple[Rows, int]:
         """The newest `per_group` transitions into unsafe and into safe locations.
 
         That is all a double buffer of capacity `per_group` can hold, so a
         replay after a restart reads at most 2 * capacity rows however long
         the log is; only rows with seq > `after_seq` count, less those quarantined for
-        every model or for the domain `scope` (`_CLEAN`). Returns the rows
+        every model or for one of `scopes` (`_clean`). Returns the rows
         (oldest first) and the highest sequence number at the time of
         reading, from which tailing continues.
         """
@@ -804,19 +808,20 @@ class LogReader:
             upto = int(conn.execute(
                 "SELECT coalesce(max(seq), 0) FROM transitions").fetchone()[0])
             marks = ",".join("?" * len(unsafe_locations))
+            clean = _clean(scopes)
             parts: list[tuple[Any, ...]] = []
             if unsafe_locations:
                 parts += conn.execute(
                     f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? AND "
-                    f"next_location IN ({marks}) AND {_CLEAN} ORDER BY seq DESC LIMIT ?",
-                    (after_seq, upto, *unsafe_locations, scope, per_group)).fetchall()
+                    f"next_location IN ({marks}) AND {clean} ORDER BY seq DESC LIMIT ?",
+                    (after_seq, upto, *unsafe_locations, *scopes, per_group)).fetchall()
                 safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
-                            f"AND next_location NOT IN ({marks}) AND {_CLEAN} "
+                            f"AND next_location NOT IN ({marks}) AND {clean} "
                             "ORDER BY seq DESC LIMIT ?")
             else:
                 safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
-                            f"AND {_CLEAN} ORDER BY seq DESC LIMIT ?")
-            parts += conn.execute(safe_sql, (after_seq, upto, *unsafe_locations, scope,
+                            f"AND {clean} ORDER BY seq DESC LIMIT ?")
+            parts += conn.execute(safe_sql, (after_seq, upto, *unsafe_locations, *scopes,
                                              per_group)).fetchall()
         finally:
             conn.execute("COMMIT")

@@ -25,6 +25,7 @@ from trainer.checkpoint import (
     _digest,
     load_checkpoint,
     save_checkpoint,
+    trained_range_of,
 )
 from trainer.system import pendulum_spec
 from trainer.transitions import Transitions
@@ -432,7 +433,7 @@ def test_a_network_whose_finite_weights_overflow_is_refused(saved: Path, tmp_pat
     # written, and when a file that holds one is read.
     bad = tmp_path / "overflow.safetensors"
     with pytest.raises(CheckpointError, match=r"not finite at 10\d\d of 10\d\d states .*"
-                                              r"overflow float32"):
+                                              r"float32 overflows"):
         save_checkpoint(bad, SPEC, overflowing_layers(SPEC, make_layers()), "relu", -0.7,
                         Provenance(), replay_core=make_core())
     assert not bad.exists()
@@ -446,7 +447,17 @@ def test_a_network_whose_finite_weights_overflow_is_refused(saved: Path, tmp_pat
     doc["sha256"] = _digest(doc, tensors)  # a consistent file from another writer
     bad.write_bytes(safetensors.numpy.save(
         tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)}))
-    refused(bad, str(bad), "the network's output is not finite at", "overflow float32")
+    refused(bad, str(bad), "the network's output is not finite at", "float32 overflows")
+    # Only the domain the file serves is tried: bounds of +-1e38 that a relu network could
+    # not answer finitely, narrowed to the range it learned from, are no reason to refuse.
+    wide = SPEC.model_copy(update={"state": [d.model_copy(update={"low": -1e38, "high": 1e38})
+                                             for d in SPEC.state]})
+    with pytest.raises(CheckpointError, match="not finite"):
+        save_checkpoint(bad, wide, [(w * 4, b) for w, b in make_layers()], "relu", -0.7,
+                        Provenance())
+    save_checkpoint(bad, wide, [(w * 4, b) for w, b in make_layers()], "relu", -0.7,
+                    Provenance(), trained_range=trained_range_of(np.full(2, -1.0),
+                                                                 np.full(2, 1.0)))
 
 
 def test_invalid_save_is_refused_before_it_replaces_the_old_file(saved: Path) -> None:

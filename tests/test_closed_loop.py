@@ -265,6 +265,14 @@ def test_an_episode_the_env_ends_itself_ends_there_without_a_fall() -> None:
         assert state.tolist() == [[3.0]] and sim.ended(np.arange(1)).tolist() == [True]
         with pytest.raises(ValueError, match="ended by the env itself"):
             sim.step(state, go, np.arange(1))
+        # An `ended` that does not answer one bool per episode is refused, not broadcast
+        # (a scalar True would end every episode unfallen after one step).
+        for wrong in (True, np.array([True]), np.zeros(200)):
+            sim.ended = lambda rows, w=wrong: w  # type: ignore[method-assign]
+            with pytest.raises(ValueError, match=r"ended\(rows\) must return one bool per row"):
+                shielded_rollouts(est, sim, random_controller,
+                                  sim.sample_starts(200, np.random.default_rng(0)), -2.0,
+                                  np.random.default_rng(1))
     finally:
         gym.registry.pop("GoalTest-v0")
 

@@ -1014,6 +1014,33 @@ def test_12_a_written_checkpoint_is_the_version_it_reports(
     np.testing.assert_array_equal(np.array(answer["safety"], dtype=np.float32), local.safety)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_12_weights_that_make_no_checkpoint_are_a_409_that_says_why(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # Online weights whose float32 sums overflow (finite each): the written file would
+    # serve NaN and learn nothing. Refused before the disk is touched, named as the API
+    # names files (no path of the machine), and the service goes on.
+    from service.testing import overflowing_layers, random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.system import pendulum_spec
+
+    spec = pendulum_spec()
+    layers = random_layers(spec)
+    base = tmp_path / "relu.safetensors"
+    save_checkpoint(base, spec, layers, "relu", -0.8, Provenance(command="test"))
+    client = make_client(checkpoint=base)
+    oe = client.app.state.svc.learner._oe
+    oe.layers = lambda: overflowing_layers(spec, layers)
+    r = client.post("/v1/checkpoints", json={"name": "bad"}, headers=AUTH)
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert detail.startswith("checkpoint not written: checkpoints/bad.safetensors: the "
+                             "network's output is not finite"), detail
+    assert str(tmp_path) not in detail and "earlier files are intact" in detail
+    assert not (tmp_path / "data" / "checkpoints" / "bad.safetensors").exists()
+    assert client.get("/health/ready").status_code == 200
+
+
 def test_a_link_in_the_data_dir_is_named_where_it_is(tmp_path: Path) -> None:
     from service.checkpoint_files import display_name
     from service.settings import Settings

@@ -75,13 +75,20 @@ def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) ->
                               ).fetchone()[0] == "2"
         tl.quarantine([2, 3], "outside domain A", "A").result(10)
         reader = tl.reader()
-        seqs = {scope: reader.after(0, 100, scope=scope).seqs.tolist() for scope in "AB"}
+        seqs = {scope: reader.after(0, 100, scopes=(scope, "net")).seqs.tolist()
+                for scope in "AB"}
         assert seqs == {"A": [4, 5, 6], "B": [2, 3, 4, 5, 6]}
-        assert reader.newest(10, [0, 1], scope="B")[0].seqs.tolist() == [2, 3, 4, 5, 6]
+        assert reader.newest(10, [0, 1], scopes=("B",))[0].seqs.tolist() == [2, 3, 4, 5, 6]
+        # A record for one network holds for the learners that name it, whatever domain.
+        tl.quarantine([5], "its network overflows", "net").result(10)
+        assert reader.after(0, 100, scopes=("B", "net")).seqs.tolist() == [2, 3, 4, 6]
+        assert reader.after(0, 100, scopes=("B", "other")).seqs.tolist() == [2, 3, 4, 5, 6]
+        assert reader.newest(10, [0, 1], scopes=("B", "net"))[0].seqs.tolist() == [2, 3, 4, 6]
+        tl.quarantine([5], "its network overflows", None).result(10)  # as version 1 did
         # Domain B refuses row 2 as well: its record is B's now, and it is counted once.
         tl.quarantine([2], "outside domain B", "B").result(10)
-        assert reader.after(0, 100, scope="A").seqs.tolist() == [2, 4, 5, 6]
-        assert reader.quarantined() == 3
+        assert reader.after(0, 100, scopes=("A",)).seqs.tolist() == [2, 4, 6]
+        assert reader.quarantined() == 4
         reader.close()
     finally:
         tl.close()

@@ -162,7 +162,7 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
     # The learner trains on falls (into Fallen) and after them (within it); only a state
     # outside the domain's bounds is screened out.
     from trainer.checkpoint import default_checkpoint_path
-    from trainer.online import OnlineEstimator
+    from trainer.online import OUT_OF_DOMAIN, OnlineEstimator
 
     oe = OnlineEstimator(load_checkpoint(default_checkpoint_path()))
     up, fallen = SPEC.monitor.index("Upright"), SPEC.monitor.index("Fallen")
@@ -170,9 +170,10 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     locations=np.array([up, fallen, up]), actions=np.array([0, 1, 0]),
                     next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
                     next_locations=np.array([fallen, fallen, up]))
-    keep, why = oe.screen(t)
-    assert keep.tolist() == [True, True, False] and why is not None \
-        and why.startswith("out of the model's domain")
+    keep, refusals = oe.screen(t)
+    assert keep.tolist() == [True, True, False]
+    assert [(r.rows.tolist(), r.reason, r.scope) for r in refusals] == [
+        ([False, False, True], OUT_OF_DOMAIN, oe.spec.domain.fingerprint)]
     # Rows that another domain's check passed (ingest under the model before a reload)
     # are checked again; only this model's own check is taken as made.
     other = type(SPEC).model_validate(SPEC.to_json()).domain
@@ -208,38 +209,47 @@ def test_outside_transitions_is_what_the_ingest_refuses() -> None:
             assert len(v.transitions_json(orjson.dumps([item]), None)) == 1
 
 
-def test_a_network_that_cannot_learn_from_rows_in_its_domain_fails_and_keeps_them(
-        tmp_path: Path) -> None:
+def test_rows_a_network_cannot_learn_from_are_kept_for_other_networks(tmp_path: Path) -> None:
     # Finite weights whose loss overflows on rows in the domain: the network is at fault,
-    # not the rows. The screen says so and the feed quarantines nothing, so the rows stay
-    # in the log for the next model (before, they were quarantined for every model).
+    # not the rows. They are judged again with the last good weights, then quarantined
+    # for learners from this checkpoint only (before, for every model), and are read
+    # back by a learner from another one.
     import torch
 
     from service.feed import Feed
-    from trainer.online import OnlineEstimator
+    from trainer.online import LOSS_NOT_FINITE, OnlineEstimator
 
     layers = random_layers(SPEC)
     ck = save_checkpoint(tmp_path / "relu.safetensors", SPEC, layers, "relu", -0.7,
                          Provenance())
     oe = OnlineEstimator(ck)
     rows = pendulum_transitions(50, spread=0.3)
-    keep, why = oe.screen(rows)
-    assert keep.all() and why is None
+    keep, refusals = oe.screen(rows)
+    assert keep.all() and refusals == []
     with torch.inference_mode():  # as the learner holds its network
         oe.net.load_member_arrays(0, overflowing_layers(SPEC, layers))
     assert oe.finite()  # the weights are finite: only their sums overflow
-    with np.errstate(over="ignore", invalid="ignore"), \
-            pytest.raises(ValueError, match="loss on 50 transition.* not finite.*overflow"):
-        oe.screen(rows)
+    with np.errstate(over="ignore", invalid="ignore"):
+        keep, refusals = oe.screen(rows)
+    assert not keep.any() and [(r.rows.all(), r.reason, r.scope) for r in refusals] == [
+        (True, LOSS_NOT_FINITE, f"network of checkpoint {ck.sha256}")]
     log = TransitionLog(tmp_path / "data", Layout.of(SPEC))
     log.open()
     try:
         c = log.append_sync(TransitionBatch(**rows.columns()))
         restored: list[OnlineEstimator] = []
         feed = Feed(log, restored.append)
-        with np.errstate(over="ignore", invalid="ignore"), pytest.raises(ValueError):
-            feed.add(oe, log.reader(), rows, np.arange(c.first_seq, c.last_seq + 1))
-        assert restored == [] and log.reader().quarantined() == 0
-        assert oe.buffer_sizes == (0, 0)  # nothing taken in either
+        reader = log.reader()
+        with np.errstate(over="ignore", invalid="ignore"):
+            feed.add(oe, reader, rows, np.arange(c.first_seq, c.last_seq + 1))
+        assert restored == [oe] and reader.quarantined() == 50
+        assert oe.buffer_sizes == (0, 0)  # nothing taken in
+        domain = SPEC.domain.fingerprint
+        assert len(reader.after(0, 100, scopes=(domain, oe.model_scope))) == 0
+        other = OnlineEstimator(save_checkpoint(tmp_path / "other.safetensors", SPEC,
+                                                random_layers(SPEC, seed=1), "relu", -0.7,
+                                                Provenance()))
+        assert len(reader.after(0, 100, scopes=(domain, other.model_scope))) == 50
+        reader.close()
     finally:
         log.close()

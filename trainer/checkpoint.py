@@ -290,6 +290,7 @@ def save_checkpoint(
     floor_sources: Sequence[str | None] = (),
     overwrite: bool = True,
     trained_range: TrainedRange | None = None,
+    where: str | None = None,
 ) -> Checkpoint:
     """Write a checkpoint atomically and return it as it would load.
 
@@ -301,6 +302,8 @@ def save_checkpoint(
     `floors`: networks the served values never exceed, outermost first
     (`Estimator.floors()`), with the sha256 of the checkpoint each came from.
     `trained_range`: see `CheckpointMeta.trained_range` (`trained_range_of`).
+    `where`: how a CheckpointError names the file (default: `path`; a service names it
+    relative to its data dir).
     """
     tensors: dict[str, np.ndarray] = {}
     for prefix, group in (("estimator", layers), ("controller", controller[0] if controller
@@ -337,7 +340,7 @@ def save_checkpoint(
     payload = st_save(tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)})
     target = Path(path)
     # Validate before touching the disk: a bad checkpoint must never replace a good one.
-    checkpoint = _parse(payload, target)
+    checkpoint = _parse(payload, target, where)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:

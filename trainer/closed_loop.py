@@ -56,7 +56,9 @@ class RolloutSystem(Protocol):
     One that can only start from its own start distribution (a Gymnasium env, which
     cannot be put into a given state) says so with a class attribute
     ``starts_anywhere = False`` (`starts_anywhere`); it is then rolled out from
-    `sample_starts` alone, never from states of the exact truth.
+    `sample_starts` alone, never from states of the exact truth. One whose episodes can
+    end without a fall (a goal, its own time limit) says which with an optional method
+    ``ended(rows)`` (`system_ended`).
     """
 
     spec: SystemSpec
@@ -89,7 +91,15 @@ def system_ended(system: RolloutSystem, rows: np.ndarray) -> np.ndarray | None:
     action fires on a state the env no longer moves).
     """
     ended = getattr(system, "ended", None)
-    return None if ended is None else np.asarray(ended(rows), dtype=bool)
+    if ended is None:
+        return None
+    out = np.asarray(ended(rows))
+    # Broadcast, a scalar True would end every episode after one step with no fall.
+    if out.shape != (len(rows),) or out.dtype != bool:
+        raise ValueError(f"{type(system).__name__}.ended(rows) must return one bool per "
+                         f"row, shape ({len(rows)},); it returned {out.dtype} of shape "
+                         f"{out.shape}")
+    return out
 
 
 @dataclass(frozen=True)

@@ -520,17 +520,12 @@ class Estimator:
                 None if self.floor is None else self.floor.kernel_layout)
 
     def probe(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """n random states across the system's domain, float32 (uniform within a bounded
-        dimension, normal at its scale on one with an open side), each at a random
+        """n random states, float32, uniform within the domain this estimator serves
+        (`Domain.bounds`: finite, the trained range where there is one), each at a random
         location: what the checks of a network's answers try it on."""
         rng = np.random.default_rng(seed)
-        spec = self.spec
-        low, high = spec.domain.low, spec.domain.high
-        bounded = np.isfinite(low) & np.isfinite(high)
-        states = np.where(bounded, rng.uniform(np.where(bounded, low, 0.0),
-                                               np.where(bounded, high, 1.0),
-                                               (n, spec.n_state)),
-                          rng.normal(size=(n, spec.n_state)) * spec.scales())
+        low, high = self.domain.bounds
+        states = rng.uniform(low, high, (n, self.spec.n_state))
         return states.astype(np.float32), rng.integers(0, self._n_loc, n)
 
     def nonfinite_answer(self, states: np.ndarray | None = None,
@@ -541,7 +536,8 @@ class Estimator:
 
         Finite weights can still overflow float32 on the way through (weights near
         3e38): such a network serves NaN, which blocks, but its eq. 11 loss is NaN on
-        every transition, so it can learn from none of them.
+        every transition, so it can learn from none of them. Only the domain served is
+        tried: a state beyond it is answered at its stand-in (`Domain.stand_in`).
         """
         tried, at = self.probe(PROBE_ROWS, seed)
         if states is not None and locations is not None and len(states):
@@ -554,7 +550,8 @@ class Estimator:
         i = int(np.flatnonzero(bad)[0])
         return (f"the network's output is not finite at {int(bad.sum())} of {len(bad)} states "
                 f"it was tried on (e.g. {self.spec.state_names} = {tried[i].tolist()} at "
-                f"{self.spec.monitor.locations[int(at[i])]!r}): its weights overflow float32")
+                f"{self.spec.monitor.locations[int(at[i])]!r}): float32 overflows on the "
+                "way through its layers (or a floor's)")
 
     def batch_invariant(self, seed: int = 0) -> bool:
         """Whether a state's values here do not depend on the batch it is in (`ROW_BLOCK`).

@@ -10,6 +10,7 @@ the offline loop calls. Not thread-safe: one owner (the learner) calls it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -51,6 +52,23 @@ class OnlineConfig:
     """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
 
 
+OUT_OF_DOMAIN = ("out of the model's domain, or labelled with a next location the monitor "
+                 "does not step to")
+LOSS_NOT_FINITE = ("the network's eq. 11 loss on it is not finite (its weights overflow "
+                   "float32 there): learners from other checkpoints may take it")
+
+
+class Refusal(NamedTuple):
+    """Transitions `OnlineEstimator.screen` refuses, why, and for which models."""
+
+    rows: np.ndarray
+    """(n,) bool: the transitions refused."""
+    reason: str
+    scope: str
+    """The models it holds for: a domain's fingerprint (`Domain.fingerprint`), or the
+    learners that start from one checkpoint (`OnlineEstimator.model_scope`)."""
+
+
 class OnlineEstimator:
     """A private, trainable copy of a checkpoint's estimator with its double buffer.
 
@@ -75,6 +93,9 @@ class OnlineEstimator:
                                    reservoir=self.config.reservoir)
         self.generator = MemberRandom(self.config.seed, [0])
         self.updates = 0
+        self.model_scope = f"network of checkpoint {checkpoint.sha256}"
+        """The scope of the rows its network cannot learn from (`screen`): every learner
+        that starts from the same checkpoint."""
         if checkpoint.replay_core is not None and len(checkpoint.replay_core):
             self.replay.seed_member(0, checkpoint.replay_core.merged(), self.generator)
 
@@ -90,34 +111,50 @@ class OnlineEstimator:
 
     @torch.inference_mode()
     def screen(self, t: Transitions, checked_by: Domain | None = None
-               ) -> tuple[np.ndarray, str | None]:
-        """Which transitions may be trained on: (n,) bool, and why the others may not (for
-        every model of this domain, `Domain.fingerprint`).
+               ) -> tuple[np.ndarray, list[Refusal]]:
+        """Which transitions may be trained on: (n,) bool, and why the others may not,
+        each `Refusal` with the models it holds for.
 
         A transition is refused when a state of it is not finite or lies outside
         the model's domain, or when its next location is not the monitor's step
-        (`Domain.outside_transitions`; logs from before the ingest check may hold such rows).
-        `checked_by`: the domain whose `outside_transitions` every row has already
-        passed (the service's ingest); when it is this model's, it is not asked again.
+        (`Domain.outside_transitions`; logs from before the ingest check may hold such rows),
+        for every model of this domain (`Domain.fingerprint`): a reload to a wider one may
+        take it. `checked_by`: the domain whose `outside_transitions` every row has
+        already passed (the service's ingest); when it is this model's, it is not asked
+        again.
 
-        ValueError when the current network's eq. 11 loss on the rows it keeps is not
-        finite: their states are in its domain, so the network is at fault (weights that
-        overflow float32), not the rows, which another model may learn from; one such row
-        in a minibatch would turn the weights into NaN for good.
+        Of the rest, those on which the current network's eq. 11 loss is not finite are
+        refused for learners that start from this network's checkpoint (`model_scope`):
+        their states are in the domain, so the network is at fault (weights that overflow
+        float32), not the rows, which another model may learn from; one such row in a
+        minibatch would turn the weights into NaN for good.
         """
+        n = len(t)
+        refusals: list[Refusal] = []
         bad = None if checked_by is self.spec.domain else self.spec.domain.outside_transitions(
             t.states, t.locations, t.actions, t.next_states, t.next_locations)
-        keep = np.ones(len(t), dtype=bool) if bad is None else ~bad
-        kept = t if bad is None else t.take(keep)
-        if len(kept) and not bool(torch.isfinite(
-                estimator_loss(self.net, safety_batch(kept, self.spec), self.rule)).all()):
-            raise ValueError(f"the network's eq. 11 loss on {len(kept)} transition(s) in its "
-                             "domain is not finite: its weights overflow float32, so it "
-                             "cannot learn from them (the log keeps them for another model)")
-        if bad is None:
-            return keep, None
-        return keep, ("out of the model's domain, or labelled with a next location the "
-                      "monitor does not step to")
+        keep = np.ones(n, dtype=bool) if bad is None else ~bad
+        if bad is not None:
+            refusals.append(Refusal(bad, OUT_OF_DOMAIN, self.spec.domain.fingerprint))
+        if keep.any():
+            kept = np.flatnonzero(keep)
+            lost = self._unlearnable(t if bad is None else t.take(keep))
+            if lost is not None:
+                rows = np.zeros(n, dtype=bool)
+                rows[kept[lost]] = True
+                keep &= ~rows
+                refusals.append(Refusal(rows, LOSS_NOT_FINITE, self.model_scope))
+        return keep, refusals
+
+    def _unlearnable(self, t: Transitions) -> np.ndarray | None:
+        """(n,) bool where the network's loss on a row is not finite (every row where only
+        the batch's loss is), None where it is finite."""
+        batch = safety_batch(t, self.spec)
+        if bool(torch.isfinite(estimator_loss(self.net, batch, self.rule)).all()):
+            return None
+        q = torch.cat([self.net(batch.inputs), self.net(batch.next_inputs)], dim=-1)[0]
+        lost = ~torch.isfinite(q).all(dim=-1).numpy()
+        return lost if lost.any() else np.ones(len(t), dtype=bool)
 
     @property
     def buffer_sizes(self) -> tuple[int, int]:

@@ -158,10 +158,10 @@ class _Tracker:
             if skipped:
                 self.dropped += skipped
                 self.refused += skipped
-                # Said at the first and at each tenfold: a controller that runs out of the
-                # domain for long would otherwise log every step.
+                # Said at the first and on passing each power of ten: a controller that
+                # runs out of the domain for long would otherwise log every step.
                 if self.refused >= self._say_refused_at:
-                    self._say_refused_at = 10 * self.refused
+                    self._say_refused_at = 10 ** len(str(self.refused))  # the next power
                     log.warning("not posting transitions the service would refuse (out of "
                                 "the system's domain, or not the monitor's step): %d so far "
                                 "(said again at %d); %d dropped in all", self.refused,

@@ -17,7 +17,7 @@ from service.openapi import request_body
 from service.routes.common import BODY_ERRORS, WRITE_ERRORS, json_body, service, wait_for
 from service.schemas import CheckpointRequest, CheckpointWritten, ErrorBody
 from service.security import require_write
-from trainer.checkpoint import Provenance, save_checkpoint
+from trainer.checkpoint import CheckpointError, Provenance, save_checkpoint
 
 router = APIRouter(prefix="/v1", tags=["checkpoints"])
 
@@ -41,8 +41,10 @@ def _writable(path: Path, overwrite: bool) -> None:
     status_code=201,
     dependencies=[Depends(require_write)],
     responses={**WRITE_ERRORS, **BODY_ERRORS,
-               409: {"model": ErrorBody, "description": "the file exists, or the name is "
-                                                        "taken by something else"},
+               409: {"model": ErrorBody, "description": "the file exists, the name is "
+                                                        "taken by something else, or the "
+                                                        "learner's weights make no "
+                                                        "checkpoint (the detail says why)"},
                503: {"model": ErrorBody, "description": "the learner is not running: "
                                                         "nothing to export"},
                507: {"model": ErrorBody, "description": "no space left: nothing was written, "
@@ -100,9 +102,12 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
             mask_margin=base.meta.mask_margin, floors=export.floors,
             floor_sources=export.floor_sources, overwrite=body.overwrite,
             # The base's: what its versions serve (online learning does not widen it).
-            trained_range=base.meta.trained_range)
+            trained_range=base.meta.trained_range, where=f"checkpoints/{name}")
     except FileExistsError:  # another write of this name got there first
         raise _exists(name) from None
+    except CheckpointError as e:  # checked before the disk is touched: nothing written
+        raise HTTPException(409, f"checkpoint not written: {e}; earlier files are intact"
+                            ) from None
     except OSError as e:
         # save_checkpoint writes a temporary file and renames it: on failure it is removed
         # and whatever was at `path` before is untouched.
