@@ -62,8 +62,9 @@ def overflowing_layers(spec: SystemSpec, layers: list[tuple[np.ndarray, np.ndarr
     return out
 
 
-def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.45) -> Transitions:
-    """n random pendulum transitions from upright states, with the monitor's locations."""
+def pendulum_transitions(n: int, seed: int = 0, spread: float = 0.34) -> Transitions:
+    """n random pendulum transitions from upright states (|theta| < `spread`, within the
+    monitor's 0.35), with the monitor's locations; those near the edge fall."""
     spec = pendulum_spec()
     monitor = spec.monitor
     rng = np.random.default_rng(seed)

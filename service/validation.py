@@ -428,12 +428,13 @@ class Validator:
         # such state is named (up to MAX_ERRORS), so a client can drop them all at once.
         refused: list[dict[str, Any]] = []
         verdicts: dict[str, np.ndarray | None] = {}
-        for state, place in PLACES:
+        for (state, place), at_unsafe in zip(PLACES, self.domain.TRANSITION_AT_UNSAFE,
+                                             strict=True):
             arr, where = out[state.name], out[place.name]
-            outside = self.domain.outside(arr, where, at_unsafe=False)
+            outside = self.domain.outside(arr, where, at_unsafe)
             if outside is not None:
                 refused += [{"loc": (at(i), state.key), "type": "out_of_domain",
-                             "msg": self.domain.reason(arr[i], int(where[i]))}
+                             "msg": self.domain.reason(arr[i], int(where[i]), at_unsafe)}
                             for i in np.flatnonzero(outside)[:MAX_ERRORS].tolist()]
             verdicts[state.name] = outside
         # A next location the monitor would not step to: a fall labelled safe would be

@@ -626,7 +626,7 @@ def test_2_a_spec_without_bounds_refuses_values_far_beyond_its_scales(
                     base.meta.network.activation, base.served_threshold, Provenance(),
                     calibration=base.meta.calibration, mask_margin=base.meta.mask_margin)
     client = make_client(checkpoint=path, publish_every=1)
-    row = {"state": [3e38, 3e38], "location": "Fallen", "action": 0,
+    row = {"state": [3e38, 3e38], "location": "Upright", "action": 0,
            "next_state": [3e38, -3e38], "next_location": "Fallen"}
     r = client.post("/v1/transitions", json=[row], headers=AUTH)
     assert r.status_code == 422 and r.json()["errors"][0]["type"] == "out_of_domain", r.text

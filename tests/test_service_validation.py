@@ -180,14 +180,22 @@ def test_every_out_of_domain_state_of_a_batch_is_named(v: Validator) -> None:
     assert "theta" in info.value.errors[0]["msg"] and "Upright" in info.value.errors[1]["msg"]
 
 
-def test_transitions_at_the_unsafe_location_are_taken(v: Validator) -> None:
-    # A query at Fallen is out of domain (the system has failed there), but transitions
-    # into and within it are what U_v is made of: ingest takes them.
+def test_transitions_into_the_unsafe_location_are_taken_and_none_from_it(v: Validator
+                                                                         ) -> None:
+    # A query at Fallen is out of domain (the system has failed there). Transitions into
+    # it are what U_v is made of: ingest takes them. None starts there: the episode ended
+    # at the fall, and rows stepped on after it would crowd the falls out of U_v.
     fell = transition(state=[0.3, 1.0], next_state=[0.4, 1.0], next_location="Fallen")
+    b = v.transitions_json(body([fell, fell]), None)
+    assert b.next_locations.tolist() == [1, 1] and b.locations.tolist() == [0, 0]
     after = transition(state=[0.4, 1.0], location="Fallen", next_state=[0.5, 1.0],
                        next_location="Fallen")
-    b = v.transitions_json(body([fell, after]), None)
-    assert b.next_locations.tolist() == [1, 1] and b.locations.tolist() == [0, 1]
+    with pytest.raises(BadInput) as info:
+        v.transitions_json(body([fell, after]), None)
+    (err,) = info.value.errors
+    assert err["loc"] == ["body", 1, "state"] and err["type"] == "out_of_domain", err
+    assert err["msg"].startswith("location_unsafe: the monitor's output at 'Fallen' is -1")
+    assert "no transition starts there" in err["msg"]
 
 
 @pytest.mark.parametrize(

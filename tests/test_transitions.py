@@ -158,9 +158,10 @@ def test_the_packages_api_is_there_on_first_use() -> None:
         trainer.nothing  # noqa: B018
 
 
-def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
-    # The learner trains on falls (into Fallen) and after them (within it); only a state
-    # outside the domain's bounds is screened out.
+def test_the_online_screen_keeps_falls_and_refuses_what_follows_them() -> None:
+    # The learner trains on falls (into Fallen); a row after one (within Fallen: the
+    # episode has ended) and a state outside the domain's bounds are screened out, as the
+    # ingest refuses them (a log from before that check may hold them).
     from trainer.checkpoint import default_checkpoint_path
     from trainer.online import OUT_OF_DOMAIN, OnlineEstimator
 
@@ -171,14 +172,14 @@ def test_the_online_screen_keeps_transitions_at_the_unsafe_location() -> None:
                     next_states=np.array([[0.4, 1.0], [0.5, 1.0], [0.1, 99.0]]),
                     next_locations=np.array([fallen, fallen, up]))
     keep, refusals = oe.screen(t)
-    assert keep.tolist() == [True, True, False]
+    assert keep.tolist() == [True, False, False]
     assert [(r.rows.tolist(), r.reason, r.scope) for r in refusals] == [
-        ([False, False, True], OUT_OF_DOMAIN, oe.spec.domain.fingerprint)]
+        ([False, True, True], OUT_OF_DOMAIN, oe.spec.domain.fingerprint)]
     # Rows that another domain's check passed (ingest under the model before a reload)
     # are checked again; only this model's own check is taken as made.
     other = type(SPEC).model_validate(SPEC.to_json()).domain
     assert other is not oe.spec.domain
-    assert oe.screen(t, checked_by=other)[0].tolist() == [True, True, False]
+    assert oe.screen(t, checked_by=other)[0].tolist() == [True, False, False]
     assert oe.screen(t, checked_by=oe.spec.domain)[0].all()
 
 

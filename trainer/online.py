@@ -52,8 +52,8 @@ class OnlineConfig:
     """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
 
 
-OUT_OF_DOMAIN = ("out of the model's domain, or labelled with a next location the monitor "
-                 "does not step to")
+OUT_OF_DOMAIN = ("out of the model's domain (a state beyond it, or a step from an unsafe "
+                 "location), or labelled with a next location the monitor does not step to")
 LOSS_NOT_FINITE = ("the network's eq. 11 loss on it is not finite (its weights overflow "
                    "float32 there): learners from other checkpoints may take it")
 

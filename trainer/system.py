@@ -215,7 +215,9 @@ class Domain:
       system has already failed there, and the network was never trained at such a
       location (eq. 12 stops the bootstrap at it), so its values mean nothing.
       Transitions do reach such locations (U_v is made of them), so the check of a
-      transition leaves this rule out (``at_unsafe=False``).
+      transition's next state leaves this rule out (``at_unsafe=False``); its state
+      keeps it: no transition starts where the episode has ended
+      (`TRANSITION_AT_UNSAFE`).
 
     A transition is refused also when its next location is not where the monitor
     steps from its location on its next state and action (`mislabelled`).
@@ -223,6 +225,13 @@ class Domain:
     States are checked as float64, the values as they were sent, both by
     `Estimator.query` and by the service, so both give the same verdicts.
     """
+
+    TRANSITION_AT_UNSAFE: tuple[bool, bool] = (True, False)
+    """Per state of a transition, (s at l, s' at l'): whether an unsafe location puts it
+    out of domain (`outside`'s `at_unsafe`). A transition may end at an unsafe location
+    (the falls U_v is made of) but not start at one: an episode ends at its failure, and
+    rows after it (the system stepped on where it has failed) would crowd the falls out
+    of U_v while teaching values at a location no query is answered at."""
 
     OUT_OF_BOUNDS = "state_out_of_bounds"
     UNTRAINED = "state_not_trained_on"
@@ -377,14 +386,16 @@ class Domain:
                             actions: np.ndarray, next_states: np.ndarray,
                             next_locations: np.ndarray) -> np.ndarray | None:
         """(n,) bool, True where a transition's state or next state is not finite, beyond
-        float32 or out of domain as a transition's state is (`outside` without
-        `at_unsafe`), or where its next location is not the monitor's (`mislabelled`);
-        None where every one is fine. What the service's ingest refuses, as a mask."""
+        float32 or out of domain (`outside`, with `at_unsafe` as `TRANSITION_AT_UNSAFE`
+        says: one that starts at an unsafe location is refused, one that ends there is
+        not), or where its next location is not the monitor's (`mislabelled`); None where
+        every one is fine. What the service's ingest refuses, as a mask."""
         bad = None
         cleaned = []
-        for s, where in ((states, locations), (next_states, next_locations)):
+        for s, where, at_unsafe in zip((states, next_states), (locations, next_locations),
+                                       self.TRANSITION_AT_UNSAFE, strict=True):
             s = np.asarray(s, dtype=np.float64)
-            out = self.outside(s, where, at_unsafe=False)  # not finite, beyond float32 too
+            out = self.outside(s, where, at_unsafe)  # not finite, beyond float32 too
             if out is not None:
                 bad = out if bad is None else bad | out
                 s = np.where(out[:, None], 0.0, s)  # the monitor steps on values it can read
@@ -496,9 +507,14 @@ class Domain:
                 out[i] = self._out_of_bounds(states[i])
         return out
 
-    def reason(self, state: np.ndarray, location: int) -> str:
+    def reason(self, state: np.ndarray, location: int, at_unsafe: bool) -> str:
         """Why one state (n_state,) of a transition at a location index is out of domain
-        (`outside` without `at_unsafe`)."""
+        (`outside`; `at_unsafe` as `TRANSITION_AT_UNSAFE` says for its place)."""
+        if at_unsafe and self._unsafe[location]:
+            where = self._monitor.locations[location]
+            return (f"{self.UNSAFE_LOCATION}: the monitor's output at {where!r} is -1: the "
+                    "system has already failed there and its episode has ended, so no "
+                    "transition starts there (send none after a failure)")
         return self._out_of_bounds(state) or self._left(location)
 
     def mislabel_reason(self, location: int, action: int, next_location: int,
