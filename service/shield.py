@@ -20,6 +20,7 @@ import numpy as np
 
 from service.client import SafetyClient
 from trainer.estimator import MaskResult
+from trainer.limits import checked_threshold
 from trainer.system import SystemSpec
 
 
@@ -28,7 +29,8 @@ class ServiceMaskSource:
 
     def __init__(self, client: SafetyClient, threshold: float | None = None) -> None:
         self.client = client
-        self.threshold = threshold
+        # Refused here, as the service refuses it, not at the first step.
+        self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
         self.spec = SystemSpec.model_validate(client.model()["spec"])
 
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:

@@ -124,7 +124,7 @@ def test_it_shields_a_random_controller_at_its_own_threshold(
     assert stats.falls == 0 and stats.mean_length == sim.max_steps
     # Without the shield a random controller crashes: the mask is doing the work.
     unshielded = shielded_rollouts(est, sim, random_controller, sim.sample_starts(
-        100, np.random.default_rng(7)), -2.0, np.random.default_rng(8))
+        100, np.random.default_rng(7)), -1.0, np.random.default_rng(8))
     assert unshielded.falls > 50
 
 

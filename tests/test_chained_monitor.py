@@ -115,10 +115,10 @@ def test_the_heater_example_is_a_system_the_trainer_can_roll_out() -> None:
     try:
         system = load_system(folder / "heater.json")
         assert system.spec.monitor.locations == ("Normal", "Warning", "Failed")
-        est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", -2.0)
+        est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", -1.0)
         sim = system.rollouts()
         stats = shielded_rollouts(est, sim, random_controller,
-                                  sim.sample_starts(30, np.random.default_rng(0)), -2.0,
+                                  sim.sample_starts(30, np.random.default_rng(0)), -1.0,
                                   np.random.default_rng(1))
         assert stats.falls > 5
     finally:  # nothing of the example outlives the test: its path, module and env id

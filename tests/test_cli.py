@@ -256,16 +256,28 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["evaluate", "nope.safetensors", "--threshold", "3"], "--threshold must be in [-1, 1]"),
     (["experiment", "--system", "nope", "--seeds", "1", "--episodes", "1", "--out",
       "{tmp}/x"], "neither a bundled system"),
+    # Found before the work, not after it (a default run trains for minutes to hours).
+    (["train", "--out", "{file}/a.safetensors"], "a-file is a file, not a folder"),
+    (["experiment", "--sweep-thresholds", "2,0", "--out", "{tmp}/x"],
+     "a sweep threshold must be in [-1, 1], got 2.0"),
+    (["experiment", "--sweep-thresholds", "nan", "--out", "{tmp}/x"],
+     "a sweep threshold must be in [-1, 1], got nan"),
+    (["experiment", "--sweep-thresholds", "x", "--out", "{tmp}/x"],
+     "--sweep-thresholds 'x': comma-separated numbers"),
+    (["experiment", "--first-seed", "-1", "--out", "{tmp}/x"], "a seed is a whole number"),
+    (["experiment", "--out", "{file}"], "a-file is a file; give a folder"),
+    (["experiment", "--out", "{file}/x"], "a-file is a file, not a folder"),
 ])
 def test_a_plausible_mistake_is_one_line_and_no_work(
         line: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # Each is refused before any training starts: nothing is written, exit status 2.
     from trainer.checkpoint import default_checkpoint_path
 
+    (tmp_path / "a-file").write_text("not a folder")
     subs = {"{tmp}": str(tmp_path), "{hooked}": _bad_hook_system(tmp_path),
-            "{bundled}": str(default_checkpoint_path())}
+            "{bundled}": str(default_checkpoint_path()), "{file}": str(tmp_path / "a-file")}
     argv = [subs.get(a, a) for a in line]
-    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    argv = [a.replace("{tmp}", str(tmp_path)).replace("{file}", subs["{file}"]) for a in argv]
     before = sorted(tmp_path.rglob("*"))
     try:
         rc = cli.main([*argv, *(["--quiet"] if argv[0] == "train" else [])])
@@ -389,3 +401,22 @@ def test_the_experiment_refuses_the_pendulums_physics_for_another_system(
                          "--out", str(tmp_path / "out"), "--docs", str(tmp_path / "docs")])
     assert info.value.code == 2 and "--set pendulum.dt=0.05" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_train_takes_set_for_every_field_and_a_flag_given_beats_it(tmp_path: Path) -> None:
+    # `--set KEY=VALUE` sets any TrainConfig field; a flag left out leaves it as set.
+    from trainer.checkpoint import load_checkpoint
+
+    out = tmp_path / "set.safetensors"
+    assert cli.main(["train", "--set", "episodes=2", "--set", "seed=3", "--set",
+                     "pendulum.start_omega_range=0.01", "--no-calibrate",
+                     "--calibration-episodes", "2", "--quiet", "--out", str(out)]) == 0
+    ran = load_checkpoint(out).meta.provenance
+    assert (ran.config["episodes"], ran.config["seed"], ran.episodes, ran.seed) == (2, 3, 2, 3)
+    assert ran.config["pendulum"]["start_omega_range"] == 0.01
+    assert cli.main(["train", "--set", "episodes=5", "--episodes", "1", "--set",
+                     "pendulum.start_omega_range=0.01", "--start-omega-range", "0.02",
+                     "--no-calibrate", "--calibration-episodes", "2", "--quiet",
+                     "--out", str(out)]) == 0
+    ran = load_checkpoint(out).meta.provenance
+    assert ran.config["episodes"] == 1 and ran.config["pendulum"]["start_omega_range"] == 0.02

@@ -197,14 +197,14 @@ def test_every_controller_of_a_gym_env_system_runs_its_own_episodes() -> None:
     from trainer.registry import load_system
 
     system = load_system("cartpole")
-    est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", threshold=-2.0)
+    est = Estimator(system.spec, random_layers(system.spec, (8,), 0), "tanh", threshold=-1.0)
     sim = system.rollouts()
     assert isinstance(sim, GymRollouts) and not starts_anywhere(sim)
     rep = closed_loop(est, sim, None, episodes=20,
                       controllers={"first": random_controller, "second": random_controller})
     for i, name in enumerate(("first", "second")):  # each as if it ran alone
         alone = shielded_rollouts(est, sim, random_controller,
-                                  sim.sample_starts(20, np.random.default_rng(0)), -2.0,
+                                  sim.sample_starts(20, np.random.default_rng(0)), -1.0,
                                   np.random.default_rng([0, 0, i]))
         assert rep.rollouts["start"][name] == alone, name
         assert alone.falls > 10 and alone.mean_length > 5  # everything allowed: it falls
@@ -246,13 +246,13 @@ def test_an_episode_the_env_ends_itself_ends_there_without_a_fall() -> None:
                     "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
                     "transitions": [{"source": "Normal", "target": "Crashed",
                                      "guard": "action == 0 and x >= 3"}]}})
-    est = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-2.0)
+    est = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-1.0)
     gym.register("GoalTest-v0", entry_point=Goal, max_episode_steps=40)
     try:
         for limit in (None, 80):  # the env's 40 steps; or more than its TimeLimit gives
             sim = GymRollouts("GoalTest-v0", spec, limit)
             stats = shielded_rollouts(est, sim, random_controller,
-                                      sim.sample_starts(200, np.random.default_rng(0)), -2.0,
+                                      sim.sample_starts(200, np.random.default_rng(0)), -1.0,
                                       np.random.default_rng(1))
             assert stats.falls == 0, (limit, stats)
             reached = sim.ended(np.arange(200))
@@ -271,7 +271,7 @@ def test_an_episode_the_env_ends_itself_ends_there_without_a_fall() -> None:
             sim.ended = lambda rows, w=wrong: w  # type: ignore[method-assign]
             with pytest.raises(ValueError, match=r"ended\(rows\) must return one bool per row"):
                 shielded_rollouts(est, sim, random_controller,
-                                  sim.sample_starts(200, np.random.default_rng(0)), -2.0,
+                                  sim.sample_starts(200, np.random.default_rng(0)), -1.0,
                                   np.random.default_rng(1))
     finally:
         gym.registry.pop("GoalTest-v0")

@@ -203,10 +203,10 @@ def test_a_query_at_an_unsafe_location_is_all_blocked_whatever_the_network_says(
     assert est.query(states[1:], "Upright").out_of_domain is None
     # A threshold below -1 (what an unshielded rollout asks for) allows every action
     # inside the domain, never outside it.
-    res = est.query(np.array([[0.5, 0.0], [0.0, 0.0]]), "Upright", threshold=-2.0)
+    res = est.query(np.array([[0.5, 0.0], [0.0, 0.0]]), "Upright", threshold=-1.0)
     assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, False]
     assert res.mask.tolist() == [[0, 0], [1, 1]] and res.all_blocked.tolist() == [True, False]
-    assert est.query(states, "Fallen", threshold=-2.0).mask.sum() == 0
+    assert est.query(states, "Fallen", threshold=-1.0).mask.sum() == 0
 
 
 def test_single_state_is_accepted_as_one_row() -> None:
@@ -568,3 +568,22 @@ def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:
         with pytest.raises(ValueError, match=r"shape \(2, 1\)"):
             answer(np.zeros((2, 2), np.float32), tau)
     assert est.query(s, np.int64(0)).mask.shape == (1, 2)
+
+
+def test_a_threshold_is_a_number_in_its_range_as_the_service_takes_it() -> None:
+    # Below -1 every action in the domain would be allowed; the service answers a 422 for
+    # such a threshold, so the Python API refuses it too, and a bool or a string as well.
+    from trainer import load_estimator
+    from trainer.wrappers import EstimatorSource
+
+    est = load_estimator()
+    states = np.array([[0.0, 0.0], [0.3, 1.9]])
+    for bad in (-2.0, float("-inf"), float("nan"), 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match=r"threshold must be (a number )?in \[-1, 1\]"):
+            est.query(states, "Upright", threshold=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match=r"threshold must be (a number )?in \[-1, 1\]"):
+            EstimatorSource(est, threshold=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match=r"threshold must be (a number )?in \[-1, 1\]"):
+            Estimator(est.spec, est.layers, est.activation, bad)  # type: ignore[arg-type]
+    for good in (-1, 1, np.float32(0.5), 0.925):
+        assert est.query(states, "Upright", threshold=good).mask.shape == (2, 2)

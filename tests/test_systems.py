@@ -180,7 +180,7 @@ def test_the_vector_wrapper_refuses_what_its_bookkeeping_cannot_follow() -> None
             SafetyMaskVector(SyncVectorEnv(make, autoreset_mode=mode), EstimatorSource(est))
     # A monitor stricter than the env (it falls at 0.1, the env ends at 0.35).
     spec = pendulum_spec(limit=0.1)
-    strict = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-2.0)
+    strict = Estimator(spec, random_layers(spec, (8,), 0), "tanh", threshold=-1.0)
     venv = SafetyMaskVector(gym.make_vec("safety_estimator/InversePendulum-v0", num_envs=2),
                             EstimatorSource(strict))
     venv.reset(seed=0)
@@ -233,7 +233,7 @@ def test_the_step_that_falls_reports_where_the_monitor_is() -> None:
     # starts from.
     est = load_estimator()
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
-                     EstimatorSource(est, threshold=-2.0))
+                     EstimatorSource(est, threshold=-1.0))
     env.reset(seed=0)
     for _ in range(200):
         _, _, term, trunc, info = env.step(1)  # push one way: it falls
@@ -547,7 +547,7 @@ def load_estimator_of_tank():  # noqa: ANN201
     spec = load_system("tank").spec
     net = MemberMLP(1, spec.input_dim, (8,), spec.n_actions, activation="tanh", out_tanh=True,
                     seeds=[0])
-    return Estimator.from_member(net, 0, spec, threshold=-2.0)  # allows everything
+    return Estimator.from_member(net, 0, spec, threshold=-1.0)  # allows everything
 
 
 def test_an_untrained_estimator_blocks_everything_until_calibrated(tmp_path: Path) -> None:

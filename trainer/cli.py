@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trainer.arguments import output_problem, seed_arg
 from trainer.checkpoint import (
     Checkpoint,
     Provenance,
@@ -107,20 +108,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     from trainer.loop import apply_overrides, refuse_pendulum_flags
 
-    out = _checkpoint_out(args.out, f"runs/{args.variant}-seed{args.seed}.safetensors")
     base = apply_overrides(TrainConfig(), args.overrides)
-    cfg = replace(
-        base,
-        episodes=args.episodes,
-        seed=args.seed,
-        mask_threshold=args.threshold if args.threshold is not None else base.mask_threshold,
-        pendulum=replace(
-            base.pendulum,
-            start_range=base.pendulum.start_range if args.start_range is None
-            else args.start_range,
-            start_omega_range=args.start_omega_range,
-        ),
-    )
+    # A flag given beats `--set`; one not given leaves the field as `--set` made it.
+    flags = {"episodes": args.episodes, "seed": args.seed, "mask_threshold": args.threshold}
+    physics = {"start_range": args.start_range, "start_omega_range": args.start_omega_range}
+    cfg = replace(base, **{k: v for k, v in flags.items() if v is not None},
+                  pendulum=replace(base.pendulum,
+                                   **{k: v for k, v in physics.items() if v is not None}))
+    out = _checkpoint_out(args.out, f"runs/{args.variant}-seed{cfg.seed}.safetensors")
     system = None
     if args.system is not None:
         system = load_system(args.system)
@@ -132,14 +127,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             flag for flag, value in (("--start-range", args.start_range),
                                      ("--start-omega-range", args.start_omega_range))
             if value is not None])
-    with progress_bar(cfg.episodes, f"train {args.variant} seed {args.seed}",
+    with progress_bar(cfg.episodes, f"train {args.variant} seed {cfg.seed}",
                       not args.quiet) as update:
-        result = train(cfg, [Member(args.variant, args.seed)], progress=update, system=system)
+        result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system)
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
     last = float(np.mean([r.reward for r in records[-50:]]))
     est = result.estimator(0, cfg.mask_threshold)
-    print(f"system {result.spec.name}, variant {args.variant}, seed {args.seed}: "
+    print(f"system {result.spec.name}, variant {args.variant}, seed {cfg.seed}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
@@ -229,26 +224,16 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
     return system_of(spec, loaded)
 
 
-def seed_arg(text: str) -> int:
-    """A `--seed`: a whole number in [0, 2**63), which every generator here takes."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number, got {text!r}") from None
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number in [0, 2**63), got {text}")
-    return value
-
-
 def _checkpoint_out(text: str | None, default: str | None = None) -> Path:
     """Where a command writes its checkpoint (`--out`, else `default`), checked before its
-    work: ValueError for an empty name or a folder."""
+    work: ValueError for an empty name, a folder, or a file above it (`output_problem`)."""
     text = default if text is None else text
     if text is None or not text.strip():
         raise ValueError("--out is empty: give the checkpoint's file name")
     out = Path(text)
-    if out.is_dir():
-        raise ValueError(f"--out {out} is a directory; give the checkpoint's file name")
+    problem = output_problem(out, "--out", folder=False)
+    if problem:
+        raise ValueError(problem)
     return out
 
 
@@ -513,8 +498,10 @@ def build_parser(
     t.add_argument("--system", help="a bundled system by name (inverse_pendulum, tank, "
                                     "cartpole) or a system file (default: inverse_pendulum)")
     t.add_argument("--variant", choices=VARIANTS, default="double")
-    t.add_argument("--episodes", type=int, default=TrainConfig.episodes)
-    t.add_argument("--seed", type=seed_arg, default=0)
+    t.add_argument("--episodes", type=int,
+                   help=f"episodes (default {TrainConfig.episodes}, or --set episodes=N)")
+    t.add_argument("--seed", type=seed_arg,
+                   help=f"seed (default {TrainConfig.seed}, or --set seed=N)")
     t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors)")
     t.add_argument("--threshold", type=float, help="mask threshold tau (block when Q <= tau)")
     t.add_argument("--start-range", type=float,

@@ -26,6 +26,7 @@ from typing import Literal, NamedTuple, TypeVar
 import numpy as np
 import torch
 
+from trainer.limits import checked_threshold
 from trainer.nets import (
     ERROR_LOSSES,
     NP_ACTIVATIONS,
@@ -393,7 +394,7 @@ class Estimator:
         self.domain = spec.domain if domain is None else domain
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
-        self.threshold = float(threshold)
+        self.threshold = checked_threshold(threshold, "threshold")
         if not (margin >= 0.0 and np.isfinite(margin)):
             raise ValueError(f"margin must be a finite number >= 0, got {margin}")
         self.margin = float(margin)
@@ -643,16 +644,19 @@ class Estimator:
     ) -> MaskResult:
         """Eq. 15 at `threshold` (default: the estimator's served threshold), fail closed.
 
+        A threshold is a number in `trainer.limits.THRESHOLD_RANGE`, as the service takes
+        it (ValueError otherwise: one below -1 would allow every action in the domain).
+
         States outside the estimator's domain (`domain`) are answered
         "all blocked, out of domain" with the reason (`answer`).
         """
+        tau = self.threshold if threshold is None else checked_threshold(threshold, "threshold")
         raw = np.asarray(states, dtype=np.float64)
         if raw.ndim == 1:
             raw = raw[None, :]
         checked = self.check_states(raw)
         loc = self.location_index(location, len(checked))
-        return self.answer_checked(raw, checked, loc,
-                                   self.threshold if threshold is None else threshold)
+        return self.answer_checked(raw, checked, loc, tau)
 
     def answer_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray,
                        threshold: float | np.ndarray) -> MaskResult:

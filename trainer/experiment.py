@@ -69,6 +69,7 @@ from trainer.envs.gym_vector import reward_threshold
 from trainer.estimator import Estimator, allowed, encode_inputs_torch
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
+from trainer.limits import threshold_problem
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import member_forward
 from trainer.parallel import train_parallel
@@ -182,6 +183,10 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         self.calibration_rule()  # a bad grid fails here, not after hours of training
+        for tau in self.sweep_thresholds:
+            problem = threshold_problem(tau, "a sweep threshold")
+            if problem:
+                raise ValueError(problem)
         if self.convergence_level is not None and not np.isfinite(self.convergence_level):
             raise ValueError(f"convergence_level must be a finite reward level, got "
                              f"{self.convergence_level}")

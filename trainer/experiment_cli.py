@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from trainer.arguments import output_problem, seed_arg
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import DOCS_NEED_FIGURES, FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import VARIANTS, TrainConfig, apply_overrides, refuse_pendulum_flags
@@ -34,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "figures in --out.",
     )
     p.add_argument("--seeds", type=int, help=f"seeds per model (default {d.seeds})")
-    p.add_argument("--first-seed", type=int, help=f"first seed (default {d.first_seed})")
+    p.add_argument("--first-seed", type=seed_arg, help=f"first seed (default {d.first_seed})")
     p.add_argument("--episodes", type=int, help=f"episodes per member (default {d.episodes})")
     p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
     p.add_argument("--out", type=Path, help=f"results folder (default {d.out})")
@@ -107,7 +108,12 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         if bad:
             raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
     if args.sweep_thresholds:
-        explicit["sweep_thresholds"] = tuple(float(t) for t in args.sweep_thresholds.split(","))
+        try:
+            explicit["sweep_thresholds"] = tuple(float(t)
+                                                 for t in args.sweep_thresholds.split(","))
+        except ValueError:
+            raise ValueError(f"--sweep-thresholds {args.sweep_thresholds!r}: comma-separated "
+                             "numbers in [-1, 1]") from None
     if args.system is not None:
         # A name or file that is no system, or names a module that is not there, fails
         # here, before work.
@@ -116,6 +122,10 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         if not is_the_pendulum(loaded.spec):
             refuse_pendulum_flags(loaded.spec.name, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
+    for path, flag in ((cfg.out, "--out"), (cfg.docs, "--docs")):
+        problem = None if path is None else output_problem(path, flag, folder=True)
+        if problem:
+            raise ValueError(problem)
     if args.no_progress:
         cfg = replace(cfg, progress=False)
     return cfg, apply_overrides(train_cfg, args.overrides)

@@ -6,6 +6,8 @@ take the bounds from here instead of writing them again.
 
 from __future__ import annotations
 
+import numbers
+
 THRESHOLD_RANGE = (-1.0, 1.0)
 """A mask threshold's bounds: the range of the bounded safety values."""
 BLOCK_EVERY_ACTION = THRESHOLD_RANGE[1]
@@ -34,3 +36,15 @@ def threshold_problem(value: float, name: str) -> str | None:
     """Why `value` cannot be the threshold `name`, naming it; None where it can."""
     low, high = THRESHOLD_RANGE
     return None if is_threshold(value) else f"{name} must be in [{low:g}, {high:g}], got {value!r}"
+
+
+def checked_threshold(value: object, name: str) -> float:
+    """`value` as a threshold (a real number in `THRESHOLD_RANGE`, not a bool or a string);
+    ValueError naming `name` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a number in [{THRESHOLD_RANGE[0]:g}, "
+                         f"{THRESHOLD_RANGE[1]:g}], got {type(value).__name__} {value!r}")
+    problem = threshold_problem(float(value), name)
+    if problem:
+        raise ValueError(problem)
+    return float(value)

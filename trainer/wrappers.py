@@ -42,6 +42,7 @@ import numpy as np
 
 from trainer.envs.gym_vector import check_spaces
 from trainer.estimator import Estimator, MaskResult
+from trainer.limits import checked_threshold
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 from trainer.transitions import wire_record
@@ -88,7 +89,8 @@ class EstimatorSource:
     def __init__(self, estimator: Estimator, threshold: float | None = None) -> None:
         self.estimator = estimator
         self.spec = estimator.spec
-        self.threshold = threshold
+        # Refused here, as the service refuses it, not at the first step.
+        self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
 
     def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
         return self.estimator.query(np.asarray(states, np.float64), list(locations),
