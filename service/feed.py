@@ -12,8 +12,9 @@ Every row is screened (`OnlineEstimator.screen`) before it enters the
 buffers; the rows refused are quarantined in the log by sequence number, so
 a replay skips them too: under models of the same domain (`Domain.fingerprint`)
 where the domain refused them, since a reload to a wider domain may take them;
-under learners from the same checkpoint (`OnlineEstimator.model_scope`) where
-the network's loss did, since the network is at fault, not the rows.
+under the network that refused them (`OnlineEstimator.model_scope`: a checkpoint's,
+or its online weights after so many updates) where the loss did, since the network
+is at fault, not the rows.
 """
 
 from __future__ import annotations
@@ -167,18 +168,11 @@ class Feed:
             checked_by: Domain | None = None) -> None:
         """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
         domain that already checked them, if one did); the others are quarantined by
-        sequence number, for the models each refusal holds for. Rows the network's loss
-        refuses are judged again with the last good weights first: the online weights,
-        not the rows, may have gone wrong."""
+        sequence number, for the models each refusal holds for."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
         keep, refusals = oe.screen(rows, checked_by)
-        if any(r.scope == oe.model_scope for r in refusals):
-            log.warning("the network's loss on %d transition(s) is not finite: judged again "
-                        "with the last good weights", int((~keep).sum()))
-            self.restore(oe)
-            keep, refusals = oe.screen(rows, checked_by)
         for r in refusals:
             bad = np.flatnonzero(r.rows)
             self.quarantine(reader, [int(q) for q in seqs[bad]], r.reason, r.scope)

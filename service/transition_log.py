@@ -133,7 +133,7 @@ def _insert_sql(n_rows: int) -> str:
 SELECTED = ", ".join(("seq", *KEYS))
 """What a read selects: the sequence number, then the record's columns in order."""
 _QUARANTINED = "SELECT count(*) FROM quarantine"
-"""Rows in the quarantine table, for every model or for one domain."""
+"""Rows in the quarantine table, whatever scope each record holds for."""
 def _clean(scopes: Sequence[str]) -> str:
     """The condition of the rows a learner may train on: every row but those quarantined
     for every model (scope NULL: a version-1 log's records) or for one of `scopes` (its
@@ -641,9 +641,10 @@ class TransitionLog:
 
     def quarantine(self, seqs: list[int], reason: str, scope: str | None
                    ) -> concurrent.futures.Future[None]:
-        """Record rows a model must not train on: any model (`scope` None) or those of one
-        domain (its fingerprint); replays under them skip the rows from now on. A row
-        another domain had refused gets this record instead."""
+        """Record rows a model must not train on: those of one domain (its fingerprint) or
+        one network (`OnlineEstimator.model_scope`), or any model (`scope` None, as a
+        version-1 log's records); replays under them skip the rows from now on. A row
+        another scope had refused gets this record instead."""
         now = time.time()
         reason = reason[:500]
         return self._submit_chore(

@@ -201,8 +201,8 @@ def test_a_query_at_an_unsafe_location_is_all_blocked_whatever_the_network_says(
     assert res.all_blocked.all()
     # The same states at a safe location are the network's.
     assert est.query(states[1:], "Upright").out_of_domain is None
-    # A threshold below -1 (what an unshielded rollout asks for) allows every action
-    # inside the domain, never outside it.
+    # Threshold -1 (what an unshielded rollout asks for) allows every action inside the
+    # domain where no Q saturates to -1, never outside it.
     res = est.query(np.array([[0.5, 0.0], [0.0, 0.0]]), "Upright", threshold=-1.0)
     assert res.out_of_domain is not None and res.out_of_domain.tolist() == [True, False]
     assert res.mask.tolist() == [[0, 0], [1, 1]] and res.all_blocked.tolist() == [True, False]
@@ -556,8 +556,8 @@ def test_nan_and_infinite_states_are_outside_every_domain() -> None:
 
 def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:
     # A location that is no name or integer index (0.99 would be read as 0), per-row
-    # thresholds of the wrong shape. (A threshold is the caller's: below -1 it allows every
-    # action in the domain, as an unshielded rollout asks.)
+    # thresholds of the wrong shape. (A threshold is the caller's within [-1, 1]: at -1 it
+    # allows every action in the domain, as an unshielded rollout asks.)
     est = Estimator(pendulum_spec(), MemberMLP(1, 4, (8,), 2, out_tanh=True).member_arrays(0),
                     "tanh", 0.5)
     s = [[0.1, 0.2]]

@@ -212,9 +212,9 @@ def test_outside_transitions_is_what_the_ingest_refuses() -> None:
 
 def test_rows_a_network_cannot_learn_from_are_kept_for_other_networks(tmp_path: Path) -> None:
     # Finite weights whose loss overflows on rows in the domain: the network is at fault,
-    # not the rows. They are judged again with the last good weights, then quarantined
-    # for learners from this checkpoint only (before, for every model), and are read
-    # back by a learner from another one.
+    # not the rows. They are quarantined for that network only (before, for every model):
+    # a learner from another checkpoint reads them back, and so does one from the same
+    # checkpoint once the network that refused them was its online weights.
     import torch
 
     from service.feed import Feed
@@ -234,6 +234,10 @@ def test_rows_a_network_cannot_learn_from_are_kept_for_other_networks(tmp_path: 
         keep, refusals = oe.screen(rows)
     assert not keep.any() and [(r.rows.all(), r.reason, r.scope) for r in refusals] == [
         (True, LOSS_NOT_FINITE, f"network of checkpoint {ck.sha256}")]
+    oe.updates = 7  # as after online updates: another network, named so
+    assert oe.screen(rows)[1][0].scope == f"network of checkpoint {ck.sha256} after 7 " \
+        "online updates"
+    oe.updates = 0
     log = TransitionLog(tmp_path / "data", Layout.of(SPEC))
     log.open()
     try:
@@ -243,7 +247,7 @@ def test_rows_a_network_cannot_learn_from_are_kept_for_other_networks(tmp_path: 
         reader = log.reader()
         with np.errstate(over="ignore", invalid="ignore"):
             feed.add(oe, reader, rows, np.arange(c.first_seq, c.last_seq + 1))
-        assert restored == [oe] and reader.quarantined() == 50
+        assert restored == [] and reader.quarantined() == 50
         assert oe.buffer_sizes == (0, 0)  # nothing taken in
         domain = SPEC.domain.fingerprint
         assert len(reader.after(0, 100, scopes=(domain, oe.model_scope))) == 0
@@ -251,6 +255,31 @@ def test_rows_a_network_cannot_learn_from_are_kept_for_other_networks(tmp_path: 
                                                 random_layers(SPEC, seed=1), "relu", -0.7,
                                                 Provenance()))
         assert len(reader.after(0, 100, scopes=(domain, other.model_scope))) == 50
+        assert len(reader.after(0, 100, scopes=(domain, f"{oe.model_scope} after 3 online "
+                                                       "updates"))) == 50
         reader.close()
     finally:
         log.close()
+
+
+def test_a_replay_core_is_screened_as_the_log_is(tmp_path: Path,
+                                                 caplog: pytest.LogCaptureFixture) -> None:
+    # A core written before a rule came (here: a step that starts at Fallen, which ingest
+    # now refuses) seeds the learner's buffers without the rows the rule refuses.
+    from trainer.online import OnlineEstimator
+
+    rows = pendulum_transitions(40, seed=3)
+    fallen = SPEC.monitor.index("Fallen")
+    after = Transitions(states=np.array([[0.5, 1.0]]), locations=np.array([fallen]),
+                        actions=np.array([0]), next_states=np.array([[0.6, 1.0]]),
+                        next_locations=np.array([fallen])).stored()
+    unsafe = rows.to_unsafe(SPEC.monitor)
+    core = ReplayCore(safe=rows.take(~unsafe),
+                      unsafe=Transitions.concat([rows.take(unsafe), after]))
+    ck = save_checkpoint(tmp_path / "old-core.safetensors", SPEC, random_layers(SPEC), "tanh",
+                         -0.7, Provenance(), replay_core=core)
+    with caplog.at_level("WARNING", logger="trainer.online"):
+        oe = OnlineEstimator(ck)
+    assert oe.buffer_sizes == (int((~unsafe).sum()), int(unsafe.sum()))  # `after` left out
+    assert any("1 of the checkpoint's 41 replay-core transitions are left out" in r.message
+               for r in caplog.records)

@@ -1,4 +1,4 @@
-"""What the commands check in their arguments before any work: seeds and where they write."""
+"""What the commands and configs check before any work: seeds, and where a command writes."""
 
 from __future__ import annotations
 
@@ -6,14 +6,24 @@ import argparse
 from pathlib import Path
 
 
+def seed_problem(value: object, name: str) -> str | None:
+    """Why `value` cannot be the seed `name`: every generator here takes a whole number in
+    [0, 2**63); None where it can."""
+    if type(value) is int and 0 <= value < 2**63:
+        return None
+    return f"{name} must be a whole number in [0, 2**63), got {value!r}"
+
+
 def seed_arg(text: str) -> int:
-    """A `--seed`: a whole number in [0, 2**63), which every generator here takes."""
+    """A `--seed` (`seed_problem`)."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number, got {text!r}") from None
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number in [0, 2**63), got {text}")
+        raise argparse.ArgumentTypeError(f"a seed must be a whole number, got {text!r}"
+                                         ) from None
+    problem = seed_problem(value, "a seed")
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
     return value
 
 

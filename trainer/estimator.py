@@ -294,8 +294,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     `out_of_domain` (n,) bool marks states the estimator does not vouch for
     (`SystemSpec.domain`): there the network's values mean nothing, so they
     are answered as unsafe: safety -1 for every action and state value -1, and
-    every action blocked whatever the threshold (one below -1, which allows
-    everything else, included); a client that applies its own threshold to
+    every action blocked whatever the threshold (-1, which allows every other
+    action, included); a client that applies its own threshold to
     `safety` is refused too. The fallback stays the network's least unsafe action
     at the state (no better guess exists; a controller must not rely on it).
     """

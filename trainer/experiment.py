@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from trainer.arguments import seed_problem
 from trainer.closed_loop import (
     DEFAULT_CANDIDATES,
     DEFAULT_MARGINS,
@@ -183,6 +184,9 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         self.calibration_rule()  # a bad grid fails here, not after hours of training
+        problem = seed_problem(self.first_seed, "first_seed")
+        if problem:
+            raise ValueError(problem)
         for tau in self.sweep_thresholds:
             problem = threshold_problem(tau, "a sweep threshold")
             if problem:

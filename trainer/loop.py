@@ -35,6 +35,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from trainer.arguments import seed_problem
 from trainer.buffers import DEFAULT_RETENTION, SafetyReplay
 from trainer.checkpoint import (
     Checkpoint,
@@ -184,6 +185,7 @@ class TrainConfig:
         problems += [p for p in (threshold_problem(self.mask_threshold, "mask_threshold"),
                                  None if self.est_snap is None
                                  else threshold_problem(self.est_snap, "est_snap")) if p]
+        problems += [p for p in (seed_problem(self.seed, "seed"),) if p]
         if self.est_activation not in ACTIVATIONS:
             problems.append(f"est_activation must be one of {sorted(ACTIVATIONS)}, got "
                             f"{self.est_activation!r}")

@@ -9,6 +9,7 @@ the offline loop calls. Not thread-safe: one owner (the learner) calls it.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -52,10 +53,12 @@ class OnlineConfig:
     """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
 
 
+log = logging.getLogger(__name__)
+
 OUT_OF_DOMAIN = ("out of the model's domain (a state beyond it, or a step from an unsafe "
                  "location), or labelled with a next location the monitor does not step to")
 LOSS_NOT_FINITE = ("the network's eq. 11 loss on it is not finite (its weights overflow "
-                   "float32 there): learners from other checkpoints may take it")
+                   "float32 there): other networks may learn from it")
 
 
 class Refusal(NamedTuple):
@@ -93,11 +96,28 @@ class OnlineEstimator:
                                    reservoir=self.config.reservoir)
         self.generator = MemberRandom(self.config.seed, [0])
         self.updates = 0
-        self.model_scope = f"network of checkpoint {checkpoint.sha256}"
-        """The scope of the rows its network cannot learn from (`screen`): every learner
-        that starts from the same checkpoint."""
-        if checkpoint.replay_core is not None and len(checkpoint.replay_core):
-            self.replay.seed_member(0, checkpoint.replay_core.merged(), self.generator)
+        self._checkpoint_sha256 = checkpoint.sha256
+        core = checkpoint.replay_core
+        if core is not None and len(core):
+            # Screened as the log's rows are (a core written before a rule came may hold
+            # rows it refuses, such as steps that start at an unsafe location).
+            rows = core.merged()
+            bad = self.spec.domain.outside_transitions(
+                rows.states, rows.locations, rows.actions, rows.next_states,
+                rows.next_locations)
+            if bad is not None:
+                log.warning("%d of the checkpoint's %d replay-core transitions are left "
+                            "out: %s", int(bad.sum()), len(rows), OUT_OF_DOMAIN)
+                rows = rows.take(~bad)
+            self.replay.seed_member(0, rows, self.generator)
+
+    @property
+    def model_scope(self) -> str:
+        """The network that judges rows now, as a quarantine scope (`screen`): the
+        checkpoint's, which every learner from it starts with, or its online weights after
+        so many updates, which no later learner has (a replay judges such rows again)."""
+        base = f"network of checkpoint {self._checkpoint_sha256}"
+        return base if self.updates == 0 else f"{base} after {self.updates} online updates"
 
     @torch.inference_mode()
     def add_transitions(self, t: Transitions) -> None:
@@ -124,10 +144,10 @@ class OnlineEstimator:
         again.
 
         Of the rest, those on which the current network's eq. 11 loss is not finite are
-        refused for learners that start from this network's checkpoint (`model_scope`):
-        their states are in the domain, so the network is at fault (weights that overflow
-        float32), not the rows, which another model may learn from; one such row in a
-        minibatch would turn the weights into NaN for good.
+        refused for that network (`model_scope`): their states are in the domain, so the
+        network is at fault (weights that overflow float32), not the rows, which another
+        may learn from; one such row in a minibatch would turn the weights into NaN for
+        good.
         """
         n = len(t)
         refusals: list[Refusal] = []

@@ -511,10 +511,7 @@ class Domain:
         """Why one state (n_state,) of a transition at a location index is out of domain
         (`outside`; `at_unsafe` as `TRANSITION_AT_UNSAFE` says for its place)."""
         if at_unsafe and self._unsafe[location]:
-            where = self._monitor.locations[location]
-            return (f"{self.UNSAFE_LOCATION}: the monitor's output at {where!r} is -1: the "
-                    "system has already failed there and its episode has ended, so no "
-                    "transition starts there (send none after a failure)")
+            return self._unsafe_location(location, transition=True)
         return self._out_of_bounds(state) or self._left(location)
 
     def mislabel_reason(self, location: int, action: int, next_location: int,
@@ -584,11 +581,14 @@ class Domain:
                 f"state: under every action its guards move the state out of {where!r}, "
                 "and no transition into it ends there")
 
-    def _unsafe_location(self, location: int) -> str:
+    def _unsafe_location(self, location: int, transition: bool = False) -> str:
         where = self._monitor.locations[location]
-        return (f"{self.UNSAFE_LOCATION}: the monitor's output at {where!r} is -1: the "
-                "system has already failed there, and the estimator answers only for "
-                "safe locations")
+        said = (f"{self.UNSAFE_LOCATION}: the monitor's output at {where!r} is -1: the "
+                "system has already failed there")
+        if transition:
+            return (f"{said} and its episode has ended, so no transition starts there (send "
+                    "none after a failure)")
+        return f"{said}, and the estimator answers only for safe locations"
 
 
 def pendulum_spec(limit: float = 0.35) -> SystemSpec:

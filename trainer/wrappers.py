@@ -17,8 +17,8 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   others, when the next batch is full (one try per full batch, so an outage does
   not stall every step); a batch the service refused (`REFUSED`) is dropped, and
   at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
-  (a state out of the system's domain or a next location that is not the monitor's
-  step, `Domain.outside_transitions`) is not sent,
+  (a state out of the system's domain, a step after a fall, or a next location that is
+  not the monitor's step, `Domain.outside_transitions`) is not sent,
   so it cannot cost its batch. ``close()`` posts what is left and raises if that
   fails. `dropped` counts what was given up.
 
@@ -266,7 +266,8 @@ class SafetyMask(_Counts, gym.Wrapper):
 
     The env's observation must be the state, in the order of the spec's state names.
     `terminate_on_fall`: end the episode when the monitor's output becomes -1 (the
-    env's own termination still ends it too).
+    env's own termination still ends it too). Without it, the steps after a fall are
+    not posted: no transition starts at an unsafe location (`Domain.TRANSITION_AT_UNSAFE`).
     """
 
     def __init__(self, env: gym.Env, source: MaskSource, sink: TransitionSink | None = None,
