@@ -68,8 +68,8 @@ class Refusal(NamedTuple):
     """(n,) bool: the transitions refused."""
     reason: str
     scope: str
-    """The models it holds for: a domain's fingerprint (`Domain.fingerprint`), or the
-    learners that start from one checkpoint (`OnlineEstimator.model_scope`)."""
+    """The models it holds for: a domain's fingerprint (`Domain.fingerprint`), or one
+    network (`OnlineEstimator.model_scope`)."""
 
 
 class OnlineEstimator:
@@ -102,14 +102,12 @@ class OnlineEstimator:
             # Screened as the log's rows are (a core written before a rule came may hold
             # rows it refuses, such as steps that start at an unsafe location).
             rows = core.merged()
-            bad = self.spec.domain.outside_transitions(
-                rows.states, rows.locations, rows.actions, rows.next_states,
-                rows.next_locations)
-            if bad is not None:
+            keep, refusals = self.screen(rows)
+            for r in refusals:
                 log.warning("%d of the checkpoint's %d replay-core transitions are left "
-                            "out: %s", int(bad.sum()), len(rows), OUT_OF_DOMAIN)
-                rows = rows.take(~bad)
-            self.replay.seed_member(0, rows, self.generator)
+                            "out: %s", int(r.rows.sum()), len(rows), r.reason)
+            self.replay.seed_member(0, rows if keep.all() else rows.take(keep),
+                                    self.generator)
 
     @property
     def model_scope(self) -> str:
