@@ -512,11 +512,14 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
                     controller_layers=controller_layers, floor_layers=floor_layers)
     # Finite weights may still overflow on the way through: such a network would serve
     # NaN (blocked) everywhere and learn from nothing. Tried across the domain and on the
-    # states it learned from.
-    tried = None if core is None else core.merged()
+    # states it learned from, s and s' (a bootstrap reads Q at s').
+    states = locations = None
+    if core is not None:
+        rows = core.merged()
+        states = np.concatenate([rows.states, rows.next_states])
+        locations = np.concatenate([rows.locations, rows.next_locations])
     with np.errstate(over="ignore", invalid="ignore"):  # the error below says it
-        problem = ck.estimator().nonfinite_answer(
-            None if tried is None else tried.states, None if tried is None else tried.locations)
+        problem = ck.estimator().nonfinite_answer(states, locations)
     if problem:
         raise CheckpointError(f"{where}: {problem}")
     return ck
