@@ -184,16 +184,15 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         self.calibration_rule()  # a bad grid fails here, not after hours of training
-        problem = seed_problem(self.first_seed, "first_seed")
-        if problem:
-            raise ValueError(problem)
-        for tau in self.sweep_thresholds:
-            problem = threshold_problem(tau, "a sweep threshold")
-            if problem:
-                raise ValueError(problem)
+        # As TrainConfig does: every field no run can use, named, before any work.
+        problems = [seed_problem(self.first_seed, "first_seed"),
+                    *(threshold_problem(tau, "a sweep threshold")
+                      for tau in self.sweep_thresholds)]
         if self.convergence_level is not None and not np.isfinite(self.convergence_level):
-            raise ValueError(f"convergence_level must be a finite reward level, got "
-                             f"{self.convergence_level}")
+            problems.append(f"convergence_level must be a finite reward level, got "
+                            f"{self.convergence_level}")
+        if any(problems):
+            raise ValueError("; ".join(p for p in problems if p))
         if self.docs is not None and not self.figures:
             raise ValueError(DOCS_NEED_FIGURES)
 
