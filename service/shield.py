@@ -15,6 +15,7 @@ actions, or the fallback alone) is the one rule on both sides.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 
 import numpy as np
 
@@ -45,4 +46,4 @@ class ServiceMaskSource:
                           state_value=doc["state_value"].astype(np.float32),
                           # What `Estimator.query` says of them too (None: all inside).
                           out_of_domain=outside if outside.any() else None,
-                          reasons=tuple(doc["reason"]) if outside.any() else None)
+                          explain=partial(tuple, doc["reason"]) if outside.any() else None)

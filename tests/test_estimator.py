@@ -553,6 +553,22 @@ def test_nan_and_infinite_states_are_outside_every_domain() -> None:
         reasons = s.domain.reasons(states, 0, out)
         assert all("not a finite number" in r for r in reasons[:4]) and reasons[4] is None
 
+def test_a_querys_reasons_are_those_of_the_states_it_was_asked_even_when_read_later() -> None:
+    # The reasons are spelled when first read; a caller that reuses its arrays in between
+    # (a rollout's state buffer) still reads why the states it asked about were outside.
+    spec = load_system("tank").spec
+    est = Estimator(spec, MemberMLP(1, 2 + len(spec.monitor.locations), (8,), spec.n_actions,
+                                    out_tanh=True).member_arrays(0), "tanh", 0.0)
+    states = np.array([[20.0, 0.0], [1e6, 0.0], [20.0, 0.0]])
+    locations = np.zeros(3, dtype=np.int64)
+    res = est.query(states, locations)
+    want = spec.domain.reasons(states, 0, res.out_of_domain)
+    states[:] = 1e9
+    locations[:] = 1
+    assert res.reasons == tuple(want) and want[0] is None and want[2] is None
+    assert res.reasons[1] is not None and "1000000.0" in res.reasons[1]
+    assert est.query(states[:1], 0).out_of_domain is not None  # 1e9: outside now
+
 
 def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:
     # A location that is no name or integer index (0.99 would be read as 0), per-row

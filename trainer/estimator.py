@@ -18,9 +18,9 @@ member, cheap to call per request, no autograd.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
-from functools import reduce
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property, partial, reduce
 from typing import Literal, NamedTuple, TypeVar
 
 import numpy as np
@@ -265,8 +265,16 @@ class MaskResult:
     state_value: np.ndarray  # (n,) mean over actions of Q: the paper's heatmap quantity
     out_of_domain: np.ndarray | None = None
     """(n,) bool: the state is outside the domain the estimator vouches for (None: none is)."""
-    reasons: tuple[str | None, ...] | None = None
-    """Per state, why it is out of domain (None where it is inside); None: none is."""
+    explain: Callable[[], Sequence[str | None]] | None = field(
+        default=None, repr=False, compare=False)
+    """Builds `reasons` when they are first read (None: no state is out of domain). A
+    reason is a string per state, and a grid judged for its mask alone (evaluation,
+    calibration) would otherwise spell one for each of its states outside."""
+
+    @cached_property
+    def reasons(self) -> tuple[str | None, ...] | None:
+        """Per state, why it is out of domain (None where it is inside); None: none is."""
+        return None if self.explain is None else tuple(self.explain())
 
     @property
     def permitted(self) -> np.ndarray:
@@ -282,7 +290,7 @@ class MaskResult:
 
 def answer(safety: np.ndarray, threshold: float | np.ndarray,
            out_of_domain: np.ndarray | None = None,
-           reasons: Sequence[str | None] | None = None,
+           reasons: Sequence[str | None] | Callable[[], Sequence[str | None]] | None = None,
            q: np.ndarray | None = None) -> MaskResult:
     """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
 
@@ -298,6 +306,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     action, included); a client that applies its own threshold to
     `safety` is refused too. The fallback stays the network's least unsafe action
     at the state (no better guess exists; a controller must not rely on it).
+    `reasons` says why, per state: the strings, or a function that spells them
+    when `MaskResult.reasons` is first read.
     """
     if isinstance(threshold, np.ndarray) and threshold.ndim and threshold.shape != (
             safety.shape[0], 1):
@@ -330,7 +340,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
         fallback=fallback,
         state_value=reduce(np.add, columns) / safety.dtype.type(len(columns)),
         out_of_domain=out_of_domain,
-        reasons=None if reasons is None else tuple(reasons),
+        explain=None if reasons is None else reasons if callable(reasons) else partial(
+            tuple, reasons),
     )
 
 
@@ -668,7 +679,9 @@ class Estimator:
         engine and calibration (`served_checked`) all come here.
         """
         served, q, outside = self.served_checked(raw, states, locations)
-        reasons = None if outside is None else self.domain.reasons(raw, locations, outside)
+        # Spelled when read (`MaskResult.explain`), from copies: the caller may reuse its arrays.
+        reasons = None if outside is None else partial(
+            self.domain.reasons, raw.copy(), np.copy(locations), outside)
         return answer(served, threshold, outside, reasons, q)
 
     def served_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray
