@@ -34,8 +34,8 @@ class ServiceMaskSource:
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
         self.spec = SystemSpec.model_validate(client.model()["spec"])
 
-    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
-        locs = list(locations)
+    def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
+        locs = [locations] if isinstance(locations, str) else list(locations)
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
         outside = np.asarray(doc["out_of_domain"], dtype=bool)

@@ -232,8 +232,10 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
     # controllers upright when every step is answered over HTTP.
     from trainer import default_checkpoint_path, load_checkpoint, load_estimator
     from trainer.closed_loop import edge_controller, shielded_rollouts
+    from service.shield import ServiceMaskSource
     from trainer.estimator import MaskResult
     from trainer.evaluation import closed_loop_setup
+    from trainer.wrappers import EstimatorSource
 
     est = load_estimator()
     ck_cal = load_checkpoint(default_checkpoint_path()).meta.calibration
@@ -255,6 +257,11 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
                                               local.safety.view(np.uint32))
                 np.testing.assert_array_equal(doc["mask"], local.mask)
                 np.testing.assert_array_equal(doc["fallback"], local.fallback)
+            # The mask sources of the wrappers: one location name for all states is a name.
+            served = ServiceMaskSource(client).query(states[:3], "Upright")
+            here = EstimatorSource(est).query(states[:3], "Upright")
+            np.testing.assert_array_equal(served.mask, here.mask)
+            np.testing.assert_array_equal(served.mask, est.query(states[:3], "Upright").mask)
 
             # Single-state queries, 16 at a time over their own connections (so that they
             # coalesce into shared forward passes): each is the batch's answer for its state.

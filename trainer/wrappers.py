@@ -53,8 +53,9 @@ class MaskSource(Protocol):
 
     spec: SystemSpec
 
-    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
-        """The answer for states (n, n_state) at one location name each."""
+    def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
+        """The answer for states (n, n_state) at one location name each, or at one name
+        for all (a bare string is a name, never a sequence of one-letter names)."""
         ...
 
 
@@ -92,9 +93,9 @@ class EstimatorSource:
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
 
-    def query(self, states: np.ndarray, locations: Sequence[str]) -> MaskResult:
-        return self.estimator.query(np.asarray(states, np.float64), list(locations),
-                                    self.threshold)
+    def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
+        return self.estimator.query(np.asarray(states, np.float64), locations if isinstance(
+            locations, str) else list(locations), self.threshold)
 
 
 class _Tracker:
