@@ -230,9 +230,9 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
     # The bundled checkpoint (calibrated threshold and margin), served with default settings:
     # /v1/masks answers what load_estimator() answers, and its mask keeps shielded
     # controllers upright when every step is answered over HTTP.
+    from service.shield import ServiceMaskSource
     from trainer import default_checkpoint_path, load_checkpoint, load_estimator
     from trainer.closed_loop import edge_controller, shielded_rollouts
-    from service.shield import ServiceMaskSource
     from trainer.estimator import MaskResult
     from trainer.evaluation import closed_loop_setup
     from trainer.wrappers import EstimatorSource

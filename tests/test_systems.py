@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -141,6 +142,29 @@ def test_safety_mask_puts_the_estimators_mask_on_every_step() -> None:
         if term or trunc:
             obs, info = env.reset()
     assert env.falls == 0 and env.episodes >= 1
+
+
+def test_safety_mask_passes_gymnasiums_checker_and_refuses_a_step_it_cannot_follow() -> None:
+    # `check_env` builds the env again from its spec, wrappers included. Stepping before
+    # reset or past the end would leave the monitor's location a guess: a fall counted
+    # again each step, and transitions posted from the initial location.
+    est = load_estimator()
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
+        check_env(env, skip_render_check=True)
+    fresh = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est),
+                       terminate_on_fall=False)
+    with pytest.raises(RuntimeError, match=r"reset\(\) before step"):
+        fresh.step(0)
+    fresh.reset(seed=0)
+    while not any(fresh.step(1)[2:4]):  # push one way: it falls and the env ends it
+        pass
+    with pytest.raises(RuntimeError, match="after an episode ends"):
+        fresh.step(1)
+    assert (fresh.falls, fresh.episodes) == (1, 1)
+    fresh.reset(seed=1)
+    assert fresh.step(0)[4]["location"] == "Upright"
 
 
 def test_the_vector_wrapper_asks_once_per_step_and_keeps_random_agents_up() -> None:
@@ -508,9 +532,10 @@ def test_close_posts_past_a_refused_batch_and_closes_the_env() -> None:
 
 def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCaptureFixture
                                                           ) -> None:
-    # Stepping on after a fall without a reset leaves the tank dry at the start location:
-    # the service's ingest refuses such a state (the monitor moves it out of Normal), and
-    # one such row would cost its whole batch. It is counted, not sent.
+    # A plant that goes on after its monitor says it failed, shielded without ending the
+    # episode there: the steps from the unsafe location are transitions the service's
+    # ingest refuses (`Domain.TRANSITION_AT_UNSAFE`), and one such row would cost its
+    # whole batch. They are counted, not sent, and the episode counts one fall.
     class Sink:
         def __init__(self) -> None:
             self.sent: list[dict] = []
@@ -518,19 +543,27 @@ def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCap
         def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
             self.sent += items
 
+    class GoesOn(gym.Wrapper):
+        def step(self, action):  # noqa: ANN001, ANN202
+            obs, reward, _, truncated, info = self.env.step(action)
+            return obs, reward, False, truncated, info
+
     sink = Sink()
-    env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
-                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100)
+    env = SafetyMask(GoesOn(gym.make("safety_estimator/Tank-v0", max_episode_steps=10_000)),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100,
+                     terminate_on_fall=False)
     env.reset(seed=0)
     steps = 0
-    while not env.step(0)[2]:  # empty the tank: the last step is the fall
+    while not env.step(0)[4]["fell"]:  # empty the tank: the last step is the fall
         steps += 1
     with caplog.at_level("WARNING", logger="trainer.wrappers"):
-        for _ in range(120):  # on, from the dry state the tracker now calls Normal
-            env.step(0)
+        after = [env.step(0) for _ in range(120)]  # on, from the unsafe location
     env.close()
     spec = env.tracker.spec
     assert len(sink.sent) == steps + 1 and env.tracker.dropped == env.tracker.refused == 120
+    assert not any(term or info["fell"] for _, _, term, _, info in after)
+    assert all(info["location"] == "Failed" for *_, info in after)
+    assert (env.falls, env.episodes) == (0, 0)  # the episode has not ended
     # Said at the first, the 10th and the 100th, not at every step.
     said = [r.getMessage() for r in caplog.records if "would refuse" in r.getMessage()]
     assert [m.split(": ")[1].split(" ")[0] for m in said] == ["1", "10", "100"], said

@@ -262,37 +262,53 @@ class _Counts:
         return self.tracker.episodes
 
 
-class SafetyMask(_Counts, gym.Wrapper):
+class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """A Gymnasium env whose every step carries the shield's mask (see the module docstring).
 
     The env's observation must be the state, in the order of the spec's state names.
     `terminate_on_fall`: end the episode when the monitor's output becomes -1 (the
     env's own termination still ends it too). Without it, the steps after a fall are
     not posted: no transition starts at an unsafe location (`Domain.TRANSITION_AT_UNSAFE`).
+    ``info["fell"]`` is True at the step where the output becomes -1, and an episode
+    counts one fall however long it goes on after it.
+
+    Stepping before `reset` or after the episode ended raises: the monitor's location
+    would be a guess, and a guess would be counted as falls and posted as transitions.
     """
 
     def __init__(self, env: gym.Env, source: MaskSource, sink: TransitionSink | None = None,
                  batch_size: int = 256, terminate_on_fall: bool = True) -> None:
-        super().__init__(env)
+        # Recorded so that `env.spec.make()` (Gymnasium's `check_env`) can build it again.
+        gym.utils.RecordConstructorArgs.__init__(self, source=source, sink=sink,
+                                                 batch_size=batch_size,
+                                                 terminate_on_fall=terminate_on_fall)
+        gym.Wrapper.__init__(self, env)
         check_spaces(env.action_space, env.observation_space, source.spec.n_state,
                      source.spec.n_actions, "SafetyMask's env")
         self.tracker = _Tracker(source, 1, sink, batch_size)
         self.terminate_on_fall = terminate_on_fall
         self._obs: np.ndarray | None = None
+        """The state the next step starts from; None before reset and after the end."""
+        self._fallen = False
+        """Whether the episode's monitor output has been -1 (`terminate_on_fall` off)."""
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
-        self._obs = np.asarray(obs)
+        self._obs, self._fallen = np.asarray(obs), False
         return obs, {**info, **self._mask_info(obs)}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self._obs is None:
+            raise RuntimeError("SafetyMask: call reset() before step(), and again after an "
+                               "episode ends (terminated or truncated)")
         obs, reward, terminated, truncated, info = self.env.step(action)
         g = self.tracker.step(self._obs, np.array([int(action)]), obs)
         # The next transition starts here even if the mask query below fails (the caller
         # may catch that and step again): no transition may skip a state.
         self._obs = np.asarray(obs)
-        fell = bool(g[0] < 0)
+        fell = bool(g[0] < 0) and not self._fallen
+        self._fallen = self._fallen or fell
         terminated = bool(terminated) or (fell and self.terminate_on_fall)
         # The mask and location of where the step led, before an ending episode puts the
         # monitor back at its initial location (a fall is reported at the unsafe one).
@@ -300,7 +316,8 @@ class SafetyMask(_Counts, gym.Wrapper):
             mask_info = self._mask_info(obs)
         finally:
             if terminated or truncated:
-                self.tracker.end(np.array([True]), np.array([fell]))
+                self.tracker.end(np.array([True]), np.array([self._fallen]))
+                self._obs = None
         return obs, reward, terminated, truncated, {**info, "fell": fell, **mask_info,
                                                     **self.tracker.take_error()}
 
