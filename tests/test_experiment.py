@@ -327,7 +327,7 @@ def test_each_env_says_its_own_convergence_level(tmp_path: Path,
     import gymnasium as gym
 
     from trainer.envs import ENV_ID, TANK_ENV_ID
-    from trainer.envs.gym_vector import reward_threshold
+    from trainer.envs.gym_vector import convergence_level, reward_threshold
 
     assert (reward_threshold(ENV_ID), reward_threshold(TANK_ENV_ID)) == (195.0, 195.0)
     assert reward_threshold("CartPole-v1") == 475.0
@@ -339,6 +339,12 @@ def test_each_env_says_its_own_convergence_level(tmp_path: Path,
         gym.registry.pop("NoThreshold-v0")
     with pytest.raises(ValueError, match="'Nowhere-v0'"):
         reward_threshold("Nowhere-v0")
+    # A return level is for the episode length it was registered with: 195 of the
+    # pendulum's 200 steps is out of reach in 100-step episodes, and no scaling is right
+    # for every reward, so a run of another length has none unless it sets one.
+    assert convergence_level(ENV_ID, None)[0] == convergence_level(ENV_ID, 200)[0] == 195.0
+    level, why = convergence_level(TANK_ENV_ID, 100)
+    assert level is None and "200-step episodes, this run's last 100" in why, why
     # A system file's `module:Name-v0` id: the module registers it (gym.spec takes no module).
     (tmp_path / "goal_env_mod.py").write_text(
         "import gymnasium as gym\n"
@@ -471,7 +477,8 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
     level = {"tank": 195.0, "cartpole": 475.0}[system]
     assert s["experiment_config"]["convergence_level"] == level
     assert s["final_return_level"] == level
-    assert f"..E >= {level:g} (1-based)" in report
+    env_id = {"tank": "safety_estimator/Tank-v0", "cartpole": "CartPole-v1"}[system]
+    assert f"..E >= {level:g} ({env_id}'s reward_threshold; 1-based)" in report
     assert f"seeds with final return >= {level:g} |" in report
     episodes = _csv(out / "episodes.csv")
     for name, v in s["variants"].items():

@@ -66,7 +66,7 @@ from trainer.closed_loop import (
     boundary_safety,
 )
 from trainer.envs import ENV_ID
-from trainer.envs.gym_vector import reward_threshold
+from trainer.envs.gym_vector import convergence_level
 from trainer.estimator import Estimator, allowed, encode_inputs_torch
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
@@ -149,8 +149,9 @@ class ExperimentConfig:
     convergence_level: float | None = None
     """Reward level the moving average must reach. None: the level the env registered as
     its ``reward_threshold`` (Gymnasium's EnvSpec; the pendulum's is the paper's 195 of a
-    200-step maximum), which a run with other episode lengths may need to set itself;
-    where the env declares none, no convergence episode is found."""
+    200-step maximum), for episodes of the length it registered; a run with other
+    episode lengths, or of an env that declares none, finds no convergence episode unless
+    it sets its own (`trainer.envs.gym_vector.convergence_level`)."""
     final_window: int = 50
     """Episodes at the end over which the final return is averaged."""
     learned_return: float = 190.0
@@ -372,9 +373,16 @@ def run_experiment(
     system = None if cfg.system is None else load_system(cfg.system)  # first: a bad name
     if system is not None and is_the_pendulum(system.spec):
         system = None  # the pendulum runs on train_cfg.pendulum, with its grid truth
-    if cfg.convergence_level is None:  # the summary records the level the run used
+    # The summary records the level the run used, and where it comes from.
+    level_source = "the run's own (--convergence-level)"
+    if cfg.convergence_level is None:
         env_id = ENV_ID if system is None else system.env_id
-        cfg = replace(cfg, convergence_level=reward_threshold(env_id) if env_id else None)
+        length = train_cfg.pendulum.max_steps if system is None else train_cfg.max_episode_steps
+        level, level_source = (convergence_level(env_id, length)
+                               if env_id else (None, "none: the system has no env to "
+                                               "declare a reward_threshold, and the run set "
+                                               "none (--convergence-level)"))
+        cfg = replace(cfg, convergence_level=level)
     out = cfg.out  # after the system and its env: a bad one leaves no folder behind
     (out / "figures" if cfg.figures else out).mkdir(parents=True, exist_ok=True)
     gt = compute_ground_truth(params=train_cfg.pendulum) if system is None else None
@@ -402,7 +410,8 @@ def run_experiment(
     t_eval = time.perf_counter() - t0
 
     summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
-                         _system_definitions(train_cfg, system, truth), pendulum=system is None)
+                         _system_definitions(train_cfg, system, truth), level_source,
+                         pendulum=system is None)
     summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
     summary["command"] = command
     summary["machine"] = machine_before
@@ -502,7 +511,7 @@ def _system_definitions(train_cfg: TrainConfig, system: System | None,
 def _summarise(
     cfg: ExperimentConfig, train_cfg: TrainConfig, result: TrainResult, rewards: np.ndarray,
     violated: np.ndarray, steps: np.ndarray, acc_rows: Sequence[dict[str, Any]],
-    system_definitions: dict[str, str], pendulum: bool,
+    system_definitions: dict[str, str], level_source: str, pendulum: bool,
 ) -> dict[str, Any]:
     """Per-variant statistics and paired comparisons (the numbers of every table);
     `system_definitions` from `_system_definitions`. Only the pendulum's run judges whether
@@ -587,10 +596,9 @@ def _summarise(
             "violation_episode": system_definitions["violation_episode"],
             "convergence_episode": (
                 f"smallest E >= {cfg.convergence_window} with the mean reward of episodes "
-                f"E-{cfg.convergence_window - 1}..E >= {cfg.convergence_level:g} (1-based); "
-                "null = not reached" if cfg.convergence_level is not None else
-                "none: the env declares no reward_threshold (Gymnasium's EnvSpec) and the "
-                "run set none (--convergence-level)"),
+                f"E-{cfg.convergence_window - 1}..E >= {cfg.convergence_level:g} "
+                f"({level_source}; 1-based); null = not reached"
+                if cfg.convergence_level is not None else level_source),
             "final_return": f"mean reward of the last {cfg.final_window} episodes",
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
             "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "

@@ -50,17 +50,40 @@ def make_env(env_id: str) -> gym.Env:
                          f"{type(e).__name__}: {e}") from e
 
 
-def reward_threshold(env_id: str) -> float | None:
-    """The return at which the env counts as solved, as it registered it (Gymnasium's
-    ``EnvSpec.reward_threshold``); None where it declares none. An id Gymnasium does not
-    know is a ValueError (`import_env_module` imports a ``module:`` id's module first)."""
+def _registered(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The env's registration (`import_env_module` imports a ``module:`` id's module
+    first); an id Gymnasium does not know is a ValueError."""
     import_env_module(env_id)
     _, sep, name = env_id.partition(":")
     try:  # gym.spec takes the id without its module (gym.make strips it itself)
-        level = gym.spec(name if sep else env_id).reward_threshold
+        return gym.spec(name if sep else env_id)
     except gym.error.Error as e:
         raise ValueError(f"cannot find Gymnasium env {env_id!r}: {e}") from e
+
+
+def reward_threshold(env_id: str) -> float | None:
+    """The return at which the env counts as solved, as it registered it (Gymnasium's
+    ``EnvSpec.reward_threshold``); None where it declares none."""
+    level = _registered(env_id).reward_threshold
     return None if level is None else float(level)
+
+
+def convergence_level(env_id: str, episode_steps: int | None) -> tuple[float | None, str]:
+    """The level a run's moving average must reach, from the env's registration, and
+    what it is: its `reward_threshold`, where the run's episodes last as long as the ones
+    it was registered for (`episode_steps`; None: the env's own length). A return level
+    does not carry over to other lengths, and no scaling is right for every reward, so
+    there is then none (the run sets its own, ``--convergence-level``)."""
+    spec = _registered(env_id)
+    if spec.reward_threshold is None:
+        return None, (f"none: {env_id} declares no reward_threshold (Gymnasium's EnvSpec) "
+                      "and the run set none (--convergence-level)")
+    if episode_steps is not None and episode_steps != spec.max_episode_steps:
+        return None, (f"none: {env_id}'s reward_threshold {spec.reward_threshold:g} is for "
+                      f"its {spec.max_episode_steps}-step episodes, this run's last "
+                      f"{episode_steps} (max_episode_steps), and the run set none "
+                      "(--convergence-level)")
+    return float(spec.reward_threshold), f"{env_id}'s reward_threshold"
 
 
 @contextmanager
