@@ -13,6 +13,7 @@ same configuration, member list and number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -182,7 +183,10 @@ def train_parallel(
         try:
             # Until all are done, or one failed: the others' work is then of no use.
             while None in (codes := [p.poll() for p in procs]) and not any(codes):
-                time.sleep(0.5)
+                # Back as soon as the first running worker ends, or after half a second
+                # to look at the others (one that failed stops the rest).
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    procs[codes.index(None)].wait(timeout=0.5)
                 if progress is not None:
                     done = [_progress_of(Path(tmp) / f"w{w}") for w in range(workers)]
                     progress(min(done), cfg.episodes)
