@@ -496,15 +496,15 @@ class Domain:
         locs = np.broadcast_to(np.asarray(locations, dtype=np.int64), (states.shape[0],))
         out: list[str | None] = [None] * states.shape[0]
         idx = np.flatnonzero(rows)
-        oob = ~self._inside(states[idx]).all(axis=1)
+        bounds = self._out_of_bounds(states[idx])
         by_location: dict[int, str] = {}  # these reasons name only the location: once each
-        for i, o in zip(idx.tolist(), oob.tolist(), strict=True):
+        for i, why in zip(idx.tolist(), bounds, strict=True):
             loc = int(locs[i])
-            if self._unsafe[loc] or not o:
+            if self._unsafe[loc] or not why:
                 out[i] = by_location.get(loc) or by_location.setdefault(
                     loc, self._unsafe_location(loc) if self._unsafe[loc] else self._left(loc))
             else:
-                out[i] = self._out_of_bounds(states[i])
+                out[i] = why
         return out
 
     def reason(self, state: np.ndarray, location: int, at_unsafe: bool) -> str:
@@ -512,7 +512,8 @@ class Domain:
         (`outside`; `at_unsafe` as `TRANSITION_AT_UNSAFE` says for its place)."""
         if at_unsafe and self._unsafe[location]:
             return self._unsafe_location(location, transition=True)
-        return self._out_of_bounds(state) or self._left(location)
+        return self._out_of_bounds(np.asarray(state, np.float64)[None, :])[0] or self._left(
+            location)
 
     def mislabel_reason(self, location: int, action: int, next_location: int,
                         next_state: np.ndarray) -> str:
@@ -554,22 +555,33 @@ class Domain:
         """(n, n_state) bool: each value within its dimension's bounds (`_lo`, `_hi`)."""
         return (states >= self._lo) & (states <= self._hi)
 
-    def _out_of_bounds(self, state: np.ndarray) -> str:
-        """The first dimension outside its bounds, as a reason ('' if none is)."""
+    def _out_of_bounds(self, states: np.ndarray) -> list[str]:
+        """Per state (n, n_state), its first dimension outside the bounds, as a reason (''
+        where none is). Spelled dimension by dimension: one template each, the value put
+        in per state (a query of thousands of states outside names each one's value)."""
+        out = [""] * states.shape[0]
+        outside = ~self._inside(states)
+        first = np.where(outside.any(axis=1), outside.argmax(axis=1), -1)
         for j, name in enumerate(self.names):
-            v = float(state[j])
-            if not self._lo[j] <= v <= self._hi[j]:
-                lo, hi = self._declared[0][j], self._declared[1][j]
-                if self.trained is not None and lo <= v <= hi:
-                    return (f"{self.UNTRAINED}: {name} = {v!r} is outside the states the "
-                            f"estimator learned from, {name} in [{float(self.trained[0][j])!r}, "
-                            f"{float(self.trained[1][j])!r}] (the system's domain is "
-                            f"[{float(lo)!r}, {float(hi)!r}])")
-                # Shortest round-trip digits: 4.0000001 must not read as 4 beside [-4, 4].
-                return (f"{self.OUT_OF_BOUNDS}: {name} = {v!r} is outside the domain "
-                        f"[{float(lo)!r}, {float(hi)!r}]"
-                        + ("" if np.isfinite(v) else " (not a finite number)"))
-        return ""
+            rows = np.flatnonzero(first == j)
+            if not rows.size:
+                continue
+            values = states[rows, j]
+            lo, hi = float(self._declared[0][j]), float(self._declared[1][j])
+            untrained = (values >= lo) & (values <= hi) if self.trained is not None else \
+                np.zeros(rows.size, dtype=bool)
+            finite = np.isfinite(values)
+            # Shortest round-trip digits (repr): 4.0000001 must not read as 4 beside [-4, 4].
+            head = (f"{self.UNTRAINED}: {name} = ", f"{self.OUT_OF_BOUNDS}: {name} = ")
+            tail = (f" is outside the states the estimator learned from, {name} in "
+                    f"[{float(self.trained[0][j])!r}, {float(self.trained[1][j])!r}] (the "
+                    f"system's domain is [{lo!r}, {hi!r}])" if self.trained is not None else "",
+                    f" is outside the domain [{lo!r}, {hi!r}]")
+            for r, v, t, f in zip(rows.tolist(), values.tolist(), untrained.tolist(),
+                                  finite.tolist(), strict=True):
+                out[r] = (head[0] + repr(v) + tail[0] if t else
+                          head[1] + repr(v) + tail[1] + ("" if f else " (not a finite number)"))
+        return out
 
     def _left(self, location: int) -> str:
         where = self._monitor.locations[location]
