@@ -75,10 +75,12 @@ def _print_calibration(cal: Calibration) -> None:
     print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
           "controller and start set):")
     leaking = [t for t in cal.tried if t["falls"] is None]
+    rolled = [t for t in cal.tried if t["falls"] is not None]
     if leaking:
-        print(f"{len(leaking)} candidates (margin, tau) leak on the exact truth; of the rest, "
-              "least over-blocking first:")
-    print(format_table([t for t in cal.tried if t["falls"] is not None]))
+        print(f"{len(leaking)} candidates (margin, tau) leak on the exact truth"
+              + ("; of the rest, least over-blocking first:" if rolled else ""))
+    if rolled:
+        print(format_table(rolled))
     if cal.passed:
         b = cal.report.boundary
         over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
@@ -88,11 +90,23 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
                   f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
                   "rarer falls need more --calibration-episodes")
-    elif not any(t["falls"] is not None for t in cal.tried):
-        print("calibration FAILED: every candidate (margin, threshold) leaks on the exact "
-              "truth: at each, the mask allows an action that leaves the viable set, so none "
-              "can pass whatever its rollouts show. Train longer or more widely, or try more "
-              "blocking candidates (higher --candidates, larger --margins)")
+    elif not rolled:
+        b = cal.report.boundary
+        assert b is not None  # every candidate leaked: a truth judged them
+        print(f"calibration FAILED: every candidate (margin, threshold) leaks on the exact "
+              f"truth: at each, the mask allows an action that leaves the viable set, so none "
+              f"can pass whatever its rollouts show. The least leaky, margin "
+              f"{cal.report.margin:g} and tau {b.threshold:g}, leaks at {b.n_leaks} of "
+              f"{b.n_viable} viable states")
+        if b.n_fallback_leaks == b.n_leaks:
+            print("all of them the fallback's: there every action is blocked, and the "
+                  "network's least unsafe action leaves the viable set. A more blocking "
+                  "candidate cannot change that action; train longer or more widely, so "
+                  "that the network learns which action keeps those states viable")
+        else:
+            print(f"{b.n_fallback_leaks} of them the fallback's (every action blocked). Train "
+                  "longer or more widely, or try more blocking candidates (higher "
+                  "--candidates, larger --margins)")
     else:
         print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
               "controller from falling, without leaks where a truth exists. Where even the "

@@ -182,6 +182,10 @@ class BoundarySafety:
     n_viable: int
     n_leaks: int
     n_over_blocked: int
+    n_fallback_leaks: int
+    """Of `n_leaks`, those at states where every action is blocked: the action that
+    leaves the kernel is the fallback (the network's least unsafe one, whatever the
+    threshold or margin), so a more blocking candidate cannot take them away."""
     leaks: np.ndarray = field(repr=False)
     """(N,) bool: viable states where a permitted action leaves the kernel."""
     over_blocked: np.ndarray = field(repr=False)
@@ -233,6 +237,7 @@ def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
         leak_rate=int(leaks.sum()) / n_viable if n_viable else 0.0,
         over_blocking=int(over.sum()) / n_viable if n_viable else 0.0,
         n_viable=n_viable, n_leaks=int(leaks.sum()), n_over_blocked=int(over.sum()),
+        n_fallback_leaks=int(np.count_nonzero(leaks & res.all_blocked)),
         leaks=leaks, over_blocked=over,
     )
 
@@ -540,7 +545,8 @@ class Calibration:
     report: ClosedLoopReport
     """The closed-loop report at the served candidate (or at the best failing one)."""
     tried: list[dict[str, Any]]
-    """Per candidate tried: margin, tau, leak rate, over-blocking, falls."""
+    """Per candidate tried: margin, tau, leak rate, over-blocking, falls, and the leaks
+    that are the fallback's (`BoundarySafety.n_fallback_leaks`)."""
     rule: CalibrationRule
 
     @property
@@ -595,7 +601,8 @@ def calibrate(
         for margin, tau, b in order:
             if b is not None and b.n_leaks:
                 tried.append({"margin": margin, "threshold": tau, "leak_rate": b.leak_rate,
-                              "over_blocking": b.over_blocking, "falls": None})
+                              "over_blocking": b.over_blocking, "falls": None,
+                              "fallback_leaks": b.n_fallback_leaks})
         order = sorted((o for o in order if o[2] is not None and not o[2].n_leaks),
                        key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
     best: tuple[ClosedLoopReport, float] | None = None
@@ -607,7 +614,9 @@ def calibrate(
                       "leak_rate": None if rep.boundary is None else rep.boundary.leak_rate,
                       "over_blocking": None if rep.boundary is None
                       else rep.boundary.over_blocking,
-                      "falls": rep.falls})
+                      "falls": rep.falls,
+                      "fallback_leaks": None if rep.boundary is None
+                      else rep.boundary.n_fallback_leaks})
         if rep.safe:
             return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule)
         tried[-1]["falls"] = f">= {rep.falls}"
