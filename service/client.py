@@ -71,7 +71,8 @@ class Mask:
         return [a for a, ok in enumerate(self.mask) if ok]
 
     def choose(self, preferred: int) -> int:
-        """`preferred` if allowed, else the safest allowed action, else the fallback."""
+        """`preferred` if allowed, else the safest allowed action, else the fallback (the
+        network's least unsafe action: from a model that is not `vouched`, a guess)."""
         if self.mask[preferred]:
             return preferred
         allowed = self.allowed

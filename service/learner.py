@@ -516,10 +516,15 @@ class Learner:
         """
         assert self._base is not None and self._base_estimator is not None
         base = self._base_estimator
-        if self.settings.online_publish == "tighten" and self._base.vouches:
+        if self._vouched():
             return base.tightened(layers)
         return Estimator(base.spec, layers, base.activation, BLOCK_EVERY_ACTION, base.margin,
                          domain=base.domain)
+
+    def _vouched(self) -> bool:
+        """Whether the base vouches for what the online weights serve (`_served`)."""
+        assert self._base is not None
+        return self.settings.online_publish == "tighten" and self._base.vouches
 
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base
@@ -531,7 +536,7 @@ class Learner:
         est = self._served(oe.layers())
         self._since_publish = 0
         snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
-                                  self.transitions_seen)
+                                  self.transitions_seen, self._vouched())
         log.debug("published model", extra={"model_version": snap.version,
                                              "updates": oe.updates})
         return snap

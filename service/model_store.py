@@ -34,6 +34,10 @@ class Snapshot:
     base_sha256: str
     updates: int = 0
     """Online updates applied on top of the base checkpoint."""
+    vouched: bool = False
+    """Whether something vouches for the served mask in closed loop (`Checkpoint.vouches`,
+    or online weights served tighten-only under such a base); False: every action is
+    served blocked, and an all-blocked answer's fallback is the network's guess."""
     transitions_seen: int = 0
     published_at: str = field(default_factory=lambda: dt.datetime.now(dt.UTC).isoformat())
     batch_invariant: bool | None = None
@@ -76,7 +80,8 @@ class ModelStore:
                         "its calibration failed" if cal is not None else
                         "it has no calibration record")
         return self.publish(
-            checkpoint.estimator(), checkpoint.meta, checkpoint.path, checkpoint.sha256, 0, 0
+            checkpoint.estimator(), checkpoint.meta, checkpoint.path, checkpoint.sha256, 0, 0,
+            checkpoint.vouches,
         )
 
     def publish(
@@ -87,6 +92,7 @@ class ModelStore:
         base_sha256: str,
         updates: int,
         transitions_seen: int,
+        vouched: bool,
     ) -> Snapshot:
         """Swap in a new snapshot with version + 1 and return it."""
         with self._lock:
@@ -101,6 +107,7 @@ class ModelStore:
                 base_sha256=base_sha256,
                 updates=updates,
                 transitions_seen=transitions_seen,
+                vouched=vouched,
                 batch_invariant=self._invariant[layout],
             )
             self.current = snap

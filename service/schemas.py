@@ -220,6 +220,12 @@ class ModelInfo(BaseModel):
     actions: list[str]
     locations: list[LocationInfo]
     threshold: float = Field(description="the served threshold (a query may override it)")
+    vouched: bool = Field(
+        description="whether something vouches for the served mask in closed loop (a passed "
+                    "calibration, or online weights served tighten-only under such a "
+                    "checkpoint); false: every action is served blocked, and an all-blocked "
+                    "answer's fallback is the network's guess, not an action anything judged "
+                    "safe")
     margin: float = Field(description="the served margin: safety values are the minimum of Q "
                                       "over the state and its neighbours at this distance "
                                       "(scaled state units)")

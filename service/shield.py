@@ -23,6 +23,7 @@ from service.client import SafetyClient
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
 from trainer.system import SystemSpec
+from trainer.wrappers import say_if_nothing_is_allowed
 
 
 class ServiceMaskSource:
@@ -32,7 +33,10 @@ class ServiceMaskSource:
         self.client = client
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
-        self.spec = SystemSpec.model_validate(client.model()["spec"])
+        model = client.model()
+        self.spec = SystemSpec.model_validate(model["spec"])
+        say_if_nothing_is_allowed(model["threshold"] if self.threshold is None
+                                  else self.threshold, f"the service at {client.base_url}")
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         locs = [locations] if isinstance(locations, str) else list(locations)

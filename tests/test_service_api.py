@@ -214,7 +214,7 @@ def test_a_checkpoint_nothing_vouches_for_blocks_every_action(
     assert failed.estimator().threshold == 1.0
     client = make_client(checkpoint=failed.path)
     model = client.get("/v1/model").json()
-    assert model["threshold"] == 1.0
+    assert model["threshold"] == 1.0 and model["vouched"] is False
     assert (model["calibration"] or {}).get("passed") is (False if record == "failed" else None)
     said = {"failed": "its calibration failed", "none": "it has no calibration record"}[record]
     assert f"nothing vouches for this checkpoint's mask ({said})" in caplog.text
@@ -614,6 +614,7 @@ def test_online_versions_never_allow_what_the_base_blocks(
                                              "location": "Upright"}).json()
     want = base.threshold if mode == "tighten" else 1.0
     assert info["threshold"] == default["threshold"] == written.estimator().threshold == want
+    assert info["vouched"] is (mode == "tighten") is written.vouches
     if mode != "tighten":
         assert not np.array(default["mask"]).any() and all(default["all_blocked"])
 

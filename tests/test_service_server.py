@@ -247,7 +247,7 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
         with SafetyClient(server.url) as client:
             model = client.model()
             assert (model["threshold"], model["margin"]) == (est.threshold, est.margin)
-            assert model["calibration"]["passed"]
+            assert model["calibration"]["passed"] and model["vouched"]
             rng = np.random.default_rng(0)
             states = rng.uniform([-0.4, -2.5], [0.4, 2.5], size=(20_000, 2)).astype(np.float32)
             for batch in np.array_split(states, 10):

@@ -571,9 +571,9 @@ def test_the_store_checks_batch_invariance_once_per_layout(
     for seed in range(3):
         for hidden in ((16,), (16, 16)):
             est = Estimator(SPEC, random_layers(SPEC, hidden, seed=seed), "tanh")
-            snap = store.publish(est, meta, None, "", seed, 0)
+            snap = store.publish(est, meta, None, "", seed, 0, True)
             assert snap.engine.batch_invariant is False and snap.version == 2 * seed + (
                 len(hidden))
     est = Estimator(SPEC, random_layers(SPEC, (16,), seed=9), "tanh", margin=0.02)
-    store.publish(est, meta, None, "", 9, 0)
+    store.publish(est, meta, None, "", 9, 0, True)
     assert len(calls) == 3 and len(set(calls)) == 3  # two layouts, and one with a margin

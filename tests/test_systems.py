@@ -12,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import trainer  # noqa: F401  (registers the envs)
+from service.shield import ServiceMaskSource
 from trainer import load_estimator
 from trainer.closed_loop import closed_loop
 from trainer.envs.tank import TankEnv, TankParams, TankRollouts, tank_dynamics, tank_truth
@@ -583,7 +584,8 @@ def load_estimator_of_tank():  # noqa: ANN201
     return Estimator.from_member(net, 0, spec, threshold=-1.0)  # allows everything
 
 
-def test_an_untrained_estimator_blocks_everything_until_calibrated(tmp_path: Path) -> None:
+def test_an_untrained_estimator_blocks_everything_until_calibrated(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     from trainer import load_estimator as load
     from trainer.cli import main
 
@@ -591,6 +593,25 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(tmp_path: Pat
     assert main(["init", "--system", "tank", "--out", str(out)]) == 0
     res = load(out).query(np.array([[25.0, 0.0], [30.0, -1.0]]), "Normal")
     assert res.all_blocked.all() and not res.mask.any()  # fail closed: it vouches for nothing
+    # A shield over it hands out the fallback alone, which nothing judged: it says so.
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        EstimatorSource(load(out))
+    assert "blocks every action at every state" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        EstimatorSource(load(out), threshold=0.0)  # the caller's own threshold: no warning
+        EstimatorSource(load_estimator())  # a calibrated one
+    assert "blocks every action" not in caplog.text
+
+    class Served:  # what a service of it says of its model
+        base_url = "http://127.0.0.1:9"
+
+        def model(self) -> dict:
+            return {"threshold": 1.0, "vouched": False, "spec": load(out).spec.to_json()}
+
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        ServiceMaskSource(Served())  # type: ignore[arg-type]
+    assert "the service at http://127.0.0.1:9 blocks every action" in caplog.text
 
 
 def test_an_open_side_reaches_far_but_never_empties_the_domain() -> None:

@@ -42,7 +42,7 @@ import numpy as np
 
 from trainer.envs.gym_vector import check_spaces
 from trainer.estimator import Estimator, MaskResult
-from trainer.limits import checked_threshold
+from trainer.limits import BLOCK_EVERY_ACTION, checked_threshold
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
 from trainer.transitions import wire_record
@@ -84,6 +84,18 @@ MAX_UNSENT = 64
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
 
 
+def say_if_nothing_is_allowed(threshold: float, where: str) -> None:
+    """Warn where a mask source's threshold blocks every action at every state: what a
+    checkpoint nothing vouches for is served with (`Checkpoint.served_threshold`). A
+    shielded controller is then handed the fallback alone, the network's guess."""
+    if threshold >= BLOCK_EVERY_ACTION:
+        log.warning("%s blocks every action at every state (threshold %g): nothing vouches "
+                    "for this mask (not calibrated, or its calibration failed), so a shielded "
+                    "controller is handed the fallback alone, the network's guess, which no "
+                    "closed loop judged safe; calibrate the checkpoint before deploying it",
+                    where, threshold)
+
+
 class EstimatorSource:
     """An in-process estimator as a mask source (its served threshold and margin)."""
 
@@ -92,6 +104,8 @@ class EstimatorSource:
         self.spec = estimator.spec
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
+        say_if_nothing_is_allowed(estimator.threshold if self.threshold is None
+                                  else self.threshold, "the estimator")
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         return self.estimator.query(np.asarray(states, np.float64), locations if isinstance(

@@ -100,6 +100,7 @@ def model_info(snap: Snapshot, settings: Settings) -> ModelInfo:
         locations=[LocationInfo(name=n, output=monitor.output(i))
                    for i, n in enumerate(monitor.locations)],
         threshold=snap.threshold,
+        vouched=snap.vouched,
         margin=snap.estimator.margin,
         calibration=None if snap.meta.calibration is None
         else snap.meta.calibration.model_dump(mode="json"),
