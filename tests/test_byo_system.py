@@ -8,6 +8,8 @@ controller at its own served threshold, and the service serves it.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import socket
 import sys
@@ -95,9 +97,12 @@ def system_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def checkpoint(system_file: Path) -> Path:
     out = system_file.parent / "rail.safetensors"
-    rc = main(["train", "--system", str(system_file), "--episodes", "20", "--seed", "0",
-               "--quiet", "--calibration-episodes", "60", "--out", str(out)])
+    with contextlib.redirect_stdout(io.StringIO()) as said:
+        rc = main(["train", "--system", str(system_file), "--episodes", "20", "--seed", "0",
+                   "--quiet", "--calibration-episodes", "60", "--out", str(out)])
     assert rc == 0  # the calibration passed: some threshold and margin hold
+    # With no truth it says what the pass rests on: the starts' episodes alone.
+    assert "no exact truth: only episodes from the system's starts" in said.getvalue()
     return out
 
 
@@ -168,9 +173,6 @@ def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
     # The bundled tank's file under another name: nothing in trainer/ knows "my_tank", so
     # only the file's own hooks (exact truth, rollouts) can judge it. Calibration must
     # then require zero leaks on that truth, and evaluate uses it when given the file.
-    import contextlib
-    import io
-
     doc = json.loads((Path(__file__).parent.parent / "trainer" / "systems" / "tank.json")
                      .read_text())
     doc["name"] = "my_tank"

@@ -90,6 +90,10 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
                   f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
                   "rarer falls need more --calibration-episodes")
+        if b is None:
+            print("no exact truth: only episodes from the system's starts judged this mask; "
+                  "it may leak at states they never reached, and its over-blocking is unknown "
+                  "(docs/SHIELD.md, where a calibration vouches)")
     elif not rolled:
         b = cal.report.boundary
         assert b is not None  # every candidate leaked: a truth judged them
