@@ -230,12 +230,14 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
     # The bundled checkpoint (calibrated threshold and margin), served with default settings:
     # /v1/masks answers what load_estimator() answers, and its mask keeps shielded
     # controllers upright when every step is answered over HTTP.
+    import gymnasium as gym
+
     from service.shield import ServiceMaskSource
     from trainer import default_checkpoint_path, load_checkpoint, load_estimator
     from trainer.closed_loop import edge_controller, shielded_rollouts
     from trainer.estimator import MaskResult
     from trainer.evaluation import closed_loop_setup
-    from trainer.wrappers import EstimatorSource
+    from trainer.wrappers import EstimatorSource, SafetyMask
 
     est = load_estimator()
     ck_cal = load_checkpoint(default_checkpoint_path()).meta.calibration
@@ -262,6 +264,16 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
             here = EstimatorSource(est).query(states[:3], "Upright")
             np.testing.assert_array_equal(served.mask, here.mask)
             np.testing.assert_array_equal(served.mask, est.query(states[:3], "Upright").mask)
+            # The wrapper over HTTP (its source's client holds a socket: the wrapper keeps
+            # the source, it does not copy it).
+            env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                             ServiceMaskSource(client))
+            obs, info = env.reset(seed=0)
+            for _ in range(3):
+                np.testing.assert_array_equal(info["action_mask"],
+                                              est.query(obs, "Upright").permitted[0])
+                obs, *_, info = env.step(int(np.flatnonzero(env.action_masks())[0]))
+            env.close()
 
             # Single-state queries, 16 at a time over their own connections (so that they
             # coalesce into shared forward passes): each is the batch's answer for its state.

@@ -168,6 +168,54 @@ def test_safety_mask_passes_gymnasiums_checker_and_refuses_a_step_it_cannot_foll
     assert fresh.step(0)[4]["location"] == "Upright"
 
 
+@pytest.mark.filterwarnings("ignore:.*precision lowered:UserWarning",
+                            "ignore:overflow encountered in cast:RuntimeWarning")
+def test_the_wrappers_refuse_an_observation_that_is_not_the_state() -> None:
+    # Inside the shield, a wrapper that rescales or normalises the observation keeps the
+    # spaces' shapes: the shield would mask (and count falls of) another state, and a
+    # masked controller fell 20 of 20 times that way while the count said 0. Outside it,
+    # the controller sees the changed observation and the shield the state.
+    est = load_estimator()
+
+    def make() -> gym.Env:
+        return gym.make("safety_estimator/InversePendulum-v0")
+
+    for inside in (lambda e: gym.wrappers.NormalizeObservation(e),
+                   lambda e: gym.wrappers.RescaleObservation(e, -1.0, 1.0),
+                   lambda e: gym.wrappers.TransformObservation(e, lambda o: 0.5 * o,
+                                                                e.observation_space)):
+        with pytest.raises(ValueError, match="changes the observation.*outside SafetyMask"):
+            SafetyMask(inside(make()), EstimatorSource(est))
+    with pytest.raises(ValueError, match=r"NormalizeObservation \(in a sub-env\), which"):
+        SafetyMaskVector(gym.vector.SyncVectorEnv(
+            [lambda: gym.wrappers.NormalizeObservation(make())] * 2), EstimatorSource(est))
+    with pytest.raises(ValueError, match="RescaleObservation"):
+        SafetyMaskVector(gym.wrappers.vector.RescaleObservation(
+            gym.vector.SyncVectorEnv([make] * 2), -1.0, 1.0), EstimatorSource(est))
+    # What keeps the values is taken, and an observation wrapper outside is the way.
+    SafetyMask(gym.wrappers.DtypeObservation(make(), np.float64), EstimatorSource(est))
+    outside = gym.wrappers.NormalizeObservation(SafetyMask(make(), EstimatorSource(est)))
+    outside.reset(seed=0)
+    assert outside.get_wrapper_attr("action_masks")().shape == (2,)
+
+    # A wrapper that changes the state without being an observation wrapper: the env's
+    # own monitor (its info's location) disagrees with the shield's, and it says so.
+    class Half(gym.Wrapper):
+        def reset(self, **kwargs):  # noqa: ANN003, ANN202
+            obs, info = self.env.reset(**kwargs)
+            return 0.5 * obs, info
+
+        def step(self, action):  # noqa: ANN001, ANN202
+            obs, *rest = self.env.step(action)
+            return 0.5 * obs, *rest
+
+    env = SafetyMask(Half(make()), EstimatorSource(est, threshold=-1.0))
+    env.reset(seed=0)
+    with pytest.raises(RuntimeError, match="env says its monitor is at 'Fallen', the shield"):
+        for _ in range(200):
+            env.step(1)  # push one way: the env's pendulum falls before the halved one
+
+
 def test_the_vector_wrapper_asks_once_per_step_and_keeps_random_agents_up() -> None:
     est = load_estimator()
     calls = []
@@ -533,10 +581,96 @@ def test_close_posts_past_a_refused_batch_and_closes_the_env() -> None:
 
 def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCaptureFixture
                                                           ) -> None:
+    # A plant whose sensor reads beyond the system's domain after a while: the service's
+    # ingest refuses such a transition, and one such row would cost its whole batch. It
+    # is counted and said, not sent.
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[dict] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.sent += items
+
+    class Drifts(gym.Wrapper):  # flow reads 7 (the domain's flow is [-6, 6]) after step 5
+        def step(self, action):  # noqa: ANN001, ANN202
+            obs, reward, term, trunc, info = self.env.step(action)
+            self.n = getattr(self, "n", 0) + 1
+            return (obs if self.n <= 5 else np.array([obs[0], 7.0], obs.dtype)), reward, \
+                term, trunc, info
+
+    sink = Sink()
+    env = SafetyMask(Drifts(gym.make("safety_estimator/Tank-v0", max_episode_steps=10_000)),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100)
+    env.reset(seed=0)
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        for _ in range(126):
+            env.step(1)
+    env.close()
+    spec = env.tracker.spec
+    # 5 inside; the 6th leads out (refused too: its s' is out of domain), then 120 more.
+    assert len(sink.sent) == 5 and env.tracker.dropped == env.tracker.refused == 121
+    # Said at the first, the 10th and the 100th, not at every step.
+    said = [r.getMessage() for r in caplog.records if "would refuse" in r.getMessage()]
+    assert [m.split(": ")[1].split(" ")[0] for m in said] == ["1", "10", "100"], said
+    states = np.array([t["next_state"] for t in sink.sent])
+    where = np.array([spec.monitor.index(t["next_location"]) for t in sink.sent])
+    assert spec.domain.outside(states, where, at_unsafe=False) is None
+
+
+def test_the_wrappers_post_each_step_from_its_own_state_when_the_env_reuses_its_array(
+        ) -> None:
+    # An env may write each observation into the one array it returned before (Gymnasium's
+    # SyncVectorEnv with copy=False does): the state a transition starts from is the one
+    # observed then, not the array as the next step left it. A reset ends an episode a
+    # time limit outside the wrapper cut short: it counts.
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[dict] = []
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            self.sent += items
+
+    class InPlace(gym.Wrapper):
+        buffer = np.zeros(2, np.float32)
+
+        def reset(self, **kwargs):  # noqa: ANN003, ANN202
+            obs, info = self.env.reset(**kwargs)
+            self.buffer[:] = obs
+            return self.buffer, info
+
+        def step(self, action):  # noqa: ANN001, ANN202
+            obs, *rest = self.env.step(action)
+            self.buffer[:] = obs
+            return self.buffer, *rest
+
+    sink = Sink()
+    env = SafetyMask(InPlace(gym.make("safety_estimator/Tank-v0")),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=1)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(2)
+    assert len(sink.sent) == 5 and all(t["state"] != t["next_state"] for t in sink.sent)
+    sent = sink.sent
+    assert all(a["next_state"] == b["state"] for a, b in zip(sent[:-1], sent[1:], strict=True))
+    env.reset(seed=1)
+    assert (env.episodes, env.falls) == (1, 0)
+    vec = SafetyMaskVector(gym.vector.SyncVectorEnv(
+        [lambda: gym.make("safety_estimator/Tank-v0")] * 2, copy=False),
+        EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=1)
+    sink.sent.clear()
+    vec.reset(seed=0)
+    for _ in range(3):
+        vec.step(np.array([2, 0]))
+    assert len(sink.sent) == 6 and all(t["state"] != t["next_state"] for t in sink.sent)
+    vec.reset(seed=1)
+    assert vec.episodes == 2
+
+
+def test_the_steps_after_a_fall_are_neither_sent_nor_refusals() -> None:
     # A plant that goes on after its monitor says it failed, shielded without ending the
-    # episode there: the steps from the unsafe location are transitions the service's
-    # ingest refuses (`Domain.TRANSITION_AT_UNSAFE`), and one such row would cost its
-    # whole batch. They are counted, not sent, and the episode counts one fall.
+    # episode there: no transition starts at an unsafe location
+    # (`Domain.TRANSITION_AT_UNSAFE`), so those steps are not posted; they are no
+    # refusal either, and the episode counts one fall when it ends.
     class Sink:
         def __init__(self) -> None:
             self.sent: list[dict] = []
@@ -557,21 +691,15 @@ def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCap
     steps = 0
     while not env.step(0)[4]["fell"]:  # empty the tank: the last step is the fall
         steps += 1
-    with caplog.at_level("WARNING", logger="trainer.wrappers"):
-        after = [env.step(0) for _ in range(120)]  # on, from the unsafe location
-    env.close()
-    spec = env.tracker.spec
-    assert len(sink.sent) == steps + 1 and env.tracker.dropped == env.tracker.refused == 120
+    after = [env.step(0) for _ in range(120)]  # on, from the unsafe location
     assert not any(term or info["fell"] for _, _, term, _, info in after)
     assert all(info["location"] == "Failed" for *_, info in after)
     assert (env.falls, env.episodes) == (0, 0)  # the episode has not ended
-    # Said at the first, the 10th and the 100th, not at every step.
-    said = [r.getMessage() for r in caplog.records if "would refuse" in r.getMessage()]
-    assert [m.split(": ")[1].split(" ")[0] for m in said] == ["1", "10", "100"], said
+    env.reset(seed=1)  # ends it: one episode, one fall
+    assert (env.falls, env.episodes) == (1, 1)
+    env.close()
+    assert len(sink.sent) == steps + 1 and env.tracker.dropped == env.tracker.refused == 0
     assert sink.sent[-1]["next_location"] == "Failed"  # the fall itself is sent
-    states = np.array([t["next_state"] for t in sink.sent])
-    where = np.array([spec.monitor.index(t["next_location"]) for t in sink.sent])
-    assert spec.domain.outside(states, where, at_unsafe=False) is None
 
 
 def load_estimator_of_tank():  # noqa: ANN201

@@ -171,7 +171,10 @@ class _Tracker:
             # the whole batch, falls included.
             bad = self.spec.domain.outside_transitions(prev, self.locations, actions, nxt,
                                                        new)
-            skipped = int(np.count_nonzero(live & bad)) if bad is not None else 0
+            # A step after a fall (`terminate_on_fall` off) is no transition at all
+            # (`Domain.TRANSITION_AT_UNSAFE`): not sent, and no refusal to warn of.
+            postable = live & (self.monitor.outputs_of(self.locations) > 0)
+            skipped = int(np.count_nonzero(postable & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
                 self.refused += skipped
@@ -183,7 +186,7 @@ class _Tracker:
                                 "the system's domain, or not the monitor's step): %d so far "
                                 "(said again at %d); %d dropped in all", self.refused,
                                 self._say_refused_at, self.dropped)
-            send = live if bad is None else live & ~bad
+            send = postable if bad is None else postable & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
                              for i in np.flatnonzero(send)]
@@ -255,6 +258,42 @@ class _Tracker:
             raise first
 
 
+# Observation wrappers that leave a Box state's values as they are (its dtype or shape).
+_VALUE_KEEPING = (gym.wrappers.DtypeObservation, gym.wrappers.FlattenObservation,
+                  gym.wrappers.ReshapeObservation, gym.wrappers.vector.DtypeObservation,
+                  gym.wrappers.vector.FlattenObservation, gym.wrappers.vector.ReshapeObservation)
+
+
+def _changers(env: gym.Env | gym.vector.VectorEnv) -> list[str]:
+    """The observation wrappers around `env` (and a SyncVectorEnv's own envs) that change
+    the values observed."""
+    found, at = [], env
+    while isinstance(at, (gym.Wrapper, gym.vector.VectorWrapper)):
+        if isinstance(at, (gym.ObservationWrapper, gym.vector.VectorObservationWrapper)) \
+                and not isinstance(at, _VALUE_KEEPING):
+            found.append(type(at).__name__)
+        at = at.env
+    for sub in getattr(at, "envs", ()):
+        found += [label for name in _changers(sub)
+                  if (label := f"{name} (in a sub-env)") not in found]
+    return found
+
+
+def check_raw_state(env: gym.Env | gym.vector.VectorEnv, wrapper: str) -> None:
+    """Refuse an env wrapped in an observation wrapper that changes the values observed
+    (normalising, rescaling, delaying, adding noise...): the shield would track the monitor
+    and ask the mask for a state that is not the system's. Its spaces can still fit, so
+    nothing else would notice; a controller that wants such observations wraps them
+    around the shield instead, which reads the state before they change it."""
+    found = _changers(env)
+    if found:
+        raise ValueError(
+            f"{wrapper}'s env is wrapped in {', '.join(found)}, which changes the "
+            f"observation: the shield must read the system's state as it is. Wrap the "
+            f"observation outside {wrapper} instead (e.g. NormalizeObservation({wrapper}(env, "
+            "source))): the controller sees the changed observation, the shield the state")
+
+
 class _Counts:
     """What both wrappers report: falls and episodes so far, the mask's permitted actions."""
 
@@ -288,28 +327,39 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Stepping before `reset` or after the episode ended raises: the monitor's location
     would be a guess, and a guess would be counted as falls and posted as transitions.
+    An episode ends where the env ends it, or at a `reset` that cuts it short (a time
+    limit outside this wrapper), which counts it and its fall.
     """
 
     def __init__(self, env: gym.Env, source: MaskSource, sink: TransitionSink | None = None,
                  batch_size: int = 256, terminate_on_fall: bool = True) -> None:
-        # Recorded so that `env.spec.make()` (Gymnasium's `check_env`) can build it again.
+        # Recorded so that `env.spec.make()` (Gymnasium's `check_env`) can build it again;
+        # as they are, not deep copies: a service client holds a socket, and a copy of a
+        # source or sink would be another one.
         gym.utils.RecordConstructorArgs.__init__(self, source=source, sink=sink,
                                                  batch_size=batch_size,
-                                                 terminate_on_fall=terminate_on_fall)
+                                                 terminate_on_fall=terminate_on_fall,
+                                                 _disable_deepcopy=True)
         gym.Wrapper.__init__(self, env)
         check_spaces(env.action_space, env.observation_space, source.spec.n_state,
                      source.spec.n_actions, "SafetyMask's env")
+        check_raw_state(env, "SafetyMask")
         self.tracker = _Tracker(source, 1, sink, batch_size)
         self.terminate_on_fall = terminate_on_fall
         self._obs: np.ndarray | None = None
         """The state the next step starts from; None before reset and after the end."""
         self._fallen = False
         """Whether the episode's monitor output has been -1 (`terminate_on_fall` off)."""
+        self._stepped = False
+        """Whether the episode has taken a step and not ended."""
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        if self._stepped:  # cut short (a reset, a time limit outside): it ends here
+            self.tracker.end(np.array([True]), np.array([self._fallen]))
+        self._stepped = False
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
-        self._obs, self._fallen = np.asarray(obs), False
+        self._obs, self._fallen = np.array(obs), False  # a copy: an env may reuse its buffer
         return obs, {**info, **self._mask_info(obs)}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
@@ -319,10 +369,12 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, reward, terminated, truncated, info = self.env.step(action)
         g = self.tracker.step(self._obs, np.array([int(action)]), obs)
         # The next transition starts here even if the mask query below fails (the caller
-        # may catch that and step again): no transition may skip a state.
-        self._obs = np.asarray(obs)
+        # may catch that and step again): no transition may skip a state. A copy: an env
+        # that writes its next observation into the same array would make s equal s'.
+        self._obs = np.array(obs)
         fell = bool(g[0] < 0) and not self._fallen
-        self._fallen = self._fallen or fell
+        self._fallen, self._stepped = self._fallen or fell, True
+        self._check_location(info)
         terminated = bool(terminated) or (fell and self.terminate_on_fall)
         # The mask and location of where the step led, before an ending episode puts the
         # monitor back at its initial location (a fall is reported at the unsafe one).
@@ -331,9 +383,23 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         finally:
             if terminated or truncated:
                 self.tracker.end(np.array([True]), np.array([self._fallen]))
-                self._obs = None
+                self._obs, self._stepped = None, False
         return obs, reward, terminated, truncated, {**info, "fell": fell, **mask_info,
                                                     **self.tracker.take_error()}
+
+    def _check_location(self, info: Any) -> None:
+        """Where the env says where its monitor is (the bundled envs' ``info["location"]``,
+        a location name), it must be where the shield tracks it: else the shield reads
+        another state than the env's (a wrapper inside changes it) or another monitor."""
+        said = info.get("location") if isinstance(info, dict) else None
+        names = self.tracker.monitor.locations
+        ours = names[self.tracker.locations[0]]
+        if isinstance(said, str) and said in names and said != ours:
+            raise RuntimeError(
+                f"SafetyMask: the env says its monitor is at {said!r}, the shield tracks it "
+                f"at {ours!r}: the observation the shield reads is not the state the env's "
+                "monitor judges (a wrapper inside SafetyMask that changes it?), so its "
+                "masks would be for another state")
 
     def _mask_info(self, obs: Any) -> dict[str, Any]:
         res = self.tracker.ask(np.asarray(obs))
@@ -375,15 +441,21 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                              f"mode (Gymnasium's default), got {mode}")
         check_spaces(env.single_action_space, env.single_observation_space,
                      source.spec.n_state, source.spec.n_actions, "SafetyMaskVector's env")
+        check_raw_state(env, "SafetyMaskVector")
         super().__init__(env)
         self.tracker = _Tracker(source, env.num_envs, sink, batch_size)
         self._obs: np.ndarray | None = None
         self._restart = np.zeros(env.num_envs, dtype=bool)
+        self._stepped = np.zeros(env.num_envs, dtype=bool)
+        """Sub-envs whose episode has taken a step and not ended."""
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        # Episodes a reset cuts short end here (a fall ends its episode at once).
+        self.tracker.end(self._stepped.copy(), np.zeros_like(self._stepped))
+        self._stepped[:] = False
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
-        self._obs, self._restart[:] = np.asarray(obs), False
+        self._obs, self._restart[:] = np.array(obs), False  # a copy, as in SafetyMask
         res = self.tracker.ask(obs)
         return obs, {**info, "action_mask": res.permitted.copy()}
 
@@ -408,7 +480,8 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         finally:  # the bookkeeping of this step stands even if the query fails (SafetyMask)
             self.tracker.end(done, fell)
             self._restart = done
-            self._obs = np.asarray(obs)
+            self._stepped = (self._stepped | live) & ~done
+            self._obs = np.array(obs)  # a copy: SyncVectorEnv(copy=False) reuses its array
         return obs, rewards, np.asarray(terminated) | fell, truncated, {
             **info, "fell": fell, "action_mask": res.permitted.copy(), **tracker.take_error()}
 
