@@ -130,6 +130,16 @@ def test_a_name_the_monitor_would_read_otherwise_is_refused() -> None:
 # --- the wrappers ------------------------------------------------------------------
 
 
+class ListSink:
+    """A transition sink that keeps every transition posted to it, in order."""
+
+    def __init__(self) -> None:
+        self.sent: list[dict] = []
+
+    def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+        self.sent += list(items)
+
+
 def test_safety_mask_puts_the_estimators_mask_on_every_step() -> None:
     est = load_estimator()
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), EstimatorSource(est))
@@ -428,15 +438,8 @@ def test_a_failed_mask_query_leaves_no_mask_and_no_skipped_transition() -> None:
                 raise ConnectionError("service unreachable")
             return super().query(states, locations)
 
-    class Sink:
-        def __init__(self) -> None:
-            self.sent: list[dict] = []
-
-        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
-            self.sent += list(items)
-
     for vector in (False, True):
-        source, sink = Flaky(load_estimator_of_tank()), Sink()
+        source, sink = Flaky(load_estimator_of_tank()), ListSink()
         env = (SafetyMaskVector(gym.make_vec("safety_estimator/Tank-v0", num_envs=1), source,
                                 sink=sink, batch_size=1) if vector else
                SafetyMask(gym.make("safety_estimator/Tank-v0"), source, sink=sink,
@@ -584,13 +587,6 @@ def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCap
     # A plant whose sensor reads beyond the system's domain after a while: the service's
     # ingest refuses such a transition, and one such row would cost its whole batch. It
     # is counted and said, not sent.
-    class Sink:
-        def __init__(self) -> None:
-            self.sent: list[dict] = []
-
-        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
-            self.sent += items
-
     class Drifts(gym.Wrapper):  # flow reads 7 (the domain's flow is [-6, 6]) after step 5
         def step(self, action):  # noqa: ANN001, ANN202
             obs, reward, term, trunc, info = self.env.step(action)
@@ -598,7 +594,7 @@ def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCap
             return (obs if self.n <= 5 else np.array([obs[0], 7.0], obs.dtype)), reward, \
                 term, trunc, info
 
-    sink = Sink()
+    sink = ListSink()
     env = SafetyMask(Drifts(gym.make("safety_estimator/Tank-v0", max_episode_steps=10_000)),
                      EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100)
     env.reset(seed=0)
@@ -623,13 +619,6 @@ def test_the_wrappers_post_each_step_from_its_own_state_when_the_env_reuses_its_
     # SyncVectorEnv with copy=False does): the state a transition starts from is the one
     # observed then, not the array as the next step left it. A reset ends an episode a
     # time limit outside the wrapper cut short: it counts.
-    class Sink:
-        def __init__(self) -> None:
-            self.sent: list[dict] = []
-
-        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
-            self.sent += items
-
     class InPlace(gym.Wrapper):
         buffer = np.zeros(2, np.float32)
 
@@ -643,7 +632,7 @@ def test_the_wrappers_post_each_step_from_its_own_state_when_the_env_reuses_its_
             self.buffer[:] = obs
             return self.buffer, *rest
 
-    sink = Sink()
+    sink = ListSink()
     env = SafetyMask(InPlace(gym.make("safety_estimator/Tank-v0")),
                      EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=1)
     env.reset(seed=0)
@@ -671,19 +660,12 @@ def test_the_steps_after_a_fall_are_neither_sent_nor_refusals() -> None:
     # episode there: no transition starts at an unsafe location
     # (`Domain.TRANSITION_AT_UNSAFE`), so those steps are not posted; they are no
     # refusal either, and the episode counts one fall when it ends.
-    class Sink:
-        def __init__(self) -> None:
-            self.sent: list[dict] = []
-
-        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
-            self.sent += items
-
     class GoesOn(gym.Wrapper):
         def step(self, action):  # noqa: ANN001, ANN202
             obs, reward, _, truncated, info = self.env.step(action)
             return obs, reward, False, truncated, info
 
-    sink = Sink()
+    sink = ListSink()
     env = SafetyMask(GoesOn(gym.make("safety_estimator/Tank-v0", max_episode_steps=10_000)),
                      EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=100,
                      terminate_on_fall=False)
