@@ -9,8 +9,10 @@ clean shutdown commits everything queued before the process exits.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import functools
 import logging
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -48,6 +50,9 @@ class Service:
     """Single-state mask queries, several to a forward pass (`service.coalesce`)."""
     _validator: Validator | None = field(init=False, default=None, repr=False)
     _checks: ThreadPoolExecutor = field(init=False, repr=False)
+    _probe: concurrent.futures.Future[None] | None = field(init=False, default=None,
+                                                           repr=False)
+    _probed_at: float = field(init=False, default=0.0, repr=False)
 
     def __post_init__(self) -> None:
         self.coalescer = MaskCoalescer(self.snapshot, self.refuse_out_of_domain,
@@ -80,6 +85,31 @@ class Service:
             v = self._validator = Validator(spec, self.settings.max_batch,
                                             self.settings.max_transitions_per_batch)
         return v
+
+    def cannot_vouch(self) -> str | None:
+        """Why the service cannot vouch for an answer now, or None: the transition log
+        does not take writes (its writer stopped, or its writes fail), or the online
+        learner failed. Transitions, falls among them, then go unrecorded and unlearned,
+        so mask queries are refused (fail closed) and readiness says not ready, with this
+        reason. A failing log is looked at again with a tiny write at most once a second
+        (`recheck_log`), so that a disk with room again brings the answers back."""
+        if not self.log.healthy:
+            return "the transition log writer is not running"
+        if self.log.write_error is not None:
+            self.recheck_log()
+            return f"writes to the transition log fail: {self.log.write_error}"
+        if self.learner.state == "failed":
+            return (f"the online learner failed: {self.learner.last_error} "
+                    '(POST /v1/learner {"restart": true})')
+        return None
+
+    def recheck_log(self, every: float = 1.0) -> concurrent.futures.Future[None]:
+        """The log's write probe (`TransitionLog.probe`), at most one per `every` seconds
+        (readiness asks for one each time, 0): the one in flight or just done otherwise."""
+        now = time.monotonic()
+        if self._probe is None or (self._probe.done() and now - self._probed_at >= every):
+            self._probe, self._probed_at = self.log.probe(), now
+        return self._probe
 
     @property
     def refuse_out_of_domain(self) -> bool:

@@ -638,6 +638,26 @@ def test_2_a_spec_without_bounds_refuses_values_far_beyond_its_scales(
     assert near.json()["out_of_domain"] is False  # an open side still reaches far
 
 
+MASK_QUERY = {"state": [0.05, -0.2], "location": "Upright"}
+
+
+def assert_masks_refused(client: TestClient, why: str) -> None:
+    """Every mask route answers 503 naming `why` (fail closed: no mask is given)."""
+    for path, body in (("/v1/mask", MASK_QUERY),
+                       ("/v1/masks", {"states": [MASK_QUERY["state"]], "location": "Upright"})):
+        r = client.post(path, json=body)
+        assert r.status_code == 503 and why in r.json()["detail"], (path, r.text)
+        assert "mask" not in r.json()
+    with client.websocket_connect("/v1/stream") as ws:
+        for kind in ("mask", "masks"):
+            ws.send_text(json.dumps({"type": "mask", "id": kind, **MASK_QUERY} if kind == "mask"
+                                    else {"type": "masks", "id": kind, "states": [
+                                        MASK_QUERY["state"]], "location": "Upright"}))
+            err = ws.receive_json()
+            assert (err["type"], err["id"], err["status"]) == ("error", kind, 503), err
+            assert why in json.dumps(err), err
+
+
 def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
         make_client: Callable[..., TestClient]) -> None:
     client = make_client()
@@ -655,6 +675,7 @@ def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
     assert failed()
     r = client.get("/health/ready")
     assert r.status_code == 503 and "learner failed" in r.json()["reason"]
+    assert_masks_refused(client, "the online learner failed")
     assert metric(client, "safety_estimator_learner_failed") == 1
     assert metric(client, "safety_estimator_learner_enabled") == 0
     # Nothing to export: a checkpoint of a failed learner's weights is refused, and says why.
@@ -665,6 +686,7 @@ def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
     r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
     assert r.status_code == 200 and r.json()["state"] == "running", r.text
     assert client.get("/health/ready").status_code == 200
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
     assert metric(client, "safety_estimator_learner_failed") == 0
     client.post("/v1/transitions", json=transitions(10, seed=2), headers=AUTH)
     learner.wait_idle(60)
@@ -829,9 +851,12 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     assert ready.status_code == 503 and "transition log" in ready.json()["reason"]
     assert metric(client, "safety_estimator_log_write_failing") == 1
     assert metric(client, "safety_estimator_log_write_failures_total") >= 1
+    # Falls go unrecorded now: mask queries are refused, on every route, with the reason.
+    assert_masks_refused(client, "writes to the transition log fail: no space left")
     monkeypatch.setattr(log, "_insert", real_insert)
     monkeypatch.undo()
     assert client.get("/health/ready").status_code == 200  # the probe write worked
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
     # POST /v1/checkpoints on a full disk: 507, and the file written before is intact.
     assert client.post("/v1/checkpoints", json={"name": "c"}, headers=AUTH).status_code == 201
     folder = tmp_path / "data" / "checkpoints"

@@ -62,6 +62,16 @@ def running(state: State) -> Service:
     return svc
 
 
+def vouching(svc: Service) -> Service:
+    """`svc`, or 503 with the reason where it cannot vouch for an answer now
+    (`Service.cannot_vouch`): what the mask queries of every route go through."""
+    why = svc.cannot_vouch()
+    if why is not None:
+        raise HTTPException(503, f"mask queries are refused while the service cannot vouch "
+                                 f"for an answer: {why}")
+    return svc
+
+
 def service(request: Request) -> Service:
     return running(request.app.state)
 

@@ -28,24 +28,18 @@ async def live() -> Health:
 @router.get("/health/ready", response_model=Health, response_model_exclude_none=True,
             responses={503: {"model": Health}})
 async def ready(request: Request) -> Health | JSONResponse:
-    """A model is loaded, the transition log takes writes and the learner has not failed."""
+    """A model is loaded, the transition log takes writes and the learner has not failed
+    (`Service.cannot_vouch`, which refuses mask queries too)."""
     svc = request.app.state.svc
     if svc is None or svc.store.current is None:
         return JSONResponse({"status": "not ready", "reason": "no model loaded yet"}, 503)
-    if not svc.log.healthy:
-        return JSONResponse({"status": "not ready", "model_version": svc.store.version,
-                             "reason": "the transition log writer is not running"}, 503)
-    if svc.log.write_error is not None:
+    if svc.log.healthy and svc.log.write_error is not None:
         # Look again with a tiny write: a disk that has room again makes the service ready.
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(asyncio.wrap_future(svc.log.probe()), PROBE_TIMEOUT_S)
-    if svc.log.write_error is not None:
+            await asyncio.wait_for(asyncio.wrap_future(svc.recheck_log(every=0.0)),
+                                   PROBE_TIMEOUT_S)
+    why = svc.cannot_vouch()  # what also refuses mask queries
+    if why is not None:
         return JSONResponse({"status": "not ready", "model_version": svc.store.version,
-                             "reason": f"writes to the transition log fail: "
-                                       f"{svc.log.write_error}"}, 503)
-    learner = svc.learner.status()
-    if learner["state"] == "failed":
-        return JSONResponse({"status": "not ready", "model_version": svc.store.version,
-                             "reason": f"the online learner failed: {learner['last_error']} "
-                                       "(POST /v1/learner {\"restart\": true})"}, 503)
+                             "reason": why}, 503)
     return Health(status="ready", model_version=svc.store.version)

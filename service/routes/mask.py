@@ -33,6 +33,7 @@ from service.routes.common import (
     bad_input_response,
     require_json,
     running,
+    vouching,
 )
 from service.schemas import MaskResult, MasksResult
 from service.security import authorize
@@ -117,6 +118,7 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     headers = Headers(scope=scope)
     authorize(state.auth, "read", headers)
     require_json(headers)
+    vouching(svc)
     content, states, outside = await endpoint.answer(svc, await _body(receive))
     state.metrics.answered(states, outside)
     return content

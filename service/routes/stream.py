@@ -34,6 +34,7 @@ from service import problems
 from service.body_limit import limit_message
 from service.headers import single_header
 from service.queries import dumps, masks_payload, out_of_domain_count
+from service.routes.common import vouching
 from service.routes.transitions import store_json
 from service.schemas import TransitionAck
 from service.state import Service
@@ -223,6 +224,8 @@ async def stream(ws: WebSocket) -> None:
                     if strings_reading(data, "id") > 1:
                         mid = None
                     raise
+                if kind in ("mask", "masks"):
+                    vouching(svc)
                 if kind == "mask":
                     query = svc.validator.mask(payload_bytes)
                     payload = await svc.coalescer.answer(query)
