@@ -88,11 +88,14 @@ class Service:
 
     def cannot_vouch(self) -> str | None:
         """Why the service cannot vouch for an answer now, or None: the transition log
-        does not take writes (its writer stopped, or its writes fail), or the online
+        does not take writes (its files are gone, its writer stopped, or its writes
+        fail), or the online
         learner failed. Transitions, falls among them, then go unrecorded and unlearned,
         so mask queries are refused (fail closed) and readiness says not ready, with this
         reason. A failing log is looked at again with a tiny write at most once a second
         (`recheck_log`), so that a disk with room again brings the answers back."""
+        if self.log.broken is not None:
+            return f"the transition log is broken: {self.log.broken}"
         if not self.log.healthy:
             return "the transition log writer is not running"
         if self.log.write_error is not None:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import errno
 import functools
 import json
@@ -70,6 +71,8 @@ SCHEMA_VERSION = 2
 """2: quarantine records say for which models they hold (`scope`). A version-1 log is
 migrated on open (its records hold for every model, as they did)."""
 DB_NAME = "transitions.sqlite3"
+IDLE_CHECK_S = 1.0
+"""How often an idle writer looks whether the log's files are still those it opened."""
 LOCK_NAME = "service.lock"
 GROUP_MAX_ROWS = 50_000
 """Most rows in one group commit (bounds one transaction's size and latency)."""
@@ -310,6 +313,12 @@ class TransitionLog:
         """The lost log's id that the operator accepts losing (setting ACCEPT_LOST_LOG)."""
         self._reserved = 0
         self._lost: list[dict[str, Any]] = []
+        self.broken: str | None = None
+        """Why the log's files can no longer hold what it acknowledges (deleted, replaced
+        or truncated while open, `_check_files`): every write is refused from then on,
+        and only a restart mends it (which `_check_identity` judges)."""
+        self._files: dict[Path, tuple[int, int, int]] = {}
+        """The SQLite file and its WAL as opened: (device, inode, largest size seen)."""
 
     # -- lifecycle
     def open(self) -> None:
@@ -340,6 +349,8 @@ class TransitionLog:
                 raise LogError(f"{self.path}: cannot open the transition log ({e})") from e
             raise
         self._conn = conn
+        self._files = {}
+        self._check_files()  # what it opened, to know them again
         # Python >= 3.11 reads SQLite's limit; 999 is the smallest any build has had.
         limit = (conn.getlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER)
                  if hasattr(conn, "getlimit") else 999)
@@ -533,10 +544,45 @@ class TransitionLog:
                          (self.layout.to_json(),))
 
     # -- writing
+    def _check_files(self) -> None:
+        """Refuse to go on where the files this log opened are no longer those on disk
+        (LogError, and `broken` from then on). SQLite writes on through its open
+        descriptors whatever happens to the names: rows committed into a deleted or
+        replaced file, or a truncated one, would be acknowledged and then be gone. Its
+        main file never shrinks (no vacuum), nor does the WAL while a connection holds it
+        (a checkpoint rewinds it), so a smaller file was cut by someone else."""
+        if self.broken is not None:
+            raise LogError(self.broken)
+        for path in (self.path, self.path.with_name(self.path.name + "-wal")):
+            try:
+                st = os.stat(path)
+            except FileNotFoundError:
+                st = None
+            known = self._files.get(path)
+            if known is None:
+                if st is not None:  # SQLite made it: this is the one to follow
+                    self._files[path] = (st.st_dev, st.st_ino, st.st_size)
+                continue
+            what = ("was deleted" if st is None else
+                    "was replaced by another file" if (st.st_dev, st.st_ino) != known[:2] else
+                    f"was cut to {st.st_size} bytes from {known[2]}"
+                    if st.st_size < known[2] else None)
+            if what is None:
+                self._files[path] = (*known[:2], st.st_size)  # type: ignore[union-attr]
+                continue
+            self.broken = (f"{path.name} in the data dir {what} while the service ran: what it "
+                           "held since its last commit is not on disk, so no write is taken "
+                           "(nor acknowledged) from now on; restart the service, which "
+                           "checks the log against its record")
+            log.error("transition log broken: %s", self.broken)
+            raise LogError(self.broken)
+
     def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[TransitionAck]:
         """Queue a batch for the writer; the future resolves after the commit."""
         if self._closed:
             raise LogError("the transition log is closed")
+        if self.broken is not None:
+            raise LogError(self.broken)
         fut: concurrent.futures.Future[TransitionAck] = concurrent.futures.Future()
         self._queue.put(_Request(batch, fut))
         return fut
@@ -551,7 +597,12 @@ class TransitionLog:
     def _run(self) -> None:
         stop = False
         while not stop:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=IDLE_CHECK_S)
+            except queue.Empty:  # idle: are its files still there? (readiness asks)
+                with contextlib.suppress(LogError):
+                    self._check_files()
+                continue
             if item is _STOP:
                 break
             if isinstance(item, _Chore):
@@ -596,7 +647,7 @@ class TransitionLog:
         least as large as the largest that failed. A file-size limit or an almost full disk
         takes a small write and refuses every real batch, so a small success proves
         nothing (readiness would flap to ready while each batch is refused)."""
-        if size >= self._needed:
+        if size >= self._needed and self.broken is None:
             self.write_error = None
             self._needed = 0
 
@@ -604,6 +655,7 @@ class TransitionLog:
         conn = self._conn
         assert conn is not None
         try:
+            self._check_files()
             for statements in chore.transactions:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
@@ -614,6 +666,7 @@ class TransitionLog:
                     if conn.in_transaction:
                         conn.execute("ROLLBACK")
                     raise
+            self._check_files()
         except Exception as e:
             self._failed(e, chore.size)
             chore.future.set_exception(LogError(str(e), _no_space(e)))
@@ -661,6 +714,7 @@ class TransitionLog:
         next_seq = self.last_seq + 1
         added = 0
         written = 0
+        self._check_files()  # not into a file that is gone
         conn.execute("BEGIN IMMEDIATE")
         try:
             for req in group:
@@ -692,6 +746,7 @@ class TransitionLog:
                 added += n
                 written += _size(b)
             conn.execute("COMMIT")
+            self._check_files()  # committed where the log is: only then acknowledged
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")

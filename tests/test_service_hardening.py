@@ -829,6 +829,39 @@ def test_2_9_a_command_handed_to_a_learner_on_its_way_out_is_refused_at_once(
         caught.result(timeout=10)
 
 
+@pytest.mark.parametrize("harm", ["delete", "replace", "truncate", "delete-wal"])
+def test_7_8_a_log_file_removed_under_the_service_is_no_longer_acknowledged(
+        make_client: Callable[..., TestClient], tmp_path: Path, harm: str) -> None:
+    # SQLite writes on through its open descriptors: after an operator deletes, replaces
+    # or cuts the log's file (or its WAL), rows would be acknowledged into nothing and
+    # gone at the next start. The writer notices, refuses every write from then on, and
+    # the service is not ready and answers no mask.
+    import os
+
+    client = make_client()
+    assert client.post("/v1/transitions", json=transitions(5), headers=AUTH).status_code == 200
+    db = tmp_path / "data" / "transitions.sqlite3"
+    target = db.with_name(db.name + "-wal") if harm == "delete-wal" else db
+    if harm == "replace":
+        os.replace(tmp_path / "data" / "log-identity.json", db)  # another file at its name
+    elif harm == "truncate":
+        os.truncate(db, 0)
+    else:
+        target.unlink()
+    if harm == "delete":  # an idle writer looks too: readiness says so before any write
+        wait_until(lambda: client.get("/health/ready").status_code == 503, timeout=10)
+    r = client.post("/v1/transitions", json=transitions(5, seed=1), headers=AUTH)
+    said = {"delete": "was deleted", "delete-wal": "was deleted",
+            "replace": "was replaced", "truncate": "was cut to 0 bytes"}[harm]
+    assert r.status_code == 503 and said in r.json()["detail"], r.text
+    assert target.name in r.json()["detail"]
+    ready = client.get("/health/ready")
+    assert ready.status_code == 503 and "transition log is broken" in ready.json()["reason"]
+    assert_masks_refused(client, said)
+    r = client.post("/v1/transitions", json=transitions(5, seed=2), headers=AUTH)
+    assert r.status_code == 503 and said in r.json()["detail"]  # for good, until a restart
+
+
 def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
         make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
         tmp_path: Path) -> None:
