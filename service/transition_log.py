@@ -390,21 +390,30 @@ class TransitionLog:
         self._listeners.append(callback)
 
     def _take_lock(self) -> None:
+        """Hold the data dir itself (an flock on its directory), and say who holds it in
+        `LOCK_NAME`. A lock on a file in it would not do: an operator who deletes a "stale"
+        lock file would let a second process in beside the first."""
         if fcntl is None:  # pragma: no cover
             return
-        fd = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(self.directory, os.O_RDONLY)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
+            try:
+                holder = (self.directory / LOCK_NAME).read_text(errors="replace").strip()
+            except OSError:
+                holder = ""
             raise LogError(
                 f"{self.directory}: the data dir is in use by another service process "
-                f"(pid {holder}); give each process its own data dir"
+                f"(pid {holder or 'unknown'}); give each process its own data dir"
             ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
+        try:
+            (self.directory / LOCK_NAME).write_text(f"{os.getpid()}\n")
+        except OSError as e:
+            self._release_lock()
+            raise LogError(f"{self.directory}: cannot write {LOCK_NAME} ({e})") from None
 
     def _release_lock(self) -> None:
         if self._lock_fd is not None:

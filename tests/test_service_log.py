@@ -186,9 +186,19 @@ def test_reopen_keeps_everything(tmp_path: Path) -> None:
 
 
 def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
+    import os
+
     other = TransitionLog(tmp_path, LAYOUT)
+    with pytest.raises(LogError, match=rf"in use by another service process \(pid {os.getpid()}\)"):
+        other.open()
+    # The lock is the data dir's own: deleting the file that names the holder (a "stale
+    # lock", to an operator) lets no second process in.
+    (tmp_path / "service.lock").unlink()
     with pytest.raises(LogError, match="in use by another service process"):
         other.open()
+    log.close()
+    other.open()  # released with the first
+    other.close()
 
 
 def test_layout_is_fixed_per_data_dir(tmp_path: Path) -> None:
