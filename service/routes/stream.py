@@ -198,6 +198,10 @@ async def stream(ws: WebSocket) -> None:
 
     try:
         while True:
+            # Other connections' turn: a message already received is handed over without
+            # a pause, so a client that pipelines large `masks` queries would otherwise
+            # keep the event loop to itself (docs/DESIGN_NOTES.md, "Fair turns").
+            await asyncio.sleep(0)
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 break
