@@ -272,6 +272,15 @@ def _size(b: TransitionBatch) -> int:
 _STOP = object()
 
 
+def _running_future() -> concurrent.futures.Future[Any]:
+    """A future the writer resolves, already running: a waiter that gives up (a readiness
+    probe's timeout, a closed WebSocket) cancels its own wrapper, never this one, so the
+    writer's result always lands, and the write goes on all the same."""
+    fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+    fut.set_running_or_notify_cancel()
+    return fut
+
+
 def _connect(path: Path) -> sqlite3.Connection:
     conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
     conn.execute("PRAGMA busy_timeout = 30000")
@@ -298,7 +307,7 @@ class TransitionLog:
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._conn: sqlite3.Connection | None = None
-        self._lock_fd: int | None = None
+        self._lock_fds: list[int] = []
         self._listeners: list[Callable[[list[Committed]], None]] = []
         self._rows_per_statement = 1
         self._closed = True
@@ -332,6 +341,8 @@ class TransitionLog:
             if str(mode).lower() != "wal":
                 raise LogError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
             conn.execute(f"PRAGMA synchronous = {self.synchronous}")
+            # The WAL is rewound, never cut, by this connection (`_check_files`).
+            conn.execute("PRAGMA journal_size_limit = -1")
             conn.executescript(SCHEMA)
             self._check_meta(conn)
             row = conn.execute("SELECT coalesce(max(seq), 0), count(*) FROM transitions").fetchone()
@@ -390,35 +401,58 @@ class TransitionLog:
         self._listeners.append(callback)
 
     def _take_lock(self) -> None:
-        """Hold the data dir itself (an flock on its directory), and say who holds it in
-        `LOCK_NAME`. A lock on a file in it would not do: an operator who deletes a "stale"
-        lock file would let a second process in beside the first."""
+        """Hold the data dir: an flock on `LOCK_NAME`, which says who holds it, and one on
+        the directory itself. The file's alone would not do: an operator who deletes a
+        "stale" lock file would let a second process in beside the first. (A file system
+        that cannot lock a directory, as some network ones, keeps the file's, and says so.)
+        """
         if fcntl is None:  # pragma: no cover
             return
-        fd = os.open(self.directory, os.O_RDONLY)
+        fds = [os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)]
+        try:
+            try:
+                self._lock(fds[0], lambda: os.pread(fds[0], 64, 0).decode(errors="replace"))
+            except OSError as e:
+                raise LogError(f"{self.directory}: cannot lock {LOCK_NAME} ({e}): the data "
+                               "dir must be on a file system that takes locks") from None
+            fds.append(os.open(self.directory, os.O_RDONLY))
+            try:
+                self._lock(fds[1], lambda: (self.directory / LOCK_NAME).read_text(
+                    errors="replace"))
+            except OSError as e:  # not "in use": this file system does not lock it
+                os.close(fds.pop())
+                log.warning("the data dir %s cannot be locked itself (%s): only %s guards it, "
+                            "so do not delete that file while the service runs",
+                            self.directory, e, LOCK_NAME)
+            os.ftruncate(fds[0], 0)
+            os.pwrite(fds[0], f"{os.getpid()}\n".encode(), 0)
+        except BaseException:
+            for fd in fds:
+                os.close(fd)
+            raise
+        self._lock_fds = fds
+
+    def _lock(self, fd: int, holder: Callable[[], str]) -> None:
+        """flock `fd`; LogError naming the holder where another process has it, OSError
+        where the file system cannot lock it."""
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
+        except OSError as e:
+            if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                raise
             try:
-                holder = (self.directory / LOCK_NAME).read_text(errors="replace").strip()
+                who = holder().strip()
             except OSError:
-                holder = ""
+                who = ""
             raise LogError(
                 f"{self.directory}: the data dir is in use by another service process "
-                f"(pid {holder or 'unknown'}); give each process its own data dir"
+                f"(pid {who or 'unknown'}); give each process its own data dir"
             ) from None
-        self._lock_fd = fd
-        try:
-            (self.directory / LOCK_NAME).write_text(f"{os.getpid()}\n")
-        except OSError as e:
-            self._release_lock()
-            raise LogError(f"{self.directory}: cannot write {LOCK_NAME} ({e})") from None
 
     def _release_lock(self) -> None:
-        if self._lock_fd is not None:
-            os.close(self._lock_fd)  # closing the descriptor drops the flock
-            self._lock_fd = None
+        for fd in self._lock_fds:
+            os.close(fd)  # closing the descriptor drops the flock
+        self._lock_fds = []
 
     # -- the log's identity, recorded outside the SQLite file
     @property
@@ -553,13 +587,15 @@ class TransitionLog:
                          (self.layout.to_json(),))
 
     # -- writing
-    def _check_files(self) -> None:
+    def _check_files(self, committed: int | None = None) -> None:
         """Refuse to go on where the files this log opened are no longer those on disk
         (LogError, and `broken` from then on). SQLite writes on through its open
         descriptors whatever happens to the names: rows committed into a deleted or
-        replaced file, or a truncated one, would be acknowledged and then be gone. Its
-        main file never shrinks (no vacuum), nor does the WAL while a connection holds it
-        (a checkpoint rewinds it), so a smaller file was cut by someone else."""
+        replaced file, or a cut one, would be acknowledged and then be gone. A file that
+        is smaller than it was may be SQLite's own doing (another connection's
+        `wal_checkpoint(TRUNCATE)` or VACUUM, a backup tool's): then the rows up to
+        `committed` (default: `last_seq`) are still read back through the name, and it is
+        taken as it is now; otherwise the log is broken."""
         if self.broken is not None:
             raise LogError(self.broken)
         for path in (self.path, self.path.with_name(self.path.name + "-wal")):
@@ -575,7 +611,8 @@ class TransitionLog:
             what = ("was deleted" if st is None else
                     "was replaced by another file" if (st.st_dev, st.st_ino) != known[:2] else
                     f"was cut to {st.st_size} bytes from {known[2]}"
-                    if st.st_size < known[2] else None)
+                    if st.st_size < known[2] and not self._rows_on_disk(
+                        self.last_seq if committed is None else committed) else None)
             if what is None:
                 self._files[path] = (*known[:2], st.st_size)  # type: ignore[union-attr]
                 continue
@@ -586,14 +623,28 @@ class TransitionLog:
             log.error("transition log broken: %s", self.broken)
             raise LogError(self.broken)
 
+    def _rows_on_disk(self, committed: int) -> bool:
+        """Whether a new connection through the file's name reads every row up to
+        `committed` (what the log has acknowledged)."""
+        try:
+            conn = _connect(self.path)
+            try:
+                found = conn.execute("SELECT coalesce(max(seq), 0) FROM transitions").fetchone()
+            finally:
+                conn.close()
+        except sqlite3.Error:
+            return False
+        return int(found[0]) >= committed
+
     def submit(self, batch: TransitionBatch) -> concurrent.futures.Future[TransitionAck]:
         """Queue a batch for the writer; the future resolves after the commit."""
         if self._closed:
             raise LogError("the transition log is closed")
         if self.broken is not None:
             raise LogError(self.broken)
-        fut: concurrent.futures.Future[TransitionAck] = concurrent.futures.Future()
-        self._queue.put(_Request(batch, fut))
+        if not self.healthy:
+            raise LogError("the transition log writer is not running")
+        self._queue.put(_Request(batch, fut := _running_future()))
         return fut
 
     async def append(self, batch: TransitionBatch) -> TransitionAck:
@@ -615,7 +666,7 @@ class TransitionLog:
             if item is _STOP:
                 break
             if isinstance(item, _Chore):
-                self._chore(item)
+                self._chore(item)  # catches what it raises: the writer must not die
                 continue
             group: list[_Request] = [item]
             rows = len(item.batch)
@@ -679,13 +730,16 @@ class TransitionLog:
         except Exception as e:
             self._failed(e, chore.size)
             chore.future.set_exception(LogError(str(e), _no_space(e)))
+        except BaseException as e:  # pragma: no cover  (the writer must not die of it)
+            log.exception("transition log chore failed")
+            chore.future.set_exception(e)
         else:
             self._wrote(chore.size)
             chore.future.set_result(None)
 
     def _submit_chore(self, transactions: list[Statements], size: int
                       ) -> concurrent.futures.Future[None]:
-        fut: concurrent.futures.Future[None] = concurrent.futures.Future()
+        fut: concurrent.futures.Future[None] = _running_future()
         if self._closed:
             fut.set_exception(LogError("the transition log is closed"))
         else:
@@ -755,7 +809,7 @@ class TransitionLog:
                 added += n
                 written += _size(b)
             conn.execute("COMMIT")
-            self._check_files()  # committed where the log is: only then acknowledged
+            self._check_files(next_seq - 1)  # committed where the log is: then acknowledged
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
@@ -769,10 +823,8 @@ class TransitionLog:
             except OSError as e:  # the rows are committed: their acks stand
                 self._failed(e)
         for req, res in zip(group, results, strict=True):
-            # A waiter may have gone (a closed WebSocket cancels its future): its rows are
-            # committed all the same, and the others in the group must still get their acks.
-            if req.future.done():
-                continue
+            # A waiter that has gone (a closed WebSocket) cancelled only its own wrapper
+            # (`_running_future`): its rows are committed all the same.
             if isinstance(res, Exception):
                 req.future.set_exception(res)
             else:

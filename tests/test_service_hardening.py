@@ -862,6 +862,26 @@ def test_7_8_a_log_file_removed_under_the_service_is_no_longer_acknowledged(
     assert r.status_code == 503 and said in r.json()["detail"]  # for good, until a restart
 
 
+def test_7_8_sqlite_maintenance_beside_the_service_breaks_nothing(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # A backup tool's or an operator's checkpoint that truncates the WAL, and a VACUUM:
+    # the files shrink, yet every acknowledged row is still read back through them.
+    import sqlite3
+
+    client = make_client()
+    for k in range(3):
+        assert client.post("/v1/transitions", json=transitions(200, seed=k),
+                           headers=AUTH).status_code == 200
+    other = sqlite3.connect(tmp_path / "data" / "transitions.sqlite3", isolation_level=None)
+    other.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    other.execute("VACUUM")
+    other.close()
+    r = client.post("/v1/transitions", json=transitions(5, seed=9), headers=AUTH)
+    assert r.status_code == 200 and r.json()["last_seq"] == 605, r.text
+    assert client.get("/health/ready").status_code == 200
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
+
+
 def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
         make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch,
         tmp_path: Path) -> None:

@@ -185,6 +185,25 @@ def test_reopen_keeps_everything(tmp_path: Path) -> None:
     tl.close()
 
 
+def test_a_waiter_that_gives_up_leaves_the_writer_running(log: TransitionLog) -> None:
+    # A readiness probe's timeout, a WebSocket that closes: the waiter cancels its own
+    # wait, the write goes on, and the writer that resolves it goes on too.
+    import asyncio
+
+    big = [log.submit(batch(5000)) for _ in range(3)]
+
+    async def impatient() -> None:
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(asyncio.wrap_future(log.probe()), 1e-6)
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(asyncio.wrap_future(log.submit(batch(2, "gone"))), 1e-6)
+
+    asyncio.run(impatient())
+    assert [f.result(60).count for f in big] == [5000] * 3
+    assert log.append_sync(batch(2, "gone")).duplicate  # committed though nobody waited
+    assert log.append_sync(batch(1)).first_seq == 15003 and log.healthy
+
+
 def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
     import os
 
