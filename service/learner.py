@@ -358,7 +358,7 @@ class Learner:
                 if fed == 0:
                     self._idle.set()
                     self._wake.wait(timeout=1.0)
-        except Exception as e:  # keep serving queries; report why learning stopped
+        except Exception as e:  # report why learning stopped (`Service.cannot_vouch`)
             log.exception("online learner failed")
             self.last_error = f"{type(e).__name__}: {e}"
         else:
@@ -474,8 +474,8 @@ class Learner:
             if self.divergences > MAX_DIVERGENCES:
                 raise FloatingPointError(
                     f"the online loss became non-finite {self.divergences} times in a row; "
-                    "learning stopped and the last published model keeps serving "
-                    "(POST /v1/learner {\"restart\": true} or a reload starts again)")
+                    "learning stopped, and mask queries are refused until it runs again "
+                    "(POST /v1/learner {\"restart\": true} or a reload starts it)")
             log.warning("online loss not finite: back to the last good weights")
             self._restore_good(oe)
             return True

@@ -21,7 +21,7 @@ import numpy as np
 
 from service.client import SafetyClient
 from trainer.estimator import MaskResult
-from trainer.limits import checked_threshold
+from trainer.limits import BLOCK_EVERY_ACTION, checked_threshold
 from trainer.system import SystemSpec
 from trainer.wrappers import say_if_nothing_is_allowed
 
@@ -35,8 +35,10 @@ class ServiceMaskSource:
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
         model = client.model()
         self.spec = SystemSpec.model_validate(model["spec"])
-        say_if_nothing_is_allowed(model["threshold"] if self.threshold is None
-                                  else self.threshold, f"the service at {client.base_url}")
+        say_if_nothing_is_allowed(f"the service at {client.base_url}", self.threshold,
+                                  # a service from before `vouched`: its threshold says it
+                                  bool(model.get("vouched",
+                                                 model["threshold"] < BLOCK_EVERY_ACTION)))
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         locs = [locations] if isinstance(locations, str) else list(locations)

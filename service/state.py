@@ -101,8 +101,8 @@ class Service:
         if self.log.write_error is not None:
             self.recheck_log()
             return f"writes to the transition log fail: {self.log.write_error}"
-        if self.learner.state == "failed":
-            return (f"the online learner failed: {self.learner.last_error} "
+        if self.learner.state == "failed":  # its error read after: a restart clears it
+            return (f"the online learner failed: {self.learner.last_error or 'restarting'} "
                     '(POST /v1/learner {"restart": true})')
         return None
 

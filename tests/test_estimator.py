@@ -568,6 +568,16 @@ def test_a_querys_reasons_are_those_of_the_states_it_was_asked_even_when_read_la
     assert res.reasons == tuple(want) and want[0] is None and want[2] is None
     assert res.reasons[1] is not None and "1000000.0" in res.reasons[1]
     assert est.query(states[:1], 0).out_of_domain is not None  # 1e9: outside now
+    # Copied (and pickled, by multiprocessing) with its reasons spelled, though they were
+    # never read before: its state holds no domain (whose compiled guards do not pickle).
+    import copy
+
+    later = est.query(np.array([[20.0, 0.0], [1e6, 0.0]]), 0)
+    later.out_of_domain[:] = False  # the caller's array now: the reasons are the query's
+    back = copy.deepcopy(later)
+    assert back.explain is None and back.reasons == later.reasons
+    assert back.reasons[0] is None and "1000000.0" in back.reasons[1]
+    np.testing.assert_array_equal(back.mask, later.mask)
 
 
 def test_a_query_refuses_what_it_cannot_read_as_asked() -> None:

@@ -202,6 +202,11 @@ def test_the_wrappers_refuse_an_observation_that_is_not_the_state() -> None:
     with pytest.raises(ValueError, match="RescaleObservation"):
         SafetyMaskVector(gym.wrappers.vector.RescaleObservation(
             gym.vector.SyncVectorEnv([make] * 2), -1.0, 1.0), EstimatorSource(est))
+    with pytest.raises(ValueError, match="DtypeObservation, which changes"):  # [0 0]
+        SafetyMask(gym.wrappers.DtypeObservation(make(), np.int8), EstimatorSource(est))
+    with pytest.raises(ValueError, match="StickyAction, which changes the observation or "
+                                         "the action"):
+        SafetyMask(gym.wrappers.StickyAction(make(), 0.9), EstimatorSource(est))
     # What keeps the values is taken, and an observation wrapper outside is the way.
     SafetyMask(gym.wrappers.DtypeObservation(make(), np.float64), EstimatorSource(est))
     outside = gym.wrappers.NormalizeObservation(SafetyMask(make(), EstimatorSource(est)))
@@ -712,6 +717,10 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(
         EstimatorSource(load(out), threshold=0.0)  # the caller's own threshold: no warning
         EstimatorSource(load_estimator())  # a calibrated one
     assert "blocks every action" not in caplog.text
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        EstimatorSource(load_estimator(), threshold=1.0)  # the caller's, which blocks all
+    assert "the threshold given, 1, blocks every action" in caplog.text
+    caplog.clear()
 
     class Served:  # what a service of it says of its model
         base_url = "http://127.0.0.1:9"

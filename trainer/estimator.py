@@ -276,6 +276,11 @@ class MaskResult:
         """Per state, why it is out of domain (None where it is inside); None: none is."""
         return None if self.explain is None else tuple(self.explain())
 
+    def __getstate__(self) -> dict[str, object]:
+        # Pickled (multiprocessing, joblib) with its reasons spelled: `explain` holds the
+        # domain, whose monitor's compiled guards do not pickle.
+        return {**self.__dict__, "reasons": self.reasons, "explain": None}
+
     @property
     def permitted(self) -> np.ndarray:
         """(n, n_actions) bool: what a controller that obeys the mask may take.
@@ -681,7 +686,7 @@ class Estimator:
         served, q, outside = self.served_checked(raw, states, locations)
         # Spelled when read (`MaskResult.explain`), from copies: the caller may reuse its arrays.
         reasons = None if outside is None else partial(
-            self.domain.reasons, raw.copy(), np.copy(locations), outside)
+            self.domain.reasons, raw.copy(), np.copy(locations), outside.copy())
         return answer(served, threshold, outside, reasons, q)
 
     def served_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray

@@ -84,16 +84,21 @@ MAX_UNSENT = 64
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
 
 
-def say_if_nothing_is_allowed(threshold: float, where: str) -> None:
-    """Warn where a mask source's threshold blocks every action at every state: what a
-    checkpoint nothing vouches for is served with (`Checkpoint.served_threshold`). A
-    shielded controller is then handed the fallback alone, the network's guess."""
-    if threshold >= BLOCK_EVERY_ACTION:
-        log.warning("%s blocks every action at every state (threshold %g): nothing vouches "
-                    "for this mask (not calibrated, or its calibration failed), so a shielded "
-                    "controller is handed the fallback alone, the network's guess, which no "
-                    "closed loop judged safe; calibrate the checkpoint before deploying it",
-                    where, threshold)
+def say_if_nothing_is_allowed(where: str, chosen: float | None, vouched: bool) -> None:
+    """Warn where a mask source blocks every action at every state, so that a shielded
+    controller is handed the fallback alone, the network's guess: at the threshold the
+    caller `chosen` (None: the served one), or because nothing vouches for the served
+    mask (`Checkpoint.vouches`; what `GET /v1/model` says as `vouched`)."""
+    if chosen is not None:
+        if chosen >= BLOCK_EVERY_ACTION:
+            log.warning("%s: the threshold given, %g, blocks every action at every state, so "
+                        "a shielded controller is handed the fallback alone, the network's "
+                        "guess", where, chosen)
+    elif not vouched:
+        log.warning("%s blocks every action at every state: nothing vouches for its mask "
+                    "(not calibrated, or its calibration failed), so a shielded controller "
+                    "is handed the fallback alone, the network's guess, which no closed loop "
+                    "judged safe; calibrate the checkpoint before deploying it", where)
 
 
 class EstimatorSource:
@@ -104,8 +109,10 @@ class EstimatorSource:
         self.spec = estimator.spec
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
-        say_if_nothing_is_allowed(estimator.threshold if self.threshold is None
-                                  else self.threshold, "the estimator")
+        # An estimator served from a checkpoint nothing vouches for blocks every action
+        # (`Checkpoint.served_threshold`): its threshold is how it says so.
+        say_if_nothing_is_allowed("the estimator", self.threshold,
+                                  estimator.threshold < BLOCK_EVERY_ACTION)
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         return self.estimator.query(np.asarray(states, np.float64), locations if isinstance(
@@ -258,19 +265,31 @@ class _Tracker:
             raise first
 
 
-# Observation wrappers that leave a Box state's values as they are (its dtype or shape).
-_VALUE_KEEPING = (gym.wrappers.DtypeObservation, gym.wrappers.FlattenObservation,
-                  gym.wrappers.ReshapeObservation, gym.wrappers.vector.DtypeObservation,
+# Observation wrappers that leave a Box state's values as they are (its shape), and one
+# that does where its new dtype holds every value of the old (`_keeps_values`).
+_VALUE_KEEPING = (gym.wrappers.FlattenObservation, gym.wrappers.ReshapeObservation,
                   gym.wrappers.vector.FlattenObservation, gym.wrappers.vector.ReshapeObservation)
+_DTYPE = (gym.wrappers.DtypeObservation, gym.wrappers.vector.DtypeObservation)
+
+
+def _keeps_values(wrapper: gym.Wrapper | gym.vector.VectorWrapper) -> bool:
+    if isinstance(wrapper, _VALUE_KEEPING):
+        return True
+    if isinstance(wrapper, _DTYPE):  # float32 -> float64 keeps them; -> int8 does not
+        new = wrapper.observation_space.dtype
+        old = wrapper.env.observation_space.dtype
+        return bool(np.issubdtype(new, np.floating) and np.can_cast(old, new, "safe"))
+    return False
 
 
 def _changers(env: gym.Env | gym.vector.VectorEnv) -> list[str]:
-    """The observation wrappers around `env` (and a SyncVectorEnv's own envs) that change
-    the values observed."""
+    """The wrappers around `env` (and a SyncVectorEnv's own envs) that change the values
+    observed or the action taken."""
     found, at = [], env
     while isinstance(at, (gym.Wrapper, gym.vector.VectorWrapper)):
-        if isinstance(at, (gym.ObservationWrapper, gym.vector.VectorObservationWrapper)) \
-                and not isinstance(at, _VALUE_KEEPING):
+        if isinstance(at, (gym.ObservationWrapper, gym.vector.VectorObservationWrapper,
+                           gym.ActionWrapper, gym.vector.VectorActionWrapper)) \
+                and not _keeps_values(at):
             found.append(type(at).__name__)
         at = at.env
     for sub in getattr(at, "envs", ()):
@@ -281,17 +300,20 @@ def _changers(env: gym.Env | gym.vector.VectorEnv) -> list[str]:
 
 def check_raw_state(env: gym.Env | gym.vector.VectorEnv, wrapper: str) -> None:
     """Refuse an env wrapped in an observation wrapper that changes the values observed
-    (normalising, rescaling, delaying, adding noise...): the shield would track the monitor
-    and ask the mask for a state that is not the system's. Its spaces can still fit, so
-    nothing else would notice; a controller that wants such observations wraps them
-    around the shield instead, which reads the state before they change it."""
+    (normalising, rescaling, delaying, a narrower dtype...) or an action wrapper (a sticky
+    action takes another one than the shield was asked about): the shield would track the
+    monitor, and post transitions, for a state or an action that is not the system's. The
+    spaces can still fit, so nothing else would notice; a controller that wants such a
+    wrapper puts it around the shield instead, which then reads the state and action as
+    they are."""
     found = _changers(env)
     if found:
         raise ValueError(
             f"{wrapper}'s env is wrapped in {', '.join(found)}, which changes the "
-            f"observation: the shield must read the system's state as it is. Wrap the "
-            f"observation outside {wrapper} instead (e.g. NormalizeObservation({wrapper}(env, "
-            "source))): the controller sees the changed observation, the shield the state")
+            f"observation or the action: the shield must read the system's state and action "
+            f"as they are. Wrap them outside {wrapper} instead (e.g. "
+            f"NormalizeObservation({wrapper}(env, source))): the controller sees the changed "
+            "observation, the shield the state")
 
 
 class _Counts:
@@ -356,7 +378,7 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         if self._stepped:  # cut short (a reset, a time limit outside): it ends here
             self.tracker.end(np.array([True]), np.array([self._fallen]))
-        self._stepped = False
+        self._stepped, self._obs = False, None  # a reset that raises leaves no state to go on
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
         self._obs, self._fallen = np.array(obs), False  # a copy: an env may reuse its buffer

@@ -47,6 +47,13 @@ READ_ERRORS: dict[int | str, dict[str, Any]] = {
                                              "(only when reads need a token)"},
     503: {"model": ErrorBody, "description": "the service is starting or stopping"},
 }
+MASK_ERRORS: dict[int | str, dict[str, Any]] = {
+    **READ_ERRORS,
+    503: {"model": ErrorBody, "description": "the service is starting or stopping, or cannot "
+                                             "vouch for an answer now (the transition log "
+                                             "takes no writes, or the learner failed: the "
+                                             "detail says which); no mask is given"},
+}
 WRITE_ERRORS: dict[int | str, dict[str, Any]] = {
     **READ_ERRORS,
     401: {"model": ErrorBody, "description": "missing or wrong bearer token"},

@@ -29,7 +29,7 @@ from service.openapi import ref, request_body
 from service.queries import answer_mask, answer_masks
 from service.routes.common import (
     BODY_ERRORS,
-    READ_ERRORS,
+    MASK_ERRORS,
     bad_input_response,
     require_json,
     running,
@@ -70,7 +70,7 @@ class Endpoint:
                                   "content": content(self.result)},
                           **{str(status): {"description": doc["description"],
                                            "content": content(doc["model"])}
-                             for status, doc in sorted({**READ_ERRORS, **BODY_ERRORS}.items())}},
+                             for status, doc in sorted({**MASK_ERRORS, **BODY_ERRORS}.items())}},
         }}
 
 

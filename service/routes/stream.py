@@ -261,7 +261,7 @@ async def stream(ws: WebSocket) -> None:
                                                    f"{problems.quoted(kind)}"}])
             except BadInput as e:
                 await error(mid, e.status_code, e.errors)
-            except HTTPException as e:  # 503 while the service stops
+            except HTTPException as e:  # 503: stopping, or no answer it can vouch for
                 await error(mid, e.status_code, e.detail)
             except (WebSocketDisconnect, asyncio.CancelledError):
                 raise

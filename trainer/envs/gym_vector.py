@@ -79,10 +79,11 @@ def convergence_level(env_id: str, episode_steps: int | None) -> tuple[float | N
         return None, (f"none: {env_id} declares no reward_threshold (Gymnasium's EnvSpec) "
                       "and the run set none (--convergence-level)")
     if episode_steps is not None and episode_steps != spec.max_episode_steps:
+        own = (f"its {spec.max_episode_steps}-step episodes" if spec.max_episode_steps
+               else "episodes of its own length")
         return None, (f"none: {env_id}'s reward_threshold {spec.reward_threshold:g} is for "
-                      f"its {spec.max_episode_steps}-step episodes, this run's last "
-                      f"{episode_steps} (max_episode_steps), and the run set none "
-                      "(--convergence-level)")
+                      f"{own}, this run's last {episode_steps} steps (max_episode_steps), "
+                      "and the run set none (--convergence-level)")
     return float(spec.reward_threshold), f"{env_id}'s reward_threshold"
 
 
