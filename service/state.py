@@ -26,7 +26,7 @@ from service.learner import Learner
 from service.model_store import ModelStore, Snapshot
 from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
-from service.transition_log import Layout, LogError, TransitionLog
+from service.transition_log import PROBE_EVERY_S, Layout, LogError, TransitionLog
 from service.validation import Validator
 from trainer.checkpoint import Checkpoint, CheckpointError, default_checkpoint_path, load_checkpoint
 
@@ -92,8 +92,8 @@ class Service:
         fail), or the online
         learner failed. Transitions, falls among them, then go unrecorded and unlearned,
         so mask queries are refused (fail closed) and readiness says not ready, with this
-        reason. A failing log is looked at again with a tiny write at most once a second
-        (`recheck_log`), so that a disk with room again brings the answers back."""
+        reason. A failing log is looked at again with a write probe (`recheck_log`, and
+        the writer's own), so that a disk with room again brings the answers back."""
         if self.log.broken is not None:
             return f"the transition log is broken: {self.log.broken}"
         if not self.log.healthy:
@@ -106,7 +106,7 @@ class Service:
                     '(POST /v1/learner {"restart": true})')
         return None
 
-    def recheck_log(self, every: float = 1.0) -> concurrent.futures.Future[None]:
+    def recheck_log(self, every: float = PROBE_EVERY_S) -> concurrent.futures.Future[None]:
         """The log's write probe (`TransitionLog.probe`), at most one per `every` seconds
         (readiness asks for one each time, 0): the one in flight or just done otherwise."""
         now = time.monotonic()

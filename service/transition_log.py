@@ -73,6 +73,9 @@ migrated on open (its records hold for every model, as they did)."""
 DB_NAME = "transitions.sqlite3"
 IDLE_CHECK_S = 1.0
 """How often an idle writer looks whether the log's files are still those it opened."""
+PROBE_EVERY_S = 0.25
+"""How often, while writes fail, a write probe looks whether they work again (the
+writer's own, and at most this often for the mask queries that ask)."""
 LOCK_NAME = "service.lock"
 GROUP_MAX_ROWS = 50_000
 """Most rows in one group commit (bounds one transaction's size and latency)."""
@@ -258,6 +261,8 @@ class _Chore:
     size: int
     """Bytes it writes (see `TransitionLog._wrote`)."""
     future: concurrent.futures.Future[None]
+    probe: bool = False
+    """A write probe: its failure is the one already said, not logged again."""
 
 
 def _size(b: TransitionBatch) -> int:
@@ -656,9 +661,18 @@ class TransitionLog:
 
     def _run(self) -> None:
         stop = False
+        probe_due = 0.0
         while not stop:
+            if self.write_error is not None and self.broken is None \
+                    and time.monotonic() >= probe_due:
+                # Writes fail: look again on its own as well (readiness and the mask
+                # queries ask too), so that room again is seen with nobody asking, and
+                # while only batches smaller than the failed one come (`_wrote`).
+                self._chore(self._probe_chore(_running_future()))
+                probe_due = time.monotonic() + PROBE_EVERY_S
             try:
-                item = self._queue.get(timeout=IDLE_CHECK_S)
+                item = self._queue.get(timeout=PROBE_EVERY_S if self.write_error is not None
+                                       else IDLE_CHECK_S)
             except queue.Empty:  # idle: are its files still there? (readiness asks)
                 with contextlib.suppress(LogError):
                     self._check_files()
@@ -692,13 +706,16 @@ class TransitionLog:
                     if not req.future.done():
                         req.future.set_exception(err)
 
-    def _failed(self, e: BaseException, size: int = 0) -> None:
-        """A write of `size` bytes failed (0: not one of the SQLite file's)."""
+    def _failed(self, e: BaseException, size: int = 0, probe: bool = False) -> None:
+        """A write of `size` bytes failed (0: not one of the SQLite file's); a `probe`'s
+        failure counts only when it says something new."""
         full = _no_space(e)
+        error = "no space left on the data dir's device" if full else f"{type(e).__name__}: {e}"
+        if probe and error == self.write_error:
+            return
         self.write_failures += 1
         self._needed = max(self._needed, size)
-        self.write_error = ("no space left on the data dir's device" if full
-                            else f"{type(e).__name__}: {e}")
+        self.write_error = error
         # A full disk is an operating condition, not a bug: no traceback for it.
         log.error("transition log write failed: %s", self.write_error, exc_info=not full)
 
@@ -728,7 +745,7 @@ class TransitionLog:
                     raise
             self._check_files()
         except Exception as e:
-            self._failed(e, chore.size)
+            self._failed(e, chore.size, chore.probe)
             chore.future.set_exception(LogError(str(e), _no_space(e)))
         except BaseException as e:  # pragma: no cover  (the writer must not die of it)
             log.exception("transition log chore failed")
@@ -750,10 +767,19 @@ class TransitionLog:
         """Does the log take writes again (after a failure)? A write as large as the largest
         that failed: a scratch row of that many bytes, committed (a rolled-back write could
         stay in the page cache and never meet the full disk), then deleted."""
+        fut: concurrent.futures.Future[None] = _running_future()
+        if self._closed:
+            fut.set_exception(LogError("the transition log is closed"))
+        else:
+            self._queue.put(self._probe_chore(fut))
+        return fut
+
+    def _probe_chore(self, fut: concurrent.futures.Future[None]) -> _Chore:
         size = max(1, self._needed)
-        return self._submit_chore(
-            [[("INSERT OR REPLACE INTO meta VALUES ('write_probe', zeroblob(?))", (size,))],
-             [("DELETE FROM meta WHERE key = 'write_probe'", ())]], size)
+        return _Chore([[("INSERT OR REPLACE INTO meta VALUES ('write_probe', zeroblob(?))",
+                         (size,))],
+                       [("DELETE FROM meta WHERE key = 'write_probe'", ())]], size, fut,
+                      probe=True)
 
     def quarantine(self, seqs: list[int], reason: str, scope: str | None
                    ) -> concurrent.futures.Future[None]:

@@ -889,15 +889,24 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     import os
     import sqlite3
 
+    from service.transition_log import LogError
+
     client = make_client()
     log = client.app.state.svc.log
-    real_insert = log._insert
+    real_insert, real_chore = log._insert, log._chore
 
     def full(conn: Any, rows: Any) -> None:
         raise sqlite3.OperationalError("database or disk is full")
 
+    def full_probe(chore: Any) -> None:  # the write probes meet the full disk too
+        if not chore.probe:
+            return real_chore(chore)
+        e = sqlite3.OperationalError("database or disk is full")
+        log._failed(e, chore.size, probe=True)
+        chore.future.set_exception(LogError(str(e), True))
+
     monkeypatch.setattr(log, "_insert", full)
-    monkeypatch.setattr(log, "probe", lambda: _failed_future())
+    monkeypatch.setattr(log, "_chore", full_probe)
     r = client.post("/v1/transitions", json=transitions(5), headers=AUTH)
     assert r.status_code == 507 and "disk is full" in r.json()["detail"], r.text
     ready = client.get("/health/ready")
@@ -908,8 +917,11 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     assert_masks_refused(client, "writes to the transition log fail: no space left")
     monkeypatch.setattr(log, "_insert", real_insert)
     monkeypatch.undo()
-    assert client.get("/health/ready").status_code == 200  # the probe write worked
+    # Room again, and nobody asks: the writer's own probe sees it, and the first mask
+    # query after it is answered.
+    wait_until(lambda: log.write_error is None, timeout=10)
     assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
+    assert client.get("/health/ready").status_code == 200  # the probe write worked
     # POST /v1/checkpoints on a full disk: 507, and the file written before is intact.
     assert client.post("/v1/checkpoints", json={"name": "c"}, headers=AUTH).status_code == 201
     folder = tmp_path / "data" / "checkpoints"
@@ -923,14 +935,6 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     assert r.status_code == 507 and r.headers["content-type"] == "application/problem+json"
     assert (folder / "c.safetensors").read_bytes() == before
     assert sorted(p.name for p in folder.iterdir()) == ["c.safetensors"]  # no temporary left
-
-
-def _failed_future() -> Any:
-    import concurrent.futures
-
-    fut: concurrent.futures.Future[None] = concurrent.futures.Future()
-    fut.set_exception(OSError("still full"))
-    return fut
 
 
 def test_7_a_client_that_hangs_up_mid_body_is_no_server_error(checkpoint: Path,
