@@ -9,10 +9,8 @@ clean shutdown commits everything queued before the process exits.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import functools
 import logging
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -26,7 +24,7 @@ from service.learner import Learner
 from service.model_store import ModelStore, Snapshot
 from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
-from service.transition_log import PROBE_EVERY_S, Layout, LogError, TransitionLog
+from service.transition_log import Layout, LogError, TransitionLog
 from service.validation import Validator
 from trainer.checkpoint import Checkpoint, CheckpointError, default_checkpoint_path, load_checkpoint
 
@@ -50,9 +48,6 @@ class Service:
     """Single-state mask queries, several to a forward pass (`service.coalesce`)."""
     _validator: Validator | None = field(init=False, default=None, repr=False)
     _checks: ThreadPoolExecutor = field(init=False, repr=False)
-    _probe: concurrent.futures.Future[None] | None = field(init=False, default=None,
-                                                           repr=False)
-    _probed_at: float = field(init=False, default=0.0, repr=False)
 
     def __post_init__(self) -> None:
         self.coalescer = MaskCoalescer(self.snapshot, self.refuse_out_of_domain,
@@ -89,30 +84,21 @@ class Service:
     def cannot_vouch(self) -> str | None:
         """Why the service cannot vouch for an answer now, or None: the transition log
         does not take writes (its files are gone, its writer stopped, or its writes
-        fail), or the online
-        learner failed. Transitions, falls among them, then go unrecorded and unlearned,
-        so mask queries are refused (fail closed) and readiness says not ready, with this
-        reason. A failing log is looked at again with a write probe (`recheck_log`, and
-        the writer's own), so that a disk with room again brings the answers back."""
+        fail), or the online learner failed. Transitions, falls among them, then go
+        unrecorded and unlearned, so mask queries are refused (fail closed) and readiness
+        says not ready, with this reason. While writes fail, the log's writer probes on
+        its own (`service.transition_log.PROBE_EVERY_S`), so a disk with room again brings the
+        answers back with nobody asking."""
         if self.log.broken is not None:
             return f"the transition log is broken: {self.log.broken}"
         if not self.log.healthy:
             return "the transition log writer is not running"
         if self.log.write_error is not None:
-            self.recheck_log()
             return f"writes to the transition log fail: {self.log.write_error}"
         if self.learner.state == "failed":  # its error read after: a restart clears it
             return (f"the online learner failed: {self.learner.last_error or 'restarting'} "
                     '(POST /v1/learner {"restart": true})')
         return None
-
-    def recheck_log(self, every: float = PROBE_EVERY_S) -> concurrent.futures.Future[None]:
-        """The log's write probe (`TransitionLog.probe`), at most one per `every` seconds
-        (readiness asks for one each time, 0): the one in flight or just done otherwise."""
-        now = time.monotonic()
-        if self._probe is None or (self._probe.done() and now - self._probed_at >= every):
-            self._probe, self._probed_at = self.log.probe(), now
-        return self._probe
 
     @property
     def refuse_out_of_domain(self) -> bool:

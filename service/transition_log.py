@@ -74,8 +74,8 @@ DB_NAME = "transitions.sqlite3"
 IDLE_CHECK_S = 1.0
 """How often an idle writer looks whether the log's files are still those it opened."""
 PROBE_EVERY_S = 0.25
-"""How often, while writes fail, a write probe looks whether they work again (the
-writer's own, and at most this often for the mask queries that ask)."""
+"""How often, while writes fail, the writer probes whether they work again (readiness
+probes at each call too)."""
 LOCK_NAME = "service.lock"
 GROUP_MAX_ROWS = 50_000
 """Most rows in one group commit (bounds one transaction's size and latency)."""
@@ -665,9 +665,9 @@ class TransitionLog:
         while not stop:
             if self.write_error is not None and self.broken is None \
                     and time.monotonic() >= probe_due:
-                # Writes fail: look again on its own as well (readiness and the mask
-                # queries ask too), so that room again is seen with nobody asking, and
-                # while only batches smaller than the failed one come (`_wrote`).
+                # Writes fail: look again on its own (readiness asks too), so that room
+                # again is seen with nobody asking, and while only batches smaller than
+                # the failed one come (`_wrote`).
                 self._chore(self._probe_chore(_running_future()))
                 probe_due = time.monotonic() + PROBE_EVERY_S
             try:

@@ -36,8 +36,7 @@ async def ready(request: Request) -> Health | JSONResponse:
     if svc.log.healthy and svc.log.write_error is not None:
         # Look again with a tiny write: a disk that has room again makes the service ready.
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(asyncio.wrap_future(svc.recheck_log(every=0.0)),
-                                   PROBE_TIMEOUT_S)
+            await asyncio.wait_for(asyncio.wrap_future(svc.log.probe()), PROBE_TIMEOUT_S)
     why = svc.cannot_vouch()  # what also refuses mask queries
     if why is not None:
         return JSONResponse({"status": "not ready", "model_version": svc.store.version,
