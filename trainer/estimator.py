@@ -295,7 +295,7 @@ class MaskResult:
 
 def answer(safety: np.ndarray, threshold: float | np.ndarray,
            out_of_domain: np.ndarray | None = None,
-           reasons: Sequence[str | None] | Callable[[], Sequence[str | None]] | None = None,
+           reasons: Callable[[], Sequence[str | None]] | None = None,
            q: np.ndarray | None = None) -> MaskResult:
     """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
 
@@ -311,8 +311,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     action, included); a client that applies its own threshold to
     `safety` is refused too. The fallback stays the network's least unsafe action
     at the state (no better guess exists; a controller must not rely on it).
-    `reasons` says why, per state: the strings, or a function that spells them
-    when `MaskResult.reasons` is first read.
+    `reasons` says why, per state: a function that spells them when
+    `MaskResult.reasons` is first read (`MaskResult.explain`).
     """
     if isinstance(threshold, np.ndarray) and threshold.ndim and threshold.shape != (
             safety.shape[0], 1):
@@ -345,8 +345,7 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
         fallback=fallback,
         state_value=reduce(np.add, columns) / safety.dtype.type(len(columns)),
         out_of_domain=out_of_domain,
-        explain=None if reasons is None else reasons if callable(reasons) else partial(
-            tuple, reasons),
+        explain=reasons,
     )
 
 

@@ -74,17 +74,17 @@ def convergence_level(env_id: str, episode_steps: int | None) -> tuple[float | N
     it was registered for (`episode_steps`; None: the env's own length). A return level
     does not carry over to other lengths, and no scaling is right for every reward, so
     there is then none (the run sets its own, ``--convergence-level``)."""
-    spec = _registered(env_id)
-    if spec.reward_threshold is None:
+    level, spec = reward_threshold(env_id), _registered(env_id)
+    if level is None:
         return None, (f"none: {env_id} declares no reward_threshold (Gymnasium's EnvSpec) "
                       "and the run set none (--convergence-level)")
     if episode_steps is not None and episode_steps != spec.max_episode_steps:
         own = (f"its {spec.max_episode_steps}-step episodes" if spec.max_episode_steps
                else "episodes of its own length")
-        return None, (f"none: {env_id}'s reward_threshold {spec.reward_threshold:g} is for "
+        return None, (f"none: {env_id}'s reward_threshold {level:g} is for "
                       f"{own}, this run's last {episode_steps} steps (max_episode_steps), "
                       "and the run set none (--convergence-level)")
-    return float(spec.reward_threshold), f"{env_id}'s reward_threshold"
+    return level, f"{env_id}'s reward_threshold"
 
 
 @contextmanager
