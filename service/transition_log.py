@@ -292,6 +292,19 @@ def _connect(path: Path) -> sqlite3.Connection:
     return conn
 
 
+def _open_lock_file(path: Path) -> tuple[int, bool]:
+    """The lock file's descriptor, and whether this call made the file."""
+    while True:
+        try:
+            return os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644), True
+        except FileExistsError:
+            pass
+        try:
+            return os.open(path, os.O_RDWR), False
+        except FileNotFoundError:  # deleted between the two opens: try again
+            continue
+
+
 class TransitionLog:
     """The log of one data dir: open() it, append() batches, read with reader()."""
 
@@ -413,7 +426,9 @@ class TransitionLog:
         """
         if fcntl is None:  # pragma: no cover
             return
-        fds = [os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)]
+        path = self.directory / LOCK_NAME
+        fd, created = _open_lock_file(path)
+        fds = [fd]
         try:
             try:
                 self._lock(fds[0], lambda: os.pread(fds[0], 64, 0).decode(errors="replace"))
@@ -432,6 +447,8 @@ class TransitionLog:
             os.ftruncate(fds[0], 0)
             os.pwrite(fds[0], f"{os.getpid()}\n".encode(), 0)
         except BaseException:
+            if created:  # refused: leave no empty lock file behind to mislead the next reader
+                path.unlink(missing_ok=True)
             for fd in fds:
                 os.close(fd)
             raise
@@ -449,9 +466,12 @@ class TransitionLog:
                 who = holder().strip()
             except OSError:
                 who = ""
+            pid = f"pid {who}" if who else (
+                f"pid unknown: the {LOCK_NAME} that names it was deleted; `fuser -v "
+                f"{self.directory}` finds it")
             raise LogError(
                 f"{self.directory}: the data dir is in use by another service process "
-                f"(pid {who or 'unknown'}); give each process its own data dir"
+                f"({pid}); give each process its own data dir"
             ) from None
 
     def _release_lock(self) -> None:

@@ -213,8 +213,10 @@ def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
     # The lock is the data dir's own: deleting the file that names the holder (a "stale
     # lock", to an operator) lets no second process in.
     (tmp_path / "service.lock").unlink()
-    with pytest.raises(LogError, match="in use by another service process"):
+    with pytest.raises(LogError, match=r"in use by another service process \(pid unknown: "
+                                       r"the service.lock that names it was deleted"):
         other.open()
+    assert not (tmp_path / "service.lock").exists()  # the refused leaves no empty file behind
     log.close()
     other.open()  # released with the first
     other.close()

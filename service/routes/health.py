@@ -34,7 +34,8 @@ async def ready(request: Request) -> Health | JSONResponse:
     if svc is None or svc.store.current is None:
         return JSONResponse({"status": "not ready", "reason": "no model loaded yet"}, 503)
     if svc.log.healthy and svc.log.write_error is not None:
-        # Look again with a tiny write: a disk that has room again makes the service ready.
+        # Look again with a write as large as the largest that failed (`TransitionLog.probe`):
+        # a disk that has room again makes the service ready.
         with contextlib.suppress(Exception):
             await asyncio.wait_for(asyncio.wrap_future(svc.log.probe()), PROBE_TIMEOUT_S)
     why = svc.cannot_vouch()  # what also refuses mask queries
