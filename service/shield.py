@@ -21,7 +21,7 @@ import numpy as np
 
 from service.client import SafetyClient
 from trainer.estimator import MaskResult
-from trainer.limits import BLOCK_EVERY_ACTION, checked_threshold
+from trainer.limits import checked_threshold
 from trainer.system import SystemSpec
 from trainer.wrappers import say_if_nothing_is_allowed
 
@@ -36,9 +36,7 @@ class ServiceMaskSource:
         model = client.model()
         self.spec = SystemSpec.model_validate(model["spec"])
         say_if_nothing_is_allowed(f"the service at {client.base_url}", self.threshold,
-                                  # a service from before `vouched`: its threshold says it
-                                  bool(model.get("vouched",
-                                                 model["threshold"] < BLOCK_EVERY_ACTION)))
+                                  float(model["threshold"]), model.get("vouched"))
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         locs = [locations] if isinstance(locations, str) else list(locations)

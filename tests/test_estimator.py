@@ -263,6 +263,14 @@ def test_estimator_refuses_layers_that_do_not_fit_the_spec() -> None:
         Estimator(SPEC, [(np.zeros((4, 3), np.float32), np.zeros(3, np.float32))], "tanh")
 
 
+@pytest.mark.parametrize("margin", [-0.01, 1.01, math.nan, math.inf])
+def test_an_estimator_serves_only_a_margin_a_checkpoint_can_hold(margin: float) -> None:
+    layers = [(np.zeros((4, 2), np.float32), np.zeros(2, np.float32))]
+    with pytest.raises(ValueError, match=r"margin must be a number in \[0, 1\]"):
+        Estimator(SPEC, layers, "tanh", margin=margin)
+    assert Estimator(SPEC, layers, "tanh", margin=1.0).margin == 1.0
+
+
 def test_the_margin_serves_the_minimum_over_the_neighbourhood() -> None:
     # margin m: served Q(s) = min over s and s +- m * scale_i e_i of the network's Q.
     net = MemberMLP(1, SPEC.input_dim, (8, 8), 2, activation="tanh", out_tanh=True, seeds=[3])

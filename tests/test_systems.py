@@ -731,6 +731,32 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(
     with caplog.at_level("WARNING", logger="trainer.wrappers"):
         ServiceMaskSource(Served())  # type: ignore[arg-type]
     assert "the service at http://127.0.0.1:9 blocks every action" in caplog.text
+    assert "nothing vouches for its mask" in caplog.text
+
+
+def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # The threshold decides whether anything is allowed; what vouches for the mask only
+    # says why. A raw estimator (threshold -0.5, never calibrated) allows actions: no
+    # warning; a mask whose calibration passed at 1 blocks every action all the same.
+    from trainer.wrappers import say_if_nothing_is_allowed
+
+    def said(*args: object) -> str:
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="trainer.wrappers"):
+            say_if_nothing_is_allowed("src", *args)  # type: ignore[arg-type]
+        return caplog.text
+
+    assert said(None, -0.5, None) == said(None, 0.99, False) == said(0.5, 1.0, False) == ""
+    assert "served threshold 1): its calibration passed at that threshold" in said(None, 1.0,
+                                                                                    True)
+    assert "nothing vouches for its mask" in said(None, 1.0, False)
+    assert "as a checkpoint does that nothing vouches for" in said(None, 1.0, None)
+    assert "the threshold given, 1, blocks every action" in said(1.0, -0.5, True)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        EstimatorSource(load_estimator_of_tank())  # threshold -1: allows everything
+    assert "blocks every action" not in caplog.text
 
 
 def test_an_open_side_reaches_far_but_never_empties_the_domain() -> None:

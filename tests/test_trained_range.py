@@ -250,3 +250,24 @@ def test_a_copy_of_a_spec_with_other_bounds_judges_by_its_own() -> None:
     assert out is not None and out.tolist() == [True]
     assert narrow.monitor is not spec.monitor and spec.domain.outside(
         np.array([[0.0, 1.9]]), 0) is None
+
+
+def test_accuracy_on_the_grid_judges_the_answer_beyond_the_range_as_served() -> None:
+    # The heatmap's IoU and evaluate's table are one number: states beyond the trained
+    # range are answered all blocked, and counted so.
+    from trainer import load_estimator
+    from trainer.estimator import Estimator
+    from trainer.evaluation import evaluate, exact_truth, truth_accuracy
+    from trainer.groundtruth import blocked_accuracy, compute_ground_truth
+
+    est = load_estimator()
+    gt = compute_ground_truth()
+    narrow = Estimator(est.spec, est.layers, est.activation, est.threshold, est.margin,
+                       est.floor, est.spec.domain.within([-0.1, -1.0], [0.1, 1.0]))
+    ev = evaluate(narrow, gt)
+    assert ev.accuracy == truth_accuracy(narrow, exact_truth(gt), narrow.threshold)
+    res = narrow.query(gt.region.states(), "Upright")
+    assert res.out_of_domain is not None and res.out_of_domain.mean() > 0.5
+    blocked = ~res.mask.astype(bool).reshape(gt.blocked.shape)
+    assert ev.accuracy == blocked_accuracy(blocked, gt.blocked)
+    assert ev.accuracy.precision < evaluate(est, gt).accuracy.precision  # all blocked there

@@ -113,7 +113,7 @@ class FloorRecord(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     network: NetworkShape
-    margin: float = Field(ge=0.0, le=1.0, description="the floor's own served margin")
+    margin: float = Field(ge=0.0, le=MAX_MARGIN, description="the floor's own served margin")
     source_sha256: str | None = Field(
         default=None, description="the checkpoint the floor's network came from")
 

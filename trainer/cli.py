@@ -495,11 +495,6 @@ PASS_THROUGH: dict[str, tuple[str, PassThrough]] = {
 """name -> (help, handler) of the pass-through commands of the trainer."""
 
 
-def _calibration_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--calibration-episodes", type=int, default=CalibrationRule.episodes,
-                   help="shielded episodes per controller and start set (default "
-                        f"{CalibrationRule.episodes})")
-    add_grid_arguments(p)
 
 
 def build_parser(
@@ -534,7 +529,7 @@ def build_parser(
     t.add_argument("--no-calibrate", action="store_true",
                    help="skip the closed-loop calibration (the checkpoint then blocks "
                         "every action until calibrated)")
-    _calibration_args(t)
+    add_grid_arguments(t)
     t.set_defaults(func=cmd_train)
 
     c = sub.add_parser("calibrate", help="choose a checkpoint's served threshold in closed "
@@ -553,7 +548,7 @@ def build_parser(
                         "span of its replay core (a sample of the states it learned from, so "
                         "never wider) as its range, judge it and write it on that range")
     c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
-    _calibration_args(c)
+    add_grid_arguments(c)
     c.set_defaults(func=cmd_calibrate)
 
     e = sub.add_parser("evaluate", help="accuracy, closed-loop table and heatmap of a checkpoint")

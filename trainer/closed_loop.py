@@ -37,7 +37,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from trainer.estimator import Estimator, MaskResult, answer
-from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE, is_threshold
+from trainer.limits import (
+    BLOCK_EVERY_ACTION,
+    MAX_MARGIN,
+    THRESHOLD_RANGE,
+    is_margin,
+    is_threshold,
+)
 from trainer.monitor import Monitor, monitor_inputs
 from trainer.system import SystemSpec
 
@@ -342,7 +348,7 @@ def shielded_rollouts(
         all_blocked += int(res.all_blocked.sum())
         nxt = system.step(s, actions, idx)
         new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
-        fell = monitor.outputs_of(new_loc) < 0
+        fell = monitor.unsafe_at(new_loc)
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell
         fallen[idx[fell]] = True
@@ -471,19 +477,6 @@ DEFAULT_MARGINS: tuple[float, ...] = (
 )
 
 
-def add_grid_arguments(parser: argparse.ArgumentParser) -> None:
-    """The calibration grid's flags, --candidates and --margins (None when not given), of
-    every command that calibrates."""
-    def default(values: tuple[float, ...]) -> str:
-        return f"default: {len(values)} values, {min(values):g} ... {max(values):g}"
-
-    parser.add_argument("--candidates", type=float, nargs="+", metavar="TAU",
-                        help=f"thresholds the calibration tries ({default(DEFAULT_CANDIDATES)})")
-    parser.add_argument("--margins", type=float, nargs="+", metavar="M",
-                        help="margins the calibration tries, in scaled state units "
-                             f"({default(DEFAULT_MARGINS)})")
-
-
 @dataclass(frozen=True)
 class CalibrationRule:
     """The closed-loop rule that picks the served threshold and margin.
@@ -512,7 +505,7 @@ class CalibrationRule:
         if not self.candidates or not all(map(is_threshold, self.candidates)):
             raise ValueError(f"calibration candidates must be thresholds in [{low:g}, {high:g}], "
                              f"at least one: got {self.candidates}")
-        if not self.margins or not all(0.0 <= m <= MAX_MARGIN for m in self.margins):
+        if not self.margins or not all(is_margin(m) for m in self.margins):
             raise ValueError(f"calibration margins must be numbers in [0, {MAX_MARGIN:g}], at "
                              f"least one: got {self.margins}")
         if self.episodes < 1:
@@ -532,6 +525,27 @@ class CalibrationRule:
                 "episodes": self.episodes, "seed": self.seed, "controllers": sorted(CONTROLLERS),
                 "rule": "least over-blocking (margin, tau) with zero leaks (where a truth "
                         "exists) and zero shielded falls"}
+
+
+def add_grid_arguments(parser: argparse.ArgumentParser,
+                       episodes: int = CalibrationRule.episodes, given_only: bool = False
+                       ) -> None:
+    """The calibration rule's flags, of every command that calibrates: --calibration-episodes
+    (default `episodes`), --candidates and --margins (None when not given). `given_only`:
+    every flag is None when not given, for a command that fills those from its own
+    config (the experiment's --quick)."""
+    def default(values: tuple[float, ...]) -> str:
+        return f"default: {len(values)} values, {min(values):g} ... {max(values):g}"
+
+    parser.add_argument("--calibration-episodes", type=int, metavar="N",
+                        default=None if given_only else episodes,
+                        help=f"shielded episodes per controller and start set in calibration "
+                             f"(default {episodes})")
+    parser.add_argument("--candidates", type=float, nargs="+", metavar="TAU",
+                        help=f"thresholds the calibration tries ({default(DEFAULT_CANDIDATES)})")
+    parser.add_argument("--margins", type=float, nargs="+", metavar="M",
+                        help="margins the calibration tries, in scaled state units "
+                             f"({default(DEFAULT_MARGINS)})")
 
 
 @dataclass(frozen=True)

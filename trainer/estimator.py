@@ -26,7 +26,7 @@ from typing import Literal, NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from trainer.limits import checked_threshold
+from trainer.limits import MAX_MARGIN, checked_threshold, is_margin
 from trainer.nets import (
     ERROR_LOSSES,
     NP_ACTIVATIONS,
@@ -38,6 +38,7 @@ from trainer.nets import (
     padded_rows,
 )
 from trainer.system import Domain, SystemSpec
+from trainer.transitions import routes_to_unsafe
 
 ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
 
@@ -121,6 +122,38 @@ class UpdateRule:
     wrongly saturated region stuck (docs/SHIELD.md)."""
 
 
+def _logistic(q: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
+    """2 KL((target + 1) / 2 || (Q + 1) / 2), target = Q - err: the cross-entropy less
+    its minimum, 0 at Q = target."""
+    eps = 1e-7
+    p = ((q + 1.0) / 2.0).clamp(eps, 1.0 - eps)
+    t = ((q - err + 1.0) / 2.0).clamp(0.0, 1.0)
+    return 2.0 * (torch.xlogy(t, t) - torch.xlogy(t, p) + torch.xlogy(1.0 - t, 1.0 - t)
+                  - torch.xlogy(1.0 - t, 1.0 - p))
+
+
+@dataclass(frozen=True)
+class EstimatorLoss:
+    """An estimator loss (`UpdateRule.loss`): its value per transition and its derivative."""
+
+    value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    """(Q at the taken action, err = Q - target) -> the loss of each transition."""
+    derivative: Callable[[torch.Tensor], torch.Tensor]
+    """err -> d value / d Q, or d value / d (the output tanh's input) where
+    `pre_activation`."""
+    pre_activation: bool
+
+
+ESTIMATOR_LOSSES: dict[str, EstimatorLoss] = {
+    "mse": EstimatorLoss(lambda q, err: ERROR_LOSSES["mse"].value(err),
+                         ERROR_LOSSES["mse"].derivative, pre_activation=False),
+    # d KL / dQ = 2 err / (1 - Q^2) and dQ / dz = 1 - Q^2: at the tanh's input, 2 err.
+    "logistic": EstimatorLoss(_logistic, lambda err: 2.0 * err, pre_activation=True),
+}
+"""The one table of the estimator's losses (`UpdateRule.loss`) and their derivatives;
+`tests/test_nets.py` holds a training run with each to autograd and `torch.optim.Adam`."""
+
+
 PAPER_RULE = UpdateRule()
 """Eq. 11-12 exactly as the paper writes them."""
 DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP, loss="logistic")
@@ -157,7 +190,8 @@ def _loss_weights(batch: SafetyBatch, rule: UpdateRule) -> torch.Tensor | None:
     """(K, B) per-transition weights, normalised to mean 1 per member; None = uniform."""
     if rule.unsafe_weight == 1.0:
         return None
-    w = torch.where(batch.g_next < 0, rule.unsafe_weight, 1.0).to(batch.g_next.dtype)
+    w = torch.where(routes_to_unsafe(batch.g_next), rule.unsafe_weight, 1.0).to(
+        batch.g_next.dtype)
     return w / w.mean(dim=-1, keepdim=True)
 
 
@@ -165,7 +199,8 @@ def _loss_weights(batch: SafetyBatch, rule: UpdateRule) -> torch.Tensor | None:
 def estimator_loss(
     net: MemberMLP, batch: SafetyBatch, rule: UpdateRule = PAPER_RULE
 ) -> torch.Tensor:
-    """Per-member (weighted) MSE between Q(s, l, a) and the eq. 11 target; shape (K,)."""
+    """Per-member (weighted) loss (`UpdateRule.loss`) between Q(s, l, a) and the eq. 11
+    target; shape (K,)."""
     y = net(batch.inputs)
     err = _td_error(y, net, batch, rule)
     return _loss_values(y.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1), err,
@@ -175,14 +210,7 @@ def estimator_loss(
 def _loss_values(q: torch.Tensor, err: torch.Tensor, w: torch.Tensor | None,
                  rule: UpdateRule) -> torch.Tensor:
     """Per-member mean loss (K,) from Q at the taken action and err = Q - target."""
-    if rule.loss == "mse":
-        per = ERROR_LOSSES["mse"].value(err)
-    else:  # 2 KL((target + 1) / 2 || (Q + 1) / 2): the cross-entropy less its minimum
-        eps = 1e-7
-        p = ((q + 1.0) / 2.0).clamp(eps, 1.0 - eps)
-        t = ((q - err + 1.0) / 2.0).clamp(0.0, 1.0)
-        per = 2.0 * (torch.xlogy(t, t) - torch.xlogy(t, p) + torch.xlogy(1.0 - t, 1.0 - t)
-                     - torch.xlogy(1.0 - t, 1.0 - p))
+    per = ESTIMATOR_LOSSES[rule.loss].value(q, err)
     return (per if w is None else w * per).mean(dim=-1)
 
 
@@ -198,22 +226,20 @@ def estimator_update(
     before the step (None with `report` False: the gradient does not need the loss's
     value, and the logistic loss's value costs a dozen tensor operations).
 
-    The gradient is computed by hand (`MemberMLP.backward_into`): d/dQ of the
-    MSE is 2 w (Q - target) / B at the taken action and 0 elsewhere. `active`
-    (K,) bool excludes members without data: their gradient is exactly zero.
+    The gradient is computed by hand (`MemberMLP.backward_into`): the loss's
+    derivative (`ESTIMATOR_LOSSES`) times w / B at the taken action and 0 elsewhere.
+    `active` (K,) bool excludes members without data: their gradient is exactly zero.
     """
+    loss = ESTIMATOR_LOSSES[rule.loss]
     y, cache = net.forward_cached(batch.inputs)
     err = _td_error(y, net, batch, rule)
     w = _loss_weights(batch, rule)
     with torch.no_grad():
-        werr = err if w is None else w * err
-        # MSE: d/dQ = 2 w err / B. Logistic: the same expression is d/d(tanh input),
-        # since d KL / dQ = 2 err / (1 - Q^2) and dQ / dz = 1 - Q^2.
-        d_q = ERROR_LOSSES["mse"].derivative(werr) / err.shape[-1]
+        d_q = loss.derivative(err if w is None else w * err) / err.shape[-1]
         if active is not None:
             d_q = d_q * active.to(d_q.dtype).unsqueeze(-1)
         d_out = torch.zeros_like(y).scatter_(-1, batch.actions.unsqueeze(-1), d_q.unsqueeze(-1))
-    net.backward_into(cache, d_out, pre_activation=rule.loss == "logistic")
+    net.backward_into(cache, d_out, pre_activation=loss.pre_activation)
     optimizer.step()
     if not report:
         return None
@@ -410,8 +436,8 @@ class Estimator:
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
         self.threshold = checked_threshold(threshold, "threshold")
-        if not (margin >= 0.0 and np.isfinite(margin)):
-            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+        if not is_margin(margin):
+            raise ValueError(f"margin must be a number in [0, {MAX_MARGIN:g}], got {margin}")
         self.margin = float(margin)
         self._n_loc = spec.n_locations
         if self.layers[0][0].shape[0] != spec.input_dim:

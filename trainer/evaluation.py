@@ -3,7 +3,8 @@
 The region (default |theta| < 0.35, |omega| <= 2, 141 x 161 states, see
 `trainer.groundtruth.Region`) is where every figure and accuracy number of
 the project is measured. Positive = blocked: an (s, a) pair counts as
-predicted blocked when Q(s, Upright, a) <= threshold (eq. 15).
+predicted blocked where the served answer blocks it (eq. 15 at the threshold,
+Q(s, Upright, a) <= threshold; every action of a state out of the domain).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from trainer.closed_loop import (
     greedy_controller,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
-from trainer.estimator import Estimator, allowed
+from trainer.estimator import Estimator
 from trainer.groundtruth import (
     Accuracy,
     GroundTruth,
@@ -62,12 +63,13 @@ class Evaluation:
 def evaluate(
     estimator: Estimator, gt: GroundTruth | None = None, threshold: float | None = None
 ) -> Evaluation:
-    """Blocked-set precision, recall and IoU of `estimator` on the ground-truth grid."""
+    """Blocked-set precision, recall and IoU of `estimator`'s answer on the ground-truth
+    grid (`truth_accuracy`: its domain included), and its safety values there."""
     gt = gt or compute_ground_truth()
     tau = estimator.threshold if threshold is None else threshold
     safety = estimator.safety_values(gt.region.states(), SAFE_LOCATION)
-    safety = safety.reshape(*gt.blocked.shape)
-    return Evaluation(blocked_accuracy(~allowed(safety, tau), gt.blocked), safety, tau)
+    return Evaluation(truth_accuracy(estimator, exact_truth(gt), tau),
+                      safety.reshape(*gt.blocked.shape), tau)
 
 
 def pendulum_ground_truth(params: PendulumParams | None = None) -> GroundTruth:

@@ -60,10 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=None,
                    help="calibrate and roll out every masked member's final estimator "
                         "(default on)")
-    p.add_argument("--calibration-episodes", type=int,
-                   help=f"episodes per controller and start set in calibration (default "
-                        f"{d.calibration_episodes})")
-    add_grid_arguments(p)
+    add_grid_arguments(p, d.calibration_episodes, given_only=True)
     p.add_argument("--closed-loop-episodes", type=int,
                    help=f"episodes per controller and start set in the final report (default "
                         f"{d.closed_loop_episodes})")

@@ -27,6 +27,12 @@ F32_TINY = 2.0**-126
 """The smallest positive normal float32: a scale below it divides a state into inf."""
 
 
+def blocks_every_action(threshold: float) -> bool:
+    """Whether eq. 15 at `threshold` blocks every action at every state: no safety value
+    exceeds it (`BLOCK_EVERY_ACTION` or above)."""
+    return threshold >= BLOCK_EVERY_ACTION
+
+
 def is_threshold(value: float) -> bool:
     """Whether `value` can be a mask threshold: a number in `THRESHOLD_RANGE` (NaN is not)."""
     return THRESHOLD_RANGE[0] <= value <= THRESHOLD_RANGE[1]
@@ -36,6 +42,11 @@ def threshold_problem(value: float, name: str) -> str | None:
     """Why `value` cannot be the threshold `name`, naming it; None where it can."""
     low, high = THRESHOLD_RANGE
     return None if is_threshold(value) else f"{name} must be in [{low:g}, {high:g}], got {value!r}"
+
+
+def is_margin(value: float) -> bool:
+    """Whether `value` can be a served margin: a number in [0, `MAX_MARGIN`] (NaN is not)."""
+    return 0.0 <= value <= MAX_MARGIN
 
 
 def checked_threshold(value: object, name: str) -> float:

@@ -253,10 +253,15 @@ class Monitor:
         """Vectorised G: the outputs of an array of location indices."""
         return self.output_array[self._check_indices(indices)]
 
+    def unsafe_at(self, indices: np.ndarray) -> np.ndarray:
+        """Vectorised G(l) = -1 (`unsafe_mask`): whether each location index is unsafe."""
+        return self.unsafe_mask[self._check_indices(indices)]
+
     @property
     def safe_locations(self) -> tuple[str, ...]:
         """L_safe = {l | G(l) = 1}."""
-        return tuple(n for n, g in zip(self.locations, self.output_array, strict=True) if g == 1)
+        return tuple(n for n, bad in zip(self.locations, self.unsafe_mask, strict=True)
+                     if not bad)
 
     @property
     def unsafe_mask(self) -> np.ndarray:

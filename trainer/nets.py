@@ -66,8 +66,9 @@ ERROR_LOSSES: dict[str, ErrorLoss] = {
     "huber": ErrorLoss(lambda e: torch.where(e.abs() < 1.0, 0.5 * e * e, e.abs() - 0.5),
                        lambda e: e.clamp(-1.0, 1.0)),
 }
-"""The one table of error losses and their derivatives (the controller's TD loss and the
-estimator's MSE); `tests/test_nets.py` holds each derivative to autograd's."""
+"""The one table of error losses and their derivatives (the controller's TD loss; the
+estimator's MSE through `trainer.estimator.ESTIMATOR_LOSSES`); `tests/test_nets.py` holds
+each derivative to autograd's."""
 
 
 def member_forward(

@@ -42,10 +42,10 @@ import numpy as np
 
 from trainer.envs.gym_vector import check_spaces
 from trainer.estimator import Estimator, MaskResult
-from trainer.limits import BLOCK_EVERY_ACTION, checked_threshold
+from trainer.limits import blocks_every_action, checked_threshold
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec
-from trainer.transitions import wire_record
+from trainer.transitions import routes_to_unsafe, wire_record
 
 
 class MaskSource(Protocol):
@@ -84,21 +84,29 @@ MAX_UNSENT = 64
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
 
 
-def say_if_nothing_is_allowed(where: str, chosen: float | None, vouched: bool) -> None:
-    """Warn where a mask source blocks every action at every state, so that a shielded
-    controller is handed the fallback alone, the network's guess: at the threshold the
-    caller `chosen` (None: the served one), or because nothing vouches for the served
-    mask (`Checkpoint.vouches`; what `GET /v1/model` says as `vouched`)."""
+def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
+                              vouched: bool | None = None) -> None:
+    """Warn where a mask source blocks every action at every state (`blocks_every_action`
+    at the threshold in effect: `chosen` by the caller, else the `served` one), so that a
+    shielded controller is handed the fallback alone, the network's guess. `vouched`:
+    whether something vouches for the served mask, where the source says (`GET /v1/model`'s
+    `vouched`, `Checkpoint.vouches`); None where it does not (an estimator in process)."""
     if chosen is not None:
-        if chosen >= BLOCK_EVERY_ACTION:
+        if blocks_every_action(chosen):
             log.warning("%s: the threshold given, %g, blocks every action at every state, so "
                         "a shielded controller is handed the fallback alone, the network's "
                         "guess", where, chosen)
-    elif not vouched:
-        log.warning("%s blocks every action at every state: nothing vouches for its mask "
-                    "(not calibrated, or its calibration failed), so a shielded controller "
-                    "is handed the fallback alone, the network's guess, which no closed loop "
-                    "judged safe; calibrate the checkpoint before deploying it", where)
+        return
+    if not blocks_every_action(served):
+        return
+    why = {False: "nothing vouches for its mask (not calibrated, or its calibration failed)",
+           None: "as a checkpoint does that nothing vouches for (not calibrated, or its "
+                 "calibration failed)",
+           True: "its calibration passed at that threshold"}[vouched]
+    log.warning("%s blocks every action at every state (served threshold %g): %s, so a "
+                "shielded controller is handed the fallback alone, the network's guess, which "
+                "no closed loop judged safe; calibrate the checkpoint before deploying it",
+                where, served, why)
 
 
 class EstimatorSource:
@@ -109,10 +117,7 @@ class EstimatorSource:
         self.spec = estimator.spec
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
-        # An estimator served from a checkpoint nothing vouches for blocks every action
-        # (`Checkpoint.served_threshold`): its threshold is how it says so.
-        say_if_nothing_is_allowed("the estimator", self.threshold,
-                                  estimator.threshold < BLOCK_EVERY_ACTION)
+        say_if_nothing_is_allowed("the estimator", self.threshold, estimator.threshold)
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         return self.estimator.query(np.asarray(states, np.float64), locations if isinstance(
@@ -180,7 +185,7 @@ class _Tracker:
                                                        new)
             # A step after a fall (`terminate_on_fall` off) is no transition at all
             # (`Domain.TRANSITION_AT_UNSAFE`): not sent, and no refusal to warn of.
-            postable = live & (self.monitor.outputs_of(self.locations) > 0)
+            postable = live & ~self.monitor.unsafe_at(self.locations)
             skipped = int(np.count_nonzero(postable & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
@@ -394,7 +399,7 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         # may catch that and step again): no transition may skip a state. A copy: an env
         # that writes its next observation into the same array would make s equal s'.
         self._obs = np.array(obs)
-        fell = bool(g[0] < 0) and not self._fallen
+        fell = bool(routes_to_unsafe(g[0])) and not self._fallen
         self._fallen, self._stepped = self._fallen or fell, True
         self._check_location(info)
         terminated = bool(terminated) or (fell and self.terminate_on_fall)
@@ -486,9 +491,9 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         obs, rewards, terminated, truncated, info = self.env.step(actions)
         live = ~self._restart  # sub-envs whose step was a real transition, not a restart
         tracker = self.tracker
-        was_safe = tracker.monitor.outputs_of(tracker.locations) > 0
+        was_safe = ~tracker.monitor.unsafe_at(tracker.locations)
         g = tracker.step(self._obs, actions, obs, live)
-        fell = (g < 0) & was_safe & live
+        fell = routes_to_unsafe(g) & was_safe & live
         ended = np.asarray(terminated) | np.asarray(truncated)
         if (fell & ~ended).any():
             raise RuntimeError(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from trainer.transitions import routes_to_unsafe
+
 
 def episode_end(
     g_next: np.ndarray, steps: np.ndarray, max_steps: int,
@@ -16,7 +18,7 @@ def episode_end(
     terminated, once it has run `max_steps` steps (or the env truncates it):
     its last state is no failure, and its value is bootstrapped.
     """
-    fell = np.asarray(g_next) < 0
+    fell = routes_to_unsafe(np.asarray(g_next))
     terminated = fell | np.asarray(env_terminated)
     truncated = ~terminated & (np.asarray(env_truncated) | (np.asarray(steps) >= max_steps))
     return fell, terminated, truncated
