@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import http.client
+import sys
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -91,13 +92,24 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", default="http://127.0.0.1:8000")
     parser.add_argument("--token", default=None, help="the service's write token")
-    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=1000, help="control steps (>= 1)")
     parser.add_argument("--batch", type=int, default=50, help="transitions per POST")
     parser.add_argument("--epsilon", type=float, default=0.2, help="random action rate")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
     try:
         with SafetyClient(args.url, token=args.token) as client:
+            model = client.model()
+            if not model["vouched"]:
+                # Every action is then blocked: the loop would run on the fallback alone.
+                print(f"WARNING: nothing vouches for the mask the service at {args.url} "
+                      f"serves (GET /v1/model: vouched false; threshold {model['threshold']}): "
+                      "every action is blocked, and each step takes the fallback, the "
+                      "network's guess, which no closed loop judged safe. Calibrate the "
+                      "checkpoint (`safety-estimator calibrate`) before deploying it.",
+                      file=sys.stderr)
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
             learner = client.learner()
     except (OSError, http.client.HTTPException) as e:  # no service there, or no HTTP

@@ -1,13 +1,16 @@
-"""Asyncio client for controllers: the sync client's calls as coroutines, on httpx.
+"""Asyncio client for controllers: the sync client's queries, transitions, model, learner
+and readiness calls as coroutines, on httpx (the stream, the admin writes and NDJSON are
+the sync client's alone).
 
     from service.aclient import AsyncSafetyClient
     async with AsyncSafetyClient("http://127.0.0.1:8000", token="...") as c:
         m = await c.mask([0.05, -0.2], "Upright")
         ack = await c.post_transitions([transition(s, "Upright", 1, s2, "Upright")])
 
-Same documents, same errors (`ServiceError`), same batch-id rule as
-`service.client.SafetyClient`: a transition batch always carries an id, so a
-batch whose answer was lost is retried under it and stored once. One
+Same documents, same errors (`ServiceError`), same timeout (it bounds a whole
+call) and same batch-id rule as `service.client.SafetyClient`: a transition
+batch always carries an id, so a batch whose answer was lost is retried under
+it and stored once, and what a failed post raises names it (`e.batch_id`). One
 connection pool per client; safe to share between tasks of one event loop.
 """
 
@@ -20,7 +23,18 @@ from typing import Any
 
 import orjson
 
-from service.client import _JSON, Ack, Mask, ServiceError, _ack, _decoded, _mask, _masks, _query
+from service.client import (
+    _JSON,
+    Ack,
+    Mask,
+    ServiceError,
+    _ack,
+    _decoded,
+    _mask,
+    _masks,
+    _naming_batch,
+    _query,
+)
 
 
 class AsyncSafetyClient:
@@ -36,7 +50,8 @@ class AsyncSafetyClient:
         self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), headers=headers,
                                        timeout=timeout)
         self._errors = (httpx.TransportError,)
-        self.retries, self.backoff_s = retries, backoff_s
+        self._timeouts = (httpx.TimeoutException,)
+        self.timeout, self.retries, self.backoff_s = timeout, retries, backoff_s
 
     async def __aenter__(self) -> AsyncSafetyClient:
         return self
@@ -49,16 +64,27 @@ class AsyncSafetyClient:
 
     async def request(self, method: str, path: str, body: bytes | None = None,
                       content_type: str = "application/json", retry: bool = True) -> Any:
-        """One call; returns the decoded JSON, raises ServiceError for 4xx/5xx."""
+        """One call; returns the decoded JSON, raises ServiceError for an error status.
+
+        As the sync client's: connection errors are retried within `timeout`, which bounds
+        the whole call (TimeoutError past it); a timeout is not retried."""
         headers = {"Content-Type": content_type} if body is not None else {}
         attempts = 1 + (self.retries if retry else 0)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout
         for attempt in range(attempts):
             try:
-                resp = await self._http.request(method, path, content=body, headers=headers)
+                async with asyncio.timeout_at(deadline):
+                    resp = await self._http.request(method, path, content=body,
+                                                    headers=headers)
+            except self._timeouts as e:
+                raise TimeoutError(f"no answer within the client's timeout of "
+                                   f"{self.timeout} s ({type(e).__name__})") from e
             except self._errors:
-                if attempt + 1 >= attempts:
+                pause = self.backoff_s * (2**attempt)
+                if attempt + 1 >= attempts or loop.time() + pause >= deadline:
                     raise
-                await asyncio.sleep(self.backoff_s * (2**attempt))
+                await asyncio.sleep(pause)
                 continue
             return _decoded(resp.status_code, resp.content)
         raise AssertionError("unreachable")  # pragma: no cover
@@ -79,9 +105,15 @@ class AsyncSafetyClient:
 
     async def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                                batch_id: str | None = None) -> Ack:
-        """Commit a batch; retried on connection errors under the same batch id."""
-        doc = {"batch_id": batch_id or uuid.uuid4().hex, "transitions": list(transitions)}
-        return _ack(await self._post("/v1/transitions", doc))
+        """Commit a batch; retried on connection errors under the same batch id. Whatever
+        it raises carries that id (`e.batch_id`): send the batch again under it."""
+        batch_id = batch_id or uuid.uuid4().hex
+        try:
+            return _ack(await self._post("/v1/transitions", {
+                "batch_id": batch_id, "transitions": list(transitions)}))
+        except Exception as e:
+            _naming_batch(e, batch_id)
+            raise
 
     async def model(self) -> dict[str, Any]:
         return await self.request("GET", "/v1/model")
@@ -90,8 +122,9 @@ class AsyncSafetyClient:
         return await self.request("GET", "/v1/learner")
 
     async def ready(self) -> bool:
+        """Whether the service says it is ready (`/health/ready`: 200 and status "ready")."""
         try:
-            await self.request("GET", "/health/ready", retry=False)
-        except (ServiceError, *self._errors):
+            doc = await self.request("GET", "/health/ready", retry=False)
+        except (ServiceError, TimeoutError, *self._errors):
             return False
-        return True
+        return isinstance(doc, dict) and doc.get("status") == "ready"

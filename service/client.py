@@ -5,7 +5,10 @@ cheaper per call than a general HTTP library), JSON by orjson (numpy arrays
 may be passed as they are). Every transition batch gets a batch id (a
 random one unless given), so a batch whose answer was lost is simply sent
 again: the service stores it once. Reads and such batches are retried on
-connection errors; checkpoint writes and reloads are not.
+connection errors; checkpoint writes and reloads are not. `timeout` bounds a
+whole call, its retries included, and a call that timed out is not sent again
+(a stalled service would only get more load). A call that fails raises: no
+error is ever read as an answer, so a controller never mistakes one for a mask.
 
     from service.client import SafetyClient, transition
     with SafetyClient("http://127.0.0.1:8000", token="...") as c:
@@ -17,6 +20,7 @@ connection errors; checkpoint writes and reloads are not.
 from __future__ import annotations
 
 import http.client
+import operator
 import time
 import urllib.parse
 import uuid
@@ -28,25 +32,58 @@ import numpy as np
 import orjson
 
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
+from trainer.limits import checked_threshold
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
 __all__ = ["Ack", "Mask", "SafetyClient", "ServiceError", "StreamClient", "transition"]
 
 _JSON = orjson.OPT_SERIALIZE_NUMPY
+KEEPALIVE_IDLE_S = 4.0
+"""A connection idle longer than this is opened afresh: uvicorn closes an idle keep-alive
+connection after 5 s, and a request written into one it closed fails."""
 
 
 def _query(threshold: float | None, **fields: Any) -> dict[str, Any]:
-    """A mask query document; the threshold only when one is given (else the model's)."""
-    return fields if threshold is None else {**fields, "threshold": threshold}
+    """A mask query document; the threshold only when one is given (else the model's).
+
+    ValueError for a threshold the service would refuse, and for a NaN or infinite state
+    value: JSON has neither, and orjson would write null, so a NaN threshold would go out
+    as "no threshold" and be answered at the served one."""
+    for name in ("state", "states"):
+        if name in fields and not _all_finite(fields[name]):
+            raise ValueError(f"{name} contains NaN or infinite values, which JSON cannot "
+                             "carry: no mask answers for a state not measured")
+    return fields if threshold is None else {
+        **fields, "threshold": checked_threshold(threshold, "threshold")}
+
+
+def _all_finite(values: Any) -> bool:
+    """False where `values` read as numbers hold a NaN or an infinity; True otherwise (what
+    does not read as numbers is the service's to refuse, naming what is wrong)."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        return True
+    return bool(np.isfinite(arr).all())
 
 
 class ServiceError(Exception):
-    """The service answered with an error status; `detail` is its explanation."""
+    """The service answered with an error status, or with an answer that is not its JSON;
+    `detail` is its explanation."""
 
     def __init__(self, status: int, detail: Any) -> None:
         super().__init__(f"HTTP {status}: {detail}")
         self.status = status
         self.detail = detail
+
+
+def _naming_batch(e: BaseException, batch_id: str) -> None:
+    """`e` with the batch id it failed under (`e.batch_id`, and a note): the batch may have
+    been committed though its answer was lost, and sent again under that id it is stored
+    once (a new id would store it twice)."""
+    e.batch_id = batch_id  # type: ignore[attr-defined]
+    e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
+               f"batch_id={batch_id!r} (never under a new id), and it is stored once")
 
 
 @dataclass(frozen=True)
@@ -72,7 +109,11 @@ class Mask:
 
     def choose(self, preferred: int) -> int:
         """`preferred` if allowed, else the safest allowed action, else the fallback (the
-        network's least unsafe action: from a model that is not `vouched`, a guess)."""
+        network's least unsafe action: from a model that is not `vouched`, a guess).
+        ValueError for an index that is no action."""
+        if isinstance(preferred, bool) or not 0 <= operator.index(preferred) < len(self.mask):
+            raise ValueError(f"preferred must be an action index in [0, {len(self.mask)}), "
+                             f"got {preferred!r}")
         if self.mask[preferred]:
             return preferred
         allowed = self.allowed
@@ -93,9 +134,18 @@ def _masks(doc: dict[str, Any]) -> dict[str, Any]:
 
 
 def _decoded(status: int, data: bytes) -> Any:
-    """An answer's JSON; ServiceError with the problem's detail for a 4xx or 5xx."""
-    doc = orjson.loads(data) if data else None
-    if status >= 400:
+    """An answer's JSON; ServiceError for any other status than 2xx (with the problem's
+    detail, or the body's text where it is not JSON: a proxy's page, uvicorn's own 500)
+    and for a 2xx whose body is not JSON (nothing is read as an answer that is not one)."""
+    try:
+        doc = orjson.loads(data) if data else None
+    except orjson.JSONDecodeError:
+        text = data[:300].decode(errors="replace")
+        raise ServiceError(status, text if status >= 300 else
+                           f"the answer is not JSON: {text!r}") from None
+    if doc is None:
+        raise ServiceError(status, "the answer is empty")
+    if not 200 <= status < 300:
         raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc)
     return doc
 
@@ -122,6 +172,7 @@ class SafetyClient:
         self.retries = retries
         self.backoff_s = backoff_s
         self._conn: http.client.HTTPConnection | None = None
+        self._used = 0.0
 
     def __enter__(self) -> SafetyClient:
         return self
@@ -135,6 +186,8 @@ class SafetyClient:
             self._conn = None
 
     def _connection(self) -> http.client.HTTPConnection:
+        if self._conn is not None and time.monotonic() - self._used > KEEPALIVE_IDLE_S:
+            self.close()  # the service may have closed it: a fresh one, not a failed write
         if self._conn is None:
             cls = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
             self._conn = cls(self._host, self._port, timeout=self.timeout)
@@ -142,29 +195,61 @@ class SafetyClient:
 
     def request(self, method: str, path: str, body: bytes | None = None,
                 content_type: str = "application/json", retry: bool = True) -> Any:
-        """One call; returns the decoded JSON, raises ServiceError for 4xx/5xx."""
+        """One call; returns the decoded JSON, raises ServiceError for an error status.
+
+        Connection errors are retried (`retries`, unless `retry` is False) within
+        `timeout`, which bounds the whole call; a timeout is not retried."""
         headers = {"Accept": "application/json"}
         if body is not None:
             headers["Content-Type"] = content_type
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
+        deadline = time.monotonic() + self.timeout
         attempts = 1 + (self.retries if retry else 0)
         for attempt in range(attempts):
             try:
-                conn = self._connection()
-                conn.request(method, self._prefix + path, body=body, headers=headers)
-                resp = conn.getresponse()
-                data = resp.read()
-                if resp.getheader("connection", "").lower() == "close":
-                    self.close()
+                status, data = self._exchange(method, path, body, headers, deadline)
+            except TimeoutError:
+                self.close()
+                raise
             except (OSError, http.client.HTTPException):
                 self.close()
-                if attempt + 1 >= attempts:
+                pause = self.backoff_s * (2**attempt)
+                if attempt + 1 >= attempts or time.monotonic() + pause >= deadline:
                     raise
-                time.sleep(self.backoff_s * (2**attempt))
+                time.sleep(pause)
                 continue
-            return _decoded(resp.status, data)
+            return _decoded(status, data)
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def _exchange(self, method: str, path: str, body: bytes | None, headers: dict[str, str],
+                  deadline: float) -> tuple[int, bytes]:
+        """Send one request and read its answer, within `deadline` (time.monotonic)."""
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"no answer within the client's timeout of {self.timeout} s")
+        conn = self._connection()
+        conn.timeout = left
+        if conn.sock is not None:
+            conn.sock.settimeout(left)
+        try:
+            conn.request(method, self._prefix + path, body=body, headers=headers)
+        except TimeoutError:
+            raise
+        except OSError as sent:
+            # The service may answer before it has read the whole body and close (a 413
+            # for a body over its limit): its answer is there to read all the same.
+            try:
+                resp = conn.getresponse()
+            except (OSError, http.client.HTTPException):
+                raise sent from None
+        else:
+            resp = conn.getresponse()
+        data = resp.read()
+        self._used = time.monotonic()
+        if resp.will_close:
+            self.close()
+        return resp.status, data
 
     def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
         return self.request("POST", path, orjson.dumps(doc, option=_JSON), retry=retry)
@@ -184,14 +269,20 @@ class SafetyClient:
     # -- transitions
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None, ndjson: bool = False) -> Ack:
-        """Commit a batch; retried on connection errors under the same batch id."""
+        """Commit a batch; retried on connection errors under the same batch id. Whatever
+        it raises carries that id (`e.batch_id`): send the batch again under it."""
         batch_id = batch_id or uuid.uuid4().hex
         items = list(transitions)
-        if ndjson:
-            body = b"".join(orjson.dumps(t, option=_JSON) + b"\n" for t in items)
-            path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})
-            return _ack(self.request("POST", path, body, "application/x-ndjson"))
-        return _ack(self._post("/v1/transitions", {"batch_id": batch_id, "transitions": items}))
+        try:
+            if ndjson:
+                body = b"".join(orjson.dumps(t, option=_JSON) + b"\n" for t in items)
+                path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})
+                return _ack(self.request("POST", path, body, "application/x-ndjson"))
+            return _ack(self._post("/v1/transitions", {"batch_id": batch_id,
+                                                       "transitions": items}))
+        except Exception as e:
+            _naming_batch(e, batch_id)
+            raise
 
     # -- model, learner, operations
     def model(self) -> dict[str, Any]:
@@ -218,16 +309,18 @@ class SafetyClient:
         return self._post("/v1/model/reload", {"name": name}, retry=False)
 
     def ready(self) -> bool:
+        """Whether the service says it is ready (`/health/ready`: 200 and status "ready")."""
         try:
-            self.request("GET", "/health/ready", retry=False)
+            doc = self.request("GET", "/health/ready", retry=False)
         except (OSError, http.client.HTTPException, ServiceError):
             return False
-        return True
+        return isinstance(doc, dict) and doc.get("status") == "ready"
 
     def stream(self) -> StreamClient:
         """A WebSocket session on /v1/stream with the same token."""
         scheme = "wss" if self._https else "ws"
-        return StreamClient(f"{scheme}://{self._host}:{self._port}{self._prefix}/v1/stream",
+        host = f"[{self._host}]" if ":" in self._host else self._host  # an IPv6 address
+        return StreamClient(f"{scheme}://{host}:{self._port}{self._prefix}/v1/stream",
                             self.token, self.timeout)
 
 
@@ -286,5 +379,12 @@ class StreamClient:
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:
-        return _ack(self.call("transitions", {"batch_id": batch_id or uuid.uuid4().hex,
-                                              "transitions": list(transitions)}))
+        """Commit a batch (not retried); whatever it raises carries its batch id
+        (`e.batch_id`): send the batch again under it."""
+        batch_id = batch_id or uuid.uuid4().hex
+        try:
+            return _ack(self.call("transitions", {"batch_id": batch_id,
+                                                  "transitions": list(transitions)}))
+        except Exception as e:
+            _naming_batch(e, batch_id)
+            raise

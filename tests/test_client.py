@@ -1,0 +1,246 @@
+"""The sync and async clients against servers that misbehave: every failure raises, none
+is read as an answer, a call keeps to its timeout, and a lost batch keeps its id.
+
+The servers are real, on free loopback ports: a scripted one (`Scripted`) for answers the
+service never gives (a proxy's page, a stall, a dropped connection), and the service itself
+for its 413 on a body over its limit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http.server
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from service.aclient import AsyncSafetyClient
+from service.client import Mask, SafetyClient, ServiceError, transition
+from service.testing import ServerProcess, make_checkpoint
+
+Reply = Callable[[http.server.BaseHTTPRequestHandler], None]
+T = transition([0.1, 0.0], "Upright", 1, [0.1, 0.05], "Upright")
+
+
+def _send(status: int, body: bytes, content_type: str = "application/json",
+          extra: dict[str, str] | None = None) -> Reply:
+    def reply(h: http.server.BaseHTTPRequestHandler) -> None:
+        h.send_response(status)
+        h.send_header("Content-Type", content_type)
+        h.send_header("Content-Length", str(len(body)))
+        for k, v in (extra or {}).items():
+            h.send_header(k, v)
+        h.end_headers()
+        h.wfile.write(body)
+    return reply
+
+
+def _drop(h: http.server.BaseHTTPRequestHandler) -> None:
+    h.close_connection = True
+    h.connection.shutdown(socket.SHUT_RDWR)  # read the request, answer nothing
+
+
+class Scripted:
+    """An HTTP server on a free loopback port that answers every request with `reply`,
+    counting the requests it read."""
+
+    def __init__(self) -> None:
+        self.reply: Reply = _send(200, b'{"status": "ready"}')
+        self.requests = 0
+        outer = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def _any(self) -> None:
+                n = int(self.headers.get("Content-Length") or 0)
+                self.rfile.read(n)
+                outer.requests += 1
+                outer.reply(self)
+
+            do_GET = do_POST = _any  # noqa: N815
+
+            def log_message(self, *args: object) -> None:
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.server.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, args=(0.01,),
+                                       daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.fixture
+def fake() -> Iterator[Scripted]:
+    s = Scripted()
+    yield s
+    s.close()
+
+
+def _both(fake: Scripted, call: str, *args: object, **client: object) -> list[object]:
+    """What the sync and the async client's `call` return, or raise (the exception)."""
+    out: list[object] = []
+    with SafetyClient(fake.url, backoff_s=0.01, **client) as c:  # type: ignore[arg-type]
+        try:
+            out.append(getattr(c, call)(*args))
+        except Exception as e:
+            out.append(e)
+
+    async def go() -> object:
+        async with AsyncSafetyClient(fake.url, backoff_s=0.01, **client) as c:  # type: ignore[arg-type]
+            try:
+                return await getattr(c, call)(*args)
+            except Exception as e:
+                return e
+    out.append(asyncio.run(go()))
+    return out
+
+
+@pytest.mark.parametrize(("reply", "status", "says"), [
+    (_send(500, b"Internal Server Error", "text/plain"), 500, "Internal Server Error"),
+    (_send(502, b"<html><body>Bad Gateway</body></html>", "text/html"), 502, "Bad Gateway"),
+    (_send(200, b""), 200, "the answer is empty"),
+    (_send(200, b"<html>captive portal</html>", "text/html"), 200, "the answer is not JSON"),
+    (_send(307, b"", extra={"Location": "http://elsewhere/v1/mask"}), 307, "empty"),
+])
+def test_an_answer_that_is_not_the_services_is_an_error(
+        fake: Scripted, reply: Reply, status: int, says: str) -> None:
+    fake.reply = reply
+    for got in _both(fake, "mask", [0.1, -0.2], "Upright"):
+        assert isinstance(got, ServiceError), got
+        assert got.status == status and says in str(got.detail), got
+    for got in _both(fake, "ready"):
+        assert got is False
+
+
+def test_ready_is_true_only_when_the_service_says_ready(fake: Scripted) -> None:
+    assert _both(fake, "ready") == [True, True]
+    fake.reply = _send(200, b'{"status": "starting"}')
+    assert _both(fake, "ready") == [False, False]
+    fake.reply = _send(204, b"")
+    assert _both(fake, "ready") == [False, False]
+
+
+def test_the_timeout_bounds_the_whole_call_and_a_stall_is_not_sent_again(
+        fake: Scripted) -> None:
+    stalled = threading.Event()
+
+    def stall(h: http.server.BaseHTTPRequestHandler) -> None:
+        stalled.wait(10)
+
+    fake.reply = stall
+    try:
+        t0 = time.monotonic()
+        got = _both(fake, "mask", [0.1, -0.2], "Upright", timeout=0.5, retries=3)
+        assert all(isinstance(e, TimeoutError) for e in got), got
+        assert time.monotonic() - t0 < 2 * 0.5 + 1.0  # two calls of 0.5 s, not 4 tries each
+        assert fake.requests == 2  # one per client: not sent again into a stalled service
+    finally:
+        stalled.set()
+
+
+def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it(
+        fake: Scripted) -> None:
+    fake.reply = _drop
+    sync, asy = _both(fake, "post_transitions", [T])
+    for e in (sync, asy):
+        assert isinstance(e, Exception) and not isinstance(e, ServiceError), e
+        assert len(e.batch_id) == 32  # type: ignore[attr-defined]
+        assert any(e.batch_id in note for note in e.__notes__)  # type: ignore[attr-defined]
+    assert sync.batch_id != asy.batch_id  # type: ignore[attr-defined]
+    assert fake.requests == 8  # 1 + 3 retries each, all under the one id
+    fake.reply = _send(422, b'{"detail": "refused"}')
+    refused = _both(fake, "post_transitions", [T], "mine-1")
+    assert [e.batch_id for e in refused] == ["mine-1", "mine-1"]  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("threshold", [math.nan, math.inf, -math.inf, np.float64("nan"), 1.5])
+def test_a_threshold_json_cannot_carry_or_the_service_refuses_is_refused_before_sending(
+        fake: Scripted, threshold: float) -> None:
+    for got in _both(fake, "mask", [0.1, -0.2], "Upright", threshold) + _both(
+            fake, "masks", [[0.1, -0.2]], "Upright", threshold):
+        assert isinstance(got, ValueError) and "threshold must be in [-1, 1]" in str(got)
+    assert fake.requests == 0  # never sent: null would have read as "the served threshold"
+
+
+def test_a_state_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> None:
+    for got in _both(fake, "mask", [math.nan, 0.0], "Upright") + _both(
+            fake, "masks", np.array([[0.0, 0.0], [0.0, math.inf]]), "Upright"):
+        assert isinstance(got, ValueError) and "NaN or infinite" in str(got)
+    assert fake.requests == 0
+
+
+def test_choose_takes_only_an_action_index() -> None:
+    m = Mask(mask=[0, 1], safety=[-0.9, 0.5], all_blocked=False, fallback=1, state_value=0.0,
+             threshold=0.0, model_version=1, out_of_domain=False, reason=None)
+    assert m.choose(0) == 1 and m.choose(np.int64(1)) == 1
+    for bad in (-1, 2, True):
+        with pytest.raises(ValueError, match=r"action index in \[0, 2\)"):
+            m.choose(bad)
+
+
+def test_an_idle_connection_the_service_closed_is_not_written_into(
+        fake: Scripted, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.client as client
+
+    monkeypatch.setattr(client, "KEEPALIVE_IDLE_S", 0.05)
+    with SafetyClient(fake.url, retries=0) as c:
+        assert c.ready()
+        first = c._conn
+        time.sleep(0.1)
+        assert c.ready() and c._conn is not first  # a fresh connection, no failed write
+
+
+def test_the_stream_url_of_an_ipv6_host_is_bracketed(monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.client as client
+
+    seen = []
+    monkeypatch.setattr(client.StreamClient, "__init__",
+                        lambda self, url, token, timeout: seen.append(url))
+    SafetyClient("http://[::1]:8123").stream()
+    assert seen == ["ws://[::1]:8123/v1/stream"]
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """The service on a checkpoint nothing vouches for, with a small body limit."""
+    root = tmp_path_factory.mktemp("client")
+    ck = make_checkpoint(root / "ck.safetensors").path
+    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "20000"}
+    with ServerProcess(ck, root / "data", env=env, preloaded=True) as server:
+        yield server
+
+
+def test_a_body_over_the_limit_gets_the_services_413_not_a_reset(
+        service: ServerProcess) -> None:
+    # The service answers 413 before it reads such a body and closes: the client reads that
+    # answer instead of failing on the write (and a 413 is no reason to send it again).
+    with SafetyClient(service.url, token="tok") as c:
+        with pytest.raises(ServiceError) as big:
+            c.post_transitions([T] * 40_000)  # some 5 MB
+        assert big.value.status == 413 and "SAFETY_ESTIMATOR_MAX_BODY_BYTES" in str(
+            big.value.detail)
+        assert c.post_transitions([T]).count == 1  # and the client goes on
+
+
+def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
+        service: ServerProcess, capsys: pytest.CaptureFixture[str]) -> None:
+    from test_service_server import load_controller_loop
+
+    loop = load_controller_loop()
+    loop.main(["--url", service.url, "--token", "tok", "--steps", "3"])
+    out = capsys.readouterr()
+    assert "nothing vouches for the mask" in out.err and "3 steps" in out.out
+    with pytest.raises(SystemExit):
+        loop.main(["--url", service.url, "--steps", "0"])
+    assert "--steps must be >= 1, got 0" in capsys.readouterr().err
