@@ -154,6 +154,17 @@ def _ack(doc: Mapping[str, Any]) -> Ack:
     return Ack.model_validate({k: doc[k] for k in Ack.model_fields})
 
 
+def _early_answer(conn: http.client.HTTPConnection) -> http.client.HTTPResponse | None:
+    """The answer a service sent on `conn` before a request's write failed, if one is
+    there to read; None where the connection never came up or holds no answer."""
+    if conn.sock is None:
+        return None
+    try:
+        return conn.getresponse()
+    except (OSError, http.client.HTTPException):
+        return None
+
+
 class SafetyClient:
     """Synchronous client on one keep-alive connection (not thread-safe: one per thread)."""
 
@@ -236,13 +247,13 @@ class SafetyClient:
             conn.request(method, self._prefix + path, body=body, headers=headers)
         except TimeoutError:
             raise
-        except OSError as sent:
+        except OSError:
             # The service may answer before it has read the whole body and close (a 413
             # for a body over its limit): its answer is there to read all the same.
-            try:
-                resp = conn.getresponse()
-            except (OSError, http.client.HTTPException):
-                raise sent from None
+            early = _early_answer(conn)
+            if early is None:
+                raise
+            resp = early
         else:
             resp = conn.getresponse()
         data = resp.read()

@@ -264,8 +264,50 @@ HOOKS_MODULE = textwrap.dedent('''
     def failing(spec):
         raise RuntimeError("boom")
 
+    def stuck(spec):  # viable, yet nothing keeps it so
+        return ExactTruth(states=np.zeros((4, 2)), viable=np.ones(4, bool),
+                          blocked=np.ones((4, 3), bool), location="OnRail")
+
+    def loose(spec):  # not viable, yet an action is fine
+        return ExactTruth(states=np.zeros((4, 2)), viable=np.array([True, True, True, False]),
+                          blocked=np.zeros((4, 3), bool), location="OnRail")
+
+    def beyond(spec):  # x = 5 is beyond the rail's bounds [-3, 3]
+        return ExactTruth(states=np.array([[0.0, 0.0], [5.0, 0.0]]), viable=np.ones(2, bool),
+                          blocked=np.zeros((2, 3), bool), location="OnRail")
+
+    def where_the_monitor_is_not(spec):  # at x = 2 the monitor has left OnRail
+        return ExactTruth(states=np.array([[0.0, 0.0], [2.0, 0.0]]), viable=np.ones(2, bool),
+                          blocked=np.zeros((2, 3), bool), location="OnRail")
+
     def no_rollouts(spec):
         return 42
+
+    class Sim:
+        def __init__(self, spec, starts=None, step=None, max_steps=50):
+            self.spec, self.max_steps = spec, max_steps
+            self._starts, self._step = starts, step
+
+        def sample_starts(self, n, rng):
+            return self._starts(n) if self._starts else np.zeros((n, 2))
+
+        def step(self, states, actions, rows=None):
+            return self._step(states) if self._step else states + 0.01
+
+    def starts_as_a_list(spec):
+        return Sim(spec, starts=lambda n: [[0.0, 0.0]] * n)
+
+    def nan_starts(spec):
+        return Sim(spec, starts=lambda n: np.full((n, 2), np.nan))
+
+    def step_of_another_shape(spec):
+        return Sim(spec, step=lambda s: s[:, :1])
+
+    def step_that_fails(spec):
+        return Sim(spec, step=lambda s: 1 / 0)
+
+    def no_steps(spec):
+        return Sim(spec, max_steps=0)
 ''')
 
 
@@ -275,7 +317,16 @@ HOOKS_MODULE = textwrap.dedent('''
     ("truth:nothing_viable", "no state is viable"),
     ("truth:at_the_crash", "location 'Crashed' is unsafe"),
     ("truth:failing", "failed: RuntimeError: boom"),
+    ("truth:stuck", "4 viable states have every action blocked (the first: row 0"),
+    ("truth:loose", "1 states that are not viable have an action not blocked"),
+    ("truth:beyond", "1 of its 2 (state, location) pairs are outside the system's domain"),
+    ("truth:where_the_monitor_is_not", "(the first: row 1, "),
     ("rollouts:no_rollouts", "returned int, not an object with spec, max_steps"),
+    ("rollouts:starts_as_a_list", "sample_starts(3, rng) returned list, not a numpy array"),
+    ("rollouts:nan_starts", "sample_starts(3, rng) returned values that are not finite"),
+    ("rollouts:step_of_another_shape", "step(starts, action 0) returned shape (3, 1), not"),
+    ("rollouts:step_that_fails", "failed when tried on 3 starts: ZeroDivisionError"),
+    ("rollouts:no_steps", "max_steps must be an integer >= 1, got 0"),
 ])
 def test_what_a_hook_returns_is_checked_and_named(
         tmp_path: Path, hook: str, said: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -290,9 +341,8 @@ def test_what_a_hook_returns_is_checked_and_named(
     path.write_text(json.dumps({**SYSTEM, "hooks": {what: f"byo_bad_hooks:{fn}"}}))
     sys.path.insert(0, str(tmp_path))
     try:
-        system = load_system(path)
         with pytest.raises(ValueError, match="byo_bad_hooks") as info:
-            system.truth() if what == "truth" else system.rollouts()
+            load_system(path).load_code()  # what every command does before its work
         assert said in str(info.value)
         out = tmp_path / "x.safetensors"
         assert main(["train", "--system", str(path), "--episodes", "5", "--no-calibrate",

@@ -436,3 +436,24 @@ def test_train_takes_set_for_every_field_and_a_flag_given_beats_it(tmp_path: Pat
                      "--out", str(out)]) == 0
     ran = load_checkpoint(out).meta.provenance
     assert ran.config["episodes"] == 1 and ran.config["pendulum"]["start_omega_range"] == 0.02
+
+
+def test_a_failure_after_training_keeps_the_training(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Whatever fails once the episodes are run (a hook, a bug, Ctrl-C in calibration), the
+    # trained network is written, uncalibrated, so that `calibrate` can judge it later.
+    import trainer.cli as tcli
+    from trainer.checkpoint import load_checkpoint
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tcli, "calibrate_estimator", broken)
+    out = tmp_path / "kept.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["train", "--episodes", "2", "--quiet", "--out", str(out)])
+    assert f"the training is saved uncalibrated to {out}" in capsys.readouterr().err
+    ck = load_checkpoint(out)
+    assert ck.meta.provenance.episodes == 2 and ck.meta.calibration is None
+    assert not ck.vouches and ck.estimator().threshold == 1.0  # every action blocked

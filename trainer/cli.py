@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -51,7 +52,7 @@ from trainer.evaluation import (
 )
 from trainer.groundtruth import GroundTruth
 from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
-from trainer.loop import VARIANTS, Member, TrainConfig, core_range, train
+from trainer.loop import VARIANTS, Member, TrainConfig, TrainResult, core_range, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, is_the_pendulum, load_system, system_of
@@ -169,6 +170,27 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"recall {acc.recall:.3f}{none}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
+    command = shlex.join(["safety-estimator", *sys.argv[1:]])
+    basic = {"violation_episodes": violations, "mean_return_last50": last}
+    try:
+        return _calibrate_and_save(args, cfg, result, est, system, out, command, basic)
+    except BaseException:
+        # What follows training failed (a hook, a bug, Ctrl-C): the training is not lost.
+        try:
+            result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
+        except Exception as e:
+            print(f"the training could not be saved either: {e}", file=sys.stderr)
+        else:
+            print(f"the training is saved uncalibrated to {out} (every action blocked): "
+                  f"`safety-estimator calibrate {out}` judges it once what failed is mended",
+                  file=sys.stderr)
+        raise
+
+
+def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
+                        est: Estimator, system: System | None, out: Path, command: str,
+                        basic: dict[str, Any]) -> int:
+    """Train's calibration, closed-loop report and checkpoint of the trained member."""
     # Uncalibrated, nothing vouches for the mask: every action blocked until `calibrate`.
     served, margin, calibration = BLOCK_EVERY_ACTION, 0.0, None
     if args.no_calibrate:
@@ -189,10 +211,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     seed = 0 if calibration is None else cal.rule.report_seed
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, seed=seed,
                            params=cfg.pendulum, loaded=system)
-    metrics = checkpoint_metrics(est, report, cfg.mask_threshold, {
-        "violation_episodes": violations, "mean_return_last50": last}, system, cfg.pendulum)
-    result.save_member(0, out, shlex.join(["safety-estimator", *sys.argv[1:]]), served, margin,
-                       metrics, calibration)
+    metrics = checkpoint_metrics(est, report, cfg.mask_threshold, basic, system, cfg.pendulum)
+    result.save_member(0, out, command, served, margin, metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
 

@@ -144,7 +144,11 @@ class ExactTruth:
 def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
     """What makes `truth` no exact truth of `spec`'s system (None when it is one): arrays of
     other shapes or kinds, no state, no viable state (a leak check over nothing passes
-    every mask), states that are not finite, a location that is unknown or unsafe."""
+    every mask), states that are not finite, a location that is unknown or unsafe, a
+    verdict that contradicts itself (a viable state with every action blocked, a state
+    that is not viable with one that is not), and a (state, location) pair outside the
+    system's domain (there every action is answered blocked, whatever the network says:
+    the truth would judge the domain, not the mask)."""
     states, viable, blocked = (np.asarray(a) for a in (truth.states, truth.viable,
                                                           truth.blocked))
     n = states.shape[0] if states.ndim == 2 else -1
@@ -170,6 +174,62 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
             return f"location {name!r} is not one of the monitor's {monitor.locations}"
         if monitor.unsafe_mask[monitor.index(name)]:
             return f"location {name!r} is unsafe: no state there is viable"
+    stuck = viable & blocked.all(axis=1)
+    if stuck.any():
+        i = int(np.flatnonzero(stuck)[0])
+        return (f"{int(stuck.sum())} viable states have every action blocked (the first: row "
+                f"{i}, {spec.state_names} = {states[i].tolist()}): from a viable state some "
+                "action keeps the system viable, so this truth contradicts itself")
+    loose = ~viable & ~blocked.all(axis=1)
+    if loose.any():
+        i = int(np.flatnonzero(loose)[0])
+        return (f"{int(loose.sum())} states that are not viable have an action not blocked "
+                f"(the first: row {i}, {spec.state_names} = {states[i].tolist()}): from "
+                "such a state every action ends in failure, so every action is blocked there")
+    outside = spec.domain.outside(states.astype(np.float64), truth.locations(monitor))
+    if outside is not None and outside.any():
+        i = int(np.flatnonzero(outside)[0])
+        why = spec.domain.reasons(states.astype(np.float64), truth.locations(monitor),
+                                  outside)[i]
+        return (f"{int(outside.sum())} of its {n} (state, location) pairs are outside the "
+                f"system's domain, where every action is answered blocked (the first: row "
+                f"{i}, {why}): give the truth within the domain, each state at the location "
+                "the monitor is in there")
+    return None
+
+
+def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
+    """What makes `system` no simulator of `spec`'s system (None when it steps as one
+    must): a `max_steps` that is no count, starts or successors that are not finite
+    (n, n_state) arrays. Tried on `n` starts of its own (seed 0), each action once; it
+    may move the simulator, so try a copy of its own, not the one that then rolls out.
+    What its methods raise is named as theirs."""
+    if isinstance(system.max_steps, bool) or not isinstance(system.max_steps, int) or \
+            system.max_steps < 1:
+        return f"max_steps must be an integer >= 1, got {system.max_steps!r}"
+    shape = (n, spec.n_state)
+
+    def problem(what: str, value: Any) -> str | None:
+        if not isinstance(value, np.ndarray):
+            return f"{what} returned {type(value).__name__}, not a numpy array {shape}"
+        if value.shape != shape:
+            return f"{what} returned shape {value.shape}, not {shape} ({spec.state_names})"
+        if not np.issubdtype(value.dtype, np.number) or not np.isfinite(value).all():
+            return f"{what} returned values that are not finite numbers"
+        return None
+
+    try:
+        starts = system.sample_starts(n, np.random.default_rng(0))
+        bad = problem(f"sample_starts({n}, rng)", starts)
+        if bad:
+            return bad
+        for a in range(spec.n_actions):
+            bad = problem(f"step(starts, action {a})", system.step(
+                starts.copy(), np.full(n, a, dtype=np.int64), np.arange(n)))
+            if bad:
+                return bad
+    except Exception as e:
+        return f"its simulator failed when tried on {n} starts: {type(e).__name__}: {e}"
     return None
 
 
@@ -326,8 +386,8 @@ def shielded_rollouts(
     """
     monitor = est.spec.monitor
     names = est.spec.state_names
-    n = starts.shape[0]
     states = np.array(starts, dtype=np.float64)
+    n = states.shape[0]
     locations = (np.full(n, monitor.initial_index, dtype=np.int64) if start_locations is None
                  else np.array(start_locations, dtype=np.int64))
     alive = np.ones(n, dtype=bool)

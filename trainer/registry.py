@@ -168,9 +168,10 @@ class System:
 
     def load_code(self) -> None:
         """Import every module the system names, resolve every hook (callable, its
-        arguments) and call the truth and rollouts hooks once to check what they return,
-        so that a command fails at once, naming what is wrong, rather than after its first
-        work (a training run). The truth is kept (`memo`): every command needs it."""
+        arguments) and call the truth and rollouts hooks once to check what they return
+        (the simulator tried on a few starts, `check_rollouts`), so that a command fails at
+        once, naming what is wrong, rather than after its first work (a training run). The
+        truth is kept (`memo`): every command needs it."""
         for what, ref in self.hooks.model_dump().items():
             if ref:
                 _resolve(ref, what)
@@ -180,7 +181,11 @@ class System:
             import_env_module(self.spec.env_id)
         self.truth()
         if self.hooks.rollouts:
-            self.rollouts()
+            from trainer.closed_loop import check_rollouts
+
+            problem = check_rollouts(self.rollouts(), self.spec)  # a copy of its own
+            if problem:
+                raise ValueError(f"hook rollouts {self.hooks.rollouts!r}: {problem}")
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook; ValueError naming
