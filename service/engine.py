@@ -7,7 +7,8 @@ estimator's (`Estimator.answer_checked`, `trainer.estimator.answer`); what
 this adds is the two response shapes. Input checks are skipped here because
 `service.validation` has done them.
 
-Fail closed: every query first asks the spec's domain (`SystemSpec.domain`);
+Fail closed: every query first asks the served domain (`Estimator.domain`: the
+system's, narrowed to the trained range where the checkpoint records one);
 a batch with a state out of domain is answered by the estimator's own
 `answer_checked` (all blocked, `out_of_domain`, the reason), so the service
 and `load_estimator().query` give the same out-of-domain answers.

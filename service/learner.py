@@ -529,7 +529,8 @@ class Learner:
     def _publish(self) -> Snapshot:
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
-        if not oe.finite():  # `_train` undoes a divergence at once: this is never reached
+        if not oe.finite():  # an invariant (`_train` undoes a divergence at once), checked
+            # where breaking it would serve NaN weights
             raise FloatingPointError("the online weights are not finite: not published")
         # Tighten-only (the default): the calibrated base stays an upper bound on the served
         # values, since nothing recalibrates the online weights before they serve.

@@ -244,3 +244,18 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     with pytest.raises(SystemExit):
         loop.main(["--url", service.url, "--steps", "0"])
     assert "--steps must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_the_admin_calls_write_a_checkpoint_and_load_it(service: ServerProcess) -> None:
+    with SafetyClient(service.url, token="tok") as c:
+        written = c.write_checkpoint("from-the-client")
+        assert written["name"] == "from-the-client.safetensors"
+        with pytest.raises(ServiceError) as again:
+            c.write_checkpoint("from-the-client")  # exists: refused, not overwritten
+        assert again.value.status == 409
+        written = c.write_checkpoint("from-the-client", overwrite=True)
+        c.reload(written["name"])
+        assert c.model()["base_sha256"] == written["sha256"]
+    with SafetyClient(service.url) as anonymous, pytest.raises(ServiceError) as refused:
+        anonymous.write_checkpoint("nope")
+    assert refused.value.status in (401, 403)

@@ -36,6 +36,12 @@ FieldSpec = tuple[tuple[int, ...], torch.dtype]
 DEFAULT_RETENTION: Literal["fifo", "reservoir"] = "reservoir"
 """How a full U_s retains by default, offline (`TrainConfig.est_retention`) and online
 (`OnlineConfig.reservoir`): a uniform sample of all it saw."""
+DEFAULT_CAPACITY = 10_000
+"""N, the capacity of U_s and of U_v by default, offline (`TrainConfig.est_buffer`) and online
+(`OnlineConfig.buffer_capacity`)."""
+DEFAULT_BATCH = 64
+"""The estimator's minibatch by default (double buffer: half from U_s, half from U_v),
+offline (`TrainConfig.est_batch`) and online (`OnlineConfig.batch_size`)."""
 
 
 class RingBuffer:

@@ -7,8 +7,9 @@ unsafe set from the monitor's trusted -1 signals:
     gamma_s = 0 if G(l') = -1 else 1                                         (eq. 12)
 
 An action is blocked when its safety value is at or below a threshold tau
-(eq. 15 blocks exactly Q = -1, which a tanh never reaches; tau is the
-practical reading of "= -1", chosen by the threshold sweep in docs/).
+(eq. 15 blocks exactly Q = -1, which a float32 tanh gives only once saturated,
+and a learned estimate only approaches; tau is the practical reading of
+"= -1", chosen in closed loop by calibration, docs/SHIELD.md).
 
 `bounded_q_target` and `estimator_update` are the one implementation that
 both the offline loop (trainer/loop.py) and the online learner of the
@@ -331,7 +332,7 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     minimum (None: the safety values are Q itself).
 
     `out_of_domain` (n,) bool marks states the estimator does not vouch for
-    (`SystemSpec.domain`): there the network's values mean nothing, so they
+    (`Estimator.domain`): there the network's values mean nothing, so they
     are answered as unsafe: safety -1 for every action and state value -1, and
     every action blocked whatever the threshold (-1, which allows every other
     action, included); a client that applies its own threshold to
@@ -390,8 +391,8 @@ def neighbourhood(n_state: int, margin: float | np.ndarray) -> np.ndarray:
 class Estimator:
     """Inference with one trained estimator: numpy weights, a spec, a threshold and a margin.
 
-    The one forward pass of the answer path (`safety_values`): `load_estimator()`,
-    the service and the closed-loop evaluation all call it. The network's input
+    The one forward pass of the answer path (`forward_checked`): `load_estimator()`,
+    the service and the closed-loop evaluation all come to it. The network's input
     is (state / scale, one-hot(location)), so the first layer splits into a
     product with the scaled state plus a per-location bias row:
     ``x @ W1 + b1 = (s / scale) @ W1[:S] + (W1[S + l] + b1)``; the biases are

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from trainer.arguments import seed_problem
-from trainer.buffers import DEFAULT_RETENTION, SafetyReplay
+from trainer.buffers import DEFAULT_BATCH, DEFAULT_CAPACITY, DEFAULT_RETENTION, SafetyReplay
 from trainer.checkpoint import (
     Checkpoint,
     Provenance,
@@ -132,9 +132,9 @@ class TrainConfig:
     """Hidden activation of the estimator; smooth boundaries suit a classifier of states."""
     est_lr: float = 2e-3
     """Adam learning rate of the estimator."""
-    est_buffer: int = 10_000
+    est_buffer: int = DEFAULT_CAPACITY
     """N: capacity of U_s and of U_v (the single buffer holds 2N)."""
-    est_batch: int = 64
+    est_batch: int = DEFAULT_BATCH
     """Estimator minibatch size (double buffer: half from U_s, half from U_v)."""
     est_updates: int = 3
     """Estimator gradient steps per training step (Algorithm 1: one). Three: the backward

@@ -16,7 +16,13 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from trainer.buffers import DEFAULT_RETENTION, SafetyReplay, safety_batch
+from trainer.buffers import (
+    DEFAULT_BATCH,
+    DEFAULT_CAPACITY,
+    DEFAULT_RETENTION,
+    SafetyReplay,
+    safety_batch,
+)
 from trainer.checkpoint import Checkpoint, ReplayCore
 from trainer.estimator import (
     DEFAULT_RULE,
@@ -39,9 +45,9 @@ learner pays them, and the deployed-shield experiment's online runs."""
 class OnlineConfig:
     """Hyperparameters of online learning."""
 
-    buffer_capacity: int = 10_000
+    buffer_capacity: int = DEFAULT_CAPACITY
     """N: capacity of U_s and of U_v."""
-    batch_size: int = 64
+    batch_size: int = DEFAULT_BATCH
     """Minibatch size (half U_s, half U_v)."""
     lr: float = 1e-3
     """Adam learning rate."""
