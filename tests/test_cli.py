@@ -457,3 +457,21 @@ def test_a_failure_after_training_keeps_the_training(
     ck = load_checkpoint(out)
     assert ck.meta.provenance.episodes == 2 and ck.meta.calibration is None
     assert not ck.vouches and ck.estimator().threshold == 1.0  # every action blocked
+
+
+def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_fall(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # An untrained network on a system without a truth: its calibration can only fail on
+    # falls. The advice follows what the run shows, not one text for every failure.
+    ck = tmp_path / "cartpole0.safetensors"
+    assert cli.main(["init", "--system", "cartpole", "--out", str(ck)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "never.safetensors"
+    for tau, said in (("1", "steps had every action blocked and took the fallback"),
+                      ("-1", "every fall came through an action the mask allowed")):
+        assert cli.main(["calibrate", str(ck), "--out", str(out), "--candidates", tau,
+                         "--margins", "0", "--calibration-episodes", "3"]) == 2
+        text = capsys.readouterr().out
+        assert "calibration FAILED: no candidate" in text and said in text, text
+        assert f"the fewest falls came at margin 0 and tau {tau}" in text, text
+        assert not out.exists()

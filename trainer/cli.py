@@ -113,11 +113,25 @@ def _print_calibration(cal: Calibration) -> None:
                   "longer or more widely, or try more blocking candidates (higher "
                   "--candidates, larger --margins)")
     else:
-        print("calibration FAILED: no candidate (margin, threshold) keeps every shielded "
-              "controller from falling, without leaks where a truth exists. Where even the "
-              "most blocking candidates fall, look at the system's starts: from a start in "
-              "the hidden unsafe set every path fails, so no mask can keep it up; a start "
-              "distribution must lie in the viable set (docs/SYSTEMS.md)")
+        rep = cal.report
+        handed = sum(r.all_blocked_steps for by in rep.rollouts.values() for r in by.values())
+        print(f"calibration FAILED: no candidate (margin, threshold) keeps every shielded "
+              f"controller from falling, without leaks where a truth exists; the fewest "
+              f"falls came at margin {rep.margin:g} and tau {rep.threshold:g} (the check stops "
+              f"at a run's first fall)")
+        if handed:
+            print(f"there, {handed} steps had every action blocked and took the fallback, the "
+                  "network's least unsafe action, which no more blocking candidate changes: "
+                  "train longer or more widely, so that the network learns which action keeps "
+                  "those states up")
+        else:
+            print("there, every fall came through an action the mask allowed: train longer or "
+                  "more widely, or try more blocking candidates (higher --candidates, larger "
+                  "--margins)")
+        print("if a long training still fails so, look at the system's starts: from a start "
+              "in the hidden unsafe set every path fails, and no mask keeps it up (a start "
+              "distribution must lie in the viable set, docs/SYSTEMS.md). More "
+              "--calibration-episodes only finds rarer falls")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -203,8 +217,8 @@ def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: Trai
         served, margin = cal.served(cfg.mask_threshold, margin)
         if not cal.passed:
             print(f"the checkpoint blocks every action (threshold {served}) and records the "
-                  "failed calibration: calibrate it again (more --calibration-episodes, "
-                  "another grid, a longer training) before it can shield anything")
+                  "failed calibration: train longer, or calibrate it again on another grid, "
+                  "before it can shield anything")
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)
     # Held out: not the episodes the calibration judged (seed 0 without calibration).
