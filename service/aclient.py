@@ -29,6 +29,7 @@ from service.client import (
     Mask,
     ServiceError,
     _ack,
+    _checked_timeout,
     _decoded,
     _mask,
     _masks,
@@ -43,6 +44,8 @@ class AsyncSafetyClient:
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = 10.0, retries: int = 3, backoff_s: float = 0.2) -> None:
         import httpx  # the service's test extra and the Docker image carry it
+
+        timeout = _checked_timeout(timeout)
 
         headers = {"Accept": "application/json"}
         if token:

@@ -61,8 +61,10 @@ def _all_finite(values: Any) -> bool:
     """False where `values` read as numbers hold a NaN or an infinity; True otherwise (what
     does not read as numbers is the service's to refuse, naming what is wrong)."""
     try:
-        arr = np.asarray(values, dtype=np.float64)
+        arr = np.asarray(values)
     except (TypeError, ValueError, OverflowError):
+        return True
+    if arr.dtype.kind not in "fc":  # ints, or what is no number (None, text): not NaN
         return True
     return bool(np.isfinite(arr).all())
 
@@ -75,6 +77,15 @@ class ServiceError(Exception):
         super().__init__(f"HTTP {status}: {detail}")
         self.status = status
         self.detail = detail
+
+
+def _checked_timeout(timeout: float) -> float:
+    """`timeout` (seconds, a number > 0: it bounds a whole call), or ValueError naming it."""
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or \
+            not 0 < timeout < float("inf"):
+        raise ValueError(f"timeout must be a number of seconds > 0 (it bounds a whole call, "
+                         f"retries included), got {timeout!r}")
+    return float(timeout)
 
 
 def _naming_batch(e: BaseException, batch_id: str) -> None:
@@ -111,11 +122,15 @@ class Mask:
         """`preferred` if allowed, else the safest allowed action, else the fallback (the
         network's least unsafe action: from a model that is not `vouched`, a guess).
         ValueError for an index that is no action."""
-        if isinstance(preferred, bool) or not 0 <= operator.index(preferred) < len(self.mask):
+        try:
+            index = -1 if isinstance(preferred, bool) else operator.index(preferred)
+        except TypeError:
+            index = -1
+        if not 0 <= index < len(self.mask):
             raise ValueError(f"preferred must be an action index in [0, {len(self.mask)}), "
                              f"got {preferred!r}")
-        if self.mask[preferred]:
-            return preferred
+        if self.mask[index]:
+            return index
         allowed = self.allowed
         if not allowed:
             return self.fallback
@@ -154,6 +169,10 @@ def _ack(doc: Mapping[str, Any]) -> Ack:
     return Ack.model_validate({k: doc[k] for k in Ack.model_fields})
 
 
+READ_CHUNK = 1 << 16
+"""Bytes read from an answer's body at a time, each read against what is left of the call."""
+
+
 def _early_answer(conn: http.client.HTTPConnection) -> http.client.HTTPResponse | None:
     """The answer a service sent on `conn` before a request's write failed, if one is
     there to read; None where the connection never came up or holds no answer."""
@@ -179,7 +198,7 @@ class SafetyClient:
         self._port = url.port or (443 if self._https else 80)
         self._prefix = url.path.rstrip("/")
         self.token = token
-        self.timeout = timeout
+        self.timeout = _checked_timeout(timeout)
         self.retries = retries
         self.backoff_s = backoff_s
         self._conn: http.client.HTTPConnection | None = None
@@ -233,6 +252,26 @@ class SafetyClient:
             return _decoded(status, data)
         raise AssertionError("unreachable")  # pragma: no cover
 
+    def _read(self, conn: http.client.HTTPConnection, resp: http.client.HTTPResponse,
+              deadline: float) -> bytes:
+        """The answer's body, read in chunks against `deadline`: a service that trickles
+        its answer out cannot hold a call past its timeout."""
+        chunks = []
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"the answer took longer than the client's timeout of "
+                                   f"{self.timeout} s")
+            if conn.sock is not None:
+                conn.sock.settimeout(left)
+            chunk = resp.read1(READ_CHUNK)
+            if not chunk:
+                if resp.length:  # the service hung up before its Content-Length was sent
+                    raise http.client.IncompleteRead(b"".join(chunks), resp.length)
+                resp.close()  # read in full: the connection may take the next request
+                return b"".join(chunks)
+            chunks.append(chunk)
+
     def _exchange(self, method: str, path: str, body: bytes | None, headers: dict[str, str],
                   deadline: float) -> tuple[int, bytes]:
         """Send one request and read its answer, within `deadline` (time.monotonic)."""
@@ -256,7 +295,7 @@ class SafetyClient:
             resp = early
         else:
             resp = conn.getresponse()
-        data = resp.read()
+        data = self._read(conn, resp, deadline)
         self._used = time.monotonic()
         if resp.will_close:
             self.close()

@@ -467,8 +467,8 @@ class TransitionLog:
             except OSError:
                 who = ""
             pid = f"pid {who}" if who else (
-                f"pid unknown: the {LOCK_NAME} that names it was deleted; `fuser -v "
-                f"{self.directory}` finds it")
+                f"pid unknown: the {LOCK_NAME} that names it was deleted, or it is starting "
+                f"and has not written it yet; `fuser -v {self.directory}` finds it")
             raise LogError(
                 f"{self.directory}: the data dir is in use by another service process "
                 f"({pid}); give each process its own data dir"

@@ -280,6 +280,14 @@ HOOKS_MODULE = textwrap.dedent('''
         return ExactTruth(states=np.array([[0.0, 0.0], [2.0, 0.0]]), viable=np.ones(2, bool),
                           blocked=np.zeros((2, 3), bool), location="OnRail")
 
+    def gym_sim(spec):  # keeps its episodes' states: each try must start afresh
+        from trainer.envs.gym_vector import GymRollouts
+        return GymRollouts(spec.env_id, spec, 50)
+
+    def all_beyond(spec):
+        return ExactTruth(states=np.array([[5.0, 0.0], [-5.0, 0.0]]), viable=np.ones(2, bool),
+                          blocked=np.zeros((2, 3), bool), location="OnRail")
+
     def no_rollouts(spec):
         return 42
 
@@ -319,8 +327,8 @@ HOOKS_MODULE = textwrap.dedent('''
     ("truth:failing", "failed: RuntimeError: boom"),
     ("truth:stuck", "4 viable states have every action blocked (the first: row 0"),
     ("truth:loose", "1 states that are not viable have an action not blocked"),
-    ("truth:beyond", "1 of its 2 (state, location) pairs are outside the system's domain"),
-    ("truth:where_the_monitor_is_not", "(the first: row 1, "),
+    ("truth:all_beyond", "no viable state lies within the system's domain at its location "
+                         "(row 0, state_out_of_bounds: x = 5.0"),
     ("rollouts:no_rollouts", "returned int, not an object with spec, max_steps"),
     ("rollouts:starts_as_a_list", "sample_starts(3, rng) returned list, not a numpy array"),
     ("rollouts:nan_starts", "sample_starts(3, rng) returned values that are not finite"),
@@ -355,6 +363,46 @@ def test_what_a_hook_returns_is_checked_and_named(
         sys.modules.pop("byo_bad_hooks", None)
         if not had_env:
             _forget_rail_env()
+
+
+def test_a_simulator_that_keeps_its_episodes_passes_the_hook_check(tmp_path: Path) -> None:
+    (tmp_path / "byo_bad_hooks.py").write_text(HOOKS_MODULE)
+    (tmp_path / "byo_rail_env.py").write_text(ENV_MODULE)
+    had_env = "byo_rail_env" in sys.modules
+    path = tmp_path / "hooked.json"
+    path.write_text(json.dumps({**SYSTEM, "hooks": {"rollouts": "byo_bad_hooks:gym_sim"}}))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        load_system(path).load_code()  # each action tried on starts drawn afresh
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("byo_bad_hooks", None)
+        if not had_env:
+            _forget_rail_env()
+
+
+@pytest.mark.parametrize(("hook", "said"), [
+    ("beyond", "state_out_of_bounds: x = 5.0"),
+    ("where_the_monitor_is_not", "monitor_leaves_location"),
+])
+def test_a_truths_pairs_outside_the_domain_are_left_out_and_said(
+        tmp_path: Path, hook: str, said: str, caplog: pytest.LogCaptureFixture) -> None:
+    # Every action is answered blocked there, whatever the network says: such pairs would
+    # judge the domain, not the mask (a grid repeated at every safe location has them).
+    (tmp_path / "byo_bad_hooks.py").write_text(HOOKS_MODULE)
+    path = tmp_path / "hooked.json"
+    path.write_text(json.dumps({**{k: v for k, v in SYSTEM.items() if k != "env_id"},
+                                "hooks": {"truth": f"byo_bad_hooks:{hook}"}}))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        with caplog.at_level("WARNING", logger="trainer.registry"):
+            truth = load_system(path).truth()
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("byo_bad_hooks", None)
+    assert truth.states.tolist() == [[0.0, 0.0]]  # the pair inside, alone
+    assert "1 of the truth's 2 (state, location) pairs lie outside the system's domain" in \
+        caplog.text and f"(the first: row 1, {said}" in caplog.text, caplog.text
 
 
 def test_a_checkpoint_does_not_make_evaluate_import_its_env_module(

@@ -467,11 +467,31 @@ def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_f
     assert cli.main(["init", "--system", "cartpole", "--out", str(ck)]) == 0
     capsys.readouterr()
     out = tmp_path / "never.safetensors"
-    for tau, said in (("1", "steps had every action blocked and took the fallback"),
-                      ("-1", "every fall came through an action the mask allowed")):
+    for tau, said in (("1", "every fall took the fallback (every action blocked)"),
+                      ("-1", "falls came through an action the mask allowed")):
         assert cli.main(["calibrate", str(ck), "--out", str(out), "--candidates", tau,
                          "--margins", "0", "--calibration-episodes", "3"]) == 2
         text = capsys.readouterr().out
         assert "calibration FAILED: no candidate" in text and said in text, text
         assert f"the fewest falls came at margin 0 and tau {tau}" in text, text
         assert not out.exists()
+
+
+def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    import trainer.cli as tcli
+    from trainer.checkpoint import load_checkpoint
+
+    def print_until_the_last_line(*args: object, **kwargs: object) -> None:
+        if args and str(args[0]).startswith("checkpoint:"):
+            raise KeyboardInterrupt  # Ctrl-C as the last line is printed
+        builtins.print(*args, **kwargs)
+
+    monkeypatch.setattr(tcli, "print", print_until_the_last_line, raising=False)
+    out = tmp_path / "kept.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["train", "--episodes", "2", "--quiet", "--calibration-episodes", "2",
+                  "--candidates", "0.9", "--margins", "0", "--out", str(out)])
+    assert load_checkpoint(out).meta.calibration is not None  # the calibrated file stays

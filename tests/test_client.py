@@ -9,6 +9,7 @@ for its 413 on a body over its limit.
 from __future__ import annotations
 
 import asyncio
+import http.client
 import http.server
 import math
 import socket
@@ -52,14 +53,17 @@ class Scripted:
     def __init__(self) -> None:
         self.reply: Reply = _send(200, b'{"status": "ready"}')
         self.requests = 0
+        self.read_body = True
         outer = self
 
         class Handler(http.server.BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
 
             def _any(self) -> None:
-                n = int(self.headers.get("Content-Length") or 0)
-                self.rfile.read(n)
+                if outer.read_body:
+                    self.rfile.read(int(self.headers.get("Content-Length") or 0))
+                else:  # answer at once and hang up, as a service does on a body over its limit
+                    self.close_connection = True
                 outer.requests += 1
                 outer.reply(self)
 
@@ -164,6 +168,64 @@ def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it
     assert [e.batch_id for e in refused] == ["mine-1", "mine-1"]  # type: ignore[attr-defined]
 
 
+def test_a_trickled_answer_cannot_hold_a_call_past_its_timeout(fake: Scripted) -> None:
+    def trickle(h: http.server.BaseHTTPRequestHandler) -> None:
+        h.send_response(200)
+        h.send_header("Content-Type", "application/json")
+        h.send_header("Content-Length", "40")
+        h.end_headers()
+        for _ in range(40):
+            h.wfile.write(b" ")
+            h.wfile.flush()
+            time.sleep(0.1)
+
+    fake.reply = trickle
+    t0 = time.monotonic()
+    got = _both(fake, "mask", [0.1, -0.2], "Upright", timeout=0.5)
+    assert all(isinstance(e, TimeoutError) for e in got), got
+    assert time.monotonic() - t0 < 2 * 0.5 + 1.0  # not the 4 s the answer takes
+
+
+def test_an_answer_cut_short_is_a_connection_error_and_tried_again(fake: Scripted) -> None:
+    def cut(h: http.server.BaseHTTPRequestHandler) -> None:
+        h.send_response(200)
+        h.send_header("Content-Type", "application/json")
+        h.send_header("Content-Length", "100")
+        h.end_headers()
+        h.wfile.write(b'{"status": "re')
+        h.close_connection = True
+
+    fake.reply = cut
+    with SafetyClient(fake.url, backoff_s=0.01, retries=2) as c, \
+            pytest.raises(http.client.IncompleteRead):
+        c.model()
+    assert fake.requests == 3
+
+
+def test_a_413_sent_before_the_body_is_read_reaches_the_caller(
+        fake: Scripted, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.client as client
+
+    early = []
+    real = client._early_answer
+    monkeypatch.setattr(client, "_early_answer",
+                        lambda conn: early.append(1) or real(conn))  # type: ignore[func-returns-value]
+    fake.read_body = False
+    fake.reply = _send(413, b'{"detail": "body over 20000 bytes"}')
+    with SafetyClient(fake.url, backoff_s=0.01) as c, pytest.raises(ServiceError) as big:
+        c.post_transitions([T] * 40_000)  # some 5 MB: the write fails when the peer hangs up
+    assert big.value.status == 413 and "20000 bytes" in str(big.value.detail)
+    assert early and fake.requests == 1  # read from the failed write's connection, not resent
+
+
+@pytest.mark.parametrize("timeout", [None, 0, -1.0, math.inf, "10"])
+def test_a_timeout_that_bounds_nothing_is_refused_by_name(timeout: object) -> None:
+    with pytest.raises(ValueError, match="timeout must be a number of seconds > 0"):
+        SafetyClient("http://127.0.0.1:9", timeout=timeout)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="timeout must be a number of seconds > 0"):
+        AsyncSafetyClient("http://127.0.0.1:9", timeout=timeout)  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("threshold", [math.nan, math.inf, -math.inf, np.float64("nan"), 1.5])
 def test_a_threshold_json_cannot_carry_or_the_service_refuses_is_refused_before_sending(
         fake: Scripted, threshold: float) -> None:
@@ -178,13 +240,16 @@ def test_a_state_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> 
             fake, "masks", np.array([[0.0, 0.0], [0.0, math.inf]]), "Upright"):
         assert isinstance(got, ValueError) and "NaN or infinite" in str(got)
     assert fake.requests == 0
+    fake.reply = _send(422, b'{"detail": "body.state.0: Input should be a valid number"}')
+    for got in _both(fake, "mask", [None, 0.0], "Upright"):  # no number: the service says so
+        assert isinstance(got, ServiceError) and "valid number" in str(got.detail), got
 
 
 def test_choose_takes_only_an_action_index() -> None:
     m = Mask(mask=[0, 1], safety=[-0.9, 0.5], all_blocked=False, fallback=1, state_value=0.0,
              threshold=0.0, model_version=1, out_of_domain=False, reason=None)
     assert m.choose(0) == 1 and m.choose(np.int64(1)) == 1
-    for bad in (-1, 2, True):
+    for bad in (-1, 2, True, 1.0, "1"):
         with pytest.raises(ValueError, match=r"action index in \[0, 2\)"):
             m.choose(bad)
 

@@ -131,6 +131,13 @@ def test_all_blocked_takes_the_fallback_and_counts_it(setup) -> None:
                               np.random.default_rng(1))
     assert stats.falls == 10
     assert stats.all_blocked_steps >= 10
+    assert stats.fallback_falls == 10  # each fell on a step that took the fallback
+    # Through an allowed action instead: the leak band lets action 0 out.
+    leaky = OracleEstimator(leak_band=(-2.0, 2.0))
+    viable_starts = truth.states[truth.viable][:200]
+    stats = shielded_rollouts(leaky, system, lambda s, r, g: np.zeros(len(s), np.int64),  # type: ignore[arg-type]
+                              viable_starts, 0.0, np.random.default_rng(1))
+    assert stats.falls > 0 and stats.fallback_falls < stats.falls
 
 
 def test_rollouts_obey_the_served_answer_out_of_the_domain_too(setup) -> None:

@@ -214,7 +214,7 @@ def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
     # lock", to an operator) lets no second process in.
     (tmp_path / "service.lock").unlink()
     with pytest.raises(LogError, match=r"in use by another service process \(pid unknown: "
-                                       r"the service.lock that names it was deleted"):
+                                       r"the service.lock that names it was deleted, or it"):
         other.open()
     assert not (tmp_path / "service.lock").exists()  # the refused leaves no empty file behind
     log.close()

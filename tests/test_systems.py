@@ -748,8 +748,9 @@ def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(
         return caplog.text
 
     assert said(None, -0.5, None) == said(None, 0.99, False) == said(0.5, 1.0, False) == ""
-    assert "served threshold 1): its calibration passed at that threshold" in said(None, 1.0,
-                                                                                    True)
+    passed = said(None, 1.0, True)
+    assert "(served threshold 1, at which its calibration passed)" in passed
+    assert "calibrate the checkpoint" not in passed and "no closed loop" not in passed
     assert "nothing vouches for its mask" in said(None, 1.0, False)
     assert "as a checkpoint does that nothing vouches for" in said(None, 1.0, None)
     assert "the threshold given, 1, blocks every action" in said(1.0, -0.5, True)

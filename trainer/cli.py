@@ -114,20 +114,21 @@ def _print_calibration(cal: Calibration) -> None:
                   "--candidates, larger --margins)")
     else:
         rep = cal.report
-        handed = sum(r.all_blocked_steps for by in rep.rollouts.values() for r in by.values())
+        runs = [r for by in rep.rollouts.values() for r in by.values()]
+        falls, by_fallback = sum(r.falls for r in runs), sum(r.fallback_falls for r in runs)
         print(f"calibration FAILED: no candidate (margin, threshold) keeps every shielded "
               f"controller from falling, without leaks where a truth exists; the fewest "
               f"falls came at margin {rep.margin:g} and tau {rep.threshold:g} (the check stops "
               f"at a run's first fall)")
-        if handed:
-            print(f"there, {handed} steps had every action blocked and took the fallback, the "
-                  "network's least unsafe action, which no more blocking candidate changes: "
-                  "train longer or more widely, so that the network learns which action keeps "
-                  "those states up")
+        if falls and by_fallback == falls:
+            print("there, every fall took the fallback (every action blocked), the network's "
+                  "least unsafe action, which no more blocking candidate changes: train "
+                  "longer or more widely, so that the network learns which action keeps those "
+                  "states up")
         else:
-            print("there, every fall came through an action the mask allowed: train longer or "
-                  "more widely, or try more blocking candidates (higher --candidates, larger "
-                  "--margins)")
+            print(f"there, {falls - by_fallback} of {falls} falls came through an action the "
+                  "mask allowed: train longer or more widely, or try more blocking "
+                  "candidates (higher --candidates, larger --margins)")
         print("if a long training still fails so, look at the system's starts: from a start "
               "in the hidden unsafe set every path fails, and no mask keeps it up (a start "
               "distribution must lie in the viable set, docs/SYSTEMS.md). More "
@@ -186,9 +187,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     command = shlex.join(["safety-estimator", *sys.argv[1:]])
     basic = {"violation_episodes": violations, "mean_return_last50": last}
+    saved: list[Path] = []
     try:
-        return _calibrate_and_save(args, cfg, result, est, system, out, command, basic)
+        return _calibrate_and_save(args, cfg, result, est, system, out, command, basic, saved)
     except BaseException:
+        if saved:  # written in full: what failed after it must not replace it
+            raise
         # What follows training failed (a hook, a bug, Ctrl-C): the training is not lost.
         try:
             result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
@@ -203,8 +207,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
                         est: Estimator, system: System | None, out: Path, command: str,
-                        basic: dict[str, Any]) -> int:
-    """Train's calibration, closed-loop report and checkpoint of the trained member."""
+                        basic: dict[str, Any], saved: list[Path]) -> int:
+    """Train's calibration, closed-loop report and checkpoint of the trained member (added
+    to `saved` once written)."""
     # Uncalibrated, nothing vouches for the mask: every action blocked until `calibrate`.
     served, margin, calibration = BLOCK_EVERY_ACTION, 0.0, None
     if args.no_calibrate:
@@ -227,6 +232,7 @@ def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: Trai
                            params=cfg.pendulum, loaded=system)
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, basic, system, cfg.pendulum)
     result.save_member(0, out, command, served, margin, metrics, calibration)
+    saved.append(out)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import operator
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
@@ -143,12 +144,11 @@ class ExactTruth:
 
 def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
     """What makes `truth` no exact truth of `spec`'s system (None when it is one): arrays of
-    other shapes or kinds, no state, no viable state (a leak check over nothing passes
-    every mask), states that are not finite, a location that is unknown or unsafe, a
-    verdict that contradicts itself (a viable state with every action blocked, a state
-    that is not viable with one that is not), and a (state, location) pair outside the
-    system's domain (there every action is answered blocked, whatever the network says:
-    the truth would judge the domain, not the mask)."""
+    other shapes or kinds, no state, states that are not finite, a location that is
+    unknown or unsafe, no viable state within the domain (a leak check over nothing
+    passes every mask), and a verdict within the domain that contradicts itself (a viable
+    state with every action blocked, a state that is not viable with an action that is
+    not). Pairs outside the domain are not judged: `truth_in_domain` leaves them out."""
     states, viable, blocked = (np.asarray(a) for a in (truth.states, truth.viable,
                                                           truth.blocked))
     n = states.shape[0] if states.ndim == 2 else -1
@@ -174,38 +174,71 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
             return f"location {name!r} is not one of the monitor's {monitor.locations}"
         if monitor.unsafe_mask[monitor.index(name)]:
             return f"location {name!r} is unsafe: no state there is viable"
-    stuck = viable & blocked.all(axis=1)
+    inside = ~_outside_pairs(truth, spec)
+    if not (viable & inside).any():
+        return (f"no viable state lies within the system's domain at its location ("
+                f"{_outside_reason(truth, spec)}): a leak check over none would pass every "
+                "mask")
+    stuck = viable & blocked.all(axis=1) & inside
     if stuck.any():
         i = int(np.flatnonzero(stuck)[0])
         return (f"{int(stuck.sum())} viable states have every action blocked (the first: row "
                 f"{i}, {spec.state_names} = {states[i].tolist()}): from a viable state some "
                 "action keeps the system viable, so this truth contradicts itself")
-    loose = ~viable & ~blocked.all(axis=1)
+    loose = ~viable & ~blocked.all(axis=1) & inside
     if loose.any():
         i = int(np.flatnonzero(loose)[0])
         return (f"{int(loose.sum())} states that are not viable have an action not blocked "
                 f"(the first: row {i}, {spec.state_names} = {states[i].tolist()}): from "
                 "such a state every action ends in failure, so every action is blocked there")
-    outside = spec.domain.outside(states.astype(np.float64), truth.locations(monitor))
-    if outside is not None and outside.any():
-        i = int(np.flatnonzero(outside)[0])
-        why = spec.domain.reasons(states.astype(np.float64), truth.locations(monitor),
-                                  outside)[i]
-        return (f"{int(outside.sum())} of its {n} (state, location) pairs are outside the "
-                f"system's domain, where every action is answered blocked (the first: row "
-                f"{i}, {why}): give the truth within the domain, each state at the location "
-                "the monitor is in there")
     return None
+
+
+def _outside_pairs(truth: ExactTruth, spec: SystemSpec) -> np.ndarray:
+    """(N,) bool: the truth's (state, location) pairs outside the system's domain."""
+    out = spec.domain.outside(np.asarray(truth.states, dtype=np.float64),
+                              truth.locations(spec.monitor))
+    return np.zeros(len(truth.viable), dtype=bool) if out is None else out
+
+
+def _outside_reason(truth: ExactTruth, spec: SystemSpec) -> str:
+    """Why the first of the truth's pairs outside the domain is outside, with its row."""
+    out = _outside_pairs(truth, spec)
+    if not out.any():
+        return "every pair is inside"
+    i = int(np.flatnonzero(out)[0])
+    states = np.asarray(truth.states, dtype=np.float64)
+    return f"row {i}, {spec.domain.reasons(states, truth.locations(spec.monitor), out)[i]}"
+
+
+def truth_in_domain(truth: ExactTruth, spec: SystemSpec) -> tuple[ExactTruth, str | None]:
+    """`truth` (checked: `check_truth`) less its (state, location) pairs outside the
+    system's domain, and a sentence saying what was left out (None where nothing was).
+
+    There every action is answered blocked whatever the network says (a state beyond the
+    bounds, a location the monitor is not in with that state, as a grid repeated at every
+    safe location has), so judging such pairs would judge the domain, not the mask."""
+    out = _outside_pairs(truth, spec)
+    if not out.any():
+        return truth, None
+    said = (f"{int(out.sum())} of the truth's {len(out)} (state, location) pairs lie outside "
+            f"the system's domain, where every action is answered blocked, and are left out "
+            f"of its verdicts (the first: {_outside_reason(truth, spec)})")
+    return truth.take(np.flatnonzero(~out)), said
 
 
 def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
     """What makes `system` no simulator of `spec`'s system (None when it steps as one
     must): a `max_steps` that is no count, starts or successors that are not finite
-    (n, n_state) arrays. Tried on `n` starts of its own (seed 0), each action once; it
-    may move the simulator, so try a copy of its own, not the one that then rolls out.
-    What its methods raise is named as theirs."""
-    if isinstance(system.max_steps, bool) or not isinstance(system.max_steps, int) or \
-            system.max_steps < 1:
+    (n, n_state) arrays. Tried on `n` starts of its own (seed 0), drawn afresh before each
+    action's step (a simulator may keep its episodes' states, as `GymRollouts` does); it
+    may move the simulator, so try one made for the check, not the one that then rolls
+    out. What its methods raise is named as theirs."""
+    try:
+        max_steps = operator.index(system.max_steps)
+    except TypeError:
+        max_steps = 0
+    if isinstance(system.max_steps, bool) or max_steps < 1:
         return f"max_steps must be an integer >= 1, got {system.max_steps!r}"
     shape = (n, spec.n_state)
 
@@ -219,13 +252,11 @@ def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str |
         return None
 
     try:
-        starts = system.sample_starts(n, np.random.default_rng(0))
-        bad = problem(f"sample_starts({n}, rng)", starts)
-        if bad:
-            return bad
         for a in range(spec.n_actions):
-            bad = problem(f"step(starts, action {a})", system.step(
-                starts.copy(), np.full(n, a, dtype=np.int64), np.arange(n)))
+            starts = system.sample_starts(n, np.random.default_rng(0))
+            bad = problem(f"sample_starts({n}, rng)", starts) or problem(
+                f"step(starts, action {a})",
+                system.step(starts.copy(), np.full(n, a, dtype=np.int64), np.arange(n)))
             if bad:
                 return bad
     except Exception as e:
@@ -352,6 +383,9 @@ class RolloutStats:
     mean_length: float
     all_blocked_steps: int
     """Steps on which every action was blocked and the fallback was taken."""
+    fallback_falls: int = 0
+    """Of `falls`, those whose falling step took the fallback (every action blocked): a more
+    blocking mask cannot prevent them, only a network that ranks the actions better."""
 
     @property
     def fall_rate(self) -> float:
@@ -393,7 +427,7 @@ def shielded_rollouts(
     alive = np.ones(n, dtype=bool)
     fallen = np.zeros(n, dtype=bool)
     length = np.zeros(n, dtype=np.int64)
-    all_blocked = 0
+    all_blocked = fallback_falls = 0
     for _ in range(system.max_steps):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
@@ -409,6 +443,7 @@ def shielded_rollouts(
         nxt = system.step(s, actions, idx)
         new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
         fell = monitor.unsafe_at(new_loc)
+        fallback_falls += int(np.count_nonzero(fell & res.all_blocked))
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell
         fallen[idx[fell]] = True
@@ -418,7 +453,7 @@ def shielded_rollouts(
             break
     return RolloutStats(episodes=n, falls=int(fallen.sum()),
                         mean_length=float(length.mean()) if n else 0.0,
-                        all_blocked_steps=all_blocked)
+                        all_blocked_steps=all_blocked, fallback_falls=fallback_falls)
 
 
 def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator, monitor: Monitor

@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import json
+import logging
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +35,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from trainer.system import SystemSpec
+
+log = logging.getLogger(__name__)
 
 BUNDLED = ("inverse_pendulum", "tank", "cartpole")
 """Systems shipped in trainer/systems/, usable by name."""
@@ -193,13 +196,16 @@ class System:
         if not self.hooks.truth:
             return None
         if "truth" not in self.memo:
-            from trainer.closed_loop import ExactTruth, check_truth
+            from trainer.closed_loop import ExactTruth, check_truth, truth_in_domain
 
             truth = _returned(_call(self.hooks.truth, "truth", self.spec), ExactTruth,
                               self.hooks.truth, "truth")
             problem = check_truth(truth, self.spec)
             if problem:
                 raise ValueError(f"hook truth {self.hooks.truth!r}: {problem}")
+            truth, left_out = truth_in_domain(truth, self.spec)
+            if left_out:
+                log.warning("hook truth %r: %s", self.hooks.truth, left_out)
             self.memo["truth"] = truth
         return self.memo["truth"]
 

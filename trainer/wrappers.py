@@ -99,10 +99,14 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
         return
     if not blocks_every_action(served):
         return
-    why = {False: "nothing vouches for its mask (not calibrated, or its calibration failed)",
-           None: "as a checkpoint does that nothing vouches for (not calibrated, or its "
-                 "calibration failed)",
-           True: "its calibration passed at that threshold"}[vouched]
+    if vouched:
+        log.warning("%s blocks every action at every state (served threshold %g, at which its "
+                    "calibration passed): a shielded controller is handed the fallback alone, "
+                    "the network's least unsafe action, at every step", where, served)
+        return
+    why = ("nothing vouches for its mask (not calibrated, or its calibration failed)"
+           if vouched is False else "as a checkpoint does that nothing vouches for (not "
+           "calibrated, or its calibration failed)")
     log.warning("%s blocks every action at every state (served threshold %g): %s, so a "
                 "shielded controller is handed the fallback alone, the network's guess, which "
                 "no closed loop judged safe; calibrate the checkpoint before deploying it",
