@@ -28,15 +28,21 @@ Reply = Callable[[http.server.BaseHTTPRequestHandler], None]
 T = transition([0.1, 0.0], "Upright", 1, [0.1, 0.05], "Upright")
 
 
+def _head(h: http.server.BaseHTTPRequestHandler, status: int, length: int,
+          content_type: str = "application/json", extra: dict[str, str] | None = None) -> None:
+    """An answer's status line and headers, announcing `length` bytes of body."""
+    h.send_response(status)
+    h.send_header("Content-Type", content_type)
+    h.send_header("Content-Length", str(length))
+    for k, v in (extra or {}).items():
+        h.send_header(k, v)
+    h.end_headers()
+
+
 def _send(status: int, body: bytes, content_type: str = "application/json",
           extra: dict[str, str] | None = None) -> Reply:
     def reply(h: http.server.BaseHTTPRequestHandler) -> None:
-        h.send_response(status)
-        h.send_header("Content-Type", content_type)
-        h.send_header("Content-Length", str(len(body)))
-        for k, v in (extra or {}).items():
-            h.send_header(k, v)
-        h.end_headers()
+        _head(h, status, len(body), content_type, extra)
         h.wfile.write(body)
     return reply
 
@@ -170,10 +176,7 @@ def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it
 
 def test_a_trickled_answer_cannot_hold_a_call_past_its_timeout(fake: Scripted) -> None:
     def trickle(h: http.server.BaseHTTPRequestHandler) -> None:
-        h.send_response(200)
-        h.send_header("Content-Type", "application/json")
-        h.send_header("Content-Length", "40")
-        h.end_headers()
+        _head(h, 200, 40)
         for _ in range(40):
             h.wfile.write(b" ")
             h.wfile.flush()
@@ -188,10 +191,7 @@ def test_a_trickled_answer_cannot_hold_a_call_past_its_timeout(fake: Scripted) -
 
 def test_an_answer_cut_short_is_a_connection_error_and_tried_again(fake: Scripted) -> None:
     def cut(h: http.server.BaseHTTPRequestHandler) -> None:
-        h.send_response(200)
-        h.send_header("Content-Type", "application/json")
-        h.send_header("Content-Length", "100")
-        h.end_headers()
+        _head(h, 200, 100)
         h.wfile.write(b'{"status": "re')
         h.close_connection = True
 
