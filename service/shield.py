@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import partial
+from typing import Any
 
 import numpy as np
 
@@ -35,13 +36,26 @@ class ServiceMaskSource:
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
         model = client.model()
         self.spec = SystemSpec.model_validate(model["spec"])
-        say_if_nothing_is_allowed(f"the service at {client.base_url}", self.threshold,
-                                  float(model["threshold"]), model.get("vouched"))
+        self._served: tuple[Any, ...] = ()
+        self._read(model)
+
+    def _read(self, model: dict[str, Any]) -> None:
+        """Take the model's version, and warn where what it serves now allows nothing (once
+        per change of its served threshold or `vouched`: a version the learner publishes in
+        `replace` mode vouches for nothing, while a controller is running)."""
+        self._version = model.get("version")
+        served = (float(model["threshold"]), model.get("vouched"))
+        if served != self._served:
+            say_if_nothing_is_allowed(f"the service at {self.client.base_url}", self.threshold,
+                                      *served)
+        self._served = served
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         locs = [locations] if isinstance(locations, str) else list(locations)
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
+        if doc.get("model_version") != self._version:  # a new version: does it vouch?
+            self._read(self.client.model())
         outside = np.asarray(doc["out_of_domain"], dtype=bool)
         return MaskResult(safety=doc["safety"].astype(np.float32),
                           mask=doc["mask"].astype(np.int8),

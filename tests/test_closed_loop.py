@@ -29,7 +29,7 @@ from trainer.closed_loop import (
     starts_anywhere,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
-from trainer.estimator import Estimator, MaskResult, answer
+from trainer.estimator import Estimator, MaskResult, Served, answer
 from trainer.evaluation import closed_loop_setup
 from trainer.groundtruth import viable
 from trainer.limits import BLOCK_EVERY_ACTION
@@ -72,9 +72,8 @@ class OracleEstimator:
         q = self.safety_values(states, location)
         return q, q
 
-    def served_values(self, states: np.ndarray, location: object
-                      ) -> tuple[np.ndarray, np.ndarray, None]:
-        return (*self.values(states, location), None)  # every state in its domain
+    def served_values(self, states: np.ndarray, location: object) -> Served:
+        return Served(*self.values(states, location), None)  # every state in its domain
 
     def query(self, states: np.ndarray, location: object, threshold: float | None = None
               ) -> MaskResult:

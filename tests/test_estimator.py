@@ -524,6 +524,46 @@ def test_a_floor_bounds_the_served_values_and_the_fallback() -> None:
         Estimator(tank, [layer], "tanh", floor=floor)  # ... but not under a pendulum floor
 
 
+def test_under_a_floor_the_fallback_is_one_the_floor_permits() -> None:
+    """At theta = 0.35 (t = 1) the floor's Q = tanh([-3, 3]) allows action 1 alone; the
+    tighter network's tanh([-0.5, -3]) blocks both, and the served minimum ties them at
+    tanh(-3), so the old rule handed out action 0, which the calibrated floor blocks: the
+    fallback must be action 1."""
+    w_floor = np.zeros((SPEC.input_dim, 2), dtype=np.float32)
+    w_floor[0] = [-3.0, 3.0]  # theta = 0.35: Q = tanh([-3, 3])
+    w_own = np.zeros((SPEC.input_dim, 2), dtype=np.float32)
+    w_own[0] = [-0.5, -3.0]  # both below 0; action 0 the less unsafe
+    zero = np.zeros(2, dtype=np.float32)
+    floor = Estimator(SPEC, [(w_floor, zero)], "tanh", 0.0)
+    tight = floor.tightened([(w_own, zero)])
+    state = np.array([[0.35, 0.0]])
+    assert floor.query(state, "Upright").permitted.tolist() == [[False, True]]
+    res = tight.query(state, "Upright")
+    assert res.all_blocked.tolist() == [True] and res.fallback.tolist() == [1]
+    assert res.permitted.tolist() == [[False, True]]  # never more than the floor permits
+    # The same verdict where calibration judges it (one pass, any threshold).
+    from trainer.closed_loop import ExactTruth, boundary_safety
+
+    truth = ExactTruth(states=state, viable=np.array([True]), blocked=np.array([[True, False]]),
+                       location="Upright")
+    values = tight.served_values(state, "Upright")
+    assert values.floor is not None
+    b = boundary_safety(values.safety, truth, 0.0, values.q, values.outside, values.floor)
+    assert b.n_leaks == 0
+    assert boundary_safety(values.safety, truth, 0.0, values.q).n_leaks == 1  # without it
+    # A random pair of networks: what the tighter one permits is within the floor's.
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        layers = [(rng.normal(size=(SPEC.input_dim, 16)).astype(np.float32),
+                   rng.normal(size=16).astype(np.float32)),
+                  (rng.normal(size=(16, 2)).astype(np.float32) * 3, np.zeros(2, np.float32))]
+        over = Estimator(SPEC, layers, "tanh", 0.5).tightened(
+            [(w * rng.normal(), b) for w, b in layers])
+        states = rng.uniform([-0.5, -3.0], [0.5, 3.0], size=(2000, 2))
+        mine, theirs = over.query(states, "Upright"), over.floor.query(states, "Upright")  # type: ignore[union-attr]
+        assert not (mine.permitted & ~theirs.permitted).any(), seed
+
+
 def test_the_mask_rule_compares_in_the_values_precision_whatever_the_thresholds_type() -> None:
     # A value exactly float32(0.3), which lies above the float64 0.3: every spelling of the
     # threshold, scalar or per row, must give the same answer (the one the service gives

@@ -597,6 +597,11 @@ def test_online_versions_never_allow_what_the_base_blocks(
         assert (served <= ref).all()
         assert not (mask & ~(ref > 0.0)).any()  # nothing the base blocks is allowed
         assert (served < ref).any()  # and online learning did change the answers
+        # Nor handed out where every action is blocked: the fallback is one the base
+        # permits (allows, or its own fallback where it allows none).
+        base_permits = base.query(states, "Upright", 0.0).permitted
+        rows = np.flatnonzero(doc["all_blocked"])
+        assert rows.size and base_permits[rows, np.array(doc["fallback"])[rows]].all()
     else:
         assert (served > ref).any()  # the online network alone: no bound
     # A checkpoint written now serves exactly what this version serves: the file keeps

@@ -16,7 +16,7 @@ from service.shield import ServiceMaskSource
 from trainer import load_estimator
 from trainer.closed_loop import closed_loop
 from trainer.envs.tank import TankEnv, TankParams, TankRollouts, tank_dynamics, tank_truth
-from trainer.estimator import MaskResult, answer
+from trainer.estimator import MaskResult, Served, answer
 from trainer.registry import BUNDLED, bundled_path, load_system, parse_system
 from trainer.wrappers import EstimatorSource, SafetyMask, SafetyMaskVector
 
@@ -54,9 +54,8 @@ def test_from_a_viable_state_the_exact_tank_mask_never_spills() -> None:
                           for r in rows], dtype=np.float32)
             return q, q  # (served, Q at the state): no margin
 
-        def served_values(self, states: np.ndarray, loc: object
-                          ) -> tuple[np.ndarray, np.ndarray, None]:
-            return (*self.values(states, loc), None)  # every state in its domain
+        def served_values(self, states: np.ndarray, loc: object) -> Served:
+            return Served(*self.values(states, loc), None)  # every state in its domain
 
         def query(self, states: np.ndarray, loc: object, threshold: float) -> MaskResult:
             return answer(self.values(states, loc)[0], threshold)
@@ -732,6 +731,40 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(
         ServiceMaskSource(Served())  # type: ignore[arg-type]
     assert "the service at http://127.0.0.1:9 blocks every action" in caplog.text
     assert "nothing vouches for its mask" in caplog.text
+
+
+def test_a_running_service_source_says_when_a_new_version_vouches_for_nothing(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # `replace` mode: the learner publishes a network nothing vouches for while a
+    # controller runs; the source sees the new version in an answer and says so once.
+    spec = load_estimator().spec
+
+    class Publishing:
+        base_url = "http://127.0.0.1:9"
+        version, vouched, threshold, reads = 1, True, 0.925, 0
+
+        def model(self) -> dict:
+            self.reads += 1
+            return {"version": self.version, "threshold": self.threshold,
+                    "vouched": self.vouched, "spec": spec.to_json()}
+
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            n = len(states)
+            return {"safety": np.zeros((n, 2)), "mask": np.zeros((n, 2)),
+                    "all_blocked": np.ones(n, bool), "fallback": np.zeros(n, int),
+                    "state_value": np.zeros(n), "out_of_domain": np.zeros(n, bool),
+                    "reason": [None] * n, "model_version": self.version}
+
+    service = Publishing()
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        source = ServiceMaskSource(service)  # type: ignore[arg-type]
+        source.query(np.zeros((1, 2)), "Upright")
+        assert caplog.text == "" and service.reads == 1  # the same version: no new read
+        service.version, service.vouched, service.threshold = 2, False, 1.0
+        source.query(np.zeros((1, 2)), "Upright")
+        source.query(np.zeros((1, 2)), "Upright")
+    assert service.reads == 2
+    assert caplog.text.count("nothing vouches for its mask") == 1
 
 
 def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(

@@ -265,13 +265,17 @@ def test_the_loops_served_values_equal_the_estimators() -> None:
                                 torch.as_tensor(locations),
                                 torch.as_tensor(spec.scales(), dtype=torch.float32), 2)
         with torch.no_grad():
-            safety, q = served_values(est, floor, x, around)
+            safety, q, under = served_values(est, floor, x, around)
+        assert under is not None
         for k, margin in enumerate(margins):
             base = Estimator(spec, floor.member_arrays(k), "tanh", 0.0, margin)
             served = Estimator(spec, est.member_arrays(k), "tanh", 0.0, margin, base)
             want_safety, want_q = served.values(states[k:k + 1], int(locations[k]))
             np.testing.assert_allclose(safety[k].numpy(), want_safety[0], atol=2e-6)
             np.testing.assert_allclose(q[k].numpy(), want_q[0], atol=2e-6)
+            floor_safety, floor_q = base.values(states[k:k + 1], int(locations[k]))
+            np.testing.assert_allclose(under[0][k].numpy(), floor_safety[0], atol=2e-6)
+            np.testing.assert_allclose(under[1][k].numpy(), floor_q[0], atol=2e-6)
     assert not torch.equal(safety, q)  # the margins and the floor did change the values
 
 

@@ -37,7 +37,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from trainer.estimator import Estimator, MaskResult, answer
+from trainer.estimator import Estimator, MaskResult, Served, answer
 from trainer.limits import (
     BLOCK_EVERY_ACTION,
     MAX_MARGIN,
@@ -302,16 +302,18 @@ class ViableStates:
         self.rows = np.flatnonzero(truth.viable)
         self.part = truth.take(self.rows)
 
-    def values(self, est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(served safety values, Q, out of domain) at the viable states: the served
-        answer's own pass, domain included (`Estimator.served_values`), so that a viable
-        state out of the spec's domain is judged blocked, as it is served."""
-        return est.served_values(self.part.states, self.part.locations(est.spec.monitor))
+    def values(self, est: Estimator) -> Served:
+        """What the served answer is made of at the viable states (`Served`): its own pass,
+        domain included (`Estimator.served_values`), so that a viable state out of the
+        spec's domain is judged blocked, as it is served. (A stand-in estimator's plain
+        (safety, Q, out of domain) triple is taken too.)"""
+        got = est.served_values(self.part.states, self.part.locations(est.spec.monitor))
+        return got if isinstance(got, Served) else Served(*got)
 
-    def boundary(self, values: tuple[np.ndarray, np.ndarray, np.ndarray | None],
-                 threshold: float) -> BoundarySafety:
+    def boundary(self, values: Served, threshold: float) -> BoundarySafety:
         """`boundary_safety` of `values` (from `values`) at `threshold`."""
-        b = boundary_safety(values[0], self.part, threshold, values[1], values[2])
+        b = boundary_safety(values.safety, self.part, threshold, values.q, values.outside,
+                            values.floor)
         leaks = np.zeros(self.truth.viable.shape, dtype=bool)
         over = np.zeros(self.truth.viable.shape, dtype=bool)
         leaks[self.rows], over[self.rows] = b.leaks, b.over_blocked
@@ -319,12 +321,13 @@ class ViableStates:
 
 
 def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
-                    q: np.ndarray | None = None, out_of_domain: np.ndarray | None = None
-                    ) -> BoundarySafety:
+                    q: np.ndarray | None = None, out_of_domain: np.ndarray | None = None,
+                    floor: Served | None = None) -> BoundarySafety:
     """Leaks and over-blocking of eq. 15 at `threshold` for served safety values
     (N, n_actions); `q`: Q at the states, for the fallback (None: `safety` is Q);
-    `out_of_domain`: states answered all blocked (`trainer.estimator.answer`)."""
-    res = answer(safety, threshold, out_of_domain, q=q)
+    `out_of_domain`: states answered all blocked; `floor`: the floor's own values, which
+    bound the fallback (`trainer.estimator.answer`)."""
+    res = answer(safety, threshold, out_of_domain, q=q, floor=floor)
     viable = truth.viable
     leaks = (res.permitted & truth.blocked).any(axis=-1) & viable
     over = (~res.mask.astype(bool) & ~truth.blocked).any(axis=-1) & viable

@@ -263,8 +263,9 @@ def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     return safety > threshold
 
 
-def fallback_action(q: np.ndarray) -> np.ndarray:
-    """The one fallback rule: when every action is blocked, the least unsafe one.
+def fallback_action(q: np.ndarray, among: np.ndarray | None = None) -> np.ndarray:
+    """The one fallback rule: when every action is blocked, the least unsafe one (`among`
+    (n, n_actions) bool: only those actions, one at least per row; None: any).
 
     The action with the highest Q(s, l, a) at the state itself, not the
     controller's favourite: the paper allows either, and the estimator's is the
@@ -274,11 +275,38 @@ def fallback_action(q: np.ndarray) -> np.ndarray:
     blocked it compares the actions at other states, often two values near -1
     whose order means nothing; Q at the state ranks them (docs/SHIELD.md). A NaN value
     (a diverged network) is never the least unsafe: argmax alone would pick it first.
+    Under a floor, `among` is what the floor's answer permits (`answer`'s `floor`).
     """
     nan = np.isnan(q)
-    if nan.any():
+    if among is not None:
+        # Only the actions `among`: a NaN among them ranks below every number (Q is in
+        # [-1, 1]) and above every action outside them.
+        q = np.where(among, np.where(nan, np.float32(-3e38), q), -np.inf)
+    elif nan.any():
         q = np.where(nan, -np.inf, q)
     return q.argmax(axis=-1)  # the method: np.argmax adds a Python-level wrapper
+
+
+class Served(NamedTuple):
+    """What an answer is made of before its threshold, at n states (`Estimator.served_checked`,
+    `answer`'s arguments): the served safety values and Q at the states, each the minimum
+    over the floor chain, the states out of domain (None: none), and the floor's own
+    (None without a floor)."""
+
+    safety: np.ndarray
+    q: np.ndarray
+    outside: np.ndarray | None
+    floor: Served | None = None
+
+    def outside_everywhere(self, outside: np.ndarray | None) -> Served:
+        """The same values with `outside` on every level of the chain (one domain serves)."""
+        return Served(self.safety, self.q, outside,
+                      None if self.floor is None else self.floor.outside_everywhere(outside))
+
+    def answer(self, threshold: float | np.ndarray,
+               reasons: Callable[[], Sequence[str | None]] | None = None) -> MaskResult:
+        """`answer` of these values at `threshold`."""
+        return answer(self.safety, threshold, self.outside, reasons, self.q, self.floor)
 
 
 @dataclass(frozen=True)
@@ -323,7 +351,7 @@ class MaskResult:
 def answer(safety: np.ndarray, threshold: float | np.ndarray,
            out_of_domain: np.ndarray | None = None,
            reasons: Callable[[], Sequence[str | None]] | None = None,
-           q: np.ndarray | None = None) -> MaskResult:
+           q: np.ndarray | None = None, floor: Served | None = None) -> MaskResult:
     """The one answer rule: safety values (n, n_actions) and tau -> the full `MaskResult`.
 
     A NaN safety value is never > tau, so it reads as blocked (fail closed).
@@ -340,12 +368,20 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     at the state (no better guess exists; a controller must not rely on it).
     `reasons` says why, per state: a function that spells them when
     `MaskResult.reasons` is first read (`MaskResult.explain`).
+
+    `floor`: the values of the network these never exceed (`Estimator`'s floor), whose
+    own answer at the same threshold bounds this one: the fallback is chosen among the
+    actions the floor's answer permits, so what a controller may take is always a subset
+    of what the floor lets it take (the served values' minimum alone bounds the mask,
+    not the fallback: a network that blocks every action at a state could otherwise hand
+    out one its calibrated floor blocks there).
     """
     if isinstance(threshold, np.ndarray) and threshold.ndim and threshold.shape != (
             safety.shape[0], 1):
         raise ValueError(f"a threshold per row has shape ({safety.shape[0]}, 1), got "
                          f"{threshold.shape}")
-    fallback = fallback_action(safety if q is None else q)
+    among = None if floor is None else floor.answer(threshold).permitted
+    fallback = fallback_action(safety if q is None else q, among)
     if out_of_domain is not None and out_of_domain.any():
         safety = safety.copy()
         safety[out_of_domain] = -1.0
@@ -517,11 +553,16 @@ class Estimator:
         only forward pass of the answer. With a floor, each is the minimum with the
         floor's (NaN stays NaN: blocked).
         """
-        if self.floor is not None:
-            served, q = self._own(states, locations)
-            f_served, f_q = self.floor.forward_checked(states, locations)
-            return np.minimum(served, f_served), np.minimum(q, f_q)
-        return self._own(states, locations)
+        chain = self._chain(states, locations)
+        return chain.safety, chain.q
+
+    def _chain(self, states: np.ndarray, locations: int | np.ndarray) -> Served:
+        """`forward_checked`'s values with the floor's own beside them (no domain)."""
+        served, q = self._own(states, locations)
+        if self.floor is None:
+            return Served(served, q, None)
+        f = self.floor._chain(states, locations)
+        return Served(np.minimum(served, f.safety), np.minimum(q, f.q), None, f)
 
     def _own(self, states: np.ndarray, locations: int | np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -637,11 +678,9 @@ class Estimator:
         checked = self.check_states(states)
         return self.forward_checked(checked, self.location_index(location, len(checked)))
 
-    def served_values(self, states: np.ndarray, location: Locations
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """What `query` answers before its threshold: (served safety values, Q at the
-        states, out of domain (n,) bool or None), for `answer` at any threshold in one pass
-        (calibration judges many). `values`, with the domain."""
+    def served_values(self, states: np.ndarray, location: Locations) -> Served:
+        """What `query` answers before its threshold (`Served`), for `answer` at any
+        threshold in one pass (calibration judges many). `values`, with the domain."""
         raw = np.asarray(states, dtype=np.float64)
         checked = self.check_states(raw)
         return self.served_checked(raw, checked, self.location_index(location, len(checked)))
@@ -709,22 +748,22 @@ class Estimator:
         The one place where the domain meets the answer: `query`, the service's
         engine and calibration (`served_checked`) all come here.
         """
-        served, q, outside = self.served_checked(raw, states, locations)
+        served = self.served_checked(raw, states, locations)
+        outside = served.outside
         # Spelled when read (`MaskResult.explain`), from copies: the caller may reuse its arrays.
         reasons = None if outside is None else partial(
             self.domain.reasons, raw.copy(), np.copy(locations), outside.copy())
-        return answer(served, threshold, outside, reasons, q)
+        return served.answer(threshold, reasons)
 
     def served_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """The forward pass of `answer_checked`: (served safety values, Q at the states, out
-        of domain (n,) bool or None), for `answer` at any threshold (calibration judges
-        many on one pass)."""
+                       ) -> Served:
+        """The forward pass of `answer_checked` (`Served`: the domain judged on `raw`, and
+        every level of the floor chain answers its states so), for `answer` at any
+        threshold (calibration judges many on one pass)."""
         outside = self.domain.outside(raw, locations)
         if outside is not None:
             states = self.domain.stand_in(states, outside)
-        served, q = self.forward_checked(states, locations)
-        return served, q, outside
+        return self._chain(states, locations).outside_everywhere(outside)
 
     @classmethod
     def from_member(

@@ -52,6 +52,7 @@ from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
     DEFAULT_RULE,
     Estimator,
+    Served,
     UpdateRule,
     answer,
     encode_inputs_torch,
@@ -289,9 +290,11 @@ def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
 
 
 def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
-                  around: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(served safety values, Q at the states), each (K, A), for one encoded input per member
-    `x` (K, D): `Estimator.forward_checked`'s rule in torch, for the batched members.
+                  around: torch.Tensor | None
+                  ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+    """(served safety values, Q at the states, the floor's own pair or None), each (K, A),
+    for one encoded input per member `x` (K, D): `Estimator.forward_checked`'s rule in
+    torch, for the batched members (the floor's pair bounds the fallback, `answer`).
 
     Q at the state and at its margin's neighbours (`around`, (K, rows, S) scaled offsets;
     None: no margin), each the minimum with the floor's Q there, then the minimum over
@@ -301,11 +304,16 @@ def served_values(est: MemberMLP, floor: MemberMLP | None, x: torch.Tensor,
     if around is not None:
         x = x.repeat(1, around.shape[1], 1)
         x[..., : around.shape[-1]] += around  # the state columns come first
+
+    def served(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        q = values[:, 0]
+        return (q if around is None else values.min(dim=1).values), q
+
     values = est(x)  # (K, rows, A): the state itself, then any neighbours
-    if floor is not None:
-        values = torch.minimum(values, floor(x))
-    q = values[:, 0]
-    return (q if around is None else values.min(dim=1).values), q
+    if floor is None:
+        return (*served(values), None)
+    own_floor = floor(x)
+    return (*served(torch.minimum(values, own_floor)), served(own_floor))
 
 
 # Inference mode throughout: every gradient here is written by hand, so autograd's state
@@ -429,10 +437,11 @@ def train(
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
         outside, x = _domain_inputs(domain_groups, env_states, env.locations, s)
         with torch.no_grad():
-            safety, q = served_values(est, floor, encode_inputs_torch(x, loc, scales, n_loc),
-                                      around)
+            safety, q, under = served_values(est, floor, encode_inputs_torch(
+                x, loc, scales, n_loc), around)
         # Eq. 15 and the fallback by the one answer rule; unmasked members may take anything.
-        res = answer(safety.numpy(), tau, outside, q=q.numpy())
+        res = answer(safety.numpy(), tau, outside, q=q.numpy(), floor=None if under is None
+                     else Served(under[0].numpy(), under[1].numpy(), outside))
         ok = (res.permitted if cfg.all_blocked == "fallback"
               else res.mask.astype(bool) | res.all_blocked[:, None])
         permitted = torch.from_numpy(ok) | ~masked.unsqueeze(-1)
