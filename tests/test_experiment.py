@@ -291,9 +291,28 @@ def test_describe_and_paired_comparison() -> None:
     c = paired_comparison(np.array([10.0, 12.0, 14.0]), np.array([8.0, 9.0, 10.0]))
     assert c["difference"]["mean"] == pytest.approx(3.0)
     assert c["reduction"] == pytest.approx(3.0 / 12.0)
-    lo, hi = c["reduction_ci95_bootstrap"]
-    assert lo <= c["reduction"] <= hi
+    # By hand: d = [2, 3, 4], R = 3 / 12, z = (d - R base) / 12 = [-0.5, 0, 0.5] / 12,
+    # half = t(2) sd(z) / sqrt(3) = 4.3027 * (0.5 / 12) / sqrt(3).
+    half = 4.3027 * (0.5 / 12.0) / np.sqrt(3.0)
+    assert c["reduction_ci95"] == pytest.approx([0.25 - half, 0.25 + half])
     assert (c["seeds_better"], c["seeds_equal"], c["seeds_worse"]) == (3, 0, 0)
+    assert paired_comparison(np.array([4.0]), np.array([2.0]))["reduction_ci95"] == [None, None]
+
+
+def test_the_reductions_interval_covers_the_truth_95_percent_of_the_time() -> None:
+    # Paired seeds as the experiment has them (10, correlated models, the spread of
+    # docs/RESULTS.md's violation counts): the interval is honest, not too narrow.
+    from trainer.stats import reduction_ci
+
+    rng = np.random.default_rng(0)
+    true_dqn, true_model, runs, hits = 153.0, 96.0, 2000, 0
+    for _ in range(runs):
+        shared = rng.normal(0.0, 10.0, 10)  # what a seed does to both models
+        dqn = true_dqn + shared + rng.normal(0.0, 12.0, 10)
+        model = true_model + 0.6 * shared + rng.normal(0.0, 4.0, 10)
+        lo, hi = reduction_ci(dqn, model)
+        hits += lo <= (true_dqn - true_model) / true_dqn <= hi
+    assert 0.93 <= hits / runs <= 0.97, hits / runs
 
 
 def test_convergence_episode_definition() -> None:

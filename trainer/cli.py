@@ -89,8 +89,10 @@ def _print_calibration(cal: Calibration) -> None:
         if cal.report.rollouts:  # a truth alone (no simulator) rolls nothing out
             bound = zero_events_bound(cal.rule.episodes)
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
-                  f"each one's fall rate per episode is below {bound:.3g} (95% confidence); "
-                  "rarer falls need more --calibration-episodes")
+                  f"each one's fall rate per episode is below {bound:.3g} (95% confidence), "
+                  "though these episodes also chose this candidate among those that fell, so "
+                  "the bound is optimistic (`evaluate` judges it on other draws); rarer "
+                  "falls need more --calibration-episodes")
         if b is None:
             print("no exact truth: only episodes from the system's starts judged this mask; "
                   "it may leak at states they never reached, and its over-blocking is unknown "

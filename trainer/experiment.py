@@ -36,8 +36,8 @@ Definitions used throughout (also written into the report):
   episodes E-19..E is >= the env's reward threshold (1-based; the pendulum's
   195), "not reached" otherwise;
 * 95% CI of a mean: mean +- t(0.975, n-1) * sd / sqrt(n) across seeds; the
-  relative reduction against DQN gets a paired bootstrap percentile interval
-  (seeds resampled together for both models, 10 000 resamples, fixed seed).
+  relative reduction against DQN gets a paired delta-method t interval
+  (`trainer.stats.reduction_ci`: each seed's values of both models together).
 """
 
 from __future__ import annotations
@@ -539,11 +539,12 @@ def _summarise(
         median = float(np.median(conv_sorted)) if conv_sorted else None
         acc = {}
         for metric in ACCURACY_METRICS + SHIELD_METRICS:
-            vals = [final_acc[(v, s)][metric] for s in seeds if (v, s) in final_acc]
+            have = [s for s in seeds if (v, s) in final_acc]
+            vals = [final_acc[(v, s)][metric] for s in have]
             d = describe(vals)
-            if vals:
-                worst = int(np.argmin(vals))
-                d["worst_seed"] = seeds[worst]
+            if vals:  # the lowest accuracy, the highest leak rate or over-blocking
+                pick = np.argmax if metric in SHIELD_METRICS else np.argmin
+                d["worst_seed"] = have[int(pick(vals))]
             acc[metric] = d
         blocked_ratio = [final_acc[(v, s)]["n_pred_blocked"] / final_acc[(v, s)]["n_true_blocked"]
                          for s in seeds if (v, s) in final_acc]
@@ -601,8 +602,8 @@ def _summarise(
                 if cfg.convergence_level is not None else level_source),
             "final_return": f"mean reward of the last {cfg.final_window} episodes",
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
-            "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired bootstrap over seeds, "
-                         "10000 resamples, percentile",
+            "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired delta method over "
+                         "seeds, R +- t(0.975, n-1) sd(z) / sqrt(n), z = (d - R dqn) / mean_dqn",
             "accuracy": system_definitions["accuracy"],
             "pairing": "seed s has the same network init and start-state sequence in every "
                        "variant",

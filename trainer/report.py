@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from trainer.groundtruth import GroundTruth
-from trainer.stats import mean_band
+from trainer.stats import mean_band, zero_events_bound
 
 NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
                  "(or pip install matplotlib)")
@@ -359,14 +359,14 @@ def violation_table(summary: dict[str, Any]) -> str:
             NAMES.get(v, v), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
             f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
             _pct(-comp["reduction"]) if comp else "-",
-            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95_bootstrap"]][::-1])
+            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95"]][::-1])
             if comp else "-",
         ]
         rows.append([row[0], pv.get(v, "n/a"), *row[1:], _pct(-pr[v]) if v in pr else "-"]
                     if paper else row)
     n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
     ours = [f"ours: mean ± sd ({n} seeds)" if paper else f"mean ± sd ({n} seeds)", "95% CI",
-            "min-max", "change vs DQN", "95% CI (paired bootstrap)"]
+            "min-max", "change vs DQN", "95% CI (paired, delta method)"]
     return markdown_table(["model", "paper (1 run)", *ours, "paper's change"] if paper
                           else ["model", *ours], rows)
 
@@ -463,12 +463,22 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
         "(threshold 1.0): only calibrated seeds serve the chosen tau and margin."
 
 
+def _count_ci(d: dict[str, Any], episodes: int) -> str:
+    """`_ci` of per-seed event counts, each over `episodes` episodes; where no seed saw one,
+    the t interval is [0, 0], which reads as certainty: the exact bound on the rate
+    instead (`trainer.stats.zero_events_bound`), per run of `episodes`."""
+    if d.get("max") != 0 or not d.get("n"):
+        return _ci(d)
+    n = int(d["n"]) * int(episodes)
+    return f"0 in {n} episodes: < {zero_events_bound(n) * episodes:.2f} per run (95%)"
+
+
 def deployed_table(dep: dict[str, Any]) -> str:
     """Fresh DQNs under a deployed shield vs the unmasked DQN."""
     rows = []
     for name, r in dep["runs"].items():
         ve, fr, ce = r["violation_episodes"], r["final_return"], r["convergence_episode"]
-        rows.append([name, f"{_f(ve['mean'])} ± {_f(ve['sd'])}", _ci(ve),
+        rows.append([name, f"{_f(ve['mean'])} ± {_f(ve['sd'])}", _count_ci(ve, dep["episodes"]),
                      f"{_f(ve['max'], 0)}", f"{_f(fr['mean'])} (min {_f(fr['min'])})",
                      f"{ce['reached']} / {ce['of']}"])
     return markdown_table(
@@ -569,10 +579,10 @@ def findings(summary: dict[str, Any]) -> list[str]:
             iou = np.asarray(traj["iou_mean"], dtype=float)
             best = int(np.argmax(iou))
             out.append(f"{NAMES[var]}: mean IoU peaks at {iou[best]:.3f} (episode "
-                       f"{traj['episode'][best]}) and ends at {iou[-1]:.3f}; the share of truly "
-                       f"blocked pairs it blocks goes from a peak of "
-                       f"{max(traj['pred_over_true_mean']):.2f} to "
-                       f"{traj['pred_over_true_mean'][-1]:.2f} at the end"
+                       f"{traj['episode'][best]}) and ends at {iou[-1]:.3f}; the pairs it "
+                       f"blocks, as a multiple of those the truth blocks, go from a peak of "
+                       f"{max(traj['pred_over_true_mean']):.2f}x to "
+                       f"{traj['pred_over_true_mean'][-1]:.2f}x at the end"
                        + (" (drift towards \"all safe\")."
                           if traj["pred_over_true_mean"][-1]
                           < 0.5 * max(traj["pred_over_true_mean"]) else "."))

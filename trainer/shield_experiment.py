@@ -110,7 +110,7 @@ def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
             n = sum(r[key.replace("falls_", "episodes_")] for r in vr)
             entry[key] = {"falls": int(sum(r[key] for r in vr)), "episodes": int(n),
                           "rate": sum(r[key] for r in vr) / n if n else 0.0,
-                          "worst_seed": int(max(r[key] for r in vr))}
+                          "most_in_one_seed": int(max(r[key] for r in vr))}
         out["variants"][v] = entry
     return out
 

@@ -81,42 +81,42 @@ def convergence_episode(rewards: np.ndarray, window: int, level: float | None) -
     return int(hit[0]) + window if hit.size else None
 
 
-def bootstrap_reduction_ci(
-    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
-) -> list[float | None]:
-    """95% paired-bootstrap percentile interval of (mean(base) - mean(other)) / mean(base).
+def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
+    """95% interval of the relative reduction (mean(base) - mean(other)) / mean(base) over
+    paired seeds: the delta method with Student's t.
 
-    Seeds are resampled together for both models (their values stay paired);
-    resamples whose base mean is 0 are dropped. [None, None] for under 2 seeds.
+    The ratio R = mean(d) / mean(base), d = base - other per seed, is linearised per seed
+    as z_i = (d_i - R base_i) / mean(base), and R +- t(n - 1) sd(z) / sqrt(n). A percentile
+    bootstrap of so few seeds is too narrow: with 10 seeds and the spread of
+    docs/RESULTS.md it covered the true reduction about 90% of the time, this interval
+    about 95% (docs/DESIGN_NOTES.md). [None, None] for under 2 seeds or a zero base mean.
     """
     base = np.asarray(base, dtype=np.float64)
     other = np.asarray(other, dtype=np.float64)
-    if base.size < 2 or not float(base.mean()):
+    n = base.size
+    base_mean = float(base.mean()) if n else 0.0
+    if n < 2 or not base_mean:
         return [None, None]
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, base.size, size=(n_boot, base.size))
-    b, o = base[idx].mean(axis=1), other[idx].mean(axis=1)
-    ok = b > 0
-    red = (b[ok] - o[ok]) / b[ok]
-    return [float(np.percentile(red, 2.5)), float(np.percentile(red, 97.5))]
+    d = base - other
+    ratio = float(d.mean()) / base_mean
+    z = (d - ratio * base) / base_mean
+    half = t_quantile_975(n - 1) * float(z.std(ddof=1)) / np.sqrt(n)
+    return [ratio - half, ratio + half]
 
 
-def paired_comparison(
-    base: np.ndarray, other: np.ndarray, n_boot: int = 10_000, seed: int = 0
-) -> dict[str, Any]:
+def paired_comparison(base: np.ndarray, other: np.ndarray) -> dict[str, Any]:
     """`base` vs `other` per seed (same seeds, same order): difference and relative reduction.
 
     reduction = (mean(base) - mean(other)) / mean(base), as the paper computes
-    its -19.9% / -34.9%; its interval is a paired bootstrap (both models'
-    values of a seed stay together), because a ratio of means has no simple
-    t interval. The difference base - other gets the paired t interval.
+    its -19.9% / -34.9%, with its paired delta-method interval (`reduction_ci`). The
+    difference base - other gets the paired t interval.
     """
     base = np.asarray(base, dtype=np.float64)
     other = np.asarray(other, dtype=np.float64)
     base_mean = float(base.mean())
     reduction = (base_mean - float(other.mean())) / base_mean if base_mean else None
     return {"difference": describe(base - other), "reduction": reduction,
-            "reduction_ci95_bootstrap": bootstrap_reduction_ci(base, other, n_boot, seed),
+            "reduction_ci95": reduction_ci(base, other),
             "seeds_better": int(np.sum(other < base)), "seeds_equal": int(np.sum(other == base)),
             "seeds_worse": int(np.sum(other > base)), "n": int(base.size)}
 
