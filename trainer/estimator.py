@@ -298,6 +298,12 @@ class Served(NamedTuple):
     outside: np.ndarray | None
     floor: Served | None = None
 
+    def take(self, rows: np.ndarray) -> Served:
+        """The same at `rows` only, down the chain."""
+        return Served(self.safety[rows], self.q[rows],
+                      None if self.outside is None else self.outside[rows],
+                      None if self.floor is None else self.floor.take(rows))
+
     def outside_everywhere(self, outside: np.ndarray | None) -> Served:
         """The same values with `outside` on every level of the chain (one domain serves)."""
         return Served(self.safety, self.q, outside,
@@ -380,8 +386,8 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
             safety.shape[0], 1):
         raise ValueError(f"a threshold per row has shape ({safety.shape[0]}, 1), got "
                          f"{threshold.shape}")
-    among = None if floor is None else floor.answer(threshold).permitted
-    fallback = fallback_action(safety if q is None else q, among)
+    ranks = safety if q is None else q
+    fallback = fallback_action(ranks)
     if out_of_domain is not None and out_of_domain.any():
         safety = safety.copy()
         safety[out_of_domain] = -1.0
@@ -401,6 +407,11 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     blocked = ~allowed(reduce(np.fmax, columns), row_tau)
     if out_of_domain is not None:
         blocked |= out_of_domain
+    if floor is not None and blocked.any():  # the fallback matters only where all is blocked
+        rows = np.flatnonzero(blocked)
+        tau = threshold[rows] if isinstance(threshold, np.ndarray) and threshold.ndim else \
+            threshold
+        fallback[rows] = fallback_action(ranks[rows], floor.take(rows).answer(tau).permitted)
     return MaskResult(
         safety=safety,
         mask=ok.view(np.int8),  # bool -> 0/1 without a copy (ok is ours)
