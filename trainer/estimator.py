@@ -376,9 +376,10 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     `MaskResult.reasons` is first read (`MaskResult.explain`).
 
     `floor`: the values of the network these never exceed (`Estimator`'s floor), whose
-    own answer at the same threshold bounds this one: the fallback is chosen among the
-    actions the floor's answer permits, so what a controller may take is always a subset
-    of what the floor lets it take (the served values' minimum alone bounds the mask,
+    own answer at the same threshold bounds this one: where every action is blocked, the
+    fallback is chosen among the actions the floor's answer permits there (the floor is
+    asked at those rows alone), so what a controller may take is always a subset of what
+    the floor lets it take (the served values' minimum alone bounds the mask,
     not the fallback: a network that blocks every action at a state could otherwise hand
     out one its calibrated floor blocks there).
     """
