@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.client import SafetyClient
+from service.client import SafetyClient, transition
 from service.testing import ServerProcess
 from trainer.closed_loop import boundary_safety
 from trainer.envs.tank import TankParams, TankVector
@@ -46,9 +46,9 @@ def random_transitions(n: int, seed: int) -> list[dict]:
         s, loc = env.states.copy(), env.locations.copy()
         a = rng.integers(0, spec.n_actions, size=env.n)
         step = env.step(a)
-        out += [{"state": s[k].tolist(), "location": names[loc[k]], "action": int(a[k]),
-                 "next_state": step["next_states"][k].tolist(),
-                 "next_location": names[step["next_locations"][k]]} for k in range(env.n)]
+        out += [transition(s[k].tolist(), names[loc[k]], int(a[k]),
+                           step["next_states"][k].tolist(), names[step["next_locations"][k]])
+                for k in range(env.n)]
         env.reset(step["terminated"] | step["truncated"])
     return out[:n]
 
