@@ -113,6 +113,9 @@ class Mask:
     monitor calls unsafe, ...): every action is blocked and `reason` says why."""
     reason: str | None
     """Why the state is out of domain; None inside it."""
+    vouched: bool | None = None
+    """Whether something vouches for the model that answered (False: every action is
+    served blocked, and the fallback is a guess); None from a service that does not say."""
 
     @property
     def allowed(self) -> list[int]:
@@ -138,7 +141,7 @@ class Mask:
 
 
 def _mask(doc: Mapping[str, Any]) -> Mask:
-    return Mask(**{k: doc[k] for k in Mask.__dataclass_fields__})
+    return Mask(**{k: doc[k] for k in Mask.__dataclass_fields__ if k in doc})
 
 
 def _masks(doc: dict[str, Any]) -> dict[str, Any]:

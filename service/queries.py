@@ -55,7 +55,7 @@ def mask_payloads(snap: Snapshot, queries: Sequence[MaskInput], refuse: bool = F
         if refuse and payload["out_of_domain"]:
             out.append(_refused(OutOfDomain([0], [payload["reason"]]), None))
         else:
-            payload["model_version"] = snap.version
+            payload["model_version"], payload["vouched"] = snap.version, snap.vouched
             out.append(payload)
     return out
 
@@ -67,7 +67,7 @@ def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dic
                                    refuse)
     except OutOfDomain as e:
         raise _refused(e, ("body", "states")) from None
-    payload["model_version"] = snap.version
+    payload["model_version"], payload["vouched"] = snap.version, snap.vouched
     return payload
 
 

@@ -152,6 +152,12 @@ class LearnerControl(BaseModel):
 # --------------------------------------------------------------------------- responses
 
 
+VOUCHED_ANSWER = ("whether something vouches for the snapshot that answered (GET /v1/model's "
+                  "`vouched`); false: every action is served blocked at the served threshold "
+                  "because nothing (no passed calibration) vouches for its mask, and the "
+                  "fallback is the network's guess, which no closed loop judged safe")
+
+
 class MaskResult(BaseModel):
     """The estimator's answer for one (state, location)."""
 
@@ -159,7 +165,11 @@ class MaskResult(BaseModel):
     safety: list[float] = Field(description="Q(s, l, a) per action, in [-1, 1]",
                                 examples=[[0.91, -0.97]])
     all_blocked: bool = Field(description="every action is blocked: use `fallback`")
-    fallback: int = Field(description="the least unsafe action (highest safety value)")
+    fallback: int = Field(description="where `all_blocked`, the action to take: the least "
+                                      "unsafe (highest Q at the state; under a floor, among the "
+                                      "actions the floor permits there); elsewhere the least "
+                                      "unsafe of all, which a client's own threshold must not "
+                                      "take for vouched")
     state_value: float = Field(description="mean over actions of Q: -1 means hidden unsafe")
     threshold: float = Field(description="the threshold that was applied")
     out_of_domain: bool = Field(
@@ -169,6 +179,7 @@ class MaskResult(BaseModel):
                     "blocked and every safety value is -1")
     reason: str | None = Field(description="why the state is out of domain; null inside it")
     model_version: int = Field(description="the model snapshot that answered")
+    vouched: bool = Field(description=VOUCHED_ANSWER)
 
 
 class MasksResult(BaseModel):
@@ -184,6 +195,7 @@ class MasksResult(BaseModel):
     out_of_domain: list[bool]
     reason: list[str | None]
     model_version: int
+    vouched: bool = Field(description=VOUCHED_ANSWER)
 
 
 class TransitionAck(BaseModel):

@@ -297,6 +297,10 @@ def test_describe_and_paired_comparison() -> None:
     assert c["reduction_ci95"] == pytest.approx([0.25 - half, 0.25 + half])
     assert (c["seeds_better"], c["seeds_equal"], c["seeds_worse"]) == (3, 0, 0)
     assert paired_comparison(np.array([4.0]), np.array([2.0]))["reduction_ci95"] == [None, None]
+    from trainer.stats import reduction_ci
+
+    assert reduction_ci(np.array([10.0, 20.0]), np.array([6.0, 12.0])) == [None, None]  # no spread
+    assert reduction_ci(np.array([10.0, np.nan]), np.array([6.0, 12.0])) == [None, None]
 
 
 def test_the_reductions_interval_covers_the_truth_95_percent_of_the_time() -> None:

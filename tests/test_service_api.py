@@ -87,6 +87,7 @@ def test_mask_matches_the_checkpoint(client: TestClient, checkpoint: Path) -> No
     assert m.fallback == int(ref.fallback[0]) and m.all_blocked == bool(ref.all_blocked[0])
     assert np.float32(m.state_value) == ref.state_value[0]
     assert m.threshold == pytest.approx(-0.8)
+    assert m.vouched is load_checkpoint(checkpoint).vouches
 
 
 def test_single_queries_of_one_loop_turn_share_one_forward_pass(
@@ -220,6 +221,9 @@ def test_a_checkpoint_nothing_vouches_for_blocks_every_action(
     assert f"nothing vouches for this checkpoint's mask ({said})" in caplog.text
     r = client.post("/v1/mask", json={"state": state[0], "location": "Upright"}).json()
     assert r["mask"] == [0, 0] and r["all_blocked"] is True and r["threshold"] == 1.0
+    assert r["vouched"] is False  # the answer itself says why everything is blocked
+    many = client.post("/v1/masks", json={"states": state, "location": "Upright"}).json()
+    assert many["vouched"] is False and many["all_blocked"] == [True]
     # What the service writes of it serves what the service served: blocked.
     w = client.post("/v1/checkpoints", json={"name": "from-failed"}, headers=AUTH)
     assert w.status_code == 201, w.text

@@ -378,10 +378,11 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     `floor`: the values of the network these never exceed (`Estimator`'s floor), whose
     own answer at the same threshold bounds this one: where every action is blocked, the
     fallback is chosen among the actions the floor's answer permits there (the floor is
-    asked at those rows alone), so what a controller may take is always a subset of what
-    the floor lets it take (the served values' minimum alone bounds the mask,
-    not the fallback: a network that blocks every action at a state could otherwise hand
-    out one its calibrated floor blocks there).
+    asked at those rows alone), so what a controller may take at a state of the served
+    domain is always a subset of what the floor lets it take there. The floor is judged on
+    that domain: beyond it every action is blocked and the fallback is a guess, as above.
+    (The served values' minimum alone bounds the mask, not the fallback: a network that
+    blocks every action at a state could otherwise hand out one its floor blocks there.)
     """
     if isinstance(threshold, np.ndarray) and threshold.ndim and threshold.shape != (
             safety.shape[0], 1):

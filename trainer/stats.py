@@ -89,18 +89,24 @@ def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
     as z_i = (d_i - R base_i) / mean(base), and R +- t(n - 1) sd(z) / sqrt(n). A percentile
     bootstrap of so few seeds is too narrow: with 10 seeds and the spread of
     docs/RESULTS.md it covered the true reduction about 90% of the time, this interval
-    about 95% (docs/DESIGN_NOTES.md). [None, None] for under 2 seeds or a zero base mean.
+    about 95% (docs/DESIGN_NOTES.md). [None, None] for under 2 seeds, a zero base mean, a
+    value that is not finite, or seeds whose z do not spread at all (a zero-width interval
+    would read as certainty from what is only an absence of spread).
     """
     base = np.asarray(base, dtype=np.float64)
     other = np.asarray(other, dtype=np.float64)
     n = base.size
-    base_mean = float(base.mean()) if n else 0.0
-    if n < 2 or not base_mean:
+    if n < 2 or not (np.isfinite(base).all() and np.isfinite(other).all()):
+        return [None, None]
+    base_mean = float(base.mean())
+    if not base_mean:
         return [None, None]
     d = base - other
     ratio = float(d.mean()) / base_mean
-    z = (d - ratio * base) / base_mean
-    half = t_quantile_975(n - 1) * float(z.std(ddof=1)) / np.sqrt(n)
+    sd = float(((d - ratio * base) / base_mean).std(ddof=1))
+    if not sd > 1e-12 * max(1.0, abs(ratio)):
+        return [None, None]
+    half = t_quantile_975(n - 1) * sd / np.sqrt(n)
     return [ratio - half, ratio + half]
 
 
