@@ -36,26 +36,33 @@ class ServiceMaskSource:
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
         model = client.model()
         self.spec = SystemSpec.model_validate(model["spec"])
-        self._served: tuple[Any, ...] = ()
-        self._read(model)
+        self._served: tuple[float, bool | None] | None = None
+        self._take(model.get("version"), float(model["threshold"]), model.get("vouched"))
 
-    def _read(self, model: dict[str, Any]) -> None:
+    def _take(self, version: Any, served: float | None, vouched: bool | None) -> None:
         """Take the model's version, and warn where what it serves now allows nothing (once
         per change of its served threshold or `vouched`: a version the learner publishes in
-        `replace` mode vouches for nothing, while a controller is running)."""
-        self._version = model.get("version")
-        served = (float(model["threshold"]), model.get("vouched"))
-        if served != self._served:
+        `replace` mode vouches for nothing, while a controller is running). `served` None:
+        not said (an answer at this source's own threshold), as before."""
+        self._version = version
+        now = (self._served[0] if served is None and self._served else served, vouched)
+        if now != self._served and now[0] is not None:
             say_if_nothing_is_allowed(f"the service at {self.client.base_url}", self.threshold,
-                                      *served)
-        self._served = served
+                                      *now)
+        self._served = now  # type: ignore[assignment]
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         locs = [locations] if isinstance(locations, str) else list(locations)
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
-        if doc.get("model_version") != self._version:  # a new version: does it vouch?
-            self._read(self.client.model())
+        if doc.get("model_version") != self._version:  # a new version: does it still vouch?
+            if "vouched" in doc:  # the answer says so itself; its threshold is the served one
+                self._take(doc["model_version"], None if self.threshold is not None
+                           else float(doc["threshold"]), doc["vouched"])
+            else:  # a service from before answers carried `vouched`
+                model = self.client.model()
+                self._take(model.get("version"), float(model["threshold"]),
+                           model.get("vouched"))
         outside = np.asarray(doc["out_of_domain"], dtype=bool)
         return MaskResult(safety=doc["safety"].astype(np.float32),
                           mask=doc["mask"].astype(np.int8),

@@ -766,6 +766,21 @@ def test_a_running_service_source_says_when_a_new_version_vouches_for_nothing(
     assert service.reads == 2
     assert caplog.text.count("nothing vouches for its mask") == 1
 
+    class Saying(Publishing):  # a service whose answers carry `vouched` and the threshold
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            return {**super().masks(states, where, threshold), "vouched": self.vouched,
+                    "threshold": self.threshold}
+
+    caplog.clear()
+    saying = Saying()
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        source = ServiceMaskSource(saying)  # type: ignore[arg-type]
+        saying.version, saying.vouched, saying.threshold = 2, False, 1.0
+        source.query(np.zeros((1, 2)), "Upright")
+        source.query(np.zeros((1, 2)), "Upright")
+    assert saying.reads == 1  # the answer said it: no second read of the model
+    assert caplog.text.count("nothing vouches for its mask") == 1
+
 
 def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(
         caplog: pytest.LogCaptureFixture) -> None:

@@ -189,12 +189,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
     command = shlex.join(["safety-estimator", *sys.argv[1:]])
     basic = {"violation_episodes": violations, "mean_return_last50": last}
-    saved: list[Path] = []
     try:
-        return _calibrate_and_save(args, cfg, result, est, system, out, command, basic, saved)
+        served, margin, metrics, calibration = _calibrate(args, cfg, result, est, system,
+                                                          basic)
     except BaseException:
-        if saved:  # written in full: what failed after it must not replace it
-            raise
         # What follows training failed (a hook, a bug, Ctrl-C): the training is not lost.
         try:
             result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
@@ -205,13 +203,16 @@ def cmd_train(args: argparse.Namespace) -> int:
                   f"`safety-estimator calibrate {out}` judges it once what failed is mended",
                   file=sys.stderr)
         raise
+    result.save_member(0, out, command, served, margin, metrics, calibration)
+    print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
+    return 0 if calibration is None or calibration["passed"] else 2
 
 
-def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
-                        est: Estimator, system: System | None, out: Path, command: str,
-                        basic: dict[str, Any], saved: list[Path]) -> int:
-    """Train's calibration, closed-loop report and checkpoint of the trained member (added
-    to `saved` once written)."""
+def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
+               est: Estimator, system: System | None, basic: dict[str, Any]
+               ) -> tuple[float, float, dict[str, Any], dict[str, Any] | None]:
+    """Train's calibration and closed-loop report of the trained member: the served
+    threshold and margin, the checkpoint's metrics and its calibration record."""
     # Uncalibrated, nothing vouches for the mask: every action blocked until `calibrate`.
     served, margin, calibration = BLOCK_EVERY_ACTION, 0.0, None
     if args.no_calibrate:
@@ -233,10 +234,7 @@ def _calibrate_and_save(args: argparse.Namespace, cfg: TrainConfig, result: Trai
     report = shield_report(est, served, args.calibration_episodes, q_ctrl, seed=seed,
                            params=cfg.pendulum, loaded=system)
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, basic, system, cfg.pendulum)
-    result.save_member(0, out, command, served, margin, metrics, calibration)
-    saved.append(out)
-    print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
-    return 0 if calibration is None or calibration["passed"] else 2
+    return served, margin, metrics, calibration
 
 
 def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:

@@ -174,11 +174,12 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
             return f"location {name!r} is not one of the monitor's {monitor.locations}"
         if monitor.unsafe_mask[monitor.index(name)]:
             return f"location {name!r} is unsafe: no state there is viable"
-    inside = ~_outside_pairs(truth, spec)
+    outside = _outside_pairs(truth, spec)
+    inside = ~outside
     if not (viable & inside).any():
         return (f"no viable state lies within the system's domain at its location ("
-                f"{_outside_reason(truth, spec)}): a leak check over none would pass every "
-                "mask")
+                f"{_outside_reason(truth, spec, outside)}): a leak check over none would "
+                "pass every mask")
     stuck = viable & blocked.all(axis=1) & inside
     if stuck.any():
         i = int(np.flatnonzero(stuck)[0])
@@ -201,9 +202,9 @@ def _outside_pairs(truth: ExactTruth, spec: SystemSpec) -> np.ndarray:
     return np.zeros(len(truth.viable), dtype=bool) if out is None else out
 
 
-def _outside_reason(truth: ExactTruth, spec: SystemSpec) -> str:
-    """Why the first of the truth's pairs outside the domain is outside, with its row."""
-    out = _outside_pairs(truth, spec)
+def _outside_reason(truth: ExactTruth, spec: SystemSpec, out: np.ndarray) -> str:
+    """Why the first of the truth's pairs outside the domain (`out`) is outside, with its
+    row."""
     if not out.any():
         return "every pair is inside"
     i = int(np.flatnonzero(out)[0])
@@ -223,7 +224,7 @@ def truth_in_domain(truth: ExactTruth, spec: SystemSpec) -> tuple[ExactTruth, st
         return truth, None
     said = (f"{int(out.sum())} of the truth's {len(out)} (state, location) pairs lie outside "
             f"the system's domain, where every action is answered blocked, and are left out "
-            f"of its verdicts (the first: {_outside_reason(truth, spec)})")
+            f"of its verdicts (the first: {_outside_reason(truth, spec, out)})")
     return truth.take(np.flatnonzero(~out)), said
 
 
