@@ -361,6 +361,13 @@ class SafetyClient:
         """Load a checkpoint by name (data dir's checkpoints/, or 'bundled:default')."""
         return self._post("/v1/model/reload", {"name": name}, retry=False)
 
+    def forget(self, first_seq: int, last_seq: int, reason: str) -> dict[str, Any]:
+        """Forget logged transitions first_seq..last_seq (an ack's `seqs`): quarantined for
+        every model, and the learner relearns from its base without them."""
+        return self._post("/v1/transitions/forget", {"first_seq": first_seq,
+                                                     "last_seq": last_seq, "reason": reason},
+                          retry=False)
+
     def ready(self) -> bool:
         """Whether the service says it is ready (`/health/ready`: 200 and status "ready")."""
         try:

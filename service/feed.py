@@ -122,7 +122,7 @@ class Feed:
                                    scopes=_scopes(oe))
         if len(rows):
             self.add(oe, reader, rows, rows.seqs)
-        return len(rows), upto, reader.count_upto(upto), covered
+        return len(rows), upto, reader.count_between(0, upto), covered
 
     def covered_seq(self, checkpoint: Checkpoint) -> int:
         """Log rows that the checkpoint's replay core already stands for (seq <= this).

@@ -43,7 +43,7 @@ import numpy as np
 from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import Committed, LogReader, TransitionLog
+from service.transition_log import FORGOTTEN, Committed, LogReader, TransitionLog
 from trainer.checkpoint import Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION
@@ -102,11 +102,37 @@ class Export:
     """The published version that serves exactly these weights."""
 
 
+class NotForgotten(ValueError):
+    """A forget that does not fit the log or the base (nothing was recorded); says why."""
+
+
+class RelearnFailed(RuntimeError):
+    """The rows were forgotten (recorded for good), but the base could not be relearned
+    without them: the version that serves still learned from them; says why."""
+
+
+@dataclass(frozen=True)
+class Forgotten:
+    """What a forget did: the logged rows of the range, quarantined for every model, and
+    the snapshot that serves the base relearned without them."""
+
+    rows: int
+    snapshot: Snapshot
+
+
+@dataclass(frozen=True)
+class ForgetRange:
+    first_seq: int
+    last_seq: int
+    reason: str
+
+
 @dataclass
 class _Command:
     kind: str
     future: concurrent.futures.Future[Any]
     checkpoint: Checkpoint | None = None
+    forget: ForgetRange | None = None
 
 
 class Learner:
@@ -273,6 +299,20 @@ class Learner:
         threading.Thread(target=again, name="learner-restart", daemon=True).start()
         return future
 
+    def forget(self, first_seq: int, last_seq: int, reason: str
+               ) -> concurrent.futures.Future[Forgotten]:
+        """Quarantine the logged rows first_seq..last_seq for every model and relearn from
+        the base without them (its replay core plus the rest of the log, as a reload of the
+        same checkpoint): the online weights that learned from them are dropped at once.
+
+        Carried out on the learner thread between updates, so no reload comes in between
+        the check, the record and the relearn. NotForgotten (nothing recorded) for a range
+        beyond the log, or one the base's replay core holds (a checkpoint this service
+        wrote from the log): no replay can leave those rows out of the buffers.
+        """
+        return self._command(_Command("forget", concurrent.futures.Future(),
+                                      forget=ForgetRange(first_seq, last_seq, reason)))
+
     def export(self) -> concurrent.futures.Future[Export]:
         """Copy the current private weights and buffers (for POST /v1/checkpoints)."""
         return self._command(_Command("export", concurrent.futures.Future()))
@@ -406,6 +446,9 @@ class Learner:
                 if cmd.kind == "rebase":
                     assert cmd.checkpoint is not None
                     cmd.future.set_result(self._load(cmd.checkpoint, reader, publish=True))
+                elif cmd.kind == "forget":
+                    assert cmd.forget is not None
+                    cmd.future.set_result(self._forget(reader, cmd.forget))
                 elif cmd.kind == "export":
                     cmd.future.set_result(self._export())
                 else:  # pragma: no cover
@@ -414,6 +457,38 @@ class Learner:
                 log.warning("learner command %s failed: %s", cmd.kind, e)
                 self.state = "running"
                 cmd.future.set_exception(e)
+
+    def _forget(self, reader: LogReader, f: ForgetRange) -> Forgotten:
+        base = self._base
+        assert base is not None
+        logged = self.log.last_seq
+        if f.last_seq > logged:
+            raise NotForgotten(f"last_seq {f.last_seq} is beyond the log, whose last sequence "
+                               f"number is {logged}: only logged rows can be forgotten")
+        covered = self._feed.covered_seq(base)
+        if covered >= f.first_seq:
+            raise NotForgotten(
+                f"the rows up to seq {covered} are in the replay core of the base checkpoint "
+                f"(written by this service from this log), and no replay can leave them out: "
+                f"reload the start checkpoint, or one written before seq {f.first_seq}, then "
+                f"forget them")
+        rows = reader.count_between(f.first_seq, f.last_seq)
+        self.log.forget(f.first_seq, f.last_seq, f.reason).result(timeout=60.0)
+        self.log.quarantined = reader.quarantined()
+        self._feed.quarantined_last = (f"{rows} transition(s) (seq {f.first_seq}.."
+                                       f"{f.last_seq}): {FORGOTTEN}{f.reason}")
+        log.warning("forgot %d transition(s) (seq %d..%d): %s; relearning from the base",
+                    rows, f.first_seq, f.last_seq, f.reason)
+        serving = self.store.version
+        try:
+            snap = self._load(base, reader, publish=True)
+        except Exception as e:
+            raise RelearnFailed(
+                f"forgot {rows} transition(s) (seq {f.first_seq}..{f.last_seq}: no replay "
+                f"trains on them again), but could not relearn the base without them, so "
+                f"model version {serving}, which learned from them, still serves: {e}") from e
+        assert snap is not None
+        return Forgotten(rows, snap)
 
     def _export(self) -> Export:
         oe, base = self._oe, self._base

@@ -21,6 +21,7 @@ from service.problems import MEDIA_TYPE
 from service.schemas import (
     CheckpointRequest,
     ErrorItem,
+    ForgetRequest,
     LearnerControl,
     MaskQuery,
     MaskResult,
@@ -43,6 +44,7 @@ REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "LearnerControl": TypeAdapter(LearnerControl),
     "ReloadRequest": TypeAdapter(ReloadRequest),
     "CheckpointRequest": TypeAdapter(CheckpointRequest),
+    "ForgetRequest": TypeAdapter(ForgetRequest),
 }
 
 

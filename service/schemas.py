@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, NotRequired
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, with_config
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, model_validator, with_config
 from typing_extensions import TypedDict
 
 from trainer.limits import THRESHOLD_RANGE
@@ -147,6 +147,25 @@ class LearnerControl(BaseModel):
     updates_per_transition: float | None = Field(None, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
                                                  allow_inf_nan=False)
     publish_every: int | None = Field(None, ge=1, le=PUBLISH_EVERY_MAX)
+
+
+class ForgetRequest(BaseModel):
+    """Logged transitions to forget (a sensor fault, a poisoned stream): quarantined for every
+    model, and the learner relearns from its base without them."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    first_seq: int = Field(ge=1, description="the first sequence number to forget (an ack's "
+                                             "`first_seq`)")
+    last_seq: int = Field(ge=1, description="the last one, inclusive (an ack's `last_seq`)")
+    reason: str = Field(min_length=1, max_length=400,
+                        description="why: kept in the log's quarantine record")
+
+    @model_validator(mode="after")
+    def _a_range(self) -> ForgetRequest:
+        if self.last_seq < self.first_seq:
+            raise ValueError(f"last_seq {self.last_seq} is before first_seq {self.first_seq}")
+        return self
 
 
 # --------------------------------------------------------------------------- responses
@@ -294,6 +313,18 @@ class LearnerStatus(BaseModel):
                                          "domain that refused them")
     last_quarantine: str | None = Field(description="the last quarantine, with its sequence "
                                                     "numbers and reason")
+
+
+class TransitionsForgotten(BaseModel):
+    """Sent after the quarantine is committed and the base serves relearned without it."""
+
+    forgotten: int = Field(description="logged transitions in the range, each quarantined "
+                                       "for every model now (also those that already were)")
+    first_seq: int
+    last_seq: int
+    quarantined: int = Field(description="log rows quarantined in all")
+    model_version: int = Field(description="the version that serves the base relearned "
+                                           "without them")
 
 
 class CheckpointWritten(BaseModel):

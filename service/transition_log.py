@@ -140,6 +140,18 @@ SELECTED = ", ".join(("seq", *KEYS))
 """What a read selects: the sequence number, then the record's columns in order."""
 _QUARANTINED = "SELECT count(*) FROM quarantine"
 """Rows in the quarantine table, whatever scope each record holds for."""
+_RECORD_QUARANTINE = (
+    "INSERT INTO quarantine (seq, reason, quarantined_at, scope) {rows} "
+    "ON CONFLICT(seq) DO UPDATE SET reason = excluded.reason, "
+    "quarantined_at = excluded.quarantined_at, scope = excluded.scope "
+    "WHERE quarantine.scope IS NOT NULL")
+"""The one way a quarantine record is written, `{rows}` giving (seq, reason, time, scope):
+a row another scope had refused takes the new record, but a record for every model (scope
+NULL: forgotten by the operator, or a version-1 log's) is never narrowed to one."""
+FORGOTTEN = "forgotten by the operator: "
+"""How the reason of a forget's records begins (`TransitionLog.forget`)."""
+
+
 def _clean(scopes: Sequence[str]) -> str:
     """The condition of the rows a learner may train on: every row but those quarantined
     for every model (scope NULL: a version-1 log's records) or for one of `scopes` (its
@@ -806,13 +818,25 @@ class TransitionLog:
         """Record rows a model must not train on: those of one domain (its fingerprint) or
         one network (`OnlineEstimator.model_scope`), or any model (`scope` None, as a
         version-1 log's records); replays under them skip the rows from now on. A row
-        another scope had refused gets this record instead."""
+        another scope had refused gets this record instead (`_RECORD_QUARANTINE`)."""
         now = time.time()
         reason = reason[:500]
+        sql = _RECORD_QUARANTINE.format(rows="VALUES (?, ?, ?, ?)")
+        return self._submit_chore([[(sql, (int(q), reason, now, scope)) for q in seqs]],
+                                  len(seqs) * (len(reason.encode(errors="replace")) + 48))
+
+    def forget(self, first_seq: int, last_seq: int, reason: str
+               ) -> concurrent.futures.Future[None]:
+        """Quarantine the logged rows first_seq..last_seq for every model, for good: no
+        replay trains on them again (`service.learner.Learner.forget` relearns without
+        them). One statement, however long the range."""
+        now = time.time()
+        reason = (FORGOTTEN + reason)[:500]
+        sql = _RECORD_QUARANTINE.format(
+            rows="SELECT seq, ?, ?, NULL FROM transitions WHERE seq BETWEEN ? AND ?")
         return self._submit_chore(
-            [[("INSERT OR REPLACE INTO quarantine (seq, reason, quarantined_at, scope) "
-               "VALUES (?, ?, ?, ?)", (int(q), reason, now, scope)) for q in seqs]],
-            len(seqs) * (len(reason.encode(errors="replace")) + 48))
+            [[(sql, (reason, now, int(first_seq), int(last_seq)))]],
+            (int(last_seq) - int(first_seq) + 1) * (len(reason.encode(errors="replace")) + 48))
 
     def _commit(self, group: list[_Request]) -> None:
         conn = self._conn
@@ -949,9 +973,10 @@ class LogReader:
         """Rows in the quarantine table."""
         return int(self._conn.execute(_QUARANTINED).fetchone()[0])
 
-    def count_upto(self, seq: int) -> int:
-        """Rows with sequence number <= seq."""
-        row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq <= ?", (seq,))
+    def count_between(self, first_seq: int, last_seq: int) -> int:
+        """Rows with first_seq <= sequence number <= last_seq."""
+        row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ?",
+                                 (first_seq, last_seq))
         return int(row.fetchone()[0])
 
     def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0,

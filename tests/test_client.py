@@ -311,6 +311,18 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     assert "--steps must be >= 1, got 0" in capsys.readouterr().err
 
 
+def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:
+    with SafetyClient(service.url, token="tok") as c:
+        ack = c.post_transitions([T] * 3)
+        done = c.forget(ack.first_seq, ack.last_seq, "a test's batch")
+        assert (done["forgotten"], done["first_seq"], done["last_seq"]) == (
+            3, ack.first_seq, ack.last_seq)
+        assert done["model_version"] == c.model()["version"]
+        with pytest.raises(ServiceError) as beyond:
+            c.forget(ack.last_seq + 1, ack.last_seq + 1, "not logged yet")
+        assert beyond.value.status == 409 and "beyond the log" in str(beyond.value.detail)
+
+
 def test_the_admin_calls_write_a_checkpoint_and_load_it(service: ServerProcess) -> None:
     with SafetyClient(service.url, token="tok") as c:
         written = c.write_checkpoint("from-the-client")

@@ -53,8 +53,9 @@ def test_health_and_model(client: TestClient, checkpoint: Path) -> None:
 def test_openapi_documents_every_route(client: TestClient) -> None:
     doc = client.get("/openapi.json").json()
     paths = doc["paths"]
-    for path in ("/v1/mask", "/v1/masks", "/v1/transitions", "/v1/model", "/v1/model/reload",
-                 "/v1/checkpoints", "/v1/learner", "/health/live", "/health/ready", "/metrics"):
+    for path in ("/v1/mask", "/v1/masks", "/v1/transitions", "/v1/transitions/forget",
+                 "/v1/model", "/v1/model/reload", "/v1/checkpoints", "/v1/learner",
+                 "/health/live", "/health/ready", "/metrics"):
         assert path in paths, path
     assert "MaskQuery" in doc["components"]["schemas"]
     assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
@@ -895,6 +896,96 @@ def test_after_a_reload_ingest_checks_transitions_against_the_model_it_loaded(
     status = again.get("/v1/learner").json()
     assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + 2, status
     assert status["quarantined"] == 2 and status["last_quarantine"] is None
+
+
+def test_forgotten_transitions_stop_serving_at_once_and_are_never_trained_on_again(
+        make_client: Callable[..., TestClient], checkpoint: Path) -> None:
+    # A stream the monitor's labels cannot tell from real falls (from the upright centre
+    # straight to |theta| 0.5): online learning blocks more wherever it trains on it. The
+    # operator forgets that range: the base serves again at once (not the weights that
+    # learned from it), the buffers hold everything but it, and a restart does not
+    # replay it.
+    from trainer.estimator import Estimator
+
+    client = make_client(updates_per_transition=4.0)
+    honest = client.post("/v1/transitions", json=transitions(40, seed=1), headers=AUTH).json()
+    false_falls = [{"state": [0.0, 0.0], "location": "Upright", "action": a % 2,
+                    "next_state": [0.5, 0.0], "next_location": "Fallen"} for a in range(30)]
+    poison = client.post("/v1/transitions", json=false_falls, headers=AUTH).json()
+    after = client.post("/v1/transitions", json=transitions(10, seed=2), headers=AUTH).json()
+    wait_until(lambda: client.get("/v1/learner").json()["pending_updates"] == 0
+               and client.get("/v1/model").json()["updates"] > 0)
+    learned = client.get("/v1/learner").json()
+    assert learned["buffer_unsafe"] >= 30  # the false falls are in U_v
+    client.post("/v1/learner", json={"enabled": False}, headers=AUTH)  # so the base serves
+    states = np.random.default_rng(3).uniform([-0.3, -2.0], [0.3, 2.0], (64, 2)).tolist()
+    base = load_checkpoint(checkpoint).estimator()
+    assert isinstance(base, Estimator)
+    before = client.post("/v1/masks", json={"states": states, "location": "Upright"}).json()
+    base_values = base.safety_values(np.asarray(states), "Upright")
+    assert before["model_version"] > 1  # the online weights serve, below the base somewhere
+    assert (np.asarray(before["safety"], dtype=np.float32) < base_values).any()
+
+    r = client.post("/v1/transitions/forget", headers=AUTH, json={
+        "first_seq": poison["first_seq"], "last_seq": poison["last_seq"],
+        "reason": "sensor fault 12:04-12:05"})
+    assert r.status_code == 200, r.text
+    done = r.json()
+    assert done == {"forgotten": 30, "first_seq": poison["first_seq"],
+                    "last_seq": poison["last_seq"], "quarantined": 30,
+                    "model_version": before["model_version"] + 1}
+    served = client.post("/v1/masks", json={"states": states, "location": "Upright"}).json()
+    assert served["model_version"] == done["model_version"]
+    np.testing.assert_array_equal(np.asarray(served["safety"], dtype=np.float32), base_values)
+    status = client.get("/v1/learner").json()
+    core = load_checkpoint(checkpoint).replay_core
+    kept = honest["count"] + after["count"]
+    assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + kept, status
+    assert status["quarantined"] == 30 and status["last_seq"] == after["last_seq"]
+    assert "forgotten by the operator: sensor fault" in status["last_quarantine"]
+    assert f"seq {poison['first_seq']}..{poison['last_seq']}" in status["last_quarantine"]
+    # Forgetting it again changes nothing but the version; a range holding no row is fine.
+    again = client.post("/v1/transitions/forget", headers=AUTH, json={
+        "first_seq": poison["first_seq"], "last_seq": poison["last_seq"], "reason": "again"})
+    assert again.status_code == 200 and again.json()["quarantined"] == 30, again.text
+
+    client.__exit__(None, None, None)
+    restarted = make_client(learning_enabled=False)
+    status = restarted.get("/v1/learner").json()
+    assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + kept, status
+    assert status["quarantined"] == 30
+
+
+def test_a_forget_that_cannot_hold_is_refused_and_records_nothing(
+        make_client: Callable[..., TestClient]) -> None:
+    client = make_client(learning_enabled=False)
+    ack = client.post("/v1/transitions", json=transitions(20), headers=AUTH).json()
+
+    def forget(first: Any, last: Any, headers: dict[str, str] = AUTH, **extra: Any) -> Any:
+        return client.post("/v1/transitions/forget", headers=headers,
+                           json={"first_seq": first, "last_seq": last, "reason": "r", **extra})
+
+    assert forget(1, 5, headers={}).status_code == 401
+    backwards = forget(5, 1)
+    assert backwards.status_code == 422 and "before first_seq" in backwards.text
+    for bad in ((0, 3), ("1", 3), (1.5, 3)):
+        assert forget(*bad).status_code == 422, bad
+    assert forget(1, 3, extra_field=1).status_code == 422
+    beyond = forget(1, ack["last_seq"] + 1)
+    assert beyond.status_code == 409, beyond.text
+    assert f"last sequence number is {ack['last_seq']}" in beyond.json()["detail"]
+    assert "nothing forgotten, still serving model version 1" in beyond.json()["detail"]
+    # A checkpoint this service wrote from the log holds rows 1..20 in its replay core: no
+    # replay on it can leave them out, so forgetting them is refused while it is the base.
+    written = client.post("/v1/checkpoints", json={"name": "online"}, headers=AUTH)
+    assert written.status_code == 201, written.text
+    assert client.post("/v1/model/reload", json={"name": "online"}, headers=AUTH
+                       ).status_code == 200
+    held = forget(3, 4)
+    assert held.status_code == 409 and "replay core of the base" in held.json()["detail"]
+    assert client.get("/v1/learner").json()["quarantined"] == 0
+    later = client.post("/v1/transitions", json=transitions(5, seed=4), headers=AUTH).json()
+    assert forget(later["first_seq"], later["last_seq"]).status_code == 200  # after its core
 
 
 # --------------------------------------------------------------------------- metrics, stream

@@ -14,6 +14,7 @@ import pytest
 from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
 from service.transition_log import (
+    FORGOTTEN,
     BatchConflict,
     Committed,
     Layout,
@@ -92,6 +93,27 @@ def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) ->
         reader.close()
     finally:
         tl.close()
+
+
+def test_a_forget_holds_for_every_model_and_no_narrower_record_replaces_it(
+        log: TransitionLog) -> None:
+    log.append_sync(batch(8))
+    log.quarantine([3], "outside domain A", "A").result(10)
+    log.forget(2, 4, "sensor fault").result(10)  # row 3's record for A becomes every model's
+    reader = log.reader()
+    try:
+        for scopes in ((), ("A",), ("B", "net")):
+            assert reader.after(0, 100, scopes=scopes).seqs.tolist() == [1, 5, 6, 7, 8]
+        log.quarantine([2, 6], "outside domain B", "B").result(10)  # 2 stays every model's
+        assert reader.after(0, 100, scopes=("A",)).seqs.tolist() == [1, 5, 6, 7, 8]
+        assert reader.newest(10, [0, 1], scopes=("A",))[0].seqs.tolist() == [1, 5, 6, 7, 8]
+        assert reader.quarantined() == 4 and reader.count_between(2, 4) == 3
+        with sqlite3.connect(log.path) as db:
+            rows = db.execute("SELECT seq, reason, scope FROM quarantine ORDER BY seq").fetchall()
+        assert rows[:3] == [(s, f"{FORGOTTEN}sensor fault", None) for s in (2, 3, 4)]
+        assert rows[3] == (6, "outside domain B", "B")
+    finally:
+        reader.close()
 
 
 def test_rows_read_back_exactly(log: TransitionLog) -> None:

@@ -12,16 +12,25 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 
+from service.learner import LearnerNotRunning, NotForgotten, RelearnFailed
 from service.metrics import Metrics
-from service.openapi import transitions_body
+from service.openapi import request_body, transitions_body
 from service.routes.common import (
     BODY_ERRORS,
     WRITE_ERRORS,
     is_json,
+    json_body,
     media_type,
     service,
+    wait_for,
 )
-from service.schemas import BATCH_ID_PATTERN, ErrorBody, TransitionAck
+from service.schemas import (
+    BATCH_ID_PATTERN,
+    ErrorBody,
+    ForgetRequest,
+    TransitionAck,
+    TransitionsForgotten,
+)
 from service.security import require_write
 from service.state import Service
 from service.transition_log import BatchConflict, LogError
@@ -109,3 +118,45 @@ async def post_transitions(
     if kind in NDJSON_TYPES:
         return await commit(svc, await _ndjson(request, svc, batch_id), metrics)
     return await store_json(svc, await request.body(), batch_id, metrics)
+
+
+@router.post(
+    "/transitions/forget",
+    response_model=TransitionsForgotten,
+    dependencies=[Depends(require_write)],
+    responses={**WRITE_ERRORS, **BODY_ERRORS,
+               409: {"model": ErrorBody, "description": "a range beyond the log, or one the "
+                                                        "base checkpoint's replay core holds"},
+               503: {"model": ErrorBody, "description": "the learner is not running, or could "
+                                                        "not relearn"},
+               507: {"model": ErrorBody, "description": "the disk is full: nothing forgotten"}},
+    openapi_extra=request_body("ForgetRequest"),
+)
+async def forget_transitions(request: Request) -> TransitionsForgotten:
+    """Forget logged transitions (a sensor fault, a poisoned stream): they are quarantined
+    for every model, for good, and the learner relearns from its base without them, so the
+    weights that learned from them stop serving at once."""
+    body = await json_body(request, ForgetRequest)
+    svc = service(request)
+    keep = f"nothing forgotten, still serving model version {svc.store.version}"
+    try:
+        done = await wait_for(
+            svc.learner.forget(body.first_seq, body.last_seq, body.reason), "forget",
+            withdrawn=lambda: keep,
+            going_on="the rows are forgotten, and the base serves relearned without them "
+                     "when it is done (GET /v1/learner's last_quarantine says so)")
+    except HTTPException:
+        raise
+    except NotForgotten as e:
+        raise HTTPException(409, f"{keep}: {e}") from None
+    except LogError as e:
+        raise HTTPException(507 if e.no_space else 503, f"{keep}: {e}") from None
+    except LearnerNotRunning as e:
+        raise HTTPException(503, f"{keep}: {e}; restart it (POST /v1/learner "
+                                 f'{{"restart": true}}), then forget') from None
+    except RelearnFailed as e:
+        raise HTTPException(503, str(e)) from None
+    snap = done.snapshot
+    return TransitionsForgotten(forgotten=done.rows, first_seq=body.first_seq,
+                                last_seq=body.last_seq, quarantined=svc.log.quarantined,
+                                model_version=snap.version)
