@@ -223,8 +223,10 @@ class Learner:
     def restart(self, timeout: float = 300.0, checkpoint: Checkpoint | None = None
                 ) -> Snapshot | None:
         """Start a learner that failed (or stopped) again: its base checkpoint plus the log,
-        or `checkpoint` as the new base, served once loaded (its snapshot is returned;
-        LearnerNotRunning, with the reason, if it does not load).
+        or `checkpoint` as the new base, served once loaded as a new version (its snapshot
+        is returned; LearnerNotRunning, with the reason, if it does not load; TimeoutError
+        while it still replays). The base serves, not the failed run's last weights: the
+        fresh learner holds the base's, and a checkpoint written next must be what serves.
 
         Quarantined rows are skipped on the replay. A running learner is left alone (None).
         """
@@ -238,7 +240,7 @@ class Learner:
             self.last_error, self.divergences = None, 0
             self._feed.reset()  # what it held is in the log: the replay reads it
             assert self._base is not None
-            return self._start(checkpoint or self._base, timeout, publish=checkpoint is not None)
+            return self._start(checkpoint or self._base, timeout, publish=True)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -372,20 +374,22 @@ class Learner:
 
     # -- the learner thread
     def _run(self, checkpoint: Checkpoint, publish: bool) -> None:
-        import torch
-
-        # Tiny networks: one thread is fastest, and on a busy machine a spinning OpenMP
-        # pool makes an update many times slower. With OpenMP (the CPU wheels) the
-        # setting is per thread, so this sizes the learner's pool only.
-        torch.set_num_threads(self.settings.compute_threads)
-        _lower_thread_priority(self.settings.learner_nice)
-        reader = self.log.reader()
         outcome = "failed"
+        reader: LogReader | None = None
         try:
-            try:
+            try:  # everything of the start inside: a thread that dies says so (`_leave`)
+                import torch
+
+                # Tiny networks: one thread is fastest, and on a busy machine a spinning
+                # OpenMP pool makes an update many times slower. With OpenMP (the CPU
+                # wheels) the setting is per thread, so this sizes the learner's pool only.
+                torch.set_num_threads(self.settings.compute_threads)
+                _lower_thread_priority(self.settings.learner_nice)
+                reader = self.log.reader()
                 self._loaded_snapshot = self._load(checkpoint, reader, publish=publish)
             finally:
                 self._loaded.set()  # also on failure: start() must not hang
+            assert reader is not None
             while not self._stop.is_set():
                 self._wake.clear()  # before looking, so a commit after the look wakes us
                 self._idle.clear()  # before `seq` can move
@@ -404,17 +408,23 @@ class Learner:
         else:
             outcome = "stopped"
         finally:
-            reader.close()
+            if reader is not None:
+                reader.close()
             self._leave(outcome)  # nobody will answer queued commands any more
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
-        """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in."""
+        """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in.
+
+        Everything that can fail comes before the swap: a load that fails leaves the
+        learner on its old base and weights, serving what it served (a reload answered
+        "not loaded" must not take effect later through the next publish)."""
         self.state = "replaying"
         oe = OnlineEstimator(checkpoint, self.config)
         replayed, upto, seen, covered = self._feed.replay(oe, reader, checkpoint,
                                                           self.config.buffer_capacity)
-        self._oe, self._base = oe, checkpoint
-        self._base_estimator = checkpoint.estimator()  # what `_served` builds on
+        base_estimator = checkpoint.estimator()  # what `_served` builds on
+        snap = self.store.publish_checkpoint(checkpoint) if publish else None
+        self._oe, self._base, self._base_estimator = oe, checkpoint, base_estimator
         # The replayed rows owe their updates again: the online weights learned from them
         # died with the last process (they live in memory), and what they had blocked
         # beyond the base (after a logged fall, say) is to be learned again. Owed before
@@ -429,9 +439,7 @@ class Learner:
             "covered_by_core": covered,
             "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
         self.state = "running"
-        if publish:
-            return self.store.publish_checkpoint(checkpoint)
-        return None
+        return snap
 
     def _run_commands(self, reader: LogReader) -> None:
         while True:

@@ -95,8 +95,12 @@ class Service:
             return "the transition log writer is not running"
         if self.log.write_error is not None:
             return f"writes to the transition log fail: {self.log.write_error}"
-        if self.learner.state == "failed":  # its error read after: a restart clears it
-            return (f"the online learner failed: {self.learner.last_error or 'restarting'} "
+        learner = self.learner
+        if learner.state == "failed":  # its error read after: a restart clears it
+            return (f"the online learner failed: {learner.last_error or 'restarting'} "
+                    '(POST /v1/learner {"restart": true})')
+        if not learner.alive and learner.state != "stopped":  # however it ended
+            return (f"the online learner is not running (state {learner.state}) "
                     '(POST /v1/learner {"restart": true})')
         return None
 

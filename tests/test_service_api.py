@@ -1008,6 +1008,24 @@ def test_metrics(client: TestClient) -> None:
         assert name in text, name
 
 
+def test_a_streamed_batch_that_fails_unexpectedly_is_answered_by_its_id(
+        client: TestClient) -> None:
+    # Before, an unexpected error (here: the ingest checks already shut down, as when the
+    # service closes) was swallowed with the disconnects, and the client waited for an
+    # answer that never came.
+    client.app.state.svc._checks.shutdown()
+    with client.websocket_connect("/v1/stream", headers=AUTH) as ws:
+        ws.send_text(json.dumps({"type": "transitions", "id": "t1", "batch_id": "ws-9",
+                                 "transitions": transitions(3)}))
+        err = ws.receive_json()
+        assert (err["type"], err["id"], err["status"]) == ("error", "t1", 503), err
+        assert "send it again under its batch_id" in err["detail"]
+        ws.send_text(json.dumps({"type": "mask", "id": 2, "state": [0.1, 0.1],
+                                 "location": "Upright"}))
+        assert ws.receive_json()["id"] == 2  # and the stream goes on
+    assert client.get("/v1/learner").json()["transitions_logged"] == 0
+
+
 def test_stream(client: TestClient) -> None:
     with client.websocket_connect("/v1/stream", headers=AUTH) as ws:
         ws.send_text(json.dumps({"type": "mask", "id": 1, "state": [0.1, 0.1],

@@ -693,6 +693,94 @@ def test_2_8_a_failed_learner_is_not_ready_and_can_be_restarted(
     assert client.get("/v1/learner").json()["state"] == "running"
 
 
+def _fail(client: TestClient) -> None:
+    """Make the learner fail: every update diverges, whatever it restores."""
+    client.app.state.svc.learner._oe.update = lambda k: float("nan")
+    client.post("/v1/transitions", json=transitions(10, seed=9), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+
+
+def test_2_8_a_learner_that_dies_as_it_starts_says_so_and_is_not_ready(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, a thread that died before its first load (the log's reader would not open)
+    # stayed "starting": ready, answering masks, acknowledging falls it never learned.
+    import sqlite3
+
+    client = make_client()
+    svc = client.app.state.svc
+    _fail(client)
+    real_reader = svc.log.reader
+
+    def no_reader() -> Any:
+        raise sqlite3.OperationalError("unable to open database file")
+
+    monkeypatch.setattr(svc.log, "reader", no_reader)
+    r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
+    assert r.status_code == 503 and "unable to open database file" in r.json()["detail"], r.text
+    assert "still serving model version" in r.json()["detail"]
+    status = client.get("/v1/learner").json()
+    assert status["state"] == "failed" and "OperationalError" in status["last_error"]
+    ready = client.get("/health/ready")
+    assert ready.status_code == 503 and "unable to open database file" in ready.json()["reason"]
+    assert_masks_refused(client, "the online learner failed")
+    monkeypatch.setattr(svc.log, "reader", real_reader)
+    assert client.post("/v1/learner", json={"restart": True}, headers=AUTH).status_code == 200
+    assert client.get("/health/ready").status_code == 200
+
+
+def test_2_8_after_a_restart_the_base_serves_and_a_checkpoint_holds_what_serves(
+        make_client: Callable[..., TestClient]) -> None:
+    # The fresh learner holds the base's weights: before, the failed run's last version
+    # kept serving, and a checkpoint written next held the base's weights under its number.
+    from trainer.checkpoint import load_checkpoint
+
+    client = make_client(updates_per_transition=2.0)
+    client.post("/v1/transitions", json=transitions(40), headers=AUTH)
+    wait_until(lambda: client.get("/v1/model").json()["updates"] > 0)
+    _fail(client)
+    failed_version = client.get("/v1/model").json()["version"]
+    client.post("/v1/learner", json={"enabled": False}, headers=AUTH)  # nothing moves now
+    r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["model_version"] == failed_version + 1, r.text
+    model = client.get("/v1/model").json()
+    assert (model["version"], model["updates"]) == (failed_version + 1, 0)
+    written = client.post("/v1/checkpoints", json={"name": "after-restart"}, headers=AUTH)
+    assert written.status_code == 201 and written.json()["model_version"] == model["version"]
+    states = np.random.default_rng(5).uniform([-0.3, -2.0], [0.3, 2.0], (32, 2))
+    served = client.post("/v1/masks", json={"states": states.tolist(),
+                                            "location": "Upright"}).json()
+    est = load_checkpoint(client.app.state.svc.settings.data_dir / written.json()["path"]
+                          ).estimator()
+    np.testing.assert_array_equal(np.asarray(served["safety"], dtype=np.float32),
+                                  est.safety_values(states, "Upright"))
+
+
+def test_2_9_a_reload_that_fails_to_publish_never_takes_effect(
+        make_client: Callable[..., TestClient], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, the learner took the new base before publishing it: a reload answered "not
+    # loaded" served the new checkpoint's online versions at its next publish.
+    client = make_client()
+    svc = client.app.state.svc
+    make_checkpoint(svc.settings.data_dir / "checkpoints" / "other.safetensors", seed=7)
+    start = client.get("/v1/model").json()
+    real = svc.store.publish_checkpoint
+
+    def fails_once(checkpoint: Any) -> Any:
+        monkeypatch.setattr(svc.store, "publish_checkpoint", real)
+        raise MemoryError("no room for the new snapshot")
+
+    monkeypatch.setattr(svc.store, "publish_checkpoint", fails_once)
+    r = client.post("/v1/model/reload", json={"name": "other"}, headers=AUTH)
+    assert r.status_code == 503 and "still serving model version 1" in r.json()["detail"], r.text
+    client.post("/v1/transitions", json=transitions(30), headers=AUTH)
+    wait_until(lambda: client.get("/v1/model").json()["updates"] > 0)
+    model = client.get("/v1/model").json()
+    assert (model["base_sha256"], model["threshold"], model["vouched"]) == (
+        start["base_sha256"], start["threshold"], True)
+    assert client.get("/v1/learner").json()["state"] == "running"
+
+
 def test_2_9_a_reload_the_learner_did_not_answer_in_time_is_withdrawn_or_said_to_go_on(
         make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
     # A 503 must say what became of the reload: one the learner never took is withdrawn

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
+from service.learner import LearnerNotRunning
 from service.openapi import request_body
 from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, json_body, service
-from service.schemas import LearnerControl, LearnerStatus
+from service.schemas import ErrorBody, LearnerControl, LearnerStatus
 from service.security import require_read, require_write
 
 router = APIRouter(prefix="/v1/learner", tags=["learner"])
@@ -21,14 +22,23 @@ async def get_learner(request: Request) -> LearnerStatus:
 
 
 @router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
-             responses={**WRITE_ERRORS, **BODY_ERRORS},
+             responses={**WRITE_ERRORS, **BODY_ERRORS,
+                        503: {"model": ErrorBody, "description": "a restart that did not "
+                                                                 "load, or still replays"}},
              openapi_extra=request_body("LearnerControl"))
 async def control_learner(request: Request) -> LearnerStatus:
     """Pause (`enabled: false`), resume, set the rate or publish interval, restart a failed one.
     """
     body = await json_body(request, LearnerControl)
-    learner = service(request).learner
+    svc = service(request)
+    learner = svc.learner
     learner.control(body.enabled, body.updates_per_transition, body.publish_every)
     if body.restart:
-        await run_in_threadpool(learner.restart)
+        try:
+            await run_in_threadpool(learner.restart)
+        except LearnerNotRunning as e:
+            raise HTTPException(503, f"the learner did not start again, still serving model "
+                                     f"version {svc.store.version}: {e}") from None
+        except TimeoutError as e:
+            raise HTTPException(503, str(e)) from None
     return LearnerStatus(**learner.status())

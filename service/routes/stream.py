@@ -23,6 +23,7 @@ if set, is needed to connect; transitions also need the write token.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 from typing import Any
@@ -185,14 +186,22 @@ async def stream(ws: WebSocket) -> None:
 
     async def ingest(mid: Any, stored: asyncio.Future[TransitionAck]) -> None:
         try:
-            ack = await asyncio.shield(stored)
-            await send({"type": "ack", "id": mid, **ack.model_dump()})
-        except BadInput as e:
-            await error(mid, e.status_code, e.errors)
-        except HTTPException as e:
-            await error(mid, e.status_code, e.detail)
-        except (WebSocketDisconnect, RuntimeError):
-            pass  # the client left before its ack: the batch is committed all the same
+            try:
+                ack = await asyncio.shield(stored)
+            except BadInput as e:
+                reply = _error_reply(mid, e.status_code, e.errors)
+            except HTTPException as e:
+                reply = _error_reply(mid, e.status_code, e.detail)
+            except Exception as e:  # every batch is answered: a client waits for its id
+                log.exception("a streamed batch failed")
+                reply = _error_reply(mid, 503, f"the batch may not be stored ({type(e).__name__}"
+                                               f": {e}): send it again under its batch_id, "
+                                               f"which stores it once")
+            else:
+                reply = dumps({"type": "ack", "id": mid, **ack.model_dump()}).decode()
+            # The client may have left before its answer: a committed batch stays committed.
+            with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+                await send_text(reply)
         finally:
             slots.release()
 
