@@ -58,6 +58,8 @@ ENV_MODULE = textwrap.dedent('''
 
     if "ByoRail-v0" not in registry:
         register(id="ByoRail-v0", entry_point=Rail, max_episode_steps=100)
+        # The same rail cut to 2 steps: from its starts no episode can reach the end.
+        register(id="ByoRailShort-v0", entry_point=Rail, max_episode_steps=2)
 ''')
 
 SYSTEM = {
@@ -80,6 +82,7 @@ def _forget_rail_env() -> None:
 
     sys.modules.pop("byo_rail_env", None)
     registry.pop("ByoRail-v0", None)
+    registry.pop("ByoRailShort-v0", None)
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +162,32 @@ def test_it_serves(checkpoint: Path, tmp_path: Path) -> None:
     assert not server.running
     with pytest.raises(OSError):  # nothing is left listening on the port
         socket.create_connection(("127.0.0.1", server.port), timeout=2).close()
+
+
+def test_episodes_that_cannot_fall_vouch_for_no_mask(
+        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, an untrained network calibrated on episodes too short to fall passed at the
+    # least blocking candidate and served every action allowed (every shielded episode of
+    # the real system then fell): with no truth, the episodes are all the evidence.
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(dict(SYSTEM, env_id="byo_rail_env:ByoRailShort-v0")))
+
+    def calibrate_untrained(system: Path) -> tuple[int, str, Path]:
+        untrained, out = tmp_path / f"{system.stem}.safetensors", tmp_path / "cal.safetensors"
+        assert main(["init", "--system", str(system), "--out", str(untrained)]) == 0
+        capsys.readouterr()
+        rc = main(["calibrate", str(untrained), "--system", str(system),
+                   "--calibration-episodes", "50", "--candidates", "-0.5", "0.5", "--margins",
+                   "0", "--out", str(out)])
+        return rc, capsys.readouterr().out, out
+
+    rc, said, out = calibrate_untrained(short)
+    assert rc == 2 and not out.exists(), said
+    assert "nothing judged the mask" in said and "none of 50 random episodes" in said
+    assert "mean length 2.0 steps" in said and "max_steps" in said
+    # On the real rail, unshielded episodes fall: the candidates are judged by them.
+    rc, said, out = calibrate_untrained(system_file)
+    assert rc == 2 and "nothing judged" not in said and "falls" in said, said
 
 
 def test_evaluate_refuses_a_file_that_is_not_a_checkpoint(

@@ -105,6 +105,10 @@ class CalibrationRecord(BaseModel):
     tried: list[dict[str, Any]]
     closed_loop: dict[str, Any] = Field(
         description="leak rate, over-blocking and shielded rollouts at the served threshold")
+    unshielded: dict[str, Any] | None = Field(
+        default=None, description="without a truth: the random controller's episodes with "
+                                  "nothing blocked, from the same starts (no fall there: the "
+                                  "episodes could not judge a mask, and none passed)")
 
 
 class FloorRecord(BaseModel):

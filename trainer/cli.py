@@ -75,6 +75,17 @@ def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
 def _print_calibration(cal: Calibration) -> None:
     print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
           "controller and start set):")
+    if cal.cannot_judge:
+        u = cal.unshielded
+        assert u is not None
+        print(f"calibration FAILED: nothing judged the mask. With nothing blocked, none of "
+              f"{u.episodes} random episodes from the system's starts fell (mean length "
+              f"{u.mean_length:.1f} steps), so these episodes cannot tell a mask that keeps "
+              f"controllers up from one that lets them fall, and no candidate is vouched "
+              f"for. Make the simulator's episodes as long as the system's (a rollouts "
+              f"hook's max_steps), start them where falls can follow, or give the system an "
+              f"exact truth (docs/SYSTEMS.md)")
+        return
     leaking = [t for t in cal.tried if t["falls"] is None]
     rolled = [t for t in cal.tried if t["falls"] is not None]
     if leaking:

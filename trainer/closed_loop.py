@@ -460,6 +460,24 @@ def shielded_rollouts(
                         all_blocked_steps=all_blocked, fallback_falls=fallback_falls)
 
 
+def unshielded_rollouts(est: Estimator, system: RolloutSystem, episodes: int, seed: int
+                        ) -> RolloutStats:
+    """The random controller with nothing blocked, from the start distribution (the starts
+    every closed loop of `seed` draws first): the falls a mask has to prevent there. None
+    in many episodes means that these episodes cannot tell a mask that keeps controllers
+    up from one that does not (`calibrate`)."""
+    n_actions = est.spec.n_actions
+
+    def nothing_blocked(states: np.ndarray, locations: np.ndarray, threshold: float
+                        ) -> MaskResult:
+        return answer(np.ones((states.shape[0], n_actions), dtype=np.float32), threshold)
+
+    starts = system.sample_starts(episodes, np.random.default_rng(seed))
+    return shielded_rollouts(est, system, random_controller, starts, 0.0,
+                             np.random.default_rng([seed, len(CONTROLLERS) + 1]),
+                             query=nothing_blocked)
+
+
 def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator, monitor: Monitor
                   ) -> tuple[np.ndarray, np.ndarray]:
     """n viable (state, location) pairs of the truth drawn uniformly (with replacement if
@@ -661,10 +679,20 @@ class Calibration:
     """Per candidate tried: margin, tau, leak rate, over-blocking, falls, and the leaks
     that are the fallback's (`BoundarySafety.n_fallback_leaks`)."""
     rule: CalibrationRule
+    unshielded: RolloutStats | None = None
+    """Without a truth: the random controller with nothing blocked from the same starts
+    (`unshielded_rollouts`). No fall there means that the rollouts cannot judge a mask,
+    and no candidate passes (`cannot_judge`)."""
 
     @property
     def passed(self) -> bool:
         return self.threshold is not None
+
+    @property
+    def cannot_judge(self) -> bool:
+        """Nothing judged the candidates: no truth, and even with nothing blocked no episode
+        fell (the rollouts' episodes too short, or their starts too far from any fall)."""
+        return self.unshielded is not None and self.unshielded.falls == 0
 
     def served(self, threshold: float, margin: float) -> tuple[float, float]:
         """The (tau, margin) to serve: the calibrated pair if calibration passed, else every
@@ -683,6 +711,7 @@ class Calibration:
             "rule": self.rule.to_json(),
             "tried": self.tried,
             "closed_loop": self.report.as_dict(),
+            "unshielded": None if self.unshielded is None else self.unshielded.as_dict(),
         }
 
 
@@ -701,6 +730,19 @@ def calibrate(
     if system is None and truth is None:
         raise ValueError("calibration needs a simulator or an exact truth; this system has "
                          "neither")
+    unshielded = None
+    if truth is None:
+        # Only episodes judge: they must be able to fall. Where nothing blocked never falls,
+        # every candidate would pass, and the least blocking would be served whatever it
+        # allows (a simulator whose episodes are far shorter than the system's, say).
+        assert system is not None
+        unshielded = unshielded_rollouts(est, system, rule.episodes, rule.seed)
+        if unshielded.falls == 0:
+            margin, tau = min(rule.margins), min(rule.candidates)
+            rep = closed_loop(est.with_margin(margin), system, None, tau, rule.episodes,
+                              seed=rule.seed)
+            return Calibration(threshold=None, margin=None, report=rep, tried=[], rule=rule,
+                               unshielded=unshielded)
     order: list[tuple[float, float, BoundarySafety | None]] = []
     viable = None if truth is None else ViableStates(truth)
     for margin in sorted(set(rule.margins)):
@@ -731,7 +773,8 @@ def calibrate(
                       "fallback_leaks": None if rep.boundary is None
                       else rep.boundary.n_fallback_leaks})
         if rep.safe:
-            return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule)
+            return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule,
+                               unshielded=unshielded)
         tried[-1]["falls"] = f">= {rep.falls}"
         if best is None or rep.falls < best[0].falls:
             best = (rep, margin)
@@ -740,7 +783,8 @@ def calibrate(
         rep = closed_loop(est.with_margin(least["margin"]), system, truth, least["threshold"],
                           rule.episodes, seed=rule.seed)
         best = (rep, least["margin"])
-    return Calibration(threshold=None, margin=None, report=best[0], tried=tried, rule=rule)
+    return Calibration(threshold=None, margin=None, report=best[0], tried=tried, rule=rule,
+                       unshielded=unshielded)
 
 
 def summary_row(report: ClosedLoopReport) -> dict[str, Any]:
