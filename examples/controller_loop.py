@@ -14,7 +14,6 @@ version in the mask answers shows when a new snapshot is published.
 from __future__ import annotations
 
 import argparse
-import http.client
 import sys
 import uuid
 from collections.abc import Callable
@@ -23,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from service.client import Ack, SafetyClient, ServiceError, transition
+from service.client import Ack, SafetyClient, ServiceError, ServiceUnreachable, transition
 from trainer.envs.pendulum import InversePendulumEnv
 
 
@@ -112,10 +111,10 @@ def main(argv: list[str] | None = None) -> None:
                       file=sys.stderr)
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
             learner = client.learner()
-    except (OSError, http.client.HTTPException) as e:  # no service there, or no HTTP
+    except ServiceUnreachable as e:  # no service there, or no HTTP
         parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
                        "`safety-estimator serve`, or pass --url)\n")
-    except ServiceError as e:  # e.g. 401/403: the write token
+    except ServiceError as e:  # e.g. 401/403: the write token; or a timeout
         parser.exit(1, f"the service at {args.url} refused: {e}\n")
     print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
           f"{stats.overridden} actions overridden by the mask; model version "

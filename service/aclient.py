@@ -21,16 +21,18 @@ import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-import orjson
-
 from service.client import (
-    _JSON,
     Ack,
     Mask,
     ServiceError,
+    ServiceTimeout,
+    ServiceUnreachable,
     _ack,
+    _checked_retries,
     _checked_timeout,
+    _checked_transitions,
     _decoded,
+    _encoded,
     _mask,
     _masks,
     _naming_batch,
@@ -54,7 +56,9 @@ class AsyncSafetyClient:
                                        timeout=timeout)
         self._errors = (httpx.TransportError,)
         self._timeouts = (httpx.TimeoutException,)
-        self.timeout, self.retries, self.backoff_s = timeout, retries, backoff_s
+        self.base_url = base_url.rstrip("/")
+        self.timeout = timeout
+        self.retries, self.backoff_s = _checked_retries(retries, backoff_s)
 
     async def __aenter__(self) -> AsyncSafetyClient:
         return self
@@ -67,10 +71,11 @@ class AsyncSafetyClient:
 
     async def request(self, method: str, path: str, body: bytes | None = None,
                       content_type: str = "application/json", retry: bool = True) -> Any:
-        """One call; returns the decoded JSON, raises ServiceError for an error status.
+        """One call; returns the decoded JSON, raises ServiceError for an error status,
+        ServiceUnreachable where no answer came and ServiceTimeout past `timeout`.
 
         As the sync client's: connection errors are retried within `timeout`, which bounds
-        the whole call (TimeoutError past it); a timeout is not retried."""
+        the whole call; a timeout is not retried."""
         headers = {"Content-Type": content_type} if body is not None else {}
         attempts = 1 + (self.retries if retry else 0)
         loop = asyncio.get_running_loop()
@@ -80,20 +85,22 @@ class AsyncSafetyClient:
                 async with asyncio.timeout_at(deadline):
                     resp = await self._http.request(method, path, content=body,
                                                     headers=headers)
-            except self._timeouts as e:
-                raise TimeoutError(f"no answer within the client's timeout of "
-                                   f"{self.timeout} s ({type(e).__name__})") from e
-            except self._errors:
+            except (TimeoutError, *self._timeouts) as e:
+                raise ServiceTimeout(f"no whole answer from {self.base_url} within the "
+                                     f"client's timeout of {self.timeout:g} s") from e
+            except self._errors as e:
                 pause = self.backoff_s * (2**attempt)
                 if attempt + 1 >= attempts or loop.time() + pause >= deadline:
-                    raise
+                    tries = f" (tried {attempt + 1} times)" if attempt else ""
+                    raise ServiceUnreachable(f"no answer from {self.base_url}{tries}: "
+                                             f"{type(e).__name__}: {e}") from e
                 await asyncio.sleep(pause)
                 continue
             return _decoded(resp.status_code, resp.content)
         raise AssertionError("unreachable")  # pragma: no cover
 
     async def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
-        return await self.request("POST", path, orjson.dumps(doc, option=_JSON), retry=retry)
+        return await self.request("POST", path, _encoded(doc), retry=retry)
 
     async def mask(self, state: Sequence[float], location: str,
                    threshold: float | None = None) -> Mask:
@@ -111,10 +118,11 @@ class AsyncSafetyClient:
         """Commit a batch; retried on connection errors under the same batch id. Whatever
         it raises carries that id (`e.batch_id`): send the batch again under it."""
         batch_id = batch_id or uuid.uuid4().hex
+        items = _checked_transitions(transitions)
         try:
             return _ack(await self._post("/v1/transitions", {
-                "batch_id": batch_id, "transitions": list(transitions)}))
-        except Exception as e:
+                "batch_id": batch_id, "transitions": items}))
+        except BaseException as e:  # a cancelled post may have been committed too
             _naming_batch(e, batch_id)
             raise
 

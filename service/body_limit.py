@@ -3,9 +3,13 @@
 The one body-limit policy of the service: it wraps every HTTP route, the
 mask app included (the WebSocket has its own message limit of the same size).
 
-A declared `Content-Length` over the limit is answered with 413 at once,
-without reading a byte of the body. A body without a length (chunked
-transfer, a streamed NDJSON upload) is counted as it is received, and the
+A declared `Content-Length` over the limit is answered with 413 without
+keeping a byte of the body: up to `DRAIN_FACTOR` times the limit it is read and
+dropped first (within the body's time limit), so that a client that reads its
+answer only once its body is sent (httpx, most HTTP libraries) gets the 413
+instead of a connection reset; a longer declaration is answered at once. A
+body without a length (chunked transfer, a streamed NDJSON upload) is counted
+as it is received, and the
 first chunk that crosses the limit raises `BodyTooLarge`, an HTTPException,
 so that FastAPI answers 413 from wherever the body was being read. The
 message names the limit and the setting.
@@ -32,6 +36,10 @@ def limit_message(limit: int, what: str = "request body") -> str:
     return (f"{what} exceeds the limit of {limit} bytes "
             f"(setting {ENV_PREFIX}MAX_BODY_BYTES)")
 
+
+DRAIN_FACTOR = 4
+"""A body declared over the limit but within this many times it is read and dropped before
+its 413 (nginx's lingering close does the same): the bandwidth of a few limits, no memory."""
 
 CLOSE = {"Connection": "close"}
 """On a 408 and a 413: the rest of the body is unread, so the connection cannot carry
@@ -69,6 +77,18 @@ class BodyLimitMiddleware:
         self.max_bytes = max_bytes
         self.timeout_s = timeout_s
 
+    async def _drain(self, receive: Receive) -> None:
+        """Read a refused body to its end and drop it, within the body's time limit (a
+        client that stops sending is answered then, and its connection closed)."""
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                while True:
+                    message = await receive()
+                    if message["type"] != "http.request" or not message.get("more_body"):
+                        return
+        except TimeoutError:
+            return
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
@@ -76,6 +96,8 @@ class BodyLimitMiddleware:
         limit = self.max_bytes
         length = declared_length(scope)
         if length is not None and length > limit:
+            if length <= DRAIN_FACTOR * limit:
+                await self._drain(receive)
             await problems.http_problem(scope, BodyTooLarge(limit))(scope, receive, send)
             return
         received = 0

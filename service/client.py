@@ -19,7 +19,10 @@ error is ever read as an answer, so a controller never mistakes one for a mask.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import http.client
+import io
 import operator
 import time
 import urllib.parse
@@ -35,7 +38,8 @@ from service.schemas import TransitionAck as Ack  # the API's one ack type, by i
 from trainer.limits import checked_threshold
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
-__all__ = ["Ack", "Mask", "SafetyClient", "ServiceError", "StreamClient", "transition"]
+__all__ = ["Ack", "Mask", "SafetyClient", "ServiceError", "ServiceTimeout", "ServiceUnreachable",
+           "StreamClient", "transition"]
 
 _JSON = orjson.OPT_SERIALIZE_NUMPY
 KEEPALIVE_IDLE_S = 4.0
@@ -70,13 +74,64 @@ def _all_finite(values: Any) -> bool:
 
 
 class ServiceError(Exception):
-    """The service answered with an error status, or with an answer that is not its JSON;
-    `detail` is its explanation."""
+    """Every failure of a call (one `except ServiceError` catches them all): the service
+    answered with an error status, or with an answer that is not its answer (`status` is
+    the answer's, `detail` its explanation), or no answer came (the subclasses, with
+    `status` None and the cause chained)."""
 
-    def __init__(self, status: int, detail: Any) -> None:
-        super().__init__(f"HTTP {status}: {detail}")
+    def __init__(self, status: int | None, detail: Any) -> None:
+        super().__init__(f"HTTP {status}: {detail}" if status is not None else str(detail))
         self.status = status
         self.detail = detail
+
+
+class ServiceUnreachable(ServiceError, ConnectionError):
+    """No answer: the connection could not be made, or broke before the answer was read
+    (a service that restarted, a stream it closed). A ConnectionError too."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(None, detail)
+
+
+class ServiceTimeout(ServiceError, TimeoutError):
+    """No whole answer within the client's timeout (it bounds a whole call, retries
+    included); a call that timed out is not sent again. A TimeoutError too."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(None, detail)
+
+
+def _checked_retries(retries: int, backoff_s: float) -> tuple[int, float]:
+    """(retries, backoff_s) as given, or ValueError naming the one that is not a count >= 0
+    or a finite number of seconds >= 0."""
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be a whole number >= 0, got {retries!r}")
+    if isinstance(backoff_s, bool) or not isinstance(backoff_s, (int, float)) or \
+            not 0 <= backoff_s < float("inf"):
+        raise ValueError(f"backoff_s must be a number of seconds >= 0, got {backoff_s!r}")
+    return retries, float(backoff_s)
+
+
+def _encoded(doc: Any) -> bytes:
+    """A request document as JSON, or ValueError for what JSON cannot carry (an integer
+    beyond 64 bits, an object orjson does not know)."""
+    try:
+        return orjson.dumps(doc, option=_JSON)
+    except orjson.JSONEncodeError as e:
+        raise ValueError(f"the request cannot be sent as JSON: {e}") from None
+
+
+def _checked_transitions(transitions: Iterable[Mapping[str, Any]]) -> list[Any]:
+    """The batch as a list; ValueError naming the first transition with a NaN or infinite
+    state value (JSON has neither: orjson would send null, refused as "not a number")."""
+    items = list(transitions)
+    for i, t in enumerate(items):
+        if isinstance(t, Mapping):
+            for key in ("state", "next_state"):
+                if key in t and not _all_finite(t[key]):
+                    raise ValueError(f"transition {i}: {key} contains NaN or infinite "
+                                     "values, which JSON cannot carry")
+    return items
 
 
 def _checked_timeout(timeout: float) -> float:
@@ -91,7 +146,8 @@ def _checked_timeout(timeout: float) -> float:
 def _naming_batch(e: BaseException, batch_id: str) -> None:
     """`e` with the batch id it failed under (`e.batch_id`, and a note): the batch may have
     been committed though its answer was lost, and sent again under that id it is stored
-    once (a new id would store it twice)."""
+    once (a new id would store it twice). Also a cancellation or an interrupt (a
+    BaseException): the post may have been committed all the same."""
     e.batch_id = batch_id  # type: ignore[attr-defined]
     e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
                f"batch_id={batch_id!r} (never under a new id), and it is stored once")
@@ -140,14 +196,34 @@ class Mask:
         return max(allowed, key=lambda a: self.safety[a])
 
 
-def _mask(doc: Mapping[str, Any]) -> Mask:
+MASK_FIELDS = tuple(k for k, f in Mask.__dataclass_fields__.items()
+                    if f.default is dataclasses.MISSING)
+"""What every mask answer holds (`vouched` only from services that say it)."""
+MASKS_COLUMNS = ("mask", "safety", "all_blocked", "fallback", "state_value", "out_of_domain")
+
+
+def _answer(doc: Any, fields: Sequence[str], what: str) -> Mapping[str, Any]:
+    """`doc` if it is an object with every one of `fields`; ServiceError otherwise (a proxy
+    or another service answering 2xx: nothing is read as an answer that is not one)."""
+    missing = [k for k in fields if k not in doc] if isinstance(doc, Mapping) else fields
+    if missing:
+        raise ServiceError(200, f"the answer is not {what}: it lacks {', '.join(missing)}")
+    return doc
+
+
+def _mask(doc: Any) -> Mask:
+    doc = _answer(doc, MASK_FIELDS, "a mask answer")
     return Mask(**{k: doc[k] for k in Mask.__dataclass_fields__ if k in doc})
 
 
-def _masks(doc: dict[str, Any]) -> dict[str, Any]:
-    """A masks answer with its columns as numpy arrays."""
-    for key in ("mask", "safety", "all_blocked", "fallback", "state_value", "out_of_domain"):
+def _masks(doc: Any) -> dict[str, Any]:
+    """A masks answer with its columns as numpy arrays (one row per state)."""
+    doc = dict(_answer(doc, (*MASKS_COLUMNS, "count"), "a masks answer"))
+    for key in MASKS_COLUMNS:
         doc[key] = np.asarray(doc[key])
+        if doc[key].ndim == 0 or len(doc[key]) != doc["count"]:
+            raise ServiceError(200, f"the answer is not a masks answer: {key} holds no row "
+                                    f"per state")
     return doc
 
 
@@ -168,12 +244,55 @@ def _decoded(status: int, data: bytes) -> Any:
     return doc
 
 
-def _ack(doc: Mapping[str, Any]) -> Ack:
-    return Ack.model_validate({k: doc[k] for k in Ack.model_fields})
+def _ack(doc: Any) -> Ack:
+    doc = _answer(doc, [k for k, f in Ack.model_fields.items() if f.is_required()],
+                  "an acknowledgement")
+    return Ack.model_validate({k: doc[k] for k in Ack.model_fields if k in doc})
 
 
 READ_CHUNK = 1 << 16
-"""Bytes read from an answer's body at a time, each read against what is left of the call."""
+"""Bytes read from an answer's body at a time."""
+
+
+class _DeadlineReader(io.RawIOBase):
+    """A connection's socket read against the call's deadline: each read may wait only what
+    is left of the call, and none starts past it. An answer's status line, headers and body
+    all come through it, so a service that trickles any of them out cannot hold a call past
+    its timeout (a socket timeout alone bounds each read, not their sum)."""
+
+    def __init__(self, sock: Any, socket_file: Any, deadline: float, timeout: float) -> None:
+        super().__init__()
+        self._sock, self._deadline, self._timeout = sock, deadline, timeout
+        # Holds the socket open while the answer is read (http.client closes a connection
+        # whose answer says it will close at once, and the socket lives on while a file of
+        # it is open), and is closed with this reader.
+        self._socket_file = socket_file
+
+    def readable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        if not self.closed:
+            self._socket_file.close()
+        super().close()
+
+    def readinto(self, buffer: Any) -> int:
+        left = self._deadline - time.monotonic()
+        if left <= 0:
+            raise ServiceTimeout(f"no whole answer within the client's timeout of "
+                                 f"{self._timeout:g} s")
+        self._sock.settimeout(left)
+        return int(self._sock.recv_into(buffer))
+
+
+class _DeadlineResponse(http.client.HTTPResponse):
+    """An HTTPResponse whose reads go through `_DeadlineReader` (`_exchange` sets the
+    deadline on the connection's `response_class` for each call)."""
+
+    def __init__(self, sock: Any, *args: Any, deadline: float, timeout: float,
+                 **kwargs: Any) -> None:
+        super().__init__(sock, *args, **kwargs)
+        self.fp = io.BufferedReader(_DeadlineReader(sock, self.fp, deadline, timeout))
 
 
 def _early_answer(conn: http.client.HTTPConnection) -> http.client.HTTPResponse | None:
@@ -202,8 +321,7 @@ class SafetyClient:
         self._prefix = url.path.rstrip("/")
         self.token = token
         self.timeout = _checked_timeout(timeout)
-        self.retries = retries
-        self.backoff_s = backoff_s
+        self.retries, self.backoff_s = _checked_retries(retries, backoff_s)
         self._conn: http.client.HTTPConnection | None = None
         self._used = 0.0
 
@@ -228,7 +346,8 @@ class SafetyClient:
 
     def request(self, method: str, path: str, body: bytes | None = None,
                 content_type: str = "application/json", retry: bool = True) -> Any:
-        """One call; returns the decoded JSON, raises ServiceError for an error status.
+        """One call; returns the decoded JSON, raises ServiceError for an error status,
+        ServiceUnreachable where no answer came and ServiceTimeout past `timeout`.
 
         Connection errors are retried (`retries`, unless `retry` is False) within
         `timeout`, which bounds the whole call; a timeout is not retried."""
@@ -242,31 +361,32 @@ class SafetyClient:
         for attempt in range(attempts):
             try:
                 status, data = self._exchange(method, path, body, headers, deadline)
-            except TimeoutError:
+            except ServiceTimeout:
                 self.close()
                 raise
-            except (OSError, http.client.HTTPException):
+            except TimeoutError as e:  # a connect or a write that did not finish in time
+                self.close()
+                raise ServiceTimeout(f"no answer from {self.base_url} within the client's "
+                                     f"timeout of {self.timeout:g} s ({e or 'timed out'})"
+                                     ) from e
+            except (OSError, http.client.HTTPException) as e:
                 self.close()
                 pause = self.backoff_s * (2**attempt)
                 if attempt + 1 >= attempts or time.monotonic() + pause >= deadline:
-                    raise
+                    tries = f" (tried {attempt + 1} times)" if attempt else ""
+                    raise ServiceUnreachable(f"no answer from {self.base_url}{tries}: "
+                                             f"{type(e).__name__}: {e}") from e
                 time.sleep(pause)
                 continue
             return _decoded(status, data)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def _read(self, conn: http.client.HTTPConnection, resp: http.client.HTTPResponse,
-              deadline: float) -> bytes:
-        """The answer's body, read in chunks against `deadline`: a service that trickles
-        its answer out cannot hold a call past its timeout."""
+    @staticmethod
+    def _read(resp: http.client.HTTPResponse) -> bytes:
+        """The answer's body, in chunks (each read against the call's deadline:
+        `_DeadlineReader`)."""
         chunks = []
         while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError(f"the answer took longer than the client's timeout of "
-                                   f"{self.timeout} s")
-            if conn.sock is not None:
-                conn.sock.settimeout(left)
             chunk = resp.read1(READ_CHUNK)
             if not chunk:
                 if resp.length:  # the service hung up before its Content-Length was sent
@@ -280,9 +400,12 @@ class SafetyClient:
         """Send one request and read its answer, within `deadline` (time.monotonic)."""
         left = deadline - time.monotonic()
         if left <= 0:
-            raise TimeoutError(f"no answer within the client's timeout of {self.timeout} s")
+            raise ServiceTimeout(f"no answer within the client's timeout of "
+                                 f"{self.timeout:g} s")
         conn = self._connection()
         conn.timeout = left
+        conn.response_class = functools.partial(  # type: ignore[assignment]
+            _DeadlineResponse, deadline=deadline, timeout=self.timeout)
         if conn.sock is not None:
             conn.sock.settimeout(left)
         try:
@@ -298,14 +421,14 @@ class SafetyClient:
             resp = early
         else:
             resp = conn.getresponse()
-        data = self._read(conn, resp, deadline)
+        data = self._read(resp)
         self._used = time.monotonic()
         if resp.will_close:
             self.close()
         return resp.status, data
 
     def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
-        return self.request("POST", path, orjson.dumps(doc, option=_JSON), retry=retry)
+        return self.request("POST", path, _encoded(doc), retry=retry)
 
     # -- queries
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
@@ -325,15 +448,15 @@ class SafetyClient:
         """Commit a batch; retried on connection errors under the same batch id. Whatever
         it raises carries that id (`e.batch_id`): send the batch again under it."""
         batch_id = batch_id or uuid.uuid4().hex
-        items = list(transitions)
+        items = _checked_transitions(transitions)
         try:
             if ndjson:
-                body = b"".join(orjson.dumps(t, option=_JSON) + b"\n" for t in items)
+                body = b"".join(_encoded(t) + b"\n" for t in items)
                 path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})
                 return _ack(self.request("POST", path, body, "application/x-ndjson"))
             return _ack(self._post("/v1/transitions", {"batch_id": batch_id,
                                                        "transitions": items}))
-        except Exception as e:
+        except BaseException as e:
             _naming_batch(e, batch_id)
             raise
 
@@ -388,13 +511,27 @@ class StreamClient:
     """Request/response over WS /v1/stream (synchronous; one caller at a time)."""
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 10.0) -> None:
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
         from websockets.sync.client import connect
 
+        self.url, self.timeout = url, _checked_timeout(timeout)
         headers = {"Authorization": f"Bearer {token}"} if token else None
-        # Entered by hand: newer websockets releases want connect() used as a context manager.
-        self._connection = connect(url, additional_headers=headers, open_timeout=timeout)
-        self._ws = self._connection.__enter__()
-        self.timeout = timeout
+        try:
+            # Entered by hand: newer websockets releases want connect() as a context manager.
+            self._connection = connect(url, additional_headers=headers, open_timeout=timeout)
+            self._ws = self._connection.__enter__()
+        except InvalidStatus as e:
+            status = e.response.status_code
+            raise ServiceError(status, f"the stream at {url} was refused"
+                               + (" (a read token is set: pass token=)" if status in (401, 403)
+                                  else "")) from e
+        except TimeoutError as e:
+            raise ServiceTimeout(f"the stream at {url} did not open within {timeout:g} s"
+                                 ) from e
+        except (OSError, InvalidHandshake) as e:
+            raise ServiceUnreachable(f"the stream at {url} did not open: "
+                                     f"{type(e).__name__}: {e}") from e
+        self._closed = ConnectionClosed
         self._next_id = 0
         self._early: dict[Any, dict[str, Any]] = {}
         self._timed_out = False
@@ -409,42 +546,64 @@ class StreamClient:
         self._connection.__exit__(None, None, None)
 
     def call(self, kind: str, doc: Mapping[str, Any]) -> dict[str, Any]:
-        """Send one message and wait for the reply with its id."""
+        """Send one message and wait for the reply with its id (ServiceUnreachable once
+        the stream is closed, ServiceTimeout past `timeout`: open a new stream then)."""
         if self._timed_out:
             raise RuntimeError("an earlier call on this stream timed out; its reply may "
                                "still come and be taken for another's: open a new stream")
+        if "id" in doc or "type" in doc:
+            raise ValueError("a message's id and type are the stream client's own")
         self._next_id += 1
         mid = self._next_id
-        self._ws.send(orjson.dumps({"type": kind, "id": mid, **doc}, option=_JSON).decode())
-        while mid not in self._early:
-            try:
+        try:
+            self._ws.send(_encoded({"type": kind, "id": mid, **doc}).decode())
+            while mid not in self._early:
                 raw = self._ws.recv(timeout=self.timeout)
-            except TimeoutError:
-                self._timed_out = True
-                raise
-            reply = orjson.loads(raw)
-            if reply.get("id") is None and reply.get("type") == "error":
-                # The server could not read this message's id (too large, not JSON); with
-                # one call in flight the error can only be this call's.
-                reply["id"] = mid
-            self._early[reply.get("id")] = reply
+                reply = self._reply(raw, mid)
+                self._early[reply.get("id")] = reply
+        except TimeoutError as e:
+            self._timed_out = True
+            raise ServiceTimeout(f"no reply on the stream at {self.url} within "
+                                 f"{self.timeout:g} s") from e
+        except self._closed as e:
+            raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         reply = self._early.pop(mid)
         if reply.get("type") == "error":
-            raise ServiceError(int(reply["status"]), reply["detail"])
+            raise ServiceError(int(reply["status"]), reply.get("detail", reply))
+        return reply
+
+    @staticmethod
+    def _reply(raw: str | bytes, mid: int) -> dict[str, Any]:
+        try:
+            reply = orjson.loads(raw)
+        except orjson.JSONDecodeError:
+            reply = None
+        if not isinstance(reply, dict):
+            raise ServiceError(200, f"the stream's reply is not a JSON object: {raw[:200]!r}")
+        if reply.get("id") is None and reply.get("type") == "error":
+            # The server could not read this message's id (too large, not JSON); with
+            # one call in flight the error can only be this call's.
+            reply["id"] = mid
         return reply
 
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
              ) -> Mask:
         return _mask(self.call("mask", _query(threshold, state=state, location=location)))
 
+    def masks(self, states: Any, location: str | Sequence[str],
+              threshold: float | None = None) -> dict[str, Any]:
+        """Column-wise answer; mask/safety/... as numpy arrays (as `SafetyClient.masks`)."""
+        return _masks(self.call("masks", _query(threshold, states=states,
+                                                location=location)))
+
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:
         """Commit a batch (not retried); whatever it raises carries its batch id
         (`e.batch_id`): send the batch again under it."""
         batch_id = batch_id or uuid.uuid4().hex
+        items = _checked_transitions(transitions)
         try:
-            return _ack(self.call("transitions", {"batch_id": batch_id,
-                                                  "transitions": list(transitions)}))
-        except Exception as e:
+            return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items}))
+        except BaseException as e:
             _naming_batch(e, batch_id)
             raise

@@ -21,7 +21,14 @@ import numpy as np
 import pytest
 
 from service.aclient import AsyncSafetyClient
-from service.client import Mask, SafetyClient, ServiceError, transition
+from service.client import (
+    Mask,
+    SafetyClient,
+    ServiceError,
+    ServiceTimeout,
+    ServiceUnreachable,
+    transition,
+)
 from service.testing import ServerProcess, make_checkpoint
 
 Reply = Callable[[http.server.BaseHTTPRequestHandler], None]
@@ -163,8 +170,9 @@ def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it
         fake: Scripted) -> None:
     fake.reply = _drop
     sync, asy = _both(fake, "post_transitions", [T])
-    for e in (sync, asy):
-        assert isinstance(e, Exception) and not isinstance(e, ServiceError), e
+    for e in (sync, asy):  # no answer: both clients say so with one type, naming the cause
+        assert isinstance(e, ServiceUnreachable) and e.status is None, e
+        assert isinstance(e, ConnectionError) and "tried 4 times" in str(e), e
         assert len(e.batch_id) == 32  # type: ignore[attr-defined]
         assert any(e.batch_id in note for note in e.__notes__)  # type: ignore[attr-defined]
     assert sync.batch_id != asy.batch_id  # type: ignore[attr-defined]
@@ -174,18 +182,27 @@ def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it
     assert [e.batch_id for e in refused] == ["mine-1", "mine-1"]  # type: ignore[attr-defined]
 
 
-def test_a_trickled_answer_cannot_hold_a_call_past_its_timeout(fake: Scripted) -> None:
+@pytest.mark.parametrize("part", ["body", "headers"])
+def test_a_trickled_answer_cannot_hold_a_call_past_its_timeout(fake: Scripted, part: str
+                                                               ) -> None:
+    # Its status line, headers and body are read against one deadline: before, the sync
+    # client bounded each read of the headers, not their sum, and a header trickled a
+    # byte at a time held it for as long as it lasted.
     def trickle(h: http.server.BaseHTTPRequestHandler) -> None:
-        _head(h, 200, 40)
+        if part == "body":
+            _head(h, 200, 40)
+        else:
+            h.wfile.write(b"HTTP/1.1 200 OK\r\nX-Slow: ")
         for _ in range(40):
-            h.wfile.write(b" ")
+            h.wfile.write(b" " if part == "body" else b"a")
             h.wfile.flush()
             time.sleep(0.1)
 
     fake.reply = trickle
     t0 = time.monotonic()
     got = _both(fake, "mask", [0.1, -0.2], "Upright", timeout=0.5)
-    assert all(isinstance(e, TimeoutError) for e in got), got
+    assert all(isinstance(e, ServiceTimeout) and isinstance(e, TimeoutError) for e in got), got
+    assert all("timeout of 0.5 s" in str(e) for e in got), got
     assert time.monotonic() - t0 < 2 * 0.5 + 1.0  # not the 4 s the answer takes
 
 
@@ -197,9 +214,60 @@ def test_an_answer_cut_short_is_a_connection_error_and_tried_again(fake: Scripte
 
     fake.reply = cut
     with SafetyClient(fake.url, backoff_s=0.01, retries=2) as c, \
-            pytest.raises(http.client.IncompleteRead):
+            pytest.raises(ServiceUnreachable) as cut_short:
         c.model()
+    assert isinstance(cut_short.value.__cause__, http.client.IncompleteRead)
     assert fake.requests == 3
+
+
+def test_an_answer_of_another_shape_is_an_error_not_a_crash(fake: Scripted) -> None:
+    for body, call, args in ((b'{"detail": "x"}', "mask", ([0.1, -0.2], "Upright")),
+                             (b"[1, 2]", "mask", ([0.1, -0.2], "Upright")),
+                             (b'{"mask": [1, 0]}', "masks", ([[0.1, -0.2]], "Upright")),
+                             (b'{"detail": "x"}', "post_transitions", ([T],))):
+        fake.reply = _send(200, body)
+        for got in _both(fake, call, *args):
+            assert isinstance(got, ServiceError) and got.status == 200, (call, got)
+            assert "the answer is not" in str(got.detail), (call, got)
+
+
+def test_what_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> None:
+    nan = dict(T, next_state=[0.1, math.nan])
+    for got in _both(fake, "post_transitions", [T, nan]):
+        assert isinstance(got, ValueError) and "transition 1: next_state" in str(got), got
+    for got in _both(fake, "mask", [10**20, 0.0], "Upright"):
+        assert isinstance(got, ValueError) and "cannot be sent as JSON" in str(got), got
+    assert fake.requests == 0
+    for bad in ({"retries": -1}, {"retries": 1.5}, {"backoff_s": -0.1},
+                {"backoff_s": math.inf}):
+        with pytest.raises(ValueError, match="retries|backoff_s"):
+            SafetyClient(fake.url, **bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="retries|backoff_s"):
+            AsyncSafetyClient(fake.url, **bad)  # type: ignore[arg-type]
+
+
+def test_a_cancelled_post_names_its_batch(fake: Scripted) -> None:
+    # A post cancelled (or interrupted) after it was sent may be committed all the same: the
+    # id must reach the caller, or the only resend is under a new id and stores it twice.
+    stalled = threading.Event()
+    fake.reply = lambda h: stalled.wait(10)  # type: ignore[assignment,return-value]
+
+    async def go() -> BaseException:
+        async with AsyncSafetyClient(fake.url) as c:
+            task = asyncio.create_task(c.post_transitions([T], batch_id="cancel-me"))
+            await asyncio.sleep(0.3)
+            task.cancel()
+            try:
+                await task
+            except BaseException as e:  # noqa: BLE001
+                return e
+        raise AssertionError("not cancelled")
+
+    try:
+        e = asyncio.run(go())
+    finally:
+        stalled.set()
+    assert isinstance(e, asyncio.CancelledError) and e.batch_id == "cancel-me"  # type: ignore[attr-defined]
 
 
 def test_a_413_sent_before_the_body_is_read_reaches_the_caller(
@@ -321,6 +389,49 @@ def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:
         with pytest.raises(ServiceError) as beyond:
             c.forget(ack.last_seq + 1, ack.last_seq + 1, "not logged yet")
         assert beyond.value.status == 409 and "beyond the log" in str(beyond.value.detail)
+
+
+def test_the_stream_fails_as_the_other_clients_do(service: ServerProcess, fake: Scripted
+                                                   ) -> None:
+    # Before, each failure came out as one of the websockets library's own exceptions.
+    from service.client import StreamClient
+
+    with SafetyClient(service.url, token="tok").stream() as stream:
+        many = stream.masks([[0.1, 0.0], [0.0, 0.1]], "Upright")
+        assert many["mask"].shape == (2, 2) and many["count"] == 2
+        with pytest.raises(ValueError, match="id and type"):
+            stream.call("mask", {"id": 7, "state": [0.1, 0.0], "location": "Upright"})
+        with pytest.raises(ServiceUnreachable, match="is closed") as closed:
+            stream.post_transitions([T] * 400)  # a message over the service's frame limit
+        assert closed.value.batch_id  # type: ignore[attr-defined]
+        with pytest.raises(ServiceUnreachable):
+            stream.mask([0.1, 0.0], "Upright")  # and it stays closed
+    fake.reply = _send(403, b'{"detail": "a read token is required"}')
+    with pytest.raises(ServiceError) as refused:
+        StreamClient(fake.url.replace("http", "ws") + "/v1/stream")
+    assert refused.value.status == 403 and "read token" in str(refused.value)
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    with pytest.raises(ServiceUnreachable, match="did not open"):
+        StreamClient(f"ws://127.0.0.1:{port}/v1/stream", timeout=2)
+
+
+def test_a_body_under_a_few_limits_gets_its_413_in_the_async_client_too(
+        service: ServerProcess) -> None:
+    # httpx reads an answer only once the body is sent: the service reads a body of up to
+    # DRAIN_FACTOR limits to its end before its 413 (before, the async client saw a reset
+    # and sent the body three more times).
+    async def go() -> BaseException:
+        async with AsyncSafetyClient(service.url, token="tok") as c:
+            try:
+                await c.post_transitions([T] * 300)  # some 40 kB, over 20000 bytes
+            except ServiceError as e:
+                return e
+        raise AssertionError("not refused")
+
+    e = asyncio.run(go())
+    assert e.status == 413 and "SAFETY_ESTIMATOR_MAX_BODY_BYTES" in str(e)  # type: ignore[attr-defined]
 
 
 def test_the_admin_calls_write_a_checkpoint_and_load_it(service: ServerProcess) -> None:
