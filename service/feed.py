@@ -124,6 +124,18 @@ class Feed:
             self.add(oe, reader, rows, rows.seqs)
         return len(rows), upto, reader.count_between(0, upto), covered
 
+    def learned_from(self, checkpoint: Checkpoint) -> tuple[int, int]:
+        """(the last seq of this log a checkpoint learned from, the number of the last
+        forget it had left out): a checkpoint this service wrote from this very log (same
+        log id) records both (`last_seq`, `forgets_applied`); any other checkpoint learned
+        from none of its rows, (0, 0). Its weights learned from those rows whatever its
+        replay core kept of them."""
+        extra = checkpoint.meta.provenance.model_extra or {}
+        last_seq, forgets = extra.get("last_seq"), extra.get("forgets_applied", 0)
+        if extra.get("log_id") != self.log.log_id or type(last_seq) is not int or last_seq <= 0:
+            return 0, 0
+        return last_seq, forgets if type(forgets) is int and forgets >= 0 else 0
+
     def covered_seq(self, checkpoint: Checkpoint) -> int:
         """Log rows that the checkpoint's replay core already stands for (seq <= this).
 
@@ -136,11 +148,8 @@ class Feed:
         which is better than losing the ones the core left out).
         """
         extra = checkpoint.meta.provenance.model_extra or {}
-        last_seq = extra.get("last_seq")
-        if (extra.get("log_id") == self.log.log_id and extra.get("replay_core_complete") is True
-                and type(last_seq) is int and last_seq > 0):
-            return last_seq
-        return 0
+        last_seq, _ = self.learned_from(checkpoint)
+        return last_seq if extra.get("replay_core_complete") is True else 0
 
     def next(self, oe: OnlineEstimator, reader: LogReader, after_seq: int) -> tuple[int, int]:
         """Feed the transitions after `after_seq`: handed over if they continue, else from

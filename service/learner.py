@@ -43,7 +43,7 @@ import numpy as np
 from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import FORGOTTEN, Committed, LogReader, TransitionLog
+from service.transition_log import FORGOTTEN, Committed, LogError, LogReader, TransitionLog
 from trainer.checkpoint import Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION
@@ -98,6 +98,9 @@ class Export:
     log_id: str
     core_complete: bool
     """The replay core holds every transition of the buffers (none cut by its size)."""
+    forgets_applied: int
+    """The number of the last forget the weights and buffers leave out (`LogReader.forgets`
+    when the learner last loaded its base): a checkpoint of them records it."""
     model_version: int
     """The published version that serves exactly these weights."""
 
@@ -108,7 +111,13 @@ class NotForgotten(ValueError):
 
 class RelearnFailed(RuntimeError):
     """The rows were forgotten (recorded for good), but the base could not be relearned
-    without them: the version that serves still learned from them; says why."""
+    without them: the learner stops (failed), since all it holds learned from them; says
+    why."""
+
+
+class LearnedFromForgotten(ValueError):
+    """A checkpoint written from this log before some of the rows it learned from were
+    forgotten: loading it would serve and train on them again; says which."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +173,8 @@ class Learner:
         self.divergences = 0
 
         self._base: Checkpoint | None = None
+        self._forgets_applied = 0
+        """The number of the last forget the current weights and buffers leave out."""
         self._base_estimator: Estimator | None = None
         self._oe: OnlineEstimator | None = None
         self._since_publish = 0
@@ -419,12 +430,15 @@ class Learner:
         learner on its old base and weights, serving what it served (a reload answered
         "not loaded" must not take effect later through the next publish)."""
         self.state = "replaying"
+        self._refuse_what_learned_from_forgotten(checkpoint, reader)
         oe = OnlineEstimator(checkpoint, self.config)
         replayed, upto, seen, covered = self._feed.replay(oe, reader, checkpoint,
                                                           self.config.buffer_capacity)
         base_estimator = checkpoint.estimator()  # what `_served` builds on
         snap = self.store.publish_checkpoint(checkpoint) if publish else None
         self._oe, self._base, self._base_estimator = oe, checkpoint, base_estimator
+        # Forgets come only from this thread (`_forget`), so none came during the replay.
+        self._forgets_applied = reader.forgets()
         # The replayed rows owe their updates again: the online weights learned from them
         # died with the last process (they live in memory), and what they had blocked
         # beyond the base (after a logged fall, say) is to be learned again. Owed before
@@ -463,8 +477,24 @@ class Learner:
                     raise ValueError(f"unknown learner command {cmd.kind!r}")
             except Exception as e:
                 log.warning("learner command %s failed: %s", cmd.kind, e)
-                self.state = "running"
                 cmd.future.set_exception(e)
+                if isinstance(e, RelearnFailed):  # what it holds learned from forgotten rows
+                    raise  # the learner fails: `_run` says why
+                self.state = "running"
+
+    def _refuse_what_learned_from_forgotten(self, checkpoint: Checkpoint, reader: LogReader
+                                             ) -> None:
+        """LearnedFromForgotten for a checkpoint written from this log that learned from
+        rows forgotten after it was written (its weights, and its replay core, hold them:
+        no replay can take them out)."""
+        learned, applied = self._feed.learned_from(checkpoint)
+        n, low, high = reader.forgotten_since(applied, learned)
+        if n:
+            raise LearnedFromForgotten(
+                f"it was written from this log through seq {learned}, before {n} of the "
+                f"rows it learned from (seq {low}..{high}) were forgotten: its weights and "
+                f"its replay core hold them. Load the start checkpoint, or one written "
+                f"after the forget")
 
     def _forget(self, reader: LogReader, f: ForgetRange) -> Forgotten:
         base = self._base
@@ -473,28 +503,35 @@ class Learner:
         if f.last_seq > logged:
             raise NotForgotten(f"last_seq {f.last_seq} is beyond the log, whose last sequence "
                                f"number is {logged}: only logged rows can be forgotten")
-        covered = self._feed.covered_seq(base)
-        if covered >= f.first_seq:
+        learned, _ = self._feed.learned_from(base)
+        if learned >= f.first_seq and reader.count_not_forgotten(
+                f.first_seq, min(f.last_seq, learned)):
             raise NotForgotten(
-                f"the rows up to seq {covered} are in the replay core of the base checkpoint "
-                f"(written by this service from this log), and no replay can leave them out: "
-                f"reload the start checkpoint, or one written before seq {f.first_seq}, then "
-                f"forget them")
+                f"the base checkpoint was written by this service from this log through seq "
+                f"{learned}: its weights learned from rows of the range, and its replay core "
+                f"may hold them, which no replay can leave out. Reload the start "
+                f"checkpoint, or one written before seq {f.first_seq}, then forget them")
         rows = reader.count_between(f.first_seq, f.last_seq)
-        self.log.forget(f.first_seq, f.last_seq, f.reason).result(timeout=60.0)
+        try:
+            self.log.forget(f.first_seq, f.last_seq, f.reason).result(timeout=60.0)
+        except TimeoutError:  # not the route's own wait (`wait_for`): the log's
+            raise LogError("the log did not record the forget within 60 s (it may still "
+                           "record it: GET /v1/learner's quarantined says; forget again "
+                           "then)") from None
         self.log.quarantined = reader.quarantined()
         self._feed.quarantined_last = (f"{rows} transition(s) (seq {f.first_seq}.."
                                        f"{f.last_seq}): {FORGOTTEN}{f.reason}")
         log.warning("forgot %d transition(s) (seq %d..%d): %s; relearning from the base",
                     rows, f.first_seq, f.last_seq, f.reason)
-        serving = self.store.version
         try:
             snap = self._load(base, reader, publish=True)
         except Exception as e:
             raise RelearnFailed(
                 f"forgot {rows} transition(s) (seq {f.first_seq}..{f.last_seq}: no replay "
-                f"trains on them again), but could not relearn the base without them, so "
-                f"model version {serving}, which learned from them, still serves: {e}") from e
+                f"trains on them again), but could not relearn the base without them: {e}. "
+                f"The learner stops, since what it holds learned from them, and the mask "
+                f"queries are refused until it runs again (POST /v1/learner "
+                f'{{"restart": true}} relearns without them)') from e
         assert snap is not None
         return Forgotten(rows, snap)
 
@@ -514,7 +551,8 @@ class Learner:
                       floors=floors, floor_sources=sources,
                       replay_core=core, core_complete=complete,
                       updates=oe.updates, transitions_seen=self.transitions_seen,
-                      last_seq=self.seq, log_id=self.log.log_id, model_version=version)
+                      last_seq=self.seq, log_id=self.log.log_id, model_version=version,
+                      forgets_applied=self._forgets_applied)
 
     def _take_in(self, reader: LogReader) -> int:
         """Feed new transitions into the buffers and owe their updates; returns how many."""

@@ -67,9 +67,15 @@ except ImportError:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
-"""2: quarantine records say for which models they hold (`scope`). A version-1 log is
-migrated on open (its records hold for every model, as they did)."""
+SCHEMA_VERSION = 3
+"""2: quarantine records say for which models they hold (`scope`). 3: the records of an
+operator's forget carry its number (`forget`: 1, 2, ... in order), so a checkpoint that
+learned from rows forgotten after it was written is known (`LogReader.forgotten_since`).
+An older log is migrated on open (its records hold for every model, as they did, and
+none is a forget's)."""
+OLD_VERSIONS = (1, 2)
+_ADDED_COLUMNS = (("scope", "TEXT"), ("forget", "INTEGER"))
+"""The quarantine columns that versions after 1 added, in order."""
 DB_NAME = "transitions.sqlite3"
 IDLE_CHECK_S = 1.0
 """How often an idle writer looks whether the log's files are still those it opened."""
@@ -94,7 +100,8 @@ CREATE TABLE IF NOT EXISTS quarantine (
     seq INTEGER PRIMARY KEY,
     reason TEXT NOT NULL,
     quarantined_at REAL NOT NULL,
-    scope TEXT
+    scope TEXT,
+    forget INTEGER
 );
 CREATE TABLE IF NOT EXISTS batches (
     batch_id TEXT PRIMARY KEY,
@@ -141,13 +148,17 @@ SELECTED = ", ".join(("seq", *KEYS))
 _QUARANTINED = "SELECT count(*) FROM quarantine"
 """Rows in the quarantine table, whatever scope each record holds for."""
 _RECORD_QUARANTINE = (
-    "INSERT INTO quarantine (seq, reason, quarantined_at, scope) {rows} "
+    "INSERT INTO quarantine (seq, reason, quarantined_at, scope, forget) {rows} "
     "ON CONFLICT(seq) DO UPDATE SET reason = excluded.reason, "
-    "quarantined_at = excluded.quarantined_at, scope = excluded.scope "
-    "WHERE quarantine.scope IS NOT NULL")
-"""The one way a quarantine record is written, `{rows}` giving (seq, reason, time, scope):
-a row another scope had refused takes the new record, but a record for every model (scope
-NULL: forgotten by the operator, or a version-1 log's) is never narrowed to one."""
+    "quarantined_at = excluded.quarantined_at, scope = excluded.scope, "
+    "forget = excluded.forget WHERE quarantine.scope IS NOT NULL")
+"""The one way a quarantine record is written, `{rows}` giving (seq, reason, time, scope,
+forget): a row another scope had refused takes the new record, but a record for every model
+(scope NULL: forgotten by the operator, or a version-1 log's) is never narrowed to one, nor
+renumbered (the first forget of a row is the one a checkpoint missed or not)."""
+_NEXT_FORGET = "(SELECT coalesce(max(forget), 0) + 1 FROM quarantine)"
+"""The number of the forget being recorded (a subquery of no row of its own: evaluated once
+per statement)."""
 FORGOTTEN = "forgotten by the operator: "
 """How the reason of a forget's records begins (`TransitionLog.forget`)."""
 
@@ -585,17 +596,19 @@ class TransitionLog:
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         version = meta.get("schema_version")
-        if version is not None and int(version) not in (1, SCHEMA_VERSION):
+        if version is not None and int(version) not in (*OLD_VERSIONS, SCHEMA_VERSION):
             raise LogError(f"{self.path}: log schema version {version} is not supported "
                            f"(this service writes version {SCHEMA_VERSION})")
         columns = {row[1] for row in conn.execute("PRAGMA table_info(quarantine)")}
-        if "scope" not in columns or (version is not None and int(version) != SCHEMA_VERSION):
-            # Version 1 (its records hold for every model): the column and the version in
-            # one transaction, so a version-1 service never meets a half-migrated log.
+        missing = [(c, t) for c, t in _ADDED_COLUMNS if c not in columns]
+        if missing or (version is not None and int(version) != SCHEMA_VERSION):
+            # An older version (its records hold for every model, none is a forget's): the
+            # columns and the version in one transaction, so an older service never meets
+            # a half-migrated log.
             conn.execute("BEGIN IMMEDIATE")
             try:
-                if "scope" not in columns:
-                    conn.execute("ALTER TABLE quarantine ADD COLUMN scope TEXT")
+                for column, kind in missing:
+                    conn.execute(f"ALTER TABLE quarantine ADD COLUMN {column} {kind}")
                 if version is not None:
                     conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
                                  (str(SCHEMA_VERSION),))
@@ -821,22 +834,26 @@ class TransitionLog:
         another scope had refused gets this record instead (`_RECORD_QUARANTINE`)."""
         now = time.time()
         reason = reason[:500]
-        sql = _RECORD_QUARANTINE.format(rows="VALUES (?, ?, ?, ?)")
+        sql = _RECORD_QUARANTINE.format(rows="VALUES (?, ?, ?, ?, NULL)")
         return self._submit_chore([[(sql, (int(q), reason, now, scope)) for q in seqs]],
                                   len(seqs) * (len(reason.encode(errors="replace")) + 48))
 
     def forget(self, first_seq: int, last_seq: int, reason: str
                ) -> concurrent.futures.Future[None]:
-        """Quarantine the logged rows first_seq..last_seq for every model, for good: no
-        replay trains on them again (`service.learner.Learner.forget` relearns without
-        them). One statement, however long the range."""
+        """Quarantine the logged rows first_seq..last_seq for every model, for good, as the
+        next forget (`forget`): no replay trains on them again
+        (`service.learner.Learner.forget` relearns without them). One statement, however
+        long the range.
+
+        Its size for the write-error rule (`_wrote`) is 0: what it writes depends on
+        which rows exist and which were forgotten before (none, at a repeat), so its
+        success proves nothing about the batches a full disk refused."""
         now = time.time()
         reason = (FORGOTTEN + reason)[:500]
         sql = _RECORD_QUARANTINE.format(
-            rows="SELECT seq, ?, ?, NULL FROM transitions WHERE seq BETWEEN ? AND ?")
-        return self._submit_chore(
-            [[(sql, (reason, now, int(first_seq), int(last_seq)))]],
-            (int(last_seq) - int(first_seq) + 1) * (len(reason.encode(errors="replace")) + 48))
+            rows=f"SELECT seq, ?, ?, NULL, {_NEXT_FORGET} FROM transitions "
+                 "WHERE seq BETWEEN ? AND ?")
+        return self._submit_chore([[(sql, (reason, now, int(first_seq), int(last_seq)))]], 0)
 
     def _commit(self, group: list[_Request]) -> None:
         conn = self._conn
@@ -972,6 +989,28 @@ class LogReader:
     def quarantined(self) -> int:
         """Rows in the quarantine table."""
         return int(self._conn.execute(_QUARANTINED).fetchone()[0])
+
+    def forgotten_since(self, forget: int, upto_seq: int) -> tuple[int, int, int]:
+        """Rows with seq <= upto_seq that forgets after number `forget` took: (how many,
+        the lowest seq, the highest), (0, 0, 0) for none. A checkpoint written from this log
+        through `upto_seq` when `forget` forgets were recorded learned from those rows."""
+        n, low, high = self._conn.execute(
+            "SELECT count(*), coalesce(min(seq), 0), coalesce(max(seq), 0) FROM quarantine "
+            "WHERE forget > ? AND seq <= ?", (forget, upto_seq)).fetchone()
+        return int(n), int(low), int(high)
+
+    def forgets(self) -> int:
+        """The number of the last forget that took a row (0: none)."""
+        return int(self._conn.execute(
+            "SELECT coalesce(max(forget), 0) FROM quarantine").fetchone()[0])
+
+    def count_not_forgotten(self, first_seq: int, last_seq: int) -> int:
+        """Rows with first_seq <= seq <= last_seq that no record for every model holds."""
+        row = self._conn.execute(
+            "SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND seq NOT IN "
+            "(SELECT seq FROM quarantine WHERE scope IS NULL AND seq BETWEEN ? AND ?)",
+            (first_seq, last_seq, first_seq, last_seq))
+        return int(row.fetchone()[0])
 
     def count_between(self, first_seq: int, last_seq: int) -> int:
         """Rows with first_seq <= sequence number <= last_seq."""

@@ -909,9 +909,7 @@ def test_forgotten_transitions_stop_serving_at_once_and_are_never_trained_on_aga
 
     client = make_client(updates_per_transition=4.0)
     honest = client.post("/v1/transitions", json=transitions(40, seed=1), headers=AUTH).json()
-    false_falls = [{"state": [0.0, 0.0], "location": "Upright", "action": a % 2,
-                    "next_state": [0.5, 0.0], "next_location": "Fallen"} for a in range(30)]
-    poison = client.post("/v1/transitions", json=false_falls, headers=AUTH).json()
+    poison = client.post("/v1/transitions", json=FALSE_FALLS, headers=AUTH).json()
     after = client.post("/v1/transitions", json=transitions(10, seed=2), headers=AUTH).json()
     wait_until(lambda: client.get("/v1/learner").json()["pending_updates"] == 0
                and client.get("/v1/model").json()["updates"] > 0)
@@ -982,10 +980,111 @@ def test_a_forget_that_cannot_hold_is_refused_and_records_nothing(
     assert client.post("/v1/model/reload", json={"name": "online"}, headers=AUTH
                        ).status_code == 200
     held = forget(3, 4)
-    assert held.status_code == 409 and "replay core of the base" in held.json()["detail"]
+    assert held.status_code == 409 and "its weights learned from rows" in held.json()["detail"]
     assert client.get("/v1/learner").json()["quarantined"] == 0
     later = client.post("/v1/transitions", json=transitions(5, seed=4), headers=AUTH).json()
     assert forget(later["first_seq"], later["last_seq"]).status_code == 200  # after its core
+
+
+FALSE_FALLS = [{"state": [0.0, 0.0], "location": "Upright", "action": a % 2,
+                "next_state": [0.5, 0.0], "next_location": "Fallen"} for a in range(30)]
+"""From the upright centre straight to a fall: what the monitor's labels cannot tell from
+real falls, and an operator forgets."""
+
+
+def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
+        make_client: Callable[..., TestClient], tmp_path: Path) -> None:
+    # Before, reloading (or starting from) a checkpoint written before a forget put the
+    # forgotten rows back into the buffers, and its weights had learned from them.
+    client = make_client(learning_enabled=False)
+    client.post("/v1/transitions", json=transitions(20, seed=1), headers=AUTH)
+    poison = client.post("/v1/transitions", json=FALSE_FALLS, headers=AUTH).json()
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == poison["last_seq"])
+    assert client.post("/v1/checkpoints", json={"name": "before"}, headers=AUTH
+                       ).status_code == 201
+    forget = {"first_seq": poison["first_seq"], "last_seq": poison["last_seq"],
+              "reason": "false falls"}
+    assert client.post("/v1/transitions/forget", json=forget, headers=AUTH).status_code == 200
+    unsafe = client.get("/v1/learner").json()["buffer_unsafe"]
+    r = client.post("/v1/model/reload", json={"name": "before"}, headers=AUTH)
+    assert r.status_code == 409, r.text
+    assert (f"before 30 of the rows it learned from (seq {poison['first_seq']}.."
+            f"{poison['last_seq']}) were forgotten") in r.json()["detail"]
+    assert client.get("/v1/learner").json()["buffer_unsafe"] == unsafe  # nothing came back
+    # One written after the forget left them out, and says so: it loads.
+    assert client.post("/v1/checkpoints", json={"name": "after"}, headers=AUTH
+                       ).status_code == 201
+    assert client.post("/v1/model/reload", json={"name": "after"}, headers=AUTH
+                       ).status_code == 200
+    assert client.get("/v1/learner").json()["buffer_unsafe"] == unsafe
+    # Its base learned from every row up to its last_seq: forgetting more of them is
+    # refused, whether or not its replay core kept them all.
+    r = client.post("/v1/transitions/forget", headers=AUTH,
+                    json={"first_seq": 1, "last_seq": 5, "reason": "r"})
+    assert r.status_code == 409 and "its weights learned from rows of the range" in r.text
+    # Started from the one written before, the service does not vouch for anything.
+    data = client.app.state.svc.settings.data_dir
+    client.__exit__(None, None, None)
+    started = make_client(checkpoint=data / "checkpoints" / "before.safetensors")
+    ready = started.get("/health/ready")
+    assert ready.status_code == 503 and "were forgotten" in ready.json()["reason"], ready.text
+    assert started.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
+                        ).status_code == 503
+
+
+def test_a_truncated_core_of_this_log_refuses_a_forget_of_what_it_learned_from(
+        make_client: Callable[..., TestClient]) -> None:
+    client = make_client(learning_enabled=False, replay_core_size=100, learner_buffer=1000)
+    client.post("/v1/transitions", json=transitions(20, seed=1), headers=AUTH)
+    poison = client.post("/v1/transitions", json=FALSE_FALLS, headers=AUTH).json()
+    wait_until(lambda: client.get("/v1/learner").json()["learner_seq"] == poison["last_seq"])
+    assert client.post("/v1/checkpoints", json={"name": "trunc"}, headers=AUTH
+                       ).status_code == 201
+    assert client.post("/v1/model/reload", json={"name": "trunc"}, headers=AUTH
+                       ).status_code == 200
+    r = client.post("/v1/transitions/forget", headers=AUTH, json={
+        "first_seq": poison["first_seq"], "last_seq": poison["last_seq"], "reason": "r"})
+    assert r.status_code == 409 and "nothing forgotten" in r.text, r.text
+    assert client.get("/v1/learner").json()["quarantined"] == 0
+
+
+def test_a_forget_that_cannot_relearn_stops_the_learner_and_one_the_log_did_not_record_says_so(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    import concurrent.futures
+
+    client = make_client()
+    svc = client.app.state.svc
+    poison = client.post("/v1/transitions", json=FALSE_FALLS, headers=AUTH).json()
+    forget = {"first_seq": poison["first_seq"], "last_seq": poison["last_seq"], "reason": "r"}
+    # The log does not record it in time: a 503 saying so (before, the route took the
+    # log's timeout for its own wait's, and answered 500).
+    stalled: concurrent.futures.Future[None] = concurrent.futures.Future()
+    stalled.set_exception(TimeoutError())
+    real_forget = svc.log.forget
+    monkeypatch.setattr(svc.log, "forget", lambda *a: stalled)
+    r = client.post("/v1/transitions/forget", json=forget, headers=AUTH)
+    assert r.status_code == 503 and "did not record the forget within 60 s" in r.text, r.text
+    monkeypatch.setattr(svc.log, "forget", real_forget)
+    # Recorded, but the relearn fails: before, the learner trained on on what it held
+    # (the forgotten rows among it) and said ready; now it stops, and masks are refused.
+    real = svc.store.publish_checkpoint
+
+    def fails_once(checkpoint: Any) -> Any:
+        monkeypatch.setattr(svc.store, "publish_checkpoint", real)
+        raise MemoryError("no room for the new snapshot")
+
+    monkeypatch.setattr(svc.store, "publish_checkpoint", fails_once)
+    r = client.post("/v1/transitions/forget", json=forget, headers=AUTH)
+    assert r.status_code == 503 and "The learner stops" in r.text, r.text
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    assert client.get("/health/ready").status_code == 503
+    assert client.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
+                       ).status_code == 503
+    r = client.post("/v1/learner", json={"restart": True}, headers=AUTH)
+    assert r.status_code == 200 and r.json()["quarantined"] == 30, r.text
+    core = load_checkpoint(svc.started_with).replay_core
+    status = client.get("/v1/learner").json()
+    assert status["buffer_safe"] + status["buffer_unsafe"] == len(core), status
 
 
 # --------------------------------------------------------------------------- metrics, stream

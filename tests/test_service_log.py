@@ -15,6 +15,7 @@ from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
 from service.transition_log import (
     FORGOTTEN,
+    SCHEMA_VERSION,
     BatchConflict,
     Committed,
     Layout,
@@ -53,6 +54,20 @@ def test_append_assigns_contiguous_sequence_numbers(log: TransitionLog) -> None:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
+def _as_left_by(path: Path, version: int) -> None:
+    """Rewrite a closed log's quarantine table and schema version as a service of an older
+    `version` left them (1: no scope; 2: a scope, no forget number)."""
+    columns = ["seq", "reason", "quarantined_at", *(["scope"] if version >= 2 else [])]
+    kinds = {"seq": "INTEGER PRIMARY KEY", "reason": "TEXT NOT NULL",
+             "quarantined_at": "REAL NOT NULL", "scope": "TEXT"}
+    with sqlite3.connect(path) as db:
+        db.execute(f"CREATE TABLE old ({', '.join(f'{c} {kinds[c]}' for c in columns)})")
+        db.execute(f"INSERT INTO old SELECT {', '.join(columns)} FROM quarantine")
+        db.execute("DROP TABLE quarantine")
+        db.execute("ALTER TABLE old RENAME TO quarantine")
+        db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+
+
 def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) -> None:
     # Schema 1 had no scope: such a log opens as version 2, its records holding for every
     # model, as they did; new records may hold for one domain only.
@@ -61,19 +76,13 @@ def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) ->
     tl.append_sync(batch(6))
     tl.quarantine([1], "old, for every model", None).result(10)
     tl.close()
-    with sqlite3.connect(tl.path) as db:  # as a version-1 service left it
-        db.execute("CREATE TABLE q1 (seq INTEGER PRIMARY KEY, reason TEXT NOT NULL, "
-                   "quarantined_at REAL NOT NULL)")
-        db.execute("INSERT INTO q1 SELECT seq, reason, quarantined_at FROM quarantine")
-        db.execute("DROP TABLE quarantine")
-        db.execute("ALTER TABLE q1 RENAME TO quarantine")
-        db.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    _as_left_by(tl.path, 1)
     tl = TransitionLog(tmp_path, LAYOUT)
     tl.open()
     try:
         with sqlite3.connect(tl.path) as db:
             assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'"
-                              ).fetchone()[0] == "2"
+                              ).fetchone()[0] == str(SCHEMA_VERSION)
         tl.quarantine([2, 3], "outside domain A", "A").result(10)
         reader = tl.reader()
         seqs = {scope: reader.after(0, 100, scopes=(scope, "net")).seqs.tolist()
@@ -114,6 +123,60 @@ def test_a_forget_holds_for_every_model_and_no_narrower_record_replaces_it(
         assert rows[3] == (6, "outside domain B", "B")
     finally:
         reader.close()
+
+
+def test_each_forget_numbers_its_rows_once_and_says_what_a_checkpoint_missed(
+        log: TransitionLog) -> None:
+    log.append_sync(batch(10))
+    reader = log.reader()
+    try:
+        assert reader.forgets() == 0
+        log.forget(2, 3, "first").result(10)
+        log.forget(3, 6, "second").result(10)  # row 3 keeps the first forget's number
+        log.forget(3, 3, "again").result(10)  # nothing new: no number taken
+        with sqlite3.connect(log.path) as db:
+            numbers = dict(db.execute("SELECT seq, forget FROM quarantine").fetchall())
+        assert numbers == {2: 1, 3: 1, 4: 2, 5: 2, 6: 2} and reader.forgets() == 2
+        # A checkpoint written through seq 5 after forget 1 learned from rows 4 and 5.
+        assert reader.forgotten_since(1, 5) == (2, 4, 5)
+        assert reader.forgotten_since(0, 5) == (4, 2, 5)
+        assert reader.forgotten_since(2, 10) == (0, 0, 0)
+        assert reader.forgotten_since(0, 1) == (0, 0, 0)  # written before any of them
+        assert reader.count_not_forgotten(1, 10) == 5
+    finally:
+        reader.close()
+
+
+def test_a_forget_proves_nothing_about_a_write_error(log: TransitionLog) -> None:
+    # Before, a forget declared the size of its whole range as written: one that wrote
+    # nothing (a repeat) cleared the error that a full disk had set, and readiness with it.
+    log.append_sync(batch(400))
+    log.forget(1, 400, "x" * 400).result(10)
+    _page_limit(log, 4)
+    with pytest.raises(LogError, match="could not commit"):
+        log.append_sync(batch(2000, seed=1))
+    log.forget(1, 400, "x" * 400).result(10)
+    assert log.write_error is not None
+    _page_limit(log, None)
+
+
+def test_a_version_2_log_opens_as_version_3(tmp_path: Path) -> None:
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.append_sync(batch(3))
+    tl.quarantine([1], "outside domain A", "A").result(10)
+    tl.close()
+    _as_left_by(tl.path, 2)
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    try:
+        reader = tl.reader()
+        assert reader.after(0, 10, scopes=("A",)).seqs.tolist() == [2, 3]
+        tl.forget(2, 2, "fault").result(10)
+        assert reader.forgets() == 1 and reader.after(0, 10).seqs.tolist() == [1, 3]
+        reader.close()
+    finally:
+        tl.close()
 
 
 def test_rows_read_back_exactly(log: TransitionLog) -> None:

@@ -92,6 +92,7 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
         last_seq=export.last_seq,
         log_id=export.log_id,
         replay_core_complete=export.core_complete,
+        forgets_applied=export.forgets_applied,
         service_version=__version__,
         model_version=version,
     )

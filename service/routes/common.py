@@ -177,16 +177,17 @@ async def wait_for(fut: concurrent.futures.Future[T], what: str,
     asked then, says what the client keeps); one it is carrying out cannot be, and its
     effect comes when it is done (`going_on` says what that is).
     """
-    try:
-        # Shielded: the timeout must not cancel the command behind the caller's back;
-        # whether it can still be withdrawn is decided below, once.
-        return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)),
-                                      LEARNER_TIMEOUT_S)
-    except TimeoutError:
-        if fut.cancel():
-            raise HTTPException(503, f"{withdrawn()}: the learner did not take the {what} "
-                                     f"within {LEARNER_TIMEOUT_S:g} s") from None
-        if fut.done():  # finished as the wait ran out
-            return fut.result()
-        raise HTTPException(503, f"the learner did not finish the {what} within "
-                                 f"{LEARNER_TIMEOUT_S:g} s; it goes on: {going_on}") from None
+    # asyncio.wait, not wait_for: a command that itself failed with a TimeoutError must
+    # not read as this wait's; and it cancels nothing when it times out (whether the
+    # command can still be withdrawn is decided below, once).
+    answer = asyncio.wrap_future(fut)
+    done, _ = await asyncio.wait({answer}, timeout=LEARNER_TIMEOUT_S)
+    if done:
+        return answer.result()
+    if fut.cancel():
+        raise HTTPException(503, f"{withdrawn()}: the learner did not take the {what} "
+                                 f"within {LEARNER_TIMEOUT_S:g} s")
+    if fut.done():  # finished as the wait ran out
+        return fut.result()
+    raise HTTPException(503, f"the learner did not finish the {what} within "
+                             f"{LEARNER_TIMEOUT_S:g} s; it goes on: {going_on}")

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.checkpoint_files import BUNDLED, display_name, read_bounded, resolve
+from service.learner import LearnedFromForgotten
 from service.model_store import Snapshot
 from service.openapi import request_body
 from service.routes.common import (
@@ -149,7 +150,9 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
     response_model=ModelInfo,
     dependencies=[Depends(require_write)],
     responses={**WRITE_ERRORS, **BODY_ERRORS,
-               409: {"model": ErrorBody, "description": "checkpoint of another system layout"},
+               409: {"model": ErrorBody, "description": "checkpoint of another system layout, "
+                                                        "or one that learned from rows "
+                                                        "forgotten since"},
                503: {"model": ErrorBody, "description": "the learner could not take it"}},
     openapi_extra=request_body("ReloadRequest", required=False),
 )
@@ -178,6 +181,8 @@ async def reload_model(request: Request) -> ModelInfo:
                                        "failure)")
     except HTTPException:
         raise
+    except LearnedFromForgotten as e:
+        raise HTTPException(409, f"checkpoint not loaded, {keep()}: {e}") from None
     except Exception as e:
         raise HTTPException(503, f"checkpoint not loaded, {keep()}: {e}") from None
     return model_info(snap, svc.settings)
