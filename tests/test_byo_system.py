@@ -488,6 +488,34 @@ def test_train_says_when_the_env_leaves_the_declared_domain(
     assert "domain [-0.25, 0.25]" in out and "x in" not in out
 
 
+def test_train_says_when_episodes_start_where_the_monitor_cannot_be(
+        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A third location entered at v > 0.1: a start with v > 0.1 at OnRail (where every
+    # episode starts) is a state the monitor cannot be at there, so the service answers it
+    # out of domain. Before, nothing said so, and each such episode began on the fallback.
+    doc = json.loads(json.dumps(SYSTEM))
+    doc["monitor"]["locations"] = ["OnRail", "Fast", "Crashed"]
+    doc["monitor"]["outputs"]["Fast"] = 1
+    doc["monitor"]["transitions"] = [
+        {"source": "OnRail", "target": "Crashed", "guard": "abs(x) >= 1.0"},
+        {"source": "OnRail", "target": "Fast", "guard": "v > 0.1"},
+        {"source": "Fast", "target": "Crashed", "guard": "abs(x) >= 1.0"},
+        {"source": "Fast", "target": "OnRail", "guard": "v <= 0.1"}]
+    path = tmp_path / "fast.json"
+    path.write_text(json.dumps(doc))
+    main(["train", "--system", str(path), "--episodes", "6", "--quiet", "--no-calibrate",
+          "--calibration-episodes", "10",
+          "--out", str(tmp_path / "fast.safetensors")])
+    out = capsys.readouterr().out
+    assert "transitions in the final buffers are ones the service refuses" in out, out
+    assert "at the initial location 'OnRail'" in out and "Start the env's episodes" in out
+    # The system as it was says nothing of the kind.
+    main(["train", "--system", str(system_file), "--episodes", "5", "--quiet",
+          "--no-calibrate", "--calibration-episodes", "10",
+          "--out", str(tmp_path / "rail.safetensors")])
+    assert "the service refuses" not in capsys.readouterr().out
+
+
 def test_train_says_when_no_episode_reached_an_unsafe_location(
         system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # A guard that cannot hold within the env's states (|x| >= 100 on a rail whose episodes

@@ -257,12 +257,30 @@ def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
     t = core.merged()
     states = np.concatenate([t.states, t.next_states])
     n, dims = spec.domain.excursions(states)
-    if not n:
+    if n:
+        print(f"WARNING: {n} of {len(states)} states in the final buffers lie outside system "
+              f"{spec.name}'s domain ({'; '.join(dims)}): the env leaves the declared "
+              "low/high, and the estimator answers such states all blocked (the service "
+              "refuses them as transitions); widen the domain or check the env")
+    domain = spec.domain
+    refused = domain.outside_transitions(t.states, t.locations, t.actions, t.next_states,
+                                         t.next_locations)
+    if refused is None:
         return
-    print(f"WARNING: {n} of {len(states)} states in the final buffers lie outside system "
-          f"{spec.name}'s domain ({'; '.join(dims)}): the env leaves the declared low/high, "
-          "and the estimator answers such states all blocked (the service refuses them as "
-          "transitions); widen the domain or check the env")
+    in_bounds = ~(domain.outside_bounds(t.states) | domain.outside_bounds(t.next_states))
+    k = int(np.count_nonzero(refused & in_bounds))
+    if k:
+        starts = np.flatnonzero(refused & in_bounds & (t.locations == spec.monitor.initial_index))
+        print(f"WARNING: {k} of {len(t)} transitions in the final buffers are ones the "
+              f"service refuses though their states lie within the bounds: the monitor "
+              f"cannot be at their location with their state (a guard there leaves it, and "
+              f"none leads in), or their next location is not the monitor's step"
+              + (f"; {starts.size} of them at the initial location "
+                 f"{spec.monitor.initial!r}, most often an episode's start where its guards "
+                 "leave it (the monitor starts there whatever the state): the estimator "
+                 "answers such states all blocked, so each such episode's first step is the "
+                 "fallback. Start the env's episodes where the monitor can be at "
+                 f"{spec.monitor.initial!r}, or check the monitor" if starts.size else ""))
 
 
 def _warn_nothing_unsafe(spec: SystemSpec, violations: int) -> None:

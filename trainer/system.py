@@ -551,6 +551,11 @@ class Domain:
                     f"; {label} [{lo[j]:.6g}, {hi[j]:.6g}]" for label, (lo, hi) in ranges.items())
                 for j, name in enumerate(self.names)]
 
+    def outside_bounds(self, states: np.ndarray) -> np.ndarray:
+        """(n,) bool: some value of the state lies beyond its dimension's bounds (or is not
+        finite): the first rule of `outside`, without the monitor's."""
+        return ~self._inside(np.asarray(states, dtype=np.float64)).all(axis=1)
+
     def _inside(self, states: np.ndarray) -> np.ndarray:
         """(n, n_state) bool: each value within its dimension's bounds (`_lo`, `_hi`)."""
         return (states >= self._lo) & (states <= self._hi)
