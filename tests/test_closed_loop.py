@@ -356,3 +356,11 @@ def test_a_truth_judges_each_state_at_its_own_location() -> None:
                       (["Normal", "Hot"], "not one of the monitor's")):
         problem = check_truth(replace(truth, location=bad), spec)
         assert problem is not None and said in problem, problem
+    # A hook may hand lists: the same truth (before, `take` failed on them after training).
+    listed = ExactTruth(states=truth.states.tolist(), viable=truth.viable.tolist(),
+                        blocked=truth.blocked.tolist(), location=["Normal", "Warning"])
+    assert check_truth(listed, spec) is None
+    assert listed.take(np.array([1])).states.tolist() == [[6.0]]
+    ragged = ExactTruth(states=[[0.0], [6.0, 1.0]], viable=[True, True],
+                        blocked=truth.blocked, location="Normal")
+    assert "states must be an array of one shape" in str(check_truth(ragged, spec))

@@ -29,6 +29,7 @@ rule (see :class:`CalibrationRule`); docs/SHIELD.md describes the rule.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import operator
 from collections.abc import Callable, Mapping, Sequence
@@ -127,6 +128,16 @@ class ExactTruth:
     grid_shape: tuple[int, ...] | None = None
     """The shape the N states form on a grid, for heatmaps; None if scattered."""
 
+    def __post_init__(self) -> None:
+        # A hook may hand lists: arrays here, so that every use indexes them alike (what
+        # they hold is `check_truth`'s to judge).
+        for name in ("states", "viable", "blocked"):
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray):
+                # Ragged lists stay as they are: check_truth names the problem.
+                with contextlib.suppress(TypeError, ValueError):
+                    object.__setattr__(self, name, np.asarray(value))
+
     def locations(self, monitor: Monitor) -> int | np.ndarray:
         """The location index of all the states, or (N,) int64 of each (`check_truth`
         has checked the names)."""
@@ -149,8 +160,13 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
     passes every mask), and a verdict within the domain that contradicts itself (a viable
     state with every action blocked, a state that is not viable with an action that is
     not). Pairs outside the domain are not judged: `truth_in_domain` leaves them out."""
-    states, viable, blocked = (np.asarray(a) for a in (truth.states, truth.viable,
-                                                          truth.blocked))
+    arrays = []
+    for name in ("states", "viable", "blocked"):
+        try:
+            arrays.append(np.asarray(getattr(truth, name)))
+        except (TypeError, ValueError) as e:  # ragged lists
+            return f"{name} must be an array of one shape: {e}"
+    states, viable, blocked = arrays
     n = states.shape[0] if states.ndim == 2 else -1
     if states.ndim != 2 or states.shape[1] != spec.n_state or n == 0:
         return f"states must be (N >= 1, {spec.n_state}), got shape {states.shape}"
