@@ -188,6 +188,14 @@ def test_episodes_that_cannot_fall_vouch_for_no_mask(
     # On the real rail, unshielded episodes fall: the candidates are judged by them.
     rc, said, out = calibrate_untrained(system_file)
     assert rc == 2 and "nothing judged" not in said and "falls" in said, said
+    assert "fell on its first step" not in said
+    # A guard that holds everywhere: every episode falls at once, whatever the mask.
+    doc = json.loads(json.dumps(SYSTEM))
+    doc["monitor"]["transitions"][0]["guard"] = "abs(x) >= 0"
+    always = tmp_path / "always.json"
+    always.write_text(json.dumps(doc))
+    rc, said, out = calibrate_untrained(always)
+    assert rc == 2 and "every one of 50 random episodes fell on its first step" in said, said
 
 
 def test_evaluate_refuses_a_file_that_is_not_a_checkpoint(

@@ -9,6 +9,7 @@ must find.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -321,6 +322,39 @@ class Heater:
     def step(self, states: np.ndarray, actions: np.ndarray,
              rows: np.ndarray | None = None) -> np.ndarray:
         return states + np.where(actions == 1, 3.0, -1.0)[:, None]
+
+
+def test_a_simulator_that_answers_nan_or_another_shape_is_named() -> None:
+    # Before, a NaN from the simulator surfaced as "states contain non-finite values" from
+    # deep in the estimator, naming neither the simulator nor where.
+    from test_chained_monitor import SYSTEM as HEATER
+
+    from service.testing import random_layers
+
+    spec = SystemSpec.model_validate(HEATER)
+    est = Estimator(spec, random_layers(spec, (8,)), "tanh", 0.0)
+
+    class Broken(Heater):
+        def __init__(self, spec: SystemSpec, answer: Callable[[np.ndarray], np.ndarray]
+                     ) -> None:
+            super().__init__(spec)
+            self.answer = answer
+
+        def step(self, states: np.ndarray, actions: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+            return self.answer(super().step(states, actions, rows))
+
+    def nan_in_row_2(s: np.ndarray) -> np.ndarray:
+        s[2] = np.nan
+        return s
+
+    for broken, said in ((nan_in_row_2, "non-finite states for 1 of 5 episodes (the first: "
+                                        "episode 2"),
+                         (lambda s: s[:, 0], "states of shape (5,) for (5, 1)")):
+        with pytest.raises(ValueError, match="the simulator's step \\(Broken\\)") as e:
+            shielded_rollouts(est, Broken(spec, broken), random_controller, np.zeros((5, 1)),
+                              0.0, np.random.default_rng(0))
+        assert said in str(e.value), e.value
 
 
 def test_a_truth_judges_each_state_at_its_own_location() -> None:

@@ -142,6 +142,12 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"there, {falls - by_fallback} of {falls} falls came through an action the "
                   "mask allowed: train longer or more widely, or try more blocking "
                   "candidates (higher --candidates, larger --margins)")
+        u = cal.unshielded
+        if u is not None and u.episodes and u.falls == u.episodes and u.mean_length == 0:
+            print(f"with nothing blocked, every one of {u.episodes} random episodes fell on "
+                  "its first step: from these starts every action fails at once, which no "
+                  "mask or training changes. Check the monitor's guards into the unsafe "
+                  "locations (one that holds everywhere?) and the starts")
         print("if a long training still fails so, look at the system's starts: from a start "
               "in the hidden unsafe set every path fails, and no mask keeps it up (a start "
               "distribution must lie in the viable set, docs/SYSTEMS.md). More "

@@ -460,7 +460,17 @@ def shielded_rollouts(
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
-        nxt = system.step(s, actions, idx)
+        nxt = system.step(s, actions, idx)  # its own dtype: the monitor's guards read it so
+        if np.shape(nxt) != s.shape or not np.isfinite(nxt).all():
+            bad = (np.flatnonzero(~np.isfinite(nxt).all(axis=1)) if np.shape(nxt) == s.shape
+                   else None)
+            raise ValueError(
+                f"the simulator's step ({type(system).__name__}) returned "
+                + (f"states of shape {np.shape(nxt)} for {s.shape}" if bad is None else
+                   f"non-finite states for {bad.size} of {idx.size} episodes (the first: "
+                   f"episode {int(idx[bad[0]])}, from {names} = {s[bad[0]].tolist()}, "
+                   f"action {int(actions[bad[0]])}) at step {int(length[idx[bad[0]]])}")
+                + ": no mask can be judged on what it answers")
         new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
         fell = monitor.unsafe_at(new_loc)
         fallback_falls += int(np.count_nonzero(fell & res.all_blocked))
