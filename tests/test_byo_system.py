@@ -237,6 +237,13 @@ def test_a_system_files_hooks_judge_its_checkpoint(tmp_path: Path) -> None:
     assert rc == 0 and "states of the exact truth" in said
     rc, said = evaluate()
     assert rc == 0 and "no exact truth" in said and "--system FILE" in said
+    # The same system with other bounds: judged as the checkpoint's, and said so.
+    narrow = json.loads(path.read_text())
+    narrow["state"][0]["high"] = narrow["state"][0]["high"] / 2
+    (tmp_path / "narrow.json").write_text(json.dumps(narrow))
+    rc, said = evaluate("--system", str(tmp_path / "narrow.json"))
+    assert rc == 0 and "gives other bounds than the checkpoint" in said, said
+    assert "the checkpoint's domain is the one served and judged" in said
     rc, said = evaluate("--system", "tank")  # another system: its hooks cannot judge this one
     assert rc == 2 and "not the checkpoint's" in said
     # Another version of the same system is named by what differs.

@@ -55,7 +55,7 @@ from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, TrainResult, core_range, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
-from trainer.registry import System, is_the_pendulum, load_system, system_of
+from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
 from trainer.report import plots_problem
 from trainer.stats import zero_events_bound
 from trainer.system import SystemSpec
@@ -314,7 +314,13 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
         return None
     loaded = load_system(args.system)
     loaded.load_code()
-    return system_of(spec, loaded)
+    system = system_of(spec, loaded)
+    differ = bound_differences(loaded.spec, spec)
+    if differ:  # the same system, yet the user may think the file's domain applies
+        print(f"NOTE: {loaded.source} gives other bounds than the checkpoint ("
+              f"{'; '.join(differ)}): the checkpoint's domain is the one served and judged; "
+              "to serve the file's, train on it")
+    return system
 
 
 def _checkpoint_out(text: str | None, default: str | None = None) -> Path:

@@ -314,6 +314,14 @@ def _differences(a: SystemSpec, b: SystemSpec) -> list[str]:
     return out
 
 
+def bound_differences(given: SystemSpec, checkpoint: SystemSpec) -> list[str]:
+    """Per state dimension whose bounds two specs of one system give differently, 'name:
+    file [low, high], checkpoint [low, high]' (a side neither gives is left as None)."""
+    return [f"{a.name}: file [{a.low}, {a.high}], checkpoint [{b.low}, {b.high}]"
+            for a, b in zip(given.state, checkpoint.state, strict=True)
+            if (a.low, a.high) != (b.low, b.high)]
+
+
 def _same_system(a: SystemSpec, b: SystemSpec) -> bool:
     return not _differences(a, b)
 
