@@ -407,6 +407,9 @@ def test_guards_are_quiet_on_nan_inf_and_overflow_under_any_error_state(text: st
         ("", r"not a valid expression"),
         ("x := 1", r"not a valid expression"),
         ("-" * 200 + "theta > 0", r"nested more than 100 levels"),
+        ("theta >= 1e400", r"number '1e400' is out of range"),  # reads as inf: never fires
+        ("theta / 0 >= 1", r"division by zero in 'theta / 0'"),
+        ("theta / 0.0 >= 1", r"division by zero"),
     ],
 )
 def test_guard_parser_refuses_with_clear_message(text: str, message: str) -> None:

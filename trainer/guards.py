@@ -211,6 +211,8 @@ class _Compiler:
                 f = np.float64(float(value))
             except OverflowError:
                 raise self._fail(f"number {self._token(node)!r} is out of range") from None
+            if not np.isfinite(f):  # 1e400 reads as inf: a comparison that cannot mean it
+                raise self._fail(f"number {self._token(node)!r} is out of range")
             return "num", lambda env: f
         raise self._fail(
             f"constant {self._token(node)!r} is not allowed (only numbers and True/False)"
@@ -255,6 +257,8 @@ class _Compiler:
         rk, rf = self.compile(node.right)
         self._expect(lk, "num", node.left, f"left operand of '{sym}'")
         self._expect(rk, "num", node.right, f"right operand of '{sym}'")
+        if sym == "/" and isinstance(node.right, ast.Constant) and node.right.value == 0:
+            raise self._fail(f"division by zero in {self._token(node)!r}")
         return "num", lambda env: op(lf(env), rf(env))
 
     def _boolop(self, node: ast.BoolOp) -> tuple[_Kind, _Fn]:
