@@ -353,7 +353,10 @@ class TransitionLog:
         self._rows_per_statement = 1
         self._closed = True
         self.write_error: str | None = None
-        """Why the last write failed; None once a write as large succeeds (`_wrote`)."""
+        """Why the last write failed; None once a write as large succeeds (`_wrote`), and
+        the identity record, if it was its write that failed, is written again."""
+        self._identity_error: str | None = None
+        """Why the last write of the identity record failed (None: it is up to date)."""
         self._needed = 0
         """Bytes of the largest write that failed since write_error was last cleared."""
         self.write_failures = 0
@@ -529,10 +532,12 @@ class TransitionLog:
                            "a list of records): restore it or move the data dir aside")
         return doc
 
-    def _write_identity(self, durable: bool) -> None:
-        """Atomically replace the record; fsync only when a new reservation is made."""
+    def _write_identity(self, durable: bool, reserved: int | None = None) -> None:
+        """Atomically replace the record; fsync only when a new reservation (`reserved`,
+        default the current one) is made."""
         doc = {"log_id": self.log_id, "last_seq": self.last_seq,
-               "reserved_seq": self._reserved, "lost": self._lost}
+               "reserved_seq": self._reserved if reserved is None else reserved,
+               "lost": self._lost}
         tmp = self.identity_path.with_suffix(".tmp")
         with open(tmp, "w") as f:
             json.dump(doc, f)
@@ -545,10 +550,15 @@ class TransitionLog:
         # Sequence numbers are reserved ahead in durable steps, so that a log started after
         # a loss continues above every number ever acknowledged, even one whose record
         # update was not yet on disk; the plain last_seq is rewritten on every commit.
-        durable = self.last_seq >= self._reserved
-        if durable:
-            self._reserved = self.last_seq + SEQ_RESERVATION
-        self._write_identity(durable)
+        # A reservation counts once it is on disk: one whose write failed is made again at
+        # the next commit (durably), not taken as made.
+        if self.last_seq >= self._reserved:
+            reserved = self.last_seq + SEQ_RESERVATION
+            self._write_identity(True, reserved)
+            self._reserved = reserved
+        else:
+            self._write_identity(False)
+        self._identity_error = None
 
     def _check_identity(self, conn: sqlite3.Connection) -> None:
         """Refuse a log that lost rows its record says were acknowledged.
@@ -769,7 +779,7 @@ class TransitionLog:
         least as large as the largest that failed. A file-size limit or an almost full disk
         takes a small write and refuses every real batch, so a small success proves
         nothing (readiness would flap to ready while each batch is refused)."""
-        if size >= self._needed and self.broken is None:
+        if size >= self._needed and self.broken is None and self._identity_error is None:
             self.write_error = None
             self._needed = 0
 
@@ -789,6 +799,8 @@ class TransitionLog:
                         conn.execute("ROLLBACK")
                     raise
             self._check_files()
+            if chore.probe and self._identity_error is not None:
+                self._note_commit()  # the record is a write too: the error stands until it works
         except Exception as e:
             self._failed(e, chore.size, chore.probe)
             chore.future.set_exception(LogError(str(e), _no_space(e)))
@@ -908,6 +920,7 @@ class TransitionLog:
             try:
                 self._note_commit()
             except OSError as e:  # the rows are committed: their acks stand
+                self._identity_error = f"{type(e).__name__}: {e}"
                 self._failed(e)
         for req, res in zip(group, results, strict=True):
             # A waiter that has gone (a closed WebSocket) cancelled only its own wrapper

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import sqlite3
 import threading
 from pathlib import Path
@@ -416,6 +417,32 @@ def _page_limit(log: TransitionLog, pages: int | None) -> None:
         size = int(db.execute("PRAGMA page_count").fetchone()[0])
     cap = 2**31 - 2 if pages is None else size + pages
     log._submit_chore([[(f"PRAGMA max_page_count = {cap}", ())]], 0).result(10)
+
+
+def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
+        log: TransitionLog, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, the next commit or probe cleared the error (a write of SQLite's worked) while
+    # the record still could not be written: readiness and the mask answers flapped, and a
+    # reservation whose write failed was taken as made.
+    real = log._write_identity
+    reserved = log._reserved
+
+    def fails(durable: bool, reserved: int | None = None) -> None:
+        raise PermissionError(13, "Permission denied", "log-identity.tmp")
+
+    monkeypatch.setattr(log, "_write_identity", fails)
+    ack = log.append_sync(batch(3))
+    assert ack.count == 3 and "Permission denied" in str(log.write_error)  # acked: stored
+    assert log._reserved == reserved  # not taken as made
+    with pytest.raises(LogError, match="Permission denied"):
+        log.probe().result(10)  # SQLite takes the probe's row, the record still fails
+    log.append_sync(batch(1, seed=2))
+    assert log.write_error is not None
+    monkeypatch.setattr(log, "_write_identity", real)
+    log.probe().result(10)
+    assert log.write_error is None and log._reserved > reserved
+    with open(log.identity_path) as f:
+        assert json.load(f)["last_seq"] == log.last_seq == 4
 
 
 def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
