@@ -1032,6 +1032,22 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
                         ).status_code == 503
 
 
+@pytest.mark.parametrize("publish", ["tighten", "replace"])
+def test_a_checkpoint_written_right_after_a_load_serves_what_its_version_serves(
+        make_client: Callable[..., TestClient], publish: str) -> None:
+    # Before, under replace, a write right after a (re)load named the loaded checkpoint's
+    # version (which served the base's mask) for a file that serves every action blocked.
+    client = make_client(learning_enabled=False, online_publish=publish)
+    written = client.post("/v1/checkpoints", json={"name": "now"}, headers=AUTH).json()
+    states = np.random.default_rng(4).uniform([-0.3, -2.0], [0.3, 2.0], (32, 2))
+    served = client.post("/v1/masks", json={"states": states.tolist(),
+                                            "location": "Upright"}).json()
+    assert served["model_version"] == written["model_version"]
+    est = load_checkpoint(client.app.state.svc.settings.data_dir / written["path"]).estimator()
+    np.testing.assert_array_equal(np.asarray(served["mask"]),
+                                  est.query(states, "Upright").mask)
+
+
 def test_a_truncated_core_of_this_log_refuses_a_forget_of_what_it_learned_from(
         make_client: Callable[..., TestClient]) -> None:
     client = make_client(learning_enabled=False, replay_core_size=100, learner_buffer=1000)

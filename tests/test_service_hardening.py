@@ -745,7 +745,8 @@ def test_2_8_after_a_restart_the_base_serves_and_a_checkpoint_holds_what_serves(
     model = client.get("/v1/model").json()
     assert (model["version"], model["updates"]) == (failed_version + 1, 0)
     written = client.post("/v1/checkpoints", json={"name": "after-restart"}, headers=AUTH)
-    assert written.status_code == 201 and written.json()["model_version"] == model["version"]
+    assert written.status_code == 201
+    assert written.json()["model_version"] == client.get("/v1/model").json()["version"]
     states = np.random.default_rng(5).uniform([-0.3, -2.0], [0.3, 2.0], (32, 2))
     served = client.post("/v1/masks", json={"states": states.tolist(),
                                             "location": "Upright"}).json()
