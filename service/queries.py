@@ -68,6 +68,7 @@ def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dic
     except OutOfDomain as e:
         raise _refused(e, ("body", "states")) from None
     payload["model_version"], payload["vouched"] = snap.version, snap.vouched
+    payload["base_sha256"] = snap.base_sha256
     return payload
 
 

@@ -215,6 +215,11 @@ class MasksResult(BaseModel):
     reason: list[str | None]
     model_version: int
     vouched: bool = Field(description=VOUCHED_ANSWER)
+    base_sha256: str = Field(description="the checkpoint the answering version started from "
+                                         "(GET /v1/model's base_sha256): another one means "
+                                         "another checkpoint serves (a reload, a restart), "
+                                         "whose spec a client tracking the monitor reads "
+                                         "again")
 
 
 class TransitionAck(BaseModel):

@@ -1,6 +1,6 @@
 """The service as a mask source for `trainer.wrappers.SafetyMask` (one POST /v1/masks a call).
 
-    from service.client import SafetyClient
+    from service.client import MASKS_COLUMNS, SafetyClient
     from service.shield import ServiceMaskSource
     from trainer.wrappers import SafetyMask
 
@@ -20,23 +20,63 @@ from typing import Any
 
 import numpy as np
 
-from service.client import SafetyClient
+from service.client import MASKS_COLUMNS, SafetyClient
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
+from trainer.registry import spec_differences
 from trainer.system import SystemSpec
 from trainer.wrappers import say_if_nothing_is_allowed
 
+MAX_STATES = 4096
+"""States per POST /v1/masks: the service's default MAX_BATCH. A larger query (a vector env
+of more sub-envs) goes as several requests."""
+
+
+class ModelChanged(RuntimeError):
+    """The service now serves a checkpoint of another system or monitor than the one this
+    source (and a shield over it) tracks: its locations would be the old monitor's."""
+
 
 class ServiceMaskSource:
-    """Masks from a running service, at its served threshold (or `threshold`)."""
+    """Masks from a running service, at its served threshold (or `threshold`).
 
-    def __init__(self, client: SafetyClient, threshold: float | None = None) -> None:
+    Every answer is checked against what the source holds: a new version is judged again
+    (does it still vouch for its mask?), and so is a change of `vouched` or of the served
+    threshold within one version number (a restarted service counts from 1 again). Where
+    another checkpoint serves (the answer's `base_sha256`: a reload, a restart), its spec
+    is read again (`GET /v1/model`): the same system with other bounds is taken (the
+    shield then judges transitions by them), another system or monitor raises
+    `ModelChanged`."""
+
+    def __init__(self, client: SafetyClient, threshold: float | None = None,
+                 max_states: int = MAX_STATES) -> None:
+        if type(max_states) is not int or max_states < 1:
+            raise ValueError(f"max_states must be an integer >= 1, got {max_states!r}")
         self.client = client
+        self.max_states = max_states
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
-        model = client.model()
-        self.spec = SystemSpec.model_validate(model["spec"])
         self._served: tuple[float, bool | None] | None = None
+        self._base: str | None = None
+        self._model(first=True)
+
+    def _model(self, first: bool = False) -> None:
+        """Read GET /v1/model: the spec (another system or monitor than before raises) and
+        what it serves."""
+        model = self.client.model()
+        spec = SystemSpec.model_validate(model["spec"])
+        if not first:
+            # Its name and env id may differ (a renamed spec); what the shield tracks may not.
+            differ = [d for d in spec_differences(spec, self.spec)
+                      if d not in ("name", "env_id")]
+            if differ:
+                raise ModelChanged(
+                    f"the service at {self.client.base_url} now serves a checkpoint of "
+                    f"another system (it differs in: {', '.join(differ)}; base "
+                    f"{model.get('base_sha256')}): the shield tracks the old one's monitor. "
+                    "Build a new ServiceMaskSource and shield for it")
+        self.spec = spec
+        self._base = model.get("base_sha256")
         self._take(model.get("version"), float(model["threshold"]), model.get("vouched"))
 
     def _take(self, version: Any, served: float | None, vouched: bool | None) -> None:
@@ -51,18 +91,31 @@ class ServiceMaskSource:
                                       *now)
         self._served = now  # type: ignore[assignment]
 
+    def _check(self, doc: dict[str, Any]) -> None:
+        """What an answer says of the model that gave it, against what this source holds."""
+        if "vouched" not in doc:  # a service from before answers carried `vouched`
+            if doc.get("model_version") != self._version:
+                self._model()
+            return
+        base = doc.get("base_sha256")
+        if base is not None and base != self._base:  # another checkpoint: its spec again
+            self._model()
+            return
+        served = None if self.threshold is not None else float(doc["threshold"])
+        held = self._served
+        if doc.get("model_version") != self._version or held is None or held[1] != doc[
+                "vouched"] or (served is not None and served != held[0]):
+            self._take(doc["model_version"], served, doc["vouched"])
+
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
+        states = np.asarray(states, np.float64)
         locs = [locations] if isinstance(locations, str) else list(locations)
-        where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
-        doc = self.client.masks(np.asarray(states, np.float64), where, self.threshold)
-        if doc.get("model_version") != self._version:  # a new version: does it still vouch?
-            if "vouched" in doc:  # the answer says so itself; its threshold is the served one
-                self._take(doc["model_version"], None if self.threshold is not None
-                           else float(doc["threshold"]), doc["vouched"])
-            else:  # a service from before answers carried `vouched`
-                model = self.client.model()
-                self._take(model.get("version"), float(model["threshold"]),
-                           model.get("vouched"))
+        parts = [self._ask(states[i:i + self.max_states],
+                           locs if len(locs) == 1 else locs[i:i + self.max_states])
+                 for i in range(0, max(1, states.shape[0]), self.max_states)]
+        doc = parts[0] if len(parts) == 1 else {
+            key: np.concatenate([p[key] for p in parts]) if key in MASKS_COLUMNS else
+            [r for p in parts for r in p[key]] for key in (*MASKS_COLUMNS, "reason")}
         outside = np.asarray(doc["out_of_domain"], dtype=bool)
         return MaskResult(safety=doc["safety"].astype(np.float32),
                           mask=doc["mask"].astype(np.int8),
@@ -71,4 +124,11 @@ class ServiceMaskSource:
                           state_value=doc["state_value"].astype(np.float32),
                           # What `Estimator.query` says of them too (None: all inside).
                           out_of_domain=outside if outside.any() else None,
-                          explain=partial(tuple, doc["reason"]) if outside.any() else None)
+                          explain=partial(list, doc["reason"]) if outside.any() else None)
+
+    def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
+        where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
+        doc = self.client.masks(states, where, self.threshold)
+        self._check(doc)
+        return doc
+

@@ -782,6 +782,99 @@ def test_a_running_service_source_says_when_a_new_version_vouches_for_nothing(
     assert caplog.text.count("nothing vouches for its mask") == 1
 
 
+class _Model:
+    """A service as ServiceMaskSource sees it: its model, and answers that say which model
+    gave them (version, vouched, threshold, base)."""
+
+    base_url = "http://127.0.0.1:9"
+
+    def __init__(self) -> None:
+        self.spec = load_estimator().spec.to_json()
+        self.version, self.vouched, self.threshold, self.base = 1, True, 0.925, "a" * 64
+        self.reads = 0
+        self.sizes: list[int] = []
+
+    def model(self) -> dict:
+        self.reads += 1
+        return {"version": self.version, "threshold": self.threshold, "vouched": self.vouched,
+                "spec": json.loads(json.dumps(self.spec)), "base_sha256": self.base}
+
+    def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+        n = len(states)
+        self.sizes.append(n)
+        return {"safety": states[:, :1] + np.zeros((n, 2)), "mask": np.ones((n, 2)),
+                "all_blocked": np.zeros(n, bool), "fallback": np.zeros(n, int),
+                "state_value": np.zeros(n), "out_of_domain": np.zeros(n, bool),
+                "reason": [None] * n, "model_version": self.version, "vouched": self.vouched,
+                "threshold": self.threshold, "base_sha256": self.base}
+
+
+def test_a_service_source_sees_a_restart_or_a_reload_in_the_answers(
+        caplog: pytest.LogCaptureFixture) -> None:
+    from service.shield import ModelChanged
+
+    service = _Model()
+    source = ServiceMaskSource(service)  # type: ignore[arg-type]
+    # Restarted on a checkpoint nothing vouches for: version 1 again, so only `vouched`
+    # and the threshold tell (before, the version alone was compared: nothing was said).
+    service.vouched, service.threshold = False, 1.0
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        source.query(np.zeros((1, 2)), "Upright")
+    assert "nothing vouches for its mask" in caplog.text and service.reads == 1
+    # Another checkpoint of the same system with other bounds: its spec is read and taken.
+    service.base, service.spec["state"][1]["high"] = "b" * 64, 4.0
+    source.query(np.zeros((1, 2)), "Upright")
+    assert service.reads == 2 and source.spec.state[1].high == 4.0
+    # One of another monitor: the shield's tracked locations would be wrong.
+    service.base = "c" * 64
+    service.spec["monitor"]["transitions"][0]["guard"] = "abs(theta) >= 0.2"
+    with pytest.raises(ModelChanged, match="it differs in: monitor"):
+        source.query(np.zeros((1, 2)), "Upright")
+
+
+def test_a_service_source_splits_a_query_over_its_batch_limit() -> None:
+    service = _Model()
+    source = ServiceMaskSource(service, max_states=3)  # type: ignore[arg-type]
+    states = np.arange(14, dtype=np.float64).reshape(7, 2)
+    res = source.query(states, ["Upright"] * 7)
+    assert service.sizes == [3, 3, 1]
+    np.testing.assert_array_equal(res.safety[:, 0], states[:, 0])  # in order, each once
+
+
+def test_the_shield_asks_again_after_a_failed_query_and_keeps_the_steps_outcome(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # Before, one failed query ended the episode under the shield (no way to ask again but
+    # a reset), and a step whose query failed lost its outcome (a fall among them).
+    est = load_estimator()
+
+    class Flaky(EstimatorSource):
+        down = False
+
+        def query(self, states: np.ndarray, locations: object) -> MaskResult:
+            if self.down:
+                raise ConnectionError("the service is down")
+            return super().query(states, locations)  # type: ignore[arg-type]
+
+    source = Flaky(est)
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), source)
+    env.reset(seed=0)
+    source.down = True
+    with pytest.raises(ConnectionError) as failed:
+        env.step(int(np.flatnonzero(env.action_masks())[0]))
+    obs, _, terminated, _, info = failed.value.step_outcome  # type: ignore[attr-defined]
+    assert "fell" in info and not terminated
+    with pytest.raises(RuntimeError, match="failed again"):
+        env.action_masks()
+    source.down = False
+    np.testing.assert_array_equal(env.action_masks(), est.query(obs[None], "Upright").permitted[0])
+    # Out of the domain, the step's info says why, and a warning says so.
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        env.unwrapped._state = np.array([0.1, 7.9])  # omega far beyond the trained range
+        _, _, _, _, info = env.step(0)
+    assert info["out_of_domain"] is True and info["reason"], info
+    assert "the mask source cannot vouch for 1 state(s) so far" in caplog.text
+
+
 def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(
         caplog: pytest.LogCaptureFixture) -> None:
     # The threshold decides whether anything is allowed; what vouches for the mask only

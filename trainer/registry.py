@@ -303,7 +303,7 @@ def load_system(name_or_path: str | Path) -> System:
     return System(spec=system.spec, hooks=system.hooks, source=system.source, ref=text)
 
 
-def _differences(a: SystemSpec, b: SystemSpec) -> list[str]:
+def spec_differences(a: SystemSpec, b: SystemSpec) -> list[str]:
     """The parts in which two specs describe different systems (none: the same system).
     The state dimensions may differ in their bounds alone (specs from before domains)."""
     da = a.model_dump(exclude={"state"}, by_alias=True)
@@ -323,7 +323,7 @@ def bound_differences(given: SystemSpec, checkpoint: SystemSpec) -> list[str]:
 
 
 def _same_system(a: SystemSpec, b: SystemSpec) -> bool:
-    return not _differences(a, b)
+    return not spec_differences(a, b)
 
 
 def is_the_pendulum(spec: SystemSpec) -> bool:
@@ -344,7 +344,7 @@ def system_of(spec: SystemSpec, loaded: System | None = None) -> System:
     rollouts from its env where it has one).
     """
     if loaded is not None:
-        differ = _differences(loaded.spec, spec)
+        differ = spec_differences(loaded.spec, spec)
         if differ:
             raise ValueError(f"{loaded.source} describes system {loaded.spec.name!r}, which "
                              f"is not the checkpoint's {spec.name!r} (they differ in: "

@@ -135,7 +135,10 @@ class _Tracker:
                  batch_size: int) -> None:
         if type(batch_size) is not int or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-        self.source, self.spec, self.monitor = source, source.spec, source.spec.monitor
+        # The monitor is fixed for the tracker's life (a source whose model changes monitor
+        # raises: `service.shield.ModelChanged`); the spec is read from the source at each
+        # use, so a reload to other bounds judges transitions by them.
+        self.source, self.monitor = source, source.spec.monitor
         self.locations = np.full(n, self.monitor.initial_index, dtype=np.int64)
         self.result: MaskResult | None = None
         """The mask at the current states; None before the first query and after a failed
@@ -153,9 +156,16 @@ class _Tracker:
         self.refused = 0
         """Of `dropped`: transitions not sent because the service would refuse them."""
         self._say_refused_at = 1
+        self.out_of_domain = 0
+        """States answered out of the source's domain so far."""
+        self._say_outside_at = 1
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
+
+    @property
+    def spec(self) -> SystemSpec:
+        return self.source.spec
 
     def ask(self, obs: np.ndarray) -> MaskResult:
         names = [self.monitor.locations[i] for i in self.locations]
@@ -274,6 +284,16 @@ class _Tracker:
             raise first
 
 
+def _with_outcome(e: BaseException, outcome: tuple[Any, ...]) -> None:
+    """`e`, raised by the mask query after the env's step was taken, with that step's
+    (obs, reward, terminated, truncated, info) as `e.step_outcome` and a note: the caller
+    must not lose a fall or an episode's end to the query's failure."""
+    e.step_outcome = outcome  # type: ignore[attr-defined]
+    e.add_note(f"the env's step was taken (terminated={outcome[2]!r}, "
+               f"truncated={outcome[3]!r}, fell={outcome[4]['fell']!r}): its outcome is "
+               "e.step_outcome; action_masks() asks for the mask again")
+
+
 # Observation wrappers that leave a Box state's values as they are (its shape), and one
 # that does where its new dtype holds every value of the old (`_keeps_values`).
 _VALUE_KEEPING = (gym.wrappers.FlattenObservation, gym.wrappers.ReshapeObservation,
@@ -329,13 +349,44 @@ class _Counts:
     """What both wrappers report: falls and episodes so far, the mask's permitted actions."""
 
     tracker: _Tracker
+    _obs: np.ndarray | None
 
     def _permitted(self) -> np.ndarray:
-        if self.tracker.result is None:  # fail closed: no mask vouches for these states
+        """The permitted actions at the current states. After a failed query the mask is
+        asked for again (the source may be back: an episode need not be abandoned); if that
+        fails too, it raises (fail closed: no earlier mask stands in)."""
+        if self.tracker.result is None:
             error = self.tracker.query_error
-            raise RuntimeError("call reset() first" if error is None else
-                               f"no mask for the current state: its query failed ({error})")
+            if error is None or self._obs is None:
+                raise RuntimeError("call reset() first" if error is None else
+                                   f"no mask for the current state: its query failed "
+                                   f"({error}), and the episode has ended: call reset()")
+            try:
+                self.tracker.ask(self._obs)
+            except Exception as e:
+                raise RuntimeError(f"no mask for the current state: its query failed again "
+                                   f"({self.tracker.query_error})") from e
+        assert self.tracker.result is not None
         return self.tracker.result.permitted.copy()
+
+    def _domain_info(self, res: MaskResult) -> dict[str, Any]:
+        """Where the source cannot vouch for a state (out of its domain: every action
+        blocked, the fallback a guess), ``out_of_domain`` and ``reason`` for `info`, and a
+        warning (at the first and on passing each power of ten)."""
+        if res.out_of_domain is None:
+            return {}
+        reasons = res.reasons
+        n = int(np.count_nonzero(res.out_of_domain))
+        self.tracker.out_of_domain += n
+        if self.tracker.out_of_domain >= self.tracker._say_outside_at:
+            self.tracker._say_outside_at = 10 ** len(str(self.tracker.out_of_domain))
+            first = next(r for r in reasons if r)
+            log.warning("the mask source cannot vouch for %d state(s) so far (out of its "
+                        "domain: every action blocked, the fallback a guess), e.g. %s",
+                        self.tracker.out_of_domain, first)
+        if res.out_of_domain.shape[0] == 1:
+            return {"out_of_domain": True, "reason": reasons[0]}
+        return {"out_of_domain": res.out_of_domain.copy(), "reason": list(reasons)}
 
     @property
     def falls(self) -> int:
@@ -411,6 +462,9 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         # monitor back at its initial location (a fall is reported at the unsafe one).
         try:
             mask_info = self._mask_info(obs)
+        except Exception as e:  # the step was taken all the same: its outcome goes with it
+            _with_outcome(e, (obs, reward, terminated, truncated, {**info, "fell": fell}))
+            raise
         finally:
             if terminated or truncated:
                 self.tracker.end(np.array([True]), np.array([self._fallen]))
@@ -436,7 +490,7 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         res = self.tracker.ask(np.asarray(obs))
         return {"action_mask": res.permitted[0].copy(), "location":
                 self.tracker.monitor.locations[self.tracker.locations[0]],
-                "all_blocked": bool(res.all_blocked[0])}
+                "all_blocked": bool(res.all_blocked[0]), **self._domain_info(res)}
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: what the shield permits now (MaskablePPO's hook)."""
@@ -487,8 +541,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
         self._obs, self._restart[:] = np.array(obs), False  # a copy, as in SafetyMask
-        res = self.tracker.ask(obs)
-        return obs, {**info, "action_mask": res.permitted.copy()}
+        return obs, {**info, **self._vector_info(self.tracker.ask(obs))}
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         actions = np.asarray(actions)
@@ -506,15 +559,25 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                 "that end their episode where the monitor says the system failed (use "
                 "SafetyMask for one env, which ends the episode itself)")
         done = (ended | fell) & live
+        terminated = np.asarray(terminated) | fell
         try:
             res = self.tracker.ask(obs)  # where each step led, before ending episodes restart
+        except Exception as e:  # the step was taken all the same: its outcome goes with it
+            _with_outcome(e, (obs, rewards, terminated, truncated, {**info, "fell": fell}))
+            raise
         finally:  # the bookkeeping of this step stands even if the query fails (SafetyMask)
             self.tracker.end(done, fell)
             self._restart = done
             self._stepped = (self._stepped | live) & ~done
             self._obs = np.array(obs)  # a copy: SyncVectorEnv(copy=False) reuses its array
-        return obs, rewards, np.asarray(terminated) | fell, truncated, {
-            **info, "fell": fell, "action_mask": res.permitted.copy(), **tracker.take_error()}
+        return obs, rewards, terminated, truncated, {
+            **info, "fell": fell, **self._vector_info(res), **tracker.take_error()}
+
+    def _vector_info(self, res: MaskResult) -> dict[str, Any]:
+        names = self.tracker.monitor.locations
+        return {"action_mask": res.permitted.copy(), "all_blocked": res.all_blocked.copy(),
+                "location": np.array([names[i] for i in self.tracker.locations]),
+                **self._domain_info(res)}
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, n_actions) bool: what the shield permits now."""
