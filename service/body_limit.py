@@ -7,7 +7,8 @@ A declared `Content-Length` over the limit is answered with 413 without
 keeping a byte of the body: up to `DRAIN_FACTOR` times the limit it is read and
 dropped first (within the body's time limit), so that a client that reads its
 answer only once its body is sent (httpx, most HTTP libraries) gets the 413
-instead of a connection reset; a longer declaration is answered at once. A
+instead of a connection reset; a longer declaration, and a request that asked
+to be told first (`Expect: 100-continue`), are answered at once. A
 body without a length (chunked transfer, a streamed NDJSON upload) is counted
 as it is received, and the
 first chunk that crosses the limit raises `BodyTooLarge`, an HTTPException,
@@ -63,6 +64,11 @@ def declared_length(scope: Scope) -> int | None:
     return None
 
 
+def _expects_continue(scope: Scope) -> bool:
+    return any(key == b"expect" and value.strip().lower() == b"100-continue"
+               for key, value in scope["headers"])
+
+
 class BodyTimeout(HTTPException):
     def __init__(self, seconds: float) -> None:
         super().__init__(408, f"the request body did not arrive within {seconds:g} s "
@@ -96,7 +102,9 @@ class BodyLimitMiddleware:
         limit = self.max_bytes
         length = declared_length(scope)
         if length is not None and length > limit:
-            if length <= DRAIN_FACTOR * limit:
+            # A client that asked to be told first (`Expect: 100-continue`) sends nothing
+            # until told: reading would invite the body. It gets the 413 at once.
+            if length <= DRAIN_FACTOR * limit and not _expects_continue(scope):
                 await self._drain(receive)
             await problems.http_problem(scope, BodyTooLarge(limit))(scope, receive, send)
             return

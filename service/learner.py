@@ -220,6 +220,7 @@ class Learner:
         if self._base is None:
             self._base = checkpoint  # the base until a load succeeds (`_load`)
         self._loaded_snapshot = None
+        self._load_error: LearnedFromForgotten | None = None
         self.state = "starting"  # not "failed": the new thread takes commands
         self._thread = threading.Thread(target=self._run, args=(checkpoint, publish),
                                         name="online-learner", daemon=True)
@@ -231,6 +232,8 @@ class Learner:
                                    f"{timeout:.0f} s; the checkpoint serves once it is done")
         elif publish and self._loaded_snapshot is None:
             self._thread.join(30.0)  # the load failed: the thread is on its way out
+            if self._load_error is not None:
+                raise self._load_error
             raise LearnerNotRunning(f"the learner could not start on it: {self.last_error}")
         return self._loaded_snapshot
 
@@ -401,6 +404,9 @@ class Learner:
                 _lower_thread_priority(self.settings.learner_nice)
                 reader = self.log.reader()
                 self._loaded_snapshot = self._load(checkpoint, reader, publish=publish)
+            except LearnedFromForgotten as e:  # `_start` says it as it is (a reload's 409)
+                self._load_error = e
+                raise
             finally:
                 self._loaded.set()  # also on failure: start() must not hang
             assert reader is not None
@@ -481,9 +487,13 @@ class Learner:
                     raise ValueError(f"unknown learner command {cmd.kind!r}")
             except Exception as e:
                 log.warning("learner command %s failed: %s", cmd.kind, e)
-                cmd.future.set_exception(e)
                 if isinstance(e, RelearnFailed):  # what it holds learned from forgotten rows
-                    raise  # the learner fails: `_run` says why
+                    # Failed before the answer goes out: from then on the mask queries are
+                    # refused (`Service.cannot_vouch`), as the answer says.
+                    self.last_error, self.state = f"{type(e).__name__}: {e}", "failed"
+                    cmd.future.set_exception(e)
+                    raise  # the thread ends: `_run` says why
+                cmd.future.set_exception(e)
                 self.state = "running"
 
     def _refuse_what_learned_from_forgotten(self, checkpoint: Checkpoint, reader: LogReader

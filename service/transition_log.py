@@ -1020,9 +1020,8 @@ class LogReader:
     def count_not_forgotten(self, first_seq: int, last_seq: int) -> int:
         """Rows with first_seq <= seq <= last_seq that no record for every model holds."""
         row = self._conn.execute(
-            "SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND seq NOT IN "
-            "(SELECT seq FROM quarantine WHERE scope IS NULL AND seq BETWEEN ? AND ?)",
-            (first_seq, last_seq, first_seq, last_seq))
+            f"SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND {_clean(())}",
+            (first_seq, last_seq))
         return int(row.fetchone()[0])
 
     def count_between(self, first_seq: int, last_seq: int) -> int:

@@ -1022,6 +1022,13 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
     r = client.post("/v1/transitions/forget", headers=AUTH,
                     json={"first_seq": 1, "last_seq": 5, "reason": "r"})
     assert r.status_code == 409 and "its weights learned from rows of the range" in r.text
+    # A failed learner refuses the one written before the same way (before, a 503).
+    client.app.state.svc.learner._oe.update = lambda k: float("nan")
+    client.post("/v1/learner", json={"enabled": True}, headers=AUTH)
+    client.post("/v1/transitions", json=transitions(10, seed=3), headers=AUTH)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    r = client.post("/v1/model/reload", json={"name": "before"}, headers=AUTH)
+    assert r.status_code == 409 and "were forgotten" in r.text, r.text
     # Started from the one written before, the service does not vouch for anything.
     data = client.app.state.svc.settings.data_dir
     client.__exit__(None, None, None)
@@ -1092,7 +1099,8 @@ def test_a_forget_that_cannot_relearn_stops_the_learner_and_one_the_log_did_not_
     monkeypatch.setattr(svc.store, "publish_checkpoint", fails_once)
     r = client.post("/v1/transitions/forget", json=forget, headers=AUTH)
     assert r.status_code == 503 and "The learner stops" in r.text, r.text
-    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    # Failed by the time the answer came (before, a moment later: masks were still served).
+    assert client.get("/v1/learner").json()["state"] == "failed"
     assert client.get("/health/ready").status_code == 503
     assert client.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
                        ).status_code == 503

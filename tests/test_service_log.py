@@ -514,10 +514,19 @@ def run_middleware(headers: list[tuple[bytes, bytes]], chunks: list[bytes], limi
     return sent, pulled
 
 
-def test_body_limit_by_content_length_reads_nothing() -> None:
+def test_body_limit_by_content_length_keeps_nothing() -> None:
+    # Over DRAIN_FACTOR limits: answered before a byte is read.
     sent, pulled = run_middleware([(b"content-length", b"5000")], [b"x" * 5000], 1000)
     assert sent[0]["status"] == 413 and pulled == 0
     assert b"1000 bytes" in sent[1]["body"]
+    # Within them: read to its end and dropped first, so that a client which reads its
+    # answer once its body is sent gets the 413, not a reset.
+    sent, pulled = run_middleware([(b"content-length", b"3000")], [b"x" * 1000] * 3, 1000)
+    assert sent[0]["status"] == 413 and pulled == 3
+    # Unless it asked to be told first: reading would invite the body (a 100 Continue).
+    sent, pulled = run_middleware([(b"content-length", b"3000"), (b"expect", b"100-continue")],
+                                  [b"x" * 1000] * 3, 1000)
+    assert sent[0]["status"] == 413 and pulled == 0
 
 
 async def _under_body_timeout(timeout_s: float, messages: list[dict], app=None,

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
@@ -109,6 +109,15 @@ class CalibrationRecord(BaseModel):
         default=None, description="without a truth: the random controller's episodes with "
                                   "nothing blocked, from the same starts (no fall there: the "
                                   "episodes could not judge a mask, and none passed)")
+
+    @model_serializer(mode="wrap")
+    def _without_what_older_readers_refuse(self, handler: Any) -> dict[str, Any]:
+        # Written only where it says something: an older release reads these records with
+        # extra fields forbidden, and a file with `unshielded: null` would not load there.
+        out = handler(self)
+        if out.get("unshielded") is None:
+            out.pop("unshielded", None)
+        return out  # type: ignore[no-any-return]
 
 
 class FloorRecord(BaseModel):
