@@ -148,6 +148,19 @@ def refused(path: Path, *messages: str) -> str:
 # ------------------------------------------------------------------ round trip
 
 
+def test_a_calibration_record_holds_only_what_older_readers_know_unless_it_says_more(
+        tmp_path: Path) -> None:
+    # Readers forbid keys they do not know: `unshielded` (no truth: the episodes with
+    # nothing blocked) is written only where calibration ran them, never as null.
+    from service.testing import make_checkpoint
+
+    path = make_checkpoint(tmp_path / "c.safetensors", vouched=True).path
+    with safe_open(str(path), "np") as f:
+        record = json.loads(f.metadata()[META_KEY])["calibration"]
+    assert set(record) == {"served_threshold", "served_margin", "training_threshold",
+                           "passed", "rule", "tried", "closed_loop"}
+
+
 def test_round_trip(saved: Path) -> None:
     ck = load_checkpoint(saved)
     for (w0, b0), (w1, b1) in zip(make_layers(), ck.layers, strict=True):
