@@ -554,10 +554,12 @@ class Learner:
         assert oe is not None and base is not None
         # Updates made since the last publication are published first: a written
         # checkpoint is exactly the version it reports (and that version serves it).
-        # Also a learner that has published nothing since its load: the version serving
-        # then is the checkpoint it loaded, which under `ONLINE_PUBLISH=replace` (or an
-        # unvouched base) serves otherwise than its online weights do (blocked).
-        fresh = self._since_publish or not self._published_since_load
+        # Also a learner that has published nothing since its load where its weights serve
+        # otherwise than the checkpoint it loaded (which serves then): under
+        # `ONLINE_PUBLISH=replace`, or on a base nothing vouches for, they serve blocked.
+        # Tighten-only on a vouched base they serve the base's own values (the base is
+        # their floor), so no second network is put on every query for nothing.
+        fresh = self._since_publish or (not self._published_since_load and not self._vouched())
         version = self._publish().version if fresh else self.store.version
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
