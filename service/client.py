@@ -19,6 +19,7 @@ error is ever read as an answer, so a controller never mistakes one for a mask.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import http.client
@@ -508,18 +509,36 @@ class SafetyClient:
 
 
 class StreamClient:
-    """Request/response over WS /v1/stream (synchronous; one caller at a time)."""
+    """Request/response over WS /v1/stream (synchronous; one caller at a time).
+
+    A call that times out, or finds the stream closed (the service restarted, a message
+    over its frame limit), raises, and the next call opens the stream afresh: a reply of
+    the old connection cannot be taken for one of the new (it went with it), and a sink
+    that posts again under a batch id (`trainer.wrappers.SafetyMask`) gets through once
+    the service is back."""
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 10.0) -> None:
-        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
-        from websockets.sync.client import connect
+        from websockets.exceptions import ConnectionClosed
 
         self.url, self.timeout = url, _checked_timeout(timeout)
-        headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._closed = ConnectionClosed
+        self._next_id = 0
+        self._early: dict[Any, dict[str, Any]] = {}
+        self._broken: str | None = None
+        """Why the connection can take no more calls (None: it can)."""
+        self._connection: Any = None
+        self._open()
+
+    def _open(self) -> None:
+        from websockets.exceptions import InvalidHandshake, InvalidStatus
+        from websockets.sync.client import connect
+
+        url, timeout = self.url, self.timeout
         try:
             # Entered by hand: newer websockets releases want connect() as a context manager.
-            self._connection = connect(url, additional_headers=headers, open_timeout=timeout)
-            self._ws = self._connection.__enter__()
+            connection = connect(url, additional_headers=self._headers, open_timeout=timeout)
+            self._ws = connection.__enter__()
         except InvalidStatus as e:
             status = e.response.status_code
             raise ServiceError(status, f"the stream at {url} was refused"
@@ -531,10 +550,7 @@ class StreamClient:
         except (OSError, InvalidHandshake) as e:
             raise ServiceUnreachable(f"the stream at {url} did not open: "
                                      f"{type(e).__name__}: {e}") from e
-        self._closed = ConnectionClosed
-        self._next_id = 0
-        self._early: dict[Any, dict[str, Any]] = {}
-        self._timed_out = False
+        self._connection, self._early, self._broken = connection, {}, None
 
     def __enter__(self) -> StreamClient:
         return self
@@ -543,16 +559,19 @@ class StreamClient:
         self.close()
 
     def close(self) -> None:
-        self._connection.__exit__(None, None, None)
+        if self._connection is not None:
+            connection, self._connection = self._connection, None
+            with contextlib.suppress(self._closed, OSError):  # already gone: nothing to do
+                connection.__exit__(None, None, None)
 
     def call(self, kind: str, doc: Mapping[str, Any]) -> dict[str, Any]:
-        """Send one message and wait for the reply with its id (ServiceUnreachable once
-        the stream is closed, ServiceTimeout past `timeout`: open a new stream then)."""
-        if self._timed_out:
-            raise RuntimeError("an earlier call on this stream timed out; its reply may "
-                               "still come and be taken for another's: open a new stream")
+        """Send one message and wait for the reply with its id (ServiceUnreachable where
+        the stream is closed, ServiceTimeout past `timeout`; the next call opens it again)."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
+        if self._broken is not None or self._connection is None:
+            self.close()
+            self._open()  # raises where the service is still not there
         self._next_id += 1
         mid = self._next_id
         try:
@@ -562,10 +581,11 @@ class StreamClient:
                 reply = self._reply(raw, mid)
                 self._early[reply.get("id")] = reply
         except TimeoutError as e:
-            self._timed_out = True
+            self._broken = "timed out"  # its reply may still come: not on this connection
             raise ServiceTimeout(f"no reply on the stream at {self.url} within "
                                  f"{self.timeout:g} s") from e
         except self._closed as e:
+            self._broken = "closed"
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         reply = self._early.pop(mid)
         if reply.get("type") == "error":

@@ -404,8 +404,10 @@ def test_the_stream_fails_as_the_other_clients_do(service: ServerProcess, fake: 
         with pytest.raises(ServiceUnreachable, match="is closed") as closed:
             stream.post_transitions([T] * 400)  # a message over the service's frame limit
         assert closed.value.batch_id  # type: ignore[attr-defined]
-        with pytest.raises(ServiceUnreachable):
-            stream.mask([0.1, 0.0], "Upright")  # and it stays closed
+        # The next call opens the stream afresh (before, it stayed closed for good, and a
+        # sink on it could never post again).
+        assert stream.mask([0.1, 0.0], "Upright").model_version >= 1
+        assert stream.post_transitions([T] * 2).count == 2
     fake.reply = _send(403, b'{"detail": "a read token is required"}')
     with pytest.raises(ServiceError) as refused:
         StreamClient(fake.url.replace("http", "ws") + "/v1/stream")

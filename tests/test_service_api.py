@@ -1200,31 +1200,37 @@ def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
         assert ws.receive_json()["type"] == "mask"
 
 
-def test_stream_client_refuses_calls_after_a_timeout() -> None:
-    # A reply that comes after its call timed out must not be taken for the next call's.
+def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> None:
+    # A reply that comes after its call timed out must not be taken for the next call's:
+    # the next call runs on a new connection (before, the stream refused every call).
     import threading
+    import time
 
     from websockets.sync.server import serve
 
-    from service.client import StreamClient
+    from service.client import ServiceTimeout, StreamClient
 
-    release = threading.Event()
+    def answer(ws: Any) -> None:  # the first message of all is answered late, the rest at once
+        for raw in ws:
+            mid = json.loads(raw)["id"]
+            if mid == 1:
+                time.sleep(0.5)
+            ws.send(json.dumps({"type": "mask", "id": mid, "mask": [1, 1], "safety": [0, 0],
+                                "all_blocked": False, "fallback": 0, "state_value": 0.0,
+                                "threshold": 0.0, "model_version": mid,
+                                "out_of_domain": False, "reason": None}))
 
-    def slow(ws: Any) -> None:  # answers nothing until told, then everything late
-        for _ in ws:
-            release.wait(5)
-
-    with serve(slow, "127.0.0.1", 0) as server:
+    with serve(answer, "127.0.0.1", 0) as server:
         threading.Thread(target=server.serve_forever, daemon=True).start()
         port = server.socket.getsockname()[1]
         stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.2)
         try:
-            with pytest.raises(TimeoutError):
+            with pytest.raises(ServiceTimeout):
                 stream.mask([0.0, 0.0], "Upright")
-            with pytest.raises(RuntimeError, match="timed out"):
-                stream.mask([0.0, 0.0], "Upright")
+            assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
+            time.sleep(0.5)  # the late one has come by now, to the old connection
+            assert stream.mask([0.0, 0.0], "Upright").model_version == 3
         finally:
-            release.set()
             stream.close()
             server.shutdown()
 
