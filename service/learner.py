@@ -43,7 +43,7 @@ import numpy as np
 from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import FORGOTTEN, Committed, LogError, LogReader, TransitionLog
+from service.transition_log import FORGOTTEN, Committed, LogReader, TransitionLog
 from trainer.checkpoint import Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION
@@ -113,6 +113,11 @@ class RelearnFailed(RuntimeError):
     """The rows were forgotten (recorded for good), but the base could not be relearned
     without them: the learner stops (failed), since all it holds learned from them; says
     why."""
+
+
+class ForgetUnconfirmed(RuntimeError):
+    """The log did not say in time whether it recorded a forget (it may yet): the learner
+    has not relearned; says what to do."""
 
 
 class LearnedFromForgotten(ValueError):
@@ -529,9 +534,10 @@ class Learner:
         try:
             self.log.forget(f.first_seq, f.last_seq, f.reason).result(timeout=60.0)
         except TimeoutError:  # not the route's own wait (`wait_for`): the log's
-            raise LogError("the log did not record the forget within 60 s (it may still "
-                           "record it: GET /v1/learner's quarantined says; forget again "
-                           "then)") from None
+            raise ForgetUnconfirmed(
+                "the log did not record the forget within 60 s and may still record it; "
+                "the learner has not relearned, so the version serving may have learned "
+                "from the range: forget it again (a repeat is harmless)") from None
         self.log.quarantined = reader.quarantined()
         self._feed.quarantined_last = (f"{rows} transition(s) (seq {f.first_seq}.."
                                        f"{f.last_seq}): {FORGOTTEN}{f.reason}")

@@ -1087,6 +1087,7 @@ def test_a_forget_that_cannot_relearn_stops_the_learner_and_one_the_log_did_not_
     monkeypatch.setattr(svc.log, "forget", lambda *a: stalled)
     r = client.post("/v1/transitions/forget", json=forget, headers=AUTH)
     assert r.status_code == 503 and "did not record the forget within 60 s" in r.text, r.text
+    assert "nothing forgotten" not in r.text and "forget it again" in r.text
     monkeypatch.setattr(svc.log, "forget", real_forget)
     # Recorded, but the relearn fails: before, the learner trained on on what it held
     # (the forgotten rows among it) and said ready; now it stops, and masks are refused.

@@ -12,7 +12,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 
-from service.learner import LearnerNotRunning, NotForgotten, RelearnFailed
+from service.learner import ForgetUnconfirmed, LearnerNotRunning, NotForgotten, RelearnFailed
 from service.metrics import Metrics
 from service.openapi import request_body, transitions_body
 from service.routes.common import (
@@ -154,7 +154,7 @@ async def forget_transitions(request: Request) -> TransitionsForgotten:
     except LearnerNotRunning as e:
         raise HTTPException(503, f"{keep}: {e}; restart it (POST /v1/learner "
                                  f'{{"restart": true}}), then forget') from None
-    except RelearnFailed as e:
+    except (RelearnFailed, ForgetUnconfirmed) as e:  # it may be recorded: no "nothing"
         raise HTTPException(503, str(e)) from None
     snap = done.snapshot
     return TransitionsForgotten(forgotten=done.rows, first_seq=body.first_seq,
