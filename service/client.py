@@ -508,6 +508,10 @@ class SafetyClient:
                             self.token, self.timeout)
 
 
+CLOSE_TIMEOUT_S = 1.0
+"""The longest a stream's closing handshake waits for the service (or the call's timeout)."""
+
+
 class StreamClient:
     """Request/response over WS /v1/stream (synchronous; one caller at a time).
 
@@ -528,6 +532,8 @@ class StreamClient:
         self._broken: str | None = None
         """Why the connection can take no more calls (None: it can)."""
         self._connection: Any = None
+        self._shut = False
+        """`close()` was called: no call opens the stream again."""
         self._open()
 
     def _open(self) -> None:
@@ -537,7 +543,10 @@ class StreamClient:
         url, timeout = self.url, self.timeout
         try:
             # Entered by hand: newer websockets releases want connect() as a context manager.
-            connection = connect(url, additional_headers=self._headers, open_timeout=timeout)
+            # A closing handshake waits at most CLOSE_TIMEOUT_S (a hung peer would hold the
+            # next call for websockets' default 10 s while the stream is opened afresh).
+            connection = connect(url, additional_headers=self._headers, open_timeout=timeout,
+                                 close_timeout=min(timeout, CLOSE_TIMEOUT_S))
             self._ws = connection.__enter__()
         except InvalidStatus as e:
             status = e.response.status_code
@@ -559,6 +568,12 @@ class StreamClient:
         self.close()
 
     def close(self) -> None:
+        """Close the stream for good: a call after it raises (a broken stream is opened
+        afresh by the next call, a closed one is not)."""
+        self._shut = True
+        self._drop()
+
+    def _drop(self) -> None:
         if self._connection is not None:
             connection, self._connection = self._connection, None
             with contextlib.suppress(self._closed, OSError):  # already gone: nothing to do
@@ -569,13 +584,21 @@ class StreamClient:
         the stream is closed, ServiceTimeout past `timeout`; the next call opens it again)."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
+        if self._shut:
+            raise RuntimeError(f"the stream to {self.url} was closed (close())")
         if self._broken is not None or self._connection is None:
-            self.close()
+            self._drop()
             self._open()  # raises where the service is still not there
         self._next_id += 1
         mid = self._next_id
+        message = _encoded({"type": kind, "id": mid, **doc}).decode()
         try:
-            self._ws.send(_encoded({"type": kind, "id": mid, **doc}).decode())
+            try:
+                self._ws.send(message)
+            except self._closed:  # gone before this message left (a restart while idle):
+                self._drop()  # sent nowhere, so it goes once on a fresh stream
+                self._open()
+                self._ws.send(message)
             while mid not in self._early:
                 raw = self._ws.recv(timeout=self.timeout)
                 reply = self._reply(raw, mid)

@@ -183,9 +183,6 @@ class Learner:
         self._base_estimator: Estimator | None = None
         self._oe: OnlineEstimator | None = None
         self._since_publish = 0
-        self._published_since_load = False
-        """Whether the current snapshot is one this learner published from its weights (not
-        the checkpoint it loaded: `_export`)."""
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -458,7 +455,6 @@ class Learner:
         # beyond the base (after a logged fall, say) is to be learned again. Owed before
         # `seq` moves, as in `_take_in`; a paused learner owes nothing, as for new rows.
         self.updates, self._since_publish, self.pending = 0, 0, 0.0
-        self._published_since_load = False
         self._owe(replayed)
         self.seq, self.transitions_seen = upto, int(seen)
         self.buffer_sizes = oe.buffer_sizes
@@ -560,13 +556,7 @@ class Learner:
         assert oe is not None and base is not None
         # Updates made since the last publication are published first: a written
         # checkpoint is exactly the version it reports (and that version serves it).
-        # Also a learner that has published nothing since its load where its weights serve
-        # otherwise than the checkpoint it loaded (which serves then): under
-        # `ONLINE_PUBLISH=replace`, or on a base nothing vouches for, they serve blocked.
-        # Tighten-only on a vouched base they serve the base's own values (the base is
-        # their floor), so no second network is put on every query for nothing.
-        fresh = self._since_publish or (not self._published_since_load and not self._vouched())
-        version = self._publish().version if fresh else self.store.version
+        version = self._publish().version if self._since_publish else self.store.version
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
         layers = oe.layers()
@@ -683,7 +673,6 @@ class Learner:
         # values, since nothing recalibrates the online weights before they serve.
         est = self._served(oe.layers())
         self._since_publish = 0
-        self._published_since_load = True
         snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
                                   self.transitions_seen, self._vouched())
         log.debug("published model", extra={"model_version": snap.version,

@@ -1,6 +1,6 @@
 """The service as a mask source for `trainer.wrappers.SafetyMask` (one POST /v1/masks a call).
 
-    from service.client import MASKS_COLUMNS, SafetyClient
+    from service.client import SafetyClient
     from service.shield import ServiceMaskSource
     from trainer.wrappers import SafetyMask
 
@@ -21,15 +21,20 @@ from typing import Any
 import numpy as np
 
 from service.client import MASKS_COLUMNS, SafetyClient
+from service.settings import Settings
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
 from trainer.registry import spec_differences
 from trainer.system import SystemSpec
 from trainer.wrappers import say_if_nothing_is_allowed
 
-MAX_STATES = 4096
+MAX_STATES: int = Settings.model_fields["max_batch"].default
 """States per POST /v1/masks: the service's default MAX_BATCH. A larger query (a vector env
 of more sub-envs) goes as several requests."""
+
+
+ASKS = 3
+"""How often a query is asked while the service keeps changing checkpoints under it."""
 
 
 class ModelChanged(RuntimeError):
@@ -91,21 +96,24 @@ class ServiceMaskSource:
                                       *now)
         self._served = now  # type: ignore[assignment]
 
-    def _check(self, doc: dict[str, Any]) -> None:
-        """What an answer says of the model that gave it, against what this source holds."""
+    def _check(self, doc: dict[str, Any]) -> bool:
+        """What an answer says of the model that gave it, against what this source holds;
+        False where the answer came from a checkpoint whose spec this source has not read
+        (another reload came between the answer and GET /v1/model): it must be asked again."""
         if "vouched" not in doc:  # a service from before answers carried `vouched`
             if doc.get("model_version") != self._version:
                 self._model()
-            return
+            return True
         base = doc.get("base_sha256")
         if base is not None and base != self._base:  # another checkpoint: its spec again
             self._model()
-            return
+            return base == self._base
         served = None if self.threshold is not None else float(doc["threshold"])
         held = self._served
         if doc.get("model_version") != self._version or held is None or held[1] != doc[
                 "vouched"] or (served is not None and served != held[0]):
             self._take(doc["model_version"], served, doc["vouched"])
+        return True
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         states = np.asarray(states, np.float64)
@@ -128,7 +136,11 @@ class ServiceMaskSource:
 
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
-        doc = self.client.masks(states, where, self.threshold)
-        self._check(doc)
-        return doc
+        for _ in range(ASKS):
+            doc = self.client.masks(states, where, self.threshold)
+            if self._check(doc):
+                return doc
+        raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "
+                           f"{ASKS} times while it was asked: no answer came from one whose "
+                           "spec was read; ask again once it is settled")
 

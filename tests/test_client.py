@@ -408,6 +408,8 @@ def test_the_stream_fails_as_the_other_clients_do(service: ServerProcess, fake: 
         # sink on it could never post again).
         assert stream.mask([0.1, 0.0], "Upright").model_version >= 1
         assert stream.post_transitions([T] * 2).count == 2
+    with pytest.raises(RuntimeError, match="was closed"):  # close() is for good
+        stream.mask([0.1, 0.0], "Upright")
     fake.reply = _send(403, b'{"detail": "a read token is required"}')
     with pytest.raises(ServiceError) as refused:
         StreamClient(fake.url.replace("http", "ws") + "/v1/stream")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 import sqlite3
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -1035,6 +1036,8 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
     started = make_client(checkpoint=data / "checkpoints" / "before.safetensors")
     ready = started.get("/health/ready")
     assert ready.status_code == 503 and "were forgotten" in ready.json()["reason"], ready.text
+    r = started.post("/v1/learner", json={"restart": True}, headers=AUTH)  # was a 500
+    assert r.status_code == 409 and "reload another" in r.text, r.text
     assert started.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
                         ).status_code == 503
 
@@ -1231,6 +1234,94 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
             assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
             time.sleep(0.5)  # the late one has come by now, to the old connection
             assert stream.mask([0.0, 0.0], "Upright").model_version == 3
+        finally:
+            stream.close()
+            server.shutdown()
+
+
+def _silent_websocket_server() -> tuple[socket.socket, int]:
+    """A server that completes every WebSocket handshake and then never says a thing (a
+    hung service): (its listening socket, its port). Served on a daemon thread."""
+    import base64
+    import hashlib
+    import threading
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    held: list[socket.socket] = []
+
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            request = conn.recv(65536).decode()
+            key = next(line.split(":", 1)[1].strip() for line in request.split("\r\n")
+                       if line.lower().startswith("sec-websocket-key"))
+            accept = base64.b64encode(hashlib.sha1(
+                (key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()).decode()
+            conn.sendall(("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\n"
+                          "Connection: Upgrade\r\nSec-WebSocket-Accept: "
+                          f"{accept}\r\n\r\n").encode())
+            held.append(conn)  # and silence
+
+    threading.Thread(target=serve, daemon=True).start()
+    return listener, listener.getsockname()[1]
+
+
+def test_a_stream_to_a_hung_service_times_out_each_call_within_its_timeout() -> None:
+    # Before, opening the stream afresh after a timeout first waited out the old one's
+    # closing handshake for websockets' default 10 s, holding a shield's step that long.
+    import time
+
+    from service.client import ServiceTimeout, StreamClient
+
+    listener, port = _silent_websocket_server()
+    stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.3)
+    try:
+        for _ in range(2):
+            t0 = time.monotonic()
+            with pytest.raises(ServiceTimeout):
+                stream.mask([0.0, 0.0], "Upright")
+            assert time.monotonic() - t0 < 3.0  # a bound on the wait, not a timing figure
+    finally:
+        stream.close()
+        listener.close()
+
+
+def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_one() -> None:
+    # A restart while the stream sat idle: the next message finds it closed before it left,
+    # so it goes once on a fresh stream (before, a shield's close() gave up on its batch).
+    import threading
+    import time
+
+    from websockets.sync.server import serve
+
+    from service.client import StreamClient
+
+    opened = []
+
+    def handler(ws: Any) -> None:
+        opened.append(1)
+        if len(opened) == 1:
+            ws.close(1012, "service restart")
+            return
+        for raw in ws:
+            mid = json.loads(raw)["id"]
+            ws.send(json.dumps({"type": "ack", "id": mid, "count": 1, "first_seq": 7,
+                                "last_seq": 7, "batch_id": "b", "duplicate": False}))
+
+    with serve(handler, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout=2)
+        try:
+            time.sleep(0.3)  # the close has come
+            ack = stream.post_transitions([{"state": [0.0, 0.0], "location": "Upright",
+                                            "action": 0, "next_state": [0.0, 0.0],
+                                            "next_location": "Upright"}], batch_id="b")
+            assert ack.first_seq == 7 and len(opened) == 2
         finally:
             stream.close()
             server.shutdown()

@@ -841,6 +841,46 @@ def test_a_service_source_splits_a_query_over_its_batch_limit() -> None:
     np.testing.assert_array_equal(res.safety[:, 0], states[:, 0])  # in order, each once
 
 
+def test_an_answer_from_a_checkpoint_whose_spec_was_not_read_is_asked_again() -> None:
+    # Another reload came between the answer and GET /v1/model: before, the answer (of a
+    # checkpoint of another monitor, say) was taken with the spec of the one read after.
+    class Reloading(_Model):
+        answers = ["b" * 64, "a" * 64]  # bases of successive answers; the model stays "a"
+
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            doc = super().masks(states, where, threshold)
+            doc["base_sha256"], doc["model_version"] = self.answers.pop(0), len(self.sizes)
+            return doc
+
+    service = Reloading()
+    source = ServiceMaskSource(service)  # type: ignore[arg-type]
+    source.query(np.zeros((1, 2)), "Upright")
+    assert len(service.sizes) == 2 and service.reads == 2 and source._base == "a" * 64
+
+
+def test_the_vector_shield_says_where_each_step_led() -> None:
+    # Before, a sub-env that fell was said to be at the initial location (its mask and
+    # reason were the unsafe location's), and one sub-env's info had another shape.
+    est = load_estimator()
+
+    def until_a_fall(n: int) -> dict:
+        env = SafetyMaskVector(gym.make_vec("safety_estimator/InversePendulum-v0", num_envs=n,
+                                            vectorization_mode="sync"), EstimatorSource(est))
+        env.reset(seed=0)
+        for _ in range(200):  # pushing left only: a fall comes within the episode
+            _, _, _, _, info = env.step(np.zeros(n, dtype=np.int64))
+            if info["fell"].any():
+                return info
+        raise AssertionError("no fall")
+
+    info = until_a_fall(4)
+    fell = np.flatnonzero(info["fell"])
+    assert (info["location"][fell] == "Fallen").all(), info
+    assert info["out_of_domain"][fell].all()  # an unsafe location: out of domain, said so
+    info = until_a_fall(1)
+    assert isinstance(info["out_of_domain"], np.ndarray) and isinstance(info["reason"], list)
+
+
 def test_the_shield_asks_again_after_a_failed_query_and_keeps_the_steps_outcome(
         caplog: pytest.LogCaptureFixture) -> None:
     # Before, one failed query ended the episode under the shield (no way to ask again but

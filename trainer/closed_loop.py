@@ -737,8 +737,8 @@ class Calibration:
             "rule": self.rule.to_json(),
             "tried": self.tried,
             "closed_loop": self.report.as_dict(),
-            # Only where it was run (no truth): older readers refuse keys they do not know.
-            **({} if self.unshielded is None else {"unshielded": self.unshielded.as_dict()}),
+            # Written only where it was run (`CalibrationRecord`'s serializer).
+            "unshielded": None if self.unshielded is None else self.unshielded.as_dict(),
         }
 
 

@@ -369,7 +369,7 @@ class _Counts:
         assert self.tracker.result is not None
         return self.tracker.result.permitted.copy()
 
-    def _domain_info(self, res: MaskResult) -> dict[str, Any]:
+    def _domain_info(self, res: MaskResult, per_env: bool = False) -> dict[str, Any]:
         """Where the source cannot vouch for a state (out of its domain: every action
         blocked, the fallback a guess), ``out_of_domain`` and ``reason`` for `info`, and a
         warning (at the first and on passing each power of ten)."""
@@ -384,7 +384,7 @@ class _Counts:
             log.warning("the mask source cannot vouch for %d state(s) so far (out of its "
                         "domain: every action blocked, the fallback a guess), e.g. %s",
                         self.tracker.out_of_domain, first)
-        if res.out_of_domain.shape[0] == 1:
+        if not per_env:  # SafetyMask: one env, its own values
             return {"out_of_domain": True, "reason": reasons[0]}
         return {"out_of_domain": res.out_of_domain.copy(), "reason": list(reasons)}
 
@@ -541,7 +541,8 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         obs, info = self.env.reset(**kwargs)
         self.tracker.locations[:] = self.tracker.monitor.initial_index
         self._obs, self._restart[:] = np.array(obs), False  # a copy, as in SafetyMask
-        return obs, {**info, **self._vector_info(self.tracker.ask(obs))}
+        return obs, {**info, **self._vector_info(self.tracker.ask(obs),
+                                                 self.tracker.locations.copy())}
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         actions = np.asarray(actions)
@@ -560,6 +561,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
                 "SafetyMask for one env, which ends the episode itself)")
         done = (ended | fell) & live
         terminated = np.asarray(terminated) | fell
+        where = tracker.locations.copy()  # where each step led: a fall at the unsafe location
         try:
             res = self.tracker.ask(obs)  # where each step led, before ending episodes restart
         except Exception as e:  # the step was taken all the same: its outcome goes with it
@@ -571,13 +573,13 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
             self._stepped = (self._stepped | live) & ~done
             self._obs = np.array(obs)  # a copy: SyncVectorEnv(copy=False) reuses its array
         return obs, rewards, terminated, truncated, {
-            **info, "fell": fell, **self._vector_info(res), **tracker.take_error()}
+            **info, "fell": fell, **self._vector_info(res, where), **tracker.take_error()}
 
-    def _vector_info(self, res: MaskResult) -> dict[str, Any]:
+    def _vector_info(self, res: MaskResult, where: np.ndarray) -> dict[str, Any]:
         names = self.tracker.monitor.locations
         return {"action_mask": res.permitted.copy(), "all_blocked": res.all_blocked.copy(),
-                "location": np.array([names[i] for i in self.tracker.locations]),
-                **self._domain_info(res)}
+                "location": np.array([names[i] for i in where]),
+                **self._domain_info(res, per_env=True)}
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, n_actions) bool: what the shield permits now."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
-from service.learner import LearnerNotRunning
+from service.learner import LearnedFromForgotten, LearnerNotRunning
 from service.openapi import request_body
 from service.routes.common import BODY_ERRORS, READ_ERRORS, WRITE_ERRORS, json_body, service
 from service.schemas import ErrorBody, LearnerControl, LearnerStatus
@@ -23,6 +23,9 @@ async def get_learner(request: Request) -> LearnerStatus:
 
 @router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
              responses={**WRITE_ERRORS, **BODY_ERRORS,
+                        409: {"model": ErrorBody, "description": "a restart on a base that "
+                                                                 "learned from rows forgotten "
+                                                                 "since"},
                         503: {"model": ErrorBody, "description": "a restart that did not "
                                                                  "load, or still replays"}},
              openapi_extra=request_body("LearnerControl"))
@@ -36,6 +39,10 @@ async def control_learner(request: Request) -> LearnerStatus:
     if body.restart:
         try:
             await run_in_threadpool(learner.restart)
+        except LearnedFromForgotten as e:  # its base: a restart cannot help, a reload can
+            raise HTTPException(409, f"the learner did not start again, still serving model "
+                                     f"version {svc.store.version}: its base checkpoint "
+                                     f"{e}; reload another (POST /v1/model/reload)") from None
         except LearnerNotRunning as e:
             raise HTTPException(503, f"the learner did not start again, still serving model "
                                      f"version {svc.store.version}: {e}") from None
