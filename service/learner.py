@@ -44,7 +44,7 @@ from service.feed import Feed
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
 from service.transition_log import FORGOTTEN, Committed, LogReader, TransitionLog
-from trainer.checkpoint import Checkpoint, Floor, ReplayCore
+from trainer.checkpoint import CalibrationRecord, Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.online import OnlineConfig, OnlineEstimator
@@ -92,6 +92,9 @@ class Export:
     them serves exactly what this version serves."""
     floor_sources: list[str | None]
     """The sha256 of the checkpoint each floor came from."""
+    calibration: CalibrationRecord | None
+    """What vouches for the weights, where they are the loaded checkpoint's own (it serves
+    itself until the first publication); None for online weights (their floors vouch)."""
     updates: int
     transitions_seen: int
     last_seq: int
@@ -183,6 +186,9 @@ class Learner:
         self._base_estimator: Estimator | None = None
         self._oe: OnlineEstimator | None = None
         self._since_publish = 0
+        self._serving_base = True
+        """Whether the version serving is the loaded checkpoint itself (nothing published
+        from the online weights since the load: `_export`)."""
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -455,6 +461,7 @@ class Learner:
         # beyond the base (after a logged fall, say) is to be learned again. Owed before
         # `seq` moves, as in `_take_in`; a paused learner owes nothing, as for new rows.
         self.updates, self._since_publish, self.pending = 0, 0, 0.0
+        self._serving_base = True  # published above, or by the service before the start
         self._owe(replayed)
         self.seq, self.transitions_seen = upto, int(seen)
         self.buffer_sizes = oe.buffer_sizes
@@ -552,22 +559,30 @@ class Learner:
         return Forgotten(rows, snap)
 
     def _export(self) -> Export:
+        """The version serving now, as a checkpoint: a written file is exactly the version
+        it reports. Updates made since the last publication are published first. Where
+        nothing was published since the load, the loaded checkpoint itself serves (its own
+        weights, floors and calibration, whatever the online weights became since: a
+        divergence undone, say), and that is what is written."""
         oe, base = self._oe, self._base
         assert oe is not None and base is not None
-        # Updates made since the last publication are published first: a written
-        # checkpoint is exactly the version it reports (and that version serves it).
-        version = self._publish().version if self._since_publish else self.store.version
+        snap = self._publish() if self._since_publish else self.store.current
+        assert snap is not None
         core = oe.replay_core(self.settings.replay_core_size)
         complete = (len(core.safe), len(core.unsafe)) == oe.buffer_sizes
-        layers = oe.layers()
-        floors = self._served(layers).floors()
-        # Outermost first: the base itself, then the floors it already served under.
-        sources = [base.sha256, *(f.source_sha256 for f in base.meta.floors)][:len(floors)]
-        return Export(base=base, layers=layers, activation=oe.activation,
+        served = snap.estimator
+        floors = served.floors()
+        # Outermost first: an online version's floor is the base, then the floors the base
+        # already served under; the base serving itself has only its own.
+        sources = [*([] if self._serving_base else [base.sha256]),
+                   *(f.source_sha256 for f in base.meta.floors)][:len(floors)]
+        return Export(base=base, layers=served.layers, activation=served.activation,
                       floors=floors, floor_sources=sources,
+                      calibration=base.meta.calibration if self._serving_base else None,
                       replay_core=core, core_complete=complete,
-                      updates=oe.updates, transitions_seen=self.transitions_seen,
-                      last_seq=self.seq, log_id=self.log.log_id, model_version=version,
+                      updates=0 if self._serving_base else oe.updates,
+                      transitions_seen=self.transitions_seen,
+                      last_seq=self.seq, log_id=self.log.log_id, model_version=snap.version,
                       forgets_applied=self._forgets_applied)
 
     def _take_in(self, reader: LogReader) -> int:
@@ -673,6 +688,7 @@ class Learner:
         # values, since nothing recalibrates the online weights before they serve.
         est = self._served(oe.layers())
         self._since_publish = 0
+        self._serving_base = False
         snap = self.store.publish(est, base.meta, base.path, base.sha256, oe.updates,
                                   self.transitions_seen, self._vouched())
         log.debug("published model", extra={"model_version": snap.version,

@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 from fastapi import HTTPException
 
 from service.coalesce import MaskCoalescer
-from service.learner import Learner
+from service.learner import LearnedFromForgotten, Learner
 from service.model_store import ModelStore, Snapshot
 from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
@@ -97,8 +97,12 @@ class Service:
             return f"writes to the transition log fail: {self.log.write_error}"
         learner = self.learner
         if learner.state == "failed":  # its error read after: a restart clears it
-            return (f"the online learner failed: {learner.last_error or 'restarting'} "
-                    '(POST /v1/learner {"restart": true})')
+            error = learner.last_error or "restarting"
+            # A base refused for rows forgotten since is refused again at a restart.
+            way_out = ("POST /v1/model/reload another checkpoint"
+                       if error.startswith(LearnedFromForgotten.__name__)
+                       else 'POST /v1/learner {"restart": true}')
+            return f"the online learner failed: {error} ({way_out})"
         if not learner.alive and learner.state != "stopped":  # however it ended
             return (f"the online learner is not running (state {learner.state}) "
                     '(POST /v1/learner {"restart": true})')

@@ -1036,26 +1036,77 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
     started = make_client(checkpoint=data / "checkpoints" / "before.safetensors")
     ready = started.get("/health/ready")
     assert ready.status_code == 503 and "were forgotten" in ready.json()["reason"], ready.text
+    assert "POST /v1/model/reload another checkpoint" in ready.json()["reason"]
     r = started.post("/v1/learner", json={"restart": True}, headers=AUTH)  # was a 500
     assert r.status_code == 409 and "reload another" in r.text, r.text
     assert started.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
                         ).status_code == 503
 
 
-@pytest.mark.parametrize("publish", ["tighten", "replace"])
-def test_a_checkpoint_written_right_after_a_load_serves_what_its_version_serves(
-        make_client: Callable[..., TestClient], publish: str) -> None:
-    # Before, under replace, a write right after a (re)load named the loaded checkpoint's
-    # version (which served the base's mask) for a file that serves every action blocked.
-    client = make_client(learning_enabled=False, online_publish=publish)
+def _with_floor(base: Path, out: Path, calibrated: bool, shift: float) -> Path:
+    """`base` with a floor of its own network, its last bias lowered by `shift` (a floor
+    that blocks much more), with or without the base's calibration record."""
+    from trainer.checkpoint import save_checkpoint
+
+    ck = load_checkpoint(base)
+    floor = [(w.copy(), b.copy()) for w, b in ck.layers]
+    floor[-1] = (floor[-1][0], floor[-1][1] - shift)
+    save_checkpoint(out, ck.spec, ck.layers, ck.meta.network.activation, ck.meta.mask_threshold,
+                    ck.meta.provenance, {}, ck.replay_core,
+                    calibration=ck.meta.calibration if calibrated else None,
+                    mask_margin=ck.meta.mask_margin,
+                    floors=[(floor, ck.meta.network.activation, ck.meta.mask_margin)],
+                    floor_sources=[ck.sha256], trained_range=ck.meta.trained_range)
+    return out
+
+
+def _written_serves_what_serves(client: TestClient) -> None:
     written = client.post("/v1/checkpoints", json={"name": "now"}, headers=AUTH).json()
-    states = np.random.default_rng(4).uniform([-0.3, -2.0], [0.3, 2.0], (32, 2))
+    states = np.random.default_rng(4).uniform([-0.3, -2.0], [0.3, 2.0], (64, 2))
     served = client.post("/v1/masks", json={"states": states.tolist(),
                                             "location": "Upright"}).json()
     assert served["model_version"] == written["model_version"]
-    est = load_checkpoint(client.app.state.svc.settings.data_dir / written["path"]).estimator()
+    ck = load_checkpoint(client.app.state.svc.settings.data_dir / written["path"])
     np.testing.assert_array_equal(np.asarray(served["mask"]),
-                                  est.query(states, "Upright").mask)
+                                  ck.estimator().query(states, "Upright").mask)
+
+
+@pytest.mark.parametrize("base", ["calibrated", "floored and calibrated", "floors only"])
+@pytest.mark.parametrize("publish", ["tighten", "replace"])
+def test_a_checkpoint_written_right_after_a_load_serves_what_its_version_serves(
+        make_client: Callable[..., TestClient], checkpoint: Path, tmp_path: Path,
+        publish: str, base: str) -> None:
+    # Before the session's mends, under replace, a write right after a (re)load named the
+    # loaded checkpoint's version (which served the base's mask) for a file that serves
+    # every action blocked; then one carried the base's calibration without its floors
+    # (allowing what the version blocks). The loaded checkpoint serves itself until the
+    # first publication, and that is what is written: weights, floors and calibration.
+    start = checkpoint if base == "calibrated" else _with_floor(
+        checkpoint, tmp_path / "floored.safetensors", calibrated=base != "floors only",
+        shift=50.0 if base != "floors only" else 0.0)
+    _written_serves_what_serves(make_client(checkpoint=start, learning_enabled=False,
+                                            online_publish=publish))
+
+
+def test_a_checkpoint_written_after_an_undone_divergence_serves_what_its_version_serves(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # Updates were made (and undone) before any publication: the base still serves.
+    from trainer.online import OnlineEstimator
+
+    client = make_client(online_publish="replace")
+    learner = client.app.state.svc.learner
+    diverged = []
+
+    def diverge(self: OnlineEstimator, n_steps: int = 1) -> float:
+        diverged.append(n_steps)
+        self.updates += n_steps
+        learner.enabled = False  # pause at once: nothing more is trained
+        return float("nan")
+
+    monkeypatch.setattr(OnlineEstimator, "update", diverge)
+    client.post("/v1/transitions", json=transitions(20, seed=1), headers=AUTH)
+    wait_until(lambda: bool(diverged) and learner.wait_idle(0.1))
+    _written_serves_what_serves(client)
 
 
 def test_a_truncated_core_of_this_log_refuses_a_forget_of_what_it_learned_from(

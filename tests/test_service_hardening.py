@@ -1199,9 +1199,18 @@ def test_12_weights_that_make_no_checkpoint_are_a_409_that_says_why(
     layers = random_layers(spec)
     base = tmp_path / "relu.safetensors"
     save_checkpoint(base, spec, layers, "relu", -0.8, Provenance(command="test"))
+    import concurrent.futures
+    import dataclasses
+
     client = make_client(checkpoint=base)
-    oe = client.app.state.svc.learner._oe
-    oe.layers = lambda: overflowing_layers(spec, layers)
+    learner = client.app.state.svc.learner
+    # What the learner hands the route, with such weights (the export of a version that
+    # serves them; the route's check, not the learner's, is what this test is about).
+    bad = dataclasses.replace(learner.export().result(10),
+                              layers=overflowing_layers(spec, layers), calibration=None)
+    handed: concurrent.futures.Future[Any] = concurrent.futures.Future()
+    handed.set_result(bad)
+    learner.export = lambda: handed
     r = client.post("/v1/checkpoints", json={"name": "bad"}, headers=AUTH)
     assert r.status_code == 409, r.text
     detail = r.json()["detail"]

@@ -100,10 +100,7 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
         written = await run_in_threadpool(
             save_checkpoint, path, base.spec, export.layers, export.activation,
             base.served_threshold, provenance, {}, export.replay_core,
-            # No update since the load: the weights are the base's own, and so is what
-            # vouches for them (the version serving is the base itself, which the file then
-            # serves exactly, whatever ONLINE_PUBLISH says of online weights).
-            calibration=base.meta.calibration if export.updates == 0 else None,
+            calibration=export.calibration,
             mask_margin=base.meta.mask_margin, floors=export.floors,
             floor_sources=export.floor_sources, overwrite=body.overwrite,
             # The base's: what its versions serve (online learning does not widen it).
