@@ -128,6 +128,23 @@ class EstimatorSource:
             locations, str) else list(locations), self.threshold)
 
 
+class _Sparse:
+    """A running count that is said at its first and on passing each power of ten: a
+    controller that runs out of the domain for long would otherwise log every step."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.next_at = 1
+
+    def add(self, n: int) -> bool:
+        """Count `n` more; True where this is a time to say so (`next_at` moves on)."""
+        self.count += n
+        if n and self.count >= self.next_at:
+            self.next_at = 10 ** len(str(self.count))  # the next power
+            return True
+        return False
+
+
 class _Tracker:
     """The monitor's locations, falls and the transition batch of n parallel episodes."""
 
@@ -153,12 +170,8 @@ class _Tracker:
         self.dropped = 0
         """Transitions given up: out of the domain the service takes, refused by it, or
         beyond `MAX_UNSENT` batches."""
-        self.refused = 0
-        """Of `dropped`: transitions not sent because the service would refuse them."""
-        self._say_refused_at = 1
-        self.out_of_domain = 0
-        """States answered out of the source's domain so far."""
-        self._say_outside_at = 1
+        self._refused = _Sparse()
+        self._outside = _Sparse()
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
         self.falls = self.episodes = self.steps = 0
@@ -166,6 +179,16 @@ class _Tracker:
     @property
     def spec(self) -> SystemSpec:
         return self.source.spec
+
+    @property
+    def refused(self) -> int:
+        """Of `dropped`: transitions not sent because the service would refuse them."""
+        return self._refused.count
+
+    @property
+    def out_of_domain(self) -> int:
+        """States answered out of the source's domain so far."""
+        return self._outside.count
 
     def ask(self, obs: np.ndarray) -> MaskResult:
         names = [self.monitor.locations[i] for i in self.locations]
@@ -203,15 +226,11 @@ class _Tracker:
             skipped = int(np.count_nonzero(postable & bad)) if bad is not None else 0
             if skipped:
                 self.dropped += skipped
-                self.refused += skipped
-                # Said at the first and on passing each power of ten: a controller that
-                # runs out of the domain for long would otherwise log every step.
-                if self.refused >= self._say_refused_at:
-                    self._say_refused_at = 10 ** len(str(self.refused))  # the next power
+                if self._refused.add(skipped):
                     log.warning("not posting transitions the service would refuse (out of "
                                 "the system's domain, or not the monitor's step): %d so far "
                                 "(said again at %d); %d dropped in all", self.refused,
-                                self._say_refused_at, self.dropped)
+                                self._refused.next_at, self.dropped)
             send = postable if bad is None else postable & ~bad
             self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
                                          int(actions[i]), nxt[i].tolist(), names[new[i]])
@@ -376,14 +395,11 @@ class _Counts:
         if res.out_of_domain is None:
             return {}
         reasons = res.reasons
-        n = int(np.count_nonzero(res.out_of_domain))
-        self.tracker.out_of_domain += n
-        if self.tracker.out_of_domain >= self.tracker._say_outside_at:
-            self.tracker._say_outside_at = 10 ** len(str(self.tracker.out_of_domain))
-            first = next(r for r in reasons if r)
+        outside = self.tracker._outside
+        if outside.add(int(np.count_nonzero(res.out_of_domain))):
             log.warning("the mask source cannot vouch for %d state(s) so far (out of its "
                         "domain: every action blocked, the fallback a guess), e.g. %s",
-                        self.tracker.out_of_domain, first)
+                        outside.count, next(r for r in reasons if r))
         if not per_env:  # SafetyMask: one env, its own values
             return {"out_of_domain": True, "reason": reasons[0]}
         return {"out_of_domain": res.out_of_domain.copy(), "reason": list(reasons)}

@@ -125,8 +125,8 @@ async def post_transitions(
     response_model=TransitionsForgotten,
     dependencies=[Depends(require_write)],
     responses={**WRITE_ERRORS, **BODY_ERRORS,
-               409: {"model": ErrorBody, "description": "a range beyond the log, or one the "
-                                                        "base checkpoint's replay core holds"},
+               409: {"model": ErrorBody, "description": "a range beyond the log, or of rows "
+                                                        "the base checkpoint learned from"},
                503: {"model": ErrorBody, "description": "the learner is not running, or could "
                                                         "not relearn"},
                507: {"model": ErrorBody, "description": "the disk is full: nothing forgotten"}},
