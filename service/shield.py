@@ -118,9 +118,7 @@ class ServiceMaskSource:
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
         states = np.asarray(states, np.float64)
         locs = [locations] if isinstance(locations, str) else list(locations)
-        parts = [self._ask(states[i:i + self.max_states],
-                           locs if len(locs) == 1 else locs[i:i + self.max_states])
-                 for i in range(0, max(1, states.shape[0]), self.max_states)]
+        parts = self._parts(states, locs)
         doc = parts[0] if len(parts) == 1 else {
             key: np.concatenate([p[key] for p in parts]) if key in MASKS_COLUMNS else
             [r for p in parts for r in p[key]] for key in (*MASKS_COLUMNS, "reason")}
@@ -133,6 +131,21 @@ class ServiceMaskSource:
                           # What `Estimator.query` says of them too (None: all inside).
                           out_of_domain=outside if outside.any() else None,
                           explain=partial(list, doc["reason"]) if outside.any() else None)
+
+    def _parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
+        """The answers for `states`, `max_states` at a time, all from one checkpoint: where
+        a reload or restart came between two of them (one query's masks would be of two
+        checkpoints, judged by the last one's bounds), the whole query is asked again."""
+        for _ in range(ASKS):
+            parts = [self._ask(states[i:i + self.max_states],
+                               locs if len(locs) == 1 else locs[i:i + self.max_states])
+                     for i in range(0, max(1, states.shape[0]), self.max_states)]
+            if len({p.get("base_sha256") for p in parts}) == 1:
+                return parts
+        raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "
+                           f"{ASKS} times while a query of {states.shape[0]} states was "
+                           "asked in parts: no answer came from one checkpoint; ask again "
+                           "once it is settled")
 
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs

@@ -841,6 +841,32 @@ def test_a_service_source_splits_a_query_over_its_batch_limit() -> None:
     np.testing.assert_array_equal(res.safety[:, 0], states[:, 0])  # in order, each once
 
 
+def test_a_query_in_parts_is_answered_by_one_checkpoint() -> None:
+    # A reload between two parts of one query: before, its masks were of two checkpoints
+    # (the first parts' under bounds the shield no longer judges by).
+    class ReloadingBetweenParts(_Model):
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            if len(self.sizes) == 1:  # after the first part of the first query
+                self.base, self.version = "b" * 64, 2
+            return super().masks(states, where, threshold)
+
+    service = ReloadingBetweenParts()
+    source = ServiceMaskSource(service, max_states=3)  # type: ignore[arg-type]
+    source.query(np.zeros((7, 2)), "Upright")
+    assert service.sizes == [3, 3, 1, 3, 3, 1] and source._base == "b" * 64
+
+    class Flapping(_Model):  # never settles: refused, not mixed
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            self.base = "ab"[len(self.sizes) % 2] * 64
+            return super().masks(states, where, threshold)
+
+    from service.shield import ModelChanged
+
+    source = ServiceMaskSource(Flapping(), max_states=3)  # type: ignore[arg-type]
+    with pytest.raises(ModelChanged, match="asked in parts"):
+        source.query(np.zeros((4, 2)), "Upright")
+
+
 def test_an_answer_from_a_checkpoint_whose_spec_was_not_read_is_asked_again() -> None:
     # Another reload came between the answer and GET /v1/model: before, the answer (of a
     # checkpoint of another monitor, say) was taken with the spec of the one read after.
