@@ -35,6 +35,9 @@ class LoopStats:
     falls: int = 0
     overridden: int = 0
     """Steps where the preferred action was blocked and another one was taken."""
+    unvouched: int = 0
+    """Steps answered by a model nothing vouches for: every action blocked, the fallback
+    (the network's guess) taken."""
     versions: list[int] = field(default_factory=list)
     """Model version of every mask answer, in order."""
     acks: list[Ack] = field(default_factory=list)
@@ -43,6 +46,17 @@ class LoopStats:
 def upright_rule(theta: float, omega: float) -> int:
     """Push against the tilt, with some damping: 0 = push_left, 1 = push_right."""
     return 0 if theta + 0.3 * omega > 0 else 1
+
+
+def say_nothing_vouches(url: str, answer: Any) -> None:
+    """Said at the start and wherever the answers turn unvouched within a run (a version
+    the learner publishes under ONLINE_PUBLISH=replace, a reload, a restart)."""
+    print(f"WARNING: from model version {answer.model_version}, nothing vouches for the "
+          f"mask the service at {url} serves (vouched false; threshold {answer.threshold}): "
+          "every action is blocked, and each step takes the fallback, the network's guess, "
+          "which no closed loop judged safe. A deployed controller should hand over to its "
+          "own safe mode here; calibrate the checkpoint (`safety-estimator calibrate`).",
+          file=sys.stderr)
 
 
 def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int = 0,
@@ -55,6 +69,7 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
     obs, info = env.reset(seed=seed)
     location = info["location"]
     pending: list[dict[str, Any]] = []
+    vouched: bool | None = None  # of the last answer: said again at each change to False
 
     def flush() -> None:
         if pending:
@@ -66,6 +81,11 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
         state = obs.tolist()
         answer = client.mask(state, location)
         stats.versions.append(answer.model_version)
+        if answer.vouched is False:
+            stats.unvouched += 1
+            if vouched is not False:
+                say_nothing_vouches(client.base_url, answer)
+        vouched = answer.vouched
         preferred = (int(rng.integers(2)) if rng.random() < epsilon
                      else upright_rule(state[0], state[1]))
         action = answer.choose(preferred)
@@ -100,15 +120,6 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     try:
         with SafetyClient(args.url, token=args.token) as client:
-            model = client.model()
-            if not model["vouched"]:
-                # Every action is then blocked: the loop would run on the fallback alone.
-                print(f"WARNING: nothing vouches for the mask the service at {args.url} "
-                      f"serves (GET /v1/model: vouched false; threshold {model['threshold']}): "
-                      "every action is blocked, and each step takes the fallback, the "
-                      "network's guess, which no closed loop judged safe. Calibrate the "
-                      "checkpoint (`safety-estimator calibrate`) before deploying it.",
-                      file=sys.stderr)
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
             learner = client.learner()
     except ServiceUnreachable as e:  # no service there, or no HTTP
@@ -117,7 +128,8 @@ def main(argv: list[str] | None = None) -> None:
     except ServiceError as e:  # e.g. 401/403: the write token; or a timeout
         parser.exit(1, f"the service at {args.url} refused: {e}\n")
     print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
-          f"{stats.overridden} actions overridden by the mask; model version "
+          f"{stats.overridden} actions overridden by the mask, {stats.unvouched} steps on "
+          f"a mask nothing vouches for; model version "
           f"{stats.versions[0]} -> {stats.versions[-1]}; learner: {learner['updates']} updates, "
           f"{learner['transitions_logged']} transitions logged")
 

@@ -379,6 +379,33 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     assert "--steps must be >= 1, got 0" in capsys.readouterr().err
 
 
+def test_the_example_loop_says_when_the_answers_turn_unvouched_within_a_run(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, it looked at GET /v1/model once, at the start: a version the learner publishes
+    # under ONLINE_PUBLISH=replace (or a reload, a restart) that vouches for nothing went
+    # unsaid, and the loop ran on the network's fallback without a word.
+    from test_service_server import load_controller_loop
+
+    class Flipping:  # vouched for steps 0-1, not for 2-4, again for 5, not for 6-7
+        base_url = "http://127.0.0.1:9"
+        said = [True, True, False, False, False, True, False, False]
+
+        def mask(self, state: list[float], location: str) -> Mask:
+            ok = self.said.pop(0)
+            return Mask(mask=[1, 1] if ok else [0, 0], safety=[0.5, 0.5], all_blocked=not ok,
+                        fallback=0, state_value=0.5, threshold=0.9, model_version=8 - len(
+                            self.said), out_of_domain=False, reason=None, vouched=ok)
+
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            return object()
+
+    stats = load_controller_loop().run(Flipping(), steps=8)  # type: ignore[arg-type]
+    err = capsys.readouterr().err
+    assert stats.unvouched == 5
+    assert err.count("nothing vouches") == 2 and "from model version 3," in err and (
+        "from model version 7," in err)
+
+
 def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:
     with SafetyClient(service.url, token="tok") as c:
         ack = c.post_transitions([T] * 3)
