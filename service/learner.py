@@ -125,7 +125,13 @@ class ForgetUnconfirmed(RuntimeError):
 
 class LearnedFromForgotten(ValueError):
     """A checkpoint written from this log before some of the rows it learned from were
-    forgotten: loading it would serve and train on them again; says which."""
+    forgotten: loading it would serve and train on them again; says which, and what to
+    load instead (`WAY_OUT`: a restart cannot help, whether it is the base or the start
+    checkpoint)."""
+
+    WAY_OUT = ("reload one that did not learn from them (POST /v1/model/reload): one "
+               "written after the forget, or one not written from this log, such as "
+               "bundled:default")
 
 
 @dataclass(frozen=True)
@@ -513,10 +519,10 @@ class Learner:
         n, low, high = reader.forgotten_since(applied, learned)
         if n:
             raise LearnedFromForgotten(
-                f"it was written from this log through seq {learned}, before {n} of the "
-                f"rows it learned from (seq {low}..{high}) were forgotten: its weights and "
-                f"its replay core hold them. Load the start checkpoint, or one written "
-                f"after the forget")
+                f"checkpoint {checkpoint.path.name if checkpoint.path else '(unnamed)'} was "
+                f"written from this log through seq {learned}, before {n} of the rows it "
+                f"learned from (seq {low}..{high}) were forgotten: its weights and its "
+                f"replay core hold them")
 
     def _forget(self, reader: LogReader, f: ForgetRange) -> Forgotten:
         base = self._base

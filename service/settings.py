@@ -125,6 +125,11 @@ class Settings(BaseSettings):
     log_synchronous: Literal["FULL", "NORMAL"] = Field(
         "FULL", description="SQLite synchronous mode of the log (FULL survives power loss)"
     )
+    log_check_s: float = Field(
+        60.0, gt=0.0, le=86400.0,
+        description="seconds between two integrity checks of the transition log's file "
+                    "(SQLite quick_check, on a reader's connection): a file damaged in place "
+                    "stops the writes, as a deleted one does")
     compute_threads: int = Field(
         1, ge=1, description="BLAS and torch threads; 1 leaves the cores to requests"
     )

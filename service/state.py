@@ -26,7 +26,13 @@ from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
 from service.transition_log import Layout, LogError, TransitionLog
 from service.validation import Validator
-from trainer.checkpoint import Checkpoint, CheckpointError, default_checkpoint_path, load_checkpoint
+from trainer.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    default_checkpoint_path,
+    load_checkpoint,
+    remove_unfinished_writes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +105,7 @@ class Service:
         if learner.state == "failed":  # its error read after: a restart clears it
             error = learner.last_error or "restarting"
             # A base refused for rows forgotten since is refused again at a restart.
-            way_out = ("POST /v1/model/reload another checkpoint"
+            way_out = (LearnedFromForgotten.WAY_OUT
                        if error.startswith(LearnedFromForgotten.__name__)
                        else 'POST /v1/learner {"restart": true}')
             return f"the online learner failed: {error} ({way_out})"
@@ -167,7 +173,8 @@ def start_service(settings: Settings, auth: Auth) -> Service:
     store = ModelStore()
     store.publish_checkpoint(checkpoint)
     spec = checkpoint.spec
-    transition_log = TransitionLog(settings.data_dir, Layout.of(spec), settings.log_synchronous)
+    transition_log = TransitionLog(settings.data_dir, Layout.of(spec), settings.log_synchronous,
+                                   settings.log_check_s)
     transition_log.accept_lost = settings.accept_lost_log
     try:
         transition_log.open()
@@ -176,6 +183,10 @@ def start_service(settings: Settings, auth: Auth) -> Service:
     except OSError as e:  # the data dir is a file, cannot be made, is not writable...
         raise StartupError(f"cannot use the data dir {settings.data_dir} "
                            f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
+    # The data dir is this process's now (the log's lock): what a killed write left goes.
+    if removed := remove_unfinished_writes(settings.checkpoints_dir):
+        log.warning("removed %d unfinished checkpoint writes from checkpoints/ (a process "
+                    "was killed while writing them): %s", len(removed), ", ".join(removed))
     learner = Learner(settings, store, transition_log)
     learner.start(checkpoint)
     is_default = checkpoint.path is not None and settings.checkpoint is None \

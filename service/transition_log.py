@@ -189,6 +189,52 @@ def _no_space(e: BaseException) -> bool:
 
 
 SQLITE_FULL = 13
+_DAMAGED = (11, 26)
+"""SQLite's result codes for a damaged file: SQLITE_CORRUPT, SQLITE_NOTADB."""
+
+
+class IdentityUnwritten(OSError):
+    """The log's identity record could not be written (`strerror` says so, without a
+    path); the rows of the commit before it stand."""
+
+
+def _said(e: BaseException) -> str:
+    """An error as the API may say it: no absolute path (an OSError names its file)."""
+    if isinstance(e, IdentityUnwritten):
+        return str(e.strerror)
+    if isinstance(e, OSError) and e.strerror:
+        where = f" ({Path(os.fsdecode(e.filename)).name})" if e.filename else ""
+        return f"{type(e).__name__}: {e.strerror}{where}"
+    return f"{type(e).__name__}: {e}"
+
+
+def _damaged(e: BaseException) -> bool:
+    return getattr(e, "sqlite_errorcode", None) in _DAMAGED
+
+
+def integrity_problem(conn: sqlite3.Connection) -> str | None:
+    """What SQLite's `quick_check` finds wrong with the log's file (its first finding), or
+    None: every page and record is well formed. It reads the whole file (its cost grows
+    with the log); it does not see a flipped bit inside a stored value."""
+    try:
+        found = conn.execute("PRAGMA quick_check(1)").fetchone()
+    except sqlite3.DatabaseError as e:
+        if _damaged(e):
+            return str(e)
+        raise
+    if found is not None and found[0] == "ok":
+        return None
+    # Its report is several lines ("*** in database main ***", "Page 95: ..."): one here.
+    said = " ".join(str(None if found is None else found[0]).split())
+    return said.removeprefix("*** in database main *** ")
+
+
+def _damaged_remedy(path: Path) -> str:
+    return (f"restore the data dir from a backup, or move {path.name} and its -wal aside "
+            f"and start again (the service then asks you to accept the loss with "
+            f"{_ENV}ACCEPT_LOST_LOG)")
+
+
 SEQ_RESERVATION = 100_000
 """Sequence numbers reserved ahead by one durable write of the identity record."""
 _ENV = "SAFETY_ESTIMATOR_"
@@ -315,6 +361,15 @@ def _connect(path: Path) -> sqlite3.Connection:
     return conn
 
 
+def _connect_existing(path: Path) -> sqlite3.Connection:
+    """A reader's connection through the file's name that never makes a file there (one
+    that is gone stays gone, for `_check_files` to see)."""
+    conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True,
+                           isolation_level=None, check_same_thread=False, timeout=30.0)
+    conn.execute("PRAGMA busy_timeout = 30000")
+    return conn
+
+
 def _open_lock_file(path: Path) -> tuple[int, bool]:
     """The lock file's descriptor, and whether this call made the file."""
     while True:
@@ -331,9 +386,16 @@ def _open_lock_file(path: Path) -> tuple[int, bool]:
 class TransitionLog:
     """The log of one data dir: open() it, append() batches, read with reader()."""
 
-    def __init__(self, directory: Path, layout: Layout, synchronous: str = "FULL") -> None:
+    def __init__(self, directory: Path, layout: Layout, synchronous: str = "FULL",
+                 check_every_s: float = 60.0) -> None:
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
+        if not check_every_s > 0:
+            raise ValueError(f"check_every_s must be > 0, got {check_every_s!r}")
+        self.check_every_s = check_every_s
+        """How often the checker thread runs `integrity_problem` on the open log."""
+        self._checker: threading.Thread | None = None
+        self._stopping = threading.Event()
         self.directory = Path(directory)
         self.path = self.directory / DB_NAME
         self.layout = layout
@@ -368,8 +430,9 @@ class TransitionLog:
         self._lost: list[dict[str, Any]] = []
         self.broken: str | None = None
         """Why the log's files can no longer hold what it acknowledges (deleted, replaced
-        or truncated while open, `_check_files`): every write is refused from then on,
-        and only a restart mends it (which `_check_identity` judges)."""
+        or truncated while open, `_check_files`; damaged in place, `_check_integrity` and
+        the writer's errors): every write is refused from then on, and only a restart
+        mends it (which `_check_identity` and the open's integrity check judge)."""
         self._files: dict[Path, tuple[int, int, int]] = {}
         """The SQLite file and its WAL as opened: (device, inode, largest size seen)."""
 
@@ -389,6 +452,9 @@ class TransitionLog:
             conn.execute("PRAGMA journal_size_limit = -1")
             conn.executescript(SCHEMA)
             self._check_meta(conn)
+            if (problem := integrity_problem(conn)) is not None:
+                raise LogError(f"{self.path}: the transition log is damaged (SQLite's "
+                               f"quick_check: {problem}): {_damaged_remedy(self.path)}")
             row = conn.execute("SELECT coalesce(max(seq), 0), count(*) FROM transitions").fetchone()
             used = conn.execute(
                 "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
@@ -401,7 +467,8 @@ class TransitionLog:
                 conn.close()  # a refused log leaves no open WAL behind
             self._release_lock()
             if isinstance(e, sqlite3.DatabaseError):
-                raise LogError(f"{self.path}: cannot open the transition log ({e})") from e
+                raise LogError(f"{self.path}: cannot open the transition log ({e})" + (
+                    f": {_damaged_remedy(self.path)}" if _damaged(e) else "")) from e
             raise
         self._conn = conn
         self._files = {}
@@ -414,6 +481,10 @@ class TransitionLog:
         self._thread = threading.Thread(target=self._run, name="transition-log-writer",
                                         daemon=True)
         self._thread.start()
+        self._stopping.clear()
+        self._checker = threading.Thread(target=self._check_integrity,
+                                         name="transition-log-checker", daemon=True)
+        self._checker.start()
         log.info("transition log open", extra={"path": str(self.path), "rows": self.count,
                                                "last_seq": self.last_seq,
                                                "synchronous": self.synchronous})
@@ -423,9 +494,12 @@ class TransitionLog:
         if self._closed:
             return
         self._closed = True
+        self._stopping.set()
         self._queue.put(_STOP)
         if self._thread is not None:
             self._thread.join()
+        if self._checker is not None:
+            self._checker.join()
         if self._conn is not None:
             self._conn.close()
             self._conn = None
@@ -552,12 +626,17 @@ class TransitionLog:
         # update was not yet on disk; the plain last_seq is rewritten on every commit.
         # A reservation counts once it is on disk: one whose write failed is made again at
         # the next commit (durably), not taken as made.
-        if self.last_seq >= self._reserved:
-            reserved = self.last_seq + SEQ_RESERVATION
-            self._write_identity(True, reserved)
-            self._reserved = reserved
-        else:
-            self._write_identity(False)
+        try:
+            if self.last_seq >= self._reserved:
+                reserved = self.last_seq + SEQ_RESERVATION
+                self._write_identity(True, reserved)
+                self._reserved = reserved
+            else:
+                self._write_identity(False)
+        except OSError as e:
+            raise IdentityUnwritten(e.errno, f"the log's identity record {IDENTITY_NAME} "
+                                             f"cannot be written ({_said(e)}); the rows "
+                                             "committed before stand") from e
         self._identity_error = None
 
     def _check_identity(self, conn: sqlite3.Connection) -> None:
@@ -676,18 +755,44 @@ class TransitionLog:
             if what is None:
                 self._files[path] = (*known[:2], st.st_size)  # type: ignore[union-attr]
                 continue
-            self.broken = (f"{path.name} in the data dir {what} while the service ran: what it "
-                           "held since its last commit is not on disk, so no write is taken "
-                           "(nor acknowledged) from now on; restart the service, which "
-                           "checks the log against its record")
-            log.error("transition log broken: %s", self.broken)
+            self._break(f"{path.name} in the data dir {what} while the service ran: what it "
+                        "held since its last commit is not on disk",
+                        "restart the service, which checks the log against its record")
             raise LogError(self.broken)
+
+    def _check_integrity(self) -> None:
+        """Every `check_every_s`, SQLite's quick_check of the file through its name, on a
+        connection of its own (a reader in WAL mode: the writer goes on). `_check_files`
+        sees a file deleted, replaced or cut, not one written over in place (a stray
+        writer, a failing disk): rows acknowledged into it may no longer read back, so a
+        finding breaks the log as those do."""
+        while not self._stopping.wait(self.check_every_s) and self.broken is None:
+            try:
+                conn = _connect_existing(self.path)
+                try:
+                    problem = integrity_problem(conn)
+                finally:
+                    conn.close()
+            except sqlite3.Error as e:  # cannot even look (the file is gone: the writer says)
+                log.warning("transition log integrity check could not run: %s", e)
+                continue
+            if problem is not None:
+                self._break(f"{self.path.name} in the data dir fails SQLite's integrity check "
+                            f"({problem}): rows it acknowledged may no longer read back")
+
+    def _break(self, why: str, remedy: str | None = None) -> None:
+        """From now on every write is refused (and readiness and masks say why); `remedy`
+        (default: restore or move the damaged file aside) says what the operator does."""
+        if self.broken is None:
+            self.broken = (f"{why}, so no write is taken (nor acknowledged) from now on; "
+                           f"{remedy or 'stop the service and ' + _damaged_remedy(self.path)}")
+            log.error("transition log broken: %s", self.broken)
 
     def _rows_on_disk(self, committed: int) -> bool:
         """Whether a new connection through the file's name reads every row up to
         `committed` (what the log has acknowledged)."""
         try:
-            conn = _connect(self.path)
+            conn = _connect_existing(self.path)
             try:
                 found = conn.execute("SELECT coalesce(max(seq), 0) FROM transitions").fetchone()
             finally:
@@ -755,8 +860,11 @@ class TransitionLog:
             try:
                 self._commit(group)
             except Exception as e:  # never let the writer die: fail this group only
+                if _damaged(e):
+                    self._break(f"{self.path.name} in the data dir is damaged ({e})")
                 self._failed(e, sum(_size(req.batch) for req in group))
-                err = LogError(f"could not commit to the transition log: {e}", _no_space(e))
+                err = LogError(f"could not commit to the transition log: {_said(e)}",
+                               _no_space(e))
                 for req in group:
                     if not req.future.done():
                         req.future.set_exception(err)
@@ -765,7 +873,7 @@ class TransitionLog:
         """A write of `size` bytes failed (0: not one of the SQLite file's); a `probe`'s
         failure counts only when it says something new."""
         full = _no_space(e)
-        error = "no space left on the data dir's device" if full else f"{type(e).__name__}: {e}"
+        error = "no space left on the data dir's device" if full else _said(e)
         if probe and error == self.write_error:
             return
         self.write_failures += 1
@@ -803,7 +911,7 @@ class TransitionLog:
                 self._note_commit()  # the record is a write too: the error stands until it works
         except Exception as e:
             self._failed(e, chore.size, chore.probe)
-            chore.future.set_exception(LogError(str(e), _no_space(e)))
+            chore.future.set_exception(LogError(_said(e), _no_space(e)))
         except BaseException as e:  # pragma: no cover  (the writer must not die of it)
             log.exception("transition log chore failed")
             chore.future.set_exception(e)
@@ -920,7 +1028,7 @@ class TransitionLog:
             try:
                 self._note_commit()
             except OSError as e:  # the rows are committed: their acks stand
-                self._identity_error = f"{type(e).__name__}: {e}"
+                self._identity_error = _said(e)
                 self._failed(e)
         for req, res in zip(group, results, strict=True):
             # A waiter that has gone (a closed WebSocket) cancelled only its own wrapper

@@ -1036,9 +1036,11 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
     started = make_client(checkpoint=data / "checkpoints" / "before.safetensors")
     ready = started.get("/health/ready")
     assert ready.status_code == 503 and "were forgotten" in ready.json()["reason"], ready.text
-    assert "POST /v1/model/reload another checkpoint" in ready.json()["reason"]
+    # The way out: not the start checkpoint again (it is the refused one), not a restart.
+    assert "one not written from this log, such as bundled:default" in ready.json()["reason"]
     r = started.post("/v1/learner", json={"restart": True}, headers=AUTH)  # was a 500
-    assert r.status_code == 409 and "reload another" in r.text, r.text
+    assert r.status_code == 409 and "its base checkpoint before.safetensors was written" in (
+        r.text) and "such as bundled:default" in r.text, r.text
     assert started.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"}
                         ).status_code == 503
 

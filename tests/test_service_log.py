@@ -14,6 +14,7 @@ import pytest
 
 from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
+from service.testing import wait_until
 from service.transition_log import (
     FORGOTTEN,
     SCHEMA_VERSION,
@@ -398,6 +399,55 @@ def test_handoff_continues_from_the_learner_or_stops_at_a_gap() -> None:
     assert h.take(31, 100) == []  # and once passed it is dropped
 
 
+def _write_over_pages(path: Path, pages: range) -> None:
+    """What a stray writer or a failing disk does: pages of the file overwritten in place
+    (same inode, same size)."""
+    size = sqlite3.connect(path).execute("PRAGMA page_size").fetchone()[0]
+    with open(path, "r+b") as f:
+        for page in pages:
+            f.seek(page * size)
+            f.write(bytes(range(256)) * (size // 256))
+
+
+def test_a_log_written_over_in_place_is_broken_and_refused_at_the_next_start(
+        tmp_path: Path) -> None:
+    # Before, only a file deleted, replaced or cut was seen: a file damaged in place kept
+    # acknowledging batches into pages it could no longer read back, readiness said ready.
+    tl = TransitionLog(tmp_path, LAYOUT, check_every_s=0.02)
+    tl.open()
+    try:
+        for k in range(20):
+            tl.append_sync(batch(1000, seed=k))
+        with sqlite3.connect(tl.path) as db:  # the rows into the file itself, WAL kept
+            db.execute("PRAGMA wal_checkpoint(PASSIVE)")
+        pages = tl.path.stat().st_size // 4096
+        assert tl.broken is None and pages > 20
+        _write_over_pages(tl.path, range(pages // 3, pages // 3 + 3))
+        wait_until(lambda: tl.broken is not None, timeout=30)
+        assert "fails SQLite's integrity check" in tl.broken
+        with pytest.raises(LogError, match="fails SQLite's integrity check"):
+            tl.append_sync(batch(1, seed=99))
+    finally:
+        tl.close()
+    again = TransitionLog(tmp_path, LAYOUT)
+    with pytest.raises(LogError, match=r"damaged .*restore the data dir from a backup, or "
+                                       r"move transitions.sqlite3 and its -wal aside"):
+        again.open()
+
+
+def test_the_integrity_check_of_a_sound_log_finds_nothing_while_it_is_written(
+        tmp_path: Path) -> None:
+    tl = TransitionLog(tmp_path, LAYOUT, check_every_s=0.001)
+    tl.open()
+    try:
+        for k in range(200):
+            tl.append_sync(batch(50, seed=k))
+        assert tl.broken is None and tl.count == 10_000
+    finally:
+        tl.close()
+    assert not tl._checker.is_alive()  # close() stops it
+
+
 def test_closed_log_refuses(tmp_path: Path) -> None:
     tl = TransitionLog(tmp_path, LAYOUT)
     tl.open()
@@ -428,14 +478,21 @@ def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
     reserved = log._reserved
 
     def fails(durable: bool, reserved: int | None = None) -> None:
-        raise PermissionError(13, "Permission denied", "log-identity.tmp")
+        raise PermissionError(13, "Permission denied", str(log.directory / "log-identity.tmp"))
 
     monkeypatch.setattr(log, "_write_identity", fails)
     ack = log.append_sync(batch(3))
-    assert ack.count == 3 and "Permission denied" in str(log.write_error)  # acked: stored
+    assert ack.count == 3  # acked: stored
+    # What readiness says: the record, not the batches, and no absolute path (before,
+    # "PermissionError: [Errno 13] Permission denied: '/the/data/dir/log-identity.tmp'").
+    assert log.write_error == (
+        "the log's identity record log-identity.json cannot be written (PermissionError: "
+        "Permission denied (log-identity.tmp)); the rows committed before stand")
+    failures = log.write_failures
     assert log._reserved == reserved  # not taken as made
     with pytest.raises(LogError, match="Permission denied"):
         log.probe().result(10)  # SQLite takes the probe's row, the record still fails
+    assert log.write_failures == failures  # the same error: not counted again
     log.append_sync(batch(1, seed=2))
     assert log.write_error is not None
     monkeypatch.setattr(log, "_write_identity", real)

@@ -147,6 +147,30 @@ def test_data_dir_of_another_process_refuses_to_start(tmp_path: Path) -> None:
         pass
 
 
+def test_a_start_removes_what_killed_checkpoint_writes_left(tmp_path: Path,
+                                                            caplog: pytest.LogCaptureFixture
+                                                            ) -> None:
+    # Before, a kill between a checkpoint's write and its rename left its temporary file
+    # in checkpoints/ for good (each crash one more).
+    import os
+
+    ck = tmp_path / "ck.safetensors"
+    make_checkpoint(ck)
+    folder = tmp_path / "data" / "checkpoints"
+    folder.mkdir(parents=True)
+    left = folder / ".online-v3.safetensors.k2x_9q0a.tmp"  # mkstemp's form
+    writing = folder / ".online-v4.safetensors.abcdefgh.tmp"  # another process's, just now
+    mine = [folder / ".notes.tmp", folder / "kept.safetensors"]  # not the writes' form
+    for f in (left, writing, *mine):
+        f.write_bytes(b"x")
+    os.utime(left, (1e9, 1e9))
+    with caplog.at_level(logging.WARNING, logger="service.state"), \
+            TestClient(create_app(Settings(checkpoint=ck, data_dir=tmp_path / "data"))):
+        pass
+    assert not left.exists() and writing.exists() and all(f.exists() for f in mine)
+    assert "removed 1 unfinished checkpoint writes" in caplog.text and left.name in caplog.text
+
+
 def test_log_formats() -> None:
     record = logging.LogRecord("service.x", logging.INFO, __file__, 1, "hello %s", ("you",), None)
     record.rows = 3

@@ -21,13 +21,16 @@ link where an existing file must not be replaced).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import errno
 import hashlib
 import json
 import os
+import re
 import struct
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -355,7 +358,8 @@ def save_checkpoint(
     # Validate before touching the disk: a bad checkpoint must never replace a good one.
     checkpoint = _parse(payload, target, where)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=_UNFINISHED_SUFFIX,
+                               dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(payload)
@@ -378,6 +382,28 @@ def save_checkpoint(
     finally:
         os.close(dir_fd)
     return checkpoint
+
+
+_UNFINISHED_SUFFIX = ".tmp"
+_UNFINISHED = re.compile(r"\..+\.[a-z0-9_]{8}" + re.escape(_UNFINISHED_SUFFIX))
+"""The name of `save_checkpoint`'s file before its rename: mkstemp's, ".<target name>.",
+eight random characters, then the suffix."""
+
+
+def remove_unfinished_writes(folder: Path, idle_s: float = 600.0) -> list[str]:
+    """Remove the files of checkpoint writes that never finished in `folder` (the process
+    was killed between writing and renaming; no checkpoint name ever points at one) and
+    that nothing wrote for `idle_s` (one being written now by another process stays), and
+    return their names."""
+    removed = []
+    before = time.time() - idle_s
+    with contextlib.suppress(FileNotFoundError):
+        for entry in os.scandir(folder):
+            if _UNFINISHED.fullmatch(entry.name) and entry.is_file(follow_symlinks=False) \
+                    and entry.stat(follow_symlinks=False).st_mtime < before:
+                Path(entry.path).unlink(missing_ok=True)
+                removed.append(entry.name)
+    return sorted(removed)
 
 
 def _link_new(tmp: str, target: Path) -> None:

@@ -45,8 +45,11 @@ def _writable(path: Path, overwrite: bool) -> None:
                                                         "taken by something else, or the "
                                                         "learner's weights make no "
                                                         "checkpoint (the detail says why)"},
-               503: {"model": ErrorBody, "description": "the learner is not running: "
-                                                        "nothing to export"},
+               503: {"model": ErrorBody, "description": "the learner is not running "
+                                                        "(nothing to export), or the data "
+                                                        "dir refused the write (permissions, "
+                                                        "I/O): the files before stay "
+                                                        "intact"},
                507: {"model": ErrorBody, "description": "no space left: nothing was written, "
                                                         "the files before stay intact"}},
     openapi_extra=request_body("CheckpointRequest", required=False),
@@ -116,7 +119,8 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
             raise HTTPException(507, f"checkpoint {name!r} not written: no space left on the "
                                      "data dir's device; earlier files are intact") from None
-        raise HTTPException(500, f"checkpoint {name!r} not written ({e.strerror}); earlier "
+        # The data dir refuses it (permissions, I/O): the deployment's, not a bug's.
+        raise HTTPException(503, f"checkpoint {name!r} not written ({e.strerror}); earlier "
                                  "files are intact") from None
     # Relative to the data dir as the API names it, even where checkpoints/ is a link.
     return CheckpointWritten(name=name, path=f"checkpoints/{name}", sha256=written.sha256,

@@ -41,8 +41,8 @@ async def control_learner(request: Request) -> LearnerStatus:
             await run_in_threadpool(learner.restart)
         except LearnedFromForgotten as e:  # its base: a restart cannot help, a reload can
             raise HTTPException(409, f"the learner did not start again, still serving model "
-                                     f"version {svc.store.version}: its base checkpoint "
-                                     f"{e}; reload another (POST /v1/model/reload)") from None
+                                     f"version {svc.store.version}: its base {e}; "
+                                     f"{e.WAY_OUT}") from None
         except LearnerNotRunning as e:
             raise HTTPException(503, f"the learner did not start again, still serving model "
                                      f"version {svc.store.version}: {e}") from None

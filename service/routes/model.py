@@ -182,7 +182,8 @@ async def reload_model(request: Request) -> ModelInfo:
     except HTTPException:
         raise
     except LearnedFromForgotten as e:
-        raise HTTPException(409, f"checkpoint not loaded, {keep()}: {e}") from None
+        raise HTTPException(409, f"checkpoint not loaded, {keep()}: {e}; {e.WAY_OUT}"
+                            ) from None
     except Exception as e:
         raise HTTPException(503, f"checkpoint not loaded, {keep()}: {e}") from None
     return model_info(snap, svc.settings)
