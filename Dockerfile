@@ -44,7 +44,7 @@ USER 10001:10001
 EXPOSE 8000
 
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('SAFETY_ESTIMATOR_PORT', '8000') + '/health/ready', timeout=2)"]
+    CMD ["python", "-m", "service.healthcheck"]
 
 # No --host here: a flag would override SAFETY_ESTIMATOR_HOST, which the ENV above sets.
 CMD ["safety-estimator", "serve"]

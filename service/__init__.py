@@ -7,4 +7,8 @@ See docs/SERVICE.md.
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+ENV_PREFIX = "SAFETY_ESTIMATOR_"
+"""Of every setting's environment variable (`service.settings`); here, so that what needs
+only the names (the container's health probe) imports nothing heavy."""
+
+__all__ = ["ENV_PREFIX", "__version__"]

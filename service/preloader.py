@@ -47,7 +47,9 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-RUNTIME_PREFIX = "SAFETY_ESTIMATOR_"
+from service import ENV_PREFIX
+
+RUNTIME_PREFIX = ENV_PREFIX
 """Environment variables read when the server starts, not at import: free per child."""
 _RUNTIME_KEYS = ("PYTHONUNBUFFERED",)
 _IGNORED_PREFIXES = ("PYTEST_",)

@@ -14,10 +14,10 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service import ENV_PREFIX
 from service.schemas import PUBLISH_EVERY_MAX, UPDATES_PER_TRANSITION_MAX
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
-ENV_PREFIX = "SAFETY_ESTIMATOR_"
 _ONLINE = OnlineConfig()
 """The online learner's defaults, which the learner_* settings default to."""
 

@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
+from service import ENV_PREFIX
 from service.schemas import TransitionAck
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
@@ -232,12 +233,11 @@ def integrity_problem(conn: sqlite3.Connection) -> str | None:
 def _damaged_remedy(path: Path) -> str:
     return (f"restore the data dir from a backup, or move {path.name} and its -wal aside "
             f"and start again (the service then asks you to accept the loss with "
-            f"{_ENV}ACCEPT_LOST_LOG)")
+            f"{ENV_PREFIX}ACCEPT_LOST_LOG)")
 
 
 SEQ_RESERVATION = 100_000
 """Sequence numbers reserved ahead by one durable write of the identity record."""
-_ENV = "SAFETY_ESTIMATOR_"
 IDENTITY_NAME = "log-identity.json"
 """The log's identity record beside the SQLite file (see `TransitionLog.open`)."""
 
@@ -667,7 +667,7 @@ class TransitionLog:
                 f"the transition log in the data dir {what}, but its record ({IDENTITY_NAME}) "
                 f"says log {lost_id} had acknowledged rows up to sequence number "
                 f"{record['last_seq']}: acknowledged transitions are missing. Restore the "
-                f"log file, or start with {_ENV}ACCEPT_LOST_LOG={lost_id} to accept the loss "
+                f"log file, or start with {ENV_PREFIX}ACCEPT_LOST_LOG={lost_id} to accept the loss "
                 "(sequence numbers continue above the lost ones)")
         log.warning("starting although log %s lost acknowledged rows (up to seq %d)",
                     lost_id, record["last_seq"])

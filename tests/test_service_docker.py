@@ -77,7 +77,7 @@ def test_image_promises() -> None:
     last = dict(ins)
     assert first["FROM"] == "python:3.11-slim"
     assert last["USER"] not in ("root", "0", "0:0")
-    assert "/health/ready" in last["HEALTHCHECK"]
+    assert '["python", "-m", "service.healthcheck"]' in last["HEALTHCHECK"]
     assert '"/data"' in last["VOLUME"] and "SAFETY_ESTIMATOR_DATA_DIR=/data" in " ".join(
         a for w, a in ins if w == "ENV")
     assert "8000" in last["EXPOSE"]
@@ -90,6 +90,58 @@ def test_image_promises() -> None:
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert cmd[0] in scripts
     assert "download.pytorch.org/whl/cpu" in last["ARG"]  # torch: the CPU build
+
+
+@pytest.mark.parametrize(("env", "url"), [
+    ({}, "http://127.0.0.1:8000/health/ready"),
+    ({"HOST": "0.0.0.0", "PORT": "9000"}, "http://127.0.0.1:9000/health/ready"),  # the image's
+    ({"HOST": "10.1.2.3"}, "http://10.1.2.3:8000/health/ready"),  # not on the loopback
+    ({"HOST": "::"}, "http://[::1]:8000/health/ready"),
+    ({"HOST": "fd00::7"}, "http://[fd00::7]:8000/health/ready"),
+])
+def test_the_health_probe_asks_where_the_settings_make_the_service_listen(
+        env: dict[str, str], url: str) -> None:
+    # Before, the image's probe asked 127.0.0.1 whatever SAFETY_ESTIMATOR_HOST said: a
+    # service moved to one interface by `docker run -e` was reported unhealthy.
+    from service.healthcheck import probe_url
+
+    assert probe_url({f"SAFETY_ESTIMATOR_{k}": v for k, v in env.items()}) == url
+
+
+def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[str]) -> None:
+    import http.server
+    import threading
+
+    from service.healthcheck import main
+    from service.testing import free_port
+
+    answers = [200, 503]
+
+    class Ready(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (the library's name)
+            code = answers.pop(0)
+            body = b'{"reason": "the online learner failed"}'
+            self.send_response(code if self.path == "/health/ready" else 404)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Ready)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        env = {"SAFETY_ESTIMATOR_PORT": str(server.server_port)}
+        assert main(env) == 0
+        assert main(env) == 1 and "503" in (err := capsys.readouterr().err) and (
+            "the online learner failed") in err
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert main({"SAFETY_ESTIMATOR_PORT": str(free_port())}) == 1  # nothing listens
+    assert main({"SAFETY_ESTIMATOR_PORT": "0"}) == 1
+    assert "a probe needs a fixed port" in capsys.readouterr().err
 
 
 def test_dockerignore_keeps_the_package_and_its_checkpoint() -> None:

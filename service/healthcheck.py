@@ -1,0 +1,56 @@
+"""A readiness probe for the container: `python -m service.healthcheck`, exit 0 when ready.
+
+It asks `/health/ready` where the service listens by the same settings the service reads
+(`SAFETY_ESTIMATOR_HOST`, `SAFETY_ESTIMATOR_PORT`), so `docker run -e` moving the interface
+or the port moves the probe too: a wildcard interface (0.0.0.0, ::) is asked on its
+loopback, any other on its own address. `PORT=0` (any free port) has no fixed port to ask,
+and is refused with the reason. Exit 1 with one line on stderr when not ready.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import urllib.error
+import urllib.request
+
+from service import ENV_PREFIX
+
+WILDCARDS = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1", "[::]": "::1"}
+"""Interfaces that bind every address, and the loopback address a probe asks them on."""
+TIMEOUT_S = 2.0
+
+
+def probe_url(environ: dict[str, str]) -> str:
+    """Where the readiness route of a service started with `environ` answers; ValueError
+    where no fixed address can be said."""
+    host = environ.get(f"{ENV_PREFIX}HOST", "127.0.0.1").strip()
+    host = WILDCARDS.get(host, host).strip("[]")
+    port = environ.get(f"{ENV_PREFIX}PORT", "8000").strip()
+    if not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ValueError(f"{ENV_PREFIX}PORT={port!r}: a probe needs a fixed port in 1..65535 "
+                         "(0 is any free port, which only the service knows)")
+    return f"http://{f'[{host}]' if ':' in host else host}:{int(port)}/health/ready"
+
+
+def main(environ: dict[str, str] | None = None) -> int:
+    try:
+        url = probe_url(dict(os.environ) if environ is None else environ)
+    except ValueError as e:
+        print(f"not ready: {e}", file=sys.stderr)
+        return 1
+    try:
+        with urllib.request.urlopen(url, timeout=TIMEOUT_S) as answer:  # noqa: S310 (http)
+            answer.read()
+    except urllib.error.HTTPError as e:  # 503: the body says why
+        print(f"not ready ({url}): {e.code} {e.read()[:500].decode(errors='replace')}",
+              file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as e:  # refused, timed out, no such address
+        print(f"not ready ({url}): {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
