@@ -504,7 +504,8 @@ def test_train_says_when_the_env_leaves_the_declared_domain(
 
 
 def test_train_says_when_episodes_start_where_the_monitor_cannot_be(
-        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        system_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
     # A third location entered at v > 0.1: a start with v > 0.1 at OnRail (where every
     # episode starts) is a state the monitor cannot be at there, so the service answers it
     # out of domain. Before, nothing said so, and each such episode began on the fallback.
@@ -524,11 +525,14 @@ def test_train_says_when_episodes_start_where_the_monitor_cannot_be(
     out = capsys.readouterr().out
     assert "transitions in the final buffers are ones the service refuses" in out, out
     assert "at the initial location 'OnRail'" in out and "Start the env's episodes" in out
-    # The system as it was says nothing of the kind.
+    # The system as it was says nothing of the kind. Without --out its file is named for
+    # it (before, runs/double-seed0, the pendulum's, which docs/SERVICE.md serves).
+    monkeypatch.chdir(tmp_path)
     main(["train", "--system", str(system_file), "--episodes", "5", "--quiet",
-          "--no-calibrate", "--calibration-episodes", "10",
-          "--out", str(tmp_path / "rail.safetensors")])
+          "--no-calibrate", "--calibration-episodes", "10"])
     assert "the service refuses" not in capsys.readouterr().out
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == [
+        "byo_rail-double-seed0.safetensors"]
 
 
 def test_train_says_when_no_episode_reached_an_unsafe_location(

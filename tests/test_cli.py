@@ -152,6 +152,11 @@ def test_calibrate_tries_the_grid_it_is_given(tmp_path: Path,
                      "--calibration-episodes", "5"]) == 0
     cal = load_checkpoint(out).meta.calibration
     assert cal is not None and cal.passed
+    # The first candidate rolled out passed: no choice among ones that fell biases its bound
+    # (before, it was always said to).
+    assert [t["falls"] for t in cal.tried if t["falls"] is not None] == [0]
+    said = capsys.readouterr().out
+    assert "the first candidate these episodes judged" in said and "optimistic" not in said
     assert (cal.rule["candidates"], cal.rule["margins"]) == ([0.925], [0.0025, 0.0])
     assert {(t["margin"], t["threshold"]) for t in cal.tried} <= {(0.0, 0.925),
                                                                     (0.0025, 0.925)}

@@ -884,10 +884,11 @@ def test_an_answer_from_a_checkpoint_whose_spec_was_not_read_is_asked_again() ->
     assert len(service.sizes) == 2 and service.reads == 2 and source._base == "a" * 64
 
 
-def test_the_vector_shield_says_where_each_step_led() -> None:
+def test_the_vector_shield_says_where_each_step_led(caplog: pytest.LogCaptureFixture) -> None:
     # Before, a sub-env that fell was said to be at the initial location (its mask and
     # reason were the unsafe location's), and one sub-env's info had another shape.
     est = load_estimator()
+    caplog.set_level("WARNING", logger="trainer.wrappers")
 
     def until_a_fall(n: int) -> dict:
         env = SafetyMaskVector(gym.make_vec("safety_estimator/InversePendulum-v0", num_envs=n,
@@ -903,6 +904,9 @@ def test_the_vector_shield_says_where_each_step_led() -> None:
     fell = np.flatnonzero(info["fell"])
     assert (info["location"][fell] == "Fallen").all(), info
     assert info["out_of_domain"][fell].all()  # an unsafe location: out of domain, said so
+    # ... but not warned of: every fall was, as if the source could not vouch for a state
+    # a controller acts from.
+    assert "cannot vouch" not in caplog.text
     info = until_a_fall(1)
     assert isinstance(info["out_of_domain"], np.ndarray) and isinstance(info["reason"], list)
 
@@ -923,6 +927,11 @@ def test_the_shield_asks_again_after_a_failed_query_and_keeps_the_steps_outcome(
 
     source = Flaky(est)
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), source)
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):  # a fall is no domain issue
+        env.reset(seed=0)
+        while not (info := env.step(0)[4])["fell"]:
+            pass
+    assert info["out_of_domain"] is True and "cannot vouch" not in caplog.text
     env.reset(seed=0)
     source.down = True
     with pytest.raises(ConnectionError) as failed:
@@ -935,9 +944,9 @@ def test_the_shield_asks_again_after_a_failed_query_and_keeps_the_steps_outcome(
     np.testing.assert_array_equal(env.action_masks(), est.query(obs[None], "Upright").permitted[0])
     # Out of the domain, the step's info says why, and a warning says so.
     with caplog.at_level("WARNING", logger="trainer.wrappers"):
-        env.unwrapped._state = np.array([0.1, 7.9])  # omega far beyond the trained range
-        _, _, _, _, info = env.step(0)
-    assert info["out_of_domain"] is True and info["reason"], info
+        env.unwrapped._state = np.array([-0.8, 7.9])  # to omega far beyond the trained range
+        _, _, _, _, info = env.step(0)  # at Upright still (before, a fall was the example)
+    assert info["out_of_domain"] is True and "state_not_trained_on" in info["reason"], info
     assert "the mask source cannot vouch for 1 state(s) so far" in caplog.text
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import shlex
 import sys
 from collections.abc import Callable, Mapping
@@ -99,11 +100,15 @@ def _print_calibration(cal: Calibration) -> None:
         print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
         if cal.report.rollouts:  # a truth alone (no simulator) rolls nothing out
             bound = zero_events_bound(cal.rule.episodes)
+            # Rolled out in order until one passed: those before it fell.
+            fell = len(rolled) - 1
+            chosen = (f"though these episodes also chose it after {fell} candidate"
+                      f"{'s' if fell > 1 else ''} fell, so the bound is optimistic "
+                      "(`evaluate` judges it on other draws)" if fell else
+                      "the first candidate these episodes judged")
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
                   f"each one's fall rate per episode is below {bound:.3g} (95% confidence), "
-                  "though these episodes also chose this candidate among those that fell, so "
-                  "the bound is optimistic (`evaluate` judges it on other draws); rarer "
-                  "falls need more --calibration-episodes")
+                  f"{chosen}; rarer falls need more --calibration-episodes")
         if b is None:
             print("no exact truth: only episodes from the system's starts judged this mask; "
                   "it may leak at states they never reached, and its over-blocking is unknown "
@@ -168,13 +173,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = replace(base, **{k: v for k, v in flags.items() if v is not None},
                   pendulum=replace(base.pendulum,
                                    **{k: v for k, v in physics.items() if v is not None}))
-    out = _checkpoint_out(args.out, f"runs/{args.variant}-seed{cfg.seed}.safetensors")
     system = None
     if args.system is not None:
         system = load_system(args.system)
         system.load_code()
         if is_the_pendulum(system.spec):
             system = None  # the pendulum trains on cfg.pendulum (start box flags included)
+    # Another system's name leads the default file's: it must not overwrite the pendulum's
+    # runs/double-seed0 (which docs/SERVICE.md serves) nor another system's.
+    named = "" if system is None else re.sub(r"[^A-Za-z0-9_.-]", "_", system.spec.name) + "-"
+    out = _checkpoint_out(args.out, f"runs/{named}{args.variant}-seed{cfg.seed}.safetensors")
     if system is not None:
         refuse_pendulum_flags(system.spec.name, args.overrides, [
             flag for flag, value in (("--start-range", args.start_range),
@@ -304,7 +312,9 @@ def _warn_nothing_unsafe(spec: SystemSpec, violations: int) -> None:
 
 _SYSTEM_HOOKS_HELP = ("the checkpoint's system file (or bundled name), whose hooks (exact "
                       "truth, rollouts) judge it; default: the bundled system of the "
-                      "checkpoint's name, else its env alone")
+                      "checkpoint's name, else its env alone, where its env id needs no "
+                      "module (one that names a module needs this flag: a checkpoint never "
+                      "makes this process import code)")
 
 
 def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None:
@@ -473,7 +483,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         learned = ("nothing recorded" if trained is None else "its replay core"
                    if from_core is not None
                    else "its trained range, beyond which queries are out of domain")
-        print(f"\nstates the truth holds and the checkpoint learned from ({learned}), per "
+        held = "the truth holds and " if truth is not None else ""
+        print(f"\nstates {held}the checkpoint learned from ({learned}), per "
               "dimension, against the system's domain:")
         for line in ck.spec.domain.spans(sets):
             print(f"  {line}")
@@ -596,16 +607,20 @@ def build_parser(
                    help=f"episodes (default {TrainConfig.episodes}, or --set episodes=N)")
     t.add_argument("--seed", type=seed_arg,
                    help=f"seed (default {TrainConfig.seed}, or --set seed=N)")
-    t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors)")
+    t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors "
+                                 "for the pendulum, runs/<system>-<variant>-seed<seed>"
+                                 ".safetensors for another system)")
     t.add_argument("--threshold", type=float, help="mask threshold tau (block when Q <= tau)")
     t.add_argument("--start-range", type=float,
-                   help=f"start theta, omega uniform in +-this (default "
-                        f"{PendulumParams.start_range})")
+                   help=f"the pendulum only: start theta, omega uniform in +-this (default "
+                        f"{PendulumParams.start_range}; another system has its env's starts)")
     t.add_argument("--start-omega-range", type=float,
-                   help="start omega uniform in +-this (default: the start range)")
+                   help="the pendulum only: start omega uniform in +-this (default: the start "
+                        "range)")
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field, e.g. --set est_snap=none "
-                        "--set est_hidden=64,64 --set pendulum.dt=0.05")
+                        "--set est_hidden=64,64 --set pendulum.dt=0.05 (pendulum.* for the "
+                        "pendulum only)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument("--no-calibrate", action="store_true",
                    help="skip the closed-loop calibration (the checkpoint then blocks "

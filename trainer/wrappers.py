@@ -388,18 +388,24 @@ class _Counts:
         assert self.tracker.result is not None
         return self.tracker.result.permitted.copy()
 
-    def _domain_info(self, res: MaskResult, per_env: bool = False) -> dict[str, Any]:
+    def _domain_info(self, res: MaskResult, where: np.ndarray, per_env: bool = False
+                     ) -> dict[str, Any]:
         """Where the source cannot vouch for a state (out of its domain: every action
         blocked, the fallback a guess), ``out_of_domain`` and ``reason`` for `info`, and a
-        warning (at the first and on passing each power of ten)."""
+        warning (at the first and on passing each power of ten) for those a controller
+        would act from: a state at an unsafe location (`where`: each state's location),
+        where a fall ended the episode, is said in `info` but not warned of (every fall
+        would be)."""
         if res.out_of_domain is None:
             return {}
         reasons = res.reasons
+        assert reasons is not None
         outside = self.tracker._outside
-        if outside.add(int(np.count_nonzero(res.out_of_domain))):
+        acted = res.out_of_domain & ~self.tracker.monitor.unsafe_at(where)
+        if outside.add(int(np.count_nonzero(acted))):
             log.warning("the mask source cannot vouch for %d state(s) so far (out of its "
                         "domain: every action blocked, the fallback a guess), e.g. %s",
-                        outside.count, next(r for r in reasons if r))
+                        outside.count, reasons[int(np.argmax(acted))])
         if not per_env:  # SafetyMask: one env, its own values
             return {"out_of_domain": True, "reason": reasons[0]}
         return {"out_of_domain": res.out_of_domain.copy(), "reason": list(reasons)}
@@ -506,7 +512,8 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         res = self.tracker.ask(np.asarray(obs))
         return {"action_mask": res.permitted[0].copy(), "location":
                 self.tracker.monitor.locations[self.tracker.locations[0]],
-                "all_blocked": bool(res.all_blocked[0]), **self._domain_info(res)}
+                "all_blocked": bool(res.all_blocked[0]),
+                **self._domain_info(res, self.tracker.locations)}
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: what the shield permits now (MaskablePPO's hook)."""
@@ -595,7 +602,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
         names = self.tracker.monitor.locations
         return {"action_mask": res.permitted.copy(), "all_blocked": res.all_blocked.copy(),
                 "location": np.array([names[i] for i in where]),
-                **self._domain_info(res, per_env=True)}
+                **self._domain_info(res, where, per_env=True)}
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, n_actions) bool: what the shield permits now."""
