@@ -879,8 +879,10 @@ class TransitionLog:
         self.write_failures += 1
         self._needed = max(self._needed, size)
         self.write_error = error
-        # A full disk is an operating condition, not a bug: no traceback for it.
-        log.error("transition log write failed: %s", self.write_error, exc_info=not full)
+        # A full disk is an operating condition, not a bug: no traceback for it, nor for a
+        # broken log (`_break` said why, once).
+        log.error("transition log write failed: %s", self.write_error,
+                  exc_info=not (full or isinstance(e, LogError)))
 
     def _wrote(self, size: int) -> None:
         """A write of `size` bytes committed: the write error is cleared only if it is at
