@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import re
 import sys
 from typing import Any
 
@@ -23,6 +24,32 @@ def _fields(record: logging.LogRecord) -> dict[str, Any]:
 
 def _time(record: logging.LogRecord) -> str:
     return dt.datetime.fromtimestamp(record.created, dt.UTC).isoformat(timespec="milliseconds")
+
+
+_SECRET_PARAM = re.compile(r"(?i)([?&][^=&#\s]*(?:token|auth|key|secret|pass)[^=&#\s]*=)"
+                           r"[^&#\s\"]*")
+"""A query parameter that may carry a credential (`?token=...`): uvicorn's WebSocket lines
+log the path with its query whatever the access-log setting."""
+
+
+class UvicornRecords(logging.Filter):
+    """What uvicorn logs, made fit for a shared log: credentials in a logged query string
+    redacted (the service reads tokens from headers only, but a client may put one in
+    the query), and a peer's invalid UTF-8 text frame (which uvicorn answers by closing,
+    1007, as RFC 6455 asks) a warning, not an ERROR with a traceback any client can write
+    into the log."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not record.name.startswith("uvicorn"):
+            return True
+        if isinstance(record.args, tuple) and record.args:
+            record.args = tuple(_SECRET_PARAM.sub(r"\1<redacted>", a)
+                                if isinstance(a, str) and "?" in a else a for a in record.args)
+        if record.msg == "Invalid UTF-8 sequence received from client.":
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.exc_info, record.exc_text = None, None
+            record.msg = "closed a WebSocket (1007) whose text frame was not UTF-8"
+        return True
 
 
 class JsonFormatter(logging.Formatter):
@@ -55,6 +82,7 @@ def configure_logging(level: str = "INFO", json_lines: bool = False) -> None:
     """Send every log record (ours and uvicorn's) to stderr in one format."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter() if json_lines else TextFormatter())
+    handler.addFilter(UvicornRecords())
     root = logging.getLogger()
     root.handlers = [handler]
     root.setLevel(level)

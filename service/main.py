@@ -101,6 +101,36 @@ def header_timeout_protocol(seconds: float) -> type:
     return HeaderTimeoutProtocol
 
 
+PONG_BACKLOG_BYTES = 4 * 1024 * 1024
+"""Most bytes a WebSocket may have waiting to be sent when a ping comes in (at least): data
+replies wait for the socket to drain, but uvicorn writes every pong at once, so a peer that
+pings and reads nothing would grow the server's memory without bound."""
+
+
+def bounded_pong_protocol(backlog_bytes: int) -> type | str:
+    """uvicorn's WebSocket protocol (the sans-I/O one it picks by default) that drops a
+    connection whose unsent bytes pass `backlog_bytes` when it answers a ping; "auto" (the
+    library's own choice) on an uvicorn without that protocol."""
+    try:
+        from uvicorn.protocols.websockets.websockets_sansio_impl import (
+            WebSocketsSansIOProtocol,
+        )
+    except ImportError:  # pragma: no cover  (an older uvicorn)
+        return "auto"
+
+    class BoundedPongProtocol(WebSocketsSansIOProtocol):
+        def handle_ping(self) -> None:
+            if self.transport.is_closing():
+                return  # dropped below: nothing more is written
+            super().handle_ping()
+            if self.transport.get_write_buffer_size() > backlog_bytes:
+                log.warning("dropping a WebSocket whose peer sends pings and reads none of "
+                            "the pongs (over %d bytes unsent)", backlog_bytes)
+                self.transport.abort()
+
+    return BoundedPongProtocol
+
+
 def serve(argv: list[str] | None = None) -> None:
     """Parse flags, configure logging and threads, run uvicorn until stopped."""
     settings = build_settings(argv)  # first: --help and bad flags answer before heavy imports
@@ -123,6 +153,11 @@ def serve(argv: list[str] | None = None) -> None:
         # the setting, a message over the limit gets the stream's own 413 naming it instead,
         # and the connection stays open.
         ws_max_size=WS_FRAME_FACTOR * settings.max_body_bytes,
+        # Compressed frames are inflated before reading pauses: a megabyte on the wire was
+        # a gigabyte of memory. The stream's messages are small JSON: sent as they are.
+        ws_per_message_deflate=False,
+        ws=bounded_pong_protocol(max(PONG_BACKLOG_BYTES,
+                                     WS_FRAME_FACTOR * settings.max_body_bytes)),
         server_header=False,
         timeout_graceful_shutdown=10,
         http=header_timeout_protocol(settings.header_timeout_s),

@@ -168,6 +168,9 @@ def test_6_every_malformed_message_gets_an_error_and_the_session_goes_on(
             reply = ws.receive_json()
             assert reply["errors"][0]["loc"] == ["message", "type"], reply
             assert "type must be" in reply["detail"] and reply["id"] == 5, reply
+        ws.send_text('{"id": 6, "state": [0, 0], "location": "Upright"}')  # none at all
+        reply = ws.receive_json()
+        assert "and the message has none" in reply["detail"] and reply["id"] == 6, reply
         # Nesting orjson reads but cannot write back: a 422 like any other, not a 500.
         ws.send_text('{"type": "mask", "x": ' + "[" * 1000 + "]" * 1000 + "}")
         reply = ws.receive_json()
@@ -393,6 +396,45 @@ def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> No
         import urllib.request
         with urllib.request.urlopen(server.url + "/health/ready") as r:
             assert r.status == 200
+
+
+def test_11_a_websocket_peer_that_pings_and_reads_nothing_is_dropped(checkpoint: Path,
+                                                                     tmp_path: Path) -> None:
+    # Before, each ping's pong was written at once whatever was still unsent: a peer that
+    # pinged and never read grew the server by a gigabyte in 40 s. Compression is not
+    # offered either (an 8 KB frame inflated to 8 MB before reading paused).
+    import os
+    import socket
+
+    from service.testing import ServerProcess
+
+    with ServerProcess(checkpoint, tmp_path / "data", preloaded=True) as server:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # it reads nothing anyway
+        s.settimeout(30)
+        s.connect(("127.0.0.1", server.port))
+        s.sendall(b"GET /v1/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
+                  b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                  b"Sec-WebSocket-Version: 13\r\n"
+                  b"Sec-WebSocket-Extensions: permessage-deflate\r\n\r\n")
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += s.recv(1)
+        assert head.startswith(b"HTTP/1.1 101") and b"deflate" not in head.lower(), head
+        key = os.urandom(4)
+        payload = bytes(125)
+        ping = b"\x89\xfd" + key + bytes(b ^ key[i % 4] for i, b in enumerate(payload))
+        sent, dropped = 0, False
+        while sent < 200 * 2**20:  # pongs of 127 bytes each: 4 MiB unsent comes far sooner
+            try:
+                s.sendall(ping * 1000)
+            except (ConnectionResetError, BrokenPipeError):
+                dropped = True
+                break
+            sent += len(ping) * 1000
+        s.close()
+        assert dropped, f"still connected after {sent} bytes of pings"
+    assert "reads none of the pongs" in server.log_path.read_text()
 
 
 # ------------------------------------------------------------------ 4, 5. bounded reload, paths

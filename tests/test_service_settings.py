@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +89,8 @@ def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
         root.handlers, root.level = handlers, level
     assert seen["host"] == "127.0.0.1" and seen["port"] == 8124
     assert seen["ws_max_size"] == 2 * 65536 and seen["log_config"] is None
+    assert seen["ws_per_message_deflate"] is False  # no inflating of compression bombs
+    assert seen["ws"].__name__ == "BoundedPongProtocol"
     assert seen["app"].title == "Safety estimator"
 
 
@@ -185,6 +188,32 @@ def test_log_formats() -> None:
     lg.propagate = False
     lg.warning("with extra", extra={"seq": 7})
     assert json.loads(stream.getvalue())["seq"] == 7
+
+
+def test_uvicorns_records_carry_no_credential_and_no_client_made_traceback() -> None:
+    # Before, uvicorn's WebSocket line logged `?token=...` as sent (at INFO, whatever
+    # ACCESS_LOG says), and any client could write an ERROR traceback with a bad frame.
+    from service.logging_setup import UvicornRecords
+
+    def said(name: str, msg: str, args: tuple, exc: bool = False) -> logging.LogRecord:
+        try:
+            raise UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte")
+        except UnicodeDecodeError:
+            info = sys.exc_info() if exc else None
+        record = logging.LogRecord(name, logging.ERROR if exc else logging.INFO, __file__, 1,
+                                   msg, args, info)
+        assert UvicornRecords().filter(record)
+        return record
+
+    line = said("uvicorn.error", '%s - "WebSocket %s" 403',
+                ("127.0.0.1:5", "/v1/stream?access_token=w-SECRET&n=3&api_key=k-SECRET"))
+    text = TextFormatter().format(line)
+    assert "SECRET" not in text and "n=3" in text and "access_token=<redacted>" in text
+    utf8 = said("uvicorn.error", "Invalid UTF-8 sequence received from client.", (), exc=True)
+    assert utf8.levelname == "WARNING" and utf8.exc_info is None
+    assert "Traceback" not in TextFormatter().format(utf8)
+    ours = said("service.x", "GET %s", ("/v1/x?token=kept",))  # not uvicorn's: as it is
+    assert ours.args == ("/v1/x?token=kept",)
 
 
 def test_compute_threads_can_be_limited() -> None:

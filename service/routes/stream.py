@@ -223,6 +223,7 @@ async def stream(ws: WebSocket) -> None:
                 obj, lenient = _parse(data)
                 outer = _outer_strings(obj)
                 mid = _message_id(obj)
+                typed = "type" in obj
                 kind = obj.pop("type", None)
                 if type(kind) is not str:  # a list or an object is no kind (nor hashable)
                     kind = repr(kind)[:40]
@@ -266,8 +267,9 @@ async def stream(ws: WebSocket) -> None:
                 else:
                     await error(mid, 422, [{"loc": ["message", "type"], "type": "value_error",
                                             "msg": "type must be 'mask', 'masks' or "
-                                                   f"'transitions', got "
-                                                   f"{problems.quoted(kind)}"}])
+                                                   "'transitions', " + (
+                                                       f"got {problems.quoted(kind)}" if typed
+                                                       else "and the message has none")}])
             except BadInput as e:
                 await error(mid, e.status_code, e.errors)
             except HTTPException as e:  # 503: stopping, or no answer it can vouch for
