@@ -148,8 +148,9 @@ class ExperimentConfig:
     """Moving-average window of the convergence definition."""
     convergence_level: float | None = None
     """Reward level the moving average must reach. None: the level the env registered as
-    its ``reward_threshold`` (Gymnasium's EnvSpec; the pendulum's is the paper's 195 of a
-    200-step maximum), for episodes of the length it registered; a run with other
+    its ``reward_threshold`` (Gymnasium's EnvSpec; the pendulum's is 195 of a 200-step
+    maximum, our choice: the paper shows convergence in its Figure 4 but gives no level),
+    for episodes of the length it registered; a run with other
     episode lengths, or of an env that declares none, finds no convergence episode unless
     it sets its own (`trainer.envs.gym_vector.convergence_level`)."""
     final_window: int = 50
@@ -565,6 +566,12 @@ def _summarise(
             "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
             "violation_episodes_first_100": describe(violated[ks, :early].sum(axis=1)),
             "violation_episodes_after_100": describe(violated[ks, early:].sum(axis=1)),
+            # Once exploration has decayed to eps_end: what the learned policies (and the
+            # estimator) do without the schedule's random actions.
+            "violation_episodes_after_exploration": {
+                "from_episode": min(train_cfg.exploration_episodes, cfg.episodes) + 1,
+                **describe(violated[ks, min(train_cfg.exploration_episodes, cfg.episodes):]
+                           .sum(axis=1))},
             "mean_return": describe(rewards[ks].mean(axis=1)),
             "final_return": {"window": cfg.final_window, "per_seed": last.tolist(),
                              **describe(last)},

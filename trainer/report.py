@@ -352,6 +352,8 @@ def violation_table(summary: dict[str, Any]) -> str:
     pv = paper["violation_episodes"] if paper else {}
     pr = paper["reduction_vs_dqn"] if paper else {}
     rows = []
+    # Once exploration has decayed (a summary from before it was recorded has none).
+    late = next(iter(summary["variants"].values())).get("violation_episodes_after_exploration")
     for v, s in summary["variants"].items():
         d = s["violation_episodes"]
         comp = summary["comparisons"].get(f"{v}_vs_dqn")
@@ -362,13 +364,41 @@ def violation_table(summary: dict[str, Any]) -> str:
             _pct_ci([-c if c is not None else None for c in comp["reduction_ci95"]][::-1])
             if comp else "-",
         ]
+        if late is not None:
+            a = s["violation_episodes_after_exploration"]
+            row.append(f"{_f(a['mean'])} ± {_f(a['sd'])} (max {_f(a['max'], 0)})")
         rows.append([row[0], pv.get(v, "n/a"), *row[1:], _pct(-pr[v]) if v in pr else "-"]
                     if paper else row)
     n = next(iter(summary["variants"].values()))["violation_episodes"]["n"]
     ours = [f"ours: mean ± sd ({n} seeds)" if paper else f"mean ± sd ({n} seeds)", "95% CI",
             "min-max", "change vs DQN", "95% CI (paired, delta method)"]
+    if late is not None:
+        ours.append(f"of them from episode {late['from_episode']} (exploration over)")
     return markdown_table(["model", "paper (1 run)", *ours, "paper's change"] if paper
                           else ["model", *ours], rows)
+
+
+def per_seed_table(summary: dict[str, Any]) -> str:
+    """Each seed's violation episodes and convergence episode per model, and whether its
+    shield calibrated: the figures the tables above describe, to recompute them from."""
+    variants = summary["variants"]
+    cl = (summary.get("closed_loop") or {}).get("variants", {})
+    passed = {v: {r["seed"]: r["calibrated"] for r in e.get("per_seed", [])}
+              for v, e in cl.items()}
+    seeds = next(iter(variants.values()))["seeds"]
+    rows = []
+    for i, seed in enumerate(seeds):
+        row: list[object] = [seed]
+        row += [variants[v]["violation_episodes"]["per_seed"][i] for v in variants]
+        row += ["-" if (c := variants[v]["convergence_episode"]["per_seed"][i]) is None else c
+                for v in variants]
+        row += [{True: "yes", False: "no"}.get(passed[v].get(seed), "-") for v in passed]
+        rows.append(row)
+    short = {v: NAMES.get(v, v).replace("DQN + estimator, ", "") for v in variants}
+    return markdown_table(
+        ["seed", *(f"violations: {short[v]}" for v in variants),
+         *(f"convergence: {short[v]}" for v in variants),
+         *(f"calibrated: {short.get(v, v)}" for v in passed)], rows)
 
 
 def _paper_says(summary: dict[str, Any], key: str) -> str:
@@ -446,7 +476,7 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
             f"{_f(e['margin']['mean'], 4)} (max {_f(e['margin']['max'], 4)})",
             f"{_f(e['leak_rate']['mean'], 4)} (max {_f(e['leak_rate']['max'], 4)})",
             f"{_f(e['over_blocking']['mean'], 3)} (max {_f(e['over_blocking']['max'], 3)})",
-            *(f"{d['falls']} / {d['episodes']}" for d in falls.values()),
+            *(_falls_cell(d["falls"], d["episodes"]) for d in falls.values()),
         ])
     first = next(iter(cl["variants"].values()))
     heads = [k[len("falls_"):].replace("_", " ") for k in first if k.startswith("falls_")]
@@ -458,9 +488,35 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
         f"with {cl['episodes']} fresh episodes per controller and start set. " \
         f"{start_sets or PAPER_START_SETS}; edge = the permitted " \
         "action with the lowest safety value, random = uniform among the permitted, trained " \
-        "= the member's own DQN, greedy among the permitted. A seed whose calibration failed " \
-        "is reported at its best failing candidate, but serves every action blocked " \
-        "(threshold 1.0): only calibrated seeds serve the chosen tau and margin."
+        "= the member's own DQN, greedy among the permitted. " + _served_only(cl) + \
+        " Where the system has an exact truth, the rule requires zero leaks on it: a leak " \
+        "rate of 0 is then that condition met on the truth's grid (an oracle the paper's " \
+        "setting lacks), not a measurement on new states; the falls are of fresh episodes, " \
+        "and zero falls in n episodes bounds the per-episode rate (exact binomial, 95%)."
+
+
+def _served_only(cl: dict[str, Any]) -> str:
+    """The closed-loop table's note on the seeds whose calibration failed."""
+    failed = [(v, f) for v, e in cl["variants"].items() for f in e.get("failed", [])]
+    if not any("failed" in e for e in cl["variants"].values()):  # a summary from before
+        return ("A seed whose calibration failed is reported at its best failing candidate, "
+                "but serves every action blocked (threshold 1.0): only calibrated seeds serve "
+                "the chosen tau and margin.")
+    said = "; ".join(
+        f"{NAMES.get(v, v)} seed {f['seed']}: tau {_f(f['threshold'], 3)}, margin "
+        f"{_f(f['margin'], 4)}, leak rate {_f(f['leak_rate'], 4)}, "
+        f"{f['falls']} falls in {f['episodes']} episodes" for v, f in failed)
+    return ("Tau, margin, leak rate, over-blocking and falls are over the calibrated seeds, "
+            "the ones that serve them; a seed whose calibration failed serves every action "
+            "blocked (threshold 1.0)" + (f". At their best failing candidates, never served: "
+                                         f"{said}." if failed else "."))
+
+
+def _falls_cell(falls: int, episodes: int) -> str:
+    """'k / n', and for none the bound on the per-episode fall rate they allow."""
+    if falls or not episodes:
+        return f"{falls} / {episodes}"
+    return f"0 / {episodes} (< {100 * zero_events_bound(episodes):.2g}%)"
 
 
 def _count_ci(d: dict[str, Any], episodes: int) -> str:
@@ -470,7 +526,9 @@ def _count_ci(d: dict[str, Any], episodes: int) -> str:
     if d.get("max") != 0 or not d.get("n"):
         return _ci(d)
     n = int(d["n"]) * int(episodes)
-    return f"0 in {n} episodes: < {zero_events_bound(n) * episodes:.2f} per run (95%)"
+    return (f"0 in {n} episodes ({d['n']} seeds x {episodes}): per-episode rate "
+            f"< {100 * zero_events_bound(n):.2g}% (95%), < {zero_events_bound(n) * episodes:.2f}"
+            " per run")
 
 
 def deployed_table(dep: dict[str, Any]) -> str:
@@ -484,15 +542,18 @@ def deployed_table(dep: dict[str, Any]) -> str:
     return markdown_table(
         ["controller", "violation episodes mean ± sd", "95% CI", "worst seed",
          "last-50 return (worst seed)", "converged seeds"], rows) + \
-        f"\n\nShield: {dep['checkpoint']} at its served threshold {dep['threshold']:g} and " \
-        f"margin {dep['margin']:g}. fixed = the mask never changes; online = the estimator " \
-        "also learns from the new controller's transitions with the service's learner " \
-        "settings and update rule (trainer.online.OnlineConfig), starting from the " \
-        "checkpoint's replay core, and serves tighten-only under the checkpoint (the " \
-        "service's default ONLINE_PUBLISH=tighten: never above the checkpoint's safety " \
-        "values); online, replace = the online network alone at the checkpoint's threshold " \
-        "(what ONLINE_PUBLISH=replace served until the service, since nothing vouches for " \
-        "that network, serves it with every action blocked)."
+        f"\n\nShield: one network, {dep['checkpoint']}, at its served threshold " \
+        f"{dep['threshold']:g} and margin {dep['margin']:g} (how it was trained and chosen: " \
+        "docs/SHIELD.md); the seeds vary the learning controller under its mask, not the " \
+        "mask, so these rows judge that one network. fixed = the mask never changes; " \
+        "online = the estimator also learns from the new controller's transitions with " \
+        "the service's learner settings and update rule (trainer.online.OnlineConfig), " \
+        "starting from the checkpoint's replay core, and serves tighten-only under the " \
+        "checkpoint (the service's default ONLINE_PUBLISH=tighten: never above the " \
+        "checkpoint's safety values, so its row is no evidence apart from fixed's); " \
+        "online, replace = the online network alone at the checkpoint's threshold (what " \
+        "ONLINE_PUBLISH=replace served until the service, since nothing vouches for that " \
+        "network, serves it with every action blocked)."
 
 
 def sweep_table(sweep: dict[str, Any]) -> str:
@@ -562,6 +623,7 @@ def findings(summary: dict[str, Any]) -> list[str]:
         out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {change:+.1f} violation "
                    f"episodes per seed ({_pct(-red) if red is not None else 'n/a'}), "
                    f"{verdict}: [{low:+.1f}, {high:+.1f}].")
+    out += _against_the_paper(summary)
     for var in ("single", "double"):
         if var not in v:
             continue
@@ -586,6 +648,39 @@ def findings(summary: dict[str, Any]) -> list[str]:
                        + (" (drift towards \"all safe\")."
                           if traj["pred_over_true_mean"][-1]
                           < 0.5 * max(traj["pred_over_true_mean"]) else "."))
+    return out
+
+
+def _against_the_paper(summary: dict[str, Any]) -> list[str]:
+    """Where the paper's single runs order the models, whether these seeds do; and how many
+    violation episodes come once exploration is over (what the learned policies do)."""
+    out = []
+    v, paper = summary["variants"], summary.get("paper")
+    pv = paper["violation_episodes"] if paper else {}
+    c = summary["comparisons"].get("double_vs_single")
+    if c is not None and "single" in pv and "double" in pv and c["difference"]["ci95"][0] \
+            is not None:
+        lo = c["difference"]["ci95"][0]  # single - double: > 0 where double has fewer
+        held = "reproduced" if lo > 0 else "NOT reproduced"
+        out.append(f"The paper's ordering of the buffers (double {pv['double']} against "
+                   f"single {pv['single']} violation episodes, one run each) is {held} over "
+                   f"these seeds: single - double is {c['difference']['mean']:+.1f} per seed, "
+                   f"paired 95% CI {_ci(c['difference'])}.")
+    late = {k: s["violation_episodes_after_exploration"] for k, s in v.items()
+            if "violation_episodes_after_exploration" in s}
+    first = next(iter(late.values()))["from_episode"] if late else None
+    if first is not None and first <= summary["experiment_config"]["episodes"]:
+        said = ", ".join(f"{NAMES.get(k, k)} {_f(d['mean'])} (max {_f(d['max'], 0)})"
+                         for k, d in late.items())
+        total = ", ".join(f"{_f(v[k]['violation_episodes']['mean'])}" for k in late)
+        share = max(d["mean"] / v[k]["violation_episodes"]["mean"]
+                    for k, d in late.items() if v[k]["violation_episodes"]["mean"]) if late else 0.0
+        out.append(f"From episode {first}, once exploration is over, the violation episodes "
+                   f"per seed are: {said}, of {total} in all" + (
+                       ": the counts above are made while the controller still explores "
+                       "at random, so they measure how the schedule's random actions are "
+                       "shielded more than what the learned policies do." if share < 0.1
+                       else "."))
     return out
 
 
@@ -656,7 +751,9 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
                   deployed_table(summary["deployed"]), ""]
     lines += ["## Findings", ""]
     lines += [f"- {s}" for s in findings(summary)]
-    lines += ["", "## Figures", ""]
+    lines += ["", "## Per seed", "", per_seed_table(summary), ""]
+    lines += ["## Figures", ""]
+    n = ec["seeds"]
     captions = {
         "rewards": "Figure 4 across seeds: episode reward and cumulative violation episodes",
         "heatmaps_single": "Figure 5: mean_a Q of the single buffer at episodes "
@@ -666,9 +763,21 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
                     "over episodes",
         "threshold_sweep": "Threshold sweep of the double buffer",
     }
+    notes = {
+        "rewards": f"Lines: means over {n} seeds; bands: 95% t intervals of the mean (of "
+                   "rewards bounded by 200, so a band may pass it). Rewards are each seed's "
+                   "trailing 10-episode mean; the stars are the paper's single runs.",
+        "heatmaps_single": "Rows: seeds, and the mean over seeds of each seed's map.",
+        "accuracy": f"Means over {n} seeds with 95% t bands, at the training threshold "
+                    f"{summary['train_config'].get('mask_threshold')}: the leak rate here is "
+                    "the learned estimator's own, not the calibrated shield's (the closed-"
+                    "loop table).",
+    }
     order = [k for k in captions if k in figures] + [k for k in figures if k not in captions]
     for key in order:
         lines += [f"### {captions.get(key, key)}", "", f"![{key}]({figures[key]})", ""]
+        if key in notes:
+            lines += [notes[key], ""]
     if not ec.get("figures", True):
         lines += ["Not drawn (`--no-figures`).", ""]
     sweep = summary.get("sweep")

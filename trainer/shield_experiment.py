@@ -89,8 +89,11 @@ def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: Trai
 
 def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
                            ) -> dict[str, Any]:
-    """Per variant: calibrated share, served tau and margin, leak rate, over-blocking, and
-    the fall rate of each controller from each start set."""
+    """Per variant: calibrated share, and over the calibrated seeds (the ones that serve
+    their chosen candidate) the served tau and margin, leak rate, over-blocking and the
+    falls of each controller from each start set; a seed whose calibration failed serves
+    every action blocked, and its best failing candidate is listed apart (`failed`), not
+    mixed into what the served shields did."""
     rule = cfg.calibration_rule().to_json()
     out: dict[str, Any] = {"episodes": cfg.closed_loop_episodes,
                            "calibration_episodes": cfg.calibration_episodes,
@@ -98,19 +101,25 @@ def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
                            "rule": rule["rule"], "variants": {}}
     for v in sorted({r["variant"] for r in rows}):
         vr = [r for r in rows if r["variant"] == v]
+        served = [r for r in vr if r["calibrated"]]
         entry: dict[str, Any] = {
             "seeds": [r["seed"] for r in vr],
-            "calibrated": int(sum(r["calibrated"] for r in vr)), "of": len(vr),
+            "calibrated": len(served), "of": len(vr),
             # Without an exact truth there is no leak rate, over-blocking or IoU (n = 0).
-            **{key: describe([r[key] for r in vr if r.get(key) is not None])
+            **{key: describe([r[key] for r in served if r.get(key) is not None])
                for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},
+            "failed": [{key: r.get(key) for key in ("seed", "threshold", "margin", "leak_rate",
+                                                    "over_blocking")}
+                       | {"falls": int(sum(r[k] for k in r if k.startswith("falls_"))),
+                          "episodes": int(sum(r[k] for k in r if k.startswith("episodes_")))}
+                       for r in vr if not r["calibrated"]],
             "per_seed": vr,
         }
         for key in [k for k in vr[0] if k.startswith("falls_")]:
-            n = sum(r[key.replace("falls_", "episodes_")] for r in vr)
-            entry[key] = {"falls": int(sum(r[key] for r in vr)), "episodes": int(n),
-                          "rate": sum(r[key] for r in vr) / n if n else 0.0,
-                          "most_in_one_seed": int(max(r[key] for r in vr))}
+            n = sum(r[key.replace("falls_", "episodes_")] for r in served)
+            entry[key] = {"falls": int(sum(r[key] for r in served)), "episodes": int(n),
+                          "rate": sum(r[key] for r in served) / n if n else 0.0,
+                          "most_in_one_seed": int(max((r[key] for r in served), default=0))}
         out["variants"][v] = entry
     return out
 

@@ -2,8 +2,9 @@
 
 Importing `trainer` (or this package) registers them, each with its episode
 length as ``max_episode_steps`` and, as ``reward_threshold``, the return at which a
-controller counts as having converged: the paper's 195 of the pendulum's 200 survival
-steps (its Figure 4), and the same share of the tank's 200.
+controller counts as having converged: 195 of the pendulum's 200 survival steps (our
+level: the paper's Figure 4 shows convergence but names none), and the same share of the
+tank's 200.
 """
 
 from gymnasium.envs.registration import register, registry
