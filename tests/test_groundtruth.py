@@ -84,6 +84,37 @@ def test_monotonicity_violation_raises() -> None:
         check_monotonicity(PARAMS, 2.0)  # cos < 0 inside the strip
 
 
+def test_physics_the_rules_are_incomplete_for_get_no_truth(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # With dt 0.3 the bar swings across the strip in a step or two and the dead rules miss
+    # doomed states: before, they were served as the exact truth's viable states (38% of
+    # the grid), so IoU, leak rate and over-blocking were computed against a wrong set.
+    from dataclasses import replace
+
+    from trainer.evaluation import closed_loop_setup
+    from trainer.system import pendulum_spec
+
+    coarse = replace(PARAMS, dt=0.3)
+    with pytest.raises(ValueError, match=r"not proven for these physics .*dt 0.3"):
+        compute_ground_truth(coarse)
+    # One such state, searched exhaustively on the same physics (equal states merged):
+    # every path falls.
+    th0, om0 = 0.0, -0.075
+    assert viable(th0, om0, coarse)  # what the rules say
+    th, om = np.array([th0]), np.array([om0])
+    for _ in range(12):
+        nxt = [dynamics(th, om, np.int64(a), coarse) for a in (0, 1)]
+        both = np.unique(np.stack([np.concatenate([c[0] for c in nxt]),
+                                   np.concatenate([c[1] for c in nxt])], axis=1), axis=0)
+        th, om = both[np.abs(both[:, 0]) < LIMIT].T
+    assert th.size == 0  # no sequence of 12 actions keeps it up
+    with caplog.at_level("WARNING", logger="trainer.evaluation"):
+        rollouts, truth, grid = closed_loop_setup(pendulum_spec(), coarse)
+    assert rollouts is not None and truth is None and grid is None  # rollouts alone judge
+    assert "judged by closed-loop rollouts alone" in caplog.text
+    compute_ground_truth(replace(PARAMS, dt=0.2))  # proven (certified on the region)
+
+
 # --- hand-checked states ---------------------------------------------------------
 
 

@@ -9,6 +9,7 @@ Q(s, Upright, a) <= threshold; every action of a state out of the domain).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from typing import Any
@@ -38,6 +39,8 @@ from trainer.groundtruth import (
 )
 from trainer.registry import System, is_the_pendulum, system_of
 from trainer.system import SystemSpec
+
+log = logging.getLogger(__name__)
 
 SAFE_LOCATION = "Upright"
 CLOSED_LOOP_REFINEMENT = 4
@@ -119,13 +122,19 @@ def closed_loop_setup(
     come from `trainer.registry.system_of`: the hooks of `loaded` (a system file the
     user gave), else of the bundled system of that name, else the checkpoint's env.
     Raises ValueError naming the system when it has neither a simulator nor a truth
-    here, or when `loaded` is another system.
+    here, or when `loaded` is another system. Pendulum physics for which the exact truth
+    is not proven (`trainer.groundtruth.proof_problem`) get none, and a warning: their
+    masks are judged by rollouts alone, as a system without a truth hook.
     """
     if is_the_pendulum(spec):
         defaults = PendulumParams()
         params = replace(params or defaults, start_range=defaults.start_range,
                          start_omega_range=defaults.start_omega_range)
-        gt = pendulum_ground_truth(params)
+        try:
+            gt = pendulum_ground_truth(params)
+        except ValueError as e:
+            log.warning("%s: judged by closed-loop rollouts alone", e)
+            return PendulumRollouts(params), None, None
         return PendulumRollouts(params), exact_truth(gt), gt
     system = system_of(spec, loaded)
     rollouts, truth = system.rollouts(), system.truth()

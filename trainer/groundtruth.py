@@ -70,9 +70,18 @@ Method and proof
 
 ``tests/test_groundtruth.py`` checks the certificate (zero counterexamples,
 every non-dead state certified, infinitely) on a coarse grid and compares the
-dead rules with an exhaustive search over action sequences. All of this holds
+dead rules with an exhaustive search over action sequences. The rules are
+complete only for physics that cannot swing the bar across much of the strip in
+one step (with the default masses and force, up to ``dt`` about 0.25): every
+truth computed is checked (:func:`proof_problem`), and one of other physics
+than the defaults is certified on the default region first; a truth that fails
+is refused, not served as exact. All of this holds
 in exact arithmetic; the rollouts are evaluated in float64, so only states
 within rounding distance (~1e-12) of the kernel's boundary could be misjudged.
+The Gymnasium env judges its float32 observation: a next angle within ~1e-8 rad
+below the limit that float32 rounds up to it is Fallen here and not there, so
+against the env the truth errs on the safe side by that much (it blocks, never
+hides a leak).
 
 Everything is vectorised over states with numpy: loops run over time steps
 only, on compacted arrays of the still-running elements.
@@ -557,11 +566,45 @@ def compute_ground_truth(
 
     ``blocked[i, j, a]`` is "``dynamics(theta_i, omega_j, a)`` is not viable",
     so ``q_star`` is -1 exactly where eq. 15 should mask. Results are cached
-    per ``(params, region, limit, horizon)`` for the life of the process.
+    per ``(params, region, limit, horizon)`` for the life of the process. Raises
+    ValueError where the verdicts are not proven exact for `params`
+    (:func:`proof_problem`, :func:`check_monotonicity`).
     """
     return _compute_cached(
         params or PendulumParams(), region or Region(), float(limit), int(horizon)
     )
+
+
+_DYNAMICS = ("mass", "length", "gravity", "force", "dt")
+"""The PendulumParams fields the step reads (the others: starts, episode length, bounds)."""
+
+
+def proof_problem(params: PendulumParams, limit: float, horizon: int,
+                  state_viable: np.ndarray, blocked: np.ndarray) -> str | None:
+    """Why the dead rules' verdicts for `params` are not proven exact (None: they are).
+
+    A viable state must have an action whose successor is viable, and a state that is
+    not must have none: a grid state the rules let pass with both successors dead is a
+    counterexample to their completeness (`certify`'s first step, on every state of the
+    grid). Physics other than the defaults are certified on the default region as well,
+    the proof the tests give for the defaults."""
+    broken = int((state_viable & blocked.all(axis=-1)).sum())
+    if not broken and any(getattr(params, f) != getattr(PendulumParams(), f)
+                          for f in _DYNAMICS):
+        broken = _certified(params, limit, horizon).n_counterexamples
+    if not broken:
+        return None
+    said = ", ".join(f"{f} {getattr(params, f):g}" for f in _DYNAMICS)
+    return (f"the pendulum's exact truth is not proven for these physics ({said}): "
+            f"{broken} states the dead rules let pass have no surviving path, so the rules "
+            "are incomplete here (a step that swings the bar across the strip: a smaller "
+            "dt, or a weaker force, keeps them exact); no exact truth judges this plant")
+
+
+@functools.lru_cache(maxsize=16)
+def _certified(params: PendulumParams, limit: float, horizon: int) -> CertificateReport:
+    states = Region().states()
+    return certify(states, horizon, params, limit)
 
 
 @functools.lru_cache(maxsize=16)
@@ -577,6 +620,9 @@ def _compute_cached(
     for action in (LEFT, RIGHT):
         th1, om1 = dynamics(th, om, np.int64(action), params)
         blocked[..., action] = ~viable(th1, om1, params, limit, horizon)
+    problem = proof_problem(params, limit, horizon, state_viable, blocked)
+    if problem is not None:
+        raise ValueError(problem)
     for arr in (theta, omega, state_viable, blocked):
         arr.setflags(write=False)
     logger.debug(
