@@ -44,7 +44,7 @@ USER 10001:10001
 EXPOSE 8000
 
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
-    CMD ["python", "-m", "service.healthcheck"]
+    CMD ["python", "-P", "-m", "service.healthcheck"]
 
 # No --host here: a flag would override SAFETY_ESTIMATOR_HOST, which the ENV above sets.
 CMD ["safety-estimator", "serve"]

@@ -81,6 +81,8 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
         state = obs.tolist()
         answer = client.mask(state, location)
         stats.versions.append(answer.model_version)
+        if step == 0 and answer.vouched is None and client.model().get("vouched") is False:
+            say_nothing_vouches(client.base_url, answer)  # a service whose answers do not say
         if answer.vouched is False:
             stats.unvouched += 1
             if vouched is not False:

@@ -14,19 +14,26 @@ import sys
 import urllib.error
 import urllib.request
 
-from service import ENV_PREFIX
+from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX
 
 WILDCARDS = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1", "[::]": "::1"}
 """Interfaces that bind every address, and the loopback address a probe asks them on."""
 TIMEOUT_S = 2.0
 
 
+def _setting(environ: dict[str, str], name: str, default: object) -> str:
+    """A setting's variable as the service reads it (pydantic-settings: names of any case)."""
+    wanted = f"{ENV_PREFIX}{name}".upper()
+    found = [v for k, v in environ.items() if k.upper() == wanted]
+    return (found[-1] if found else str(default)).strip()
+
+
 def probe_url(environ: dict[str, str]) -> str:
     """Where the readiness route of a service started with `environ` answers; ValueError
     where no fixed address can be said."""
-    host = environ.get(f"{ENV_PREFIX}HOST", "127.0.0.1").strip()
+    host = _setting(environ, "HOST", DEFAULT_HOST)
     host = WILDCARDS.get(host, host).strip("[]")
-    port = environ.get(f"{ENV_PREFIX}PORT", "8000").strip()
+    port = _setting(environ, "PORT", DEFAULT_PORT)
     if not port.isdigit() or not 0 < int(port) <= 65535:
         raise ValueError(f"{ENV_PREFIX}PORT={port!r}: a probe needs a fixed port in 1..65535 "
                          "(0 is any free port, which only the service knows)")
@@ -39,8 +46,10 @@ def main(environ: dict[str, str] | None = None) -> int:
     except ValueError as e:
         print(f"not ready: {e}", file=sys.stderr)
         return 1
+    # No proxy: an HTTP_PROXY in the container's environment must not carry a loopback probe.
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     try:
-        with urllib.request.urlopen(url, timeout=TIMEOUT_S) as answer:  # noqa: S310 (http)
+        with opener.open(url, timeout=TIMEOUT_S) as answer:
             answer.read()
     except urllib.error.HTTPError as e:  # 503: the body says why
         print(f"not ready ({url}): {e.code} {e.read()[:500].decode(errors='replace')}",

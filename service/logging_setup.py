@@ -26,10 +26,11 @@ def _time(record: logging.LogRecord) -> str:
     return dt.datetime.fromtimestamp(record.created, dt.UTC).isoformat(timespec="milliseconds")
 
 
-_SECRET_PARAM = re.compile(r"(?i)([?&][^=&#\s]*(?:token|auth|key|secret|pass)[^=&#\s]*=)"
-                           r"[^&#\s\"]*")
-"""A query parameter that may carry a credential (`?token=...`): uvicorn's WebSocket lines
-log the path with its query whatever the access-log setting."""
+_SECRET_PARAM = re.compile(
+    r"(?i)([?&][^=&#\s]*(?:token|auth|key|secret|pass|jwt|bearer|sig|session|cred)"
+    r"[^=&#\s]*=)[^&#\s\"]*")
+"""A query parameter that may carry a credential (`?token=...`) in a logged path."""
+_QUERY = re.compile(r"\?[^\s\"]*")
 
 
 class UvicornRecords(logging.Filter):
@@ -43,13 +44,20 @@ class UvicornRecords(logging.Filter):
         if not record.name.startswith("uvicorn"):
             return True
         if isinstance(record.args, tuple) and record.args:
-            record.args = tuple(_SECRET_PARAM.sub(r"\1<redacted>", a)
-                                if isinstance(a, str) and "?" in a else a for a in record.args)
+            # The stream takes no query at all: a WebSocket line loses all of it (uvicorn
+            # logs it whatever the access-log setting); another line, what looks secret.
+            ws = isinstance(record.msg, str) and '"WebSocket %s"' in record.msg
+            record.args = tuple(
+                (_QUERY.sub("?<redacted>", a) if ws else _SECRET_PARAM.sub(r"\1<redacted>", a))
+                if isinstance(a, str) and "?" in a else a for a in record.args)
         if record.msg == "Invalid UTF-8 sequence received from client.":
             record.levelno, record.levelname = logging.WARNING, "WARNING"
             record.exc_info, record.exc_text = None, None
             record.msg = "closed a WebSocket (1007) whose text frame was not UTF-8"
         return True
+
+
+UVICORN_RECORDS = UvicornRecords()
 
 
 class JsonFormatter(logging.Formatter):
@@ -82,7 +90,6 @@ def configure_logging(level: str = "INFO", json_lines: bool = False) -> None:
     """Send every log record (ours and uvicorn's) to stderr in one format."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter() if json_lines else TextFormatter())
-    handler.addFilter(UvicornRecords())
     root = logging.getLogger()
     root.handlers = [handler]
     root.setLevel(level)
@@ -90,3 +97,5 @@ def configure_logging(level: str = "INFO", json_lines: bool = False) -> None:
         lg = logging.getLogger(name)
         lg.handlers = []
         lg.propagate = True
+        # On the loggers that make the records: every handler gets them redacted.
+        lg.addFilter(UVICORN_RECORDS)

@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import logging
 from pathlib import Path
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -116,13 +117,16 @@ def bounded_pong_protocol(backlog_bytes: int) -> type | str:
             WebSocketsSansIOProtocol,
         )
     except ImportError:  # pragma: no cover  (an older uvicorn)
+        log.warning("this uvicorn has no sans-I/O WebSocket protocol: the stream's pongs are "
+                    "not bounded (a peer that pings and never reads grows the memory)")
         return "auto"
 
     class BoundedPongProtocol(WebSocketsSansIOProtocol):
-        def handle_ping(self) -> None:
+        # Whatever the release passes it (some pass the ping frame, some nothing).
+        def handle_ping(self, *args: Any, **kwargs: Any) -> None:
             if self.transport.is_closing():
                 return  # dropped below: nothing more is written
-            super().handle_ping()
+            super().handle_ping(*args, **kwargs)
             if self.transport.get_write_buffer_size() > backlog_bytes:
                 log.warning("dropping a WebSocket whose peer sends pings and reads none of "
                             "the pongs (over %d bytes unsent)", backlog_bytes)

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service import ENV_PREFIX
+from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX
 from service.schemas import PUBLISH_EVERY_MAX, UPDATES_PER_TRANSITION_MAX
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
@@ -33,8 +33,8 @@ class Settings(BaseSettings):
     checkpoint: Path | None = Field(
         None, description="checkpoint to serve; empty: the bundled default checkpoint"
     )
-    host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 in a container)")
-    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    host: str = Field(DEFAULT_HOST, description="interface to bind (0.0.0.0 in a container)")
+    port: int = Field(DEFAULT_PORT, ge=0, le=65535, description="TCP port (0: any free port)")
     data_dir: Path = Field(
         Path("data"), description="durable state: transition log, written checkpoints"
     )
@@ -126,10 +126,10 @@ class Settings(BaseSettings):
         "FULL", description="SQLite synchronous mode of the log (FULL survives power loss)"
     )
     log_check_s: float = Field(
-        60.0, gt=0.0, le=86400.0,
+        300.0, gt=0.0, le=86400.0,
         description="seconds between two integrity checks of the transition log's file "
-                    "(SQLite quick_check, on a reader's connection): a file damaged in place "
-                    "stops the writes, as a deleted one does")
+                    "(SQLite quick_check, on a reader's connection; it reads the whole "
+                    "file): a file damaged in place stops the writes, as a deleted one does")
     compute_threads: int = Field(
         1, ge=1, description="BLAS and torch threads; 1 leaves the cores to requests"
     )

@@ -133,19 +133,22 @@ class ServiceMaskSource:
                           explain=partial(list, doc["reason"]) if outside.any() else None)
 
     def _parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
-        """The answers for `states`, `max_states` at a time, all from one checkpoint: where
-        a reload or restart came between two of them (one query's masks would be of two
-        checkpoints, judged by the last one's bounds), the whole query is asked again."""
+        """The answers for `states`, `max_states` at a time, all from one checkpoint served
+        one way: where a reload or restart came between two of them (one query's masks
+        would be of two checkpoints, judged by the last one's bounds), or what vouches for
+        the mask changed (a version that vouches for nothing beside one that does), the
+        whole query is asked again."""
         for _ in range(ASKS):
             parts = [self._ask(states[i:i + self.max_states],
                                locs if len(locs) == 1 else locs[i:i + self.max_states])
                      for i in range(0, max(1, states.shape[0]), self.max_states)]
-            if len({p.get("base_sha256") for p in parts}) == 1:
+            if len({(p.get("base_sha256"), p.get("vouched"), p.get("threshold"))
+                    for p in parts}) == 1:
                 return parts
         raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "
                            f"{ASKS} times while a query of {states.shape[0]} states was "
-                           "asked in parts: no answer came from one checkpoint; ask again "
-                           "once it is settled")
+                           "asked in parts: no answer came from one checkpoint served one "
+                           "way; ask again once it is settled")
 
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs

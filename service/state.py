@@ -166,6 +166,21 @@ def load_start_checkpoint(settings: Settings) -> Checkpoint:
         raise StartupError(f"cannot serve checkpoint: {e}") from e
 
 
+def _remove_unfinished_writes(settings: Settings) -> None:
+    """The data dir is this process's now (the log's lock): what a killed checkpoint write
+    left goes. Best effort: a checkpoints/ that cannot be read or cleaned (a file there, a
+    read-only mount) is said, and stops nothing."""
+    try:
+        removed = remove_unfinished_writes(settings.checkpoints_dir)
+    except OSError as e:
+        log.warning("could not look for unfinished checkpoint writes in checkpoints/: %s",
+                    e.strerror or e)
+        return
+    if removed:
+        log.warning("removed %d unfinished checkpoint writes from checkpoints/ (a process "
+                    "was killed while writing them): %s", len(removed), ", ".join(removed))
+
+
 def start_service(settings: Settings, auth: Auth) -> Service:
     """Load, open, replay, start; raises StartupError with the reason. `auth` is the app's
     (the start-up log says what it allows)."""
@@ -183,12 +198,13 @@ def start_service(settings: Settings, auth: Auth) -> Service:
     except OSError as e:  # the data dir is a file, cannot be made, is not writable...
         raise StartupError(f"cannot use the data dir {settings.data_dir} "
                            f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
-    # The data dir is this process's now (the log's lock): what a killed write left goes.
-    if removed := remove_unfinished_writes(settings.checkpoints_dir):
-        log.warning("removed %d unfinished checkpoint writes from checkpoints/ (a process "
-                    "was killed while writing them): %s", len(removed), ", ".join(removed))
-    learner = Learner(settings, store, transition_log)
-    learner.start(checkpoint)
+    try:  # from here a start that fails leaves the log closed and the data dir free
+        _remove_unfinished_writes(settings)
+        learner = Learner(settings, store, transition_log)
+        learner.start(checkpoint)
+    except BaseException:
+        transition_log.close()
+        raise
     is_default = checkpoint.path is not None and settings.checkpoint is None \
         and checkpoint.path == default_checkpoint_path()
     log.info("service started", extra={

@@ -78,6 +78,8 @@ OLD_VERSIONS = (1, 2)
 _ADDED_COLUMNS = (("scope", "TEXT"), ("forget", "INTEGER"))
 """The quarantine columns that versions after 1 added, in order."""
 DB_NAME = "transitions.sqlite3"
+CHECK_FAILURES = 3
+"""Integrity checks in a row that cannot read the file before the log counts as broken."""
 IDLE_CHECK_S = 1.0
 """How often an idle writer looks whether the log's files are still those it opened."""
 PROBE_EVERY_S = 0.25
@@ -210,7 +212,9 @@ def _said(e: BaseException) -> str:
 
 
 def _damaged(e: BaseException) -> bool:
-    return getattr(e, "sqlite_errorcode", None) in _DAMAGED
+    # An extended code (SQLITE_CORRUPT_INDEX is 779) carries its primary one in its low byte.
+    code = getattr(e, "sqlite_errorcode", None)
+    return isinstance(code, int) and code & 0xFF in _DAMAGED
 
 
 def integrity_problem(conn: sqlite3.Connection) -> str | None:
@@ -387,7 +391,7 @@ class TransitionLog:
     """The log of one data dir: open() it, append() batches, read with reader()."""
 
     def __init__(self, directory: Path, layout: Layout, synchronous: str = "FULL",
-                 check_every_s: float = 60.0) -> None:
+                 check_every_s: float = 300.0) -> None:
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         if not check_every_s > 0:
@@ -395,7 +399,11 @@ class TransitionLog:
         self.check_every_s = check_every_s
         """How often the checker thread runs `integrity_problem` on the open log."""
         self._checker: threading.Thread | None = None
+        self._checking: sqlite3.Connection | None = None
+        """The checker's connection while a check runs (`close` interrupts it)."""
         self._stopping = threading.Event()
+        self.checks = 0
+        """Integrity checks completed since the log opened."""
         self.directory = Path(directory)
         self.path = self.directory / DB_NAME
         self.layout = layout
@@ -444,6 +452,10 @@ class TransitionLog:
         conn: sqlite3.Connection | None = None
         try:
             conn = _connect(self.path)
+            # Before anything is written into it: a damaged file is left as it was found.
+            if (problem := integrity_problem(conn)) is not None:
+                raise LogError(f"{self.path}: the transition log is damaged (SQLite's "
+                               f"quick_check: {problem}): {_damaged_remedy(self.path)}")
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if str(mode).lower() != "wal":
                 raise LogError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
@@ -452,9 +464,6 @@ class TransitionLog:
             conn.execute("PRAGMA journal_size_limit = -1")
             conn.executescript(SCHEMA)
             self._check_meta(conn)
-            if (problem := integrity_problem(conn)) is not None:
-                raise LogError(f"{self.path}: the transition log is damaged (SQLite's "
-                               f"quick_check: {problem}): {_damaged_remedy(self.path)}")
             row = conn.execute("SELECT coalesce(max(seq), 0), count(*) FROM transitions").fetchone()
             used = conn.execute(
                 "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
@@ -495,6 +504,9 @@ class TransitionLog:
             return
         self._closed = True
         self._stopping.set()
+        checking = self._checking
+        if checking is not None:  # a check under way stops at once: it holds up no stop
+            checking.interrupt()
         self._queue.put(_STOP)
         if self._thread is not None:
             self._thread.join()
@@ -766,16 +778,30 @@ class TransitionLog:
         sees a file deleted, replaced or cut, not one written over in place (a stray
         writer, a failing disk): rows acknowledged into it may no longer read back, so a
         finding breaks the log as those do."""
+        failed = 0  # checks in a row that could not read the file
         while not self._stopping.wait(self.check_every_s) and self.broken is None:
             try:
                 conn = _connect_existing(self.path)
+                self._checking = conn
                 try:
                     problem = integrity_problem(conn)
                 finally:
+                    self._checking = None
                     conn.close()
-            except sqlite3.Error as e:  # cannot even look (the file is gone: the writer says)
-                log.warning("transition log integrity check could not run: %s", e)
+            except sqlite3.Error as e:
+                if self._stopping.is_set():
+                    return  # interrupted by close()
+                failed += 1
+                # A file that is gone breaks the log at the writer's next look (a second);
+                # one that cannot be read, check after check (an I/O error), breaks here.
+                if failed >= CHECK_FAILURES:
+                    self._break(f"{self.path.name} in the data dir could not be read by "
+                                f"{failed} integrity checks in a row ({e})")
+                elif failed == 1:
+                    log.warning("transition log integrity check could not run: %s", e)
                 continue
+            failed = 0
+            self.checks += 1
             if problem is not None:
                 self._break(f"{self.path.name} in the data dir fails SQLite's integrity check "
                             f"({problem}): rows it acknowledged may no longer read back")
@@ -860,8 +886,6 @@ class TransitionLog:
             try:
                 self._commit(group)
             except Exception as e:  # never let the writer die: fail this group only
-                if _damaged(e):
-                    self._break(f"{self.path.name} in the data dir is damaged ({e})")
                 self._failed(e, sum(_size(req.batch) for req in group))
                 err = LogError(f"could not commit to the transition log: {_said(e)}",
                                _no_space(e))
@@ -871,7 +895,10 @@ class TransitionLog:
 
     def _failed(self, e: BaseException, size: int = 0, probe: bool = False) -> None:
         """A write of `size` bytes failed (0: not one of the SQLite file's); a `probe`'s
-        failure counts only when it says something new."""
+        failure counts only when it says something new. One that SQLite says found the file
+        damaged breaks the log."""
+        if _damaged(e):
+            self._break(f"{self.path.name} in the data dir is damaged ({e})")
         full = _no_space(e)
         error = "no space left on the data dir's device" if full else _said(e)
         if probe and error == self.write_error:

@@ -123,6 +123,26 @@ def test_the_findings_give_each_comparison_one_sign(run: Path) -> None:
             assert (change < 0) == (pct < 0), line
 
 
+def test_the_findings_say_what_comes_once_exploration_is_over(run: Path) -> None:
+    import copy
+
+    from trainer.report import findings
+
+    summary = _summary(run)
+    late = {v: s["violation_episodes_after_exploration"]
+            for v, s in summary["variants"].items()}
+    assert all(d["from_episode"] == 21 for d in late.values())  # the quick run: 20 episodes
+    # A run whose models never fell, exploration over from episode 1 (before, max() of
+    # nothing raised, and no report could be written).
+    none = copy.deepcopy(summary)
+    none["experiment_config"]["episodes"] = 20
+    for s in none["variants"].values():
+        s["violation_episodes"]["mean"] = 0.0
+        s["violation_episodes_after_exploration"].update(from_episode=1, mean=0.0, max=0)
+    said = [f for f in findings(none) if f.startswith("From episode 1,")]
+    assert len(said) == 1 and "DQN 0.0 (max 0)" in said[0], said
+
+
 def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
     from trainer import load_checkpoint
 

@@ -77,7 +77,8 @@ def test_image_promises() -> None:
     last = dict(ins)
     assert first["FROM"] == "python:3.11-slim"
     assert last["USER"] not in ("root", "0", "0:0")
-    assert '["python", "-m", "service.healthcheck"]' in last["HEALTHCHECK"]
+    # -P: the working directory (the writable /data volume) is not on the module path.
+    assert '["python", "-P", "-m", "service.healthcheck"]' in last["HEALTHCHECK"]
     assert '"/data"' in last["VOLUME"] and "SAFETY_ESTIMATOR_DATA_DIR=/data" in " ".join(
         a for w, a in ins if w == "ENV")
     assert "8000" in last["EXPOSE"]
@@ -98,6 +99,7 @@ def test_image_promises() -> None:
     ({"HOST": "10.1.2.3"}, "http://10.1.2.3:8000/health/ready"),  # not on the loopback
     ({"HOST": "::"}, "http://[::1]:8000/health/ready"),
     ({"HOST": "fd00::7"}, "http://[fd00::7]:8000/health/ready"),
+    ({"host": "10.0.0.9", "Port": "81"}, "http://10.0.0.9:81/health/ready"),  # any case
 ])
 def test_the_health_probe_asks_where_the_settings_make_the_service_listen(
         env: dict[str, str], url: str) -> None:
@@ -105,10 +107,12 @@ def test_the_health_probe_asks_where_the_settings_make_the_service_listen(
     # service moved to one interface by `docker run -e` was reported unhealthy.
     from service.healthcheck import probe_url
 
-    assert probe_url({f"SAFETY_ESTIMATOR_{k}": v for k, v in env.items()}) == url
+    assert probe_url({f"safety_estimator_{k}" if k.islower() else f"SAFETY_ESTIMATOR_{k}": v
+                      for k, v in env.items()}) == url
 
 
-def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[str],
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     import http.server
     import threading
 
@@ -132,6 +136,10 @@ def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[s
     server = http.server.HTTPServer(("127.0.0.1", 0), Ready)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
+        # A proxy in the environment is not asked (none listens there: it would fail).
+        monkeypatch.setenv("http_proxy", f"http://127.0.0.1:{free_port()}")
+        monkeypatch.delenv("no_proxy", raising=False)
+        monkeypatch.delenv("NO_PROXY", raising=False)
         env = {"SAFETY_ESTIMATOR_PORT": str(server.server_port)}
         assert main(env) == 0
         assert main(env) == 1 and "503" in (err := capsys.readouterr().err) and (

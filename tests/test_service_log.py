@@ -402,7 +402,8 @@ def test_handoff_continues_from_the_learner_or_stops_at_a_gap() -> None:
 def _write_over_pages(path: Path, pages: range) -> None:
     """What a stray writer or a failing disk does: pages of the file overwritten in place
     (same inode, same size)."""
-    size = sqlite3.connect(path).execute("PRAGMA page_size").fetchone()[0]
+    with contextlib.closing(sqlite3.connect(path)) as db:
+        size = db.execute("PRAGMA page_size").fetchone()[0]
     with open(path, "r+b") as f:
         for page in pages:
             f.seek(page * size)
@@ -418,7 +419,7 @@ def test_a_log_written_over_in_place_is_broken_and_refused_at_the_next_start(
     try:
         for k in range(20):
             tl.append_sync(batch(1000, seed=k))
-        with sqlite3.connect(tl.path) as db:  # the rows into the file itself, WAL kept
+        with contextlib.closing(sqlite3.connect(tl.path)) as db:  # rows into the file, WAL kept
             db.execute("PRAGMA wal_checkpoint(PASSIVE)")
         pages = tl.path.stat().st_size // 4096
         assert tl.broken is None and pages > 20
@@ -442,10 +443,23 @@ def test_the_integrity_check_of_a_sound_log_finds_nothing_while_it_is_written(
     try:
         for k in range(200):
             tl.append_sync(batch(50, seed=k))
+        wait_until(lambda: tl.checks >= 3)  # it did run, while and after rows were written
         assert tl.broken is None and tl.count == 10_000
     finally:
         tl.close()
-    assert not tl._checker.is_alive()  # close() stops it
+    assert tl._checker is not None and not tl._checker.is_alive()  # close() stops it
+
+
+def test_a_damaged_index_is_damage_too() -> None:
+    # SQLite names a damaged index by an extended code (779, SQLITE_CORRUPT_INDEX): before,
+    # only the primary code 11 broke the log.
+    from service.transition_log import _damaged
+
+    class Damaged(sqlite3.DatabaseError):
+        sqlite_errorcode = 779
+
+    assert _damaged(Damaged("database disk image is malformed"))
+    assert not _damaged(sqlite3.OperationalError("database is locked"))
 
 
 def test_closed_log_refuses(tmp_path: Path) -> None:

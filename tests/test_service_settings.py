@@ -83,10 +83,16 @@ def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setenv("SAFETY_ESTIMATOR_MAX_BODY_BYTES", "65536")
     root = logging.getLogger()
     handlers, level = root.handlers[:], root.level
+    # What configure_logging sets on uvicorn's loggers, given back after (no leak).
+    theirs = {name: (lg, lg.handlers[:], lg.filters[:], lg.propagate) for name in
+              ("uvicorn", "uvicorn.error", "uvicorn.access")
+              for lg in [logging.getLogger(name)]}
     try:
         service_main.serve(["--host", "127.0.0.1", "--port", "8124"])
     finally:
         root.handlers, root.level = handlers, level
+        for lg, hs, fs, prop in theirs.values():
+            lg.handlers, lg.filters, lg.propagate = hs, fs, prop
     assert seen["host"] == "127.0.0.1" and seen["port"] == 8124
     assert seen["ws_max_size"] == 2 * 65536 and seen["log_config"] is None
     assert seen["ws_per_message_deflate"] is False  # no inflating of compression bombs
@@ -172,6 +178,35 @@ def test_a_start_removes_what_killed_checkpoint_writes_left(tmp_path: Path,
         pass
     assert not left.exists() and writing.exists() and all(f.exists() for f in mine)
     assert "removed 1 unfinished checkpoint writes" in caplog.text and left.name in caplog.text
+    # A checkpoints/ that cannot be looked into stops nothing (it is said).
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "checkpoints").write_text("not a folder")
+    with TestClient(create_app(Settings(checkpoint=ck, data_dir=other))) as c:
+        assert c.get("/health/ready").status_code == 200
+    assert "could not look for unfinished checkpoint writes" in caplog.text
+
+
+def test_a_start_that_fails_after_the_log_opened_leaves_the_data_dir_free(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from service.learner import Learner
+
+    ck = tmp_path / "ck.safetensors"
+    make_checkpoint(ck)
+    settings = Settings(checkpoint=ck, data_dir=tmp_path / "data")
+
+    def fails(self: Learner, checkpoint: object) -> None:
+        raise StartupError("the learner did not start")
+
+    monkeypatch.setattr(Learner, "start", fails)
+    with pytest.raises(StartupError, match="did not start"), TestClient(create_app(settings)):
+        pass
+    assert not [t for t in threading.enumerate() if t.name.startswith("transition-log")]
+    monkeypatch.undo()
+    with TestClient(create_app(settings)) as c:  # not "in use by another service process"
+        assert c.get("/health/ready").status_code == 200
 
 
 def test_log_formats() -> None:
@@ -206,9 +241,14 @@ def test_uvicorns_records_carry_no_credential_and_no_client_made_traceback() -> 
         return record
 
     line = said("uvicorn.error", '%s - "WebSocket %s" 403',
-                ("127.0.0.1:5", "/v1/stream?access_token=w-SECRET&n=3&api_key=k-SECRET"))
+                ("127.0.0.1:5", "/v1/stream?t=w-SECRET&n=3"))
     text = TextFormatter().format(line)
-    assert "SECRET" not in text and "n=3" in text and "access_token=<redacted>" in text
+    assert "SECRET" not in text and "/v1/stream?<redacted>" in text  # the stream takes none
+    access = said("uvicorn.access", '%s - "%s %s HTTP/%s" %d',
+                  ("127.0.0.1:5", "POST", "/v1/transitions?batch_id=b-7&api_key=k-SECRET",
+                   "1.1", 200))
+    text = TextFormatter().format(access)
+    assert "SECRET" not in text and "batch_id=b-7" in text and "api_key=<redacted>" in text
     utf8 = said("uvicorn.error", "Invalid UTF-8 sequence received from client.", (), exc=True)
     assert utf8.levelname == "WARNING" and utf8.exc_info is None
     assert "Traceback" not in TextFormatter().format(utf8)

@@ -855,6 +855,17 @@ def test_a_query_in_parts_is_answered_by_one_checkpoint() -> None:
     source.query(np.zeros((7, 2)), "Upright")
     assert service.sizes == [3, 3, 1, 3, 3, 1] and source._base == "b" * 64
 
+    class UnvouchedBetweenParts(_Model):  # a replace-mode version between two parts
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            if len(self.sizes) == 1:
+                self.version, self.vouched, self.threshold = 2, False, 1.0
+            return super().masks(states, where, threshold)
+
+    service = UnvouchedBetweenParts()
+    source = ServiceMaskSource(service, max_states=3)  # type: ignore[arg-type]
+    source.query(np.zeros((7, 2)), "Upright")
+    assert service.sizes == [3, 3, 1, 3, 3, 1]  # asked again: all parts of version 2
+
     class Flapping(_Model):  # never settles: refused, not mixed
         def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
             self.base = "ab"[len(self.sizes) % 2] * 64

@@ -673,8 +673,9 @@ def _against_the_paper(summary: dict[str, Any]) -> list[str]:
         said = ", ".join(f"{NAMES.get(k, k)} {_f(d['mean'])} (max {_f(d['max'], 0)})"
                          for k, d in late.items())
         total = ", ".join(f"{_f(v[k]['violation_episodes']['mean'])}" for k in late)
-        share = max(d["mean"] / v[k]["violation_episodes"]["mean"]
-                    for k, d in late.items() if v[k]["violation_episodes"]["mean"]) if late else 0.0
+        share = max((d["mean"] / v[k]["violation_episodes"]["mean"]
+                     for k, d in late.items() if v[k]["violation_episodes"]["mean"]),
+                    default=0.0)
         out.append(f"From episode {first}, once exploration is over, the violation episodes "
                    f"per seed are: {said}, of {total} in all" + (
                        ": the counts above are made while the controller still explores "
