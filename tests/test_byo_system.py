@@ -24,7 +24,7 @@ from service.testing import ServerProcess
 from trainer import load_checkpoint
 from trainer.cli import main
 from trainer.closed_loop import random_controller, shielded_rollouts
-from trainer.registry import load_system
+from trainer.registry import bundled_path, load_system
 
 ENV_MODULE = textwrap.dedent('''
     """A cart on a rail (double integrator): accelerate left, coast, accelerate right."""
@@ -554,3 +554,26 @@ def test_train_says_when_no_episode_reached_an_unsafe_location(
         assert ("violation episodes: 0 / 3" in out) is said, out
         assert ("no episode of this run reached an unsafe location (Crashed)"
                 in out) is said, (variant, out)
+
+
+def test_a_truth_the_simulator_refutes_is_refused_before_training(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A user narrows the pendulum's monitor (a fall at |theta| >= 0.15) and keeps the
+    # bundled hooks, whose truth is the kernel of the 0.35 strip: it permits actions that
+    # fall at the next step under the new monitor. Calibration would judge leaks against
+    # that set; the command refuses, naming both hooks, before an episode runs.
+    doc = json.loads(bundled_path("inverse_pendulum").read_text())
+    doc["name"] = "narrow_pendulum"
+    doc["monitor"]["transitions"][0]["guard"] = "abs(theta) >= 0.15"
+    path = tmp_path / "narrow_pendulum.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="against hook rollouts") as info:
+        load_system(path).load_code()
+    assert "trainer.envs.hooks:pendulum_truth" in str(info.value)
+    assert "call a fall" in str(info.value)
+    out = tmp_path / "x.safetensors"
+    assert main(["train", "--system", str(path), "--episodes", "5", "--out", str(out)]) == 2
+    printed = capsys.readouterr()
+    assert "call a fall" in printed.err and "episodes" not in printed.out
+    assert not out.exists()
+    load_system("inverse_pendulum").load_code()  # the bundled file's hooks agree

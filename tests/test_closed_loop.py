@@ -23,11 +23,13 @@ from trainer.closed_loop import (
     boundary_safety,
     calibrate,
     check_truth,
+    check_truth_steps,
     closed_loop,
     edge_controller,
     random_controller,
     shielded_rollouts,
     starts_anywhere,
+    truth_in_domain,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
 from trainer.estimator import Estimator, MaskResult, Served, answer
@@ -322,6 +324,66 @@ class Heater:
     def step(self, states: np.ndarray, actions: np.ndarray,
              rows: np.ndarray | None = None) -> np.ndarray:
         return states + np.where(actions == 1, 3.0, -1.0)[:, None]
+
+
+def test_the_simulator_refutes_a_truth_that_permits_a_fall_one_step_ahead(setup) -> None:
+    # check_truth judges a truth by itself: "everything viable, nothing blocked" passes it.
+    # The simulator refutes it where a permitted action falls at the very next step; that
+    # successor is not viable, so calibration would count leaks against another set.
+    from test_chained_monitor import SYSTEM as HEATER
+
+    spec = SystemSpec.model_validate(HEATER)
+    truth = ExactTruth(states=np.array([[0.0], [6.0]]), viable=np.array([True, True]),
+                       blocked=np.array([[False, False], [False, True]]),
+                       location=["Normal", "Warning"])
+    assert check_truth_steps(truth, Heater(spec), spec) == (None, None)
+    loose = replace(truth, blocked=np.zeros((2, 2), dtype=bool))
+    assert check_truth(loose, spec) is None
+    problem, unchecked = check_truth_steps(loose, Heater(spec), spec)
+    # Heating from 6 falls at Warning (each state is stepped from its own location); at
+    # Normal it would only reach Warning.
+    assert unchecked is None and problem is not None
+    assert "1 of 4 (viable state, action) pairs" in problem and "row 1" in problem
+    assert "action 1, to [9.0]" in problem
+    # The pendulum's proven kernel passes on all its pairs; everything viable is refuted at
+    # the edge of the strip.
+    system, kernel = setup
+    pspec = pendulum_spec()
+    assert check_truth_steps(kernel, system, pspec, pairs=10**7) == (None, None)
+    everything = replace(kernel, viable=np.ones_like(kernel.viable),
+                         blocked=np.zeros_like(kernel.blocked))
+    problem, _ = check_truth_steps(everything, system, pspec)
+    assert problem is not None and "call a fall" in problem
+    # The 0.35 strip's kernel under a narrower monitor, its pairs in that domain only (as
+    # `System.truth` judges it). At 0.25 what is left is that monitor's own kernel (its
+    # permitted successors stay below 0.25, so it is viable there), and it passes; at 0.15
+    # a permitted step crosses the new limit.
+    for limit, refuted in ((0.25, False), (0.15, True)):
+        narrower = pendulum_spec(limit=limit)
+        problem, _ = check_truth_steps(truth_in_domain(kernel, narrower)[0], system,
+                                       narrower, pairs=10**7)
+        assert (problem is not None and "call a fall" in problem) == refuted, (limit, problem)
+
+
+def test_a_simulator_that_cannot_step_the_truth_leaves_it_unchecked_and_says_so() -> None:
+    from test_chained_monitor import SYSTEM as HEATER
+
+    spec = SystemSpec.model_validate(HEATER)
+    truth = ExactTruth(states=np.array([[0.0], [6.0]]), viable=np.array([True, True]),
+                       blocked=np.zeros((2, 2), dtype=bool), location=["Normal", "Warning"])
+
+    class OwnStartsOnly(Heater):
+        starts_anywhere = False
+
+    class Failing(Heater):
+        def step(self, states: np.ndarray, actions: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+            raise RuntimeError("no such state")
+
+    assert check_truth_steps(truth, OwnStartsOnly(spec), spec) == (None, None)
+    problem, unchecked = check_truth_steps(truth, Failing(spec), spec)
+    assert problem is None and unchecked is not None
+    assert "RuntimeError: no such state" in unchecked and "not checked" in unchecked
 
 
 def test_a_simulator_that_answers_nan_or_another_shape_is_named() -> None:

@@ -244,6 +244,57 @@ def truth_in_domain(truth: ExactTruth, spec: SystemSpec) -> tuple[ExactTruth, st
     return truth.take(np.flatnonzero(~out)), said
 
 
+TRUTH_STEP_PAIRS = 200_000
+"""Most (state, action) pairs of a truth that `check_truth_steps` steps (a sample beyond)."""
+
+
+def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec,
+                      pairs: int = TRUTH_STEP_PAIRS) -> tuple[str | None, str | None]:
+    """The truth against the simulator, one step: (what makes it wrong, or None; why it
+    could not be checked, or None).
+
+    `check_truth` judges a truth by itself only. What the simulator can refute for sure
+    is an action the truth leaves permitted at a viable state whose very next step the
+    monitor calls a fall: that successor is not viable, so the truth is not this system's
+    (another system's physics, another monitor, a sign error) and would let calibration
+    count leaks against the wrong set. The converse (a blocked action whose successor is
+    viable) needs every future and is not checked. Up to `pairs` permitted pairs are
+    stepped (a fixed sample beyond, so a run is repeatable); a simulator that cannot
+    be put into given states (`starts_anywhere`) or fails on them leaves the truth
+    unchecked, which the second element says."""
+    if not starts_anywhere(system):
+        return None, None
+    rows, actions = np.nonzero(np.asarray(truth.viable)[:, None] & ~np.asarray(truth.blocked))
+    if rows.size > pairs:
+        pick = np.sort(np.random.default_rng(0).choice(rows.size, pairs, replace=False))
+        rows, actions = rows[pick], actions[pick]
+    if rows.size == 0:
+        return None, None
+    states = np.asarray(truth.states)[rows]
+    loc = truth.locations(spec.monitor)
+    locations = (np.full(rows.size, loc, dtype=np.int64) if np.ndim(loc) == 0
+                 else np.asarray(loc, dtype=np.int64)[rows])
+    try:
+        nxt = np.asarray(system.step(states.copy(), actions.astype(np.int64),
+                                     np.arange(rows.size)))
+    except Exception as e:
+        return None, (f"its simulator failed on the truth's states ({type(e).__name__}: "
+                      f"{e}): the truth is not checked against the simulator")
+    if nxt.shape != states.shape or not np.isfinite(nxt).all():
+        return None, ("its simulator returned states of another shape or not finite for the "
+                      "truth's states: the truth is not checked against the simulator")
+    fell = spec.monitor.unsafe_at(
+        spec.monitor.step(locations, monitor_inputs(spec.state_names, nxt, actions)))
+    if not fell.any():
+        return None, None
+    i = int(np.flatnonzero(fell)[0])
+    return (f"it leaves {int(fell.sum())} of {rows.size} (viable state, action) pairs "
+            f"permitted whose next step the simulator and the monitor call a fall (the "
+            f"first: row {int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
+            f"{int(actions[i])}, to {nxt[i].tolist()}): such a successor is not viable, so "
+            "this is not the truth of the system the rollouts simulate"), None
+
+
 def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
     """What makes `system` no simulator of `spec`'s system (None when it steps as one
     must): a `max_steps` that is no count, starts or successors that are not finite

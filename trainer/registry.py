@@ -206,8 +206,27 @@ class System:
             truth, left_out = truth_in_domain(truth, self.spec)
             if left_out:
                 log.warning("hook truth %r: %s", self.hooks.truth, left_out)
+            if self.hooks.rollouts:
+                self._truth_steps(truth)
             self.memo["truth"] = truth
         return self.memo["truth"]
+
+    def _truth_steps(self, truth) -> None:  # noqa: ANN001  (ExactTruth)
+        """The truth judged against the rollouts hook's simulator (`check_truth_steps`), on a
+        simulator of its own (the check may move it); ValueError naming both hooks where
+        they contradict each other."""
+        from trainer.closed_loop import check_rollouts, check_truth_steps
+
+        system = self.rollouts()
+        if check_rollouts(system, self.spec):
+            return  # load_code names the simulator's problem; nothing to judge with here
+        problem, unchecked = check_truth_steps(truth, self.rollouts(), self.spec)
+        if problem:
+            raise ValueError(f"hook truth {self.hooks.truth!r} against hook rollouts "
+                             f"{self.hooks.rollouts!r}: {problem}")
+        if unchecked:
+            log.warning("hook truth %r against hook rollouts %r: %s", self.hooks.truth,
+                        self.hooks.rollouts, unchecked)
 
     def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
         """A rollout simulator: the hook's, else the env itself, else None."""
