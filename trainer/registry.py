@@ -162,8 +162,9 @@ class System:
     """What `load_system` was given (a bundled name or a path), to load it again elsewhere
     (a training worker); None for a checkpoint's spec."""
     memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
-    """What its hooks computed once (the truth): kept for the run, and shared with the
-    System `system_of` makes of it for a checkpoint of the same spec."""
+    """What its hooks computed or passed once (the truth, the simulator's check): kept for
+    the run, and shared with the System `system_of` makes of it for a checkpoint of the
+    same spec."""
 
     @property
     def env_id(self) -> str | None:
@@ -184,11 +185,7 @@ class System:
             import_env_module(self.spec.env_id)
         self.truth()
         if self.hooks.rollouts:
-            from trainer.closed_loop import check_rollouts
-
-            problem = check_rollouts(self.rollouts(), self.spec)  # a copy of its own
-            if problem:
-                raise ValueError(f"hook rollouts {self.hooks.rollouts!r}: {problem}")
+            self._check_rollouts()
 
     def truth(self):  # noqa: ANN201  (ExactTruth | None)
         """The exact truth, or None where the system has no truth hook; ValueError naming
@@ -211,15 +208,25 @@ class System:
             self.memo["truth"] = truth
         return self.memo["truth"]
 
+    def _check_rollouts(self) -> None:
+        """The rollouts hook's simulator tried on a few starts (`check_rollouts`), once per
+        run, on a copy of its own (the try may move it); ValueError naming the hook."""
+        if "rollouts checked" in self.memo:
+            return
+        from trainer.closed_loop import check_rollouts
+
+        problem = check_rollouts(self.rollouts(), self.spec)
+        if problem:
+            raise ValueError(f"hook rollouts {self.hooks.rollouts!r}: {problem}")
+        self.memo["rollouts checked"] = True
+
     def _truth_steps(self, truth) -> None:  # noqa: ANN001  (ExactTruth)
         """The truth judged against the rollouts hook's simulator (`check_truth_steps`), on a
-        simulator of its own (the check may move it); ValueError naming both hooks where
-        they contradict each other."""
-        from trainer.closed_loop import check_rollouts, check_truth_steps
+        simulator of its own (the check may move it), once that simulator passed its own
+        check; ValueError naming both hooks where they contradict each other."""
+        from trainer.closed_loop import check_truth_steps
 
-        system = self.rollouts()
-        if check_rollouts(system, self.spec):
-            return  # load_code names the simulator's problem; nothing to judge with here
+        self._check_rollouts()
         problem, unchecked = check_truth_steps(truth, self.rollouts(), self.spec)
         if problem:
             raise ValueError(f"hook truth {self.hooks.truth!r} against hook rollouts "
