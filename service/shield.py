@@ -8,6 +8,12 @@
     env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
                      ServiceMaskSource(client), sink=client)   # sink: post transitions too
 
+Over the WebSocket instead (one message a query on an open stream; the model is still
+read over HTTP, where an answer says another checkpoint serves):
+
+    stream = StreamClient("ws://127.0.0.1:8000/v1/stream", token="...")
+    ServiceMaskSource(client, stream=stream)
+
 The answer is rebuilt as the trainer's `MaskResult`, so `permitted` (allowed
 actions, or the fallback alone) is the one rule on both sides.
 """
@@ -20,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from service.client import MASKS_COLUMNS, SafetyClient
+from service.client import MASKS_COLUMNS, SafetyClient, StreamClient
 from service.settings import Settings
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
@@ -51,13 +57,15 @@ class ServiceMaskSource:
     another checkpoint serves (the answer's `base_sha256`: a reload, a restart), its spec
     is read again (`GET /v1/model`): the same system with other bounds is taken (the
     shield then judges transitions by them), another system or monitor raises
-    `ModelChanged`."""
+    `ModelChanged`. `stream`: ask the masks over this open WebSocket (`StreamClient`,
+    the same answers) rather than one POST each; `client` still reads the model."""
 
     def __init__(self, client: SafetyClient, threshold: float | None = None,
-                 max_states: int = MAX_STATES) -> None:
+                 max_states: int = MAX_STATES, stream: StreamClient | None = None) -> None:
         if type(max_states) is not int or max_states < 1:
             raise ValueError(f"max_states must be an integer >= 1, got {max_states!r}")
         self.client = client
+        self._asked: SafetyClient | StreamClient = client if stream is None else stream
         self.max_states = max_states
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
@@ -153,7 +161,7 @@ class ServiceMaskSource:
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         for _ in range(ASKS):
-            doc = self.client.masks(states, where, self.threshold)
+            doc = self._asked.masks(states, where, self.threshold)
             if self._check(doc):
                 return doc
         raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "

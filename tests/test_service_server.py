@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from service.aclient import AsyncSafetyClient
-from service.client import Ack, SafetyClient, ServiceError
+from service.client import Ack, SafetyClient, ServiceError, StreamClient
 from service.testing import ServerProcess, make_checkpoint
 from service.testing import pendulum_wire as transitions
 
@@ -264,6 +264,17 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
             here = EstimatorSource(est).query(states[:3], "Upright")
             np.testing.assert_array_equal(served.mask, here.mask)
             np.testing.assert_array_equal(served.mask, est.query(states[:3], "Upright").mask)
+            # Over the WebSocket: the same answers, split alike; the stream is what is asked
+            # (closed for good, the source cannot ask).
+            stream = StreamClient(server.url.replace("http", "ws", 1) + "/v1/stream")
+            over_ws = ServiceMaskSource(client, max_states=1000, stream=stream)
+            ws_res = over_ws.query(states[:2500], "Upright")
+            http_res = ServiceMaskSource(client, max_states=1000).query(states[:2500], "Upright")
+            for field in ("safety", "mask", "fallback", "all_blocked", "state_value"):
+                np.testing.assert_array_equal(getattr(ws_res, field), getattr(http_res, field))
+            stream.close()
+            with pytest.raises(RuntimeError, match="was closed"):
+                over_ws.query(states[:3], "Upright")
             # The wrapper over HTTP (its source's client holds a socket: the wrapper keeps
             # the source, it does not copy it).
             env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),

@@ -832,6 +832,24 @@ def test_a_service_source_sees_a_restart_or_a_reload_in_the_answers(
         source.query(np.zeros((1, 2)), "Upright")
 
 
+def test_a_service_source_over_the_stream_reads_the_model_over_http() -> None:
+    # The stream asks the masks; an answer from another checkpoint has its spec read from
+    # the HTTP client, as over HTTP alone.
+    class ModelOnly(_Model):
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            raise AssertionError("the masks are asked over the stream")
+
+    service, stream = ModelOnly(), _Model()
+    source = ServiceMaskSource(service, max_states=3, stream=stream)  # type: ignore[arg-type]
+    res = source.query(np.arange(8, dtype=np.float64).reshape(4, 2), "Upright")
+    assert stream.sizes == [3, 1] and service.reads == 1
+    np.testing.assert_array_equal(res.safety[:, 0], [0, 2, 4, 6])
+    stream.base = service.base = "b" * 64
+    service.spec["state"][1]["high"] = 4.0
+    source.query(np.zeros((1, 2)), "Upright")
+    assert service.reads == 2 and source.spec.state[1].high == 4.0
+
+
 def test_a_service_source_splits_a_query_over_its_batch_limit() -> None:
     service = _Model()
     source = ServiceMaskSource(service, max_states=3)  # type: ignore[arg-type]
