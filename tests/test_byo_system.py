@@ -577,3 +577,49 @@ def test_a_truth_the_simulator_refutes_is_refused_before_training(
     assert "call a fall" in printed.err and "episodes" not in printed.out
     assert not out.exists()
     load_system("inverse_pendulum").load_code()  # the bundled file's hooks agree
+
+
+def test_a_truth_without_a_simulator_to_judge_it_is_said_to_be_unchecked(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # Without a rollouts hook nothing can step the truth's states (the env cannot be put
+    # into them): the truth is taken as given, and the user is told so.
+    doc = json.loads(bundled_path("tank").read_text())
+    del doc["hooks"]["rollouts"]
+    path = tmp_path / "tank_truth_only.json"
+    path.write_text(json.dumps(doc))
+    with caplog.at_level("WARNING", logger="trainer.registry"):
+        load_system(path).load_code()
+    assert "is not checked against the system's dynamics" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="trainer.registry"):
+        load_system("tank").load_code()
+    assert caplog.text == ""
+
+
+def test_a_truth_that_blocks_nothing_is_questioned_where_its_accuracy_is_printed(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Everything viable, nothing blocked, and no simulator to refute it: IoU 0 and
+    # precision 0 whatever the network learns, which the line says rather than reading as
+    # a result.
+    (tmp_path / "tank_all_viable.py").write_text(textwrap.dedent('''
+        import numpy as np
+        from trainer.envs.hooks import tank_truth_hook
+
+        def truth(spec):
+            t = tank_truth_hook(spec)
+            return type(t)(states=t.states, viable=np.ones_like(t.viable),
+                           blocked=np.zeros_like(t.blocked), location=t.location)
+    '''))
+    doc = json.loads(bundled_path("tank").read_text())
+    doc["hooks"] = {"truth": "tank_all_viable:truth"}
+    path = tmp_path / "tank_all_viable.json"
+    path.write_text(json.dumps(doc))
+    sys.path.insert(0, str(tmp_path))
+    try:
+        assert main(["train", "--system", str(path), "--episodes", "3", "--no-calibrate",
+                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("tank_all_viable", None)
+    out = capsys.readouterr().out
+    assert "the truth blocks nothing here" in out and "IoU 0.000" in out, out

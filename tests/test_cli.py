@@ -114,7 +114,7 @@ def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
     assert "every candidate (margin, threshold) leaks on the exact truth" in said, said
     assert "look at the system's starts" not in said
     assert "The least leaky, margin 0 and tau 0.925, leaks at" in said, said
-    assert "0 of them the fallback's" in said and "more blocking candidates" in said, said
+    assert "0 of them are the fallback's" in said and "more blocking candidates" in said, said
     # A network that blocks every action everywhere leaks only through its fallback (its
     # argmax, action 0, pushes the pendulum over from some viable states): no candidate
     # can block that, and the advice says so instead of asking for more blocking.
@@ -126,7 +126,7 @@ def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
     assert cli.main(["calibrate", str(shut), "--out", str(alone), "--candidates", "0.5",
                      "0.925", "--margins", "0", "--calibration-episodes", "5"]) == 2
     said = capsys.readouterr().out
-    assert "all of them the fallback's" in said and "more blocking candidates" not in said, said
+    assert "All of them are the fallback's" in said and "more blocking candidates" not in said, said
     # A network that holds by itself sheds the chain it served under.
     chained = tmp_path / "chained.safetensors"
     save_checkpoint(chained, base.spec, base.layers, "tanh", 0.925, Provenance(command="test"),

@@ -380,7 +380,9 @@ def test_a_simulator_that_cannot_step_the_truth_leaves_it_unchecked_and_says_so(
                  rows: np.ndarray | None = None) -> np.ndarray:
             raise RuntimeError("no such state")
 
-    assert check_truth_steps(truth, OwnStartsOnly(spec), spec) == (None, None)
+    problem, unchecked = check_truth_steps(truth, OwnStartsOnly(spec), spec)
+    assert problem is None and unchecked is not None
+    assert "cannot be put into given states" in unchecked and "not checked" in unchecked
     problem, unchecked = check_truth_steps(truth, Failing(spec), spec)
     assert problem is None and unchecked is not None
     assert "RuntimeError: no such state" in unchecked and "not checked" in unchecked

@@ -120,14 +120,14 @@ def _print_calibration(cal: Calibration) -> None:
               f"truth: at each, the mask allows an action that leaves the viable set, so none "
               f"can pass whatever its rollouts show. The least leaky, margin "
               f"{cal.report.margin:g} and tau {b.threshold:g}, leaks at {b.n_leaks} of "
-              f"{b.n_viable} viable states")
+              f"{b.n_viable} viable states.")
         if b.n_fallback_leaks == b.n_leaks:
-            print("all of them the fallback's: there every action is blocked, and the "
+            print("All of them are the fallback's: there every action is blocked, and the "
                   "network's least unsafe action leaves the viable set. A more blocking "
                   "candidate cannot change that action; train longer or more widely, so "
                   "that the network learns which action keeps those states viable")
         else:
-            print(f"{b.n_fallback_leaks} of them the fallback's (every action blocked). Train "
+            print(f"{b.n_fallback_leaks} of them are the fallback's (every action blocked). Train "
                   "longer or more widely, or try more blocking candidates (higher "
                   "--candidates, larger --margins)")
     else:
@@ -205,7 +205,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
-        none = (" (nothing predicted blocked: precision 1 by convention)"
+        none = (" (the truth blocks nothing here: IoU and precision are 0 whatever is "
+                "predicted; is it the truth of this system?)" if not truth.blocked.any() else
+                " (nothing predicted blocked: precision 1 by convention)"
                 if acc.n_pred_blocked == 0 else "")
         print(f"accuracy vs the exact truth (blocked actions, training tau="
               f"{cfg.mask_threshold}): IoU {acc.iou:.3f}, precision {acc.precision:.3f}, "
@@ -250,7 +252,8 @@ def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
         served, margin = cal.served(cfg.mask_threshold, margin)
         if not cal.passed:
             print(f"the checkpoint blocks every action (threshold {served}) and records the "
-                  "failed calibration: train longer, or calibrate it again on another grid, "
+                  "failed calibration: train longer, or calibrate it again with other --candidates "
+                  "and --margins (`safety-estimator calibrate --help`), "
                   "before it can shield anything")
     q_ctrl = controller_q(result.controller_layers[0], result.spec.scales())
     est = est.with_margin(margin, served)

@@ -260,10 +260,11 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     count leaks against the wrong set. The converse (a blocked action whose successor is
     viable) needs every future and is not checked. Up to `pairs` permitted pairs are
     stepped (a fixed sample beyond, so a run is repeatable); a simulator that cannot
-    be put into given states (`starts_anywhere`) or fails on them leaves the truth
-    unchecked, which the second element says."""
+    be put into given states (`starts_anywhere`: a Gymnasium env) or fails on them leaves
+    the truth unchecked, which the second element says."""
     if not starts_anywhere(system):
-        return None, None
+        return None, (f"its simulator ({type(system).__name__}) cannot be put into given "
+                      "states: the truth is not checked against the system's dynamics")
     rows, actions = np.nonzero(np.asarray(truth.viable)[:, None] & ~np.asarray(truth.blocked))
     if rows.size > pairs:
         pick = np.sort(np.random.default_rng(0).choice(rows.size, pairs, replace=False))

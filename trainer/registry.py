@@ -203,8 +203,7 @@ class System:
             truth, left_out = truth_in_domain(truth, self.spec)
             if left_out:
                 log.warning("hook truth %r: %s", self.hooks.truth, left_out)
-            if self.hooks.rollouts:
-                self._truth_steps(truth)
+            self._truth_steps(truth)
             self.memo["truth"] = truth
         return self.memo["truth"]
 
@@ -226,6 +225,13 @@ class System:
         check; ValueError naming both hooks where they contradict each other."""
         from trainer.closed_loop import check_truth_steps
 
+        if not self.hooks.rollouts:
+            # The env cannot be put into the truth's states (`GymRollouts`); nothing else can.
+            log.warning("hook truth %r is not checked against the system's dynamics: there "
+                        "is no rollouts hook (a simulator that steps given states), and the "
+                        "truth's leak check, IoU and over-blocking are only as right as the "
+                        "hook is", self.hooks.truth)
+            return
         self._check_rollouts()
         problem, unchecked = check_truth_steps(truth, self.rollouts(), self.spec)
         if problem:
