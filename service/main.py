@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
-from service.settings import ENV_PREFIX, Settings
+from service.settings import ENV_PREFIX, Settings, unknown_variables
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def build_settings(argv: list[str] | None) -> Settings:
     args = parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
+    unknown = unknown_variables(os.environ)
+    if unknown:
+        raise SystemExit(f"safety-estimator serve: unknown settings: {', '.join(unknown)}; "
+                         "every setting is listed in docs/SERVICE.md (unset these, or spell "
+                         "them as a setting)")
     try:
         return Settings(**overrides)
     except ValidationError as e:

@@ -8,6 +8,8 @@ container in one-to-one correspondence.
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -183,3 +185,19 @@ class Settings(BaseSettings):
     def checkpoints_dir(self) -> Path:
         """Where POST /v1/checkpoints writes and where relative reload paths point."""
         return self.data_dir / "checkpoints"
+
+
+def unknown_variables(environ: Mapping[str, str]) -> list[str]:
+    """The variables of `environ` with the settings' prefix that name no setting (any case,
+    as the settings are read), each with the setting it is closest to where one is close.
+
+    pydantic-settings ignores them; the service refuses to start on them, since a
+    misspelled `READ_TOKEN` would leave reads open while its operator thinks them closed."""
+    known = {f"{ENV_PREFIX}{name}".upper() for name in Settings.model_fields}
+    said = []
+    for name in sorted(environ):
+        upper = name.upper()
+        if upper.startswith(ENV_PREFIX) and upper not in known:
+            near = difflib.get_close_matches(upper, known, n=1, cutoff=0.75)
+            said.append(f"{name} (did you mean {near[0]}?)" if near else name)
+    return said

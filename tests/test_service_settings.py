@@ -74,6 +74,23 @@ def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
         service_main.build_settings([])
 
 
+def test_an_unknown_setting_refuses_the_start_and_names_the_one_it_is_near(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # pydantic-settings ignores a variable that names no setting: a misspelled read token
+    # would leave reads open, a misspelled write token writes shut, without a word.
+    monkeypatch.setenv("SAFETY_ESTIMATOR_READTOKEN", "s3cr3t")
+    monkeypatch.setenv("safety_estimator_Colour", "blue")
+    with pytest.raises(SystemExit, match="unknown settings") as info:
+        service_main.build_settings([])
+    said = str(info.value)
+    assert "SAFETY_ESTIMATOR_READTOKEN (did you mean SAFETY_ESTIMATOR_READ_TOKEN?)" in said
+    assert "safety_estimator_Colour" in said and "s3cr3t" not in said
+    monkeypatch.delenv("SAFETY_ESTIMATOR_READTOKEN")
+    monkeypatch.delenv("safety_estimator_Colour")
+    monkeypatch.setenv("safety_estimator_read_token", "s3cr3t")  # any case names a setting
+    assert service_main.build_settings([]).read_token is not None
+
+
 def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path) -> None:
     import uvicorn
