@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from service.client import Ack, SafetyClient, ServiceError, ServiceUnreachable, transition
-from trainer.envs.pendulum import InversePendulumEnv
+from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
 
 
 @dataclass
@@ -57,6 +57,18 @@ def say_nothing_vouches(url: str, answer: Any) -> None:
           "which no closed loop judged safe. A deployed controller should hand over to its "
           "own safe mode here; calibrate the checkpoint (`safety-estimator calibrate`).",
           file=sys.stderr)
+
+
+def another_system(spec: dict[str, Any]) -> str | None:
+    """What the served spec is, where it is not the pendulum this loop simulates (its state
+    names, actions and initial location); None where it is."""
+    states = [d["name"] for d in spec["state"]]
+    monitor = spec["monitor"]
+    if (states, list(spec["actions"]), monitor["initial"]) == (
+            list(STATE_NAMES), list(ACTION_NAMES), "Upright"):
+        return None
+    return (f"system {spec.get('name')!r} (state {states}, actions {spec['actions']}, "
+            f"initial location {monitor['initial']!r})")
 
 
 def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int = 0,
@@ -110,25 +122,35 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--url", default="http://127.0.0.1:8000")
-    parser.add_argument("--token", default=None, help="the service's write token")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    parser.add_argument("--token", default=None,
+                        help="the service's write token (SAFETY_ESTIMATOR_WRITE_TOKEN, which "
+                             "the service needs set to take transitions)")
     parser.add_argument("--steps", type=int, default=1000, help="control steps (>= 1)")
     parser.add_argument("--batch", type=int, default=50, help="transitions per POST")
     parser.add_argument("--epsilon", type=float, default=0.2, help="random action rate")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the plant and the policy")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     try:
         with SafetyClient(args.url, token=args.token) as client:
+            other = another_system(client.model()["spec"])
+            if other:
+                parser.exit(1, f"the service at {args.url} serves {other}; this example "
+                               "drives the pendulum (inverse_pendulum)\n")
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
             learner = client.learner()
     except ServiceUnreachable as e:  # no service there, or no HTTP
         parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
                        "`safety-estimator serve`, or pass --url)\n")
     except ServiceError as e:  # e.g. 401/403: the write token; or a timeout
-        parser.exit(1, f"the service at {args.url} refused: {e}\n")
+        hint = (" (pass the service's write token with --token; the service takes "
+                "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
+                if e.status in (401, 403) else "")
+        parser.exit(1, f"the service at {args.url} refused: {e}{hint}\n")
     print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
           f"{stats.overridden} actions overridden by the mask, {stats.unvouched} steps on "
           f"a mask nothing vouches for; model version "

@@ -31,7 +31,7 @@ import numpy as np
 import orjson
 from pydantic import TypeAdapter, ValidationError
 
-from service import problems
+from service import ENV_PREFIX, problems
 from service.schemas import (
     BATCH_ID_PATTERN,
     MaskQuery,
@@ -303,8 +303,8 @@ class Validator:
 
     def _batch_size(self, n: int) -> None:
         if n > self.max_batch:
-            raise bad(("body", "states"), f"at most {self.max_batch} states per request, got {n}",
-                      "too_long")
+            raise bad(("body", "states"), f"at most {self.max_batch} states per request, got "
+                      f"{n} (setting {ENV_PREFIX}MAX_BATCH)", "too_long")
 
     def _masks_checked(self, obj: dict[str, Any], arr: np.ndarray, body: bytes) -> MaskInput:
         n = arr.shape[0]  # (n, n_state): both callers checked every row's width
@@ -392,7 +392,8 @@ class Validator:
         if n == 0:
             raise bad(prefix, "a batch needs at least one transition", "too_short")
         if n > self.max_transitions:
-            raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n}",
+            raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n} "
+                      f"(setting {ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH)",
                       "too_long")
         s = self.n_state
         col = columns if columns is not None else _columns(items)

@@ -252,6 +252,8 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["train", "--set", "est_hidden=0"], "est_hidden must be one or more sizes in [1, 4096]"),
     (["train", "--set", "est_lr=nan"], "est_lr must be a number > 0"),
     (["train", "--set", "bogus=1"], "unknown TrainConfig field 'bogus'"),
+    (["train", "--set", "est_lrr=0.1"], "(did you mean 'est_lr'?); the fields are: episodes,"),
+    (["train", "--set", "pendulum.masss=1"], "unknown pendulum parameter 'masss'; they are: mass,"),
     (["train", "--threshold", "2"], "mask_threshold must be in [-1, 1]"),
     (["train", "--episodes", "0"], "episodes must be >= 1"),
     (["train", "--out", "{tmp}"], "is a directory"),

@@ -377,6 +377,15 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     with pytest.raises(SystemExit):
         loop.main(["--url", service.url, "--steps", "0"])
     assert "--steps must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # no token: the example's own flag is named
+        loop.main(["--url", service.url, "--steps", "3"])
+    assert "pass the service's write token with --token" in capsys.readouterr().err
+    # Another system than the pendulum it simulates is named before a step is asked.
+    from trainer.registry import load_system
+
+    assert loop.another_system(load_system("inverse_pendulum").spec.to_json()) is None
+    said = loop.another_system(load_system("tank").spec.to_json())
+    assert said is not None and "system 'tank'" in said
 
 
 def test_the_example_loop_says_when_the_answers_turn_unvouched_within_a_run(

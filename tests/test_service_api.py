@@ -311,6 +311,7 @@ def test_masks_batch_limit(make_client: Callable[..., TestClient]) -> None:
     assert r.status_code == 422
     assert r.json()["errors"][0]["loc"] == ["body", "states"]
     assert "at most 4" in r.json()["errors"][0]["msg"]
+    assert "(setting SAFETY_ESTIMATOR_MAX_BATCH)" in r.json()["errors"][0]["msg"]
 
 
 @pytest.mark.parametrize(

@@ -40,6 +40,9 @@ def test_within_narrows_the_bounds_and_names_the_range_it_refuses_by() -> None:
     assert why[2] == ("state_not_trained_on: omega = -2.5 is outside the states the estimator "
                       "learned from, omega in [-2.0, 3.0] (the system's domain is [-8.0, 8.0])")
     assert why[3].startswith("state_out_of_bounds: omega = 9.0 is outside the domain [-8.0, 8.0]")
+    # A range of float32 states reads in float32's digits (was -2.0000002384185791).
+    f32 = declared.within([-0.5, float(np.float32(-2.0000002))], [0.5, 3.0])
+    assert "omega in [-2.0000002, 3.0]" in f32.reasons(states, 0, f32.outside(states, 0))[2]
     # Other verdicts, so another fingerprint; the system's own domain is untouched.
     assert domain.fingerprint != declared.fingerprint and declared.trained is None
     assert spec.domain is declared

@@ -705,7 +705,8 @@ def main(
     except (ValueError, OSError) as e:  # what a user can get wrong: a file, a system, a value
         if args.verbose:
             raise
-        print(f"cannot {args.command}: {e} (-v shows where)", file=sys.stderr)
+        print(f"cannot {args.command}: {e} (safety-estimator -v {args.command} ... shows "
+              "where)", file=sys.stderr)
         return 2
 
 

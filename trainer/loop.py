@@ -24,6 +24,7 @@ A member's run is the same alone or batched with any others, so
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import logging
 import math
 import time
@@ -630,13 +631,21 @@ def _apply_override(cfg: TrainConfig, item: str) -> TrainConfig:
     if key.startswith("pendulum."):
         sub = key.split(".", 1)[1]
         if not hasattr(cfg.pendulum, sub):
-            raise ValueError(f"unknown pendulum parameter {sub!r}")
+            known = [f.name for f in dataclasses.fields(cfg.pendulum)]
+            raise ValueError(f"unknown pendulum parameter {sub!r}; they are: "
+                             f"{', '.join(known)}")
         value = _parse_value(text, getattr(cfg.pendulum, sub))
         cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
     else:
         fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
         if key not in fields or key == "pendulum":
-            raise ValueError(f"unknown TrainConfig field {key!r}")
+            known = [name for name in fields if name != "pendulum"]
+            near = difflib.get_close_matches(key, known, n=1)
+            raise ValueError(f"unknown TrainConfig field {key!r}"
+                             + (f" (did you mean {near[0]!r}?)" if near else "")
+                             + f"; the fields are: {', '.join(known)}, and pendulum.<name> "
+                             "(trainer.loop.TrainConfig documents each; docs/RESULTS.md "
+                             "lists them)")
         optional = "None" in str(fields[key].type)
         value = (None if optional and text.strip().lower() == "none"
                  else _parse_value(text, getattr(cfg, key)))

@@ -190,6 +190,17 @@ class SystemSpec(BaseModel):
         return self.model_dump(mode="json", by_alias=True)
 
 
+def _exact(value: float) -> str:
+    """`value` in the fewest digits that give it back: a float32's own where it is one (a
+    trained range comes from float32 states, whose float64 repr reads 21.000001907348633
+    for 21.000002), the float64 repr otherwise."""
+    value = float(value)
+    if not abs(value) <= float(np.finfo(np.float32).max):
+        return repr(value)
+    single = np.float32(value)
+    return str(single) if float(single) == value else repr(value)
+
+
 class Domain:
     """The states an estimator vouches for; outside them the answer is "all blocked".
 
@@ -579,7 +590,7 @@ class Domain:
             # Shortest round-trip digits (repr): 4.0000001 must not read as 4 beside [-4, 4].
             head = (f"{self.UNTRAINED}: {name} = ", f"{self.OUT_OF_BOUNDS}: {name} = ")
             tail = (f" is outside the states the estimator learned from, {name} in "
-                    f"[{float(self.trained[0][j])!r}, {float(self.trained[1][j])!r}] (the "
+                    f"[{_exact(self.trained[0][j])}, {_exact(self.trained[1][j])}] (the "
                     f"system's domain is [{lo!r}, {hi!r}])" if self.trained is not None else "",
                     f" is outside the domain [{lo!r}, {hi!r}]")
             for r, v, t, f in zip(rows.tolist(), values.tolist(), untrained.tolist(),
