@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import logging
 import os
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -141,9 +142,33 @@ def bounded_pong_protocol(backlog_bytes: int) -> type | str:
     return BoundedPongProtocol
 
 
+def address_taken(host: str, port: int) -> str | None:
+    """Why the service could not listen on (host, port), tried before anything starts (None
+    where it can). uvicorn binds only after the app's start-up: the transition log opened,
+    "Application startup complete" logged, and then the bind failed."""
+    if port == 0:
+        return None  # any free port
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as e:
+        return f"cannot listen on {host}:{port}: {e} ({ENV_PREFIX}HOST or --host)"
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as e:
+            return (f"cannot listen on {host}:{port}: {e.strerror or e} (another process "
+                    f"there? choose another with --port or {ENV_PREFIX}PORT)")
+    return None
+
+
 def serve(argv: list[str] | None = None) -> None:
     """Parse flags, configure logging and threads, run uvicorn until stopped."""
     settings = build_settings(argv)  # first: --help and bad flags answer before heavy imports
+    taken = address_taken(settings.host, settings.port)
+    if taken:
+        raise SystemExit(f"safety-estimator serve: {taken}")
 
     import uvicorn
 

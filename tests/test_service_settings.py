@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -104,17 +105,37 @@ def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
     theirs = {name: (lg, lg.handlers[:], lg.filters[:], lg.propagate) for name in
               ("uvicorn", "uvicorn.error", "uvicorn.access")
               for lg in [logging.getLogger(name)]}
+    with socket.socket() as probe:  # a port free now (serve tries it before it starts)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     try:
-        service_main.serve(["--host", "127.0.0.1", "--port", "8124"])
+        service_main.serve(["--host", "127.0.0.1", "--port", str(port)])
     finally:
         root.handlers, root.level = handlers, level
         for lg, hs, fs, prop in theirs.values():
             lg.handlers, lg.filters, lg.propagate = hs, fs, prop
-    assert seen["host"] == "127.0.0.1" and seen["port"] == 8124
+    assert seen["host"] == "127.0.0.1" and seen["port"] == port
     assert seen["ws_max_size"] == 2 * 65536 and seen["log_config"] is None
     assert seen["ws_per_message_deflate"] is False  # no inflating of compression bombs
     assert seen["ws"].__name__ == "BoundedPongProtocol"
     assert seen["app"].title == "Safety estimator"
+
+
+def test_a_port_in_use_refuses_the_start_before_anything_starts(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    # uvicorn binds after the app's start-up: the log was opened and "startup complete"
+    # said before "address already in use". Now nothing starts, and the way out is named.
+    import uvicorn
+
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: pytest.fail("uvicorn started"))
+    monkeypatch.setenv("SAFETY_ESTIMATOR_DATA_DIR", str(tmp_path / "data"))
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(SystemExit, match=f"cannot listen on 127.0.0.1:{port}: ") as info:
+            service_main.serve(["--port", str(port)])
+    assert "--port" in str(info.value) and not (tmp_path / "data").exists()
 
 
 def test_missing_checkpoint_refuses_to_start(tmp_path: Path) -> None:
