@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import logging
 import os
 import socket
@@ -145,21 +146,36 @@ def bounded_pong_protocol(backlog_bytes: int) -> type | str:
 def address_taken(host: str, port: int) -> str | None:
     """Why the service could not listen on (host, port), tried before anything starts (None
     where it can). uvicorn binds only after the app's start-up: the transition log opened,
-    "Application startup complete" logged, and then the bind failed."""
+    "Application startup complete" logged, and then the bind failed.
+
+    Tried as asyncio's `create_server` binds (what uvicorn calls): every address the host
+    resolves to (passive: an empty host is every interface), SO_REUSEADDR, and IPV6_V6ONLY
+    on IPv6 sockets. An error the probe cannot foresee still stops uvicorn at its bind."""
     if port == 0:
         return None  # any free port
+    where = (f"[{host}]:{port}" if ":" in host else f"{host}:{port}" if host else
+             f"port {port} of every interface")
     try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
+                                   flags=socket.AI_PASSIVE)
     except OSError as e:
-        return f"cannot listen on {host}:{port}: {e} ({ENV_PREFIX}HOST or --host)"
-    family, kind, proto, _, address = infos[0]
-    with socket.socket(family, kind, proto) as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
-        try:
-            probe.bind(address)
-        except OSError as e:
-            return (f"cannot listen on {host}:{port}: {e.strerror or e} (another process "
-                    f"there? choose another with --port or {ENV_PREFIX}PORT)")
+        return f"cannot listen on {where}: {e} (check {ENV_PREFIX}HOST or --host)"
+    for family, kind, proto, _, address in dict.fromkeys(infos):
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if family == socket.AF_INET6:
+                probe.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            try:
+                probe.bind(address)
+            except OSError as e:
+                hint = {errno.EADDRINUSE: "another process listens there? choose another "
+                                          f"port with --port or {ENV_PREFIX}PORT",
+                        errno.EACCES: "a port below 1024 needs privileges: choose another "
+                                      f"with --port or {ENV_PREFIX}PORT",
+                        errno.EADDRNOTAVAIL: "no interface of this machine has that "
+                                             f"address: check {ENV_PREFIX}HOST or --host"}
+                return (f"cannot listen on {where}: {e.strerror or e}"
+                        + (f" ({hint[e.errno]})" if e.errno in hint else ""))
     return None
 
 

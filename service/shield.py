@@ -11,8 +11,7 @@
 Over the WebSocket instead (one message a query on an open stream; the model is still
 read over HTTP, where an answer says another checkpoint serves):
 
-    stream = StreamClient("ws://127.0.0.1:8000/v1/stream", token="...")
-    ServiceMaskSource(client, stream=stream)
+    ServiceMaskSource(client, stream=client.stream())   # /v1/stream, the same token
 
 The answer is rebuilt as the trainer's `MaskResult`, so `permitted` (allowed
 actions, or the fallback alone) is the one rule on both sides.

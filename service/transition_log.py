@@ -401,6 +401,9 @@ class TransitionLog:
         self._checker: threading.Thread | None = None
         self._checking: sqlite3.Connection | None = None
         """The checker's connection while a check runs (`close` interrupts it)."""
+        self._check_lock = threading.Lock()
+        """Held to set `_checking` and to interrupt it: an interrupt of a connection being
+        closed in another thread is undefined in SQLite."""
         self._stopping = threading.Event()
         self.checks = 0
         """Integrity checks completed since the log opened."""
@@ -504,9 +507,9 @@ class TransitionLog:
             return
         self._closed = True
         self._stopping.set()
-        checking = self._checking
-        if checking is not None:  # a check under way stops at once: it holds up no stop
-            checking.interrupt()
+        with self._check_lock:  # never beside the checker's own close of that connection
+            if self._checking is not None:  # a check under way stops at once
+                self._checking.interrupt()
         self._queue.put(_STOP)
         if self._thread is not None:
             self._thread.join()
@@ -782,11 +785,13 @@ class TransitionLog:
         while not self._stopping.wait(self.check_every_s) and self.broken is None:
             try:
                 conn = _connect_existing(self.path)
-                self._checking = conn
+                with self._check_lock:
+                    self._checking = conn
                 try:
                     problem = integrity_problem(conn)
                 finally:
-                    self._checking = None
+                    with self._check_lock:
+                        self._checking = None
                     conn.close()
             except sqlite3.Error as e:
                 if self._stopping.is_set():

@@ -12,6 +12,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
+from service import ENV_PREFIX
 from service.app import create_app
 from service.preloader import Preloader
 from service.settings import Settings
@@ -20,6 +21,17 @@ from service.testing import WRITE_TOKEN, make_checkpoint
 # The networks under test are tiny: intra-op threads only add contention (on a busy
 # 2-core machine a training step is several times slower with 2 threads than with 1).
 torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def no_service_settings_from_the_shell() -> Iterator[None]:
+    """The service's settings as each test gives them: a SAFETY_ESTIMATOR_* variable of the
+    caller's shell would reach every app and server under test (and one that names no
+    setting stops every start). Given back after the session."""
+    with pytest.MonkeyPatch.context() as env:
+        for name in [n for n in os.environ if n.upper().startswith(ENV_PREFIX)]:
+            env.delenv(name)
+        yield
 
 
 @pytest.fixture(autouse=True)

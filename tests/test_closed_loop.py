@@ -365,6 +365,40 @@ def test_the_simulator_refutes_a_truth_that_permits_a_fall_one_step_ahead(setup)
         assert (problem is not None and "call a fall" in problem) == refuted, (limit, problem)
 
 
+def test_the_truth_is_stepped_as_the_rollouts_step_and_judged_where_it_can_be() -> None:
+    # In float64 whatever the truth's dtype (a float32 truth stepped in float32 fell at a
+    # guard the rollouts never reach); a fall only at the guard itself is rounding, not a
+    # refutation; successors that are not finite are left out, the rest still judged.
+    from test_chained_monitor import SYSTEM as HEATER
+
+    spec = SystemSpec.model_validate(HEATER)
+    seen: list[np.dtype] = []
+
+    class Recording(Heater):
+        def step(self, states: np.ndarray, actions: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+            seen.append(states.dtype)
+            return super().step(states, actions, rows)
+
+    at_guard = ExactTruth(states=np.array([[5.0]], dtype=np.float32), viable=np.array([True]),
+                          blocked=np.array([[False, False]]), location="Warning")
+    assert check_truth_steps(at_guard, Recording(spec), spec) == (None, None)  # 5 + 3 = 8
+    assert seen == [np.float64]
+
+    class NanFirst(Heater):
+        def step(self, states: np.ndarray, actions: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+            out = super().step(states, actions, rows)
+            out[0] = np.nan
+            return out
+
+    loose = ExactTruth(states=np.array([[0.0], [6.0]]), viable=np.array([True, True]),
+                       blocked=np.zeros((2, 2), dtype=bool), location=["Normal", "Warning"])
+    problem, left_out = check_truth_steps(loose, NanFirst(spec), spec)
+    assert problem is not None and "1 of 4 (viable state, action) pairs" in problem
+    assert left_out is not None and "1 of the 4 successors" in left_out
+
+
 def test_a_simulator_that_cannot_step_the_truth_leaves_it_unchecked_and_says_so() -> None:
     from test_chained_monitor import SYSTEM as HEATER
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from service.aclient import AsyncSafetyClient
-from service.client import Ack, SafetyClient, ServiceError, StreamClient
+from service.client import Ack, SafetyClient, ServiceError
 from service.testing import ServerProcess, make_checkpoint
 from service.testing import pendulum_wire as transitions
 
@@ -266,7 +266,7 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
             np.testing.assert_array_equal(served.mask, est.query(states[:3], "Upright").mask)
             # Over the WebSocket: the same answers, split alike; the stream is what is asked
             # (closed for good, the source cannot ask).
-            stream = StreamClient(server.url.replace("http", "ws", 1) + "/v1/stream")
+            stream = client.stream()
             over_ws = ServiceMaskSource(client, max_states=1000, stream=stream)
             ws_res = over_ws.query(states[:2500], "Upright")
             http_res = ServiceMaskSource(client, max_states=1000).query(states[:2500], "Upright")

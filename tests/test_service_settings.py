@@ -138,6 +138,29 @@ def test_a_port_in_use_refuses_the_start_before_anything_starts(
     assert "--port" in str(info.value) and not (tmp_path / "data").exists()
 
 
+def test_the_address_is_tried_as_uvicorn_binds_it() -> None:
+    # Every address of the host, IPv6 sockets v6-only (as asyncio binds them): "::" is free
+    # beside a process on 0.0.0.0, an empty host is every interface, and each error names
+    # its own way out.
+    with socket.socket() as held:
+        held.bind(("0.0.0.0", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        assert "Address already in use" in str(service_main.address_taken("", port))
+        assert "every interface" in str(service_main.address_taken("", port))
+        if socket.has_ipv6:
+            try:
+                with socket.socket(socket.AF_INET6) as six:
+                    six.bind(("::1", 0))
+            except OSError:
+                pass  # no IPv6 on this machine
+            else:
+                assert service_main.address_taken("::", port) is None
+    assert "no interface of this machine has that address" in str(
+        service_main.address_taken("192.0.2.1", port))  # TEST-NET-1: on no interface
+    assert service_main.address_taken("127.0.0.1", 0) is None
+
+
 def test_missing_checkpoint_refuses_to_start(tmp_path: Path) -> None:
     app = create_app(Settings(checkpoint=tmp_path / "nope.safetensors", data_dir=tmp_path))
     with pytest.raises(StartupError, match="nope.safetensors"), TestClient(app):

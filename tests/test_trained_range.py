@@ -40,9 +40,15 @@ def test_within_narrows_the_bounds_and_names_the_range_it_refuses_by() -> None:
     assert why[2] == ("state_not_trained_on: omega = -2.5 is outside the states the estimator "
                       "learned from, omega in [-2.0, 3.0] (the system's domain is [-8.0, 8.0])")
     assert why[3].startswith("state_out_of_bounds: omega = 9.0 is outside the domain [-8.0, 8.0]")
-    # A range of float32 states reads in float32's digits (was -2.0000002384185791).
+    # A range of float32 states reads in few digits (was -2.0000002384185791), never ones
+    # under which a refused state would read as inside it.
     f32 = declared.within([-0.5, float(np.float32(-2.0000002))], [0.5, 3.0])
     assert "omega in [-2.0000002, 3.0]" in f32.reasons(states, 0, f32.outside(states, 0))[2]
+    edge = declared.within([-0.5, float(np.float32(0.3))], [0.5, float(np.float32(2.000002))])
+    near = np.array([[0.0, 0.3], [0.0, 2.000002]])  # just outside, each side
+    said = edge.reasons(near, 0, edge.outside(near, 0))
+    assert said[0] is not None and "omega in [0.300000012, 2.0000019]" in said[0]
+    assert said[1] is not None and "omega in [0.300000012, 2.0000019]" in said[1]
     # Other verdicts, so another fingerprint; the system's own domain is untouched.
     assert domain.fingerprint != declared.fingerprint and declared.trained is None
     assert spec.domain is declared

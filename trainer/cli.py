@@ -205,8 +205,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     _, truth, _ = closed_loop_setup(result.spec, cfg.pendulum, system)
     if truth is not None:
         acc = truth_accuracy(est, truth, cfg.mask_threshold)
-        none = (" (the truth blocks nothing here: IoU and precision are 0 whatever is "
-                "predicted; is it the truth of this system?)" if not truth.blocked.any() else
+        none = (" (the truth blocks nothing here, so these figures judge nothing; is it the "
+                "truth of this system?)" if not truth.blocked.any() else
                 " (nothing predicted blocked: precision 1 by convention)"
                 if acc.n_pred_blocked == 0 else "")
         print(f"accuracy vs the exact truth (blocked actions, training tau="

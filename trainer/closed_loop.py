@@ -247,10 +247,14 @@ def truth_in_domain(truth: ExactTruth, spec: SystemSpec) -> tuple[ExactTruth, st
 TRUTH_STEP_PAIRS = 200_000
 """Most (state, action) pairs of a truth that `check_truth_steps` steps (a sample beyond)."""
 
+TRUTH_STEP_TOLERANCE = 1e-6
+"""How far (in each dimension's scale) a successor is moved each way before its fall counts
+against a truth: a fall only within rounding of the monitor's guard is no refutation."""
+
 
 def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec,
                       pairs: int = TRUTH_STEP_PAIRS) -> tuple[str | None, str | None]:
-    """The truth against the simulator, one step: (what makes it wrong, or None; why it
+    """The truth against the simulator, one step: (what makes it wrong, or None; what of it
     could not be checked, or None).
 
     `check_truth` judges a truth by itself only. What the simulator can refute for sure
@@ -259,9 +263,13 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     (another system's physics, another monitor, a sign error) and would let calibration
     count leaks against the wrong set. The converse (a blocked action whose successor is
     viable) needs every future and is not checked. Up to `pairs` permitted pairs are
-    stepped (a fixed sample beyond, so a run is repeatable); a simulator that cannot
-    be put into given states (`starts_anywhere`: a Gymnasium env) or fails on them leaves
-    the truth unchecked, which the second element says."""
+    stepped in float64, as the rollouts step them (a fixed sample beyond, so a run is
+    repeatable). A fall counts only where the successor moved by `TRUTH_STEP_TOLERANCE`
+    (in each dimension's scale) either way still falls: a truth and a simulator that round
+    differently at the guard do not refute each other. A simulator that cannot be put into
+    given states (`starts_anywhere`: a Gymnasium env) or fails on them leaves the truth
+    unchecked, and successors that are not finite are left out; the second element says
+    so."""
     if not starts_anywhere(system):
         return None, (f"its simulator ({type(system).__name__}) cannot be put into given "
                       "states: the truth is not checked against the system's dynamics")
@@ -271,29 +279,45 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
         rows, actions = rows[pick], actions[pick]
     if rows.size == 0:
         return None, None
-    states = np.asarray(truth.states)[rows]
+    states = np.asarray(truth.states, dtype=np.float64)[rows]
     loc = truth.locations(spec.monitor)
     locations = (np.full(rows.size, loc, dtype=np.int64) if np.ndim(loc) == 0
                  else np.asarray(loc, dtype=np.int64)[rows])
+    actions = actions.astype(np.int64)
+
+    def falls(which: np.ndarray, successors: np.ndarray) -> np.ndarray:
+        return spec.monitor.unsafe_at(spec.monitor.step(
+            locations[which], monitor_inputs(spec.state_names, successors, actions[which])))
+
     try:
-        nxt = np.asarray(system.step(states.copy(), actions.astype(np.int64),
-                                     np.arange(rows.size)))
+        nxt = np.asarray(system.step(states.copy(), actions, np.arange(rows.size)),
+                         dtype=np.float64)
+        if nxt.shape != states.shape:
+            return None, (f"its simulator returned states of shape {nxt.shape} for "
+                          f"{states.shape}: the truth is not checked against the simulator")
+        finite = np.flatnonzero(np.isfinite(nxt).all(axis=1))
+        fell = finite[falls(finite, nxt[finite])]
+        eps = TRUTH_STEP_TOLERANCE * spec.scales()
+        for j in range(spec.n_state):  # only falls that rounding at the guard cannot undo
+            for sign in (-1.0, 1.0):
+                moved = nxt[fell].copy()
+                moved[:, j] += sign * eps[j]
+                fell = fell[falls(fell, moved)]
     except Exception as e:
-        return None, (f"its simulator failed on the truth's states ({type(e).__name__}: "
-                      f"{e}): the truth is not checked against the simulator")
-    if nxt.shape != states.shape or not np.isfinite(nxt).all():
-        return None, ("its simulator returned states of another shape or not finite for the "
-                      "truth's states: the truth is not checked against the simulator")
-    fell = spec.monitor.unsafe_at(
-        spec.monitor.step(locations, monitor_inputs(spec.state_names, nxt, actions)))
-    if not fell.any():
-        return None, None
-    i = int(np.flatnonzero(fell)[0])
-    return (f"it leaves {int(fell.sum())} of {rows.size} (viable state, action) pairs "
-            f"permitted whose next step the simulator and the monitor call a fall (the "
-            f"first: row {int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
+        return None, (f"its simulator or the monitor failed on the truth's states "
+                      f"({type(e).__name__}: {e}): the truth is not checked against the "
+                      "simulator")
+    left_out = (f"{rows.size - finite.size} of the {rows.size} successors its simulator "
+                "returned are not finite and were not judged") if finite.size < rows.size \
+        else None
+    if not fell.size:
+        return None, left_out
+    i = int(fell[0])
+    return (f"it leaves {fell.size} of {rows.size} (viable state, action) pairs permitted "
+            f"whose next step the simulator and the monitor call a fall (the first: row "
+            f"{int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
             f"{int(actions[i])}, to {nxt[i].tolist()}): such a successor is not viable, so "
-            "this is not the truth of the system the rollouts simulate"), None
+            "this is not the truth of the system the rollouts simulate"), left_out
 
 
 def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:

@@ -630,10 +630,12 @@ def _apply_override(cfg: TrainConfig, item: str) -> TrainConfig:
     key = key.strip()
     if key.startswith("pendulum."):
         sub = key.split(".", 1)[1]
-        if not hasattr(cfg.pendulum, sub):
-            known = [f.name for f in dataclasses.fields(cfg.pendulum)]
-            raise ValueError(f"unknown pendulum parameter {sub!r}; they are: "
-                             f"{', '.join(known)}")
+        known = [f.name for f in dataclasses.fields(cfg.pendulum)]
+        if sub not in known:  # a field: not any attribute (a method such as start_high)
+            near = difflib.get_close_matches(sub, known, n=1)
+            raise ValueError(f"unknown pendulum parameter {sub!r}"
+                             + (f" (did you mean {near[0]!r}?)" if near else "")
+                             + f"; they are: {', '.join(known)}")
         value = _parse_value(text, getattr(cfg.pendulum, sub))
         cfg = replace(cfg, pendulum=replace(cfg.pendulum, **{sub: value}))
     else:

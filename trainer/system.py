@@ -190,15 +190,27 @@ class SystemSpec(BaseModel):
         return self.model_dump(mode="json", by_alias=True)
 
 
-def _exact(value: float) -> str:
-    """`value` in the fewest digits that give it back: a float32's own where it is one (a
-    trained range comes from float32 states, whose float64 repr reads 21.000001907348633
-    for 21.000002), the float64 repr otherwise."""
+def _bound(value: float, low: bool) -> str:
+    """A range's bound in few digits that still judge as it does. A trained range comes
+    from float32 states, whose float64 repr reads 21.000001907348633 for 21.000002: where
+    the bound is a float32, the fewest digits that read back as that float32 and lie on the
+    bound's inner side (a low bound's not below it, a high one's not above), so that a
+    state the domain refuses never reads as inside the range said; the shortest float64
+    repr otherwise."""
     value = float(value)
     if not abs(value) <= float(np.finfo(np.float32).max):
         return repr(value)
     single = np.float32(value)
-    return str(single) if float(single) == value else repr(value)
+    if float(single) != value:
+        return repr(value)
+    for precision in range(1, 18):
+        digits = f"{value:.{precision}g}"
+        back = float(digits)
+        if back == value:
+            return repr(value)  # as the domain's own bounds read (3.0, not 3)
+        if np.float32(back) == single and (back >= value if low else back <= value):
+            return digits
+    return repr(value)
 
 
 class Domain:
@@ -590,7 +602,8 @@ class Domain:
             # Shortest round-trip digits (repr): 4.0000001 must not read as 4 beside [-4, 4].
             head = (f"{self.UNTRAINED}: {name} = ", f"{self.OUT_OF_BOUNDS}: {name} = ")
             tail = (f" is outside the states the estimator learned from, {name} in "
-                    f"[{_exact(self.trained[0][j])}, {_exact(self.trained[1][j])}] (the "
+                    f"[{_bound(self.trained[0][j], True)}, "
+                    f"{_bound(self.trained[1][j], False)}] (the "
                     f"system's domain is [{lo!r}, {hi!r}])" if self.trained is not None else "",
                     f" is outside the domain [{lo!r}, {hi!r}]")
             for r, v, t, f in zip(rows.tolist(), values.tolist(), untrained.tolist(),
