@@ -601,3 +601,30 @@ def test_product_json_round_trips_both_forms() -> None:
         monitor_from_json({"type": "product", "components": [doc["components"][0], bad]})
     with pytest.raises(ValueError, match="non-empty list 'components'"):
         monitor_from_json({"type": "product", "components": []})
+
+
+def test_a_guard_parse_that_another_threads_parse_interleaved_is_asked_again(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # CPython 3.11 counts the AST constructor's depth per interpreter (gh-106905): a parse
+    # interleaved with another thread's raised SystemError, and a reload failed with it.
+    real, calls = guards_module.ast.parse, []
+
+    def interleaved(text: str, mode: str = "exec") -> object:
+        calls.append(text)
+        if len(calls) == 1:
+            raise SystemError("AST constructor recursion depth mismatch (before=147, after=63)")
+        return real(text, mode=mode)
+
+    monkeypatch.setattr(guards_module.ast, "parse", interleaved)
+    assert parse_guard("abs(theta) >= 0.35", INPUTS).names == {"theta"}
+    assert len(calls) == 2
+    calls.clear()
+
+    def broken(text: str, mode: str = "exec") -> object:
+        calls.append(text)
+        raise SystemError("something else")
+
+    monkeypatch.setattr(guards_module.ast, "parse", broken)
+    with pytest.raises(SystemError, match="something else"):
+        parse_guard("abs(theta) >= 0.35", INPUTS)
+    assert len(calls) == 1  # only the known interleaving is asked again

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ast
 import functools
+import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -364,7 +365,7 @@ class Guard:
                 f"{_show(text, 60)}"
             )
         try:
-            tree = ast.parse(text.strip(), mode="eval")
+            tree = _parsed(text.strip())
         except SyntaxError as exc:
             raise GuardError(f"guard {_show(text)} is not a valid expression: {exc.msg}") from None
         except (ValueError, RecursionError, MemoryError) as exc:  # null bytes, deep nesting
@@ -404,6 +405,31 @@ class Guard:
         # well-defined outcome for a guard, not worth a warning per step.
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             return np.asarray(self._fn(env), dtype=bool)
+
+
+_PARSING = threading.Lock()
+"""Held around every `ast.parse` of a guard (`_parsed`)."""
+
+
+def _parsed(text: str) -> ast.Expression:
+    """`ast.parse(text, mode="eval")`, one thread at a time, asked again where CPython says
+    "AST constructor recursion depth mismatch".
+
+    CPython 3.11 keeps the AST constructor's depth count per interpreter, not per thread
+    (gh-106905, not backported to 3.11): a parse that another thread's parse interleaves
+    with (a collection during the conversion can switch threads) raises that SystemError.
+    The service parses guards in several threads (a request's checkpoint check, the
+    learner's load); the lock keeps those apart, and the retry covers a parse of another
+    library (a traceback's caret positions) that no lock of ours holds."""
+    tries = 0
+    while True:
+        try:
+            with _PARSING:
+                return ast.parse(text, mode="eval")
+        except SystemError as exc:
+            tries += 1
+            if "recursion depth mismatch" not in str(exc) or tries == 3:
+                raise
 
 
 def parse_guard(text: str, inputs: Iterable[str] | None = None) -> Guard:
