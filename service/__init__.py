@@ -14,4 +14,11 @@ imports nothing heavy."""
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "ENV_PREFIX", "__version__"]
+
+def env_name(variable: str) -> str:
+    """A variable's name as the settings match it: pydantic-settings reads names of any
+    case, so `safety_estimator_port` is `SAFETY_ESTIMATOR_PORT` (compare this of both)."""
+    return variable.upper()
+
+
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "ENV_PREFIX", "__version__", "env_name"]

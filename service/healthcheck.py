@@ -14,7 +14,7 @@ import sys
 import urllib.error
 import urllib.request
 
-from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX
+from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name
 
 WILDCARDS = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1", "[::]": "::1"}
 """Interfaces that bind every address, and the loopback address a probe asks them on."""
@@ -23,8 +23,8 @@ TIMEOUT_S = 2.0
 
 def _setting(environ: dict[str, str], name: str, default: object) -> str:
     """A setting's variable as the service reads it (pydantic-settings: names of any case)."""
-    wanted = f"{ENV_PREFIX}{name}".upper()
-    found = [v for k, v in environ.items() if k.upper() == wanted]
+    wanted = env_name(ENV_PREFIX + name)
+    found = [v for k, v in environ.items() if env_name(k) == wanted]
     return (found[-1] if found else str(default)).strip()
 
 

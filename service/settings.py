@@ -16,7 +16,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX
+from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name
 from service.schemas import PUBLISH_EVERY_MAX, UPDATES_PER_TRANSITION_MAX
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
@@ -193,11 +193,11 @@ def unknown_variables(environ: Mapping[str, str]) -> list[str]:
 
     pydantic-settings ignores them; the service refuses to start on them, since a
     misspelled `READ_TOKEN` would leave reads open while its operator thinks them closed."""
-    known = {f"{ENV_PREFIX}{name}".upper() for name in Settings.model_fields}
+    known = {env_name(ENV_PREFIX + name) for name in Settings.model_fields}
     said = []
     for name in sorted(environ):
-        upper = name.upper()
-        if upper.startswith(ENV_PREFIX) and upper not in known:
-            near = difflib.get_close_matches(upper, known, n=1, cutoff=0.75)
+        matched = env_name(name)
+        if matched.startswith(ENV_PREFIX) and matched not in known:
+            near = difflib.get_close_matches(matched, known, n=1, cutoff=0.75)
             said.append(f"{name} (did you mean {near[0]}?)" if near else name)
     return said

@@ -12,7 +12,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-from service import ENV_PREFIX
+from service import ENV_PREFIX, env_name
 from service.app import create_app
 from service.preloader import Preloader
 from service.settings import Settings
@@ -29,7 +29,7 @@ def no_service_settings_from_the_shell() -> Iterator[None]:
     caller's shell would reach every app and server under test (and one that names no
     setting stops every start). Given back after the session."""
     with pytest.MonkeyPatch.context() as env:
-        for name in [n for n in os.environ if n.upper().startswith(ENV_PREFIX)]:
+        for name in [n for n in os.environ if env_name(n).startswith(ENV_PREFIX)]:
             env.delenv(name)
         yield
 
