@@ -25,6 +25,7 @@ from service.schemas import CHECKPOINT_NAME_PATTERN
 from service.settings import ENV_PREFIX, Settings
 from trainer.checkpoint import Checkpoint, CheckpointError, checkpoint_from_bytes
 from trainer.checkpoint import default_checkpoint_path as bundled_path
+from trainer.online import trained_rule
 
 BUNDLED = "bundled:default"
 SUFFIX = ".safetensors"
@@ -100,4 +101,15 @@ def read_bounded(path: Path, where: str, max_bytes: int) -> Checkpoint:
         raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
     finally:
         os.close(fd)
-    return checkpoint_from_bytes(b"".join(chunks), path, where)
+    return learnable(checkpoint_from_bytes(b"".join(chunks), path, where), where)
+
+
+def learnable(checkpoint: Checkpoint, where: str) -> Checkpoint:
+    """`checkpoint`, if the online learner can go on from it: its training recorded an
+    update rule this trainer has (`trainer.online.trained_rule`); CheckpointError naming
+    `where` if not, before the learner is handed it."""
+    try:
+        trained_rule(checkpoint)
+    except ValueError as e:
+        raise CheckpointError(f"{where}: {e}") from None
+    return checkpoint

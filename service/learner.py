@@ -35,7 +35,7 @@ import os
 import queue
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -185,6 +185,9 @@ class Learner:
         self.last_loss: float | None = None
         self.last_error: str | None = None
         self.divergences = 0
+        self.recovering = False
+        """Between a restart after a failure and the load that publishes its base: the
+        version still current is the failed run's (`Service.cannot_vouch` refuses it)."""
 
         self._base: Checkpoint | None = None
         self._forgets_applied = 0
@@ -268,6 +271,9 @@ class Learner:
                 return None
             self._stop.clear()
             self._loaded.clear()
+            # The failed run's last version serves until the load publishes the base: what
+            # it learned may be why it failed (a relearn after a forget that failed).
+            self.recovering = self.recovering or self.state == "failed"
             self.last_error, self.divergences = None, 0
             self._feed.reset()  # what it held is in the log: the replay reads it
             assert self._base is not None
@@ -459,6 +465,7 @@ class Learner:
                                                           self.config.buffer_capacity)
         base_estimator = checkpoint.estimator()  # what `_served` builds on
         snap = self.store.publish_checkpoint(checkpoint) if publish else None
+        self.recovering = self.recovering and snap is None
         self._oe, self._base, self._base_estimator = oe, checkpoint, base_estimator
         # Forgets come only from this thread (`_forget`), so none came during the replay.
         self._forgets_applied = reader.forgets()
@@ -474,7 +481,8 @@ class Learner:
         self.last_loss = None
         log.info("learner loaded base", extra={
             "base_sha256": checkpoint.sha256, "replayed": replayed, "upto_seq": upto,
-            "covered_by_core": covered,
+            "covered_by_core": covered, "rule": asdict(oe.rule),
+            "reservoir": oe.reservoir,
             "buffer_safe": oe.buffer_sizes[0], "buffer_unsafe": oe.buffer_sizes[1]})
         self.state = "running"
         return snap

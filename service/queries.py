@@ -19,6 +19,7 @@ import orjson
 from service.engine import OutOfDomain
 from service.model_store import Snapshot
 from service.validation import BadInput, MaskInput, errors_from
+from trainer.estimator import tightens
 
 if TYPE_CHECKING:
     from service.state import Service
@@ -32,6 +33,12 @@ def dumps(payload: Any) -> bytes:
 
 def _threshold(snap: Snapshot, query: MaskInput) -> float:
     return snap.threshold if query.threshold is None else float(query.threshold)
+
+
+def _vouched(snap: Snapshot, threshold: float) -> bool:
+    """What an answer at `threshold` says in `vouched`: the snapshot's vouching holds for its
+    served threshold and any that blocks more (`tightens`), not for a query's lower one."""
+    return snap.vouched and tightens(threshold, snap.threshold)
 
 
 def _refused(e: OutOfDomain, loc: tuple[str | int, ...] | None) -> BadInput:
@@ -51,23 +58,24 @@ def mask_payloads(snap: Snapshot, queries: Sequence[MaskInput], refuse: bool = F
     locations = where[0] if all(w == where[0] for w in where) else np.array(where, np.int64)
     thresholds = [_threshold(snap, q) for q in queries]
     out: list[dict[str, Any] | BadInput] = []
-    for payload in snap.engine.rows(states, locations, thresholds):
+    for payload, tau in zip(snap.engine.rows(states, locations, thresholds), thresholds,
+                            strict=True):
         if refuse and payload["out_of_domain"]:
             out.append(_refused(OutOfDomain([0], [payload["reason"]]), None))
         else:
-            payload["model_version"], payload["vouched"] = snap.version, snap.vouched
+            payload["model_version"], payload["vouched"] = snap.version, _vouched(snap, tau)
             out.append(payload)
     return out
 
 
 def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dict[str, Any]:
     """The MasksResult fields, column by column."""
+    tau = _threshold(snap, query)
     try:
-        payload = snap.engine.many(query.states, query.locations, _threshold(snap, query),
-                                   refuse)
+        payload = snap.engine.many(query.states, query.locations, tau, refuse)
     except OutOfDomain as e:
         raise _refused(e, ("body", "states")) from None
-    payload["model_version"], payload["vouched"] = snap.version, snap.vouched
+    payload["model_version"], payload["vouched"] = snap.version, _vouched(snap, tau)
     payload["base_sha256"] = snap.base_sha256
     return payload
 

@@ -171,10 +171,13 @@ class ForgetRequest(BaseModel):
 # --------------------------------------------------------------------------- responses
 
 
-VOUCHED_ANSWER = ("whether something vouches for the snapshot that answered (GET /v1/model's "
-                  "`vouched`); false: every action is served blocked at the served threshold "
-                  "because nothing (no passed calibration) vouches for its mask, and the "
-                  "fallback is the network's guess, which no closed loop judged safe")
+VOUCHED_ANSWER = ("whether something vouches for this answer's mask: the snapshot that "
+                  "answered is vouched for (GET /v1/model's `vouched`) and the threshold "
+                  "applied blocks at least as much as the served one; false where nothing (no "
+                  "passed calibration) vouches for the snapshot, which serves every action "
+                  "blocked at the served threshold with the network's guess as fallback, and "
+                  "where the query's own `threshold` is below the served one, so its mask "
+                  "allows actions no closed loop judged")
 
 
 class MaskResult(BaseModel):

@@ -19,6 +19,7 @@ from typing import Any, TypeVar
 
 from fastapi import HTTPException
 
+from service.checkpoint_files import learnable
 from service.coalesce import MaskCoalescer
 from service.learner import LearnedFromForgotten, Learner
 from service.model_store import ModelStore, Snapshot
@@ -109,6 +110,9 @@ class Service:
                        if error.startswith(LearnedFromForgotten.__name__)
                        else 'POST /v1/learner {"restart": true}')
             return f"the online learner failed: {error} ({way_out})"
+        if learner.recovering:
+            return ("the online learner is starting again after a failure and replays the "
+                    "log; the failed run's weights do not serve meanwhile")
         if not learner.alive and learner.state != "stopped":  # however it ended
             return (f"the online learner is not running (state {learner.state}) "
                     '(POST /v1/learner {"restart": true})')
@@ -161,7 +165,7 @@ def load_start_checkpoint(settings: Settings) -> Checkpoint:
             f"name one with --checkpoint or {ENV_PREFIX}CHECKPOINT"
         )
     try:
-        return load_checkpoint(path)
+        return learnable(load_checkpoint(path), path.name)
     except CheckpointError as e:
         raise StartupError(f"cannot serve checkpoint: {e}") from e
 

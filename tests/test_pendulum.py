@@ -232,3 +232,28 @@ def test_the_monitor_reads_the_observation_the_controller_gets() -> None:
     v = Validator(pendulum_spec(), max_batch=16, max_transitions=16)
     record = wire_record(obs.tolist(), "Upright", 0, nobs.tolist(), info["location"])
     assert len(v.transitions_json(orjson.dumps([record]), None)) == 1
+
+
+def test_the_batched_trainer_labels_a_step_as_the_env_does_at_the_float32_limit() -> None:
+    # The same step as above, taken by the batched trainer's pendulums: before, they read
+    # the float64 state, called it a fall the env does not, and the stored float32 row was
+    # refused as mislabelled where the online learner seeded its buffers from the core.
+    from trainer.system import pendulum_spec
+    from trainer.transitions import Transitions
+
+    env = InversePendulumEnv()
+    env.reset(seed=0)
+    env._state = np.array([0.3, 0.5 + 4e-8])
+    vec = VectorPendulum([0])
+    vec.states[0] = [0.3, 0.5 + 4e-8]
+    _, _, terminated, _, info = env.step(0)
+    out = vec.step(np.array([0]))
+    assert vec.states[0, 0] > 0.35  # the case this test is about
+    assert bool(out["terminated"][0]) is terminated is False
+    assert vec.monitor.locations[out["next_locations"][0]] == info["location"] == "Upright"
+    row = Transitions(states=np.array([[0.3, 0.5 + 4e-8]]), locations=np.array([0]),
+                      actions=np.array([0]), next_states=out["next_states"],
+                      next_locations=out["next_locations"]).stored()
+    bad = pendulum_spec().domain.outside_transitions(
+        row.states, row.locations, row.actions, row.next_states, row.next_locations)
+    assert bad is None or not bad.any()

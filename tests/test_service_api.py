@@ -203,6 +203,42 @@ def test_threshold_override(client: TestClient) -> None:
     assert high["fallback"] == max(range(2), key=lambda a: high["safety"][a])
 
 
+@pytest.mark.parametrize("vouched", [True, False])
+def test_an_answer_below_the_served_threshold_is_never_vouched_for(
+        make_client: Callable[..., TestClient], tmp_path: Path, vouched: bool) -> None:
+    # The calibration judged the served threshold (-0.8 here): a query's own higher one
+    # blocks more and is still vouched for; a lower one allows actions nothing judged, on
+    # every mask route, whether or not the snapshot is vouched for (an uncalibrated one
+    # serves every action blocked, and a client's -1 opens them all: never vouched).
+    make_checkpoint(tmp_path / "ck.safetensors", vouched=vouched)
+    client = make_client(checkpoint=tmp_path / "ck.safetensors")
+    served = client.get("/v1/model").json()
+    assert served["vouched"] is vouched and served["threshold"] == (-0.8 if vouched else 1.0)
+    doc = {"state": [0.1, -0.3], "location": "Upright"}
+    many = {"states": [[0.1, -0.3], [0.0, 0.2]], "location": "Upright"}
+    for tau, says in ((None, vouched), (served["threshold"], vouched), (0.5, vouched),
+                      (-0.8 - 1e-3, False), (-1.0, False)):
+        extra = {} if tau is None else {"threshold": tau}
+        one = client.post("/v1/mask", json={**doc, **extra}).json()
+        both = client.post("/v1/masks", json={**many, **extra}).json()
+        with client.websocket_connect("/v1/stream") as ws:
+            ws.send_json({"type": "mask", "id": 1, **doc, **extra})
+            streamed = ws.receive_json()
+        assert (one["vouched"], both["vouched"], streamed["vouched"]) == (says,) * 3, tau
+    # Single-state queries at other thresholds answered in one forward pass: each its own.
+    svc = client.app.state.svc
+    queries = [svc.validator.mask(json.dumps({**doc, **extra}).encode())
+               for extra in ({}, {"threshold": -1.0}, {"threshold": 0.5}, {"threshold": -1.0})]
+
+    async def together() -> list[Any]:
+        return await asyncio.gather(*(svc.coalescer.answer(q) for q in queries))
+
+    before = svc.coalescer.passes
+    answers = client.portal.call(together)
+    assert svc.coalescer.passes - before < len(queries)  # some shared a pass
+    assert [a["vouched"] for a in answers] == [vouched, False, vouched, False]
+
+
 @pytest.mark.parametrize("record", ["failed", "none"])
 def test_a_checkpoint_nothing_vouches_for_blocks_every_action(
         make_client: Callable[..., TestClient], tmp_path: Path, record: str,
@@ -1438,3 +1474,23 @@ def test_write_routes_take_json_types_as_they_are(client: TestClient, path: str,
     after = client.get("/v1/learner").json()
     keys = ("learning_enabled", "publish_every", "updates_per_transition", "model_version")
     assert [after[k] for k in keys] == [before[k] for k in keys]
+
+
+def test_a_reload_whose_training_records_no_rule_keeps_the_model(
+        client: TestClient, tmp_path: Path) -> None:
+    # The learner goes on with the rule the checkpoint was trained with: a recorded rule
+    # this trainer does not have is no checkpoint it can go on from.
+    from service.testing import random_layers
+    from trainer.checkpoint import Provenance, save_checkpoint
+    from trainer.system import pendulum_spec
+
+    spec = pendulum_spec()
+    path = tmp_path / "data" / "checkpoints" / "hinge.safetensors"
+    save_checkpoint(path, spec, random_layers(spec), "tanh", -0.8,
+                    Provenance(config={"est_loss": "hinge"}))
+    before = client.get("/v1/model").json()
+    r = client.post("/v1/model/reload", json={"name": "hinge"}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert "est_loss" in r.json()["detail"] and "still serving" in r.json()["detail"], r.text
+    assert client.get("/v1/model").json() == before
+    assert client.get("/v1/learner").json()["state"] == "running"

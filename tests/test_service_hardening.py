@@ -770,6 +770,70 @@ def test_2_8_a_learner_that_dies_as_it_starts_says_so_and_is_not_ready(
     assert client.get("/health/ready").status_code == 200
 
 
+def test_2_8_a_failure_while_a_query_body_arrives_refuses_its_answer(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, the service said it could vouch before it read the body: a slow upload that
+    # outlived a log or learner failure was answered.
+    import service.routes.mask as mask_routes
+
+    client = make_client()
+    learner = client.app.state.svc.learner
+    real_body = mask_routes._body
+
+    async def failing_meanwhile(receive: Any) -> bytes:
+        body = await real_body(receive)
+        learner.state, learner.last_error = "failed", "RuntimeError: failed meanwhile"
+        return body
+
+    monkeypatch.setattr(mask_routes, "_body", failing_meanwhile)
+    for path, body in (("/v1/mask", MASK_QUERY),
+                       ("/v1/masks", {"states": [MASK_QUERY["state"]], "location": "Upright"})):
+        learner.state, learner.last_error = "running", None
+        r = client.post(path, json=body)
+        assert r.status_code == 503 and "failed meanwhile" in r.json()["detail"], (path, r.text)
+    learner.state = "running"
+
+
+def test_2_8_while_a_failed_learner_replays_again_its_last_weights_do_not_serve(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, a restart set the state to "starting" and the failed run's last version
+    # answered every mask query for the whole replay (after a forget whose relearn failed:
+    # a version that learned from the forgotten rows).
+    import threading
+
+    client = make_client()
+    svc = client.app.state.svc
+    _fail(client)
+    failed_version = client.get("/v1/model").json()["version"]
+    replaying, go_on = threading.Event(), threading.Event()
+    real_replay = svc.learner._feed.replay
+
+    def slow_replay(*args: Any) -> Any:
+        replaying.set()
+        assert go_on.wait(60)
+        return real_replay(*args)
+
+    monkeypatch.setattr(svc.learner._feed, "replay", slow_replay)
+    answers: list[Any] = []
+    restart = threading.Thread(target=lambda: answers.append(
+        client.post("/v1/learner", json={"restart": True}, headers=AUTH)))
+    restart.start()
+    try:
+        assert replaying.wait(60)
+        assert client.get("/v1/model").json()["version"] == failed_version
+        why = "starting again after a failure and replays the log"
+        assert_masks_refused(client, why)
+        ready = client.get("/health/ready")
+        assert ready.status_code == 503 and why in ready.json()["reason"]
+    finally:
+        go_on.set()
+        restart.join(60)
+    assert answers[0].status_code == 200, answers[0].text
+    assert answers[0].json()["model_version"] == failed_version + 1  # the base, published
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
+    assert client.get("/health/ready").status_code == 200
+
+
 def test_2_8_after_a_restart_the_base_serves_and_a_checkpoint_holds_what_serves(
         make_client: Callable[..., TestClient]) -> None:
     # The fresh learner holds the base's weights: before, the failed run's last version

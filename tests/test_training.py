@@ -43,8 +43,7 @@ def learned() -> TrainResult:
 def predicted_blocked(result: TrainResult, layers: list, threshold: float) -> np.ndarray:
     gt = compute_ground_truth()
     est = Estimator(result.spec, layers, LEARN_CFG.est_activation, threshold)
-    safety = est.safety_values(Region().states(), "Upright")
-    return (safety <= threshold).reshape(gt.blocked.shape)
+    return (est.mask(Region().states(), "Upright") == 0).reshape(gt.blocked.shape)
 
 
 def test_short_run_learns_the_hidden_unsafe_set(learned: TrainResult) -> None:

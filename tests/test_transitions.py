@@ -283,3 +283,36 @@ def test_a_replay_core_is_screened_as_the_log_is(tmp_path: Path,
     assert oe.buffer_sizes == (int((~unsafe).sum()), int(unsafe.sum()))  # `after` left out
     assert any("1 of the checkpoint's 41 replay-core transitions are left out" in r.message
                for r in caplog.records)
+
+
+def test_online_learning_goes_on_with_the_rule_the_checkpoint_was_trained_with(
+        tmp_path: Path) -> None:
+    from dataclasses import asdict, replace
+
+    from trainer.estimator import DEFAULT_RULE, PAPER_RULE
+    from trainer.loop import TrainConfig
+    from trainer.online import OnlineConfig, OnlineEstimator
+
+    def saved(name: str, config: dict | None) -> OnlineEstimator:
+        ck = save_checkpoint(tmp_path / f"{name}.safetensors", SPEC, random_layers(SPEC),
+                             "tanh", -0.8, Provenance(config=config))
+        return OnlineEstimator(ck)
+
+    paper = asdict(replace(TrainConfig(), est_snap=None, est_loss="mse",
+                           est_retention="fifo", est_unsafe_weight=2.0))
+    oe = saved("paper", paper)
+    assert oe.rule == replace(PAPER_RULE, unsafe_weight=2.0) and oe.reservoir is False
+    assert not bool(oe.replay.safe.reservoir.any())
+    # Nothing recorded (init, hand-written): the trainer's defaults.
+    oe = saved("none", None)
+    assert oe.rule == DEFAULT_RULE and oe.reservoir is True
+    assert bool(oe.replay.safe.reservoir.all())
+    # A record of another trainer's rule is refused, naming the field.
+    with pytest.raises(ValueError, match="est_loss must be one of"):
+        saved("hinge", {**paper, "est_loss": "hinge"})
+    with pytest.raises(ValueError, match="est_snap"):
+        saved("snap", {**paper, "est_snap": "high"})
+    # An explicit online rule wins over the record.
+    ck = load_checkpoint(tmp_path / "paper.safetensors")
+    oe = OnlineEstimator(ck, OnlineConfig(rule=DEFAULT_RULE, reservoir=True))
+    assert oe.rule == DEFAULT_RULE and oe.reservoir is True

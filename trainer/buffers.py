@@ -33,9 +33,13 @@ from trainer.transitions import COLUMNS, NAMES, PLACES, Transitions, routes_to_u
 
 FieldSpec = tuple[tuple[int, ...], torch.dtype]
 
+RETENTIONS = ("fifo", "reservoir")
+"""How a full U_s of the double buffer may retain: overwrite the oldest, or keep a uniform
+sample of all it saw (`TrainConfig.est_retention`)."""
 DEFAULT_RETENTION: Literal["fifo", "reservoir"] = "reservoir"
 """How a full U_s retains by default, offline (`TrainConfig.est_retention`) and online
-(`OnlineConfig.reservoir`): a uniform sample of all it saw."""
+where a checkpoint records nothing (`trainer.online.trained_rule`): a uniform sample of all
+it saw."""
 DEFAULT_CAPACITY = 10_000
 """N, the capacity of U_s and of U_v by default, offline (`TrainConfig.est_buffer`) and online
 (`OnlineConfig.buffer_capacity`)."""

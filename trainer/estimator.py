@@ -248,6 +248,14 @@ def estimator_update(
     return _loss_values(q, err, w, rule)
 
 
+def tightens(threshold: float, served: float) -> bool:
+    """Whether eq. 15 at `threshold` allows nothing it does not allow at `served`: `allowed`
+    is monotone in tau, so a mask at a higher tau is a subset, and what vouches for the
+    served mask vouches for it; a lower tau allows actions nothing judged. Compared in
+    float32, the precision the safety values (and so the threshold) are compared in."""
+    return bool(np.float32(threshold) >= np.float32(served))
+
+
 def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     """Equation 15 with a threshold, the one place of the rule: allowed iff Q > tau.
 

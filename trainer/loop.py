@@ -37,7 +37,13 @@ import numpy as np
 import torch
 
 from trainer.arguments import seed_problem
-from trainer.buffers import DEFAULT_BATCH, DEFAULT_CAPACITY, DEFAULT_RETENTION, SafetyReplay
+from trainer.buffers import (
+    DEFAULT_BATCH,
+    DEFAULT_CAPACITY,
+    DEFAULT_RETENTION,
+    RETENTIONS,
+    SafetyReplay,
+)
 from trainer.checkpoint import (
     Checkpoint,
     Provenance,
@@ -52,6 +58,7 @@ from trainer.envs.pendulum import PendulumParams, VectorPendulum
 from trainer.estimator import (
     DEFAULT_MASK_THRESHOLD,
     DEFAULT_RULE,
+    ESTIMATOR_LOSSES,
     Estimator,
     Served,
     UpdateRule,
@@ -191,11 +198,22 @@ class TrainConfig:
         if self.est_activation not in ACTIVATIONS:
             problems.append(f"est_activation must be one of {sorted(ACTIVATIONS)}, got "
                             f"{self.est_activation!r}")
+        problems += [f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}"
+                     for name, allowed in (("est_loss", ESTIMATOR_LOSSES),
+                                           ("est_retention", RETENTIONS),
+                                           ("all_blocked", ("controller", "fallback")))
+                     if getattr(self, name) not in allowed]
         if problems:
             raise ValueError("invalid training config: " + "; ".join(problems))
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    @property
+    def rule(self) -> UpdateRule:
+        """The estimator's eq. 11-12 update rule (before `rule_for` fits it to a system)."""
+        return UpdateRule(snap=self.est_snap, unsafe_weight=self.est_unsafe_weight,
+                          loss=self.est_loss)
 
 
 @dataclass(frozen=True)
@@ -379,8 +397,7 @@ def train(
         if layers is not None:
             est.load_member_arrays(k, layers)
     est_opt = make_adam(est, cfg.est_lr)
-    rule = rule_for(UpdateRule(snap=cfg.est_snap, unsafe_weight=cfg.est_unsafe_weight,
-                               loss=cfg.est_loss), spec.n_actions)
+    rule = rule_for(cfg.rule, spec.n_actions)
     replay = SafetyReplay([m.variant == "double" for m in members], cfg.est_buffer, spec,
                           reservoir=cfg.est_retention == "reservoir")
     # What each member's estimator learns from, s and s' (`TrainResult.trained_ranges`).

@@ -4,13 +4,14 @@ It is Algorithm 1's estimator half for a single member: a double buffer
 (U_s / U_v sampled 1:1, seeded from the checkpoint's replay core so that a
 stream of only-safe transitions cannot erase the unsafe set learned
 offline), and the same eq. 11-12 update (`trainer.estimator.estimator_update`)
-the offline loop calls. Not thread-safe: one owner (the learner) calls it.
+the offline loop calls, with the rule the checkpoint was trained with
+(`trained_rule`). Not thread-safe: one owner (the learner) calls it.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -19,13 +20,11 @@ import torch
 from trainer.buffers import (
     DEFAULT_BATCH,
     DEFAULT_CAPACITY,
-    DEFAULT_RETENTION,
     SafetyReplay,
     safety_batch,
 )
 from trainer.checkpoint import Checkpoint, ReplayCore
 from trainer.estimator import (
-    DEFAULT_RULE,
     UpdateRule,
     estimator_loss,
     estimator_update,
@@ -53,10 +52,45 @@ class OnlineConfig:
     """Adam learning rate."""
     seed: int = 0
     """Seed of the minibatch generator."""
-    rule: UpdateRule = DEFAULT_RULE
-    """The eq. 11-12 update rule (snapped bootstrap): the offline trainer's default."""
-    reservoir: bool = DEFAULT_RETENTION == "reservoir"
-    """A full U_s keeps a uniform sample of all it saw (as the offline trainer's default)."""
+    rule: UpdateRule | None = None
+    """The eq. 11-12 update rule; None: the one the checkpoint was trained with
+    (`trained_rule`)."""
+    reservoir: bool | None = None
+    """Whether a full U_s keeps a uniform sample of all it saw; None: as the checkpoint's
+    training did (`trained_rule`)."""
+
+
+RULE_FIELDS = ("est_snap", "est_unsafe_weight", "est_loss", "est_retention")
+"""The `TrainConfig` fields that make the estimator's update rule and U_s's retention."""
+
+
+def trained_rule(checkpoint: Checkpoint) -> tuple[UpdateRule, bool]:
+    """The update rule and U_s retention (reservoir or not) that `checkpoint`'s estimator
+    was trained with, so that online learning goes on with the same eq. 11-12 update: the
+    fields of `RULE_FIELDS` its provenance's training config records (an online version
+    carries its base's), the trainer's defaults for those it does not (an `init` or
+    hand-written file records none). ValueError naming the field where the record is no
+    rule this trainer has."""
+    from trainer.loop import TrainConfig  # the loop imports what this module is made of
+
+    recorded = checkpoint.meta.provenance.config or {}
+    fields = {name: recorded[name] for name in RULE_FIELDS if name in recorded}
+
+    def problem(**values: object) -> str | None:
+        try:
+            replace(TrainConfig(), **values)
+        except (TypeError, ValueError) as e:  # TypeError: a value of another type
+            return str(e)
+        return None
+
+    if problem(**fields) is not None:
+        # Each field alone, so that the message names the one that is wrong.
+        said = "; ".join(f"{name} {value!r}: {why}" for name, value in fields.items()
+                         if (why := problem(**{name: value})) is not None)
+        raise ValueError("the checkpoint's training config records no update rule this "
+                         f"trainer has ({said or problem(**fields)})")
+    cfg = replace(TrainConfig(), **fields)
+    return cfg.rule, cfg.est_retention == "reservoir"
 
 
 log = logging.getLogger(__name__)
@@ -89,8 +123,15 @@ class OnlineEstimator:
     @torch.inference_mode()
     def __init__(self, checkpoint: Checkpoint, config: OnlineConfig | None = None) -> None:
         self.config = config or OnlineConfig()
-        self.rule = rule_for(self.config.rule, checkpoint.spec.n_actions)
+        rule, reservoir = trained_rule(checkpoint)
+        if self.config.rule is not None:
+            rule = self.config.rule
+        if self.config.reservoir is not None:
+            reservoir = self.config.reservoir
+        self.rule = rule_for(rule, checkpoint.spec.n_actions)
         """The update rule as it applies to this system (`trainer.estimator.rule_for`)."""
+        self.reservoir = reservoir
+        """Whether a full U_s keeps a uniform sample of all it saw."""
         self.spec: SystemSpec = checkpoint.spec
         shape = checkpoint.meta.network
         self.activation = shape.activation
@@ -99,7 +140,7 @@ class OnlineEstimator:
         self.net.load_member_arrays(0, checkpoint.layers)
         self.optimizer = make_adam(self.net, self.config.lr)
         self.replay = SafetyReplay([True], self.config.buffer_capacity, self.spec,
-                                   reservoir=self.config.reservoir)
+                                   reservoir=reservoir)
         self.generator = MemberRandom(self.config.seed, [0])
         self.updates = 0
         self._checkpoint_sha256 = checkpoint.sha256

@@ -25,7 +25,7 @@ from trainer.closed_loop import (
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q
-from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
+from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig, trained_rule
 from trainer.progress import progress_bar
 from trainer.registry import System
 from trainer.stats import convergence_episode, describe, episode_arrays
@@ -145,15 +145,16 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
                          "(one the trainer calibrated), not an online version")
     shape = ck.meta.network
     online = OnlineConfig()
+    rule, reservoir = trained_rule(ck)  # as the service's learner goes on from it
     episodes = cfg.deployed_episodes or cfg.episodes
     base = replace(train_cfg, episodes=episodes, est_hidden=tuple(shape.hidden),
                    est_activation=shape.activation, all_blocked="fallback")
     learning = replace(base, est_lr=online.lr, est_batch=online.batch_size,
                        est_buffer=online.buffer_capacity,
                        est_updates=DEFAULT_UPDATES_PER_TRANSITION,
-                       est_learning_starts=1, est_snap=online.rule.snap,
-                       est_unsafe_weight=online.rule.unsafe_weight, est_loss=online.rule.loss,
-                       est_retention="reservoir" if online.reservoir else "fifo")
+                       est_learning_starts=1, est_snap=rule.snap,
+                       est_unsafe_weight=rule.unsafe_weight, est_loss=rule.loss,
+                       est_retention="reservoir" if reservoir else "fifo")
     # name: (config, mask fixed, served under the checkpoint as its floor)
     runs = {
         "fixed": (replace(base, est_updates=0), True, False),

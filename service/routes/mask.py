@@ -118,8 +118,9 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     headers = Headers(scope=scope)
     authorize(state.auth, "read", headers)
     require_json(headers)
-    vouching(svc)
-    content, states, outside = await endpoint.answer(svc, await _body(receive))
+    body = await _body(receive)
+    vouching(svc)  # after the body, which may take long to arrive: as of the answer
+    content, states, outside = await endpoint.answer(svc, body)
     state.metrics.answered(states, outside)
     return content
 

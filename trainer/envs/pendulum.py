@@ -172,10 +172,7 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             np.float64(self._state[0]), np.float64(self._state[1]), np.int64(action), self.params
         )
         self._state = np.array([theta, omega], dtype=np.float64)
-        # The monitor reads the observation the controller gets (float32), so a transition
-        # a client builds from what it sees is labelled as the service's monitor labels it.
-        seen = self._obs().astype(np.float64)[None, :]
-        inputs = monitor_inputs(STATE_NAMES, seen, np.array([action]))
+        inputs = monitor_inputs(STATE_NAMES, observed(self._state[None, :]), np.array([action]))
         self._location = int(self.monitor.step(np.array([self._location]), inputs)[0])
         self._steps += 1
         fell, terminated, truncated = episode_end(
@@ -198,6 +195,13 @@ class InversePendulumEnv(gym.Env[np.ndarray, np.int64]):
             "location": self.monitor.locations[self._location],
             "output": self.monitor.output(self._location),
         }
+
+
+def observed(states: np.ndarray) -> np.ndarray:
+    """The states as the monitor reads them: the observation the controller gets (float32),
+    back in float64. So a transition a client builds from what it sees is labelled as the
+    service's monitor labels it, and the batched trainer labels as the env does."""
+    return states.astype(np.float32).astype(np.float64)
 
 
 class VectorPendulum:
@@ -232,8 +236,8 @@ class VectorPendulum:
         """Advance every member; returns next states/locations, G(l'), reward, flags."""
         theta, omega = dynamics(self.states[:, 0], self.states[:, 1], actions, self.params)
         next_states = np.stack([theta, omega], axis=1)
-        next_locations = self.monitor.step(self.locations,
-                                           monitor_inputs(STATE_NAMES, next_states, actions))
+        next_locations = self.monitor.step(
+            self.locations, monitor_inputs(STATE_NAMES, observed(next_states), actions))
         g_next = self.monitor.outputs_of(next_locations).astype(np.float64)
         self.steps += 1
         fell, terminated, truncated = episode_end(g_next, self.steps, self.params.max_steps)
