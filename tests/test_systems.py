@@ -782,6 +782,36 @@ def test_a_running_service_source_says_when_a_new_version_vouches_for_nothing(
     assert caplog.text.count("nothing vouches for its mask") == 1
 
 
+def test_a_service_source_at_its_own_lower_threshold_says_nothing_vouches_for_it(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # The service vouches for its served threshold and higher ones; answers at a lower one
+    # say `vouched: false` although the model is vouched for, and the shield says so once.
+    spec = load_estimator().spec
+
+    class Vouching:
+        base_url = "http://127.0.0.1:9"
+
+        def model(self) -> dict:
+            return {"version": 1, "threshold": 0.925, "vouched": True, "spec": spec.to_json()}
+
+        def masks(self, states: np.ndarray, where: object, threshold: float) -> dict:
+            n = len(states)
+            return {"safety": np.ones((n, 2)), "mask": np.ones((n, 2)),
+                    "all_blocked": np.zeros(n, bool), "fallback": np.zeros(n, int),
+                    "state_value": np.ones(n), "out_of_domain": np.zeros(n, bool),
+                    "reason": [None] * n, "model_version": 1, "threshold": threshold,
+                    "vouched": threshold >= 0.925}
+
+    for tau, warned in ((0.95, 0), (0.5, 1)):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="trainer.wrappers"):
+            source = ServiceMaskSource(Vouching(), threshold=tau)  # type: ignore[arg-type]
+            source.query(np.zeros((1, 2)), "Upright")
+            source.query(np.zeros((1, 2)), "Upright")
+        assert caplog.text.count(f"nothing vouches for the mask at the threshold given, "
+                                 f"{tau:g}") == warned, caplog.text
+
+
 class _Model:
     """A service as ServiceMaskSource sees it: its model, and answers that say which model
     gave them (version, vouched, threshold, base)."""

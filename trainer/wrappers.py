@@ -88,7 +88,8 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
                               vouched: bool | None = None) -> None:
     """Warn where a mask source blocks every action at every state (`blocks_every_action`
     at the threshold in effect: `chosen` by the caller, else the `served` one), so that a
-    shielded controller is handed the fallback alone, the network's guess. `vouched`:
+    shielded controller is handed the fallback alone, the network's guess, and where
+    nothing vouches for the mask at a `chosen` one that allows something. `vouched`:
     whether something vouches for the served mask, where the source says (`GET /v1/model`'s
     `vouched`, `Checkpoint.vouches`); None where it does not (an estimator in process)."""
     if chosen is not None:
@@ -96,6 +97,10 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
             log.warning("%s: the threshold given, %g, blocks every action at every state, so "
                         "a shielded controller is handed the fallback alone, the network's "
                         "guess", where, chosen)
+        elif vouched is False:
+            log.warning("%s: nothing vouches for the mask at the threshold given, %g (it is "
+                        "below the served one, or nothing vouches for the model): a shielded "
+                        "controller takes actions no closed loop judged safe", where, chosen)
         return
     if not blocks_every_action(served):
         return
