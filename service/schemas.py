@@ -38,7 +38,9 @@ Threshold = Annotated[
     ),
 ]
 
-BATCH_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$"
+MAX_BATCH_ID_LENGTH = 128
+"""The longest batch id, in characters (ASCII: in bytes too)."""
+BATCH_ID_PATTERN = rf"^[A-Za-z0-9][A-Za-z0-9._:-]{{0,{MAX_BATCH_ID_LENGTH - 1}}}$"
 BatchId = Annotated[
     str,
     Field(

@@ -157,6 +157,10 @@ class Service:
         log.info("service stopped", extra={"last_seq": self.log.last_seq})
 
 
+START_PROBE_TIMEOUT_S = 30.0
+"""How long the start waits for its write probe (`TransitionLog.check_writes`)."""
+
+
 def load_start_checkpoint(settings: Settings) -> Checkpoint:
     path = settings.resolved_checkpoint()
     if settings.checkpoint is None and not path.exists():
@@ -203,6 +207,7 @@ def start_service(settings: Settings, auth: Auth) -> Service:
         raise StartupError(f"cannot use the data dir {settings.data_dir} "
                            f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
     try:  # from here a start that fails leaves the log closed and the data dir free
+        transition_log.check_writes(settings.max_transitions_per_batch, START_PROBE_TIMEOUT_S)
         _remove_unfinished_writes(settings)
         learner = Learner(settings, store, transition_log)
         learner.start(checkpoint)

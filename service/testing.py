@@ -15,16 +15,18 @@ the imports (most of a start) once rather than per server.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 import urllib.request
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,6 +37,9 @@ from trainer.envs.pendulum import PendulumParams, dynamics
 from trainer.monitor import monitor_inputs
 from trainer.system import SystemSpec, pendulum_spec
 from trainer.transitions import Transitions
+
+if TYPE_CHECKING:
+    from service.transition_log import TransitionLog
 
 
 def random_layers(spec: SystemSpec, hidden: tuple[int, ...] = (32, 32), seed: int = 0
@@ -138,6 +143,20 @@ def make_checkpoint(path: str | os.PathLike[str], seed: int = 0,
                            Provenance(variant="double", seed=seed,
                                       command="service.testing.make_checkpoint"),
                            {"note": "random weights for tests"}, core, calibration=calibration)
+
+
+def cap_log_pages(log: TransitionLog, pages: int | None) -> None:
+    """Cap a log's SQLite file at its size + `pages` (None: lift the cap), on its writer
+    thread.
+
+    SQLite's max_page_count fails a write that would grow the file past it with
+    SQLITE_FULL, as a file-size limit or an almost full disk does: a small write fits,
+    a batch does not.
+    """
+    with contextlib.closing(sqlite3.connect(log.path)) as db:
+        size = int(db.execute("PRAGMA page_count").fetchone()[0])
+    cap = 2**31 - 2 if pages is None else size + pages
+    log._submit_chore([[(f"PRAGMA max_page_count = {cap}", ())]], 0).result(10)
 
 
 def free_port() -> int:

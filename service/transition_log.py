@@ -56,7 +56,7 @@ import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
 from service import ENV_PREFIX
-from service.schemas import TransitionAck
+from service.schemas import MAX_BATCH_ID_LENGTH, TransitionAck
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
 from trainer.transitions import COLUMNS, KEYS, Transitions
@@ -339,12 +339,18 @@ class _Chore:
 
 
 def _size(b: TransitionBatch) -> int:
-    """The bytes a batch's rows carry into the log: every value at 8 bytes (a state as its
-    float64 blob), the sequence number, the time and the batch id (twice, with its
-    `batches` row). An upper bound of what SQLite stores, since it packs small integers."""
-    n = len(b)
-    key = 0 if b.batch_id is None else len(b.batch_id.encode()) + 40
-    return sum(getattr(b, c.name).size for c in COLUMNS) * 8 + n * (16 + key) + key
+    """The bytes a batch's rows carry into the log (`_bytes`)."""
+    id_bytes = 0 if b.batch_id is None else len(b.batch_id.encode())
+    return _bytes(len(b), sum(getattr(b, c.name).size for c in COLUMNS), id_bytes)
+
+
+def _bytes(rows: int, values: int, id_bytes: int) -> int:
+    """The bytes `rows` rows of `values` numbers in all carry into the log: every value at 8
+    bytes (a state as its float64 blob), the sequence number, the time and a batch id of
+    `id_bytes` (twice, with its `batches` row; 0: none). An upper bound of what SQLite
+    stores, since it packs small integers."""
+    key = 0 if id_bytes == 0 else id_bytes + 40
+    return values * 8 + rows * (16 + key) + key
 
 
 _STOP = object()
@@ -453,6 +459,11 @@ class TransitionLog:
         self.directory.mkdir(parents=True, exist_ok=True)
         self._take_lock()
         conn: sqlite3.Connection | None = None
+        # Under the lock, no other service makes them now: what a refused start must undo.
+        files = (self.path, *(self.path.with_name(self.path.name + end)
+                              for end in ("-wal", "-shm", "-journal")))
+        found = [path.exists() for path in files]
+        empty = found[0] and self.path.stat().st_size == 0
         try:
             conn = _connect(self.path)
             # Before anything is written into it: a damaged file is left as it was found.
@@ -477,6 +488,13 @@ class TransitionLog:
         except BaseException as e:
             if conn is not None:
                 conn.close()  # a refused log leaves no open WAL behind
+            if empty or not found[0]:  # a refused start leaves the data dir as it found it
+                with contextlib.suppress(OSError):
+                    for path, was in zip(files, found, strict=True):
+                        if not was:
+                            path.unlink(missing_ok=True)
+                    if empty:
+                        os.truncate(self.path, 0)
             self._release_lock()
             if isinstance(e, sqlite3.DatabaseError):
                 raise LogError(f"{self.path}: cannot open the transition log ({e})" + (
@@ -961,6 +979,18 @@ class TransitionLog:
         else:
             self._queue.put(_Chore(transactions, size, fut))
         return fut
+
+    def check_writes(self, rows: int, timeout: float) -> None:
+        """At start, whether the log takes a batch of `rows` rows (the largest the service
+        accepts): a probe of its size (`probe`). The write error a full disk left is not on
+        disk, so without this a restart there would say ready until the next batch failed.
+        A failure is the write error readiness reports, as at run time; the writer's probes
+        clear it once such a write works."""
+        values = rows * sum(len(self.layout.state_names) if c.is_state else 1 for c in COLUMNS)
+        self._needed = max(self._needed, _bytes(rows, values, MAX_BATCH_ID_LENGTH))
+        # A failure is said by `_failed`; a timeout: the writer is stuck, and probes on.
+        with contextlib.suppress(LogError, concurrent.futures.TimeoutError):
+            self.probe().result(timeout)
 
     def probe(self) -> concurrent.futures.Future[None]:
         """Does the log take writes again (after a failure)? A write as large as the largest

@@ -1132,6 +1132,29 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     assert sorted(p.name for p in folder.iterdir()) == ["c.safetensors"]  # no temporary left
 
 
+def test_7_8_a_start_on_a_full_disk_is_not_ready_until_writes_work(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # What failed before a restart is not on disk: before, a start there said ready and
+    # vouched for masks until the next batch failed.
+    from service.testing import cap_log_pages
+    from service.transition_log import TransitionLog
+
+    real_open = TransitionLog.open
+
+    def open_full(self: TransitionLog) -> None:
+        real_open(self)
+        cap_log_pages(self, 4)  # a batch no longer fits, as on an almost full disk
+
+    monkeypatch.setattr(TransitionLog, "open", open_full)
+    client = make_client()
+    ready = client.get("/health/ready")
+    assert ready.status_code == 503 and "no space left" in ready.json()["reason"], ready.text
+    assert_masks_refused(client, "writes to the transition log fail: no space left")
+    cap_log_pages(client.app.state.svc.log, None)  # room again: the writer's probes see it
+    wait_until(lambda: client.get("/health/ready").status_code == 200, timeout=10)
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
+
+
 def test_7_a_client_that_hangs_up_mid_body_is_no_server_error(checkpoint: Path,
                                                               tmp_path: Path) -> None:
     import socket
@@ -1236,6 +1259,10 @@ def test_3_an_emptied_or_replaced_log_refuses_to_start(make_client: Callable[...
         with pytest.raises(StartupError, match=f"ACCEPT_LOST_LOG={log_id}") as e:
             make_client()
         assert "up to sequence number 7" in str(e.value)
+        # Refused, the data dir is as it was found: no new log beside the operator's restore.
+        assert sorted(p.name for p in data.glob("transitions.sqlite3*")) == (
+            ["transitions.sqlite3"] if damage == "truncate" else [])
+        assert damage == "delete" or db.stat().st_size == 0
         with pytest.raises(StartupError):  # still refused: the record did not move
             make_client()
     # Restored, it starts as before.

@@ -14,7 +14,7 @@ import pytest
 
 from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
-from service.testing import wait_until
+from service.testing import cap_log_pages, wait_until
 from service.transition_log import (
     FORGOTTEN,
     SCHEMA_VERSION,
@@ -154,12 +154,12 @@ def test_a_forget_proves_nothing_about_a_write_error(log: TransitionLog) -> None
     # nothing (a repeat) cleared the error that a full disk had set, and readiness with it.
     log.append_sync(batch(400))
     log.forget(1, 400, "x" * 400).result(10)
-    _page_limit(log, 4)
+    cap_log_pages(log, 4)
     with pytest.raises(LogError, match="could not commit"):
         log.append_sync(batch(2000, seed=1))
     log.forget(1, 400, "x" * 400).result(10)
     assert log.write_error is not None
-    _page_limit(log, None)
+    cap_log_pages(log, None)
 
 
 def test_a_version_2_log_opens_as_version_3(tmp_path: Path) -> None:
@@ -470,17 +470,20 @@ def test_closed_log_refuses(tmp_path: Path) -> None:
         tl.submit(batch(1))
 
 
-def _page_limit(log: TransitionLog, pages: int | None) -> None:
-    """Cap the SQLite file at its size + `pages` (None: lift the cap), on the writer thread.
-
-    SQLite's max_page_count fails a write that would grow the file past it with
-    SQLITE_FULL, as a file-size limit or an almost full disk does: a small write fits,
-    a batch does not.
-    """
-    with contextlib.closing(sqlite3.connect(log.path)) as db:
-        size = int(db.execute("PRAGMA page_count").fetchone()[0])
-    cap = 2**31 - 2 if pages is None else size + pages
-    log._submit_chore([[(f"PRAGMA max_page_count = {cap}", ())]], 0).result(10)
+def test_a_log_that_cannot_take_a_full_batch_says_so_when_asked_at_start(
+        log: TransitionLog) -> None:
+    # What a full disk made fail is in memory only: a log opened again on it (a restart)
+    # must find out before the service says ready, or it vouches until the next batch fails.
+    log.append_sync(batch(10))
+    cap_log_pages(log, 4)
+    log.check_writes(2000, 10)
+    assert log.write_error is not None and "no space" in log.write_error
+    assert log.append_sync(batch(1, seed=2)).count == 1  # a small write fits, proves nothing
+    assert log.write_error is not None
+    cap_log_pages(log, None)
+    wait_until(lambda: log.write_error is None, timeout=10)  # the writer's probes see room
+    log.check_writes(2000, 10)
+    assert log.write_error is None  # room: nothing said
 
 
 def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
@@ -519,7 +522,7 @@ def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
 def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
         log: TransitionLog) -> None:
     log.append_sync(batch(10))
-    _page_limit(log, 4)
+    cap_log_pages(log, 4)
     with pytest.raises(LogError, match="could not commit") as refused:
         log.append_sync(batch(2000, seed=1))
     assert refused.value.no_space and log.write_error is not None
@@ -532,17 +535,17 @@ def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
         assert log.write_error is not None
     with pytest.raises(LogError, match="could not commit"):
         log.append_sync(batch(2000, seed=1))
-    _page_limit(log, None)  # room again: the probe's write of that size works
+    cap_log_pages(log, None)  # room again: the probe's write of that size works
     log.probe().result(10)
     assert log.write_error is None
     assert log.append_sync(batch(2000, seed=1)).count == 2000
     with sqlite3.connect(log.path) as db:  # the probe's scratch row is gone
         assert db.execute("SELECT count(*) FROM meta WHERE key = 'write_probe'").fetchone() == (0,)
     # A real batch as large as the failed one clears the error as well.
-    _page_limit(log, 4)
+    cap_log_pages(log, 4)
     with pytest.raises(LogError, match="could not commit"):
         log.append_sync(batch(2000, seed=3))
-    _page_limit(log, None)
+    cap_log_pages(log, None)
     log.append_sync(batch(2000, seed=3))
     assert log.write_error is None
 

@@ -1022,7 +1022,9 @@ def test_the_nothing_allowed_warning_follows_the_threshold_in_effect(
             say_if_nothing_is_allowed("src", *args)  # type: ignore[arg-type]
         return caplog.text
 
-    assert said(None, -0.5, None) == said(None, 0.99, False) == said(0.5, 1.0, False) == ""
+    assert said(None, -0.5, None) == said(None, 0.99, False) == said(0.5, 0.9, None) == ""
+    # A threshold of the caller's that allows actions nothing vouches for: said.
+    assert "nothing vouches for the mask at the threshold given, 0.5" in said(0.5, 1.0, False)
     passed = said(None, 1.0, True)
     assert "(served threshold 1, at which its calibration passed)" in passed
     assert "calibrate the checkpoint" not in passed and "no closed loop" not in passed
