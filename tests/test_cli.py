@@ -127,6 +127,21 @@ def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
                      "0.925", "--margins", "0", "--calibration-episodes", "5"]) == 2
     said = capsys.readouterr().out
     assert "All of them are the fallback's" in said and "more blocking candidates" not in said, said
+    assert "out of its domain" not in said  # the truth lies within its trained range
+    # The bundled network with a trained range narrower than the truth's states: there
+    # every action is answered blocked, and the leaks are said to lie beyond the range
+    # (before, "train longer" alone, where the states may be ones the system never reaches).
+    from trainer.checkpoint import TrainedRange
+
+    narrow = tmp_path / "narrow.safetensors"
+    save_checkpoint(narrow, base.spec, base.layers, "tanh", 0.925, Provenance(command="test"),
+                    {}, base.replay_core,
+                    trained_range=TrainedRange(low=[-0.2, -1.0], high=[0.2, 1.0]))
+    assert cli.main(["calibrate", str(narrow), "--out", str(alone), "--candidates", "0.925",
+                     "--margins", "0", "--calibration-episodes", "5"]) == 2
+    said = capsys.readouterr().out
+    assert "All of them are at viable states the checkpoint answers out of its domain" in said
+    assert "limit the truth hook's states to the trained range" in said, said
     # A network that holds by itself sheds the chain it served under.
     chained = tmp_path / "chained.safetensors"
     save_checkpoint(chained, base.spec, base.layers, "tanh", 0.925, Provenance(command="test"),

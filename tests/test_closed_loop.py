@@ -134,6 +134,7 @@ def test_all_blocked_takes_the_fallback_and_counts_it(setup) -> None:
     assert stats.falls == 10
     assert stats.all_blocked_steps >= 10
     assert stats.fallback_falls == 10  # each fell on a step that took the fallback
+    assert stats.outside_falls == 0  # within the domain
     # Through an allowed action instead: the leak band lets action 0 out.
     leaky = OracleEstimator(leak_band=(-2.0, 2.0))
     viable_starts = truth.states[truth.viable][:200]
@@ -160,6 +161,11 @@ def test_rollouts_obey_the_served_answer_out_of_the_domain_too(setup) -> None:
     np.testing.assert_array_equal(first.mask, want.mask)
     assert first.mask[0].tolist() == [0, 0] and first.all_blocked[0]
     np.testing.assert_array_equal(first.fallback, want.fallback)
+    # From omega 9 the first step falls, on the fallback, out of the domain: counted so
+    # (calibration's advice tells such falls from those where the network was trained).
+    stats = shielded_rollouts(est, system, random_controller, starts[:1], est.threshold,
+                              np.random.default_rng(0))
+    assert (stats.falls, stats.fallback_falls, stats.outside_falls) == (1, 1, 1)
 
 
 def test_permitted_is_the_allowed_actions_or_only_the_fallback() -> None:

@@ -73,6 +73,11 @@ def _calibration_rule(args: argparse.Namespace) -> CalibrationRule:
     )
 
 
+OUTSIDE_HINT = ("beyond the range it was trained on, or the system's domain: every action "
+                "is answered blocked there, and the fallback is a guess at states the network "
+                "never saw; `evaluate` prints the trained range")
+
+
 def _print_calibration(cal: Calibration) -> None:
     print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
           "controller and start set):")
@@ -121,7 +126,11 @@ def _print_calibration(cal: Calibration) -> None:
               f"can pass whatever its rollouts show. The least leaky, margin "
               f"{cal.report.margin:g} and tau {b.threshold:g}, leaks at {b.n_leaks} of "
               f"{b.n_viable} viable states.")
-        if b.n_fallback_leaks == b.n_leaks:
+        if b.n_outside_leaks == b.n_leaks:
+            print(f"All of them are at viable states the checkpoint answers out of its domain "
+                  f"({OUTSIDE_HINT}): train from starts that reach them, or, where the system "
+                  "cannot reach them, limit the truth hook's states to the trained range")
+        elif b.n_fallback_leaks == b.n_leaks:
             print("All of them are the fallback's: there every action is blocked, and the "
                   "network's least unsafe action leaves the viable set. A more blocking "
                   "candidate cannot change that action; train longer or more widely, so "
@@ -130,6 +139,10 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"{b.n_fallback_leaks} of them are the fallback's (every action blocked). Train "
                   "longer or more widely, or try more blocking candidates (higher "
                   "--candidates, larger --margins)")
+        if 0 < b.n_outside_leaks < b.n_leaks:
+            print(f"{b.n_outside_leaks} of them are at viable states the checkpoint answers "
+                  f"out of its domain ({OUTSIDE_HINT}); where the system cannot reach them, "
+                  "limit the truth hook's states to the trained range")
     else:
         rep = cal.report
         runs = [r for by in rep.rollouts.values() for r in by.values()]
@@ -147,6 +160,11 @@ def _print_calibration(cal: Calibration) -> None:
             print(f"there, {falls - by_fallback} of {falls} falls came through an action the "
                   "mask allowed: train longer or more widely, or try more blocking "
                   "candidates (higher --candidates, larger --margins)")
+        outside = sum(r.outside_falls for r in runs)
+        if outside:
+            print(f"{outside} of the falls took the fallback at a state the checkpoint answers "
+                  f"out of its domain ({OUTSIDE_HINT}): the episode had left what the network "
+                  "learned; train from starts that reach those states")
         u = cal.unshielded
         if u is not None and u.episodes and u.falls == u.episodes and u.mean_length == 0:
             print(f"with nothing blocked, every one of {u.episodes} random episodes fell on "

@@ -376,6 +376,10 @@ class BoundarySafety:
     """Of `n_leaks`, those at states where every action is blocked: the action that
     leaves the kernel is the fallback (the network's least unsafe one, whatever the
     threshold or margin), so a more blocking candidate cannot take them away."""
+    n_outside_leaks: int
+    """Of `n_fallback_leaks`, those at states answered out of the served domain (beyond the
+    range the network was trained on, say): there every action is blocked whatever it
+    learned, and its fallback is a guess at states it never saw."""
     leaks: np.ndarray = field(repr=False)
     """(N,) bool: viable states where a permitted action leaves the kernel."""
     over_blocked: np.ndarray = field(repr=False)
@@ -431,6 +435,8 @@ def boundary_safety(safety: np.ndarray, truth: ExactTruth, threshold: float,
         over_blocking=int(over.sum()) / n_viable if n_viable else 0.0,
         n_viable=n_viable, n_leaks=int(leaks.sum()), n_over_blocked=int(over.sum()),
         n_fallback_leaks=int(np.count_nonzero(leaks & res.all_blocked)),
+        n_outside_leaks=0 if out_of_domain is None
+        else int(np.count_nonzero(leaks & out_of_domain)),
         leaks=leaks, over_blocked=over,
     )
 
@@ -482,6 +488,9 @@ class RolloutStats:
     fallback_falls: int = 0
     """Of `falls`, those whose falling step took the fallback (every action blocked): a more
     blocking mask cannot prevent them, only a network that ranks the actions better."""
+    outside_falls: int = 0
+    """Of `fallback_falls`, those from a state answered out of the served domain (beyond the
+    range the network was trained on, say): the episode had left what it learned."""
 
     @property
     def fall_rate(self) -> float:
@@ -523,7 +532,7 @@ def shielded_rollouts(
     alive = np.ones(n, dtype=bool)
     fallen = np.zeros(n, dtype=bool)
     length = np.zeros(n, dtype=np.int64)
-    all_blocked = fallback_falls = 0
+    all_blocked = fallback_falls = outside_falls = 0
     for _ in range(system.max_steps):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
@@ -550,6 +559,8 @@ def shielded_rollouts(
         new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
         fell = monitor.unsafe_at(new_loc)
         fallback_falls += int(np.count_nonzero(fell & res.all_blocked))
+        if res.out_of_domain is not None:
+            outside_falls += int(np.count_nonzero(fell & res.all_blocked & res.out_of_domain))
         states[idx], locations[idx] = nxt, new_loc
         length[idx] += ~fell
         fallen[idx[fell]] = True
@@ -559,7 +570,8 @@ def shielded_rollouts(
             break
     return RolloutStats(episodes=n, falls=int(fallen.sum()),
                         mean_length=float(length.mean()) if n else 0.0,
-                        all_blocked_steps=all_blocked, fallback_falls=fallback_falls)
+                        all_blocked_steps=all_blocked, fallback_falls=fallback_falls,
+                        outside_falls=outside_falls)
 
 
 def unshielded_rollouts(est: Estimator, system: RolloutSystem, episodes: int, seed: int
