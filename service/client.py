@@ -171,8 +171,11 @@ class Mask:
     reason: str | None
     """Why the state is out of domain; None inside it."""
     vouched: bool | None = None
-    """Whether something vouches for the model that answered (False: every action is
-    served blocked, and the fallback is a guess); None from a service that does not say."""
+    """Whether something vouches for this answer's mask: False where nothing vouches for
+    the model that answered (every action is served blocked, and the fallback is a
+    guess), where the query's own threshold is below the served one, or where a higher
+    one leaves a state with no action the served one allows some at; None from a
+    service that does not say."""
 
     @property
     def allowed(self) -> list[int]:

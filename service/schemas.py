@@ -177,9 +177,11 @@ VOUCHED_ANSWER = ("whether something vouches for this answer's mask: the snapsho
                   "answered is vouched for (GET /v1/model's `vouched`) and the threshold "
                   "applied blocks at least as much as the served one; false where nothing (no "
                   "passed calibration) vouches for the snapshot, which serves every action "
-                  "blocked at the served threshold with the network's guess as fallback, and "
+                  "blocked at the served threshold with the network's guess as fallback; "
                   "where the query's own `threshold` is below the served one, so its mask "
-                  "allows actions no closed loop judged")
+                  "allows actions no closed loop judged; and where a higher one blocks "
+                  "every action at a state the served one allows some at, so the fallback "
+                  "it hands out there may be one the served mask blocks")
 
 
 class MaskResult(BaseModel):

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import orjson
 from fastapi import HTTPException
 
 from service.checkpoint_files import learnable
@@ -34,6 +35,8 @@ from trainer.checkpoint import (
     load_checkpoint,
     remove_unfinished_writes,
 )
+from trainer.system import SystemSpec
+from trainer.transitions import wire_record
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +164,16 @@ START_PROBE_TIMEOUT_S = 30.0
 """How long the start waits for its write probe (`TransitionLog.check_writes`)."""
 
 
+def largest_batch(settings: Settings, spec: SystemSpec) -> int:
+    """The most transitions one batch can bring: MAX_TRANSITIONS_PER_BATCH, or fewer where
+    MAX_BODY_BYTES cannot carry that many of the shortest records (zeros, the shortest
+    location name, the action by index)."""
+    shortest = min(spec.monitor.locations, key=len)
+    zeros = [0] * spec.n_state
+    record = len(orjson.dumps(wire_record(zeros, shortest, 0, zeros, shortest))) + 1
+    return max(1, min(settings.max_transitions_per_batch, settings.max_body_bytes // record))
+
+
 def load_start_checkpoint(settings: Settings) -> Checkpoint:
     path = settings.resolved_checkpoint()
     if settings.checkpoint is None and not path.exists():
@@ -207,7 +220,7 @@ def start_service(settings: Settings, auth: Auth) -> Service:
         raise StartupError(f"cannot use the data dir {settings.data_dir} "
                            f"({ENV_PREFIX}DATA_DIR): {e.strerror or e}") from e
     try:  # from here a start that fails leaves the log closed and the data dir free
-        transition_log.check_writes(settings.max_transitions_per_batch, START_PROBE_TIMEOUT_S)
+        transition_log.check_writes(largest_batch(settings, spec), START_PROBE_TIMEOUT_S)
         _remove_unfinished_writes(settings)
         learner = Learner(settings, store, transition_log)
         learner.start(checkpoint)

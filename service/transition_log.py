@@ -82,6 +82,8 @@ CHECK_FAILURES = 3
 """Integrity checks in a row that cannot read the file before the log counts as broken."""
 IDLE_CHECK_S = 1.0
 """How often an idle writer looks whether the log's files are still those it opened."""
+PROBE_ROW_BYTES = 1 << 20
+"""The largest scratch row of a write probe (a larger probe writes several)."""
 PROBE_EVERY_S = 0.25
 """How often, while writes fail, the writer probes whether they work again (readiness
 probes at each call too)."""
@@ -338,6 +340,21 @@ class _Chore:
     """A write probe: its failure is the one already said, not logged again."""
 
 
+LOST_FILE = "is another log (a missing, emptied or replaced file)"
+
+
+def _lost_log(record: dict[str, Any], what: str) -> LogError:
+    """The refusal of a log that lost acknowledged rows its record (`IDENTITY_NAME`) names:
+    the log in the data dir `what`."""
+    lost_id = str(record.get("log_id"))
+    return LogError(
+        f"the transition log in the data dir {what}, but its record ({IDENTITY_NAME}) says log "
+        f"{lost_id} had acknowledged rows up to sequence number {record['last_seq']}: "
+        f"acknowledged transitions are missing. Restore the log file, or start with "
+        f"{ENV_PREFIX}ACCEPT_LOST_LOG={lost_id} to accept the loss (sequence numbers "
+        "continue above the lost ones)")
+
+
 def _size(b: TransitionBatch) -> int:
     """The bytes a batch's rows carry into the log (`_bytes`)."""
     id_bytes = 0 if b.batch_id is None else len(b.batch_id.encode())
@@ -459,12 +476,8 @@ class TransitionLog:
         self.directory.mkdir(parents=True, exist_ok=True)
         self._take_lock()
         conn: sqlite3.Connection | None = None
-        # Under the lock, no other service makes them now: what a refused start must undo.
-        files = (self.path, *(self.path.with_name(self.path.name + end)
-                              for end in ("-wal", "-shm", "-journal")))
-        found = [path.exists() for path in files]
-        empty = found[0] and self.path.stat().st_size == 0
         try:
+            self._refuse_a_lost_file()  # before SQLite makes one: the data dir stays as found
             conn = _connect(self.path)
             # Before anything is written into it: a damaged file is left as it was found.
             if (problem := integrity_problem(conn)) is not None:
@@ -488,13 +501,6 @@ class TransitionLog:
         except BaseException as e:
             if conn is not None:
                 conn.close()  # a refused log leaves no open WAL behind
-            if empty or not found[0]:  # a refused start leaves the data dir as it found it
-                with contextlib.suppress(OSError):
-                    for path, was in zip(files, found, strict=True):
-                        if not was:
-                            path.unlink(missing_ok=True)
-                    if empty:
-                        os.truncate(self.path, 0)
             self._release_lock()
             if isinstance(e, sqlite3.DatabaseError):
                 raise LogError(f"{self.path}: cannot open the transition log ({e})" + (
@@ -693,15 +699,9 @@ class TransitionLog:
             return
         lost_id = str(record.get("log_id"))
         what = (f"holds rows up to sequence number {self.last_seq} only" if same
-                else "is another log (a missing, emptied or replaced file)"
-                if self.count == 0 and not same else "is another log (replaced)")
+                else LOST_FILE if self.count == 0 and not same else "is another log (replaced)")
         if self.accept_lost != lost_id:
-            raise LogError(
-                f"the transition log in the data dir {what}, but its record ({IDENTITY_NAME}) "
-                f"says log {lost_id} had acknowledged rows up to sequence number "
-                f"{record['last_seq']}: acknowledged transitions are missing. Restore the "
-                f"log file, or start with {ENV_PREFIX}ACCEPT_LOST_LOG={lost_id} to accept the loss "
-                "(sequence numbers continue above the lost ones)")
+            raise _lost_log(record, what)
         log.warning("starting although log %s lost acknowledged rows (up to seq %d)",
                     lost_id, record["last_seq"])
         self._lost.append({"log_id": lost_id, "last_seq": record["last_seq"],
@@ -714,6 +714,18 @@ class TransitionLog:
         self.last_seq = start
         self._reserved = start
         self._write_identity(True)
+
+    def _refuse_a_lost_file(self) -> None:
+        """A log file missing or emptied while its record says rows were acknowledged is
+        refused before SQLite makes one, so that nothing stands beside the file to restore
+        (`_check_identity` refuses one that opens, under the same message)."""
+        if self.path.exists() and self.path.stat().st_size > 0:
+            return
+        record = self._read_identity()
+        if record is None or record["last_seq"] == 0 or self.accept_lost == str(
+                record.get("log_id")):
+            return
+        raise _lost_log(record, LOST_FILE)
 
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
@@ -984,13 +996,19 @@ class TransitionLog:
         """At start, whether the log takes a batch of `rows` rows (the largest the service
         accepts): a probe of its size (`probe`). The write error a full disk left is not on
         disk, so without this a restart there would say ready until the next batch failed.
-        A failure is the write error readiness reports, as at run time; the writer's probes
-        clear it once such a write works."""
+        A failure is the write error readiness reports, as at run time, and so is a probe
+        not done within `timeout` (a stalled disk); the writer's probes clear it once such
+        a write works."""
         values = rows * sum(len(self.layout.state_names) if c.is_state else 1 for c in COLUMNS)
         self._needed = max(self._needed, _bytes(rows, values, MAX_BATCH_ID_LENGTH))
-        # A failure is said by `_failed`; a timeout: the writer is stuck, and probes on.
-        with contextlib.suppress(LogError, concurrent.futures.TimeoutError):
+        try:
             self.probe().result(timeout)
+        except LogError:
+            pass  # said by `_failed`
+        except concurrent.futures.TimeoutError:
+            # Said here: the probe may still commit, and `_wrote` then clears it; if it
+            # commits first, the next probe (every PROBE_EVERY_S while this stands) does.
+            self.write_error = f"the start's write probe had not committed after {timeout:g} s"
 
     def probe(self) -> concurrent.futures.Future[None]:
         """Does the log take writes again (after a failure)? A write as large as the largest
@@ -1004,10 +1022,14 @@ class TransitionLog:
         return fut
 
     def _probe_chore(self, fut: concurrent.futures.Future[None]) -> _Chore:
+        # Scratch rows of at most PROBE_ROW_BYTES each: SQLite refuses a blob over its
+        # length limit (1e9 bytes by default), which no disk could then ever take.
         size = max(1, self._needed)
-        return _Chore([[("INSERT OR REPLACE INTO meta VALUES ('write_probe', zeroblob(?))",
-                         (size,))],
-                       [("DELETE FROM meta WHERE key = 'write_probe'", ())]], size, fut,
+        rows = [(f"write_probe.{i}", min(PROBE_ROW_BYTES, size - start))
+                for i, start in enumerate(range(0, size, PROBE_ROW_BYTES))]
+        return _Chore([[("INSERT OR REPLACE INTO meta VALUES (?, zeroblob(?))", row)
+                        for row in rows],
+                       [("DELETE FROM meta WHERE key GLOB 'write_probe*'", ())]], size, fut,
                       probe=True)
 
     def quarantine(self, seqs: list[int], reason: str, scope: str | None

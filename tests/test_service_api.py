@@ -206,18 +206,27 @@ def test_threshold_override(client: TestClient) -> None:
 @pytest.mark.parametrize("vouched", [True, False])
 def test_an_answer_below_the_served_threshold_is_never_vouched_for(
         make_client: Callable[..., TestClient], tmp_path: Path, vouched: bool) -> None:
-    # The calibration judged the served threshold (-0.8 here): a query's own higher one
-    # blocks more and is still vouched for; a lower one allows actions nothing judged, on
-    # every mask route, whether or not the snapshot is vouched for (an uncalibrated one
-    # serves every action blocked, and a client's -1 opens them all: never vouched).
+    # The calibration judged the served threshold (-0.8 here). A query's own lower one
+    # allows actions nothing judged: never vouched, on every mask route, whether or not
+    # the snapshot is (an uncalibrated one serves every action blocked, and a client's -1
+    # opens them all). A higher one blocks more: vouched where it leaves an action allowed
+    # at each state; where it blocks every action at a state the served one allows some at,
+    # the answer hands out the fallback (the highest Q there), which the served mask may
+    # block, so it is not.
     make_checkpoint(tmp_path / "ck.safetensors", vouched=vouched)
     client = make_client(checkpoint=tmp_path / "ck.safetensors")
     served = client.get("/v1/model").json()
     assert served["vouched"] is vouched and served["threshold"] == (-0.8 if vouched else 1.0)
-    doc = {"state": [0.1, -0.3], "location": "Upright"}
-    many = {"states": [[0.1, -0.3], [0.0, 0.2]], "location": "Upright"}
-    for tau, says in ((None, vouched), (served["threshold"], vouched), (0.5, vouched),
-                      (-0.8 - 1e-3, False), (-1.0, False)):
+    states = [[0.1, -0.3], [0.0, 0.2]]
+    doc, many = {"state": states[0], "location": "Upright"}, {"states": states,
+                                                              "location": "Upright"}
+    safety = np.asarray(client.post("/v1/masks", json={**many, "threshold": -1.0}).json()[
+        "safety"], dtype=np.float32)
+    keeps = float(safety.max(axis=1).min()) - 1e-3  # both states keep their best action
+    empties = float(safety.max()) + 1e-3  # every action blocked at both
+    assert -0.8 < keeps < empties < 1.0 and (safety > -0.8).any(axis=1).all()
+    for tau, says in ((None, vouched), (served["threshold"], vouched), (keeps, vouched),
+                      (empties, False), (-0.8 - 1e-3, False), (-1.0, False)):
         extra = {} if tau is None else {"threshold": tau}
         one = client.post("/v1/mask", json={**doc, **extra}).json()
         both = client.post("/v1/masks", json={**many, **extra}).json()
@@ -228,7 +237,8 @@ def test_an_answer_below_the_served_threshold_is_never_vouched_for(
     # Single-state queries at other thresholds answered in one forward pass: each its own.
     svc = client.app.state.svc
     queries = [svc.validator.mask(json.dumps({**doc, **extra}).encode())
-               for extra in ({}, {"threshold": -1.0}, {"threshold": 0.5}, {"threshold": -1.0})]
+               for extra in ({}, {"threshold": -1.0}, {"threshold": keeps},
+                             {"threshold": empties})]
 
     async def together() -> list[Any]:
         return await asyncio.gather(*(svc.coalescer.answer(q) for q in queries))
@@ -1477,7 +1487,7 @@ def test_write_routes_take_json_types_as_they_are(client: TestClient, path: str,
 
 
 def test_a_reload_whose_training_records_no_rule_keeps_the_model(
-        client: TestClient, tmp_path: Path) -> None:
+        client: TestClient, make_client: Callable[..., TestClient], tmp_path: Path) -> None:
     # The learner goes on with the rule the checkpoint was trained with: a recorded rule
     # this trainer does not have is no checkpoint it can go on from.
     from service.testing import random_layers
@@ -1494,3 +1504,8 @@ def test_a_reload_whose_training_records_no_rule_keeps_the_model(
     assert "est_loss" in r.json()["detail"] and "still serving" in r.json()["detail"], r.text
     assert client.get("/v1/model").json() == before
     assert client.get("/v1/learner").json()["state"] == "running"
+    # Nor does a service start on it: refused, naming the file and the field.
+    from service.state import StartupError
+
+    with pytest.raises(StartupError, match="hinge.safetensors: .*est_loss must be one of"):
+        make_client(checkpoint=path)

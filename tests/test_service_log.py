@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import json
 import sqlite3
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -519,6 +521,60 @@ def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
         assert json.load(f)["last_seq"] == log.last_seq == 4
 
 
+def test_a_start_probe_that_does_not_commit_in_time_holds_the_write_error(
+        log: TransitionLog, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A stalled disk: before, the start's probe timed out with nothing said, and the
+    # service said ready and vouched for masks while no write could be made.
+    stalled, go_on = threading.Event(), threading.Event()
+    real_chore = log._chore
+
+    def slow(chore: Any) -> None:
+        if chore.probe and not go_on.is_set():
+            stalled.set()
+            go_on.wait(30)
+        real_chore(chore)
+
+    monkeypatch.setattr(log, "_chore", slow)
+    log.check_writes(100, 0.2)
+    assert stalled.is_set()
+    assert log.write_error == "the start's write probe had not committed after 0.2 s"
+    go_on.set()  # the disk answers: the probe commits (or the writer's next one does)
+    wait_until(lambda: log.write_error is None, timeout=10)
+
+
+def test_a_probe_larger_than_a_scratch_row_is_written_in_parts_and_removed(
+        log: TransitionLog, monkeypatch: pytest.MonkeyPatch) -> None:
+    # SQLite refuses a blob over its length limit: a probe in one row that large would
+    # fail on any disk, and the write error it set would never clear.
+    import service.transition_log as tlog
+
+    monkeypatch.setattr(tlog, "PROBE_ROW_BYTES", 1000)
+    log._needed = 2500
+    log.probe().result(10)
+    assert log.write_error is None
+    with contextlib.closing(sqlite3.connect(log.path)) as db:
+        assert db.execute("SELECT count(*) FROM meta WHERE key GLOB 'write_probe*'"
+                          ).fetchone() == (0,)
+    log._needed = 2500  # the probe's success cleared it
+    chore = log._probe_chore(concurrent.futures.Future())
+    assert [args for _, args in chore.transactions[0]] == [
+        ("write_probe.0", 1000), ("write_probe.1", 1000), ("write_probe.2", 500)]
+    log._needed = 0
+
+
+def test_the_start_probes_no_larger_a_batch_than_one_body_carries() -> None:
+    from service.settings import Settings
+    from service.state import largest_batch
+
+    spec = pendulum_spec()
+    assert largest_batch(Settings(), spec) == Settings().max_transitions_per_batch
+    # 10 million rows allowed, but a 4 MiB body carries fewer of even the shortest records.
+    capped = largest_batch(Settings(max_transitions_per_batch=10_000_000), spec)
+    record = b'{"state":[0,0],"location":"Fallen","action":0,"next_state":[0,0],' \
+             b'"next_location":"Fallen"},'
+    assert capped == Settings().max_body_bytes // len(record)
+
+
 def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
         log: TransitionLog) -> None:
     log.append_sync(batch(10))
@@ -540,7 +596,8 @@ def test_a_write_error_stands_until_a_write_as_large_as_the_failed_one_works(
     assert log.write_error is None
     assert log.append_sync(batch(2000, seed=1)).count == 2000
     with sqlite3.connect(log.path) as db:  # the probe's scratch row is gone
-        assert db.execute("SELECT count(*) FROM meta WHERE key = 'write_probe'").fetchone() == (0,)
+        assert db.execute("SELECT count(*) FROM meta WHERE key GLOB 'write_probe*'"
+                          ).fetchone() == (0,)
     # A real batch as large as the failed one clears the error as well.
     cap_log_pages(log, 4)
     with pytest.raises(LogError, match="could not commit"):

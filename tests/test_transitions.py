@@ -312,7 +312,19 @@ def test_online_learning_goes_on_with_the_rule_the_checkpoint_was_trained_with(
         saved("hinge", {**paper, "est_loss": "hinge"})
     with pytest.raises(ValueError, match="est_snap"):
         saved("snap", {**paper, "est_snap": "high"})
-    # An explicit online rule wins over the record.
+    # An explicit online rule wins over the record, and a bad record is not read then.
     ck = load_checkpoint(tmp_path / "paper.safetensors")
     oe = OnlineEstimator(ck, OnlineConfig(rule=DEFAULT_RULE, reservoir=True))
     assert oe.rule == DEFAULT_RULE and oe.reservoir is True
+    bad = save_checkpoint(tmp_path / "bad.safetensors", SPEC, random_layers(SPEC), "tanh",
+                          -0.8, Provenance(config={"est_loss": "hinge"}))
+    assert OnlineEstimator(bad, OnlineConfig(rule=PAPER_RULE, reservoir=False)).rule == PAPER_RULE
+    # A file trained before the rule was recorded (the bundled default: the paper's rule
+    # trained it) records none of its fields: it goes on with the defaults, as documented.
+    from trainer.checkpoint import default_checkpoint_path
+    from trainer.online import RULE_FIELDS, trained_rule
+
+    bundled = load_checkpoint(default_checkpoint_path())
+    assert bundled.meta.provenance.config and not set(RULE_FIELDS) & set(
+        bundled.meta.provenance.config)
+    assert trained_rule(bundled) == (DEFAULT_RULE, True)

@@ -68,9 +68,14 @@ def trained_rule(checkpoint: Checkpoint) -> tuple[UpdateRule, bool]:
     """The update rule and U_s retention (reservoir or not) that `checkpoint`'s estimator
     was trained with, so that online learning goes on with the same eq. 11-12 update: the
     fields of `RULE_FIELDS` its provenance's training config records (an online version
-    carries its base's), the trainer's defaults for those it does not (an `init` or
-    hand-written file records none). ValueError naming the field where the record is no
-    rule this trainer has."""
+    carries its base's), the trainer's defaults for those it does not. ValueError naming
+    the field where the record is no rule this trainer has.
+
+    Every file `train` writes records all four. One that records none goes on with the
+    defaults: an `init` or hand-written file, and one trained before the fields were
+    recorded, such as the bundled default, which the paper's rule trained (README). The
+    defaults are what the deployed-shield experiment measured online from it (the
+    paper's target erodes the unsafe set it learns: `TrainConfig.est_snap`)."""
     from trainer.loop import TrainConfig  # the loop imports what this module is made of
 
     recorded = checkpoint.meta.provenance.config or {}
@@ -123,11 +128,11 @@ class OnlineEstimator:
     @torch.inference_mode()
     def __init__(self, checkpoint: Checkpoint, config: OnlineConfig | None = None) -> None:
         self.config = config or OnlineConfig()
-        rule, reservoir = trained_rule(checkpoint)
-        if self.config.rule is not None:
-            rule = self.config.rule
-        if self.config.reservoir is not None:
-            reservoir = self.config.reservoir
+        rule, reservoir = self.config.rule, self.config.reservoir
+        if rule is None or reservoir is None:
+            recorded = trained_rule(checkpoint)
+            rule = recorded[0] if rule is None else rule
+            reservoir = recorded[1] if reservoir is None else reservoir
         self.rule = rule_for(rule, checkpoint.spec.n_actions)
         """The update rule as it applies to this system (`trainer.estimator.rule_for`)."""
         self.reservoir = reservoir

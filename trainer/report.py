@@ -547,7 +547,8 @@ def deployed_table(dep: dict[str, Any]) -> str:
         "docs/SHIELD.md); the seeds vary the learning controller under its mask, not the " \
         "mask, so these rows judge that one network. fixed = the mask never changes; " \
         "online = the estimator also learns from the new controller's transitions with " \
-        "the service's learner settings and update rule (trainer.online.OnlineConfig), " \
+        "the service's learner settings (trainer.online.OnlineConfig) and update rule " \
+        "(trainer.online.trained_rule), " \
         "starting from the checkpoint's replay core, and serves tighten-only under the " \
         "checkpoint (the service's default ONLINE_PUBLISH=tighten: never above the " \
         "checkpoint's safety values, so its row is no evidence apart from fixed's); " \

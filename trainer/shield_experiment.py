@@ -129,9 +129,10 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     """Fresh DQNs learning the pendulum under a checkpoint's served mask (the service's use).
 
     Three runs over the experiment's seeds: the mask fixed; the estimator also learning
-    online from the new controller's transitions with the service's learner settings and
-    update rule (`trainer.online.OnlineConfig`: learning rate, batch, buffer, rule, one
-    update per transition, the checkpoint's replay core as the starting buffers), served
+    online from the new controller's transitions with the service's learner settings
+    (`trainer.online.OnlineConfig`: learning rate, batch, buffer, one update per
+    transition, the checkpoint's replay core as the starting buffers) and update rule
+    (`trainer.online.trained_rule`: the checkpoint's), served
     tighten-only under the checkpoint as the service does by default (`online`); and the
     same with the online network alone (`online, replace`: ONLINE_PUBLISH=replace). Each
     answers on the checkpoint's domain (its trained range included): beyond it every

@@ -99,8 +99,10 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
                         "guess", where, chosen)
         elif vouched is False:
             log.warning("%s: nothing vouches for the mask at the threshold given, %g (it is "
-                        "below the served one, or nothing vouches for the model): a shielded "
-                        "controller takes actions no closed loop judged safe", where, chosen)
+                        "below the served one, or above it where that blocks every action at "
+                        "a state the served one allows some at, or nothing vouches for the "
+                        "model): a shielded controller takes actions no closed loop judged "
+                        "safe", where, chosen)
         return
     if not blocks_every_action(served):
         return
