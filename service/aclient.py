@@ -56,6 +56,7 @@ class AsyncSafetyClient:
                                        timeout=timeout)
         self._errors = (httpx.TransportError,)
         self._timeouts = (httpx.TimeoutException,)
+        self._undecodable = (httpx.DecodingError,)
         self.base_url = base_url.rstrip("/")
         self.timeout = timeout
         self.retries, self.backoff_s = _checked_retries(retries, backoff_s)
@@ -88,6 +89,9 @@ class AsyncSafetyClient:
             except (TimeoutError, *self._timeouts) as e:
                 raise ServiceTimeout(f"no whole answer from {self.base_url} within the "
                                      f"client's timeout of {self.timeout:g} s") from e
+            except self._undecodable as e:  # a body its Content-Encoding does not decode
+                raise ServiceError(200, f"the answer is not JSON: its body could not be "
+                                        f"decoded ({type(e).__name__}: {e})") from e
             except self._errors as e:
                 pause = self.backoff_s * (2**attempt)
                 if attempt + 1 >= attempts or loop.time() + pause >= deadline:
@@ -111,7 +115,7 @@ class AsyncSafetyClient:
                     threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays."""
         return _masks(await self._post("/v1/masks", _query(threshold, states=states,
-                                                           location=location)))
+                                                           location=location)), len(states))
 
     async def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                                batch_id: str | None = None) -> Ack:

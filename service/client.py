@@ -217,18 +217,65 @@ def _answer(doc: Any, fields: Sequence[str], what: str) -> Mapping[str, Any]:
 
 def _mask(doc: Any) -> Mask:
     doc = _answer(doc, MASK_FIELDS, "a mask answer")
+    _consistent({key: _column([doc[key]], key, "a mask answer") for key in MASKS_COLUMNS}, 1,
+                "a mask answer")
     return Mask(**{k: doc[k] for k in Mask.__dataclass_fields__ if k in doc})
 
 
-def _masks(doc: Any) -> dict[str, Any]:
-    """A masks answer with its columns as numpy arrays (one row per state)."""
+def _masks(doc: Any, n: int) -> dict[str, Any]:
+    """A masks answer for `n` states with its columns as numpy arrays (one row per state)."""
     doc = dict(_answer(doc, (*MASKS_COLUMNS, "count"), "a masks answer"))
+    if doc["count"] != n:
+        raise ServiceError(200, f"the answer is not a masks answer for the {n} states asked: "
+                                f"its count is {doc['count']!r}")
     for key in MASKS_COLUMNS:
-        doc[key] = np.asarray(doc[key])
-        if doc[key].ndim == 0 or len(doc[key]) != doc["count"]:
-            raise ServiceError(200, f"the answer is not a masks answer: {key} holds no row "
-                                    f"per state")
+        doc[key] = _column(doc[key], key, "a masks answer")
+    _consistent(doc, n, "a masks answer")
     return doc
+
+
+def _column(values: Any, key: str, what: str) -> np.ndarray:
+    try:
+        return np.asarray(values)
+    except ValueError:  # ragged rows
+        raise ServiceError(200, f"the answer is not {what}: {key} holds rows of unequal "
+                                "length") from None
+
+
+_KINDS = {"mask": "iub", "safety": "iuf", "all_blocked": "b", "fallback": "iu",
+          "state_value": "iuf", "out_of_domain": "b"}
+"""The numpy kinds each column's values may have (JSON integers, numbers, booleans)."""
+
+
+def _consistent(columns: Mapping[str, np.ndarray], n: int, what: str) -> None:
+    """ServiceError unless the columns are `n` rows of one mask answer that agrees with
+    itself: masks of 0 and 1 as wide as the safety values, all_blocked exactly where no
+    action is allowed, nothing allowed out of domain, a fallback that is an action. A proxy
+    or a broken service answering 2xx with anything else (a row short, an action too many,
+    "all_blocked": false over a mask of zeros, which a masked policy would read as "take
+    any") is no answer."""
+    def refuse(why: str) -> None:
+        raise ServiceError(200, f"the answer is not {what}: {why}")
+
+    for key, kinds in _KINDS.items():
+        col = columns[key]
+        if col.dtype.kind not in kinds or col.ndim != (2 if key in ("mask", "safety") else 1) \
+                or len(col) != n:
+            refuse(f"{key} holds no {'row' if key in ('mask', 'safety') else 'value'} of "
+                   f"the right type per state")
+    mask, width = columns["mask"], columns["mask"].shape[1]
+    if columns["safety"].shape[1] != width or width == 0:
+        refuse(f"mask has {width} actions per state, safety {columns['safety'].shape[1]}")
+    if not np.isin(mask, (0, 1)).all():
+        refuse("mask holds values other than 0 and 1")
+    allowed = mask.astype(bool)
+    if (columns["all_blocked"] != ~allowed.any(axis=1)).any():
+        refuse("all_blocked disagrees with the mask")
+    if (allowed.any(axis=1) & columns["out_of_domain"]).any():
+        refuse("a state out of domain has an action allowed")
+    fallback = columns["fallback"]
+    if ((fallback < 0) | (fallback >= width)).any():
+        refuse(f"a fallback is no action (of {width})")
 
 
 def _decoded(status: int, data: bytes) -> Any:
@@ -444,7 +491,7 @@ class SafetyClient:
               threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays."""
         return _masks(self._post("/v1/masks", _query(threshold, states=states,
-                                                     location=location)))
+                                                     location=location)), len(states))
 
     # -- transitions
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
@@ -531,7 +578,6 @@ class StreamClient:
         self._headers = {"Authorization": f"Bearer {token}"} if token else None
         self._closed = ConnectionClosed
         self._next_id = 0
-        self._early: dict[Any, dict[str, Any]] = {}
         self._broken: str | None = None
         """Why the connection can take no more calls (None: it can)."""
         self._connection: Any = None
@@ -539,11 +585,12 @@ class StreamClient:
         """`close()` was called: no call opens the stream again."""
         self._open()
 
-    def _open(self) -> None:
+    def _open(self, timeout: float | None = None) -> None:
+        """Open the stream within `timeout` (None: the client's)."""
         from websockets.exceptions import InvalidHandshake, InvalidStatus
         from websockets.sync.client import connect
 
-        url, timeout = self.url, self.timeout
+        url, timeout = self.url, self.timeout if timeout is None else timeout
         try:
             # Entered by hand: newer websockets releases want connect() as a context manager.
             # A closing handshake waits at most CLOSE_TIMEOUT_S (a hung peer would hold the
@@ -562,7 +609,7 @@ class StreamClient:
         except (OSError, InvalidHandshake) as e:
             raise ServiceUnreachable(f"the stream at {url} did not open: "
                                      f"{type(e).__name__}: {e}") from e
-        self._connection, self._early, self._broken = connection, {}, None
+        self._connection, self._broken = connection, None
 
     def __enter__(self) -> StreamClient:
         return self
@@ -584,28 +631,42 @@ class StreamClient:
 
     def call(self, kind: str, doc: Mapping[str, Any]) -> dict[str, Any]:
         """Send one message and wait for the reply with its id (ServiceUnreachable where
-        the stream is closed, ServiceTimeout past `timeout`; the next call opens it again)."""
+        the stream is closed, ServiceTimeout past `timeout`, for the whole call: opening the
+        stream again, sending and the reply; the next call opens it again)."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
         if self._shut:
             raise RuntimeError(f"the stream to {self.url} was closed (close())")
-        if self._broken is not None or self._connection is None:
-            self._drop()
-            self._open()  # raises where the service is still not there
-        self._next_id += 1
-        mid = self._next_id
-        message = _encoded({"type": kind, "id": mid, **doc}).decode()
+        deadline = time.monotonic() + self.timeout
+
+        def left() -> float:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError
+            return remaining
+
         try:
+            if self._broken is not None or self._connection is None:
+                self._drop()
+                self._open(left())  # raises where the service is still not there
+            self._next_id += 1
+            mid = self._next_id
+            message = _encoded({"type": kind, "id": mid, **doc}).decode()
             try:
                 self._ws.send(message)
             except self._closed:  # gone before this message left (a restart while idle):
                 self._drop()  # sent nowhere, so it goes once on a fresh stream
-                self._open()
+                self._open(left())
                 self._ws.send(message)
-            while mid not in self._early:
-                raw = self._ws.recv(timeout=self.timeout)
-                reply = self._reply(raw, mid)
-                self._early[reply.get("id")] = reply
+            while True:
+                reply = self._reply(self._ws.recv(timeout=left()), mid)
+                # One call at a time, and a call that timed out breaks its connection: a
+                # reply with another id answers nothing asked here (a peer's own), and is
+                # not kept (a peer sending only such replies would fill memory).
+                if reply.get("id") == mid:
+                    break
+        except ServiceError:  # the stream would not open again (a ServiceTimeout too)
+            raise
         except TimeoutError as e:
             self._broken = "timed out"  # its reply may still come: not on this connection
             raise ServiceTimeout(f"no reply on the stream at {self.url} within "
@@ -613,7 +674,6 @@ class StreamClient:
         except self._closed as e:
             self._broken = "closed"
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
-        reply = self._early.pop(mid)
         if reply.get("type") == "error":
             raise ServiceError(int(reply["status"]), reply.get("detail", reply))
         return reply
@@ -640,7 +700,7 @@ class StreamClient:
               threshold: float | None = None) -> dict[str, Any]:
         """Column-wise answer; mask/safety/... as numpy arrays (as `SafetyClient.masks`)."""
         return _masks(self.call("masks", _query(threshold, states=states,
-                                                location=location)))
+                                                location=location)), len(states))
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:

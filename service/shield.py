@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from service.client import MASKS_COLUMNS, SafetyClient, StreamClient
+from service.client import MASKS_COLUMNS, SafetyClient, ServiceError, StreamClient
 from service.settings import Settings
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
@@ -137,7 +137,9 @@ class ServiceMaskSource:
                           state_value=doc["state_value"].astype(np.float32),
                           # What `Estimator.query` says of them too (None: all inside).
                           out_of_domain=outside if outside.any() else None,
-                          explain=partial(list, doc["reason"]) if outside.any() else None)
+                          explain=partial(list, doc["reason"]) if outside.any() else None,
+                          # One for all parts (`_parts`); a service from before says none.
+                          vouched=parts[0].get("vouched"))
 
     def _parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
         """The answers for `states`, `max_states` at a time, all from one checkpoint served
@@ -162,6 +164,11 @@ class ServiceMaskSource:
         for _ in range(ASKS):
             doc = self._asked.masks(states, where, self.threshold)
             if self._check(doc):
+                width = np.shape(doc["mask"])[1:]
+                if width != (self.spec.n_actions,):
+                    raise ServiceError(200, f"the answer of {self.client.base_url} has masks "
+                                            f"of {width} actions; its model has "
+                                            f"{self.spec.n_actions}")
                 return doc
         raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "
                            f"{ASKS} times while it was asked: no answer came from one whose "

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import http.server
+import json
 import math
 import socket
 import threading
@@ -129,6 +130,10 @@ def _both(fake: Scripted, call: str, *args: object, **client: object) -> list[ob
     (_send(200, b""), 200, "the answer is empty"),
     (_send(200, b"<html>captive portal</html>", "text/html"), 200, "the answer is not JSON"),
     (_send(307, b"", extra={"Location": "http://elsewhere/v1/mask"}), 307, "empty"),
+    # A body its Content-Encoding does not decode (the async client's httpx raised its own
+    # DecodingError, which escaped as no ServiceError, and ready() raised it too).
+    (_send(200, b"not gzip at all", extra={"Content-Encoding": "gzip"}), 200,
+     "the answer is not JSON"),
 ])
 def test_an_answer_that_is_not_the_services_is_an_error(
         fake: Scripted, reply: Reply, status: int, says: str) -> None:
@@ -229,6 +234,43 @@ def test_an_answer_of_another_shape_is_an_error_not_a_crash(fake: Scripted) -> N
         for got in _both(fake, call, *args):
             assert isinstance(got, ServiceError) and got.status == 200, (call, got)
             assert "the answer is not" in str(got.detail), (call, got)
+
+
+def test_an_answer_that_disagrees_with_itself_or_the_question_is_no_answer(
+        fake: Scripted) -> None:
+    # Before, these were taken: a row short of the states asked, masks wider than the
+    # safety values, "all_blocked": false over a mask of zeros (which a masked policy reads
+    # as "take any action"), actions allowed out of domain, a fallback of -1 (read as the
+    # last action), masks of "1" and 2. A proxy or a broken service might send them.
+    good = {"mask": [1, 0], "safety": [0.9, -0.9], "all_blocked": False, "fallback": 0,
+            "state_value": 0.0, "threshold": 0.5, "out_of_domain": False, "reason": None,
+            "model_version": 1}
+    bad_rows = [({"mask": [0, 0]}, "all_blocked disagrees"),
+                ({"mask": [1, 0, 1]}, "3 actions per state, safety 2"),
+                ({"mask": ["1", "0"]}, "mask holds no row"),
+                ({"mask": [2, 0]}, "values other than 0 and 1"),
+                ({"out_of_domain": True}, "out of domain has an action allowed"),
+                ({"fallback": -1}, "a fallback is no action"),
+                ({"fallback": True}, "fallback holds no value"),
+                ({"mask": [[1], 0]}, "mask holds")]
+    for change, why in bad_rows:
+        fake.reply = _send(200, json.dumps({**good, **change}).encode())
+        for got in _both(fake, "mask", [0.1, -0.2], "Upright"):
+            assert isinstance(got, ServiceError) and got.status == 200, (change, got)
+            assert why in str(got.detail), (change, got)
+        columns = {k: [v] for k, v in {**good, **change}.items()}
+        fake.reply = _send(200, json.dumps({**columns, "count": 1}).encode())
+        for got in _both(fake, "masks", [[0.1, -0.2]], "Upright"):
+            assert isinstance(got, ServiceError) and why in str(got.detail), (change, got)
+    # One row for two states asked.
+    fake.reply = _send(200, json.dumps({**{k: [v] for k, v in good.items()},
+                                        "count": 1}).encode())
+    for got in _both(fake, "masks", [[0.1, -0.2], [0.0, 0.0]], "Upright"):
+        assert isinstance(got, ServiceError) and "for the 2 states asked" in str(got.detail)
+    # And the good answer is one.
+    fake.reply = _send(200, json.dumps(good).encode())
+    for got in _both(fake, "mask", [0.1, -0.2], "Upright"):
+        assert not isinstance(got, Exception) and got.mask == [1, 0], got
 
 
 def test_what_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> None:

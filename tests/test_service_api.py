@@ -1391,6 +1391,37 @@ def test_a_stream_to_a_hung_service_times_out_each_call_within_its_timeout() -> 
         listener.close()
 
 
+def test_a_stream_whose_peer_answers_only_other_ids_times_out_within_the_timeout() -> None:
+    # Before, each message the peer sent restarted the wait, and every reply with another
+    # id was kept: a peer sending such replies held the call (and memory) without end.
+    import threading
+    import time
+
+    from websockets.sync.server import serve
+
+    from service.client import ServiceTimeout, StreamClient
+
+    def chatter(ws: Any) -> None:
+        for raw in ws:
+            mid = json.loads(raw)["id"]
+            for other in range(1000, 1400):  # never the call's own id
+                ws.send(json.dumps({"type": "ack", "id": other + mid}))
+                time.sleep(0.01)
+
+    with serve(chatter, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}",
+                              timeout=0.3)
+        try:
+            t0 = time.monotonic()
+            with pytest.raises(ServiceTimeout):
+                stream.mask([0.0, 0.0], "Upright")
+            assert time.monotonic() - t0 < 2.0  # a bound on the wait, not a timing figure
+        finally:
+            stream.close()
+            server.shutdown()
+
+
 def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_one() -> None:
     # A restart while the stream sat idle: the next message finds it closed before it left,
     # so it goes once on a fresh stream (before, a shield's close() gave up on its batch).

@@ -839,6 +839,39 @@ class _Model:
                 "threshold": self.threshold, "base_sha256": self.base}
 
 
+def test_a_service_source_refuses_masks_of_another_number_of_actions() -> None:
+    # A 3-action answer for the 2-action pendulum: before, the shield's action_masks() had
+    # shape (3,) and permitted an action the system does not have.
+    from service.client import ServiceError
+
+    class Wider(_Model):
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            doc = super().masks(states, where, threshold)
+            n = len(states)
+            return {**doc, "safety": np.zeros((n, 3)), "mask": np.ones((n, 3))}
+
+    source = ServiceMaskSource(Wider())  # type: ignore[arg-type]
+    with pytest.raises(ServiceError, match=r"masks of \(3,\) actions; its model has 2"):
+        source.query(np.zeros((1, 2)), "Upright")
+
+
+def test_a_shield_over_a_service_puts_vouched_in_info_at_every_step() -> None:
+    # Before, a SafetyMask user could learn that nothing vouched for the masks only from
+    # a log warning: nothing in `info` said it, so no controller could hand over in code.
+    service = _Model()
+    env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                     ServiceMaskSource(service))  # type: ignore[arg-type]
+    _, info = env.reset(seed=0)
+    assert info["vouched"] is True
+    service.vouched, service.threshold = False, 1.0  # a reload onto an uncalibrated file
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert info["vouched"] is False
+    # In process nothing says: no key.
+    local = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                       EstimatorSource(load_estimator()))
+    assert "vouched" not in local.reset(seed=0)[1]
+
+
 def test_a_service_source_sees_a_restart_or_a_reload_in_the_answers(
         caplog: pytest.LogCaptureFixture) -> None:
     from service.shield import ModelChanged

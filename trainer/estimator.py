@@ -339,6 +339,9 @@ class MaskResult:
     """Builds `reasons` when they are first read (None: no state is out of domain). A
     reason is a string per state, and a grid judged for its mask alone (evaluation,
     calibration) would otherwise spell one for each of its states outside."""
+    vouched: bool | None = None
+    """Whether something vouches for this answer's mask, where its source says (a service's
+    `vouched`: `service.shield.ServiceMaskSource`); None where it does not (in process)."""
 
     @cached_property
     def reasons(self) -> tuple[str | None, ...] | None:

@@ -84,6 +84,14 @@ MAX_UNSENT = 64
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
 
 
+def _vouched_info(res: MaskResult) -> dict[str, Any]:
+    """``info["vouched"]`` where the source says whether anything vouches for the mask (a
+    service: False after a reload onto a checkpoint nothing vouches for, a replace-mode
+    version, a threshold of the caller's below the served one), so that a controller can
+    hand over to its own safe mode in code, not only on the log's warning."""
+    return {} if res.vouched is None else {"vouched": res.vouched}
+
+
 def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
                               vouched: bool | None = None) -> None:
     """Warn where a mask source blocks every action at every state (`blocks_every_action`
@@ -519,7 +527,7 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         res = self.tracker.ask(np.asarray(obs))
         return {"action_mask": res.permitted[0].copy(), "location":
                 self.tracker.monitor.locations[self.tracker.locations[0]],
-                "all_blocked": bool(res.all_blocked[0]),
+                "all_blocked": bool(res.all_blocked[0]), **_vouched_info(res),
                 **self._domain_info(res, self.tracker.locations)}
 
     def action_masks(self) -> np.ndarray:
@@ -608,7 +616,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
     def _vector_info(self, res: MaskResult, where: np.ndarray) -> dict[str, Any]:
         names = self.tracker.monitor.locations
         return {"action_mask": res.permitted.copy(), "all_blocked": res.all_blocked.copy(),
-                "location": np.array([names[i] for i in where]),
+                "location": np.array([names[i] for i in where]), **_vouched_info(res),
                 **self._domain_info(res, where, per_env=True)}
 
     def action_masks(self) -> np.ndarray:
