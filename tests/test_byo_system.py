@@ -616,8 +616,12 @@ def test_a_truth_that_blocks_nothing_is_questioned_where_its_accuracy_is_printed
     path.write_text(json.dumps(doc))
     sys.path.insert(0, str(tmp_path))
     try:
+        # The line asserted is printed before the closed-loop report that follows the
+        # training; that report's size (--calibration-episodes, default 1000 per
+        # controller and start set) changes nothing of it, so it is kept small.
         assert main(["train", "--system", str(path), "--episodes", "3", "--no-calibrate",
-                     "--quiet", "--out", str(tmp_path / "x.safetensors")]) == 0
+                     "--calibration-episodes", "2", "--quiet",
+                     "--out", str(tmp_path / "x.safetensors")]) == 0
     finally:
         sys.path.remove(str(tmp_path))
         sys.modules.pop("tank_all_viable", None)
