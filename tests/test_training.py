@@ -311,7 +311,11 @@ def test_a_worker_whose_parent_is_gone_stops_by_itself(tmp_path: Path,
     (tmp_path / "job.json").write_text(json.dumps({
         "config": replace(TrainConfig(), episodes=10**6, learning_starts=20).to_json(),
         "members": [{"variant": "double", "seed": 0}], "snapshot_episodes": []}))
-    parents = iter([os.getppid(), os.getppid(), 1])  # at start, first report, then orphaned
+    # At start, first report, then orphaned. Where pytest's own parent is init (pid 1: a
+    # detached shell, some containers), its real pid never changes to 1 and the run of
+    # 10**6 episodes went on until the test's timeout: a made-up pid stands in for it.
+    alive = os.getppid() if os.getppid() != 1 else 2**22 + 1
+    parents = iter([alive, alive, 1])
     monkeypatch.setattr(parallel.os, "getppid", lambda: next(parents, 1))
     with pytest.raises(SystemExit, match="the process that started this training worker is gone"):
         parallel._worker(tmp_path)
