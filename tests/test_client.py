@@ -291,13 +291,14 @@ def test_what_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> Non
 def test_a_cancelled_post_names_its_batch(fake: Scripted) -> None:
     # A post cancelled (or interrupted) after it was sent may be committed all the same: the
     # id must reach the caller, or the only resend is under a new id and stores it twice.
-    stalled = threading.Event()
-    fake.reply = lambda h: stalled.wait(10)  # type: ignore[assignment,return-value]
+    stalled, arrived = threading.Event(), threading.Event()
+    fake.reply = lambda h: (arrived.set(), stalled.wait(10))  # type: ignore[assignment,return-value]
 
     async def go() -> BaseException:
         async with AsyncSafetyClient(fake.url) as c:
             task = asyncio.create_task(c.post_transitions([T], batch_id="cancel-me"))
-            await asyncio.sleep(0.3)
+            # Cancelled once the server has read the post (was: a 0.3 s sleep for it).
+            assert await asyncio.to_thread(arrived.wait, 10)
             task.cancel()
             try:
                 await task

@@ -1314,15 +1314,22 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
 
     from service.client import ServiceTimeout, StreamClient
 
+    late_sent = threading.Event()
+
     def answer(ws: Any) -> None:  # the first message of all is answered late, the rest at once
         for raw in ws:
             mid = json.loads(raw)["id"]
             if mid == 1:
                 time.sleep(0.5)
-            ws.send(json.dumps({"type": "mask", "id": mid, "mask": [1, 1], "safety": [0, 0],
-                                "all_blocked": False, "fallback": 0, "state_value": 0.0,
-                                "threshold": 0.0, "model_version": mid,
-                                "out_of_domain": False, "reason": None}))
+            try:
+                ws.send(json.dumps({"type": "mask", "id": mid, "mask": [1, 1],
+                                    "safety": [0, 0], "all_blocked": False, "fallback": 0,
+                                    "state_value": 0.0, "threshold": 0.0,
+                                    "model_version": mid, "out_of_domain": False,
+                                    "reason": None}))
+            finally:
+                if mid == 1:
+                    late_sent.set()
 
     with serve(answer, "127.0.0.1", 0) as server:
         threading.Thread(target=server.serve_forever, daemon=True).start()
@@ -1332,7 +1339,8 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
             with pytest.raises(ServiceTimeout):
                 stream.mask([0.0, 0.0], "Upright")
             assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
-            time.sleep(0.5)  # the late one has come by now, to the old connection
+            # The late one has been sent by now, to the old connection (was: a 0.5 s sleep).
+            assert late_sent.wait(10)
             assert stream.mask([0.0, 0.0], "Upright").model_version == 3
         finally:
             stream.close()
@@ -1426,18 +1434,19 @@ def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_o
     # A restart while the stream sat idle: the next message finds it closed before it left,
     # so it goes once on a fresh stream (before, a shield's close() gave up on its batch).
     import threading
-    import time
 
     from websockets.sync.server import serve
 
     from service.client import StreamClient
 
     opened = []
+    closed = threading.Event()
 
     def handler(ws: Any) -> None:
         opened.append(1)
         if len(opened) == 1:
-            ws.close(1012, "service restart")
+            ws.close(1012, "service restart")  # returns once the client echoed the close
+            closed.set()
             return
         for raw in ws:
             mid = json.loads(raw)["id"]
@@ -1448,7 +1457,7 @@ def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_o
         threading.Thread(target=server.serve_forever, daemon=True).start()
         stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout=2)
         try:
-            time.sleep(0.3)  # the close has come
+            assert closed.wait(10)  # the close has come (was: a 0.3 s sleep)
             ack = stream.post_transitions([{"state": [0.0, 0.0], "location": "Upright",
                                             "action": 0, "next_state": [0.0, 0.0],
                                             "next_location": "Upright"}], batch_id="b")
