@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 import sqlite3
@@ -1304,15 +1305,34 @@ def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
         assert ws.receive_json()["type"] == "mask"
 
 
+@contextlib.contextmanager
+def _stream_to(handler: Callable[[Any], None], timeout: float) -> Iterator[Any]:
+    """A StreamClient to a websockets server of `handler` on a free loopback port (one
+    handler per connection, on the server's threads); both closed after."""
+    import threading
+
+    from websockets.sync.server import serve
+
+    from service.client import StreamClient
+
+    with serve(handler, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}",
+                              timeout=timeout)
+        try:
+            yield stream
+        finally:
+            stream.close()
+            server.shutdown()
+
+
 def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> None:
     # A reply that comes after its call timed out must not be taken for the next call's:
     # the next call runs on a new connection (before, the stream refused every call).
     import threading
     import time
 
-    from websockets.sync.server import serve
-
-    from service.client import ServiceTimeout, StreamClient
+    from service.client import ServiceTimeout
 
     late_sent = threading.Event()
 
@@ -1331,20 +1351,13 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
                 if mid == 1:
                     late_sent.set()
 
-    with serve(answer, "127.0.0.1", 0) as server:
-        threading.Thread(target=server.serve_forever, daemon=True).start()
-        port = server.socket.getsockname()[1]
-        stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.2)
-        try:
-            with pytest.raises(ServiceTimeout):
-                stream.mask([0.0, 0.0], "Upright")
-            assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
-            # The late one has been sent by now, to the old connection (was: a 0.5 s sleep).
-            assert late_sent.wait(10)
-            assert stream.mask([0.0, 0.0], "Upright").model_version == 3
-        finally:
-            stream.close()
-            server.shutdown()
+    with _stream_to(answer, timeout=0.2) as stream:
+        with pytest.raises(ServiceTimeout):
+            stream.mask([0.0, 0.0], "Upright")
+        assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
+        # The late one has been sent by now, to the old connection (was: a 0.5 s sleep).
+        assert late_sent.wait(10)
+        assert stream.mask([0.0, 0.0], "Upright").model_version == 3
 
 
 def _silent_websocket_server() -> tuple[socket.socket, int]:
@@ -1402,12 +1415,9 @@ def test_a_stream_to_a_hung_service_times_out_each_call_within_its_timeout() -> 
 def test_a_stream_whose_peer_answers_only_other_ids_times_out_within_the_timeout() -> None:
     # Before, each message the peer sent restarted the wait, and every reply with another
     # id was kept: a peer sending such replies held the call (and memory) without end.
-    import threading
     import time
 
-    from websockets.sync.server import serve
-
-    from service.client import ServiceTimeout, StreamClient
+    from service.client import ServiceTimeout
 
     def chatter(ws: Any) -> None:
         for raw in ws:
@@ -1416,28 +1426,17 @@ def test_a_stream_whose_peer_answers_only_other_ids_times_out_within_the_timeout
                 ws.send(json.dumps({"type": "ack", "id": other + mid}))
                 time.sleep(0.01)
 
-    with serve(chatter, "127.0.0.1", 0) as server:
-        threading.Thread(target=server.serve_forever, daemon=True).start()
-        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}",
-                              timeout=0.3)
-        try:
-            t0 = time.monotonic()
-            with pytest.raises(ServiceTimeout):
-                stream.mask([0.0, 0.0], "Upright")
-            assert time.monotonic() - t0 < 2.0  # a bound on the wait, not a timing figure
-        finally:
-            stream.close()
-            server.shutdown()
+    with _stream_to(chatter, timeout=0.3) as stream:
+        t0 = time.monotonic()
+        with pytest.raises(ServiceTimeout):
+            stream.mask([0.0, 0.0], "Upright")
+        assert time.monotonic() - t0 < 2.0  # a bound on the wait, not a timing figure
 
 
 def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_one() -> None:
     # A restart while the stream sat idle: the next message finds it closed before it left,
     # so it goes once on a fresh stream (before, a shield's close() gave up on its batch).
     import threading
-
-    from websockets.sync.server import serve
-
-    from service.client import StreamClient
 
     opened = []
     closed = threading.Event()
@@ -1453,18 +1452,12 @@ def test_a_stream_the_service_closed_while_idle_sends_the_next_call_on_a_fresh_o
             ws.send(json.dumps({"type": "ack", "id": mid, "count": 1, "first_seq": 7,
                                 "last_seq": 7, "batch_id": "b", "duplicate": False}))
 
-    with serve(handler, "127.0.0.1", 0) as server:
-        threading.Thread(target=server.serve_forever, daemon=True).start()
-        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout=2)
-        try:
-            assert closed.wait(10)  # the close has come (was: a 0.3 s sleep)
-            ack = stream.post_transitions([{"state": [0.0, 0.0], "location": "Upright",
-                                            "action": 0, "next_state": [0.0, 0.0],
-                                            "next_location": "Upright"}], batch_id="b")
-            assert ack.first_seq == 7 and len(opened) == 2
-        finally:
-            stream.close()
-            server.shutdown()
+    with _stream_to(handler, timeout=2) as stream:
+        assert closed.wait(10)  # the close has come (was: a 0.3 s sleep)
+        ack = stream.post_transitions([{"state": [0.0, 0.0], "location": "Upright",
+                                        "action": 0, "next_state": [0.0, 0.0],
+                                        "next_location": "Upright"}], batch_id="b")
+        assert ack.first_seq == 7 and len(opened) == 2
 
 
 def test_startup_heap_is_frozen_out_of_the_collector(
