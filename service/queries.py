@@ -42,7 +42,11 @@ def answer_vouched(snap: Snapshot, threshold: float, safety: np.ndarray,
     where that leaves as much decided: at a state where the served threshold allows some
     action and the higher one none, the answer hands out the fallback (the highest Q at
     the state), which the served mask may block there."""
-    if not snap.vouched or not tightens(threshold, snap.threshold):
+    if not snap.vouched:
+        return False
+    if threshold == snap.threshold:  # the served one, as every query that names none has
+        return True
+    if not tightens(threshold, snap.threshold):
         return False
     if np.float32(threshold) == np.float32(snap.threshold):
         return True
