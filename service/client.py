@@ -117,9 +117,20 @@ def _encoded(doc: Any) -> bytes:
     """A request document as JSON, or ValueError for what JSON cannot carry (an integer
     beyond 64 bits, an object orjson does not know)."""
     try:
-        return orjson.dumps(doc, option=_JSON)
+        return orjson.dumps(doc, option=_JSON, default=_as_lists)
     except orjson.JSONEncodeError as e:
         raise ValueError(f"the request cannot be sent as JSON: {e}") from None
+
+
+def _as_lists(obj: Any) -> Any:
+    """What orjson's numpy option leaves to its `default`: an array it does not write
+    natively (not C-contiguous, such as a slice `a[:, ::2]` or a transpose, or of a dtype
+    such as longdouble, sent in float64 as the service reads it) or a numpy scalar of such
+    a dtype, as Python numbers. (A big-endian array orjson refuses itself, saying so.)"""
+    if isinstance(obj, np.ndarray | np.generic):
+        values = np.asarray(obj)
+        return values.astype(np.float64 if values.dtype.kind == "f" else values.dtype).tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON")
 
 
 def _checked_transitions(transitions: Iterable[Mapping[str, Any]]) -> list[Any]:

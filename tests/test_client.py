@@ -273,6 +273,21 @@ def test_an_answer_that_disagrees_with_itself_or_the_question_is_no_answer(
         assert not isinstance(got, Exception) and got.mask == [1, 0], got
 
 
+def test_numpy_views_and_wide_floats_are_sent_as_their_numbers() -> None:
+    # Before, a column slice, a transpose and longdouble values were refused as "cannot be
+    # sent as JSON" (orjson writes only C-contiguous arrays of the common dtypes itself).
+    from service.client import _encoded
+
+    grid = np.arange(8.0).reshape(2, 4)
+    assert _encoded({"states": grid[:, ::2]}) == b'{"states":[[0.0,2.0],[4.0,6.0]]}'
+    assert _encoded({"states": grid.T[:1]}) == b'{"states":[[0.0,4.0]]}'
+    assert _encoded({"state": np.array([0.25, -0.5], np.longdouble)}) == \
+        b'{"state":[0.25,-0.5]}'
+    assert _encoded({"threshold": np.longdouble(0.5)}) == b'{"threshold":0.5}'
+    with pytest.raises(ValueError, match="not native-endianness"):  # said, not guessed
+        _encoded({"state": np.array([0.25], ">f8")})
+
+
 def test_what_json_cannot_carry_is_refused_before_sending(fake: Scripted) -> None:
     nan = dict(T, next_state=[0.1, math.nan])
     for got in _both(fake, "post_transitions", [T, nan]):
