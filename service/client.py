@@ -77,13 +77,16 @@ def _all_finite(values: Any) -> bool:
 class ServiceError(Exception):
     """Every failure of a call (one `except ServiceError` catches them all): the service
     answered with an error status, or with an answer that is not its answer (`status` is
-    the answer's, `detail` its explanation), or no answer came (the subclasses, with
-    `status` None and the cause chained)."""
+    the answer's, `detail` its explanation, `errors` the problem's list of errors where it
+    has one: a 422's, each with `loc`, `msg` and `type`), or no answer came (the
+    subclasses, with `status` None and the cause chained)."""
 
-    def __init__(self, status: int | None, detail: Any) -> None:
+    def __init__(self, status: int | None, detail: Any,
+                 errors: list[dict[str, Any]] | None = None) -> None:
         super().__init__(f"HTTP {status}: {detail}" if status is not None else str(detail))
         self.status = status
         self.detail = detail
+        self.errors = errors
 
 
 class ServiceUnreachable(ServiceError, ConnectionError):
@@ -302,8 +305,16 @@ def _decoded(status: int, data: bytes) -> Any:
     if doc is None:
         raise ServiceError(status, "the answer is empty")
     if not 200 <= status < 300:
-        raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc)
+        raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc,
+                           _errors(doc))
     return doc
+
+
+def _errors(doc: Any) -> list[dict[str, Any]] | None:
+    """A problem document's list of errors (a 422's), or None where it has none."""
+    errors = doc.get("errors") if isinstance(doc, dict) else None
+    return errors if isinstance(errors, list) and all(isinstance(e, dict) for e in errors) \
+        else None
 
 
 def _ack(doc: Any) -> Ack:
@@ -686,7 +697,7 @@ class StreamClient:
             self._broken = "closed"
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         if reply.get("type") == "error":
-            raise ServiceError(int(reply["status"]), reply.get("detail", reply))
+            raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply))
         return reply
 
     @staticmethod

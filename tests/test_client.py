@@ -273,6 +273,17 @@ def test_an_answer_that_disagrees_with_itself_or_the_question_is_no_answer(
         assert not isinstance(got, Exception) and got.mask == [1, 0], got
 
 
+def test_a_refusal_carries_the_problems_list_of_errors(fake: Scripted) -> None:
+    problem = {"type": "about:blank", "title": "Unprocessable Entity", "status": 422,
+               "detail": "body: at most 10 transitions per batch, got 11",
+               "errors": [{"loc": ["body"], "msg": "at most 10 transitions per batch, got 11",
+                           "type": "too_long"}]}
+    fake.reply = _send(422, json.dumps(problem).encode(), "application/problem+json")
+    for got in _both(fake, "post_transitions", [T]):
+        assert isinstance(got, ServiceError) and got.status == 422, got
+        assert got.errors == problem["errors"] and got.detail == problem["detail"], got
+
+
 def test_numpy_views_and_wide_floats_are_sent_as_their_numbers() -> None:
     # Before, a column slice, a transpose and longdouble values were refused as "cannot be
     # sent as JSON" (orjson writes only C-contiguous arrays of the common dtypes itself).

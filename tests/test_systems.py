@@ -586,6 +586,45 @@ def test_close_posts_past_a_refused_batch_and_closes_the_env() -> None:
                    EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=0)
 
 
+def test_a_batch_refused_for_its_size_is_split_and_later_batches_cut_to_fit(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # A batch_size above the service's MAX_TRANSITIONS_PER_BATCH: before, every batch was
+    # refused whole (422) and dropped while the loop went on, losing every transition.
+    from service.client import ServiceError
+
+    class Limited:
+        def __init__(self) -> None:
+            self.taken: list[list] = []
+            self.ids: set[str] = set()
+
+        def post_transitions(self, items, batch_id=None):  # noqa: ANN001, ANN201
+            if len(items) > 7:  # as the service words it (`service.validation`)
+                raise ServiceError(422, "too many", errors=[{
+                    "loc": ["body", "transitions"], "type": "too_long",
+                    "msg": f"at most 7 transitions per batch, got {len(items)}"}])
+            assert batch_id not in self.ids  # a half goes under an id of its own
+            self.ids.add(batch_id)
+            self.taken.append(list(items))
+
+    sink = Limited()
+    env = SafetyMask(gym.make("safety_estimator/Tank-v0", max_episode_steps=10_000),
+                     EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=20)
+    env.reset(seed=0)
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
+        for _ in range(60):
+            env.step(1)
+        env.close()
+    assert env.tracker.dropped == 0 and sum(len(b) for b in sink.taken) == 60
+    assert max(len(b) for b in sink.taken) <= 7 and env.tracker.batch_size == 5
+    assert "batches are cut to 5 from now on" in caplog.text
+    # A refusal of a transition in it (another 422) is no size: dropped as before.
+    from trainer.wrappers import too_large
+
+    assert not too_large(ServiceError(422, "bad", errors=[
+        {"loc": ["body", 3, "state"], "type": "too_long", "msg": "3 values"}]))
+    assert too_large(ServiceError(413, "body over the limit"))
+
+
 def test_a_transition_the_service_would_refuse_is_not_sent(caplog: pytest.LogCaptureFixture
                                                           ) -> None:
     # A plant whose sensor reads beyond the system's domain after a while: the service's

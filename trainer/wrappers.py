@@ -15,8 +15,9 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   failed post never stops the control loop: the step's ``info["stream_error"]``
   says what failed, and the batch is posted again under its id, before the
   others, when the next batch is full (one try per full batch, so an outage does
-  not stall every step); a batch the service refused (`REFUSED`) is dropped, and
-  at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
+  not stall every step); a batch the service refused (`REFUSED`) is dropped (one
+  refused for its size alone, `too_large`, is split instead, and later ones cut to
+  fit), and at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
   (a state out of the system's domain, a step after a fall, or a next location that is
   not the monitor's step, `Domain.outside_transitions`) is not sent,
   so it cannot cost its batch. ``close()`` posts what is left and raises if that
@@ -82,6 +83,24 @@ connection, a 5xx, a 503 while the service starts) is retried."""
 MAX_UNSENT = 64
 """Batches kept to post again while the service cannot be reached; beyond them the oldest
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
+
+
+def _batch_id() -> str:
+    return f"safetymask-{uuid.uuid4().hex}"
+
+
+def too_large(e: BaseException) -> bool:
+    """Whether a sink refused a batch for its size alone: a 413 (its body over the limit),
+    or a 422 whose errors (`service.client.ServiceError.errors`) are all of the batch itself
+    being too long (`too_long` at the body or its list of transitions: the service's
+    MAX_TRANSITIONS_PER_BATCH), not of a transition in it."""
+    status, errors = getattr(e, "status", None), getattr(e, "errors", None)
+    if status == 413:
+        return True
+    if status != 422 or not isinstance(errors, list) or not errors:
+        return False
+    return all(isinstance(d, dict) and d.get("type") == "too_long"
+               and len(d.get("loc") or ()) <= 2 for d in errors)
 
 
 def _vouched_info(res: MaskResult) -> dict[str, Any]:
@@ -266,7 +285,7 @@ class _Tracker:
         """Cut the pending transitions into batches with ids (only full ones, or all)."""
         while len(self.pending) >= (self.batch_size if full_only else 1):
             batch, self.pending = self.pending[:self.batch_size], self.pending[self.batch_size:]
-            self.unsent.append((f"safetymask-{uuid.uuid4().hex}", batch))
+            self.unsent.append((_batch_id(), batch))
 
     def _post(self) -> None:
         """Post the unsent batches in order; raise on the first failure, which stays first
@@ -277,6 +296,20 @@ class _Tracker:
             try:
                 self.sink.post_transitions(batch, batch_id=batch_id)
             except Exception as e:
+                if len(batch) > 1 and too_large(e):
+                    # Refused whole for its size (nothing of it was stored): its halves go
+                    # under new ids, and later batches are cut no larger, so a batch_size
+                    # above the service's limit costs no transition.
+                    half = len(batch) // 2
+                    self.unsent.popleft()
+                    self.unsent.extendleft([(_batch_id(), batch[half:]),
+                                            (_batch_id(), batch[:half])])
+                    if half < self.batch_size:
+                        log.warning("the service refused a batch of %d transitions for its "
+                                    "size (%s): batches are cut to %d from now on",
+                                    len(batch), e, half)
+                        self.batch_size = half
+                    continue
                 if getattr(e, "status", None) in REFUSED:
                     self.unsent.popleft()  # posting it again cannot help
                     self.dropped += len(batch)
