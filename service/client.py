@@ -217,7 +217,13 @@ class Mask:
 MASK_FIELDS = tuple(k for k, f in Mask.__dataclass_fields__.items()
                     if f.default is dataclasses.MISSING)
 """What every mask answer holds (`vouched` only from services that say it)."""
-MASKS_COLUMNS = ("mask", "safety", "all_blocked", "fallback", "state_value", "out_of_domain")
+COLUMN_KINDS = {"mask": "iub", "safety": "iuf", "all_blocked": "b", "fallback": "iu",
+                "state_value": "iuf", "out_of_domain": "b"}
+"""The columns of a masks answer, one row per state, and the numpy kinds their values may
+have (JSON integers, numbers, booleans)."""
+MASKS_COLUMNS = tuple(COLUMN_KINDS)
+PER_ACTION = ("mask", "safety")
+"""The columns with a row of one value per action (the others: one value per state)."""
 
 
 def _answer(doc: Any, fields: Sequence[str], what: str) -> Mapping[str, Any]:
@@ -256,11 +262,6 @@ def _column(values: Any, key: str, what: str) -> np.ndarray:
                                 "length") from None
 
 
-_KINDS = {"mask": "iub", "safety": "iuf", "all_blocked": "b", "fallback": "iu",
-          "state_value": "iuf", "out_of_domain": "b"}
-"""The numpy kinds each column's values may have (JSON integers, numbers, booleans)."""
-
-
 def _consistent(columns: Mapping[str, np.ndarray], n: int, what: str) -> None:
     """ServiceError unless the columns are `n` rows of one mask answer that agrees with
     itself: masks of 0 and 1 as wide as the safety values, all_blocked exactly where no
@@ -271,12 +272,10 @@ def _consistent(columns: Mapping[str, np.ndarray], n: int, what: str) -> None:
     def refuse(why: str) -> None:
         raise ServiceError(200, f"the answer is not {what}: {why}")
 
-    for key, kinds in _KINDS.items():
-        col = columns[key]
-        if col.dtype.kind not in kinds or col.ndim != (2 if key in ("mask", "safety") else 1) \
-                or len(col) != n:
-            refuse(f"{key} holds no {'row' if key in ('mask', 'safety') else 'value'} of "
-                   f"the right type per state")
+    for key, kinds in COLUMN_KINDS.items():
+        col, rows = columns[key], key in PER_ACTION
+        if col.dtype.kind not in kinds or col.ndim != (2 if rows else 1) or len(col) != n:
+            refuse(f"{key} holds no {'row' if rows else 'value'} of the right type per state")
     mask, width = columns["mask"], columns["mask"].shape[1]
     if columns["safety"].shape[1] != width or width == 0:
         refuse(f"mask has {width} actions per state, safety {columns['safety'].shape[1]}")
