@@ -111,18 +111,22 @@ class Feed:
                capacity: int) -> tuple[int, int, int, int]:
         """Fill a fresh estimator's buffers from the log's newest rows.
 
-        Returns (rows replayed, the sequence number fed up to, rows logged up to it, the
-        sequence number the checkpoint's replay core covers): rows the core already
-        stands for are not replayed again.
+        Returns (rows replayed, the sequence number fed up to, the rows this round has
+        taken in, the sequence number the checkpoint's replay core covers): rows the core
+        already stands for are not replayed again. This round's rows are those logged up
+        to there that the checkpoint had not learned from (`learned_from`) and this
+        learner may train on, counted after the replay's screening: neither a forgotten
+        row nor one it refused, as `next` counts.
         """
         monitor = checkpoint.spec.monitor
         unsafe = monitor.indices(monitor.unsafe_locations).tolist()
         covered = self.covered_seq(checkpoint)
-        rows, upto = reader.newest(capacity, unsafe, after_seq=covered,
-                                   scopes=_scopes(oe))
+        scopes = _scopes(oe)
+        rows, upto = reader.newest(capacity, unsafe, after_seq=covered, scopes=scopes)
         if len(rows):
             self.add(oe, reader, rows, rows.seqs)
-        return len(rows), upto, reader.count_between(0, upto), covered
+        taken = reader.count_clean(self.learned_from(checkpoint)[0] + 1, upto, scopes)
+        return len(rows), upto, taken, covered
 
     def learned_from(self, checkpoint: Checkpoint) -> tuple[int, int]:
         """(the last seq of this log a checkpoint learned from, the number of the last
@@ -151,9 +155,11 @@ class Feed:
         last_seq, _ = self.learned_from(checkpoint)
         return last_seq if extra.get("replay_core_complete") is True else 0
 
-    def next(self, oe: OnlineEstimator, reader: LogReader, after_seq: int) -> tuple[int, int]:
+    def next(self, oe: OnlineEstimator, reader: LogReader,
+             after_seq: int) -> tuple[int, int, int]:
         """Feed the transitions after `after_seq`: handed over if they continue, else from
-        the log. Returns (rows fed, the sequence number fed up to)."""
+        the log. Returns (rows fed, the sequence number fed up to, rows taken into the
+        buffers: those fed less those the screening quarantined)."""
         handed = self.handoff.take(after_seq, TAIL_ROWS)
         if handed:
             n = sum(len(b) for b in handed)
@@ -164,20 +170,20 @@ class Feed:
                 checked = None
             # One add for all (a call has a fixed cost however few rows: a backlog of
             # one-transition batches would otherwise hold the learner for a long time).
-            self.add(oe, reader, Transitions.concat(handed),
-                     np.arange(after_seq + 1, after_seq + n + 1), checked)
-            return n, after_seq + n
+            kept = self.add(oe, reader, Transitions.concat(handed),
+                            np.arange(after_seq + 1, after_seq + n + 1), checked)
+            return n, after_seq + n, kept
         rows = reader.after(after_seq, TAIL_ROWS, scopes=_scopes(oe))
         if len(rows):
-            self.add(oe, reader, rows, rows.seqs)
-            return len(rows), rows.last_seq
-        return 0, after_seq
+            kept = self.add(oe, reader, rows, rows.seqs)
+            return len(rows), rows.last_seq, kept
+        return 0, after_seq, 0
 
     def add(self, oe: OnlineEstimator, reader: LogReader, rows: Transitions, seqs: np.ndarray,
-            checked_by: Domain | None = None) -> None:
+            checked_by: Domain | None = None) -> int:
         """Screened rows into the buffers (`OnlineEstimator.screen`, which is told the
         domain that already checked them, if one did); the others are quarantined by
-        sequence number, for the models each refusal holds for."""
+        sequence number, for the models each refusal holds for. Returns how many went in."""
         if not oe.finite():  # the network, not the data: judge the rows with good weights
             log.warning("online weights not finite: back to the last good weights")
             self.restore(oe)
@@ -190,6 +196,7 @@ class Feed:
             oe.add_transitions(rows.record())
         elif keep.any():
             oe.add_transitions(rows.take(keep))
+        return int(keep.sum())
 
     def quarantine(self, reader: LogReader, seqs: list[int], reason: str, scope: str) -> None:
         if not seqs:

@@ -540,7 +540,7 @@ class Learner:
             raise NotForgotten(f"last_seq {f.last_seq} is beyond the log, whose last sequence "
                                f"number is {logged}: only logged rows can be forgotten")
         learned, _ = self._feed.learned_from(base)
-        if learned >= f.first_seq and reader.count_not_forgotten(
+        if learned >= f.first_seq and reader.count_clean(
                 f.first_seq, min(f.last_seq, learned)):
             raise NotForgotten(
                 f"the base checkpoint was written by this service from this log through seq "
@@ -602,10 +602,10 @@ class Learner:
     def _take_in(self, reader: LogReader) -> int:
         """Feed new transitions into the buffers and owe their updates; returns how many."""
         assert self._oe is not None
-        n, last_seq = self._feed.next(self._oe, reader, self.seq)
+        n, last_seq, kept = self._feed.next(self._oe, reader, self.seq)
         if n:
             self._owe(n)  # before `seq` moves: a status read never sees fed-but-unowed
-            self.transitions_seen += n
+            self.transitions_seen += kept
             self.buffer_sizes = self._oe.buffer_sizes
             self.seq = last_seq
         return n

@@ -38,6 +38,10 @@ Threshold = Annotated[
     ),
 ]
 
+TRANSITIONS_SEEN = ("logged transitions the online learner has taken in on top of its base "
+                    "checkpoint: every row after the base's last_seq where this service "
+                    "wrote the base from this log, else every row; less those forgotten "
+                    "or quarantined for it")
 MAX_BATCH_ID_LENGTH = 128
 """The longest batch id, in characters (ASCII: in bytes too)."""
 BATCH_ID_PATTERN = rf"^[A-Za-z0-9][A-Za-z0-9._:-]{{0,{MAX_BATCH_ID_LENGTH - 1}}}$"
@@ -290,7 +294,7 @@ class ModelInfo(BaseModel):
                        "online checkpoint adds one, a forward pass per query more; "
                        "`safety-estimator calibrate --without-floors` judges the network "
                        "alone and sheds them")
-    transitions_seen: int = Field(description="logged transitions the learner had consumed")
+    transitions_seen: int = Field(description=TRANSITIONS_SEEN)
     trained_range: dict[str, list[float]] | None = Field(
         default=None,
         description="per state dimension, the range ({low, high}) of the states the network "
@@ -312,7 +316,7 @@ class LearnerStatus(BaseModel):
     transitions_logged: int = Field(description="transitions in the durable log")
     last_seq: int = Field(description="highest sequence number in the log (0: empty)")
     learner_seq: int = Field(description="highest sequence number the learner has consumed")
-    transitions_seen: int
+    transitions_seen: int = Field(description=TRANSITIONS_SEEN)
     updates: int = Field(description="updates since the base checkpoint was loaded")
     pending_updates: int
     buffer_safe: int = Field(description="|U_s|")
@@ -344,7 +348,7 @@ class CheckpointWritten(BaseModel):
     path: str = Field(description="the file, relative to the data dir")
     sha256: str
     updates: int
-    transitions_seen: int
+    transitions_seen: int = Field(description=TRANSITIONS_SEEN)
     last_seq: int
     model_version: int
 

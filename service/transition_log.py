@@ -1211,11 +1211,12 @@ class LogReader:
         return int(self._conn.execute(
             "SELECT coalesce(max(forget), 0) FROM quarantine").fetchone()[0])
 
-    def count_not_forgotten(self, first_seq: int, last_seq: int) -> int:
-        """Rows with first_seq <= seq <= last_seq that no record for every model holds."""
+    def count_clean(self, first_seq: int, last_seq: int, scopes: Sequence[str] = ()) -> int:
+        """Rows with first_seq <= seq <= last_seq that a learner of `scopes` may train on
+        (`_clean`): with no scopes, those no record for every model (a forget) holds."""
         row = self._conn.execute(
-            f"SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND {_clean(())}",
-            (first_seq, last_seq))
+            f"SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND {_clean(scopes)}",
+            (first_seq, last_seq, *scopes))
         return int(row.fetchone()[0])
 
     def count_between(self, first_seq: int, last_seq: int) -> int:

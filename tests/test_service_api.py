@@ -787,6 +787,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
                                         abs=2e-6)
     status = client.get("/v1/learner").json()
     assert status["updates"] == 0 and status["learner_seq"] == 30
+    assert status["transitions_seen"] == 0  # this round, on top of a file that has all 30
     # The written core already holds the 30 logged transitions: none is replayed twice.
     core = (len(ck.replay_core.safe), len(ck.replay_core.unsafe))
     assert (status["buffer_safe"], status["buffer_unsafe"]) == core
@@ -798,6 +799,7 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     status = client.get("/v1/learner").json()
     base_core = (len(base.replay_core.safe), len(base.replay_core.unsafe))
     assert status["buffer_safe"] + status["buffer_unsafe"] == sum(base_core) + 30
+    assert status["transitions_seen"] == 30
 
 
 def test_a_checkpoint_name_another_write_takes_meanwhile_is_a_409(
@@ -964,6 +966,7 @@ def test_forgotten_transitions_stop_serving_at_once_and_are_never_trained_on_aga
                and client.get("/v1/model").json()["updates"] > 0)
     learned = client.get("/v1/learner").json()
     assert learned["buffer_unsafe"] >= 30  # the false falls are in U_v
+    assert learned["transitions_seen"] == 80
     client.post("/v1/learner", json={"enabled": False}, headers=AUTH)  # so the base serves
     states = np.random.default_rng(3).uniform([-0.3, -2.0], [0.3, 2.0], (64, 2)).tolist()
     base = load_checkpoint(checkpoint).estimator()
@@ -989,6 +992,7 @@ def test_forgotten_transitions_stop_serving_at_once_and_are_never_trained_on_aga
     kept = honest["count"] + after["count"]
     assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + kept, status
     assert status["quarantined"] == 30 and status["last_seq"] == after["last_seq"]
+    assert status["transitions_seen"] == kept  # the relearn took in all but the range
     assert "forgotten by the operator: sensor fault" in status["last_quarantine"]
     assert f"seq {poison['first_seq']}..{poison['last_seq']}" in status["last_quarantine"]
     # Forgetting it again changes nothing but the version; a range holding no row is fine.
@@ -1000,7 +1004,7 @@ def test_forgotten_transitions_stop_serving_at_once_and_are_never_trained_on_aga
     restarted = make_client(learning_enabled=False)
     status = restarted.get("/v1/learner").json()
     assert status["buffer_safe"] + status["buffer_unsafe"] == len(core) + kept, status
-    assert status["quarantined"] == 30
+    assert status["quarantined"] == 30 and status["transitions_seen"] == kept
 
 
 def test_a_forget_that_cannot_hold_is_refused_and_records_nothing(

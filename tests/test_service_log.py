@@ -146,7 +146,7 @@ def test_each_forget_numbers_its_rows_once_and_says_what_a_checkpoint_missed(
         assert reader.forgotten_since(0, 5) == (4, 2, 5)
         assert reader.forgotten_since(2, 10) == (0, 0, 0)
         assert reader.forgotten_since(0, 1) == (0, 0, 0)  # written before any of them
-        assert reader.count_not_forgotten(1, 10) == 5
+        assert reader.count_clean(1, 10) == 5
     finally:
         reader.close()
 
