@@ -22,7 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from service.client import Ack, SafetyClient, ServiceError, ServiceUnreachable, transition
+from service.client import (
+    Ack,
+    SafetyClient,
+    ServiceError,
+    ServiceTimeout,
+    ServiceUnreachable,
+    transition,
+)
 from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
 
 
@@ -129,14 +136,22 @@ def main(argv: list[str] | None = None) -> None:
                         help="the service's write token (SAFETY_ESTIMATOR_WRITE_TOKEN, which "
                              "the service needs set to take transitions)")
     parser.add_argument("--steps", type=int, default=1000, help="control steps (>= 1)")
-    parser.add_argument("--batch", type=int, default=50, help="transitions per POST")
-    parser.add_argument("--epsilon", type=float, default=0.2, help="random action rate")
+    parser.add_argument("--batch", type=int, default=50, help="transitions per POST (>= 1)")
+    parser.add_argument("--epsilon", type=float, default=0.2,
+                        help="random action rate, in [0, 1]")
     parser.add_argument("--seed", type=int, default=0, help="seed of the plant and the policy")
+    parser.add_argument("--timeout", type=float, default=10.0,
+                        help="seconds one call to the service may take, retries included")
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        parser.error(f"--steps must be >= 1, got {args.steps}")
+    for flag, value, ok, want in (("--steps", args.steps, args.steps >= 1, ">= 1"),
+                                  ("--batch", args.batch, args.batch >= 1, ">= 1"),
+                                  ("--epsilon", args.epsilon, 0 <= args.epsilon <= 1,
+                                   "in [0, 1]"),
+                                  ("--timeout", args.timeout, 0 < args.timeout < 1e9, "> 0")):
+        if not ok:
+            parser.error(f"{flag} must be {want}, got {value}")
     try:
-        with SafetyClient(args.url, token=args.token) as client:
+        with SafetyClient(args.url, token=args.token, timeout=args.timeout) as client:
             other = another_system(client.model()["spec"])
             if other:
                 parser.exit(1, f"the service at {args.url} serves {other}; this example "
@@ -146,7 +161,10 @@ def main(argv: list[str] | None = None) -> None:
     except ServiceUnreachable as e:  # no service there, or no HTTP
         parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
                        "`safety-estimator serve`, or pass --url)\n")
-    except ServiceError as e:  # e.g. 401/403: the write token; or a timeout
+    except ServiceTimeout as e:  # it took the call and did not answer in time
+        parser.exit(1, f"the service at {args.url} did not answer in time: {e} (a loaded "
+                       "or stalled service; --timeout gives it longer)\n")
+    except ServiceError as e:  # e.g. 401/403: the write token; a 503 it cannot vouch
         hint = (" (pass the service's write token with --token; the service takes "
                 "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
                 if e.status in (401, 403) else "")

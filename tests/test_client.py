@@ -171,6 +171,23 @@ def test_the_timeout_bounds_the_whole_call_and_a_stall_is_not_sent_again(
         stalled.set()
 
 
+def test_the_example_loop_says_a_timeout_is_one(
+        fake: Scripted, capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, a service that took the call and did not answer was said to have "refused".
+    from test_service_server import load_controller_loop
+
+    stalled = threading.Event()
+    fake.reply = lambda h: stalled.wait(10)  # type: ignore[assignment,return-value]
+    try:
+        with pytest.raises(SystemExit):
+            load_controller_loop().main(["--url", fake.url, "--timeout", "0.3"])
+    finally:
+        stalled.set()
+    err = capsys.readouterr().err
+    assert "did not answer in time" in err and "timeout of 0.3 s" in err, err
+    assert "refused" not in err
+
+
 def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it(
         fake: Scripted) -> None:
     fake.reply = _drop
@@ -443,9 +460,13 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     loop.main(["--url", service.url, "--token", "tok", "--steps", "3"])
     out = capsys.readouterr()
     assert "nothing vouches for the mask" in out.err and "3 steps" in out.out
-    with pytest.raises(SystemExit):
-        loop.main(["--url", service.url, "--steps", "0"])
-    assert "--steps must be >= 1, got 0" in capsys.readouterr().err
+    for flag, value, said in (("--steps", "0", ">= 1, got 0"), ("--batch", "0", ">= 1, got 0"),
+                              ("--epsilon", "1.5", "in [0, 1], got 1.5"),
+                              ("--epsilon", "nan", "in [0, 1], got nan"),
+                              ("--timeout", "0", "> 0, got 0.0")):
+        with pytest.raises(SystemExit):
+            loop.main(["--url", service.url, flag, value])
+        assert f"{flag} must be {said}" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # no token: the example's own flag is named
         loop.main(["--url", service.url, "--steps", "3"])
     assert "pass the service's write token with --token" in capsys.readouterr().err
