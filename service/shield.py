@@ -162,7 +162,15 @@ class ServiceMaskSource:
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs
         for _ in range(ASKS):
-            doc = self._asked.masks(states, where, self.threshold)
+            try:
+                doc = self._asked.masks(states, where, self.threshold)
+            except ServiceError as e:
+                # A question the old checkpoint took: a 422 may say that another system
+                # serves now (a restart onto it: unknown location, another state width),
+                # which the model tells apart from a bad question (raising ModelChanged).
+                if e.status == 422:
+                    self._model()
+                raise
             if self._check(doc):
                 width = np.shape(doc["mask"])[1:]
                 if width != (self.spec.n_actions,):

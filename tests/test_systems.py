@@ -934,6 +934,31 @@ def test_a_service_source_sees_a_restart_or_a_reload_in_the_answers(
         source.query(np.zeros((1, 2)), "Upright")
 
 
+def test_a_service_source_sees_a_restart_onto_another_system_in_a_refusal() -> None:
+    # The new system does not know the old one's locations, so the question itself is
+    # refused (a 422) and no answer names the new checkpoint: before, the 422 went up as
+    # a bad question, not as ModelChanged.
+    from service.client import ServiceError
+    from service.shield import ModelChanged
+    from trainer.registry import load_system
+
+    class Restarted(_Model):
+        refusal = "location 'Upright' is not one of the monitor's"
+
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            raise ServiceError(422, self.refusal)
+
+    service = Restarted()
+    source = ServiceMaskSource(service)  # type: ignore[arg-type]
+    # The same system still: the refusal is the question's, as it was.
+    with pytest.raises(ServiceError, match="not one of the monitor's"):
+        source.query(np.zeros((1, 2)), "Upright")
+    assert service.reads == 2  # the model was read again, and is the same
+    service.spec, service.base = load_system("tank").spec.to_json(), "t" * 64
+    with pytest.raises(ModelChanged, match="another system"):
+        source.query(np.zeros((1, 2)), "Upright")
+
+
 def test_a_service_source_over_the_stream_reads_the_model_over_http() -> None:
     # The stream asks the masks; an answer from another checkpoint has its spec read from
     # the HTTP client, as over HTTP alone.
