@@ -292,6 +292,34 @@ def test_an_episode_the_env_ends_itself_ends_there_without_a_fall() -> None:
         gym.registry.pop("GoalTest-v0")
 
 
+def test_rollouts_label_a_step_as_the_env_does_within_float32_rounding_of_the_guard() -> None:
+    # theta 0.35 + 1e-9 is a fall in float64 (the guard: abs(theta) >= 0.35) but not in the
+    # float32 observation the env's monitor reads (0.3499999940). Before, the rollouts
+    # judged the float64 state: calibration counted a fall the env never has.
+    from trainer.envs.pendulum import InversePendulumEnv
+
+    start = np.array([[0.35 + 1e-9, 0.0]])  # omega 0: one step leaves theta where it is
+    one_step = PendulumRollouts(replace(PARAMS, max_steps=1))
+    env = InversePendulumEnv(one_step.params)
+    env.reset(seed=0)
+    for action in (0, 1):
+        env._state = start[0].copy()
+        terminated = env.step(action)[2]
+        stats = shielded_rollouts(
+            OracleEstimator(), one_step, lambda s, res, rng, a=action: np.full(len(s), a),
+            start, 0.0, np.random.default_rng(0),
+            query=lambda s, loc, t: answer(np.ones((len(s), 2), np.float32), t))
+        assert stats.falls == int(terminated) == 0, (action, stats)
+
+    class Flattening(PendulumRollouts):
+        def observe(self, states: np.ndarray) -> np.ndarray:
+            return states.ravel()
+
+    with pytest.raises(ValueError, match=r"observe\(states\) must return states of the shape"):
+        shielded_rollouts(OracleEstimator(), Flattening(), random_controller, start, 0.0,
+                          np.random.default_rng(0))
+
+
 def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup) -> None:
     # A spec whose omega domain ends inside the kernel (|omega| <= 1.5): those viable
     # states are served all blocked, so their leaks and over-blocking must be the served

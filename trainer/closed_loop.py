@@ -66,7 +66,9 @@ class RolloutSystem(Protocol):
     ``starts_anywhere = False`` (`starts_anywhere`); it is then rolled out from
     `sample_starts` alone, never from states of the exact truth. One whose episodes can
     end without a fall (a goal, its own time limit) says which with an optional method
-    ``ended(rows)`` (`system_ended`).
+    ``ended(rows)`` (`system_ended`). One whose controller and monitor read less than the
+    state it steps (an env that keeps float64 and observes float32) says what they read
+    with an optional method ``observe(states)`` (`system_observed`).
     """
 
     spec: SystemSpec
@@ -86,6 +88,26 @@ class RolloutSystem(Protocol):
 def starts_anywhere(system: RolloutSystem) -> bool:
     """Whether `system` steps the states it is given (True unless it says otherwise)."""
     return bool(getattr(system, "starts_anywhere", True))
+
+
+def system_observed(system: RolloutSystem, states: np.ndarray) -> np.ndarray:
+    """The states as the controller, the mask and the monitor read them: the system's
+    optional ``observe(states)``, else the states themselves.
+
+    An env that steps float64 states and observes float32 ones labels a step by what it
+    observes; judging the float64 state instead calls a step within rounding of a guard a
+    fall (or not) where the env does not, and asks the mask at a state no controller is
+    ever in. The simulator steps on from its own states, not from the observed ones.
+    """
+    observe = getattr(system, "observe", None)
+    if observe is None:
+        return states
+    out = np.asarray(observe(states), dtype=np.float64)
+    if out.shape != np.shape(states):
+        raise ValueError(f"{type(system).__name__}.observe(states) must return states of "
+                         f"the shape it is given, {np.shape(states)}; it returned "
+                         f"{out.shape}")
+    return out
 
 
 def system_ended(system: RolloutSystem, rows: np.ndarray) -> np.ndarray | None:
@@ -538,10 +560,11 @@ def shielded_rollouts(
         if idx.size == 0:
             break
         s, loc = states[idx], locations[idx]
+        seen = system_observed(system, s)
         # The served answer itself (`Estimator.query`: the domain check included), as the
         # service gives it, so that calibration judges what a controller will be told.
-        res = (query or est.query)(s, loc, threshold)
-        actions = np.asarray(controller(s, res, rng), dtype=np.int64)
+        res = (query or est.query)(seen, loc, threshold)
+        actions = np.asarray(controller(seen, res, rng), dtype=np.int64)
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
@@ -556,7 +579,8 @@ def shielded_rollouts(
                    f"episode {int(idx[bad[0]])}, from {names} = {s[bad[0]].tolist()}, "
                    f"action {int(actions[bad[0]])}) at step {int(length[idx[bad[0]]])}")
                 + ": no mask can be judged on what it answers")
-        new_loc = monitor.step(loc, monitor_inputs(names, nxt, actions))
+        new_loc = monitor.step(loc, monitor_inputs(names, system_observed(system, nxt),
+                                                   actions))
         fell = monitor.unsafe_at(new_loc)
         fallback_falls += int(np.count_nonzero(fell & res.all_blocked))
         if res.out_of_domain is not None:

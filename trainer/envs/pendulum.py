@@ -277,3 +277,7 @@ class PendulumRollouts:
              rows: np.ndarray | None = None) -> np.ndarray:
         theta, omega = dynamics(states[:, 0], states[:, 1], actions, self.params)
         return np.stack([theta, omega], axis=1)
+
+    def observe(self, states: np.ndarray) -> np.ndarray:
+        """What the env's controller and monitor read of its float64 states (`observed`)."""
+        return observed(states)
