@@ -73,7 +73,14 @@ def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
 def http_problem(scope: Any, exc: HTTPException) -> Response:
     """An HTTPException (the routes', the mask app's, FastAPI's, Starlette's 404/405) as
     problem+json, with the exception's headers (a 405 gets the path's Allow)."""
-    headers = dict(exc.headers or {})
+    headers, detail = dict(exc.headers or {}), exc.detail
+    generic = detail == title(exc.status_code)  # Starlette's own: say what was asked
+    path = quoted(scope.get("path", ""), 200)
     if exc.status_code == 405:
         headers["Allow"] = allow_header(scope)
-    return response(exc.status_code, exc.detail, headers=headers or None)
+        if generic:
+            detail = (f"{str(scope.get('method'))[:20]} is not a method of {path}; it takes "
+                      f"{headers['Allow']}")
+    elif exc.status_code == 404 and generic:
+        detail = f"no route {path} (the routes: GET /openapi.json)"
+    return response(exc.status_code, detail, headers=headers or None)

@@ -334,10 +334,14 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
     # 404 and 405 too.
     r = client.get("/v1/nothing")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
-    # OPTIONS and 405 list every method of the path.
+    assert r.json()["detail"] == "no route '/v1/nothing' (the routes: GET /openapi.json)"
+    # OPTIONS and 405 list every method of the path, and the 405 says what was asked.
     r = client.options("/v1/learner")
     assert r.status_code == 204 and r.headers["allow"] == "GET, OPTIONS, POST"
-    assert client.delete("/v1/learner").headers["allow"] == "GET, OPTIONS, POST"
+    r = client.delete("/v1/learner")
+    assert r.headers["allow"] == "GET, OPTIONS, POST"
+    assert r.json()["detail"] == ("DELETE is not a method of '/v1/learner'; it takes GET, "
+                                  "OPTIONS, POST")
     # The OpenAPI: reads open here, so no security and no 401 on reads; writes need the token.
     spec = client.get("/openapi.json").json()
     for path, method in (("/v1/mask", "post"), ("/v1/model", "get"), ("/v1/learner", "get"),
