@@ -1,7 +1,9 @@
 """`python -m service [--checkpoint PATH] [--host HOST] [--port PORT]`."""
 
+from service.sigterm import stop_on_sigterm
 from service.threads import set_env_defaults
 
+stop_on_sigterm()  # before the imports below (seconds): a container's PID 1 drops SIGTERM
 set_env_defaults()  # before numpy and torch are imported by what follows
 
 from service.main import serve  # noqa: E402

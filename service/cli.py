@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import sys
 
-from trainer.cli import main as trainer_main
+from service.sigterm import stop_on_sigterm
+
+stop_on_sigterm()  # before the imports below (seconds): a container's PID 1 drops SIGTERM
+
+from trainer.cli import main as trainer_main  # noqa: E402
 
 
 def cmd_serve(argv: list[str]) -> int:

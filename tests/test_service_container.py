@@ -3,16 +3,22 @@ SIGKILL after its grace period of 10 s), on the real server on a loopback port."
 
 from __future__ import annotations
 
+import os
+import shutil
+import signal
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from service.main import GRACEFUL_SHUTDOWN_S
-from service.testing import ServerProcess, make_checkpoint
+from service.testing import ServerProcess, free_port, make_checkpoint
 
 TOKEN = "container-test-token"
+ROOT = Path(__file__).resolve().parent.parent
 DOCKER_STOP_GRACE_S = 10.0
 """`docker stop`'s default: SIGKILL this long after SIGTERM."""
 
@@ -49,3 +55,64 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
     assert GRACEFUL_SHUTDOWN_S <= DOCKER_STOP_GRACE_S / 2
     assert code is not None and code in (0, -15, 143), code
     assert "service stopped" in server.log()  # the close ran
+
+
+def _pid_1_wrapper() -> list[str]:
+    """`unshare` making the command PID 1 of a new PID namespace, as a container's is, or
+    [] where this machine cannot (no unshare, no privilege, no user namespaces)."""
+    unshare = shutil.which("unshare")
+    if unshare is None:
+        return []
+    for extra in ([], ["--map-root-user"]):
+        command = [unshare, "--fork", "--pid", "--kill-child", *extra]
+        if subprocess.run([*command, "true"], capture_output=True).returncode == 0:
+            return command
+    return []
+
+
+def _sigterm_caught(pid: int) -> bool:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("entry", ["console script", "python -m service"])
+def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
+        entry: str, checkpoint: Path, tmp_path: Path) -> None:
+    # Before, nothing handled SIGTERM until uvicorn did, 2-3 s into a start (the imports of
+    # torch and the service): as a container's PID 1 (the image's exec-form CMD) the kernel
+    # dropped a `docker stop` sent meanwhile, and the service went on to start and serve
+    # until the SIGKILL 10 s later.
+    code = ("import sys; from service.cli import main; sys.exit(main())"
+            if entry == "console script" else "import runpy; runpy.run_module("
+            "'service', run_name='__main__', alter_sys=True)")
+    argv = [*(["serve"] if entry == "console script" else []), "--checkpoint",
+            str(checkpoint), "--host", "127.0.0.1", "--port", str(free_port())]
+    env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": str(tmp_path / "data"),
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    wrapper = _pid_1_wrapper()
+    log = tmp_path / "server.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([*wrapper, sys.executable, "-c", code, *argv], env=env,
+                                stdout=out, stderr=subprocess.STDOUT)
+    try:
+        pid = proc.pid
+        deadline = time.monotonic() + 30
+        while wrapper and time.monotonic() < deadline:  # the command, unshare's child
+            children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            if children:
+                pid = int(children[0])
+                break
+        # Well before uvicorn's handlers: torch is being imported.
+        while time.monotonic() < deadline and "/torch/" not in Path(
+                f"/proc/{pid}/maps").read_text():
+            assert proc.poll() is None, log.read_text()
+        assert _sigterm_caught(pid), "SIGTERM is not handled while the service imports"
+        os.kill(pid, signal.SIGTERM)
+        proc.wait(5)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert "Application startup complete" not in log.read_text()

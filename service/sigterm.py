@@ -1,0 +1,31 @@
+"""SIGTERM ends the process from the entry points' first line, also as a container's PID 1.
+
+The image runs `safety-estimator serve` as PID 1 of its PID namespace, and the kernel does
+not deliver to that process a signal whose action is the default: until uvicorn installs
+its handlers (after the imports, some 2-3 s into a start) a `docker stop` was dropped, so
+the service went on to start and serve, and was killed 10 s later (a command such as
+`train` ignored it throughout). The entry points install `stop_on_sigterm()` before they
+import anything heavy; uvicorn replaces it while it serves and puts it back after.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from types import FrameType
+
+
+def _stop(signum: int, frame: FrameType | None) -> None:
+    signal.signal(signum, signal.SIG_DFL)
+    signal.raise_signal(signum)  # any other process ends here, as without a handler
+    # Still running: PID 1 of a PID namespace, which the kernel spared the default action.
+    raise SystemExit(128 + signum)
+
+
+def stop_on_sigterm() -> None:
+    """End the process on SIGTERM (at once; as PID 1 with SystemExit), unless a handler is
+    already installed (or where it cannot be: only the main thread installs handlers)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        signal.signal(signal.SIGTERM, _stop)
