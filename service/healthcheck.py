@@ -34,10 +34,23 @@ def probe_url(environ: dict[str, str]) -> str:
     host = _setting(environ, "HOST", DEFAULT_HOST)
     host = WILDCARDS.get(host, host).strip("[]")
     port = _setting(environ, "PORT", DEFAULT_PORT)
-    if not port.isdigit() or not 0 < int(port) <= 65535:
+    number = _port_number(port)
+    if number is None or not 0 < number <= 65535:
         raise ValueError(f"{ENV_PREFIX}PORT={port!r}: a probe needs a fixed port in 1..65535 "
                          "(0 is any free port, which only the service knows)")
-    return f"http://{f'[{host}]' if ':' in host else host}:{int(port)}/health/ready"
+    return f"http://{f'[{host}]' if ':' in host else host}:{number}/health/ready"
+
+
+def _port_number(text: str) -> int | None:
+    """The port as the service's settings read the variable (pydantic's int from a string:
+    `+8000`, `8_000` and `8000.0` are 8000), None where they refuse it. Before, only digits
+    were taken: a service listening on such a spelling read as unhealthy for good."""
+    from pydantic import TypeAdapter, ValidationError  # a tenth of a second; no torch
+
+    try:
+        return TypeAdapter(int).validate_python(text)
+    except ValidationError:
+        return None
 
 
 def main(environ: dict[str, str] | None = None) -> int:

@@ -111,6 +111,28 @@ def test_the_health_probe_asks_where_the_settings_make_the_service_listen(
                       for k, v in env.items()}) == url
 
 
+@pytest.mark.parametrize("port", ["9000", " 9000 ", "+9000", "9_000", "9000.0", "09000"])
+def test_the_health_probe_reads_the_port_as_the_settings_do(
+        port: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, the probe took digits only: a service started with SAFETY_ESTIMATOR_PORT=+9000
+    # (or 9_000, 9000.0), which the settings read as 9000 and listen on, was reported
+    # unhealthy for as long as it ran.
+    from service.healthcheck import probe_url
+    from service.settings import Settings
+
+    monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", port)
+    assert Settings().port == 9000
+    assert probe_url({"SAFETY_ESTIMATOR_PORT": port}) == "http://127.0.0.1:9000/health/ready"
+
+
+@pytest.mark.parametrize("port", ["0", "abc", "9000.5", "70000", "-1", "tcp://10.0.0.7:8000"])
+def test_the_health_probe_refuses_a_port_it_cannot_ask(port: str) -> None:
+    from service.healthcheck import probe_url
+
+    with pytest.raises(ValueError, match="a probe needs a fixed port"):
+        probe_url({"SAFETY_ESTIMATOR_PORT": port})
+
+
 def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[str],
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     import http.server
