@@ -43,6 +43,7 @@ import logging
 import os
 import queue
 import sqlite3
+import stat
 import threading
 import time
 import uuid
@@ -474,6 +475,7 @@ class TransitionLog:
     def open(self) -> None:
         """Take the data dir, create or check the schema, start the writer thread."""
         self.directory.mkdir(parents=True, exist_ok=True)
+        self._refuse_files_it_cannot_write()  # SQLite would open them read-only
         self._take_lock()
         conn: sqlite3.Connection | None = None
         try:
@@ -714,6 +716,30 @@ class TransitionLog:
         self.last_seq = start
         self._reserved = start
         self._write_identity(True)
+
+    def _refuse_files_it_cannot_write(self) -> None:
+        """SQLite opens a log file that this process may not write read-only, without a word:
+        the service started, its write probe failed ("attempt to write a readonly
+        database"), and it stayed not ready for good. Files another user made (a container
+        run as root before, a restore, `chown` of the folder alone) are refused at the start,
+        naming the file and both users, as is a lock file of theirs."""
+        rw = os.R_OK | os.W_OK
+        needs = [(LOCK_NAME, rw), (DB_NAME, rw), (f"{DB_NAME}-wal", rw),
+                 (f"{DB_NAME}-shm", rw), (f"{DB_NAME}-journal", rw),
+                 (IDENTITY_NAME, os.R_OK)]  # replaced by a rename, never written in place
+        for name, mode in needs:
+            path = self.directory / name
+            try:
+                st = path.stat()
+            except FileNotFoundError:
+                continue
+            if not os.access(path, mode):
+                uid = os.getuid()
+                raise LogError(
+                    f"{path}: this process (uid {uid}) cannot "
+                    f"{'read' if mode == os.R_OK else 'write'} it (owner uid {st.st_uid}, "
+                    f"{stat.filemode(st.st_mode)}): every file of the data dir must be "
+                    f"writable by the service's user (chown -R {uid} {self.directory})")
 
     def _refuse_a_lost_file(self) -> None:
         """A log file missing or emptied while its record says rows were acknowledged is

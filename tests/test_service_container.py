@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -116,3 +117,73 @@ def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
         proc.kill()
         proc.wait()
     assert "Application startup complete" not in log.read_text()
+
+
+SERVICE_UID = 10001
+"""The image's user (Dockerfile: USER 10001:10001)."""
+
+
+def test_a_log_whose_files_the_service_cannot_write_refuses_the_start() -> None:
+    # Before, SQLite opened a log file the service's user may not write (a volume a root
+    # container wrote first, or `chown` of the folder alone) read-only without a word: the
+    # service started, logged the traceback of its failed write probe and stayed not ready
+    # for good ("attempt to write a readonly database"), naming neither file nor user.
+    from service.transition_log import Layout, LogError, TransitionLog
+    from trainer.system import pendulum_spec
+
+    layout = Layout.of(pendulum_spec())
+    top = Path(tempfile.mkdtemp(prefix="se-uid-"))  # /tmp: a path another user can walk
+    try:
+        top.chmod(0o755)
+        data = top / "data"
+        first = TransitionLog(data, layout)  # this process's files, as a root container's
+        first.open()
+        first.close()
+        if os.geteuid() != 0:
+            (data / "transitions.sqlite3").chmod(0o444)
+            with pytest.raises(LogError, match=r"transitions\.sqlite3: this process .* cannot "
+                                               r"write it .*chown -R"):
+                TransitionLog(data, layout).open()
+            return
+        os.chown(data, SERVICE_UID, SERVICE_UID)  # the folder is the service's, its files not
+        said = _open_as(SERVICE_UID, data, layout)
+        assert f"service.lock: this process (uid {SERVICE_UID}) cannot write it (owner uid 0" \
+            in said and f"chown -R {SERVICE_UID} {data}" in said, said
+        (data / "service.lock").unlink()  # "a stale lock": SQLite's file is what is left
+        said = _open_as(SERVICE_UID, data, layout)
+        assert "transitions.sqlite3: this process (uid 10001) cannot write it (owner uid 0" \
+            in said, said
+    finally:
+        shutil.rmtree(top)
+
+
+def _open_as(uid: int, data: Path, layout: object) -> str:
+    """What TransitionLog(data).open() refuses with (LogError) in a child run as `uid`."""
+    from service.transition_log import LogError, TransitionLog
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover  (the child)
+        code = 2
+        try:
+            os.close(read)
+            os.setgroups([])
+            os.setgid(uid)
+            os.setuid(uid)
+            try:
+                TransitionLog(data, layout).open()  # type: ignore[arg-type]
+                os.write(write, b"opened (SQLite: read-only)")
+                code = 1
+            except LogError as e:
+                os.write(write, str(e).encode())
+                code = 0
+            except BaseException as e:
+                os.write(write, repr(e).encode())
+        finally:
+            os._exit(code)
+    os.close(write)
+    with os.fdopen(read, "rb") as said:
+        message = said.read().decode()
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0, message
+    return message
