@@ -24,12 +24,6 @@ log = logging.getLogger(__name__)
 
 WS_FRAME_FACTOR = 2
 """uvicorn's WebSocket frame cap, in multiples of SAFETY_ESTIMATOR_MAX_BODY_BYTES."""
-GRACEFUL_SHUTDOWN_S = 5
-"""How long a stop (SIGTERM) waits for requests in flight before it cancels them and closes
-the service. `docker stop` sends SIGKILL 10 s after SIGTERM (Kubernetes 30 s): at 10 s, one
-client that had sent half a body kept the process for the whole grace period, and the close
-(the learner, the log) was killed before it ran. A cancelled request was not acknowledged,
-so its client sends it again (under its batch_id)."""
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -216,6 +210,6 @@ def serve(argv: list[str] | None = None) -> None:
         ws=bounded_pong_protocol(max(PONG_BACKLOG_BYTES,
                                      WS_FRAME_FACTOR * settings.max_body_bytes)),
         server_header=False,
-        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+        timeout_graceful_shutdown=settings.shutdown_grace_s,  # type: ignore[arg-type]
         http=header_timeout_protocol(settings.header_timeout_s),
     )

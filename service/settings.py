@@ -71,6 +71,13 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(
         60.0, gt=0.0, le=3600.0,
         description="a request body must arrive whole within this many seconds (408)")
+    shutdown_grace_s: float = Field(
+        5.0, gt=0.0, le=600.0,
+        description="a stop (SIGTERM) waits this many seconds for requests in flight, then "
+                    "cancels them unanswered and closes the learner and the log: keep it "
+                    "well within the runtime's own grace (docker stop kills 10 s after "
+                    "SIGTERM; at 10 s one client half-way through a body had it killed "
+                    "before the close ran)")
     max_checkpoint_bytes: int = Field(
         256 * 1024 * 1024, ge=1024,
         description="largest checkpoint file POST /v1/model/reload reads")

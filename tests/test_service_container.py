@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from service.main import GRACEFUL_SHUTDOWN_S
+from service.settings import Settings
 from service.testing import ServerProcess, free_port, make_checkpoint
 
 TOKEN = "container-test-token"
@@ -36,8 +36,10 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
     # Before, uvicorn waited 10 s for requests in flight: one client that had sent half a
     # body held the stop for docker's whole grace period (10.2 s), so `docker stop` ended
     # every such stop with SIGKILL and the service's close never ran.
+    grace = 1.0  # the default's relation to docker's grace is asserted below
     server = ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
-                           env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN}).start()
+                           env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
+                                "SAFETY_ESTIMATOR_SHUTDOWN_GRACE_S": str(grace)}).start()
     try:
         with socket.create_connection(("127.0.0.1", server.port), timeout=5) as half:
             half.sendall(b"POST /v1/transitions HTTP/1.1\r\nHost: x\r\n"
@@ -52,8 +54,8 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
             took = time.monotonic() - started
     finally:
         server.kill()  # where an assert stopped the test before the stop
-    assert took < DOCKER_STOP_GRACE_S - 2, f"the stop took {took:.1f} s"
-    assert GRACEFUL_SHUTDOWN_S <= DOCKER_STOP_GRACE_S / 2
+    assert took < grace + 3, f"the stop took {took:.1f} s"
+    assert Settings.model_fields["shutdown_grace_s"].default <= DOCKER_STOP_GRACE_S / 2
     assert code is not None and code in (0, -15, 143), code
     assert "service stopped" in server.log()  # the close ran
 
