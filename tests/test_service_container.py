@@ -108,10 +108,12 @@ def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
             if children:
                 pid = int(children[0])
                 break
+            time.sleep(0.005)  # a poll: the child's start needs the core more than this loop
         # Well before uvicorn's handlers: torch is being imported.
         while time.monotonic() < deadline and "/torch/" not in Path(
                 f"/proc/{pid}/maps").read_text():
             assert proc.poll() is None, log.read_text()
+            time.sleep(0.005)
         assert _sigterm_caught(pid), "SIGTERM is not handled while the service imports"
         os.kill(pid, signal.SIGTERM)
         proc.wait(5)
