@@ -149,14 +149,13 @@ def address_taken(host: str, port: int) -> str | None:
     "Application startup complete" logged, and then the bind failed.
 
     Tried as asyncio's `create_server` binds (what uvicorn calls): every address the host
-    resolves to (passive: an empty host is every interface), SO_REUSEADDR, and IPV6_V6ONLY
-    on IPv6 sockets. An error the probe cannot foresee still stops uvicorn at its bind."""
+    resolves to, SO_REUSEADDR, and IPV6_V6ONLY on IPv6 sockets. An error the probe cannot
+    foresee still stops uvicorn at its bind."""
     if port == 0:
         return None  # any free port
-    where = (f"[{host}]:{port}" if ":" in host else f"{host}:{port}" if host else
-             f"port {port} of every interface")
+    where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     try:
-        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
                                    flags=socket.AI_PASSIVE)
     except OSError as e:
         return f"cannot listen on {where}: {e} (check {ENV_PREFIX}HOST or --host)"

@@ -162,6 +162,16 @@ class Settings(BaseSettings):
         # An empty variable (SAFETY_ESTIMATOR_CHECKPOINT=) means "the default", not "./".
         return None if v == "" else v
 
+    @field_validator("host")
+    @classmethod
+    def _an_interface_is_named(cls, v: str) -> str:
+        # An empty host binds every interface (asyncio's passive bind): a variable left
+        # empty by a template would open a loopback service to the network without a word.
+        if not v.strip():
+            raise ValueError("empty: name the interface to bind (127.0.0.1, the default: this "
+                             "machine only; 0.0.0.0 or :: for every interface)")
+        return v
+
     @field_validator("write_token", "read_token", mode="before")
     @classmethod
     def _empty_token_is_none(cls, v: object) -> object:

@@ -73,6 +73,13 @@ def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "70000")
     with pytest.raises(SystemExit, match="settings: SAFETY_ESTIMATOR_PORT: "):
         service_main.build_settings([])
+    monkeypatch.delenv("SAFETY_ESTIMATOR_PORT")
+    # An empty host would bind every interface (a template's empty variable opened a
+    # loopback service to the network): refused, named where it came from.
+    for where, flags in (("SAFETY_ESTIMATOR_HOST", []), ("--host", ["--host", " "])):
+        monkeypatch.setenv("SAFETY_ESTIMATOR_HOST", "")
+        with pytest.raises(SystemExit, match=f"settings: {where}: .*empty: name the interface"):
+            service_main.build_settings(flags)
 
 
 def test_an_unknown_setting_refuses_the_start_and_names_the_one_it_is_near(
@@ -140,14 +147,13 @@ def test_a_port_in_use_refuses_the_start_before_anything_starts(
 
 def test_the_address_is_tried_as_uvicorn_binds_it() -> None:
     # Every address of the host, IPv6 sockets v6-only (as asyncio binds them): "::" is free
-    # beside a process on 0.0.0.0, an empty host is every interface, and each error names
-    # its own way out.
+    # beside a process on 0.0.0.0, and each error names its own way out.
     with socket.socket() as held:
         held.bind(("0.0.0.0", 0))
         held.listen()
         port = held.getsockname()[1]
-        assert "Address already in use" in str(service_main.address_taken("", port))
-        assert "every interface" in str(service_main.address_taken("", port))
+        said = str(service_main.address_taken("0.0.0.0", port))
+        assert "Address already in use" in said and "--port" in said, said
         if socket.has_ipv6:
             try:
                 with socket.socket(socket.AF_INET6) as six:
