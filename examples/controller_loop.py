@@ -147,7 +147,8 @@ def main(argv: list[str] | None = None) -> None:
                                   ("--batch", args.batch, args.batch >= 1, ">= 1"),
                                   ("--epsilon", args.epsilon, 0 <= args.epsilon <= 1,
                                    "in [0, 1]"),
-                                  ("--timeout", args.timeout, 0 < args.timeout < 1e9, "> 0")):
+                                  ("--timeout", args.timeout, 0 < args.timeout < 1e9,
+                                   "in (0, 1e9) seconds")):
         if not ok:
             parser.error(f"{flag} must be {want}, got {value}")
     try:

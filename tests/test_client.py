@@ -188,6 +188,20 @@ def test_the_example_loop_says_a_timeout_is_one(
     assert "refused" not in err
 
 
+def test_the_example_loop_names_the_timeouts_it_takes(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # --timeout is refused from 1e9 s on (and inf) too, not only at 0: the refusal must say
+    # the range, not "> 0" of a value that is > 0.
+    from test_service_server import load_controller_loop
+
+    loop = load_controller_loop()
+    for value in ("1e9", "inf", "0"):
+        with pytest.raises(SystemExit):
+            loop.main(["--url", "http://127.0.0.1:9", "--timeout", value])
+        err = capsys.readouterr().err
+        assert f"--timeout must be in (0, 1e9) seconds, got {float(value)}" in err, err
+
+
 def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it(
         fake: Scripted) -> None:
     fake.reply = _drop
@@ -463,7 +477,7 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     for flag, value, said in (("--steps", "0", ">= 1, got 0"), ("--batch", "0", ">= 1, got 0"),
                               ("--epsilon", "1.5", "in [0, 1], got 1.5"),
                               ("--epsilon", "nan", "in [0, 1], got nan"),
-                              ("--timeout", "0", "> 0, got 0.0")):
+                              ("--timeout", "0", "in (0, 1e9) seconds, got 0.0")):
         with pytest.raises(SystemExit):
             loop.main(["--url", service.url, flag, value])
         assert f"{flag} must be {said}" in capsys.readouterr().err
