@@ -82,5 +82,10 @@ def http_problem(scope: Any, exc: HTTPException) -> Response:
             detail = (f"{str(scope.get('method'))[:20]} is not a method of {path}; it takes "
                       f"{headers['Allow']}")
     elif exc.status_code == 404 and generic:
-        detail = f"no route {path} (the routes: GET /openapi.json)"
+        # A path some route takes and Starlette still answers 404: the WebSocket's, asked
+        # without the upgrade (`allowed_methods` finds it); "no route" would be false there.
+        takes = allow_header(scope)
+        detail = (f"{path} is a WebSocket (it takes {takes}): open it with a GET that asks "
+                  "Upgrade: websocket" if takes else
+                  f"no route {path} (the routes: GET /openapi.json)")
     return response(exc.status_code, detail, headers=headers or None)

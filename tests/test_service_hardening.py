@@ -335,6 +335,14 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
     r = client.get("/v1/nothing")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["detail"] == "no route '/v1/nothing' (the routes: GET /openapi.json)"
+    # The WebSocket's path asked without the upgrade: a 404 (Starlette's), but not "no
+    # route": OPTIONS says the path takes GET, so the detail says what that GET must be.
+    for method in ("GET", "POST"):
+        r = client.request(method, "/v1/stream")
+        assert r.status_code == 404, (method, r.status_code)
+        detail = r.json()["detail"]
+        assert "no route" not in detail and "WebSocket" in detail and \
+            "Upgrade: websocket" in detail, (method, detail)
     # OPTIONS and 405 list every method of the path, and the 405 says what was asked.
     r = client.options("/v1/learner")
     assert r.status_code == 204 and r.headers["allow"] == "GET, OPTIONS, POST"
