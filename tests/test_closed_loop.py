@@ -320,6 +320,26 @@ def test_rollouts_label_a_step_as_the_env_does_within_float32_rounding_of_the_gu
                           np.random.default_rng(0))
 
 
+def test_an_observation_that_is_not_finite_is_refused_not_judged_no_fall() -> None:
+    # The monitor's guards are False at NaN: a hook's observe that returns NaN for a
+    # successor would hide its fall (here theta 0.5, beyond the 0.35 guard), so that
+    # calibration counts a fall-free episode. The step's own states are checked so.
+    start = np.array([[0.5, 0.0]])
+
+    class Blind(PendulumRollouts):
+        def observe(self, states: np.ndarray) -> np.ndarray:
+            out = np.array(states, dtype=np.float64)
+            out[states[:, 1] != 0] = np.nan  # the successors: omega moved
+            return out
+
+    with pytest.raises(ValueError, match=r"Blind.observe\(states\) returned states that "
+                                         r"are not finite"):
+        shielded_rollouts(OracleEstimator(), Blind(replace(PARAMS, max_steps=1)),
+                          lambda s, res, rng: np.zeros(len(s), np.int64), start, 0.0,
+                          np.random.default_rng(0),
+                          query=lambda s, loc, t: answer(np.ones((len(s), 2), np.float32), t))
+
+
 def test_calibration_judges_the_answer_a_controller_gets_out_of_domain_too(setup) -> None:
     # A spec whose omega domain ends inside the kernel (|omega| <= 1.5): those viable
     # states are served all blocked, so their leaks and over-blocking must be the served

@@ -107,6 +107,10 @@ def system_observed(system: RolloutSystem, states: np.ndarray) -> np.ndarray:
         raise ValueError(f"{type(system).__name__}.observe(states) must return states of "
                          f"the shape it is given, {np.shape(states)}; it returned "
                          f"{out.shape}")
+    if not np.isfinite(out).all():  # the monitor's guards are all False at NaN: no fall
+        raise ValueError(f"{type(system).__name__}.observe(states) returned states that are "
+                         f"not finite (for {int((~np.isfinite(out).all(axis=-1)).sum())} of "
+                         f"{out.shape[0]}): no fall could be judged on them")
     return out
 
 
