@@ -116,7 +116,9 @@ class Feed:
         already stands for are not replayed again. This round's rows are those logged up
         to there that the checkpoint had not learned from (`learned_from`) and this
         learner may train on, counted after the replay's screening: neither a forgotten
-        row nor one it refused, as `next` counts.
+        row nor one refused (by it, or before), as `next` counts. Rows older than the
+        replay reads count too, as they did before the restart: the count stays what the
+        learner has been fed, whichever process fed it.
         """
         monitor = checkpoint.spec.monitor
         unsafe = monitor.indices(monitor.unsafe_locations).tolist()

@@ -16,7 +16,7 @@ import urllib.request
 
 from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name
 
-WILDCARDS = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1", "[::]": "::1"}
+WILDCARDS = {"0.0.0.0": "127.0.0.1", "::": "::1", "[::]": "::1"}
 """Interfaces that bind every address, and the loopback address a probe asks them on."""
 TIMEOUT_S = 2.0
 

@@ -2,7 +2,7 @@
 
 The image runs `safety-estimator serve` as PID 1 of its PID namespace, and the kernel does
 not deliver to that process a signal whose action is the default: until uvicorn installs
-its handlers (after the imports, some 2-3 s into a start) a `docker stop` was dropped, so
+its handlers (after the imports of torch and the app) a `docker stop` was dropped, so
 the service went on to start and serve, and was killed 10 s later (a command such as
 `train` ignored it throughout). The entry points install `stop_on_sigterm()` before they
 import anything heavy; uvicorn replaces it while it serves and puts it back after.

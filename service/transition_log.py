@@ -733,13 +733,17 @@ class TransitionLog:
                 st = path.stat()
             except FileNotFoundError:
                 continue
-            if not os.access(path, mode):
-                uid = os.getuid()
+            # The effective uid, which opens the files (a process whose real uid differs,
+            # set-uid or a partial privilege drop, would pass a real-uid check).
+            if not os.access(path, mode, effective_ids=os.access in os.supports_effective_ids):
+                euid = os.geteuid() if hasattr(os, "geteuid") else None  # none on Windows
+                who = "this process" if euid is None else f"this process (uid {euid})"
+                fix = f"chown -R {euid} {self.directory}" if euid is not None else \
+                    "the files' permissions"
                 raise LogError(
-                    f"{path}: this process (uid {uid}) cannot "
-                    f"{'read' if mode == os.R_OK else 'write'} it (owner uid {st.st_uid}, "
-                    f"{stat.filemode(st.st_mode)}): every file of the data dir must be "
-                    f"writable by the service's user (chown -R {uid} {self.directory})")
+                    f"{path}: {who} cannot {'read' if mode == os.R_OK else 'write'} it (owner "
+                    f"uid {st.st_uid}, {stat.filemode(st.st_mode)}): every file of the data "
+                    f"dir must be writable by the service's user ({fix})")
 
     def _refuse_a_lost_file(self) -> None:
         """A log file missing or emptied while its record says rows were acknowledged is

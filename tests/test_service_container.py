@@ -34,7 +34,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
         checkpoint: Path, tmp_path: Path) -> None:
     # Before, uvicorn waited 10 s for requests in flight: one client that had sent half a
-    # body held the stop for docker's whole grace period (10.2 s), so `docker stop` ended
+    # body held the stop for docker's whole grace period, so `docker stop` ended
     # every such stop with SIGKILL and the service's close never ran.
     grace = 1.0  # the default's relation to docker's grace is asserted below
     server = ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
@@ -84,7 +84,7 @@ def _sigterm_caught(pid: int) -> bool:
 @pytest.mark.parametrize("entry", ["console script", "python -m service"])
 def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
         entry: str, checkpoint: Path, tmp_path: Path) -> None:
-    # Before, nothing handled SIGTERM until uvicorn did, 2-3 s into a start (the imports of
+    # Before, nothing handled SIGTERM until uvicorn did, seconds into a start (the imports of
     # torch and the service): as a container's PID 1 (the image's exec-form CMD) the kernel
     # dropped a `docker stop` sent meanwhile, and the service went on to start and serve
     # until the SIGKILL 10 s later.
@@ -116,11 +116,14 @@ def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
             time.sleep(0.005)
         assert _sigterm_caught(pid), "SIGTERM is not handled while the service imports"
         os.kill(pid, signal.SIGTERM)
-        proc.wait(5)
+        code = proc.wait(5)
     finally:
         proc.kill()
         proc.wait()
     assert "Application startup complete" not in log.read_text()
+    # As PID 1 it exits 143 (128 + SIGTERM), as a shell reports a process the signal ended;
+    # elsewhere the signal itself ends it (unshare passes its child's status on).
+    assert code == (143 if wrapper else -signal.SIGTERM), (code, log.read_text()[-2000:])
 
 
 SERVICE_UID = 10001
@@ -157,12 +160,17 @@ def test_a_log_whose_files_the_service_cannot_write_refuses_the_start() -> None:
         said = _open_as(SERVICE_UID, data, layout)
         assert "transitions.sqlite3: this process (uid 10001) cannot write it (owner uid 0" \
             in said, said
+        # The uid that opens the files is the effective one: a real-uid check passed a
+        # process whose real uid is root's, and SQLite opened the log read-only.
+        said = _open_as(SERVICE_UID, data, layout, real_root=True)
+        assert "transitions.sqlite3: this process (uid 10001) cannot write it" in said, said
     finally:
         shutil.rmtree(top)
 
 
-def _open_as(uid: int, data: Path, layout: object) -> str:
-    """What TransitionLog(data).open() refuses with (LogError) in a child run as `uid`."""
+def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> str:
+    """What TransitionLog(data).open() refuses with (LogError) in a child run as `uid`
+    (`real_root`: as its effective uid alone, its real uid still root's)."""
     from service.transition_log import LogError, TransitionLog
 
     read, write = os.pipe()
@@ -172,8 +180,12 @@ def _open_as(uid: int, data: Path, layout: object) -> str:
         try:
             os.close(read)
             os.setgroups([])
-            os.setgid(uid)
-            os.setuid(uid)
+            if real_root:
+                os.setresgid(0, uid, 0)
+                os.setresuid(0, uid, 0)
+            else:
+                os.setgid(uid)
+                os.setuid(uid)
             try:
                 TransitionLog(data, layout).open()  # type: ignore[arg-type]
                 os.write(write, b"opened (SQLite: read-only)")

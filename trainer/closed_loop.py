@@ -572,7 +572,7 @@ def shielded_rollouts(
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
-        nxt = system.step(s, actions, idx)  # its own dtype: the monitor's guards read it so
+        nxt = system.step(s, actions, idx)  # the simulator's states: it steps on from them
         if np.shape(nxt) != s.shape or not np.isfinite(nxt).all():
             bad = (np.flatnonzero(~np.isfinite(nxt).all(axis=1)) if np.shape(nxt) == s.shape
                    else None)
