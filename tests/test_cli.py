@@ -519,3 +519,20 @@ def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(
         cli.main(["train", "--episodes", "2", "--quiet", "--calibration-episodes", "2",
                   "--candidates", "0.9", "--margins", "0", "--out", str(out)])
     assert load_checkpoint(out).meta.calibration is not None  # the calibrated file stays
+
+
+def test_verbose_before_a_pass_through_command_runs_that_command(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # `safety-estimator -v experiment ...` (the -v every error message offers) reached the
+    # subparser of a command that parses its own flags: AttributeError, no 'func'.
+    got: list[list[str]] = []
+    from trainer import cli as tcli
+
+    def run(argv: list[str]) -> int:
+        got.append(argv)
+        return 0
+
+    assert tcli.main(["-v", "experiment", "--seeds", "1"],
+                     extra={"experiment": ("x", run)}) == 0
+    assert tcli.main(["--verbose", "experiment"], extra={"experiment": ("x", run)}) == 0
+    assert got == [["--seeds", "1"], []]

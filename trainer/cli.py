@@ -705,10 +705,16 @@ def main(
     (`service.cli` adds `serve` this way)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = {**PASS_THROUGH, **(extra or {})}
-    # Pass-through commands own their flags: hand the rest of the line over untouched.
-    if argv[:1] and argv[0] in commands:
-        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-        return commands[argv[0]][1](argv[1:])
+    # Pass-through commands own their flags: hand the rest of the line over untouched,
+    # also after the global -v (`safety-estimator -v experiment ...`, as the error text of
+    # every command suggests), which argparse would otherwise take for a command of its own.
+    lead = 0
+    while lead < len(argv) and argv[lead] in ("-v", "--verbose"):
+        lead += 1
+    if lead < len(argv) and argv[lead] in commands:
+        logging.basicConfig(level=logging.DEBUG if lead else logging.INFO,
+                            format="%(levelname)s %(name)s: %(message)s")
+        return commands[argv[lead]][1](argv[lead + 1:])
     parser = build_parser(commands)
     args = parser.parse_args(argv)
     if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
