@@ -475,9 +475,10 @@ def test_a_failure_after_training_keeps_the_training(
 
     monkeypatch.setattr(tcli, "calibrate_estimator", broken)
     out = tmp_path / "kept.safetensors"
-    with pytest.raises(KeyboardInterrupt):
-        cli.main(["train", "--episodes", "2", "--quiet", "--out", str(out)])
-    assert f"the training is saved uncalibrated to {out}" in capsys.readouterr().err
+    assert cli.main(["train", "--episodes", "2", "--quiet", "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert f"the training is saved uncalibrated to {out}" in err
+    assert err.rstrip().endswith("interrupted (Ctrl-C)") and "Traceback" not in err
     ck = load_checkpoint(out)
     assert ck.meta.provenance.episodes == 2 and ck.meta.calibration is None
     assert not ck.vouches and ck.estimator().threshold == 1.0  # every action blocked
@@ -515,9 +516,8 @@ def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(
 
     monkeypatch.setattr(tcli, "print", print_until_the_last_line, raising=False)
     out = tmp_path / "kept.safetensors"
-    with pytest.raises(KeyboardInterrupt):
-        cli.main(["train", "--episodes", "2", "--quiet", "--calibration-episodes", "2",
-                  "--candidates", "0.9", "--margins", "0", "--out", str(out)])
+    assert cli.main(["train", "--episodes", "2", "--quiet", "--calibration-episodes", "2",
+                     "--candidates", "0.9", "--margins", "0", "--out", str(out)]) == 130
     assert load_checkpoint(out).meta.calibration is not None  # the calibrated file stays
 
 
@@ -536,3 +536,21 @@ def test_verbose_before_a_pass_through_command_runs_that_command(
                      extra={"experiment": ("x", run)}) == 0
     assert tcli.main(["--verbose", "experiment"], extra={"experiment": ("x", run)}) == 0
     assert got == [["--seeds", "1"], []]
+
+
+@pytest.mark.parametrize("command", ["train", "experiment"])
+def test_ctrl_c_stops_a_command_with_one_line_not_a_traceback(
+        command: str, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Ctrl-C in the episodes (train) or in a pass-through command (experiment) printed a
+    # traceback through the training loop; the exit status is the shell's 130.
+    import trainer.cli as tcli
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tcli, "train", interrupted)
+    extra = {"experiment": ("x", interrupted)}
+    assert tcli.main([command, "--episodes", "2", "--quiet"], extra=extra) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "interrupted (Ctrl-C)"

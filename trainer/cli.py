@@ -697,6 +697,21 @@ def build_parser(
     return p
 
 
+INTERRUPTED = 130
+"""The exit status of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
+
+
+def _interruptible(run: Callable[[], int]) -> int:
+    """`run()`, with Ctrl-C a one-line message and `INTERRUPTED`, not a traceback through
+    whatever the command was doing (what it had written stays: checkpoints are written
+    whole or not at all)."""
+    try:
+        return run()
+    except KeyboardInterrupt:
+        print("\ninterrupted (Ctrl-C)", file=sys.stderr)
+        return INTERRUPTED
+
+
 def main(
     argv: list[str] | None = None,
     extra: Mapping[str, tuple[str, PassThrough]] | None = None,
@@ -714,7 +729,7 @@ def main(
     if lead < len(argv) and argv[lead] in commands:
         logging.basicConfig(level=logging.DEBUG if lead else logging.INFO,
                             format="%(levelname)s %(name)s: %(message)s")
-        return commands[argv[lead]][1](argv[lead + 1:])
+        return _interruptible(lambda: commands[argv[lead]][1](argv[lead + 1:]))
     parser = build_parser(commands)
     args = parser.parse_args(argv)
     if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
@@ -725,7 +740,7 @@ def main(
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return args.func(args)
+        return _interruptible(lambda: args.func(args))
     except (ValueError, OSError) as e:  # what a user can get wrong: a file, a system, a value
         if args.verbose:
             raise
