@@ -307,6 +307,22 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["experiment", "--first-seed", "-1", "--out", "{tmp}/x"], "a seed must be a whole number"),
     (["experiment", "--out", "{file}"], "a-file is a file; give a folder"),
     (["experiment", "--out", "{file}/x"], "a-file is a file, not a folder"),
+    # An episode length or step budget no run can use, and one the pendulum would ignore.
+    (["train", "--system", "tank", "--set", "max_steps=0", "--episodes", "1",
+      "--no-calibrate", "--out", "{tmp}/t.st"],
+     "max_steps must be a whole number >= 1, or None, got 0"),
+    (["train", "--system", "tank", "--set", "max_episode_steps=-5", "--episodes", "1",
+      "--no-calibrate", "--out", "{tmp}/t.st"],
+     "max_episode_steps must be a whole number >= 1, or None, got -5"),
+    (["train", "--system", "tank", "--set", "max_episode_steps=nan", "--episodes", "1",
+      "--no-calibrate", "--out", "{tmp}/t.st"],
+     "max_episode_steps must be a whole number >= 1, or None, got nan"),
+    (["train", "--set", "max_episode_steps=50", "--episodes", "1", "--out", "{tmp}/t.st"],
+     "the pendulum's episodes last pendulum.max_steps (200)"),
+    (["experiment", "--set", "max_episode_steps=50", "--quick", "--seeds", "1", "--episodes",
+      "2", "--no-figures", "--no-closed-loop", "--no-deployed", "--no-threshold-sweep",
+      "--out", "{tmp}/x"],
+     "the pendulum's episodes last pendulum.max_steps (200)"),
 ])
 def test_a_plausible_mistake_is_one_line_and_no_work(
         line: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,7 +13,13 @@ from typing import Any
 from trainer.arguments import output_problem, seed_arg
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import DOCS_NEED_FIGURES, FIGURE_KEYS, ExperimentConfig, run_experiment
-from trainer.loop import VARIANTS, TrainConfig, apply_overrides, refuse_pendulum_flags
+from trainer.loop import (
+    VARIANTS,
+    TrainConfig,
+    apply_overrides,
+    refuse_episode_length,
+    refuse_pendulum_flags,
+)
 from trainer.registry import is_the_pendulum, load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
 
@@ -111,12 +117,14 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         except ValueError:
             raise ValueError(f"--sweep-thresholds {args.sweep_thresholds!r}: comma-separated "
                              "numbers in [-1, 1]") from None
+    pendulum = True
     if args.system is not None:
         # A name or file that is no system, or names a module that is not there, fails
         # here, before work.
         loaded = load_system(args.system)
         loaded.load_code()
-        if not is_the_pendulum(loaded.spec):
+        pendulum = is_the_pendulum(loaded.spec)
+        if not pendulum:
             refuse_pendulum_flags(loaded.spec.name, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     for path, flag in ((cfg.out, "--out"), (cfg.docs, "--docs")):
@@ -125,7 +133,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
             raise ValueError(problem)
     if args.no_progress:
         cfg = replace(cfg, progress=False)
-    return cfg, apply_overrides(train_cfg, args.overrides)
+    train_cfg = apply_overrides(train_cfg, args.overrides)
+    refuse_episode_length(train_cfg, pendulum)
+    return cfg, train_cfg
 
 
 def _drawn(out: Path, summary: dict[str, Any]) -> dict[str, Path]:

@@ -195,6 +195,11 @@ class TrainConfig:
                                  None if self.est_snap is None
                                  else threshold_problem(self.est_snap, "est_snap")) if p]
         problems += [p for p in (seed_problem(self.seed, "seed"),) if p]
+        problems += [f"{name} must be a whole number >= 1, or None, got {value!r}"
+                     for name in ("max_steps", "max_episode_steps")
+                     if (value := getattr(self, name)) is not None
+                     and not (isinstance(value, int | np.integer)
+                              and not isinstance(value, bool) and value >= 1)]
         if self.est_activation not in ACTIVATIONS:
             problems.append(f"est_activation must be one of {sorted(ACTIVATIONS)}, got "
                             f"{self.est_activation!r}")
@@ -370,6 +375,7 @@ def train(
     member that is learning its estimator from scratch has no trained range yet).
     """
     members = list(members)
+    refuse_episode_length(cfg, system is None)
     for m in members:
         if m.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {m.variant!r}")
@@ -614,6 +620,16 @@ def _parse_value(text: str, current: Any) -> Any:
             return None
         return int(text) if text.lstrip("+-").isdigit() else float(text)
     return type(current)(text)
+
+
+def refuse_episode_length(cfg: TrainConfig, pendulum: bool) -> None:
+    """ValueError when `max_episode_steps` is set for the pendulum (`pendulum` True), whose
+    episodes last `pendulum.max_steps`: the setting would be ignored without a word."""
+    if pendulum and cfg.max_episode_steps is not None:
+        raise ValueError(f"max_episode_steps={cfg.max_episode_steps}: the episode length of "
+                         "a system given to train; the pendulum's episodes last "
+                         f"pendulum.max_steps ({cfg.pendulum.max_steps}): --set "
+                         "pendulum.max_steps=N")
 
 
 def refuse_pendulum_flags(system: str, overrides: Sequence[str],
