@@ -570,3 +570,35 @@ def test_ctrl_c_stops_a_command_with_one_line_not_a_traceback(
     assert tcli.main([command, "--episodes", "2", "--quiet"], extra=extra) == 130
     err = capsys.readouterr().err
     assert err.strip() == "interrupted (Ctrl-C)"
+
+
+def test_a_state_the_env_gives_as_nan_stops_training_at_that_step_naming_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A dynamics that returns NaN made the networks' weights NaN: the run went on to its
+    # end and failed there on 'estimator layer 0 holds non-finite weights', without a word
+    # of the env.
+    from trainer.registry import System
+
+    vector = System.vector
+
+    def nan_level(self: System, seeds: list[int], max_steps: int | None = None) -> object:
+        env = vector(self, seeds, max_steps)
+        step = env.step
+
+        def nan_step(actions: np.ndarray) -> dict[str, np.ndarray]:
+            out = dict(step(actions))
+            out["next_states"] = np.array(out["next_states"], dtype=np.float64)
+            out["next_states"][:, 0] = np.nan
+            return out
+
+        env.step = nan_step
+        return env
+
+    monkeypatch.setattr(System, "vector", nan_level)
+    out = tmp_path / "t.safetensors"
+    assert cli.main(["train", "--system", "tank", "--episodes", "30", "--quiet",
+                     "--no-calibrate", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "a step in episode 0 gave the state ['level', 'flow'] = [nan, " in err, err
+    assert "not finite (NaN or inf)" in err and not out.exists()

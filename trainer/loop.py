@@ -456,6 +456,7 @@ def train(
     while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps):
         eps = epsilon_at(episode, cfg)
         env_states = np.array(env.states, dtype=np.float64)  # a copy: step may write in place
+        _refuse_nonfinite(spec, env_states, ~finished, "a start (reset)", episode)
         s = torch.as_tensor(env_states, dtype=torch.float32)
         loc = torch.as_tensor(env.locations)
         # Lines 6-13: Q^s from the controller, M(s, l) from the estimator, masked eps-greedy.
@@ -474,6 +475,9 @@ def train(
         # Lines 14-20: execute, read G(l'), store into the buffers.
         out = env.step(actions.numpy())
         live = ~finished  # a member past its last episode keeps stepping, learning nothing kept
+        _refuse_nonfinite(spec, np.asarray(out["next_states"], dtype=np.float64), live,
+                          "a step", episode, env_states, actions.numpy(),
+                          np.asarray(out["rewards"], dtype=np.float64))
         seen[live] = _widened(seen[live], env_states[live],
                               np.asarray(out["next_states"])[live])
         s_next = torch.as_tensor(out["next_states"], dtype=torch.float32)
@@ -620,6 +624,30 @@ def _parse_value(text: str, current: Any) -> Any:
             return None
         return int(text) if text.lstrip("+-").isdigit() else float(text)
     return type(current)(text)
+
+
+def _refuse_nonfinite(spec: SystemSpec, states: np.ndarray, live: np.ndarray, what: str,
+                      episode: np.ndarray, before: np.ndarray | None = None,
+                      actions: np.ndarray | None = None, rewards: np.ndarray | None = None,
+                      ) -> None:
+    """ValueError at the first state (or reward) of a live member that is NaN or inf: one
+    such transition makes the networks' weights NaN, and the run would go on to its end
+    to fail there, on the weights, without naming the env."""
+    bad = live & ~np.isfinite(states).all(axis=1)
+    if rewards is not None:
+        bad |= live & ~np.isfinite(rewards)
+    if not bad.any():
+        return
+    k = int(np.flatnonzero(bad)[0])
+    came = ("" if before is None or actions is None else
+            f" from {spec.state_names} = {before[k].tolist()} by action "
+            f"{spec.actions[int(actions[k])]!r}")
+    reward = "" if rewards is None else f", reward {float(rewards[k])!r}"
+    raise ValueError(f"system {spec.name} (env {spec.env_id or 'its vector hook'}): {what} in "
+                     f"episode {int(episode[k])} gave the state {spec.state_names} = "
+                     f"{states[k].tolist()}{reward}{came}; a state or reward that is not "
+                     "finite (NaN or inf) makes the networks learn NaN: check the env's "
+                     "dynamics (clip them into the domain)")
 
 
 def refuse_episode_length(cfg: TrainConfig, pendulum: bool) -> None:
