@@ -602,3 +602,37 @@ def test_a_state_the_env_gives_as_nan_stops_training_at_that_step_naming_it(
     err = capsys.readouterr().err
     assert "a step in episode 0 gave the state ['level', 'flow'] = [nan, " in err, err
     assert "not finite (NaN or inf)" in err and not out.exists()
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+@pytest.mark.parametrize("line", [
+    ["train", "--system", "tank", "--episodes", "1", "--no-calibrate", "--quiet",
+     "--out", "/proc/x.safetensors"],
+    ["init", "--system", "tank", "--out", "/proc/x.safetensors"],
+    ["calibrate", "{bundled}", "--out", "/proc/sub/x.safetensors"],
+    ["experiment", "--quick", "--system", "tank", "--out", "{tmp}/x",
+     "--docs", "/proc/docs"],
+])
+def test_an_out_where_no_file_can_be_written_is_refused_before_the_work(
+        line: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A folder that takes no file (/proc here; read-only or another user's alike) was found
+    # only when the checkpoint or the docs were written, after the training: it was lost.
+    import trainer.cli as tcli
+    import trainer.experiment_cli as ecli
+    from trainer.checkpoint import default_checkpoint_path
+
+    def no_work(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the work started")
+
+    for module, name in ((tcli, "train"), (tcli, "calibrate_estimator"),
+                         (ecli, "run_experiment"), (tcli, "save_checkpoint")):
+        monkeypatch.setattr(module, name, no_work)
+    subs = {"{bundled}": str(default_checkpoint_path()), "{tmp}/x": str(tmp_path / "x")}
+    try:
+        rc = cli.main([subs.get(a, a) for a in line])
+    except SystemExit as e:  # the experiment's own parser
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "no file can be written in /proc" in err and "Traceback" not in err, err

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 from pathlib import Path
 
 
@@ -31,17 +33,31 @@ def output_problem(path: Path, flag: str, folder: bool) -> str | None:
     """Why `path` cannot be written as a file (`folder` False) or made as a folder, found
     before the work that would end in writing it; None where nothing stands in the way.
 
-    A file where the folder should be, or a folder where the file should be, and any
-    part of the path above it that is a file (a mkdir would fail there only after hours
-    of training). Permissions are left to the write itself.
+    A file where the folder should be, or a folder where the file should be, any part of
+    the path above it that is a file (a mkdir would fail there only after hours of
+    training), and a folder that takes no new file (read-only, another user's, a file
+    system such as /proc): the nearest folder of the path that exists is tried with a file
+    made and removed at once, which asks the file system itself (a permission check alone
+    would pass for root on a read-only mount).
     """
     if folder and path.exists() and not path.is_dir():
         return f"{flag} {path} is a file; give a folder"
     if not folder and path.is_dir():
         return f"{flag} {path} is a directory; give the file's name"
+    nearest = path if folder and path.is_dir() else None
     for above in path.parents:
+        if nearest is not None:
+            break
         if above.exists():
             if not above.is_dir():
                 return f"{flag} {path}: {above} is a file, not a folder"
-            break
+            nearest = above
+    if nearest is None:
+        return None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".safety-estimator-probe.", dir=nearest)
+    except OSError as e:
+        return f"{flag} {path}: no file can be written in {nearest} ({e.strerror or e})"
+    os.close(fd)
+    os.unlink(probe)
     return None
