@@ -307,6 +307,23 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["experiment", "--first-seed", "-1", "--out", "{tmp}/x"], "a seed must be a whole number"),
     (["experiment", "--out", "{file}"], "a-file is a file; give a folder"),
     (["experiment", "--out", "{file}/x"], "a-file is a file, not a folder"),
+    (["experiment", "--variants", ",", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"], "--variants ',' names none"),
+    (["experiment", "--variants", "double,double", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "variants must be one or more of dqn, single, double, each once, got double, double"),
+    (["experiment", "--closed-loop-episodes", "0", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "closed_loop_episodes must be a whole number >= 1, got 0"),
+    (["experiment", "--sweep-seeds", "-1", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "sweep_seeds must be a whole number >= 0, got -1"),
+    (["experiment", "--workers", "0", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "workers must be a whole number >= 1, got 0"),
+    (["experiment", "--seeds", "0", "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "seeds must be a whole number >= 1, got 0"),
     # An episode length or step budget no run can use, and one the pendulum would ignore.
     (["train", "--system", "tank", "--set", "max_steps=0", "--episodes", "1",
       "--no-calibrate", "--out", "{tmp}/t.st"],
@@ -636,3 +653,14 @@ def test_an_out_where_no_file_can_be_written_is_refused_before_the_work(
     assert rc == 2
     err = capsys.readouterr().err
     assert "no file can be written in /proc" in err and "Traceback" not in err, err
+
+
+def test_an_experiment_of_dqn_alone_writes_its_report(tmp_path: Path) -> None:
+    # No masked member, so nothing to calibrate: the closed-loop table took the first of
+    # no variants (StopIteration) after the training, and report.md was never written.
+    out = tmp_path / "dqn"
+    assert cli.main(["experiment", "--quick", "--system", "tank", "--variants", "dqn",
+                     "--seeds", "1", "--episodes", "2", "--no-figures", "--no-progress",
+                     "--workers", "1", "--out", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    assert "## Violation episodes" in report and "## Closed loop" not in report

@@ -190,6 +190,20 @@ class ExperimentConfig:
         problems = [seed_problem(self.first_seed, "first_seed"),
                     *(threshold_problem(tau, "a sweep threshold")
                       for tau in self.sweep_thresholds)]
+        problems += [f"{name} must be a whole number >= {low}, got {value!r}"
+                     for name, low, value in (
+                         ("seeds", 1, self.seeds), ("episodes", 1, self.episodes),
+                         ("sweep_seeds", 0, self.sweep_seeds),
+                         # No episode would show no fall: a report of "0 falls in 0".
+                         ("closed_loop_episodes", 1, self.closed_loop_episodes),
+                         ("workers", 1, 1 if self.workers is None else self.workers),
+                         ("deployed_episodes", 1,
+                          1 if self.deployed_episodes is None else self.deployed_episodes))
+                     if not (isinstance(value, int) and value >= low)]
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if not self.variants or unknown or len(set(self.variants)) < len(self.variants):
+            problems.append(f"variants must be one or more of {', '.join(VARIANTS)}, each "
+                            f"once, got {', '.join(self.variants) or 'none'}")
         if self.convergence_level is not None and not np.isfinite(self.convergence_level):
             problems.append(f"convergence_level must be a finite reward level, got "
                             f"{self.convergence_level}")
@@ -442,7 +456,8 @@ def run_experiment(
              default_wall, t_train, member_steps, member_steps / max(t_train, 1e-9))
 
     summary["closed_loop"] = None
-    if cfg.closed_loop:
+    # Only masked members are calibrated and rolled out: a run of dqn alone has none.
+    if cfg.closed_loop and any(m.variant != "dqn" for m in result.members):
         t0 = time.perf_counter()
         shield_rows = closed_loop_final(result, cfg, train_cfg, out / "members", command,
                                         system)

@@ -110,6 +110,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         bad = set(explicit["variants"]) - set(VARIANTS)
         if bad:
             raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
+        if not explicit["variants"]:  # "--variants ," would be the default run
+            raise ValueError(f"--variants {args.variants!r} names none; choose from "
+                             f"{VARIANTS}")
     if args.sweep_thresholds:
         try:
             explicit["sweep_thresholds"] = tuple(float(t)
@@ -181,8 +184,6 @@ def main(argv: list[str]) -> int:
         cfg, train_cfg = config_from_args(args)
     except ValueError as e:
         parser.error(str(e))
-    if cfg.seeds < 1 or cfg.episodes < 1:
-        parser.error("--seeds and --episodes must be positive")
     if args.render_only:
         problem = render_problem(cfg.out, cfg.docs)
         if problem:
