@@ -664,3 +664,63 @@ def test_an_experiment_of_dqn_alone_writes_its_report(tmp_path: Path) -> None:
                      "--workers", "1", "--out", str(out)]) == 0
     report = (out / "report.md").read_text()
     assert "## Violation episodes" in report and "## Closed loop" not in report
+
+
+EXPLODES = '''
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.registration import register, registry
+
+
+class Explodes(gym.Env):
+    def __init__(self, render_mode=None):
+        self.action_space = gym.spaces.Discrete(2)
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(1,), dtype=np.float64)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1), {}
+
+    def step(self, action):
+        raise RuntimeError("plant exploded")
+
+
+if "Explodes-v0" not in registry:
+    register(id="Explodes-v0", entry_point=Explodes, max_episode_steps=20)
+'''
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_an_env_that_fails_in_an_experiment_is_one_line_in_one_process_or_many(
+        workers: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # `train` names an env's failure in one line; the experiment printed its traceback, and
+    # with workers the worker's traceback inside a RuntimeError's.
+    import json
+    import sys
+
+    import gymnasium as gym
+
+    (tmp_path / "explodes_env.py").write_text(EXPLODES)
+    system = tmp_path / "explodes.json"
+    system.write_text(json.dumps({
+        "name": "explodes", "env_id": "explodes_env:Explodes-v0",
+        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
+        "actions": ["a", "b"],
+        "monitor": {"type": "moore", "locations": ["Ok", "Bad"], "initial": "Ok",
+                    "outputs": {"Ok": 1, "Bad": -1}, "inputs": ["x", "action"],
+                    "transitions": [{"source": "Ok", "target": "Bad", "guard": "x >= 5"}]}}))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))  # the workers import it too
+    try:
+        rc = cli.main(["experiment", "--quick", "--system", str(system), "--variants", "double",
+                       "--no-figures", "--no-progress", "--workers", workers,
+                       "--out", str(tmp_path / "x")])
+    finally:
+        sys.modules.pop("explodes_env", None)
+        gym.registry.pop("Explodes-v0", None)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cannot run the experiment: Gymnasium env 'explodes_env:Explodes-v0' "
+                          "failed in step: RuntimeError: plant exploded"), err
+    assert "Traceback" not in err

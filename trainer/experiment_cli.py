@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import shlex
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ from trainer.loop import (
     refuse_episode_length,
     refuse_pendulum_flags,
 )
+from trainer.parallel import WorkerFailed
 from trainer.registry import is_the_pendulum, load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
 
@@ -194,7 +197,15 @@ def main(argv: list[str]) -> int:
         parser.error(f"the experiment's report has figures: {no_plots}; or run it with "
                      "--no-figures")
     command = shlex.join(["safety-estimator", "experiment", *argv])
-    res = run_experiment(cfg, train_cfg, command)
+    try:
+        res = run_experiment(cfg, train_cfg, command)
+    except (ValueError, OSError, WorkerFailed) as e:  # the env, a hook, a file, as `train`
+        problem = e.problem if isinstance(e, WorkerFailed) else str(e)
+        if problem is None or logging.getLogger().isEnabledFor(logging.DEBUG):  # -v: where
+            raise
+        print(f"cannot run the experiment: {problem} (safety-estimator -v experiment ... "
+              "shows where)", file=sys.stderr)
+        return 2
     s = res.summary
     print(violation_table(s))
     print()

@@ -198,13 +198,31 @@ def train_parallel(
             for p in procs:
                 p.wait()
         for w in failed:
+            told = Path(tmp) / f"w{w}" / USER_ERROR
+            problem = told.read_text(errors="replace") if told.is_file() else None
             err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
-            raise RuntimeError(f"training worker {w} failed (exit {procs[w].returncode}):\n{err}")
+            raise WorkerFailed(f"training worker {w} failed (exit {procs[w].returncode}):\n"
+                               f"{err}", problem)
         parts = [load_result(Path(tmp) / f"w{w}",
                              None if system is None else system.spec) for w in range(workers)]
     result = merge_results(parts, order, time.perf_counter() - t0)
     result.config = cfg
     return result
+
+
+USER_ERROR = "error.txt"
+"""Where a worker writes its ValueError (a user's env or system that failed): the parent's
+`WorkerFailed.problem`."""
+
+
+class WorkerFailed(RuntimeError):
+    """A training worker failed; its stderr is in the message. `problem`: its ValueError's
+    text where it raised one (the env, the system: what the user can mend), for a command
+    to say in one line as `train` in one process does; None for anything else."""
+
+    def __init__(self, message: str, problem: str | None = None) -> None:
+        super().__init__(message)
+        self.problem = problem
 
 
 def _progress_of(folder: Path) -> int:
@@ -228,9 +246,13 @@ def _worker(folder: Path) -> None:
             raise SystemExit("the process that started this training worker is gone")
         (folder / "progress").write_text(str(done))
 
-    system = load_system(job["system"]) if job.get("system") else None
-    result = train(config_from_json(job["config"]), [Member(**m) for m in job["members"]],
-                   job["snapshot_episodes"], report, system=system)
+    try:
+        system = load_system(job["system"]) if job.get("system") else None
+        result = train(config_from_json(job["config"]), [Member(**m) for m in job["members"]],
+                       job["snapshot_episodes"], report, system=system)
+    except ValueError as e:  # the env or system failed (`env_errors`): the parent says it
+        (folder / USER_ERROR).write_text(str(e))
+        raise
     save_result(result, folder)
 
 
