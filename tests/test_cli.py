@@ -724,3 +724,33 @@ def test_an_env_that_fails_in_an_experiment_is_one_line_in_one_process_or_many(
     assert err.startswith("cannot run the experiment: Gymnasium env 'explodes_env:Explodes-v0' "
                           "failed in step: RuntimeError: plant exploded"), err
     assert "Traceback" not in err
+
+
+def test_sigterm_in_calibration_keeps_the_training_and_is_one_line(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # `kill`, `timeout` or a batch system's stop ended the process with Python's default
+    # SIGTERM: no clean-up, so a training whose calibration it cut was lost.
+    import os
+    import signal
+    import threading
+
+    import trainer.cli as tcli
+    from trainer.checkpoint import load_checkpoint
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    before = signal.getsignal(signal.SIGTERM)
+
+    def stopped(*args: object, **kwargs: object) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(tcli, "calibrate_estimator", stopped)
+    out = tmp_path / "kept.safetensors"
+    assert cli.main(["train", "--system", "tank", "--episodes", "2", "--quiet",
+                     "--out", str(out)]) == 143
+    err = capsys.readouterr().err
+    assert f"the training is saved uncalibrated to {out}" in err
+    assert err.rstrip().endswith("terminated (SIGTERM)") and "Traceback" not in err
+    assert load_checkpoint(out).meta.provenance.episodes == 2
+    assert signal.getsignal(signal.SIGTERM) == before  # the process's own handler again

@@ -699,17 +699,42 @@ def build_parser(
 
 INTERRUPTED = 130
 """The exit status of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
+TERMINATED = 143
+"""The exit status of a command stopped by SIGTERM (128 + SIGTERM)."""
 
 
-def _interruptible(run: Callable[[], int]) -> int:
-    """`run()`, with Ctrl-C a one-line message and `INTERRUPTED`, not a traceback through
-    whatever the command was doing (what it had written stays: checkpoints are written
-    whole or not at all)."""
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (`kill`, `timeout`, a batch system's stop), raised where the command is, so that
+    it stops as on Ctrl-C: `train` saves a finished training first, the experiment stops its
+    workers (Python's own SIGTERM ends the process with no clean-up at all)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated
+
+
+def _interruptible(run: Callable[[], int], sigterm: bool = True) -> int:
+    """`run()`, with Ctrl-C (and, with `sigterm`, SIGTERM) a one-line message and its exit
+    status, not a traceback through whatever the command was doing (what it had written
+    stays: checkpoints are written whole or not at all). `sigterm` False leaves SIGTERM to
+    a command that handles it itself (`serve`: uvicorn's graceful shutdown)."""
+    import signal
+    import threading
+
+    previous = None
+    if sigterm and threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return run()
+    except Terminated:
+        print("\nterminated (SIGTERM)", file=sys.stderr)
+        return TERMINATED
     except KeyboardInterrupt:
         print("\ninterrupted (Ctrl-C)", file=sys.stderr)
         return INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def main(
@@ -729,7 +754,8 @@ def main(
     if lead < len(argv) and argv[lead] in commands:
         logging.basicConfig(level=logging.DEBUG if lead else logging.INFO,
                             format="%(levelname)s %(name)s: %(message)s")
-        return _interruptible(lambda: commands[argv[lead]][1](argv[lead + 1:]))
+        return _interruptible(lambda: commands[argv[lead]][1](argv[lead + 1:]),
+                              sigterm=argv[lead] in PASS_THROUGH)  # not `serve`
     parser = build_parser(commands)
     args = parser.parse_args(argv)
     if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
