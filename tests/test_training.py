@@ -320,3 +320,34 @@ def test_a_worker_whose_parent_is_gone_stops_by_itself(tmp_path: Path,
     with pytest.raises(SystemExit, match="the process that started this training worker is gone"):
         parallel._worker(tmp_path)
     assert (tmp_path / "progress").read_text() == "1"  # it reported once, then stopped
+
+
+def test_an_interrupt_while_the_workers_start_stops_those_already_started(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Ctrl-C or SIGTERM (trainer.cli's Terminated) while the second worker was being started
+    # left the first one training: only the wait loop stopped the workers.
+    import subprocess
+    import sys
+
+    import trainer.parallel as parallel
+
+    started: list[subprocess.Popen[bytes]] = []
+    real = subprocess.Popen
+
+    def popen(*args: object, **kwargs: object) -> subprocess.Popen[bytes]:
+        if started:
+            raise KeyboardInterrupt
+        # A stand-in worker that would run for a minute unless stopped.
+        started.append(real([sys.executable, "-c", "import time; time.sleep(60)"]))
+        return started[0]
+
+    monkeypatch.setattr(parallel.subprocess, "Popen", popen)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_parallel(replace(TrainConfig(), episodes=10), [Member("double", 0),
+                                                                 Member("double", 1)], workers=2)
+        assert started and started[0].poll() is not None, "the first worker goes on"
+    finally:
+        for p in started:
+            p.kill()
+            p.wait()

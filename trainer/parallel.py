@@ -162,25 +162,25 @@ def train_parallel(
     order = [list(range(w, len(members), workers)) for w in range(workers)]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="safety-estimator-") as tmp:
-        procs = []
-        for w, idx in enumerate(order):
-            folder = Path(tmp) / f"w{w}"
-            folder.mkdir()
-            job = {
-                "config": replace(cfg, seed=cfg.seed + w).to_json(),
-                "members": [asdict(members[k]) for k in idx],
-                "snapshot_episodes": list(snapshot_episodes),
-                "system": None if system is None else system.ref,
-            }
-            (folder / "job.json").write_text(json.dumps(job))
-            env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-            with open(folder / "stderr.txt", "wb") as err:  # a file: a full pipe would block
-                procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "trainer.parallel", str(folder)], env=env,
-                    stdout=subprocess.DEVNULL, stderr=err,
-                ))
+        procs: list[subprocess.Popen[bytes]] = []
         failed: list[int] = []
-        try:
+        try:  # from the first start: an interrupt while the others start stops it too
+            for w, idx in enumerate(order):
+                folder = Path(tmp) / f"w{w}"
+                folder.mkdir()
+                job = {
+                    "config": replace(cfg, seed=cfg.seed + w).to_json(),
+                    "members": [asdict(members[k]) for k in idx],
+                    "snapshot_episodes": list(snapshot_episodes),
+                    "system": None if system is None else system.ref,
+                }
+                (folder / "job.json").write_text(json.dumps(job))
+                env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+                with open(folder / "stderr.txt", "wb") as err:  # a file: a full pipe would block
+                    procs.append(subprocess.Popen(
+                        [sys.executable, "-m", "trainer.parallel", str(folder)], env=env,
+                        stdout=subprocess.DEVNULL, stderr=err,
+                    ))
             # Until all are done, or one failed: the others' work is then of no use.
             while None in (codes := [p.poll() for p in procs]) and not any(codes):
                 # Back as soon as the first running worker ends, or after half a second
