@@ -754,3 +754,37 @@ def test_sigterm_in_calibration_keeps_the_training_and_is_one_line(
     assert err.rstrip().endswith("terminated (SIGTERM)") and "Traceback" not in err
     assert load_checkpoint(out).meta.provenance.episodes == 2
     assert signal.getsignal(signal.SIGTERM) == before  # the process's own handler again
+
+
+@pytest.mark.parametrize("command", ["train", "experiment"])
+def test_an_out_under_a_folder_that_cannot_be_looked_into_is_one_line(
+        command: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Another user's folder without search permission (mode 0700): the probe's stat of the
+    # path in it raised PermissionError, a traceback out of the experiment's flag check.
+    # The stat is made to fail here, as it does for a user who is not root.
+    import errno
+    import os
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    stat = os.stat
+
+    def no_search(path: object, *args: object, **kwargs: object) -> os.stat_result:
+        if str(path).startswith(f"{locked}{os.sep}"):
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return stat(path, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(os, "stat", no_search)
+    line = (["train", "--system", "tank", "--episodes", "1", "--no-calibrate", "--quiet",
+             "--out", str(locked / "sub" / "t.safetensors")] if command == "train" else
+            ["experiment", "--quick", "--system", "tank", "--no-figures", "--no-progress",
+             "--out", str(locked / "sub")])
+    try:
+        rc = cli.main(line)
+    except SystemExit as e:  # the experiment's own parser
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"{locked / 'sub'}" in err and "Permission denied" in err, err
+    assert "Traceback" not in err

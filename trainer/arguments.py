@@ -40,18 +40,21 @@ def output_problem(path: Path, flag: str, folder: bool) -> str | None:
     made and removed at once, which asks the file system itself (a permission check alone
     would pass for root on a read-only mount).
     """
-    if folder and path.exists() and not path.is_dir():
-        return f"{flag} {path} is a file; give a folder"
-    if not folder and path.is_dir():
-        return f"{flag} {path} is a directory; give the file's name"
-    nearest = path if folder and path.is_dir() else None
-    for above in path.parents:
-        if nearest is not None:
-            break
-        if above.exists():
-            if not above.is_dir():
-                return f"{flag} {path}: {above} is a file, not a folder"
-            nearest = above
+    try:
+        if folder and path.exists() and not path.is_dir():
+            return f"{flag} {path} is a file; give a folder"
+        if not folder and path.is_dir():
+            return f"{flag} {path} is a directory; give the file's name"
+        nearest = path if folder and path.is_dir() else None
+        for above in path.parents:
+            if nearest is not None:
+                break
+            if above.exists():
+                if not above.is_dir():
+                    return f"{flag} {path}: {above} is a file, not a folder"
+                nearest = above
+    except OSError as e:  # a folder above it that cannot be looked into (another user's)
+        return f"{flag} {path}: {e.filename or path} cannot be looked up ({e.strerror or e})"
     if nearest is None:
         return None
     try:
