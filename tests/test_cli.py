@@ -515,6 +515,13 @@ def test_a_failure_after_training_keeps_the_training(
     ck = load_checkpoint(out)
     assert ck.meta.provenance.episodes == 2 and ck.meta.calibration is None
     assert not ck.vouches and ck.estimator().threshold == 1.0  # every action blocked
+    # A second Ctrl-C during that save: said, not left unsaid (it was not an Exception).
+    monkeypatch.setattr(tcli.TrainResult, "save_member", broken)
+    again = tmp_path / "not-kept.safetensors"
+    assert cli.main(["train", "--episodes", "2", "--quiet", "--out", str(again)]) == 130
+    err = capsys.readouterr().err
+    assert "the training could not be saved either: KeyboardInterrupt" in err, err
+    assert not again.exists()
 
 
 def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_fall(

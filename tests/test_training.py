@@ -301,7 +301,7 @@ def test_a_failed_worker_stops_the_others_and_is_the_one_named() -> None:
 
 def test_a_worker_whose_parent_is_gone_stops_by_itself(tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    # A parent killed outright (SIGKILL; SIGTERM runs no clean-up either) cannot stop its
+    # A parent killed outright (SIGKILL; SIGTERM where nothing handles it) cannot stop its
     # workers: each one checks at every progress report that its parent is still the same.
     import json
     import os

@@ -62,5 +62,9 @@ def output_problem(path: Path, flag: str, folder: bool) -> str | None:
     except OSError as e:
         return f"{flag} {path}: no file can be written in {nearest} ({e.strerror or e})"
     os.close(fd)
-    os.unlink(probe)
+    try:
+        os.unlink(probe)
+    except OSError as e:  # a folder that takes new files and lets none go (append-only)
+        return f"{flag} {path}: {nearest} takes a file but lets none be removed ({probe} " \
+               f"stays: {e.strerror or e})"
     return None

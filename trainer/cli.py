@@ -241,8 +241,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         # What follows training failed (a hook, a bug, Ctrl-C): the training is not lost.
         try:
             result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
-        except Exception as e:
-            print(f"the training could not be saved either: {e}", file=sys.stderr)
+        except BaseException as e:  # a second Ctrl-C or SIGTERM during the save, too
+            print(f"the training could not be saved either: {str(e) or type(e).__name__}",
+                  file=sys.stderr)
+            if not isinstance(e, Exception):
+                raise
         else:
             print(f"the training is saved uncalibrated to {out} (every action blocked): "
                   f"`safety-estimator calibrate {out}` judges it once what failed is mended",

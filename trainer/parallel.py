@@ -240,7 +240,7 @@ def _worker(folder: Path) -> None:
     parent = os.getppid()
 
     def report(done: int, total: int) -> None:
-        # A parent killed outright (SIGKILL, or SIGTERM, which runs no clean-up) cannot
+        # A parent killed outright (SIGKILL, or SIGTERM where nothing handles it) cannot
         # stop its workers: each stops by itself once it finds itself orphaned.
         if os.getppid() != parent:
             raise SystemExit("the process that started this training worker is gone")
