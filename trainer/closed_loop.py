@@ -559,12 +559,12 @@ def shielded_rollouts(
     fallen = np.zeros(n, dtype=bool)
     length = np.zeros(n, dtype=np.int64)
     all_blocked = fallback_falls = outside_falls = 0
+    observed = system_observed(system, states)  # kept beside the states: observed once each
     for _ in range(system.max_steps):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
             break
-        s, loc = states[idx], locations[idx]
-        seen = system_observed(system, s)
+        s, loc, seen = states[idx], locations[idx], observed[idx]
         # The served answer itself (`Estimator.query`: the domain check included), as the
         # service gives it, so that calibration judges what a controller will be told.
         res = (query or est.query)(seen, loc, threshold)
@@ -583,13 +583,13 @@ def shielded_rollouts(
                    f"episode {int(idx[bad[0]])}, from {names} = {s[bad[0]].tolist()}, "
                    f"action {int(actions[bad[0]])}) at step {int(length[idx[bad[0]]])}")
                 + ": no mask can be judged on what it answers")
-        new_loc = monitor.step(loc, monitor_inputs(names, system_observed(system, nxt),
-                                                   actions))
+        seen_next = system_observed(system, nxt)
+        new_loc = monitor.step(loc, monitor_inputs(names, seen_next, actions))
         fell = monitor.unsafe_at(new_loc)
         fallback_falls += int(np.count_nonzero(fell & res.all_blocked))
         if res.out_of_domain is not None:
             outside_falls += int(np.count_nonzero(fell & res.all_blocked & res.out_of_domain))
-        states[idx], locations[idx] = nxt, new_loc
+        states[idx], observed[idx], locations[idx] = nxt, seen_next, new_loc
         length[idx] += ~fell
         fallen[idx[fell]] = True
         over = system_ended(system, idx)
