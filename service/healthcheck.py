@@ -45,7 +45,7 @@ def _port_number(text: str) -> int | None:
     """The port as the service's settings read the variable (pydantic's int from a string:
     `+8000`, `8_000` and `8000.0` are 8000), None where they refuse it. Before, only digits
     were taken: a service listening on such a spelling read as unhealthy for good."""
-    from pydantic import TypeAdapter, ValidationError  # a tenth of a second; no torch
+    from pydantic import TypeAdapter, ValidationError  # here: the probe imports no torch
 
     try:
         return TypeAdapter(int).validate_python(text)
