@@ -246,6 +246,19 @@ def test_accuracy_rows_for_every_eval_point(run: Path) -> None:
     assert acc["min"] == pytest.approx(np.min(final))
 
 
+def test_a_folder_that_holds_a_run_takes_no_other(run: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, a second run into the folder wrote its report beside the first run's member
+    # checkpoints, which `serve` takes as good; the refusal comes before any work.
+    results = run / "results"
+    summary = (results / "summary.json").read_bytes()
+    with pytest.raises(SystemExit):
+        main(["--quick", "--out", str(results), "--seeds", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert f"--out {results} holds an earlier run ({results / 'summary.json'}" in err, err
+    assert (results / "summary.json").read_bytes() == summary
+
+
 def test_render_only_reproduces_the_report(run: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -47,7 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-seed", type=seed_arg, help=f"first seed (default {d.first_seed})")
     p.add_argument("--episodes", type=int, help=f"episodes per member (default {d.episodes})")
     p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
-    p.add_argument("--out", type=Path, help=f"results folder (default {d.out})")
+    p.add_argument("--out", type=Path,
+                   help=f"results folder, one per run: one holding a run is refused "
+                        f"(default {d.out})")
     p.add_argument("--docs", type=Path,
                    help="also write RESULTS.md and figures/ into this folder (e.g. docs); "
                         "needs the figures drawn")
@@ -152,6 +154,22 @@ def _drawn(out: Path, summary: dict[str, Any]) -> dict[str, Path]:
     return {FIGURE_KEYS.get(p.stem, p.stem): p for p in sorted((out / "figures").glob("*.png"))}
 
 
+def earlier_run(out: Path) -> str | None:
+    """Why `out` takes no new run: it holds an earlier run's summary or member checkpoints
+    (None where it holds neither). A run writes only its own members: an earlier run's
+    with other seeds or variants would stand beside the new report, and `serve` takes
+    such a file as good."""
+    found = [p for p in (out / "summary.json",) if p.is_file()]
+    found += sorted((out / "members").glob("*.safetensors"))
+    if not found:
+        return None
+    shown = ", ".join(str(p) for p in found[:3]) + (f" and {len(found) - 3} more"
+                                                     if len(found) > 3 else "")
+    return (f"--out {out} holds an earlier run ({shown}): give a folder of its own, or "
+            "remove that one first (its member checkpoints would stand beside this run's "
+            "report; --render-only re-renders it)")
+
+
 def render_problem(out: Path, docs: Path | None) -> str | None:
     """Why `render_only` cannot re-render `out` (and `docs`), or None where it can."""
     try:
@@ -192,6 +210,9 @@ def main(argv: list[str]) -> int:
         if problem:
             parser.error(problem)
         return render_only(cfg.out, cfg.docs)
+    stale = earlier_run(cfg.out)
+    if stale:
+        parser.error(stale)
     no_plots = plots_problem() if cfg.figures else None
     if no_plots:  # before the training, not after it
         parser.error(f"the experiment's report has figures: {no_plots}; or run it with "
