@@ -709,7 +709,8 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
     if docs:
         lines += [
             "Regenerate everything on this page (tables, figures, `runs/experiment/`) with one "
-            "command:",
+            "command (an earlier run's `runs/experiment/` removed first: a folder holds one "
+            "run):",
             "",
             "```",
             "safety-estimator experiment --docs docs",
