@@ -162,6 +162,16 @@ class Settings(BaseSettings):
         # An empty variable (SAFETY_ESTIMATOR_CHECKPOINT=) means "the default", not "./".
         return None if v == "" else v
 
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _a_data_dir_is_named(cls, v: object) -> object:
+        # An empty value reads as the working directory, where the log would then be
+        # written beside whatever the service was started from.
+        if isinstance(v, str) and not v.strip():
+            raise ValueError("empty: name the folder of the transition log and written "
+                             "checkpoints (default: data)")
+        return v
+
     @field_validator("host")
     @classmethod
     def _an_interface_is_named(cls, v: str) -> str:

@@ -80,6 +80,11 @@ def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
         monkeypatch.setenv("SAFETY_ESTIMATOR_HOST", "")
         with pytest.raises(SystemExit, match=f"settings: {where}: .*empty: name the interface"):
             service_main.build_settings(flags)
+    monkeypatch.delenv("SAFETY_ESTIMATOR_HOST")
+    # So would an empty data dir be the working directory: refused too.
+    monkeypatch.setenv("SAFETY_ESTIMATOR_DATA_DIR", " ")
+    with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_DATA_DIR: .*empty: name the folder"):
+        service_main.build_settings([])
 
 
 def test_an_unknown_setting_refuses_the_start_and_names_the_one_it_is_near(
