@@ -543,3 +543,25 @@ def test_the_experiment_runs_on_another_system(system: str, tmp_path: Path,
         assert v["convergence_episode"]["per_seed"] == [convergence_episode(np.array(
             [float(r["reward"]) for r in episodes if (r["variant"], int(r["seed"])) == (name, seed)]
         ), 20, level) for seed in v["seeds"]]
+
+
+def test_a_report_cut_short_leaves_the_one_before(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # The experiment's summary, report and RESULTS.md are written whole or not at all
+    # (`trainer.checkpoint.write_whole`): before, an interrupt between opening and writing
+    # left an empty file, and a RESULTS.md cut short lost its hand-written discussion.
+    import os
+
+    from trainer.checkpoint import write_whole
+
+    target = tmp_path / "RESULTS.md"
+    write_whole(target, b"before\n")
+
+    def interrupted(fd: int) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_whole(target, b"after, cut short\n")
+    assert target.read_bytes() == b"before\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["RESULTS.md"]  # no temporary file left

@@ -15,8 +15,9 @@ is not a signature: it catches damage and careless edits, not a forger who
 recomputes it). No pickle:
 safetensors holds raw arrays only, and the JSON is parsed by pydantic.
 
-Writes are atomic: a temporary file in the same folder, fsync, os.replace (or a hard
-link where an existing file must not be replaced).
+Writes are atomic (`write_whole`, which the experiment's reports use too): a temporary
+file in the same folder, fsync, os.replace (or a hard link where an existing file must not
+be replaced).
 """
 
 from __future__ import annotations
@@ -357,6 +358,15 @@ def save_checkpoint(
     target = Path(path)
     # Validate before touching the disk: a bad checkpoint must never replace a good one.
     checkpoint = _parse(payload, target, where)
+    write_whole(target, payload, overwrite)
+    return checkpoint
+
+
+def write_whole(target: Path, payload: bytes, overwrite: bool = True) -> None:
+    """Write `payload` to `target` whole or not at all: a temporary file in the same folder
+    (`_UNFINISHED`), fsync, then a rename (`overwrite`) or a link that refuses a name
+    already taken (FileExistsError), and an fsync of the folder. A reader (or a process
+    killed meanwhile) never sees a part of it under `target`'s name."""
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=_UNFINISHED_SUFFIX,
                                dir=target.parent)
@@ -381,7 +391,6 @@ def save_checkpoint(
         os.fsync(dir_fd)  # make the rename itself durable
     finally:
         os.close(dir_fd)
-    return checkpoint
 
 
 _UNFINISHED_SUFFIX = ".tmp"

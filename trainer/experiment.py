@@ -58,6 +58,7 @@ import numpy as np
 import torch
 
 from trainer.arguments import seed_problem
+from trainer.checkpoint import write_whole
 from trainer.closed_loop import (
     DEFAULT_CANDIDATES,
     DEFAULT_MARGINS,
@@ -480,10 +481,12 @@ def run_experiment(
     summary["figures"] = {k: f"figures/{p.name}" for k, p in figures.items()}
     # Render from the JSON form, so that a later --render-only gives the same report.
     summary = _jsonable(summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    # Whole or not at all (`write_whole`): an interrupt leaves no empty summary that a
+    # --render-only or a later run's refusal would take for a run.
+    write_whole(out / "summary.json", json.dumps(summary, indent=2).encode())
     files.append(out / "summary.json")
     report = render_report(summary, summary["figures"])
-    (out / "report.md").write_text(report)
+    write_whole(out / "report.md", report.encode())
     files.append(out / "report.md")
     for stem, key in FIGURE_KEYS.items():  # an earlier run's figures this one did not draw
         if key not in summary["figures"]:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.arguments import output_problem, seed_arg
+from trainer.checkpoint import write_whole
 from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import DOCS_NEED_FIGURES, FIGURE_KEYS, ExperimentConfig, run_experiment
 from trainer.loop import (
@@ -188,8 +189,8 @@ def render_only(out: Path, docs: Path | None) -> int:
     """Re-render report.md (and docs/RESULTS.md) of an existing results folder."""
     summary = json.loads((out / "summary.json").read_text())
     figures = _drawn(out, summary)
-    (out / "report.md").write_text(
-        render_report(summary, {k: f"figures/{p.name}" for k, p in figures.items()}))
+    write_whole(out / "report.md", render_report(
+        summary, {k: f"figures/{p.name}" for k, p in figures.items()}).encode())
     print(f"rewrote {out / 'report.md'}")
     if docs is not None:
         write_docs(docs, summary, figures)

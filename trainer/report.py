@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.checkpoint import write_whole
 from trainer.groundtruth import GroundTruth
 from trainer.stats import mean_band, zero_events_bound
 
@@ -832,6 +833,8 @@ def write_docs(folder: Path, summary: dict[str, Any], figures: dict[str, Path]) 
         text = results.read_text()
         if DISCUSSION_BEGIN in text and DISCUSSION_END in text:
             discussion = text.split(DISCUSSION_BEGIN, 1)[1].split(DISCUSSION_END, 1)[0]
-    results.write_text(render_report(summary, rel, docs=True, discussion=discussion))
+    # Whole or not at all: an interrupt must not cut the hand-written discussion it keeps.
+    write_whole(results, render_report(summary, rel, docs=True,
+                                       discussion=discussion).encode())
     written.append(results)
     return written
