@@ -340,6 +340,9 @@ def _bad_hook_system(tmp_path: Path) -> str:
       "2", "--no-figures", "--no-closed-loop", "--no-deployed", "--no-threshold-sweep",
       "--out", "{tmp}/x"],
      "the pendulum's episodes last pendulum.max_steps (200)"),
+    # A grid refused after parsing names its command's usage, as its flags' refusals do.
+    (["calibrate", "{bundled}", "--out", "{tmp}/c.st", "--candidates", "5"],
+     "safety-estimator calibrate: error: calibration candidates must be thresholds"),
 ])
 def test_a_plausible_mistake_is_one_line_and_no_work(
         line: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

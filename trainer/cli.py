@@ -634,7 +634,9 @@ def build_parser(
     t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors "
                                  "for the pendulum, runs/<system>-<variant>-seed<seed>"
                                  ".safetensors for another system)")
-    t.add_argument("--threshold", type=float, help="mask threshold tau (block when Q <= tau)")
+    t.add_argument("--threshold", type=float,
+                   help=f"mask threshold tau the training masks with (block when Q <= tau; "
+                        f"default {TrainConfig.mask_threshold}, TrainConfig's mask_threshold)")
     t.add_argument("--start-range", type=float,
                    help=f"the pendulum only: start theta, omega uniform in +-this (default "
                         f"{PendulumParams.start_range}; another system has its env's starts)")
@@ -697,6 +699,8 @@ def build_parser(
 
     for name, (text, _) in pass_through.items():
         sub.add_parser(name, help=text, add_help=False)  # listed here, parsed by the command
+    for command in sub.choices.values():  # an error found after parsing names its command
+        command.set_defaults(command_parser=command)
     return p
 
 
@@ -765,7 +769,7 @@ def main(
         try:
             args.calibration_rule = _calibration_rule(args)
         except ValueError as e:
-            parser.error(str(e))
+            args.command_parser.error(str(e))  # its own usage line, as for its flags
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
