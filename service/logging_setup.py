@@ -7,6 +7,7 @@ and queryable as JSON. uvicorn's loggers are routed through the same handler.
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
 import logging
@@ -54,6 +55,14 @@ class UvicornRecords(logging.Filter):
             record.levelno, record.levelname = logging.WARNING, "WARNING"
             record.exc_info, record.exc_text = None, None
             record.msg = "closed a WebSocket (1007) whose text frame was not UTF-8"
+        elif record.msg == "Exception in ASGI application\n" and record.exc_info and \
+                isinstance(record.exc_info[1], asyncio.CancelledError):
+            # A request the stop cancelled once SHUTDOWN_GRACE_S had passed (uvicorn has
+            # said so just before): no failure of the service, and never acknowledged.
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+            record.exc_info, record.exc_text = None, None
+            record.msg = ("a request still in flight at the end of the stop's grace was "
+                          "cancelled unanswered (nothing of it was acknowledged)")
         return True
 
 

@@ -57,7 +57,11 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
     assert took < grace + 3, f"the stop took {took:.1f} s"
     assert Settings.model_fields["shutdown_grace_s"].default <= DOCKER_STOP_GRACE_S / 2
     assert code is not None and code in (0, -15, 143), code
-    assert "service stopped" in server.log()  # the close ran
+    log = server.log()
+    assert "service stopped" in log  # the close ran
+    # The cancelled request is a warning of one line, not an ERROR with a traceback.
+    assert "cancelled unanswered (nothing of it was acknowledged)" in log, log[-3000:]
+    assert "Exception in ASGI application" not in log and "Traceback" not in log
 
 
 def _pid_1_wrapper() -> list[str]:
