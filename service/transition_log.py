@@ -42,6 +42,7 @@ import json
 import logging
 import os
 import queue
+import socket
 import sqlite3
 import stat
 import threading
@@ -572,7 +573,7 @@ class TransitionLog:
         fds = [fd]
         try:
             try:
-                self._lock(fds[0], lambda: os.pread(fds[0], 64, 0).decode(errors="replace"))
+                self._lock(fds[0], lambda: os.pread(fds[0], 320, 0).decode(errors="replace"))
             except OSError as e:
                 raise LogError(f"{self.directory}: cannot lock {LOCK_NAME} ({e}): the data "
                                "dir must be on a file system that takes locks") from None
@@ -586,7 +587,10 @@ class TransitionLog:
                             "so do not delete that file while the service runs",
                             self.directory, e, LOCK_NAME)
             os.ftruncate(fds[0], 0)
-            os.pwrite(fds[0], f"{os.getpid()}\n".encode(), 0)
+            # The host too: a process of another container (another PID namespace, the
+            # same volume) has a pid that means nothing here, often 1; its host name is
+            # the container's.
+            os.pwrite(fds[0], f"{os.getpid()} on {socket.gethostname()[:255]}\n".encode(), 0)
         except BaseException:
             if created:  # refused: leave no empty lock file behind to mislead the next reader
                 path.unlink(missing_ok=True)

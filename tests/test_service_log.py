@@ -295,9 +295,13 @@ def test_a_waiter_that_gives_up_leaves_the_writer_running(log: TransitionLog) ->
 
 def test_one_process_per_data_dir(log: TransitionLog, tmp_path: Path) -> None:
     import os
+    import re
+    import socket
 
     other = TransitionLog(tmp_path, LAYOUT)
-    with pytest.raises(LogError, match=rf"in use by another service process \(pid {os.getpid()}\)"):
+    # The holder by pid and host: another container's pid (often 1) means nothing here.
+    holder = re.escape(f"pid {os.getpid()} on {socket.gethostname()}")
+    with pytest.raises(LogError, match=rf"in use by another service process \({holder}\)"):
         other.open()
     # The lock is the data dir's own: deleting the file that names the holder (a "stale
     # lock", to an operator) lets no second process in.
