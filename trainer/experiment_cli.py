@@ -160,8 +160,8 @@ def earlier_run(out: Path) -> str | None:
     (None where it holds neither). A run writes only its own members: an earlier run's
     with other seeds or variants would stand beside the new report, and `serve` takes
     such a file as good."""
-    found = [p for p in (out / "summary.json",) if p.is_file()]
-    found += sorted((out / "members").glob("*.safetensors"))
+    summary = out / "summary.json"
+    found = [summary] * summary.is_file() + sorted((out / "members").glob("*.safetensors"))
     if not found:
         return None
     shown = ", ".join(str(p) for p in found[:3]) + (f" and {len(found) - 3} more"
