@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, help=f"seeds per model (default {d.seeds})")
     p.add_argument("--first-seed", type=seed_arg, help=f"first seed (default {d.first_seed})")
     p.add_argument("--episodes", type=int, help=f"episodes per member (default {d.episodes})")
-    p.add_argument("--variants", help=f"comma-separated models (default {','.join(d.variants)})")
+    p.add_argument("--variants", help=f"comma-separated models, each once, of "
+                   f"{', '.join(VARIANTS)} (default {','.join(d.variants)})")
     p.add_argument("--out", type=Path,
                    help=f"results folder, one per run: one holding a run is refused "
                         f"(default {d.out})")
@@ -111,14 +112,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         "closed_loop_episodes": args.closed_loop_episodes, "deployed": args.deployed,
         "deployed_checkpoint": args.deployed_checkpoint,
     }
-    if args.variants:
+    if args.variants is not None:  # checked, with every other field, by ExperimentConfig
+        # An empty list stays empty ("--variants ," is refused, not the default run).
         explicit["variants"] = tuple(v.strip() for v in args.variants.split(",") if v.strip())
-        bad = set(explicit["variants"]) - set(VARIANTS)
-        if bad:
-            raise ValueError(f"unknown variants {sorted(bad)}; choose from {VARIANTS}")
-        if not explicit["variants"]:  # "--variants ," would be the default run
-            raise ValueError(f"--variants {args.variants!r} names none; choose from "
-                             f"{VARIANTS}")
     if args.sweep_thresholds:
         try:
             explicit["sweep_thresholds"] = tuple(float(t)
