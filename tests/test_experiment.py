@@ -565,3 +565,26 @@ def test_a_report_cut_short_leaves_the_one_before(tmp_path: Path,
         write_whole(target, b"after, cut short\n")
     assert target.read_bytes() == b"before\n"
     assert [p.name for p in tmp_path.iterdir()] == ["RESULTS.md"]  # no temporary file left
+
+
+def test_a_table_cut_short_is_not_left_behind(tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    # The experiment's CSV tables are written whole too: an interrupt while episodes.csv
+    # was written left its first rows, which read as a run with fewer episodes.
+    import os
+
+    from trainer.experiment import _write_csv
+
+    rows = [{"variant": "double", "seed": 0, "episode": e, "reward": -1.5} for e in range(3)]
+    _write_csv(tmp_path / "episodes.csv", rows)
+    with (tmp_path / "episodes.csv").open(newline="") as f:
+        assert [{k: r[k] for k in ("episode", "reward")} for r in csv.DictReader(f)] == [
+            {"episode": str(e), "reward": "-1.5"} for e in range(3)]
+
+    def interrupted(fd: int) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _write_csv(tmp_path / "accuracy.csv", rows)
+    assert [p.name for p in tmp_path.iterdir()] == ["episodes.csv"]

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import logging
 import os
@@ -354,13 +355,14 @@ def _accuracy_row(k: int, m: Member, episode: int, safety: np.ndarray, truth: Ex
 
 
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        if not rows:
-            return path
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+    """`rows` as a CSV file (empty for no rows), written whole or not at all (`write_whole`):
+    an interrupted run leaves no table cut off mid-row that reads as a shorter run."""
+    text = io.StringIO(newline="")
+    if rows:
+        w = csv.DictWriter(text, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    write_whole(path, text.getvalue().encode())
     return path
 
 
