@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from service.checkpoint_files import learnable
 from service.coalesce import MaskCoalescer
 from service.learner import LearnedFromForgotten, Learner
 from service.model_store import ModelStore, Snapshot
+from service.permissions import access_problem
 from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
 from service.transition_log import Layout, LogError, TransitionLog
@@ -200,6 +202,11 @@ def _remove_unfinished_writes(settings: Settings) -> None:
     if removed:
         log.warning("removed %d unfinished checkpoint writes from checkpoints/ (a process "
                     "was killed while writing them): %s", len(removed), ", ".join(removed))
+    # Said at the start, not first by a POST /v1/checkpoints hours later; it stops nothing
+    # (the masks and the log need no checkpoints/, which may be a read-only mount on purpose).
+    if (problem := access_problem(settings.checkpoints_dir, os.W_OK | os.X_OK,
+                                  settings.data_dir)):
+        log.warning("POST /v1/checkpoints will answer 503: %s", problem)
 
 
 def start_service(settings: Settings, auth: Auth) -> Service:

@@ -44,7 +44,6 @@ import os
 import queue
 import socket
 import sqlite3
-import stat
 import threading
 import time
 import uuid
@@ -58,6 +57,7 @@ import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
 from service import ENV_PREFIX
+from service.permissions import access_problem
 from service.schemas import MAX_BATCH_ID_LENGTH, TransitionAck
 from service.validation import TransitionBatch
 from trainer.system import SystemSpec
@@ -732,22 +732,8 @@ class TransitionLog:
                  (f"{DB_NAME}-shm", rw), (f"{DB_NAME}-journal", rw),
                  (IDENTITY_NAME, os.R_OK)]  # replaced by a rename, never written in place
         for name, mode in needs:
-            path = self.directory / name
-            try:
-                st = path.stat()
-            except FileNotFoundError:
-                continue
-            # The effective uid, which opens the files (a process whose real uid differs,
-            # set-uid or a partial privilege drop, would pass a real-uid check).
-            if not os.access(path, mode, effective_ids=os.access in os.supports_effective_ids):
-                euid = os.geteuid() if hasattr(os, "geteuid") else None  # none on Windows
-                who = "this process" if euid is None else f"this process (uid {euid})"
-                fix = f"chown -R {euid} {self.directory}" if euid is not None else \
-                    "the files' permissions"
-                raise LogError(
-                    f"{path}: {who} cannot {'read' if mode == os.R_OK else 'write'} it (owner "
-                    f"uid {st.st_uid}, {stat.filemode(st.st_mode)}): every file of the data "
-                    f"dir must be writable by the service's user ({fix})")
+            if (problem := access_problem(self.directory / name, mode, self.directory)):
+                raise LogError(problem)
 
     def _refuse_a_lost_file(self) -> None:
         """A log file missing or emptied while its record says rows were acknowledged is

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -177,6 +178,19 @@ def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> s
     (`real_root`: as its effective uid alone, its real uid still root's)."""
     from service.transition_log import LogError, TransitionLog
 
+    def open_it() -> str:
+        try:
+            TransitionLog(data, layout).open()  # type: ignore[arg-type]
+        except LogError as e:
+            return str(e)
+        raise AssertionError("opened (SQLite: read-only)")
+
+    return _as_user(uid, open_it, real_root)
+
+
+def _as_user(uid: int, work: Callable[[], str], real_root: bool = False) -> str:
+    """What `work()` returns in a forked child run as `uid` (`real_root`: as its effective
+    uid alone); what it raises fails the test."""
     read, write = os.pipe()
     pid = os.fork()
     if pid == 0:  # pragma: no cover  (the child)
@@ -191,14 +205,11 @@ def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> s
                 os.setgid(uid)
                 os.setuid(uid)
             try:
-                TransitionLog(data, layout).open()  # type: ignore[arg-type]
-                os.write(write, b"opened (SQLite: read-only)")
-                code = 1
-            except LogError as e:
-                os.write(write, str(e).encode())
+                os.write(write, work().encode())
                 code = 0
             except BaseException as e:
                 os.write(write, repr(e).encode())
+                code = 1
         finally:
             os._exit(code)
     os.close(write)
@@ -207,3 +218,57 @@ def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> s
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0, message
     return message
+
+
+def test_a_checkpoints_folder_the_service_cannot_write_is_said_at_the_start() -> None:
+    # Before, a checkpoints/ another user owns (a root container's, a restore) was found
+    # only by the first POST /v1/checkpoints, hours into a deployment. The start says it
+    # and serves on: the masks and the log need no checkpoints/.
+    import json
+    import logging
+
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    top = Path(tempfile.mkdtemp(prefix="se-uid-"))  # /tmp: a path another user can walk
+    ck, data = top / "ck.safetensors", top / "data"
+
+    def start(data: Path) -> str:
+        said: list[str] = []
+        handler = logging.Handler(logging.WARNING)
+        handler.emit = lambda record: said.append(record.getMessage())  # type: ignore[method-assign]
+        logging.getLogger("service.state").addHandler(handler)
+        try:
+            with TestClient(create_app(Settings(checkpoint=ck, data_dir=data,
+                                                write_token="t"))) as c:
+                ready = c.get("/health/ready").status_code
+                written = c.post("/v1/checkpoints", json={},
+                                 headers={"authorization": "Bearer t"})
+        finally:
+            logging.getLogger("service.state").removeHandler(handler)
+        return json.dumps({"ready": ready, "written": written.status_code,
+                           "detail": written.json().get("detail"), "said": said})
+
+    try:
+        top.chmod(0o755)
+        make_checkpoint(ck)
+        # A checkpoints/ it may write: nothing said, the write is made. (It also imports, in
+        # this process, what a child run as another user could not read.)
+        mine = json.loads(start(top / "mine"))
+        assert mine["written"] == 201 and not [m for m in mine["said"] if "503" in m], mine
+        (data / "checkpoints").mkdir(parents=True)
+        if os.geteuid() != 0:
+            (data / "checkpoints").chmod(0o555)
+            got, uid = json.loads(start(data)), os.geteuid()
+        else:
+            os.chown(data, SERVICE_UID, SERVICE_UID)  # the folder is the service's, not this
+            got, uid = json.loads(_as_user(SERVICE_UID, lambda: start(data))), SERVICE_UID
+        assert got["ready"] == 200, got
+        assert [m for m in got["said"] if m.startswith(
+            f"POST /v1/checkpoints will answer 503: {data / 'checkpoints'}: this process "
+            f"(uid {uid}) cannot write it") and f"chown -R {uid} {data}" in m], got
+        assert got["written"] == 503 and "Permission denied" in got["detail"], got
+    finally:
+        (data / "checkpoints").chmod(0o755)
+        shutil.rmtree(top)
