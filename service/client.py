@@ -9,6 +9,8 @@ connection errors; checkpoint writes and reloads are not. `timeout` bounds a
 whole call, its retries included, and a call that timed out is not sent again
 (a stalled service would only get more load). A call that fails raises: no
 error is ever read as an answer, so a controller never mistakes one for a mask.
+Threads may share a client: their calls take turns on its connection (and on a
+stream's); a client per thread calls in parallel.
 
     from service.client import SafetyClient, transition
     with SafetyClient("http://127.0.0.1:8000", token="...") as c:
@@ -25,10 +27,11 @@ import functools
 import http.client
 import io
 import operator
+import threading
 import time
 import urllib.parse
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -378,8 +381,27 @@ def _early_answer(conn: http.client.HTTPConnection) -> http.client.HTTPResponse 
         return None
 
 
+@contextlib.contextmanager
+def _turn(lock: threading.Lock, deadline: float, timeout: float, where: str
+          ) -> Iterator[None]:
+    """A client's one connection, to one call at a time: a call from another thread waits
+    for its turn, within its own timeout (which bounds the whole call). Calls that shared
+    it at once broke each other: one's request went out while the other's answer was
+    still to be read, and the connection was closed under both."""
+    if not lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
+        raise ServiceTimeout(f"no answer from {where} within the client's timeout of "
+                             f"{timeout:g} s (the call waited for another thread's: the "
+                             "client takes one call at a time; one client per thread "
+                             "calls in parallel)")
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 class SafetyClient:
-    """Synchronous client on one keep-alive connection (not thread-safe: one per thread)."""
+    """Synchronous client on one keep-alive connection. Safe to share between threads:
+    their calls take turns on the connection (for calls in parallel, one client each)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
                  timeout: float = 10.0, retries: int = 3, backoff_s: float = 0.2) -> None:
@@ -396,6 +418,7 @@ class SafetyClient:
         self.retries, self.backoff_s = _checked_retries(retries, backoff_s)
         self._conn: http.client.HTTPConnection | None = None
         self._used = 0.0
+        self._lock = threading.Lock()
 
     def __enter__(self) -> SafetyClient:
         return self
@@ -429,6 +452,12 @@ class SafetyClient:
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
         deadline = time.monotonic() + self.timeout
+        with _turn(self._lock, deadline, self.timeout, self.base_url):
+            return self._request(method, path, body, headers, deadline, retry)
+
+    def _request(self, method: str, path: str, body: bytes | None, headers: dict[str, str],
+                 deadline: float, retry: bool) -> Any:
+        """`request` on its turn of the connection."""
         attempts = 1 + (self.retries if retry else 0)
         for attempt in range(attempts):
             try:
@@ -584,7 +613,7 @@ CLOSE_TIMEOUT_S = 1.0
 
 
 class StreamClient:
-    """Request/response over WS /v1/stream (synchronous; one caller at a time).
+    """Request/response over WS /v1/stream (synchronous; threads that share it take turns).
 
     A call that times out, or finds the stream closed (the service restarted, a message
     over its frame limit), raises, and the next call opens the stream afresh: a reply of
@@ -604,6 +633,7 @@ class StreamClient:
         self._connection: Any = None
         self._shut = False
         """`close()` was called: no call opens the stream again."""
+        self._lock = threading.Lock()
         self._open()
 
     def _open(self, timeout: float | None = None) -> None:
@@ -659,6 +689,11 @@ class StreamClient:
         if self._shut:
             raise RuntimeError(f"the stream to {self.url} was closed (close())")
         deadline = time.monotonic() + self.timeout
+        with _turn(self._lock, deadline, self.timeout, f"the stream at {self.url}"):
+            return self._call(kind, doc, deadline)
+
+    def _call(self, kind: str, doc: Mapping[str, Any], deadline: float) -> dict[str, Any]:
+        """`call` on its turn of the stream."""
 
         def left() -> float:
             remaining = deadline - time.monotonic()

@@ -75,7 +75,7 @@ class Scripted:
 
             def _any(self) -> None:
                 if outer.read_body:
-                    self.rfile.read(int(self.headers.get("Content-Length") or 0))
+                    self.body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
                 else:  # answer at once and hang up, as a service does on a body over its limit
                     self.close_connection = True
                 outer.requests += 1
@@ -591,3 +591,92 @@ def test_the_admin_calls_write_a_checkpoint_and_load_it(service: ServerProcess) 
     with SafetyClient(service.url) as anonymous, pytest.raises(ServiceError) as refused:
         anonymous.write_checkpoint("nope")
     assert refused.value.status in (401, 403)
+
+
+def _answer_of(state: list[float]) -> dict[str, object]:
+    """A mask answer that says which state it answers: action 0 allowed where x > 0."""
+    right = state[0] > 0
+    return {"mask": [int(right), int(not right)], "safety": [0.9, -0.9] if right else
+            [-0.9, 0.9], "all_blocked": False, "fallback": 0, "state_value": 0.0,
+            "threshold": 0.5, "out_of_domain": False, "reason": None, "model_version": 1}
+
+
+def test_threads_that_share_a_client_take_turns_and_each_gets_its_own_answer(
+        fake: Scripted) -> None:
+    # Before, a second thread's call went out while the first's answer was still to be
+    # read: http.client refused it (CannotSendRequest), the client closed the connection
+    # under the first call and sent both again, and calls failed as "no answer from" a
+    # service that was answering.
+    first_in, second_in, release = threading.Event(), threading.Event(), threading.Event()
+
+    def answer(h: http.server.BaseHTTPRequestHandler) -> None:
+        if first_in.is_set():
+            second_in.set()
+        else:
+            first_in.set()
+            release.wait(10)  # the first call waits for its answer
+        _send(200, json.dumps(_answer_of(json.loads(h.body)["state"])).encode())(h)  # type: ignore[attr-defined]
+
+    fake.reply = answer
+    got: dict[float, object] = {}
+
+    def ask(c: SafetyClient, x: float) -> None:
+        try:
+            got[x] = c.mask([x, 0.0], "Upright").mask
+        except Exception as e:
+            got[x] = e
+
+    with SafetyClient(fake.url, timeout=5, backoff_s=0.01) as c:
+        first = threading.Thread(target=ask, args=(c, 0.1))
+        first.start()
+        assert first_in.wait(5)
+        second = threading.Thread(target=ask, args=(c, -0.1))
+        second.start()
+        # The second call waits for its turn: nothing of it reaches the service meanwhile.
+        assert not second_in.wait(0.5), "a second request went out during the first's"
+        release.set()
+        first.join(5)
+        second.join(5)
+    assert got == {0.1: [1, 0], -0.1: [0, 1]}, got
+    assert fake.requests == 2  # each sent once
+    # A call whose timeout ends before its turn comes says so.
+    first_in.clear()
+    release.clear()
+    with SafetyClient(fake.url, timeout=5, backoff_s=0.01) as c:
+        first = threading.Thread(target=ask, args=(c, 0.1))
+        first.start()
+        assert first_in.wait(5)
+        c.timeout = 0.3  # the next call's, shorter than what the first one still waits
+        with pytest.raises(ServiceTimeout, match="waited for another thread's"):
+            c.mask([-0.1, 0.0], "Upright")
+        release.set()
+        first.join(5)
+
+
+def test_threads_that_share_a_stream_take_turns(service: ServerProcess) -> None:
+    # Before, two threads' calls on one stream read each other's replies: websockets refused
+    # the second reader (ConcurrencyError), or a call dropped the other's reply as "not its
+    # id" and that one timed out.
+    with SafetyClient(service.url, token="tok", timeout=10).stream() as stream:
+        errors: list[BaseException] = []
+        answers: dict[tuple[int, int], tuple[list[float], object]] = {}
+
+        def ask(t: int) -> None:
+            rng = np.random.default_rng(t)
+            for i in range(25):
+                state = [float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-1, 1))]
+                try:
+                    answers[(t, i)] = (state, stream.mask(state, "Upright").safety)
+                except BaseException as e:
+                    errors.append(e)
+
+        threads = [threading.Thread(target=ask, args=(t,)) for t in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert not errors, errors[:3]
+        assert len(answers) == 100
+        # Each answer is its own state's: the same state asked alone gets the same values.
+        for state, safety in list(answers.values())[::10]:
+            assert stream.mask(state, "Upright").safety == safety
