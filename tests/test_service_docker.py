@@ -65,10 +65,21 @@ def test_every_install_command_is_the_readmes() -> None:
     readme = readme_pip_commands()
     assert readme, "the README names no pip install command"
     runs = [args for word, args in instructions() if word == "RUN"]
-    pip_runs = [" ".join(shlex.split(r)) for r in runs if "pip" in r]
+    pip_runs = [shlex.split(r) for r in runs if "pip" in r]
     assert pip_runs, "the Dockerfile installs nothing"
-    for command in pip_runs:
+    for words in pip_runs:
+        # What leads the command is pip's environment (`NAME=value`), not the command.
+        settings = {}
+        while "=" in words[0]:
+            name, _, value = words.pop(0).partition("=")
+            settings[name] = value
+        command = " ".join(words)
         assert command in readme, f"{command!r} is not one of the README's {sorted(readme)}"
+        # PyTorch's index is torch's alone: the package's requirements come from pip's
+        # configured index only (an empty value is pip's "not set").
+        assert ("PIP_EXTRA_INDEX_URL" not in settings) == command.startswith(
+            "pip install torch=="), (command, settings)
+        assert settings.get("PIP_EXTRA_INDEX_URL", "") == ""
 
 
 def test_image_promises() -> None:
