@@ -612,6 +612,21 @@ CLOSE_TIMEOUT_S = 1.0
 """The longest a stream's closing handshake waits for the service (or the call's timeout)."""
 
 
+_MESSAGE_TOO_BIG = 1009
+"""The WebSocket close code (RFC 6455) of a peer that refuses a message for its size."""
+
+
+def _closed_for_size(e: Any) -> bool:
+    """Whether the service closed the stream (websockets' ConnectionClosed `e`) because the
+    message just sent was over its frame limit: uvicorn closes with 1009 before the app
+    reads any of it, so nothing of it was taken (a 413, not an outage to send it again
+    through). The service's close must come first: where this client closed with 1009 on
+    a reply too large for it, the service only echoes the code."""
+    rcvd = getattr(e, "rcvd", None)
+    return (rcvd is not None and rcvd.code == _MESSAGE_TOO_BIG
+            and getattr(e, "rcvd_then_sent", None) is not False)
+
+
 class StreamClient:
     """Request/response over WS /v1/stream (synchronous; threads that share it take turns).
 
@@ -619,7 +634,9 @@ class StreamClient:
     over its frame limit), raises, and the next call opens the stream afresh: a reply of
     the old connection cannot be taken for one of the new (it went with it), and a sink
     that posts again under a batch id (`trainer.wrappers.SafetyMask`) gets through once
-    the service is back."""
+    the service is back. A message the service closed the stream on for its size (1009:
+    over twice its MAX_BODY_BYTES, `_closed_for_size`) raises the 413 it is, as HTTP's
+    body limit does, so that such a sink splits the batch instead of sending it again."""
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 10.0) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -701,6 +718,7 @@ class StreamClient:
                 raise TimeoutError
             return remaining
 
+        message = ""
         try:
             if self._broken is not None or self._connection is None:
                 self._drop()
@@ -710,7 +728,9 @@ class StreamClient:
             message = _encoded({"type": kind, "id": mid, **doc}).decode()
             try:
                 self._ws.send(message)
-            except self._closed:  # gone before this message left (a restart while idle):
+            except self._closed as e:  # gone before this message left (a restart while idle):
+                if _closed_for_size(e):  # not gone: closed on this message, the 413 below
+                    raise
                 self._drop()  # sent nowhere, so it goes once on a fresh stream
                 self._open(left())
                 self._ws.send(message)
@@ -729,6 +749,12 @@ class StreamClient:
                                  f"{self.timeout:g} s") from e
         except self._closed as e:
             self._broken = "closed"
+            if _closed_for_size(e):
+                raise ServiceError(413, f"the service closed the stream at {self.url} on a "
+                                        f"message of {len(message.encode())} bytes, over its "
+                                        f"frame limit ({e.rcvd.reason}; twice the setting "
+                                        "SAFETY_ESTIMATOR_MAX_BODY_BYTES): nothing of it was "
+                                        "read; send less at a time") from e
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         if reply.get("type") == "error":
             raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply))

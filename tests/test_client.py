@@ -541,8 +541,10 @@ def test_the_stream_fails_as_the_other_clients_do(service: ServerProcess, fake: 
         assert many["mask"].shape == (2, 2) and many["count"] == 2
         with pytest.raises(ValueError, match="id and type"):
             stream.call("mask", {"id": 7, "state": [0.1, 0.0], "location": "Upright"})
-        with pytest.raises(ServiceUnreachable, match="is closed") as closed:
+        with pytest.raises(ServiceError, match="frame limit") as closed:
             stream.post_transitions([T] * 400)  # a message over the service's frame limit
+        # Closed on for its size (1009), nothing of it read: the 413 it is, not an outage.
+        assert closed.value.status == 413 and not isinstance(closed.value, ServiceUnreachable)
         assert closed.value.batch_id  # type: ignore[attr-defined]
         # The next call opens the stream afresh (before, it stayed closed for good, and a
         # sink on it could never post again).

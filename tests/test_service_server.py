@@ -176,6 +176,40 @@ def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
             assert nice[server.proc.pid] == 0  # the main thread: the event loop
 
 
+def test_a_message_the_stream_is_closed_on_for_its_size_is_a_413_and_a_sink_splits_it(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # Over twice SAFETY_ESTIMATOR_MAX_BODY_BYTES uvicorn closes the stream (1009) before the
+    # app reads the message. The client raised that as ServiceUnreachable, an outage, so
+    # SafetyMask's sink sent the same batch again at every full batch and stored nothing (a
+    # hostile test: 5,900 steps, 0 transitions logged); it is the 413 it is, and the sink
+    # splits it as it splits HTTP's.
+    import gymnasium as gym
+
+    from trainer import EstimatorSource, SafetyMask, load_estimator
+    from trainer.wrappers import too_large
+
+    env_vars = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "4096"}
+    with ServerProcess(checkpoint, tmp_path / "data", env_vars, preloaded=True) as server, \
+            SafetyClient(server.url, token=TOKEN) as client, client.stream() as ws:
+        with pytest.raises(ServiceError) as info:
+            ws.post_transitions(transitions(80, seed=5), batch_id="too-big")  # about 14 kB
+        assert info.value.status == 413 and too_large(info.value)
+        assert "MAX_BODY_BYTES" in str(info.value) and info.value.batch_id == "too-big"
+        assert ws.mask([0.0, 0.0], "Upright").model_version >= 1  # opened afresh
+        env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                         EstimatorSource(load_estimator(checkpoint)), sink=ws, batch_size=80)
+        env.reset(seed=0)
+        steps = 0
+        while steps < 100:
+            _, _, terminated, truncated, _ = env.step(0)
+            steps += 1
+            if terminated or truncated:
+                env.reset()
+        env.close()
+        assert env.tracker.dropped == 0 and env.tracker.batch_size < 80
+        assert client.learner()["transitions_logged"] == steps
+
+
 def test_websocket_ids_no_client_can_read_back_are_refused_and_the_session_goes_on(
         checkpoint: Path, tmp_path: Path) -> None:
     # Through the real uvicorn: an id over 64 bits used to make the error reply itself
