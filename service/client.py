@@ -663,8 +663,12 @@ class StreamClient:
             # Entered by hand: newer websockets releases want connect() as a context manager.
             # A closing handshake waits at most CLOSE_TIMEOUT_S (a hung peer would hold the
             # next call for websockets' default 10 s while the stream is opened afresh).
+            # No cap of its own on a reply's size (websockets' default is 1 MiB): the service
+            # bounds its answers (MAX_BATCH states), as the HTTP client trusts it to, and a
+            # masks answer of 4096 states at 10 actions, out of domain (1.1 MB), which the
+            # HTTP client read, closed the stream (1009) at every ask.
             connection = connect(url, additional_headers=self._headers, open_timeout=timeout,
-                                 close_timeout=min(timeout, CLOSE_TIMEOUT_S))
+                                 close_timeout=min(timeout, CLOSE_TIMEOUT_S), max_size=None)
             self._ws = connection.__enter__()
         except InvalidStatus as e:
             status = e.response.status_code

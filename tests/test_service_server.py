@@ -210,6 +210,22 @@ def test_a_message_the_stream_is_closed_on_for_its_size_is_a_413_and_a_sink_spli
         assert client.learner()["transitions_logged"] == steps
 
 
+def test_the_stream_client_reads_an_answer_as_large_as_the_http_client_does(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # websockets' default cap of 1 MiB on a message the client receives: a masks answer
+    # within the service's MAX_BATCH over it (states out of domain carry their reasons)
+    # closed the stream (1009, ServiceUnreachable) at every ask, which HTTP answered; a
+    # ServiceMaskSource over the stream could never get a mask for such a query.
+    states = [[0.5, 0.0]] * 6000  # |theta| >= 0.35 at Upright: each answer says why
+    env_vars = {"SAFETY_ESTIMATOR_MAX_BATCH": "6000"}
+    with ServerProcess(checkpoint, tmp_path / "data", env_vars, preloaded=True) as server, \
+            SafetyClient(server.url) as client, client.stream() as ws:
+        over_http = client.masks(states, "Upright")
+        assert len(json.dumps(over_http["reason"])) > 2**20
+        over_ws = ws.masks(states, "Upright")
+        assert over_ws["reason"] == over_http["reason"] and over_ws["out_of_domain"].all()
+
+
 def test_websocket_ids_no_client_can_read_back_are_refused_and_the_session_goes_on(
         checkpoint: Path, tmp_path: Path) -> None:
     # Through the real uvicorn: an id over 64 bits used to make the error reply itself
