@@ -375,6 +375,13 @@ class Validator:
             out.append(item)
         return out
 
+    def too_many_transitions(self, loc: Loc, got: str) -> BadInput:
+        """The refusal of a batch over MAX_TRANSITIONS_PER_BATCH (`got`: how many it holds,
+        as far as it was read), for JSON and NDJSON alike: its `too_long` type is what tells
+        a sink to split the batch rather than drop it (`trainer.wrappers.too_large`)."""
+        return bad(loc, f"at most {self.max_transitions} transitions per batch, got {got} "
+                        f"(setting {ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH)", "too_long")
+
     def transitions(
         self, items: list[TransitionIn], prefix: Loc, batch_id: str | None,
         numbers: list[int] | None = None, columns: dict[str, list[Any]] | None = None,
@@ -392,9 +399,7 @@ class Validator:
         if n == 0:
             raise bad(prefix, "a batch needs at least one transition", "too_short")
         if n > self.max_transitions:
-            raise bad(prefix, f"at most {self.max_transitions} transitions per batch, got {n} "
-                      f"(setting {ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH)",
-                      "too_long")
+            raise self.too_many_transitions(prefix, str(n))
         s = self.n_state
         col = columns if columns is not None else _columns(items)
         out: dict[str, np.ndarray] = {}

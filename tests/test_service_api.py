@@ -563,6 +563,26 @@ def test_transition_batch_limit(make_client: Callable[..., TestClient]) -> None:
     assert r.status_code == 422 and "at most 3" in r.json()["errors"][0]["msg"]
 
 
+def test_an_ndjson_batch_read_past_the_limit_is_refused_as_a_json_one_is(
+        make_client: Callable[..., TestClient]) -> None:
+    # NDJSON stops reading once more lines than the limit have come: that refusal was
+    # spelled apart ("at most 3 transitions per batch", a value_error naming no setting),
+    # so `too_large` took it for a bad transition and a sink dropped the batch unsplit.
+    from service.client import ServiceError
+    from trainer.wrappers import too_large
+
+    c = make_client(max_transitions_per_batch=3)
+    lines = "".join(json.dumps(t) + "\n" for t in transitions(5))
+    r = c.post("/v1/transitions", content=lines.encode(),
+               headers={**AUTH, "Content-Type": "application/x-ndjson"})
+    assert r.status_code == 422, r.text
+    [error] = r.json()["errors"]
+    assert error["type"] == "too_long" and error["loc"] == ["body"]
+    assert error["msg"] == ("at most 3 transitions per batch, got more than 3 (setting "
+                            "SAFETY_ESTIMATOR_MAX_TRANSITIONS_PER_BATCH)")
+    assert too_large(ServiceError(422, r.json()["detail"], errors=r.json()["errors"]))
+
+
 def test_body_limit(make_client: Callable[..., TestClient]) -> None:
     c = make_client(max_body_bytes=2048)
     big = transitions(40)

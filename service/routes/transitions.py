@@ -77,7 +77,7 @@ async def _ndjson(request: Request, svc: Service, batch_id: str | None) -> Trans
             if line.strip():
                 lines.append((number, line))
         if len(lines) > limit:  # stop reading: the batch is refused anyway
-            raise bad(("body",), f"at most {limit} transitions per batch")
+            raise validator.too_many_transitions(("body",), f"more than {limit}")
     if pending.strip():
         lines.append((number + 1, pending))
     return await svc.checked(_checked_lines, validator, lines, batch_id)
