@@ -817,6 +817,9 @@ def test_2_8_while_a_failed_learner_replays_again_its_last_weights_do_not_serve(
     svc = client.app.state.svc
     _fail(client)
     failed_version = client.get("/v1/model").json()["version"]
+    # Paused, the fresh learner publishes the base and nothing after it before the restart's
+    # answer is read (it learned from the replayed rows, and the answer said version + 2).
+    client.post("/v1/learner", json={"enabled": False}, headers=AUTH)
     replaying, go_on = threading.Event(), threading.Event()
     real_replay = svc.learner._feed.replay
 
