@@ -2,13 +2,16 @@
 
 Tensors:
   estimator.{i}.weight (in, out), estimator.{i}.bias (out,)  the bounded-Q network
+  controller.{i}.weight, controller.{i}.bias                  optional trained controller
+  floor{j}.{i}.weight, floor{j}.{i}.bias                      optional floors, outermost first
   replay.safe.{field}, replay.unsafe.{field}                  optional replay core
     (fields: states, locations, actions, next_states, next_locations; G(l')
     is not stored, it follows from next_locations and the monitor)
 
 Header metadata, key ``safety_estimator``: one JSON document validated by
-`CheckpointMeta` (format and version, system spec, network shape, mask
-threshold, provenance, metrics, the table of tensors) plus a SHA-256 over the
+`CheckpointMeta` (format and version, system spec, network shapes, mask
+threshold and margin, calibration record, floors, trained range, provenance,
+metrics, the table of tensors) plus a SHA-256 over the
 document and every tensor's bytes, so that truncation, corruption, edits
 and mismatched shapes are refused with a message that names which (the hash
 is not a signature: it catches damage and careless edits, not a forger who
