@@ -19,6 +19,7 @@ actions, or the fallback alone) is the one rule on both sides.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from functools import partial
 from typing import Any
@@ -31,7 +32,9 @@ from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
 from trainer.registry import spec_differences
 from trainer.system import SystemSpec
-from trainer.wrappers import say_if_nothing_is_allowed
+from trainer.wrappers import say_if_nothing_is_allowed, too_large
+
+log = logging.getLogger(__name__)
 
 MAX_STATES: int = Settings.model_fields["max_batch"].default
 """States per POST /v1/masks: the service's default MAX_BATCH. A larger query (a vector env
@@ -148,9 +151,7 @@ class ServiceMaskSource:
         the mask changed (a version that vouches for nothing beside one that does), the
         whole query is asked again."""
         for _ in range(ASKS):
-            parts = [self._ask(states[i:i + self.max_states],
-                               locs if len(locs) == 1 else locs[i:i + self.max_states])
-                     for i in range(0, max(1, states.shape[0]), self.max_states)]
+            parts = self._in_parts(states, locs)
             if len({(p.get("base_sha256"), p.get("vouched"), p.get("threshold"))
                     for p in parts}) == 1:
                 return parts
@@ -158,6 +159,29 @@ class ServiceMaskSource:
                            f"{ASKS} times while a query of {states.shape[0]} states was "
                            "asked in parts: no answer came from one checkpoint served one "
                            "way; ask again once it is settled")
+
+    def _in_parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
+        """The answers for `states`, at most `max_states` per request. A part the service
+        refuses for its size alone (`too_large`: its MAX_BATCH or body limit below this
+        source's `max_states`) is asked again in halves, and `max_states` stays halved: a
+        service configured smaller answers, where every step's query was refused."""
+        parts: list[dict[str, Any]] = []
+        start, n = 0, max(1, states.shape[0])
+        while start < n:
+            stop = min(start + self.max_states, n)
+            try:
+                parts.append(self._ask(states[start:stop],
+                                       locs if len(locs) == 1 else locs[start:stop]))
+            except ServiceError as e:
+                if stop - start == 1 or not too_large(e):
+                    raise
+                self.max_states = (stop - start) // 2
+                log.warning("the service at %s refused %d states in one query for their "
+                            "size (%s): they are asked %d at a time from now on",
+                            self.client.base_url, stop - start, e, self.max_states)
+                continue
+            start = stop
+        return parts
 
     def _ask(self, states: np.ndarray, locs: list[str]) -> dict[str, Any]:
         where: str | list[str] = locs[0] if len(set(locs)) == 1 else locs

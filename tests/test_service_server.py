@@ -226,6 +226,39 @@ def test_the_stream_client_reads_an_answer_as_large_as_the_http_client_does(
         assert over_ws["reason"] == over_http["reason"] and over_ws["out_of_domain"].all()
 
 
+def test_a_mask_source_asks_a_service_with_smaller_limits_in_smaller_parts(
+        checkpoint: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # Before, ServiceMaskSource asked up to its max_states (the default MAX_BATCH, 4096)
+    # states at a time whatever the service took: a service configured with a smaller
+    # MAX_BATCH (or body limit) refused the query of every step of a vector env, over HTTP
+    # and over the stream. Parts refused for their size are asked again in halves.
+    import logging
+
+    from service.shield import ServiceMaskSource
+    from trainer import load_estimator
+
+    states = np.random.default_rng(3).uniform([-0.3, -2.0], [0.3, 2.0], (300, 2))
+    local = load_estimator(checkpoint).query(states, "Upright")
+    env_vars = {"SAFETY_ESTIMATOR_MAX_BATCH": "100", "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "6000"}
+    with ServerProcess(checkpoint, tmp_path / "data", env_vars, preloaded=True) as server, \
+            SafetyClient(server.url) as client, client.stream() as ws:
+        for asked in (None, ws):
+            source = ServiceMaskSource(client, stream=asked)
+            with caplog.at_level(logging.WARNING, logger="service.shield"):
+                res = source.query(states, "Upright")
+            for field in ("safety", "mask", "fallback", "all_blocked"):
+                np.testing.assert_array_equal(getattr(res, field), getattr(local, field))
+            assert source.max_states <= 100  # and it stays so: the next query asks once
+            assert "refused 300 states in one query for their size" in caplog.text
+            caplog.clear()
+            source.query(states, "Upright")
+            assert "refused" not in caplog.text
+        # A refusal that is not of the size is raised as before.
+        with pytest.raises(ServiceError) as refused:
+            ServiceMaskSource(client).query(states[:2], "Nowhere")
+        assert refused.value.status == 422
+
+
 def test_websocket_ids_no_client_can_read_back_are_refused_and_the_session_goes_on(
         checkpoint: Path, tmp_path: Path) -> None:
     # Through the real uvicorn: an id over 64 bits used to make the error reply itself

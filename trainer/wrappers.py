@@ -90,10 +90,10 @@ def _batch_id() -> str:
 
 
 def too_large(e: BaseException) -> bool:
-    """Whether a sink refused a batch for its size alone: a 413 (its body over the limit),
-    or a 422 whose errors (`service.client.ServiceError.errors`) are all of the batch itself
-    being too long (`too_long` at the body or its list of transitions: the service's
-    MAX_TRANSITIONS_PER_BATCH), not of a transition in it."""
+    """Whether the service refused a request for its size alone: a 413 (its body over the
+    limit), or a 422 whose errors (`service.client.ServiceError.errors`) are all of the
+    request itself being too long (`too_long` at the body or its list of transitions or
+    states: the service's MAX_TRANSITIONS_PER_BATCH or MAX_BATCH), not of an item in it."""
     status, errors = getattr(e, "status", None), getattr(e, "errors", None)
     if status == 413:
         return True
