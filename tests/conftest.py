@@ -4,23 +4,46 @@ from __future__ import annotations
 
 import gc
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
-import torch
-from fastapi.testclient import TestClient
 
 from service import ENV_PREFIX, env_name
-from service.app import create_app
 from service.preloader import Preloader
-from service.settings import Settings
-from service.testing import WRITE_TOKEN, make_checkpoint
 
-# The networks under test are tiny: intra-op threads only add contention (on a busy
-# 2-core machine a training step is several times slower with 2 threads than with 1).
-torch.set_num_threads(1)
+if TYPE_CHECKING:
+    from fastapi.testclient import TestClient
+
+# torch, fastapi and the service's app are imported where a fixture needs them, not here:
+# with xdist the controlling process loads this file too, runs no test, and would import
+# them (seconds of CPU) before it starts the workers. The workers import them anyway, in
+# the test modules they collect.
+
+# No cyclic collection while the test modules are collected: asserts rewritten into
+# thousands of short-lived AST nodes, on a heap that holds torch, set off repeated full
+# collections that find next to nothing (that garbage has no cycles and is freed as it
+# goes). The collector is on again before any test runs (and `gc_state_restored` checks
+# every test against that state).
+gc.disable()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_collection(session: pytest.Session) -> Generator[None, object, object]:
+    try:
+        return (yield)
+    finally:
+        gc.enable()
+
+
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread() -> None:
+    """The networks under test are tiny: intra-op threads only add contention (on a busy
+    2-core machine a training step is several times slower with 2 threads than with 1)."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -103,6 +126,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A random-weight pendulum checkpoint with a replay core and a stand-in passed
     calibration record, so that it serves its threshold -0.8 (a module may define its own;
     one without a record would serve every action blocked: `Checkpoint.vouches`)."""
+    from service.testing import make_checkpoint
+
     path = tmp_path_factory.mktemp("ck") / "base.safetensors"
     make_checkpoint(path, seed=0, vouched=True)
     return path
@@ -116,6 +141,12 @@ def make_client(checkpoint: Path, tmp_path: Path) -> Iterator[Callable[..., Test
     collection of the suite's heap costs more than the rest of an app's start, and
     the tests of `service.gc_policy` (and every real server the suite starts) run it.
     """
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+    from service.testing import WRITE_TOKEN
+
     clients: list[TestClient] = []
 
     def make(**overrides: Any) -> TestClient:
