@@ -37,6 +37,16 @@ def pytest_collection(session: pytest.Session) -> Generator[None, object, object
         gc.enable()
 
 
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The run is over: freeze the heap, so that the interpreter's exit does not walk it.
+
+    Its finalization collects the whole heap (torch, the test modules, every fixture
+    still referenced), and xdist's controller waits for each worker to have exited.
+    Frozen objects are still freed as their modules are cleared; only cycles among
+    them are left to the process's end."""
+    gc.freeze()
+
+
 @pytest.fixture(autouse=True, scope="session")
 def one_torch_thread() -> None:
     """The networks under test are tiny: intra-op threads only add contention (on a busy
