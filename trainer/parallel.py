@@ -14,6 +14,7 @@ same configuration, member list and number of workers.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import os
 import subprocess
@@ -257,4 +258,10 @@ def _worker(folder: Path) -> None:
 
 
 if __name__ == "__main__":
-    _worker(Path(sys.argv[1]))
+    try:
+        _worker(Path(sys.argv[1]))
+    finally:
+        # Its files are written (or it failed): the parent waits for this process to end
+        # before it reads them, and an interpreter's exit collects the whole heap, which
+        # with torch imported is most of a second. Frozen, the heap is only freed.
+        gc.freeze()
