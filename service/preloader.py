@@ -247,7 +247,10 @@ def main() -> None:
     from service.threads import set_env_defaults
 
     set_env_defaults()  # as `python -m service` does, before numpy and torch
-    # What every server imports before it answers: paid here once.
+    # What every server imports before it answers: paid here once. No cyclic collection
+    # meanwhile: the imports' heap is collected once and frozen right after, so the full
+    # collections they would set off on the way find nothing that this one does not.
+    gc.disable()
     import uvicorn.protocols.http.httptools_impl  # noqa: F401
 
     import service.app  # noqa: F401
@@ -258,6 +261,7 @@ def main() -> None:
     # server built, and the inherited pages stay shared instead of being touched.
     gc.collect()
     gc.freeze()
+    gc.enable()  # before the first fork: each server starts with the collector on
 
     children: set[int] = set()
     wake_r, wake_w = os.pipe()
