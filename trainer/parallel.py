@@ -3,7 +3,7 @@
 Inside a process, all members are one batched computation (trainer/loop.py).
 A 2-core machine runs two such batches side by side: the members are dealt
 round-robin over the workers (so each holds a mix of variants and seeds),
-each worker is a fresh `python -m trainer.parallel` process with a single
+each worker is a fresh Python process (`worker_main`) with a single
 torch thread, and results come back as files (JSON for records, safetensors
 for weights and replay cores): no pickle crosses the process boundary.
 
@@ -179,7 +179,7 @@ def train_parallel(
                 env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
                 with open(folder / "stderr.txt", "wb") as err:  # a file: a full pipe would block
                     procs.append(subprocess.Popen(
-                        [sys.executable, "-m", "trainer.parallel", str(folder)], env=env,
+                        [sys.executable, "-c", _WORKER_MAIN, str(folder)], env=env,
                         stdout=subprocess.DEVNULL, stderr=err,
                     ))
             # Until all are done, or one failed: the others' work is then of no use.
@@ -257,11 +257,26 @@ def _worker(folder: Path) -> None:
     save_result(result, folder)
 
 
-if __name__ == "__main__":
+_WORKER_MAIN = "import gc; gc.disable(); from trainer.parallel import worker_main; worker_main()"
+"""A worker's command line (`python -c` this, then its folder): the collector is off while
+torch and the trainer are imported (`worker_main`)."""
+
+
+def worker_main() -> None:
+    """A training worker's process: `_worker` on the folder given as its one argument.
+
+    `train_parallel` starts it with the cyclic collector off (`_WORKER_MAIN`): importing
+    torch and the trainer sets off full collections of a growing heap that find next to
+    nothing. It is on again for the training. At the end the heap is frozen: the parent
+    waits for this process to end before it reads its files, and an interpreter's exit
+    collects the whole heap, which with torch imported is most of a second. Frozen, the
+    heap is only freed."""
+    gc.enable()
     try:
         _worker(Path(sys.argv[1]))
     finally:
-        # Its files are written (or it failed): the parent waits for this process to end
-        # before it reads them, and an interpreter's exit collects the whole heap, which
-        # with torch imported is most of a second. Frozen, the heap is only freed.
         gc.freeze()
+
+
+if __name__ == "__main__":  # `python -m trainer.parallel FOLDER` runs one worker by hand
+    worker_main()
