@@ -659,6 +659,7 @@ class StreamClient:
         from websockets.sync.client import connect
 
         url, timeout = self.url, self.timeout if timeout is None else timeout
+        self._refuse_if_shut()  # a call that waited for its turn while close() ran
         try:
             # Entered by hand: newer websockets releases want connect() as a context manager.
             # A closing handshake waits at most CLOSE_TIMEOUT_S (a hung peer would hold the
@@ -682,6 +683,13 @@ class StreamClient:
             raise ServiceUnreachable(f"the stream at {url} did not open: "
                                      f"{type(e).__name__}: {e}") from e
         self._connection, self._broken = connection, None
+        if self._shut:  # close() ran while it opened: it found nothing to close
+            self._drop()
+            self._refuse_if_shut()
+
+    def _refuse_if_shut(self) -> None:
+        if self._shut:
+            raise RuntimeError(f"the stream to {self.url} was closed (close())")
 
     def __enter__(self) -> StreamClient:
         return self
@@ -707,8 +715,7 @@ class StreamClient:
         stream again, sending and the reply; the next call opens it again)."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
-        if self._shut:
-            raise RuntimeError(f"the stream to {self.url} was closed (close())")
+        self._refuse_if_shut()
         deadline = time.monotonic() + self.timeout
         with _turn(self._lock, deadline, self.timeout, f"the stream at {self.url}"):
             return self._call(kind, doc, deadline)

@@ -682,3 +682,67 @@ def test_threads_that_share_a_stream_take_turns(service: ServerProcess) -> None:
         # Each answer is its own state's: the same state asked alone gets the same values.
         for state, safety in list(answers.values())[::10]:
             assert stream.mask(state, "Upright").safety == safety
+
+
+def test_a_call_waiting_for_its_turn_when_the_stream_is_closed_does_not_open_it_again(
+        ) -> None:
+    # close() "for good": a second thread's call that waited for its turn while the stream
+    # was closed under the first opened it again after the close (and got an answer on a
+    # connection nothing closes), as the check of close() came before the turn.
+    from websockets.sync.server import serve
+
+    from service.client import StreamClient
+
+    first_in, release = threading.Event(), threading.Event()
+    opened: list[object] = []
+
+    def handler(ws: object) -> None:
+        opened.append(ws)
+        for raw in ws:  # type: ignore[attr-defined]
+            first_in.set()
+            release.wait(10)
+            try:
+                ws.send(json.dumps({"id": json.loads(raw)["id"], "type": "ok"}))  # type: ignore[attr-defined]
+            except Exception:
+                return
+
+    class Watched:
+        """The stream's lock, saying when a second call has come to wait for its turn."""
+
+        def __init__(self, lock: threading.Lock) -> None:
+            self.lock, self.waiting = lock, threading.Event()
+
+        def acquire(self, timeout: float) -> bool:
+            if self.lock.locked():
+                self.waiting.set()
+            return self.lock.acquire(timeout=timeout)
+
+        def release(self) -> None:
+            self.lock.release()
+
+    got: dict[str, object] = {}
+
+    def ask(name: str) -> None:
+        try:
+            got[name] = stream.call("x", {})
+        except Exception as e:
+            got[name] = e
+
+    with serve(handler, "127.0.0.1", 0) as server:
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        stream = StreamClient(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout=5)
+        lock = stream._lock = Watched(stream._lock)  # type: ignore[assignment]
+        first = threading.Thread(target=ask, args=("first",))
+        first.start()
+        assert first_in.wait(5)
+        second = threading.Thread(target=ask, args=("second",))
+        second.start()
+        assert lock.waiting.wait(5)
+        stream.close()
+        release.set()
+        first.join(5)
+        second.join(5)
+        assert isinstance(got["first"], ServiceUnreachable), got
+        assert isinstance(got["second"], RuntimeError) and "close()" in str(got["second"]), got
+        assert len(opened) == 1 and stream._connection is None
+        server.shutdown()
