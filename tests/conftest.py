@@ -37,6 +37,13 @@ def pytest_collection(session: pytest.Session) -> Generator[None, object, object
         gc.enable()
 
 
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """The collector on again also where this file was imported during the collection (not
+    an initial conftest: pytest run from above the project), after the hook above was
+    called; where it ran first (xdist's controller collects nothing), that hook does it."""
+    gc.enable()
+
+
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The run is over: freeze the heap, so that the interpreter's exit does not walk it.
 
