@@ -13,9 +13,9 @@ FROM python:3.11-slim
 # (several GB); the extra index serves the same version as a CPU-only build
 # (2.13.0+cpu), which pip prefers because it sorts after 2.13.0. Building
 # with `--build-arg PIP_EXTRA_INDEX_URL=` takes torch from wherever pip is
-# configured instead (a mirror, a wheel cache). The extra index is torch's
-# alone: the package's own requirements come from pip's configured index
-# only, so that no other index can offer a build of them.
+# configured instead (a mirror, a wheel cache). The extra index is for the
+# torch step alone (torch's own dependencies may come from it too): the
+# package's other requirements come from pip's configured index only.
 ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
