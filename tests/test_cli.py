@@ -549,6 +549,74 @@ def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_f
         assert not out.exists()
 
 
+class _Creep:
+    """A 1-D rail: "creep" moves x by 0.5, "jump" by 1; x >= 1 falls (one step)."""
+
+    max_steps = 1
+
+    def __init__(self, spec: object) -> None:
+        self.spec = spec
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(0.0, 1.0, (n, 1))
+
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
+        return states + np.where(actions == 1, 1.0, 0.5)[:, None]
+
+
+class _Constant:
+    """A stand-in estimator: Q(creep) = 0.5 and Q(jump) = 0.2 everywhere."""
+
+    margin = 0.0
+
+    def __init__(self, spec: object) -> None:
+        self.spec = spec
+
+    def with_margin(self, margin: float, threshold: float | None = None) -> _Constant:
+        return self
+
+    def query(self, states: np.ndarray, location: object, threshold: float) -> object:
+        from trainer.estimator import answer
+
+        q = np.tile(np.array([0.5, 0.2], dtype=np.float32), (len(states), 1))
+        return answer(q, threshold, q=q)
+
+
+def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_actions(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # The hint read the fewest-falls candidate's run alone: its falls all took the fallback,
+    # so it said "which no more blocking candidate changes", although the other candidate's
+    # falls came through an action the mask allowed (a hostile test's rover, 2026-12-24).
+    from trainer.cli import _print_calibration
+    from trainer.closed_loop import CalibrationRule, calibrate
+    from trainer.system import SystemSpec
+
+    spec = SystemSpec.model_validate({
+        "name": "creep", "env_id": "CreepTest-v0",
+        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
+        "actions": ["creep", "jump"],
+        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
+                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
+                    "transitions": [{"source": "Normal", "target": "Crashed",
+                                     "guard": "x >= 1"}]}})
+    # tau 0: the edge controller jumps, every episode falls through an allowed action;
+    # tau 0.9: every action blocked, the fallback creeps, those from x >= 0.5 fall.
+    cal = calibrate(_Constant(spec), _Creep(spec), None,  # type: ignore[arg-type]
+                    CalibrationRule(candidates=(0.0, 0.9), margins=(0.0,), episodes=40))
+    assert not cal.passed and cal.report.threshold == 0.9
+    _print_calibration(cal)
+    text = capsys.readouterr().out
+    assert "there, every fall took the fallback" in text, text
+    assert "no more blocking candidate changes" not in text, text
+    assert "at 1 of the 2 candidates, though, a fall came through an action the mask " \
+           "allowed" in text, text
+    allowed, blocked = cal.tried  # the record says it per candidate (a table column)
+    assert allowed["fallback_falls"] == 0 and allowed["falls"] == ">= 40"
+    assert blocked["falls"] == f">= {blocked['fallback_falls']}" != ">= 0"
+    assert "fallback_falls" in text.splitlines()[1], text
+
+
 def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import builtins

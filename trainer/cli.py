@@ -78,6 +78,11 @@ OUTSIDE_HINT = ("beyond the range it was trained on, or the system's domain: eve
                 "never saw; `evaluate` prints the trained range")
 
 
+def _falls_of(tried: dict[str, Any]) -> int:
+    """The falls of a candidate's row in `Calibration.tried` (a failed one's: ">= n")."""
+    return int(str(tried["falls"]).removeprefix(">= "))
+
+
 def _print_calibration(cal: Calibration) -> None:
     print(f"calibration ({cal.rule.to_json()['rule']}; {cal.rule.episodes} episodes per "
           "controller and start set):")
@@ -152,10 +157,20 @@ def _print_calibration(cal: Calibration) -> None:
               f"falls came at margin {rep.margin:g} and tau {rep.threshold:g} (the check stops "
               f"at a run's first fall)")
         if falls and by_fallback == falls:
+            # That run alone says nothing of the others: each stops at its first fall, and
+            # a more blocking candidate's episodes go elsewhere and may fall otherwise.
+            through = sum(_falls_of(t) > t["fallback_falls"] for t in rolled
+                          if t.get("fallback_falls") is not None)
             print("there, every fall took the fallback (every action blocked), the network's "
-                  "least unsafe action, which no more blocking candidate changes: train "
-                  "longer or more widely, so that the network learns which action keeps those "
-                  "states up")
+                  "least unsafe action, which a more blocking candidate takes at those "
+                  "states too"
+                  + (f"; at {through} of the {len(rolled)} candidates, though, a fall came "
+                     "through an action the mask allowed (falls beyond fallback_falls above): "
+                     "the network also rates actions that fall as safe. Train longer or more "
+                     "widely, so that it learns which actions fall and which keep those "
+                     "states up" if through else
+                     ", and so did every fall of every candidate: train longer or more "
+                     "widely, so that the network learns which action keeps those states up"))
         else:
             print(f"there, {falls - by_fallback} of {falls} falls came through an action the "
                   "mask allowed: train longer or more widely, or try more blocking "

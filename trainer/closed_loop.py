@@ -818,8 +818,10 @@ class Calibration:
     report: ClosedLoopReport
     """The closed-loop report at the served candidate (or at the best failing one)."""
     tried: list[dict[str, Any]]
-    """Per candidate tried: margin, tau, leak rate, over-blocking, falls, and the leaks
-    that are the fallback's (`BoundarySafety.n_fallback_leaks`)."""
+    """Per candidate tried: margin, tau, leak rate, over-blocking, falls, the leaks
+    that are the fallback's (`BoundarySafety.n_fallback_leaks`) and the falls that are
+    (`RolloutStats.fallback_falls`; None where the candidate leaked and was not rolled
+    out)."""
     rule: CalibrationRule
     unshielded: RolloutStats | None = None
     """Without a truth: the random controller with nothing blocked from the same starts
@@ -900,7 +902,7 @@ def calibrate(
             if b is not None and b.n_leaks:
                 tried.append({"margin": margin, "threshold": tau, "leak_rate": b.leak_rate,
                               "over_blocking": b.over_blocking, "falls": None,
-                              "fallback_leaks": b.n_fallback_leaks})
+                              "fallback_leaks": b.n_fallback_leaks, "fallback_falls": None})
         order = sorted((o for o in order if o[2] is not None and not o[2].n_leaks),
                        key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
     best: tuple[ClosedLoopReport, float] | None = None
@@ -914,7 +916,11 @@ def calibrate(
                       else rep.boundary.over_blocking,
                       "falls": rep.falls,
                       "fallback_leaks": None if rep.boundary is None
-                      else rep.boundary.n_fallback_leaks})
+                      else rep.boundary.n_fallback_leaks,
+                      # Of `falls`, those whose falling step took the fallback (every
+                      # action blocked); the rest came through an action the mask allowed.
+                      "fallback_falls": sum(r.fallback_falls for by in rep.rollouts.values()
+                                            for r in by.values())})
         if rep.safe:
             return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule,
                                unshielded=unshielded)
