@@ -617,6 +617,26 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     assert "fallback_falls" in text.splitlines()[1], text
 
 
+def test_a_failed_training_calibration_says_how_many_falls_it_learned_from(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # "Train longer" was the only advice, yet a controller that learned to stay up under
+    # the training mask stops falling, and the estimator learns only from falls: a hostile
+    # test's rover (2026-12-24) had 26 in 800 episodes and never calibrated.
+    import re
+
+    out = tmp_path / "few.safetensors"
+    assert cli.main(["train", "--episodes", "2", "--quiet", "--calibration-episodes", "1",
+                     "--candidates", "-1", "--margins", "0", "--out", str(out)]) == 2
+    text = capsys.readouterr().out
+    violations = re.search(r"violation episodes: (\d+) / 2", text)
+    said = re.search(r"the estimator learns the unsafe set only from its training's falls: "
+                     r"(\d+) in 2 episodes, (\d+) of them in the last 1\. Once they stop, "
+                     r"more episodes of this training add none", text)
+    assert violations and said, text
+    assert said[1] == violations[1] and int(said[2]) <= int(said[1])
+    assert "a -1 also reaches only a few steps back" not in text  # two actions: the snap
+
+
 def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import builtins

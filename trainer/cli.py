@@ -286,6 +286,8 @@ def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
         _print_calibration(cal)
         calibration = cal.to_json(training_threshold=cfg.mask_threshold)
         served, margin = cal.served(cfg.mask_threshold, margin)
+        if not cal.passed and not cal.cannot_judge:
+            _print_falls_learned_from(result)
         if not cal.passed:
             print(f"the checkpoint blocks every action (threshold {served}) and records the "
                   "failed calibration: train longer, or calibrate it again with other --candidates "
@@ -299,6 +301,24 @@ def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
                            params=cfg.pendulum, loaded=system)
     metrics = checkpoint_metrics(est, report, cfg.mask_threshold, basic, system, cfg.pendulum)
     return served, margin, metrics, calibration
+
+
+def _print_falls_learned_from(result: TrainResult) -> None:
+    """After a failed calibration: how many falls the estimator had to learn from, and when.
+    A controller that learned to stay up under the training mask stops falling, so more
+    episodes of the same training add no -1 signal (docs/SYSTEMS.md)."""
+    records = result.member_records(0)
+    half = len(records) // 2
+    late = sum(r.violated for r in records[half:])
+    print(f"the estimator learns the unsafe set only from its training's falls: "
+          f"{sum(r.violated for r in records)} in {len(records)} episodes, {late} of them in "
+          f"the last {len(records) - half}. Once they stop, more episodes of this training "
+          "add none: start the env's episodes across the region the controllers reach, near "
+          "its failures too, and keep exploring (--set eps_end=...)"
+          + (f". With {result.spec.n_actions} actions (no snap), a -1 also reaches only a "
+             "few steps back: where failure is certain long before it happens, say so in "
+             "the monitor" if result.spec.n_actions > 2 else "")
+          + "; docs/SYSTEMS.md, \"When calibration keeps failing\"")
 
 
 def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
