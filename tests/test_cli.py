@@ -539,7 +539,7 @@ def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_f
     assert cli.main(["init", "--system", "cartpole", "--out", str(ck)]) == 0
     capsys.readouterr()
     out = tmp_path / "never.safetensors"
-    for tau, said in (("1", "every fall took the fallback (every action blocked)"),
+    for tau, said in (("1", "every fall's last step took the fallback (every action blocked)"),
                       ("-1", "falls came through an action the mask allowed")):
         assert cli.main(["calibrate", str(ck), "--out", str(out), "--candidates", tau,
                          "--margins", "0", "--calibration-episodes", "3"]) == 2
@@ -607,7 +607,7 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     assert not cal.passed and cal.report.threshold == 0.9
     _print_calibration(cal)
     text = capsys.readouterr().out
-    assert "there, every fall took the fallback" in text, text
+    assert "there, every fall's last step took the fallback" in text, text
     assert "no more blocking candidate changes" not in text, text
     assert "at 1 of the 2 candidates, though, a fall came through an action the mask " \
            "allowed" in text, text
@@ -615,6 +615,63 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     assert allowed["fallback_falls"] == 0 and allowed["falls"] == ">= 40"
     assert blocked["falls"] == f">= {blocked['fallback_falls']}" != ">= 0"
     assert "fallback_falls" in text.splitlines()[1], text
+
+
+class _Corridor:
+    """A 1-D rail where creep adds 0.25 and jump 0.5: from x >= 1 nothing stops short of 2,
+    where it falls. Episodes start at 0.8."""
+
+    max_steps = 8
+
+    def __init__(self, spec: object) -> None:
+        self.spec = spec
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return np.full((n, 1), 0.8)
+
+    def step(self, states: np.ndarray, actions: np.ndarray,
+             rows: np.ndarray | None = None) -> np.ndarray:
+        return states + np.where(actions == 1, 0.5, 0.25)[:, None]
+
+
+class _LateToBlock(_Constant):
+    """Q = 1 for both actions below x = 1, -1 from there: it blocks only once all is lost."""
+
+    def query(self, states: np.ndarray, location: object, threshold: float) -> object:
+        from trainer.estimator import answer
+
+        q = np.where(np.asarray(states)[:, :1] < 1.0, 1.0, -1.0).astype(np.float32)
+        q = np.repeat(q, 2, axis=1)
+        return answer(q, threshold, q=q)
+
+
+def test_a_fall_through_the_fallback_at_a_lost_state_is_not_blamed_on_the_fallback(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A fall's last step taking the fallback says the network blocked everything there,
+    # not that a better ranked action would have kept the state up: the hostile test's
+    # rover entered its hidden unsafe set through allowed actions (served 0.997) 2 to 16
+    # steps before each such fall, and was told to train "so that the network learns
+    # which action keeps those states up".
+    from trainer.cli import _print_calibration
+    from trainer.closed_loop import CalibrationRule, calibrate
+    from trainer.system import SystemSpec
+
+    spec = SystemSpec.model_validate({
+        "name": "corridor", "env_id": "CorridorTest-v0",
+        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
+        "actions": ["creep", "jump"],
+        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
+                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
+                    "transitions": [{"source": "Normal", "target": "Crashed",
+                                     "guard": "x >= 2"}]}})
+    cal = calibrate(_LateToBlock(spec), _Corridor(spec), None,  # type: ignore[arg-type]
+                    CalibrationRule(candidates=(0.5,), margins=(0.0,), episodes=10))
+    (only,) = cal.tried
+    assert only["falls"] == ">= 10" and only["fallback_falls"] == 10  # all at the last step
+    _print_calibration(cal)
+    text = capsys.readouterr().out
+    assert "which action keeps those states up" not in text, text
+    assert "or those states were lost already" in text, text
 
 
 def test_a_failed_training_calibration_says_how_many_falls_it_learned_from(

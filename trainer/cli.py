@@ -161,16 +161,19 @@ def _print_calibration(cal: Calibration) -> None:
             # a more blocking candidate's episodes go elsewhere and may fall otherwise.
             through = sum(_falls_of(t) > t["fallback_falls"] for t in rolled
                           if t.get("fallback_falls") is not None)
-            print("there, every fall took the fallback (every action blocked), the network's "
-                  "least unsafe action, which a more blocking candidate takes at those "
-                  "states too"
+            # A fallback at the last step does not say the state could be kept up: the
+            # episode may have been lost steps before, through an action the mask allowed.
+            print("there, every fall's last step took the fallback (every action blocked), the "
+                  "network's least unsafe action, which a more blocking candidate takes at "
+                  "those states too. Either the network ranks their actions wrongly, or those "
+                  "states were lost already (hidden unsafe, reached through an action the mask "
+                  "allowed steps before), which no fallback saves"
                   + (f"; at {through} of the {len(rolled)} candidates, though, a fall came "
-                     "through an action the mask allowed (falls beyond fallback_falls above): "
-                     "the network also rates actions that fall as safe. Train longer or more "
-                     "widely, so that it learns which actions fall and which keep those "
-                     "states up" if through else
-                     ", and so did every fall of every candidate: train longer or more "
-                     "widely, so that the network learns which action keeps those states up"))
+                     "through an action the mask allowed (falls beyond fallback_falls above)"
+                     if through else "; so did every fall of every candidate")
+                  + ". Train longer or more widely, so that the network learns which actions "
+                  "lead to falls, however many steps later (docs/SYSTEMS.md, \"When "
+                  "calibration keeps failing\")")
         else:
             print(f"there, {falls - by_fallback} of {falls} falls came through an action the "
                   "mask allowed: train longer or more widely, or try more blocking "

@@ -512,8 +512,10 @@ class RolloutStats:
     all_blocked_steps: int
     """Steps on which every action was blocked and the fallback was taken."""
     fallback_falls: int = 0
-    """Of `falls`, those whose falling step took the fallback (every action blocked): a more
-    blocking mask cannot prevent them, only a network that ranks the actions better."""
+    """Of `falls`, those whose falling step took the fallback (every action blocked). There a
+    more blocking mask blocks every action too and takes the same one; but the state may
+    have been lost already (hidden unsafe, entered steps before through an action the mask
+    allowed), where no action helps: without a truth, nothing here tells the two apart."""
     outside_falls: int = 0
     """Of `fallback_falls`, those from a state answered out of the served domain (beyond the
     range the network was trained on, say): the episode had left what it learned."""
