@@ -328,6 +328,14 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["experiment", "--seeds", "0", "--quick", "--system", "tank",
       "--no-figures", "--no-progress", "--out", "{tmp}/x"],
      "seeds must be a whole number >= 1, got 0"),
+    # A snap for a system of three actions, which trains with the paper's target whatever
+    # it says: before, it was taken without a word and recorded in the checkpoint's config.
+    (["train", "--system", "tank", "--set", "est_snap=-0.9", "--episodes", "1",
+      "--no-calibrate", "--out", "{tmp}/t.st"],
+     "--set est_snap=-0.9: the snap applies to systems of two actions only; with 3"),
+    (["experiment", "--system", "tank", "--set", "est_snap=-0.5", "--quick", "--no-figures",
+      "--no-progress", "--out", "{tmp}/x"],
+     "--set est_snap=-0.5: the snap applies to systems of two actions only; with 3"),
     # An episode length or step budget no run can use, and one the pendulum would ignore.
     (["train", "--system", "tank", "--set", "max_steps=0", "--episodes", "1",
       "--no-calibrate", "--out", "{tmp}/t.st"],

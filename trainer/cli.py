@@ -200,7 +200,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     # Networks this small train fastest on one thread, and one thread keeps runs bit-identical.
     torch.set_num_threads(1)
-    from trainer.loop import apply_overrides, refuse_pendulum_flags
+    from trainer.loop import apply_overrides, refuse_pendulum_flags, refuse_snap_without_effect
 
     base = apply_overrides(TrainConfig(), args.overrides)
     # A flag given beats `--set`; one not given leaves the field as `--set` made it.
@@ -224,6 +224,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             flag for flag, value in (("--start-range", args.start_range),
                                      ("--start-omega-range", args.start_omega_range))
             if value is not None])
+        refuse_snap_without_effect(system.spec.n_actions, args.overrides)
     with progress_bar(cfg.episodes, f"train {args.variant} seed {cfg.seed}",
                       not args.quiet) as update:
         result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system)

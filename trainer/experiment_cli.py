@@ -22,6 +22,7 @@ from trainer.loop import (
     apply_overrides,
     refuse_episode_length,
     refuse_pendulum_flags,
+    refuse_snap_without_effect,
 )
 from trainer.parallel import WorkerFailed
 from trainer.registry import is_the_pendulum, load_system
@@ -131,6 +132,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[ExperimentConfig, TrainC
         pendulum = is_the_pendulum(loaded.spec)
         if not pendulum:
             refuse_pendulum_flags(loaded.spec.name, args.overrides)
+            refuse_snap_without_effect(loaded.spec.n_actions, args.overrides)
     cfg = replace(cfg, **{k: v for k, v in explicit.items() if v is not None})
     for path, flag in ((cfg.out, "--out"), (cfg.docs, "--docs")):
         problem = None if path is None else output_problem(path, flag, folder=True)

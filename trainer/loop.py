@@ -671,6 +671,19 @@ def refuse_pendulum_flags(system: str, overrides: Sequence[str],
                          f"{system} has its own env and starts")
 
 
+def refuse_snap_without_effect(n_actions: int, overrides: Sequence[str]) -> None:
+    """ValueError when `--set est_snap=...` (a value, not none) is given for a system of
+    more than two actions: there the paper's target applies whatever the snap says
+    (`trainer.estimator.rule_for`), and the setting would be ignored without a word."""
+    given = [o for o in overrides if o.partition("=")[0].strip() == "est_snap"
+             and _apply_override(TrainConfig(), o).est_snap is not None]
+    if given and n_actions > 2:
+        raise ValueError(f"--set {given[-1]}: the snap applies to systems of two actions "
+                         f"only; with {n_actions} it would read a value eq. 11 takes at "
+                         "viable states as -1, so they train with the paper's target "
+                         "(trainer.estimator.rule_for)")
+
+
 def apply_overrides(cfg: TrainConfig, items: Sequence[str]) -> TrainConfig:
     """`--set KEY=VALUE` (repeatable; `pendulum.dt=0.05` for the environment) on a TrainConfig."""
     for item in items:
