@@ -665,9 +665,9 @@ class StreamClient:
             # A closing handshake waits at most CLOSE_TIMEOUT_S (a hung peer would hold the
             # next call for websockets' default 10 s while the stream is opened afresh).
             # No cap of its own on a reply's size (websockets' default is 1 MiB): the service
-            # bounds its answers (MAX_BATCH states), as the HTTP client trusts it to, and a
-            # masks answer of 4096 states at 10 actions, out of domain (1.1 MB), which the
-            # HTTP client read, closed the stream (1009) at every ask.
+            # bounds its answers (MAX_BATCH states), as the HTTP client trusts it to; a masks
+            # answer within that bound (many actions, out of domain with its reasons) can be
+            # larger, and closed the stream (1009) at every ask that HTTP answered.
             connection = connect(url, additional_headers=self._headers, open_timeout=timeout,
                                  close_timeout=min(timeout, CLOSE_TIMEOUT_S), max_size=None)
             self._ws = connection.__enter__()
