@@ -29,5 +29,5 @@ def access_problem(path: Path, mode: int, data_dir: Path) -> str | None:
     fix = f"chown -R {euid} {data_dir}" if euid is not None else "the files' permissions"
     verb = "write" if mode & os.W_OK else "read"
     return (f"{path}: {who} cannot {verb} it (owner uid {st.st_uid}, "
-            f"{stat.filemode(st.st_mode)}): every file of the data dir must be writable by "
-            f"the service's user ({fix})")
+            f"{stat.filemode(st.st_mode)}): the data dir and every file in it must be "
+            f"writable by the service's user ({fix})")

@@ -726,7 +726,11 @@ class TransitionLog:
         the service started, its write probe failed ("attempt to write a readonly
         database"), and it stayed not ready for good. Files another user made (a container
         run as root before, a restore, `chown` of the folder alone) are refused at the start,
-        naming the file and both users, as is a lock file of theirs."""
+        naming the file and both users, as is a lock file of theirs, and a data dir of
+        theirs whose files are the service's (`chown` of the files alone): SQLite makes its
+        -wal and -shm there, and the log's record is replaced by a rename in it."""
+        if (problem := access_problem(self.directory, os.W_OK | os.X_OK, self.directory)):
+            raise LogError(problem)
         rw = os.R_OK | os.W_OK
         needs = [(LOCK_NAME, rw), (DB_NAME, rw), (f"{DB_NAME}-wal", rw),
                  (f"{DB_NAME}-shm", rw), (f"{DB_NAME}-journal", rw),

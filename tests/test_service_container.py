@@ -173,6 +173,38 @@ def test_a_log_whose_files_the_service_cannot_write_refuses_the_start() -> None:
         shutil.rmtree(top)
 
 
+def test_a_data_dir_the_service_cannot_write_refuses_the_start_naming_it() -> None:
+    # The files are the service's, the folder not (`chown` of the files alone, a mount point
+    # another user owns). Before, the check of the files passed and SQLite, which makes the
+    # log's -wal and -shm in the folder, refused with "cannot open the transition log
+    # (attempt to write a readonly database)", naming neither the folder, the user nor a fix.
+    from service.transition_log import Layout, LogError, TransitionLog
+    from trainer.system import pendulum_spec
+
+    layout = Layout.of(pendulum_spec())
+    top = Path(tempfile.mkdtemp(prefix="se-uid-"))  # /tmp: a path another user can walk
+    data = top / "data"
+    try:
+        top.chmod(0o755)
+        first = TransitionLog(data, layout)  # a clean stop: SQLite removed its -wal and -shm
+        first.open()
+        first.close()
+        if os.geteuid() != 0:
+            data.chmod(0o555)
+            with pytest.raises(LogError, match=rf"{data}: this process .* cannot write it "
+                                               r".*chown -R"):
+                TransitionLog(data, layout).open()
+            return
+        for f in data.iterdir():
+            os.chown(f, SERVICE_UID, SERVICE_UID)
+        data.chmod(0o755)  # root's folder
+        said = _open_as(SERVICE_UID, data, layout)
+        assert said.startswith(f"{data}: this process (uid {SERVICE_UID}) cannot write it "
+                               "(owner uid 0") and f"chown -R {SERVICE_UID} {data}" in said, said
+    finally:
+        data.chmod(0o755)
+        shutil.rmtree(top)
+
 def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> str:
     """What TransitionLog(data).open() refuses with (LogError) in a child run as `uid`
     (`real_root`: as its effective uid alone, its real uid still root's)."""
