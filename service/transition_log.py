@@ -754,9 +754,19 @@ class TransitionLog:
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         version = meta.get("schema_version")
-        if version is not None and int(version) not in (*OLD_VERSIONS, SCHEMA_VERSION):
-            raise LogError(f"{self.path}: log schema version {version} is not supported "
-                           f"(this service writes version {SCHEMA_VERSION})")
+        if version is not None and (not str(version).isdigit() or int(version) not in (
+                *OLD_VERSIONS, SCHEMA_VERSION)):
+            # Said with what to do: a newer service migrated the log (versions only go up),
+            # and this one is its rollback, which must not misread or rewrite it.
+            newer = str(version).isdigit() and int(version) > SCHEMA_VERSION
+            raise LogError(
+                f"{self.path}: log schema version {str(version)[:20]!r} is not supported "
+                f"(this service reads versions {', '.join(map(str, OLD_VERSIONS))} and "
+                f"{SCHEMA_VERSION}): "
+                + ("a newer service wrote it; run that version or a newer one on this data "
+                   "dir, or restore the data dir backed up before the upgrade" if newer else
+                   "the file is not a log this service wrote; restore the data dir from a "
+                   "backup or move it aside"))
         columns = {row[1] for row in conn.execute("PRAGMA table_info(quarantine)")}
         missing = [(c, t) for c, t in _ADDED_COLUMNS if c not in columns]
         if missing or (version is not None and int(version) != SCHEMA_VERSION):

@@ -72,6 +72,30 @@ def _as_left_by(path: Path, version: int) -> None:
         db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
 
 
+@pytest.mark.parametrize("version", [str(SCHEMA_VERSION + 1), "0", "3x"])
+def test_a_log_of_a_schema_it_does_not_know_is_refused_saying_what_to_do(
+        tmp_path: Path, version: str) -> None:
+    # The rollback of an upgrade: a newer service migrated the log. Before, the refusal said
+    # "log schema version 4 is not supported (this service writes version 3)", nothing of
+    # what to do, and a version that is not a number ended the start with int()'s traceback.
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.append_sync(batch(3))
+    tl.close()
+    with sqlite3.connect(tl.path) as db:
+        db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (version,))
+    fix = ("a newer service wrote it; run that version or a newer one on this data dir, or "
+           "restore the data dir backed up before the upgrade" if version.isdigit() and
+           int(version) > SCHEMA_VERSION else "restore the data dir from a backup")
+    with pytest.raises(LogError, match=rf"log schema version '{version}' is not supported "
+                                       rf"\(this service reads versions 1, 2 and 3\): .*"
+                                       rf"{fix}"):
+        TransitionLog(tmp_path, LAYOUT).open()
+    with sqlite3.connect(tl.path) as db:  # left as it was found
+        assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'"
+                          ).fetchone()[0] == version
+        assert db.execute("SELECT count(*) FROM transitions").fetchone()[0] == 3
+
 def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) -> None:
     # Schema 1 had no scope: such a log opens as version 2, its records holding for every
     # model, as they did; new records may hold for one domain only.
