@@ -316,9 +316,17 @@ def test_tampered_provenance_is_a_checksum_mismatch(saved: Path) -> None:
     refused(saved, "checksum mismatch")
 
 
-def test_other_format_version_is_refused(saved: Path) -> None:
-    rewrite_meta(saved, lambda doc: doc.update(format_version=FORMAT_VERSION + 1))
-    refused(saved, f"format_version {FORMAT_VERSION + 1}", "not supported")
+@pytest.mark.parametrize(("version", "says"), [
+    (FORMAT_VERSION + 1, "a newer release wrote it; load it with that release or a newer one"),
+    (0, "no release wrote this version"),
+    ("1", "no release wrote this version"),  # a string is no version, even "1"
+])
+def test_other_format_version_is_refused_saying_what_to_do(saved: Path, version: object,
+                                                           says: str) -> None:
+    # Before, "format_version 2 is not supported (this trainer reads version 1)" said
+    # nothing of what to do: the rollback of an upgrade meets it first.
+    rewrite_meta(saved, lambda doc: doc.update(format_version=version))
+    refused(saved, f"format_version {str(version)!r} is not supported", says)
 
 
 def test_other_format_is_refused(saved: Path) -> None:

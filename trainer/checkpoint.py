@@ -488,10 +488,16 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
         # Quoted (shortened): the file already declared itself a safety-estimator document.
         raise CheckpointError(f"{where}: format is {str(doc.get('format'))[:40]!r}, "
                               f"expected {FORMAT!r}")
-    if doc.get("format_version") != FORMAT_VERSION:
+    version = doc.get("format_version")
+    if version != FORMAT_VERSION:
+        # Said with what to do: versions only go up, so a higher one is a newer release's.
+        newer = type(version) is int and version > FORMAT_VERSION
         raise CheckpointError(
-            f"{where}: format_version {doc.get('format_version')!r} is not supported "
-            f"(this trainer reads version {FORMAT_VERSION})"
+            f"{where}: format_version {str(version)[:20]!r} is not supported (this trainer "
+            f"reads version {FORMAT_VERSION}): "
+            + ("a newer release wrote it; load it with that release or a newer one, or use "
+               "a checkpoint this release wrote" if newer else
+               "no release wrote this version; use another checkpoint")
         )
     try:
         meta = CheckpointMeta.model_validate(doc)
