@@ -616,7 +616,8 @@ class TransitionLog:
                 f"and has not written it yet; `fuser -v {self.directory}` finds it")
             raise LogError(
                 f"{self.directory}: the data dir is in use by another service process "
-                f"({pid}); give each process its own data dir"
+                f"({pid}); give each process its own data dir (an upgrade in place: stop "
+                f"the old process first, or wait for it to have stopped)"
             ) from None
 
     def _release_lock(self) -> None:
@@ -784,6 +785,12 @@ class TransitionLog:
             except BaseException:
                 conn.execute("ROLLBACK")
                 raise
+            # Said once, when it happens: an older release refuses the log from now on, so a
+            # rollback needs the data dir as it was before this start.
+            log.warning("%s: the transition log was migrated from schema version %s to %d; "
+                        "releases that read only the older version refuse it from now on",
+                        self.path, "none recorded" if version is None else version,
+                        SCHEMA_VERSION)
         self.log_id = meta.get("log_id") or uuid.uuid4().hex
         if "log_id" not in meta:  # new log (or one from before log ids): name it once
             conn.execute("INSERT OR REPLACE INTO meta VALUES ('log_id', ?)", (self.log_id,))

@@ -96,6 +96,30 @@ def test_a_log_of_a_schema_it_does_not_know_is_refused_saying_what_to_do(
                           ).fetchone()[0] == version
         assert db.execute("SELECT count(*) FROM transitions").fetchone()[0] == 3
 
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_migration_of_the_log_is_said_once(tmp_path: Path, version: int,
+                                             caplog: pytest.LogCaptureFixture) -> None:
+    # Before, an older log was migrated without a word, and the release before then refused
+    # the data dir: a rollback found out only then that it needed the data dir's backup.
+    import logging
+
+    tl = TransitionLog(tmp_path, LAYOUT)
+    tl.open()
+    tl.append_sync(batch(3))
+    tl.close()
+    _as_left_by(tl.path, version)
+    for said in (1, 0):  # migrated, then as it is
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="service.transition_log"):
+            tl = TransitionLog(tmp_path, LAYOUT)
+            tl.open()
+            tl.close()
+        assert sum(f"migrated from schema version {version} to {SCHEMA_VERSION}" in r.message
+                   for r in caplog.records) == said, caplog.text
+    assert tl.count == 3
+
+
 def test_a_quarantine_holds_for_every_model_or_for_one_domain(tmp_path: Path) -> None:
     # Schema 1 had no scope: such a log opens as version 2, its records holding for every
     # model, as they did; new records may hold for one domain only.
