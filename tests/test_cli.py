@@ -5,12 +5,16 @@ from __future__ import annotations
 import ast
 import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 import service.main
 from service import cli
+
+if TYPE_CHECKING:
+    from trainer.system import SystemSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ("train", "calibrate", "evaluate", "experiment", "serve")
@@ -557,20 +561,36 @@ def test_a_calibration_that_falls_says_whether_the_fallback_or_the_mask_let_it_f
         assert not out.exists()
 
 
-class _Creep:
-    """A 1-D rail: "creep" moves x by 0.5, "jump" by 1; x >= 1 falls (one step)."""
+def _rail_spec(name: str, crash_at: float) -> SystemSpec:
+    """A 1-D rail system: actions creep and jump, and x >= `crash_at` is a crash."""
+    from trainer.system import SystemSpec
 
-    max_steps = 1
+    return SystemSpec.model_validate({
+        "name": name, "env_id": f"{name.capitalize()}Test-v0",
+        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
+        "actions": ["creep", "jump"],
+        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
+                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
+                    "transitions": [{"source": "Normal", "target": "Crashed",
+                                     "guard": f"x >= {crash_at:g}"}]}})
 
-    def __init__(self, spec: object) -> None:
-        self.spec = spec
+
+class _Rail:
+    """Rollouts on `_rail_spec`: creep adds `creep` to x, jump `jump`; `max_steps` a run;
+    starts uniform in `starts` (a fixed start where both ends are equal)."""
+
+    def __init__(self, spec: object, creep: float, jump: float, starts: tuple[float, float],
+                 max_steps: int) -> None:
+        self.spec, self.creep, self.jump = spec, creep, jump
+        self.starts, self.max_steps = starts, max_steps
 
     def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(0.0, 1.0, (n, 1))
+        low, high = self.starts
+        return np.full((n, 1), low) if low == high else rng.uniform(low, high, (n, 1))
 
     def step(self, states: np.ndarray, actions: np.ndarray,
              rows: np.ndarray | None = None) -> np.ndarray:
-        return states + np.where(actions == 1, 1.0, 0.5)[:, None]
+        return states + np.where(actions == 1, self.jump, self.creep)[:, None]
 
 
 class _Constant:
@@ -598,19 +618,13 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     # falls came through an action the mask allowed (a hostile test's rover, 2026-12-24).
     from trainer.cli import _print_calibration
     from trainer.closed_loop import CalibrationRule, calibrate
-    from trainer.system import SystemSpec
 
-    spec = SystemSpec.model_validate({
-        "name": "creep", "env_id": "CreepTest-v0",
-        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
-        "actions": ["creep", "jump"],
-        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
-                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
-                    "transitions": [{"source": "Normal", "target": "Crashed",
-                                     "guard": "x >= 1"}]}})
-    # tau 0: the edge controller jumps, every episode falls through an allowed action;
-    # tau 0.9: every action blocked, the fallback creeps, those from x >= 0.5 fall.
-    cal = calibrate(_Constant(spec), _Creep(spec), None,  # type: ignore[arg-type]
+    spec = _rail_spec("creep", crash_at=1)
+    # One step from x in [0, 1): tau 0: the edge controller jumps (+1), every episode falls
+    # through an allowed action; tau 0.9: every action blocked, the fallback creeps (+0.5),
+    # those from x >= 0.5 fall.
+    rail = _Rail(spec, creep=0.5, jump=1.0, starts=(0.0, 1.0), max_steps=1)
+    cal = calibrate(_Constant(spec), rail, None,  # type: ignore[arg-type]
                     CalibrationRule(candidates=(0.0, 0.9), margins=(0.0,), episodes=40))
     assert not cal.passed and cal.report.threshold == 0.9
     _print_calibration(cal)
@@ -623,23 +637,6 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     assert allowed["fallback_falls"] == 0 and allowed["falls"] == ">= 40"
     assert blocked["falls"] == f">= {blocked['fallback_falls']}" != ">= 0"
     assert "fallback_falls" in text.splitlines()[1], text
-
-
-class _Corridor:
-    """A 1-D rail where creep adds 0.25 and jump 0.5: from x >= 1 nothing stops short of 2,
-    where it falls. Episodes start at 0.8."""
-
-    max_steps = 8
-
-    def __init__(self, spec: object) -> None:
-        self.spec = spec
-
-    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return np.full((n, 1), 0.8)
-
-    def step(self, states: np.ndarray, actions: np.ndarray,
-             rows: np.ndarray | None = None) -> np.ndarray:
-        return states + np.where(actions == 1, 0.5, 0.25)[:, None]
 
 
 class _LateToBlock(_Constant):
@@ -662,17 +659,11 @@ def test_a_fall_through_the_fallback_at_a_lost_state_is_not_blamed_on_the_fallba
     # which action keeps those states up".
     from trainer.cli import _print_calibration
     from trainer.closed_loop import CalibrationRule, calibrate
-    from trainer.system import SystemSpec
 
-    spec = SystemSpec.model_validate({
-        "name": "corridor", "env_id": "CorridorTest-v0",
-        "state": [{"name": "x", "scale": 1.0, "low": -10.0, "high": 10.0}],
-        "actions": ["creep", "jump"],
-        "monitor": {"type": "moore", "locations": ["Normal", "Crashed"], "initial": "Normal",
-                    "outputs": {"Normal": 1, "Crashed": -1}, "inputs": ["x", "action"],
-                    "transitions": [{"source": "Normal", "target": "Crashed",
-                                     "guard": "x >= 2"}]}})
-    cal = calibrate(_LateToBlock(spec), _Corridor(spec), None,  # type: ignore[arg-type]
+    spec = _rail_spec("corridor", crash_at=2)
+    # From 0.8, creep +0.25 and jump +0.5: from x >= 1 nothing stops short of 2.
+    rail = _Rail(spec, creep=0.25, jump=0.5, starts=(0.8, 0.8), max_steps=8)
+    cal = calibrate(_LateToBlock(spec), rail, None,  # type: ignore[arg-type]
                     CalibrationRule(candidates=(0.5,), margins=(0.0,), episodes=10))
     (only,) = cal.tried
     assert only["falls"] == ">= 10" and only["fallback_falls"] == 10  # all at the last step
