@@ -41,7 +41,7 @@ from trainer.closed_loop import (
     summary_row,
 )
 from trainer.envs.pendulum import PendulumParams
-from trainer.estimator import Estimator
+from trainer.estimator import Estimator, snap_applies
 from trainer.evaluation import (
     calibrate_estimator,
     checkpoint_metrics,
@@ -321,7 +321,7 @@ def _print_falls_learned_from(result: TrainResult) -> None:
           "its failures too, and keep exploring (--set eps_end=...)"
           + (f". With {result.spec.n_actions} actions (no snap), a -1 also reaches only a "
              "few steps back: where failure is certain long before it happens, say so in "
-             "the monitor" if result.spec.n_actions > 2 else "")
+             "the monitor" if not snap_applies(result.spec.n_actions) else "")
           + "; docs/SYSTEMS.md, \"When calibration keeps failing\"")
 
 

@@ -161,6 +161,11 @@ DEFAULT_RULE = UpdateRule(snap=DEFAULT_SNAP, loss="logistic")
 """What the trainer and the service's online learner use by default (`rule_for`)."""
 
 
+def snap_applies(n_actions: int) -> bool:
+    """Whether the snap of eq. 11's target is exact for a system of `n_actions` (`rule_for`)."""
+    return n_actions == 2
+
+
 def rule_for(rule: UpdateRule, n_actions: int) -> UpdateRule:
     """`rule` as it applies to a system with `n_actions` actions.
 
@@ -169,7 +174,7 @@ def rule_for(rule: UpdateRule, n_actions: int) -> UpdateRule:
     gives 1 + 2 (-1/3) = 1/3 one step back, and less further back), so reading -0.5 as
     -1 would block viable states; such systems get the paper's target (docs/SHIELD.md).
     """
-    if n_actions == 2 or rule.snap is None:
+    if snap_applies(n_actions) or rule.snap is None:
         return rule
     return UpdateRule(snap=None, unsafe_weight=rule.unsafe_weight, loss=rule.loss)
 

@@ -67,6 +67,7 @@ from trainer.estimator import (
     estimator_update,
     neighbourhood,
     rule_for,
+    snap_applies,
 )
 from trainer.limits import threshold_problem
 from trainer.nets import (
@@ -677,7 +678,7 @@ def refuse_snap_without_effect(n_actions: int, overrides: Sequence[str]) -> None
     (`trainer.estimator.rule_for`), and the setting would be ignored without a word."""
     given = [o for o in overrides if o.partition("=")[0].strip() == "est_snap"
              and _apply_override(TrainConfig(), o).est_snap is not None]
-    if given and n_actions > 2:
+    if given and not snap_applies(n_actions):
         raise ValueError(f"--set {given[-1]}: the snap applies to systems of two actions "
                          f"only; with {n_actions} it would read a value eq. 11 takes at "
                          "viable states as -1, so they train with the paper's target "
