@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from service.client import (
+    MAX_TIMEOUT_S,
     Ack,
     SafetyClient,
     ServiceError,
@@ -147,8 +148,9 @@ def main(argv: list[str] | None = None) -> None:
                                   ("--batch", args.batch, args.batch >= 1, ">= 1"),
                                   ("--epsilon", args.epsilon, 0 <= args.epsilon <= 1,
                                    "in [0, 1]"),
-                                  ("--timeout", args.timeout, 0 < args.timeout < 1e9,
-                                   "in (0, 1e9) seconds")):
+                                  ("--timeout", args.timeout,
+                                   0 < args.timeout < MAX_TIMEOUT_S,
+                                   f"in (0, {MAX_TIMEOUT_S:g}) seconds")):
         if not ok:
             parser.error(f"{flag} must be {want}, got {value}")
     try:

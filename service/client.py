@@ -152,12 +152,18 @@ def _checked_transitions(transitions: Iterable[Mapping[str, Any]]) -> list[Any]:
     return items
 
 
+MAX_TIMEOUT_S = 1e9
+"""The longest timeout a client takes (about 31 years): past some 9.2e9 s the waits it
+bounds (a lock's, a socket's) overflow the platform's clock and raise instead of waiting."""
+
+
 def _checked_timeout(timeout: float) -> float:
-    """`timeout` (seconds, a number > 0: it bounds a whole call), or ValueError naming it."""
+    """`timeout` (seconds, in (0, MAX_TIMEOUT_S): it bounds a whole call), or ValueError
+    naming it."""
     if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or \
-            not 0 < timeout < float("inf"):
-        raise ValueError(f"timeout must be a number of seconds > 0 (it bounds a whole call, "
-                         f"retries included), got {timeout!r}")
+            not 0 < timeout < MAX_TIMEOUT_S:
+        raise ValueError(f"timeout must be a number of seconds > 0 and < {MAX_TIMEOUT_S:g} "
+                         f"(it bounds a whole call, retries included), got {timeout!r}")
     return float(timeout)
 
 

@@ -199,7 +199,7 @@ def test_the_example_loop_names_the_timeouts_it_takes(
         with pytest.raises(SystemExit):
             loop.main(["--url", "http://127.0.0.1:9", "--timeout", value])
         err = capsys.readouterr().err
-        assert f"--timeout must be in (0, 1e9) seconds, got {float(value)}" in err, err
+        assert f"--timeout must be in (0, 1e+09) seconds, got {float(value)}" in err, err
 
 
 def test_a_batch_whose_answers_were_lost_keeps_its_id_and_is_sent_again_under_it(
@@ -386,8 +386,10 @@ def test_a_413_sent_before_the_body_is_read_reaches_the_caller(
     assert early and fake.requests == 1  # read from the failed write's connection, not resent
 
 
-@pytest.mark.parametrize("timeout", [None, 0, -1.0, math.inf, "10"])
+@pytest.mark.parametrize("timeout", [None, 0, -1.0, math.inf, "10", 1e10])
 def test_a_timeout_that_bounds_nothing_is_refused_by_name(timeout: object) -> None:
+    # 1e10 s: past what a lock's or a socket's wait takes, where a call raised OverflowError
+    # from inside, after it was made, instead of the client refusing it at its making.
     with pytest.raises(ValueError, match="timeout must be a number of seconds > 0"):
         SafetyClient("http://127.0.0.1:9", timeout=timeout)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="timeout must be a number of seconds > 0"):
@@ -477,7 +479,7 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
     for flag, value, said in (("--steps", "0", ">= 1, got 0"), ("--batch", "0", ">= 1, got 0"),
                               ("--epsilon", "1.5", "in [0, 1], got 1.5"),
                               ("--epsilon", "nan", "in [0, 1], got nan"),
-                              ("--timeout", "0", "in (0, 1e9) seconds, got 0.0")):
+                              ("--timeout", "0", "in (0, 1e+09) seconds, got 0.0")):
         with pytest.raises(SystemExit):
             loop.main(["--url", service.url, flag, value])
         assert f"{flag} must be {said}" in capsys.readouterr().err
