@@ -73,10 +73,17 @@ def named_path(name: str, settings: Settings) -> Path:
     return settings.checkpoints_dir / (name if name.endswith(SUFFIX) else name + SUFFIX)
 
 
-def read_bounded(path: Path, where: str, max_bytes: int) -> Checkpoint:
-    """Read and parse a regular file of at most `max_bytes`; errors never quote its bytes."""
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0) \
-        | getattr(os, "O_CLOEXEC", 0)
+def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = False
+                 ) -> Checkpoint:
+    """Read and parse a regular file of at most `max_bytes`; errors never quote its bytes.
+
+    A link is refused unless `follow_link`: a name in checkpoints/ (a folder clients write)
+    must be the file itself, while the start checkpoint is the operator's path, which may
+    be a link swapped to the next model (a Kubernetes ConfigMap mount, `ln -sfn`); it is
+    read through it at the start and on each reload of it.
+    """
+    flags = os.O_RDONLY | (0 if follow_link else getattr(os, "O_NOFOLLOW", 0)) \
+        | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
         fd = os.open(path, flags)
     except OSError as e:

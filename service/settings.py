@@ -80,7 +80,8 @@ class Settings(BaseSettings):
                     "before the close ran)")
     max_checkpoint_bytes: int = Field(
         256 * 1024 * 1024, ge=1024,
-        description="largest checkpoint file POST /v1/model/reload reads")
+        description="largest checkpoint file the service reads: the start checkpoint (a start "
+                    "over it is refused) and each POST /v1/model/reload")
     reload_timeout_s: float = Field(
         30.0, gt=0.0, le=600.0, description="time limit on reading a checkpoint for a reload")
     accept_lost_log: str | None = Field(

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import orjson
 from fastapi import HTTPException
 
-from service.checkpoint_files import learnable
+from service.checkpoint_files import read_bounded
 from service.coalesce import MaskCoalescer
 from service.learner import LearnedFromForgotten, Learner
 from service.model_store import ModelStore, Snapshot
@@ -34,7 +34,6 @@ from trainer.checkpoint import (
     Checkpoint,
     CheckpointError,
     default_checkpoint_path,
-    load_checkpoint,
     remove_unfinished_writes,
 )
 from trainer.system import SystemSpec
@@ -184,7 +183,9 @@ def load_start_checkpoint(settings: Settings) -> Checkpoint:
             f"name one with --checkpoint or {ENV_PREFIX}CHECKPOINT"
         )
     try:
-        return learnable(load_checkpoint(path), path.name)
+        # Read as every reload of it is (`read_bounded`): a start the size limit lets
+        # through is one its own reload takes, and a FIFO or /dev/zero cannot hang it.
+        return read_bounded(path, str(path), settings.max_checkpoint_bytes, follow_link=True)
     except CheckpointError as e:
         raise StartupError(f"cannot serve checkpoint: {e}") from e
 

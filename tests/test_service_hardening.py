@@ -1392,3 +1392,43 @@ def test_a_link_in_the_data_dir_is_named_where_it_is(tmp_path: Path) -> None:
 
     bundled = default_checkpoint_path()
     assert display_name(bundled, Settings(data_dir=bundled.parent.parent)) == "bundled:default"
+
+
+def test_4_the_start_checkpoint_reloads_as_it_started_also_through_a_link(
+        make_client: Callable[..., TestClient], checkpoint: Path, tmp_path: Path) -> None:
+    # The operator names the start checkpoint (a Kubernetes ConfigMap or Secret mount is a
+    # link; so is `ln -sfn model-v3.safetensors current.safetensors`): a reload of it with
+    # no name reads what the link points at now, as the start did, under the same size limit.
+    import os
+    import shutil
+
+    v1, v2 = tmp_path / "v1.safetensors", tmp_path / "v2.safetensors"
+    shutil.copyfile(checkpoint, v1)
+    make_checkpoint(v2, seed=1, vouched=True)
+    link = tmp_path / "current.safetensors"
+    link.symlink_to(v1)
+    client = make_client(checkpoint=link)
+    before = client.get("/v1/model").json()["base_sha256"]
+    tmp = tmp_path / "next.safetensors"
+    tmp.symlink_to(v2)
+    os.replace(tmp, link)  # the link swapped at once, as `ln -sfn` and ConfigMaps do
+    r = client.post("/v1/model/reload", json={}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["base_sha256"] not in (None, before)
+
+
+def test_4_a_start_checkpoint_over_the_size_limit_refuses_the_start(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # Served at the start but refused by every reload of the same file, it could never be
+    # reloaded after a learner restart or a reload of another: one limit, said at the start.
+    from service.app import create_app
+    from service.settings import Settings
+    from service.state import StartupError
+
+    size = checkpoint.stat().st_size
+    settings = Settings(checkpoint=checkpoint, data_dir=tmp_path / "data",
+                        max_checkpoint_bytes=max(1024, size - 1), gc_freeze=False)
+    with pytest.raises(StartupError, match=f"{size} bytes, over the limit .*"
+                                           "MAX_CHECKPOINT_BYTES"), \
+            TestClient(create_app(settings)):
+        pass

@@ -138,7 +138,8 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
              else f"checkpoints/{path.name}") or "checkpoint"
     try:
         return await asyncio.wait_for(
-            run_in_threadpool(read_bounded, path, where, settings.max_checkpoint_bytes),
+            run_in_threadpool(read_bounded, path, where, settings.max_checkpoint_bytes,
+                              name is None),
             settings.reload_timeout_s)
     except TimeoutError:
         raise CheckpointError(f"{where}: not read within {settings.reload_timeout_s:g} s") \
