@@ -34,10 +34,11 @@ COPY trainer/ trainer/
 COPY service/ service/
 RUN PIP_EXTRA_INDEX_URL='' pip install .
 
-# Container plumbing (not part of the install): an unprivileged user owning the data dir.
+# Container plumbing (not part of the install): an unprivileged user owning the data dir,
+# which group 0 may write too: OpenShift runs an image as an arbitrary uid in group 0.
 RUN groupadd --system --gid 10001 app \
     && useradd --system --uid 10001 --gid app --home-dir /data --no-create-home app \
-    && install -d -o app -g app /data
+    && install -d -o app -g 0 -m 0775 /data
 
 ENV SAFETY_ESTIMATOR_DATA_DIR=/data SAFETY_ESTIMATOR_HOST=0.0.0.0 HOME=/data
 VOLUME ["/data"]

@@ -93,6 +93,10 @@ def test_image_promises() -> None:
     assert '"/data"' in last["VOLUME"] and "SAFETY_ESTIMATOR_DATA_DIR=/data" in " ".join(
         a for w, a in ins if w == "ENV")
     assert "8000" in last["EXPOSE"]
+    # The data dir: the image's user owns it, and group 0 may write it (OpenShift runs the
+    # image as an arbitrary uid in group 0, which a dir of mode 0755 would refuse).
+    made = [a for w, a in ins if w == "RUN" and "install -d" in a and "/data" in a]
+    assert len(made) == 1 and re.search(r"install -d -o app -g 0 -m 0?775 /data", made[0])
     # All interfaces by the environment, not a flag: a flag would override what
     # `docker run -e SAFETY_ESTIMATOR_HOST=...` sets.
     env = " ".join(a for w, a in ins if w == "ENV").split()
