@@ -433,9 +433,11 @@ class SafetyClient:
         self.close()
 
     def close(self) -> None:
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+        # Taken before it is closed: a close from another thread at the same time (or a
+        # call's own stale-connection close) finds None, never a connection half gone.
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            conn.close()
 
     def _connection(self) -> http.client.HTTPConnection:
         if self._conn is not None and time.monotonic() - self._used > KEEPALIVE_IDLE_S:
