@@ -21,14 +21,14 @@ import stat
 from pathlib import Path
 
 from service import problems
-from service.schemas import CHECKPOINT_NAME_PATTERN
+from service.schemas import CHECKPOINT_NAME_PATTERN, CHECKPOINT_SUFFIX
 from service.settings import ENV_PREFIX, Settings
 from trainer.checkpoint import Checkpoint, CheckpointError, checkpoint_from_bytes
 from trainer.checkpoint import default_checkpoint_path as bundled_path
 from trainer.online import trained_rule
 
 BUNDLED = "bundled:default"
-SUFFIX = ".safetensors"
+SUFFIX = CHECKPOINT_SUFFIX
 _NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 
 
@@ -65,12 +65,17 @@ def resolve(name: str, settings: Settings) -> Path:
 def named_path(name: str, settings: Settings) -> Path:
     """The file of a checkpoint name in the data dir's checkpoints/ folder, `SUFFIX` added
     if missing (what a reload reads and POST /v1/checkpoints writes); CheckpointError for
-    a name that is no name."""
-    if not _NAME.fullmatch(name):
+    a name that is no name.
+
+    The name is judged without its `SUFFIX`: a reload of the file a write answered (the
+    name and its suffix) is the name the write took, however long (the whole of it was
+    held to the pattern, so the longest names' files could not be reloaded by name)."""
+    stem = name[:-len(SUFFIX)] if name.endswith(SUFFIX) else name
+    if not _NAME.fullmatch(stem):
         raise CheckpointError(
             f"{problems.quoted(name)} is not a checkpoint name: use a file name in the data dir's "
             f"checkpoints/ folder (letters, digits, '.', '_', '-') or {BUNDLED!r}")
-    return settings.checkpoints_dir / (name if name.endswith(SUFFIX) else name + SUFFIX)
+    return settings.checkpoints_dir / (stem + SUFFIX)
 
 
 def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = False

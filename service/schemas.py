@@ -108,8 +108,13 @@ class TransitionBatchIn(TypedDict):
     transitions: list[TransitionIn]
 
 
-CHECKPOINT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}$"
+CHECKPOINT_NAME_MAX = 101
+"""The longest checkpoint name, in characters, without its `CHECKPOINT_SUFFIX`."""
+CHECKPOINT_NAME_PATTERN = rf"^[A-Za-z0-9][A-Za-z0-9._-]{{0,{CHECKPOINT_NAME_MAX - 1}}}$"
 """A checkpoint's name in the data dir's checkpoints/ folder (no path, no leading dot)."""
+CHECKPOINT_SUFFIX = ".safetensors"
+"""What a checkpoint name's file ends with (`service.checkpoint_files.named_path`); a
+reload may name the file with it or without it."""
 
 
 class CheckpointRequest(BaseModel):
@@ -135,7 +140,7 @@ class ReloadRequest(BaseModel):
     name: str | None = Field(
         None,
         min_length=1,
-        max_length=120,
+        max_length=CHECKPOINT_NAME_MAX + len(CHECKPOINT_SUFFIX),  # a name and its suffix
         description="a file name in the data dir's checkpoints/ (the .safetensors may be left "
         "out), or 'bundled:default'; default: the checkpoint the service started with",
         examples=["pendulum-online-1.safetensors"],

@@ -822,6 +822,22 @@ def test_checkpoint_write_then_reload(client: TestClient, tmp_path: Path, checkp
     assert status["transitions_seen"] == 30
 
 
+def test_a_checkpoint_of_the_longest_name_reloads_by_the_file_name_its_write_answered(
+        client: TestClient) -> None:
+    # A reload takes the name with or without its .safetensors; the write's answer names
+    # the file with it. The longest name a write takes must reload by that file name too.
+    longest = "n" * 101
+    assert client.post("/v1/checkpoints", json={"name": longest + "x"}, headers=AUTH
+                       ).status_code == 422  # one more is no name
+    written = client.post("/v1/checkpoints", json={"name": longest}, headers=AUTH)
+    assert written.status_code == 201, written.text
+    assert written.json()["name"] == longest + ".safetensors"
+    for name in (written.json()["name"], longest):
+        r = client.post("/v1/model/reload", json={"name": name}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        assert r.json()["base_sha256"] == written.json()["sha256"]
+
+
 def test_a_checkpoint_name_another_write_takes_meanwhile_is_a_409(
         client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
     # The early existence checks pass for two writes of one name at once; the write
