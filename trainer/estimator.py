@@ -414,11 +414,9 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
     ok = allowed(safety, threshold)
     if out_of_domain is not None:
         ok[out_of_domain] = False
-    # Reductions over the (short) action axis as A - 1 elementwise operations on the
-    # columns: numpy reduces a short inner axis row by row, many times slower for large
-    # n (docs/DESIGN_NOTES.md). "Some action allowed" is "the best action is allowed"
-    # (fmax skips a NaN value, as the mask does: NaN > tau is False); the mean is the
-    # sum over A in order divided by A, as `ndarray.mean` sums fewer than 8 values.
+    # "Some action allowed" is "the best action is allowed" (fmax skips a NaN value, as the
+    # mask does: NaN > tau is False), as A - 1 elementwise operations on the columns, for
+    # the reason `state_value` gives.
     columns = list(safety.T)
     row_tau = threshold[:, 0] if isinstance(threshold, np.ndarray) and threshold.ndim == 2 \
         else threshold
@@ -435,10 +433,30 @@ def answer(safety: np.ndarray, threshold: float | np.ndarray,
         mask=ok.view(np.int8),  # bool -> 0/1 without a copy (ok is ours)
         all_blocked=blocked,
         fallback=fallback,
-        state_value=reduce(np.add, columns) / safety.dtype.type(len(columns)),
+        state_value=_mean_of_columns(columns),
         out_of_domain=out_of_domain,
         explain=reasons,
     )
+
+
+def state_value(values: np.ndarray) -> np.ndarray:
+    """The state value: the mean over actions (the last axis) of `values` (..., n_actions),
+    the paper's heatmap quantity (Figures 2b, 5 and 6): of the served safety values in every
+    answer (`answer`), of a network's Q on a grid (`trainer.evaluation.Evaluation`, the
+    experiment's heatmaps) and of the exact Q* (`trainer.groundtruth.GroundTruth`).
+
+    The sum over the actions in order, as A - 1 elementwise additions of the columns,
+    divided by A: numpy reduces a short inner axis row by row, many times slower for large
+    n (docs/DESIGN_NOTES.md), and `ndarray.mean` sums fewer than 8 values in the same order,
+    so the two agree bit for bit there."""
+    # `.T`: the columns of any shape's last axis, each with its other axes reversed, which
+    # the result's `.T` puts back (a no-op for one state axis).
+    return _mean_of_columns(list(values.T)).T
+
+
+def _mean_of_columns(columns: list[np.ndarray]) -> np.ndarray:
+    """`state_value` of the action columns themselves (`answer` has them already)."""
+    return reduce(np.add, columns) / columns[0].dtype.type(len(columns))
 
 
 def neighbourhood(n_state: int, margin: float | np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ from trainer.closed_loop import (
     greedy_controller,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
-from trainer.estimator import Estimator
+from trainer.estimator import Estimator, state_value
 from trainer.groundtruth import (
     Accuracy,
     GroundTruth,
@@ -60,7 +60,7 @@ class Evaluation:
     @property
     def state_value(self) -> np.ndarray:
         """(n_theta, n_omega) mean_a Q: the paper's heatmap quantity (Figures 5-6)."""
-        return self.safety.mean(axis=-1)
+        return state_value(self.safety)
 
 
 def evaluate(

@@ -69,7 +69,7 @@ from trainer.closed_loop import (
 )
 from trainer.envs import ENV_ID
 from trainer.envs.gym_vector import convergence_level
-from trainer.estimator import Estimator, allowed, encode_inputs_torch
+from trainer.estimator import Estimator, allowed, encode_inputs_torch, state_value
 from trainer.evaluation import SAFE_LOCATION, exact_truth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
 from trainer.limits import threshold_problem
@@ -317,7 +317,7 @@ def _evaluate_snapshots(
         rows.append(_accuracy_row(k, result.members[k], e, grid.reshape(truth.blocked.shape),
                                   truth, threshold))
         if e in keep:
-            values[(k, e)] = grid.mean(axis=-1)
+            values[(k, e)] = state_value(grid)
     return rows, values
 
 

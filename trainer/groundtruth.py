@@ -553,7 +553,10 @@ class GroundTruth:
     @property
     def state_value(self) -> np.ndarray:
         """Mean over actions of Q*, in {-1, 0, +1}: the paper's Figure 2b quantity."""
-        return self.q_star.mean(axis=-1)
+        # Imported here: this module is numpy only, and the estimator's module brings torch.
+        from trainer.estimator import state_value
+
+        return state_value(self.q_star)
 
 
 def compute_ground_truth(
