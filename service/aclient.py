@@ -17,7 +17,6 @@ connection pool per client; safe to share between tasks of one event loop.
 from __future__ import annotations
 
 import asyncio
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -26,17 +25,20 @@ from service.client import (
     Mask,
     ServiceError,
     ServiceTimeout,
-    ServiceUnreachable,
     _ack,
+    _auth_headers,
+    _batch,
     _checked_retries,
     _checked_timeout,
-    _checked_transitions,
     _decoded,
     _encoded,
     _mask,
     _masks,
-    _naming_batch,
+    _naming,
     _query,
+    _retry_pause,
+    _says_ready,
+    _unreachable,
 )
 
 
@@ -49,9 +51,7 @@ class AsyncSafetyClient:
 
         timeout = _checked_timeout(timeout)
 
-        headers = {"Accept": "application/json"}
-        if token:
-            headers["Authorization"] = f"Bearer {token}"
+        headers = {"Accept": "application/json", **_auth_headers(token)}
         self._http = httpx.AsyncClient(base_url=base_url.rstrip("/"), headers=headers,
                                        timeout=timeout)
         self._errors = (httpx.TransportError,)
@@ -93,11 +93,9 @@ class AsyncSafetyClient:
                 raise ServiceError(200, f"the answer is not JSON: its body could not be "
                                         f"decoded ({type(e).__name__}: {e})") from e
             except self._errors as e:
-                pause = self.backoff_s * (2**attempt)
-                if attempt + 1 >= attempts or loop.time() + pause >= deadline:
-                    tries = f" (tried {attempt + 1} times)" if attempt else ""
-                    raise ServiceUnreachable(f"no answer from {self.base_url}{tries}: "
-                                             f"{type(e).__name__}: {e}") from e
+                pause = _retry_pause(self.backoff_s, attempt, attempts, loop.time(), deadline)
+                if pause is None:
+                    raise _unreachable(self.base_url, attempt, e) from e
                 await asyncio.sleep(pause)
                 continue
             return _decoded(resp.status_code, resp.content)
@@ -121,14 +119,10 @@ class AsyncSafetyClient:
                                batch_id: str | None = None) -> Ack:
         """Commit a batch; retried on connection errors under the same batch id. Whatever
         it raises carries that id (`e.batch_id`): send the batch again under it."""
-        batch_id = batch_id or uuid.uuid4().hex
-        items = _checked_transitions(transitions)
-        try:
+        batch_id, items = _batch(transitions, batch_id)
+        with _naming(batch_id):  # a cancelled post too: it may have been committed
             return _ack(await self._post("/v1/transitions", {
                 "batch_id": batch_id, "transitions": items}))
-        except BaseException as e:  # a cancelled post may have been committed too
-            _naming_batch(e, batch_id)
-            raise
 
     async def model(self) -> dict[str, Any]:
         return await self.request("GET", "/v1/model")
@@ -142,4 +136,4 @@ class AsyncSafetyClient:
             doc = await self.request("GET", "/health/ready", retry=False)
         except (ServiceError, TimeoutError, *self._errors):
             return False
-        return isinstance(doc, dict) and doc.get("status") == "ready"
+        return _says_ready(doc)

@@ -167,6 +167,49 @@ def _checked_timeout(timeout: float) -> float:
     return float(timeout)
 
 
+def _retry_pause(backoff_s: float, attempt: int, attempts: int, now: float, deadline: float
+                 ) -> float | None:
+    """The pause before trying a call again after its try `attempt` (from 0) got no answer:
+    `backoff_s` doubled at each try; None where no try is left (that was the last of
+    `attempts`, or the pause would end past the call's `deadline`, which bounds it)."""
+    pause = backoff_s * (2**attempt)
+    return None if attempt + 1 >= attempts or now + pause >= deadline else pause
+
+
+def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreachable:
+    """What a call raises that got no answer at its last try `attempt` (from 0), from `e`."""
+    tries = f" (tried {attempt + 1} times)" if attempt else ""
+    return ServiceUnreachable(f"no answer from {base_url}{tries}: {type(e).__name__}: {e}")
+
+
+def _auth_headers(token: str | None) -> dict[str, str]:
+    """The header that carries `token` (none without one)."""
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+def _says_ready(doc: Any) -> bool:
+    """Whether a `/health/ready` answer says ready (its status "ready")."""
+    return isinstance(doc, dict) and doc.get("status") == "ready"
+
+
+def _batch(transitions: Iterable[Mapping[str, Any]], batch_id: str | None
+           ) -> tuple[str, list[Any]]:
+    """A batch as it is posted: its id (a random one unless given: every batch has one, so
+    that one whose answer was lost is sent again under it and stored once) and its
+    transitions (`_checked_transitions`)."""
+    return batch_id or uuid.uuid4().hex, _checked_transitions(transitions)
+
+
+@contextlib.contextmanager
+def _naming(batch_id: str) -> Iterator[None]:
+    """Whatever the post of a batch raises names the batch (`_naming_batch`)."""
+    try:
+        yield
+    except BaseException as e:
+        _naming_batch(e, batch_id)
+        raise
+
+
 def _naming_batch(e: BaseException, batch_id: str) -> None:
     """`e` with the batch id it failed under (`e.batch_id`, and a note): the batch may have
     been committed though its answer was lost, and sent again under that id it is stored
@@ -454,11 +497,9 @@ class SafetyClient:
 
         Connection errors are retried (`retries`, unless `retry` is False) within
         `timeout`, which bounds the whole call; a timeout is not retried."""
-        headers = {"Accept": "application/json"}
+        headers = {"Accept": "application/json", **_auth_headers(self.token)}
         if body is not None:
             headers["Content-Type"] = content_type
-        if self.token:
-            headers["Authorization"] = f"Bearer {self.token}"
         deadline = time.monotonic() + self.timeout
         with _turn(self._lock, deadline, self.timeout, self.base_url):
             return self._request(method, path, body, headers, deadline, retry)
@@ -480,11 +521,10 @@ class SafetyClient:
                                      ) from e
             except (OSError, http.client.HTTPException) as e:
                 self.close()
-                pause = self.backoff_s * (2**attempt)
-                if attempt + 1 >= attempts or time.monotonic() + pause >= deadline:
-                    tries = f" (tried {attempt + 1} times)" if attempt else ""
-                    raise ServiceUnreachable(f"no answer from {self.base_url}{tries}: "
-                                             f"{type(e).__name__}: {e}") from e
+                pause = _retry_pause(self.backoff_s, attempt, attempts, time.monotonic(),
+                                     deadline)
+                if pause is None:
+                    raise _unreachable(self.base_url, attempt, e) from e
                 time.sleep(pause)
                 continue
             return _decoded(status, data)
@@ -556,18 +596,14 @@ class SafetyClient:
                          batch_id: str | None = None, ndjson: bool = False) -> Ack:
         """Commit a batch; retried on connection errors under the same batch id. Whatever
         it raises carries that id (`e.batch_id`): send the batch again under it."""
-        batch_id = batch_id or uuid.uuid4().hex
-        items = _checked_transitions(transitions)
-        try:
+        batch_id, items = _batch(transitions, batch_id)
+        with _naming(batch_id):
             if ndjson:
                 body = b"".join(_encoded(t) + b"\n" for t in items)
                 path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})
                 return _ack(self.request("POST", path, body, "application/x-ndjson"))
             return _ack(self._post("/v1/transitions", {"batch_id": batch_id,
                                                        "transitions": items}))
-        except BaseException as e:
-            _naming_batch(e, batch_id)
-            raise
 
     # -- model, learner, operations
     def model(self) -> dict[str, Any]:
@@ -606,7 +642,7 @@ class SafetyClient:
             doc = self.request("GET", "/health/ready", retry=False)
         except (OSError, http.client.HTTPException, ServiceError):
             return False
-        return isinstance(doc, dict) and doc.get("status") == "ready"
+        return _says_ready(doc)
 
     def stream(self) -> StreamClient:
         """A WebSocket session on /v1/stream with the same token."""
@@ -650,7 +686,7 @@ class StreamClient:
         from websockets.exceptions import ConnectionClosed
 
         self.url, self.timeout = url, _checked_timeout(timeout)
-        self._headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._headers = _auth_headers(token) or None
         self._closed = ConnectionClosed
         self._next_id = 0
         self._broken: str | None = None
@@ -807,10 +843,6 @@ class StreamClient:
                          batch_id: str | None = None) -> Ack:
         """Commit a batch (not retried); whatever it raises carries its batch id
         (`e.batch_id`): send the batch again under it."""
-        batch_id = batch_id or uuid.uuid4().hex
-        items = _checked_transitions(transitions)
-        try:
+        batch_id, items = _batch(transitions, batch_id)
+        with _naming(batch_id):
             return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items}))
-        except BaseException as e:
-            _naming_batch(e, batch_id)
-            raise
