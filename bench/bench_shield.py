@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from service.client import SafetyClient
+from service.shield import mask_result
 from service.testing import free_port
 from trainer import load_checkpoint
 from trainer.checkpoint import default_checkpoint_path
@@ -66,19 +67,16 @@ class HttpQuery:
                  ) -> MaskResult:
         loc = [self.names[i] for i in locations]
         doc = self.client.masks(states, loc[0] if len(set(loc)) == 1 else loc)
-        safety = doc["safety"].astype(np.float32)
+        res = mask_result(doc, doc.get("vouched"))  # as `ServiceMaskSource` reads it
         local = self.est.query(states, locations)
         self.batches += 1
         self.states += states.shape[0]
-        self.safety_mismatch += int((safety.view(np.uint32)
+        self.safety_mismatch += int((res.safety.view(np.uint32)
                                      != local.safety.view(np.uint32)).sum())
-        self.mask_mismatch += int((doc["mask"] != local.mask).sum()
-                                  + (doc["all_blocked"] != local.all_blocked).sum()
-                                  + (doc["fallback"] != local.fallback).sum())
-        return MaskResult(safety=safety, mask=doc["mask"].astype(np.int8),
-                          all_blocked=doc["all_blocked"].astype(bool),
-                          fallback=doc["fallback"].astype(np.int64),
-                          state_value=doc["state_value"].astype(np.float32))
+        self.mask_mismatch += int((res.mask != local.mask).sum()
+                                  + (res.all_blocked != local.all_blocked).sum()
+                                  + (res.fallback != local.fallback).sum())
+        return res
 
 
 def main() -> int:

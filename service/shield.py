@@ -45,6 +45,22 @@ ASKS = 3
 """How often a query is asked while the service keeps changing checkpoints under it."""
 
 
+def mask_result(doc: dict[str, Any], vouched: bool | None) -> MaskResult:
+    """A masks answer (`SafetyClient.masks`: its columns as numpy arrays, and `reason`) as
+    the trainer's `MaskResult`, in the dtypes `Estimator.query` answers in and saying what
+    it says of states out of domain (None: all inside); `vouched` as the service said it
+    (None: a service from before answers carried it)."""
+    outside = np.asarray(doc["out_of_domain"], dtype=bool)
+    return MaskResult(safety=doc["safety"].astype(np.float32),
+                      mask=doc["mask"].astype(np.int8),
+                      all_blocked=doc["all_blocked"].astype(bool),
+                      fallback=doc["fallback"].astype(np.int64),
+                      state_value=doc["state_value"].astype(np.float32),
+                      out_of_domain=outside if outside.any() else None,
+                      explain=partial(list, doc["reason"]) if outside.any() else None,
+                      vouched=vouched)
+
+
 class ModelChanged(RuntimeError):
     """The service now serves a checkpoint of another system or monitor than the one this
     source (and a shield over it) tracks: its locations would be the old monitor's."""
@@ -132,17 +148,7 @@ class ServiceMaskSource:
         doc = parts[0] if len(parts) == 1 else {
             key: np.concatenate([p[key] for p in parts]) if key in MASKS_COLUMNS else
             [r for p in parts for r in p[key]] for key in (*MASKS_COLUMNS, "reason")}
-        outside = np.asarray(doc["out_of_domain"], dtype=bool)
-        return MaskResult(safety=doc["safety"].astype(np.float32),
-                          mask=doc["mask"].astype(np.int8),
-                          all_blocked=doc["all_blocked"].astype(bool),
-                          fallback=doc["fallback"].astype(np.int64),
-                          state_value=doc["state_value"].astype(np.float32),
-                          # What `Estimator.query` says of them too (None: all inside).
-                          out_of_domain=outside if outside.any() else None,
-                          explain=partial(list, doc["reason"]) if outside.any() else None,
-                          # One for all parts (`_parts`); a service from before says none.
-                          vouched=parts[0].get("vouched"))
+        return mask_result(doc, parts[0].get("vouched"))  # one for all parts (`_parts`)
 
     def _parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
         """The answers for `states`, `max_states` at a time, all from one checkpoint served
