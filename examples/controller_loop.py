@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from service import DEFAULT_URL
 from service.client import (
     MAX_TIMEOUT_S,
     Ack,
@@ -132,7 +133,7 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    parser.add_argument("--url", default=DEFAULT_URL, help="the service")
     parser.add_argument("--token", default=None,
                         help="the service's write token (SAFETY_ESTIMATOR_WRITE_TOKEN, which "
                              "the service needs set to take transitions)")

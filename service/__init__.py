@@ -13,6 +13,11 @@ where the service listens, so that what needs only these (the container's health
 imports nothing heavy."""
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
+DEFAULT_URL = f"http://{DEFAULT_HOST}:{DEFAULT_PORT}"
+"""Where a service started with the defaults answers: the clients' default `base_url`."""
+WS_FRAME_FACTOR = 2
+"""The service's WebSocket frame cap, in multiples of SAFETY_ESTIMATOR_MAX_BODY_BYTES (here,
+so that the client can say it where the service closes a stream on a message over it)."""
 
 
 def env_name(variable: str) -> str:
@@ -21,4 +26,5 @@ def env_name(variable: str) -> str:
     return variable.upper()
 
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "ENV_PREFIX", "__version__", "env_name"]
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_URL", "ENV_PREFIX", "WS_FRAME_FACTOR",
+           "__version__", "env_name"]

@@ -20,6 +20,7 @@ import asyncio
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from service import DEFAULT_URL
 from service.client import (
     Ack,
     Mask,
@@ -45,7 +46,7 @@ from service.client import (
 class AsyncSafetyClient:
     """Coroutine twin of `SafetyClient` (reads and id-carrying batches are retried)."""
 
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
+    def __init__(self, base_url: str = DEFAULT_URL, token: str | None = None,
                  timeout: float = 10.0, retries: int = 3, backoff_s: float = 0.2) -> None:
         import httpx  # the service's test extra and the Docker image carry it
 

@@ -38,8 +38,10 @@ from typing import Any
 import numpy as np
 import orjson
 
+from service import DEFAULT_HOST, DEFAULT_URL, WS_FRAME_FACTOR
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
+from trainer.transitions import STATE_KEYS
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
 __all__ = ["Ack", "Mask", "SafetyClient", "ServiceError", "ServiceTimeout", "ServiceUnreachable",
@@ -145,7 +147,7 @@ def _checked_transitions(transitions: Iterable[Mapping[str, Any]]) -> list[Any]:
     items = list(transitions)
     for i, t in enumerate(items):
         if isinstance(t, Mapping):
-            for key in ("state", "next_state"):
+            for key in STATE_KEYS:
                 if key in t and not _all_finite(t[key]):
                     raise ValueError(f"transition {i}: {key} contains NaN or infinite "
                                      "values, which JSON cannot carry")
@@ -452,14 +454,14 @@ class SafetyClient:
     """Synchronous client on one keep-alive connection. Safe to share between threads:
     their calls take turns on the connection (for calls in parallel, one client each)."""
 
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None,
+    def __init__(self, base_url: str = DEFAULT_URL, token: str | None = None,
                  timeout: float = 10.0, retries: int = 3, backoff_s: float = 0.2) -> None:
         url = urllib.parse.urlsplit(base_url)
         if url.scheme not in ("http", "https"):
             raise ValueError(f"base_url must be http(s)://host:port, got {base_url!r}")
         self.base_url = base_url.rstrip("/")
         self._https = url.scheme == "https"
-        self._host = url.hostname or "127.0.0.1"
+        self._host = url.hostname or DEFAULT_HOST
         self._port = url.port or (443 if self._https else 80)
         self._prefix = url.path.rstrip("/")
         self.token = token
@@ -679,8 +681,9 @@ class StreamClient:
     the old connection cannot be taken for one of the new (it went with it), and a sink
     that posts again under a batch id (`trainer.wrappers.SafetyMask`) gets through once
     the service is back. A message the service closed the stream on for its size (1009:
-    over twice its MAX_BODY_BYTES, `_closed_for_size`) raises the 413 it is, as HTTP's
-    body limit does, so that such a sink splits the batch instead of sending it again."""
+    over `WS_FRAME_FACTOR` times its MAX_BODY_BYTES, `_closed_for_size`) raises the 413 it
+    is, as HTTP's body limit does, so that such a sink splits the batch instead of sending
+    it again."""
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 10.0) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -807,9 +810,9 @@ class StreamClient:
             if _closed_for_size(e):
                 raise ServiceError(413, f"the service closed the stream at {self.url} on a "
                                         f"message of {len(message.encode())} bytes, over its "
-                                        f"frame limit ({e.rcvd.reason}; twice the setting "
-                                        "SAFETY_ESTIMATOR_MAX_BODY_BYTES): nothing of it was "
-                                        "read; send less at a time") from e
+                                        f"frame limit ({e.rcvd.reason}; {WS_FRAME_FACTOR} "
+                                        "times the setting SAFETY_ESTIMATOR_MAX_BODY_BYTES): "
+                                        "nothing of it was read; send less at a time") from e
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         if reply.get("type") == "error":
             raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply))

@@ -18,12 +18,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from service import DEFAULT_HOST, DEFAULT_PORT, WS_FRAME_FACTOR
 from service.settings import ENV_PREFIX, Settings, unknown_variables
 
 log = logging.getLogger(__name__)
-
-WS_FRAME_FACTOR = 2
-"""uvicorn's WebSocket frame cap, in multiples of SAFETY_ESTIMATOR_MAX_BODY_BYTES."""
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -34,8 +32,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="checkpoint to serve (default: the bundled default checkpoint)")
-    parser.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    parser.add_argument("--host", default=None, help=f"interface to bind (default {DEFAULT_HOST})")
+    parser.add_argument("--port", type=int, default=None, help=f"TCP port (default {DEFAULT_PORT})")
     return parser.parse_args(argv)
 
 

@@ -34,6 +34,7 @@ from service.schemas import (
     ValidationProblem,
 )
 from trainer.system import SystemSpec
+from trainer.transitions import LOCATION_KEYS, STATE_KEYS
 
 REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
     "MaskQuery": TypeAdapter(MaskQuery),
@@ -165,9 +166,9 @@ def specialise(schema: dict[str, Any], spec: SystemSpec) -> None:
                          "examples": [start]}
     if "TransitionIn" in comps:
         p = comps["TransitionIn"]["properties"]
-        for key in ("state", "next_state"):
+        for key in STATE_KEYS:
             vector(p[key], n, state)
-        for key in ("location", "next_location"):
+        for key in LOCATION_KEYS:
             location(p[key])
         p["action"] = {"anyOf": [{"type": "integer", "minimum": 0, "maximum": n_act - 1},
                                  {"type": "string", "enum": list(spec.actions)}],

@@ -55,6 +55,10 @@ NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
 """Array names, in record order."""
 KEYS: tuple[str, ...] = tuple(c.key for c in COLUMNS)
 """Wire / log keys, in record order."""
+STATE_KEYS: tuple[str, ...] = tuple(c.key for c in COLUMNS if c.is_state)
+"""The keys of the state vectors (s, s'), in record order."""
+LOCATION_KEYS: tuple[str, ...] = tuple(c.key for c in COLUMNS if c.kind == "location")
+"""The keys of the locations (l, l'), in record order."""
 STATE_DTYPE = np.float32
 """Stored dtype of state columns in buffers and checkpoints (the log keeps what came in)."""
 
