@@ -608,11 +608,14 @@ def in_process_costs(bodies: dict[str, Path], min_s: float) -> list[tuple[str, f
 
     from service.engine import QueryEngine
     from service.queries import dumps
+    from service.settings import Settings
     from service.validation import Validator
     from trainer import load_estimator
 
     est = load_estimator()
-    v = Validator(est.spec, 4096, 10_000)
+    limits = Settings.model_fields  # the service's defaults, as `serve` starts it
+    v = Validator(est.spec, limits["max_batch"].default,
+                  limits["max_transitions_per_batch"].default)
     eng = QueryEngine(est)
     b1, bm, bt = (first_body(bodies[k]) for k in ("mask", "masks", "transitions"))
     q1, qm = v.mask(b1), v.masks(bm)
