@@ -46,6 +46,10 @@ DEFAULT_CAPACITY = 10_000
 DEFAULT_BATCH = 64
 """The estimator's minibatch by default (double buffer: half from U_s, half from U_v),
 offline (`TrainConfig.est_batch`) and online (`OnlineConfig.batch_size`)."""
+DEFAULT_CORE_SIZE = 5_000
+"""Transitions per buffer a checkpoint's replay core keeps by default, offline
+(`trainer.loop.train`'s `core_size`) and online (`OnlineEstimator.replay_core`; the
+service passes its setting REPLAY_CORE_SIZE)."""
 
 
 class RingBuffer:

@@ -40,6 +40,7 @@ from trainer.arguments import seed_problem
 from trainer.buffers import (
     DEFAULT_BATCH,
     DEFAULT_CAPACITY,
+    DEFAULT_CORE_SIZE,
     DEFAULT_RETENTION,
     RETENTIONS,
     SafetyReplay,
@@ -350,7 +351,7 @@ def train(
     members: Sequence[Member],
     snapshot_episodes: Sequence[int] = (),
     progress: Callable[[int, int], None] | None = None,
-    core_size: int = 5_000,
+    core_size: int = DEFAULT_CORE_SIZE,
     est_init: Sequence[Layers | None] | None = None,
     core_init: Sequence[ReplayCore | None] | None = None,
     system: System | None = None,

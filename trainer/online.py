@@ -20,6 +20,7 @@ import torch
 from trainer.buffers import (
     DEFAULT_BATCH,
     DEFAULT_CAPACITY,
+    DEFAULT_CORE_SIZE,
     SafetyReplay,
     safety_batch,
 )
@@ -251,6 +252,6 @@ class OnlineEstimator:
         return self.net.member_arrays(0)
 
     @torch.inference_mode()
-    def replay_core(self, max_per_buffer: int = 5_000) -> ReplayCore:
+    def replay_core(self, max_per_buffer: int = DEFAULT_CORE_SIZE) -> ReplayCore:
         """The newest transitions of U_s and U_v, for a checkpoint's replay core."""
         return self.replay.core(0, max_per_buffer)
