@@ -10,7 +10,7 @@ the network's forward pass.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Awaitable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -102,13 +102,27 @@ def out_of_domain_count(payload: dict[str, Any]) -> int:
     return int(ood) if isinstance(ood, bool) else int(ood.sum())
 
 
+def mask_answer(svc: Service, body: bytes) -> Awaitable[dict[str, Any]]:
+    """The MaskResult fields for a mask query's bytes (POST /v1/mask, the WebSocket's
+    `mask`): checked, then answered with the loop turn's other single queries. Returns the
+    coalescer's awaitable itself, so the hot path awaits no extra coroutine."""
+    return svc.coalescer.answer(svc.validator.mask(body))
+
+
+def masks_answer(svc: Service, body: bytes) -> dict[str, Any]:
+    """The MasksResult fields for a masks query's bytes (POST /v1/masks, the WebSocket's
+    `masks`): checked, then answered from the current snapshot under the service's
+    out-of-domain setting."""
+    return masks_payload(svc.snapshot(), svc.validator.masks(body), svc.refuse_out_of_domain)
+
+
 async def answer_mask(svc: Service, body: bytes) -> tuple[bytes, int, int]:
     """POST /v1/mask: the response body, the states answered (1) and those out of domain."""
-    payload = await svc.coalescer.answer(svc.validator.mask(body))
+    payload = await mask_answer(svc, body)
     return dumps(payload), 1, out_of_domain_count(payload)
 
 
 async def answer_masks(svc: Service, body: bytes) -> tuple[bytes, int, int]:
     """POST /v1/masks: the response body, the states answered and those out of domain."""
-    payload = masks_payload(svc.snapshot(), svc.validator.masks(body), svc.refuse_out_of_domain)
+    payload = masks_answer(svc, body)
     return dumps(payload), payload["count"], out_of_domain_count(payload)

@@ -34,7 +34,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from service import problems
 from service.body_limit import limit_message
 from service.headers import single_header
-from service.queries import dumps, masks_payload, out_of_domain_count
+from service.queries import dumps, mask_answer, masks_answer, out_of_domain_count
 from service.routes.common import vouching
 from service.routes.transitions import store_json
 from service.schemas import TransitionAck
@@ -241,13 +241,11 @@ async def stream(ws: WebSocket) -> None:
                 if kind in ("mask", "masks"):
                     vouching(svc)
                 if kind == "mask":
-                    query = svc.validator.mask(payload_bytes)
-                    payload = await svc.coalescer.answer(query)
+                    payload = await mask_answer(svc, payload_bytes)
                     await send({"type": "mask", "id": mid, **payload})
                     metrics.answered(1, out_of_domain_count(payload))
                 elif kind == "masks":
-                    query = svc.validator.masks(payload_bytes)
-                    payload = masks_payload(svc.snapshot(), query, svc.refuse_out_of_domain)
+                    payload = masks_answer(svc, payload_bytes)
                     await send({"type": "masks", "id": mid, **payload})
                     metrics.answered(payload["count"], out_of_domain_count(payload))
                 elif kind == "transitions":
