@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import math
 import operator
 from collections.abc import Callable, Mapping, Sequence
@@ -68,7 +69,9 @@ class RolloutSystem(Protocol):
     end without a fall (a goal, its own time limit) says which with an optional method
     ``ended(rows)`` (`system_ended`). One whose controller and monitor read less than the
     state it steps (an env that keeps float64 and observes float32) says what they read
-    with an optional method ``observe(states)`` (`system_observed`).
+    with an optional method ``observe(states)`` (`system_observed`). One that draws random
+    process noise takes a keyword ``rng`` in `step` and draws it from that generator alone
+    (`system_step`), so that the rollouts' seed decides the noise too.
     """
 
     spec: SystemSpec
@@ -83,6 +86,38 @@ class RolloutSystem(Protocol):
         """(n, n_state) successor states of (states, actions); `rows` are the episodes'
         indices in the start batch (a simulator that keeps one env per episode needs them)."""
         ...
+
+
+def takes_rng(system: RolloutSystem) -> bool:
+    """Whether `system`'s `step` takes a keyword ``rng`` (a stochastic simulator's noise)."""
+    try:
+        return "rng" in inspect.signature(system.step).parameters
+    except (TypeError, ValueError):  # a builtin or C step without a signature
+        return False
+
+
+def system_step(system: RolloutSystem, states: np.ndarray, actions: np.ndarray,
+                rows: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    """`system.step(states, actions, rows)`, with ``rng=rng`` where it takes one
+    (`takes_rng`): every step of the rollouts and the checks goes through here.
+
+    A stochastic simulator must draw its noise from the rollouts' seed: with a generator
+    of its own, calibration judges each candidate on other noise (the first whose draws
+    happen to spare it is served, and another run serves another), and a report on other
+    draws than the calibration's (`CalibrationRule.report_seed`) is not what its seed
+    says. `unrepeatable` names one that does not."""
+    if takes_rng(system):
+        return system.step(states, actions, rows, rng=rng)
+    return system.step(states, actions, rows)
+
+
+def _noise_rng(rng: np.random.Generator) -> np.random.Generator:
+    """The simulator's noise generator of a run whose controllers draw from `rng`: a child
+    of its seed, so that the controllers' draws stay as they are without noise."""
+    try:
+        return rng.spawn(1)[0]
+    except (TypeError, ValueError):  # a generator made from a bit generator's state alone
+        return np.random.default_rng(rng.integers(2**63))
 
 
 def starts_anywhere(system: RolloutSystem) -> bool:
@@ -316,8 +351,8 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
             locations[which], monitor_inputs(spec.state_names, successors, actions[which])))
 
     try:
-        nxt = np.asarray(system.step(states.copy(), actions, np.arange(rows.size)),
-                         dtype=np.float64)
+        nxt = np.asarray(system_step(system, states.copy(), actions, np.arange(rows.size),
+                                     np.random.default_rng(0)), dtype=np.float64)
         if nxt.shape != states.shape:
             return None, (f"its simulator returned states of shape {nxt.shape} for "
                           f"{states.shape}: the truth is not checked against the simulator")
@@ -375,11 +410,49 @@ def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str |
             starts = system.sample_starts(n, np.random.default_rng(0))
             bad = problem(f"sample_starts({n}, rng)", starts) or problem(
                 f"step(starts, action {a})",
-                system.step(starts.copy(), np.full(n, a, dtype=np.int64), np.arange(n)))
+                system_step(system, starts.copy(), np.full(n, a, dtype=np.int64),
+                            np.arange(n), np.random.default_rng(0)))
             if bad:
                 return bad
     except Exception as e:
         return f"its simulator failed when tried on {n} starts: {type(e).__name__}: {e}"
+    return None
+
+
+def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
+    """What makes `system`'s steps unrepeatable (None where they repeat): the same states
+    and actions, stepped twice (with the same seed where `step` takes an ``rng``), give
+    other successors. Such a simulator draws noise the rollouts do not seed, so no run of
+    calibration or evaluation can be repeated, each calibration candidate is judged on
+    other noise, and the report's "other draws" (`CalibrationRule.report_seed`) are not
+    what its seed says. Tried on `n` of its own starts (seed 0), after `check_rollouts`
+    passed; a simulator that cannot be put into given states (`starts_anywhere`: a
+    Gymnasium env, seeded through its resets) is not tried."""
+    if not starts_anywhere(system):
+        return None
+
+    def successors(a: int) -> np.ndarray:
+        # Starts drawn afresh for each try, as `check_rollouts` draws them: a simulator
+        # that keeps its episodes' states is put back before it is stepped again.
+        starts = system.sample_starts(n, np.random.default_rng(0))
+        return np.asarray(system_step(system, starts, np.full(n, a, dtype=np.int64),
+                                      np.arange(n), np.random.default_rng(0)), dtype=np.float64)
+
+    for a in range(spec.n_actions):
+        try:
+            first, again = successors(a), successors(a)
+        except Exception:  # noqa: BLE001  (a warning's probe: the rollouts name a failure)
+            return None
+        if not np.array_equal(first, again):
+            drawn = ("draws noise besides the rng it is handed" if takes_rng(system) else
+                     "draws noise of its own (its step takes no rng)")
+            return (f"its steps are not repeatable: the same {n} states under action "
+                    f"{spec.actions[a]!r} stepped twice gave other successors, so it {drawn}. "
+                    "Calibration then judges each candidate on other noise and serves the "
+                    "first that these draws spare, another run may serve another, and "
+                    "`evaluate --seed` does not choose the noise: give its step a keyword "
+                    "`rng` and draw the noise from that numpy Generator alone "
+                    "(docs/SYSTEMS.md, \"Stochastic systems\")")
     return None
 
 
@@ -562,6 +635,8 @@ def shielded_rollouts(
     length = np.zeros(n, dtype=np.int64)
     all_blocked = fallback_falls = outside_falls = 0
     observed = system_observed(system, states)  # kept beside the states: observed once each
+    # Its own child of the run's seed where the simulator draws noise (`system_step`).
+    noise = _noise_rng(rng) if takes_rng(system) else rng
     for _ in range(system.max_steps):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
@@ -574,7 +649,7 @@ def shielded_rollouts(
         if not res.permitted[np.arange(idx.size), actions].all():
             raise RuntimeError("controller took an action the mask does not permit")
         all_blocked += int(res.all_blocked.sum())
-        nxt = system.step(s, actions, idx)  # the simulator's states: it steps on from them
+        nxt = system_step(system, s, actions, idx, noise)  # it steps on from its own states
         if np.shape(nxt) != s.shape or not np.isfinite(nxt).all():
             bad = (np.flatnonzero(~np.isfinite(nxt).all(axis=1)) if np.shape(nxt) == s.shape
                    else None)

@@ -212,11 +212,14 @@ class System:
         run, on a copy of its own (the try may move it); ValueError naming the hook."""
         if "rollouts checked" in self.memo:
             return
-        from trainer.closed_loop import check_rollouts
+        from trainer.closed_loop import check_rollouts, unrepeatable
 
         problem = check_rollouts(self.rollouts(), self.spec)
         if problem:
             raise ValueError(f"hook rollouts {self.hooks.rollouts!r}: {problem}")
+        said = unrepeatable(self.rollouts(), self.spec)
+        if said:
+            log.warning("hook rollouts %r: %s", self.hooks.rollouts, said)
         self.memo["rollouts checked"] = True
 
     def _truth_steps(self, truth) -> None:  # noqa: ANN001  (ExactTruth)
