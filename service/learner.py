@@ -424,8 +424,12 @@ class Learner:
                 _lower_thread_priority(self.settings.learner_nice)
                 reader = self.log.reader()
                 self._loaded_snapshot = self._load(checkpoint, reader, publish=publish)
-            except LearnedFromForgotten as e:  # `_start` says it as it is (a reload's 409)
-                self._load_error = e
+            except Exception as e:
+                if isinstance(e, LearnedFromForgotten):  # `_start` says it as it is (a 409)
+                    self._load_error = e
+                # Failed before it says "loaded": the start it lets go on must find it
+                # failed (`Service.cannot_vouch`), not still replaying, while it leaves.
+                self._failed(e)
                 raise
             finally:
                 self._loaded.set()  # also on failure: start() must not hang
@@ -444,13 +448,17 @@ class Learner:
                     self._wake.wait(timeout=1.0)
         except Exception as e:  # report why learning stopped (`Service.cannot_vouch`)
             log.exception("online learner failed")
-            self.last_error = f"{type(e).__name__}: {e}"
+            self._failed(e)
         else:
             outcome = "stopped"
         finally:
             if reader is not None:
                 reader.close()
             self._leave(outcome)  # nobody will answer queued commands any more
+
+    def _failed(self, e: Exception) -> None:
+        """Say why learning stopped: mask queries are refused with it from now on."""
+        self.last_error, self.state = f"{type(e).__name__}: {e}", "failed"
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:
         """Fresh OnlineEstimator from the checkpoint + the newest log rows; swap it in.
@@ -512,7 +520,7 @@ class Learner:
                 if isinstance(e, RelearnFailed):  # what it holds learned from forgotten rows
                     # Failed before the answer goes out: from then on the mask queries are
                     # refused (`Service.cannot_vouch`), as the answer says.
-                    self.last_error, self.state = f"{type(e).__name__}: {e}", "failed"
+                    self._failed(e)
                     cmd.future.set_exception(e)
                     raise  # the thread ends: `_run` says why
                 cmd.future.set_exception(e)

@@ -1133,6 +1133,38 @@ def test_a_checkpoint_that_learned_from_rows_forgotten_since_is_never_loaded(
                         ).status_code == 503
 
 
+def test_a_start_whose_learner_fails_its_load_is_not_ready_when_the_start_returns(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # The learner thread said "loaded" (the start goes on) before it said "failed": a
+    # query in between was answered, from a checkpoint its learner had refused (a base
+    # that learned from rows forgotten since, say). Its way out is held here until the
+    # start has been asked, so the window is as wide as a busy machine makes it.
+    import threading
+
+    from service.learner import Learner
+
+    def refused(self: Learner, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("the base checkpoint cannot be learned from")
+
+    leave, release = Learner._leave, threading.Event()
+
+    def slow_leave(self: Learner, outcome: str) -> None:
+        release.wait(10.0)
+        leave(self, outcome)
+
+    monkeypatch.setattr(Learner, "_load", refused)
+    monkeypatch.setattr(Learner, "_leave", slow_leave)
+    try:
+        client = make_client()
+        ready = client.get("/health/ready")
+        mask = client.post("/v1/mask", json={"state": [0.1, 0.1], "location": "Upright"})
+    finally:
+        release.set()
+    assert ready.status_code == 503, ready.text
+    assert "cannot be learned from" in ready.json()["reason"], ready.text
+    assert mask.status_code == 503 and "cannot be learned from" in mask.text, mask.text
+
+
 def _with_floor(base: Path, out: Path, calibrated: bool, shift: float) -> Path:
     """`base` with a floor of its own network, its last bias lowered by `shift` (a floor
     that blocks much more), with or without the base's calibration record."""
