@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.closed_loop import closed_loop
+from trainer.closed_loop import CalibrationRule, calibrate, closed_loop
 from trainer.estimator import MaskResult, answer
+from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.registry import load_system
 from trainer.system import SystemSpec
 
@@ -81,6 +82,23 @@ class Open:
         return answer(np.ones((len(states), self.spec.n_actions), dtype=np.float32), threshold)
 
 
+class Ramp:
+    """A stand-in estimator: "back" is always worth 1; "on", which moves toward the fall at
+    x >= 1, is worth 1 - x - margin, so a higher tau allows it only further from the fall
+    (at x < 1 - tau - margin), and the edge-seeking controller takes it wherever allowed."""
+
+    def __init__(self, spec: SystemSpec, margin: float = 0.0) -> None:
+        self.spec, self.threshold, self.margin = spec, 0.0, margin
+
+    def with_margin(self, margin: float, threshold: float | None = None) -> Ramp:
+        return Ramp(self.spec, margin)
+
+    def query(self, states: np.ndarray, locations: object, threshold: float) -> MaskResult:
+        x = np.asarray(states, dtype=np.float64)[:, 0]
+        q = np.stack([np.ones_like(x), 1.0 - x - self.margin], axis=1).astype(np.float32)
+        return answer(q, threshold, q=q)
+
+
 @pytest.fixture
 def hooks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     (tmp_path / "gusty_sim.py").write_text(SIM_MODULE)
@@ -124,3 +142,60 @@ def test_a_simulator_with_noise_of_its_own_is_named_when_loaded(
     with caplog.at_level(logging.WARNING):
         load_system(_system(hooks, "seeded")).load_code()
     assert "not repeatable" not in caplog.text
+
+
+def test_calibration_serves_only_a_candidate_that_passes_again_on_hold_out_draws(
+        hooks: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The first of many candidates that the calibration's draws spare is chosen by them, so
+    # its fall rate is higher than they say: before, tau 0.65 was served here, and it falls
+    # on other draws (a hostile test's boat: 19 falls in 20,000 fresh episodes at the
+    # served margin). A candidate now passes again on the hold-out draws before it is served.
+    from trainer.cli import _print_calibration
+
+    system = load_system(_system(hooks, "seeded"))
+    system.load_code()
+    sim, est = system.rollouts(), Ramp(system.spec)
+    rule = CalibrationRule(candidates=(0.6, 0.65, 0.7, 0.75), margins=(0.0,), episodes=40)
+    cal = calibrate(est, sim, None, rule)
+    rows = {t["threshold"]: t for t in cal.tried}
+    assert (cal.threshold, cal.margin) == (0.7, 0.0), cal.tried
+    # Three seeds: the one that picks, the hold-out that confirms, the report's.
+    assert len({rule.seed, rule.holdout_seed, rule.report_seed}) == 3
+    assert list(rows) == [0.6, 0.65, 0.7]  # in the same order, stopping at the served one
+    assert str(rows[0.6]["falls"]).startswith(">= ") and "holdout_falls" not in rows[0.6]
+    spared = rows[0.65]
+    assert spared["falls"] == 0 and str(spared["holdout_falls"]).startswith(">= "), spared
+    assert rows[0.7]["falls"] == 0 and rows[0.7]["holdout_falls"] == 0
+    # The premise, from the closed loop itself: the calibration's draws spare 0.65, the
+    # hold-out's do not, and neither spares 0.6.
+    def falls(tau: float, seed: int) -> int:
+        return closed_loop(est, sim, None, tau, rule.episodes, seed=seed,
+                           stop_on_fall=True).falls
+
+    assert (falls(0.65, rule.seed), falls(0.6, rule.seed)) == (0, 1)
+    assert falls(0.65, rule.holdout_seed) > 0
+    assert cal.to_json()["rule"]["holdout_seed"] == rule.holdout_seed
+    _print_calibration(cal)
+    text = capsys.readouterr().out
+    assert "holdout_falls" in text.splitlines()[1], text  # a column of the table
+    assert "1 candidate that these episodes spared was not served: it fell on the hold-out " \
+           f"draws (seed {rule.holdout_seed}" in text, text
+    assert "served threshold 0.7, margin 0.0" in text, text
+
+
+def test_a_calibration_whose_every_spared_candidate_falls_on_hold_out_draws_fails(
+        hooks: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Nothing that the hold-out draws refute is served, even where nothing else is left:
+    # the calibration fails (every action blocked) and says which candidate fell where.
+    from trainer.cli import _print_calibration
+
+    system = load_system(_system(hooks, "seeded"))
+    system.load_code()
+    rule = CalibrationRule(candidates=(0.6, 0.65), margins=(0.0,), episodes=40)
+    cal = calibrate(Ramp(system.spec), system.rollouts(), None, rule)
+    assert not cal.passed and cal.served(0.0, 0.0)[0] == BLOCK_EVERY_ACTION, cal.tried
+    assert [str(t.get("holdout_falls")) for t in cal.tried][1].startswith(">= ")
+    _print_calibration(cal)
+    text = capsys.readouterr().out
+    assert "calibration FAILED" in text and "1 of the candidates fell only on the hold-out " \
+           f"draws (seed {rule.holdout_seed}" in text, text

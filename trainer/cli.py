@@ -78,9 +78,23 @@ OUTSIDE_HINT = ("beyond the range it was trained on, or the system's domain: eve
                 "never saw; `evaluate` prints the trained range")
 
 
-def _falls_of(tried: dict[str, Any]) -> int:
-    """The falls of a candidate's row in `Calibration.tried` (a failed one's: ">= n")."""
-    return int(str(tried["falls"]).removeprefix(">= "))
+def _falls_of(tried: dict[str, Any], key: str = "falls") -> int:
+    """The falls of a candidate's row in `Calibration.tried` (a failed one's: ">= n");
+    `key` "holdout_falls": those on the hold-out draws (0 where it was not checked there)."""
+    return int(str(tried.get(key) or 0).removeprefix(">= "))
+
+
+def _through_allowed(tried: dict[str, Any]) -> bool:
+    """Whether a candidate's row has a fall through an action the mask allowed (more falls
+    than took the fallback), on the calibration's draws or on the hold-out's."""
+    return any(_falls_of(tried, key) > (tried.get(fallback) or 0)
+               for key, fallback in (("falls", "fallback_falls"),
+                                     ("holdout_falls", "holdout_fallback_falls")))
+
+
+def _failed_holdout(tried: dict[str, Any]) -> bool:
+    """Whether a candidate passed on the calibration's draws and fell on the hold-out's."""
+    return _falls_of(tried, "holdout_falls") > 0
 
 
 def _print_calibration(cal: Calibration) -> None:
@@ -110,15 +124,24 @@ def _print_calibration(cal: Calibration) -> None:
         print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
         if cal.report.rollouts:  # a truth alone (no simulator) rolls nothing out
             bound = zero_events_bound(cal.rule.episodes)
-            # Rolled out in order until one passed: those before it fell.
+            # Rolled out in order until one passed both: those before it fell, on the
+            # calibration's draws or on the hold-out's.
+            held = sum(map(_failed_holdout, rolled))
             fell = len(rolled) - 1
-            chosen = (f"though these episodes also chose it after {fell} candidate"
+            if held:
+                who = (f"{held} candidates that these episodes spared were not served: they"
+                       if held > 1 else
+                       "1 candidate that these episodes spared was not served: it")
+                print(f"{who} fell on the hold-out draws (seed {cal.rule.holdout_seed}; "
+                      "holdout_falls above)")
+            chosen = (f"though these draws also chose it after {fell} candidate"
                       f"{'s' if fell > 1 else ''} fell, so the bound is optimistic "
                       "(`evaluate` judges it on other draws)" if fell else
                       "the first candidate these episodes judged")
-            print(f"0 falls in {cal.rule.episodes} episodes per controller and start set: "
-                  f"each one's fall rate per episode is below {bound:.3g} (95% confidence), "
-                  f"{chosen}; rarer falls need more --calibration-episodes")
+            print(f"0 falls in {cal.rule.episodes} episodes per controller and start set, "
+                  f"and again on hold-out draws: each one's fall rate per episode is below "
+                  f"{bound:.3g} (95% confidence), {chosen}; rarer falls need more "
+                  "--calibration-episodes")
         if b is None:
             print("no exact truth: only episodes from the system's starts judged this mask; "
                   "it may leak at states they never reached, and its over-blocking is unknown "
@@ -152,14 +175,18 @@ def _print_calibration(cal: Calibration) -> None:
         rep = cal.report
         runs = [r for by in rep.rollouts.values() for r in by.values()]
         falls, by_fallback = sum(r.falls for r in runs), sum(r.fallback_falls for r in runs)
+        held = [t for t in rolled if _failed_holdout(t)]
         print(f"calibration FAILED: no candidate (margin, threshold) keeps every shielded "
               f"controller from falling, without leaks where a truth exists; the fewest "
               f"falls came at margin {rep.margin:g} and tau {rep.threshold:g} (the check stops "
-              f"at a run's first fall)")
+              f"at a run's first fall)"
+              + (f"; {len(held)} of the candidates fell only on the hold-out draws (seed "
+                 f"{cal.rule.holdout_seed}, holdout_falls above), after none of the "
+                 "calibration's own episodes fell" if held else ""))
         if falls and by_fallback == falls:
             # That run alone says nothing of the others: each stops at its first fall, and
             # a more blocking candidate's episodes go elsewhere and may fall otherwise.
-            through = sum(_falls_of(t) > t["fallback_falls"] for t in rolled
+            through = sum(_through_allowed(t) for t in rolled
                           if t.get("fallback_falls") is not None)
             # A fallback at the last step does not say the state could be kept up: the
             # episode may have been lost steps before, through an action the mask allowed.

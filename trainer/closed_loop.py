@@ -824,7 +824,19 @@ class CalibrationRule:
     region. Among the passing candidates the served one blocks least: with a
     truth, the least over-blocking; without one, the smallest margin, then the
     smallest tau. Candidates are tried in that order, so the first that passes
-    is the answer.
+    is the answer, once it passes again on hold-out draws.
+
+    The hold-out: the first candidate that the draws of `seed` spare is chosen by them,
+    among many, so its true fall rate is higher than those draws say (a selection
+    effect: on a noisy boat, a margin these episodes spared fell 19 times in 20,000
+    fresh ones). So a candidate that passes on `seed` is served only if it passes the
+    same check (`episodes` per controller and start set, stopping at the first fall) on
+    the draws of `holdout_seed` too; one that falls there is recorded in `tried`
+    ("holdout_falls") and the next candidate in the same order is tried. Three seeds,
+    because each answers another question: `seed` picks, `holdout_seed` confirms the
+    pick on draws that did not pick it, and `report_seed` reports on the served mask
+    with draws that neither picked nor confirmed it (the hold-out rejects candidates,
+    so it, too, takes part in the choice).
     """
 
     candidates: tuple[float, ...] = DEFAULT_CANDIDATES
@@ -856,11 +868,22 @@ class CalibrationRule:
         points calibration drew too (docs/DESIGN_NOTES.md)."""
         return self.seed + 1
 
+    @property
+    def holdout_seed(self) -> int:
+        """The rollout seed on which a candidate that passed on `seed` must pass again before
+        it is served: draws that did not pick it, distinct from `seed` and from
+        `report_seed` (whose report then stays independent of the choice). As the
+        report's, its region starts come from the truth's finite grid, so a few may be
+        points the calibration's draws drew too."""
+        return self.seed + 2
+
     def to_json(self) -> dict[str, Any]:
         return {"candidates": list(self.candidates), "margins": list(self.margins),
-                "episodes": self.episodes, "seed": self.seed, "controllers": sorted(CONTROLLERS),
+                "episodes": self.episodes, "seed": self.seed,
+                "holdout_seed": self.holdout_seed, "controllers": sorted(CONTROLLERS),
                 "rule": "least over-blocking (margin, tau) with zero leaks (where a truth "
-                        "exists) and zero shielded falls"}
+                        "exists) and zero shielded falls, confirmed by zero falls on "
+                        "hold-out draws"}
 
 
 def add_grid_arguments(parser: argparse.ArgumentParser,
@@ -898,7 +921,10 @@ class Calibration:
     """Per candidate tried: margin, tau, leak rate, over-blocking, falls, the leaks
     that are the fallback's (`BoundarySafety.n_fallback_leaks`) and the falls that are
     (`RolloutStats.fallback_falls`; None where the candidate leaked and was not rolled
-    out)."""
+    out). A candidate whose episodes did not fall there was checked again on the hold-out
+    draws (`CalibrationRule.holdout_seed`): its row adds "holdout_falls" (0, or ">= n"
+    where it fell there and was not served) and "holdout_fallback_falls"; the rows of
+    candidates that never got that far have neither."""
     rule: CalibrationRule
     unshielded: RolloutStats | None = None
     """Without a truth: the random controller with nothing blocked from the same starts
@@ -935,6 +961,30 @@ class Calibration:
             # Written only where it was run (`CalibrationRecord`'s serializer).
             "unshielded": None if self.unshielded is None else self.unshielded.as_dict(),
         }
+
+
+def candidate_check(est: Estimator, system: RolloutSystem | None, truth: ExactTruth | None,
+                    tau: float, rule: CalibrationRule, seed: int,
+                    boundary: BoundarySafety | None = None) -> ClosedLoopReport:
+    """The pass/fail check of one candidate (est at its margin, `tau`) on the draws of
+    `seed` (`rule.seed` and `rule.holdout_seed`): `rule.episodes` shielded episodes per
+    controller and start set, stopping at the first fall; it passes where the report is
+    `safe`. Only the served candidate's full report is kept, so stopping early costs
+    nothing the record needs."""
+    return closed_loop(est, system, truth, tau, rule.episodes, seed=seed, stop_on_fall=True,
+                       boundary=boundary)
+
+
+def fallback_falls(rep: ClosedLoopReport) -> int:
+    """Of a report's falls, those whose falling step took the fallback (every action
+    blocked)."""
+    return sum(r.fallback_falls for by in rep.rollouts.values() for r in by.values())
+
+
+def _falls_entry(rep: ClosedLoopReport) -> int | str:
+    """A check's falls in `Calibration.tried`: a count where it passed (0), ">= n" where it
+    fell (the check stops at the first fall of a run, so n is a lower bound)."""
+    return rep.falls if rep.safe else f">= {rep.falls}"
 
 
 def calibrate(
@@ -984,24 +1034,29 @@ def calibrate(
                        key=lambda o: (o[2].over_blocking, o[0], o[1]))  # type: ignore[union-attr]
     best: tuple[ClosedLoopReport, float] | None = None
     for margin, tau, b in order:
-        # Pass/fail first (stops at the first fall); the full report only for the winner.
-        rep = closed_loop(est.with_margin(margin), system, truth, tau, rule.episodes,
-                          seed=rule.seed, stop_on_fall=True, boundary=b)
+        shielded = est.with_margin(margin)
+        rep = candidate_check(shielded, system, truth, tau, rule, rule.seed, b)
         tried.append({"margin": margin, "threshold": tau,
                       "leak_rate": None if rep.boundary is None else rep.boundary.leak_rate,
                       "over_blocking": None if rep.boundary is None
                       else rep.boundary.over_blocking,
-                      "falls": rep.falls,
+                      "falls": _falls_entry(rep),
                       "fallback_leaks": None if rep.boundary is None
                       else rep.boundary.n_fallback_leaks,
                       # Of `falls`, those whose falling step took the fallback (every
                       # action blocked); the rest came through an action the mask allowed.
-                      "fallback_falls": sum(r.fallback_falls for by in rep.rollouts.values()
-                                            for r in by.values())})
+                      "fallback_falls": fallback_falls(rep)})
+        if rep.safe and system is not None:
+            # Chosen by the draws of `seed`: confirmed on draws that did not choose it.
+            # (Without a simulator nothing is drawn, and the truth's verdict is the same.)
+            held = candidate_check(shielded, system, truth, tau, rule, rule.holdout_seed, b)
+            tried[-1]["holdout_falls"] = _falls_entry(held)
+            tried[-1]["holdout_fallback_falls"] = fallback_falls(held)
+            if not held.safe:
+                rep = held  # its falls are what this candidate is judged by
         if rep.safe:
             return Calibration(threshold=tau, margin=margin, report=rep, tried=tried, rule=rule,
                                unshielded=unshielded)
-        tried[-1]["falls"] = f">= {rep.falls}"
         if best is None or rep.falls < best[0].falls:
             best = (rep, margin)
     if best is None:  # every candidate leaked: report the least leaky one in full
