@@ -916,7 +916,8 @@ class Calibration:
     margin: float | None
     """The served margin, None if no candidate passed."""
     report: ClosedLoopReport
-    """The closed-loop report at the served candidate (or at the best failing one)."""
+    """The closed-loop report at the served candidate, of its check on `rule.seed` (or at
+    the best failing one: of the draws it fell on, the hold-out's where only they did)."""
     tried: list[dict[str, Any]]
     """Per candidate tried: margin, tau, leak rate, over-blocking, falls, the leaks
     that are the fallback's (`BoundarySafety.n_fallback_leaks`) and the falls that are
