@@ -1020,19 +1020,32 @@ def test_2_9_a_command_handed_to_a_learner_on_its_way_out_is_refused_at_once(
     # A command between its look at the learner and its place in the queue: the learner's
     # last look at the queue waits for it (it would end first, and the command would hang).
     learner = make_client(data_dir=tmp_path / "second").app.state.svc.learner
-    commands = learner._commands
+    commands, leaving = learner._commands, learner._leaving
+    at_last_look = threading.Event()
+
+    class Watched:  # the learner's lock, saying when its thread comes to take it
+        def __enter__(self) -> bool:
+            if threading.current_thread() is learner._thread:
+                at_last_look.set()
+            return leaving.__enter__()
+
+        def __exit__(self, *exc: object) -> None:
+            leaving.__exit__(*exc)
 
     class StopDuringPut:  # the queue, with the learner told to stop inside each put
         def put(self, cmd: Any) -> None:
             learner._stop.set()
             learner._wake.set()
-            assert learner._thread is not None
-            learner._thread.join(0.5)  # the thread ends here unless it waits for the put
+            thread = learner._thread
+            assert thread is not None
+            # The thread ends here unless it waits for the put (was: a fixed 0.5 s join).
+            wait_until(lambda: at_last_look.is_set() or not thread.is_alive(), timeout=10)
             commands.put(cmd)
 
         def __getattr__(self, name: str) -> Any:
             return getattr(commands, name)
 
+    monkeypatch.setattr(learner, "_leaving", Watched())
     monkeypatch.setattr(learner, "_commands", StopDuringPut())
     caught = learner.rebase(learner._base)
     with pytest.raises(LearnerNotRunning, match="not running"):
