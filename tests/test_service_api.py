@@ -1402,17 +1402,16 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
     # A reply that comes after its call timed out must not be taken for the next call's:
     # the next call runs on a new connection (before, the stream refused every call).
     import threading
-    import time
 
     from service.client import ServiceTimeout
 
-    late_sent = threading.Event()
+    late_sent, timed_out = threading.Event(), threading.Event()
 
     def answer(ws: Any) -> None:  # the first message of all is answered late, the rest at once
         for raw in ws:
             mid = json.loads(raw)["id"]
-            if mid == 1:
-                time.sleep(0.5)
+            if mid == 1:  # once its call has timed out (was: after a fixed 0.5 s)
+                timed_out.wait(10)
             try:
                 ws.send(json.dumps({"type": "mask", "id": mid, "mask": [1, 1],
                                     "safety": [0, 0], "all_blocked": False, "fallback": 0,
@@ -1426,8 +1425,9 @@ def test_a_stream_that_timed_out_is_opened_afresh_and_takes_no_late_reply() -> N
     with _stream_to(answer, timeout=0.2) as stream:
         with pytest.raises(ServiceTimeout):
             stream.mask([0.0, 0.0], "Upright")
+        timed_out.set()  # the late reply goes out now, as the next call does
         assert stream.mask([0.0, 0.0], "Upright").model_version == 2  # its own reply
-        # The late one has been sent by now, to the old connection (was: a 0.5 s sleep).
+        # The late one has been sent by now, to the old connection.
         assert late_sent.wait(10)
         assert stream.mask([0.0, 0.0], "Upright").model_version == 3
 
@@ -1472,7 +1472,7 @@ def test_a_stream_to_a_hung_service_times_out_each_call_within_its_timeout() -> 
     from service.client import ServiceTimeout, StreamClient
 
     listener, port = _silent_websocket_server()
-    stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.3)
+    stream = StreamClient(f"ws://127.0.0.1:{port}", timeout=0.1)
     try:
         for _ in range(2):
             t0 = time.monotonic()
