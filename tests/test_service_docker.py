@@ -171,7 +171,8 @@ def test_the_health_probe_is_ready_only_on_a_200(capsys: pytest.CaptureFixture[s
             pass
 
     server = http.server.HTTPServer(("127.0.0.1", 0), Ready)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    # Looks for its shutdown every 0.01 s (the default 0.5 s is what shutdown() waits).
+    threading.Thread(target=server.serve_forever, args=(0.01,), daemon=True).start()
     try:
         # A proxy in the environment is not asked (none listens there: it would fail).
         monkeypatch.setenv("http_proxy", f"http://127.0.0.1:{free_port()}")
