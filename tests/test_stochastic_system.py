@@ -63,8 +63,22 @@ SIM_MODULE = textwrap.dedent('''
             return super().step(states, actions, rows)
 
 
+    class OwnStarts(Gusty):
+        """No gusts (a step that repeats), but starts drawn from a generator of its own."""
+
+        def sample_starts(self, n, rng):
+            return np.random.default_rng().uniform(-0.5, 0.5, size=(n, 1))
+
+        def step(self, states, actions, rows=None):
+            return states + 0.1 * (2.0 * np.asarray(actions)[:, None] - 1.0)
+
+
     def seeded(spec):
         return Gusty(spec, own_noise=False)
+
+
+    def own_starts(spec):
+        return OwnStarts(spec, own_noise=False)
 
 
     def unseeded(spec):
@@ -142,6 +156,18 @@ def test_a_simulator_with_noise_of_its_own_is_named_when_loaded(
     with caplog.at_level(logging.WARNING):
         load_system(_system(hooks, "seeded")).load_code()
     assert "not repeatable" not in caplog.text
+
+
+def test_a_simulator_whose_starts_are_not_seeded_is_named_for_them_not_its_steps(
+        hooks: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # Its step repeats; its sample_starts ignores the rng it is handed. The warning must
+    # say so: before, it said the step "draws noise of its own" and to give the step an
+    # rng, which would change nothing.
+    with caplog.at_level(logging.WARNING):
+        load_system(_system(hooks, "own_starts")).load_code()
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "gusty_sim:own_starts" in said and "sample_starts" in said, said
+    assert "its step takes no rng" not in said, said
 
 
 def test_calibration_serves_only_a_candidate_that_passes_again_on_hold_out_draws(

@@ -420,29 +420,41 @@ def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str |
 
 
 def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
-    """What makes `system`'s steps unrepeatable (None where they repeat): the same states
-    and actions, stepped twice (with the same seed where `step` takes an ``rng``), give
-    other successors. Such a simulator draws noise the rollouts do not seed, so no run of
-    calibration or evaluation can be repeated, each calibration candidate is judged on
-    other noise, and the report's "other draws" (`CalibrationRule.report_seed`) are not
-    what its seed says. Tried on `n` of its own starts (seed 0), after `check_rollouts`
-    passed; a simulator that cannot be put into given states (`starts_anywhere`: a
-    Gymnasium env, seeded through its resets) is not tried."""
+    """What makes `system`'s starts or steps unrepeatable (None where they repeat): the
+    same seed gives other starts, or the same states and actions, stepped twice (with the
+    same seed where `step` takes an ``rng``), give other successors. Such a simulator
+    draws what the rollouts do not seed, so no run of calibration or evaluation can be
+    repeated, each calibration candidate is judged on other noise, and the report's
+    "other draws" (`CalibrationRule.report_seed`) are not what its seed says. Tried on
+    `n` of its own starts (seed 0), after `check_rollouts` passed; a simulator that
+    cannot be put into given states (`starts_anywhere`: a Gymnasium env, seeded through
+    its resets) is not tried."""
     if not starts_anywhere(system):
         return None
 
-    def successors(a: int) -> np.ndarray:
+    def tried(a: int) -> tuple[np.ndarray, np.ndarray]:
         # Starts drawn afresh for each try, as `check_rollouts` draws them: a simulator
         # that keeps its episodes' states is put back before it is stepped again.
         starts = system.sample_starts(n, np.random.default_rng(0))
-        return np.asarray(system_step(system, starts, np.full(n, a, dtype=np.int64),
-                                      np.arange(n), np.random.default_rng(0)), dtype=np.float64)
+        drawn = np.array(starts, dtype=np.float64)  # kept apart: the step may move them
+        return drawn, np.asarray(system_step(system, starts, np.full(n, a, dtype=np.int64),
+                                             np.arange(n), np.random.default_rng(0)),
+                                 dtype=np.float64)
 
     for a in range(spec.n_actions):
         try:
-            first, again = successors(a), successors(a)
+            (starts, first), (starts_again, again) = tried(a), tried(a)
         except Exception:  # noqa: BLE001  (a warning's probe: the rollouts name a failure)
             return None
+        if not np.array_equal(starts, starts_again):
+            # Not the steps: the same seed gave other starts, so stepping them says nothing
+            # of the step, and an rng for `step` would not make the runs repeatable.
+            return (f"its starts are not repeatable: sample_starts({n}, rng) gave other "
+                    "states for the same seed, so it draws them besides the rng it is "
+                    "handed. Calibration then judges each candidate from other starts, "
+                    "another run may serve another, and `evaluate --seed` does not choose "
+                    "the starts: draw them from that numpy Generator alone "
+                    "(docs/SYSTEMS.md, \"Stochastic systems\")")
         if not np.array_equal(first, again):
             drawn = ("draws noise besides the rng it is handed" if takes_rng(system) else
                      "draws noise of its own (its step takes no rng)")
