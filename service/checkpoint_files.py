@@ -92,7 +92,8 @@ def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = Fal
     try:
         fd = os.open(path, flags)
     except OSError as e:
-        if e.errno == errno.ELOOP:
+        # Without O_NOFOLLOW, ELOOP is a loop of links (or too many): no link to refuse.
+        if e.errno == errno.ELOOP and not follow_link:
             raise CheckpointError(f"{where}: is a symbolic link; name the file itself") from None
         raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
     try:

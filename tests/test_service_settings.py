@@ -178,6 +178,19 @@ def test_missing_checkpoint_refuses_to_start(tmp_path: Path) -> None:
         pass
 
 
+def test_a_start_checkpoint_link_that_loops_is_named_a_loop(tmp_path: Path) -> None:
+    # The start path may be a link (it is read through it): one that leads nowhere is
+    # a loop of links, not "a symbolic link; name the file itself", which it may be.
+    loop = tmp_path / "current.safetensors"
+    loop.symlink_to(loop)
+    app = create_app(Settings(checkpoint=loop, data_dir=tmp_path / "data"))
+    with pytest.raises(StartupError) as e, TestClient(app):
+        pass
+    assert "current.safetensors" in str(e.value)
+    assert "name the file itself" not in str(e.value), e.value
+    assert "symbolic links" in str(e.value), e.value  # the system's word: too many levels
+
+
 def _startup_reports(app: Any) -> list[dict[str, Any]]:
     """What the app's lifespan tells the server when it is asked to start."""
     import asyncio
