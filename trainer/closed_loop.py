@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import inspect
 import math
 import operator
@@ -90,8 +91,20 @@ class RolloutSystem(Protocol):
 
 def takes_rng(system: RolloutSystem) -> bool:
     """Whether `system`'s `step` takes a keyword ``rng`` (a stochastic simulator's noise)."""
+    step = system.step
+    func = getattr(step, "__func__", step)  # a method: its function, the same every step
     try:
-        return "rng" in inspect.signature(system.step).parameters
+        return _takes_rng(func)
+    except TypeError:  # an unhashable callable: asked afresh
+        return _takes_rng.__wrapped__(func)
+
+
+@functools.lru_cache(maxsize=64)
+def _takes_rng(step: Callable[..., object]) -> bool:
+    # Cached: `system_step` asks at every step of every rollout, and reading a signature
+    # costs about as much as a vectorised step of a small system.
+    try:
+        return "rng" in inspect.signature(step).parameters
     except (TypeError, ValueError):  # a builtin or C step without a signature
         return False
 
