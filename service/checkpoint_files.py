@@ -67,15 +67,14 @@ def named_path(name: str, settings: Settings) -> Path:
     if missing (what a reload reads and POST /v1/checkpoints writes); CheckpointError for
     a name that is no name.
 
-    The name is judged without its `SUFFIX`: a reload of the file a write answered (the
-    name and its suffix) is the name the write took, however long (the whole of it was
-    held to the pattern, so the longest names' files could not be reloaded by name)."""
-    stem = name[:-len(SUFFIX)] if name.endswith(SUFFIX) else name
-    if not _NAME.fullmatch(stem):
+    The pattern judges a name without its `SUFFIX`: the name and its suffix is the same
+    file as the name, however long (the longest names' files could otherwise not be
+    written or reloaded by the file name a write answers)."""
+    if not _NAME.fullmatch(name):
         raise CheckpointError(
             f"{problems.quoted(name)} is not a checkpoint name: use a file name in the data dir's "
             f"checkpoints/ folder (letters, digits, '.', '_', '-') or {BUNDLED!r}")
-    return settings.checkpoints_dir / (stem + SUFFIX)
+    return settings.checkpoints_dir / (name if name.endswith(SUFFIX) else name + SUFFIX)
 
 
 def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = False

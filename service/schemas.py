@@ -11,6 +11,7 @@ Responses are ordinary pydantic models: FastAPI documents them as
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal, NotRequired
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, model_validator, with_config
@@ -110,11 +111,13 @@ class TransitionBatchIn(TypedDict):
 
 CHECKPOINT_NAME_MAX = 101
 """The longest checkpoint name, in characters, without its `CHECKPOINT_SUFFIX`."""
-CHECKPOINT_NAME_PATTERN = rf"^[A-Za-z0-9][A-Za-z0-9._-]{{0,{CHECKPOINT_NAME_MAX - 1}}}$"
-"""A checkpoint's name in the data dir's checkpoints/ folder (no path, no leading dot)."""
 CHECKPOINT_SUFFIX = ".safetensors"
 """What a checkpoint name's file ends with (`service.checkpoint_files.named_path`); a
-reload may name the file with it or without it."""
+write or a reload may name the file with it or without it."""
+CHECKPOINT_NAME_PATTERN = (rf"^[A-Za-z0-9][A-Za-z0-9._-]{{0,{CHECKPOINT_NAME_MAX - 1}}}"
+                           rf"(?:{re.escape(CHECKPOINT_SUFFIX)})?$")
+"""A checkpoint's name in the data dir's checkpoints/ folder (no path, no leading dot),
+with or without its suffix: the name is judged without it, as it is the same file."""
 
 
 class CheckpointRequest(BaseModel):
@@ -125,7 +128,7 @@ class CheckpointRequest(BaseModel):
     name: str | None = Field(
         None,
         pattern=CHECKPOINT_NAME_PATTERN,
-        description="file name (.safetensors is appended); "
+        description="file name (.safetensors is appended unless it ends with it); "
                     "default: online-<time>-v<version>-<random tag>",
         examples=["pendulum-online-1"],
     )

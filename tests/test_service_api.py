@@ -838,6 +838,22 @@ def test_a_checkpoint_of_the_longest_name_reloads_by_the_file_name_its_write_ans
         assert r.json()["base_sha256"] == written.json()["sha256"]
 
 
+def test_a_write_takes_a_name_with_its_suffix_as_the_same_file_however_long(
+        client: TestClient) -> None:
+    # A reload names a file with or without its .safetensors; so does a write. A name
+    # that already ends with the suffix gets none appended, and is judged without it:
+    # the longest name plus its suffix is the longest name's file, not "too long".
+    longest = "m" * 101
+    for name in (longest + ".safetensors", "short.safetensors"):
+        written = client.post("/v1/checkpoints", json={"name": name}, headers=AUTH)
+        assert written.status_code == 201, written.text
+        assert written.json()["name"] == name  # not name + ".safetensors"
+    again = client.post("/v1/checkpoints", json={"name": longest}, headers=AUTH)
+    assert again.status_code == 409, again.text  # the same file as the suffixed name
+    assert client.post("/v1/checkpoints", json={"name": longest + "m.safetensors"},
+                       headers=AUTH).status_code == 422  # one more is no name
+
+
 def test_a_checkpoint_name_another_write_takes_meanwhile_is_a_409(
         client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
     # The early existence checks pass for two writes of one name at once; the write
