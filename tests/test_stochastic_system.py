@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import sys
 import textwrap
 from collections.abc import Iterator
@@ -225,3 +226,238 @@ def test_a_calibration_whose_every_spared_candidate_falls_on_hold_out_draws_fail
     text = capsys.readouterr().out
     assert "calibration FAILED" in text and "1 of the candidates fell only on the hold-out " \
            f"draws (seed {rule.holdout_seed}" in text, text
+
+
+# --------------------------------------------------------------------------
+# The exact truth of a stochastic simulator: it must hold for every draw
+# --------------------------------------------------------------------------
+
+BOAT_DOC = {
+    "name": "gusty_boat",
+    "state": [{"name": "x", "scale": 1.0, "low": -3.0, "high": 3.0},
+              {"name": "v", "scale": 1.0, "low": -3.0, "high": 3.0}],
+    "actions": ["back", "on"],
+    "monitor": {"type": "moore", "locations": ["Afloat", "Over"], "initial": "Afloat",
+                "outputs": {"Afloat": 1, "Over": -1}, "inputs": ["x", "v", "action"],
+                "transitions": [{"source": "Afloat", "target": "Over", "guard": "x >= 1"}]},
+}
+
+BOAT_MODULE = textwrap.dedent('''
+    """A boat above a waterfall at x = 1: the action pushes its speed by -+0.1 a step, and
+    a gust uniform in [-g, g] adds to the speed. The position moves by the speed it had,
+    so a gust never decides the very next step's fall, only later ones."""
+
+    import numpy as np
+
+    from trainer.closed_loop import ExactTruth
+
+    DT = 0.1
+    GUST = 0.04
+    XS = np.round(np.arange(-1.0, 1.0, 0.01), 10)
+    VS = np.round(np.arange(-1.0, 1.0001, 0.01), 10)
+
+
+    class Boat:
+        max_steps = 50
+        starts_box = 0.3
+
+        def __init__(self, spec, gust, own_noise=False):
+            self.spec, self.gust = spec, gust
+            self.own = np.random.default_rng() if own_noise else None
+
+        def sample_starts(self, n, rng):
+            return rng.uniform(-self.starts_box, self.starts_box, size=(n, 2)) * [1, 0]
+
+        def step(self, states, actions, rows=None, rng=None):
+            noise = self.own if self.own is not None else rng
+            push = np.where(np.asarray(actions) == 1, 1.0, -1.0) * DT
+            gust = noise.uniform(-self.gust, self.gust, size=len(states))
+            return np.stack([states[:, 0] + DT * states[:, 1],
+                             states[:, 1] + push + gust], axis=1)
+
+
+    class OwnGusts(Boat):
+        def step(self, states, actions, rows=None):
+            return super().step(states, actions, rows)
+
+
+    def clear(x, v, gust):
+        """Braking with the worst gust (+gust, each step) never goes over: the exact
+        viability against every gust in [-gust, gust] (the least position any control
+        reaches is braking's, the most any gust pushes is +gust's)."""
+        x, v = np.array(x, dtype=np.float64), np.array(v, dtype=np.float64)
+        ok = x < 1
+        for _ in range(200):
+            x, v = x + DT * v, v - DT + gust
+            ok &= x < 1
+        return ok
+
+
+    def truth_against(gust, robust=False):
+        x, v = (a.reshape(-1) for a in np.meshgrid(XS, VS, indexing="ij"))
+        viable = clear(x, v, gust)
+        blocked = np.stack([~clear(x + DT * v, v + push + gust, gust)
+                            for push in (-DT, DT)], axis=1)
+        return ExactTruth(states=np.stack([x, v], axis=1), viable=viable, blocked=blocked,
+                          location="Afloat", grid_shape=(len(XS), len(VS)),
+                          **({"robust": True} if robust else {}))
+
+
+    def nominal(spec):
+        return truth_against(0.0)
+
+
+    def robust(spec):
+        return truth_against(GUST, robust=True)
+
+
+    def nominal_declared_robust(spec):
+        return truth_against(0.0, robust=True)
+
+
+    def gusty(spec):
+        return Boat(spec, GUST)
+
+
+    def own_gusts(spec):
+        return OwnGusts(spec, GUST, own_noise=True)
+
+
+    def breeze(spec):
+        return Boat(spec, 1e-9)
+
+
+    def calm(spec):
+        return Boat(spec, 0.0)
+''')
+
+
+@pytest.fixture
+def boat(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    (tmp_path / "gusty_boat.py").write_text(BOAT_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    sys.modules.pop("gusty_boat", None)
+
+
+def _boat(root: Path, truth: str, rollouts: str) -> Path:
+    path = root / f"{truth}_{rollouts}.json"
+    path.write_text(json.dumps({**BOAT_DOC, "hooks": {"truth": f"gusty_boat:{truth}",
+                                                       "rollouts": f"gusty_boat:{rollouts}"}}))
+    return path
+
+
+@pytest.mark.parametrize("rollouts", ["gusty", "own_gusts"])
+def test_a_noise_free_truth_of_a_gusty_simulator_is_not_proven(
+        boat: Path, rollouts: str, caplog: pytest.LogCaptureFixture) -> None:
+    # The noise-free truth passes the one-step check (a gust never decides the next step's
+    # fall), yet from its viable states at the edge a gust carries the boat where the truth
+    # itself says nothing keeps it up. Before, it was kept as exact and proven, and its leak
+    # rate judged masks against the wrong set; now it is dropped, as an unproven truth is
+    # (the rollouts judge alone), saying why. Noise from the rollouts' rng or of its own.
+    from trainer.evaluation import closed_loop_setup
+
+    system = load_system(_boat(boat, "nominal", rollouts))
+    with caplog.at_level(logging.WARNING):
+        system.load_code()
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert system.truth() is None, said
+    assert "gusty_boat:nominal" in said and "not robust to the simulator's noise" in said, said
+    assert "judged by closed-loop rollouts alone" in said, said
+    assert re.search(r"\d[\d,]* of [\d,]* permitted \(viable state, action\) pairs", said), said
+    assert "the first: row" in said and "among states the truth calls not viable" in said
+    _, truth, _ = closed_loop_setup(system.spec, None, system)
+    assert truth is None
+
+
+def test_a_truth_computed_against_every_gust_passes_and_may_say_so(
+        boat: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import gusty_boat  # type: ignore[import-not-found]
+
+    system = load_system(_boat(boat, "robust", "gusty"))
+    with caplog.at_level(logging.WARNING):
+        system.load_code()
+    truth = system.truth()
+    assert truth is not None and truth.robust, caplog.text
+    assert caplog.text == ""
+    from dataclasses import replace
+
+    from trainer.closed_loop import check_truth
+
+    assert check_truth(replace(truth, robust="yes"), system.spec) == (
+        "robust must be True or False, got 'yes'")
+    # The same truth, not declared robust, passes too, with a word that draws can refute a
+    # truth, not prove it.
+    from trainer.closed_loop import check_truth_noise
+
+    spec = system.spec
+    undeclared = gusty_boat.truth_against(gusty_boat.GUST)
+    assert not undeclared.robust
+    checked = check_truth_noise(undeclared, system.rollouts(), spec)
+    assert checked.stochastic and checked.problem is None, checked
+    assert checked.note is not None and "not declared robust" in checked.note, checked
+
+
+def test_noise_too_small_to_matter_leaves_the_noise_free_truth_standing(
+        boat: Path, caplog: pytest.LogCaptureFixture) -> None:
+    system = load_system(_boat(boat, "nominal", "breeze"))
+    with caplog.at_level(logging.WARNING):
+        system.load_code()
+    assert system.truth() is not None, caplog.text
+    assert "not robust" not in caplog.text
+    # A step that takes an rng and draws nothing from it is found deterministic: no word
+    # about robustness.
+    import gusty_boat  # type: ignore[import-not-found]
+
+    from trainer.closed_loop import check_truth_noise
+
+    calm = check_truth_noise(gusty_boat.nominal(system.spec), gusty_boat.calm(system.spec),
+                             system.spec)
+    assert (calm.stochastic, calm.problem, calm.note) == (False, None, None), calm
+
+
+def test_a_truth_declared_robust_that_the_draws_refute_is_refused(boat: Path) -> None:
+    system = load_system(_boat(boat, "nominal_declared_robust", "gusty"))
+    with pytest.raises(ValueError, match=r"gusty_boat:nominal_declared_robust.*gusty_boat:gusty"
+                       r".*declared robust"):
+        system.load_code()
+
+
+def test_a_deterministic_simulator_is_not_stepped_again_beyond_a_small_probe() -> None:
+    # The bundled pendulum's check costs what it cost: its step is tried twice on a few
+    # pairs (to see that it repeats), not once per draw on every pair.
+    from trainer.closed_loop import TRUTH_NOISE_PROBE, check_truth_noise, check_truth_steps
+    from trainer.envs.pendulum import PendulumRollouts
+
+    stepped: list[int] = []
+
+    class Counting(PendulumRollouts):
+        def step(self, states: np.ndarray, actions: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
+            stepped.append(len(states))
+            return super().step(states, actions, rows)
+
+    system = load_system("inverse_pendulum")
+    truth = system.truth()
+    assert truth is not None
+    checked = check_truth_noise(truth, Counting(), system.spec)
+    assert (checked.stochastic, checked.problem, checked.note) == (False, None, None)
+    assert sum(stepped) <= 2 * TRUTH_NOISE_PROBE, stepped
+    assert check_truth_steps(truth, Counting(), system.spec) == (None, None)
+
+
+def test_a_one_step_fall_under_some_draw_refutes_a_noise_free_truth(hooks: Path) -> None:
+    # The rail: a gust of up to 0.3 on a push of 0.1. From x >= 0.8 some gust throws it
+    # over the edge at the next step whatever it does; the noise-free truth calls it viable.
+    from trainer.closed_loop import ExactTruth, check_truth_noise
+
+    system = load_system(_system(hooks, "seeded"))
+    spec = system.spec
+    x = np.round(np.arange(-1.0, 1.0, 0.01), 10)
+    truth = ExactTruth(states=x[:, None], viable=np.ones(len(x), dtype=bool),
+                       blocked=np.stack([np.zeros(len(x), dtype=bool), x + 0.1 >= 1], axis=1),
+                       location="Up")
+    problem = check_truth_noise(truth, system.rollouts(), spec, draws=16).problem
+    assert problem is not None and "which falls" in problem, problem
+    assert re.search(r"and (\d+) of its 200 viable states under every permitted action",
+                     problem), problem

@@ -32,6 +32,7 @@ import argparse
 import contextlib
 import functools
 import inspect
+import itertools
 import math
 import operator
 from collections.abc import Callable, Mapping, Sequence
@@ -201,6 +202,13 @@ class ExactTruth:
     pair is what is viable or not)."""
     grid_shape: tuple[int, ...] | None = None
     """The shape the N states form on a grid, for heatmaps; None if scattered."""
+    robust: bool = False
+    """Whether the truth holds for every draw of the simulator's noise (a stochastic
+    system's truth computed over the whole of its bounded disturbance set: viable where
+    some control keeps it up whatever the draws, blocked where some draw leaves the viable
+    set). Draws of the noise can refute a truth, not prove it (`check_truth_noise`): one
+    that is not declared robust is kept only while they do not refute it, and one that is
+    declared robust and refuted is refused. Meaningless for a deterministic system."""
 
     def __post_init__(self) -> None:
         # A hook may hand lists: arrays here, so that every use indexes them alike (what
@@ -224,7 +232,7 @@ class ExactTruth:
         where = self.location if isinstance(self.location, str) else [
             self.location[i] for i in rows.tolist()]
         return ExactTruth(states=self.states[rows], viable=self.viable[rows],
-                          blocked=self.blocked[rows], location=where)
+                          blocked=self.blocked[rows], location=where, robust=self.robust)
 
 
 def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
@@ -253,6 +261,8 @@ def check_truth(truth: ExactTruth, spec: SystemSpec) -> str | None:
                 f"{blocked.dtype} {blocked.shape}")
     if not viable.any():
         return "no state is viable: a leak check over none would pass every mask"
+    if not isinstance(truth.robust, (bool, np.bool_)):
+        return f"robust must be True or False, got {truth.robust!r}"
     monitor = spec.monitor
     names = [truth.location] if isinstance(truth.location, str) else truth.location
     if not isinstance(truth.location, str) and (
@@ -319,11 +329,67 @@ def truth_in_domain(truth: ExactTruth, spec: SystemSpec) -> tuple[ExactTruth, st
 
 
 TRUTH_STEP_PAIRS = 200_000
-"""Most (state, action) pairs of a truth that `check_truth_steps` steps (a sample beyond)."""
+"""Most (state, action) pairs of a truth that `check_truth_steps` and `check_truth_noise`
+step (a sample beyond)."""
 
 TRUTH_STEP_TOLERANCE = 1e-6
 """How far (in each dimension's scale) a successor is moved each way before its fall counts
 against a truth: a fall only within rounding of the monitor's guard is no refutation."""
+
+TRUTH_STEP_DRAWS = 16
+"""Independent draws of a stochastic simulator's noise with which `check_truth_noise` steps
+each (viable state, permitted action) pair: a pair that leaves the viable set on a share p
+of the draws escapes them all with chance (1 - p) ** 16 (3% at p = 0.2), and a truth that is
+not robust has many such pairs along its boundary. Each draw costs one step of every pair."""
+
+TRUTH_NOISE_PROBE = 256
+"""Pairs that `check_truth_noise` steps twice to see whether a simulator whose step takes no
+rng repeats: all that the check costs a deterministic one."""
+
+_LATTICE_DIMENSIONS = 8
+"""Most state dimensions of a truth whose lattice `_TruthLattice` judges successors on (a
+cell has 2 ** d corners)."""
+
+
+def _permitted_pairs(truth: ExactTruth, spec: SystemSpec, pairs: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, actions, states in float64, location indices) of the truth's (viable state,
+    permitted action) pairs: at most `pairs`, a fixed sample beyond, so a run repeats."""
+    rows, actions = np.nonzero(np.asarray(truth.viable)[:, None] & ~np.asarray(truth.blocked))
+    if rows.size > pairs:
+        pick = np.sort(np.random.default_rng(0).choice(rows.size, pairs, replace=False))
+        rows, actions = rows[pick], actions[pick]
+    states = np.asarray(truth.states, dtype=np.float64)[rows]
+    loc = truth.locations(spec.monitor)
+    locations = (np.full(rows.size, loc, dtype=np.int64) if np.ndim(loc) == 0
+                 else np.asarray(loc, dtype=np.int64)[rows])
+    return rows, actions.astype(np.int64), states, locations
+
+
+def _sure_falls(spec: SystemSpec, locations: np.ndarray, actions: np.ndarray,
+                successors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the pairs whose successors are finite, those of them that fall, the monitor's
+    location after each finite one): indices into `successors`, and location indices. A
+    fall counts only where the successor moved by `TRUTH_STEP_TOLERANCE` (in each
+    dimension's scale) either way still falls."""
+
+    def after(which: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        return spec.monitor.step(locations[which], monitor_inputs(spec.state_names, moved,
+                                                                  actions[which]))
+
+    def falls(which: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        return spec.monitor.unsafe_at(after(which, moved))
+
+    finite = np.flatnonzero(np.isfinite(successors).all(axis=1))
+    there = after(finite, successors[finite])
+    fell = finite[spec.monitor.unsafe_at(there)]
+    eps = TRUTH_STEP_TOLERANCE * spec.scales()
+    for j in range(spec.n_state):  # only falls that rounding at the guard cannot undo
+        for sign in (-1.0, 1.0):
+            moved = successors[fell].copy()
+            moved[:, j] += sign * eps[j]
+            fell = fell[falls(fell, moved)]
+    return finite, fell, there
 
 
 def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec,
@@ -338,45 +404,26 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     count leaks against the wrong set. The converse (a blocked action whose successor is
     viable) needs every future and is not checked. Up to `pairs` permitted pairs are
     stepped in float64, as the rollouts step them (a fixed sample beyond, so a run is
-    repeatable). A fall counts only where the successor moved by `TRUTH_STEP_TOLERANCE`
-    (in each dimension's scale) either way still falls: a truth and a simulator that round
-    differently at the guard do not refute each other. A simulator that cannot be put into
-    given states (`starts_anywhere`: a Gymnasium env) or fails on them leaves the truth
-    unchecked, and successors that are not finite are left out; the second element says
-    so."""
+    repeatable), once (seed 0: one draw of a stochastic simulator's noise, whose other
+    draws are `check_truth_noise`'s). A fall counts only where the successor moved by
+    `TRUTH_STEP_TOLERANCE` (in each dimension's scale) either way still falls: a truth and
+    a simulator that round differently at the guard do not refute each other. A simulator
+    that cannot be put into given states (`starts_anywhere`: a Gymnasium env) or fails on
+    them leaves the truth unchecked, and successors that are not finite are left out; the
+    second element says so."""
     if not starts_anywhere(system):
         return None, (f"its simulator ({type(system).__name__}) cannot be put into given "
                       "states: the truth is not checked against the system's dynamics")
-    rows, actions = np.nonzero(np.asarray(truth.viable)[:, None] & ~np.asarray(truth.blocked))
-    if rows.size > pairs:
-        pick = np.sort(np.random.default_rng(0).choice(rows.size, pairs, replace=False))
-        rows, actions = rows[pick], actions[pick]
+    rows, actions, states, locations = _permitted_pairs(truth, spec, pairs)
     if rows.size == 0:
         return None, None
-    states = np.asarray(truth.states, dtype=np.float64)[rows]
-    loc = truth.locations(spec.monitor)
-    locations = (np.full(rows.size, loc, dtype=np.int64) if np.ndim(loc) == 0
-                 else np.asarray(loc, dtype=np.int64)[rows])
-    actions = actions.astype(np.int64)
-
-    def falls(which: np.ndarray, successors: np.ndarray) -> np.ndarray:
-        return spec.monitor.unsafe_at(spec.monitor.step(
-            locations[which], monitor_inputs(spec.state_names, successors, actions[which])))
-
     try:
         nxt = np.asarray(system_step(system, states.copy(), actions, np.arange(rows.size),
                                      np.random.default_rng(0)), dtype=np.float64)
         if nxt.shape != states.shape:
             return None, (f"its simulator returned states of shape {nxt.shape} for "
                           f"{states.shape}: the truth is not checked against the simulator")
-        finite = np.flatnonzero(np.isfinite(nxt).all(axis=1))
-        fell = finite[falls(finite, nxt[finite])]
-        eps = TRUTH_STEP_TOLERANCE * spec.scales()
-        for j in range(spec.n_state):  # only falls that rounding at the guard cannot undo
-            for sign in (-1.0, 1.0):
-                moved = nxt[fell].copy()
-                moved[:, j] += sign * eps[j]
-                fell = fell[falls(fell, moved)]
+        finite, fell, _ = _sure_falls(spec, locations, actions, nxt)
     except Exception as e:
         return None, (f"its simulator or the monitor failed on the truth's states "
                       f"({type(e).__name__}: {e}): the truth is not checked against the "
@@ -392,6 +439,183 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
             f"{int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
             f"{int(actions[i])}, to {nxt[i].tolist()}): such a successor is not viable, so "
             "this is not the truth of the system the rollouts simulate"), left_out
+
+
+class _TruthLattice:
+    """The truth's verdicts on the lattice its states form at each location (the product
+    of each dimension's values there), to judge a successor that lies between them: it is
+    among states the truth calls not viable where every corner of the lattice cell around
+    it is a state of the truth that is not viable. A corner that is viable, or that the
+    truth has no state at, spares it, as does lying beyond the lattice: between its states
+    the truth says nothing for sure, and a correct truth's successor must not be refuted
+    by the grid's resolution. States that form no lattice (scattered: the lattice would
+    hold more than 4 points for each of them) or have more than `_LATTICE_DIMENSIONS`
+    dimensions are judged by falls alone."""
+
+    def __init__(self, truth: ExactTruth, spec: SystemSpec) -> None:
+        states = np.asarray(truth.states, dtype=np.float64)
+        viable = np.asarray(truth.viable)
+        loc = truth.locations(spec.monitor)
+        locs = np.full(len(states), loc, dtype=np.int64) if np.ndim(loc) == 0 else loc
+        self.lattices: dict[int, tuple[list[np.ndarray], np.ndarray]] = {}
+        if spec.n_state > _LATTICE_DIMENSIONS:
+            return
+        for where in np.unique(locs).tolist():
+            at = locs == where
+            points = states[at]
+            axes = [np.unique(points[:, j]) for j in range(spec.n_state)]
+            if min(len(a) for a in axes) < 2 or math.prod(len(a) for a in axes) > 4 * len(
+                    points):
+                continue
+            labels = np.full(tuple(len(a) for a in axes), -1, dtype=np.int8)  # -1: no state
+            labels[tuple(np.searchsorted(a, points[:, j]) for j, a in enumerate(axes))] = \
+                viable[at]
+            self.lattices[int(where)] = (axes, labels)
+
+    def among_not_viable(self, locations: np.ndarray, successors: np.ndarray) -> np.ndarray:
+        """(n,) bool: the successors (at safe location indices `locations`) whose lattice
+        cell has only states that are not viable at its corners."""
+        out = np.zeros(len(successors), dtype=bool)
+        for where, (axes, labels) in self.lattices.items():
+            at = np.flatnonzero(locations == where)
+            x = successors[at]
+            deep = np.ones(len(at), dtype=bool)
+            low = []
+            for j, a in enumerate(axes):
+                deep &= (x[:, j] >= a[0]) & (x[:, j] <= a[-1])
+                low.append(np.clip(np.searchsorted(a, x[:, j], side="right") - 1, 0,
+                                   len(a) - 2))
+            for corner in itertools.product((0, 1), repeat=len(axes)):
+                deep &= labels[tuple(k + c for k, c in zip(low, corner, strict=True))] == 0
+            out[at] = deep
+        return out
+
+
+@dataclass(frozen=True)
+class NoiseCheck:
+    """What `check_truth_noise` found."""
+
+    stochastic: bool
+    """The simulator draws noise: its step takes an rng (`takes_rng`), or the same pairs
+    stepped twice gave other successors."""
+    problem: str | None = None
+    """Why the truth does not hold for every draw, or could not be checked against them
+    (None: no draw refuted it, or the simulator is deterministic)."""
+    note: str | None = None
+    """For a truth not declared robust that no draw refuted: what the draws cannot say."""
+
+
+def _repeats(system: RolloutSystem, truth: ExactTruth) -> bool:
+    """Whether a simulator whose step takes no rng gives the same successors twice, on
+    `TRUTH_NOISE_PROBE` of the truth's viable states (spread over them), each under its
+    first permitted action: found without the pairs' sample, which costs a deterministic
+    system more than the probe itself."""
+    viable = np.flatnonzero(np.asarray(truth.viable))
+    pick = viable[np.unique(np.linspace(0, viable.size - 1, min(TRUTH_NOISE_PROBE,
+                                                                viable.size)).astype(np.int64))]
+    states = np.asarray(truth.states, dtype=np.float64)[pick]
+    actions = np.argmin(np.asarray(truth.blocked)[pick], axis=1).astype(np.int64)
+
+    def stepped() -> np.ndarray:
+        return np.asarray(system_step(system, states.copy(), actions, np.arange(pick.size),
+                                      np.random.default_rng(0)), dtype=np.float64)
+
+    return np.array_equal(stepped(), stepped(), equal_nan=True)
+
+
+def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec,
+                      pairs: int = TRUTH_STEP_PAIRS, draws: int = TRUTH_STEP_DRAWS
+                      ) -> NoiseCheck:
+    """The truth against every draw of a stochastic simulator's noise that is tried, one
+    step: `check_truth_steps` taken to the worst case over `draws` independent draws.
+
+    Under noise a truth must hold for every draw: ``blocked[i, a]`` where some draw of that
+    step leaves the viable set, viable where some action keeps it whatever the draw. Each
+    (viable state, permitted action) pair (the sample `check_truth_steps` steps) is stepped
+    with each draw (children of one seed, so a run repeats; a simulator with noise of its
+    own draws what it draws), and a draw refutes the pair where its successor falls (as
+    `check_truth_steps` judges a fall) or lies among states the truth calls not viable
+    (every corner of its cell of the truth's lattice, `_TruthLattice`). A truth of the
+    noise-free dynamics typically passes `check_truth_steps` and fails here: the noise
+    carries its boundary states to where its own verdicts say nothing keeps them up.
+
+    A simulator is stochastic where its step takes an rng (and its draws give other
+    successors: one that takes an rng and draws nothing is found deterministic after its
+    draws), or where `TRUTH_NOISE_PROBE` pairs stepped twice give other successors; a
+    deterministic one whose step takes no rng is stepped no further (the probe is all it
+    costs), and one that cannot be put into given states is not tried
+    (`check_truth_steps` says so). Draws can refute a truth, never prove it: one
+    that passes and is not declared robust (`ExactTruth.robust`) comes with a note."""
+    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+    if not starts_anywhere(system):
+        return NoiseCheck(stochastic=False)
+    try:
+        stochastic = takes_rng(system) or not _repeats(system, truth)
+    except Exception:  # noqa: BLE001  (`check_truth_steps` names a simulator that fails here)
+        return NoiseCheck(stochastic=False)
+    if not stochastic:
+        return NoiseCheck(stochastic=False)
+    rows, actions, states, locations = _permitted_pairs(truth, spec, pairs)
+    if rows.size == 0:
+        return NoiseCheck(stochastic=True)
+    lattice = _TruthLattice(truth, spec)
+    bad = np.zeros(rows.size, dtype=bool)
+    first: tuple[int, int, list[float], str] | None = None
+    drawn: np.ndarray | None = None  # the first draw's successors
+    varied = False  # whether any draw gave other successors than the first
+    try:
+        for k, seed in enumerate(np.random.SeedSequence(0).spawn(draws)):
+            nxt = np.asarray(system_step(system, states.copy(), actions, np.arange(rows.size),
+                                         np.random.default_rng(seed)), dtype=np.float64)
+            if nxt.shape != states.shape:
+                raise ValueError(f"it returned states of shape {nxt.shape} for {states.shape}")
+            if drawn is None:
+                drawn = nxt
+            varied = varied or not np.array_equal(nxt, drawn, equal_nan=True)
+            finite, fell, after = _sure_falls(spec, locations, actions, nxt)
+            safe = ~spec.monitor.unsafe_at(after)
+            deep = finite[safe][lattice.among_not_viable(after[safe], nxt[finite][safe])]
+            if first is None and (fell.size or deep.size):
+                i = int(fell[0]) if fell.size else int(deep[0])
+                first = (i, k, nxt[i].tolist(), "falls" if fell.size else
+                         "lies among states the truth calls not viable")
+            bad[fell] = True
+            bad[deep] = True
+    except Exception as e:
+        return NoiseCheck(stochastic=True, problem=(
+            f"its simulator or the monitor failed on draws of its noise at the truth's states "
+            f"({type(e).__name__}: {e}): the truth is not checked against that noise"))
+    viable = np.asarray(truth.viable)
+    if first is None and not varied:  # a step that takes an rng and draws nothing from it
+        return NoiseCheck(stochastic=False)
+    if first is None:
+        note = None if truth.robust else (
+            f"no draw refuted it ({draws} draws of the simulator's noise on each of "
+            f"{rows.size:,} (viable state, permitted action) pairs, one step), but it is not "
+            "declared robust (ExactTruth.robust): draws can refute a truth, not prove it, "
+            "and a pair that leaves the viable set only later, or between the truth's "
+            "states, is not seen. Declare it robust where it was computed against every "
+            "draw of bounded noise (docs/SYSTEMS.md, \"Stochastic systems\")")
+        return NoiseCheck(stochastic=True, note=note)
+    n = len(viable)
+    permitted = (viable[:, None] & ~np.asarray(truth.blocked)).sum(axis=1)
+    checked = np.bincount(rows, minlength=n)
+    refuted = np.bincount(rows, weights=bad, minlength=n)
+    # A state is refuted where every permitted action is (those of the sample only count
+    # where all of its actions were stepped).
+    states_refuted = int(((checked > 0) & (checked == permitted) & (refuted == checked)).sum())
+    i, k, successor, how = first
+    return NoiseCheck(stochastic=True, problem=(
+        f"it is not robust to the simulator's noise: {int(bad.sum()):,} of {rows.size:,} "
+        f"permitted (viable state, action) pairs lead out of the viable set, one step ahead, "
+        f"under some of {draws} draws of it, and {states_refuted:,} of its "
+        f"{int(viable.sum()):,} viable states under every permitted action (what these "
+        "draws show in one step: a floor, not a count, of what is not robust; the first: row "
+        f"{int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
+        f"{int(actions[i])}, draw {k}, to {successor}, which {how}). Under noise a truth "
+        "must hold for every draw (blocked where some draw leaves the viable set); a truth "
+        "of the noise-free dynamics is not one (docs/SYSTEMS.md, \"Stochastic systems\")"))
 
 
 def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:

@@ -203,8 +203,7 @@ class System:
             truth, left_out = truth_in_domain(truth, self.spec)
             if left_out:
                 log.warning("hook truth %r: %s", self.hooks.truth, left_out)
-            self._truth_steps(truth)
-            self.memo["truth"] = truth
+            self.memo["truth"] = truth if self._truth_steps(truth) else None
         return self.memo["truth"]
 
     def _check_rollouts(self) -> None:
@@ -222,11 +221,20 @@ class System:
             log.warning("hook rollouts %r: %s", self.hooks.rollouts, said)
         self.memo["rollouts checked"] = True
 
-    def _truth_steps(self, truth) -> None:  # noqa: ANN001  (ExactTruth)
-        """The truth judged against the rollouts hook's simulator (`check_truth_steps`), on a
-        simulator of its own (the check may move it), once that simulator passed its own
-        check; ValueError naming both hooks where they contradict each other."""
-        from trainer.closed_loop import check_truth_steps
+    def _truth_steps(self, truth) -> bool:  # noqa: ANN001  (ExactTruth)
+        """The truth judged against the rollouts hook's simulator (`check_truth_steps`, and
+        `check_truth_noise` for every draw of a stochastic one's noise), on a simulator of
+        its own (the check may move it), once that simulator passed its own check: whether
+        the truth stands. ValueError naming both hooks where they contradict each other.
+
+        A stochastic simulator's draws that refute a truth not declared robust leave it
+        unproven, as the pendulum's truth is for physics its proof does not cover: it is
+        dropped, with a warning, and masks are judged by rollouts alone. One draw cannot
+        tell a truth of the noise-free dynamics from another system's, so under noise
+        `check_truth_steps`'s refutation, one draw's, is read the same way. A truth
+        declared robust to the noise (`ExactTruth.robust`) that a draw refutes is refused:
+        what its hook says is false."""
+        from trainer.closed_loop import check_truth_noise, check_truth_steps
 
         if not self.hooks.rollouts:
             # The env cannot be put into the truth's states (`GymRollouts`); nothing else can.
@@ -234,15 +242,26 @@ class System:
                         "is no rollouts hook (a simulator that steps given states), and the "
                         "truth's leak check, IoU and over-blocking are only as right as the "
                         "hook is", self.hooks.truth)
-            return
+            return True
         self._check_rollouts()
+        both = f"hook truth {self.hooks.truth!r} against hook rollouts {self.hooks.rollouts!r}"
         problem, unchecked = check_truth_steps(truth, self.rollouts(), self.spec)
+        noise = check_truth_noise(truth, self.rollouts(), self.spec)
+        refuted = noise.problem or (problem if noise.stochastic else None)
+        if refuted and noise.stochastic and not truth.robust:
+            log.warning("%s: the exact truth is not proven for this stochastic simulator "
+                        "(%s): judged by closed-loop rollouts alone, with no leak rate, IoU "
+                        "or over-blocking", both, refuted)
+            return False
+        if refuted and truth.robust:
+            raise ValueError(f"{both}: the truth is declared robust to the simulator's noise "
+                             f"(ExactTruth.robust), but {refuted}")
         if problem:
-            raise ValueError(f"hook truth {self.hooks.truth!r} against hook rollouts "
-                             f"{self.hooks.rollouts!r}: {problem}")
-        if unchecked:
-            log.warning("hook truth %r against hook rollouts %r: %s", self.hooks.truth,
-                        self.hooks.rollouts, unchecked)
+            raise ValueError(f"{both}: {problem}")
+        for said in (unchecked, noise.note):
+            if said:
+                log.warning("%s: %s", both, said)
+        return True
 
     def rollouts(self, max_steps: int | None = None):  # noqa: ANN201  (RolloutSystem | None)
         """A rollout simulator: the hook's, else the env itself, else None."""
