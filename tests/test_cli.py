@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import logging
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -946,3 +947,21 @@ def test_an_out_under_a_folder_that_cannot_be_looked_into_is_one_line(
     err = capsys.readouterr().err
     assert f"{locked / 'sub'}" in err and "Permission denied" in err, err
     assert "Traceback" not in err
+
+
+def test_a_warning_is_said_once_per_command_however_often_its_cause_is_met(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # Physics the pendulum's truth is not proven for: train sets up the closed loop four
+    # times (accuracy, calibration, report, metrics), and each setup met the same unproven
+    # truth; the user is told once.
+    with caplog.at_level(logging.WARNING):
+        cli.main(["train", "--episodes", "3", "--set", "pendulum.dt=0.3", "--quiet",
+                  "--calibration-episodes", "3", "--out", str(tmp_path / "c.safetensors")])
+    said = [r.getMessage() for r in caplog.records if "rollouts alone" in r.getMessage()]
+    assert len(said) == 1, said
+    # Scoped to the command: the next one says it again, and nothing is left filtering.
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        logging.getLogger("trainer.evaluation").warning("after the command")
+        logging.getLogger("trainer.evaluation").warning("after the command")
+    assert [r.getMessage() for r in caplog.records] == ["after the command"] * 2

@@ -8,12 +8,13 @@ and hands every other command line to `main` here.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import re
 import shlex
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -810,6 +811,39 @@ def _interruptible(run: Callable[[], int], sigterm: bool = True) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+class _SaidOnce(logging.Filter):
+    """Lets a warning through once per command: a cause met again (the closed loop is set
+    up for the accuracy, the calibration, the report and the metrics, and each setup finds
+    the same unproven truth or unrepeatable hook) says nothing new the second time, and
+    the user reads the same paragraph four times. Each record still reaches every handler:
+    only another record of the same logger, level and text is dropped."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first: dict[tuple[str, int, str], logging.LogRecord] = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:
+            return True
+        first = self.first.setdefault((record.name, record.levelno, record.getMessage()),
+                                      record)
+        return first is record
+
+
+@contextlib.contextmanager
+def _warnings_once() -> Iterator[None]:
+    """`_SaidOnce` on the root logger's handlers for one command (a command of the trainer:
+    a service's warnings recur for good reasons, and `serve` keeps them all)."""
+    once, handlers = _SaidOnce(), list(logging.getLogger().handlers)
+    for handler in handlers:
+        handler.addFilter(once)
+    try:
+        yield
+    finally:
+        for handler in handlers:
+            handler.removeFilter(once)
+
+
 def main(
     argv: list[str] | None = None,
     extra: Mapping[str, tuple[str, PassThrough]] | None = None,
@@ -827,8 +861,10 @@ def main(
     if lead < len(argv) and argv[lead] in commands:
         logging.basicConfig(level=logging.DEBUG if lead else logging.INFO,
                             format="%(levelname)s %(name)s: %(message)s")
-        return _interruptible(lambda: commands[argv[lead]][1](argv[lead + 1:]),
-                              sigterm=argv[lead] in PASS_THROUGH)  # not `serve`
+        ours = argv[lead] in PASS_THROUGH  # not `serve`
+        with _warnings_once() if ours else contextlib.nullcontext():
+            return _interruptible(lambda: commands[argv[lead]][1](argv[lead + 1:]),
+                                  sigterm=ours)
     parser = build_parser(commands)
     args = parser.parse_args(argv)
     if hasattr(args, "candidates"):  # a command that calibrates: a bad grid fails before work
@@ -839,7 +875,8 @@ def main(
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return _interruptible(lambda: args.func(args))
+        with _warnings_once():
+            return _interruptible(lambda: args.func(args))
     except (ValueError, OSError) as e:  # what a user can get wrong: a file, a system, a value
         if args.verbose:
             raise
