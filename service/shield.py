@@ -198,7 +198,9 @@ class ServiceMaskSource:
                 # A question the old checkpoint took: a 422 may say that another system
                 # serves now (a restart onto it: unknown location, another state width),
                 # which the model tells apart from a bad question (raising ModelChanged).
-                if e.status == 422:
+                # One refused for its size alone says nothing of the model (its halves are
+                # asked next, `_in_parts`).
+                if e.status == 422 and not too_large(e):
                     self._model()
                 raise
             if self._check(doc):

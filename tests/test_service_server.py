@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -226,8 +227,12 @@ def test_the_stream_client_reads_an_answer_as_large_as_the_http_client_does(
         assert over_ws["reason"] == over_http["reason"] and over_ws["out_of_domain"].all()
 
 
+@pytest.mark.parametrize("limits", [{"SAFETY_ESTIMATOR_MAX_BATCH": "100"},  # a 422 too_long
+                                    {"SAFETY_ESTIMATOR_MAX_BATCH": "100",  # a 413 first
+                                     "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "6000"}])
 def test_a_mask_source_asks_a_service_with_smaller_limits_in_smaller_parts(
-        checkpoint: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+        checkpoint: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture,
+        limits: dict[str, str]) -> None:
     # Before, ServiceMaskSource asked up to its max_states (the default MAX_BATCH, 4096)
     # states at a time whatever the service took: a service configured with a smaller
     # MAX_BATCH (or body limit) refused the query of every step of a vector env, over HTTP
@@ -239,13 +244,14 @@ def test_a_mask_source_asks_a_service_with_smaller_limits_in_smaller_parts(
 
     states = np.random.default_rng(3).uniform([-0.3, -2.0], [0.3, 2.0], (300, 2))
     local = load_estimator(checkpoint).query(states, "Upright")
-    env_vars = {"SAFETY_ESTIMATOR_MAX_BATCH": "100", "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "6000"}
-    with ServerProcess(checkpoint, tmp_path / "data", env_vars, preloaded=True) as server, \
+    with ServerProcess(checkpoint, tmp_path / "data", limits, preloaded=True) as server, \
             SafetyClient(server.url) as client, client.stream() as ws:
         for asked in (None, ws):
             source = ServiceMaskSource(client, stream=asked)
-            with caplog.at_level(logging.WARNING, logger="service.shield"):
+            with caplog.at_level(logging.WARNING, logger="service.shield"), \
+                    mock.patch.object(source, "_model", wraps=source._model) as read:
                 res = source.query(states, "Upright")
+            assert read.call_count == 0  # a refusal for size says nothing of the model
             for field in ("safety", "mask", "fallback", "all_blocked"):
                 np.testing.assert_array_equal(getattr(res, field), getattr(local, field))
             assert source.max_states <= 100  # and it stays so: the next query asks once
