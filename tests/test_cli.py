@@ -965,3 +965,47 @@ def test_a_warning_is_said_once_per_command_however_often_its_cause_is_met(
         logging.getLogger("trainer.evaluation").warning("after the command")
         logging.getLogger("trainer.evaluation").warning("after the command")
     assert [r.getMessage() for r in caplog.records] == ["after the command"] * 2
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_training_stops_it_where_it_is_and_keeps_what_it_learned(
+        signame: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Ctrl-C (or a batch system's SIGTERM) during the episodes lost the whole training: a
+    # long run stopped at 90% left nothing. Now the first one stops it between two steps
+    # and saves it as far as it got, uncalibrated (every action blocked).
+    import contextlib
+    import os
+    import signal
+    import threading
+    from collections.abc import Callable, Iterator
+
+    import trainer.cli as tcli
+    from trainer.checkpoint import load_checkpoint
+    from trainer.limits import BLOCK_EVERY_ACTION
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    signum = getattr(signal, signame)
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    @contextlib.contextmanager
+    def bar(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+        def update(done: int, _total: int) -> None:
+            if done == 3:  # the signal comes three episodes in
+                os.kill(os.getpid(), signum)
+        yield update
+
+    monkeypatch.setattr(tcli, "progress_bar", bar)
+    out = tmp_path / "stopped.safetensors"
+    rc = cli.main(["train", "--system", "tank", "--episodes", "400", "--quiet",
+                   "--out", str(out)])
+    assert rc == (130 if signame == "SIGINT" else 143)
+    err = capsys.readouterr().err
+    assert f"stopped after 3 of 400 episodes and is saved uncalibrated to {out}" in err, err
+    assert "Traceback" not in err
+    ck = load_checkpoint(out)
+    assert ck.meta.provenance.episodes == 3 and ck.meta.calibration is None
+    assert ck.served_threshold == BLOCK_EVERY_ACTION  # nothing vouches for it yet
+    assert len(ck.replay_core) > 0  # what it learned from is kept, for `calibrate`
+    assert {s: signal.getsignal(s) for s in before} == before  # the handlers put back

@@ -13,7 +13,9 @@ import logging
 import os
 import re
 import shlex
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -253,11 +255,18 @@ def cmd_train(args: argparse.Namespace) -> int:
                                      ("--start-omega-range", args.start_omega_range))
             if value is not None])
         refuse_snap_without_effect(system.spec.n_actions, args.overrides)
-    with progress_bar(cfg.episodes, f"train {args.variant} seed {cfg.seed}",
-                      not args.quiet) as update:
-        result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system)
+    command = shlex.join(["safety-estimator", *sys.argv[1:]])
+    # Installed before the bar shows: a signal once the bar is up stops between two steps.
+    with _Stopping() as stopping, progress_bar(
+            cfg.episodes, f"train {args.variant} seed {cfg.seed}", not args.quiet) as update:
+        result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system,
+                       stop=stopping.requested)
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
+    if stopping.signal is not None:
+        return _save_stopped(result, out, command, stopping.signal, {
+            "violation_episodes": violations, "mean_return_last50":
+                float(np.mean([r.reward for r in records[-50:]])) if records else None})
     last = float(np.mean([r.reward for r in records[-50:]]))
     est = result.estimator(0, cfg.mask_threshold)
     print(f"system {result.spec.name}, variant {args.variant}, seed {cfg.seed}: "
@@ -279,7 +288,6 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"recall {acc.recall:.3f}{none}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
-    command = shlex.join(["safety-estimator", *sys.argv[1:]])
     basic = {"violation_episodes": violations, "mean_return_last50": last}
     try:
         served, margin, metrics, calibration = _calibrate(args, cfg, result, est, system,
@@ -301,6 +309,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     result.save_member(0, out, command, served, margin, metrics, calibration)
     print(f"checkpoint: {out} (served threshold {served}, margin {margin})")
     return 0 if calibration is None or calibration["passed"] else 2
+
+
+def _save_stopped(result: TrainResult, out: Path, command: str, signum: int,
+                  basic: dict[str, Any]) -> int:
+    """A training stopped by a signal (`_Stopping`), saved as far as it got: uncalibrated
+    (every action blocked), as a training whose calibration failed is; its provenance
+    counts the episodes it finished. The exit status is the signal's."""
+    done, asked = len(result.member_records(0)), result.config.episodes
+    result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
+    print(f"the training stopped after {done} of {asked} episodes and is saved uncalibrated "
+          f"to {out} (every action blocked): `safety-estimator calibrate {out}` judges what "
+          "it learned, or train again for every episode", file=sys.stderr)
+    return TERMINATED if signum == signal.SIGTERM else INTERRUPTED
 
 
 def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
@@ -787,14 +808,43 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise Terminated
 
 
+class _Stopping:
+    """The first Ctrl-C or SIGTERM while `train` steps, asked for between two of its steps
+    (`requested`, the `stop` of `trainer.loop.train`): a long training ends where it is and
+    keeps what it learned. A second one raises at once, as a signal does elsewhere. Only
+    the main thread receives signals; elsewhere nothing is installed."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        if self.signal is not None:
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        self.signal = signum
+        what = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+        print(f"\n{what}: the training stops after this step and is saved as it is "
+              f"(again: stop at once, saving nothing)", file=sys.stderr)
+
+    def __enter__(self) -> _Stopping:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._on_signal)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+
+
 def _interruptible(run: Callable[[], int], sigterm: bool = True) -> int:
     """`run()`, with Ctrl-C (and, with `sigterm`, SIGTERM) a one-line message and its exit
     status, not a traceback through whatever the command was doing (what it had written
     stays: checkpoints are written whole or not at all). `sigterm` False leaves SIGTERM to
     a command that handles it itself (`serve`: uvicorn's graceful shutdown)."""
-    import signal
-    import threading
-
     previous = None
     if sigterm and threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _on_sigterm)

@@ -357,6 +357,7 @@ def train(
     system: System | None = None,
     floor_init: Sequence[Layers] | None = None,
     domains: Sequence[Domain | None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     """Run Algorithm 1 for all members until each has finished `cfg.episodes` episodes.
 
@@ -375,6 +376,9 @@ def train(
     `Checkpoint.domain`): a state outside is answered all blocked, the fallback judged at
     its stand-in (`Domain.stand_in`), as the service answers it. None: every state (a
     member that is learning its estimator from scratch has no trained range yet).
+    `stop`: asked before each step; True ends every member where it is, as `max_steps`
+    does (a Ctrl-C that keeps what was learned: `trainer.cli`), between two steps, never
+    inside an update.
     """
     members = list(members)
     refuse_episode_length(cfg, system is None)
@@ -455,7 +459,8 @@ def train(
     last_progress = -1
     t0 = time.perf_counter()
 
-    while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps):
+    while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps) and not (
+            stop is not None and stop()):
         eps = epsilon_at(episode, cfg)
         env_states = np.array(env.states, dtype=np.float64)  # a copy: step may write in place
         _refuse_nonfinite(spec, env_states, ~finished, "a start (reset)", episode)
@@ -534,7 +539,7 @@ def train(
 
     wall = time.perf_counter() - t0
     log.info("trained %d members for %d steps in %.1f s", k_n, step, wall)
-    # Members cut short by max_steps end where they are.
+    # Members cut short by max_steps or stop end where they are.
     final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
