@@ -84,6 +84,42 @@ SIM_MODULE = textwrap.dedent('''
 
     def unseeded(spec):
         return OwnNoise(spec, own_noise=True)
+
+
+    class Calm(Gusty):
+        """No gusts: a noise option that is off, its step taking an rng all the same."""
+
+        def step(self, states, actions, rows=None, rng=None):
+            return states + 0.1 * (2.0 * np.asarray(actions)[:, None] - 1.0)
+
+
+    class OwnNoiseInPlace(OwnNoise):
+        """Gusts of its own, written into one buffer that every step returns."""
+
+        def step(self, states, actions, rows=None):
+            fresh = super().step(states, actions, rows)
+            if getattr(self, "out", None) is None or self.out.shape != fresh.shape:
+                self.out = np.empty_like(fresh)
+            self.out[...] = fresh
+            return self.out
+
+
+    def calm(spec):
+        return Calm(spec, own_noise=False)
+
+
+    def own_noise_in_place(spec):
+        return OwnNoiseInPlace(spec, own_noise=True)
+
+
+    def another_rails_truth(spec):
+        """The truth of a rail whose edge is at 1.5: "on" permitted up to x = 1.4."""
+        from trainer.closed_loop import ExactTruth
+
+        x = np.round(np.arange(-1.0, 1.0, 0.01), 10)
+        return ExactTruth(states=x[:, None], viable=np.ones(len(x), dtype=bool),
+                          blocked=np.stack([np.zeros(len(x), dtype=bool), x + 0.1 >= 1.5],
+                                           axis=1), location="Up")
 ''')
 
 
@@ -461,3 +497,49 @@ def test_a_one_step_fall_under_some_draw_refutes_a_noise_free_truth(hooks: Path)
     assert problem is not None and "which falls" in problem, problem
     assert re.search(r"and (\d+) of its 200 viable states under every permitted action",
                      problem), problem
+
+
+def test_a_deterministic_simulator_whose_step_takes_an_rng_still_refuses_a_wrong_truth(
+        hooks: Path) -> None:
+    # A step that takes an rng and draws nothing from it (a noise option that is off) is
+    # deterministic: a truth whose permitted step falls is another system's, and refused
+    # naming both hooks, as for a step that takes no rng. Before, its one-step fall was
+    # read as a draw of noise: the truth was dropped with a warning that called the
+    # simulator stochastic, and training went on without it.
+    from trainer.closed_loop import check_truth_noise
+
+    path = hooks / "calm_wrong.json"
+    path.write_text(json.dumps({**SPEC_DOC, "hooks": {
+        "truth": "gusty_sim:another_rails_truth", "rollouts": "gusty_sim:calm"}}))
+    system = load_system(path)
+    with pytest.raises(ValueError, match=r"gusty_sim:another_rails_truth.*gusty_sim:calm.*"
+                       r"next step the simulator and the monitor call a fall"):
+        system.load_code()
+    import gusty_sim  # type: ignore[import-not-found]
+
+    spec = system.spec
+    checked = check_truth_noise(gusty_sim.another_rails_truth(spec), gusty_sim.calm(spec), spec)
+    assert (checked.stochastic, checked.problem, checked.note) == (False, None, None), checked
+
+
+def test_a_simulator_that_returns_one_buffer_for_every_step_is_found_stochastic(
+        hooks: Path) -> None:
+    # Its gusts are its own and it returns the same array object from every step (written
+    # in place): comparing what one step returned with what the next returned compared the
+    # buffer with itself, so it passed as repeatable and deterministic, and a truth that a
+    # gust refutes was kept as proven without a word.
+    import gusty_sim  # type: ignore[import-not-found]
+
+    from trainer.closed_loop import ExactTruth, check_truth_noise, unrepeatable
+
+    spec = load_system(_system(hooks, "own_noise_in_place")).spec
+    x = np.round(np.arange(-1.0, 1.0, 0.01), 10)
+    truth = ExactTruth(states=x[:, None], viable=np.ones(len(x), dtype=bool),
+                       blocked=np.stack([np.zeros(len(x), dtype=bool), x + 0.1 >= 1], axis=1),
+                       location="Up")
+    sim = gusty_sim.own_noise_in_place(spec)
+    checked = check_truth_noise(truth, sim, spec)
+    assert checked.stochastic and checked.problem is not None, checked
+    assert "which falls" in checked.problem, checked.problem
+    said = unrepeatable(sim, spec)
+    assert said is not None and "steps are not repeatable" in said, said

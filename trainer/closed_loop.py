@@ -517,8 +517,10 @@ def _repeats(system: RolloutSystem, truth: ExactTruth) -> bool:
     actions = np.argmin(np.asarray(truth.blocked)[pick], axis=1).astype(np.int64)
 
     def stepped() -> np.ndarray:
-        return np.asarray(system_step(system, states.copy(), actions, np.arange(pick.size),
-                                      np.random.default_rng(0)), dtype=np.float64)
+        # A copy: a simulator that returns one buffer from every step would otherwise be
+        # compared with itself, and pass as repeatable whatever it draws.
+        return np.array(system_step(system, states.copy(), actions, np.arange(pick.size),
+                                    np.random.default_rng(0)), dtype=np.float64)
 
     return np.array_equal(stepped(), stepped(), equal_nan=True)
 
@@ -566,8 +568,10 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     varied = False  # whether any draw gave other successors than the first
     try:
         for k, seed in enumerate(np.random.SeedSequence(0).spawn(draws)):
-            nxt = np.asarray(system_step(system, states.copy(), actions, np.arange(rows.size),
-                                         np.random.default_rng(seed)), dtype=np.float64)
+            # A copy: the first draw is kept to compare the others with, and a simulator
+            # that returns one buffer from every step would overwrite it.
+            nxt = np.array(system_step(system, states.copy(), actions, np.arange(rows.size),
+                                       np.random.default_rng(seed)), dtype=np.float64)
             if nxt.shape != states.shape:
                 raise ValueError(f"it returned states of shape {nxt.shape} for {states.shape}")
             if drawn is None:
@@ -587,7 +591,9 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
             f"its simulator or the monitor failed on draws of its noise at the truth's states "
             f"({type(e).__name__}: {e}): the truth is not checked against that noise"))
     viable = np.asarray(truth.viable)
-    if first is None and not varied:  # a step that takes an rng and draws nothing from it
+    if not varied:
+        # A step that takes an rng and draws nothing from it: deterministic, judged as one
+        # (`check_truth_steps`, whose fall refutes the truth for sure, not a draw of noise).
         return NoiseCheck(stochastic=False)
     if first is None:
         note = None if truth.robust else (
@@ -674,9 +680,11 @@ def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | N
         # that keeps its episodes' states is put back before it is stepped again.
         starts = system.sample_starts(n, np.random.default_rng(0))
         drawn = np.array(starts, dtype=np.float64)  # kept apart: the step may move them
-        return drawn, np.asarray(system_step(system, starts, np.full(n, a, dtype=np.int64),
-                                             np.arange(n), np.random.default_rng(0)),
-                                 dtype=np.float64)
+        # A copy of the successors too: a simulator that returns one buffer from every step
+        # would be compared with itself.
+        return drawn, np.array(system_step(system, starts, np.full(n, a, dtype=np.int64),
+                                           np.arange(n), np.random.default_rng(0)),
+                               dtype=np.float64)
 
     for a in range(spec.n_actions):
         try:
