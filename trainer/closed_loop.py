@@ -32,7 +32,6 @@ import argparse
 import contextlib
 import functools
 import inspect
-import itertools
 import math
 import operator
 from collections.abc import Callable, Mapping, Sequence
@@ -457,6 +456,8 @@ class _TruthLattice:
         viable = np.asarray(truth.viable)
         loc = truth.locations(spec.monitor)
         locs = np.full(len(states), loc, dtype=np.int64) if np.ndim(loc) == 0 else loc
+        # location index: (each axis's values, (len - 1 per axis) cells all of whose
+        # corners are states the truth calls not viable)
         self.lattices: dict[int, tuple[list[np.ndarray], np.ndarray]] = {}
         if spec.n_state > _LATTICE_DIMENSIONS:
             return
@@ -470,25 +471,34 @@ class _TruthLattice:
             labels = np.full(tuple(len(a) for a in axes), -1, dtype=np.int8)  # -1: no state
             labels[tuple(np.searchsorted(a, points[:, j]) for j, a in enumerate(axes))] = \
                 viable[at]
-            self.lattices[int(where)] = (axes, labels)
+            # Each cell's verdict once, not 2 ** d corner look-ups per successor and draw (an
+            # 8-dimensional truth's check spent 14 of its 16 s on them): a cell is deep
+            # where its corners along every axis are, taken one axis at a time.
+            deep = labels == 0
+            for j in range(deep.ndim):
+                deep = deep[_along(j, slice(None, -1))] & deep[_along(j, slice(1, None))]
+            self.lattices[int(where)] = (axes, deep)
 
     def among_not_viable(self, locations: np.ndarray, successors: np.ndarray) -> np.ndarray:
         """(n,) bool: the successors (at safe location indices `locations`) whose lattice
         cell has only states that are not viable at its corners."""
         out = np.zeros(len(successors), dtype=bool)
-        for where, (axes, labels) in self.lattices.items():
+        for where, (axes, deep) in self.lattices.items():
             at = np.flatnonzero(locations == where)
             x = successors[at]
-            deep = np.ones(len(at), dtype=bool)
+            inside = np.ones(len(at), dtype=bool)
             low = []
             for j, a in enumerate(axes):
-                deep &= (x[:, j] >= a[0]) & (x[:, j] <= a[-1])
+                inside &= (x[:, j] >= a[0]) & (x[:, j] <= a[-1])
                 low.append(np.clip(np.searchsorted(a, x[:, j], side="right") - 1, 0,
                                    len(a) - 2))
-            for corner in itertools.product((0, 1), repeat=len(axes)):
-                deep &= labels[tuple(k + c for k, c in zip(low, corner, strict=True))] == 0
-            out[at] = deep
+            out[at] = inside & deep[tuple(low)]
         return out
+
+
+def _along(axis: int, part: slice) -> tuple[slice, ...]:
+    """The index that takes `part` along `axis` and everything along the axes before it."""
+    return (slice(None),) * axis + (part,)
 
 
 @dataclass(frozen=True)
