@@ -543,3 +543,62 @@ def test_a_simulator_that_returns_one_buffer_for_every_step_is_found_stochastic(
     assert "which falls" in checked.problem, checked.problem
     said = unrepeatable(sim, spec)
     assert said is not None and "steps are not repeatable" in said, said
+
+
+TRACK_DOC = {
+    "name": "puck_on_a_track",
+    "state": [{"name": "x", "scale": 1.0, "low": -3.0, "high": 3.0},
+              {"name": "y", "scale": 1.0, "low": -3.0, "high": 3.0}],
+    "actions": ["left", "hold", "right"],
+    "monitor": {"type": "moore", "locations": ["On", "Off"], "initial": "On",
+                "outputs": {"On": 1, "Off": -1}, "inputs": ["x", "y", "action"],
+                "transitions": [{"source": "On", "target": "Off",
+                                 "guard": "abs(y - x / 3) >= 0.5"}]},
+}
+TRACK_PUSH = np.array([-0.02, 0.0, 0.02])
+
+
+class Track:
+    """A puck on the track y = x / 3, sliding 0.1 along it each step with a gust uniform in
+    [-0.01, 0.01] along it too. Its offset from the track doubles each step and the action
+    pushes it by TRACK_PUSH: o' = 2 o + u. The gust never moves the offset, so the viable
+    set is |o| <= 0.02 for every draw of it."""
+
+    max_steps = 20
+
+    def __init__(self, spec: SystemSpec) -> None:
+        self.spec = spec
+
+    def sample_starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        x = rng.uniform(-0.5, 0.5, size=n)
+        return np.stack([x, x / 3], axis=1)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rows: np.ndarray | None = None,
+             rng: np.random.Generator | None = None) -> np.ndarray:
+        assert rng is not None
+        offset = states[:, 1] - states[:, 0] / 3
+        x = states[:, 0] + 0.1 + rng.uniform(-0.01, 0.01, size=len(states))
+        return np.stack([x, x / 3 + 2 * offset + TRACK_PUSH[np.asarray(actions)]], axis=1)
+
+
+def test_a_correct_truth_too_coarse_for_its_viable_set_is_not_called_not_robust() -> None:
+    # The exact, robust truth of the track on a grid of 0.1, coarser than its viable band
+    # (0.04 wide): a gust-free step already takes a viable state to a viable successor in a
+    # cell whose every corner is off the band. The lattice rule cannot tell that from
+    # noise, so the truth is not proven; before, the message said flatly that it "is not
+    # robust to the simulator's noise" (and the docs that the grid's resolution refutes no
+    # correct truth), sending its author after noise that changes nothing.
+    from trainer.closed_loop import ExactTruth, check_truth_noise, truth_in_domain
+
+    spec = SystemSpec.model_validate(TRACK_DOC)
+    axis = np.round(np.arange(-1.0, 1.0001, 0.1), 10)
+    x, y = (a.reshape(-1) for a in np.meshgrid(axis, axis, indexing="ij"))
+    offset = y - x / 3
+    viable = np.abs(offset) <= 0.02 + 1e-9
+    blocked = ~viable[:, None] | (np.abs(2 * offset[:, None] + TRACK_PUSH) > 0.02 + 1e-9)
+    truth, _ = truth_in_domain(ExactTruth(states=np.stack([x, y], axis=1), viable=viable,
+                                          blocked=blocked, location="On", robust=True), spec)
+    problem = check_truth_noise(truth, Track(spec), spec).problem
+    assert problem is not None, problem  # the check cannot vouch for it
+    assert "or its grid is too coarse to show its viable set there" in problem, problem
+    assert "refine it there" in problem and "which falls" not in problem, problem

@@ -446,10 +446,11 @@ class _TruthLattice:
     among states the truth calls not viable where every corner of the lattice cell around
     it is a state of the truth that is not viable. A corner that is viable, or that the
     truth has no state at, spares it, as does lying beyond the lattice: between its states
-    the truth says nothing for sure, and a correct truth's successor must not be refuted
-    by the grid's resolution. States that form no lattice (scattered: the lattice would
-    hold more than 4 points for each of them) or have more than `_LATTICE_DIMENSIONS`
-    dimensions are judged by falls alone."""
+    the truth says nothing for sure. A correct truth is refuted all the same where its
+    viable set is narrower than the cells (a thin band, a sharp tip that no corner
+    samples), which `check_truth_noise` says. States that form no lattice (scattered:
+    the lattice would hold more than 4 points for each of them) or have more than
+    `_LATTICE_DIMENSIONS` dimensions are judged by falls alone."""
 
     def __init__(self, truth: ExactTruth, spec: SystemSpec) -> None:
         states = np.asarray(truth.states, dtype=np.float64)
@@ -576,6 +577,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     first: tuple[int, int, list[float], str] | None = None
     drawn: np.ndarray | None = None  # the first draw's successors
     varied = False  # whether any draw gave other successors than the first
+    fallen = False  # whether any draw fell (a sure refutation; the lattice's is not one)
     try:
         for k, seed in enumerate(np.random.SeedSequence(0).spawn(draws)):
             # A copy: the first draw is kept to compare the others with, and a simulator
@@ -596,6 +598,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
                          "lies among states the truth calls not viable")
             bad[fell] = True
             bad[deep] = True
+            fallen = fallen or bool(fell.size)
     except Exception as e:
         return NoiseCheck(stochastic=True, problem=(
             f"its simulator or the monitor failed on draws of its noise at the truth's states "
@@ -622,8 +625,16 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     # where all of its actions were stepped).
     states_refuted = int(((checked > 0) & (checked == permitted) & (refuted == checked)).sum())
     i, k, successor, how = first
+    # A fall is not viable whatever the grid; a successor between states the truth calls
+    # not viable is, for a correct truth, one in a part of the viable set narrower than the
+    # lattice's cells (a thin band, a sharp tip), which no corner samples: say which.
+    said = "it is not robust to the simulator's noise" if fallen else (
+        "it is not robust to the simulator's noise, or its grid is too coarse to show its "
+        "viable set there (no draw fell: each refuted successor lies in a cell of the "
+        "truth's own lattice whose every corner it calls not viable, as a correct truth's "
+        "does where its viable set is narrower than the cells; refine it there)")
     return NoiseCheck(stochastic=True, problem=(
-        f"it is not robust to the simulator's noise: {int(bad.sum()):,} of {rows.size:,} "
+        f"{said}: {int(bad.sum()):,} of {rows.size:,} "
         f"permitted (viable state, action) pairs lead out of the viable set, one step ahead, "
         f"under some of {draws} draws of it, and {states_refuted:,} of its "
         f"{int(viable.sum()):,} viable states under every permitted action (what these "
