@@ -14,8 +14,9 @@ import logging
 import re
 import sys
 import textwrap
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -602,3 +603,59 @@ def test_a_correct_truth_too_coarse_for_its_viable_set_is_not_called_not_robust(
     assert problem is not None, problem  # the check cannot vouch for it
     assert "or its grid is too coarse to show its viable set there" in problem, problem
     assert "refine it there" in problem and "which falls" not in problem, problem
+
+
+def _boat_that(module: Any, after: Callable[[np.ndarray, np.ndarray, np.random.Generator],
+                                           None]) -> type:
+    """The gusty boat's simulator, with `after(successors, actions, rng)` run after each of
+    its steps (to write on what it returns or on what it was handed)."""
+
+    class Boat(module.Boat):  # type: ignore[misc, name-defined]
+        def step(self, states: np.ndarray, actions: np.ndarray, rows: np.ndarray | None = None,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+            out = super().step(states, actions, rows, rng)
+            after(out, actions, rng)
+            return out
+
+    return Boat
+
+
+def test_a_step_that_writes_on_the_actions_it_is_handed_changes_nothing_judged(
+        boat: Path) -> None:
+    # A simulator may use the actions array it is handed as scratch (numpy code often
+    # does). The truth check steps the same pairs with one draw after another: the later
+    # draws stepped what the first had written there, not the pairs' actions.
+    import gusty_boat  # type: ignore[import-not-found]
+
+    from trainer.closed_loop import check_truth_noise
+
+    def scribble(out: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
+        actions[:] = 1 - actions  # scratch
+
+    scribbles = _boat_that(gusty_boat, scribble)
+    spec = load_system(_boat(boat, "nominal", "gusty")).spec
+    truth = gusty_boat.nominal(spec)
+    clean = check_truth_noise(truth, gusty_boat.gusty(spec), spec)
+    assert clean.problem is not None
+    assert check_truth_noise(truth, scribbles(spec, gusty_boat.GUST), spec) == clean
+
+
+def test_successors_that_some_draw_makes_not_finite_are_counted_not_passed_over(
+        boat: Path) -> None:
+    # A simulator that blows up on some draws (NaN successors) was judged on its finite
+    # ones alone, and a truth declared robust passed without a word about the rest.
+    import gusty_boat  # type: ignore[import-not-found]
+
+    from trainer.closed_loop import check_truth_noise
+
+    def blow_up(out: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
+        out[rng.uniform(size=len(out)) < 0.01] = np.nan
+
+    blows_up = _boat_that(gusty_boat, blow_up)
+    spec = load_system(_boat(boat, "robust", "gusty")).spec
+    truth = gusty_boat.robust(spec)
+    assert check_truth_noise(truth, gusty_boat.gusty(spec), spec).note is None  # it holds
+    checked = check_truth_noise(truth, blows_up(spec, gusty_boat.GUST), spec)
+    assert checked.problem is None and checked.note is not None, checked
+    assert re.search(r"[\d,]+ of the pairs were stepped to states that are not finite",
+                     checked.note), checked.note

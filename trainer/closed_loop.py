@@ -118,7 +118,13 @@ def system_step(system: RolloutSystem, states: np.ndarray, actions: np.ndarray,
     of its own, calibration judges each candidate on other noise (the first whose draws
     happen to spare it is served, and another run serves another), and a report on other
     draws than the calibration's (`CalibrationRule.report_seed`) is not what its seed
-    says. `unrepeatable` names one that does not."""
+    says. `unrepeatable` names one that does not.
+
+    The simulator gets a copy of `actions` and `rows` (small integer arrays; numpy code
+    may use what it is handed as scratch): the callers step the same actions again (each
+    draw of `check_truth_noise`) and record them. `states` it may overwrite: the rollouts
+    step on from their own states, and the checks hand it a copy."""
+    actions, rows = np.array(actions), None if rows is None else np.array(rows)
     if takes_rng(system):
         return system.step(states, actions, rows, rng=rng)
     return system.step(states, actions, rows)
@@ -578,6 +584,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     drawn: np.ndarray | None = None  # the first draw's successors
     varied = False  # whether any draw gave other successors than the first
     fallen = False  # whether any draw fell (a sure refutation; the lattice's is not one)
+    unfinite = np.zeros(rows.size, dtype=bool)  # pairs some draw stepped to NaN or inf
     try:
         for k, seed in enumerate(np.random.SeedSequence(0).spawn(draws)):
             # A copy: the first draw is kept to compare the others with, and a simulator
@@ -590,6 +597,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
                 drawn = nxt
             varied = varied or not np.array_equal(nxt, drawn, equal_nan=True)
             finite, fell, after = _sure_falls(spec, locations, actions, nxt)
+            unfinite |= ~np.isfinite(nxt).all(axis=1)
             safe = ~spec.monitor.unsafe_at(after)
             deep = finite[safe][lattice.among_not_viable(after[safe], nxt[finite][safe])]
             if first is None and (fell.size or deep.size):
@@ -608,14 +616,19 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
         # A step that takes an rng and draws nothing from it: deterministic, judged as one
         # (`check_truth_steps`, whose fall refutes the truth for sure, not a draw of noise).
         return NoiseCheck(stochastic=False)
+    # Successors that are not finite are judged by nothing (as in `check_truth_steps`).
+    left_out = "" if not unfinite.any() else (
+        f"; {int(unfinite.sum()):,} of the pairs were stepped to states that are not finite "
+        "under some draw, which judge nothing and were left out")
     if first is None:
-        note = None if truth.robust else (
-            f"no draw refuted it ({draws} draws of the simulator's noise on each of "
-            f"{rows.size:,} (viable state, permitted action) pairs, one step), but it is not "
-            "declared robust (ExactTruth.robust): draws can refute a truth, not prove it, "
-            "and a pair that leaves the viable set only later, or between the truth's "
-            "states, is not seen. Declare it robust where it was computed against every "
-            "draw of bounded noise (docs/SYSTEMS.md, \"Stochastic systems\")")
+        note = (f"no draw refuted it{left_out}" if truth.robust else
+                f"no draw refuted it ({draws} draws of the simulator's noise on each of "
+                f"{rows.size:,} (viable state, permitted action) pairs, one step{left_out}), "
+                "but it is not declared robust (ExactTruth.robust): draws can refute a "
+                "truth, not prove it, and a pair that leaves the viable set only later, or "
+                "between the truth's states, is not seen. Declare it robust where it was "
+                "computed against every draw of bounded noise (docs/SYSTEMS.md, "
+                "\"Stochastic systems\")") if left_out or not truth.robust else None
         return NoiseCheck(stochastic=True, note=note)
     n = len(viable)
     permitted = (viable[:, None] & ~np.asarray(truth.blocked)).sum(axis=1)
@@ -642,7 +655,8 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
         f"{int(rows[i])}, {spec.state_names} = {states[i].tolist()}, action "
         f"{int(actions[i])}, draw {k}, to {successor}, which {how}). Under noise a truth "
         "must hold for every draw (blocked where some draw leaves the viable set); a truth "
-        "of the noise-free dynamics is not one (docs/SYSTEMS.md, \"Stochastic systems\")"))
+        "of the noise-free dynamics is not one (docs/SYSTEMS.md, \"Stochastic systems\")"
+        f"{left_out}"))
 
 
 def check_rollouts(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | None:
