@@ -659,3 +659,21 @@ def test_successors_that_some_draw_makes_not_finite_are_counted_not_passed_over(
     assert checked.problem is None and checked.note is not None, checked
     assert re.search(r"[\d,]+ of the pairs were stepped to states that are not finite",
                      checked.note), checked.note
+
+
+def test_a_simulator_that_differs_only_in_its_last_bits_is_deterministic(boat: Path) -> None:
+    # Threaded sums or a GPU's atomics make a deterministic simulator differ between two
+    # calls in the last bits. Compared bit for bit, it was called stochastic: a warning
+    # that its noise is not seeded at every load, its truth stepped 16 more times, and a
+    # truth that holds called "not declared robust".
+    import gusty_boat  # type: ignore[import-not-found]
+
+    from trainer.closed_loop import check_truth_noise, unrepeatable
+
+    spec = load_system(_boat(boat, "nominal", "gusty")).spec
+    jitter = gusty_boat.Boat(spec, 1e-13, own_noise=True)
+    assert unrepeatable(jitter, spec) is None
+    assert check_truth_noise(gusty_boat.nominal(spec), jitter, spec).stochastic is False
+    gusts = gusty_boat.Boat(spec, gusty_boat.GUST, own_noise=True)  # noise that is noise
+    assert unrepeatable(gusts, spec) is not None
+    assert check_truth_noise(gusty_boat.nominal(spec), gusts, spec).stochastic is True

@@ -356,6 +356,20 @@ _LATTICE_DIMENSIONS = 8
 cell has 2 ** d corners)."""
 
 
+def same_states(a: np.ndarray, b: np.ndarray, spec: SystemSpec) -> bool:
+    """Whether two arrays of states are the same to within `TRUTH_STEP_TOLERANCE` in each
+    dimension's scale (NaN where the other is NaN): what "repeats" means for a simulator.
+    A deterministic one may still differ in the last bits between two calls (threaded
+    sums, a GPU's atomics), and that is no noise to draw, to seed or to be robust to."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        return False
+    nan_a, nan_b = np.isnan(a), np.isnan(b)
+    with np.errstate(invalid="ignore"):  # inf - inf: NaN, compared as what it is below
+        close = np.abs(a - b) <= TRUTH_STEP_TOLERANCE * spec.scales()
+    return bool(np.array_equal(nan_a, nan_b) and (close | nan_a | (a == b)).all())
+
+
 def _permitted_pairs(truth: ExactTruth, spec: SystemSpec, pairs: int
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(rows, actions, states in float64, location indices) of the truth's (viable state,
@@ -522,7 +536,7 @@ class NoiseCheck:
     """For a truth not declared robust that no draw refuted: what the draws cannot say."""
 
 
-def _repeats(system: RolloutSystem, truth: ExactTruth) -> bool:
+def _repeats(system: RolloutSystem, truth: ExactTruth, spec: SystemSpec) -> bool:
     """Whether a simulator whose step takes no rng gives the same successors twice, on
     `TRUTH_NOISE_PROBE` of the truth's viable states (spread over them), each under its
     first permitted action: found without the pairs' sample, which costs a deterministic
@@ -539,7 +553,7 @@ def _repeats(system: RolloutSystem, truth: ExactTruth) -> bool:
         return np.array(system_step(system, states.copy(), actions, np.arange(pick.size),
                                     np.random.default_rng(0)), dtype=np.float64)
 
-    return np.array_equal(stepped(), stepped(), equal_nan=True)
+    return same_states(stepped(), stepped(), spec)
 
 
 def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec,
@@ -570,7 +584,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     if not starts_anywhere(system):
         return NoiseCheck(stochastic=False)
     try:
-        stochastic = takes_rng(system) or not _repeats(system, truth)
+        stochastic = takes_rng(system) or not _repeats(system, truth, spec)
     except Exception:  # noqa: BLE001  (`check_truth_steps` names a simulator that fails here)
         return NoiseCheck(stochastic=False)
     if not stochastic:
@@ -595,7 +609,7 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
                 raise ValueError(f"it returned states of shape {nxt.shape} for {states.shape}")
             if drawn is None:
                 drawn = nxt
-            varied = varied or not np.array_equal(nxt, drawn, equal_nan=True)
+            varied = varied or not same_states(nxt, drawn, spec)
             finite, fell, after = _sure_falls(spec, locations, actions, nxt)
             unfinite |= ~np.isfinite(nxt).all(axis=1)
             safe = ~spec.monitor.unsafe_at(after)
@@ -726,7 +740,7 @@ def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | N
             (starts, first), (starts_again, again) = tried(a), tried(a)
         except Exception:  # noqa: BLE001  (a warning's probe: the rollouts name a failure)
             return None
-        if not np.array_equal(starts, starts_again):
+        if not same_states(starts, starts_again, spec):
             # Not the steps: the same seed gave other starts, so stepping them says nothing
             # of the step, and an rng for `step` would not make the runs repeatable.
             return (f"its starts are not repeatable: sample_starts({n}, rng) gave other "
@@ -735,7 +749,7 @@ def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | N
                     "another run may serve another, and `evaluate --seed` does not choose "
                     "the starts: draw them from that numpy Generator alone "
                     "(docs/SYSTEMS.md, \"Stochastic systems\")")
-        if not np.array_equal(first, again):
+        if not same_states(first, again, spec):
             drawn = ("draws noise besides the rng it is handed" if takes_rng(system) else
                      "draws noise of its own (its step takes no rng)")
             return (f"its steps are not repeatable: the same {n} states under action "
