@@ -94,7 +94,6 @@ def test_results_folder_is_complete(run: Path) -> None:
         assert len(links) == len(figures)
         for rel in links:
             assert (report.parent / rel).is_file(), rel
-    assert "safety-estimator experiment --docs docs" in (run / "docs" / "RESULTS.md").read_text()
 
 
 def test_the_findings_give_each_comparison_one_sign(run: Path) -> None:
@@ -281,6 +280,17 @@ def test_docs_keep_the_hand_written_discussion(run: Path, tmp_path: Path) -> Non
     page.write_text(text)
     write_docs(tmp_path, s, figs)
     assert "Kept words." in page.read_text()
+
+
+def test_the_docs_page_gives_the_command_that_made_it(run: Path) -> None:
+    # The page tells a reader how to regenerate it: with the flags of the run that made
+    # it (here --quick, a sweep of 2 thresholds, ...), not a fixed default command, whose
+    # run differs (a threshold sweep where the page's was skipped, other seeds).
+    s = _summary(run)
+    assert s["command"].startswith("safety-estimator experiment --quick ")
+    page = (run / "docs" / "RESULTS.md").read_text()
+    assert f"```\n{s['command']}\n```" in page
+    assert "```\nsafety-estimator experiment --docs docs\n```" not in page
 
 
 # --- units ---------------------------------------------------------------------

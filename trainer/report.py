@@ -708,13 +708,17 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
         "",
     ]
     if docs:
+        # The command the summary records made this page: a fixed default command would
+        # regenerate another run (a threshold sweep where this one skipped it, other seeds).
+        command = summary.get("command") or "safety-estimator experiment --docs docs"
+        out = ec.get("out") or "runs/experiment"
         lines += [
-            "Regenerate everything on this page (tables, figures, `runs/experiment/`) with one "
-            "command (an earlier run's `runs/experiment/` removed first: a folder holds one "
-            "run):",
+            f"Regenerate everything on this page (tables, figures, `{out}/`) with the "
+            f"command that made it (an earlier run's `{out}/` removed first: a folder holds "
+            "one run):",
             "",
             "```",
-            "safety-estimator experiment --docs docs",
+            command,
             "```",
             "",
             "(`--no-threshold-sweep` skips the sweep; `--seeds`, `--episodes`, `--out`, "
