@@ -457,18 +457,19 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
     ck.write_bytes(default_checkpoint_path().read_bytes())
     beside = ck.with_suffix(".heatmap.png")
     run = ["evaluate", str(ck), "--threshold", "0.925", "--episodes", "2"]
-    # A --png that cannot be written is refused before the rollouts (1000 episodes here).
+    # A --png that cannot be written is refused before the rollouts (1000 episodes here),
+    # as every mistake is: one line and exit status 2 (README).
     not_a_folder = tmp_path / "a-file"
     not_a_folder.write_text("")
-    with pytest.raises(SystemExit, match="a-file is not a folder"):
-        cli.main(["evaluate", str(ck), "--png", str(not_a_folder / "h.png")])
-    with pytest.raises(SystemExit, match="is a folder"):
-        cli.main(["evaluate", str(ck), "--png", str(tmp_path)])
+    assert cli.main(["evaluate", str(ck), "--png", str(not_a_folder / "h.png")]) == 2
+    assert "a-file is a file, not a folder" in capsys.readouterr().err
+    assert cli.main(["evaluate", str(ck), "--png", str(tmp_path)]) == 2
+    assert "is a directory; give the file's name" in capsys.readouterr().err
     # Without matplotlib (the container installs no `plots` extra) the default heatmap is
     # skipped with a note and the evaluation still answers; asked for, it is an error.
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(SystemExit, match="figures need matplotlib"):
-        cli.main(["evaluate", str(ck), "--png", str(tmp_path / "h.png")])
+    assert cli.main(["evaluate", str(ck), "--png", str(tmp_path / "h.png")]) == 2
+    assert "figures need matplotlib" in capsys.readouterr().err
     assert cli.main(run) == 0
     out = capsys.readouterr().out
     assert "<- served" in out and "heatmap not written: figures need matplotlib" in out
@@ -788,6 +789,8 @@ def test_a_state_the_env_gives_as_nan_stops_training_at_that_step_naming_it(
     ["calibrate", "{bundled}", "--out", "/proc/sub/x.safetensors"],
     ["experiment", "--quick", "--system", "tank", "--out", "{tmp}/x",
      "--docs", "/proc/docs"],
+    # root passes a permission check on /proc: only a file made there tells
+    ["evaluate", "{bundled}", "--episodes", "1", "--png", "/proc/x.png"],
 ])
 def test_an_out_where_no_file_can_be_written_is_refused_before_the_work(
         line: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -802,7 +805,8 @@ def test_an_out_where_no_file_can_be_written_is_refused_before_the_work(
         raise AssertionError("the work started")
 
     for module, name in ((tcli, "train"), (tcli, "calibrate_estimator"),
-                         (ecli, "run_experiment"), (tcli, "save_checkpoint")):
+                         (ecli, "run_experiment"), (tcli, "save_checkpoint"),
+                         (tcli, "closed_loop"), (tcli, "truth_accuracy")):
         monkeypatch.setattr(module, name, no_work)
     subs = {"{bundled}": str(default_checkpoint_path()), "{tmp}/x": str(tmp_path / "x")}
     try:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import re
 import shlex
 import signal
@@ -526,21 +525,23 @@ def _with_core_range(ck: Checkpoint) -> Checkpoint:
 def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
     """Where `evaluate` writes its heatmap, decided before the rollouts: (path, None), or
     (None, why not) where the default cannot be written. A `--png` that cannot be written
-    is an error (SystemExit naming it), found before a long evaluation rather than after.
+    is an error (ValueError naming it), found before a long evaluation rather than after.
     The default, beside the checkpoint, is skipped with a note where it cannot be written:
     a read-only install, or one without the `plots` extra (the container)."""
     if args.no_png:
         return None, "--no-png"
     png = Path(args.png) if args.png else Path(args.checkpoint).with_suffix(".heatmap.png")
-    writable = os.access(png.parent, os.W_OK) and (not png.exists() or os.access(png, os.W_OK))
-    problem = (plots_problem()
-               or (None if png.parent.is_dir() else f"{png.parent} is not a folder")
-               or (f"{png} is a folder" if png.is_dir() else None)
-               or (None if writable else f"{png} cannot be written"))
+    problem = plots_problem()
+    if problem is not None and args.png:
+        problem = f"--png {args.png}: {problem}"
+    # The one check of where a command writes: a permission check (os.access) passed for
+    # root where no file can be made (/proc, a read-only mount), found after the rollouts.
+    problem = problem or output_problem(png, "--png" if args.png else "the default",
+                                        folder=False)
     if problem is None:
         return png, None
     if args.png:
-        raise SystemExit(f"--png {args.png}: {problem}")
+        raise ValueError(problem)  # a mistake: one line and exit status 2, as every other
     return None, problem
 
 
