@@ -87,5 +87,5 @@ def http_problem(scope: Any, exc: HTTPException) -> Response:
         takes = allow_header(scope)
         detail = (f"{path} is a WebSocket (it takes {takes}): open it with a GET that asks "
                   "Upgrade: websocket" if takes else
-                  f"no route {path} (the routes: GET /openapi.json)")
+                  f"no route {path} (GET /openapi.json lists the routes)")
     return response(exc.status_code, detail, headers=headers or None)

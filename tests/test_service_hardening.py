@@ -334,7 +334,7 @@ def test_10_one_error_shape_and_an_exact_openapi(make_client: Callable[..., Test
     # 404 and 405 too.
     r = client.get("/v1/nothing")
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
-    assert r.json()["detail"] == "no route '/v1/nothing' (the routes: GET /openapi.json)"
+    assert r.json()["detail"] == "no route '/v1/nothing' (GET /openapi.json lists the routes)"
     # The WebSocket's path asked without the upgrade: a 404 (Starlette's), but not "no
     # route": OPTIONS says the path takes GET, so the detail says what that GET must be.
     for method in ("GET", "POST"):
