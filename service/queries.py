@@ -19,7 +19,7 @@ import orjson
 from service.engine import OutOfDomain
 from service.model_store import Snapshot
 from service.validation import BadInput, MaskInput, errors_from
-from trainer.estimator import allowed, tightens
+from trainer.estimator import answer_vouched
 
 if TYPE_CHECKING:
     from service.state import Service
@@ -33,25 +33,6 @@ def dumps(payload: Any) -> bytes:
 
 def _threshold(snap: Snapshot, query: MaskInput) -> float:
     return snap.threshold if query.threshold is None else float(query.threshold)
-
-
-def answer_vouched(snap: Snapshot, threshold: float, safety: np.ndarray,
-                   all_blocked: np.ndarray | bool) -> bool:
-    """What an answer at `threshold` says in `vouched`: the snapshot's vouching holds for its
-    served threshold, not for a query's lower one (`tightens`), and for a higher one only
-    where that leaves as much decided: at a state where the served threshold allows some
-    action and the higher one none, the answer hands out the fallback (the highest Q at
-    the state), which the served mask may block there."""
-    if not snap.vouched:
-        return False
-    if threshold == snap.threshold:  # the served one, as every query that names none has
-        return True
-    if not tightens(threshold, snap.threshold):
-        return False
-    if np.float32(threshold) == np.float32(snap.threshold):
-        return True
-    emptied = np.asarray(all_blocked) & allowed(safety, snap.threshold).any(axis=-1)
-    return not bool(emptied.any())
 
 
 def _refused(e: OutOfDomain, loc: tuple[str | int, ...] | None) -> BadInput:
@@ -77,8 +58,8 @@ def mask_payloads(snap: Snapshot, queries: Sequence[MaskInput], refuse: bool = F
             out.append(_refused(OutOfDomain([0], [payload["reason"]]), None))
         else:
             payload["model_version"] = snap.version
-            payload["vouched"] = answer_vouched(snap, tau, payload["safety"],
-                                                payload["all_blocked"])
+            payload["vouched"] = answer_vouched(snap.vouched, snap.threshold, tau,
+                                                payload["safety"], payload["all_blocked"])
             out.append(payload)
     return out
 
@@ -91,7 +72,9 @@ def masks_payload(snap: Snapshot, query: MaskInput, refuse: bool = False) -> dic
     except OutOfDomain as e:
         raise _refused(e, ("body", "states")) from None
     payload["model_version"] = snap.version
-    payload["vouched"] = answer_vouched(snap, tau, payload["safety"], payload["all_blocked"])
+    # The trainer's rule, which `Estimator.query` applies too: the same answer in process.
+    payload["vouched"] = answer_vouched(snap.vouched, snap.threshold, tau, payload["safety"],
+                                        payload["all_blocked"])
     payload["base_sha256"] = snap.base_sha256
     return payload
 

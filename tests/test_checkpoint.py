@@ -216,6 +216,30 @@ def test_a_checkpoint_nothing_vouches_for_blocks_every_action(tmp_path: Path) ->
     assert floored.vouches and floored.estimator().threshold == -0.7
 
 
+def test_an_estimator_a_checkpoint_loaded_says_whether_its_answers_are_vouched_for(
+        tmp_path: Path) -> None:
+    # In process as over the service (`trainer.estimator.answer_vouched`): vouched at the
+    # served threshold of a checkpoint whose calibration passed, never below it, never for
+    # one nothing vouches for. An estimator no checkpoint loaded (training, calibration's
+    # candidates, another margin) does not know, and says None.
+    ok = save_checkpoint(tmp_path / "ok.safetensors", SPEC, make_layers(), "tanh", -0.7,
+                         Provenance(), calibration=passed_record(-0.7))
+    est = load_estimator(ok.path)
+    assert est.vouches is True
+    assert est.query(STATES, "Upright").vouched is True
+    assert est.query(STATES, "Upright", threshold=-0.7).vouched is True
+    assert est.query(STATES, "Upright", threshold=-0.75).vouched is False
+    assert est.query(STATES, "Upright").mask.any()
+    assert est.query(STATES, "Upright", threshold=1.0).vouched is False  # shuts those
+    bare = load_estimator(save_checkpoint(tmp_path / "bare.safetensors", SPEC, make_layers(),
+                                          "tanh", -0.7, Provenance()).path)
+    assert bare.vouches is False
+    assert {bare.query(STATES, "Upright", t).vouched for t in (None, -0.7, -1.0)} == {False}
+    for unknown in (Estimator(SPEC, make_layers(), "tanh", -0.7), est.alone(),
+                    est.with_margin(0.01), est.tightened(make_layers(1))):
+        assert unknown.vouches is None and unknown.query(STATES, "Upright").vouched is None
+
+
 def test_save_returns_what_load_returns(tmp_path: Path) -> None:
     path = tmp_path / "sub" / "dir" / "m.safetensors"  # parent folders are created
     saved = save_checkpoint(path, SPEC, make_layers(), "tanh", -0.8, Provenance())

@@ -348,6 +348,7 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
                                               local.safety.view(np.uint32))
                 np.testing.assert_array_equal(doc["mask"], local.mask)
                 np.testing.assert_array_equal(doc["fallback"], local.fallback)
+                assert doc["vouched"] is local.vouched is True  # the calibration passed
             # The mask sources of the wrappers: one location name for all states is a name.
             served = ServiceMaskSource(client).query(states[:3], "Upright")
             here = EstimatorSource(est).query(states[:3], "Upright")
@@ -405,6 +406,87 @@ def test_the_served_shield_is_the_python_shield_bit_for_bit(tmp_path: Path) -> N
             stats = shielded_rollouts(est, system, edge_controller, starts, est.threshold,
                                       np.random.default_rng(2), query=over_http)
             assert stats.falls == 0 and stats.mean_length == system.max_steps
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_in_process_answers_and_warnings_say_vouched_as_the_service_does(
+        checkpoint: Path, tmp_path: Path, calibrated: bool,
+        caplog: pytest.LogCaptureFixture) -> None:
+    # Before, `load_estimator().query` left `vouched` None: a controller in process (the
+    # Gymnasium wrapper, examples/) got no word where the service, asked the same, said
+    # `vouched: false`: a threshold of its own below the served one, a higher one that
+    # blocks every action at a state the served one allows some at, a checkpoint nothing
+    # vouches for (this module's, with no calibration record).
+    import gymnasium as gym
+
+    from service.shield import ServiceMaskSource
+    from trainer import default_checkpoint_path, load_estimator
+    from trainer.wrappers import EstimatorSource, SafetyMask
+
+    path = default_checkpoint_path() if calibrated else checkpoint
+    est = load_estimator(path)
+    states = np.random.default_rng(3).uniform([-0.4, -2.5], [0.4, 2.5], (300, 2))
+    served = est.threshold
+    best = est.query(states, "Upright", -1.0).safety.max(axis=1)
+    opened = np.flatnonzero(best > np.float32(served))  # the served mask allows some action
+    if calibrated:
+        assert served == 0.925 and len(opened) >= 2
+        # The state opened least and one opened more: a threshold at the first's best
+        # value blocks every action there (allowed iff Q > tau) and keeps the other's.
+        shut, kept = (int(opened[i]) for i in np.argsort(best[opened])[[0, -1]])
+        empties = float(best[shut])
+        keeps = (served + empties) / 2
+        assert np.float32(served) < np.float32(keeps) < np.float32(empties) < best[kept]
+        says = {None: True, served: True, keeps: True, empties: False, served - 0.05: False,
+                -1.0: False}
+    else:
+        assert served == 1.0 and len(opened) == 0  # every action blocked: nothing vouches
+        shut = kept = 0
+        says = {None: False, served: False, served - 0.05: False, -1.0: False}
+
+    def warnings(source: type, *args: object, tau: float | None) -> list[str]:
+        """What a mask source over this checkpoint warns of, from its start through
+        queries whose answers change `vouched` (at `empties`), `where` left out."""
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="trainer.wrappers"):
+            src = source(*args, threshold=tau)
+            for rows in ([kept], [shut], [kept], states):
+                src.query(states[rows] if isinstance(rows, list) else rows, "Upright")
+        return [r.getMessage().replace(f"the service at {server.url}", "the estimator")
+                for r in caplog.records]
+
+    server = ServerProcess(path, tmp_path / "data", preloaded=True).start()
+    try:
+        with SafetyClient(server.url) as client:
+            model = client.model()
+            assert (model["threshold"], model["vouched"]) == (served, calibrated)
+            for tau, said in says.items():
+                doc = client.masks(states, "Upright", tau)
+                local = est.query(states, "Upright", tau)
+                assert (doc["vouched"], local.vouched) == (said, said), tau
+                np.testing.assert_array_equal(doc["safety"].astype(np.float32).view(np.uint32),
+                                              local.safety.view(np.uint32))
+                for i in (shut, kept):  # a single state: the coalesced route
+                    one = est.query(states[i], "Upright", tau).vouched
+                    assert client.mask(states[i].tolist(), "Upright", tau).vouched is one, (
+                        tau, i)
+                # The wrappers: the same warnings, and `info["vouched"]` at every step.
+                here = warnings(EstimatorSource, est, tau=tau)
+                there = warnings(ServiceMaskSource, client, tau=tau)
+                assert here == there, (tau, here, there)
+                assert bool(here) is not said, (tau, here)  # said where nothing vouches
+                envs = [SafetyMask(gym.make("safety_estimator/InversePendulum-v0"), source)
+                        for source in (EstimatorSource(est, tau),
+                                       ServiceMaskSource(client, tau))]
+                infos = [env.reset(seed=0)[1] for env in envs]
+                for _ in range(3):
+                    assert infos[0]["vouched"] is infos[1]["vouched"], tau
+                    action = int(np.flatnonzero(envs[0].action_masks())[0])
+                    infos = [env.step(action)[-1] for env in envs]
+                for env in envs:
+                    env.close()
     finally:
         server.stop()
 

@@ -752,9 +752,13 @@ def test_an_untrained_estimator_blocks_everything_until_calibrated(
     assert "blocks every action at every state" in caplog.text
     caplog.clear()
     with caplog.at_level("WARNING", logger="trainer.wrappers"):
-        EstimatorSource(load(out), threshold=0.0)  # the caller's own threshold: no warning
+        EstimatorSource(load(out), threshold=0.0)  # the caller's own: allows, unvouched
+    assert "blocks every action at every state" not in caplog.text
+    assert "nothing vouches for the mask at the threshold given, 0 " in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="trainer.wrappers"):
         EstimatorSource(load_estimator())  # a calibrated one
-    assert "blocks every action" not in caplog.text
+    assert caplog.text == ""
     with caplog.at_level("WARNING", logger="trainer.wrappers"):
         EstimatorSource(load_estimator(), threshold=1.0)  # the caller's, which blocks all
     assert "the threshold given, 1, blocks every action" in caplog.text
@@ -905,10 +909,17 @@ def test_a_shield_over_a_service_puts_vouched_in_info_at_every_step() -> None:
     service.vouched, service.threshold = False, 1.0  # a reload onto an uncalibrated file
     _, _, _, _, info = env.step(env.action_space.sample())
     assert info["vouched"] is False
-    # In process nothing says: no key.
+    # In process, an estimator a checkpoint loaded says it too (the service's rule,
+    # `answer_vouched`); one no checkpoint loaded does not know: no key.
     local = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
                        EstimatorSource(load_estimator()))
-    assert "vouched" not in local.reset(seed=0)[1]
+    assert local.reset(seed=0)[1]["vouched"] is True
+    lower = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                       EstimatorSource(load_estimator(), threshold=0.5))
+    assert lower.reset(seed=0)[1]["vouched"] is False
+    bare = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                      EstimatorSource(load_estimator().alone()))
+    assert "vouched" not in bare.reset(seed=0)[1]
 
 
 def test_a_service_source_sees_a_restart_or_a_reload_in_the_answers(

@@ -271,12 +271,15 @@ class Checkpoint:
         return served_domain(self.spec, self.meta.trained_range)
 
     def estimator(self) -> Estimator:
-        """The served estimator: floors, margin, `served_threshold` and `domain`."""
+        """The served estimator: floors, margin, `served_threshold`, `domain`, and whether
+        something vouches for its mask (`vouches`), so that its answers say `vouched` as the
+        service's do."""
         floor = None
         for rec, layers in reversed(list(zip(self.meta.floors, self.floor_layers, strict=True))):
             floor = Estimator(self.spec, layers, rec.network.activation, 0.0, rec.margin, floor)
         return Estimator(self.spec, self.layers, self.meta.network.activation,
-                         self.served_threshold, self.meta.mask_margin, floor, self.domain)
+                         self.served_threshold, self.meta.mask_margin, floor, self.domain,
+                         self.vouches)
 
 
 def _digest(meta_doc: dict[str, Any], tensors: dict[str, np.ndarray]) -> str:

@@ -261,6 +261,31 @@ def tightens(threshold: float, served: float) -> bool:
     return bool(np.float32(threshold) >= np.float32(served))
 
 
+def answer_vouched(vouches: bool, served: float, threshold: float, safety: np.ndarray,
+                   all_blocked: np.ndarray | bool) -> bool:
+    """The one rule of an answer's `vouched`: whether something vouches for the mask of an
+    answer at `threshold` from an estimator served at `served` whose mask something
+    vouches for or not (`vouches`: `trainer.checkpoint.Checkpoint.vouches`, or the service
+    learner's `_vouched` for an online version). `safety` and `all_blocked` are the
+    answer's, of one state or of n.
+
+    The vouching holds for the served threshold, not for a query's lower one (`tightens`),
+    and for a higher one only where that leaves as much decided: at a state where the
+    served threshold allows some action and the higher one none, the answer hands out the
+    fallback (the highest Q at the state), which the served mask may block. The service's
+    answers (`service.queries`) and `Estimator.query` both come here."""
+    if not vouches:
+        return False
+    if threshold == served:  # the served one, as every query that names none has
+        return True
+    if not tightens(threshold, served):
+        return False
+    if np.float32(threshold) == np.float32(served):
+        return True
+    emptied = np.asarray(all_blocked) & allowed(safety, served).any(axis=-1)
+    return not bool(emptied.any())
+
+
 def allowed(safety: ArrayT, threshold: float | ArrayT) -> ArrayT:
     """Equation 15 with a threshold, the one place of the rule: allowed iff Q > tau.
 
@@ -345,8 +370,10 @@ class MaskResult:
     reason is a string per state, and a grid judged for its mask alone (evaluation,
     calibration) would otherwise spell one for each of its states outside."""
     vouched: bool | None = None
-    """Whether something vouches for this answer's mask, where its source says (a service's
-    `vouched`: `service.shield.ServiceMaskSource`); None where it does not (in process)."""
+    """Whether something vouches for this answer's mask at its threshold (`answer_vouched`),
+    where its source knows: a service's `vouched` (`service.shield.ServiceMaskSource`), or
+    `Estimator.query` of an estimator loaded from a checkpoint (`Estimator.vouches`); None
+    where it does not (an estimator built otherwise: training, calibration's candidates)."""
 
     @cached_property
     def reasons(self) -> tuple[str | None, ...] | None:
@@ -496,6 +523,12 @@ class Estimator:
     `domain`: the states it vouches for (default the system's, `SystemSpec.domain`);
     a checkpoint from `train` narrows it to the range of the states the network learned
     from (`Domain.within`), and the estimators made from this one keep it.
+
+    `vouches`: whether something vouches for the served mask in closed loop, where that is
+    known (`Checkpoint.estimator` passes `Checkpoint.vouches`): then `query` says in each
+    answer's `vouched` what the service says for the same question (`answer_vouched`).
+    None (the default, and every estimator made from this one: another margin, threshold,
+    or weights is not what the calibration judged): `query` leaves `vouched` None.
     """
 
     def __init__(
@@ -507,6 +540,7 @@ class Estimator:
         margin: float = 0.0,
         floor: Estimator | None = None,
         domain: Domain | None = None,
+        vouches: bool | None = None,
     ) -> None:
         if floor is not None and (floor.spec.input_dim, floor.spec.n_actions) != (
                 spec.input_dim, spec.n_actions):
@@ -517,6 +551,7 @@ class Estimator:
             raise ValueError(f"the domain is of states {domain.names}, the system's are "
                              f"{spec.state_names}")
         self.domain = spec.domain if domain is None else domain
+        self.vouches = vouches
         self.layers = [(np.ascontiguousarray(w), np.ascontiguousarray(b)) for w, b in layers]
         self.activation = activation
         self.threshold = checked_threshold(threshold, "threshold")
@@ -777,6 +812,10 @@ class Estimator:
 
         States outside the estimator's domain (`domain`) are answered
         "all blocked, out of domain" with the reason (`answer`).
+
+        `vouched` is the service's for the same question (`answer_vouched`) where this
+        estimator knows whether its mask is vouched for (`vouches`: one a checkpoint
+        loaded), else None.
         """
         tau = self.threshold if threshold is None else checked_threshold(threshold, "threshold")
         raw = np.asarray(states, dtype=np.float64)
@@ -784,7 +823,13 @@ class Estimator:
             raw = raw[None, :]
         checked = self.check_states(raw)
         loc = self.location_index(location, len(checked))
-        return self.answer_checked(raw, checked, loc, tau)
+        res = self.answer_checked(raw, checked, loc, tau)
+        if self.vouches is not None:
+            # Set on the result this call just made, which nothing else holds yet: a copy
+            # (`dataclasses.replace`) would cost more than the rule at the served threshold.
+            object.__setattr__(res, "vouched", answer_vouched(
+                self.vouches, self.threshold, tau, res.safety, res.all_blocked))
+        return res
 
     def answer_checked(self, raw: np.ndarray, states: np.ndarray, locations: int | np.ndarray,
                        threshold: float | np.ndarray) -> MaskResult:

@@ -105,9 +105,10 @@ def too_large(e: BaseException) -> bool:
 
 def _vouched_info(res: MaskResult) -> dict[str, Any]:
     """``info["vouched"]`` where the source says whether anything vouches for the mask (a
-    service: False after a reload onto a checkpoint nothing vouches for, a replace-mode
-    version, a threshold of the caller's below the served one), so that a controller can
-    hand over to its own safe mode in code, not only on the log's warning."""
+    service, or an estimator a checkpoint loaded: False for a checkpoint nothing vouches
+    for, after a reload onto one, for a replace-mode version, at a threshold of the
+    caller's below the served one), so that a controller can hand over to its own safe
+    mode in code, not only on the log's warning."""
     return {} if res.vouched is None else {"vouched": res.vouched}
 
 
@@ -117,8 +118,9 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
     at the threshold in effect: `chosen` by the caller, else the `served` one), so that a
     shielded controller is handed the fallback alone, the network's guess, and where
     nothing vouches for the mask at a `chosen` one that allows something. `vouched`:
-    whether something vouches for the served mask, where the source says (`GET /v1/model`'s
-    `vouched`, `Checkpoint.vouches`); None where it does not (an estimator in process)."""
+    whether something vouches for the mask, where the source says (`GET /v1/model`'s
+    `vouched` or an answer's, `Estimator.vouches` or an answer's); None where it does not
+    (an estimator no checkpoint loaded)."""
     if chosen is not None:
         if blocks_every_action(chosen):
             log.warning("%s: the threshold given, %g, blocks every action at every state, so "
@@ -148,18 +150,31 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
 
 
 class EstimatorSource:
-    """An in-process estimator as a mask source (its served threshold and margin)."""
+    """An in-process estimator as a mask source (its served threshold and margin).
+
+    It warns as `service.shield.ServiceMaskSource` does over a service of the same
+    checkpoint: at the start with what vouches for the served mask (`Estimator.vouches`),
+    then once per change of its answers' `vouched` (a threshold of the caller's below the
+    served one, or above it where that blocks every action at a state the served one
+    allows some at: `trainer.estimator.answer_vouched`)."""
 
     def __init__(self, estimator: Estimator, threshold: float | None = None) -> None:
         self.estimator = estimator
         self.spec = estimator.spec
         # Refused here, as the service refuses it, not at the first step.
         self.threshold = None if threshold is None else checked_threshold(threshold, "threshold")
-        say_if_nothing_is_allowed("the estimator", self.threshold, estimator.threshold)
+        self._vouched = estimator.vouches
+        say_if_nothing_is_allowed("the estimator", self.threshold, estimator.threshold,
+                                  estimator.vouches)
 
     def query(self, states: np.ndarray, locations: str | Sequence[str]) -> MaskResult:
-        return self.estimator.query(np.asarray(states, np.float64), locations if isinstance(
+        res = self.estimator.query(np.asarray(states, np.float64), locations if isinstance(
             locations, str) else list(locations), self.threshold)
+        if res.vouched is not None and res.vouched != self._vouched:
+            self._vouched = res.vouched
+            say_if_nothing_is_allowed("the estimator", self.threshold,
+                                      self.estimator.threshold, res.vouched)
+        return res
 
 
 class _Sparse:
