@@ -148,17 +148,26 @@ class ServiceMaskSource:
         doc = parts[0] if len(parts) == 1 else {
             key: np.concatenate([p[key] for p in parts]) if key in MASKS_COLUMNS else
             [r for p in parts for r in p[key]] for key in (*MASKS_COLUMNS, "reason")}
-        return mask_result(doc, parts[0].get("vouched"))  # one for all parts (`_parts`)
+        # Vouched for where every part is: at the served threshold one value for all
+        # (`_parts`), at a higher one each part's own (`answer_vouched`: a part may shut a
+        # state the served threshold opens).
+        vouched = [p.get("vouched") for p in parts]
+        return mask_result(doc, None if None in vouched else all(vouched))
 
     def _parts(self, states: np.ndarray, locs: list[str]) -> list[dict[str, Any]]:
         """The answers for `states`, `max_states` at a time, all from one checkpoint served
         one way: where a reload or restart came between two of them (one query's masks
         would be of two checkpoints, judged by the last one's bounds), or what vouches for
-        the mask changed (a version that vouches for nothing beside one that does), the
-        whole query is asked again."""
+        the mask changed (a version that vouches for nothing beside one that does; at a
+        threshold of the caller's each part's `vouched` is its own, and a part that is
+        not vouched for leaves the whole answer not vouched for), the whole query is asked
+        again."""
         for _ in range(ASKS):
             parts = self._in_parts(states, locs)
-            if len({(p.get("base_sha256"), p.get("vouched"), p.get("threshold"))
+            # At a threshold of the caller's, `vouched` is each part's own answer, not the
+            # model's (`query` takes all of them); at the served one it is the model's.
+            if len({(p.get("base_sha256"), p.get("threshold"),
+                     p.get("vouched") if self.threshold is None else None)
                     for p in parts}) == 1:
                 return parts
         raise ModelChanged(f"the service at {self.client.base_url} changed checkpoints "

@@ -1034,6 +1034,27 @@ def test_a_query_in_parts_is_answered_by_one_checkpoint() -> None:
         source.query(np.zeros((4, 2)), "Upright")
 
 
+def test_a_query_in_parts_at_a_higher_threshold_is_vouched_for_only_if_every_part_is(
+        ) -> None:
+    # At a threshold above the served one, `vouched` is the answer's own: false for a part
+    # where that threshold shuts a state the served one opens, true for the others. Before,
+    # one value was required of all parts (ModelChanged after three tries, where nothing
+    # changed), and the merged answer took the first part's.
+    class EmptiesAState(_Model):
+        def masks(self, states: np.ndarray, where: object, threshold: object) -> dict:
+            doc = super().masks(states, where, threshold)
+            return {**doc, "threshold": threshold,
+                    "vouched": not bool((states[:, 0] == 4).any())}  # state 4 is shut
+
+    service = EmptiesAState()
+    source = ServiceMaskSource(service, threshold=0.95, max_states=3)  # type: ignore[arg-type]
+    states = np.arange(14, dtype=np.float64).reshape(7, 2)  # states 0, 2, .., 12
+    assert source.query(states, "Upright").vouched is False  # its first part shuts one
+    assert service.sizes == [3, 3, 1]  # asked once
+    assert source.query(states[3:], "Upright").vouched is True  # no state shut
+    assert source.query(np.concatenate([states[3:], states[:3]]), "Upright").vouched is False
+
+
 def test_an_answer_from_a_checkpoint_whose_spec_was_not_read_is_asked_again() -> None:
     # Another reload came between the answer and GET /v1/model: before, the answer (of a
     # checkpoint of another monitor, say) was taken with the spec of the one read after.
