@@ -8,6 +8,9 @@ edge-seeking controllers, `--episodes` episodes each, from the paper's start box
 and from viable states of the region. Every answer is compared with
 `load_estimator()` on the same batch: safety values bit for bit, masks, fallbacks.
 The same rollouts in process run beside them, so the wall times are a ratio.
+The bundled network is also calibrated again by this tree's rule (what `safety-estimator
+calibrate` runs), so the page says whether the threshold served is still the one the rule
+chooses; the bench fails where it is not.
 
     python bench/bench_shield.py            # writes docs/BENCH_SHIELD.md
 """
@@ -15,12 +18,14 @@ The same rollouts in process run beside them, so the wall times are a ratio.
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,9 +34,16 @@ from service.shield import mask_result
 from service.testing import free_port
 from trainer import load_checkpoint
 from trainer.checkpoint import default_checkpoint_path
-from trainer.closed_loop import CONTROLLERS, CalibrationRule, region_starts, shielded_rollouts
+from trainer.cli import _failed_holdout
+from trainer.closed_loop import (
+    CONTROLLERS,
+    Calibration,
+    CalibrationRule,
+    region_starts,
+    shielded_rollouts,
+)
 from trainer.estimator import MaskResult
-from trainer.evaluation import closed_loop_setup, trained_physics
+from trainer.evaluation import calibrate_estimator, closed_loop_setup, trained_physics
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -87,7 +99,10 @@ def main() -> int:
 
     ck = load_checkpoint(default_checkpoint_path())  # what the service serves by default
     est = ck.estimator()
-    system, truth, _ = closed_loop_setup(est.spec, trained_physics(ck.spec, ck.meta.provenance))
+    physics = trained_physics(ck.spec, ck.meta.provenance)
+    system, truth, _ = closed_loop_setup(est.spec, physics)
+    # The record in the file may be of an older rule: the rule of this tree, judged again.
+    again = calibrate_estimator(est, None, physics)
     # Held out: other starts than the calibration judged (its seed is CalibrationRule.seed).
     rng = np.random.default_rng(CalibrationRule().report_seed)
     starts = {"start": (system.sample_starts(args.episodes, rng), None),
@@ -127,7 +142,9 @@ def main() -> int:
         "one call per step for all running episodes.",
         "",
         f"Served by `GET /v1/model`: threshold {model['threshold']}, margin "
-        f"{model['margin']} (calibrated: {bool(model['calibration'])}).",
+        f"{model['margin']} (calibrated: {bool(model['calibration'])}).{_recorded(model)}",
+        "",
+        _again(again, model),
         "",
         "| start set | controller | episodes | falls over HTTP | falls in process | "
         "mean length over HTTP | wall s HTTP | wall s in process | ratio |",
@@ -152,11 +169,45 @@ def main() -> int:
         "(`CalibrationRule.report_seed`), not the calibration's own: these episodes are "
         "held out from the ones that chose the served threshold.",
         "",
+        f"Run on {datetime.date.today().isoformat()}.",
+        "",
     ]
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
-    bad = any(http.falls for _, _, http, *_ in rows)
+    bad = any(http.falls for _, _, http, *_ in rows) or not _agrees(again, model)
     return 1 if bad or query.safety_mismatch or query.mask_mismatch else 0
+
+
+def _recorded(model: dict[str, Any]) -> str:
+    """What the served calibration record says of its hold-out: a record written before the
+    rule had one has none, and its threshold was then chosen on one set of draws alone."""
+    rule = (model.get("calibration") or {}).get("rule") or {}
+    if "holdout_seed" in rule:
+        return (f" Its record's rule picked on seed {rule.get('seed')} and confirmed on "
+                f"hold-out seed {rule['holdout_seed']}.")
+    return (f" Its record was written before calibration confirmed on hold-out draws: it "
+            f"picked on seed {rule.get('seed')} alone.")
+
+
+def _agrees(cal: Calibration, model: dict[str, Any]) -> bool:
+    return cal.passed and (cal.threshold, cal.margin) == (model["threshold"], model["margin"])
+
+
+def _again(cal: Calibration, model: dict[str, Any]) -> str:
+    """The sentence on the calibration of the bundled network under this tree's rule."""
+    rule = cal.rule
+    head = (f"Calibrated again under this tree's rule (`safety-estimator calibrate`: "
+            f"{rule.episodes} episodes per controller and start set, picked on seed "
+            f"{rule.seed}, confirmed on hold-out seed {rule.holdout_seed}): ")
+    if not cal.passed:
+        return head + "**no candidate passes**, so what is served is not what the rule serves."
+    held = next((t.get("holdout_falls") for t in cal.tried
+                 if (t["threshold"], t["margin"]) == (cal.threshold, cal.margin)), None)
+    refused = sum(map(_failed_holdout, cal.tried))  # what train and calibrate count
+    return head + (f"threshold {cal.threshold}, margin {cal.margin}, {held} hold-out falls, "
+                   f"{refused} candidates refused by the hold-out: "
+                   + ("the same as served." if _agrees(cal, model)
+                      else "**not what is served**."))
 
 
 if __name__ == "__main__":
