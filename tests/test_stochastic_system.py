@@ -213,7 +213,9 @@ def test_calibration_serves_only_a_candidate_that_passes_again_on_hold_out_draws
     # The first of many candidates that the calibration's draws spare is chosen by them, so
     # its fall rate is higher than they say: before, tau 0.65 was served here, and it falls
     # on other draws (a hostile test's boat: 19 falls in 20,000 fresh episodes at the
-    # served margin). A candidate now passes again on the hold-out draws before it is served.
+    # served margin). A candidate now passes again on the hold-out draws before it is served:
+    # that catches a rate the hold-out's episodes can see, here tau 0.65's, not every one
+    # (the boat's margin 0.005 still passes both at 1000 episodes, docs/SYSTEMS.md).
     from trainer.cli import _print_calibration
 
     system = load_system(_system(hooks, "seeded"))
