@@ -446,6 +446,25 @@ def test_evaluate_warns_when_the_served_mask_does_not_hold(
     assert "shielded episodes fell" in out and "viable states of the truth leak" in out
 
 
+@pytest.mark.parametrize("failed", [False, True])
+def test_evaluate_says_a_mask_nothing_vouches_for_falls_on_the_fallback(
+        failed: bool, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A checkpoint whose calibration failed (or that has no record) serves every action
+    # blocked: its falls are the fallback's, the network's guess. More calibration episodes
+    # or a finer truth (the advice for a calibrated mask that falls on other draws) cannot
+    # make that mask hold: the warning must say nothing vouches for it, and why.
+    from service.testing import make_checkpoint
+
+    bad = tmp_path / "unvouched.safetensors"
+    make_checkpoint(bad, threshold=-1.0, failed=failed)
+    assert cli.main(["evaluate", str(bad), "--episodes", "20", "--no-png"]) == 0
+    out = capsys.readouterr().out
+    warning = next(line for line in out.splitlines() if line.startswith("WARNING: the served"))
+    assert "nothing vouches for" in warning.lower(), warning
+    assert ("its calibration failed" if failed else "no calibration record") in warning, warning
+    assert "fallback" in warning and "--calibration-episodes" not in warning, warning
+
+
 def test_evaluate_writes_its_heatmap_only_where_it_can(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

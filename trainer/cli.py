@@ -625,10 +625,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                  if served_report.falls else []) + (
             [f"{b.n_leaks} viable states of the truth leak"] if b is not None and b.n_leaks
             else [])
+        if ck.vouches:
+            advice = ("Calibrate again with more --calibration-episodes and, where the system "
+                      "has a truth, one sampled finer near the boundary of the viable set "
+                      "(docs/SYSTEMS.md)")
+        else:
+            # Served blocked everywhere: every fall and leak is the fallback's, which no
+            # number of calibration episodes or finer truth changes; only a calibration
+            # that passes (or more training before it) makes the mask one to judge.
+            why = ("its calibration failed" if ck.meta.calibration is not None
+                   else "it has no calibration record")
+            advice = (f"Nothing vouches for this checkpoint's mask ({why}): it blocks every "
+                      "action, and these are the fallback's, the network's guess where "
+                      "every action is blocked; `safety-estimator calibrate` it (other "
+                      "--candidates and --margins) or train again before deploying it")
         print(f"WARNING: the served mask (threshold {est.threshold}, margin {est.margin}) "
-              f"does not hold: {'; '.join(found)}. Calibrate again with more "
-              "--calibration-episodes and, where the system has a truth, one sampled finer "
-              "near the boundary of the viable set (docs/SYSTEMS.md)")
+              f"does not hold: {'; '.join(found)}. {advice}")
     if png is not None:
         assert gt is not None
         _pendulum_heatmap(args, png, est, gt, served_report
