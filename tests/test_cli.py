@@ -707,11 +707,31 @@ def test_a_failed_training_calibration_says_how_many_falls_it_learned_from(
     text = capsys.readouterr().out
     violations = re.search(r"violation episodes: (\d+) / 2", text)
     said = re.search(r"the estimator learns the unsafe set only from its training's falls: "
-                     r"(\d+) in 2 episodes, (\d+) of them in the last 1\. Once they stop, "
-                     r"more episodes of this training add none", text)
+                     r"(\d+) in 2 episodes, (\d+) of them in the last 1\. ", text)
     assert violations and said, text
     assert said[1] == violations[1] and int(said[2]) <= int(said[1])
     assert "a -1 also reaches only a few steps back" not in text  # two actions: the snap
+
+
+@pytest.mark.parametrize("late", [0, 40])
+def test_the_advice_after_a_failed_calibration_follows_whether_the_falls_stopped(
+        late: int, capsys: pytest.CaptureFixture[str]) -> None:
+    # A hostile test's crane fell in 347 of its last 350 episodes and was still told "once
+    # they stop, more episodes add none ... keep exploring": advice for falls that stopped.
+    from types import SimpleNamespace
+
+    from trainer.cli import _print_falls_learned_from
+    from trainer.registry import load_system
+
+    falls = [True] * 50 + [False] * 50 + [True] * late + [False] * (100 - late)
+    records = [SimpleNamespace(violated=f) for f in falls]
+    result = SimpleNamespace(member_records=lambda k: records,
+                             spec=load_system("tank").spec)
+    _print_falls_learned_from(result)  # type: ignore[arg-type]
+    text = capsys.readouterr().out
+    assert f"{50 + late} in 200 episodes, {late} of them in the last 100" in text, text
+    assert ("Once they stop, more episodes of this training add none" in text) == (late == 0)
+    assert ("They did not stop, so more of them is not what is missing" in text) == (late > 0)
 
 
 def test_a_failure_after_the_checkpoint_is_written_leaves_it_as_written(

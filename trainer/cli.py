@@ -358,19 +358,30 @@ def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
 def _print_falls_learned_from(result: TrainResult) -> None:
     """After a failed calibration: how many falls the estimator had to learn from, and when.
     A controller that learned to stay up under the training mask stops falling, so more
-    episodes of the same training add no -1 signal (docs/SYSTEMS.md)."""
+    episodes of the same training add no -1 signal (docs/SYSTEMS.md); where the falls went
+    on to the end, they were not what was missing, and more of them is no advice."""
     records = result.member_records(0)
     half = len(records) // 2
     late = sum(r.violated for r in records[half:])
+    stopped = late <= LATE_FALLS_STOPPED * (len(records) - half)
     print(f"the estimator learns the unsafe set only from its training's falls: "
           f"{sum(r.violated for r in records)} in {len(records)} episodes, {late} of them in "
-          f"the last {len(records) - half}. Once they stop, more episodes of this training "
-          "add none: start the env's episodes across the region the controllers reach, near "
-          "its failures too, and keep exploring (--set eps_end=...)"
+          f"the last {len(records) - half}. "
+          + ("Once they stop, more episodes of this training add none: start the env's "
+             "episodes across the region the controllers reach, near its failures too, and "
+             "keep exploring (--set eps_end=...)" if stopped else
+             "They did not stop, so more of them is not what is missing: the network had "
+             "them and the mask still fails (the calibration's table says how: a fallback's "
+             "falls and leaks are at states where it blocks every action)")
           + (f". With {result.spec.n_actions} actions (no snap), a -1 also reaches only a "
              "few steps back: where failure is certain long before it happens, say so in "
              "the monitor" if not snap_applies(result.spec.n_actions) else "")
           + "; docs/SYSTEMS.md, \"When calibration keeps failing\"")
+
+
+LATE_FALLS_STOPPED = 0.1
+"""The share of the second half's episodes that fell, at most, for a training's falls to
+count as having stopped (`_print_falls_learned_from`)."""
 
 
 def _warn_outside_domain(spec: SystemSpec, core: ReplayCore | None) -> None:
