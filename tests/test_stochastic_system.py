@@ -151,12 +151,19 @@ class Ramp:
         return answer(q, threshold, q=q)
 
 
+def _importable(name: str, text: str, root: Path, monkeypatch: pytest.MonkeyPatch
+                ) -> Iterator[Path]:
+    """A fixture's module `name` (source `text`) importable from `root` for one test, and
+    forgotten after it (the next test's module of that name is its own)."""
+    (root / f"{name}.py").write_text(text)
+    monkeypatch.syspath_prepend(str(root))
+    yield root
+    sys.modules.pop(name, None)
+
+
 @pytest.fixture
 def hooks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    (tmp_path / "gusty_sim.py").write_text(SIM_MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    yield tmp_path
-    sys.modules.pop("gusty_sim", None)
+    yield from _importable("gusty_sim", SIM_MODULE, tmp_path, monkeypatch)
 
 
 def _system(root: Path, hook: str) -> Path:
@@ -373,10 +380,7 @@ BOAT_MODULE = textwrap.dedent('''
 
 @pytest.fixture
 def boat(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    (tmp_path / "gusty_boat.py").write_text(BOAT_MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    yield tmp_path
-    sys.modules.pop("gusty_boat", None)
+    yield from _importable("gusty_boat", BOAT_MODULE, tmp_path, monkeypatch)
 
 
 def _boat(root: Path, truth: str, rollouts: str) -> Path:
