@@ -1052,3 +1052,62 @@ def test_a_signal_during_training_stops_it_where_it_is_and_keeps_what_it_learned
     assert ck.served_threshold == BLOCK_EVERY_ACTION  # nothing vouches for it yet
     assert len(ck.replay_core) > 0  # what it learned from is kept, for `calibrate`
     assert {s: signal.getsignal(s) for s in before} == before  # the handlers put back
+
+
+def test_a_stopped_trainings_advice_is_a_calibrate_command_that_parses(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # The stopped training said "`safety-estimator calibrate OUT` judges what it learned",
+    # which calibrate refuses (--out is required): the advice must be a command that runs.
+    import contextlib
+    import os
+    import re
+    import shlex
+    import signal
+    import threading
+    from collections.abc import Callable, Iterator
+
+    import trainer.cli as tcli
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+
+    @contextlib.contextmanager
+    def bar(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+        def update(done: int, _total: int) -> None:
+            if done == 2:
+                os.kill(os.getpid(), signal.SIGINT)
+        yield update
+
+    monkeypatch.setattr(tcli, "progress_bar", bar)
+    out = tmp_path / "stopped run.safetensors"
+    assert cli.main(["train", "--system", "tank", "--episodes", "50", "--quiet",
+                     "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    advice = re.search(r"`(safety-estimator calibrate [^`]*)`", err)
+    assert advice, err
+    args = tcli.build_parser().parse_args(shlex.split(advice.group(1))[1:])
+    assert args.command == "calibrate" and Path(args.checkpoint) == out
+    assert args.out and Path(args.out) != out and args.system == "tank"
+
+
+def test_a_training_whose_ctrl_c_is_ignored_is_not_stopped_by_it() -> None:
+    # A training started in the background by a script (`train ... &`: SIGINT ignored) or
+    # under a supervisor that ignores it must go on when the terminal's Ctrl-C reaches it,
+    # as every other command does; the stop between two steps is for a signal it takes.
+    import os
+    import signal
+    import threading
+
+    import trainer.cli as tcli
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with tcli._Stopping() as stopping:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not stopping.requested()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)

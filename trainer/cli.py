@@ -263,7 +263,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
     if stopping.signal is not None:
-        return _save_stopped(result, out, command, stopping.signal, {
+        return _save_stopped(result, out, command, _calibrate_command(out, args),
+                             stopping.signal, {
             "violation_episodes": violations, "mean_return_last50":
                 float(np.mean([r.reward for r in records[-50:]])) if records else None})
     last = float(np.mean([r.reward for r in records[-50:]]))
@@ -302,7 +303,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 raise
         else:
             print(f"the training is saved uncalibrated to {out} (every action blocked): "
-                  f"`safety-estimator calibrate {out}` judges it once what failed is mended",
+                  f"`{_calibrate_command(out, args)}` judges it once what failed is mended",
                   file=sys.stderr)
         raise
     result.save_member(0, out, command, served, margin, metrics, calibration)
@@ -310,7 +311,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if calibration is None or calibration["passed"] else 2
 
 
-def _save_stopped(result: TrainResult, out: Path, command: str, signum: int,
+def _calibrate_command(out: Path, args: argparse.Namespace) -> str:
+    """The `calibrate` command line that judges a training saved uncalibrated to `out`:
+    calibrate requires its --out, and a system file's hooks come only with --system."""
+    calibrated = out.with_name(f"{out.stem}-calibrated{out.suffix or '.safetensors'}")
+    system = [] if args.system is None else ["--system", args.system]
+    return shlex.join(["safety-estimator", "calibrate", str(out), "--out", str(calibrated),
+                       *system])
+
+
+def _save_stopped(result: TrainResult, out: Path, command: str, advice: str, signum: int,
                   basic: dict[str, Any]) -> int:
     """A training stopped by a signal (`_Stopping`), saved as far as it got: uncalibrated
     (every action blocked), as a training whose calibration failed is; its provenance
@@ -318,7 +328,7 @@ def _save_stopped(result: TrainResult, out: Path, command: str, signum: int,
     done, asked = len(result.member_records(0)), result.config.episodes
     result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
     print(f"the training stopped after {done} of {asked} episodes and is saved uncalibrated "
-          f"to {out} (every action blocked): `safety-estimator calibrate {out}` judges what "
+          f"to {out} (every action blocked): `{advice}` judges what "
           "it learned, or train again for every episode", file=sys.stderr)
     return TERMINATED if signum == signal.SIGTERM else INTERRUPTED
 
@@ -856,7 +866,10 @@ class _Stopping:
     def __enter__(self) -> _Stopping:
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
-                self._previous[signum] = signal.signal(signum, self._on_signal)
+                # One the process ignores stays ignored (a script's `train ... &` ignores
+                # Ctrl-C, and the terminal's must not stop its background training).
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self._previous[signum] = signal.signal(signum, self._on_signal)
         return self
 
     def __exit__(self, *exc: object) -> None:
