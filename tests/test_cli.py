@@ -1111,3 +1111,29 @@ def test_a_training_whose_ctrl_c_is_ignored_is_not_stopped_by_it() -> None:
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+def test_a_warning_whose_text_cannot_be_made_does_not_stop_the_command(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Logging never raises into the code that logs: a record whose arguments do not fit
+    # its format is reported by the handler (handleError) and the command goes on. The
+    # said-once filter made its text first, outside the handler, and raised the TypeError
+    # into whatever the command was doing (a training's step, a calibration).
+    import io
+
+    import trainer.cli as tcli
+
+    # What a program sees (pytest's own capture handler raises on a bad record instead).
+    monkeypatch.setattr(logging, "raiseExceptions", False)
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        with tcli._warnings_once():
+            logging.getLogger("trainer.evaluation").warning("%d states", "many")
+            logging.getLogger("trainer.evaluation").warning("said once")
+            logging.getLogger("trainer.evaluation").warning("said once")
+    finally:
+        root.removeHandler(handler)
+    assert stream.getvalue().count("said once") == 1, stream.getvalue()

@@ -912,8 +912,11 @@ class _SaidOnce(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         if record.levelno < logging.WARNING:
             return True
-        first = self.first.setdefault((record.name, record.levelno, record.getMessage()),
-                                      record)
+        try:
+            text = record.getMessage()
+        except Exception:  # noqa: BLE001  (arguments that do not fit the format: the handler
+            return True    # reports them, handleError, and the logging call goes on)
+        first = self.first.setdefault((record.name, record.levelno, text), record)
         return first is record
 
 
