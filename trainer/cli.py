@@ -262,12 +262,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                        stop=stopping.requested)
     records = result.member_records(0)
     violations = sum(r.violated for r in records)
+    # None: a training stopped before its first episode ended.
+    last = float(np.mean([r.reward for r in records[-50:]])) if records else None
+    basic = {"violation_episodes": violations, "mean_return_last50": last}
     if stopping.signal is not None:
         return _save_stopped(result, out, command, _calibrate_command(out, args),
-                             stopping.signal, {
-            "violation_episodes": violations, "mean_return_last50":
-                float(np.mean([r.reward for r in records[-50:]])) if records else None})
-    last = float(np.mean([r.reward for r in records[-50:]]))
+                             stopping.signal, basic)
     est = result.estimator(0, cfg.mask_threshold)
     print(f"system {result.spec.name}, variant {args.variant}, seed {cfg.seed}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
@@ -288,7 +288,6 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"recall {acc.recall:.3f}{none}")
     if args.variant == "dqn":
         print("note: the dqn variant never masks; its estimator only watched (single buffer)")
-    basic = {"violation_episodes": violations, "mean_return_last50": last}
     try:
         served, margin, metrics, calibration = _calibrate(args, cfg, result, est, system,
                                                           basic)

@@ -130,6 +130,17 @@ def system_step(system: RolloutSystem, states: np.ndarray, actions: np.ndarray,
     return system.step(states, actions, rows)
 
 
+def step_apart(system: RolloutSystem, states: np.ndarray, actions: np.ndarray,
+               rng: np.random.Generator) -> np.ndarray:
+    """One step of the (n, n_state) `states` under `actions` (rows 0..n-1, `system_step`),
+    the successors in float64 and apart from everything the simulator holds: the checks
+    keep the states they hand over and compare the successors of several steps, and a
+    simulator may move the states it is handed, or return one buffer from every step
+    (compared with itself, it would pass as repeatable whatever it draws)."""
+    return np.array(system_step(system, np.array(states, dtype=np.float64), actions,
+                                np.arange(len(states)), rng), dtype=np.float64)
+
+
 def _noise_rng(rng: np.random.Generator) -> np.random.Generator:
     """The simulator's noise generator of a run whose controllers draw from `rng`: a child
     of its seed, so that the controllers' draws stay as they are without noise."""
@@ -437,8 +448,7 @@ def check_truth_steps(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     if rows.size == 0:
         return None, None
     try:
-        nxt = np.asarray(system_step(system, states.copy(), actions, np.arange(rows.size),
-                                     np.random.default_rng(0)), dtype=np.float64)
+        nxt = step_apart(system, states, actions, np.random.default_rng(0))
         if nxt.shape != states.shape:
             return None, (f"its simulator returned states of shape {nxt.shape} for "
                           f"{states.shape}: the truth is not checked against the simulator")
@@ -548,10 +558,7 @@ def _repeats(system: RolloutSystem, truth: ExactTruth, spec: SystemSpec) -> bool
     actions = np.argmin(np.asarray(truth.blocked)[pick], axis=1).astype(np.int64)
 
     def stepped() -> np.ndarray:
-        # A copy: a simulator that returns one buffer from every step would otherwise be
-        # compared with itself, and pass as repeatable whatever it draws.
-        return np.array(system_step(system, states.copy(), actions, np.arange(pick.size),
-                                    np.random.default_rng(0)), dtype=np.float64)
+        return step_apart(system, states, actions, np.random.default_rng(0))
 
     return same_states(stepped(), stepped(), spec)
 
@@ -601,10 +608,8 @@ def check_truth_noise(truth: ExactTruth, system: RolloutSystem, spec: SystemSpec
     unfinite = np.zeros(rows.size, dtype=bool)  # pairs some draw stepped to NaN or inf
     try:
         for k, seed in enumerate(np.random.SeedSequence(0).spawn(draws)):
-            # A copy: the first draw is kept to compare the others with, and a simulator
-            # that returns one buffer from every step would overwrite it.
-            nxt = np.array(system_step(system, states.copy(), actions, np.arange(rows.size),
-                                       np.random.default_rng(seed)), dtype=np.float64)
+            # Apart: the first draw is kept to compare the others with.
+            nxt = step_apart(system, states, actions, np.random.default_rng(seed))
             if nxt.shape != states.shape:
                 raise ValueError(f"it returned states of shape {nxt.shape} for {states.shape}")
             if drawn is None:
@@ -728,12 +733,9 @@ def unrepeatable(system: RolloutSystem, spec: SystemSpec, n: int = 3) -> str | N
         # Starts drawn afresh for each try, as `check_rollouts` draws them: a simulator
         # that keeps its episodes' states is put back before it is stepped again.
         starts = system.sample_starts(n, np.random.default_rng(0))
-        drawn = np.array(starts, dtype=np.float64)  # kept apart: the step may move them
-        # A copy of the successors too: a simulator that returns one buffer from every step
-        # would be compared with itself.
-        return drawn, np.array(system_step(system, starts, np.full(n, a, dtype=np.int64),
-                                           np.arange(n), np.random.default_rng(0)),
-                               dtype=np.float64)
+        drawn = np.array(starts, dtype=np.float64)
+        return drawn, step_apart(system, drawn, np.full(n, a, dtype=np.int64),
+                                 np.random.default_rng(0))
 
     for a in range(spec.n_actions):
         try:
