@@ -35,7 +35,8 @@ from service.client import (
     _encoded,
     _mask,
     _masks,
-    _naming,
+    _not_now_pause,
+    _posting,
     _query,
     _retry_pause,
     _says_ready,
@@ -72,12 +73,14 @@ class AsyncSafetyClient:
         await self._http.aclose()
 
     async def request(self, method: str, path: str, body: bytes | None = None,
-                      content_type: str = "application/json", retry: bool = True) -> Any:
+                      content_type: str = "application/json", retry: bool = True,
+                      retry_not_now: bool = False) -> Any:
         """One call; returns the decoded JSON, raises ServiceError for an error status,
         ServiceUnreachable where no answer came and ServiceTimeout past `timeout`.
 
         As the sync client's: connection errors are retried within `timeout`, which bounds
-        the whole call; a timeout is not retried."""
+        the whole call; a timeout is not retried; with `retry_not_now`, an answer in
+        `NOT_NOW` is retried too."""
         headers = {"Content-Type": content_type} if body is not None else {}
         attempts = 1 + (self.retries if retry else 0)
         loop = asyncio.get_running_loop()
@@ -99,11 +102,19 @@ class AsyncSafetyClient:
                     raise _unreachable(self.base_url, attempt, e) from e
                 await asyncio.sleep(pause)
                 continue
+            pause = _not_now_pause(resp.status_code, resp.headers.get("Retry-After"),
+                                   self.backoff_s, attempt, attempts, loop.time(), deadline
+                                   ) if retry and retry_not_now else None
+            if pause is not None:
+                await asyncio.sleep(pause)
+                continue
             return _decoded(resp.status_code, resp.content)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    async def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
-        return await self.request("POST", path, _encoded(doc), retry=retry)
+    async def _post(self, path: str, doc: Any, retry: bool = True, retry_not_now: bool = False
+                    ) -> Any:
+        return await self.request("POST", path, _encoded(doc), retry=retry,
+                                  retry_not_now=retry_not_now)
 
     async def mask(self, state: Sequence[float], location: str,
                    threshold: float | None = None) -> Mask:
@@ -118,12 +129,13 @@ class AsyncSafetyClient:
 
     async def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                                batch_id: str | None = None) -> Ack:
-        """Commit a batch; retried on connection errors under the same batch id. Whatever
-        it raises carries that id (`e.batch_id`): send the batch again under it."""
+        """Commit a batch, as `SafetyClient.post_transitions` (retried under the same batch
+        id on connection errors and on a "not now"; what it raises carries the batch id
+        and its transitions)."""
         batch_id, items = _batch(transitions, batch_id)
-        with _naming(batch_id):  # a cancelled post too: it may have been committed
+        with _posting(batch_id, items):  # a cancelled post too: it may have been committed
             return _ack(await self._post("/v1/transitions", {
-                "batch_id": batch_id, "transitions": items}))
+                "batch_id": batch_id, "transitions": items}, retry_not_now=True))
 
     async def model(self) -> dict[str, Any]:
         return await self.request("GET", "/v1/model")

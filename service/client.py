@@ -5,9 +5,12 @@ cheaper per call than a general HTTP library), JSON by orjson (numpy arrays
 may be passed as they are). Every transition batch gets a batch id (a
 random one unless given), so a batch whose answer was lost is simply sent
 again: the service stores it once. Reads and such batches are retried on
-connection errors; checkpoint writes and reloads are not. `timeout` bounds a
-whole call, its retries included, and a call that timed out is not sent again
-(a stalled service would only get more load). A call that fails raises: no
+connection errors, and batches also on an answer that says "not now" (429,
+503: `NOT_NOW`); checkpoint writes and reloads are not. A batch that fails for
+good raises with its id and its transitions (`_posting`): what was not
+acknowledged is handed back, and a refused write token is named as such.
+`timeout` bounds a whole call, its retries included, and a call that timed out
+is not sent again (a stalled service would only get more load). A call that fails raises: no
 error is ever read as an answer, so a controller never mistakes one for a mask.
 Threads may share a client: their calls take turns on its connection (and on a
 stream's); a client per thread calls in parallel.
@@ -38,7 +41,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from service import DEFAULT_HOST, DEFAULT_URL, WS_FRAME_FACTOR
+from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
 from trainer.transitions import STATE_KEYS
@@ -169,13 +172,34 @@ def _checked_timeout(timeout: float) -> float:
     return float(timeout)
 
 
-def _retry_pause(backoff_s: float, attempt: int, attempts: int, now: float, deadline: float
-                 ) -> float | None:
-    """The pause before trying a call again after its try `attempt` (from 0) got no answer:
-    `backoff_s` doubled at each try; None where no try is left (that was the last of
-    `attempts`, or the pause would end past the call's `deadline`, which bounds it)."""
-    pause = backoff_s * (2**attempt)
+def _retry_pause(backoff_s: float, attempt: int, attempts: int, now: float, deadline: float,
+                 at_least: float = 0.0) -> float | None:
+    """The pause before trying a call again after its try `attempt` (from 0) got no answer
+    (or one that said "not now"): `backoff_s` doubled at each try, or `at_least` where that
+    is longer; None where no try is left (that was the last of `attempts`, or the pause
+    would end past the call's `deadline`, which bounds it)."""
+    pause = max(backoff_s * (2**attempt), at_least)
     return None if attempt + 1 >= attempts or now + pause >= deadline else pause
+
+
+NOT_NOW = frozenset({429, 503})
+"""Answers that say "not now" (too many requests; the service starting or stopping, or its
+log unable to commit): a transition batch so answered is sent again under its id, as after
+a lost connection (`_not_now_pause`). A mask query is not: its answer would come for a
+state gone by, and a controller does better to hear the 503 now and fail closed."""
+
+
+def _not_now_pause(status: int, retry_after: str | None, backoff_s: float, attempt: int,
+                   attempts: int, now: float, deadline: float) -> float | None:
+    """The pause before sending a batch again that the service answered `status` (with the
+    header Retry-After `retry_after`, where it sent one); None where it is not sent again:
+    the status is not `NOT_NOW`, or no try is left within the call's timeout, counting the
+    wait Retry-After asks for (in seconds; a date is not read: the backoff stands)."""
+    if status not in NOT_NOW:
+        return None
+    wait = retry_after.strip() if retry_after else ""
+    return _retry_pause(backoff_s, attempt, attempts, now, deadline,
+                        float(wait) if wait.isdigit() else 0.0)
 
 
 def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreachable:
@@ -202,24 +226,65 @@ def _batch(transitions: Iterable[Mapping[str, Any]], batch_id: str | None
     return batch_id or uuid.uuid4().hex, _checked_transitions(transitions)
 
 
+WRITE_REFUSED = frozenset({401, 403})
+"""Statuses of a write this client may not make: no write token, a wrong one, or a service
+started without one (which takes no writes). Sending the batch again cannot help until the
+token is put right."""
+
+
 @contextlib.contextmanager
-def _naming(batch_id: str) -> Iterator[None]:
-    """Whatever the post of a batch raises names the batch (`_naming_batch`)."""
+def _posting(batch_id: str, items: list[Any]) -> Iterator[None]:
+    """The post of a batch (every client's, one rule): whatever it raises names the batch
+    and hands its transitions back (`_naming_batch`); a refused write token is said as
+    such (`_write_refused`)."""
     try:
         yield
+    except ServiceError as e:
+        if e.status not in WRITE_REFUSED:
+            _naming_batch(e, batch_id, items)
+            raise
+        refused = _write_refused(e)
+        _naming_batch(refused, batch_id, items)
+        raise refused from e
     except BaseException as e:
-        _naming_batch(e, batch_id)
+        _naming_batch(e, batch_id, items)
         raise
 
 
-def _naming_batch(e: BaseException, batch_id: str) -> None:
-    """`e` with the batch id it failed under (`e.batch_id`, and a note): the batch may have
-    been committed though its answer was lost, and sent again under that id it is stored
-    once (a new id would store it twice). Also a cancellation or an interrupt (a
-    BaseException): the post may have been committed all the same."""
+def _write_refused(e: ServiceError) -> ServiceError:
+    """A 401 or 403 of a transitions post, as what it is: the service's own words speak of
+    a bearer token or a write route, which a controller's log does not tie to its setting."""
+    return ServiceError(e.status, f"{e.detail} (the write token: this client's is missing "
+                                  f"or not the service's {ENV_PREFIX}WRITE_TOKEN, or the "
+                                  "service has none and takes no transitions; pass it as "
+                                  "token=)", e.errors)
+
+
+def _not_stored(e: BaseException) -> bool:
+    """Whether `e` says the service took nothing of the batch: a refusal (4xx), other than a
+    408 (a proxy may say it where the request went on); not a 5xx, a timeout, a connection
+    lost or a cancellation, after which the batch may have been committed."""
+    status = getattr(e, "status", None)
+    return isinstance(e, ServiceError) and status is not None and 400 <= status < 500 \
+        and status != 408
+
+
+def _naming_batch(e: BaseException, batch_id: str, items: list[Any]) -> None:
+    """`e` with the batch id it failed under (`e.batch_id`), the batch's transitions
+    (`e.transitions`: handed back, a generator the post used up included), and a note that
+    says whether the service took nothing of it (`_not_stored`) or may have: a batch
+    committed though its answer was lost is stored once when sent again under that id (a
+    new id would store it twice). Also a cancellation or an interrupt (a BaseException):
+    the post may have been committed all the same."""
     e.batch_id = batch_id  # type: ignore[attr-defined]
-    e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
-               f"batch_id={batch_id!r} (never under a new id), and it is stored once")
+    e.transitions = items  # type: ignore[attr-defined]
+    if _not_stored(e):
+        e.add_note(f"batch_id {batch_id!r}: not stored (refused, HTTP {e.status}: "  # type: ignore[attr-defined]
+                   f"{len(items)} transitions in e.transitions)")
+    else:
+        e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
+                   f"batch_id={batch_id!r} (never under a new id; its {len(items)} "
+                   "transitions are e.transitions), and it is stored once")
 
 
 @dataclass(frozen=True)
@@ -493,26 +558,30 @@ class SafetyClient:
         return self._conn
 
     def request(self, method: str, path: str, body: bytes | None = None,
-                content_type: str = "application/json", retry: bool = True) -> Any:
+                content_type: str = "application/json", retry: bool = True,
+                retry_not_now: bool = False) -> Any:
         """One call; returns the decoded JSON, raises ServiceError for an error status,
         ServiceUnreachable where no answer came and ServiceTimeout past `timeout`.
 
         Connection errors are retried (`retries`, unless `retry` is False) within
-        `timeout`, which bounds the whole call; a timeout is not retried."""
+        `timeout`, which bounds the whole call; a timeout is not retried. With
+        `retry_not_now` an answer in `NOT_NOW` is retried too (`_not_now_pause`)."""
         headers = {"Accept": "application/json", **_auth_headers(self.token)}
         if body is not None:
             headers["Content-Type"] = content_type
         deadline = time.monotonic() + self.timeout
         with _turn(self._lock, deadline, self.timeout, self.base_url):
-            return self._request(method, path, body, headers, deadline, retry)
+            return self._request(method, path, body, headers, deadline, retry,
+                                 retry and retry_not_now)
 
     def _request(self, method: str, path: str, body: bytes | None, headers: dict[str, str],
-                 deadline: float, retry: bool) -> Any:
+                 deadline: float, retry: bool, retry_not_now: bool) -> Any:
         """`request` on its turn of the connection."""
         attempts = 1 + (self.retries if retry else 0)
         for attempt in range(attempts):
             try:
-                status, data = self._exchange(method, path, body, headers, deadline)
+                status, data, retry_after = self._exchange(method, path, body, headers,
+                                                           deadline)
             except ServiceTimeout:
                 self.close()
                 raise
@@ -527,6 +596,11 @@ class SafetyClient:
                                      deadline)
                 if pause is None:
                     raise _unreachable(self.base_url, attempt, e) from e
+                time.sleep(pause)
+                continue
+            pause = _not_now_pause(status, retry_after, self.backoff_s, attempt, attempts,
+                                   time.monotonic(), deadline) if retry_not_now else None
+            if pause is not None:
                 time.sleep(pause)
                 continue
             return _decoded(status, data)
@@ -547,8 +621,9 @@ class SafetyClient:
             chunks.append(chunk)
 
     def _exchange(self, method: str, path: str, body: bytes | None, headers: dict[str, str],
-                  deadline: float) -> tuple[int, bytes]:
-        """Send one request and read its answer, within `deadline` (time.monotonic)."""
+                  deadline: float) -> tuple[int, bytes, str | None]:
+        """Send one request and read its answer, within `deadline` (time.monotonic): its
+        status, body and Retry-After header."""
         left = deadline - time.monotonic()
         if left <= 0:
             raise ServiceTimeout(f"no answer within the client's timeout of "
@@ -576,10 +651,12 @@ class SafetyClient:
         self._used = time.monotonic()
         if resp.will_close:
             self.close()
-        return resp.status, data
+        return resp.status, data, resp.getheader("Retry-After")
 
-    def _post(self, path: str, doc: Any, retry: bool = True) -> Any:
-        return self.request("POST", path, _encoded(doc), retry=retry)
+    def _post(self, path: str, doc: Any, retry: bool = True, retry_not_now: bool = False
+              ) -> Any:
+        return self.request("POST", path, _encoded(doc), retry=retry,
+                            retry_not_now=retry_not_now)
 
     # -- queries
     def mask(self, state: Sequence[float], location: str, threshold: float | None = None
@@ -596,16 +673,20 @@ class SafetyClient:
     # -- transitions
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None, ndjson: bool = False) -> Ack:
-        """Commit a batch; retried on connection errors under the same batch id. Whatever
-        it raises carries that id (`e.batch_id`): send the batch again under it."""
+        """Commit a batch; retried under the same batch id on connection errors and on a
+        "not now" (`NOT_NOW`). Whatever it raises carries that id (`e.batch_id`) and the
+        transitions (`e.transitions`), and a note says whether they may have been stored
+        (then send them again under that id) or not (`_posting`)."""
         batch_id, items = _batch(transitions, batch_id)
-        with _naming(batch_id):
+        with _posting(batch_id, items):
             if ndjson:
                 body = b"".join(_encoded(t) + b"\n" for t in items)
                 path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})
-                return _ack(self.request("POST", path, body, "application/x-ndjson"))
+                return _ack(self.request("POST", path, body, "application/x-ndjson",
+                                         retry_not_now=True))
             return _ack(self._post("/v1/transitions", {"batch_id": batch_id,
-                                                       "transitions": items}))
+                                                       "transitions": items},
+                                   retry_not_now=True))
 
     # -- model, learner, operations
     def model(self) -> dict[str, Any]:
@@ -844,8 +925,8 @@ class StreamClient:
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:
-        """Commit a batch (not retried); whatever it raises carries its batch id
-        (`e.batch_id`): send the batch again under it."""
+        """Commit a batch (not retried); whatever it raises carries its batch id and its
+        transitions, as `SafetyClient.post_transitions` says (`_posting`)."""
         batch_id, items = _batch(transitions, batch_id)
-        with _naming(batch_id):
+        with _posting(batch_id, items):
             return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items}))

@@ -748,3 +748,130 @@ def test_a_call_waiting_for_its_turn_when_the_stream_is_closed_does_not_open_it_
         assert isinstance(got["second"], RuntimeError) and "close()" in str(got["second"]), got
         assert len(opened) == 1 and stream._connection is None
         server.shutdown()
+
+
+def _logged(url: str) -> int:
+    with SafetyClient(url) as c:
+        return int(c.learner()["transitions_logged"])
+
+
+def _post_by(how: str, url: str, token: str | None, rows: object,
+             batch_id: str | None = None) -> object:
+    """What `post_transitions` of one client (`how`) returns, or raises (the exception)."""
+    try:
+        if how == "async":
+            async def go() -> object:
+                async with AsyncSafetyClient(url, token=token) as c:
+                    return await c.post_transitions(rows, batch_id)  # type: ignore[arg-type]
+            return asyncio.run(go())
+        with SafetyClient(url, token=token) as c:
+            if how == "stream":
+                with c.stream() as s:
+                    return s.post_transitions(rows, batch_id)  # type: ignore[arg-type]
+            return c.post_transitions(rows, batch_id, ndjson=how == "ndjson")  # type: ignore[arg-type]
+    except Exception as e:
+        return e
+
+
+@pytest.mark.parametrize("how", ["json", "ndjson", "async", "stream"])
+@pytest.mark.parametrize("token", ["wrong", None])
+def test_a_batch_refused_for_its_write_token_says_so_and_hands_its_rows_back(
+        service: ServerProcess, how: str, token: str | None) -> None:
+    # A controller with a wrong (or no) write token: the refusal must name the token, must
+    # not read as "it may have been stored", and must hand back the rows (given here as a
+    # generator, which the post used up: the caller holds nothing else).
+    from service.testing import pendulum_wire
+
+    rows = pendulum_wire(4, seed=11)
+    before = _logged(service.url)
+    e = _post_by(how, service.url, token, (r for r in rows))
+    assert isinstance(e, ServiceError) and e.status == 401, e
+    assert "write token" in str(e), e
+    assert "not stored" in " ".join(e.__notes__), e.__notes__
+    assert e.transitions == rows  # type: ignore[attr-defined]
+    assert _logged(service.url) == before  # nothing was taken
+    ack = _post_by(how, service.url, "tok", e.transitions,  # type: ignore[attr-defined]
+                   e.batch_id)  # type: ignore[attr-defined]
+    assert ack.count == 4 and not ack.duplicate, ack  # type: ignore[attr-defined]
+    assert _logged(service.url) == before + 4
+
+
+def test_a_shield_with_a_wrong_write_token_keeps_its_transitions_and_close_raises(
+        service: ServerProcess) -> None:
+    # Before, SafetyMask dropped every batch refused with a 401 (as a batch the service
+    # cannot take), and close() returned quietly: a wrong token lost every transition.
+    import gymnasium as gym
+
+    from trainer import EstimatorSource, SafetyMask, load_estimator
+
+    before = _logged(service.url)
+    with SafetyClient(service.url, token="wrong") as sink:
+        env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                         EstimatorSource(load_estimator()), sink=sink, batch_size=5)
+        env.reset(seed=0)
+        said = []
+        for _ in range(12):
+            _, _, terminated, truncated, info = env.step(0)
+            said.append(info.get("stream_error", ""))
+            if terminated or truncated:
+                env.reset()
+        with pytest.raises(ServiceError) as refused:
+            env.close()
+        tracker = env.tracker
+        assert tracker.dropped == 0
+        assert refused.value.status == 401 and "write token" in str(refused.value)
+        assert "12 transitions not taken are kept" in " ".join(refused.value.__notes__)
+        assert sum("write token" in s for s in said) == 2, said  # the two full batches
+        assert sum(len(b) for _, b in tracker.unsent) == tracker.steps == 12
+        assert _logged(service.url) == before
+        sink.token = "tok"  # the token put right: what was kept goes out
+        tracker.flush()
+        assert not tracker.unsent and _logged(service.url) == before + 12
+
+
+def _ack_body(n: int, batch_id: str) -> bytes:
+    return json.dumps({"count": n, "first_seq": 1, "last_seq": n, "batch_id": batch_id,
+                       "duplicate": False}).encode()
+
+
+def test_a_batch_answered_not_now_is_sent_again_under_its_id_and_a_query_is_not(
+        fake: Scripted) -> None:
+    # A 503 (the service starting, its log unable to commit) or a proxy's 429 says "not
+    # now": the batch goes again under its id within the call's timeout, as after a lost
+    # connection. Before, the first such answer raised, and a caller that gave up lost it.
+    answers: list[Reply] = []
+    bodies: list[dict[str, object]] = []
+
+    def scripted(h: http.server.BaseHTTPRequestHandler) -> None:
+        if h.body:
+            bodies.append(json.loads(h.body))
+        answers.pop(0)(h)
+
+    fake.reply = scripted
+    busy = [_send(503, b'{"detail": "the service is starting or stopping"}'),
+            _send(429, b'{"detail": "slow down"}', extra={"Retry-After": "0"})]
+    answers += [*busy, _send(200, _ack_body(1, "b-1"))] * 2
+    sync, asy = _both(fake, "post_transitions", [T], "b-1")
+    assert sync == asy and sync.count == 1, (sync, asy)  # type: ignore[attr-defined]
+    assert [b["batch_id"] for b in bodies] == ["b-1"] * 6 and fake.requests == 6
+    # A mask query is not asked again: its answer would be for a state gone by.
+    answers += [_send(503, b'{"detail": "no model"}')] * 2
+    refused = _both(fake, "mask", [0.1, 0.0], "Upright")
+    assert [e.status for e in refused] == [503, 503] and fake.requests == 8  # type: ignore[attr-defined]
+    # A Retry-After beyond the call's timeout is not waited for: the 429 raises at once,
+    # its batch not stored and handed back.
+    answers += [_send(429, b'{"detail": "slow down"}', extra={"Retry-After": "3600"})] * 2
+    late = _both(fake, "post_transitions", [T], "b-2")
+    assert [e.status for e in late] == [429, 429] and fake.requests == 10  # type: ignore[attr-defined]
+    for e in late:
+        assert e.transitions == [T] and "not stored" in " ".join(e.__notes__)  # type: ignore[attr-defined]
+    # One still busy after every retry raises its last answer (a 503 may have been stored).
+    answers += [busy[0]] * 8
+    down = _both(fake, "post_transitions", [T], "b-3")
+    assert [e.status for e in down] == [503, 503] and fake.requests == 18  # type: ignore[attr-defined]
+    assert all("may have been stored" in " ".join(e.__notes__) for e in down)  # type: ignore[attr-defined]
+    # A 403 (a proxy's, or a service that takes no writes) names the write token too.
+    answers += [_send(403, b'{"detail": "forbidden"}')] * 2
+    forbidden = _both(fake, "post_transitions", [T])
+    assert all(e.status == 403 and "write token" in str(e) for e in forbidden), forbidden  # type: ignore[attr-defined]
+    assert fake.requests == 20

@@ -17,7 +17,8 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   others, when the next batch is full (one try per full batch, so an outage does
   not stall every step); a batch the service refused (`REFUSED`) is dropped (one
   refused for its size alone, `too_large`, is split instead, and later ones cut to
-  fit), and at most `MAX_UNSENT` batches wait. A transition the service's ingest would refuse
+  fit; one refused for the client's write token is kept), and at most `MAX_UNSENT`
+  batches wait. A transition the service's ingest would refuse
   (a state out of the system's domain, a step after a fall, or a next location that is
   not the monitor's step, `Domain.outside_transitions`) is not sent,
   so it cannot cost its batch. ``close()`` posts what is left and raises if that
@@ -76,10 +77,12 @@ class TransitionSink(Protocol):
 
 log = logging.getLogger(__name__)
 
-REFUSED = frozenset({400, 401, 403, 409, 413, 415, 422})
+REFUSED = frozenset({400, 409, 413, 415, 422})
 """Statuses after which posting the same batch again cannot help: the service refused what
-it holds, or this client may not write (no or a wrong token). Any other failure (a
-connection, a 5xx, a 503 while the service starts) is retried."""
+it holds. Any other failure (a connection, a 5xx, a 503 while the service starts) is
+retried, and so is a refused write token (401, 403: the client's, not the batch's fault):
+its batches are kept, bounded as in an outage, until the token is put right, and `close`
+raises the refusal, so that a wrong token cannot lose every transition in silence."""
 MAX_UNSENT = 64
 """Batches kept to post again while the service cannot be reached; beyond them the oldest
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
@@ -349,8 +352,8 @@ class _Tracker:
 
     def flush(self) -> None:
         """Post every transition not yet taken (`close`): a refused batch is dropped and the
-        rest still posted; another failure stops there (the rest stays unsent). Raises the
-        first failure, if any, at the end."""
+        rest still posted; another failure stops there (the rest stays unsent, for a later
+        `flush`). Raises the first failure, if any, at the end, saying what is kept."""
         if self.sink is None:
             return
         self._batch(full_only=False)
@@ -363,6 +366,10 @@ class _Tracker:
                 if getattr(e, "status", None) not in REFUSED:
                     break  # not a refusal of that batch: it and the rest stay unsent
         if first is not None:
+            kept = sum(len(batch) for _, batch in self.unsent)
+            if kept:
+                first.add_note(f"{kept} transitions not taken are kept in tracker.unsent "
+                               f"({len(self.unsent)} batches): tracker.flush() posts them")
             raise first
 
 
