@@ -1099,13 +1099,13 @@ def test_a_training_whose_ctrl_c_is_ignored_is_not_stopped_by_it() -> None:
     import signal
     import threading
 
-    import trainer.cli as tcli
+    from trainer.stopping import Stopping
 
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signals reach the main thread only")
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with tcli._Stopping() as stopping:
+        with Stopping() as stopping:
             os.kill(os.getpid(), signal.SIGINT)
             assert not stopping.requested()
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
@@ -1137,3 +1137,172 @@ def test_a_warning_whose_text_cannot_be_made_does_not_stop_the_command(
     finally:
         root.removeHandler(handler)
     assert stream.getvalue().count("said once") == 1, stream.getvalue()
+
+
+def test_a_stopped_trainings_record_counts_every_step_its_network_learned_from(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A training stopped during an episode kept that episode in its weights, replay core,
+    # trained range and updates, but its provenance counted only the finished episodes'
+    # steps (and as many transitions_seen): the record said it saw fewer transitions than
+    # its replay core holds. Now steps and transitions_seen count every step it took.
+    import os
+    import signal
+    import threading
+    from collections.abc import Callable
+
+    import trainer.cli as tcli
+    from trainer.checkpoint import load_checkpoint
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    real = tcli.train
+    taken = 37  # the pendulum's first random episodes are ~10 steps: this one is cut
+
+    def ctrl_c_after(*args: object, stop: Callable[[], bool], **kwargs: object) -> object:
+        asked = iter(range(10**9))
+
+        def stop_or_not() -> bool:  # asked before each step
+            if next(asked) == taken:
+                os.kill(os.getpid(), signal.SIGINT)
+            return stop()
+        return real(*args, stop=stop_or_not, **kwargs)
+
+    monkeypatch.setattr(tcli, "train", ctrl_c_after)
+    out = tmp_path / "cut.safetensors"
+    assert cli.main(["train", "--episodes", "400", "--quiet", "--out", str(out)]) == 130
+    capsys.readouterr()
+    p = load_checkpoint(out).meta.provenance
+    assert p.steps == p.transitions_seen == taken
+    # Every transition it took is in its core (far below the core's size), none else.
+    assert len(load_checkpoint(out).replay_core) == taken
+    assert p.episodes >= 1 and p.config is not None and p.episodes < p.config["episodes"]
+
+
+def _progress_of_workers(tmp: Path) -> list[int]:
+    """The episodes each experiment worker has reported (their folders under `tmp`)."""
+    done = []
+    for f in sorted(tmp.glob("safety-estimator-*/w*/progress")):
+        try:
+            done.append(int(f.read_text() or 0))
+        except (OSError, ValueError):
+            done.append(0)
+    return done
+
+
+EXPERIMENT_TO_STOP = ["experiment", "--quick", "--system", "tank", "--seeds", "1",
+                      "--variants", "dqn,double", "--episodes", "5000", "--no-figures",
+                      "--no-progress", "--no-closed-loop", "--no-deployed",
+                      "--no-threshold-sweep"]
+"""An experiment that would train for hours: stopped a few episodes in."""
+
+
+def test_ctrl_c_in_the_experiments_training_stops_its_workers_and_keeps_their_trainings(
+        tmp_path: Path) -> None:
+    # Ctrl-C (the terminal's SIGINT reaches the command and its worker processes alike)
+    # lost every training of an experiment: hours of work for one key. Now the first one
+    # stops the workers between two steps and keeps each member as `train` keeps a
+    # stopped training, uncalibrated; no report claims a finished comparison.
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from trainer.checkpoint import load_checkpoint
+    from trainer.limits import BLOCK_EVERY_ACTION
+
+    tmp, out = tmp_path / "tmp", tmp_path / "exp"
+    tmp.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainer.cli", *EXPERIMENT_TO_STOP, "--workers", "2",
+         "--out", str(out)], cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmp)),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)  # its own process group, as a terminal's foreground job
+    try:
+        deadline = time.monotonic() + 300  # a guard against a hang, not a timing assert
+        while proc.poll() is None and time.monotonic() < deadline:
+            done = _progress_of_workers(tmp)
+            if len(done) == 2 and min(done) >= 2:  # each worker two episodes in
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C sends: to the whole group
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr, stderr
+    with pytest.raises(ProcessLookupError):  # no worker goes on training for nobody
+        os.killpg(proc.pid, 0)
+    assert list(tmp.iterdir()) == []  # and their folders went with them
+    kept = sorted(p.name for p in (out / "members").iterdir())
+    assert kept == ["double-seed0-stopped.safetensors", "dqn-seed0-stopped.safetensors"]
+    for name in kept:
+        ck = load_checkpoint(out / "members" / name)
+        assert ck.served_threshold == BLOCK_EVERY_ACTION and ck.meta.calibration is None
+        assert 2 <= ck.meta.provenance.episodes < 5000
+        assert ck.meta.provenance.variant == name.split("-")[0]
+    # No statistics, tables or report of a comparison that did not run to its end.
+    assert not [p.name for p in out.iterdir() if p.is_file()]
+    assert f"{out / 'members'}" in stderr and "stopped" in stderr, stderr
+    assert "--out" in stderr  # how to run it again: the folder now holds a run
+
+
+@pytest.mark.parametrize("signals", [1, 2])
+def test_sigterm_in_the_experiments_training_keeps_it_and_a_second_stops_at_once(
+        signals: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A batch system's SIGTERM, in the one-process training (--workers 1) and, twice, in
+    # the workers' (--workers 2): the second signal stops at once, saving nothing, and
+    # leaves no worker running (the first asked them to stop between two steps).
+    import contextlib
+    import os
+    import signal
+    import subprocess
+    import threading
+    from collections.abc import Callable, Iterator
+
+    import trainer.experiment as experiment
+    import trainer.parallel as parallel
+    from trainer.checkpoint import load_checkpoint
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    @contextlib.contextmanager
+    def bar(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+        def update(done: int, _total: int) -> None:
+            if done >= 2:
+                for _ in range(signals):
+                    os.kill(os.getpid(), signal.SIGTERM)
+        yield update
+
+    started: list[subprocess.Popen[bytes]] = []
+    popen = subprocess.Popen
+
+    def worker(*args: object, **kwargs: object) -> subprocess.Popen[bytes]:
+        started.append(popen(*args, **kwargs))  # type: ignore[call-overload]
+        return started[-1]
+
+    monkeypatch.setattr(experiment, "progress_bar", bar)
+    monkeypatch.setattr(parallel.subprocess, "Popen", worker)
+    out = tmp_path / "exp"
+    rc = cli.main([*EXPERIMENT_TO_STOP, "--workers", str(signals), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 143, err
+    assert "Traceback" not in err
+    assert {s: signal.getsignal(s) for s in before} == before  # the handlers put back
+    if signals == 1:
+        kept = sorted((out / "members").iterdir())
+        assert [p.name for p in kept] == ["double-seed0-stopped.safetensors",
+                                          "dqn-seed0-stopped.safetensors"]
+        assert all(2 <= load_checkpoint(p).meta.provenance.episodes < 5000 for p in kept)
+        assert not (out / "summary.json").exists()
+    else:
+        assert err.rstrip().endswith("terminated (SIGTERM)"), err
+        assert not list(out.glob("members/*"))
+        assert len(started) == 2 and all(p.poll() is not None for p in started)

@@ -598,3 +598,38 @@ def test_a_table_cut_short_is_not_left_behind(tmp_path: Path,
     with pytest.raises(KeyboardInterrupt):
         _write_csv(tmp_path / "accuracy.csv", rows)
     assert [p.name for p in tmp_path.iterdir()] == ["episodes.csv"]
+
+
+def test_a_stopped_experiment_keeps_finished_and_stopped_members_apart(
+        tmp_path: Path) -> None:
+    # An experiment stopped by a signal keeps each member as `train` keeps a stopped
+    # training: one that had finished its episodes where the full run writes it, one
+    # stopped partway marked so in its name, both blocking every action until calibrated,
+    # each record counting the episodes it finished and every step it learned from.
+    from dataclasses import replace
+
+    from trainer.checkpoint import load_checkpoint
+    from trainer.experiment import save_stopped_members
+    from trainer.loop import Member, train
+
+    cfg = replace(TrainConfig(), episodes=2)
+    members = [Member("double", 0), Member("double", 1)]
+    full = train(cfg, members)  # seeded: the stopped run takes the same steps
+    ends = {k: max(r.global_step for r in full.member_records(k)) for k in (0, 1)}
+    first = min(ends, key=ends.__getitem__)
+    at = ends[first]
+    assert ends[1 - first] > at  # the other is still in its episodes then
+    asked = iter(range(10**9))
+    stopped = train(cfg, members, stop=lambda: next(asked) >= at)  # asked before each step
+    assert stopped.stopped
+    paths = save_stopped_members(stopped, tmp_path / "members", "safety-estimator experiment")
+    names = {k: p.name for k, p in enumerate(paths)}
+    assert names[first] == f"double-seed{first}.safetensors"
+    assert names[1 - first] == f"double-seed{1 - first}-stopped.safetensors"
+    for k, path in enumerate(paths):
+        ck = load_checkpoint(path)
+        p = ck.meta.provenance
+        assert ck.served_threshold == BLOCK_EVERY_ACTION and ck.meta.calibration is None
+        assert p.episodes == len(stopped.member_records(k))
+        assert (p.episodes == cfg.episodes) == (k == first)
+        assert p.steps == p.transitions_seen == at  # batched: every member took `at` steps

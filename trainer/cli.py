@@ -61,6 +61,14 @@ from trainer.progress import progress_bar
 from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
 from trainer.report import plots_problem
 from trainer.stats import zero_events_bound
+from trainer.stopping import (
+    INTERRUPTED,
+    TERMINATED,
+    Stopping,
+    Terminated,
+    calibrate_command,
+    exit_status,
+)
 from trainer.system import SystemSpec
 
 log = logging.getLogger("trainer.cli")
@@ -256,18 +264,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         refuse_snap_without_effect(system.spec.n_actions, args.overrides)
     command = shlex.join(["safety-estimator", *sys.argv[1:]])
     # Installed before the bar shows: a signal once the bar is up stops between two steps.
-    with _Stopping() as stopping, progress_bar(
+    with Stopping() as stopping, progress_bar(
             cfg.episodes, f"train {args.variant} seed {cfg.seed}", not args.quiet) as update:
         result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system,
                        stop=stopping.requested)
-    records = result.member_records(0)
-    violations = sum(r.violated for r in records)
-    # None: a training stopped before its first episode ended.
-    last = float(np.mean([r.reward for r in records[-50:]])) if records else None
-    basic = {"violation_episodes": violations, "mean_return_last50": last}
+    basic = result.basic_metrics(0)
+    violations, last = basic["violation_episodes"], basic["mean_return_last50"]
     if stopping.signal is not None:
-        return _save_stopped(result, out, command, _calibrate_command(out, args),
-                             stopping.signal, basic)
+        return _save_stopped(result, out, command, calibrate_command(out, args.system),
+                             stopping.signal)
     est = result.estimator(0, cfg.mask_threshold)
     print(f"system {result.spec.name}, variant {args.variant}, seed {cfg.seed}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
@@ -294,7 +299,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except BaseException:
         # What follows training failed (a hook, a bug, Ctrl-C): the training is not lost.
         try:
-            result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
+            result.save_uncalibrated(0, out, command)
         except BaseException as e:  # a second Ctrl-C or SIGTERM during the save, too
             print(f"the training could not be saved either: {str(e) or type(e).__name__}",
                   file=sys.stderr)
@@ -302,7 +307,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                 raise
         else:
             print(f"the training is saved uncalibrated to {out} (every action blocked): "
-                  f"`{_calibrate_command(out, args)}` judges it once what failed is mended",
+                  f"`{calibrate_command(out, args.system)}` judges it once what failed is "
+                  "mended",
                   file=sys.stderr)
         raise
     result.save_member(0, out, command, served, margin, metrics, calibration)
@@ -310,26 +316,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if calibration is None or calibration["passed"] else 2
 
 
-def _calibrate_command(out: Path, args: argparse.Namespace) -> str:
-    """The `calibrate` command line that judges a training saved uncalibrated to `out`:
-    calibrate requires its --out, and a system file's hooks come only with --system."""
-    calibrated = out.with_name(f"{out.stem}-calibrated{out.suffix or '.safetensors'}")
-    system = [] if args.system is None else ["--system", args.system]
-    return shlex.join(["safety-estimator", "calibrate", str(out), "--out", str(calibrated),
-                       *system])
-
-
-def _save_stopped(result: TrainResult, out: Path, command: str, advice: str, signum: int,
-                  basic: dict[str, Any]) -> int:
-    """A training stopped by a signal (`_Stopping`), saved as far as it got: uncalibrated
-    (every action blocked), as a training whose calibration failed is; its provenance
-    counts the episodes it finished. The exit status is the signal's."""
+def _save_stopped(result: TrainResult, out: Path, command: str, advice: str,
+                  signum: int) -> int:
+    """A training stopped by a signal (`Stopping`), saved as far as it got
+    (`TrainResult.save_uncalibrated`: every action blocked, as a training whose calibration
+    failed is). The exit status is the signal's."""
     done, asked = len(result.member_records(0)), result.config.episodes
-    result.save_member(0, out, command, BLOCK_EVERY_ACTION, 0.0, basic, None)
+    result.save_uncalibrated(0, out, command)
     print(f"the training stopped after {done} of {asked} episodes and is saved uncalibrated "
           f"to {out} (every action blocked): `{advice}` judges what "
           "it learned, or train again for every episode", file=sys.stderr)
-    return TERMINATED if signum == signal.SIGTERM else INTERRUPTED
+    return exit_status(signum)
 
 
 def _calibrate(args: argparse.Namespace, cfg: TrainConfig, result: TrainResult,
@@ -825,55 +822,8 @@ def build_parser(
     return p
 
 
-INTERRUPTED = 130
-"""The exit status of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
-TERMINATED = 143
-"""The exit status of a command stopped by SIGTERM (128 + SIGTERM)."""
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (`kill`, `timeout`, a batch system's stop), raised where the command is, so that
-    it stops as on Ctrl-C: `train` saves a finished training first, the experiment stops its
-    workers (Python's own SIGTERM ends the process with no clean-up at all)."""
-
-
 def _on_sigterm(signum: int, frame: object) -> None:
     raise Terminated
-
-
-class _Stopping:
-    """The first Ctrl-C or SIGTERM while `train` steps, asked for between two of its steps
-    (`requested`, the `stop` of `trainer.loop.train`): a long training ends where it is and
-    keeps what it learned. A second one raises at once, as a signal does elsewhere. Only
-    the main thread receives signals; elsewhere nothing is installed."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def requested(self) -> bool:
-        return self.signal is not None
-
-    def _on_signal(self, signum: int, frame: object) -> None:
-        if self.signal is not None:
-            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
-        self.signal = signum
-        what = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
-        print(f"\n{what}: the training stops after this step and is saved as it is "
-              f"(again: stop at once, saving nothing)", file=sys.stderr)
-
-    def __enter__(self) -> _Stopping:
-        if threading.current_thread() is threading.main_thread():
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                # One the process ignores stays ignored (a script's `train ... &` ignores
-                # Ctrl-C, and the terminal's must not stop its background training).
-                if signal.getsignal(signum) is not signal.SIG_IGN:
-                    self._previous[signum] = signal.signal(signum, self._on_signal)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for signum, previous in self._previous.items():
-            signal.signal(signum, previous)
 
 
 def _interruptible(run: Callable[[], int], sigterm: bool = True) -> int:

@@ -27,6 +27,9 @@ Outputs (folder `out`, default `runs/experiment`):
 * ``report.md`` and ``figures/*.png`` (none with ``--no-figures``); with
   ``--docs DIR`` also ``DIR/RESULTS.md`` and ``DIR/figures/``.
 
+A run stopped by a signal in its training writes only ``members/``: every member
+uncalibrated, as `train` saves a stopped training (`run_experiment`).
+
 Definitions used throughout (also written into the report):
 
 * violation episode: the episode ended by a fall (monitor output -1) before
@@ -49,6 +52,7 @@ import json
 import logging
 import os
 import platform
+import signal
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -87,8 +91,14 @@ from trainer.report import (
     render_report,
     write_docs,
 )
-from trainer.shield_experiment import closed_loop_final, deployed_shield, summarise_closed_loop
+from trainer.shield_experiment import (
+    closed_loop_final,
+    deployed_shield,
+    member_path,
+    summarise_closed_loop,
+)
 from trainer.stats import convergence_episode, describe, episode_arrays, paired_comparison
+from trainer.stopping import Stopping
 from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
@@ -246,6 +256,28 @@ class ExperimentConfig:
         return doc
 
 
+STOP_NOTICE = ("the experiment's trainings stop after this step and their members are saved "
+               "as they are, uncalibrated, with no statistics or report")
+"""What the experiment says at the first signal in its training (`trainer.stopping.Stopping`)."""
+
+
+@dataclass
+class StoppedExperiment:
+    """What `run_experiment` leaves when a signal stopped its training: its members, each
+    saved as `train` saves a stopped training (`save_stopped_members`), and no
+    statistics, tables or report, which compare every member over all its episodes."""
+
+    config: ExperimentConfig
+    signal: int
+    """The signal that stopped it (a worker's SIGTERM where only a worker had one)."""
+    kept: list[Path]
+    """The member checkpoints written, in the run's member order."""
+    finished: int
+    """How many of them had finished their episodes (the others end in -stopped)."""
+    members: int
+    """How many members the run trains (more than `kept` where a worker left none)."""
+
+
 @dataclass
 class ExperimentResult:
     """What `run_experiment` leaves: the summary (also in summary.json) and where files went."""
@@ -373,16 +405,33 @@ def _machine() -> dict[str, Any]:
             "loadavg_1_5_15": list(load) if load else None}
 
 
+def save_stopped_members(result: TrainResult, members_dir: Path, command: str) -> list[Path]:
+    """Every member of a training stopped by a signal as `train` saves a stopped training
+    (`TrainResult.save_uncalibrated`: every action blocked until `calibrate` judges it),
+    to where the experiment writes its members (`member_path`: one stopped partway ends
+    in -stopped). Its provenance counts the episodes it finished and every step it took."""
+    members_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, m in enumerate(result.members):
+        paths.append(member_path(members_dir, m, result.finished(k)))
+        result.save_uncalibrated(k, paths[-1], command)
+    return paths
+
+
 def run_experiment(
     cfg: ExperimentConfig | None = None, train_cfg: TrainConfig | None = None,
     command: str | None = None,
-) -> ExperimentResult:
+) -> ExperimentResult | StoppedExperiment:
     """Train, evaluate, summarise and write the results folder (and the docs copy if asked).
 
     The "default run" whose wall time the report states is everything up to
     and including the report of the main comparison (ground truth, training,
     evaluation, files); the threshold sweep runs afterwards and is timed on
     its own.
+
+    The first Ctrl-C or SIGTERM in the main training stops it between two steps: its
+    members are saved uncalibrated (`save_stopped_members`) and nothing else is written
+    (`StoppedExperiment`); a second one stops at once. Elsewhere a signal stops at once.
     """
     cfg = cfg or ExperimentConfig()
     train_cfg = replace(train_cfg or TrainConfig(), episodes=cfg.episodes)
@@ -412,8 +461,18 @@ def run_experiment(
     workers = max(1, min(cfg.workers or os.cpu_count() or 1, len(members)))
     log.info("experiment: %d variants x %d seeds x %d episodes (%d members), %d workers",
              len(cfg.variants), cfg.seeds, cfg.episodes, len(members), workers)
-    with progress_bar(cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
-        result = train_parallel(train_cfg, members, eval_eps, workers, bar, system=system)
+    # Installed before the bar shows, as `train` does; for the training only: later stages
+    # check no stop, and a Ctrl-C there must not wait for their end.
+    with Stopping(STOP_NOTICE) as stopping, progress_bar(
+            cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
+        result = train_parallel(train_cfg, members, eval_eps, workers, bar, system=system,
+                                stop=stopping.requested)
+    if result.stopped or stopping.signal is not None:  # a signal in the training's last
+        # moments finds it finished: the user asked for a stop all the same.
+        kept = save_stopped_members(result, out / "members",
+                                    command or "safety-estimator experiment")
+        return StoppedExperiment(cfg, stopping.signal or signal.SIGTERM, kept,
+                                 sum(map(result.finished, range(len(kept)))), len(members))
     t_train = result.wall_s
 
     t0 = time.perf_counter()

@@ -15,7 +15,13 @@ from typing import Any
 from trainer.arguments import output_problem, seed_arg
 from trainer.checkpoint import write_whole
 from trainer.closed_loop import add_grid_arguments
-from trainer.experiment import DOCS_NEED_FIGURES, FIGURE_KEYS, ExperimentConfig, run_experiment
+from trainer.experiment import (
+    DOCS_NEED_FIGURES,
+    FIGURE_KEYS,
+    ExperimentConfig,
+    StoppedExperiment,
+    run_experiment,
+)
 from trainer.loop import (
     VARIANTS,
     TrainConfig,
@@ -27,6 +33,7 @@ from trainer.loop import (
 from trainer.parallel import WorkerFailed
 from trainer.registry import is_the_pendulum, load_system
 from trainer.report import findings, plots_problem, render_report, violation_table, write_docs
+from trainer.stopping import calibrate_command, exit_status, signal_name
 
 QUICK = {"seeds": 2, "episodes": 20, "heatmap_episodes": (0, 10, 20), "eval_every": 10,
          "sweep_thresholds": (-0.9, 0.0), "sweep_seeds": 1, "calibration_episodes": 20,
@@ -226,6 +233,8 @@ def main(argv: list[str]) -> int:
         print(f"cannot run the experiment: {problem} (safety-estimator -v experiment ... "
               "shows where)", file=sys.stderr)
         return 2
+    if isinstance(res, StoppedExperiment):
+        return _stopped(res)
     s = res.summary
     print(violation_table(s))
     print()
@@ -241,3 +250,25 @@ def main(argv: list[str]) -> int:
     if cfg.docs is not None:
         print(f"docs: {cfg.docs / 'RESULTS.md'}")
     return 0
+
+
+def _stopped(res: StoppedExperiment) -> int:
+    """Say what an experiment stopped by a signal kept, and how to go on; its exit status
+    is the signal's (`trainer.stopping.exit_status`)."""
+    out, n = res.config.out, len(res.kept)
+    partway = n - res.finished
+    lost = res.members - n
+    print(f"{signal_name(res.signal)}: the experiment stopped in its training. {n} of its "
+          f"{res.members} member trainings are saved uncalibrated (every action blocked) "
+          f"in {out / 'members'}/: {res.finished} had finished, {partway} stopped partway "
+          f"(-stopped.safetensors; their records count the episodes they finished)"
+          + (f"; {lost} were lost with a worker that ended without a result" if lost else "")
+          + ".", file=sys.stderr)
+    if res.kept:  # the last: a masked member where there is one (dqn's come first)
+        print(f"`{calibrate_command(res.kept[-1], res.config.system)}` judges one of them.",
+              file=sys.stderr)
+    print(f"No statistics, tables or report are written: they compare every member over all "
+          f"its episodes. A stopped experiment does not resume: its command trains it again "
+          f"from the start, given another --out ({out} now holds these members) or once "
+          f"{out} is removed.", file=sys.stderr)
+    return exit_status(res.signal)

@@ -70,7 +70,7 @@ from trainer.estimator import (
     rule_for,
     snap_applies,
 )
-from trainer.limits import threshold_problem
+from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
 from trainer.nets import (
     ACTIVATIONS,
     CONTROLLER_ACTIVATION,
@@ -270,24 +270,50 @@ class TrainResult:
     """Each member's controller Q-network (input state / scale) when it finished."""
     trained_ranges: np.ndarray
     """(K, 2, n_state): per member, the lowest and highest value of each state dimension
-    among the states (s and s') its training put into the estimator's buffers until its
-    last episode ended (a seeded core's included; a network it started from counts only
-    through that core), as `_as_trained` records them; low above high where there were
-    none."""
+    among the states (s and s') its training put into the estimator's buffers until the
+    run ended for it, at its last episode's end or where it was stopped (a seeded core's
+    included; a network it started from counts only through that core), as `_as_trained`
+    records them; low above high where there were none."""
     steps: int
     """Environment steps of the longest-running member (= batched iterations)."""
     wall_s: float
     updates: int
+    partial_steps: list[int]
+    """Per member, the steps of the episode it was in when the run ended before it had
+    finished (stopped, or cut by `max_steps`; 0 for a member that finished): no episode
+    record counts them, yet its final weights, replay core, trained range and the
+    updates learned from them (`member_steps`)."""
+    stopped: bool = False
+    """The run was stopped (the `stop` of `train`, a signal) before every member finished."""
 
     def member_records(self, k: int) -> list[EpisodeRecord]:
         return [r for r in self.records if r.member == k]
+
+    def member_steps(self, k: int) -> int:
+        """Member k's environment steps until its run ended, an unfinished episode's
+        included: every transition its final weights and replay core learned from."""
+        return int(sum(r.steps for r in self.member_records(k))) + self.partial_steps[k]
+
+    def finished(self, k: int) -> bool:
+        """Whether member k ran all of its episodes."""
+        return len(self.member_records(k)) >= self.config.episodes
+
+    def basic_metrics(self, k: int) -> dict[str, Any]:
+        """Member k's violation episodes and mean return of its last 50 episodes (None: it
+        was stopped before its first episode ended): what a checkpoint records of its
+        training before a calibration adds what it judged."""
+        records = self.member_records(k)
+        return {"violation_episodes": int(sum(r.violated for r in records)),
+                "mean_return_last50": (float(np.mean([r.reward for r in records[-50:]]))
+                                       if records else None)}
 
     def save_member(self, k: int, path: Path, command: str, threshold: float, margin: float,
                     metrics: dict[str, Any], calibration: dict[str, Any] | None) -> Checkpoint:
         """Member k as a checkpoint: its final estimator served at (threshold, margin), its
         controller and replay core, its calibration record and where it came from."""
         m, records = self.members[k], self.member_records(k)
-        steps = int(sum(r.steps for r in records))
+        # An unfinished episode's steps too: its weights, core and updates hold them.
+        steps = self.member_steps(k)
         provenance = Provenance(
             command=command, variant=m.variant, seed=m.seed, episodes=len(records),
             steps=steps, updates=self.updates, transitions_seen=steps,
@@ -297,6 +323,13 @@ class TrainResult:
             provenance, metrics, self.replay_cores[k], calibration=calibration,
             controller=(self.controller_layers[k], CONTROLLER_ACTIVATION), mask_margin=margin,
             trained_range=self.trained_range(k))
+
+    def save_uncalibrated(self, k: int, path: Path, command: str) -> Checkpoint:
+        """Member k as a checkpoint nothing vouches for yet (a training stopped by a signal,
+        or one whose calibration failed or was cut): every action blocked until
+        `calibrate` judges it, with its `basic_metrics` and no calibration record."""
+        return self.save_member(k, path, command, BLOCK_EVERY_ACTION, 0.0,
+                                self.basic_metrics(k), None)
 
     def estimator(self, k: int, threshold: float) -> Estimator:
         """Member k's final estimator as its checkpoint serves it (`save_member`): on the
@@ -459,8 +492,11 @@ def train(
     last_progress = -1
     t0 = time.perf_counter()
 
-    while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps) and not (
-            stop is not None and stop()):
+    stopped = False
+    while not finished.all() and (cfg.max_steps is None or step < cfg.max_steps):
+        if stop is not None and stop():
+            stopped = True
+            break
         eps = epsilon_at(episode, cfg)
         env_states = np.array(env.states, dtype=np.float64)  # a copy: step may write in place
         _refuse_nonfinite(spec, env_states, ~finished, "a start (reset)", episode)
@@ -543,8 +579,10 @@ def train(
     final = [snapshots.get((k, cfg.episodes)) or est.member_arrays(k) for k in range(k_n)]
     cores_done = [c if c is not None else replay.core(k, core_size) for k, c in enumerate(cores)]
     ctrl_done = [c if c is not None else dqn.q.member_arrays(k) for k, c in enumerate(controllers)]
+    # env.steps: the steps of an unfinished member's current episode (a finished one steps on).
+    partial = [0 if finished[k] else int(env.steps[k]) for k in range(k_n)]
     return TrainResult(cfg, members, spec, records, snapshots, final, cores_done, ctrl_done,
-                       _as_trained(seen, spec), step, wall, updates)
+                       _as_trained(seen, spec), step, wall, updates, partial, stopped)
 
 
 def _as_trained(seen: np.ndarray, spec: SystemSpec) -> np.ndarray:

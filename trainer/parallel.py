@@ -17,6 +17,7 @@ import contextlib
 import gc
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -29,10 +30,11 @@ from typing import Any
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from trainer.checkpoint import ReplayCore
+from trainer.checkpoint import ReplayCore, write_whole
 from trainer.envs.pendulum import PendulumParams
 from trainer.loop import EpisodeRecord, Layers, Member, TrainConfig, TrainResult, train
 from trainer.registry import System, load_system
+from trainer.stopping import TERMINATED, Stopping, exit_status
 from trainer.system import SystemSpec, pendulum_spec
 from trainer.transitions import NAMES, Transitions
 
@@ -81,13 +83,16 @@ def save_result(result: TrainResult, folder: Path) -> None:
         "records": [asdict(r) for r in result.records],
         "snapshots": sorted([k, ep] for k, ep in result.snapshots),
         "steps": result.steps, "wall_s": result.wall_s, "updates": result.updates,
+        "partial_steps": result.partial_steps, "stopped": result.stopped,
     }
-    (folder / "records.json").write_text(json.dumps(doc))
+    # Last, and whole or not at all: a folder with records.json holds a whole result (a
+    # worker killed while it saved leaves none, `train_parallel`).
+    write_whole(folder / RESULT, json.dumps(doc).encode())
 
 
 def load_result(folder: Path, spec: SystemSpec | None = None) -> TrainResult:
     """A worker's result; `spec` is its system's (None: the pendulum)."""
-    doc = json.loads((folder / "records.json").read_text())
+    doc = json.loads((folder / RESULT).read_text())
     tensors = load_file(str(folder / "arrays.safetensors"))
     members = [Member(**m) for m in doc["members"]]
     cores = [
@@ -108,6 +113,7 @@ def load_result(folder: Path, spec: SystemSpec | None = None) -> TrainResult:
         controller_layers=[_layers_from(f"ctrl.{k}", tensors) for k in range(len(members))],
         trained_ranges=tensors["trained_ranges"],
         steps=doc["steps"], wall_s=doc["wall_s"], updates=doc["updates"],
+        partial_steps=doc["partial_steps"], stopped=doc["stopped"],
     )
 
 
@@ -119,6 +125,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
     final: list[Layers | None] = [None] * n
     cores: list[ReplayCore | None] = [None] * n
     ctrls: list[Layers | None] = [None] * n
+    partial = [0] * n
     ranges = np.zeros((n, *parts[0].trained_ranges.shape[1:]))
     records: list[EpisodeRecord] = []
     snapshots: dict[tuple[int, int], Layers] = {}
@@ -129,6 +136,7 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
             cores[k] = part.replay_cores[local]
             ctrls[k] = part.controller_layers[local]
             ranges[k] = part.trained_ranges[local]
+            partial[k] = part.partial_steps[local]
         records += [replace(r, member=idx[r.member]) for r in part.records]
         snapshots.update({(idx[k], ep): v for (k, ep), v in part.snapshots.items()})
     records.sort(key=lambda r: (r.member, r.episode))
@@ -137,7 +145,8 @@ def merge_results(parts: Sequence[TrainResult], order: Sequence[Sequence[int]],
         records=records, snapshots=snapshots, final_layers=final,  # type: ignore[arg-type]
         replay_cores=cores, controller_layers=ctrls,  # type: ignore[arg-type]
         trained_ranges=ranges, steps=max(p.steps for p in parts), wall_s=wall_s,
-        updates=max(p.updates for p in parts),
+        updates=max(p.updates for p in parts), partial_steps=partial,
+        stopped=any(p.stopped for p in parts),
     )
 
 
@@ -148,67 +157,105 @@ def train_parallel(
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     system: System | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     """`train` with the members spread over `workers` processes (default: one per core).
 
     `system` (None: the pendulum) must come from `load_system`, so that each worker
     can load it again by its `ref`.
+    `stop`: asked twice a second; once True, every worker is asked to stop between two
+    steps (SIGTERM, which a worker takes so), and what they learned comes back as a
+    result with `stopped` set, as `train`'s does. A worker stopped so by anyone else (a
+    batch system's SIGTERM to every process of the job) stops the others too: its members
+    cannot finish. A worker that ends without a result during a stop loses its members
+    alone (the result holds the others, in their order); with none left, WorkerFailed.
+    An exception here (a second Ctrl-C: `trainer.stopping.Stopping`) kills the workers at
+    once.
     """
     members = list(members)
     workers = max(1, min(workers or os.cpu_count() or 1, len(members)))
     if system is not None and system.ref is None:
         raise ValueError("train_parallel needs a system loaded by name or path")
     if workers == 1:
-        return train(cfg, members, snapshot_episodes, progress, system=system)
+        return train(cfg, members, snapshot_episodes, progress, system=system, stop=stop)
     order = [list(range(w, len(members), workers)) for w in range(workers)]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="safety-estimator-") as tmp:
+        folders = [Path(tmp) / f"w{w}" for w in range(workers)]
         procs: list[subprocess.Popen[bytes]] = []
-        failed: list[int] = []
+        asked: set[int] = set()
+        killed: set[int] = set()
+        stopping = False
         try:  # from the first start: an interrupt while the others start stops it too
             for w, idx in enumerate(order):
-                folder = Path(tmp) / f"w{w}"
-                folder.mkdir()
+                folders[w].mkdir()
                 job = {
                     "config": replace(cfg, seed=cfg.seed + w).to_json(),
                     "members": [asdict(members[k]) for k in idx],
                     "snapshot_episodes": list(snapshot_episodes),
                     "system": None if system is None else system.ref,
                 }
-                (folder / "job.json").write_text(json.dumps(job))
+                (folders[w] / "job.json").write_text(json.dumps(job))
                 env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-                with open(folder / "stderr.txt", "wb") as err:  # a file: a full pipe would block
+                # Its stderr to a file: a full pipe would block it.
+                with open(folders[w] / "stderr.txt", "wb") as err:
                     procs.append(subprocess.Popen(
-                        [sys.executable, "-c", _WORKER_MAIN, str(folder)], env=env,
+                        [sys.executable, "-c", _WORKER_MAIN, str(folders[w])], env=env,
                         stdout=subprocess.DEVNULL, stderr=err,
                     ))
             # Until all are done, or one failed: the others' work is then of no use.
-            while None in (codes := [p.poll() for p in procs]) and not any(codes):
+            while None in (codes := [p.poll() for p in procs]):
+                stopping = stopping or (stop is not None and stop()) or TERMINATED in codes
+                if any(codes) and not stopping:
+                    break
+                if stopping:
+                    for w, p in enumerate(procs):
+                        # Once it takes SIGTERM as a stop (READY); before, in its imports,
+                        # SIGTERM would end it with nothing saved: it is asked a moment later.
+                        if w not in asked and codes[w] is None and (folders[w] / READY).exists():
+                            p.terminate()
+                            asked.add(w)
                 # Back as soon as the first running worker ends, or after half a second
                 # to look at the others (one that failed stops the rest).
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     procs[codes.index(None)].wait(timeout=0.5)
                 if progress is not None:
-                    done = [_progress_of(Path(tmp) / f"w{w}") for w in range(workers)]
+                    done = [_progress_of(f) for f in folders]
                     progress(min(done), cfg.episodes)
-            failed = [w for w, p in enumerate(procs) if p.returncode]
-        finally:  # also on an interrupt: no worker goes on training for nobody
-            for p in procs:
+        finally:  # also on an interrupt (a second Ctrl-C): no worker goes on training for
+            # nobody. Killed: a SIGTERM would ask it to stop between two steps and save.
+            for w, p in enumerate(procs):
                 if p.poll() is None:
-                    p.terminate()
+                    p.kill()
+                    killed.add(w)
             for p in procs:
                 p.wait()
-        for w in failed:
-            told = Path(tmp) / f"w{w}" / USER_ERROR
+        stopping = stopping or TERMINATED in (p.returncode for p in procs)
+        kept = [w for w in range(workers) if (folders[w] / RESULT).is_file()
+                and (procs[w].returncode == 0 or stopping)]
+        failed = [w for w in range(workers) if w not in kept]
+        if failed and (not stopping or not kept):
+            w = next((w for w in failed if w not in killed), failed[0])  # the one that failed
+            told = folders[w] / USER_ERROR
             problem = told.read_text(errors="replace") if told.is_file() else None
-            err = (Path(tmp) / f"w{w}" / "stderr.txt").read_text(errors="replace")[-4000:]
+            err = (folders[w] / "stderr.txt").read_text(errors="replace")[-4000:]
             raise WorkerFailed(f"training worker {w} failed (exit {procs[w].returncode}):\n"
                                f"{err}", problem)
-        parts = [load_result(Path(tmp) / f"w{w}",
-                             None if system is None else system.spec) for w in range(workers)]
-    result = merge_results(parts, order, time.perf_counter() - t0)
+        parts = [load_result(folders[w], None if system is None else system.spec)
+                 for w in kept]
+    # The members of the workers that left a result, in the order they were given.
+    rank = {k: i for i, k in enumerate(sorted(k for w in kept for k in order[w]))}
+    result = merge_results(parts, [[rank[k] for k in order[w]] for w in kept],
+                           time.perf_counter() - t0)
     result.config = cfg
+    result.stopped = result.stopped or len(kept) < workers
     return result
+
+
+RESULT = "records.json"
+"""A worker's result file, written last (`save_result`): a folder holds a result with it."""
+READY = "ready"
+"""Made by a worker once it takes SIGTERM as a request to stop between two steps."""
 
 
 USER_ERROR = "error.txt"
@@ -247,19 +294,33 @@ def _worker(folder: Path) -> None:
             raise SystemExit("the process that started this training worker is gone")
         (folder / "progress").write_text(str(done))
 
-    try:
-        system = load_system(job["system"]) if job.get("system") else None
-        result = train(config_from_json(job["config"]), [Member(**m) for m in job["members"]],
-                       job["snapshot_episodes"], report, system=system)
-    except ValueError as e:  # the env or system failed (`env_errors`): the parent says it
-        (folder / USER_ERROR).write_text(str(e))
-        raise
-    save_result(result, folder)
+    # SIGTERM (the parent's request, or a batch system's to the whole job) stops the
+    # training between two steps, and its result is saved as far as it got; a second one
+    # is the same request (the parent kills outright, `train_parallel`). Through the save:
+    # a SIGTERM then must not cut the files.
+    with Stopping(None, (signal.SIGTERM,), again_at_once=False) as stopping:
+        (folder / READY).touch()
+        try:
+            system = load_system(job["system"]) if job.get("system") else None
+            result = train(config_from_json(job["config"]),
+                           [Member(**m) for m in job["members"]], job["snapshot_episodes"],
+                           report, system=system, stop=stopping.requested)
+        except ValueError as e:  # the env or system failed (`env_errors`): the parent says it
+            (folder / USER_ERROR).write_text(str(e))
+            raise
+        save_result(result, folder)
+    if result.stopped:  # told apart from a finished worker by its exit status, as a command
+        raise SystemExit(exit_status(signal.SIGTERM))
 
 
-_WORKER_MAIN = "import gc; gc.disable(); from trainer.parallel import worker_main; worker_main()"
-"""A worker's command line (`python -c` this, then its folder): the collector is off while
-torch and the trainer are imported (`worker_main`)."""
+_WORKER_MAIN = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "import gc; gc.disable(); from trainer.parallel import worker_main; "
+                "worker_main()")
+"""A worker's command line (`python -c` this, then its folder). SIGINT is ignored from the
+first line, imports included: a terminal's Ctrl-C reaches every process of its foreground
+job, and the parent, which asks its workers to stop (SIGTERM) or kills them, decides what
+it does to them. The collector is off while torch and the trainer are imported
+(`worker_main`)."""
 
 
 def worker_main() -> None:

@@ -75,11 +75,19 @@ def closed_loop_final(
     return rows
 
 
+def member_path(members_dir: Path, member: Member, finished: bool = True) -> Path:
+    """Where the experiment writes a member's checkpoint. One stopped before it finished
+    its episodes (an experiment stopped by a signal) has `-stopped` after its seed: no
+    such file reads as a finished training."""
+    return members_dir / (f"{member.variant}-seed{member.seed}"
+                          f"{'' if finished else '-stopped'}.safetensors")
+
+
 def _save_member(members_dir: Path, result: TrainResult, k: int, train_cfg: TrainConfig,
                  cal: Calibration, command: str | None) -> Path:
     m = result.members[k]
     served, margin = cal.served(train_cfg.mask_threshold, 0.0)
-    path = members_dir / f"{m.variant}-seed{m.seed}.safetensors"
+    path = member_path(members_dir, m)
     result.save_member(
         k, path, command or "safety-estimator experiment", served, margin,
         {"violation_episodes": int(sum(r.violated for r in result.member_records(k)))},
