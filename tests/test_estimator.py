@@ -477,6 +477,30 @@ def test_the_snap_applies_to_two_action_systems_only() -> None:
     assert float(bounded_q_target(torch.tensor([1.0]), q_next, three.snap)) == pytest.approx(1 / 3)
 
 
+def _iterate_eq_11_on_a_corridor(n_actions: int, depth: int = 12) -> np.ndarray:
+    """Value iteration of eq. 11 from Q = +1 (the greatest fixed point) on a corridor:
+    at every state action 0 moves one state on and stays viable (the last state stays
+    where it is), every other action falls. Every state is viable."""
+    q = torch.ones(depth, n_actions, dtype=torch.float64)
+    onward = torch.minimum(torch.arange(depth) + 1, torch.tensor(depth - 1))
+    for _ in range(200):
+        stay_up = bounded_q_target(torch.ones(depth, dtype=torch.float64), q[onward])
+        q = torch.cat([stay_up[:, None], -torch.ones(depth, n_actions - 1,
+                                                     dtype=torch.float64)], dim=1)
+    return q[:, 0].numpy()
+
+
+@pytest.mark.parametrize("n_actions", [3, 4, 6])
+def test_with_three_actions_or_more_eq_11_blocks_a_corridor_of_one_viable_action(
+        n_actions: int) -> None:
+    # What docs/SHIELD.md ("Three or more actions") says of the paper's mean: where one
+    # action of n >= 3 keeps the system up step after step, x = 1 + 2 (x - (n - 1)) / n
+    # has the one root x = -1, so eq. 11 itself rates the only viable action -1; with two
+    # actions the corridor keeps +1.
+    np.testing.assert_allclose(_iterate_eq_11_on_a_corridor(n_actions), -1.0, atol=1e-6)
+    np.testing.assert_array_equal(_iterate_eq_11_on_a_corridor(2), 1.0)
+
+
 def test_with_a_margin_the_fallback_ranks_the_actions_at_the_state_itself() -> None:
     """Q = tanh([10 t, 0.3]) with t = theta / 0.35. At t = 0.05 action 0 is the safer
     (tanh 0.5 = 0.46 > tanh 0.3 = 0.29); a margin of 0.1 serves action 0 its value at
