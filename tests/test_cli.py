@@ -1306,3 +1306,69 @@ def test_sigterm_in_the_experiments_training_keeps_it_and_a_second_stops_at_once
         assert err.rstrip().endswith("terminated (SIGTERM)"), err
         assert not list(out.glob("members/*"))
         assert len(started) == 2 and all(p.poll() is not None for p in started)
+
+
+def _workers_past_their_first_line(parent: int) -> list[int]:
+    """The children of `parent` that ignore SIGINT (their first line does it,
+    `trainer.parallel._WORKER_MAIN`): read from /proc, as nothing else says it."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            status = (stat.parent / "status").read_text()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        ignored = next((int(line.split()[1], 16) for line in status.splitlines()
+                        if line.startswith("SigIgn:")), 0)
+        if int(fields[1]) == parent and ignored & (1 << (2 - 1)):  # SIGINT is 2
+            found.append(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc")
+def test_sigterm_to_the_whole_job_while_its_workers_start_keeps_every_member(
+        tmp_path: Path) -> None:
+    # `timeout` and batch systems send SIGTERM to every process of the job. A worker still
+    # importing torch (before it takes SIGTERM as a stop) died of it with nothing saved:
+    # with every worker there, the run lost all its members and ended in a traceback and
+    # exit 1, not 143. A worker now ignores such an early one: its parent, which had it
+    # too, asks it to stop once it can stop between two steps.
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from trainer.checkpoint import load_checkpoint
+    from trainer.limits import BLOCK_EVERY_ACTION
+
+    tmp, out = tmp_path / "tmp", tmp_path / "exp"
+    tmp.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainer.cli", *EXPERIMENT_TO_STOP, "--workers", "2",
+         "--out", str(out)], cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmp)),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300  # a guard against a hang, not a timing assert
+        while proc.poll() is None and time.monotonic() < deadline:
+            if len(_workers_past_their_first_line(proc.pid)) == 2:  # importing torch now
+                break
+            time.sleep(0.005)
+        assert proc.poll() is None, proc.communicate()
+        assert not list(tmp.glob("safety-estimator-*/w*/ready")), "too late to test"
+        os.killpg(proc.pid, signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr, stderr
+    with pytest.raises(ProcessLookupError):  # no worker left behind
+        os.killpg(proc.pid, 0)
+    assert list(tmp.iterdir()) == []
+    kept = sorted(p.name for p in (out / "members").iterdir())
+    assert kept == ["double-seed0-stopped.safetensors", "dqn-seed0-stopped.safetensors"]
+    for name in kept:
+        ck = load_checkpoint(out / "members" / name)
+        assert ck.served_threshold == BLOCK_EVERY_ACTION and ck.meta.calibration is None

@@ -280,7 +280,7 @@ def _progress_of(folder: Path) -> int:
         return 0
 
 
-def _worker(folder: Path) -> None:
+def _worker(folder: Path, asked_early: Sequence[int] = ()) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -299,6 +299,8 @@ def _worker(folder: Path) -> None:
     # is the same request (the parent kills outright, `train_parallel`). Through the save:
     # a SIGTERM then must not cut the files.
     with Stopping(None, (signal.SIGTERM,), again_at_once=False) as stopping:
+        if asked_early:  # one that came during the imports (`_WORKER_MAIN`) is kept
+            stopping.signal = signal.SIGTERM
         (folder / READY).touch()
         try:
             system = load_system(job["system"]) if job.get("system") else None
@@ -314,17 +316,21 @@ def _worker(folder: Path) -> None:
 
 
 _WORKER_MAIN = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "early = []; signal.signal(signal.SIGTERM, lambda s, f: early.append(s)); "
                 "import gc; gc.disable(); from trainer.parallel import worker_main; "
-                "worker_main()")
+                "worker_main(early)")
 """A worker's command line (`python -c` this, then its folder). SIGINT is ignored from the
 first line, imports included: a terminal's Ctrl-C reaches every process of its foreground
 job, and the parent, which asks its workers to stop (SIGTERM) or kills them, decides what
-it does to them. The collector is off while torch and the trainer are imported
-(`worker_main`)."""
+it does to them. A SIGTERM is noted from the first line too (`early`, the stop `_worker`
+then starts with): `timeout` and batch systems send theirs to every process of the job,
+and one during the seconds of the imports ended the worker with nothing saved. The
+collector is off while torch and the trainer are imported (`worker_main`)."""
 
 
-def worker_main() -> None:
-    """A training worker's process: `_worker` on the folder given as its one argument.
+def worker_main(asked_early: Sequence[int] = ()) -> None:
+    """A training worker's process: `_worker` on the folder given as its one argument
+    (`asked_early`: the SIGTERMs `_WORKER_MAIN` noted before `_worker` took them).
 
     `train_parallel` starts it with the cyclic collector off (`_WORKER_MAIN`): importing
     torch and the trainer sets off full collections of a growing heap that find next to
@@ -334,7 +340,7 @@ def worker_main() -> None:
     heap is only freed."""
     gc.enable()
     try:
-        _worker(Path(sys.argv[1]))
+        _worker(Path(sys.argv[1]), asked_early)
     finally:
         gc.freeze()
 
