@@ -31,7 +31,7 @@ from service.client import (
     _batch,
     _checked_retries,
     _checked_timeout,
-    _decoded,
+    _decoded_try,
     _encoded,
     _mask,
     _masks,
@@ -108,7 +108,7 @@ class AsyncSafetyClient:
             if pause is not None:
                 await asyncio.sleep(pause)
                 continue
-            return _decoded(resp.status_code, resp.content)
+            return _decoded_try(resp.status_code, resp.content, attempt)
         raise AssertionError("unreachable")  # pragma: no cover
 
     async def _post(self, path: str, doc: Any, retry: bool = True, retry_not_now: bool = False

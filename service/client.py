@@ -198,8 +198,10 @@ def _not_now_pause(status: int, retry_after: str | None, backoff_s: float, attem
     if status not in NOT_NOW:
         return None
     wait = retry_after.strip() if retry_after else ""
+    # ASCII digits only (RFC 9110's delay-seconds): str.isdigit() also takes '²', which a
+    # Latin-1 header can carry and float() refuses.
     return _retry_pause(backoff_s, attempt, attempts, now, deadline,
-                        float(wait) if wait.isdigit() else 0.0)
+                        float(wait) if wait.isascii() and wait.isdigit() else 0.0)
 
 
 def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreachable:
@@ -254,19 +256,33 @@ def _posting(batch_id: str, items: list[Any]) -> Iterator[None]:
 def _write_refused(e: ServiceError) -> ServiceError:
     """A 401 or 403 of a transitions post, as what it is: the service's own words speak of
     a bearer token or a write route, which a controller's log does not tie to its setting."""
-    return ServiceError(e.status, f"{e.detail} (the write token: this client's is missing "
-                                  f"or not the service's {ENV_PREFIX}WRITE_TOKEN, or the "
-                                  "service has none and takes no transitions; pass it as "
-                                  "token=)", e.errors)
+    refused = ServiceError(e.status, f"{e.detail} (the write token: this client's is "
+                                     f"missing or not the service's {ENV_PREFIX}WRITE_TOKEN, "
+                                     "or the service has none and takes no transitions; "
+                                     "pass it as token=)", e.errors)
+    refused.tried_before = getattr(e, "tried_before", False)  # type: ignore[attr-defined]
+    return refused
 
 
 def _not_stored(e: BaseException) -> bool:
     """Whether `e` says the service took nothing of the batch: a refusal (4xx), other than a
-    408 (a proxy may say it where the request went on); not a 5xx, a timeout, a connection
-    lost or a cancellation, after which the batch may have been committed."""
+    408 (a proxy may say it where the request went on), of the call's only try; not a 5xx,
+    a timeout, a connection lost or a cancellation, after which the batch may have been
+    committed, nor a refusal after such a try (`_decoded_try`)."""
     status = getattr(e, "status", None)
     return isinstance(e, ServiceError) and status is not None and 400 <= status < 500 \
-        and status != 408
+        and status != 408 and not getattr(e, "tried_before", False)
+
+
+def _decoded_try(status: int, data: bytes, attempt: int) -> Any:
+    """`_decoded` of the answer to try `attempt` (from 0) of a call. An error raised after
+    an earlier try says so (`e.tried_before`): that try may have been taken though its
+    answer was lost, and a refusal speaks for its own try only (`_not_stored`)."""
+    try:
+        return _decoded(status, data)
+    except ServiceError as e:
+        e.tried_before = attempt > 0  # type: ignore[attr-defined]
+        raise
 
 
 def _naming_batch(e: BaseException, batch_id: str, items: list[Any]) -> None:
@@ -603,7 +619,7 @@ class SafetyClient:
             if pause is not None:
                 time.sleep(pause)
                 continue
-            return _decoded(status, data)
+            return _decoded_try(status, data, attempt)
         raise AssertionError("unreachable")  # pragma: no cover
 
     @staticmethod

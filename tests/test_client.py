@@ -875,3 +875,36 @@ def test_a_batch_answered_not_now_is_sent_again_under_its_id_and_a_query_is_not(
     forbidden = _both(fake, "post_transitions", [T])
     assert all(e.status == 403 and "write token" in str(e) for e in forbidden), forbidden  # type: ignore[attr-defined]
     assert fake.requests == 20
+
+
+@pytest.mark.parametrize("retry_after", ["\u00b2", "-5", "1.5", "soon",
+                                         "Wed, 21 Oct 2015 07:28:00 GMT", ""])
+def test_a_retry_after_that_is_no_number_of_seconds_is_read_as_none(
+        fake: Scripted, retry_after: str) -> None:
+    # A proxy's Retry-After is read as delay-seconds (ASCII digits) or not at all: the
+    # backoff stands. '²' (a Latin-1 byte a header may carry) passed str.isdigit() and
+    # then failed float(): the sync post raised a ValueError, which no caller takes for a
+    # failed post (not a ServiceError), instead of sending the batch again.
+    answers = [_send(429, b'{"detail": "slow down"}', extra={"Retry-After": retry_after}),
+               _send(200, _ack_body(1, "b-9"))] * 2
+    fake.reply = lambda h: answers.pop(0)(h)
+    acks = _both(fake, "post_transitions", [T], "b-9")
+    assert all(getattr(a, "count", None) == 1 for a in acks), acks
+    assert fake.requests == 4
+
+
+def test_a_refusal_after_a_try_whose_answer_was_lost_does_not_say_not_stored(
+        fake: Scripted) -> None:
+    # The first try's answer is lost (the service may have committed the batch), the
+    # second is refused (a proxy's 429 asking for more than the timeout): that refusal
+    # speaks for the second try only. It said "not stored", and a caller who took it at
+    # its word and sent the rows under a new id stored them twice.
+    answers = [_drop, _send(429, b'{"detail": "slow down"}', extra={"Retry-After": "3600"})] * 2
+    fake.reply = lambda h: answers.pop(0)(h)
+    refused = _both(fake, "post_transitions", [T], "b-7")
+    assert fake.requests == 4
+    for e in refused:
+        assert isinstance(e, ServiceError) and e.status == 429, e
+        notes = " ".join(e.__notes__)
+        assert "may have been stored" in notes and "not stored" not in notes, notes
+        assert e.batch_id == "b-7" and e.transitions == [T]  # type: ignore[attr-defined]
