@@ -633,3 +633,50 @@ def test_a_stopped_experiment_keeps_finished_and_stopped_members_apart(
         assert p.episodes == len(stopped.member_records(k))
         assert (p.episodes == cfg.episodes) == (k == first)
         assert p.steps == p.transitions_seen == at  # batched: every member took `at` steps
+
+
+@pytest.mark.parametrize("signal_at", ["evaluation", "closed loop"])
+def test_a_signal_after_the_training_keeps_what_was_trained(
+        signal_at: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # After its training the experiment evaluates, calibrates and rolls out every member,
+    # which takes long; a signal there stops at once, and it lost every training. Now the
+    # members the closed loop had calibrated and written stay as written, the others are
+    # saved uncalibrated, and no summary or report claims a finished comparison.
+    import signal
+
+    import trainer.experiment as experiment
+    from trainer.checkpoint import load_checkpoint
+    from trainer.stopping import Terminated
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise Terminated if signal_at == "evaluation" else KeyboardInterrupt
+
+    # The evaluation runs before the closed loop writes anything; the closed loop's summary
+    # right after it wrote every calibrated member.
+    monkeypatch.setattr(experiment, "_evaluate_snapshots_truth" if signal_at == "evaluation"
+                        else "summarise_closed_loop", interrupted)
+    out = tmp_path / "exp"
+    rc = main(["--quick", "--system", "tank", "--seeds", "1", "--variants", "dqn,double",
+               "--episodes", "3", "--no-figures", "--no-progress", "--no-deployed",
+               "--no-threshold-sweep", "--workers", "1", "--calibration-episodes", "5",
+               "--closed-loop-episodes", "5", "--margins", "0", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == (128 + signal.SIGTERM if signal_at == "evaluation" else 128 + signal.SIGINT)
+    assert sorted(p.name for p in (out / "members").iterdir()) == [
+        "double-seed0.safetensors", "dqn-seed0.safetensors"]
+    dqn = load_checkpoint(out / "members" / "dqn-seed0.safetensors")
+    double = load_checkpoint(out / "members" / "double-seed0.safetensors")
+    assert dqn.served_threshold == BLOCK_EVERY_ACTION and dqn.meta.calibration is None
+    assert dqn.meta.provenance.episodes == 3
+    if signal_at == "evaluation":  # nothing was calibrated yet
+        assert double.served_threshold == BLOCK_EVERY_ACTION and double.meta.calibration is None
+        assert "0 as the closed loop had calibrated them, 2 saved uncalibrated" in err, err
+    else:  # the closed loop's own file, calibrated (its rule recorded, passed or not)
+        assert double.meta.calibration is not None
+        assert "1 as the closed loop had calibrated them, 1 saved uncalibrated" in err, err
+    # The training's tables that were written before the signal stay (they are whole);
+    # no summary or report claims a finished comparison.
+    written = {p.name for p in out.iterdir() if p.is_file()}
+    assert written <= {"episodes.csv", "accuracy.csv", "closed_loop.csv"}, written
+    assert "stopped after its training" in err and "Traceback" not in err

@@ -98,7 +98,7 @@ from trainer.shield_experiment import (
     summarise_closed_loop,
 )
 from trainer.stats import convergence_episode, describe, episode_arrays, paired_comparison
-from trainer.stopping import Stopping
+from trainer.stopping import Stopping, Terminated
 from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
@@ -276,6 +276,10 @@ class StoppedExperiment:
     """How many of them had finished their episodes (the others end in -stopped)."""
     members: int
     """How many members the run trains (more than `kept` where a worker left none)."""
+    calibrated: int | None = None
+    """None: the signal came in the training. A count: it came after (in the evaluation,
+    the closed loop or the sweep), and that many members the closed loop had calibrated
+    and written are kept as written; the others are saved uncalibrated."""
 
 
 @dataclass
@@ -405,16 +409,21 @@ def _machine() -> dict[str, Any]:
             "loadavg_1_5_15": list(load) if load else None}
 
 
-def save_stopped_members(result: TrainResult, members_dir: Path, command: str) -> list[Path]:
+def save_stopped_members(result: TrainResult, members_dir: Path, command: str,
+                         keep_written: bool = False) -> list[Path]:
     """Every member of a training stopped by a signal as `train` saves a stopped training
     (`TrainResult.save_uncalibrated`: every action blocked until `calibrate` judges it),
     to where the experiment writes its members (`member_path`: one stopped partway ends
-    in -stopped). Its provenance counts the episodes it finished and every step it took."""
+    in -stopped). Its provenance counts the episodes it finished and every step it took.
+    `keep_written`: a member whose file is there already is kept as it is (the closed
+    loop wrote it whole, calibrated, before the signal; a folder holding an earlier
+    run's members is refused before any training, so it is this run's)."""
     members_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for k, m in enumerate(result.members):
         paths.append(member_path(members_dir, m, result.finished(k)))
-        result.save_uncalibrated(k, paths[-1], command)
+        if not (keep_written and paths[-1].is_file()):
+            result.save_uncalibrated(k, paths[-1], command)
     return paths
 
 
@@ -431,7 +440,9 @@ def run_experiment(
 
     The first Ctrl-C or SIGTERM in the main training stops it between two steps: its
     members are saved uncalibrated (`save_stopped_members`) and nothing else is written
-    (`StoppedExperiment`); a second one stops at once. Elsewhere a signal stops at once.
+    (`StoppedExperiment`); a second one stops at once. After the training a signal stops
+    at once, keeping the trained members as well (those the closed loop wrote as they
+    are, the others uncalibrated), and writes no summary or report either.
     """
     cfg = cfg or ExperimentConfig()
     train_cfg = replace(train_cfg or TrainConfig(), episodes=cfg.episodes)
@@ -473,88 +484,100 @@ def run_experiment(
                                     command or "safety-estimator experiment")
         return StoppedExperiment(cfg, stopping.signal or signal.SIGTERM, kept,
                                  sum(map(result.finished, range(len(kept)))), len(members))
-    t_train = result.wall_s
+    # After the training, a signal stops at once (`Stopping` is not installed), but what
+    # was trained is kept: the members the closed loop had written stay as they are, the
+    # others are saved uncalibrated, and no summary or report is written.
+    try:
+        t_train = result.wall_s
 
-    t0 = time.perf_counter()
-    rewards, violated, steps = episode_arrays(result, cfg.episodes)
-    heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
-    if gt is not None:
-        acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
-                                               heat_eps)
-    else:
-        acc_rows, values = _evaluate_snapshots_truth(result, cfg, truth,
-                                                     train_cfg.mask_threshold), {}
-    t_eval = time.perf_counter() - t0
-
-    summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
-                         _system_definitions(train_cfg, system, truth), level_source,
-                         pendulum=system is None)
-    summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
-    summary["command"] = command
-    summary["machine"] = machine_before
-
-    t0 = time.perf_counter()
-    files = [
-        _write_csv(out / "episodes.csv", [dataclasses.asdict(r) | {"violated": int(r.violated)}
-                                          for r in result.records]),
-        _write_csv(out / "accuracy.csv", acc_rows),
-    ]
-    figures = (_main_figures(cfg, result, rewards, violated, acc_rows, values, gt,
-                             out / "figures") if cfg.figures else {})
-    t_files = time.perf_counter() - t0
-    default_wall = time.perf_counter() - t_start
-    member_steps = int(steps.sum())
-    summary["timing"] = {
-        "default_run_wall_s": default_wall,
-        "ground_truth_s": t_gt, "train_wall_s": t_train, "evaluation_s": t_eval,
-        "files_and_figures_s": t_files,
-        "member_env_steps": member_steps,
-        "member_env_steps_per_s": member_steps / t_train if t_train else None,
-        "batched_iterations": result.steps, "gradient_steps": result.updates,
-        "workers": workers,
-        "loadavg_after": _machine()["loadavg_1_5_15"],
-    }
-    log.info("default run: %.1f s (training %.1f s, %d member-steps, %.0f member-steps/s)",
-             default_wall, t_train, member_steps, member_steps / max(t_train, 1e-9))
-
-    summary["closed_loop"] = None
-    # Only masked members are calibrated and rolled out: a run of dqn alone has none.
-    if cfg.closed_loop and any(m.variant != "dqn" for m in result.members):
         t0 = time.perf_counter()
-        shield_rows = closed_loop_final(result, cfg, train_cfg, out / "members", command,
-                                        system)
-        files.append(_write_csv(out / "closed_loop.csv", shield_rows))
-        summary["closed_loop"] = summarise_closed_loop(shield_rows, cfg)
-        summary["closed_loop"]["wall_s"] = time.perf_counter() - t0
-    summary["deployed"] = None
-    if cfg.deployed and system is None:
-        summary["deployed"] = deployed_shield(cfg, train_cfg, summary)
+        rewards, violated, steps = episode_arrays(result, cfg.episodes)
+        heat_eps = [e for e in cfg.heatmap_episodes if e <= cfg.episodes]
+        if gt is not None:
+            acc_rows, values = _evaluate_snapshots(result, cfg, gt, train_cfg.mask_threshold,
+                                                   heat_eps)
+        else:
+            acc_rows, values = _evaluate_snapshots_truth(result, cfg, truth,
+                                                         train_cfg.mask_threshold), {}
+        t_eval = time.perf_counter() - t0
 
-    if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0 and gt is not None:
-        summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
-        if sweep_fig is not None:
-            figures["threshold_sweep"] = sweep_fig
-    else:
-        summary["sweep"] = None
+        summary = _summarise(cfg, train_cfg, result, rewards, violated, steps, acc_rows,
+                             _system_definitions(train_cfg, system, truth), level_source,
+                             pendulum=system is None)
+        summary["paper"] = PAPER if system is None else None  # the paper ran the pendulum only
+        summary["command"] = command
+        summary["machine"] = machine_before
 
-    files += list(figures.values())
-    # What was drawn, so that --render-only links these and no other file of the folder.
-    summary["figures"] = {k: f"figures/{p.name}" for k, p in figures.items()}
-    # Render from the JSON form, so that a later --render-only gives the same report.
-    summary = _jsonable(summary)
-    # Whole or not at all (`write_whole`): an interrupt leaves no empty summary that a
-    # --render-only or a later run's refusal would take for a run.
-    write_whole(out / "summary.json", json.dumps(summary, indent=2).encode())
-    files.append(out / "summary.json")
-    report = render_report(summary, summary["figures"])
-    write_whole(out / "report.md", report.encode())
-    files.append(out / "report.md")
-    for stem, key in FIGURE_KEYS.items():  # an earlier run's figures this one did not draw
-        if key not in summary["figures"]:
-            (out / "figures" / f"{stem}.png").unlink(missing_ok=True)
-    if cfg.docs is not None:
-        files += write_docs(cfg.docs, summary, figures)
-    return ExperimentResult(cfg, train_cfg, summary, out, files)
+        t0 = time.perf_counter()
+        files = [
+            _write_csv(out / "episodes.csv", [dataclasses.asdict(r) | {"violated": int(r.violated)}
+                                              for r in result.records]),
+            _write_csv(out / "accuracy.csv", acc_rows),
+        ]
+        figures = (_main_figures(cfg, result, rewards, violated, acc_rows, values, gt,
+                                 out / "figures") if cfg.figures else {})
+        t_files = time.perf_counter() - t0
+        default_wall = time.perf_counter() - t_start
+        member_steps = int(steps.sum())
+        summary["timing"] = {
+            "default_run_wall_s": default_wall,
+            "ground_truth_s": t_gt, "train_wall_s": t_train, "evaluation_s": t_eval,
+            "files_and_figures_s": t_files,
+            "member_env_steps": member_steps,
+            "member_env_steps_per_s": member_steps / t_train if t_train else None,
+            "batched_iterations": result.steps, "gradient_steps": result.updates,
+            "workers": workers,
+            "loadavg_after": _machine()["loadavg_1_5_15"],
+        }
+        log.info("default run: %.1f s (training %.1f s, %d member-steps, %.0f member-steps/s)",
+                 default_wall, t_train, member_steps, member_steps / max(t_train, 1e-9))
+
+        summary["closed_loop"] = None
+        # Only masked members are calibrated and rolled out: a run of dqn alone has none.
+        if cfg.closed_loop and any(m.variant != "dqn" for m in result.members):
+            t0 = time.perf_counter()
+            shield_rows = closed_loop_final(result, cfg, train_cfg, out / "members", command,
+                                            system)
+            files.append(_write_csv(out / "closed_loop.csv", shield_rows))
+            summary["closed_loop"] = summarise_closed_loop(shield_rows, cfg)
+            summary["closed_loop"]["wall_s"] = time.perf_counter() - t0
+        summary["deployed"] = None
+        if cfg.deployed and system is None:
+            summary["deployed"] = deployed_shield(cfg, train_cfg, summary)
+
+        if cfg.threshold_sweep and cfg.sweep_thresholds and cfg.sweep_seeds > 0 and gt is not None:
+            summary["sweep"], sweep_fig = _threshold_sweep(cfg, train_cfg, gt, result, out)
+            if sweep_fig is not None:
+                figures["threshold_sweep"] = sweep_fig
+        else:
+            summary["sweep"] = None
+
+        files += list(figures.values())
+        # What was drawn, so that --render-only links these and no other file of the folder.
+        summary["figures"] = {k: f"figures/{p.name}" for k, p in figures.items()}
+        # Render from the JSON form, so that a later --render-only gives the same report.
+        summary = _jsonable(summary)
+        # Whole or not at all (`write_whole`): an interrupt leaves no empty summary that a
+        # --render-only or a later run's refusal would take for a run.
+        write_whole(out / "summary.json", json.dumps(summary, indent=2).encode())
+        files.append(out / "summary.json")
+        report = render_report(summary, summary["figures"])
+        write_whole(out / "report.md", report.encode())
+        files.append(out / "report.md")
+        for stem, key in FIGURE_KEYS.items():  # an earlier run's figures this one did not draw
+            if key not in summary["figures"]:
+                (out / "figures" / f"{stem}.png").unlink(missing_ok=True)
+        if cfg.docs is not None:
+            files += write_docs(cfg.docs, summary, figures)
+        return ExperimentResult(cfg, train_cfg, summary, out, files)
+    except KeyboardInterrupt as e:  # Ctrl-C, and SIGTERM as the CLI raises it (Terminated)
+        written = sum(member_path(out / "members", m).is_file() for m in result.members)
+        kept = save_stopped_members(result, out / "members",
+                                    command or "safety-estimator experiment",
+                                    keep_written=True)
+        return StoppedExperiment(cfg, signal.SIGTERM if isinstance(e, Terminated)
+                                 else signal.SIGINT, kept, len(kept), len(members),
+                                 calibrated=written)
 
 
 def _system_definitions(train_cfg: TrainConfig, system: System | None,

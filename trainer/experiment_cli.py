@@ -258,17 +258,27 @@ def _stopped(res: StoppedExperiment) -> int:
     out, n = res.config.out, len(res.kept)
     partway = n - res.finished
     lost = res.members - n
-    print(f"{signal_name(res.signal)}: the experiment stopped in its training. {n} of its "
-          f"{res.members} member trainings are saved uncalibrated (every action blocked) "
-          f"in {out / 'members'}/: {res.finished} had finished, {partway} stopped partway "
-          f"(-stopped.safetensors; their records count the episodes they finished)"
-          + (f"; {lost} were lost with a worker that ended without a result" if lost else "")
-          + ".", file=sys.stderr)
+    if res.calibrated is None:
+        print(f"{signal_name(res.signal)}: the experiment stopped in its training. {n} of "
+              f"its {res.members} member trainings are saved uncalibrated (every action "
+              f"blocked) in {out / 'members'}/: {res.finished} had finished, {partway} "
+              f"stopped partway (-stopped.safetensors; their records count the episodes "
+              f"they finished)"
+              + (f"; {lost} were lost with a worker that ended without a result" if lost
+                 else "") + ".", file=sys.stderr)
+    else:
+        print(f"{signal_name(res.signal)}: the experiment stopped after its training, which "
+              f"had finished. Its {n} member trainings are in {out / 'members'}/: "
+              f"{res.calibrated} as the closed loop had calibrated them, {n - res.calibrated}"
+              f" saved uncalibrated (every action blocked).", file=sys.stderr)
     if res.kept:  # the last: a masked member where there is one (dqn's come first)
         print(f"`{calibrate_command(res.kept[-1], res.config.system)}` judges one of them.",
               file=sys.stderr)
-    print(f"No statistics, tables or report are written: they compare every member over all "
-          f"its episodes. A stopped experiment does not resume: its command trains it again "
+    print(("No statistics, tables or report are written: they compare every member over "
+           "all its episodes." if res.calibrated is None else
+           "No summary or report is written (the CSV tables written before the signal are "
+           "whole).")
+          + f" A stopped experiment does not resume: its command trains it again "
           f"from the start, given another --out ({out} now holds these members) or once "
           f"{out} is removed.", file=sys.stderr)
     return exit_status(res.signal)
