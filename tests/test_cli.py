@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import logging
+import signal
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -15,6 +16,8 @@ import service.main
 from service import cli
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from trainer.system import SystemSpec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -1021,7 +1024,7 @@ def test_a_signal_during_training_stops_it_where_it_is_and_keeps_what_it_learned
     import os
     import signal
     import threading
-    from collections.abc import Callable, Iterator
+    from collections.abc import Iterator
 
     import trainer.cli as tcli
     from trainer.checkpoint import load_checkpoint
@@ -1065,7 +1068,7 @@ def test_a_stopped_trainings_advice_is_a_calibrate_command_that_parses(
     import shlex
     import signal
     import threading
-    from collections.abc import Callable, Iterator
+    from collections.abc import Iterator
 
     import trainer.cli as tcli
 
@@ -1149,7 +1152,6 @@ def test_a_stopped_trainings_record_counts_every_step_its_network_learned_from(
     import os
     import signal
     import threading
-    from collections.abc import Callable
 
     import trainer.cli as tcli
     from trainer.checkpoint import load_checkpoint
@@ -1197,54 +1199,74 @@ EXPERIMENT_TO_STOP = ["experiment", "--quick", "--system", "tank", "--seeds", "1
 """An experiment that would train for hours: stopped a few episodes in."""
 
 
-def test_ctrl_c_in_the_experiments_training_stops_its_workers_and_keeps_their_trainings(
-        tmp_path: Path) -> None:
-    # Ctrl-C (the terminal's SIGINT reaches the command and its worker processes alike)
-    # lost every training of an experiment: hours of work for one key. Now the first one
-    # stops the workers between two steps and keeps each member as `train` keeps a
-    # stopped training, uncalibrated; no report claims a finished comparison.
+def _signalled_experiment(tmp_path: Path, signum: int,
+                          ready: Callable[[int, Path], bool]) -> tuple[str, Path, int]:
+    """`EXPERIMENT_TO_STOP` with 2 workers in a subprocess of its own process group (as a
+    terminal's foreground job, or a batch system's job), `signum` sent to the whole group
+    once `ready(its pid, its TMPDIR)`; returns its stderr, its --out and its exit status,
+    having checked that no process of the group and no worker folder is left."""
     import os
-    import signal
     import subprocess
     import sys
     import time
-
-    from trainer.checkpoint import load_checkpoint
-    from trainer.limits import BLOCK_EVERY_ACTION
 
     tmp, out = tmp_path / "tmp", tmp_path / "exp"
     tmp.mkdir()
     proc = subprocess.Popen(
         [sys.executable, "-m", "trainer.cli", *EXPERIMENT_TO_STOP, "--workers", "2",
          "--out", str(out)], cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmp)),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        start_new_session=True)  # its own process group, as a terminal's foreground job
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 300  # a guard against a hang, not a timing assert
-        while proc.poll() is None and time.monotonic() < deadline:
-            done = _progress_of_workers(tmp)
-            if len(done) == 2 and min(done) >= 2:  # each worker two episodes in
-                break
-            time.sleep(0.05)
+        while proc.poll() is None and time.monotonic() < deadline and not ready(proc.pid, tmp):
+            time.sleep(0.005)
         assert proc.poll() is None, proc.communicate()
-        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C sends: to the whole group
-        stdout, stderr = proc.communicate(timeout=300)
+        os.killpg(proc.pid, signum)
+        _, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr, stderr
     with pytest.raises(ProcessLookupError):  # no worker goes on training for nobody
         os.killpg(proc.pid, 0)
     assert list(tmp.iterdir()) == []  # and their folders went with them
+    return stderr, out, proc.returncode
+
+
+def _kept_uncalibrated(out: Path) -> list[str]:
+    """The member files a stopped experiment kept, each checked to block every action
+    with no calibration record, as its variant."""
+    from trainer.checkpoint import load_checkpoint
+    from trainer.limits import BLOCK_EVERY_ACTION
+
     kept = sorted(p.name for p in (out / "members").iterdir())
-    assert kept == ["double-seed0-stopped.safetensors", "dqn-seed0-stopped.safetensors"]
     for name in kept:
         ck = load_checkpoint(out / "members" / name)
         assert ck.served_threshold == BLOCK_EVERY_ACTION and ck.meta.calibration is None
-        assert 2 <= ck.meta.provenance.episodes < 5000
+        assert ck.meta.provenance.episodes < 5000
         assert ck.meta.provenance.variant == name.split("-")[0]
+    return kept
+
+
+def test_ctrl_c_in_the_experiments_training_stops_its_workers_and_keeps_their_trainings(
+        tmp_path: Path) -> None:
+    # Ctrl-C (the terminal's SIGINT reaches the command and its worker processes alike)
+    # lost every training of an experiment: hours of work for one key. Now the first one
+    # stops the workers between two steps and keeps each member as `train` keeps a
+    # stopped training, uncalibrated; no report claims a finished comparison.
+    from trainer.checkpoint import load_checkpoint
+
+    def two_episodes_in(pid: int, tmp: Path) -> bool:
+        done = _progress_of_workers(tmp)
+        return len(done) == 2 and min(done) >= 2
+
+    stderr, out, rc = _signalled_experiment(tmp_path, signal.SIGINT, two_episodes_in)
+    assert rc == 130, stderr
+    kept = _kept_uncalibrated(out)
+    assert kept == ["double-seed0-stopped.safetensors", "dqn-seed0-stopped.safetensors"]
+    assert all(load_checkpoint(out / "members" / n).meta.provenance.episodes >= 2
+               for n in kept)
     # No statistics, tables or report of a comparison that did not run to its end.
     assert not [p.name for p in out.iterdir() if p.is_file()]
     assert f"{out / 'members'}" in stderr and "stopped" in stderr, stderr
@@ -1263,7 +1285,7 @@ def test_sigterm_in_the_experiments_training_keeps_it_and_a_second_stops_at_once
     import signal
     import subprocess
     import threading
-    from collections.abc import Callable, Iterator
+    from collections.abc import Iterator
 
     import trainer.experiment as experiment
     import trainer.parallel as parallel
@@ -1333,42 +1355,11 @@ def test_sigterm_to_the_whole_job_while_its_workers_start_keeps_every_member(
     # with every worker there, the run lost all its members and ended in a traceback and
     # exit 1, not 143. A worker now ignores such an early one: its parent, which had it
     # too, asks it to stop once it can stop between two steps.
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    from trainer.checkpoint import load_checkpoint
-    from trainer.limits import BLOCK_EVERY_ACTION
-
-    tmp, out = tmp_path / "tmp", tmp_path / "exp"
-    tmp.mkdir()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "trainer.cli", *EXPERIMENT_TO_STOP, "--workers", "2",
-         "--out", str(out)], cwd=ROOT, env=dict(os.environ, TMPDIR=str(tmp)),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 300  # a guard against a hang, not a timing assert
-        while proc.poll() is None and time.monotonic() < deadline:
-            if len(_workers_past_their_first_line(proc.pid)) == 2:  # importing torch now
-                break
-            time.sleep(0.005)
-        assert proc.poll() is None, proc.communicate()
+    def importing_torch(pid: int, tmp: Path) -> bool:
         # Seconds before either is READY; were one READY already, what follows holds too.
-        os.killpg(proc.pid, signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 143, stderr
-    assert "Traceback" not in stderr, stderr
-    with pytest.raises(ProcessLookupError):  # no worker left behind
-        os.killpg(proc.pid, 0)
-    assert list(tmp.iterdir()) == []
-    kept = sorted(p.name for p in (out / "members").iterdir())
-    assert kept == ["double-seed0-stopped.safetensors", "dqn-seed0-stopped.safetensors"]
-    for name in kept:
-        ck = load_checkpoint(out / "members" / name)
-        assert ck.served_threshold == BLOCK_EVERY_ACTION and ck.meta.calibration is None
+        return len(_workers_past_their_first_line(pid)) == 2
+
+    stderr, out, rc = _signalled_experiment(tmp_path, signal.SIGTERM, importing_torch)
+    assert rc == 143, stderr
+    assert _kept_uncalibrated(out) == ["double-seed0-stopped.safetensors",
+                                       "dqn-seed0-stopped.safetensors"]
