@@ -26,7 +26,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from service.transition_log import Committed, LogReader, TransitionLog
+from service.log_reader import LogReader
+from service.transition_log import Committed, TransitionLog
 from service.validation import TransitionBatch
 from trainer.checkpoint import Checkpoint
 from trainer.online import OnlineEstimator

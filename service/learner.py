@@ -41,9 +41,11 @@ from typing import Any
 import numpy as np
 
 from service.feed import Feed
+from service.log_reader import LogReader
+from service.log_schema import FORGOTTEN
 from service.model_store import ModelStore, Snapshot
 from service.settings import Settings
-from service.transition_log import FORGOTTEN, Committed, LogReader, TransitionLog
+from service.transition_log import Committed, TransitionLog
 from trainer.checkpoint import CalibrationRecord, Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION

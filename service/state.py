@@ -24,11 +24,13 @@ from fastapi import HTTPException
 from service.checkpoint_files import read_bounded
 from service.coalesce import MaskCoalescer
 from service.learner import LearnedFromForgotten, Learner
+from service.log_errors import LogError
+from service.log_schema import Layout
 from service.model_store import ModelStore, Snapshot
 from service.permissions import access_problem
 from service.security import Auth
 from service.settings import ENV_PREFIX, Settings
-from service.transition_log import Layout, LogError, TransitionLog
+from service.transition_log import TransitionLog
 from service.validation import Validator
 from trainer.checkpoint import (
     Checkpoint,

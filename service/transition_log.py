@@ -2,7 +2,7 @@
 
 One writer thread owns the write connection. Requests hand it validated
 batches and wait for a future; the writer takes every batch that is waiting
-(group commit), inserts them with `executemany` in one transaction, commits,
+(group commit), inserts them with multi-row INSERTs in one transaction, commits,
 and only then resolves the futures, so an acknowledgement always means "on
 disk". A crash (even `kill -9`) before the commit loses only unacknowledged
 batches: SQLite rolls an unfinished transaction back on the next open.
@@ -24,11 +24,9 @@ its content in the same transaction as its rows; the same id again returns
 the first acknowledgement (`duplicate: true`) and stores nothing, the same id
 with other content is refused (`BatchConflict`).
 
-States are stored as little-endian float64 blobs of length n_state (exactly
-the JSON numbers that were sent); locations and actions as indices of the
-system layout, which is recorded in the `meta` table: a data dir belongs to
-one system, and a checkpoint of another layout is refused rather than
-misreading old rows.
+Beside it: the file's tables and SQL (`service.log_schema`), reading rows back
+(`service.log_reader`), the data dir's lock (`service.data_dir_lock`) and the
+log's errors (`service.log_errors`).
 """
 
 from __future__ import annotations
@@ -36,19 +34,15 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import errno
-import functools
-import json
 import logging
 import os
 import queue
-import socket
 import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
 from typing import Any
@@ -56,30 +50,44 @@ from typing import Any
 import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
-from service import ENV_PREFIX
+from service.data_dir_lock import LOCK_NAME, DataDirLock
+from service.log_errors import (
+    BatchConflict,
+    LogError,
+    damaged,
+    damaged_remedy,
+    integrity_problem,
+    out_of_space,
+    said,
+)
+from service.log_identity import IDENTITY_NAME, LogIdentity
+from service.log_reader import LogReader
+from service.log_schema import (
+    ADDED_COLUMNS,
+    DB_NAME,
+    FORGOTTEN,
+    INSERT_COLUMNS,
+    MAX_ROWS_PER_INSERT,
+    NEXT_FORGET,
+    OLD_VERSIONS,
+    QUARANTINED,
+    RECORD_QUARANTINE,
+    SCHEMA,
+    SCHEMA_VERSION,
+    Layout,
+    chunk_sizes,
+    connect,
+    connect_existing,
+    insert_sql,
+    layout_from_json,
+)
 from service.permissions import access_problem
 from service.schemas import MAX_BATCH_ID_LENGTH, TransitionAck
 from service.validation import TransitionBatch
-from trainer.system import SystemSpec
-from trainer.transitions import COLUMNS, KEYS, Transitions
-
-try:  # POSIX advisory locks; elsewhere the lock file is only informative
-    import fcntl
-except ImportError:  # pragma: no cover
-    fcntl = None  # type: ignore[assignment]
+from trainer.transitions import COLUMNS
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 3
-"""2: quarantine records say for which models they hold (`scope`). 3: the records of an
-operator's forget carry its number (`forget`: 1, 2, ... in order), so a checkpoint that
-learned from rows forgotten after it was written is known (`LogReader.forgotten_since`).
-An older log is migrated on open (its records hold for every model, as they did, and
-none is a forget's)."""
-OLD_VERSIONS = (1, 2)
-_ADDED_COLUMNS = (("scope", "TEXT"), ("forget", "INTEGER"))
-"""The quarantine columns that versions after 1 added, in order."""
-DB_NAME = "transitions.sqlite3"
 CHECK_FAILURES = 3
 """Integrity checks in a row that cannot read the file before the log counts as broken."""
 IDLE_CHECK_S = 1.0
@@ -89,221 +97,8 @@ PROBE_ROW_BYTES = 1 << 20
 PROBE_EVERY_S = 0.25
 """How often, while writes fail, the writer probes whether they work again (readiness
 probes at each call too)."""
-LOCK_NAME = "service.lock"
 GROUP_MAX_ROWS = 50_000
 """Most rows in one group commit (bounds one transaction's size and latency)."""
-
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (
-    key TEXT PRIMARY KEY,
-    value TEXT NOT NULL
-);
-CREATE TABLE IF NOT EXISTS transitions (
-    seq INTEGER PRIMARY KEY AUTOINCREMENT,
-    batch_id TEXT,
-{record}    received_at REAL NOT NULL
-);
-CREATE TABLE IF NOT EXISTS quarantine (
-    seq INTEGER PRIMARY KEY,
-    reason TEXT NOT NULL,
-    quarantined_at REAL NOT NULL,
-    scope TEXT,
-    forget INTEGER
-);
-CREATE TABLE IF NOT EXISTS batches (
-    batch_id TEXT PRIMARY KEY,
-    first_seq INTEGER NOT NULL,
-    last_seq INTEGER NOT NULL,
-    count INTEGER NOT NULL,
-    digest TEXT NOT NULL,
-    received_at REAL NOT NULL
-);
-""".replace("{record}", "".join(
-    f"    {c.key} {'BLOB' if c.is_state else 'INTEGER'} NOT NULL,\n" for c in COLUMNS))
-"""The log's tables; a transition's columns are the record's (trainer.transitions), a state
-stored as its float64 bytes."""
-
-INSERT_COLUMNS = ("seq", "batch_id", *KEYS, "received_at")
-MAX_ROWS_PER_INSERT = 1000
-"""Rows per multi-row INSERT (also capped by SQLite's limit on bound parameters)."""
-
-
-def _chunk_sizes(n: int, most: int) -> list[int]:
-    """Full statements of `most` rows, the rest in powers of two.
-
-    Each size is its own SQL text, compiled once and cached: the powers of two
-    keep that to a dozen statements whatever the batch sizes are.
-    """
-    sizes = [most] * (n // most)
-    rest = n % most
-    bit = 1 << max(0, rest.bit_length() - 1)
-    while rest:
-        if rest >= bit:
-            sizes.append(bit)
-            rest -= bit
-        bit >>= 1
-    return sizes
-
-
-@functools.lru_cache(maxsize=64)
-def _insert_sql(n_rows: int) -> str:
-    one = "(" + ", ".join("?" * len(INSERT_COLUMNS)) + ")"
-    return (f"INSERT INTO transitions ({', '.join(INSERT_COLUMNS)}) VALUES "
-            + ", ".join([one] * n_rows))
-SELECTED = ", ".join(("seq", *KEYS))
-"""What a read selects: the sequence number, then the record's columns in order."""
-_QUARANTINED = "SELECT count(*) FROM quarantine"
-"""Rows in the quarantine table, whatever scope each record holds for."""
-_RECORD_QUARANTINE = (
-    "INSERT INTO quarantine (seq, reason, quarantined_at, scope, forget) {rows} "
-    "ON CONFLICT(seq) DO UPDATE SET reason = excluded.reason, "
-    "quarantined_at = excluded.quarantined_at, scope = excluded.scope, "
-    "forget = excluded.forget WHERE quarantine.scope IS NOT NULL")
-"""The one way a quarantine record is written, `{rows}` giving (seq, reason, time, scope,
-forget): a row another scope had refused takes the new record, but a record for every model
-(scope NULL: forgotten by the operator, or a version-1 log's) is never narrowed to one, nor
-renumbered (the first forget of a row is the one a checkpoint missed or not)."""
-_NEXT_FORGET = "(SELECT coalesce(max(forget), 0) + 1 FROM quarantine)"
-"""The number of the forget being recorded (a subquery of no row of its own: evaluated once
-per statement)."""
-FORGOTTEN = "forgotten by the operator: "
-"""How the reason of a forget's records begins (`TransitionLog.forget`)."""
-
-
-def _clean(scopes: Sequence[str]) -> str:
-    """The condition of the rows a learner may train on: every row but those quarantined
-    for every model (scope NULL: a version-1 log's records) or for one of `scopes` (its
-    domain's fingerprint, its network's scope), each a parameter. Rows another domain or
-    network refused are read again (and screened by this one)."""
-    marks = ", ".join("?" * len(scopes))
-    held = f"scope IS NULL OR scope IN ({marks})" if scopes else "scope IS NULL"
-    return f"seq NOT IN (SELECT seq FROM quarantine WHERE {held})"
-
-
-class LogError(RuntimeError):
-    """The log cannot be opened or written; the message says why."""
-
-    def __init__(self, message: str, no_space: bool = False) -> None:
-        super().__init__(message)
-        self.no_space = no_space
-        """The device is full (ENOSPC, SQLITE_FULL): a 507, not a 503."""
-
-
-def _no_space(e: BaseException) -> bool:
-    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return True
-    return getattr(e, "sqlite_errorcode", None) == SQLITE_FULL or "disk is full" in str(e)
-
-
-SQLITE_FULL = 13
-_DAMAGED = (11, 26)
-"""SQLite's result codes for a damaged file: SQLITE_CORRUPT, SQLITE_NOTADB."""
-
-
-class IdentityUnwritten(OSError):
-    """The log's identity record could not be written (`strerror` says so, without a
-    path); the rows of the commit before it stand."""
-
-
-def _said(e: BaseException) -> str:
-    """An error as the API may say it: no absolute path (an OSError names its file)."""
-    if isinstance(e, IdentityUnwritten):
-        return str(e.strerror)
-    if isinstance(e, OSError) and e.strerror:
-        where = f" ({Path(os.fsdecode(e.filename)).name})" if e.filename else ""
-        return f"{type(e).__name__}: {e.strerror}{where}"
-    return f"{type(e).__name__}: {e}"
-
-
-def _damaged(e: BaseException) -> bool:
-    # An extended code (SQLITE_CORRUPT_INDEX is 779) carries its primary one in its low byte.
-    code = getattr(e, "sqlite_errorcode", None)
-    return isinstance(code, int) and code & 0xFF in _DAMAGED
-
-
-def integrity_problem(conn: sqlite3.Connection) -> str | None:
-    """What SQLite's `quick_check` finds wrong with the log's file (its first finding), or
-    None: every page and record is well formed. It reads the whole file (its cost grows
-    with the log); it does not see a flipped bit inside a stored value."""
-    try:
-        found = conn.execute("PRAGMA quick_check(1)").fetchone()
-    except sqlite3.DatabaseError as e:
-        if _damaged(e):
-            return str(e)
-        raise
-    if found is not None and found[0] == "ok":
-        return None
-    # Its report is several lines ("*** in database main ***", "Page 95: ..."): one here.
-    said = " ".join(str(None if found is None else found[0]).split())
-    return said.removeprefix("*** in database main *** ")
-
-
-def _damaged_remedy(path: Path) -> str:
-    return (f"restore the data dir from a backup, or move {path.name} and its -wal aside "
-            f"and start again (the service then asks you to accept the loss with "
-            f"{ENV_PREFIX}ACCEPT_LOST_LOG)")
-
-
-SEQ_RESERVATION = 100_000
-"""Sequence numbers reserved ahead by one durable write of the identity record."""
-IDENTITY_NAME = "log-identity.json"
-"""The log's identity record beside the SQLite file (see `TransitionLog.open`)."""
-
-
-class BatchConflict(Exception):
-    """A batch id that was already used for different transitions."""
-
-
-@dataclass(frozen=True)
-class Layout:
-    """What the rows of the log mean: state dimensions, actions, locations and the
-    monitor's output G at each location (which rows are the trusted -1 signals)."""
-
-    system: str
-    state_names: tuple[str, ...]
-    actions: tuple[str, ...]
-    locations: tuple[str, ...]
-    outputs: tuple[int, ...] | None = None
-    """G(l) per location; None in a log from before the outputs were recorded."""
-
-    @classmethod
-    def of(cls, spec: SystemSpec) -> Layout:
-        return cls(spec.name, tuple(spec.state_names), tuple(spec.actions),
-                   tuple(spec.monitor.locations),
-                   tuple(int(g) for g in spec.monitor.output_array))
-
-    def to_json(self) -> str:
-        doc: dict[str, Any] = {"system": self.system, "state_names": list(self.state_names),
-                               "actions": list(self.actions), "locations": list(self.locations)}
-        if self.outputs is not None:
-            doc["outputs"] = list(self.outputs)
-        return json.dumps(doc, sort_keys=True)
-
-    def compatible(self, other: Layout) -> bool:
-        # The system's name may change (a renamed spec); the meaning of the rows may not:
-        # a location whose G changed would turn the log's unsafe transitions into safe
-        # ones (or the reverse) for the learner that replays them.
-        same_outputs = None in (self.outputs, other.outputs) or self.outputs == other.outputs
-        return same_outputs and (self.state_names, self.actions, self.locations) == (
-            other.state_names, other.actions, other.locations)
-
-    def describe(self) -> str:
-        places = list(self.locations) if self.outputs is None else [
-            f"{name} (G {g:+d})" for name, g in zip(self.locations, self.outputs, strict=True)]
-        return (f"{self.system!r} (state {list(self.state_names)}, actions {list(self.actions)}, "
-                f"locations {places})")
-
-
-@dataclass(frozen=True)
-class Rows(Transitions):
-    """Transitions read back from the log, oldest first, with their sequence numbers."""
-
-    seqs: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    """(n,) int64."""
-
-    @property
-    def last_seq(self) -> int:
-        return int(self.seqs[-1]) if len(self) else 0
 
 
 @dataclass(frozen=True)
@@ -342,21 +137,6 @@ class _Chore:
     """A write probe: its failure is the one already said, not logged again."""
 
 
-LOST_FILE = "is another log (a missing, emptied or replaced file)"
-
-
-def _lost_log(record: dict[str, Any], what: str) -> LogError:
-    """The refusal of a log that lost acknowledged rows its record (`IDENTITY_NAME`) names:
-    the log in the data dir `what`."""
-    lost_id = str(record.get("log_id"))
-    return LogError(
-        f"the transition log in the data dir {what}, but its record ({IDENTITY_NAME}) says log "
-        f"{lost_id} had acknowledged rows up to sequence number {record['last_seq']}: "
-        f"acknowledged transitions are missing. Restore the log file, or start with "
-        f"{ENV_PREFIX}ACCEPT_LOST_LOG={lost_id} to accept the loss (sequence numbers "
-        "continue above the lost ones)")
-
-
 def _size(b: TransitionBatch) -> int:
     """The bytes a batch's rows carry into the log (`_bytes`)."""
     id_bytes = 0 if b.batch_id is None else len(b.batch_id.encode())
@@ -384,34 +164,6 @@ def _running_future() -> concurrent.futures.Future[Any]:
     return fut
 
 
-def _connect(path: Path) -> sqlite3.Connection:
-    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
-    conn.execute("PRAGMA busy_timeout = 30000")
-    return conn
-
-
-def _connect_existing(path: Path) -> sqlite3.Connection:
-    """A reader's connection through the file's name that never makes a file there (one
-    that is gone stays gone, for `_check_files` to see)."""
-    conn = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True,
-                           isolation_level=None, check_same_thread=False, timeout=30.0)
-    conn.execute("PRAGMA busy_timeout = 30000")
-    return conn
-
-
-def _open_lock_file(path: Path) -> tuple[int, bool]:
-    """The lock file's descriptor, and whether this call made the file."""
-    while True:
-        try:
-            return os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644), True
-        except FileExistsError:
-            pass
-        try:
-            return os.open(path, os.O_RDWR), False
-        except FileNotFoundError:  # deleted between the two opens: try again
-            continue
-
-
 class TransitionLog:
     """The log of one data dir: open() it, append() batches, read with reader()."""
 
@@ -434,6 +186,8 @@ class TransitionLog:
         """Integrity checks completed since the log opened."""
         self.directory = Path(directory)
         self.path = self.directory / DB_NAME
+        self._dir_lock = DataDirLock(self.directory)
+        self.identity = LogIdentity(self.directory)
         self.layout = layout
         self.synchronous = synchronous
         self.last_seq = 0
@@ -446,7 +200,6 @@ class TransitionLog:
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._conn: sqlite3.Connection | None = None
-        self._lock_fds: list[int] = []
         self._listeners: list[Callable[[list[Committed]], None]] = []
         self._rows_per_statement = 1
         self._closed = True
@@ -462,13 +215,11 @@ class TransitionLog:
         """Rows in the quarantine table."""
         self.accept_lost: str | None = None
         """The lost log's id that the operator accepts losing (setting ACCEPT_LOST_LOG)."""
-        self._reserved = 0
-        self._lost: list[dict[str, Any]] = []
         self.broken: str | None = None
         """Why the log's files can no longer hold what it acknowledges (deleted, replaced
         or truncated while open, `_check_files`; damaged in place, `_check_integrity` and
         the writer's errors): every write is refused from then on, and only a restart
-        mends it (which `_check_identity` and the open's integrity check judge)."""
+        mends it (which `LogIdentity.check` and the open's integrity check judge)."""
         self._files: dict[Path, tuple[int, int, int]] = {}
         """The SQLite file and its WAL as opened: (device, inode, largest size seen)."""
 
@@ -477,15 +228,16 @@ class TransitionLog:
         """Take the data dir, create or check the schema, start the writer thread."""
         self.directory.mkdir(parents=True, exist_ok=True)
         self._refuse_files_it_cannot_write()  # SQLite would open them read-only
-        self._take_lock()
+        self._dir_lock.take()
         conn: sqlite3.Connection | None = None
         try:
-            self._refuse_a_lost_file()  # before SQLite makes one: the data dir stays as found
-            conn = _connect(self.path)
+            # Before SQLite makes one: the data dir stays as found.
+            self.identity.refuse_a_lost_file(self.path, self.accept_lost)
+            conn = connect(self.path)
             # Before anything is written into it: a damaged file is left as it was found.
             if (problem := integrity_problem(conn)) is not None:
                 raise LogError(f"{self.path}: the transition log is damaged (SQLite's "
-                               f"quick_check: {problem}): {_damaged_remedy(self.path)}")
+                               f"quick_check: {problem}): {damaged_remedy(self.path)}")
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if str(mode).lower() != "wal":
                 raise LogError(f"{self.path}: SQLite refused WAL mode (got {mode!r})")
@@ -499,15 +251,16 @@ class TransitionLog:
                 "SELECT seq FROM sqlite_sequence WHERE name = 'transitions'").fetchone()
             self.last_seq = max(int(row[0]), int(used[0]) if used else 0)
             self.count = int(row[1])
-            self.quarantined = int(conn.execute(_QUARANTINED).fetchone()[0])
-            self._check_identity(conn)
+            self.quarantined = int(conn.execute(QUARANTINED).fetchone()[0])
+            self.last_seq = self.identity.check(conn, self.log_id, self.last_seq, self.count,
+                                                self.accept_lost)
         except BaseException as e:
             if conn is not None:
                 conn.close()  # a refused log leaves no open WAL behind
-            self._release_lock()
+            self._dir_lock.release()
             if isinstance(e, sqlite3.DatabaseError):
                 raise LogError(f"{self.path}: cannot open the transition log ({e})" + (
-                    f": {_damaged_remedy(self.path)}" if _damaged(e) else "")) from e
+                    f": {damaged_remedy(self.path)}" if damaged(e) else "")) from e
             raise
         self._conn = conn
         self._files = {}
@@ -545,7 +298,7 @@ class TransitionLog:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
-        self._release_lock()
+        self._dir_lock.release()
 
     @property
     def healthy(self) -> bool:
@@ -560,167 +313,9 @@ class TransitionLog:
         """
         self._listeners.append(callback)
 
-    def _take_lock(self) -> None:
-        """Hold the data dir: an flock on `LOCK_NAME`, which says who holds it, and one on
-        the directory itself. The file's alone would not do: an operator who deletes a
-        "stale" lock file would let a second process in beside the first. (A file system
-        that cannot lock a directory, as some network ones, keeps the file's, and says so.)
-        """
-        if fcntl is None:  # pragma: no cover
-            return
-        path = self.directory / LOCK_NAME
-        fd, created = _open_lock_file(path)
-        fds = [fd]
-        try:
-            try:
-                self._lock(fds[0], lambda: os.pread(fds[0], 320, 0).decode(errors="replace"))
-            except OSError as e:
-                raise LogError(f"{self.directory}: cannot lock {LOCK_NAME} ({e}): the data "
-                               "dir must be on a file system that takes locks") from None
-            fds.append(os.open(self.directory, os.O_RDONLY))
-            try:
-                self._lock(fds[1], lambda: (self.directory / LOCK_NAME).read_text(
-                    errors="replace"))
-            except OSError as e:  # not "in use": this file system does not lock it
-                os.close(fds.pop())
-                log.warning("the data dir %s cannot be locked itself (%s): only %s guards it, "
-                            "so do not delete that file while the service runs",
-                            self.directory, e, LOCK_NAME)
-            os.ftruncate(fds[0], 0)
-            # The host too: a process of another container (another PID namespace, the
-            # same volume) has a pid that means nothing here, often 1; its host name is
-            # the container's.
-            os.pwrite(fds[0], f"{os.getpid()} on {socket.gethostname()[:255]}\n".encode(), 0)
-        except BaseException:
-            if created:  # refused: leave no empty lock file behind to mislead the next reader
-                path.unlink(missing_ok=True)
-            for fd in fds:
-                os.close(fd)
-            raise
-        self._lock_fds = fds
-
-    def _lock(self, fd: int, holder: Callable[[], str]) -> None:
-        """flock `fd`; LogError naming the holder where another process has it, OSError
-        where the file system cannot lock it."""
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as e:
-            if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
-                raise
-            try:
-                who = holder().strip()
-            except OSError:
-                who = ""
-            pid = f"pid {who}" if who else (
-                f"pid unknown: the {LOCK_NAME} that names it was deleted, or it is starting "
-                f"and has not written it yet; `fuser -v {self.directory}` finds it")
-            raise LogError(
-                f"{self.directory}: the data dir is in use by another service process "
-                f"({pid}); give each process its own data dir (an upgrade in place: stop "
-                f"the old process first, or wait for it to have stopped)"
-            ) from None
-
-    def _release_lock(self) -> None:
-        for fd in self._lock_fds:
-            os.close(fd)  # closing the descriptor drops the flock
-        self._lock_fds = []
-
-    # -- the log's identity, recorded outside the SQLite file
-    @property
-    def identity_path(self) -> Path:
-        return self.directory / IDENTITY_NAME
-
-    def _read_identity(self) -> dict[str, Any] | None:
-        try:
-            doc = json.loads(self.identity_path.read_text())
-        except FileNotFoundError:
-            return None
-        except (OSError, ValueError) as e:
-            raise LogError(f"{IDENTITY_NAME} in the data dir is unreadable ({e}); it records "
-                           "which log this data dir holds: restore it or move the data dir "
-                           "aside") from None
-        def integer(value: Any) -> bool:
-            return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-        if not (isinstance(doc, dict) and integer(doc.get("last_seq"))
-                and integer(doc.get("reserved_seq", 0))
-                and isinstance(doc.get("log_id", ""), str)
-                and isinstance(doc.get("lost", []), list)
-                and all(isinstance(x, dict) for x in doc.get("lost", []))):
-            raise LogError(f"{IDENTITY_NAME} in the data dir is not a log identity record "
-                           "(last_seq and reserved_seq whole numbers, log_id a string, lost "
-                           "a list of records): restore it or move the data dir aside")
-        return doc
-
-    def _write_identity(self, durable: bool, reserved: int | None = None) -> None:
-        """Atomically replace the record; fsync only when a new reservation (`reserved`,
-        default the current one) is made."""
-        doc = {"log_id": self.log_id, "last_seq": self.last_seq,
-               "reserved_seq": self._reserved if reserved is None else reserved,
-               "lost": self._lost}
-        tmp = self.identity_path.with_suffix(".tmp")
-        with open(tmp, "w") as f:
-            json.dump(doc, f)
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, self.identity_path)
-
     def _note_commit(self) -> None:
-        # Sequence numbers are reserved ahead in durable steps, so that a log started after
-        # a loss continues above every number ever acknowledged, even one whose record
-        # update was not yet on disk; the plain last_seq is rewritten on every commit.
-        # A reservation counts once it is on disk: one whose write failed is made again at
-        # the next commit (durably), not taken as made.
-        try:
-            if self.last_seq >= self._reserved:
-                reserved = self.last_seq + SEQ_RESERVATION
-                self._write_identity(True, reserved)
-                self._reserved = reserved
-            else:
-                self._write_identity(False)
-        except OSError as e:
-            raise IdentityUnwritten(e.errno, f"the log's identity record {IDENTITY_NAME} "
-                                             f"cannot be written ({_said(e)}); the rows "
-                                             "committed before stand") from e
+        self.identity.note_commit(self.log_id, self.last_seq)
         self._identity_error = None
-
-    def _check_identity(self, conn: sqlite3.Connection) -> None:
-        """Refuse a log that lost rows its record says were acknowledged.
-
-        The record (`log-identity.json`) holds the log's id and its last
-        acknowledged sequence number. A missing, emptied or replaced SQLite file
-        would otherwise start as an empty log and hand out sequence number 1
-        again. Starting anyway takes ACCEPT_LOST_LOG set to the lost log's id; the
-        new log then continues above every number the lost one reserved.
-        """
-        record = self._read_identity()
-        self._lost = list(record.get("lost", [])) if record else []
-        self._reserved = int(record.get("reserved_seq", 0)) if record else 0
-        if record is None or (record["last_seq"] == 0 and record.get("log_id") != self.log_id):
-            self._reserved = max(self._reserved, self.last_seq)
-            self._write_identity(True)
-            return
-        same = record.get("log_id") == self.log_id
-        if same and self.last_seq >= record["last_seq"]:
-            return
-        lost_id = str(record.get("log_id"))
-        what = (f"holds rows up to sequence number {self.last_seq} only" if same
-                else LOST_FILE if self.count == 0 and not same else "is another log (replaced)")
-        if self.accept_lost != lost_id:
-            raise _lost_log(record, what)
-        log.warning("starting although log %s lost acknowledged rows (up to seq %d)",
-                    lost_id, record["last_seq"])
-        self._lost.append({"log_id": lost_id, "last_seq": record["last_seq"],
-                           "accepted_at": time.time()})
-        start = max(record["last_seq"], self._reserved, self.last_seq)
-        # AUTOINCREMENT's own record: reopening continues from `start` even before a row.
-        conn.execute("DELETE FROM sqlite_sequence WHERE name = 'transitions'")
-        conn.execute("INSERT INTO sqlite_sequence (name, seq) VALUES ('transitions', ?)",
-                     (start,))
-        self.last_seq = start
-        self._reserved = start
-        self._write_identity(True)
 
     def _refuse_files_it_cannot_write(self) -> None:
         """SQLite opens a log file that this process may not write read-only, without a word:
@@ -740,18 +335,6 @@ class TransitionLog:
             if (problem := access_problem(self.directory / name, mode, self.directory)):
                 raise LogError(problem)
 
-    def _refuse_a_lost_file(self) -> None:
-        """A log file missing or emptied while its record says rows were acknowledged is
-        refused before SQLite makes one, so that nothing stands beside the file to restore
-        (`_check_identity` refuses one that opens, under the same message)."""
-        if self.path.exists() and self.path.stat().st_size > 0:
-            return
-        record = self._read_identity()
-        if record is None or record["last_seq"] == 0 or self.accept_lost == str(
-                record.get("log_id")):
-            return
-        raise _lost_log(record, LOST_FILE)
-
     def _check_meta(self, conn: sqlite3.Connection) -> None:
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
         version = meta.get("schema_version")
@@ -769,7 +352,7 @@ class TransitionLog:
                    "the file is not a log this service wrote; restore the data dir from a "
                    "backup or move it aside"))
         columns = {row[1] for row in conn.execute("PRAGMA table_info(quarantine)")}
-        missing = [(c, t) for c, t in _ADDED_COLUMNS if c not in columns]
+        missing = [(c, t) for c, t in ADDED_COLUMNS if c not in columns]
         if missing or (version is not None and int(version) != SCHEMA_VERSION):
             # An older version (its records hold for every model, none is a forget's): the
             # columns and the version in one transaction, so an older service never meets
@@ -855,7 +438,7 @@ class TransitionLog:
         failed = 0  # checks in a row that could not read the file
         while not self._stopping.wait(self.check_every_s) and self.broken is None:
             try:
-                conn = _connect_existing(self.path)
+                conn = connect_existing(self.path)
                 with self._check_lock:
                     self._checking = conn
                 try:
@@ -887,14 +470,14 @@ class TransitionLog:
         (default: restore or move the damaged file aside) says what the operator does."""
         if self.broken is None:
             self.broken = (f"{why}, so no write is taken (nor acknowledged) from now on; "
-                           f"{remedy or 'stop the service and ' + _damaged_remedy(self.path)}")
+                           f"{remedy or 'stop the service and ' + damaged_remedy(self.path)}")
             log.error("transition log broken: %s", self.broken)
 
     def _rows_on_disk(self, committed: int) -> bool:
         """Whether a new connection through the file's name reads every row up to
         `committed` (what the log has acknowledged)."""
         try:
-            conn = _connect_existing(self.path)
+            conn = connect_existing(self.path)
             try:
                 found = conn.execute("SELECT coalesce(max(seq), 0) FROM transitions").fetchone()
             finally:
@@ -963,8 +546,8 @@ class TransitionLog:
                 self._commit(group)
             except Exception as e:  # never let the writer die: fail this group only
                 self._failed(e, sum(_size(req.batch) for req in group))
-                err = LogError(f"could not commit to the transition log: {_said(e)}",
-                               _no_space(e))
+                err = LogError(f"could not commit to the transition log: {said(e)}",
+                               out_of_space(e))
                 for req in group:
                     if not req.future.done():
                         req.future.set_exception(err)
@@ -973,10 +556,10 @@ class TransitionLog:
         """A write of `size` bytes failed (0: not one of the SQLite file's); a `probe`'s
         failure counts only when it says something new. One that SQLite says found the file
         damaged breaks the log."""
-        if _damaged(e):
+        if damaged(e):
             self._break(f"{self.path.name} in the data dir is damaged ({e})")
-        full = _no_space(e)
-        error = "no space left on the data dir's device" if full else _said(e)
+        full = out_of_space(e)
+        error = "no space left on the data dir's device" if full else said(e)
         if probe and error == self.write_error:
             return
         self.write_failures += 1
@@ -1016,7 +599,7 @@ class TransitionLog:
                 self._note_commit()  # the record is a write too: the error stands until it works
         except Exception as e:
             self._failed(e, chore.size, chore.probe)
-            chore.future.set_exception(LogError(_said(e), _no_space(e)))
+            chore.future.set_exception(LogError(said(e), out_of_space(e)))
         except BaseException as e:  # pragma: no cover  (the writer must not die of it)
             log.exception("transition log chore failed")
             chore.future.set_exception(e)
@@ -1078,10 +661,10 @@ class TransitionLog:
         """Record rows a model must not train on: those of one domain (its fingerprint) or
         one network (`OnlineEstimator.model_scope`), or any model (`scope` None, as a
         version-1 log's records); replays under them skip the rows from now on. A row
-        another scope had refused gets this record instead (`_RECORD_QUARANTINE`)."""
+        another scope had refused gets this record instead (`RECORD_QUARANTINE`)."""
         now = time.time()
         reason = reason[:500]
-        sql = _RECORD_QUARANTINE.format(rows="VALUES (?, ?, ?, ?, NULL)")
+        sql = RECORD_QUARANTINE.format(rows="VALUES (?, ?, ?, ?, NULL)")
         return self._submit_chore([[(sql, (int(q), reason, now, scope)) for q in seqs]],
                                   len(seqs) * (len(reason.encode(errors="replace")) + 48))
 
@@ -1097,8 +680,8 @@ class TransitionLog:
         success proves nothing about the batches a full disk refused."""
         now = time.time()
         reason = (FORGOTTEN + reason)[:500]
-        sql = _RECORD_QUARANTINE.format(
-            rows=f"SELECT seq, ?, ?, NULL, {_NEXT_FORGET} FROM transitions "
+        sql = RECORD_QUARANTINE.format(
+            rows=f"SELECT seq, ?, ?, NULL, {NEXT_FORGET} FROM transitions "
                  "WHERE seq BETWEEN ? AND ?")
         return self._submit_chore([[(sql, (reason, now, int(first_seq), int(last_seq)))]], 0)
 
@@ -1155,7 +738,7 @@ class TransitionLog:
             try:
                 self._note_commit()
             except OSError as e:  # the rows are committed: their acks stand
-                self._identity_error = _said(e)
+                self._identity_error = said(e)
                 self._failed(e)
         for req, res in zip(group, results, strict=True):
             # A waiter that has gone (a closed WebSocket) cancelled only its own wrapper
@@ -1181,8 +764,8 @@ class TransitionLog:
         even alone (docs/DESIGN_NOTES.md).
         """
         i = 0
-        for size in _chunk_sizes(len(rows), self._rows_per_statement):
-            conn.execute(_insert_sql(size), list(chain.from_iterable(rows[i:i + size])))
+        for size in chunk_sizes(len(rows), self._rows_per_statement):
+            conn.execute(insert_sql(size), list(chain.from_iterable(rows[i:i + size])))
             i += size
 
     @staticmethod
@@ -1197,108 +780,3 @@ class TransitionLog:
     def reader(self) -> LogReader:
         """A read connection for the calling thread (WAL readers never block the writer)."""
         return LogReader(self.path, len(self.layout.state_names))
-
-
-def layout_from_json(text: str) -> Layout:
-    doc = json.loads(text)
-    outputs = doc.get("outputs")
-    return Layout(doc["system"], tuple(doc["state_names"]), tuple(doc["actions"]),
-                  tuple(doc["locations"]), None if outputs is None else tuple(outputs))
-
-
-class LogReader:
-    """Reads transitions back by sequence number; one per thread."""
-
-    def __init__(self, path: Path, n_state: int) -> None:
-        self.n_state = n_state
-        self._conn = _connect(path)
-
-    def close(self) -> None:
-        self._conn.close()
-
-    def _decode(self, rows: list[tuple[Any, ...]]) -> Rows:
-        n, s = len(rows), self.n_state
-        if n == 0:
-            return Rows.empty(s, seqs=np.zeros(0, dtype=np.int64))
-        seq, *values = zip(*rows, strict=True)
-        return Rows(
-            **{c.name: np.frombuffer(b"".join(v), dtype="<f8").reshape(n, s) if c.is_state
-               else np.asarray(v, dtype=np.int64) for c, v in zip(COLUMNS, values, strict=True)},
-            seqs=np.asarray(seq, dtype=np.int64))
-
-    def after(self, seq: int, limit: int, scopes: Sequence[str] = ()) -> Rows:
-        """Up to `limit` transitions with sequence number > seq, oldest first, less those
-        quarantined for every model or for one of `scopes` (`_clean`)."""
-        rows = self._conn.execute(
-            f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND {_clean(scopes)} "
-            "ORDER BY seq LIMIT ?", (seq, *scopes, limit)).fetchall()
-        return self._decode(rows)
-
-    def quarantined(self) -> int:
-        """Rows in the quarantine table."""
-        return int(self._conn.execute(_QUARANTINED).fetchone()[0])
-
-    def forgotten_since(self, forget: int, upto_seq: int) -> tuple[int, int, int]:
-        """Rows with seq <= upto_seq that forgets after number `forget` took: (how many,
-        the lowest seq, the highest), (0, 0, 0) for none. A checkpoint written from this log
-        through `upto_seq` when `forget` forgets were recorded learned from those rows."""
-        n, low, high = self._conn.execute(
-            "SELECT count(*), coalesce(min(seq), 0), coalesce(max(seq), 0) FROM quarantine "
-            "WHERE forget > ? AND seq <= ?", (forget, upto_seq)).fetchone()
-        return int(n), int(low), int(high)
-
-    def forgets(self) -> int:
-        """The number of the last forget that took a row (0: none)."""
-        return int(self._conn.execute(
-            "SELECT coalesce(max(forget), 0) FROM quarantine").fetchone()[0])
-
-    def count_clean(self, first_seq: int, last_seq: int, scopes: Sequence[str] = ()) -> int:
-        """Rows with first_seq <= seq <= last_seq that a learner of `scopes` may train on
-        (`_clean`): with no scopes, those no record for every model (a forget) holds."""
-        row = self._conn.execute(
-            f"SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ? AND {_clean(scopes)}",
-            (first_seq, last_seq, *scopes))
-        return int(row.fetchone()[0])
-
-    def count_between(self, first_seq: int, last_seq: int) -> int:
-        """Rows with first_seq <= sequence number <= last_seq."""
-        row = self._conn.execute("SELECT count(*) FROM transitions WHERE seq BETWEEN ? AND ?",
-                                 (first_seq, last_seq))
-        return int(row.fetchone()[0])
-
-    def newest(self, per_group: int, unsafe_locations: list[int], after_seq: int = 0,
-               scopes: Sequence[str] = ()) -> tuple[Rows, int]:
-        """The newest `per_group` transitions into unsafe and into safe locations.
-
-        That is all a double buffer of capacity `per_group` can hold, so a
-        replay after a restart reads at most 2 * capacity rows however long
-        the log is; only rows with seq > `after_seq` count, less those quarantined for
-        every model or for one of `scopes` (`_clean`). Returns the rows
-        (oldest first) and the highest sequence number at the time of
-        reading, from which tailing continues.
-        """
-        conn = self._conn
-        conn.execute("BEGIN")
-        try:
-            upto = int(conn.execute(
-                "SELECT coalesce(max(seq), 0) FROM transitions").fetchone()[0])
-            marks = ",".join("?" * len(unsafe_locations))
-            clean = _clean(scopes)
-            parts: list[tuple[Any, ...]] = []
-            if unsafe_locations:
-                parts += conn.execute(
-                    f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? AND "
-                    f"next_location IN ({marks}) AND {clean} ORDER BY seq DESC LIMIT ?",
-                    (after_seq, upto, *unsafe_locations, *scopes, per_group)).fetchall()
-                safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
-                            f"AND next_location NOT IN ({marks}) AND {clean} "
-                            "ORDER BY seq DESC LIMIT ?")
-            else:
-                safe_sql = (f"SELECT {SELECTED} FROM transitions WHERE seq > ? AND seq <= ? "
-                            f"AND {clean} ORDER BY seq DESC LIMIT ?")
-            parts += conn.execute(safe_sql, (after_seq, upto, *unsafe_locations, *scopes,
-                                             per_group)).fetchall()
-        finally:
-            conn.execute("COMMIT")
-        parts.sort(key=lambda r: r[0])
-        return self._decode(parts), upto

@@ -140,7 +140,9 @@ def test_a_log_whose_files_the_service_cannot_write_refuses_the_start() -> None:
     # container wrote first, or `chown` of the folder alone) read-only without a word: the
     # service started, logged the traceback of its failed write probe and stayed not ready
     # for good ("attempt to write a readonly database"), naming neither file nor user.
-    from service.transition_log import Layout, LogError, TransitionLog
+    from service.log_errors import LogError
+    from service.log_schema import Layout
+    from service.transition_log import TransitionLog
     from trainer.system import pendulum_spec
 
     layout = Layout.of(pendulum_spec())
@@ -178,7 +180,9 @@ def test_a_data_dir_the_service_cannot_write_refuses_the_start_naming_it() -> No
     # another user owns). Before, the check of the files passed and SQLite, which makes the
     # log's -wal and -shm in the folder, refused with "cannot open the transition log
     # (attempt to write a readonly database)", naming neither the folder, the user nor a fix.
-    from service.transition_log import Layout, LogError, TransitionLog
+    from service.log_errors import LogError
+    from service.log_schema import Layout
+    from service.transition_log import TransitionLog
     from trainer.system import pendulum_spec
 
     layout = Layout.of(pendulum_spec())
@@ -208,7 +212,8 @@ def test_a_data_dir_the_service_cannot_write_refuses_the_start_naming_it() -> No
 def _open_as(uid: int, data: Path, layout: object, real_root: bool = False) -> str:
     """What TransitionLog(data).open() refuses with (LogError) in a child run as `uid`
     (`real_root`: as its effective uid alone, its real uid still root's)."""
-    from service.transition_log import LogError, TransitionLog
+    from service.log_errors import LogError
+    from service.transition_log import TransitionLog
 
     def open_it() -> str:
         try:

@@ -1112,7 +1112,7 @@ def test_7_8_a_full_disk_is_507_and_not_ready_until_writes_work(
     import os
     import sqlite3
 
-    from service.transition_log import LogError
+    from service.log_errors import LogError
 
     client = make_client()
     log = client.app.state.svc.log

@@ -16,17 +16,10 @@ import pytest
 
 from service.body_limit import BodyLimitMiddleware
 from service.feed import Handoff
+from service.log_errors import BatchConflict, LogError
+from service.log_schema import FORGOTTEN, SCHEMA_VERSION, Layout, layout_from_json
 from service.testing import cap_log_pages, wait_until
-from service.transition_log import (
-    FORGOTTEN,
-    SCHEMA_VERSION,
-    BatchConflict,
-    Committed,
-    Layout,
-    LogError,
-    TransitionLog,
-    layout_from_json,
-)
+from service.transition_log import Committed, TransitionLog
 from service.validation import TransitionBatch
 from trainer.system import pendulum_spec
 
@@ -258,10 +251,10 @@ def test_multi_row_inserts_keep_every_row_in_order(log: TransitionLog) -> None:
 
 
 def test_insert_chunks_are_few_distinct_sizes() -> None:
-    from service.transition_log import _chunk_sizes
+    from service.log_schema import chunk_sizes
 
     for n in range(0, 3000, 37):
-        sizes = _chunk_sizes(n, 1000)
+        sizes = chunk_sizes(n, 1000)
         assert sum(sizes) == n and all(0 < k <= 1000 for k in sizes)
         assert all(k == 1000 or k & (k - 1) == 0 for k in sizes)  # 1000 or a power of two
 
@@ -507,13 +500,13 @@ def test_the_integrity_check_of_a_sound_log_finds_nothing_while_it_is_written(
 def test_a_damaged_index_is_damage_too() -> None:
     # SQLite names a damaged index by an extended code (779, SQLITE_CORRUPT_INDEX): before,
     # only the primary code 11 broke the log.
-    from service.transition_log import _damaged
+    from service.log_errors import damaged
 
     class Damaged(sqlite3.DatabaseError):
         sqlite_errorcode = 779
 
-    assert _damaged(Damaged("database disk image is malformed"))
-    assert not _damaged(sqlite3.OperationalError("database is locked"))
+    assert damaged(Damaged("database disk image is malformed"))
+    assert not damaged(sqlite3.OperationalError("database is locked"))
 
 
 def test_closed_log_refuses(tmp_path: Path) -> None:
@@ -545,13 +538,13 @@ def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
     # Before, the next commit or probe cleared the error (a write of SQLite's worked) while
     # the record still could not be written: readiness and the mask answers flapped, and a
     # reservation whose write failed was taken as made.
-    real = log._write_identity
-    reserved = log._reserved
+    real = log.identity.write
+    reserved = log.identity.reserved
 
-    def fails(durable: bool, reserved: int | None = None) -> None:
+    def fails(log_id: str, last_seq: int, durable: bool, reserved: int | None = None) -> None:
         raise PermissionError(13, "Permission denied", str(log.directory / "log-identity.tmp"))
 
-    monkeypatch.setattr(log, "_write_identity", fails)
+    monkeypatch.setattr(log.identity, "write", fails)
     ack = log.append_sync(batch(3))
     assert ack.count == 3  # acked: stored
     # What readiness says: the record, not the batches, and no absolute path (before,
@@ -560,16 +553,16 @@ def test_an_identity_record_that_cannot_be_written_holds_the_write_error(
         "the log's identity record log-identity.json cannot be written (PermissionError: "
         "Permission denied (log-identity.tmp)); the rows committed before stand")
     failures = log.write_failures
-    assert log._reserved == reserved  # not taken as made
+    assert log.identity.reserved == reserved  # not taken as made
     with pytest.raises(LogError, match="Permission denied"):
         log.probe().result(10)  # SQLite takes the probe's row, the record still fails
     assert log.write_failures == failures  # the same error: not counted again
     log.append_sync(batch(1, seed=2))
     assert log.write_error is not None
-    monkeypatch.setattr(log, "_write_identity", real)
+    monkeypatch.setattr(log.identity, "write", real)
     log.probe().result(10)
-    assert log.write_error is None and log._reserved > reserved
-    with open(log.identity_path) as f:
+    assert log.write_error is None and log.identity.reserved > reserved
+    with open(log.identity.path) as f:
         assert json.load(f)["last_seq"] == log.last_seq == 4
 
 

@@ -11,6 +11,8 @@ import orjson
 import pytest
 
 from service.client import transition
+from service.log_reader import Rows
+from service.log_schema import Layout
 from service.schemas import TransitionIn
 from service.testing import (
     overflowing_layers,
@@ -18,7 +20,7 @@ from service.testing import (
     random_layers,
     wire_transitions,
 )
-from service.transition_log import Layout, Rows, TransitionLog
+from service.transition_log import TransitionLog
 from service.validation import BadInput, TransitionBatch, Validator
 from trainer.checkpoint import Provenance, ReplayCore, load_checkpoint, save_checkpoint
 from trainer.system import pendulum_spec

@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.checkpoint_files import BUNDLED, display_name, read_bounded, resolve
 from service.learner import LearnedFromForgotten
+from service.log_schema import Layout
 from service.model_store import Snapshot
 from service.openapi import request_body
 from service.routes.common import (
@@ -26,7 +27,6 @@ from service.schemas import ErrorBody, LocationInfo, ModelInfo, ReloadRequest
 from service.security import require_read, require_write
 from service.settings import Settings
 from service.state import Service
-from service.transition_log import Layout
 from service.validation import BadInput, field_error
 from trainer.checkpoint import Checkpoint, CheckpointError
 

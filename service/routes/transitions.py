@@ -13,6 +13,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 
 from service.learner import ForgetUnconfirmed, LearnerNotRunning, NotForgotten, RelearnFailed
+from service.log_errors import BatchConflict, LogError
 from service.metrics import Metrics
 from service.openapi import request_body, transitions_body
 from service.routes.common import (
@@ -33,7 +34,6 @@ from service.schemas import (
 )
 from service.security import require_write
 from service.state import Service
-from service.transition_log import BatchConflict, LogError
 from service.validation import TransitionBatch, Validator, bad
 
 router = APIRouter(prefix="/v1", tags=["transitions"])
