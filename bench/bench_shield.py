@@ -33,15 +33,10 @@ from service.client import SafetyClient
 from service.shield import mask_result
 from service.testing import free_port
 from trainer import load_checkpoint
+from trainer.calibration import Calibration, CalibrationRule
 from trainer.checkpoint import default_checkpoint_path
 from trainer.cli import _failed_holdout
-from trainer.closed_loop import (
-    CONTROLLERS,
-    Calibration,
-    CalibrationRule,
-    region_starts,
-    shielded_rollouts,
-)
+from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
 from trainer.estimator import MaskResult
 from trainer.evaluation import calibrate_estimator, closed_loop_setup, trained_physics
 

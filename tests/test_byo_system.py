@@ -288,7 +288,7 @@ def test_the_pendulums_flags_are_refused_for_another_system(
 
 HOOKS_MODULE = textwrap.dedent('''
     import numpy as np
-    from trainer.closed_loop import ExactTruth
+    from trainer.exact_truth import ExactTruth
 
     def no_truth(spec):
         return None

@@ -640,8 +640,8 @@ def test_a_failed_calibration_says_when_other_candidates_fell_through_allowed_ac
     # The hint read the fewest-falls candidate's run alone: its falls all took the fallback,
     # so it said "which no more blocking candidate changes", although the other candidate's
     # falls came through an action the mask allowed (a hostile test's rover, 2026-12-24).
+    from trainer.calibration import CalibrationRule, calibrate
     from trainer.cli import _print_calibration
-    from trainer.closed_loop import CalibrationRule, calibrate
 
     spec = _rail_spec("creep", crash_at=1)
     # One step from x in [0, 1): tau 0: the edge controller jumps (+1), every episode falls
@@ -681,8 +681,8 @@ def test_a_fall_through_the_fallback_at_a_lost_state_is_not_blamed_on_the_fallba
     # rover entered its hidden unsafe set through allowed actions (served 0.997) 2 to 16
     # steps before each such fall, and was told to train "so that the network learns
     # which action keeps those states up".
+    from trainer.calibration import CalibrationRule, calibrate
     from trainer.cli import _print_calibration
-    from trainer.closed_loop import CalibrationRule, calibrate
 
     spec = _rail_spec("corridor", crash_at=2)
     # From 0.8, creep +0.25 and jump +0.5: from x >= 1 nothing stops short of 2.

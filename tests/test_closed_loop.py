@@ -16,26 +16,22 @@ import numpy as np
 import pytest
 
 from trainer import default_checkpoint_path, load_checkpoint
+from trainer.calibration import CalibrationRule, calibrate
 from trainer.closed_loop import (
-    CalibrationRule,
-    ExactTruth,
     ViableStates,
     boundary_safety,
-    calibrate,
-    check_truth,
-    check_truth_steps,
     closed_loop,
     edge_controller,
     random_controller,
     shielded_rollouts,
-    starts_anywhere,
-    truth_in_domain,
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
 from trainer.estimator import Estimator, MaskResult, Served, answer
 from trainer.evaluation import closed_loop_setup
+from trainer.exact_truth import ExactTruth, check_truth, check_truth_steps, truth_in_domain
 from trainer.groundtruth import viable
 from trainer.limits import BLOCK_EVERY_ACTION
+from trainer.rollout_system import starts_anywhere
 from trainer.system import SystemSpec, pendulum_spec
 
 PARAMS = PendulumParams()

@@ -566,7 +566,8 @@ def test_under_a_floor_the_fallback_is_one_the_floor_permits() -> None:
     assert res.all_blocked.tolist() == [True] and res.fallback.tolist() == [1]
     assert res.permitted.tolist() == [[False, True]]  # never more than the floor permits
     # The same verdict where calibration judges it (one pass, any threshold).
-    from trainer.closed_loop import ExactTruth, boundary_safety
+    from trainer.closed_loop import boundary_safety
+    from trainer.exact_truth import ExactTruth
 
     truth = ExactTruth(states=state, viable=np.array([True]), blocked=np.array([[True, False]]),
                        location="Upright")

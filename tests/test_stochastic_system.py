@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from trainer.closed_loop import CalibrationRule, calibrate, closed_loop
+from trainer.calibration import CalibrationRule, calibrate
+from trainer.closed_loop import closed_loop
 from trainer.estimator import MaskResult, answer
 from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.registry import load_system
@@ -115,7 +116,7 @@ SIM_MODULE = textwrap.dedent('''
 
     def another_rails_truth(spec):
         """The truth of a rail whose edge is at 1.5: "on" permitted up to x = 1.4."""
-        from trainer.closed_loop import ExactTruth
+        from trainer.exact_truth import ExactTruth
 
         x = np.round(np.arange(-1.0, 1.0, 0.01), 10)
         return ExactTruth(states=x[:, None], viable=np.ones(len(x), dtype=bool),
@@ -295,7 +296,7 @@ BOAT_MODULE = textwrap.dedent('''
 
     import numpy as np
 
-    from trainer.closed_loop import ExactTruth
+    from trainer.exact_truth import ExactTruth
 
     DT = 0.1
     GUST = 0.04
@@ -425,13 +426,13 @@ def test_a_truth_computed_against_every_gust_passes_and_may_say_so(
     assert caplog.text == ""
     from dataclasses import replace
 
-    from trainer.closed_loop import check_truth
+    from trainer.exact_truth import check_truth
 
     assert check_truth(replace(truth, robust="yes"), system.spec) == (
         "robust must be True or False, got 'yes'")
     # The same truth, not declared robust, passes too, with a word that draws can refute a
     # truth, not prove it.
-    from trainer.closed_loop import check_truth_noise
+    from trainer.exact_truth import check_truth_noise
 
     spec = system.spec
     undeclared = gusty_boat.truth_against(gusty_boat.GUST)
@@ -452,7 +453,7 @@ def test_noise_too_small_to_matter_leaves_the_noise_free_truth_standing(
     # about robustness.
     import gusty_boat  # type: ignore[import-not-found]
 
-    from trainer.closed_loop import check_truth_noise
+    from trainer.exact_truth import check_truth_noise
 
     calm = check_truth_noise(gusty_boat.nominal(system.spec), gusty_boat.calm(system.spec),
                              system.spec)
@@ -469,8 +470,8 @@ def test_a_truth_declared_robust_that_the_draws_refute_is_refused(boat: Path) ->
 def test_a_deterministic_simulator_is_not_stepped_again_beyond_a_small_probe() -> None:
     # The bundled pendulum's check costs what it cost: its step is tried twice on a few
     # pairs (to see that it repeats), not once per draw on every pair.
-    from trainer.closed_loop import TRUTH_NOISE_PROBE, check_truth_noise, check_truth_steps
     from trainer.envs.pendulum import PendulumRollouts
+    from trainer.exact_truth import TRUTH_NOISE_PROBE, check_truth_noise, check_truth_steps
 
     stepped: list[int] = []
 
@@ -492,7 +493,7 @@ def test_a_deterministic_simulator_is_not_stepped_again_beyond_a_small_probe() -
 def test_a_one_step_fall_under_some_draw_refutes_a_noise_free_truth(hooks: Path) -> None:
     # The rail: a gust of up to 0.3 on a push of 0.1. From x >= 0.8 some gust throws it
     # over the edge at the next step whatever it does; the noise-free truth calls it viable.
-    from trainer.closed_loop import ExactTruth, check_truth_noise
+    from trainer.exact_truth import ExactTruth, check_truth_noise
 
     system = load_system(_system(hooks, "seeded"))
     spec = system.spec
@@ -513,7 +514,7 @@ def test_a_deterministic_simulator_whose_step_takes_an_rng_still_refuses_a_wrong
     # naming both hooks, as for a step that takes no rng. Before, its one-step fall was
     # read as a draw of noise: the truth was dropped with a warning that called the
     # simulator stochastic, and training went on without it.
-    from trainer.closed_loop import check_truth_noise
+    from trainer.exact_truth import check_truth_noise
 
     path = hooks / "calm_wrong.json"
     path.write_text(json.dumps({**SPEC_DOC, "hooks": {
@@ -537,7 +538,8 @@ def test_a_simulator_that_returns_one_buffer_for_every_step_is_found_stochastic(
     # gust refutes was kept as proven without a word.
     import gusty_sim  # type: ignore[import-not-found]
 
-    from trainer.closed_loop import ExactTruth, check_truth_noise, unrepeatable
+    from trainer.exact_truth import ExactTruth, check_truth_noise
+    from trainer.rollout_system import unrepeatable
 
     spec = load_system(_system(hooks, "own_noise_in_place")).spec
     x = np.round(np.arange(-1.0, 1.0, 0.01), 10)
@@ -595,7 +597,7 @@ def test_a_correct_truth_too_coarse_for_its_viable_set_is_not_called_not_robust(
     # noise, so the truth is not proven; before, the message said flatly that it "is not
     # robust to the simulator's noise" (and the docs that the grid's resolution refutes no
     # correct truth), sending its author after noise that changes nothing.
-    from trainer.closed_loop import ExactTruth, check_truth_noise, truth_in_domain
+    from trainer.exact_truth import ExactTruth, check_truth_noise, truth_in_domain
 
     spec = SystemSpec.model_validate(TRACK_DOC)
     axis = np.round(np.arange(-1.0, 1.0001, 0.1), 10)
@@ -633,7 +635,7 @@ def test_a_step_that_writes_on_the_actions_it_is_handed_changes_nothing_judged(
     # draws stepped what the first had written there, not the pairs' actions.
     import gusty_boat  # type: ignore[import-not-found]
 
-    from trainer.closed_loop import check_truth_noise
+    from trainer.exact_truth import check_truth_noise
 
     def scribble(out: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
         actions[:] = 1 - actions  # scratch
@@ -652,7 +654,7 @@ def test_successors_that_some_draw_makes_not_finite_are_counted_not_passed_over(
     # ones alone, and a truth declared robust passed without a word about the rest.
     import gusty_boat  # type: ignore[import-not-found]
 
-    from trainer.closed_loop import check_truth_noise
+    from trainer.exact_truth import check_truth_noise
 
     def blow_up(out: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
         out[rng.uniform(size=len(out)) < 0.01] = np.nan
@@ -674,7 +676,8 @@ def test_a_simulator_that_differs_only_in_its_last_bits_is_deterministic(boat: P
     # truth that holds called "not declared robust".
     import gusty_boat  # type: ignore[import-not-found]
 
-    from trainer.closed_loop import check_truth_noise, unrepeatable
+    from trainer.exact_truth import check_truth_noise
+    from trainer.rollout_system import unrepeatable
 
     spec = load_system(_boat(boat, "nominal", "gusty")).spec
     jitter = gusty_boat.Boat(spec, 1e-13, own_noise=True)

@@ -97,7 +97,7 @@ class TensorInfo(BaseModel):
 
 
 class CalibrationRecord(BaseModel):
-    """How the served threshold was chosen in closed loop (`trainer.closed_loop.calibrate`)."""
+    """How the served threshold was chosen in closed loop (`trainer.calibration.calibrate`)."""
 
     model_config = ConfigDict(extra="forbid")
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from trainer.arguments import output_problem, seed_arg
+from trainer.calibration import Calibration, CalibrationRule, add_grid_arguments
 from trainer.checkpoint import (
     Checkpoint,
     Provenance,
@@ -32,14 +33,10 @@ from trainer.checkpoint import (
 )
 from trainer.closed_loop import (
     CONTROLLERS,
-    Calibration,
-    CalibrationRule,
     ClosedLoopReport,
-    add_grid_arguments,
     closed_loop,
     format_table,
     greedy_controller,
-    starts_anywhere,
     summary_row,
 )
 from trainer.envs.pendulum import PendulumParams
@@ -60,6 +57,7 @@ from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
 from trainer.report import plots_problem
+from trainer.rollout_system import starts_anywhere
 from trainer.stats import zero_events_bound
 from trainer.stopping import (
     INTERRUPTED,

@@ -49,7 +49,7 @@ Locations = str | int | np.ndarray | Sequence[str]
 
 DEFAULT_MASK_THRESHOLD = -0.5
 """Training threshold: block action a when Q(s, l, a) <= tau while Algorithm 1 explores.
-The served threshold is calibrated per checkpoint in closed loop (trainer/closed_loop.py)."""
+The served threshold is calibrated per checkpoint in closed loop (trainer/calibration.py)."""
 MAX_ROWS = 1024
 """At most this many rows per pass (a state with a margin is 1 + 2 * n_state rows): a
 large batch goes through the layers in parts, so each part's intermediates stay in

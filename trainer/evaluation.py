@@ -16,20 +16,12 @@ from typing import Any
 
 import numpy as np
 
+from trainer.calibration import Calibration, CalibrationRule, calibrate
 from trainer.checkpoint import Provenance
-from trainer.closed_loop import (
-    CONTROLLERS,
-    Calibration,
-    CalibrationRule,
-    ClosedLoopReport,
-    ExactTruth,
-    RolloutSystem,
-    calibrate,
-    closed_loop,
-    greedy_controller,
-)
+from trainer.closed_loop import CONTROLLERS, ClosedLoopReport, closed_loop, greedy_controller
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts
 from trainer.estimator import Estimator, state_value
+from trainer.exact_truth import ExactTruth
 from trainer.groundtruth import (
     Accuracy,
     GroundTruth,
@@ -38,6 +30,7 @@ from trainer.groundtruth import (
     compute_ground_truth,
 )
 from trainer.registry import System, is_the_pendulum, system_of
+from trainer.rollout_system import RolloutSystem
 from trainer.system import SystemSpec
 
 log = logging.getLogger(__name__)
@@ -170,7 +163,7 @@ def calibrate_estimator(
     est: Estimator, rule: CalibrationRule | None = None, params: PendulumParams | None = None,
     loaded: System | None = None,
 ) -> Calibration:
-    """The closed-loop calibration (`trainer.closed_loop.calibrate`) on the system's truth
+    """The closed-loop calibration (`trainer.calibration.calibrate`) on the system's truth
     (`loaded`: see `closed_loop_setup`)."""
     system, truth, _ = closed_loop_setup(est.spec, params, loaded)
     return calibrate(est, system, truth, rule)

@@ -63,18 +63,14 @@ import numpy as np
 import torch
 
 from trainer.arguments import seed_problem
+from trainer.calibration import DEFAULT_CANDIDATES, DEFAULT_MARGINS, CalibrationRule
 from trainer.checkpoint import write_whole
-from trainer.closed_loop import (
-    DEFAULT_CANDIDATES,
-    DEFAULT_MARGINS,
-    CalibrationRule,
-    ExactTruth,
-    boundary_safety,
-)
+from trainer.closed_loop import boundary_safety
 from trainer.envs import ENV_ID
 from trainer.envs.gym_vector import convergence_level
 from trainer.estimator import Estimator, allowed, encode_inputs_torch, state_value
 from trainer.evaluation import SAFE_LOCATION, exact_truth
+from trainer.exact_truth import ExactTruth
 from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_truth
 from trainer.limits import threshold_problem
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult

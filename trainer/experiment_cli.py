@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from trainer.arguments import output_problem, seed_arg
+from trainer.calibration import add_grid_arguments
 from trainer.checkpoint import write_whole
-from trainer.closed_loop import add_grid_arguments
 from trainer.experiment import (
     DOCS_NEED_FIGURES,
     FIGURE_KEYS,

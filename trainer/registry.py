@@ -6,9 +6,9 @@ their domain `low` / `high`, action names, the monitor), its Gymnasium
 `env_id` (``module:Name-v0`` imports the module first), and optionally
 `hooks`, each a ``module:attribute`` reference to a function:
 
-* ``truth(spec) -> trainer.closed_loop.ExactTruth``: the exact viability of a
+* ``truth(spec) -> trainer.exact_truth.ExactTruth``: the exact viability of a
   set of states and of each action's successor (leak rate, over-blocking, IoU);
-* ``rollouts(spec) -> trainer.closed_loop.RolloutSystem``: a simulator that
+* ``rollouts(spec) -> trainer.rollout_system.RolloutSystem``: a simulator that
   steps arbitrary states (rollouts from viable states spread over the region);
 * ``vector(spec, seeds, max_steps) -> VectorSystem``: a fast vectorised twin
   for the batched trainer.
@@ -193,7 +193,7 @@ class System:
         if not self.hooks.truth:
             return None
         if "truth" not in self.memo:
-            from trainer.closed_loop import ExactTruth, check_truth, truth_in_domain
+            from trainer.exact_truth import ExactTruth, check_truth, truth_in_domain
 
             truth = _returned(_call(self.hooks.truth, "truth", self.spec), ExactTruth,
                               self.hooks.truth, "truth")
@@ -211,7 +211,7 @@ class System:
         run, on a copy of its own (the try may move it); ValueError naming the hook."""
         if "rollouts checked" in self.memo:
             return
-        from trainer.closed_loop import check_rollouts, unrepeatable
+        from trainer.rollout_system import check_rollouts, unrepeatable
 
         problem = check_rollouts(self.rollouts(), self.spec)
         if problem:
@@ -234,7 +234,7 @@ class System:
         `check_truth_steps`'s refutation, one draw's, is read the same way. A truth
         declared robust to the noise (`ExactTruth.robust`) that a draw refutes is refused:
         what its hook says is false."""
-        from trainer.closed_loop import check_truth_noise, check_truth_steps
+        from trainer.exact_truth import check_truth_noise, check_truth_steps
 
         if not self.hooks.rollouts:
             # The env cannot be put into the truth's states (`GymRollouts`); nothing else can.

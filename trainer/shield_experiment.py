@@ -13,15 +13,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from trainer.calibration import Calibration, calibrate
 from trainer.checkpoint import default_checkpoint_path, load_checkpoint
-from trainer.closed_loop import (
-    CONTROLLERS,
-    Calibration,
-    calibrate,
-    closed_loop,
-    greedy_controller,
-    summary_row,
-)
+from trainer.closed_loop import CONTROLLERS, closed_loop, greedy_controller, summary_row
 from trainer.evaluation import closed_loop_setup, truth_accuracy
 from trainer.loop import Member, TrainConfig, TrainResult, train
 from trainer.nets import controller_q

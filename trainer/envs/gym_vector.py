@@ -174,7 +174,7 @@ class GymVectorSystem:
 
 
 class GymRollouts:
-    """A Gymnasium env as a `trainer.closed_loop.RolloutSystem`: one env copy per episode.
+    """A Gymnasium env as a `trainer.rollout_system.RolloutSystem`: one env copy per episode.
 
     `sample_starts` resets fresh copies (the env's own start distribution, seeded
     by `rng`); `step(states, actions, rows)` steps copies `rows`. Starting from
@@ -229,5 +229,5 @@ class GymRollouts:
 
     def ended(self, rows: np.ndarray) -> np.ndarray:
         """Which episodes `rows` the env ended itself (terminated or truncated: a goal
-        reached, its own time limit; `trainer.closed_loop.system_ended`)."""
+        reached, its own time limit; `trainer.rollout_system.system_ended`)."""
         return self._ended[np.asarray(rows, dtype=np.int64)].copy()

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from trainer.closed_loop import ExactTruth
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, VectorPendulum
 from trainer.envs.tank import TankParams, TankRollouts, TankVector, tank_truth
+from trainer.exact_truth import ExactTruth
 from trainer.system import SystemSpec
 
 

@@ -255,7 +255,7 @@ class VectorPendulum:
 
 @dataclass(frozen=True)
 class PendulumRollouts:
-    """The pendulum as a `trainer.closed_loop.RolloutSystem`: stateless vector steps."""
+    """The pendulum as a `trainer.rollout_system.RolloutSystem`: stateless vector steps."""
 
     params: PendulumParams = PendulumParams()
 

@@ -188,7 +188,7 @@ class TankEnv(gym.Env[np.ndarray, np.int64]):
 
 @dataclass(frozen=True)
 class TankRollouts:
-    """The tank as a `trainer.closed_loop.RolloutSystem`."""
+    """The tank as a `trainer.rollout_system.RolloutSystem`."""
 
     params: TankParams = TankParams()
     spec: Any = None  # the SystemSpec (set by the system registry)
