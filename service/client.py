@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
+import email.utils
 import functools
 import http.client
 import io
@@ -192,16 +194,33 @@ state gone by, and a controller does better to hear the 503 now and fail closed.
 def _not_now_pause(status: int, retry_after: str | None, backoff_s: float, attempt: int,
                    attempts: int, now: float, deadline: float) -> float | None:
     """The pause before sending a batch again that the service answered `status` (with the
-    header Retry-After `retry_after`, where it sent one); None where it is not sent again:
-    the status is not `NOT_NOW`, or no try is left within the call's timeout, counting the
-    wait Retry-After asks for (in seconds; a date is not read: the backoff stands)."""
+    header Retry-After `retry_after`, where it sent one; None over the stream, whose error
+    replies carry no header); None where it is not sent again: the status is not
+    `NOT_NOW`, or no try is left within the call's timeout, counting the wait Retry-After
+    asks for (`_retry_after_s`)."""
     if status not in NOT_NOW:
         return None
-    wait = retry_after.strip() if retry_after else ""
+    return _retry_pause(backoff_s, attempt, attempts, now, deadline,
+                        _retry_after_s(retry_after))
+
+
+def _retry_after_s(value: str | None) -> float:
+    """The seconds a Retry-After header asks to wait: its delay-seconds, or the time until
+    its HTTP-date (0 for a date gone by); 0 where it is neither, and the backoff stands.
+    Either is bounded alike: a wait that would end past the call's deadline is not waited
+    for (`_retry_pause`), the call raises the answer at once."""
+    wait = value.strip() if value else ""
     # ASCII digits only (RFC 9110's delay-seconds): str.isdigit() also takes '²', which a
     # Latin-1 header can carry and float() refuses.
-    return _retry_pause(backoff_s, attempt, attempts, now, deadline,
-                        float(wait) if wait.isascii() and wait.isdigit() else 0.0)
+    if wait.isascii() and wait.isdigit():
+        return float(wait)
+    try:
+        when = email.utils.parsedate_to_datetime(wait)
+    except (TypeError, ValueError, OverflowError):  # no date (or a year datetime cannot hold)
+        return 0.0
+    if when.tzinfo is None:  # "-0000" or asctime's form: RFC 9110 dates are in GMT
+        when = when.replace(tzinfo=datetime.UTC)
+    return max(0.0, (when - datetime.datetime.now(datetime.UTC)).total_seconds())
 
 
 def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreachable:

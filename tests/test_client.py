@@ -878,13 +878,14 @@ def test_a_batch_answered_not_now_is_sent_again_under_its_id_and_a_query_is_not(
 
 
 @pytest.mark.parametrize("retry_after", ["\u00b2", "-5", "1.5", "soon",
-                                         "Wed, 21 Oct 2015 07:28:00 GMT", ""])
-def test_a_retry_after_that_is_no_number_of_seconds_is_read_as_none(
+                                         "Wed, 21 Oct 99999 07:28:00 GMT", ""])
+def test_a_retry_after_that_is_neither_seconds_nor_a_date_is_read_as_none(
         fake: Scripted, retry_after: str) -> None:
-    # A proxy's Retry-After is read as delay-seconds (ASCII digits) or not at all: the
-    # backoff stands. '²' (a Latin-1 byte a header may carry) passed str.isdigit() and
-    # then failed float(): the sync post raised a ValueError, which no caller takes for a
-    # failed post (not a ServiceError), instead of sending the batch again.
+    # A proxy's Retry-After is read as delay-seconds (ASCII digits) or an HTTP-date, or
+    # not at all: the backoff stands (a year past 9999 is no date datetime can hold).
+    # '²' (a Latin-1 byte a header may carry) passed str.isdigit() and then failed
+    # float(): the sync post raised a ValueError, which no caller takes for a failed
+    # post (not a ServiceError), instead of sending the batch again.
     answers = [_send(429, b'{"detail": "slow down"}', extra={"Retry-After": retry_after}),
                _send(200, _ack_body(1, "b-9"))] * 2
     fake.reply = lambda h: answers.pop(0)(h)
@@ -908,3 +909,27 @@ def test_a_refusal_after_a_try_whose_answer_was_lost_does_not_say_not_stored(
         notes = " ".join(e.__notes__)
         assert "may have been stored" in notes and "not stored" not in notes, notes
         assert e.batch_id == "b-7" and e.transitions == [T]  # type: ignore[attr-defined]
+
+
+def test_a_retry_after_given_as_a_date_is_waited_for_until_that_date(fake: Scripted) -> None:
+    # RFC 9110 lets Retry-After be an HTTP-date. Before, only delay-seconds were read: a
+    # date an hour ahead was taken for no wait at all, and the batch went again at once
+    # into a service that had asked for an hour's peace.
+    from datetime import UTC, datetime, timedelta
+    from email.utils import format_datetime
+
+    ahead = format_datetime(datetime.now(UTC) + timedelta(hours=1), usegmt=True)
+    answers = [_send(429, b'{"detail": "slow down"}', extra={"Retry-After": ahead})] * 2
+    fake.reply = lambda h: answers.pop(0)(h)
+    late = _both(fake, "post_transitions", [T], "b-8")
+    # Beyond the call's timeout, as a Retry-After of 3600 s: raised at once, not sent again.
+    assert [getattr(e, "status", e) for e in late] == [429, 429] and fake.requests == 2
+    for e in late:
+        assert e.transitions == [T] and "not stored" in " ".join(e.__notes__)  # type: ignore[attr-defined]
+    # A date gone by (and one without a zone, read as GMT) asks for no wait: sent again.
+    for past in ("Wed, 21 Oct 2015 07:28:00 GMT", "Sun Nov  6 08:49:37 1994"):
+        answers[:] = [_send(429, b'{"detail": "slow down"}', extra={"Retry-After": past}),
+                      _send(200, _ack_body(1, "b-8"))] * 2
+        acks = _both(fake, "post_transitions", [T], "b-8")
+        assert all(getattr(a, "count", None) == 1 for a in acks), acks
+    assert fake.requests == 10
