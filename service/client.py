@@ -767,7 +767,7 @@ class SafetyClient:
         scheme = "wss" if self._https else "ws"
         host = f"[{self._host}]" if ":" in self._host else self._host  # an IPv6 address
         return StreamClient(f"{scheme}://{host}:{self._port}{self._prefix}/v1/stream",
-                            self.token, self.timeout)
+                            self.token, self.timeout, self.retries, self.backoff_s)
 
 
 CLOSE_TIMEOUT_S = 1.0
@@ -799,12 +799,16 @@ class StreamClient:
     the service is back. A message the service closed the stream on for its size (1009:
     over `WS_FRAME_FACTOR` times its MAX_BODY_BYTES, `_closed_for_size`) raises the 413 it
     is, as HTTP's body limit does, so that such a sink splits the batch instead of sending
-    it again."""
+    it again. A batch the service answers "not now" (`NOT_NOW`: a 503 of a log that could
+    not commit) is sent again under its id, as the HTTP clients send it (`retries`,
+    `backoff_s`, within the call's timeout: `_not_now_pause`)."""
 
-    def __init__(self, url: str, token: str | None = None, timeout: float = 10.0) -> None:
+    def __init__(self, url: str, token: str | None = None, timeout: float = 10.0,
+                 retries: int = 3, backoff_s: float = 0.2) -> None:
         from websockets.exceptions import ConnectionClosed
 
         self.url, self.timeout = url, _checked_timeout(timeout)
+        self.retries, self.backoff_s = _checked_retries(retries, backoff_s)
         self._headers = _auth_headers(token) or None
         self._closed = ConnectionClosed
         self._next_id = 0
@@ -872,16 +876,34 @@ class StreamClient:
             with contextlib.suppress(self._closed, OSError):  # already gone: nothing to do
                 connection.__exit__(None, None, None)
 
-    def call(self, kind: str, doc: Mapping[str, Any]) -> dict[str, Any]:
+    def call(self, kind: str, doc: Mapping[str, Any], retry_not_now: bool = False
+             ) -> dict[str, Any]:
         """Send one message and wait for the reply with its id (ServiceUnreachable where
         the stream is closed, ServiceTimeout past `timeout`, for the whole call: opening the
-        stream again, sending and the reply; the next call opens it again)."""
+        stream again, sending and the reply; the next call opens it again). With
+        `retry_not_now` an error reply in `NOT_NOW` sends the message again, within the
+        timeout (`_not_now_pause`, the HTTP clients' rule): only for one that is stored
+        once however often it comes (a batch under its id). An error raised after such a
+        try says so (`e.tried_before`, as `_decoded_try`): that try may have been taken."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
         self._refuse_if_shut()
         deadline = time.monotonic() + self.timeout
-        with _turn(self._lock, deadline, self.timeout, f"the stream at {self.url}"):
-            return self._call(kind, doc, deadline)
+        attempts = 1 + (self.retries if retry_not_now else 0)
+        for attempt in range(attempts):
+            try:
+                # A turn per try: the pause between them leaves the stream to other threads.
+                with _turn(self._lock, deadline, self.timeout, f"the stream at {self.url}"):
+                    return self._call(kind, doc, deadline)
+            except ServiceError as e:
+                pause = _not_now_pause(e.status, None, self.backoff_s, attempt, attempts,
+                                       time.monotonic(), deadline) \
+                    if retry_not_now and e.status is not None else None
+                if pause is None:
+                    e.tried_before = attempt > 0  # type: ignore[attr-defined]
+                    raise
+            time.sleep(pause)
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def _call(self, kind: str, doc: Mapping[str, Any], deadline: float) -> dict[str, Any]:
         """`call` on its turn of the stream."""
@@ -960,8 +982,11 @@ class StreamClient:
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:
-        """Commit a batch (not retried); whatever it raises carries its batch id and its
-        transitions, as `SafetyClient.post_transitions` says (`_posting`)."""
+        """Commit a batch; sent again under its batch id on a "not now" (`NOT_NOW`), as
+        `SafetyClient.post_transitions` (a lost stream is not: the next call opens it
+        afresh). Whatever it raises carries its batch id and its transitions, as there
+        (`_posting`)."""
         batch_id, items = _batch(transitions, batch_id)
         with _posting(batch_id, items):
-            return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items}))
+            return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items},
+                                  retry_not_now=True))

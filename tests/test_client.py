@@ -441,9 +441,10 @@ def test_the_stream_url_of_an_ipv6_host_is_bracketed(monkeypatch: pytest.MonkeyP
 
     seen = []
     monkeypatch.setattr(client.StreamClient, "__init__",
-                        lambda self, url, token, timeout: seen.append(url))
-    SafetyClient("http://[::1]:8123").stream()
-    assert seen == ["ws://[::1]:8123/v1/stream"]
+                        lambda self, url, *settings: seen.append((url, settings)))
+    SafetyClient("http://[::1]:8123", "t", 5.0, retries=2, backoff_s=0.5).stream()
+    # The client's token, timeout and retry policy go with it.
+    assert seen == [("ws://[::1]:8123/v1/stream", ("t", 5.0, 2, 0.5))]
 
 
 @pytest.fixture(scope="module")
@@ -933,3 +934,72 @@ def test_a_retry_after_given_as_a_date_is_waited_for_until_that_date(fake: Scrip
         acks = _both(fake, "post_transitions", [T], "b-8")
         assert all(getattr(a, "count", None) == 1 for a in acks), acks
     assert fake.requests == 10
+
+
+class ScriptedStream:
+    """A WebSocket server on a free loopback port that answers each message it reads with
+    `reply(message)` (a JSON object), keeping the messages."""
+
+    def __init__(self, reply: Callable[[dict[str, object]], dict[str, object]]) -> None:
+        from websockets.sync.server import serve
+
+        self.reply, self.messages = reply, []
+
+        def handler(ws: object) -> None:
+            for raw in ws:  # type: ignore[attr-defined]
+                message = json.loads(raw)
+                self.messages.append(message)
+                ws.send(json.dumps(self.reply(message)))  # type: ignore[attr-defined]
+
+        self._server = serve(handler, "127.0.0.1", 0)
+        self.url = f"ws://127.0.0.1:{self._server.socket.getsockname()[1]}/v1/stream"
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._thread.join(10)
+
+
+def test_a_batch_the_stream_answers_not_now_is_sent_again_under_its_id() -> None:
+    # The service replies 503 to a streamed batch its log could not commit, as it answers
+    # an HTTP post. Before, the stream client raised at the first such reply, where the
+    # HTTP clients send the batch again under its id within the call's timeout.
+    from service.client import StreamClient
+
+    busy = {"status": 503, "title": "Service Unavailable", "detail": "the log could not commit"}
+    script: list[str] = []
+
+    def reply(m: dict[str, object]) -> dict[str, object]:
+        said = script.pop(0)
+        if said == "busy":
+            return {"type": "error", "id": m["id"], **busy}
+        if said == "ok":
+            return {"type": "ack", "id": m["id"], "count": 1, "first_seq": 1, "last_seq": 1,
+                    "batch_id": m["batch_id"], "duplicate": False}
+        return {"type": "error", "id": m["id"], "status": 422, "detail": "refused",
+                "errors": [{"loc": ["body"], "msg": "refused", "type": "value_error"}]}
+
+    server = ScriptedStream(reply)
+    try:
+        with StreamClient(server.url, backoff_s=0.01) as stream:
+            script += ["busy", "busy", "ok"]
+            ack = stream.post_transitions([T], "s-1")
+            assert ack.count == 1 and ack.batch_id == "s-1"
+            assert [m["batch_id"] for m in server.messages] == ["s-1"] * 3
+            # Busy at every try: the last reply raises, and may have been stored.
+            script += ["busy"] * 4
+            with pytest.raises(ServiceError) as down:
+                stream.post_transitions([T], "s-2")
+            assert down.value.status == 503 and len(server.messages) == 7
+            assert "may have been stored" in " ".join(down.value.__notes__)
+            # A refusal is not sent again; nor is a mask query answered "not now".
+            script += ["refuse", "busy"]
+            with pytest.raises(ServiceError) as refused:
+                stream.post_transitions([T], "s-3")
+            assert refused.value.status == 422 and len(server.messages) == 8
+            with pytest.raises(ServiceError) as no_mask:
+                stream.mask([0.1, 0.0], "Upright")
+            assert no_mask.value.status == 503 and len(server.messages) == 9
+    finally:
+        server.close()
