@@ -254,22 +254,49 @@ token is put right."""
 
 
 @contextlib.contextmanager
-def _posting(batch_id: str, items: list[Any]) -> Iterator[None]:
-    """The post of a batch (every client's, one rule): whatever it raises names the batch
-    and hands its transitions back (`_naming_batch`); a refused write token is said as
+def _posting(batch_id: str, items: list[Any], ndjson: bool = False) -> Iterator[None]:
+    """The post of a batch (every client's, one rule): whatever it raises names the batch,
+    hands its transitions back and says which of them a 422 refused (`_naming_batch`;
+    `ndjson`: the batch went one transition per line); a refused write token is said as
     such (`_write_refused`)."""
     try:
         yield
     except ServiceError as e:
         if e.status not in WRITE_REFUSED:
-            _naming_batch(e, batch_id, items)
+            _naming_batch(e, batch_id, items, ndjson)
             raise
         refused = _write_refused(e)
-        _naming_batch(refused, batch_id, items)
+        _naming_batch(refused, batch_id, items, ndjson)
         raise refused from e
     except BaseException as e:
-        _naming_batch(e, batch_id, items)
+        _naming_batch(e, batch_id, items, ndjson)
         raise
+
+
+def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | None:
+    """The rows (indexes into the batch of `n` posted) that a 422 refuses for what each row
+    holds, where every one of its errors names a row: its `loc` is "body", "transitions",
+    the row's index (NDJSON's: "body", "line", the row's line, from 1), then the field.
+    The service checks each row on its own (a state out of its domain, a next location
+    that is not the monitor's step, a field of the wrong type), so the batch less them
+    would be taken. None for any other refusal, or one with an error of the batch itself
+    (its size, its id, its JSON): no rows left out make it one the service takes. The
+    service names at most MAX_ERRORS rows at once: the batch posted again without them
+    may be refused naming more."""
+    errors = getattr(e, "errors", None)
+    if getattr(e, "status", None) != 422 or not errors:
+        return None
+    at, first = (["body", "line"], 1) if ndjson else (["body", "transitions"], 0)
+    rows = set()
+    for error in errors:
+        loc = error.get("loc")
+        if not isinstance(loc, list) or len(loc) < 3 or loc[:2] != at:
+            return None
+        row = loc[2]
+        if type(row) is not int or not first <= row < n + first:
+            return None
+        rows.add(row - first)
+    return tuple(sorted(rows))
 
 
 def _write_refused(e: ServiceError) -> ServiceError:
@@ -304,18 +331,24 @@ def _decoded_try(status: int, data: bytes, attempt: int) -> Any:
         raise
 
 
-def _naming_batch(e: BaseException, batch_id: str, items: list[Any]) -> None:
+def _naming_batch(e: BaseException, batch_id: str, items: list[Any], ndjson: bool) -> None:
     """`e` with the batch id it failed under (`e.batch_id`), the batch's transitions
-    (`e.transitions`: handed back, a generator the post used up included), and a note that
+    (`e.transitions`: handed back, a generator the post used up included), the indexes of
+    those a 422 refuses for what they hold (`e.refused_rows`, `_refused_rows`: None where
+    it names none, or not each), and a note that
     says whether the service took nothing of it (`_not_stored`) or may have: a batch
     committed though its answer was lost is stored once when sent again under that id (a
     new id would store it twice). Also a cancellation or an interrupt (a BaseException):
     the post may have been committed all the same."""
     e.batch_id = batch_id  # type: ignore[attr-defined]
     e.transitions = items  # type: ignore[attr-defined]
+    e.refused_rows = _refused_rows(e, len(items), ndjson)  # type: ignore[attr-defined]
     if _not_stored(e):
+        rows = e.refused_rows  # type: ignore[attr-defined]
         e.add_note(f"batch_id {batch_id!r}: not stored (refused, HTTP {e.status}: "  # type: ignore[attr-defined]
-                   f"{len(items)} transitions in e.transitions)")
+                   f"{len(items)} transitions in e.transitions)" + (
+                       f"; refused for what they hold: rows {list(rows)} (e.refused_rows), "
+                       "the others may be posted again under this batch id" if rows else ""))
     else:
         e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
                    f"batch_id={batch_id!r} (never under a new id; its {len(items)} "
@@ -713,7 +746,7 @@ class SafetyClient:
         transitions (`e.transitions`), and a note says whether they may have been stored
         (then send them again under that id) or not (`_posting`)."""
         batch_id, items = _batch(transitions, batch_id)
-        with _posting(batch_id, items):
+        with _posting(batch_id, items, ndjson):
             if ndjson:
                 body = b"".join(_encoded(t) + b"\n" for t in items)
                 path = "/v1/transitions?" + urllib.parse.urlencode({"batch_id": batch_id})

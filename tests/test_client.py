@@ -1003,3 +1003,58 @@ def test_a_batch_the_stream_answers_not_now_is_sent_again_under_its_id() -> None
             assert no_mask.value.status == 503 and len(server.messages) == 9
     finally:
         server.close()
+
+
+def test_a_shield_keeps_the_rows_of_a_batch_that_the_service_refuses_others_of(
+        tmp_path_factory: pytest.TempPathFactory) -> None:
+    # A shield whose estimator's domain is wider than the service's (a checkpoint of the
+    # pendulum with narrower bounds; a reload meanwhile does the same to batches waiting):
+    # its check lets through rows the service refuses, and the service's 422 names them.
+    # Before, the whole batch was dropped with them, every good row in it lost.
+    import gymnasium as gym
+
+    from trainer import EstimatorSource, SafetyMask, load_estimator
+    from trainer.checkpoint import load_checkpoint, save_checkpoint
+    from trainer.system import SystemSpec
+
+    root = tmp_path_factory.mktemp("narrow")
+    src = load_checkpoint(make_checkpoint(root / "src.safetensors", core_size=0).path)
+    doc = src.spec.to_json()
+    doc["state"][1].update(low=-0.3, high=0.3)  # omega: the shield's estimator takes +-8
+    narrow = SystemSpec.model_validate(doc)
+    ck = save_checkpoint(root / "narrow.safetensors", narrow, src.layers, "tanh", -0.8,
+                         src.meta.provenance).path
+    with ServerProcess(ck, root / "data", env={"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok"},
+                       preloaded=True) as server, SafetyClient(server.url, token="tok") as sink:
+        env = SafetyMask(gym.make("safety_estimator/InversePendulum-v0"),
+                         EstimatorSource(load_estimator()), sink=sink, batch_size=10)
+        obs, _ = env.reset(seed=0)
+        rows, said = [], []
+        for _ in range(20):  # two full batches, posted at their 10th step each
+            nxt, _, terminated, truncated, info = env.step(int(obs[0] + 0.3 * obs[1] < 0))
+            rows.append((obs, nxt))
+            said.append(info.get("stream_error", ""))
+            obs = nxt
+            assert not (terminated or truncated)
+        env.close()
+        states, nexts = (np.array([r[k] for r in rows], np.float64) for k in (0, 1))
+        at = np.zeros(len(rows), np.int64)
+        refused = narrow.domain.outside(states, at) | narrow.domain.outside(nexts, at)
+        assert 0 < refused.sum() < len(rows)  # the case: some rows refused, not all
+        assert _logged(server.url) == len(rows) - refused.sum()  # every other row taken
+        assert env.tracker.dropped == refused.sum() and not env.tracker.unsent
+        assert [s for s in said if s] == [said[9]] and "omega" in said[9], said  # and said
+        # Every client names the rows alike (NDJSON's lines counted from 1, as the service
+        # counts them); a refusal of the batch itself names none.
+        three = [T, {**T, "next_state": [0.1, 0.9]}, T]
+        for ndjson in (False, True):
+            with pytest.raises(ServiceError) as e:
+                sink.post_transitions(three, ndjson=ndjson)
+            assert e.value.refused_rows == (1,), e.value.errors  # type: ignore[attr-defined]
+            assert "rows [1]" in " ".join(e.value.__notes__)
+        with sink.stream() as stream, pytest.raises(ServiceError) as e:
+            stream.post_transitions(three)
+        assert e.value.refused_rows == (1,)  # type: ignore[attr-defined]
+        with pytest.raises(ServiceError) as e:
+            sink.post_transitions([])
+        assert e.value.status == 422 and e.value.refused_rows is None  # type: ignore[attr-defined]

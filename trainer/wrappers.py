@@ -17,7 +17,8 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   others, when the next batch is full (one try per full batch, so an outage does
   not stall every step); a batch the service refused (`REFUSED`) is dropped (one
   refused for its size alone, `too_large`, is split instead, and later ones cut to
-  fit; one refused for the client's write token is kept), and at most `MAX_UNSENT`
+  fit; one refused for some of its rows, `still_postable`, loses those alone; one
+  refused for the client's write token is kept), and at most `MAX_UNSENT`
   batches wait. A transition the service's ingest would refuse
   (a state out of the system's domain, a step after a fall, or a next location that is
   not the monitor's step, `Domain.outside_transitions`) is not sent,
@@ -67,7 +68,8 @@ class TransitionSink(Protocol):
     A batch that fails is posted again under the same batch id, so a retry is
     idempotent (the service acknowledges a batch id once). An exception with a
     `status` in `REFUSED` (`service.client.ServiceError`: the service refused the
-    batch's content) drops the batch instead: it would be refused again.
+    batch's content) drops the batch instead: it would be refused again; where it names
+    the rows refused (`refused_rows`, indexes into the batch), those rows alone.
     """
 
     def post_transitions(self, transitions: Sequence[dict[str, Any]],
@@ -104,6 +106,23 @@ def too_large(e: BaseException) -> bool:
         return False
     return all(isinstance(d, dict) and d.get("type") == "too_long"
                and len(d.get("loc") or ()) <= 2 for d in errors)
+
+
+def still_postable(e: BaseException, batch: list[dict[str, Any]]
+                   ) -> list[dict[str, Any]] | None:
+    """The transitions of `batch` to post again, under its id, after its post raised `e`:
+    all of them unless the service refused the batch (`REFUSED`); of a 422 that refuses
+    some rows for what they hold (`e.refused_rows`, which `service.client` sets, indexes
+    into `batch`), the others; None where nothing of it is worth posting again (refused
+    whole, or every row refused)."""
+    if getattr(e, "status", None) not in REFUSED:
+        return batch
+    rows = getattr(e, "refused_rows", None)
+    if not rows:
+        return None
+    named = set(rows)
+    kept = [t for i, t in enumerate(batch) if i not in named]
+    return kept or None
 
 
 def _vouched_info(res: MaskResult) -> dict[str, Any]:
@@ -226,6 +245,9 @@ class _Tracker:
         self._outside = _Sparse()
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
+        self.row_refusals: list[Exception] = []
+        """Refusals of some rows of a batch (`still_postable`) not yet said: a step's info
+        says the last (`stream_error`), `flush` raises the first."""
         self.falls = self.episodes = self.steps = 0
 
     @property
@@ -328,6 +350,21 @@ class _Tracker:
                                     len(batch), e, half)
                         self.batch_size = half
                     continue
+                kept = still_postable(e, batch)
+                if kept is not None and len(kept) < len(batch):
+                    # Refused for some rows alone (a service whose domain is narrower than
+                    # this source's, a reload meanwhile): the others go again under the
+                    # batch's id (nothing of it was stored; and were an earlier try's lost
+                    # answer a commit, the id refuses them as another batch, 409, where a
+                    # new id would store them twice).
+                    self.unsent[0] = (batch_id, kept)
+                    self.dropped += len(batch) - len(kept)
+                    self.row_refusals.append(e)
+                    log.warning("the service refused %d of a batch's %d transitions (%s): "
+                                "they are dropped, the other %d posted again; %d dropped "
+                                "in all", len(batch) - len(kept), len(batch), e, len(kept),
+                                self.dropped)
+                    continue
                 if getattr(e, "status", None) in REFUSED:
                     self.unsent.popleft()  # posting it again cannot help
                     self.dropped += len(batch)
@@ -337,6 +374,10 @@ class _Tracker:
     def _post_in_step(self) -> None:
         try:
             self._post()
+            if self.row_refusals:  # posted, less the rows refused: the step's info says so
+                e = self.row_refusals[-1]
+                self.stream_error = f"{type(e).__name__}: {e}"
+                self.row_refusals.clear()
         except Exception as e:  # the control loop goes on; the step's info says why
             self.stream_error = f"{type(e).__name__}: {e}"
             while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
@@ -357,6 +398,7 @@ class _Tracker:
         if self.sink is None:
             return
         self._batch(full_only=False)
+        self.row_refusals.clear()  # said by the steps' info already
         first: Exception | None = None
         while self.unsent:
             try:
@@ -365,6 +407,9 @@ class _Tracker:
                 first = first or e
                 if getattr(e, "status", None) not in REFUSED:
                     break  # not a refusal of that batch: it and the rest stay unsent
+        if first is None and self.row_refusals:  # rows given up: said, as a batch refused
+            first = self.row_refusals[0]
+        self.row_refusals.clear()
         if first is not None:
             kept = sum(len(batch) for _, batch in self.unsent)
             if kept:
