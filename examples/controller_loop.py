@@ -7,6 +7,14 @@ transitions in batches, each with a batch id so that a retry after a lost
 answer is stored once. The service learns from them online; the model
 version in the mask answers shows when a new snapshot is published.
 
+The service failing never stops the loop: the plant does not wait. A step
+whose mask cannot be had fails closed (every action blocked: the controller's
+own safe mode acts, never a random or preferred action the service did not
+vouch for), and a batch that could not be posted is kept, under its id, and
+posted again when the next batch is full; one the service refused is dropped
+(only its rows refused where it names them), and at most MAX_UNSENT batches
+wait, the oldest dropped beyond them.
+
     safety-estimator serve &                 # with SAFETY_ESTIMATOR_WRITE_TOKEN=secret
     python examples/controller_loop.py --token secret --steps 2000
 """
@@ -16,6 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 import uuid
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,6 +35,7 @@ from service import DEFAULT_URL
 from service.client import (
     MAX_TIMEOUT_S,
     Ack,
+    Mask,
     SafetyClient,
     ServiceError,
     ServiceTimeout,
@@ -33,6 +43,7 @@ from service.client import (
     transition,
 )
 from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
+from trainer.wrappers import MAX_UNSENT, still_postable
 
 
 @dataclass
@@ -47,14 +58,30 @@ class LoopStats:
     unvouched: int = 0
     """Steps answered by a model nothing vouches for: every action blocked, the fallback
     (the network's guess) taken."""
+    unmasked: int = 0
+    """Steps whose mask could not be had (the service down, slow or refusing): failed
+    closed, every action blocked, the controller's own safe mode (`safe_mode`) acted."""
     versions: list[int] = field(default_factory=list)
     """Model version of every mask answer, in order."""
     acks: list[Ack] = field(default_factory=list)
+    unsent: deque[tuple[str, list[dict[str, Any]]]] = field(default_factory=deque)
+    """Batches (id, transitions) not taken yet, oldest first: posted again, under their id,
+    when the next batch is full (a caller may post them later the same way)."""
+    dropped: int = 0
+    """Transitions given up: refused by the service, or beyond MAX_UNSENT batches."""
+    post_error: ServiceError | None = None
+    """Why the last post that left batches unsent failed (None once they went)."""
 
 
 def upright_rule(theta: float, omega: float) -> int:
     """Push against the tilt, with some damping: 0 = push_left, 1 = push_right."""
     return 0 if theta + 0.3 * omega > 0 else 1
+
+
+def safe_mode(theta: float, omega: float) -> int:
+    """The controller's own action where no mask can be had: its hand-written rule, no
+    exploration. A deployed controller puts its plant's safe stop or hold here."""
+    return upright_rule(theta, omega)
 
 
 def say_nothing_vouches(url: str, answer: Any) -> None:
@@ -82,7 +109,9 @@ def another_system(spec: dict[str, Any]) -> str | None:
 
 def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int = 0,
         epsilon: float = 0.2, on_step: Callable[[int, Any], None] | None = None) -> LoopStats:
-    """Run `steps` control steps against the service behind `client`."""
+    """Run `steps` control steps against the service behind `client`, whatever it answers
+    (`on_step(step, answer)`: the mask, None where none could be had). What could not be
+    posted is in the stats' `unsent`, why in `post_error`."""
     env = InversePendulumEnv()
     rng = np.random.default_rng(seed)
     stats = LoopStats()
@@ -90,35 +119,79 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
     obs, info = env.reset(seed=seed)
     location = info["location"]
     pending: list[dict[str, Any]] = []
+    batches = 0
     vouched: bool | None = None  # of the last answer: said again at each change to False
+    masked = True  # whether the last step had a mask: an outage is said once, at its start
 
-    def flush() -> None:
-        if pending:
-            batch_id = f"loop-{run_id}-{len(stats.acks):06d}"
-            stats.acks.append(client.post_transitions(pending, batch_id=batch_id))
-            pending.clear()
+    def post(everything: bool = False) -> None:
+        """Cut the pending transitions into batches with ids (full ones, or all), then post
+        the batches kept, oldest first, each under its id (stored once, however often it
+        goes); stop at the first failure that posting again may mend (an outage, a 503, the
+        write token), which keeps that batch and those after it."""
+        nonlocal batches
+        while len(pending) >= (1 if everything else batch_size):
+            stats.unsent.append((f"loop-{run_id}-{batches:06d}", pending[:batch_size]))
+            del pending[:batch_size]
+            batches += 1
+        while stats.unsent:
+            batch_id, rows = stats.unsent[0]
+            try:
+                stats.acks.append(client.post_transitions(rows, batch_id=batch_id))
+            except ServiceError as e:
+                kept = still_postable(e, rows)
+                if kept is not None and len(kept) == len(rows):  # not refused: kept
+                    stats.post_error = e
+                    print(f"WARNING: posting transitions failed ({e}); {len(stats.unsent)} "
+                          "batch(es) kept to post again", file=sys.stderr)
+                    break
+                stats.dropped += len(rows) - len(kept or ())
+                print(f"WARNING: the service refused {len(rows) - len(kept or ())} of a "
+                      f"batch's {len(rows)} transitions, dropped ({e})", file=sys.stderr)
+                if kept:  # the rest goes again under the id: nothing of it was stored
+                    stats.unsent[0] = (batch_id, kept)
+                    continue
+            stats.unsent.popleft()
+        else:
+            stats.post_error = None
+        while len(stats.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
+            stats.dropped += len(stats.unsent.popleft()[1])
 
     for step in range(steps):
         state = obs.tolist()
-        answer = client.mask(state, location)
-        stats.versions.append(answer.model_version)
-        if step == 0 and answer.vouched is None and client.model().get("vouched") is False:
-            say_nothing_vouches(client.base_url, answer)  # a service whose answers do not say
-        if answer.vouched is False:
-            stats.unvouched += 1
-            if vouched is not False:
-                say_nothing_vouches(client.base_url, answer)
-        vouched = answer.vouched
-        preferred = (int(rng.integers(2)) if rng.random() < epsilon
-                     else upright_rule(state[0], state[1]))
-        action = answer.choose(preferred)
-        stats.overridden += action != preferred
+        try:
+            answer: Mask | None = client.mask(state, location)
+            if step == 0 and answer.vouched is None and client.model().get("vouched") is False:
+                say_nothing_vouches(client.base_url, answer)  # a service whose answers do not say
+        except ServiceError as e:  # no mask: fail closed, the controller's own safe mode acts
+            answer = None
+            stats.unmasked += 1
+            if masked:
+                print(f"WARNING: no mask from the service at {client.base_url} ({e}): every "
+                      "action is blocked and the controller's own safe mode acts until one "
+                      "comes", file=sys.stderr)
+            masked = False
+            action = safe_mode(state[0], state[1])
+        else:
+            if not masked:
+                print(f"masks again from the service at {client.base_url}, after "
+                      f"{stats.unmasked} steps without in all", file=sys.stderr)
+            masked = True
+            stats.versions.append(answer.model_version)
+            if answer.vouched is False:
+                stats.unvouched += 1
+                if vouched is not False:
+                    say_nothing_vouches(client.base_url, answer)
+            vouched = answer.vouched
+            preferred = (int(rng.integers(2)) if rng.random() < epsilon
+                         else upright_rule(state[0], state[1]))
+            action = answer.choose(preferred)
+            stats.overridden += action != preferred
         obs, _reward, terminated, truncated, info = env.step(action)
         pending.append(transition(state, location, action, obs.tolist(), info["location"]))
         location = info["location"]
         stats.steps += 1
-        if len(pending) >= batch_size:
-            flush()
+        if len(pending) >= batch_size:  # a batch is full: one try to post what waits
+            post()
         if terminated or truncated:
             stats.episodes += 1
             stats.falls += bool(terminated)
@@ -126,7 +199,7 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
             location = info["location"]
         if on_step is not None:
             on_step(step, answer)
-    flush()
+    post(everything=True)
     return stats
 
 
@@ -161,23 +234,40 @@ def main(argv: list[str] | None = None) -> None:
                 parser.exit(1, f"the service at {args.url} serves {other}; this example "
                                "drives the pendulum (inverse_pendulum)\n")
             stats = run(client, args.steps, args.batch, args.seed, args.epsilon)
-            learner = client.learner()
-    except ServiceUnreachable as e:  # no service there, or no HTTP
-        parser.exit(1, f"cannot reach the service at {args.url}: {e} (start it with "
-                       "`safety-estimator serve`, or pass --url)\n")
-    except ServiceTimeout as e:  # it took the call and did not answer in time
-        parser.exit(1, f"the service at {args.url} did not answer in time: {e} (a loaded "
-                       "or stalled service; --timeout gives it longer)\n")
-    except ServiceError as e:  # e.g. 401/403: the write token; a 503 it cannot vouch
-        hint = (" (pass the service's write token with --token; the service takes "
-                "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
-                if e.status in (401, 403) else "")
-        parser.exit(1, f"the service at {args.url} refused: {e}{hint}\n")
+            try:
+                learner: dict[str, Any] | None = client.learner()
+            except ServiceError:  # the run is done: its summary is said all the same
+                learner = None
+    except ServiceError as e:  # before the first step: nothing to control against
+        parser.exit(1, failure(args.url, e) + "\n")
+    versions = (f"model version {stats.versions[0]} -> {stats.versions[-1]}"
+                if stats.versions else "no mask answered")
     print(f"{stats.steps} steps, {stats.episodes} episodes ended, {stats.falls} falls, "
           f"{stats.overridden} actions overridden by the mask, {stats.unvouched} steps on "
-          f"a mask nothing vouches for; model version "
-          f"{stats.versions[0]} -> {stats.versions[-1]}; learner: {learner['updates']} updates, "
-          f"{learner['transitions_logged']} transitions logged")
+          f"a mask nothing vouches for, {stats.unmasked} without a mask (failed closed); "
+          f"{versions}; " + (f"learner: {learner['updates']} updates, "
+                             f"{learner['transitions_logged']} transitions logged"
+                             if learner is not None else "learner: no answer") +
+          f"; {stats.dropped} transitions dropped")
+    if stats.unsent:
+        kept = sum(len(rows) for _, rows in stats.unsent)
+        assert stats.post_error is not None  # what left them unsent
+        parser.exit(1, f"{kept} transitions not taken ({len(stats.unsent)} batches, each "
+                       f"under its batch id): {failure(args.url, stats.post_error)}\n")
+
+
+def failure(url: str, e: ServiceError) -> str:
+    """What a failed call says to the operator, with what to do about it."""
+    if isinstance(e, ServiceUnreachable):  # no service there, or no HTTP
+        return (f"cannot reach the service at {url}: {e} (start it with "
+                "`safety-estimator serve`, or pass --url)")
+    if isinstance(e, ServiceTimeout):  # it took the call and did not answer in time
+        return (f"the service at {url} did not answer in time: {e} (a loaded or stalled "
+                "service; --timeout gives it longer)")
+    hint = (" (pass the service's write token with --token; the service takes "
+            "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
+            if e.status in (401, 403) else "")  # e.g. 401/403: the write token
+    return f"the service at {url} refused: {e}{hint}"
 
 
 if __name__ == "__main__":

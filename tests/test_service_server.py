@@ -158,6 +158,56 @@ def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path:
     assert stats.episodes >= 1
 
 
+def test_controller_loop_goes_on_through_an_outage_and_posts_what_it_kept(
+        checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The service goes down mid-run and comes back. Before, the loop raised at the first
+    # mask it could not have (or the first post that failed), leaving the plant without a
+    # controller and its batches lost: a loop next to a machine must go on, fail closed
+    # while no mask comes, and post what it kept once the service is back.
+    loop = load_controller_loop()
+    server = ServerProcess(checkpoint, tmp_path / "data", {"SAFETY_ESTIMATOR_WRITE_TOKEN":
+                                                            TOKEN}, preloaded=True)
+    answers: dict[int, Any] = {}
+    taken: list[int] = []
+
+    def on_step(step: int, answer: Any) -> None:
+        answers[step] = answer
+        if step == 14:
+            server.stop()  # down for steps 15..44: three full batches cannot be posted
+        elif step == 44:
+            server.start()  # back: the next full batch posts them, then itself
+
+    real_step, real_safe_mode = loop.InversePendulumEnv.step, loop.safe_mode
+    safe: dict[int, int] = {}  # step -> the safe mode's action
+
+    def step(self: Any, action: int) -> Any:
+        taken.append(action)
+        return real_step(self, action)
+
+    def safe_mode(theta: float, omega: float) -> int:
+        safe[len(taken)] = real_safe_mode(theta, omega)
+        return safe[len(taken)]
+
+    with server, SafetyClient(server.url, token=TOKEN, retries=0) as client, \
+            mock.patch.object(loop.InversePendulumEnv, "step", step), \
+            mock.patch.object(loop, "safe_mode", safe_mode):
+        stats = loop.run(client, steps=60, batch_size=10, seed=3, epsilon=0.5,
+                         on_step=on_step)
+        logged = client.learner()["transitions_logged"]
+    assert stats.steps == 60 and stats.unmasked == 30
+    outage = range(15, 45)
+    assert all(answers[s] is None for s in outage)
+    assert all(answers[s] is not None for s in set(range(60)) - set(outage))
+    # Failed closed: no exploration (epsilon 0.5), no guess; the safe mode acted, alone.
+    assert sorted(safe) == list(outage) and all(taken[s] == safe[s] for s in outage)
+    assert not stats.unsent and stats.post_error is None and stats.dropped == 0
+    assert logged == 60 == sum(a.count for a in stats.acks)
+    assert len({a.batch_id for a in stats.acks}) == 6  # each batch once, under its id
+    err = capsys.readouterr().err
+    assert err.count("no mask from the service") == 1 and "masks again" in err
+    assert err.count("batch(es) kept to post again") == 3
+
+
 def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
         checkpoint: Path, tmp_path: Path) -> None:
     # Through the real uvicorn (TestClient has no frame cap): a message over
