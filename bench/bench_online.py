@@ -28,6 +28,7 @@ from trainer.closed_loop import boundary_safety
 from trainer.envs.tank import TankParams, TankVector
 from trainer.groundtruth import blocked_accuracy
 from trainer.registry import load_system
+from trainer.stats import fixed
 
 ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "bench-online-token"
@@ -104,7 +105,7 @@ def main() -> int:
         acc = blocked_accuracy(blocked, truth.blocked)
         leak = boundary_safety(doc["safety"].astype(np.float32), truth, doc["threshold"])
         rows.append(f"| {name} | {acc.iou:.3f} | {acc.precision:.3f} | {acc.recall:.3f} | "
-                    f"{leak.leak_rate:.4f} | {leak.over_blocking:.3f} |")
+                    f"{fixed(leak.leak_rate, 4)} | {leak.over_blocking:.3f} |")
     lines = [
         "# A system learned purely online (the tank)",
         "",

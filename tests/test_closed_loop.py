@@ -546,3 +546,31 @@ def test_a_truth_judges_each_state_at_its_own_location() -> None:
     ragged = ExactTruth(states=[[0.0], [6.0, 1.0]], viable=[True, True],
                         blocked=truth.blocked, location="Normal")
     assert "states must be an array of one shape" in str(check_truth(ragged, spec))
+
+
+def test_a_few_leaks_never_print_as_a_leak_rate_of_zero() -> None:
+    """Calibration serves only a candidate with zero leaks, so a table that rounds 2 leaks in
+    238,744 viable states to 0.0000 reads as a candidate that met the rule (a hostile test's
+    cart, 2026-12-25: `evaluate` printed 0.0000 at tau 0 where 6 states leaked, and the
+    experiment's report a failing seed at "leak rate 0.0000, 0 falls"). A true zero stays
+    0.0000."""
+    from trainer.closed_loop import format_table
+    from trainer.report import closed_loop_table
+
+    table = format_table([{"margin": 0.03, "threshold": 0.0, "leak_rate": 6 / 238744},
+                          {"margin": 0.03, "threshold": 0.5, "leak_rate": 0.0}])
+    leaky, clean = table.splitlines()[1:]
+    assert "0.0000" not in leaky.split()[2] and float(leaky.split()[2]) == pytest.approx(
+        6 / 238744, rel=0.05)
+    assert clean.split()[2] == "0.0000"
+
+    stat = {"n": 0, "mean": None, "sd": None, "ci95": [None, None], "min": None, "max": None}
+    failed = {"seed": 0, "threshold": 0.99, "margin": 0.15, "leak_rate": 2 / 238744,
+              "over_blocking": 0.31, "falls": 0, "episodes": 600}
+    cl = {"variants": {"double": {"calibrated": 0, "of": 1, "threshold": stat,
+                                  "margin": stat, "leak_rate": stat, "over_blocking": stat,
+                                  "failed": [failed], "falls_start_edge": {
+                                      "falls": 0, "episodes": 100}}},
+          "calibration_episodes": 100, "episodes": 100, "rule": "zero leaks"}
+    said = closed_loop_table(cl)
+    assert "leak rate 0.0000" not in said and "leak rate 8.4e-06" in said

@@ -58,7 +58,7 @@ from trainer.progress import progress_bar
 from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
 from trainer.report import plots_problem
 from trainer.rollout_system import starts_anywhere
-from trainer.stats import zero_events_bound
+from trainer.stats import fixed, zero_events_bound
 from trainer.stopping import (
     INTERRUPTED,
     TERMINATED,
@@ -128,7 +128,7 @@ def _print_calibration(cal: Calibration) -> None:
         print(format_table(rolled))
     if cal.passed:
         b = cal.report.boundary
-        over = f", over-blocking {b.over_blocking:.4f}" if b is not None else ""
+        over = f", over-blocking {fixed(b.over_blocking, 4)}" if b is not None else ""
         print(f"served threshold {cal.threshold}, margin {cal.margin}{over}")
         if cal.report.rollouts:  # a truth alone (no simulator) rolls nothing out
             bound = zero_events_bound(cal.rule.episodes)
@@ -676,7 +676,7 @@ def _pendulum_heatmap(args: argparse.Namespace, png: Path, est: Estimator, gt: G
                                   ("over-blocked", b.over_blocked.reshape(gt.viable.shape))]
     plot_heatmaps([("estimate: mean_a Q", ev.state_value)], gt, png, marks=marks,
                   title=f"{Path(args.checkpoint).name} at tau {est.threshold}: IoU "
-                        f"{ev.accuracy.iou:.3f}, leak rate {b.leak_rate if b else 0:.4f}")
+                        f"{ev.accuracy.iou:.3f}, leak rate {fixed(b.leak_rate if b else 0, 4)}")
     print(f"heatmap: {png}")
 
 

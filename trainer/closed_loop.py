@@ -49,6 +49,7 @@ from trainer.rollout_system import (
     system_step,
     takes_rng,
 )
+from trainer.stats import fixed
 
 Controller = Callable[[np.ndarray, MaskResult, np.random.Generator], np.ndarray]
 """(states (n, d), the mask's answer for them, rng) -> actions (n,), permitted ones only."""
@@ -419,7 +420,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     keys = list(dict.fromkeys(k for r in rows for k in r))
     def cell(v: Any) -> str:
         if isinstance(v, float):
-            return f"{v:.4f}" if not math.isnan(v) else "nan"
+            return fixed(v, 4) if not math.isnan(v) else "nan"
         return "-" if v is None else str(v)
     widths = {k: max(len(k), *(len(cell(r.get(k))) for r in rows)) for k in keys}
     lines = ["  ".join(k.rjust(widths[k]) for k in keys)]

@@ -12,7 +12,7 @@ import numpy as np
 
 from trainer.checkpoint import write_whole
 from trainer.groundtruth import GroundTruth
-from trainer.stats import mean_band, zero_events_bound
+from trainer.stats import fixed, mean_band, zero_events_bound
 
 NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
                  "(or pip install matplotlib)")
@@ -323,7 +323,7 @@ DISCUSSION_END = "<!-- END DISCUSSION -->"
 
 
 def _f(x: float | None, nd: int = 1) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else fixed(x, nd)
 
 
 def _ci(d: dict[str, Any], nd: int = 1) -> str:

@@ -34,6 +34,16 @@ def t_quantile_975(df: int) -> float:
     return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 
+def fixed(x: float, nd: int) -> str:
+    """`x` with `nd` decimals, except that a nonzero `x` that would read as zero there gets
+    two significant digits: the calibration rule is zero leaks, so a table that rounds two
+    leaking states in 200,000 to 0.0000 shows a candidate that failed as one that met it."""
+    text = f"{x:.{nd}f}"
+    if x != 0 and float(text) == 0:
+        return f"{x:.2g}"
+    return text
+
+
 def zero_events_bound(n: int, confidence: float = 0.95) -> float:
     """Upper confidence bound on a per-trial rate when n trials saw no event.
 
