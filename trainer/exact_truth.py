@@ -44,7 +44,9 @@ class ExactTruth:
     so that a monitor with several safe locations is judged in each (a (state, location)
     pair is what is viable or not)."""
     grid_shape: tuple[int, ...] | None = None
-    """The shape the N states form on a grid, for heatmaps; None if scattered."""
+    """The shape the N states form on a grid; None if scattered. Only recorded: no command
+    reads it (the heatmaps are the pendulum's, `check_truth_noise` finds a lattice from the
+    states themselves)."""
     robust: bool = False
     """Whether the truth holds for every draw of the simulator's noise (a stochastic
     system's truth computed over the whole of its bounded disturbance set: viable where
