@@ -10,10 +10,10 @@ version in the mask answers shows when a new snapshot is published.
 The service failing never stops the loop: the plant does not wait. A step
 whose mask cannot be had fails closed (every action blocked: the controller's
 own safe mode acts, never a random or preferred action the service did not
-vouch for), and a batch that could not be posted is kept, under its id, and
-posted again when the next batch is full; one the service refused is dropped
-(only its rows refused where it names them), and at most MAX_UNSENT batches
-wait, the oldest dropped beyond them.
+vouch for), and the transitions go by `trainer.outbox.Outbox`'s rule, as
+`SafetyMask`'s do: a batch that could not be posted is kept, under its id, and
+posted again when the next batch is full; what the service refused is dropped,
+a batch too large for it is split, and at most MAX_UNSENT batches wait.
 
     safety-estimator serve &                 # with SAFETY_ESTIMATOR_WRITE_TOKEN=secret
     python examples/controller_loop.py --token secret --steps 2000
@@ -22,6 +22,8 @@ wait, the oldest dropped beyond them.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import sys
 import uuid
 from collections import deque
@@ -43,7 +45,7 @@ from service.client import (
     transition,
 )
 from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
-from trainer.wrappers import MAX_UNSENT, still_postable
+from trainer.outbox import Batch, Outbox
 
 
 @dataclass
@@ -64,13 +66,24 @@ class LoopStats:
     versions: list[int] = field(default_factory=list)
     """Model version of every mask answer, in order."""
     acks: list[Ack] = field(default_factory=list)
-    unsent: deque[tuple[str, list[dict[str, Any]]]] = field(default_factory=deque)
-    """Batches (id, transitions) not taken yet, oldest first: posted again, under their id,
-    when the next batch is full (a caller may post them later the same way)."""
-    dropped: int = 0
-    """Transitions given up: refused by the service, or beyond MAX_UNSENT batches."""
-    post_error: ServiceError | None = None
-    """Why the last post that left batches unsent failed (None once they went)."""
+    outbox: Outbox | None = None
+    """The transitions on their way to the service (`trainer.outbox.Outbox`)."""
+
+    @property
+    def unsent(self) -> deque[tuple[str, Batch]]:
+        """Batches (id, transitions) not taken yet, oldest first: posted again, under their
+        id, when the next batch is full (`outbox.flush()` posts them later the same way)."""
+        return deque() if self.outbox is None else self.outbox.unsent
+
+    @property
+    def dropped(self) -> int:
+        """Transitions given up: refused by the service, or beyond MAX_UNSENT batches."""
+        return 0 if self.outbox is None else self.outbox.dropped
+
+    @property
+    def post_error(self) -> Exception | None:
+        """Why the last post that left batches unsent failed (None once they went)."""
+        return None if self.outbox is None else self.outbox.error
 
 
 def upright_rule(theta: float, omega: float) -> int:
@@ -118,43 +131,11 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
     run_id = uuid.uuid4().hex[:8]
     obs, info = env.reset(seed=seed)
     location = info["location"]
-    pending: list[dict[str, Any]] = []
-    batches = 0
+    ids = (f"loop-{run_id}-{n:06d}" for n in range(1 << 62))  # one per batch, in order
+    outbox = stats.outbox = Outbox(client, batch_size, new_id=lambda: next(ids),
+                                   on_taken=stats.acks.append)
     vouched: bool | None = None  # of the last answer: said again at each change to False
     masked = True  # whether the last step had a mask: an outage is said once, at its start
-
-    def post(everything: bool = False) -> None:
-        """Cut the pending transitions into batches with ids (full ones, or all), then post
-        the batches kept, oldest first, each under its id (stored once, however often it
-        goes); stop at the first failure that posting again may mend (an outage, a 503, the
-        write token), which keeps that batch and those after it."""
-        nonlocal batches
-        while len(pending) >= (1 if everything else batch_size):
-            stats.unsent.append((f"loop-{run_id}-{batches:06d}", pending[:batch_size]))
-            del pending[:batch_size]
-            batches += 1
-        while stats.unsent:
-            batch_id, rows = stats.unsent[0]
-            try:
-                stats.acks.append(client.post_transitions(rows, batch_id=batch_id))
-            except ServiceError as e:
-                kept = still_postable(e, rows)
-                if kept is not None and len(kept) == len(rows):  # not refused: kept
-                    stats.post_error = e
-                    print(f"WARNING: posting transitions failed ({e}); {len(stats.unsent)} "
-                          "batch(es) kept to post again", file=sys.stderr)
-                    break
-                stats.dropped += len(rows) - len(kept or ())
-                print(f"WARNING: the service refused {len(rows) - len(kept or ())} of a "
-                      f"batch's {len(rows)} transitions, dropped ({e})", file=sys.stderr)
-                if kept:  # the rest goes again under the id: nothing of it was stored
-                    stats.unsent[0] = (batch_id, kept)
-                    continue
-            stats.unsent.popleft()
-        else:
-            stats.post_error = None
-        while len(stats.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
-            stats.dropped += len(stats.unsent.popleft()[1])
 
     for step in range(steps):
         state = obs.tolist()
@@ -187,11 +168,12 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
             action = answer.choose(preferred)
             stats.overridden += action != preferred
         obs, _reward, terminated, truncated, info = env.step(action)
-        pending.append(transition(state, location, action, obs.tolist(), info["location"]))
+        full = outbox.add([transition(state, location, action, obs.tolist(),
+                                      info["location"])])
         location = info["location"]
         stats.steps += 1
-        if len(pending) >= batch_size:  # a batch is full: one try to post what waits
-            post()
+        if full:  # a batch is full: one try to post what waits (the outbox says a failure)
+            outbox.try_post()
         if terminated or truncated:
             stats.episodes += 1
             stats.falls += bool(terminated)
@@ -199,7 +181,8 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
             location = info["location"]
         if on_step is not None:
             on_step(step, answer)
-    post(everything=True)
+    with contextlib.suppress(ServiceError):  # kept in stats.unsent, said by main
+        outbox.flush()
     return stats
 
 
@@ -218,6 +201,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--timeout", type=float, default=10.0,
                         help="seconds one call to the service may take, retries included")
     args = parser.parse_args(argv)
+    # The outbox says its failures through logging (`trainer.outbox`): on stderr.
+    logging.basicConfig(level=logging.WARNING, format="WARNING: %(message)s")
     for flag, value, ok, want in (("--steps", args.steps, args.steps >= 1, ">= 1"),
                                   ("--batch", args.batch, args.batch >= 1, ">= 1"),
                                   ("--epsilon", args.epsilon, 0 <= args.epsilon <= 1,

@@ -30,9 +30,10 @@ from service.client import MASKS_COLUMNS, SafetyClient, ServiceError, StreamClie
 from service.settings import Settings
 from trainer.estimator import MaskResult
 from trainer.limits import checked_threshold
+from trainer.outbox import too_large
 from trainer.registry import spec_differences
 from trainer.system import SystemSpec
-from trainer.wrappers import say_if_nothing_is_allowed, too_large
+from trainer.wrappers import say_if_nothing_is_allowed
 
 log = logging.getLogger(__name__)
 

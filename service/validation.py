@@ -378,7 +378,7 @@ class Validator:
     def too_many_transitions(self, loc: Loc, got: str) -> BadInput:
         """The refusal of a batch over MAX_TRANSITIONS_PER_BATCH (`got`: how many it holds,
         as far as it was read), for JSON and NDJSON alike: its `too_long` type is what tells
-        a sink to split the batch rather than drop it (`trainer.wrappers.too_large`)."""
+        a sink to split the batch rather than drop it (`trainer.outbox.too_large`)."""
         return bad(loc, f"at most {self.max_transitions} transitions per batch, got {got} "
                         f"(setting {ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH)", "too_long")
 

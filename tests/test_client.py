@@ -522,6 +522,35 @@ def test_the_example_loop_says_when_the_answers_turn_unvouched_within_a_run(
         "from model version 7," in err)
 
 
+def test_the_example_loop_splits_a_batch_too_large_for_the_service() -> None:
+    # Before, the example kept its own batch queue beside SafetyMask's and dropped a batch
+    # the service refused for its size (every transition in it lost); both now go by the
+    # one rule of trainer.outbox.Outbox, which splits it and cuts the later ones to fit.
+    from test_service_server import load_controller_loop
+
+    class Small:  # takes at most 4 transitions per batch, as a service with a low limit
+        base_url = "http://127.0.0.1:9"
+        taken: list[tuple[str, int]] = []
+
+        def mask(self, state: list[float], location: str) -> Mask:
+            return Mask(mask=[1, 1], safety=[0.5, 0.5], all_blocked=False, fallback=0,
+                        state_value=0.5, threshold=0.0, model_version=1,
+                        out_of_domain=False, reason=None, vouched=True)
+
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            if len(items) > 4:
+                raise ServiceError(413, "the body is over the limit")
+            self.taken.append((batch_id, len(items)))
+            return object()
+
+    client = Small()
+    stats = load_controller_loop().run(client, steps=30, batch_size=10)  # type: ignore[arg-type]
+    assert stats.dropped == 0 and not stats.unsent
+    assert sum(n for _, n in client.taken) == 30 and max(n for _, n in client.taken) <= 4
+    assert len({batch_id for batch_id, _ in client.taken}) == len(client.taken)
+    assert stats.outbox is not None and stats.outbox.batch_size <= 4
+
+
 def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:
     with SafetyClient(service.url, token="tok") as c:
         ack = c.post_transitions([T] * 3)

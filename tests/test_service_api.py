@@ -569,7 +569,7 @@ def test_an_ndjson_batch_read_past_the_limit_is_refused_as_a_json_one_is(
     # spelled apart ("at most 3 transitions per batch", a value_error naming no setting),
     # so `too_large` took it for a bad transition and a sink dropped the batch unsplit.
     from service.client import ServiceError
-    from trainer.wrappers import too_large
+    from trainer.outbox import too_large
 
     c = make_client(max_transitions_per_batch=3)
     lines = "".join(json.dumps(t) + "\n" for t in transitions(5))

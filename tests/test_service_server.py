@@ -159,7 +159,8 @@ def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path:
 
 
 def test_controller_loop_goes_on_through_an_outage_and_posts_what_it_kept(
-        checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
     # The service goes down mid-run and comes back. Before, the loop raised at the first
     # mask it could not have (or the first post that failed), leaving the plant without a
     # controller and its batches lost: a loop next to a machine must go on, fail closed
@@ -205,7 +206,9 @@ def test_controller_loop_goes_on_through_an_outage_and_posts_what_it_kept(
     assert len({a.batch_id for a in stats.acks}) == 6  # each batch once, under its id
     err = capsys.readouterr().err
     assert err.count("no mask from the service") == 1 and "masks again" in err
-    assert err.count("batch(es) kept to post again") == 3
+    # The outbox says each failed try (`trainer.outbox`, through logging: main puts it on
+    # stderr).
+    assert caplog.text.count("batch(es) kept to post again") == 3, caplog.text
 
 
 def test_websocket_message_over_the_limit_is_named_and_the_session_goes_on(
@@ -237,7 +240,7 @@ def test_a_message_the_stream_is_closed_on_for_its_size_is_a_413_and_a_sink_spli
     import gymnasium as gym
 
     from trainer import EstimatorSource, SafetyMask, load_estimator
-    from trainer.wrappers import too_large
+    from trainer.outbox import too_large
 
     env_vars = {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN, "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "4096"}
     with ServerProcess(checkpoint, tmp_path / "data", env_vars, preloaded=True) as server, \

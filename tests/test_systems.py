@@ -511,7 +511,7 @@ def test_a_failed_post_never_stops_the_loop_and_is_posted_again_under_its_id() -
 
 def test_an_outage_costs_one_try_per_full_batch_and_bounded_memory(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import trainer.wrappers as wrappers
+    import trainer.outbox as outbox
 
     class Sink:
         def __init__(self) -> None:
@@ -526,7 +526,7 @@ def test_an_outage_costs_one_try_per_full_batch_and_bounded_memory(
             assert batch_id not in self.taken
             self.taken[batch_id] = list(items)
 
-    monkeypatch.setattr(wrappers, "MAX_UNSENT", 4)
+    monkeypatch.setattr(outbox, "MAX_UNSENT", 4)
     sink = Sink()
     env = SafetyMask(gym.make("safety_estimator/Tank-v0"),
                      EstimatorSource(load_estimator_of_tank()), sink=sink, batch_size=3)
@@ -618,7 +618,7 @@ def test_a_batch_refused_for_its_size_is_split_and_later_batches_cut_to_fit(
     assert max(len(b) for b in sink.taken) <= 7 and env.tracker.batch_size == 5
     assert "batches are cut to 5 from now on" in caplog.text
     # A refusal of a transition in it (another 422) is no size: dropped as before.
-    from trainer.wrappers import too_large
+    from trainer.outbox import too_large
 
     assert not too_large(ServiceError(422, "bad", errors=[
         {"loc": ["body", 3, "state"], "type": "too_long", "msg": "3 values"}]))

@@ -11,14 +11,12 @@ The wrapper does what a controller using the shield must do by hand otherwise:
   `trainer.estimator.MaskResult.permitted`), so a masked agent always has one
   permitted action;
 * it counts falls (the monitor's output -1) and episodes;
-* optionally it posts every transition to the service, in batches with ids. A
-  failed post never stops the control loop: the step's ``info["stream_error"]``
-  says what failed, and the batch is posted again under its id, before the
-  others, when the next batch is full (one try per full batch, so an outage does
-  not stall every step); a batch the service refused (`REFUSED`) is dropped (one
-  refused for its size alone, `too_large`, is split instead, and later ones cut to
-  fit; one refused for some of its rows, `still_postable`, loses those alone; one
-  refused for the client's write token is kept), and at most `MAX_UNSENT`
+* optionally it posts every transition to the service, in batches with ids, by
+  the rule of `trainer.outbox.Outbox`. A failed post never stops the control
+  loop: the step's ``info["stream_error"]`` says what failed, and the batch is
+  posted again under its id, before the others, when the next batch is full (one
+  try per full batch, so an outage does not stall every step); what the service
+  refused is dropped, a batch too large for it split, and a bounded number of
   batches wait. A transition the service's ingest would refuse
   (a state out of the system's domain, a step after a fall, or a next location that is
   not the monitor's step, `Domain.outside_transitions`) is not sent,
@@ -35,7 +33,6 @@ query per vector step.
 from __future__ import annotations
 
 import logging
-import uuid
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -47,6 +44,7 @@ from trainer.envs.gym_vector import check_spaces
 from trainer.estimator import Estimator, MaskResult
 from trainer.limits import blocks_every_action, checked_threshold
 from trainer.monitor import monitor_inputs
+from trainer.outbox import Batch, Outbox, TransitionSink, checked_batch_size
 from trainer.system import SystemSpec
 from trainer.transitions import routes_to_unsafe, wire_record
 
@@ -62,68 +60,7 @@ class MaskSource(Protocol):
         ...
 
 
-class TransitionSink(Protocol):
-    """Where transitions go (e.g. `service.client.SafetyClient`).
-
-    A batch that fails is posted again under the same batch id, so a retry is
-    idempotent (the service acknowledges a batch id once). An exception with a
-    `status` in `REFUSED` (`service.client.ServiceError`: the service refused the
-    batch's content) drops the batch instead: it would be refused again; where it names
-    the rows refused (`refused_rows`, indexes into the batch), those rows alone.
-    """
-
-    def post_transitions(self, transitions: Sequence[dict[str, Any]],
-                         batch_id: str | None = None) -> Any:
-        ...
-
-
 log = logging.getLogger(__name__)
-
-REFUSED = frozenset({400, 409, 413, 415, 422})
-"""Statuses after which posting the same batch again cannot help: the service refused what
-it holds. Any other failure (a connection, a 5xx, a 503 while the service starts) is
-retried, and so is a refused write token (401, 403: the client's, not the batch's fault):
-its batches are kept, bounded as in an outage, until the token is put right, and `close`
-raises the refusal, so that a wrong token cannot lose every transition in silence."""
-MAX_UNSENT = 64
-"""Batches kept to post again while the service cannot be reached; beyond them the oldest
-is dropped (and counted), so an outage costs memory up to a bound, not without one."""
-
-
-def _batch_id() -> str:
-    return f"safetymask-{uuid.uuid4().hex}"
-
-
-def too_large(e: BaseException) -> bool:
-    """Whether the service refused a request for its size alone: a 413 (its body over the
-    limit), or a 422 whose errors (`service.client.ServiceError.errors`) are all of the
-    request itself being too long (`too_long` at the body or its list of transitions or
-    states: the service's MAX_TRANSITIONS_PER_BATCH or MAX_BATCH), not of an item in it."""
-    status, errors = getattr(e, "status", None), getattr(e, "errors", None)
-    if status == 413:
-        return True
-    if status != 422 or not isinstance(errors, list) or not errors:
-        return False
-    return all(isinstance(d, dict) and d.get("type") == "too_long"
-               and len(d.get("loc") or ()) <= 2 for d in errors)
-
-
-def still_postable(e: BaseException, batch: list[dict[str, Any]]
-                   ) -> list[dict[str, Any]] | None:
-    """The transitions of `batch` to post again, under its id, after its post raised `e`:
-    all of them unless the service refused the batch (`REFUSED`); of a 422 that refuses
-    some rows for what they hold (`e.refused_rows`, which `service.client` sets, indexes
-    into `batch`), the others; None where nothing of it is worth posting again (refused
-    whole, or every row refused)."""
-    if getattr(e, "status", None) not in REFUSED:
-        return batch
-    rows = getattr(e, "refused_rows", None)
-    if not rows:
-        return None
-    named = set(rows)
-    kept = [t for i, t in enumerate(batch) if i not in named]
-    return kept or None
-
 
 def _vouched_info(res: MaskResult) -> dict[str, Any]:
     """``info["vouched"]`` where the source says whether anything vouches for the mask (a
@@ -221,8 +158,7 @@ class _Tracker:
 
     def __init__(self, source: MaskSource, n: int, sink: TransitionSink | None,
                  batch_size: int) -> None:
-        if type(batch_size) is not int or batch_size < 1:
-            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        checked_batch_size(batch_size)  # said with or without a sink
         # The monitor is fixed for the tracker's life (a source whose model changes monitor
         # raises: `service.shield.ModelChanged`); the spec is read from the source at each
         # use, so a reload to other bounds judges transitions by them.
@@ -233,26 +169,39 @@ class _Tracker:
         one, so that no earlier state's mask stands in for the current one."""
         self.query_error: str | None = None
         """Why the last query failed (None while it answered)."""
-        self.sink, self.batch_size = sink, batch_size
-        self.pending: list[dict[str, Any]] = []
-        """Transitions not yet in a batch."""
-        self.unsent: deque[tuple[str, list[dict[str, Any]]]] = deque()
-        """Batches (id, transitions) of at most `batch_size`, oldest first, not yet taken."""
-        self.dropped = 0
-        """Transitions given up: out of the domain the service takes, refused by it, or
-        beyond `MAX_UNSENT` batches."""
+        self.sink = sink
+        self.outbox = None if sink is None else Outbox(sink, batch_size, name="tracker")
+        """The transitions on their way to `sink` (None: none are sent)."""
         self._refused = _Sparse()
         self._outside = _Sparse()
         self.stream_error: str | None = None
         """What failed when a step posted a batch (`take_error` hands it out once)."""
-        self.row_refusals: list[Exception] = []
-        """Refusals of some rows of a batch (`still_postable`) not yet said: a step's info
-        says the last (`stream_error`), `flush` raises the first."""
         self.falls = self.episodes = self.steps = 0
 
     @property
     def spec(self) -> SystemSpec:
         return self.source.spec
+
+    @property
+    def dropped(self) -> int:
+        """Transitions given up: out of the domain the service takes (`refused`), refused by
+        it, or beyond `trainer.outbox.MAX_UNSENT` batches."""
+        return 0 if self.outbox is None else self.outbox.dropped
+
+    @property
+    def unsent(self) -> deque[tuple[str, Batch]]:
+        """Batches (id, transitions), oldest first, not yet taken (`Outbox.unsent`)."""
+        return deque() if self.outbox is None else self.outbox.unsent
+
+    @property
+    def pending(self) -> Batch:
+        """Transitions not yet in a batch."""
+        return [] if self.outbox is None else self.outbox.pending
+
+    @property
+    def batch_size(self) -> int | None:
+        """Transitions per batch (cut smaller where the service refused one for its size)."""
+        return None if self.outbox is None else self.outbox.batch_size
 
     @property
     def refused(self) -> int:
@@ -287,7 +236,7 @@ class _Tracker:
         new = self.monitor.step(self.locations, monitor_inputs(self.spec.state_names, nxt,
                                                                np.asarray(actions)))
         g = self.monitor.outputs_of(new)
-        if self.sink is not None:
+        if self.outbox is not None:
             names = self.monitor.locations
             prev = np.asarray(obs, np.float64).reshape(len(self.locations), -1)
             # What the service's ingest would refuse is not sent: one such row would cost
@@ -299,19 +248,20 @@ class _Tracker:
             postable = live & ~self.monitor.unsafe_at(self.locations)
             skipped = int(np.count_nonzero(postable & bad)) if bad is not None else 0
             if skipped:
-                self.dropped += skipped
+                self.outbox.dropped += skipped
                 if self._refused.add(skipped):
                     log.warning("not posting transitions the service would refuse (out of "
                                 "the system's domain, or not the monitor's step): %d so far "
                                 "(said again at %d); %d dropped in all", self.refused,
                                 self._refused.next_at, self.dropped)
             send = postable if bad is None else postable & ~bad
-            self.pending += [wire_record(prev[i].tolist(), names[self.locations[i]],
-                                         int(actions[i]), nxt[i].tolist(), names[new[i]])
-                             for i in np.flatnonzero(send)]
-            if len(self.pending) >= self.batch_size:  # a batch is full: one try to post
-                self._batch(full_only=True)
-                self._post_in_step()
+            full = self.outbox.add([wire_record(prev[i].tolist(), names[self.locations[i]],
+                                                int(actions[i]), nxt[i].tolist(),
+                                                names[new[i]]) for i in np.flatnonzero(send)])
+            if full:  # a batch is full: one try to post
+                said = self.outbox.try_post()
+                if said is not None:  # the control loop goes on; the step's info says why
+                    self.stream_error = f"{type(said).__name__}: {said}"
         self.locations = np.where(live, new, self.locations)
         self.steps += int(np.count_nonzero(live))
         return np.where(live, g, self.monitor.outputs_of(self.locations))
@@ -321,101 +271,16 @@ class _Tracker:
         self.episodes += int(np.count_nonzero(which))
         self.locations[which] = self.monitor.initial_index
 
-    def _batch(self, full_only: bool) -> None:
-        """Cut the pending transitions into batches with ids (only full ones, or all)."""
-        while len(self.pending) >= (self.batch_size if full_only else 1):
-            batch, self.pending = self.pending[:self.batch_size], self.pending[self.batch_size:]
-            self.unsent.append((_batch_id(), batch))
-
-    def _post(self) -> None:
-        """Post the unsent batches in order; raise on the first failure, which stays first
-        (posted again under its id: the service takes a batch id once) unless refused."""
-        assert self.sink is not None
-        while self.unsent:
-            batch_id, batch = self.unsent[0]
-            try:
-                self.sink.post_transitions(batch, batch_id=batch_id)
-            except Exception as e:
-                if len(batch) > 1 and too_large(e):
-                    # Refused whole for its size (nothing of it was stored): its halves go
-                    # under new ids, and later batches are cut no larger, so a batch_size
-                    # above the service's limit costs no transition.
-                    half = len(batch) // 2
-                    self.unsent.popleft()
-                    self.unsent.extendleft([(_batch_id(), batch[half:]),
-                                            (_batch_id(), batch[:half])])
-                    if half < self.batch_size:
-                        log.warning("the service refused a batch of %d transitions for its "
-                                    "size (%s): batches are cut to %d from now on",
-                                    len(batch), e, half)
-                        self.batch_size = half
-                    continue
-                kept = still_postable(e, batch)
-                if kept is not None and len(kept) < len(batch):
-                    # Refused for some rows alone (a service whose domain is narrower than
-                    # this source's, a reload meanwhile): the others go again under the
-                    # batch's id (nothing of it was stored; and were an earlier try's lost
-                    # answer a commit, the id refuses them as another batch, 409, where a
-                    # new id would store them twice).
-                    self.unsent[0] = (batch_id, kept)
-                    self.dropped += len(batch) - len(kept)
-                    self.row_refusals.append(e)
-                    log.warning("the service refused %d of a batch's %d transitions (%s): "
-                                "they are dropped, the other %d posted again; %d dropped "
-                                "in all", len(batch) - len(kept), len(batch), e, len(kept),
-                                self.dropped)
-                    continue
-                if getattr(e, "status", None) in REFUSED:
-                    self.unsent.popleft()  # posting it again cannot help
-                    self.dropped += len(batch)
-                raise
-            self.unsent.popleft()
-
-    def _post_in_step(self) -> None:
-        try:
-            self._post()
-            if self.row_refusals:  # posted, less the rows refused: the step's info says so
-                e = self.row_refusals[-1]
-                self.stream_error = f"{type(e).__name__}: {e}"
-                self.row_refusals.clear()
-        except Exception as e:  # the control loop goes on; the step's info says why
-            self.stream_error = f"{type(e).__name__}: {e}"
-            while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
-                self.dropped += len(self.unsent.popleft()[1])
-            log.warning("posting transitions failed (%s); %d batch(es) kept to post again, "
-                        "%d transitions dropped so far", self.stream_error, len(self.unsent),
-                        self.dropped)
-
     def take_error(self) -> dict[str, str]:
         """``{"stream_error": ...}`` once after a failed post, else ``{}`` (for `info`)."""
         error, self.stream_error = self.stream_error, None
         return {} if error is None else {"stream_error": error}
 
     def flush(self) -> None:
-        """Post every transition not yet taken (`close`): a refused batch is dropped and the
-        rest still posted; another failure stops there (the rest stays unsent, for a later
-        `flush`). Raises the first failure, if any, at the end, saying what is kept."""
-        if self.sink is None:
-            return
-        self._batch(full_only=False)
-        self.row_refusals.clear()  # said by the steps' info already
-        first: Exception | None = None
-        while self.unsent:
-            try:
-                self._post()
-            except Exception as e:
-                first = first or e
-                if getattr(e, "status", None) not in REFUSED:
-                    break  # not a refusal of that batch: it and the rest stay unsent
-        if first is None and self.row_refusals:  # rows given up: said, as a batch refused
-            first = self.row_refusals[0]
-        self.row_refusals.clear()
-        if first is not None:
-            kept = sum(len(batch) for _, batch in self.unsent)
-            if kept:
-                first.add_note(f"{kept} transitions not taken are kept in tracker.unsent "
-                               f"({len(self.unsent)} batches): tracker.flush() posts them")
-            raise first
+        """Post every transition not yet taken (`close`; `Outbox.flush`): raises the first
+        failure, if any, saying what is kept."""
+        if self.outbox is not None:
+            self.outbox.flush()
 
 
 def _with_outcome(e: BaseException, outcome: tuple[Any, ...]) -> None:
