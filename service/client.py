@@ -822,6 +822,21 @@ def _closed_for_size(e: Any) -> bool:
             and getattr(e, "rcvd_then_sent", None) is not False)
 
 
+def _stream_refused(url: str, status: int, body: bytes | None) -> ServiceError:
+    """What a refused stream handshake raises: the status, and the problem's detail where
+    the answer has one (the service answers a handshake as it answers an HTTP route: a
+    401 for a read token, a 503 while it stops), so that a "not now" is told from a token
+    refused. A bare 401 or 403 (a proxy's, an older service's) gets the likeliest cause."""
+    if body:
+        try:
+            _decoded(status, bytes(body))
+        except ServiceError as said:
+            return ServiceError(status, f"the stream at {url} was refused: {said.detail}",
+                                said.errors)
+    guess = " (a read token may be needed: pass token=)" if status in (401, 403) else ""
+    return ServiceError(status, f"the stream at {url} was refused{guess}")
+
+
 class StreamClient:
     """Request/response over WS /v1/stream (synchronous; threads that share it take turns).
 
@@ -872,10 +887,7 @@ class StreamClient:
                                  close_timeout=min(timeout, CLOSE_TIMEOUT_S), max_size=None)
             self._ws = connection.__enter__()
         except InvalidStatus as e:
-            status = e.response.status_code
-            raise ServiceError(status, f"the stream at {url} was refused"
-                               + (" (a read token is set: pass token=)" if status in (401, 403)
-                                  else "")) from e
+            raise _stream_refused(url, e.response.status_code, e.response.body) from e
         except TimeoutError as e:
             raise ServiceTimeout(f"the stream at {url} did not open within {timeout:g} s"
                                  ) from e

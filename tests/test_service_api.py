@@ -1382,12 +1382,14 @@ def test_stream(client: TestClient) -> None:
 
 
 def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
-    from starlette.websockets import WebSocketDisconnect
+    from starlette.testclient import WebSocketDenialResponse
 
     c = make_client(read_token="reader")
-    with pytest.raises(WebSocketDisconnect) as info, c.websocket_connect("/v1/stream") as ws:
-        ws.receive_json()
-    assert info.value.code == 1008
+    # Refused as the HTTP routes refuse it: a 401 asking for Bearer, its problem saying why.
+    with pytest.raises(WebSocketDenialResponse) as info, c.websocket_connect("/v1/stream"):
+        pass
+    assert info.value.status_code == 401 and info.value.headers["www-authenticate"] == "Bearer"
+    assert "missing bearer token" in info.value.json()["detail"]
     with c.websocket_connect("/v1/stream", headers={"Authorization": "Bearer reader"}) as ws:
         ws.send_text(json.dumps({"type": "mask", "state": [0, 0], "location": "Upright"}))
         assert ws.receive_json()["type"] == "mask"

@@ -603,3 +603,72 @@ def wait_until_started(server: Any, timeout: float = 60.0) -> bool:
     while not server.started and time.monotonic() < deadline:
         time.sleep(0.02)
     return bool(server.started)
+
+
+def test_a_stream_refused_at_its_handshake_says_why_as_the_http_routes_do(
+        checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A handshake the service refuses is answered with the problem an HTTP route answers
+    (its status and detail), and a stream client acts on it as on that answer: a batch
+    whose stream the service refuses "not now" (503, stopping) goes again under its id.
+
+    Before, every refusal was a bare HTTP 403 (closed before accept): the client read a
+    service that was stopping as "a read token is set: pass token=". In this process
+    (uvicorn in a thread) so that the service can be caught stopping."""
+    import uvicorn
+
+    import service.routes.stream as stream_route
+    from service.app import create_app
+    from service.client import StreamClient
+    from service.settings import Settings
+    from service.testing import free_port
+
+    port = free_port()
+    app = create_app(Settings(checkpoint=checkpoint, data_dir=tmp_path / "data",
+                              write_token=TOKEN, read_token="reader", gc_freeze=False))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None,
+                                           lifespan="on"))
+    serving = threading.Thread(target=server.run, daemon=True)
+    serving.start()
+    url = f"ws://127.0.0.1:{port}/v1/stream"
+    try:
+        assert wait_until_started(server)
+        with pytest.raises(ServiceError) as no_token:
+            StreamClient(url, timeout=10)
+        assert no_token.value.status == 401, no_token.value
+        assert "missing bearer token" in str(no_token.value.detail)
+
+        svc, app.state.svc = app.state.svc, None  # as while the service stops
+        try:
+            with SafetyClient(f"http://127.0.0.1:{port}", token=TOKEN, retries=0) as http, \
+                    pytest.raises(ServiceError) as http_refused:
+                http.mask([0.1, 0.0], "Upright")
+            with pytest.raises(ServiceError) as stopping:
+                StreamClient(url, token=TOKEN, timeout=10)
+        finally:
+            app.state.svc = svc
+        assert http_refused.value.status == 503
+        assert stopping.value.status == 503, stopping.value
+        assert str(http_refused.value.detail) in str(stopping.value.detail)
+        assert "token" not in str(stopping.value)
+
+        # Refused "not now" once as the stream is opened again: the batch goes again.
+        real, refusals = stream_route.running, []
+
+        def stopping_once(state: Any) -> Any:
+            if refusals:
+                return real(state)
+            refusals.append(state.svc)
+            state.svc = None
+            try:
+                return real(state)
+            finally:
+                state.svc = refusals[0]
+
+        with StreamClient(url, token=TOKEN, timeout=30, backoff_s=0.01) as stream:
+            stream._drop()  # the connection gone (a restart): the next call opens it afresh
+            monkeypatch.setattr(stream_route, "running", stopping_once)
+            ack = stream.post_transitions(transitions(3), "refused-once")
+            assert ack.count == 3 and ack.batch_id == "refused-once" and len(refusals) == 1
+    finally:
+        server.should_exit = True
+        serving.join(30)

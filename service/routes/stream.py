@@ -35,10 +35,10 @@ from service import problems
 from service.body_limit import limit_message
 from service.headers import single_header
 from service.queries import dumps, mask_answer, masks_answer, out_of_domain_count
-from service.routes.common import vouching
+from service.routes.common import running, vouching
 from service.routes.transitions import store_json
 from service.schemas import TransitionAck
-from service.state import Service
+from service.security import authorize
 from service.validation import (
     TOO_DEEP,
     BadInput,
@@ -147,21 +147,32 @@ def _outer_strings(obj: dict[str, Any]) -> int:
     return sum(1 + parsed_strings(obj[key]) for key in ("type", "id") if key in obj)
 
 
+async def refuse_handshake(ws: WebSocket, e: HTTPException) -> None:
+    """Refuse the handshake with the answer an HTTP route gives for `e` (its status, its
+    problem document, its headers: a 401's WWW-Authenticate), so that a client reads why
+    and acts on the status (a 503 is "not now": a batch goes again under its id).
+
+    A close before accept would reach the client as a bare HTTP 403, whatever the reason
+    (a service stopping read as a token refused); that close, with the reason a client
+    cannot see, is left only for a server without the denial-response extension (1013,
+    "try again later", for a 503; 1008, policy, for the others)."""
+    if "websocket.http.response" in ws.scope.get("extensions", {}):
+        await ws.send_denial_response(problems.http_problem(ws.scope, e))
+    else:
+        await ws.close(code=1013 if e.status_code == 503 else 1008, reason=str(e.detail))
+
+
 @router.websocket("/v1/stream")
 async def stream(ws: WebSocket) -> None:
-    svc: Service | None = ws.app.state.svc
     auth = ws.app.state.auth
     metrics = ws.app.state.metrics
-    try:
-        authorization = single_header(ws.headers, "authorization")
+    try:  # the mask routes' checks, in their order: the same answers
+        svc = running(ws.app.state)
+        authorize(auth, "read", ws.headers)
     except HTTPException as e:
-        await ws.close(code=1008, reason=str(e.detail))
+        await refuse_handshake(ws, e)
         return
-    problem = auth.problem_read(authorization)
-    if svc is None or problem is not None:
-        await ws.close(code=1008, reason=problem[1] if problem else "service not ready")
-        return
-    write_problem = auth.problem_write(authorization)
+    write_problem = auth.problem_write(single_header(ws.headers, "authorization"))
     limit = svc.settings.max_body_bytes
     await ws.accept()
     send_lock = asyncio.Lock()
