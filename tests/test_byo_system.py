@@ -274,6 +274,24 @@ def test_a_module_not_on_the_path_is_named_before_training(
     assert not (tmp_path / "x.safetensors").exists()
 
 
+@pytest.mark.parametrize("hooks", [["truth"], ["truth", "rollouts", "vector"]])
+def test_an_env_that_does_not_fit_the_system_file_is_said_before_its_hooks_are_judged(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], hooks: list[str]) -> None:
+    # A system file that says 4 actions for the tank's 3-action env, its hooks written for
+    # the env: the root cause is the env against the file, said as without the hooks.
+    # Before, the truth hook was judged first and refused for its (N, 3) blocked array.
+    doc = json.loads(bundled_path("tank").read_text())
+    doc["actions"] = [*doc["actions"], "spill"]
+    doc["hooks"] = {k: v for k, v in doc["hooks"].items() if k in hooks}
+    path = tmp_path / "tank4.json"
+    path.write_text(json.dumps(doc))
+    assert main(["train", "--system", str(path), "--episodes", "2", "--no-calibrate",
+                 "--out", str(tmp_path / "x.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert "safety_estimator/Tank-v0: has 3 actions, the system 4" in err, err
+    assert "hook truth" not in err and not (tmp_path / "x.safetensors").exists()
+
+
 @pytest.mark.parametrize("flags", [["--start-range", "0.2"], ["--start-omega-range", "1"],
                                    ["--set", "pendulum.dt=0.05"]])
 def test_the_pendulums_flags_are_refused_for_another_system(

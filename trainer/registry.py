@@ -175,14 +175,16 @@ class System:
         arguments) and call the truth and rollouts hooks once to check what they return
         (the simulator tried on a few starts, `check_rollouts`), so that a command fails at
         once, naming what is wrong, rather than after its first work (a training run). The
-        truth is kept (`memo`): every command needs it."""
+        env's spaces are checked against the spec before any hook is called: a file that
+        miscounts the env's actions is told so, not that a truth built for the env has the
+        wrong shape. The truth is kept (`memo`): every command needs it."""
         for what, ref in self.hooks.model_dump().items():
             if ref:
                 _resolve(ref, what)
         if self.spec.env_id:
-            from trainer.envs.gym_vector import import_env_module
+            from trainer.envs.gym_vector import check_env
 
-            import_env_module(self.spec.env_id)
+            check_env(self.spec.env_id, self.spec.n_state, self.spec.n_actions)
         self.truth()
         if self.hooks.rollouts:
             self._check_rollouts()

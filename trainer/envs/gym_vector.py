@@ -119,6 +119,18 @@ def check_spaces(action_space: gym.Space, observation_space: gym.Space, n_state:
                          f"{observation_space}")
 
 
+def check_env(env_id: str, n_state: int, n_actions: int) -> None:
+    """Make the env once and refuse it where its spaces do not fit the system
+    (`check_spaces`): what a command checks first, before any hook is judged against the
+    system, so that a system file whose actions or state do not match its env is told
+    that, not what a hook built for the env then fails."""
+    probe = make_env(env_id)
+    try:
+        check_spaces(probe.action_space, probe.observation_space, n_state, n_actions, env_id)
+    finally:
+        probe.close()
+
+
 class GymVectorSystem:
     """K copies of a Gymnasium env stepped together, in `VectorPendulum`'s interface.
 
