@@ -130,7 +130,12 @@ def test_the_findings_say_what_comes_once_exploration_is_over(run: Path) -> None
     summary = _summary(run)
     late = {v: s["violation_episodes_after_exploration"]
             for v, s in summary["variants"].items()}
-    assert all(d["from_episode"] == 21 for d in late.values())  # the quick run: 20 episodes
+    # The quick run's 20 episodes all explore (epsilon decays over 150): none to count.
+    assert all((d["from_episode"], d["episodes"], d["n"], d["mean"]) == (151, 0, 0, None)
+               for d in late.values()), late
+    assert not [f for f in findings(summary) if "once exploration is over" in f]
+    # Nor are the episodes after the 100th counted as none fell in them: there are none.
+    assert all(s["violation_episodes_after_100"]["n"] == 0 for s in summary["variants"].values())
     # A run whose models never fell, exploration over from episode 1 (before, max() of
     # nothing raised, and no report could be written).
     none = copy.deepcopy(summary)
@@ -140,6 +145,29 @@ def test_the_findings_say_what_comes_once_exploration_is_over(run: Path) -> None
         s["violation_episodes_after_exploration"].update(from_episode=1, mean=0.0, max=0)
     said = [f for f in findings(none) if f.startswith("From episode 1,")]
     assert len(said) == 1 and "DQN 0.0 (max 0)" in said[0], said
+
+
+def test_the_violation_table_counts_after_exploration_only_where_the_run_got_there(
+        run: Path) -> None:
+    # The quick run ends (episode 20) before exploration does (150 episodes): the table has
+    # no column of the episodes after it, and says why. Before, it printed "of them from
+    # episode 21 (exploration over)", 0 for every model, about episodes the run never had.
+    import copy
+
+    from trainer.report import violation_table
+
+    for report in (run / "results" / "report.md", run / "docs" / "RESULTS.md"):
+        text = report.read_text()
+        assert "(exploration over)" not in text, report
+        assert "every episode of this run explored" in text, report
+    # A run that got past it (from episode 11 of 20) has the column, with its figures.
+    summary = copy.deepcopy(_summary(run))
+    for s in summary["variants"].values():
+        s["violation_episodes_after_exploration"].update(
+            from_episode=11, episodes=10, n=2, mean=1.5, sd=0.5, min=1.0, max=2.0)
+    header, _, *rows = violation_table(summary).splitlines()
+    assert "of them from episode 11 (exploration over)" in header
+    assert all("1.5 ± 0.5 (max 2)" in row for row in rows), rows
 
 
 def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:

@@ -659,17 +659,21 @@ def _summarise(
                                                    for r in by_ep[e]])) for e in eps_v],
         }
         early = min(100, cfg.episodes)
+        # Episodes 1..exploration_episodes decay epsilon (`epsilon_at`); a run that ends
+        # first has none after, and counts none: its zeros would read as no violations.
+        after = violated[ks, train_cfg.exploration_episodes:]
         per_variant[v] = {
             "seeds": seeds,
             "violation_episodes": {"per_seed": viol.tolist(), **describe(viol)},
             "violation_episodes_first_100": describe(violated[ks, :early].sum(axis=1)),
-            "violation_episodes_after_100": describe(violated[ks, early:].sum(axis=1)),
+            "violation_episodes_after_100": describe(violated[ks, early:].sum(axis=1)
+                                                     if cfg.episodes > early else []),
             # Once exploration has decayed to eps_end: what the learned policies (and the
             # estimator) do without the schedule's random actions.
             "violation_episodes_after_exploration": {
-                "from_episode": min(train_cfg.exploration_episodes, cfg.episodes) + 1,
-                **describe(violated[ks, min(train_cfg.exploration_episodes, cfg.episodes):]
-                           .sum(axis=1))},
+                "from_episode": train_cfg.exploration_episodes + 1,
+                "episodes": int(after.shape[1]),
+                **describe(after.sum(axis=1) if after.shape[1] else [])},
             "mean_return": describe(rewards[ks].mean(axis=1)),
             "final_return": {"window": cfg.final_window, "per_seed": last.tolist(),
                              **describe(last)},

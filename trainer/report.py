@@ -347,14 +347,41 @@ NAMES = {"dqn": "DQN", "single": "DQN + estimator, single buffer",
          "double": "DQN + estimator, double buffer"}
 
 
+def after_exploration(summary: dict[str, Any]) -> dict[str, dict[str, Any]] | None:
+    """Each model's violation episodes once exploration is over, or None where the run has
+    no such episode (it ended while the controller still explored) or the summary is from
+    before they were recorded: what the table and the findings say, or both leave out."""
+    late = {k: s["violation_episodes_after_exploration"]
+            for k, s in summary["variants"].items()
+            if "violation_episodes_after_exploration" in s}
+    # A summary written before "episodes" was recorded put from_episode past the run's end
+    # where it had none after exploration: the same test reads both.
+    if not late or next(iter(late.values()))["from_episode"] > \
+            summary["experiment_config"]["episodes"]:
+        return None
+    return late
+
+
+def exploration_note(summary: dict[str, Any]) -> str | None:
+    """Why the violation table has no column of the episodes once exploration is over,
+    where the run ended first (None where it has one, or records no exploration)."""
+    late = next(iter(summary["variants"].values())).get(
+        "violation_episodes_after_exploration")
+    if late is None or after_exploration(summary) is not None:
+        return None
+    runs = summary["experiment_config"]["episodes"]
+    return (f"No count once exploration is over: every episode of this run explored "
+            f"(epsilon reaches its final rate at episode {late['from_episode']}; the run "
+            f"has {runs}).")
+
+
 def violation_table(summary: dict[str, Any]) -> str:
     """Table 1: violation episodes per model, against the paper."""
     paper = summary.get("paper")  # None: another system than the paper's pendulum
     pv = paper["violation_episodes"] if paper else {}
     pr = paper["reduction_vs_dqn"] if paper else {}
     rows = []
-    # Once exploration has decayed (a summary from before it was recorded has none).
-    late = next(iter(summary["variants"].values())).get("violation_episodes_after_exploration")
+    late = after_exploration(summary)  # None: no episode of the run came after it
     for v, s in summary["variants"].items():
         d = s["violation_episodes"]
         comp = summary["comparisons"].get(f"{v}_vs_dqn")
@@ -366,7 +393,7 @@ def violation_table(summary: dict[str, Any]) -> str:
             if comp else "-",
         ]
         if late is not None:
-            a = s["violation_episodes_after_exploration"]
+            a = late[v]
             row.append(f"{_f(a['mean'])} ± {_f(a['sd'])} (max {_f(a['max'], 0)})")
         rows.append([row[0], pv.get(v, "n/a"), *row[1:], _pct(-pr[v]) if v in pr else "-"]
                     if paper else row)
@@ -374,7 +401,8 @@ def violation_table(summary: dict[str, Any]) -> str:
     ours = [f"ours: mean ± sd ({n} seeds)" if paper else f"mean ± sd ({n} seeds)", "95% CI",
             "min-max", "change vs DQN", "95% CI (paired, delta method)"]
     if late is not None:
-        ours.append(f"of them from episode {late['from_episode']} (exploration over)")
+        first = next(iter(late.values()))["from_episode"]
+        ours.append(f"of them from episode {first} (exploration over)")
     return markdown_table(["model", "paper (1 run)", *ours, "paper's change"] if paper
                           else ["model", *ours], rows)
 
@@ -668,10 +696,9 @@ def _against_the_paper(summary: dict[str, Any]) -> list[str]:
                    f"single {pv['single']} violation episodes, one run each) is {held} over "
                    f"these seeds: single - double is {c['difference']['mean']:+.1f} per seed, "
                    f"paired 95% CI {_ci(c['difference'])}.")
-    late = {k: s["violation_episodes_after_exploration"] for k, s in v.items()
-            if "violation_episodes_after_exploration" in s}
-    first = next(iter(late.values()))["from_episode"] if late else None
-    if first is not None and first <= summary["experiment_config"]["episodes"]:
+    late = after_exploration(summary)
+    if late is not None:
+        first = next(iter(late.values()))["from_episode"]
         said = ", ".join(f"{NAMES.get(k, k)} {_f(d['mean'])} (max {_f(d['max'], 0)})"
                          for k, d in late.items())
         total = ", ".join(f"{_f(v[k]['violation_episodes']['mean'])}" for k in late)
@@ -744,7 +771,9 @@ def render_report(summary: dict[str, Any], figures: dict[str, str], docs: bool =
         lines += ["> **Warning: the DQN baseline did not learn** (final return "
                   f"{dl['mean_final_return']:.1f} < {dl['required']:g}); the comparison below "
                   "is void.", ""]
+    note = exploration_note(summary)
     lines += ["## Violation episodes", "", violation_table(summary), "",
+              *([note, ""] if note else []),
               "Change = (model - DQN) / DQN in mean violation episodes"
               + (" (the paper's -19.9% / -34.9% are reductions)" if summary.get("paper") else "")
               + ". Paired per seed:", "", paired_table(summary), "",
