@@ -551,6 +551,49 @@ def test_the_example_loop_splits_a_batch_too_large_for_the_service() -> None:
     assert stats.outbox is not None and stats.outbox.batch_size <= 4
 
 
+def test_the_example_loop_names_the_outage_that_left_its_batches_unsent() -> None:
+    # A batch the service refused (dropped), then the service gone: the batches kept are
+    # kept for the outage, and `post_error` (what main's exit names, with its remedy) must
+    # say so. Before, the outbox held the first failure of the flush, the refusal, so main
+    # said "the service refused: HTTP 422" of transitions an unreachable service left unsent.
+    from test_service_server import load_controller_loop
+
+    class Flaky:  # down, then refuses the oldest batch, then down again
+        base_url = "http://127.0.0.1:9"
+        calls = 0
+
+        def mask(self, state: list[float], location: str) -> Mask:
+            return Mask(mask=[1, 1], safety=[0.5, 0.5], all_blocked=False, fallback=0,
+                        state_value=0.5, threshold=0.0, model_version=1,
+                        out_of_domain=False, reason=None, vouched=True)
+
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            self.calls += 1
+            if self.calls == 3:
+                raise ServiceError(422, "bad", errors=[{"loc": ["body"], "type": "x",
+                                                        "msg": "refused"}])
+            raise ServiceUnreachable("no answer from the service")
+
+    # 25 steps in batches of 10: the first batch fails at steps 10 and 20; the flush at
+    # the end posts it (refused: dropped), then the second (no answer: it and the last kept).
+    stats = load_controller_loop().run(Flaky(), steps=25, batch_size=10)  # type: ignore[arg-type]
+    assert stats.dropped == 10 and sum(len(rows) for _, rows in stats.unsent) == 15
+    assert isinstance(stats.post_error, ServiceUnreachable), repr(stats.post_error)
+    # Within a run too: a try whose only batch is refused leaves nothing unsent, and no
+    # error behind (the refusal is what the try returns, to be said once).
+    from trainer.outbox import Outbox
+
+    class Refusing:
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            raise ServiceError(422, "bad")
+
+    outbox = Outbox(Refusing(), 2)
+    assert outbox.add([T, T])
+    said = outbox.try_post()
+    assert isinstance(said, ServiceError) and said.status == 422
+    assert not outbox.unsent and outbox.dropped == 2 and outbox.error is None
+
+
 def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:
     with SafetyClient(service.url, token="tok") as c:
         ack = c.post_transitions([T] * 3)

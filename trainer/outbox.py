@@ -121,7 +121,8 @@ class Outbox:
         """Transitions given up: refused by the service, or beyond `MAX_UNSENT` batches (a
         caller adds those it does not send at all)."""
         self.error: Exception | None = None
-        """Why the last try left batches unsent (None once they went)."""
+        """Why the last try left batches unsent: a failure posting again may mend, never a
+        refusal (its batch is dropped, not kept); None once they went."""
         self._row_refusals: list[Exception] = []
         """Refusals of some rows of a batch (`still_postable`) not yet said."""
 
@@ -192,7 +193,10 @@ class Outbox:
         try:
             self.post()
         except Exception as e:  # the control loop goes on; the caller says why
-            self.error = e
+            if getattr(e, "status", None) not in REFUSED:
+                self.error = e
+            elif not self.unsent:  # a refusal leaves nothing unsent: the batch is dropped
+                self.error = None
             while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
                 self.dropped += len(self.unsent.popleft()[1])
             if getattr(e, "status", None) not in REFUSED:  # a refusal was said at its drop
@@ -213,17 +217,21 @@ class Outbox:
         self.cut(full_only=False)
         self._row_refusals.clear()  # those of earlier tries were said by them
         first: Exception | None = None
+        stopped: Exception | None = None
         while self.unsent:
             try:
                 self.post()
             except Exception as e:
                 first = first or e
                 if getattr(e, "status", None) not in REFUSED:
-                    break  # not a refusal of that batch: it and the rest stay unsent
+                    stopped = e  # not a refusal of that batch: it and the rest stay unsent
+                    break
         if first is None and self._row_refusals:  # rows given up: said, as a batch refused
             first = self._row_refusals[0]
         self._row_refusals.clear()
-        self.error = first if self.unsent else None
+        # What left batches unsent is the failure that stopped the flush, not a refusal
+        # before it (that batch was dropped): a caller names it with its remedy.
+        self.error = stopped
         if first is not None:
             kept = sum(len(batch) for _, batch in self.unsent)
             if kept:
