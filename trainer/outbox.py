@@ -18,7 +18,7 @@
   costs memory up to a bound, not without one. `dropped` counts what was given up.
 
 It posts through a *sink*, anything with ``post_transitions(transitions, batch_id=...)``
-(`service.client.SafetyClient`, `service.client.AsyncSafetyClient` is not one: its call is
+(`service.client.SafetyClient`, `service.aclient.AsyncSafetyClient` is not one: its call is
 a coroutine).
 """
 
