@@ -91,6 +91,10 @@ def test_records_are_consistent(learned: TrainResult) -> None:
 def test_epsilon_schedule() -> None:
     cfg = replace(TrainConfig(), eps_start=1.0, eps_end=0.1, exploration_episodes=10)
     np.testing.assert_allclose(epsilon_at(np.array([0, 5, 10, 50]), cfg), [1.0, 0.55, 0.1, 0.1])
+    # No exploration: eps_end from the first episode (before, episode 0 took eps_start, so
+    # "exploration over from episode 1" was off by one).
+    cfg = replace(cfg, exploration_episodes=0)
+    np.testing.assert_allclose(epsilon_at(np.array([0, 1, 7]), cfg), [0.1, 0.1, 0.1])
 
 
 def assert_same_result(a: TrainResult, b: TrainResult) -> None:

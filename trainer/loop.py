@@ -343,8 +343,12 @@ class TrainResult:
 
 
 def epsilon_at(episode: np.ndarray, cfg: TrainConfig) -> np.ndarray:
-    """Per-member exploration rate at the given episode index."""
-    frac = np.minimum(1.0, episode / max(1, cfg.exploration_episodes))
+    """Per-member exploration rate at the given episode index: eps_end from episode
+    `exploration_episodes` on (from the first where it is 0: no exploration)."""
+    if cfg.exploration_episodes == 0:
+        frac = np.ones(np.shape(episode))
+    else:
+        frac = np.minimum(1.0, np.asarray(episode) / cfg.exploration_episodes)
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
