@@ -181,7 +181,9 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
             location = info["location"]
         if on_step is not None:
             on_step(step, answer)
-    with contextlib.suppress(ServiceError):  # kept in stats.unsent, said by main
+    # What stays unsent is in stats.unsent, and why in stats.post_error (main says both);
+    # a refusal was said when its batch was dropped.
+    with contextlib.suppress(Exception):
         outbox.flush()
     return stats
 
@@ -241,8 +243,10 @@ def main(argv: list[str] | None = None) -> None:
                        f"under its batch id): {failure(args.url, stats.post_error)}\n")
 
 
-def failure(url: str, e: ServiceError) -> str:
+def failure(url: str, e: Exception) -> str:
     """What a failed call says to the operator, with what to do about it."""
+    if not isinstance(e, ServiceError):  # not the service's answer: what the post raised
+        return f"posting to the service at {url} failed: {type(e).__name__}: {e}"
     if isinstance(e, ServiceUnreachable):  # no service there, or no HTTP
         return (f"cannot reach the service at {url}: {e} (start it with "
                 "`safety-estimator serve`, or pass --url)")
@@ -251,7 +255,7 @@ def failure(url: str, e: ServiceError) -> str:
                 "service; --timeout gives it longer)")
     hint = (" (pass the service's write token with --token; the service takes "
             "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
-            if e.status in (401, 403) else "")  # e.g. 401/403: the write token
+            if getattr(e, "status", None) in (401, 403) else "")  # the write token
     return f"the service at {url} refused: {e}{hint}"
 
 

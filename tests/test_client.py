@@ -592,6 +592,23 @@ def test_the_example_loop_names_the_outage_that_left_its_batches_unsent() -> Non
     said = outbox.try_post()
     assert isinstance(said, ServiceError) and said.status == 422
     assert not outbox.unsent and outbox.dropped == 2 and outbox.error is None
+    # The flush raises its first failure (the refusal, as SafetyMask.close does), and its
+    # note names what left the rest unsent (before, the outage went unsaid).
+    flaky = Flaky()
+    flaky.calls = 2  # the next post is refused, the ones after it find no service
+    outbox = Outbox(flaky, 2, name="tracker")
+    outbox.add([T] * 6)
+    with pytest.raises(ServiceError) as raised:
+        outbox.flush()
+    assert raised.value.status == 422 and isinstance(outbox.error, ServiceUnreachable)
+    note = " ".join(raised.value.__notes__)
+    assert "4 transitions not taken are kept in tracker.unsent" in note, note
+    assert "left unsent by ServiceUnreachable: no answer from the service" in note, note
+    # What main says of a post that raised something else than the service's answer.
+    loop = load_controller_loop()
+    said = loop.failure("http://127.0.0.1:9", ValueError("a state that is NaN"))
+    assert said == ("posting to the service at http://127.0.0.1:9 failed: ValueError: "
+                    "a state that is NaN"), said
 
 
 def test_the_client_forgets_a_batch_by_its_ack(service: ServerProcess) -> None:

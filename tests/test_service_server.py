@@ -125,8 +125,13 @@ def load_controller_loop() -> Any:
                                                   ROOT / "examples" / "controller_loop.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    # Its dataclasses look their module up while the module runs; gone after it, so that
+    # no test leaves it behind for the next.
     sys.modules["controller_loop"] = module
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        del sys.modules["controller_loop"]
     return module
 
 

@@ -235,6 +235,9 @@ class Outbox:
         if first is not None:
             kept = sum(len(batch) for _, batch in self.unsent)
             if kept:
+                why = "" if stopped is None or stopped is first else (
+                    f", left unsent by {type(stopped).__name__}: {stopped}")
                 first.add_note(f"{kept} transitions not taken are kept in {self.name}.unsent "
-                               f"({len(self.unsent)} batches): {self.name}.flush() posts them")
+                               f"({len(self.unsent)} batches{why}): {self.name}.flush() "
+                               "posts them")
             raise first
