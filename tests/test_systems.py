@@ -463,6 +463,42 @@ def test_a_failed_mask_query_leaves_no_mask_and_no_skipped_transition() -> None:
         env.close()
 
 
+def test_an_action_that_is_not_the_systems_steps_nothing_and_posts_nothing() -> None:
+    # A controller's bug (an index out of range, one action too few for the vector) must
+    # be refused before any env steps: a vector env would step its first sub-envs before
+    # one refused its action, and a caller who catches the error would then post
+    # transitions that skip a state and be shown masks of states the envs have left.
+    from trainer.envs.pendulum import InversePendulumEnv
+
+    source, sink = EstimatorSource(load_estimator_of_tank()), ListSink()
+    venv = SafetyMaskVector(gym.make_vec("safety_estimator/Tank-v0", num_envs=2), source,
+                            sink=sink, batch_size=1)
+    start, _ = venv.reset(seed=3)
+    start = np.array(start)
+    for bad, says in (([1, 7], r"sub-env 1.* 7"), ([1], r"shape \(2,\).* \(1,\)"),
+                      ([1, 0.5], r"sub-env 1.* 0.5"), ([[1, 1]], r"shape \(2,\)")):
+        with pytest.raises(ValueError, match=says):
+            venv.step(np.array(bad))
+    venv.step(np.array([1, 1]))
+    assert [t["state"] for t in sink.sent] == start.tolist()  # no sub-env moved before
+    venv.close()
+
+    class Lenient(InversePendulumEnv):  # a user's env that takes any truthy action as 1
+        def step(self, action):  # noqa: ANN001, ANN201
+            return super().step(1 if action else 0)
+
+    sink = ListSink()
+    env = SafetyMask(Lenient(), EstimatorSource(load_estimator()), sink=sink, batch_size=1)
+    start, _ = env.reset(seed=0)
+    for bad, says in ((5, r"0 \.\. 1.* 5"), (-1, r"-1"), ("a", r"'a'"), (0.5, r"0.5")):
+        with pytest.raises(ValueError, match=says):
+            env.step(bad)
+    assert sink.sent == []  # the service would refuse a=5, and its whole batch with it
+    env.step(np.int64(1))  # what MaskablePPO hands over
+    assert sink.sent[0]["state"] == np.array(start).tolist() and sink.sent[0]["action"] == 1
+    env.close()
+
+
 def test_a_failed_post_never_stops_the_loop_and_is_posted_again_under_its_id() -> None:
     class Refused(Exception):
         status = 422  # as service.client.ServiceError: the service refused the content

@@ -108,6 +108,39 @@ def say_if_nothing_is_allowed(where: str, chosen: float | None, served: float,
                 where, served, why)
 
 
+def checked_actions(actions: Any, n_actions: int, n: int | None, where: str) -> np.ndarray:
+    """`actions` as int64 system action indices, or ValueError naming what is wrong: one
+    action (`n` None: a scalar or a one-element array) or one per sub-env (`n`, shape
+    (n,)), each an index 0 .. n_actions - 1 (a bool or a whole float is taken as its
+    index). Checked before the env steps: a vector env steps its first sub-envs before
+    one refuses its action, so the shield would go on from states they have left (its next
+    transitions skipping a state); an env that takes any action would be stepped with one
+    the shield then posts, and the service refuses that batch whole."""
+    a = np.asarray(actions)
+    if n is None:
+        if a.size != 1:
+            raise ValueError(f"{where}: the action must be one action index 0 .. "
+                             f"{n_actions - 1}, got an array of shape {a.shape}")
+    elif a.shape != (n,):
+        raise ValueError(f"{where}: the actions must be one index 0 .. {n_actions - 1} per "
+                         f"sub-env, shape ({n},), got shape {a.shape}")
+    flat = a.reshape(-1)
+    if a.dtype.kind in "biu":
+        ok = (flat >= 0) & (flat < n_actions)
+    elif a.dtype.kind == "f":
+        with np.errstate(invalid="ignore"):
+            ok = (flat >= 0) & (flat < n_actions) & (flat == np.floor(flat))
+    else:  # strings, objects: nothing here is an action index
+        ok = np.zeros(flat.shape, dtype=bool)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        got = actions if n is None else flat[i].item()
+        which = "the action" if n is None else f"sub-env {i}'s action"
+        raise ValueError(f"{where}: {which} must be an index 0 .. {n_actions - 1} of the "
+                         f"system's actions, got {got!r}")
+    return flat.astype(np.int64)
+
+
 class EstimatorSource:
     """An in-process estimator as a mask source (its served threshold and margin).
 
@@ -450,8 +483,9 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._obs is None:
             raise RuntimeError("SafetyMask: call reset() before step(), and again after an "
                                "episode ends (terminated or truncated)")
+        index = checked_actions(action, self.tracker.spec.n_actions, None, "SafetyMask.step")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        g = self.tracker.step(self._obs, np.array([int(action)]), obs)
+        g = self.tracker.step(self._obs, index, obs)
         # The next transition starts here even if the mask query below fails (the caller
         # may catch that and step again): no transition may skip a state. A copy: an env
         # that writes its next observation into the same array would make s equal s'.
@@ -549,11 +583,13 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         actions = np.asarray(actions)
+        index = checked_actions(actions, self.tracker.spec.n_actions, self.num_envs,
+                                "SafetyMaskVector.step")
         obs, rewards, terminated, truncated, info = self.env.step(actions)
         live = ~self._restart  # sub-envs whose step was a real transition, not a restart
         tracker = self.tracker
         was_safe = ~tracker.monitor.unsafe_at(tracker.locations)
-        g = tracker.step(self._obs, actions, obs, live)
+        g = tracker.step(self._obs, index, obs, live)
         fell = routes_to_unsafe(g) & was_safe & live
         ended = np.asarray(terminated) | np.asarray(truncated)
         if (fell & ~ended).any():
