@@ -508,6 +508,29 @@ def test_evaluate_writes_its_heatmap_only_where_it_can(
         cli.main([*run, "--no-png", "--png", str(tmp_path / "h.png")])
 
 
+def test_a_png_name_that_says_no_figure_format_is_refused_before_the_rollouts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # matplotlib takes the format from the suffix: 'h.txt' failed after the whole
+    # evaluation, and 'h' was written as h.png while evaluate said "heatmap: h".
+    pytest.importorskip("matplotlib")
+    import trainer.cli as tcli
+    from trainer.checkpoint import default_checkpoint_path
+
+    def no_work(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the work started")
+
+    for name in ("closed_loop", "truth_accuracy"):
+        monkeypatch.setattr(tcli, name, no_work)
+    for png, says in (("h.txt", "'.txt' is not a figure format"),
+                      ("h", "has no suffix")):
+        assert cli.main(["evaluate", str(default_checkpoint_path()), "--episodes", "1",
+                         "--png", str(tmp_path / png)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and ".png" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_the_experiment_refuses_the_pendulums_physics_for_another_system(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from trainer.experiment_cli import main as experiment_main

@@ -56,7 +56,7 @@ from trainer.loop import VARIANTS, Member, TrainConfig, TrainResult, core_range,
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
 from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
-from trainer.report import plots_problem
+from trainer.report import figure_name_problem, plots_problem
 from trainer.rollout_system import starts_anywhere
 from trainer.stats import fixed, zero_events_bound
 from trainer.stopping import (
@@ -553,6 +553,8 @@ def _heatmap_path(args: argparse.Namespace) -> tuple[Path | None, str | None]:
     # root where no file can be made (/proc, a read-only mount), found after the rollouts.
     problem = problem or output_problem(png, "--png" if args.png else "the default",
                                         folder=False)
+    if problem is None and args.png:  # the default is named .heatmap.png
+        problem = figure_name_problem(png, "--png")
     if problem is None:
         return png, None
     if args.png:
@@ -795,8 +797,9 @@ def build_parser(
     e.add_argument("--episodes", type=int, default=1000,
                    help="shielded episodes per controller and start set (default 1000)")
     png = e.add_mutually_exclusive_group()
-    png.add_argument("--png", help="heatmap path (default: beside the checkpoint, where it "
-                                   "can be written and matplotlib is installed)")
+    png.add_argument("--png", help="heatmap path, whose suffix names the format (.png, "
+                                   ".svg, .pdf, ...; default: beside the checkpoint, where "
+                                   "it can be written and matplotlib is installed)")
     png.add_argument("--no-png", action="store_true", help="no heatmap")
     e.add_argument("--seed", type=seed_arg, default=None,
                    help="rollout seed (default: CalibrationRule.report_seed, other draws "

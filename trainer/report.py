@@ -25,6 +25,24 @@ def plots_problem() -> str | None:
     return None if importlib.util.find_spec("matplotlib") is not None else NO_MATPLOTLIB
 
 
+def figure_name_problem(path: Path, flag: str) -> str | None:
+    """Why matplotlib would not write a figure at `path`, or None: it takes the format
+    from the suffix, so a name without one is written with ".png" added (elsewhere than
+    the command says) and an unknown suffix fails only when the figure is drawn, after the
+    work. Asked where matplotlib is installed (`plots_problem` first)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    formats = sorted(FigureCanvasAgg.get_supported_filetypes())
+    known = ", ".join(f".{f}" for f in formats)
+    suffix = path.suffix.lower()
+    if not suffix:
+        return f"{flag} {path} has no suffix, which names the figure's format: give one of " \
+               f"{known}"
+    if suffix[1:] not in formats:
+        return f"{flag} {path}: {path.suffix!r} is not a figure format; give one of {known}"
+    return None
+
+
 def _pyplot():
     try:
         import matplotlib
