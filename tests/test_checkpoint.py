@@ -513,3 +513,58 @@ def test_invalid_save_is_refused_before_it_replaces_the_old_file(saved: Path) ->
     with pytest.raises(CheckpointError, match="layer 1 has shape"):
         save_checkpoint(saved, SPEC, layers, "tanh", -0.7, Provenance())
     assert saved.read_bytes() == before
+
+
+def _third_party_read(path: Path, states: np.ndarray, location: str) -> tuple[bool, float,
+                                                                              np.ndarray]:
+    """A reader with safetensors, json and numpy alone, following trainer.checkpoint's
+    docstring ("Reading a file without this package"): (the hash holds, the threshold it
+    may serve, Q at the states) for a file of margin 0, no floors, states in its domain."""
+    import hashlib
+
+    with safe_open(str(path), "numpy") as f:
+        doc = json.loads(f.metadata()["safety_estimator"])
+        tensors = {name: f.get_tensor(name) for name in f.keys()}  # noqa: SIM118
+    h = hashlib.sha256(json.dumps({k: v for k, v in doc.items() if k != "sha256"},
+                                  sort_keys=True, separators=(",", ":")).encode())
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}".encode() + a.tobytes())
+    cal = doc.get("calibration")
+    vouched = bool(doc.get("floors")) if cal is None else cal["passed"]
+    served = doc["mask_threshold"] if vouched else 1.0
+    system = doc["system"]
+    scales = np.array([d["scale"] for d in system["state"]], np.float32)
+    one_hot = np.eye(len(system["monitor"]["locations"]), dtype=np.float32)[
+        system["monitor"]["locations"].index(location)]
+    x = np.concatenate([np.float32(states) / scales,
+                        np.broadcast_to(one_hot, (len(states), one_hot.size))], axis=1)
+    n = len(doc["network"]["hidden"]) + 1
+    for i in range(n):
+        x = x @ tensors[f"estimator.{i}.weight"] + tensors[f"estimator.{i}.bias"]
+        x = np.tanh(x) if i < n - 1 or doc["network"]["output_activation"] == "tanh" else x
+    return h.hexdigest() == doc["sha256"], served, x
+
+
+def test_a_third_party_reader_follows_the_documented_format(tmp_path: Path) -> None:
+    # The format is documented so that a tool without this package can check a file and
+    # serve what the service would: a reader that took mask_threshold as the served one
+    # would allow actions of a file nothing vouches for (an `init`, a failed calibration).
+    from trainer.checkpoint import default_checkpoint_path
+
+    states = np.array([[0.25, 0.4], [0.0, 0.0], [-0.2, 1.1]])
+    bundled = default_checkpoint_path()
+    ok, served, q = _third_party_read(bundled, states, "Upright")
+    est = load_estimator(bundled)
+    assert ok and served == est.threshold == 0.925
+    np.testing.assert_allclose(q, est.safety_values(states, "Upright"), atol=1e-5)
+    ck = load_checkpoint(bundled)
+    unvouched = tmp_path / "unvouched.safetensors"
+    save_checkpoint(unvouched, ck.spec, ck.layers, ck.meta.network.activation, 0.925,
+                    Provenance(command="test"))
+    ok, served, _ = _third_party_read(unvouched, states, "Upright")
+    assert ok and served == 1.0 == load_estimator(unvouched).threshold
+    raw = bytearray(unvouched.read_bytes())
+    raw[-1] ^= 1  # a flipped tensor byte
+    unvouched.write_bytes(bytes(raw))
+    assert not _third_party_read(unvouched, states, "Upright")[0]

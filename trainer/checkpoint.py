@@ -18,6 +18,31 @@ is not a signature: it catches damage and careless edits, not a forger who
 recomputes it). No pickle:
 safetensors holds raw arrays only, and the JSON is parsed by pydantic.
 
+Reading a file without this package (safetensors, json and numpy are enough;
+`tests/test_checkpoint.py::test_a_third_party_reader_follows_the_documented_format`
+does it):
+
+* the hash: sha256 over the header document without its ``sha256`` key, as
+  ``json.dumps(doc, sort_keys=True, separators=(",", ":"))`` in UTF-8, then, for each
+  tensor in sorted name order, ``f"{name}|{a.dtype.str}|{a.shape}"`` (numpy's dtype
+  string such as ``<f4``, Python's tuple repr such as ``(4, 32)``) followed by its
+  C-order bytes; compare with ``sha256``;
+* the served threshold is NOT ``mask_threshold`` alone: it is served only where
+  something vouches for the mask, i.e. ``calibration.passed`` is true, or there is no
+  ``calibration`` record and ``floors`` is not empty (`Checkpoint.vouches`); any other
+  file serves threshold 1, every action blocked (an `init`, a failed calibration, a
+  hand-written file). A reader that serves ``mask_threshold`` regardless fails open;
+* the network: input = each state dimension divided by ``system.state[i].scale``
+  (float32), then a one-hot of the location's index in ``system.monitor.locations``;
+  each layer ``x @ estimator.{i}.weight + estimator.{i}.bias``, ``network.activation``
+  between layers and tanh at the output; an action is allowed iff its value > the
+  served threshold (eq. 15);
+* the served value also takes, per action, the minimum over the margin's
+  neighbourhood (``mask_margin`` > 0: the state and +-margin along each scaled
+  dimension, `trainer.estimator.neighbourhood`) and over each floor's network; a state
+  outside the system's bounds, beyond ``trained_range``, or at an unsafe location is
+  answered blocked (`trainer.system.Domain.outside`).
+
 Writes are atomic (`write_whole`, which the experiment's reports use too): a temporary
 file in the same folder, fsync, os.replace (or a hard link where an existing file must not
 be replaced).
