@@ -86,6 +86,31 @@ def _sigterm_caught(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_while_the_console_script_imports_is_one_line_and_130(tmp_path: Path) -> None:
+    # Before, Ctrl-C in the first second or two of any command (torch being imported) was
+    # a KeyboardInterrupt traceback through the imports; after them it was one line.
+    env = {**os.environ,
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from service.cli import main; "
+                             "sys.exit(main())", "init", "--out", str(tmp_path / "x")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and "/torch/" not in Path(
+                f"/proc/{proc.pid}/maps").read_text():
+            assert proc.poll() is None
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
+    text = err.decode(errors="replace")
+    assert proc.returncode == 130 and "Traceback" not in text, text
+    assert text.strip() == "interrupted (Ctrl-C)", text
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("entry", ["console script", "python -m service"])
 def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
         entry: str, checkpoint: Path, tmp_path: Path) -> None:

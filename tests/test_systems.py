@@ -463,6 +463,15 @@ def test_a_failed_mask_query_leaves_no_mask_and_no_skipped_transition() -> None:
         env.close()
 
 
+def test_a_wrapper_without_a_mask_source_says_so() -> None:
+    # Before, SafetyMask(env, None) failed with "'NoneType' object has no attribute 'spec'".
+    for wrap in (lambda: SafetyMask(gym.make("safety_estimator/Tank-v0"), None),  # type: ignore[arg-type]
+                 lambda: SafetyMaskVector(gym.make_vec("safety_estimator/Tank-v0", 2),
+                                          "http://127.0.0.1:8000")):  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="source must be a mask source .*got "):
+            wrap()
+
+
 def test_an_action_that_is_not_the_systems_steps_nothing_and_posts_nothing() -> None:
     # A controller's bug (an index out of range, one action too few for the vector) must
     # be refused before any env steps: a vector env would step its first sub-envs before

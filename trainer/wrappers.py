@@ -169,6 +169,14 @@ class EstimatorSource:
         return res
 
 
+def check_source(source: object) -> None:
+    """TypeError naming what a wrapper was given where it is no mask source."""
+    if not (callable(getattr(source, "query", None)) and hasattr(source, "spec")):
+        raise TypeError("source must be a mask source (a `spec` and `query(states, "
+                        "locations)`: EstimatorSource(estimator), "
+                        f"service.shield.ServiceMaskSource), got {type(source).__name__}")
+
+
 class _Sparse:
     """A running count that is said at its first and on passing each power of ten: a
     controller that runs out of the domain for long would otherwise log every step."""
@@ -458,6 +466,7 @@ class SafetyMask(_Counts, gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  terminate_on_fall=terminate_on_fall,
                                                  _disable_deepcopy=True)
         gym.Wrapper.__init__(self, env)
+        check_source(source)
         check_spaces(env.action_space, env.observation_space, source.spec.n_state,
                      source.spec.n_actions, "SafetyMask's env")
         check_raw_state(env, "SafetyMask")
@@ -561,6 +570,7 @@ class SafetyMaskVector(_Counts, gym.vector.VectorWrapper):
             # disabled, restarts are the caller's. Either would need its own bookkeeping.
             raise ValueError(f"SafetyMaskVector needs a vector env in the next-step autoreset "
                              f"mode (Gymnasium's default), got {mode}")
+        check_source(source)
         check_spaces(env.single_action_space, env.single_observation_space,
                      source.spec.n_state, source.spec.n_actions, "SafetyMaskVector's env")
         check_raw_state(env, "SafetyMaskVector")
