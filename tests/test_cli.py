@@ -561,6 +561,20 @@ def test_train_takes_set_for_every_field_and_a_flag_given_beats_it(tmp_path: Pat
     assert ran.config["episodes"] == 1 and ran.config["pendulum"]["start_omega_range"] == 0.02
 
 
+def test_train_warns_where_its_mask_blocks_every_action(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, --threshold 1 (no safety value exceeds it) trained without a word, every step
+    # of the controller the fallback.
+    out = tmp_path / "blocked.safetensors"
+    assert cli.main(["train", "--episodes", "1", "--threshold", "1", "--no-calibrate",
+                     "--quiet", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "WARNING: the training mask's threshold 1 blocks every action" in said, said
+    assert cli.main(["train", "--episodes", "1", "--threshold", "0.99", "--no-calibrate",
+                     "--quiet", "--out", str(out)]) == 0
+    assert "the training mask's threshold" not in capsys.readouterr().out
+
+
 def test_a_failure_after_training_keeps_the_training(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:

@@ -51,7 +51,7 @@ from trainer.evaluation import (
     truth_accuracy,
 )
 from trainer.groundtruth import GroundTruth
-from trainer.limits import BLOCK_EVERY_ACTION, threshold_problem
+from trainer.limits import BLOCK_EVERY_ACTION, blocks_every_action, threshold_problem
 from trainer.loop import VARIANTS, Member, TrainConfig, TrainResult, core_range, train
 from trainer.nets import controller_q, hidden_sizes_problem
 from trainer.progress import progress_bar
@@ -244,6 +244,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = replace(base, **{k: v for k, v in flags.items() if v is not None},
                   pendulum=replace(base.pendulum,
                                    **{k: v for k, v in physics.items() if v is not None}))
+    if blocks_every_action(cfg.mask_threshold):
+        print(f"WARNING: the training mask's threshold {cfg.mask_threshold:g} blocks every "
+              "action at every state: each step of the controller takes the fallback, so "
+              "it never acts on its own and explores nothing; train with a threshold below "
+              f"{BLOCK_EVERY_ACTION:g} (the default {TrainConfig.mask_threshold:g})")
     system = None
     if args.system is not None:
         system = load_system(args.system)
