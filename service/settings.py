@@ -9,6 +9,7 @@ container in one-to-one correspondence.
 from __future__ import annotations
 
 import difflib
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
@@ -22,6 +23,11 @@ from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
 _ONLINE = OnlineConfig()
 """The online learner's defaults, which the learner_* settings default to."""
+
+CORES = os.cpu_count() or 1
+"""The machine's logical CPUs: the most compute threads a setting may ask for. More only
+wait for each other, and a value with no bound (10**6) had torch and OpenBLAS start
+threads until the machine refused every new process."""
 
 
 class Settings(BaseSettings):
@@ -117,7 +123,11 @@ class Settings(BaseSettings):
     learner_lr: float = Field(_ONLINE.lr, gt=0.0, le=1.0,
                               description="Adam learning rate of the learner (at most 1: "
                                           "Adam's step per weight is about this size)")
-    learner_seed: int = Field(_ONLINE.seed, description="seed of the learner's minibatch draws")
+    learner_seed: int = Field(
+        _ONLINE.seed, ge=0,
+        # Its generators take no negative seed: -1 passed here, and the learner failed at
+        # the start (the service up, not ready) instead of the start naming the setting.
+        description="seed of the learner's minibatch draws (0 or more)")
     learner_chunk: int = Field(
         16, ge=1, description="updates between two looks at new transitions and commands"
     )
@@ -141,7 +151,9 @@ class Settings(BaseSettings):
                     "(SQLite quick_check, on a reader's connection; it reads the whole "
                     "file): a file damaged in place stops the writes, as a deleted one does")
     compute_threads: int = Field(
-        1, ge=1, description="BLAS and torch threads; 1 leaves the cores to requests"
+        1, ge=1, le=CORES,
+        description="BLAS and torch threads, at most the machine's logical CPUs; 1 leaves "
+                    "the cores to requests"
     )
     gc_freeze: bool = Field(
         True, description="freeze the start-up heap out of the garbage collector (faster requests)"

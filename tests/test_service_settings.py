@@ -380,3 +380,25 @@ def test_a_learning_rate_no_learner_survives_is_refused_at_start_up(
     with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_LEARNER_LR"):
         service_main.build_settings([])
     assert Settings(learner_lr=1.0).learner_lr == 1.0
+
+
+@pytest.mark.parametrize(("name", "value"), [
+    # -1 passed, and the learner failed at the start: the service up, never ready.
+    ("SAFETY_ESTIMATOR_LEARNER_SEED", "-1"),
+    # Unbounded, 10**6 had torch and OpenBLAS start threads until the machine refused
+    # every new process (its own shell's included).
+    ("SAFETY_ESTIMATOR_COMPUTE_THREADS", "1000000"),
+])
+def test_a_setting_the_start_cannot_run_with_is_refused_naming_it(
+        name: str, value: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(name, value)
+    with pytest.raises(SystemExit, match=name):
+        service_main.build_settings([])
+
+
+def test_every_core_may_compute_and_any_seed_from_0_is_taken() -> None:
+    import os
+
+    cores = os.cpu_count() or 1
+    assert Settings(compute_threads=cores, learner_seed=0).compute_threads == cores
+    assert Settings(learner_seed=2**64).learner_seed == 2**64
