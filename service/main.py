@@ -149,8 +149,8 @@ def address_taken(host: str, port: int) -> str | None:
     Tried as asyncio's `create_server` binds (what uvicorn calls): every address the host
     resolves to, SO_REUSEADDR, and IPV6_V6ONLY on IPv6 sockets. An error the probe cannot
     foresee still stops uvicorn at its bind."""
-    if port == 0:
-        return None  # any free port
+    # Port 0 (any free port) is tried too: the host it is bound on may be on no interface
+    # or resolve to nothing, and untried, that was found only at uvicorn's bind.
     where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,

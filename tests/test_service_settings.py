@@ -150,6 +150,19 @@ def test_a_port_in_use_refuses_the_start_before_anything_starts(
     assert "--port" in str(info.value) and not (tmp_path / "data").exists()
 
 
+def test_a_host_no_interface_has_refuses_the_start_on_any_free_port_too(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    # With port 0 the address went untried: the log was opened, "startup complete" said,
+    # and uvicorn's bind failed with a bare "Cannot assign requested address", exit 3.
+    import uvicorn
+
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: pytest.fail("uvicorn started"))
+    monkeypatch.setenv("SAFETY_ESTIMATOR_DATA_DIR", str(tmp_path / "data"))
+    with pytest.raises(SystemExit, match="cannot listen on 192.0.2.1:0: ") as info:
+        service_main.serve(["--host", "192.0.2.1", "--port", "0"])  # TEST-NET-1
+    assert "HOST" in str(info.value) and not (tmp_path / "data").exists()
+
+
 def test_the_address_is_tried_as_uvicorn_binds_it() -> None:
     # Every address of the host, IPv6 sockets v6-only (as asyncio binds them): "::" is free
     # beside a process on 0.0.0.0, and each error names its own way out.
