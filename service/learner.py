@@ -636,7 +636,12 @@ class Learner:
         # Never step past a publication point: a version every `publish_every` updates.
         k = min(int(self.pending), self.settings.learner_chunk,
                 max(1, self.publish_every - self._since_publish))
-        loss = oe.update(k)
+        loss = oe.update(k, stop=self._stop.is_set)
+        if self._stop.is_set():
+            # Stopping: the steps made of this chunk are never published (online weights
+            # end with the process). Before, a stop waited for the whole chunk: with a large
+            # minibatch, for longer than any runtime's grace before its SIGKILL.
+            return True
         # The loss reported is the last step's before its update: the step itself may
         # still have turned the weights non-finite, and such weights are never published.
         if not (math.isfinite(loss) and oe.finite()):

@@ -1235,7 +1235,8 @@ def test_a_checkpoint_written_after_an_undone_divergence_serves_what_its_version
     learner = client.app.state.svc.learner
     diverged = []
 
-    def diverge(self: OnlineEstimator, n_steps: int = 1) -> float:
+    def diverge(self: OnlineEstimator, n_steps: int = 1,
+                stop: Callable[[], bool] | None = None) -> float:
         diverged.append(n_steps)
         self.updates += n_steps
         learner.enabled = False  # pause at once: nothing more is trained

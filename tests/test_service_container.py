@@ -65,6 +65,36 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
     assert "Exception in ASGI application" not in log and "Traceback" not in log
 
 
+def test_a_stop_while_the_learner_pays_a_long_chunk_ends_within_docker_stops_grace(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # The learner looked at its stop only between chunks: with a large minibatch a chunk
+    # of 10,000 owed updates takes minutes, the close waited 30 s for the learner and
+    # then closed the log under it, and `docker stop` would have SIGKILLed it first.
+    from service.client import SafetyClient
+    from service.testing import pendulum_wire, wait_until
+
+    server = ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
+                           env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
+                                "SAFETY_ESTIMATOR_SHUTDOWN_GRACE_S": "1",
+                                "SAFETY_ESTIMATOR_LEARNER_BATCH": "20000",
+                                "SAFETY_ESTIMATOR_LEARNER_CHUNK": "10000",
+                                "SAFETY_ESTIMATOR_PUBLISH_EVERY": "1000000",
+                                "SAFETY_ESTIMATOR_UPDATES_PER_TRANSITION": "100"}).start()
+    try:
+        with SafetyClient(server.url, token=TOKEN) as client:
+            client.post_transitions(pendulum_wire(100))
+            # Owed as the rows are fed, and paid at once after, on the same thread.
+            wait_until(lambda: client.learner()["pending_updates"] >= 1)
+        started = time.monotonic()
+        code = server.stop(timeout=DOCKER_STOP_GRACE_S + 5)
+        took = time.monotonic() - started
+    finally:
+        server.kill()  # where an assert stopped the test before the stop
+    assert code is not None and code in (0, -15, 143), (code, server.log()[-2000:])
+    assert took < DOCKER_STOP_GRACE_S, f"the stop took {took:.1f} s"
+    assert "service stopped" in server.log()  # the close ran
+
+
 def _pid_1_wrapper() -> list[str]:
     """`unshare` making the command PID 1 of a new PID namespace, as a container's is, or
     [] where this machine cannot (no unshare, no privilege, no user namespaces)."""

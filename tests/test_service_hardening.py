@@ -609,8 +609,8 @@ def test_2_an_update_that_turns_the_weights_nan_is_undone_not_published(
     oe = learner._oe
     update, broken = oe.update, []
 
-    def update_then_break(k: int) -> float:
-        loss = update(k)
+    def update_then_break(k: int, stop: Callable[[], bool] | None = None) -> float:
+        loss = update(k, stop)
         if not broken:
             broken.append(k)
             oe.net.flat.data.fill_(float("nan"))

@@ -11,6 +11,7 @@ the offline loop calls, with the rule the checkpoint was trained with
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -233,12 +234,18 @@ class OnlineEstimator:
         return int(self.replay.safe.size[0]), int(self.replay.unsafe.size[0])
 
     @torch.inference_mode()
-    def update(self, n_steps: int = 1) -> float:
-        """Run n gradient steps on eq. 11-12; returns the last loss (nan if no data)."""
+    def update(self, n_steps: int = 1, stop: Callable[[], bool] | None = None) -> float:
+        """Run n gradient steps on eq. 11-12; returns the last loss (nan if no data).
+
+        `stop`, asked before each step, ends the run early where it says so (the loss is
+        then nan: the last step made did not compute it). A service that stops waits for
+        its learner, and a run of many steps on a large minibatch took minutes."""
         if int(self.replay.size()[0]) == 0:
             return float("nan")
         loss: torch.Tensor | None = None
         for k in range(n_steps):
+            if stop is not None and stop():
+                return float("nan")
             batch = self.replay.sample(self.config.batch_size, self.generator)
             # Only the last step's loss is returned: the others need not be computed.
             loss = estimator_update(self.net, self.optimizer, batch, rule=self.rule,
