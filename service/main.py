@@ -19,7 +19,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from service import DEFAULT_HOST, DEFAULT_PORT, WS_FRAME_FACTOR
-from service.settings import ENV_PREFIX, Settings, unknown_variables
+from service.settings import ENV_PREFIX, Settings, repeated_variables, unknown_variables
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +45,11 @@ def build_settings(argv: list[str] | None) -> Settings:
         raise SystemExit(f"safety-estimator serve: unknown settings: {', '.join(unknown)}; "
                          "every setting is listed in docs/SERVICE.md (unset these, or spell "
                          "them as a setting)")
+    repeated = repeated_variables(os.environ)
+    if repeated:
+        raise SystemExit(f"safety-estimator serve: settings given twice: {'; '.join(repeated)} "
+                         "(names are read in any case, and which one counts would depend on "
+                         "the environment's order: unset all but one)")
     try:
         return Settings(**overrides)
     except ValidationError as e:

@@ -241,3 +241,18 @@ def unknown_variables(environ: Mapping[str, str]) -> list[str]:
             near = difflib.get_close_matches(matched, known, n=1, cutoff=0.75)
             said.append(f"{name} (did you mean {near[0]}?)" if near else name)
     return said
+
+
+def repeated_variables(environ: Mapping[str, str]) -> list[str]:
+    """The settings that more than one variable of `environ` names (spellings that differ in
+    case only), each as those variables' names, in order.
+
+    pydantic-settings takes one of them, whichever the environment lists last, and says
+    nothing: `SAFETY_ESTIMATOR_READ_TOKEN=...` beside an empty `safety_estimator_read_token`
+    left reads open. The service refuses to start on them instead."""
+    known = {env_name(ENV_PREFIX + name) for name in Settings.model_fields}
+    spellings: dict[str, list[str]] = {}
+    for name in sorted(environ):
+        if env_name(name) in known:
+            spellings.setdefault(env_name(name), []).append(name)
+    return [" and ".join(names) for _, names in sorted(spellings.items()) if len(names) > 1]

@@ -104,6 +104,21 @@ def test_an_unknown_setting_refuses_the_start_and_names_the_one_it_is_near(
     assert service_main.build_settings([]).read_token is not None
 
 
+def test_a_setting_two_variables_name_refuses_the_start_naming_both(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Names are read in any case, and pydantic-settings took whichever the environment
+    # listed last: here the empty one, so reads were open beside a read token that was set.
+    monkeypatch.setenv("SAFETY_ESTIMATOR_READ_TOKEN", "s3cr3t")
+    monkeypatch.setenv("safety_estimator_read_token", "")
+    with pytest.raises(SystemExit, match="given twice") as info:
+        service_main.build_settings([])
+    said = str(info.value)
+    assert "SAFETY_ESTIMATOR_READ_TOKEN and safety_estimator_read_token" in said, said
+    assert "s3cr3t" not in said  # a value is never said
+    monkeypatch.delenv("safety_estimator_read_token")
+    assert service_main.build_settings([]).read_token is not None
+
+
 def test_serve_runs_uvicorn_with_the_settings(monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path) -> None:
     import uvicorn
