@@ -1445,3 +1445,23 @@ def test_4_a_start_checkpoint_over_the_size_limit_refuses_the_start(
                                            "MAX_CHECKPOINT_BYTES"), \
             TestClient(create_app(settings)):
         pass
+
+
+def test_a_checkpoints_folder_that_is_a_file_is_a_503_saying_so_not_a_name_taken(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # mkdir's FileExistsError for the folder was read as the file's name taken: 409
+    # "checkpoint 'mine.safetensors' exists" for a name nothing had, with overwrite too.
+    from service.client import SafetyClient, ServiceError
+    from service.testing import ServerProcess
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "checkpoints").write_text("not a folder")
+    with ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
+                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": "t0ken"}) as server, \
+            SafetyClient(server.url, token="t0ken", retries=0) as client:
+        for overwrite in (False, True):
+            with pytest.raises(ServiceError) as info:
+                client.write_checkpoint("mine", overwrite=overwrite)
+            assert info.value.status == 503, (info.value.status, info.value.detail)
+            assert "checkpoints/ is a file, not a folder" in str(info.value.detail)
+        assert (tmp_path / "data" / "checkpoints").read_text() == "not a folder"

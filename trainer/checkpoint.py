@@ -398,7 +398,14 @@ def write_whole(target: Path, payload: bytes, overwrite: bool = True) -> None:
     (`_UNFINISHED`), fsync, then a rename (`overwrite`) or a link that refuses a name
     already taken (FileExistsError), and an fsync of the folder. A reader (or a process
     killed meanwhile) never sees a part of it under `target`'s name."""
-    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        # A file holds the folder's name. Said as the FileExistsError it is, it read as
+        # `target` taken: the service answered "checkpoint exists" (409) for a name
+        # nothing had, with overwrite too.
+        raise NotADirectoryError(errno.ENOTDIR, f"{target.parent.name}/ is a file, not a "
+                                 "folder", str(target.parent)) from None
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=_UNFINISHED_SUFFIX,
                                dir=target.parent)
     try:
