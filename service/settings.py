@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name
@@ -211,6 +211,20 @@ class Settings(BaseSettings):
             raise ValueError("a token must be visible ASCII characters only (no spaces, no "
                              "characters beyond ASCII): an Authorization header could "
                              "never carry it as it is")
+        return v
+
+    @field_validator("read_token")
+    @classmethod
+    def _readers_cannot_write(cls, v: SecretStr | None, info: ValidationInfo
+                              ) -> SecretStr | None:
+        # The write token reads too, so a read token equal to it handed every reader the
+        # writes (transitions, reloads, forgets) without a word.
+        write = info.data.get("write_token")
+        if v is not None and write is not None \
+                and v.get_secret_value() == write.get_secret_value():
+            raise ValueError("the read token is the write token: every client that may "
+                             "read could also write (transitions, reloads, forgets); give "
+                             "readers a token of their own")
         return v
 
     def resolved_checkpoint(self) -> Path:

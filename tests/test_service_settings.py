@@ -61,6 +61,19 @@ def test_a_token_no_header_could_carry_is_refused(token: str,
     assert Settings(write_token="A-z0~9!$").write_token is not None
 
 
+def test_a_read_token_that_is_the_write_token_refuses_the_start(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The write token reads too: set as the read token it gave every reader the writes.
+    monkeypatch.setenv("SAFETY_ESTIMATOR_WRITE_TOKEN", "s3cr3t")
+    monkeypatch.setenv("SAFETY_ESTIMATOR_READ_TOKEN", "s3cr3t")
+    with pytest.raises(SystemExit, match="SAFETY_ESTIMATOR_READ_TOKEN: .*the read token is "
+                                         "the write token") as info:
+        service_main.build_settings([])
+    assert "s3cr3t" not in str(info.value)
+    monkeypatch.setenv("SAFETY_ESTIMATOR_READ_TOKEN", "r3ad")
+    assert service_main.build_settings([]).read_token is not None
+
+
 def test_serve_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path) -> None:
     monkeypatch.setenv("SAFETY_ESTIMATOR_PORT", "9999")
