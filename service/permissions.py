@@ -24,6 +24,11 @@ def access_problem(path: Path, mode: int, data_dir: Path) -> str | None:
     # or a partial privilege drop, would pass a real-uid check).
     if os.access(path, mode, effective_ids=os.access in os.supports_effective_ids):
         return None
+    if mode & os.W_OK and _read_only_mount(path):
+        # No owner or mode would help: named as a user's, the remedy read "chown -R" to
+        # the very user who owns it (a read-only volume, `docker run -v ...:ro`).
+        return (f"{path}: it is on a read-only file system: the data dir must be on a "
+                "writable one (mount it read-write)")
     euid = os.geteuid() if hasattr(os, "geteuid") else None  # none on Windows
     who = "this process" if euid is None else f"this process (uid {euid})"
     fix = f"chown -R {euid} {data_dir}" if euid is not None else "the files' permissions"
@@ -31,3 +36,12 @@ def access_problem(path: Path, mode: int, data_dir: Path) -> str | None:
     return (f"{path}: {who} cannot {verb} it (owner uid {st.st_uid}, "
             f"{stat.filemode(st.st_mode)}): the data dir and every file in it must be "
             f"writable by the service's user ({fix})")
+
+
+def _read_only_mount(path: Path) -> bool:
+    """Whether `path` lies on a file system mounted read-only (False where that cannot be
+    told: no statvfs, as on Windows)."""
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except (AttributeError, OSError):
+        return False

@@ -230,6 +230,33 @@ def test_a_log_whose_files_the_service_cannot_write_refuses_the_start() -> None:
         shutil.rmtree(top)
 
 
+def test_a_data_dir_on_a_read_only_mount_is_named_so_not_given_a_chown(
+        checkpoint: Path) -> None:
+    # `docker run -v se-data:/data:ro`: the folder is the service's user's and its mode
+    # lets it write, yet nothing can. Before, the refusal said "chown -R 0 ..." to the
+    # user who owned it already.
+    top = Path(tempfile.mkdtemp(prefix="se-ro-"))
+    data = top / "data"
+    data.mkdir()
+    mounted = subprocess.run(["mount", "--bind", "-o", "ro", str(data), str(data)],
+                             capture_output=True).returncode == 0
+    try:
+        if not mounted or os.access(data, os.W_OK):  # no privilege to mount here
+            pytest.skip("cannot mount a read-only folder on this machine")
+        env = {**os.environ, "SAFETY_ESTIMATOR_DATA_DIR": str(data),
+               "PYTHONPATH": str(ROOT)}
+        run = subprocess.run([sys.executable, "-m", "service", "--checkpoint",
+                              str(checkpoint), "--port", "0"], env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 3, run.stderr[-2000:]
+        assert f"{data}: it is on a read-only file system" in run.stderr, run.stderr[-2000:]
+        assert "chown" not in run.stderr
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(data)], check=True)
+        shutil.rmtree(top)
+
+
 def test_a_data_dir_the_service_cannot_write_refuses_the_start_naming_it() -> None:
     # The files are the service's, the folder not (`chown` of the files alone, a mount point
     # another user owns). Before, the check of the files passed and SQLite, which makes the
