@@ -1465,3 +1465,22 @@ def test_a_checkpoints_folder_that_is_a_file_is_a_503_saying_so_not_a_name_taken
             assert info.value.status == 503, (info.value.status, info.value.detail)
             assert "checkpoints/ is a file, not a folder" in str(info.value.detail)
         assert (tmp_path / "data" / "checkpoints").read_text() == "not a folder"
+
+
+def test_a_reload_not_read_in_time_is_a_503_to_send_again_and_the_model_keeps_serving(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # A slow or hung disk is no fault of the request: it was a 422 on body.name, which says
+    # "this name holds no checkpoint", and no client sends such a request again.
+    from service.client import SafetyClient, ServiceError
+    from service.testing import ServerProcess
+
+    with ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
+                       env={"SAFETY_ESTIMATOR_WRITE_TOKEN": "t0ken",
+                            "SAFETY_ESTIMATOR_RELOAD_TIMEOUT_S": "0.000001"}) as server, \
+            SafetyClient(server.url, token="t0ken", retries=0) as client:
+        with pytest.raises(ServiceError) as info:
+            client.reload("bundled:default")
+        assert info.value.status == 503, (info.value.status, info.value.detail)
+        assert "not read within 1e-06 s (SAFETY_ESTIMATOR_RELOAD_TIMEOUT_S)" in str(
+            info.value.detail) and "still serving model version 1" in str(info.value.detail)
+        assert client.model()["version"] == 1

@@ -10,6 +10,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
+from service import ENV_PREFIX
 from service.checkpoint_files import BUNDLED, display_name, read_bounded, resolve
 from service.learner import LearnedFromForgotten
 from service.log_schema import Layout
@@ -142,8 +143,12 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
                               name is None),
             settings.reload_timeout_s)
     except TimeoutError:
-        raise CheckpointError(f"{where}: not read within {settings.reload_timeout_s:g} s") \
-            from None
+        # Not the request's fault (a slow or hung disk): a 503, which says "again later",
+        # not the 422 of a name that holds no checkpoint.
+        raise HTTPException(503, f"checkpoint not loaded, still serving model version "
+                                 f"{svc.store.version}: {where}: not read within "
+                                 f"{settings.reload_timeout_s:g} s ({ENV_PREFIX}"
+                                 "RELOAD_TIMEOUT_S); send the reload again") from None
 
 
 @router.post(
@@ -154,7 +159,9 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
                409: {"model": ErrorBody, "description": "checkpoint of another system layout, "
                                                         "or one that learned from rows "
                                                         "forgotten since"},
-               503: {"model": ErrorBody, "description": "the learner could not take it"}},
+               503: {"model": ErrorBody, "description": "the learner could not take it, or "
+                                                        "the file was not read within "
+                                                        "RELOAD_TIMEOUT_S"}},
     openapi_extra=request_body("ReloadRequest", required=False),
 )
 async def reload_model(request: Request) -> ModelInfo:
