@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 # The acknowledgement is a protocol type: the writer makes exactly what the client reads.
+from service import ENV_PREFIX
 from service.data_dir_lock import LOCK_NAME, DataDirLock
 from service.log_errors import (
     BatchConflict,
@@ -559,7 +560,14 @@ class TransitionLog:
         if damaged(e):
             self._break(f"{self.path.name} in the data dir is damaged ({e})")
         full = out_of_space(e)
-        error = "no space left on the data dir's device" if full else said(e)
+        # The size, and what decides it: the start's probe is the largest batch the limits
+        # admit (1 GB at MAX_BODY_BYTES=1e9), and its own scratch pages then filled the
+        # device, which read as a disk full of something else.
+        error = (f"no space left on the data dir's device for a write of {size:,} bytes "
+                 "(writes are taken again once one as large works: free space, or lower "
+                 f"{ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH and {ENV_PREFIX}MAX_BODY_BYTES, "
+                 "which size the start's probe)") if full and size else \
+            "no space left on the data dir's device" if full else said(e)
         if probe and error == self.write_error:
             return
         self.write_failures += 1

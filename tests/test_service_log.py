@@ -6,6 +6,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import json
+import re
 import sqlite3
 import threading
 from pathlib import Path
@@ -525,6 +526,10 @@ def test_a_log_that_cannot_take_a_full_batch_says_so_when_asked_at_start(
     cap_log_pages(log, 4)
     log.check_writes(2000, 10)
     assert log.write_error is not None and "no space" in log.write_error
+    # How large, and which settings size it: the probe's own pages fill a small device,
+    # and "no space left" alone read as a disk full of something else.
+    assert re.search(r"for a write of [1-9][\d,]* bytes", log.write_error), log.write_error
+    assert "SAFETY_ESTIMATOR_MAX_TRANSITIONS_PER_BATCH" in log.write_error
     assert log.append_sync(batch(1, seed=2)).count == 1  # a small write fits, proves nothing
     assert log.write_error is not None
     cap_log_pages(log, None)
