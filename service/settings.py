@@ -24,6 +24,21 @@ from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 _ONLINE = OnlineConfig()
 """The online learner's defaults, which the learner_* settings default to."""
 
+MAX_BODY_BYTES_MAX = 64 * 1024 * 1024
+"""Largest MAX_BODY_BYTES: the start's write probe is a batch as large as one body carries
+(`service.state.largest_batch`), and its pages stay in the log's file; at 10**9 it wrote
+about 1 GB of scratch rows, and uvicorn's WebSocket frame cap is twice the setting."""
+MAX_TRANSITIONS_PER_BATCH_MAX = 100_000
+"""Most MAX_TRANSITIONS_PER_BATCH: the other bound on the start's write probe (and on one
+batch's transaction, which holds the log's writer for its whole length)."""
+LEARNER_BUFFER_MAX = 1_000_000
+"""Largest LEARNER_BUFFER: each of U_s and U_v is allocated whole at the learner's start
+(and replayed from the log, 2 * capacity rows); 10**12 asked torch for 64 TB, and the
+service came up never ready."""
+LOG_CHECK_S_MIN = 10.0
+"""Fewest seconds between two integrity checks of the log: each reads the whole file, so
+at 1e-6 they ran back to back, one core at 100% and the WAL growing under the reader."""
+
 CORES = os.cpu_count() or 1
 """The machine's logical CPUs: the most compute threads a setting may ask for. More only
 wait for each other, and a value with no bound (10**6) had torch and OpenBLAS start
@@ -58,10 +73,14 @@ class Settings(BaseSettings):
     # Input limits
     max_batch: int = Field(4096, ge=1, description="most states in one POST /v1/masks")
     max_transitions_per_batch: int = Field(
-        10_000, ge=1, description="most transitions in one POST /v1/transitions"
+        10_000, ge=1, le=MAX_TRANSITIONS_PER_BATCH_MAX,
+        description=f"most transitions in one POST /v1/transitions (at most "
+                    f"{MAX_TRANSITIONS_PER_BATCH_MAX})"
     )
     max_body_bytes: int = Field(
-        4 * 1024 * 1024, ge=1024, description="largest request body or WebSocket message"
+        4 * 1024 * 1024, ge=1024, le=MAX_BODY_BYTES_MAX,
+        description=f"largest request body or WebSocket message (1024 to "
+                    f"{MAX_BODY_BYTES_MAX}: 64 MiB)"
     )
 
     out_of_domain: Literal["answer", "reject"] = Field(
@@ -116,8 +135,10 @@ class Settings(BaseSettings):
     max_pending_updates: int = Field(
         10_000, ge=1, description="cap on owed updates, so a burst does not queue hours of work"
     )
-    learner_buffer: int = Field(_ONLINE.buffer_capacity, ge=1,
-                                description="capacity of U_s and of U_v each")
+    learner_buffer: int = Field(_ONLINE.buffer_capacity, ge=1, le=LEARNER_BUFFER_MAX,
+                                description=f"capacity of U_s and of U_v each (at most "
+                                            f"{LEARNER_BUFFER_MAX}; both are allocated "
+                                            f"whole at the start)")
     learner_batch: int = Field(_ONLINE.batch_size, ge=2,
                                description="minibatch size (half U_s, half U_v)")
     learner_lr: float = Field(_ONLINE.lr, gt=0.0, le=1.0,
@@ -146,10 +167,11 @@ class Settings(BaseSettings):
         "FULL", description="SQLite synchronous mode of the log (FULL survives power loss)"
     )
     log_check_s: float = Field(
-        300.0, gt=0.0, le=86400.0,
+        300.0, ge=LOG_CHECK_S_MIN, le=86400.0,
         description="seconds between two integrity checks of the transition log's file "
                     "(SQLite quick_check, on a reader's connection; it reads the whole "
-                    "file): a file damaged in place stops the writes, as a deleted one does")
+                    "file, so at least 10 s): a file damaged in place stops the writes, as a "
+                    "deleted one does")
     compute_threads: int = Field(
         1, ge=1, le=CORES,
         description="BLAS and torch threads, at most the machine's logical CPUs; 1 leaves "

@@ -618,8 +618,9 @@ def test_the_start_probes_no_larger_a_batch_than_one_body_carries() -> None:
 
     spec = pendulum_spec()
     assert largest_batch(Settings(), spec) == Settings().max_transitions_per_batch
-    # 10 million rows allowed, but a 4 MiB body carries fewer of even the shortest records.
-    capped = largest_batch(Settings(max_transitions_per_batch=10_000_000), spec)
+    # 100 000 rows allowed (the most), but a 4 MiB body carries fewer of even the shortest
+    # records.
+    capped = largest_batch(Settings(max_transitions_per_batch=100_000), spec)
     record = b'{"state":[0,0],"location":"Fallen","action":0,"next_state":[0,0],' \
              b'"next_location":"Fallen"},'
     assert capped == Settings().max_body_bytes // len(record)

@@ -429,6 +429,13 @@ def test_a_learning_rate_no_learner_survives_is_refused_at_start_up(
     # Unbounded, 10**6 had torch and OpenBLAS start threads until the machine refused
     # every new process (its own shell's included).
     ("SAFETY_ESTIMATOR_COMPUTE_THREADS", "1000000"),
+    # 1e-6 ran the log's integrity checks back to back: a core at 100%, the WAL growing.
+    ("SAFETY_ESTIMATOR_LOG_CHECK_S", "0.000001"),
+    # 10**12 asked torch for 64 TB at the learner's start: up, never ready.
+    ("SAFETY_ESTIMATOR_LEARNER_BUFFER", str(10**12)),
+    # The start's write probe grows with both: about 1 GB of scratch rows at 10**9.
+    ("SAFETY_ESTIMATOR_MAX_BODY_BYTES", str(10**9)),
+    ("SAFETY_ESTIMATOR_MAX_TRANSITIONS_PER_BATCH", str(10**9)),
 ])
 def test_a_setting_the_start_cannot_run_with_is_refused_naming_it(
         name: str, value: str, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -443,3 +450,18 @@ def test_every_core_may_compute_and_any_seed_from_0_is_taken() -> None:
     cores = os.cpu_count() or 1
     assert Settings(compute_threads=cores, learner_seed=0).compute_threads == cores
     assert Settings(learner_seed=2**64).learner_seed == 2**64
+
+
+def test_the_bounds_of_the_bounded_settings_are_taken() -> None:
+    from service.settings import (
+        LEARNER_BUFFER_MAX,
+        LOG_CHECK_S_MIN,
+        MAX_BODY_BYTES_MAX,
+        MAX_TRANSITIONS_PER_BATCH_MAX,
+    )
+
+    edge = Settings(log_check_s=LOG_CHECK_S_MIN, learner_buffer=LEARNER_BUFFER_MAX,
+                    max_body_bytes=MAX_BODY_BYTES_MAX,
+                    max_transitions_per_batch=MAX_TRANSITIONS_PER_BATCH_MAX)
+    assert (edge.log_check_s, edge.learner_buffer, edge.max_body_bytes,
+            edge.max_transitions_per_batch) == (10.0, 1_000_000, 64 * 1024 * 1024, 100_000)
