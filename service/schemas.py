@@ -156,7 +156,9 @@ class LearnerControl(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)  # "no" is not false, 1 not true
 
     restart: bool = Field(False, description="restart a failed learner from its base "
-                                             "checkpoint and the log (quarantined rows skipped)")
+                                             "checkpoint and the log (quarantined rows "
+                                             "skipped); on a learner that runs, a 409 and "
+                                             "nothing done")
     enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
     updates_per_transition: float | None = Field(None, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
                                                  allow_inf_nan=False)

@@ -723,6 +723,18 @@ def test_replay_core_keeps_the_unsafe_buffer(client: TestClient, checkpoint: Pat
     assert status["buffer_safe"] == len(core.safe) + len(safe_only)
 
 
+def test_a_restart_of_a_learner_that_runs_says_nothing_was_done(
+        make_client: Callable[..., TestClient]) -> None:
+    # Before, a 200 with the status: a client took it for a fresh start that never came.
+    client = make_client()
+    before = client.get("/v1/learner").json()
+    assert before["state"] != "failed" and before["learning_enabled"] is True
+    r = client.post("/v1/learner", json={"restart": True, "enabled": False}, headers=AUTH)
+    assert r.status_code == 409 and "nothing restarted" in r.json()["detail"], r.text
+    # Nothing done: the other field did not take effect either.
+    assert client.get("/v1/learner").json()["learning_enabled"] is True
+
+
 def test_restart_replays_the_log(make_client: Callable[..., TestClient]) -> None:
     c = make_client(learning_enabled=False)
     c.post("/v1/transitions", json=transitions(50), headers=AUTH)

@@ -23,9 +23,10 @@ async def get_learner(request: Request) -> LearnerStatus:
 
 @router.post("", response_model=LearnerStatus, dependencies=[Depends(require_write)],
              responses={**WRITE_ERRORS, **BODY_ERRORS,
-                        409: {"model": ErrorBody, "description": "a restart on a base that "
-                                                                 "learned from rows forgotten "
-                                                                 "since"},
+                        409: {"model": ErrorBody, "description": "a restart of a learner "
+                                                                 "that runs (nothing done), "
+                                                                 "or on a base that learned "
+                                                                 "from rows forgotten since"},
                         503: {"model": ErrorBody, "description": "a restart that did not "
                                                                  "load, or still replays"}},
              openapi_extra=request_body("LearnerControl"))
@@ -35,6 +36,14 @@ async def control_learner(request: Request) -> LearnerStatus:
     body = await json_body(request, LearnerControl)
     svc = service(request)
     learner = svc.learner
+    # Before, a restart of a learner that runs answered 200 and did nothing: a client took
+    # it for a fresh start. Refused before any other field takes effect: nothing is done.
+    if body.restart and learner.alive and learner.state != "failed":
+        raise HTTPException(409, f"nothing restarted: the learner runs (state "
+                                 f"{learner.state}, model version {svc.store.version}); "
+                                 "a restart is for a failed learner (GET /v1/learner says "
+                                 "its state); to relearn from a checkpoint, reload it (POST "
+                                 "/v1/model/reload)")
     learner.control(body.enabled, body.updates_per_transition, body.publish_every)
     if body.restart:
         try:
