@@ -44,7 +44,7 @@ from service.feed import Feed
 from service.log_reader import LogReader
 from service.log_schema import FORGOTTEN
 from service.model_store import ModelStore, Snapshot
-from service.settings import Settings
+from service.settings import ENV_PREFIX, Settings
 from service.transition_log import Committed, TransitionLog
 from trainer.checkpoint import CalibrationRecord, Checkpoint, Floor, ReplayCore
 from trainer.estimator import Estimator
@@ -136,6 +136,33 @@ class LearnedFromForgotten(ValueError):
                "bundled:default")
 
 
+RESTART = 'POST /v1/learner {"restart": true}'
+"""The way out of a learner failure that a fresh start of the learner may mend."""
+
+
+def out_of_memory(e: BaseException) -> bool:
+    """A failure to allocate: Python's MemoryError, or torch's allocator refusing (a
+    RuntimeError: "DefaultCPUAllocator: can't allocate memory")."""
+    return isinstance(e, MemoryError) or (
+        isinstance(e, RuntimeError) and any(
+            words in str(e) for words in ("can't allocate memory", "out of memory",
+                                          "Cannot allocate memory")))
+
+
+def way_out(e: BaseException, settings: Settings) -> str:
+    """What mends a learner failure `e`: readiness and the refused queries say it. A
+    restart only where it may help: the base that learned from forgotten rows is refused
+    again, and the buffers are allocated again at the same size."""
+    if isinstance(e, LearnedFromForgotten):
+        return LearnedFromForgotten.WAY_OUT
+    if out_of_memory(e):
+        return (f"its buffers ({ENV_PREFIX}LEARNER_BUFFER={settings.learner_buffer} rows "
+                f"each of U_s and U_v) and networks did not fit in memory, and a restart "
+                f"allocates them again: lower {ENV_PREFIX}LEARNER_BUFFER or give the "
+                f"process more memory, and start the service again")
+    return RESTART
+
+
 @dataclass(frozen=True)
 class Forgotten:
     """What a forget did: the logged rows of the range, quarantined for every model, and
@@ -186,6 +213,8 @@ class Learner:
         self.buffer_sizes = (0, 0)
         self.last_loss: float | None = None
         self.last_error: str | None = None
+        self.way_out = RESTART
+        """What mends the last failure (`way_out`), said with `last_error`."""
         self.divergences = 0
         self.recovering = False
         """Between a restart after a failure and the load that publishes its base: the
@@ -276,7 +305,7 @@ class Learner:
             # The failed run's last version serves until the load publishes the base: what
             # it learned may be why it failed (a relearn after a forget that failed).
             self.recovering = self.recovering or self.state == "failed"
-            self.last_error, self.divergences = None, 0
+            self.last_error, self.divergences, self.way_out = None, 0, RESTART
             self._feed.reset()  # what it held is in the log: the replay reads it
             assert self._base is not None
             return self._start(checkpoint or self._base, timeout, publish=True)
@@ -459,7 +488,9 @@ class Learner:
             self._leave(outcome)  # nobody will answer queued commands any more
 
     def _failed(self, e: Exception) -> None:
-        """Say why learning stopped: mask queries are refused with it from now on."""
+        """Say why learning stopped, and what mends it: mask queries are refused with it
+        from now on."""
+        self.way_out = way_out(e, self.settings)
         self.last_error, self.state = f"{type(e).__name__}: {e}", "failed"
 
     def _load(self, checkpoint: Checkpoint, reader: LogReader, publish: bool) -> Snapshot | None:

@@ -23,7 +23,7 @@ from fastapi import HTTPException
 
 from service.checkpoint_files import read_bounded
 from service.coalesce import MaskCoalescer
-from service.learner import LearnedFromForgotten, Learner
+from service.learner import RESTART, Learner
 from service.log_errors import LogError
 from service.log_schema import Layout
 from service.model_store import ModelStore, Snapshot
@@ -111,17 +111,14 @@ class Service:
         learner = self.learner
         if learner.state == "failed":  # its error read after: a restart clears it
             error = learner.last_error or "restarting"
-            # A base refused for rows forgotten since is refused again at a restart.
-            way_out = (LearnedFromForgotten.WAY_OUT
-                       if error.startswith(LearnedFromForgotten.__name__)
-                       else 'POST /v1/learner {"restart": true}')
-            return f"the online learner failed: {error} ({way_out})"
+            # Never a restart where one cannot mend it (`service.learner.way_out`).
+            return f"the online learner failed: {error} ({learner.way_out})"
         if learner.recovering:
             return ("the online learner is starting again after a failure and replays the "
                     "log; the failed run's weights do not serve meanwhile")
         if not learner.alive and learner.state != "stopped":  # however it ended
             return (f"the online learner is not running (state {learner.state}) "
-                    '(POST /v1/learner {"restart": true})')
+                    f"({RESTART})")
         return None
 
     @property

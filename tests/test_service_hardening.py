@@ -1484,3 +1484,23 @@ def test_a_reload_not_read_in_time_is_a_503_to_send_again_and_the_model_keeps_se
         assert "not read within 1e-06 s (SAFETY_ESTIMATOR_RELOAD_TIMEOUT_S)" in str(
             info.value.detail) and "still serving model version 1" in str(info.value.detail)
         assert client.model()["version"] == 1
+
+
+def test_a_learner_whose_buffers_do_not_fit_is_not_advised_a_restart(
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # LEARNER_BUFFER=10**12 had torch refuse 64 TB, and readiness advised POST /v1/learner
+    # {"restart": true}, which allocates the same again.
+    import service.learner
+
+    def no_room(*args: Any) -> Any:
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: "
+                           "can't allocate memory: you tried to allocate 64000000000000 bytes")
+
+    monkeypatch.setattr(service.learner, "OnlineEstimator", no_room)
+    client = make_client(learner_buffer=12_345)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    ready = client.get("/health/ready")
+    reason = ready.json()["reason"]
+    assert ready.status_code == 503 and "can't allocate memory" in reason, reason
+    assert "SAFETY_ESTIMATOR_LEARNER_BUFFER=12345" in reason
+    assert "POST /v1/learner" not in reason and "start the service again" in reason
