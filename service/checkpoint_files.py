@@ -32,6 +32,30 @@ SUFFIX = CHECKPOINT_SUFFIX
 _NAME = re.compile(CHECKPOINT_NAME_PATTERN)
 
 
+REQUEST_ERRNOS = frozenset({errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.ELOOP,
+                            errno.ENAMETOOLONG, errno.ENXIO})
+"""The read errors a reload's name is at fault for: it names no file, a folder, a link,
+a name too long. Every other (EIO, EACCES, EPERM, EMFILE, ENOMEM...) is the server's: its
+disk, its permissions, its limits, which no other name would mend."""
+
+
+class CheckpointUnreadable(RuntimeError):
+    """A checkpoint file the server could not read for a reason of its own (`REQUEST_ERRNOS`
+    lists those that are the request's): a reload answers 503 with it, not the 422 of a
+    name that holds no checkpoint, and the model keeps serving."""
+
+
+def read_error(e: OSError, where: str) -> CheckpointError | CheckpointUnreadable:
+    """The one judgement of a checkpoint read's OSError: the request's (CheckpointError,
+    a 422 on the name) or the server's (CheckpointUnreadable, a 503)."""
+    text = f"{where}: cannot read checkpoint ({e.strerror or e})"
+    if e.errno in REQUEST_ERRNOS:
+        return CheckpointError(text)
+    return CheckpointUnreadable(f"{text}; the server's fault, not the name's: "
+                                         "check the file's permissions and the disk, then "
+                                         "send the reload again")
+
+
 def display_name(path: Path | None, settings: Settings) -> str | None:
     """How a response names a checkpoint file: never an absolute path.
 
@@ -94,7 +118,7 @@ def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = Fal
         # Without O_NOFOLLOW, ELOOP is a loop of links (or too many): no link to refuse.
         if e.errno == errno.ELOOP and not follow_link:
             raise CheckpointError(f"{where}: is a symbolic link; name the file itself") from None
-        raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
+        raise read_error(e, where) from None
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
@@ -110,7 +134,7 @@ def read_bounded(path: Path, where: str, max_bytes: int, follow_link: bool = Fal
                 raise CheckpointError(f"{where}: over the limit of {max_bytes} bytes")
             chunks.append(chunk)
     except OSError as e:
-        raise CheckpointError(f"{where}: cannot read checkpoint ({e.strerror})") from None
+        raise read_error(e, where) from None
     finally:
         os.close(fd)
     return learnable(checkpoint_from_bytes(b"".join(chunks), path, where), where)

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import orjson
 from fastapi import HTTPException
 
-from service.checkpoint_files import read_bounded
+from service.checkpoint_files import CheckpointUnreadable, read_bounded
 from service.coalesce import MaskCoalescer
 from service.learner import RESTART, Learner
 from service.log_errors import LogError
@@ -185,7 +185,7 @@ def load_start_checkpoint(settings: Settings) -> Checkpoint:
         # Read as every reload of it is (`read_bounded`): a start the size limit lets
         # through is one its own reload takes, and a FIFO or /dev/zero cannot hang it.
         return read_bounded(path, str(path), settings.max_checkpoint_bytes, follow_link=True)
-    except CheckpointError as e:
+    except (CheckpointError, CheckpointUnreadable) as e:
         raise StartupError(f"cannot serve checkpoint: {e}") from e
 
 

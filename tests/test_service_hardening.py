@@ -1504,3 +1504,40 @@ def test_a_learner_whose_buffers_do_not_fit_is_not_advised_a_restart(
     assert ready.status_code == 503 and "can't allocate memory" in reason, reason
     assert "SAFETY_ESTIMATOR_LEARNER_BUFFER=12345" in reason
     assert "POST /v1/learner" not in reason and "start the service again" in reason
+
+
+@pytest.mark.parametrize("code", ["EIO", "EACCES"])
+def test_a_reload_the_server_cannot_read_is_its_503_and_the_model_keeps_serving(
+        code: str, make_client: Callable[..., TestClient], checkpoint: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Before, a disk error or a file the service may not read was a 422 on body.name ("this
+    # name holds no checkpoint"), though no other name would mend it. The module's `os`
+    # stands in (as root no mode makes EACCES, and no test disk makes EIO).
+    import errno
+    import os
+    import types
+
+    import service.checkpoint_files as files
+
+    client = make_client()
+    folder = client.app.state.svc.settings.data_dir / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "good.safetensors").write_bytes(checkpoint.read_bytes())
+    number = getattr(errno, code)
+
+    def refused(*args: Any) -> Any:
+        raise OSError(number, os.strerror(number))
+
+    stand_in = types.SimpleNamespace(**{k: getattr(os, k) for k in dir(os)
+                                        if not k.startswith("__")})
+    setattr(stand_in, "read" if code == "EIO" else "open", refused)
+    monkeypatch.setattr(files, "os", stand_in)
+    r = client.post("/v1/model/reload", json={"name": "good"}, headers=AUTH)
+    detail = r.json()["detail"]
+    assert r.status_code == 503 and os.strerror(number) in detail, r.text
+    assert "still serving model version 1" in detail and "the server's" in detail
+    monkeypatch.undo()
+    assert client.post("/v1/mask", json=MASK_QUERY).status_code == 200
+    # A name that holds no file is still the request's.
+    r = client.post("/v1/model/reload", json={"name": "missing"}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "name"], r.text

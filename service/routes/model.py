@@ -11,7 +11,13 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
 from service import ENV_PREFIX
-from service.checkpoint_files import BUNDLED, display_name, read_bounded, resolve
+from service.checkpoint_files import (
+    BUNDLED,
+    CheckpointUnreadable,
+    display_name,
+    read_bounded,
+    resolve,
+)
 from service.learner import LearnedFromForgotten
 from service.log_schema import Layout
 from service.model_store import Snapshot
@@ -159,9 +165,11 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
                409: {"model": ErrorBody, "description": "checkpoint of another system layout, "
                                                         "or one that learned from rows "
                                                         "forgotten since"},
-               503: {"model": ErrorBody, "description": "the learner could not take it, or "
+               503: {"model": ErrorBody, "description": "the learner could not take it, "
                                                         "the file was not read within "
-                                                        "RELOAD_TIMEOUT_S"}},
+                                                        "RELOAD_TIMEOUT_S, or the server "
+                                                        "could not read it (a disk error, "
+                                                        "its permissions)"}},
     openapi_extra=request_body("ReloadRequest", required=False),
 )
 async def reload_model(request: Request) -> ModelInfo:
@@ -176,6 +184,8 @@ async def reload_model(request: Request) -> ModelInfo:
     except CheckpointError as e:
         raise BadInput([field_error(("body", "name"), f"checkpoint not loaded, {keep()}: {e}")]
                        ) from None
+    except CheckpointUnreadable as e:  # the server's disk or permissions: not the name's
+        raise HTTPException(503, f"checkpoint not loaded, {keep()}: {e}") from None
     theirs = Layout.of(checkpoint.spec)
     if not theirs.compatible(svc.log.layout):
         raise HTTPException(409, f"checkpoint not loaded, {keep()}: it is for system "
