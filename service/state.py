@@ -193,6 +193,14 @@ def _remove_unfinished_writes(settings: Settings) -> None:
     """The data dir is this process's now (the log's lock): what a killed checkpoint write
     left goes. Best effort: a checkpoints/ that cannot be read or cleaned (a file there, a
     read-only mount) is said, and stops nothing."""
+    # A link is the operator's to make (a client names files, never folders): a bigger or
+    # shared volume, on purpose. Followed, as a link is, but said, since what it holds is
+    # then not in the data dir that the operator backs up or wipes.
+    if settings.checkpoints_dir.is_symlink():
+        log.warning("checkpoints/ in the data dir is a symbolic link: written checkpoints go "
+                    "where it points (%s), outside the data dir, and reloads by name read "
+                    "from there; make it a folder to keep them in the data dir",
+                    os.path.realpath(settings.checkpoints_dir))
     try:
         removed = remove_unfinished_writes(settings.checkpoints_dir)
     except OSError as e:

@@ -1541,3 +1541,21 @@ def test_a_reload_the_server_cannot_read_is_its_503_and_the_model_keeps_serving(
     # A name that holds no file is still the request's.
     r = client.post("/v1/model/reload", json={"name": "missing"}, headers=AUTH)
     assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "name"], r.text
+
+
+def test_a_linked_checkpoints_folder_is_followed_and_said_at_the_start(
+        make_client: Callable[..., TestClient], tmp_path: Path,
+        caplog: pytest.LogCaptureFixture) -> None:
+    # Writes follow such a link out of the data dir; before, nothing said so, and a backup
+    # or wipe of the data dir missed what it held.
+    elsewhere = tmp_path / "volume"
+    elsewhere.mkdir()
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "checkpoints").symlink_to(elsewhere)
+    with caplog.at_level("WARNING", logger="service.state"):
+        client = make_client()
+    said = [r.getMessage() for r in caplog.records if "symbolic link" in r.getMessage()]
+    assert said and "outside the data dir" in said[0] and str(elsewhere.resolve()) in said[0], said
+    r = client.post("/v1/checkpoints", json={"name": "linked"}, headers=AUTH)
+    assert r.status_code == 201 and r.json()["path"] == "checkpoints/linked.safetensors"
+    assert (elsewhere / "linked.safetensors").is_file()
