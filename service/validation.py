@@ -39,7 +39,7 @@ from service.schemas import (
     TransitionBatchIn,
     TransitionIn,
 )
-from trainer.limits import F32_MAX, is_threshold
+from trainer.limits import F32_MAX, empty_batch_problem, is_threshold
 from trainer.system import Domain, SystemSpec
 from trainer.transitions import COLUMNS, KEYS, PLACES, Transitions
 
@@ -302,6 +302,9 @@ class Validator:
                                    body)
 
     def _batch_size(self, n: int) -> None:
+        problem = empty_batch_problem(n)  # the estimator's words, not the schema's
+        if problem:
+            raise bad(("body", "states"), problem, "too_short")
         if n > self.max_batch:
             raise bad(("body", "states"), f"at most {self.max_batch} states per request, got "
                       f"{n} (setting {ENV_PREFIX}MAX_BATCH)", "too_long")

@@ -256,6 +256,16 @@ def test_query_errors_name_the_problem(states: np.ndarray, location: object, mes
         est.query(states, location)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("states", [[], np.zeros((0, 2)), np.zeros(0)])
+def test_an_empty_batch_is_refused_as_empty(states: object) -> None:
+    # As POST /v1/masks refuses one (tests/test_service_validation.py): before, `[]` was
+    # read as one state of no values ("got (1, 0)") and a (0, 2) array answered (0, 2).
+    est = hand_estimator()
+    for call in (est.query, est.mask, est.safety_values, est.q_values, est.served_values):
+        with pytest.raises(ValueError, match="states is an empty batch: send at least 1 state"):
+            call(states, "Upright")  # type: ignore[arg-type]
+
+
 def test_estimator_refuses_layers_that_do_not_fit_the_spec() -> None:
     with pytest.raises(ValueError, match="input size 3"):
         Estimator(SPEC, [(np.zeros((3, 2), np.float32), np.zeros(2, np.float32))], "tanh")

@@ -121,6 +121,16 @@ def test_masks_errors_name_the_field(v: Validator, doc: dict, loc: list, needle:
     assert needle.lower() in err["msg"].lower(), err
 
 
+def test_an_empty_batch_is_refused_in_the_words_of_the_estimator(v: Validator) -> None:
+    # One rule for the service and the library: the same question gets the same refusal.
+    with pytest.raises(ValueError) as lib:
+        Estimator(SPEC, random_layers(SPEC), "tanh").mask([], "Upright")
+    for raw in (body({"states": [], "location": "Upright"}),
+                body({"states": [], "location": []}), b'{"states": [], "location": "Upright"}'):
+        err = error_of(v.masks, raw)
+        assert err["loc"] == ["body", "states"] and err["msg"] == str(lib.value), err
+
+
 def test_an_error_quotes_a_long_name_cut_short(v: Validator) -> None:
     # A megabyte of location name must not come back as a megabyte (twice: detail, msg).
     name = "x" * 1_000_000

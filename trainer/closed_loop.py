@@ -102,6 +102,11 @@ class ViableStates:
         domain included (`Estimator.served_values`), so that a viable state out of the
         spec's domain is judged blocked, as it is served. (A stand-in estimator's plain
         (safety, Q, out of domain) triple is taken too.)"""
+        if not len(self.rows):
+            # Nothing to judge (`boundary_safety` counts no viable state as no leak), and
+            # the estimator refuses an empty batch as the service does.
+            none = np.zeros((0, est.spec.n_actions), dtype=np.float32)
+            return Served(none, none, None)
         got = est.served_values(self.part.states, self.part.locations(est.spec.monitor))
         return got if isinstance(got, Served) else Served(*got)
 

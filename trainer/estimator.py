@@ -27,7 +27,7 @@ from typing import Literal, NamedTuple, TypeVar
 import numpy as np
 import torch
 
-from trainer.limits import MAX_MARGIN, checked_threshold, is_margin
+from trainer.limits import MAX_MARGIN, checked_threshold, empty_batch_problem, is_margin
 from trainer.nets import (
     ERROR_LOSSES,
     NP_ACTIVATIONS,
@@ -614,6 +614,10 @@ class Estimator:
     def check_states(self, states: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
         """States as a finite float32 (n, n_state) array, or ValueError naming the problem."""
         arr = np.asarray(states, dtype=np.float32)
+        # Before a single state is read as a batch of one: `[]` is no states, not one of none.
+        problem = empty_batch_problem(arr.shape[0]) if arr.ndim else None
+        if problem:
+            raise ValueError(problem)
         if arr.ndim == 1:
             arr = arr[None, :]
         if arr.ndim != 2 or arr.shape[1] != self.spec.n_state:
@@ -819,9 +823,9 @@ class Estimator:
         """
         tau = self.threshold if threshold is None else checked_threshold(threshold, "threshold")
         raw = np.asarray(states, dtype=np.float64)
+        checked = self.check_states(raw)  # first: it tells `[]` from one state
         if raw.ndim == 1:
             raw = raw[None, :]
-        checked = self.check_states(raw)
         loc = self.location_index(location, len(checked))
         res = self.answer_checked(raw, checked, loc, tau)
         if self.vouches is not None:

@@ -44,6 +44,14 @@ def threshold_problem(value: float, name: str) -> str | None:
     return None if is_threshold(value) else f"{name} must be in [{low:g}, {high:g}], got {value!r}"
 
 
+def empty_batch_problem(n: int) -> str | None:
+    """Why a batch of `n` states cannot be answered: None unless it has none. The one
+    refusal of `Estimator.check_states` and of POST /v1/masks, so that the library and
+    the service answer the same empty question in the same words (a mask of no rows
+    answers nothing a caller asked, and most likely a caller's list came out empty)."""
+    return None if n else "states is an empty batch: send at least 1 state"
+
+
 def is_margin(value: float) -> bool:
     """Whether `value` can be a served margin: a number in [0, `MAX_MARGIN`] (NaN is not)."""
     return 0.0 <= value <= MAX_MARGIN
