@@ -1367,6 +1367,83 @@ def test_sigterm_in_the_experiments_training_keeps_it_and_a_second_stops_at_once
         assert len(started) == 2 and all(p.poll() is not None for p in started)
 
 
+_WORKER_FAILING_AT_THE_STOP = """
+import pathlib, signal, sys, time
+folder, how = pathlib.Path(sys.argv[1]), sys.argv[2]
+def stop(signum, frame):
+    if how == "user":  # as `trainer.parallel._worker` says a ValueError (the env, a hook)
+        (folder / "error.txt").write_text("the env failed at its step: boom")
+    else:
+        sys.stderr.write("Traceback (most recent call last):\\nMemoryError\\n")
+    sys.exit(1)
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, stop)
+(folder / "ready").touch()
+time.sleep(120)
+"""
+"""A stand-in training worker that takes the parent's stop (SIGTERM) and fails, leaving no
+result: `how` "user" with a user's error (error.txt), else an error of its own (stderr)."""
+
+
+@pytest.mark.parametrize("failing", [1, 2])
+def test_workers_that_fail_at_the_stop_leave_the_signals_exit_and_say_how_they_failed(
+        failing: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A SIGTERM in the experiment's training, and workers that fail as they stop. With none
+    # left the run exited 2 ('cannot run the experiment: ...', not a word of the stop) or
+    # in a traceback; with one left, the other's error went unsaid ('lost with a worker').
+    import contextlib
+    import os
+    import subprocess
+    import sys
+    import threading
+    from collections.abc import Iterator
+
+    import trainer.experiment as experiment
+    import trainer.parallel as parallel
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    folders: list[Path] = []
+
+    @contextlib.contextmanager
+    def bar(total: int, desc: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+        def update(done: int, _total: int) -> None:
+            if len(folders) == 2 and all((f / "ready").exists() for f in folders):
+                folders.clear()  # once
+                os.kill(os.getpid(), signal.SIGTERM)
+        yield update
+
+    popen = subprocess.Popen
+
+    def worker(args: list[str], **kwargs: object) -> subprocess.Popen[bytes]:
+        if parallel._WORKER_MAIN not in args:  # not a training worker
+            return popen(args, **kwargs)  # type: ignore[call-overload]
+        folders.append(Path(args[-1]))
+        w = len(folders) - 1
+        if w < failing:  # worker 0 fails with a user's error, worker 1 with its own
+            args = [sys.executable, "-c", _WORKER_FAILING_AT_THE_STOP, args[-1],
+                    "user" if w == 0 else "own"]
+        return popen(args, **kwargs)  # type: ignore[call-overload]
+
+    monkeypatch.setattr(experiment, "progress_bar", bar)
+    monkeypatch.setattr(parallel.subprocess, "Popen", worker)
+    out = tmp_path / "exp"
+    rc = cli.main([*EXPERIMENT_TO_STOP, "--workers", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 143, err
+    assert "Traceback (most recent" not in err.replace(
+        "Traceback (most recent call last):\\nMemoryError", ""), err
+    assert "SIGTERM: the experiment stopped in its training" in err, err
+    assert "worker 0 (the env failed at its step: boom)" in err, err
+    kept = sorted(p.name for p in (out / "members").glob("*"))
+    if failing == 2:
+        assert "worker 1 (exit 1: MemoryError)" in err, err
+        assert kept == []
+    else:
+        assert kept == ["double-seed0-stopped.safetensors"], err
+
+
 def _workers_past_their_first_line(parent: int) -> list[int]:
     """The children of `parent` that ignore SIGINT (their first line does it,
     `trainer.parallel._WORKER_MAIN`): read from /proc, as nothing else says it."""

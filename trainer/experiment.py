@@ -75,7 +75,7 @@ from trainer.groundtruth import GroundTruth, blocked_accuracy, compute_ground_tr
 from trainer.limits import threshold_problem
 from trainer.loop import VARIANTS, Layers, Member, TrainConfig, TrainResult
 from trainer.nets import member_forward
-from trainer.parallel import train_parallel
+from trainer.parallel import WorkerFailed, train_parallel
 from trainer.progress import progress_bar
 from trainer.registry import System, is_the_pendulum, load_system
 from trainer.report import (
@@ -276,6 +276,9 @@ class StoppedExperiment:
     """None: the signal came in the training. A count: it came after (in the evaluation,
     the closed loop or the sweep), and that many members the closed loop had calibrated
     and written are kept as written; the others are saved uncalibrated."""
+    lost: list[str] = field(default_factory=list)
+    """The workers that ended without a result in the stop, with how each failed
+    (`TrainResult.lost`): why `kept` holds fewer than `members`."""
 
 
 @dataclass
@@ -472,14 +475,23 @@ def run_experiment(
     # check no stop, and a Ctrl-C there must not wait for their end.
     with Stopping(STOP_NOTICE) as stopping, progress_bar(
             cfg.episodes, f"experiment {len(members)} members", cfg.progress) as bar:
-        result = train_parallel(train_cfg, members, eval_eps, workers, bar, system=system,
-                                stop=stopping.requested)
+        try:
+            result = train_parallel(train_cfg, members, eval_eps, workers, bar,
+                                    system=system, stop=stopping.requested)
+        except WorkerFailed as e:
+            if e.lost is None:  # no stop: the failure is the run's
+                raise
+            # Every worker ended without a result during the stop: still the stop the
+            # user asked for (its exit status), with what each worker's failure was.
+            return StoppedExperiment(cfg, stopping.signal or signal.SIGTERM, [], 0,
+                                     len(members), lost=e.lost)
     if result.stopped or stopping.signal is not None:  # a signal in the training's last
         # moments finds it finished: the user asked for a stop all the same.
         kept = save_stopped_members(result, out / "members",
                                     command or "safety-estimator experiment")
         return StoppedExperiment(cfg, stopping.signal or signal.SIGTERM, kept,
-                                 sum(map(result.finished, range(len(kept)))), len(members))
+                                 sum(map(result.finished, range(len(kept)))), len(members),
+                                 lost=result.lost)
     # After the training, a signal stops at once (`Stopping` is not installed), but what
     # was trained is kept: the members the closed loop had written stay as they are, the
     # others are saved uncalibrated, and no summary or report is written.

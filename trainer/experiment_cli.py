@@ -258,14 +258,19 @@ def _stopped(res: StoppedExperiment) -> int:
     out, n = res.config.out, len(res.kept)
     partway = n - res.finished
     lost = res.members - n
-    if res.calibrated is None:
+    failed = ", ".join(res.lost)
+    if res.calibrated is None and not n:
+        print(f"{signal_name(res.signal)}: the experiment stopped in its training, and none "
+              f"of its {res.members} member trainings could be kept: every worker ended "
+              f"without a result: {failed}.", file=sys.stderr)
+    elif res.calibrated is None:
         print(f"{signal_name(res.signal)}: the experiment stopped in its training. {n} of "
               f"its {res.members} member trainings are saved uncalibrated (every action "
               f"blocked) in {out / 'members'}/: {res.finished} had finished, {partway} "
               f"stopped partway (-stopped.safetensors; their records count the episodes "
               f"they finished)"
-              + (f"; {lost} were lost with a worker that ended without a result" if lost
-                 else "") + ".", file=sys.stderr)
+              + (f"; {lost} were lost with the workers that ended without a result: "
+                 f"{failed}" if lost else "") + ".", file=sys.stderr)
     else:
         print(f"{signal_name(res.signal)}: the experiment stopped after its training, which "
               f"had finished. Its {n} member trainings are in {out / 'members'}/: "

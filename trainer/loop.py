@@ -285,6 +285,10 @@ class TrainResult:
     updates learned from them (`member_steps`)."""
     stopped: bool = False
     """The run was stopped (the `stop` of `train`, a signal) before every member finished."""
+    lost: list[str] = field(default_factory=list)
+    """The workers that ended without a result during a stop, each with how it failed
+    ("worker 1 (exit 1: MemoryError)", `trainer.parallel.train_parallel`): their members
+    are not in this result."""
 
     def member_records(self, k: int) -> list[EpisodeRecord]:
         return [r for r in self.records if r.member == k]

@@ -234,13 +234,17 @@ def train_parallel(
         kept = [w for w in range(workers) if (folders[w] / RESULT).is_file()
                 and (procs[w].returncode == 0 or stopping)]
         failed = [w for w in range(workers) if w not in kept]
+        # During a stop, each worker without a result is said with how it failed: the
+        # stop is what the user asked for, the failures are what it could not keep.
+        lost = [f"worker {w} ({_how_it_failed(folders[w], procs[w].returncode)})"
+                for w in failed] if stopping else []
         if failed and (not stopping or not kept):
             w = next((w for w in failed if w not in killed), failed[0])  # the one that failed
             told = folders[w] / USER_ERROR
             problem = told.read_text(errors="replace") if told.is_file() else None
             err = (folders[w] / "stderr.txt").read_text(errors="replace")[-4000:]
             raise WorkerFailed(f"training worker {w} failed (exit {procs[w].returncode}):\n"
-                               f"{err}", problem)
+                               f"{err}", problem, lost if stopping else None)
         parts = [load_result(folders[w], None if system is None else system.spec)
                  for w in kept]
     # The members of the workers that left a result, in the order they were given.
@@ -249,6 +253,7 @@ def train_parallel(
                            time.perf_counter() - t0)
     result.config = cfg
     result.stopped = result.stopped or len(kept) < workers
+    result.lost = lost
     return result
 
 
@@ -266,11 +271,29 @@ USER_ERROR = "error.txt"
 class WorkerFailed(RuntimeError):
     """A training worker failed; its stderr is in the message. `problem`: its ValueError's
     text where it raised one (the env, the system: what the user can mend), for a command
-    to say in one line as `train` in one process does; None for anything else."""
+    to say in one line as `train` in one process does; None for anything else. `lost`:
+    where it came during a stop, every worker as `TrainResult.lost` says it (none left a
+    result); None otherwise."""
 
-    def __init__(self, message: str, problem: str | None = None) -> None:
+    def __init__(self, message: str, problem: str | None = None,
+                 lost: list[str] | None = None) -> None:
         super().__init__(message)
         self.problem = problem
+        self.lost = lost
+
+
+def _how_it_failed(folder: Path, code: int) -> str:
+    """How a worker that left no result ended, in a few words: its ValueError (the env, a
+    hook: `USER_ERROR`), the signal that killed it, or its exit status and the last line
+    of its stderr (an exception's name and text)."""
+    told = folder / USER_ERROR
+    if told.is_file():
+        return told.read_text(errors="replace").strip()
+    if code < 0:
+        return f"killed by {signal.Signals(-code).name}"
+    last = next((line.strip() for line in reversed(
+        (folder / "stderr.txt").read_text(errors="replace").splitlines()) if line.strip()), "")
+    return f"exit {code}" + (f": {last[:300]}" if last else "")
 
 
 def _progress_of(folder: Path) -> int:
