@@ -401,7 +401,11 @@ def test_init_names_monitor_inputs_that_are_not_state_names(
     path.write_text(json.dumps(doc))
     capsys.readouterr()
     assert main(["init", "--system", str(path), "--out", str(tmp_path / "t.safetensors")]) == 0
-    assert "monitor inputs ['levl'] are not state names" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "monitor inputs ['levl'] are not state names" in out
+    # The line that says the file is written comes last: after it the command does nothing
+    # more, so a Ctrl-C there cannot answer 130 ("interrupted") under a success.
+    assert out.rstrip().splitlines()[-1].startswith("untrained estimator of "), out
 
 
 def test_the_wrapper_posts_every_transition_in_batches_with_ids() -> None:

@@ -710,13 +710,15 @@ def cmd_init(args: argparse.Namespace) -> int:
                                variant="init", seed=args.seed, episodes=0, steps=0,
                                env_id=spec.env_id),
                     {"note": "untrained: a seeded initialisation, to be learned online"})
-    print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
-          f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}. Not calibrated, so "
-          "every action is blocked: calibrate it once it has learned.")
     if spec.external_inputs:
         print(f"note: monitor inputs {spec.external_inputs} are not state names: the service "
               "cannot check states or transitions against the guards that read them (alarm "
               "lines); if one is a misspelt state name, fix the system file")
+    # Last, as `train`'s and `calibrate`'s "checkpoint:" line: once it says the file is
+    # written nothing else runs, and a Ctrl-C cannot end in "interrupted" (130) after it.
+    print(f"untrained estimator of {spec.name} ({spec.n_state} state dims, "
+          f"{spec.n_actions} actions, hidden {list(hidden)}): {args.out}. Not calibrated, so "
+          "every action is blocked: calibrate it once it has learned.")
     return 0
 
 
