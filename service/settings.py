@@ -35,6 +35,23 @@ LEARNER_BUFFER_MAX = 1_000_000
 """Largest LEARNER_BUFFER: each of U_s and U_v is allocated whole at the learner's start
 (and replayed from the log, 2 * capacity rows); 10**12 asked torch for 64 TB, and the
 service came up never ready."""
+MAX_BATCH_MAX = 65_536
+"""Most MAX_BATCH: one query's states are parsed into Python lists and pass the network
+at once; a 64 MiB body carries about 10**7 two-value states, a GB of lists and seconds of
+a core for one request. A vector env of more sub-envs sends several requests (the
+client's shield splits them at its own MAX_STATES)."""
+MAX_PENDING_UPDATES_MAX = 1_000_000
+"""Most MAX_PENDING_UPDATES: the cap is there so a burst does not queue hours of work;
+10**6 updates are about 5 minutes at the default minibatch and over an hour at 4096, and
+a larger cap would no longer be one."""
+LEARNER_BATCH_MAX = 65_536
+"""Largest LEARNER_BATCH: each update samples and trains on a minibatch this large; at
+65 536 one update took about 0.1 s of a core on the default network (0.3 ms at the
+default 64), and 10**12 had the first update's allocation fail the learner."""
+LEARNER_CHUNK_MAX = 256
+"""Most LEARNER_CHUNK: commands (a checkpoint's export, a reload, a forget) wait for the
+chunk the learner is paying, and a route gives up on them after LEARNER_TIMEOUT_S (60 s);
+256 updates at the largest minibatch took about 26 s."""
 LOG_CHECK_S_MIN = 10.0
 """Fewest seconds between two integrity checks of the log: each reads the whole file, so
 at 1e-6 they ran back to back, one core at 100% and the WAL growing under the reader."""
@@ -71,7 +88,9 @@ class Settings(BaseSettings):
     )
 
     # Input limits
-    max_batch: int = Field(4096, ge=1, description="most states in one POST /v1/masks")
+    max_batch: int = Field(4096, ge=1, le=MAX_BATCH_MAX,
+                           description=f"most states in one POST /v1/masks (at most "
+                                       f"{MAX_BATCH_MAX})")
     max_transitions_per_batch: int = Field(
         10_000, ge=1, le=MAX_TRANSITIONS_PER_BATCH_MAX,
         description=f"most transitions in one POST /v1/transitions (at most "
@@ -133,14 +152,17 @@ class Settings(BaseSettings):
         description="publish a new model version every this many updates"
     )
     max_pending_updates: int = Field(
-        10_000, ge=1, description="cap on owed updates, so a burst does not queue hours of work"
+        10_000, ge=1, le=MAX_PENDING_UPDATES_MAX,
+        description=f"cap on owed updates, so a burst does not queue hours of work (at most "
+                    f"{MAX_PENDING_UPDATES_MAX})"
     )
     learner_buffer: int = Field(_ONLINE.buffer_capacity, ge=1, le=LEARNER_BUFFER_MAX,
                                 description=f"capacity of U_s and of U_v each (at most "
                                             f"{LEARNER_BUFFER_MAX}; both are allocated "
                                             f"whole at the start)")
-    learner_batch: int = Field(_ONLINE.batch_size, ge=2,
-                               description="minibatch size (half U_s, half U_v)")
+    learner_batch: int = Field(_ONLINE.batch_size, ge=2, le=LEARNER_BATCH_MAX,
+                               description=f"minibatch size (half U_s, half U_v; at most "
+                                           f"{LEARNER_BATCH_MAX})")
     learner_lr: float = Field(_ONLINE.lr, gt=0.0, le=1.0,
                               description="Adam learning rate of the learner (at most 1: "
                                           "Adam's step per weight is about this size)")
@@ -150,7 +172,9 @@ class Settings(BaseSettings):
         # the start (the service up, not ready) instead of the start naming the setting.
         description="seed of the learner's minibatch draws (0 or more)")
     learner_chunk: int = Field(
-        16, ge=1, description="updates between two looks at new transitions and commands"
+        16, ge=1, le=LEARNER_CHUNK_MAX,
+        description=f"updates between two looks at new transitions and commands (at most "
+                    f"{LEARNER_CHUNK_MAX}: a command waits for the chunk)"
     )
     learner_nice: int = Field(
         10, ge=0, le=19,

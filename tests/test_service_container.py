@@ -68,16 +68,18 @@ def test_a_stop_with_a_request_half_sent_ends_within_docker_stops_grace(
 def test_a_stop_while_the_learner_pays_a_long_chunk_ends_within_docker_stops_grace(
         checkpoint: Path, tmp_path: Path) -> None:
     # The learner looked at its stop only between chunks: with a large minibatch a chunk
-    # of 10,000 owed updates takes minutes, the close waited 30 s for the learner and
-    # then closed the log under it, and `docker stop` would have SIGKILLed it first.
+    # of 10,000 owed updates took minutes (256, the most a chunk may be now, still about
+    # 26 s), the close waited 30 s for the learner and then closed the log under it, and
+    # `docker stop` would have SIGKILLed it first.
     from service.client import SafetyClient
     from service.testing import pendulum_wire, wait_until
 
     server = ServerProcess(checkpoint, tmp_path / "data", preloaded=True,
                            env={"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN,
                                 "SAFETY_ESTIMATOR_SHUTDOWN_GRACE_S": "1",
-                                "SAFETY_ESTIMATOR_LEARNER_BATCH": "20000",
-                                "SAFETY_ESTIMATOR_LEARNER_CHUNK": "10000",
+                                # The largest of both: a chunk of about 26 s.
+                                "SAFETY_ESTIMATOR_LEARNER_BATCH": "65536",
+                                "SAFETY_ESTIMATOR_LEARNER_CHUNK": "256",
                                 "SAFETY_ESTIMATOR_PUBLISH_EVERY": "1000000",
                                 "SAFETY_ESTIMATOR_UPDATES_PER_TRANSITION": "100"}).start()
     try:

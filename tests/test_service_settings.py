@@ -436,6 +436,15 @@ def test_a_learning_rate_no_learner_survives_is_refused_at_start_up(
     # The start's write probe grows with both: about 1 GB of scratch rows at 10**9.
     ("SAFETY_ESTIMATOR_MAX_BODY_BYTES", str(10**9)),
     ("SAFETY_ESTIMATOR_MAX_TRANSITIONS_PER_BATCH", str(10**9)),
+    # One query of as many states as a body carries: a GB of lists for one request.
+    ("SAFETY_ESTIMATOR_MAX_BATCH", str(10**9)),
+    # A cap on owed updates that caps nothing (days of work queued by one burst).
+    ("SAFETY_ESTIMATOR_MAX_PENDING_UPDATES", str(10**18)),
+    # 10**12 failed the learner at its first update's allocation: up, never ready.
+    ("SAFETY_ESTIMATOR_LEARNER_BATCH", str(10**12)),
+    # Commands wait for the chunk being paid: with a large one every export, reload and
+    # forget ran past the routes' 60 s.
+    ("SAFETY_ESTIMATOR_LEARNER_CHUNK", str(10**9)),
 ])
 def test_a_setting_the_start_cannot_run_with_is_refused_naming_it(
         name: str, value: str, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -454,14 +463,22 @@ def test_every_core_may_compute_and_any_seed_from_0_is_taken() -> None:
 
 def test_the_bounds_of_the_bounded_settings_are_taken() -> None:
     from service.settings import (
+        LEARNER_BATCH_MAX,
         LEARNER_BUFFER_MAX,
+        LEARNER_CHUNK_MAX,
         LOG_CHECK_S_MIN,
+        MAX_BATCH_MAX,
         MAX_BODY_BYTES_MAX,
+        MAX_PENDING_UPDATES_MAX,
         MAX_TRANSITIONS_PER_BATCH_MAX,
     )
 
     edge = Settings(log_check_s=LOG_CHECK_S_MIN, learner_buffer=LEARNER_BUFFER_MAX,
                     max_body_bytes=MAX_BODY_BYTES_MAX,
-                    max_transitions_per_batch=MAX_TRANSITIONS_PER_BATCH_MAX)
+                    max_transitions_per_batch=MAX_TRANSITIONS_PER_BATCH_MAX,
+                    max_batch=MAX_BATCH_MAX, max_pending_updates=MAX_PENDING_UPDATES_MAX,
+                    learner_batch=LEARNER_BATCH_MAX, learner_chunk=LEARNER_CHUNK_MAX)
     assert (edge.log_check_s, edge.learner_buffer, edge.max_body_bytes,
             edge.max_transitions_per_batch) == (10.0, 1_000_000, 64 * 1024 * 1024, 100_000)
+    assert (edge.max_batch, edge.max_pending_updates, edge.learner_batch,
+            edge.learner_chunk) == (65_536, 1_000_000, 65_536, 256)
