@@ -1559,3 +1559,34 @@ def test_a_linked_checkpoints_folder_is_followed_and_said_at_the_start(
     r = client.post("/v1/checkpoints", json={"name": "linked"}, headers=AUTH)
     assert r.status_code == 201 and r.json()["path"] == "checkpoints/linked.safetensors"
     assert (elsewhere / "linked.safetensors").is_file()
+
+
+@pytest.mark.parametrize(("error", "advised", "not_advised"), [
+    # A fresh start of the learner may mend an error of its own.
+    (RuntimeError("the learner broke"), 'POST /v1/learner {"restart": true}', None),
+    # It allocates the same buffers again: the start's settings must change.
+    (RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate "
+                  "64000000000000 bytes"), "SAFETY_ESTIMATOR_LEARNER_BUFFER=12345",
+     "POST /v1/learner"),
+])
+def test_a_checkpoint_refused_by_a_failed_learner_names_what_mends_it(
+        error: Exception, advised: str, not_advised: str | None,
+        make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch) -> None:
+    # POST /v1/checkpoints said "restart the learner (POST /v1/learner)" whatever failed,
+    # where readiness (`service.learner.way_out`) said a restart could not help.
+    import service.learner
+
+    def failing(*args: Any) -> Any:
+        raise error
+
+    monkeypatch.setattr(service.learner, "OnlineEstimator", failing)
+    client = make_client(learner_buffer=12_345)
+    wait_until(lambda: client.get("/v1/learner").json()["state"] == "failed")
+    r = client.post("/v1/checkpoints", json={"name": "after-failure"}, headers=AUTH)
+    detail = r.json()["detail"]
+    assert r.status_code == 503 and detail.startswith("checkpoint not written: "), r.text
+    assert advised in detail, detail
+    assert not_advised is None or not_advised not in detail, detail
+    # The same way out as readiness says.
+    assert client.get("/health/ready").json()["reason"].endswith(
+        f"({detail.rsplit('; ', 1)[1]})")

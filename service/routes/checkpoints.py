@@ -70,8 +70,10 @@ async def write_checkpoint(request: Request) -> CheckpointWritten:
                                 withdrawn=lambda: "checkpoint not written",
                                 going_on="its weights are not written; write again")
     except LearnerNotRunning as e:  # failed or stopped: its weights are not vouched for
-        what_now = ("restart the learner (POST /v1/learner) or reload a checkpoint"
-                    if svc.learner.state == "failed" else "the service is stopping")
+        # What mends a failure is the one rule's (`service.learner.way_out`): a restart
+        # or a reload allocates the same buffers again after an allocation failure.
+        what_now = (svc.learner.way_out if svc.learner.state == "failed"
+                    else "the service is stopping")
         raise HTTPException(503, f"checkpoint not written: {e}; {what_now}") from None
     version = export.model_version
     # A generated name is the time, the version and a random tag: two writes in the same
