@@ -156,10 +156,14 @@ def way_out(e: BaseException, settings: Settings) -> str:
     if isinstance(e, LearnedFromForgotten):
         return LearnedFromForgotten.WAY_OUT
     if out_of_memory(e):
+        # The buffers are allocated whole at the start, a minibatch at each update: either
+        # may be what did not fit, and the error does not say which.
         return (f"its buffers ({ENV_PREFIX}LEARNER_BUFFER={settings.learner_buffer} rows "
-                f"each of U_s and U_v) and networks did not fit in memory, and a restart "
-                f"allocates them again: lower {ENV_PREFIX}LEARNER_BUFFER or give the "
-                f"process more memory, and start the service again")
+                f"each of U_s and U_v), its minibatch ({ENV_PREFIX}LEARNER_BATCH="
+                f"{settings.learner_batch}) and networks did not fit in memory, and a restart "
+                f"allocates them again: lower {ENV_PREFIX}LEARNER_BUFFER or "
+                f"{ENV_PREFIX}LEARNER_BATCH, or give the process more memory, and start the "
+                "service again")
     return RESTART
 
 

@@ -1503,6 +1503,8 @@ def test_a_learner_whose_buffers_do_not_fit_is_not_advised_a_restart(
     reason = ready.json()["reason"]
     assert ready.status_code == 503 and "can't allocate memory" in reason, reason
     assert "SAFETY_ESTIMATOR_LEARNER_BUFFER=12345" in reason
+    # The minibatch too: allocated at each update, it may be what did not fit.
+    assert "SAFETY_ESTIMATOR_LEARNER_BATCH=" in reason, reason
     assert "POST /v1/learner" not in reason and "start the service again" in reason
 
 
