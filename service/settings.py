@@ -24,42 +24,40 @@ from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 _ONLINE = OnlineConfig()
 """The online learner's defaults, which the learner_* settings default to."""
 
+# The bounds below are what a start refuses beyond, each naming its setting; what was
+# measured at and beyond them is in docs/SERVICE.md's settings table.
 MAX_BODY_BYTES_MAX = 64 * 1024 * 1024
 """Largest MAX_BODY_BYTES: the start's write probe is a batch as large as one body carries
-(`service.state.largest_batch`), and its pages stay in the log's file; at 10**9 it wrote
-about 1 GB of scratch rows, and uvicorn's WebSocket frame cap is twice the setting."""
+(`service.state.largest_batch`), its pages stay in the log's file, and uvicorn's WebSocket
+frame cap is twice the setting."""
 MAX_TRANSITIONS_PER_BATCH_MAX = 100_000
 """Most MAX_TRANSITIONS_PER_BATCH: the other bound on the start's write probe (and on one
 batch's transaction, which holds the log's writer for its whole length)."""
 LEARNER_BUFFER_MAX = 1_000_000
 """Largest LEARNER_BUFFER: each of U_s and U_v is allocated whole at the learner's start
-(and replayed from the log, 2 * capacity rows); 10**12 asked torch for 64 TB, and the
-service came up never ready."""
+(and replayed from the log, 2 * capacity rows); beyond what memory holds the service comes
+up never ready."""
 MAX_BATCH_MAX = 65_536
 """Most MAX_BATCH: one query's states are parsed into Python lists and pass the network
-at once; a 64 MiB body carries about 10**7 two-value states, a GB of lists and seconds of
-a core for one request. A vector env of more sub-envs sends several requests (the
-client's shield splits them at its own MAX_STATES)."""
+at once, and a body can carry millions. A vector env of more sub-envs sends several
+requests (the client's shield splits them at its own MAX_STATES)."""
 MAX_PENDING_UPDATES_MAX = 1_000_000
-"""Most MAX_PENDING_UPDATES: the cap is there so a burst does not queue hours of work;
-10**6 updates are about 5 minutes at the default minibatch and over an hour at 4096, and
-a larger cap would no longer be one."""
+"""Most MAX_PENDING_UPDATES: the cap is there so a burst does not queue hours of work, and
+a larger one would no longer be one."""
 LEARNER_BATCH_MAX = 65_536
-"""Largest LEARNER_BATCH: each update samples and trains on a minibatch this large; at
-65 536 one update took about 0.1 s of a core on the default network (0.3 ms at the
-default 64), and 10**12 had the first update's allocation fail the learner."""
+"""Largest LEARNER_BATCH: each update samples and trains on a minibatch this large, so its
+cost and its allocation grow with it; one too large fails the learner at its first update."""
 LEARNER_CHUNK_MAX = 256
 """Most LEARNER_CHUNK: commands (a checkpoint's export, a reload, a forget) wait for the
-chunk the learner is paying, and a route gives up on them after LEARNER_TIMEOUT_S (60 s);
-256 updates at the largest minibatch took about 26 s."""
+chunk the learner is paying, and a route gives up on them after LEARNER_TIMEOUT_S."""
 LOG_CHECK_S_MIN = 10.0
 """Fewest seconds between two integrity checks of the log: each reads the whole file, so
-at 1e-6 they ran back to back, one core at 100% and the WAL growing under the reader."""
+checks close together run back to back, a core busy and the WAL growing under the reader."""
 
 CORES = os.cpu_count() or 1
 """The machine's logical CPUs: the most compute threads a setting may ask for. More only
-wait for each other, and a value with no bound (10**6) had torch and OpenBLAS start
-threads until the machine refused every new process."""
+wait for each other, and a value with no bound had torch and OpenBLAS start threads until
+the machine refused every new process."""
 
 
 class Settings(BaseSettings):

@@ -561,8 +561,8 @@ class TransitionLog:
             self._break(f"{self.path.name} in the data dir is damaged ({e})")
         full = out_of_space(e)
         # The size, and what decides it: the start's probe is the largest batch the limits
-        # admit (1 GB at MAX_BODY_BYTES=1e9), and its own scratch pages then filled the
-        # device, which read as a disk full of something else.
+        # admit, and its own scratch pages can fill a small device, which without the size
+        # read as a disk full of something else.
         error = (f"no space left on the data dir's device for a write of {size:,} bytes "
                  "(writes are taken again once one as large works: free space, or lower "
                  f"{ENV_PREFIX}MAX_TRANSITIONS_PER_BATCH and {ENV_PREFIX}MAX_BODY_BYTES, "

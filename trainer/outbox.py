@@ -193,13 +193,13 @@ class Outbox:
         try:
             self.post()
         except Exception as e:  # the control loop goes on; the caller says why
-            if getattr(e, "status", None) not in REFUSED:
-                self.error = e
-            elif not self.unsent:  # a refusal leaves nothing unsent: the batch is dropped
-                self.error = None
             while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
                 self.dropped += len(self.unsent.popleft()[1])
-            if getattr(e, "status", None) not in REFUSED:  # a refusal was said at its drop
+            if getattr(e, "status", None) in REFUSED:  # dropped, and said at its drop
+                if not self.unsent:
+                    self.error = None
+            else:
+                self.error = e
                 log.warning("posting transitions failed (%s: %s); %d batch(es) kept to post "
                             "again, %d transitions dropped so far", type(e).__name__, e,
                             len(self.unsent), self.dropped)

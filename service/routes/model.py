@@ -137,7 +137,9 @@ async def get_model(request: Request) -> ModelInfo:
 
 
 async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
-    """The named checkpoint (None: the start-up one), read bounded in size and time."""
+    """The named checkpoint (None: the start-up one), read bounded in size and time:
+    CheckpointError where the name is at fault, CheckpointUnreadable where the server is
+    (`service.checkpoint_files.read_error`, or no answer within RELOAD_TIMEOUT_S)."""
     settings = svc.settings
     path = svc.started_with if name is None else resolve(name, settings)
     # A file asked for by name is named so in errors (a link there may point anywhere).
@@ -149,12 +151,11 @@ async def read_checkpoint(svc: Service, name: str | None) -> Checkpoint:
                               name is None),
             settings.reload_timeout_s)
     except TimeoutError:
-        # Not the request's fault (a slow or hung disk): a 503, which says "again later",
-        # not the 422 of a name that holds no checkpoint.
-        raise HTTPException(503, f"checkpoint not loaded, still serving model version "
-                                 f"{svc.store.version}: {where}: not read within "
-                                 f"{settings.reload_timeout_s:g} s ({ENV_PREFIX}"
-                                 "RELOAD_TIMEOUT_S); send the reload again") from None
+        # Not the request's fault (a slow or hung disk): the server's, as a read error of
+        # its own is (a 503, "again later"), not the 422 of a name that holds no checkpoint.
+        raise CheckpointUnreadable(f"{where}: not read within {settings.reload_timeout_s:g} s "
+                                   f"({ENV_PREFIX}RELOAD_TIMEOUT_S); send the reload again"
+                                   ) from None
 
 
 @router.post(
@@ -184,7 +185,7 @@ async def reload_model(request: Request) -> ModelInfo:
     except CheckpointError as e:
         raise BadInput([field_error(("body", "name"), f"checkpoint not loaded, {keep()}: {e}")]
                        ) from None
-    except CheckpointUnreadable as e:  # the server's disk or permissions: not the name's
+    except CheckpointUnreadable as e:  # the server's disk, permissions or time: not the name's
         raise HTTPException(503, f"checkpoint not loaded, {keep()}: {e}") from None
     theirs = Layout.of(checkpoint.spec)
     if not theirs.compatible(svc.log.layout):
