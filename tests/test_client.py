@@ -1147,3 +1147,25 @@ def test_a_shield_keeps_the_rows_of_a_batch_that_the_service_refuses_others_of(
         with pytest.raises(ServiceError) as e:
             sink.post_transitions([])
         assert e.value.status == 422 and e.value.refused_rows is None  # type: ignore[attr-defined]
+
+
+def test_a_flush_that_fails_keeps_no_more_batches_than_a_try_does() -> None:
+    # The bound on what waits is one rule: before, a flush that found no service kept one
+    # batch more than MAX_UNSENT (the short one it cut), and a try then dropped it again.
+    from trainer.outbox import MAX_UNSENT, Outbox
+
+    class Down:
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            raise ServiceUnreachable("no answer from the service")
+
+    outbox = Outbox(Down(), 2)
+    outbox.add([T] * (2 * MAX_UNSENT + 1))  # MAX_UNSENT full batches and one short one
+    assert isinstance(outbox.try_post(), ServiceUnreachable)
+    assert len(outbox.unsent) == MAX_UNSENT and len(outbox.pending) == 1
+    oldest, newest = outbox.unsent[0][0], outbox.unsent[-1][0]
+    with pytest.raises(ServiceUnreachable):
+        outbox.flush()
+    assert len(outbox.unsent) == MAX_UNSENT and outbox.dropped == 2, len(outbox.unsent)
+    ids = [batch_id for batch_id, _ in outbox.unsent]
+    assert oldest not in ids and ids[-2] == newest and outbox.unsent[-1][1] == [T]
+

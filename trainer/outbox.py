@@ -139,7 +139,8 @@ class Outbox:
 
     def post(self) -> None:
         """Post the unsent batches in order; raise on the first failure, which stays first
-        (posted again under its id) unless refused (the module's docstring)."""
+        (posted again under its id) unless refused (the module's docstring); what waits
+        then is bounded (`_bounded`)."""
         while self.unsent:
             batch_id, batch = self.unsent[0]
             try:
@@ -179,10 +180,18 @@ class Outbox:
                     self.dropped += len(batch)
                     log.warning("the service refused a batch of %d transitions (%s): it is "
                                 "dropped; %d dropped in all", len(batch), e, self.dropped)
+                self._bounded()
                 raise
             self.unsent.popleft()
             if self.on_taken is not None:
                 self.on_taken(taken)
+
+    def _bounded(self) -> None:
+        """At most `MAX_UNSENT` batches wait: beyond them the oldest go (counted in
+        `dropped`). Applied where a post leaves batches unsent (`post`), so that a try and
+        a flush keep the same bound (a flush cuts the short batch a try leaves pending)."""
+        while len(self.unsent) > MAX_UNSENT:
+            self.dropped += len(self.unsent.popleft()[1])
 
     def try_post(self) -> Exception | None:
         """One try, as a control step makes it when a batch is full: cut the full batches,
@@ -193,8 +202,6 @@ class Outbox:
         try:
             self.post()
         except Exception as e:  # the control loop goes on; the caller says why
-            while len(self.unsent) > MAX_UNSENT:  # what waits is bounded: the oldest goes
-                self.dropped += len(self.unsent.popleft()[1])
             if getattr(e, "status", None) in REFUSED:  # dropped, and said at its drop
                 if not self.unsent:
                     self.error = None
