@@ -5,8 +5,9 @@ cheaper per call than a general HTTP library), JSON by orjson (numpy arrays
 may be passed as they are). Every transition batch gets a batch id (a
 random one unless given), so a batch whose answer was lost is simply sent
 again: the service stores it once. Reads and such batches are retried on
-connection errors, and batches also on an answer that says "not now" (429,
-503: `NOT_NOW`); checkpoint writes and reloads are not. A batch that fails for
+connection errors (the stream's batches too, over a stream opened afresh), and
+batches also on an answer that says "not now" (429, 503: `NOT_NOW`); checkpoint
+writes and reloads are not. A batch that fails for
 good raises with its id and its transitions (`_posting`): what was not
 acknowledged is handed back, and a refused write token is named as such.
 `timeout` bounds a whole call, its retries included, and a call that timed out
@@ -202,6 +203,22 @@ def _not_now_pause(status: int, retry_after: str | None, backoff_s: float, attem
         return None
     return _retry_pause(backoff_s, attempt, attempts, now, deadline,
                         _retry_after_s(retry_after))
+
+
+def _resend_pause(e: ServiceError, backoff_s: float, attempt: int, attempts: int, now: float,
+                  deadline: float) -> float | None:
+    """The pause before a stream sends again a message that is stored once however often
+    it comes (a batch under its id), whose try `attempt` raised `e`; the HTTP clients' two
+    rules, by what `e` says: no answer (`ServiceUnreachable`: the stream lost with the
+    message unanswered, or one that would not open again) waits as after a connection
+    error (`_retry_pause`), a reply in `NOT_NOW` as after such an answer (`_not_now_pause`,
+    without a Retry-After: replies carry no header). None for anything else, a timeout
+    included (a stalled service would only get more load)."""
+    if isinstance(e, ServiceUnreachable):
+        return _retry_pause(backoff_s, attempt, attempts, now, deadline)
+    if e.status is None:
+        return None
+    return _not_now_pause(e.status, None, backoff_s, attempt, attempts, now, deadline)
 
 
 def _retry_after_s(value: str | None) -> float:
@@ -842,14 +859,17 @@ class StreamClient:
 
     A call that times out, or finds the stream closed (the service restarted, a message
     over its frame limit), raises, and the next call opens the stream afresh: a reply of
-    the old connection cannot be taken for one of the new (it went with it), and a sink
-    that posts again under a batch id (`trainer.wrappers.SafetyMask`) gets through once
-    the service is back. A message the service closed the stream on for its size (1009:
-    over `WS_FRAME_FACTOR` times its MAX_BODY_BYTES, `_closed_for_size`) raises the 413 it
-    is, as HTTP's body limit does, so that such a sink splits the batch instead of sending
-    it again. A batch the service answers "not now" (`NOT_NOW`: a 503 of a log that could
-    not commit) is sent again under its id, as the HTTP clients send it (`retries`,
-    `backoff_s`, within the call's timeout: `_not_now_pause`)."""
+    the old connection cannot be taken for one of the new (it went with it). A batch is
+    sent again under its id, as the HTTP clients send it (`retries`, `backoff_s`, within
+    the call's timeout: `_resend_pause`): where the stream was lost with it unanswered (a
+    restart, a network cut; over a stream opened afresh, and stored once, its id says the
+    service took it already) and where the service answers "not now" (`NOT_NOW`: a 503 of
+    a log that could not commit). A message the service closed the stream on for its size
+    (1009: over `WS_FRAME_FACTOR` times its MAX_BODY_BYTES, `_closed_for_size`) raises the
+    413 it is, as HTTP's body limit does, so that a sink splits the batch instead of
+    sending it again. A mask query is sent again only where it never left (the stream
+    found closed at its send): after that its answer would come late, for a state gone by,
+    and a controller does better to hear the failure now and fail closed."""
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 10.0,
                  retries: int = 3, backoff_s: float = 0.2) -> None:
@@ -921,29 +941,29 @@ class StreamClient:
             with contextlib.suppress(self._closed, OSError):  # already gone: nothing to do
                 connection.__exit__(None, None, None)
 
-    def call(self, kind: str, doc: Mapping[str, Any], retry_not_now: bool = False
+    def call(self, kind: str, doc: Mapping[str, Any], resend: bool = False
              ) -> dict[str, Any]:
         """Send one message and wait for the reply with its id (ServiceUnreachable where
         the stream is closed, ServiceTimeout past `timeout`, for the whole call: opening the
-        stream again, sending and the reply; the next call opens it again). With
-        `retry_not_now` an error reply in `NOT_NOW` sends the message again, within the
-        timeout (`_not_now_pause`, the HTTP clients' rule): only for one that is stored
-        once however often it comes (a batch under its id). An error raised after such a
-        try says so (`e.tried_before`, as `_decoded_try`): that try may have been taken."""
+        stream again, sending and the reply; the next call opens it again). With `resend`
+        the message is sent again, within the timeout, where the stream was lost before
+        its reply or the reply is in `NOT_NOW` (`_resend_pause`, the HTTP clients' rules):
+        only for one that is stored once however often it comes (a batch under its id).
+        An error raised after such a try says so (`e.tried_before`, as `_decoded_try`):
+        that try may have been taken."""
         if "id" in doc or "type" in doc:
             raise ValueError("a message's id and type are the stream client's own")
         self._refuse_if_shut()
         deadline = time.monotonic() + self.timeout
-        attempts = 1 + (self.retries if retry_not_now else 0)
+        attempts = 1 + (self.retries if resend else 0)
         for attempt in range(attempts):
             try:
                 # A turn per try: the pause between them leaves the stream to other threads.
                 with _turn(self._lock, deadline, self.timeout, f"the stream at {self.url}"):
                     return self._call(kind, doc, deadline)
             except ServiceError as e:
-                pause = _not_now_pause(e.status, None, self.backoff_s, attempt, attempts,
-                                       time.monotonic(), deadline) \
-                    if retry_not_now and e.status is not None else None
+                pause = _resend_pause(e, self.backoff_s, attempt, attempts, time.monotonic(),
+                                      deadline) if resend else None
                 if pause is None:
                     e.tried_before = attempt > 0  # type: ignore[attr-defined]
                     raise
@@ -1027,11 +1047,11 @@ class StreamClient:
 
     def post_transitions(self, transitions: Iterable[Mapping[str, Any]],
                          batch_id: str | None = None) -> Ack:
-        """Commit a batch; sent again under its batch id on a "not now" (`NOT_NOW`), as
-        `SafetyClient.post_transitions` (a lost stream is not: the next call opens it
-        afresh). Whatever it raises carries its batch id and its transitions, as there
-        (`_posting`)."""
+        """Commit a batch; sent again under its batch id where the stream was lost before
+        its ack (over a stream opened afresh) and on a "not now" (`NOT_NOW`), as
+        `SafetyClient.post_transitions` sends it again (`_resend_pause`). Whatever it
+        raises carries its batch id and its transitions, as there (`_posting`)."""
         batch_id, items = _batch(transitions, batch_id)
         with _posting(batch_id, items):
             return _ack(self.call("transitions", {"batch_id": batch_id, "transitions": items},
-                                  retry_not_now=True))
+                                  resend=True))

@@ -9,6 +9,7 @@ for its 413 on a body over its limit.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import http.client
 import http.server
 import json
@@ -17,6 +18,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1168,4 +1170,131 @@ def test_a_flush_that_fails_keeps_no_more_batches_than_a_try_does() -> None:
     assert len(outbox.unsent) == MAX_UNSENT and outbox.dropped == 2, len(outbox.unsent)
     ids = [batch_id for batch_id, _ in outbox.unsent]
     assert oldest not in ids and ids[-2] == newest and outbox.unsent[-1][1] == [T]
+
+
+class Relay:
+    """A TCP relay on a free loopback port to the service's `port`: a network between a
+    client and the service. After `hold()`, the next bytes the service sends on a
+    connection open then are lost and the service's side of it is cut (`lost` is set),
+    while the client's side stays open and silent until `cut()` closes it: an answer
+    lost on the way. Connections opened later are relayed as before (`opened` counts them)."""
+
+    def __init__(self, port: int) -> None:
+        self.port, self.opened, self.lost = port, 0, threading.Event()
+        self._open: list[dict[str, object]] = []  # a connection's sockets and whether held
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self._listener.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self._listener.accept()
+            except OSError:
+                return  # closed
+            self.opened += 1
+            try:
+                service = socket.create_connection(("127.0.0.1", self.port))
+            except OSError:  # the service is not there: the client's handshake gets nothing
+                client.close()
+                continue
+            pair: dict[str, object] = {"client": client, "service": service, "held": False}
+            self._open.append(pair)
+            for src, dst, back in ((client, service, False), (service, client, True)):
+                threading.Thread(target=self._pump, args=(pair, src, dst, back),
+                                 daemon=True).start()
+
+    def _pump(self, pair: dict[str, object], src: socket.socket, dst: socket.socket,
+              back: bool) -> None:
+        while True:
+            try:
+                data = src.recv(1 << 16)
+            except OSError:
+                data = b""
+            if back and data and pair["held"]:  # the service's answer, lost on the way
+                self._shut(src)
+                self.lost.set()
+                return
+            if not data:
+                if not pair["held"]:
+                    self._shut(dst)
+                return
+            try:
+                dst.sendall(data)
+            except OSError:
+                return
+
+    @staticmethod
+    def _shut(sock: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            sock.shutdown(socket.SHUT_RDWR)
+        sock.close()
+
+    def hold(self) -> None:
+        for pair in self._open:
+            pair["held"] = True
+
+    def cut(self) -> None:
+        """Close the client's side of every held connection (the client sees it lost)."""
+        for pair in self._open:
+            if pair["held"]:
+                self._shut(pair["client"])  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        self._shut(self._listener)
+        for pair in self._open:
+            for key in ("client", "service"):
+                self._shut(pair[key])  # type: ignore[arg-type]
+
+
+def test_a_batch_in_flight_when_the_stream_is_lost_is_sent_again_over_a_fresh_one(
+        tmp_path: Path) -> None:
+    # The service restarts while a streamed batch waits for its ack: it was committed, and
+    # its ack lost with the connection. Before, the stream client raised that batch as
+    # unreachable (only the next call opened the stream again), where the HTTP clients
+    # send a batch again under its id after a lost connection; sent again under its id, it
+    # is stored once.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.client import StreamClient
+    from service.testing import pendulum_wire, wait_until
+
+    ck = make_checkpoint(tmp_path / "ck.safetensors").path
+    server = ServerProcess(ck, tmp_path / "data", env={"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok"},
+                           preloaded=True)
+    relay = Relay(server.port)
+    rows = pendulum_wire(5, seed=7)
+    try:
+        server.start()
+        ws = relay.url.replace("http", "ws") + "/v1/stream"
+        with StreamClient(ws, "tok", timeout=120, backoff_s=0.01) as stream, \
+                ThreadPoolExecutor(1) as pool:
+            assert stream.mask([0.1, 0.0], "Upright").model_version >= 1
+            relay.hold()
+            posted = pool.submit(stream.post_transitions, rows, "lost-ack")
+            wait_until(relay.lost.is_set)  # the ack left the service and was lost
+            wait_until(lambda: _logged(server.url) == 5)
+            server.stop()
+            server.start()
+            relay.cut()
+            ack = posted.result()
+            assert (ack.batch_id, ack.count, ack.duplicate) == ("lost-ack", 5, True), ack
+            assert _logged(server.url) == 5  # stored once
+            assert relay.opened == 2  # one fresh stream, the batch sent once more on it
+            # Bounded: a service that does not come back costs `retries` tries to open the
+            # stream again, and the batch raises, saying it may have been stored.
+            relay.lost.clear()
+            relay.hold()
+            posted = pool.submit(stream.post_transitions, rows[:2], "lost-again")
+            wait_until(relay.lost.is_set)
+            server.stop()
+            relay.cut()
+            with pytest.raises(ServiceUnreachable) as gone:
+                posted.result()
+            assert gone.value.batch_id == "lost-again"  # type: ignore[attr-defined]
+            assert "may have been stored" in " ".join(gone.value.__notes__)
+            assert relay.opened == 2 + 3
+    finally:
+        relay.close()
+        server.stop()
 
