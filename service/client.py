@@ -89,15 +89,18 @@ class ServiceError(Exception):
     """Every failure of a call (one `except ServiceError` catches them all): the service
     answered with an error status, or with an answer that is not its answer (`status` is
     the answer's, `detail` its explanation, `errors` the problem's list of errors where it
-    has one: a 422's, each with `loc`, `msg` and `type`), or no answer came (the
-    subclasses, with `status` None and the cause chained)."""
+    has one: a 422's, each with `loc`, `msg` and `type`; `problem_rows` its
+    `refused_rows`, every row of a batch it refused, where it has them), or no answer came
+    (the subclasses, with `status` None and the cause chained)."""
 
     def __init__(self, status: int | None, detail: Any,
-                 errors: list[dict[str, Any]] | None = None) -> None:
+                 errors: list[dict[str, Any]] | None = None,
+                 problem_rows: list[int] | None = None) -> None:
         super().__init__(f"HTTP {status}: {detail}" if status is not None else str(detail))
         self.status = status
         self.detail = detail
         self.errors = errors
+        self.problem_rows = problem_rows
 
 
 class ServiceUnreachable(ServiceError, ConnectionError):
@@ -298,8 +301,10 @@ def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | N
     that is not the monitor's step, a field of the wrong type), so the batch less them
     would be taken. None for any other refusal, or one with an error of the batch itself
     (its size, its id, its JSON): no rows left out make it one the service takes. The
-    service names at most MAX_ERRORS rows at once: the batch posted again without them
-    may be refused naming more."""
+    errors name at most MAX_ERRORS rows; the problem's `refused_rows` (`e.problem_rows`,
+    in the same places) names every one, so that one post without them does (from a
+    service that does not say them, the batch posted again may be refused naming more;
+    a list that names a row beyond the batch is not taken, the errors are)."""
     errors = getattr(e, "errors", None)
     if getattr(e, "status", None) != 422 or not errors:
         return None
@@ -309,11 +314,13 @@ def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | N
         loc = error.get("loc")
         if not isinstance(loc, list) or len(loc) < 3 or loc[:2] != at:
             return None
-        row = loc[2]
-        if type(row) is not int or not first <= row < n + first:
+        rows.add(loc[2])
+    rows.update(getattr(e, "problem_rows", None) or ())
+    if not all(type(row) is int and first <= row < n + first for row in rows):
+        rows = {error["loc"][2] for error in errors}
+        if not all(type(row) is int and first <= row < n + first for row in rows):
             return None
-        rows.add(row - first)
-    return tuple(sorted(rows))
+    return tuple(sorted(row - first for row in rows))
 
 
 def _write_refused(e: ServiceError) -> ServiceError:
@@ -364,12 +371,20 @@ def _naming_batch(e: BaseException, batch_id: str, items: list[Any], ndjson: boo
         rows = e.refused_rows  # type: ignore[attr-defined]
         e.add_note(f"batch_id {batch_id!r}: not stored (refused, HTTP {e.status}: "  # type: ignore[attr-defined]
                    f"{len(items)} transitions in e.transitions)" + (
-                       f"; refused for what they hold: rows {list(rows)} (e.refused_rows), "
+                       f"; refused for what they hold: rows {_first_rows(rows)} "
+                       "(e.refused_rows), "
                        "the others may be posted again under this batch id" if rows else ""))
     else:
         e.add_note(f"batch_id {batch_id!r}: it may have been stored; send it again with "
                    f"batch_id={batch_id!r} (never under a new id; its {len(items)} "
                    "transitions are e.transitions), and it is stored once")
+
+
+def _first_rows(rows: Sequence[int], shown: int = 20) -> str:
+    """Rows as a note says them: the first `shown`, so that it does not grow with the batch."""
+    if len(rows) <= shown:
+        return str(list(rows))
+    return f"{str(list(rows[:shown]))[:-1]}, ...] ({len(rows)} in all)"
 
 
 @dataclass(frozen=True)
@@ -509,8 +524,15 @@ def _decoded(status: int, data: bytes) -> Any:
         raise ServiceError(status, "the answer is empty")
     if not 200 <= status < 300:
         raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc,
-                           _errors(doc))
+                           _errors(doc), _problem_rows(doc))
     return doc
+
+
+def _problem_rows(doc: Any) -> list[int] | None:
+    """A problem document's `refused_rows` (every row of a batch it refuses), or None where
+    it has none, or none that is a list of integers."""
+    rows = doc.get("refused_rows") if isinstance(doc, dict) else None
+    return rows if isinstance(rows, list) and all(type(r) is int for r in rows) else None
 
 
 def _errors(doc: Any) -> list[dict[str, Any]] | None:
@@ -1018,7 +1040,8 @@ class StreamClient:
                                         "nothing of it was read; send less at a time") from e
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         if reply.get("type") == "error":
-            raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply))
+            raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply),
+                               _problem_rows(reply))
         return reply
 
     @staticmethod

@@ -5,7 +5,8 @@
      "errors": [{"loc": ["body", "state"], "msg": "...", "type": "value_error"}]}
 
 `detail` is always a string (a client generated from the OpenAPI can rely on
-it); a 422 adds `errors`, FastAPI's list with the field path in `loc`. The
+it); a 422 adds `errors`, FastAPI's list with the field path in `loc` (at most
+20), and a batch's 422 for some of its rows `refused_rows`, every one of them. The
 WebSocket's error replies carry the same members (`status`, `title`,
 `detail`, `errors`) beside `type: "error"` and the message id.
 """
@@ -50,9 +51,14 @@ def summary(errors: list[dict[str, Any]]) -> str:
                      for e in errors[:5]) + ("; ..." if len(errors) > 5 else "")
 
 
-def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = None
-             ) -> dict[str, Any]:
-    """The problem members for a status; `detail` that is a list becomes `errors`."""
+def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
+             refused_rows: list[int] | None = None) -> dict[str, Any]:
+    """The problem members for a status; `detail` that is a list becomes `errors`.
+
+    `refused_rows`, an extension member (RFC 9457 3.2: a reader that does not know it
+    ignores it): of a transition batch refused for what some of its rows hold, every
+    such row by its place in `loc` (`service.validation.BadInput`), where `errors` names
+    at most 20, so that a client leaves them all out at once."""
     if isinstance(detail, list):
         errors, detail = detail, summary(detail)
     if status == 422 and errors is None:  # a 422 always names its field: the body at least
@@ -61,13 +67,16 @@ def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
                            "detail": str(detail) if detail is not None else title(status)}
     if errors is not None:
         doc["errors"] = errors
+    if refused_rows is not None:
+        doc["refused_rows"] = refused_rows
     return doc
 
 
 def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
-             headers: dict[str, str] | None = None) -> Response:
-    return Response(orjson.dumps(document(status, detail, errors)), status_code=status,
-                    media_type=MEDIA_TYPE, headers=headers)
+             headers: dict[str, str] | None = None, refused_rows: list[int] | None = None
+             ) -> Response:
+    return Response(orjson.dumps(document(status, detail, errors, refused_rows)),
+                    status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
 def http_problem(scope: Any, exc: HTTPException) -> Response:

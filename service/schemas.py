@@ -386,9 +386,14 @@ class Problem(BaseModel):
 
 
 class ValidationProblem(Problem):
-    """A 422: `errors` names every field that is wrong."""
+    """A 422: `errors` names the fields that are wrong (at most 20)."""
 
     errors: list[ErrorItem]  # type: ignore[assignment]
+    refused_rows: list[int] | None = Field(
+        None, description="a transition batch's 422 for what some of its rows hold: every "
+                          "such row, by its place in `loc` (the index in the batch, NDJSON's "
+                          "line), where `errors` names at most 20: the others may be "
+                          "posted again without them")
 
 
 ErrorBody = Problem

@@ -47,16 +47,26 @@ Loc = tuple[str | int, ...]
 
 
 MAX_ERRORS = 20
-"""Errors one answer lists at most (a batch of thousands can fail on every row)."""
+"""Errors one answer lists at most (a batch of thousands can fail on every row): a
+batch's refusal names every row it refuses in `refused_rows` all the same."""
 
 
 class BadInput(Exception):
-    """A request that fails validation; `errors` is FastAPI's error list shape."""
+    """A request that fails validation; `errors` is FastAPI's error list shape.
 
-    def __init__(self, errors: list[dict[str, Any]], status_code: int = 422) -> None:
+    `refused_rows`: of a transition batch refused for what some of its rows hold (every
+    error a row's), every such row, by its place in `loc` (the index in the batch, or
+    NDJSON's line): `errors` names at most MAX_ERRORS of them. The system's checks name
+    every row they refuse; the schema's come first, so where it refuses rows the others
+    are checked against the system when they come again without them
+    (`service.problems.document`)."""
+
+    def __init__(self, errors: list[dict[str, Any]], status_code: int = 422,
+                 refused_rows: list[int] | None = None) -> None:
         super().__init__(problems.summary(errors))
         self.errors = errors
         self.status_code = status_code
+        self.refused_rows = refused_rows
 
 
 def field_error(loc: Loc, msg: str, kind: str = "value_error") -> dict[str, Any]:
@@ -178,6 +188,24 @@ def _strict_pass(adapter: TypeAdapter[Any], body: bytes) -> Any:
         raise from_pydantic(e) from None
 
 
+def _strict_batch_pass(adapter: TypeAdapter[Any], body: bytes, rows_at: Loc) -> Any:
+    """`_strict_pass` of a transition batch whose rows are at `rows_at` in its value: a
+    refusal whose every error is of a row (its `loc` goes on with the row's index) names
+    every such row (`BadInput.refused_rows`), not only those of its first MAX_ERRORS."""
+    try:
+        return adapter.validate_json(body)
+    except ValidationError as e:
+        items = e.errors(include_url=False, include_input=False)
+        n = len(rows_at)
+        rows = {loc[n] for loc in (tuple(item["loc"]) for item in items)
+                if loc[:n] == rows_at and len(loc) > n and type(loc[n]) is int}
+        whole = len(rows) > 0 and all(
+            (loc := tuple(item["loc"]))[:n] == rows_at and len(loc) > n
+            and type(loc[n]) is int for item in items)
+        raise BadInput(errors_from(items, ("body",)),
+                       refused_rows=sorted(rows) if whole else None) from None
+
+
 _MASK_KEYS = frozenset(MaskQuery.__annotations__)  # the schema's keys, for the fast check
 _MASKS_KEYS = frozenset(MasksQuery.__annotations__)
 _NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
@@ -224,29 +252,42 @@ class Validator:
         self.max_transitions = max_transitions
         self.domain = spec.domain
 
-    # -- shared checks
+    # -- shared checks (each rule's words once: the raising checks of a query and the
+    # row-by-row checks of a batch say them alike)
+    def _state_problem(self, got: int) -> str:
+        return f"expected {self.n_state} values ({', '.join(self.state_names)}), got {got}"
+
     def _state(self, values: Sequence[float], loc: Loc) -> None:
         if len(values) != self.n_state:
-            raise bad(loc, f"expected {self.n_state} values ({', '.join(self.state_names)}), "
-                           f"got {len(values)}")
+            raise bad(loc, self._state_problem(len(values)))
 
     @staticmethod
-    def _range(arr: np.ndarray, loc_of_row: Callable[[int], Loc]) -> None:
+    def _beyond_f32(arr: np.ndarray) -> np.ndarray | None:
+        """(n,) bool, True where a row of `arr` (n, k) holds a value beyond float32; None
+        where none does."""
         # ufunc reductions: ndarray.max/min go through numpy's Python-level wrappers
         if arr.size == 0 or (np.maximum.reduce(arr, axis=None) <= F32_MAX
                              and np.minimum.reduce(arr, axis=None) >= -F32_MAX):
-            return  # two flat reductions; the row of the culprit only on failure
-        ok = (np.abs(arr) <= F32_MAX).all(axis=1)
-        if not ok.all():
-            i = int(np.flatnonzero(~ok)[0])
-            raise bad(loc_of_row(i), f"values must lie within +-{F32_MAX:.4g} (float32)")
+            return None  # two flat reductions; the rows of the culprits only on failure
+        beyond = ~(np.abs(arr) <= F32_MAX).all(axis=1)
+        return beyond if beyond.any() else None
+
+    _F32_PROBLEM = f"values must lie within +-{F32_MAX:.4g} (float32)"
+
+    @classmethod
+    def _range(cls, arr: np.ndarray, loc_of_row: Callable[[int], Loc]) -> None:
+        beyond = cls._beyond_f32(arr)
+        if beyond is not None:
+            raise bad(loc_of_row(int(np.flatnonzero(beyond)[0])), cls._F32_PROBLEM)
+
+    def _location_problem(self, name: object) -> str:
+        return f"unknown location {problems.quoted(name)}; known: {self.locations}"
 
     def _location(self, name: str, loc: Loc) -> int:
         try:
             return self.location_index[name]
         except KeyError:
-            raise bad(loc, f"unknown location {problems.quoted(name)}; known: "
-                           f"{self.locations}") from None
+            raise bad(loc, self._location_problem(name)) from None
 
     # -- mask queries
     def mask(self, body: bytes) -> MaskInput:
@@ -339,7 +380,7 @@ class Validator:
             items = _loads_or_none(body)
             columns = _plain_columns(items)
             if columns is None:
-                items = _strict_pass(_TRANSITIONS, body)
+                items = _strict_batch_pass(_TRANSITIONS, body, ())
             prefix: Loc = ("body",)
         elif head == b"{":
             obj = _loads_or_none(body)
@@ -348,7 +389,7 @@ class Validator:
                 columns = _plain_columns(obj.get("transitions"))
                 batch = obj if columns is not None else None
             if batch is None:
-                batch = _strict_pass(_BATCH, body)
+                batch = _strict_batch_pass(_BATCH, body, ("transitions",))
             items = batch["transitions"]
             prefix = ("body", "transitions")
             inner = batch.get("batch_id")
@@ -366,16 +407,26 @@ class Validator:
         return self.transitions(items, prefix, batch_id, columns=columns)
 
     def transition_lines(self, lines: list[tuple[int, bytes]]) -> list[TransitionIn]:
-        """NDJSON: each (line number, text) holds one transition object."""
+        """NDJSON: each (line number, text) holds one transition object; BadInput naming
+        every line that does not (`refused_rows`), as `transitions` names every row."""
         out: list[TransitionIn] = []
+        errors: list[dict[str, Any]] = []
+        refused: list[int] = []
         for number, text in lines:
             try:
-                item = _TRANSITION.validate_json(text)
-            except ValidationError as e:
-                raise from_pydantic(e, ("body", "line", number)) from None
-            refuse_repeated_keys(text, _transition_strings([item], None),
-                                 ("body", "line", number))
+                try:
+                    item = _TRANSITION.validate_json(text)
+                except ValidationError as e:
+                    raise from_pydantic(e, ("body", "line", number)) from None
+                refuse_repeated_keys(text, _transition_strings([item], None),
+                                     ("body", "line", number))
+            except BadInput as e:
+                errors += e.errors[:MAX_ERRORS - len(errors)]
+                refused.append(number)
+                continue
             out.append(item)
+        if refused:
+            raise BadInput(errors, refused_rows=refused)
         return out
 
     def too_many_transitions(self, loc: Loc, got: str) -> BadInput:
@@ -405,46 +456,65 @@ class Validator:
             raise self.too_many_transitions(prefix, str(n))
         s = self.n_state
         col = columns if columns is not None else _columns(items)
+        # Every row is checked, and every row refused is named (`refused_rows`; `errors` the
+        # first MAX_ERRORS), so that a client leaves them all out at once: before, a check
+        # named its first culprit only, and a batch with many rows of the wrong shape took
+        # a post per row. A row refused by one check stands in for valid values in the
+        # later ones (its verdicts there are not kept): those need whole rows.
+        refused: list[dict[str, Any]] = []
+        bad_rows = np.zeros(n, dtype=bool)
+
+        def refuse(rows: np.ndarray, key: str, why: Callable[[int], str],
+                   kind: str = "value_error") -> None:
+            """Rows `rows` ((n,) bool) refused at their `key`, `why(i)` saying why."""
+            bad_rows[rows] = True
+            refused.extend({"loc": (at(i), key), "msg": why(i), "type": kind}
+                           for i in np.flatnonzero(rows)[:MAX_ERRORS].tolist())
+
         out: dict[str, np.ndarray] = {}
         for key in (c.key for c in COLUMNS if c.is_state):
             lengths = np.fromiter(map(len, col[key]), dtype=np.int64, count=n)
             if (lengths != s).any():
-                i = int(np.flatnonzero(lengths != s)[0])
-                self._state(items[i][key], (*prefix, at(i), key))
+                refuse(lengths != s, key, lambda i, k=key: self._state_problem(len(col[k][i])))
         for c in (c for c in COLUMNS if c.kind == "location"):
-            key = c.key
-            idx = np.fromiter(map(self.location_index.get, col[key], repeat(-1, n)),
+            idx = np.fromiter(map(self.location_index.get, col[c.key], repeat(-1, n)),
                               dtype=np.int64, count=n)
             if (idx < 0).any():
-                i = int(np.flatnonzero(idx < 0)[0])
-                self._location(items[i][key], (*prefix, at(i), key))
+                refuse(idx < 0, c.key, lambda i, k=c.key: self._location_problem(col[k][i]))
+                idx[idx < 0] = 0
             out[c.name] = idx
         n_act = len(self.actions)
         actions = self._action_indices(col["action"])
-        if ((actions < 0) | (actions >= n_act)).any():
-            i = int(np.flatnonzero((actions < 0) | (actions >= n_act))[0])
-            raise bad((*prefix, at(i), "action"),
-                      f"action {problems.quoted(items[i]['action'])} out of range: an index "
-                      f"0..{n_act - 1} or a name in {self.actions}")
+        out_of_range = (actions < 0) | (actions >= n_act)
+        if out_of_range.any():
+            refuse(out_of_range, "action", lambda i: (
+                f"action {problems.quoted(col['action'][i])} out of range: an index "
+                f"0..{n_act - 1} or a name in {self.actions}"))
+            actions[out_of_range] = 0
         out["actions"] = actions
-        # Every row has length s now, so the values flatten into (n, s) in order.
+        # Every row has length s now (a refused one stands in as zeros), so the values
+        # flatten into (n, s) in order.
         for c in (c for c in COLUMNS if c.is_state):
-            arr = np.fromiter(chain.from_iterable(col[c.key]), np.float64, n * s).reshape(n, s)
-            self._range(arr, lambda i, key=c.key: (*prefix, at(i), key))
+            rows = col[c.key] if not bad_rows.any() else [
+                v if len(v) == s else repeat(0.0, s) for v in col[c.key]]
+            arr = np.fromiter(chain.from_iterable(rows), np.float64, n * s).reshape(n, s)
+            beyond = self._beyond_f32(arr)
+            if beyond is not None:
+                refuse(beyond & ~bad_rows, c.key, lambda _: self._F32_PROBLEM)
             out[c.name] = arr
+        earlier = bad_rows.copy() if bad_rows.any() else None
         # Out of the model's domain: refused at ingest, so it never reaches the log or the
-        # learner (a sensor glitch of 1e38 would make the online loss non-finite). Every
-        # such state is named (up to MAX_ERRORS), so a client can drop them all at once.
-        refused: list[dict[str, Any]] = []
+        # learner (a sensor glitch of 1e38 would make the online loss non-finite).
         verdicts: dict[str, np.ndarray | None] = {}
         for (state, place), at_unsafe in zip(PLACES, self.domain.TRANSITION_AT_UNSAFE,
                                              strict=True):
             arr, where = out[state.name], out[place.name]
             outside = self.domain.outside(arr, where, at_unsafe)
-            if outside is not None:
-                refused += [{"loc": (at(i), state.key), "type": "out_of_domain",
-                             "msg": self.domain.reason(arr[i], int(where[i]), at_unsafe)}
-                            for i in np.flatnonzero(outside)[:MAX_ERRORS].tolist()]
+            if outside is not None and earlier is not None:
+                outside = outside & ~earlier
+            if outside is not None and outside.any():
+                refuse(outside, state.key, lambda i, a=arr, w=where, u=at_unsafe:
+                       self.domain.reason(a[i], int(w[i]), u), "out_of_domain")
             verdicts[state.name] = outside
         # A next location the monitor would not step to: a fall labelled safe would be
         # routed to U_s and teach the estimator that a failing action is safe.
@@ -453,15 +523,16 @@ class Validator:
         wrong = self.domain.mislabelled(loc, actions, nxt, nxt_loc)
         outside_next = verdicts[there_state.name]
         if wrong is not None and outside_next is not None:
-            wrong &= ~outside_next  # a row whose next state is refused is named once
+            wrong = wrong & ~outside_next  # a row whose next state is refused is named once
+        if wrong is not None and earlier is not None:
+            wrong = wrong & ~earlier
         if wrong is not None and wrong.any():
-            refused += [{"loc": (at(i), there.key), "type": self.domain.MISLABELLED,
-                         "msg": self.domain.mislabel_reason(int(loc[i]), int(actions[i]),
-                                                            int(nxt_loc[i]), nxt[i])}
-                        for i in np.flatnonzero(wrong)[:MAX_ERRORS].tolist()]
+            refuse(wrong, there.key, lambda i: self.domain.mislabel_reason(
+                int(loc[i]), int(actions[i]), int(nxt_loc[i]), nxt[i]), self.domain.MISLABELLED)
         if refused:
-            refused.sort(key=lambda e: e["loc"][0])  # by row; a state before its next state
-            raise BadInput(errors_from(refused, prefix))
+            refused.sort(key=lambda e: e["loc"][0])  # by row; within one, as checked
+            raise BadInput(errors_from(refused, prefix),
+                           refused_rows=[at(i) for i in np.flatnonzero(bad_rows).tolist()])
         return TransitionBatch.from_columns(out, batch_id=batch_id, checked_by=self.domain)
 
     def _action_indices(self, actions: list[int | str]) -> np.ndarray:

@@ -1298,3 +1298,47 @@ def test_a_batch_in_flight_when_the_stream_is_lost_is_sent_again_over_a_fresh_on
         relay.close()
         server.stop()
 
+
+@pytest.mark.parametrize("bad", ["wrong shape", "out of domain", "both"])
+def test_a_batch_with_many_bad_rows_costs_one_refusal_whatever_their_number(
+        service: ServerProcess, bad: str) -> None:
+    # More bad rows than the 20 a 422's `errors` names. Before, a shield posted such a
+    # batch again for every 20 rows out of domain, and once per row of the wrong shape (the
+    # service named only the first), all within one control step; the problem's
+    # `refused_rows` names every one now, and the batch less them goes at the next post.
+    import urllib.request
+
+    from trainer.outbox import Outbox
+
+    shape, far = {**T, "state": [0.1, 0.0, 0.0]}, {**T, "state": [0.1, 50.0]}
+    kinds = {"wrong shape": [shape], "out of domain": [far], "both": [shape, far]}[bad]
+    rows = [T if i % 5 == 0 else kinds[i % len(kinds)] for i in range(60)]
+    refused = [i for i, r in enumerate(rows) if r is not T]
+    request = urllib.request.Request(
+        service.url + "/v1/transitions", json.dumps(rows).encode(),
+        {"Authorization": "Bearer tok", "Content-Type": "application/json"})
+    with pytest.raises(urllib.error.HTTPError) as answer:
+        urllib.request.urlopen(request, timeout=30)
+    doc = json.loads(answer.value.read())
+    assert answer.value.code == 422 and len(doc["errors"]) == 20  # the bound on `errors`
+    assert doc["refused_rows"] == refused, doc  # and every row, by its place in `loc`
+    assert {"type", "title", "status", "detail"} <= set(doc)  # the problem as documented
+    for how in ("json", "ndjson", "stream"):
+        e = _post_by(how, service.url, "tok", rows)
+        assert isinstance(e, ServiceError) and e.status == 422, e
+        assert e.refused_rows == tuple(refused), (how, e.errors)  # type: ignore[attr-defined]
+    posts: list[int] = []
+    with SafetyClient(service.url, token="tok") as c:
+        class Counting:
+            def post_transitions(self, items: list, batch_id: str) -> object:
+                posts.append(len(items))
+                return c.post_transitions(items, batch_id=batch_id)
+
+        before = _logged(service.url)
+        outbox = Outbox(Counting(), 60)
+        outbox.add(rows)
+        said = outbox.try_post()
+    assert posts == [60, 60 - len(refused)], posts  # one refusal, then the good rows
+    assert isinstance(said, ServiceError) and said.status == 422
+    assert outbox.dropped == len(refused) and not outbox.unsent
+    assert _logged(service.url) == before + 60 - len(refused)

@@ -587,3 +587,38 @@ def test_the_store_checks_batch_invariance_once_per_layout(
     est = Estimator(SPEC, random_layers(SPEC, (16,), seed=9), "tanh", margin=0.02)
     store.publish(est, meta, None, "", 9, 0, True)
     assert len(calls) == 3 and len(set(calls)) == 3  # two layouts, and one with a margin
+
+
+@pytest.mark.parametrize("where", ["array", "object", "ndjson"])
+def test_a_refusal_of_many_rows_names_every_one_whichever_check_refuses_them(
+        where: str) -> None:
+    # `errors` lists at most MAX_ERRORS; `refused_rows` every row refused (by its place in
+    # `loc`: NDJSON's lines count from 1), so that a client leaves them all out at once.
+    # Before, a system check named its first culprit only (a post per row of the wrong
+    # shape), the schema's and the domain's at most 20.
+    from service.validation import MAX_ERRORS
+
+    v = Validator(SPEC, max_batch=8, max_transitions=100)
+    bad = {"schema": transition(action=True), "shape": transition(state=[0.1, 0.2, 0.3]),
+           "location": transition(next_location="Nowhere"), "action": transition(action=9),
+           "float32": transition(state=[0.1, 1e39]), "domain": transition(state=[0.1, 50.0])}
+    for kinds in (["schema"], ["shape", "location", "action", "float32", "domain"]):
+        rows = [transition() if i % 4 == 0 else bad[kinds[i % len(kinds)]] for i in range(60)]
+        refused = [i for i in range(60) if i % 4]
+        first = 1 if where == "ndjson" else 0
+        with pytest.raises(BadInput) as info:
+            if where == "ndjson":
+                lines = [(i + 1, body(t)) for i, t in enumerate(rows)]
+                v.transitions(v.transition_lines(lines), ("body", "line"), None,
+                              numbers=[n for n, _ in lines])
+            else:
+                v.transitions_json(body(rows if where == "array" else {"transitions": rows}),
+                                   None)
+        assert info.value.refused_rows == [i + first for i in refused], kinds
+        assert len(info.value.errors) == MAX_ERRORS
+        at = 1 if where == "array" else 2  # body, (transitions | line,) the row
+        assert {e["loc"][at] for e in info.value.errors} <= {i + first for i in refused}
+    # A refusal of the batch itself names no rows.
+    with pytest.raises(BadInput) as info:
+        v.transitions_json(body({"batch_id": "", "transitions": [transition()] * 3}), None)
+    assert info.value.refused_rows is None

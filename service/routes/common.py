@@ -85,7 +85,7 @@ def service(request: Request) -> Service:
 
 def bad_input_response(exc: BadInput) -> Response:
     """The answer to input that fails validation, for every route (the app's handler)."""
-    return problems.response(exc.status_code, exc.errors)
+    return problems.response(exc.status_code, exc.errors, refused_rows=exc.refused_rows)
 
 
 UTF8 = frozenset({"utf-8", "utf8"})

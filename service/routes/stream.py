@@ -107,10 +107,11 @@ def _message_id(obj: dict[str, Any]) -> Any:
                      "msg": f"id must be a string, a number within +-{MAX_ID_NUMBER} or null"}])
 
 
-def _problem(status: int, detail: Any) -> dict[str, Any]:
-    # The problem members of the HTTP errors (status, title, detail, errors) beside the
-    # message type; the problem's own `type` (about:blank) says nothing here.
-    doc = problems.document(status, detail)
+def _problem(status: int, detail: Any, refused_rows: list[int] | None = None
+             ) -> dict[str, Any]:
+    # The problem members of the HTTP errors (status, title, detail, errors, refused_rows)
+    # beside the message type; the problem's own `type` (about:blank) says nothing here.
+    doc = problems.document(status, detail, refused_rows=refused_rows)
     del doc["type"]
     return doc
 
@@ -120,14 +121,16 @@ INTERNAL_REPLY = dumps({"type": "error", "id": None,
 """The reply to a message that failed for a bug, serialised once: it cannot fail."""
 
 
-def _error_reply(mid: Any, status: int, detail: Any) -> str:
+def _error_reply(mid: Any, status: int, detail: Any, refused_rows: list[int] | None = None
+                 ) -> str:
     """An error reply as text; INTERNAL_REPLY if this one cannot be written.
 
     An error reply is sent from the handler of the message's error: were it to raise, it
     would escape that handler and drop the session without a close frame.
     """
     try:
-        return dumps({"type": "error", "id": mid, **_problem(status, detail)}).decode()
+        return dumps({"type": "error", "id": mid,
+                      **_problem(status, detail, refused_rows)}).decode()
     except Exception:  # a bug (something orjson cannot write): log it, answer the 500
         log.exception("stream error reply could not be serialised")
         return INTERNAL_REPLY
@@ -192,15 +195,16 @@ async def stream(ws: WebSocket) -> None:
     async def send(doc: dict[str, Any]) -> None:
         await send_text(dumps(doc).decode())
 
-    async def error(mid: Any, status: int, detail: Any) -> None:
-        await send_text(_error_reply(mid, status, detail))
+    async def error(mid: Any, status: int, detail: Any,
+                    refused_rows: list[int] | None = None) -> None:
+        await send_text(_error_reply(mid, status, detail, refused_rows))
 
     async def ingest(mid: Any, stored: asyncio.Future[TransitionAck]) -> None:
         try:
             try:
                 ack = await asyncio.shield(stored)
             except BadInput as e:
-                reply = _error_reply(mid, e.status_code, e.errors)
+                reply = _error_reply(mid, e.status_code, e.errors, e.refused_rows)
             except HTTPException as e:
                 reply = _error_reply(mid, e.status_code, e.detail)
             except Exception as e:  # every batch is answered: a client waits for its id
@@ -280,7 +284,7 @@ async def stream(ws: WebSocket) -> None:
                                                        f"got {problems.quoted(kind)}" if typed
                                                        else "and the message has none")}])
             except BadInput as e:
-                await error(mid, e.status_code, e.errors)
+                await error(mid, e.status_code, e.errors, e.refused_rows)
             except HTTPException as e:  # 503: stopping, or no answer it can vouch for
                 await error(mid, e.status_code, e.detail)
             except (WebSocketDisconnect, asyncio.CancelledError):
