@@ -34,6 +34,7 @@ from service.openapi import install
 from service.routes import ROUTERS
 from service.routes.common import bad_input_response
 from service.routes.mask import ENDPOINTS, MaskRoutes
+from service.routes.stream import no_stream_here
 from service.security import Auth
 from service.settings import Settings
 from service.state import Service, StartupError, start_service
@@ -89,6 +90,18 @@ def _startup_failure_said_once(lifespan: ASGIApp) -> ASGIApp:
     return wrapped
 
 
+def _websocket_not_found(not_found: ASGIApp) -> ASGIApp:
+    """The router's default, less its bare 403 to a handshake at a path without a WebSocket
+    (`service.routes.stream.no_stream_here` answers it); HTTP requests keep its 404."""
+    async def default(scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "websocket":
+            await no_stream_here(scope, receive, send)
+        else:
+            await not_found(scope, receive, send)
+
+    return default
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app for one service process (settings from the environment if not given)."""
     settings = settings or Settings()
@@ -109,8 +122,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 app.state.svc = None
                 await run_in_threadpool(svc.close)
 
+    # No trailing-slash redirects: Starlette's 307 (no body, a status the OpenAPI does not
+    # list) gives an absolute http:// Location built from the Host header, which a client
+    # behind a TLS proxy follows in clear text, token and all; the 404 names the route.
     app = FastAPI(title="Safety estimator", version=__version__, description=DESCRIPTION,
-                  lifespan=lifespan, **_telemetry_option(settings))
+                  lifespan=lifespan, redirect_slashes=False, **_telemetry_option(settings))
+    app.router.default = _websocket_not_found(app.router.default)  # type: ignore[method-assign]
     app.router.lifespan = _startup_failure_said_once(app.router.lifespan)  # type: ignore[method-assign]
     app.state.settings = settings
     app.state.auth = Auth(settings)

@@ -97,4 +97,7 @@ def http_problem(scope: Any, exc: HTTPException) -> Response:
         detail = (f"{path} is a WebSocket (it takes {takes}): open it with a GET that asks "
                   "Upgrade: websocket" if takes else
                   f"no route {path} (GET /openapi.json lists the routes)")
+        bare = str(scope.get("path", "")).rstrip("/")
+        if not takes and bare and allow_header({**scope, "path": bare}):
+            detail += f": {quoted(bare, 200)} is one, without the trailing slash"
     return response(exc.status_code, detail, headers=headers or None)

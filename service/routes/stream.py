@@ -30,8 +30,10 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
+from starlette.types import Receive, Scope, Send
 
 from service import problems
+from service.allow import allow_header
 from service.body_limit import limit_message
 from service.headers import single_header
 from service.queries import dumps, mask_answer, masks_answer, out_of_domain_count
@@ -165,7 +167,25 @@ async def refuse_handshake(ws: WebSocket, e: HTTPException) -> None:
         await ws.close(code=1013 if e.status_code == 503 else 1008, reason=str(e.detail))
 
 
-@router.websocket("/v1/stream")
+STREAM_PATH = "/v1/stream"
+
+
+async def no_stream_here(scope: Scope, receive: Receive, send: Send) -> None:
+    """The router's answer to a handshake at a path that has no WebSocket: a 404 naming the
+    path and the stream's, as an HTTP route's 404 names the path.
+
+    Starlette closes such a handshake before accepting it, which a client reads as a bare
+    HTTP 403 with an empty body: a wrong URL (`/v1/stream/`, `/stream`, an HTTP route)
+    taken for a token refused."""
+    ws = WebSocket(scope, receive, send)
+    path = problems.quoted(scope.get("path", ""), 200)
+    takes = allow_header(scope)
+    detail = (f"{path} is no WebSocket (it takes {takes})" if takes
+              else f"no WebSocket at {path}") + f": the stream is WS {STREAM_PATH}"
+    await refuse_handshake(ws, HTTPException(404, detail))
+
+
+@router.websocket(STREAM_PATH)
 async def stream(ws: WebSocket) -> None:
     auth = ws.app.state.auth
     metrics = ws.app.state.metrics

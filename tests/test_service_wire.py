@@ -1,0 +1,108 @@
+"""What a client written in another language meets on the wire: raw HTTP/1.1 and raw
+WebSocket handshakes against the real server on a loopback port, no Python client.
+
+Every error is the documented problem document (`application/problem+json`, a status the
+OpenAPI lists, a detail that says what is wrong), whatever part of the stack answers it.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.testing import WRITE_TOKEN, ServerProcess
+
+PROBLEM = "application/problem+json"
+
+
+@pytest.fixture(scope="module")
+def server(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    root = tmp_path_factory.mktemp("wire")
+    proc = ServerProcess(checkpoint, root / "data",
+                         env={"SAFETY_ESTIMATOR_WRITE_TOKEN": WRITE_TOKEN},
+                         preloaded=True).start()
+    yield proc
+    proc.stop()
+
+
+def exchange(server: ServerProcess, request: bytes) -> tuple[int, dict[str, str], bytes]:
+    """Send raw bytes on a fresh connection; the status, headers (lower-cased names) and
+    body of the first answer (the server closes the connection after it, or the request
+    asked it to)."""
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
+        s.sendall(request)
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+        head, _, body = data.partition(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split()[1])
+        headers = {k.strip().lower(): v.strip()
+                   for k, v in (line.split(":", 1) for line in lines[1:])}
+        length = int(headers.get("content-length", "0"))
+        while len(body) < length:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            body += chunk
+        return status, headers, body
+
+
+def handshake(path: str, extra: str = "") -> bytes:
+    key = base64.b64encode(os.urandom(16)).decode()
+    return (f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+            f"Sec-WebSocket-Version: 13\r\n{extra}\r\n").encode()
+
+
+def problem(status: int, headers: dict[str, str], body: bytes) -> dict[str, Any]:
+    assert headers.get("content-type") == PROBLEM, (status, headers, body)
+    doc = json.loads(body)
+    assert doc["status"] == status and isinstance(doc["detail"], str), doc
+    return dict(doc)
+
+
+@pytest.mark.parametrize("path", ["/v1/stream/", "/stream", "/v1/mask", "/v1/model"])
+def test_a_websocket_opened_where_no_websocket_is_is_a_404_naming_the_stream(
+        server: ServerProcess, path: str) -> None:
+    # Before: a bare 403 with an empty body, which reads as a token refused, for a URL
+    # that is wrong (a trailing slash, a route that is no WebSocket).
+    status, headers, body = exchange(server, handshake(path))
+    assert status == 404, (status, headers, body)
+    doc = problem(status, headers, body)
+    assert repr(path) in doc["detail"] and "/v1/stream" in doc["detail"], doc
+
+
+def test_the_stream_itself_still_opens(server: ServerProcess) -> None:
+    status, headers, _ = exchange(server, handshake("/v1/stream"))
+    assert status == 101 and headers["upgrade"].lower() == "websocket", headers
+
+
+@pytest.mark.parametrize("method,path", [("GET", "/v1/model/"), ("GET", "/v1/learner/"),
+                                         ("POST", "/v1/transitions/"),
+                                         ("POST", "/v1/mask/")])
+def test_a_path_with_a_trailing_slash_is_a_404_naming_the_route_not_a_redirect(
+        server: ServerProcess, method: str, path: str) -> None:
+    # Before: FastAPI's routes answered a 307 with an empty body (a status the OpenAPI
+    # does not list) and an absolute http:// Location built from the Host header, which a
+    # client behind a TLS proxy would follow in clear text with its token; the mask routes
+    # answered 404. Now every route answers the 404.
+    body = b"[]"
+    request = (f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+               f"Authorization: Bearer {WRITE_TOKEN}\r\nContent-Type: application/json\r\n"
+               f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n").encode() + body
+    status, headers, raw = exchange(server, request)
+    assert status == 404, (status, headers, raw)
+    assert "location" not in headers
+    doc = problem(status, headers, raw)
+    assert repr(path) in doc["detail"] and repr(path.rstrip("/")) in doc["detail"], doc
