@@ -16,6 +16,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
+import orjson
 from pydantic import ValidationError
 
 from service import DEFAULT_HOST, DEFAULT_PORT, WS_FRAME_FACTOR
@@ -73,7 +74,7 @@ def header_timeout_protocol(seconds: float) -> type:
     complete; then the connection is closed. (Idle keep-alive connections have
     uvicorn's own keep-alive timeout; bodies have BODY_TIMEOUT_S.)
     """
-    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+    from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
     class HeaderTimeoutProtocol(HttpToolsProtocol):
         _header_timer: asyncio.TimerHandle | None = None
@@ -110,7 +111,31 @@ def header_timeout_protocol(seconds: float) -> type:
             self._disarm()
             super().connection_lost(exc)
 
+        def send_400_response(self, msg: str) -> None:
+            # uvicorn's answer to bytes its parser refuses, as the problem document every
+            # other error is (its own is text/plain), and as it does, closing the
+            # connection: what follows the bad bytes cannot be framed.
+            body = problem_bytes(400, UNPARSEABLE)
+            head = [STATUS_LINE[400]]
+            for name, value in self.server_state.default_headers:
+                head.extend([name, b": ", value, b"\r\n"])
+            head.append(b"content-type: application/problem+json\r\n"
+                        b"content-length: %d\r\nconnection: close\r\n\r\n" % len(body))
+            self.transport.write(b"".join(head) + body)
+            self.transport.close()
+
     return HeaderTimeoutProtocol
+
+
+UNPARSEABLE = ("the request is not valid HTTP/1.1 (a malformed request line, header or chunk, "
+               "or a Content-Length beside a Transfer-Encoding): the connection is closed")
+"""The detail of a request the HTTP parser refuses, before any route sees it."""
+
+
+def problem_bytes(status: int, detail: str) -> bytes:
+    from service.problems import document
+
+    return orjson.dumps(document(status, detail))
 
 
 PONG_BACKLOG_BYTES = 4 * 1024 * 1024
@@ -133,6 +158,26 @@ def bounded_pong_protocol(backlog_bytes: int) -> type | str:
         return "auto"
 
     class BoundedPongProtocol(WebSocketsSansIOProtocol):
+        def handle_connect(self, event: Any) -> None:
+            # A handshake the websockets library refuses (no key, another version, not a
+            # GET) is answered in its text/plain; the same refusal, as the problem document
+            # every other error is. (Those the app refuses are its own problems already.)
+            accept = self.conn.accept
+
+            def accept_as_problem(request: Any) -> Any:
+                response = accept(request)
+                if response.status_code != 101:
+                    text = bytes(response.body).decode("utf-8", "replace").strip()
+                    response.body = problem_bytes(response.status_code, text)
+                    for name in ("Content-Type", "Content-Length"):
+                        del response.headers[name]
+                    response.headers["Content-Type"] = "application/problem+json"
+                    response.headers["Content-Length"] = str(len(response.body))
+                return response
+
+            self.conn.accept = accept_as_problem  # type: ignore[method-assign]
+            super().handle_connect(event)
+
         # Whatever the release passes it (some pass the ping frame, some nothing).
         def handle_ping(self, *args: Any, **kwargs: Any) -> None:
             if self.transport.is_closing():

@@ -106,3 +106,41 @@ def test_a_path_with_a_trailing_slash_is_a_404_naming_the_route_not_a_redirect(
     assert "location" not in headers
     doc = problem(status, headers, raw)
     assert repr(path) in doc["detail"] and repr(path.rstrip("/")) in doc["detail"], doc
+
+
+MASK = b'{"state": [0.05, -0.2], "location": "Upright"}'
+
+
+@pytest.mark.parametrize("request_bytes", [
+    # Content-Length beside Transfer-Encoding (request smuggling's shape: RFC 9112 6.1)
+    b"POST /v1/mask HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+    b"Content-Length: 3\r\nTransfer-Encoding: chunked\r\n\r\n2f\r\n" + MASK + b"\r\n0\r\n\r\n",
+    b"GET /health/live HTTP/1.1\r\nHost: x\r\nBad Header: y\r\n\r\n",  # a space in a name
+    b"GET /health/live HTTP/9.9\r\nHost: x\r\n\r\n",
+    b"POST /v1/mask HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+    b"Transfer-Encoding: chunked\r\n\r\nzz\r\n",  # a chunk size that is no number
+], ids=["cl-and-te", "header-name", "version", "chunk-size"])
+def test_a_request_http_cannot_parse_is_a_400_problem_that_closes(
+        server: ServerProcess, request_bytes: bytes) -> None:
+    # Before: uvicorn's own text/plain "Invalid HTTP request received.", the one error of
+    # the service that a client parsing every error as problem+json could not read.
+    status, headers, body = exchange(server, request_bytes)
+    assert status == 400 and headers.get("connection") == "close", (status, headers, body)
+    doc = problem(status, headers, body)
+    assert "not valid HTTP/1.1" in doc["detail"], doc
+
+
+@pytest.mark.parametrize("request_bytes,status", [
+    (handshake("/v1/stream").replace(b"Version: 13", b"Version: 8"), 400),
+    (b"GET /v1/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+     b"Sec-WebSocket-Version: 13\r\n\r\n", 400),  # no Sec-WebSocket-Key
+], ids=["version", "no-key"])
+def test_a_websocket_handshake_the_protocol_refuses_is_a_problem_too(
+        server: ServerProcess, request_bytes: bytes, status: int) -> None:
+    # Before: the websockets library's text/plain "Failed to open a WebSocket connection:
+    # ...". The reason it names stays in the detail.
+    got, headers, body = exchange(server, request_bytes)
+    assert got == status, (got, headers, body)
+    doc = problem(got, headers, body)
+    assert "WebSocket" in doc["detail"] and "Sec-WebSocket-" in doc["detail"], doc
+    assert headers.get("content-length") == str(len(body))
