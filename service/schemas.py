@@ -14,13 +14,45 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal, NotRequired
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, model_validator, with_config
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictInt,
+    model_validator,
+    with_config,
+)
 from typing_extensions import TypedDict
 
 from trainer.limits import THRESHOLD_RANGE
 
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A finite JSON number (integers allowed)."""
+
+EXACT_INTEGER = 2**53 - 1
+"""The largest magnitude up to which a float64 (what a client that holds numbers as doubles
+writes, JavaScript's Number.MAX_SAFE_INTEGER) tells every integer from the next: a float
+beyond it is refused rather than read as some integer, and a stream's id beyond it too."""
+
+
+def _integral(value: Any) -> Any:
+    """A JSON number without a fraction (`1.0`, `1e2`) as the integer it is; anything else as
+    it came, for the strict check to refuse (a bool, a string, `1.5`).
+
+    JSON has one number type, and the OpenAPI's `integer` (JSON Schema 2020-12) admits
+    every number whose fractional part is zero: an encoder that holds numbers as doubles
+    writes an action index 1 as `1.0`, which the strict int refused."""
+    if type(value) is float and value.is_integer() and abs(value) <= EXACT_INTEGER:
+        return int(value)
+    return value
+
+
+Integral = BeforeValidator(_integral)
+"""An integer field read as JSON Schema's `integer` reads it: `1`, `1.0` or `1e0`, never
+`true` or `"1"` (the strict check after it). Put outside a union of int and str, so that an
+error's `loc` names the member as before (`action.int`), not this validator."""
 
 UPDATES_PER_TRANSITION_MAX = 100.0
 """The most gradient steps owed per logged transition (setting and learner control)."""
@@ -95,7 +127,8 @@ class TransitionIn(TypedDict):
     state: Annotated[list[Finite], Field(examples=[[0.05, -0.2]])]
     location: Annotated[str, Field(examples=["Upright"])]
     action: Annotated[
-        StrictInt | str, Field(description="action index, or its name", examples=[1])
+        StrictInt | str, Integral,
+        Field(description="action index, or its name", examples=[1]),
     ]
     next_state: Annotated[list[Finite], Field(examples=[[0.03, -0.1]])]
     next_location: Annotated[str, Field(examples=["Upright"])]
@@ -162,7 +195,8 @@ class LearnerControl(BaseModel):
     enabled: bool | None = Field(None, description="false pauses learning, true resumes it")
     updates_per_transition: float | None = Field(None, ge=0.0, le=UPDATES_PER_TRANSITION_MAX,
                                                  allow_inf_nan=False)
-    publish_every: int | None = Field(None, ge=1, le=PUBLISH_EVERY_MAX)
+    publish_every: Annotated[int | None, Integral] = Field(None, ge=1,
+                                                           le=PUBLISH_EVERY_MAX)
 
 
 class ForgetRequest(BaseModel):
@@ -171,9 +205,10 @@ class ForgetRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    first_seq: int = Field(ge=1, description="the first sequence number to forget (an ack's "
-                                             "`first_seq`)")
-    last_seq: int = Field(ge=1, description="the last one, inclusive (an ack's `last_seq`)")
+    first_seq: Annotated[int, Integral] = Field(
+        ge=1, description="the first sequence number to forget (an ack's `first_seq`)")
+    last_seq: Annotated[int, Integral] = Field(
+        ge=1, description="the last one, inclusive (an ack's `last_seq`)")
     reason: str = Field(min_length=1, max_length=400,
                         description="why: kept in the log's quarantine record")
 

@@ -1603,7 +1603,7 @@ def test_shutdown_gives_the_collector_back(checkpoint: Path, tmp_path: Path) -> 
     ("/v1/learner", {"enabled": 0}, "enabled"),
     ("/v1/learner", {"restart": "yes"}, "restart"),
     ("/v1/learner", {"publish_every": "5"}, "publish_every"),
-    ("/v1/learner", {"publish_every": 5.0}, "publish_every"),
+    ("/v1/learner", {"publish_every": 5.5}, "publish_every"),  # 5.0 is 5: JSON's integer
     ("/v1/learner", {"publish_every": 10**20}, "publish_every"),
     ("/v1/learner", {"updates_per_transition": True}, "updates_per_transition"),
     ("/v1/checkpoints", {"overwrite": "yes"}, "overwrite"),

@@ -144,3 +144,40 @@ def test_a_websocket_handshake_the_protocol_refuses_is_a_problem_too(
     doc = problem(got, headers, body)
     assert "WebSocket" in doc["detail"] and "Sec-WebSocket-" in doc["detail"], doc
     assert headers.get("content-length") == str(len(body))
+
+
+def post(server: ServerProcess, path: str, body: bytes) -> tuple[int, dict[str, Any]]:
+    request = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+               f"Authorization: Bearer {WRITE_TOKEN}\r\nContent-Type: application/json\r\n"
+               f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n").encode() + body
+    status, _, raw = exchange(server, request)
+    return status, json.loads(raw)
+
+
+ROW = ('{"state": [0.05, -0.2], "location": "Upright", "action": %s, '
+       '"next_state": [0.03, -0.1], "next_location": "Upright"}')
+
+
+@pytest.mark.parametrize("number,hundred", [("1.0", "100.0"), ("1e0", "1e2"),
+                                            ("1E+0", "1E+2"), ("0.1e1", "0.1e3")])
+def test_an_integer_written_as_a_float_is_the_integer_the_openapi_admits(
+        server: ServerProcess, number: str, hundred: str) -> None:
+    # JSON has one number type, and the OpenAPI's "integer" (JSON Schema 2020-12) admits
+    # any number with a zero fractional part: encoders that hold numbers as doubles write
+    # an action index 1 as 1.0. Before, each was a 422 "Input should be a valid integer".
+    status, ack = post(server, "/v1/transitions", f"[{ROW % number}]".encode())
+    assert status == 200 and ack["count"] == 1, ack
+    status, learner = post(server, "/v1/learner", b'{"publish_every": %s}' % hundred.encode())
+    assert status == 200 and learner["publish_every"] == 100, learner
+    status, doc = post(server, "/v1/transitions/forget",
+                       b'{"first_seq": %s, "last_seq": 1e9, "reason": "x"}' % number.encode())
+    assert status == 409 and "beyond the log" in doc["detail"], doc  # parsed: judged
+
+
+@pytest.mark.parametrize("number", ["1.5", "true", '"1"', "1e300", "9007199254740993.0"])
+def test_a_number_that_is_no_integer_is_still_refused_as_one(
+        server: ServerProcess, number: str) -> None:
+    status, doc = post(server, "/v1/transitions", f"[{ROW % number}]".encode())
+    assert status == 422 and doc["errors"][0]["loc"][:3] == ["body", 0, "action"], doc
+    status, doc = post(server, "/v1/learner", b'{"publish_every": %s}' % number.encode())
+    assert status == 422 and doc["errors"][0]["loc"] == ["body", "publish_every"], doc

@@ -39,7 +39,7 @@ from service.headers import single_header
 from service.queries import dumps, mask_answer, masks_answer, out_of_domain_count
 from service.routes.common import running, vouching
 from service.routes.transitions import store_json
-from service.schemas import TransitionAck
+from service.schemas import EXACT_INTEGER, TransitionAck
 from service.security import authorize
 from service.validation import (
     TOO_DEEP,
@@ -60,7 +60,7 @@ MAX_INFLIGHT = 16
 
 KINDS = frozenset({"mask", "masks", "transitions"})
 
-MAX_ID_NUMBER = 2**53 - 1
+MAX_ID_NUMBER = EXACT_INTEGER
 """The largest magnitude of an id that is a number. Every integer up to it is exact in a
 float64 (JavaScript's Number.MAX_SAFE_INTEGER), so every client reads back the id it sent;
 beyond it two ids can come back equal (orjson reads an integer over 64 bits as a float:
