@@ -31,6 +31,7 @@ from service.body_limit import BodyLimitMiddleware
 from service.gc_policy import startup_heap_frozen
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import install
+from service.query_params import QueryParamsMiddleware
 from service.routes import ROUTERS
 from service.routes.common import bad_input_response
 from service.routes.mask import ENDPOINTS, MaskRoutes
@@ -163,6 +164,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Starlette wraps in reverse order: metrics outside the body limit, so that 413s are
     # counted too; both outside the mask routes, which are mounted ahead of the router.
     app.add_middleware(MaskRoutes)
+    app.add_middleware(QueryParamsMiddleware)  # ahead of the mask routes too
     app.add_middleware(AllowMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
                        timeout_s=settings.body_timeout_s)

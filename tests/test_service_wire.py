@@ -181,3 +181,28 @@ def test_a_number_that_is_no_integer_is_still_refused_as_one(
     assert status == 422 and doc["errors"][0]["loc"][:3] == ["body", 0, "action"], doc
     status, doc = post(server, "/v1/learner", b'{"publish_every": %s}' % number.encode())
     assert status == 422 and doc["errors"][0]["loc"] == ["body", "publish_every"], doc
+
+
+@pytest.mark.parametrize("path,query,body", [
+    ("/v1/transitions", "BATCH_ID=b-7", f"[{ROW % 1}]"),  # the id misspelt: stored twice
+    ("/v1/transitions", "batchId=b-7", f"[{ROW % 1}]"),
+    ("/v1/mask", "threshold=0.99", MASK.decode()),  # a threshold that would not apply
+    ("/v1/masks", "location=Fallen", '{"states": [[0.05, -0.2]], "location": "Upright"}'),
+    ("/v1/learner", "enabled=false", "{}"),
+])
+def test_a_query_parameter_no_route_takes_is_refused_naming_it(
+        server: ServerProcess, path: str, query: str, body: str) -> None:
+    # Before: ignored. A batch id misspelt in the query (?BATCH_ID=) was stored without
+    # one, so the client's retry stored the batch twice; a threshold put in the query
+    # answered at the served one, which may block less than the client asked for.
+    before = post(server, "/v1/learner", b"{}")[1]["transitions_logged"]
+    status, doc = post(server, f"{path}?{query}", body.encode())
+    assert status == 422, doc
+    name = query.split("=")[0]
+    assert doc["errors"][0]["loc"] == ["query", name] and repr(name) in doc["detail"], doc
+    assert post(server, "/v1/learner", b"{}")[1]["transitions_logged"] == before
+
+
+def test_the_batch_id_parameter_is_still_taken(server: ServerProcess) -> None:
+    status, ack = post(server, "/v1/transitions?batch_id=wire-q-1", f"[{ROW % 1}]".encode())
+    assert status == 200 and ack["batch_id"] == "wire-q-1", ack
