@@ -110,11 +110,16 @@ def test_the_findings_give_each_comparison_one_sign(run: Path) -> None:
         b, a = name.split("_vs_")
         line = next(ln for ln in report.splitlines()
                     if ln.startswith(f"- {NAMES[b]} vs {NAMES[a]}: "))
-        m = re.search(r": ([+-][\d.]+) violation episodes per seed \(([+-][\d.]+)%\), .*"
+        d = c["difference"]  # a - b per seed
+        if d["ci95"][0] is None:  # the quick run's seeds may all differ alike
+            assert line.endswith("no interval from seeds that do not spread."), line
+            continue
+        m = re.search(r": ([+-][\d.]+) violation episodes per seed \(([+-][\d.]+)%, 95% CI "
+                      r"(?:n/a|\[[^]]*\]), (\d+) paired seeds\), .*"
                       r": \[([+-][\d.]+), ([+-][\d.]+)\]\.$", line)
         assert m, line
-        change, pct, low, high = map(float, m.groups())
-        d = c["difference"]  # a - b per seed
+        assert int(m.group(3)) == c["n"] == SEEDS, line
+        change, pct, low, high = map(float, m.group(1, 2, 4, 5))
         assert change == pytest.approx(-d["mean"], abs=0.051), line
         assert (low, high) == pytest.approx((-d["ci95"][1], -d["ci95"][0]), abs=0.051), line
         assert low <= change <= high, line
@@ -388,6 +393,92 @@ def test_the_reductions_interval_covers_the_truth_95_percent_of_the_time() -> No
         lo, hi = reduction_ci(dqn, model)
         hits += lo <= (true_dqn - true_model) / true_dqn <= hi
     assert 0.93 <= hits / runs <= 0.97, hits / runs
+
+
+# The per-seed violation episodes of docs/RESULTS.md's run (its "Per seed" table), seeds 0-9.
+DOCS_DQN = [167, 143, 147, 148, 145, 145, 145, 192, 142, 160]
+DOCS_SINGLE = [103, 90, 90, 100, 95, 98, 102, 91, 95, 98]
+DOCS_DOUBLE = [93, 98, 96, 100, 110, 88, 95, 93, 106, 111]
+
+
+def test_a_statistic_a_sample_cannot_give_is_not_given() -> None:
+    # One seed has no sd (ddof 1 divides by n - 1 = 0): before, describe said 0.0, which
+    # the tables printed as "153.0 ± 0.0", no spread where none can be measured.
+    one = describe([153.0])
+    assert one["sd"] is None and one["ci95"] == [None, None] and one["mean"] == 153.0
+    # Seeds that all agree have sd 0, and the t interval [m, m] would read as certainty
+    # from 3 seeds (reduction_ci's rule: no interval from no spread).
+    same = describe([20.0, 20.0, 20.0])
+    assert same["sd"] == 0.0 and same["ci95"] == [None, None]
+    assert paired_comparison(np.array([20.0, 20.0]), np.array([20.0, 20.0]))[
+        "difference"]["ci95"] == [None, None]
+    # Some spread: the t interval, by hand (t(1) = 12.7062, sd 1/sqrt(2), n 2).
+    half = 12.7062 * (1 / np.sqrt(2)) / np.sqrt(2)
+    assert describe([20.0, 21.0])["ci95"] == pytest.approx([20.5 - half, 20.5 + half])
+
+
+def test_the_findings_give_each_reduction_its_interval_and_n() -> None:
+    # On docs/RESULTS.md's per-seed counts, by hand: R = mean(d) / mean(dqn) = 57.2 / 153.4
+    # = 0.3729; z = (d - R dqn) / 153.4 has sd 0.07382, so the half width is
+    # 2.2622 * 0.07382 / sqrt(10) = 0.0528: the change -37.3%, CI [-42.6%, -32.0%]. The
+    # difference d: mean 57.2, sd 16.838, 57.2 +- 2.2622 * 16.838 / sqrt(10) = [45.15, 69.25].
+    from trainer.report import findings
+
+    c = paired_comparison(np.array(DOCS_DQN, float), np.array(DOCS_SINGLE, float))
+    assert c["reduction"] == pytest.approx(57.2 / 153.4)
+    assert c["reduction_ci95"] == pytest.approx([0.3201, 0.4257], abs=1e-4)
+    assert c["difference"]["ci95"] == pytest.approx([45.15, 69.25], abs=0.01)
+    summary = {"variants": {}, "comparisons": {"single_vs_dqn": c}, "dqn_learned": None,
+               "experiment_config": {"episodes": 500}}
+    line = findings(summary)[0]
+    assert "-57.2 violation episodes per seed (-37.3%, 95% CI [-42.6%, -32.0%], 10 paired " \
+           "seeds)" in line, line
+    assert line.endswith("the paired 95% CI excludes zero: [-69.2, -45.2]."), line
+    # Seeds that all differ alike: no interval, and the finding says so (before, the
+    # comparison was left out of the findings without a word).
+    flat = paired_comparison(np.array([20.0, 20.0]), np.array([20.0, 20.0]))
+    said = findings(summary | {"comparisons": {"single_vs_dqn": flat}})
+    assert len(said) == 1 and "+0.0 violation episodes on each of the 2 seeds" in said[0], said
+
+
+def test_zero_falls_over_seeds_that_share_their_draws_bound_by_one_seeds_draws() -> None:
+    # Every member's closed-loop report rolls out the same draws (`rule.report_seed`:
+    # the same 1000 starts and random actions for every seed), so 10 seeds' 0 falls are
+    # not 10000 independent trials: before, the cell said "0 / 10000 (< 0.03%)". What the
+    # shared draws bound is the rate of a fall by any of the seeds on one draw, which no
+    # seed's rate exceeds: 1 - 0.05^(1/1000) = 0.29912%, rounded up, < 0.3%.
+    from trainer.report import closed_loop_table
+    from trainer.shield_experiment import summarise_closed_loop
+
+    def row(seed: int) -> dict:
+        return {"member": seed, "variant": "double", "seed": seed, "calibrated": True,
+                "iou_served": 0.98, "margin": 0.0, "threshold": 0.9, "leak_rate": 0.0,
+                "over_blocking": 0.1, "falls_start_edge": 0, "episodes_start_edge": 1000,
+                "length_start_edge": 200.0}
+
+    cfg = ExperimentConfig(closed_loop_episodes=1000)
+    table = closed_loop_table(summarise_closed_loop([row(s) for s in range(10)], cfg))
+    assert "| 0 / 10000 (< 0.3%: the seeds share 1000 draws) |" in table, table
+    assert "the same 1000 draws" in table
+    assert "< 0.03%" not in table
+    one = closed_loop_table(summarise_closed_loop([row(0)], cfg))
+    assert "| 0 / 1000 (< 0.3%) |" in one, one
+
+
+def test_an_upper_bound_is_rounded_up() -> None:
+    # 9 seeds x 1000 deployed episodes, none a violation: 1 - 0.05^(1/9000) = 0.0332804%,
+    # 0.332804 per run of 1000. Rounded to 2 digits as before (.2g), "< 0.033%" and
+    # "< 0.33" claimed less than the data allow; an upper bound is rounded up.
+    from trainer.report import deployed_table
+
+    zero = {"per_seed": [0] * 9, **describe([0.0] * 9)}
+    dep = {"checkpoint": "bundled default", "threshold": 0.925, "margin": 0.0,
+           "episodes": 1000, "runs": {"fixed": {
+               "violation_episodes": zero, "final_return": describe([200.0] * 9),
+               "convergence_episode": {"reached": 9, "of": 9}}}}
+    table = deployed_table(dep)
+    assert "0 in 9000 episodes (9 seeds x 1000): per-episode rate < 0.034% (95%), < 0.34 " \
+           "per run" in table, table
 
 
 def test_convergence_episode_definition() -> None:

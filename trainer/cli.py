@@ -58,7 +58,7 @@ from trainer.progress import progress_bar
 from trainer.registry import System, bound_differences, is_the_pendulum, load_system, system_of
 from trainer.report import figure_name_problem, plots_problem
 from trainer.rollout_system import starts_anywhere
-from trainer.stats import fixed, zero_events_bound
+from trainer.stats import bound_text, fixed, zero_events_bound
 from trainer.stopping import (
     INTERRUPTED,
     TERMINATED,
@@ -148,7 +148,7 @@ def _print_calibration(cal: Calibration) -> None:
                       "the first candidate these episodes judged")
             print(f"0 falls in {cal.rule.episodes} episodes per controller and start set, "
                   f"and again on hold-out draws: each one's fall rate per episode is below "
-                  f"{bound:.3g} (95% confidence), {chosen}; rarer falls need more "
+                  f"{bound_text(bound, 3)} (95% confidence), {chosen}; rarer falls need more "
                   "--calibration-episodes")
         if b is None:
             print("no exact truth: only episodes from the system's starts judged this mask; "

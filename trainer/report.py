@@ -12,7 +12,7 @@ import numpy as np
 
 from trainer.checkpoint import write_whole
 from trainer.groundtruth import GroundTruth
-from trainer.stats import fixed, mean_band, zero_events_bound
+from trainer.stats import bound_text, fixed, mean_band, zero_events_bound
 
 NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
                  "(or pip install matplotlib)")
@@ -357,6 +357,12 @@ def _pct_ci(ci: Sequence[float | None]) -> str:
     return "n/a" if ci[0] is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
 
 
+def _change_ci(comp: dict[str, Any]) -> str:
+    """The interval of a comparison's change against its base, (other - base) / base: its
+    reduction's interval (`trainer.stats.reduction_ci`) negated."""
+    return _pct_ci([-c if c is not None else None for c in comp["reduction_ci95"]][::-1])
+
+
 PAPER_START_SETS = "start = the paper's start box, region = viable states of the region"
 """The closed loop's start sets of a pendulum run (a summary written before its definitions
 named them)."""
@@ -407,8 +413,7 @@ def violation_table(summary: dict[str, Any]) -> str:
             NAMES.get(v, v), f"{_f(d['mean'])} ± {_f(d['sd'])}", _ci(d),
             f"{_f(d['min'], 0)}-{_f(d['max'], 0)}",
             _pct(-comp["reduction"]) if comp else "-",
-            _pct_ci([-c if c is not None else None for c in comp["reduction_ci95"]][::-1])
-            if comp else "-",
+            _change_ci(comp) if comp else "-",
         ]
         if late is not None:
             a = late[v]
@@ -523,7 +528,7 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
             f"{_f(e['margin']['mean'], 4)} (max {_f(e['margin']['max'], 4)})",
             f"{_f(e['leak_rate']['mean'], 4)} (max {_f(e['leak_rate']['max'], 4)})",
             f"{_f(e['over_blocking']['mean'], 3)} (max {_f(e['over_blocking']['max'], 3)})",
-            *(_falls_cell(d["falls"], d["episodes"]) for d in falls.values()),
+            *(_falls_cell(d["falls"], d["episodes"], cl["episodes"]) for d in falls.values()),
         ])
     first = next(iter(cl["variants"].values()))
     heads = [k[len("falls_"):].replace("_", " ") for k in first if k.startswith("falls_")]
@@ -538,8 +543,11 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
         "= the member's own DQN, greedy among the permitted. " + _served_only(cl) + \
         " Where the system has an exact truth, the rule requires zero leaks on it: a leak " \
         "rate of 0 is then that condition met on the truth's grid (an oracle the paper's " \
-        "setting lacks), not a measurement on new states; the falls are of fresh episodes, " \
-        "and zero falls in n episodes bounds the per-episode rate (exact binomial, 95%)."
+        "setting lacks), not a measurement on new states; the falls are of fresh episodes. " \
+        f"Every seed rolls out the same {cl['episodes']} draws (starts and random actions: " \
+        "one report seed), so the seeds' episodes are not independent trials: zero falls " \
+        f"bound each seed's per-episode rate by those {cl['episodes']} draws (exact " \
+        "binomial, 95%), not by the seeds' episodes together."
 
 
 def _served_only(cl: dict[str, Any]) -> str:
@@ -559,11 +567,17 @@ def _served_only(cl: dict[str, Any]) -> str:
                                          f"{said}." if failed else "."))
 
 
-def _falls_cell(falls: int, episodes: int) -> str:
-    """'k / n', and for none the bound on the per-episode fall rate they allow."""
+def _falls_cell(falls: int, episodes: int, draws: int) -> str:
+    """'k / n', and for none the bound on the per-episode fall rate they allow. The `episodes`
+    of all seeds are `draws` draws rolled out by each seed (`closed_loop_final`: one report
+    seed): for no fall in any, the draws bound the rate at which any seed falls on a draw,
+    and so each seed's; counting all the episodes as independent trials would claim a bound
+    as many times tighter as there are seeds."""
     if falls or not episodes:
         return f"{falls} / {episodes}"
-    return f"0 / {episodes} (< {100 * zero_events_bound(episodes):.2g}%)"
+    trials = min(draws, episodes)
+    shared = f": the seeds share {trials} draws" if trials < episodes else ""
+    return f"0 / {episodes} (< {bound_text(100 * zero_events_bound(trials))}%{shared})"
 
 
 def _count_ci(d: dict[str, Any], episodes: int) -> str:
@@ -574,8 +588,8 @@ def _count_ci(d: dict[str, Any], episodes: int) -> str:
         return _ci(d)
     n = int(d["n"]) * int(episodes)
     return (f"0 in {n} episodes ({d['n']} seeds x {episodes}): per-episode rate "
-            f"< {100 * zero_events_bound(n):.2g}% (95%), < {zero_events_bound(n) * episodes:.2f}"
-            " per run")
+            f"< {bound_text(100 * zero_events_bound(n))}% (95%), "
+            f"< {bound_text(zero_events_bound(n) * episodes)} per run")
 
 
 def deployed_table(dep: dict[str, Any]) -> str:
@@ -656,7 +670,15 @@ def findings(summary: dict[str, Any]) -> list[str]:
         b, a = name.split("_vs_")
         d = c["difference"]
         lo, hi = d["ci95"]
-        if lo is None:
+        red = c["reduction"]
+        pct = _pct(-red) if red is not None else "n/a"
+        if lo is None:  # one seed, or seeds that all differ alike: no interval to judge by
+            change = 0.0 - d["mean"]
+            out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {change:+.1f} violation "
+                       + (f"episodes on its one seed ({pct}): no interval from one seed."
+                          if d["n"] < 2 else
+                          f"episodes on each of the {d['n']} seeds ({pct}): no interval "
+                          "from seeds that do not spread."))
             continue
         if lo > 0:
             verdict = "fewer violation episodes, and the paired 95% CI excludes zero"
@@ -665,12 +687,11 @@ def findings(summary: dict[str, Any]) -> list[str]:
         else:
             verdict = "no difference distinguishable from seed noise (the paired 95% CI " \
                       "contains zero)"
-        red = c["reduction"]
         # `difference` is a - b (what b saves); said as b's change against a, like the %.
         change, low, high = (0.0 - d["mean"], 0.0 - hi, 0.0 - lo)  # 0.0 -: no "-0.0"
         out.append(f"{NAMES.get(b, b)} vs {NAMES.get(a, a)}: {change:+.1f} violation "
-                   f"episodes per seed ({_pct(-red) if red is not None else 'n/a'}), "
-                   f"{verdict}: [{low:+.1f}, {high:+.1f}].")
+                   f"episodes per seed ({pct}, 95% CI {_change_ci(c)}, {c['n']} paired "
+                   f"seeds), {verdict}: [{low:+.1f}, {high:+.1f}].")
     out += _against_the_paper(summary)
     for var in ("single", "double"):
         if var not in v:

@@ -7,6 +7,7 @@ Plain numpy: scipy is not a dependency.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +45,18 @@ def fixed(x: float, nd: int) -> str:
     return text
 
 
+def bound_text(x: float, digits: int = 2) -> str:
+    """An upper bound `x` with `digits` significant digits, rounded up (trailing zeros
+    dropped): rounded to the nearest, 0.0333% printed "< 0.033%", a bound the data do not
+    give."""
+    if not (math.isfinite(x) and x > 0):
+        return f"{x:g}"
+    e = math.floor(math.log10(x)) - (digits - 1)
+    # round(..., 9) first: 0.25 / 0.01 is 25.000000000000004, which ceil would make 26.
+    text = f"{math.ceil(round(x / 10.0**e, 9)) * 10.0**e:.{max(0, -e)}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+
+
 def zero_events_bound(n: int, confidence: float = 0.95) -> float:
     """Upper confidence bound on a per-trial rate when n trials saw no event.
 
@@ -66,16 +79,26 @@ def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, mean - half, mean + half
 
 
+def spreads(sd: float, scale: float) -> bool:
+    """Whether seeds spread enough for a t interval: a zero-width interval would read as
+    certainty from what is only an absence of spread (seeds that all agree)."""
+    return sd > 1e-12 * max(1.0, abs(scale))
+
+
 def describe(values: Sequence[float] | np.ndarray) -> dict[str, Any]:
-    """n, mean, sd (ddof 1), 95% t interval of the mean, min, max; None-safe for n < 2."""
+    """n, mean, sd (ddof 1), 95% t interval of the mean, min, max. No sd for one value (ddof
+    1 has no degrees of freedom left) and no interval for under 2 values or values that do
+    not spread (`spreads`)."""
     x = np.asarray(values, dtype=np.float64)
     n = int(x.size)
     if n == 0:
         return {"n": 0, "mean": None, "sd": None, "ci95": [None, None], "min": None, "max": None}
     mean = float(x.mean())
-    sd = float(x.std(ddof=1)) if n > 1 else 0.0
-    half = t_quantile_975(n - 1) * sd / np.sqrt(n) if n > 1 else float("nan")
-    ci = [mean - half, mean + half] if n > 1 else [None, None]
+    sd = float(x.std(ddof=1)) if n > 1 else None
+    ci: list[float | None] = [None, None]
+    if sd is not None and spreads(sd, mean):
+        half = t_quantile_975(n - 1) * sd / np.sqrt(n)
+        ci = [mean - half, mean + half]
     return {"n": n, "mean": mean, "sd": sd, "ci95": ci, "min": float(x.min()),
             "max": float(x.max())}
 
@@ -100,8 +123,7 @@ def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
     bootstrap of so few seeds is too narrow: with 10 seeds and the spread of
     docs/RESULTS.md it covered the true reduction about 90% of the time, this interval
     about 95% (docs/DESIGN_NOTES.md). [None, None] for under 2 seeds, a zero base mean, a
-    value that is not finite, or seeds whose z do not spread at all (a zero-width interval
-    would read as certainty from what is only an absence of spread).
+    value that is not finite, or seeds whose z do not spread at all (`spreads`).
     """
     base = np.asarray(base, dtype=np.float64)
     other = np.asarray(other, dtype=np.float64)
@@ -114,7 +136,7 @@ def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
     d = base - other
     ratio = float(d.mean()) / base_mean
     sd = float(((d - ratio * base) / base_mean).std(ddof=1))
-    if not sd > 1e-12 * max(1.0, abs(ratio)):
+    if not spreads(sd, ratio):
         return [None, None]
     half = t_quantile_975(n - 1) * sd / np.sqrt(n)
     return [ratio - half, ratio + half]
