@@ -127,6 +127,20 @@ def test_the_findings_give_each_comparison_one_sign(run: Path) -> None:
             assert (change < 0) == (pct < 0), line
 
 
+def test_the_final_return_names_the_episodes_it_averages(run: Path) -> None:
+    # The quick run has 20 episodes (the deployed runs 2): its final return averages those,
+    # not the last 50 (final_window) that the tables and findings said it did.
+    from trainer.report import findings
+
+    summary = _summary(run)
+    assert summary["variants"]["dqn"]["final_return"]["window"] == EPISODES == 20
+    assert summary["definitions"]["final_return"] == "mean reward of the last 20 episodes"
+    report = (run / "results" / "report.md").read_text()
+    assert "| final return (20 ep.) |" in report and "(50 ep.)" not in report
+    assert "| last-2 return (worst seed) |" in report and "last-50" not in report
+    assert "mean return over its last 20 episodes" in findings(summary)[0]
+
+
 def test_the_findings_say_what_comes_once_exploration_is_over(run: Path) -> None:
     import copy
 

@@ -632,6 +632,7 @@ def _summarise(
     # The final-return column's level: the pendulum's learned_return; another system's
     # convergence level (its own reward scale), or none.
     final_level = cfg.learned_return if pendulum else cfg.convergence_level
+    window = min(cfg.final_window, cfg.episodes)  # a shorter run averages all its episodes
     idx = {(m.variant, m.seed): k for k, m in enumerate(result.members)}
     final_acc = {(r["variant"], r["seed"]): r for r in acc_rows if r["episode"] == cfg.episodes}
     per_variant: dict[str, Any] = {}
@@ -640,7 +641,7 @@ def _summarise(
         ks = [idx[(v, s)] for s in seeds]
         viol = violated[ks].sum(axis=1)
         viol_by_variant[v] = viol
-        last = rewards[ks, -min(cfg.final_window, cfg.episodes):].mean(axis=1)
+        last = rewards[ks, -window:].mean(axis=1)
         learned = None if final_level is None else int(np.sum(last >= final_level))
         conv = [convergence_episode(rewards[k], cfg.convergence_window, cfg.convergence_level)
                 for k in ks]
@@ -687,7 +688,7 @@ def _summarise(
                 "episodes": int(after.shape[1]),
                 **describe(after.sum(axis=1) if after.shape[1] else [])},
             "mean_return": describe(rewards[ks].mean(axis=1)),
-            "final_return": {"window": cfg.final_window, "per_seed": last.tolist(),
+            "final_return": {"window": window, "per_seed": last.tolist(),
                              **describe(last)},
             "learned_seeds": learned,
             "convergence_episode": {
@@ -721,7 +722,7 @@ def _summarise(
                 f"E-{cfg.convergence_window - 1}..E >= {cfg.convergence_level:g} "
                 f"({level_source}; 1-based); null = not reached"
                 if cfg.convergence_level is not None else level_source),
-            "final_return": f"mean reward of the last {cfg.final_window} episodes",
+            "final_return": f"mean reward of the last {window} episodes",
             "ci95": "mean +- t(0.975, n-1) sd / sqrt(n) across seeds",
             "reduction": "(mean_dqn - mean_model) / mean_dqn; CI: paired delta method over "
                          "seeds, R +- t(0.975, n-1) sd(z) / sqrt(n), z = (d - R dqn) / mean_dqn",

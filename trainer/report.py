@@ -471,6 +471,13 @@ def paired_table(summary: dict[str, Any]) -> str:
          "95% CI (paired t)", "seeds where the second model is better / equal / worse"], rows)
 
 
+def _final_window(summary: dict[str, Any]) -> int:
+    """The episodes the final return averages: a run shorter than final_window averages all
+    of its episodes (a summary from before the window was recorded so: the same)."""
+    ec = summary["experiment_config"]
+    return min(ec["final_window"], ec["episodes"])
+
+
 def convergence_table(summary: dict[str, Any]) -> str:
     defs, ec = summary["definitions"], summary["experiment_config"]
     # A summary from before the level was recorded: the pendulum's learned_return.
@@ -487,7 +494,7 @@ def convergence_table(summary: dict[str, Any]) -> str:
         ] + ([] if level is None else [f"{s['learned_seeds']} / {c['of']}"]))
     return markdown_table(
         ["model", "seeds converged", "median episode", "mean ± sd (converged seeds)",
-         "95% CI", f"final return ({ec['final_window']} ep.)"]
+         "95% CI", f"final return ({_final_window(summary)} ep.)"]
         + ([] if level is None else [f"seeds with final return >= {level:g}"]),
         rows) + f"\n\nConvergence episode: {defs['convergence_episode']}." \
         + _paper_says(summary, "convergence")
@@ -594,6 +601,8 @@ def _count_ci(d: dict[str, Any], episodes: int) -> str:
 
 def deployed_table(dep: dict[str, Any]) -> str:
     """Fresh DQNs under a deployed shield vs the unmasked DQN."""
+    # A summary from before the window was recorded averaged min(50, episodes) so.
+    window = dep.get("final_window", min(50, dep["episodes"]))
     rows = []
     for name, r in dep["runs"].items():
         ve, fr, ce = r["violation_episodes"], r["final_return"], r["convergence_episode"]
@@ -602,7 +611,7 @@ def deployed_table(dep: dict[str, Any]) -> str:
                      f"{ce['reached']} / {ce['of']}"])
     return markdown_table(
         ["controller", "violation episodes mean ± sd", "95% CI", "worst seed",
-         "last-50 return (worst seed)", "converged seeds"], rows) + \
+         f"last-{window} return (worst seed)", "converged seeds"], rows) + \
         f"\n\nShield: one network, {dep['checkpoint']}, at its served threshold " \
         f"{dep['threshold']:g} and margin {dep['margin']:g} (how it was trained and chosen: " \
         "docs/SHIELD.md); the seeds vary the learning controller under its mask, not the " \
@@ -663,7 +672,7 @@ def findings(summary: dict[str, Any]) -> list[str]:
     if dl is not None:
         state = "learns" if dl["ok"] else "does NOT learn: the comparison is void"
         out.append(f"The DQN baseline {state}: mean return over its last "
-                   f"{summary['experiment_config']['final_window']} episodes "
+                   f"{_final_window(summary)} episodes "
                    f"{dl['mean_final_return']:.1f} (required >= {dl['required']:g}; "
                    f"{dl['seeds_ok']} of {dl['of']} seeds reach it).")
     for name, c in summary["comparisons"].items():

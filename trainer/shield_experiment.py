@@ -150,6 +150,7 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     online = OnlineConfig()
     rule, reservoir = trained_rule(ck)  # as the service's learner goes on from it
     episodes = cfg.deployed_episodes or cfg.episodes
+    window = min(cfg.final_window, episodes)  # a shorter run averages all its episodes
     base = replace(train_cfg, episodes=episodes, est_hidden=tuple(shape.hidden),
                    est_activation=shape.activation, all_blocked="fallback")
     learning = replace(base, est_lr=online.lr, est_batch=online.batch_size,
@@ -168,7 +169,8 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
     out: dict[str, Any] = {"checkpoint": (cfg.deployed_checkpoint.name if cfg.deployed_checkpoint
                                           else "bundled default"),
                            "checkpoint_sha256": ck.sha256, "threshold": ck.served_threshold,
-                           "margin": ck.meta.mask_margin, "episodes": episodes, "runs": {}}
+                           "margin": ck.meta.mask_margin, "episodes": episodes,
+                           "final_window": window, "runs": {}}
     for name, (run_cfg, frozen, floored) in runs.items():
         # The threshold the checkpoint serves (`Checkpoint.served_threshold`: a failed
         # calibration blocks every action), as the service would.
@@ -182,7 +184,7 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
                         domains=[ck.domain] * len(members))
         rewards, violated, _ = episode_arrays(res, episodes)
         viol = violated.sum(axis=1)
-        last = rewards[:, -min(cfg.final_window, episodes):].mean(axis=1)
+        last = rewards[:, -window:].mean(axis=1)
         conv = [convergence_episode(r, cfg.convergence_window, cfg.convergence_level)
                 for r in rewards]
         out["runs"][name] = {
