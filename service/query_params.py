@@ -15,8 +15,9 @@ from urllib.parse import parse_qsl
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.problems import quoted
 from service.routes.common import bad_input_response
-from service.validation import BadInput, field_error
+from service.validation import BadInput, errors_from
 
 
 def taken_parameters(app: Any) -> dict[str, frozenset[str]]:
@@ -38,8 +39,11 @@ def unknown_parameters(query_string: bytes, taken: frozenset[str]) -> BadInput |
         return None
     takes = (f"it takes {', '.join(repr(n) for n in sorted(taken))}" if taken
              else "it takes none: send the fields in the JSON body")
-    return BadInput([field_error(("query", name), f"unknown query parameter {name!r}; {takes}",
-                                 "extra_forbidden") for name in unknown])
+    # As a body's unknown fields: at most MAX_ERRORS (`errors_from`), each name quoted cut
+    # short in its message, so that the answer does not grow with the query line.
+    return BadInput(errors_from(
+        {"loc": ("query", name), "msg": f"unknown query parameter {quoted(name)}; {takes}",
+         "type": "extra_forbidden"} for name in unknown))
 
 
 class QueryParamsMiddleware:

@@ -206,3 +206,20 @@ def test_a_query_parameter_no_route_takes_is_refused_naming_it(
 def test_the_batch_id_parameter_is_still_taken(server: ServerProcess) -> None:
     status, ack = post(server, "/v1/transitions?batch_id=wire-q-1", f"[{ROW % 1}]".encode())
     assert status == 200 and ack["batch_id"] == "wire-q-1", ack
+
+
+def test_an_answer_to_unknown_query_parameters_does_not_grow_with_them(
+        server: ServerProcess) -> None:
+    # As a body's errors: at most MAX_ERRORS of them, and a value quoted cut short in a
+    # message. Before, every parameter had its error and its repr in full (500 names: 65
+    # KB of answer to a 4 KB line; one name of 5000 characters, three copies of it).
+    from service.validation import MAX_ERRORS
+
+    query = "&".join(f"p{i}=1" for i in range(500))
+    status, doc = post(server, f"/v1/mask?{query}", MASK)
+    assert status == 422 and len(doc["errors"]) == MAX_ERRORS, len(doc["errors"])
+    assert [e["loc"] for e in doc["errors"]] == [["query", f"p{i}"] for i in range(MAX_ERRORS)]
+    name = "n" * 5000
+    status, doc = post(server, f"/v1/mask?{name}=1", MASK)
+    assert status == 422 and doc["errors"][0]["loc"] == ["query", name], doc["detail"][:200]
+    assert len(doc["errors"][0]["msg"]) < 300 and "5000 characters" in doc["errors"][0]["msg"]
