@@ -138,6 +138,26 @@ def problem_bytes(status: int, detail: str) -> bytes:
     return orjson.dumps(document(status, detail))
 
 
+def _problem_reject(reject: Any) -> Any:
+    """The websockets library's `ServerProtocol.reject` (status, text) -> Response, with the
+    response's body a problem document whose detail is the text (`INTERNAL_ERROR` for a
+    500, as every 500 says), its other headers (Allow, Upgrade) kept."""
+    from service.problems import INTERNAL_ERROR
+
+    def as_problem(status: Any, text: str) -> Any:
+        response = reject(status, text)
+        detail = INTERNAL_ERROR if response.status_code == 500 else text.strip()
+        response.body = problem_bytes(response.status_code,
+                                      detail or response.reason_phrase)
+        for name in ("Content-Type", "Content-Length"):
+            del response.headers[name]
+        response.headers["Content-Type"] = "application/problem+json"
+        response.headers["Content-Length"] = str(len(response.body))
+        return response
+
+    return as_problem
+
+
 PONG_BACKLOG_BYTES = 4 * 1024 * 1024
 """Most bytes a WebSocket may have waiting to be sent when a ping comes in (at least): data
 replies wait for the socket to drain, but uvicorn writes every pong at once, so a peer that
@@ -158,25 +178,15 @@ def bounded_pong_protocol(backlog_bytes: int) -> type | str:
         return "auto"
 
     class BoundedPongProtocol(WebSocketsSansIOProtocol):
-        def handle_connect(self, event: Any) -> None:
-            # A handshake the websockets library refuses (no key, another version, not a
-            # GET) is answered in its text/plain; the same refusal, as the problem document
-            # every other error is. (Those the app refuses are its own problems already.)
-            accept = self.conn.accept
-
-            def accept_as_problem(request: Any) -> Any:
-                response = accept(request)
-                if response.status_code != 101:
-                    text = bytes(response.body).decode("utf-8", "replace").strip()
-                    response.body = problem_bytes(response.status_code, text)
-                    for name in ("Content-Type", "Content-Length"):
-                        del response.headers[name]
-                    response.headers["Content-Type"] = "application/problem+json"
-                    response.headers["Content-Length"] = str(len(response.body))
-                return response
-
-            self.conn.accept = accept_as_problem  # type: ignore[method-assign]
-            super().handle_connect(event)
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            # Every handshake refused below the app is answered by the websockets
+            # library's `reject`, in its text/plain: one the protocol refuses (no key,
+            # another version, not a GET: `accept`), one over its limits before any accept
+            # (a line over 8192 bytes: 414; a header over it or more than 128: 431) and
+            # uvicorn's own (a 500). The same refusal, as the problem document every
+            # other error is; replaced on this connection's protocol object alone.
+            self.conn.reject = _problem_reject(self.conn.reject)  # type: ignore[method-assign]
 
         # Whatever the release passes it (some pass the ping frame, some nothing).
         def handle_ping(self, *args: Any, **kwargs: Any) -> None:

@@ -146,6 +146,42 @@ def test_a_websocket_handshake_the_protocol_refuses_is_a_problem_too(
     assert headers.get("content-length") == str(len(body))
 
 
+@pytest.mark.parametrize("request_bytes,status", [
+    (handshake("/v1/stream?x=" + "a" * 9000), 414),  # a line over the library's 8192 bytes
+    (handshake("/v1/stream", "X-Long: " + "b" * 9000 + "\r\n"), 431),
+    (handshake("/v1/stream", "".join(f"X-H{i}: 1\r\n" for i in range(130))), 431),  # > 128
+], ids=["long-line", "long-header", "many-headers"])
+def test_a_websocket_handshake_over_the_protocols_limits_is_a_problem_too(
+        server: ServerProcess, request_bytes: bytes, status: int) -> None:
+    # The HTTP parser takes these, and the websockets library refuses them before any
+    # accept: before, in its text/plain ("Failed to open a WebSocket connection: ...").
+    got, headers, body = exchange(server, request_bytes)
+    assert got == status, (got, headers, body)
+    doc = problem(got, headers, body)
+    assert "expected no more than" in doc["detail"], doc
+    assert headers.get("content-length") == str(len(body))
+
+
+@pytest.mark.parametrize("status,text,detail", [
+    (500, "Internal Server Error", "internal error"),  # uvicorn's, the app raised before accept
+    (403, "", "Forbidden"),  # uvicorn's to a close before accept: no text at all
+    (405, "Failed to open a WebSocket connection: unsupported HTTP method: POST.\n", "POST"),
+])
+def test_every_refusal_the_websocket_library_writes_is_a_problem(
+        status: int, text: str, detail: str) -> None:
+    # The refusals no request here reaches (uvicorn's 500 and 403) go through the same
+    # `reject` as those above; a 500 says what every 500 says (`problems.INTERNAL_ERROR`).
+    from websockets.server import ServerProtocol
+
+    from service.main import _problem_reject
+
+    response = _problem_reject(ServerProtocol().reject)(status, text)
+    headers = {k.lower(): v for k, v in response.headers.raw_items()}
+    doc = problem(status, headers, response.body)
+    assert detail in doc["detail"] and headers["content-length"] == str(len(response.body))
+    assert response.headers.get_all("Content-Type") == [PROBLEM]
+
+
 def post(server: ServerProcess, path: str, body: bytes) -> tuple[int, dict[str, Any]]:
     request = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
                f"Authorization: Bearer {WRITE_TOKEN}\r\nContent-Type: application/json\r\n"
