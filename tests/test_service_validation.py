@@ -488,11 +488,21 @@ def test_transitions_fast_check_agrees_with_the_schema(doc: Any) -> None:
 
     v = Validator(SPEC, max_batch=8, max_transitions=5)
     raw = body(doc)
-    fast = _verdict(lambda b: v.transitions_json(b, None), raw)
+    fast = _verdict(lambda b: v.transitions_json(b, None), raw), _named(v, raw)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(validation, "_plain_columns", lambda items: None)  # strict path only
-        strict = _verdict(lambda b: v.transitions_json(b, None), raw)
+        strict = _verdict(lambda b: v.transitions_json(b, None), raw), _named(v, raw)
     assert fast == strict
+
+
+def _named(v: Validator, raw: bytes) -> tuple[Any, ...]:
+    """What a refusal of a batch names (its errors, and every row refused: a client leaves
+    those out), the same whichever path read the batch; () where it was taken."""
+    try:
+        v.transitions_json(raw, None)
+    except BadInput as e:
+        return e.errors, e.refused_rows
+    return ()
 
 
 def _error_types(check: Callable[[bytes], Any], raw: bytes) -> list[str]:
