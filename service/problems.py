@@ -8,7 +8,7 @@
 it); a 422 adds `errors`, FastAPI's list with the field path in `loc` (at most
 20), and a batch's 422 for some of its rows `refused_rows`, every one of them. The
 WebSocket's error replies carry the same members (`status`, `title`,
-`detail`, `errors`) beside `type: "error"` and the message id.
+`detail`, `errors`, `refused_rows`) beside `type: "error"` and the message id.
 """
 
 from __future__ import annotations
