@@ -16,7 +16,6 @@ import socket
 from pathlib import Path
 from typing import Any
 
-import orjson
 from pydantic import ValidationError
 
 from service import DEFAULT_HOST, DEFAULT_PORT, WS_FRAME_FACTOR
@@ -115,12 +114,14 @@ def header_timeout_protocol(seconds: float) -> type:
             # uvicorn's answer to bytes its parser refuses, as the problem document every
             # other error is (its own is text/plain), and as it does, closing the
             # connection: what follows the bad bytes cannot be framed.
+            from service.problems import MEDIA_TYPE
+
             body = problem_bytes(400, UNPARSEABLE)
             head = [STATUS_LINE[400]]
             for name, value in self.server_state.default_headers:
                 head.extend([name, b": ", value, b"\r\n"])
-            head.append(b"content-type: application/problem+json\r\n"
-                        b"content-length: %d\r\nconnection: close\r\n\r\n" % len(body))
+            head.append(b"content-type: %s\r\ncontent-length: %d\r\nconnection: close\r\n\r\n"
+                        % (MEDIA_TYPE.encode(), len(body)))
             self.transport.write(b"".join(head) + body)
             self.transport.close()
 
@@ -133,16 +134,16 @@ UNPARSEABLE = ("the request is not valid HTTP/1.1 (a malformed request line, hea
 
 
 def problem_bytes(status: int, detail: str) -> bytes:
-    from service.problems import document
+    from service.problems import body
 
-    return orjson.dumps(document(status, detail))
+    return body(status, detail)
 
 
 def _problem_reject(reject: Any) -> Any:
     """The websockets library's `ServerProtocol.reject` (status, text) -> Response, with the
     response's body a problem document whose detail is the text (`INTERNAL_ERROR` for a
     500, as every 500 says), its other headers (Allow, Upgrade) kept."""
-    from service.problems import INTERNAL_ERROR
+    from service.problems import INTERNAL_ERROR, MEDIA_TYPE
 
     def as_problem(status: Any, text: str) -> Any:
         response = reject(status, text)
@@ -151,7 +152,7 @@ def _problem_reject(reject: Any) -> Any:
                                       detail or response.reason_phrase)
         for name in ("Content-Type", "Content-Length"):
             del response.headers[name]
-        response.headers["Content-Type"] = "application/problem+json"
+        response.headers["Content-Type"] = MEDIA_TYPE
         response.headers["Content-Length"] = str(len(response.body))
         return response
 

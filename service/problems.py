@@ -72,11 +72,18 @@ def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
     return doc
 
 
+def body(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
+         refused_rows: list[int] | None = None) -> bytes:
+    """The problem document as the bytes every problem answer sends (`response`, and the
+    answers written below the app: `service.main`'s parser and handshake refusals)."""
+    return orjson.dumps(document(status, detail, errors, refused_rows))
+
+
 def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
              headers: dict[str, str] | None = None, refused_rows: list[int] | None = None
              ) -> Response:
-    return Response(orjson.dumps(document(status, detail, errors, refused_rows)),
-                    status_code=status, media_type=MEDIA_TYPE, headers=headers)
+    return Response(body(status, detail, errors, refused_rows), status_code=status,
+                    media_type=MEDIA_TYPE, headers=headers)
 
 
 def http_problem(scope: Any, exc: HTTPException) -> Response:
