@@ -390,6 +390,19 @@ def test_describe_and_paired_comparison() -> None:
     from trainer.stats import reduction_ci
 
     assert reduction_ci(np.array([10.0, 20.0]), np.array([6.0, 12.0])) == [None, None]  # no spread
+
+
+def test_a_comparison_of_unpaired_values_is_refused() -> None:
+    """Seeds are paired one to one: one model's single value is not broadcast against the
+    other's ten (that would claim a paired interval of seeds never paired)."""
+    from trainer.stats import reduction_ci
+
+    ten, one = np.arange(10.0, 20.0), np.array([12.0])
+    for base, other in ((ten, one), (one, ten), (ten, ten[:9]), (ten.reshape(2, 5), ten)):
+        with pytest.raises(ValueError, match="one value per seed"):
+            paired_comparison(base, other)
+        with pytest.raises(ValueError, match="one value per seed"):
+            reduction_ci(base, other)
     assert reduction_ci(np.array([10.0, np.nan]), np.array([6.0, 12.0])) == [None, None]
 
 

@@ -114,6 +114,18 @@ def convergence_episode(rewards: np.ndarray, window: int, level: float | None) -
     return int(hit[0]) + window if hit.size else None
 
 
+def _paired(base: np.ndarray, other: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two models' values per seed as float64, refused (ValueError) unless they are one
+    value per seed each, for the same number of seeds: numpy would broadcast one seed's
+    value against the other model's ten and compare seeds that were never paired."""
+    base = np.asarray(base, dtype=np.float64)
+    other = np.asarray(other, dtype=np.float64)
+    if base.ndim != 1 or base.shape != other.shape:
+        raise ValueError(f"paired values need one value per seed for each model, the same "
+                         f"seeds: got shapes {base.shape} and {other.shape}")
+    return base, other
+
+
 def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
     """95% interval of the relative reduction (mean(base) - mean(other)) / mean(base) over
     paired seeds: the delta method with Student's t.
@@ -125,8 +137,7 @@ def reduction_ci(base: np.ndarray, other: np.ndarray) -> list[float | None]:
     about 95% (docs/DESIGN_NOTES.md). [None, None] for under 2 seeds, a zero base mean, a
     value that is not finite, or seeds whose z do not spread at all (`spreads`).
     """
-    base = np.asarray(base, dtype=np.float64)
-    other = np.asarray(other, dtype=np.float64)
+    base, other = _paired(base, other)
     n = base.size
     if n < 2 or not (np.isfinite(base).all() and np.isfinite(other).all()):
         return [None, None]
@@ -149,8 +160,7 @@ def paired_comparison(base: np.ndarray, other: np.ndarray) -> dict[str, Any]:
     its -19.9% / -34.9%, with its paired delta-method interval (`reduction_ci`). The
     difference base - other gets the paired t interval.
     """
-    base = np.asarray(base, dtype=np.float64)
-    other = np.asarray(other, dtype=np.float64)
+    base, other = _paired(base, other)
     base_mean = float(base.mean())
     reduction = (base_mean - float(other.mean())) / base_mean if base_mean else None
     return {"difference": describe(base - other), "reduction": reduction,
