@@ -508,6 +508,29 @@ def test_an_upper_bound_is_rounded_up() -> None:
            "per run" in table, table
 
 
+def test_a_main_run_row_of_another_length_says_its_episodes_and_window() -> None:
+    # Deployed runs of 20 episodes beside a main run of 500: the DQN row's violations are
+    # over 500 episodes and its return over its last 50, not the columns' 20 and last-20.
+    from trainer.report import deployed_table
+
+    def run(violations: float, ret: float, **own: int) -> dict[str, object]:
+        return {**own, "violation_episodes": {"per_seed": [violations] * 3,
+                                              **describe([violations] * 3)},
+                "final_return": describe([ret] * 3),
+                "convergence_episode": {"reached": 3, "of": 3}}
+
+    dep = {"checkpoint": "bundled default", "threshold": 0.925, "margin": 0.0,
+           "episodes": 20, "final_window": 20,
+           "runs": {"fixed": run(0.0, 20.0),
+                    "dqn (main run, unmasked)": run(150.0, 196.0, episodes=500,
+                                                    final_window=50)}}
+    table = deployed_table(dep)
+    assert "| last-20 return (worst seed) |" in table
+    assert "| fixed | 0.0 ± 0.0 | 0 in 60 episodes (3 seeds x 20)" in table, table
+    assert "| dqn (main run, unmasked), 500 episodes | 150.0" in table, table
+    assert "196.0 (min 196.0, last 50) |" in table, table
+
+
 def test_convergence_episode_definition() -> None:
     r = np.array([10.0] * 30 + [200.0] * 30)
     # The window ending at E = 49 still holds one 10 (mean 190.5); E = 50 is all 200.

@@ -606,8 +606,13 @@ def deployed_table(dep: dict[str, Any]) -> str:
     rows = []
     for name, r in dep["runs"].items():
         ve, fr, ce = r["violation_episodes"], r["final_return"], r["convergence_episode"]
-        rows.append([name, f"{_f(ve['mean'])} ± {_f(ve['sd'])}", _count_ci(ve, dep["episodes"]),
-                     f"{_f(ve['max'], 0)}", f"{_f(fr['mean'])} (min {_f(fr['min'])})",
+        # A row of another length (the main run's DQN beside `deployed_episodes`) says its
+        # episodes and its window: the columns' are the deployed runs'.
+        episodes, own = r.get("episodes", dep["episodes"]), r.get("final_window", window)
+        label = name if episodes == dep["episodes"] else f"{name}, {episodes} episodes"
+        last = "" if own == window else f", last {own}"
+        rows.append([label, f"{_f(ve['mean'])} ± {_f(ve['sd'])}", _count_ci(ve, episodes),
+                     f"{_f(ve['max'], 0)}", f"{_f(fr['mean'])} (min {_f(fr['min'])}{last})",
                      f"{ce['reached']} / {ce['of']}"])
     return markdown_table(
         ["controller", "violation episodes mean ± sd", "95% CI", "worst seed",

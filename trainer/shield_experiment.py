@@ -197,7 +197,10 @@ def deployed_shield(cfg: ExperimentConfig, train_cfg: TrainConfig, summary: dict
         }
     dqn = summary["variants"].get("dqn")
     if dqn is not None:
+        # The main run's own length and window: with `deployed_episodes` they differ from
+        # the deployed runs', and its row says so (`trainer.report.deployed_table`).
         out["runs"]["dqn (main run, unmasked)"] = {
+            "episodes": cfg.episodes, "final_window": min(cfg.final_window, cfg.episodes),
             "violation_episodes": dqn["violation_episodes"], "final_return": dqn["final_return"],
             "convergence_episode": {k: dqn["convergence_episode"][k]
                                     for k in ("per_seed", "reached", "of")},
