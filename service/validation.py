@@ -180,28 +180,24 @@ _BATCH = TypeAdapter(TransitionBatchIn)
 _TRANSITIONS = TypeAdapter(list[TransitionIn])
 
 
-def _strict_pass(adapter: TypeAdapter[Any], body: bytes) -> Any:
-    """Validate with pydantic (JSON mode); raise BadInput naming the field."""
-    try:
-        return adapter.validate_json(body)
-    except ValidationError as e:
-        raise from_pydantic(e) from None
+def _strict_pass(adapter: TypeAdapter[Any], body: bytes, rows_at: Loc | None = None) -> Any:
+    """Validate with pydantic (JSON mode); raise BadInput naming the field.
 
-
-def _strict_batch_pass(adapter: TypeAdapter[Any], body: bytes, rows_at: Loc) -> Any:
-    """`_strict_pass` of a transition batch whose rows are at `rows_at` in its value: a
+    `rows_at`: where a transition batch's rows are in its value (`()` for a bare list): a
     refusal whose every error is of a row (its `loc` goes on with the row's index) names
     every such row (`BadInput.refused_rows`), not only those of its first MAX_ERRORS."""
     try:
         return adapter.validate_json(body)
     except ValidationError as e:
+        if rows_at is None:
+            raise from_pydantic(e) from None
         items = e.errors(include_url=False, include_input=False)
         n = len(rows_at)
-        rows = {loc[n] for loc in (tuple(item["loc"]) for item in items)
+        locs = [tuple(item["loc"]) for item in items]
+        rows = {loc[n] for loc in locs
                 if loc[:n] == rows_at and len(loc) > n and type(loc[n]) is int}
-        whole = len(rows) > 0 and all(
-            (loc := tuple(item["loc"]))[:n] == rows_at and len(loc) > n
-            and type(loc[n]) is int for item in items)
+        whole = bool(rows) and all(loc[:n] == rows_at and len(loc) > n
+                                   and type(loc[n]) is int for loc in locs)
         raise BadInput(errors_from(items, ("body",)),
                        refused_rows=sorted(rows) if whole else None) from None
 
@@ -380,7 +376,7 @@ class Validator:
             items = _loads_or_none(body)
             columns = _plain_columns(items)
             if columns is None:
-                items = _strict_batch_pass(_TRANSITIONS, body, ())
+                items = _strict_pass(_TRANSITIONS, body, ())
             prefix: Loc = ("body",)
         elif head == b"{":
             obj = _loads_or_none(body)
@@ -389,7 +385,7 @@ class Validator:
                 columns = _plain_columns(obj.get("transitions"))
                 batch = obj if columns is not None else None
             if batch is None:
-                batch = _strict_batch_pass(_BATCH, body, ("transitions",))
+                batch = _strict_pass(_BATCH, body, ("transitions",))
             items = batch["transitions"]
             prefix = ("body", "transitions")
             inner = batch.get("batch_id")
