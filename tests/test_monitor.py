@@ -363,12 +363,14 @@ def test_guard_division_by_zero_is_quiet_and_false() -> None:
 
 @pytest.mark.parametrize("text", ["abs(theta) >= 0.35 and not omega < -1",
                                   "min(theta, omega) < max(-theta, 2) or -theta > 0",
-                                  "theta * 1e308 > omega - 1e308"])
+                                  "theta * 1e308 > omega - 1e308",
+                                  "theta * omega != 0 or theta / 1e300 != 0"])
 def test_guards_are_quiet_on_nan_inf_and_overflow_under_any_error_state(text: str) -> None:
     # Only arithmetic enters np.errstate (the others cannot warn): both must stay quiet
-    # even where a caller made numpy raise on every floating-point error.
+    # even where a caller made numpy raise on every floating-point error, underflow of
+    # tiny values (1e-200 squared, a subnormal divided) included.
     g = Guard(text, INPUTS)
-    values = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0])
+    values = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0, 1e-200, 5e-324])
     with np.errstate(all="raise"), warnings.catch_warnings():
         warnings.simplefilter("error")
         out = g.evaluate({"theta": values, "omega": values[::-1]})
@@ -410,6 +412,10 @@ def test_guards_are_quiet_on_nan_inf_and_overflow_under_any_error_state(text: st
         ("theta >= 1e400", r"number '1e400' is out of range"),  # reads as inf: never fires
         ("theta / 0 >= 1", r"division by zero in 'theta / 0'"),
         ("theta / 0.0 >= 1", r"division by zero"),
+        # Compared as float64 this is 2**53, so x = 2**53 would be >= it, which Python's
+        # exact int/float comparison denies: such an integer cannot mean what it says.
+        ("theta >= 9007199254740993", r"integer '9007199254740993' is not exactly a float64"),
+        ("theta < -0x20000000000001", r"integer '-?0x20000000000001' is not exactly"),
     ],
 )
 def test_guard_parser_refuses_with_clear_message(text: str, message: str) -> None:

@@ -60,12 +60,16 @@ _Kind = Literal["num", "bool"]
 _Fn = Callable[[Mapping[str, np.ndarray]], Any]
 
 
+# Python's min and max, elementwise: each argument in turn replaces the one kept only where
+# it is strictly less (more), so a tie keeps the first (min(0.0, -0.0) is 0.0, whose sign a
+# division then reads) and a NaN is kept or passed over by its place, as the builtins do.
+# np.minimum would keep the second of a tie and make any NaN the answer.
 def _min(*xs: np.ndarray) -> np.ndarray:
-    return functools.reduce(np.minimum, xs)
+    return functools.reduce(lambda kept, x: np.where(x < kept, x, kept), xs)
 
 
 def _max(*xs: np.ndarray) -> np.ndarray:
-    return functools.reduce(np.maximum, xs)
+    return functools.reduce(lambda kept, x: np.where(x > kept, x, kept), xs)
 
 
 # name -> (implementation, minimum arity, maximum arity or None for unbounded).
@@ -147,8 +151,9 @@ class _Compiler:
         self.text = text
         self.allowed = allowed
         self.arithmetic = False
-        """Whether the expression has a + - * /: the only operations that can overflow or
-        divide by zero (comparisons, abs, min, max, negation and logic never warn)."""
+        """Whether the expression has a + - * /: the only operations that can overflow,
+        underflow or divide by zero (comparisons, abs, min, max, negation and logic never
+        warn)."""
         self.names: set[str] = set()
         self.depth = 0
 
@@ -214,6 +219,13 @@ class _Compiler:
                 raise self._fail(f"number {self._token(node)!r} is out of range") from None
             if not np.isfinite(f):  # 1e400 reads as inf: a comparison that cannot mean it
                 raise self._fail(f"number {self._token(node)!r} is out of range")
+            if isinstance(value, int) and float(f) != value:
+                # Python compares an int with a float exactly: x >= 2**53 + 1 is False at
+                # x = 2**53, which the rounded constant would call True. A float literal
+                # rounds the same way in both, so only such integers mean something else.
+                raise self._fail(
+                    f"integer {self._token(node)!r} is not exactly a float64 (guards compare "
+                    f"as float64, where it reads as {float(f)!r}); write that value")
             return "num", lambda env: f
         raise self._fail(
             f"constant {self._token(node)!r} is not allowed (only numbers and True/False)"
@@ -402,8 +414,9 @@ class Guard:
         if not self._arithmetic:  # nothing that can warn: no error-state context to enter
             return np.asarray(self._fn(env), dtype=bool)
         # Division by zero gives inf/nan (nan compares False); that is a
-        # well-defined outcome for a guard, not worth a warning per step.
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # well-defined outcome for a guard, not worth a warning per step. Underflow
+        # (1e-200 squared) is 0 or a subnormal, as in Python: quiet whatever numpy was told.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
             return np.asarray(self._fn(env), dtype=bool)
 
 
