@@ -609,6 +609,67 @@ def test_product_json_round_trips_both_forms() -> None:
         monitor_from_json({"type": "product", "components": []})
 
 
+def _fully_connected(n: int, var: str, tag: str) -> Monitor:
+    """n locations, a guard from each to every other; the last one unsafe."""
+    locs = [f"{tag}{i}" for i in range(n)]
+    return Monitor(locs, locs[0], {name: 1 if i < n - 1 else -1 for i, name in enumerate(locs)},
+                   [MonitorTransition(a, b, f"{var} >= {j}") for a in locs
+                    for j, b in enumerate(locs) if a != b], [var])
+
+
+def test_a_product_too_large_to_expand_is_refused_before_its_guards_are_parsed(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Three 16-location components (720 transitions, a few kB of JSON) are 4096 product
+    # locations, within MAX_PRODUCT_LOCATIONS, but 4096 x 4095 transitions: expanded, hours
+    # of parsing and far more memory than a machine has, from a file an operator loads.
+    parts = [_fully_connected(16, f"x{k}", "ABC"[k]) for k in range(3)]
+    doc = {"type": "product", "components": [m.to_json() for m in parts]}
+    parsed = []
+    real = monitor_module.Guard
+
+    def counted(text: str, inputs: frozenset[str] | None = None) -> Guard:
+        parsed.append(text)
+        if len(parsed) > 1000:
+            raise AssertionError("the product is being expanded guard by guard")
+        return real(text, inputs)
+
+    monkeypatch.setattr(monitor_module, "Guard", counted)
+    with pytest.raises(ValueError, match=r"product would have 16,773,120 transitions with "
+                                         r"guards of about [\d,]+ characters in all; a "
+                                         r"product expands at most 50,000 transitions"):
+        product(*parts)
+    assert not parsed  # refused from the components' sizes alone
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match=r"would have 16,773,120 transitions") as info:
+        monitor_from_json(doc)
+    assert "make the components' transitions fewer" in str(info.value)
+    # Long guards count too: 2 x 8 locations is 4,032 transitions, but each product guard
+    # repeats its components' earlier guards, here some 400 characters each.
+    padded = []
+    for k in range(2):
+        m = _fully_connected(8, f"x{k}", "AB"[k])
+        pad = " and ".join([f"x{k} > -1"] * 40)
+        padded.append(Monitor(m.locations, m.initial,
+                              {n: m.output(m.index(n)) for n in m.locations},
+                              [MonitorTransition(t.source, t.target, f"{t.guard} and {pad}")
+                               for t in m.transitions], m.inputs))
+    with pytest.raises(ValueError, match=r"would have 4,032 transitions with guards of about "
+                                         r"[\d,]+ characters in all; .* 10,000,000 characters"):
+        product(*padded)
+    # Many transitions out of one location: each product guard says 'not' of the earlier
+    # ones, so 3000 of them would be some 70 million characters of conditions to build;
+    # refused naming the location, from the transition whose condition grows too long.
+    many = Monitor(["A", "B"], "A", {"A": 1, "B": -1},
+                   [MonitorTransition("A", "B", f"x0 >= {j}") for j in range(3000)], ["x0"])
+    with pytest.raises(ValueError, match=r"location 'A' has 3000 transitions, whose guards "
+                                         r"with 'not' of every earlier one .* more than "
+                                         r"20,000 characters from its transition 1\d\d\d\b"):
+        product(many, omega_monitor())
+    # The product docs/SYSTEMS.md measures (three fully connected 6-location monitors,
+    # 46,440 transitions) is within both bounds.
+    assert monitor_module.MAX_PRODUCT_TRANSITIONS >= 46_440
+
+
 def test_a_guard_parse_that_another_threads_parse_interleaved_is_asked_again(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # CPython 3.11 counts the AST constructor's depth per interpreter (gh-106905): a parse

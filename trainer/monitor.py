@@ -50,7 +50,9 @@ __all__ = [
     "GUARD_FUNCTIONS",
     "MAX_GUARD_DEPTH",
     "MAX_GUARD_LENGTH",
+    "MAX_PRODUCT_GUARD_TEXT",
     "MAX_PRODUCT_LOCATIONS",
+    "MAX_PRODUCT_TRANSITIONS",
     "Guard",
     "GuardError",
     "Monitor",
@@ -63,6 +65,17 @@ __all__ = [
 
 MAX_PRODUCT_LOCATIONS = 4096
 """Largest product :func:`product` will expand (locations grow multiplicatively)."""
+
+MAX_PRODUCT_TRANSITIONS = 50_000
+"""Most transitions :func:`product` will expand. Transitions grow faster than locations
+(three fully connected 16-location components: 4096 locations, 16.8 million transitions),
+and each is a guard to parse and, at every step, to evaluate; a fully connected product of
+three 6-location monitors has 46,440 (docs/SYSTEMS.md, the domain check's cost)."""
+
+MAX_PRODUCT_GUARD_TEXT = 10_000_000
+"""Most characters the guards of a product :func:`product` expands may have in all: each
+product guard repeats its components' earlier guards (the priority rule), so long ones
+multiply the parsing even where the transitions are few (46,440 take some 7.6 million)."""
 
 ACTION_INPUT = "action"
 """The monitor input that carries the action taken (its index); no state dimension may
@@ -456,13 +469,22 @@ def _component_moves(m: Monitor, loc: int) -> list[tuple[int, str | None]]:
     earlier one does), so that the product's transitions can be tried in any
     order. ``None`` means "always" (no transitions leave ``loc``).
     """
-    rules = [(t.guard, m.index(t.target)) for t in m.transitions if m.index(t.source) == loc]
+    rules = [(g.text, target) for g, target in m._outgoing[loc]]
     if not rules:
         return [(loc, None)]
     by_target: dict[int, list[str]] = {}
     for j, (guard, target) in enumerate(rules):
         earlier = [f"not ({g})" for g, _ in rules[:j]]
-        by_target.setdefault(target, []).append(" and ".join([*earlier, f"({guard})"]))
+        cond = " and ".join([*earlier, f"({guard})"])
+        if len(cond) > MAX_GUARD_LENGTH:
+            # Every product guard holding it would be refused as too long; said here, the
+            # conditions of many transitions out of one location are not built at all (they
+            # grow with the square of their number).
+            raise ValueError(
+                f"location {m.locations[loc]!r} has {len(rules)} transitions, whose guards "
+                f"with 'not' of every earlier one (the priority rule, spelt out in a product) "
+                f"are more than {MAX_GUARD_LENGTH:,} characters from its transition {j + 1}")
+        by_target.setdefault(target, []).append(cond)
     # Staying: no guard holds (merged with self-loops, which also stay).
     by_target.setdefault(loc, []).append(" and ".join(f"not ({g})" for g, _ in rules))
     # Each condition is returned ready to be joined with "and" (an "or" is
@@ -471,6 +493,32 @@ def _component_moves(m: Monitor, loc: int) -> list[tuple[int, str | None]]:
         (target, conds[0] if len(conds) == 1 else "(" + " or ".join(f"({c})" for c in conds) + ")")
         for target, conds in by_target.items()
     ]
+
+
+def _refuse_large_expansion(moves: Sequence[Sequence[list[tuple[int, str | None]]]],
+                            combos: Sequence[tuple[int, ...]]) -> None:
+    """ValueError where :func:`product` would expand more than `MAX_PRODUCT_TRANSITIONS`
+    transitions or `MAX_PRODUCT_GUARD_TEXT` characters of guards, said from the components'
+    moves (`_component_moves`) before any text is built: a few kB of components can ask
+    for hours of parsing and more memory than the machine has."""
+    count = chars = 0
+    for combo in combos:
+        options = [moves[k][i] for k, i in enumerate(combo)]
+        sizes = [len(o) for o in options]
+        choices = math.prod(sizes)
+        count += choices - 1  # every choice of moves is a transition, but "everyone stays"
+        # Each move's condition is in choices / size of them, joined by " and ": an upper
+        # bound (the stay left out is counted too), which is all a limit needs.
+        chars += sum(sum(len(c or "") for _, c in o) * (choices // n)
+                     for o, n in zip(options, sizes, strict=True))
+        chars += 5 * len(options) * choices
+    if count > MAX_PRODUCT_TRANSITIONS or chars > MAX_PRODUCT_GUARD_TEXT:
+        raise ValueError(
+            f"product would have {count:,} transitions with guards of about {chars:,} "
+            f"characters in all; a product expands at most {MAX_PRODUCT_TRANSITIONS:,} "
+            f"transitions and {MAX_PRODUCT_GUARD_TEXT:,} characters (each is a guard to "
+            "parse, and to evaluate at every step): make the components' transitions fewer "
+            "or their guards shorter")
 
 
 def product(*monitors: Monitor) -> Monitor:
@@ -510,6 +558,7 @@ def product(*monitors: Monitor) -> Monitor:
         for c in combos
     }
     moves = [[_component_moves(m, i) for i in range(len(m.locations))] for m in monitors]
+    _refuse_large_expansion(moves, combos)
     transitions: list[MonitorTransition] = []
     for combo in combos:
         options = [moves[k][i] for k, i in enumerate(combo)]
