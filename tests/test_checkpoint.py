@@ -310,6 +310,9 @@ def test_truncated_file_is_refused(saved: Path, keep: int) -> None:
     (json.dumps({"__metadata__": {"safety_estimator": 5}}).encode(), "is not a string"),
     (json.dumps({"__metadata__": {"safety_estimator": "[" * 100_000}}).encode(),
      "metadata nests too deeply"),
+    # json keeps the last of a repeated key, a reader of the first sees other metadata
+    (b'{"__metadata__": {"safety_estimator": "{}"}, "__metadata__": {}}',
+     "safetensors header has a key twice in one object"),
 ])
 def test_a_malformed_header_is_refused_by_name(tmp_path: Path, header: bytes,
                                                message: str) -> None:
@@ -318,6 +321,24 @@ def test_a_malformed_header_is_refused_by_name(tmp_path: Path, header: bytes,
     path = tmp_path / "odd.safetensors"
     path.write_bytes(struct.pack("<Q", len(header)) + header)
     refused(path, message)
+
+
+def test_a_key_twice_in_one_object_of_the_metadata_is_refused(saved: Path) -> None:
+    # json keeps the last of a repeated key: a second "guard" in the monitor's transition
+    # (a consistent forgery, its checksum that of the document as parsed) made the
+    # checkpoint's monitor the one a reader of the file's first key does not see. A system
+    # file is refused for it (docs/SYSTEMS.md); a checkpoint carries the same spec.
+    header, body = split(saved.read_bytes())
+    meta = header["__metadata__"][META_KEY]
+    guard = json.dumps(SPEC.monitor.transitions[0].guard)
+    assert guard in meta
+    meta = meta.replace(f'"guard": {guard}', f'"guard": {guard}, "guard": "abs(theta) >= 3.0"')
+    doc = json.loads(meta)
+    meta = meta.replace(doc["sha256"], _digest(doc, safetensors.numpy.load(saved.read_bytes())))
+    header["__metadata__"][META_KEY] = meta
+    saved.write_bytes(join(header, body))
+    text = refused(saved, str(saved), "metadata has a key twice in one object")
+    assert "guard" not in text  # the loader never quotes the file's content
 
 
 def test_flipped_tensor_byte_is_a_checksum_mismatch(saved: Path) -> None:

@@ -74,7 +74,7 @@ from safetensors.numpy import save as st_save
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE
 from trainer.nets import controller_q
-from trainer.system import Domain, SystemSpec
+from trainer.system import Domain, SystemSpec, unique_keys
 from trainer.transitions import NAMES, Transitions
 
 FORMAT = "safety-estimator-checkpoint"
@@ -482,7 +482,7 @@ def _read_header(data: bytes, where: str) -> dict[str, Any]:
             f"(its header size exceeds the {len(data)} bytes present)"
         )
     try:
-        header = json.loads(data[8 : 8 + n])
+        header = json.loads(data[8 : 8 + n], object_pairs_hook=unique_keys)
     except UnicodeDecodeError:
         raise CheckpointError(f"{where}: safetensors header is not UTF-8 JSON") from None
     except json.JSONDecodeError as e:
@@ -490,6 +490,9 @@ def _read_header(data: bytes, where: str) -> dict[str, Any]:
                               f"(at byte {e.pos})") from None
     except RecursionError:
         raise CheckpointError(f"{where}: safetensors header nests too deeply") from None
+    except ValueError:  # a repeated key (`unique_keys`); not named: it is the file's content
+        raise CheckpointError(f"{where}: safetensors header has a key twice in one object "
+                              "(which one counts would be a guess)") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{where}: safetensors header is not a JSON object")
     return header
@@ -512,11 +515,14 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
     if not isinstance(meta_text, str):  # safetensors metadata maps strings to strings
         raise CheckpointError(f"{where}: the '{META_KEY}' metadata is not a string")
     try:
-        doc = json.loads(meta_text)
+        doc = json.loads(meta_text, object_pairs_hook=unique_keys)
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{where}: metadata is not valid JSON (at {e.pos})") from None
     except RecursionError:
         raise CheckpointError(f"{where}: metadata nests too deeply") from None
+    except ValueError:  # a repeated key (`unique_keys`); not named: it is the file's content
+        raise CheckpointError(f"{where}: metadata has a key twice in one object (which one "
+                              "counts would be a guess)") from None
     if not isinstance(doc, dict):
         raise CheckpointError(f"{where}: metadata is not a JSON object")
     if doc.get("format") != FORMAT:

@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from trainer.system import SystemSpec
+from trainer.system import SystemSpec, unique_keys
 
 log = logging.getLogger(__name__)
 
@@ -321,17 +321,6 @@ def parse_system(doc: Any, source: str = "system file") -> System:
     return System(spec=spec, hooks=parsed.hooks, source=source)
 
 
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    """An object of a system file, refused where a key repeats: json keeps the last, so a
-    second "Failed": 1 in the outputs would silently make the failure safe."""
-    doc = dict(pairs)
-    if len(doc) != len(pairs):
-        seen: set[str] = set()
-        again = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
-        raise ValueError(f"the key {again!r} appears twice in one object")
-    return doc
-
-
 def bundled_path(name: str) -> Path:
     return Path(str(resources.files("trainer") / "systems" / f"{name}.json"))
 
@@ -347,7 +336,7 @@ def load_system(name_or_path: str | Path) -> System:
             raise ValueError(f"{text!r} is neither a bundled system ({', '.join(BUNDLED)}) "
                              "nor a system file")
     try:
-        doc = json.loads(path.read_bytes().decode("utf-8"), object_pairs_hook=_unique_keys)
+        doc = json.loads(path.read_bytes().decode("utf-8"), object_pairs_hook=unique_keys)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path.name}: cannot read the system file ({e})") from e
     except RecursionError:

@@ -38,6 +38,19 @@ from trainer.monitor import (
 )
 
 
+def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """`json.loads`'s `object_pairs_hook` for a document that carries a spec (a system file,
+    a checkpoint's metadata): an object is refused where a key repeats. json keeps the last,
+    so a second "Failed": 1 in the outputs would silently make the failure safe, unseen by
+    whoever reads the first."""
+    doc = dict(pairs)
+    if len(doc) != len(pairs):
+        seen: set[str] = set()
+        again = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+        raise ValueError(f"the key {again!r} appears twice in one object")
+    return doc
+
+
 class StateDim(BaseModel):
     """One named state dimension; the network sees value / scale."""
 
