@@ -609,6 +609,19 @@ def test_product_json_round_trips_both_forms() -> None:
         monitor_from_json({"type": "product", "components": []})
 
 
+def test_product_names_that_collide_are_refused_naming_both_pairs() -> None:
+    # Product locations are named "A|B": components whose names hold "|" can name two
+    # pairs alike, which was refused only as "duplicate location" of names nobody wrote.
+    a = Monitor(["a|b", "a"], "a", {"a|b": -1, "a": 1}, [MonitorTransition("a", "a|b", "x > 1")],
+                ["x"])
+    b = Monitor(["b|c", "c"], "c", {"b|c": -1, "c": 1}, [MonitorTransition("c", "b|c", "x > 2")],
+                ["x"])
+    with pytest.raises(ValueError, match=r"product location 'a\|b\|c' would name both "
+                                         r"\('a\|b', 'c'\) and \('a', 'b\|c'\)"):
+        product(a, b)
+    assert len(product(product(a, omega_monitor()), b).locations) == 8  # "|" alone is fine
+
+
 def _fully_connected(n: int, var: str, tag: str) -> Monitor:
     """n locations, a guard from each to every other; the last one unsafe."""
     locs = [f"{tag}{i}" for i in range(n)]

@@ -553,6 +553,15 @@ def product(*monitors: Monitor) -> Monitor:
         return "|".join(m.locations[i] for m, i in zip(monitors, combo, strict=True))
 
     locations = [name(c) for c in combos]
+    named: dict[str, Sequence[int]] = {}
+    for combo, loc in zip(combos, locations, strict=True):
+        other = named.setdefault(loc, combo)
+        if other is not combo:  # a "|" inside a component's names makes the join ambiguous
+            pairs = [tuple(m.locations[i] for m, i in zip(monitors, c, strict=True))
+                     for c in (other, combo)]
+            raise ValueError(f"product location {loc!r} would name both {pairs[0]} and "
+                             f"{pairs[1]}: rename the components' locations so that their "
+                             "names joined by '|' tell them apart")
     outputs = {
         name(c): 1 if all(m.output(i) == 1 for m, i in zip(monitors, c, strict=True)) else -1
         for c in combos
