@@ -481,21 +481,26 @@ def _read_header(data: bytes, where: str) -> dict[str, Any]:
             f"{where}: file is truncated or not a safetensors file "
             f"(its header size exceeds the {len(data)} bytes present)"
         )
+    return _json_object(data[8 : 8 + n], f"{where}: safetensors header")
+
+
+def _json_object(text: bytes | str, what: str) -> dict[str, Any]:
+    """A JSON object of the file (`what` names it in a refusal: where and which part), with
+    no key twice in any of its objects; CheckpointError saying what is wrong otherwise."""
     try:
-        header = json.loads(data[8 : 8 + n], object_pairs_hook=unique_keys)
+        doc = json.loads(text, object_pairs_hook=unique_keys)
     except UnicodeDecodeError:
-        raise CheckpointError(f"{where}: safetensors header is not UTF-8 JSON") from None
+        raise CheckpointError(f"{what} is not UTF-8 JSON") from None
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{where}: safetensors header is not valid JSON "
-                              f"(at byte {e.pos})") from None
+        raise CheckpointError(f"{what} is not valid JSON (at {e.pos})") from None
     except RecursionError:
-        raise CheckpointError(f"{where}: safetensors header nests too deeply") from None
+        raise CheckpointError(f"{what} nests too deeply") from None
     except ValueError:  # a repeated key (`unique_keys`); not named: it is the file's content
-        raise CheckpointError(f"{where}: safetensors header has a key twice in one object "
-                              "(which one counts would be a guess)") from None
-    if not isinstance(header, dict):
-        raise CheckpointError(f"{where}: safetensors header is not a JSON object")
-    return header
+        raise CheckpointError(f"{what} has a key twice in one object (which one counts "
+                              "would be a guess)") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{what} is not a JSON object")
+    return doc
 
 
 def checkpoint_from_bytes(data: bytes, path: Path | None, where: str) -> Checkpoint:
@@ -514,17 +519,7 @@ def _parse(data: bytes, path: Path | None, where: str | None = None) -> Checkpoi
         )
     if not isinstance(meta_text, str):  # safetensors metadata maps strings to strings
         raise CheckpointError(f"{where}: the '{META_KEY}' metadata is not a string")
-    try:
-        doc = json.loads(meta_text, object_pairs_hook=unique_keys)
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{where}: metadata is not valid JSON (at {e.pos})") from None
-    except RecursionError:
-        raise CheckpointError(f"{where}: metadata nests too deeply") from None
-    except ValueError:  # a repeated key (`unique_keys`); not named: it is the file's content
-        raise CheckpointError(f"{where}: metadata has a key twice in one object (which one "
-                              "counts would be a guess)") from None
-    if not isinstance(doc, dict):
-        raise CheckpointError(f"{where}: metadata is not a JSON object")
+    doc = _json_object(meta_text, f"{where}: metadata")
     if doc.get("format") != FORMAT:
         # Quoted (shortened): the file already declared itself a safety-estimator document.
         raise CheckpointError(f"{where}: format is {str(doc.get('format'))[:40]!r}, "
