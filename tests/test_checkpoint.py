@@ -313,6 +313,12 @@ def test_truncated_file_is_refused(saved: Path, keep: int) -> None:
     # json keeps the last of a repeated key, a reader of the first sees other metadata
     (b'{"__metadata__": {"safety_estimator": "{}"}, "__metadata__": {}}',
      "safetensors header has a key twice in one object"),
+    # Python's int() reads at most 4300 digits by default (a ValueError like a repeated
+    # key's): such a number is what is wrong, not a key said twice
+    (b'{"x": ' + b"1" * 5000 + b"}",
+     "safetensors header has a number with more digits than Python reads"),
+    (json.dumps({"__metadata__": {"safety_estimator": '{"a": ' + "1" * 5000 + "}"}}).encode(),
+     "metadata has a number with more digits than Python reads"),
 ])
 def test_a_malformed_header_is_refused_by_name(tmp_path: Path, header: bytes,
                                                message: str) -> None:

@@ -58,6 +58,7 @@ import json
 import os
 import re
 import struct
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -74,7 +75,7 @@ from safetensors.numpy import save as st_save
 from trainer.estimator import Estimator
 from trainer.limits import BLOCK_EVERY_ACTION, MAX_MARGIN, THRESHOLD_RANGE
 from trainer.nets import controller_q
-from trainer.system import Domain, SystemSpec, unique_keys
+from trainer.system import Domain, RepeatedKeyError, SystemSpec, unique_keys
 from trainer.transitions import NAMES, Transitions
 
 FORMAT = "safety-estimator-checkpoint"
@@ -495,9 +496,12 @@ def _json_object(text: bytes | str, what: str) -> dict[str, Any]:
         raise CheckpointError(f"{what} is not valid JSON (at {e.pos})") from None
     except RecursionError:
         raise CheckpointError(f"{what} nests too deeply") from None
-    except ValueError:  # a repeated key (`unique_keys`); not named: it is the file's content
+    except RepeatedKeyError:  # not named: the loader never quotes the file's content
         raise CheckpointError(f"{what} has a key twice in one object (which one counts "
                               "would be a guess)") from None
+    except ValueError:  # json's other ValueError: int() past sys.get_int_max_str_digits()
+        raise CheckpointError(f"{what} has a number with more digits than Python reads "
+                              f"(at most {sys.get_int_max_str_digits()})") from None
     if not isinstance(doc, dict):
         raise CheckpointError(f"{what} is not a JSON object")
     return doc

@@ -38,6 +38,11 @@ from trainer.monitor import (
 )
 
 
+class RepeatedKeyError(ValueError):
+    """A key twice in one JSON object (`unique_keys`): its own class, since json.loads
+    raises a plain ValueError for other things too (a number over Python's digit limit)."""
+
+
 def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     """`json.loads`'s `object_pairs_hook` for a document that carries a spec (a system file,
     a checkpoint's metadata): an object is refused where a key repeats. json keeps the last,
@@ -47,7 +52,7 @@ def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     if len(doc) != len(pairs):
         seen: set[str] = set()
         again = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
-        raise ValueError(f"the key {again!r} appears twice in one object")
+        raise RepeatedKeyError(f"the key {again!r} appears twice in one object")
     return doc
 
 
