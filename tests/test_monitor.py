@@ -676,7 +676,8 @@ def test_a_product_too_large_to_expand_is_refused_before_its_guards_are_parsed(
                    [MonitorTransition("A", "B", f"x0 >= {j}") for j in range(3000)], ["x0"])
     with pytest.raises(ValueError, match=r"location 'A' has 3000 transitions, whose guards "
                                          r"with 'not' of every earlier one .* more than "
-                                         r"20,000 characters from its transition 1\d\d\d\b"):
+                                         r"20,000 characters from its transition 1\d\d\d\b"
+                                         r".*: give 'A' fewer transitions or shorter guards"):
         product(many, omega_monitor())
     # The product docs/SYSTEMS.md measures (three fully connected 6-location monitors,
     # 46,440 transitions) is within both bounds.

@@ -483,7 +483,9 @@ def _component_moves(m: Monitor, loc: int) -> list[tuple[int, str | None]]:
             raise ValueError(
                 f"location {m.locations[loc]!r} has {len(rules)} transitions, whose guards "
                 f"with 'not' of every earlier one (the priority rule, spelt out in a product) "
-                f"are more than {MAX_GUARD_LENGTH:,} characters from its transition {j + 1}")
+                f"are more than {MAX_GUARD_LENGTH:,} characters from its transition {j + 1} "
+                f"(a product's guards are at most that long): give {m.locations[loc]!r} "
+                "fewer transitions or shorter guards")
         by_target.setdefault(target, []).append(cond)
     # Staying: no guard holds (merged with self-loops, which also stay).
     by_target.setdefault(loc, []).append(" and ".join(f"not ({g})" for g, _ in rules))
