@@ -309,18 +309,20 @@ def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | N
     if getattr(e, "status", None) != 422 or not errors:
         return None
     at, first = (["body", "line"], 1) if ndjson else (["body", "transitions"], 0)
-    rows = set()
+    named = set()
     for error in errors:
         loc = error.get("loc")
         if not isinstance(loc, list) or len(loc) < 3 or loc[:2] != at:
             return None
-        rows.add(loc[2])
-    rows.update(getattr(e, "problem_rows", None) or ())
-    if not all(type(row) is int and first <= row < n + first for row in rows):
-        rows = {error["loc"][2] for error in errors}
-        if not all(type(row) is int and first <= row < n + first for row in rows):
-            return None
-    return tuple(sorted(row - first for row in rows))
+        named.add(loc[2])
+
+    def in_batch(rows: set[Any]) -> bool:
+        return all(type(row) is int and first <= row < n + first for row in rows)
+
+    for rows in (named | set(getattr(e, "problem_rows", None) or ()), named):
+        if in_batch(rows):
+            return tuple(sorted(row - first for row in rows))
+    return None
 
 
 def _write_refused(e: ServiceError) -> ServiceError:
