@@ -6,6 +6,9 @@ from service.threads import set_env_defaults
 stop_on_sigterm()  # before the imports below (seconds): a container's PID 1 drops SIGTERM
 set_env_defaults()  # before numpy and torch are imported by what follows
 
-from service.main import serve  # noqa: E402
+from trainer.stopping import stop_said  # noqa: E402  (after the defaults: it loads numpy)
 
-serve()
+with stop_said():  # a Ctrl-C before uvicorn takes it (the imports, the checkpoint's load)
+    from service.main import serve
+
+    serve()

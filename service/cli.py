@@ -6,19 +6,16 @@ service/; every other command line goes to `trainer.cli.main` unchanged.
 
 from __future__ import annotations
 
-import signal
 import sys
 
 from service.sigterm import stop_on_sigterm
 
 stop_on_sigterm()  # before the imports below (seconds): a container's PID 1 drops SIGTERM
 
-try:
+from trainer.stopping import stop_said  # noqa: E402  (light: after the SIGTERM handler)
+
+with stop_said():  # a Ctrl-C in the imports is said as the commands say one once they run
     from trainer.cli import main as trainer_main
-except KeyboardInterrupt:  # Ctrl-C in the imports (torch's: a second or two) is said as
-    # the commands say it once they run (`trainer.cli._interruptible`), not as a traceback
-    print("\ninterrupted (Ctrl-C)", file=sys.stderr)
-    raise SystemExit(128 + signal.SIGINT) from None
 
 
 def cmd_serve(argv: list[str]) -> int:

@@ -118,13 +118,19 @@ def _sigterm_caught(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_ctrl_c_while_the_console_script_imports_is_one_line_and_130(tmp_path: Path) -> None:
+@pytest.mark.parametrize("entry", ["console script", "python -m service"])
+def test_ctrl_c_while_an_entry_point_imports_is_one_line_and_130(entry: str,
+                                                                 tmp_path: Path) -> None:
     # Before, Ctrl-C in the first second or two of any command (torch being imported) was
-    # a KeyboardInterrupt traceback through the imports; after them it was one line.
+    # a KeyboardInterrupt traceback through the imports; after them it was one line. The
+    # console script was mended first; `python -m service` (docs/SERVICE.md's "same entry
+    # point") still printed the traceback.
     env = {**os.environ,
            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-c", "import sys; from service.cli import main; "
-                             "sys.exit(main())", "init", "--out", str(tmp_path / "x")],
+    argv = (["-c", "import sys; from service.cli import main; sys.exit(main())", "init",
+             "--out", str(tmp_path / "x")] if entry == "console script"
+            else ["-m", "service", "--port", str(free_port())])
+    proc = subprocess.Popen([sys.executable, *argv], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 30

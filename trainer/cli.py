@@ -60,12 +60,11 @@ from trainer.report import figure_name_problem, plots_problem
 from trainer.rollout_system import starts_anywhere
 from trainer.stats import bound_text, fixed, zero_events_bound
 from trainer.stopping import (
-    INTERRUPTED,
-    TERMINATED,
     Stopping,
     Terminated,
     calibrate_command,
     exit_status,
+    say_stopped,
 )
 from trainer.system import SystemSpec
 
@@ -845,11 +844,9 @@ def _interruptible(run: Callable[[], int], sigterm: bool = True) -> int:
     try:
         return run()
     except Terminated:
-        print("\nterminated (SIGTERM)", file=sys.stderr)
-        return TERMINATED
+        return say_stopped(signal.SIGTERM)
     except KeyboardInterrupt:
-        print("\ninterrupted (Ctrl-C)", file=sys.stderr)
-        return INTERRUPTED
+        return say_stopped(signal.SIGINT)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -9,11 +9,12 @@ keeps is saved uncalibrated (`trainer.loop.TrainResult.save_uncalibrated`), and
 
 from __future__ import annotations
 
+import contextlib
 import shlex
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,26 @@ def exit_status(signum: int) -> int:
 def signal_name(signum: int) -> str:
     """How a user knows the signal: Ctrl-C for SIGINT."""
     return "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+
+
+def say_stopped(signum: int) -> int:
+    """Say on stderr, in one line and not as a traceback through whatever the command was
+    doing, that `signum` stopped it; its exit status (`exit_status`)."""
+    how = "terminated" if signum == signal.SIGTERM else "interrupted"
+    print(f"\n{how} ({signal_name(signum)})", file=sys.stderr)
+    return exit_status(signum)
+
+
+@contextlib.contextmanager
+def stop_said() -> Iterator[None]:
+    """An entry point's start, before its command says its own stops: a Ctrl-C there (the
+    imports of torch and the app take a second or two) ends the process as a stopped
+    command does (`say_stopped`), not with a traceback through the imports."""
+    try:
+        yield
+    except KeyboardInterrupt as e:
+        raise SystemExit(say_stopped(signal.SIGTERM if isinstance(e, Terminated)
+                                     else signal.SIGINT)) from None
 
 
 TRAINING_NOTICE = "the training stops after this step and is saved as it is"
