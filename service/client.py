@@ -47,6 +47,7 @@ import orjson
 from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
+from trainer.outbox import WRITE_REFUSED
 from trainer.transitions import STATE_KEYS
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
@@ -90,17 +91,22 @@ class ServiceError(Exception):
     answered with an error status, or with an answer that is not its answer (`status` is
     the answer's, `detail` its explanation, `errors` the problem's list of errors where it
     has one: a 422's, each with `loc`, `msg` and `type`; `problem_rows` its
-    `refused_rows`, every row of a batch it refused, where it has them), or no answer came
-    (the subclasses, with `status` None and the cause chained)."""
+    `refused_rows`, every row of a batch it refused, where it has them; `bearer_error` the
+    RFC 6750 code of a token refused, where it says one: "invalid_token" for a 401 of a
+    token the service does not know, "insufficient_scope" for a 403 of a token that may
+    not do what was asked, the read token on a write), or no answer came (the subclasses,
+    with `status` None and the cause chained)."""
 
     def __init__(self, status: int | None, detail: Any,
                  errors: list[dict[str, Any]] | None = None,
-                 problem_rows: list[int] | None = None) -> None:
+                 problem_rows: list[int] | None = None,
+                 bearer_error: str | None = None) -> None:
         super().__init__(f"HTTP {status}: {detail}" if status is not None else str(detail))
         self.status = status
         self.detail = detail
         self.errors = errors
         self.problem_rows = problem_rows
+        self.bearer_error = bearer_error
 
 
 class ServiceUnreachable(ServiceError, ConnectionError):
@@ -267,12 +273,6 @@ def _batch(transitions: Iterable[Mapping[str, Any]], batch_id: str | None
     return batch_id or uuid.uuid4().hex, _checked_transitions(transitions)
 
 
-WRITE_REFUSED = frozenset({401, 403})
-"""Statuses of a write this client may not make: no write token, a wrong one, or a service
-started without one (which takes no writes). Sending the batch again cannot help until the
-token is put right."""
-
-
 @contextlib.contextmanager
 def _posting(batch_id: str, items: list[Any], ndjson: bool = False) -> Iterator[None]:
     """The post of a batch (every client's, one rule): whatever it raises names the batch,
@@ -327,11 +327,20 @@ def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | N
 
 def _write_refused(e: ServiceError) -> ServiceError:
     """A 401 or 403 of a transitions post, as what it is: the service's own words speak of
-    a bearer token or a write route, which a controller's log does not tie to its setting."""
-    refused = ServiceError(e.status, f"{e.detail} (the write token: this client's is "
-                                     f"missing or not the service's {ENV_PREFIX}WRITE_TOKEN, "
-                                     "or the service has none and takes no transitions; "
-                                     "pass it as token=)", e.errors)
+    a bearer token or a write route, which a controller's log does not tie to its setting.
+    What to do follows from the status and the RFC 6750 code (`e.bearer_error`)."""
+    if e.bearer_error == "insufficient_scope":
+        why = (f"this client's token lacks write permission: it may read but not write "
+               f"(a read token); transitions need the service's {ENV_PREFIX}WRITE_TOKEN, "
+               "pass it as token=")
+    elif e.status == 401:
+        why = (f"the write token: this client's is missing or not the service's "
+               f"{ENV_PREFIX}WRITE_TOKEN; pass it as token=")
+    else:  # a 403 without the code: writes off, or a proxy's refusal
+        why = (f"the write token: the service refuses writes (one started without "
+               f"{ENV_PREFIX}WRITE_TOKEN takes no transitions), or a proxy before it did")
+    refused = ServiceError(e.status, f"{e.detail} ({why})", e.errors,
+                           bearer_error=e.bearer_error)
     refused.tried_before = getattr(e, "tried_before", False)  # type: ignore[attr-defined]
     return refused
 
@@ -526,8 +535,15 @@ def _decoded(status: int, data: bytes) -> Any:
         raise ServiceError(status, "the answer is empty")
     if not 200 <= status < 300:
         raise ServiceError(status, doc.get("detail", doc) if isinstance(doc, dict) else doc,
-                           _errors(doc), _problem_rows(doc))
+                           _errors(doc), _problem_rows(doc), _bearer_error(doc))
     return doc
+
+
+def _bearer_error(doc: Any) -> str | None:
+    """A problem document's `bearer_error` (RFC 6750's code of a token refused), or None
+    where it has none that is a string."""
+    code = doc.get("bearer_error") if isinstance(doc, dict) else None
+    return code if isinstance(code, str) else None
 
 
 def _problem_rows(doc: Any) -> list[int] | None:
@@ -873,7 +889,7 @@ def _stream_refused(url: str, status: int, body: bytes | None) -> ServiceError:
             _decoded(status, bytes(body))
         except ServiceError as said:
             return ServiceError(status, f"the stream at {url} was refused: {said.detail}",
-                                said.errors)
+                                said.errors, bearer_error=said.bearer_error)
     guess = " (a read token may be needed: pass token=)" if status in (401, 403) else ""
     return ServiceError(status, f"the stream at {url} was refused{guess}")
 
@@ -1043,7 +1059,7 @@ class StreamClient:
             raise ServiceUnreachable(f"the stream at {self.url} is closed: {e}") from e
         if reply.get("type") == "error":
             raise ServiceError(int(reply["status"]), reply.get("detail", reply), _errors(reply),
-                               _problem_rows(reply))
+                               _problem_rows(reply), _bearer_error(reply))
         return reply
 
     @staticmethod

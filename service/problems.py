@@ -8,7 +8,9 @@
 it); a 422 adds `errors`, FastAPI's list with the field path in `loc` (at most
 20), and a batch's 422 for some of its rows `refused_rows`, every one of them. The
 WebSocket's error replies carry the same members (`status`, `title`,
-`detail`, `errors`, `refused_rows`) beside `type: "error"` and the message id.
+`detail`, `errors`, `refused_rows`, `bearer_error`) beside `type: "error"` and the message
+id. An auth refusal's `bearer_error` is its RFC 6750 error code (`service.security.Refused`),
+also in its `WWW-Authenticate` header: a stream message's reply has no header to carry it.
 """
 
 from __future__ import annotations
@@ -52,7 +54,8 @@ def summary(errors: list[dict[str, Any]]) -> str:
 
 
 def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
-             refused_rows: list[int] | None = None) -> dict[str, Any]:
+             refused_rows: list[int] | None = None, bearer_error: str | None = None
+             ) -> dict[str, Any]:
     """The problem members for a status; `detail` that is a list becomes `errors`.
 
     `refused_rows`, an extension member (RFC 9457 3.2: a reader that does not know it
@@ -69,21 +72,29 @@ def document(status: int, detail: Any, errors: list[dict[str, Any]] | None = Non
         doc["errors"] = errors
     if refused_rows is not None:
         doc["refused_rows"] = refused_rows
+    if bearer_error is not None:
+        doc["bearer_error"] = bearer_error
     return doc
 
 
+def bearer_error(exc: Exception) -> str | None:
+    """The RFC 6750 error code of an auth refusal (`service.security.Refused`), else None."""
+    code = getattr(exc, "bearer_error", None)
+    return code if isinstance(code, str) else None
+
+
 def body(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
-         refused_rows: list[int] | None = None) -> bytes:
+         refused_rows: list[int] | None = None, bearer_error: str | None = None) -> bytes:
     """The problem document as the bytes every problem answer sends (`response`, and the
     answers written below the app: `service.main`'s parser and handshake refusals)."""
-    return orjson.dumps(document(status, detail, errors, refused_rows))
+    return orjson.dumps(document(status, detail, errors, refused_rows, bearer_error))
 
 
 def response(status: int, detail: Any, errors: list[dict[str, Any]] | None = None,
-             headers: dict[str, str] | None = None, refused_rows: list[int] | None = None
-             ) -> Response:
-    return Response(body(status, detail, errors, refused_rows), status_code=status,
-                    media_type=MEDIA_TYPE, headers=headers)
+             headers: dict[str, str] | None = None, refused_rows: list[int] | None = None,
+             bearer_error: str | None = None) -> Response:
+    return Response(body(status, detail, errors, refused_rows, bearer_error),
+                    status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
 def http_problem(scope: Any, exc: HTTPException) -> Response:
@@ -107,4 +118,5 @@ def http_problem(scope: Any, exc: HTTPException) -> Response:
         bare = str(scope.get("path", "")).rstrip("/")
         if not takes and bare and allow_header({**scope, "path": bare}):
             detail += f": {quoted(bare, 200)} is one, without the trailing slash"
-    return response(exc.status_code, detail, headers=headers or None)
+    return response(exc.status_code, detail, headers=headers or None,
+                    bearer_error=bearer_error(exc))

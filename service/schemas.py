@@ -418,6 +418,12 @@ class Problem(BaseModel):
     status: int
     detail: str = Field(description="what is wrong, for a person")
     errors: list[ErrorItem] | None = Field(None, description="a 422's fields, each with its path")
+    bearer_error: Literal["invalid_request", "invalid_token", "insufficient_scope"] | None = Field(
+        None, description="of a refused bearer token (RFC 6750 3.1, also in the answer's "
+                          "WWW-Authenticate): invalid_token (401: not a token of this "
+                          "service), insufficient_scope (403: the read token on a write), "
+                          "invalid_request (400: two Authorization headers); absent where "
+                          "no token was sent (401) and where writes are off (403)")
 
 
 class ValidationProblem(Problem):

@@ -4,6 +4,14 @@ Tokens are compared in constant time (`hmac.compare_digest` over SHA-256
 digests, so not even the length leaks). With no write token configured the
 write routes are refused outright, with a message that says how to enable
 them: an open write API would let anyone poison the online model.
+
+Refusals follow RFC 6750 3.1, so that a controller in any language acts on the status:
+401 where the token is missing (the bare challenge `Bearer`) or is no token of the service
+(`error="invalid_token"`), 403 where it is valid but may not do what was asked (the read
+token on a write: `error="insufficient_scope"`), 400 where the request carries two
+`Authorization` headers (`error="invalid_request"`). The code also travels in the problem
+document (`bearer_error`), which a WebSocket message's error reply carries where no header
+can be sent.
 """
 
 from __future__ import annotations
@@ -33,6 +41,24 @@ WRITE_DISABLED = (
 )
 
 
+BearerError = Literal["invalid_request", "invalid_token", "insufficient_scope"]
+"""RFC 6750 3.1's error codes, as the service uses them."""
+
+
+class Refused(HTTPException):
+    """An auth refusal: its status, its detail, and its RFC 6750 error code (None for a
+    request with no token, which gets the bare challenge, and for writes switched off,
+    which no token mends), from which its `WWW-Authenticate` header follows."""
+
+    def __init__(self, status: int, detail: str, bearer_error: BearerError | None = None
+                 ) -> None:
+        challenge = "Bearer" if bearer_error is None else f'Bearer error="{bearer_error}"'
+        # Writes switched off (403 without a code) challenge nothing: no token would do.
+        headers = {"WWW-Authenticate": challenge} if status == 401 or bearer_error else None
+        super().__init__(status, detail, headers=headers)
+        self.bearer_error = bearer_error
+
+
 def _digest(token: str) -> bytes:
     return hashlib.sha256(token.encode()).digest()
 
@@ -48,7 +74,7 @@ def bearer_token(authorization: str | None) -> str | None:
 
 
 class Auth:
-    """Decides per request; `problem_*` return (status, message) or None when allowed."""
+    """Decides per request; `problem_*` return the `Refused` to raise, or None when allowed."""
 
     def __init__(self, settings: Settings) -> None:
         self._write = _digest(settings.write_token.get_secret_value()) if settings.write_token \
@@ -70,44 +96,62 @@ class Auth:
             return False
         return hmac.compare_digest(_digest(token), expected)
 
-    def problem_write(self, authorization: str | None) -> tuple[int, str] | None:
+    def _known(self, token: str) -> tuple[bool, bool]:
+        """Whether `token` is the read token, and whether it is the write token. Both
+        comparisons always run: which token matched must not show in the timing."""
+        return self._matches(token, self._read), self._matches(token, self._write)
+
+    def problem_write(self, authorization: str | None) -> Refused | None:
         if self._write is None:
-            return 403, WRITE_DISABLED
+            return Refused(403, WRITE_DISABLED)
         token = bearer_token(authorization)
         if token is None:
-            return 401, "missing bearer token: send 'Authorization: Bearer <write token>'"
-        if not self._matches(token, self._write):
-            return 401, "invalid bearer token for a write route"
-        return None
+            return Refused(401, "missing bearer token: send 'Authorization: Bearer <write "
+                                "token>'")
+        is_read, is_write = self._known(token)
+        if is_write:
+            return None
+        if is_read:  # a valid token of another scope: sending it again cannot help
+            return Refused(403, f"insufficient scope: the bearer token is the read token, "
+                                f"which may read but not write; writes need the write token "
+                                f"({ENV_PREFIX}WRITE_TOKEN)", "insufficient_scope")
+        return Refused(401, "invalid bearer token for a write route", "invalid_token")
 
-    def problem_read(self, authorization: str | None) -> tuple[int, str] | None:
+    def problem_read(self, authorization: str | None) -> Refused | None:
         if self._read is None:
             return None
         token = bearer_token(authorization)
         if token is None:
-            return 401, "missing bearer token: reads need 'Authorization: Bearer <read token>'"
-        # Both comparisons always run: which token matched must not show in the timing.
-        ok_read = self._matches(token, self._read)
-        ok_write = self._matches(token, self._write)
-        if not (ok_read or ok_write):
-            return 401, "invalid bearer token"
+            return Refused(401, "missing bearer token: reads need 'Authorization: Bearer "
+                                "<read token>'")
+        if not any(self._known(token)):
+            return Refused(401, "invalid bearer token", "invalid_token")
         return None
 
 
-def authorize(auth: Auth, kind: Literal["read", "write"], headers: Headers) -> None:
-    """The HTTP check of every route: HTTPException (401 asks for Bearer) unless allowed;
-    400 for a request with two Authorization headers, even where reads are open."""
-    authorization = single_header(headers, "authorization")
+Access = Literal["read", "write"]
+
+
+def authorization(headers: Headers) -> str | None:
+    """The request's Authorization header; `Refused` (400, invalid_request) where it comes
+    twice, even where reads are open (`single_header`: which one counts is open)."""
+    try:
+        return single_header(headers, "authorization")
+    except HTTPException as e:
+        raise Refused(e.status_code, str(e.detail), "invalid_request") from None
+
+
+def authorize(auth: Auth, kind: Access, headers: Headers) -> None:
+    """The check of every route and of the stream's handshake: `Refused` unless allowed."""
+    value = authorization(headers)
     if kind == "read":
         if auth.reads_open:
             return
-        problem = auth.problem_read(authorization)
+        problem = auth.problem_read(value)
     else:
-        problem = auth.problem_write(authorization)
+        problem = auth.problem_write(value)
     if problem is not None:
-        status, message = problem
-        headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-        raise HTTPException(status, message, headers=headers)
+        raise problem
 
 
 async def require_write(request: Request, _: Bearer = None) -> None:

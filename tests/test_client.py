@@ -13,6 +13,7 @@ import contextlib
 import http.client
 import http.server
 import json
+import logging
 import math
 import socket
 import threading
@@ -886,6 +887,45 @@ def test_a_batch_refused_for_its_write_token_says_so_and_hands_its_rows_back(
                    e.batch_id)  # type: ignore[attr-defined]
     assert ack.count == 4 and not ack.duplicate, ack  # type: ignore[attr-defined]
     assert _logged(service.url) == before + 4
+
+
+@pytest.fixture(scope="module")
+def read_guarded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """The service with a read token ("reader") beside its write token ("tok")."""
+    root = tmp_path_factory.mktemp("client-read")
+    ck = make_checkpoint(root / "ck.safetensors").path
+    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_READ_TOKEN": "reader"}
+    with ServerProcess(ck, root / "data", env=env, preloaded=True) as server:
+        yield server
+
+
+@pytest.mark.parametrize("how", ["json", "ndjson", "async", "stream"])
+def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
+        read_guarded: ServerProcess, how: str, caplog: pytest.LogCaptureFixture) -> None:
+    # The service answers 403 insufficient_scope (RFC 6750): the token is valid, it may
+    # read, it may not write. Before, a 401 "invalid bearer token", which the client said
+    # as "missing or not the service's token": a controller's operator went looking for a
+    # typo in a token that was right, only of the wrong kind.
+    from service.testing import pendulum_wire
+
+    rows = pendulum_wire(3, seed=12)
+    e = _post_by(how, read_guarded.url, "reader", rows)
+    assert isinstance(e, ServiceError) and e.status == 403, e
+    assert e.bearer_error == "insufficient_scope", e
+    assert "lacks write permission" in str(e) and "SAFETY_ESTIMATOR_WRITE_TOKEN" in str(e), e
+    assert "not stored" in " ".join(e.__notes__) and e.transitions == rows  # type: ignore[attr-defined]
+    with SafetyClient(read_guarded.url, token="reader") as reader:
+        assert reader.learner()["transitions_logged"] == 0  # it reads; nothing was stored
+        if how == "json":  # a shield's outbox says it so too, not "failed, posted again"
+            from trainer.outbox import Outbox
+
+            outbox = Outbox(reader, 3)
+            outbox.add(rows)
+            with caplog.at_level(logging.WARNING, logger="trainer.outbox"):
+                assert isinstance(outbox.try_post(), ServiceError)
+            assert "refused this client's token for writes" in caplog.text, caplog.text
+            assert "kept until the token is put right" in caplog.text, caplog.text
+            assert len(outbox.unsent) == 1 and outbox.dropped == 0
 
 
 def test_a_shield_with_a_wrong_write_token_keeps_its_transitions_and_close_raises(

@@ -340,8 +340,10 @@ def test_mask_routes_have_one_implementation(make_client: Callable[..., TestClie
                 assert r.status_code == (401 if refused else status), (path, body, r.text)
                 assert r.headers["content-type"] == (
                     "application/json" if r.status_code == 200 else "application/problem+json")
-                if r.status_code == 401:
-                    assert r.headers["www-authenticate"] == "Bearer"
+                if r.status_code == 401:  # an unknown token is said as such (RFC 6750)
+                    assert r.headers["www-authenticate"] == (
+                        'Bearer error="invalid_token"' if "authorization" in headers
+                        else "Bearer")
                 if r.status_code == 200:
                     answered += 1 if path == "/v1/mask" else r.json()["count"]
         r = c.get("/v1/mask")
@@ -460,8 +462,10 @@ def test_read_token(make_client: Callable[..., TestClient]) -> None:
                   headers=ok).status_code == 200
     assert c.get("/v1/learner", headers=AUTH).status_code == 200  # the write token reads too
     assert c.get("/health/ready").status_code == 200  # probes stay open
-    # the read token does not grant writes
-    assert c.post("/v1/transitions", json=transitions(1), headers=ok).status_code == 401
+    # the read token does not grant writes: a valid token without the scope (RFC 6750)
+    r = c.post("/v1/transitions", json=transitions(1), headers=ok)
+    assert r.status_code == 403 and r.json()["bearer_error"] == "insufficient_scope"
+    assert r.headers["www-authenticate"] == 'Bearer error="insufficient_scope"'
 
 
 # --------------------------------------------------------------------------- transitions

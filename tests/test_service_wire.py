@@ -259,3 +259,102 @@ def test_an_answer_to_unknown_query_parameters_does_not_grow_with_them(
     status, doc = post(server, f"/v1/mask?{name}=1", MASK)
     assert status == 422 and doc["errors"][0]["loc"] == ["query", name], doc["detail"][:200]
     assert len(doc["errors"][0]["msg"]) < 300 and "5000 characters" in doc["errors"][0]["msg"]
+
+
+# --------------------------------------------------------------------------- bearer tokens
+
+READ_TOKEN = "read-secret"
+
+
+@pytest.fixture(scope="module")
+def guarded(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
+            ) -> Iterator[ServerProcess]:
+    """A server whose reads need a token too: the read token (reads only) or the write
+    token (reads and writes)."""
+    root = tmp_path_factory.mktemp("wire-guarded")
+    proc = ServerProcess(checkpoint, root / "data",
+                         env={"SAFETY_ESTIMATOR_WRITE_TOKEN": WRITE_TOKEN,
+                              "SAFETY_ESTIMATOR_READ_TOKEN": READ_TOKEN},
+                         preloaded=True).start()
+    yield proc
+    proc.stop()
+
+
+def send(server: ServerProcess, method: str, path: str, body: bytes = b"",
+         token: str | None = None) -> tuple[int, dict[str, str], bytes]:
+    """One request as a client in another language writes it, with `token` (none: no
+    Authorization header)."""
+    auth = f"Authorization: Bearer {token}\r\n" if token is not None else ""
+    request = (f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}"
+               f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
+               "Connection: close\r\n\r\n").encode() + body
+    return exchange(server, request)
+
+
+WRITES = [("/v1/transitions", f"[{ROW % 1}]"),
+          ("/v1/transitions/forget", '{"first_seq": 1, "last_seq": 1, "reason": "x"}'),
+          ("/v1/checkpoints", "{}"), ("/v1/model/reload", "{}"),
+          ("/v1/learner", '{"enabled": true}')]
+INSUFFICIENT = 'Bearer error="insufficient_scope"'
+INVALID = 'Bearer error="invalid_token"'
+
+
+@pytest.mark.parametrize("path,body", WRITES)
+def test_a_read_token_on_a_write_route_is_a_403_insufficient_scope(
+        guarded: ServerProcess, path: str, body: str) -> None:
+    # RFC 6750 3.1: a valid token without the scope asked for is 403 insufficient_scope;
+    # 401 says the token itself is missing or unknown. Before, the read token got a 401
+    # "invalid bearer token", which a controller reads as "wrong token, send it again".
+    status, headers, raw = send(guarded, "POST", path, body.encode(), READ_TOKEN)
+    assert status == 403, (status, headers, raw)
+    assert headers.get("www-authenticate") == INSUFFICIENT, headers
+    doc = problem(status, headers, raw)
+    assert doc["bearer_error"] == "insufficient_scope", doc
+    assert "read" in doc["detail"] and "SAFETY_ESTIMATOR_WRITE_TOKEN" in doc["detail"], doc
+
+
+@pytest.mark.parametrize("method,path,body", [
+    ("POST", "/v1/transitions", f"[{ROW % 1}]"), ("POST", "/v1/mask", MASK.decode()),
+    ("GET", "/v1/model", ""), ("GET", "/metrics", "")])
+def test_an_unknown_token_is_a_401_invalid_token_and_none_a_bare_challenge(
+        guarded: ServerProcess, method: str, path: str, body: str) -> None:
+    status, headers, raw = send(guarded, method, path, body.encode(), "not-a-token")
+    assert status == 401 and headers.get("www-authenticate") == INVALID, (status, headers)
+    assert problem(status, headers, raw)["bearer_error"] == "invalid_token"
+    # No credentials at all: the challenge alone, without an error code (RFC 6750 3.1).
+    status, headers, raw = send(guarded, method, path, body.encode())
+    assert status == 401 and headers.get("www-authenticate") == "Bearer", (status, headers)
+    assert "bearer_error" not in problem(status, headers, raw)
+    # The write token may do both; the read token reads.
+    status, _, raw = send(guarded, method, path, body.encode(), WRITE_TOKEN)
+    assert status == 200, raw
+    if method == "GET" or path == "/v1/mask":
+        assert send(guarded, method, path, body.encode(), READ_TOKEN)[0] == 200
+
+
+def test_the_stream_handshake_and_its_writes_answer_as_the_http_routes_do(
+        guarded: ServerProcess) -> None:
+    from websockets.sync.client import connect
+
+    for extra, challenge in (("Authorization: Bearer not-a-token\r\n", INVALID),
+                             ("", "Bearer")):
+        status, headers, raw = exchange(guarded, handshake("/v1/stream", extra))
+        assert status == 401 and headers.get("www-authenticate") == challenge, (status, raw)
+    url = f"ws://127.0.0.1:{guarded.port}/v1/stream"
+    transitions = json.dumps({"type": "transitions", "id": 5,
+                              "transitions": [json.loads(ROW % 1)]})
+    # A stream opened with the read token: queries yes, transitions refused as over HTTP,
+    # with the RFC 6750 code in the reply (a message has no WWW-Authenticate header).
+    # Before: a 401 "invalid bearer token for a write route".
+    with connect(url, additional_headers={"Authorization": f"Bearer {READ_TOKEN}"}) as ws:
+        ws.send(transitions)
+        reply = json.loads(ws.recv(timeout=10))
+        assert reply["type"] == "error" and reply["id"] == 5, reply
+        assert reply["status"] == 403 and reply["bearer_error"] == "insufficient_scope", reply
+        assert "SAFETY_ESTIMATOR_WRITE_TOKEN" in reply["detail"], reply
+        ws.send(json.dumps({"type": "mask", "id": 6, **json.loads(MASK)}))
+        assert json.loads(ws.recv(timeout=10))["type"] == "mask"  # the session goes on
+    with connect(url, additional_headers={"Authorization": f"Bearer {WRITE_TOKEN}"}) as ws:
+        ws.send(transitions)
+        reply = json.loads(ws.recv(timeout=10))
+        assert reply["type"] == "ack" and reply["count"] == 1, reply

@@ -38,6 +38,11 @@ it holds. Any other failure (a connection, a 5xx, a 503 while the service starts
 retried, and so is a refused write token (401, 403: the client's, not the batch's fault):
 its batches are kept, bounded as in an outage, until the token is put right, and `flush`
 raises the refusal, so that a wrong token cannot lose every transition in silence."""
+WRITE_REFUSED = frozenset({401, 403})
+"""Statuses of a write the sink's token may not make (`service.client` names each to its
+caller): no token or one the service does not know (401), one that may read but not write
+or a service that takes no writes (403). Sending the batch again cannot help until the
+token (or the service's setting) is put right, so its batches are kept, not dropped."""
 MAX_UNSENT = 64
 """Batches kept to post again while the service cannot be reached; beyond them the oldest
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
@@ -205,6 +210,12 @@ class Outbox:
             if getattr(e, "status", None) in REFUSED:  # dropped, and said at its drop
                 if not self.unsent:
                     self.error = None
+            elif getattr(e, "status", None) in WRITE_REFUSED:
+                self.error = e
+                # Not "failed, will retry": the same token is refused at every try.
+                log.warning("the service refused this client's token for writes (%s); %d "
+                            "batch(es) kept until the token is put right, %d transitions "
+                            "dropped so far", e, len(self.unsent), self.dropped)
             else:
                 self.error = e
                 log.warning("posting transitions failed (%s: %s); %d batch(es) kept to post "

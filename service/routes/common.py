@@ -43,8 +43,10 @@ BODY_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 READ_ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorBody, "description": "the Authorization header came twice"},
-    401: {"model": ErrorBody, "description": "a read token is set and was not sent "
-                                             "(only when reads need a token)"},
+    401: {"model": ErrorBody, "description": "a read token is set and none was sent, or one "
+                                             "that is no token of the service "
+                                             "(`invalid_token`; only when reads need a "
+                                             "token)"},
     503: {"model": ErrorBody, "description": "the service is starting or stopping"},
 }
 MASK_ERRORS: dict[int | str, dict[str, Any]] = {
@@ -56,8 +58,11 @@ MASK_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 WRITE_ERRORS: dict[int | str, dict[str, Any]] = {
     **READ_ERRORS,
-    401: {"model": ErrorBody, "description": "missing or wrong bearer token"},
-    403: {"model": ErrorBody, "description": "no write token is configured: writes are off"},
+    401: {"model": ErrorBody, "description": "no bearer token, or one that is no token of "
+                                             "the service (`invalid_token`)"},
+    403: {"model": ErrorBody, "description": "the read token, which may not write "
+                                             "(`insufficient_scope`), or no write token is "
+                                             "configured: writes are off"},
 }
 
 

@@ -17,7 +17,10 @@ MAX_INFLIGHT batches waiting the connection reads nothing more until one is
 committed (backpressure): later messages, queries too, wait.
 
 Auth: the `Authorization: Bearer` header of the handshake. A read token,
-if set, is needed to connect; transitions also need the write token.
+if set, is needed to connect (a handshake refused as an HTTP route refuses: 401, 403, with
+their `WWW-Authenticate`); transitions also need the write token, and a stream without it
+gets the HTTP routes' refusal as each batch's error reply (403 `insufficient_scope` for the
+read token), its RFC 6750 code in `bearer_error`.
 """
 
 from __future__ import annotations
@@ -35,12 +38,11 @@ from starlette.types import Receive, Scope, Send
 from service import problems
 from service.allow import allow_header
 from service.body_limit import limit_message
-from service.headers import single_header
 from service.queries import dumps, mask_answer, masks_answer, out_of_domain_count
 from service.routes.common import running, vouching
 from service.routes.transitions import store_json
 from service.schemas import EXACT_INTEGER, TransitionAck
-from service.security import authorize
+from service.security import authorization, authorize
 from service.validation import (
     TOO_DEEP,
     BadInput,
@@ -109,11 +111,13 @@ def _message_id(obj: dict[str, Any]) -> Any:
                      "msg": f"id must be a string, a number within +-{MAX_ID_NUMBER} or null"}])
 
 
-def _problem(status: int, detail: Any, refused_rows: list[int] | None = None
-             ) -> dict[str, Any]:
-    # The problem members of the HTTP errors (status, title, detail, errors, refused_rows)
-    # beside the message type; the problem's own `type` (about:blank) says nothing here.
-    doc = problems.document(status, detail, refused_rows=refused_rows)
+def _problem(status: int, detail: Any, refused_rows: list[int] | None = None,
+             bearer_error: str | None = None) -> dict[str, Any]:
+    # The problem members of the HTTP errors (status, title, detail, errors, refused_rows,
+    # bearer_error) beside the message type; the problem's own `type` (about:blank) says
+    # nothing here.
+    doc = problems.document(status, detail, refused_rows=refused_rows,
+                            bearer_error=bearer_error)
     del doc["type"]
     return doc
 
@@ -123,8 +127,8 @@ INTERNAL_REPLY = dumps({"type": "error", "id": None,
 """The reply to a message that failed for a bug, serialised once: it cannot fail."""
 
 
-def _error_reply(mid: Any, status: int, detail: Any, refused_rows: list[int] | None = None
-                 ) -> str:
+def _error_reply(mid: Any, status: int, detail: Any, refused_rows: list[int] | None = None,
+                 bearer_error: str | None = None) -> str:
     """An error reply as text; INTERNAL_REPLY if this one cannot be written.
 
     An error reply is sent from the handler of the message's error: were it to raise, it
@@ -132,10 +136,16 @@ def _error_reply(mid: Any, status: int, detail: Any, refused_rows: list[int] | N
     """
     try:
         return dumps({"type": "error", "id": mid,
-                      **_problem(status, detail, refused_rows)}).decode()
+                      **_problem(status, detail, refused_rows, bearer_error)}).decode()
     except Exception:  # a bug (something orjson cannot write): log it, answer the 500
         log.exception("stream error reply could not be serialised")
         return INTERNAL_REPLY
+
+
+def _refusal_reply(mid: Any, e: HTTPException) -> str:
+    """The error reply of a message an HTTP route would answer with `e` (an auth refusal's
+    RFC 6750 code with it)."""
+    return _error_reply(mid, e.status_code, e.detail, bearer_error=problems.bearer_error(e))
 
 
 def _payload_bytes(obj: dict[str, Any], lenient: bool) -> bytes:
@@ -195,7 +205,7 @@ async def stream(ws: WebSocket) -> None:
     except HTTPException as e:
         await refuse_handshake(ws, e)
         return
-    write_problem = auth.problem_write(single_header(ws.headers, "authorization"))
+    write_problem = auth.problem_write(authorization(ws.headers))
     limit = svc.settings.max_body_bytes
     await ws.accept()
     send_lock = asyncio.Lock()
@@ -226,7 +236,7 @@ async def stream(ws: WebSocket) -> None:
             except BadInput as e:
                 reply = _error_reply(mid, e.status_code, e.errors, e.refused_rows)
             except HTTPException as e:
-                reply = _error_reply(mid, e.status_code, e.detail)
+                reply = _refusal_reply(mid, e)
             except Exception as e:  # every batch is answered: a client waits for its id
                 log.exception("a streamed batch failed")
                 reply = _error_reply(mid, 503, f"the batch may not be stored ({type(e).__name__}"
@@ -285,8 +295,7 @@ async def stream(ws: WebSocket) -> None:
                     metrics.answered(payload["count"], out_of_domain_count(payload))
                 elif kind == "transitions":
                     if write_problem is not None:
-                        await error(mid, *write_problem)
-                        continue
+                        raise write_problem  # answered as the HTTP route answers it
                     await slots.acquire()
                     # Stored from here on even if the session ends first (the client
                     # hangs up): check and commit as if inline; only the reply is dropped.
@@ -305,8 +314,8 @@ async def stream(ws: WebSocket) -> None:
                                                        else "and the message has none")}])
             except BadInput as e:
                 await error(mid, e.status_code, e.errors, e.refused_rows)
-            except HTTPException as e:  # 503: stopping, or no answer it can vouch for
-                await error(mid, e.status_code, e.detail)
+            except HTTPException as e:  # 503: stopping, or no answer it can vouch for; auth
+                await send_text(_refusal_reply(mid, e))
             except (WebSocketDisconnect, asyncio.CancelledError):
                 raise
             except Exception:  # a bug must not drop the session: answer, log, go on
