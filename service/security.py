@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from typing import Annotated, Literal
+from collections.abc import Iterable
+from typing import Annotated, Any, Literal
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -152,6 +153,13 @@ def authorize(auth: Auth, kind: Access, headers: Headers) -> None:
         problem = auth.problem_write(value)
     if problem is not None:
         raise problem
+
+
+def required_access(dependencies: Iterable[Any]) -> Access | None:
+    """What a route's dependencies (`APIRoute.dependencies`) require: "write" with
+    `require_write` among them, else "read" with `require_read`, else None."""
+    calls = {getattr(d, "dependency", None) for d in dependencies}
+    return "write" if require_write in calls else "read" if require_read in calls else None
 
 
 async def require_write(request: Request, _: Bearer = None) -> None:

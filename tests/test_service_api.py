@@ -406,6 +406,22 @@ def test_write_token_checked(client: TestClient) -> None:
     assert client.post("/v1/transitions", json=transitions(1), headers=AUTH).status_code == 200
 
 
+def test_every_post_route_says_the_token_it_needs(make_client: Callable[..., TestClient]
+                                                   ) -> None:
+    # A POST with a query parameter its route does not take is judged by that route's
+    # token before its 422 (`service.query_params`); one whose access is not known is
+    # judged as a write (fail closed), which would refuse a reader's 422: every POST route
+    # of the document declares its own.
+    from service.query_params import access_of, post_access, taken_parameters
+
+    c = make_client()
+    access = post_access()
+    assert set(access) == set(taken_parameters(c.app))
+    assert {path for path, kind in access.items() if kind == "read"} == {"/v1/mask",
+                                                                         "/v1/masks"}
+    assert access_of(access, "/v1/a-route-added-later") == "write"
+
+
 @pytest.mark.parametrize("path", ["/v1/transitions", "/v1/learner", "/v1/model/reload",
                                   "/v1/checkpoints"])
 def test_a_write_without_the_token_is_refused_before_its_body_is_read(

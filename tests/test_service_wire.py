@@ -358,3 +358,46 @@ def test_the_stream_handshake_and_its_writes_answer_as_the_http_routes_do(
         ws.send(transitions)
         reply = json.loads(ws.recv(timeout=10))
         assert reply["type"] == "ack" and reply["count"] == 1, reply
+
+
+@pytest.mark.parametrize("path,query,body", [
+    ("/v1/transitions", "BATCH_ID=b-9", f"[{ROW % 1}]"),
+    ("/v1/learner", "enabled=false", "{}"),
+    ("/v1/checkpoints", "name=x", "{}"),
+    ("/v1/mask", "threshold=0.99", MASK.decode()),
+    ("/v1/masks", "location=Fallen", '{"states": [[0.05, -0.2]], "location": "Upright"}'),
+])
+def test_a_stray_query_parameter_is_judged_after_the_token(
+        guarded: ServerProcess, path: str, query: str, body: str) -> None:
+    # Before: the 422 naming the parameter came ahead of auth, so a caller without a token
+    # learnt what the route validates (and a controller read "fix the request" where the
+    # fix was its token). The token is judged first, as without the parameter.
+    def logged() -> int:
+        status, _, raw = send(guarded, "GET", "/v1/learner", token=READ_TOKEN)
+        assert status == 200, raw
+        return int(json.loads(raw)["transitions_logged"])
+
+    before = logged()
+    write = path not in ("/v1/mask", "/v1/masks")
+    expected = [(None, 401, "Bearer"), ("not-a-token", 401, INVALID),
+                (READ_TOKEN, 403 if write else 422, INSUFFICIENT if write else None),
+                (WRITE_TOKEN, 422, None)]
+    for token, status, challenge in expected:
+        got, headers, raw = send(guarded, "POST", f"{path}?{query}", body.encode(), token)
+        assert (got, headers.get("www-authenticate")) == (status, challenge), (token, raw)
+        doc = problem(got, headers, raw)
+        if got == 422:
+            name = query.split("=")[0]
+            assert doc["errors"][0]["loc"] == ["query", name], doc
+    assert logged() == before  # nothing was done
+
+
+def test_a_stray_query_parameter_of_an_open_read_is_still_refused_without_a_token(
+        server: ServerProcess) -> None:
+    # Where reads are open no token is asked for, and the parameter gets its 422.
+    status, headers, raw = send(server, "POST", "/v1/mask?threshold=0.99", MASK)
+    assert status == 422 and problem(status, headers, raw)["errors"][0]["loc"] == [
+        "query", "threshold"], raw
+    status, headers, _ = send(server, "POST", "/v1/transitions?BATCH_ID=b", f"[{ROW % 1}]"
+                              .encode())
+    assert status == 401 and headers.get("www-authenticate") == "Bearer", status

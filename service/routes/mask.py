@@ -36,7 +36,7 @@ from service.routes.common import (
     vouching,
 )
 from service.schemas import MaskResult, MasksResult
-from service.security import authorize
+from service.security import Access, authorize
 from service.state import Service
 from service.validation import BadInput
 
@@ -55,6 +55,8 @@ class Endpoint:
     result: type[BaseModel]
     name: str
     description: str
+    access: Access = "read"
+    """The token it needs (`service.security.authorize`): a mask query reads."""
 
     def openapi(self) -> dict[str, Any]:
         """The path item of this route; `service.openapi` makes it say, as for every route,
@@ -116,7 +118,7 @@ async def _answer(endpoint: Endpoint, scope: Scope, receive: Receive) -> bytes:
     state = scope["app"].state
     svc = running(state)
     headers = Headers(scope=scope)
-    authorize(state.auth, "read", headers)
+    authorize(state.auth, endpoint.access, headers)
     require_json(headers)
     body = await _body(receive)
     vouching(svc)  # after the body, which may take long to arrive: as of the answer
