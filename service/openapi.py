@@ -19,34 +19,19 @@ from pydantic import TypeAdapter
 
 from service.problems import MEDIA_TYPE
 from service.schemas import (
-    CheckpointRequest,
+    REQUESTS,
     ErrorItem,
-    ForgetRequest,
-    LearnerControl,
-    MaskQuery,
     MaskResult,
-    MasksQuery,
     MasksResult,
     Problem,
-    ReloadRequest,
-    TransitionBatchIn,
-    TransitionIn,
     ValidationProblem,
 )
 from trainer.system import SystemSpec
 from trainer.transitions import LOCATION_KEYS, STATE_KEYS
 
-REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {
-    "MaskQuery": TypeAdapter(MaskQuery),
-    "MasksQuery": TypeAdapter(MasksQuery),
-    "TransitionIn": TypeAdapter(TransitionIn),
-    "TransitionBatchIn": TypeAdapter(TransitionBatchIn),
-    # Read by the routes themselves after auth (`service.routes.common.json_body`):
-    "LearnerControl": TypeAdapter(LearnerControl),
-    "ReloadRequest": TypeAdapter(ReloadRequest),
-    "CheckpointRequest": TypeAdapter(CheckpointRequest),
-    "ForgetRequest": TypeAdapter(ForgetRequest),
-}
+# The last four are read by the routes themselves after auth
+# (`service.routes.common.json_body`), so FastAPI does not document them.
+REQUEST_SCHEMAS: dict[str, TypeAdapter[Any]] = {t.__name__: TypeAdapter(t) for t in REQUESTS}
 
 
 RESPONSE_SCHEMAS: dict[str, TypeAdapter[Any]] = {

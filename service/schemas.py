@@ -21,6 +21,7 @@ from pydantic import (
     Field,
     Strict,
     StrictInt,
+    TypeAdapter,
     model_validator,
     with_config,
 )
@@ -51,8 +52,9 @@ def _integral(value: Any) -> Any:
 
 Integral = BeforeValidator(_integral)
 """An integer field read as JSON Schema's `integer` reads it: `1`, `1.0` or `1e0`, never
-`true` or `"1"` (the strict check after it). Put outside a union of int and str, so that an
-error's `loc` names the member as before (`action.int`), not this validator."""
+`true` or `"1"` (the strict check after it). Put outside a union of int and str, so that the
+union's members stay `int` and `str` (their errors are the union's, which
+`service.validation.errors_from` says at the field)."""
 
 UPDATES_PER_TRANSITION_MAX = 100.0
 """The most gradient steps owed per logged transition (setting and learner control)."""
@@ -114,6 +116,7 @@ class MasksQuery(TypedDict):
     ]
     location: Annotated[
         str | list[str],
+        # Also what a value of neither form is told (`service.validation.errors_from`).
         Field(description="one location name for all states, or one name per state",
               examples=["Upright"]),
     ]
@@ -128,7 +131,8 @@ class TransitionIn(TypedDict):
     location: Annotated[str, Field(examples=["Upright"])]
     action: Annotated[
         StrictInt | str, Integral,
-        Field(description="action index, or its name", examples=[1]),
+        # Also what a value of neither form is told (`service.validation.errors_from`).
+        Field(description="an action index (an integer) or an action name", examples=[1]),
     ]
     next_state: Annotated[list[Finite], Field(examples=[[0.03, -0.1]])]
     next_location: Annotated[str, Field(examples=["Upright"])]
@@ -217,6 +221,30 @@ class ForgetRequest(BaseModel):
         if self.last_seq < self.first_seq:
             raise ValueError(f"last_seq {self.last_seq} is before first_seq {self.first_seq}")
         return self
+
+
+REQUESTS: tuple[type, ...] = (MaskQuery, MasksQuery, TransitionIn, TransitionBatchIn,
+                              LearnerControl, ReloadRequest, CheckpointRequest, ForgetRequest)
+"""Every request schema: what the OpenAPI document shows (`service.openapi`) and whose union
+fields an error names by the field (`service.validation.errors_from`)."""
+
+
+def union_fields(types: tuple[type, ...]) -> dict[str, str]:
+    """The fields of `types` that take one of several forms (a JSON Schema `anyOf` of two or
+    more that are not null: `action` an index or a name), by name, with their description.
+
+    pydantic names each form's error by a tag after the field (`action.int`, `action.str`,
+    `location.list[str]`), which is no field of the request; an optional field (`X | None`)
+    has no such tags."""
+    out: dict[str, str] = {}
+    for t in types:
+        doc = TypeAdapter(t).json_schema()
+        for schema in (doc, *doc.get("$defs", {}).values()):
+            for name, prop in schema.get("properties", {}).items():
+                forms = [f for f in prop.get("anyOf", ()) if f.get("type") != "null"]
+                if len(forms) > 1:
+                    out.setdefault(name, str(prop.get("description") or "one of its forms"))
+    return out
 
 
 # --------------------------------------------------------------------------- responses

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import re
 import struct
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import chain, islice, repeat
 from operator import itemgetter
@@ -34,10 +34,12 @@ from pydantic import TypeAdapter, ValidationError
 from service import ENV_PREFIX, problems
 from service.schemas import (
     BATCH_ID_PATTERN,
+    REQUESTS,
     MaskQuery,
     MasksQuery,
     TransitionBatchIn,
     TransitionIn,
+    union_fields,
 )
 from trainer.limits import F32_MAX, empty_batch_problem, is_threshold
 from trainer.system import Domain, SystemSpec
@@ -77,11 +79,66 @@ def bad(loc: Loc, msg: str, kind: str = "value_error") -> BadInput:
     return BadInput([field_error(loc, msg, kind)])
 
 
+UNION_FIELDS = union_fields(REQUESTS)
+"""The request fields of several forms, by name, with what they take (their description)."""
+UNION_TYPE = "union_type"
+"""The error type of a value that is none of a union field's forms."""
+
+
+def _untagged(loc: Sequence[Any]) -> tuple[Loc, int | None, bool]:
+    """`loc` less pydantic's union member tags (the string after a union field's name:
+    `action.int` is `action`), the length of the path to the last union field in it (None:
+    none), and whether the error is of that field itself (its tag ended `loc`: the value
+    has not that member's form) rather than of something in it (`location.list[str].1`)."""
+    out: list[Any] = []
+    union, whole, k = None, False, 0
+    while k < len(loc):
+        out.append(loc[k])
+        if loc[k] in UNION_FIELDS and k + 1 < len(loc) and type(loc[k + 1]) is str:
+            union, whole = len(out), k + 2 == len(loc)
+            k += 1  # the tag: no field of the request
+        k += 1
+    return tuple(out), union, whole
+
+
+def _union_errors(items: Iterable[Mapping[str, Any]]) -> Iterator[tuple[Loc, str, str]]:
+    """(loc, msg, type) of each error item, a union field's named by its real path.
+
+    pydantic says a union's failure once per member, one after the other. Where the value
+    had a member's form and something in it is wrong (`["Upright", 3]` for a name or a
+    list of names), that member's errors alone are kept: they name the item at fault.
+    Where it had none of the forms, the members' errors become one at the field, saying
+    what the field takes (its description), not half of it each."""
+    group: list[tuple[Loc, str, str, bool]] = []
+    at: Loc | None = None
+
+    def said() -> Iterator[tuple[Loc, str, str]]:
+        inner = [(loc, msg, kind) for loc, msg, kind, whole in group if not whole]
+        if inner:
+            yield from inner
+        elif group and at is not None:
+            yield at, f"expected {UNION_FIELDS[str(at[-1])]}", UNION_TYPE
+
+    for e in items:
+        loc, union, whole = _untagged(tuple(e.get("loc", ())))
+        here = None if union is None else loc[:union]
+        if here != at or here is None:
+            yield from said()
+            group, at = [], here
+        item = (loc, str(e.get("msg", "")), str(e.get("type", "value_error")))
+        if here is None:
+            yield item
+        else:
+            group.append((*item, whole))
+    yield from said()
+
+
 def errors_from(items: Iterable[Mapping[str, Any]], prefix: Loc = ()) -> list[dict[str, Any]]:
-    """Error items (pydantic's, FastAPI's) in the service's shape: the location prefixed,
-    the input dropped (it can be huge), at most MAX_ERRORS."""
-    return [field_error((*prefix, *e.get("loc", ())), str(e.get("msg", "")),
-                        str(e.get("type", "value_error"))) for e in islice(items, MAX_ERRORS)]
+    """Error items (pydantic's, FastAPI's) in the service's shape: the location prefixed and
+    a union field's named by its real path (`_union_errors`), the input dropped (it can be
+    huge), at most MAX_ERRORS. Every error the schemas raise becomes a problem's here."""
+    return [field_error((*prefix, *loc), msg, kind)
+            for loc, msg, kind in islice(_union_errors(items), MAX_ERRORS)]
 
 
 def from_pydantic(exc: ValidationError, prefix: Loc = ("body",)) -> BadInput:

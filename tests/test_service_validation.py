@@ -222,8 +222,9 @@ def test_transitions_into_the_unsafe_location_are_taken_and_none_from_it(v: Vali
         ([transition(action="jump")], ["body", 0, "action"], "out of range"),
         ([transition(action="1")], ["body", 0, "action"], "out of range"),  # a name, not 1
         ([transition(action=0), transition(action="0")], ["body", 1, "action"], "out of range"),
-        ([transition(action=1.5)], ["body", 0, "action", "int"], "integer"),  # 1.0 is 1
-        ([transition(action=True)], ["body", 0, "action", "int"], "integer"),
+        # Named by the field, not by pydantic's tag of a member of `int | str`:
+        ([transition(action=1.5)], ["body", 0, "action"], "an action index"),  # 1.0 is 1
+        ([transition(action=True)], ["body", 0, "action"], "or an action name"),
         ([transition(state=[0.1, 1e39])], ["body", 0, "state"], "float32"),
         ([transition()] * 6, ["body"], "at most 5"),
         ([], ["body"], "at least one"),

@@ -401,3 +401,58 @@ def test_a_stray_query_parameter_of_an_open_read_is_still_refused_without_a_toke
     status, headers, _ = send(server, "POST", "/v1/transitions?BATCH_ID=b", f"[{ROW % 1}]"
                               .encode())
     assert status == 401 and headers.get("www-authenticate") == "Bearer", status
+
+
+# --------------------------------------------------------------------------- union fields
+
+
+@pytest.mark.parametrize("action", ["true", "null", "1.5", "[1]", '{"a": 1}'])
+def test_an_action_of_neither_form_is_named_by_its_field_not_by_a_union_member(
+        server: ServerProcess, action: str) -> None:
+    # Before: two errors, at body.0.action.int and body.0.action.str (pydantic's tags for
+    # the members of `int | str`), neither of them a field a client can find in the
+    # schema, each saying half of what is accepted.
+    forms = [("/v1/transitions", f"[{ROW % action}]", "application/json", ["body", 0]),
+             ("/v1/transitions", f'{{"transitions": [{ROW % action}]}}', "application/json",
+              ["body", "transitions", 0]),
+             ("/v1/transitions?batch_id=nd-1", ROW % action, "application/x-ndjson",
+              ["body", "line", 1])]
+    for path, body, kind, at in forms:
+        request = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                   f"Authorization: Bearer {WRITE_TOKEN}\r\nContent-Type: {kind}\r\n"
+                   f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n{body}").encode()
+        status, headers, raw = exchange(server, request)
+        doc = problem(status, headers, raw)
+        assert status == 422 and [e["loc"] for e in doc["errors"]] == [[*at, "action"]], doc
+        msg = doc["errors"][0]["msg"]
+        assert "action index" in msg and "action name" in msg, msg
+
+
+def test_a_location_of_neither_form_is_named_by_its_field_or_by_the_item_at_fault(
+        server: ServerProcess) -> None:
+    def errors(location: str) -> list[dict[str, Any]]:
+        status, doc = post(server, "/v1/masks",
+                           f'{{"states": [[0.05, -0.2], [0.1, 0.0]], "location": {location}}}'
+                           .encode())
+        assert status == 422, doc
+        return list(doc["errors"])
+
+    # Neither a name nor a list: one error at the field, saying both forms.
+    (err,) = errors("3")
+    assert err["loc"] == ["body", "location"], err
+    assert "one location name for all states, or one name per state" in err["msg"], err
+    # A list with an item that is no name: the item, not "location should be a string".
+    (err,) = errors('["Upright", 3]')
+    assert err["loc"] == ["body", "location", 1] and "string" in err["msg"], err
+
+
+def test_a_stream_message_names_the_union_field_as_the_http_route_does(
+        server: ServerProcess) -> None:
+    from websockets.sync.client import connect
+
+    with connect(f"ws://127.0.0.1:{server.port}/v1/stream",
+                 additional_headers={"Authorization": f"Bearer {WRITE_TOKEN}"}) as ws:
+        ws.send(f'{{"type": "transitions", "id": 1, "transitions": [{ROW % "true"}]}}')
+        reply = json.loads(ws.recv(timeout=10))
+        assert reply["status"] == 422, reply
+        assert [e["loc"] for e in reply["errors"]] == [["body", "transitions", 0, "action"]], reply
