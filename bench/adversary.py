@@ -92,15 +92,21 @@ class Target:
 
 def grid_viability(truth: ExactTruth, est: Estimator) -> Viability:
     """The truth's verdict at its own states (exact match), -1 elsewhere: a finite truth."""
-    locs = truth.locations(est.spec.monitor)
-    locs = np.broadcast_to(np.asarray(locs), truth.viable.shape)
-    table = {(int(loc), *row): bool(v) for row, loc, v in
-             zip(truth.states.tolist(), locs.tolist(), truth.viable.tolist(), strict=True)}
+    locs = np.broadcast_to(np.asarray(truth.locations(est.spec.monitor)), truth.viable.shape)
+
+    def keys(states: np.ndarray, locations: np.ndarray) -> np.ndarray:
+        # One row of bytes per (location, state): exact matches, found by sorting.
+        rows = np.column_stack([np.asarray(locations, dtype=np.float64), states])
+        return np.ascontiguousarray(rows).view(f"V{rows.shape[1] * 8}").ravel()
+
+    table = keys(truth.states.astype(np.float64), locs)
+    order = np.argsort(table)
+    table, verdict = table[order], truth.viable[order].astype(np.int8)
 
     def at(states: np.ndarray, locations: np.ndarray) -> np.ndarray:
-        return np.array([-1 if (k := (int(loc), *row)) not in table else int(table[k])
-                         for row, loc in zip(states.tolist(), locations.tolist(), strict=True)],
-                        dtype=np.int8)
+        k = keys(np.asarray(states, dtype=np.float64) + 0.0, locations)  # + 0.0: no -0.0
+        i = np.minimum(np.searchsorted(table, k), len(table) - 1)
+        return np.where(table[i] == k, verdict[i], np.int8(-1))
 
     return at
 
@@ -518,10 +524,10 @@ def dqn_adversary(t: Target, sets: dict[str, tuple[np.ndarray, np.ndarray]], epi
     # Greedy: each member's own policy from every start of each set.
     for name, (st, sl) in sets.items():
         n = min(eval_episodes, len(st))
-        for k in range(members):
-            greedy = _greedy_rollouts(t, dqn, k, st[:n], sl[:n], noise, f, max_falls)
-            f.notes.append(f"greedy member {k} from {name}: {greedy} falls in {n}")
-            f.sequences += n
+        per = [_greedy_rollouts(t, dqn, k, st[:n], sl[:n], noise, f, max_falls)
+               for k in range(members)]
+        f.notes.append(f"greedy from {name}: {n} episodes per member, falls per member {per}")
+        f.sequences += n * members
     f.notes.append(f"greedy: {f.n_falls - train_falls} falls")
     f.wall_s = time.perf_counter() - t0
     return f
@@ -590,7 +596,7 @@ def markdown(t: Target, found: list[Findings]) -> str:
     for f in found:
         bound = (f"< {bound_text(100 * zero_events_bound(f.sequences))}%"
                  if f.n_falls == 0 and f.sequences and f.search != "leak" else "")
-        low = "" if f.min_allowed_safety == float("inf") else f"{f.min_allowed_safety:.4f}"
+        low = "" if f.min_allowed_safety == float("inf") else f"{f.min_allowed_safety:.6f}"
         lines.append(f"| {f.search} | {f.starts} | {f.sequences} | {f.steps} | {f.n_falls} | "
                      f"{f.entered_unviable} | {low} | {f.fallback_steps} | {bound} | "
                      f"{f.wall_s:.0f} |")
