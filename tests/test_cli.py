@@ -231,7 +231,7 @@ def test_calibrate_and_evaluate_judge_the_plant_the_checkpoint_trained_on(
     assert weak_iou and own_iou and weak_iou != own_iou  # another truth judged it
     # How far the truth and the training data reach, against the domain: what a calibration
     # judged is not the whole domain the service answers in (docs/SHIELD.md).
-    assert "  omega: domain [-8, 8]; truth [-2, 2]; learned from [-3.27" in said, said
+    assert "  omega: domain [-8, 8]; truth [-2.1, 2.1]; learned from [-3.27" in said, said
     # Stored physics this trainer cannot simulate is refused, not replaced by the defaults.
     with pytest.raises(ValueError, match="no pendulum physics this trainer knows"):
         trained_physics(ck.spec, Provenance(config={"pendulum": {**config["pendulum"],

@@ -574,3 +574,21 @@ def test_a_few_leaks_never_print_as_a_leak_rate_of_zero() -> None:
           "calibration_episodes": 100, "episodes": 100, "rule": "zero leaks"}
     said = closed_loop_table(cl)
     assert "leak rate 0.0000" not in said and "leak rate 8.4e-06" in said
+
+
+@pytest.mark.parametrize("physics", [{}, {"length": 0.6}])
+def test_the_leak_check_judges_every_viable_state_the_pendulum_serves(physics) -> None:
+    # Before, the closed-loop grid stopped at the figures' |omega| <= 2 while the viable set
+    # reaches |omega| of about 2.09 (wider for other physics): a band of states that a
+    # checkpoint serves (its trained range reaches |omega| of 3) that no leak check judged.
+    params = replace(PARAMS, **physics)
+    _, truth, gt = closed_loop_setup(pendulum_spec(), params)
+    assert truth is not None and gt is not None
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(-0.35, 0.35, 400_000)
+    omega = rng.uniform(-params.max_speed, params.max_speed, 400_000)
+    alive = viable(theta, omega, params)
+    low, high = truth.states[:, 1].min(), truth.states[:, 1].max()
+    assert (np.abs(omega[alive]) > 2.0).any()  # the band the figures' grid leaves out
+    assert ((omega[alive] > low) & (omega[alive] < high)).all()
+    assert not gt.viable[:, [0, -1]].any()  # one row past every viable state, both sides

@@ -145,7 +145,7 @@ def test_a_trained_checkpoint_serves_within_its_range_and_calibrate_keeps_it(
     assert cli.main(["evaluate", str(out), "--episodes", "2", "--no-png"]) == 0
     said = capsys.readouterr().out
     assert "learned from (its trained range, beyond which queries are out of domain)" in said
-    assert f"  omega: domain [-8, 8]; truth [-2, 2]; learned from [{r.low[1]:.6g}, " in said
+    assert f"  omega: domain [-8, 8]; truth [-2.1, 2.1]; learned from [{r.low[1]:.6g}, " in said
 
 
 def test_a_file_trained_before_ranges_takes_its_replay_cores_span(

@@ -591,7 +591,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
           f"margin {est.margin}"
           + (f", training threshold {training}" if training is not None else ""))
     if truth is not None:
-        where = ("region |theta| < 0.35, |omega| <= 2" if gt is not None
+        where = (f"region {gt.region.text()}" if gt is not None
                  else f"{truth.states.shape[0]} states of the exact truth")
         print(f"{where}; positive = blocked action; {truth.blocked.size} (state, action) "
               f"pairs, {int(truth.blocked.sum())} truly blocked")

@@ -1,8 +1,10 @@
 """Accuracy of an estimator against the exact ground truth, and its heatmap grid.
 
 The region (default |theta| < 0.35, |omega| <= 2, 141 x 161 states, see
-`trainer.groundtruth.Region`) is where every figure and accuracy number of
-the project is measured. Positive = blocked: an (s, a) pair counts as
+`trainer.groundtruth.Region`) is where the figures and the experiment's accuracy
+are measured; the closed loop's verdicts (leaks, over-blocking, calibration, the
+accuracy `evaluate` prints) on `closed_loop_region`, finer and wide enough to hold
+every viable state. Positive = blocked: an (s, a) pair counts as
 predicted blocked where the served answer blocks it (eq. 15 at the threshold,
 Q(s, Upright, a) <= threshold; every action of a state out of the domain).
 """
@@ -38,9 +40,9 @@ log = logging.getLogger(__name__)
 SAFE_LOCATION = "Upright"
 CLOSED_LOOP_REFINEMENT = 4
 """The pendulum's closed-loop verdicts (leaks, over-blocking, the region start set, the
-calibration that rests on them) are judged on the figures' region at this many times its
-resolution per dimension (567 x 641 states, the 141 x 161 grid among them): a mask can
-leak in a patch smaller than the coarser grid's cells (docs/SHIELD.md)."""
+calibration that rests on them) are judged on `closed_loop_region`, at this many times the
+figures' resolution per dimension (the figures' 141 x 161 grid among its points): a mask
+can leak in a patch smaller than the coarser grid's cells (docs/SHIELD.md)."""
 
 
 @dataclass(frozen=True)
@@ -68,9 +70,40 @@ def evaluate(
                       safety.reshape(*gt.blocked.shape), tau)
 
 
+def closed_loop_region(params: PendulumParams | None = None) -> Region:
+    """Where the pendulum's closed-loop verdicts are judged: the figures' region widened in
+    omega, at its grid step, to one row past every viable state, at
+    `CLOSED_LOOP_REFINEMENT` times its resolution.
+
+    Why wider: the viable set of the default physics reaches |omega| of about 2.09, past
+    the figures' +-2, and those states are in the domain a checkpoint serves (its trained
+    range); a leak check that never looks at them vouches for nothing there. The viable
+    rows are found on the figures' coarse step over every speed the env reaches
+    (|omega| <= max_speed), then confirmed on the fine grid: its outermost rows must hold
+    no viable state, or it widens by another coarse step (up to max_speed)."""
+    params = params or PendulumParams()
+    figures = Region()
+    step = (figures.omega_max - figures.omega_min) / (figures.n_omega - 1)
+    top = int(np.floor(params.max_speed / step + 1e-9))
+
+    def spanning(k: int) -> Region:  # +-k coarse steps, symmetric about 0
+        return replace(figures, omega_min=-k * step, omega_max=k * step, n_omega=2 * k + 1)
+
+    scan = spanning(top)
+    viable_rows = np.flatnonzero(compute_ground_truth(params, scan).viable.any(axis=0))
+    reach = int(np.abs(viable_rows - top).max()) if viable_rows.size else 0
+    k = min(max(reach + 1, (figures.n_omega - 1) // 2), top)
+    while True:
+        region = spanning(k).refined(CLOSED_LOOP_REFINEMENT)
+        viable = compute_ground_truth(params, region).viable
+        if k >= top or not (viable[:, 0].any() or viable[:, -1].any()):
+            return region
+        k += 1
+
+
 def pendulum_ground_truth(params: PendulumParams | None = None) -> GroundTruth:
-    """The pendulum's exact truth on the closed-loop grid (`CLOSED_LOOP_REFINEMENT`)."""
-    return compute_ground_truth(params, Region().refined(CLOSED_LOOP_REFINEMENT))
+    """The pendulum's exact truth on the closed-loop grid (`closed_loop_region`)."""
+    return compute_ground_truth(params, closed_loop_region(params))
 
 
 def exact_truth(gt: GroundTruth) -> ExactTruth:
@@ -180,7 +213,7 @@ def checkpoint_metrics(
     _, truth, gt = closed_loop_setup(est.spec, params, loaded)
     raw = est.with_margin(0.0)
     if truth is not None:
-        region = "|theta| < 0.35, |omega| <= 2" if gt is not None else "the exact truth's states"
+        region = gt.region.text() if gt is not None else "the exact truth's states"
         out["groundtruth"] = {"region": region, "threshold": training_threshold, "margin": 0.0,
                               **truth_accuracy(raw, truth, training_threshold).as_dict()}
         out["groundtruth_served"] = {"region": region, "threshold": report.threshold,

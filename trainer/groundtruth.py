@@ -184,6 +184,14 @@ class Region:
         """``(n_theta, n_omega)``."""
         return (self.n_theta, self.n_omega)
 
+    def text(self) -> str:
+        """The rectangle as a report says it: ``|theta| < 0.35, |omega| <= 2`` where it is
+        symmetric about 0, else the two intervals."""
+        if -self.theta_min == self.theta_max and -self.omega_min == self.omega_max:
+            return f"|theta| < {self.theta_max:g}, |omega| <= {self.omega_max:g}"
+        return (f"theta in ({self.theta_min:g}, {self.theta_max:g}), omega in "
+                f"[{self.omega_min:g}, {self.omega_max:g}]")
+
     def refined(self, k: int) -> Region:
         """The same rectangle with k times the resolution in each dimension; its grid
         contains this one's points (every k-th theta point from the (k-1)-th, every k-th
