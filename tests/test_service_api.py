@@ -1414,6 +1414,31 @@ def test_stream(client: TestClient) -> None:
         assert err["status"] == 401 and err["id"] == 9
 
 
+def test_refused_stream_writes_do_not_grow_the_servers_memory(client: TestClient) -> None:
+    # Before: the connection's one auth refusal was raised again for every transitions
+    # message, and an exception raised again keeps every earlier raise in its traceback:
+    # a client without the write token (reads are open by default: anyone) grew the
+    # server's memory by one traceback per message for as long as it stayed connected.
+    import gc
+    import types
+
+    def tracebacks() -> int:
+        return sum(type(o) is types.TracebackType for o in gc.get_objects())
+
+    message = json.dumps({"type": "transitions", "id": 1, "transitions": transitions(1)})
+    with client.websocket_connect("/v1/stream") as ws:
+        def refused(n: int) -> None:
+            for _ in range(n):
+                ws.send_text(message)
+                reply = ws.receive_json()
+                assert reply["status"] == 401 and reply["id"] == 1, reply
+
+        refused(20)
+        before = tracebacks()
+        refused(500)
+        assert tracebacks() - before < 100, "a traceback kept per refused message"
+
+
 def test_stream_read_token(make_client: Callable[..., TestClient]) -> None:
     from starlette.testclient import WebSocketDenialResponse
 

@@ -205,7 +205,9 @@ async def stream(ws: WebSocket) -> None:
     except HTTPException as e:
         await refuse_handshake(ws, e)
         return
-    write_problem = auth.problem_write(authorization(ws.headers))
+    # Judged again at each transitions message (a fresh refusal: one exception raised again
+    # keeps every earlier raise in its traceback, memory without bound on one connection).
+    write_authorization = authorization(ws.headers)
     limit = svc.settings.max_body_bytes
     await ws.accept()
     send_lock = asyncio.Lock()
@@ -294,6 +296,7 @@ async def stream(ws: WebSocket) -> None:
                     await send({"type": "masks", "id": mid, **payload})
                     metrics.answered(payload["count"], out_of_domain_count(payload))
                 elif kind == "transitions":
+                    write_problem = auth.problem_write(write_authorization)
                     if write_problem is not None:
                         raise write_problem  # answered as the HTTP route answers it
                     await slots.acquire()
