@@ -8,7 +8,7 @@ set_env_defaults()  # before numpy and torch are imported by what follows
 
 from trainer.stopping import stop_said  # noqa: E402  (after the defaults: it loads numpy)
 
-with stop_said():  # a Ctrl-C before uvicorn takes it (the imports, the checkpoint's load)
-    from service.main import serve
+with stop_said():  # a Ctrl-C in the imports; `main` says one after them, until uvicorn's
+    from service.main import main
 
-    serve()
+main()

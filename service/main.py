@@ -237,6 +237,17 @@ def address_taken(host: str, port: int) -> str | None:
     return None
 
 
+def main(argv: list[str] | None = None) -> None:
+    """`python -m service` once its imports are done, and a preloaded server
+    (`service.preloader`, which the suite starts in its place): `serve`, with a Ctrl-C
+    before uvicorn takes SIGINT said as a stopped command says it (one line, 130), not as
+    a traceback. (The console script's `serve` is said so by `trainer.cli`'s commands.)"""
+    from trainer.stopping import stop_said
+
+    with stop_said():
+        serve(argv)
+
+
 def serve(argv: list[str] | None = None) -> None:
     """Parse flags, configure logging and threads, run uvicorn until stopped."""
     settings = build_settings(argv)  # first: --help and bad flags answer before heavy imports

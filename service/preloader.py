@@ -3,7 +3,7 @@
 Most of a server's start is importing torch, numpy and the service. A
 `Preloader` pays that once: it is a subprocess that imports what
 `python -m service` imports (after the same `set_env_defaults()`), then forks
-one child per request, and each child runs the same `serve(argv)` with the
+one child per request, and each child runs the same `service.main.main(argv)` with the
 requested environment, working directory and log file, in its own process
 (it can be stopped with SIGTERM and crashed with SIGKILL like any server).
 
@@ -254,7 +254,7 @@ def main() -> None:
     import uvicorn.protocols.http.httptools_impl  # noqa: F401
 
     import service.app  # noqa: F401
-    from service.main import serve
+    from service.main import main as serve  # what `python -m service` runs after its imports
 
     # Frozen here, what every child inherits stays out of its collector's sight: a
     # server's start-up collection (`service.gc_policy`) then walks only what that

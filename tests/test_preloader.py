@@ -60,3 +60,40 @@ def test_a_log_that_cannot_be_written_is_named(checkpoint: Path, tmp_path: Path)
     with pytest.raises(FileNotFoundError, match="missing"):
         server.start()
     assert server.proc is None
+
+
+def test_a_ctrl_c_before_uvicorn_ends_a_preloaded_server_as_python_m_service(
+        tmp_path: Path) -> None:
+    # Before: `python -m service` said a Ctrl-C before uvicorn takes SIGINT (its settings,
+    # the app's build) in one line and exited 130, but a preloaded server, which the suite
+    # starts in its place, printed a KeyboardInterrupt traceback and exited 1. The real
+    # preloader runs here, with its `serve` interrupted where uvicorn has not started.
+    import os
+    import subprocess
+    import sys
+
+    code = ("import service.main\n"
+            "def interrupted(argv=None):\n"
+            "    raise KeyboardInterrupt\n"
+            "service.main.serve = interrupted\n"
+            "from service.preloader import main\n"
+            "main()\n")
+    replies_r, replies_w = os.pipe()
+    proc = subprocess.Popen([sys.executable, "-c", code, str(replies_w)],
+                            stdin=subprocess.PIPE, pass_fds=(replies_w,))
+    os.close(replies_w)
+    log = tmp_path / "server.log"
+    try:
+        with os.fdopen(replies_r, "rb") as replies:
+            assert json.loads(replies.readline()) == {"ready": True}
+            assert proc.stdin is not None
+            proc.stdin.write(json.dumps({"id": 1, "argv": [], "env": dict(os.environ),
+                                         "cwd": str(tmp_path), "log": str(log)}).encode()
+                             + b"\n")
+            proc.stdin.flush()
+            pid = json.loads(replies.readline())["pid"]
+            assert json.loads(replies.readline()) == {"exit": pid, "code": 130}
+    finally:
+        proc.kill()
+        proc.wait()
+    assert log.read_text().strip() == "interrupted (Ctrl-C)", log.read_text()
