@@ -928,6 +928,32 @@ def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
             assert len(outbox.unsent) == 1 and outbox.dropped == 0
 
 
+def test_an_outbox_keeps_batches_refused_for_a_repeated_authorization_header() -> None:
+    # A proxy that adds its own Authorization header to the client's gets every write
+    # answered 400 invalid_request (RFC 6750: which token counts is open). Before, the
+    # outbox took that 400 for a batch refused for what it holds and dropped it: every
+    # transition lost, where a wrong token (401, 403) keeps them until it is put right.
+    from service.client import _decoded
+    from service.problems import body
+    from trainer.outbox import Outbox
+
+    answer = body(400, "the Authorization header is given 2 times: a request carries one, "
+                       "or it is not clear which one is meant", bearer_error="invalid_request")
+
+    class BehindAProxy:
+        def post_transitions(self, items: list, batch_id: str) -> object:
+            return _decoded(400, answer)  # raises the ServiceError the client raises
+
+    outbox = Outbox(BehindAProxy(), 2)
+    outbox.add([T, T, T])
+    said = outbox.try_post()
+    assert isinstance(said, ServiceError) and said.bearer_error == "invalid_request", said
+    assert outbox.dropped == 0 and [len(b) for _, b in outbox.unsent] == [2], outbox.unsent
+    with pytest.raises(ServiceError):
+        outbox.flush()
+    assert outbox.dropped == 0 and sum(len(b) for _, b in outbox.unsent) == 3
+
+
 def test_a_shield_with_a_wrong_write_token_keeps_its_transitions_and_close_raises(
         service: ServerProcess) -> None:
     # Before, SafetyMask dropped every batch refused with a 401 (as a batch the service

@@ -6,8 +6,9 @@
 * every batch gets an id when it is cut, and keeps it however often it is posted again:
   the service acknowledges a batch id once, so a retry after a lost answer stores it once;
 * batches are posted oldest first; a failure that posting again may mend (no connection,
-  a 5xx, a 503 while the service starts, a refused write token: 401, 403) keeps that batch
-  first and those after it, to be posted again at the next try;
+  a 5xx, a 503 while the service starts, a refused write token: 401, 403, or a 400 of
+  two Authorization headers, `token_refused`) keeps that batch first and those after it,
+  to be posted again at the next try;
 * a batch refused for its size alone (`too_large`) is split in two under new ids (nothing
   of it was stored), and later batches are cut no larger;
 * a batch refused for some of its rows (a 422 naming them, `still_postable`) loses those
@@ -43,6 +44,24 @@ WRITE_REFUSED = frozenset({401, 403})
 caller): no token or one the service does not know (401), one that may read but not write
 or a service that takes no writes (403). Sending the batch again cannot help until the
 token (or the service's setting) is put right, so its batches are kept, not dropped."""
+
+
+def batch_refused(e: BaseException) -> bool:
+    """Whether `e` refuses the batch for what it holds (a status in `REFUSED`): posting it
+    again cannot help. Not an auth refusal, which names its RFC 6750 code (`bearer_error`
+    of `service.client.ServiceError`), even as a 400 (`invalid_request`: two Authorization
+    headers, a proxy's beside the client's): the request's token is at fault, not the
+    batch, which is kept as for a refused token."""
+    return getattr(e, "status", None) in REFUSED and getattr(e, "bearer_error", None) is None
+
+
+def token_refused(e: BaseException) -> bool:
+    """Whether `e` refuses the sink's token (`WRITE_REFUSED`, or any refusal that names an
+    RFC 6750 code): the same token is refused at every try."""
+    return (getattr(e, "status", None) in WRITE_REFUSED
+            or getattr(e, "bearer_error", None) is not None)
+
+
 MAX_UNSENT = 64
 """Batches kept to post again while the service cannot be reached; beyond them the oldest
 is dropped (and counted), so an outage costs memory up to a bound, not without one."""
@@ -55,9 +74,9 @@ class TransitionSink(Protocol):
     """Where transitions go (e.g. `service.client.SafetyClient`).
 
     An exception with a `status` in `REFUSED` (`service.client.ServiceError`: the service
-    refused the batch's content) drops the batch; where it names the rows refused
-    (`refused_rows`, indexes into the batch), those rows alone. Any other exception keeps
-    the batch, to be posted again under its id.
+    refused the batch's content; not an auth refusal, `batch_refused`) drops the batch;
+    where it names the rows refused (`refused_rows`, indexes into the batch), those rows
+    alone. Any other exception keeps the batch, to be posted again under its id.
     """
 
     def post_transitions(self, transitions: Sequence[dict[str, Any]],
@@ -96,7 +115,7 @@ def still_postable(e: BaseException, batch: Batch) -> Batch | None:
     some rows for what they hold (`e.refused_rows`, which `service.client` sets, indexes
     into `batch`), the others; None where nothing of it is worth posting again (refused
     whole, or every row refused)."""
-    if getattr(e, "status", None) not in REFUSED:
+    if not batch_refused(e):
         return batch
     rows = getattr(e, "refused_rows", None)
     if not rows:
@@ -180,7 +199,7 @@ class Outbox:
                                 "in all", len(batch) - len(kept), len(batch), e, len(kept),
                                 self.dropped)
                     continue
-                if getattr(e, "status", None) in REFUSED:
+                if batch_refused(e):
                     self.unsent.popleft()  # posting it again cannot help
                     self.dropped += len(batch)
                     log.warning("the service refused a batch of %d transitions (%s): it is "
@@ -207,10 +226,10 @@ class Outbox:
         try:
             self.post()
         except Exception as e:  # the control loop goes on; the caller says why
-            if getattr(e, "status", None) in REFUSED:  # dropped, and said at its drop
+            if batch_refused(e):  # dropped, and said at its drop
                 if not self.unsent:
                     self.error = None
-            elif getattr(e, "status", None) in WRITE_REFUSED:
+            elif token_refused(e):
                 self.error = e
                 # Not "failed, will retry": the same token is refused at every try.
                 log.warning("the service refused this client's token for writes (%s); %d "
@@ -241,7 +260,7 @@ class Outbox:
                 self.post()
             except Exception as e:
                 first = first or e
-                if getattr(e, "status", None) not in REFUSED:
+                if not batch_refused(e):
                     stopped = e  # not a refusal of that batch: it and the rest stay unsent
                     break
         if first is None and self._row_refusals:  # rows given up: said, as a batch refused
