@@ -6,6 +6,9 @@ its handlers (after the imports of torch and the app) a `docker stop` was droppe
 the service went on to start and serve, and was killed 10 s later (a command such as
 `train` ignored it throughout). The entry points install `stop_on_sigterm()` before they
 import anything heavy; uvicorn replaces it while it serves and puts it back after.
+
+They hold a Ctrl-C from there too (`hold_ctrl_c`), until the rule that says a stop in one
+line (`trainer.stopping.stop_said`) is loaded and takes it (`release_ctrl_c`).
 """
 
 from __future__ import annotations
@@ -29,3 +32,32 @@ def stop_on_sigterm() -> None:
         return
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
         signal.signal(signal.SIGTERM, _stop)
+
+
+_held: list[int] = []
+"""The Ctrl-Cs that came while `hold_ctrl_c` held them."""
+
+
+def _hold(signum: int, frame: FrameType | None) -> None:
+    _held.append(signum)
+
+
+def hold_ctrl_c() -> None:
+    """Hold a Ctrl-C until `release_ctrl_c`: the entry points' first imports load the rule
+    that says a stop (`trainer.stopping`, with the trainer package: numpy and Gymnasium, a
+    third of a second), and a Ctrl-C there would be a traceback through them. Left alone
+    where Ctrl-C is not Python's own (ignored, as in `cmd &`) or off the main thread."""
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        signal.signal(signal.SIGINT, _hold)
+
+
+def release_ctrl_c() -> None:
+    """Give Ctrl-C back to Python (KeyboardInterrupt), raising the one `hold_ctrl_c` held:
+    called inside `trainer.stopping.stop_said`, which says it."""
+    if signal.getsignal(signal.SIGINT) is _hold:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if _held:
+        _held.clear()
+        raise KeyboardInterrupt
+

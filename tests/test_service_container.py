@@ -148,6 +148,56 @@ def test_ctrl_c_while_an_entry_point_imports_is_one_line_and_130(entry: str,
     assert text.strip() == "interrupted (Ctrl-C)", text
 
 
+_HELD_AT_TRAINER = """\
+import importlib.abc, os, sys, time
+class Held(importlib.abc.MetaPathFinder):  # `import trainer` (numpy, Gymnasium) takes a while
+    def find_spec(self, name, path, target=None):
+        if name == "trainer":
+            sys.meta_path.remove(self)
+            open(os.environ["HELD_MARK"], "w").close()
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                time.sleep(0.01)
+        return None
+sys.meta_path.insert(0, Held())
+"""
+"""Run first: the entry point's import of the trainer package (its first, before any stop
+is said by its rule, `trainer.stopping`) holds one second, marking the file HELD_MARK."""
+
+
+@pytest.mark.parametrize("entry", ["console script", "python -m service"])
+def test_ctrl_c_while_an_entry_point_loads_the_rule_that_says_it_is_one_line_and_130(
+        entry: str, tmp_path: Path) -> None:
+    # Before, the entry points said a Ctrl-C in one line from `with stop_said()` on, but
+    # the import of `trainer.stopping` ahead of it loads the trainer package (numpy and
+    # Gymnasium: a third of a second): a Ctrl-C there was still a KeyboardInterrupt
+    # traceback, the process ended by SIGINT (-2).
+    mark = tmp_path / "held"
+    run = ("import sys; from service.cli import main; sys.exit(main())"
+           if entry == "console script" else
+           "import runpy; runpy.run_module('service', run_name='__main__', alter_sys=True)")
+    argv = ["init", "--out", str(tmp_path / "x")] if entry == "console script" else [
+        "--port", str(free_port())]
+    env = {**os.environ, "HELD_MARK": str(mark),
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", _HELD_AT_TRAINER + run, *argv],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not mark.exists():
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
+    text = err.decode(errors="replace")
+    assert proc.returncode == 130 and "Traceback" not in text, text
+    assert text.strip() == "interrupted (Ctrl-C)", text
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("entry", ["console script", "python -m service"])
 def test_sigterm_early_in_a_start_stops_it_also_as_pid_1(
