@@ -193,6 +193,7 @@ def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
     from trainer import load_checkpoint
 
     rows = _csv(run / "results" / "episodes.csv")
+    drew = {}
     for variant in ("single", "double"):
         for seed in range(SEEDS):
             ck = load_checkpoint(run / "results" / "members" / f"{variant}-seed{seed}.safetensors")
@@ -205,7 +206,17 @@ def test_each_masked_member_is_written_as_a_checkpoint(run: Path) -> None:
             assert cal is not None and ck.meta.mask_threshold == (
                 cal.served_threshold if cal.passed else BLOCK_EVERY_ACTION)
             assert ck.estimator().threshold == ck.meta.mask_threshold
+            drew[(variant, seed)] = (cal.rule["seed"], cal.rule["holdout_seed"],
+                                     cal.rule.get("report_seed"))
+    # Each member's calibration drew from seeds of its own, and its record says which: the
+    # same seed's in both models (paired), another seed's never.
+    assert drew == {(v, s): (3 * s, 3 * s + 2, 3 * s + 1)
+                    for v in ("single", "double") for s in range(SEEDS)}, drew
     assert not (run / "results" / "members" / "dqn-seed0.safetensors").exists()  # never masks
+    for v in _summary(run)["closed_loop"]["variants"].values():
+        rows = v["per_seed"]
+        assert [r["report_seed"] for r in rows] == [3 * r["seed"] + 1 for r in rows], rows
+        assert len({r["seed"] for r in rows}) == len(rows) == SEEDS
 
 
 def test_episode_records_are_consistent(run: Path) -> None:
@@ -468,28 +479,84 @@ def test_the_findings_give_each_reduction_its_interval_and_n() -> None:
     assert len(said) == 1 and "+0.0 violation episodes on each of the 2 seeds" in said[0], said
 
 
+def _served_row(seed: int, report_seed: int | None) -> dict:
+    """A calibrated member's closed-loop row (`closed_loop_final`) with no fall."""
+    row = {"member": seed, "variant": "double", "seed": seed, "calibrated": True,
+           "iou_served": 0.98, "margin": 0.0, "threshold": 0.9, "leak_rate": 0.0,
+           "over_blocking": 0.1, "falls_start_edge": 0, "episodes_start_edge": 1000,
+           "length_start_edge": 200.0}
+    return row if report_seed is None else row | {"report_seed": report_seed}
+
+
 def test_zero_falls_over_seeds_that_share_their_draws_bound_by_one_seeds_draws() -> None:
-    # Every member's closed-loop report rolls out the same draws (`rule.report_seed`:
-    # the same 1000 starts and random actions for every seed), so 10 seeds' 0 falls are
-    # not 10000 independent trials: before, the cell said "0 / 10000 (< 0.03%)". What the
-    # shared draws bound is the rate of a fall by any of the seeds on one draw, which no
-    # seed's rate exceeds: 1 - 0.05^(1/1000) = 0.29912%, rounded up, < 0.3%.
+    # Members that rolled out the same draws (one report seed for all, as every run did
+    # before `CalibrationRule.for_member`; its summary records no report seeds): 10 seeds'
+    # 0 falls are not 10000 independent trials. What the shared draws bound is the rate of
+    # a fall by any of the seeds on one draw, which no seed's rate exceeds:
+    # 1 - 0.05^(1/1000) = 0.29912%, rounded up, < 0.3%.
     from trainer.report import closed_loop_table
     from trainer.shield_experiment import summarise_closed_loop
 
-    def row(seed: int) -> dict:
-        return {"member": seed, "variant": "double", "seed": seed, "calibrated": True,
-                "iou_served": 0.98, "margin": 0.0, "threshold": 0.9, "leak_rate": 0.0,
-                "over_blocking": 0.1, "falls_start_edge": 0, "episodes_start_edge": 1000,
-                "length_start_edge": 200.0}
-
     cfg = ExperimentConfig(closed_loop_episodes=1000)
-    table = closed_loop_table(summarise_closed_loop([row(s) for s in range(10)], cfg))
-    assert "| 0 / 10000 (< 0.3%: the seeds share 1000 draws) |" in table, table
-    assert "the same 1000 draws" in table
-    assert "< 0.03%" not in table
-    one = closed_loop_table(summarise_closed_loop([row(0)], cfg))
+    for seeds in ([None] * 10, [1] * 10, [1, 1, *range(7, 31, 3)]):  # unrecorded, one, one twice
+        cl = summarise_closed_loop([_served_row(s, r) for s, r in enumerate(seeds)], cfg)
+        table = closed_loop_table(cl)
+        assert "| 0 / 10000 (< 0.3%: the seeds share 1000 draws) |" in table, (seeds, table)
+        assert "the same 1000 draws" in table and "< 0.03%" not in table, table
+    one = closed_loop_table(summarise_closed_loop([_served_row(0, None)], cfg))
     assert "| 0 / 1000 (< 0.3%) |" in one, one
+
+
+def test_zero_falls_over_seeds_with_draws_of_their_own_bound_all_their_episodes() -> None:
+    # Each member rolled out its own draws (report seeds 3s + 1, `CalibrationRule.for_member`):
+    # 10 x 1000 independent episodes, and no fall in any bounds the seeds' mean fall rate
+    # by 1 - 0.05^(1/10000) = 0.029953%, rounded up, < 0.03%. Before, the cell counted one
+    # seed's 1000 draws (< 0.3%) whatever the members drew.
+    from trainer.report import closed_loop_table
+    from trainer.shield_experiment import summarise_closed_loop
+
+    assert 100 * zero_events_bound(10000) == pytest.approx(0.029953, abs=1e-6)
+    cfg = ExperimentConfig(closed_loop_episodes=1000)
+    rows = [_served_row(s, 3 * s + 1) for s in range(10)]
+    table = closed_loop_table(summarise_closed_loop(rows, cfg))
+    assert "| 0 / 10000 (< 0.03%) |" in table, table
+    assert "share" not in table and "by all their episodes together" in table, table
+    # 9 calibrated seeds of 10: the 9000 episodes of the seeds that serve their mask.
+    failed = rows[:9] + [rows[9] | {"calibrated": False}]
+    assert "| 0 / 9000 (< 0.034%) |" in closed_loop_table(summarise_closed_loop(failed, cfg))
+
+
+def test_which_episodes_a_zero_event_bound_counts_is_decided_by_their_draws() -> None:
+    from trainer.stats import zero_event_trials
+
+    assert zero_event_trials(10000, 1000, [3 * s + 1 for s in range(10)]) == 10000
+    assert zero_events_bound(zero_event_trials(10000, 1000, list(range(10)))) == \
+        pytest.approx(1 - 0.05 ** (1 / 10000))
+    # Shared, unrecorded, or not one seed per member's episodes: one member's draws.
+    assert zero_event_trials(10000, 1000, [1] * 10) == 1000
+    assert zero_event_trials(10000, 1000, None) == 1000
+    assert zero_event_trials(10000, 1000, [None] * 10) == 1000
+    assert zero_event_trials(10000, 1000, list(range(9))) == 1000
+    assert zero_event_trials(500, 1000, [1]) == 500  # fewer episodes than draws: those
+
+
+def test_each_member_draws_from_seeds_of_its_own() -> None:
+    from trainer.calibration import CalibrationRule
+
+    base = CalibrationRule()
+    # A single checkpoint's train and calibrate keep their seeds: 0 picks, 2 confirms,
+    # 1 reports.
+    assert (base.seed, base.holdout_seed, base.report_seed) == (0, 2, 1)
+    assert base.for_member(0) == base
+    roles = [(r.seed, r.holdout_seed, r.report_seed)
+             for r in (base.for_member(s) for s in range(10))]
+    every = [seed for three in roles for seed in three]
+    assert len(set(every)) == 30, roles  # distinct across members and across roles
+    member = base.for_member(7)
+    assert (member.candidates, member.margins, member.episodes) == (
+        base.candidates, base.margins, base.episodes)
+    recorded = member.to_json()
+    assert (recorded["seed"], recorded["holdout_seed"], recorded["report_seed"]) == (21, 23, 22)
 
 
 def test_an_upper_bound_is_rounded_up() -> None:

@@ -5,7 +5,7 @@ loop holds (`CalibrationRule`; docs/SHIELD.md describes the rule).
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from trainer.closed_loop import (
@@ -35,6 +35,10 @@ DEFAULT_MARGINS: tuple[float, ...] = (
     0.0, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.065, 0.08, 0.1,
     0.125, 0.15,
 )
+
+DRAW_SEEDS = 3
+"""Rollout seeds one calibration owns: `seed` (picks), `seed + 1` (`report_seed`) and
+`seed + 2` (`holdout_seed`); `CalibrationRule.for_member` spaces members by as many."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +74,8 @@ class CalibrationRule:
     episodes: int = 1000
     """Episodes per controller and start set."""
     seed: int = 0
-    """Seed of start states and controllers' draws."""
+    """Seed of start states and controllers' draws (`report_seed` and `holdout_seed` follow
+    from it; an experiment's member gets its own, `for_member`)."""
 
     def __post_init__(self) -> None:
         low, high = THRESHOLD_RANGE
@@ -82,6 +87,23 @@ class CalibrationRule:
                              f"least one: got {self.margins}")
         if self.episodes < 1:
             raise ValueError(f"calibration episodes must be >= 1, got {self.episodes}")
+
+    def for_member(self, member_seed: int) -> CalibrationRule:
+        """This rule as the experiment applies it to its member of seed `member_seed`
+        (`trainer.shield_experiment.closed_loop_final`): the same grid and episodes, with
+        `seed` moved to `seed + DRAW_SEEDS * member_seed`, so that its `report_seed` and
+        `holdout_seed` (seed + 1, seed + 2) move with it. Members of distinct seeds
+        (whole numbers >= 0) then draw their calibration, hold-out and report episodes
+        from seeds that are pairwise distinct, across members and across the three roles:
+        the members' episodes are independent trials, and zero falls over all of them are
+        one exact binomial bound on their mean fall rate (`trainer.stats.zero_event_trials`).
+        Member seed 0 keeps this rule's own seeds (0, 1, 2 by default: what train and
+        calibrate use for a single checkpoint). The draws depend on the member's seed
+        alone, not its variant: the members of seed s of every variant are judged and
+        reported on the same draws, as they train from the same starts, so per-seed
+        comparisons between variants stay paired (the draws' luck cancels), while a
+        variant's own members never share a draw."""
+        return replace(self, seed=self.seed + DRAW_SEEDS * int(member_seed))
 
     @property
     def report_seed(self) -> int:
@@ -104,7 +126,8 @@ class CalibrationRule:
     def to_json(self) -> dict[str, Any]:
         return {"candidates": list(self.candidates), "margins": list(self.margins),
                 "episodes": self.episodes, "seed": self.seed,
-                "holdout_seed": self.holdout_seed, "controllers": sorted(CONTROLLERS),
+                "holdout_seed": self.holdout_seed, "report_seed": self.report_seed,
+                "controllers": sorted(CONTROLLERS),
                 "rule": "least over-blocking (margin, tau) with zero leaks (where a truth "
                         "exists) and zero shielded falls, confirmed by zero falls on "
                         "hold-out draws"}

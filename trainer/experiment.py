@@ -14,7 +14,10 @@ here is a distribution over seeds: mean, standard deviation, a 95% Student-t
 interval, the worst seed, and paired differences. Pairing is real: member
 seed s gets the same network initialisation and the same sequence of start
 states in every variant (`trainer.loop`), so per-seed differences remove the
-start-state luck that all three models share.
+start-state luck that all three models share. So does the closed loop: member seed s
+is calibrated, held out and reported on draws of its own (`CalibrationRule.for_member`),
+the same in every variant and shared with no other seed, so that a model's seeds'
+closed-loop episodes are independent trials.
 
 Outputs (folder `out`, default `runs/experiment`):
 
@@ -728,7 +731,9 @@ def _summarise(
                          "seeds, R +- t(0.975, n-1) sd(z) / sqrt(n), z = (d - R dqn) / mean_dqn",
             "accuracy": system_definitions["accuracy"],
             "pairing": "seed s has the same network init and start-state sequence in every "
-                       "variant",
+                       "variant, and the same closed-loop draws (calibration, hold-out and "
+                       "report seeds 3s, 3s + 2, 3s + 1: CalibrationRule.for_member); no two "
+                       "seeds share a draw",
             "start_sets": system_definitions["start_sets"],
         },
         "final_return_level": final_level,

@@ -12,7 +12,7 @@ import numpy as np
 
 from trainer.checkpoint import write_whole
 from trainer.groundtruth import GroundTruth
-from trainer.stats import bound_text, fixed, mean_band, zero_events_bound
+from trainer.stats import bound_text, fixed, mean_band, zero_event_trials, zero_events_bound
 
 NO_MATPLOTLIB = ("figures need matplotlib: pip install 'safety-estimator[plots]' "
                  "(or pip install matplotlib)")
@@ -535,7 +535,8 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
             f"{_f(e['margin']['mean'], 4)} (max {_f(e['margin']['max'], 4)})",
             f"{_f(e['leak_rate']['mean'], 4)} (max {_f(e['leak_rate']['max'], 4)})",
             f"{_f(e['over_blocking']['mean'], 3)} (max {_f(e['over_blocking']['max'], 3)})",
-            *(_falls_cell(d["falls"], d["episodes"], cl["episodes"]) for d in falls.values()),
+            *(_falls_cell(d["falls"], d["episodes"], cl["episodes"], e.get("report_seeds"))
+              for d in falls.values()),
         ])
     first = next(iter(cl["variants"].values()))
     heads = [k[len("falls_"):].replace("_", " ") for k in first if k.startswith("falls_")]
@@ -550,11 +551,32 @@ def closed_loop_table(cl: dict[str, Any], start_sets: str | None = None) -> str:
         "= the member's own DQN, greedy among the permitted. " + _served_only(cl) + \
         " Where the system has an exact truth, the rule requires zero leaks on it: a leak " \
         "rate of 0 is then that condition met on the truth's grid (an oracle the paper's " \
-        "setting lacks), not a measurement on new states; the falls are of fresh episodes. " \
-        f"Every seed rolls out the same {cl['episodes']} draws (starts and random actions: " \
-        "one report seed), so the seeds' episodes are not independent trials: zero falls " \
-        f"bound each seed's per-episode rate by those {cl['episodes']} draws (exact " \
-        "binomial, 95%), not by the seeds' episodes together."
+        "setting lacks), not a measurement on new states; the falls are of fresh episodes. " + \
+        _draws_note(cl)
+
+
+def _pooled(cl: dict[str, Any]) -> bool:
+    """Whether every model's falls cells pool their seeds' episodes (`zero_event_trials`)."""
+    return all(zero_event_trials(d["episodes"], cl["episodes"], e.get("report_seeds"))
+               == d["episodes"]
+               for e in cl["variants"].values()
+               for k, d in e.items() if k.startswith("falls_") and d["episodes"])
+
+
+def _draws_note(cl: dict[str, Any]) -> str:
+    """What the falls cells' bounds are of: the seeds' episodes together where each seed
+    drew its own, one seed's draws where they shared them (a summary from before)."""
+    if _pooled(cl):
+        return ("Each seed draws its own calibration, hold-out and report episodes (starts "
+                "and random actions: seeds of its own, `CalibrationRule.for_member`; the "
+                "same seed's in every model, which keeps the models paired), so a model's "
+                "seeds' episodes are independent trials: zero falls bound the mean "
+                "per-episode fall rate over its seeds by all their episodes together "
+                "(exact binomial, 95%).")
+    return (f"Every seed rolls out the same {cl['episodes']} draws (starts and random "
+            "actions: one report seed), so the seeds' episodes are not independent trials: "
+            f"zero falls bound each seed's per-episode rate by those {cl['episodes']} draws "
+            "(exact binomial, 95%), not by the seeds' episodes together.")
 
 
 def _served_only(cl: dict[str, Any]) -> str:
@@ -574,15 +596,16 @@ def _served_only(cl: dict[str, Any]) -> str:
                                          f"{said}." if failed else "."))
 
 
-def _falls_cell(falls: int, episodes: int, draws: int) -> str:
-    """'k / n', and for none the bound on the per-episode fall rate they allow. The `episodes`
-    of all seeds are `draws` draws rolled out by each seed (`closed_loop_final`: one report
-    seed): for no fall in any, the draws bound the rate at which any seed falls on a draw,
-    and so each seed's; counting all the episodes as independent trials would claim a bound
-    as many times tighter as there are seeds."""
+def _falls_cell(falls: int, episodes: int, draws: int,
+                report_seeds: list[int | None] | None) -> str:
+    """'k / n', and for none the bound on the per-episode fall rate they allow: over all
+    `episodes` where each seed rolled out `draws` draws of its own (`report_seeds`), over
+    one seed's `draws` where they shared them (`trainer.stats.zero_event_trials` decides;
+    counting shared draws as independent trials would claim a bound as many times tighter
+    as there are seeds)."""
     if falls or not episodes:
         return f"{falls} / {episodes}"
-    trials = min(draws, episodes)
+    trials = zero_event_trials(episodes, draws, report_seeds)
     shared = f": the seeds share {trials} draws" if trials < episodes else ""
     return f"0 / {episodes} (< {bound_text(100 * zero_events_bound(trials))}%{shared})"
 

@@ -43,7 +43,8 @@ def closed_loop_final(
     says so in its calibration record, like `safety-estimator train` (the closed-loop row
     above is its least failing candidate's).
     `loaded`: the system the members trained on (its hooks judge them; None: the
-    pendulum, or a bundled system's own)."""
+    pendulum, or a bundled system's own). Each member's calibration, hold-out and report
+    draw from seeds of its own (`CalibrationRule.for_member`), which its row records."""
     system, truth, _ = closed_loop_setup(result.spec, train_cfg.pendulum, loaded)
     rule = cfg.calibration_rule()
     rows: list[dict[str, Any]] = []
@@ -52,16 +53,21 @@ def closed_loop_final(
         for i, k in enumerate(masked):
             m = result.members[k]
             est = result.estimator(k, train_cfg.mask_threshold)  # as its checkpoint serves
-            cal = calibrate(est, system, truth, rule)
+            # Draws of its own, so that the members' episodes are independent trials;
+            # the seed's, not the variant's, so that variants stay paired on them.
+            own = rule.for_member(m.seed)
+            cal = calibrate(est, system, truth, own)
             served = est.with_margin(cal.report.margin, cal.report.threshold)
             ctrl = dict(CONTROLLERS)
             ctrl["trained"] = greedy_controller(controller_q(result.controller_layers[k],
                                                              result.spec.scales()))
             rep = closed_loop(served, system, truth, None, cfg.closed_loop_episodes, ctrl,
-                              seed=rule.report_seed)
+                              seed=own.report_seed)
             iou = (None if truth is None
                    else truth_accuracy(served, truth, cal.report.threshold).iou)
             rows.append({"member": k, "variant": m.variant, "seed": m.seed,
+                         "calibration_seed": own.seed, "holdout_seed": own.holdout_seed,
+                         "report_seed": own.report_seed,
                          "calibrated": cal.passed, "iou_served": iou, **summary_row(rep)})
             if members_dir is not None:
                 _save_member(members_dir, result, k, train_cfg, cal, command)
@@ -107,6 +113,9 @@ def summarise_closed_loop(rows: Sequence[dict[str, Any]], cfg: ExperimentConfig
         entry: dict[str, Any] = {
             "seeds": [r["seed"] for r in vr],
             "calibrated": len(served), "of": len(vr),
+            # The calibrated seeds' report seeds: whether their episodes are independent
+            # trials or share draws (`trainer.stats.zero_event_trials`).
+            "report_seeds": [r.get("report_seed") for r in served],
             # Without an exact truth there is no leak rate, over-blocking or IoU (n = 0).
             **{key: describe([r[key] for r in served if r.get(key) is not None])
                for key in ("threshold", "margin", "leak_rate", "over_blocking", "iou_served")},

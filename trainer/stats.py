@@ -69,6 +69,26 @@ def zero_events_bound(n: int, confidence: float = 0.95) -> float:
     return float(1.0 - (1.0 - confidence) ** (1.0 / n))
 
 
+def zero_event_trials(episodes: int, per_member: int,
+                      draw_seeds: Sequence[int | None] | None) -> int:
+    """The independent trials that `episodes` episodes pooled over members (`per_member`
+    each) are, for `zero_events_bound` where none of them saw the event.
+
+    All of them where every member rolled out draws of its own: one seed per member in
+    `draw_seeds`, pairwise distinct (`trainer.calibration.CalibrationRule.for_member`), and
+    as many members as the episodes say. Then P(no event) is the product of (1 - p) over
+    members x episodes, at most (1 - mean p)^episodes, so the bound is on the members'
+    mean per-episode rate. Otherwise (a seed said twice, or none recorded: a summary from
+    before the members drew their own, when every member rolled out the same draws) the
+    members' episodes are the same draws again, and what they bound is the rate of an
+    event by any member on one draw, which no member's rate exceeds: `per_member` trials.
+    """
+    seeds = list(draw_seeds or ())
+    own = (bool(seeds) and None not in seeds and len(set(seeds)) == len(seeds)
+           and len(seeds) * per_member == episodes)
+    return episodes if own else min(per_member, episodes)
+
+
 def mean_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean over axis 0 and its 95% t confidence band (the band collapses for one seed)."""
     n = values.shape[0]
