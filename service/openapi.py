@@ -26,6 +26,7 @@ from service.schemas import (
     Problem,
     ValidationProblem,
 )
+from service.security import CHALLENGE, CHALLENGES
 from trainer.system import SystemSpec
 from trainer.transitions import LOCATION_KEYS, STATE_KEYS
 
@@ -75,6 +76,16 @@ def _problem_content(responses: dict[str, Any]) -> None:
         doc["content"] = {MEDIA_TYPE: {"schema": schema}}
 
 
+def _challenge_headers(responses: dict[str, Any]) -> None:
+    """The `WWW-Authenticate` header on each auth refusal's status an operation lists
+    (`service.security.CHALLENGES`: required on a 401, which always has it)."""
+    for status, (required, pattern, when) in CHALLENGES.items():
+        if str(status) in responses:
+            responses[str(status)].setdefault("headers", {})[CHALLENGE] = {
+                "description": f"the RFC 6750 challenge: {when}", "required": required,
+                "schema": {"type": "string", "pattern": f"^{pattern}$"}}
+
+
 def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
     """Each operation says exactly what it returns and whether it needs a token.
 
@@ -102,6 +113,8 @@ def _fix_operations(schema: dict[str, Any], reads_open: bool) -> None:
                     doc.pop("content", None)
             elif not path.startswith("/health/"):  # probes answer with their own document
                 _problem_content(op["responses"])
+            if not path.startswith("/health/"):  # every other route judges a token
+                _challenge_headers(op["responses"])
 
 
 def example_state(spec: SystemSpec) -> list[float]:

@@ -46,6 +46,34 @@ BearerError = Literal["invalid_request", "invalid_token", "insufficient_scope"]
 """RFC 6750 3.1's error codes, as the service uses them."""
 
 
+CHALLENGE = "WWW-Authenticate"
+"""The header of an auth refusal's challenge (RFC 6750 3)."""
+
+
+def challenge(status: int, bearer_error: BearerError | None) -> str | None:
+    """The `WWW-Authenticate` value of a refusal (`Refused`), None where it has none: every
+    401 challenges (the bare `Bearer` where no token was sent), a refusal with an RFC 6750
+    code names it, and writes switched off (403 without a code) challenge nothing: no token
+    would do."""
+    if bearer_error is not None:
+        return f'Bearer error="{bearer_error}"'
+    return "Bearer" if status == 401 else None
+
+
+CHALLENGES: dict[int, tuple[bool, str, str]] = {
+    400: (False, 'Bearer error="invalid_request"',
+          'where the Authorization header came twice (`invalid_request`)'),
+    401: (True, 'Bearer( error="invalid_token")?',
+          '`Bearer`, with `error="invalid_token"` where the token sent is none of the '
+          'service\'s'),
+    403: (False, 'Bearer error="insufficient_scope"',
+          'for the read token on a write (`insufficient_scope`); none where writes are off'),
+}
+"""What `challenge` sends with each status it is sent with: whether every answer of that
+status has it, the values it takes (a regular expression), and when; the OpenAPI
+documents these (`service.openapi`), and a test holds the answers to them."""
+
+
 class Refused(HTTPException):
     """An auth refusal: its status, its detail, and its RFC 6750 error code (None for a
     request with no token, which gets the bare challenge, and for writes switched off,
@@ -53,10 +81,8 @@ class Refused(HTTPException):
 
     def __init__(self, status: int, detail: str, bearer_error: BearerError | None = None
                  ) -> None:
-        challenge = "Bearer" if bearer_error is None else f'Bearer error="{bearer_error}"'
-        # Writes switched off (403 without a code) challenge nothing: no token would do.
-        headers = {"WWW-Authenticate": challenge} if status == 401 or bearer_error else None
-        super().__init__(status, detail, headers=headers)
+        value = challenge(status, bearer_error)
+        super().__init__(status, detail, headers=None if value is None else {CHALLENGE: value})
         self.bearer_error = bearer_error
 
 

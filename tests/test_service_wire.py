@@ -360,6 +360,49 @@ def test_the_stream_handshake_and_its_writes_answer_as_the_http_routes_do(
         assert reply["type"] == "ack" and reply["count"] == 1, reply
 
 
+def test_the_challenge_header_is_documented_where_it_is_sent_and_as_it_is_sent(
+        guarded: ServerProcess) -> None:
+    # Before: no response of the OpenAPI listed WWW-Authenticate, so a client generated from
+    # it (or a check against it) knew nothing of the RFC 6750 code the 401s and 403s carry.
+    # Every operation's 400, 401 and 403 now declare it (required on a 401, which always
+    # has it), with the values it takes, and every answer sent here agrees with that.
+    import re
+
+    status, _, raw = send(guarded, "GET", "/openapi.json")
+    assert status == 200, raw
+    declared: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for path, item in json.loads(raw)["paths"].items():
+        for method, op in item.items():
+            for code in ("400", "401", "403"):
+                if code in op["responses"] and not path.startswith("/health/"):
+                    header = op["responses"][code].get("headers", {}).get("WWW-Authenticate")
+                    assert header is not None, (method, path, code)
+                    assert header["required"] is (code == "401"), (method, path, code, header)
+                    declared[(method.upper(), path, int(code))] = header
+    assert {code for _, _, code in declared} == {400, 401, 403}, declared
+
+    seen: set[int] = set()
+    for method, path in sorted({(m, p) for m, p, _ in declared}):
+        answers = [send(guarded, method, path, b"{}", token)
+                   for token in (None, "not-a-token", READ_TOKEN)]
+        twice = (f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                 f"Authorization: Bearer {READ_TOKEN}\r\nAuthorization: Bearer {READ_TOKEN}"
+                 "\r\nContent-Length: 0\r\nConnection: close\r\n\r\n").encode()
+        answers.append(exchange(guarded, twice))
+        for got, headers, body in answers:
+            if got not in (400, 401, 403):
+                continue
+            header = declared.get((method, path, got))
+            assert header is not None, (method, path, got, body)  # a status it lists
+            value = headers.get("www-authenticate")
+            if value is None:
+                assert not header["required"], (method, path, got, headers)
+                continue
+            assert re.fullmatch(header["schema"]["pattern"], value), (method, path, value)
+            seen.add(got)
+    assert seen == {400, 401, 403}, seen  # each kind of challenge was sent and checked
+
+
 @pytest.mark.parametrize("path,query,body", [
     ("/v1/transitions", "BATCH_ID=b-9", f"[{ROW % 1}]"),
     ("/v1/learner", "enabled=false", "{}"),
