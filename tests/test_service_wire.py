@@ -403,6 +403,33 @@ def test_the_challenge_header_is_documented_where_it_is_sent_and_as_it_is_sent(
     assert seen == {400, 401, 403}, seen  # each kind of challenge was sent and checked
 
 
+def test_a_stream_judges_the_write_token_before_a_transitions_message_s_content(
+        server: ServerProcess, guarded: ServerProcess) -> None:
+    # As over HTTP (51ae55a): a caller who may not write learns nothing of what the
+    # transitions validate. Before, a message with a key said twice (in a row, or in the
+    # message itself) was answered 422 naming it, ahead of the 401 or 403 its token gets.
+    from websockets.sync.client import connect
+
+    row = ROW % 1
+    repeated = (f'{{"type": "transitions", "id": 7, "transitions": [{row[:-1]}, '
+                f'"action": 0}}]}}',
+                f'{{"type": "transitions", "id": 7, "batch_id": "b-1", "batch_id": "b-2", '
+                f'"transitions": [{row}]}}')
+    for proc, token, status, code in ((guarded, READ_TOKEN, 403, "insufficient_scope"),
+                                      (server, None, 401, None),
+                                      (server, WRITE_TOKEN, 422, None)):
+        headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+        with connect(f"ws://127.0.0.1:{proc.port}/v1/stream",
+                     additional_headers=headers) as ws:
+            for message in repeated:
+                ws.send(message)
+                reply = json.loads(ws.recv(timeout=10))
+                assert reply["type"] == "error" and reply["id"] == 7, reply
+                assert (reply["status"], reply.get("bearer_error")) == (status, code), reply
+                if status == 422:  # the write token: the content is judged, and named
+                    assert reply["errors"][0]["loc"][0] == "message", reply
+
+
 @pytest.mark.parametrize("path,query,body", [
     ("/v1/transitions", "BATCH_ID=b-9", f"[{ROW % 1}]"),
     ("/v1/learner", "enabled=false", "{}"),

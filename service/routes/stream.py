@@ -20,7 +20,8 @@ Auth: the `Authorization: Bearer` header of the handshake. A read token,
 if set, is needed to connect (a handshake refused as an HTTP route refuses: 401, 403, with
 their `WWW-Authenticate`); transitions also need the write token, and a stream without it
 gets the HTTP routes' refusal as each batch's error reply (403 `insufficient_scope` for the
-read token), its RFC 6750 code in `bearer_error`.
+read token), its RFC 6750 code in `bearer_error`, judged as soon as the message reads as
+transitions: before its content (a key said twice, a bad field) is, as over HTTP.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from service.queries import dumps, mask_answer, masks_answer, out_of_domain_coun
 from service.routes.common import running, vouching
 from service.routes.transitions import store_json
 from service.schemas import EXACT_INTEGER, TransitionAck
-from service.security import authorization, authorize
+from service.security import authorize
 from service.validation import (
     TOO_DEEP,
     BadInput,
@@ -205,9 +206,6 @@ async def stream(ws: WebSocket) -> None:
     except HTTPException as e:
         await refuse_handshake(ws, e)
         return
-    # Judged again at each transitions message (a fresh refusal: one exception raised again
-    # keeps every earlier raise in its traceback, memory without bound on one connection).
-    write_authorization = authorization(ws.headers)
     limit = svc.settings.max_body_bytes
     await ws.accept()
     send_lock = asyncio.Lock()
@@ -275,6 +273,13 @@ async def stream(ws: WebSocket) -> None:
                 if type(kind) is not str:  # a list or an object is no kind (nor hashable)
                     kind = repr(kind)[:40]
                 metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
+                if kind == "transitions":
+                    # The write token before anything of the content (its keys, its depth,
+                    # its fields), as the HTTP route judges it: a caller who may not write
+                    # learns nothing of what a batch is checked for. Judged afresh at each
+                    # message: one refusal raised again keeps every earlier raise in its
+                    # traceback, memory without bound on one connection.
+                    authorize(auth, "write", ws.headers)
                 payload_bytes = _payload_bytes(obj, lenient)  # no key twice: a dict's
                 try:
                     refuse_repeated_keys(data, outer + string_tokens(payload_bytes),
@@ -295,10 +300,7 @@ async def stream(ws: WebSocket) -> None:
                     payload = masks_answer(svc, payload_bytes)
                     await send({"type": "masks", "id": mid, **payload})
                     metrics.answered(payload["count"], out_of_domain_count(payload))
-                elif kind == "transitions":
-                    write_problem = auth.problem_write(write_authorization)
-                    if write_problem is not None:
-                        raise write_problem  # answered as the HTTP route answers it
+                elif kind == "transitions":  # its token judged above
                     await slots.acquire()
                     # Stored from here on even if the session ends first (the client
                     # hangs up): check and commit as if inline; only the reply is dropped.
