@@ -45,7 +45,7 @@ from service.client import (
     transition,
 )
 from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
-from trainer.outbox import Batch, Outbox
+from trainer.outbox import Batch, Outbox, token_refusal
 
 
 @dataclass
@@ -253,10 +253,23 @@ def failure(url: str, e: Exception) -> str:
     if isinstance(e, ServiceTimeout):  # it took the call and did not answer in time
         return (f"the service at {url} did not answer in time: {e} (a loaded or stalled "
                 "service; --timeout gives it longer)")
-    hint = (" (pass the service's write token with --token; the service takes "
-            "transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set)"
-            if getattr(e, "status", None) in (401, 403) else "")  # the write token
+    hint = TOKEN_HINTS.get(token_refusal(e), "")  # the one rule of what a refusal means
     return f"the service at {url} refused: {e}{hint}"
+
+
+TOKEN_HINTS = {
+    "insufficient_scope": " (--token is a read token: it may read but not post transitions; "
+                          "pass the service's write token, SAFETY_ESTIMATOR_WRITE_TOKEN)",
+    "invalid_token": " (pass the service's write token with --token: the one given is "
+                     "missing or not one of the service's; SAFETY_ESTIMATOR_WRITE_TOKEN, "
+                     "which reads too)",
+    "invalid_request": " (the request reached the service with two Authorization headers: a "
+                       "proxy between adds its own; have it pass the loop's alone)",
+    "writes_off": " (the service takes no transitions: start it with "
+                  "SAFETY_ESTIMATOR_WRITE_TOKEN set, and pass that token; or a proxy before "
+                  "it refused the request)",
+}
+"""What the operator does about each kind of refused token (`trainer.outbox.token_refusal`)."""
 
 
 if __name__ == "__main__":

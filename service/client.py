@@ -47,7 +47,7 @@ import orjson
 from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
-from trainer.outbox import WRITE_REFUSED
+from trainer.outbox import WRITE_REFUSED, token_refusal
 from trainer.transitions import STATE_KEYS
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
@@ -329,11 +329,12 @@ def _write_refused(e: ServiceError) -> ServiceError:
     """A 401 or 403 of a transitions post, as what it is: the service's own words speak of
     a bearer token or a write route, which a controller's log does not tie to its setting.
     What to do follows from the status and the RFC 6750 code (`e.bearer_error`)."""
-    if e.bearer_error == "insufficient_scope":
+    refusal = token_refusal(e)
+    if refusal == "insufficient_scope":
         why = (f"this client's token lacks write permission: it may read but not write "
                f"(a read token); transitions need the service's {ENV_PREFIX}WRITE_TOKEN, "
                "pass it as token=")
-    elif e.status == 401:
+    elif refusal == "invalid_token":
         why = (f"the write token: this client's is missing or not the service's "
                f"{ENV_PREFIX}WRITE_TOKEN; pass it as token=")
     else:  # a 403 without the code: writes off, or a proxy's refusal

@@ -928,6 +928,46 @@ def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
             assert len(outbox.unsent) == 1 and outbox.dropped == 0
 
 
+def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_off(
+        read_guarded: ServerProcess, capsys: pytest.CaptureFixture[str]) -> None:
+    # Before, every 401 and 403 got one hint, "pass the service's write token with --token;
+    # the service takes transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set": an operator
+    # who passed the read token went on to check a token that was right, one whose service
+    # takes no writes was told to pass a token no token would mend, and a 400 of two
+    # Authorization headers (a proxy's beside the loop's) got no hint at all.
+    from test_service_server import load_controller_loop
+
+    from service.client import _decoded
+    from service.problems import body
+
+    loop = load_controller_loop()
+
+    def said(*argv: str) -> str:
+        with pytest.raises(SystemExit) as exited:
+            loop.main(["--url", read_guarded.url, "--steps", "10", "--batch", "5", *argv])
+        assert exited.value.code == 1
+        return capsys.readouterr().err
+
+    err = said("--token", "reader")  # it reads (masks come), its posts are refused
+    assert "10 transitions not taken" in err, err
+    assert "--token is a read token: it may read but not post transitions" in err, err
+    err = said("--token", "wrong")  # refused at the first read, before any step
+    assert "the one given is missing or not one of the service's" in err, err
+    assert "read token: it may read" not in err, err
+
+    def hint(status: int, detail: str, code: str | None = None) -> str:
+        try:
+            _decoded(status, body(status, detail, bearer_error=code))
+        except ServiceError as e:
+            return str(loop.failure("http://x", e))
+        raise AssertionError("no refusal")
+
+    off = hint(403, "write routes are disabled")
+    assert "the service takes no transitions" in off and "--token" not in off, off
+    proxy = hint(400, "the Authorization header is given 2 times", "invalid_request")
+    assert "two Authorization headers" in proxy and "proxy" in proxy, proxy
+
+
 def test_an_outbox_keeps_batches_refused_for_a_repeated_authorization_header() -> None:
     # A proxy that adds its own Authorization header to the client's gets every write
     # answered 400 invalid_request (RFC 6750: which token counts is open). Before, the

@@ -29,7 +29,7 @@ import logging
 import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,31 @@ def token_refused(e: BaseException) -> bool:
     RFC 6750 code): the same token is refused at every try."""
     return (getattr(e, "status", None) in WRITE_REFUSED
             or getattr(e, "bearer_error", None) is not None)
+
+
+TokenRefusal = Literal["insufficient_scope", "invalid_token", "invalid_request", "writes_off"]
+"""Why a write's token was refused (`token_refusal`), each mended another way."""
+
+
+def token_refusal(e: BaseException) -> TokenRefusal | None:
+    """Why `e` refuses the sink's token, None where it does not (`token_refused`): the read
+    token, which may not write (403 `insufficient_scope`: pass the write token); none, or
+    none of the service's (a 401, with or without `invalid_token`: pass the right one); two
+    Authorization headers (400 `invalid_request`: a proxy's beside the client's); a 403
+    without a code, a service that takes no writes (one started without a write token) or
+    a proxy's refusal, which no token of the client mends. Every client that says what to
+    do about a refused token says it by this."""
+    if not token_refused(e):
+        return None
+    code = getattr(e, "bearer_error", None)
+    for said in _CODES:
+        if code == said:
+            return said
+    return "invalid_token" if getattr(e, "status", None) == 401 else "writes_off"
+
+
+_CODES: tuple[TokenRefusal, ...] = ("insufficient_scope", "invalid_token", "invalid_request")
+"""The RFC 6750 codes a refusal names, each a `TokenRefusal` of its own."""
 
 
 MAX_UNSENT = 64
