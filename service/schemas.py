@@ -229,21 +229,54 @@ REQUESTS: tuple[type, ...] = (MaskQuery, MasksQuery, TransitionIn, TransitionBat
 fields an error names by the field (`service.validation.errors_from`)."""
 
 
-def union_fields(types: tuple[type, ...]) -> dict[str, str]:
-    """The fields of `types` that take one of several forms (a JSON Schema `anyOf` of two or
-    more that are not null: `action` an index or a name), by name, with their description.
+UnionPath = tuple[str | None, ...]
+"""A field's path in a request, from its schema's root: its names, None for any index of an
+array (`("transitions", None, "action")`)."""
+
+
+def union_paths(doc: dict[str, Any]) -> dict[UnionPath, str]:
+    """The fields of the JSON Schema `doc` that take one of several forms (an `anyOf` of two
+    or more that are not null: `action` an index or a name), by their path in it, with
+    their description. A field of that name elsewhere (another schema's, or one nested in
+    this one) is not taken for one: only its path is."""
+    defs = doc.get("$defs", {})
+    out: dict[UnionPath, str] = {}
+
+    def walk(node: dict[str, Any], path: UnionPath, depth: int) -> None:
+        if depth > 32:  # a schema that refers to itself: no request nests this deep
+            return
+        ref = node.get("$ref")
+        if isinstance(ref, str):
+            node = defs.get(ref.rsplit("/", 1)[-1], {})
+        for form in node.get("allOf", ()):
+            walk(form, path, depth + 1)
+        for name, prop in node.get("properties", {}).items():
+            at = (*path, name)
+            forms = [f for f in prop.get("anyOf", ()) if f.get("type") != "null"]
+            if len(forms) > 1:
+                out.setdefault(at, str(prop.get("description") or "one of its forms"))
+            # In a form, the fields are at the union field's path: its tag is dropped.
+            for form in prop.get("anyOf") or (prop,):
+                walk(form, at, depth + 1)
+        items = node.get("items")
+        if isinstance(items, dict):
+            walk(items, (*path, None), depth + 1)
+
+    walk(doc, (), 0)
+    return out
+
+
+def union_fields(types: tuple[Any, ...]) -> dict[str, dict[UnionPath, str]]:
+    """The union fields (`union_paths`) of each of `types`, by the title pydantic gives its
+    validation errors (`ValidationError.title`: the schema's name, `list[TransitionIn]`).
 
     pydantic names each form's error by a tag after the field (`action.int`, `action.str`,
     `location.list[str]`), which is no field of the request; an optional field (`X | None`)
     has no such tags."""
-    out: dict[str, str] = {}
+    out: dict[str, dict[UnionPath, str]] = {}
     for t in types:
-        doc = TypeAdapter(t).json_schema()
-        for schema in (doc, *doc.get("$defs", {}).values()):
-            for name, prop in schema.get("properties", {}).items():
-                forms = [f for f in prop.get("anyOf", ()) if f.get("type") != "null"]
-                if len(forms) > 1:
-                    out.setdefault(name, str(prop.get("description") or "one of its forms"))
+        adapter = TypeAdapter(t)
+        out[adapter.validator.title] = union_paths(adapter.json_schema())
     return out
 
 

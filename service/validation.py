@@ -39,6 +39,7 @@ from service.schemas import (
     MasksQuery,
     TransitionBatchIn,
     TransitionIn,
+    UnionPath,
     union_fields,
 )
 from trainer.limits import F32_MAX, empty_batch_problem, is_threshold
@@ -79,29 +80,39 @@ def bad(loc: Loc, msg: str, kind: str = "value_error") -> BadInput:
     return BadInput([field_error(loc, msg, kind)])
 
 
-UNION_FIELDS = union_fields(REQUESTS)
-"""The request fields of several forms, by name, with what they take (their description)."""
+UNION_FIELDS = union_fields((*REQUESTS, list[TransitionIn]))
+"""The request fields of several forms, by schema (the title of its validation errors) and
+by path in it, with what they take (their description): every schema validated here (a
+bare list of transitions too)."""
 UNION_TYPE = "union_type"
 """The error type of a value that is none of a union field's forms."""
 
 
-def _untagged(loc: Sequence[Any]) -> tuple[Loc, int | None, bool]:
-    """`loc` less pydantic's union member tags (the string after a union field's name:
-    `action.int` is `action`), the length of the path to the last union field in it (None:
-    none), and whether the error is of that field itself (its tag ended `loc`: the value
-    has not that member's form) rather than of something in it (`location.list[str].1`)."""
+def _path(loc: Sequence[Any]) -> UnionPath:
+    """`loc` as a path of `UnionPath`'s kind: an array's index is any index (None)."""
+    return tuple(None if type(part) is int else part for part in loc)
+
+
+def _untagged(loc: Sequence[Any], unions: Mapping[UnionPath, str]
+              ) -> tuple[Loc, int | None, bool]:
+    """`loc` less pydantic's union member tags (the string after a union field's path in
+    `unions`: `0.action.int` is `0.action`), the length of the path to the last union field
+    in it (None: none), and whether the error is of that field itself (its tag ended `loc`:
+    the value has not that member's form) rather than of something in it
+    (`location.list[str].1`)."""
     out: list[Any] = []
     union, whole, k = None, False, 0
     while k < len(loc):
         out.append(loc[k])
-        if loc[k] in UNION_FIELDS and k + 1 < len(loc) and type(loc[k + 1]) is str:
+        if k + 1 < len(loc) and type(loc[k + 1]) is str and _path(out) in unions:
             union, whole = len(out), k + 2 == len(loc)
             k += 1  # the tag: no field of the request
         k += 1
     return tuple(out), union, whole
 
 
-def _union_errors(items: Iterable[Mapping[str, Any]]) -> Iterator[tuple[Loc, str, str]]:
+def _union_errors(items: Iterable[Mapping[str, Any]], unions: Mapping[UnionPath, str]
+                  ) -> Iterator[tuple[Loc, str, str]]:
     """(loc, msg, type) of each error item, a union field's named by its real path.
 
     pydantic says a union's failure once per member, one after the other. Where the value
@@ -117,10 +128,10 @@ def _union_errors(items: Iterable[Mapping[str, Any]]) -> Iterator[tuple[Loc, str
         if inner:
             yield from inner
         elif group and at is not None:
-            yield at, f"expected {UNION_FIELDS[str(at[-1])]}", UNION_TYPE
+            yield at, f"expected {unions[_path(at)]}", UNION_TYPE
 
     for e in items:
-        loc, union, whole = _untagged(tuple(e.get("loc", ())))
+        loc, union, whole = _untagged(tuple(e.get("loc", ())), unions)
         here = None if union is None else loc[:union]
         if here != at or here is None:
             yield from said()
@@ -133,17 +144,21 @@ def _union_errors(items: Iterable[Mapping[str, Any]]) -> Iterator[tuple[Loc, str
     yield from said()
 
 
-def errors_from(items: Iterable[Mapping[str, Any]], prefix: Loc = ()) -> list[dict[str, Any]]:
-    """Error items (pydantic's, FastAPI's) in the service's shape: the location prefixed and
-    a union field's named by its real path (`_union_errors`), the input dropped (it can be
+def errors_from(items: Iterable[Mapping[str, Any]], prefix: Loc = (),
+                schema: str | None = None) -> list[dict[str, Any]]:
+    """Error items (pydantic's, FastAPI's) in the service's shape: the location prefixed and,
+    for those of a request `schema` (their `ValidationError.title`), a union field's named
+    by its real path (`_union_errors`, by `UNION_FIELDS`), the input dropped (it can be
     huge), at most MAX_ERRORS. Every error the schemas raise becomes a problem's here."""
+    unions = UNION_FIELDS.get(schema, {}) if schema is not None else {}
     return [field_error((*prefix, *loc), msg, kind)
-            for loc, msg, kind in islice(_union_errors(items), MAX_ERRORS)]
+            for loc, msg, kind in islice(_union_errors(items, unions), MAX_ERRORS)]
 
 
 def from_pydantic(exc: ValidationError, prefix: Loc = ("body",)) -> BadInput:
-    """pydantic's errors with the location prefixed."""
-    return BadInput(errors_from(exc.errors(include_url=False, include_input=False), prefix))
+    """pydantic's errors with the location prefixed, as those of the schema they are of."""
+    return BadInput(errors_from(exc.errors(include_url=False, include_input=False), prefix,
+                                exc.title))
 
 
 _STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
@@ -255,7 +270,7 @@ def _strict_pass(adapter: TypeAdapter[Any], body: bytes, rows_at: Loc | None = N
                 if loc[:n] == rows_at and len(loc) > n and type(loc[n]) is int}
         whole = bool(rows) and all(loc[:n] == rows_at and len(loc) > n
                                    and type(loc[n]) is int for loc in locs)
-        raise BadInput(errors_from(items, ("body",)),
+        raise BadInput(errors_from(items, ("body",), e.title),
                        refused_rows=sorted(rows) if whole else None) from None
 
 

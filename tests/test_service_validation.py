@@ -5,12 +5,14 @@ from __future__ import annotations
 import copy
 import json
 from collections.abc import Callable
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from pydantic import Field
+from typing_extensions import TypedDict
 
 from service.engine import QueryEngine
 from service.testing import random_layers
@@ -633,3 +635,58 @@ def test_a_refusal_of_many_rows_names_every_one_whichever_check_refuses_them(
     with pytest.raises(BadInput) as info:
         v.transitions_json(body({"batch_id": "", "transitions": [transition()] * 3}), None)
     assert info.value.refused_rows is None
+
+
+# --------------------------------------------------------------------------- union fields
+
+
+class _Place(TypedDict):
+    name: str
+
+
+class _Leg(TypedDict):
+    location: _Place  # a field named as a union field elsewhere, that is one object here
+
+
+class _Route(TypedDict):
+    location: Annotated[str | list[str], Field(description="a name, or one per leg")]
+    legs: list[_Leg]
+
+
+def test_a_union_field_is_known_by_its_path_in_its_schema_not_by_its_name(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # f2eea84 found the union fields by their bare name, so every field called `location`
+    # was taken for one: an error in a nested `location` object (`legs.0.location.name`)
+    # lost its last segment, as if it were a union member's tag, and was said as "expected
+    # a name, or one per leg". Each is known by its path in its own schema now.
+    from pydantic import TypeAdapter, ValidationError
+
+    from service import validation
+    from service.schemas import union_fields
+
+    monkeypatch.setattr(validation, "UNION_FIELDS", union_fields((_Route,)))
+    with pytest.raises(ValidationError) as info:
+        TypeAdapter(_Route).validate_json(
+            b'{"location": 3, "legs": [{"location": {"name": 5}}, {"location": {"name": "x"}}]}')
+    errors = validation.from_pydantic(info.value).errors
+    assert [(e["loc"], e["type"]) for e in errors] == [
+        (["body", "location"], "union_type"),
+        (["body", "legs", 0, "location", "name"], "string_type")], errors
+    assert "a name, or one per leg" in errors[0]["msg"], errors
+
+
+def test_every_schema_validated_has_its_union_fields_known_by_path() -> None:
+    # A schema validated without an entry would have its union fields named by pydantic's
+    # member tags again (`action.int`); and `location` is a union in one request alone.
+    from pydantic import TypeAdapter
+
+    from service import validation
+    from service.schemas import REQUESTS
+
+    titles = {a.validator.title for a in vars(validation).values() if isinstance(a, TypeAdapter)}
+    titles |= {TypeAdapter(t).validator.title for t in REQUESTS}
+    assert titles <= validation.UNION_FIELDS.keys(), titles - validation.UNION_FIELDS.keys()
+    located = {title for title, paths in validation.UNION_FIELDS.items()
+               if ("location",) in paths}
+    assert located == {"MasksQuery"}, located
+    assert validation.UNION_FIELDS["list[TransitionIn]"].keys() == {(None, "action")}
