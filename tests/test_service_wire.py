@@ -428,6 +428,13 @@ def test_a_stream_judges_the_write_token_before_a_transitions_message_s_content(
                 assert (reply["status"], reply.get("bearer_error")) == (status, code), reply
                 if status == 422:  # the write token: the content is judged, and named
                     assert reply["errors"][0]["loc"][0] == "message", reply
+            # A message whose own type is said twice is no kind's (a reader may keep the
+            # "mask"): its repeated key is said to every caller, as a request to no route
+            # is a 404 before any token is asked for.
+            ws.send(f'{{"type": "mask", "id": 8, "type": "transitions", '
+                    f'"transitions": [{row}]}}')
+            reply = json.loads(ws.recv(timeout=10))
+            assert (reply["status"], reply["errors"][0]["type"]) == (422, "duplicate_key"), reply
 
 
 @pytest.mark.parametrize("path,query,body", [

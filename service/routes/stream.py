@@ -163,6 +163,27 @@ def _outer_strings(obj: dict[str, Any]) -> int:
     return sum(1 + parsed_strings(obj[key]) for key in ("type", "id") if key in obj)
 
 
+def _kind_open(data: bytes) -> bool:
+    """Whether the message says its own `type` more than once, so that which kind it is is
+    open (a reader may keep either: `{"type": "mask", "type": "transitions"}`). Such a
+    message is no kind's: it is refused for its repeated key (422), as a request to no
+    route is answered 404 before any token is asked for, not judged by one kind's token.
+    Read again only where two strings of the text read "type" at all (rare)."""
+    if strings_reading(data, "type") < 2:
+        return False
+    said: list[int] = []
+
+    def pairs(items: list[tuple[str, Any]]) -> dict[str, Any]:
+        said.append(sum(key == "type" for key, _ in items))  # the message's own: last
+        return dict(items)
+
+    try:
+        json.loads(data, object_pairs_hook=pairs)
+    except (ValueError, RecursionError):  # read by orjson, not by json: left to the checks
+        return True
+    return bool(said) and said[-1] > 1
+
+
 async def refuse_handshake(ws: WebSocket, e: HTTPException) -> None:
     """Refuse the handshake with the answer an HTTP route gives for `e` (its status, its
     problem document, its headers: a 401's WWW-Authenticate), so that a client reads why
@@ -273,7 +294,7 @@ async def stream(ws: WebSocket) -> None:
                 if type(kind) is not str:  # a list or an object is no kind (nor hashable)
                     kind = repr(kind)[:40]
                 metrics.ws_messages.labels(kind if kind in KINDS else "other").inc()
-                if kind == "transitions":
+                if kind == "transitions" and not _kind_open(data):
                     # The write token before anything of the content (its keys, its depth,
                     # its fields), as the HTTP route judges it: a caller who may not write
                     # learns nothing of what a batch is checked for. Judged afresh at each
