@@ -132,11 +132,17 @@ def test_ctrl_c_while_an_entry_point_imports_is_one_line_and_130(entry: str,
             else ["-m", "service", "--port", str(free_port())])
     proc = subprocess.Popen([sys.executable, *argv], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _assert_ctrl_c_said_once(proc, lambda: "/torch/" in Path(
+        f"/proc/{proc.pid}/maps").read_text())
+
+
+def _assert_ctrl_c_said_once(proc: subprocess.Popen[bytes], ready: Callable[[], bool]
+                             ) -> None:
+    """Ctrl-C to `proc` once `ready()`: it must end with one line and 130, no traceback."""
     try:
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "/torch/" not in Path(
-                f"/proc/{proc.pid}/maps").read_text():
-            assert proc.poll() is None
+        while time.monotonic() < deadline and not ready():
+            assert proc.poll() is None, proc.communicate()
             time.sleep(0.005)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
@@ -183,19 +189,7 @@ def test_ctrl_c_while_an_entry_point_loads_the_rule_that_says_it_is_one_line_and
     proc = subprocess.Popen([sys.executable, "-c", _HELD_AT_TRAINER + run, *argv],
                             cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not mark.exists():
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        proc.kill()
-        proc.wait()
-    text = err.decode(errors="replace")
-    assert proc.returncode == 130 and "Traceback" not in text, text
-    assert text.strip() == "interrupted (Ctrl-C)", text
+    _assert_ctrl_c_said_once(proc, mark.exists)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
