@@ -12,24 +12,20 @@ docs/BENCH_MASKABLE.md.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import tempfile
 from pathlib import Path
+from types import ModuleType
 
 from service.client import SafetyClient
 from service.shield import ServiceMaskSource
-from service.testing import ServerProcess
+from service.testing import ServerProcess, load_script
 from trainer import EstimatorSource, default_checkpoint_path, load_estimator
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _example():  # noqa: ANN202  (the example module)
-    spec = importlib.util.spec_from_file_location("maskable_ppo",
-                                                  ROOT / "examples" / "maskable_ppo.py")
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
-    return module
+def _example() -> ModuleType:
+    return load_script(ROOT / "examples" / "maskable_ppo.py")
 
 
 def main() -> int:

@@ -16,6 +16,7 @@ the imports (most of a start) once rather than per server.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import signal
 import socket
@@ -26,6 +27,7 @@ import time
 import urllib.request
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -99,6 +101,24 @@ WRITE_TOKEN = "write-secret"
 def pendulum_wire(n: int, seed: int = 0) -> list[dict[str, Any]]:
     """n random pendulum transitions as the API's JSON (`pendulum_transitions`)."""
     return wire_transitions(pendulum_transitions(n, seed))
+
+
+def load_script(path: str | os.PathLike[str]) -> ModuleType:
+    """A script of the repo's bench/ or examples/ (no package) as a module, for tests and
+    benchmarks that call its functions. It is in `sys.modules` under its file's stem only
+    while it runs (its dataclasses look their module up then), so that no caller leaves
+    it behind for the next."""
+    path = Path(path)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path} as a module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = module
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        del sys.modules[path.stem]
+    return module
 
 
 def wait_until(check: Callable[[], bool], timeout: float = 60.0,

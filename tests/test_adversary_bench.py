@@ -4,14 +4,13 @@ says that the searches ran, not that they cannot find one."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from service.testing import load_script
 from trainer.checkpoint import default_checkpoint_path
 from trainer.envs.hooks import tank_rollouts, tank_truth_hook
 from trainer.estimator import Estimator
@@ -22,17 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def adversary() -> Any:
-    spec = importlib.util.spec_from_file_location("adversary", ROOT / "bench" / "adversary.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    # Its dataclasses look their module up while it runs; gone after it (no test leaves
-    # it behind).
-    sys.modules["adversary"] = module
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        del sys.modules["adversary"]
-    return module
+    return load_script(ROOT / "bench" / "adversary.py")
 
 
 def test_beam_search_finds_a_fall_through_a_broken_mask_and_it_replays(adversary: Any) -> None:

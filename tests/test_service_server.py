@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import http.client
-import importlib.util
 import json
 import sqlite3
 import sys
@@ -21,7 +20,7 @@ import pytest
 
 from service.aclient import AsyncSafetyClient
 from service.client import Ack, SafetyClient, ServiceError
-from service.testing import ServerProcess, make_checkpoint
+from service.testing import ServerProcess, load_script, make_checkpoint
 from service.testing import pendulum_wire as transitions
 
 TOKEN = "server-test-token"
@@ -121,18 +120,7 @@ def test_kill_9_loses_nothing_acknowledged(checkpoint: Path, tmp_path: Path) -> 
 
 
 def load_controller_loop() -> Any:
-    spec = importlib.util.spec_from_file_location("controller_loop",
-                                                  ROOT / "examples" / "controller_loop.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    # Its dataclasses look their module up while the module runs; gone after it, so that
-    # no test leaves it behind for the next.
-    sys.modules["controller_loop"] = module
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        del sys.modules["controller_loop"]
-    return module
+    return load_script(ROOT / "examples" / "controller_loop.py")
 
 
 def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path: Path) -> None:
