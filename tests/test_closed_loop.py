@@ -27,9 +27,9 @@ from trainer.closed_loop import (
 )
 from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
 from trainer.estimator import Estimator, MaskResult, Served, answer
-from trainer.evaluation import closed_loop_setup
+from trainer.evaluation import closed_loop_region, closed_loop_setup
 from trainer.exact_truth import ExactTruth, check_truth, check_truth_steps, truth_in_domain
-from trainer.groundtruth import viable
+from trainer.groundtruth import compute_ground_truth, viable
 from trainer.limits import BLOCK_EVERY_ACTION
 from trainer.rollout_system import starts_anywhere
 from trainer.system import SystemSpec, pendulum_spec
@@ -592,3 +592,17 @@ def test_the_leak_check_judges_every_viable_state_the_pendulum_serves(physics) -
     assert (np.abs(omega[alive]) > 2.0).any()  # the band the figures' grid leaves out
     assert ((omega[alive] > low) & (omega[alive] < high)).all()
     assert not gt.viable[:, [0, -1]].any()  # one row past every viable state, both sides
+
+
+@pytest.mark.parametrize("max_speed", [0.01, 1.0, 1e6])
+def test_the_closed_loop_grid_holds_every_viable_state_whatever_the_observation_bound(
+        max_speed: float) -> None:
+    # max_speed bounds the env's observation space only: the dynamics do not clip omega, and
+    # the checkpoint's domain is |omega| <= 8 whatever physics it trained with. Before, the
+    # grid stopped at max_speed (a single row omega = 0 for 0.01, |omega| <= 1 for 1, both
+    # leaving served viable states up to |omega| 2.09 unjudged, narrower than the figures'
+    # +-2) and scanned every coarse row up to it (for 1e6, a scan too large to hold).
+    params = replace(PARAMS, max_speed=max_speed)
+    region = closed_loop_region(params)
+    assert region == closed_loop_region(PARAMS)  # the viable set does not depend on it
+    assert not compute_ground_truth(params, region).viable[:, [0, -1]].any()

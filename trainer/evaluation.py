@@ -25,6 +25,7 @@ from trainer.envs.pendulum import PendulumParams, PendulumRollouts
 from trainer.estimator import Estimator, state_value
 from trainer.exact_truth import ExactTruth
 from trainer.groundtruth import (
+    DEFAULT_LIMIT,
     Accuracy,
     GroundTruth,
     Region,
@@ -78,13 +79,18 @@ def closed_loop_region(params: PendulumParams | None = None) -> Region:
     Why wider: the viable set of the default physics reaches |omega| of about 2.09, past
     the figures' +-2, and those states are in the domain a checkpoint serves (its trained
     range); a leak check that never looks at them vouches for nothing there. The viable
-    rows are found on the figures' coarse step over every speed the env reaches
-    (|omega| <= max_speed), then confirmed on the fine grid: its outermost rows must hold
-    no viable state, or it widens by another coarse step (up to max_speed)."""
+    rows are found on the figures' coarse step over every speed a viable state can have,
+    then confirmed on the fine grid: its outermost rows must hold no viable state, or it
+    widens by another coarse step. Raises ValueError where the truth calls a state viable
+    past that speed (it cannot be: no grid would then hold the viable set)."""
     params = params or PendulumParams()
     figures = Region()
     step = (figures.omega_max - figures.omega_min) / (figures.n_omega - 1)
-    top = int(np.floor(params.max_speed / step + 1e-9))
+    # A viable state's successor is in the strip too, so |omega| * dt < 2 * limit: the
+    # physics bound every viable speed, not `max_speed`, which bounds the observation space
+    # only (the dynamics do not clip omega, and a checkpoint's domain is the default
+    # |omega| <= 8 whatever physics it trained with).
+    top = int(np.ceil(2 * DEFAULT_LIMIT / (params.dt * step))) + 1
 
     def spanning(k: int) -> Region:  # +-k coarse steps, symmetric about 0
         return replace(figures, omega_min=-k * step, omega_max=k * step, n_omega=2 * k + 1)
@@ -92,12 +98,17 @@ def closed_loop_region(params: PendulumParams | None = None) -> Region:
     scan = spanning(top)
     viable_rows = np.flatnonzero(compute_ground_truth(params, scan).viable.any(axis=0))
     reach = int(np.abs(viable_rows - top).max()) if viable_rows.size else 0
-    k = min(max(reach + 1, (figures.n_omega - 1) // 2), top)
+    k = max(reach + 1, (figures.n_omega - 1) // 2)
     while True:
         region = spanning(k).refined(CLOSED_LOOP_REFINEMENT)
         viable = compute_ground_truth(params, region).viable
-        if k >= top or not (viable[:, 0].any() or viable[:, -1].any()):
+        if not (viable[:, 0].any() or viable[:, -1].any()):
             return region
+        if k >= top:
+            raise ValueError(f"the pendulum's truth calls a state of |omega| >= "
+                             f"{k * step:g} viable, past the speed any viable state can "
+                             f"have (dt {params.dt:g}): no closed-loop grid holds its "
+                             "viable set")
         k += 1
 
 
