@@ -95,7 +95,7 @@ def main() -> int:
     ck = load_checkpoint(default_checkpoint_path())  # what the service serves by default
     est = ck.estimator()
     physics = trained_physics(ck.spec, ck.meta.provenance)
-    system, truth, _ = closed_loop_setup(est.spec, physics)
+    system, truth, gt = closed_loop_setup(est.spec, physics)
     # The record in the file may be of an older rule: the rule of this tree, judged again.
     again = calibrate_estimator(est, None, physics)
     # Held out: other starts than the calibration judged (its seed is CalibrationRule.seed).
@@ -157,7 +157,8 @@ def main() -> int:
         f"**{query.mask_mismatch}**.",
         "",
         "start = the paper's start box (theta, omega uniform in +-0.15); region = viable "
-        "states of |theta| < 0.35, |omega| <= 2 drawn uniformly from the exact truth's grid. "
+        f"states of {'the truth' if gt is None else gt.region.text()} drawn uniformly "
+        "from the exact truth's grid. "
         "edge = the permitted action with the lowest safety value; random = uniform among "
         "the permitted actions; where every action is blocked, the service's fallback. "
         f"The starts are drawn with seed {CalibrationRule().report_seed} "

@@ -11,8 +11,8 @@ from trainer.system import SystemSpec
 
 
 def pendulum_truth(spec: SystemSpec) -> ExactTruth:
-    """The exact viability kernel of |theta| < 0.35, |omega| <= 2 on the closed-loop grid
-    (`trainer.evaluation.pendulum_ground_truth`)."""
+    """The exact viability kernel on the closed-loop grid, which holds every viable state
+    (`trainer.evaluation.pendulum_ground_truth`, `closed_loop_region`)."""
     from trainer.evaluation import exact_truth, pendulum_ground_truth
 
     return exact_truth(pendulum_ground_truth(PendulumParams()))
