@@ -1422,7 +1422,8 @@ def test_refused_stream_writes_do_not_grow_the_servers_memory(client: TestClient
     import gc
     import types
 
-    def tracebacks() -> int:
+    def tracebacks() -> int:  # the live ones: garbage waiting for the collector is no leak
+        gc.collect()
         return sum(type(o) is types.TracebackType for o in gc.get_objects())
 
     message = json.dumps({"type": "transitions", "id": 1, "transitions": transitions(1)})
