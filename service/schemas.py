@@ -223,6 +223,11 @@ class ForgetRequest(BaseModel):
         return self
 
 
+BearerError = Literal["invalid_request", "invalid_token", "insufficient_scope"]
+"""RFC 6750 3.1's error codes, as the service sends them (`service.security.Refused`) in a
+refusal's `WWW-Authenticate` and its problem document's `bearer_error`."""
+
+
 REQUESTS: tuple[type, ...] = (MaskQuery, MasksQuery, TransitionIn, TransitionBatchIn,
                               LearnerControl, ReloadRequest, CheckpointRequest, ForgetRequest)
 """Every request schema: what the OpenAPI document shows (`service.openapi`) and whose union
@@ -479,7 +484,7 @@ class Problem(BaseModel):
     status: int
     detail: str = Field(description="what is wrong, for a person")
     errors: list[ErrorItem] | None = Field(None, description="a 422's fields, each with its path")
-    bearer_error: Literal["invalid_request", "invalid_token", "insufficient_scope"] | None = Field(
+    bearer_error: BearerError | None = Field(
         None, description="of a refused bearer token (RFC 6750 3.1, also in the answer's "
                           "WWW-Authenticate): invalid_token (401: not a token of this "
                           "service), insufficient_scope (403: the read token on a write), "

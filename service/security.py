@@ -26,6 +26,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.datastructures import Headers
 
 from service.headers import single_header
+from service.schemas import BearerError
 from service.settings import ENV_PREFIX, Settings
 
 bearer_scheme = HTTPBearer(
@@ -40,10 +41,6 @@ WRITE_DISABLED = (
     f"write routes are disabled: set {ENV_PREFIX}WRITE_TOKEN to a secret when starting the "
     "service, then send it as 'Authorization: Bearer <token>'"
 )
-
-
-BearerError = Literal["invalid_request", "invalid_token", "insufficient_scope"]
-"""RFC 6750 3.1's error codes, as the service uses them."""
 
 
 CHALLENGE = "WWW-Authenticate"

@@ -1448,3 +1448,14 @@ def test_a_batch_with_many_bad_rows_costs_one_refusal_whatever_their_number(
     assert isinstance(said, ServiceError) and said.status == 422
     assert outbox.dropped == len(refused) and not outbox.unsent
     assert _logged(service.url) == before + 60 - len(refused)
+
+
+def test_the_clients_know_every_bearer_error_the_service_sends() -> None:
+    # trainer/ does not import service/: the outbox's codes and the service's are two lists
+    # of the same contract, held together here.
+    from typing import get_args
+
+    from service.schemas import BearerError
+    from trainer.outbox import _CODES
+
+    assert set(get_args(BearerError)) == _CODES

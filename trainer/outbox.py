@@ -29,7 +29,7 @@ import logging
 import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, get_args
 
 log = logging.getLogger(__name__)
 
@@ -77,14 +77,14 @@ def token_refusal(e: BaseException) -> TokenRefusal | None:
     if not token_refused(e):
         return None
     code = getattr(e, "bearer_error", None)
-    for said in _CODES:
-        if code == said:
-            return said
+    if code in _CODES:
+        return code  # type: ignore[no-any-return]
     return "invalid_token" if getattr(e, "status", None) == 401 else "writes_off"
 
 
-_CODES: tuple[TokenRefusal, ...] = ("insufficient_scope", "invalid_token", "invalid_request")
-"""The RFC 6750 codes a refusal names, each a `TokenRefusal` of its own."""
+_CODES = frozenset(get_args(TokenRefusal)) - {"writes_off"}
+"""The RFC 6750 codes a refusal names, each a `TokenRefusal` of its own (the service's
+`service.schemas.BearerError`, which trainer/ does not import)."""
 
 
 MAX_UNSENT = 64
