@@ -8,15 +8,12 @@ from __future__ import annotations
 
 import sys
 
-from service.sigterm import hold_ctrl_c, release_ctrl_c, stop_on_sigterm
+from service.sigterm import ctrl_c_said, hold_ctrl_c, stop_on_sigterm
 
 stop_on_sigterm()  # before the imports below (seconds): a container's PID 1 drops SIGTERM
 hold_ctrl_c()  # until the rule that says it is loaded
 
-from trainer.stopping import stop_said  # noqa: E402  (loads the trainer package: numpy)
-
-with stop_said():  # a Ctrl-C in the imports is said as the commands say one once they run
-    release_ctrl_c()
+with ctrl_c_said():  # a Ctrl-C in the imports is said as the commands say one once they run
     from trainer.cli import main as trainer_main
 
 

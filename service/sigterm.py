@@ -13,8 +13,10 @@ line (`trainer.stopping.stop_said`) is loaded and takes it (`release_ctrl_c`).
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import threading
+from collections.abc import Iterator
 from types import FrameType
 
 
@@ -61,3 +63,16 @@ def release_ctrl_c() -> None:
         _held.clear()
         raise KeyboardInterrupt
 
+
+
+@contextlib.contextmanager
+def ctrl_c_said() -> Iterator[None]:
+    """The rest of an entry point's start, a Ctrl-C in it (or one `hold_ctrl_c` held) said
+    as a stopped command says it (`trainer.stopping.stop_said`: one line, 130). Imported
+    here, not at the top: it loads the trainer package (numpy), after the entry point's
+    thread defaults."""
+    from trainer.stopping import stop_said
+
+    with stop_said():
+        release_ctrl_c()
+        yield
