@@ -450,14 +450,20 @@ def test_the_stream_url_of_an_ipv6_host_is_bracketed(monkeypatch: pytest.MonkeyP
     assert seen == [("ws://[::1]:8123/v1/stream", ("t", 5.0, 2, 0.5))]
 
 
+def _server(tmp_path_factory: pytest.TempPathFactory, name: str, env: dict[str, str]
+            ) -> Iterator[ServerProcess]:
+    """A real service on a checkpoint nothing vouches for, in a folder of its own."""
+    root = tmp_path_factory.mktemp(name)
+    ck = make_checkpoint(root / "ck.safetensors").path
+    with ServerProcess(ck, root / "data", env=env, preloaded=True) as server:
+        yield server
+
+
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     """The service on a checkpoint nothing vouches for, with a small body limit."""
-    root = tmp_path_factory.mktemp("client")
-    ck = make_checkpoint(root / "ck.safetensors").path
-    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "20000"}
-    with ServerProcess(ck, root / "data", env=env, preloaded=True) as server:
-        yield server
+    yield from _server(tmp_path_factory, "client", {
+        "SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_MAX_BODY_BYTES": "20000"})
 
 
 def test_a_body_over_the_limit_gets_the_services_413_not_a_reset(
@@ -892,11 +898,8 @@ def test_a_batch_refused_for_its_write_token_says_so_and_hands_its_rows_back(
 @pytest.fixture(scope="module")
 def read_guarded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     """The service with a read token ("reader") beside its write token ("tok")."""
-    root = tmp_path_factory.mktemp("client-read")
-    ck = make_checkpoint(root / "ck.safetensors").path
-    env = {"SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_READ_TOKEN": "reader"}
-    with ServerProcess(ck, root / "data", env=env, preloaded=True) as server:
-        yield server
+    yield from _server(tmp_path_factory, "client-read", {
+        "SAFETY_ESTIMATOR_WRITE_TOKEN": "tok", "SAFETY_ESTIMATOR_READ_TOKEN": "reader"})
 
 
 @pytest.mark.parametrize("how", ["json", "ndjson", "async", "stream"])
