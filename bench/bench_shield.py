@@ -36,7 +36,7 @@ from trainer import load_checkpoint
 from trainer.calibration import Calibration, CalibrationRule
 from trainer.checkpoint import default_checkpoint_path
 from trainer.cli import _failed_holdout
-from trainer.closed_loop import CONTROLLERS, region_starts, shielded_rollouts
+from trainer.closed_loop import CONTROLLERS, controls_rng, shielded_rollouts, start_sets
 from trainer.estimator import MaskResult
 from trainer.evaluation import calibrate_estimator, closed_loop_setup, trained_physics
 
@@ -99,9 +99,8 @@ def main() -> int:
     # The record in the file may be of an older rule: the rule of this tree, judged again.
     again = calibrate_estimator(est, None, physics)
     # Held out: other starts than the calibration judged (its seed is CalibrationRule.seed).
-    rng = np.random.default_rng(CalibrationRule().report_seed)
-    starts = {"start": (system.sample_starts(args.episodes, rng), None),
-              "region": region_starts(truth, args.episodes, rng, est.spec.monitor)}
+    seed = CalibrationRule().report_seed
+    starts = start_sets(system, truth, args.episodes, seed, est.spec.monitor)
     port = free_port()
     rows = []
     with tempfile.TemporaryDirectory() as data_dir:
@@ -111,16 +110,16 @@ def main() -> int:
                 wait_ready(client, proc)
                 model = client.model()
                 query = HttpQuery(client, est, est.spec.monitor.locations)
-                for set_name, (s0, where) in starts.items():
+                for j, (set_name, (s0, where)) in enumerate(starts.items()):
                     for i, (name, ctrl) in enumerate(CONTROLLERS.items()):
                         t0 = time.perf_counter()
                         http = shielded_rollouts(est, system, ctrl, s0, model["threshold"],
-                                                 np.random.default_rng([1, i]), query=query,
+                                                 controls_rng(seed, j, i), query=query,
                                                  start_locations=where)
                         t_http = time.perf_counter() - t0
                         t0 = time.perf_counter()
                         local = shielded_rollouts(est, system, ctrl, s0, est.threshold,
-                                                  np.random.default_rng([1, i]),
+                                                  controls_rng(seed, j, i),
                                                   start_locations=where)
                         t_local = time.perf_counter() - t0
                         rows.append((set_name, name, http, local, t_http, t_local))

@@ -21,11 +21,13 @@ from trainer.closed_loop import (
     ViableStates,
     boundary_safety,
     closed_loop,
+    controls_rng,
     edge_controller,
+    first_starts,
     random_controller,
     shielded_rollouts,
 )
-from trainer.envs.pendulum import PendulumParams, PendulumRollouts, dynamics
+from trainer.envs.pendulum import PendulumParams, PendulumRollouts, VectorPendulum, dynamics
 from trainer.estimator import Estimator, MaskResult, Served, answer
 from trainer.evaluation import closed_loop_region, closed_loop_setup
 from trainer.exact_truth import ExactTruth, check_truth, check_truth_steps, truth_in_domain
@@ -214,9 +216,8 @@ def test_every_controller_of_a_gym_env_system_runs_its_own_episodes() -> None:
     rep = closed_loop(est, sim, None, episodes=20,
                       controllers={"first": random_controller, "second": random_controller})
     for i, name in enumerate(("first", "second")):  # each as if it ran alone
-        alone = shielded_rollouts(est, sim, random_controller,
-                                  sim.sample_starts(20, np.random.default_rng(0)), -1.0,
-                                  np.random.default_rng([0, 0, i]))
+        alone = shielded_rollouts(est, sim, random_controller, first_starts(sim, 20, 0), -1.0,
+                                  controls_rng(0, 0, i))
         assert rep.rollouts["start"][name] == alone, name
         assert alone.falls > 10 and alone.mean_length > 5  # everything allowed: it falls
     # And a state the env copies are not in is refused, not silently replaced.
@@ -606,3 +607,32 @@ def test_the_closed_loop_grid_holds_every_viable_state_whatever_the_observation_
     region = closed_loop_region(params)
     assert region == closed_loop_region(PARAMS)  # the viable set does not depend on it
     assert not compute_ground_truth(params, region).viable[:, [0, -1]].any()
+
+
+def test_a_closed_loops_draws_are_its_own_not_a_training_runs_nor_one_another() -> None:
+    """The closed loops of every experiment member (calibration, hold-out and report seeds)
+    start from states no training member starts from, and a controller's random draws are
+    not the draws its start states came from: otherwise a member of seed s would be judged
+    on the episodes member s' trained on, and its episodes would not be independent trials
+    (tests/test_experiment.py pools them as such)."""
+    system = PendulumRollouts()
+    high = PARAMS.start_high()
+    rules = [CalibrationRule().for_member(m) for m in range(10)]
+    seeds = sorted({s for r in rules for s in (r.seed, r.report_seed, r.holdout_seed)})
+    seen: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for seed in seeds:
+        def recorder(states: np.ndarray, res: MaskResult, rng: np.random.Generator,
+                     seed: int = seed) -> np.ndarray:
+            if seed not in seen:  # the loop's first call: its starts and first draws
+                seen[seed] = (states.copy(), rng.random(2))
+            return random_controller(states, res, rng)
+
+        closed_loop(OracleEstimator(), system, None, episodes=4,
+                    controllers={"recorder": recorder}, seed=seed)
+    trained = VectorPendulum(seeds=list(range(3 * len(seeds)))).states  # each one's first
+    for seed, (starts, draws) in seen.items():
+        shared = np.isclose(starts[:, None, :], trained[None, :, :]).all(axis=-1).any()
+        assert not shared, (f"the closed loop of seed {seed} starts where a training member starts")
+        assert not np.allclose(draws * 2 * high - high, starts[0]), (
+            f"the closed loop of seed {seed} draws its controller's actions from the stream "
+            "its start states came from")

@@ -180,12 +180,14 @@ def test_a_simulator_that_takes_rng_draws_its_noise_from_the_rollout_seed(hooks:
     system.load_code()
     est = Open(system.spec)
 
-    def falls(seed: int) -> list[tuple[int, float]]:
+    def falls(seed: int) -> dict[str, tuple[int, float]]:
         rep = closed_loop(est, system.rollouts(), None, 0.0, episodes=300, seed=seed)
-        return [(r.falls, r.mean_length) for r in rep.rollouts["start"].values()]
+        return {name: (r.falls, r.mean_length) for name, r in rep.rollouts["start"].items()}
 
     first = falls(0)
-    assert 0 < first[0][0] < 300, first  # the gusts decide which episodes fall
+    # The gusts decide which of the random walker's episodes fall (the edge seeker steers
+    # back from the edge and seldom falls at all).
+    assert 0 < first["random"][0] < 300, first
     assert falls(0) == first  # the same seed: the same gusts, the same figures
     assert falls(1) != first  # the report's seed: other gusts
 
@@ -229,24 +231,24 @@ def test_calibration_serves_only_a_candidate_that_passes_again_on_hold_out_draws
     system = load_system(_system(hooks, "seeded"))
     system.load_code()
     sim, est = system.rollouts(), Ramp(system.spec)
-    rule = CalibrationRule(candidates=(0.6, 0.65, 0.7, 0.75), margins=(0.0,), episodes=40)
+    rule = CalibrationRule(candidates=(0.6, 0.65, 0.75, 0.8), margins=(0.0,), episodes=35)
     cal = calibrate(est, sim, None, rule)
     rows = {t["threshold"]: t for t in cal.tried}
-    assert (cal.threshold, cal.margin) == (0.7, 0.0), cal.tried
+    assert (cal.threshold, cal.margin) == (0.75, 0.0), cal.tried
     # Three seeds: the one that picks, the hold-out that confirms, the report's.
     assert len({rule.seed, rule.holdout_seed, rule.report_seed}) == 3
-    assert list(rows) == [0.6, 0.65, 0.7]  # in the same order, stopping at the served one
+    assert list(rows) == [0.6, 0.65, 0.75]  # in the same order, stopping at the served one
     assert str(rows[0.6]["falls"]).startswith(">= ") and "holdout_falls" not in rows[0.6]
     spared = rows[0.65]
     assert spared["falls"] == 0 and str(spared["holdout_falls"]).startswith(">= "), spared
-    assert rows[0.7]["falls"] == 0 and rows[0.7]["holdout_falls"] == 0
+    assert rows[0.75]["falls"] == 0 and rows[0.75]["holdout_falls"] == 0
     # The premise, from the closed loop itself: the calibration's draws spare 0.65, the
     # hold-out's do not, and neither spares 0.6.
     def falls(tau: float, seed: int) -> int:
         return closed_loop(est, sim, None, tau, rule.episodes, seed=seed,
                            stop_on_fall=True).falls
 
-    assert (falls(0.65, rule.seed), falls(0.6, rule.seed)) == (0, 1)
+    assert falls(0.65, rule.seed) == 0 and falls(0.6, rule.seed) > 0
     assert falls(0.65, rule.holdout_seed) > 0
     assert cal.to_json()["rule"]["holdout_seed"] == rule.holdout_seed
     _print_calibration(cal)
@@ -254,7 +256,7 @@ def test_calibration_serves_only_a_candidate_that_passes_again_on_hold_out_draws
     assert "holdout_falls" in text.splitlines()[1], text  # a column of the table
     assert "1 candidate that these episodes spared was not served: it fell on the hold-out " \
            f"draws (seed {rule.holdout_seed}" in text, text
-    assert "served threshold 0.7, margin 0.0" in text, text
+    assert "served threshold 0.75, margin 0.0" in text, text
 
 
 def test_a_calibration_whose_every_spared_candidate_falls_on_hold_out_draws_fails(
@@ -265,7 +267,7 @@ def test_a_calibration_whose_every_spared_candidate_falls_on_hold_out_draws_fail
 
     system = load_system(_system(hooks, "seeded"))
     system.load_code()
-    rule = CalibrationRule(candidates=(0.6, 0.65), margins=(0.0,), episodes=40)
+    rule = CalibrationRule(candidates=(0.6, 0.65), margins=(0.0,), episodes=35)
     cal = calibrate(Ramp(system.spec), system.rollouts(), None, rule)
     assert not cal.passed and cal.served(0.0, 0.0)[0] == BLOCK_EVERY_ACTION, cal.tried
     assert [str(t.get("holdout_falls")) for t in cal.tried][1].startswith(">= ")

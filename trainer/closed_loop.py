@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
@@ -283,24 +284,6 @@ def shielded_rollouts(
                         outside_falls=outside_falls)
 
 
-def unshielded_rollouts(est: Estimator, system: RolloutSystem, episodes: int, seed: int
-                        ) -> RolloutStats:
-    """The random controller with nothing blocked, from the start distribution (the starts
-    every closed loop of `seed` draws first): the falls a mask has to prevent there. None
-    in many episodes means that these episodes cannot tell a mask that keeps controllers
-    up from one that does not (`calibrate`)."""
-    n_actions = est.spec.n_actions
-
-    def nothing_blocked(states: np.ndarray, locations: np.ndarray, threshold: float
-                        ) -> MaskResult:
-        return answer(np.ones((states.shape[0], n_actions), dtype=np.float32), threshold)
-
-    starts = system.sample_starts(episodes, np.random.default_rng(seed))
-    return shielded_rollouts(est, system, random_controller, starts, 0.0,
-                             np.random.default_rng([seed, len(CONTROLLERS) + 1]),
-                             query=nothing_blocked)
-
-
 def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator, monitor: Monitor
                   ) -> tuple[np.ndarray, np.ndarray]:
     """n viable (state, location) pairs of the truth drawn uniformly (with replacement if
@@ -313,6 +296,78 @@ def region_starts(truth: ExactTruth, n: int, rng: np.random.Generator, monitor: 
     locations = (np.full(n, where, dtype=np.int64) if isinstance(where, int)
                  else where[pick])
     return truth.states[pick], locations
+
+
+class Draws(IntEnum):
+    """The random streams of a closed loop's seed (`rollout_rng`)."""
+
+    STARTS = 1
+    """The start states: the start distribution's, then the region's viable states."""
+    CONTROLS = 2
+    """A controller's draws on one start set (and its simulator's noise, `noise_rng`)."""
+    UNSHIELDED = 3
+    """The draws of `unshielded_rollouts`."""
+
+
+ROLLOUT_STREAMS = 0x636C6F6F  # "cloo": any nonzero tag; it only has to be the rollouts' own
+"""The tag beside a seed that makes a closed loop's streams its own."""
+
+
+def rollout_rng(seed: int, draws: Draws, *index: int) -> np.random.Generator:
+    """The generator of one stream of the closed loop of `seed` (`index`: which start set,
+    which controller).
+
+    Never a bare seed's (`default_rng(seed)`, the stream a training member's env draws its
+    start states from) nor another stream's: numpy pads a seed's entropy with zeros
+    (`default_rng([s, 0, 0])` is `default_rng(s)`), so the tag and the stream come second
+    and third, and indices count from 1. Otherwise the report of an experiment member (its
+    seed 3s + 1) would run on the very episodes member 3s + 1 trained on, and a
+    controller would draw its actions from the numbers its start states were made of.
+    """
+    return np.random.default_rng([int(seed), ROLLOUT_STREAMS, int(draws),
+                                  *(int(i) + 1 for i in index)])
+
+
+def first_starts(system: RolloutSystem, episodes: int, seed: int) -> np.ndarray:
+    """The start distribution's states a closed loop of `seed` draws first (the same for
+    every threshold, so that thresholds are compared on equal terms)."""
+    return system.sample_starts(episodes, rollout_rng(seed, Draws.STARTS))
+
+
+def start_sets(system: RolloutSystem, truth: ExactTruth | None, episodes: int, seed: int,
+               monitor: Monitor) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+    """The start sets of the closed loop of `seed`: "start" (`first_starts`) and, where
+    `truth` exists and the simulator can be put into given states, "region" (its viable
+    states, `region_starts`); each with the monitor's location at every start (None: the
+    initial one)."""
+    rng = rollout_rng(seed, Draws.STARTS)
+    sets: dict[str, tuple[np.ndarray, np.ndarray | None]] = {
+        "start": (system.sample_starts(episodes, rng), None)}
+    if truth is not None and starts_anywhere(system):
+        sets["region"] = region_starts(truth, episodes, rng, monitor)
+    return sets
+
+
+def controls_rng(seed: int, start_set: int, controller: int) -> np.random.Generator:
+    """The draws of controller number `controller` on start set number `start_set` of the
+    closed loop of `seed` (in `start_sets`' and the controllers' order)."""
+    return rollout_rng(seed, Draws.CONTROLS, start_set, controller)
+
+
+def unshielded_rollouts(est: Estimator, system: RolloutSystem, episodes: int, seed: int
+                        ) -> RolloutStats:
+    """The random controller with nothing blocked, from the start distribution (the starts
+    every closed loop of `seed` draws first): the falls a mask has to prevent there. None
+    in many episodes means that these episodes cannot tell a mask that keeps controllers
+    up from one that does not (`calibrate`)."""
+    n_actions = est.spec.n_actions
+
+    def nothing_blocked(states: np.ndarray, locations: np.ndarray, threshold: float
+                        ) -> MaskResult:
+        return answer(np.ones((states.shape[0], n_actions), dtype=np.float32), threshold)
+
+    return shielded_rollouts(est, system, random_controller, first_starts(system, episodes, seed),
+                             0.0, rollout_rng(seed, Draws.UNSHIELDED), query=nothing_blocked)
 
 
 # --------------------------------------------------------------------------
@@ -380,22 +435,17 @@ def closed_loop(
     rollouts: dict[str, dict[str, RolloutStats]] = {}
     if system is not None and episodes > 0:
         ctrl = dict(CONTROLLERS if controllers is None else controllers)
-        start_rng = np.random.default_rng(seed)
-        start_sets: dict[str, tuple[np.ndarray, np.ndarray | None]] = {
-            "start": (system.sample_starts(episodes, start_rng), None)}
-        if truth is not None and starts_anywhere(system):
-            start_sets["region"] = region_starts(truth, episodes, start_rng, est.spec.monitor)
-        for j, (set_name, (starts, where)) in enumerate(start_sets.items()):
+        sets = start_sets(system, truth, episodes, seed, est.spec.monitor)
+        for j, (set_name, (starts, where)) in enumerate(sets.items()):
             rollouts[set_name] = {}
             for i, (name, c) in enumerate(ctrl.items()):
                 if set_name == "start" and i > 0:
                     # The same starts again, drawn afresh: a simulator that keeps one env
                     # per episode (`GymRollouts`) was moved by the last controller's run,
                     # and its episodes ended there.
-                    starts = system.sample_starts(episodes, np.random.default_rng(seed))
-                rng = np.random.default_rng([seed, j, i])
-                stats = shielded_rollouts(est, system, c, starts, tau, rng, stop_on_fall,
-                                          start_locations=where)
+                    starts = first_starts(system, episodes, seed)
+                stats = shielded_rollouts(est, system, c, starts, tau, controls_rng(seed, j, i),
+                                          stop_on_fall, start_locations=where)
                 rollouts[set_name][name] = stats
                 if stop_on_fall and stats.falls:
                     return ClosedLoopReport(threshold=tau, margin=est.margin,
