@@ -44,6 +44,7 @@ from service.client import (
     ServiceUnreachable,
     transition,
 )
+from trainer.arguments import seed_arg
 from trainer.envs.pendulum import ACTION_NAMES, STATE_NAMES, InversePendulumEnv
 from trainer.outbox import Batch, Outbox, token_refusal
 
@@ -86,6 +87,25 @@ class LoopStats:
         return None if self.outbox is None else self.outbox.error
 
 
+LOOP_STREAMS = 0x6C6F6F70  # "loop": any nonzero tag beside the seed
+"""The tag that makes a run's streams its own (`plant_and_policy`)."""
+
+
+def plant_and_policy(seed: int) -> tuple[int, np.random.SeedSequence]:
+    """The env's reset seed and the policy's seed sequence of a run of `seed`: two children
+    of (seed, a tag), the reset seed at 2**63 or above.
+
+    A bare seed's stream is the wrong one for either: the env's ``reset(seed=s)`` draws
+    its start from ``default_rng(s)``, the stream a training member of seed s starts from
+    (trainer seeds are below 2**63, `trainer.arguments.seed_problem`), and a policy
+    drawing from ``default_rng(s)`` too explores by the numbers its start state was made
+    of. Later episodes go on from the env's own generator (``reset()``), so that runs of
+    other seeds share no episode, as they did when episode k was reset with seed + 1 + k.
+    """
+    plant, policy = np.random.SeedSequence([seed, LOOP_STREAMS]).spawn(2)
+    return (1 << 63) | int(plant.generate_state(1, np.uint64)[0]), policy
+
+
 def upright_rule(theta: float, omega: float) -> int:
     """Push against the tilt, with some damping: 0 = push_left, 1 = push_right."""
     return 0 if theta + 0.3 * omega > 0 else 1
@@ -126,10 +146,11 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
     (`on_step(step, answer)`: the mask, None where none could be had). What could not be
     posted is in the stats' `unsent`, why in `post_error`."""
     env = InversePendulumEnv()
-    rng = np.random.default_rng(seed)
+    plant, policy = plant_and_policy(seed)
+    rng = np.random.default_rng(policy)
     stats = LoopStats()
     run_id = uuid.uuid4().hex[:8]
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=plant)
     location = info["location"]
     ids = (f"loop-{run_id}-{n:06d}" for n in range(1 << 62))  # one per batch, in order
     outbox = stats.outbox = Outbox(client, batch_size, new_id=lambda: next(ids),
@@ -177,7 +198,7 @@ def run(client: SafetyClient, steps: int = 1000, batch_size: int = 50, seed: int
         if terminated or truncated:
             stats.episodes += 1
             stats.falls += bool(terminated)
-            obs, info = env.reset(seed=seed + 1 + stats.episodes)
+            obs, info = env.reset()  # the env's own generator goes on (`plant_and_policy`)
             location = info["location"]
         if on_step is not None:
             on_step(step, answer)
@@ -199,7 +220,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=50, help="transitions per POST (>= 1)")
     parser.add_argument("--epsilon", type=float, default=0.2,
                         help="random action rate, in [0, 1]")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the plant and the policy")
+    parser.add_argument("--seed", type=seed_arg, default=0,
+                        help="seed of the plant and the policy")
     parser.add_argument("--timeout", type=float, default=10.0,
                         help="seconds one call to the service may take, retries included")
     args = parser.parse_args(argv)

@@ -151,6 +151,41 @@ def test_controller_loop_learns_while_queries_answer(checkpoint: Path, tmp_path:
     assert stats.episodes >= 1
 
 
+def test_controller_loop_runs_of_other_seeds_share_no_episode_nor_a_training_start(
+        checkpoint: Path, tmp_path: Path) -> None:
+    """`--seed` gives a run episodes of its own. Before, the plant's env was reset with
+    the bare seed (`reset(seed=s)` is `default_rng(s)`, the stream a training member of
+    seed s draws its starts from, and the stream the policy explored by) and episode k
+    with seed + 1 + k, so runs of neighbouring seeds drove the same episodes."""
+    from trainer.envs.pendulum import VectorPendulum
+
+    loop = load_controller_loop()
+    real_reset = loop.InversePendulumEnv.reset
+    starts: list[list[np.ndarray]] = []
+
+    def reset(self: Any, **kwargs: Any) -> Any:
+        obs, info = real_reset(self, **kwargs)
+        starts[-1].append(np.array(obs))
+        return obs, info
+
+    with ServerProcess(checkpoint, tmp_path / "data", {"SAFETY_ESTIMATOR_WRITE_TOKEN": TOKEN},
+                       preloaded=True) as server, \
+            SafetyClient(server.url, token=TOKEN) as client, \
+            mock.patch.object(loop.InversePendulumEnv, "reset", reset):
+        for seed in (0, 1):
+            starts.append([])
+            stats = loop.run(client, steps=600, batch_size=50, seed=seed)
+            assert stats.episodes >= 3  # at most 200 steps each: four starts or more
+    first, second = (np.stack(s) for s in starts)
+    shared = np.isclose(first[:, None], second[None]).all(axis=-1)
+    assert not shared.any(), (f"runs of seeds 0 and 1 started {int(shared.any(axis=1).sum())} "
+                              "episodes at the same states")
+    trained = VectorPendulum(seeds=list(range(10))).states  # each member's first start
+    for seed, run_starts in enumerate((first, second)):
+        at = np.isclose(run_starts[:, None], trained[None]).all(axis=-1)
+        assert not at.any(), f"the run of seed {seed} starts where a training member starts"
+
+
 def test_controller_loop_goes_on_through_an_outage_and_posts_what_it_kept(
         checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
         caplog: pytest.LogCaptureFixture) -> None:
