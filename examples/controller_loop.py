@@ -233,7 +233,11 @@ def main(argv: list[str] | None = None) -> None:
                                    "in [0, 1]"),
                                   ("--timeout", args.timeout,
                                    0 < args.timeout < MAX_TIMEOUT_S,
-                                   f"in (0, {MAX_TIMEOUT_S:g}) seconds")):
+                                   f"in (0, {MAX_TIMEOUT_S:g}) seconds"),
+                                  # The client refuses one of spaces alone, as a ValueError.
+                                  ("--token", repr(args.token),
+                                   not args.token or bool(args.token.strip()),
+                                   "the service's token, not blank")):
         if not ok:
             parser.error(f"{flag} must be {want}, got {value}")
     try:

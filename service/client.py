@@ -256,7 +256,12 @@ def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreac
 
 
 def _auth_headers(token: str | None) -> dict[str, str]:
-    """The header that carries `token` (none without one)."""
+    """The header that carries `token` (none without one, or an empty one); ValueError for
+    one of spaces alone, which would reach the service as `Bearer` with no token, a
+    malformed request (400 invalid_request), where the caller meant to send one."""
+    if token and not token.strip():
+        raise ValueError(f"token is blank ({token!r}): pass the service's token, or None "
+                         "for none")
     return {"Authorization": f"Bearer {token}"} if token else {}
 
 
@@ -655,6 +660,7 @@ class SafetyClient:
         self._host = url.hostname or DEFAULT_HOST
         self._port = url.port or (443 if self._https else 80)
         self._prefix = url.path.rstrip("/")
+        _auth_headers(token)  # a blank token is refused here, not at the first call
         self.token = token
         self.timeout = _checked_timeout(timeout)
         self.retries, self.backoff_s = _checked_retries(retries, backoff_s)

@@ -488,7 +488,8 @@ class Problem(BaseModel):
         None, description="of a refused bearer token (RFC 6750 3.1, also in the answer's "
                           "WWW-Authenticate): invalid_token (401: not a token of this "
                           "service), insufficient_scope (403: the read token on a write), "
-                          "invalid_request (400: two Authorization headers); absent where "
+                          "invalid_request (400: two Authorization headers, or `Bearer` "
+                          "with no token); absent where "
                           "no token was sent (401) and where writes are off (403)")
 
 

@@ -8,10 +8,11 @@ them: an open write API would let anyone poison the online model.
 Refusals follow RFC 6750 3.1, so that a controller in any language acts on the status:
 401 where the token is missing (the bare challenge `Bearer`) or is no token of the service
 (`error="invalid_token"`), 403 where it is valid but may not do what was asked (the read
-token on a write: `error="insufficient_scope"`), 400 where the request carries two
-`Authorization` headers (`error="invalid_request"`). The code also travels in the problem
-document (`bearer_error`), which a WebSocket message's error reply carries where no header
-can be sent.
+token on a write: `error="insufficient_scope"`), 400 where its `Authorization` header is
+malformed (`error="invalid_request"`): it comes twice, or it names the Bearer scheme with no
+token after it, which is no request without a token (RFC 6750 3.1). The code also travels
+in the problem document (`bearer_error`), which a WebSocket message's error reply carries
+where no header can be sent.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def challenge(status: int, bearer_error: BearerError | None) -> str | None:
 
 CHALLENGES: dict[int, tuple[bool, str, str]] = {
     400: (False, 'Bearer error="invalid_request"',
-          'where the Authorization header came twice (`invalid_request`)'),
+          'where the Authorization header came twice, or as `Bearer` with no token '
+          '(`invalid_request`)'),
     401: (True, 'Bearer( error="invalid_token")?',
           '`Bearer`, with `error="invalid_token"` where the token sent is none of the '
           'service\'s'),
@@ -87,14 +89,22 @@ def _digest(token: str) -> bytes:
     return hashlib.sha256(token.encode()).digest()
 
 
+EMPTY_BEARER = ("the Authorization header names the Bearer scheme but carries no token: "
+                "send 'Authorization: Bearer <token>'")
+"""The detail of a Bearer credential with nothing after the scheme (`authorization`)."""
+
+
+def _bearer_credential(authorization: str) -> str | None:
+    """What follows the Bearer scheme in an Authorization header's value ("" where nothing
+    does), None where the value names another scheme."""
+    scheme, _, token = authorization.strip().partition(" ")
+    return token.strip() if scheme.lower() == "bearer" else None
+
+
 def bearer_token(authorization: str | None) -> str | None:
-    """The token of an 'Authorization: Bearer <token>' header, else None."""
-    if not authorization:
-        return None
-    scheme, _, token = authorization.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
-        return None
-    return token.strip()
+    """The token of an 'Authorization: Bearer <token>' header, else None (no header, or
+    another scheme; the Bearer scheme alone is refused before, by `authorization`)."""
+    return (_bearer_credential(authorization) or None) if authorization else None
 
 
 class Auth:
@@ -157,12 +167,18 @@ Access = Literal["read", "write"]
 
 
 def authorization(headers: Headers) -> str | None:
-    """The request's Authorization header; `Refused` (400, invalid_request) where it comes
-    twice, even where reads are open (`single_header`: which one counts is open)."""
+    """The request's Authorization header; `Refused` (400, invalid_request) where it is
+    malformed, even where reads are open: where it comes twice (`single_header`: which one
+    counts is open), and where it is the Bearer scheme with no token after it (RFC 6750
+    3.1: a malformed request, not one without credentials: a client that meant to send a
+    token, its variable empty, is told so rather than "missing bearer token")."""
     try:
-        return single_header(headers, "authorization")
+        value = single_header(headers, "authorization")
     except HTTPException as e:
         raise Refused(e.status_code, str(e.detail), "invalid_request") from None
+    if value is not None and _bearer_credential(value) == "":
+        raise Refused(400, EMPTY_BEARER, "invalid_request")
+    return value
 
 
 def authorize(auth: Auth, kind: Access, headers: Headers) -> None:

@@ -971,6 +971,30 @@ def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_of
     assert "two Authorization headers" in proxy and "proxy" in proxy, proxy
 
 
+def test_a_token_of_spaces_alone_is_refused_before_any_client_sends_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # The service answers `Authorization: Bearer` with no token after it 400
+    # invalid_request (RFC 6750 3.1). Before, a client given token=" " sent just that
+    # (the header's trailing spaces dropped on the way), and got a 401 "missing bearer
+    # token" for a token it was given; now each client says what is wrong at its start.
+    from test_service_server import load_controller_loop
+
+    from service.client import StreamClient
+
+    blank = r"token is blank \('  '\): pass the service's token, or None for none"
+    for make in (lambda: SafetyClient("http://127.0.0.1:9", token="  "),
+                 lambda: AsyncSafetyClient("http://127.0.0.1:9", token="  "),
+                 lambda: StreamClient("ws://127.0.0.1:9/v1/stream", token="  ")):
+        with pytest.raises(ValueError, match=blank):
+            make()
+    SafetyClient("http://127.0.0.1:9", token="").close()  # empty: no token, as None
+    with pytest.raises(SystemExit) as exited:
+        load_controller_loop().main(["--url", "http://127.0.0.1:9", "--token", "  "])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1].endswith(
+        "error: --token must be the service's token, not blank, got '  '")
+
+
 def test_an_outbox_keeps_batches_refused_for_a_repeated_authorization_header() -> None:
     # A proxy that adds its own Authorization header to the client's gets every write
     # answered 400 invalid_request (RFC 6750: which token counts is open). Before, the

@@ -360,6 +360,41 @@ def test_the_stream_handshake_and_its_writes_answer_as_the_http_routes_do(
         assert reply["type"] == "ack" and reply["count"] == 1, reply
 
 
+EMPTY_BEARER = ("the Authorization header names the Bearer scheme but carries no token: "
+                "send 'Authorization: Bearer <token>'")
+
+
+@pytest.mark.parametrize("credential", ["Bearer", "Bearer    ", "bearer \t "])
+def test_the_bearer_scheme_with_no_token_is_a_400_invalid_request_on_every_route(
+        server: ServerProcess, guarded: ServerProcess, credential: str) -> None:
+    # RFC 6750 3.1: a malformed request is 400 invalid_request. Before, `Bearer` with
+    # nothing after it (a client whose token variable is empty) was taken for no token at
+    # all: a 401 "missing bearer token" with the bare challenge on a guarded route, and
+    # nothing at all where reads are open. As two Authorization headers, it is refused
+    # wherever a token is read, the stream's handshake too, also where reads are open.
+    routes = [("POST", path, body) for path, body in WRITES] + [
+        ("POST", "/v1/mask", MASK.decode()), ("GET", "/v1/model", ""), ("GET", "/metrics", "")]
+    for proc in (server, guarded):
+        for method, path, body in routes:
+            request = (f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                       f"Authorization: {credential}\r\nContent-Type: application/json\r\n"
+                       f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n{body}")
+            status, headers, raw = exchange(proc, request.encode())
+            assert status == 400, (path, status, raw)
+            assert headers.get("www-authenticate") == 'Bearer error="invalid_request"', headers
+            doc = problem(status, headers, raw)
+            assert (doc["bearer_error"], doc["detail"]) == ("invalid_request", EMPTY_BEARER)
+        status, headers, raw = exchange(proc, handshake("/v1/stream",
+                                                        f"Authorization: {credential}\r\n"))
+        assert status == 400, (status, raw)
+        assert headers.get("www-authenticate") == 'Bearer error="invalid_request"', headers
+        doc = problem(status, headers, raw)
+        assert (doc["bearer_error"], doc["detail"]) == ("invalid_request", EMPTY_BEARER)
+    # A token after the scheme is judged as before: no token of the service's is a 401.
+    status, headers, _ = send(guarded, "GET", "/v1/model", token="  not-a-token")
+    assert status == 401 and headers.get("www-authenticate") == INVALID, headers
+
+
 def test_the_challenge_header_is_documented_where_it_is_sent_and_as_it_is_sent(
         guarded: ServerProcess) -> None:
     # Before: no response of the OpenAPI listed WWW-Authenticate, so a client generated from

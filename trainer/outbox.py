@@ -7,7 +7,7 @@
   the service acknowledges a batch id once, so a retry after a lost answer stores it once;
 * batches are posted oldest first; a failure that posting again may mend (no connection,
   a 5xx, a 503 while the service starts, a refused write token: 401, 403, or a 400 of
-  two Authorization headers, `token_refused`) keeps that batch first and those after it,
+  a malformed Authorization header, `token_refused`) keeps that batch first and those after it,
   to be posted again at the next try;
 * a batch refused for its size alone (`too_large`) is split in two under new ids (nothing
   of it was stored), and later batches are cut no larger;
@@ -49,9 +49,10 @@ token (or the service's setting) is put right, so its batches are kept, not drop
 def batch_refused(e: BaseException) -> bool:
     """Whether `e` refuses the batch for what it holds (a status in `REFUSED`): posting it
     again cannot help. Not an auth refusal, which names its RFC 6750 code (`bearer_error`
-    of `service.client.ServiceError`), even as a 400 (`invalid_request`: two Authorization
-    headers, a proxy's beside the client's): the request's token is at fault, not the
-    batch, which is kept as for a refused token."""
+    of `service.client.ServiceError`), even as a 400 (`invalid_request`: a malformed
+    Authorization header, two of them where a proxy adds its own beside the client's, or
+    `Bearer` with no token): the request's token is at fault, not the batch, which is kept
+    as for a refused token."""
     return getattr(e, "status", None) in REFUSED and getattr(e, "bearer_error", None) is None
 
 
@@ -69,8 +70,9 @@ TokenRefusal = Literal["insufficient_scope", "invalid_token", "invalid_request",
 def token_refusal(e: BaseException) -> TokenRefusal | None:
     """Why `e` refuses the sink's token, None where it does not (`token_refused`): the read
     token, which may not write (403 `insufficient_scope`: pass the write token); none, or
-    none of the service's (a 401, with or without `invalid_token`: pass the right one); two
-    Authorization headers (400 `invalid_request`: a proxy's beside the client's); a 403
+    none of the service's (a 401, with or without `invalid_token`: pass the right one); a
+    malformed Authorization header (400 `invalid_request`: two of them, a proxy's beside
+    the client's, or `Bearer` with no token, which the clients do not send); a 403
     without a code, a service that takes no writes (one started without a write token) or
     a proxy's refusal, which no token of the client mends. Every client that says what to
     do about a refused token says it by this."""
