@@ -118,18 +118,22 @@ def _sigterm_caught(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("entry", ["console script", "python -m service"])
+@pytest.mark.parametrize("entry", ["console script", "python -m service",
+                                   "python -m trainer.cli"])
 def test_ctrl_c_while_an_entry_point_imports_is_one_line_and_130(entry: str,
                                                                  tmp_path: Path) -> None:
     # Before, Ctrl-C in the first second or two of any command (torch being imported) was
     # a KeyboardInterrupt traceback through the imports; after them it was one line. The
     # console script was mended first; `python -m service` (docs/SERVICE.md's "same entry
-    # point") still printed the traceback.
+    # point") still printed the traceback, and `python -m trainer.cli` (the console
+    # script's commands but `serve`) did until its imports came under the same rule.
     env = {**os.environ,
            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    argv = (["-c", "import sys; from service.cli import main; sys.exit(main())", "init",
-             "--out", str(tmp_path / "x")] if entry == "console script"
-            else ["-m", "service", "--port", str(free_port())])
+    init = ["init", "--out", str(tmp_path / "x")]
+    argv = {"console script": ["-c", "import sys; from service.cli import main; "
+                                     "sys.exit(main())", *init],
+            "python -m service": ["-m", "service", "--port", str(free_port())],
+            "python -m trainer.cli": ["-m", "trainer.cli", *init]}[entry]
     proc = subprocess.Popen([sys.executable, *argv], cwd=tmp_path,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     _assert_ctrl_c_said_once(proc, lambda: "/torch/" in Path(

@@ -7,6 +7,18 @@ and hands every other command line to `main` here.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m trainer.cli`, before this module's imports (torch)
+    # A Ctrl-C in them is said in one line (130) as the console script says it
+    # (`service.cli`), not as a traceback: this module is imported again, under its own
+    # name, inside the rule that says it, and its `main` runs there too. (The trainer
+    # package, imported before this line runs, is left out: nothing here runs before it.)
+    from trainer.stopping import stop_said
+
+    with stop_said():
+        from trainer.cli import main
+
+        raise SystemExit(main())
+
 import argparse
 import contextlib
 import logging
@@ -928,6 +940,3 @@ def main(
               "where)", file=sys.stderr)
         return 2
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
