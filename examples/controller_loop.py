@@ -279,23 +279,25 @@ def failure(url: str, e: Exception) -> str:
     if isinstance(e, ServiceTimeout):  # it took the call and did not answer in time
         return (f"the service at {url} did not answer in time: {e} (a loaded or stalled "
                 "service; --timeout gives it longer)")
-    hint = TOKEN_HINTS.get(token_refusal(e), "")  # the one rule of what a refusal means
-    return f"the service at {url} refused: {e}{hint}"
+    hint = TOKEN_HINTS.get(token_refusal(e))  # the one rule of what a refusal means
+    if hint is None:
+        return f"the service at {url} refused: {e}"
+    # The service's detail says why; the client's hint (`e.hint`, its `token=`) is said
+    # here in the loop's terms, --token: the cause once, then what the operator does.
+    return f"the service at {url} refused: HTTP {e.status}: {e.detail} ({hint})"
 
 
 TOKEN_HINTS = {
-    "insufficient_scope": " (--token is a read token: it may read but not post transitions; "
-                          "pass the service's write token, SAFETY_ESTIMATOR_WRITE_TOKEN)",
-    "invalid_token": " (pass the service's write token with --token: the one given is "
-                     "missing or not one of the service's; SAFETY_ESTIMATOR_WRITE_TOKEN, "
-                     "which reads too)",
-    "invalid_request": " (the request reached the service with two Authorization headers: a "
-                       "proxy between adds its own; have it pass the loop's alone)",
-    "writes_off": " (the service takes no transitions: start it with "
-                  "SAFETY_ESTIMATOR_WRITE_TOKEN set, and pass that token; or a proxy before "
-                  "it refused the request)",
+    "insufficient_scope": "pass the write token with --token: it reads too",
+    "invalid_token": "pass the service's write token, SAFETY_ESTIMATOR_WRITE_TOKEN, with "
+                     "--token: it reads too",
+    "invalid_request": "the loop sends one, its --token's: a proxy between that adds its own "
+                       "or changes the loop's must pass the loop's as it is",
+    "writes_off": "once the service has a write token (SAFETY_ESTIMATOR_WRITE_TOKEN), pass "
+                  "it with --token; a proxy before the service may refuse so too",
 }
-"""What the operator does about each kind of refused token (`trainer.outbox.token_refusal`)."""
+"""What the operator does about each kind of refused token (`trainer.outbox.token_refusal`),
+after the service's detail, which says why."""
 
 
 if __name__ == "__main__":

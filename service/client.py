@@ -47,7 +47,7 @@ import orjson
 from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
-from trainer.outbox import WRITE_REFUSED, token_refusal
+from trainer.outbox import WRITE_REFUSED, TokenRefusal, token_refusal
 from trainer.transitions import STATE_KEYS
 from trainer.transitions import wire_record as transition  # one transition in the API's shape
 
@@ -95,18 +95,22 @@ class ServiceError(Exception):
     RFC 6750 code of a token refused, where it says one: "invalid_token" for a 401 of a
     token the service does not know, "insufficient_scope" for a 403 of a token that may
     not do what was asked, the read token on a write), or no answer came (the subclasses,
-    with `status` None and the cause chained)."""
+    with `status` None and the cause chained). `hint`: what this client's caller does about
+    it, where the client knows more than the service says (a refused write token's
+    `token=`), said after the detail; the cause is the detail's alone."""
 
     def __init__(self, status: int | None, detail: Any,
                  errors: list[dict[str, Any]] | None = None,
                  problem_rows: list[int] | None = None,
-                 bearer_error: str | None = None) -> None:
-        super().__init__(f"HTTP {status}: {detail}" if status is not None else str(detail))
+                 bearer_error: str | None = None, hint: str | None = None) -> None:
+        said = f"HTTP {status}: {detail}" if status is not None else str(detail)
+        super().__init__(said if hint is None else f"{said} ({hint})")
         self.status = status
         self.detail = detail
         self.errors = errors
         self.problem_rows = problem_rows
         self.bearer_error = bearer_error
+        self.hint = hint
 
 
 class ServiceUnreachable(ServiceError, ConnectionError):
@@ -330,23 +334,24 @@ def _refused_rows(e: BaseException, n: int, ndjson: bool) -> tuple[int, ...] | N
     return None
 
 
+WRITE_HINTS: dict[TokenRefusal, str] = {
+    "insufficient_scope": "pass the write token as token=",
+    "invalid_token": f"pass the service's write token, {ENV_PREFIX}WRITE_TOKEN, as token=",
+    "writes_off": f"once the service has a write token ({ENV_PREFIX}WRITE_TOKEN), pass it "
+                  "as token=; a proxy before the service may refuse so too",
+}
+"""What the caller of a transitions post does about a 401 or 403 (`_write_refused`), by
+`trainer.outbox.token_refusal`: the service's detail says why (a missing token, the read
+token, writes off), which is not said again; the hint ties it to this client's `token=`,
+which the service's words (a bearer token, a write route) do not name."""
+
+
 def _write_refused(e: ServiceError) -> ServiceError:
-    """A 401 or 403 of a transitions post, as what it is: the service's own words speak of
-    a bearer token or a write route, which a controller's log does not tie to its setting.
-    What to do follows from the status and the RFC 6750 code (`e.bearer_error`)."""
+    """A 401 or 403 of a transitions post, with what to do about it (`WRITE_HINTS`): the
+    service's detail as it is, its cause said once."""
     refusal = token_refusal(e)
-    if refusal == "insufficient_scope":
-        why = (f"this client's token lacks write permission: it may read but not write "
-               f"(a read token); transitions need the service's {ENV_PREFIX}WRITE_TOKEN, "
-               "pass it as token=")
-    elif refusal == "invalid_token":
-        why = (f"the write token: this client's is missing or not the service's "
-               f"{ENV_PREFIX}WRITE_TOKEN; pass it as token=")
-    else:  # a 403 without the code: writes off, or a proxy's refusal
-        why = (f"the write token: the service refuses writes (one started without "
-               f"{ENV_PREFIX}WRITE_TOKEN takes no transitions), or a proxy before it did")
-    refused = ServiceError(e.status, f"{e.detail} ({why})", e.errors,
-                           bearer_error=e.bearer_error)
+    refused = ServiceError(e.status, e.detail, e.errors, bearer_error=e.bearer_error,
+                           hint=WRITE_HINTS.get(refusal or "writes_off"))
     refused.tried_before = getattr(e, "tried_before", False)  # type: ignore[attr-defined]
     return refused
 

@@ -495,7 +495,8 @@ def test_the_example_loop_says_when_nothing_vouches_for_the_mask(
         assert f"{flag} must be {said}" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # no token: the example's own flag is named
         loop.main(["--url", service.url, "--steps", "3"])
-    assert "pass the service's write token with --token" in capsys.readouterr().err
+    assert "pass the service's write token, SAFETY_ESTIMATOR_WRITE_TOKEN, with --token" in \
+        capsys.readouterr().err
     # Another system than the pendulum it simulates is named before a step is asked.
     from trainer.registry import load_system
 
@@ -872,6 +873,14 @@ def _post_by(how: str, url: str, token: str | None, rows: object,
         return e
 
 
+WRITE_TOKEN_AS_TOKEN = "pass the service's write token, SAFETY_ESTIMATOR_WRITE_TOKEN, as token="
+"""The client's hint on a 401 of a post: what its caller does, after the service's why."""
+READ_TOKEN_ON_A_WRITE = ("HTTP 403: insufficient scope: the bearer token is the read token, "
+                         "which may read but not write; writes need the write token "
+                         "(SAFETY_ESTIMATOR_WRITE_TOKEN)")
+"""The service's refusal of the read token on a write, as the client says it."""
+
+
 @pytest.mark.parametrize("how", ["json", "ndjson", "async", "stream"])
 @pytest.mark.parametrize("token", ["wrong", None])
 def test_a_batch_refused_for_its_write_token_says_so_and_hands_its_rows_back(
@@ -885,7 +894,12 @@ def test_a_batch_refused_for_its_write_token_says_so_and_hands_its_rows_back(
     before = _logged(service.url)
     e = _post_by(how, service.url, token, (r for r in rows))
     assert isinstance(e, ServiceError) and e.status == 401, e
-    assert "write token" in str(e), e
+    # The cause once, the service's; then what this client's caller does. Before, the
+    # client said the cause again ("the write token: this client's is missing or not the
+    # service's ...") between the two.
+    said = ("invalid bearer token for a write route" if token else
+            "missing bearer token: send 'Authorization: Bearer <write token>'")
+    assert str(e) == f"HTTP 401: {said} ({WRITE_TOKEN_AS_TOKEN})", e
     assert "not stored" in " ".join(e.__notes__), e.__notes__
     assert e.transitions == rows  # type: ignore[attr-defined]
     assert _logged(service.url) == before  # nothing was taken
@@ -915,7 +929,7 @@ def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
     e = _post_by(how, read_guarded.url, "reader", rows)
     assert isinstance(e, ServiceError) and e.status == 403, e
     assert e.bearer_error == "insufficient_scope", e
-    assert "lacks write permission" in str(e) and "SAFETY_ESTIMATOR_WRITE_TOKEN" in str(e), e
+    assert str(e) == f"{READ_TOKEN_ON_A_WRITE} (pass the write token as token=)", e
     assert "not stored" in " ".join(e.__notes__) and e.transitions == rows  # type: ignore[attr-defined]
     with SafetyClient(read_guarded.url, token="reader") as reader:
         assert reader.learner()["transitions_logged"] == 0  # it reads; nothing was stored
@@ -926,8 +940,10 @@ def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
             outbox.add(rows)
             with caplog.at_level(logging.WARNING, logger="trainer.outbox"):
                 assert isinstance(outbox.try_post(), ServiceError)
-            assert "refused this client's token for writes" in caplog.text, caplog.text
-            assert "kept until the token is put right" in caplog.text, caplog.text
+            assert caplog.messages == [
+                f"transitions refused ({READ_TOKEN_ON_A_WRITE} (pass the write token as "
+                "token=)); 1 batch(es) kept until the token is put right, 0 transitions "
+                "dropped so far"], caplog.messages
             assert len(outbox.unsent) == 1 and outbox.dropped == 0
 
 
@@ -937,7 +953,11 @@ def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_of
     # the service takes transitions only with SAFETY_ESTIMATOR_WRITE_TOKEN set": an operator
     # who passed the read token went on to check a token that was right, one whose service
     # takes no writes was told to pass a token no token would mend, and a 400 of two
-    # Authorization headers (a proxy's beside the loop's) got no hint at all.
+    # Authorization headers (a proxy's beside the loop's) got no hint at all. Then a refused
+    # post said its cause three times: the service's detail, the client's note ("this
+    # client's token lacks write permission ...") and the loop's hint ("--token is a read
+    # token ..."). Now the cause is the service's, once, and each says what to do next in
+    # its own terms: the exact line an operator reads is held here.
     from test_service_server import load_controller_loop
 
     from service.client import _decoded
@@ -951,12 +971,16 @@ def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_of
         assert exited.value.code == 1
         return capsys.readouterr().err
 
+    url = read_guarded.url
     err = said("--token", "reader")  # it reads (masks come), its posts are refused
-    assert "10 transitions not taken" in err, err
-    assert "--token is a read token: it may read but not post transitions" in err, err
+    assert err.splitlines()[-1] == (
+        f"10 transitions not taken (2 batches, each under its batch id): the service at "
+        f"{url} refused: {READ_TOKEN_ON_A_WRITE} (pass the write token with --token: it "
+        "reads too)"), err
     err = said("--token", "wrong")  # refused at the first read, before any step
-    assert "the one given is missing or not one of the service's" in err, err
-    assert "read token: it may read" not in err, err
+    assert err.splitlines()[-1] == (
+        f"the service at {url} refused: HTTP 401: invalid bearer token (pass the service's "
+        "write token, SAFETY_ESTIMATOR_WRITE_TOKEN, with --token: it reads too)"), err
 
     def hint(status: int, detail: str, code: str | None = None) -> str:
         try:
@@ -965,10 +989,26 @@ def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_of
             return str(loop.failure("http://x", e))
         raise AssertionError("no refusal")
 
-    off = hint(403, "write routes are disabled")
-    assert "the service takes no transitions" in off and "--token" not in off, off
+    # Writes off, as the client says it to its caller (`_posting`: a post's refusal)...
+    from service.client import _posting
+
+    with pytest.raises(ServiceError) as refused, _posting("b-1", []):
+        _decoded(403, body(403, "write routes are disabled: set SAFETY_ESTIMATOR_WRITE_TOKEN"))
+    assert str(refused.value) == (
+        "HTTP 403: write routes are disabled: set SAFETY_ESTIMATOR_WRITE_TOKEN (once the "
+        "service has a write token (SAFETY_ESTIMATOR_WRITE_TOKEN), pass it as token=; a proxy "
+        "before the service may refuse so too)")
+    # ... and as the loop says it to its operator: its --token for the client's token=.
+    off = hint(403, "write routes are disabled: set SAFETY_ESTIMATOR_WRITE_TOKEN")
+    assert off == ("the service at http://x refused: HTTP 403: write routes are disabled: "
+                   "set SAFETY_ESTIMATOR_WRITE_TOKEN (once the service has a write token "
+                   "(SAFETY_ESTIMATOR_WRITE_TOKEN), pass it with --token; a proxy before the "
+                   "service may refuse so too)"), off
     proxy = hint(400, "the Authorization header is given 2 times", "invalid_request")
-    assert "two Authorization headers" in proxy and "proxy" in proxy, proxy
+    assert proxy == ("the service at http://x refused: HTTP 400: the Authorization header "
+                     "is given 2 times (the loop sends one, its --token's: a proxy between "
+                     "that adds its own or changes the loop's must pass the loop's as it "
+                     "is)"), proxy
 
 
 def test_a_token_of_spaces_alone_is_refused_before_any_client_sends_it(
@@ -1098,7 +1138,9 @@ def test_a_batch_answered_not_now_is_sent_again_under_its_id_and_a_query_is_not(
     # A 403 (a proxy's, or a service that takes no writes) names the write token too.
     answers += [_send(403, b'{"detail": "forbidden"}')] * 2
     forbidden = _both(fake, "post_transitions", [T])
-    assert all(e.status == 403 and "write token" in str(e) for e in forbidden), forbidden  # type: ignore[attr-defined]
+    assert all(str(e) == "HTTP 403: forbidden (once the service has a write token "
+               "(SAFETY_ESTIMATOR_WRITE_TOKEN), pass it as token=; a proxy before the service "
+               "may refuse so too)" for e in forbidden), forbidden
     assert fake.requests == 20
 
 

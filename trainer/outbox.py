@@ -259,9 +259,11 @@ class Outbox:
             elif token_refused(e):
                 self.error = e
                 # Not "failed, will retry": the same token is refused at every try.
-                log.warning("the service refused this client's token for writes (%s); %d "
-                            "batch(es) kept until the token is put right, %d transitions "
-                            "dropped so far", e, len(self.unsent), self.dropped)
+                # The refusal says why (`e`), once; what is said here is what became of
+                # the batches.
+                log.warning("transitions refused (%s); %d batch(es) kept until the token "
+                            "is put right, %d transitions dropped so far", e,
+                            len(self.unsent), self.dropped)
             else:
                 self.error = e
                 log.warning("posting transitions failed (%s: %s); %d batch(es) kept to post "
