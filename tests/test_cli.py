@@ -551,7 +551,8 @@ def test_train_takes_set_for_every_field_and_a_flag_given_beats_it(tmp_path: Pat
                      "pendulum.start_omega_range=0.01", "--no-calibrate",
                      "--calibration-episodes", "2", "--quiet", "--out", str(out)]) == 0
     ran = load_checkpoint(out).meta.provenance
-    assert (ran.config["episodes"], ran.config["seed"], ran.episodes, ran.seed) == (2, 3, 2, 3)
+    # The run seed, mixed with the member's (--seed, 0 here) into its draws.
+    assert (ran.config["episodes"], ran.config["seed"], ran.episodes, ran.seed) == (2, 3, 2, 0)
     assert ran.config["pendulum"]["start_omega_range"] == 0.01
     assert cli.main(["train", "--set", "episodes=5", "--episodes", "1", "--set",
                      "pendulum.start_omega_range=0.01", "--start-omega-range", "0.02",
@@ -559,6 +560,31 @@ def test_train_takes_set_for_every_field_and_a_flag_given_beats_it(tmp_path: Pat
                      "--out", str(out)]) == 0
     ran = load_checkpoint(out).meta.provenance
     assert ran.config["episodes"] == 1 and ran.config["pendulum"]["start_omega_range"] == 0.02
+
+
+def test_train_seed_is_the_experiments_member_of_that_seed(tmp_path: Path) -> None:
+    # `train --seed 1` trains the member of seed 1 of a run of the default run seed, as
+    # the experiment does (its members: `Member(variant, s)`, one run seed for all); before,
+    # --seed set the run seed too, and no member of an experiment trained as it did.
+    from dataclasses import replace
+
+    from trainer.checkpoint import load_checkpoint
+    from trainer.loop import Member, TrainConfig, train
+
+    out = tmp_path / "s1.safetensors"
+    assert cli.main(["train", "--seed", "1", "--episodes", "3", "--no-calibrate", "--quiet",
+                     "--out", str(out)]) == 0
+    ck = load_checkpoint(out)
+    assert (ck.meta.provenance.seed, ck.meta.provenance.config["seed"]) == (1, 0)
+    member = train(replace(TrainConfig(), episodes=3), [Member("double", 1)])
+    for group in ("safe", "unsafe"):
+        mine, theirs = (getattr(c, group).columns() for c in (ck.replay_core,
+                                                                member.replay_cores[0]))
+        for f, v in theirs.items():
+            np.testing.assert_array_equal(mine[f], v, err_msg=f"{group}.{f}")
+    for (w, b), (w1, b1) in zip(ck.layers, member.final_layers[0], strict=True):
+        np.testing.assert_array_equal(w, w1)
+        np.testing.assert_array_equal(b, b1)
 
 
 def test_train_warns_where_its_mask_blocks_every_action(

@@ -168,29 +168,25 @@ def test_max_steps_stops_early() -> None:
     assert len(result.final_layers) == 3
 
 
-def test_train_parallel_matches_per_worker_serial_runs() -> None:
+def test_train_parallel_is_the_serial_run_whatever_the_workers() -> None:
+    """Members dealt over worker processes train as they do in one: a member's draws are
+    its own (`trainer.rng`), so an experiment's figures do not depend on the cores of the
+    machine it ran on. (Before, worker w ran with the run seed + w, and a member's run
+    changed with the number of workers and the member list.)"""
     cfg = replace(TrainConfig(), episodes=5, learning_starts=20)
     par = train_parallel(cfg, MEMBERS, workers=2)
     assert par.members == MEMBERS and par.config == cfg
+    serial = train(cfg, MEMBERS)
     for k, m in enumerate(MEMBERS):
         recs = par.member_records(k)
         assert [r.episode for r in recs] == list(range(cfg.episodes))
         assert all((r.variant, r.seed) == (m.variant, m.seed) for r in recs)
-    serial = train(cfg, MEMBERS)
-    assert [len(serial.member_records(k)) for k in range(3)] == [
-        len(par.member_records(k)) for k in range(3)]
-    # Members are dealt round-robin; worker w runs its members with generator seed cfg.seed + w.
-    w0 = train(cfg, [MEMBERS[0], MEMBERS[2]])
-    w1 = train(replace(cfg, seed=cfg.seed + 1), [MEMBERS[1]])
-    for part, idx in ((w0, [0, 2]), (w1, [1])):
-        for local, k in enumerate(idx):
-            mine = [replace(r, member=k) for r in part.member_records(local)]
-            assert [asdict(r) for r in mine] == [asdict(r) for r in par.member_records(k)]
-            for (wa, ba), (wb, bb) in zip(part.final_layers[local], par.final_layers[k],
-                                          strict=True):
-                np.testing.assert_array_equal(wa, wb)
-                np.testing.assert_array_equal(ba, bb)
-            np.testing.assert_array_equal(part.trained_ranges[local], par.trained_ranges[k])
+        assert [asdict(r) for r in recs] == [asdict(r) for r in serial.member_records(k)], m
+        for (wa, ba), (wb, bb) in zip(serial.final_layers[k], par.final_layers[k],
+                                      strict=True):
+            np.testing.assert_array_equal(wa, wb)
+            np.testing.assert_array_equal(ba, bb)
+        np.testing.assert_array_equal(serial.trained_ranges[k], par.trained_ranges[k])
 
 
 def test_a_floor_that_blocks_an_action_keeps_a_masked_controller_off_it() -> None:

@@ -250,7 +250,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     base = apply_overrides(TrainConfig(), args.overrides)
     # A flag given beats `--set`; one not given leaves the field as `--set` made it.
-    flags = {"episodes": args.episodes, "seed": args.seed, "mask_threshold": args.threshold}
+    flags = {"episodes": args.episodes, "mask_threshold": args.threshold}
     physics = {"start_range": args.start_range, "start_omega_range": args.start_omega_range}
     cfg = replace(base, **{k: v for k, v in flags.items() if v is not None},
                   pendulum=replace(base.pendulum,
@@ -269,7 +269,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     # Another system's name leads the default file's: it must not overwrite the pendulum's
     # runs/double-seed0 (which docs/SERVICE.md serves) nor another system's.
     named = "" if system is None else re.sub(r"[^A-Za-z0-9_.-]", "_", system.spec.name) + "-"
-    out = _checkpoint_out(args.out, f"runs/{named}{args.variant}-seed{cfg.seed}.safetensors")
+    # The member of this seed in a run of `cfg.seed` (the run seed, `--set seed=N`): what
+    # the experiment trains as its member of this seed and variant.
+    member = Member(args.variant, 0 if args.seed is None else args.seed)
+    out = _checkpoint_out(args.out, f"runs/{named}{args.variant}-seed{member.seed}.safetensors")
     if system is not None:
         refuse_pendulum_flags(system.spec.name, args.overrides, [
             flag for flag, value in (("--start-range", args.start_range),
@@ -279,8 +282,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     command = shlex.join(["safety-estimator", *sys.argv[1:]])
     # Installed before the bar shows: a signal once the bar is up stops between two steps.
     with Stopping() as stopping, progress_bar(
-            cfg.episodes, f"train {args.variant} seed {cfg.seed}", not args.quiet) as update:
-        result = train(cfg, [Member(args.variant, cfg.seed)], progress=update, system=system,
+            cfg.episodes, f"train {args.variant} seed {member.seed}", not args.quiet) as update:
+        result = train(cfg, [member], progress=update, system=system,
                        stop=stopping.requested)
     basic = result.basic_metrics(0)
     violations, last = basic["violation_episodes"], basic["mean_return_last50"]
@@ -288,7 +291,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _save_stopped(result, out, command, calibrate_command(out, args.system),
                              stopping.signal)
     est = result.estimator(0, cfg.mask_threshold)
-    print(f"system {result.spec.name}, variant {args.variant}, seed {cfg.seed}: "
+    print(f"system {result.spec.name}, variant {args.variant}, seed {member.seed}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
@@ -766,7 +769,10 @@ def build_parser(
     t.add_argument("--episodes", type=int,
                    help=f"episodes (default {TrainConfig.episodes}, or --set episodes=N)")
     t.add_argument("--seed", type=seed_arg,
-                   help=f"seed (default {TrainConfig.seed}, or --set seed=N)")
+                   help="the member's seed (default 0): its initial networks, its start "
+                        "states and, mixed with the run seed (--set seed=N, default "
+                        f"{TrainConfig.seed}), its random draws; the experiment's member of "
+                        "this seed and variant trains the same")
     t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors "
                                  "for the pendulum, runs/<system>-<variant>-seed<seed>"
                                  ".safetensors for another system)")

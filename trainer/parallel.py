@@ -7,8 +7,10 @@ each worker is a fresh Python process (`worker_main`) with a single
 torch thread, and results come back as files (JSON for records, safetensors
 for weights and replay cores): no pickle crosses the process boundary.
 
-Worker w uses generator seed `cfg.seed + w`; a run is reproducible for the
-same configuration, member list and number of workers.
+Every worker runs the run's own configuration: a member's draws come from its
+own generator, seeded by (`cfg.seed`, its seed) (`trainer.rng`), so a member
+trains bit for bit as it does alone or in one process, whatever the number of
+workers and however the members are dealt.
 """
 
 from __future__ import annotations
@@ -190,7 +192,7 @@ def train_parallel(
             for w, idx in enumerate(order):
                 folders[w].mkdir()
                 job = {
-                    "config": replace(cfg, seed=cfg.seed + w).to_json(),
+                    "config": cfg.to_json(),
                     "members": [asdict(members[k]) for k in idx],
                     "snapshot_episodes": list(snapshot_episodes),
                     "system": None if system is None else system.ref,
