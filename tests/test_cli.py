@@ -90,6 +90,41 @@ def test_trainer_commands_keep_their_flags(name: str, capsys: pytest.CaptureFixt
     assert f"usage: safety-estimator {name}" in capsys.readouterr().out
 
 
+def test_calibrate_and_evaluate_draw_what_the_record_drew(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # An experiment member's record is judged on seeds of its own (for_member: 3s, ...):
+    # calibrating its file again draws those, not seed 0, and evaluate reports on its
+    # record's report draws (seed + 1), unless --seed says otherwise.
+    from trainer import load_checkpoint
+    from trainer.checkpoint import default_checkpoint_path
+    from trainer.closed_loop import closed_loop, summary_row
+    from trainer.evaluation import closed_loop_setup
+
+    grid = ["--candidates", "0.925", "--margins", "0", "--calibration-episodes", "20"]
+    member = tmp_path / "member.safetensors"
+    assert cli.main(["calibrate", str(default_checkpoint_path()), "--out", str(member),
+                     "--seed", "6", *grid]) == 0
+    first = load_checkpoint(member).meta.calibration
+    assert first is not None and first.rule["seed"] == 6
+    again = tmp_path / "again.safetensors"
+    assert cli.main(["calibrate", str(member), "--out", str(again), *grid]) == 0
+    second = load_checkpoint(again).meta.calibration
+    assert second is not None and second.rule == first.rule
+    assert second.closed_loop == first.closed_loop  # the same draws, the same verdicts
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(again), "--threshold", "0.5", "--episodes", "20",
+                     "--no-png"]) == 0  # where episodes fall, and so tell draws apart
+    said = capsys.readouterr().out
+    ck = load_checkpoint(again)
+    est = ck.estimator()
+    system, truth, _ = closed_loop_setup(est.spec)
+    lengths = {seed: summary_row(closed_loop(est, system, truth, 0.5, 20, seed=seed))
+               ["length_start_random"] for seed in (1, 7)}
+    assert lengths[1] != lengths[7]  # the seeds tell apart
+    row = said.split("closed loop (")[1].splitlines()[2]
+    assert f"{lengths[7]:.4f}" in row and f"{lengths[1]:.4f}" not in row, (lengths, row)
+
+
 def test_calibrate_writes_the_floors_it_judged(tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     # An online checkpoint whose own network calls everything safe, served under the

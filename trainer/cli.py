@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.arguments import output_problem, seed_arg
+from trainer.arguments import output_problem, seed_arg, seed_problem
 from trainer.calibration import Calibration, CalibrationRule, add_grid_arguments
 from trainer.checkpoint import (
     Checkpoint,
@@ -478,6 +478,21 @@ def _checked_system(args: argparse.Namespace, spec: SystemSpec) -> System | None
     return system
 
 
+def _recorded_rule_seed(ck: Checkpoint) -> int:
+    """The rollout seed the checkpoint's calibration record was judged on (its rule's
+    `seed`: an experiment member's own, `CalibrationRule.for_member`), else the rule's
+    default: so that calibrating a file again draws what its record drew, and evaluating it
+    draws its record's report draws, not another member's. ValueError for a record whose
+    seed is not one."""
+    rule = ck.meta.calibration.rule if ck.meta.calibration is not None else {}
+    if "seed" not in rule:
+        return CalibrationRule.seed
+    problem = seed_problem(rule["seed"], "the calibration record's rule seed")
+    if problem:
+        raise ValueError(f"{problem}: the checkpoint's record is damaged; give --seed")
+    return int(rule["seed"])
+
+
 def _checkpoint_out(text: str | None, default: str | None = None) -> Path:
     """Where a command writes its checkpoint (`--out`, else `default`), checked before its
     work: ValueError for an empty name, a folder, or a file above it (`output_problem`)."""
@@ -504,7 +519,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     # The threshold the file names (what training explored with, if it has no record).
     training = (ck.meta.calibration.training_threshold if ck.meta.calibration
                 else ck.meta.mask_threshold)
-    cal = calibrate_estimator(est, args.calibration_rule, physics, loaded)
+    seed = _recorded_rule_seed(ck) if args.seed is None else args.seed
+    cal = calibrate_estimator(est, replace(args.calibration_rule, seed=seed), physics, loaded)
     _print_calibration(cal)
     if not cal.passed and not args.allow_unsafe:
         print("nothing written (--allow-unsafe writes the failed calibration anyway, with "
@@ -647,7 +663,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         ctrl["trained"] = greedy_controller(ck.controller_q())
     rows, served_report = [], None
     # Held out by default: other starts and draws than the calibration judged.
-    seed = CalibrationRule().report_seed if args.seed is None else args.seed
+    seed = (CalibrationRule(seed=_recorded_rule_seed(ck)).report_seed if args.seed is None
+            else args.seed)
     for tau in thresholds:
         rep = closed_loop(est, system, truth, tau, args.episodes, ctrl, seed)
         rows.append(summary_row(rep))
@@ -812,6 +829,11 @@ def build_parser(
                         "span of its replay core (a sample of the states it learned from, so "
                         "never wider) as its range, judge it and write it on that range")
     c.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
+    c.add_argument("--seed", type=seed_arg, default=None,
+                   help="rollout seed of the calibration's draws (its hold-out's and its "
+                        "report's follow from it: seed + 2, seed + 1; default: the one the "
+                        "checkpoint's record was judged on, else "
+                        f"{CalibrationRule.seed})")
     add_grid_arguments(c)
     c.set_defaults(func=cmd_calibrate)
 
@@ -826,8 +848,9 @@ def build_parser(
                                    "it can be written and matplotlib is installed)")
     png.add_argument("--no-png", action="store_true", help="no heatmap")
     e.add_argument("--seed", type=seed_arg, default=None,
-                   help="rollout seed (default: CalibrationRule.report_seed, other draws "
-                        "than the calibration's)")
+                   help="rollout seed (default: the report seed of the checkpoint's "
+                        "calibration record, seed + 1 of the seed it was calibrated on: "
+                        "other draws than the calibration's)")
     e.add_argument("--system", help=_SYSTEM_HOOKS_HELP)
     e.set_defaults(func=cmd_evaluate)
 
