@@ -63,20 +63,29 @@ def build_settings(argv: list[str] | None) -> Settings:
         raise SystemExit(f"safety-estimator serve: invalid settings: {problems}") from None
 
 
-def header_timeout_protocol(seconds: float) -> type:
-    """uvicorn's httptools protocol with a time limit on receiving a request's headers.
+def bounded_head_protocol(seconds: float, max_bytes: int) -> type:
+    """uvicorn's httptools protocol with a time limit and a size limit on receiving a
+    request's head (its request line and headers).
 
-    uvicorn has none: a connection that sends half a header (or nothing) is
-    held open for ever, and a hundred of them hold a hundred sockets. The
-    timer runs from the connection's start, and again from the first byte of
-    each later request on a kept-alive connection, until the headers are
-    complete; then the connection is closed. (Idle keep-alive connections have
-    uvicorn's own keep-alive timeout; bodies have BODY_TIMEOUT_S.)
+    uvicorn has neither on this path: a connection that sends half a header (or
+    nothing) is held open for ever, and a hundred of them hold a hundred sockets;
+    one that sends a URL or headers without end grows the server's memory until the
+    time limit. The timer runs from the connection's start, and again from the first
+    byte of each later request on a kept-alive connection, until the headers are
+    complete; then the connection is closed. A head past `max_bytes` is answered 431
+    and the connection closed, as a parser's refusal is. (Idle keep-alive connections
+    have uvicorn's own keep-alive timeout; bodies have BODY_TIMEOUT_S and the body
+    limit.)
     """
     from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
     class HeaderTimeoutProtocol(HttpToolsProtocol):
         _header_timer: asyncio.TimerHandle | None = None
+        _head_bytes = 0  # received of the head now arriving (while the timer is armed)
+        _head_parsed = 0  # of the request line's URL and the headers parsed so far
+        _head_too_large = False
+        _refused = False  # answered below the app: lingering until the peer's end
+        _linger: asyncio.TimerHandle | None = None
 
         def _arm(self) -> None:
             if self._header_timer is None:
@@ -98,35 +107,100 @@ def header_timeout_protocol(seconds: float) -> type:
             self._arm()
 
         def data_received(self, data: bytes) -> None:
+            if self._refused:
+                return  # answered and lingering: nothing more is read into the request
             if self.cycle is None or self.cycle.response_complete:
                 self._arm()  # between requests: a new request's headers are coming
             super().data_received(data)
+            if self._header_timer is None:  # the head is complete (or it was refused)
+                self._head_bytes = 0
+                return
+            # A head still arriving: the parser holds what came of it (a header's value
+            # until its end), so it is bounded by what was received.
+            self._head_bytes += len(data)
+            if self._head_bytes > max_bytes and not self.transport.is_closing():
+                self._refuse_head()
+
+        # A head that arrived whole in one read is bounded by what the parser found in it,
+        # before the request reaches the app: raised here, the parser's error is answered
+        # by `send_400_response`, which says 431.
+        def on_message_begin(self) -> None:
+            self._head_parsed = 0
+            super().on_message_begin()
+
+        def on_url(self, url: bytes) -> None:
+            self._head_parsed += len(url)
+            super().on_url(url)
+
+        def on_header(self, name: bytes, value: bytes) -> None:
+            self._head_parsed += len(name) + len(value) + 4  # ": " and CRLF
+            super().on_header(name, value)
 
         def on_headers_complete(self) -> None:
             self._disarm()
+            if self._head_parsed > max_bytes:
+                self._head_too_large = True
+                raise ValueError("request head too large")
             super().on_headers_complete()
+
+        def _refuse_head(self) -> None:
+            self._disarm()
+            log.info("closing a connection whose request head passed %d bytes", max_bytes)
+            self._send_problem(431, HEAD_TOO_LARGE.format(max_bytes=max_bytes))
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm()
+            if self._linger is not None:
+                self._linger.cancel()
             super().connection_lost(exc)
 
         def send_400_response(self, msg: str) -> None:
             # uvicorn's answer to bytes its parser refuses, as the problem document every
             # other error is (its own is text/plain), and as it does, closing the
             # connection: what follows the bad bytes cannot be framed.
+            if self._head_too_large:
+                self._refuse_head()
+            else:
+                self._send_problem(400, UNPARSEABLE)
+
+        def _send_problem(self, status: int, detail: str) -> None:
+            """A problem answer written below the app, and the connection closed."""
             from service.problems import MEDIA_TYPE
 
-            body = problem_bytes(400, UNPARSEABLE)
-            head = [STATUS_LINE[400]]
+            body = problem_bytes(status, detail)
+            head = [STATUS_LINE[status]]
             for name, value in self.server_state.default_headers:
                 head.extend([name, b": ", value, b"\r\n"])
             head.append(b"content-type: %s\r\ncontent-length: %d\r\nconnection: close\r\n\r\n"
                         % (MEDIA_TYPE.encode(), len(body)))
             self.transport.write(b"".join(head) + body)
-            self.transport.close()
+            # A close with the peer's bytes unread would reset the connection, and the
+            # reset can reach the peer before the answer does: the sending side is shut
+            # (the peer reads the answer, then the end), what it still sends is dropped,
+            # and the connection is closed when it closes its side or after LINGER_S.
+            self._refused = True
+            if self.transport.can_write_eof():
+                self.transport.write_eof()
+                self._linger = self.loop.call_later(LINGER_S, self.transport.close)
+            else:  # pragma: no cover  (TCP transports can)
+                self.transport.close()
+
+        def eof_received(self) -> bool | None:
+            if self._refused:
+                self.transport.close()
+                return None
+            return super().eof_received()
 
     return HeaderTimeoutProtocol
 
+
+LINGER_S = 2.0
+"""Longest a refused connection is read (and what it sends dropped) after the answer."""
+
+
+HEAD_TOO_LARGE = ("the request's line and headers passed {max_bytes} bytes "
+                  "(SAFETY_ESTIMATOR_MAX_HEADER_BYTES): the connection is closed")
+"""The detail of a request whose head the service will not read to its end."""
 
 UNPARSEABLE = ("the request is not valid HTTP/1.1 (a malformed request line, header or chunk, "
                "or a Content-Length beside a Transfer-Encoding): the connection is closed")
@@ -280,5 +354,5 @@ def serve(argv: list[str] | None = None) -> None:
                                      WS_FRAME_FACTOR * settings.max_body_bytes)),
         server_header=False,
         timeout_graceful_shutdown=settings.shutdown_grace_s,  # type: ignore[arg-type]
-        http=header_timeout_protocol(settings.header_timeout_s),
+        http=bounded_head_protocol(settings.header_timeout_s, settings.max_header_bytes),
     )

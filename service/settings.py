@@ -106,6 +106,11 @@ class Settings(BaseSettings):
                     "with out_of_domain true, or 'reject' it with a 422",
     )
 
+    max_header_bytes: int = Field(
+        32 * 1024, ge=1024, le=1024 * 1024,
+        description="largest request line and headers together (1024 to 1 MiB): a "
+                    "request whose head passes it is answered 431 and its connection "
+                    "closed")
     header_timeout_s: float = Field(
         10.0, gt=0.0, le=600.0,
         description="a connection must send a request's complete headers within this many "

@@ -410,6 +410,59 @@ def test_11_half_sent_headers_are_closed(checkpoint: Path, tmp_path: Path) -> No
             assert r.status == 200
 
 
+def test_11_a_request_head_past_the_limit_is_a_431_and_its_connection_closed(
+        checkpoint: Path, tmp_path: Path) -> None:
+    # Before, the httptools path read a URL or headers of any size (only the header
+    # timeout ended them): a client could grow the server's memory by sending one header
+    # without end. A head within the limit is answered as before.
+    import socket
+
+    from service.testing import ServerProcess
+
+    def exchange(port: int, head: bytes, chunks: int = 1) -> tuple[bytes, bool]:
+        """Send `head` in `chunks` parts; (what came back, whether the server closed)."""
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+            step = -(-len(head) // chunks)
+            try:
+                for i in range(0, len(head), step):
+                    s.sendall(head[i:i + step])
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # closed on us mid-head: what it answered is still to be read
+            got = b""
+            while b"\r\n\r\n" not in got or b"}" not in got:
+                part = s.recv(65536)
+                if not part:
+                    return got, True
+                got += part
+            s.settimeout(10)
+            try:
+                return got, s.recv(1) == b""
+            except TimeoutError:
+                return got, False
+
+    pad = 40 * 1024  # past the default 32 KiB
+    with ServerProcess(checkpoint, tmp_path / "data", preloaded=True) as server:
+        cases = {
+            "a header, whole": (b"GET /v1/model HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * pad
+                                + b"\r\n\r\n", 1),
+            "a header, sent in parts": (b"GET /v1/model HTTP/1.1\r\nHost: x\r\nX-Pad: "
+                                        + b"a" * pad, 20),
+            "a URL": (b"GET /v1/model?" + b"a" * pad + b" HTTP/1.1\r\nHost: x\r\n\r\n", 1),
+            "many headers": (b"GET /v1/model HTTP/1.1\r\nHost: x\r\n"
+                             + b"".join(b"X-%d: %s\r\n" % (i, b"b" * 60)
+                                        for i in range(700)) + b"\r\n", 1),
+        }
+        for name, (head, chunks) in cases.items():
+            got, closed = exchange(server.port, head, chunks)
+            assert got.startswith(b"HTTP/1.1 431 "), (name, got[:200])
+            assert b"application/problem+json" in got and b"32768 bytes" in got, (name, got)
+            assert closed, name
+        # Within the limit: answered.
+        got, _ = exchange(server.port, b"GET /v1/model HTTP/1.1\r\nHost: x\r\nX-Pad: "
+                          + b"a" * (16 * 1024) + b"\r\nConnection: close\r\n\r\n")
+        assert got.startswith(b"HTTP/1.1 200 "), got[:200]
+
+
 def test_11_a_websocket_peer_that_pings_and_reads_nothing_is_dropped(checkpoint: Path,
                                                                      tmp_path: Path) -> None:
     # Before, each ping's pong was written at once whatever was still unsent: a peer that
