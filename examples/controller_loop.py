@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from service import DEFAULT_URL
+from service import DEFAULT_URL, token_problem
 from service.client import (
     MAX_TIMEOUT_S,
     Ack,
@@ -240,6 +240,10 @@ def main(argv: list[str] | None = None) -> None:
                                    "the service's token, not blank")):
         if not ok:
             parser.error(f"{flag} must be {want}, got {value}")
+    # One no service can hold, said without it (the client's rule, which it raises).
+    problem = token_problem(args.token.strip()) if args.token else None
+    if problem:
+        parser.error(f"--token: {problem}")
     try:
         with SafetyClient(args.url, token=args.token, timeout=args.timeout) as client:
             other = another_system(client.model()["spec"])

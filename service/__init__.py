@@ -26,5 +26,20 @@ def env_name(variable: str) -> str:
     return variable.upper()
 
 
+def token_problem(token: str) -> str | None:
+    """Why `token` can be no token of a service, as an Authorization header carries it; None
+    where it can be one. Visible ASCII only: one with a space, a control character or a
+    character beyond ASCII could never match (the service reads a request's token with the
+    spaces around it cut, `service.security`), and a header could not carry it as it is. The
+    one rule of the service's settings and of its clients; no part of the token is said,
+    so that the problem can be logged."""
+    bad = next((i for i, c in enumerate(token) if not "!" <= c <= "~"), None)
+    if bad is None:
+        return None
+    return (f"a token must be visible ASCII characters only (no spaces, no control "
+            f"characters, no characters beyond ASCII; character {bad + 1} of {len(token)} is "
+            "not): an Authorization header could never carry it as it is")
+
+
 __all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_URL", "ENV_PREFIX", "WS_FRAME_FACTOR",
-           "__version__", "env_name"]
+           "__version__", "env_name", "token_problem"]

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR
+from service import DEFAULT_HOST, DEFAULT_URL, ENV_PREFIX, WS_FRAME_FACTOR, token_problem
 from service.schemas import TransitionAck as Ack  # the API's one ack type, by its short name
 from trainer.limits import checked_threshold
 from trainer.outbox import WRITE_REFUSED, TokenRefusal, token_refusal
@@ -260,13 +260,23 @@ def _unreachable(base_url: str, attempt: int, e: BaseException) -> ServiceUnreac
 
 
 def _auth_headers(token: str | None) -> dict[str, str]:
-    """The header that carries `token` (none without one, or an empty one); ValueError for
-    one of spaces alone, which would reach the service as `Bearer` with no token, a
-    malformed request (400 invalid_request), where the caller meant to send one."""
-    if token and not token.strip():
+    """The header that carries `token` (none without one, or an empty one), with the
+    spaces around it cut, as the service cuts them (a token read from a file with its
+    newline: no header could carry that newline). ValueError for one of spaces alone, which
+    would reach the service as `Bearer` with no token, a malformed request (400
+    invalid_request), where the caller meant to send one, and for one that no service can
+    hold (`service.token_problem`), which would fail only at the first call, as a refused
+    or unsendable header that named the token or as a service that cannot be reached."""
+    if not token:
+        return {}
+    sent = token.strip()
+    if not sent:
         raise ValueError(f"token is blank ({token!r}): pass the service's token, or None "
                          "for none")
-    return {"Authorization": f"Bearer {token}"} if token else {}
+    problem = token_problem(sent)
+    if problem:
+        raise ValueError(f"token: {problem}; pass the service's token as it is set")
+    return {"Authorization": f"Bearer {sent}"}
 
 
 def _says_ready(doc: Any) -> bool:

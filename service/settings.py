@@ -17,7 +17,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name
+from service import DEFAULT_HOST, DEFAULT_PORT, ENV_PREFIX, env_name, token_problem
 from service.schemas import PUBLISH_EVERY_MAX, UPDATES_PER_TRANSITION_MAX
 from trainer.online import DEFAULT_UPDATES_PER_TRANSITION, OnlineConfig
 
@@ -253,13 +253,11 @@ class Settings(BaseSettings):
     @field_validator("write_token", "read_token")
     @classmethod
     def _token_a_header_can_carry(cls, v: SecretStr | None) -> SecretStr | None:
-        # A request's token is read from an Authorization header with spaces around it cut:
-        # one with a space or a character beyond visible ASCII could never match, and the
-        # routes it guards would be shut while the service said they were on.
-        if v is not None and not all("!" <= c <= "~" for c in v.get_secret_value()):
-            raise ValueError("a token must be visible ASCII characters only (no spaces, no "
-                             "characters beyond ASCII): an Authorization header could "
-                             "never carry it as it is")
+        # One that could never match would shut the routes it guards while the service
+        # said they were on.
+        problem = None if v is None else token_problem(v.get_secret_value())
+        if problem:
+            raise ValueError(problem)
         return v
 
     @field_validator("read_token")

@@ -1035,6 +1035,36 @@ def test_a_token_of_spaces_alone_is_refused_before_any_client_sends_it(
         "error: --token must be the service's token, not blank, got '  '")
 
 
+@pytest.mark.parametrize("how", ["json", "async", "stream"])
+def test_a_token_read_with_its_newline_posts_and_one_no_service_has_is_refused_unsaid(
+        service: ServerProcess, how: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # The service reads a request's token with the spaces around it cut, and holds only
+    # tokens of visible ASCII (service.settings). Before, a token read from a file with its
+    # newline ("tok\n") got to the first call, where http.client refused the header with
+    # a ValueError that carried the token ("Invalid header value b'Bearer tok\\n'"): a
+    # secret in a traceback, for a token the service would have taken. One with a space
+    # inside or beyond ASCII, which no service holds, got as far as a 401.
+    from test_service_server import load_controller_loop
+
+    from service.client import StreamClient
+    from service.testing import pendulum_wire
+
+    ack = _post_by(how, service.url, "tok\n", pendulum_wire(2, seed=31))
+    assert getattr(ack, "count", None) == 2, ack
+    for token in ("sec ret", "sécret", "sec\x00ret"):
+        for make in (SafetyClient, AsyncSafetyClient, StreamClient):
+            url = (f"ws://127.0.0.1:{service.port}/v1/stream" if make is StreamClient
+                   else service.url)
+            with pytest.raises(ValueError, match="visible ASCII") as refused:
+                make(url, token=token)
+            assert "ret" not in str(refused.value), refused.value  # no part of the token
+    with pytest.raises(SystemExit) as exited:
+        load_controller_loop().main(["--url", service.url, "--token", "sec ret"])
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert "--token" in err and "visible ASCII" in err and "ret" not in err, err
+
+
 def test_an_outbox_keeps_batches_refused_for_a_repeated_authorization_header() -> None:
     # A proxy that adds its own Authorization header to the client's gets every write
     # answered 400 invalid_request (RFC 6750: which token counts is open). Before, the
