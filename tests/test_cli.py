@@ -622,6 +622,32 @@ def test_train_seed_is_the_experiments_member_of_that_seed(tmp_path: Path) -> No
         np.testing.assert_array_equal(b, b1)
 
 
+def test_train_names_a_run_seed_of_its_own_in_its_default_file_and_its_report(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # `--set seed=N` is the run seed beside the member's (--seed, default 0). Before, a
+    # run of another run seed wrote the default file of the run seed 0's member
+    # (runs/double-seed0, the file docs/SERVICE.md serves) and said "seed 0": two
+    # trainings of other run seeds overwrote each other without a word.
+    from trainer.checkpoint import load_checkpoint
+
+    monkeypatch.chdir(tmp_path)
+    fast = ["--episodes", "1", "--no-calibrate", "--quiet"]
+    assert cli.main(["train", *fast]) == 0
+    assert cli.main(["train", "--set", "seed=3", *fast]) == 0
+    said = capsys.readouterr().out
+    assert "variant double, seed 0 (run seed 3): " in said, said
+    assert cli.main(["train", "--seed", "2", "--set", "seed=3", *fast]) == 0
+    runs = tmp_path / "runs"
+    assert sorted(p.name for p in runs.iterdir()) == [
+        "double-seed0-run3.safetensors", "double-seed0.safetensors",
+        "double-seed2-run3.safetensors"]
+    ran = {p.name: load_checkpoint(p).meta.provenance for p in runs.iterdir()}
+    assert {n: (r.seed, r.config["seed"]) for n, r in ran.items()} == {
+        "double-seed0.safetensors": (0, 0), "double-seed0-run3.safetensors": (0, 3),
+        "double-seed2-run3.safetensors": (2, 3)}
+
+
 def test_train_warns_where_its_mask_blocks_every_action(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # Before, --threshold 1 (no safety value exceeds it) trained without a word, every step

@@ -272,7 +272,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     # The member of this seed in a run of `cfg.seed` (the run seed, `--set seed=N`): what
     # the experiment trains as its member of this seed and variant.
     member = Member(args.variant, 0 if args.seed is None else args.seed)
-    out = _checkpoint_out(args.out, f"runs/{named}{args.variant}-seed{member.seed}.safetensors")
+    # Another run seed than the experiment's is another training of this member: its default
+    # file and its report say it, or it would overwrite the run seed 0's without a word.
+    run = "" if cfg.seed == TrainConfig.seed else f"-run{cfg.seed}"
+    out = _checkpoint_out(args.out,
+                          f"runs/{named}{args.variant}-seed{member.seed}{run}.safetensors")
+    seed_said = f"seed {member.seed}" + (f" (run seed {cfg.seed})" if run else "")
     if system is not None:
         refuse_pendulum_flags(system.spec.name, args.overrides, [
             flag for flag, value in (("--start-range", args.start_range),
@@ -282,7 +287,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     command = shlex.join(["safety-estimator", *sys.argv[1:]])
     # Installed before the bar shows: a signal once the bar is up stops between two steps.
     with Stopping() as stopping, progress_bar(
-            cfg.episodes, f"train {args.variant} seed {member.seed}", not args.quiet) as update:
+            cfg.episodes, f"train {args.variant} {seed_said}", not args.quiet) as update:
         result = train(cfg, [member], progress=update, system=system,
                        stop=stopping.requested)
     basic = result.basic_metrics(0)
@@ -291,7 +296,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _save_stopped(result, out, command, calibrate_command(out, args.system),
                              stopping.signal)
     est = result.estimator(0, cfg.mask_threshold)
-    print(f"system {result.spec.name}, variant {args.variant}, seed {member.seed}: "
+    print(f"system {result.spec.name}, variant {args.variant}, {seed_said}: "
           f"{cfg.episodes} episodes, {result.steps} steps in {result.wall_s:.1f} s "
           f"({result.steps / result.wall_s:.0f} steps/s)")
     print(f"violation episodes: {violations} / {cfg.episodes}")
@@ -792,7 +797,9 @@ def build_parser(
                         "this seed and variant trains the same")
     t.add_argument("--out", help="checkpoint path (default runs/<variant>-seed<seed>.safetensors "
                                  "for the pendulum, runs/<system>-<variant>-seed<seed>"
-                                 ".safetensors for another system)")
+                                 ".safetensors for another system; -run<N> after the seed "
+                                 "for a run seed --set seed=N other than "
+                                 f"{TrainConfig.seed})")
     t.add_argument("--threshold", type=float,
                    help=f"mask threshold tau the training masks with (block when Q <= tau; "
                         f"default {TrainConfig.mask_threshold}, TrainConfig's mask_threshold)")
