@@ -18,7 +18,8 @@ Reproducibility: member k's network initialisation and start states come
 from its own seed, and its minibatch, exploration and reservoir draws from
 its own generator seeded by (`TrainConfig.seed`, its seed): `trainer.rng`.
 A member's run is the same alone or batched with any others, so
-`safety-estimator train --seed 7` is the experiment's seed 7.
+`safety-estimator train --seed 7` trains the experiment's seed 7 (its calibration
+draws the rule's own seeds, not the member's: docs/DESIGN_NOTES.md).
 """
 
 from __future__ import annotations
