@@ -371,6 +371,15 @@ def _bad_hook_system(tmp_path: Path) -> str:
     (["experiment", "--seeds", "0", "--quick", "--system", "tank",
       "--no-figures", "--no-progress", "--out", "{tmp}/x"],
      "seeds must be a whole number >= 1, got 0"),
+    # Members whose seeds, or the closed-loop seeds they are judged on (3s + 2), pass
+    # 2**63 - 1: before, they trained for hours, and a calibrate of their files said the
+    # record was damaged.
+    (["experiment", "--first-seed", str(2**63 - 1), "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "the last member's seed (first_seed + seeds - 1, 9223372036854775808) must be a whole"),
+    (["experiment", "--first-seed", str(2**62), "--quick", "--system", "tank",
+      "--no-figures", "--no-progress", "--out", "{tmp}/x"],
+     "the closed-loop seeds of member seed 4611686018427387905 (CalibrationRule.for_member"),
     # A snap for a system of three actions, which trains with the paper's target whatever
     # it says: before, it was taken without a word and recorded in the checkpoint's config.
     (["train", "--system", "tank", "--set", "est_snap=-0.9", "--episodes", "1",

@@ -201,6 +201,16 @@ class ExperimentConfig:
         problems = [seed_problem(self.first_seed, "first_seed"),
                     *(threshold_problem(tau, "a sweep threshold")
                       for tau in self.sweep_thresholds)]
+        if problems[0] is None and isinstance(self.seeds, int) and self.seeds >= 1:
+            # The last member's seed, and the closed-loop seeds it is judged on
+            # (`CalibrationRule.for_member`), must be seeds too.
+            last = self.first_seed + self.seeds - 1
+            problems += [seed_problem(last, f"the last member's seed (first_seed + seeds - 1, "
+                                            f"{last})"),
+                         seed_problem(self.calibration_rule().for_member(last).holdout_seed,
+                                      f"the closed-loop seeds of member seed {last} "
+                                      "(CalibrationRule.for_member: 3s + 2 with the "
+                                      "default rule)")]
         problems += [f"{name} must be a whole number >= {low}, got {value!r}"
                      for name, low, value in (
                          ("seeds", 1, self.seeds), ("episodes", 1, self.episodes),
