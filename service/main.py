@@ -79,7 +79,7 @@ def bounded_head_protocol(seconds: float, max_bytes: int) -> type:
     """
     from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
-    class HeaderTimeoutProtocol(HttpToolsProtocol):
+    class BoundedHeadProtocol(HttpToolsProtocol):
         _header_timer: asyncio.TimerHandle | None = None
         _head_bytes = 0  # received of the head now arriving (while the timer is armed)
         _head_parsed = 0  # of the request line's URL and the headers parsed so far
@@ -191,7 +191,7 @@ def bounded_head_protocol(seconds: float, max_bytes: int) -> type:
                 return None
             return super().eof_received()
 
-    return HeaderTimeoutProtocol
+    return BoundedHeadProtocol
 
 
 LINGER_S = 2.0
