@@ -614,7 +614,7 @@ def test_a_closed_loops_draws_are_its_own_not_a_training_runs_nor_one_another() 
     start from states no training member starts from, and a controller's random draws are
     not the draws its start states came from: otherwise a member of seed s would be judged
     on the episodes member s' trained on, and its episodes would not be independent trials
-    (tests/test_experiment.py pools them as such)."""
+    (the experiment's report pools them as such: `trainer.stats.zero_event_trials`)."""
     system = PendulumRollouts()
     high = PARAMS.start_high()
     rules = [CalibrationRule().for_member(m) for m in range(10)]
