@@ -20,6 +20,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -945,6 +946,31 @@ def test_a_batch_posted_with_the_read_token_says_the_token_may_not_write(
                 "token=)); 1 batch(es) kept until the token is put right, 0 transitions "
                 "dropped so far"], caplog.messages
             assert len(outbox.unsent) == 1 and outbox.dropped == 0
+
+
+def test_an_outbox_refused_for_writes_off_says_no_token_mends_it(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # A service that takes no writes (or a proxy's 403) keeps the outbox's batches until
+    # the service takes writes: before, the warning said "until the token is put right",
+    # which sent the operator after a token that was not at fault.
+    from service.client import _decoded, _posting
+    from service.problems import body
+    from trainer.outbox import Outbox
+
+    class WritesOff:
+        def post_transitions(self, transitions: Any, batch_id: str | None = None) -> Any:
+            with _posting(batch_id or "b", list(transitions)):
+                _decoded(403, body(403, "write routes are disabled: set "
+                                        "SAFETY_ESTIMATOR_WRITE_TOKEN"))
+
+    outbox = Outbox(WritesOff(), 1)
+    outbox.add([T])
+    with caplog.at_level(logging.WARNING, logger="trainer.outbox"):
+        assert isinstance(outbox.try_post(), ServiceError)
+    [said] = caplog.messages
+    assert said.endswith("1 batch(es) kept until the service takes writes, 0 transitions "
+                         "dropped so far"), said
+    assert "put right" not in said and len(outbox.unsent) == 1
 
 
 def test_the_example_loop_tells_a_read_token_from_a_wrong_one_and_from_writes_off(

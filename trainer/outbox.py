@@ -261,9 +261,11 @@ class Outbox:
                 # Not "failed, will retry": the same token is refused at every try.
                 # The refusal says why (`e`), once; what is said here is what became of
                 # the batches.
-                log.warning("transitions refused (%s); %d batch(es) kept until the token "
-                            "is put right, %d transitions dropped so far", e,
-                            len(self.unsent), self.dropped)
+                mend = ("the service takes writes" if token_refusal(e) == "writes_off"
+                        else "the token is put right")
+                log.warning("transitions refused (%s); %d batch(es) kept until %s, %d "
+                            "transitions dropped so far", e, len(self.unsent), mend,
+                            self.dropped)
             else:
                 self.error = e
                 log.warning("posting transitions failed (%s: %s); %d batch(es) kept to post "
