@@ -10,7 +10,8 @@ Refusals follow RFC 6750 3.1, so that a controller in any language acts on the s
 (`error="invalid_token"`), 403 where it is valid but may not do what was asked (the read
 token on a write: `error="insufficient_scope"`), 400 where its `Authorization` header is
 malformed (`error="invalid_request"`): it comes twice, or it names the Bearer scheme with no
-token after it, which is no request without a token (RFC 6750 3.1). The code also travels
+token after it, which is no request without a token (RFC 6750 3.1), or with blanks inside
+its token. The code also travels
 in the problem document (`bearer_error`), which a WebSocket message's error reply carries
 where no header can be sent.
 """
@@ -60,8 +61,8 @@ def challenge(status: int, bearer_error: BearerError | None) -> str | None:
 
 CHALLENGES: dict[int, tuple[bool, str, str]] = {
     400: (False, 'Bearer error="invalid_request"',
-          'where the Authorization header came twice, or as `Bearer` with no token '
-          '(`invalid_request`)'),
+          'where the Authorization header came twice, or as `Bearer` with no token or '
+          'with blanks inside it (`invalid_request`)'),
     401: (True, 'Bearer( error="invalid_token")?',
           '`Bearer`, with `error="invalid_token"` where the token sent is none of the '
           'service\'s'),
@@ -94,11 +95,20 @@ EMPTY_BEARER = ("the Authorization header names the Bearer scheme but carries no
 """The detail of a Bearer credential with nothing after the scheme (`authorization`)."""
 
 
+BLANKS_INSIDE = ("the Bearer credential has blanks inside: send one token after the scheme, "
+                 "'Authorization: Bearer <token>' (no token of the service has any)")
+"""The detail of a Bearer credential that is more than one token (`authorization`)."""
+
+_BLANKS = " \t"
+
+
 def _bearer_credential(authorization: str) -> str | None:
-    """What follows the Bearer scheme in an Authorization header's value ("" where nothing
-    does), None where the value names another scheme."""
-    scheme, _, token = authorization.strip().partition(" ")
-    return token.strip() if scheme.lower() == "bearer" else None
+    """What follows the Bearer scheme and the blanks after it (spaces or tabs) in an
+    Authorization header's value, its own outer blanks cut ("" where nothing does), None
+    where the value names another scheme."""
+    value = authorization.strip(_BLANKS)
+    cut = next((i for i, c in enumerate(value) if c in _BLANKS), len(value))
+    return value[cut:].strip(_BLANKS) if value[:cut].lower() == "bearer" else None
 
 
 def bearer_token(authorization: str | None) -> str | None:
@@ -171,13 +181,18 @@ def authorization(headers: Headers) -> str | None:
     malformed, even where reads are open: where it comes twice (`single_header`: which one
     counts is open), and where it is the Bearer scheme with no token after it (RFC 6750
     3.1: a malformed request, not one without credentials: a client that meant to send a
-    token, its variable empty, is told so rather than "missing bearer token")."""
+    token, its variable empty, is told so rather than "missing bearer token"), and where
+    the credential after the scheme has blanks inside (no token of the service has any:
+    `service.token_problem`)."""
     try:
         value = single_header(headers, "authorization")
     except HTTPException as e:
         raise Refused(e.status_code, str(e.detail), "invalid_request") from None
-    if value is not None and _bearer_credential(value) == "":
+    credential = None if value is None else _bearer_credential(value)
+    if credential == "":
         raise Refused(400, EMPTY_BEARER, "invalid_request")
+    if credential is not None and any(c in _BLANKS for c in credential):
+        raise Refused(400, BLANKS_INSIDE, "invalid_request")
     return value
 
 

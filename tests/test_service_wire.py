@@ -364,6 +364,29 @@ EMPTY_BEARER = ("the Authorization header names the Bearer scheme but carries no
                 "send 'Authorization: Bearer <token>'")
 
 
+def test_a_bearer_credential_is_one_token_after_the_scheme_and_any_blanks(
+        guarded: ServerProcess) -> None:
+    # The scheme and the token apart by a tab are the Bearer scheme and its token; a
+    # credential with blanks inside (no token of a service has any: service.token_problem)
+    # is malformed, a 400 invalid_request naming why. Before, "Bearer<TAB>tok" was read as
+    # another scheme (401 "missing bearer token": the client had sent one) and "Bearer tok
+    # x" as a wrong token (401 invalid_token).
+    def model(credential: str) -> tuple[int, dict[str, str], bytes]:
+        return exchange(guarded, (f"GET /v1/model HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                                  f"Authorization: {credential}\r\nConnection: close\r\n"
+                                  "\r\n").encode())
+
+    status, _, raw = model(f"Bearer\t{WRITE_TOKEN}")
+    assert status == 200, raw
+    for credential in (f"Bearer {WRITE_TOKEN} x", f"Bearer {WRITE_TOKEN}\tx"):
+        status, headers, raw = model(credential)
+        assert status == 400, (credential, status, raw)
+        assert headers.get("www-authenticate") == 'Bearer error="invalid_request"', headers
+        doc = problem(status, headers, raw)
+        assert doc["bearer_error"] == "invalid_request", doc
+        assert "blanks inside" in doc["detail"] and WRITE_TOKEN not in doc["detail"], doc
+
+
 @pytest.mark.parametrize("credential", ["Bearer", "Bearer    ", "bearer \t "])
 def test_the_bearer_scheme_with_no_token_is_a_400_invalid_request_on_every_route(
         server: ServerProcess, guarded: ServerProcess, credential: str) -> None:
