@@ -82,7 +82,6 @@ def bounded_head_protocol(seconds: float, max_bytes: int) -> type:
     class BoundedHeadProtocol(HttpToolsProtocol):
         _header_timer: asyncio.TimerHandle | None = None
         _head_bytes = 0  # received of the head now arriving (while the timer is armed)
-        _head_parsed = 0  # of the request line's URL and the headers parsed so far
         _head_too_large = False
         _refused = False  # answered below the app: lingering until the peer's end
         _linger: asyncio.TimerHandle | None = None
@@ -121,24 +120,13 @@ def bounded_head_protocol(seconds: float, max_bytes: int) -> type:
             if self._head_bytes > max_bytes and not self.transport.is_closing():
                 self._refuse_head()
 
-        # A head that arrived whole in one read is bounded by what the parser found in it,
-        # before the request reaches the app: raised here, the parser's error is answered
-        # by `send_400_response`, which says 431.
-        def on_message_begin(self) -> None:
-            self._head_parsed = 0
-            super().on_message_begin()
-
-        def on_url(self, url: bytes) -> None:
-            self._head_parsed += len(url)
-            super().on_url(url)
-
-        def on_header(self, name: bytes, value: bytes) -> None:
-            self._head_parsed += len(name) + len(value) + 4  # ": " and CRLF
-            super().on_header(name, value)
-
+        # A head that arrived whole in one read is bounded by what the parser kept of it
+        # (uvicorn's `url` and `headers`), before the request reaches the app: raised here,
+        # the parser's error is answered by `send_400_response`, which says 431.
         def on_headers_complete(self) -> None:
             self._disarm()
-            if self._head_parsed > max_bytes:
+            parsed = len(self.url) + sum(len(n) + len(v) + 4 for n, v in self.headers)
+            if parsed > max_bytes:  # 4: ": " and CRLF of each header
                 self._head_too_large = True
                 raise ValueError("request head too large")
             super().on_headers_complete()
